@@ -1,0 +1,32 @@
+# The two commands: `make demo` (the main job) and `make test` (the tests).
+# Each creates .venv from pyproject.toml when it is missing or out of date.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+.PHONY: demo test lint bench venv clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(PY) -m fleettrack demo
+
+test: $(STAMP)
+	$(PY) -m pytest
+
+lint: $(STAMP)
+	$(PY) -m ruff check .
+	$(PY) -m mypy fleettrack companion sim tools
+
+bench: $(STAMP)
+	$(PY) benchmarks/bench_montecarlo.py
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

@@ -1,0 +1,5 @@
+import sys
+
+from fleettrack.cli import main
+
+sys.exit(main())

@@ -1,0 +1,113 @@
+"""Values that travel between the pieces of the core: frozen, validated nouns.
+
+Positions are in the local ENU frame around the run's home point, metres;
+times are simulation seconds (`t_s`), the one clock of a run.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+FINAL_STAGE = 255
+"""`Estimate.stage` of a step's published (final) estimate; 0..254 are consensus rounds."""
+
+
+class FaultKind(enum.IntEnum):
+    """What a verdict or a fault label is about (wire values of the dialect's enum)."""
+
+    LOC = 1  # follower lost its target observations
+    CN = 2  # link from a neighbour cut
+    SENSOR = 3  # a follower's own observations are wrong (bias, drift, stuck, ...)
+    INTERMITTENT = 4  # observations lost at random (Bernoulli or bursts)
+    PROCESS = 5  # a process died or restarted
+
+
+class VerdictState(enum.IntEnum):
+    DETECTED = 1
+    CLEARED = 2
+
+
+def _finite(name: str, value: float) -> None:
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class Observation:
+    """One target-position observation delivered to a follower."""
+
+    t_s: float
+    z_m: tuple[float, float]  # (east, north)
+    var_m2: tuple[float, float]  # sensor variance per axis
+
+    def __post_init__(self) -> None:
+        _finite("t_s", self.t_s)
+        for v in self.z_m:
+            _finite("z_m", v)
+        for v in self.var_m2:
+            _finite("var_m2", v)
+            if v <= 0:
+                raise ValueError(f"var_m2 must be positive, got {self.var_m2}")
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Estimate:
+    """A follower's state estimate with its full covariance.
+
+    `stage` is FINAL_STAGE for the step's published estimate and the round
+    number for an information-consensus message, whose `P` is then the
+    inverse of the information contribution (not a posterior covariance).
+    """
+
+    uav: int
+    t_s: float
+    stage: int
+    x: FloatArray
+    P: FloatArray
+
+    def __post_init__(self) -> None:
+        _finite("t_s", self.t_s)
+        n = self.x.shape[0]
+        if self.x.ndim != 1 or self.P.shape != (n, n):
+            raise ValueError(f"x {self.x.shape} and P {self.P.shape} do not fit")
+        if not (np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.P))):
+            raise ValueError("estimate holds a non-finite value")
+        if not 0 <= self.stage <= FINAL_STAGE:
+            raise ValueError(f"stage must be 0..255, got {self.stage}")
+
+    @property
+    def is_final(self) -> bool:
+        return self.stage == FINAL_STAGE
+
+
+@dataclass(frozen=True, slots=True)
+class Verdict:
+    """An FDI decision: `reporter` says `subject` (and `peer`, for CN) has `kind` at `t_s`.
+
+    For LOC and SENSOR the subject is the follower itself; for CN the subject is
+    the reporter and `peer` the neighbour it no longer hears.
+    """
+
+    t_s: float
+    reporter: int
+    kind: FaultKind
+    state: VerdictState
+    subject: int
+    peer: int = 0
+    statistic: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint:
+    """Where a follower should be: its formation slot around the estimate."""
+
+    t_s: float
+    position_m: tuple[float, float]
+    velocity_mps: tuple[float, float]
