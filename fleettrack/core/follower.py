@@ -1,0 +1,314 @@
+"""One follower's whole core: filter, fusion, FDI, formation. Sans-IO.
+
+A step runs in stages. `begin_step(t, observation)` predicts, runs the FDI
+checks and returns the first outgoing message. The follower then takes its
+neighbours' messages with `receive()`, and each `advance()` runs one fusion
+round over what has arrived and returns the next message; the last one is the
+step's published estimate (stage FINAL_STAGE), which also goes to the
+neighbours, whose sensor tests predict it forward. Nothing here reads a clock
+or touches a socket: the shell decides when a round is over (all expected
+neighbours heard, or the next tick came).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from fleettrack.core import fusion, models
+from fleettrack.core.fdi import TIME_EPS_S, FdiConfig, TimeoutDetector, WindowedChiSquare
+from fleettrack.core.formation import Formation
+from fleettrack.core.kalman import TrackFilter, predict_state
+from fleettrack.core.types import (
+    FINAL_STAGE,
+    Estimate,
+    FaultKind,
+    FloatArray,
+    Observation,
+    Setpoint,
+    Verdict,
+    VerdictState,
+)
+
+FusionRule = Literal["icf", "ci", "local"]
+
+
+@dataclass(frozen=True, slots=True)
+class FusionConfig:
+    rule: FusionRule = "icf"
+    iterations: int = 3
+
+    def __post_init__(self) -> None:
+        if self.rule not in ("icf", "ci", "local"):
+            raise ValueError(f"fusion rule must be icf, ci or local, got {self.rule!r}")
+        if self.rule == "icf" and not 1 <= self.iterations <= 20:
+            raise ValueError(f"icf iterations must be 1..20, got {self.iterations}")
+
+    @property
+    def rounds(self) -> int:
+        """Message rounds per step before the final estimate."""
+        return {"icf": self.iterations, "ci": 1, "local": 0}[self.rule]
+
+
+@dataclass(frozen=True, slots=True)
+class FollowerConfig:
+    uav: int
+    n: int
+    model: models.MotionModel
+    dt_s: float
+    fusion: FusionConfig = FusionConfig()
+    fdi: FdiConfig = FdiConfig()
+    radius_m: float = 30.0
+
+    def __post_init__(self) -> None:
+        if self.n < 3:
+            raise ValueError(f"a ring needs n >= 3 followers, got {self.n}")
+        if not 1 <= self.uav <= self.n:
+            raise ValueError(f"uav must be 1..{self.n}, got {self.uav}")
+
+    @property
+    def neighbours(self) -> tuple[int, int]:
+        return ring_neighbours(self.uav, self.n)
+
+
+def ring_neighbours(uav: int, n: int) -> tuple[int, int]:
+    """Left and right neighbours of `uav` (1-based) on a ring of n."""
+    return (uav - 2) % n + 1, uav % n + 1
+
+
+@dataclass(slots=True)
+class FollowerCounters:
+    steps: int = 0
+    observations_used: int = 0
+    observations_isolated: int = 0
+    observations_late: int = 0
+    messages_in: int = 0
+    messages_stale: int = 0
+    messages_foreign: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class StepStart:
+    message: Estimate
+    verdicts: tuple[Verdict, ...]
+
+
+@dataclass(slots=True)
+class _Round:
+    """Per-step scratch: which round we are in and what has arrived for it."""
+
+    t_s: float
+    stage: int
+    inbox: dict[int, dict[int, Estimate]] = field(default_factory=dict)
+    v: FloatArray | None = None
+    V: FloatArray | None = None
+    own: Estimate | None = None
+
+
+class Follower:
+    def __init__(self, config: FollowerConfig, x0: FloatArray, P0: FloatArray, t0_s: float = 0.0):
+        self.config = config
+        self.filter = TrackFilter(config.model, x0, P0, t0_s)
+        self.formation = Formation(config.n, config.radius_m)
+        fdi = config.fdi
+        thresholds = fdi.thresholds()
+        self.loc = TimeoutDetector(fdi.loc_timeout_s, last_heard_s=t0_s)
+        self.cn = {j: TimeoutDetector(fdi.cn_timeout_s, last_heard_s=t0_s) for j in config.neighbours}
+        self.pair_tests = {
+            j: WindowedChiSquare(fdi.window, thresholds, fdi.min_samples) for j in config.neighbours
+        }
+        self.isolated = False
+        self.neighbour_finals: dict[int, Estimate] = {}
+        self.counters = FollowerCounters()
+        self.final: Estimate | None = None
+        self._round: _Round | None = None
+        self._last_obs_s = -np.inf
+        self._H = models.position_H(config.model.order)
+
+    # -- the step ---------------------------------------------------------------
+
+    @property
+    def t_s(self) -> float:
+        return self.filter.t_s
+
+    @property
+    def in_step(self) -> bool:
+        return self._round is not None
+
+    @property
+    def stage(self) -> int:
+        return self._round.stage if self._round else FINAL_STAGE
+
+    def begin_step(self, t_s: float, observation: Observation | None) -> StepStart:
+        if self._round is not None:
+            raise RuntimeError("begin_step before the previous step was finished")
+        if t_s <= self.filter.t_s and self.counters.steps > 0:
+            raise ValueError(f"step time {t_s} does not move past {self.filter.t_s}")
+        self.counters.steps += 1
+        cfg = self.config
+        verdicts: list[Verdict] = []
+
+        if observation is not None and not self._fresh(observation, t_s):
+            self.counters.observations_late += 1
+            observation = None
+        if observation is not None:
+            self.loc.heard(observation.t_s)
+            self._last_obs_s = observation.t_s
+        self._timeouts(t_s, verdicts)
+
+        self.filter.predict_to(t_s)
+        z = R = None
+        if observation is not None:
+            z = np.array(observation.z_m)
+            R = np.diag(observation.var_m2)
+        self._sensor_test(t_s, z, R, verdicts)
+        use = z is not None and not self.isolated
+        if z is not None and not use:
+            self.counters.observations_isolated += 1
+        if use:
+            self.counters.observations_used += 1
+
+        rnd = _Round(t_s=t_s, stage=0)
+        self._round = rnd
+        rule = cfg.fusion.rule
+        if rule == "icf":
+            # Local contribution: v = J_prior/N x_prior + H'R^-1 z, V = J_prior/N + H'R^-1 H,
+            # i.e. 1/N times the information of an update with R/N: use filterpy's update.
+            if use:
+                self.filter.update(z, R / cfg.n)
+            C = cfg.n * self.filter.P
+            rnd.v, rnd.V = fusion.to_information(self.filter.x, C)
+            message = Estimate(cfg.uav, t_s, 0, self.filter.x.copy(), C)
+        else:
+            if use:
+                self.filter.update(z, R)
+            message = Estimate(cfg.uav, t_s, 0, self.filter.x.copy(), self.filter.P.copy())
+            if rule == "local":
+                message = self._finish(message.x, message.P)
+        rnd.own = message
+        return StepStart(message, tuple(verdicts))
+
+    def receive(self, estimate: Estimate) -> None:
+        """Take a neighbour's message (any stage); unknown senders and stale rounds are counted."""
+        j = estimate.uav
+        if j not in self.cn:
+            self.counters.messages_foreign += 1
+            return
+        self.counters.messages_in += 1
+        self.cn[j].heard(estimate.t_s)
+        if estimate.is_final:
+            prev = self.neighbour_finals.get(j)
+            if prev is None or estimate.t_s > prev.t_s:
+                self.neighbour_finals[j] = estimate
+            return
+        rnd = self._round
+        if rnd is None or abs(estimate.t_s - rnd.t_s) > TIME_EPS_S or estimate.stage < rnd.stage:
+            self.counters.messages_stale += 1
+            return
+        rnd.inbox.setdefault(estimate.stage, {})[j] = estimate
+
+    def expected(self) -> tuple[int, ...]:
+        """Neighbours whose message for the current round is worth waiting for."""
+        return tuple(j for j, det in self.cn.items() if not det.active)
+
+    def round_complete(self) -> bool:
+        rnd = self._round
+        if rnd is None:
+            return True
+        got = rnd.inbox.get(rnd.stage, {})
+        return all(j in got for j in self.expected())
+
+    def advance(self) -> Estimate:
+        """Run one fusion round over what has arrived; return the next message."""
+        rnd = self._round
+        if rnd is None:
+            raise RuntimeError("advance outside a step")
+        cfg = self.config
+        got = rnd.inbox.pop(rnd.stage, {})
+        neighbours = [got[j] for j in cfg.neighbours if j in got]
+        if cfg.fusion.rule == "icf":
+            assert rnd.v is not None and rnd.V is not None
+            info = [fusion.to_information(e.x, e.P) for e in neighbours]
+            rnd.v, rnd.V = fusion.consensus_iteration(rnd.v, rnd.V, info)
+            rnd.stage += 1
+            if rnd.stage < cfg.fusion.rounds:
+                x, C = fusion.from_information(rnd.v, rnd.V)
+                return Estimate(cfg.uav, rnd.t_s, rnd.stage, x, C)
+            # J = N V: the consensus average times the fleet size.
+            x, C = fusion.from_information(rnd.v, rnd.V)
+            return self._finish(x, C / cfg.n)
+        assert rnd.own is not None
+        x, P = fusion.covariance_intersection(
+            [(rnd.own.x, rnd.own.P)] + [(e.x, e.P) for e in neighbours]
+        )
+        return self._finish(x, P)
+
+    def finish_step(self) -> Estimate:
+        """Run the remaining rounds with what has arrived (the shell's deadline passed)."""
+        while self._round is not None:
+            final = self.advance()
+        return final
+
+    def setpoint(self) -> Setpoint:
+        """This follower's formation slot around its latest published estimate."""
+        if self.final is None:
+            raise RuntimeError("no estimate published yet")
+        x = self.final.x
+        vel = models.velocity_of(self.config.model, x, self.config.dt_s)
+        return self.formation.setpoint(self.config.uav, self.final.t_s, (x[0], x[1]), vel)
+
+    # -- internals --------------------------------------------------------------
+
+    def _finish(self, x: FloatArray, P: FloatArray) -> Estimate:
+        assert self._round is not None
+        self.filter.set_state(x, P)
+        final = Estimate(self.config.uav, self._round.t_s, FINAL_STAGE, x.copy(), P.copy())
+        self.final = final
+        self._round = None
+        return final
+
+    def _fresh(self, obs: Observation, t_s: float) -> bool:
+        """An observation belongs to this step and is newer than the last one used."""
+        return abs(obs.t_s - t_s) <= TIME_EPS_S and obs.t_s > self._last_obs_s + TIME_EPS_S
+
+    def _timeouts(self, t_s: float, verdicts: list[Verdict]) -> None:
+        uav = self.config.uav
+        change = self.loc.check(t_s)
+        if change is not None:
+            state = VerdictState.DETECTED if change else VerdictState.CLEARED
+            verdicts.append(Verdict(t_s, uav, FaultKind.LOC, state, uav))
+        for j, det in self.cn.items():
+            change = det.check(t_s)
+            if change is not None:
+                state = VerdictState.DETECTED if change else VerdictState.CLEARED
+                verdicts.append(Verdict(t_s, uav, FaultKind.CN, state, uav, peer=j))
+
+    def _sensor_test(
+        self, t_s: float, z: FloatArray | None, R: FloatArray | None, verdicts: list[Verdict]
+    ) -> None:
+        """Test z against each neighbour's prediction; all disagree -> own sensor faulty."""
+        cfg = self.config
+        for j, test in self.pair_tests.items():
+            d2 = None
+            prev = self.neighbour_finals.get(j)
+            if z is not None and prev is not None:
+                age = t_s - prev.t_s
+                if TIME_EPS_S < age <= cfg.fdi.cn_timeout_s + TIME_EPS_S:
+                    x, P = predict_state(cfg.model, prev.x, prev.P, age)
+                    r = z - self._H @ x
+                    S = self._H @ P @ self._H.T + R
+                    d2 = float(r @ np.linalg.solve(S, r))
+            test.push(d2)
+        tested = [t for t in self.pair_tests.values() if t.ready]
+        if not self.isolated:
+            if tested and all(t.alarm for t in tested):
+                self.isolated = True
+                stat = min(t.statistic for t in tested)
+                verdicts.append(
+                    Verdict(t_s, cfg.uav, FaultKind.SENSOR, VerdictState.DETECTED, cfg.uav, 0, stat)
+                )
+        elif not any(t.alarm for t in tested):
+            self.isolated = False
+            verdicts.append(Verdict(t_s, cfg.uav, FaultKind.SENSOR, VerdictState.CLEARED, cfg.uav))

@@ -1,0 +1,73 @@
+"""Neighbour fusion rules.
+
+Information-weighted consensus (ICF, Kamal, Farrell & Roy-Chowdhury 2013):
+each follower forms its information contribution from its prior (weighted
+1/N) and its own observation, then runs a few consensus iterations with its
+neighbours, then scales by N. A follower without observations (LOC) still
+receives its neighbours' information and keeps tracking.
+
+Covariance intersection (CI): a convex combination of information matrices,
+consistent for any (unknown) cross-correlation; more conservative.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from fleettrack.core.types import FloatArray
+
+CONSENSUS_RATE = 1.0 / 3.0
+"""Consensus step epsilon: 1 / (max degree + 1) on a ring, so weights stay >= 0."""
+
+
+def symmetrize(P: FloatArray) -> FloatArray:
+    return 0.5 * (P + P.T)
+
+
+def to_information(x: FloatArray, P: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(x, P) -> (v, V) with V = P^-1, v = V x."""
+    V = symmetrize(np.linalg.inv(P))
+    return V @ x, V
+
+
+def from_information(v: FloatArray, V: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(v, V) -> (x, P) with P = V^-1, x = P v."""
+    P = symmetrize(np.linalg.inv(V))
+    return P @ v, P
+
+
+def consensus_iteration(
+    v: FloatArray,
+    V: FloatArray,
+    neighbours: Sequence[tuple[FloatArray, FloatArray]],
+    epsilon: float = CONSENSUS_RATE,
+) -> tuple[FloatArray, FloatArray]:
+    """One average-consensus step: a_i += eps * sum_j (a_j - a_i) for a in (v, V)."""
+    dv = np.zeros_like(v)
+    dV = np.zeros_like(V)
+    for vj, Vj in neighbours:
+        dv += vj - v
+        dV += Vj - V
+    return v + epsilon * dv, V + epsilon * dV
+
+
+def covariance_intersection(
+    estimates: Sequence[tuple[FloatArray, FloatArray]], position_dims: int = 2
+) -> tuple[FloatArray, FloatArray]:
+    """Fast CI: P^-1 = sum w_k P_k^-1, x = P sum w_k P_k^-1 x_k, w_k ∝ 1/tr(P_k pos).
+
+    The weights sum to one, so the result is consistent whatever the
+    correlation between the inputs (Niehsen's closed-form weights).
+    """
+    inv_tr = np.array([1.0 / np.trace(P[:position_dims, :position_dims]) for _, P in estimates])
+    w = inv_tr / inv_tr.sum()
+    n = estimates[0][0].shape[0]
+    V = np.zeros((n, n))
+    v = np.zeros(n)
+    for wk, (xk, Pk) in zip(w, estimates, strict=True):
+        Vk = np.linalg.inv(Pk)
+        V += wk * Vk
+        v += wk * (Vk @ xk)
+    return from_information(v, V)

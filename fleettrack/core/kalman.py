@@ -1,0 +1,78 @@
+"""The per-follower filter: filterpy's KalmanFilter with timestamps.
+
+The filter owns its time `t_s`. `predict_to(t)` derives dt from timestamps
+(variable dt); an observation older than the filter's time is refused, never
+fused as if it were new.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from fleettrack.core import models
+from fleettrack.core.types import FloatArray
+
+
+class LateObservationError(ValueError):
+    """An observation timestamp lies before the filter's current time."""
+
+
+class TrackFilter:
+    """A Kalman filter over one motion model, driven by message timestamps."""
+
+    def __init__(self, model: models.MotionModel, x0: FloatArray, P0: FloatArray, t0_s: float):
+        n = models.AXES * model.order
+        if x0.shape != (n,) or P0.shape != (n, n):
+            raise ValueError(f"x0 {x0.shape} / P0 {P0.shape} do not fit a state of size {n}")
+        self.model = model
+        self.kf = KalmanFilter(dim_x=n, dim_z=models.AXES)
+        self.kf.x = np.array(x0, dtype=float)
+        self.kf.P = np.array(P0, dtype=float)
+        self.kf.H = models.position_H(model.order)
+        self._B = np.eye(n)
+        self._cache: dict[float, tuple[FloatArray, FloatArray, FloatArray]] = {}
+        self.t_s = float(t0_s)
+
+    @property
+    def x(self) -> FloatArray:
+        return self.kf.x
+
+    @property
+    def P(self) -> FloatArray:
+        return self.kf.P
+
+    def set_state(self, x: FloatArray, P: FloatArray) -> None:
+        self.kf.x = np.array(x, dtype=float)
+        self.kf.P = np.array(P, dtype=float)
+
+    def matrices(self, dt: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(F, Q, B u) for a step of dt, cached: a fleet runs at a few fixed steps."""
+        m = self._cache.get(dt)
+        if m is None:
+            m = (models.F(self.model, dt), models.Q(self.model, dt), models.u(self.model, dt))
+            if len(self._cache) < 64:
+                self._cache[dt] = m
+        return m
+
+    def predict_to(self, t_s: float) -> None:
+        """Propagate the state to `t_s`: x = F x + B u, P = F P F' + Q."""
+        dt = t_s - self.t_s
+        if dt < 0:
+            raise LateObservationError(f"t={t_s} is before the filter time {self.t_s}")
+        if dt > 0:
+            F, Q, Bu = self.matrices(dt)
+            self.kf.predict(u=Bu, B=self._B, F=F, Q=Q)
+            self.t_s = t_s
+
+    def update(self, z: FloatArray, R: FloatArray) -> None:
+        """Measurement update (filterpy's Joseph form, kept for numerical symmetry)."""
+        self.kf.update(z, R=R)
+
+
+def predict_state(
+    model: models.MotionModel, x: FloatArray, P: FloatArray, dt: float
+) -> tuple[FloatArray, FloatArray]:
+    """Predict any (x, P) by dt without a filter object (a neighbour's estimate, say)."""
+    F, Q, Bu = models.F(model, dt), models.Q(model, dt), models.u(model, dt)
+    return F @ x + Bu, F @ P @ F.T + Q

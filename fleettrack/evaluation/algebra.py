@@ -1,0 +1,151 @@
+"""Per-axis small-matrix algebra on arrays, for the vectorized engine.
+
+Both motion models are axis-separable and the sensor observes position with a
+diagonal covariance, so a follower's 2-D problem is two independent per-axis
+problems of order 1 (position) or 2 (position, velocity). A per-axis vector is
+a tuple of arrays, a symmetric matrix the tuple of its upper triangle
+(order 1: `(p00,)`, order 2: `(p00, p01, p11)`), each array holding one value
+per (run, follower, axis). Elementwise closed forms beat batched matmul and
+inversion on 2x2 blocks by an order of magnitude.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from fleettrack.core import models
+
+Vec = tuple[np.ndarray, ...]
+Sym = tuple[np.ndarray, ...]
+
+
+class AxisOps(Protocol):
+    order: int
+
+    def predict(self, x: Vec, P: Sym, dt: float) -> tuple[Vec, Sym]: ...
+    def predict_age(self, x: Vec, P: Sym, age: np.ndarray) -> tuple[Vec, Sym]: ...
+    def inv(self, P: Sym) -> Sym: ...
+    def matvec(self, P: Sym, x: Vec) -> Vec: ...
+    def update(self, x: Vec, P: Sym, z: np.ndarray, r: np.ndarray) -> tuple[Vec, Sym]: ...
+
+
+def where_vec(mask: np.ndarray, a: Vec, b: Vec) -> Vec:
+    return tuple(np.where(mask, ai, bi) for ai, bi in zip(a, b, strict=True))
+
+
+def scale(s: float | np.ndarray, a: Vec) -> Vec:
+    return tuple(s * ai for ai in a)
+
+
+class CVOps:
+    """Order 2, F = [[1, dt], [0, 1]], Q = q_a [[dt^3/3, dt^2/2], [dt^2/2, dt]]."""
+
+    order = 2
+
+    def __init__(self, model: models.ConstantVelocity):
+        self.q = model.q_a
+
+    def predict(self, x: Vec, P: Sym, dt: float) -> tuple[Vec, Sym]:
+        return self.predict_age(x, P, dt)  # type: ignore[arg-type]
+
+    def predict_age(self, x: Vec, P: Sym, age: np.ndarray | float) -> tuple[Vec, Sym]:
+        # x' = F x;  P' = F P F' + Q, written out for F = [[1, a], [0, 1]]
+        a = age
+        q = self.q
+        x0, x1 = x
+        p00, p01, p11 = P
+        n01 = p01 + a * p11
+        return (x0 + a * x1, x1), (
+            p00 + a * p01 + a * n01 + q * (a * a * a / 3.0),
+            n01 + q * (a * a / 2.0),
+            p11 + q * a,
+        )
+
+    def inv(self, P: Sym) -> Sym:
+        p00, p01, p11 = P
+        det = p00 * p11 - p01 * p01
+        return p11 / det, -p01 / det, p00 / det
+
+    def matvec(self, P: Sym, x: Vec) -> Vec:
+        p00, p01, p11 = P
+        return p00 * x[0] + p01 * x[1], p01 * x[0] + p11 * x[1]
+
+    def update(self, x: Vec, P: Sym, z: np.ndarray, r: np.ndarray) -> tuple[Vec, Sym]:
+        # Scalar position measurement: K = P H' / S, S = p00 + r; Joseph form
+        # P = (I - K H) P (I - K H)' + K r K' keeps P symmetric positive definite.
+        p00, p01, p11 = P
+        S = p00 + r
+        k0 = p00 / S
+        k1 = p01 / S
+        y = z - x[0]
+        a = 1.0 - k0
+        n00 = a * a * p00 + k0 * k0 * r
+        n01 = a * (p01 - k1 * p00) + k0 * k1 * r
+        n11 = p11 - 2.0 * k1 * p01 + k1 * k1 * p00 + k1 * k1 * r
+        return (x[0] + k0 * y, x[1] + k1 * y), (n00, n01, n11)
+
+
+class LTIOps:
+    """Order 1, x' = a x + b dt, a = (1 - gamma)^(dt/dt0), Q = q dt/dt0."""
+
+    order = 1
+
+    def __init__(self, model: models.PaperLTI):
+        self.model = model
+
+    def predict(self, x: Vec, P: Sym, dt: float) -> tuple[Vec, Sym]:
+        m = self.model
+        a = float(m.F1(dt)[0, 0])
+        q = float(m.Q1(dt)[0, 0])
+        u = np.array([m.b_mps[0] * dt, m.b_mps[1] * dt])
+        return (a * x[0] + u,), (a * P[0] * a + q,)
+
+    def predict_age(self, x: Vec, P: Sym, age: np.ndarray) -> tuple[Vec, Sym]:
+        m = self.model
+        a = np.where(age == m.dt0_s, 1.0 - m.gamma, (1.0 - m.gamma) ** (age / m.dt0_s))
+        q = m.q_m2 * age / m.dt0_s
+        b = np.array(m.b_mps)
+        return (a * x[0] + b * age,), (a * P[0] * a + q,)
+
+    def inv(self, P: Sym) -> Sym:
+        return (1.0 / P[0],)
+
+    def matvec(self, P: Sym, x: Vec) -> Vec:
+        return (P[0] * x[0],)
+
+    def update(self, x: Vec, P: Sym, z: np.ndarray, r: np.ndarray) -> tuple[Vec, Sym]:
+        p00 = P[0]
+        k0 = p00 / (p00 + r)
+        a = 1.0 - k0
+        return (x[0] + k0 * (z - x[0]),), (a * a * p00 + k0 * k0 * r,)
+
+
+def axis_ops(model: models.MotionModel) -> AxisOps:
+    if isinstance(model, models.ConstantVelocity):
+        return CVOps(model)
+    if isinstance(model, models.PaperLTI):
+        return LTIOps(model)
+    raise TypeError(f"no vectorized kernel for {type(model).__name__}")
+
+
+def trace_pos(P: Sym) -> np.ndarray:
+    """Trace of the position block: the per-axis p00 summed over the axis dimension."""
+    return P[0].sum(axis=-1)
+
+
+def to_full(x: Vec, P: Sym, order: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis tuples (..., A) -> full derivative-major x (..., n) and P (..., n, n)."""
+    lead = x[0].shape[:-1]
+    n = 2 * order
+    X = np.zeros((*lead, n))
+    PP = np.zeros((*lead, n, n))
+    for i in range(order):
+        X[..., 2 * i : 2 * i + 2] = x[i]
+    idx = [(0, 0)] if order == 1 else [(0, 0), (0, 1), (1, 1)]
+    for (i, j), p in zip(idx, P, strict=True):
+        for a in range(2):
+            PP[..., 2 * i + a, 2 * j + a] = p[..., a]
+            PP[..., 2 * j + a, 2 * i + a] = p[..., a]
+    return X, PP

@@ -1,0 +1,67 @@
+"""The per-follower core run over a World: N `Follower` objects, messages by hand.
+
+This is the oracle the vectorized engine is checked against, and the
+plainest statement of how a step runs: every follower begins the step, then
+each fusion round delivers the stage's messages the link decisions let
+through, then the final estimates go to the neighbours.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fleettrack.core.follower import Follower, ring_neighbours
+from fleettrack.core.types import FloatArray, Observation, Verdict
+from fleettrack.evaluation.world import World
+
+
+@dataclass(frozen=True)
+class RunResult:
+    x: FloatArray  # (K, N, n_state) published estimates
+    P: FloatArray  # (K, N, n_state, n_state)
+    verdicts: tuple[Verdict, ...]
+    used: np.ndarray  # (K, N) observation fused
+
+
+def run_reference(world: World, run: int) -> RunResult:
+    sc = world.scenario
+    N, K = sc.n_uavs, world.steps
+    x0, P0 = sc.prior()
+    followers = [Follower(sc.follower_config(i + 1), x0, P0, 0.0) for i in range(N)]
+    n = x0.shape[0]
+    xs = np.empty((K, N, n))
+    Ps = np.empty((K, N, n, n))
+    used = np.zeros((K, N), dtype=bool)
+    verdicts: list[Verdict] = []
+    rounds = sc.fusion.rounds
+    sides = [ring_neighbours(i + 1, N) for i in range(N)]
+
+    def deliver(k: int, stage: int, messages: list) -> None:
+        for i, f in enumerate(followers):
+            for side, j in enumerate(sides[i]):
+                if world.link_ok[run, k, stage, i, side]:
+                    f.receive(messages[j - 1])
+
+    for k in range(K):
+        t = float(world.t_s[k])
+        messages = []
+        for i, f in enumerate(followers):
+            obs = None
+            if world.delivered[run, k, i]:
+                z = world.z[run, k, i]
+                obs = Observation(t, (float(z[0]), float(z[1])), tuple(world.var_m2[i]))
+            before = f.counters.observations_used
+            start = f.begin_step(t, obs)
+            used[k, i] = f.counters.observations_used > before
+            verdicts.extend(start.verdicts)
+            messages.append(start.message)
+        for stage in range(rounds):
+            deliver(k, stage, messages)
+            messages = [f.advance() for f in followers]
+        deliver(k, rounds, messages)
+        for i, m in enumerate(messages):
+            xs[k, i] = m.x
+            Ps[k, i] = m.P
+    return RunResult(xs, Ps, tuple(verdicts), used)

@@ -1,0 +1,899 @@
+"""Sans-IO MAVLink 2 codec of the fleet, and conversions to and from the core's value types.
+
+The one module that imports the generated dialect (`fleettrack.mavlink.generated`):
+other code builds messages with the helpers below or with `Codec.mav.<name>_encode(...)`,
+and reads enum constants from `dialect` re-exported here.
+
+`Codec` takes bytes and gives messages, and back; it never touches a socket or
+reads a clock: the signing timestamp comes from the caller (`now_s`).
+Bad input from the network never raises: every dropped frame is counted in
+`Codec.counters` (and logged at a rate halving with each repeat).
+
+Framing. Each datagram is parsed on its own, from a clean state (pymavlink's
+stateful `parse_buffer` is not used, so one bad datagram never affects the
+next). Frames are located by their start marker and length; a frame that fails
+(bad CRC, truncated, unknown id in the middle of other bytes) is dropped and the
+scan resumes one byte after its start marker, so a valid packet that follows a
+damaged one in the same datagram is still found. A run of bad bytes counts
+once, under the first failure found in it (`bad_frame`, `truncated`,
+`bad_crc` or `unknown_msgid`); a well-formed frame whose id is unknown to the
+dialect counts in `unknown_msgid`.
+
+Signing (MAVLink 2 message signing, as in pymavlink's `MAVLinkSigning`): a
+32-byte secret key; a 48-bit timestamp in units of 10 µs since
+2015-01-01T00:00:00Z, 6-byte truncated SHA-256 of key + frame; replay
+protection per (system id, component id, link id) stream: a timestamp must be
+strictly greater than the last one accepted on its stream, and a new stream
+is accepted only if at most one minute behind the local clock. Unlike
+pymavlink's `check_signature`, a stream's timestamp is only advanced by a
+packet whose signature verifies, so forged packets cannot lock a stream out.
+With a key set, unsigned packets (MAVLink 1 included) are rejected (`unsigned`);
+without a key, signed packets are accepted unverified. Outgoing timestamps are
+max(caller's clock, last outgoing + 1, newest accepted incoming), so they
+increase strictly even when `now_s` does not.
+
+Precision. Times travel as integer microseconds (`time_usec`: the core's
+`t_s` is quantised to 1 µs) or milliseconds (FOLLOW_TARGET.timestamp,
+GLOBAL_POSITION_INT.time_boot_ms). Geodetic positions travel in degE7:
+1e-7 degree is 1.1 cm of latitude (and 1.1 cm × cos(lat) of longitude), so a
+position round trip through FOLLOW_TARGET is within ~0.6 cm per axis. FLEET_ESTIMATE
+and FLEET_TRUTH carry doubles: exact. Float fields (variances, statistics) are float32.
+"""
+
+from __future__ import annotations
+
+import enum
+import hashlib
+import hmac
+import logging
+import math
+import struct
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import numpy as np
+
+from fleettrack.core.types import (
+    Estimate,
+    FaultKind,
+    FloatArray,
+    Observation,
+    Verdict,
+    VerdictState,
+)
+from fleettrack.mavlink.generated import fleettrack as dialect
+from fleettrack.mavlink.geo import Home
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "Codec",
+    "CodecCounters",
+    "DropReason",
+    "EstimateFlags",
+    "FaultAction",
+    "FaultLabelState",
+    "FaultSource",
+    "Message",
+    "TargetTruth",
+    "counters_msg",
+    "dialect",
+    "drop_msg",
+    "estimate_flags",
+    "estimate_from_msg",
+    "estimate_to_msg",
+    "fault_command_msg",
+    "fault_label_msg",
+    "follow_target_msg",
+    "global_position_int_msg",
+    "observation_from_follow_target",
+    "observation_from_global_position_int",
+    "s_to_usec",
+    "signing_timestamp",
+    "truth_from_msg",
+    "truth_msg",
+    "usec_to_s",
+    "verdict_from_msg",
+    "verdict_to_msg",
+]
+
+Message = dialect.MAVLink_message
+"""A decoded or built MAVLink message (pymavlink's generated message class)."""
+
+MAGIC_V1 = 0xFE
+MAGIC_V2 = 0xFD
+HEADER_LEN_V1 = 6
+HEADER_LEN_V2 = 10
+CRC_LEN = 2
+SIGNATURE_LEN = 13
+IFLAG_SIGNED = 0x01
+KEY_LEN = 32
+
+SIGNING_EPOCH_UNIX_S = 1_420_070_400
+"""2015-01-01T00:00:00Z, the origin of MAVLink signing timestamps, in Unix seconds."""
+SIGNING_TICKS_PER_S = 100_000
+"""Signing timestamps count 10 µs ticks."""
+SIGNING_NEW_STREAM_WINDOW = 60 * SIGNING_TICKS_PER_S
+"""A new signed stream may be at most one minute behind the local clock (as pymavlink)."""
+_SIGNING_TS_MAX = (1 << 48) - 1
+
+FLT_MAX = float(np.finfo(np.float32).max)
+
+FOLLOW_TARGET_CAP_POS = 1 << 0
+FOLLOW_TARGET_CAP_VEL = 1 << 1
+
+
+# --- enums of the dialect, as Python enums (tests check they match the XML) ---
+
+
+class EstimateFlags(enum.IntFlag):
+    """FLEETTRACK_ESTIMATE_FLAGS: state of the filter when it published an estimate."""
+
+    NONE = 0
+    OBSERVATION_USED = 1
+    OBSERVATION_ISOLATED = 2
+    LOC_ACTIVE = 4
+    CN_ACTIVE = 8
+    NEIGHBOUR_ISOLATED = 16
+    PREDICTION_ONLY = 32
+
+
+class FaultLabelState(enum.IntEnum):
+    START = 1
+    END = 2
+
+
+class FaultSource(enum.IntEnum):
+    SCHEDULED = 1
+    LIVE = 2
+
+
+class DropReason(enum.IntEnum):
+    CN = 1
+    LOSS = 2
+    LOC = 3
+    BURST = 4
+    QUEUE = 5
+
+
+class FaultAction(enum.IntEnum):
+    INJECT = 1
+    CLEAR = 2
+
+
+# --- counters ---
+
+
+@dataclass(slots=True)
+class CodecCounters:
+    """What `Codec.decode` saw. Every frame that is not returned is counted exactly once."""
+
+    received: int = 0  # datagrams passed to decode() (or chunks to feed())
+    decoded: int = 0  # messages returned
+    bad_frame: int = 0  # bytes that are no MAVLink frame (no start marker, unknown incompat flags)
+    truncated: int = 0  # frame cut short by the end of the datagram
+    bad_crc: int = 0  # checksum mismatch (or a payload pymavlink cannot unpack)
+    unknown_msgid: int = 0  # message id not in the dialect
+    bad_signature: int = 0  # signing on: signature does not verify (wrong key, tampering)
+    unsigned: int = 0  # signing on: packet not signed
+    replayed: int = 0  # signing on: timestamp not newer than the stream's last, or stale
+    foreign_system: int = 0  # sender not in allowed_systems
+    bad_value: int = 0  # NaN/inf or out-of-range values in a field the project consumes
+
+    @property
+    def malformed(self) -> int:
+        """Frames that could not be parsed."""
+        return self.bad_frame + self.truncated + self.bad_crc + self.unknown_msgid
+
+    @property
+    def rejected(self) -> int:
+        """Well-formed frames refused by policy (signing, sender, values)."""
+        return (
+            self.bad_signature
+            + self.unsigned
+            + self.replayed
+            + self.foreign_system
+            + self.bad_value
+        )
+
+    @property
+    def dropped(self) -> int:
+        return self.malformed + self.rejected
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+
+_COUNTER_NAMES = frozenset(f.name for f in fields(CodecCounters)) - {"received", "decoded"}
+
+
+class _NullFile:
+    """The generated MAVLink class wants a file; the codec never writes to it."""
+
+    def write(self, data: bytes) -> None:  # pragma: no cover - never called by the codec
+        pass
+
+
+# --- time ---
+
+
+def s_to_usec(t_s: float) -> int:
+    """Simulation seconds -> integer microseconds (rounded)."""
+    if not math.isfinite(t_s) or t_s < 0:
+        raise ValueError(f"time must be finite and >= 0, got {t_s!r}")
+    return round(t_s * 1_000_000)
+
+
+def usec_to_s(t_usec: int) -> float:
+    return t_usec / 1_000_000
+
+
+def _s_to_ms(t_s: float) -> int:
+    if not math.isfinite(t_s) or t_s < 0:
+        raise ValueError(f"time must be finite and >= 0, got {t_s!r}")
+    return round(t_s * 1000)
+
+
+def signing_timestamp(now_s: float) -> int:
+    """Unix time in seconds -> MAVLink signing timestamp (10 µs ticks since 2015-01-01 UTC)."""
+    if not math.isfinite(now_s):
+        raise ValueError(f"now_s must be finite, got {now_s!r}")
+    ticks = math.floor((now_s - SIGNING_EPOCH_UNIX_S) * SIGNING_TICKS_PER_S)
+    return min(max(ticks, 0), _SIGNING_TS_MAX)
+
+
+# --- value checks applied by decode ---
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def _lat_lon_ok(lat_e7: int, lon_e7: int) -> bool:
+    return abs(lat_e7) <= 900_000_000 and abs(lon_e7) <= 1_800_000_000
+
+
+def _check_follow_target(m: Any) -> bool:
+    return _lat_lon_ok(m.lat, m.lon) and _finite(m.alt, *m.position_cov)
+
+
+def _check_global_position_int(m: Any) -> bool:
+    return _lat_lon_ok(m.lat, m.lon)
+
+
+def _check_estimate(m: Any) -> bool:
+    return m.dim in (2, 4) and _finite(*m.x, *m.cov)
+
+
+def _check_verdict(m: Any) -> bool:
+    return (
+        m.kind in FaultKind._value2member_map_
+        and m.state in VerdictState._value2member_map_
+        and _finite(m.statistic)
+    )
+
+
+def _check_truth(m: Any) -> bool:
+    return _finite(*m.x, m.home_alt) and _lat_lon_ok(m.home_lat, m.home_lon)
+
+
+def _check_fault_command(m: Any) -> bool:
+    return (
+        m.action in FaultAction._value2member_map_
+        and m.kind in FaultKind._value2member_map_
+        and _finite(m.value_x, m.value_y)
+    )
+
+
+_VALUE_CHECKS: dict[int, Callable[[Any], bool]] = {
+    dialect.MAVLINK_MSG_ID_FOLLOW_TARGET: _check_follow_target,
+    dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _check_global_position_int,
+    dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE: _check_estimate,
+    dialect.MAVLINK_MSG_ID_FLEET_VERDICT: _check_verdict,
+    dialect.MAVLINK_MSG_ID_FLEET_TRUTH: _check_truth,
+    dialect.MAVLINK_MSG_ID_FLEET_FAULT_COMMAND: _check_fault_command,
+}
+
+
+# --- the codec ---
+
+
+class Codec:
+    """MAVLink 2 encoder/decoder of one endpoint (system_id, component_id), sans IO.
+
+    `encode(msg, now_s=...)` gives the bytes of one packet (signed when a key is
+    set; `now_s` is Unix time in seconds, used only for the signing timestamp);
+    `decode(datagram, now_s=...)` gives the messages in one datagram and counts
+    the rest in `counters`. Not thread-safe; one codec per process (or per link).
+    """
+
+    def __init__(
+        self,
+        system_id: int,
+        component_id: int,
+        *,
+        signing_key: bytes | None = None,
+        link_id: int = 0,
+        allowed_systems: frozenset[int] | None = None,
+    ) -> None:
+        if not 1 <= system_id <= 255:
+            raise ValueError(f"system_id must be 1..255, got {system_id}")
+        if not 0 <= component_id <= 255:
+            raise ValueError(f"component_id must be 0..255, got {component_id}")
+        if not 0 <= link_id <= 255:
+            raise ValueError(f"link_id must be 0..255, got {link_id}")
+        if signing_key is not None and len(signing_key) != KEY_LEN:
+            raise ValueError(f"signing_key must be {KEY_LEN} bytes, got {len(signing_key)}")
+        self.system_id = system_id
+        self.component_id = component_id
+        self.link_id = link_id
+        self.allowed_systems = allowed_systems
+        self.counters = CodecCounters()
+        self._key = bytes(signing_key) if signing_key is not None else None
+        # Outgoing: the generated class packs and signs (its signing state holds
+        # our key, link id and next timestamp).
+        self._tx = dialect.MAVLink(_NullFile(), system_id, component_id)
+        if self._key is not None:
+            self._tx.signing.secret_key = self._key
+            self._tx.signing.link_id = link_id
+            self._tx.signing.sign_outgoing = True
+        # Incoming: a key-less instance only unpacks and checks the CRC; the
+        # signature and replay checks are ours.
+        self._rx = dialect.MAVLink(_NullFile(), system_id, component_id)
+        self._streams: dict[tuple[int, int, int], int] = {}
+        self._stream_buf = b""
+        self._stream_bad_run = False
+
+    @property
+    def mav(self) -> Any:
+        """The generated `MAVLink` object, for its `<message>_encode(...)` constructors."""
+        return self._tx
+
+    @property
+    def signing(self) -> bool:
+        return self._key is not None
+
+    @property
+    def signing_timestamp(self) -> int:
+        """Timestamp (10 µs ticks since 2015) the next signed packet will carry, at least."""
+        return int(self._tx.signing.timestamp)
+
+    # -- encode --
+
+    def encode(self, msg: Message, *, now_s: float | None = None) -> bytes:
+        """One MAVLink 2 packet. `now_s`: Unix time [s] for the signing timestamp.
+
+        Raises ValueError for a message whose fields do not fit its wire types
+        (our bug, not the network's).
+        """
+        if self._key is not None and now_s is not None:
+            self._tx.signing.timestamp = max(self._tx.signing.timestamp, signing_timestamp(now_s))
+        try:
+            buf: bytes = msg.pack(self._tx)
+        except (struct.error, OverflowError, TypeError, AttributeError) as exc:
+            raise ValueError(f"cannot encode {msg.get_type()}: {exc}") from exc
+        self._tx.seq = (self._tx.seq + 1) % 256
+        return buf
+
+    # -- decode --
+
+    def decode(self, datagram: bytes, *, now_s: float | None = None) -> list[Message]:
+        """Every valid message in one datagram; everything else is counted and dropped.
+
+        Each datagram is parsed from a clean state: a frame cut short by the end of
+        the datagram is dropped (`truncated`). `now_s`: Unix time [s], used (when
+        signing) to refuse new streams more than a minute old. Never raises.
+        """
+        self.counters.received += 1
+        out, _, _ = self._scan(bytes(datagram), final=True, in_bad_run=False, now_s=now_s)
+        return out
+
+    def feed(self, chunk: bytes, *, now_s: float | None = None) -> list[Message]:
+        """Stream mode (serial, TCP, a tlog's packet bytes): frames may span chunks.
+
+        An incomplete frame at the end of the chunk is kept (at most one frame,
+        280 bytes) until the next call completes it. Independent of `decode`.
+        """
+        self.counters.received += 1
+        data = self._stream_buf + bytes(chunk)
+        out, used, self._stream_bad_run = self._scan(
+            data, final=False, in_bad_run=self._stream_bad_run, now_s=now_s
+        )
+        self._stream_buf = data[used:]
+        return out
+
+    def reset_stream(self) -> None:
+        """Forget a partial frame held by `feed` (after a reconnect, say)."""
+        self._stream_buf = b""
+        self._stream_bad_run = False
+
+    def _scan(
+        self, data: bytes, *, final: bool, in_bad_run: bool, now_s: float | None
+    ) -> tuple[list[Message], int, bool]:
+        """Parse `data`; return the messages, how many bytes were used, the bad-run state.
+
+        With final=False, stop before an incomplete frame instead of dropping it.
+        A run of bad bytes is counted once (in_bad_run).
+        """
+        n = len(data)
+        out: list[Message] = []
+        i = 0
+
+        def fail(counter: str, detail: str) -> None:
+            if not in_bad_run:
+                self._count(counter, detail)
+
+        while i < n:
+            magic = data[i]
+            if magic != MAGIC_V2 and magic != MAGIC_V1:
+                j = _next_marker(data, i + 1)
+                fail("bad_frame", f"{j - i} bytes without a start marker")
+                in_bad_run = True
+                i = j
+                continue
+            if magic == MAGIC_V2:
+                if n - i < 3:
+                    if not final:
+                        break
+                    fail("truncated", "v2 header cut short")
+                    in_bad_run = True
+                    i += 1
+                    continue
+                iflags = data[i + 2]
+                if iflags & ~IFLAG_SIGNED:
+                    fail("bad_frame", f"unknown incompat flags 0x{iflags:02x}")
+                    in_bad_run = True
+                    i += 1
+                    continue
+                signed = bool(iflags & IFLAG_SIGNED)
+                length = HEADER_LEN_V2 + data[i + 1] + CRC_LEN + (SIGNATURE_LEN if signed else 0)
+            else:
+                if n - i < 2:
+                    if not final:
+                        break
+                    fail("truncated", "v1 header cut short")
+                    in_bad_run = True
+                    i += 1
+                    continue
+                signed = False
+                length = HEADER_LEN_V1 + data[i + 1] + CRC_LEN
+            end = i + length
+            if end > n:
+                if not final:
+                    break
+                fail("truncated", f"frame of {length} bytes, {n - i} left")
+                in_bad_run = True
+                i += 1
+                continue
+            frame = bytearray(data[i:end])
+            msgid = _v2_msgid(frame) if magic == MAGIC_V2 else frame[5]
+            if msgid not in dialect.mavlink_map:
+                # Well framed if it ends where the data or another frame starts:
+                # then skip it whole; otherwise treat it as noise and resynchronise.
+                if end == n or data[end] in (MAGIC_V1, MAGIC_V2):
+                    self._count("unknown_msgid", f"message id {msgid}")
+                    in_bad_run = False
+                    i = end
+                else:
+                    fail("unknown_msgid", f"message id {msgid}")
+                    in_bad_run = True
+                    i += 1
+                continue
+            try:
+                msg = self._rx.decode(frame)
+            except dialect.MAVError as exc:
+                fail("bad_crc", exc.message)
+                in_bad_run = True
+                i += 1
+                continue
+            except Exception as exc:  # network input must never raise
+                fail("bad_frame", f"unpack failed: {exc!r}")
+                in_bad_run = True
+                i += 1
+                continue
+            # A frame with a valid CRC: consume it whole.
+            in_bad_run = False
+            i = end
+            problem = self._admit(msg, frame, signed, now_s)
+            if problem is not None:
+                self._count(problem, f"{msg.get_type()} from {msg.get_srcSystem()}")
+                continue
+            self.counters.decoded += 1
+            out.append(msg)
+        return out, i, in_bad_run
+
+    def _admit(
+        self, msg: Message, frame: bytearray, signed: bool, now_s: float | None
+    ) -> str | None:
+        """None if `msg` passes signing, sender and value checks, else the counter to bump."""
+        src_system = msg.get_srcSystem()
+        if self._key is not None:
+            if not signed:
+                return "unsigned"
+            problem = self._check_signature(frame, src_system, msg.get_srcComponent(), now_s)
+            if problem is not None:
+                return problem
+            msg._signed = True
+            msg._link_id = frame[-SIGNATURE_LEN]
+        if self.allowed_systems is not None and src_system not in self.allowed_systems:
+            return "foreign_system"
+        check = _VALUE_CHECKS.get(msg.get_msgId())
+        if check is not None and not check(msg):
+            return "bad_value"
+        return None
+
+    def _check_signature(
+        self, frame: bytearray, src_system: int, src_component: int, now_s: float | None
+    ) -> str | None:
+        assert self._key is not None
+        link_id = frame[-SIGNATURE_LEN]
+        timestamp = int.from_bytes(frame[-12:-6], "little")
+        expected = hashlib.sha256(self._key + bytes(frame[:-6])).digest()[:6]
+        if not hmac.compare_digest(expected, bytes(frame[-6:])):
+            return "bad_signature"
+        stream = (src_system, src_component, link_id)
+        last = self._streams.get(stream)
+        if last is not None:
+            if timestamp <= last:
+                return "replayed"
+        else:
+            local = self._tx.signing.timestamp
+            if now_s is not None:
+                local = max(local, signing_timestamp(now_s))
+            if timestamp + SIGNING_NEW_STREAM_WINDOW < local:
+                return "replayed"
+        self._streams[stream] = timestamp
+        # MAVLink signing: our clock never runs behind a timestamp we accepted.
+        self._tx.signing.timestamp = max(self._tx.signing.timestamp, timestamp)
+        return None
+
+    def _count(self, counter: str, detail: str) -> None:
+        assert counter in _COUNTER_NAMES
+        value = getattr(self.counters, counter) + 1
+        setattr(self.counters, counter, value)
+        if value & (value - 1) == 0:  # 1st, 2nd, 4th, 8th, ... occurrence
+            logger.warning("dropped input (%s #%d): %s", counter, value, detail)
+
+
+def _v2_msgid(frame: bytearray) -> int:
+    return frame[7] | (frame[8] << 8) | (frame[9] << 16)
+
+
+def _next_marker(data: bytes, start: int) -> int:
+    candidates = [p for p in (data.find(b"\xfd", start), data.find(b"\xfe", start)) if p >= 0]
+    return min(candidates) if candidates else len(data)
+
+
+# --- conversions: helpers ---
+
+
+def _uint(name: str, value: int, bits: int) -> int:
+    if not isinstance(value, int | np.integer) or not 0 <= value < (1 << bits):
+        raise ValueError(f"{name} must be an integer 0..{(1 << bits) - 1}, got {value!r}")
+    return int(value)
+
+
+def _f32(name: str, value: float) -> float:
+    value = float(value)
+    if not math.isfinite(value) or abs(value) > FLT_MAX:
+        raise ValueError(f"{name} must be finite and fit a float32, got {value!r}")
+    return value
+
+
+def _deg_e7(name: str, deg: float, limit: float) -> int:
+    if not math.isfinite(deg) or abs(deg) > limit:
+        raise ValueError(f"{name} must be within ±{limit} degrees, got {deg!r}")
+    return round(deg * 1e7)
+
+
+_UPPER: dict[int, list[tuple[int, int]]] = {
+    n: [(i, j) for i in range(n) for j in range(i, n)] for n in (2, 4)
+}
+"""Upper-triangle order of FLEET_ESTIMATE.cov: row-major (0,0) (0,1) ... (n-1,n-1)."""
+
+
+# --- FLEET_ESTIMATE ---
+
+
+def estimate_to_msg(est: Estimate, flags: EstimateFlags | int = EstimateFlags.NONE) -> Message:
+    """FLEET_ESTIMATE from an Estimate (dim 2 or 4). P's upper triangle is sent, exactly."""
+    n = est.x.shape[0]
+    if n not in _UPPER:
+        raise ValueError(f"FLEET_ESTIMATE carries states of dimension 2 or 4, got {n}")
+    x = [float(v) for v in est.x] + [0.0] * (4 - n)
+    cov = [float(est.P[i, j]) for i, j in _UPPER[n]]
+    cov += [0.0] * (10 - len(cov))
+    return dialect.MAVLink_fleet_estimate_message(
+        s_to_usec(est.t_s),
+        _uint("uav", est.uav, 8),
+        _uint("stage", est.stage, 8),
+        n,
+        _uint("flags", int(flags), 8),
+        x,
+        cov,
+    )
+
+
+def estimate_from_msg(msg: Message) -> Estimate:
+    """Estimate from a FLEET_ESTIMATE; P is rebuilt symmetric from its upper triangle."""
+    n = int(msg.dim)
+    if n not in _UPPER:
+        raise ValueError(f"FLEET_ESTIMATE.dim must be 2 or 4, got {n}")
+    x: FloatArray = np.array(msg.x[:n], dtype=np.float64)
+    P: FloatArray = np.zeros((n, n), dtype=np.float64)
+    for k, (i, j) in enumerate(_UPPER[n]):
+        P[i, j] = P[j, i] = msg.cov[k]
+    return Estimate(
+        uav=int(msg.uav_id), t_s=usec_to_s(msg.time_usec), stage=int(msg.stage), x=x, P=P
+    )
+
+
+def estimate_flags(msg: Message) -> EstimateFlags:
+    """The flags of a FLEET_ESTIMATE (unknown bits kept)."""
+    return EstimateFlags(int(msg.flags))
+
+
+# --- FLEET_VERDICT ---
+
+
+def verdict_to_msg(v: Verdict) -> Message:
+    """FLEET_VERDICT from a Verdict. The statistic travels as float32 (±inf clipped)."""
+    stat = float(v.statistic)
+    if math.isnan(stat):
+        raise ValueError("Verdict.statistic is NaN")
+    stat = max(-FLT_MAX, min(FLT_MAX, stat))
+    return dialect.MAVLink_fleet_verdict_message(
+        s_to_usec(v.t_s),
+        _uint("reporter", v.reporter, 8),
+        int(FaultKind(v.kind)),
+        int(VerdictState(v.state)),
+        _uint("subject", v.subject, 8),
+        _uint("peer", v.peer, 8),
+        stat,
+    )
+
+
+def verdict_from_msg(msg: Message) -> Verdict:
+    return Verdict(
+        t_s=usec_to_s(msg.time_usec),
+        reporter=int(msg.reporter),
+        kind=FaultKind(msg.kind),
+        state=VerdictState(msg.state),
+        subject=int(msg.subject),
+        peer=int(msg.peer),
+        statistic=float(msg.statistic),
+    )
+
+
+# --- FOLLOW_TARGET and GLOBAL_POSITION_INT (standard messages) ---
+
+
+def follow_target_msg(
+    t_s: float,
+    lat_deg: float,
+    lon_deg: float,
+    alt_m: float,
+    var_m2: tuple[float, float],
+    *,
+    var_up_m2: float | None = None,
+    vel_ned_mps: tuple[float, float, float] | None = None,
+) -> Message:
+    """A standard FOLLOW_TARGET carrying one target-position observation.
+
+    - `timestamp` = t_s in milliseconds (simulation clock).
+    - `est_capabilities`: bit 0 (POS) set; bit 1 (VEL) when `vel_ned_mps` is given.
+    - `position_cov`: common.xml only says "eph epv". We fill it with the per-axis
+      position variances in m², in NED order like the message's `vel` (as ArduPilot
+      and PX4 read `vel`): [var_north, var_east, var_down]. `var_m2` is
+      (east, north), as in Observation; `var_up_m2` defaults to the larger
+      horizontal variance.
+    - attitude_q (1, 0, 0, 0), rates and acc 0: unknown, as the spec asks.
+    """
+    var_e, var_n = (_f32("var_m2", v) for v in var_m2)
+    if var_e <= 0 or var_n <= 0:
+        raise ValueError(f"var_m2 must be positive, got {var_m2}")
+    var_d = max(var_e, var_n) if var_up_m2 is None else _f32("var_up_m2", var_up_m2)
+    caps = FOLLOW_TARGET_CAP_POS
+    vel = [0.0, 0.0, 0.0]
+    if vel_ned_mps is not None:
+        caps |= FOLLOW_TARGET_CAP_VEL
+        vel = [_f32("vel_ned_mps", v) for v in vel_ned_mps]
+    return dialect.MAVLink_follow_target_message(
+        _s_to_ms(t_s),
+        caps,
+        _deg_e7("lat_deg", lat_deg, 90.0),
+        _deg_e7("lon_deg", lon_deg, 180.0),
+        _f32("alt_m", alt_m),
+        vel,
+        [0.0, 0.0, 0.0],
+        [1.0, 0.0, 0.0, 0.0],
+        [0.0, 0.0, 0.0],
+        [var_n, var_e, var_d],
+        0,
+    )
+
+
+def observation_from_follow_target(
+    msg: Message, home: Home, *, default_var_m2: tuple[float, float] | None = None
+) -> Observation:
+    """Observation (local ENU around `home`) from a FOLLOW_TARGET.
+
+    Position to ~0.6 cm per axis (degE7), time to 1 ms. The variance is read as
+    `follow_target_msg` writes it (position_cov = [var_north, var_east, var_down]);
+    if the sender left it non-positive (unknown), `default_var_m2` (east, north)
+    is used, else ValueError. ValueError also if the POS capability bit is clear.
+    """
+    if not msg.est_capabilities & FOLLOW_TARGET_CAP_POS:
+        raise ValueError("FOLLOW_TARGET without the position capability bit")
+    east, north, _ = home.to_enu(msg.lat / 1e7, msg.lon / 1e7, float(msg.alt))
+    var = (float(msg.position_cov[1]), float(msg.position_cov[0]))
+    if not (var[0] > 0 and var[1] > 0):
+        if default_var_m2 is None:
+            raise ValueError(f"FOLLOW_TARGET position_cov {list(msg.position_cov)} not positive")
+        var = default_var_m2
+    return Observation(t_s=msg.timestamp / 1000, z_m=(east, north), var_m2=var)
+
+
+def global_position_int_msg(
+    t_s: float,
+    lat_deg: float,
+    lon_deg: float,
+    alt_m: float,
+    *,
+    relative_alt_m: float = 0.0,
+    vel_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    hdg_deg: float | None = None,
+) -> Message:
+    """A standard GLOBAL_POSITION_INT (time_boot_ms = t_s in ms; alt in mm; vel in cm/s).
+
+    `hdg_deg` None sends UINT16_MAX (unknown). Velocities are clipped to int16.
+    """
+    vel_cm = [max(-32768, min(32767, round(_f32("vel_ned_mps", v) * 100))) for v in vel_ned_mps]
+    hdg = 65535 if hdg_deg is None else round(_f32("hdg_deg", hdg_deg) % 360.0 * 100) % 36000
+    return dialect.MAVLink_global_position_int_message(
+        _s_to_ms(t_s) & 0xFFFFFFFF,
+        _deg_e7("lat_deg", lat_deg, 90.0),
+        _deg_e7("lon_deg", lon_deg, 180.0),
+        round(_f32("alt_m", alt_m) * 1000),
+        round(_f32("relative_alt_m", relative_alt_m) * 1000),
+        *vel_cm,
+        hdg,
+    )
+
+
+def observation_from_global_position_int(
+    msg: Message, home: Home, var_m2: tuple[float, float]
+) -> Observation:
+    """Observation from a GLOBAL_POSITION_INT (which has no covariance: `var_m2` given)."""
+    east, north, _ = home.to_enu(msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1000)
+    return Observation(t_s=msg.time_boot_ms / 1000, z_m=(east, north), var_m2=var_m2)
+
+
+# --- FLEET_TRUTH ---
+
+
+@dataclass(frozen=True, slots=True)
+class TargetTruth:
+    """The target's true state at `t_s`: local ENU (east, north, v_east, v_north)."""
+
+    t_s: float
+    x: tuple[float, float, float, float]
+    home: Home
+
+    def __post_init__(self) -> None:
+        if len(self.x) != 4 or not _finite(self.t_s, *self.x):
+            raise ValueError(f"TargetTruth needs finite t_s and 4 finite states, got {self.x}")
+
+
+def truth_msg(t_s: float, x: Sequence[float], home: Home) -> Message:
+    """FLEET_TRUTH. x: (east, north, v_east, v_north); a 2-vector is padded with zero velocity."""
+    xs = [float(v) for v in x]
+    if len(xs) == 2:
+        xs += [0.0, 0.0]
+    if len(xs) != 4 or not _finite(*xs):
+        raise ValueError(f"truth state must be 2 or 4 finite values, got {x}")
+    return dialect.MAVLink_fleet_truth_message(
+        s_to_usec(t_s),
+        xs,
+        _deg_e7("home.lat_deg", home.lat_deg, 90.0),
+        _deg_e7("home.lon_deg", home.lon_deg, 180.0),
+        _f32("home.alt_m", home.alt_m),
+    )
+
+
+def truth_from_msg(msg: Message) -> TargetTruth:
+    """TargetTruth from FLEET_TRUTH (home point quantised to degE7 and float32 altitude)."""
+    home = Home(msg.home_lat / 1e7, msg.home_lon / 1e7, float(msg.home_alt))
+    x0, x1, x2, x3 = (float(v) for v in msg.x)
+    return TargetTruth(t_s=usec_to_s(msg.time_usec), x=(x0, x1, x2, x3), home=home)
+
+
+# --- the simulator's records: fault labels, drops, counters, fault commands ---
+
+
+def fault_label_msg(
+    t_s: float,
+    fault_index: int,
+    kind: FaultKind,
+    state: FaultLabelState,
+    uav: int,
+    *,
+    peer: int = 0,
+    source: FaultSource = FaultSource.SCHEDULED,
+    magnitude: float = 0.0,
+    detail: str = "",
+) -> Message:
+    """FLEET_FAULT_LABEL. `detail` is ASCII, at most 24 characters."""
+    raw = detail.encode("ascii")
+    if len(raw) > 24:
+        raise ValueError(f"detail is at most 24 ASCII characters, got {detail!r}")
+    return dialect.MAVLink_fleet_fault_label_message(
+        s_to_usec(t_s),
+        _uint("fault_index", fault_index, 16),
+        int(FaultKind(kind)),
+        int(FaultLabelState(state)),
+        _uint("uav", uav, 8),
+        _uint("peer", peer, 8),
+        int(FaultSource(source)),
+        _f32("magnitude", magnitude),
+        raw,
+    )
+
+
+def drop_msg(t_s: float, src: int, dst: int, msgid: int, reason: DropReason) -> Message:
+    """FLEET_DROP: the link emulator dropped message `msgid` from `src` to `dst`."""
+    return dialect.MAVLink_fleet_drop_message(
+        s_to_usec(t_s),
+        _uint("src", src, 8),
+        _uint("dst", dst, 8),
+        _uint("msgid", msgid, 24),
+        int(DropReason(reason)),
+    )
+
+
+def counters_msg(
+    t_s: float,
+    uav_id: int,
+    *,
+    received: int,
+    dropped: int,
+    rejected: int,
+    bad_crc: int,
+    unknown: int,
+    published: int,
+) -> Message:
+    """FLEET_COUNTERS (each counter wraps at 2**32)."""
+    m = 0xFFFFFFFF
+    return dialect.MAVLink_fleet_counters_message(
+        s_to_usec(t_s),
+        _uint("uav_id", uav_id, 8),
+        received & m,
+        dropped & m,
+        rejected & m,
+        bad_crc & m,
+        unknown & m,
+        published & m,
+    )
+
+
+def fault_command_msg(
+    t_s: float,
+    action: FaultAction,
+    kind: FaultKind,
+    uav: int,
+    *,
+    peer: int = 0,
+    value_x: float = 0.0,
+    value_y: float = 0.0,
+) -> Message:
+    """FLEET_FAULT_COMMAND: a live fault command to the simulator."""
+    return dialect.MAVLink_fleet_fault_command_message(
+        s_to_usec(t_s),
+        int(FaultAction(action)),
+        int(FaultKind(kind)),
+        _uint("uav", uav, 8),
+        _uint("peer", peer, 8),
+        _f32("value_x", value_x),
+        _f32("value_y", value_y),
+    )

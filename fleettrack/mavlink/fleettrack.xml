@@ -1,0 +1,183 @@
+<?xml version="1.0"?>
+<!--
+  fleettrack MAVLink dialect: what no standard message carries for decentralized
+  target tracking (neighbour estimates with full covariance, FDI verdicts, ground
+  truth, fault labels, link drops, health counters, live fault commands).
+
+  Message ids 42100..42119 are reserved for this dialect (42100..42106 used);
+  they collide with no message of common.xml nor of any dialect shipped with
+  pymavlink 2.4.50. Regenerate the Python module with
+  `python -m fleettrack.mavlink.regenerate` (or `make dialect`).
+
+  Positions are in the run's local ENU frame around the home point carried by
+  FLEET_TRUTH (east, north, up), metres; times are the simulation clock.
+-->
+<mavlink>
+  <include>common.xml</include>
+  <enums>
+    <enum name="FLEETTRACK_FAULT_KIND">
+      <description>What a verdict, fault label or fault command is about. Same values as the core's FaultKind.</description>
+      <entry value="1" name="FLEETTRACK_FAULT_KIND_LOC">
+        <description>Line of communication: the follower receives no target observations.</description>
+      </entry>
+      <entry value="2" name="FLEETTRACK_FAULT_KIND_CN">
+        <description>Communication with a neighbour: the link from the peer follower is cut.</description>
+      </entry>
+      <entry value="3" name="FLEETTRACK_FAULT_KIND_SENSOR">
+        <description>The follower's own observations are wrong (bias, drift, stuck value, noise burst, spikes).</description>
+      </entry>
+      <entry value="4" name="FLEETTRACK_FAULT_KIND_INTERMITTENT">
+        <description>Observations are lost at random (Bernoulli or Gilbert-Elliott bursts).</description>
+      </entry>
+      <entry value="5" name="FLEETTRACK_FAULT_KIND_PROCESS">
+        <description>A process died or restarted.</description>
+      </entry>
+    </enum>
+    <enum name="FLEETTRACK_VERDICT_STATE">
+      <description>Whether an FDI verdict raises or clears an alarm.</description>
+      <entry value="1" name="FLEETTRACK_VERDICT_STATE_DETECTED">
+        <description>The fault is detected (alarm onset).</description>
+      </entry>
+      <entry value="2" name="FLEETTRACK_VERDICT_STATE_CLEARED">
+        <description>The fault is no longer detected; the source is taken back.</description>
+      </entry>
+    </enum>
+    <enum name="FLEETTRACK_ESTIMATE_FLAGS" bitmask="true">
+      <description>State of the follower's filter when it published an estimate.</description>
+      <entry value="1" name="FLEETTRACK_ESTIMATE_FLAGS_OBSERVATION_USED">
+        <description>The follower's own observation of this step was used in the update.</description>
+      </entry>
+      <entry value="2" name="FLEETTRACK_ESTIMATE_FLAGS_OBSERVATION_ISOLATED">
+        <description>The follower's own observation was received but excluded by FDI (isolated).</description>
+      </entry>
+      <entry value="4" name="FLEETTRACK_ESTIMATE_FLAGS_LOC_ACTIVE">
+        <description>LOC is detected: the follower tracks from its neighbours' estimates only.</description>
+      </entry>
+      <entry value="8" name="FLEETTRACK_ESTIMATE_FLAGS_CN_ACTIVE">
+        <description>At least one neighbour link is declared cut.</description>
+      </entry>
+      <entry value="16" name="FLEETTRACK_ESTIMATE_FLAGS_NEIGHBOUR_ISOLATED">
+        <description>At least one neighbour's estimate is excluded from fusion by FDI.</description>
+      </entry>
+      <entry value="32" name="FLEETTRACK_ESTIMATE_FLAGS_PREDICTION_ONLY">
+        <description>No new information this step: the estimate is an open-loop prediction.</description>
+      </entry>
+    </enum>
+    <enum name="FLEETTRACK_FAULT_LABEL_STATE">
+      <description>Whether a ground-truth fault label marks the start or the end of a fault.</description>
+      <entry value="1" name="FLEETTRACK_FAULT_LABEL_STATE_START">
+        <description>The fault starts at time_usec.</description>
+      </entry>
+      <entry value="2" name="FLEETTRACK_FAULT_LABEL_STATE_END">
+        <description>The fault ends at time_usec.</description>
+      </entry>
+    </enum>
+    <enum name="FLEETTRACK_FAULT_SOURCE">
+      <description>Where an injected fault came from.</description>
+      <entry value="1" name="FLEETTRACK_FAULT_SOURCE_SCHEDULED">
+        <description>From the scenario's fault schedule.</description>
+      </entry>
+      <entry value="2" name="FLEETTRACK_FAULT_SOURCE_LIVE">
+        <description>From a live fault command (FLEET_FAULT_COMMAND).</description>
+      </entry>
+    </enum>
+    <enum name="FLEETTRACK_DROP_REASON">
+      <description>Why the link emulator dropped a message.</description>
+      <entry value="1" name="FLEETTRACK_DROP_REASON_CN">
+        <description>The link between the two followers is cut (CN fault).</description>
+      </entry>
+      <entry value="2" name="FLEETTRACK_DROP_REASON_LOSS">
+        <description>Random (Bernoulli) loss.</description>
+      </entry>
+      <entry value="3" name="FLEETTRACK_DROP_REASON_LOC">
+        <description>The destination follower has lost its line of communication (LOC fault).</description>
+      </entry>
+      <entry value="4" name="FLEETTRACK_DROP_REASON_BURST">
+        <description>Burst loss (Gilbert-Elliott bad state).</description>
+      </entry>
+      <entry value="5" name="FLEETTRACK_DROP_REASON_QUEUE">
+        <description>The link's queue was full.</description>
+      </entry>
+    </enum>
+    <enum name="FLEETTRACK_FAULT_ACTION">
+      <description>What a live fault command asks for.</description>
+      <entry value="1" name="FLEETTRACK_FAULT_ACTION_INJECT">
+        <description>Start the fault.</description>
+      </entry>
+      <entry value="2" name="FLEETTRACK_FAULT_ACTION_CLEAR">
+        <description>End the fault.</description>
+      </entry>
+    </enum>
+  </enums>
+  <messages>
+    <message id="42100" name="FLEET_ESTIMATE">
+      <description>A follower's target-state estimate with its full covariance: a consensus-round message to its neighbours, or the step's published final estimate. Doubles so that a re-run reproduces estimates exactly.</description>
+      <field type="uint64_t" name="time_usec" units="us">Simulation time of the filter step.</field>
+      <field type="uint8_t" name="uav_id">Follower that computed the estimate (its MAVLink system id).</field>
+      <field type="uint8_t" name="stage">0..254: consensus round of this step (cov then holds the inverse of the information contribution); 255: the step's published final estimate (cov is the posterior covariance).</field>
+      <field type="uint8_t" name="dim">State dimension: 2 (position east, north) or 4 (constant velocity: east, north, v_east, v_north).</field>
+      <field type="uint8_t" name="flags" enum="FLEETTRACK_ESTIMATE_FLAGS" display="bitmask">State of the follower's filter.</field>
+      <field type="double[4]" name="x">State in the local ENU frame: east [m], north [m], v_east [m/s], v_north [m/s]; entries beyond dim are 0.</field>
+      <field type="double[10]" name="cov">Upper triangle of the 4x4 state covariance, row-major: (0,0) (0,1) (0,2) (0,3) (1,1) (1,2) (1,3) (2,2) (2,3) (3,3). For dim 2 only the first 3 entries are used, as the 2x2 upper triangle (0,0) (0,1) (1,1); the rest are 0.</field>
+    </message>
+    <message id="42101" name="FLEET_VERDICT">
+      <description>A fault detection and isolation decision of one follower.</description>
+      <field type="uint64_t" name="time_usec" units="us">Simulation time of the decision.</field>
+      <field type="uint8_t" name="reporter">Follower that took the decision.</field>
+      <field type="uint8_t" name="kind" enum="FLEETTRACK_FAULT_KIND">Kind of fault.</field>
+      <field type="uint8_t" name="state" enum="FLEETTRACK_VERDICT_STATE">Alarm raised or cleared.</field>
+      <field type="uint8_t" name="subject">Follower the fault is attributed to (for LOC, SENSOR and CN: the reporter itself).</field>
+      <field type="uint8_t" name="peer">For CN: the neighbour no longer heard; 0 otherwise.</field>
+      <field type="float" name="statistic">Test statistic that triggered the decision (0 for timeouts).</field>
+    </message>
+    <message id="42102" name="FLEET_TRUTH">
+      <description>Ground truth of the target, sent by the simulator and recorded in the tlog for scoring.</description>
+      <field type="uint64_t" name="time_usec" units="us">Simulation time.</field>
+      <field type="double[4]" name="x">Target state in the local ENU frame: east [m], north [m], v_east [m/s], v_north [m/s].</field>
+      <field type="int32_t" name="home_lat" units="degE7">Latitude (WGS84) of the home point, origin of the local ENU frame.</field>
+      <field type="int32_t" name="home_lon" units="degE7">Longitude (WGS84) of the home point.</field>
+      <field type="float" name="home_alt" units="m">Altitude (ellipsoid height used by the ENU conversion) of the home point.</field>
+    </message>
+    <message id="42103" name="FLEET_FAULT_LABEL">
+      <description>Ground-truth label of an injected fault (start or end), recorded in the tlog for scoring FDI.</description>
+      <field type="uint64_t" name="time_usec" units="us">Simulation time of the fault's start or end.</field>
+      <field type="uint16_t" name="fault_index">Index of the fault in the run (start and end of one fault share it).</field>
+      <field type="uint8_t" name="kind" enum="FLEETTRACK_FAULT_KIND">Kind of fault.</field>
+      <field type="uint8_t" name="state" enum="FLEETTRACK_FAULT_LABEL_STATE">Start or end.</field>
+      <field type="uint8_t" name="uav">Follower affected.</field>
+      <field type="uint8_t" name="peer">For CN: the other end of the cut link; 0 otherwise.</field>
+      <field type="uint8_t" name="source" enum="FLEETTRACK_FAULT_SOURCE">Scheduled or live.</field>
+      <field type="float" name="magnitude">Size of the fault in its own unit (bias [m], drift [m/s], loss probability, noise variance factor, ...); 0 if none.</field>
+      <field type="char[24]" name="detail">Short free-text subtype, e.g. "bias", "drift", "stuck", "burst".</field>
+    </message>
+    <message id="42104" name="FLEET_DROP">
+      <description>The link emulator dropped a follower-to-follower message.</description>
+      <field type="uint64_t" name="time_usec" units="us">Simulation time of the drop.</field>
+      <field type="uint8_t" name="src">Sending system.</field>
+      <field type="uint8_t" name="dst">Destination system.</field>
+      <field type="uint32_t" name="msgid">MAVLink message id of the dropped message.</field>
+      <field type="uint8_t" name="reason" enum="FLEETTRACK_DROP_REASON">Why it was dropped.</field>
+    </message>
+    <message id="42105" name="FLEET_COUNTERS">
+      <description>A process's health counters (cumulative since the process started).</description>
+      <field type="uint64_t" name="time_usec" units="us">Simulation time of the report.</field>
+      <field type="uint8_t" name="uav_id">Follower (system id) of the reporting process; the simulator's system id for the simulator.</field>
+      <field type="uint32_t" name="received">Messages received and decoded.</field>
+      <field type="uint32_t" name="dropped">Messages dropped (e.g. stale, or queue full).</field>
+      <field type="uint32_t" name="rejected">Messages rejected: bad signature, unsigned, replayed, foreign system or bad value.</field>
+      <field type="uint32_t" name="bad_crc">Frames with a wrong checksum.</field>
+      <field type="uint32_t" name="unknown">Frames with an unknown message id.</field>
+      <field type="uint32_t" name="published">Estimates published.</field>
+    </message>
+    <message id="42106" name="FLEET_FAULT_COMMAND">
+      <description>A live fault command to the simulator (also recorded in the tlog).</description>
+      <field type="uint64_t" name="time_usec" units="us">Simulation time at which the command was issued.</field>
+      <field type="uint8_t" name="action" enum="FLEETTRACK_FAULT_ACTION">Inject or clear.</field>
+      <field type="uint8_t" name="kind" enum="FLEETTRACK_FAULT_KIND">Kind of fault.</field>
+      <field type="uint8_t" name="uav">Follower affected.</field>
+      <field type="uint8_t" name="peer">For CN: the other end of the link; 0 otherwise.</field>
+      <field type="float" name="value_x">First fault parameter (e.g. bias east [m], loss probability); 0 if unused.</field>
+      <field type="float" name="value_y">Second fault parameter (e.g. bias north [m]); 0 if unused.</field>
+    </message>
+  </messages>
+</mavlink>

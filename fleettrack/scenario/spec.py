@@ -1,0 +1,412 @@
+"""Scenario files: parsing and validation.
+
+Every error names the field (`faults[1].uav`) and says what is allowed, so a
+user can fix the file without reading this code. Defaults are DESIGN.md's
+reference setting.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from fleettrack.core import models
+from fleettrack.core.fdi import FdiConfig
+from fleettrack.core.follower import FollowerConfig, FusionConfig, ring_neighbours
+from fleettrack.core.types import FaultKind
+
+FAULT_TYPES: dict[str, FaultKind] = {
+    "loc": FaultKind.LOC,
+    "cn": FaultKind.CN,
+    "intermittent": FaultKind.INTERMITTENT,
+    "link_loss": FaultKind.CN,
+    "bias": FaultKind.SENSOR,
+    "drift": FaultKind.SENSOR,
+    "stuck": FaultKind.SENSOR,
+    "noise": FaultKind.SENSOR,
+    "spike": FaultKind.SENSOR,
+}
+SENSOR_FAULTS = frozenset(k for k, v in FAULT_TYPES.items() if v is FaultKind.SENSOR)
+
+
+class ScenarioError(ValueError):
+    """A scenario file is wrong; the message names the field and the problem."""
+
+
+@dataclass(frozen=True, slots=True)
+class TargetSpec:
+    model: str = "cv"
+    position_m: tuple[float, float] = (0.0, 0.0)
+    velocity_mps: tuple[float, float] = (8.0, 6.0)
+    q_a: float = 0.01
+    gamma: float = 0.001
+    b_mps: tuple[float, float] = (8.0, 6.0)
+    q_m2: float = 0.01
+    init_sigma_m: float = 10.0
+    init_sigma_mps: float = 3.0
+    from_tlog: str | None = None
+    tlog_sysid: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class SensorSpec:
+    sigma_m: float = 3.0
+
+
+@dataclass(frozen=True, slots=True)
+class LinkSpec:
+    loss_p: float = 0.0
+    latency_ms: float = 0.0
+    jitter_ms: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class FaultSpec:
+    type: str
+    uavs: tuple[int, ...]
+    start_s: float
+    end_s: float = math.inf
+    direction: str = "both"
+    p: float = 0.0
+    burst: bool = False
+    p_enter: float = 0.0
+    p_exit: float = 1.0
+    x_m: float = 0.0
+    y_m: float = 0.0
+    factor: float = 1.0
+    source: str = "scheduled"
+
+    @property
+    def kind(self) -> FaultKind:
+        return FAULT_TYPES[self.type]
+
+    def active(self, t_s: float) -> bool:
+        return self.start_s <= t_s + 1e-9 and t_s < self.end_s - 1e-9
+
+
+@dataclass(frozen=True, slots=True)
+class Home:
+    lat_deg: float = 47.397742
+    lon_deg: float = 8.545594
+    alt_m: float = 488.0
+
+
+@dataclass(frozen=True, slots=True)
+class Scenario:
+    name: str
+    description: str = ""
+    dt_s: float = 0.1
+    duration_s: float = 120.0
+    score_from_s: float = 20.0
+    n_uavs: int = 8
+    radius_m: float = 30.0
+    seed: int = 1
+    target: TargetSpec = TargetSpec()
+    sensor: SensorSpec = SensorSpec()
+    links: LinkSpec = LinkSpec()
+    fusion: FusionConfig = FusionConfig()
+    fdi: FdiConfig = FdiConfig()
+    home: Home = Home()
+    faults: tuple[FaultSpec, ...] = field(default_factory=tuple)
+    path: str | None = None
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration_s / self.dt_s))
+
+    def model(self) -> models.MotionModel:
+        t = self.target
+        if t.model == "lti":
+            return models.PaperLTI(t.gamma, t.b_mps, t.q_m2, self.dt_s)
+        return models.ConstantVelocity(t.q_a)
+
+    def follower_config(self, uav: int) -> FollowerConfig:
+        return FollowerConfig(
+            uav=uav,
+            n=self.n_uavs,
+            model=self.model(),
+            dt_s=self.dt_s,
+            fusion=self.fusion,
+            fdi=self.fdi,
+            radius_m=self.radius_m,
+        )
+
+    def prior(self) -> tuple[Any, Any]:
+        """Initial estimate (x0, P0) every follower starts from; the truth is drawn from it."""
+        import numpy as np
+
+        t = self.target
+        if self.model().order == 1:
+            x0 = np.array(t.position_m, dtype=float)
+            P0 = np.eye(2) * t.init_sigma_m**2
+        else:
+            x0 = np.array([*t.position_m, *t.velocity_mps], dtype=float)
+            P0 = np.diag([t.init_sigma_m**2] * 2 + [t.init_sigma_mps**2] * 2)
+        return x0, P0
+
+    def without_faults(self) -> Scenario:
+        return replace(self, faults=(), name=f"{self.name} (fault-free)")
+
+
+# -- parsing ---------------------------------------------------------------------
+
+
+class _Table:
+    """A TOML table with its path, handing out typed, checked values."""
+
+    def __init__(self, data: dict[str, Any], path: str):
+        if not isinstance(data, dict):
+            raise ScenarioError(f"{path}: must be a table, got {type(data).__name__}")
+        self.data = data
+        self.path = path
+        self.used: set[str] = set()
+
+    def _name(self, key: str) -> str:
+        return f"{self.path}.{key}" if self.path else key
+
+    def _raw(self, key: str) -> Any:
+        self.used.add(key)
+        return self.data.get(key)
+
+    def number(self, key: str, default: float, *, lo: float | None = None,
+               hi: float | None = None, lo_open: bool = False) -> float:
+        v = self._raw(key)
+        if v is None:
+            return default
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise ScenarioError(f"{self._name(key)}: must be a finite number, got {v!r}")
+        v = float(v)
+        if lo is not None and (v < lo or (lo_open and v == lo)):
+            op = ">" if lo_open else ">="
+            raise ScenarioError(f"{self._name(key)}: must be {op} {lo}, got {v}")
+        if hi is not None and v > hi:
+            raise ScenarioError(f"{self._name(key)}: must be <= {hi}, got {v}")
+        return v
+
+    def integer(self, key: str, default: int, *, lo: int | None = None,
+                hi: int | None = None) -> int:
+        v = self._raw(key)
+        if v is None:
+            return default
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ScenarioError(f"{self._name(key)}: must be an integer, got {v!r}")
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            raise ScenarioError(f"{self._name(key)}: must be in {lo}..{hi}, got {v}")
+        return v
+
+    def choice(self, key: str, default: str, allowed: tuple[str, ...]) -> str:
+        v = self._raw(key)
+        if v is None:
+            return default
+        if v not in allowed:
+            raise ScenarioError(
+                f"{self._name(key)}: {v!r} is not one of {', '.join(allowed)}"
+            )
+        return str(v)
+
+    def string(self, key: str, default: str | None) -> str | None:
+        v = self._raw(key)
+        if v is None:
+            return default
+        if not isinstance(v, str):
+            raise ScenarioError(f"{self._name(key)}: must be a string, got {v!r}")
+        return v
+
+    def boolean(self, key: str, default: bool) -> bool:
+        v = self._raw(key)
+        if v is None:
+            return default
+        if not isinstance(v, bool):
+            raise ScenarioError(f"{self._name(key)}: must be true or false, got {v!r}")
+        return v
+
+    def pair(self, key: str, default: tuple[float, float]) -> tuple[float, float]:
+        v = self._raw(key)
+        if v is None:
+            return default
+        if (
+            not isinstance(v, list)
+            or len(v) != 2
+            or not all(isinstance(e, int | float) and not isinstance(e, bool) for e in v)
+            or not all(math.isfinite(e) for e in v)
+        ):
+            raise ScenarioError(f"{self._name(key)}: must be [east, north] numbers, got {v!r}")
+        return float(v[0]), float(v[1])
+
+    def table(self, key: str) -> _Table:
+        v = self._raw(key)
+        return _Table({} if v is None else v, self._name(key))
+
+    def check_unknown(self, allowed: set[str] | None = None) -> None:
+        extra = set(self.data) - (allowed if allowed is not None else self.used)
+        if extra:
+            known = ", ".join(sorted(allowed if allowed is not None else self.used))
+            raise ScenarioError(
+                f"{self._name(sorted(extra)[0])}: unknown field (known here: {known})"
+            )
+
+
+_FAULT_FIELDS = {
+    "type", "uav", "uavs", "start_s", "end_s", "direction", "p", "burst", "p_enter",
+    "p_exit", "x_m", "y_m", "factor",
+}
+
+
+def _uav_list(t: _Table, n: int) -> tuple[int, ...]:
+    name = t._name("uav")
+    raw = t._raw("uav")
+    many = t._raw("uavs")
+    if raw is not None and many is not None:
+        raise ScenarioError(f"{t.path}: give either uav or uavs, not both")
+    value = raw if raw is not None else many
+    if value is None:
+        raise ScenarioError(f"{name}: missing (the follower this fault hits, 1..{n})")
+    if value == "all":
+        return tuple(range(1, n + 1))
+    items = value if isinstance(value, list) else [value]
+    out = []
+    for u in items:
+        if isinstance(u, bool) or not isinstance(u, int) or not 1 <= u <= n:
+            raise ScenarioError(f"{name}: {u!r} is not a follower id 1..{n} (or \"all\")")
+        out.append(u)
+    if len(set(out)) != len(out):
+        raise ScenarioError(f"{name}: repeated follower in {items!r}")
+    return tuple(out)
+
+
+def _fault(t: _Table, n: int) -> FaultSpec:
+    t.check_unknown(_FAULT_FIELDS)
+    kind = t.choice("type", "", tuple(FAULT_TYPES))
+    if not kind:
+        raise ScenarioError(f"{t._name('type')}: missing (one of {', '.join(FAULT_TYPES)})")
+    if kind == "link_loss" and t.data.get("uav") is None and t.data.get("uavs") is None:
+        uavs: tuple[int, ...] = tuple(range(1, n + 1))
+    else:
+        uavs = _uav_list(t, n)
+    start = t.number("start_s", 0.0, lo=0.0)
+    end = t.number("end_s", math.inf, lo=0.0)
+    if end <= start:
+        raise ScenarioError(f"{t._name('end_s')}: must be after start_s ({start}), got {end}")
+    if kind == "cn":
+        if len(uavs) != 2:
+            raise ScenarioError(f"{t._name('uavs')}: cn needs two followers [a, b], got {uavs}")
+        if uavs[1] not in ring_neighbours(uavs[0], n):
+            raise ScenarioError(
+                f"{t._name('uavs')}: {uavs[0]} and {uavs[1]} are not ring neighbours"
+            )
+    spec = FaultSpec(
+        type=kind,
+        uavs=uavs,
+        start_s=start,
+        end_s=end,
+        direction=t.choice("direction", "both", ("both", "forward")),
+        p=t.number("p", 0.5 if kind in ("intermittent", "spike", "link_loss") else 0.0,
+                   lo=0.0, hi=1.0),
+        burst=t.boolean("burst", False),
+        p_enter=t.number("p_enter", 0.05, lo=0.0, hi=1.0),
+        p_exit=t.number("p_exit", 0.5, lo=0.0, hi=1.0, lo_open=True),
+        x_m=t.number("x_m", 0.0),
+        y_m=t.number("y_m", 0.0),
+        factor=t.number("factor", 10.0 if kind == "noise" else 1.0, lo=1.0),
+    )
+    if kind in ("bias", "drift", "spike") and spec.x_m == 0 and spec.y_m == 0:
+        raise ScenarioError(f"{t.path}: {kind} needs x_m and/or y_m (metres, or m/s for drift)")
+    return spec
+
+
+def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | None = None
+                   ) -> Scenario:
+    top = _Table(data, "")
+    run = top.table("run")
+    fleet = top.table("fleet")
+    target = top.table("target")
+    sensor = top.table("sensor")
+    links = top.table("links")
+    fus = top.table("fusion")
+    fdi = top.table("fdi")
+    home = top.table("home")
+    dt = run.number("dt_s", 0.1, lo=0.0, lo_open=True, hi=10.0)
+    duration = run.number("duration_s", 120.0, lo=dt)
+    n = fleet.integer("uavs", 8, lo=3, hi=250)
+    tgt = TargetSpec(
+        model=target.choice("model", "cv", ("cv", "lti")),
+        position_m=target.pair("position_m", (0.0, 0.0)),
+        velocity_mps=target.pair("velocity_mps", (8.0, 6.0)),
+        q_a=target.number("q_a", 0.01, lo=0.0),
+        gamma=target.number("gamma", 0.001, lo=0.0, lo_open=True, hi=0.999999),
+        b_mps=target.pair("b_mps", (8.0, 6.0)),
+        q_m2=target.number("q_m2", 0.01, lo=0.0),
+        init_sigma_m=target.number("init_sigma_m", 10.0, lo=0.0, lo_open=True),
+        init_sigma_mps=target.number("init_sigma_mps", 3.0, lo=0.0, lo_open=True),
+        from_tlog=target.string("from_tlog", None),
+        tlog_sysid=target.integer("tlog_sysid", 0, lo=0, hi=255) or None,
+    )
+    rule = fus.choice("rule", "icf", ("icf", "ci", "local"))
+    scenario = Scenario(
+        name=str(top.string("name", name)),
+        description=str(top.string("description", "")),
+        dt_s=dt,
+        duration_s=duration,
+        score_from_s=run.number("score_from_s", 20.0, lo=0.0, hi=duration),
+        n_uavs=n,
+        radius_m=fleet.number("radius_m", 30.0, lo=0.0),
+        seed=run.integer("seed", 1, lo=0),
+        target=tgt,
+        sensor=SensorSpec(sigma_m=sensor.number("sigma_m", 3.0, lo=0.0, lo_open=True)),
+        links=LinkSpec(
+            loss_p=links.number("loss_p", 0.0, lo=0.0, hi=1.0),
+            latency_ms=links.number("latency_ms", 0.0, lo=0.0),
+            jitter_ms=links.number("jitter_ms", 0.0, lo=0.0),
+        ),
+        fusion=FusionConfig(rule=rule, iterations=fus.integer("iterations", 3, lo=1, hi=20)),
+        fdi=FdiConfig(
+            loc_timeout_s=fdi.number("loc_timeout_s", 0.35, lo=0.0, lo_open=True),
+            cn_timeout_s=fdi.number("cn_timeout_s", 0.35, lo=0.0, lo_open=True),
+            alpha=fdi.number("alpha", 0.001, lo=0.0, lo_open=True, hi=0.5),
+            window=fdi.integer("window", 10, lo=1, hi=1000),
+            min_samples=fdi.integer("min_samples", 5, lo=1, hi=1000),
+        ),
+        home=Home(
+            lat_deg=home.number("lat_deg", 47.397742, lo=-90.0, hi=90.0),
+            lon_deg=home.number("lon_deg", 8.545594, lo=-180.0, hi=180.0),
+            alt_m=home.number("alt_m", 488.0),
+        ),
+        path=path,
+    )
+    if scenario.fdi.min_samples > scenario.fdi.window:
+        raise ScenarioError(
+            f"fdi.min_samples: must be <= fdi.window ({scenario.fdi.window}), "
+            f"got {scenario.fdi.min_samples}"
+        )
+    raw_faults = top._raw("faults")
+    if raw_faults is None:
+        raw_faults = []
+    if not isinstance(raw_faults, list):
+        raise ScenarioError("faults: must be an array of tables ([[faults]])")
+    faults = tuple(_fault(_Table(f, f"faults[{i}]"), n) for i, f in enumerate(raw_faults))
+    for table in (run, fleet, target, sensor, links, fus, fdi, home):
+        table.check_unknown()
+    top.check_unknown({"name", "description", "run", "fleet", "target", "sensor", "links",
+                       "fusion", "fdi", "home", "faults"})
+    return replace(scenario, faults=faults)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ScenarioError(f"{p}: no such scenario file") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
+    try:
+        return parse_scenario(data, name=p.stem, path=str(p))
+    except ScenarioError as exc:
+        raise ScenarioError(f"{p}: {exc}") from None
+    except ValueError as exc:  # a core config refused a value the checks above let through
+        raise ScenarioError(f"{p}: {exc}") from None

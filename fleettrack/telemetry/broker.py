@@ -1,0 +1,361 @@
+"""MQTT brokers on loopback for the fleet launcher, tests and benchmarks.
+
+- `start_embedded_broker()` runs amqtt (pure Python, a project dependency) in
+  a child process (default; ``python -m fleettrack.telemetry.broker``) or in a
+  thread of this process, and returns once a real MQTT CONNECT succeeds.
+- `MosquittoProcess` runs the system's mosquitto with a generated config
+  (loopback listener, anonymous, no persistence) on a free port, with
+  stop/kill/restart on the same port.
+
+Readiness is always checked by connecting (CONNECT → CONNACK over a plain
+socket, stdlib only), never by sleeping. This module does not import aiomqtt.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import logging
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+
+class BrokerStartError(RuntimeError):
+    """The broker did not come up (the message says why, with its log tail)."""
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port free right now on `host` (the kernel's pick)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def _connect_packet(client_id: str) -> bytes:
+    cid = client_id.encode()
+    # MQTT 3.1.1 CONNECT: protocol name, level 4, clean session, keepalive 10 s.
+    variable = b"\x00\x04MQTT\x04\x02\x00\x0a" + len(cid).to_bytes(2, "big") + cid
+    assert len(variable) < 128
+    return bytes([0x10, len(variable)]) + variable
+
+
+def mqtt_ping(host: str, port: int, timeout_s: float = 1.0, tls: bool = False) -> bool:
+    """One MQTT CONNECT/CONNACK round trip; True if the broker accepted it."""
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s) as raw:
+            sock: socket.socket = raw
+            if tls:
+                import ssl
+
+                ctx = ssl.create_default_context()
+                ctx.check_hostname = False
+                ctx.verify_mode = ssl.CERT_NONE
+                sock = ctx.wrap_socket(raw, server_hostname=host)
+            sock.settimeout(timeout_s)
+            sock.sendall(_connect_packet(f"ping-{os.getpid()}-{time.monotonic_ns() % 10**9}"))
+            ack = b""
+            while len(ack) < 4:
+                chunk = sock.recv(4 - len(ack))
+                if not chunk:
+                    return False
+                ack += chunk
+            ok = ack[0] == 0x20 and ack[3] == 0x00
+            with contextlib.suppress(OSError):
+                sock.sendall(b"\xe0\x00")  # DISCONNECT: no last will
+            return ok
+    except OSError:
+        return False
+
+
+def wait_ready(host: str, port: int, timeout_s: float, *, tls: bool = False,
+               alive: Callable[[], bool] = lambda: True) -> bool:
+    """Poll `mqtt_ping` until it succeeds, `alive()` turns false, or `timeout_s` passes."""
+    deadline = time.monotonic() + timeout_s
+    delay = 0.01
+    while time.monotonic() < deadline:
+        if not alive():
+            return False
+        if mqtt_ping(host, port, timeout_s=min(1.0, timeout_s), tls=tls):
+            return True
+        time.sleep(delay)
+        delay = min(delay * 2, 0.2)
+    return False
+
+
+def child_env() -> dict[str, str]:
+    """Environment for a child ``python -m fleettrack...``: finds this checkout even
+    when the package is not installed."""
+    root = str(Path(__file__).resolve().parents[2])
+    env = dict(os.environ)
+    parts = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
+    if root not in parts:
+        env["PYTHONPATH"] = os.pathsep.join([root, *parts])
+    return env
+
+
+def _tail(path: Path, n: int = 2000) -> str:
+    try:
+        return path.read_text(errors="replace")[-n:]
+    except OSError:
+        return ""
+
+
+# --------------------------------------------------------------------------- amqtt
+
+
+@dataclass
+class EmbeddedBroker:
+    """A running amqtt broker; `stop()` is idempotent."""
+
+    host: str
+    port: int
+    _stop: Callable[[], None] = field(repr=False)
+    _stopped: bool = field(default=False, repr=False)
+
+    @property
+    def url(self) -> str:
+        return f"mqtt://{self.host}:{self.port}"
+
+    def stop(self) -> None:
+        if not self._stopped:
+            self._stopped = True
+            self._stop()
+
+    def __enter__(self) -> EmbeddedBroker:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def amqtt_config(host: str, port: int) -> dict[str, Any]:
+    return {
+        "listeners": {"default": {"type": "tcp", "bind": f"{host}:{port}"}},
+        "plugins": {"amqtt.plugins.authentication.AnonymousAuthPlugin": {"allow_anonymous": True}},
+    }
+
+
+def start_embedded_broker(host: str = "127.0.0.1", port: int = 0, *, in_process: bool = False,
+                          timeout_s: float = 10.0) -> EmbeddedBroker:
+    """Start amqtt on `host:port` (0 = a free port) and return once it answers CONNECT."""
+    if in_process:
+        return _start_in_thread(host, port or free_port(host), timeout_s)
+    attempts = 3 if port == 0 else 1
+    last = ""
+    for _ in range(attempts):
+        chosen = port or free_port(host)
+        logfile = Path(tempfile.mkstemp(prefix="amqtt-", suffix=".log")[1])
+        with logfile.open("wb") as out:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "fleettrack.telemetry.broker",
+                 "--host", host, "--port", str(chosen)],
+                stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, env=child_env(),
+            )
+        if wait_ready(host, chosen, timeout_s, alive=lambda p=proc: p.poll() is None):
+            return EmbeddedBroker(host, chosen, lambda p=proc, f=logfile: _stop_process(p, f))
+        _stop_process(proc, None)
+        last = _tail(logfile)
+        logfile.unlink(missing_ok=True)
+    raise BrokerStartError(f"amqtt did not start on {host}:{port or '<free port>'}: {last}")
+
+
+def _stop_process(proc: subprocess.Popen[bytes], logfile: Path | None,
+                  timeout_s: float = 5.0) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout_s)
+    if logfile is not None:
+        logfile.unlink(missing_ok=True)
+
+
+def _start_in_thread(host: str, port: int, timeout_s: float) -> EmbeddedBroker:
+    from amqtt.broker import Broker
+
+    loop = asyncio.new_event_loop()
+    started = threading.Event()
+    failure: list[BaseException] = []
+    holder: dict[str, Broker] = {}
+
+    async def _start() -> None:
+        broker = Broker(amqtt_config(host, port), loop=loop)
+        await broker.start()
+        holder["broker"] = broker
+
+    def _main() -> None:
+        asyncio.set_event_loop(loop)
+        try:
+            loop.run_until_complete(_start())
+        except BaseException as exc:  # reported to the starting thread
+            failure.append(exc)
+            started.set()
+            return
+        started.set()
+        loop.run_forever()
+        loop.close()
+
+    thread = threading.Thread(target=_main, name=f"amqtt-{port}", daemon=True)
+    thread.start()
+    if not started.wait(timeout_s) or failure or not wait_ready(host, port, timeout_s):
+        raise BrokerStartError(f"amqtt did not start on {host}:{port}: {failure[:1]}")
+
+    def _stop() -> None:
+        fut = asyncio.run_coroutine_threadsafe(holder["broker"].shutdown(), loop)
+        with contextlib.suppress(Exception):
+            fut.result(timeout_s)
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(timeout_s)
+
+    return EmbeddedBroker(host, port, _stop)
+
+
+async def _serve(host: str, port: int) -> None:
+    from amqtt.broker import Broker
+
+    broker = Broker(amqtt_config(host, port))
+    await broker.start()
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    await stop.wait()
+    async with asyncio.timeout(5):
+        await broker.shutdown()
+
+
+# --------------------------------------------------------------------------- mosquitto
+
+
+def find_mosquitto() -> str | None:
+    """Path of the mosquitto binary (PATH, then /usr/sbin), or None."""
+    found = shutil.which("mosquitto")
+    if found:
+        return found
+    for candidate in ("/usr/sbin/mosquitto", "/usr/local/sbin/mosquitto"):
+        if os.access(candidate, os.X_OK):
+            return candidate
+    return None
+
+
+class MosquittoProcess:
+    """mosquitto on a loopback port with a generated config.
+
+    ``with MosquittoProcess() as m: ... m.url ...``; `stop()`, `kill()` (SIGKILL)
+    and `start()` again reuse the same port, so clients see a broker restart.
+    Pass `tls_cert`/`tls_key` (PEM) to make the listener TLS (then `url` is mqtts://).
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0, *, binary: str | None = None,
+                 tls_cert: str | None = None, tls_key: str | None = None,
+                 extra_config: str = "") -> None:
+        found = binary or find_mosquitto()
+        if found is None:
+            raise BrokerStartError("mosquitto binary not found (apt-get install mosquitto)")
+        self.binary = found
+        self.host = host
+        self.port = port or free_port(host)
+        self.tls = tls_cert is not None
+        self._dir = Path(tempfile.mkdtemp(prefix="mosquitto-"))
+        self.config_path = self._dir / "mosquitto.conf"
+        self.log_path = self._dir / "mosquitto.log"
+        lines = [
+            f"listener {self.port} {host}",
+            "allow_anonymous true",
+            "persistence false",
+            "log_dest stderr",
+            "log_type error",
+            "log_type warning",
+            "log_type notice",
+            "max_queued_messages 10000",
+        ]
+        if tls_cert is not None:
+            if tls_key is None:
+                raise ValueError("tls_cert needs tls_key")
+            lines += [f"certfile {tls_cert}", f"keyfile {tls_key}"]
+        self.config_path.write_text("\n".join(lines) + "\n" + extra_config)
+        self._proc: subprocess.Popen[bytes] | None = None
+
+    @property
+    def url(self) -> str:
+        return f"{'mqtts' if self.tls else 'mqtt'}://{self.host}:{self.port}"
+
+    @property
+    def running(self) -> bool:
+        return self._proc is not None and self._proc.poll() is None
+
+    def start(self, timeout_s: float = 10.0) -> MosquittoProcess:
+        if self.running:
+            return self
+        with self.log_path.open("ab") as out:
+            self._proc = subprocess.Popen(
+                [self.binary, "-c", str(self.config_path)],
+                stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
+            )
+        proc = self._proc
+        if not wait_ready(self.host, self.port, timeout_s, tls=self.tls,
+                          alive=lambda: proc.poll() is None):
+            self.stop()
+            raise BrokerStartError(
+                f"mosquitto did not start on {self.host}:{self.port}: {_tail(self.log_path)}"
+            )
+        return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """SIGTERM, wait (bounded), SIGKILL if it lingers."""
+        if self._proc is not None:
+            _stop_process(self._proc, None, timeout_s)
+            self._proc = None
+
+    def kill(self) -> None:
+        """SIGKILL: a broker crash, no goodbye to the clients."""
+        if self._proc is not None and self._proc.poll() is None:
+            self._proc.kill()
+            self._proc.wait(5)
+        self._proc = None
+
+    def restart(self, timeout_s: float = 10.0) -> MosquittoProcess:
+        self.stop()
+        return self.start(timeout_s)
+
+    def close(self) -> None:
+        self.stop()
+        shutil.rmtree(self._dir, ignore_errors=True)
+
+    def __enter__(self) -> MosquittoProcess:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m fleettrack.telemetry.broker [--host H] [--port N]``: run amqtt until SIGTERM."""
+    parser = argparse.ArgumentParser(description="embedded amqtt broker for fleettrack")
+    parser.add_argument("--host", default="127.0.0.1")
+    parser.add_argument("--port", type=int, default=1883)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(message)s")
+    asyncio.run(_serve(args.host, args.port))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
