@@ -30,3 +30,5 @@ bench: $(STAMP)
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
+dialect: $(STAMP)
+	$(PY) -m fleettrack.mavlink.regenerate

@@ -364,6 +364,10 @@ class Codec:
     def encode(self, msg: Message, *, now_s: float | None = None) -> bytes:
         """One MAVLink 2 packet. `now_s`: Unix time [s] for the signing timestamp.
 
+        When signing, pass the shell's wall clock (`time.time()`) at least with the
+        first packet: receivers refuse a new stream more than a minute behind their
+        clock. Without `now_s` the timestamp just counts on from the last one.
+
         Raises ValueError for a message whose fields do not fit its wire types
         (our bug, not the network's).
         """
@@ -615,7 +619,7 @@ def estimate_to_msg(est: Estimate, flags: EstimateFlags | int = EstimateFlags.NO
     )
 
 
-def estimate_from_msg(msg: Message) -> Estimate:
+def estimate_from_msg(msg: Any) -> Estimate:
     """Estimate from a FLEET_ESTIMATE; P is rebuilt symmetric from its upper triangle."""
     n = int(msg.dim)
     if n not in _UPPER:
@@ -629,7 +633,7 @@ def estimate_from_msg(msg: Message) -> Estimate:
     )
 
 
-def estimate_flags(msg: Message) -> EstimateFlags:
+def estimate_flags(msg: Any) -> EstimateFlags:
     """The flags of a FLEET_ESTIMATE (unknown bits kept)."""
     return EstimateFlags(int(msg.flags))
 
@@ -654,7 +658,7 @@ def verdict_to_msg(v: Verdict) -> Message:
     )
 
 
-def verdict_from_msg(msg: Message) -> Verdict:
+def verdict_from_msg(msg: Any) -> Verdict:
     return Verdict(
         t_s=usec_to_s(msg.time_usec),
         reporter=int(msg.reporter),
@@ -715,7 +719,7 @@ def follow_target_msg(
 
 
 def observation_from_follow_target(
-    msg: Message, home: Home, *, default_var_m2: tuple[float, float] | None = None
+    msg: Any, home: Home, *, default_var_m2: tuple[float, float] | None = None
 ) -> Observation:
     """Observation (local ENU around `home`) from a FOLLOW_TARGET.
 
@@ -757,13 +761,15 @@ def global_position_int_msg(
         _deg_e7("lon_deg", lon_deg, 180.0),
         round(_f32("alt_m", alt_m) * 1000),
         round(_f32("relative_alt_m", relative_alt_m) * 1000),
-        *vel_cm,
+        vel_cm[0],
+        vel_cm[1],
+        vel_cm[2],
         hdg,
     )
 
 
 def observation_from_global_position_int(
-    msg: Message, home: Home, var_m2: tuple[float, float]
+    msg: Any, home: Home, var_m2: tuple[float, float]
 ) -> Observation:
     """Observation from a GLOBAL_POSITION_INT (which has no covariance: `var_m2` given)."""
     east, north, _ = home.to_enu(msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1000)
@@ -802,7 +808,7 @@ def truth_msg(t_s: float, x: Sequence[float], home: Home) -> Message:
     )
 
 
-def truth_from_msg(msg: Message) -> TargetTruth:
+def truth_from_msg(msg: Any) -> TargetTruth:
     """TargetTruth from FLEET_TRUTH (home point quantised to degE7 and float32 altitude)."""
     home = Home(msg.home_lat / 1e7, msg.home_lon / 1e7, float(msg.home_alt))
     x0, x1, x2, x3 = (float(v) for v in msg.x)
