@@ -25,7 +25,7 @@ TIME_EPS_S = 1e-9
 class FdiConfig:
     loc_timeout_s: float = 0.35
     cn_timeout_s: float = 0.35
-    alpha: float = 0.001
+    alpha: float = 0.0001
     window: int = 10
     min_samples: int = 5
     dof_per_sample: int = 2

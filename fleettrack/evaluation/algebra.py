@@ -4,8 +4,9 @@ Both motion models are axis-separable and the sensor observes position with a
 diagonal covariance, so a follower's 2-D problem is two independent per-axis
 problems of order 1 (position) or 2 (position, velocity). A per-axis vector is
 a tuple of arrays, a symmetric matrix the tuple of its upper triangle
-(order 1: `(p00,)`, order 2: `(p00, p01, p11)`), each array holding one value
-per (run, follower, axis). Elementwise closed forms beat batched matmul and
+(order 1: `(p00,)`, order 2: `(p00, p01, p11)`), each array of shape
+(axis, ...): axis first, so that masks over (run, follower) broadcast along
+the long inner loop. Elementwise closed forms beat batched matmul and
 inversion on 2x2 blocks by an order of magnitude.
 """
 
@@ -99,14 +100,14 @@ class LTIOps:
         m = self.model
         a = float(m.F1(dt)[0, 0])
         q = float(m.Q1(dt)[0, 0])
-        u = np.array([m.b_mps[0] * dt, m.b_mps[1] * dt])
+        u = np.array([m.b_mps[0] * dt, m.b_mps[1] * dt]).reshape((2,) + (1,) * (x[0].ndim - 1))
         return (a * x[0] + u,), (a * P[0] * a + q,)
 
     def predict_age(self, x: Vec, P: Sym, age: np.ndarray) -> tuple[Vec, Sym]:
         m = self.model
         a = np.where(age == m.dt0_s, 1.0 - m.gamma, (1.0 - m.gamma) ** (age / m.dt0_s))
         q = m.q_m2 * age / m.dt0_s
-        b = np.array(m.b_mps)
+        b = np.array(m.b_mps).reshape((2,) + (1,) * (x[0].ndim - 1))
         return (a * x[0] + b * age,), (a * P[0] * a + q,)
 
     def inv(self, P: Sym) -> Sym:
@@ -132,11 +133,13 @@ def axis_ops(model: models.MotionModel) -> AxisOps:
 
 def trace_pos(P: Sym) -> np.ndarray:
     """Trace of the position block: the per-axis p00 summed over the axis dimension."""
-    return P[0].sum(axis=-1)
+    return P[0][0] + P[0][1]
 
 
 def to_full(x: Vec, P: Sym, order: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-axis tuples (..., A) -> full derivative-major x (..., n) and P (..., n, n)."""
+    """Per-axis tuples (A, ...) -> full derivative-major x (..., n) and P (..., n, n)."""
+    x = tuple(np.moveaxis(a, 0, -1) for a in x)
+    P = tuple(np.moveaxis(a, 0, -1) for a in P)
     lead = x[0].shape[:-1]
     n = 2 * order
     X = np.zeros((*lead, n))

@@ -2,13 +2,18 @@
 
 It computes what `fleettrack.core.follower.Follower` computes, step for step
 (prediction, timeouts, pairwise sensor tests, isolation, ICF / CI / local
-fusion, message round trips), but on arrays of shape (runs, followers, axes)
+fusion, message round trips), but on arrays of shape (axis, run, follower)
 with the per-axis closed forms of `algebra`. `tests/test_batch.py` holds it to
 the per-follower core within 1e-9 on the same World.
+
+Layout: the axis first and the follower last, so that per-(run, follower)
+masks broadcast along the long inner loop and neighbours are a `take` along
+the last axis.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,16 +32,21 @@ class BatchResult:
     meas_err2: np.ndarray  # (K, R, N) squared measurement error, NaN where not delivered
     central_err2: np.ndarray  # (K, R) centralized KF squared error
     loc: np.ndarray  # (K, R, N) LOC flag state after each step's check
-    cn: np.ndarray  # (K, R, N, 2) CN flag state (left, right neighbour)
+    cn: np.ndarray  # (K, R, N, 2) CN flag state (from left, right neighbour)
     sensor: np.ndarray  # (K, R, N) own sensor isolated
     x: np.ndarray | None = None  # (K, R, N, n) published estimates, when recorded
     P: np.ndarray | None = None  # (K, R, N, n, n)
 
 
-def run_batch(world: World, record: bool = False) -> BatchResult:
+def _take(t: tuple[np.ndarray, ...], idx: np.ndarray) -> tuple[np.ndarray, ...]:
+    return tuple(np.take(a, idx, axis=-1) for a in t)
+
+
+def run_batch(world: World, record: bool = False,
+              progress: Callable[[int], None] | None = None) -> BatchResult:
+    """Run every run of `world`; `progress(steps_done)` is called every 100 steps."""
     sc = world.scenario
-    model = sc.model()
-    ops = al.axis_ops(model)
+    ops = al.axis_ops(sc.model())
     o = ops.order
     R, K, N = world.runs, world.steps, sc.n_uavs
     A = 2
@@ -46,61 +56,66 @@ def run_batch(world: World, record: bool = False) -> BatchResult:
     thresholds = fdi.thresholds()
     W = fdi.window
     eps = CONSENSUS_RATE
+    loc_limit = fdi.loc_timeout_s + TIME_EPS_S
+    cn_limit = fdi.cn_timeout_s + TIME_EPS_S
     left = np.array([ring_neighbours(i + 1, N)[0] - 1 for i in range(N)])
     right = np.array([ring_neighbours(i + 1, N)[1] - 1 for i in range(N)])
+    sides = (left, right)
+
+    # step-major, contiguous copies of the world
+    zs = np.ascontiguousarray(world.z.transpose(1, 3, 0, 2))  # (K, A, R, N)
+    dels = np.ascontiguousarray(world.delivered.transpose(1, 0, 2))  # (K, R, N)
+    links = np.ascontiguousarray(world.link_ok.transpose(1, 2, 4, 0, 3))  # (K, S, 2, R, N)
+    truths = np.ascontiguousarray(world.truth[:, :, :2].transpose(1, 2, 0))  # (K, A, R)
+    shape = (A, R, N)
+    var = np.ascontiguousarray(np.broadcast_to(world.var_m2.T[:, None, :], shape))
+    var_n = var / N
 
     x0, P0 = sc.prior()
-    x0_axes = x0.reshape(o, A)  # derivative-major -> (order, axis)
-    shape = (R, N, A)
-    x: al.Vec = tuple(np.broadcast_to(x0_axes[i], shape).copy() for i in range(o))
+    x0_axes = x0.reshape(o, A)
+    x: al.Vec = tuple(np.broadcast_to(x0_axes[i][:, None, None], shape).copy() for i in range(o))
     diag = [P0[2 * i, 2 * i] for i in range(o)]
     P: al.Sym = (
         (np.full(shape, diag[0]),)
         if o == 1
         else (np.full(shape, diag[0]), np.zeros(shape), np.full(shape, diag[1]))
     )
-    # centralized filter: one per run
-    cx: al.Vec = tuple(np.broadcast_to(x0_axes[i], (R, A)).copy() for i in range(o))
-    cP: al.Sym = tuple(p[:, 0, :].copy() for p in P)
+    cx: al.Vec = tuple(a[:, :, 0].copy() for a in x)  # centralized filter, (A, R)
+    cP: al.Sym = tuple(a[:, :, 0].copy() for a in P)
 
-    var = world.var_m2  # (N, A)
     last_obs = np.zeros((R, N))
-    loc_active = np.zeros((R, N), dtype=bool)
-    last_heard = np.zeros((R, N, 2))
-    cn_active = np.zeros((R, N, 2), dtype=bool)
+    last_heard = np.zeros((2, R, N))
     isolated = np.zeros((R, N), dtype=bool)
-    win_vals = np.zeros((W, R, N, 2))
-    win_present = np.zeros((W, R, N, 2), dtype=np.int64)
-    # neighbours' last final estimates as received: per side
-    nb_has = np.zeros((R, N, 2), dtype=bool)
-    nb_t = np.zeros((R, N, 2))
+    win_vals = np.zeros((W, 2, R, N))
+    win_present = np.zeros((W, 2, R, N), dtype=np.int64)
+    nb_has = np.zeros((2, R, N), dtype=bool)
+    nb_t = np.zeros((2, R, N))
     nb_x: list[al.Vec] = [tuple(np.zeros(shape) for _ in range(o)) for _ in range(2)]
     nb_P: list[al.Sym] = [tuple(np.zeros(shape) for _ in P) for _ in range(2)]
 
     out_err2 = np.empty((K, R, N))
     out_nees = np.empty((K, R, N))
-    out_meas = np.full((K, R, N), np.nan)
+    out_meas = np.empty((K, R, N))
     out_cerr2 = np.empty((K, R))
     out_loc = np.empty((K, R, N), dtype=bool)
-    out_cn = np.empty((K, R, N, 2), dtype=bool)
+    out_cn = np.empty((K, 2, R, N), dtype=bool)
     out_sensor = np.empty((K, R, N), dtype=bool)
-    n_state = 2 * o
-    rec_x = np.empty((K, R, N, n_state)) if record else None
-    rec_P = np.empty((K, R, N, n_state, n_state)) if record else None
+    rec: list[tuple[al.Vec, al.Sym]] = []
 
     t_prev = 0.0
     for k in range(K):
         t = float(world.t_s[k])
         dt = t - t_prev
         t_prev = t
-        delivered = world.delivered[:, k, :]  # (R, N)
-        z = world.z[:, k, :, :]  # (R, N, A)
-        truth = world.truth[:, k, :2]  # (R, A)
+        delivered = dels[k]
+        z = zs[k]
+        link = links[k]
+        linkf = link.astype(np.float64)
 
         # -- timeouts (LOC: own observations; CN: anything from a neighbour) --
         last_obs = np.where(delivered, t, last_obs)
-        loc_active = t - last_obs > fdi.loc_timeout_s + TIME_EPS_S
-        cn_active = t - last_heard > fdi.cn_timeout_s + TIME_EPS_S
+        out_loc[k] = t - last_obs > loc_limit
+        out_cn[k] = t - last_heard > cn_limit
 
         # -- predict --
         x, P = ops.predict(x, P, dt)
@@ -108,127 +123,111 @@ def run_batch(world: World, record: bool = False) -> BatchResult:
         # -- pairwise sensor tests against each neighbour's last final, predicted --
         slot = k % W
         for side in range(2):
-            age = t - nb_t[:, :, side]
-            ok = (
-                delivered
-                & nb_has[:, :, side]
-                & (age > TIME_EPS_S)
-                & (age <= fdi.cn_timeout_s + TIME_EPS_S)
-            )
-            px, pP = ops.predict_age(nb_x[side], nb_P[side], age[..., None])
+            age = t - nb_t[side]
+            ok = delivered & nb_has[side] & (age > TIME_EPS_S) & (age <= cn_limit)
+            px, pP = ops.predict_age(nb_x[side], nb_P[side], age)
             r = z - px[0]
-            d2 = (r * r / (pP[0] + var)).sum(axis=-1)
-            win_vals[slot, :, :, side] = np.where(ok, d2, 0.0)
-            win_present[slot, :, :, side] = ok
+            d2 = r * r / (pP[0] + var)
+            win_vals[slot, side] = np.where(ok, d2[0] + d2[1], 0.0)
+            win_present[slot, side] = ok
         count = win_present.sum(axis=0)
         stat = win_vals.sum(axis=0)
         tested = count >= fdi.min_samples
         alarm = tested & (stat > thresholds[count])
-        all_alarm = tested.any(axis=-1) & (alarm | ~tested).all(axis=-1)
-        any_alarm = alarm.any(axis=-1)
+        all_alarm = (tested[0] | tested[1]) & (alarm[0] | ~tested[0]) & (alarm[1] | ~tested[1])
+        any_alarm = alarm[0] | alarm[1]
         isolated = np.where(isolated, any_alarm, all_alarm)
         use = delivered & ~isolated
 
-        # -- local update / contribution --
-        use3 = use[..., None]
+        # -- local update, fusion --
         if rule == "icf":
-            ux, uP = ops.update(x, P, z, var / N)
-            lx, lP = al.where_vec(use3, ux, x), al.where_vec(use3, uP, P)
-            C = al.scale(float(N), lP)
-            V = ops.inv(C)
+            ux, uP = ops.update(x, P, z, var_n)
+            lx, lP = al.where_vec(use, ux, x), al.where_vec(use, uP, P)
+            V = ops.inv(al.scale(float(N), lP))
             v = ops.matvec(V, lx)
-            msg_V, msg_v = V, v  # stage 0 is sent as (x, C): the receiver inverts C
+            info = np.stack(v + V)  # own consensus state
+            msg = info  # stage 0 travels as (x, N P): inverting N P gives back the same V
             for stage in range(rounds):
-                okL = world.link_ok[:, k, stage, :, 0][..., None]
-                okR = world.link_ok[:, k, stage, :, 1][..., None]
-                vL = tuple(a[:, left] for a in msg_v)
-                VL = tuple(a[:, left] for a in msg_V)
-                vR = tuple(a[:, right] for a in msg_v)
-                VR = tuple(a[:, right] for a in msg_V)
-                v = tuple(
-                    vi + eps * (np.where(okL, a - vi, 0.0) + np.where(okR, b - vi, 0.0))
-                    for vi, a, b in zip(v, vL, vR, strict=True)
+                okL, okR = linkf[stage, 0], linkf[stage, 1]
+                info = info + eps * (
+                    okL * (np.take(msg, left, axis=-1) - info)
+                    + okR * (np.take(msg, right, axis=-1) - info)
                 )
-                V = tuple(
-                    Vi + eps * (np.where(okL, a - Vi, 0.0) + np.where(okR, b - Vi, 0.0))
-                    for Vi, a, b in zip(V, VL, VR, strict=True)
-                )
+                v, V = tuple(info[:o]), tuple(info[o:])
                 # what a neighbour reconstructs from the next (x, C) message
                 mC = ops.inv(V)
-                mx = ops.matvec(mC, v)
-                msg_V = ops.inv(mC)
-                msg_v = ops.matvec(msg_V, mx)
+                mV = ops.inv(mC)
+                msg = np.stack(ops.matvec(mV, ops.matvec(mC, v)) + mV)
             Cf = ops.inv(V)
             x = ops.matvec(Cf, v)
             P = al.scale(1.0 / N, Cf)
         else:
             ux, uP = ops.update(x, P, z, var)
-            lx, lP = al.where_vec(use3, ux, x), al.where_vec(use3, uP, P)
+            lx, lP = al.where_vec(use, ux, x), al.where_vec(use, uP, P)
             if rule == "local":
                 x, P = lx, lP
             else:  # ci: own local posterior with the neighbours' stage-0 messages
-                okL = world.link_ok[:, k, 0, :, 0]
-                okR = world.link_ok[:, k, 0, :, 1]
-                tr = al.trace_pos(lP)
-                w_own, w_L, w_R = 1.0 / tr, 1.0 / tr[:, left], 1.0 / tr[:, right]
-                w_L = np.where(okL, w_L, 0.0)
-                w_R = np.where(okR, w_R, 0.0)
+                inv_tr = 1.0 / al.trace_pos(lP)
+                w_own = inv_tr
+                w_L = linkf[0, 0] * np.take(inv_tr, left, axis=-1)
+                w_R = linkf[0, 1] * np.take(inv_tr, right, axis=-1)
                 total = w_own + w_L + w_R
-                w_own, w_L, w_R = (w / total for w in (w_own, w_L, w_R))
+                w_own, w_L, w_R = w_own / total, w_L / total, w_R / total
                 Vo = ops.inv(lP)
-                vo = ops.matvec(Vo, lx)
-                VL = tuple(a[:, left] for a in Vo)
-                VR = tuple(a[:, right] for a in Vo)
-                vL = tuple(a[:, left] for a in vo)
-                vR = tuple(a[:, right] for a in vo)
-                V = tuple(
-                    w_own[..., None] * a + w_L[..., None] * b + w_R[..., None] * c
-                    for a, b, c in zip(Vo, VL, VR, strict=True)
+                own = np.stack(ops.matvec(Vo, lx) + Vo)
+                fused = (
+                    w_own * own
+                    + w_L * np.take(own, left, axis=-1)
+                    + w_R * np.take(own, right, axis=-1)
                 )
-                v = tuple(
-                    w_own[..., None] * a + w_L[..., None] * b + w_R[..., None] * c
-                    for a, b, c in zip(vo, vL, vR, strict=True)
-                )
-                P = ops.inv(V)
-                x = ops.matvec(P, v)
+                P = ops.inv(tuple(fused[o:]))
+                x = ops.matvec(P, tuple(fused[:o]))
 
         # -- who heard whom this step (any stage), and the finals received --
-        heard = world.link_ok[:, k, :, :, :].any(axis=1)  # (R, N, 2)
+        heard = link.any(axis=0)  # (2, R, N)
         last_heard = np.where(heard, t, last_heard)
-        fin = world.link_ok[:, k, rounds, :, :]  # (R, N, 2)
-        for side, idx in ((0, left), (1, right)):
-            m = fin[:, :, side]
-            m3 = m[..., None]
-            nb_x[side] = tuple(np.where(m3, a[:, idx], b) for a, b in zip(x, nb_x[side],
-                                                                        strict=True))
-            nb_P[side] = tuple(np.where(m3, a[:, idx], b) for a, b in zip(P, nb_P[side],
-                                                                        strict=True))
-            nb_t[:, :, side] = np.where(m, t, nb_t[:, :, side])
-            nb_has[:, :, side] |= m
+        fin = link[rounds]
+        for side in range(2):
+            m = fin[side]
+            nb_x[side] = tuple(np.where(m, a, b) for a, b in zip(_take(x, sides[side]),
+                                                                nb_x[side], strict=True))
+            nb_P[side] = tuple(np.where(m, a, b) for a, b in zip(_take(P, sides[side]),
+                                                                nb_P[side], strict=True))
+        nb_t = np.where(fin, t, nb_t)
+        nb_has |= fin
 
         # -- centralized KF over every delivered observation --
         cx, cP = ops.predict(cx, cP, dt)
-        info = (delivered[..., None] / var).sum(axis=1)  # (R, A)
-        zbar = (np.where(delivered[..., None], z, 0.0) / var).sum(axis=1)
-        has = info > 0
-        safe = np.where(has, info, 1.0)
+        dinfo = delivered / var  # (A, R, N)
+        info_c = dinfo.sum(axis=-1)
+        zbar = (dinfo * z).sum(axis=-1)
+        has = info_c > 0
+        safe = np.where(has, info_c, 1.0)
         ux, uP = ops.update(cx, cP, zbar / safe, 1.0 / safe)
         cx, cP = al.where_vec(has, ux, cx), al.where_vec(has, uP, cP)
 
         # -- scores --
-        e = x[0] - truth[:, None, :]
-        out_err2[k] = (e * e).sum(axis=-1)
-        out_nees[k] = (e * e / P[0]).sum(axis=-1) / A
-        me = z - truth[:, None, :]
-        out_meas[k] = np.where(delivered, (me * me).sum(axis=-1), np.nan)
-        ce = cx[0] - truth
-        out_cerr2[k] = (ce * ce).sum(axis=-1)
-        out_loc[k] = loc_active
-        out_cn[k] = cn_active
+        truth = truths[k][:, :, None]
+        e = x[0] - truth
+        e2 = e * e
+        out_err2[k] = e2[0] + e2[1]
+        n2 = e2 / P[0]
+        out_nees[k] = (n2[0] + n2[1]) / A
+        me = z - truth
+        me2 = me * me
+        out_meas[k] = np.where(delivered, me2[0] + me2[1], np.nan)
+        ce = cx[0] - truth[:, :, 0]
+        out_cerr2[k] = ce[0] * ce[0] + ce[1] * ce[1]
         out_sensor[k] = isolated
         if record:
-            assert rec_x is not None and rec_P is not None
-            rec_x[k], rec_P[k] = al.to_full(x, P, o)
+            rec.append((x, P))
+        if progress is not None and (k + 1) % 100 == 0:
+            progress(k + 1)
 
-    return BatchResult(out_err2, out_nees, out_meas, out_cerr2, out_loc, out_cn, out_sensor,
-                       rec_x, rec_P)
+    rec_x = rec_P = None
+    if record:
+        full = [al.to_full(xk, Pk, o) for xk, Pk in rec]
+        rec_x = np.stack([f[0] for f in full])
+        rec_P = np.stack([f[1] for f in full])
+    return BatchResult(out_err2, out_nees, out_meas, out_cerr2, out_loc,
+                       out_cn.transpose(0, 2, 3, 1), out_sensor, rec_x, rec_P)

@@ -365,7 +365,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         fdi=FdiConfig(
             loc_timeout_s=fdi.number("loc_timeout_s", 0.35, lo=0.0, lo_open=True),
             cn_timeout_s=fdi.number("cn_timeout_s", 0.35, lo=0.0, lo_open=True),
-            alpha=fdi.number("alpha", 0.001, lo=0.0, lo_open=True, hi=0.5),
+            alpha=fdi.number("alpha", 0.0001, lo=0.0, lo_open=True, hi=0.5),
             window=fdi.integer("window", 10, lo=1, hi=1000),
             min_samples=fdi.integer("min_samples", 5, lo=1, hi=1000),
         ),

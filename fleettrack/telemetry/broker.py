@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import functools
 import logging
 import os
 import shutil
@@ -166,12 +167,16 @@ def start_embedded_broker(host: str = "127.0.0.1", port: int = 0, *, in_process:
                  "--host", host, "--port", str(chosen)],
                 stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, env=child_env(),
             )
-        if wait_ready(host, chosen, timeout_s, alive=lambda p=proc: p.poll() is None):
-            return EmbeddedBroker(host, chosen, lambda p=proc, f=logfile: _stop_process(p, f))
+        if wait_ready(host, chosen, timeout_s, alive=functools.partial(_alive, proc)):
+            return EmbeddedBroker(host, chosen, functools.partial(_stop_process, proc, logfile))
         _stop_process(proc, None)
         last = _tail(logfile)
         logfile.unlink(missing_ok=True)
     raise BrokerStartError(f"amqtt did not start on {host}:{port or '<free port>'}: {last}")
+
+
+def _alive(proc: subprocess.Popen[bytes]) -> bool:
+    return proc.poll() is None
 
 
 def _stop_process(proc: subprocess.Popen[bytes], logfile: Path | None,

@@ -31,6 +31,7 @@ import collections
 import contextlib
 import logging
 import random
+import socket
 import ssl
 import time
 from collections.abc import AsyncIterator, Callable, Mapping
@@ -365,6 +366,8 @@ class TelemetryClient:
             timeout=self._timeout_s,
             keepalive=self._keepalive_s,
             tls_context=self._tls_context,
+            # Small messages on a LAN: do not let Nagle hold them back for an ACK.
+            socket_options=((socket.IPPROTO_TCP, socket.TCP_NODELAY, 1),),
             logger=logging.getLogger(f"{__name__}.paho"),
         )
 

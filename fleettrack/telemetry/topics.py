@@ -391,7 +391,7 @@ class FaultCommand:
         if self.kind not in kinds:
             raise FaultCommandError("kind", f"must be one of {'|'.join(kinds)}, got {self.kind!r}")
         if not isinstance(self.id, str) or len(self.id) > 64:
-            raise FaultCommandError("id", f"must be a string of at most 64 characters, got {self.id!r}")
+            raise FaultCommandError("id", f"must be a string of <= 64 characters, got {self.id!r}")
         if self.kind == "all":
             if self.uav is not None or self.peer is not None:
                 raise FaultCommandError("uav", "'clear all' takes no uav or peer")

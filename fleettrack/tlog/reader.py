@@ -302,7 +302,18 @@ class TlogParser:
         skip_from: int | None = 0 if self._skipping else None
         tail_at: int | None = None
         magic_cache = [-1, -1]
+        # Resuming inside garbage: offset 0 was kept only because it might become a
+        # candidate; probe it (as the whole-file walk would) only if it is one.
+        search = skip_from is not None
         while pos < n:
+            if search:
+                search = False
+                nxt = self._next_candidate(buf, pos, magic_cache)
+                if nxt is None:
+                    # no magic further on: nothing before n - 8 can start a record
+                    pos = n if final else max(pos, n - TIMESTAMP_LEN)
+                    break
+                pos = nxt
             kind, rec, end = self._probe(buf, pos, n, final)
             if kind == _RECORD:
                 assert rec is not None
@@ -320,12 +331,9 @@ class TlogParser:
                 tail_at = pos
             if skip_from is None:
                 skip_from = pos
-            nxt = self._next_candidate(buf, pos + 1, magic_cache)
-            if nxt is None:
-                # no magic byte further on: nothing before n - 8 can start a record
-                pos = n if final else max(pos + 1, n - TIMESTAMP_LEN)
-                break
-            pos = nxt
+            # garbage here: the next record can only start where byte +8 is a magic
+            pos += 1
+            search = True
         if final:
             if skip_from is not None:
                 if tail_at is not None:

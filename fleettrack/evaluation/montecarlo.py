@@ -1,0 +1,82 @@
+"""Monte Carlo evaluation of a scenario: N seeded runs through the vectorized core."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+
+import numpy as np
+
+from fleettrack.core.types import FaultKind
+from fleettrack.evaluation import metrics
+from fleettrack.evaluation.batch import BatchResult, run_batch
+from fleettrack.evaluation.world import World, generate
+from fleettrack.scenario import Scenario
+
+
+def onsets_of(result: BatchResult, world: World) -> metrics.Onsets:
+    t = world.t_s
+    peers = metrics.side_peers(world.scenario.n_uavs)
+    return metrics.Onsets.concat([
+        metrics.onsets_from_states(result.loc, t, FaultKind.LOC),
+        metrics.onsets_from_states(result.cn, t, FaultKind.CN, peers),
+        metrics.onsets_from_states(result.sensor, t, FaultKind.SENSOR),
+    ])
+
+
+def score_world(world: World, result: BatchResult) -> dict:
+    sc = world.scenario
+    window = world.t_s >= sc.score_from_s - 1e-9
+    out = metrics.score_tracking(result.err2, result.nees, result.meas_err2,
+                                 result.central_err2, window)
+    grace = metrics.grace_s(sc.dt_s, sc.fdi.loc_timeout_s, sc.fdi.cn_timeout_s, sc.fdi.window)
+    out["fdi"] = metrics.score_fdi(onsets_of(result, world), world.labels, world.runs,
+                                   sc.n_uavs, world.steps, grace)
+    return out
+
+
+def evaluate(scenario: Scenario, runs: int, seed: int,
+             progress: Callable[[str, int, int], None] | None = None,
+             truth: np.ndarray | None = None) -> dict:
+    """Simulate `runs` runs and score them; returns the JSON-ready summary."""
+    started = time.perf_counter()
+    steps = scenario.steps
+    sensor_faults = [f for f in scenario.faults if f.kind is FaultKind.SENSOR]
+    phases = 2 if sensor_faults else 1
+    total = phases * steps
+
+    def step_cb(offset: int) -> Callable[[int], None] | None:
+        if progress is None:
+            return None
+        return lambda done: progress("simulating", offset + done, total)
+
+    world = generate(scenario, runs, seed, truth=truth)
+    result = run_batch(world, progress=step_cb(0))
+    summary = {
+        "scenario": scenario.name,
+        "scenario_file": scenario.path,
+        "runs": runs,
+        "seed": seed,
+        "steps": steps,
+        "dt_s": scenario.dt_s,
+        "score_window_s": [scenario.score_from_s, scenario.duration_s],
+        "fusion": {"rule": scenario.fusion.rule, "iterations": scenario.fusion.iterations},
+        "fdi_config": asdict(scenario.fdi),
+        **score_world(world, result),
+    }
+    if sensor_faults:
+        # Same seeds without the faults: the yardstick for "RMSE after isolation".
+        clean_world = generate(scenario.without_faults(), runs, seed, truth=truth)
+        clean = run_batch(clean_world, progress=step_cb(steps))
+        for entry, fault in zip(summary["fdi"]["faults"], scenario.faults, strict=True):
+            if fault.kind is not FaultKind.SENSOR:
+                continue
+            after = (world.t_s >= fault.start_s + 1.0) & (world.t_s < fault.end_s)
+            entry["rmse_after_isolation_m"] = float(metrics.rmse(result.err2[after]))
+            entry["fault_free_rmse_m"] = float(metrics.rmse(clean.err2[after]))
+            entry["after_isolation_ratio_to_fault_free"] = (
+                entry["rmse_after_isolation_m"] / entry["fault_free_rmse_m"]
+            )
+    summary["seconds"] = time.perf_counter() - started
+    return summary

@@ -1,0 +1,102 @@
+"""All user-facing terminal output goes through here (rich): tables, progress, errors."""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+from collections.abc import Iterator
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+out = Console()
+err = Console(stderr=True)
+
+
+def error(message: str) -> None:
+    err.print(f"[bold red]error:[/] {message}", highlight=False)
+
+
+def warn(message: str) -> None:
+    err.print(f"[yellow]warning:[/] {message}", highlight=False)
+
+
+def note(message: str) -> None:
+    err.print(message, highlight=False)
+
+
+class _Bar:
+    def __init__(self, progress: Progress | None, label: str):
+        self._progress = progress
+        self._label = label
+        self._task: Any = None
+
+    def update(self, phase: str, done: int, total: int) -> None:
+        if self._progress is None:
+            return
+        if self._task is None:
+            self._task = self._progress.add_task(self._label, total=total)
+        self._progress.update(self._task, completed=done, total=total,
+                              description=f"{self._label}: {phase}")
+
+
+@contextlib.contextmanager
+def progress(label: str, quiet: bool = False) -> Iterator[_Bar]:
+    """A progress bar on stderr when it is a terminal; silent otherwise or when quiet."""
+    if quiet or not sys.stderr.isatty():
+        yield _Bar(None, label)
+        return
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+                  TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=True) as p:
+        yield _Bar(p, label)
+
+
+def _f(v: float | None, digits: int = 3) -> str:
+    return "-" if v is None else f"{v:.{digits}f}"
+
+
+def print_summary(summary: dict) -> None:
+    """The table every scoring command prints: per follower, then the FDI figures."""
+    title = (f"{summary.get('scenario', '?')}: {summary.get('runs', 1)} run(s), "
+             f"seed {summary.get('seed', '-')}, scored {summary['score_window_s'][0]:g}-"
+             f"{summary['score_window_s'][1]:g} s")
+    table = Table(title=title)
+    for col in ("UAV", "meas RMSE m", "est RMSE m", "x centralized", "NEES"):
+        table.add_column(col, justify="right")
+    extra = "formation_median_m" in (summary["uavs"][0] if summary["uavs"] else {})
+    if extra:
+        table.add_column("slot err m (median)", justify="right")
+    for u in summary["uavs"]:
+        row = [str(u["id"]), _f(u["rmse_measurement_m"]), _f(u["rmse_estimate_m"]),
+               _f(u.get("ratio_to_centralized"), 2), _f(u["nees"], 2)]
+        if extra:
+            row.append(_f(u.get("formation_median_m"), 2))
+        table.add_row(*row)
+    m = summary["mean"]
+    table.add_row("mean", _f(m["rmse_measurement_m"]), _f(m["rmse_estimate_m"]),
+                  _f(m.get("ratio_to_centralized"), 2), _f(m["nees"], 2), style="bold")
+    table.caption = f"centralized KF (all delivered observations): {_f(summary['centralized']['rmse_m'])} m"
+    out.print(table)
+    fdi = summary.get("fdi")
+    if fdi:
+        ft = Table(title="fault detection and isolation")
+        for col in ("fault", "UAV", "onset s", "detected", "<= 1 s", "median delay s", "isolated"):
+            ft.add_column(col, justify="right")
+        for f in fdi["faults"]:
+            ft.add_row(f["type"], str(f["uav"]), _f(f["onset_s"], 1),
+                       f"{100 * f['detected_fraction']:.1f} %",
+                       f"{100 * f['detected_within_1s_fraction']:.1f} %",
+                       _f(f["median_delay_s"], 2), f"{100 * f['isolated_fraction']:.1f} %")
+        ft.caption = (f"false alarms: {fdi['false_alarms_per_10k_steps']:.2f} per 10,000 "
+                      f"node-steps")
+        out.print(ft)
+        for f in fdi["faults"]:
+            if "rmse_after_isolation_m" in f:
+                out.print(f"{f['type']} on UAV-{f['uav']}: RMSE after isolation "
+                          f"{f['rmse_after_isolation_m']:.3f} m vs fault-free "
+                          f"{f['fault_free_rmse_m']:.3f} m "
+                          f"(x{f['after_isolation_ratio_to_fault_free']:.3f})")
+    if "seconds" in summary:
+        out.print(f"[dim]{summary['seconds']:.2f} s[/]")

@@ -1,0 +1,540 @@
+"""`fleettrack replay FILE --to udp:HOST:PORT ...`: play a capture's packets over UDP.
+
+Only packets that checked and decoded are sent, byte for byte as recorded, at the
+recorded timing scaled by `--speed`, optionally filtered by source system and
+message type, to one or several destinations, once or in a loop.
+
+Split the way the project likes it: `select_records` and `build_schedule` are pure
+(records and speed in, `(offset_s, raw)` out); `send_schedule` is the thin loop that
+waits for each deadline (sleep most of the wait, spin the last ~1 ms on
+`time.perf_counter`), sends, and measures how late each send was. `run` is the
+shell: sockets, signals (Ctrl-C / SIGTERM stop within a poll interval, 50 ms), progress
+and the summary (rich, one place), `--json` for machines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import random
+import signal
+import socket
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from fleettrack.tlog.reader import TlogRecord
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_SPIN_S = 0.001
+"""Busy-wait this last part of each wait: sleep() overshoots by up to a scheduler tick."""
+STOP_POLL_S = 0.05
+"""Longest single sleep, so a stop request is seen within this (well under 1 s)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Destination:
+    """Where to send: parsed from `udp:HOST:PORT` (`udpout:` accepted, IPv6 as `[::1]`)."""
+
+    host: str
+    port: int
+
+    def __str__(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"udp:{host}:{self.port}"
+
+
+def parse_destination(text: str) -> Destination:
+    """`udp:HOST:PORT` -> Destination; errors say what the argument should look like."""
+    hint = f"--to must look like udp:HOST:PORT (e.g. udp:127.0.0.1:14550), got {text!r}"
+    scheme, sep, rest = text.partition(":")
+    if not sep or scheme.lower() not in ("udp", "udpout"):
+        raise ValueError(hint)
+    if rest.startswith("["):
+        host, bracket, tail = rest[1:].partition("]")
+        if not bracket or not tail.startswith(":"):
+            raise ValueError(hint)
+        port_text = tail[1:]
+    else:
+        host, sep, port_text = rest.rpartition(":")
+        if not sep:
+            raise ValueError(hint)
+    if not host:
+        raise ValueError(hint + " (HOST is empty)")
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise ValueError(hint + f" (PORT {port_text!r} is not a number)") from None
+    if not 1 <= port <= 65535:
+        raise ValueError(hint + f" (PORT {port} is not in 1..65535)")
+    return Destination(host, port)
+
+
+def select_records(
+    records: Iterable[TlogRecord],
+    *,
+    sysids: frozenset[int] | None = None,
+    types: frozenset[str] | None = None,
+    start_s: float = 0.0,
+    duration_s: float | None = None,
+) -> list[TlogRecord]:
+    """The records to replay: valid ones only (a bad-CRC packet is never sent), from the given
+    source systems and message types, within [start_s, start_s + duration_s) of the capture's
+    first record. Pure."""
+    out: list[TlogRecord] = []
+    t0: int | None = None
+    for rec in records:
+        if t0 is None:
+            t0 = rec.t_us
+        rel_s = (rec.t_us - t0) / 1e6
+        if rel_s < start_s or (duration_s is not None and rel_s >= start_s + duration_s):
+            continue
+        if not rec.ok:
+            continue
+        if sysids is not None and rec.sysid not in sysids:
+            continue
+        if types is not None and rec.msg_type not in types:
+            continue
+        out.append(rec)
+    return out
+
+
+def build_schedule(
+    records: Sequence[TlogRecord], speed: float, *, max_gap_s: float | None = None
+) -> list[tuple[float, bytes]]:
+    """(offset_s, raw) per record: recorded time since the first record, divided by `speed`.
+
+    Offsets never decrease (a timestamp that steps back is sent at once after its
+    predecessor); with `max_gap_s`, longer silences in the capture are shortened to it
+    (in capture seconds, before scaling). Pure."""
+    if not speed > 0:
+        raise ValueError(f"speed must be > 0, got {speed!r}")
+    if max_gap_s is not None and not max_gap_s >= 0:
+        raise ValueError(f"max_gap_s must be >= 0, got {max_gap_s!r}")
+    schedule: list[tuple[float, bytes]] = []
+    capture_s = 0.0
+    prev_us: int | None = None
+    for rec in records:
+        if prev_us is not None:
+            gap_s = max(0.0, (rec.t_us - prev_us) / 1e6)
+            if max_gap_s is not None:
+                gap_s = min(gap_s, max_gap_s)
+            capture_s += gap_s
+        prev_us = rec.t_us
+        schedule.append((capture_s / speed, rec.raw))
+    return schedule
+
+
+def loop_period_s(schedule: Sequence[tuple[float, bytes]]) -> float:
+    """Length of one pass when looping: the schedule plus one mean interval, so the first
+    packet of the next pass does not land on top of the last one."""
+    if not schedule:
+        return 0.0
+    last = schedule[-1][0]
+    if len(schedule) < 2 or last <= 0:
+        return max(last, 0.1)
+    return last + last / (len(schedule) - 1)
+
+
+class LatenessSample:
+    """Send lateness (send time - scheduled time) in seconds: exact count/mean/max and a
+    bounded reservoir for quantiles, so `--loop` can run for days in constant memory."""
+
+    def __init__(self, capacity: int = 200_000, seed: int = 0) -> None:
+        self._capacity = capacity
+        self._rng = random.Random(seed)
+        self._values: list[float] = []
+        self.count = 0
+        self.total = 0.0
+        self.max = float("-inf")
+
+    def add(self, value: float) -> None:
+        self.count += 1
+        self.total += value
+        self.max = max(self.max, value)
+        if len(self._values) < self._capacity:
+            self._values.append(value)
+        else:
+            j = self._rng.randrange(self.count)
+            if j < self._capacity:
+                self._values[j] = value
+
+    def quantile(self, q: float) -> float | None:
+        if not self._values:
+            return None
+        values = sorted(self._values)
+        return values[min(len(values) - 1, int(q * len(values)))]
+
+    def stats(self) -> TimingStats:
+        empty = self.count == 0
+        return TimingStats(
+            count=self.count,
+            median_ms=None if empty else _ms(self.quantile(0.5)),
+            p99_ms=None if empty else _ms(self.quantile(0.99)),
+            max_ms=None if empty else _ms(self.max),
+            mean_ms=None if empty else _ms(self.total / self.count),
+        )
+
+
+def _ms(value: float | None) -> float | None:
+    return None if value is None else round(value * 1e3, 4)
+
+
+@dataclass(frozen=True, slots=True)
+class TimingStats:
+    """How late sends were against the schedule, in milliseconds."""
+
+    count: int
+    median_ms: float | None
+    p99_ms: float | None
+    max_ms: float | None
+    mean_ms: float | None
+
+
+@dataclass(slots=True)
+class ReplayResult:
+    """What a replay did: counts, whether it was stopped, how well it kept time."""
+
+    sent: int = 0
+    passes: int = 0
+    stopped: bool = False
+    elapsed_s: float = 0.0
+    timing: TimingStats | None = None
+    send_errors: int = 0
+    sent_by_type: dict[str, int] = field(default_factory=dict)
+
+
+def send_schedule(
+    schedule: Sequence[tuple[float, bytes]],
+    send: Callable[[bytes], None],
+    *,
+    loop: bool = False,
+    should_stop: Callable[[], bool] = lambda: False,
+    clock: Callable[[], float] = time.perf_counter,
+    sleep: Callable[[float], None] = time.sleep,
+    spin_s: float = DEFAULT_SPIN_S,
+    on_sent: Callable[[int, int], None] | None = None,
+) -> ReplayResult:
+    """Send each packet at its deadline (start + offset), once or forever with `loop`.
+
+    Waits sleep until ~`spin_s` before the deadline (in slices of at most `STOP_POLL_S`,
+    checking `should_stop`), then spin on `clock`. Lateness is measured just before each
+    `send`. When behind schedule it does not skip: it sends at once and the lateness
+    shows in the statistics. `on_sent(index_in_pass, pass_number)` is for progress."""
+    result = ReplayResult()
+    lateness = LatenessSample()
+    period = loop_period_s(schedule)
+    start = clock()
+    try:
+        while schedule:
+            base = start + result.passes * period
+            for i, (offset_s, raw) in enumerate(schedule):
+                deadline = base + offset_s
+                while True:
+                    if should_stop():
+                        result.stopped = True
+                        return result
+                    remaining = deadline - clock()
+                    if remaining <= spin_s:
+                        break
+                    sleep(min(remaining - spin_s, STOP_POLL_S))
+                now = clock()
+                while now < deadline:
+                    now = clock()
+                lateness.add(now - deadline)
+                send(raw)
+                result.sent += 1
+                if on_sent is not None:
+                    on_sent(i, result.passes)
+            result.passes += 1
+            if not loop:
+                break
+    finally:
+        result.elapsed_s = clock() - start
+        result.timing = lateness.stats()
+    return result
+
+
+class _UdpFanout:
+    """One datagram to every destination; send errors are counted and logged (rate-limited),
+    never raised into the timing loop: a listener that is not up yet must not stop a replay."""
+
+    def __init__(self, destinations: Sequence[Destination]) -> None:
+        self._targets: list[tuple[socket.socket, Any]] = []
+        self._sockets: dict[int, socket.socket] = {}
+        for dest in destinations:
+            try:
+                infos = socket.getaddrinfo(dest.host, dest.port, type=socket.SOCK_DGRAM)
+            except socket.gaierror as exc:
+                self.close()
+                raise ValueError(f"--to {dest}: cannot resolve {dest.host!r}: {exc}") from None
+            family, _, _, _, addr = infos[0]
+            sock = self._sockets.get(family)
+            if sock is None:
+                sock = socket.socket(family, socket.SOCK_DGRAM)
+                self._sockets[family] = sock
+            self._targets.append((sock, addr))
+        self.errors = 0
+        self._last_log = float("-inf")
+
+    def send(self, raw: bytes) -> None:
+        for sock, addr in self._targets:
+            try:
+                sock.sendto(raw, addr)
+            except OSError as exc:
+                self.errors += 1
+                now = time.monotonic()
+                if now - self._last_log > 5.0:
+                    self._last_log = now
+                    logger.warning("send to %s failed (%s); %d errors so far", addr, exc,
+                                   self.errors)
+
+    def close(self) -> None:
+        for sock in self._sockets.values():
+            sock.close()
+
+
+class _StopFlag:
+    """Set by SIGINT/SIGTERM; a second Ctrl-C aborts at once (KeyboardInterrupt)."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._saved: dict[int, Any] = {}
+
+    def __call__(self) -> bool:
+        return self.requested
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        if self.requested and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def install(self) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._saved[sig] = signal.signal(sig, self._handle)
+            except ValueError:  # not the main thread: the caller stops us another way
+                pass
+
+    def restore(self) -> None:
+        for sig, handler in self._saved.items():
+            signal.signal(sig, handler)
+        self._saved.clear()
+
+
+class _Ui:
+    """The one place replay talks to the user: progress on stderr, the summary on stdout."""
+
+    def __init__(self, quiet: bool, total: int, loop: bool) -> None:
+        from rich.console import Console
+
+        self.quiet = quiet
+        self.err = Console(stderr=True)
+        self.out = Console()
+        self._total = total
+        self._loop = loop
+        self._progress: Any = None
+        self._task: Any = None
+        self._last = time.monotonic()
+        self._interval_s = 0.1 if self.err.is_terminal else 5.0
+
+    def __enter__(self) -> _Ui:
+        if not self.quiet and self.err.is_terminal:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+            self._progress = Progress(
+                "[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
+                TimeRemainingColumn(), console=self.err, transient=True,
+            )
+            self._progress.start()
+            self._task = self._progress.add_task("replay", total=self._total)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+
+    def on_sent(self, index: int, pass_number: int) -> None:
+        if self.quiet:
+            return
+        now = time.monotonic()
+        if now - self._last < self._interval_s and index + 1 != self._total:
+            return
+        self._last = now
+        done = index + 1
+        if self._progress is not None:
+            desc = f"replay (pass {pass_number + 1})" if self._loop else "replay"
+            self._progress.update(self._task, completed=done, description=desc)
+        else:
+            self.err.print(f"replay: pass {pass_number + 1}, {done}/{self._total} packets",
+                           highlight=False)
+
+    def summary(self, result: ReplayResult, destinations: Sequence[Destination]) -> None:
+        if self.quiet:
+            return
+        from rich.table import Table
+
+        t = result.timing
+        table = Table(title="replay " + ("stopped" if result.stopped else "done"),
+                      show_header=False)
+        table.add_column("what", style="bold")
+        table.add_column("value")
+        table.add_row("sent", f"{result.sent:,} packets to {', '.join(map(str, destinations))}")
+        table.add_row("passes", f"{result.passes}")
+        table.add_row("elapsed", f"{result.elapsed_s:.2f} s")
+        if t is not None and t.count:
+            table.add_row("lateness median / p99 / max",
+                          f"{t.median_ms:.3f} / {t.p99_ms:.3f} / {t.max_ms:.3f} ms")
+        table.add_row("send errors", f"{result.send_errors}")
+        top = sorted(result.sent_by_type.items(), key=lambda kv: -kv[1])
+        table.add_row("by type", ", ".join(f"{k} {v}" for k, v in top[:12])
+                      + (" ..." if len(top) > 12 else ""))
+        self.out.print(table)
+
+
+def _csv_types(text: str) -> frozenset[str]:
+    names = frozenset(part.strip().upper() for part in text.split(",") if part.strip())
+    if not names:
+        raise argparse.ArgumentTypeError(
+            f"--types must be comma-separated message names (e.g. HEARTBEAT,ATTITUDE), got {text!r}"
+        )
+    return names
+
+
+def _speed(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"--speed must be a positive number, got {text!r}")
+    return value
+
+
+def _destination(text: str) -> Destination:
+    try:
+        return parse_destination(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("file", metavar="FILE", type=Path, help="the .tlog capture to play")
+    parser.add_argument("--to", dest="destinations", metavar="udp:HOST:PORT", action="append",
+                        type=_destination, required=True,
+                        help="destination (repeat for several)")
+    parser.add_argument("--speed", type=_speed, default=1.0,
+                        help="time scale: 2 plays twice as fast (default 1)")
+    parser.add_argument("--loop", action="store_true", help="start over at the end, until stopped")
+    parser.add_argument("--sysid", dest="sysids", metavar="N", type=int, action="append",
+                        help="only packets from this source system (repeatable)")
+    parser.add_argument("--types", type=_csv_types, default=None, metavar="T,...",
+                        help="only these message types, e.g. GLOBAL_POSITION_INT,HEARTBEAT")
+    parser.add_argument("--start", dest="start_s", type=float, default=0.0, metavar="S",
+                        help="skip the first S seconds of the capture")
+    parser.add_argument("--duration", dest="duration_s", type=float, default=None, metavar="S",
+                        help="play only S seconds of the capture (capture time)")
+    parser.add_argument("--max-gap", dest="max_gap_s", type=float, default=None, metavar="S",
+                        help="shorten silences longer than S capture seconds to S")
+    parser.add_argument("--dialect", default=None,
+                        help="pymavlink dialect module (default pymavlink.dialects.v20.ardupilotmega)")
+    parser.add_argument("--json", dest="json_path", type=Path, default=None, metavar="PATH",
+                        help="write the result (counts, timing statistics) as JSON to PATH")
+    parser.add_argument("--quiet", action="store_true", help="no progress and no summary")
+
+
+def run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from fleettrack.tlog.reader import load_dialect, read_tlog
+
+    err = Console(stderr=True)
+    path: Path = args.file
+    if not path.is_file():
+        err.print(f"[red]error:[/] {path} is not a file; pass the path of a .tlog capture")
+        return 2
+    try:
+        dialect = load_dialect(args.dialect)
+    except (ImportError, TypeError) as exc:
+        err.print(f"[red]error:[/] cannot use dialect {args.dialect!r}: {exc}")
+        return 2
+    if args.types is not None:
+        known = {cls.msgname for cls in dialect.mavlink_map.values()}
+        unknown = sorted(args.types - known)
+        if unknown:
+            err.print(f"[red]error:[/] --types: unknown message type(s) {', '.join(unknown)} "
+                      f"in dialect {dialect.__name__}; names look like GLOBAL_POSITION_INT")
+            return 2
+    if args.duration_s is not None and not args.duration_s > 0:
+        err.print(f"[red]error:[/] --duration must be > 0 seconds, got {args.duration_s}")
+        return 2
+
+    capture = read_tlog(path, dialect=dialect)
+    selected = select_records(
+        capture.records,
+        sysids=frozenset(args.sysids) if args.sysids else None,
+        types=args.types,
+        start_s=args.start_s,
+        duration_s=args.duration_s,
+    )
+    if not selected:
+        err.print(f"[yellow]nothing to replay:[/] no valid record of {path} matches the filters "
+                  f"({capture.counters.records} records, {capture.counters.decoded} valid)")
+        return 1
+    schedule = build_schedule(selected, args.speed, max_gap_s=args.max_gap_s)
+    logger.info("replaying %d of %d records over %.1f s", len(schedule),
+                capture.counters.records, schedule[-1][0])
+
+    try:
+        fanout = _UdpFanout(args.destinations)
+    except ValueError as exc:
+        err.print(f"[red]error:[/] {exc}")
+        return 2
+    stop = _StopFlag()
+    stop.install()
+    by_type: dict[str, int] = {}
+    names = [rec.msg_type or "?" for rec in selected]
+    try:
+        with _Ui(args.quiet, len(schedule), args.loop) as ui:
+
+            def on_sent(index: int, pass_number: int) -> None:
+                by_type[names[index]] = by_type.get(names[index], 0) + 1
+                ui.on_sent(index, pass_number)
+
+            result = send_schedule(schedule, fanout.send, loop=args.loop, should_stop=stop,
+                                   on_sent=on_sent)
+        result.send_errors = fanout.errors
+        result.sent_by_type = by_type
+        ui.summary(result, args.destinations)
+    finally:
+        stop.restore()
+        fanout.close()
+
+    timing = result.timing
+    keeps_up = bool(timing and timing.p99_ms is not None and timing.p99_ms <= 5.0)
+    if args.json_path is not None:
+        report = {
+            "file": str(path),
+            "destinations": [str(d) for d in args.destinations],
+            "speed": args.speed,
+            "loop": args.loop,
+            "filters": {"sysids": sorted(args.sysids or []),
+                        "types": sorted(args.types or []),
+                        "start_s": args.start_s, "duration_s": args.duration_s},
+            "selected": len(schedule),
+            "schedule_duration_s": schedule[-1][0],
+            "keeps_up": keeps_up,
+            **asdict(result),
+        }
+        args.json_path.write_text(json.dumps(report, indent=2) + "\n")
+    if result.stopped:
+        logger.info("replay stopped after %d packets", result.sent)
+    sys.stdout.flush()
+    return 0

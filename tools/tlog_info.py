@@ -1,0 +1,268 @@
+"""`fleettrack tlog info FILE`: what is in a capture, before anyone relies on it.
+
+Systems and components, message types with counts and rates, the duration, which
+streams carry positions (and how many of those are lat = lon = 0 "no GPS"
+placeholders), and what the reader had to skip. `summarize` is pure (records in,
+a `TlogInfo` out); rendering is in one place (`render`, rich) and `--json` gives the
+same facts to machines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from fleettrack.tlog.reader import TlogCounters, TlogRecord
+
+
+@dataclass(slots=True)
+class _Span:
+    count: int = 0
+    first_us: int = 0
+    last_us: int = 0
+
+    def add(self, t_us: int) -> None:
+        if self.count == 0:
+            self.first_us = t_us
+        self.count += 1
+        self.last_us = t_us
+
+    @property
+    def rate_hz(self) -> float | None:
+        """(count - 1) / span: the stream's own rate, not diluted by the rest of the capture."""
+        span_s = (self.last_us - self.first_us) / 1e6
+        if self.count < 2 or span_s <= 0:
+            return None
+        return (self.count - 1) / span_s
+
+
+@dataclass(frozen=True, slots=True)
+class ComponentInfo:
+    sysid: int
+    compid: int
+    records: int
+    first_s: float
+    last_s: float
+    message_types: int
+
+
+@dataclass(frozen=True, slots=True)
+class MessageTypeInfo:
+    name: str
+    msgid: int
+    count: int
+    rate_hz: float | None
+    sources: list[str]
+
+
+@dataclass(frozen=True, slots=True)
+class PositionStreamInfo:
+    name: str
+    sysid: int
+    compid: int
+    count: int
+    rate_hz: float | None
+    zero_fixes: int | None  # None for local-frame messages (no notion of a zero fix)
+    frame: str  # "global" or "local"
+
+
+@dataclass(frozen=True, slots=True)
+class TlogInfo:
+    """Everything `tlog info` reports about one capture."""
+
+    file: str
+    size_bytes: int
+    start_us: int | None
+    end_us: int | None
+    duration_s: float
+    counters: dict[str, Any]
+    components: list[ComponentInfo] = field(default_factory=list)
+    message_types: list[MessageTypeInfo] = field(default_factory=list)
+    position_streams: list[PositionStreamInfo] = field(default_factory=list)
+    bad_by_msgid: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def summarize(
+    records: Iterable[TlogRecord], counters: TlogCounters, *, file: str = "", size_bytes: int = 0
+) -> TlogInfo:
+    """Fold a capture's records into a `TlogInfo` (pure; `counters` must be complete)."""
+    from fleettrack.tlog.reader import GLOBAL_POSITION_FIELDS, POSITION_TYPES, is_zero_fix
+
+    per_comp: dict[tuple[int, int], _Span] = {}
+    comp_types: dict[tuple[int, int], set[str]] = {}
+    per_type: dict[str, _Span] = {}
+    type_ids: dict[str, int] = {}
+    type_sources: dict[str, set[tuple[int, int]]] = {}
+    per_pos: dict[tuple[str, int, int], _Span] = {}
+    zero: dict[tuple[str, int, int], int] = {}
+    bad: dict[str, int] = {}
+    start_us: int | None = None
+    end_us: int | None = None
+    for rec in records:
+        t = rec.t_us
+        start_us = t if start_us is None else min(start_us, t)
+        end_us = t if end_us is None else max(end_us, t)
+        if not rec.ok:
+            key = f"{rec.msgid} from {rec.sysid}/{rec.compid} ({rec.error})"
+            bad[key] = bad.get(key, 0) + 1
+            continue
+        src = (rec.sysid, rec.compid)
+        name = rec.msg.get_type()
+        per_comp.setdefault(src, _Span()).add(t)
+        comp_types.setdefault(src, set()).add(name)
+        per_type.setdefault(name, _Span()).add(t)
+        type_ids[name] = rec.msgid
+        type_sources.setdefault(name, set()).add(src)
+        if name in POSITION_TYPES:
+            pkey = (name, rec.sysid, rec.compid)
+            per_pos.setdefault(pkey, _Span()).add(t)
+            if is_zero_fix(rec.msg):
+                zero[pkey] = zero.get(pkey, 0) + 1
+    duration_s = 0.0 if start_us is None or end_us is None else (end_us - start_us) / 1e6
+    components = [
+        ComponentInfo(
+            sysid=s, compid=c, records=span.count, first_s=span.first_us / 1e6,
+            last_s=span.last_us / 1e6, message_types=len(comp_types[(s, c)]),
+        )
+        for (s, c), span in sorted(per_comp.items())
+    ]
+    message_types = [
+        MessageTypeInfo(
+            name=name, msgid=type_ids[name], count=span.count, rate_hz=span.rate_hz,
+            sources=[f"{s}/{c}" for s, c in sorted(type_sources[name])],
+        )
+        for name, span in sorted(per_type.items(), key=lambda kv: (-kv[1].count, kv[0]))
+    ]
+    position_streams = [
+        PositionStreamInfo(
+            name=name, sysid=s, compid=c, count=span.count, rate_hz=span.rate_hz,
+            zero_fixes=zero.get((name, s, c), 0) if name in GLOBAL_POSITION_FIELDS else None,
+            frame="global" if name in GLOBAL_POSITION_FIELDS else "local",
+        )
+        for (name, s, c), span in sorted(per_pos.items())
+    ]
+    return TlogInfo(
+        file=file, size_bytes=size_bytes, start_us=start_us, end_us=end_us,
+        duration_s=duration_s, counters=counters.as_dict(), components=components,
+        message_types=message_types, position_streams=position_streams,
+        bad_by_msgid=dict(sorted(bad.items(), key=lambda kv: -kv[1])),
+    )
+
+
+def _fmt_rate(rate: float | None) -> str:
+    return "-" if rate is None else f"{rate:.2f}"
+
+
+def render(info: TlogInfo, console: Any) -> None:
+    """The human view: rich tables on `console` (the one place this tool prints)."""
+    from datetime import UTC, datetime
+
+    from rich.table import Table
+
+    def when(t_us: int | None) -> str:
+        if t_us is None:
+            return "-"
+        return datetime.fromtimestamp(t_us / 1e6, UTC).isoformat(timespec="milliseconds")
+
+    c = info.counters
+    overview = Table(title=f"tlog {info.file}", show_header=False)
+    overview.add_column("what", style="bold")
+    overview.add_column("value")
+    overview.add_row("size", f"{info.size_bytes:,} bytes")
+    overview.add_row("start / end (UTC)", f"{when(info.start_us)} / {when(info.end_us)}")
+    overview.add_row("duration", f"{info.duration_s:.1f} s")
+    overview.add_row("records", f"{c['records']:,} (MAVLink 2: {c['mavlink2']:,}, "
+                                 f"MAVLink 1: {c['mavlink1']:,}, signed: {c['signed']:,})")
+    overview.add_row("decoded", f"{c['decoded']:,}")
+    overview.add_row("bad CRC", f"{c['bad_crc']:,}")
+    overview.add_row("unknown msgid", f"{c['unknown_msgid']:,}")
+    overview.add_row("undecodable", f"{c['undecodable']:,}")
+    overview.add_row("skipped bytes", f"{c['skipped_bytes']:,} in {c['resyncs']:,} runs")
+    overview.add_row("truncated tail", f"yes ({c['tail_bytes']} bytes)" if c["truncated_tail"]
+                     else "no")
+    console.print(overview)
+
+    comps = Table(title="systems / components")
+    for col in ("sysid", "compid", "records", "types", "first (s)", "last (s)"):
+        comps.add_column(col, justify="right")
+    t0 = (info.start_us or 0) / 1e6
+    for comp in info.components:
+        comps.add_row(str(comp.sysid), str(comp.compid), f"{comp.records:,}",
+                      str(comp.message_types), f"{comp.first_s - t0:.1f}",
+                      f"{comp.last_s - t0:.1f}")
+    console.print(comps)
+
+    types = Table(title="message types")
+    types.add_column("type")
+    types.add_column("id", justify="right")
+    types.add_column("count", justify="right")
+    types.add_column("rate (Hz)", justify="right")
+    types.add_column("from (sys/comp)")
+    for mt in info.message_types:
+        types.add_row(mt.name, str(mt.msgid), f"{mt.count:,}", _fmt_rate(mt.rate_hz),
+                      " ".join(mt.sources))
+    console.print(types)
+
+    pos = Table(title="position streams")
+    for col in ("type", "frame", "sys/comp", "count", "rate (Hz)", "zero fixes"):
+        pos.add_column(col, justify="left" if col in ("type", "frame") else "right")
+    for ps in info.position_streams:
+        zero = "-" if ps.zero_fixes is None else f"{ps.zero_fixes:,}"
+        style = "yellow" if ps.zero_fixes and ps.zero_fixes == ps.count else None
+        pos.add_row(ps.name, ps.frame, f"{ps.sysid}/{ps.compid}", f"{ps.count:,}",
+                    _fmt_rate(ps.rate_hz), zero, style=style)
+    if not info.position_streams:
+        pos.add_row("(none)", "", "", "", "", "")
+    console.print(pos)
+
+    if info.bad_by_msgid:
+        bad = Table(title="records that did not decode")
+        bad.add_column("msgid from sys/comp (why)")
+        bad.add_column("count", justify="right")
+        for key, n in info.bad_by_msgid.items():
+            bad.add_row(key, f"{n:,}")
+        console.print(bad)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="tlog_command", metavar="ACTION", required=True)
+    info = sub.add_parser("info", help="summarize a capture: sources, types, rates, positions",
+                          description="Summarize a .tlog capture.")
+    info.add_argument("file", metavar="FILE", type=Path, help="the .tlog capture")
+    info.add_argument("--json", action="store_true", help="print machine-readable JSON instead")
+    info.add_argument("--dialect", default=None,
+                      help="pymavlink dialect module to decode with "
+                           "(default pymavlink.dialects.v20.ardupilotmega)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from fleettrack.tlog.reader import TlogCounters, iter_tlog
+
+    err = Console(stderr=True)
+    path: Path = args.file
+    if not path.is_file():
+        err.print(f"[red]error:[/] {path} is not a file; pass the path of a .tlog capture")
+        return 2
+    try:
+        counters = TlogCounters()
+        records = iter_tlog(path, dialect=args.dialect, counters=counters)
+        info = summarize(records, counters, file=str(path), size_bytes=path.stat().st_size)
+    except (ImportError, TypeError) as exc:
+        err.print(f"[red]error:[/] cannot use dialect {args.dialect!r}: {exc}")
+        return 2
+    if args.json:
+        sys.stdout.write(json.dumps(info.as_dict(), indent=2) + "\n")
+    else:
+        render(info, Console())
+    return 0
