@@ -290,7 +290,10 @@ class MosquittoProcess:
             "log_type warning",
             "log_type notice",
             "max_queued_messages 10000",
+            "set_tcp_nodelay true",
         ]
+        if hasattr(os, "geteuid") and os.geteuid() == 0:
+            lines.append("user root")  # do not drop to 'mosquitto': it could not read our files
         if tls_cert is not None:
             if tls_key is None:
                 raise ValueError("tls_cert needs tls_key")
