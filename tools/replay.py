@@ -15,6 +15,7 @@ and the summary (rich, one place), `--json` for machines.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import random
@@ -318,10 +319,9 @@ class _StopFlag:
 
     def install(self) -> None:
         for sig in (signal.SIGINT, signal.SIGTERM):
-            try:
+            # not the main thread: the caller stops us another way (should_stop)
+            with contextlib.suppress(ValueError):
                 self._saved[sig] = signal.signal(sig, self._handle)
-            except ValueError:  # not the main thread: the caller stops us another way
-                pass
 
     def restore(self) -> None:
         for sig, handler in self._saved.items():
@@ -444,7 +444,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-gap", dest="max_gap_s", type=float, default=None, metavar="S",
                         help="shorten silences longer than S capture seconds to S")
     parser.add_argument("--dialect", default=None,
-                        help="pymavlink dialect module (default pymavlink.dialects.v20.ardupilotmega)")
+                        help="pymavlink dialect module "
+                             "(default pymavlink.dialects.v20.ardupilotmega)")
     parser.add_argument("--json", dest="json_path", type=Path, default=None, metavar="PATH",
                         help="write the result (counts, timing statistics) as JSON to PATH")
     parser.add_argument("--quiet", action="store_true", help="no progress and no summary")

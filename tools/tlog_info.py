@@ -116,7 +116,7 @@ def summarize(
             bad[key] = bad.get(key, 0) + 1
             continue
         src = (rec.sysid, rec.compid)
-        name = rec.msg.get_type()
+        name = rec.msg_type or "?"
         per_comp.setdefault(src, _Span()).add(t)
         comp_types.setdefault(src, set()).add(name)
         per_type.setdefault(name, _Span()).add(t)

@@ -80,7 +80,7 @@ class TlogWriter:
     def write_message(self, t_us: int, msg: Any) -> None:
         """Append a pymavlink message that has been packed (sent or received): its exact bytes."""
         buf = msg.get_msgbuf()
-        if buf is None:
+        if not buf:  # pymavlink gives an empty buffer for a message never packed
             raise ValueError(f"{msg.get_type()} has no packed bytes; pack it with a MAVLink first")
         self.write(t_us, bytes(buf))
 
