@@ -7,6 +7,8 @@ fused as if it were new.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
@@ -31,7 +33,6 @@ class TrackFilter:
         self.kf.P = np.array(P0, dtype=float)
         self.kf.H = models.position_H(model.order)
         self._B = np.eye(n)
-        self._cache: dict[float, tuple[FloatArray, FloatArray, FloatArray]] = {}
         self.t_s = float(t0_s)
 
     @property
@@ -47,13 +48,7 @@ class TrackFilter:
         self.kf.P = np.array(P, dtype=float)
 
     def matrices(self, dt: float) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """(F, Q, B u) for a step of dt, cached: a fleet runs at a few fixed steps."""
-        m = self._cache.get(dt)
-        if m is None:
-            m = (models.F(self.model, dt), models.Q(self.model, dt), models.u(self.model, dt))
-            if len(self._cache) < 64:
-                self._cache[dt] = m
-        return m
+        return step_matrices(self.model, dt)
 
     def predict_to(self, t_s: float) -> None:
         """Propagate the state to `t_s`: x = F x + B u, P = F P F' + Q."""
@@ -70,9 +65,18 @@ class TrackFilter:
         self.kf.update(z, R=R)
 
 
+@functools.lru_cache(maxsize=512)
+def step_matrices(model: models.MotionModel, dt: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(F, Q, B u) for a step of dt, cached: a fleet runs at a few distinct steps."""
+    mats = (models.F(model, dt), models.Q(model, dt), models.u(model, dt))
+    for m in mats:
+        m.flags.writeable = False
+    return mats
+
+
 def predict_state(
     model: models.MotionModel, x: FloatArray, P: FloatArray, dt: float
 ) -> tuple[FloatArray, FloatArray]:
     """Predict any (x, P) by dt without a filter object (a neighbour's estimate, say)."""
-    F, Q, Bu = models.F(model, dt), models.Q(model, dt), models.u(model, dt)
+    F, Q, Bu = step_matrices(model, dt)
     return F @ x + Bu, F @ P @ F.T + Q

@@ -77,10 +77,13 @@ class Estimate:
         n = self.x.shape[0]
         if self.x.ndim != 1 or self.P.shape != (n, n):
             raise ValueError(f"x {self.x.shape} and P {self.P.shape} do not fit")
-        if not (np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.P))):
-            raise ValueError("estimate holds a non-finite value")
         if not 0 <= self.stage <= FINAL_STAGE:
             raise ValueError(f"stage must be 0..255, got {self.stage}")
+        # one reduction each: any NaN or infinity makes the sum non-finite
+        if not (math.isfinite(float(self.x.sum())) and math.isfinite(float(self.P.sum()))):
+            if np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.P)):
+                return  # finite entries whose sum overflowed
+            raise ValueError("estimate holds a non-finite value")
 
     @property
     def is_final(self) -> bool:

@@ -1,7 +1,9 @@
 """The run's local ENU frame (east, north, up; metres) around a home point (WGS84).
 
 Geodetic positions travel on the wire as MAVLink does (degE7); the core works in
-this frame. Conversions use pymap3d on the WGS84 ellipsoid; `alt_m` is the
+this frame. Conversions are exact WGS84 ECEF rotations written out with `math`
+(pymap3d, the reference the tests hold them to, costs ~100 µs per point, which
+the simulator pays tens of times per step); `alt_m` is the
 height the conversion treats as ellipsoidal. For the 2-D tracking problem the
 choice of altitude datum only shifts "up" and changes east/north by far less
 than a millimetre over a few kilometres.
@@ -12,7 +14,38 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import pymap3d
+_A = 6378137.0  # WGS84 semi-major axis, m
+_F = 1.0 / 298.257223563
+_B = _A * (1.0 - _F)
+_E2 = _F * (2.0 - _F)  # first eccentricity squared
+_EP2 = _E2 / (1.0 - _E2)  # second eccentricity squared
+
+
+def _ecef(lat: float, lon: float, h: float) -> tuple[float, float, float]:
+    """Geodetic (radians, m) -> ECEF (m)."""
+    sl, cl = math.sin(lat), math.cos(lat)
+    n = _A / math.sqrt(1.0 - _E2 * sl * sl)
+    return (n + h) * cl * math.cos(lon), (n + h) * cl * math.sin(lon), (n * (1.0 - _E2) + h) * sl
+
+
+def _geodetic(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """ECEF (m) -> geodetic (radians, m): Bowring's formula, iterated to convergence."""
+    lon = math.atan2(y, x)
+    p = math.hypot(x, y)
+    beta = math.atan2(z * _A, p * _B)
+    lat = 0.0
+    for _ in range(4):
+        sb, cb = math.sin(beta), math.cos(beta)
+        lat = math.atan2(z + _EP2 * _B * sb**3, p - _E2 * _A * cb**3)
+        beta_next = math.atan2((1.0 - _F) * math.sin(lat), math.cos(lat))
+        if abs(beta_next - beta) < 1e-15:
+            break
+        beta = beta_next
+    sl = math.sin(lat)
+    n = _A / math.sqrt(1.0 - _E2 * sl * sl)
+    cl = math.cos(lat)
+    h = p / cl - n if abs(cl) > 1e-12 else abs(z) - _B
+    return lat, lon, h
 
 
 @dataclass(frozen=True, slots=True)
@@ -34,16 +67,25 @@ class Home:
 
     def to_enu(self, lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float, float]:
         """Geodetic point -> (east_m, north_m, up_m) relative to this home."""
-        e, n, u = pymap3d.geodetic2enu(
-            lat_deg, lon_deg, alt_m, self.lat_deg, self.lon_deg, self.alt_m
-        )
-        return float(e), float(n), float(u)
+        x, y, z = _ecef(math.radians(lat_deg), math.radians(lon_deg), alt_m)
+        x0, y0, z0 = _ecef(math.radians(self.lat_deg), math.radians(self.lon_deg), self.alt_m)
+        dx, dy, dz = x - x0, y - y0, z - z0
+        sl, cl = math.sin(math.radians(self.lat_deg)), math.cos(math.radians(self.lat_deg))
+        so, co = math.sin(math.radians(self.lon_deg)), math.cos(math.radians(self.lon_deg))
+        e = -so * dx + co * dy
+        n = -sl * co * dx - sl * so * dy + cl * dz
+        u = cl * co * dx + cl * so * dy + sl * dz
+        return e, n, u
 
     def from_enu(
         self, east_m: float, north_m: float, up_m: float = 0.0
     ) -> tuple[float, float, float]:
         """Local ENU point -> (lat_deg, lon_deg, alt_m)."""
-        lat, lon, alt = pymap3d.enu2geodetic(
-            east_m, north_m, up_m, self.lat_deg, self.lon_deg, self.alt_m
-        )
-        return float(lat), float(lon), float(alt)
+        sl, cl = math.sin(math.radians(self.lat_deg)), math.cos(math.radians(self.lat_deg))
+        so, co = math.sin(math.radians(self.lon_deg)), math.cos(math.radians(self.lon_deg))
+        x0, y0, z0 = _ecef(math.radians(self.lat_deg), math.radians(self.lon_deg), self.alt_m)
+        x = x0 - so * east_m - sl * co * north_m + cl * co * up_m
+        y = y0 + co * east_m - sl * so * north_m + cl * so * up_m
+        z = z0 + cl * north_m + sl * up_m
+        lat, lon, h = _geodetic(x, y, z)
+        return math.degrees(lat), math.degrees(lon), h

@@ -1,0 +1,40 @@
+"""`python -m companion --id N --scenario FILE ...`: one follower process."""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+from companion.config import config_from_args
+from fleettrack.runtime import load_signing_key, run_async
+from fleettrack.scenario import ScenarioError, load_scenario
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = config_from_args(argv)
+    logging.basicConfig(level=logging.INFO,
+                        format=f"%(asctime)s uav{cfg.uav} %(levelname)s %(message)s")
+    try:
+        scenario = load_scenario(cfg.scenario_path)
+        key = load_signing_key(cfg.signing_key_file)
+    except (ScenarioError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    from companion.node import CompanionNode
+
+    telemetry = None
+    if cfg.mqtt_url:
+        from fleettrack.telemetry.bridge import CompanionTelemetry
+
+        telemetry = CompanionTelemetry(cfg.mqtt_url, cfg.fleet_name, cfg.uav, cfg.mqtt_rate_hz)
+    try:
+        node = CompanionNode(cfg, scenario, key, telemetry)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    run_async(node.run())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

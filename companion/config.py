@@ -1,0 +1,80 @@
+"""The companion's configuration: one frozen object built at the entry point."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+
+from fleettrack.mavlink import ids
+from fleettrack.ports import DEFAULT_BASE_PORT, PortPlan, parse_udp
+
+
+@dataclass(frozen=True)
+class CompanionConfig:
+    uav: int
+    scenario_path: str
+    ports: PortPlan = PortPlan()
+    bind: str = "127.0.0.1"
+    sim_host: str = "127.0.0.1"
+    autopilot: tuple[str, int] | None = None  # default: the simulator's autopilot port for uav
+    target_sysid: int = ids.TARGET_SYSTEM
+    signing_key_file: str | None = None
+    stats_path: Path | None = None
+    mqtt_url: str | None = None
+    fleet_name: str = "default"
+    mqtt_rate_hz: float = 10.0
+
+    def autopilot_address(self) -> tuple[str, int]:
+        return self.autopilot or (self.sim_host, self.ports.autopilot(self.uav))
+
+    def hub_address(self) -> tuple[str, int]:
+        return self.sim_host, self.ports.hub
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m companion",
+        description="One fleettrack follower: filter, neighbour fusion, FDI and formation "
+        "guidance over MAVLink 2 / UDP.",
+    )
+    p.add_argument("--id", type=int, required=True, help="this follower's UAV id (1..N)")
+    p.add_argument("--scenario", required=True, metavar="FILE",
+                   help="scenario TOML (fleet size, model, fusion and FDI settings, home)")
+    p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT,
+                   help=f"base UDP port of the port plan (default {DEFAULT_BASE_PORT})")
+    p.add_argument("--bind", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--sim-host", default="127.0.0.1",
+                   help="host of the simulator / link hub (default 127.0.0.1; under compose: sim)")
+    p.add_argument("--autopilot", default=None, metavar="udp:HOST:PORT",
+                   help="autopilot endpoint (default: the simulator's port for this UAV)")
+    p.add_argument("--target-sysid", type=int, default=ids.TARGET_SYSTEM,
+                   help=f"system whose GLOBAL_POSITION_INT is also taken as an observation "
+                   f"(default {ids.TARGET_SYSTEM})")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing key file (32 bytes, or 64 hex characters)")
+    p.add_argument("--stats", default=None, metavar="PATH",
+                   help="write counters and latency figures as JSON here on exit")
+    p.add_argument("--mqtt", default=None, metavar="URL", help="MQTT broker for telemetry")
+    p.add_argument("--fleet", default="default", help="fleet name on MQTT (default 'default')")
+    p.add_argument("--mqtt-rate", type=float, default=10.0, metavar="HZ",
+                   help="state publishing rate on MQTT (default 10 Hz)")
+    return p
+
+
+def config_from_args(argv: list[str] | None = None) -> CompanionConfig:
+    parser = build_parser()
+    a = parser.parse_args(argv)
+    if not 1 <= a.id <= ids.MAX_UAV:
+        parser.error(f"--id must be 1..{ids.MAX_UAV}, got {a.id}")
+    try:
+        ports = PortPlan(a.base_port)
+        autopilot = parse_udp(a.autopilot, "--autopilot") if a.autopilot else None
+    except ValueError as exc:
+        parser.error(str(exc))
+    return CompanionConfig(
+        uav=a.id, scenario_path=a.scenario, ports=ports, bind=a.bind, sim_host=a.sim_host,
+        autopilot=autopilot, target_sysid=a.target_sysid, signing_key_file=a.signing_key,
+        stats_path=Path(a.stats) if a.stats else None, mqtt_url=a.mqtt, fleet_name=a.fleet,
+        mqtt_rate_hz=a.mqtt_rate,
+    )

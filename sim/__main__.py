@@ -1,0 +1,64 @@
+"""`python -m sim --scenario FILE ...`: the ground/target simulator process."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import sys
+
+from fleettrack.runtime import load_signing_key, run_async
+from fleettrack.scenario import ScenarioError, load_scenario
+from sim.config import config_from_args
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = config_from_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s sim %(levelname)s %(message)s")
+    try:
+        scenario = load_scenario(cfg.scenario_path)
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    from dataclasses import replace
+
+    from fleettrack.evaluation.world import generate
+    from fleettrack.tlog.writer import TlogWriter
+    from sim.ground import Ground
+
+    if cfg.duration_s is not None:
+        scenario = replace(scenario, duration_s=cfg.duration_s,
+                           score_from_s=min(scenario.score_from_s, cfg.duration_s))
+    truth = None
+    target_from = cfg.target_from or scenario.target.from_tlog
+    if target_from:
+        from fleettrack.targets import truth_from_tlog
+
+        truth = truth_from_tlog(target_from, scenario, cfg.target_sysid or
+                                scenario.target.tlog_sysid)
+    seed = cfg.seed if cfg.seed is not None else scenario.seed
+    world = generate(scenario, 1, seed, first_run=cfg.run, truth=truth)
+    try:
+        key = load_signing_key(cfg.signing_key_file)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    cfg.out_dir.mkdir(parents=True, exist_ok=True)
+    tlog_path = cfg.out_dir / "run.tlog"
+    if tlog_path.exists():
+        tlog_path.unlink()
+    telemetry = None
+    if cfg.mqtt_url:
+        from fleettrack.telemetry.bridge import SimTelemetry
+
+        telemetry = SimTelemetry(cfg.mqtt_url, cfg.fleet_name, scenario)
+    writer = TlogWriter(tlog_path, flush_interval_s=0.5)
+    ground = Ground(cfg, scenario, world, writer, key, telemetry)
+    if telemetry is not None:
+        telemetry.attach(ground)
+    run_async(ground.run())
+    logging.getLogger("sim").info("run over: %d steps, tlog %s", ground.step + 1, tlog_path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

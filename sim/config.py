@@ -1,0 +1,97 @@
+"""The simulator's configuration: one frozen object built at the entry point."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+
+from fleettrack.ports import DEFAULT_BASE_PORT, PortPlan, parse_udp
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    scenario_path: str
+    speed: float = 1.0
+    duration_s: float | None = None
+    seed: int | None = None
+    run: int = 0
+    ports: PortPlan = PortPlan()
+    bind: str = "127.0.0.1"
+    uav_host: str = "127.0.0.1"  # may contain {id}, e.g. "uav{id}" under docker compose
+    gcs: tuple[str, int] | None = ("127.0.0.1", 14550)
+    gcs_rate_hz: float = 4.0
+    out_dir: Path = Path("runs/latest")
+    wait_followers_s: float = 10.0
+    signing_key_file: str | None = None
+    mqtt_url: str | None = None
+    fleet_name: str = "default"
+    target_from: str | None = None
+    target_sysid: int | None = None
+    lockstep: bool = True
+    lockstep_timeout_s: float = 0.5
+
+    def uav_address(self, uav: int) -> str:
+        return self.uav_host.format(id=uav)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m sim",
+        description="Ground/target simulator of a fleettrack fleet: target truth, sensors, "
+        "link emulator, simulated autopilots, ground-station output and tlog recorder.",
+    )
+    p.add_argument("--scenario", required=True, metavar="FILE", help="scenario TOML file")
+    p.add_argument("--speed", type=float, default=1.0, help="simulation speed factor (default 1)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="simulated seconds to run (default: the scenario's)")
+    p.add_argument("--seed", type=int, default=None, help="seed (default: the scenario's)")
+    p.add_argument("--run", type=int, default=0, help="Monte Carlo run index to fly (default 0)")
+    p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT,
+                   help=f"base UDP port of the port plan (default {DEFAULT_BASE_PORT})")
+    p.add_argument("--bind", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--uav-host", default="127.0.0.1",
+                   help="host of the companions; '{id}' is replaced by the UAV id "
+                   "(default 127.0.0.1; under compose: uav{id})")
+    p.add_argument("--gcs", default="udp:127.0.0.1:14550",
+                   help="ground-station output, udp:HOST:PORT or 'none' (default udp:127.0.0.1:14550)")
+    p.add_argument("--out", default="runs/latest", metavar="DIR",
+                   help="where the tlog and stats go (default runs/latest)")
+    p.add_argument("--wait-followers", type=float, default=10.0, metavar="S",
+                   help="wall seconds to wait for every companion's heartbeat before starting "
+                   "without the late ones (default 10)")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing key file (32 bytes, or 64 hex characters)")
+    p.add_argument("--mqtt", default=None, metavar="URL", help="MQTT broker for telemetry/commands")
+    p.add_argument("--fleet", default="default", help="fleet name on MQTT (default 'default')")
+    p.add_argument("--target-from", default=None, metavar="TLOG",
+                   help="fly a real capture's position stream as the target")
+    p.add_argument("--target-sysid", type=int, default=None,
+                   help="system id of the position stream in --target-from")
+    p.add_argument("--no-lockstep", action="store_true",
+                   help="free-running clock: do not wait for every follower's estimate "
+                   "before the next step (default: lockstep, as SITL does)")
+    p.add_argument("--lockstep-timeout", type=float, default=0.5, metavar="S",
+                   help="wall seconds a step waits for a silent follower (default 0.5)")
+    return p
+
+
+def config_from_args(argv: list[str] | None = None) -> SimConfig:
+    parser = build_parser()
+    a = parser.parse_args(argv)
+    if not a.speed > 0:
+        parser.error(f"--speed must be > 0, got {a.speed}")
+    if a.duration is not None and not a.duration > 0:
+        parser.error(f"--duration must be > 0, got {a.duration}")
+    try:
+        ports = PortPlan(a.base_port)
+        gcs = None if a.gcs.lower() == "none" else parse_udp(a.gcs, "--gcs")
+    except ValueError as exc:
+        parser.error(str(exc))
+    return SimConfig(
+        scenario_path=a.scenario, speed=a.speed, duration_s=a.duration, seed=a.seed, run=a.run,
+        ports=ports, bind=a.bind, uav_host=a.uav_host, gcs=gcs, out_dir=Path(a.out),
+        wait_followers_s=a.wait_followers, signing_key_file=a.signing_key, mqtt_url=a.mqtt,
+        fleet_name=a.fleet, target_from=a.target_from, target_sysid=a.target_sysid,
+        lockstep=not a.no_lockstep, lockstep_timeout_s=a.lockstep_timeout,
+    )

@@ -1,0 +1,488 @@
+"""The ground/target simulator process: a thin asyncio shell around pure decisions.
+
+Per step of the simulation clock it advances the simulated autopilots, sends
+each follower its observation (FOLLOW_TARGET as the follower's sensor) and its
+autopilot's telemetry (the companion's clock tick), and records the truth. Every
+follower-to-follower estimate passes through the hub socket, where the link
+emulator decides whether and when it reaches each neighbour. Everything sent
+and received is written to one tlog.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import signal
+import time
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from fleettrack.core.autopilot import SimulatedAutopilot
+from fleettrack.core.follower import ring_neighbours
+from fleettrack.core.link import LinkEmulator, LiveFaults, decide_observation, step_index
+from fleettrack.core.types import FINAL_STAGE, FaultKind, Setpoint
+from fleettrack.evaluation.world import World
+from fleettrack.mavlink import codec as mc
+from fleettrack.mavlink import ids
+from fleettrack.mavlink.geo import Home
+from fleettrack.runtime import udp_socket
+from fleettrack.scenario import Scenario
+from fleettrack.tlog.writer import TlogWriter
+from sim.config import SimConfig
+
+log = logging.getLogger(__name__)
+dialect = mc.dialect
+
+RUN_INFO_STATUSTEXT_ID = 4242
+"""STATUSTEXT id of the chunked JSON run header (scenario text, seed, run, speed)."""
+
+LOCKSTEP_MISSES_TO_DROP = 3
+"""A follower that misses this many step barriers in a row is no longer waited for."""
+
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_NAV_TAKEOFF = 22
+COPTER_GUIDED = 4
+
+
+class _Endpoint(asyncio.DatagramProtocol):
+    def __init__(self, on_datagram: Callable[[bytes, Any], None]):
+        self.on_datagram = on_datagram
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        try:
+            self.on_datagram(data, addr)
+        except Exception:  # a bug must not stop the socket: log it and go on
+            log.exception("error handling a datagram from %s", addr)
+
+    def error_received(self, exc: Exception) -> None:  # ICMP port unreachable: peer not up yet
+        log.debug("udp error: %s", exc)
+
+
+class Ground:
+    def __init__(self, cfg: SimConfig, scenario: Scenario, world: World, writer: TlogWriter,
+                 signing_key: bytes | None = None, telemetry: Any = None):
+        self.cfg = cfg
+        self.sc = scenario
+        self.world = world
+        self.writer = writer
+        self.key = signing_key
+        self.telemetry = telemetry
+        self.n = scenario.n_uavs
+        self.dt = scenario.dt_s
+        self.steps = world.steps
+        self.home = Home(scenario.home.lat_deg, scenario.home.lon_deg, scenario.home.alt_m)
+        self.live = LiveFaults()
+        self.link = LinkEmulator(world.link_ok[0], self.n, scenario.fusion.rounds,
+                                 scenario.links.latency_ms / 1e3, scenario.links.jitter_ms / 1e3,
+                                 seed=(cfg.seed or scenario.seed) + 7919 * cfg.run,
+                                 live=self.live)
+        fleet = ids.fleet_systems(self.n)
+
+        def codec(system: int, component: int) -> mc.Codec:
+            return mc.Codec(system, component, signing_key=signing_key, allowed_systems=fleet)
+
+        self.ground = codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT)
+        self.target = codec(ids.TARGET_SYSTEM, ids.TARGET_COMPONENT)
+        self.sensors = {i: codec(i, ids.SENSOR_COMPONENT) for i in self._uavs()}
+        self.autopilot_codecs = {i: codec(i, ids.AUTOPILOT_COMPONENT) for i in self._uavs()}
+        truth0 = world.truth[0, 0]
+        self.autopilots = {}
+        for i in self._uavs():
+            angle = 2.0 * math.pi * (i - 1) / self.n
+            start = (truth0[0] + scenario.radius_m * math.cos(angle),
+                     truth0[1] + scenario.radius_m * math.sin(angle))
+            self.autopilots[i] = SimulatedAutopilot(i, start)
+        self.t_s = 0.0
+        self.step = -1
+        self.joined: dict[int, float] = {}
+        self.sent: Counter[str] = Counter()
+        self.received: Counter[str] = Counter()
+        self.drops: Counter[str] = Counter()
+        self.forwarded = 0
+        self.records = 0
+        self.unrecordable = 0
+        self._hub: asyncio.DatagramTransport | None = None
+        self._ap: dict[int, asyncio.DatagramTransport] = {}
+        self._addr: dict[int, tuple[str, int]] = {}
+        self._ap_peer: dict[int, Any] = {}
+        self._fault_on = [False] * len(scenario.faults)
+        self._fault_off = [False] * len(scenario.faults)
+        self.stop = asyncio.Event()
+        self.finished = False
+        # lockstep: the clock waits for every live follower's final estimate of a step
+        self._finals: set[int] = set()
+        self._barrier = asyncio.Event()
+        self._missed: Counter[int] = Counter()
+        self.barrier_timeouts = 0
+        self.wall_s = 0.0
+
+    def _uavs(self) -> range:
+        return range(1, self.n + 1)
+
+    # -- plumbing ---------------------------------------------------------------
+
+    def _now_us(self) -> int:
+        return int(time.time() * 1e6)
+
+    def _record(self, raw: bytes) -> None:
+        try:
+            self.writer.write(self._now_us(), raw)
+            self.records += 1
+        except ValueError:
+            self.unrecordable += 1
+
+    def _send(self, codec: mc.Codec, msg: Any, addr: tuple[str, int] | None,
+              transport: asyncio.DatagramTransport | None = None, record: bool = True) -> None:
+        raw = codec.encode(msg, now_s=time.time() if self.key else None)
+        if record:
+            self._record(raw)
+        self.sent[msg.get_type()] += 1
+        tr = transport or self._hub
+        if addr is not None and tr is not None:
+            tr.sendto(raw, addr)
+
+    def _record_only(self, msg: Any) -> None:
+        self._send(self.ground, msg, None)
+
+    async def _resolve(self) -> None:
+        loop = asyncio.get_running_loop()
+        for i in self._uavs():
+            host = self.cfg.uav_address(i)
+            port = self.cfg.ports.companion(i)
+            for attempt in range(50):
+                try:
+                    info = await loop.getaddrinfo(host, port, type=2)  # SOCK_DGRAM
+                    self._addr[i] = info[0][4][:2]
+                    break
+                except OSError:
+                    await asyncio.sleep(min(0.1 * (attempt + 1), 1.0))
+            else:
+                raise OSError(f"cannot resolve companion host {host!r} for UAV {i}")
+
+    async def open(self) -> None:
+        loop = asyncio.get_running_loop()
+        await self._resolve()
+        bind = self.cfg.bind
+        self._hub, _ = await loop.create_datagram_endpoint(
+            lambda: _Endpoint(self._on_hub), sock=udp_socket(bind, self.cfg.ports.hub))
+        for i in self._uavs():
+            tr, _ = await loop.create_datagram_endpoint(
+                lambda i=i: _Endpoint(lambda d, a: self._on_autopilot(i, d, a)),
+                sock=udp_socket(bind, self.cfg.ports.autopilot(i)))
+            self._ap[i] = tr
+
+    def close(self) -> None:
+        for tr in [self._hub, *self._ap.values()]:
+            if tr is not None:
+                tr.close()
+
+    # -- the run ----------------------------------------------------------------
+
+    async def run(self) -> None:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, self.stop.set)
+        await self.open()
+        try:
+            self._write_header()
+            async with asyncio.TaskGroup() as tg:
+                tasks = [tg.create_task(self._clock(), name="clock")]
+                if self.telemetry is not None:
+                    tasks.append(tg.create_task(self.telemetry.run(), name="telemetry"))
+                await self.stop.wait()
+                for task in tasks:
+                    task.cancel()
+        finally:
+            self._finish()
+            self.close()
+
+    def _write_header(self) -> None:
+        info = {
+            "fleettrack": 1,
+            "scenario": self.sc.name,
+            "scenario_toml": Path(self.cfg.scenario_path).read_text(encoding="utf-8"),
+            "seed": self.cfg.seed if self.cfg.seed is not None else self.sc.seed,
+            "run": self.cfg.run,
+            "speed": self.cfg.speed,
+            "duration_s": self.steps * self.dt,
+            "target_from": self.cfg.target_from,
+            "target_sysid": self.cfg.target_sysid,
+        }
+        text = json.dumps(info, separators=(",", ":"))
+        chunks = [text[i:i + 50] for i in range(0, len(text), 50)]
+        for seq, chunk in enumerate(chunks):
+            msg = dialect.MAVLink_statustext_message(
+                6, chunk.encode("utf-8"), RUN_INFO_STATUSTEXT_ID, seq)
+            self._record_only(msg)
+        end = dialect.MAVLink_statustext_message(6, b"", RUN_INFO_STATUSTEXT_ID, len(chunks))
+        self._record_only(end)
+
+    async def _wait_followers(self) -> None:
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.cfg.wait_followers_s
+        while len(self.joined) < self.n and loop.time() < deadline and not self.stop.is_set():
+            await asyncio.sleep(0.05)
+        missing = [i for i in self._uavs() if i not in self.joined]
+        if missing:
+            log.warning("starting without UAV %s (no heartbeat yet)", missing)
+        else:
+            log.info("all %d followers joined", self.n)
+
+    def _barrier_members(self) -> set[int]:
+        """Followers the clock waits for: joined, and not silent for several steps running."""
+        return {i for i in self.joined if self._missed[i] < LOCKSTEP_MISSES_TO_DROP}
+
+    async def _clock(self) -> None:
+        await self._wait_followers()
+        loop = asyncio.get_running_loop()
+        start = loop.time()
+        period = self.dt / self.cfg.speed
+        next_tick = start
+        for k in range(self.steps):
+            next_tick += period
+            wait = next_tick - loop.time()
+            if wait > 0:
+                await asyncio.sleep(wait)
+            elif self.cfg.lockstep:
+                next_tick = loop.time()  # the fleet set the pace: do not try to catch up
+            self._finals = set()
+            self._barrier.clear()
+            self._tick(k)
+            if self.cfg.lockstep:
+                await self._await_finals(k)
+        self.wall_s = loop.time() - start
+        self.finished = True
+        # let the last estimates arrive before the recorder closes
+        await asyncio.sleep(min(1.0, max(0.05, 3 * period)))
+        self.stop.set()
+
+    async def _await_finals(self, k: int) -> None:
+        members = self._barrier_members()
+        if not members or members <= self._finals:
+            return
+        try:
+            async with asyncio.timeout(self.cfg.lockstep_timeout_s):
+                while not members <= self._finals:
+                    self._barrier.clear()
+                    await self._barrier.wait()
+        except TimeoutError:
+            self.barrier_timeouts += 1
+        for i in members:
+            if i in self._finals:
+                self._missed[i] = 0
+            else:
+                self._missed[i] += 1
+                if self._missed[i] == LOCKSTEP_MISSES_TO_DROP:
+                    log.warning("UAV %d silent for %d steps: the clock no longer waits for it",
+                                i, LOCKSTEP_MISSES_TO_DROP)
+
+    def _tick(self, k: int) -> None:
+        t = float(self.world.t_s[k])
+        dt = t - self.t_s
+        self.t_s = t
+        self.step = k
+        self._labels(t)
+        for ap in self.autopilots.values():
+            for _ in range(2):
+                ap.step(dt / 2.0, t)
+        truth = self.world.truth[0, k]
+        self._record_only(mc.truth_msg(t, self._truth4(truth), self.home))
+        for i in self._uavs():
+            z = decide_observation(bool(self.world.delivered[0, k, i - 1]),
+                                   tuple(self.world.z[0, k, i - 1]), i, self.live)
+            if z is not None:
+                lat, lon, alt = self.home.from_enu(z[0], z[1], 0.0)
+                var = tuple(float(v) for v in self.world.var_m2[i - 1])
+                msg = mc.follow_target_msg(t, lat, lon, alt, var)
+                self._send(self.sensors[i], msg, self._addr[i])
+            self._autopilot_telemetry(i, t, k)
+        rate_steps = max(1, round(1.0 / (self.cfg.gcs_rate_hz * self.dt)))
+        if self.cfg.gcs is not None and k % rate_steps == 0:
+            self._gcs(t, k, truth)
+        if self.telemetry is not None:
+            self.telemetry.truth(t, self._truth4(truth), self.live)
+
+    @staticmethod
+    def _truth4(x: Any) -> list[float]:
+        return [float(x[0]), float(x[1]), float(x[2]) if len(x) > 2 else 0.0,
+                float(x[3]) if len(x) > 3 else 0.0]
+
+    def _autopilot_telemetry(self, i: int, t: float, k: int) -> None:
+        ap = self.autopilots[i]
+        c = self.autopilot_codecs[i]
+        addr = self._addr[i]
+        tr = self._ap[i]
+        ms = int(round(t * 1000))
+        if k % 10 == 0:
+            self._send(c, self._heartbeat(ap), addr, tr)
+        (e, n), (ve, vn) = ap.position_m, ap.velocity_mps
+        alt = ap.limits.altitude_m
+        lat, lon, a = self.home.from_enu(e, n, alt)
+        self._send(c, mc.global_position_int_msg(t, lat, lon, a, relative_alt_m=alt,
+                                                 vel_ned_mps=(vn, ve, 0.0)), addr, tr)
+        self._send(c, dialect.MAVLink_local_position_ned_message(ms, n, e, -alt, vn, ve, 0.0),
+                   addr, tr)
+
+    @staticmethod
+    def _heartbeat(ap: SimulatedAutopilot) -> Any:
+        base = 1 | (128 if ap.armed else 0) | (8 if ap.guided else 0)  # custom, armed, guided
+        return dialect.MAVLink_heartbeat_message(
+            dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_ARDUPILOTMEGA, base,
+            COPTER_GUIDED if ap.guided else 0, dialect.MAV_STATE_ACTIVE, 3)
+
+    def _gcs(self, t: float, k: int, truth: Any) -> None:
+        assert self.cfg.gcs is not None
+        gcs = self.cfg.gcs
+        for i in self._uavs():
+            ap = self.autopilots[i]
+            c = self.autopilot_codecs[i]
+            if k % 10 == 0:
+                self._send(c, self._heartbeat(ap), gcs, record=False)
+            (e, n), (ve, vn) = ap.position_m, ap.velocity_mps
+            lat, lon, a = self.home.from_enu(e, n, ap.limits.altitude_m)
+            self._send(c, mc.global_position_int_msg(
+                t, lat, lon, a, relative_alt_m=ap.limits.altitude_m, vel_ned_mps=(vn, ve, 0.0)),
+                gcs, record=False)
+        if k % 10 == 0:
+            hb = dialect.MAVLink_heartbeat_message(dialect.MAV_TYPE_GROUND_ROVER,
+                                                   dialect.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                   dialect.MAV_STATE_ACTIVE, 3)
+            self._send(self.target, hb, gcs, record=False)
+        lat, lon, a = self.home.from_enu(float(truth[0]), float(truth[1]), 0.0)
+        vel = (float(truth[3]), float(truth[2]), 0.0) if len(truth) > 2 else (0.0, 0.0, 0.0)
+        self._send(self.target, mc.global_position_int_msg(t, lat, lon, a, vel_ned_mps=vel),
+                   gcs)
+
+    def _labels(self, t: float) -> None:
+        for idx, f in enumerate(self.sc.faults):
+            if not self._fault_on[idx] and t >= f.start_s - 1e-9:
+                self._fault_on[idx] = True
+                self._label(t, idx, f.kind, mc.FaultLabelState.START, f, mc.FaultSource.SCHEDULED)
+            if self._fault_on[idx] and not self._fault_off[idx] and t >= f.end_s - 1e-9:
+                self._fault_off[idx] = True
+                self._label(t, idx, f.kind, mc.FaultLabelState.END, f, mc.FaultSource.SCHEDULED)
+
+    def _label(self, t: float, idx: int, kind: FaultKind, state: Any, f: Any, source: Any) -> None:
+        peer = f.uavs[1] if f.type == "cn" else 0
+        detail = f.type if f.type != "cn" else f"cn:{f.direction}"
+        if len(f.uavs) > 2 or (f.type != "cn" and len(f.uavs) > 1):
+            detail = f"{f.type}:" + ",".join(str(u) for u in f.uavs)
+        self._record_only(mc.fault_label_msg(t, idx, kind, state, f.uavs[0], peer=peer,
+                                             source=source, magnitude=float(f.x_m or f.p),
+                                             detail=detail[:24]))
+
+    # -- receiving --------------------------------------------------------------
+
+    def _on_hub(self, data: bytes, addr: Any) -> None:
+        for msg in self.ground.decode(data, now_s=time.time() if self.key else None):
+            name = msg.get_type()
+            self.received[name] += 1
+            raw = bytes(msg.get_msgbuf())
+            self._record(raw)
+            src = msg.get_srcSystem()
+            if name == "FLEET_ESTIMATE":
+                self._route(msg, raw, src)
+            elif name == "HEARTBEAT" and src in self.autopilots and src not in self.joined:
+                self.joined[src] = self.t_s
+                log.info("UAV %d joined at t=%.1f s", src, self.t_s)
+            elif self.telemetry is not None and name == "FLEET_VERDICT":
+                self.telemetry.verdict(msg)
+
+    def _route(self, msg: Any, raw: bytes, src: int) -> None:
+        if msg.uav_id != src or src not in self.autopilots:
+            self.drops["foreign"] += 1
+            return
+        step = step_index(msg.time_usec / 1e6, self.dt)
+        if msg.stage == FINAL_STAGE and step == self.step:
+            self._finals.add(src)
+            self._missed[src] = 0
+            self._barrier.set()
+        loop = asyncio.get_running_loop()
+        for dst in ring_neighbours(src, self.n):
+            decision = self.link.decide(src, dst, msg.stage, step)
+            if hasattr(decision, "delay_s"):
+                self.forwarded += 1
+                addr = self._addr[dst]
+                if decision.delay_s > 0:
+                    loop.call_later(decision.delay_s, self._forward, raw, addr)
+                else:
+                    self._forward(raw, addr)
+            else:
+                self.drops[decision.reason] += 1
+                reason = mc.DropReason.CN if decision.reason == "cn" else mc.DropReason.LOSS
+                self._record_only(mc.drop_msg(msg.time_usec / 1e6, src, dst,
+                                              dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE, reason))
+
+    def _forward(self, raw: bytes, addr: tuple[str, int]) -> None:
+        if self._hub is not None:
+            self._hub.sendto(raw, addr)
+
+    def _on_autopilot(self, i: int, data: bytes, addr: Any) -> None:
+        c = self.autopilot_codecs[i]
+        for msg in c.decode(data, now_s=time.time() if self.key else None):
+            name = msg.get_type()
+            self.received[name] += 1
+            self._record(bytes(msg.get_msgbuf()))
+            if msg.get_srcSystem() != i:
+                self.drops["foreign"] += 1
+                continue
+            ap = self.autopilots[i]
+            if name == "SET_POSITION_TARGET_LOCAL_NED":
+                if msg.target_system not in (0, i):
+                    continue
+                sp = Setpoint(msg.time_boot_ms / 1000.0, (msg.y, msg.x), (msg.vy, msg.vx))
+                ap.command_setpoint(sp, self.t_s)
+            elif name == "SET_POSITION_TARGET_GLOBAL_INT":
+                e, n, _ = self.home.to_enu(msg.lat_int / 1e7, msg.lon_int / 1e7, msg.alt)
+                sp = Setpoint(msg.time_boot_ms / 1000.0, (e, n), (msg.vy, msg.vx))
+                ap.command_setpoint(sp, self.t_s)
+            elif name == "COMMAND_LONG":
+                result = dialect.MAV_RESULT_ACCEPTED
+                if msg.command == MAV_CMD_COMPONENT_ARM_DISARM:
+                    ap.armed = msg.param1 >= 0.5
+                elif msg.command == MAV_CMD_DO_SET_MODE:
+                    ap.guided = int(msg.param2) == COPTER_GUIDED
+                elif msg.command != MAV_CMD_NAV_TAKEOFF:
+                    result = dialect.MAV_RESULT_UNSUPPORTED
+                ack = dialect.MAVLink_command_ack_message(msg.command, result, 0, 0,
+                                                          msg.get_srcSystem(),
+                                                          msg.get_srcComponent())
+                self._send(c, ack, addr, self._ap[i])
+
+    # -- the end ----------------------------------------------------------------
+
+    def stats(self) -> dict:
+        return {
+            "scenario": self.sc.name,
+            "steps_run": self.step + 1,
+            "lockstep": self.cfg.lockstep,
+            "speed_requested": self.cfg.speed,
+            "wall_s": self.wall_s,
+            "speed_achieved": (self.step + 1) * self.dt / self.wall_s if self.wall_s else None,
+            "barrier_timeouts": self.barrier_timeouts,
+            "steps_planned": self.steps,
+            "finished": self.finished,
+            "joined_at_s": {str(k): v for k, v in sorted(self.joined.items())},
+            "missing": [i for i in self._uavs() if i not in self.joined],
+            "sent": dict(self.sent),
+            "received": dict(self.received),
+            "forwarded": self.forwarded,
+            "drops": dict(self.drops),
+            "records": self.records,
+            "unrecordable": self.unrecordable,
+            "codec": {
+                "hub": self.ground.counters.as_dict(),
+                "autopilots": {str(i): c.counters.as_dict()
+                               for i, c in self.autopilot_codecs.items()},
+            },
+        }
+
+    def _finish(self) -> None:
+        self.writer.close()
+        out = self.cfg.out_dir / "sim-stats.json"
+        out.write_text(json.dumps(self.stats(), indent=2) + "\n")
