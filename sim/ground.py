@@ -416,7 +416,8 @@ class Ground:
                 self.drops[decision.reason] += 1
                 reason = mc.DropReason.CN if decision.reason == "cn" else mc.DropReason.LOSS
                 self._record_only(mc.drop_msg(msg.time_usec / 1e6, src, dst,
-                                              dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE, reason))
+                                              dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE, reason,
+                                              stage=msg.stage))
 
     def _forward(self, raw: bytes, addr: tuple[str, int]) -> None:
         if self._hub is not None:

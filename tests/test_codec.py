@@ -586,7 +586,7 @@ def test_local_errors_raise() -> None:
     with pytest.raises(ValueError):
         Codec(1, 1, signing_key=b"short")
     with pytest.raises(ValueError):
-        Codec(1, 1).encode(dialect.MAVLink_fleet_drop_message(0, 300, 1, 1, 1))
+        Codec(1, 1).encode(dialect.MAVLink_fleet_drop_message(0, 300, 1, 1, 1, 0))
     with pytest.raises(ValueError):
         s_to_usec(-1.0)
     with pytest.raises(ValueError):

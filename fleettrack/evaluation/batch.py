@@ -23,6 +23,7 @@ from fleettrack.core.follower import ring_neighbours
 from fleettrack.core.fusion import CONSENSUS_RATE
 from fleettrack.evaluation import algebra as al
 from fleettrack.evaluation.world import World
+from fleettrack.scenario import Scenario
 
 
 @dataclass(frozen=True)
@@ -80,8 +81,6 @@ def run_batch(world: World, record: bool = False,
         if o == 1
         else (np.full(shape, diag[0]), np.zeros(shape), np.full(shape, diag[1]))
     )
-    cx: al.Vec = tuple(a[:, :, 0].copy() for a in x)  # centralized filter, (A, R)
-    cP: al.Sym = tuple(a[:, :, 0].copy() for a in P)
 
     last_obs = np.zeros((R, N))
     last_heard = np.zeros((2, R, N))
@@ -96,7 +95,6 @@ def run_batch(world: World, record: bool = False,
     out_err2 = np.empty((K, R, N))
     out_nees = np.empty((K, R, N))
     out_meas = np.empty((K, R, N))
-    out_cerr2 = np.empty((K, R))
     out_loc = np.empty((K, R, N), dtype=bool)
     out_cn = np.empty((K, 2, R, N), dtype=bool)
     out_sensor = np.empty((K, R, N), dtype=bool)
@@ -196,16 +194,6 @@ def run_batch(world: World, record: bool = False,
         nb_t = np.where(fin, t, nb_t)
         nb_has |= fin
 
-        # -- centralized KF over every delivered observation --
-        cx, cP = ops.predict(cx, cP, dt)
-        dinfo = delivered / var  # (A, R, N)
-        info_c = dinfo.sum(axis=-1)
-        zbar = (dinfo * z).sum(axis=-1)
-        has = info_c > 0
-        safe = np.where(has, info_c, 1.0)
-        ux, uP = ops.update(cx, cP, zbar / safe, 1.0 / safe)
-        cx, cP = al.where_vec(has, ux, cx), al.where_vec(has, uP, cP)
-
         # -- scores --
         truth = truths[k][:, :, None]
         e = x[0] - truth
@@ -216,14 +204,13 @@ def run_batch(world: World, record: bool = False,
         me = z - truth
         me2 = me * me
         out_meas[k] = np.where(delivered, me2[0] + me2[1], np.nan)
-        ce = cx[0] - truth[:, :, 0]
-        out_cerr2[k] = ce[0] * ce[0] + ce[1] * ce[1]
         out_sensor[k] = isolated
         if record:
             rec.append((x, P))
         if progress is not None and (k + 1) % 100 == 0:
             progress(k + 1)
 
+    out_cerr2 = centralized_err2(sc, world.t_s, zs, dels, truths, var)
     rec_x = rec_P = None
     if record:
         full = [al.to_full(xk, Pk, o) for xk, Pk in rec]
@@ -231,3 +218,37 @@ def run_batch(world: World, record: bool = False,
         rec_P = np.stack([f[1] for f in full])
     return BatchResult(out_err2, out_nees, out_meas, out_cerr2, out_loc,
                        out_cn.transpose(0, 2, 3, 1), out_sensor, rec_x, rec_P)
+
+
+def centralized_err2(sc: Scenario, t_s: np.ndarray, zs: np.ndarray, dels: np.ndarray,
+                     truths: np.ndarray, var: np.ndarray) -> np.ndarray:
+    """The optimum: one KF per run over every delivered observation; squared errors (K, R).
+
+    zs (K, A, R, N), dels (K, R, N), truths (K, A, R), var (A, R, N).
+    """
+    ops = al.axis_ops(sc.model())
+    o = ops.order
+    K, A, R = zs.shape[0], zs.shape[1], zs.shape[2]
+    x0, P0 = sc.prior()
+    x0_axes = x0.reshape(o, A)
+    x: al.Vec = tuple(np.broadcast_to(x0_axes[i][:, None], (A, R)).copy() for i in range(o))
+    diag = [P0[2 * i, 2 * i] for i in range(o)]
+    P: al.Sym = ((np.full((A, R), diag[0]),) if o == 1 else
+                 (np.full((A, R), diag[0]), np.zeros((A, R)), np.full((A, R), diag[1])))
+    out = np.empty((K, R))
+    t_prev = 0.0
+    for k in range(K):
+        t = float(t_s[k])
+        x, P = ops.predict(x, P, t - t_prev)
+        t_prev = t
+        # the N scalar updates of one step collapse into one with the summed information
+        dinfo = dels[k] / var
+        info = dinfo.sum(axis=-1)
+        zbar = (dinfo * zs[k]).sum(axis=-1)
+        has = info > 0
+        safe = np.where(has, info, 1.0)
+        ux, uP = ops.update(x, P, zbar / safe, 1.0 / safe)
+        x, P = al.where_vec(has, ux, x), al.where_vec(has, uP, P)
+        e = x[0] - truths[k]
+        out[k] = e[0] * e[0] + e[1] * e[1]
+    return out

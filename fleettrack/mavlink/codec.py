@@ -847,14 +847,16 @@ def fault_label_msg(
     )
 
 
-def drop_msg(t_s: float, src: int, dst: int, msgid: int, reason: DropReason) -> Message:
-    """FLEET_DROP: the link emulator dropped message `msgid` from `src` to `dst`."""
+def drop_msg(t_s: float, src: int, dst: int, msgid: int, reason: DropReason,
+             stage: int = 0) -> Message:
+    """FLEET_DROP: the link emulator dropped message `msgid` (of `stage`) from `src` to `dst`."""
     return dialect.MAVLink_fleet_drop_message(
         s_to_usec(t_s),
         _uint("src", src, 8),
         _uint("dst", dst, 8),
         _uint("msgid", msgid, 24),
         int(DropReason(reason)),
+        _uint("stage", stage, 8),
     )
 
 

@@ -157,6 +157,7 @@
       <field type="uint8_t" name="dst">Destination system.</field>
       <field type="uint32_t" name="msgid">MAVLink message id of the dropped message.</field>
       <field type="uint8_t" name="reason" enum="FLEETTRACK_DROP_REASON">Why it was dropped.</field>
+      <field type="uint8_t" name="stage">FLEET_ESTIMATE stage of the dropped message (255 = final; 0 for other messages).</field>
     </message>
     <message id="42105" name="FLEET_COUNTERS">
       <description>A process's health counters (cumulative since the process started).</description>

@@ -6814,22 +6814,22 @@ class MAVLink_fleet_drop_message(MAVLink_message):
 
     id = MAVLINK_MSG_ID_FLEET_DROP
     msgname = "FLEET_DROP"
-    fieldnames = ["time_usec", "src", "dst", "msgid", "reason"]
-    ordered_fieldnames = ["time_usec", "msgid", "src", "dst", "reason"]
-    fieldtypes = ["uint64_t", "uint8_t", "uint8_t", "uint32_t", "uint8_t"]
+    fieldnames = ["time_usec", "src", "dst", "msgid", "reason", "stage"]
+    ordered_fieldnames = ["time_usec", "msgid", "src", "dst", "reason", "stage"]
+    fieldtypes = ["uint64_t", "uint8_t", "uint8_t", "uint32_t", "uint8_t", "uint8_t"]
     fielddisplays_by_name: Dict[str, str] = {}
     fieldenums_by_name: Dict[str, str] = {"reason": "FLEETTRACK_DROP_REASON"}
     fieldunits_by_name: Dict[str, str] = {"time_usec": "us"}
-    native_format = bytearray(b"<QIBBB")
-    orders = [0, 2, 3, 1, 4]
-    lengths = [1, 1, 1, 1, 1]
-    array_lengths = [0, 0, 0, 0, 0]
+    native_format = bytearray(b"<QIBBBB")
+    orders = [0, 2, 3, 1, 4, 5]
+    lengths = [1, 1, 1, 1, 1, 1]
+    array_lengths = [0, 0, 0, 0, 0, 0]
     crc_extra = 221
-    unpacker = struct.Struct("<QIBBB")
+    unpacker = struct.Struct("<QIBBBB")
     instance_field = None
     instance_offset = -1
 
-    def __init__(self, time_usec: int, src: int, dst: int, msgid: int, reason: int):
+    def __init__(self, time_usec: int, src: int, dst: int, msgid: int, reason: int, stage: int):
         MAVLink_message.__init__(self, MAVLink_fleet_drop_message.id, MAVLink_fleet_drop_message.msgname)
         self._fieldnames = MAVLink_fleet_drop_message.fieldnames
         self._instance_field = MAVLink_fleet_drop_message.instance_field
@@ -6839,9 +6839,10 @@ class MAVLink_fleet_drop_message(MAVLink_message):
         self.dst = dst
         self.msgid = msgid
         self.reason = reason
+        self.stage = stage
 
     def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
-        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.msgid, self.src, self.dst, self.reason), force_mavlink1=force_mavlink1)
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.msgid, self.src, self.dst, self.reason, self.stage), force_mavlink1=force_mavlink1)
 
 
 # Define name on the class for backwards compatibility (it is now msgname).
@@ -17755,7 +17756,7 @@ class MAVLink(object):
         """
         self.send(self.fleet_fault_label_encode(time_usec, fault_index, kind, state, uav, peer, source, magnitude, detail), force_mavlink1=force_mavlink1)
 
-    def fleet_drop_encode(self, time_usec: int, src: int, dst: int, msgid: int, reason: int) -> MAVLink_fleet_drop_message:
+    def fleet_drop_encode(self, time_usec: int, src: int, dst: int, msgid: int, reason: int, stage: int) -> MAVLink_fleet_drop_message:
         """
         The link emulator dropped a follower-to-follower message.
 
@@ -17764,11 +17765,12 @@ class MAVLink(object):
         dst                       : Destination system. (type:uint8_t)
         msgid                     : MAVLink message id of the dropped message. (type:uint32_t)
         reason                    : Why it was dropped. (type:uint8_t, values:FLEETTRACK_DROP_REASON)
+        stage                     : FLEET_ESTIMATE stage of the dropped message (255 = final; 0 for other messages). (type:uint8_t)
 
         """
-        return MAVLink_fleet_drop_message(time_usec, src, dst, msgid, reason)
+        return MAVLink_fleet_drop_message(time_usec, src, dst, msgid, reason, stage)
 
-    def fleet_drop_send(self, time_usec: int, src: int, dst: int, msgid: int, reason: int, force_mavlink1: bool = False) -> None:
+    def fleet_drop_send(self, time_usec: int, src: int, dst: int, msgid: int, reason: int, stage: int, force_mavlink1: bool = False) -> None:
         """
         The link emulator dropped a follower-to-follower message.
 
@@ -17777,9 +17779,10 @@ class MAVLink(object):
         dst                       : Destination system. (type:uint8_t)
         msgid                     : MAVLink message id of the dropped message. (type:uint32_t)
         reason                    : Why it was dropped. (type:uint8_t, values:FLEETTRACK_DROP_REASON)
+        stage                     : FLEET_ESTIMATE stage of the dropped message (255 = final; 0 for other messages). (type:uint8_t)
 
         """
-        self.send(self.fleet_drop_encode(time_usec, src, dst, msgid, reason), force_mavlink1=force_mavlink1)
+        self.send(self.fleet_drop_encode(time_usec, src, dst, msgid, reason, stage), force_mavlink1=force_mavlink1)
 
     def fleet_counters_encode(self, time_usec: int, uav_id: int, received: int, dropped: int, rejected: int, bad_crc: int, unknown: int, published: int) -> MAVLink_fleet_counters_message:
         """
