@@ -1,0 +1,288 @@
+"""A recorded run, read back from its tlog alone, and its score.
+
+The simulator's tlog holds a run header (chunked STATUSTEXT id 4242 with the
+scenario text and seed), the truth (FLEET_TRUTH), every observation delivered
+(FOLLOW_TARGET from each follower's sensor), every estimate published
+(FLEET_ESTIMATE, all stages), FDI verdicts, fault labels, link drops and the
+autopilots' positions. `load_run` turns that into arrays on the step grid;
+`score_run` scores them with the same code as the Monte Carlo evaluator.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fleettrack.core.follower import ring_neighbours
+from fleettrack.core.types import FINAL_STAGE, FaultKind, VerdictState
+from fleettrack.evaluation import metrics
+from fleettrack.evaluation.batch import centralized_err2
+from fleettrack.evaluation.world import FaultLabel
+from fleettrack.mavlink import ids
+from fleettrack.mavlink.geo import Home
+from fleettrack.scenario import Scenario, parse_scenario
+from fleettrack.tlog.reader import TlogCounters, iter_tlog
+
+RUN_INFO_STATUSTEXT_ID = 4242
+DIALECT = "fleettrack.mavlink.generated.fleettrack"
+FORMATION_FROM_S = 30.0
+
+
+class RunLogError(ValueError):
+    """The tlog is not a fleettrack run (or is missing what scoring needs)."""
+
+
+@dataclass
+class NeighbourMessage:
+    """One FLEET_ESTIMATE as the hub received it, with the destinations it was dropped for."""
+
+    k: int
+    src: int
+    stage: int
+    x: np.ndarray
+    P: np.ndarray
+    dropped_for: set[int] = field(default_factory=set)
+
+
+@dataclass
+class RunRecord:
+    info: dict
+    scenario: Scenario
+    home: Home
+    t_s: np.ndarray  # (K,)
+    truth: np.ndarray  # (K, 4) NaN where missing
+    z: np.ndarray  # (K, N, 2) NaN where not delivered
+    est_x: np.ndarray  # (K, N, n) published (final) estimates, NaN where missing
+    est_P: np.ndarray  # (K, N, n, n)
+    uav_pos: np.ndarray  # (K, N, 2) autopilot positions (ENU), NaN where missing
+    setpoints: np.ndarray  # (K, N, 2) commanded positions, NaN where missing
+    verdicts: list[tuple[float, int, FaultKind, VerdictState, int, int]]
+    labels: list[FaultLabel]
+    messages: list[NeighbourMessage]
+    first_estimate_s: dict[int, float]
+    counters: TlogCounters
+
+    @property
+    def n(self) -> int:
+        return self.scenario.n_uavs
+
+    @property
+    def delivered(self) -> np.ndarray:
+        return ~np.isnan(self.z[..., 0])
+
+
+def _header(chunks: dict[int, bytes]) -> dict:
+    if not chunks:
+        raise RunLogError("no fleettrack run header (STATUSTEXT id 4242): not a fleettrack run tlog")
+    text = b"".join(chunks[i] for i in sorted(chunks)).decode("utf-8", "replace")
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise RunLogError(f"run header is not valid JSON ({exc}); the tlog may be cut") from None
+
+
+def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
+    counters = TlogCounters()
+    chunks: dict[int, bytes] = {}
+    truth: dict[int, list[float]] = {}
+    obs: list[tuple[int, int, int, int]] = []  # (k, uav, lat_e7, lon_e7)
+    est: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+    messages: dict[tuple[int, int, int], NeighbourMessage] = {}
+    drops: list[tuple[int, int, int, int]] = []  # (k, src, dst, stage)
+    pos: list[tuple[int, int, float, float]] = []
+    sps: list[tuple[int, int, float, float]] = []
+    verdicts = []
+    label_events: list[tuple[float, Any]] = []
+    first_est: dict[int, float] = {}
+    dt = None
+    for rec in iter_tlog(path, dialect=DIALECT, counters=counters):
+        m = rec.msg
+        if m is None:
+            continue
+        mid = rec.msgid
+        src, comp = rec.sysid, rec.compid
+        if mid == 253:  # STATUSTEXT
+            if getattr(m, "id", 0) == RUN_INFO_STATUSTEXT_ID and src == ids.GROUND_SYSTEM:
+                text = m.text if isinstance(m.text, bytes) else str(m.text).encode()
+                chunks[m.chunk_seq] = text.rstrip(b"\0")
+            continue
+        if dt is None and chunks and mid in (42100, 42102):
+            info = _header(chunks)
+            if scenario is None:
+                try:
+                    scenario = parse_scenario(tomllib.loads(info["scenario_toml"]),
+                                              name=info.get("scenario", "run"))
+                except (KeyError, tomllib.TOMLDecodeError, ValueError) as exc:
+                    raise RunLogError(f"run header holds no usable scenario: {exc}") from None
+            dt = scenario.dt_s
+        if dt is None:
+            continue
+        if mid == 42102:  # FLEET_TRUTH
+            truth[round(m.time_usec / 1e6 / dt) - 1] = list(m.x)
+        elif mid == 144 and comp == ids.SENSOR_COMPONENT:  # FOLLOW_TARGET
+            obs.append((round(m.timestamp / 1e3 / dt) - 1, src, m.lat, m.lon))
+        elif mid == 42100 and comp == ids.COMPANION_COMPONENT:  # FLEET_ESTIMATE
+            k = round(m.time_usec / 1e6 / dt) - 1
+            n = int(m.dim)
+            x = np.array(m.x[:n])
+            P = np.zeros((n, n))
+            iu = np.triu_indices(n)
+            P[iu] = m.cov[: len(iu[0])]
+            P = P + np.triu(P, 1).T
+            if m.stage == FINAL_STAGE:
+                est[(k, m.uav_id)] = (x, P)
+                first_est.setdefault(m.uav_id, m.time_usec / 1e6)
+            messages[(k, m.uav_id, m.stage)] = NeighbourMessage(k, m.uav_id, m.stage, x, P)
+        elif mid == 42104:  # FLEET_DROP
+            drops.append((round(m.time_usec / 1e6 / dt) - 1, m.src, m.dst,
+                          getattr(m, "stage", 0)))
+        elif mid == 32 and comp == ids.AUTOPILOT_COMPONENT and src <= ids.MAX_UAV:
+            pos.append((round(m.time_boot_ms / 1e3 / dt) - 1, src, m.y, m.x))
+        elif mid == 84 and src <= ids.MAX_UAV:  # SET_POSITION_TARGET_LOCAL_NED
+            sps.append((round(m.time_boot_ms / 1e3 / dt) - 1, src, m.y, m.x))
+        elif mid == 42101:  # FLEET_VERDICT
+            verdicts.append((m.time_usec / 1e6, m.reporter, FaultKind(m.kind),
+                             VerdictState(m.state), m.subject, m.peer))
+        elif mid == 42103:  # FLEET_FAULT_LABEL
+            label_events.append((m.time_usec / 1e6, m))
+    if scenario is None:
+        raise RunLogError(f"{path}: no fleettrack run header found")
+    info = _header(chunks)
+    sc = scenario
+    home = Home(sc.home.lat_deg, sc.home.lon_deg, sc.home.alt_m)
+    K = max([*truth.keys(), *(k for k, _ in est.keys()), -1]) + 1
+    if K <= 0:
+        raise RunLogError(f"{path}: the run recorded no step")
+    N = sc.n_uavs
+    n_state = 2 * sc.model().order
+    t_s = sc.dt_s * np.arange(1, K + 1)
+    T = np.full((K, 4), np.nan)
+    for k, x in truth.items():
+        if 0 <= k < K:
+            T[k] = x
+    Z = np.full((K, N, 2), np.nan)
+    for k, u, lat, lon in obs:
+        if 0 <= k < K and 1 <= u <= N:
+            e, nn, _ = home.to_enu(lat / 1e7, lon / 1e7, sc.home.alt_m)
+            Z[k, u - 1] = (e, nn)
+    EX = np.full((K, N, n_state), np.nan)
+    EP = np.full((K, N, n_state, n_state), np.nan)
+    for (k, u), (x, P) in est.items():
+        if 0 <= k < K and 1 <= u <= N and x.shape[0] == n_state:
+            EX[k, u - 1] = x
+            EP[k, u - 1] = P
+    UP = np.full((K, N, 2), np.nan)
+    for k, u, e, nn in pos:
+        if 0 <= k < K and 1 <= u <= N:
+            UP[k, u - 1] = (e, nn)
+    SP = np.full((K, N, 2), np.nan)
+    for k, u, e, nn in sps:
+        if 0 <= k < K and 1 <= u <= N:
+            SP[k, u - 1] = (e, nn)
+    for k, src, dst, stage in drops:
+        m = messages.get((k, src, stage))
+        if m is not None:
+            m.dropped_for.add(dst)
+    return RunRecord(info, sc, home, t_s, T, Z, EX, EP, UP, SP, verdicts,
+                     _labels(label_events, sc, float(t_s[-1])),
+                     sorted(messages.values(), key=lambda m: (m.k, m.stage, m.src)),
+                     first_est, counters)
+
+
+def _labels(events: list[tuple[float, Any]], sc: Scenario, t_end: float) -> list[FaultLabel]:
+    from fleettrack.scenario.spec import FAULT_TYPES
+
+    starts: dict[tuple[int, int], tuple[float, Any]] = {}
+    labels = []
+    for t, m in events:
+        key = (m.fault_index, m.source)
+        if m.state == 1:
+            starts[key] = (t, m)
+        elif key in starts:
+            t0, m0 = starts.pop(key)
+            labels.append(_label(t0, t, m0, sc, FAULT_TYPES))
+    for t0, m0 in starts.values():
+        labels.append(_label(t0, math.inf, m0, sc, FAULT_TYPES))
+    return sorted(labels, key=lambda lb: (lb.onset_s, lb.index))
+
+
+def _label(t0: float, t1: float, m: Any, sc: Scenario, types: dict) -> FaultLabel:
+    detail = m.detail if isinstance(m.detail, str) else m.detail.decode("utf-8", "replace")
+    detail = detail.rstrip("\0")
+    ftype, _, rest = detail.partition(":")
+    if ftype not in types:
+        ftype = {1: "loc", 2: "cn", 3: "bias", 4: "intermittent"}.get(m.kind, "loc")
+    direction = "both"
+    if ftype == "cn":
+        uavs: tuple[int, ...] = (m.uav, m.peer)
+        direction = rest or "both"
+    elif rest:
+        uavs = tuple(int(u) for u in rest.split(",") if u)
+    else:
+        uavs = (m.uav,)
+    index = m.fault_index + (1000 if m.source == 2 else 0)
+    return FaultLabel(index, ftype, FaultKind(m.kind), uavs, t0, t1, direction)
+
+
+def score_run(run: RunRecord) -> dict:
+    sc = run.scenario
+    K, N = run.est_x.shape[0], sc.n_uavs
+    truth = run.truth[:, :2]
+    err = run.est_x[:, :, :2] - truth[:, None, :]
+    err2 = (err**2).sum(axis=-1)[:, None, :]  # (K, 1, N)
+    pvar = np.stack([run.est_P[:, :, 0, 0], run.est_P[:, :, 1, 1]], axis=-1)
+    nees = ((err**2) / pvar).sum(axis=-1)[:, None, :] / 2.0
+    meas = ((run.z - truth[:, None, :]) ** 2).sum(axis=-1)[:, None, :]
+    delivered = run.delivered
+    zs = np.nan_to_num(run.z).transpose(0, 2, 1)[:, :, None, :]  # (K, A, 1, N)
+    var = np.full((2, 1, N), sc.sensor.sigma_m**2)
+    has_truth = ~np.isnan(truth[:, 0])
+    truths = np.nan_to_num(truth)[:, :, None]
+    cerr2 = centralized_err2(sc, run.t_s, zs, delivered[:, None, :], truths, var)
+    cerr2[~has_truth] = np.nan
+    window = (run.t_s >= sc.score_from_s - 1e-9) & has_truth
+    out = metrics.score_tracking(err2, nees, meas, cerr2, window)
+    onsets = [(t, r, int(kd), p) for t, r, kd, st, _subj, p in run.verdicts
+              if st is VerdictState.DETECTED]
+    ons = metrics.Onsets(
+        np.zeros(len(onsets), dtype=np.int64),
+        np.array([o[0] for o in onsets], dtype=float),
+        np.array([o[1] for o in onsets], dtype=np.int64),
+        np.array([o[2] for o in onsets], dtype=np.int64),
+        np.array([o[3] for o in onsets], dtype=np.int64),
+    )
+    grace = metrics.grace_s(sc.dt_s, sc.fdi.loc_timeout_s, sc.fdi.cn_timeout_s, sc.fdi.window)
+    out["fdi"] = metrics.score_fdi(ons, run.labels, 1, N, K, grace)
+    # formation: distance of each autopilot from its true slot around the target
+    form = run.t_s >= FORMATION_FROM_S - 1e-9
+    for i, u in enumerate(out["uavs"]):
+        angle = 2.0 * math.pi * i / N
+        slot = truth + sc.radius_m * np.array([math.cos(angle), math.sin(angle)])
+        d = np.linalg.norm(run.uav_pos[:, i] - slot, axis=-1)
+        d = d[form & ~np.isnan(d)]
+        u["formation_median_m"] = float(np.median(d)) if d.size else None
+        u["formation_p95_m"] = float(np.percentile(d, 95)) if d.size else None
+        u["first_estimate_s"] = run.first_estimate_s.get(i + 1)
+        u["estimates_published"] = int(np.sum(~np.isnan(run.est_x[:, i, 0])))
+    out.update({
+        "scenario": sc.name,
+        "runs": 1,
+        "seed": run.info.get("seed"),
+        "run": run.info.get("run"),
+        "speed": run.info.get("speed"),
+        "steps": K,
+        "dt_s": sc.dt_s,
+        "score_window_s": [sc.score_from_s, float(run.t_s[-1])],
+        "joined": {str(k): v for k, v in sorted(run.first_estimate_s.items())},
+        "missing": [i for i in range(1, N + 1) if i not in run.first_estimate_s],
+        "tlog": run.counters.as_dict(),
+    })
+    neighbours = {i: ring_neighbours(i, N) for i in range(1, N + 1)}
+    out["links"] = {"neighbours": {str(k): list(v) for k, v in neighbours.items()}}
+    return out

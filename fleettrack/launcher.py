@@ -1,0 +1,198 @@
+"""Start a whole fleet as real processes on one machine, and stop it cleanly.
+
+Used by `fleettrack up` and by the integration tests: N companion processes
+first (they wait for the simulator), then the ground/target simulator. The
+simulator's ground-station output goes to the launcher, which reads the run's
+progress from it and passes every datagram on to the user's ground station.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from fleettrack.mavlink import codec as mc
+from fleettrack.mavlink import ids
+from fleettrack.ports import PortPlan
+
+
+@dataclass(frozen=True)
+class FleetSpec:
+    scenario: Path
+    n: int
+    out_dir: Path
+    speed: float = 10.0
+    duration_s: float | None = None
+    seed: int | None = None
+    run: int = 0
+    base_port: int = 15000
+    gcs: tuple[str, int] | None = ("127.0.0.1", 14550)
+    mqtt_url: str | None = None
+    fleet_name: str = "default"
+    signing_key: Path | None = None
+    lockstep: bool = True
+    target_from: str | None = None
+    target_sysid: int | None = None
+    extra_sim_args: tuple[str, ...] = ()
+    extra_companion_args: tuple[str, ...] = ()
+
+    def companion_args(self, uav: int) -> list[str]:
+        a = [sys.executable, "-m", "companion", "--id", str(uav), "--scenario", str(self.scenario),
+             "--base-port", str(self.base_port), "--stats", str(self.out_dir / f"uav{uav}-stats.json")]
+        if self.mqtt_url:
+            a += ["--mqtt", self.mqtt_url, "--fleet", self.fleet_name]
+        if self.signing_key:
+            a += ["--signing-key", str(self.signing_key)]
+        return a + list(self.extra_companion_args)
+
+    def sim_args(self, gcs_port: int) -> list[str]:
+        a = [sys.executable, "-m", "sim", "--scenario", str(self.scenario), "--speed",
+             str(self.speed), "--base-port", str(self.base_port), "--out", str(self.out_dir),
+             "--run", str(self.run), "--gcs", f"udp:127.0.0.1:{gcs_port}"]
+        if self.duration_s is not None:
+            a += ["--duration", str(self.duration_s)]
+        if self.seed is not None:
+            a += ["--seed", str(self.seed)]
+        if self.mqtt_url:
+            a += ["--mqtt", self.mqtt_url, "--fleet", self.fleet_name]
+        if self.signing_key:
+            a += ["--signing-key", str(self.signing_key)]
+        if not self.lockstep:
+            a.append("--no-lockstep")
+        if self.target_from:
+            a += ["--target-from", self.target_from]
+            if self.target_sysid is not None:
+                a += ["--target-sysid", str(self.target_sysid)]
+        return a + list(self.extra_sim_args)
+
+
+def free_base_port(n: int, start: int = 20000, stop: int = 60000) -> int:
+    """A base port whose whole plan (hub, autopilots, companions) is free on 127.0.0.1."""
+    for base in range(start + (os.getpid() % 200) * 100, stop, 100):
+        plan = PortPlan(base)
+        ports = [plan.hub] + [plan.autopilot(i) for i in range(1, n + 1)] + [
+            plan.companion(i) for i in range(1, n + 1)]
+        socks = []
+        try:
+            for p in ports:
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", p))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise OSError("no free UDP port range found")
+
+
+@dataclass
+class Fleet:
+    """A running fleet: its processes and the launcher's ground-station tap."""
+
+    spec: FleetSpec
+    companions: dict[int, subprocess.Popen] = field(default_factory=dict)
+    sim: subprocess.Popen | None = None
+    tap: socket.socket | None = None
+    sim_time_s: float = 0.0
+    _codec: mc.Codec = field(default_factory=lambda: mc.Codec(ids.GROUND_SYSTEM, 191))
+    _logs: list = field(default_factory=list)
+
+    def _popen(self, args: Sequence[str], log_name: str) -> subprocess.Popen:
+        log = open(self.spec.out_dir / log_name, "wb")  # noqa: SIM115 - closed in stop()
+        self._logs.append(log)
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[1])
+        env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+        return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env,
+                                start_new_session=True)
+
+    def start_companion(self, uav: int) -> subprocess.Popen:
+        p = self._popen(self.spec.companion_args(uav), f"uav{uav}.log")
+        self.companions[uav] = p
+        return p
+
+    def start(self, uavs: Sequence[int] | None = None, start_sim: bool = True) -> None:
+        self.spec.out_dir.mkdir(parents=True, exist_ok=True)
+        self.tap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.tap.bind(("127.0.0.1", 0))
+        self.tap.setblocking(False)
+        for i in uavs if uavs is not None else range(1, self.spec.n + 1):
+            self.start_companion(i)
+        if start_sim:
+            self.start_sim()
+
+    def start_sim(self) -> None:
+        assert self.tap is not None
+        self.sim = self._popen(self.spec.sim_args(self.tap.getsockname()[1]), "sim.log")
+
+    def poll_tap(self) -> None:
+        """Read the simulator's ground-station output: progress, and pass it on."""
+        if self.tap is None:
+            return
+        while True:
+            try:
+                data = self.tap.recv(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            if self.spec.gcs is not None:
+                try:
+                    self.tap.sendto(data, self.spec.gcs)
+                except OSError:
+                    pass
+            for m in self._codec.decode(data):
+                if m.get_type() == "GLOBAL_POSITION_INT" and m.get_srcSystem() == ids.TARGET_SYSTEM:
+                    self.sim_time_s = max(self.sim_time_s, m.time_boot_ms / 1000.0)
+
+    def wait(self, on_progress: Callable[[float], None] | None = None,
+             timeout_s: float | None = None) -> int:
+        """Wait for the simulator to finish its run; returns its exit code."""
+        assert self.sim is not None
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while self.sim.poll() is None:
+            self.poll_tap()
+            if on_progress is not None:
+                on_progress(self.sim_time_s)
+            if deadline is not None and time.monotonic() > deadline:
+                raise TimeoutError("the simulator did not finish in time")
+            time.sleep(0.05)
+        self.poll_tap()
+        return int(self.sim.returncode)
+
+    def kill_companion(self, uav: int, sig: int = signal.SIGKILL) -> None:
+        p = self.companions[uav]
+        p.send_signal(sig)
+        p.wait(timeout=5)
+
+    def stop(self, grace_s: float = 3.0) -> dict[str, int | None]:
+        """SIGTERM everything still running, SIGKILL what outlives the grace period."""
+        procs = {f"uav{i}": p for i, p in self.companions.items()}
+        if self.sim is not None:
+            procs["sim"] = self.sim
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        codes: dict[str, int | None] = {}
+        for name, p in procs.items():
+            try:
+                codes[name] = p.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                codes[name] = p.wait()
+        for log in self._logs:
+            log.close()
+        if self.tap is not None:
+            self.tap.close()
+            self.tap = None
+        return codes
