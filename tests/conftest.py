@@ -1,0 +1,104 @@
+"""Shared helpers for the core and evaluation tests: scenarios, a hand-driven follower scene."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fleettrack.core.follower import Follower, FollowerConfig, FusionConfig
+from fleettrack.core.models import ConstantVelocity
+from fleettrack.core.types import Estimate, Observation, Verdict
+from fleettrack.scenario import Scenario
+
+REPO = Path(__file__).resolve().parents[1]
+SCENARIO_DIR = REPO / "scenarios"
+SHIPPED_SCENARIOS = sorted(SCENARIO_DIR.glob("*.toml"))
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(20240611)
+
+
+def shortened(scenario: Scenario, duration_s: float) -> Scenario:
+    """The scenario cut to `duration_s`; faults starting in its last third start at half-time."""
+    half = duration_s / 2.0
+    faults = tuple(
+        dataclasses.replace(f, start_s=half) if f.start_s > 2.0 * duration_s / 3.0 else f
+        for f in scenario.faults
+    )
+    return dataclasses.replace(scenario, duration_s=duration_s,
+                               score_from_s=min(scenario.score_from_s, half), faults=faults)
+
+
+@dataclass
+class Scene:
+    """N followers on a ring driven by hand: the test decides observations and link cuts.
+
+    Each step: every follower begins the step with its observation, each fusion
+    stage's messages go to the ring neighbours unless the directed link
+    (src, dst) is cut, then the finals go round the same way.
+    """
+
+    followers: list[Follower]
+    verdicts: list[Verdict] = field(default_factory=list)
+    finals: list[list[Estimate]] = field(default_factory=list)
+
+    @property
+    def n(self) -> int:
+        return len(self.followers)
+
+    def step(self, t_s: float, observations: dict[int, Observation | None],
+             cut: Iterable[tuple[int, int]] = ()) -> list[Verdict]:
+        cut = set(cut)
+        new: list[Verdict] = []
+        messages: list[Estimate] = []
+        for f in self.followers:
+            start = f.begin_step(t_s, observations.get(f.config.uav))
+            new.extend(start.verdicts)
+            messages.append(start.message)
+
+        def deliver(msgs: list[Estimate]) -> None:
+            for f in self.followers:
+                for j in f.config.neighbours:
+                    if (j, f.config.uav) not in cut:
+                        f.receive(msgs[j - 1])
+
+        for _ in range(self.followers[0].config.fusion.rounds):
+            deliver(messages)
+            messages = [f.advance() for f in self.followers]
+        deliver(messages)
+        self.finals.append(messages)
+        self.verdicts.extend(new)
+        return new
+
+
+def make_scene(n: int = 3, rule: str = "icf", iterations: int = 3, q_a: float = 0.01,
+               dt_s: float = 0.1, x0: np.ndarray | None = None,
+               P0: np.ndarray | None = None) -> Scene:
+    model = ConstantVelocity(q_a)
+    x0 = np.array([0.0, 0.0, 8.0, 6.0]) if x0 is None else x0
+    P0 = np.diag([100.0, 100.0, 9.0, 9.0]) if P0 is None else P0
+    fusion = FusionConfig(rule=rule, iterations=iterations)  # type: ignore[arg-type]
+    followers = [
+        Follower(FollowerConfig(uav=i, n=n, model=model, dt_s=dt_s, fusion=fusion), x0, P0, 0.0)
+        for i in range(1, n + 1)
+    ]
+    return Scene(followers)
+
+
+def cv_truth(t_s: float) -> np.ndarray:
+    """The scenes' target: constant velocity (8, 6) m/s from the origin."""
+    return np.array([8.0 * t_s, 6.0 * t_s])
+
+
+def observe(rng: np.random.Generator, t_s: float, sigma_m: float = 3.0,
+            offset_m: tuple[float, float] = (0.0, 0.0),
+            truth: Callable[[float], np.ndarray] = cv_truth) -> Observation:
+    z = truth(t_s) + np.asarray(offset_m) + sigma_m * rng.standard_normal(2)
+    return Observation(t_s, (float(z[0]), float(z[1])), (sigma_m**2, sigma_m**2))

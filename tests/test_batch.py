@@ -1,0 +1,192 @@
+"""The vectorized engine against the per-follower reference core, on the same World."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+from filterpy.kalman import KalmanFilter
+
+from fleettrack.core import models
+from fleettrack.core.follower import FusionConfig, ring_neighbours
+from fleettrack.core.types import FaultKind, VerdictState
+from fleettrack.evaluation.batch import BatchResult, run_batch
+from fleettrack.evaluation.reference import RunResult, run_reference
+from fleettrack.evaluation.world import World, generate
+from fleettrack.scenario import Scenario, load_scenario
+from fleettrack.scenario.spec import FaultSpec
+from tests.conftest import SCENARIO_DIR, SHIPPED_SCENARIOS, shortened
+
+TOL = 1e-9
+RUNS = 2
+SEED = 4242
+
+
+def scenario(stem: str, duration_s: float = 30.0, **changes) -> Scenario:
+    sc = shortened(load_scenario(SCENARIO_DIR / f"{stem}.toml"), duration_s)
+    return dataclasses.replace(sc, **changes)
+
+
+def fault(type_: str, uavs: tuple[int, ...], start_s: float, **kw) -> FaultSpec:
+    return FaultSpec(type=type_, uavs=uavs, start_s=start_s, **kw)
+
+
+def flag_states(ref: RunResult, world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The reference's verdict events replayed into (K, N) LOC, (K, N, 2) CN, (K, N) SENSOR."""
+    sc = world.scenario
+    K, N = world.steps, sc.n_uavs
+    loc = np.zeros((K, N), dtype=bool)
+    cn = np.zeros((K, N, 2), dtype=bool)
+    sensor = np.zeros((K, N), dtype=bool)
+    changes: dict[int, list] = {}
+    for v in ref.verdicts:
+        k = int(round(v.t_s / sc.dt_s)) - 1
+        assert abs(world.t_s[k] - v.t_s) < 1e-9  # verdicts are stamped with step times
+        assert v.subject == v.reporter
+        changes.setdefault(k, []).append(v)
+    state_loc = np.zeros(N, dtype=bool)
+    state_cn = np.zeros((N, 2), dtype=bool)
+    state_sensor = np.zeros(N, dtype=bool)
+    for k in range(K):
+        for v in changes.get(k, []):
+            on = v.state is VerdictState.DETECTED
+            i = v.reporter - 1
+            if v.kind is FaultKind.LOC:
+                assert state_loc[i] != on
+                state_loc[i] = on
+            elif v.kind is FaultKind.CN:
+                side = ring_neighbours(v.reporter, N).index(v.peer)
+                assert state_cn[i, side] != on
+                state_cn[i, side] = on
+            else:
+                assert v.kind is FaultKind.SENSOR
+                assert state_sensor[i] != on
+                state_sensor[i] = on
+        loc[k], cn[k], sensor[k] = state_loc, state_cn, state_sensor
+    return loc, cn, sensor
+
+
+def centralized_err2(world: World, run: int) -> np.ndarray:
+    """A plain filterpy KF over every delivered observation (sequential updates)."""
+    sc = world.scenario
+    model = sc.model()
+    x0, P0 = sc.prior()
+    kf = KalmanFilter(dim_x=x0.size, dim_z=2)
+    kf.x, kf.P = x0.copy(), P0.copy()
+    kf.H = models.position_H(model.order)
+    kf.F, kf.Q = models.F(model, sc.dt_s), models.Q(model, sc.dt_s)
+    kf.B = np.eye(x0.size)
+    u = models.u(model, sc.dt_s)
+    out = np.empty(world.steps)
+    for k in range(world.steps):
+        kf.predict(u=u)
+        for i in range(sc.n_uavs):
+            if world.delivered[run, k, i]:
+                kf.update(world.z[run, k, i], R=np.diag(world.var_m2[i]))
+        e = kf.x[:2] - world.truth[run, k, :2]
+        out[k] = e @ e
+    return out
+
+
+def check_against_reference(sc: Scenario, runs: int = RUNS, seed: int = SEED) -> BatchResult:
+    world = generate(sc, runs, seed)
+    batch = run_batch(world, record=True)
+    assert batch.x is not None and batch.P is not None
+    for r in range(runs):
+        ref = run_reference(world, r)
+        np.testing.assert_allclose(batch.x[:, r], ref.x, rtol=TOL, atol=TOL)
+        np.testing.assert_allclose(batch.P[:, r], ref.P, rtol=TOL, atol=TOL)
+        loc, cn, sensor = flag_states(ref, world)
+        np.testing.assert_array_equal(batch.loc[:, r], loc)
+        np.testing.assert_array_equal(batch.cn[:, r], cn)
+        np.testing.assert_array_equal(batch.sensor[:, r], sensor)
+        # the scores the engine derives agree with the reference's estimates too
+        e = ref.x[:, :, :2] - world.truth[r][:, None, :2]
+        np.testing.assert_allclose(batch.err2[:, r], (e**2).sum(-1), rtol=1e-7, atol=1e-12)
+        nees = (e[..., 0] ** 2 / ref.P[..., 0, 0] + e[..., 1] ** 2 / ref.P[..., 1, 1]) / 2
+        np.testing.assert_allclose(batch.nees[:, r], nees, rtol=1e-7, atol=1e-12)
+        me = world.z[r] - world.truth[r][:, None, :2]
+        me2 = np.where(world.delivered[r], (me**2).sum(-1), np.nan)
+        np.testing.assert_allclose(batch.meas_err2[:, r], me2, rtol=1e-12)
+        np.testing.assert_allclose(batch.central_err2[:, r], centralized_err2(world, r),
+                                   rtol=1e-6, atol=1e-9)
+    return batch
+
+
+@pytest.mark.parametrize("path", SHIPPED_SCENARIOS, ids=lambda p: p.stem)
+def test_batch_equals_reference_on_shipped_scenarios(path: Path) -> None:
+    sc = shortened(load_scenario(path), 30.0)
+    batch = check_against_reference(sc)
+    if sc.faults:  # the comparison covered flags that actually came up
+        assert batch.loc.any() or batch.cn.any() or batch.sensor.any()
+
+
+VARIANTS = {
+    "paper-ci": lambda: scenario("paper", 20.0, fusion=FusionConfig(rule="ci")),
+    "paper-local": lambda: scenario("paper", 20.0, fusion=FusionConfig(rule="local")),
+    "paper-lti-ci": lambda: scenario("paper-lti", 20.0, fusion=FusionConfig(rule="ci")),
+    "paper-lti-local": lambda: scenario("paper-lti", 20.0, fusion=FusionConfig(rule="local")),
+    "icf-1-iteration": lambda: scenario("paper", 20.0, fusion=FusionConfig(iterations=1)),
+    "link-loss-icf": lambda: scenario(
+        "paper", 20.0, links=dataclasses.replace(load_scenario(SCENARIO_DIR / "paper.toml").links,
+                                                 loss_p=0.3)),
+    "link-loss-ci": lambda: scenario(
+        "nominal", 20.0, fusion=FusionConfig(rule="ci"),
+        links=dataclasses.replace(load_scenario(SCENARIO_DIR / "nominal.toml").links, loss_p=0.3)),
+    "drift-with-end": lambda: scenario(
+        "nominal", 20.0, faults=(fault("drift", (3,), 6.0, end_s=14.0, x_m=1.5, y_m=-1.0),)),
+    "bias-lti-with-end": lambda: scenario(
+        "paper-lti", 20.0, faults=(fault("bias", (2,), 6.0, end_s=12.0, x_m=10.0),)),
+    "sensor-zoo": lambda: scenario(
+        "nominal", 20.0, faults=(
+            fault("stuck", (4,), 8.0, end_s=12.0),
+            fault("noise", (6,), 5.0, factor=25.0),
+            fault("spike", (1,), 3.0, p=0.05, x_m=30.0),
+            fault("intermittent", (2, 7), 2.0, p=0.3, burst=True, p_enter=0.1, p_exit=0.3),
+            fault("cn", (8, 1), 4.0, end_s=9.0, direction="forward"),
+            fault("link_loss", (5,), 6.0, p=0.5),
+        )),
+}
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_batch_equals_reference_on_variants(name: str) -> None:
+    check_against_reference(VARIANTS[name]())
+
+
+def test_batch_detects_what_it_should_on_the_paper_case() -> None:
+    """Guard against a vacuous comparison: the flags the faults imply are raised."""
+    sc = scenario("paper", 30.0)
+    assert {f.start_s for f in sc.faults} == {20.0}
+    world = generate(sc, 1, SEED)
+    b = run_batch(world)
+    after = world.t_s >= 20.3 - 1e-9  # last heard at 19.9 s; 20.3 - 19.9 > 0.35 s
+    assert b.loc[after, 0, 4].all() and not b.loc[:, 0, :4].any()
+    # UAV-3's right neighbour is 4, UAV-4's left neighbour is 3
+    assert b.cn[after, 0, 2, 1].all() and b.cn[after, 0, 3, 0].all()
+    assert b.cn[:, 0].sum() == b.cn[after, 0, 2, 1].sum() + b.cn[after, 0, 3, 0].sum()
+
+
+def test_world_run_alone_equals_run_among_many() -> None:
+    sc = scenario("paper", 10.0, links=dataclasses.replace(
+        load_scenario(SCENARIO_DIR / "paper.toml").links, loss_p=0.2))
+    sc = dataclasses.replace(sc, faults=sc.faults + (
+        fault("intermittent", (1, 2), 1.0, p=0.4),
+        fault("intermittent", (6,), 2.0, burst=True, p_enter=0.2, p_exit=0.4),
+        fault("noise", (7,), 3.0, factor=4.0),
+        fault("spike", (8,), 1.0, p=0.1, x_m=5.0),
+        fault("link_loss", (2, 3), 0.0, p=0.3),
+    ))
+    many = generate(sc, 6, 99)
+    for r in (0, 3, 5):
+        alone = generate(sc, 1, 99, first_run=r)
+        for name in ("truth", "z", "delivered", "link_ok"):
+            np.testing.assert_array_equal(getattr(alone, name)[0], getattr(many, name)[r],
+                                          err_msg=name)
+        np.testing.assert_array_equal(alone.t_s, many.t_s)
+    # different runs and different seeds do differ
+    assert not np.array_equal(many.z[0], many.z[1])
+    assert not np.array_equal(generate(sc, 1, 100).z[0], many.z[0])
+    assert not many.delivered[:, :, 0].all() and not many.link_ok.all()

@@ -1,0 +1,160 @@
+"""Motion models against closed forms; the filter's steady state against the Riccati equation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.linalg import expm, solve_discrete_are
+
+from fleettrack.core import models
+from fleettrack.core.kalman import TrackFilter
+
+
+def van_loan(A: np.ndarray, Qc: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact discretisation of dx = A x dt + dw, E[dw dw'] = Qc dt (van Loan 1978)."""
+    n = A.shape[0]
+    M = np.zeros((2 * n, 2 * n))
+    M[:n, :n] = -A
+    M[:n, n:] = Qc
+    M[n:, n:] = A.T
+    G = expm(M * dt)
+    F = G[n:, n:].T
+    return F, F @ G[:n, n:]
+
+
+def cv_continuous(q_a: float) -> tuple[np.ndarray, np.ndarray]:
+    """Full 4-state continuous CV model, derivative-major [x, y, vx, vy]."""
+    A = np.zeros((4, 4))
+    A[0, 2] = A[1, 3] = 1.0
+    Qc = np.diag([0.0, 0.0, q_a, q_a])
+    return A, Qc
+
+
+@pytest.mark.parametrize("dt", [0.01, 0.1, 0.37, 1.0, 4.0])
+@pytest.mark.parametrize("q_a", [0.01, 0.5, 3.0])
+def test_cv_F_Q_equal_van_loan(dt: float, q_a: float) -> None:
+    model = models.ConstantVelocity(q_a)
+    F_ref, Q_ref = van_loan(*cv_continuous(q_a), dt)
+    np.testing.assert_allclose(models.F(model, dt), F_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(models.Q(model, dt), Q_ref, rtol=1e-9, atol=1e-15)
+    np.testing.assert_array_equal(models.u(model, dt), np.zeros(4))
+
+
+def test_cv_steps_compose() -> None:
+    """Two steps of the exact discretisation are one step of their sum."""
+    model = models.ConstantVelocity(0.2)
+    a, b = 0.13, 0.29
+    F_a, F_b = models.F(model, a), models.F(model, b)
+    np.testing.assert_allclose(F_b @ F_a, models.F(model, a + b), atol=1e-14)
+    Q_two = F_b @ models.Q(model, a) @ F_b.T + models.Q(model, b)
+    np.testing.assert_allclose(Q_two, models.Q(model, a + b), rtol=1e-12)
+
+
+def test_full_matrix_layout_is_derivative_major() -> None:
+    model = models.ConstantVelocity(1.0)
+    F = models.F(model, 0.5)
+    x = np.array([1.0, 2.0, 3.0, 4.0])  # x, y, vx, vy
+    np.testing.assert_allclose(F @ x, [1.0 + 1.5, 2.0 + 2.0, 3.0, 4.0])
+    H = models.position_H(2)
+    np.testing.assert_array_equal(H @ x, [1.0, 2.0])
+    np.testing.assert_array_equal(models.position_H(1), np.eye(2))
+
+
+def lti() -> models.PaperLTI:
+    return models.PaperLTI(gamma=0.001, b_mps=(8.0, 6.0), q_m2=0.01, dt0_s=0.1)
+
+
+def test_lti_nominal_step_is_the_paper() -> None:
+    m = lti()
+    np.testing.assert_array_equal(models.F(m, 0.1), (1 - 0.001) * np.eye(2))
+    np.testing.assert_array_equal(models.Q(m, 0.1), 0.01 * np.eye(2))
+    np.testing.assert_allclose(models.u(m, 0.1), [0.8, 0.6], rtol=1e-15)
+
+
+@pytest.mark.parametrize("n", [2, 3, 7, 10])
+def test_lti_fractional_steps_compose(n: int) -> None:
+    """n steps of dt0/n: F composes to (1 - gamma) exactly, Q and u scale with dt."""
+    m = lti()
+    dt = m.dt0_s / n
+    F_small = models.F(m, dt)
+    np.testing.assert_allclose(np.linalg.matrix_power(F_small, n), models.F(m, m.dt0_s),
+                               rtol=1e-13)
+    np.testing.assert_allclose(models.Q(m, dt) * n, models.Q(m, m.dt0_s), rtol=1e-13)
+    np.testing.assert_allclose(models.u(m, dt) * n, models.u(m, m.dt0_s), rtol=1e-13)
+    # the mean after n small steps matches one nominal step to O(gamma b dt0)
+    x0 = np.array([100.0, -50.0])
+    x = x0.copy()
+    for _ in range(n):
+        x = F_small @ x + models.u(m, dt)
+    one = models.F(m, m.dt0_s) @ x0 + models.u(m, m.dt0_s)
+    assert np.max(np.abs(x - one)) < 2 * m.gamma * 8.0 * m.dt0_s
+
+
+def test_lti_longer_step_composes() -> None:
+    m = lti()
+    F_big = models.F(m, 0.25)
+    np.testing.assert_allclose(F_big, (1 - 0.001) ** 2.5 * np.eye(2), rtol=1e-14)
+    np.testing.assert_allclose(models.F(m, 0.15) @ models.F(m, 0.1), F_big, rtol=1e-14)
+
+
+def test_velocity_of() -> None:
+    cv = models.ConstantVelocity(0.01)
+    assert models.velocity_of(cv, np.array([1.0, 2.0, 3.0, 4.0]), 0.1) == (3.0, 4.0)
+    m = lti()
+    vx, vy = models.velocity_of(m, np.array([0.0, 0.0]), 0.1)
+    assert vx == pytest.approx(8.0) and vy == pytest.approx(6.0)
+    vx, _ = models.velocity_of(m, np.array([1000.0, 0.0]), 0.1)
+    assert vx == pytest.approx(8.0 - 0.001 * 1000.0 / 0.1)
+
+
+@pytest.mark.parametrize(
+    "build",
+    [
+        lambda: models.ConstantVelocity(-1.0),
+        lambda: models.ConstantVelocity(float("nan")),
+        lambda: models.PaperLTI(0.0, (1.0, 1.0), 0.1, 0.1),
+        lambda: models.PaperLTI(1.0, (1.0, 1.0), 0.1, 0.1),
+        lambda: models.PaperLTI(0.1, (1.0, 1.0), -0.1, 0.1),
+        lambda: models.PaperLTI(0.1, (1.0, 1.0), 0.1, 0.0),
+    ],
+)
+def test_model_validation(build) -> None:
+    with pytest.raises(ValueError):
+        build()
+
+
+def steady_state(model: models.MotionModel, dt: float, r: float, steps: int,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Run a TrackFilter with an observation every step; return (prior P, posterior P)."""
+    n = 2 * model.order
+    f = TrackFilter(model, np.zeros(n), 100.0 * np.eye(n), 0.0)
+    R = r * np.eye(2)
+    prior = f.P
+    for k in range(1, steps + 1):
+        f.predict_to(k * dt)
+        prior = f.P.copy()
+        f.update(rng.normal(0.0, 10.0, 2), R)
+    return prior, f.P.copy()
+
+
+@pytest.mark.parametrize(
+    ("model", "steps"),
+    [
+        (models.ConstantVelocity(0.01), 6000),
+        (models.ConstantVelocity(1.0), 2000),
+        (models.PaperLTI(0.001, (8.0, 6.0), 0.01, 0.1), 2000),
+        (models.PaperLTI(0.2, (1.0, -1.0), 0.5, 0.1), 500),
+    ],
+    ids=["cv-slow", "cv-fast", "lti-paper", "lti-strong"],
+)
+def test_filter_steady_state_is_the_dare_solution(model, steps, rng) -> None:
+    dt, r = 0.1, 9.0
+    F, Q, H = models.F(model, dt), models.Q(model, dt), models.position_H(model.order)
+    R = r * np.eye(2)
+    # Filter Riccati equation = the control DARE on the transposed (dual) problem.
+    P_prior = solve_discrete_are(F.T, H.T, Q, R)
+    S = H @ P_prior @ H.T + R
+    P_post = P_prior - P_prior @ H.T @ np.linalg.solve(S, H @ P_prior)
+    prior, post = steady_state(model, dt, r, steps, rng)
+    np.testing.assert_allclose(prior, P_prior, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(post, P_post, rtol=1e-6, atol=1e-9)

@@ -1,0 +1,157 @@
+"""Monte Carlo figures with tolerances that fail if the scheme breaks; the CLI's JSON."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+
+from fleettrack import cli
+from fleettrack.core.follower import FusionConfig
+from fleettrack.evaluation.montecarlo import evaluate
+from fleettrack.scenario import Scenario, load_scenario
+from tests.conftest import SCENARIO_DIR
+
+RUNS = 20
+SEED = 7
+
+
+def load(stem: str, **changes) -> Scenario:
+    return dataclasses.replace(load_scenario(SCENARIO_DIR / f"{stem}.toml"), **changes)
+
+
+_cache: dict[tuple, dict] = {}
+
+
+def summary(stem: str, rule: str = "icf", runs: int = RUNS, seed: int = SEED) -> dict:
+    key = (stem, rule, runs, seed)
+    if key not in _cache:
+        _cache[key] = evaluate(load(stem, fusion=FusionConfig(rule=rule)), runs, seed)  # type: ignore[arg-type]
+    return _cache[key]
+
+
+def ratios(s: dict) -> dict[int, float]:
+    c = s["centralized"]["rmse_m"]
+    return {u["id"]: u["rmse_estimate_m"] / c for u in s["uavs"]}
+
+
+def fault_entry(s: dict, type_: str) -> dict:
+    (entry,) = [f for f in s["fdi"]["faults"] if f["type"] == type_]
+    return entry
+
+
+def test_nominal_is_near_centralized_and_consistent() -> None:
+    s = summary("nominal")
+    assert s["runs"] == RUNS and len(s["uavs"]) == 8
+    for uav, ratio in ratios(s).items():
+        assert 1.0 - 1e-6 < ratio < 1.08, f"UAV-{uav}: {ratio:.3f} x centralized"
+    for u in s["uavs"]:
+        assert 0.7 < u["nees"] < 1.3, f"UAV-{u['id']}: NEES {u['nees']:.2f}"
+        assert u["rmse_measurement_m"] == pytest.approx(4.243, rel=0.03)  # sigma 3 m, 2-D
+    assert 0.3 < s["centralized"]["rmse_m"] < 0.5
+    by_kind = s["fdi"]["false_alarms_by_kind_per_10k_steps"]
+    assert by_kind["LOC"] == 0.0 and by_kind["CN"] == 0.0
+    assert by_kind["SENSOR"] < 5.0  # DESIGN.md: about 2-4 onsets per 10,000 node-steps
+    assert s["fdi"]["faults"] == []
+
+
+@pytest.mark.parametrize("stem", ["paper", "paper-lti"])
+def test_paper_case_keeps_uav5_near_centralized(stem: str) -> None:
+    s = summary(stem)
+    r = ratios(s)
+    assert r[5] < 1.4, f"UAV-5 under LOC: {r[5]:.2f} x centralized"
+    assert max(r.values()) < 1.4
+    assert all(0.7 < u["nees"] < 1.5 for u in s["uavs"])
+    for type_ in ("loc", "cn"):
+        f = fault_entry(s, type_)
+        assert f["detected_fraction"] == 1.0
+        assert f["detected_within_1s_fraction"] == 1.0
+        assert f["median_delay_s"] <= 1.0
+        assert f["isolated_fraction"] == 1.0
+    assert fault_entry(s, "loc")["uav"] == 5
+    assert sorted(fault_entry(s, "cn")["uav"]) == [3, 4]
+    by_kind = s["fdi"]["false_alarms_by_kind_per_10k_steps"]
+    assert by_kind["LOC"] == 0.0 and by_kind["CN"] == 0.0
+
+
+def test_local_only_fails_the_paper_case() -> None:
+    """The bar above discriminates: without fusion UAV-5 predicts open loop."""
+    local = ratios(summary("paper", rule="local"))
+    fused = ratios(summary("paper"))
+    assert local[5] > 5.0, f"local UAV-5 only {local[5]:.2f} x centralized"
+    assert local[5] > 4.0 * fused[5]
+    assert min(local.values()) > 1.5  # one sensor each is far from eight
+
+
+def test_ci_is_consistent_and_keeps_uav5_tracking() -> None:
+    s = summary("paper", rule="ci")
+    r = ratios(s)
+    assert r[5] < 2.0
+    assert all(u["nees"] < 1.3 for u in s["uavs"])  # conservative, never overconfident
+
+
+def test_bias_is_detected_and_isolated_to_uav2() -> None:
+    s = summary("bias")
+    f = fault_entry(s, "bias")
+    assert f["uav"] == 2 and f["kind"] == "SENSOR" and f["onset_s"] == 30.0
+    assert f["detected_fraction"] == 1.0
+    assert f["detected_within_1s_fraction"] == 1.0
+    assert f["median_delay_s"] <= 0.6  # DESIGN.md: 0.3-0.4 s
+    assert f["isolated_fraction"] >= 0.95
+    assert f["after_isolation_ratio_to_fault_free"] < 1.12  # DESIGN.md: within 5-10 %
+    by_kind = s["fdi"]["false_alarms_by_kind_per_10k_steps"]
+    assert by_kind["SENSOR"] < 5.0 and by_kind["LOC"] == 0.0 and by_kind["CN"] == 0.0
+
+
+def test_evaluate_is_deterministic_for_a_seed() -> None:
+    sc = load("paper", duration_s=30.0)
+    a, b = evaluate(sc, 3, 11), evaluate(sc, 3, 11)
+    c = evaluate(sc, 3, 12)
+    a.pop("seconds"), b.pop("seconds"), c.pop("seconds")
+    assert a == b
+    assert a["uavs"] != c["uavs"]
+
+
+def test_cli_writes_the_json_summary(tmp_path: Path, capsys) -> None:
+    text = (SCENARIO_DIR / "paper.toml").read_text()
+    scenario = tmp_path / "short.toml"
+    scenario.write_text(text.replace("duration_s = 120.0", "duration_s = 30.0"))
+    out = tmp_path / "mc.json"
+    rc = cli.main(["montecarlo", "--scenario", str(scenario), "--runs", "4", "--seed", "3",
+                   "--json", str(out), "--quiet"])
+    assert rc == 0
+    data = json.loads(out.read_text())
+    assert data["scenario"] == "paper"
+    assert data["runs"] == 4 and data["seed"] == 3
+    assert [u["id"] for u in data["uavs"]] == list(range(1, 9))
+    for u in data["uavs"]:
+        for key in ("rmse_measurement_m", "rmse_estimate_m", "nees"):
+            assert key in u
+        assert isinstance(u["rmse_estimate_m"], float) and u["rmse_estimate_m"] > 0
+        assert isinstance(u["nees"], float) and u["nees"] > 0
+    # UAV-5 has no observation in the scored window (LOC from its start): null, not NaN
+    measured = {u["id"]: u["rmse_measurement_m"] for u in data["uavs"]}
+    assert measured.pop(5) is None
+    assert all(isinstance(v, float) and 3.5 < v < 5.0 for v in measured.values())
+    assert isinstance(data["centralized"]["rmse_m"], float)
+    fdi = data["fdi"]
+    assert isinstance(fdi["false_alarms_per_10k_steps"], float)
+    assert {(f["type"], json.dumps(f["uav"])) for f in fdi["faults"]} == {
+        ("cn", "[3, 4]"), ("loc", "5")}
+    for f in fdi["faults"]:
+        for key in ("uav", "type", "onset_s", "detected_fraction", "median_delay_s",
+                    "isolated_fraction"):
+            assert key in f
+        assert f["onset_s"] == 20.0 and f["detected_fraction"] == 1.0
+    assert "UAV" in capsys.readouterr().out  # the table went to stdout
+
+
+def test_cli_reports_a_bad_scenario(tmp_path: Path, capsys) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[sensor]\nsigma_m = -1\n")
+    rc = cli.main(["montecarlo", "--scenario", str(bad), "--runs", "2", "--quiet"])
+    assert rc == 2
+    assert "sensor.sigma_m" in capsys.readouterr().err
+    assert cli.main(["montecarlo", "--scenario", str(bad), "--runs", "0", "--quiet"]) == 2
