@@ -163,19 +163,9 @@ BAD = {
 }
 
 
-KNOWN_BUGS = {
-    "min samples above window": (
-        "spec.py:365 builds FdiConfig(window=4, min_samples=6) inside the Scenario(...) call, "
-        "whose __post_init__ (fdi.py:39) raises a bare ValueError first, so the field-naming "
-        "check at spec.py:379 is unreachable and the message does not name fdi.min_samples"
-    ),
-}
-
-
 @pytest.mark.parametrize(
     "case",
-    [pytest.param(c, marks=pytest.mark.xfail(strict=True, reason=KNOWN_BUGS[c]))
-     if c in KNOWN_BUGS else c for c in BAD],
+    list(BAD),
     ids=list(BAD),
 )
 def test_bad_files_name_the_field(case: str, tmp_path: Path) -> None:

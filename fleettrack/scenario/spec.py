@@ -345,6 +345,12 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         tlog_sysid=target.integer("tlog_sysid", 0, lo=0, hi=255) or None,
     )
     rule = fus.choice("rule", "icf", ("icf", "ci", "local"))
+    window = fdi.integer("window", 10, lo=1, hi=1000)
+    min_samples = fdi.integer("min_samples", min(5, window), lo=1, hi=1000)
+    if min_samples > window:
+        raise ScenarioError(
+            f"fdi.min_samples: must be <= fdi.window ({window}), got {min_samples}"
+        )
     scenario = Scenario(
         name=str(top.string("name", name)),
         description=str(top.string("description", "")),
@@ -366,8 +372,8 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
             loc_timeout_s=fdi.number("loc_timeout_s", 0.35, lo=0.0, lo_open=True),
             cn_timeout_s=fdi.number("cn_timeout_s", 0.35, lo=0.0, lo_open=True),
             alpha=fdi.number("alpha", 0.0001, lo=0.0, lo_open=True, hi=0.5),
-            window=fdi.integer("window", 10, lo=1, hi=1000),
-            min_samples=fdi.integer("min_samples", 5, lo=1, hi=1000),
+            window=window,
+            min_samples=min_samples,
         ),
         home=Home(
             lat_deg=home.number("lat_deg", 47.397742, lo=-90.0, hi=90.0),
@@ -376,11 +382,6 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         ),
         path=path,
     )
-    if scenario.fdi.min_samples > scenario.fdi.window:
-        raise ScenarioError(
-            f"fdi.min_samples: must be <= fdi.window ({scenario.fdi.window}), "
-            f"got {scenario.fdi.min_samples}"
-        )
     raw_faults = top._raw("faults")
     if raw_faults is None:
         raw_faults = []
