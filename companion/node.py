@@ -36,7 +36,9 @@ dialect = mc.dialect
 TYPE_MASK_POS_VEL = 64 | 128 | 256 | 1024 | 2048  # ignore accel, yaw, yaw rate
 MAV_FRAME_LOCAL_NED = 1
 GRACE_FRACTION = 0.3
-"""A fusion round waits at most this fraction of a tick period for a missing neighbour."""
+"""A fusion round waits this fraction of a tick period for a missing neighbour ..."""
+GRACE_MIN_S = 0.02
+"""... but never less than this: under load a late message is likelier than a lost one."""
 
 
 class _Socket(asyncio.DatagramProtocol):
@@ -185,6 +187,8 @@ class CompanionNode:
             elif name == "LOCAL_POSITION_NED":
                 if src == self.uav and comp == ids.AUTOPILOT_COMPONENT:
                     self._on_tick(msg.time_boot_ms / 1000.0, now)
+                else:
+                    self.counters["foreign"] += 1
             elif name == "FOLLOW_TARGET":
                 if src == self.uav and comp == ids.SENSOR_COMPONENT:
                     self._on_observation(mc.observation_from_follow_target, msg, now)
@@ -269,7 +273,8 @@ class CompanionNode:
         f = self.follower
         key = (f.t_s, f.stage)
         loop = asyncio.get_running_loop()
-        self._grace = loop.call_later(GRACE_FRACTION * self.tick_period_wall, self._on_grace, key)
+        grace = max(GRACE_FRACTION * self.tick_period_wall, GRACE_MIN_S)
+        self._grace = loop.call_later(grace, self._on_grace, key)
 
     def _on_grace(self, key: tuple[float, int]) -> None:
         f = self.follower

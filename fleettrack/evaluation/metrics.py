@@ -156,12 +156,16 @@ def _score_label(label: FaultLabel, onsets: Onsets, runs: int, n: int, grace: fl
     }
 
 
+def nanmean(a: np.ndarray, axis: int | tuple[int, ...] | None = None) -> np.ndarray:
+    """Mean over the samples present; NaN (without a warning) where there are none."""
+    present = np.sum(~np.isnan(a), axis=axis)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(present > 0, np.nansum(a, axis=axis) / np.maximum(present, 1), np.nan)
+
+
 def rmse(err2: np.ndarray, axis: int | tuple[int, ...] | None = None) -> np.ndarray:
     """Root of the mean over the samples present (NaN marks a missing one)."""
-    present = np.sum(~np.isnan(err2), axis=axis)
-    total = np.nansum(err2, axis=axis)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.sqrt(np.where(present > 0, total / np.maximum(present, 1), np.nan))
+    return np.sqrt(nanmean(err2, axis=axis))
 
 
 def score_tracking(err2: np.ndarray, nees: np.ndarray, meas_err2: np.ndarray,
@@ -171,27 +175,31 @@ def score_tracking(err2: np.ndarray, nees: np.ndarray, meas_err2: np.ndarray,
     n_uav = e.shape[-1]
     per_est = rmse(e, axis=(0, 1))
     per_meas = rmse(meas_err2[window], axis=(0, 1))
-    per_nees = np.nanmean(nees[window], axis=(0, 1))
+    per_nees = nanmean(nees[window], axis=(0, 1))
     central = float(rmse(central_err2[window]))
     uavs = [
         {
             "id": i + 1,
             "rmse_measurement_m": _finite_or_none(per_meas[i]),
-            "rmse_estimate_m": float(per_est[i]),
-            "nees": float(per_nees[i]),
-            "ratio_to_centralized": float(per_est[i] / central) if central > 0 else None,
+            "rmse_estimate_m": _finite_or_none(per_est[i]),
+            "nees": _finite_or_none(per_nees[i]),
+            "ratio_to_centralized": (float(per_est[i] / central)
+                                     if central > 0 and np.isfinite(per_est[i]) else None),
         }
         for i in range(n_uav)
     ]
-    mean_rmse = float(np.mean(per_est))
+    mean_rmse = float(np.nanmean(per_est)) if np.isfinite(per_est).any() else math.nan
     return {
         "uavs": uavs,
         "mean": {
             "rmse_estimate_m": mean_rmse,
             "rmse_measurement_m": _finite_or_none(np.nanmean(per_meas)),
-            "nees": float(np.mean(per_nees)),
+            "nees": _finite_or_none(float(np.nanmean(per_nees)) if np.isfinite(per_nees).any()
+                                    else math.nan),
             "ratio_to_centralized": mean_rmse / central if central > 0 else None,
-            "worst_ratio_to_centralized": float(per_est.max() / central) if central > 0 else None,
+            "worst_ratio_to_centralized": (float(np.nanmax(per_est) / central)
+                                           if central > 0 and np.isfinite(per_est).any()
+                                           else None),
         },
         "centralized": {"rmse_m": central},
     }

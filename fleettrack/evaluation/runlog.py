@@ -260,7 +260,9 @@ def score_run(run: RunRecord) -> dict:
     grace = metrics.grace_s(sc.dt_s, sc.fdi.loc_timeout_s, sc.fdi.cn_timeout_s, sc.fdi.window)
     out["fdi"] = metrics.score_fdi(ons, run.labels, 1, N, K, grace)
     # formation: distance of each autopilot from its true slot around the target
-    form = run.t_s >= FORMATION_FROM_S - 1e-9
+    # after 30 s (the goal's window); a short run is judged from its scored window on
+    form_from = FORMATION_FROM_S if run.t_s[-1] >= 2 * FORMATION_FROM_S else sc.score_from_s
+    form = run.t_s >= form_from - 1e-9
     for i, u in enumerate(out["uavs"]):
         angle = 2.0 * math.pi * i / N
         slot = truth + sc.radius_m * np.array([math.cos(angle), math.sin(angle)])
@@ -279,6 +281,7 @@ def score_run(run: RunRecord) -> dict:
         "steps": K,
         "dt_s": sc.dt_s,
         "score_window_s": [sc.score_from_s, float(run.t_s[-1])],
+        "formation_from_s": form_from,
         "joined": {str(k): v for k, v in sorted(run.first_estimate_s.items())},
         "missing": [i for i in range(1, N + 1) if i not in run.first_estimate_s],
         "tlog": run.counters.as_dict(),

@@ -1,0 +1,35 @@
+"""Shared by the fleet integration tests: fly a short real fleet and load its record."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fleettrack.evaluation.runlog import RunRecord, load_run, score_run
+from fleettrack.launcher import Fleet, FleetSpec, free_base_port
+from fleettrack.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "scenarios" / "paper.toml"
+
+
+def fleet_spec(out: Path, scenario: Path = PAPER, duration_s: float = 25.0, speed: float = 10.0,
+               **kw) -> FleetSpec:
+    sc = load_scenario(scenario)
+    return FleetSpec(scenario=scenario, n=sc.n_uavs, out_dir=out, speed=speed,
+                     duration_s=duration_s, base_port=free_base_port(sc.n_uavs), gcs=None,
+                     mqtt_url=None, **kw)
+
+
+def fly(spec: FleetSpec, timeout_s: float = 120.0) -> tuple[Fleet, dict[str, int | None]]:
+    fleet = Fleet(spec)
+    try:
+        fleet.start()
+        fleet.wait(timeout_s=timeout_s)
+    finally:
+        codes = fleet.stop()
+    return fleet, codes
+
+
+def record_and_score(out: Path) -> tuple[RunRecord, dict]:
+    run = load_run(out / "run.tlog")
+    return run, score_run(run)
