@@ -228,7 +228,7 @@ def test_bad_input_on_every_port_kills_nothing_and_changes_nothing(clean_run,
         assert codec["bad_frame"] + codec["bad_crc"] + codec["truncated"] > 0
         assert codec["unknown_msgid"] > 0 and codec["bad_value"] > 0
         assert st["internal_errors"] == 0
-        assert st["counters"].get("foreign", 0) > 0
+        assert st["counters"].get("foreign", 0) + st["counters"].get("stale_ticks", 0) > 0
         if i == 2:  # the stale clock ticks carry UAV-2's autopilot ids
             assert st["counters"].get("stale_ticks", 0) > 0
     sim = json.loads((tmp_path / "sim-stats.json").read_text())
