@@ -7,6 +7,20 @@ ticks the filter; neighbours' FLEET_ESTIMATE messages, routed by the link hub.
 Outputs: FLEET_ESTIMATE (each fusion round and the step's final estimate) and
 FLEET_VERDICT to the hub, SET_POSITION_TARGET_LOCAL_NED to the autopilot,
 HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER, component 191) to both.
+
+Process faults. A companion started (or restarted) while the run is under way
+starts its filter from the scenario prior predicted, step by step of the
+scenario's dt, to its first clock tick, and its timeout detectors from that
+tick, so a late start raises no LOC/CN alarm of its own and the fusion pulls it
+in within a few steps. When the clock stops (no tick for `SIM_LOST_S` wall
+seconds: the simulator died) the companion sends no new setpoint, so the
+autopilot holds the last one; it counts `sim_lost`, logs it and reports a
+FLEET_VERDICT kind PROCESS (and a STATUSTEXT) to the hub; the first tick after
+that counts `sim_resumed` and clears the verdict. A restarted simulator re-runs
+the scenario from t = 0: `CLOCK_RESET_TICKS` increasing ticks in a row more than
+`CLOCK_RESET_S` below the last one are a clock reset (`clock_resets`): the
+follower restarts from the prior and the autopilot is armed again. A lone stale
+or replayed tick is only counted (`stale_ticks`).
 """
 
 from __future__ import annotations
@@ -23,7 +37,8 @@ import numpy as np
 
 from companion.config import CompanionConfig
 from fleettrack.core.follower import Follower
-from fleettrack.core.types import Estimate, Observation, Verdict
+from fleettrack.core.kalman import predict_state
+from fleettrack.core.types import Estimate, FaultKind, Observation, Verdict, VerdictState
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.mavlink.geo import Home
@@ -39,6 +54,13 @@ GRACE_FRACTION = 0.3
 """A fusion round waits this fraction of a tick period for a missing neighbour ..."""
 GRACE_MIN_S = 0.02
 """... but never less than this: under load a late message is likelier than a lost one."""
+SIM_LOST_S = 1.5
+"""Wall seconds without a clock tick (once ticks have come) after which the simulator is lost."""
+WATCHDOG_PERIOD_S = 0.1
+CLOCK_RESET_S = 1.0
+"""A tick this far (simulation seconds) below the last one may be a restarted simulator ..."""
+CLOCK_RESET_TICKS = 3
+"""... when this many such ticks arrive in a row, increasing: then the follower is reset."""
 
 
 class _Socket(asyncio.DatagramProtocol):
@@ -64,8 +86,7 @@ class CompanionNode:
         self.uav = cfg.uav
         if cfg.uav > scenario.n_uavs:
             raise ValueError(f"--id {cfg.uav} is outside the scenario's fleet of {scenario.n_uavs}")
-        x0, P0 = scenario.prior()
-        self.follower = Follower(scenario.follower_config(cfg.uav), x0, P0, 0.0)
+        self.follower = self._new_follower(0.0)
         self.home = Home(scenario.home.lat_deg, scenario.home.lon_deg, scenario.home.alt_m)
         self.key = signing_key
         allowed = ids.fleet_systems(scenario.n_uavs) | {cfg.target_sysid, ids.GROUND_SYSTEM}
@@ -89,7 +110,28 @@ class CompanionNode:
         self._hub: tuple[str, int] | None = None
         self._autopilot: tuple[str, int] | None = None
         self._grace: asyncio.TimerHandle | None = None
+        self._reset_run: list[float] = []
+        self.sim_lost = False
         self.stop = asyncio.Event()
+
+    def _new_follower(self, t_first_s: float) -> Follower:
+        """A follower whose first tick is `t_first_s`: the prior predicted to one dt before it.
+
+        The prediction composes steps of the scenario's dt (one long step is not the same
+        for the paper's discrete model), so a late start sees what a follower that ran
+        from t = 0 without any input would have.
+        """
+        sc = self.sc
+        cfg = sc.follower_config(self.uav)
+        x, P = sc.prior()
+        steps = max(0, int((t_first_s + 1e-9) // sc.dt_s) - 1)
+        for _ in range(steps):
+            x, P = predict_state(cfg.model, x, P, sc.dt_s)
+        t0 = steps * sc.dt_s
+        if t0 > 0:
+            log.info("first clock tick at t=%.2f s: filter starts from the prior at %.2f s",
+                     t_first_s, t0)
+        return Follower(cfg, x, P, t0)
 
     # -- plumbing ---------------------------------------------------------------
 
@@ -131,6 +173,7 @@ class CompanionNode:
                 tasks = [
                     tg.create_task(self._heartbeat(), name="heartbeat"),
                     tg.create_task(self._arm(), name="arm"),
+                    tg.create_task(self._watchdog(), name="watchdog"),
                 ]
                 if self.telemetry is not None:
                     tasks.append(tg.create_task(self.telemetry.run(), name="telemetry"))
@@ -156,15 +199,44 @@ class CompanionNode:
         """GUIDED and armed, as a companion does with ArduPilot; retried until acknowledged."""
         wanted = ((dialect.MAV_CMD_DO_SET_MODE, 1.0, 4.0), (dialect.MAV_CMD_COMPONENT_ARM_DISARM,
                                                           1.0, 0.0))
-        for attempt in range(600):
+        attempt = 0
+        while True:  # acks are cleared when the simulator restarts: arm again then
             missing = [(c, p1, p2) for c, p1, p2 in wanted if c not in self.acked]
             if not missing:
-                return
+                attempt = 0
+                await asyncio.sleep(0.5)
+                continue
+            attempt += 1
             for cmd, p1, p2 in missing:
                 self._send(dialect.MAVLink_command_long_message(
                     self.uav, ids.AUTOPILOT_COMPONENT, cmd, min(attempt, 255), p1, p2,
                     0, 0, 0, 0, 0), self._autopilot)
             await asyncio.sleep(0.5)
+
+    async def _watchdog(self) -> None:
+        while True:
+            await asyncio.sleep(WATCHDOG_PERIOD_S)
+            self.check_clock(time.perf_counter())
+
+    def check_clock(self, now: float) -> None:
+        """Declare the simulator lost when its clock ticks stopped `SIM_LOST_S` ago."""
+        if self.sim_lost or self.last_tick_wall is None:
+            return
+        if now - self.last_tick_wall > SIM_LOST_S:
+            self.sim_lost = True
+            self.counters["sim_lost"] += 1
+            log.warning("simulator lost: no clock tick for %.1f s (last t=%.2f s); holding the "
+                        "last setpoint", now - self.last_tick_wall, self.last_tick_s)
+            self._process_verdict(VerdictState.DETECTED, self.follower.t_s)
+            self._status(f"uav{self.uav}: simulator lost, holding setpoint")
+
+    def _process_verdict(self, state: VerdictState, t_s: float) -> None:
+        self._on_verdict(Verdict(t_s, self.uav, FaultKind.PROCESS, state, self.uav,
+                                 peer=ids.GROUND_SYSTEM))
+
+    def _status(self, text: str) -> None:
+        self._send(dialect.MAVLink_statustext_message(
+            dialect.MAV_SEVERITY_WARNING, text.encode("ascii")[:50], 0, 0), self._hub)
 
     def _send_counters(self) -> None:
         c = self.codec.counters
@@ -230,9 +302,21 @@ class CompanionNode:
         self._pump()
 
     def _on_tick(self, t_s: float, now: float) -> None:
+        if self.sim_lost:
+            self.sim_lost = False
+            self.counters["sim_resumed"] += 1
+            log.warning("simulator back: clock tick t=%.2f s", t_s)
+            self._process_verdict(VerdictState.CLEARED, t_s)
         if t_s <= self.last_tick_s + 1e-9:
-            self.counters["stale_ticks"] += 1
-            return
+            if not self._clock_reset(t_s):
+                self.counters["stale_ticks"] += 1
+                return
+            self._reset(t_s)
+        else:
+            self._reset_run.clear()
+        if self.follower.counters.steps == 0 and t_s > 1.5 * self.sc.dt_s \
+                and self.follower.t_s == 0.0:
+            self.follower = self._new_follower(t_s)  # started late: join the run where it is
         if self.last_tick_wall is not None:
             period = now - self.last_tick_wall
             self.tick_period_wall += 0.2 * (min(period, 1.0) - self.tick_period_wall)
@@ -257,6 +341,34 @@ class CompanionNode:
             self._on_verdict(v)
         self._emit(start.message)
         self._pump()
+
+    def _clock_reset(self, t_s: float) -> bool:
+        """True once `CLOCK_RESET_TICKS` increasing ticks far below the last one came in a row."""
+        if t_s > self.last_tick_s - CLOCK_RESET_S:
+            self._reset_run.clear()
+            return False
+        run = self._reset_run
+        if run and t_s <= run[-1] + 1e-9:
+            run.clear()
+        run.append(t_s)
+        return len(run) >= CLOCK_RESET_TICKS
+
+    def _reset(self, t_s: float) -> None:
+        """The simulator restarted its run: start over from the prior, arm again."""
+        log.warning("clock went back from t=%.2f s to t=%.2f s: simulator restarted, "
+                    "filter reset", self.last_tick_s, t_s)
+        self.counters["clock_resets"] += 1
+        if self._grace is not None:
+            self._grace.cancel()
+            self._grace = None
+        self.follower = self._new_follower(t_s)
+        self.pending = None
+        self.step_obs_wall = None
+        self.last_tick_s = -1.0
+        self.last_tick_wall = None
+        self.acked.clear()
+        self._reset_run.clear()
+        self._status(f"uav{self.uav}: clock reset to {t_s:.1f} s, filter restarted")
 
     # -- the step ---------------------------------------------------------------
 

@@ -6,6 +6,22 @@ autopilot's telemetry (the companion's clock tick), and records the truth. Every
 follower-to-follower estimate passes through the hub socket, where the link
 emulator decides whether and when it reaches each neighbour. Everything sent
 and received is written to one tlog.
+
+What the tlog holds, exactly (sim-stats.json reconciles with it): every message
+the simulator sent on a follower link (sensors, autopilots, command acks) and
+the target's GLOBAL_POSITION_INT to the ground station, every record-only
+message (run header, fault labels and commands, link drops, the closing
+STATUSTEXT), and every message received and decoded on the hub and autopilot
+ports. For each message type, tlog count = sent - sent_unrecorded + received;
+`records` is the tlog's record count. `sent_unrecorded` holds the ground-station
+copies of the autopilots' HEARTBEAT/GLOBAL_POSITION_INT and the target's
+HEARTBEAT (telemetry for a GCS, not part of the run). Estimates the hub forwards
+are the received bytes passed on, not recorded again:
+forwarded = routed FLEET_ESTIMATEs x 2 neighbours - FLEET_DROP records, where
+routed = received FLEET_ESTIMATE - drops["foreign"]. On SIGTERM the run ends
+with a closing STATUSTEXT (id `RUN_END_STATUSTEXT_ID`) and the tlog is flushed
+and fsynced; on SIGKILL at most the unflushed last half second is lost and the
+file ends on a whole record.
 """
 
 from __future__ import annotations
@@ -39,6 +55,8 @@ dialect = mc.dialect
 
 RUN_INFO_STATUSTEXT_ID = 4242
 """STATUSTEXT id of the chunked JSON run header (scenario text, seed, run, speed)."""
+RUN_END_STATUSTEXT_ID = 4243
+"""STATUSTEXT id of the closing record: JSON {"end": "finished"|"stopped", "steps": N}."""
 
 LOCKSTEP_MISSES_TO_DROP = 3
 """A follower that misses this many step barriers in a row is no longer waited for."""
@@ -106,6 +124,7 @@ class Ground:
         self.forwarded = 0
         self.records = 0
         self.unrecordable = 0
+        self.sent_unrecorded: Counter[str] = Counter()
         self._hub: asyncio.DatagramTransport | None = None
         self._ap: dict[int, asyncio.DatagramTransport] = {}
         self._addr: dict[int, tuple[str, int]] = {}
@@ -141,6 +160,8 @@ class Ground:
         raw = codec.encode(msg, now_s=time.time() if self.key else None)
         if record:
             self._record(raw)
+        else:
+            self.sent_unrecorded[msg.get_type()] += 1
         self.sent[msg.get_type()] += 1
         tr = transport or self._hub
         if addr is not None and tr is not None:
@@ -471,6 +492,7 @@ class Ground:
             "joined_at_s": {str(k): v for k, v in sorted(self.joined.items())},
             "missing": [i for i in self._uavs() if i not in self.joined],
             "sent": dict(self.sent),
+            "sent_unrecorded": dict(self.sent_unrecorded),
             "received": dict(self.received),
             "forwarded": self.forwarded,
             "drops": dict(self.drops),
@@ -484,6 +506,10 @@ class Ground:
         }
 
     def _finish(self) -> None:
+        end = json.dumps({"end": "finished" if self.finished else "stopped",
+                          "steps": self.step + 1}, separators=(",", ":"))
+        self._record_only(dialect.MAVLink_statustext_message(
+            6, end.encode("ascii")[:50], RUN_END_STATUSTEXT_ID, 0))
         self.writer.close()
         out = self.cfg.out_dir / "sim-stats.json"
         out.write_text(json.dumps(self.stats(), indent=2) + "\n")
