@@ -1,0 +1,200 @@
+"""A real capture's position stream as the target's truth.
+
+`truth_from_tlog(path, scenario)` reads the GLOBAL_POSITION_INT stream of one
+system from a `.tlog` and puts it on the simulation clock, t_k = (k+1) dt, in
+the scenario's local ENU frame: the capture's first valid fix is the start of
+the path and sits at the scenario's `target.position_m`.
+
+Real autopilots send positions at 1-10 Hz with metre-level noise and the odd
+bad fix, while the simulation runs at 10 Hz and its CV model wants a velocity.
+So the fixes are cleaned (zero fixes and implausible jumps skipped, each
+counted in a warning) and a smoothing cubic spline (scipy's
+`make_smoothing_spline`) is fitted per axis; the velocity is the spline's
+derivative. The smoothing is set by a time scale `smooth_s`: wiggles much
+faster than it (fix noise, degE7 steps, small EKF resets) are flattened, motion
+slower than it is kept. Generalized cross-validation (`smooth_s=None`) tends to
+interpolate the noise of a 3 Hz stream and give metres-per-second jitter, so it
+is not the default. Where
+the run is longer than the capture, the target holds its last position (speed
+0) and a warning says so.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fleettrack.mavlink.geo import Home
+from fleettrack.scenario import Scenario
+from fleettrack.tlog.reader import is_zero_fix, iter_tlog
+
+log = logging.getLogger(__name__)
+
+DEFAULT_MAX_SPEED_MPS = 50.0
+"""A fix implying a faster move from the last accepted one is a jump, skipped."""
+
+MIN_SPLINE_FIXES = 5
+"""Below this many fixes the path is interpolated linearly (a spline needs more)."""
+
+DEFAULT_SMOOTH_S = 2.0
+"""Default smoothing time scale: the period at which the spline's response falls to one half."""
+
+_BOOT_CLOCK_RESET_S = 1.0
+"""time_boot_ms going back by more than this means the autopilot rebooted."""
+
+
+@dataclass(frozen=True, slots=True)
+class Fixes:
+    """The cleaned position stream of one system: seconds from its first fix, ENU metres."""
+
+    sysid: int
+    t_s: np.ndarray  # (M,) strictly increasing, t_s[0] == 0
+    east_m: np.ndarray  # (M,) relative to the first fix
+    north_m: np.ndarray
+    zero_fixes: int
+    jumps: int
+    origin_lat_deg: float
+    origin_lon_deg: float
+
+
+def read_fixes(path: str | Path, sysid: int | None = None,
+               max_speed_mps: float = DEFAULT_MAX_SPEED_MPS) -> Fixes:
+    """The GLOBAL_POSITION_INT fixes of one system (`sysid`, else the one with the most valid
+    fixes), cleaned: zero fixes, repeated timestamps and jumps faster than `max_speed_mps`
+    skipped. ValueError, naming the file, when there is no usable stream."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"{p}: no such capture file (target path from a tlog)")
+    if not max_speed_mps > 0:
+        raise ValueError(f"max_speed_mps must be > 0, got {max_speed_mps!r}")
+    # (sysid, compid) -> list of (record time s, boot time s, lat_e7, lon_e7, alt_mm)
+    streams: dict[tuple[int, int], list[tuple[float, float, int, int, int]]] = {}
+    zeros: Counter[tuple[int, int]] = Counter()
+    for rec in iter_tlog(p):
+        m = rec.msg
+        if m is None or rec.msgid != 33:  # GLOBAL_POSITION_INT
+            continue
+        key = (rec.sysid, rec.compid)
+        if sysid is not None and key[0] != sysid:
+            continue
+        if is_zero_fix(m):
+            zeros[key] += 1
+            continue
+        streams.setdefault(key, []).append(
+            (rec.t_s, m.time_boot_ms / 1000.0, int(m.lat), int(m.lon), int(m.alt)))
+    if not streams:
+        who = f"system {sysid}" if sysid is not None else "any system"
+        if zeros:
+            raise ValueError(
+                f"{p}: GLOBAL_POSITION_INT from {who} has only zero fixes (lat = lon = 0, "
+                f"{sum(zeros.values())} of them): no position to use as a target path")
+        raise ValueError(f"{p}: no GLOBAL_POSITION_INT from {who}: no position stream to use "
+                         "as a target path")
+    key = max(streams, key=lambda k: (len(streams[k]), -k[0], -k[1]))
+    rows = streams[key]
+    zero_count = zeros[key]
+    t = _stream_clock(rows)
+    lat0, lon0, alt0 = rows[0][2] / 1e7, rows[0][3] / 1e7, rows[0][4] / 1000.0
+    home = Home(lat0, lon0, alt0)
+    ts: list[float] = []
+    es: list[float] = []
+    ns: list[float] = []
+    jumps = 0
+    for ti, (_, _, lat, lon, alt) in zip(t, rows, strict=True):
+        e, n, _ = home.to_enu(lat / 1e7, lon / 1e7, alt / 1000.0)
+        if ts:
+            gap = ti - ts[-1]
+            if gap <= 1e-6:  # the same fix sent twice (or a clock step back): keep the first
+                continue
+            if math.hypot(e - es[-1], n - ns[-1]) / gap > max_speed_mps:
+                jumps += 1
+                continue
+        ts.append(ti)
+        es.append(e)
+        ns.append(n)
+    if zero_count:
+        log.warning("%s: skipped %d zero fixes (lat = lon = 0) of system %d", p, zero_count,
+                    key[0])
+    if jumps:
+        log.warning("%s: skipped %d fixes of system %d that jump faster than %g m/s", p, jumps,
+                    key[0], max_speed_mps)
+    t0 = ts[0]
+    return Fixes(key[0], np.array(ts) - t0, np.array(es), np.array(ns), zero_count, jumps,
+                 lat0, lon0)
+
+
+def _stream_clock(rows: list[tuple[float, float, int, int, int]]) -> list[float]:
+    """Per-fix time: the autopilot's boot clock (no recorder jitter) unless it resets, else
+    the recorder's timestamps."""
+    boot = [r[1] for r in rows]
+    if all(b1 > b0 - _BOOT_CLOCK_RESET_S for b0, b1 in zip(boot, boot[1:], strict=False)) and (
+            len(boot) < 2 or boot[-1] > boot[0]):
+        return boot
+    return [r[0] for r in rows]
+
+
+def _penalty(t: np.ndarray, smooth_s: float) -> float:
+    """The spline penalty lam for a time scale: sum (y - f)^2 + lam int f''^2 over fixes
+    spaced h apart acts like a filter with |H(w)| = 1 / (1 + lam h w^4), one half at
+    w = 2 pi / smooth_s."""
+    h = float(np.median(np.diff(t)))
+    w = 2.0 * math.pi / smooth_s
+    return 1.0 / (h * w**4)
+
+
+def _fit(t: np.ndarray, y: np.ndarray, smooth_s: float | None):
+    """A smoothing cubic spline y(t) (callable, with .derivative()); linear for few fixes."""
+    if t.size >= MIN_SPLINE_FIXES:
+        from scipy.interpolate import make_smoothing_spline
+
+        lam = None if smooth_s is None else _penalty(t, smooth_s)
+        return make_smoothing_spline(t, y, lam=lam)
+    from scipy.interpolate import make_interp_spline
+
+    return make_interp_spline(t, y, k=1)
+
+
+def truth_from_tlog(path: str | Path, scenario: Scenario, sysid: int | None = None, *,
+                    max_speed_mps: float = DEFAULT_MAX_SPEED_MPS,
+                    smooth_s: float | None = DEFAULT_SMOOTH_S) -> np.ndarray:
+    """Target truth (scenario.steps, 2 * order) from a capture's position stream.
+
+    CV: [x, y, vx, vy]; paper LTI: [x, y]. `smooth_s` is the smoothing time scale
+    (None: the spline's penalty chosen by generalized cross-validation). A relative
+    `path` is relative to the current directory.
+    """
+    if smooth_s is not None and not smooth_s > 0:
+        raise ValueError(f"smooth_s must be > 0 (or None), got {smooth_s!r}")
+    fx = read_fixes(path, sysid, max_speed_mps)
+    if fx.t_s.size < 2:
+        raise ValueError(f"{path}: system {fx.sysid} has a single usable fix: a target path "
+                         "needs at least two")
+    K, dt = scenario.steps, scenario.dt_s
+    tk = dt * np.arange(1, K + 1)
+    end = float(fx.t_s[-1])
+    held = tk > end
+    if held.any():
+        log.warning("%s: the capture covers %.1f s of the %.1f s run: the target holds its last "
+                    "position for the remaining %.1f s", path, end, K * dt, K * dt - end)
+    tq = np.minimum(tk, end)
+    x0, y0 = scenario.target.position_m
+    order = scenario.model().order
+    out = np.empty((K, 2 * order))
+    for axis, (y, origin) in enumerate(((fx.east_m, x0), (fx.north_m, y0))):
+        spline = _fit(fx.t_s, y, smooth_s)
+        # the path starts where the first fix is (the smoothed curve may not pass through it)
+        shift = origin - float(spline(0.0))
+        out[:, axis] = spline(tq) + shift
+        if order == 2:
+            v = spline.derivative()(tq)
+            v[held] = 0.0
+            out[:, 2 + axis] = v
+    return out
+
+
+__all__ = ["DEFAULT_MAX_SPEED_MPS", "DEFAULT_SMOOTH_S", "Fixes", "read_fixes", "truth_from_tlog"]

@@ -1,0 +1,66 @@
+"""`fleettrack report`: PNG figures and a self-contained HTML page from a real run."""
+
+from __future__ import annotations
+
+import base64
+import re
+from pathlib import Path
+
+import pytest
+
+from fleettrack.cli import main
+from fleettrack.launcher import Fleet, FleetSpec, free_base_port
+
+REPO = Path(__file__).resolve().parents[1]
+PAPER = REPO / "scenarios" / "paper.toml"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+FIGURES = ("topview.png", "trajectories.png", "errors.png", "fdi.png", "summary.png")
+
+pytestmark = pytest.mark.slow
+
+
+def fly_short_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The same shared 25 s run as tests/test_rerun.py (flown once per session)."""
+    out = tmp_path_factory.getbasetemp() / "short-fleet-run"
+    tlog = out / "run.tlog"
+    if tlog.exists():
+        return tlog
+    spec = FleetSpec(scenario=PAPER, n=8, out_dir=out, speed=10.0, duration_s=25.0,
+                     base_port=free_base_port(8), gcs=None, mqtt_url=None)
+    fleet = Fleet(spec)
+    try:
+        fleet.start()
+        code = fleet.wait(timeout_s=120.0)
+    finally:
+        fleet.stop()
+    assert code == 0, (out / "sim.log").read_text()
+    return tlog
+
+
+@pytest.fixture(scope="module")
+def report_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    tlog = fly_short_run(tmp_path_factory)
+    out = tmp_path_factory.mktemp("report")
+    assert main(["report", str(tlog.parent), "--out", str(out)]) == 0
+    return out
+
+
+def test_figures_are_valid_pngs(report_dir):
+    for name in FIGURES:
+        data = (report_dir / name).read_bytes()
+        assert data.startswith(PNG_MAGIC) and len(data) > 10_000, name
+
+
+def test_html_embeds_the_figures_and_the_tables(report_dir):
+    page = (report_dir / "report.html").read_text()
+    images = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)
+    assert len(images) == 4
+    assert all(base64.b64decode(img).startswith(PNG_MAGIC) for img in images)
+    for uav in range(1, 9):
+        assert re.search(rf"<tr><td>{uav}</td><td>", page), uav
+    assert "<td>mean</td>" in page and "loc" in page and "cn" in page
+    assert "src=\"http" not in page and "<link" not in page  # self-contained
+
+
+def test_missing_run(tmp_path):
+    assert main(["report", str(tmp_path / "nope")]) == 2

@@ -1,0 +1,119 @@
+"""`fleettrack rerun`: a real fleet's run fed back through fresh cores reproduces it exactly."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+
+from fleettrack.cli import main
+from fleettrack.core import fusion
+from fleettrack.launcher import Fleet, FleetSpec, free_base_port
+from fleettrack.scenario import load_scenario
+from tools.rerun import RerunError, read_recording, rerun
+
+REPO = Path(__file__).resolve().parents[1]
+PAPER = REPO / "scenarios" / "paper.toml"
+
+pytestmark = pytest.mark.slow
+
+
+def fly_short_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 25 s paper.toml run of the real fleet (8 companions + simulator, lockstep, x10),
+    flown once per test session and shared by the modules that need one."""
+    out = tmp_path_factory.getbasetemp() / "short-fleet-run"
+    tlog = out / "run.tlog"
+    if tlog.exists():
+        return tlog
+    spec = FleetSpec(scenario=PAPER, n=8, out_dir=out, speed=10.0, duration_s=25.0,
+                     base_port=free_base_port(8), gcs=None, mqtt_url=None)
+    fleet = Fleet(spec)
+    try:
+        fleet.start()
+        code = fleet.wait(timeout_s=120.0)
+    finally:
+        fleet.stop()
+    assert code == 0, (out / "sim.log").read_text()
+    assert tlog.exists()
+    return tlog
+
+
+@pytest.fixture(scope="module")
+def run_tlog(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return fly_short_run(tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def recording(run_tlog: Path):
+    return read_recording(run_tlog)
+
+
+@pytest.fixture(scope="module")
+def baseline(run_tlog: Path, recording):
+    return rerun(run_tlog, recording=recording)
+
+
+def test_unchanged_core_reproduces_every_estimate(baseline):
+    assert len(baseline.followers) == 8
+    for f in baseline.followers:
+        assert f.verdict == "identical to 1e-09", (f.uav, f.why)
+        assert f.finals_compared >= 240 and f.steps_differing == 0
+        assert f.max_abs_x <= 1e-9 and f.max_abs_P <= 1e-9 and f.max_abs_stage <= 1e-9
+        # every round the rerun found cut, the live companion counted as timed out or cut
+        assert f.live_rounds_timed_out is not None
+        assert f.rounds_cut_live <= f.live_rounds_timed_out + f.live_rounds_cut
+    assert baseline.identical
+
+
+def test_strict_rerun_explains_what_differs(run_tlog, recording, baseline):
+    strict = rerun(run_tlog, strict=True, recording=recording)
+    for f, b in zip(strict.followers, baseline.followers, strict=True):
+        if b.rounds_cut_live == 0:
+            assert f.verdict.startswith("identical")
+        else:
+            assert f.verdict == "differs" and f.first_diff_step is not None
+
+
+def test_perturbed_consensus_is_reported(run_tlog, recording, monkeypatch):
+    original = fusion.consensus_iteration
+
+    def slower(v, V, neighbours, epsilon=fusion.CONSENSUS_RATE):
+        return original(v, V, neighbours, epsilon=0.3)
+
+    monkeypatch.setattr(fusion, "consensus_iteration", slower)
+    result = rerun(run_tlog, uavs=(1, 4, 5), recording=recording)  # 4: CN, 5: LOC
+    assert not result.identical
+    for f in result.followers:
+        assert f.verdict == "differs"
+        assert f.first_diff_step is not None and f.first_diff_step <= 1
+        assert f.max_abs_x > 1e-6
+
+
+def test_a_different_scenario_is_reported(run_tlog, recording):
+    sc = load_scenario(PAPER)
+    other = dataclasses.replace(sc, fusion=dataclasses.replace(sc.fusion, iterations=2))
+    result = rerun(run_tlog, scenario=other, uavs=(2, 6), recording=recording)
+    assert all(f.verdict == "differs" for f in result.followers)
+
+
+def test_cli(run_tlog, tmp_path):
+    out = tmp_path / "rerun.json"
+    assert main(["rerun", str(run_tlog.parent), "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["identical"] and len(data["followers"]) == 8
+    assert main(["rerun", str(tmp_path / "nope.tlog")]) == 2
+
+
+def test_not_a_run(tmp_path):
+    from pymavlink.dialects.v20 import common
+
+    from fleettrack.tlog.writer import TlogWriter
+
+    mav = common.MAVLink(None, srcSystem=1, srcComponent=1)
+    path = tmp_path / "x.tlog"
+    with TlogWriter(path) as w:
+        w.write(1, bytes(mav.heartbeat_encode(2, 3, 0, 0, 4).pack(mav)))
+    with pytest.raises(RerunError, match="not a fleettrack run"):
+        rerun(path)

@@ -1,0 +1,418 @@
+"""`fleettrack rerun RUN.tlog`: feed a recorded run back through fresh cores and diff.
+
+The run's tlog holds every observation delivered to each follower, every
+FLEET_ESTIMATE each follower sent (all fusion stages) and, for each, the
+destinations the link emulator dropped it for. A fresh `Follower` per UAV,
+configured from the recorded scenario, is driven exactly as the live companion
+drove its core: on each autopilot tick `begin_step` with that tick's
+observation, then per fusion stage the neighbours' messages that were delivered
+to it and `advance`, then the neighbours' finals. Each message the new core
+produces is compared with the one the live core sent.
+
+A live round may have been cut short: the companion's grace timer (a fraction
+of a tick period of wall-clock time) or the next tick advances without a
+neighbour message that was delivered a little later and then arrived stale. The
+tlog does not say which rounds were cut, but the next message the live core
+sent does: when the new core's output differs from it, the rerun tries the same
+round without each late-arriving candidate and keeps the variant that
+reproduces the recorded message exactly. Such rounds are counted ("rounds cut
+live"), to compare with the companions' own `rounds_timed_out`/`rounds_cut`
+counters. A round that no variant reproduces is a real difference and is
+reported as one, with its first step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import json
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+DIALECT = "fleettrack.mavlink.generated.fleettrack"
+RUN_INFO_STATUSTEXT_ID = 4242
+MSG_STATUSTEXT = 253
+MSG_LOCAL_POSITION_NED = 32
+MSG_FOLLOW_TARGET = 144
+MSG_FLEET_ESTIMATE = 42100
+MSG_FLEET_DROP = 42104
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("tlog", metavar="RUN.tlog", help="the run's tlog (or its run directory)")
+    parser.add_argument("--json", metavar="PATH", help="write the per-follower figures as JSON")
+    parser.add_argument("--tolerance", type=float, default=1e-9,
+                        help="largest |new - recorded| counted as identical (default 1e-9)")
+    parser.add_argument("--scenario", metavar="FILE",
+                        help="configure the cores from this scenario instead of the recorded one")
+    parser.add_argument("--strict", action="store_true",
+                        help="use every delivered message; do not reconstruct cut rounds")
+
+
+# -- what the tlog says -------------------------------------------------------------
+
+
+class RerunError(ValueError):
+    """The tlog is not a fleettrack run, or lacks what a rerun needs."""
+
+
+@dataclass
+class Recording:
+    """The inputs and outputs of every follower's core, keyed by integer microseconds."""
+
+    info: dict
+    scenario: Any
+    ticks: dict[int, list[int]]  # uav -> tick times (ms), ascending
+    observations: dict[tuple[int, int], Any]  # (uav, t_ms) -> FOLLOW_TARGET message
+    estimates: dict[tuple[int, int, int], Any]  # (uav, t_us, stage) -> Estimate
+    dropped: set[tuple[int, int, int, int]]  # (src, dst, t_us, stage)
+
+
+def read_recording(path: str | Path, scenario: Any = None) -> Recording:
+    from fleettrack.mavlink import codec as mc
+    from fleettrack.mavlink import ids
+    from fleettrack.scenario import parse_scenario
+    from fleettrack.tlog.reader import iter_tlog
+
+    chunks: dict[int, bytes] = {}
+    ticks: dict[int, list[int]] = {}
+    observations: dict[tuple[int, int], Any] = {}
+    estimates: dict[tuple[int, int, int], Any] = {}
+    dropped: set[tuple[int, int, int, int]] = set()
+    for rec in iter_tlog(path, dialect=DIALECT):
+        m = rec.msg
+        if m is None:
+            continue
+        mid, src, comp = rec.msgid, rec.sysid, rec.compid
+        if mid == MSG_FLEET_ESTIMATE:
+            if comp == ids.COMPANION_COMPONENT and m.uav_id == src:
+                try:
+                    est = mc.estimate_from_msg(m)
+                except ValueError:
+                    continue
+                estimates[(src, int(m.time_usec), int(m.stage))] = est
+        elif mid == MSG_FLEET_DROP:
+            dropped.add((int(m.src), int(m.dst), int(m.time_usec), int(getattr(m, "stage", 0))))
+        elif mid == MSG_LOCAL_POSITION_NED:
+            if comp == ids.AUTOPILOT_COMPONENT and 1 <= src <= ids.MAX_UAV:
+                ticks.setdefault(src, []).append(int(m.time_boot_ms))
+        elif mid == MSG_FOLLOW_TARGET:
+            if comp == ids.SENSOR_COMPONENT and 1 <= src <= ids.MAX_UAV:
+                observations[(src, int(m.timestamp))] = m
+        elif (mid == MSG_STATUSTEXT and src == ids.GROUND_SYSTEM
+              and getattr(m, "id", 0) == RUN_INFO_STATUSTEXT_ID):
+            text = m.text if isinstance(m.text, bytes) else str(m.text).encode()
+            chunks[m.chunk_seq] = text.rstrip(b"\0")
+    if not chunks:
+        raise RerunError(f"{path}: no fleettrack run header (STATUSTEXT id "
+                         f"{RUN_INFO_STATUSTEXT_ID}): not a fleettrack run tlog")
+    try:
+        info = json.loads(b"".join(chunks[i] for i in sorted(chunks)).decode("utf-8", "replace"))
+    except json.JSONDecodeError as exc:
+        raise RerunError(f"{path}: the run header is not valid JSON ({exc})") from None
+    if scenario is None:
+        try:
+            scenario = parse_scenario(tomllib.loads(info["scenario_toml"]),
+                                      name=info.get("scenario", "run"))
+        except (KeyError, tomllib.TOMLDecodeError, ValueError) as exc:
+            raise RerunError(f"{path}: the run header holds no usable scenario: {exc}") from None
+    if not estimates:
+        raise RerunError(f"{path}: the run recorded no FLEET_ESTIMATE: nothing to compare")
+    for t in ticks.values():
+        t.sort()
+    return Recording(info, scenario, ticks, observations, estimates, dropped)
+
+
+# -- the rerun ----------------------------------------------------------------------
+
+
+@dataclass
+class FollowerDiff:
+    uav: int
+    steps: int = 0
+    finals_compared: int = 0
+    finals_missing: int = 0  # steps the live core published nothing for (recorded)
+    messages_compared: int = 0
+    max_abs_x: float = 0.0
+    max_abs_P: float = 0.0
+    max_abs_stage: float = 0.0  # over the intermediate (consensus) messages
+    first_diff_step: int | None = None
+    first_diff_t_s: float | None = None
+    steps_differing: int = 0
+    rounds_cut_live: int = 0
+    rounds_unverified: int = 0
+    live_rounds_timed_out: int | None = None
+    live_rounds_cut: int | None = None
+    verdict: str = ""
+    why: str = ""
+
+
+@dataclass
+class RerunResult:
+    path: str
+    tolerance: float
+    steps: int
+    followers: list[FollowerDiff] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def identical(self) -> bool:
+        return all(f.verdict.startswith("identical") for f in self.followers)
+
+    def as_dict(self) -> dict:
+        return {"tlog": self.path, "tolerance": self.tolerance, "steps": self.steps,
+                "identical": self.identical, "seconds": self.seconds,
+                "followers": [asdict(f) for f in self.followers]}
+
+
+def _max_diff(a: Any, b: Any) -> tuple[float, float]:
+    if a.x.shape != b.x.shape:
+        return math.inf, math.inf
+    return float(np.max(np.abs(a.x - b.x))), float(np.max(np.abs(a.P - b.P)))
+
+
+class _RoundCheckpoint:
+    """What one `Follower.advance()` changes, saved so the round can be tried again.
+
+    advance() pops the round's inbox, replaces v/V and the stage, and on the last
+    round sets the filter state and the published estimate; nothing else. This
+    reaches into the follower's private round state, which the live shell never
+    needs: keep it in step with fleettrack/core/follower.py.
+    """
+
+    def __init__(self, f: Any):
+        rnd = f._round
+        self.f = f
+        self.rnd = rnd
+        self.stage, self.v, self.V, self.own = rnd.stage, rnd.v, rnd.V, rnd.own
+        self.inbox = {s: dict(d) for s, d in rnd.inbox.items()}
+        self.x, self.P, self.final = f.filter.kf.x, f.filter.kf.P, f.final
+
+    def restore(self, keep: tuple[int, ...]) -> None:
+        """Back to before the advance, with only `keep`'s messages in this round's inbox."""
+        rnd, f = self.rnd, self.f
+        rnd.stage, rnd.v, rnd.V, rnd.own = self.stage, self.v, self.V, self.own
+        rnd.inbox = {s: dict(d) for s, d in self.inbox.items()}
+        got = rnd.inbox.get(self.stage, {})
+        rnd.inbox[self.stage] = {j: e for j, e in got.items() if j in keep}
+        f.filter.kf.x, f.filter.kf.P, f.final = self.x, self.P, self.final
+        f._round = rnd
+
+
+def _variants(senders: tuple[int, ...]) -> list[tuple[int, ...]]:
+    """Proper subsets of the delivered senders, largest first: who the live round may have used."""
+    return [c for r in range(len(senders) - 1, -1, -1) for c in itertools.combinations(senders, r)]
+
+
+def rerun_follower(rec: Recording, uav: int, tolerance: float, strict: bool = False
+                   ) -> FollowerDiff:
+    from fleettrack.core.follower import Follower, ring_neighbours
+    from fleettrack.core.types import FINAL_STAGE
+    from fleettrack.mavlink import codec as mc
+    from fleettrack.mavlink.geo import Home
+
+    sc = rec.scenario
+    home = Home(sc.home.lat_deg, sc.home.lon_deg, sc.home.alt_m)
+    x0, P0 = sc.prior()
+    f = Follower(sc.follower_config(uav), x0, P0, 0.0)
+    neighbours = ring_neighbours(uav, sc.n_uavs)
+    d = FollowerDiff(uav)
+    mine = sorted({t_us for (u, t_us, _s) in rec.estimates if u == uav})
+    if not mine:
+        d.verdict, d.why = "differs", "the live core published nothing"
+        return d
+    first_ms = mine[0] // 1000
+    ticks = [t for t in rec.ticks.get(uav, []) if t >= first_ms]
+
+    def recorded(t_us: int, stage: int) -> Any:
+        return rec.estimates.get((uav, t_us, stage))
+
+    def delivered(t_us: int, stage: int) -> list[Any]:
+        out = []
+        for j in neighbours:
+            e = rec.estimates.get((j, t_us, stage))
+            if e is not None and (j, uav, t_us, stage) not in rec.dropped:
+                out.append(e)
+        return out
+
+    def note_diff(k: int, t_s: float) -> None:
+        if d.first_diff_step is None:
+            d.first_diff_step, d.first_diff_t_s = k, t_s
+
+    for t_ms in ticks:
+        t_s = t_ms / 1000.0
+        if f.counters.steps > 0 and t_s <= f.t_s:
+            continue
+        t_us = t_ms * 1000
+        k = round(t_s / sc.dt_s) - 1
+        msg = rec.observations.get((uav, t_ms))
+        obs = None
+        if msg is not None:
+            try:
+                obs = mc.observation_from_follow_target(msg, home)
+            except ValueError:
+                obs = None
+        start = f.begin_step(t_s, obs)
+        d.steps += 1
+        step_bad = False
+        out = start.message
+        ref = recorded(t_us, out.stage)
+        if ref is not None and out.stage != FINAL_STAGE:
+            dx, dP = _max_diff(out, ref)
+            d.messages_compared += 1
+            d.max_abs_stage = max(d.max_abs_stage, dx, dP)
+            step_bad |= max(dx, dP) > tolerance
+        while f.in_step:
+            stage = f.stage
+            got = delivered(t_us, stage)
+            for e in got:
+                f.receive(e)
+            ckpt = _RoundCheckpoint(f)
+            out = f.advance()
+            ref = recorded(t_us, out.stage)
+            if ref is None:
+                d.rounds_unverified += 1
+                continue
+            dx, dP = _max_diff(out, ref)
+            if max(dx, dP) > tolerance and got and not strict:
+                for keep in _variants(tuple(e.uav for e in got)):
+                    ckpt.restore(keep)
+                    trial = f.advance()
+                    tx, tP = _max_diff(trial, ref)
+                    if max(tx, tP) <= tolerance:
+                        out, dx, dP = trial, tx, tP
+                        d.rounds_cut_live += 1
+                        break
+                else:  # no variant reproduces it: keep the one with every delivered message
+                    ckpt.restore(tuple(e.uav for e in got))
+                    out = f.advance()
+            if out.stage != FINAL_STAGE:
+                d.messages_compared += 1
+                d.max_abs_stage = max(d.max_abs_stage, dx, dP)
+                step_bad |= max(dx, dP) > tolerance
+        final = f.final
+        ref = recorded(t_us, FINAL_STAGE)
+        if ref is None:
+            d.finals_missing += 1
+        elif final is not None:
+            dx, dP = _max_diff(final, ref)
+            d.finals_compared += 1
+            d.max_abs_x = max(d.max_abs_x, dx)
+            d.max_abs_P = max(d.max_abs_P, dP)
+            step_bad |= max(dx, dP) > tolerance
+        if step_bad:
+            d.steps_differing += 1
+            note_diff(k, t_s)
+        for e in delivered(t_us, FINAL_STAGE):
+            f.receive(e)
+    if d.finals_compared == 0:
+        d.verdict, d.why = "differs", "no recorded final estimate to compare"
+    elif d.steps_differing:
+        d.verdict = "differs"
+        d.why = (f"{d.steps_differing} step(s) differ from step {d.first_diff_step} "
+                 f"(t = {d.first_diff_t_s:g} s): no choice of the delivered neighbour "
+                 "messages reproduces the recorded estimates")
+    else:
+        d.verdict = f"identical to {tolerance:g}"
+        if d.rounds_cut_live:
+            d.why = (f"{d.rounds_cut_live} round(s) reproduced as cut live (a delivered "
+                     "neighbour message arrived after the round closed)")
+    return d
+
+
+def _live_counters(tlog: Path, diff: FollowerDiff) -> None:
+    stats = tlog.parent / f"uav{diff.uav}-stats.json"
+    try:
+        counters = json.loads(stats.read_text()).get("counters", {})
+    except (OSError, ValueError):
+        return
+    diff.live_rounds_timed_out = int(counters.get("rounds_timed_out", 0))
+    diff.live_rounds_cut = int(counters.get("rounds_cut", 0))
+
+
+def rerun(path: str | Path, scenario: Any = None, tolerance: float = 1e-9,
+          strict: bool = False, uavs: tuple[int, ...] | None = None,
+          recording: Recording | None = None) -> RerunResult:
+    """Rerun the followers (`uavs`, default all) of a recorded run; per follower, how far the
+    new core is off. Pass `recording` (from `read_recording`) to skip reading the tlog."""
+    import time
+
+    started = time.perf_counter()
+    p = Path(path)
+    rec = recording if recording is not None else read_recording(p, scenario)
+    if recording is not None and scenario is not None:
+        rec = dataclasses.replace(rec, scenario=scenario)
+    result = RerunResult(str(p), tolerance, max((len(t) for t in rec.ticks.values()), default=0))
+    for uav in uavs or range(1, rec.scenario.n_uavs + 1):
+        diff = rerun_follower(rec, uav, tolerance, strict)
+        _live_counters(p, diff)
+        result.followers.append(diff)
+    result.seconds = time.perf_counter() - started
+    return result
+
+
+# -- the command --------------------------------------------------------------------
+
+
+def _g(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3g}"
+
+
+def print_result(result: RerunResult) -> None:
+    from rich.table import Table
+
+    from tools import console
+
+    table = Table(title=f"rerun of {result.path}: {result.steps} steps, tolerance "
+                  f"{result.tolerance:g}")
+    for col in ("UAV", "finals", "max|dx|", "max|dP|", "max|dmsg|", "1st diff", "cut",
+                "verdict"):
+        table.add_column(col, justify="right")
+    for f in result.followers:
+        live = ("" if f.live_rounds_timed_out is None
+                else f" ({f.live_rounds_timed_out}+{f.live_rounds_cut})")
+        table.add_row(str(f.uav), str(f.finals_compared), _g(f.max_abs_x), _g(f.max_abs_P),
+                      _g(f.max_abs_stage),
+                      "-" if f.first_diff_step is None else str(f.first_diff_step),
+                      f"{f.rounds_cut_live}{live}",
+                      "identical" if f.verdict.startswith("identical") else f.verdict,
+                      style=None if f.verdict.startswith("identical") else "bold red")
+    table.caption = ("dx, dP: final estimates; dmsg: consensus messages; 1st diff: first step "
+                     "off; cut: rounds the live core closed before a delivered neighbour "
+                     "message arrived (the companion's rounds_timed_out+rounds_cut)")
+    console.out.print(table)
+    for f in result.followers:
+        if f.verdict == "differs":
+            console.warn(f"UAV-{f.uav}: {f.why}")
+    console.note(f"rerun took {result.seconds:.2f} s")
+
+
+def run(args: argparse.Namespace) -> int:
+    from fleettrack.scenario import ScenarioError, load_scenario
+    from tools import console
+
+    p = Path(args.tlog)
+    path = p / "run.tlog" if p.is_dir() else p
+    if not path.exists():
+        console.error(f"{path}: no such file")
+        return 2
+    if not args.tolerance >= 0:
+        console.error(f"--tolerance must be >= 0, got {args.tolerance}")
+        return 2
+    try:
+        scenario = load_scenario(args.scenario) if args.scenario else None
+        result = rerun(path, scenario, args.tolerance, args.strict)
+    except (RerunError, ScenarioError) as exc:
+        console.error(str(exc))
+        return 2
+    print_result(result)
+    if args.json:
+        Path(args.json).write_text(json.dumps(result.as_dict(), indent=2) + "\n")
+        console.note(f"wrote {args.json}")
+    return 0 if result.identical else 1
