@@ -54,6 +54,9 @@ GRACE_FRACTION = 0.3
 """A fusion round waits this fraction of a tick period for a missing neighbour ..."""
 GRACE_MIN_S = 0.02
 """... but never less than this: under load a late message is likelier than a lost one."""
+LOCKSTEP_GRACE_S = 0.25
+"""Under a lockstep simulator (FLEET_SYNC seen) the hub says when a stage is over; the
+timer only guards against a hub that died."""
 SIM_LOST_S = 1.5
 """Wall seconds without a clock tick (once ticks have come) after which the simulator is lost."""
 WATCHDOG_PERIOD_S = 0.1
@@ -110,8 +113,10 @@ class CompanionNode:
         self._hub: tuple[str, int] | None = None
         self._autopilot: tuple[str, int] | None = None
         self._grace: asyncio.TimerHandle | None = None
+        self.lockstep = False
         self._reset_run: list[float] = []
         self.sim_lost = False
+        self.clock_wall: float | None = None  # wall time of the last clock tick, stale or not
         self.stop = asyncio.Event()
 
     def _new_follower(self, t_first_s: float) -> Follower:
@@ -220,13 +225,13 @@ class CompanionNode:
 
     def check_clock(self, now: float) -> None:
         """Declare the simulator lost when its clock ticks stopped `SIM_LOST_S` ago."""
-        if self.sim_lost or self.last_tick_wall is None:
+        if self.sim_lost or self.clock_wall is None:
             return
-        if now - self.last_tick_wall > SIM_LOST_S:
+        if now - self.clock_wall > SIM_LOST_S:
             self.sim_lost = True
             self.counters["sim_lost"] += 1
             log.warning("simulator lost: no clock tick for %.1f s (last t=%.2f s); holding the "
-                        "last setpoint", now - self.last_tick_wall, self.last_tick_s)
+                        "last setpoint", now - self.clock_wall, self.last_tick_s)
             self._process_verdict(VerdictState.DETECTED, self.follower.t_s)
             self._status(f"uav{self.uav}: simulator lost, holding setpoint")
 
@@ -271,6 +276,11 @@ class CompanionNode:
                     self._on_observation(
                         lambda m, h: mc.observation_from_global_position_int(m, h, self.var),
                         msg, now)
+                elif not (src == self.uav and comp == ids.AUTOPILOT_COMPONENT):
+                    self.counters["foreign"] += 1  # own autopilot's GPS is not the target
+            elif name == "FLEET_SYNC":
+                if src == ids.GROUND_SYSTEM:
+                    self._on_sync(msg.time_usec / 1e6, msg.stage)
             elif name == "COMMAND_ACK":
                 if src == self.uav and msg.result == dialect.MAV_RESULT_ACCEPTED:
                     self.acked.add(msg.command)
@@ -302,6 +312,7 @@ class CompanionNode:
         self._pump()
 
     def _on_tick(self, t_s: float, now: float) -> None:
+        self.clock_wall = now
         if self.sim_lost:
             self.sim_lost = False
             self.counters["sim_resumed"] += 1
@@ -385,8 +396,18 @@ class CompanionNode:
         f = self.follower
         key = (f.t_s, f.stage)
         loop = asyncio.get_running_loop()
-        grace = max(GRACE_FRACTION * self.tick_period_wall, GRACE_MIN_S)
+        grace = (LOCKSTEP_GRACE_S if self.lockstep
+                 else max(GRACE_FRACTION * self.tick_period_wall, GRACE_MIN_S))
         self._grace = loop.call_later(grace, self._on_grace, key)
+
+    def _on_sync(self, t_s: float, stage: int) -> None:
+        """Lockstep simulator: every message of this stage has been routed; stop waiting."""
+        self.lockstep = True
+        f = self.follower
+        if f.in_step and abs(f.t_s - t_s) < 1e-6 and f.stage == stage:
+            self.counters["rounds_synced"] += 1
+            self._emit(f.advance())
+            self._pump()
 
     def _on_grace(self, key: tuple[float, int]) -> None:
         f = self.follower

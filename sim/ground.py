@@ -35,7 +35,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from fleettrack.core.autopilot import SimulatedAutopilot
 from fleettrack.core.follower import ring_neighbours
@@ -49,6 +49,9 @@ from fleettrack.runtime import udp_socket
 from fleettrack.scenario import Scenario
 from fleettrack.tlog.writer import TlogWriter
 from sim.config import SimConfig
+
+if TYPE_CHECKING:
+    from fleettrack.telemetry.topics import FaultCommand
 
 log = logging.getLogger(__name__)
 dialect = mc.dialect
@@ -65,6 +68,9 @@ MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_NAV_TAKEOFF = 22
 COPTER_GUIDED = 4
+
+LIVE_FAULT_KINDS = {"loc": FaultKind.LOC, "cn": FaultKind.CN, "bias": FaultKind.SENSOR}
+"""Fault command kinds the live path (`LiveFaults`) can apply; the rest are scheduled only."""
 
 
 class _Endpoint(asyncio.DatagramProtocol):
@@ -131,10 +137,15 @@ class Ground:
         self._ap_peer: dict[int, Any] = {}
         self._fault_on = [False] * len(scenario.faults)
         self._fault_off = [False] * len(scenario.faults)
+        # live faults now applied: key -> (fault_index, command, onset_s); see apply_fault_command
+        self.live_faults: dict[tuple[Any, ...], tuple[int, FaultCommand, float]] = {}
+        self._live_count = 0
         self.stop = asyncio.Event()
         self.finished = False
         # lockstep: the clock waits for every live follower's final estimate of a step
         self._finals: set[int] = set()
+        self._stage_seen = {}
+        self._stage_synced = set()
         self._barrier = asyncio.Event()
         self._missed: Counter[int] = Counter()
         self.barrier_timeouts = 0
@@ -272,6 +283,8 @@ class Ground:
             elif self.cfg.lockstep:
                 next_tick = loop.time()  # the fleet set the pace: do not try to catch up
             self._finals = set()
+            self._stage_seen: dict[int, set[int]] = {}
+            self._stage_synced: set[int] = set()
             self._barrier.clear()
             self._tick(k)
             if self.cfg.lockstep:
@@ -397,6 +410,103 @@ class Ground:
                                              source=source, magnitude=float(f.x_m or f.p),
                                              detail=detail[:24]))
 
+    # -- live fault commands ----------------------------------------------------
+
+    def apply_fault_command(self, cmd: FaultCommand) -> tuple[bool, str]:
+        """Apply a live fault command (inject or clear) to `self.live` at once.
+
+        Only what `LiveFaults` can express is applied: loc (observations stop),
+        cn (both directions cut, or peer->uav only with `oneway`) and bias; other
+        kinds are refused with the reason. An applied command is recorded as
+        FLEET_FAULT_COMMAND (at the current step's time) and the fault as
+        FLEET_FAULT_LABEL START/END with source LIVE at the time of the next step,
+        the first one it changes, as a scheduled fault is labelled at the first
+        step it affects. Live fault indexes follow the scheduled ones, so every
+        label of a run has its own index. Returns (ok, reason).
+        """
+        if cmd.kind == "all":  # clear all
+            keys = list(self.live_faults)
+            for key in keys:
+                self._end_live_fault(key)
+            return True, f"cleared {len(keys)} live fault(s)"
+        if cmd.kind not in LIVE_FAULT_KINDS:
+            return False, (f"kind: a {cmd.kind} fault cannot be applied live (only "
+                           f"{', '.join(LIVE_FAULT_KINDS)}); schedule it in the scenario")
+        a = int(cmd.uav or 0)
+        if not 1 <= a <= self.n:
+            return False, f"uav: UAV {a} is not in this fleet of {self.n}"
+        edges: frozenset[tuple[int, int]] = frozenset()
+        if cmd.kind == "cn":
+            b = int(cmd.peer or 0)
+            if not 1 <= b <= self.n:
+                return False, f"peer: UAV {b} is not in this fleet of {self.n}"
+            if b not in ring_neighbours(a, self.n):
+                return False, f"peer: UAV {a} and UAV {b} are not ring neighbours: no link to cut"
+            edges = frozenset({(b, a)}) if cmd.oneway else frozenset({(a, b), (b, a)})
+        if cmd.action == "clear":
+            if cmd.kind == "cn":
+                pair = {(a, int(cmd.peer or 0)), (int(cmd.peer or 0), a)}
+                keys = [k for k in self.live_faults if k[0] == "cn"
+                        and (k[1] == edges if cmd.oneway else k[1] <= pair)]
+            else:
+                keys = [k for k in self.live_faults if k == (cmd.kind, a)]
+            if not keys:
+                return False, (f"no live {cmd.kind} fault on UAV {a} to clear "
+                               f"(scheduled faults cannot be cleared live)")
+            for key in keys:
+                self._end_live_fault(key)
+            return True, ""
+        key: tuple[Any, ...] = ("cn", edges) if cmd.kind == "cn" else (cmd.kind, a)
+        if any(k == key or (k[0] == "cn" == key[0] and k[1] & edges) for k in self.live_faults):
+            return False, f"a live {cmd.kind} fault on UAV {a} is already active; clear it first"
+        if cmd.kind == "loc":
+            self.live.loc.add(a)
+        elif cmd.kind == "cn":
+            self.live.cut |= edges
+        else:
+            self.live.bias_m[a] = (float(cmd.x), float(cmd.y))
+        index = len(self.sc.faults) + self._live_count
+        self._live_count += 1
+        onset = self._next_step_s()
+        self.live_faults[key] = (index, cmd, onset)
+        self._record_live(cmd, mc.FaultAction.INJECT)
+        self._live_label(onset, index, cmd, mc.FaultLabelState.START)
+        log.info("live fault %d: inject %s", index, cmd.params())
+        return True, ""
+
+    def _end_live_fault(self, key: tuple[Any, ...]) -> None:
+        index, cmd, _ = self.live_faults.pop(key)
+        if cmd.kind == "loc":
+            self.live.loc.discard(int(cmd.uav or 0))
+        elif cmd.kind == "cn":
+            self.live.cut -= key[1]
+        else:
+            self.live.bias_m.pop(int(cmd.uav or 0), None)
+        self._record_live(cmd, mc.FaultAction.CLEAR)
+        self._live_label(self._next_step_s(), index, cmd, mc.FaultLabelState.END)
+        log.info("live fault %d: clear %s", index, cmd.params())
+
+    def _next_step_s(self) -> float:
+        k = self.step + 1
+        return float(self.world.t_s[k]) if k < self.steps else self.t_s + self.dt
+
+    def _record_live(self, cmd: FaultCommand, action: Any) -> None:
+        self._record_only(mc.fault_command_msg(
+            self.t_s, action, LIVE_FAULT_KINDS[cmd.kind], int(cmd.uav or 0),
+            peer=int(cmd.peer or 0), value_x=float(cmd.x), value_y=float(cmd.y)))
+
+    def _live_label(self, t: float, index: int, cmd: FaultCommand, state: Any) -> None:
+        uav, peer, detail = int(cmd.uav or 0), int(cmd.peer or 0), cmd.kind
+        if cmd.kind == "cn":
+            # "cn:forward" cuts uav -> peer (the scenario's direction), "cn:both" both ways
+            detail = "cn:forward" if cmd.oneway else "cn:both"
+            if cmd.oneway:  # the command's oneway cuts peer -> uav
+                uav, peer = peer, uav
+        magnitude = math.hypot(cmd.x, cmd.y) if cmd.kind == "bias" else 0.0
+        self._record_only(mc.fault_label_msg(t, index, LIVE_FAULT_KINDS[cmd.kind], state, uav,
+                                             peer=peer, source=mc.FaultSource.LIVE,
+                                             magnitude=magnitude, detail=detail))
+
     # -- receiving --------------------------------------------------------------
 
     def _on_hub(self, data: bytes, addr: Any) -> None:
@@ -424,6 +534,9 @@ class Ground:
             self._missed[src] = 0
             self._barrier.set()
         loop = asyncio.get_running_loop()
+        if self.cfg.lockstep and msg.stage != FINAL_STAGE and step == self.step:
+            # after this message's forwards: tell everyone once the whole stage is routed
+            loop.call_soon(self._stage_routed, step, msg.stage, src)
         for dst in ring_neighbours(src, self.n):
             decision = self.link.decide(src, dst, msg.stage, step)
             if hasattr(decision, "delay_s"):
@@ -439,6 +552,24 @@ class Ground:
                 self._record_only(mc.drop_msg(msg.time_usec / 1e6, src, dst,
                                               dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE, reason,
                                               stage=msg.stage))
+
+    def _stage_routed(self, step: int, stage: int, src: int) -> None:
+        if step != self.step:
+            return
+        seen = self._stage_seen.setdefault(stage, set())
+        seen.add(src)
+        if stage in self._stage_synced or not self._barrier_members() <= seen:
+            return
+        self._stage_synced.add(stage)
+        sync = mc.sync_msg(self.t_s, stage)
+        delay = self.link.latency_s + self.link.jitter_s
+        for i in self.joined:
+            raw = self.ground.encode(sync, now_s=time.time() if self.key else None)
+            if delay > 0:
+                asyncio.get_running_loop().call_later(delay, self._forward, raw, self._addr[i])
+            else:
+                self._forward(raw, self._addr[i])
+        self.sent["FLEET_SYNC"] += len(self.joined)
 
     def _forward(self, raw: bytes, addr: tuple[str, int]) -> None:
         if self._hub is not None:

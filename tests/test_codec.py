@@ -26,6 +26,7 @@ from fleettrack.mavlink.codec import (
     counters_msg,
     dialect,
     drop_msg,
+    sync_msg,
     estimate_flags,
     estimate_from_msg,
     estimate_to_msg,
@@ -255,6 +256,13 @@ def test_fault_label_roundtrip(t, idx, kind, state, uav, peer, source, mag, deta
 
 
 @relaxed
+@given(t=times, stage=u8)
+def test_sync_roundtrip(t, stage) -> None:
+    out = roundtrip(sync_msg(t, stage))
+    assert (out.time_usec, out.stage) == (s_to_usec(t), stage)
+
+
+@relaxed
 @given(t=times, src=u8, dst=u8, msgid=st.integers(0, 2**24 - 1), reason=st.sampled_from(DropReason))
 def test_drop_roundtrip(t, src, dst, msgid, reason) -> None:
     out = roundtrip(drop_msg(t, src, dst, msgid, reason))
@@ -300,7 +308,7 @@ def test_fault_command_roundtrip(t, action, kind, uav, peer, vx, vy) -> None:
 
 def test_every_dialect_message_has_a_roundtrip_test() -> None:
     tested = {"FLEET_ESTIMATE", "FLEET_VERDICT", "FLEET_TRUTH", "FLEET_FAULT_LABEL"}
-    tested |= {"FLEET_DROP", "FLEET_COUNTERS", "FLEET_FAULT_COMMAND"}
+    tested |= {"FLEET_DROP", "FLEET_COUNTERS", "FLEET_FAULT_COMMAND", "FLEET_SYNC"}
     assert set(_message_ids(DIALECT_XML).values()) == tested
 
 

@@ -860,6 +860,11 @@ def drop_msg(t_s: float, src: int, dst: int, msgid: int, reason: DropReason,
     )
 
 
+def sync_msg(t_s: float, stage: int) -> Message:
+    """FLEET_SYNC: (lockstep simulation) every message of `stage` at step `t_s` is routed."""
+    return dialect.MAVLink_fleet_sync_message(s_to_usec(t_s), _uint("stage", stage, 8))
+
+
 def counters_msg(
     t_s: float,
     uav_id: int,

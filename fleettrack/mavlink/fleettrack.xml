@@ -180,5 +180,10 @@
       <field type="float" name="value_x">First fault parameter (e.g. bias east [m], loss probability); 0 if unused.</field>
       <field type="float" name="value_y">Second fault parameter (e.g. bias north [m]); 0 if unused.</field>
     </message>
+    <message id="42107" name="FLEET_SYNC">
+      <description>Lockstep simulation only: every message of this fusion stage of this step has been routed (delivered or dropped), so a follower waiting for a neighbour's message of this stage can stop waiting. Sent by the simulator's link hub; a real fleet has no such message and falls back on timeouts.</description>
+      <field type="uint64_t" name="time_usec" units="us">Simulation time of the step.</field>
+      <field type="uint8_t" name="stage">Fusion stage (0..254) that is complete.</field>
+    </message>
   </messages>
 </mavlink>

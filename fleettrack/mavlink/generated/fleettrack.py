@@ -6413,6 +6413,7 @@ MAVLINK_MSG_ID_FLEET_FAULT_LABEL = 42103
 MAVLINK_MSG_ID_FLEET_DROP = 42104
 MAVLINK_MSG_ID_FLEET_COUNTERS = 42105
 MAVLINK_MSG_ID_FLEET_FAULT_COMMAND = 42106
+MAVLINK_MSG_ID_FLEET_SYNC = 42107
 MAVLINK_MSG_ID_SYS_STATUS = 1
 MAVLINK_MSG_ID_SYSTEM_TIME = 2
 MAVLINK_MSG_ID_PING = 4
@@ -6938,6 +6939,49 @@ class MAVLink_fleet_fault_command_message(MAVLink_message):
 # Define name on the class for backwards compatibility (it is now msgname).
 # Done with setattr to hide the class variable from mypy.
 setattr(MAVLink_fleet_fault_command_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_fleet_sync_message(MAVLink_message):
+    """
+    Lockstep simulation only: every message of this fusion stage of
+    this step has been routed (delivered or dropped), so a follower
+    waiting for a neighbour's message of this stage can stop waiting.
+    Sent by the simulator's link hub; a real fleet has no such message
+    and falls back on timeouts.
+    """
+
+    id = MAVLINK_MSG_ID_FLEET_SYNC
+    msgname = "FLEET_SYNC"
+    fieldnames = ["time_usec", "stage"]
+    ordered_fieldnames = ["time_usec", "stage"]
+    fieldtypes = ["uint64_t", "uint8_t"]
+    fielddisplays_by_name: Dict[str, str] = {}
+    fieldenums_by_name: Dict[str, str] = {}
+    fieldunits_by_name: Dict[str, str] = {"time_usec": "us"}
+    native_format = bytearray(b"<QB")
+    orders = [0, 1]
+    lengths = [1, 1]
+    array_lengths = [0, 0]
+    crc_extra = 52
+    unpacker = struct.Struct("<QB")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, time_usec: int, stage: int):
+        MAVLink_message.__init__(self, MAVLink_fleet_sync_message.id, MAVLink_fleet_sync_message.msgname)
+        self._fieldnames = MAVLink_fleet_sync_message.fieldnames
+        self._instance_field = MAVLink_fleet_sync_message.instance_field
+        self._instance_offset = MAVLink_fleet_sync_message.instance_offset
+        self.time_usec = time_usec
+        self.stage = stage
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.stage), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_fleet_sync_message, "name", mavlink_msg_deprecated_name_property())
 
 
 class MAVLink_sys_status_message(MAVLink_message):
@@ -17020,6 +17064,7 @@ mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_FLEET_DROP: MAVLink_fleet_drop_message,
     MAVLINK_MSG_ID_FLEET_COUNTERS: MAVLink_fleet_counters_message,
     MAVLINK_MSG_ID_FLEET_FAULT_COMMAND: MAVLink_fleet_fault_command_message,
+    MAVLINK_MSG_ID_FLEET_SYNC: MAVLink_fleet_sync_message,
     MAVLINK_MSG_ID_SYS_STATUS: MAVLink_sys_status_message,
     MAVLINK_MSG_ID_SYSTEM_TIME: MAVLink_system_time_message,
     MAVLINK_MSG_ID_PING: MAVLink_ping_message,
@@ -17845,6 +17890,34 @@ class MAVLink(object):
 
         """
         self.send(self.fleet_fault_command_encode(time_usec, action, kind, uav, peer, value_x, value_y), force_mavlink1=force_mavlink1)
+
+    def fleet_sync_encode(self, time_usec: int, stage: int) -> MAVLink_fleet_sync_message:
+        """
+        Lockstep simulation only: every message of this fusion stage of this
+        step has been routed (delivered or dropped), so a follower
+        waiting for a neighbour's message of this stage can stop
+        waiting. Sent by the simulator's link hub; a real fleet has no
+        such message and falls back on timeouts.
+
+        time_usec                 : Simulation time of the step. [us] (type:uint64_t)
+        stage                     : Fusion stage (0..254) that is complete. (type:uint8_t)
+
+        """
+        return MAVLink_fleet_sync_message(time_usec, stage)
+
+    def fleet_sync_send(self, time_usec: int, stage: int, force_mavlink1: bool = False) -> None:
+        """
+        Lockstep simulation only: every message of this fusion stage of this
+        step has been routed (delivered or dropped), so a follower
+        waiting for a neighbour's message of this stage can stop
+        waiting. Sent by the simulator's link hub; a real fleet has no
+        such message and falls back on timeouts.
+
+        time_usec                 : Simulation time of the step. [us] (type:uint64_t)
+        stage                     : Fusion stage (0..254) that is complete. (type:uint8_t)
+
+        """
+        self.send(self.fleet_sync_encode(time_usec, stage), force_mavlink1=force_mavlink1)
 
     def sys_status_encode(self, onboard_control_sensors_present: int, onboard_control_sensors_enabled: int, onboard_control_sensors_health: int, load: int, voltage_battery: int, current_battery: int, battery_remaining: int, drop_rate_comm: int, errors_comm: int, errors_count1: int, errors_count2: int, errors_count3: int, errors_count4: int, onboard_control_sensors_present_extended: int = 0, onboard_control_sensors_enabled_extended: int = 0, onboard_control_sensors_health_extended: int = 0) -> MAVLink_sys_status_message:
         """
