@@ -62,7 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "without the late ones (default 10)")
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="MAVLink 2 signing key file (32 bytes, or 64 hex characters)")
-    p.add_argument("--mqtt", default=None, metavar="URL", help="MQTT broker for telemetry/commands")
+    p.add_argument("--mqtt", default=None, metavar="URL",
+                   help="MQTT broker for telemetry/commands ('none': no MQTT)")
     p.add_argument("--fleet", default="default", help="fleet name on MQTT (default 'default')")
     p.add_argument("--target-from", default=None, metavar="TLOG",
                    help="fly a real capture's position stream as the target")
@@ -88,10 +89,11 @@ def config_from_args(argv: list[str] | None = None) -> SimConfig:
         gcs = None if a.gcs.lower() == "none" else parse_udp(a.gcs, "--gcs")
     except ValueError as exc:
         parser.error(str(exc))
+    mqtt_url = None if (a.mqtt or "none").lower() == "none" else a.mqtt
     return SimConfig(
         scenario_path=a.scenario, speed=a.speed, duration_s=a.duration, seed=a.seed, run=a.run,
         ports=ports, bind=a.bind, uav_host=a.uav_host, gcs=gcs, out_dir=Path(a.out),
-        wait_followers_s=a.wait_followers, signing_key_file=a.signing_key, mqtt_url=a.mqtt,
+        wait_followers_s=a.wait_followers, signing_key_file=a.signing_key, mqtt_url=mqtt_url,
         fleet_name=a.fleet, target_from=a.target_from, target_sysid=a.target_sysid,
         lockstep=not a.no_lockstep, lockstep_timeout_s=a.lockstep_timeout,
     )
