@@ -15,7 +15,8 @@ STATUSTEXT), and every message received and decoded on the hub and autopilot
 ports. For each message type, tlog count = sent - sent_unrecorded + received;
 `records` is the tlog's record count. `sent_unrecorded` holds the ground-station
 copies of the autopilots' HEARTBEAT/GLOBAL_POSITION_INT and the target's
-HEARTBEAT (telemetry for a GCS, not part of the run). Estimates the hub forwards
+HEARTBEAT (telemetry for a GCS, not part of the run), and the hub's FLEET_SYNC
+stage announcements (derivable from the recorded estimates). Estimates the hub forwards
 are the received bytes passed on, not recorded again:
 forwarded = routed FLEET_ESTIMATEs x 2 neighbours - FLEET_DROP records, where
 routed = received FLEET_ESTIMATE - drops["foreign"]. On SIGTERM the run ends
@@ -570,6 +571,7 @@ class Ground:
             else:
                 self._forward(raw, self._addr[i])
         self.sent["FLEET_SYNC"] += len(self.joined)
+        self.sent_unrecorded["FLEET_SYNC"] += len(self.joined)  # derivable: not recorded
 
     def _forward(self, raw: bytes, addr: tuple[str, int]) -> None:
         if self._hub is not None:
