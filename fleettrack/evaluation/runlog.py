@@ -87,8 +87,104 @@ def _header(chunks: dict[int, bytes]) -> dict:
         raise RunLogError(f"run header is not valid JSON ({exc}); the tlog may be cut") from None
 
 
-def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
+WANTED = frozenset({253, 144, 32, 84, 42100, 42101, 42102, 42103, 42104})
+"""The message ids scoring reads; the rest (heartbeats, GPS, counters) is not decoded."""
+
+
+class _Fields:
+    """A decoded message's fields as attributes (cheaper than pymavlink's message objects)."""
+
+    __slots__ = ("__dict__",)
+
+
+def _fast_messages(path: str | Path) -> tuple[list[tuple[int, int, int, _Fields]], TlogCounters]:
+    """Walk a fleettrack recorder's tlog and decode only the wanted messages.
+
+    Checks every wanted packet's CRC; raises RunLogError on anything but clean
+    framing (a cut last record excepted), so that the caller can fall back on the
+    robust reader, which resynchronises over garbage.
+    """
+    import re
+    import struct
+
+    from fleettrack.mavlink.generated import fleettrack as d
+
+    data = Path(path).read_bytes()
     counters = TlogCounters()
+    out = []
+    layouts = {}
+    for mid in WANTED:
+        cls = d.mavlink_map[mid]
+        tokens = re.findall(r"(\d*)([a-zA-Z?])", cls.unpacker.format.lstrip("<"))
+        # a char[n] field is one 'ns' value; other arrays are n values
+        groups = [(name, 0 if code == "s" else int(count or 0))
+                  for name, (count, code) in zip(cls.ordered_fieldnames, tokens, strict=True)]
+        layouts[mid] = (cls.unpacker, cls.crc_extra, groups)
+    crc_of = d.x25crc
+    n = len(data)
+    pos = 0
+    while pos + 8 < n:
+        magic = data[pos + 8]
+        if magic == 0xFD:
+            if pos + 18 > n:
+                break
+            plen = data[pos + 9]
+            sig = 13 if data[pos + 10] & 1 else 0
+            size = 12 + plen + sig
+            mid = data[pos + 15] | data[pos + 16] << 8 | data[pos + 17] << 16
+            hdr = 10
+        elif magic == 0xFE:
+            plen = data[pos + 9]
+            size, sig, hdr = 8 + plen, 0, 6
+            mid = data[pos + 13]
+        else:
+            raise RunLogError("framing is not clean")
+        end = pos + 8 + size
+        if end > n:
+            counters.truncated_tail = True
+            counters.tail_bytes = n - pos
+            break
+        counters.records += 1
+        if mid in layouts:
+            unpacker, crc_extra, groups = layouts[mid]
+            raw = data[pos + 8:end]
+            body_end = len(raw) - 2 - sig
+            crc = crc_of(raw[1:body_end] + bytes([crc_extra])).crc
+            if crc != raw[body_end] | raw[body_end + 1] << 8:
+                counters.bad_crc += 1
+            else:
+                payload = raw[hdr:body_end]
+                if len(payload) < unpacker.size:
+                    payload = payload + bytes(unpacker.size - len(payload))
+                try:
+                    values = unpacker.unpack(payload[:unpacker.size])
+                except struct.error:
+                    raise RunLogError("undecodable payload") from None
+                f = _Fields()
+                i = 0
+                for name, length in groups:
+                    if length:
+                        setattr(f, name, values[i:i + length])
+                        i += length
+                    else:
+                        setattr(f, name, values[i])
+                        i += 1
+                counters.decoded += 1
+                out.append((mid, raw[5] if magic == 0xFD else raw[3],
+                            raw[6] if magic == 0xFD else raw[4], f))
+        pos = end
+    return out, counters
+
+
+def _robust_messages(path: str | Path) -> tuple[list[tuple[int, int, int, Any]], TlogCounters]:
+    counters = TlogCounters()
+    out = [(rec.msgid, rec.sysid, rec.compid, rec.msg)
+           for rec in iter_tlog(path, dialect=DIALECT, counters=counters)
+           if rec.msg is not None and rec.msgid in WANTED]
+    return out, counters
+
+
+def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
     chunks: dict[int, bytes] = {}
     truth: dict[int, list[float]] = {}
     obs: list[tuple[int, int, int, int]] = []  # (k, uav, lat_e7, lon_e7)
@@ -101,12 +197,12 @@ def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
     label_events: list[tuple[float, Any]] = []
     first_est: dict[int, float] = {}
     dt = None
-    for rec in iter_tlog(path, dialect=DIALECT, counters=counters):
-        m = rec.msg
-        if m is None:
-            continue
-        mid = rec.msgid
-        src, comp = rec.sysid, rec.compid
+    try:
+        records, counters = _fast_messages(path)
+    except RunLogError:
+        records, counters = _robust_messages(path)
+    triu = {n: np.triu_indices(n) for n in (2, 4)}
+    for mid, src, comp, m in records:
         if mid == 253:  # STATUSTEXT
             if getattr(m, "id", 0) == RUN_INFO_STATUSTEXT_ID and src == ids.GROUND_SYSTEM:
                 text = m.text if isinstance(m.text, bytes) else str(m.text).encode()
@@ -132,9 +228,10 @@ def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
             n = int(m.dim)
             x = np.array(m.x[:n])
             P = np.zeros((n, n))
-            iu = np.triu_indices(n)
-            P[iu] = m.cov[: len(iu[0])]
-            P = P + np.triu(P, 1).T
+            iu = triu[n]
+            cov = m.cov[: len(iu[0])]
+            P[iu] = cov
+            P[iu[1], iu[0]] = cov
             if m.stage == FINAL_STAGE:
                 est[(k, m.uav_id)] = (x, P)
                 first_est.setdefault(m.uav_id, m.time_usec / 1e6)
