@@ -200,6 +200,15 @@ class Ground:
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
         await self._resolve()
+        self._gcs_addr: tuple[str, int] | None = None
+        if self.cfg.gcs is not None:
+            # resolved once: a hostname in sendto would be a blocking lookup per datagram
+            try:
+                info = await loop.getaddrinfo(*self.cfg.gcs, type=2)
+                self._gcs_addr = info[0][4][:2]
+            except OSError as exc:
+                log.warning("ground-station output %s:%d off: cannot resolve (%s)",
+                            *self.cfg.gcs, exc)
         bind = self.cfg.bind
         self._hub, _ = await loop.create_datagram_endpoint(
             lambda: _Endpoint(self._on_hub), sock=udp_socket(bind, self.cfg.ports.hub))
@@ -371,8 +380,9 @@ class Ground:
             COPTER_GUIDED if ap.guided else 0, dialect.MAV_STATE_ACTIVE, 3)
 
     def _gcs(self, t: float, k: int, truth: Any) -> None:
-        assert self.cfg.gcs is not None
-        gcs = self.cfg.gcs
+        gcs = self._gcs_addr
+        if gcs is None:
+            return
         for i in self._uavs():
             ap = self.autopilots[i]
             c = self.autopilot_codecs[i]
