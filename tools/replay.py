@@ -10,6 +10,14 @@ waits for each deadline (sleep most of the wait, spin the last ~1 ms on
 `time.perf_counter`), sends, and measures how late each send was. `run` is the
 shell: sockets, signals (Ctrl-C / SIGTERM stop within a poll interval, 50 ms), progress
 and the summary (rich, one place), `--json` for machines.
+
+Signed fleets. A fleet run with a signing key refuses unsigned packets, and captured
+signed packets are replays to it. `--signing-key FILE` therefore re-frames every packet
+as it is sent (`Resigner`): decoded with the dialect, packed again as MAVLink 2 with
+its own system id, component id and sequence number, and signed with the key at the
+wall clock (one signing stream per system/component, timestamps strictly increasing,
+also across `--loop` passes). The payload is unchanged; the bytes are not the captured
+ones (new header flag, CRC and signature).
 """
 
 from __future__ import annotations
@@ -425,6 +433,52 @@ def _destination(text: str) -> Destination:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+class _NullFile:
+    def write(self, data: bytes) -> None:  # pragma: no cover - pymavlink never writes here
+        pass
+
+
+class Resigner:
+    """Re-frame captured packets as MAVLink 2, signed with `key` (see the module docstring).
+
+    `resign(raw, now_s)` gives the signed packet, or None for a packet the dialect cannot
+    decode (counted in `failed`; `select_records` already keeps only valid records).
+    `now_s` is Unix time, the signing clock.
+    """
+
+    def __init__(self, key: bytes, dialect: Any, link_id: int = 0) -> None:
+        if len(key) != 32:
+            raise ValueError(f"signing key must be 32 bytes, got {len(key)}")
+        self._key = key
+        self._dialect = dialect
+        self._link_id = link_id
+        self._rx = dialect.MAVLink(_NullFile(), 255, 0)
+        self._tx: dict[tuple[int, int], Any] = {}
+        self.resigned = 0
+        self.failed = 0
+
+    def resign(self, raw: bytes, now_s: float) -> bytes | None:
+        from fleettrack.mavlink.codec import signing_timestamp
+
+        try:
+            msg = self._rx.decode(bytearray(raw))
+        except Exception:  # a capture's bytes: never raise into the send loop
+            self.failed += 1
+            return None
+        ids = (msg.get_srcSystem(), msg.get_srcComponent())
+        mav = self._tx.get(ids)
+        if mav is None:
+            mav = self._dialect.MAVLink(_NullFile(), *ids)
+            mav.signing.secret_key = self._key
+            mav.signing.link_id = self._link_id
+            mav.signing.sign_outgoing = True
+            self._tx[ids] = mav
+        mav.signing.timestamp = max(mav.signing.timestamp, signing_timestamp(now_s))
+        mav.seq = msg.get_seq()
+        self.resigned += 1
+        return bytes(msg.pack(mav))
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", metavar="FILE", type=Path, help="the .tlog capture to play")
     parser.add_argument("--to", dest="destinations", metavar="udp:HOST:PORT", action="append",
@@ -449,6 +503,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", dest="json_path", type=Path, default=None, metavar="PATH",
                         help="write the result (counts, timing statistics) as JSON to PATH")
     parser.add_argument("--quiet", action="store_true", help="no progress and no summary")
+    parser.add_argument("--signing-key", dest="signing_key", default=None, metavar="FILE",
+                        help="re-frame every packet as MAVLink 2 signed with this key (32 raw "
+                             "bytes or 64 hex characters), to feed a signed fleet")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -490,6 +547,17 @@ def run(args: argparse.Namespace) -> int:
                   f"({capture.counters.records} records, {capture.counters.decoded} valid)")
         return 1
     schedule = build_schedule(selected, args.speed, max_gap_s=args.max_gap_s)
+    resigner: Resigner | None = None
+    if getattr(args, "signing_key", None):
+        from fleettrack.runtime import load_signing_key
+
+        try:
+            key = load_signing_key(args.signing_key)
+        except ValueError as exc:
+            err.print(f"[red]error:[/] {exc}")
+            return 2
+        assert key is not None
+        resigner = Resigner(key, dialect)
     logger.info("replaying %d of %d records over %.1f s", len(schedule),
                 capture.counters.records, schedule[-1][0])
 
@@ -498,6 +566,15 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         err.print(f"[red]error:[/] {exc}")
         return 2
+    send: Callable[[bytes], None] = fanout.send
+    if resigner is not None:
+        signer = resigner
+
+        def send(raw: bytes) -> None:
+            signed = signer.resign(raw, time.time())
+            if signed is not None:
+                fanout.send(signed)
+
     stop = _StopFlag()
     stop.install()
     by_type: dict[str, int] = {}
@@ -509,7 +586,7 @@ def run(args: argparse.Namespace) -> int:
                 by_type[names[index]] = by_type.get(names[index], 0) + 1
                 ui.on_sent(index, pass_number)
 
-            result = send_schedule(schedule, fanout.send, loop=args.loop, should_stop=stop,
+            result = send_schedule(schedule, send, loop=args.loop, should_stop=stop,
                                    on_sent=on_sent)
         result.send_errors = fanout.errors
         result.sent_by_type = by_type
@@ -532,6 +609,7 @@ def run(args: argparse.Namespace) -> int:
             "selected": len(schedule),
             "schedule_duration_s": schedule[-1][0],
             "keeps_up": keeps_up,
+            "resigned": resigner.resigned if resigner is not None else None,
             **asdict(result),
         }
         args.json_path.write_text(json.dumps(report, indent=2) + "\n")
