@@ -62,6 +62,9 @@ RUN_INFO_STATUSTEXT_ID = 4242
 RUN_END_STATUSTEXT_ID = 4243
 """STATUSTEXT id of the closing record: JSON {"end": "finished"|"stopped", "steps": N}."""
 
+GLOBAL_POSITION_EVERY = 5
+"""GLOBAL_POSITION_INT to the companion every 5th step (2 Hz); LOCAL_POSITION_NED every step."""
+
 LOCKSTEP_MISSES_TO_DROP = 3
 """A follower that misses this many step barriers in a row is no longer waited for."""
 
@@ -147,6 +150,7 @@ class Ground:
         self._finals: set[int] = set()
         self._stage_seen = {}
         self._stage_synced = set()
+        self._stage_dropped: dict[int, set[int]] = {}
         self._barrier = asyncio.Event()
         self._missed: Counter[int] = Counter()
         self.barrier_timeouts = 0
@@ -295,6 +299,7 @@ class Ground:
             self._finals = set()
             self._stage_seen: dict[int, set[int]] = {}
             self._stage_synced: set[int] = set()
+            self._stage_dropped: dict[int, set[int]] = {}
             self._barrier.clear()
             self._tick(k)
             if self.cfg.lockstep:
@@ -366,9 +371,10 @@ class Ground:
             self._send(c, self._heartbeat(ap), addr, tr)
         (e, n), (ve, vn) = ap.position_m, ap.velocity_mps
         alt = ap.limits.altitude_m
-        lat, lon, a = self.home.from_enu(e, n, alt)
-        self._send(c, mc.global_position_int_msg(t, lat, lon, a, relative_alt_m=alt,
-                                                 vel_ned_mps=(vn, ve, 0.0)), addr, tr)
+        if k % GLOBAL_POSITION_EVERY == 0:
+            lat, lon, a = self.home.from_enu(e, n, alt)
+            self._send(c, mc.global_position_int_msg(t, lat, lon, a, relative_alt_m=alt,
+                                                     vel_ned_mps=(vn, ve, 0.0)), addr, tr)
         self._send(c, dialect.MAVLink_local_position_ned_message(ms, n, e, -alt, vn, ve, 0.0),
                    addr, tr)
 
@@ -558,6 +564,8 @@ class Ground:
                 else:
                     self._forward(raw, addr)
             else:
+                if msg.stage != FINAL_STAGE and step == self.step:
+                    self._stage_dropped.setdefault(msg.stage, set()).add(dst)
                 self.drops[decision.reason] += 1
                 reason = mc.DropReason.CN if decision.reason == "cn" else mc.DropReason.LOSS
                 self._record_only(mc.drop_msg(msg.time_usec / 1e6, src, dst,
@@ -572,16 +580,25 @@ class Ground:
         if stage in self._stage_synced or not self._barrier_members() <= seen:
             return
         self._stage_synced.add(stage)
+        # only followers that may be waiting: one of their messages was dropped, or a
+        # neighbour is not (or no longer) among the followers the clock waits for
+        members = self._barrier_members()
+        waiting = set(self._stage_dropped.get(stage, ()))
+        waiting |= {i for i in self.joined
+                    if any(j not in members for j in ring_neighbours(i, self.n))}
+        waiting &= set(self.joined)
+        if not waiting:
+            return
         sync = mc.sync_msg(self.t_s, stage)
         delay = self.link.latency_s + self.link.jitter_s
-        for i in self.joined:
+        for i in waiting:
             raw = self.ground.encode(sync, now_s=time.time() if self.key else None)
             if delay > 0:
                 asyncio.get_running_loop().call_later(delay, self._forward, raw, self._addr[i])
             else:
                 self._forward(raw, self._addr[i])
-        self.sent["FLEET_SYNC"] += len(self.joined)
-        self.sent_unrecorded["FLEET_SYNC"] += len(self.joined)  # derivable: not recorded
+        self.sent["FLEET_SYNC"] += len(waiting)
+        self.sent_unrecorded["FLEET_SYNC"] += len(waiting)  # derivable: not recorded
 
     def _forward(self, raw: bytes, addr: tuple[str, int]) -> None:
         if self._hub is not None:
