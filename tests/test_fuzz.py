@@ -155,15 +155,19 @@ def test_codec_stream_mode_finds_every_packet_in_odd_chunks(packets: list[bytes]
 
 
 def test_every_own_packet_decodes_and_every_signed_one_verifies() -> None:
+    fresh = own_packets(KEY)  # signed now: a new stream more than a minute old is refused
     plain = mc.Codec(ids.GROUND_SYSTEM, 190, allowed_systems=None)
-    assert all(len(plain.decode(p)) == 1 for p in OWN + OWN_SIGNED)
+    assert all(len(plain.decode(p)) == 1 for p in OWN + fresh)
     keyed = mc.Codec(ids.GROUND_SYSTEM, 190, signing_key=KEY)
     now = time.time()
-    assert all(len(keyed.decode(p, now_s=now)) == 1 for p in OWN_SIGNED)
+    assert all(len(keyed.decode(p, now_s=now)) == 1 for p in fresh)
     assert all(keyed.decode(p, now_s=now) == [] for p in OWN)
     assert keyed.counters.unsigned == len(OWN)
-    assert all(keyed.decode(p, now_s=now) == [] for p in OWN_SIGNED)  # again: replays
-    assert keyed.counters.replayed == len(OWN_SIGNED)
+    assert all(keyed.decode(p, now_s=now) == [] for p in fresh)  # again: replays
+    assert keyed.counters.replayed == len(fresh)
+    late = mc.Codec(ids.GROUND_SYSTEM, 190, signing_key=KEY)
+    assert all(late.decode(p, now_s=now + 61.0) == [] for p in fresh)  # stale new streams
+    assert late.counters.replayed == len(fresh)
 
 
 def test_codec_memory_stays_flat_under_20k_bad_datagrams() -> None:

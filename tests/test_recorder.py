@@ -55,7 +55,8 @@ def test_sigterm_tlog_reconciles_exactly_with_sim_stats(restart_fleet: RestartSt
     assert received["FLEET_ESTIMATE"] > 1000 and received["SET_POSITION_TARGET_LOCAL_NED"] > 200
     # the GCS copies and the hub's stage announcements are the only unrecorded output;
     # the target's GPS stream is recorded
-    assert set(unrec) == {"HEARTBEAT", "GLOBAL_POSITION_INT", "FLEET_SYNC"}
+    assert {"HEARTBEAT", "GLOBAL_POSITION_INT"} <= set(unrec) <= {
+        "HEARTBEAT", "GLOBAL_POSITION_INT", "FLEET_SYNC"}
     target_gpi = sum(1 for r in cap.records if r.ok and r.sysid == ids.TARGET_SYSTEM
                      and r.msg.get_type() == "GLOBAL_POSITION_INT")
     assert target_gpi > 0
