@@ -61,15 +61,25 @@ def load_mix(seed: int, n: int = 20_000) -> list[bytes]:
             mc.dialect.MAVLink_local_position_ned_message(1000, 0, 0, 0, 0, 0, 0)),
         mc.Codec(77, 1).encode(mc.dialect.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3)),
     ]
+    import logging
+
+    logging.getLogger("fleettrack.mavlink.codec").setLevel(logging.ERROR)  # the check below
     rng = random.Random(seed)
+    check = mc.Codec(1, ids.COMPANION_COMPONENT)
     out = []
     for k in range(n):
         if k % 2 == 0:
             out.append(foreign[(k // 2) % len(foreign)])
-        elif k % 4 == 1:
-            out.append(bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 280))))
-        else:
-            out.append(mutate(rng, rng.choice(ALL)))
+            continue
+        while True:
+            d = (bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 280))) if k % 4 == 1
+                 else mutate(rng, rng.choice(ALL)))
+            # garbage stays garbage: a damaged packet that still holds a whole valid one
+            # with UAV-1's ids (the ArduSub capture is system 1) would be a spoofed autopilot
+            # (see bench_spoof), not load
+            if all(m.get_srcSystem() != 1 for m in check.decode(d)):
+                out.append(d)
+                break
     return out
 
 
@@ -184,8 +194,9 @@ def _report(out: Path, sc, codes, rss, flood_wall, flood_sim, sent_total, send_s
     hb = np.array([r.t_us / 1e6 for r in cap.records if r.ok and r.sysid == 1
                    and r.compid == ids.COMPANION_COMPONENT and r.msg.get_type() == "HEARTBEAT"])
     # the companion sends HEARTBEAT to the hub and to its autopilot: the hub's copies
-    gaps = np.diff(hb)
-    during = (hb[1:] >= flood_wall[0]) & (hb[1:] <= flood_wall[1] + 1.0)
+    bursts = hb[np.concatenate([[True], np.diff(hb) > 0.1])]  # to the hub and the autopilot
+    gaps = np.diff(bursts)
+    during = (bursts[1:] >= flood_wall[0]) & (bursts[1:] <= flood_wall[1] + 1.0)
     err = np.linalg.norm(run.est_x[:, 0, :2] - run.truth[:, :2], axis=-1)
 
     def window(t0: float, t1: float) -> tuple[float, int, int]:
@@ -198,7 +209,7 @@ def _report(out: Path, sc, codes, rss, flood_wall, flood_sim, sent_total, send_s
     r_before = window(3.0, flood_sim[0])
     r_during = window(flood_sim[0], flood_sim[1])
     r_after1 = window(flood_sim[1], flood_sim[1] + 1.0)
-    r_after = window(flood_sim[1], run.t_s[-1] + 1)
+    r_after = window(flood_sim[1], 2 * CLEAN_S + a.flood_s)
     rss_before = [v for t, v in rss if t < flood_sim[0]]
     rss_during = [v for t, v in rss if flood_sim[0] <= t <= flood_sim[1]]
     rss_after = [v for t, v in rss if t > flood_sim[1]]
