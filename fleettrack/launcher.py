@@ -73,6 +73,19 @@ class FleetSpec:
         return a + list(self.extra_sim_args)
 
 
+def precompile() -> None:
+    """Byte-compile the project once, so nine processes do not each compile it at start.
+
+    (The generated dialect is 1.8 MB of Python; with PYTHONDONTWRITEBYTECODE set,
+    as on some CI machines, every process would otherwise compile it again.)
+    """
+    import compileall
+
+    root = Path(__file__).resolve().parents[1]
+    for pkg in ("fleettrack", "companion", "sim"):
+        compileall.compile_dir(str(root / pkg), quiet=2)
+
+
 def free_base_port(n: int, start: int = 20000, stop: int = 60000) -> int:
     """A base port whose whole plan (hub, autopilots, companions) is free on 127.0.0.1."""
     for base in range(start + (os.getpid() % 200) * 100, stop, 100):
@@ -122,6 +135,7 @@ class Fleet:
 
     def start(self, uavs: Sequence[int] | None = None, start_sim: bool = True) -> None:
         self.spec.out_dir.mkdir(parents=True, exist_ok=True)
+        precompile()
         self.tap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.tap.bind(("127.0.0.1", 0))
         self.tap.setblocking(False)
