@@ -207,6 +207,10 @@ def _fly_story(tmp_path_factory: pytest.TempPathFactory) -> RestartStory:
                 p, story.run1 / f"uav{i}-stats.json")
     finally:
         story.codes = fleet.stop()
+    (out / "story.json").write_text(json.dumps({  # the figures, for the README table
+        k: getattr(story, k) for k in ("killed_at_s", "restarted_at_s", "rejoined_at_s",
+                                       "sim_killed_at_s", "sim2_stopped_at_s", "exit_s",
+                                       "stats_s", "codes")}, indent=2))
     return story
 
 
