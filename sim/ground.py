@@ -62,6 +62,9 @@ RUN_INFO_STATUSTEXT_ID = 4242
 RUN_END_STATUSTEXT_ID = 4243
 """STATUSTEXT id of the closing record: JSON {"end": "finished"|"stopped", "steps": N}."""
 
+DATAGRAM_BUDGET = 8192
+"""Most bytes of MAVLink packets batched into one UDP datagram."""
+
 GLOBAL_POSITION_EVERY = 5
 """GLOBAL_POSITION_INT to the companion every 5th step (2 Hz); LOCAL_POSITION_NED every step."""
 
@@ -147,6 +150,8 @@ class Ground:
         self.stop = asyncio.Event()
         self.finished = False
         # lockstep: the clock waits for every live follower's final estimate of a step
+        self._outbox: dict[tuple[int, tuple[str, int]], tuple[Any, tuple[str, int], list[bytes]]] = {}
+        self._flush_scheduled = False
         self._finals: set[int] = set()
         self._stage_seen = {}
         self._stage_synced = set()
@@ -181,7 +186,37 @@ class Ground:
         self.sent[msg.get_type()] += 1
         tr = transport or self._hub
         if addr is not None and tr is not None:
-            tr.sendto(raw, addr)
+            self._queue(tr, addr, raw)
+
+    def _queue(self, tr: asyncio.DatagramTransport, addr: tuple[str, int], raw: bytes) -> None:
+        """Send soon: what one turn of the loop sends to one address leaves as one datagram.
+
+        A datagram may hold several MAVLink packets (the receivers parse them all);
+        on loopback the syscall per datagram, not the bytes, is what costs.
+        """
+        key = (id(tr), addr)
+        box = self._outbox.get(key)
+        if box is None:
+            self._outbox[key] = box = (tr, addr, [])
+        box[2].append(raw)
+        if not self._flush_scheduled:
+            self._flush_scheduled = True
+            asyncio.get_running_loop().call_soon(self._flush)
+
+    def _flush(self) -> None:
+        self._flush_scheduled = False
+        boxes, self._outbox = self._outbox, {}
+        for tr, addr, packets in boxes.values():
+            chunk: list[bytes] = []
+            size = 0
+            for raw in packets:
+                if size + len(raw) > DATAGRAM_BUDGET and chunk:
+                    tr.sendto(b"".join(chunk), addr)
+                    chunk, size = [], 0
+                chunk.append(raw)
+                size += len(raw)
+            if chunk:
+                tr.sendto(b"".join(chunk), addr)
 
     def _record_only(self, msg: Any) -> None:
         self._send(self.ground, msg, None)
@@ -348,7 +383,8 @@ class Ground:
                 lat, lon, alt = self.home.from_enu(z[0], z[1], 0.0)
                 var = tuple(float(v) for v in self.world.var_m2[i - 1])
                 msg = mc.follow_target_msg(t, lat, lon, alt, var)
-                self._send(self.sensors[i], msg, self._addr[i])
+                # leaves with the autopilot's telemetry, in one datagram, ahead of the tick
+                self._send(self.sensors[i], msg, self._addr[i], self._ap[i])
             self._autopilot_telemetry(i, t, k)
         rate_steps = max(1, round(1.0 / (self.cfg.gcs_rate_hz * self.dt)))
         if self.cfg.gcs is not None and k % rate_steps == 0:
@@ -602,7 +638,7 @@ class Ground:
 
     def _forward(self, raw: bytes, addr: tuple[str, int]) -> None:
         if self._hub is not None:
-            self._hub.sendto(raw, addr)
+            self._queue(self._hub, addr, raw)
 
     def _on_autopilot(self, i: int, data: bytes, addr: Any) -> None:
         c = self.autopilot_codecs[i]
