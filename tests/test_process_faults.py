@@ -39,6 +39,8 @@ pytestmark = pytest.mark.timeout(240)
 
 N = 4
 KILLED = 2
+WAIT_FOR_ALL = ("--wait-followers", "90")
+"""The clock starts when every companion is up, however slow a loaded machine starts them."""
 SMALL_SCENARIO = (ROOT / "scenarios" / "nominal.toml").read_text().replace(
     "uavs = 8", f"uavs = {N}").replace("score_from_s = 20.0", "score_from_s = 2.0")
 
@@ -92,9 +94,10 @@ class Listened:
     statustext: list[str] = field(default_factory=list)
 
 
-def listen(ports: list[int], seconds: float, settle_s: float = 0.3) -> Listened:
-    """Bind `ports` and decode what arrives; the first `settle_s` (answers to the last
-    tick, already under way when the sim died) are not counted."""
+def listen(ports: list[int], seconds: float, settle_s: float = 1.2) -> Listened:
+    """Bind `ports` and decode what arrives; the first `settle_s` are not counted: the step
+    under way when the sim died still ends (its fusion rounds time out, 3 x 0.25 s, then
+    its estimate and setpoint go out). No new step, no new setpoint after that."""
     socks = []
     for p in ports:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -173,7 +176,8 @@ def _fly_story(tmp_path_factory: pytest.TempPathFactory) -> RestartStory:
     out = tmp_path_factory.mktemp("restarts")
     story = RestartStory(out)
     scenario = small_scenario(out)
-    spec = fleet_spec(story.run1, scenario=scenario, duration_s=600.0, speed=10.0)
+    spec = fleet_spec(story.run1, scenario=scenario, duration_s=600.0, speed=10.0,
+                      extra_sim_args=WAIT_FOR_ALL)
     plan = PortPlan(spec.base_port)
     fleet = Fleet(spec)
     try:
@@ -192,7 +196,7 @@ def _fly_story(tmp_path_factory: pytest.TempPathFactory) -> RestartStory:
         assert fleet.sim is not None
         fleet.sim.kill()
         fleet.sim.wait(timeout=5)
-        story.listened = listen([plan.hub] + [plan.autopilot(i) for i in range(1, N + 1)], 3.0)
+        story.listened = listen([plan.hub] + [plan.autopilot(i) for i in range(1, N + 1)], 3.5)
         # a new simulator: the same scenario from t = 0, recorded in run2
         story.run2.mkdir()
         fleet.spec = replace(spec, out_dir=story.run2)

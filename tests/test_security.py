@@ -40,6 +40,8 @@ SCENARIO = (Path(__file__).resolve().parents[1] / "scenarios" / "nominal.toml").
 DURATION_S = 20.0
 SPEED = 2.0
 SCORE_FROM_S = 3.0
+WAIT_FOR_ALL = ("--wait-followers", "90")
+"""The clock starts when every companion is up, however slow a loaded machine starts them."""
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +57,7 @@ def clean_signed(setup, tmp_path_factory: pytest.TempPathFactory):
     key, scenario = setup
     out = tmp_path_factory.mktemp("clean-signed")
     spec = fleet_spec(out, scenario=scenario, duration_s=DURATION_S, speed=SPEED,
-                      signing_key=key)
+                      signing_key=key, extra_sim_args=WAIT_FOR_ALL)
     codes, _ = fly_attacked(spec, None)
     return out, codes
 
@@ -67,7 +69,7 @@ def attacked_signed(setup, clean_signed, tmp_path_factory: pytest.TempPathFactor
     replays = captured_signed_packets(clean_out / "run.tlog")
     out = tmp_path_factory.mktemp("attacked-signed")
     spec = fleet_spec(out, scenario=scenario, duration_s=DURATION_S, speed=SPEED,
-                      signing_key=key)
+                      signing_key=key, extra_sim_args=WAIT_FOR_ALL)
     codes, sent = fly_attacked(spec, {"wrong_key": os.urandom(32), "replays": replays})
     return out, codes, sent, len(replays)
 
