@@ -52,15 +52,19 @@ def fly(scenario: Path, speed: float, duration: float, out: Path) -> dict:
     cpu = children_cpu_s() - cpu0
     score = score_run(load_run(out / "run.tlog"))
     sim = json.loads((out / "sim-stats.json").read_text())
-    lat50, lat99 = [], []
+    lat: dict[str, tuple[list, list]] = {"latency_ms": ([], []), "local_latency_ms": ([], [])}
     for i in range(1, sc.n_uavs + 1):
-        st = json.loads((out / f"uav{i}-stats.json").read_text())["latency_ms"]
-        if st["samples"]:
-            lat50.append(st["p50"])
-            lat99.append(st["p99"])
-    return {"speed": speed, "wall_s": wall, "cpu_s": cpu, "score": score, "sim": sim,
-            "latency_p50_ms": float(np.median(lat50)) if lat50 else None,
-            "latency_p99_ms": float(np.max(lat99)) if lat99 else None}
+        stats = json.loads((out / f"uav{i}-stats.json").read_text())
+        for key, (p50, p99) in lat.items():
+            st = stats[key]
+            if st["samples"]:
+                p50.append(st["p50"])
+                p99.append(st["p99"])
+    res = {"speed": speed, "wall_s": wall, "cpu_s": cpu, "score": score, "sim": sim}
+    for key, (p50, p99) in lat.items():
+        res[key.replace("_ms", "") + "_p50_ms"] = float(np.median(p50)) if p50 else None
+        res[key.replace("_ms", "") + "_p99_ms"] = float(np.max(p99)) if p99 else None
+    return res
 
 
 def main() -> int:
@@ -95,14 +99,17 @@ def main() -> int:
             "cpu_per_sim_s": r["cpu_s"] / sim_s, "mean_rmse_m": s["mean"]["rmse_estimate_m"],
             "worst_vs_mc": worst, "uav5_vs_central": uav5 / central,
             "formation_median_max_m": form, "latency_p50_ms": r["latency_p50_ms"],
-            "latency_p99_ms": r["latency_p99_ms"], "meets_accuracy_goal": ok,
+            "latency_p99_ms": r["latency_p99_ms"],
+            "local_latency_p50_ms": r["local_latency_p50_ms"],
+            "local_latency_p99_ms": r["local_latency_p99_ms"], "meets_accuracy_goal": ok,
         })
         x = rows[-1]
         print(f"x{speed:<5g} achieved x{x['achieved']:.1f}  wall {x['wall_s']:.1f} s  "
               f"CPU {x['cpu_per_sim_s']:.2f} s/sim-s  RMSE {x['mean_rmse_m']:.3f} m  "
               f"worst vs MC {100 * x['worst_vs_mc']:.1f} %  UAV-5 x{x['uav5_vs_central']:.2f} "
-              f"central  slot {x['formation_median_max_m']:.2f} m  latency p50 "
-              f"{x['latency_p50_ms']:.2f} / p99 {x['latency_p99_ms']:.2f} ms  "
+              f"central  slot {x['formation_median_max_m']:.2f} m  obs->fused estimate p50 "
+              f"{x['latency_p50_ms']:.2f} / p99 {x['latency_p99_ms']:.2f} ms  obs->own estimate "
+              f"p50 {x['local_latency_p50_ms']:.2f} / p99 {x['local_latency_p99_ms']:.2f} ms  "
               f"{'OK' if ok else 'MISSES GOAL'}", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps({"monte_carlo": mc, "runs": rows}, indent=2))

@@ -106,6 +106,8 @@ class CompanionNode:
         self.counters: collections.Counter[str] = collections.Counter()
         self.internal_errors = 0
         self.latency_s: collections.deque[float] = collections.deque(maxlen=200_000)
+        # observation in -> this follower's own first estimate message out (its processing)
+        self.local_latency_s: collections.deque[float] = collections.deque(maxlen=200_000)
         self.verdicts: list[Verdict] = []
         self.active_faults: set[tuple[int, int]] = set()
         self.acked: set[int] = set()
@@ -351,6 +353,8 @@ class CompanionNode:
         for v in start.verdicts:
             self._on_verdict(v)
         self._emit(start.message)
+        if self.step_obs_wall is not None:
+            self.local_latency_s.append(time.perf_counter() - self.step_obs_wall)
         self._pump()
 
     def _clock_reset(self, t_s: float) -> bool:
@@ -469,12 +473,10 @@ class CompanionNode:
                      for k in self.follower.counters.__dataclass_fields__},
             "codec": self.codec.counters.as_dict(),
             "internal_errors": self.internal_errors,
-            "latency_ms": {
-                "samples": int(lat.size),
-                "p50": float(np.percentile(lat, 50)) if lat.size else None,
-                "p99": float(np.percentile(lat, 99)) if lat.size else None,
-                "max": float(lat.max()) if lat.size else None,
-            },
+            # observation in -> published (fused) estimate out: includes the 3 consensus rounds
+            "latency_ms": _percentiles(lat),
+            # observation in -> own estimate message out: the companion's processing alone
+            "local_latency_ms": _percentiles(np.array(self.local_latency_s) * 1e3),
             "verdicts": [
                 {"t_s": v.t_s, "kind": v.kind.name, "state": v.state.name, "subject": v.subject,
                  "peer": v.peer} for v in self.verdicts
@@ -488,3 +490,12 @@ class CompanionNode:
             self.cfg.stats_path.write_text(json.dumps(self.stats(), indent=2) + "\n")
         except OSError as exc:
             log.error("cannot write stats to %s: %s", self.cfg.stats_path, exc)
+
+
+def _percentiles(ms: np.ndarray) -> dict:
+    return {
+        "samples": int(ms.size),
+        "p50": float(np.percentile(ms, 50)) if ms.size else None,
+        "p99": float(np.percentile(ms, 99)) if ms.size else None,
+        "max": float(ms.max()) if ms.size else None,
+    }

@@ -390,6 +390,9 @@ class Codec:
         signing) to refuse new streams more than a minute old. Never raises.
         """
         self.counters.received += 1
+        if not datagram:
+            self.counters.bad_frame += 1  # an empty datagram: counted like any reject
+            return []
         out, _, _ = self._scan(bytes(datagram), final=True, in_bad_run=False, now_s=now_s)
         return out
 
