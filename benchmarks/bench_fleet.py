@@ -60,7 +60,12 @@ def fly(scenario: Path, speed: float, duration: float, out: Path) -> dict:
             if st["samples"]:
                 p50.append(st["p50"])
                 p99.append(st["p99"])
-    res = {"speed": speed, "wall_s": wall, "cpu_s": cpu, "score": score, "sim": sim}
+    flying = sim.get("cpu_flying_s", 0.0)
+    flying_uav = 0.0
+    for i in range(1, sc.n_uavs + 1):
+        flying_uav += json.loads((out / f"uav{i}-stats.json").read_text()).get("cpu_flying_s", 0.0)
+    res = {"speed": speed, "wall_s": wall, "cpu_s": cpu, "score": score, "sim": sim,
+           "cpu_flying_sim_s": flying, "cpu_flying_companions_s": flying_uav}
     for key, (p50, p99) in lat.items():
         res[key.replace("_ms", "") + "_p50_ms"] = float(np.median(p50)) if p50 else None
         res[key.replace("_ms", "") + "_p99_ms"] = float(np.max(p99)) if p99 else None
@@ -96,7 +101,11 @@ def main() -> int:
         ok = worst <= 0.20 and uav5 <= 1.3 * central and form <= 2.0
         rows.append({
             "speed": speed, "achieved": r["sim"]["speed_achieved"], "wall_s": r["wall_s"],
-            "cpu_per_sim_s": r["cpu_s"] / sim_s, "mean_rmse_m": s["mean"]["rmse_estimate_m"],
+            "cpu_per_sim_s": r["cpu_s"] / sim_s,
+            "flying_cpu_per_sim_s": (r["cpu_flying_sim_s"] + r["cpu_flying_companions_s"]) / sim_s,
+            "flying_cpu_sim_share": r["cpu_flying_sim_s"] / max(
+                1e-9, r["cpu_flying_sim_s"] + r["cpu_flying_companions_s"]),
+            "mean_rmse_m": s["mean"]["rmse_estimate_m"],
             "worst_vs_mc": worst, "uav5_vs_central": uav5 / central,
             "formation_median_max_m": form, "latency_p50_ms": r["latency_p50_ms"],
             "latency_p99_ms": r["latency_p99_ms"],
@@ -105,7 +114,8 @@ def main() -> int:
         })
         x = rows[-1]
         print(f"x{speed:<5g} achieved x{x['achieved']:.1f}  wall {x['wall_s']:.1f} s  "
-              f"CPU {x['cpu_per_sim_s']:.2f} s/sim-s  RMSE {x['mean_rmse_m']:.3f} m  "
+              f"CPU {x['cpu_per_sim_s']:.2f} s/sim-s (flying {x['flying_cpu_per_sim_s']:.2f}, "
+              f"sim {100 * x['flying_cpu_sim_share']:.0f} %)  RMSE {x['mean_rmse_m']:.3f} m  "
               f"worst vs MC {100 * x['worst_vs_mc']:.1f} %  UAV-5 x{x['uav5_vs_central']:.2f} "
               f"central  slot {x['formation_median_max_m']:.2f} m  obs->fused estimate p50 "
               f"{x['latency_p50_ms']:.2f} / p99 {x['latency_p99_ms']:.2f} ms  obs->own estimate "

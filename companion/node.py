@@ -116,6 +116,7 @@ class CompanionNode:
         self._autopilot: tuple[str, int] | None = None
         self._grace: asyncio.TimerHandle | None = None
         self.lockstep = False
+        self.cpu_at_first_tick_s: float | None = None
         self._reset_run: list[float] = []
         self.sim_lost = False
         self.clock_wall: float | None = None  # wall time of the last clock tick, stale or not
@@ -333,6 +334,8 @@ class CompanionNode:
         if self.last_tick_wall is not None:
             period = now - self.last_tick_wall
             self.tick_period_wall += 0.2 * (min(period, 1.0) - self.tick_period_wall)
+        if self.last_tick_wall is None:
+            self.cpu_at_first_tick_s = time.process_time()
         self.last_tick_wall = now
         self.last_tick_s = t_s
         f = self.follower
@@ -467,6 +470,10 @@ class CompanionNode:
         lat = np.array(self.latency_s) * 1e3
         return {
             "uav": self.uav,
+            # CPU seconds of this process, and those spent since the run's first tick
+            "cpu_s": time.process_time(),
+            "cpu_flying_s": (time.process_time() - self.cpu_at_first_tick_s
+                             if self.cpu_at_first_tick_s is not None else 0.0),
             "steps": self.follower.counters.steps,
             "counters": dict(self.counters),
             "core": {k: getattr(self.follower.counters, k)

@@ -160,6 +160,7 @@ class Ground:
         self._missed: Counter[int] = Counter()
         self.barrier_timeouts = 0
         self.wall_s = 0.0
+        self.cpu_at_start_s = time.process_time()
 
     def _uavs(self) -> range:
         return range(1, self.n + 1)
@@ -322,6 +323,7 @@ class Ground:
         await self._wait_followers()
         loop = asyncio.get_running_loop()
         start = loop.time()
+        self.cpu_at_start_s = time.process_time()
         period = self.dt / self.cfg.speed
         next_tick = start
         for k in range(self.steps):
@@ -677,6 +679,8 @@ class Ground:
     def stats(self) -> dict:
         return {
             "scenario": self.sc.name,
+            "cpu_s": time.process_time(),
+            "cpu_flying_s": time.process_time() - self.cpu_at_start_s,
             "steps_run": self.step + 1,
             "lockstep": self.cfg.lockstep,
             "speed_requested": self.cfg.speed,
