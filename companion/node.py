@@ -165,7 +165,8 @@ class CompanionNode:
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
         self._transport, _ = await loop.create_datagram_endpoint(
-            lambda: _Socket(self), sock=udp_socket(self.cfg.bind, self.cfg.ports.companion(self.uav)))
+            lambda: _Socket(self),
+            sock=udp_socket(self.cfg.bind, self.cfg.ports.companion(self.uav)))
         self._hub = await self._resolve(*self.cfg.hub_address())
         self._autopilot = await self._resolve(*self.cfg.autopilot_address())
 
@@ -284,9 +285,9 @@ class CompanionNode:
             elif name == "FLEET_SYNC":
                 if src == ids.GROUND_SYSTEM:
                     self._on_sync(msg.time_usec / 1e6, msg.stage)
-            elif name == "COMMAND_ACK":
-                if src == self.uav and msg.result == dialect.MAV_RESULT_ACCEPTED:
-                    self.acked.add(msg.command)
+            elif (name == "COMMAND_ACK" and src == self.uav
+                  and msg.result == dialect.MAV_RESULT_ACCEPTED):
+                self.acked.add(msg.command)
 
     def _on_observation(self, convert: Any, msg: Any, now: float) -> None:
         try:

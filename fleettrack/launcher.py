@@ -8,6 +8,7 @@ progress from it and passes every datagram on to the user's ground station.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -45,7 +46,8 @@ class FleetSpec:
 
     def companion_args(self, uav: int) -> list[str]:
         a = [sys.executable, "-m", "companion", "--id", str(uav), "--scenario", str(self.scenario),
-             "--base-port", str(self.base_port), "--stats", str(self.out_dir / f"uav{uav}-stats.json")]
+             "--base-port", str(self.base_port),
+             "--stats", str(self.out_dir / f"uav{uav}-stats.json")]
         if self.mqtt_url:
             a += ["--mqtt", self.mqtt_url, "--fleet", self.fleet_name]
         if self.signing_key:
@@ -160,10 +162,8 @@ class Fleet:
             except OSError:
                 return
             if self.spec.gcs is not None:
-                try:
+                with contextlib.suppress(OSError):
                     self.tap.sendto(data, self.spec.gcs)
-                except OSError:
-                    pass
             for m in self._codec.decode(data):
                 if m.get_type() == "GLOBAL_POSITION_INT" and m.get_srcSystem() == ids.TARGET_SYSTEM:
                     self.sim_time_s = max(self.sim_time_s, m.time_boot_ms / 1000.0)

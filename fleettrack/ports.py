@@ -21,7 +21,8 @@ class PortPlan:
 
     def __post_init__(self) -> None:
         if not 1024 <= self.base <= 65535 - 20 - MAX_FLEET * 2:
-            raise ValueError(f"base port must be 1024..{65535 - 20 - MAX_FLEET * 2}, got {self.base}")
+            top = 65535 - 20 - MAX_FLEET * 2
+            raise ValueError(f"base port must be 1024..{top}, got {self.base}")
 
     @property
     def hub(self) -> int:

@@ -54,7 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="host of the companions; '{id}' is replaced by the UAV id "
                    "(default 127.0.0.1; under compose: uav{id})")
     p.add_argument("--gcs", default="udp:127.0.0.1:14550",
-                   help="ground-station output, udp:HOST:PORT or 'none' (default udp:127.0.0.1:14550)")
+                   help="ground-station output, udp:HOST:PORT or 'none' "
+                   "(default udp:127.0.0.1:14550)")
     p.add_argument("--out", default="runs/latest", metavar="DIR",
                    help="where the tlog and stats go (default runs/latest)")
     p.add_argument("--wait-followers", type=float, default=10.0, metavar="S",

@@ -150,7 +150,8 @@ class Ground:
         self.stop = asyncio.Event()
         self.finished = False
         # lockstep: the clock waits for every live follower's final estimate of a step
-        self._outbox: dict[tuple[int, tuple[str, int]], tuple[Any, tuple[str, int], list[bytes]]] = {}
+        self._outbox: dict[tuple[int, tuple[str, int]],
+                           tuple[Any, tuple[str, int], list[bytes]]] = {}
         self._flush_scheduled = False
         self._finals: set[int] = set()
         self._stage_seen = {}

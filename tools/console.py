@@ -48,8 +48,9 @@ def progress(label: str, quiet: bool = False) -> Iterator[_Bar]:
     if quiet or not sys.stderr.isatty():
         yield _Bar(None, label)
         return
-    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-                  TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=True) as p:
+    columns = (TextColumn("{task.description}"), BarColumn(),
+               TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(), TimeRemainingColumn())
+    with Progress(*columns, console=err, transient=True) as p:
         yield _Bar(p, label)
 
 
@@ -77,7 +78,8 @@ def print_summary(summary: dict) -> None:
     m = summary["mean"]
     table.add_row("mean", _f(m["rmse_measurement_m"]), _f(m["rmse_estimate_m"]),
                   _f(m.get("ratio_to_centralized"), 2), _f(m["nees"], 2), style="bold")
-    table.caption = f"centralized KF (all delivered observations): {_f(summary['centralized']['rmse_m'])} m"
+    central = _f(summary["centralized"]["rmse_m"])
+    table.caption = f"centralized KF (all delivered observations): {central} m"
     out.print(table)
     fdi = summary.get("fdi")
     if fdi:

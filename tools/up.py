@@ -15,7 +15,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="simulated seconds (default: the scenario's)")
     parser.add_argument("--out", default=None, metavar="DIR",
-                        help="run directory for tlog, logs and score (default runs/<scenario>-<time>)")
+                        help="run directory for tlog, logs and score "
+                        "(default runs/<scenario>-<time>)")
     parser.add_argument("--seed", type=int, default=None, help="seed (default: the scenario's)")
     parser.add_argument("--run", type=int, default=0, help="Monte Carlo run index to fly")
     parser.add_argument("--base-port", type=int, default=None,

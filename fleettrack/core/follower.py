@@ -115,7 +115,9 @@ class Follower:
         fdi = config.fdi
         thresholds = fdi.thresholds()
         self.loc = TimeoutDetector(fdi.loc_timeout_s, last_heard_s=t0_s)
-        self.cn = {j: TimeoutDetector(fdi.cn_timeout_s, last_heard_s=t0_s) for j in config.neighbours}
+        self.cn = {
+            j: TimeoutDetector(fdi.cn_timeout_s, last_heard_s=t0_s) for j in config.neighbours
+        }
         self.pair_tests = {
             j: WindowedChiSquare(fdi.window, thresholds, fdi.min_samples) for j in config.neighbours
         }

@@ -66,7 +66,9 @@ class TrackFilter:
 
 
 @functools.lru_cache(maxsize=512)
-def step_matrices(model: models.MotionModel, dt: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+def step_matrices(
+    model: models.MotionModel, dt: float
+) -> tuple[FloatArray, FloatArray, FloatArray]:
     """(F, Q, B u) for a step of dt, cached: a fleet runs at a few distinct steps."""
     mats = (models.F(model, dt), models.Q(model, dt), models.u(model, dt))
     for m in mats:

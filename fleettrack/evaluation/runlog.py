@@ -79,7 +79,8 @@ class RunRecord:
 
 def _header(chunks: dict[int, bytes]) -> dict:
     if not chunks:
-        raise RunLogError("no fleettrack run header (STATUSTEXT id 4242): not a fleettrack run tlog")
+        raise RunLogError(
+            "no fleettrack run header (STATUSTEXT id 4242): not a fleettrack run tlog")
     text = b"".join(chunks[i] for i in sorted(chunks)).decode("utf-8", "replace")
     try:
         return json.loads(text)
@@ -253,7 +254,7 @@ def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
     info = _header(chunks)
     sc = scenario
     home = Home(sc.home.lat_deg, sc.home.lon_deg, sc.home.alt_m)
-    K = max([*truth.keys(), *(k for k, _ in est.keys()), -1]) + 1
+    K = max([*truth.keys(), *(k for k, _ in est), -1]) + 1
     if K <= 0:
         raise RunLogError(f"{path}: the run recorded no step")
     N = sc.n_uavs

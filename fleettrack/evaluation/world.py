@@ -16,7 +16,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleettrack.core import models
 from fleettrack.core.follower import ring_neighbours
 from fleettrack.core.types import FaultKind, FloatArray
 from fleettrack.scenario import Scenario
@@ -129,7 +128,7 @@ def _apply_fault(fault: FaultSpec, scenario: Scenario, t: FloatArray, rngs: list
     N = scenario.n_uavs
     active = (t >= fault.start_s - 1e-9) & (t < fault.end_s - 1e-9)  # (K,)
     cols = [u - 1 for u in fault.uavs]
-    runs, K = z.shape[0], z.shape[1]
+    K = z.shape[1]
     kind = fault.type
     if kind == "loc":
         for c in cols:
