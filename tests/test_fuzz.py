@@ -41,7 +41,15 @@ CAPTURE = ROOT.parent / "shared" / "data" / "ardusub_small.tlog"
 KEY = bytes(range(32))
 
 
+HAVE_CAPTURE = CAPTURE.exists()
+needs_capture = pytest.mark.skipif(
+    not HAVE_CAPTURE, reason=f"real capture not found at {CAPTURE} (../shared/data beside the repo)")
+
+
 def _real_packets(limit: int = 3000) -> list[bytes]:
+    """Valid packets of a real ArduSub capture (none where the capture is absent)."""
+    if not HAVE_CAPTURE:
+        return []
     cap = read_tlog(CAPTURE.read_bytes()[:400_000])
     return [r.raw for r in cap.records if r.ok][:limit]
 
@@ -193,9 +201,10 @@ def test_codec_memory_stays_flat_under_20k_bad_datagrams() -> None:
 # -- the tlog reader ---------------------------------------------------------------
 
 
-CAPTURE_HEAD = CAPTURE.read_bytes()[:30_000]
+CAPTURE_HEAD = CAPTURE.read_bytes()[:30_000] if HAVE_CAPTURE else b""
 
 
+@needs_capture
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**32 - 1), n_mutations=st.integers(1, 12),
        chunk=st.integers(1, 5000))
@@ -250,7 +259,7 @@ def _port_fuzz(rng: random.Random, n: int) -> list[bytes]:
         if kind == 0:
             out.append(bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 300))))
         elif kind == 3:
-            out.append(rng.choice([valid_foreign, rng.choice(OWN), rng.choice(REAL)]))
+            out.append(rng.choice([valid_foreign, rng.choice(OWN), rng.choice(REAL or OWN)]))
         else:
             out.append(mutate(rng, rng.choice(ALL)))
     return out

@@ -214,6 +214,8 @@ def test_replay_resigns_a_capture_for_a_signed_fleet() -> None:
 
     key = os.urandom(32)
     capture = Path(__file__).resolve().parents[2] / "shared" / "data" / "ardusub_small.tlog"
+    if not capture.exists():
+        pytest.skip(f"real capture not found at {capture} (../shared/data beside the repo)")
     cap = read_tlog(capture, dialect=mc.dialect)
     records = [r for r in cap.records if r.ok][:500]
     resigner = Resigner(key, mc.dialect)
