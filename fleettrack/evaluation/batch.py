@@ -39,10 +39,6 @@ class BatchResult:
     P: np.ndarray | None = None  # (K, R, N, n, n)
 
 
-def _take(t: tuple[np.ndarray, ...], idx: np.ndarray) -> tuple[np.ndarray, ...]:
-    return tuple(np.take(a, idx, axis=-1) for a in t)
-
-
 def run_batch(world: World, record: bool = False,
               progress: Callable[[int], None] | None = None) -> BatchResult:
     """Run every run of `world`; `progress(steps_done)` is called every 100 steps."""
@@ -89,12 +85,11 @@ def run_batch(world: World, record: bool = False,
     win_present = np.zeros((W, 2, R, N), dtype=np.int64)
     nb_has = np.zeros((2, R, N), dtype=bool)
     nb_t = np.zeros((2, R, N))
-    nb_x: list[al.Vec] = [tuple(np.zeros(shape) for _ in range(o)) for _ in range(2)]
-    nb_P: list[al.Sym] = [tuple(np.zeros(shape) for _ in P) for _ in range(2)]
+    # neighbours' last final estimates as received, per side: (o + len(P), A, R, N)
+    nb = [np.zeros((o + len(P), *shape)) for _ in range(2)]
 
-    out_err2 = np.empty((K, R, N))
-    out_nees = np.empty((K, R, N))
-    out_meas = np.empty((K, R, N))
+    out_pos = np.empty((K, A, R, N))
+    out_var = np.empty((K, A, R, N))
     out_loc = np.empty((K, R, N), dtype=bool)
     out_cn = np.empty((K, 2, R, N), dtype=bool)
     out_sensor = np.empty((K, R, N), dtype=bool)
@@ -123,7 +118,7 @@ def run_batch(world: World, record: bool = False,
         for side in range(2):
             age = t - nb_t[side]
             ok = delivered & nb_has[side] & (age > TIME_EPS_S) & (age <= cn_limit)
-            px, pP = ops.predict_age(nb_x[side], nb_P[side], age)
+            px, pP = ops.predict_age(tuple(nb[side][:o]), tuple(nb[side][o:]), age)
             r = z - px[0]
             d2 = r * r / (pP[0] + var)
             win_vals[slot, side] = np.where(ok, d2[0] + d2[1], 0.0)
@@ -152,6 +147,8 @@ def run_batch(world: World, record: bool = False,
                     + okR * (np.take(msg, right, axis=-1) - info)
                 )
                 v, V = tuple(info[:o]), tuple(info[o:])
+                if stage == rounds - 1:
+                    break  # the last round's result is published, not sent on
                 # what a neighbour reconstructs from the next (x, C) message
                 mC = ops.inv(V)
                 mV = ops.inv(mC)
@@ -185,31 +182,27 @@ def run_batch(world: World, record: bool = False,
         heard = link.any(axis=0)  # (2, R, N)
         last_heard = np.where(heard, t, last_heard)
         fin = link[rounds]
+        final = np.stack(x + P)  # what each follower publishes, one array for the gathers
         for side in range(2):
-            m = fin[side]
-            nb_x[side] = tuple(np.where(m, a, b) for a, b in zip(_take(x, sides[side]),
-                                                                nb_x[side], strict=True))
-            nb_P[side] = tuple(np.where(m, a, b) for a, b in zip(_take(P, sides[side]),
-                                                                nb_P[side], strict=True))
+            nb[side] = np.where(fin[side], np.take(final, sides[side], axis=-1), nb[side])
         nb_t = np.where(fin, t, nb_t)
         nb_has |= fin
 
-        # -- scores --
-        truth = truths[k][:, :, None]
-        e = x[0] - truth
-        e2 = e * e
-        out_err2[k] = e2[0] + e2[1]
-        n2 = e2 / P[0]
-        out_nees[k] = (n2[0] + n2[1]) / A
-        me = z - truth
-        me2 = me * me
-        out_meas[k] = np.where(delivered, me2[0] + me2[1], np.nan)
+        # -- kept for the scores, computed for all steps at once after the loop --
+        out_pos[k] = x[0]
+        out_var[k] = P[0]
         out_sensor[k] = isolated
         if record:
             rec.append((x, P))
         if progress is not None and (k + 1) % 100 == 0:
             progress(k + 1)
 
+    e2 = (out_pos - truths[:, :, :, None]) ** 2  # (K, A, R, N)
+    out_err2 = e2[:, 0] + e2[:, 1]
+    n2 = e2 / out_var
+    out_nees = (n2[:, 0] + n2[:, 1]) / A
+    me2 = (zs - truths[:, :, :, None]) ** 2
+    out_meas = np.where(dels, me2[:, 0] + me2[:, 1], np.nan)
     out_cerr2 = centralized_err2(sc, world.t_s, zs, dels, truths, var)
     rec_x = rec_P = None
     if record:
