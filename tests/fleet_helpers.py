@@ -33,3 +33,23 @@ def fly(spec: FleetSpec, timeout_s: float = 120.0) -> tuple[Fleet, dict[str, int
 def record_and_score(out: Path) -> tuple[RunRecord, dict]:
     run = load_run(out / "run.tlog")
     return run, score_run(run)
+
+
+def fly_short_run(tmp_path_factory) -> Path:
+    """A 25 s paper.toml run of the real fleet (8 companions + simulator, lockstep, x10),
+    flown once per test session and shared by the modules that need one."""
+    out = tmp_path_factory.getbasetemp() / "short-fleet-run"
+    tlog = out / "run.tlog"
+    if tlog.exists():
+        return tlog
+    spec = FleetSpec(scenario=PAPER, n=8, out_dir=out, speed=10.0, duration_s=25.0,
+                     base_port=free_base_port(8), gcs=None, mqtt_url=None)
+    fleet = Fleet(spec)
+    try:
+        fleet.start()
+        code = fleet.wait(timeout_s=120.0)
+    finally:
+        fleet.stop()
+    assert code == 0, (out / "sim.log").read_text()
+    assert tlog.exists()
+    return tlog

@@ -43,7 +43,8 @@ KEY = bytes(range(32))
 
 HAVE_CAPTURE = CAPTURE.exists()
 needs_capture = pytest.mark.skipif(
-    not HAVE_CAPTURE, reason=f"real capture not found at {CAPTURE} (../shared/data beside the repo)")
+    not HAVE_CAPTURE,
+    reason=f"real capture not found at {CAPTURE} (../shared/data beside the repo)")
 
 
 def _real_packets(limit: int = 3000) -> list[bytes]:

@@ -9,32 +9,12 @@ from pathlib import Path
 import pytest
 
 from fleettrack.cli import main
-from fleettrack.launcher import Fleet, FleetSpec, free_base_port
+from tests.fleet_helpers import fly_short_run
 
-REPO = Path(__file__).resolve().parents[1]
-PAPER = REPO / "scenarios" / "paper.toml"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 FIGURES = ("topview.png", "trajectories.png", "errors.png", "fdi.png", "summary.png")
 
 pytestmark = pytest.mark.slow
-
-
-def fly_short_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The same shared 25 s run as tests/test_rerun.py (flown once per session)."""
-    out = tmp_path_factory.getbasetemp() / "short-fleet-run"
-    tlog = out / "run.tlog"
-    if tlog.exists():
-        return tlog
-    spec = FleetSpec(scenario=PAPER, n=8, out_dir=out, speed=10.0, duration_s=25.0,
-                     base_port=free_base_port(8), gcs=None, mqtt_url=None)
-    fleet = Fleet(spec)
-    try:
-        fleet.start()
-        code = fleet.wait(timeout_s=120.0)
-    finally:
-        fleet.stop()
-    assert code == 0, (out / "sim.log").read_text()
-    return tlog
 
 
 @pytest.fixture(scope="module")

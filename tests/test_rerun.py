@@ -10,34 +10,14 @@ import pytest
 
 from fleettrack.cli import main
 from fleettrack.core import fusion
-from fleettrack.launcher import Fleet, FleetSpec, free_base_port
 from fleettrack.scenario import load_scenario
+from tests.fleet_helpers import fly_short_run
 from tools.rerun import RerunError, read_recording, rerun
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER = REPO / "scenarios" / "paper.toml"
 
 pytestmark = pytest.mark.slow
-
-
-def fly_short_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A 25 s paper.toml run of the real fleet (8 companions + simulator, lockstep, x10),
-    flown once per test session and shared by the modules that need one."""
-    out = tmp_path_factory.getbasetemp() / "short-fleet-run"
-    tlog = out / "run.tlog"
-    if tlog.exists():
-        return tlog
-    spec = FleetSpec(scenario=PAPER, n=8, out_dir=out, speed=10.0, duration_s=25.0,
-                     base_port=free_base_port(8), gcs=None, mqtt_url=None)
-    fleet = Fleet(spec)
-    try:
-        fleet.start()
-        code = fleet.wait(timeout_s=120.0)
-    finally:
-        fleet.stop()
-    assert code == 0, (out / "sim.log").read_text()
-    assert tlog.exists()
-    return tlog
 
 
 @pytest.fixture(scope="module")

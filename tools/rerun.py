@@ -28,12 +28,13 @@ import dataclasses
 import itertools
 import json
 import math
-import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from fleettrack.evaluation.runlog import RunLogError, run_header, scenario_from_header
 
 DIALECT = "fleettrack.mavlink.generated.fleettrack"
 RUN_INFO_STATUSTEXT_ID = 4242
@@ -77,7 +78,6 @@ class Recording:
 def read_recording(path: str | Path, scenario: Any = None) -> Recording:
     from fleettrack.mavlink import codec as mc
     from fleettrack.mavlink import ids
-    from fleettrack.scenario import parse_scenario
     from fleettrack.tlog.reader import iter_tlog
 
     chunks: dict[int, bytes] = {}
@@ -113,15 +113,11 @@ def read_recording(path: str | Path, scenario: Any = None) -> Recording:
         raise RerunError(f"{path}: no fleettrack run header (STATUSTEXT id "
                          f"{RUN_INFO_STATUSTEXT_ID}): not a fleettrack run tlog")
     try:
-        info = json.loads(b"".join(chunks[i] for i in sorted(chunks)).decode("utf-8", "replace"))
-    except json.JSONDecodeError as exc:
-        raise RerunError(f"{path}: the run header is not valid JSON ({exc})") from None
-    if scenario is None:
-        try:
-            scenario = parse_scenario(tomllib.loads(info["scenario_toml"]),
-                                      name=info.get("scenario", "run"))
-        except (KeyError, tomllib.TOMLDecodeError, ValueError) as exc:
-            raise RerunError(f"{path}: the run header holds no usable scenario: {exc}") from None
+        info = run_header(chunks)
+        if scenario is None:
+            scenario = scenario_from_header(info)
+    except RunLogError as exc:
+        raise RerunError(f"{path}: {exc}") from None
     if not estimates:
         raise RerunError(f"{path}: the run recorded no FLEET_ESTIMATE: nothing to compare")
     for t in ticks.values():

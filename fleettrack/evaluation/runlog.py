@@ -77,7 +77,16 @@ class RunRecord:
         return ~np.isnan(self.z[..., 0])
 
 
-def _header(chunks: dict[int, bytes]) -> dict:
+def scenario_from_header(info: dict) -> Scenario:
+    """The scenario a run flew, from its header's copy of the scenario file."""
+    try:
+        return parse_scenario(tomllib.loads(info["scenario_toml"]),
+                              name=info.get("scenario", "run"))
+    except (KeyError, tomllib.TOMLDecodeError, ValueError) as exc:
+        raise RunLogError(f"run header holds no usable scenario: {exc}") from None
+
+
+def run_header(chunks: dict[int, bytes]) -> dict:
     if not chunks:
         raise RunLogError(
             "no fleettrack run header (STATUSTEXT id 4242): not a fleettrack run tlog")
@@ -210,13 +219,8 @@ def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
                 chunks[m.chunk_seq] = text.rstrip(b"\0")
             continue
         if dt is None and chunks and mid in (42100, 42102):
-            info = _header(chunks)
             if scenario is None:
-                try:
-                    scenario = parse_scenario(tomllib.loads(info["scenario_toml"]),
-                                              name=info.get("scenario", "run"))
-                except (KeyError, tomllib.TOMLDecodeError, ValueError) as exc:
-                    raise RunLogError(f"run header holds no usable scenario: {exc}") from None
+                scenario = scenario_from_header(run_header(chunks))
             dt = scenario.dt_s
         if dt is None:
             continue
@@ -251,7 +255,7 @@ def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
             label_events.append((m.time_usec / 1e6, m))
     if scenario is None:
         raise RunLogError(f"{path}: no fleettrack run header found")
-    info = _header(chunks)
+    info = run_header(chunks)
     sc = scenario
     home = Home(sc.home.lat_deg, sc.home.lon_deg, sc.home.alt_m)
     K = max([*truth.keys(), *(k for k, _ in est), -1]) + 1
