@@ -115,6 +115,7 @@ class CompanionNode:
         self._hub: tuple[str, int] | None = None
         self._autopilot: tuple[str, int] | None = None
         self._grace: asyncio.TimerHandle | None = None
+        self._grace_key: tuple[float, int] | None = None
         self.lockstep = False
         self.cpu_at_first_tick_s: float | None = None
         self._reset_run: list[float] = []
@@ -399,10 +400,13 @@ class CompanionNode:
             self._arm_grace()
 
     def _arm_grace(self) -> None:
-        if self._grace is not None:
-            self._grace.cancel()
         f = self.follower
         key = (f.t_s, f.stage)
+        if self._grace is not None:
+            if self._grace_key == key:
+                return  # this round's timer is already running
+            self._grace.cancel()
+        self._grace_key = key
         loop = asyncio.get_running_loop()
         grace = (LOCKSTEP_GRACE_S if self.lockstep
                  else max(GRACE_FRACTION * self.tick_period_wall, GRACE_MIN_S))
@@ -418,6 +422,7 @@ class CompanionNode:
             self._pump()
 
     def _on_grace(self, key: tuple[float, int]) -> None:
+        self._grace = None
         f = self.follower
         if f.in_step and (f.t_s, f.stage) == key:
             self.counters["rounds_timed_out"] += 1

@@ -247,6 +247,12 @@ def signing_timestamp(now_s: float) -> int:
 
 
 def _finite(*values: float) -> bool:
+    try:
+        # any NaN or infinity makes the sum non-finite; fsum raises on inf - inf
+        if math.isfinite(math.fsum(values)):
+            return True
+    except (OverflowError, ValueError):
+        pass
     return all(math.isfinite(v) for v in values)
 
 
@@ -597,6 +603,10 @@ def _deg_e7(name: str, deg: float, limit: float) -> int:
 _UPPER: dict[int, list[tuple[int, int]]] = {
     n: [(i, j) for i in range(n) for j in range(i, n)] for n in (2, 4)
 }
+_UPPER_INDEX = {
+    n: (np.array([i for i, _ in pairs]), np.array([j for _, j in pairs]))
+    for n, pairs in _UPPER.items()
+}
 """Upper-triangle order of FLEET_ESTIMATE.cov: row-major (0,0) (0,1) ... (n-1,n-1)."""
 
 
@@ -628,9 +638,11 @@ def estimate_from_msg(msg: Any) -> Estimate:
     if n not in _UPPER:
         raise ValueError(f"FLEET_ESTIMATE.dim must be 2 or 4, got {n}")
     x: FloatArray = np.array(msg.x[:n], dtype=np.float64)
-    P: FloatArray = np.zeros((n, n), dtype=np.float64)
-    for k, (i, j) in enumerate(_UPPER[n]):
-        P[i, j] = P[j, i] = msg.cov[k]
+    rows, cols = _UPPER_INDEX[n]
+    cov = np.array(msg.cov[: len(rows)], dtype=np.float64)
+    P: FloatArray = np.empty((n, n), dtype=np.float64)
+    P[rows, cols] = cov
+    P[cols, rows] = cov
     return Estimate(
         uav=int(msg.uav_id), t_s=usec_to_s(msg.time_usec), stage=int(msg.stage), x=x, P=P
     )
