@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import random
 import socket
-import struct
 import subprocess
 import sys
 import threading
@@ -157,9 +156,7 @@ def _bad_datagrams(rng: random.Random) -> list[bytes]:
         100, 1, 473977420, 85455940, 0.0, [0, 0, 0], [0, 0, 0], [1, 0, 0, 0], [0, 0, 0],
         [float("inf"), 9.0, 9.0], 0)
     out.append(sensor.encode(inf_cov))
-    bad_lat = bytearray(sensor.encode(mc.dialect.MAVLink_follow_target_message(
-        100, 1, 0, 0, 0.0, [0, 0, 0], [0, 0, 0], [1, 0, 0, 0], [0, 0, 0], [9.0, 9.0, 9.0], 0)))
-    out.append(_with_field(bad_lat, mc.dialect.MAVLink_follow_target_message, 95 * 10**7))
+    out.append(_follow_target_with_lat(95 * 10**7))  # 95 degrees north
     nan_est = mc.Codec(4, ids.COMPANION_COMPONENT).encode(
         mc.dialect.MAVLink_fleet_estimate_message(
             100_000, 4, 255, 4, 0, [float("nan"), 0.0, 0.0, 0.0], [1.0] * 10))
@@ -174,13 +171,12 @@ def _bad_datagrams(rng: random.Random) -> list[bytes]:
     return out
 
 
-def _with_field(packet: bytearray, cls, lat_e7: int) -> bytes:
-    """Re-encode a FOLLOW_TARGET with an out-of-range latitude (the encoder itself refuses)."""
-    m = cls(100, 1, 0, 0, 0.0, [0, 0, 0], [0, 0, 0], [1, 0, 0, 0], [0, 0, 0], [9.0] * 3, 0)
+def _follow_target_with_lat(lat_e7: int) -> bytes:
+    """A well-framed FOLLOW_TARGET with an out-of-range latitude (our encoder refuses one)."""
+    m = mc.dialect.MAVLink_follow_target_message(
+        100, 1, 0, 0, 0.0, [0, 0, 0], [0, 0, 0], [1, 0, 0, 0], [0, 0, 0], [9.0] * 3, 0)
     m.lat = lat_e7
-    mav = mc.dialect.MAVLink(None, 3, ids.SENSOR_COMPONENT)
-    struct.pack  # noqa: B018 - the pack below packs lat as int32 without range checks
-    return bytes(m.pack(mav))
+    return bytes(m.pack(mc.dialect.MAVLink(None, 3, ids.SENSOR_COMPONENT)))
 
 
 def _flood(ports: list[int], stop: threading.Event, sent: list[int]) -> None:
