@@ -153,6 +153,7 @@ class Ground:
         self._outbox: dict[tuple[int, tuple[str, int]],
                            tuple[Any, tuple[str, int], list[bytes]]] = {}
         self._flush_scheduled = False
+        self._held: dict[int, list[bytes]] = {}
         self._finals: set[int] = set()
         self._stage_seen = {}
         self._stage_synced = set()
@@ -380,6 +381,8 @@ class Ground:
         truth = self.world.truth[0, k]
         self._record_only(mc.truth_msg(t, self._truth4(truth), self.home))
         for i in self._uavs():
+            for raw in self._held.pop(i, ()):  # last step's finals, ahead of the tick
+                self._queue(self._ap[i], self._addr[i], raw)
             z = decide_observation(bool(self.world.delivered[0, k, i - 1]),
                                    tuple(self.world.z[0, k, i - 1]), i, self.live)
             if z is not None:
@@ -600,6 +603,9 @@ class Ground:
                 addr = self._addr[dst]
                 if decision.delay_s > 0:
                     loop.call_later(decision.delay_s, self._forward, raw, addr)
+                elif self.cfg.lockstep and msg.stage == FINAL_STAGE and step == self.step:
+                    # needed only when the next step begins: it rides with the next tick
+                    self._held.setdefault(dst, []).append(raw)
                 else:
                     self._forward(raw, addr)
             else:
