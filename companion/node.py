@@ -355,11 +355,11 @@ class CompanionNode:
         if t_s <= f.t_s and f.counters.steps > 0:
             return
         start = f.begin_step(t_s, obs)
-        for v in start.verdicts:
-            self._on_verdict(v)
-        self._emit(start.message)
+        self._emit(start.message)  # the neighbours wait for this one: it goes first
         if self.step_obs_wall is not None:
             self.local_latency_s.append(time.perf_counter() - self.step_obs_wall)
+        for v in start.verdicts:
+            self._on_verdict(v)
         self._pump()
 
     def _clock_reset(self, t_s: float) -> bool:
