@@ -29,7 +29,6 @@ import asyncio
 import collections
 import json
 import logging
-import signal
 import time
 from typing import Any
 
@@ -42,7 +41,7 @@ from fleettrack.core.types import Estimate, FaultKind, Observation, Verdict, Ver
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.mavlink.geo import Home
-from fleettrack.runtime import udp_socket
+from fleettrack.runtime import resolve_udp, run_until_stopped, udp_socket
 from fleettrack.scenario import Scenario
 
 log = logging.getLogger(__name__)
@@ -151,45 +150,23 @@ class CompanionNode:
         self._transport.sendto(raw, addr)
         self.counters["sent"] += 1
 
-    async def _resolve(self, host: str, port: int) -> tuple[str, int]:
-        loop = asyncio.get_running_loop()
-        delay = 0.1
-        while True:
-            try:
-                info = await loop.getaddrinfo(host, port, type=2)
-                return info[0][4][:2]
-            except OSError:
-                log.info("waiting for %s to resolve", host)
-                await asyncio.sleep(delay)
-                delay = min(delay * 2, 2.0)
-
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
         self._transport, _ = await loop.create_datagram_endpoint(
             lambda: _Socket(self),
             sock=udp_socket(self.cfg.bind, self.cfg.ports.companion(self.uav)))
-        self._hub = await self._resolve(*self.cfg.hub_address())
-        self._autopilot = await self._resolve(*self.cfg.autopilot_address())
+        self._hub = await resolve_udp(*self.cfg.hub_address())
+        self._autopilot = await resolve_udp(*self.cfg.autopilot_address())
 
     # -- the process ------------------------------------------------------------
 
     async def run(self) -> None:
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            loop.add_signal_handler(sig, self.stop.set)
         await self.open()
+        tasks = {"heartbeat": self._heartbeat, "arm": self._arm, "watchdog": self._watchdog}
+        if self.telemetry is not None:
+            tasks["telemetry"] = self.telemetry.run
         try:
-            async with asyncio.TaskGroup() as tg:
-                tasks = [
-                    tg.create_task(self._heartbeat(), name="heartbeat"),
-                    tg.create_task(self._arm(), name="arm"),
-                    tg.create_task(self._watchdog(), name="watchdog"),
-                ]
-                if self.telemetry is not None:
-                    tasks.append(tg.create_task(self.telemetry.run(), name="telemetry"))
-                await self.stop.wait()
-                for task in tasks:
-                    task.cancel()
+            await run_until_stopped(self.stop, tasks)
         finally:
             if self._transport is not None:
                 self._transport.close()

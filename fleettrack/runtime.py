@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import signal
 import socket
-from collections.abc import Coroutine
+from collections.abc import Callable, Coroutine
 from pathlib import Path
 from typing import Any
 
@@ -72,3 +73,40 @@ def udp_socket(host: str, port: int, rcvbuf: int = RECEIVE_BUFFER_BYTES) -> sock
     log.debug("udp %s:%d rcvbuf %d", host, port,
               sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
     return sock
+
+
+async def run_until_stopped(
+    stop: asyncio.Event, tasks: dict[str, Callable[[], Coroutine[Any, Any, Any]]]
+) -> None:
+    """A process's main loop: its named tasks in one TaskGroup until `stop` is set.
+
+    SIGTERM and SIGINT set `stop`; the tasks are then cancelled, and the group
+    waits for them, so the caller's cleanup runs after every task has ended.
+    """
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    async with asyncio.TaskGroup() as tg:
+        running = [tg.create_task(factory(), name=name) for name, factory in tasks.items()]
+        await stop.wait()
+        for task in running:
+            task.cancel()
+
+
+async def resolve_udp(host: str, port: int, attempts: int | None = None) -> tuple[str, int]:
+    """Resolve a peer's UDP address, retrying with capped backoff (a container's name
+    resolves only once it runs); `attempts=None` retries for ever. Raises OSError."""
+    loop = asyncio.get_running_loop()
+    delay = 0.1
+    attempt = 0
+    while True:
+        try:
+            info = await loop.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+            return info[0][4][:2]
+        except OSError:
+            attempt += 1
+            if attempts is not None and attempt >= attempts:
+                raise OSError(f"cannot resolve {host!r}") from None
+            log.info("waiting for %s to resolve", host)
+            await asyncio.sleep(delay)
+            delay = min(delay * 2, 1.0)

@@ -20,7 +20,7 @@ stage announcements (derivable from the recorded estimates). Estimates the hub f
 are the received bytes passed on, not recorded again:
 forwarded = routed FLEET_ESTIMATEs x 2 neighbours - FLEET_DROP records, where
 routed = received FLEET_ESTIMATE - drops["foreign"]. On SIGTERM the run ends
-with a closing STATUSTEXT (id `RUN_END_STATUSTEXT_ID`) and the tlog is flushed
+with a closing STATUSTEXT (id `ids.RUN_END_STATUSTEXT_ID`, 4243) and the tlog is flushed
 and fsynced; on SIGKILL at most the unflushed last half second is lost and the
 file ends on a whole record.
 """
@@ -31,7 +31,6 @@ import asyncio
 import json
 import logging
 import math
-import signal
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -46,7 +45,7 @@ from fleettrack.evaluation.world import World
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.mavlink.geo import Home
-from fleettrack.runtime import udp_socket
+from fleettrack.runtime import resolve_udp, run_until_stopped, udp_socket
 from fleettrack.scenario import Scenario
 from fleettrack.tlog.writer import TlogWriter
 from sim.config import SimConfig
@@ -57,10 +56,6 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 dialect = mc.dialect
 
-RUN_INFO_STATUSTEXT_ID = 4242
-"""STATUSTEXT id of the chunked JSON run header (scenario text, seed, run, speed)."""
-RUN_END_STATUSTEXT_ID = 4243
-"""STATUSTEXT id of the closing record: JSON {"end": "finished"|"stopped", "steps": N}."""
 
 DATAGRAM_BUDGET = 8192
 """Most bytes of MAVLink packets batched into one UDP datagram."""
@@ -225,19 +220,12 @@ class Ground:
         self._send(self.ground, msg, None)
 
     async def _resolve(self) -> None:
-        loop = asyncio.get_running_loop()
         for i in self._uavs():
             host = self.cfg.uav_address(i)
-            port = self.cfg.ports.companion(i)
-            for attempt in range(50):
-                try:
-                    info = await loop.getaddrinfo(host, port, type=2)  # SOCK_DGRAM
-                    self._addr[i] = info[0][4][:2]
-                    break
-                except OSError:
-                    await asyncio.sleep(min(0.1 * (attempt + 1), 1.0))
-            else:
-                raise OSError(f"cannot resolve companion host {host!r} for UAV {i}")
+            try:
+                self._addr[i] = await resolve_udp(host, self.cfg.ports.companion(i), attempts=50)
+            except OSError:
+                raise OSError(f"cannot resolve companion host {host!r} for UAV {i}") from None
 
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
@@ -246,8 +234,7 @@ class Ground:
         if self.cfg.gcs is not None:
             # resolved once: a hostname in sendto would be a blocking lookup per datagram
             try:
-                info = await loop.getaddrinfo(*self.cfg.gcs, type=2)
-                self._gcs_addr = info[0][4][:2]
+                self._gcs_addr = await resolve_udp(*self.cfg.gcs, attempts=1)
             except OSError as exc:
                 log.warning("ground-station output %s:%d off: cannot resolve (%s)",
                             *self.cfg.gcs, exc)
@@ -268,19 +255,13 @@ class Ground:
     # -- the run ----------------------------------------------------------------
 
     async def run(self) -> None:
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            loop.add_signal_handler(sig, self.stop.set)
         await self.open()
+        tasks = {"clock": self._clock}
+        if self.telemetry is not None:
+            tasks["telemetry"] = self.telemetry.run
         try:
             self._write_header()
-            async with asyncio.TaskGroup() as tg:
-                tasks = [tg.create_task(self._clock(), name="clock")]
-                if self.telemetry is not None:
-                    tasks.append(tg.create_task(self.telemetry.run(), name="telemetry"))
-                await self.stop.wait()
-                for task in tasks:
-                    task.cancel()
+            await run_until_stopped(self.stop, tasks)
         finally:
             self._finish()
             self.close()
@@ -301,9 +282,9 @@ class Ground:
         chunks = [text[i:i + 50] for i in range(0, len(text), 50)]
         for seq, chunk in enumerate(chunks):
             msg = dialect.MAVLink_statustext_message(
-                6, chunk.encode("utf-8"), RUN_INFO_STATUSTEXT_ID, seq)
+                6, chunk.encode("utf-8"), ids.RUN_INFO_STATUSTEXT_ID, seq)
             self._record_only(msg)
-        end = dialect.MAVLink_statustext_message(6, b"", RUN_INFO_STATUSTEXT_ID, len(chunks))
+        end = dialect.MAVLink_statustext_message(6, b"", ids.RUN_INFO_STATUSTEXT_ID, len(chunks))
         self._record_only(end)
 
     async def _wait_followers(self) -> None:
@@ -716,7 +697,7 @@ class Ground:
         end = json.dumps({"end": "finished" if self.finished else "stopped",
                           "steps": self.step + 1}, separators=(",", ":"))
         self._record_only(dialect.MAVLink_statustext_message(
-            6, end.encode("ascii")[:50], RUN_END_STATUSTEXT_ID, 0))
+            6, end.encode("ascii")[:50], ids.RUN_END_STATUSTEXT_ID, 0))
         self.writer.close()
         out = self.cfg.out_dir / "sim-stats.json"
         out.write_text(json.dumps(self.stats(), indent=2) + "\n")

@@ -17,9 +17,9 @@ import test_process_faults as faults
 
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
+from fleettrack.mavlink.ids import RUN_END_STATUSTEXT_ID
 from fleettrack.tlog import read_tlog
 from fleettrack.tlog.reader import TIMESTAMP_LEN
-from sim.ground import RUN_END_STATUSTEXT_ID
 
 restart_fleet = faults.restart_fleet
 RestartStory = faults.RestartStory

@@ -25,8 +25,4 @@ def run(args: argparse.Namespace) -> int:
                  "--out", args.out])
     if code != 0:
         return code
-    try:
-        import tools.report  # noqa: F401
-    except ImportError:
-        return 0
     return main(["report", args.out, "--out", str(Path(args.out) / "report")])

@@ -34,12 +34,13 @@ def run(args: argparse.Namespace) -> int:
         return 2
     truth = None
     if args.target_from:
+        from fleettrack.targets import truth_from_tlog
+
         try:
-            from fleettrack.targets import truth_from_tlog
-        except ImportError:
-            console.error("--target-from needs the tlog target support (fleettrack.targets)")
+            truth = truth_from_tlog(args.target_from, scenario, args.target_sysid)
+        except ValueError as exc:  # no usable position stream: the message names the file
+            console.error(str(exc))
             return 2
-        truth = truth_from_tlog(args.target_from, scenario, args.target_sysid)
     with console.progress(f"montecarlo {scenario.name}", quiet=args.quiet) as bar:
         summary = evaluate(scenario, args.runs, args.seed, progress=bar.update, truth=truth)
     console.print_summary(summary)

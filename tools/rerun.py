@@ -37,7 +37,6 @@ import numpy as np
 from fleettrack.evaluation.runlog import RunLogError, run_header, scenario_from_header
 
 DIALECT = "fleettrack.mavlink.generated.fleettrack"
-RUN_INFO_STATUSTEXT_ID = 4242
 MSG_STATUSTEXT = 253
 MSG_LOCAL_POSITION_NED = 32
 MSG_FOLLOW_TARGET = 144
@@ -106,12 +105,12 @@ def read_recording(path: str | Path, scenario: Any = None) -> Recording:
             if comp == ids.SENSOR_COMPONENT and 1 <= src <= ids.MAX_UAV:
                 observations[(src, int(m.timestamp))] = m
         elif (mid == MSG_STATUSTEXT and src == ids.GROUND_SYSTEM
-              and getattr(m, "id", 0) == RUN_INFO_STATUSTEXT_ID):
+              and getattr(m, "id", 0) == ids.RUN_INFO_STATUSTEXT_ID):
             text = m.text if isinstance(m.text, bytes) else str(m.text).encode()
             chunks[m.chunk_seq] = text.rstrip(b"\0")
     if not chunks:
         raise RerunError(f"{path}: no fleettrack run header (STATUSTEXT id "
-                         f"{RUN_INFO_STATUSTEXT_ID}): not a fleettrack run tlog")
+                         f"{ids.RUN_INFO_STATUSTEXT_ID}): not a fleettrack run tlog")
     try:
         info = run_header(chunks)
         if scenario is None:

@@ -29,7 +29,6 @@ from fleettrack.mavlink.geo import Home
 from fleettrack.scenario import Scenario, parse_scenario
 from fleettrack.tlog.reader import TlogCounters, iter_tlog
 
-RUN_INFO_STATUSTEXT_ID = 4242
 DIALECT = "fleettrack.mavlink.generated.fleettrack"
 FORMATION_FROM_S = 30.0
 
@@ -214,7 +213,7 @@ def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
     triu = {n: np.triu_indices(n) for n in (2, 4)}
     for mid, src, comp, m in records:
         if mid == 253:  # STATUSTEXT
-            if getattr(m, "id", 0) == RUN_INFO_STATUSTEXT_ID and src == ids.GROUND_SYSTEM:
+            if getattr(m, "id", 0) == ids.RUN_INFO_STATUSTEXT_ID and src == ids.GROUND_SYSTEM:
                 text = m.text if isinstance(m.text, bytes) else str(m.text).encode()
                 chunks[m.chunk_seq] = text.rstrip(b"\0")
             continue

@@ -24,6 +24,11 @@ TARGET_COMPONENT = AUTOPILOT_COMPONENT
 GROUND_SYSTEM = 250
 GROUND_COMPONENT = 190  # MAV_COMP_ID_MISSIONPLANNER
 
+RUN_INFO_STATUSTEXT_ID = 4242
+"""STATUSTEXT id of the simulator's chunked JSON run header (scenario text, seed, run)."""
+RUN_END_STATUSTEXT_ID = 4243
+"""STATUSTEXT id of the simulator's closing record."""
+
 MAX_UAV = TARGET_SYSTEM - 1
 """Followers are systems 1..99, below the target's system id."""
 
