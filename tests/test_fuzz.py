@@ -179,6 +179,9 @@ def test_every_own_packet_decodes_and_every_signed_one_verifies() -> None:
     assert late.counters.replayed == len(fresh)
 
 
+SIGNED_STREAMS = {(p[5], p[6]) for p in OWN_SIGNED}  # (system, component) of each signer
+
+
 def test_codec_memory_stays_flat_under_20k_bad_datagrams() -> None:
     rng = random.Random(7)
     batch = [mutate(rng, rng.choice(ALL)) for _ in range(4500)]
@@ -196,7 +199,8 @@ def test_codec_memory_stays_flat_under_20k_bad_datagrams() -> None:
         assert after - before < 256 * 1024, after - before
         assert c.counters.received == 4 * len(batch)
         assert _accounted(c) >= c.counters.received
-        assert len(c._streams) <= 3  # only verified signed streams are kept
+        # only verified signed streams are kept: at most the genuine signers in the mix
+        assert len(c._streams) <= len(SIGNED_STREAMS)
 
 
 # -- the tlog reader ---------------------------------------------------------------
