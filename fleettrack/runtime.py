@@ -4,20 +4,39 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import signal
 import socket
+import sys
 from collections.abc import Callable, Coroutine
 from pathlib import Path
 from typing import Any
 
 
 def run_async(main: Coroutine[Any, Any, Any]) -> Any:
-    """asyncio.run on uvloop where available: a large win for UDP-heavy processes."""
+    """asyncio.run on uvloop where available: a large win for UDP-heavy processes.
+
+    With FLEETTRACK_PROFILE=DIR set, the process runs under cProfile and leaves its
+    profile in DIR/<process>-<pid>.prof (for `python -m pstats` or snakeviz).
+    """
     try:
         import uvloop
     except ImportError:  # pragma: no cover - uvloop is a dependency on Linux/macOS
-        return asyncio.run(main)
-    return uvloop.run(main)
+        runner: Callable[[Any], Any] = asyncio.run
+    else:
+        runner = uvloop.run
+    profile_dir = os.environ.get("FLEETTRACK_PROFILE")
+    if not profile_dir:
+        return runner(main)
+    import cProfile
+
+    prof = cProfile.Profile()
+    try:
+        return prof.runcall(runner, main)
+    finally:
+        name = Path(sys.argv[0]).parent.name if sys.argv[0].endswith("__main__.py") else "proc"
+        Path(profile_dir).mkdir(parents=True, exist_ok=True)
+        prof.dump_stats(str(Path(profile_dir) / f"{name}-{os.getpid()}.prof"))
 
 
 def load_signing_key(path: str | None) -> bytes | None:

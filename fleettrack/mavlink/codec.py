@@ -62,6 +62,7 @@ from fleettrack.core.types import (
     Verdict,
     VerdictState,
 )
+from fleettrack.mavlink import framing
 from fleettrack.mavlink.generated import fleettrack as dialect
 from fleettrack.mavlink.geo import Home
 
@@ -377,13 +378,22 @@ class Codec:
         Raises ValueError for a message whose fields do not fit its wire types
         (our bug, not the network's).
         """
+        tx = self._tx
         if self._key is not None and now_s is not None:
-            self._tx.signing.timestamp = max(self._tx.signing.timestamp, signing_timestamp(now_s))
+            tx.signing.timestamp = max(tx.signing.timestamp, signing_timestamp(now_s))
+        layout = framing.LAYOUTS.get(msg.id)
         try:
-            buf: bytes = msg.pack(self._tx)
-        except (struct.error, OverflowError, TypeError, AttributeError) as exc:
+            if layout is None or layout.cls is not type(msg):  # not of this dialect
+                buf: bytes = msg.pack(tx)
+            elif self._key is not None:
+                buf = framing.frame(layout, msg, tx.seq, self.system_id, self.component_id,
+                                    (self._key, self.link_id, tx.signing.timestamp))
+                tx.signing.timestamp += 1
+            else:
+                buf = framing.frame(layout, msg, tx.seq, self.system_id, self.component_id)
+        except (struct.error, OverflowError, TypeError, AttributeError, IndexError) as exc:
             raise ValueError(f"cannot encode {msg.get_type()}: {exc}") from exc
-        self._tx.seq = (self._tx.seq + 1) % 256
+        tx.seq = (tx.seq + 1) % 256
         return buf
 
     # -- decode --
@@ -479,7 +489,7 @@ class Codec:
                 in_bad_run = True
                 i += 1
                 continue
-            frame = bytearray(data[i:end])
+            frame = data[i:end]
             msgid = _v2_msgid(frame) if magic == MAGIC_V2 else frame[5]
             if msgid not in dialect.mavlink_map:
                 # Well framed if it ends where the data or another frame starts:
@@ -494,7 +504,16 @@ class Codec:
                     i += 1
                 continue
             try:
-                msg = self._rx.decode(frame)
+                layout = framing.LAYOUTS.get(msgid) if magic == MAGIC_V2 else None
+                if layout is not None:
+                    msg = layout.message(frame, signed)
+                else:  # MAVLink 1, strings: rare here, pymavlink's own decoder
+                    msg = self._rx.decode(bytearray(frame))
+            except framing.FrameError as exc:
+                fail("bad_crc", str(exc))
+                in_bad_run = True
+                i += 1
+                continue
             except dialect.MAVError as exc:
                 fail("bad_crc", exc.message)
                 in_bad_run = True
@@ -517,7 +536,7 @@ class Codec:
         return out, i, in_bad_run
 
     def _admit(
-        self, msg: Message, frame: bytearray, signed: bool, now_s: float | None
+        self, msg: Message, frame: bytes, signed: bool, now_s: float | None
     ) -> str | None:
         """None if `msg` passes signing, sender and value checks, else the counter to bump."""
         src_system = msg.get_srcSystem()
@@ -537,7 +556,7 @@ class Codec:
         return None
 
     def _check_signature(
-        self, frame: bytearray, src_system: int, src_component: int, now_s: float | None
+        self, frame: bytes, src_system: int, src_component: int, now_s: float | None
     ) -> str | None:
         assert self._key is not None
         link_id = frame[-SIGNATURE_LEN]
@@ -569,7 +588,7 @@ class Codec:
             logger.warning("dropped input (%s #%d): %s", counter, value, detail)
 
 
-def _v2_msgid(frame: bytearray) -> int:
+def _v2_msgid(frame: bytes) -> int:
     return frame[7] | (frame[8] << 8) | (frame[9] << 16)
 
 

@@ -1,0 +1,167 @@
+"""MAVLink 2 frames to and from the generated dialect's message objects, without the detours.
+
+pymavlink's generic `MAVLink.decode` and `MAVLink_message._pack` look up the
+same per-message tables on every call, build a CRC object per frame and copy
+the buffer several times: most of a fleet process's codec time, and the codec
+was a third of the fleet's CPU. A `Layout` reads those tables (wire struct,
+CRC extra, field order, array lengths) once per message id from the generated
+class, and packs and unpacks with them. The results are pymavlink's own: the
+same bytes out and the same message objects in (the generated classes, their
+fields and header), which the tests check for every message of the dialect.
+
+Messages with a char field keep pymavlink's path: its classes keep the raw
+bytes of a string beside the decoded text, in attributes of their own, and
+those messages (STATUSTEXT, labels) are not the hot ones. Sans IO and
+policy-free: no signing checks, counters or value checks here (`codec.Codec`
+does those); a bad frame raises `FrameError`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import operator
+import struct
+from collections.abc import Callable
+from typing import Any
+
+from fleettrack.mavlink.generated import fleettrack as dialect
+
+HEADER_V2 = struct.Struct("<BBBBBBBHB")
+HEADER_LEN_V2 = 10
+MAGIC_V2 = 0xFD
+IFLAG_SIGNED = 0x01
+SIGNATURE_LEN = 13
+
+if dialect.mcrf4xx is not None:  # fastcrc, a dependency of pymavlink
+    _crc16: Callable[[bytes], int] = dialect.mcrf4xx
+else:  # pragma: no cover - pure Python fallback, as pymavlink has
+    def _crc16(data: bytes) -> int:
+        return int(dialect.x25crc(data).crc)
+
+
+class FrameError(ValueError):
+    """A frame that does not unpack: wrong length or checksum."""
+
+
+def crc16(data: bytes) -> int:
+    """CRC-16/MCRF4XX (X.25) as MAVLink uses it."""
+    return _crc16(data)
+
+
+class Layout:
+    """How one message id goes on the wire, read from its generated class."""
+
+    __slots__ = ("cls", "msgid", "crc_extra", "wire", "size", "names", "arrange", "get_wire",
+                 "flatten", "base")
+
+    def __init__(self, cls: Any):
+        self.cls = cls
+        self.msgid: int = cls.id
+        self.crc_extra = bytes([cls.crc_extra])
+        self.wire: struct.Struct = cls.unpacker
+        self.size: int = cls.unpacker.size
+        self.names: tuple[str, ...] = tuple(cls.fieldnames)
+        if "char" in cls.fieldtypes:
+            raise ValueError(f"{cls.msgname} has a char field: pymavlink's path")
+        # Unpacked tuple -> constructor arguments, as MAVLink.decode arranges them: the
+        # i-th argument is wire field orders[i]; an array of more than one item is a list.
+        lengths = list(cls.lengths)
+        starts = [sum(lengths[:k]) for k in range(len(lengths))]
+        plan = []
+        for order in cls.orders:
+            plan.append((starts[order], lengths[order]))
+        self.arrange = tuple(plan)
+        # Message -> the wire struct's items: the generated pack() indexes every array
+        # field by its array length.
+        wire_names = list(cls.ordered_fieldnames)
+        self.get_wire = operator.attrgetter(*wire_names) if len(wire_names) > 1 else (
+            lambda m, _n=wire_names[0]: (getattr(m, _n),))
+        flat = []
+        for alen in cls.array_lengths:
+            flat.append(alen)
+        self.flatten = tuple(flat) if any(flat) else None
+        # what MAVLink_message.__init__ and the generated __init__ set besides the fields
+        proto = cls.__new__(cls)
+        dialect.MAVLink_message.__init__(proto, cls.id, cls.msgname)
+        proto._fieldnames = cls.fieldnames
+        proto._instance_field = cls.instance_field
+        proto._instance_offset = cls.instance_offset
+        self.base = {k: v for k, v in proto.__dict__.items()
+                     if k not in ("_header", "_msgbuf", "_payload", "_crc")}
+
+    # -- unpack --
+
+    def message(self, frame: bytes, signed: bool) -> Any:
+        """The message of one whole MAVLink 2 frame of this id (FrameError if it fails)."""
+        mlen = frame[1]
+        end = HEADER_LEN_V2 + mlen
+        if len(frame) != end + 2 + (SIGNATURE_LEN if signed else 0):
+            raise FrameError(f"frame of {len(frame)} bytes does not fit payload length {mlen}")
+        crc = frame[end] | (frame[end + 1] << 8)
+        if _crc16(frame[1:end] + self.crc_extra) != crc:
+            raise FrameError(f"invalid MAVLink CRC in msgID {self.msgid} 0x{crc:04x}")
+        payload = frame[HEADER_LEN_V2:end]
+        if mlen < self.size:  # MAVLink 2 drops trailing zero bytes: put them back
+            items = self.wire.unpack(payload + bytes(self.size - mlen))
+        else:
+            items = self.wire.unpack(payload[: self.size])
+        args = [items[s] if n == 1 else list(items[s:s + n]) for s, n in self.arrange]
+        m = self.cls.__new__(self.cls)
+        d = m.__dict__
+        d.update(self.base)
+        d.update(zip(self.names, args))
+        d["_header"] = dialect.MAVLink_header(self.msgid, frame[2], frame[3], mlen, frame[4],
+                                              frame[5], frame[6])
+        d["_msgbuf"] = frame
+        d["_payload"] = payload
+        d["_crc"] = crc
+        if signed:
+            d["_link_id"] = frame[-SIGNATURE_LEN]
+        return m
+
+    # -- pack --
+
+    def payload(self, msg: Any) -> bytes:
+        """The full (untruncated) payload of `msg`; struct.error/TypeError if a field misfits."""
+        items = self.get_wire(msg)
+        if self.flatten is not None:
+            flat: list[Any] = []
+            for value, n in zip(items, self.flatten):
+                if n:
+                    flat.extend(value[:n])
+                else:
+                    flat.append(value)
+            items = flat
+        return self.wire.pack(*items)
+
+
+def frame(layout: Layout, msg: Any, seq: int, system: int, component: int,
+          signing: tuple[bytes, int, int] | None = None) -> bytes:
+    """One MAVLink 2 frame of `msg`, as pymavlink packs it; signed with (key, link, timestamp).
+
+    The payload's trailing zero bytes are dropped (MAVLink 2), all but one. The
+    message's header, buffer and CRC are set as pymavlink's pack sets them.
+    """
+    payload = layout.payload(msg)
+    payload = payload.rstrip(b"\x00") or payload[:1]
+    flags = IFLAG_SIGNED if signing is not None else 0
+    msgid = layout.msgid
+    head = HEADER_V2.pack(MAGIC_V2, len(payload), flags, 0, seq, system, component,
+                          msgid & 0xFFFF, msgid >> 16)
+    body = head + payload
+    crc = _crc16(body[1:] + layout.crc_extra)
+    out = body + crc.to_bytes(2, "little")
+    if signing is not None:
+        key, link_id, timestamp = signing
+        out += bytes([link_id]) + timestamp.to_bytes(6, "little")
+        out += hashlib.sha256(key + out).digest()[:6]
+    msg._header = dialect.MAVLink_header(msgid, flags, 0, len(payload), seq, system, component)
+    msg._payload = payload
+    msg._crc = crc
+    msg._msgbuf = bytearray(out)
+    return out
+
+
+LAYOUTS: dict[int, Layout] = {msgid: Layout(cls) for msgid, cls in dialect.mavlink_map.items()
+                              if "char" not in cls.fieldtypes}
+"""Every message of the dialect without a char field, by id."""

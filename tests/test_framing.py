@@ -1,0 +1,128 @@
+"""The fast framing gives pymavlink's bytes and pymavlink's messages, for every message."""
+
+from __future__ import annotations
+
+import random
+import struct
+
+import pytest
+
+from fleettrack.mavlink import framing
+from fleettrack.mavlink.codec import Codec, _NullFile
+from fleettrack.mavlink.generated import fleettrack as dialect
+
+INT_RANGES = {
+    "int8_t": (-(1 << 7), (1 << 7) - 1), "uint8_t": (0, (1 << 8) - 1),
+    "int16_t": (-(1 << 15), (1 << 15) - 1), "uint16_t": (0, (1 << 16) - 1),
+    "int32_t": (-(1 << 31), (1 << 31) - 1), "uint32_t": (0, (1 << 32) - 1),
+    "int64_t": (-(1 << 63), (1 << 63) - 1), "uint64_t": (0, (1 << 64) - 1),
+}
+
+
+def _value(rng: random.Random, ftype: str, zeros: bool) -> object:
+    if zeros and rng.random() < 0.5:
+        return 0.0 if ftype in ("float", "double") else 0
+    if ftype == "float":
+        return struct.unpack("<f", struct.pack("<f", rng.uniform(-1e6, 1e6)))[0]
+    if ftype == "double":
+        return rng.uniform(-1e12, 1e12)
+    lo, hi = INT_RANGES[ftype]
+    return rng.randint(lo, hi)
+
+
+def random_message(cls: type, rng: random.Random, zeros: bool = False) -> object:
+    """An instance with random field values (`zeros`: about half of them zero)."""
+    args = []
+    for name, ftype, alen in zip(cls.fieldnames, cls.fieldtypes,
+                                 [cls.array_lengths[cls.ordered_fieldnames.index(n)]
+                                  for n in cls.fieldnames], strict=True):
+        if alen > 1:
+            args.append([_value(rng, ftype, zeros) for _ in range(alen)])
+        else:
+            args.append(_value(rng, ftype, zeros))
+    return cls(*args)
+
+
+def _fields(m: object) -> dict:
+    return {name: getattr(m, name) for name in m.fieldnames}
+
+
+LAYOUT_IDS = sorted(framing.LAYOUTS)
+
+
+def test_every_message_without_a_string_has_a_layout():
+    string_free = {i for i, c in dialect.mavlink_map.items() if "char" not in c.fieldtypes}
+    assert set(framing.LAYOUTS) == string_free
+    assert dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE in framing.LAYOUTS
+    assert dialect.MAVLINK_MSG_ID_STATUSTEXT not in framing.LAYOUTS
+
+
+@pytest.mark.parametrize("zeros", [False, True], ids=["random", "trailing-zeros"])
+def test_pack_and_unpack_equal_pymavlink_for_every_message(zeros):
+    rng = random.Random(7)
+    mav = dialect.MAVLink(_NullFile(), 42, 191)
+    rx = dialect.MAVLink(_NullFile(), 1, 1)
+    for msgid in LAYOUT_IDS:
+        layout = framing.LAYOUTS[msgid]
+        for seq in (0, 200):
+            msg = random_message(layout.cls, rng, zeros)
+            mav.seq = seq
+            want = bytes(msg.pack(mav))
+            got = framing.frame(layout, msg, seq, 42, 191)
+            assert got == want, layout.cls.msgname
+            theirs = rx.decode(bytearray(want))
+            ours = layout.message(got, signed=False)
+            assert type(ours) is type(theirs)
+            assert _fields(ours) == _fields(theirs), layout.cls.msgname
+            assert ours == theirs  # pymavlink's own comparison: type, crc, seq, ids, fields
+            h1, h2 = ours.get_header(), theirs.get_header()
+            assert vars(h1) == vars(h2)
+            assert bytes(ours.get_msgbuf()) == want
+            assert ours.get_type() == theirs.get_type()
+            assert ours.get_fieldnames() == theirs.get_fieldnames()
+
+
+def test_signed_frames_equal_pymavlink():
+    rng = random.Random(3)
+    key = bytes(range(32))
+    mav = dialect.MAVLink(_NullFile(), 9, 100)
+    mav.signing.secret_key = key
+    mav.signing.link_id = 4
+    mav.signing.sign_outgoing = True
+    rx = dialect.MAVLink(_NullFile(), 1, 1)
+    for msgid in LAYOUT_IDS[:40]:
+        layout = framing.LAYOUTS[msgid]
+        msg = random_message(layout.cls, rng)
+        ts = mav.signing.timestamp = rng.randint(1, 1 << 40)
+        want = bytes(msg.pack(mav))
+        got = framing.frame(layout, msg, mav.seq, 9, 100, (key, 4, ts))
+        assert got == want, layout.cls.msgname
+        ours = layout.message(got, signed=True)
+        assert ours.get_link_id() == 4
+        assert _fields(ours) == _fields(rx.decode(bytearray(want))), layout.cls.msgname
+
+
+def test_bad_checksum_and_length_raise_frame_error():
+    layout = framing.LAYOUTS[dialect.MAVLINK_MSG_ID_HEARTBEAT]
+    msg = dialect.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3)
+    raw = bytearray(framing.frame(layout, msg, 0, 1, 1))
+    raw[-1] ^= 0xFF
+    with pytest.raises(framing.FrameError, match="CRC"):
+        layout.message(bytes(raw), signed=False)
+    with pytest.raises(framing.FrameError, match="length"):
+        layout.message(bytes(raw[:-1]), signed=False)
+
+
+def test_codec_uses_the_fast_path_and_still_reads_strings_and_v1():
+    tx, rx = Codec(5, 191), Codec(6, 191)
+    est = dialect.MAVLink_fleet_estimate_message(123, 5, 1, 4, 0, [1.0, 2.0, 3.0, 4.0],
+                                                 [float(i) for i in range(10)])
+    text = dialect.MAVLink_statustext_message(4, b"hello", 0, 0)
+    data = tx.encode(est) + tx.encode(text)
+    v1 = dialect.MAVLink(_NullFile(), 7, 1)
+    data += bytes(dialect.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(v1, force_mavlink1=True))
+    msgs = rx.decode(data)
+    assert [m.get_type() for m in msgs] == ["FLEET_ESTIMATE", "STATUSTEXT", "HEARTBEAT"]
+    assert msgs[0].x == [1.0, 2.0, 3.0, 4.0] and msgs[0].get_seq() == 0
+    assert msgs[1].text == "hello" and msgs[1].get_seq() == 1
+    assert msgs[2].get_srcSystem() == 7
