@@ -33,9 +33,8 @@ def _value(rng: random.Random, ftype: str, zeros: bool) -> object:
 def random_message(cls: type, rng: random.Random, zeros: bool = False) -> object:
     """An instance with random field values (`zeros`: about half of them zero)."""
     args = []
-    for name, ftype, alen in zip(cls.fieldnames, cls.fieldtypes,
-                                 [cls.array_lengths[cls.ordered_fieldnames.index(n)]
-                                  for n in cls.fieldnames], strict=True):
+    lengths = [cls.array_lengths[cls.ordered_fieldnames.index(n)] for n in cls.fieldnames]
+    for ftype, alen in zip(cls.fieldtypes, lengths, strict=True):
         if alen > 1:
             args.append([_value(rng, ftype, zeros) for _ in range(alen)])
         else:

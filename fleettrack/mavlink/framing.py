@@ -109,7 +109,7 @@ class Layout:
         m = self.cls.__new__(self.cls)
         d = m.__dict__
         d.update(self.base)
-        d.update(zip(self.names, args))
+        d.update(zip(self.names, args, strict=True))
         d["_header"] = dialect.MAVLink_header(self.msgid, frame[2], frame[3], mlen, frame[4],
                                               frame[5], frame[6])
         d["_msgbuf"] = frame
@@ -126,7 +126,7 @@ class Layout:
         items = self.get_wire(msg)
         if self.flatten is not None:
             flat: list[Any] = []
-            for value, n in zip(items, self.flatten):
+            for value, n in zip(items, self.flatten, strict=True):
                 if n:
                     flat.extend(value[:n])
                 else:
