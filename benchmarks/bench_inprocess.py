@@ -116,7 +116,9 @@ def fly(scenario_path: Path, duration_s: float, out: Path) -> dict:
         await asyncio.gather(*tasks)
         return ground.cpu_at_start_s
 
-    asyncio.run(main())
+    from fleettrack.runtime import run_async
+
+    run_async(main())
     steps = ground.step + 1
     return {"steps": steps, "datagrams": net.datagrams, "records": ground.records,
             "nodes": nodes, "ground": ground}

@@ -207,3 +207,49 @@ def test_follower_under_loc_tracks_from_neighbours(rule, rng) -> None:
     assert err[2] < 3.0
     P3 = scene.finals[-1][2].P
     assert np.trace(P3[:2, :2]) < 4.0 * np.trace(scene.finals[-1][0].P[:2, :2])
+
+
+def test_icf_rounds_travel_in_information_form_and_covariance_form_fuses_the_same() -> None:
+    """Consensus messages carry (Y x, Y) with the INFORMATION_FORM flag through the codec;
+    a peer sending the older covariance form (x, Y^-1) gives the same fused estimate."""
+    from fleettrack.core.fusion import from_information
+    from fleettrack.core.types import FINAL_STAGE, Estimate
+    from fleettrack.mavlink import codec as mc
+
+    def run(convert):
+        scene = make_scene(n=3, iterations=3)
+        rng_local = np.random.default_rng(5)
+        t = 0.1
+        starts = [f.begin_step(t, observe(rng_local, t)) for f in scene.followers]
+        messages = [s.message for s in starts]
+        for _ in range(3):
+            for f in scene.followers:
+                for j in f.config.neighbours:
+                    f.receive(convert(messages[j - 1]))
+            messages = [f.advance() for f in scene.followers]
+        return messages
+
+    def wire(e):
+        return mc.estimate_from_msg(mc.estimate_to_msg(e))
+
+    def covariance_form(e):
+        if not e.information:
+            return e
+        x, C = from_information(e.x, e.P)
+        return Estimate(e.uav, e.t_s, e.stage, x, C)
+
+    rng_local = np.random.default_rng(5)
+    scene = make_scene(n=3, iterations=3)
+    start = scene.followers[0].begin_step(0.1, observe(rng_local, 0.1))
+    assert start.message.information and start.message.stage == 0
+    m = mc.estimate_to_msg(start.message)
+    assert m.flags & mc.EstimateFlags.INFORMATION_FORM
+    back = mc.estimate_from_msg(m)
+    assert back.information and np.array_equal(back.P, start.message.P)
+
+    via_wire = run(wire)
+    via_covariance = run(covariance_form)
+    for a, b in zip(via_wire, via_covariance, strict=True):
+        assert a.stage == b.stage == FINAL_STAGE and not a.information
+        np.testing.assert_allclose(a.x, b.x, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(a.P, b.P, rtol=1e-9, atol=1e-12)

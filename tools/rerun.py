@@ -167,9 +167,20 @@ class RerunResult:
 
 
 def _max_diff(a: Any, b: Any) -> tuple[float, float]:
+    """Largest differences of x and P; a consensus message recorded in the other form
+    (a tlog of an older release sent covariances) is compared after conversion."""
     if a.x.shape != b.x.shape:
         return math.inf, math.inf
-    return float(np.max(np.abs(a.x - b.x))), float(np.max(np.abs(a.P - b.P)))
+    bx, bP = b.x, b.P
+    if getattr(a, "information", False) != getattr(b, "information", False):
+        from fleettrack.core import fusion
+
+        convert = fusion.to_information if a.information else fusion.from_information
+        try:
+            bx, bP = convert(bx, bP)
+        except np.linalg.LinAlgError:
+            return math.inf, math.inf
+    return float(np.max(np.abs(a.x - bx))), float(np.max(np.abs(a.P - bP)))
 
 
 class _RoundCheckpoint:

@@ -180,9 +180,8 @@ class Follower:
             # i.e. 1/N times the information of an update with R/N: use filterpy's update.
             if use:
                 self.filter.update(z, R / cfg.n)
-            C = cfg.n * self.filter.P
-            rnd.v, rnd.V = fusion.to_information(self.filter.x, C)
-            message = Estimate(cfg.uav, t_s, 0, self.filter.x.copy(), C)
+            rnd.v, rnd.V = fusion.to_information(self.filter.x, cfg.n * self.filter.P)
+            message = Estimate(cfg.uav, t_s, 0, rnd.v, rnd.V, information=True)
         else:
             if use:
                 self.filter.update(z, R)
@@ -232,12 +231,12 @@ class Follower:
         neighbours = [got[j] for j in cfg.neighbours if j in got]
         if cfg.fusion.rule == "icf":
             assert rnd.v is not None and rnd.V is not None
-            info = [fusion.to_information(e.x, e.P) for e in neighbours]
+            info = [(e.x, e.P) if e.information else fusion.to_information(e.x, e.P)
+                    for e in neighbours]
             rnd.v, rnd.V = fusion.consensus_iteration(rnd.v, rnd.V, info)
             rnd.stage += 1
             if rnd.stage < cfg.fusion.rounds:
-                x, C = fusion.from_information(rnd.v, rnd.V)
-                return Estimate(cfg.uav, rnd.t_s, rnd.stage, x, C)
+                return Estimate(cfg.uav, rnd.t_s, rnd.stage, rnd.v, rnd.V, information=True)
             # J = N V: the consensus average times the fleet size.
             x, C = fusion.from_information(rnd.v, rnd.V)
             return self._finish(x, C / cfg.n)

@@ -62,8 +62,10 @@ class Estimate:
     """A follower's state estimate with its full covariance.
 
     `stage` is FINAL_STAGE for the step's published estimate and the round
-    number for an information-consensus message, whose `P` is then the
-    inverse of the information contribution (not a posterior covariance).
+    number for a consensus message. With `information` set (the consensus
+    messages of information-weighted fusion), `x` and `P` hold the information
+    contribution instead: the vector Y x and the matrix Y, the inverse of the
+    contribution's covariance.
     """
 
     uav: int
@@ -71,17 +73,19 @@ class Estimate:
     stage: int
     x: FloatArray
     P: FloatArray
+    information: bool = False
 
     def __post_init__(self) -> None:
-        _finite("t_s", self.t_s)
-        n = self.x.shape[0]
-        if self.x.ndim != 1 or self.P.shape != (n, n):
-            raise ValueError(f"x {self.x.shape} and P {self.P.shape} do not fit")
+        x, P = self.x, self.P
+        n = x.shape[0]
+        if x.ndim != 1 or P.shape != (n, n):
+            raise ValueError(f"x {x.shape} and P {P.shape} do not fit")
         if not 0 <= self.stage <= FINAL_STAGE:
             raise ValueError(f"stage must be 0..255, got {self.stage}")
-        # one reduction each: any NaN or infinity makes the sum non-finite
-        if not (math.isfinite(float(self.x.sum())) and math.isfinite(float(self.P.sum()))):
-            if np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.P)):
+        # one sum: any NaN or infinity makes it non-finite (plain floats: cheaper than numpy's)
+        if not math.isfinite(self.t_s + sum(x.tolist()) + sum(P.ravel().tolist())):
+            _finite("t_s", self.t_s)
+            if np.all(np.isfinite(x)) and np.all(np.isfinite(P)):
                 return  # finite entries whose sum overflowed
             raise ValueError("estimate holds a non-finite value")
 

@@ -30,6 +30,7 @@ from fleettrack.scenario import Scenario, parse_scenario
 from fleettrack.tlog.reader import TlogCounters, iter_tlog
 
 DIALECT = "fleettrack.mavlink.generated.fleettrack"
+INFORMATION_FORM = 64  # FLEETTRACK_ESTIMATE_FLAGS_INFORMATION_FORM
 FORMATION_FROM_S = 30.0
 
 
@@ -47,6 +48,7 @@ class NeighbourMessage:
     x: np.ndarray
     P: np.ndarray
     dropped_for: set[int] = field(default_factory=set)
+    information: bool = False  # x, P hold the information vector and matrix
 
 
 @dataclass
@@ -239,7 +241,8 @@ def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
             if m.stage == FINAL_STAGE:
                 est[(k, m.uav_id)] = (x, P)
                 first_est.setdefault(m.uav_id, m.time_usec / 1e6)
-            messages[(k, m.uav_id, m.stage)] = NeighbourMessage(k, m.uav_id, m.stage, x, P)
+            messages[(k, m.uav_id, m.stage)] = NeighbourMessage(
+                k, m.uav_id, m.stage, x, P, information=bool(m.flags & INFORMATION_FORM))
         elif mid == 42104:  # FLEET_DROP
             drops.append((round(m.time_usec / 1e6 / dt) - 1, m.src, m.dst,
                           getattr(m, "stage", 0)))

@@ -138,6 +138,7 @@ class EstimateFlags(enum.IntFlag):
     CN_ACTIVE = 8
     NEIGHBOUR_ISOLATED = 16
     PREDICTION_ONLY = 32
+    INFORMATION_FORM = 64
 
 
 class FaultLabelState(enum.IntEnum):
@@ -627,25 +628,32 @@ _UPPER_INDEX = {
     for n, pairs in _UPPER.items()
 }
 """Upper-triangle order of FLEET_ESTIMATE.cov: row-major (0,0) (0,1) ... (n-1,n-1)."""
+_SYMMETRIC_INDEX = {
+    n: np.array([[pairs.index((min(i, j), max(i, j))) for j in range(n)] for i in range(n)])
+    for n, pairs in _UPPER.items()
+}
+"""Position in FLEET_ESTIMATE.cov of each entry of the symmetric n x n matrix."""
+_ZEROS = {k: [0.0] * k for k in range(11)}
 
 
 # --- FLEET_ESTIMATE ---
 
 
 def estimate_to_msg(est: Estimate, flags: EstimateFlags | int = EstimateFlags.NONE) -> Message:
-    """FLEET_ESTIMATE from an Estimate (dim 2 or 4). P's upper triangle is sent, exactly."""
+    """FLEET_ESTIMATE from an Estimate (dim 2 or 4). P's upper triangle is sent, exactly;
+    an estimate in information form carries the INFORMATION_FORM flag."""
     n = est.x.shape[0]
     if n not in _UPPER:
         raise ValueError(f"FLEET_ESTIMATE carries states of dimension 2 or 4, got {n}")
-    x = [float(v) for v in est.x] + [0.0] * (4 - n)
-    cov = [float(est.P[i, j]) for i, j in _UPPER[n]]
-    cov += [0.0] * (10 - len(cov))
+    x = est.x.tolist() + _ZEROS[4 - n]
+    cov = est.P[_UPPER_INDEX[n]].tolist() + _ZEROS[10 - len(_UPPER[n])]
+    flags = int(flags) | (EstimateFlags.INFORMATION_FORM if est.information else 0)
     return dialect.MAVLink_fleet_estimate_message(
         s_to_usec(est.t_s),
         _uint("uav", est.uav, 8),
         _uint("stage", est.stage, 8),
         n,
-        _uint("flags", int(flags), 8),
+        _uint("flags", flags, 8),
         x,
         cov,
     )
@@ -653,18 +661,13 @@ def estimate_to_msg(est: Estimate, flags: EstimateFlags | int = EstimateFlags.NO
 
 def estimate_from_msg(msg: Any) -> Estimate:
     """Estimate from a FLEET_ESTIMATE; P is rebuilt symmetric from its upper triangle."""
-    n = int(msg.dim)
+    n = msg.dim
     if n not in _UPPER:
         raise ValueError(f"FLEET_ESTIMATE.dim must be 2 or 4, got {n}")
     x: FloatArray = np.array(msg.x[:n], dtype=np.float64)
-    rows, cols = _UPPER_INDEX[n]
-    cov = np.array(msg.cov[: len(rows)], dtype=np.float64)
-    P: FloatArray = np.empty((n, n), dtype=np.float64)
-    P[rows, cols] = cov
-    P[cols, rows] = cov
-    return Estimate(
-        uav=int(msg.uav_id), t_s=usec_to_s(msg.time_usec), stage=int(msg.stage), x=x, P=P
-    )
+    P: FloatArray = np.array(msg.cov[: len(_UPPER[n])], dtype=np.float64)[_SYMMETRIC_INDEX[n]]
+    return Estimate(int(msg.uav_id), usec_to_s(msg.time_usec), int(msg.stage), x, P,
+                    bool(msg.flags & EstimateFlags.INFORMATION_FORM))
 
 
 def estimate_flags(msg: Any) -> EstimateFlags:

@@ -62,6 +62,9 @@
       <entry value="32" name="FLEETTRACK_ESTIMATE_FLAGS_PREDICTION_ONLY">
         <description>No new information this step: the estimate is an open-loop prediction.</description>
       </entry>
+      <entry value="64" name="FLEETTRACK_ESTIMATE_FLAGS_INFORMATION_FORM">
+        <description>A consensus-round message in information form: x holds the information vector Y x and cov the information matrix Y (the inverse covariance of the contribution), as information-weighted consensus exchanges them.</description>
+      </entry>
     </enum>
     <enum name="FLEETTRACK_FAULT_LABEL_STATE">
       <description>Whether a ground-truth fault label marks the start or the end of a fault.</description>
@@ -114,7 +117,7 @@
       <description>A follower's target-state estimate with its full covariance: a consensus-round message to its neighbours, or the step's published final estimate. Doubles so that a re-run reproduces estimates exactly.</description>
       <field type="uint64_t" name="time_usec" units="us">Simulation time of the filter step.</field>
       <field type="uint8_t" name="uav_id">Follower that computed the estimate (its MAVLink system id).</field>
-      <field type="uint8_t" name="stage">0..254: consensus round of this step (cov then holds the inverse of the information contribution); 255: the step's published final estimate (cov is the posterior covariance).</field>
+      <field type="uint8_t" name="stage">0..254: consensus round of this step (with flag INFORMATION_FORM x and cov hold the information contribution Y x and Y; without it cov holds the inverse of Y); 255: the step's published final estimate (cov is the posterior covariance).</field>
       <field type="uint8_t" name="dim">State dimension: 2 (position east, north) or 4 (constant velocity: east, north, v_east, v_north).</field>
       <field type="uint8_t" name="flags" enum="FLEETTRACK_ESTIMATE_FLAGS" display="bitmask">State of the follower's filter.</field>
       <field type="double[4]" name="x">State in the local ENU frame: east [m], north [m], v_east [m/s], v_north [m/s]; entries beyond dim are 0.</field>

@@ -399,8 +399,10 @@ FLEETTRACK_ESTIMATE_FLAGS_NEIGHBOUR_ISOLATED = 16
 enums["FLEETTRACK_ESTIMATE_FLAGS"][16] = EnumEntry("FLEETTRACK_ESTIMATE_FLAGS_NEIGHBOUR_ISOLATED", """At least one neighbour's estimate is excluded from fusion by FDI.""")
 FLEETTRACK_ESTIMATE_FLAGS_PREDICTION_ONLY = 32
 enums["FLEETTRACK_ESTIMATE_FLAGS"][32] = EnumEntry("FLEETTRACK_ESTIMATE_FLAGS_PREDICTION_ONLY", """No new information this step: the estimate is an open-loop prediction.""")
-FLEETTRACK_ESTIMATE_FLAGS_ENUM_END = 33
-enums["FLEETTRACK_ESTIMATE_FLAGS"][33] = EnumEntry("FLEETTRACK_ESTIMATE_FLAGS_ENUM_END", """""")
+FLEETTRACK_ESTIMATE_FLAGS_INFORMATION_FORM = 64
+enums["FLEETTRACK_ESTIMATE_FLAGS"][64] = EnumEntry("FLEETTRACK_ESTIMATE_FLAGS_INFORMATION_FORM", """A consensus-round message in information form: x holds the information vector Y x and cov the information matrix Y (the inverse covariance of the contribution), as information-weighted consensus exchanges them.""")
+FLEETTRACK_ESTIMATE_FLAGS_ENUM_END = 65
+enums["FLEETTRACK_ESTIMATE_FLAGS"][65] = EnumEntry("FLEETTRACK_ESTIMATE_FLAGS_ENUM_END", """""")
 
 # FLEETTRACK_FAULT_LABEL_STATE
 enums["FLEETTRACK_FAULT_LABEL_STATE"] = Enum()
@@ -17680,7 +17682,7 @@ class MAVLink(object):
 
         time_usec                 : Simulation time of the filter step. [us] (type:uint64_t)
         uav_id                    : Follower that computed the estimate (its MAVLink system id). (type:uint8_t)
-        stage                     : 0..254: consensus round of this step (cov then holds the inverse of the information contribution); 255: the step's published final estimate (cov is the posterior covariance). (type:uint8_t)
+        stage                     : 0..254: consensus round of this step (with flag INFORMATION_FORM x and cov hold the information contribution Y x and Y; without it cov holds the inverse of Y); 255: the step's published final estimate (cov is the posterior covariance). (type:uint8_t)
         dim                       : State dimension: 2 (position east, north) or 4 (constant velocity: east, north, v_east, v_north). (type:uint8_t)
         flags                     : State of the follower's filter. (type:uint8_t, values:FLEETTRACK_ESTIMATE_FLAGS)
         x                         : State in the local ENU frame: east [m], north [m], v_east [m/s], v_north [m/s]; entries beyond dim are 0. (type:double)
@@ -17698,7 +17700,7 @@ class MAVLink(object):
 
         time_usec                 : Simulation time of the filter step. [us] (type:uint64_t)
         uav_id                    : Follower that computed the estimate (its MAVLink system id). (type:uint8_t)
-        stage                     : 0..254: consensus round of this step (cov then holds the inverse of the information contribution); 255: the step's published final estimate (cov is the posterior covariance). (type:uint8_t)
+        stage                     : 0..254: consensus round of this step (with flag INFORMATION_FORM x and cov hold the information contribution Y x and Y; without it cov holds the inverse of Y); 255: the step's published final estimate (cov is the posterior covariance). (type:uint8_t)
         dim                       : State dimension: 2 (position east, north) or 4 (constant velocity: east, north, v_east, v_north). (type:uint8_t)
         flags                     : State of the follower's filter. (type:uint8_t, values:FLEETTRACK_ESTIMATE_FLAGS)
         x                         : State in the local ENU frame: east [m], north [m], v_east [m/s], v_north [m/s]; entries beyond dim are 0. (type:double)
