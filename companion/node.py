@@ -146,9 +146,17 @@ class CompanionNode:
     def _send(self, msg: Any, addr: tuple[str, int] | None) -> None:
         if addr is None or self._transport is None:
             return
-        raw = self.codec.encode(msg, now_s=time.time() if self.key else None)
+        self._send_raw(self.codec.encode(msg, now_s=time.time() if self.key else None), addr)
+
+    def _send_raw(self, raw: bytes, addr: tuple[str, int] | None) -> None:
+        if addr is None or self._transport is None:
+            return
         self._transport.sendto(raw, addr)
         self.counters["sent"] += 1
+
+    def _send_estimate(self, est: Estimate, flags: int = 0) -> None:
+        self._send_raw(self.codec.encode_estimate(
+            est, flags, now_s=time.time() if self.key else None), self._hub)
 
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
@@ -410,7 +418,7 @@ class CompanionNode:
         if est.is_final:
             self._publish(est)
         else:
-            self._send(mc.estimate_to_msg(est), self._hub)
+            self._send_estimate(est)
 
     def _flags(self) -> int:
         f = self.follower
@@ -424,7 +432,7 @@ class CompanionNode:
         return int(flags)
 
     def _publish(self, est: Estimate) -> None:
-        self._send(mc.estimate_to_msg(est, self._flags()), self._hub)
+        self._send_estimate(est, self._flags())
         self.counters["published"] += 1
         if self.step_obs_wall is not None:
             self.latency_s.append(time.perf_counter() - self.step_obs_wall)

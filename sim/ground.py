@@ -133,6 +133,7 @@ class Ground:
         self.records = 0
         self.unrecordable = 0
         self.sent_unrecorded: Counter[str] = Counter()
+        self._ring = {i: ring_neighbours(i, self.n) for i in self._uavs()}
         self._hub: asyncio.DatagramTransport | None = None
         self._ap: dict[int, asyncio.DatagramTransport] = {}
         self._addr: dict[int, tuple[str, int]] = {}
@@ -573,17 +574,14 @@ class Ground:
             self._finals.add(src)
             self._missed[src] = 0
             self._barrier.set()
-        loop = asyncio.get_running_loop()
-        if self.cfg.lockstep and msg.stage != FINAL_STAGE and step == self.step:
-            # after this message's forwards: tell everyone once the whole stage is routed
-            loop.call_soon(self._stage_routed, step, msg.stage, src)
-        for dst in ring_neighbours(src, self.n):
+        for dst in self._ring[src]:
             decision = self.link.decide(src, dst, msg.stage, step)
             if hasattr(decision, "delay_s"):
                 self.forwarded += 1
                 addr = self._addr[dst]
                 if decision.delay_s > 0:
-                    loop.call_later(decision.delay_s, self._forward, raw, addr)
+                    asyncio.get_running_loop().call_later(decision.delay_s, self._forward, raw,
+                                                          addr)
                 elif self.cfg.lockstep and msg.stage == FINAL_STAGE and step == self.step:
                     # needed only when the next step begins: it rides with the next tick
                     self._held.setdefault(dst, []).append(raw)
@@ -597,6 +595,9 @@ class Ground:
                 self._record_only(mc.drop_msg(msg.time_usec / 1e6, src, dst,
                                               dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE, reason,
                                               stage=msg.stage))
+        if self.cfg.lockstep and msg.stage != FINAL_STAGE and step == self.step:
+            # after this message's forwards: tell everyone once the whole stage is routed
+            self._stage_routed(step, msg.stage, src)
 
     def _stage_routed(self, step: int, stage: int, src: int) -> None:
         if step != self.step:

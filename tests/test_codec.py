@@ -679,3 +679,18 @@ def test_tampered_payload_with_fixed_crc_is_bad_signature() -> None:
 def test_signed_unsigned_receiver_accepts_signed() -> None:
     tx, _ = _signed_pair()
     assert len(Codec(2, 191).decode(_hb(tx))) == 1
+
+
+@pytest.mark.parametrize("n", [2, 4])
+@pytest.mark.parametrize("information", [False, True])
+def test_encode_estimate_equals_encoding_the_message(n, information):
+    rng = np.random.default_rng(11)
+    A = rng.standard_normal((n, n))
+    est = Estimate(uav=3, t_s=12.3, stage=1 if information else 255, x=rng.standard_normal(n),
+                   P=A @ A.T + np.eye(n), information=information)
+    a, b = Codec(3, 191), Codec(3, 191)
+    for flags in (0, int(EstimateFlags.LOC_ACTIVE)):
+        assert a.encode_estimate(est, flags) == b.encode(estimate_to_msg(est, flags))
+    back = estimate_from_msg(Codec(4, 191).decode(a.encode_estimate(est))[0])
+    assert back.information == information
+    assert np.array_equal(back.x, est.x) and np.array_equal(back.P, est.P)

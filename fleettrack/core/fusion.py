@@ -45,12 +45,12 @@ def consensus_iteration(
     epsilon: float = CONSENSUS_RATE,
 ) -> tuple[FloatArray, FloatArray]:
     """One average-consensus step: a_i += eps * sum_j (a_j - a_i) for a in (v, V)."""
-    dv = np.zeros_like(v)
-    dV = np.zeros_like(V)
-    for vj, Vj in neighbours:
-        dv += vj - v
-        dV += Vj - V
-    return v + epsilon * dv, V + epsilon * dV
+    if not neighbours:
+        return v, V
+    k = len(neighbours)
+    sv = sum((vj for vj, _ in neighbours[1:]), neighbours[0][0])
+    sV = sum((Vj for _, Vj in neighbours[1:]), neighbours[0][1])
+    return v + epsilon * (sv - k * v), V + epsilon * (sV - k * V)
 
 
 def covariance_intersection(

@@ -56,22 +56,22 @@ class LinkEmulator:
         self.jitter_s = jitter_s
         self.live = live if live is not None else LiveFaults()
         self._rng = np.random.default_rng(seed)
+        # (src, dst) ring link -> which side of dst src is on (link_ok's last axis)
+        self._side = {(j, i): side for i in range(1, n + 1)
+                      for side, j in enumerate(ring_neighbours(i, n))}
+        self._now = Deliver(latency_s)
 
     def decide(self, src: int, dst: int, stage: int, step: int) -> Deliver | Drop:
-        if dst not in ring_neighbours(src, self.n):
+        side = self._side.get((src, dst))
+        if side is None or (src, dst) in self.live.cut:
             return Drop("cn")
-        if (src, dst) in self.live.cut:
-            return Drop("cn")
-        K = self.link_ok.shape[0]
-        if 0 <= step < K:
+        if 0 <= step < self.link_ok.shape[0]:
             s = self.rounds if stage == FINAL_STAGE else min(stage, self.rounds)
-            side = ring_neighbours(dst, self.n).index(src)
             if not self.link_ok[step, s, dst - 1, side]:
                 return Drop("loss")
-        delay = self.latency_s
         if self.jitter_s > 0:
-            delay += float(self._rng.uniform(0.0, self.jitter_s))
-        return Deliver(delay)
+            return Deliver(self.latency_s + float(self._rng.uniform(0.0, self.jitter_s)))
+        return self._now
 
 
 def decide_observation(delivered: bool, z_m: tuple[float, float], uav: int,

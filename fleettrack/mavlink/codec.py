@@ -399,6 +399,27 @@ class Codec:
 
     # -- decode --
 
+    def encode_estimate(self, est: Estimate, flags: EstimateFlags | int = 0, *,
+                        now_s: float | None = None) -> bytes:
+        """`encode(estimate_to_msg(est, flags))` without building the message object:
+        the fleet's most frequent packet, packed straight from the estimate's arrays."""
+        n = est.x.shape[0]
+        if n not in _UPPER or self._key is not None:
+            return self.encode(estimate_to_msg(est, flags), now_s=now_s)
+        flags = int(flags) | (_INFORMATION_FORM if est.information else 0)
+        try:
+            payload = _ESTIMATE_WIRE.pack(s_to_usec(est.t_s), *est.x.tolist(), *_ZEROS[4 - n],
+                                          *est.P[_UPPER_INDEX[n]].tolist(),
+                                          *_ZEROS[10 - len(_UPPER[n])], est.uav, est.stage, n,
+                                          flags)
+        except struct.error as exc:
+            raise ValueError(f"cannot encode FLEET_ESTIMATE: {exc}") from exc
+        tx = self._tx
+        buf = framing.frame_payload(_ESTIMATE_LAYOUT, payload, tx.seq, self.system_id,
+                                    self.component_id)
+        tx.seq = (tx.seq + 1) % 256
+        return buf
+
     def decode(self, datagram: bytes, *, now_s: float | None = None) -> list[Message]:
         """Every valid message in one datagram; everything else is counted and dropped.
 
@@ -634,6 +655,10 @@ _SYMMETRIC_INDEX = {
 }
 """Position in FLEET_ESTIMATE.cov of each entry of the symmetric n x n matrix."""
 _ZEROS = {k: [0.0] * k for k in range(11)}
+_ESTIMATE_LAYOUT = framing.LAYOUTS[dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE]
+_ESTIMATE_WIRE = _ESTIMATE_LAYOUT.wire
+assert dialect.MAVLink_fleet_estimate_message.ordered_fieldnames == [
+    "time_usec", "x", "cov", "uav_id", "stage", "dim", "flags"]  # the order encode_estimate packs
 
 
 # --- FLEET_ESTIMATE ---
@@ -667,7 +692,10 @@ def estimate_from_msg(msg: Any) -> Estimate:
     x: FloatArray = np.array(msg.x[:n], dtype=np.float64)
     P: FloatArray = np.array(msg.cov[: len(_UPPER[n])], dtype=np.float64)[_SYMMETRIC_INDEX[n]]
     return Estimate(int(msg.uav_id), usec_to_s(msg.time_usec), int(msg.stage), x, P,
-                    bool(msg.flags & EstimateFlags.INFORMATION_FORM))
+                    bool(msg.flags & _INFORMATION_FORM))
+
+
+_INFORMATION_FORM = int(EstimateFlags.INFORMATION_FORM)
 
 
 def estimate_flags(msg: Any) -> EstimateFlags:

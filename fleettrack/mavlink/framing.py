@@ -143,22 +143,29 @@ def frame(layout: Layout, msg: Any, seq: int, system: int, component: int,
     message's header, buffer and CRC are set as pymavlink's pack sets them.
     """
     payload = layout.payload(msg)
+    out = frame_payload(layout, payload, seq, system, component, signing)
+    mlen = out[1]
+    msg._header = dialect.MAVLink_header(layout.msgid, out[2], 0, mlen, seq, system, component)
+    msg._payload = out[HEADER_LEN_V2:HEADER_LEN_V2 + mlen]
+    msg._crc = int.from_bytes(out[HEADER_LEN_V2 + mlen:HEADER_LEN_V2 + mlen + 2], "little")
+    msg._msgbuf = bytearray(out)
+    return out
+
+
+def frame_payload(layout: Layout, payload: bytes, seq: int, system: int, component: int,
+                  signing: tuple[bytes, int, int] | None = None) -> bytes:
+    """One MAVLink 2 frame around a packed payload (`Layout.payload`) of this message id."""
     payload = payload.rstrip(b"\x00") or payload[:1]
     flags = IFLAG_SIGNED if signing is not None else 0
     msgid = layout.msgid
     head = HEADER_V2.pack(MAGIC_V2, len(payload), flags, 0, seq, system, component,
                           msgid & 0xFFFF, msgid >> 16)
     body = head + payload
-    crc = _crc16(body[1:] + layout.crc_extra)
-    out = body + crc.to_bytes(2, "little")
+    out = body + _crc16(body[1:] + layout.crc_extra).to_bytes(2, "little")
     if signing is not None:
         key, link_id, timestamp = signing
         out += bytes([link_id]) + timestamp.to_bytes(6, "little")
         out += hashlib.sha256(key + out).digest()[:6]
-    msg._header = dialect.MAVLink_header(msgid, flags, 0, len(payload), seq, system, component)
-    msg._payload = payload
-    msg._crc = crc
-    msg._msgbuf = bytearray(out)
     return out
 
 
