@@ -8,12 +8,14 @@ within 20 %), UAV-5 against the centralized bound, the formation error, and the
 companions' observation-in to estimate-out latency (p50 / p99).
 
     .venv/bin/python benchmarks/bench_fleet.py [--speeds 1,5,10,20,50] [--duration 120]
+        [--realtime auto|off|PRIO]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import sys
 import tempfile
@@ -29,6 +31,7 @@ from fleettrack.evaluation.montecarlo import evaluate  # noqa: E402
 from fleettrack.evaluation.runlog import load_run, score_run  # noqa: E402
 from fleettrack.launcher import Fleet, FleetSpec, free_base_port  # noqa: E402
 from fleettrack.scenario import load_scenario  # noqa: E402
+from tools.up import realtime_priority  # noqa: E402
 
 
 def children_cpu_s() -> float:
@@ -36,10 +39,11 @@ def children_cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def fly(scenario: Path, speed: float, duration: float, out: Path) -> dict:
+def fly(scenario: Path, speed: float, duration: float, out: Path, realtime: int = 0) -> dict:
     sc = load_scenario(scenario)
     spec = FleetSpec(scenario=scenario, n=sc.n_uavs, out_dir=out, speed=speed,
-                     duration_s=duration, base_port=free_base_port(sc.n_uavs), gcs=None)
+                     duration_s=duration, base_port=free_base_port(sc.n_uavs), gcs=None,
+                     realtime=realtime)
     cpu0 = children_cpu_s()
     t0 = time.monotonic()
     fleet = Fleet(spec)
@@ -78,8 +82,13 @@ def main() -> int:
     ap.add_argument("--speeds", default="1,5,10,20,50")
     ap.add_argument("--duration", type=float, default=120.0)
     ap.add_argument("--mc-runs", type=int, default=200)
+    ap.add_argument("--realtime", default="auto", metavar="PRIO|auto|off",
+                    help="as `fleettrack up --realtime` (default auto)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
+    realtime = realtime_priority(args.realtime)
+    print(f"scheduling: {f'SCHED_FIFO {realtime}' if realtime else 'normal'}; "
+          f"{os.cpu_count()} cores")
     scenario = Path(args.scenario)
     sc = load_scenario(scenario)
     from dataclasses import replace
@@ -91,7 +100,7 @@ def main() -> int:
     rows = []
     for speed in [float(s) for s in args.speeds.split(",")]:
         with tempfile.TemporaryDirectory() as tmp:
-            r = fly(scenario, speed, args.duration, Path(tmp))
+            r = fly(scenario, speed, args.duration, Path(tmp), realtime)
         sim_s = r["sim"]["steps_run"] * sc.dt_s
         s = r["score"]
         central = s["centralized"]["rmse_m"]
@@ -111,6 +120,7 @@ def main() -> int:
             "latency_p99_ms": r["latency_p99_ms"],
             "local_latency_p50_ms": r["local_latency_p50_ms"],
             "local_latency_p99_ms": r["local_latency_p99_ms"], "meets_accuracy_goal": ok,
+            "scheduling": r["sim"].get("scheduling", "normal"),
         })
         x = rows[-1]
         print(f"x{speed:<5g} achieved x{x['achieved']:.1f}  wall {x['wall_s']:.1f} s  "

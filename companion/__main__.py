@@ -6,7 +6,7 @@ import logging
 import sys
 
 from companion.config import config_from_args
-from fleettrack.runtime import load_signing_key, run_async
+from fleettrack.runtime import apply_realtime, load_signing_key, run_async
 from fleettrack.scenario import ScenarioError, load_scenario
 
 
@@ -32,6 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    apply_realtime(cfg.realtime)
     run_async(node.run())
     return 0
 

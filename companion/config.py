@@ -8,6 +8,7 @@ from pathlib import Path
 
 from fleettrack.mavlink import ids
 from fleettrack.ports import DEFAULT_BASE_PORT, PortPlan, parse_udp
+from fleettrack.runtime import add_realtime_argument
 
 
 @dataclass(frozen=True)
@@ -24,6 +25,7 @@ class CompanionConfig:
     mqtt_url: str | None = None
     fleet_name: str = "default"
     mqtt_rate_hz: float = 10.0
+    realtime: int = 0  # SCHED_FIFO priority, 0: normal scheduling
 
     def autopilot_address(self) -> tuple[str, int]:
         return self.autopilot or (self.sim_host, self.ports.autopilot(self.uav))
@@ -60,6 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fleet", default="default", help="fleet name on MQTT (default 'default')")
     p.add_argument("--mqtt-rate", type=float, default=10.0, metavar="HZ",
                    help="state publishing rate on MQTT (default 10 Hz)")
+    add_realtime_argument(p)
     return p
 
 
@@ -78,5 +81,5 @@ def config_from_args(argv: list[str] | None = None) -> CompanionConfig:
         uav=a.id, scenario_path=a.scenario, ports=ports, bind=a.bind, sim_host=a.sim_host,
         autopilot=autopilot, target_sysid=a.target_sysid, signing_key_file=a.signing_key,
         stats_path=Path(a.stats) if a.stats else None, mqtt_url=mqtt_url, fleet_name=a.fleet,
-        mqtt_rate_hz=a.mqtt_rate,
+        mqtt_rate_hz=a.mqtt_rate, realtime=a.realtime,
     )

@@ -41,7 +41,7 @@ from fleettrack.core.types import Estimate, FaultKind, Observation, Verdict, Ver
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.mavlink.geo import Home
-from fleettrack.runtime import resolve_udp, run_until_stopped, udp_socket
+from fleettrack.runtime import resolve_udp, run_until_stopped, scheduling, udp_socket
 from fleettrack.scenario import Scenario
 
 log = logging.getLogger(__name__)
@@ -471,6 +471,7 @@ class CompanionNode:
                      for k in self.follower.counters.__dataclass_fields__},
             "codec": self.codec.counters.as_dict(),
             "internal_errors": self.internal_errors,
+            "scheduling": scheduling(),
             # observation in -> published (fused) estimate out: includes the 3 consensus rounds
             "latency_ms": _percentiles(lat),
             # observation in -> own estimate message out: the companion's processing alone

@@ -11,6 +11,8 @@
 #   GCS=udp:host.docker.internal:14550  (the docker host, also on Linux; or none)
 #   WAIT_FOLLOWERS=30  RUNS=runs (named volume; a path such as ../runs bind-mounts)
 #   FLEET_USER=10001:10001  MQTT_HOST_PORT=11883 (the broker on the host's loopback)
+#   REALTIME=0 (off; e.g. 10: SCHED_FIFO priority of the nine processes, which the
+#     rtprio limit below permits where the engine grants containers real-time time)
 # The fleet size is the scenario's: this file has services for 8 companions.
 
 x-fleettrack: &fleettrack
@@ -20,6 +22,8 @@ x-fleettrack: &fleettrack
     dockerfile: docker/Dockerfile
   init: true
   user: ${FLEET_USER:-10001:10001}
+  ulimits:
+    rtprio: 99
   networks: [fleet]
   volumes:
     - ${RUNS:-runs}:/runs
@@ -62,6 +66,7 @@ services:
               --gcs, "${GCS:-udp:host.docker.internal:14550}",
               --wait-followers, "${WAIT_FOLLOWERS:-30}",
               --mqtt, "${MQTT_URL:-mqtt://mosquitto:1883}", --fleet, "${FLEET:-default}",
+              --realtime, "${REALTIME:-0}",
               --out, "/runs/${RUN:-latest}"]
     environment:
       # the entry point scores the run once the simulator has finished
@@ -91,48 +96,56 @@ services:
     command: [python, -m, companion, --id, "1", --scenario, "${SCENARIO:-scenarios/paper.toml}",
               --base-port, "${BASE_PORT:-15000}", --bind, 0.0.0.0, --sim-host, sim,
               --mqtt, "${MQTT_URL:-mqtt://mosquitto:1883}", --fleet, "${FLEET:-default}",
+              --realtime, "${REALTIME:-0}",
               --stats, "/runs/${RUN:-latest}/uav1-stats.json"]
   uav2:
     <<: *companion
     command: [python, -m, companion, --id, "2", --scenario, "${SCENARIO:-scenarios/paper.toml}",
               --base-port, "${BASE_PORT:-15000}", --bind, 0.0.0.0, --sim-host, sim,
               --mqtt, "${MQTT_URL:-mqtt://mosquitto:1883}", --fleet, "${FLEET:-default}",
+              --realtime, "${REALTIME:-0}",
               --stats, "/runs/${RUN:-latest}/uav2-stats.json"]
   uav3:
     <<: *companion
     command: [python, -m, companion, --id, "3", --scenario, "${SCENARIO:-scenarios/paper.toml}",
               --base-port, "${BASE_PORT:-15000}", --bind, 0.0.0.0, --sim-host, sim,
               --mqtt, "${MQTT_URL:-mqtt://mosquitto:1883}", --fleet, "${FLEET:-default}",
+              --realtime, "${REALTIME:-0}",
               --stats, "/runs/${RUN:-latest}/uav3-stats.json"]
   uav4:
     <<: *companion
     command: [python, -m, companion, --id, "4", --scenario, "${SCENARIO:-scenarios/paper.toml}",
               --base-port, "${BASE_PORT:-15000}", --bind, 0.0.0.0, --sim-host, sim,
               --mqtt, "${MQTT_URL:-mqtt://mosquitto:1883}", --fleet, "${FLEET:-default}",
+              --realtime, "${REALTIME:-0}",
               --stats, "/runs/${RUN:-latest}/uav4-stats.json"]
   uav5:
     <<: *companion
     command: [python, -m, companion, --id, "5", --scenario, "${SCENARIO:-scenarios/paper.toml}",
               --base-port, "${BASE_PORT:-15000}", --bind, 0.0.0.0, --sim-host, sim,
               --mqtt, "${MQTT_URL:-mqtt://mosquitto:1883}", --fleet, "${FLEET:-default}",
+              --realtime, "${REALTIME:-0}",
               --stats, "/runs/${RUN:-latest}/uav5-stats.json"]
   uav6:
     <<: *companion
     command: [python, -m, companion, --id, "6", --scenario, "${SCENARIO:-scenarios/paper.toml}",
               --base-port, "${BASE_PORT:-15000}", --bind, 0.0.0.0, --sim-host, sim,
               --mqtt, "${MQTT_URL:-mqtt://mosquitto:1883}", --fleet, "${FLEET:-default}",
+              --realtime, "${REALTIME:-0}",
               --stats, "/runs/${RUN:-latest}/uav6-stats.json"]
   uav7:
     <<: *companion
     command: [python, -m, companion, --id, "7", --scenario, "${SCENARIO:-scenarios/paper.toml}",
               --base-port, "${BASE_PORT:-15000}", --bind, 0.0.0.0, --sim-host, sim,
               --mqtt, "${MQTT_URL:-mqtt://mosquitto:1883}", --fleet, "${FLEET:-default}",
+              --realtime, "${REALTIME:-0}",
               --stats, "/runs/${RUN:-latest}/uav7-stats.json"]
   uav8:
     <<: *companion
     command: [python, -m, companion, --id, "8", --scenario, "${SCENARIO:-scenarios/paper.toml}",
               --base-port, "${BASE_PORT:-15000}", --bind, 0.0.0.0, --sim-host, sim,
               --mqtt, "${MQTT_URL:-mqtt://mosquitto:1883}", --fleet, "${FLEET:-default}",
+              --realtime, "${REALTIME:-0}",
               --stats, "/runs/${RUN:-latest}/uav8-stats.json"]
 
   # Not started by `up`: the image's tools on the same volume, e.g.

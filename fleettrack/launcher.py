@@ -41,6 +41,7 @@ class FleetSpec:
     lockstep: bool = True
     target_from: str | None = None
     target_sysid: int | None = None
+    realtime: int = 0  # SCHED_FIFO priority of all nine processes; 0: normal scheduling
     extra_sim_args: tuple[str, ...] = ()
     extra_companion_args: tuple[str, ...] = ()
 
@@ -52,6 +53,8 @@ class FleetSpec:
             a += ["--mqtt", self.mqtt_url, "--fleet", self.fleet_name]
         if self.signing_key:
             a += ["--signing-key", str(self.signing_key)]
+        if self.realtime:
+            a += ["--realtime", str(self.realtime)]
         return a + list(self.extra_companion_args)
 
     def sim_args(self, gcs_port: int) -> list[str]:
@@ -68,6 +71,8 @@ class FleetSpec:
             a += ["--signing-key", str(self.signing_key)]
         if not self.lockstep:
             a.append("--no-lockstep")
+        if self.realtime:
+            a += ["--realtime", str(self.realtime)]
         if self.target_from:
             a += ["--target-from", self.target_from]
             if self.target_sysid is not None:

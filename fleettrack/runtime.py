@@ -62,6 +62,85 @@ def load_signing_key(path: str | None) -> bytes | None:
 
 log = logging.getLogger(__name__)
 
+REALTIME_PRIORITY = 10
+"""SCHED_FIFO priority `fleettrack up --realtime auto` asks for: above every normal
+process, below the kernel's interrupt threads (50)."""
+
+
+def realtime_permitted(priority: int = REALTIME_PRIORITY) -> bool:
+    """Whether this user may ask for SCHED_FIFO at `priority` (root, or RLIMIT_RTPRIO)."""
+    if not hasattr(os, "SCHED_FIFO"):
+        return False
+    import resource
+
+    soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
+    return os.geteuid() == 0 or soft == resource.RLIM_INFINITY or soft >= priority
+
+
+def _priority(text: str) -> int:
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"need an integer 0..99, got {text!r}") from None
+    if not 0 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"need 0 (off) or a SCHED_FIFO priority 1..99, "
+                                         f"got {value}")
+    return value
+
+
+def add_realtime_argument(parser: Any) -> None:
+    parser.add_argument("--realtime", type=_priority, default=0, metavar="PRIO",
+                        help="run under SCHED_FIFO real-time scheduling at this priority "
+                        "(1..99; needs root, CAP_SYS_NICE or `ulimit -r`; falls back to "
+                        "normal scheduling with a warning). Default 0: normal scheduling")
+
+
+def apply_realtime(priority: int) -> str | None:
+    """Run this process under SCHED_FIFO at `priority` (1..99); 0 leaves it as it is.
+
+    Why: nine processes share a few cores, and each of their steps is a short
+    burst of work between two datagrams. Under the default time-sharing policy a
+    process woken by a datagram preempts the one mid-step, so a step that needs
+    0.5 ms of CPU can take several. First-in-first-out real-time scheduling runs
+    each burst to completion (as real-time flight stacks run their tasks) and the
+    kernel's real-time throttling (sched_rt_runtime_us, 95 % by default) keeps the
+    machine responsive. Children do not inherit it (SCHED_RESET_ON_FORK).
+
+    Returns None on success, else why not (logged as a warning): the process
+    then runs with normal scheduling.
+    """
+    if priority == 0:
+        return None
+    if not hasattr(os, "sched_setscheduler"):
+        why = "this platform has no SCHED_FIFO"
+    else:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO | getattr(os, "SCHED_RESET_ON_FORK", 0),
+                                  os.sched_param(priority))
+            log.info("real-time scheduling: SCHED_FIFO priority %d", priority)
+            return None
+        except PermissionError:
+            why = ("not permitted: run as root, grant CAP_SYS_NICE (compose: cap_add SYS_NICE) "
+                   f"or raise the real-time limit (ulimit -r {priority})")
+        except OSError as exc:
+            why = f"refused: {exc.strerror}"
+    log.warning("real-time scheduling off (%s); running with normal scheduling", why)
+    return why
+
+
+def scheduling() -> str:
+    """This process's scheduling policy, for its stats: "SCHED_FIFO 10" or "normal"."""
+    try:
+        policy = os.sched_getscheduler(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
+        if policy == getattr(os, "SCHED_FIFO", None):
+            return f"SCHED_FIFO {os.sched_getparam(0).sched_priority}"
+    except (AttributeError, OSError):
+        pass
+    return "normal"
+
+
 RECEIVE_BUFFER_BYTES = 8 << 20
 """Socket receive buffer: a burst of a few thousand datagrams must not overflow it."""
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import sys
 
-from fleettrack.runtime import load_signing_key, run_async
+from fleettrack.runtime import apply_realtime, load_signing_key, run_async
 from fleettrack.scenario import ScenarioError, load_scenario
 from sim.config import config_from_args
 
@@ -54,6 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     ground = Ground(cfg, scenario, world, writer, key, telemetry)
     if telemetry is not None:
         telemetry.attach(ground)
+    apply_realtime(cfg.realtime)
     run_async(ground.run())
     logging.getLogger("sim").info("run over: %d steps, tlog %s", ground.step + 1, tlog_path)
     return 0

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fleettrack.ports import DEFAULT_BASE_PORT, PortPlan, parse_udp
+from fleettrack.runtime import add_realtime_argument
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,7 @@ class SimConfig:
     target_sysid: int | None = None
     lockstep: bool = True
     lockstep_timeout_s: float = 0.5
+    realtime: int = 0  # SCHED_FIFO priority, 0: normal scheduling
 
     def uav_address(self, uav: int) -> str:
         return self.uav_host.format(id=uav)
@@ -75,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "before the next step (default: lockstep, as SITL does)")
     p.add_argument("--lockstep-timeout", type=float, default=0.5, metavar="S",
                    help="wall seconds a step waits for a silent follower (default 0.5)")
+    add_realtime_argument(p)
     return p
 
 
@@ -97,4 +100,5 @@ def config_from_args(argv: list[str] | None = None) -> SimConfig:
         wait_followers_s=a.wait_followers, signing_key_file=a.signing_key, mqtt_url=mqtt_url,
         fleet_name=a.fleet, target_from=a.target_from, target_sysid=a.target_sysid,
         lockstep=not a.no_lockstep, lockstep_timeout_s=a.lockstep_timeout,
+        realtime=a.realtime,
     )

@@ -45,7 +45,7 @@ from fleettrack.evaluation.world import World
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.mavlink.geo import Home
-from fleettrack.runtime import resolve_udp, run_until_stopped, udp_socket
+from fleettrack.runtime import resolve_udp, run_until_stopped, scheduling, udp_socket
 from fleettrack.scenario import Scenario
 from fleettrack.tlog.writer import TlogWriter
 from sim.config import SimConfig
@@ -676,6 +676,7 @@ class Ground:
             "wall_s": self.wall_s,
             "speed_achieved": (self.step + 1) * self.dt / self.wall_s if self.wall_s else None,
             "barrier_timeouts": self.barrier_timeouts,
+            "scheduling": scheduling(),
             "steps_planned": self.steps,
             "finished": self.finished,
             "joined_at_s": {str(k): v for k, v in sorted(self.joined.items())},

@@ -56,6 +56,7 @@ DEFAULTS = {
     "FLEET": "default",
     "MQTT_URL": "mqtt://mosquitto:1883",
     "BASE_PORT": "15000",
+    "REALTIME": "0",
 }
 # compose value -> native value, for the options that name hosts
 HOST_OPTIONS = {"--bind": "0.0.0.0", "--sim-host": "sim", "--uav-host": "uav{id}"}
@@ -136,6 +137,7 @@ def check_fleet(cfg: dict, expect: dict[str, str]) -> None:
     assert float(so["--speed"]) == float(expect["SPEED"])
     assert float(so["--duration"]) == float(expect["DURATION"])
     assert so["--fleet"] == expect["FLEET"]
+    assert so["--realtime"] == expect["REALTIME"]
     assert so["--mqtt"] == expect["MQTT_URL"]
     assert so["--bind"] == "0.0.0.0"
     assert so["--uav-host"] == "uav{id}"
@@ -152,7 +154,7 @@ def check_fleet(cfg: dict, expect: dict[str, str]) -> None:
         assert co["--id"] == str(i), (name, argv)
         assert co["--sim-host"] == "sim"
         assert co["--bind"] == "0.0.0.0"
-        for opt in ("--scenario", "--base-port", "--mqtt", "--fleet"):
+        for opt in ("--scenario", "--base-port", "--mqtt", "--fleet", "--realtime"):
             assert co[opt] == so[opt], (name, opt, co[opt], so[opt])
         assert co["--stats"] == f"{out}/uav{i}-stats.json"
     # the broker the fleet is pointed at, anonymous on 1883, when it is the compose one
@@ -213,7 +215,7 @@ def test_compose_file_describes_the_fleet() -> None:
 def test_compose_file_follows_the_environment() -> None:
     env = {"SCENARIO": "scenarios/nominal.toml", "SPEED": "2.5", "DURATION": "30",
            "FLEET": "blue", "MQTT_URL": "mqtt://broker.example:1883", "BASE_PORT": "16000",
-           "RUN": "r7"}
+           "RUN": "r7", "REALTIME": "10"}
     cfg = load_compose(env)
     check_fleet(cfg, env)
     assert options(cfg["services"]["sim"]["command"])["--out"] == "/runs/r7"
@@ -232,7 +234,7 @@ def test_docker_compose_config_accepts_it() -> None:
     check_fleet(interpolate(yaml.safe_load(done.stdout), {}), DEFAULTS)
     env = {"SCENARIO": "scenarios/bias.toml", "SPEED": "1", "DURATION": "60", "FLEET": "red",
            "MQTT_URL": "mqtt://mosquitto:1883", "BASE_PORT": "17000", "RUNS": "../runs",
-           "GCS": "none"}
+           "GCS": "none", "REALTIME": "0"}
     done = compose_config(env)
     assert done.returncode == 0, done.stderr
     cfg = interpolate(yaml.safe_load(done.stdout), {})

@@ -7,6 +7,8 @@ import json
 import time
 from pathlib import Path
 
+from fleettrack.runtime import REALTIME_PRIORITY, realtime_permitted
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", required=True, metavar="FILE", help="scenario TOML file")
@@ -36,7 +38,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="fly a real capture's position stream as the target")
     parser.add_argument("--target-sysid", type=int, default=None,
                         help="system id of the position stream in --target-from")
+    parser.add_argument("--realtime", default="auto", metavar="PRIO|auto|off",
+                        help="real-time (SCHED_FIFO) scheduling of the nine processes: a "
+                        "priority 1..99, 'off', or 'auto' (default: priority "
+                        f"{REALTIME_PRIORITY} where permitted, i.e. as root, with CAP_SYS_NICE "
+                        "or a real-time limit, `ulimit -r`; otherwise off). It runs each "
+                        "process's step to completion: on a small machine the fleet is then "
+                        "faster and its latency tail much shorter")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def realtime_priority(value: str) -> int:
+    """--realtime: 'auto' (the default priority where permitted), 'off', or 1..99."""
+    text = value.strip().lower()
+    if text == "off":
+        return 0
+    if text == "auto":
+        return REALTIME_PRIORITY if realtime_permitted() else 0
+    try:
+        prio = int(text)
+    except ValueError:
+        raise ValueError(f"--realtime: need a priority 1..99, 'auto' or 'off', "
+                         f"got {value!r}") from None
+    if not 0 <= prio <= 99:
+        raise ValueError(f"--realtime: need a priority 1..99, 'auto' or 'off', got {prio}")
+    return prio
 
 
 def run(args: argparse.Namespace) -> int:
@@ -54,6 +80,11 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if not args.speed > 0:
         console.error(f"--speed must be > 0, got {args.speed}")
+        return 2
+    try:
+        realtime = realtime_priority(args.realtime)
+    except ValueError as exc:
+        console.error(str(exc))
         return 2
     out = Path(args.out or f"runs/{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}")
     duration = args.duration if args.duration is not None else scenario.duration_s
@@ -77,12 +108,13 @@ def run(args: argparse.Namespace) -> int:
         mqtt_url=mqtt_url, fleet_name=args.fleet,
         signing_key=Path(args.signing_key) if args.signing_key else None,
         lockstep=not args.no_lockstep, target_from=args.target_from,
-        target_sysid=args.target_sysid,
+        target_sysid=args.target_sysid, realtime=realtime,
     )
     fleet = Fleet(spec)
     console.note(f"fleet of {scenario.n_uavs} + simulator, {scenario.name}, x{args.speed:g}, "
                  f"{duration:g} s simulated; run directory {out}"
-                 + (f"; MQTT {mqtt_url}" if mqtt_url else ""))
+                 + (f"; MQTT {mqtt_url}" if mqtt_url else "")
+                 + (f"; real-time SCHED_FIFO {realtime}" if realtime else "; normal scheduling"))
     started = time.monotonic()
     code = 1
     try:
