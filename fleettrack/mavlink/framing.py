@@ -39,6 +39,9 @@ else:  # pragma: no cover - pure Python fallback, as pymavlink has
         return int(dialect.x25crc(data).crc)
 
 
+_HEADER = dialect.MAVLink_header
+
+
 class FrameError(ValueError):
     """A frame that does not unpack: wrong length or checksum."""
 
@@ -105,18 +108,21 @@ class Layout:
             items = self.wire.unpack(payload + bytes(self.size - mlen))
         else:
             items = self.wire.unpack(payload[: self.size])
-        args = [items[s] if n == 1 else list(items[s:s + n]) for s, n in self.arrange]
-        m = self.cls.__new__(self.cls)
-        d = m.__dict__
-        d.update(self.base)
-        d.update(zip(self.names, args, strict=True))
-        d["_header"] = dialect.MAVLink_header(self.msgid, frame[2], frame[3], mlen, frame[4],
-                                              frame[5], frame[6])
-        d["_msgbuf"] = frame
-        d["_payload"] = payload
-        d["_crc"] = crc
+        fields = dict(self.base)
+        fields.update(zip(self.names, [items[s] if n == 1 else list(items[s:s + n])
+                                       for s, n in self.arrange], strict=True))
+        header = _HEADER.__new__(_HEADER)  # MAVLink_header's attributes, without its __init__
+        header.__dict__ = {"mlen": mlen, "seq": frame[4], "srcSystem": frame[5],
+                           "srcComponent": frame[6], "msgId": self.msgid,
+                           "incompat_flags": frame[2], "compat_flags": frame[3]}
+        fields["_header"] = header
+        fields["_msgbuf"] = frame
+        fields["_payload"] = payload
+        fields["_crc"] = crc
         if signed:
-            d["_link_id"] = frame[-SIGNATURE_LEN]
+            fields["_link_id"] = frame[-SIGNATURE_LEN]
+        m = self.cls.__new__(self.cls)
+        m.__dict__ = fields
         return m
 
     # -- pack --
