@@ -156,6 +156,7 @@ class Ground:
         self._stage_dropped: dict[int, set[int]] = {}
         self._barrier = asyncio.Event()
         self._missed: Counter[int] = Counter()
+        self._members: set[int] = set()
         self.barrier_timeouts = 0
         self.wall_s = 0.0
         self.cpu_at_start_s = time.process_time()
@@ -170,7 +171,7 @@ class Ground:
 
     def _record(self, raw: bytes) -> None:
         try:
-            self.writer.write(self._now_us(), raw)
+            self.writer.write(self._now_us(), raw, framed=True)
             self.records += 1
         except ValueError:
             self.unrecordable += 1
@@ -322,6 +323,7 @@ class Ground:
             self._stage_synced: set[int] = set()
             self._stage_dropped: dict[int, set[int]] = {}
             self._barrier.clear()
+            self._members = self._barrier_members()  # whom this step's stages wait for
             self._tick(k)
             if self.cfg.lockstep:
                 await self._await_finals(k)
@@ -604,12 +606,12 @@ class Ground:
             return
         seen = self._stage_seen.setdefault(stage, set())
         seen.add(src)
-        if stage in self._stage_synced or not self._barrier_members() <= seen:
+        members = self._members
+        if stage in self._stage_synced or not members <= seen:
             return
         self._stage_synced.add(stage)
         # only followers that may be waiting: one of their messages was dropped, or a
         # neighbour is not (or no longer) among the followers the clock waits for
-        members = self._barrier_members()
         waiting = set(self._stage_dropped.get(stage, ()))
         waiting |= {i for i in self.joined
                     if any(j not in members for j in ring_neighbours(i, self.n))}

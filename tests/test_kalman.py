@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleettrack.core import models
-from fleettrack.core.kalman import LateObservationError, TrackFilter, predict_state
+from fleettrack.core.kalman import LateObservationError, TrackFilter, innovation_d2, predict_state
 from fleettrack.core.types import FaultKind, Observation, VerdictState
 from tests.conftest import make_scene, observe
 
@@ -200,3 +200,21 @@ def test_covariance_stays_symmetric_positive_definite(model_ix, steps) -> None:
         assert np.max(np.abs(P - P.T)) <= 1e-12 * scale
         assert np.linalg.eigvalsh(0.5 * (P + P.T)).min() > 0.0
         assert np.all(np.isfinite(f.x))
+
+
+def test_innovation_d2_equals_the_textbook_form(rng) -> None:
+    for model in (models.ConstantVelocity(0.3), models.ConstantVelocity(0.01)):
+        n = 4
+        for _ in range(20):
+            A = rng.standard_normal((n, n))
+            P = A @ A.T + np.eye(n)
+            x = rng.standard_normal(n) * 10
+            z = rng.standard_normal(2) * 10
+            R = np.diag(rng.uniform(0.5, 9.0, 2))
+            dt = float(rng.uniform(0.05, 0.5))
+            xp, Pp = predict_state(model, x, P, dt)
+            H = models.position_H(model.order)
+            r = z - H @ xp
+            want = float(r @ np.linalg.solve(H @ Pp @ H.T + R, r))
+            got = innovation_d2(model, x, P, dt, z, R)
+            assert got == pytest.approx(want, rel=1e-10)

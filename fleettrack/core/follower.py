@@ -20,7 +20,7 @@ import numpy as np
 from fleettrack.core import fusion, models
 from fleettrack.core.fdi import TIME_EPS_S, FdiConfig, TimeoutDetector, WindowedChiSquare
 from fleettrack.core.formation import Formation
-from fleettrack.core.kalman import TrackFilter, predict_state
+from fleettrack.core.kalman import TrackFilter, innovation_d2
 from fleettrack.core.types import (
     FINAL_STAGE,
     Estimate,
@@ -127,7 +127,6 @@ class Follower:
         self.final: Estimate | None = None
         self._round: _Round | None = None
         self._last_obs_s = -np.inf
-        self._H = models.position_H(config.model.order)
 
     # -- the step ---------------------------------------------------------------
 
@@ -297,10 +296,7 @@ class Follower:
             if z is not None and prev is not None:
                 age = t_s - prev.t_s
                 if TIME_EPS_S < age <= cfg.fdi.cn_timeout_s + TIME_EPS_S:
-                    x, P = predict_state(cfg.model, prev.x, prev.P, age)
-                    r = z - self._H @ x
-                    S = self._H @ P @ self._H.T + R
-                    d2 = float(r @ np.linalg.solve(S, r))
+                    d2 = innovation_d2(cfg.model, prev.x, prev.P, age, z, R)
             test.push(d2)
         tested = [t for t in self.pair_tests.values() if t.ready]
         if not self.isolated:

@@ -82,3 +82,27 @@ def predict_state(
     """Predict any (x, P) by dt without a filter object (a neighbour's estimate, say)."""
     F, Q, Bu = step_matrices(model, dt)
     return F @ x + Bu, F @ P @ F.T + Q
+
+
+@functools.lru_cache(maxsize=512)
+def _position_prediction(
+    model: models.MotionModel, dt: float
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The position rows of (F, Q, B u): what a predicted observation needs."""
+    F, Q, Bu = step_matrices(model, dt)
+    n = models.AXES
+    return F[:n], Q[:n, :n], Bu[:n]
+
+
+def innovation_d2(model: models.MotionModel, x: FloatArray, P: FloatArray, dt: float,
+                  z: FloatArray, R: FloatArray) -> float:
+    """Squared Mahalanobis distance of a position observation z (covariance R) from the
+    estimate (x, P) predicted by dt: r' S^-1 r with r = z - H x', S = H P' H' + R.
+
+    The observation matrix selects the position (`models.position_H`), so only the
+    position rows of the prediction are formed, and the 2x2 S is inverted in closed form.
+    """
+    Fp, Qp, up = _position_prediction(model, dt)
+    r0, r1 = (z - (Fp @ x + up)).tolist()
+    (a, b), (c, d) = (Fp @ P @ Fp.T + Qp + R).tolist()
+    return (d * r0 * r0 - (b + c) * r0 * r1 + a * r1 * r1) / (a * d - b * c)

@@ -62,13 +62,18 @@ class TlogWriter:
     def closed(self) -> bool:
         return self._file.closed
 
-    def write(self, t_us: int, raw: bytes | bytearray) -> None:
-        """Append one record: `raw` must be exactly one MAVLink packet (as sent on the wire)."""
+    def write(self, t_us: int, raw: bytes | bytearray, *, framed: bool = False) -> None:
+        """Append one record: `raw` must be exactly one MAVLink packet (as sent on the wire).
+
+        `framed=True`: the caller framed or parsed `raw` itself (a codec's output or a
+        decoded frame), so its framing is not checked again; the time still is.
+        """
         if self._file.closed:
             raise ValueError(f"write to closed TlogWriter ({self.path})")
         if not isinstance(t_us, int) or not 0 <= t_us <= _MAX_T_US:
             raise ValueError(f"t_us must be an int in [0, 2**64), got {t_us!r}")
-        self._check_packet(raw)
+        if not framed:
+            self._check_packet(raw)
         self._pending += _TIMESTAMP.pack(t_us) + bytes(raw)
         self.records_written += 1
         if (
