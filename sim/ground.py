@@ -57,6 +57,9 @@ log = logging.getLogger(__name__)
 dialect = mc.dialect
 
 
+_RELEASED: list[bytes | None] = []
+"""Marks a follower's round inputs as sent: later ones go straight through."""
+
 DATAGRAM_BUDGET = 8192
 """Most bytes of MAVLink packets batched into one UDP datagram."""
 
@@ -157,6 +160,9 @@ class Ground:
         self._barrier = asyncio.Event()
         self._missed: Counter[int] = Counter()
         self._members: set[int] = set()
+        self._expected_inputs: dict[int, int] = {}
+        # (stage, dst) -> this round's messages for dst decided so far, or _RELEASED
+        self._inputs: dict[tuple[int, int], list[bytes | None]] = {}
         self.barrier_timeouts = 0
         self.wall_s = 0.0
         self.cpu_at_start_s = time.process_time()
@@ -324,6 +330,9 @@ class Ground:
             self._stage_dropped: dict[int, set[int]] = {}
             self._barrier.clear()
             self._members = self._barrier_members()  # whom this step's stages wait for
+            self._expected_inputs = {i: sum(j in self._members for j in self._ring[i])
+                                     for i in self._uavs()}
+            self._inputs = {}
             self._tick(k)
             if self.cfg.lockstep:
                 await self._await_finals(k)
@@ -576,6 +585,7 @@ class Ground:
             self._finals.add(src)
             self._missed[src] = 0
             self._barrier.set()
+        this_round = self.cfg.lockstep and msg.stage != FINAL_STAGE and step == self.step
         for dst in self._ring[src]:
             decision = self.link.decide(src, dst, msg.stage, step)
             if hasattr(decision, "delay_s"):
@@ -587,11 +597,14 @@ class Ground:
                 elif self.cfg.lockstep and msg.stage == FINAL_STAGE and step == self.step:
                     # needed only when the next step begins: it rides with the next tick
                     self._held.setdefault(dst, []).append(raw)
+                elif this_round:
+                    self._input(msg.stage, dst, raw)
                 else:
                     self._forward(raw, addr)
             else:
-                if msg.stage != FINAL_STAGE and step == self.step:
+                if this_round:
                     self._stage_dropped.setdefault(msg.stage, set()).add(dst)
+                    self._input(msg.stage, dst, None)
                 self.drops[decision.reason] += 1
                 reason = mc.DropReason.CN if decision.reason == "cn" else mc.DropReason.LOSS
                 self._record_only(mc.drop_msg(msg.time_usec / 1e6, src, dst,
@@ -600,6 +613,35 @@ class Ground:
         if self.cfg.lockstep and msg.stage != FINAL_STAGE and step == self.step:
             # after this message's forwards: tell everyone once the whole stage is routed
             self._stage_routed(step, msg.stage, src)
+
+    def _input(self, stage: int, dst: int, raw: bytes | None) -> None:
+        """One of `dst`'s inputs of this round is decided (`raw` None: dropped).
+
+        Lockstep: a follower fuses a round once it has all its neighbours' messages,
+        so they wait here and leave together, one datagram and one wake-up instead of
+        one per neighbour, as soon as the last one is decided.
+        """
+        key = (stage, dst)
+        held = self._inputs.get(key)
+        if held is None:
+            held = self._inputs[key] = []
+        elif held is _RELEASED:
+            if raw is not None:
+                self._forward(raw, self._addr[dst])
+            return
+        held.append(raw)
+        if len(held) >= self._expected_inputs[dst]:
+            self._release(key)
+
+    def _release(self, key: tuple[int, int]) -> None:
+        held = self._inputs.get(key)
+        if held is None or held is _RELEASED:
+            return
+        self._inputs[key] = _RELEASED
+        addr = self._addr[key[1]]
+        for raw in held:
+            if raw is not None:
+                self._forward(raw, addr)
 
     def _stage_routed(self, step: int, stage: int, src: int) -> None:
         if step != self.step:
@@ -610,6 +652,8 @@ class Ground:
         if stage in self._stage_synced or not members <= seen:
             return
         self._stage_synced.add(stage)
+        for key in [k for k in self._inputs if k[0] == stage]:
+            self._release(key)
         # only followers that may be waiting: one of their messages was dropped, or a
         # neighbour is not (or no longer) among the followers the clock waits for
         waiting = set(self._stage_dropped.get(stage, ()))

@@ -229,3 +229,13 @@ def test_bad_input_on_every_port_kills_nothing_and_changes_nothing(clean_run,
             assert st["counters"].get("stale_ticks", 0) > 0
     sim = json.loads((tmp_path / "sim-stats.json").read_text())
     assert sim["codec"]["hub"]["bad_value"] > 0
+
+
+def test_a_round_reaches_a_follower_in_one_datagram(clean_run) -> None:
+    """The hub sends a follower both neighbours' messages of a round together: per step
+    one datagram with the tick and one per consensus round (and little else)."""
+    out, _, _, _ = clean_run
+    for i in (1, 2, 7, 8):  # no fault on them or their links
+        stats = json.loads((out / f"uav{i}-stats.json").read_text())
+        per_step = stats["codec"]["received"] / stats["steps"]
+        assert per_step <= 4.5, (i, per_step)  # one per neighbour message: about 6
