@@ -293,7 +293,7 @@ class CompanionNode:
             self.counters["foreign"] += 1
             return
         try:
-            est = mc.estimate_from_msg(msg)
+            est = mc.estimate_from_msg(msg, decoded=True)
         except ValueError:
             self.counters["rejected"] += 1
             return
@@ -386,7 +386,8 @@ class CompanionNode:
 
     def _arm_grace(self) -> None:
         f = self.follower
-        key = (f.t_s, f.stage)
+        # lockstep: one timer a step (it only guards against a dead hub); else one a round
+        key = (f.t_s, -1 if self.lockstep else f.stage)
         if self._grace is not None:
             if self._grace_key == key:
                 return  # this round's timer is already running
@@ -409,7 +410,7 @@ class CompanionNode:
     def _on_grace(self, key: tuple[float, int]) -> None:
         self._grace = None
         f = self.follower
-        if f.in_step and (f.t_s, f.stage) == key:
+        if f.in_step and f.t_s == key[0] and key[1] in (-1, f.stage):
             self.counters["rounds_timed_out"] += 1
             self._emit(f.advance())
             self._pump()

@@ -694,3 +694,19 @@ def test_encode_estimate_equals_encoding_the_message(n, information):
     back = estimate_from_msg(Codec(4, 191).decode(a.encode_estimate(est))[0])
     assert back.information == information
     assert np.array_equal(back.x, est.x) and np.array_equal(back.P, est.P)
+
+
+def test_estimate_from_a_decoded_message_skips_only_the_second_check():
+    rng = np.random.default_rng(3)
+    A = rng.standard_normal((4, 4))
+    est = Estimate(uav=2, t_s=1.5, stage=0, x=rng.standard_normal(4), P=A @ A.T,
+                   information=True)
+    msg = Codec(4, 191).decode(Codec(2, 191).encode_estimate(est))[0]
+    a, b = estimate_from_msg(msg), estimate_from_msg(msg, decoded=True)
+    for e in (a, b):
+        assert (e.uav, e.t_s, e.stage, e.information) == (2, 1.5, 0, True)
+        assert np.array_equal(e.x, est.x) and np.array_equal(e.P, est.P)
+    # an undecoded message is still checked
+    msg.x = [math.nan, 0.0, 0.0, 0.0]
+    with pytest.raises(ValueError, match="non-finite"):
+        estimate_from_msg(msg)

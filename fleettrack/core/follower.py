@@ -107,6 +107,9 @@ class _Round:
     own: Estimate | None = None
 
 
+_NOTHING: dict[int, Estimate] = {}
+
+
 class Follower:
     def __init__(self, config: FollowerConfig, x0: FloatArray, P0: FloatArray, t0_s: float = 0.0):
         self.config = config
@@ -217,8 +220,11 @@ class Follower:
         rnd = self._round
         if rnd is None:
             return True
-        got = rnd.inbox.get(rnd.stage, {})
-        return all(j in got for j in self.expected())
+        got = rnd.inbox.get(rnd.stage, _NOTHING)
+        for j, det in self.cn.items():  # noqa: SIM110 - expected(), without building it
+            if j not in got and not det.active:
+                return False
+        return True
 
     def advance(self) -> Estimate:
         """Run one fusion round over what has arrived; return the next message."""

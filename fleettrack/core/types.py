@@ -89,6 +89,17 @@ class Estimate:
                 return  # finite entries whose sum overflowed
             raise ValueError("estimate holds a non-finite value")
 
+    @classmethod
+    def checked(cls, uav: int, t_s: float, stage: int, x: FloatArray, P: FloatArray,
+                information: bool = False) -> Estimate:
+        """An estimate whose values the caller has already checked (finite, shapes that
+        fit, stage 0..255: a codec's value checks), built without checking them again."""
+        e = object.__new__(cls)
+        for name, value in (("uav", uav), ("t_s", t_s), ("stage", stage), ("x", x), ("P", P),
+                            ("information", information)):
+            object.__setattr__(e, name, value)
+        return e
+
     @property
     def is_final(self) -> bool:
         return self.stage == FINAL_STAGE

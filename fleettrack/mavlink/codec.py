@@ -684,15 +684,20 @@ def estimate_to_msg(est: Estimate, flags: EstimateFlags | int = EstimateFlags.NO
     )
 
 
-def estimate_from_msg(msg: Any) -> Estimate:
-    """Estimate from a FLEET_ESTIMATE; P is rebuilt symmetric from its upper triangle."""
+def estimate_from_msg(msg: Any, *, decoded: bool = False) -> Estimate:
+    """Estimate from a FLEET_ESTIMATE; P is rebuilt symmetric from its upper triangle.
+
+    `decoded=True`: `msg` came out of `Codec.decode`, whose value checks it passed
+    (dim 2 or 4, finite x and cov), so the Estimate is not checked again.
+    """
     n = msg.dim
     if n not in _UPPER:
         raise ValueError(f"FLEET_ESTIMATE.dim must be 2 or 4, got {n}")
     x: FloatArray = np.array(msg.x[:n], dtype=np.float64)
     P: FloatArray = np.array(msg.cov[: len(_UPPER[n])], dtype=np.float64)[_SYMMETRIC_INDEX[n]]
-    return Estimate(int(msg.uav_id), usec_to_s(msg.time_usec), int(msg.stage), x, P,
-                    bool(msg.flags & _INFORMATION_FORM))
+    make = Estimate.checked if decoded else Estimate
+    return make(int(msg.uav_id), usec_to_s(msg.time_usec), int(msg.stage), x, P,
+                bool(msg.flags & _INFORMATION_FORM))
 
 
 _INFORMATION_FORM = int(EstimateFlags.INFORMATION_FORM)
