@@ -19,7 +19,6 @@ import json
 import sys
 import tempfile
 import time
-from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -106,22 +105,19 @@ def fly(scenario_path: Path, duration_s: float, out: Path) -> dict:
         node.net = net
         nodes.append(node)
 
-    async def main() -> float:
-        runs: list[Callable[[], Any]] = [n.run for n in nodes]
-        tasks = [asyncio.create_task(r()) for r in runs]
+    async def main() -> None:
+        tasks = [asyncio.create_task(n.run()) for n in nodes]
         await asyncio.sleep(0)
         await ground.run()
         for n in nodes:
             n.stop.set()
         await asyncio.gather(*tasks)
-        return ground.cpu_at_start_s
 
     from fleettrack.runtime import run_async
 
     run_async(main())
     steps = ground.step + 1
-    return {"steps": steps, "datagrams": net.datagrams, "records": ground.records,
-            "nodes": nodes, "ground": ground}
+    return {"steps": steps, "datagrams": net.datagrams, "records": ground.records}
 
 
 def main() -> int:

@@ -77,17 +77,24 @@ def realtime_permitted(priority: int = REALTIME_PRIORITY) -> bool:
     return os.geteuid() == 0 or soft == resource.RLIM_INFINITY or soft >= priority
 
 
+def parse_priority(text: str) -> int:
+    """A --realtime priority: 0 (off) or 1..99; ValueError saying what is wrong."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise ValueError(f"need an integer 0..99, got {text!r}") from None
+    if not 0 <= value <= 99:
+        raise ValueError(f"need 0 (off) or a SCHED_FIFO priority 1..99, got {value}")
+    return value
+
+
 def _priority(text: str) -> int:
     import argparse
 
     try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"need an integer 0..99, got {text!r}") from None
-    if not 0 <= value <= 99:
-        raise argparse.ArgumentTypeError(f"need 0 (off) or a SCHED_FIFO priority 1..99, "
-                                         f"got {value}")
-    return value
+        return parse_priority(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def add_realtime_argument(parser: Any) -> None:
@@ -122,8 +129,8 @@ def apply_realtime(priority: int) -> str | None:
             log.info("real-time scheduling: SCHED_FIFO priority %d", priority)
             return None
         except PermissionError:
-            why = ("not permitted: run as root, grant CAP_SYS_NICE (compose: cap_add SYS_NICE) "
-                   f"or raise the real-time limit (ulimit -r {priority})")
+            why = ("not permitted: run as root, grant CAP_SYS_NICE or raise the real-time "
+                   f"limit (ulimit -r {priority}; compose: the rtprio ulimit)")
         except OSError as exc:
             why = f"refused: {exc.strerror}"
     log.warning("real-time scheduling off (%s); running with normal scheduling", why)

@@ -585,7 +585,8 @@ class Ground:
             self._finals.add(src)
             self._missed[src] = 0
             self._barrier.set()
-        this_round = self.cfg.lockstep and msg.stage != FINAL_STAGE and step == self.step
+        this_step = self.cfg.lockstep and step == self.step
+        this_round = this_step and msg.stage != FINAL_STAGE
         for dst in self._ring[src]:
             decision = self.link.decide(src, dst, msg.stage, step)
             if hasattr(decision, "delay_s"):
@@ -594,7 +595,7 @@ class Ground:
                 if decision.delay_s > 0:
                     asyncio.get_running_loop().call_later(decision.delay_s, self._forward, raw,
                                                           addr)
-                elif self.cfg.lockstep and msg.stage == FINAL_STAGE and step == self.step:
+                elif this_step and msg.stage == FINAL_STAGE:
                     # needed only when the next step begins: it rides with the next tick
                     self._held.setdefault(dst, []).append(raw)
                 elif this_round:
@@ -610,7 +611,7 @@ class Ground:
                 self._record_only(mc.drop_msg(msg.time_usec / 1e6, src, dst,
                                               dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE, reason,
                                               stage=msg.stage))
-        if self.cfg.lockstep and msg.stage != FINAL_STAGE and step == self.step:
+        if this_round:
             # after this message's forwards: tell everyone once the whole stage is routed
             self._stage_routed(step, msg.stage, src)
 
@@ -658,7 +659,7 @@ class Ground:
         # neighbour is not (or no longer) among the followers the clock waits for
         waiting = set(self._stage_dropped.get(stage, ()))
         waiting |= {i for i in self.joined
-                    if any(j not in members for j in ring_neighbours(i, self.n))}
+                    if any(j not in members for j in self._ring[i])}
         waiting &= set(self.joined)
         if not waiting:
             return

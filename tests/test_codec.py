@@ -710,3 +710,15 @@ def test_estimate_from_a_decoded_message_skips_only_the_second_check():
     msg.x = [math.nan, 0.0, 0.0, 0.0]
     with pytest.raises(ValueError, match="non-finite"):
         estimate_from_msg(msg)
+
+
+def test_encode_estimate_signed_equals_encoding_the_message():
+    key = bytes(range(32))
+    est = Estimate(uav=3, t_s=2.0, stage=255, x=np.arange(4.0), P=np.eye(4))
+    a, b = Codec(3, 191, signing_key=key), Codec(3, 191, signing_key=key)
+    for now in (1.8e9, 1.8e9, 1.8e9 + 5):
+        assert a.encode_estimate(est, now_s=now) == b.encode(estimate_to_msg(est), now_s=now)
+    assert a.signing_timestamp == b.signing_timestamp
+    msgs = Codec(4, 191, signing_key=key).decode(a.encode_estimate(est, now_s=1.8e9 + 6),
+                                                 now_s=1.8e9 + 6)
+    assert len(msgs) == 1 and msgs[0].get_signed()

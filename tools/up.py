@@ -7,7 +7,7 @@ import json
 import time
 from pathlib import Path
 
-from fleettrack.runtime import REALTIME_PRIORITY, realtime_permitted
+from fleettrack.runtime import REALTIME_PRIORITY, parse_priority, realtime_permitted
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -56,13 +56,9 @@ def realtime_priority(value: str) -> int:
     if text == "auto":
         return REALTIME_PRIORITY if realtime_permitted() else 0
     try:
-        prio = int(text)
-    except ValueError:
-        raise ValueError(f"--realtime: need a priority 1..99, 'auto' or 'off', "
-                         f"got {value!r}") from None
-    if not 0 <= prio <= 99:
-        raise ValueError(f"--realtime: need a priority 1..99, 'auto' or 'off', got {prio}")
-    return prio
+        return parse_priority(text)
+    except ValueError as exc:
+        raise ValueError(f"--realtime: {exc} (or 'auto', 'off')") from None
 
 
 def run(args: argparse.Namespace) -> int:

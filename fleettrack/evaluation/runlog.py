@@ -25,12 +25,12 @@ from fleettrack.evaluation import metrics
 from fleettrack.evaluation.batch import centralized_err2
 from fleettrack.evaluation.world import FaultLabel
 from fleettrack.mavlink import ids
+from fleettrack.mavlink.codec import EstimateFlags
 from fleettrack.mavlink.geo import Home
 from fleettrack.scenario import Scenario, parse_scenario
 from fleettrack.tlog.reader import TlogCounters, iter_tlog
 
 DIALECT = "fleettrack.mavlink.generated.fleettrack"
-INFORMATION_FORM = 64  # FLEETTRACK_ESTIMATE_FLAGS_INFORMATION_FORM
 FORMATION_FROM_S = 30.0
 
 
@@ -242,7 +242,8 @@ def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
                 est[(k, m.uav_id)] = (x, P)
                 first_est.setdefault(m.uav_id, m.time_usec / 1e6)
             messages[(k, m.uav_id, m.stage)] = NeighbourMessage(
-                k, m.uav_id, m.stage, x, P, information=bool(m.flags & INFORMATION_FORM))
+                k, m.uav_id, m.stage, x, P,
+                information=bool(m.flags & EstimateFlags.INFORMATION_FORM))
         elif mid == 42104:  # FLEET_DROP
             drops.append((round(m.time_usec / 1e6 / dt) - 1, m.src, m.dst,
                           getattr(m, "stage", 0)))

@@ -380,22 +380,30 @@ class Codec:
         (our bug, not the network's).
         """
         tx = self._tx
-        if self._key is not None and now_s is not None:
-            tx.signing.timestamp = max(tx.signing.timestamp, signing_timestamp(now_s))
         layout = framing.LAYOUTS.get(msg.id)
         try:
             if layout is None or layout.cls is not type(msg):  # not of this dialect
-                buf: bytes = msg.pack(tx)
-            elif self._key is not None:
-                buf = framing.frame(layout, msg, tx.seq, self.system_id, self.component_id,
-                                    (self._key, self.link_id, tx.signing.timestamp))
-                tx.signing.timestamp += 1
+                if self._key is not None and now_s is not None:
+                    tx.signing.timestamp = max(tx.signing.timestamp, signing_timestamp(now_s))
+                buf: bytes = msg.pack(tx)  # pymavlink signs and counts the timestamp on
             else:
-                buf = framing.frame(layout, msg, tx.seq, self.system_id, self.component_id)
+                buf = framing.frame(layout, msg, tx.seq, self.system_id, self.component_id,
+                                    self._signature(now_s))
         except (struct.error, OverflowError, TypeError, AttributeError, IndexError) as exc:
             raise ValueError(f"cannot encode {msg.get_type()}: {exc}") from exc
         tx.seq = (tx.seq + 1) % 256
         return buf
+
+    def _signature(self, now_s: float | None) -> tuple[bytes, int, int] | None:
+        """(key, link id, timestamp) for the next outgoing packet; None without a key."""
+        if self._key is None:
+            return None
+        signing = self._tx.signing
+        if now_s is not None:
+            signing.timestamp = max(signing.timestamp, signing_timestamp(now_s))
+        timestamp = signing.timestamp
+        signing.timestamp = timestamp + 1
+        return self._key, self.link_id, timestamp
 
     # -- decode --
 
@@ -404,8 +412,8 @@ class Codec:
         """`encode(estimate_to_msg(est, flags))` without building the message object:
         the fleet's most frequent packet, packed straight from the estimate's arrays."""
         n = est.x.shape[0]
-        if n not in _UPPER or self._key is not None:
-            return self.encode(estimate_to_msg(est, flags), now_s=now_s)
+        if n not in _UPPER:
+            return self.encode(estimate_to_msg(est, flags), now_s=now_s)  # raises ValueError
         flags = int(flags) | (_INFORMATION_FORM if est.information else 0)
         try:
             payload = _ESTIMATE_WIRE.pack(s_to_usec(est.t_s), *est.x.tolist(), *_ZEROS[4 - n],
@@ -416,7 +424,7 @@ class Codec:
             raise ValueError(f"cannot encode FLEET_ESTIMATE: {exc}") from exc
         tx = self._tx
         buf = framing.frame_payload(_ESTIMATE_LAYOUT, payload, tx.seq, self.system_id,
-                                    self.component_id)
+                                    self.component_id, self._signature(now_s))
         tx.seq = (tx.seq + 1) % 256
         return buf
 
@@ -655,6 +663,7 @@ _SYMMETRIC_INDEX = {
 }
 """Position in FLEET_ESTIMATE.cov of each entry of the symmetric n x n matrix."""
 _ZEROS = {k: [0.0] * k for k in range(11)}
+_INFORMATION_FORM = int(EstimateFlags.INFORMATION_FORM)
 _ESTIMATE_LAYOUT = framing.LAYOUTS[dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE]
 _ESTIMATE_WIRE = _ESTIMATE_LAYOUT.wire
 assert dialect.MAVLink_fleet_estimate_message.ordered_fieldnames == [
@@ -672,7 +681,7 @@ def estimate_to_msg(est: Estimate, flags: EstimateFlags | int = EstimateFlags.NO
         raise ValueError(f"FLEET_ESTIMATE carries states of dimension 2 or 4, got {n}")
     x = est.x.tolist() + _ZEROS[4 - n]
     cov = est.P[_UPPER_INDEX[n]].tolist() + _ZEROS[10 - len(_UPPER[n])]
-    flags = int(flags) | (EstimateFlags.INFORMATION_FORM if est.information else 0)
+    flags = int(flags) | (_INFORMATION_FORM if est.information else 0)
     return dialect.MAVLink_fleet_estimate_message(
         s_to_usec(est.t_s),
         _uint("uav", est.uav, 8),
@@ -699,8 +708,6 @@ def estimate_from_msg(msg: Any, *, decoded: bool = False) -> Estimate:
     return make(int(msg.uav_id), usec_to_s(msg.time_usec), int(msg.stage), x, P,
                 bool(msg.flags & _INFORMATION_FORM))
 
-
-_INFORMATION_FORM = int(EstimateFlags.INFORMATION_FORM)
 
 
 def estimate_flags(msg: Any) -> EstimateFlags:
