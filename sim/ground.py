@@ -49,6 +49,7 @@ from fleettrack.runtime import resolve_udp, run_until_stopped, scheduling, udp_s
 from fleettrack.scenario import Scenario
 from fleettrack.tlog.writer import TlogWriter
 from sim.config import SimConfig
+from sim.pacing import CATCH_UP_S, Pacer
 
 if TYPE_CHECKING:
     from fleettrack.telemetry.topics import FaultCommand
@@ -164,6 +165,7 @@ class Ground:
         # (stage, dst) -> this round's messages for dst decided so far, or _RELEASED
         self._inputs: dict[tuple[int, int], list[bytes | None]] = {}
         self.barrier_timeouts = 0
+        self.pacer: Pacer | None = None
         self.wall_s = 0.0
         self.cpu_at_start_s = time.process_time()
 
@@ -316,14 +318,13 @@ class Ground:
         start = loop.time()
         self.cpu_at_start_s = time.process_time()
         period = self.dt / self.cfg.speed
-        next_tick = start
+        # lockstep: a slow stretch is made up (the asked speed holds on average), a long
+        # wait for a silent follower is not; free-running: the world keeps wall time
+        self.pacer = Pacer(period, start, CATCH_UP_S if self.cfg.lockstep else None)
         for k in range(self.steps):
-            next_tick += period
-            wait = next_tick - loop.time()
+            wait = self.pacer.wait(loop.time())
             if wait > 0:
                 await asyncio.sleep(wait)
-            elif self.cfg.lockstep:
-                next_tick = loop.time()  # the fleet set the pace: do not try to catch up
             self._finals = set()
             self._stage_seen: dict[int, set[int]] = {}
             self._stage_synced: set[int] = set()
@@ -723,6 +724,7 @@ class Ground:
             "wall_s": self.wall_s,
             "speed_achieved": (self.step + 1) * self.dt / self.wall_s if self.wall_s else None,
             "barrier_timeouts": self.barrier_timeouts,
+            "pace_resets": self.pacer.resets if self.pacer is not None else 0,
             "scheduling": scheduling(),
             "steps_planned": self.steps,
             "finished": self.finished,
