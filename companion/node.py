@@ -93,7 +93,7 @@ class CompanionNode:
         self.key = signing_key
         allowed = ids.fleet_systems(scenario.n_uavs) | {cfg.target_sysid, ids.GROUND_SYSTEM}
         self.codec = mc.Codec(cfg.uav, ids.COMPANION_COMPONENT, signing_key=signing_key,
-                              allowed_systems=frozenset(allowed))
+                              allowed_systems=frozenset(allowed), light_estimates=True)
         self.telemetry = telemetry
         self.var = (scenario.sensor.sigma_m**2, scenario.sensor.sigma_m**2)
         self.pending: Observation | None = None

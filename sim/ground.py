@@ -113,10 +113,12 @@ class Ground:
                                  live=self.live)
         fleet = ids.fleet_systems(self.n)
 
-        def codec(system: int, component: int) -> mc.Codec:
-            return mc.Codec(system, component, signing_key=signing_key, allowed_systems=fleet)
+        def codec(system: int, component: int, hub: bool = False) -> mc.Codec:
+            return mc.Codec(system, component, signing_key=signing_key, allowed_systems=fleet,
+                            light_estimates=hub)
 
-        self.ground = codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT)
+        # the hub's: estimates are routed and recorded, their values never read here
+        self.ground = codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT, hub=True)
         self.target = codec(ids.TARGET_SYSTEM, ids.TARGET_COMPONENT)
         self.sensors = {i: codec(i, ids.SENSOR_COMPONENT) for i in self._uavs()}
         self.autopilot_codecs = {i: codec(i, ids.AUTOPILOT_COMPONENT) for i in self._uavs()}

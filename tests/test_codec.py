@@ -722,3 +722,57 @@ def test_encode_estimate_signed_equals_encoding_the_message():
     msgs = Codec(4, 191, signing_key=key).decode(a.encode_estimate(est, now_s=1.8e9 + 6),
                                                  now_s=1.8e9 + 6)
     assert len(msgs) == 1 and msgs[0].get_signed()
+
+
+def _estimates(dims: tuple[int, ...] = (4,), signing_key: bytes | None = None) -> list[bytes]:
+    rng = np.random.default_rng(len(dims))
+    tx = Codec(3, 191, signing_key=signing_key)
+    out = []
+    for dim in dims:
+        for stage, information in ((0, True), (2, True), (FINAL_STAGE, False)):
+            A = rng.standard_normal((dim, dim))
+            est = Estimate(3, 4.2, stage, rng.standard_normal(dim), A @ A.T + np.eye(dim),
+                           information=information)
+            out.append(tx.encode_estimate(est, int(EstimateFlags.CN_ACTIVE), now_s=1.8e9))
+    return out
+
+
+@pytest.mark.parametrize("case", sorted(BAD_INPUTS))
+def test_fast_path_counts_as_the_general_scanner(case: str) -> None:
+    """decode's loop for clean frames hands over to `_scan` at the first oddity: the
+    messages and counters are those of `_scan` over the whole datagram."""
+    bad = BAD_INPUTS[case]()
+    good = _estimates()
+    for data in (good[0] + bad + good[1], bad + good[0], good[0] + good[1] + bad):
+        fast, slow = Codec(2, 191), Codec(2, 191)
+        got = fast.decode(data)
+        slow.counters.received += 1
+        want, _, _ = slow._scan(data, final=True, in_bad_run=False, now_s=None)
+        assert [m.get_msgbuf() for m in got] == [m.get_msgbuf() for m in want]
+        assert fast.counters == slow.counters
+
+
+@pytest.mark.parametrize("signed", [False, True])
+def test_light_estimates_are_the_messages_fields(signed: bool) -> None:
+    key = bytes(range(32)) if signed else None
+    frames = _estimates((4, 2), key)
+    data = b"".join(frames) + _nan_estimate() + _good() + _inf_cov_estimate()
+    full = Codec(2, 191, signing_key=key)
+    light = Codec(2, 191, signing_key=key, light_estimates=True)
+    a, b = full.decode(data, now_s=1.8e9), light.decode(data, now_s=1.8e9)
+    assert full.counters == light.counters
+    assert [m.get_type() for m in a] == [m.get_type() for m in b]
+    assert len(b) == (6 if signed else 7)  # signed: the unsigned heartbeat is refused too
+    pairs = [(m, f) for m, f in zip(a, b, strict=True) if m.get_type() == "FLEET_ESTIMATE"]
+    assert len(pairs) == 6
+    for m, f in pairs:
+        assert type(f).__name__ == "EstimateFrame"
+        for name in ("time_usec", "uav_id", "stage", "dim", "flags"):
+            assert getattr(f, name) == getattr(m, name)
+        assert list(f.x) == m.x and list(f.cov) == m.cov
+        assert (f.get_srcSystem(), f.get_srcComponent(), f.get_seq(), f.get_signed()) == (
+            m.get_srcSystem(), m.get_srcComponent(), m.get_seq(), m.get_signed())
+        assert bytes(f.get_msgbuf()) == bytes(m.get_msgbuf())
+        e, g = estimate_from_msg(m), estimate_from_msg(f, decoded=True)
+        assert (e.uav, e.t_s, e.stage, e.information) == (g.uav, g.t_s, g.stage, g.information)
+        assert np.array_equal(e.x, g.x) and np.array_equal(e.P, g.P)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 from numpy.typing import NDArray
@@ -95,14 +95,22 @@ class Estimate:
         """An estimate whose values the caller has already checked (finite, shapes that
         fit, stage 0..255: a codec's value checks), built without checking them again."""
         e = object.__new__(cls)
-        for name, value in (("uav", uav), ("t_s", t_s), ("stage", stage), ("x", x), ("P", P),
-                            ("information", information)):
-            object.__setattr__(e, name, value)
+        set_uav, set_t, set_stage, set_x, set_p, set_information = _ESTIMATE_SETTERS
+        set_uav(e, uav)
+        set_t(e, t_s)
+        set_stage(e, stage)
+        set_x(e, x)
+        set_p(e, P)
+        set_information(e, information)
         return e
 
     @property
     def is_final(self) -> bool:
         return self.stage == FINAL_STAGE
+
+
+# the slots' own setters: what a frozen dataclass's __init__ does, without the checks
+_ESTIMATE_SETTERS = tuple(getattr(Estimate, f.name).__set__ for f in fields(Estimate))
 
 
 @dataclass(frozen=True, slots=True)

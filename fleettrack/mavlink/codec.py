@@ -314,6 +314,8 @@ class Codec:
     set; `now_s` is Unix time in seconds, used only for the signing timestamp);
     `decode(datagram, now_s=...)` gives the messages in one datagram and counts
     the rest in `counters`. Not thread-safe; one codec per process (or per link).
+    With `light_estimates`, decode gives each FLEET_ESTIMATE as an `EstimateFrame`
+    (its fields and frame, no pymavlink object): for the fleet's own hot paths.
     """
 
     def __init__(
@@ -324,6 +326,7 @@ class Codec:
         signing_key: bytes | None = None,
         link_id: int = 0,
         allowed_systems: frozenset[int] | None = None,
+        light_estimates: bool = False,
     ) -> None:
         if not 1 <= system_id <= 255:
             raise ValueError(f"system_id must be 1..255, got {system_id}")
@@ -350,6 +353,10 @@ class Codec:
         # signature and replay checks are ours.
         self._rx = dialect.MAVLink(_NullFile(), system_id, component_id)
         self._streams: dict[tuple[int, int, int], int] = {}
+        # MAVLink 2 frame -> message, by id (the rest: pymavlink's decoder)
+        self._decoders = dict(_DECODERS)
+        if light_estimates:
+            self._decoders[_ESTIMATE_ID] = _light_estimate
         self._stream_buf = b""
         self._stream_bad_run = False
 
@@ -439,7 +446,39 @@ class Codec:
         if not datagram:
             self.counters.bad_frame += 1  # an empty datagram: counted like any reject
             return []
-        out, _, _ = self._scan(bytes(datagram), final=True, in_bad_run=False, now_s=now_s)
+        data = bytes(datagram)
+        out: list[Message] = []
+        # The fleet's datagrams: MAVLink 2 frames of known ids back to back. Anything
+        # else (noise, a bad CRC, MAVLink 1, a string message) from there on: `_scan`.
+        n = len(data)
+        i = 0
+        decoders = self._decoders
+        counters = self.counters
+        while n - i >= HEADER_LEN_V2 and data[i] == MAGIC_V2:
+            iflags = data[i + 2]
+            if iflags & ~IFLAG_SIGNED:
+                break
+            end = i + HEADER_LEN_V2 + data[i + 1] + (CRC_LEN + SIGNATURE_LEN if iflags
+                                                     else CRC_LEN)
+            msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+            decoder = decoders.get(msgid)
+            if end > n or decoder is None:
+                break
+            frame = data[i:end]
+            try:
+                msg = decoder(frame, iflags == IFLAG_SIGNED)
+            except framing.FrameError:
+                break
+            i = end
+            problem = self._admit(msg, msgid, frame[5], frame, iflags == IFLAG_SIGNED, now_s)
+            if problem is not None:
+                self._count(problem, f"{msg.get_type()} from {frame[5]}")
+                continue
+            counters.decoded += 1
+            out.append(msg)
+        if i < n:
+            rest, _, _ = self._scan(data[i:], final=True, in_bad_run=False, now_s=now_s)
+            out += rest
         return out
 
     def feed(self, chunk: bytes, *, now_s: float | None = None) -> list[Message]:
@@ -534,9 +573,9 @@ class Codec:
                     i += 1
                 continue
             try:
-                layout = framing.LAYOUTS.get(msgid) if magic == MAGIC_V2 else None
-                if layout is not None:
-                    msg = layout.message(frame, signed)
+                decoder = self._decoders.get(msgid) if magic == MAGIC_V2 else None
+                if decoder is not None:
+                    msg = decoder(frame, signed)
                 else:  # MAVLink 1, strings: rare here, pymavlink's own decoder
                     msg = self._rx.decode(bytearray(frame))
             except framing.FrameError as exc:
@@ -557,7 +596,7 @@ class Codec:
             # A frame with a valid CRC: consume it whole.
             in_bad_run = False
             i = end
-            problem = self._admit(msg, frame, signed, now_s)
+            problem = self._admit(msg, msg.get_msgId(), msg.get_srcSystem(), frame, signed, now_s)
             if problem is not None:
                 self._count(problem, f"{msg.get_type()} from {msg.get_srcSystem()}")
                 continue
@@ -566,10 +605,10 @@ class Codec:
         return out, i, in_bad_run
 
     def _admit(
-        self, msg: Message, frame: bytes, signed: bool, now_s: float | None
+        self, msg: Message, msgid: int, src_system: int, frame: bytes, signed: bool,
+        now_s: float | None,
     ) -> str | None:
         """None if `msg` passes signing, sender and value checks, else the counter to bump."""
-        src_system = msg.get_srcSystem()
         if self._key is not None:
             if not signed:
                 return "unsigned"
@@ -580,7 +619,7 @@ class Codec:
             msg._link_id = frame[-SIGNATURE_LEN]
         if self.allowed_systems is not None and src_system not in self.allowed_systems:
             return "foreign_system"
-        check = _VALUE_CHECKS.get(msg.get_msgId())
+        check = _VALUE_CHECKS.get(msgid)
         if check is not None and not check(msg):
             return "bad_value"
         return None
@@ -702,12 +741,69 @@ def estimate_from_msg(msg: Any, *, decoded: bool = False) -> Estimate:
     n = msg.dim
     if n not in _UPPER:
         raise ValueError(f"FLEET_ESTIMATE.dim must be 2 or 4, got {n}")
-    x: FloatArray = np.array(msg.x[:n], dtype=np.float64)
-    P: FloatArray = np.array(msg.cov[: len(_UPPER[n])], dtype=np.float64)[_SYMMETRIC_INDEX[n]]
+    values = np.array(msg.x[:n] + msg.cov[: len(_UPPER[n])], dtype=np.float64)
+    x: FloatArray = values[:n]
+    P: FloatArray = values[n:][_SYMMETRIC_INDEX[n]]
     make = Estimate.checked if decoded else Estimate
     return make(int(msg.uav_id), usec_to_s(msg.time_usec), int(msg.stage), x, P,
                 bool(msg.flags & _INFORMATION_FORM))
 
+
+
+class EstimateFrame:
+    """A received FLEET_ESTIMATE without pymavlink's message object (`light_estimates`).
+
+    The fleet's most frequent packet, decoded to what its readers use: the
+    message's fields under their MAVLink names (`x` and `cov` as tuples), its
+    sender and the frame itself, to record and forward. It answers the
+    `MAVLink_message` methods those readers call, so `estimate_from_msg` and a
+    loop dispatching on `get_type()` take it as they take the message.
+    """
+
+    __slots__ = ("time_usec", "x", "cov", "uav_id", "stage", "dim", "flags", "_frame",
+                 "_signed", "_link_id")
+
+    def __init__(self, items: tuple[Any, ...], frame: bytes):
+        self.time_usec = items[0]
+        self.x = items[1:5]
+        self.cov = items[5:15]
+        self.uav_id, self.stage, self.dim, self.flags = items[15:]
+        self._frame = frame
+        self._signed = False
+        self._link_id = None
+
+    def get_type(self) -> str:
+        return "FLEET_ESTIMATE"
+
+    def get_msgId(self) -> int:  # noqa: N802 - pymavlink's name
+        return _ESTIMATE_ID
+
+    def get_srcSystem(self) -> int:  # noqa: N802
+        return self._frame[5]
+
+    def get_srcComponent(self) -> int:  # noqa: N802
+        return self._frame[6]
+
+    def get_seq(self) -> int:
+        return self._frame[4]
+
+    def get_signed(self) -> bool:
+        return self._signed
+
+    def get_msgbuf(self) -> bytes:
+        return self._frame
+
+    def __repr__(self) -> str:
+        return (f"EstimateFrame(uav_id={self.uav_id}, time_usec={self.time_usec}, "
+                f"stage={self.stage}, dim={self.dim}, flags={self.flags})")
+
+
+def _light_estimate(frame: bytes, signed: bool) -> EstimateFrame:
+    return EstimateFrame(_ESTIMATE_LAYOUT.unpack(frame, signed), frame)
+
+
+_ESTIMATE_ID = dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE
+_DECODERS = {msgid: layout.message for msgid, layout in framing.LAYOUTS.items()}
 
 
 def estimate_flags(msg: Any) -> EstimateFlags:

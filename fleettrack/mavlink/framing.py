@@ -31,6 +31,7 @@ HEADER_LEN_V2 = 10
 MAGIC_V2 = 0xFD
 IFLAG_SIGNED = 0x01
 SIGNATURE_LEN = 13
+CRC_LEN = 2
 
 if dialect.mcrf4xx is not None:  # fastcrc, a dependency of pymavlink
     _crc16: Callable[[bytes], int] = dialect.mcrf4xx
@@ -55,7 +56,7 @@ class Layout:
     """How one message id goes on the wire, read from its generated class."""
 
     __slots__ = ("cls", "msgid", "crc_extra", "wire", "size", "names", "arrange", "get_wire",
-                 "flatten", "base")
+                 "flatten", "base", "build")
 
     def __init__(self, cls: Any):
         self.cls = cls
@@ -91,39 +92,61 @@ class Layout:
         proto._instance_offset = cls.instance_offset
         self.base = {k: v for k, v in proto.__dict__.items()
                      if k not in ("_header", "_msgbuf", "_payload", "_crc")}
+        self.build = self._builder()
 
     # -- unpack --
 
-    def message(self, frame: bytes, signed: bool) -> Any:
-        """The message of one whole MAVLink 2 frame of this id (FrameError if it fails)."""
+    def unpack(self, frame: bytes, signed: bool) -> tuple[Any, ...]:
+        """The wire struct's items of one whole MAVLink 2 frame of this id (FrameError if
+        its length or CRC is wrong), in wire order, arrays flat."""
         mlen = frame[1]
         end = HEADER_LEN_V2 + mlen
-        if len(frame) != end + 2 + (SIGNATURE_LEN if signed else 0):
+        if len(frame) != end + (CRC_LEN + SIGNATURE_LEN if signed else CRC_LEN):
             raise FrameError(f"frame of {len(frame)} bytes does not fit payload length {mlen}")
         crc = frame[end] | (frame[end + 1] << 8)
         if _crc16(frame[1:end] + self.crc_extra) != crc:
             raise FrameError(f"invalid MAVLink CRC in msgID {self.msgid} 0x{crc:04x}")
-        payload = frame[HEADER_LEN_V2:end]
         if mlen < self.size:  # MAVLink 2 drops trailing zero bytes: put them back
-            items = self.wire.unpack(payload + bytes(self.size - mlen))
-        else:
-            items = self.wire.unpack(payload[: self.size])
-        fields = dict(self.base)
-        fields.update(zip(self.names, [items[s] if n == 1 else list(items[s:s + n])
-                                       for s, n in self.arrange], strict=True))
-        header = _HEADER.__new__(_HEADER)  # MAVLink_header's attributes, without its __init__
-        header.__dict__ = {"mlen": mlen, "seq": frame[4], "srcSystem": frame[5],
-                           "srcComponent": frame[6], "msgId": self.msgid,
-                           "incompat_flags": frame[2], "compat_flags": frame[3]}
-        fields["_header"] = header
-        fields["_msgbuf"] = frame
-        fields["_payload"] = payload
-        fields["_crc"] = crc
-        if signed:
-            fields["_link_id"] = frame[-SIGNATURE_LEN]
-        m = self.cls.__new__(self.cls)
-        m.__dict__ = fields
-        return m
+            return self.wire.unpack(frame[HEADER_LEN_V2:end] + bytes(self.size - mlen))
+        return self.wire.unpack(frame[HEADER_LEN_V2:HEADER_LEN_V2 + self.size])
+
+    def message(self, frame: bytes, signed: bool) -> Any:
+        """The message of one whole MAVLink 2 frame of this id (FrameError if it fails)."""
+        return self.build(self.unpack(frame, signed), frame, signed)
+
+    def _builder(self) -> Callable[[tuple[Any, ...], bytes, bool], Any]:
+        """`build(items, frame, signed)`: the message object, as `MAVLink.decode` makes it.
+
+        Written out per message id (as dataclasses and namedtuple write their
+        methods): the attributes as one dict display, fields in their places and
+        arrays sliced out, instead of a generic loop over the field plan.
+        """
+        env: dict[str, Any] = {"new": object.__new__, "cls": self.cls, "Header": _HEADER}
+        entries = []
+        for k, (name, value) in enumerate(self.base.items()):
+            env[f"base{k}"] = value
+            entries.append(f"{name!r}: base{k}")
+        for name, (start, n) in zip(self.names, self.arrange, strict=True):
+            entries.append(f"{name!r}: items[{start}]" if n == 1
+                           else f"{name!r}: list(items[{start}:{start + n}])")
+        source = f"""
+def build(items, frame, signed):
+    end = {HEADER_LEN_V2} + frame[1]
+    header = new(Header)
+    header.__dict__ = {{"mlen": frame[1], "seq": frame[4], "srcSystem": frame[5],
+                       "srcComponent": frame[6], "msgId": {self.msgid},
+                       "incompat_flags": frame[2], "compat_flags": frame[3]}}
+    m = new(cls)
+    m.__dict__ = fields = {{{", ".join(entries)},
+                           "_header": header, "_msgbuf": frame,
+                           "_payload": frame[{HEADER_LEN_V2}:end],
+                           "_crc": frame[end] | (frame[end + 1] << 8)}}
+    if signed:
+        fields["_link_id"] = frame[-{SIGNATURE_LEN}]
+    return m
+"""
+        exec(source, env)  # noqa: S102 - our own text, from the generated tables
+        return env["build"]  # type: ignore[no-any-return]
 
     # -- pack --
 
