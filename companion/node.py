@@ -37,7 +37,14 @@ import numpy as np
 from companion.config import CompanionConfig
 from fleettrack.core.follower import Follower
 from fleettrack.core.kalman import predict_state
-from fleettrack.core.types import Estimate, FaultKind, Observation, Verdict, VerdictState
+from fleettrack.core.types import (
+    Contribution,
+    Estimate,
+    FaultKind,
+    Observation,
+    Verdict,
+    VerdictState,
+)
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.mavlink.geo import Home
@@ -154,7 +161,7 @@ class CompanionNode:
         self._transport.sendto(raw, addr)
         self.counters["sent"] += 1
 
-    def _send_estimate(self, est: Estimate, flags: int = 0) -> None:
+    def _send_estimate(self, est: Estimate | Contribution, flags: int = 0) -> None:
         self._send_raw(self.codec.encode_estimate(
             est, flags, now_s=time.time() if self.key else None), self._hub)
 
@@ -293,7 +300,7 @@ class CompanionNode:
             self.counters["foreign"] += 1
             return
         try:
-            est = mc.estimate_from_msg(msg, decoded=True)
+            est = mc.message_from_msg(msg, decoded=True)
         except ValueError:
             self.counters["rejected"] += 1
             return
@@ -415,7 +422,7 @@ class CompanionNode:
             self._emit(f.advance())
             self._pump()
 
-    def _emit(self, est: Estimate) -> None:
+    def _emit(self, est: Estimate | Contribution) -> None:
         if est.is_final:
             self._publish(est)
         else:

@@ -33,6 +33,7 @@ from fleettrack.mavlink.codec import (
     fault_label_msg,
     follow_target_msg,
     global_position_int_msg,
+    message_from_msg,
     observation_from_follow_target,
     observation_from_global_position_int,
     s_to_usec,
@@ -776,3 +777,28 @@ def test_light_estimates_are_the_messages_fields(signed: bool) -> None:
         e, g = estimate_from_msg(m), estimate_from_msg(f, decoded=True)
         assert (e.uav, e.t_s, e.stage, e.information) == (g.uav, g.t_s, g.stage, g.information)
         assert np.array_equal(e.x, g.x) and np.array_equal(e.P, g.P)
+
+
+@pytest.mark.parametrize("n", [2, 4])
+def test_contribution_goes_on_the_wire_in_information_form(n):
+    from fleettrack.core import fusion
+    from fleettrack.core.types import Contribution
+
+    rng = np.random.default_rng(n)
+    A = rng.standard_normal((n, n))
+    v, V = rng.standard_normal(n), A @ A.T + np.eye(n)
+    c = Contribution(3, 7.5, 2, n, fusion.pack_information(v, V))
+    a, b = Codec(3, 191), Codec(3, 191)
+    raw = a.encode_estimate(c, int(EstimateFlags.LOC_ACTIVE))
+    assert raw == b.encode(estimate_to_msg(c, int(EstimateFlags.LOC_ACTIVE)))
+    for rx in (Codec(4, 191), Codec(4, 191, light_estimates=True)):
+        (msg,) = rx.decode(raw)
+        assert msg.flags & EstimateFlags.INFORMATION_FORM
+        back = message_from_msg(msg, decoded=True)
+        assert isinstance(back, Contribution) and back.values == c.values
+        assert (back.uav, back.t_s, back.stage, back.dim) == (3, 7.5, 2, n)
+    # finals, and rounds in covariance form (CI, older peers), stay estimates
+    final = Estimate(3, 7.5, FINAL_STAGE, v, V)
+    (msg,) = Codec(4, 191).decode(a.encode_estimate(final))
+    back = message_from_msg(msg)
+    assert isinstance(back, Estimate) and np.array_equal(back.P, V) and not back.information

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -11,6 +13,7 @@ from scipy.linalg import sqrtm
 from fleettrack.core import fusion, models
 from fleettrack.core.follower import ring_neighbours
 from fleettrack.core.kalman import TrackFilter
+from fleettrack.core.types import FINAL_STAGE, Contribution, Estimate
 from tests.conftest import make_scene, observe
 
 
@@ -50,6 +53,42 @@ def ring_consensus(states: list[tuple[np.ndarray, np.ndarray]], iterations: int,
             for i in range(n)
         ]
     return states
+
+
+@pytest.mark.parametrize("k", [0, 1, 2, 3])
+@pytest.mark.parametrize("n", [2, 4])
+def test_packed_consensus_is_the_matrix_step_to_the_last_bit(rng, n, k) -> None:
+    def state():
+        A = rng.standard_normal((n, n))
+        return rng.standard_normal(n), A @ A.T + np.eye(n)
+
+    own, neighbours = state(), [state() for _ in range(k)]
+    v, V = fusion.consensus_iteration(*own, neighbours)
+    packed = fusion.consensus_packed(fusion.pack_information(*own),
+                                     [fusion.pack_information(*s) for s in neighbours])
+    assert packed == fusion.pack_information(v, V)  # exactly: the same operations, in order
+    v2, V2 = fusion.unpack_information(packed, n)
+    assert np.array_equal(v2, v) and np.array_equal(V2, V)  # V symmetric: the upper half says all
+
+
+def test_contribution_reads_like_an_information_estimate(rng) -> None:
+    A = rng.standard_normal((4, 4))
+    v, V = rng.standard_normal(4), A @ A.T + np.eye(4)
+    c = Contribution(3, 0.5, 1, 4, fusion.pack_information(v, V))
+    assert c.information and not c.is_final
+    assert np.array_equal(c.x, v) and np.array_equal(c.P, V)
+    assert fusion.contribution_values(c) is c.values
+    est = Estimate(3, 0.5, 1, v, V, information=True)
+    assert fusion.contribution_values(est) == c.values
+    x, P = fusion.from_information(v, V)  # a peer sending covariances: converted
+    np.testing.assert_allclose(fusion.contribution_values(Estimate(3, 0.5, 1, x, P)), c.values,
+                               rtol=1e-9)
+    with pytest.raises(ValueError, match="non-finite"):
+        Contribution(3, 0.5, 1, 2, (math.nan, 0.0, 1.0, 0.0, 1.0))
+    with pytest.raises(ValueError, match="values"):
+        Contribution(3, 0.5, 1, 4, c.values[:-1])
+    with pytest.raises(ValueError, match="stage"):
+        Contribution(3, 0.5, FINAL_STAGE, 4, c.values)
 
 
 def test_consensus_preserves_the_sum_and_reaches_the_average(rng) -> None:
@@ -213,7 +252,6 @@ def test_icf_rounds_travel_in_information_form_and_covariance_form_fuses_the_sam
     """Consensus messages carry (Y x, Y) with the INFORMATION_FORM flag through the codec;
     a peer sending the older covariance form (x, Y^-1) gives the same fused estimate."""
     from fleettrack.core.fusion import from_information
-    from fleettrack.core.types import FINAL_STAGE, Estimate
     from fleettrack.mavlink import codec as mc
 
     def run(convert):

@@ -57,12 +57,12 @@ def test_strict_rerun_explains_what_differs(run_tlog, recording, baseline):
 
 
 def test_perturbed_consensus_is_reported(run_tlog, recording, monkeypatch):
-    original = fusion.consensus_iteration
+    original = fusion.consensus_packed
 
-    def slower(v, V, neighbours, epsilon=fusion.CONSENSUS_RATE):
-        return original(v, V, neighbours, epsilon=0.3)
+    def slower(own, neighbours, epsilon=fusion.CONSENSUS_RATE):
+        return original(own, neighbours, epsilon=0.3)
 
-    monkeypatch.setattr(fusion, "consensus_iteration", slower)
+    monkeypatch.setattr(fusion, "consensus_packed", slower)
     result = rerun(run_tlog, uavs=(1, 4, 5), recording=recording)  # 4: CN, 5: LOC
     assert not result.identical
     for f in result.followers:

@@ -186,8 +186,8 @@ def _max_diff(a: Any, b: Any) -> tuple[float, float]:
 class _RoundCheckpoint:
     """What one `Follower.advance()` changes, saved so the round can be tried again.
 
-    advance() pops the round's inbox, replaces v/V and the stage, and on the last
-    round sets the filter state and the published estimate; nothing else. This
+    advance() pops the round's inbox, replaces the packed contribution and the stage,
+    and on the last round sets the filter state and the published estimate; nothing else. This
     reaches into the follower's private round state, which the live shell never
     needs: keep it in step with fleettrack/core/follower.py.
     """
@@ -196,14 +196,14 @@ class _RoundCheckpoint:
         rnd = f._round
         self.f = f
         self.rnd = rnd
-        self.stage, self.v, self.V, self.own = rnd.stage, rnd.v, rnd.V, rnd.own
+        self.stage, self.packed, self.own = rnd.stage, rnd.packed, rnd.own
         self.inbox = {s: dict(d) for s, d in rnd.inbox.items()}
         self.x, self.P, self.final = f.filter.kf.x, f.filter.kf.P, f.final
 
     def restore(self, keep: tuple[int, ...]) -> None:
         """Back to before the advance, with only `keep`'s messages in this round's inbox."""
         rnd, f = self.rnd, self.f
-        rnd.stage, rnd.v, rnd.V, rnd.own = self.stage, self.v, self.V, self.own
+        rnd.stage, rnd.packed, rnd.own = self.stage, self.packed, self.own
         rnd.inbox = {s: dict(d) for s, d in self.inbox.items()}
         got = rnd.inbox.get(self.stage, {})
         rnd.inbox[self.stage] = {j: e for j, e in got.items() if j in keep}

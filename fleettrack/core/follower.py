@@ -23,6 +23,7 @@ from fleettrack.core.formation import Formation
 from fleettrack.core.kalman import TrackFilter, innovation_d2
 from fleettrack.core.types import (
     FINAL_STAGE,
+    Contribution,
     Estimate,
     FaultKind,
     FloatArray,
@@ -89,9 +90,13 @@ class FollowerCounters:
     messages_foreign: int = 0
 
 
+Message = Estimate | Contribution
+"""What followers exchange: ICF rounds' contributions, CI's and every step's final estimate."""
+
+
 @dataclass(frozen=True, slots=True)
 class StepStart:
-    message: Estimate
+    message: Message
     verdicts: tuple[Verdict, ...]
 
 
@@ -101,13 +106,12 @@ class _Round:
 
     t_s: float
     stage: int
-    inbox: dict[int, dict[int, Estimate]] = field(default_factory=dict)
-    v: FloatArray | None = None
-    V: FloatArray | None = None
-    own: Estimate | None = None
+    inbox: dict[int, dict[int, Message]] = field(default_factory=dict)
+    packed: tuple[float, ...] | None = None  # ICF: this follower's contribution so far
+    own: Estimate | None = None  # CI: this follower's estimate
 
 
-_NOTHING: dict[int, Estimate] = {}
+_NOTHING: dict[int, Message] = {}
 
 
 class Follower:
@@ -182,8 +186,9 @@ class Follower:
             # i.e. 1/N times the information of an update with R/N: use filterpy's update.
             if use:
                 self.filter.update(z, R / cfg.n)
-            rnd.v, rnd.V = fusion.to_information(self.filter.x, cfg.n * self.filter.P)
-            message = Estimate(cfg.uav, t_s, 0, rnd.v, rnd.V, information=True)
+            rnd.packed = fusion.pack_information(
+                *fusion.to_information(self.filter.x, cfg.n * self.filter.P))
+            message: Message = Contribution(cfg.uav, t_s, 0, self.filter.x.shape[0], rnd.packed)
         else:
             if use:
                 self.filter.update(z, R)
@@ -193,7 +198,7 @@ class Follower:
         rnd.own = message
         return StepStart(message, tuple(verdicts))
 
-    def receive(self, estimate: Estimate) -> None:
+    def receive(self, estimate: Message) -> None:
         """Take a neighbour's message (any stage); unknown senders and stale rounds are counted."""
         j = estimate.uav
         if j not in self.cn:
@@ -226,7 +231,7 @@ class Follower:
                 return False
         return True
 
-    def advance(self) -> Estimate:
+    def advance(self) -> Message:
         """Run one fusion round over what has arrived; return the next message."""
         rnd = self._round
         if rnd is None:
@@ -235,15 +240,15 @@ class Follower:
         got = rnd.inbox.pop(rnd.stage, {})
         neighbours = [got[j] for j in cfg.neighbours if j in got]
         if cfg.fusion.rule == "icf":
-            assert rnd.v is not None and rnd.V is not None
-            info = [(e.x, e.P) if e.information else fusion.to_information(e.x, e.P)
-                    for e in neighbours]
-            rnd.v, rnd.V = fusion.consensus_iteration(rnd.v, rnd.V, info)
+            assert rnd.packed is not None
+            rnd.packed = fusion.consensus_packed(
+                rnd.packed, [fusion.contribution_values(e) for e in neighbours])
             rnd.stage += 1
+            n = self.filter.x.shape[0]
             if rnd.stage < cfg.fusion.rounds:
-                return Estimate(cfg.uav, rnd.t_s, rnd.stage, rnd.v, rnd.V, information=True)
+                return Contribution(cfg.uav, rnd.t_s, rnd.stage, n, rnd.packed)
             # J = N V: the consensus average times the fleet size.
-            x, C = fusion.from_information(rnd.v, rnd.V)
+            x, C = fusion.from_information(*fusion.unpack_information(rnd.packed, n))
             return self._finish(x, C / cfg.n)
         assert rnd.own is not None
         x, P = fusion.covariance_intersection(
@@ -254,8 +259,9 @@ class Follower:
     def finish_step(self) -> Estimate:
         """Run the remaining rounds with what has arrived (the shell's deadline passed)."""
         while self._round is not None:
-            final = self.advance()
-        return final
+            self.advance()
+        assert self.final is not None
+        return self.final
 
     def setpoint(self) -> Setpoint:
         """This follower's formation slot around its latest published estimate."""

@@ -16,7 +16,13 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from fleettrack.core.types import FloatArray
+from fleettrack.core.types import (
+    Contribution,
+    Estimate,
+    FloatArray,
+    symmetric_index,
+    upper_triangle,
+)
 
 CONSENSUS_RATE = 1.0 / 3.0
 """Consensus step epsilon: 1 / (max degree + 1) on a ring, so weights stay >= 0."""
@@ -36,6 +42,43 @@ def from_information(v: FloatArray, V: FloatArray) -> tuple[FloatArray, FloatArr
     """(v, V) -> (x, P) with P = V^-1, x = P v."""
     P = symmetrize(np.linalg.inv(V))
     return P @ v, P
+
+
+def pack_information(v: FloatArray, V: FloatArray) -> tuple[float, ...]:
+    """(v, V) -> v, then V's upper triangle row by row (`Contribution.values`)."""
+    return (*v.tolist(), *V[upper_triangle(v.shape[0])].tolist())
+
+
+def unpack_information(values: Sequence[float], n: int) -> tuple[FloatArray, FloatArray]:
+    """`pack_information` undone: (v, V) with V symmetric."""
+    a = np.array(values)
+    return a[:n], a[n:][symmetric_index(n)]
+
+
+def contribution_values(message: Estimate | Contribution) -> tuple[float, ...]:
+    """A neighbour's round message as packed information, whatever form it came in
+    (a Contribution; an Estimate in information form; or, from a peer that sends
+    covariances, an Estimate of x and P)."""
+    if isinstance(message, Contribution):
+        return message.values
+    if message.information:
+        return pack_information(message.x, message.P)
+    return pack_information(*to_information(message.x, message.P))
+
+
+def consensus_packed(
+    own: Sequence[float],
+    neighbours: Sequence[Sequence[float]],
+    epsilon: float = CONSENSUS_RATE,
+) -> tuple[float, ...]:
+    """`consensus_iteration` on packed information (`pack_information`): the same step,
+    a += eps * sum_j (a_j - a), entry by entry and in the same order of operations, so
+    the result is the packing of `consensus_iteration`'s to the last bit."""
+    if not neighbours:
+        return tuple(own)
+    k = len(neighbours)
+    sums = map(sum, zip(*neighbours, strict=True))
+    return tuple([a + epsilon * (s - k * a) for a, s in zip(own, sums, strict=True)])
 
 
 def consensus_iteration(

@@ -7,8 +7,10 @@ times are simulation seconds (`t_s`), the one clock of a run.
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from dataclasses import dataclass, fields
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -111,6 +113,69 @@ class Estimate:
 
 # the slots' own setters: what a frozen dataclass's __init__ does, without the checks
 _ESTIMATE_SETTERS = tuple(getattr(Estimate, f.name).__set__ for f in fields(Estimate))
+
+
+@functools.cache
+def upper_triangle(n: int) -> tuple[FloatArray, FloatArray]:
+    """Row and column indexes of an n x n matrix's upper triangle, row by row:
+    (0,0) (0,1) ... (0,n-1) (1,1) ... (n-1,n-1), the order FLEET_ESTIMATE carries."""
+    rows, cols = np.triu_indices(n)
+    return rows, cols
+
+
+@functools.cache
+def symmetric_index(n: int) -> FloatArray:
+    """For each entry of a symmetric n x n matrix, its place in the upper triangle."""
+    place = {(int(i), int(j)): k for k, (i, j) in enumerate(zip(*upper_triangle(n), strict=True))}
+    return np.array([[place[min(i, j), max(i, j)] for j in range(n)] for i in range(n)])
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Contribution:
+    """A consensus round's message under information-weighted fusion, packed.
+
+    What a follower shares in an ICF round is its information contribution: the
+    vector Y x and the matrix Y. `values` holds it as FLEET_ESTIMATE carries it
+    in information form: Y x (`dim` values), then Y's upper triangle row by row
+    (`upper_triangle`). A round's arithmetic, a weighted average entry by entry,
+    runs on the values as they are, without building arrays; `x` and `P` give
+    the vector and the symmetric matrix, so it reads like an Estimate with
+    `information` set.
+    """
+
+    uav: int
+    t_s: float
+    stage: int
+    dim: int
+    values: tuple[float, ...]
+
+    information: ClassVar[bool] = True
+    is_final: ClassVar[bool] = False
+
+    def __post_init__(self) -> None:
+        n = self.dim
+        if len(self.values) != n + n * (n + 1) // 2:
+            raise ValueError(f"a contribution of dimension {n} has {n + n * (n + 1) // 2} "
+                             f"values, got {len(self.values)}")
+        if not 0 <= self.stage < FINAL_STAGE:
+            raise ValueError(f"a contribution's stage must be 0..{FINAL_STAGE - 1}, "
+                             f"got {self.stage}")
+        try:  # one sum: NaN or infinity makes it non-finite (or raises, for inf - inf)
+            finite = math.isfinite(self.t_s + math.fsum(self.values))
+        except (OverflowError, ValueError):
+            finite = False
+        if not finite and not all(map(math.isfinite, (self.t_s, *self.values))):
+            raise ValueError("contribution holds a non-finite value")
+
+    @property
+    def x(self) -> FloatArray:
+        """The information vector Y x."""
+        return np.array(self.values[: self.dim])
+
+    @property
+    def P(self) -> FloatArray:  # noqa: N802 - the Estimate's name
+        """The information matrix Y, symmetric."""
+        return np.array(self.values[self.dim:])[symmetric_index(self.dim)]
 
 
 @dataclass(frozen=True, slots=True)

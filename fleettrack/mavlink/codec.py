@@ -55,6 +55,8 @@ from typing import Any
 import numpy as np
 
 from fleettrack.core.types import (
+    FINAL_STAGE,
+    Contribution,
     Estimate,
     FaultKind,
     FloatArray,
@@ -414,19 +416,24 @@ class Codec:
 
     # -- decode --
 
-    def encode_estimate(self, est: Estimate, flags: EstimateFlags | int = 0, *,
+    def encode_estimate(self, est: Estimate | Contribution, flags: EstimateFlags | int = 0, *,
                         now_s: float | None = None) -> bytes:
         """`encode(estimate_to_msg(est, flags))` without building the message object:
-        the fleet's most frequent packet, packed straight from the estimate's arrays."""
-        n = est.x.shape[0]
+        the fleet's most frequent packet, packed straight from the estimate's arrays
+        (or a contribution's values, which are the wire's already)."""
+        if isinstance(est, Contribution):
+            n = est.dim
+            head, tail = est.values[:n], est.values[n:]
+        else:
+            n = est.x.shape[0]
+            if n in _UPPER:
+                head, tail = est.x.tolist(), est.P[_UPPER_INDEX[n]].tolist()
         if n not in _UPPER:
             return self.encode(estimate_to_msg(est, flags), now_s=now_s)  # raises ValueError
         flags = int(flags) | (_INFORMATION_FORM if est.information else 0)
         try:
-            payload = _ESTIMATE_WIRE.pack(s_to_usec(est.t_s), *est.x.tolist(), *_ZEROS[4 - n],
-                                          *est.P[_UPPER_INDEX[n]].tolist(),
-                                          *_ZEROS[10 - len(_UPPER[n])], est.uav, est.stage, n,
-                                          flags)
+            payload = _ESTIMATE_WIRE.pack(s_to_usec(est.t_s), *head, *_ZEROS[4 - n], *tail,
+                                          *_ZEROS[10 - len(tail)], est.uav, est.stage, n, flags)
         except struct.error as exc:
             raise ValueError(f"cannot encode FLEET_ESTIMATE: {exc}") from exc
         tx = self._tx
@@ -748,6 +755,17 @@ def estimate_from_msg(msg: Any, *, decoded: bool = False) -> Estimate:
     return make(int(msg.uav_id), usec_to_s(msg.time_usec), int(msg.stage), x, P,
                 bool(msg.flags & _INFORMATION_FORM))
 
+
+
+def message_from_msg(msg: Any, *, decoded: bool = False) -> Estimate | Contribution:
+    """What a FLEET_ESTIMATE says to a follower: a consensus round in information form as
+    the Contribution it is (its values as they came, no arrays), anything else as
+    `estimate_from_msg` reads it. `decoded`: as there (the codec checked the values)."""
+    n = msg.dim
+    if msg.flags & _INFORMATION_FORM and msg.stage != FINAL_STAGE and n in _UPPER:
+        values = (*msg.x[:n], *msg.cov[: len(_UPPER[n])])
+        return Contribution(int(msg.uav_id), usec_to_s(msg.time_usec), int(msg.stage), n, values)
+    return estimate_from_msg(msg, decoded=decoded)
 
 
 class EstimateFrame:
