@@ -253,11 +253,12 @@ class CompanionNode:
 
     def on_datagram(self, data: bytes, addr: Any) -> None:
         now = time.perf_counter()
+        estimates = False
         for msg in self.codec.decode(data, now_s=time.time() if self.key else None):
             name = msg.get_type()
             src, comp = msg.get_srcSystem(), msg.get_srcComponent()
             if name == "FLEET_ESTIMATE":
-                self._on_estimate(msg, src, comp)
+                estimates |= self._on_estimate(msg, src, comp)
             elif name == "LOCAL_POSITION_NED":
                 if src == self.uav and comp == ids.AUTOPILOT_COMPONENT:
                     self._on_tick(msg.time_boot_ms / 1000.0, now)
@@ -281,6 +282,8 @@ class CompanionNode:
             elif (name == "COMMAND_ACK" and src == self.uav
                   and msg.result == dialect.MAV_RESULT_ACCEPTED):
                 self.acked.add(msg.command)
+        if estimates:  # a round's inputs come bundled: fuse once they are all in
+            self._pump()
 
     def _on_observation(self, convert: Any, msg: Any, now: float) -> None:
         try:
@@ -295,18 +298,19 @@ class CompanionNode:
         self.pending = obs
         self.pending_wall = now
 
-    def _on_estimate(self, msg: Any, src: int, comp: int) -> None:
+    def _on_estimate(self, msg: Any, src: int, comp: int) -> bool:
+        """Hand a neighbour's message to the core; True if it took it."""
         if comp != ids.COMPANION_COMPONENT or msg.uav_id != src:
             self.counters["foreign"] += 1
-            return
+            return False
         try:
             est = mc.message_from_msg(msg, decoded=True)
         except ValueError:
             self.counters["rejected"] += 1
-            return
+            return False
         self.counters["neighbour_messages"] += 1
         self.follower.receive(est)
-        self._pump()
+        return True
 
     def _on_tick(self, t_s: float, now: float) -> None:
         self.clock_wall = now

@@ -218,3 +218,16 @@ def test_innovation_d2_equals_the_textbook_form(rng) -> None:
             want = float(r @ np.linalg.solve(H @ Pp @ H.T + R, r))
             got = innovation_d2(model, x, P, dt, z, R)
             assert got == pytest.approx(want, rel=1e-10)
+
+
+def test_closed_form_2x2_inverse_is_numpys():
+    from fleettrack.core.kalman import inv_2x2
+
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        A = rng.standard_normal((2, 2))
+        S = A @ A.T + 0.1 * np.eye(2)
+        np.testing.assert_allclose(inv_2x2(S), np.linalg.inv(S), rtol=1e-12, atol=1e-12)
+    with pytest.raises(np.linalg.LinAlgError):
+        inv_2x2(np.ones((2, 2)))
+    np.testing.assert_allclose(inv_2x2(3.0 * np.eye(3)), np.eye(3) / 3.0)  # not 2x2: numpy's

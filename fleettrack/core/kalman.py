@@ -8,6 +8,7 @@ fused as if it were new.
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -32,6 +33,7 @@ class TrackFilter:
         self.kf.x = np.array(x0, dtype=float)
         self.kf.P = np.array(P0, dtype=float)
         self.kf.H = models.position_H(model.order)
+        self.kf.inv = inv_2x2  # filterpy's hook for S^-1: S is 2x2 (a position observation)
         self._B = np.eye(n)
         self.t_s = float(t0_s)
 
@@ -63,6 +65,17 @@ class TrackFilter:
     def update(self, z: FloatArray, R: FloatArray) -> None:
         """Measurement update (filterpy's Joseph form, kept for numerical symmetry)."""
         self.kf.update(z, R=R)
+
+
+def inv_2x2(S: FloatArray) -> FloatArray:
+    """The inverse of a 2x2 matrix in closed form (numpy's inv costs 4x more on it)."""
+    if S.shape != (2, 2):
+        return np.linalg.inv(S)
+    (a, b), (c, d) = S.tolist()
+    det = a * d - b * c
+    if det == 0.0 or not math.isfinite(det):
+        raise np.linalg.LinAlgError(f"cannot invert the 2x2 matrix {S.tolist()}")
+    return np.array([[d / det, -b / det], [-c / det, a / det]])
 
 
 @functools.lru_cache(maxsize=512)
