@@ -179,9 +179,9 @@ class Ground:
     def _now_us(self) -> int:
         return int(time.time() * 1e6)
 
-    def _record(self, raw: bytes) -> None:
+    def _record(self, raw: bytes, t_us: int | None = None) -> None:
         try:
-            self.writer.write(self._now_us(), raw, framed=True)
+            self.writer.write(self._now_us() if t_us is None else t_us, raw, framed=True)
             self.records += 1
         except ValueError:
             self.unrecordable += 1
@@ -346,7 +346,7 @@ class Ground:
         self.stop.set()
 
     async def _await_finals(self, k: int) -> None:
-        members = self._barrier_members()
+        members = self._members  # as the step began: a follower joining now waits a step
         if not members or members <= self._finals:
             return
         try:
@@ -565,11 +565,12 @@ class Ground:
     # -- receiving --------------------------------------------------------------
 
     def _on_hub(self, data: bytes, addr: Any) -> None:
-        for msg in self.ground.decode(data, now_s=time.time() if self.key else None):
+        now_us = self._now_us()  # one arrival time for the datagram's messages
+        for msg in self.ground.decode(data, now_s=now_us / 1e6 if self.key else None):
             name = msg.get_type()
             self.received[name] += 1
             raw = bytes(msg.get_msgbuf())
-            self._record(raw)
+            self._record(raw, now_us)
             src = msg.get_srcSystem()
             if name == "FLEET_ESTIMATE":
                 self._route(msg, raw, src)
@@ -587,7 +588,8 @@ class Ground:
         if msg.stage == FINAL_STAGE and step == self.step:
             self._finals.add(src)
             self._missed[src] = 0
-            self._barrier.set()
+            if self._members <= self._finals:
+                self._barrier.set()  # the clock wakes once, when the step is complete
         this_step = self.cfg.lockstep and step == self.step
         this_round = this_step and msg.stage != FINAL_STAGE
         for dst in self._ring[src]:
@@ -683,10 +685,11 @@ class Ground:
 
     def _on_autopilot(self, i: int, data: bytes, addr: Any) -> None:
         c = self.autopilot_codecs[i]
-        for msg in c.decode(data, now_s=time.time() if self.key else None):
+        now_us = self._now_us()
+        for msg in c.decode(data, now_s=now_us / 1e6 if self.key else None):
             name = msg.get_type()
             self.received[name] += 1
-            self._record(bytes(msg.get_msgbuf()))
+            self._record(bytes(msg.get_msgbuf()), now_us)
             if msg.get_srcSystem() != i:
                 self.drops["foreign"] += 1
                 continue

@@ -5,7 +5,9 @@ checks and returns the first outgoing message. The follower then takes its
 neighbours' messages with `receive()`, and each `advance()` runs one fusion
 round over what has arrived and returns the next message; the last one is the
 step's published estimate (stage FINAL_STAGE), which also goes to the
-neighbours, whose sensor tests predict it forward. Nothing here reads a clock
+neighbours, whose sensor tests predict it forward. Under information-weighted
+fusion the round messages are `Contribution`s, packed as the wire carries
+them, and a round averages them entry by entry. Nothing here reads a clock
 or touches a socket: the shell decides when a round is over (all expected
 neighbours heard, or the next tick came).
 """

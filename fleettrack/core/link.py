@@ -56,19 +56,27 @@ class LinkEmulator:
         self.jitter_s = jitter_s
         self.live = live if live is not None else LiveFaults()
         self._rng = np.random.default_rng(seed)
-        # (src, dst) ring link -> which side of dst src is on (link_ok's last axis)
-        self._side = {(j, i): side for i in range(1, n + 1)
+        # (src, dst) ring link -> its place in one stage's block of link_ok, flattened
+        # (a byte per decision: a lookup per message without numpy's indexing)
+        steps, stages, followers, sides = link_ok.shape
+        self._stride = (stages * followers * sides, followers * sides)
+        self._ok = np.ascontiguousarray(link_ok, dtype=np.bool_).tobytes()
+        self._steps = steps
+        self._link = {(j, i): (i - 1) * sides + side for i in range(1, n + 1)
                       for side, j in enumerate(ring_neighbours(i, n))}
         self._now = Deliver(latency_s)
+        self._cn = Drop("cn")
+        self._loss = Drop("loss")
 
     def decide(self, src: int, dst: int, stage: int, step: int) -> Deliver | Drop:
-        side = self._side.get((src, dst))
-        if side is None or (src, dst) in self.live.cut:
-            return Drop("cn")
-        if 0 <= step < self.link_ok.shape[0]:
+        link = self._link.get((src, dst))
+        if link is None or (src, dst) in self.live.cut:
+            return self._cn
+        if 0 <= step < self._steps:
             s = self.rounds if stage == FINAL_STAGE else min(stage, self.rounds)
-            if not self.link_ok[step, s, dst - 1, side]:
-                return Drop("loss")
+            per_step, per_stage = self._stride
+            if not self._ok[step * per_step + s * per_stage + link]:
+                return self._loss
         if self.jitter_s > 0:
             return Deliver(self.latency_s + float(self._rng.uniform(0.0, self.jitter_s)))
         return self._now
