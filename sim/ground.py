@@ -216,17 +216,28 @@ class Ground:
     def _flush(self) -> None:
         self._flush_scheduled = False
         boxes, self._outbox = self._outbox, {}
-        for tr, addr, packets in boxes.values():
-            chunk: list[bytes] = []
-            size = 0
-            for raw in packets:
-                if size + len(raw) > DATAGRAM_BUDGET and chunk:
-                    tr.sendto(b"".join(chunk), addr)
-                    chunk, size = [], 0
-                chunk.append(raw)
-                size += len(raw)
-            if chunk:
+        for box in boxes.values():
+            self._send_box(*box)
+
+    @staticmethod
+    def _send_box(tr: asyncio.DatagramTransport, addr: tuple[str, int],
+                  packets: list[bytes]) -> None:
+        chunk: list[bytes] = []
+        size = 0
+        for raw in packets:
+            if size + len(raw) > DATAGRAM_BUDGET and chunk:
                 tr.sendto(b"".join(chunk), addr)
+                chunk, size = [], 0
+            chunk.append(raw)
+            size += len(raw)
+        if chunk:
+            tr.sendto(b"".join(chunk), addr)
+
+    def _flush_one(self, tr: asyncio.DatagramTransport, addr: tuple[str, int]) -> None:
+        """Send now what is queued for `addr` on `tr` (the rest leaves with the loop turn)."""
+        box = self._outbox.pop((id(tr), addr), None)
+        if box is not None:
+            self._send_box(*box)
 
     def _record_only(self, msg: Any) -> None:
         self._send(self.ground, msg, None)
@@ -388,6 +399,9 @@ class Ground:
                 # leaves with the autopilot's telemetry, in one datagram, ahead of the tick
                 self._send(self.sensors[i], msg, self._addr[i], self._ap[i])
             self._autopilot_telemetry(i, t, k)
+            # off at once: follower i starts its step on the other core while the
+            # simulator builds the next follower's
+            self._flush_one(self._ap[i], self._addr[i])
         rate_steps = max(1, round(1.0 / (self.cfg.gcs_rate_hz * self.dt)))
         if self.cfg.gcs is not None and k % rate_steps == 0:
             self._gcs(t, k, truth)

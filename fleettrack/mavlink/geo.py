@@ -11,6 +11,7 @@ than a millimetre over a few kilometres.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -48,6 +49,14 @@ def _geodetic(x: float, y: float, z: float) -> tuple[float, float, float]:
     return lat, lon, h
 
 
+@functools.lru_cache(maxsize=64)
+def _frame(lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, ...]:
+    """A home point's rotation (sin and cos of its latitude and longitude) and ECEF
+    position, worked out once per home rather than at every conversion."""
+    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
+    return (math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon), *_ecef(lat, lon, alt_m))
+
+
 @dataclass(frozen=True, slots=True)
 class Home:
     """Origin of the local ENU frame."""
@@ -68,10 +77,8 @@ class Home:
     def to_enu(self, lat_deg: float, lon_deg: float, alt_m: float) -> tuple[float, float, float]:
         """Geodetic point -> (east_m, north_m, up_m) relative to this home."""
         x, y, z = _ecef(math.radians(lat_deg), math.radians(lon_deg), alt_m)
-        x0, y0, z0 = _ecef(math.radians(self.lat_deg), math.radians(self.lon_deg), self.alt_m)
+        sl, cl, so, co, x0, y0, z0 = _frame(self.lat_deg, self.lon_deg, self.alt_m)
         dx, dy, dz = x - x0, y - y0, z - z0
-        sl, cl = math.sin(math.radians(self.lat_deg)), math.cos(math.radians(self.lat_deg))
-        so, co = math.sin(math.radians(self.lon_deg)), math.cos(math.radians(self.lon_deg))
         e = -so * dx + co * dy
         n = -sl * co * dx - sl * so * dy + cl * dz
         u = cl * co * dx + cl * so * dy + sl * dz
@@ -81,9 +88,7 @@ class Home:
         self, east_m: float, north_m: float, up_m: float = 0.0
     ) -> tuple[float, float, float]:
         """Local ENU point -> (lat_deg, lon_deg, alt_m)."""
-        sl, cl = math.sin(math.radians(self.lat_deg)), math.cos(math.radians(self.lat_deg))
-        so, co = math.sin(math.radians(self.lon_deg)), math.cos(math.radians(self.lon_deg))
-        x0, y0, z0 = _ecef(math.radians(self.lat_deg), math.radians(self.lon_deg), self.alt_m)
+        sl, cl, so, co, x0, y0, z0 = _frame(self.lat_deg, self.lon_deg, self.alt_m)
         x = x0 - so * east_m - sl * co * north_m + cl * co * up_m
         y = y0 + co * east_m - sl * so * north_m + cl * so * up_m
         z = z0 + cl * north_m + sl * up_m
