@@ -382,12 +382,12 @@ class Ground:
         self.t_s = t
         self.step = k
         self._labels(t)
-        for ap in self.autopilots.values():
-            for _ in range(2):
-                ap.step(dt / 2.0, t)
         truth = self.world.truth[0, k]
         self._record_only(mc.truth_msg(t, self._truth4(truth), self.home))
         for i in self._uavs():
+            ap = self.autopilots[i]
+            for _ in range(2):
+                ap.step(dt / 2.0, t)
             for raw in self._held.pop(i, ()):  # last step's finals, ahead of the tick
                 self._queue(self._ap[i], self._addr[i], raw)
             z = decide_observation(bool(self.world.delivered[0, k, i - 1]),
