@@ -92,7 +92,11 @@ class Layout:
         proto._instance_offset = cls.instance_offset
         self.base = {k: v for k, v in proto.__dict__.items()
                      if k not in ("_header", "_msgbuf", "_payload", "_crc")}
+        self.build = self._first_build  # written out on first use: ~1 ms a message id
+
+    def _first_build(self, items: tuple[Any, ...], frame: bytes, signed: bool) -> Any:
         self.build = self._builder()
+        return self.build(items, frame, signed)
 
     # -- unpack --
 
