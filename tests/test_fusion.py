@@ -89,6 +89,8 @@ def test_contribution_reads_like_an_information_estimate(rng) -> None:
         Contribution(3, 0.5, 1, 4, c.values[:-1])
     with pytest.raises(ValueError, match="stage"):
         Contribution(3, 0.5, FINAL_STAGE, 4, c.values)
+    d = Contribution.checked(3, 0.5, 1, 4, c.values)  # the codec checked: not again
+    assert (d.uav, d.t_s, d.stage, d.dim, d.values) == (3, 0.5, 1, 4, c.values)
 
 
 def test_consensus_preserves_the_sum_and_reaches_the_average(rng) -> None:

@@ -167,6 +167,20 @@ class Contribution:
         if not finite and not all(map(math.isfinite, (self.t_s, *self.values))):
             raise ValueError("contribution holds a non-finite value")
 
+    @classmethod
+    def checked(cls, uav: int, t_s: float, stage: int, dim: int,
+                values: tuple[float, ...]) -> Contribution:
+        """A contribution whose values the caller has already checked (a codec's value
+        checks: finite, a dimension the wire allows), built without checking them again."""
+        c = object.__new__(cls)
+        set_uav, set_t, set_stage, set_dim, set_values = _CONTRIBUTION_SETTERS
+        set_uav(c, uav)
+        set_t(c, t_s)
+        set_stage(c, stage)
+        set_dim(c, dim)
+        set_values(c, values)
+        return c
+
     @property
     def x(self) -> FloatArray:
         """The information vector Y x."""
@@ -176,6 +190,9 @@ class Contribution:
     def P(self) -> FloatArray:  # noqa: N802 - the Estimate's name
         """The information matrix Y, symmetric."""
         return np.array(self.values[self.dim:])[symmetric_index(self.dim)]
+
+
+_CONTRIBUTION_SETTERS = tuple(getattr(Contribution, f.name).__set__ for f in fields(Contribution))
 
 
 @dataclass(frozen=True, slots=True)

@@ -764,7 +764,8 @@ def message_from_msg(msg: Any, *, decoded: bool = False) -> Estimate | Contribut
     n = msg.dim
     if msg.flags & _INFORMATION_FORM and msg.stage != FINAL_STAGE and n in _UPPER:
         values = (*msg.x[:n], *msg.cov[: len(_UPPER[n])])
-        return Contribution(int(msg.uav_id), usec_to_s(msg.time_usec), int(msg.stage), n, values)
+        make = Contribution.checked if decoded else Contribution
+        return make(int(msg.uav_id), usec_to_s(msg.time_usec), int(msg.stage), n, values)
     return estimate_from_msg(msg, decoded=decoded)
 
 
