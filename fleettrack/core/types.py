@@ -10,12 +10,13 @@ import enum
 import functools
 import math
 from dataclasses import dataclass, fields
-from typing import ClassVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
+_T = TypeVar("_T")
 
 FINAL_STAGE = 255
 """`Estimate.stage` of a step's published (final) estimate; 0..254 are consensus rounds."""
@@ -96,23 +97,27 @@ class Estimate:
                 information: bool = False) -> Estimate:
         """An estimate whose values the caller has already checked (finite, shapes that
         fit, stage 0..255: a codec's value checks), built without checking them again."""
-        e = object.__new__(cls)
-        set_uav, set_t, set_stage, set_x, set_p, set_information = _ESTIMATE_SETTERS
-        set_uav(e, uav)
-        set_t(e, t_s)
-        set_stage(e, stage)
-        set_x(e, x)
-        set_p(e, P)
-        set_information(e, information)
-        return e
+        return _unchecked(cls, _ESTIMATE_SETTERS, (uav, t_s, stage, x, P, information))
 
     @property
     def is_final(self) -> bool:
         return self.stage == FINAL_STAGE
 
 
-# the slots' own setters: what a frozen dataclass's __init__ does, without the checks
-_ESTIMATE_SETTERS = tuple(getattr(Estimate, f.name).__set__ for f in fields(Estimate))
+def _setters(cls: type) -> tuple[Any, ...]:
+    """A frozen slots dataclass's own slot setters, in field order."""
+    return tuple(getattr(cls, f.name).__set__ for f in fields(cls))
+
+
+def _unchecked(cls: type[_T], setters: tuple[Any, ...], values: tuple[Any, ...]) -> _T:
+    """What a frozen dataclass's __init__ does, without its __post_init__ checks."""
+    obj = object.__new__(cls)
+    for set_field, value in zip(setters, values, strict=True):
+        set_field(obj, value)
+    return obj
+
+
+_ESTIMATE_SETTERS = _setters(Estimate)
 
 
 @functools.cache
@@ -172,14 +177,7 @@ class Contribution:
                 values: tuple[float, ...]) -> Contribution:
         """A contribution whose values the caller has already checked (a codec's value
         checks: finite, a dimension the wire allows), built without checking them again."""
-        c = object.__new__(cls)
-        set_uav, set_t, set_stage, set_dim, set_values = _CONTRIBUTION_SETTERS
-        set_uav(c, uav)
-        set_t(c, t_s)
-        set_stage(c, stage)
-        set_dim(c, dim)
-        set_values(c, values)
-        return c
+        return _unchecked(cls, _CONTRIBUTION_SETTERS, (uav, t_s, stage, dim, values))
 
     @property
     def x(self) -> FloatArray:
@@ -192,7 +190,7 @@ class Contribution:
         return np.array(self.values[self.dim:])[symmetric_index(self.dim)]
 
 
-_CONTRIBUTION_SETTERS = tuple(getattr(Contribution, f.name).__set__ for f in fields(Contribution))
+_CONTRIBUTION_SETTERS = _setters(Contribution)
 
 
 @dataclass(frozen=True, slots=True)
