@@ -88,17 +88,24 @@ def parse_priority(text: str) -> int:
     return value
 
 
-def _priority(text: str) -> int:
+def argument_type(parse: Callable[[str], Any]) -> Callable[[str], Any]:
+    """An argparse `type=` from a parser that raises ValueError saying what is wrong:
+    argparse then shows that message (not its generic "invalid value")."""
     import argparse
 
-    try:
-        return parse_priority(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+    def convert(text: str) -> Any:
+        try:
+            return parse(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    convert.__name__ = parse.__name__
+    return convert
 
 
 def add_realtime_argument(parser: Any) -> None:
-    parser.add_argument("--realtime", type=_priority, default=0, metavar="PRIO",
+    parser.add_argument("--realtime", type=argument_type(parse_priority), default=0,
+                        metavar="PRIO",
                         help="run under SCHED_FIFO real-time scheduling at this priority "
                         "(1..99; needs root, CAP_SYS_NICE or `ulimit -r`; falls back to "
                         "normal scheduling with a warning). Default 0: normal scheduling")

@@ -426,13 +426,6 @@ def _speed(text: str) -> float:
     return value
 
 
-def _destination(text: str) -> Destination:
-    try:
-        return parse_destination(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
 class _NullFile:
     def write(self, data: bytes) -> None:  # pragma: no cover - pymavlink never writes here
         pass
@@ -480,9 +473,11 @@ class Resigner:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from fleettrack.runtime import argument_type
+
     parser.add_argument("file", metavar="FILE", type=Path, help="the .tlog capture to play")
     parser.add_argument("--to", dest="destinations", metavar="udp:HOST:PORT", action="append",
-                        type=_destination, required=True,
+                        type=argument_type(parse_destination), required=True,
                         help="destination (repeat for several)")
     parser.add_argument("--speed", type=_speed, default=1.0,
                         help="time scale: 2 plays twice as fast (default 1)")

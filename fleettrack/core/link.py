@@ -49,14 +49,14 @@ class LinkEmulator:
 
     def __init__(self, link_ok: np.ndarray, n: int, rounds: int, latency_s: float = 0.0,
                  jitter_s: float = 0.0, seed: int = 0, live: LiveFaults | None = None):
-        self.link_ok = link_ok  # (K, S, N, 2) for one run
         self.n = n
         self.rounds = rounds
         self.latency_s = latency_s
         self.jitter_s = jitter_s
         self.live = live if live is not None else LiveFaults()
         self._rng = np.random.default_rng(seed)
-        # (src, dst) ring link -> its place in one stage's block of link_ok, flattened
+        # link_ok: (K steps, S stages, N followers, 2 sides) for one run, flattened; a
+        # (src, dst) ring link -> its place in one stage's block
         # (a byte per decision: a lookup per message without numpy's indexing)
         steps, stages, followers, sides = link_ok.shape
         self._stride = (stages * followers * sides, followers * sides)

@@ -63,8 +63,17 @@ from fleettrack.core.types import (
     Observation,
     Verdict,
     VerdictState,
+    symmetric_index,
+    upper_triangle,
 )
 from fleettrack.mavlink import framing
+from fleettrack.mavlink.framing import (
+    CRC_LEN,
+    HEADER_LEN_V2,
+    IFLAG_SIGNED,
+    MAGIC_V2,
+    SIGNATURE_LEN,
+)
 from fleettrack.mavlink.generated import fleettrack as dialect
 from fleettrack.mavlink.geo import Home
 
@@ -105,12 +114,7 @@ Message = dialect.MAVLink_message
 """A decoded or built MAVLink message (pymavlink's generated message class)."""
 
 MAGIC_V1 = 0xFE
-MAGIC_V2 = 0xFD
 HEADER_LEN_V1 = 6
-HEADER_LEN_V2 = 10
-CRC_LEN = 2
-SIGNATURE_LEN = 13
-IFLAG_SIGNED = 0x01
 KEY_LEN = 32
 
 SIGNING_EPOCH_UNIX_S = 1_420_070_400
@@ -421,19 +425,11 @@ class Codec:
         """`encode(estimate_to_msg(est, flags))` without building the message object:
         the fleet's most frequent packet, packed straight from the estimate's arrays
         (or a contribution's values, which are the wire's already)."""
-        if isinstance(est, Contribution):
-            n = est.dim
-            head, tail = est.values[:n], est.values[n:]
-        else:
-            n = est.x.shape[0]
-            if n in _UPPER:
-                head, tail = est.x.tolist(), est.P[_UPPER_INDEX[n]].tolist()
-        if n not in _UPPER:
-            return self.encode(estimate_to_msg(est, flags), now_s=now_s)  # raises ValueError
+        n, x, cov = _wire_arrays(est)  # ValueError for a dimension the wire has no room for
         flags = int(flags) | (_INFORMATION_FORM if est.information else 0)
         try:
-            payload = _ESTIMATE_WIRE.pack(s_to_usec(est.t_s), *head, *_ZEROS[4 - n], *tail,
-                                          *_ZEROS[10 - len(tail)], est.uav, est.stage, n, flags)
+            payload = _ESTIMATE_WIRE.pack(s_to_usec(est.t_s), *x, *cov, est.uav, est.stage, n,
+                                          flags)
         except struct.error as exc:
             raise ValueError(f"cannot encode FLEET_ESTIMATE: {exc}") from exc
         tx = self._tx
@@ -695,19 +691,11 @@ def _deg_e7(name: str, deg: float, limit: float) -> int:
     return round(deg * 1e7)
 
 
-_UPPER: dict[int, list[tuple[int, int]]] = {
-    n: [(i, j) for i in range(n) for j in range(i, n)] for n in (2, 4)
-}
-_UPPER_INDEX = {
-    n: (np.array([i for i, _ in pairs]), np.array([j for _, j in pairs]))
-    for n, pairs in _UPPER.items()
-}
-"""Upper-triangle order of FLEET_ESTIMATE.cov: row-major (0,0) (0,1) ... (n-1,n-1)."""
-_SYMMETRIC_INDEX = {
-    n: np.array([[pairs.index((min(i, j), max(i, j))) for j in range(n)] for i in range(n)])
-    for n, pairs in _UPPER.items()
-}
-"""Position in FLEET_ESTIMATE.cov of each entry of the symmetric n x n matrix."""
+_UPPER_LEN = {n: n * (n + 1) // 2 for n in (2, 4)}
+"""The state sizes FLEET_ESTIMATE carries, and how many entries their covariance's upper
+triangle has (row by row, `core.types.upper_triangle`, as a Contribution packs it)."""
+_UPPER_INDEX = {n: upper_triangle(n) for n in _UPPER_LEN}
+_SYMMETRIC_INDEX = {n: symmetric_index(n) for n in _UPPER_LEN}
 _ZEROS = {k: [0.0] * k for k in range(11)}
 _INFORMATION_FORM = int(EstimateFlags.INFORMATION_FORM)
 _ESTIMATE_LAYOUT = framing.LAYOUTS[dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE]
@@ -719,14 +707,23 @@ assert dialect.MAVLink_fleet_estimate_message.ordered_fieldnames == [
 # --- FLEET_ESTIMATE ---
 
 
-def estimate_to_msg(est: Estimate, flags: EstimateFlags | int = EstimateFlags.NONE) -> Message:
-    """FLEET_ESTIMATE from an Estimate (dim 2 or 4). P's upper triangle is sent, exactly;
-    an estimate in information form carries the INFORMATION_FORM flag."""
-    n = est.x.shape[0]
-    if n not in _UPPER:
+def _wire_arrays(est: Estimate | Contribution) -> tuple[int, list[float], list[float]]:
+    """(dim, x padded to 4, P's upper triangle padded to 10) as FLEET_ESTIMATE carries them."""
+    n = est.dim if isinstance(est, Contribution) else est.x.shape[0]
+    if n not in _UPPER_LEN:
         raise ValueError(f"FLEET_ESTIMATE carries states of dimension 2 or 4, got {n}")
-    x = est.x.tolist() + _ZEROS[4 - n]
-    cov = est.P[_UPPER_INDEX[n]].tolist() + _ZEROS[10 - len(_UPPER[n])]
+    if isinstance(est, Contribution):
+        x, cov = list(est.values[:n]), list(est.values[n:])
+    else:
+        x, cov = est.x.tolist(), est.P[_UPPER_INDEX[n]].tolist()
+    return n, x + _ZEROS[4 - n], cov + _ZEROS[10 - len(cov)]
+
+
+def estimate_to_msg(est: Estimate | Contribution,
+                    flags: EstimateFlags | int = EstimateFlags.NONE) -> Message:
+    """FLEET_ESTIMATE from an Estimate or a Contribution (dim 2 or 4). P's upper triangle
+    is sent, exactly; information form carries the INFORMATION_FORM flag."""
+    n, x, cov = _wire_arrays(est)
     flags = int(flags) | (_INFORMATION_FORM if est.information else 0)
     return dialect.MAVLink_fleet_estimate_message(
         s_to_usec(est.t_s),
@@ -746,9 +743,9 @@ def estimate_from_msg(msg: Any, *, decoded: bool = False) -> Estimate:
     (dim 2 or 4, finite x and cov), so the Estimate is not checked again.
     """
     n = msg.dim
-    if n not in _UPPER:
+    if n not in _UPPER_LEN:
         raise ValueError(f"FLEET_ESTIMATE.dim must be 2 or 4, got {n}")
-    values = np.array(msg.x[:n] + msg.cov[: len(_UPPER[n])], dtype=np.float64)
+    values = np.array(msg.x[:n] + msg.cov[: _UPPER_LEN[n]], dtype=np.float64)
     x: FloatArray = values[:n]
     P: FloatArray = values[n:][_SYMMETRIC_INDEX[n]]
     make = Estimate.checked if decoded else Estimate
@@ -756,14 +753,13 @@ def estimate_from_msg(msg: Any, *, decoded: bool = False) -> Estimate:
                 bool(msg.flags & _INFORMATION_FORM))
 
 
-
 def message_from_msg(msg: Any, *, decoded: bool = False) -> Estimate | Contribution:
     """What a FLEET_ESTIMATE says to a follower: a consensus round in information form as
     the Contribution it is (its values as they came, no arrays), anything else as
     `estimate_from_msg` reads it. `decoded`: as there (the codec checked the values)."""
     n = msg.dim
-    if msg.flags & _INFORMATION_FORM and msg.stage != FINAL_STAGE and n in _UPPER:
-        values = (*msg.x[:n], *msg.cov[: len(_UPPER[n])])
+    if msg.flags & _INFORMATION_FORM and msg.stage != FINAL_STAGE and n in _UPPER_LEN:
+        values = (*msg.x[:n], *msg.cov[: _UPPER_LEN[n]])
         make = Contribution.checked if decoded else Contribution
         return make(int(msg.uav_id), usec_to_s(msg.time_usec), int(msg.stage), n, values)
     return estimate_from_msg(msg, decoded=decoded)

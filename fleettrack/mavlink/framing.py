@@ -71,19 +71,13 @@ class Layout:
         # i-th argument is wire field orders[i]; an array of more than one item is a list.
         lengths = list(cls.lengths)
         starts = [sum(lengths[:k]) for k in range(len(lengths))]
-        plan = []
-        for order in cls.orders:
-            plan.append((starts[order], lengths[order]))
-        self.arrange = tuple(plan)
+        self.arrange = tuple((starts[order], lengths[order]) for order in cls.orders)
         # Message -> the wire struct's items: the generated pack() indexes every array
         # field by its array length.
         wire_names = list(cls.ordered_fieldnames)
         self.get_wire = operator.attrgetter(*wire_names) if len(wire_names) > 1 else (
             lambda m, _n=wire_names[0]: (getattr(m, _n),))
-        flat = []
-        for alen in cls.array_lengths:
-            flat.append(alen)
-        self.flatten = tuple(flat) if any(flat) else None
+        self.flatten = tuple(cls.array_lengths) if any(cls.array_lengths) else None
         # what MAVLink_message.__init__ and the generated __init__ set besides the fields
         proto = cls.__new__(cls)
         dialect.MAVLink_message.__init__(proto, cls.id, cls.msgname)
