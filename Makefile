@@ -5,7 +5,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint bench venv clean
+.PHONY: demo test test-fast lint bench venv clean
 
 venv: $(STAMP)
 
@@ -20,7 +20,11 @@ demo: $(STAMP)
 	$(PY) -m fleettrack demo
 
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest --durations=15
+
+# The inner loop: everything but the fleet flights and the slow integration tests.
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not fleet and not slow"
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

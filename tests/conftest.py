@@ -102,3 +102,49 @@ def observe(rng: np.random.Generator, t_s: float, sigma_m: float = 3.0,
             truth: Callable[[float], np.ndarray] = cv_truth) -> Observation:
     z = truth(t_s) + np.asarray(offset_m) + sigma_m * rng.standard_normal(2)
     return Observation(t_s, (float(z[0]), float(z[1])), (sigma_m**2, sigma_m**2))
+
+
+# --------------------------------------------------------------------------- the `fleet` marker
+# Every test that flies a real fleet carries `@pytest.mark.fleet`, so `make test-fast`
+# (`-m "not fleet and not slow"`) stays a quick inner loop. The guard below fails an
+# unmarked test during whose set-up or call a fleet was started in this process.
+
+_fleets_started = 0
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_configure(config: pytest.Config) -> None:
+    from fleettrack.launcher import Fleet
+
+    start = Fleet.start
+
+    def counted_start(self: Fleet, *args: object, **kwargs: object) -> object:
+        global _fleets_started
+        _fleets_started += 1
+        return start(self, *args, **kwargs)
+
+    Fleet.start = counted_start  # type: ignore[method-assign]
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_setup(item: pytest.Item) -> object:
+    before = _fleets_started
+    try:
+        return (yield)
+    finally:
+        _check_fleet_marker(item, before)
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item: pytest.Item) -> object:
+    before = _fleets_started
+    try:
+        return (yield)
+    finally:
+        _check_fleet_marker(item, before)
+
+
+def _check_fleet_marker(item: pytest.Item, before: int) -> None:
+    if _fleets_started > before and item.get_closest_marker("fleet") is None:
+        pytest.fail(f"{item.nodeid} flies a fleet but is not marked @pytest.mark.fleet",
+                    pytrace=False)

@@ -469,6 +469,7 @@ def _assert_tracks(summary: dict, limit_m: float = 1.0) -> None:
 
 @needs_yaml
 @pytest.mark.slow
+@pytest.mark.fleet
 @pytest.mark.timeout(240)
 @pytest.mark.skipif(not Path("/proc/net/udp").exists(), reason="needs Linux /proc/net/udp")
 def test_compose_commands_fly_the_fleet_natively(tmp_path: Path, mqtt_url: str | None,
@@ -500,6 +501,7 @@ def test_compose_commands_fly_the_fleet_natively(tmp_path: Path, mqtt_url: str |
 
 @needs_yaml
 @pytest.mark.slow
+@pytest.mark.fleet
 @pytest.mark.timeout(240)
 @pytest.mark.skipif(not Path("/proc/net/udp").exists(), reason="needs Linux /proc/net/udp")
 def test_compose_late_companion_joins_late(tmp_path: Path, mqtt_url: str | None,

@@ -21,7 +21,7 @@ from fleettrack.mavlink import ids
 from fleettrack.ports import PortPlan
 from tests.fleet_helpers import fleet_spec, fly, record_and_score
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = [pytest.mark.timeout(240), pytest.mark.fleet]
 
 
 @pytest.fixture(scope="module")

@@ -175,6 +175,7 @@ def _inject(url: str, *words: str) -> int:
     return cli.main(["inject", *words, "--mqtt", url, "--timeout", "5"])
 
 
+@pytest.mark.fleet
 def test_fleet_on_the_bus_live_fault_and_last_will(tmp_path: Path) -> None:
     _need_mosquitto()
     out = tmp_path / "live"
@@ -267,6 +268,7 @@ def _rounds_timed_out(out: Path) -> list[int]:
             .get("rounds_timed_out", 0) for u in UAVS]
 
 
+@pytest.mark.fleet
 def test_broker_restart_changes_no_tracking_figure(tmp_path: Path) -> None:
     _need_mosquitto()
     base = tmp_path / "none"

@@ -19,6 +19,7 @@ import subprocess
 import sys
 import time
 import tracemalloc
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -303,6 +304,25 @@ def _wait_bound(port: int, timeout_s: float = 60.0) -> None:
     raise TimeoutError(f"nothing bound port {port}")
 
 
+def _udp_rx_queues() -> dict[int, int]:
+    """Bytes waiting unread in each loopback UDP socket's receive queue, by local port."""
+    out: dict[int, int] = {}
+    for line in Path("/proc/net/udp").read_text().splitlines()[1:]:
+        fields = line.split()
+        port = int(fields[1].split(":")[1], 16)
+        out[port] = out.get(port, 0) + int(fields[4].split(":")[1], 16)
+    return out
+
+
+def _wait_drained(ports: Iterable[int], timeout_s: float = 30.0) -> None:
+    """Until every datagram sent to `ports` has been read by its process."""
+    deadline = time.monotonic() + timeout_s
+    while any(_udp_rx_queues().get(p, 0) for p in ports):
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"datagrams still unread on {sorted(ports)}")
+        time.sleep(0.02)
+
+
 def test_every_process_port_takes_fuzz(tmp_path: Path) -> None:
     scenario = tmp_path / "small.toml"
     scenario.write_text((ROOT / "scenarios" / "nominal.toml").read_text().replace(
@@ -331,7 +351,7 @@ def test_every_process_port_takes_fuzz(tmp_path: Path) -> None:
                 batch = _port_fuzz(rng, 1500)
                 _blast(port, batch)
                 sent[port] = len(batch)
-        time.sleep(0.5)
+        _wait_drained(sent)
         rss1 = {"companion": _rss_kb(comp.pid), "sim": _rss_kb(sim.pid)}
         assert comp.poll() is None and sim.poll() is None  # nothing crashed
         for p in (comp, sim):

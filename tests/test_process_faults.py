@@ -35,7 +35,7 @@ from fleettrack.mavlink import ids
 from fleettrack.ports import PortPlan
 from tests.fleet_helpers import ROOT, fleet_spec
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = [pytest.mark.timeout(240), pytest.mark.fleet]
 
 N = 4
 KILLED = 2

@@ -63,6 +63,7 @@ def test_apply_realtime_zero_changes_nothing():
     assert out == "None normal"
 
 
+@pytest.mark.fleet
 @pytest.mark.skipif(not PERMITTED, reason="SCHED_FIFO not permitted for this user")
 def test_fleet_flies_real_time_and_tracks(tmp_path):
     spec = fleet_spec(tmp_path, duration_s=35.0, speed=10.0, realtime=REALTIME_PRIORITY)

@@ -25,7 +25,7 @@ restart_fleet = faults.restart_fleet
 RestartStory = faults.RestartStory
 N = faults.N
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = [pytest.mark.timeout(240), pytest.mark.fleet]
 
 DIALECT = mc.dialect
 MAX_PACKET = 280

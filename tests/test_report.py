@@ -25,12 +25,14 @@ def report_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.fleet
 def test_figures_are_valid_pngs(report_dir):
     for name in FIGURES:
         data = (report_dir / name).read_bytes()
         assert data.startswith(PNG_MAGIC) and len(data) > 10_000, name
 
 
+@pytest.mark.fleet
 def test_html_embeds_the_figures_and_the_tables(report_dir):
     page = (report_dir / "report.html").read_text()
     images = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)

@@ -35,6 +35,7 @@ def baseline(run_tlog: Path, recording):
     return rerun(run_tlog, recording=recording)
 
 
+@pytest.mark.fleet
 def test_unchanged_core_reproduces_every_estimate(baseline):
     assert len(baseline.followers) == 8
     for f in baseline.followers:
@@ -47,6 +48,7 @@ def test_unchanged_core_reproduces_every_estimate(baseline):
     assert baseline.identical
 
 
+@pytest.mark.fleet
 def test_strict_rerun_explains_what_differs(run_tlog, recording, baseline):
     strict = rerun(run_tlog, strict=True, recording=recording)
     for f, b in zip(strict.followers, baseline.followers, strict=True):
@@ -56,6 +58,7 @@ def test_strict_rerun_explains_what_differs(run_tlog, recording, baseline):
             assert f.verdict == "differs" and f.first_diff_step is not None
 
 
+@pytest.mark.fleet
 def test_perturbed_consensus_is_reported(run_tlog, recording, monkeypatch):
     original = fusion.consensus_packed
 
@@ -71,6 +74,7 @@ def test_perturbed_consensus_is_reported(run_tlog, recording, monkeypatch):
         assert f.max_abs_x > 1e-6
 
 
+@pytest.mark.fleet
 def test_a_different_scenario_is_reported(run_tlog, recording):
     sc = load_scenario(PAPER)
     other = dataclasses.replace(sc, fusion=dataclasses.replace(sc.fusion, iterations=2))
@@ -78,6 +82,7 @@ def test_a_different_scenario_is_reported(run_tlog, recording):
     assert all(f.verdict == "differs" for f in result.followers)
 
 
+@pytest.mark.fleet
 def test_cli(run_tlog, tmp_path):
     out = tmp_path / "rerun.json"
     assert main(["rerun", str(run_tlog.parent), "--json", str(out)]) == 0

@@ -78,6 +78,7 @@ def _stats(out: Path, name: str) -> dict:
     return json.loads((out / name).read_text())
 
 
+@pytest.mark.fleet
 def test_a_signed_fleet_tracks_as_usual(clean_signed) -> None:
     out, codes = clean_signed
     assert codes == {**{f"uav{i}": 0 for i in range(1, N + 1)}, "sim": 0}
@@ -93,6 +94,7 @@ def test_a_signed_fleet_tracks_as_usual(clean_signed) -> None:
         assert c["unsigned"] == c["bad_signature"] == c["replayed"] == 0
 
 
+@pytest.mark.fleet
 def test_every_packet_of_a_signed_run_is_signed(clean_signed) -> None:
     from fleettrack.tlog import read_tlog
 
@@ -102,6 +104,7 @@ def test_every_packet_of_a_signed_run_is_signed(clean_signed) -> None:
     assert cap.counters.signed == cap.counters.records
 
 
+@pytest.mark.fleet
 def test_spoofing_a_signed_fleet_changes_nothing(clean_signed, attacked_signed) -> None:
     clean_out, _ = clean_signed
     out, codes, sent, n_replays = attacked_signed
@@ -121,6 +124,7 @@ def _refused(st: dict) -> int:
             + st["counters"].get("foreign", 0) + st["core"]["messages_foreign"])
 
 
+@pytest.mark.fleet
 def test_every_forgery_is_received_and_refused(clean_signed, attacked_signed) -> None:
     clean_out, _ = clean_signed
     out, _, sent, _ = attacked_signed

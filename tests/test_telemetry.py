@@ -33,6 +33,7 @@ from fleettrack.telemetry.mqtt import (
     TelemetryClient,
     backoff_delay_s,
     parse_broker_url,
+    topic_matches,
 )
 from fleettrack.telemetry.topics import (
     FaultCommand,
@@ -417,7 +418,7 @@ def test_publish_never_blocks_with_broker_down_and_drains_newest() -> None:
         client.subscribe(topic, qos=1)  # its own messages come back: proof of delivery
         async with asyncio.TaskGroup() as tg:
             task = tg.create_task(client.run())
-            await asyncio.sleep(0.2)  # a few failed connects
+            await wait_until(lambda: client.stats.connect_failures >= 1, 5, "a failed connect")
             worst = 0.0
             t0 = time.perf_counter()
             for i in range(2000):
@@ -431,8 +432,11 @@ def test_publish_never_blocks_with_broker_down_and_drains_newest() -> None:
             assert (s.queued, s.dropped, s.published) == (100, 1900, 2000)
             await asyncio.to_thread(broker.start)
             await wait_until(lambda: len(got) >= 100, 10, "queued messages after broker start")
-            await asyncio.sleep(0.1)
-            assert got == list(range(1900, 2000))  # the newest survived, in order
+            # A marker sent after them comes back after them (one topic, one QoS: in order),
+            # so once it is here nothing else queued is still on its way.
+            client.publish(topic, {"i": -1}, qos=1)
+            await wait_until(lambda: got[-1] == -1, 10, "the marker")
+            assert got == [*range(1900, 2000), -1]  # the newest survived, in order
             assert client.stats.queued == 0
             task.cancel()
 
@@ -520,34 +524,37 @@ def _inject_args(url: str, *words: str, **kw: Any) -> argparse.Namespace:
 
 
 def test_inject_round_trip(broker_url: str, capsys: pytest.CaptureFixture[str]) -> None:
+    # Its own fleet name: the module-scoped broker still holds other tests' retained messages.
+    topics = Topics("inject-round-trip")
+
+    def cli(*words: str, **kw: Any) -> int:
+        return inject.run(_inject_args(broker_url, *words, fleet=topics.fleet, **kw))
+
     async def main() -> None:
-        sim = FakeSimulator(broker_url, T)
+        sim = FakeSimulator(broker_url, topics)
         async with asyncio.TaskGroup() as tg:
             task = tg.create_task(sim.client.run())
             await connected(sim.client)
             cmd = inject.command_from_words(["cn", "3", "4"])
-            ack = await inject.send_fault_command(broker_url, "default", cmd, 3.0)
+            ack = await inject.send_fault_command(broker_url, topics.fleet, cmd, 3.0)
             assert ack == {"v": 1, "id": cmd.id, "ok": True, "error": None}
             # The real CLI entry (sync, runs its own loop): in a thread.
-            rc = await asyncio.to_thread(inject.run, _inject_args(broker_url, "bias", "2", x=10))
-            assert rc == 0
+            assert await asyncio.to_thread(cli, "bias", "2", x=10) == 0
             assert [(c.kind, c.uav, c.peer, c.x) for c in sim.active] == [
                 ("cn", 3, 4, 0.0), ("bias", 2, None, 10.0)]
-            rc = await asyncio.to_thread(inject.run, _inject_args(broker_url, "clear", "cn",
-                                                                  "3", "4"))
-            assert rc == 0 and [c.kind for c in sim.active] == ["bias"]
-            assert await asyncio.to_thread(inject.run, _inject_args(broker_url, "clear", "all"))\
-                == 0
+            assert await asyncio.to_thread(cli, "clear", "cn", "3", "4") == 0
+            assert [c.kind for c in sim.active] == ["bias"]
+            assert await asyncio.to_thread(cli, "clear", "all") == 0
             assert sim.active == []
             # A malformed command is answered with the field at fault.
             acks: list[dict[str, Any]] = []
             raw = TelemetryClient(broker_url, "raw-commander",
                                   on_message=lambda m: acks.append(decode(m.payload)), **FAST)
-            raw.subscribe(T.sim_ack, qos=1)
+            raw.subscribe(topics.sim_ack, qos=1)
             raw_task = tg.create_task(raw.run())
             await connected(raw)
-            raw.publish(T.cmd_fault, {"v": 1, "id": "bad1", "action": "inject", "kind": "loc",
-                                      "uav": 300}, qos=1)
+            raw.publish(topics.cmd_fault, {"v": 1, "id": "bad1", "action": "inject",
+                                           "kind": "loc", "uav": 300}, qos=1)
             await wait_until(lambda: any(a["id"] == "bad1" for a in acks), 5, "nack")
             nack = next(a for a in acks if a["id"] == "bad1")
             validate("ack", nack)
@@ -558,6 +565,49 @@ def test_inject_round_trip(broker_url: str, capsys: pytest.CaptureFixture[str]) 
     asyncio.run(main())
     out = capsys.readouterr().out
     assert "acknowledged: inject bias uav=2 x=10.0 y=0.0" in out
+
+
+def test_topic_matches_follows_mqtt_wildcards() -> None:
+    assert topic_matches("a/b/c", "a/+/c") and topic_matches("a/b/c", "a/#")
+    assert topic_matches("a", "a/#") and topic_matches("a/b", "#")
+    assert topic_matches("a/b", "$share/g/a/b")
+    assert not topic_matches("a/b/c", "a/+") and not topic_matches("a/b", "a/b/c")
+    assert not topic_matches("a/bc", "a/b") and not topic_matches("$SYS/x", "#")
+    assert not topic_matches("$SYS/x", "+/x") and topic_matches("$SYS/x", "$SYS/#")
+
+
+def test_client_drops_and_counts_messages_outside_its_filters(amqtt_url: str) -> None:
+    """amqtt pushes a retained message to a new session when ANY session's filter
+    matches it (until its session sweep): the client drops and counts it instead
+    of handing it to its callback (the cause of a flaky inject test)."""
+    topics = Topics("unmatched")
+
+    async def main() -> None:
+        seen: list[str] = []
+        ground = TelemetryClient(amqtt_url, "ground-u", on_message=lambda m: seen.append(m.topic),
+                                 **FAST)
+        ground.subscribe(topics.uav_status(6), qos=1)
+        uav = TelemetryClient(amqtt_url, "uav-u6", status_topic=topics.uav_status(6), **FAST)
+        got: list[str] = []
+        narrow = TelemetryClient(amqtt_url, "narrow", on_message=lambda m: got.append(m.topic),
+                                 **FAST)
+        narrow.subscribe(topics.sim_ack, qos=1)
+        async with asyncio.TaskGroup() as tg:
+            tasks = [tg.create_task(ground.run())]
+            await connected(ground)
+            tasks.append(tg.create_task(uav.run()))
+            await wait_until(lambda: bool(seen), 5, "the retained status")
+            tasks.append(tg.create_task(narrow.run()))
+            await connected(narrow)
+            narrow.publish(topics.sim_ack, {"id": "x"}, qos=1)
+            await wait_until(lambda: bool(got), 5, "the ack")
+            assert got == [topics.sim_ack]
+            s = narrow.stats
+            assert s.received == s.unmatched + 1  # whatever else came was dropped, counted
+            for t in tasks:
+                t.cancel()
+
+    asyncio.run(main())
 
 
 def test_inject_without_broker_or_simulator_fails_clearly(

@@ -18,6 +18,9 @@
   will if the process dies; a clean cancel publishes "offline" itself.
 - Received messages (from `subscribe()` filters) go to the `on_message`
   callback if one is given, else to the bounded `messages()` async iterator.
+  A message that matches none of this client's own filters (some brokers push
+  retained messages that match another session's filters) is dropped and
+  counted (`stats.unmatched`), never handed on.
 - Every network wait is bounded (`timeout_s`); cancelling `run()` is clean.
 
 If the broker is down the caller never notices beyond the counters: MQTT is
@@ -129,10 +132,28 @@ class TelemetryStats:
     dropped: int  # oldest messages thrown away because the queue was full
     received: int
     rx_dropped: int  # received messages thrown away (incoming queue full)
+    unmatched: int  # received messages matching none of our filters, thrown away
     callback_errors: int
     connects: int  # successful connections (1 + reconnects)
     connect_failures: int
     last_error: str
+
+
+def topic_matches(topic: str, topic_filter: str) -> bool:
+    """MQTT filter matching: ``+`` is one level, a final ``#`` any rest (also none);
+    a wildcard first level never matches a ``$``-topic (MQTT 3.1.1 s. 4.7.2)."""
+    levels = topic.split("/")
+    wanted = topic_filter.split("/")
+    if wanted[0] == "$share" and len(wanted) > 2:
+        wanted = wanted[2:]
+    if topic.startswith("$") and wanted[0] in ("+", "#"):
+        return False
+    for i, w in enumerate(wanted):
+        if w == "#":
+            return True
+        if i >= len(levels) or (w != "+" and w != levels[i]):
+            return False
+    return len(levels) == len(wanted)
 
 
 def backoff_delay_s(attempt: int, rng: random.Random, initial_s: float = 0.1,
@@ -239,6 +260,7 @@ class TelemetryClient:
         self._in_max = rx_queue_size
         self._in_ready = asyncio.Event()
         self._subscriptions: dict[str, int] = {}
+        self._matches: dict[str, bool] = {}  # topic -> matches one of our filters
         self._client: aiomqtt.Client | None = None
         self._connected = asyncio.Event()
         self._running = False
@@ -248,6 +270,7 @@ class TelemetryClient:
         self._dropped = 0
         self._received = 0
         self._rx_dropped = 0
+        self._unmatched = 0
         self._callback_errors = 0
         self._connects = 0
         self._connect_failures = 0
@@ -281,6 +304,7 @@ class TelemetryClient:
     def subscribe(self, topic_filter: str, qos: int = 1) -> None:
         """Add a subscription; made on every (re)connect before sending resumes."""
         self._subscriptions[topic_filter] = qos
+        self._matches.clear()
         if self._connected.is_set():
             self._out_ready.set()  # the sender task subscribes now
 
@@ -312,6 +336,7 @@ class TelemetryClient:
             dropped=self._dropped,
             received=self._received,
             rx_dropped=self._rx_dropped,
+            unmatched=self._unmatched,
             callback_errors=self._callback_errors,
             connects=self._connects,
             connect_failures=self._connect_failures,
@@ -435,6 +460,16 @@ class TelemetryClient:
                 raise
             self._sent += 1
 
+    def _wanted(self, topic: str) -> bool:
+        """Whether `topic` matches one of our own subscription filters (cached)."""
+        hit = self._matches.get(topic)
+        if hit is None:
+            hit = any(topic_matches(topic, f) for f in self._subscriptions)
+            if len(self._matches) >= 4096:
+                self._matches.clear()
+            self._matches[topic] = hit
+        return hit
+
     async def _receiver(self, client: aiomqtt.Client) -> None:
         async for message in client.messages:
             payload = message.payload
@@ -446,6 +481,9 @@ class TelemetryClient:
                 data = str(payload).encode() if payload is not None else b""
             received = Received(str(message.topic), data, bool(message.retain), int(message.qos))
             self._received += 1
+            if not self._wanted(received.topic):
+                self._unmatched += 1
+                continue
             if self._on_message is not None:
                 try:
                     self._on_message(received)
