@@ -15,7 +15,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.stats import chi2
+
+from fleettrack.core.chi2 import chi2
 
 TIME_EPS_S = 1e-9
 """Timestamps are sums of float steps: compare with a tolerance far below any dt."""

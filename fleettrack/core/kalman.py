@@ -11,7 +11,6 @@ import functools
 import math
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
 
 from fleettrack.core import models
 from fleettrack.core.types import FloatArray
@@ -29,6 +28,9 @@ class TrackFilter:
         if x0.shape != (n,) or P0.shape != (n, n):
             raise ValueError(f"x0 {x0.shape} / P0 {P0.shape} do not fit a state of size {n}")
         self.model = model
+        # Imported here: filterpy imports scipy.stats (~0.6 s), which only a live filter needs.
+        from filterpy.kalman import KalmanFilter
+
         self.kf = KalmanFilter(dim_x=n, dim_z=models.AXES)
         self.kf.x = np.array(x0, dtype=float)
         self.kf.P = np.array(P0, dtype=float)
