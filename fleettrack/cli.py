@@ -45,7 +45,7 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
             continue
         module = importlib.import_module(module_name)
         module.add_arguments(cmd)
-        cmd.set_defaults(_run=module.run)
+        cmd.set_defaults(handler=module.run)
     return parser
 
 
@@ -57,11 +57,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.WARNING - 10 * min(args.verbose, 2),
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
-    if getattr(args, "_run", None) is None:
+    handler = getattr(args, "handler", None)
+    if handler is None:
         parser.print_help()
         return 2
     try:
-        return int(args._run(args) or 0)
+        return int(handler(args) or 0)
     except KeyboardInterrupt:
         return 130
 

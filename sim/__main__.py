@@ -20,7 +20,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from dataclasses import replace
 
-    from fleettrack.evaluation.world import generate
+    from fleettrack.scenario.world import generate
     from fleettrack.tlog.writer import TlogWriter
     from sim.ground import Ground
 

@@ -41,7 +41,7 @@ from fleettrack.core.autopilot import SimulatedAutopilot
 from fleettrack.core.follower import ring_neighbours
 from fleettrack.core.link import LinkEmulator, LiveFaults, decide_observation, step_index
 from fleettrack.core.types import FINAL_STAGE, FaultKind, Setpoint
-from fleettrack.evaluation.world import World
+from fleettrack.scenario.world import World
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.mavlink.geo import Home

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+
+from fleettrack.mavlink.codec import _CONTRIBUTION_SETTERS, _trusted  # the codec's own
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.linalg import sqrtm
@@ -89,7 +91,7 @@ def test_contribution_reads_like_an_information_estimate(rng) -> None:
         Contribution(3, 0.5, 1, 4, c.values[:-1])
     with pytest.raises(ValueError, match="stage"):
         Contribution(3, 0.5, FINAL_STAGE, 4, c.values)
-    d = Contribution.checked(3, 0.5, 1, 4, c.values)  # the codec checked: not again
+    d = _trusted(Contribution, _CONTRIBUTION_SETTERS, 3, 0.5, 1, 4, c.values)  # codec-checked
     assert (d.uav, d.t_s, d.stage, d.dim, d.values) == (3, 0.5, 1, 4, c.values)
 
 

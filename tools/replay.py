@@ -37,6 +37,8 @@ from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any
 
+from fleettrack.ratelog import RateLimitedLog
+
 if TYPE_CHECKING:
     from fleettrack.tlog.reader import TlogRecord
 
@@ -291,7 +293,7 @@ class _UdpFanout:
                 self._sockets[family] = sock
             self._targets.append((sock, addr))
         self.errors = 0
-        self._last_log = float("-inf")
+        self._log = RateLimitedLog(logger, interval_s=5.0)
 
     def send(self, raw: bytes) -> None:
         for sock, addr in self._targets:
@@ -299,11 +301,8 @@ class _UdpFanout:
                 sock.sendto(raw, addr)
             except OSError as exc:
                 self.errors += 1
-                now = time.monotonic()
-                if now - self._last_log > 5.0:
-                    self._last_log = now
-                    logger.warning("send to %s failed (%s); %d errors so far", addr, exc,
-                                   self.errors)
+                self._log.warning("send to %s failed (%s); %d errors so far", addr, exc,
+                                  self.errors)
 
     def close(self) -> None:
         for sock in self._sockets.values():

@@ -183,34 +183,6 @@ def _max_diff(a: Any, b: Any) -> tuple[float, float]:
     return float(np.max(np.abs(a.x - bx))), float(np.max(np.abs(a.P - bP)))
 
 
-class _RoundCheckpoint:
-    """What one `Follower.advance()` changes, saved so the round can be tried again.
-
-    advance() pops the round's inbox, replaces the packed contribution and the stage,
-    and on the last round sets the filter state and the published estimate; nothing else. This
-    reaches into the follower's private round state, which the live shell never
-    needs: keep it in step with fleettrack/core/follower.py.
-    """
-
-    def __init__(self, f: Any):
-        rnd = f._round
-        self.f = f
-        self.rnd = rnd
-        self.stage, self.packed, self.own = rnd.stage, rnd.packed, rnd.own
-        self.inbox = {s: dict(d) for s, d in rnd.inbox.items()}
-        self.x, self.P, self.final = f.filter.kf.x, f.filter.kf.P, f.final
-
-    def restore(self, keep: tuple[int, ...]) -> None:
-        """Back to before the advance, with only `keep`'s messages in this round's inbox."""
-        rnd, f = self.rnd, self.f
-        rnd.stage, rnd.packed, rnd.own = self.stage, self.packed, self.own
-        rnd.inbox = {s: dict(d) for s, d in self.inbox.items()}
-        got = rnd.inbox.get(self.stage, {})
-        rnd.inbox[self.stage] = {j: e for j, e in got.items() if j in keep}
-        f.filter.kf.x, f.filter.kf.P, f.final = self.x, self.P, self.final
-        f._round = rnd
-
-
 def _variants(senders: tuple[int, ...]) -> list[tuple[int, ...]]:
     """Proper subsets of the delivered senders, largest first: who the live round may have used."""
     return [c for r in range(len(senders) - 1, -1, -1) for c in itertools.combinations(senders, r)]
@@ -279,7 +251,7 @@ def rerun_follower(rec: Recording, uav: int, tolerance: float, strict: bool = Fa
             got = delivered(t_us, stage)
             for e in got:
                 f.receive(e)
-            ckpt = _RoundCheckpoint(f)
+            ckpt = f.checkpoint()
             out = f.advance()
             ref = recorded(t_us, out.stage)
             if ref is None:
@@ -288,7 +260,7 @@ def rerun_follower(rec: Recording, uav: int, tolerance: float, strict: bool = Fa
             dx, dP = _max_diff(out, ref)
             if max(dx, dP) > tolerance and got and not strict:
                 for keep in _variants(tuple(e.uav for e in got)):
-                    ckpt.restore(keep)
+                    f.restore(ckpt, keep)
                     trial = f.advance()
                     tx, tP = _max_diff(trial, ref)
                     if max(tx, tP) <= tolerance:
@@ -296,7 +268,7 @@ def rerun_follower(rec: Recording, uav: int, tolerance: float, strict: bool = Fa
                         d.rounds_cut_live += 1
                         break
                 else:  # no variant reproduces it: keep the one with every delivered message
-                    ckpt.restore(tuple(e.uav for e in got))
+                    f.restore(ckpt, tuple(e.uav for e in got))
                     out = f.advance()
             if out.stage != FINAL_STAGE:
                 d.messages_compared += 1

@@ -14,6 +14,7 @@ neighbours heard, or the next tick came).
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -113,6 +114,20 @@ class _Round:
     own: Estimate | None = None  # CI: this follower's estimate
 
 
+@dataclass(frozen=True, slots=True)
+class RoundCheckpoint:
+    """A round's state before an `advance()` (see `Follower.checkpoint`)."""
+
+    round: _Round
+    stage: int
+    packed: tuple[float, ...] | None
+    own: Estimate | None
+    inbox: dict[int, dict[int, Message]]
+    x: FloatArray
+    P: FloatArray
+    final: Estimate | None
+
+
 _NOTHING: dict[int, Message] = {}
 
 
@@ -195,9 +210,9 @@ class Follower:
             if use:
                 self.filter.update(z, R)
             message = Estimate(cfg.uav, t_s, 0, self.filter.x.copy(), self.filter.P.copy())
+            rnd.own = message  # what CI fuses with the neighbours' estimates
             if rule == "local":
                 message = self._finish(message.x, message.P)
-        rnd.own = message
         return StepStart(message, tuple(verdicts))
 
     def receive(self, estimate: Message) -> None:
@@ -272,6 +287,26 @@ class Follower:
         x = self.final.x
         vel = models.velocity_of(self.config.model, x, self.config.dt_s)
         return self.formation.setpoint(self.config.uav, self.final.t_s, (x[0], x[1]), vel)
+
+    def checkpoint(self) -> RoundCheckpoint:
+        """Everything the next `advance()` changes, so the round can be tried again with
+        fewer of its messages (`restore`): for tools that replay a recorded run."""
+        rnd = self._round
+        if rnd is None:
+            raise RuntimeError("checkpoint outside a step")
+        return RoundCheckpoint(rnd, rnd.stage, rnd.packed, rnd.own,
+                               {s: dict(d) for s, d in rnd.inbox.items()},
+                               self.filter.kf.x, self.filter.kf.P, self.final)
+
+    def restore(self, ckpt: RoundCheckpoint, keep: Collection[int]) -> None:
+        """Back to `ckpt`, with only the messages from `keep` in that round's inbox."""
+        rnd = ckpt.round
+        rnd.stage, rnd.packed, rnd.own = ckpt.stage, ckpt.packed, ckpt.own
+        rnd.inbox = {s: dict(d) for s, d in ckpt.inbox.items()}
+        got = rnd.inbox.get(ckpt.stage, {})
+        rnd.inbox[ckpt.stage] = {j: e for j, e in got.items() if j in keep}
+        self.filter.kf.x, self.filter.kf.P, self.final = ckpt.x, ckpt.P, ckpt.final
+        self._round = rnd
 
     # -- internals --------------------------------------------------------------
 

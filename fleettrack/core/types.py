@@ -9,14 +9,13 @@ from __future__ import annotations
 import enum
 import functools
 import math
-from dataclasses import dataclass, fields
-from typing import Any, ClassVar, TypeVar
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
-_T = TypeVar("_T")
 
 FINAL_STAGE = 255
 """`Estimate.stage` of a step's published (final) estimate; 0..254 are consensus rounds."""
@@ -92,32 +91,9 @@ class Estimate:
                 return  # finite entries whose sum overflowed
             raise ValueError("estimate holds a non-finite value")
 
-    @classmethod
-    def checked(cls, uav: int, t_s: float, stage: int, x: FloatArray, P: FloatArray,
-                information: bool = False) -> Estimate:
-        """An estimate whose values the caller has already checked (finite, shapes that
-        fit, stage 0..255: a codec's value checks), built without checking them again."""
-        return _unchecked(cls, _ESTIMATE_SETTERS, (uav, t_s, stage, x, P, information))
-
     @property
     def is_final(self) -> bool:
         return self.stage == FINAL_STAGE
-
-
-def _setters(cls: type) -> tuple[Any, ...]:
-    """A frozen slots dataclass's own slot setters, in field order."""
-    return tuple(getattr(cls, f.name).__set__ for f in fields(cls))
-
-
-def _unchecked(cls: type[_T], setters: tuple[Any, ...], values: tuple[Any, ...]) -> _T:
-    """What a frozen dataclass's __init__ does, without its __post_init__ checks."""
-    obj = object.__new__(cls)
-    for set_field, value in zip(setters, values, strict=True):
-        set_field(obj, value)
-    return obj
-
-
-_ESTIMATE_SETTERS = _setters(Estimate)
 
 
 @functools.cache
@@ -172,13 +148,6 @@ class Contribution:
         if not finite and not all(map(math.isfinite, (self.t_s, *self.values))):
             raise ValueError("contribution holds a non-finite value")
 
-    @classmethod
-    def checked(cls, uav: int, t_s: float, stage: int, dim: int,
-                values: tuple[float, ...]) -> Contribution:
-        """A contribution whose values the caller has already checked (a codec's value
-        checks: finite, a dimension the wire allows), built without checking them again."""
-        return _unchecked(cls, _CONTRIBUTION_SETTERS, (uav, t_s, stage, dim, values))
-
     @property
     def x(self) -> FloatArray:
         """The information vector Y x."""
@@ -188,9 +157,6 @@ class Contribution:
     def P(self) -> FloatArray:  # noqa: N802 - the Estimate's name
         """The information matrix Y, symmetric."""
         return np.array(self.values[self.dim:])[symmetric_index(self.dim)]
-
-
-_CONTRIBUTION_SETTERS = _setters(Contribution)
 
 
 @dataclass(frozen=True, slots=True)

@@ -22,7 +22,7 @@ from fleettrack.core.fdi import TIME_EPS_S
 from fleettrack.core.follower import ring_neighbours
 from fleettrack.core.fusion import CONSENSUS_RATE
 from fleettrack.evaluation import algebra as al
-from fleettrack.evaluation.world import World
+from fleettrack.scenario.world import World
 from fleettrack.scenario import Scenario
 
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from fleettrack.core.follower import ring_neighbours
 from fleettrack.core.types import FaultKind
-from fleettrack.evaluation.world import FaultLabel
+from fleettrack.scenario.world import FaultLabel
 
 ISOLATION_HORIZON_S = 1.0
 """A fault counts as isolated when no other follower is blamed up to this long after detection."""

@@ -11,7 +11,7 @@ import numpy as np
 from fleettrack.core.types import FaultKind
 from fleettrack.evaluation import metrics
 from fleettrack.evaluation.batch import BatchResult, run_batch
-from fleettrack.evaluation.world import World, generate
+from fleettrack.scenario.world import World, generate
 from fleettrack.scenario import Scenario
 
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from fleettrack.core.follower import Follower, ring_neighbours
 from fleettrack.core.types import FloatArray, Observation, Verdict
-from fleettrack.evaluation.world import World
+from fleettrack.scenario.world import World
 
 
 @dataclass(frozen=True)

@@ -23,14 +23,14 @@ from fleettrack.core.follower import ring_neighbours
 from fleettrack.core.types import FINAL_STAGE, FaultKind, VerdictState
 from fleettrack.evaluation import metrics
 from fleettrack.evaluation.batch import centralized_err2
-from fleettrack.evaluation.world import FaultLabel
-from fleettrack.mavlink import ids
-from fleettrack.mavlink.codec import EstimateFlags
+from fleettrack.scenario.world import FaultLabel
+from fleettrack.mavlink import codec as mc
+from fleettrack.mavlink import framing, ids
 from fleettrack.mavlink.geo import Home
 from fleettrack.scenario import Scenario, parse_scenario
 from fleettrack.tlog.reader import TlogCounters, iter_tlog
 
-DIALECT = "fleettrack.mavlink.generated.fleettrack"
+DIALECT = framing.DIALECT_MODULE
 FORMATION_FROM_S = 30.0
 
 
@@ -98,92 +98,47 @@ def run_header(chunks: dict[int, bytes]) -> dict:
         raise RunLogError(f"run header is not valid JSON ({exc}); the tlog may be cut") from None
 
 
-WANTED = frozenset({253, 144, 32, 84, 42100, 42101, 42102, 42103, 42104})
+WANTED = frozenset({
+    framing.MSG_STATUSTEXT, framing.MSG_FOLLOW_TARGET, framing.MSG_LOCAL_POSITION_NED,
+    framing.MSG_SET_POSITION_TARGET_LOCAL_NED, framing.MSG_FLEET_ESTIMATE,
+    framing.MSG_FLEET_VERDICT, framing.MSG_FLEET_TRUTH, framing.MSG_FLEET_FAULT_LABEL,
+    framing.MSG_FLEET_DROP,
+})
 """The message ids scoring reads; the rest (heartbeats, GPS, counters) is not decoded."""
 
 
-class _Fields:
-    """A decoded message's fields as attributes (cheaper than pymavlink's message objects)."""
-
-    __slots__ = ("__dict__",)
-
-
-def _fast_messages(path: str | Path) -> tuple[list[tuple[int, int, int, _Fields]], TlogCounters]:
+def _fast_messages(path: str | Path) -> tuple[list[tuple[int, int, int, Any]], TlogCounters]:
     """Walk a fleettrack recorder's tlog and decode only the wanted messages.
 
     Checks every wanted packet's CRC; raises RunLogError on anything but clean
     framing (a cut last record excepted), so that the caller can fall back on the
     robust reader, which resynchronises over garbage.
     """
-    import re
-    import struct
-
-    from fleettrack.mavlink.generated import fleettrack as d
-
     data = Path(path).read_bytes()
     counters = TlogCounters()
+    try:
+        scan = framing.scan_tlog(data)
+    except framing.FrameError:
+        raise RunLogError("framing is not clean") from None
+    if scan.tail_bytes:
+        counters.truncated_tail = True
+        counters.tail_bytes = scan.tail_bytes
+    readers = {mid: framing.field_reader(mid) for mid in WANTED}
     out = []
-    layouts = {}
-    for mid in WANTED:
-        cls = d.mavlink_map[mid]
-        tokens = re.findall(r"(\d*)([a-zA-Z?])", cls.unpacker.format.lstrip("<"))
-        # a char[n] field is one 'ns' value; other arrays are n values
-        groups = [(name, 0 if code == "s" else int(count or 0))
-                  for name, (count, code) in zip(cls.ordered_fieldnames, tokens, strict=True)]
-        layouts[mid] = (cls.unpacker, cls.crc_extra, groups)
-    crc_of = d.x25crc
-    n = len(data)
-    pos = 0
-    while pos + 8 < n:
-        magic = data[pos + 8]
-        if magic == 0xFD:
-            if pos + 18 > n:
-                break
-            plen = data[pos + 9]
-            sig = 13 if data[pos + 10] & 1 else 0
-            size = 12 + plen + sig
-            mid = data[pos + 15] | data[pos + 16] << 8 | data[pos + 17] << 16
-            hdr = 10
-        elif magic == 0xFE:
-            plen = data[pos + 9]
-            size, sig, hdr = 8 + plen, 0, 6
-            mid = data[pos + 13]
-        else:
-            raise RunLogError("framing is not clean")
-        end = pos + 8 + size
-        if end > n:
-            counters.truncated_tail = True
-            counters.tail_bytes = n - pos
-            break
+    for start, end, mid, system, component in scan.records:
         counters.records += 1
-        if mid in layouts:
-            unpacker, crc_extra, groups = layouts[mid]
-            raw = data[pos + 8:end]
-            body_end = len(raw) - 2 - sig
-            crc = crc_of(raw[1:body_end] + bytes([crc_extra])).crc
-            if crc != raw[body_end] | raw[body_end + 1] << 8:
-                counters.bad_crc += 1
-            else:
-                payload = raw[hdr:body_end]
-                if len(payload) < unpacker.size:
-                    payload = payload + bytes(unpacker.size - len(payload))
-                try:
-                    values = unpacker.unpack(payload[:unpacker.size])
-                except struct.error:
-                    raise RunLogError("undecodable payload") from None
-                f = _Fields()
-                i = 0
-                for name, length in groups:
-                    if length:
-                        setattr(f, name, values[i:i + length])
-                        i += length
-                    else:
-                        setattr(f, name, values[i])
-                        i += 1
-                counters.decoded += 1
-                out.append((mid, raw[5] if magic == 0xFD else raw[3],
-                            raw[6] if magic == 0xFD else raw[4], f))
-        pos = end
+        reader = readers.get(mid)
+        if reader is None:
+            continue
+        try:
+            fields = reader.read(data[start:end])
+        except framing.FrameError as exc:
+            if "CRC" not in str(exc):
+                raise RunLogError("undecodable payload") from None
+            counters.bad_crc += 1
+            continue
+        counters.decoded += 1
+        out.append((mid, system, component, fields))
     return out, counters
 
 
@@ -214,22 +169,23 @@ def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
         records, counters = _robust_messages(path)
     triu = {n: np.triu_indices(n) for n in (2, 4)}
     for mid, src, comp, m in records:
-        if mid == 253:  # STATUSTEXT
+        if mid == framing.MSG_STATUSTEXT:
             if getattr(m, "id", 0) == ids.RUN_INFO_STATUSTEXT_ID and src == ids.GROUND_SYSTEM:
                 text = m.text if isinstance(m.text, bytes) else str(m.text).encode()
                 chunks[m.chunk_seq] = text.rstrip(b"\0")
             continue
-        if dt is None and chunks and mid in (42100, 42102):
+        if dt is None and chunks and mid in (framing.MSG_FLEET_ESTIMATE, framing.MSG_FLEET_TRUTH):
             if scenario is None:
                 scenario = scenario_from_header(run_header(chunks))
             dt = scenario.dt_s
         if dt is None:
             continue
-        if mid == 42102:  # FLEET_TRUTH
-            truth[round(m.time_usec / 1e6 / dt) - 1] = list(m.x)
-        elif mid == 144 and comp == ids.SENSOR_COMPONENT:  # FOLLOW_TARGET
+        if mid == framing.MSG_FLEET_TRUTH:
+            tt = mc.truth_from_msg(m)
+            truth[round(tt.t_s / dt) - 1] = list(tt.x)
+        elif mid == framing.MSG_FOLLOW_TARGET and comp == ids.SENSOR_COMPONENT:
             obs.append((round(m.timestamp / 1e3 / dt) - 1, src, m.lat, m.lon))
-        elif mid == 42100 and comp == ids.COMPANION_COMPONENT:  # FLEET_ESTIMATE
+        elif mid == framing.MSG_FLEET_ESTIMATE and comp == ids.COMPANION_COMPONENT:
             k = round(m.time_usec / 1e6 / dt) - 1
             n = int(m.dim)
             x = np.array(m.x[:n])
@@ -243,24 +199,25 @@ def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
                 first_est.setdefault(m.uav_id, m.time_usec / 1e6)
             messages[(k, m.uav_id, m.stage)] = NeighbourMessage(
                 k, m.uav_id, m.stage, x, P,
-                information=bool(m.flags & EstimateFlags.INFORMATION_FORM))
-        elif mid == 42104:  # FLEET_DROP
+                information=bool(m.flags & mc.EstimateFlags.INFORMATION_FORM))
+        elif mid == framing.MSG_FLEET_DROP:
             drops.append((round(m.time_usec / 1e6 / dt) - 1, m.src, m.dst,
                           getattr(m, "stage", 0)))
-        elif mid == 32 and comp == ids.AUTOPILOT_COMPONENT and src <= ids.MAX_UAV:
+        elif (mid == framing.MSG_LOCAL_POSITION_NED and comp == ids.AUTOPILOT_COMPONENT
+              and src <= ids.MAX_UAV):
             pos.append((round(m.time_boot_ms / 1e3 / dt) - 1, src, m.y, m.x))
-        elif mid == 84 and src <= ids.MAX_UAV:  # SET_POSITION_TARGET_LOCAL_NED
+        elif mid == framing.MSG_SET_POSITION_TARGET_LOCAL_NED and src <= ids.MAX_UAV:
             sps.append((round(m.time_boot_ms / 1e3 / dt) - 1, src, m.y, m.x))
-        elif mid == 42101:  # FLEET_VERDICT
-            verdicts.append((m.time_usec / 1e6, m.reporter, FaultKind(m.kind),
-                             VerdictState(m.state), m.subject, m.peer))
-        elif mid == 42103:  # FLEET_FAULT_LABEL
+        elif mid == framing.MSG_FLEET_VERDICT:
+            v = mc.verdict_from_msg(m)
+            verdicts.append((v.t_s, v.reporter, v.kind, v.state, v.subject, v.peer))
+        elif mid == framing.MSG_FLEET_FAULT_LABEL:
             label_events.append((m.time_usec / 1e6, m))
     if scenario is None:
         raise RunLogError(f"{path}: no fleettrack run header found")
     info = run_header(chunks)
     sc = scenario
-    home = Home(sc.home.lat_deg, sc.home.lon_deg, sc.home.alt_m)
+    home = sc.home
     K = max([*truth.keys(), *(k for k, _ in est), -1]) + 1
     if K <= 0:
         raise RunLogError(f"{path}: the run recorded no step")

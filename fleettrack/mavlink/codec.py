@@ -50,7 +50,7 @@ import math
 import struct
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -68,22 +68,29 @@ from fleettrack.core.types import (
 )
 from fleettrack.mavlink import framing
 from fleettrack.mavlink.framing import (
-    CRC_LEN,
     HEADER_LEN_V2,
     IFLAG_SIGNED,
+    MAGIC_V1,
     MAGIC_V2,
+    MARKERS,
     SIGNATURE_LEN,
+    frame_length,
+    frame_msgid,
+    next_marker,
 )
 from fleettrack.mavlink.generated import fleettrack as dialect
 from fleettrack.mavlink.geo import Home
 
 logger = logging.getLogger(__name__)
+_T = TypeVar("_T")
 
 __all__ = [
     "Codec",
     "CodecCounters",
+    "Decoded",
     "DropReason",
     "EstimateFlags",
+    "EstimateFrame",
     "FaultAction",
     "FaultLabelState",
     "FaultSource",
@@ -113,8 +120,6 @@ __all__ = [
 Message = dialect.MAVLink_message
 """A decoded or built MAVLink message (pymavlink's generated message class)."""
 
-MAGIC_V1 = 0xFE
-HEADER_LEN_V1 = 6
 KEY_LEN = 32
 
 SIGNING_EPOCH_UNIX_S = 1_420_070_400
@@ -280,10 +285,15 @@ def _check_estimate(m: Any) -> bool:
     return m.dim in (2, 4) and _finite(*m.x, *m.cov)
 
 
+_FAULT_KINDS = frozenset(k.value for k in FaultKind)
+_VERDICT_STATES = frozenset(s.value for s in VerdictState)
+_FAULT_ACTIONS = frozenset(a.value for a in FaultAction)
+
+
 def _check_verdict(m: Any) -> bool:
     return (
-        m.kind in FaultKind._value2member_map_
-        and m.state in VerdictState._value2member_map_
+        m.kind in _FAULT_KINDS
+        and m.state in _VERDICT_STATES
         and _finite(m.statistic)
     )
 
@@ -294,8 +304,8 @@ def _check_truth(m: Any) -> bool:
 
 def _check_fault_command(m: Any) -> bool:
     return (
-        m.action in FaultAction._value2member_map_
-        and m.kind in FaultKind._value2member_map_
+        m.action in _FAULT_ACTIONS
+        and m.kind in _FAULT_KINDS
         and _finite(m.value_x, m.value_y)
     )
 
@@ -438,7 +448,7 @@ class Codec:
         tx.seq = (tx.seq + 1) % 256
         return buf
 
-    def decode(self, datagram: bytes, *, now_s: float | None = None) -> list[Message]:
+    def decode(self, datagram: bytes, *, now_s: float | None = None) -> list[Decoded]:
         """Every valid message in one datagram; everything else is counted and dropped.
 
         Each datagram is parsed from a clean state: a frame cut short by the end of
@@ -450,7 +460,7 @@ class Codec:
             self.counters.bad_frame += 1  # an empty datagram: counted like any reject
             return []
         data = bytes(datagram)
-        out: list[Message] = []
+        out: list[Decoded] = []
         # The fleet's datagrams: MAVLink 2 frames of known ids back to back. Anything
         # else (noise, a bad CRC, MAVLink 1, a string message) from there on: `_scan`.
         n = len(data)
@@ -461,9 +471,8 @@ class Codec:
             iflags = data[i + 2]
             if iflags & ~IFLAG_SIGNED:
                 break
-            end = i + HEADER_LEN_V2 + data[i + 1] + (CRC_LEN + SIGNATURE_LEN if iflags
-                                                     else CRC_LEN)
-            msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+            end = i + frame_length(MAGIC_V2, data[i + 1], iflags)
+            msgid = frame_msgid(data, i)
             decoder = decoders.get(msgid)
             if end > n or decoder is None:
                 break
@@ -484,7 +493,7 @@ class Codec:
             out += rest
         return out
 
-    def feed(self, chunk: bytes, *, now_s: float | None = None) -> list[Message]:
+    def feed(self, chunk: bytes, *, now_s: float | None = None) -> list[Decoded]:
         """Stream mode (serial, TCP, a tlog's packet bytes): frames may span chunks.
 
         An incomplete frame at the end of the chunk is kept (at most one frame,
@@ -498,21 +507,16 @@ class Codec:
         self._stream_buf = data[used:]
         return out
 
-    def reset_stream(self) -> None:
-        """Forget a partial frame held by `feed` (after a reconnect, say)."""
-        self._stream_buf = b""
-        self._stream_bad_run = False
-
     def _scan(
         self, data: bytes, *, final: bool, in_bad_run: bool, now_s: float | None
-    ) -> tuple[list[Message], int, bool]:
+    ) -> tuple[list[Decoded], int, bool]:
         """Parse `data`; return the messages, how many bytes were used, the bad-run state.
 
         With final=False, stop before an incomplete frame instead of dropping it.
         A run of bad bytes is counted once (in_bad_run).
         """
         n = len(data)
-        out: list[Message] = []
+        out: list[Decoded] = []
         i = 0
 
         def fail(counter: str, detail: str) -> None:
@@ -522,7 +526,7 @@ class Codec:
         while i < n:
             magic = data[i]
             if magic != MAGIC_V2 and magic != MAGIC_V1:
-                j = _next_marker(data, i + 1)
+                j = next_marker(data, i + 1)
                 fail("bad_frame", f"{j - i} bytes without a start marker")
                 in_bad_run = True
                 i = j
@@ -542,7 +546,7 @@ class Codec:
                     i += 1
                     continue
                 signed = bool(iflags & IFLAG_SIGNED)
-                length = HEADER_LEN_V2 + data[i + 1] + CRC_LEN + (SIGNATURE_LEN if signed else 0)
+                length = frame_length(magic, data[i + 1], iflags)
             else:
                 if n - i < 2:
                     if not final:
@@ -552,7 +556,7 @@ class Codec:
                     i += 1
                     continue
                 signed = False
-                length = HEADER_LEN_V1 + data[i + 1] + CRC_LEN
+                length = frame_length(magic, data[i + 1])
             end = i + length
             if end > n:
                 if not final:
@@ -562,11 +566,11 @@ class Codec:
                 i += 1
                 continue
             frame = data[i:end]
-            msgid = _v2_msgid(frame) if magic == MAGIC_V2 else frame[5]
+            msgid = frame_msgid(frame)
             if msgid not in dialect.mavlink_map:
                 # Well framed if it ends where the data or another frame starts:
                 # then skip it whole; otherwise treat it as noise and resynchronise.
-                if end == n or data[end] in (MAGIC_V1, MAGIC_V2):
+                if end == n or data[end] in MARKERS:
                     self._count("unknown_msgid", f"message id {msgid}")
                     in_bad_run = False
                     i = end
@@ -608,7 +612,7 @@ class Codec:
         return out, i, in_bad_run
 
     def _admit(
-        self, msg: Message, msgid: int, src_system: int, frame: bytes, signed: bool,
+        self, msg: Decoded, msgid: int, src_system: int, frame: bytes, signed: bool,
         now_s: float | None,
     ) -> str | None:
         """None if `msg` passes signing, sender and value checks, else the counter to bump."""
@@ -660,15 +664,6 @@ class Codec:
             logger.warning("dropped input (%s #%d): %s", counter, value, detail)
 
 
-def _v2_msgid(frame: bytes) -> int:
-    return frame[7] | (frame[8] << 8) | (frame[9] << 16)
-
-
-def _next_marker(data: bytes, start: int) -> int:
-    candidates = [p for p in (data.find(b"\xfd", start), data.find(b"\xfe", start)) if p >= 0]
-    return min(candidates) if candidates else len(data)
-
-
 # --- conversions: helpers ---
 
 
@@ -705,6 +700,24 @@ assert dialect.MAVLink_fleet_estimate_message.ordered_fieldnames == [
 
 
 # --- FLEET_ESTIMATE ---
+
+
+def _slot_setters(cls: type) -> tuple[Any, ...]:
+    """A frozen slots dataclass's own slot setters, in field order."""
+    return tuple(getattr(cls, f.name).__set__ for f in fields(cls))
+
+
+_ESTIMATE_SETTERS = _slot_setters(Estimate)
+_CONTRIBUTION_SETTERS = _slot_setters(Contribution)
+
+
+def _trusted(cls: type[_T], setters: tuple[Any, ...], *values: Any) -> _T:
+    """What the frozen dataclass's __init__ does, without its __post_init__ checks: only
+    for values this codec's value checks have passed (`decoded=True`), never exported."""
+    obj = object.__new__(cls)
+    for set_field, value in zip(setters, values, strict=True):
+        set_field(obj, value)
+    return obj
 
 
 def _wire_arrays(est: Estimate | Contribution) -> tuple[int, list[float], list[float]]:
@@ -748,9 +761,9 @@ def estimate_from_msg(msg: Any, *, decoded: bool = False) -> Estimate:
     values = np.array(msg.x[:n] + msg.cov[: _UPPER_LEN[n]], dtype=np.float64)
     x: FloatArray = values[:n]
     P: FloatArray = values[n:][_SYMMETRIC_INDEX[n]]
-    make = Estimate.checked if decoded else Estimate
-    return make(int(msg.uav_id), usec_to_s(msg.time_usec), int(msg.stage), x, P,
-                bool(msg.flags & _INFORMATION_FORM))
+    args = (int(msg.uav_id), usec_to_s(msg.time_usec), int(msg.stage), x, P,
+            bool(msg.flags & _INFORMATION_FORM))
+    return _trusted(Estimate, _ESTIMATE_SETTERS, *args) if decoded else Estimate(*args)
 
 
 def message_from_msg(msg: Any, *, decoded: bool = False) -> Estimate | Contribution:
@@ -760,8 +773,10 @@ def message_from_msg(msg: Any, *, decoded: bool = False) -> Estimate | Contribut
     n = msg.dim
     if msg.flags & _INFORMATION_FORM and msg.stage != FINAL_STAGE and n in _UPPER_LEN:
         values = (*msg.x[:n], *msg.cov[: _UPPER_LEN[n]])
-        make = Contribution.checked if decoded else Contribution
-        return make(int(msg.uav_id), usec_to_s(msg.time_usec), int(msg.stage), n, values)
+        args = (int(msg.uav_id), usec_to_s(msg.time_usec), int(msg.stage), n, values)
+        if decoded:
+            return _trusted(Contribution, _CONTRIBUTION_SETTERS, *args)
+        return Contribution(*args)
     return estimate_from_msg(msg, decoded=decoded)
 
 
@@ -811,6 +826,12 @@ class EstimateFrame:
     def __repr__(self) -> str:
         return (f"EstimateFrame(uav_id={self.uav_id}, time_usec={self.time_usec}, "
                 f"stage={self.stage}, dim={self.dim}, flags={self.flags})")
+
+
+Decoded = Message | EstimateFrame
+"""What `Codec.decode` and `Codec.feed` return: pymavlink's message object, or, for a
+FLEET_ESTIMATE when the codec was made with `light_estimates`, an `EstimateFrame`.
+Both answer the `MAVLink_message` methods (`get_type()`, `get_srcSystem()`, ...)."""
 
 
 def _light_estimate(frame: bytes, signed: bool) -> EstimateFrame:

@@ -1,4 +1,11 @@
-"""MAVLink 2 frames to and from the generated dialect's message objects, without the detours.
+"""The one owner of MAVLink framing: constants, frame lengths, message ids, scanners, layouts.
+
+Every other module asks this one where a frame starts and ends, which id it
+carries and how its payload is laid out (`codec` for datagrams and streams,
+`tlog.reader` and `evaluation.runlog` for captures); nobody else writes a byte
+offset or a message id number.
+
+MAVLink 2 frames to and from the generated dialect's message objects, without the detours:
 
 pymavlink's generic `MAVLink.decode` and `MAVLink_message._pack` look up the
 same per-message tables on every call, build a CRC object per frame and copy
@@ -20,6 +27,7 @@ from __future__ import annotations
 
 import hashlib
 import operator
+import re
 import struct
 from collections.abc import Callable
 from typing import Any
@@ -28,10 +36,31 @@ from fleettrack.mavlink.generated import fleettrack as dialect
 
 HEADER_V2 = struct.Struct("<BBBBBBBHB")
 HEADER_LEN_V2 = 10
+HEADER_LEN_V1 = 6
 MAGIC_V2 = 0xFD
+MAGIC_V1 = 0xFE
+MARKERS = (MAGIC_V1, MAGIC_V2)
 IFLAG_SIGNED = 0x01
 SIGNATURE_LEN = 13
 CRC_LEN = 2
+MAX_FRAME_LEN = HEADER_LEN_V2 + 255 + CRC_LEN + SIGNATURE_LEN
+TLOG_TIMESTAMP_LEN = 8
+"""A tlog record: an 8-byte big-endian microsecond timestamp, then one whole frame."""
+
+# The message ids the project dispatches on, by name (from the generated dialect).
+MSG_HEARTBEAT = dialect.MAVLINK_MSG_ID_HEARTBEAT
+MSG_LOCAL_POSITION_NED = dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+MSG_GLOBAL_POSITION_INT = dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+MSG_SET_POSITION_TARGET_LOCAL_NED = dialect.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
+MSG_FOLLOW_TARGET = dialect.MAVLINK_MSG_ID_FOLLOW_TARGET
+MSG_STATUSTEXT = dialect.MAVLINK_MSG_ID_STATUSTEXT
+MSG_FLEET_ESTIMATE = dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE
+MSG_FLEET_VERDICT = dialect.MAVLINK_MSG_ID_FLEET_VERDICT
+MSG_FLEET_TRUTH = dialect.MAVLINK_MSG_ID_FLEET_TRUTH
+MSG_FLEET_FAULT_LABEL = dialect.MAVLINK_MSG_ID_FLEET_FAULT_LABEL
+MSG_FLEET_DROP = dialect.MAVLINK_MSG_ID_FLEET_DROP
+DIALECT_MODULE = dialect.__name__
+"""The generated dialect's import name (what `tlog.reader.iter_tlog(dialect=...)` takes)."""
 
 if dialect.mcrf4xx is not None:  # fastcrc, a dependency of pymavlink
     _crc16: Callable[[bytes], int] = dialect.mcrf4xx
@@ -47,9 +76,135 @@ class FrameError(ValueError):
     """A frame that does not unpack: wrong length or checksum."""
 
 
-def crc16(data: bytes) -> int:
-    """CRC-16/MCRF4XX (X.25) as MAVLink uses it."""
-    return _crc16(data)
+# -- where frames start and end ---------------------------------------------------
+
+
+def frame_length(magic: int, payload_len: int, incompat_flags: int = 0) -> int:
+    """Bytes of a whole frame, from its start marker, payload length and (v2) flags."""
+    if magic == MAGIC_V2:
+        return HEADER_LEN_V2 + payload_len + CRC_LEN + (
+            SIGNATURE_LEN if incompat_flags & IFLAG_SIGNED else 0)
+    return HEADER_LEN_V1 + payload_len + CRC_LEN
+
+
+def header_len(magic: int) -> int:
+    return HEADER_LEN_V2 if magic == MAGIC_V2 else HEADER_LEN_V1
+
+
+def frame_msgid(data: bytes, i: int = 0) -> int:
+    """The message id of the frame starting at data[i] (its header must be there)."""
+    if data[i] == MAGIC_V2:
+        return data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+    return data[i + 5]
+
+
+def frame_source(data: bytes, i: int = 0) -> tuple[int, int]:
+    """(system id, component id) of the frame starting at data[i]."""
+    if data[i] == MAGIC_V2:
+        return data[i + 5], data[i + 6]
+    return data[i + 3], data[i + 4]
+
+
+def next_marker(data: bytes, start: int) -> int:
+    """Index of the next MAVLink 1 or 2 start marker at or after `start`, else len(data)."""
+    found = [p for p in (data.find(b"\xfd", start), data.find(b"\xfe", start)) if p >= 0]
+    return min(found) if found else len(data)
+
+
+class TlogScan:
+    """A tlog whose framing is clean, cut into records (`scan_tlog`)."""
+
+    __slots__ = ("records", "tail_bytes")
+
+    def __init__(self) -> None:
+        self.records: list[tuple[int, int, int, int, int]] = []
+        """(frame start, frame end, message id, system id, component id), in file order."""
+        self.tail_bytes = 0
+        """Bytes of a last record cut short (0: the file ends on a record boundary)."""
+
+
+def scan_tlog(data: bytes) -> TlogScan:
+    """Every record of a tlog written record by record (the recorder's); FrameError at
+    the first byte where a frame should start and none does. CRCs are not checked here."""
+    scan = TlogScan()
+    n = len(data)
+    pos = 0
+    while pos + TLOG_TIMESTAMP_LEN < n:
+        i = pos + TLOG_TIMESTAMP_LEN
+        magic = data[i]
+        if magic == MAGIC_V2:
+            if i + HEADER_LEN_V2 > n:
+                scan.tail_bytes = n - pos
+                break
+            end = i + frame_length(magic, data[i + 1], data[i + 2])
+        elif magic == MAGIC_V1:
+            end = i + frame_length(magic, data[i + 1]) if i + 1 < n else n + 1
+        else:
+            raise FrameError(f"no frame start at byte {i}: framing is not clean")
+        if end > n:
+            scan.tail_bytes = n - pos
+            break
+        system, component = frame_source(data, i)
+        scan.records.append((i, end, frame_msgid(data, i), system, component))
+        pos = end
+    return scan
+
+
+class Fields:
+    """A message's fields as plain attributes, under their MAVLink names (`FieldReader`)."""
+
+    __slots__ = ("__dict__",)
+
+
+class FieldReader:
+    """Any message id's fields read straight from a frame (MAVLink 1 or 2, char fields too),
+    CRC checked, into a `Fields`: cheaper than pymavlink's objects when only values count."""
+
+    __slots__ = ("wire", "crc_extra", "groups")
+
+    def __init__(self, cls: Any):
+        self.wire: struct.Struct = cls.unpacker
+        self.crc_extra = bytes([cls.crc_extra])
+        codes = re.findall(r"(\d*)([a-zA-Z?])", cls.unpacker.format.lstrip("<"))
+        # a char[n] field is one 'ns' value; other arrays are n values
+        self.groups = tuple((name, 0 if code == "s" else int(count or 0))
+                            for name, (count, code) in zip(cls.ordered_fieldnames, codes,
+                                                           strict=True))
+
+    def read(self, frame: bytes) -> Fields:
+        """The fields of one whole frame of this id; FrameError on a bad CRC or payload."""
+        magic = frame[0]
+        sig = SIGNATURE_LEN if magic == MAGIC_V2 and frame[2] & IFLAG_SIGNED else 0
+        body_end = len(frame) - CRC_LEN - sig
+        if _crc16(frame[1:body_end] + self.crc_extra) != frame[body_end] | frame[body_end + 1] << 8:
+            raise FrameError("invalid MAVLink CRC")
+        payload = frame[header_len(magic):body_end]
+        size = self.wire.size
+        if len(payload) < size:  # MAVLink 2 drops trailing zero bytes: put them back
+            payload = payload + bytes(size - len(payload))
+        try:
+            values = self.wire.unpack(payload[:size])
+        except struct.error as exc:
+            raise FrameError(f"payload does not unpack: {exc}") from None
+        f = Fields()
+        attrs = f.__dict__
+        i = 0
+        for name, length in self.groups:
+            if length:
+                attrs[name] = values[i:i + length]
+                i += length
+            else:
+                attrs[name] = values[i]
+                i += 1
+        return f
+
+
+def field_reader(msgid: int) -> FieldReader:
+    """The `FieldReader` of a message id of the dialect (KeyError if it has none)."""
+    return FieldReader(dialect.mavlink_map[msgid])
+
+
+# -- layouts: MAVLink 2 messages packed and unpacked with the generated tables ---------
 
 
 class Layout:

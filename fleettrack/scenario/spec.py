@@ -17,6 +17,7 @@ from fleettrack.core import models
 from fleettrack.core.fdi import FdiConfig
 from fleettrack.core.follower import FollowerConfig, FusionConfig, ring_neighbours
 from fleettrack.core.types import FaultKind
+from fleettrack.mavlink.geo import Home
 
 FAULT_TYPES: dict[str, FaultKind] = {
     "loc": FaultKind.LOC,
@@ -87,11 +88,8 @@ class FaultSpec:
         return self.start_s <= t_s + 1e-9 and t_s < self.end_s - 1e-9
 
 
-@dataclass(frozen=True, slots=True)
-class Home:
-    lat_deg: float = 47.397742
-    lon_deg: float = 8.545594
-    alt_m: float = 488.0
+DEFAULT_HOME = Home(47.397742, 8.545594, 488.0)
+"""Where a scenario without a [home] table flies (the PX4 SITL default)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -109,7 +107,7 @@ class Scenario:
     links: LinkSpec = LinkSpec()
     fusion: FusionConfig = FusionConfig()
     fdi: FdiConfig = FdiConfig()
-    home: Home = Home()
+    home: Home = DEFAULT_HOME
     faults: tuple[FaultSpec, ...] = field(default_factory=tuple)
     path: str | None = None
 

@@ -32,9 +32,10 @@ import math
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from fleettrack.core.types import FaultKind, Verdict, VerdictState
+from fleettrack.ratelog import RateLimitedLog
 from fleettrack.telemetry.mqtt import Received, TelemetryClient
 from fleettrack.telemetry.topics import (
     VERSION,
@@ -52,7 +53,9 @@ from fleettrack.telemetry.topics import (
 )
 
 if TYPE_CHECKING:
+    from fleettrack.core.follower import Follower
     from fleettrack.core.types import Estimate
+    from fleettrack.mavlink.codec import CodecCounters
     from fleettrack.scenario import Scenario
     from fleettrack.scenario.spec import FaultSpec
 
@@ -70,6 +73,37 @@ LINK_LOSS_GAIN = 0.1
 
 _TIME_EPS_S = 1e-6
 _PUMP_BATCH = 64  # payloads built per loop callback before yielding to the flight path
+
+
+class FaultHost(Protocol):
+    """What `SimTelemetry` needs of the simulator: apply a live fault command, and the
+    live faults now in force as ``key -> (label index, command, onset s)``."""
+
+    def apply_fault_command(self, cmd: FaultCommand) -> tuple[bool, str]: ...
+
+    @property
+    def live_faults(self) -> Mapping[Any, tuple[int, FaultCommand, float]]: ...
+
+
+class CodecView(Protocol):
+    @property
+    def counters(self) -> CodecCounters: ...
+
+
+class CompanionView(Protocol):
+    """What `CompanionTelemetry` reads of a companion node: public, read-only state."""
+
+    @property
+    def follower(self) -> Follower: ...
+
+    @property
+    def counters(self) -> Mapping[str, int]: ...
+
+    @property
+    def codec(self) -> CodecView: ...
+
+    @property
+    def internal_errors(self) -> int: ...
 
 
 def client_id(fleet: str, name: str) -> str:
@@ -95,7 +129,7 @@ class _Outbox:
         self._scheduled = False
         self.dropped = 0
         self.bad = 0
-        self._log = _RateLimitedLog()
+        self._log = RateLimitedLog(log)
 
     def put(self, topic: str, build: Callable[[], Mapping[str, Any]], qos: int = 0,
             retain: bool = False) -> None:
@@ -129,25 +163,6 @@ class _Outbox:
                 self._log.warning("telemetry payload for %s not sent: %s", topic, exc)
         if self._items:
             self._schedule()
-
-
-class _RateLimitedLog:
-    """Log the first occurrence, then at most once per `interval_s` with a count."""
-
-    def __init__(self, interval_s: float = 10.0) -> None:
-        self.interval_s = interval_s
-        self._last = -math.inf
-        self._suppressed = 0
-
-    def warning(self, msg: str, *args: object) -> None:
-        now = time.monotonic()
-        if now - self._last < self.interval_s:
-            self._suppressed += 1
-            return
-        extra = f" ({self._suppressed} similar suppressed)" if self._suppressed else ""
-        log.warning(msg + extra, *args)
-        self._last = now
-        self._suppressed = 0
 
 
 def _finite(value: float, bound: float = 1e300) -> float:
@@ -214,7 +229,7 @@ class SimTelemetry:
         self.client.subscribe(self.topics.cmd_fault, qos=1)
         self.outbox = _Outbox(self.client)
         self.truth_period_s = 1.0 / truth_rate_hz if truth_rate_hz > 0 else math.inf
-        self.ground: Any = None
+        self.ground: FaultHost | None = None
         self._last_truth_s = -math.inf
         self._scheduled_now: tuple[int, ...] = ()
         self._t_s = 0.0
@@ -226,10 +241,10 @@ class SimTelemetry:
         self._bad = 0
         self._stale = 0
         self._verdicts = 0
-        self._log = _RateLimitedLog()
+        self._log = RateLimitedLog(log)
 
-    def attach(self, ground: Any) -> None:
-        """The `sim.ground.Ground` whose `apply_fault_command` takes the commands."""
+    def attach(self, ground: FaultHost) -> None:
+        """The simulator (`sim.ground.Ground`) whose `apply_fault_command` takes the commands."""
         self.ground = ground
 
     async def run(self) -> None:
@@ -384,7 +399,7 @@ class CompanionTelemetry:
 
     # -- hooks the node calls (no I/O: read a few values, queue a closure) ------------
 
-    def state(self, node: Any, est: Estimate) -> None:
+    def state(self, node: CompanionView, est: Estimate) -> None:
         f = node.follower
         t = est.t_s
         if t < self._last_state_s - _TIME_EPS_S:  # the simulator restarted its run
@@ -410,16 +425,16 @@ class CompanionTelemetry:
         if f.isolated:
             fdi.append(("sensor", uav, 0))
         heard = sorted(j for j, det in f.cn.items() if not det.active)
-        link = {j: (max(0.0, t - det.last_heard_s), self._links[j].loss)
-                for j, det in f.cn.items()}
+        links = {j: (max(0.0, t - det.last_heard_s), self._links[j].loss)
+                 for j, det in f.cn.items()}
         c, cc = node.counters, node.codec.counters
         counters = {
-            "obs_rx": c["observations"],
-            "nbr_rx": c["neighbour_messages"],
-            "published": c["published"],
-            "late": c["late"],
-            "rounds_timed_out": c["rounds_timed_out"],
-            "bad_rx": cc.malformed + cc.rejected + c["rejected"] + c["foreign"],
+            "obs_rx": c.get("observations", 0),
+            "nbr_rx": c.get("neighbour_messages", 0),
+            "published": c.get("published", 0),
+            "late": c.get("late", 0),
+            "rounds_timed_out": c.get("rounds_timed_out", 0),
+            "bad_rx": cc.malformed + cc.rejected + c.get("rejected", 0) + c.get("foreign", 0),
             "internal_errors": node.internal_errors,
             "mqtt_dropped": self.client.stats.dropped + self.outbox.dropped,
         }
@@ -438,13 +453,13 @@ class CompanionTelemetry:
                 "fdi": [verdict_entry(k, s, p, since.get((k, p), t)) for k, s, p in fdi],
                 "heard": heard,
                 "link": {str(j): {"age_s": age, "loss": min(1.0, max(0.0, loss))}
-                         for j, (age, loss) in link.items()},
+                         for j, (age, loss) in links.items()},
                 "counters": counters, "sent_unix_s": sent,
             }
 
         self.outbox.put(self.state_topic, build, qos=STATE_QOS)
 
-    def event(self, node: Any, verdict: Verdict) -> None:
+    def event(self, node: CompanionView, verdict: Verdict) -> None:
         kind = _KIND_NAMES[FaultKind(verdict.kind)]
         key = (kind, int(verdict.peer))
         if verdict.state is VerdictState.DETECTED:

@@ -36,7 +36,6 @@ import logging
 import random
 import socket
 import ssl
-import time
 from collections.abc import AsyncIterator, Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -44,6 +43,7 @@ from urllib.parse import unquote, urlsplit
 
 import aiomqtt
 
+from fleettrack.ratelog import RateLimitedLog
 from fleettrack.telemetry.topics import encode, status_payload
 
 log = logging.getLogger(__name__)
@@ -171,25 +171,6 @@ class _Outgoing:
     retain: bool
 
 
-class _RateLimitedLog:
-    """Log the first occurrence, then at most once per `interval_s` with a count."""
-
-    def __init__(self, interval_s: float = 10.0) -> None:
-        self.interval_s = interval_s
-        self._last = -float("inf")
-        self._suppressed = 0
-
-    def warning(self, msg: str, *args: object) -> None:
-        now = time.monotonic()
-        if now - self._last >= self.interval_s:
-            extra = f" ({self._suppressed} similar suppressed)" if self._suppressed else ""
-            log.warning(msg + extra, *args)
-            self._last = now
-            self._suppressed = 0
-        else:
-            self._suppressed += 1
-
-
 class _MessageIterator:
     def __init__(self, client: TelemetryClient) -> None:
         self._client = client
@@ -275,8 +256,8 @@ class TelemetryClient:
         self._connects = 0
         self._connect_failures = 0
         self._last_error = ""
-        self._conn_log = _RateLimitedLog()
-        self._cb_log = _RateLimitedLog()
+        self._conn_log = RateLimitedLog(log)
+        self._cb_log = RateLimitedLog(log)
 
     # ------------------------------------------------------------------ caller API
 

@@ -1,0 +1,157 @@
+"""The layers hold: read every module's imports (and private reaches) with `ast`.
+
+- The library (`fleettrack/`) never imports the application (`tools`, `sim`, `companion`).
+- Inside the library a package imports only its own layer or lower ones (`RANK`).
+- The core stays pure: no clock, no socket, no event loop, no processes.
+- The simulator does not depend on the scoring package (`fleettrack.evaluation`).
+- No module reaches a private attribute (``obj._x``) that it does not define itself.
+"""
+
+from __future__ import annotations
+
+import ast
+import tomllib
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+APPLICATION = {"tools", "sim", "companion", "tests", "benchmarks"}
+
+RANK = {
+    "core": 0,
+    "ports": 1, "ratelog": 1, "runtime": 1, "mavlink": 1, "tlog": 2,
+    "scenario": 3,
+    "evaluation": 4, "telemetry": 4, "targets": 4, "launcher": 4,
+    "report": 5,
+    "cli": 6, "__main__": 6, "__init__": 6,
+}
+"""fleettrack.<name> may import fleettrack.<other> only when RANK[other] <= RANK[name]."""
+
+CORE_FORBIDDEN = {"asyncio", "socket", "time", "selectors", "subprocess", "threading",
+                  "multiprocessing", "signal", "datetime"}
+PUBLIC_UNDERSCORE = {"_replace", "_asdict", "_fields", "_make", "_exit", "_field_defaults"}
+PYMAVLINK_INTERNALS = {"fleettrack/mavlink/framing.py": {
+    "_header", "_payload", "_crc", "_msgbuf", "_fieldnames", "_instance_field",
+    "_instance_offset"}}
+"""framing builds and packs pymavlink's message objects as pymavlink itself does: the one
+place that knows their attributes (a pymavlink upgrade is checked by tests/test_framing.py)."""
+
+
+def _modules(*tops: str) -> Iterator[Path]:
+    for top in tops:
+        for path in sorted((ROOT / top).rglob("*.py")):
+            if "generated" not in path.parts:
+                yield path
+
+
+def _imports(tree: ast.AST) -> Iterator[tuple[int, str]]:
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                yield node.lineno, alias.name
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            yield node.lineno, node.module
+            for alias in node.names:  # `from fleettrack import cli` names a module too
+                yield node.lineno, f"{node.module}.{alias.name}"
+
+
+def _where(path: Path, line: int) -> str:
+    return f"{path.relative_to(ROOT)}:{line}"
+
+
+def _unit(path: Path) -> str:
+    """The layer a library file belongs to: its package, or its module's name."""
+    rel = path.relative_to(ROOT / "fleettrack")
+    return rel.parts[0] if len(rel.parts) > 1 else rel.stem
+
+
+def test_the_library_never_imports_the_application() -> None:
+    bad = [f"{_where(p, line)} imports {name}" for p in _modules("fleettrack")
+           for line, name in _imports(ast.parse(p.read_text()))
+           if name.split(".")[0] in APPLICATION]
+    assert bad == []
+
+
+def test_library_layers_import_only_downwards() -> None:
+    bad = []
+    for p in _modules("fleettrack"):
+        unit = _unit(p)
+        assert unit in RANK, f"{p.relative_to(ROOT)}: give `{unit}` a rank in RANK"
+        for line, name in _imports(ast.parse(p.read_text())):
+            parts = name.split(".")
+            if parts[0] != "fleettrack" or len(parts) < 2 or parts[1] not in RANK:
+                continue
+            if RANK[parts[1]] > RANK[unit]:
+                bad.append(f"{_where(p, line)}: {unit} (rank {RANK[unit]}) imports {name} "
+                           f"(rank {RANK[parts[1]]})")
+    assert bad == []
+
+
+def test_the_core_has_no_clock_socket_or_event_loop() -> None:
+    bad = []
+    for p in _modules("fleettrack/core"):
+        for line, name in _imports(ast.parse(p.read_text())):
+            top = name.split(".")[0]
+            if top in CORE_FORBIDDEN:
+                bad.append(f"{_where(p, line)} imports {name}")
+            if top == "fleettrack" and not name.startswith("fleettrack.core"):
+                bad.append(f"{_where(p, line)} imports {name} (outside the core)")
+    assert bad == []
+
+
+def test_the_simulator_and_companions_do_not_depend_on_scoring() -> None:
+    bad = [f"{_where(p, line)} imports {name}" for p in _modules("sim", "companion")
+           for line, name in _imports(ast.parse(p.read_text()))
+           if name.startswith(("fleettrack.evaluation", "tools"))]
+    assert bad == []
+
+
+def _defined_private(tree: ast.AST) -> set[str]:
+    """Private names a module defines: functions, classes, names, attributes it sets on
+    `self` or `cls`, class-level fields."""
+    out: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef | ast.ClassDef):
+            out.add(node.name)
+        elif (isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store)
+              and isinstance(node.value, ast.Name) and node.value.id in ("self", "cls")):
+            out.add(node.attr)
+        elif isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
+            out.add(node.id)
+        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            out.add(node.target.id)
+        elif isinstance(node, ast.alias):
+            out.add(node.asname or node.name.split(".")[-1])
+    return {n for n in out if n.startswith("_")}
+
+
+def _private_reaches(path: Path) -> Iterator[str]:
+    tree = ast.parse(path.read_text())
+    own = _defined_private(tree) | PYMAVLINK_INTERNALS.get(str(path.relative_to(ROOT)), set())
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Attribute):
+            continue
+        name = node.attr
+        if not name.startswith("_") or name.startswith("__") or name in PUBLIC_UNDERSCORE:
+            continue
+        if isinstance(node.value, ast.Name) and node.value.id in ("self", "cls"):
+            continue
+        if name in own:  # the module's own private (a sibling class or a helper of it)
+            continue
+        yield f"{_where(path, node.lineno)}: {ast.unparse(node)}"
+
+
+@pytest.mark.parametrize("top", ["fleettrack", "tools", "sim", "companion"])
+def test_no_private_attribute_is_reached_from_outside(top: str) -> None:
+    assert [hit for p in _modules(top) for hit in _private_reaches(p)] == []
+
+
+def test_the_package_installs_every_library_package_and_no_generic_name() -> None:
+    cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    packages = set(cfg["packages"])
+    library = {".".join(p.parent.relative_to(ROOT).parts)
+               for p in (ROOT / "fleettrack").rglob("__init__.py")}
+    assert library <= packages, f"add to [tool.setuptools] packages: {library - packages}"
+    assert not packages & {"tools", "sim", "companion", "tests", "benchmarks"}
