@@ -49,7 +49,7 @@ RUN groupadd --system --gid 10001 fleet \
        --shell /usr/sbin/nologin fleet
 RUN --mount=type=bind,from=builder,source=/wheels,target=/wheels \
     pip install --no-index --find-links=/wheels fleettrack \
-    && python -c "import fleettrack, companion, sim, tools, numpy, scipy, pymavlink, uvloop"
+    && python -c "import fleettrack, companion, sim, fleettrack_tools, numpy, scipy, pymavlink, uvloop"
 WORKDIR /app
 COPY scenarios ./scenarios
 COPY docker/entrypoint.sh /usr/local/bin/fleettrack-entrypoint

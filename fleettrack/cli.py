@@ -1,8 +1,10 @@
 """The `fleettrack` command: one entry point, one subcommand per tool.
 
-Each tool lives in its own module under `tools/` and exposes
-`add_arguments(parser)` and `run(args) -> int`; modules are imported lazily
-so that `fleettrack --help` stays fast.
+The library names no command module: an installed distribution registers a table
+of commands under the ``fleettrack.commands`` entry-point group, ``{name: (module,
+one-line help)}`` (the repository's `tools/`, installed as `fleettrack_tools`, is
+one). Each command module exposes `add_arguments(parser)` and `run(args) -> int`,
+and only the chosen one is imported, so that `fleettrack --help` stays fast.
 """
 
 from __future__ import annotations
@@ -11,22 +13,20 @@ import argparse
 import importlib
 import logging
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from importlib.metadata import entry_points
 
-# subcommand -> (module, one-line help)
-COMMANDS: dict[str, tuple[str, str]] = {
-    "montecarlo": ("tools.montecarlo", "evaluate a scenario offline over N seeded runs"),
-    "up": ("tools.up", "start the nine-process fleet on loopback and score the run"),
-    "score": ("tools.score", "score a run from its tlog alone"),
-    "tlog": ("tools.tlog_info", "inspect a tlog capture (fleettrack tlog info FILE)"),
-    "replay": ("tools.replay", "play a tlog capture over UDP at its recorded timing"),
-    "rerun": ("tools.rerun", "feed a recorded run back through the core and diff"),
-    "report": ("tools.report", "render the paper's figures from a run"),
-    "inject": ("tools.inject", "send a live fault command to a running fleet"),
-    "watch": ("tools.watch", "live terminal dashboard of a running fleet"),
-    "keygen": ("tools.keygen", "write a new MAVLink 2 signing key file for a fleet"),
-    "demo": ("tools.demo", "the main job: run paper.toml and print the summary"),
-}
+COMMAND_GROUP = "fleettrack.commands"
+
+
+def commands() -> dict[str, tuple[str, str]]:
+    """Every registered subcommand: name -> (module to import, one-line help)."""
+    out: dict[str, tuple[str, str]] = {}
+    for ep in sorted(entry_points(group=COMMAND_GROUP), key=lambda e: e.name):
+        table: Mapping[str, tuple[str, str]] = ep.load()
+        for name, entry in table.items():
+            out.setdefault(name, entry)
+    return out
 
 
 def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
@@ -39,7 +39,11 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     chosen = next((a for a in argv if not a.startswith("-")), None)
-    for name, (module_name, help_text) in COMMANDS.items():
+    table = commands()
+    if not table:
+        parser.epilog = (f"no subcommands are installed (entry-point group {COMMAND_GROUP!r}): "
+                         "install the project, e.g. `pip install -e .` in its checkout")
+    for name, (module_name, help_text) in table.items():
         cmd = sub.add_parser(name, help=help_text, description=help_text)
         if name != chosen:
             continue

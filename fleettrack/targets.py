@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fleettrack.mavlink import framing
 from fleettrack.mavlink.geo import Home
 from fleettrack.scenario import Scenario
 from fleettrack.tlog.reader import is_zero_fix, iter_tlog
@@ -77,7 +78,7 @@ def read_fixes(path: str | Path, sysid: int | None = None,
     zeros: Counter[tuple[int, int]] = Counter()
     for rec in iter_tlog(p):
         m = rec.msg
-        if m is None or rec.msgid != 33:  # GLOBAL_POSITION_INT
+        if m is None or rec.msgid != framing.MSG_GLOBAL_POSITION_INT:
             continue
         key = (rec.sysid, rec.compid)
         if sysid is not None and key[0] != sysid:

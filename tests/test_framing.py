@@ -125,3 +125,87 @@ def test_codec_uses_the_fast_path_and_still_reads_strings_and_v1():
     assert msgs[0].x == [1.0, 2.0, 3.0, 4.0] and msgs[0].get_seq() == 0
     assert msgs[1].text == "hello" and msgs[1].get_seq() == 1
     assert msgs[2].get_srcSystem() == 7
+
+
+# --------------------------------------------------------------------------- captures
+
+
+def _capture(rng: random.Random, n: int = 300) -> tuple[bytes, list[object]]:
+    """A recorder-style tlog (timestamp + frame, record after record) of random messages,
+    MAVLink 2 signed and unsigned, and the messages in it."""
+    v2 = dialect.MAVLink(_NullFile(), srcSystem=3, srcComponent=191)
+    v2s = dialect.MAVLink(_NullFile(), srcSystem=4, srcComponent=1)
+    v2s.signing.secret_key = bytes(range(32))
+    v2s.signing.sign_outgoing = True
+    v2s.signing.timestamp = 1
+    classes = [dialect.mavlink_map[i] for i in (
+        framing.MSG_FLEET_ESTIMATE, framing.MSG_FLEET_VERDICT, framing.MSG_FLEET_TRUTH,
+        framing.MSG_STATUSTEXT, framing.MSG_FOLLOW_TARGET, framing.MSG_HEARTBEAT)]
+    out = bytearray()
+    msgs = []
+    for k in range(n):
+        cls = rng.choice(classes)
+        mav = v2s if k % 5 == 0 else v2
+        if cls.id == framing.MSG_STATUSTEXT:
+            msg = dialect.MAVLink_statustext_message(6, f"chunk {k}".encode(), 4242, k % 200)
+        else:
+            msg = random_message(cls, rng, zeros=k % 3 == 0)
+        raw = msg.pack(mav)
+        out += struct.pack(">Q", 1_000_000 + k) + raw
+        msgs.append(msg)
+    return bytes(out), msgs
+
+
+def test_scan_tlog_cuts_records_like_pymavlink() -> None:
+    data, msgs = _capture(random.Random(7))
+    scan = framing.scan_tlog(data)
+    assert scan.tail_bytes == 0
+    assert [r[2] for r in scan.records] == [m.get_msgId() for m in msgs]
+    assert [(r[3], r[4]) for r in scan.records] == [
+        (m.get_srcSystem(), m.get_srcComponent()) for m in msgs]
+    for (start, end, *_), m in zip(scan.records, msgs, strict=True):
+        assert data[start:end] == bytes(m.get_msgbuf())
+    cut = framing.scan_tlog(data[:-5])
+    assert len(cut.records) == len(msgs) - 1 and cut.tail_bytes > 5
+    with pytest.raises(framing.FrameError, match="not clean"):
+        framing.scan_tlog(data[:20] + b"\x00" * 30 + data[20:])
+
+
+def test_field_reader_reads_what_pymavlink_decodes() -> None:
+    data, msgs = _capture(random.Random(8))
+    for (start, end, mid, *_), m in zip(framing.scan_tlog(data).records, msgs, strict=True):
+        fields = framing.field_reader(mid).read(data[start:end])
+        for name in m.fieldnames:
+            want, got = getattr(m, name), getattr(fields, name)
+            if isinstance(want, str):  # pymavlink decodes char[] fields; the reader keeps bytes
+                got = got.split(b"\0", 1)[0].decode("ascii", "replace")
+            if isinstance(want, list):
+                want = tuple(want)
+            if isinstance(want, float) and want != want:
+                assert got != got
+            else:
+                assert got == want, (m.get_type(), name)
+        bad = bytearray(data[start:end])
+        signed = bad[0] == framing.MAGIC_V2 and bad[2] & framing.IFLAG_SIGNED
+        bad[-1 - (framing.SIGNATURE_LEN if signed else 0)] ^= 0xFF  # the CRC's high byte
+        with pytest.raises(framing.FrameError, match="CRC"):
+            framing.field_reader(mid).read(bytes(bad))
+
+
+def test_runlog_fast_walk_agrees_with_the_robust_reader(tmp_path) -> None:
+    from fleettrack.evaluation import runlog
+
+    data, _ = _capture(random.Random(9), 400)
+    path = tmp_path / "run.tlog"
+    path.write_bytes(data)
+    fast, fc = runlog._fast_messages(path)
+    slow, sc = runlog._robust_messages(path)
+    assert (fc.records, fc.decoded, fc.bad_crc) == (sc.records, len(slow), sc.bad_crc)
+    assert len(fast) > 250
+    assert [(m, s, c) for m, s, c, _ in fast] == [(m, s, c) for m, s, c, _ in slow]
+    for (*_, f), (*_, m) in zip(fast, slow, strict=True):
+        for name in m.fieldnames:
+            want = getattr(m, name)
+            if isinstance(want, list | float) and want == want:
+                assert tuple(getattr(f, name)) == tuple(want) if isinstance(want, list) \
+                    else getattr(f, name) == want

@@ -148,10 +148,45 @@ def test_no_private_attribute_is_reached_from_outside(top: str) -> None:
     assert [hit for p in _modules(top) for hit in _private_reaches(p)] == []
 
 
-def test_the_package_installs_every_library_package_and_no_generic_name() -> None:
+def test_the_package_installs_every_library_package_and_no_tools_package() -> None:
     cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     packages = set(cfg["packages"])
     library = {".".join(p.parent.relative_to(ROOT).parts)
                for p in (ROOT / "fleettrack").rglob("__init__.py")}
     assert library <= packages, f"add to [tool.setuptools] packages: {library - packages}"
-    assert not packages & {"tools", "sim", "companion", "tests", "benchmarks"}
+    # sim and companion keep their names: `python -m sim` / `python -m companion` run them.
+    assert not packages & {"tools", "tests", "benchmarks"}
+    assert cfg["package-dir"] == {"fleettrack_tools": "tools"}
+
+
+FRAMING_OWNERS = ("fleettrack/mavlink/",)
+NOT_YET_ON_FRAMING = {"fleettrack/tlog/reader.py"}
+"""Files still to move onto fleettrack.mavlink.framing (the tlog reader: under way)."""
+
+
+def _wire_literals(path: Path) -> Iterator[str]:
+    """Start markers (0xFD, 0xFE) and message ids compared or listed as numbers."""
+    from fleettrack.mavlink import framing
+
+    ids = {v for k, v in vars(framing).items() if k.startswith("MSG_")}
+    text = path.read_text()
+    tree = ast.parse(text)
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Constant) and type(node.value) is int:
+            seg = ast.get_source_segment(text, node) or ""
+            if seg.lower() in ("0xfd", "0xfe") or (node.value >= 42000 and node.value in ids):
+                yield f"{_where(path, node.lineno)}: {seg}"
+        if isinstance(node, ast.Compare):
+            names = [ast.unparse(x) for x in (node.left, *node.comparators)]
+            numbers = [x for x in (node.left, *node.comparators)
+                       if isinstance(x, ast.Constant) and type(x.value) is int]
+            if numbers and any(n.split(".")[-1] in ("mid", "msgid", "msg_id") for n in names):
+                yield f"{_where(path, node.lineno)}: {ast.unparse(node)}"
+
+
+def test_no_byte_offset_or_message_id_outside_the_mavlink_package() -> None:
+    hits = [hit for p in _modules("fleettrack", "tools", "sim", "companion")
+            if not str(p.relative_to(ROOT)).startswith(FRAMING_OWNERS)
+            and str(p.relative_to(ROOT)) not in NOT_YET_ON_FRAMING
+            for hit in _wire_literals(p)]
+    assert hits == []

@@ -1,0 +1,25 @@
+"""The `fleettrack` subcommands (installed as `fleettrack_tools`; see `fleettrack.cli`).
+
+`COMMANDS` is what this package registers under the ``fleettrack.commands``
+entry-point group: subcommand -> (module, one-line help), in the order `--help`
+lists them. Modules are named relative to this package, so that it works under
+its installed name and as `tools` in the checkout alike.
+"""
+
+_COMMANDS = {
+    "montecarlo": ("montecarlo", "evaluate a scenario offline over N seeded runs"),
+    "up": ("up", "start the nine-process fleet on loopback and score the run"),
+    "score": ("score", "score a run from its tlog alone"),
+    "tlog": ("tlog_info", "inspect a tlog capture (fleettrack tlog info FILE)"),
+    "replay": ("replay", "play a tlog capture over UDP at its recorded timing"),
+    "rerun": ("rerun", "feed a recorded run back through the core and diff"),
+    "report": ("report", "render the paper's figures from a run"),
+    "inject": ("inject", "send a live fault command to a running fleet"),
+    "watch": ("watch", "live terminal dashboard of a running fleet"),
+    "keygen": ("keygen", "write a new MAVLink 2 signing key file for a fleet"),
+    "demo": ("demo", "the main job: run paper.toml and print the summary"),
+}
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    name: (f"{__name__}.{module}", help_text) for name, (module, help_text) in _COMMANDS.items()
+}

@@ -16,7 +16,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from fleettrack.cli import main
-    from tools import console
+    from . import console
 
     scenario = ROOT / "scenarios" / "paper.toml"
     console.note("demo: eight companions and the ground/target simulator fly paper.toml "

@@ -17,7 +17,7 @@ def run(args: argparse.Namespace) -> int:
 
     from fleettrack.evaluation.runlog import RunLogError
     from fleettrack.report import make_report
-    from tools import console
+    from . import console
 
     p = Path(args.run)
     tlog = p / "run.tlog" if p.is_dir() else p

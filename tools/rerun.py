@@ -36,12 +36,6 @@ import numpy as np
 
 from fleettrack.evaluation.runlog import RunLogError, run_header, scenario_from_header
 
-DIALECT = "fleettrack.mavlink.generated.fleettrack"
-MSG_STATUSTEXT = 253
-MSG_LOCAL_POSITION_NED = 32
-MSG_FOLLOW_TARGET = 144
-MSG_FLEET_ESTIMATE = 42100
-MSG_FLEET_DROP = 42104
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -76,7 +70,7 @@ class Recording:
 
 def read_recording(path: str | Path, scenario: Any = None) -> Recording:
     from fleettrack.mavlink import codec as mc
-    from fleettrack.mavlink import ids
+    from fleettrack.mavlink import framing, ids
     from fleettrack.tlog.reader import iter_tlog
 
     chunks: dict[int, bytes] = {}
@@ -84,27 +78,27 @@ def read_recording(path: str | Path, scenario: Any = None) -> Recording:
     observations: dict[tuple[int, int], Any] = {}
     estimates: dict[tuple[int, int, int], Any] = {}
     dropped: set[tuple[int, int, int, int]] = set()
-    for rec in iter_tlog(path, dialect=DIALECT):
+    for rec in iter_tlog(path, dialect=framing.DIALECT_MODULE):
         m = rec.msg
         if m is None:
             continue
         mid, src, comp = rec.msgid, rec.sysid, rec.compid
-        if mid == MSG_FLEET_ESTIMATE:
+        if mid == framing.MSG_FLEET_ESTIMATE:
             if comp == ids.COMPANION_COMPONENT and m.uav_id == src:
                 try:
                     est = mc.estimate_from_msg(m)
                 except ValueError:
                     continue
                 estimates[(src, int(m.time_usec), int(m.stage))] = est
-        elif mid == MSG_FLEET_DROP:
+        elif mid == framing.MSG_FLEET_DROP:
             dropped.add((int(m.src), int(m.dst), int(m.time_usec), int(getattr(m, "stage", 0))))
-        elif mid == MSG_LOCAL_POSITION_NED:
+        elif mid == framing.MSG_LOCAL_POSITION_NED:
             if comp == ids.AUTOPILOT_COMPONENT and 1 <= src <= ids.MAX_UAV:
                 ticks.setdefault(src, []).append(int(m.time_boot_ms))
-        elif mid == MSG_FOLLOW_TARGET:
+        elif mid == framing.MSG_FOLLOW_TARGET:
             if comp == ids.SENSOR_COMPONENT and 1 <= src <= ids.MAX_UAV:
                 observations[(src, int(m.timestamp))] = m
-        elif (mid == MSG_STATUSTEXT and src == ids.GROUND_SYSTEM
+        elif (mid == framing.MSG_STATUSTEXT and src == ids.GROUND_SYSTEM
               and getattr(m, "id", 0) == ids.RUN_INFO_STATUSTEXT_ID):
             text = m.text if isinstance(m.text, bytes) else str(m.text).encode()
             chunks[m.chunk_seq] = text.rstrip(b"\0")
@@ -193,10 +187,9 @@ def rerun_follower(rec: Recording, uav: int, tolerance: float, strict: bool = Fa
     from fleettrack.core.follower import Follower, ring_neighbours
     from fleettrack.core.types import FINAL_STAGE
     from fleettrack.mavlink import codec as mc
-    from fleettrack.mavlink.geo import Home
 
     sc = rec.scenario
-    home = Home(sc.home.lat_deg, sc.home.lon_deg, sc.home.alt_m)
+    home = sc.home
     x0, P0 = sc.prior()
     f = Follower(sc.follower_config(uav), x0, P0, 0.0)
     neighbours = ring_neighbours(uav, sc.n_uavs)
@@ -345,7 +338,7 @@ def _g(v: float | None) -> str:
 def print_result(result: RerunResult) -> None:
     from rich.table import Table
 
-    from tools import console
+    from . import console
 
     table = Table(title=f"rerun of {result.path}: {result.steps} steps, tolerance "
                   f"{result.tolerance:g}")
@@ -373,7 +366,7 @@ def print_result(result: RerunResult) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from fleettrack.scenario import ScenarioError, load_scenario
-    from tools import console
+    from . import console
 
     p = Path(args.tlog)
     path = p / "run.tlog" if p.is_dir() else p

@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     from fleettrack.launcher import Fleet, FleetSpec, free_base_port
     from fleettrack.ports import parse_udp
     from fleettrack.scenario import ScenarioError, load_scenario
-    from tools import console
+    from . import console
 
     try:
         scenario = load_scenario(args.scenario)
