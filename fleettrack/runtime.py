@@ -214,7 +214,8 @@ async def resolve_udp(host: str, port: int, attempts: int | None = None) -> tupl
     while True:
         try:
             info = await loop.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
-            return info[0][4][:2]
+            addr = info[0][4]
+            return str(addr[0]), int(addr[1])
         except OSError:
             attempt += 1
             if attempts is not None and attempt >= attempts:

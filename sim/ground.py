@@ -41,12 +41,12 @@ from fleettrack.core.autopilot import SimulatedAutopilot
 from fleettrack.core.follower import ring_neighbours
 from fleettrack.core.link import LinkEmulator, LiveFaults, decide_observation, step_index
 from fleettrack.core.types import FINAL_STAGE, FaultKind, Setpoint
-from fleettrack.scenario.world import World
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.mavlink.geo import Home
 from fleettrack.runtime import resolve_udp, run_until_stopped, scheduling, udp_socket
 from fleettrack.scenario import Scenario
+from fleettrack.scenario.world import World
 from fleettrack.tlog.writer import TlogWriter
 from sim.config import SimConfig
 from sim.pacing import CATCH_UP_S, Pacer

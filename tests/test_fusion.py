@@ -6,8 +6,6 @@ import math
 
 import numpy as np
 import pytest
-
-from fleettrack.mavlink.codec import _CONTRIBUTION_SETTERS, _trusted  # the codec's own
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.linalg import sqrtm
@@ -16,6 +14,7 @@ from fleettrack.core import fusion, models
 from fleettrack.core.follower import ring_neighbours
 from fleettrack.core.kalman import TrackFilter
 from fleettrack.core.types import FINAL_STAGE, Contribution, Estimate
+from fleettrack.mavlink.codec import _CONTRIBUTION_SETTERS, _trusted  # the codec's own
 from tests.conftest import make_scene, observe
 
 

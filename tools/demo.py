@@ -16,6 +16,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from fleettrack.cli import main
+
     from . import console
 
     scenario = ROOT / "scenarios" / "paper.toml"

@@ -22,6 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from fleettrack.evaluation.montecarlo import evaluate
     from fleettrack.scenario import ScenarioError, load_scenario
+
     from . import console
 
     if args.runs < 1:

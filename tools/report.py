@@ -17,6 +17,7 @@ def run(args: argparse.Namespace) -> int:
 
     from fleettrack.evaluation.runlog import RunLogError
     from fleettrack.report import make_report
+
     from . import console
 
     p = Path(args.run)

@@ -37,7 +37,6 @@ import numpy as np
 from fleettrack.evaluation.runlog import RunLogError, run_header, scenario_from_header
 
 
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("tlog", metavar="RUN.tlog", help="the run's tlog (or its run directory)")
     parser.add_argument("--json", metavar="PATH", help="write the per-follower figures as JSON")
@@ -366,6 +365,7 @@ def print_result(result: RerunResult) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from fleettrack.scenario import ScenarioError, load_scenario
+
     from . import console
 
     p = Path(args.tlog)

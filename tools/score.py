@@ -22,6 +22,7 @@ def resolve_tlog(path: str) -> Path:
 def run(args: argparse.Namespace) -> int:
     from fleettrack.evaluation.runlog import RunLogError, load_run, score_run
     from fleettrack.scenario import ScenarioError, load_scenario
+
     from . import console
 
     path = resolve_tlog(args.tlog)

@@ -66,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
     from fleettrack.launcher import Fleet, FleetSpec, free_base_port
     from fleettrack.ports import parse_udp
     from fleettrack.scenario import ScenarioError, load_scenario
+
     from . import console
 
     try:

@@ -202,12 +202,14 @@ class Follower:
             # Local contribution: v = J_prior/N x_prior + H'R^-1 z, V = J_prior/N + H'R^-1 H,
             # i.e. 1/N times the information of an update with R/N: use filterpy's update.
             if use:
+                assert z is not None and R is not None  # `use`: there is an observation
                 self.filter.update(z, R / cfg.n)
             rnd.packed = fusion.pack_information(
                 *fusion.to_information(self.filter.x, cfg.n * self.filter.P))
             message: Message = Contribution(cfg.uav, t_s, 0, self.filter.x.shape[0], rnd.packed)
         else:
             if use:
+                assert z is not None and R is not None
                 self.filter.update(z, R)
             message = Estimate(cfg.uav, t_s, 0, self.filter.x.copy(), self.filter.P.copy())
             rnd.own = message  # what CI fuses with the neighbours' estimates
@@ -223,7 +225,7 @@ class Follower:
             return
         self.counters.messages_in += 1
         self.cn[j].heard(estimate.t_s)
-        if estimate.is_final:
+        if isinstance(estimate, Estimate) and estimate.is_final:  # (a Contribution never is)
             prev = self.neighbour_finals.get(j)
             if prev is None or estimate.t_s > prev.t_s:
                 self.neighbour_finals[j] = estimate
@@ -342,7 +344,7 @@ class Follower:
         for j, test in self.pair_tests.items():
             d2 = None
             prev = self.neighbour_finals.get(j)
-            if z is not None and prev is not None:
+            if z is not None and R is not None and prev is not None:
                 age = t_s - prev.t_s
                 if TIME_EPS_S < age <= cfg.fdi.cn_timeout_s + TIME_EPS_S:
                     d2 = innovation_d2(cfg.model, prev.x, prev.P, age, z, R)

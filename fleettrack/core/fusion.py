@@ -13,6 +13,7 @@ consistent for any (unknown) cross-correlation; more conservative.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import cast
 
 import numpy as np
 
@@ -34,13 +35,13 @@ def symmetrize(P: FloatArray) -> FloatArray:
 
 def to_information(x: FloatArray, P: FloatArray) -> tuple[FloatArray, FloatArray]:
     """(x, P) -> (v, V) with V = P^-1, v = V x."""
-    V = symmetrize(np.linalg.inv(P))
+    V = symmetrize(cast(FloatArray, np.linalg.inv(P)))
     return V @ x, V
 
 
 def from_information(v: FloatArray, V: FloatArray) -> tuple[FloatArray, FloatArray]:
     """(v, V) -> (x, P) with P = V^-1, x = P v."""
-    P = symmetrize(np.linalg.inv(V))
+    P = symmetrize(cast(FloatArray, np.linalg.inv(V)))
     return P @ v, P
 
 

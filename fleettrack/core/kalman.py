@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import cast
 
 import numpy as np
 
@@ -41,11 +42,11 @@ class TrackFilter:
 
     @property
     def x(self) -> FloatArray:
-        return self.kf.x
+        return cast(FloatArray, self.kf.x)
 
     @property
     def P(self) -> FloatArray:
-        return self.kf.P
+        return cast(FloatArray, self.kf.P)
 
     def set_state(self, x: FloatArray, P: FloatArray) -> None:
         self.kf.x = np.array(x, dtype=float)
@@ -72,7 +73,7 @@ class TrackFilter:
 def inv_2x2(S: FloatArray) -> FloatArray:
     """The inverse of a 2x2 matrix in closed form (numpy's inv costs 4x more on it)."""
     if S.shape != (2, 2):
-        return np.linalg.inv(S)
+        return cast(FloatArray, np.linalg.inv(S))
     (a, b), (c, d) = S.tolist()
     det = a * d - b * c
     if det == 0.0 or not math.isfinite(det):
@@ -120,4 +121,4 @@ def innovation_d2(model: models.MotionModel, x: FloatArray, P: FloatArray, dt: f
     Fp, Qp, up = _position_prediction(model, dt)
     r0, r1 = (z - (Fp @ x + up)).tolist()
     (a, b), (c, d) = (Fp @ P @ Fp.T + Qp + R).tolist()
-    return (d * r0 * r0 - (b + c) * r0 * r1 + a * r1 * r1) / (a * d - b * c)
+    return float((d * r0 * r0 - (b + c) * r0 * r1 + a * r1 * r1) / (a * d - b * c))

@@ -10,8 +10,9 @@ Time is an argument: every matrix is a function of the step `dt`.
 
 from __future__ import annotations
 
+from collections.abc import Hashable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, cast
 
 import numpy as np
 
@@ -20,7 +21,7 @@ from fleettrack.core.types import FloatArray
 AXES = 2
 
 
-class MotionModel(Protocol):
+class MotionModel(Hashable, Protocol):
     """What a filter needs from a motion model."""
 
     @property
@@ -37,7 +38,7 @@ class MotionModel(Protocol):
 
 def full_matrix(block: FloatArray) -> FloatArray:
     """Per-axis block -> full matrix in derivative-major order (kron with I2)."""
-    return np.kron(block, np.eye(AXES))
+    return cast(FloatArray, np.kron(block, np.eye(AXES)))
 
 
 def full_vector(per_axis: FloatArray) -> FloatArray:

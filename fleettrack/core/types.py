@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
+IndexArray = NDArray[np.intp]
 
 FINAL_STAGE = 255
 """`Estimate.stage` of a step's published (final) estimate; 0..254 are consensus rounds."""
@@ -97,18 +98,19 @@ class Estimate:
 
 
 @functools.cache
-def upper_triangle(n: int) -> tuple[FloatArray, FloatArray]:
+def upper_triangle(n: int) -> tuple[IndexArray, IndexArray]:
     """Row and column indexes of an n x n matrix's upper triangle, row by row:
     (0,0) (0,1) ... (0,n-1) (1,1) ... (n-1,n-1), the order FLEET_ESTIMATE carries."""
     rows, cols = np.triu_indices(n)
-    return rows, cols
+    return rows.astype(np.intp, copy=False), cols.astype(np.intp, copy=False)
 
 
 @functools.cache
-def symmetric_index(n: int) -> FloatArray:
+def symmetric_index(n: int) -> IndexArray:
     """For each entry of a symmetric n x n matrix, its place in the upper triangle."""
     place = {(int(i), int(j)): k for k, (i, j) in enumerate(zip(*upper_triangle(n), strict=True))}
-    return np.array([[place[min(i, j), max(i, j)] for j in range(n)] for i in range(n)])
+    return np.array([[place[min(i, j), max(i, j)] for j in range(n)] for i in range(n)],
+                    dtype=np.intp)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -156,7 +158,8 @@ class Contribution:
     @property
     def P(self) -> FloatArray:  # noqa: N802 - the Estimate's name
         """The information matrix Y, symmetric."""
-        return np.array(self.values[self.dim:])[symmetric_index(self.dim)]
+        Y: FloatArray = np.array(self.values[self.dim:])[symmetric_index(self.dim)]
+        return Y
 
 
 @dataclass(frozen=True, slots=True)

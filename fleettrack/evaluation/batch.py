@@ -22,8 +22,8 @@ from fleettrack.core.fdi import TIME_EPS_S
 from fleettrack.core.follower import ring_neighbours
 from fleettrack.core.fusion import CONSENSUS_RATE
 from fleettrack.evaluation import algebra as al
-from fleettrack.scenario.world import World
 from fleettrack.scenario import Scenario
+from fleettrack.scenario.world import World
 
 
 @dataclass(frozen=True)

@@ -11,8 +11,8 @@ import numpy as np
 from fleettrack.core.types import FaultKind
 from fleettrack.evaluation import metrics
 from fleettrack.evaluation.batch import BatchResult, run_batch
-from fleettrack.scenario.world import World, generate
 from fleettrack.scenario import Scenario
+from fleettrack.scenario.world import World, generate
 
 
 def onsets_of(result: BatchResult, world: World) -> metrics.Onsets:

@@ -23,11 +23,11 @@ from fleettrack.core.follower import ring_neighbours
 from fleettrack.core.types import FINAL_STAGE, FaultKind, VerdictState
 from fleettrack.evaluation import metrics
 from fleettrack.evaluation.batch import centralized_err2
-from fleettrack.scenario.world import FaultLabel
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import framing, ids
 from fleettrack.mavlink.geo import Home
 from fleettrack.scenario import Scenario, parse_scenario
+from fleettrack.scenario.world import FaultLabel
 from fleettrack.tlog.reader import TlogCounters, iter_tlog
 
 DIALECT = framing.DIALECT_MODULE
@@ -225,9 +225,9 @@ def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
     n_state = 2 * sc.model().order
     t_s = sc.dt_s * np.arange(1, K + 1)
     T = np.full((K, 4), np.nan)
-    for k, x in truth.items():
+    for k, x4 in truth.items():
         if 0 <= k < K:
-            T[k] = x
+            T[k] = x4
     Z = np.full((K, N, 2), np.nan)
     for k, u, lat, lon in obs:
         if 0 <= k < K and 1 <= u <= N:

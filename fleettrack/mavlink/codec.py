@@ -50,7 +50,7 @@ import math
 import struct
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields
-from typing import Any, TypeVar
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
@@ -612,7 +612,7 @@ class Codec:
         return out, i, in_bad_run
 
     def _admit(
-        self, msg: Decoded, msgid: int, src_system: int, frame: bytes, signed: bool,
+        self, msg: Any, msgid: int, src_system: int, frame: bytes, signed: bool,
         now_s: float | None,
     ) -> str | None:
         """None if `msg` passes signing, sender and value checks, else the counter to bump."""
@@ -828,10 +828,20 @@ class EstimateFrame:
                 f"stage={self.stage}, dim={self.dim}, flags={self.flags})")
 
 
-Decoded = Message | EstimateFrame
-"""What `Codec.decode` and `Codec.feed` return: pymavlink's message object, or, for a
-FLEET_ESTIMATE when the codec was made with `light_estimates`, an `EstimateFrame`.
-Both answer the `MAVLink_message` methods (`get_type()`, `get_srcSystem()`, ...)."""
+class Decoded(Protocol):
+    """What `Codec.decode` and `Codec.feed` return: pymavlink's message object, or, for a
+    FLEET_ESTIMATE when the codec was made with `light_estimates`, an `EstimateFrame`.
+    Both answer these `MAVLink_message` methods and carry the message's fields under
+    their MAVLink names (typed by the dialect, not here: hence `__getattr__`)."""
+
+    def get_type(self) -> str: ...
+    def get_msgId(self) -> int: ...  # noqa: N802 - pymavlink's names
+    def get_srcSystem(self) -> int: ...  # noqa: N802
+    def get_srcComponent(self) -> int: ...  # noqa: N802
+    def get_seq(self) -> int: ...
+    def get_signed(self) -> bool: ...
+    def get_msgbuf(self) -> bytes | bytearray: ...
+    def __getattr__(self, name: str) -> Any: ...
 
 
 def _light_estimate(frame: bytes, signed: bool) -> EstimateFrame:

@@ -29,7 +29,7 @@ import hashlib
 import operator
 import re
 import struct
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from fleettrack.mavlink.generated import fleettrack as dialect
@@ -241,7 +241,8 @@ class Layout:
         proto._instance_offset = cls.instance_offset
         self.base = {k: v for k, v in proto.__dict__.items()
                      if k not in ("_header", "_msgbuf", "_payload", "_crc")}
-        self.build = self._first_build  # written out on first use: ~1 ms a message id
+        self.build: Callable[[tuple[Any, ...], bytes, bool], Any] = self._first_build
+        # (written out on first use: ~1 ms a message id)
 
     def _first_build(self, items: tuple[Any, ...], frame: bytes, signed: bool) -> Any:
         self.build = self._builder()
@@ -305,7 +306,7 @@ def build(items, frame, signed):
 
     def payload(self, msg: Any) -> bytes:
         """The full (untruncated) payload of `msg`; struct.error/TypeError if a field misfits."""
-        items = self.get_wire(msg)
+        items: Sequence[Any] = self.get_wire(msg)
         if self.flatten is not None:
             flat: list[Any] = []
             for value, n in zip(items, self.flatten, strict=True):

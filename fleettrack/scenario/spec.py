@@ -11,11 +11,11 @@ import math
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from fleettrack.core import models
 from fleettrack.core.fdi import FdiConfig
-from fleettrack.core.follower import FollowerConfig, FusionConfig, ring_neighbours
+from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRule, ring_neighbours
 from fleettrack.core.types import FaultKind
 from fleettrack.mavlink.geo import Home
 
@@ -342,7 +342,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         from_tlog=target.string("from_tlog", None),
         tlog_sysid=target.integer("tlog_sysid", 0, lo=0, hi=255) or None,
     )
-    rule = fus.choice("rule", "icf", ("icf", "ci", "local"))
+    rule = cast(FusionRule, fus.choice("rule", "icf", ("icf", "ci", "local")))
     window = fdi.integer("window", 10, lo=1, hi=1000)
     min_samples = fdi.integer("min_samples", min(5, window), lo=1, hi=1000)
     if min_samples > window:

@@ -79,7 +79,7 @@ def generate(scenario: Scenario, runs: int, seed: int, first_run: int = 0,
     model = scenario.model()
     K, N, dt = scenario.steps, scenario.n_uavs, scenario.dt_s
     stages = scenario.fusion.rounds + 1
-    t = dt * np.arange(1, K + 1)
+    t: FloatArray = dt * np.arange(1, K + 1, dtype=np.float64)
     order = model.order
     F1, Q1, u1 = model.F1(dt), model.Q1(dt), model.u1(dt)
     x0, P0 = scenario.prior()

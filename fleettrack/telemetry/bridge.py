@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import functools
 import logging
 import math
 import time
@@ -476,7 +477,7 @@ class CompanionTelemetry:
         for name in names:
             seq = self._event_seq
             self._event_seq += 1
-            self.outbox.put(self.event_topic, lambda seq=seq, name=name: event_payload(
-                uav=self.uav, seq=seq, t_s=verdict.t_s, event=name, kind=kind,
+            self.outbox.put(self.event_topic, functools.partial(
+                event_payload, uav=self.uav, seq=seq, t_s=verdict.t_s, event=name, kind=kind,
                 subject=int(verdict.subject), peer=int(verdict.peer), statistic=stat,
                 sent_unix_s=sent), qos=EVENT_QOS)
