@@ -148,7 +148,6 @@ def test_ids_conventions() -> None:
     assert ids.autopilot(1) == ids.Endpoint(1, 1)
     assert ids.Endpoint(100, 1) == ids.TARGET and ids.Endpoint(250, 190) == ids.GROUND
     assert ids.fleet_systems(8) == frozenset({1, 2, 3, 4, 5, 6, 7, 8, 100, 250})
-    assert ids.uav_of_system(5) == 5 and ids.uav_of_system(100) is None
     for bad in (0, 100, 250):
         with pytest.raises(ValueError):
             ids.uav_system(bad)

@@ -392,10 +392,10 @@ def test_writer_rejects_what_is_not_one_packet(tmp_path: Path) -> None:
         with pytest.raises(ValueError, match="t_us"):
             w.write(-1, raw)
         attitude = sample_messages()[1]
-        with pytest.raises(ValueError, match="no packed bytes"):
-            w.write_message(1, attitude)
+        with pytest.raises(ValueError, match="too short"):
+            w.write(1, bytes(attitude.get_msgbuf()))  # never packed: pymavlink's buffer is empty
         attitude.pack(make_mav())
-        w.write_message(2, attitude)
+        w.write(2, bytes(attitude.get_msgbuf()))
     assert [r.msg_type for r in read_tlog(tmp_path / "bad.tlog").records] == ["ATTITUDE"]
 
 

@@ -56,11 +56,6 @@ def uav_system(uav: int) -> int:
     return _check_uav(uav)
 
 
-def uav_of_system(system: int) -> int | None:
-    """Follower number of a system id, or None if the system is not a follower."""
-    return system if 1 <= system <= MAX_UAV else None
-
-
 def autopilot(uav: int) -> Endpoint:
     return Endpoint(uav_system(uav), AUTOPILOT_COMPONENT)
 

@@ -18,7 +18,6 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
-from typing import Any
 
 from fleettrack.tlog.reader import TIMESTAMP_LEN, packet_length
 
@@ -81,13 +80,6 @@ class TlogWriter:
             or self._clock() - self._last_flush >= self._flush_interval_s
         ):
             self.flush()
-
-    def write_message(self, t_us: int, msg: Any) -> None:
-        """Append a pymavlink message that has been packed (sent or received): its exact bytes."""
-        buf = msg.get_msgbuf()
-        if not buf:  # pymavlink gives an empty buffer for a message never packed
-            raise ValueError(f"{msg.get_type()} has no packed bytes; pack it with a MAVLink first")
-        self.write(t_us, bytes(buf))
 
     @staticmethod
     def _check_packet(raw: bytes | bytearray) -> None:
