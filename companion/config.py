@@ -8,7 +8,7 @@ from pathlib import Path
 
 from fleettrack.mavlink import ids
 from fleettrack.ports import DEFAULT_BASE_PORT, PortPlan, parse_udp
-from fleettrack.runtime import add_realtime_argument
+from fleettrack.runtime import add_mqtt_arguments, add_realtime_argument, mqtt_url_of
 
 
 @dataclass(frozen=True)
@@ -57,9 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="MAVLink 2 signing key file (32 bytes, or 64 hex characters)")
     p.add_argument("--stats", default=None, metavar="PATH",
                    help="write counters and latency figures as JSON here on exit")
-    p.add_argument("--mqtt", default=None, metavar="URL",
-                   help="MQTT broker for telemetry ('none': no MQTT)")
-    p.add_argument("--fleet", default="default", help="fleet name on MQTT (default 'default')")
+    add_mqtt_arguments(p)
     p.add_argument("--mqtt-rate", type=float, default=10.0, metavar="HZ",
                    help="state publishing rate on MQTT (default 10 Hz)")
     add_realtime_argument(p)
@@ -76,7 +74,7 @@ def config_from_args(argv: list[str] | None = None) -> CompanionConfig:
         autopilot = parse_udp(a.autopilot, "--autopilot") if a.autopilot else None
     except ValueError as exc:
         parser.error(str(exc))
-    mqtt_url = None if (a.mqtt or "none").lower() == "none" else a.mqtt
+    mqtt_url = mqtt_url_of(a.mqtt)
     return CompanionConfig(
         uav=a.id, scenario_path=a.scenario, ports=ports, bind=a.bind, sim_host=a.sim_host,
         autopilot=autopilot, target_sysid=a.target_sysid, signing_key_file=a.signing_key,

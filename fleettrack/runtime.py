@@ -111,6 +111,19 @@ def add_realtime_argument(parser: Any) -> None:
                         "normal scheduling with a warning). Default 0: normal scheduling")
 
 
+def add_mqtt_arguments(parser: Any, what: str = "telemetry") -> None:
+    """``--mqtt URL`` and ``--fleet NAME``, as every process shell takes them."""
+    parser.add_argument("--mqtt", default=None, metavar="URL",
+                        help=f"MQTT broker for {what} ('none': no MQTT)")
+    parser.add_argument("--fleet", default="default",
+                        help="fleet name on MQTT (default 'default')")
+
+
+def mqtt_url_of(value: str | None) -> str | None:
+    """The broker URL of ``--mqtt``: None when absent or 'none'."""
+    return None if (value or "none").lower() == "none" else value
+
+
 def apply_realtime(priority: int) -> str | None:
     """Run this process under SCHED_FIFO at `priority` (1..99); 0 leaves it as it is.
 

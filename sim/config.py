@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fleettrack.ports import DEFAULT_BASE_PORT, PortPlan, parse_udp
-from fleettrack.runtime import add_realtime_argument
+from fleettrack.runtime import add_mqtt_arguments, add_realtime_argument, mqtt_url_of
 
 
 @dataclass(frozen=True)
@@ -65,9 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "without the late ones (default 10)")
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="MAVLink 2 signing key file (32 bytes, or 64 hex characters)")
-    p.add_argument("--mqtt", default=None, metavar="URL",
-                   help="MQTT broker for telemetry/commands ('none': no MQTT)")
-    p.add_argument("--fleet", default="default", help="fleet name on MQTT (default 'default')")
+    add_mqtt_arguments(p, "telemetry/commands")
     p.add_argument("--target-from", default=None, metavar="TLOG",
                    help="fly a real capture's position stream as the target")
     p.add_argument("--target-sysid", type=int, default=None,
@@ -93,7 +91,7 @@ def config_from_args(argv: list[str] | None = None) -> SimConfig:
         gcs = None if a.gcs.lower() == "none" else parse_udp(a.gcs, "--gcs")
     except ValueError as exc:
         parser.error(str(exc))
-    mqtt_url = None if (a.mqtt or "none").lower() == "none" else a.mqtt
+    mqtt_url = mqtt_url_of(a.mqtt)
     return SimConfig(
         scenario_path=a.scenario, speed=a.speed, duration_s=a.duration, seed=a.seed, run=a.run,
         ports=ports, bind=a.bind, uav_host=a.uav_host, gcs=gcs, out_dir=Path(a.out),
