@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -127,24 +127,15 @@ def pytest_configure(config: pytest.Config) -> None:
 
 
 @pytest.hookimpl(wrapper=True)
-def pytest_runtest_setup(item: pytest.Item) -> object:
+def _fleet_guard(item: pytest.Item) -> Iterator[None]:
+    """Around a test's set-up and call: did it start a fleet without the marker?"""
     before = _fleets_started
     try:
         return (yield)
     finally:
-        _check_fleet_marker(item, before)
+        if _fleets_started > before and item.get_closest_marker("fleet") is None:
+            pytest.fail(f"{item.nodeid} flies a fleet but is not marked @pytest.mark.fleet",
+                        pytrace=False)
 
 
-@pytest.hookimpl(wrapper=True)
-def pytest_runtest_call(item: pytest.Item) -> object:
-    before = _fleets_started
-    try:
-        return (yield)
-    finally:
-        _check_fleet_marker(item, before)
-
-
-def _check_fleet_marker(item: pytest.Item, before: int) -> None:
-    if _fleets_started > before and item.get_closest_marker("fleet") is None:
-        pytest.fail(f"{item.nodeid} flies a fleet but is not marked @pytest.mark.fleet",
-                    pytrace=False)
+pytest_runtest_setup = pytest_runtest_call = _fleet_guard

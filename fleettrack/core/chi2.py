@@ -56,28 +56,29 @@ def _upper_gamma_fraction(a: float, x: float) -> float:
     return h * math.exp(-x + a * math.log(x) - math.lgamma(a))
 
 
-def chi2_cdf(x: float, dof: float) -> float:
-    """P(X <= x) for X chi-square with `dof` degrees of freedom."""
+def _tails(x: float, dof: float) -> tuple[float, float]:
+    """(P(X <= x), P(X > x)) for X chi-square with `dof` degrees of freedom; the one
+    computed directly keeps its digits (the other is 1 minus it)."""
     if dof <= 0:
         raise ValueError(f"degrees of freedom must be > 0, got {dof}")
     if x <= 0.0:
-        return 0.0
+        return 0.0, 1.0
     a, y = dof / 2.0, x / 2.0
     if y < a + 1.0:
-        return _lower_gamma_series(a, y)
-    return 1.0 - _upper_gamma_fraction(a, y)
+        p = _lower_gamma_series(a, y)
+        return p, 1.0 - p
+    q = _upper_gamma_fraction(a, y)
+    return 1.0 - q, q
+
+
+def chi2_cdf(x: float, dof: float) -> float:
+    """P(X <= x) for X chi-square with `dof` degrees of freedom."""
+    return _tails(x, dof)[0]
 
 
 def chi2_sf(x: float, dof: float) -> float:
     """P(X > x), accurate in the far tail where 1 - cdf would cancel."""
-    if dof <= 0:
-        raise ValueError(f"degrees of freedom must be > 0, got {dof}")
-    if x <= 0.0:
-        return 1.0
-    a, y = dof / 2.0, x / 2.0
-    if y < a + 1.0:
-        return 1.0 - _lower_gamma_series(a, y)
-    return _upper_gamma_fraction(a, y)
+    return _tails(x, dof)[1]
 
 
 def chi2_quantile(p: float, dof: float) -> float:
