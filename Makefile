@@ -22,9 +22,10 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest --durations=15
 
-# The inner loop: everything but the fleet flights and the slow integration tests.
+# The inner loop: everything but the fleet flights and the slow integration tests,
+# on every core.
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not fleet and not slow"
+	$(PY) -m pytest -q -m "not fleet and not slow" -n auto
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

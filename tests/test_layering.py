@@ -173,9 +173,12 @@ def _wire_literals(path: Path) -> Iterator[str]:
     tree = ast.parse(text)
     for node in ast.walk(tree):
         if isinstance(node, ast.Constant) and type(node.value) is int:
-            seg = ast.get_source_segment(text, node) or ""
-            if seg.lower() in ("0xfd", "0xfe") or (node.value >= 42000 and node.value in ids):
-                yield f"{_where(path, node.lineno)}: {seg}"
+            if node.value >= 42000 and node.value in ids:
+                yield f"{_where(path, node.lineno)}: {node.value}"
+            elif node.value in (0xFD, 0xFE):  # written as a start marker, or a plain number?
+                seg = ast.get_source_segment(text, node) or ""
+                if seg.lower() in ("0xfd", "0xfe"):
+                    yield f"{_where(path, node.lineno)}: {seg}"
         if isinstance(node, ast.Compare):
             names = [ast.unparse(x) for x in (node.left, *node.comparators)]
             numbers = [x for x in (node.left, *node.comparators)

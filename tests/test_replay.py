@@ -173,6 +173,7 @@ def _args(*argv: str) -> argparse.Namespace:
 
 
 @needs_data
+@pytest.mark.slow  # real time: the capture's own pace at x1
 @pytest.mark.parametrize("speed", [1.0, 20.0])
 def test_replay_over_loopback_sends_the_filtered_records_on_time(
     speed: float, receiver: Receiver, small_capture: Any, tmp_path: Path
