@@ -301,7 +301,7 @@ def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
 
 
 def _labels(events: list[tuple[float, Any]], sc: Scenario, t_end: float) -> list[FaultLabel]:
-    from fleettrack.scenario.spec import FAULT_TYPES
+    from fleettrack.faults import SCHEDULED_TYPES as FAULT_TYPES
 
     starts: dict[tuple[int, int], tuple[float, Any]] = {}
     labels = []

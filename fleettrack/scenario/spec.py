@@ -17,18 +17,10 @@ from fleettrack.core import models
 from fleettrack.core.fdi import FdiConfig
 from fleettrack.core.follower import FollowerConfig, FusionConfig, ring_neighbours
 from fleettrack.core.types import FaultKind
+from fleettrack.faults import SCHEDULED_TYPES
 
-FAULT_TYPES: dict[str, FaultKind] = {
-    "loc": FaultKind.LOC,
-    "cn": FaultKind.CN,
-    "intermittent": FaultKind.INTERMITTENT,
-    "link_loss": FaultKind.CN,
-    "bias": FaultKind.SENSOR,
-    "drift": FaultKind.SENSOR,
-    "stuck": FaultKind.SENSOR,
-    "noise": FaultKind.SENSOR,
-    "spike": FaultKind.SENSOR,
-}
+FAULT_TYPES: dict[str, FaultKind] = SCHEDULED_TYPES
+"""Scenario fault types (from the one registry, `fleettrack.faults`)."""
 SENSOR_FAULTS = frozenset(k for k, v in FAULT_TYPES.items() if v is FaultKind.SENSOR)
 
 

@@ -62,16 +62,18 @@ from dataclasses import dataclass
 from importlib import resources
 from typing import Any, Literal
 
+from fleettrack.faults import COMMAND_KINDS, REGISTRY
+from fleettrack.faults import VERDICT_KINDS as VERDICT_KINDS
+
 ROOT = "fleettrack"
 VERSION = 1
 
 MESSAGE_NAMES = ("state", "event", "status", "truth", "faults", "cmd_fault", "ack")
 
-FAULT_KINDS = ("loc", "cn", "bias", "drift", "stuck", "noise", "loss")
-"""Kinds of fault a command can inject (`clear` also accepts ``"all"``)."""
+FAULT_KINDS = COMMAND_KINDS
+"""Kinds of fault a command can inject (`clear` also accepts ``"all"``); see `fleettrack.faults`."""
 
 EVENT_NAMES = ("detected", "isolated", "cleared")
-VERDICT_KINDS = ("loc", "cn", "sensor", "intermittent", "process")
 
 _LEVEL_BAD = re.compile(r"[/+#\x00]")
 
@@ -348,7 +350,8 @@ class FaultCommandError(PayloadError):
         self.field = field
 
 
-_NEEDS_PEER = {"cn"}
+_NEEDS_PEER = frozenset(f.name for f in REGISTRY if f.needs_peer)
+_VECTOR = frozenset(f.name for f in REGISTRY if f.vector)
 _CMD_FIELDS = (
     "v", "id", "action", "kind", "uav", "peer", "oneway", "x", "y", "p", "factor", "duration_s",
 )
@@ -415,7 +418,7 @@ class FaultCommand:
             raise FaultCommandError("oneway", f"must be true or false, got {self.oneway!r}")
         if self.action == "clear":
             return
-        if self.kind in ("bias", "drift") and self.x == 0 and self.y == 0:
+        if self.kind in _VECTOR and self.x == 0 and self.y == 0:
             raise FaultCommandError("x", f"a {self.kind} fault needs a non-zero x or y")
         if self.kind == "noise" and (self.factor is None or self.factor <= 1):
             raise FaultCommandError("factor", f"noise needs factor > 1, got {self.factor!r}")
@@ -433,7 +436,7 @@ class FaultCommand:
             out["peer"] = self.peer
         if self.oneway:
             out["oneway"] = True
-        if self.kind in ("bias", "drift"):
+        if self.kind in _VECTOR:
             out["x"] = float(self.x)
             out["y"] = float(self.y)
         for name in ("p", "factor", "duration_s"):
