@@ -32,6 +32,8 @@ class SimConfig:
     lockstep: bool = True
     lockstep_timeout_s: float = 0.5
     realtime: int = 0  # SCHED_FIFO priority, 0: normal scheduling
+    plain: bool = False  # SITL-like autopilots that know nothing of the lockstep
+    ground_port: int = 0  # the ground link's own port (0: any free one)
 
     def uav_address(self, uav: int) -> str:
         return self.uav_host.format(id=uav)
@@ -77,6 +79,14 @@ def build_parser() -> argparse.ArgumentParser:
                    "before the next step (default: lockstep, as SITL does)")
     p.add_argument("--lockstep-timeout", type=float, default=0.5, metavar="S",
                    help="wall seconds a step waits for a silent follower (default 0.5)")
+    p.add_argument("--plain", action="store_true",
+                   help="plain autopilots, as ArduCopter SITL: each starts on the ground, "
+                   "disarmed in STABILIZE, streams to whoever talks to it at the rates asked "
+                   "(SET_MESSAGE_INTERVAL) and knows nothing of the lockstep; the world keeps "
+                   "wall time (implies --no-lockstep). For free-running companions")
+    p.add_argument("--ground-port", type=int, default=0, metavar="PORT",
+                   help="UDP port the ground link sends from and takes commands on "
+                   "(default: any free port; ground stations may also just reply to it)")
     add_realtime_argument(p)
     return p
 
@@ -93,12 +103,14 @@ def config_from_args(argv: list[str] | None = None) -> SimConfig:
         gcs = None if a.gcs.lower() == "none" else parse_udp(a.gcs, "--gcs")
     except ValueError as exc:
         parser.error(str(exc))
+    if not 0 <= a.ground_port <= 65535:
+        parser.error(f"--ground-port must be 0..65535, got {a.ground_port}")
     mqtt_url = None if (a.mqtt or "none").lower() == "none" else a.mqtt
     return SimConfig(
         scenario_path=a.scenario, speed=a.speed, duration_s=a.duration, seed=a.seed, run=a.run,
         ports=ports, bind=a.bind, uav_host=a.uav_host, gcs=gcs, out_dir=Path(a.out),
         wait_followers_s=a.wait_followers, signing_key_file=a.signing_key, mqtt_url=mqtt_url,
         fleet_name=a.fleet, target_from=a.target_from, target_sysid=a.target_sysid,
-        lockstep=not a.no_lockstep, lockstep_timeout_s=a.lockstep_timeout,
-        realtime=a.realtime,
+        lockstep=not (a.no_lockstep or a.plain), lockstep_timeout_s=a.lockstep_timeout,
+        realtime=a.realtime, plain=a.plain, ground_port=a.ground_port,
     )

@@ -1,0 +1,524 @@
+"""The simulated ArduCopter's MAVLink services, sans-IO: messages and time in, messages out.
+
+`CopterService` wraps one `Vehicle` and answers what ground stations and
+companions ask of ArduCopter SITL: HEARTBEAT and the telemetry streams, the
+parameter protocol, the mission protocol, COMMAND_LONG / COMMAND_INT (every
+one acknowledged, UNSUPPORTED for what it does not do), SET_MODE, position
+setpoints. Each link (peer) has its own stream schedule (`LinkStreams`,
+changed by SET_MESSAGE_INTERVAL); the shell gives each link its own codec, so
+each has its own sequence counter. Commands are dispatched through one table
+(`CopterService._commands`), so a new command is one entry.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from fleettrack.mavlink import codec as mc
+from fleettrack.mavlink.geo import Home
+from fleettrack.sim.params import ParamError, ParamTable, copter_params
+from fleettrack.sim.vehicle import CopterMode, Result, Vehicle, VehicleRefused
+
+dialect = mc.dialect
+Message = Any
+
+FORCE_DISARM_MAGIC = 21196
+"""ArduPilot's param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces a disarm in the air."""
+
+MAX_MISSION_ITEMS = 700
+
+DEFAULT_INTERVALS_S: dict[str, float] = {
+    "HEARTBEAT": 1.0,
+    "SYS_STATUS": 0.5,
+    "GPS_RAW_INT": 0.5,
+    "GLOBAL_POSITION_INT": 0.25,
+    "LOCAL_POSITION_NED": 0.25,
+    "ATTITUDE": 0.25,
+    "VFR_HUD": 0.25,
+    "EXTENDED_SYS_STATE": 1.0,
+    "BATTERY_STATUS": 1.0,
+    "HOME_POSITION": 5.0,
+}
+"""What a SITL streams to a new link (its SRn_ defaults, roughly), seconds between messages."""
+
+CAPABILITIES = (dialect.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                | dialect.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | dialect.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | dialect.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+                | dialect.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+                | dialect.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                | dialect.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT)
+
+_SENSORS = (dialect.MAV_SYS_STATUS_SENSOR_3D_GYRO | dialect.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            | dialect.MAV_SYS_STATUS_SENSOR_3D_MAG | dialect.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+            | dialect.MAV_SYS_STATUS_SENSOR_GPS | dialect.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+            | dialect.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+            | dialect.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+            | dialect.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+            | dialect.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+            | dialect.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | dialect.MAV_SYS_STATUS_AHRS
+            | dialect.MAV_SYS_STATUS_SENSOR_BATTERY | dialect.MAV_SYS_STATUS_PREARM_CHECK)
+
+_POSITION_MODES = {CopterMode.GUIDED, CopterMode.LOITER, CopterMode.RTL}
+
+
+@dataclass
+class LinkStreams:
+    """One link's stream schedule: message name -> (interval s, next due s)."""
+
+    intervals_s: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_INTERVALS_S))
+    due_s: dict[str, float] = field(default_factory=dict)
+
+    def set_interval(self, name: str, interval_s: float | None, now_s: float) -> None:
+        """None or <= 0: stop the stream."""
+        if interval_s is None or interval_s <= 0:
+            self.intervals_s.pop(name, None)
+            self.due_s.pop(name, None)
+        else:
+            self.intervals_s[name] = interval_s
+            self.due_s[name] = now_s
+
+    def due(self, now_s: float) -> list[str]:
+        out = []
+        for name, every in self.intervals_s.items():
+            t = self.due_s.get(name, now_s)
+            if now_s + 1e-9 >= t:
+                out.append(name)
+                # keep the phase; after a long gap, start again from now
+                self.due_s[name] = t + every if t + every > now_s else now_s + every
+        return out
+
+
+@dataclass
+class _Upload:
+    count: int
+    mission_type: int
+    items: list[Any]
+
+
+class CopterService:
+    def __init__(self, sysid: int, vehicle: Vehicle, home: Home,
+                 params: ParamTable | None = None):
+        self.sysid = sysid
+        self.vehicle = vehicle
+        self.home = home
+        self.params = params if params is not None else ParamTable(copter_params(sysid))
+        self.mission: list[Any] = []
+        self._upload: dict[Any, _Upload] = {}
+        self.links: dict[Any, LinkStreams] = {}
+        self.counters: dict[str, int] = {}
+        self._commands: dict[int, Callable[[float, float, float, float, float, float, float,
+                                            float], tuple[Result, list[Message]]]] = {
+            dialect.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm,
+            dialect.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
+            dialect.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
+            dialect.MAV_CMD_NAV_LAND: lambda *a: self._to_mode(CopterMode.LAND),
+            dialect.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda *a: self._to_mode(CopterMode.RTL),
+            dialect.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_interval,
+            dialect.MAV_CMD_REQUEST_MESSAGE: self._cmd_request,
+            dialect.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+                lambda *a: (Result.ACCEPTED, [self.build("AUTOPILOT_VERSION", a[-1])]),
+            dialect.MAV_CMD_GET_HOME_POSITION:
+                lambda *a: (Result.ACCEPTED, [self.build("HOME_POSITION", a[-1])]),
+            dialect.MAV_CMD_DO_CHANGE_SPEED: self._cmd_speed,
+        }
+        self._link_now: Any = None
+
+    def _count(self, what: str) -> None:
+        self.counters[what] = self.counters.get(what, 0) + 1
+
+    # -- streams ---------------------------------------------------------------
+
+    def link(self, key: Any) -> LinkStreams:
+        """The link to peer `key`, opened on first use (SITL streams to whoever talks)."""
+        s = self.links.get(key)
+        if s is None:
+            s = self.links[key] = LinkStreams()
+        return s
+
+    def due(self, key: Any, now_s: float) -> list[Message]:
+        """The stream messages due now on link `key` (plus pending STATUSTEXTs)."""
+        out = [self.build(name, now_s) for name in self.link(key).due(now_s)]
+        return out
+
+    def statustexts(self) -> list[Message]:
+        """The vehicle's news since last asked, as STATUSTEXT (sent on every link)."""
+        msgs, self.vehicle.messages = self.vehicle.messages, []
+        return [dialect.MAVLink_statustext_message(dialect.MAV_SEVERITY_INFO,
+                                                   text.encode("ascii", "replace")[:50])
+                for text in msgs]
+
+    def base_mode(self) -> int:
+        v = self.vehicle
+        base = (dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | dialect.MAV_MODE_FLAG_STABILIZE_ENABLED
+                | dialect.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED)
+        if v.mode in _POSITION_MODES:
+            base |= dialect.MAV_MODE_FLAG_GUIDED_ENABLED
+        if v.armed:
+            base |= dialect.MAV_MODE_FLAG_SAFETY_ARMED
+        return base
+
+    def build(self, name: str, now_s: float) -> Message:
+        """Message `name` as this autopilot would send it now; KeyError if not one it sends."""
+        return self._builders[name](self, now_s)
+
+    def _heartbeat(self, now_s: float) -> Message:
+        v = self.vehicle
+        state = dialect.MAV_STATE_ACTIVE if v.armed else dialect.MAV_STATE_STANDBY
+        return dialect.MAVLink_heartbeat_message(
+            dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_ARDUPILOTMEGA, self.base_mode(),
+            int(v.mode), state, 3)
+
+    def _lla(self) -> tuple[float, float, float]:
+        e, n, u = self.vehicle.position_m
+        return self.home.from_enu(e, n, u)
+
+    def _global_position(self, now_s: float) -> Message:
+        (e, n, u), (ve, vn, vu) = self.vehicle.position_m, self.vehicle.velocity_mps
+        lat, lon, alt = self.home.from_enu(e, n, u)
+        return mc.global_position_int_msg(now_s, lat, lon, alt, relative_alt_m=u,
+                                          vel_ned_mps=(vn, ve, -vu),
+                                          hdg_deg=math.degrees(self.vehicle.yaw_rad) % 360)
+
+    def _local_position(self, now_s: float) -> Message:
+        (e, n, u), (ve, vn, vu) = self.vehicle.position_m, self.vehicle.velocity_mps
+        return dialect.MAVLink_local_position_ned_message(int(round(now_s * 1000)), n, e, -u,
+                                                          vn, ve, -vu)
+
+    def _gps_raw(self, now_s: float) -> Message:
+        lat, lon, alt = self._lla()
+        ve, vn, _ = self.vehicle.velocity_mps
+        ok = self.vehicle.gps_ok
+        cog = int(math.degrees(math.atan2(ve, vn)) % 360 * 100)
+        return dialect.MAVLink_gps_raw_int_message(
+            int(now_s * 1e6), 3 if ok else 1, int(round(lat * 1e7)), int(round(lon * 1e7)),
+            int(round(alt * 1000)), 121, 200, int(math.hypot(ve, vn) * 100), cog,
+            10 if ok else 0)
+
+    def _attitude(self, now_s: float) -> Message:
+        return dialect.MAVLink_attitude_message(int(round(now_s * 1000)), 0.0, 0.0,
+                                                self._yaw_pm_pi(), 0.0, 0.0, 0.0)
+
+    def _yaw_pm_pi(self) -> float:
+        return math.atan2(math.sin(self.vehicle.yaw_rad), math.cos(self.vehicle.yaw_rad))
+
+    def _vfr_hud(self, now_s: float) -> Message:
+        ve, vn, vu = self.vehicle.velocity_mps
+        _, _, alt = self._lla()
+        gs = math.hypot(ve, vn)
+        throttle = 0 if not self.vehicle.armed else (15 if self.vehicle.position_m[2] <= 0 else 50)
+        heading = int(math.degrees(self.vehicle.yaw_rad)) % 360
+        return dialect.MAVLink_vfr_hud_message(gs, gs, heading, throttle, alt, vu)
+
+    def _home_position(self, now_s: float) -> Message:
+        e, n, u = self.vehicle.home_m
+        lat, lon, alt = self.home.from_enu(e, n, u)
+        return dialect.MAVLink_home_position_message(
+            int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)), n, e, -u,
+            [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(now_s * 1e6))
+
+    def _extended_sys_state(self, now_s: float) -> Message:
+        return dialect.MAVLink_extended_sys_state_message(0, self.vehicle.landed_state)
+
+    def _battery_volts(self) -> float:
+        return 4 * (3.5 + 0.7 * self.vehicle.battery)  # a 4-cell pack, 14.0..16.8 V
+
+    def _battery_status(self, now_s: float) -> Message:
+        cell_mv = int(self._battery_volts() * 250)
+        current_ca = 1500 if self.vehicle.armed else 50
+        used_mah = int((1.0 - self.vehicle.battery) * self.params.get("BATT_CAPACITY"))
+        return dialect.MAVLink_battery_status_message(
+            0, dialect.MAV_BATTERY_FUNCTION_ALL, dialect.MAV_BATTERY_TYPE_LIPO, 32767,
+            [cell_mv] * 4 + [65535] * 6, current_ca, used_mah, -1,
+            int(round(self.vehicle.battery * 100)))
+
+    def _sys_status(self, now_s: float) -> Message:
+        health = _SENSORS if self.vehicle.gps_ok else _SENSORS & ~dialect.MAV_SYS_STATUS_SENSOR_GPS
+        return dialect.MAVLink_sys_status_message(
+            _SENSORS, _SENSORS, health, 120, int(self._battery_volts() * 1000),
+            1500 if self.vehicle.armed else 50, int(round(self.vehicle.battery * 100)),
+            0, 0, 0, 0, 0, 0)
+
+    def _autopilot_version(self, now_s: float) -> Message:
+        version = (4 << 24) | (5 << 16) | (7 << 8) | 255  # 4.5.7, official
+        return dialect.MAVLink_autopilot_version_message(
+            CAPABILITIES, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x1209, 0x5741,
+            self.sysid)
+
+    _builders: dict[str, Callable[[CopterService, float], Message]] = {
+        "HEARTBEAT": _heartbeat,
+        "SYS_STATUS": _sys_status,
+        "GPS_RAW_INT": _gps_raw,
+        "GLOBAL_POSITION_INT": _global_position,
+        "LOCAL_POSITION_NED": _local_position,
+        "ATTITUDE": _attitude,
+        "VFR_HUD": _vfr_hud,
+        "HOME_POSITION": _home_position,
+        "EXTENDED_SYS_STATE": _extended_sys_state,
+        "BATTERY_STATUS": _battery_status,
+        "AUTOPILOT_VERSION": _autopilot_version,
+    }
+
+    # -- receiving ---------------------------------------------------------------
+
+    def handle(self, msg: Message, now_s: float, key: Any = None) -> list[Message]:
+        """Act on one message from link `key`; the replies to send back on that link."""
+        target = getattr(msg, "target_system", 0)
+        if target not in (0, self.sysid):
+            return []
+        handler = self._handlers.get(msg.get_type())
+        if handler is None:
+            return []
+        self._link_now = key
+        return handler(self, msg, now_s)
+
+    def _on_command_long(self, msg: Message, now_s: float) -> list[Message]:
+        return self._command(msg, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4,
+                                                msg.param5, msg.param6, msg.param7), now_s)
+
+    def _on_command_int(self, msg: Message, now_s: float) -> list[Message]:
+        if msg.command == dialect.MAV_CMD_DO_REPOSITION:
+            return self._reposition(msg, now_s)
+        return self._command(msg, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4,
+                                                float(msg.x), float(msg.y), msg.z), now_s)
+
+    def _command(self, msg: Message, command: int, p: tuple[float, ...],
+                 now_s: float) -> list[Message]:
+        fn = self._commands.get(command)
+        extra: list[Message] = []
+        if fn is None:
+            result = Result.UNSUPPORTED
+        else:
+            try:
+                result, extra = fn(*p, now_s)
+            except VehicleRefused as exc:
+                result = exc.result
+                self.vehicle.messages.append(exc.reason)
+        self._count(f"command_{result.name.lower()}")
+        ack = dialect.MAVLink_command_ack_message(command, int(result), 0, 0,
+                                                  msg.get_srcSystem(), msg.get_srcComponent())
+        return [ack, *extra, *self.statustexts()]
+
+    def _reposition(self, msg: Message, now_s: float) -> list[Message]:
+        v = self.vehicle
+        from fleettrack.core.types import Setpoint
+        e, n, _ = self.home.to_enu(msg.x / 1e7, msg.y / 1e7, self.home.alt_m)
+        ok = v.command_setpoint(Setpoint(now_s, (e, n), (0.0, 0.0)),
+                                msg.z if math.isfinite(msg.z) else None)
+        result = Result.ACCEPTED if ok else Result.DENIED
+        return [dialect.MAVLink_command_ack_message(msg.command, int(result), 0, 0,
+                                                    msg.get_srcSystem(), msg.get_srcComponent())]
+
+    def _cmd_arm(self, p1: float, p2: float, *rest: float) -> tuple[Result, list[Message]]:
+        if p1 >= 0.5:
+            self.vehicle.arm()
+        else:
+            self.vehicle.disarm(force=int(p2) == FORCE_DISARM_MAGIC)
+        return Result.ACCEPTED, []
+
+    def _to_mode(self, mode: CopterMode) -> tuple[Result, list[Message]]:
+        self.vehicle.set_mode(mode)
+        return Result.ACCEPTED, []
+
+    def _cmd_set_mode(self, p1: float, p2: float, *rest: float) -> tuple[Result, list[Message]]:
+        if not int(p1) & dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return Result.DENIED, []
+        try:
+            mode = CopterMode(int(p2))
+        except ValueError:
+            self.vehicle.messages.append(f"Mode change to {int(p2)} failed: unknown mode")
+            return Result.FAILED, []
+        return self._to_mode(mode)
+
+    def _cmd_takeoff(self, *p: float) -> tuple[Result, list[Message]]:
+        self.vehicle.takeoff(p[6])
+        return Result.ACCEPTED, []
+
+    def _cmd_speed(self, p1: float, p2: float, *rest: float) -> tuple[Result, list[Message]]:
+        if not p2 > 0:
+            return Result.DENIED, []
+        self.params.set("WPNAV_SPEED", min(2000.0, p2 * 100))
+        return Result.ACCEPTED, []
+
+    def _name_of(self, msgid: int) -> str | None:
+        cls = dialect.mavlink_map.get(int(msgid))
+        return None if cls is None else cls.msgname
+
+    def _cmd_interval(self, p1: float, p2: float, *rest: float) -> tuple[Result, list[Message]]:
+        name = self._name_of(int(p1))
+        if name is None or name not in self._builders or name == "AUTOPILOT_VERSION":
+            return Result.DENIED, []
+        now_s = rest[-1]
+        if p2 == 0:  # the default
+            self.link(self._link_now).set_interval(name, DEFAULT_INTERVALS_S.get(name), now_s)
+        else:
+            self.link(self._link_now).set_interval(name, p2 / 1e6 if p2 > 0 else None, now_s)
+        return Result.ACCEPTED, []
+
+    def _cmd_request(self, p1: float, *rest: float) -> tuple[Result, list[Message]]:
+        name = self._name_of(int(p1))
+        if name is None or name not in self._builders:
+            return Result.DENIED, []
+        return Result.ACCEPTED, [self.build(name, rest[-1])]
+
+    def _on_set_mode(self, msg: Message, now_s: float) -> list[Message]:
+        try:
+            result, _ = self._cmd_set_mode(float(msg.base_mode), float(msg.custom_mode))
+        except VehicleRefused as exc:
+            result = exc.result
+        return [dialect.MAVLink_command_ack_message(dialect.MAVLINK_MSG_ID_SET_MODE, int(result),
+                                                    0, 0, msg.get_srcSystem(),
+                                                    msg.get_srcComponent()),
+                *self.statustexts()]
+
+    def _on_setpoint_local(self, msg: Message, now_s: float) -> list[Message]:
+        from fleettrack.core.types import Setpoint
+        sp = Setpoint(msg.time_boot_ms / 1000.0, (msg.y, msg.x), (msg.vy, msg.vx))
+        alt = -msg.z if msg.z < 0 else None
+        if not self.vehicle.command_setpoint(sp, alt):
+            self._count("setpoint_ignored")
+        return []
+
+    def _on_setpoint_global(self, msg: Message, now_s: float) -> list[Message]:
+        from fleettrack.core.types import Setpoint
+        e, n, _ = self.home.to_enu(msg.lat_int / 1e7, msg.lon_int / 1e7, msg.alt)
+        sp = Setpoint(msg.time_boot_ms / 1000.0, (e, n), (msg.vy, msg.vx))
+        if not self.vehicle.command_setpoint(sp, msg.alt if msg.alt > 0 else None):
+            self._count("setpoint_ignored")
+        return []
+
+    # parameters
+
+    def _param_value(self, index: int) -> Message:
+        name, value, ptype = self.params.entry(index)
+        return dialect.MAVLink_param_value_message(name.encode("ascii"), value, int(ptype),
+                                                   len(self.params), index)
+
+    def _on_param_list(self, msg: Message, now_s: float) -> list[Message]:
+        return [self._param_value(k) for k in range(len(self.params))]
+
+    def _on_param_read(self, msg: Message, now_s: float) -> list[Message]:
+        try:
+            index = msg.param_index if msg.param_index >= 0 else self.params.index(
+                _text(msg.param_id))
+            return [self._param_value(index)]
+        except (ParamError, IndexError):
+            self._count("param_unknown")
+            return []
+
+    def _on_param_set(self, msg: Message, now_s: float) -> list[Message]:
+        name = _text(msg.param_id)
+        try:
+            index = self.params.index(name)
+        except ParamError:
+            self._count("param_unknown")
+            return []
+        try:
+            self.params.set(name, float(msg.param_value))
+        except ParamError as exc:
+            self.vehicle.messages.append(str(exc)[:50])
+        return [self._param_value(index), *self.statustexts()]
+
+    # missions
+
+    def _mission_ack(self, msg: Message, result: int, mission_type: int) -> Message:
+        return dialect.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(),
+                                                   result, mission_type)
+
+    def _on_mission_request_list(self, msg: Message, now_s: float) -> list[Message]:
+        mt = msg.mission_type
+        if mt != dialect.MAV_MISSION_TYPE_MISSION:
+            return [dialect.MAVLink_mission_count_message(msg.get_srcSystem(),
+                                                          msg.get_srcComponent(), 0, mt)]
+        return [dialect.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(),
+                                                      len(self.mission), mt)]
+
+    def _on_mission_request_int(self, msg: Message, now_s: float) -> list[Message]:
+        if msg.mission_type != dialect.MAV_MISSION_TYPE_MISSION or not \
+                0 <= msg.seq < len(self.mission):
+            return [self._mission_ack(msg, dialect.MAV_MISSION_INVALID_SEQUENCE,
+                                      msg.mission_type)]
+        it = self.mission[msg.seq]
+        return [dialect.MAVLink_mission_item_int_message(
+            msg.get_srcSystem(), msg.get_srcComponent(), msg.seq, it.frame, it.command,
+            0, it.autocontinue, it.param1, it.param2, it.param3, it.param4, it.x, it.y, it.z,
+            msg.mission_type)]
+
+    def _on_mission_count(self, msg: Message, now_s: float) -> list[Message]:
+        mt = msg.mission_type
+        if mt != dialect.MAV_MISSION_TYPE_MISSION:
+            return [self._mission_ack(msg, dialect.MAV_MISSION_UNSUPPORTED, mt)]
+        if msg.count > MAX_MISSION_ITEMS:
+            return [self._mission_ack(msg, dialect.MAV_MISSION_NO_SPACE, mt)]
+        if msg.count == 0:
+            self.mission = []
+            return [self._mission_ack(msg, dialect.MAV_MISSION_ACCEPTED, mt)]
+        self._upload[self._link_now] = _Upload(msg.count, mt, [])
+        return [dialect.MAVLink_mission_request_int_message(
+            msg.get_srcSystem(), msg.get_srcComponent(), 0, mt)]
+
+    def _on_mission_item_int(self, msg: Message, now_s: float) -> list[Message]:
+        up = self._upload.get(self._link_now)
+        if up is None:
+            return [self._mission_ack(msg, dialect.MAV_MISSION_DENIED, msg.mission_type)]
+        if msg.seq != len(up.items):
+            return [dialect.MAVLink_mission_request_int_message(
+                msg.get_srcSystem(), msg.get_srcComponent(), len(up.items), up.mission_type)]
+        if msg.frame not in (dialect.MAV_FRAME_GLOBAL, dialect.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                             dialect.MAV_FRAME_GLOBAL_INT,
+                             dialect.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, dialect.MAV_FRAME_MISSION):
+            del self._upload[self._link_now]
+            return [self._mission_ack(msg, dialect.MAV_MISSION_UNSUPPORTED_FRAME, up.mission_type)]
+        up.items.append(msg)
+        if len(up.items) < up.count:
+            return [dialect.MAVLink_mission_request_int_message(
+                msg.get_srcSystem(), msg.get_srcComponent(), len(up.items), up.mission_type)]
+        self.mission = up.items
+        del self._upload[self._link_now]
+        return [self._mission_ack(msg, dialect.MAV_MISSION_ACCEPTED, up.mission_type)]
+
+    def _on_mission_clear(self, msg: Message, now_s: float) -> list[Message]:
+        if msg.mission_type == dialect.MAV_MISSION_TYPE_MISSION:
+            self.mission = []
+            return [self._mission_ack(msg, dialect.MAV_MISSION_ACCEPTED, msg.mission_type)]
+        return [self._mission_ack(msg, dialect.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
+
+    def _on_ftp(self, msg: Message, now_s: float) -> list[Message]:
+        """MAVLink FTP is not served: NAK every request (FileNotFound), so tools fall back."""
+        req = bytes(msg.payload)
+        if len(req) < 12:
+            return []
+        seq = (int.from_bytes(req[0:2], "little") + 1) % 65536
+        payload = (seq.to_bytes(2, "little") + req[2:3] + bytes([129, 1, req[3], 0, 0])
+                   + req[8:12] + bytes([10]))
+        payload += bytes(251 - len(payload))
+        return [dialect.MAVLink_file_transfer_protocol_message(0, msg.get_srcSystem(),
+                                                               msg.get_srcComponent(),
+                                                               list(payload))]
+
+    _handlers: dict[str, Callable[[CopterService, Message, float], list[Message]]] = {
+        "COMMAND_LONG": _on_command_long,
+        "COMMAND_INT": _on_command_int,
+        "SET_MODE": _on_set_mode,
+        "SET_POSITION_TARGET_LOCAL_NED": _on_setpoint_local,
+        "SET_POSITION_TARGET_GLOBAL_INT": _on_setpoint_global,
+        "PARAM_REQUEST_LIST": _on_param_list,
+        "PARAM_REQUEST_READ": _on_param_read,
+        "PARAM_SET": _on_param_set,
+        "MISSION_REQUEST_LIST": _on_mission_request_list,
+        "MISSION_REQUEST_INT": _on_mission_request_int,
+        "MISSION_REQUEST": _on_mission_request_int,
+        "MISSION_COUNT": _on_mission_count,
+        "MISSION_ITEM_INT": _on_mission_item_int,
+        "MISSION_CLEAR_ALL": _on_mission_clear,
+        "FILE_TRANSFER_PROTOCOL": _on_ftp,
+    }
+
+
+def _text(value: Any) -> str:
+    if isinstance(value, bytes | bytearray):
+        value = value.decode("ascii", "replace")
+    return str(value).rstrip("\0")

@@ -1,0 +1,202 @@
+"""The hub's routing and the lockstep barrier, as one pure object: estimates in, actions out.
+
+Every follower-to-follower FLEET_ESTIMATE passes the hub, where the link
+emulator decides whether and when it reaches each ring neighbour (a `match` on
+`Deliver` / `Drop`). In lockstep the clock waits, each step, for every
+member's final estimate (`complete`); a round's inputs to one follower are
+held until all of them are decided and leave together; a follower that can
+wait for a dropped or absent neighbour's message gets a FLEET_SYNC once the
+whole stage is routed. A member that misses `MISSES_TO_DROP` barriers in a
+row is no longer waited for.
+
+The shell feeds `begin_step`, `route` and `end_step`, and carries out the
+actions: `Forward` (now, or after `delay_s`), `Dropped` (record it), `Sync`
+(send FLEET_SYNC to `dsts`); finals of this step ride with the next tick
+(`take_held`).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+from fleettrack.core.follower import ring_neighbours
+from fleettrack.core.link import Deliver, Drop, LinkEmulator, step_index
+from fleettrack.core.types import FINAL_STAGE
+
+MISSES_TO_DROP = 3
+"""A follower that misses this many step barriers in a row is no longer waited for."""
+
+
+@dataclass(frozen=True, slots=True)
+class Forward:
+    dst: int
+    raw: bytes
+    delay_s: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class Dropped:
+    t_s: float
+    src: int
+    dst: int
+    stage: int
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
+class Sync:
+    stage: int
+    dsts: tuple[int, ...]
+    delay_s: float
+
+
+Action = Forward | Dropped | Sync
+
+_RELEASED: list[bytes | None] = []
+"""Marks a follower's round inputs as sent: later ones go straight through."""
+
+
+class Hub:
+    def __init__(self, n: int, link: LinkEmulator, dt_s: float, lockstep: bool = True):
+        self.n = n
+        self.link = link
+        self.dt_s = dt_s
+        self.lockstep = lockstep
+        self.ring = {i: ring_neighbours(i, n) for i in range(1, n + 1)}
+        self.joined: dict[int, float] = {}
+        self.missed: Counter[int] = Counter()
+        self.drops: Counter[str] = Counter()
+        self.forwarded = 0
+        self.step = -1
+        self.members: set[int] = set()
+        self.finals: set[int] = set()
+        self._held: dict[int, list[bytes]] = {}
+        self._stage_seen: dict[int, set[int]] = {}
+        self._stage_synced: set[int] = set()
+        self._stage_dropped: dict[int, set[int]] = {}
+        self._expected: dict[int, int] = {}
+        self._inputs: dict[tuple[int, int], list[bytes | None]] = {}
+
+    def join(self, uav: int, t_s: float) -> bool:
+        """A follower's first heartbeat; True if it is new."""
+        if not 1 <= uav <= self.n or uav in self.joined:
+            return False
+        self.joined[uav] = t_s
+        return True
+
+    def begin_step(self, k: int) -> None:
+        self.step = k
+        self.finals = set()
+        self._stage_seen = {}
+        self._stage_synced = set()
+        self._stage_dropped = {}
+        self.members = {i for i in self.joined if self.missed[i] < MISSES_TO_DROP}
+        self._expected = {i: sum(j in self.members for j in self.ring[i])
+                          for i in range(1, self.n + 1)}
+        self._inputs = {}
+
+    @property
+    def complete(self) -> bool:
+        """Every member's final estimate of this step is in."""
+        return self.members <= self.finals
+
+    def end_step(self) -> list[int]:
+        """Count the members that missed this step; the ones that just dropped out."""
+        dropped = []
+        for i in self.members:
+            if i in self.finals:
+                self.missed[i] = 0
+            else:
+                self.missed[i] += 1
+                if self.missed[i] == MISSES_TO_DROP:
+                    dropped.append(i)
+        return dropped
+
+    def take_held(self, dst: int) -> list[bytes]:
+        return self._held.pop(dst, [])
+
+    def route(self, src: int, uav_id: int, stage: int, time_usec: int, raw: bytes,
+              t_s: float) -> list[Action] | None:
+        """Route one estimate from system `src`; None if it is foreign (dropped, counted)."""
+        if uav_id != src or src not in self.ring:
+            self.drops["foreign"] += 1
+            return None
+        out: list[Action] = []
+        step = step_index(time_usec / 1e6, self.dt_s)
+        if stage == FINAL_STAGE and step == self.step:
+            self.finals.add(src)
+            self.missed[src] = 0
+        this_step = self.lockstep and step == self.step
+        this_round = this_step and stage != FINAL_STAGE
+        for dst in self.ring[src]:
+            match self.link.decide(src, dst, stage, step):
+                case Deliver(delay_s=delay):
+                    self.forwarded += 1
+                    if delay > 0:
+                        out.append(Forward(dst, raw, delay))
+                    elif this_step and stage == FINAL_STAGE:
+                        # needed only when the next step begins: it rides with the next tick
+                        self._held.setdefault(dst, []).append(raw)
+                    elif this_round:
+                        self._input(stage, dst, raw, out)
+                    else:
+                        out.append(Forward(dst, raw))
+                case Drop(reason=reason):
+                    if this_round:
+                        self._stage_dropped.setdefault(stage, set()).add(dst)
+                        self._input(stage, dst, None, out)
+                    self.drops[reason] += 1
+                    out.append(Dropped(time_usec / 1e6, src, dst, stage, reason))
+        if this_round:
+            # after this message's forwards: tell everyone once the whole stage is routed
+            self._stage_routed(step, stage, src, t_s, out)
+        return out
+
+    def _input(self, stage: int, dst: int, raw: bytes | None, out: list[Action]) -> None:
+        """One of `dst`'s inputs of this round is decided (`raw` None: dropped).
+
+        A follower fuses a round once it has all its neighbours' messages, so they
+        wait here and leave together as soon as the last one is decided.
+        """
+        key = (stage, dst)
+        held = self._inputs.get(key)
+        if held is None:
+            held = self._inputs[key] = []
+        elif held is _RELEASED:
+            if raw is not None:
+                out.append(Forward(dst, raw))
+            return
+        held.append(raw)
+        if len(held) >= self._expected[dst]:
+            self._release(key, out)
+
+    def _release(self, key: tuple[int, int], out: list[Action]) -> None:
+        held = self._inputs.get(key)
+        if held is None or held is _RELEASED:
+            return
+        self._inputs[key] = _RELEASED
+        for raw in held:
+            if raw is not None:
+                out.append(Forward(key[1], raw))
+
+    def _stage_routed(self, step: int, stage: int, src: int, t_s: float,
+                      out: list[Action]) -> None:
+        if step != self.step:
+            return
+        seen = self._stage_seen.setdefault(stage, set())
+        seen.add(src)
+        members = self.members
+        if stage in self._stage_synced or not members <= seen:
+            return
+        self._stage_synced.add(stage)
+        for key in [k for k in self._inputs if k[0] == stage]:
+            self._release(key, out)
+        # only followers that may be waiting: one of their messages was dropped, or a
+        # neighbour is not (or no longer) among the followers the clock waits for
+        waiting = set(self._stage_dropped.get(stage, ()))
+        waiting |= {i for i in self.joined if any(j not in members for j in self.ring[i])}
+        waiting &= set(self.joined)
+        if waiting:
+            out.append(Sync(stage, tuple(sorted(waiting)),
+                            self.link.latency_s + self.link.jitter_s))

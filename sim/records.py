@@ -1,0 +1,66 @@
+"""What the simulator writes besides traffic: the run header, fault labels, fault records.
+
+Each function turns a pure object's record (or the scenario) into the dialect
+message the tlog holds; the shell only writes them.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from fleettrack.mavlink import codec as mc
+from fleettrack.mavlink import ids
+from fleettrack.scenario import FaultSpec
+from fleettrack.sim.faultbook import CommandRecord, LabelRecord
+
+dialect = mc.dialect
+
+
+def header_msgs(info: dict[str, Any]) -> list[Any]:
+    """The run header: JSON in 50-character STATUSTEXT chunks, then an empty end chunk."""
+    text = json.dumps(info, separators=(",", ":"))
+    chunks = [text[i:i + 50] for i in range(0, len(text), 50)]
+    out = [dialect.MAVLink_statustext_message(6, chunk.encode("utf-8"),
+                                              ids.RUN_INFO_STATUSTEXT_ID, seq)
+           for seq, chunk in enumerate(chunks)]
+    out.append(dialect.MAVLink_statustext_message(6, b"", ids.RUN_INFO_STATUSTEXT_ID,
+                                                  len(chunks)))
+    return out
+
+
+def end_msg(finished: bool, steps: int) -> Any:
+    end = json.dumps({"end": "finished" if finished else "stopped", "steps": steps},
+                     separators=(",", ":"))
+    return dialect.MAVLink_statustext_message(6, end.encode("ascii")[:50],
+                                              ids.RUN_END_STATUSTEXT_ID, 0)
+
+
+def scheduled_label_msg(t: float, idx: int, f: FaultSpec, start: bool) -> Any:
+    peer = f.uavs[1] if f.type == "cn" else 0
+    detail = f.type if f.type != "cn" else f"cn:{f.direction}"
+    if len(f.uavs) > 2 or (f.type != "cn" and len(f.uavs) > 1):
+        detail = f"{f.type}:" + ",".join(str(u) for u in f.uavs)
+    state = mc.FaultLabelState.START if start else mc.FaultLabelState.END
+    return mc.fault_label_msg(t, idx, f.kind, state, f.uavs[0], peer=peer,
+                              source=mc.FaultSource.SCHEDULED, magnitude=float(f.x_m or f.p),
+                              detail=detail[:24])
+
+
+def live_record_msg(r: CommandRecord | LabelRecord) -> Any:
+    match r:
+        case CommandRecord():
+            action = mc.FaultAction.INJECT if r.inject else mc.FaultAction.CLEAR
+            return mc.fault_command_msg(r.t_s, action, r.kind, r.uav, peer=r.peer,
+                                        value_x=r.x, value_y=r.y)
+        case LabelRecord():
+            state = mc.FaultLabelState.START if r.start else mc.FaultLabelState.END
+            return mc.fault_label_msg(r.t_s, r.index, r.kind, state, r.uav, peer=r.peer,
+                                      source=mc.FaultSource.LIVE, magnitude=r.magnitude,
+                                      detail=r.detail)
+    raise TypeError(f"not a fault record: {r!r}")
+
+
+def drop_msg(t_s: float, src: int, dst: int, stage: int, reason: str) -> Any:
+    why = mc.DropReason.CN if reason == "cn" else mc.DropReason.LOSS
+    return mc.drop_msg(t_s, src, dst, dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE, why, stage=stage)

@@ -1,0 +1,45 @@
+"""sim-stats.json: the simulator's counters at the end of a run (see sim/ground.py)."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from fleettrack.runtime import scheduling
+
+
+def stats_of(g: Any) -> dict[str, Any]:
+    """The counters of a `sim.ground.Ground`, as sim-stats.json holds them."""
+    steps = g.step + 1
+    return {
+        "scenario": g.sc.name,
+        "cpu_s": time.process_time(),
+        "cpu_flying_s": time.process_time() - g.cpu_at_start_s,
+        "steps_run": steps,
+        "lockstep": g.cfg.lockstep,
+        "plain": g.cfg.plain,
+        "speed_requested": g.cfg.speed,
+        "wall_s": g.wall_s,
+        "speed_achieved": steps * g.dt / g.wall_s if g.wall_s else None,
+        "barrier_timeouts": g.barrier_timeouts,
+        "pace_resets": g.pacer.resets if g.pacer is not None else 0,
+        "scheduling": scheduling(),
+        "steps_planned": g.steps,
+        "finished": g.finished,
+        "joined_at_s": {str(k): v for k, v in sorted(g.joined.items())},
+        "missing": [i for i in g._uavs() if i not in g.joined],
+        "sent": dict(g.sent),
+        "sent_unrecorded": dict(g.sent_unrecorded),
+        "received": dict(g.received),
+        "peers": dict(g.peers),
+        "forwarded": g.hub.forwarded,
+        "drops": dict(g.hub.drops),
+        "records": g.records,
+        "unrecordable": g.unrecordable,
+        "autopilots": {str(i): {"mode": s.vehicle.mode.name, "phase": s.vehicle.phase.value,
+                                "counters": s.counters} for i, s in g.services.items()},
+        "codec": {
+            "hub": g.ground.counters.as_dict(),
+            "autopilots": {str(i): c.counters.as_dict() for i, c in g.autopilot_codecs.items()},
+        },
+    }
