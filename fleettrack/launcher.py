@@ -22,6 +22,7 @@ from pathlib import Path
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.ports import PortPlan
+from fleettrack.router import UdpRouter
 
 
 @dataclass(frozen=True)
@@ -122,6 +123,7 @@ class Fleet:
     companions: dict[int, subprocess.Popen] = field(default_factory=dict)
     sim: subprocess.Popen | None = None
     tap: socket.socket | None = None
+    router: UdpRouter | None = None
     sim_time_s: float = 0.0
     _codec: mc.Codec = field(default_factory=lambda: mc.Codec(ids.GROUND_SYSTEM, 191))
     _logs: list = field(default_factory=list)
@@ -146,6 +148,8 @@ class Fleet:
         self.tap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.tap.bind(("127.0.0.1", 0))
         self.tap.setblocking(False)
+        self.router = UdpRouter(self.tap, [self.spec.gcs] if self.spec.gcs is not None else [])
+        self.router.start()  # two-way ground link: fleettrack/router.py
         for i in uavs if uavs is not None else range(1, self.spec.n + 1):
             self.start_companion(i)
         if start_sim:
@@ -153,11 +157,16 @@ class Fleet:
 
     def start_sim(self) -> None:
         assert self.tap is not None
+        if self.router is not None:
+            self.router.sim_time_s = 0.0  # a new simulator's clock starts at 0
         self.sim = self._popen(self.spec.sim_args(self.tap.getsockname()[1]), "sim.log")
 
     def poll_tap(self) -> None:
         """Read the simulator's ground-station output: progress, and pass it on."""
         if self.tap is None:
+            return
+        if self.router is not None:
+            self.sim_time_s = self.router.sim_time_s
             return
         while True:
             try:
@@ -211,6 +220,9 @@ class Fleet:
                 codes[name] = p.wait()
         for log in self._logs:
             log.close()
+        if self.router is not None:
+            self.router.stop()
+            self.router = None
         if self.tap is not None:
             self.tap.close()
             self.tap = None

@@ -1,4 +1,22 @@
-"""sim-stats.json: the simulator's counters at the end of a run (see sim/ground.py)."""
+"""sim-stats.json: the simulator's counters at the end of a run.
+
+What the tlog holds (sim-stats.json reconciles with it): every message sent on
+a follower link (sensors, autopilot streams, command acks) and the target's
+GLOBAL_POSITION_INT to the ground, every record-only message (run header,
+fault labels and commands, link drops, the closing STATUSTEXT), and every
+message received on the hub and on the companion links of the autopilot
+ports. Per type, tlog count = sent - sent_unrecorded + received, where
+`sent_unrecorded` holds the ground link's vehicle streams, the target's
+HEARTBEAT and the hub's FLEET_SYNC announcements (derivable from the recorded
+estimates). Other peers' traffic (a ground station on an autopilot or the
+ground port) is counted in `peers`, not recorded. Forwarded estimates are the
+received bytes passed on, not recorded again: forwarded = routed
+FLEET_ESTIMATEs x 2 neighbours - FLEET_DROP records, where routed = received
+FLEET_ESTIMATE - drops["foreign"]. On SIGTERM the run ends with a closing
+STATUSTEXT (id `ids.RUN_END_STATUSTEXT_ID`) and the tlog is flushed and
+fsynced; on SIGKILL at most the unflushed last half second is lost and the
+file ends on a whole record.
+"""
 
 from __future__ import annotations
 
@@ -31,7 +49,7 @@ def stats_of(g: Any) -> dict[str, Any]:
         "sent": dict(g.sent),
         "sent_unrecorded": dict(g.sent_unrecorded),
         "received": dict(g.received),
-        "peers": dict(g.peers),
+        "peers": dict(g.links.peers),
         "forwarded": g.hub.forwarded,
         "drops": dict(g.hub.drops),
         "records": g.records,
@@ -43,3 +61,8 @@ def stats_of(g: Any) -> dict[str, Any]:
             "autopilots": {str(i): c.counters.as_dict() for i, c in g.autopilot_codecs.items()},
         },
     }
+
+
+def write_stats(g: Any) -> None:
+    import json
+    (g.cfg.out_dir / "sim-stats.json").write_text(json.dumps(stats_of(g), indent=2) + "\n")

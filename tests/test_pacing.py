@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from sim.pacing import Pacer
+from fleettrack.sim.clock import Pacer
 
 
 def run(pacer: Pacer, costs: list[float], start: float = 0.0) -> list[float]:

@@ -2,7 +2,7 @@
 
 The runs are the ones of tests/test_process_faults.py (one fleet, shared session fixture):
 run 2 ended with SIGTERM mid-run, run 1 with SIGKILL of the simulator. What the tlog holds
-and how the counters reconcile with it is documented in sim/ground.py.
+and how the counters reconcile with it is documented in sim/stats.py.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import test_process_faults as faults
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.mavlink.ids import RUN_END_STATUSTEXT_ID
+from fleettrack.sim.autopilot import DEFAULT_INTERVALS_S
 from fleettrack.tlog import read_tlog
 from fleettrack.tlog.reader import TIMESTAMP_LEN
 
@@ -53,10 +54,10 @@ def test_sigterm_tlog_reconciles_exactly_with_sim_stats(restart_fleet: RestartSt
                               if r.compid == ids.COMPANION_COMPONENT and 1 <= r.sysid <= N)
     assert from_companions == received
     assert received["FLEET_ESTIMATE"] > 1000 and received["SET_POSITION_TARGET_LOCAL_NED"] > 200
-    # the GCS copies and the hub's stage announcements are the only unrecorded output;
-    # the target's GPS stream is recorded
+    # the ground link's vehicle streams and the hub's stage announcements are the only
+    # unrecorded output; the target's GPS stream is recorded
     assert {"HEARTBEAT", "GLOBAL_POSITION_INT"} <= set(unrec) <= {
-        "HEARTBEAT", "GLOBAL_POSITION_INT", "FLEET_SYNC"}
+        "HEARTBEAT", "GLOBAL_POSITION_INT", "FLEET_SYNC", *DEFAULT_INTERVALS_S, "STATUSTEXT"}
     target_gpi = sum(1 for r in cap.records if r.ok and r.sysid == ids.TARGET_SYSTEM
                      and r.msg.get_type() == "GLOBAL_POSITION_INT")
     assert target_gpi > 0

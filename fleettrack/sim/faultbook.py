@@ -51,8 +51,8 @@ class LabelRecord:
 class LiveEffect:
     """How one command kind changes `LiveFaults` (`edges`: the cut links of a cn)."""
 
-    apply: Callable[[LiveFaults, Any, frozenset[tuple[int, int]]], None]
-    remove: Callable[[LiveFaults, Any, frozenset[tuple[int, int]]], None]
+    apply: Callable[[LiveFaults, Any, frozenset[tuple[int, int]]], object]
+    remove: Callable[[LiveFaults, Any, frozenset[tuple[int, int]]], object]
 
 
 def _cut(live: LiveFaults, cmd: Any, edges: frozenset[tuple[int, int]]) -> None:
@@ -127,8 +127,8 @@ class FaultBook:
                 return Outcome(False, f"no live {cmd.kind} fault on UAV {a} to clear "
                                       f"(scheduled faults cannot be cleared live)")
             out = Outcome(True)
-            for key in keys:
-                out.records += self._end(key, now_s, onset_s)
+            for k in keys:
+                out.records += self._end(k, now_s, onset_s)
             return out
         key: Key = (cmd.kind, edges) if cn else (cmd.kind, a)
         if any(k == key or (cn and k[0] == cmd.kind and k[1] & edges) for k in self.active):
@@ -163,3 +163,24 @@ class FaultBook:
         magnitude = math.hypot(cmd.x, cmd.y) if BY_NAME[cmd.kind].vector else 0.0
         return LabelRecord(t_s, index, BY_NAME[cmd.kind].kind, start, uav, peer, magnitude,
                            detail)
+
+
+class ScheduledLabels:
+    """When a scenario's scheduled faults start and end, step by step (each once)."""
+
+    def __init__(self, faults: tuple[Any, ...]):
+        self.faults = faults
+        self._on = [False] * len(faults)
+        self._off = [False] * len(faults)
+
+    def due(self, t_s: float) -> list[tuple[int, Any, bool]]:
+        """(index, fault, start?) of the labels that fall at step time t_s."""
+        out = []
+        for idx, f in enumerate(self.faults):
+            if not self._on[idx] and t_s >= f.start_s - 1e-9:
+                self._on[idx] = True
+                out.append((idx, f, True))
+            if self._on[idx] and not self._off[idx] and t_s >= f.end_s - 1e-9:
+                self._off[idx] = True
+                out.append((idx, f, False))
+        return out

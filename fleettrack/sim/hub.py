@@ -19,9 +19,10 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass
+from typing import Any
 
 from fleettrack.core.follower import ring_neighbours
-from fleettrack.core.link import Deliver, Drop, LinkEmulator, step_index
+from fleettrack.core.link import Deliver, Drop, LinkEmulator, LiveFaults, step_index
 from fleettrack.core.types import FINAL_STAGE
 
 MISSES_TO_DROP = 3
@@ -77,6 +78,15 @@ class Hub:
         self._stage_dropped: dict[int, set[int]] = {}
         self._expected: dict[int, int] = {}
         self._inputs: dict[tuple[int, int], list[bytes | None]] = {}
+
+    @classmethod
+    def for_run(cls, scenario: Any, link_ok: Any, seed: int, live: LiveFaults,
+                lockstep: bool = True) -> Hub:
+        """The hub of one run of `scenario` (`link_ok`: the run's precomputed link decisions)."""
+        link = LinkEmulator(link_ok, scenario.n_uavs, scenario.fusion.rounds,
+                            scenario.links.latency_ms / 1e3, scenario.links.jitter_ms / 1e3,
+                            seed=seed, live=live)
+        return cls(scenario.n_uavs, link, scenario.dt_s, lockstep)
 
     def join(self, uav: int, t_s: float) -> bool:
         """A follower's first heartbeat; True if it is new."""

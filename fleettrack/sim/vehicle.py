@@ -273,6 +273,7 @@ class Vehicle:
             if math.hypot(px - self.home_m[0], py - self.home_m[1]) < 1.0 \
                     and abs(vx) + abs(vy) < 0.5 and pz >= self.target_alt_m - 0.5:
                 self._move(Event.LAND)
+                self.hold_m = self.home_m[:2]
                 self.messages.append("RTL: landing")
         else:
             target = self.hold_m

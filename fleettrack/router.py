@@ -1,0 +1,130 @@
+"""A MAVLink router between the fleet and ground stations.
+
+`Routes` is the pure decision (who gets a packet); `UdpRouter` moves the bytes
+on two sockets in a thread of its own, forwarding each datagram as it arrives
+(no polling). The rules, as MAVLink routing has them:
+
+- a packet never goes back to the link it came from;
+- from the fleet side, a packet goes to every ground link (the project's own
+  FLEET_* messages only with `own_messages`);
+- from a ground link, a packet that names a `target_system` goes to the fleet
+  links where that system was seen (all of them while it is unknown); one that
+  names none goes to every fleet link; ground stations do not hear each other.
+
+The bytes are passed on unchanged, so each vehicle's sequence counter on the
+ground link reaches every station intact (MAVProxy `link` shows the real loss).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import selectors
+import socket
+import threading
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+from fleettrack.mavlink import codec as mc
+from fleettrack.mavlink import ids
+
+log = logging.getLogger(__name__)
+Addr = tuple[str, int]
+
+
+@dataclass(frozen=True, slots=True)
+class Link:
+    side: str  # "fleet" or "ground"
+    addr: Addr
+
+
+@dataclass
+class Routes:
+    own_messages: bool = False
+    systems: dict[int, set[Link]] = field(default_factory=dict)
+    fleet: dict[Link, None] = field(default_factory=dict)
+    ground: dict[Link, None] = field(default_factory=dict)
+    counters: Counter[str] = field(default_factory=Counter)
+
+    def add(self, link: Link) -> None:
+        (self.fleet if link.side == "fleet" else self.ground).setdefault(link, None)
+
+    def route(self, src: Link, sysid: int, name: str, target_system: int) -> list[Link]:
+        """The links one packet goes to."""
+        self.add(src)
+        self.systems.setdefault(sysid, set()).add(src)
+        if src.side == "fleet":
+            if name.startswith("FLEET_") and not self.own_messages:
+                self.counters["own_held_back"] += 1
+                return []
+            return [g for g in self.ground if g != src]
+        if target_system:
+            known = [lk for lk in self.systems.get(target_system, ()) if lk.side == "fleet"]
+            if known:
+                return known
+        return [f for f in self.fleet if f != src]
+
+
+class UdpRouter:
+    """The fleet side on `fleet_sock` (the simulator sends there; replies go to the sender),
+    the ground on `ground_sock`, to `outputs` and to whoever sends to it."""
+
+    def __init__(self, fleet_sock: socket.socket, outputs: list[Addr],
+                 ground_sock: socket.socket | None = None, own_messages: bool = False):
+        self.fleet_sock = fleet_sock
+        self._own_ground = ground_sock is None
+        self.ground_sock = ground_sock or socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        if self._own_ground:
+            self.ground_sock.bind(("127.0.0.1", 0))
+        self.routes = Routes(own_messages)
+        for addr in outputs:
+            self.routes.add(Link("ground", addr))
+        self._codec = {side: mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT)
+                       for side in ("fleet", "ground")}
+        self.sim_time_s = 0.0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="mavlink-router", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        if self._own_ground:
+            self.ground_sock.close()
+
+    def _run(self) -> None:
+        sel = selectors.DefaultSelector()
+        sel.register(self.fleet_sock, selectors.EVENT_READ, "fleet")
+        sel.register(self.ground_sock, selectors.EVENT_READ, "ground")
+        while not self._stop.is_set():
+            for key, _ in sel.select(timeout=0.2):
+                sock: Any = key.fileobj
+                with contextlib.suppress(BlockingIOError, InterruptedError):
+                    try:
+                        data, addr = sock.recvfrom(65536)
+                    except OSError:
+                        continue
+                    self.on_datagram(key.data, data, addr)
+        sel.close()
+
+    def on_datagram(self, side: str, data: bytes, addr: Addr) -> None:
+        src = Link(side, addr)
+        out: dict[Link, list[bytes]] = {}
+        for msg in self._codec[side].decode(data):
+            name = msg.get_type()
+            if side == "fleet" and name == "GLOBAL_POSITION_INT" \
+                    and msg.get_srcSystem() == ids.TARGET_SYSTEM:
+                self.sim_time_s = max(self.sim_time_s, msg.time_boot_ms / 1000.0)
+            for dst in self.routes.route(src, msg.get_srcSystem(), name,
+                                         getattr(msg, "target_system", 0)):
+                out.setdefault(dst, []).append(bytes(msg.get_msgbuf()))
+        for dst, packets in out.items():
+            sock = self.fleet_sock if dst.side == "fleet" else self.ground_sock
+            with contextlib.suppress(OSError):
+                sock.sendto(b"".join(packets), dst.addr)
+            self.routes.counters[f"to_{dst.side}"] += len(packets)

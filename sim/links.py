@@ -1,0 +1,174 @@
+"""The simulator's links to ground stations: the ground port, and other peers of the
+autopilot ports (a ground station pointed at one vehicle, as at SITL).
+
+Each (vehicle, peer) pair has its own codec, so its own sequence counter: MAVProxy
+`link` counts loss per link. Nothing here is recorded in the tlog but the target's
+GLOBAL_POSITION_INT (through `send`); the rest is counted in `peers`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from collections import Counter
+from collections.abc import Callable
+from typing import Any
+
+from fleettrack.mavlink import codec as mc
+from fleettrack.mavlink import ids
+from fleettrack.mavlink.geo import Home
+from fleettrack.sim.autopilot import CopterService
+from sim.outbox import Outbox
+
+log = logging.getLogger(__name__)
+dialect = mc.dialect
+Addr = tuple[str, int]
+
+TARGET_COMPONENT = dialect.MAV_COMP_ID_USER1
+"""The target's component: not 1 (MAV_COMP_ID_AUTOPILOT1), so no tool takes it for a vehicle."""
+
+
+class Endpoint(asyncio.DatagramProtocol):
+    def __init__(self, on_datagram: Callable[[bytes, Any], None]):
+        self.on_datagram = on_datagram
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        try:
+            self.on_datagram(data, addr)
+        except Exception:  # a bug must not stop the socket: log it and go on
+            log.exception("error handling a datagram from %s", addr)
+
+    def error_received(self, exc: Exception) -> None:  # ICMP port unreachable: peer not up yet
+        log.debug("udp error: %s", exc)
+
+
+def target_heartbeat() -> Any:
+    """The target's HEARTBEAT: a generic thing with no autopilot (pymavlink, MAVProxy and
+    MAVSDK do not count it as a vehicle; QGroundControl only takes component 1)."""
+    return dialect.MAVLink_heartbeat_message(dialect.MAV_TYPE_GENERIC,
+                                             dialect.MAV_AUTOPILOT_INVALID, 0, 0,
+                                             dialect.MAV_STATE_ACTIVE, 3)
+
+
+class PeerLinks:
+    def __init__(self, services: dict[int, CopterService], home: Home, outbox: Outbox,
+                 send: Callable[..., None]):
+        self.services = services
+        self.home = home
+        self.out = outbox
+        self.send = send  # Ground._send(codec, msg, addr, transport, record=...)
+        self.target = mc.Codec(ids.TARGET_SYSTEM, TARGET_COMPONENT)
+        self.ground: dict[Addr, None] = {}  # ground port peers: --gcs and whoever talks to it
+        self.peers: Counter[str] = Counter()
+        self.transport: asyncio.DatagramTransport | None = None
+        self._codecs: dict[tuple[int, Any], mc.Codec] = {}
+        self._rx = mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT)
+
+    def codec(self, uav: int, peer: Any) -> mc.Codec:
+        c = self._codecs.get((uav, peer))
+        if c is None:  # a ground station's link: unsigned, its own sequence
+            c = self._codecs[(uav, peer)] = mc.Codec(uav, ids.AUTOPILOT_COMPONENT)
+        return c
+
+    # -- other peers of an autopilot port ----------------------------------------
+
+    def on_autopilot(self, uav: int, data: bytes, addr: Addr, t_s: float,
+                     tr: asyncio.DatagramTransport) -> None:
+        srv = self.services[uav]
+        for msg in self._rx.decode(data):
+            self.peers[f"received_{msg.get_type()}"] += 1
+            for reply in srv.handle(msg, t_s, addr):
+                self._to_peer(uav, addr, reply, tr)
+
+    def autopilot_streams(self, uav: int, t_s: float, skip: Addr,
+                          tr: asyncio.DatagramTransport) -> None:
+        srv = self.services[uav]
+        for peer in [p for p in srv.links if p != skip and p not in self.ground]:
+            for msg in srv.due(peer, t_s):
+                self._to_peer(uav, peer, msg, tr)
+
+    def _to_peer(self, uav: int, peer: Addr, msg: Any, tr: asyncio.DatagramTransport) -> None:
+        self.peers[f"sent_{msg.get_type()}"] += 1
+        self.out.queue(tr, peer, self.codec(uav, peer).encode(msg))
+
+    # -- the ground port ------------------------------------------------------------
+
+    def on_ground(self, data: bytes, addr: Addr, t_s: float) -> None:
+        """A ground station's messages: each to the vehicle(s) it addresses, replies back."""
+        self.ground.setdefault(addr, None)
+        for msg in self._rx.decode(data):
+            self.peers[f"ground_{msg.get_type()}"] += 1
+            for i, srv in self.services.items():
+                for reply in srv.handle(msg, t_s, addr):
+                    self.send(self.codec(i, addr), reply, addr, self.transport, record=False)
+
+    def ground_tick(self, t_s: float, k: int, truth: Any, target_every: int) -> None:
+        """The vehicles' streams (as each link asked) and the target's position."""
+        news = {i: srv.statustexts() for i, srv in self.services.items()}
+        for gcs in self.ground:
+            for i, srv in self.services.items():
+                for msg in srv.due(gcs, t_s) + news[i]:
+                    self.send(self.codec(i, gcs), msg, gcs, self.transport, record=False)
+            if k % 10 == 0:
+                self.send(self.target, target_heartbeat(), gcs, self.transport, record=False)
+            if k % target_every == 0:
+                lat, lon, a = self.home.from_enu(float(truth[0]), float(truth[1]), 0.0)
+                vel = (float(truth[3]), float(truth[2]), 0.0) if len(truth) > 2 else (0.0,) * 3
+                self.send(self.target, mc.global_position_int_msg(t_s, lat, lon, a,
+                                                                  vel_ned_mps=vel),
+                          gcs, self.transport)
+
+
+def make_services(scenario: Any, truth0: Any, home: Home, plain: bool,
+                  alt_m: float = 20.0) -> dict[int, CopterService]:
+    """One simulated ArduCopter per follower, at its ring slot around the target's start:
+    plain ones on the ground, disarmed (as SITL boots); lockstep ones in the air, GUIDED."""
+    import math
+
+    from fleettrack.sim.vehicle import Vehicle
+    out = {}
+    n = scenario.n_uavs
+    for i in range(1, n + 1):
+        angle = 2.0 * math.pi * (i - 1) / n
+        e = truth0[0] + scenario.radius_m * math.cos(angle)
+        y = truth0[1] + scenario.radius_m * math.sin(angle)
+        v = Vehicle((e, y, 0.0)) if plain else Vehicle.flying((e, y, alt_m))
+        out[i] = CopterService(i, v, home)
+    return out
+
+
+GLOBAL_POSITION_EVERY = 5
+"""Lockstep: GLOBAL_POSITION_INT to the companion every 5th step, LOCAL_POSITION_NED every step."""
+
+
+def lockstep_stream(k: int) -> list[str]:
+    """What the lockstep companion gets from its autopilot at step k, in order."""
+    return ["HEARTBEAT"] * (k % 10 == 0) + ["GLOBAL_POSITION_INT"] * (
+        k % GLOBAL_POSITION_EVERY == 0) + ["LOCAL_POSITION_NED"]
+
+
+def fleet_codecs(n: int, key: bytes | None) -> tuple[mc.Codec, dict[int, mc.Codec],
+                                                     dict[int, mc.Codec]]:
+    """The hub's codec (light estimates), and each follower's sensor and autopilot codecs."""
+    fleet = ids.fleet_systems(n)
+
+    def codec(system: int, component: int, hub: bool = False) -> mc.Codec:
+        return mc.Codec(system, component, signing_key=key, allowed_systems=fleet,
+                        light_estimates=hub)
+
+    return (codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT, hub=True),
+            {i: codec(i, ids.SENSOR_COMPONENT) for i in range(1, n + 1)},
+            {i: codec(i, ids.AUTOPILOT_COMPONENT) for i in range(1, n + 1)})
+
+
+async def resolve_companions(cfg: Any, n: int) -> dict[int, Addr]:
+    """Each companion's address, resolved once (a hostname in sendto: a lookup per datagram)."""
+    from fleettrack.runtime import resolve_udp
+    out = {}
+    for i in range(1, n + 1):
+        host = cfg.uav_address(i)
+        try:
+            out[i] = await resolve_udp(host, cfg.ports.companion(i), attempts=50)
+        except OSError:
+            raise OSError(f"cannot resolve companion host {host!r} for UAV {i}") from None
+    return out
