@@ -71,12 +71,13 @@ class UdpRouter:
     the ground on `ground_sock`, to `outputs` and to whoever sends to it."""
 
     def __init__(self, fleet_sock: socket.socket, outputs: list[Addr],
-                 ground_sock: socket.socket | None = None, own_messages: bool = False):
+                 ground_sock: socket.socket | None = None, own_messages: bool = False,
+                 listen_port: int = 0):
         self.fleet_sock = fleet_sock
         self._own_ground = ground_sock is None
         self.ground_sock = ground_sock or socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         if self._own_ground:
-            self.ground_sock.bind(("127.0.0.1", 0))
+            self.ground_sock.bind(("127.0.0.1", listen_port))
         self.routes = Routes(own_messages)
         for addr in outputs:
             self.routes.add(Link("ground", addr))
@@ -128,3 +129,51 @@ class UdpRouter:
             with contextlib.suppress(OSError):
                 sock.sendto(b"".join(packets), dst.addr)
             self.routes.counters[f"to_{dst.side}"] += len(packets)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m fleettrack.router`: route between a simulator's ground output and stations."""
+    import argparse
+    import signal
+
+    from fleettrack.ports import parse_udp
+    p = argparse.ArgumentParser(
+        prog="python -m fleettrack.router",
+        description="MAVLink router between a fleet (the simulator's --gcs output) and "
+        "ground stations: commands reach the vehicle they address, replies come back, "
+        "nothing is echoed, the project's own messages stay off the ground link.")
+    p.add_argument("--fleet-port", type=int, required=True, metavar="PORT",
+                   help="UDP port the simulator sends to (its --gcs udp:127.0.0.1:PORT)")
+    p.add_argument("--out", action="append", default=[], metavar="udp:HOST:PORT",
+                   help="a ground station listening there (MAVProxy/QGC/MAVSDK udpin); "
+                   "repeatable")
+    p.add_argument("--listen", type=int, default=0, metavar="PORT",
+                   help="also take ground stations that connect here (MAVSDK udpout://)")
+    p.add_argument("--own-messages", action="store_true",
+                   help="pass the project's FLEET_* messages to the ground too")
+    a = p.parse_args(argv)
+    try:
+        outs = [parse_udp(o, "--out") for o in a.out]
+    except ValueError as exc:
+        p.error(str(exc))
+    fleet = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        fleet.bind(("127.0.0.1", a.fleet_port))
+    except OSError as exc:
+        p.error(f"--fleet-port {a.fleet_port}: {exc.strerror}")
+    router = UdpRouter(fleet, outs, own_messages=a.own_messages, listen_port=a.listen)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s router %(message)s")
+    log.info("fleet on :%d, ground on :%d, outputs %s", a.fleet_port,
+             router.ground_sock.getsockname()[1], outs)
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    router.start()
+    with contextlib.suppress(KeyboardInterrupt):
+        done.wait()
+    router.stop()
+    fleet.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

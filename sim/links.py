@@ -75,6 +75,7 @@ class PeerLinks:
     def on_autopilot(self, uav: int, data: bytes, addr: Addr, t_s: float,
                      tr: asyncio.DatagramTransport) -> None:
         srv = self.services[uav]
+        srv.link(addr)  # SITL streams to whoever talks to it
         for msg in self._rx.decode(data):
             self.peers[f"received_{msg.get_type()}"] += 1
             for reply in srv.handle(msg, t_s, addr):
@@ -132,7 +133,8 @@ def make_services(scenario: Any, truth0: Any, home: Home, plain: bool,
         angle = 2.0 * math.pi * (i - 1) / n
         e = truth0[0] + scenario.radius_m * math.cos(angle)
         y = truth0[1] + scenario.radius_m * math.sin(angle)
-        v = Vehicle((e, y, 0.0)) if plain else Vehicle.flying((e, y, alt_m))
+        v = (Vehicle((e, y, 0.0), home_m=(e, y, 0.0)) if plain
+             else Vehicle.flying((e, y, alt_m), home_m=(e, y, 0.0)))
         out[i] = CopterService(i, v, home)
     return out
 

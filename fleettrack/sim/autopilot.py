@@ -64,6 +64,15 @@ _SENSORS = (dialect.MAV_SYS_STATUS_SENSOR_3D_GYRO | dialect.MAV_SYS_STATUS_SENSO
 
 _POSITION_MODES = {CopterMode.GUIDED, CopterMode.LOITER, CopterMode.RTL}
 
+DATA_STREAMS: dict[int, tuple[str, ...]] = {
+    dialect.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
+                                              "BATTERY_STATUS"),
+    dialect.MAV_DATA_STREAM_POSITION: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),
+    dialect.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
+    dialect.MAV_DATA_STREAM_EXTRA2: ("VFR_HUD",),
+}
+"""REQUEST_DATA_STREAM's legacy groups (ArduPilot's SRn_ groups) -> the messages they hold."""
+
 
 @dataclass
 class LinkStreams:
@@ -237,6 +246,7 @@ class CopterService:
 
     def _sys_status(self, now_s: float) -> Message:
         health = _SENSORS if self.vehicle.gps_ok else _SENSORS & ~dialect.MAV_SYS_STATUS_SENSOR_GPS
+        health |= dialect.MAV_SYS_STATUS_GEOFENCE  # healthy: not breached (as ArduPilot)
         return dialect.MAVLink_sys_status_message(
             _SENSORS, _SENSORS, health, 120, int(self._battery_volts() * 1000),
             1500 if self.vehicle.armed else 50, int(round(self.vehicle.battery * 100)),
@@ -363,6 +373,17 @@ class CopterService:
         if name is None or name not in self._builders:
             return Result.DENIED, []
         return Result.ACCEPTED, [self.build(name, rest[-1])]
+
+    def _on_data_stream(self, msg: Message, now_s: float) -> list[Message]:
+        """The legacy REQUEST_DATA_STREAM (MAVProxy sends it): a group's rate, or stop."""
+        groups = (DATA_STREAMS.values() if msg.req_stream_id == dialect.MAV_DATA_STREAM_ALL
+                  else [DATA_STREAMS.get(msg.req_stream_id, ())])
+        link = self.link(self._link_now)
+        every = 1.0 / msg.req_message_rate if msg.start_stop and msg.req_message_rate else None
+        for names in groups:
+            for name in names:
+                link.set_interval(name, every, now_s)
+        return []
 
     def _on_set_mode(self, msg: Message, now_s: float) -> list[Message]:
         try:
@@ -503,6 +524,7 @@ class CopterService:
         "COMMAND_LONG": _on_command_long,
         "COMMAND_INT": _on_command_int,
         "SET_MODE": _on_set_mode,
+        "REQUEST_DATA_STREAM": _on_data_stream,
         "SET_POSITION_TARGET_LOCAL_NED": _on_setpoint_local,
         "SET_POSITION_TARGET_GLOBAL_INT": _on_setpoint_global,
         "PARAM_REQUEST_LIST": _on_param_list,
