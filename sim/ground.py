@@ -61,7 +61,9 @@ class Ground:
         self._hub: asyncio.DatagramTransport | None = None
         self._ap: dict[int, asyncio.DatagramTransport] = {}
         self._addr: dict[int, Addr] = {}
-        self.links = PeerLinks(self.services, self.home, self._out, self._send)
+        # lockstep runs at any speed: ground stations get their streams at wall rates
+        self.links = PeerLinks(self.services, self.home, self._out, self._send,
+                               None if cfg.plain else time.monotonic)
         self.schedule = ScheduledLabels(scenario.faults)
         self.stop, self._barrier = asyncio.Event(), asyncio.Event()
         self.finished, self.barrier_timeouts, self.wall_s = False, 0, 0.0
@@ -124,9 +126,8 @@ class Ground:
                 sock=udp_socket(bind, self.cfg.ports.autopilot(i)))
 
     def close(self) -> None:
-        for tr in [self._hub, self.links.transport, *self._ap.values()]:
-            if tr is not None:
-                tr.close()
+        for tr in filter(None, [self._hub, self.links.transport, *self._ap.values()]):
+            tr.close()
 
     # -- the run ----------------------------------------------------------------
 
@@ -136,8 +137,7 @@ class Ground:
         if self.telemetry is not None:
             tasks["telemetry"] = self.telemetry.run
         try:
-            info = records.header_info(self.cfg, self.sc, self.steps * self.dt)
-            for msg in records.header_msgs(info):
+            for msg in records.header_msgs(records.header_info(self.cfg, self.sc, self.world)):
                 self._record_only(msg)
             await run_until_stopped(self.stop, tasks)
         finally:
@@ -149,8 +149,7 @@ class Ground:
         deadline = loop.time() + self.cfg.wait_followers_s
         while len(self.joined) < self.n and loop.time() < deadline and not self.stop.is_set():
             await asyncio.sleep(0.05)
-        missing = [i for i in self._uavs() if i not in self.joined]
-        if missing:
+        if missing := [i for i in self._uavs() if i not in self.joined]:
             log.warning("starting without UAV %s (no heartbeat yet)", missing)
         start = loop.time()
         self.cpu_at_start_s = time.process_time()

@@ -52,11 +52,12 @@ def target_heartbeat() -> Any:
 
 class PeerLinks:
     def __init__(self, services: dict[int, CopterService], home: Home, outbox: Outbox,
-                 send: Callable[..., None]):
+                 send: Callable[..., None], clock: Callable[[], float] | None = None):
         self.services = services
         self.home = home
         self.out = outbox
         self.send = send  # Ground._send(codec, msg, addr, transport, record=...)
+        self.clock = clock  # paces the streams (None: simulation time)
         self.target = mc.Codec(ids.TARGET_SYSTEM, TARGET_COMPONENT)
         self.ground: dict[Addr, None] = {}  # ground port peers: --gcs and whoever talks to it
         self.peers: Counter[str] = Counter()
@@ -85,7 +86,7 @@ class PeerLinks:
                           tr: asyncio.DatagramTransport) -> None:
         srv = self.services[uav]
         for peer in [p for p in srv.links if p != skip and p not in self.ground]:
-            for msg in srv.due(peer, t_s):
+            for msg in srv.due(peer, t_s, self.clock() if self.clock else None):
                 self._to_peer(uav, peer, msg, tr)
 
     def _to_peer(self, uav: int, peer: Addr, msg: Any, tr: asyncio.DatagramTransport) -> None:
@@ -106,9 +107,10 @@ class PeerLinks:
     def ground_tick(self, t_s: float, k: int, truth: Any, target_every: int) -> None:
         """The vehicles' streams (as each link asked) and the target's position."""
         news = {i: srv.statustexts() for i, srv in self.services.items()}
+        clock_s = self.clock() if self.clock else None
         for gcs in self.ground:
             for i, srv in self.services.items():
-                for msg in srv.due(gcs, t_s) + news[i]:
+                for msg in srv.due(gcs, t_s, clock_s) + news[i]:
                     self.send(self.codec(i, gcs), msg, gcs, self.transport, record=False)
             if k % 10 == 0:
                 self.send(self.target, target_heartbeat(), gcs, self.transport, record=False)

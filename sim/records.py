@@ -66,10 +66,12 @@ def drop_msg(t_s: float, src: int, dst: int, stage: int, reason: str) -> Any:
     return mc.drop_msg(t_s, src, dst, dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE, why, stage=stage)
 
 
-def header_info(cfg: Any, sc: Any, duration_s: float) -> dict[str, Any]:
+def header_info(cfg: Any, sc: Any, world: Any) -> dict[str, Any]:
+    """The run header's fields (`duration_s`: the steps the world holds, times dt)."""
     from pathlib import Path
     return {"fleettrack": 1, "scenario": sc.name,
             "scenario_toml": Path(cfg.scenario_path).read_text(encoding="utf-8"),
             "seed": cfg.seed if cfg.seed is not None else sc.seed, "run": cfg.run,
-            "speed": cfg.speed, "duration_s": duration_s,
+            "speed": cfg.speed, "duration_s": world.steps * sc.dt_s,
             "target_from": cfg.target_from, "target_sysid": cfg.target_sysid}
+

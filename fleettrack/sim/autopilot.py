@@ -148,10 +148,14 @@ class CopterService:
             s = self.links[key] = LinkStreams()
         return s
 
-    def due(self, key: Any, now_s: float) -> list[Message]:
-        """The stream messages due now on link `key` (plus pending STATUSTEXTs)."""
-        out = [self.build(name, now_s) for name in self.link(key).due(now_s)]
-        return out
+    def due(self, key: Any, now_s: float, clock_s: float | None = None) -> list[Message]:
+        """The stream messages due on link `key`, stamped at simulation time `now_s`.
+
+        `clock_s` paces the schedule when it is not simulation time (a lockstep run at
+        50x still streams to a ground station at wall rates); default `now_s`.
+        """
+        names = self.link(key).due(now_s if clock_s is None else clock_s)
+        return [self.build(name, now_s) for name in names]
 
     def statustexts(self) -> list[Message]:
         """The vehicle's news since last asked, as STATUSTEXT (sent on every link)."""
