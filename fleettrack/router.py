@@ -116,6 +116,7 @@ class UdpRouter:
     def on_datagram(self, side: str, data: bytes, addr: Addr) -> None:
         src = Link(side, addr)
         out: dict[Link, list[bytes]] = {}
+        msg: Any
         for msg in self._codec[side].decode(data):
             name = msg.get_type()
             if side == "fleet" and name == "GLOBAL_POSITION_INT" \

@@ -81,8 +81,6 @@ class Ground:
     def live_faults(self) -> dict[tuple[Any, ...], tuple[int, Any, float]]:
         return self.book.active
 
-    # -- plumbing ---------------------------------------------------------------
-
     def _record(self, raw: bytes, t_us: int | None = None) -> None:
         try:
             self.writer.write(int(time.time() * 1e6) if t_us is None else t_us, raw, framed=True)
@@ -199,7 +197,7 @@ class Ground:
                                    tuple(self.world.z[0, k, i - 1]), i, self.live)
             if z is not None:
                 lat, lon, alt = self.home.from_enu(z[0], z[1], 0.0)
-                var = tuple(float(v) for v in self.world.var_m2[i - 1])
+                var = (float(self.world.var_m2[i - 1][0]), float(self.world.var_m2[i - 1][1]))
                 self._send(self.sensors[i], mc.follow_target_msg(t, lat, lon, alt, var), addr, tr)
             c = self.autopilot_codecs[i]
             # lockstep: the companion's clock, a tick every step; plain: as the link asked
@@ -229,6 +227,7 @@ class Ground:
 
     def _on_hub(self, data: bytes, addr: Any) -> None:
         now_us = int(time.time() * 1e6)  # one arrival time for the datagram's messages
+        msg: Any
         for msg in self.ground.decode(data, now_s=now_us / 1e6 if self.key else None):
             name = msg.get_type()
             self.received[name] += 1
@@ -287,8 +286,6 @@ class Ground:
                 continue
             for reply in srv.handle(msg, self.t_s, addr):
                 self._send(c, reply, addr, tr)
-
-    # -- the end ----------------------------------------------------------------
 
     def _finish(self) -> None:
         self._record_only(records.end_msg(self.finished, self.step + 1))

@@ -119,8 +119,8 @@ class CopterService:
         self._upload: dict[Any, _Upload] = {}
         self.links: dict[Any, LinkStreams] = {}
         self.counters: dict[str, int] = {}
-        self._commands: dict[int, Callable[[float, float, float, float, float, float, float,
-                                            float], tuple[Result, list[Message]]]] = {
+        # command -> handler(param1..param7, now_s) -> (result, messages to send after the ack)
+        self._commands: dict[int, Callable[..., tuple[Result, list[Message]]]] = {
             dialect.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm,
             dialect.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
             dialect.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,

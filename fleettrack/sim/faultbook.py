@@ -94,8 +94,8 @@ class FaultBook:
         if cmd.kind == "all":
             out = Outcome(True)
             keys = list(self.active)
-            for key in keys:
-                out.records += self._end(key, now_s, onset_s)
+            for k in keys:
+                out.records += self._end(k, now_s, onset_s)
             out.reason = f"cleared {len(keys)} live fault(s)"
             return out
         effect = LIVE_EFFECTS.get(cmd.kind)
