@@ -10,6 +10,7 @@ autopilot port, as to SITL.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import queue
 import re
 import shutil
@@ -264,3 +265,73 @@ def test_a_station_hears_the_fleet_but_never_its_own_packets(fleet: PlainFleet) 
         assert set(range(1, N + 1)) <= systems
         assert 254 not in systems  # its own heartbeats never come back
         assert systems <= set(range(1, N + 1)) | {100}  # no other station echoed either
+
+
+def test_lockstep_fleet_ground_link_is_two_way(tmp_path: Path) -> None:
+    """Under the launcher (`fleettrack up`), a station on --gcs commands a vehicle of the
+    lockstep fleet through the router and gets its ack; its own packets never come back."""
+    from fleet_helpers import fleet_spec
+
+    from fleettrack.launcher import Fleet
+
+    d = mc.dialect
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as gcs:
+        gcs.bind(("127.0.0.1", 0))
+        gcs.settimeout(0.2)
+        spec = fleet_spec(tmp_path, duration_s=40.0, speed=2.0)
+        spec = dataclasses.replace(spec, gcs=gcs.getsockname())
+        fleet = Fleet(spec)
+        codec = mc.Codec(255, 190)
+        acks: list = []
+        systems: set[int] = set()
+        try:
+            fleet.start()
+            deadline = time.monotonic() + 60
+            router = None
+            while time.monotonic() < deadline and not acks:
+                try:
+                    data, router = gcs.recvfrom(65536)
+                except TimeoutError:
+                    continue
+                for msg in codec.decode(data):
+                    systems.add(msg.get_srcSystem())
+                    assert not msg.get_type().startswith("FLEET_")
+                    if msg.get_type() == "COMMAND_ACK" and msg.get_srcSystem() == 3:
+                        acks.append(msg)
+                if router is not None and 3 in systems:
+                    cmd = d.MAVLink_command_long_message(3, 1, d.MAV_CMD_DO_SET_MODE, 0,
+                                                         1, 5, 0, 0, 0, 0, 0)
+                    gcs.sendto(codec.encode(cmd), router)
+        finally:
+            fleet.stop()
+    assert acks and acks[0].command == d.MAV_CMD_DO_SET_MODE
+    assert acks[0].result == d.MAV_RESULT_ACCEPTED and acks[0].target_system == 255
+    assert 255 not in systems and set(range(1, 9)) <= systems
+
+
+def test_an_autopilot_port_streams_to_each_peer_with_its_own_sequence(
+        fleet: PlainFleet) -> None:
+    hb = mc.dialect.MAVLink_heartbeat_message(mc.dialect.MAV_TYPE_GCS,
+                                              mc.dialect.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3)
+    peers = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2)]
+    seqs: list[list[int]] = [[], []]
+    try:
+        for k, s in enumerate(peers):
+            s.bind(("127.0.0.1", 0))
+            s.settimeout(0.5)
+            s.sendto(mc.Codec(240 + k, 190).encode(hb), ("127.0.0.1", fleet.plan.autopilot(4)))
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and min(len(q) for q in seqs) < 40:
+            for k, s in enumerate(peers):
+                try:
+                    data = s.recv(65536)
+                except TimeoutError:
+                    continue
+                seqs[k] += [m.get_seq() for m in mc.Codec(240 + k, 190).decode(data)
+                            if m.get_srcSystem() == 4]
+    finally:
+        for s in peers:
+            s.close()
+    for q in seqs:
+        assert len(q) >= 40
+        assert all((b - a) % 256 == 1 for a, b in zip(q, q[1:], strict=False)), q
