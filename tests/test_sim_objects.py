@@ -244,3 +244,21 @@ def test_router_routes_by_target_and_never_echoes():
     assert r.route(mp, 255, "COMMAND_LONG", 3) == [sim]
     assert r.route(mp, 255, "HEARTBEAT", 0) == [sim]  # not to the other station
     assert Routes(own_messages=True).route(sim, 3, "FLEET_ESTIMATE", 0) == []  # no ground yet
+
+
+def test_command_int_is_acked_like_command_long():
+    srv = _service()
+    msg = d.MAVLink_command_int_message(2, 1, 0, d.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 0,
+                                        d.MAVLINK_MSG_ID_ATTITUDE, 100_000, 0, 0, 0, 0, 0)
+    ack = srv.handle(msg, 0.0, "gcs")[0]
+    assert ack.command == d.MAV_CMD_SET_MESSAGE_INTERVAL and ack.result == 0
+    assert srv.links["gcs"].intervals_s["ATTITUDE"] == 0.1
+    msg = d.MAVLink_command_int_message(2, 1, 0, d.MAV_CMD_DO_SET_ROI, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    assert srv.handle(msg, 0.0, "gcs")[0].result == d.MAV_RESULT_UNSUPPORTED
+
+
+def test_set_mode_message_is_acked_with_its_message_id():
+    srv = _service()
+    out = srv.handle(d.MAVLink_set_mode_message(2, 1, 5), 0.0, "gcs")
+    assert out[0].command == d.MAVLINK_MSG_ID_SET_MODE and out[0].result == 0
+    assert srv.vehicle.mode is CopterMode.LOITER
