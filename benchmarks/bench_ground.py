@@ -64,7 +64,7 @@ def main() -> int:
     lat_ms: list[float] = []
     codec = mc.Codec(254, 190)
     last_seq: dict[tuple[int, int], int] = {}
-    lost = received = own = 0
+    lost = received = own = datagrams = 0
     per_type: dict[str, int] = defaultdict(int)
     t_end = time.monotonic() + args.seconds
     try:
@@ -74,6 +74,7 @@ def main() -> int:
             except TimeoutError:
                 continue
             now = time.perf_counter()
+            datagrams += 1
             t0 = arrived.pop(data, None)
             if t0 is not None:
                 lat_ms.append((now - t0) * 1e3)
@@ -93,7 +94,7 @@ def main() -> int:
         fleet_sock.close()
         station.close()
     lat = np.array(lat_ms)
-    print(f"router latency over {lat.size} datagrams: p50 {np.percentile(lat, 50):.3f} ms, "
+    print(f"router latency over {lat.size} of {datagrams} datagrams: p50 {np.percentile(lat, 50):.3f} ms, "
           f"p99 {np.percentile(lat, 99):.3f} ms, max {lat.max():.3f} ms")
     print(f"station got {received} messages from {sorted(last_seq)}; lost by sequence: {lost} "
           f"({100.0 * lost / max(1, received + lost):.2f} %); FLEET_* messages: {own}")
