@@ -6,6 +6,7 @@ import argparse
 from dataclasses import dataclass
 from pathlib import Path
 
+from companion.autopilots import AUTOPILOT_TYPES
 from fleettrack.mavlink import ids
 from fleettrack.ports import DEFAULT_BASE_PORT, PortPlan, parse_udp
 from fleettrack.runtime import add_realtime_argument
@@ -26,6 +27,19 @@ class CompanionConfig:
     fleet_name: str = "default"
     mqtt_rate_hz: float = 10.0
     realtime: int = 0  # SCHED_FIFO priority, 0: normal scheduling
+    clock: str = "lockstep"  # "lockstep": the autopilot's ticks; "free": own monotonic clock
+    autopilot_type: str = "ardupilot"
+    altitude_m: float = 20.0
+    land_on_exit: bool | None = None  # None: land on exit with the free clock only
+    land_timeout_s: float = 30.0
+
+    @property
+    def free(self) -> bool:
+        return self.clock == "free"
+
+    @property
+    def lands_on_exit(self) -> bool:
+        return self.free if self.land_on_exit is None else self.land_on_exit
 
     def autopilot_address(self) -> tuple[str, int]:
         return self.autopilot or (self.sim_host, self.ports.autopilot(self.uav))
@@ -62,6 +76,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fleet", default="default", help="fleet name on MQTT (default 'default')")
     p.add_argument("--mqtt-rate", type=float, default=10.0, metavar="HZ",
                    help="state publishing rate on MQTT (default 10 Hz)")
+    p.add_argument("--clock", choices=("lockstep", "free"), default="lockstep",
+                   help="lockstep (default, the simulated fleet): step on the autopilot's "
+                   "LOCAL_POSITION_NED ticks; free (a real autopilot, e.g. ArduPilot SITL): "
+                   "step on this process's own clock at the scenario's rate, fusing "
+                   "observations at their timestamps")
+    p.add_argument("--autopilot-type", choices=sorted(AUTOPILOT_TYPES), default="ardupilot",
+                   help="the flight stack's mode encoding (default ardupilot: ArduCopter)")
+    p.add_argument("--altitude", type=float, default=20.0, metavar="M",
+                   help="take-off and flight altitude above home (default 20 m)")
+    p.add_argument("--land-on-exit", action=argparse.BooleanOptionalAction, default=None,
+                   help="land and disarm before exiting on SIGTERM/SIGINT "
+                   "(default: yes with --clock free, no with lockstep)")
+    p.add_argument("--land-timeout", type=float, default=30.0, metavar="S",
+                   help="longest wait for the landing on exit (default 30 s)")
     add_realtime_argument(p)
     return p
 
@@ -76,10 +104,16 @@ def config_from_args(argv: list[str] | None = None) -> CompanionConfig:
         autopilot = parse_udp(a.autopilot, "--autopilot") if a.autopilot else None
     except ValueError as exc:
         parser.error(str(exc))
+    if not 0 < a.altitude <= 1000:
+        parser.error(f"--altitude must be in (0, 1000] m, got {a.altitude}")
+    if not a.land_timeout >= 0:
+        parser.error(f"--land-timeout must be >= 0 s, got {a.land_timeout}")
     mqtt_url = None if (a.mqtt or "none").lower() == "none" else a.mqtt
     return CompanionConfig(
         uav=a.id, scenario_path=a.scenario, ports=ports, bind=a.bind, sim_host=a.sim_host,
         autopilot=autopilot, target_sysid=a.target_sysid, signing_key_file=a.signing_key,
         stats_path=Path(a.stats) if a.stats else None, mqtt_url=mqtt_url, fleet_name=a.fleet,
-        mqtt_rate_hz=a.mqtt_rate, realtime=a.realtime,
+        mqtt_rate_hz=a.mqtt_rate, realtime=a.realtime, clock=a.clock,
+        autopilot_type=a.autopilot_type, altitude_m=a.altitude, land_on_exit=a.land_on_exit,
+        land_timeout_s=a.land_timeout,
     )

@@ -1,0 +1,350 @@
+"""The companion's vehicle bring-up: a pure state machine, one table. Sans-IO.
+
+A companion computer brings its vehicle up the way MAVSDK apps and DroneKit
+scripts do: wait for the autopilot's HEARTBEAT, ask for the streams it needs
+(SET_MESSAGE_INTERVAL), wait until GPS and the estimator are healthy, switch to
+the guided mode, arm, take off, and fly the formation slot. It lands on a
+`land` request (a ground command, or shutdown) and disarms once down.
+
+The health messages are among the requested streams, so the streams are asked
+for before the health wait (an autopilot is free to stream nothing by default).
+
+`TRANSITIONS` lists every (phase, event) -> phase move; the autopilot type
+picks the order of the guided switch (PX4 enters offboard only at altitude,
+with setpoints already streaming). Events are level-triggered: after every
+input `poll(now)` checks what the current phase waits for against the latest
+vehicle view (`VehicleView`), fires the event and moves on, so a vehicle that
+is already armed or airborne (a companion restarted in flight) passes through
+the phases at once. A phase waiting on a command re-sends it every `RETRY_S`
+with the COMMAND_LONG confirmation counter incremented. Nothing here reads a
+clock or a socket: time is an argument, commands come out as values.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from dataclasses import dataclass
+
+from companion.autopilots import ARDUCOPTER, AutopilotType
+from fleettrack.mavlink import codec as mc
+
+log = logging.getLogger(__name__)
+dialect = mc.dialect
+
+RETRY_S = 1.0
+"""A command not yet confirmed is sent again after this many seconds."""
+STREAM_ATTEMPTS = 3
+"""SET_MESSAGE_INTERVAL requests go out this many times at most; then the bring-up goes on."""
+HEALTH_GRACE_HEARTBEATS = 2
+"""A health message (SYS_STATUS, GPS_RAW_INT) not seen in this many autopilot heartbeats
+of the health wait is not waited for: the autopilot does not send it. (Counted in the
+autopilot's heartbeats, not in wall seconds, so a simulated vehicle at 10x waits as long.)"""
+HEARTBEAT_LOST_S = 3.0
+"""No autopilot HEARTBEAT for this long: the link is lost, the bring-up starts over."""
+CLIMB_FRACTION = 0.9
+"""Take-off is complete at this fraction of the commanded altitude (ArduPilot's own rule
+is 'within a metre or so'; this works for any altitude)."""
+LANDED_ALT_M = 0.5
+
+GPS_FIX_3D = 3
+HEALTH_BITS = dialect.MAV_SYS_STATUS_SENSOR_GPS | dialect.MAV_SYS_STATUS_AHRS
+ARMED_FLAG = dialect.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+class Phase(enum.Enum):
+    WAIT_HEARTBEAT = "wait_heartbeat"
+    REQUEST_STREAMS = "request_streams"
+    WAIT_HEALTH = "wait_health"
+    SET_GUIDED = "set_guided"
+    ARM = "arm"
+    TAKEOFF = "takeoff"
+    CLIMB = "climb"
+    FLY = "fly"
+    LAND = "land"
+    DISARM = "disarm"
+    DONE = "done"
+
+
+class Event(enum.Enum):
+    HEARTBEAT = "heartbeat"
+    STREAMS_SET = "streams_set"
+    HEALTHY = "healthy"
+    GUIDED = "guided"
+    ARMED = "armed"
+    TAKEOFF_ACCEPTED = "takeoff_accepted"
+    AT_ALTITUDE = "at_altitude"
+    LAND = "land"
+    LANDED = "landed"
+    DISARMED = "disarmed"
+    LINK_LOST = "link_lost"
+
+
+P, E = Phase, Event
+_COMMON = {
+    (P.WAIT_HEARTBEAT, E.HEARTBEAT): P.REQUEST_STREAMS,
+    (P.REQUEST_STREAMS, E.STREAMS_SET): P.WAIT_HEALTH,
+    (P.TAKEOFF, E.TAKEOFF_ACCEPTED): P.CLIMB,
+    (P.LAND, E.LANDED): P.DISARM,
+    (P.LAND, E.DISARMED): P.DONE,
+    (P.DISARM, E.DISARMED): P.DONE,
+}
+_ARDUPILOT_ORDER = {  # GUIDED first: ArduCopter takes off only in GUIDED, once armed
+    (P.WAIT_HEALTH, E.HEALTHY): P.SET_GUIDED,
+    (P.SET_GUIDED, E.GUIDED): P.ARM,
+    (P.ARM, E.ARMED): P.TAKEOFF,
+    (P.CLIMB, E.AT_ALTITUDE): P.FLY,
+}
+_GUIDED_LAST_ORDER = {  # PX4: arm, take off (AUTO.TAKEOFF), then offboard at altitude
+    (P.WAIT_HEALTH, E.HEALTHY): P.ARM,
+    (P.ARM, E.ARMED): P.TAKEOFF,
+    (P.CLIMB, E.AT_ALTITUDE): P.SET_GUIDED,
+    (P.SET_GUIDED, E.GUIDED): P.FLY,
+}
+_ON_THE_GROUND = (P.WAIT_HEARTBEAT, P.REQUEST_STREAMS, P.WAIT_HEALTH)
+
+
+def transitions(guided_after_takeoff: bool) -> dict[tuple[Phase, Event], Phase]:
+    """The whole table for one order of the guided switch."""
+    table = dict(_COMMON)
+    table.update(_GUIDED_LAST_ORDER if guided_after_takeoff else _ARDUPILOT_ORDER)
+    for phase in Phase:  # a land request: land what may fly, finish what cannot
+        if phase in _ON_THE_GROUND:
+            table[(phase, E.LAND)] = P.DONE
+        elif phase not in (P.LAND, P.DISARM, P.DONE):
+            table[(phase, E.LAND)] = P.LAND
+        if phase not in (P.WAIT_HEARTBEAT, P.DONE):  # a lost link: start over
+            table[(phase, E.LINK_LOST)] = P.WAIT_HEARTBEAT
+    return table
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """A COMMAND_LONG for the autopilot: command id, params 1..7, confirmation."""
+
+    command: int
+    params: tuple[float, float, float, float, float, float, float]
+    confirmation: int = 0
+
+
+@dataclass(slots=True)
+class VehicleView:
+    """What the autopilot's messages said last (None: not heard)."""
+
+    heartbeat_s: float | None = None
+    heartbeats: int = 0
+    armed: bool = False
+    mode: str | None = None
+    gps_fix: int | None = None
+    sensors_ok: bool | None = None
+    relative_alt_m: float | None = None
+    home_amsl_m: float | None = None
+    on_ground: bool | None = None
+    takeoff_accepted: bool = False
+    interval_acks: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class BringupConfig:
+    autopilot: AutopilotType = ARDUCOPTER
+    altitude_m: float = 20.0
+    streams_hz: tuple[tuple[int, float], ...] = ()
+    """(message id, rate Hz) to ask for with SET_MESSAGE_INTERVAL."""
+
+    def __post_init__(self) -> None:
+        if not self.altitude_m > 0:
+            raise ValueError(f"take-off altitude must be > 0 m, got {self.altitude_m}")
+        for msg_id, hz in self.streams_hz:
+            if not hz > 0:
+                raise ValueError(f"stream rate of message {msg_id} must be > 0 Hz, got {hz}")
+
+
+class Bringup:
+    def __init__(self, config: BringupConfig):
+        self.config = config
+        self.table = transitions(config.autopilot.guided_after_takeoff)
+        self.phase = Phase.WAIT_HEARTBEAT
+        self.view = VehicleView()
+        self.entered_s = 0.0
+        self.history: list[tuple[float, Phase]] = []
+        self._sent_s = -math.inf
+        self._attempts = 0
+        self._heartbeats_at_entry = 0
+
+    # -- inputs: what the autopilot said ---------------------------------------
+
+    def on_heartbeat(self, now_s: float, base_mode: int, custom_mode: int) -> None:
+        v = self.view
+        v.heartbeat_s = now_s
+        v.heartbeats += 1
+        v.armed = bool(base_mode & ARMED_FLAG)
+        v.mode = self.config.autopilot.mode_name(custom_mode)
+
+    def on_sys_status(self, present: int, enabled: int, health: int) -> None:
+        wanted = present & enabled & HEALTH_BITS
+        self.view.sensors_ok = (health & wanted) == wanted
+
+    def on_gps_raw(self, fix_type: int) -> None:
+        self.view.gps_fix = fix_type
+
+    def on_global_position(self, alt_amsl_m: float, relative_alt_m: float) -> None:
+        self.view.relative_alt_m = relative_alt_m
+        self.view.home_amsl_m = alt_amsl_m - relative_alt_m
+
+    def on_extended_sys_state(self, landed_state: int) -> None:
+        self.view.on_ground = landed_state == dialect.MAV_LANDED_STATE_ON_GROUND
+
+    def on_command_ack(self, now_s: float, command: int, result: int) -> None:
+        accepted = result in (dialect.MAV_RESULT_ACCEPTED, dialect.MAV_RESULT_IN_PROGRESS)
+        v = self.view
+        if command == dialect.MAV_CMD_SET_MESSAGE_INTERVAL:
+            # answered, whatever the answer: a refused stream is not worth waiting for
+            v.interval_acks += 1
+        elif command == dialect.MAV_CMD_NAV_TAKEOFF and accepted:
+            v.takeoff_accepted = True
+        elif command == dialect.MAV_CMD_DO_SET_MODE and accepted and self.phase is P.SET_GUIDED:
+            v.mode = "guided"  # the next HEARTBEAT confirms it
+        elif command == dialect.MAV_CMD_COMPONENT_ARM_DISARM and accepted:
+            v.armed = self.phase is not P.DISARM
+        if not accepted and command != dialect.MAV_CMD_SET_MESSAGE_INTERVAL:
+            log.warning("autopilot refused command %d (result %d) in %s; retrying",
+                        command, result, self.phase.value)
+
+    def request_land(self, now_s: float) -> None:
+        self._fire(now_s, E.LAND)
+
+    def restart(self, now_s: float) -> None:
+        """The autopilot restarted (its clock went back): bring it up again from scratch."""
+        self.view = VehicleView()
+        self._enter(now_s, P.WAIT_HEARTBEAT)
+
+    # -- outputs ---------------------------------------------------------------
+
+    @property
+    def flying(self) -> bool:
+        return self.phase is P.FLY
+
+    @property
+    def wants_setpoints(self) -> bool:
+        """FLY; and before offboard on PX4, which takes it only while setpoints stream."""
+        return self.phase is P.FLY or (
+            self.phase is P.SET_GUIDED and self.config.autopilot.guided_after_takeoff)
+
+    @property
+    def airborne(self) -> bool:
+        return self.phase in (P.TAKEOFF, P.CLIMB, P.FLY, P.LAND) or (
+            self.phase is P.SET_GUIDED and self.config.autopilot.guided_after_takeoff)
+
+    def poll(self, now_s: float) -> list[Command]:
+        """Move on as far as the vehicle view allows; the commands to send now."""
+        for _ in range(len(Phase)):
+            event = self._completed(now_s)
+            if event is None or not self._fire(now_s, event):
+                break
+        return self._commands(now_s)
+
+    # -- internals -------------------------------------------------------------
+
+    def _fire(self, now_s: float, event: Event) -> bool:
+        nxt = self.table.get((self.phase, event))
+        if nxt is None:
+            return False  # the network may say anything at any time: not a move here
+        self._enter(now_s, nxt)
+        return True
+
+    def _enter(self, now_s: float, phase: Phase) -> None:
+        log.info("bring-up: %s -> %s at %.1f s", self.phase.value, phase.value, now_s)
+        self.phase = phase
+        self.entered_s = now_s
+        self.history.append((now_s, phase))
+        self._heartbeats_at_entry = self.view.heartbeats
+        self._sent_s = -math.inf
+        self._attempts = 0
+        if phase is P.REQUEST_STREAMS:
+            self.view.interval_acks = 0
+        if phase is P.TAKEOFF:
+            self.view.takeoff_accepted = False
+
+    def _completed(self, now_s: float) -> Event | None:
+        """The event the current phase waits for, if the vehicle view shows it."""
+        v, ph = self.view, self.phase
+        if ph is not P.WAIT_HEARTBEAT and ph is not P.DONE and (
+                v.heartbeat_s is None or now_s - v.heartbeat_s > HEARTBEAT_LOST_S):
+            return E.LINK_LOST
+        alt = v.relative_alt_m
+        if ph is P.WAIT_HEARTBEAT:
+            return E.HEARTBEAT if v.heartbeat_s is not None and (
+                now_s - v.heartbeat_s <= HEARTBEAT_LOST_S) else None
+        if ph is P.REQUEST_STREAMS:
+            done = (v.interval_acks >= len(self.config.streams_hz)
+                    or (self._attempts >= STREAM_ATTEMPTS and now_s - self._sent_s >= RETRY_S))
+            return E.STREAMS_SET if done else None
+        if ph is P.WAIT_HEALTH:
+            return E.HEALTHY if self._healthy(now_s) else None
+        if ph is P.SET_GUIDED:
+            return E.GUIDED if v.mode == "guided" else None
+        if ph is P.ARM:
+            return E.ARMED if v.armed else None
+        if ph is P.TAKEOFF:
+            at_alt = alt is not None and alt >= CLIMB_FRACTION * self.config.altitude_m
+            return E.TAKEOFF_ACCEPTED if v.takeoff_accepted or (v.armed and at_alt) else None
+        if ph is P.CLIMB:
+            at_alt = alt is not None and alt >= CLIMB_FRACTION * self.config.altitude_m
+            return E.AT_ALTITUDE if at_alt else None
+        if ph is P.LAND:
+            if not v.armed:
+                return E.DISARMED
+            down = v.on_ground if v.on_ground is not None else (
+                alt is not None and alt < LANDED_ALT_M)
+            return E.LANDED if down else None
+        if ph is P.DISARM:
+            return E.DISARMED if not v.armed else None
+        return None
+
+    def _healthy(self, now_s: float) -> bool:
+        v = self.view
+        if v.relative_alt_m is None:
+            return False  # no position estimate yet
+        waited = v.heartbeats - self._heartbeats_at_entry >= HEALTH_GRACE_HEARTBEATS
+        gps_ok = v.gps_fix >= GPS_FIX_3D if v.gps_fix is not None else waited
+        sensors_ok = v.sensors_ok if v.sensors_ok is not None else waited
+        return gps_ok and sensors_ok
+
+    def _commands(self, now_s: float) -> list[Command]:
+        ph = self.phase
+        if now_s - self._sent_s < RETRY_S:
+            return []
+        cmds = self._phase_commands(ph)
+        if not cmds:
+            return []
+        if ph is P.REQUEST_STREAMS and self._attempts >= STREAM_ATTEMPTS:
+            return []
+        self._sent_s = now_s
+        conf = min(self._attempts, 255)
+        self._attempts += 1
+        return [Command(c.command, c.params, conf) for c in cmds]
+
+    def _phase_commands(self, ph: Phase) -> list[Command]:
+        cfg = self.config
+        ap = cfg.autopilot
+        if ph is P.REQUEST_STREAMS:
+            return [Command(dialect.MAV_CMD_SET_MESSAGE_INTERVAL,
+                            (float(msg_id), 1e6 / hz, 0, 0, 0, 0, 0))
+                    for msg_id, hz in cfg.streams_hz]
+        if ph is P.SET_GUIDED or ph is P.LAND:
+            m = ap.mode_request("guided" if ph is P.SET_GUIDED else "land")
+            return [Command(dialect.MAV_CMD_DO_SET_MODE,
+                            (m.base_mode, m.custom_mode, m.custom_submode, 0, 0, 0, 0))]
+        if ph is P.ARM or ph is P.DISARM:
+            return [Command(dialect.MAV_CMD_COMPONENT_ARM_DISARM,
+                            (1.0 if ph is P.ARM else 0.0, 0, 0, 0, 0, 0, 0))]
+        if ph is P.TAKEOFF:
+            if ap.guided_after_takeoff:  # PX4: param7 is AMSL; lat/lon NaN: here
+                home = self.view.home_amsl_m or 0.0
+                return [Command(dialect.MAV_CMD_NAV_TAKEOFF,
+                                (-1, 0, 0, math.nan, math.nan, math.nan,
+                                 home + cfg.altitude_m))]
+            # ArduCopter in GUIDED: param7 is the altitude above home
+            return [Command(dialect.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, cfg.altitude_m))]
+        return []

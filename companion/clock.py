@@ -1,0 +1,187 @@
+"""The companion's step clocks, pure: the shell passes wall time in.
+
+Two clocks decide when the follower steps and at what time:
+
+- `TickClock` (lockstep, the default with the simulated fleet): the
+  autopilot's LOCAL_POSITION_NED `time_boot_ms` is the step time, as the
+  lockstep simulator ticks every follower at once. A lone stale tick is counted;
+  `CLOCK_RESET_TICKS` increasing ticks in a row more than `CLOCK_RESET_S` below the
+  last one are a restarted simulator.
+- `FreeClock` (against a real autopilot): the companion steps on its own
+  monotonic clock at the scenario's dt. Steps stay on the run's grid
+  (t_k = k dt, in the data's time base, so neighbours' steps line up and rounds
+  match): the offset from the monotonic clock to the data's time is the
+  largest (data time - arrival time) of the recent observations, i.e. the
+  least-delayed one's. Step k runs `lag_s` after t_k on that clock, so the
+  observation of its time has usually arrived; one that comes later is carried
+  to the next step (`fleettrack.core.timestamps`).
+
+Both report a lost clock: no data for `LOST_S` wall seconds.
+"""
+
+from __future__ import annotations
+
+import collections
+import enum
+import math
+
+CLOCK_RESET_S = 1.0
+"""A time this far (run seconds) below the last one may be a restarted simulator ..."""
+CLOCK_RESET_TICKS = 3
+"""... when this many such times arrive in a row, increasing: then the follower restarts."""
+LOST_S = 1.5
+"""Wall seconds without a clock tick (free clock: an observation) before the clock is lost."""
+OFFSET_WINDOW_S = 5.0
+"""The free clock's offset is the best of the samples of this many wall seconds."""
+
+
+class Tick(enum.Enum):
+    STEP = "step"
+    STALE = "stale"
+    RESET = "reset"
+
+
+class _ResetDetector:
+    """Times far below the current one, increasing, several in a row: a new run."""
+
+    def __init__(self) -> None:
+        self.run: list[float] = []
+
+    def check(self, t_s: float, current_s: float) -> bool:
+        if t_s > current_s - CLOCK_RESET_S:
+            self.run.clear()
+            return False
+        if self.run and t_s <= self.run[-1] + 1e-9:
+            self.run.clear()
+        self.run.append(t_s)
+        if len(self.run) >= CLOCK_RESET_TICKS:
+            self.run.clear()
+            return True
+        return False
+
+
+class _Liveness:
+    """Lost after LOST_S wall seconds of silence (once heard); back at the next input."""
+
+    def __init__(self) -> None:
+        self.last_wall: float | None = None
+        self.lost = False
+
+    def heard(self, now: float) -> bool:
+        """True if this ends a lost spell."""
+        self.last_wall = now
+        if self.lost:
+            self.lost = False
+            return True
+        return False
+
+    def check(self, now: float) -> bool:
+        """True the first time the silence exceeds LOST_S."""
+        if self.lost or self.last_wall is None or now - self.last_wall <= LOST_S:
+            return False
+        self.lost = True
+        return True
+
+
+class TickClock:
+    """Lockstep: the step time comes from the autopilot's ticks."""
+
+    def __init__(self) -> None:
+        self.last_s = -1.0
+        self.live = _Liveness()
+        self._reset = _ResetDetector()
+        self.period_wall_s = 0.05
+        self._last_step_wall: float | None = None
+
+    def tick(self, t_s: float, now: float) -> Tick:
+        if t_s <= self.last_s + 1e-9:
+            if not self._reset.check(t_s, self.last_s):
+                return Tick.STALE
+            self.restart()
+            verdict = Tick.RESET
+        else:
+            self._reset.run.clear()
+            verdict = Tick.STEP
+        if self._last_step_wall is not None:
+            period = now - self._last_step_wall
+            self.period_wall_s += 0.2 * (min(period, 1.0) - self.period_wall_s)
+        self._last_step_wall = now
+        self.last_s = t_s
+        return verdict
+
+    def restart(self) -> None:
+        self.last_s = -1.0
+        self._last_step_wall = None
+
+
+class FreeClock:
+    """Free-running: steps of dt on the companion's own monotonic clock."""
+
+    def __init__(self, dt_s: float, lag_s: float):
+        if not dt_s > 0 or not 0 <= lag_s < dt_s:
+            raise ValueError(f"need dt > 0 and 0 <= lag < dt, got dt={dt_s}, lag={lag_s}")
+        self.dt_us = round(dt_s * 1e6)
+        self.lag_s = lag_s
+        self.live = _Liveness()
+        self.period_wall_s = dt_s
+        self.last_k: int | None = None
+        self.newest_s = -math.inf
+        self._samples: collections.deque[tuple[float, float]] = collections.deque()
+        self._reset = _ResetDetector()
+
+    @property
+    def synced(self) -> bool:
+        return bool(self._samples)
+
+    def offset_s(self) -> float:
+        """Data time minus monotonic time, from the least-delayed recent sample."""
+        return self._samples[0][1]
+
+    def saw(self, t_data_s: float, now: float) -> bool:
+        """A timestamp of fresh data (an observation, a neighbour's estimate) arrived at `now`.
+
+        True if it shows that the run restarted (the data's time went back).
+        """
+        restarted = self.synced and self._reset.check(t_data_s, self.now_s(now))
+        if restarted:
+            self.restart()
+        if t_data_s > self.newest_s:
+            self.newest_s = t_data_s
+        value = t_data_s - now
+        # monotonic deque of the window's maximum: drop smaller and expired samples
+        samples = self._samples
+        while samples and samples[-1][1] <= value:
+            samples.pop()
+        samples.append((now, value))
+        while samples[0][0] < now - OFFSET_WINDOW_S and len(samples) > 1:
+            samples.popleft()
+        return restarted
+
+    def now_s(self, now: float) -> float:
+        """The run's time now, as this clock sees it."""
+        return now + self.offset_s()
+
+    def step_time(self, k: int) -> float:
+        return k * self.dt_us / 1e6
+
+    def due(self, now: float) -> float | None:
+        """The time of the step to run now, if one is due (a stall skips to the latest)."""
+        if not self.synced:
+            return None
+        k = math.floor((self.now_s(now) - self.lag_s) * 1e6 / self.dt_us + 1e-9)
+        if k < 0 or (self.last_k is not None and k <= self.last_k):
+            return None
+        self.last_k = k
+        return self.step_time(k)
+
+    def wait_s(self, now: float) -> float:
+        """Wall seconds until the next step is due (the dt period before the first sample)."""
+        if not self.synced:
+            return self.dt_us / 1e6
+        k = 0 if self.last_k is None else self.last_k + 1
+        return max(0.0, self.step_time(k) + self.lag_s - self.now_s(now))
+
+    def restart(self) -> None:
+        self._samples.clear()
+        self.last_k = None
+        self.newest_s = -math.inf

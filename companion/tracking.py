@@ -1,0 +1,279 @@
+"""The companion's tracking protocol: inputs and time in, what to send out. Sans-IO.
+
+`Tracking` owns the core `Follower`, the step clock and the observations
+waiting for their step. The shell feeds it decoded inputs with the wall time
+they arrived (`now`, seconds of a monotonic clock) and sends what `drain()`
+returns: `Emit` (a round message or the step's final estimate, `obs_wall` set
+when it carries an observation that came in at that wall time), `Alarm` (a
+verdict), `Timer` (arm the round's grace timer: call `grace(key)` after
+`delay_s`), `Notice` (a STATUSTEXT) and `Restarted` (the run restarted: bring the
+vehicle up again).
+
+Lockstep (`TickClock`): the autopilot's ticks are the steps; a step takes the
+observation of its own time. Free (`FreeClock`): the shell calls `step(t)` when
+the clock says; every observation taken by t is carried to t along the
+filter's prediction and combined (`fleettrack.core.timestamps`), so one that
+came late is fused in the next step, not dropped.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+from dataclasses import dataclass
+
+from companion import clock as clk
+from fleettrack.core.follower import Follower
+from fleettrack.core.kalman import predict_state
+from fleettrack.core.timestamps import combine, observation_at
+from fleettrack.core.types import (
+    Contribution,
+    Estimate,
+    FaultKind,
+    Observation,
+    Verdict,
+    VerdictState,
+)
+from fleettrack.mavlink import ids
+from fleettrack.mavlink.codec import EstimateFlags
+from fleettrack.scenario import Scenario
+
+log = logging.getLogger(__name__)
+
+GRACE_FRACTION, GRACE_MIN_S = 0.3, 0.02
+"""A round waits this fraction of a step for a missing neighbour, never less than the minimum."""
+LOCKSTEP_GRACE_S = 0.25
+"""Under a lockstep hub (FLEET_SYNC seen) the timer only guards against a dead hub."""
+FREE_LAG_FRACTION = 0.3
+"""The free clock runs a step this fraction of dt after its time: its observation is in."""
+MAX_OBSERVATION_AGE_S = 1.0
+"""An observation older than this at its step is no longer fused (counted `late`)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Emit:
+    message: Estimate | Contribution
+    flags: int = 0
+    obs_wall: float | None = None
+    first: bool = False  # the step's first message (the local latency ends here)
+
+
+@dataclass(frozen=True, slots=True)
+class Alarm:
+    verdict: Verdict
+
+
+@dataclass(frozen=True, slots=True)
+class Timer:
+    key: tuple[float, int]
+    delay_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class Notice:
+    text: str
+
+
+@dataclass(frozen=True, slots=True)
+class Restarted:
+    t_s: float
+
+
+Output = Emit | Alarm | Timer | Notice | Restarted
+
+
+class Tracking:
+    def __init__(self, scenario: Scenario, uav: int, free: bool):
+        self.sc, self.uav, self.free = scenario, uav, free
+        self.clock: clk.TickClock | clk.FreeClock = (
+            clk.FreeClock(scenario.dt_s, FREE_LAG_FRACTION * scenario.dt_s) if free
+            else clk.TickClock())
+        self.follower = self._new_follower(0.0)
+        self.pending: list[tuple[Observation, float]] = []  # (observation, wall time in)
+        self.counters: collections.Counter[str] = collections.Counter()
+        self.lockstep = False  # a lockstep hub's FLEET_SYNC was seen
+        self._obs_wall: float | None = None
+        self._timer_key: tuple[float, int] | None = None
+        self._out: list[Output] = []
+
+    def drain(self) -> list[Output]:
+        out, self._out = self._out, []
+        return out
+
+    def _new_follower(self, t_first_s: float) -> Follower:
+        """A follower whose first step is `t_first_s`: the prior predicted, in steps of the
+        scenario's dt (one long step differs for the paper's model), to one dt before it."""
+        sc = self.sc
+        cfg = sc.follower_config(self.uav)
+        x, P = sc.prior()
+        steps = max(0, int((t_first_s + 1e-9) // sc.dt_s) - 1)
+        for _ in range(steps):
+            x, P = predict_state(cfg.model, x, P, sc.dt_s)
+        if steps:
+            log.info("first step at t=%.2f s: filter starts from the prior at %.2f s",
+                     t_first_s, steps * sc.dt_s)
+        return Follower(cfg, x, P, steps * sc.dt_s)
+
+    # -- inputs -----------------------------------------------------------------
+
+    def observation(self, obs: Observation, now: float) -> None:
+        c = self.clock
+        if isinstance(c, clk.FreeClock):
+            if c.saw(obs.t_s, now):
+                self.restart(obs.t_s)
+        elif obs.t_s <= c.last_s + 1e-9:
+            self.counters["late"] += 1  # its step is already under way: not fused as new
+            return
+        self.counters["observations"] += 1
+        if not self.free:
+            self.pending.clear()  # lockstep: the step takes the latest, at its own time
+        self.pending.append((obs, now))
+
+    def estimate(self, est: Estimate | Contribution, now: float) -> None:
+        c = self.clock
+        if isinstance(c, clk.FreeClock) and est.is_final and not c.synced:
+            c.saw(est.t_s, now)  # no observation yet (LOC from the start): the neighbours' time
+        self.counters["neighbour_messages"] += 1
+        self.follower.receive(est)
+
+    def tick(self, t_s: float, now: float) -> None:
+        """Lockstep: the autopilot's LOCAL_POSITION_NED at run time t_s."""
+        c = self.clock
+        assert isinstance(c, clk.TickClock)
+        if c.live.heard(now):
+            self.counters["sim_resumed"] += 1
+            log.warning("simulator back: clock tick t=%.2f s", t_s)
+            self._process_verdict(VerdictState.CLEARED, t_s)
+        last = c.last_s
+        verdict = c.tick(t_s, now)
+        if verdict is clk.Tick.STALE:
+            self.counters["stale_ticks"] += 1
+            return
+        if verdict is clk.Tick.RESET:
+            log.warning("clock went back from t=%.2f s to t=%.2f s: simulator restarted",
+                        last, t_s)
+            self.restart(t_s)
+        self.step(t_s, now)
+
+    def check_clock(self, now: float) -> None:
+        """Lockstep: the simulator is lost when its ticks stopped `clock.LOST_S` ago."""
+        if self.clock.live.check(now):
+            self.counters["sim_lost"] += 1
+            log.warning("simulator lost: no clock tick for %.1f s; holding the last setpoint",
+                        clk.LOST_S)
+            self._process_verdict(VerdictState.DETECTED, self.follower.t_s)
+            self._out.append(Notice(f"uav{self.uav}: simulator lost, holding setpoint"))
+
+    def restart(self, t_s: float) -> None:
+        """The run restarted: the follower starts over from the prior."""
+        self.counters["clock_resets"] += 1
+        self._timer_key = None
+        self.follower = self._new_follower(t_s)
+        self.pending.clear()
+        self._out.append(Restarted(t_s))
+        self._out.append(Notice(f"uav{self.uav}: clock reset to {t_s:.1f} s, filter restarted"))
+
+    def sync(self, t_s: float, stage: int) -> None:
+        """Lockstep hub: every message of this stage has been routed; stop waiting."""
+        self.lockstep = True
+        f = self.follower
+        if f.in_step and abs(f.t_s - t_s) < 1e-6 and f.stage == stage:
+            self.counters["rounds_synced"] += 1
+            self._emit(f.advance())
+            self.pump()
+
+    def grace(self, key: tuple[float, int]) -> None:
+        """The round's timer ran out: fuse what has arrived."""
+        if self._timer_key == key:
+            self._timer_key = None
+        f = self.follower
+        if f.in_step and f.t_s == key[0] and key[1] in (-1, f.stage):
+            self.counters["rounds_timed_out"] += 1
+            self._emit(f.advance())
+            self.pump()
+
+    # -- the step ---------------------------------------------------------------
+
+    def step(self, t_s: float, now: float) -> None:
+        f = self.follower
+        if f.counters.steps == 0 and t_s > 1.5 * self.sc.dt_s and f.t_s == 0.0:
+            self.follower = f = self._new_follower(t_s)  # started late: join the run here
+        if f.in_step:  # the last step's rounds did not complete before this one
+            self.counters["rounds_cut"] += 1
+            self._emit(f.finish_step())
+        if t_s <= f.t_s and f.counters.steps > 0:
+            return
+        obs = self._take_observation(t_s, f)
+        start = f.begin_step(t_s, obs)
+        msg = start.message  # the neighbours wait for this one: it goes first
+        if msg.is_final:  # no rounds (local fusion): the step is done
+            self._out.append(Emit(msg, self.flags(), self._obs_wall, first=True))
+            self._obs_wall = None
+        else:
+            self._out.append(Emit(msg, obs_wall=self._obs_wall, first=True))
+        for v in start.verdicts:
+            self._out.append(Alarm(v))
+        self.pump()
+
+    def _take_observation(self, t_s: float, f: Follower) -> Observation | None:
+        """Lockstep: the observation of this tick. Free: every one taken by t_s, carried
+        to t_s along the filter's prediction and combined."""
+        self._obs_wall = None
+        if not self.free:
+            pending = self.pending[0] if self.pending else None
+            self.pending.clear()
+            if pending is not None and abs(pending[0].t_s - t_s) > 1e-6:
+                self.counters["late"] += 1
+                return None
+            if pending is None:
+                return None
+            self._obs_wall = pending[1]
+            return pending[0]
+        due = [(o, w) for o, w in self.pending if o.t_s <= t_s + 1e-6]
+        if not due:
+            return None
+        self.pending = [(o, w) for o, w in self.pending if o.t_s > t_s + 1e-6]
+        fresh = [(o, w) for o, w in due if t_s - o.t_s <= MAX_OBSERVATION_AGE_S]
+        self.counters["late"] += len(due) - len(fresh)
+        self.counters["carried_late"] += sum(o.t_s < f.t_s for o, _ in fresh)
+        if not fresh:
+            return None
+        self._obs_wall = min(w for _, w in fresh)
+        x, t_x, model = f.filter.x, f.filter.t_s, f.config.model
+        return combine([observation_at(model, x, t_x, o, t_s) for o, _ in fresh])
+
+    def pump(self) -> None:
+        """Run every round whose inputs are all in; else ask for the round's timer."""
+        f = self.follower
+        while f.in_step and f.round_complete():
+            self._emit(f.advance())
+        if f.in_step:
+            # lockstep: one timer a step (it only guards against a dead hub); else one a round
+            key = (f.t_s, -1 if self.lockstep else f.stage)
+            if key != self._timer_key:
+                self._timer_key = key
+                delay = (LOCKSTEP_GRACE_S if self.lockstep
+                         else max(GRACE_FRACTION * self.clock.period_wall_s, GRACE_MIN_S))
+                self._out.append(Timer(key, delay))
+
+    def _emit(self, est: Estimate | Contribution) -> None:
+        if est.is_final:
+            self._out.append(Emit(est, self.flags(), self._obs_wall))
+            self._obs_wall = None
+        else:
+            self._out.append(Emit(est))
+
+    def flags(self) -> int:
+        f = self.follower
+        flags = EstimateFlags.NONE
+        if f.isolated:
+            flags |= EstimateFlags.OBSERVATION_ISOLATED
+        if f.loc.active:
+            flags |= EstimateFlags.LOC_ACTIVE
+        if any(det.active for det in f.cn.values()):
+            flags |= EstimateFlags.CN_ACTIVE
+        return int(flags)
+
+    def _process_verdict(self, state: VerdictState, t_s: float) -> None:
+        self._out.append(Alarm(Verdict(t_s, self.uav, FaultKind.PROCESS, state, self.uav,
+                                       peer=ids.GROUND_SYSTEM)))
