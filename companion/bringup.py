@@ -26,6 +26,7 @@ import enum
 import logging
 import math
 from dataclasses import dataclass
+from typing import Any
 
 from companion.autopilots import ARDUCOPTER, AutopilotType
 from fleettrack.mavlink import codec as mc
@@ -160,6 +161,13 @@ class BringupConfig:
                 raise ValueError(f"stream rate of message {msg_id} must be > 0 Hz, got {hz}")
 
 
+def standard_streams(position_hz: float) -> tuple[tuple[int, float], ...]:
+    """What the bring-up reads (health at 2 Hz) and the position at the step rate."""
+    return ((dialect.MAVLINK_MSG_ID_SYS_STATUS, 2.0), (dialect.MAVLINK_MSG_ID_GPS_RAW_INT, 2.0),
+            (dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, position_hz),
+            (dialect.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0))
+
+
 class Bringup:
     def __init__(self, config: BringupConfig):
         self.config = config
@@ -210,6 +218,26 @@ class Bringup:
         if not accepted and command != dialect.MAV_CMD_SET_MESSAGE_INTERVAL:
             log.warning("autopilot refused command %d (result %d) in %s; retrying",
                         command, result, self.phase.value)
+
+    def on_message(self, now_s: float, name: str, msg: Any) -> bool:
+        """One decoded message from the autopilot's link; False if not one the bring-up reads."""
+        if name == "HEARTBEAT":
+            self.on_heartbeat(now_s, msg.base_mode, msg.custom_mode)
+        elif name == "GLOBAL_POSITION_INT":
+            self.on_global_position(msg.alt / 1000.0, msg.relative_alt / 1000.0)
+        elif name == "SYS_STATUS":
+            self.on_sys_status(msg.onboard_control_sensors_present,
+                               msg.onboard_control_sensors_enabled,
+                               msg.onboard_control_sensors_health)
+        elif name == "GPS_RAW_INT":
+            self.on_gps_raw(msg.fix_type)
+        elif name == "EXTENDED_SYS_STATE":
+            self.on_extended_sys_state(msg.landed_state)
+        elif name == "COMMAND_ACK":
+            self.on_command_ack(now_s, msg.command, msg.result)
+        else:
+            return False
+        return True
 
     def request_land(self, now_s: float) -> None:
         self._fire(now_s, E.LAND)

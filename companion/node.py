@@ -1,41 +1,32 @@
 """One follower's process: an asyncio shell around pure protocol objects.
 
 `Tracking` (companion/tracking.py) runs the core follower on a step clock
-(companion/clock.py); `Bringup` (companion/bringup.py) brings the vehicle up
-and lands it. This shell only moves bytes and time between them and the socket.
+(companion/clock.py: the autopilot's ticks under lockstep, the default; its own
+monotonic clock with `--clock free`); `Bringup` (companion/bringup.py) brings
+the vehicle up and lands it. This shell moves bytes and time between them.
 
-Inputs (one UDP socket): FOLLOW_TARGET observations from this follower's sensor
-(system = our id, component 100) or GLOBAL_POSITION_INT from the target system;
-the autopilot's telemetry (HEARTBEAT, SYS_STATUS, GPS_RAW_INT,
-GLOBAL_POSITION_INT, EXTENDED_SYS_STATE, COMMAND_ACK and, with the lockstep
-clock, the LOCAL_POSITION_NED ticks; with the free clock only what comes from
-the autopilot's address); neighbours' FLEET_ESTIMATE via the link hub;
-COMMAND_LONG NAV_LAND addressed to this companion (land). Outputs:
-FLEET_ESTIMATE and FLEET_VERDICT to the hub; COMMAND_LONG and position setpoints
-(LOCAL_NED with lockstep, GLOBAL_INT with the free clock: a real autopilot's
-local origin is its own) to the autopilot, once it flies; HEARTBEAT
-(MAV_TYPE_ONBOARD_CONTROLLER, component 191) to both.
-
-Process faults (lockstep): when the ticks stop for `clock.LOST_S` the simulator
-is lost: no new setpoint (the autopilot holds the last), a FLEET_VERDICT kind
-PROCESS and a STATUSTEXT; the next tick clears it. A clock reset (the simulator
-re-ran from t = 0) restarts the follower from the prior and the bring-up.
+One UDP socket. In: the sensor's FOLLOW_TARGET (system = our id, component 100)
+or the target's GLOBAL_POSITION_INT; the autopilot's telemetry (with the free
+clock only from the autopilot's address); neighbours' FLEET_ESTIMATE via the
+hub; COMMAND_LONG NAV_LAND to this companion. Out: FLEET_ESTIMATE, FLEET_VERDICT,
+STATUSTEXT to the hub; commands and setpoints (once flying) to the autopilot;
+HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER, component 191) to both.
 """
 
 from __future__ import annotations
 
 import asyncio
 import collections
-import json
 import logging
 import time
 from typing import Any
 
 from companion import clock as clk
 from companion.autopilots import autopilot_type
-from companion.bringup import Bringup, BringupConfig, Command, Phase
+from companion.bringup import Bringup, BringupConfig, Phase, standard_streams
 from companion.config import CompanionConfig
-from companion.stats import node_stats
+from companion.messages import HEARTBEAT, command_msg, counters_msg, setpoint_msg
+from companion.stats import write_stats
 from companion.tracking import Alarm, Emit, Notice, Restarted, Timer, Tracking
 from fleettrack.core.follower import Follower
 from fleettrack.core.types import Estimate, Verdict
@@ -48,11 +39,7 @@ from fleettrack.scenario import Scenario
 log = logging.getLogger(__name__)
 d = mc.dialect
 
-TYPE_MASK_POS_VEL = 64 | 128 | 256 | 1024 | 2048  # ignore accel, yaw, yaw rate
 VEHICLE_PERIOD_S = 0.1
-STREAMS_HZ = (("SYS_STATUS", 2.0), ("GPS_RAW_INT", 2.0), ("GLOBAL_POSITION_INT", None),
-              ("EXTENDED_SYS_STATE", 2.0))
-"""Streams asked for with SET_MESSAGE_INTERVAL (None: the scenario's rate)."""
 _AUTOPILOT_MESSAGES = frozenset({"LOCAL_POSITION_NED", "HEARTBEAT", "GLOBAL_POSITION_INT",
                                  "SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
                                  "COMMAND_ACK"})
@@ -82,10 +69,8 @@ class CompanionNode:
         self.codec = mc.Codec(cfg.uav, ids.COMPANION_COMPONENT, signing_key=signing_key,
                               allowed_systems=frozenset(allowed), light_estimates=True)
         self.var = (scenario.sensor.sigma_m**2, scenario.sensor.sigma_m**2)
-        streams = tuple((getattr(d, f"MAVLINK_MSG_ID_{name}"), hz or 1.0 / scenario.dt_s)
-                        for name, hz in STREAMS_HZ)
         self.bringup = Bringup(BringupConfig(autopilot_type(cfg.autopilot_type), cfg.altitude_m,
-                                             streams))
+                                             standard_streams(1.0 / scenario.dt_s)))
         self.tracking = Tracking(scenario, cfg.uav, cfg.free)
         self.counters = self.tracking.counters
         self.internal_errors = 0
@@ -113,10 +98,6 @@ class CompanionNode:
                                    addr)
             self.counters["sent"] += 1
 
-    def _command(self, c: Command) -> None:
-        self._send(d.MAVLink_command_long_message(self.uav, ids.AUTOPILOT_COMPONENT, c.command,
-                                                  c.confirmation, *c.params), self._autopilot)
-
     async def open(self) -> None:
         sock = udp_socket(self.cfg.bind, self.cfg.ports.companion(self.uav))
         self._transport, _ = await asyncio.get_running_loop().create_datagram_endpoint(
@@ -139,24 +120,13 @@ class CompanionNode:
         finally:
             if self._transport is not None:
                 self._transport.close()
-            if self.cfg.stats_path is not None:
-                try:
-                    self.cfg.stats_path.write_text(json.dumps(node_stats(self), indent=2) + "\n")
-                except OSError as exc:
-                    log.error("cannot write stats to %s: %s", self.cfg.stats_path, exc)
+            write_stats(self)
 
     async def _heartbeat(self) -> None:
-        hb = d.MAVLink_heartbeat_message(d.MAV_TYPE_ONBOARD_CONTROLLER, d.MAV_AUTOPILOT_INVALID,
-                                         0, 0, d.MAV_STATE_ACTIVE, 3)
         while True:
-            self._send(hb, self._hub)
-            self._send(hb, self._autopilot)
-            c = self.codec.counters
-            self._send(mc.counters_msg(
-                self.follower.t_s, self.uav, received=c.received,
-                dropped=c.dropped + self.counters["late"],
-                rejected=c.rejected + self.counters["foreign"], bad_crc=c.bad_crc,
-                unknown=c.unknown_msgid, published=self.counters["published"]), self._hub)
+            for msg, addr in ((HEARTBEAT, self._hub), (HEARTBEAT, self._autopilot),
+                              (counters_msg(self), self._hub)):
+                self._send(msg, addr)
             await asyncio.sleep(1.0)
 
     async def _vehicle(self) -> None:
@@ -166,7 +136,7 @@ class CompanionNode:
 
     def _poll_bringup(self) -> None:
         for c in self.bringup.poll(time.monotonic()):
-            self._command(c)
+            self._send(command_msg(self.uav, c), self._autopilot)
 
     async def _land(self, timeout_s: float) -> None:
         """Land and disarm before exiting: the bring-up's LAND and DISARM, bounded."""
@@ -247,25 +217,11 @@ class CompanionNode:
         self.tracking.observation(obs, now)
 
     def _on_autopilot(self, name: str, msg: Any, now: float) -> None:
-        b, mono = self.bringup, time.monotonic()
         if name == "LOCAL_POSITION_NED":
             if not self.cfg.free:
                 self.tracking.tick(msg.time_boot_ms / 1000.0, now)
-            return
-        if name == "HEARTBEAT":
-            b.on_heartbeat(mono, msg.base_mode, msg.custom_mode)
-        elif name == "GLOBAL_POSITION_INT":
-            b.on_global_position(msg.alt / 1000.0, msg.relative_alt / 1000.0)
-        elif name == "SYS_STATUS":
-            b.on_sys_status(msg.onboard_control_sensors_present,
-                            msg.onboard_control_sensors_enabled, msg.onboard_control_sensors_health)
-        elif name == "GPS_RAW_INT":
-            b.on_gps_raw(msg.fix_type)
-        elif name == "EXTENDED_SYS_STATE":
-            b.on_extended_sys_state(msg.landed_state)
-        elif name == "COMMAND_ACK":
-            b.on_command_ack(mono, msg.command, msg.result)
-        self._poll_bringup()
+        elif self.bringup.on_message(time.monotonic(), name, msg):
+            self._poll_bringup()
 
     def _on_command(self, msg: Any, addr: Any) -> None:
         """A ground command to this companion: `land` (NAV_LAND) is the one it knows."""
@@ -325,19 +281,8 @@ class CompanionNode:
             self.telemetry.state(self, est)
 
     def _setpoint(self) -> None:
-        sp, alt = self.follower.setpoint(), self.cfg.altitude_m
-        (e, n), (ve, vn), ms = sp.position_m, sp.velocity_mps, int(round(sp.t_s * 1000))
-        if self.cfg.free:
-            lat, lon, _ = self.home.from_enu(e, n, 0.0)
-            msg = d.MAVLink_set_position_target_global_int_message(
-                ms, self.uav, ids.AUTOPILOT_COMPONENT, d.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-                TYPE_MASK_POS_VEL, round(lat * 1e7), round(lon * 1e7), alt, vn, ve, 0.0,
-                0.0, 0.0, 0.0, 0.0, 0.0)
-        else:
-            msg = d.MAVLink_set_position_target_local_ned_message(
-                ms, self.uav, ids.AUTOPILOT_COMPONENT, d.MAV_FRAME_LOCAL_NED, TYPE_MASK_POS_VEL,
-                n, e, -alt, vn, ve, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        self._send(msg, self._autopilot)
+        self._send(setpoint_msg(self.follower.setpoint(), self.uav, self.cfg.altitude_m,
+                                self.home if self.cfg.free else None), self._autopilot)
 
     def _on_verdict(self, v: Verdict) -> None:
         self.verdicts.append(v)

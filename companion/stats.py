@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import logging
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -11,6 +13,18 @@ from fleettrack.runtime import scheduling
 
 if TYPE_CHECKING:
     from companion.node import CompanionNode
+
+log = logging.getLogger(__name__)
+
+
+def write_stats(node: CompanionNode) -> None:
+    path = node.cfg.stats_path
+    if path is None:
+        return
+    try:
+        path.write_text(json.dumps(node_stats(node), indent=2) + "\n")
+    except OSError as exc:
+        log.error("cannot write stats to %s: %s", path, exc)
 
 
 def percentiles(ms: np.ndarray) -> dict[str, Any]:
