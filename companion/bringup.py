@@ -211,8 +211,9 @@ class Bringup:
             v.interval_acks += 1
         elif command == dialect.MAV_CMD_NAV_TAKEOFF and accepted:
             v.takeoff_accepted = True
-        elif command == dialect.MAV_CMD_DO_SET_MODE and accepted and self.phase is P.SET_GUIDED:
-            v.mode = "guided"  # the next HEARTBEAT confirms it
+        elif command == dialect.MAV_CMD_DO_SET_MODE and accepted and self.phase in (
+                P.SET_GUIDED, P.LAND):
+            v.mode = "guided" if self.phase is P.SET_GUIDED else "land"  # HEARTBEAT confirms
         elif command == dialect.MAV_CMD_COMPONENT_ARM_DISARM and accepted:
             v.armed = self.phase is not P.DISARM
         if not accepted and command != dialect.MAV_CMD_SET_MESSAGE_INTERVAL:
@@ -360,6 +361,8 @@ class Bringup:
             return [Command(dialect.MAV_CMD_SET_MESSAGE_INTERVAL,
                             (float(msg_id), 1e6 / hz, 0, 0, 0, 0, 0))
                     for msg_id, hz in cfg.streams_hz]
+        if ph is P.LAND and self.view.mode == "land":
+            return []  # landing: nothing to repeat
         if ph is P.SET_GUIDED or ph is P.LAND:
             m = ap.mode_request("guided" if ph is P.SET_GUIDED else "land")
             return [Command(dialect.MAV_CMD_DO_SET_MODE,

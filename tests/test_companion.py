@@ -407,3 +407,50 @@ def test_lockstep_tracking_drops_an_observation_of_another_tick() -> None:
     tr.observation(Observation(0.1, (1.0, 1.0), (9.0, 9.0)), 0.03)  # its step is past
     assert tr.counters["late"] == 2
     assert not any(isinstance(o, Alarm) for o in tr.drain())
+
+
+# -- the shell, in-process (no socket) ---------------------------------------------------
+
+
+def _node(**kw):
+    from companion.config import CompanionConfig
+    from companion.node import CompanionNode
+
+    return CompanionNode(CompanionConfig(uav=1, scenario_path=str(PAPER), **kw),
+                         load_scenario(PAPER))
+
+
+def test_a_land_command_to_the_companion_is_acknowledged_and_lands() -> None:
+    from fleettrack.mavlink import ids
+
+    node = _node(clock="free")
+    ap = mc.Codec(1, ids.AUTOPILOT_COMPONENT)
+    hb = d.MAVLink_heartbeat_message(d.MAV_TYPE_QUADROTOR, d.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                     1 | ARMED_FLAG, 4, d.MAV_STATE_ACTIVE, 3)
+    gpi = d.MAVLink_global_position_int_message(0, 0, 0, 120_000, 20_000, 0, 0, 0, 65535)
+    ack = d.MAVLink_command_ack_message(d.MAV_CMD_SET_MESSAGE_INTERVAL, ACCEPTED, 0, 0, 1, 191)
+    node._autopilot = ("127.0.0.1", 9)
+    node.on_datagram(ap.encode(hb) + ap.encode(gpi), ("127.0.0.1", 9))
+    node.on_datagram(b"".join(ap.encode(ack) for _ in range(4)), ("127.0.0.1", 9))
+    for _ in range(3):
+        node.on_datagram(ap.encode(hb) + ap.encode(gpi), ("127.0.0.1", 9))
+    assert node.bringup.phase is Phase.FLY  # armed in GUIDED at 20 m: taken over as it is
+    gcs = mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT)
+    land = d.MAVLink_command_long_message(1, ids.COMPANION_COMPONENT, d.MAV_CMD_NAV_LAND, 0,
+                                          0, 0, 0, 0, 0, 0, 0)
+    node.on_datagram(gcs.encode(land), ("127.0.0.1", 14550))
+    assert node.bringup.phase is Phase.LAND
+
+
+def test_free_clock_takes_autopilot_telemetry_only_from_the_autopilot_link() -> None:
+    from fleettrack.mavlink import ids
+
+    node = _node(clock="free")
+    node._autopilot = ("127.0.0.1", 9)
+    ap = mc.Codec(1, ids.AUTOPILOT_COMPONENT)
+    hb = d.MAVLink_heartbeat_message(d.MAV_TYPE_QUADROTOR, d.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                     1, 0, d.MAV_STATE_ACTIVE, 3)
+    node.on_datagram(ap.encode(hb), ("127.0.0.1", 10))  # another port: not the link
+    assert node.bringup.view.heartbeat_s is None
+    node.on_datagram(ap.encode(hb), ("127.0.0.1", 9))
+    assert node.bringup.view.heartbeat_s is not None
