@@ -173,7 +173,8 @@ class CompanionNode:
         now = time.perf_counter()
         tr = self.tracking
         estimates = False
-        for msg in self.codec.decode(data, now_s=time.time() if self.key else None):
+        msgs: list[Any] = self.codec.decode(data, now_s=time.time() if self.key else None)
+        for msg in msgs:
             name, src, comp = msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent()
             if name == "FLEET_ESTIMATE":
                 if comp != ids.COMPANION_COMPONENT or msg.uav_id != src:
