@@ -110,7 +110,7 @@ class Tracking:
         for _ in range(steps):
             x, P = predict_state(cfg.model, x, P, sc.dt_s)
         if steps:
-            log.info("first step at t=%.2f s: filter starts from the prior at %.2f s",
+            log.info("first clock tick at t=%.2f s: filter starts from the prior at %.2f s",
                      t_first_s, steps * sc.dt_s)
         return Follower(cfg, x, P, steps * sc.dt_s)
 
