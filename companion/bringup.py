@@ -48,6 +48,10 @@ CLIMB_FRACTION = 0.9
 """Take-off is complete at this fraction of the commanded altitude (ArduPilot's own rule
 is 'within a metre or so'; this works for any altitude)."""
 LANDED_ALT_M = 0.5
+NAV_FRACTION = 0.5
+"""Setpoints start at this fraction of the take-off altitude: the vehicle finishes its
+climb on the way to its slot (the setpoints carry the flight altitude), instead of
+climbing in place while its slot moves away with the target."""
 
 GPS_FIX_3D = 3
 HEALTH_BITS = dialect.MAV_SYS_STATUS_SENSOR_GPS | dialect.MAV_SYS_STATUS_AHRS
@@ -256,8 +260,12 @@ class Bringup:
 
     @property
     def wants_setpoints(self) -> bool:
-        """FLY; and before offboard on PX4, which takes it only while setpoints stream."""
+        """FLY; CLIMB above NAV_FRACTION of the altitude; and before offboard on PX4,
+        which takes it only while setpoints stream."""
+        alt = self.view.relative_alt_m
         return self.phase is P.FLY or (
+            self.phase is P.CLIMB and alt is not None
+            and alt >= NAV_FRACTION * self.config.altitude_m) or (
             self.phase is P.SET_GUIDED and self.config.autopilot.guided_after_takeoff)
 
     @property

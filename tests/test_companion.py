@@ -154,6 +154,15 @@ def test_px4_streams_setpoints_before_it_asks_for_offboard() -> None:
     assert not b2.wants_setpoints and not b2.airborne
 
 
+def test_setpoints_start_half_way_up_the_climb() -> None:
+    b = Bringup(BringupConfig(ARDUCOPTER, 20.0, ()))
+    b.phase = Phase.CLIMB
+    b.on_global_position(109.0, 9.0)
+    assert not b.wants_setpoints
+    b.on_global_position(110.0, 10.0)
+    assert b.wants_setpoints
+
+
 def test_a_refused_command_is_sent_again_with_the_confirmation_counted() -> None:
     v = Vehicle()
     v.run(1.0)  # heartbeat, streams answered
