@@ -68,7 +68,8 @@ def _wait_for(path: Path, proc: subprocess.Popen, timeout_s: float = 20.0) -> No
 
 
 def _truth(tlog: Path) -> np.ndarray:
-    rows = [(r.t_us / 1e6, *mc.truth_from_msg(r.msg).x[:2]) for r in read_tlog(tlog, dialect=d).records
+    records = read_tlog(tlog, dialect=d).records
+    rows = [(r.t_us / 1e6, *mc.truth_from_msg(r.msg).x[:2]) for r in records
             if r.ok and r.msg.get_type() == "FLEET_TRUTH"]
     return np.array(rows)
 
