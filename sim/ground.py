@@ -12,17 +12,18 @@ tlog holds, and how sim-stats.json reconciles with it: `sim.stats`.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import time
 from collections import Counter
 from typing import TYPE_CHECKING, Any
 
 from fleettrack.core.link import LiveFaults, decide_observation
-from fleettrack.scenario.world import World
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink.geo import Home
 from fleettrack.runtime import resolve_udp, run_until_stopped, udp_socket
 from fleettrack.scenario import Scenario
+from fleettrack.scenario.world import World
 from fleettrack.sim.clock import CATCH_UP_S, Pacer
 from fleettrack.sim.faultbook import FaultBook, ScheduledLabels
 from fleettrack.sim.hub import Dropped, Forward, Hub, Sync
@@ -120,7 +121,7 @@ class Ground:
             sock=udp_socket(bind, self.cfg.ground_port))
         for i in self._uavs():
             self._ap[i], _ = await loop.create_datagram_endpoint(
-                lambda i=i: _Endpoint(lambda d, a: self._on_autopilot(i, d, a)),
+                functools.partial(_Endpoint, functools.partial(self._on_autopilot, i)),
                 sock=udp_socket(bind, self.cfg.ports.autopilot(i)))
 
     def close(self) -> None:

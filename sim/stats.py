@@ -45,7 +45,7 @@ def stats_of(g: Any) -> dict[str, Any]:
         "steps_planned": g.steps,
         "finished": g.finished,
         "joined_at_s": {str(k): v for k, v in sorted(g.joined.items())},
-        "missing": [i for i in g._uavs() if i not in g.joined],
+        "missing": [i for i in range(1, g.n + 1) if i not in g.joined],
         "sent": dict(g.sent),
         "sent_unrecorded": dict(g.sent_unrecorded),
         "received": dict(g.received),

@@ -15,8 +15,15 @@ from fleettrack.sim.autopilot import CopterService
 from fleettrack.sim.faultbook import CommandRecord, FaultBook, LabelRecord
 from fleettrack.sim.hub import Dropped, Forward, Hub, Sync
 from fleettrack.sim.params import ParamError, ParamTable, copter_params
-from fleettrack.sim.vehicle import (TRANSITIONS, CopterMode, Event, Phase, Result, Vehicle,
-                                    VehicleRefused)
+from fleettrack.sim.vehicle import (
+    TRANSITIONS,
+    CopterMode,
+    Event,
+    Phase,
+    Result,
+    Vehicle,
+    VehicleRefused,
+)
 from fleettrack.telemetry.topics import FaultCommand
 
 d = mc.dialect

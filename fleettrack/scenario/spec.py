@@ -17,8 +17,8 @@ from fleettrack.core import models
 from fleettrack.core.fdi import FdiConfig
 from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRule, ring_neighbours
 from fleettrack.core.types import FaultKind
-from fleettrack.mavlink.geo import Home
 from fleettrack.faults import SCHEDULED_TYPES
+from fleettrack.mavlink.geo import Home
 
 FAULT_TYPES: dict[str, FaultKind] = SCHEDULED_TYPES
 """Scenario fault types (from the one registry, `fleettrack.faults`)."""
