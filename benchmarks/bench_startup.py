@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_startup.py              # 7 rounds
     .venv/bin/python benchmarks/bench_startup.py --rounds 15
+    .venv/bin/python benchmarks/bench_startup.py --against DIR   # DIR: another checkout
 
 Each round runs, interleaved so that machine load hits all alike:
 (a) a bare ``python -c "import numpy"`` (the yardstick);
@@ -11,6 +12,9 @@ Each round runs, interleaved so that machine load hits all alike:
 (d) ``python -c "import fleettrack.core.follower"``, what every process pays first;
 (e) the same 200 runs timed inside one process (`evaluate` alone, no start-up),
     so that (c) - (e) is what start-up, parsing and printing cost.
+With ``--against DIR`` (a checkout of other code, e.g. ``git archive REV | tar -x
+-C DIR``) each round also runs (b) and (c) from DIR (``PYTHONPATH=DIR``), and the
+ratios of the medians are printed: a before/after that machine load cancels in.
 It prints the best and median wall time of each, the ratio (b)/(a) of the medians
 and of the bests, and says whether each goal is met. ``python -X importtime`` on
 any of the commands shows where the rest goes.
@@ -48,9 +52,12 @@ EVALUATE_ONLY = (
 )
 
 
-def wall_s(cmd: list[str]) -> float:
+def wall_s(cmd: list[str], code: Path | None = None) -> float:
+    env = dict(os.environ)
+    if code is not None:
+        env["PYTHONPATH"] = str(code)
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, cwd=ROOT)
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, cwd=code or ROOT, env=env)
     return time.perf_counter() - t0
 
 
@@ -63,16 +70,23 @@ def evaluate_only_s() -> float:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=7, help="rounds of every command")
+    parser.add_argument("--against", type=Path, metavar="DIR",
+                        help="also time --help and the Monte Carlo from this other checkout")
     args = parser.parse_args(argv)
+    other = {f"{name} [other]": cmd for name, cmd in COMMANDS.items()
+             if args.against and name in ("fleettrack --help", "montecarlo 200 runs")}
     print(f"python {platform.python_version()}, {os.cpu_count()} CPUs, {platform.machine()}, "
           f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     for cmd in COMMANDS.values():  # warm the page cache and the bytecode once
         wall_s(cmd)
-    times: dict[str, list[float]] = {name: [] for name in [*COMMANDS, "evaluate() alone"]}
+    times: dict[str, list[float]] = {name: [] for name in [*COMMANDS, "evaluate() alone",
+                                                             *other]}
     for _ in range(args.rounds):
         for name, cmd in COMMANDS.items():
             times[name].append(wall_s(cmd))
         times["evaluate() alone"].append(evaluate_only_s())
+        for name, cmd in other.items():
+            times[name].append(wall_s(cmd, args.against))
     print(f"{'command':24} {'best s':>8} {'median s':>9}")
     for name, ts in times.items():
         print(f"{name:24} {min(ts):8.3f} {statistics.median(ts):9.3f}")
@@ -87,6 +101,9 @@ def main(argv: list[str] | None = None) -> int:
           f"{'met' if mc <= 2.0 else 'NOT met'}")
     print(f"of which outside evaluate() (start-up, parsing, printing): "
           f"{mc - med['evaluate() alone']:.2f} s (medians)")
+    for name in other:
+        mine = name.removesuffix(" [other]")
+        print(f"{mine}: this code / the other: {med[mine] / med[name]:.2f} (medians)")
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     return 0
 
