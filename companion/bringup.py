@@ -40,7 +40,8 @@ STREAM_ATTEMPTS = 3
 """SET_MESSAGE_INTERVAL requests go out this many times at most; then the bring-up goes on."""
 HEALTH_GRACE_HEARTBEATS = 2
 """A health message (SYS_STATUS, GPS_RAW_INT) not seen in this many autopilot heartbeats
-of the health wait is not waited for: the autopilot does not send it. (Counted in the
+of the health wait is not waited for: the autopilot does not send it (nor when it refused
+every stream request). (Counted in the
 autopilot's heartbeats, not in wall seconds, so a simulated vehicle at 10x waits as long.)"""
 HEARTBEAT_LOST_S = 3.0
 """No autopilot HEARTBEAT for this long: the link is lost, the bring-up starts over."""
@@ -148,6 +149,7 @@ class VehicleView:
     on_ground: bool | None = None
     takeoff_accepted: bool = False
     interval_acks: int = 0
+    interval_accepted: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -213,6 +215,7 @@ class Bringup:
         if command == dialect.MAV_CMD_SET_MESSAGE_INTERVAL:
             # answered, whatever the answer: a refused stream is not worth waiting for
             v.interval_acks += 1
+            v.interval_accepted += accepted
         elif command == dialect.MAV_CMD_NAV_TAKEOFF and accepted:
             v.takeoff_accepted = True
         elif command == dialect.MAV_CMD_DO_SET_MODE and accepted and self.phase in (
@@ -299,7 +302,7 @@ class Bringup:
         self._sent_s = -math.inf
         self._attempts = 0
         if phase is P.REQUEST_STREAMS:
-            self.view.interval_acks = 0
+            self.view.interval_acks = self.view.interval_accepted = 0
         if phase is P.TAKEOFF:
             self.view.takeoff_accepted = False
 
@@ -343,7 +346,9 @@ class Bringup:
         v = self.view
         if v.relative_alt_m is None:
             return False  # no position estimate yet
-        waited = v.heartbeats - self._heartbeats_at_entry >= HEALTH_GRACE_HEARTBEATS
+        # an autopilot that refused every stream request sends what it sends: no wait
+        refused = v.interval_acks > 0 and v.interval_accepted == 0
+        waited = refused or v.heartbeats - self._heartbeats_at_entry >= HEALTH_GRACE_HEARTBEATS
         gps_ok = v.gps_fix >= GPS_FIX_3D if v.gps_fix is not None else waited
         sensors_ok = v.sensors_ok if v.sensors_ok is not None else waited
         return gps_ok and sensors_ok

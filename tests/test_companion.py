@@ -214,6 +214,17 @@ def test_health_messages_never_sent_are_not_waited_for_past_two_heartbeats() -> 
     assert v.b.phase not in (Phase.WAIT_HEALTH, Phase.WAIT_HEARTBEAT)
 
 
+def test_an_autopilot_that_refuses_every_stream_is_not_waited_for() -> None:
+    b = Bringup(BringupConfig(ARDUCOPTER, 20.0, standard_streams(10.0)))
+    b.on_heartbeat(0.0, 0, 0)
+    assert len(b.poll(0.0)) == 4
+    for _ in range(4):
+        b.on_command_ack(0.01, d.MAV_CMD_SET_MESSAGE_INTERVAL, d.MAV_RESULT_UNSUPPORTED)
+    b.on_global_position(100.0, 0.0)
+    cmds = b.poll(0.02)
+    assert b.phase is Phase.SET_GUIDED and _names(cmds) == [d.MAV_CMD_DO_SET_MODE]
+
+
 def test_a_vehicle_already_flying_is_taken_over_without_arming_or_takeoff() -> None:
     v = Vehicle()
     v.armed, v.mode, v.alt = True, 4, 20.0
