@@ -2,17 +2,27 @@
 
 - `TimeoutDetector`: LOC (no observation) and CN (no message from a
   neighbour) show as silence longer than a timeout, on the data's clock.
-- `WindowedChiSquare`: a windowed sum of normalised squared residuals; one
-  per neighbour, testing the follower's own observation against that
-  neighbour's prediction. A follower declares its own sensor faulty only when
-  every neighbour it can test against disagrees (a test against the fused
-  prediction would blame the healthy neighbours too), isolates the
-  observation (stops fusing it) and takes it back when all agree again.
+- `WindowedChiSquare`: a windowed sum of normalised squared residuals.
+- The sensor test, a collaborator chosen by `FdiConfig.sensor_test` from
+  `SENSOR_TESTS` (one interface, `SensorTest`, registered once):
+  - `PredictionTest` ("prediction", the paper's): one window per neighbour,
+    the follower's own observation against that neighbour's last estimate
+    predicted to now. Its own sensor is faulty when every neighbour it can
+    test against disagrees. A target manoeuvre breaks every prediction at
+    once, so on a manoeuvring target it blames healthy sensors.
+  - `NeighbourObservationTest` ("neighbours"): the follower's observation
+    against what its two neighbours observed in the same step (recovered
+    from their first fusion-round messages), and the neighbours against each
+    other. A manoeuvre moves every observation alike and cancels out of
+    both differences; a faulty sensor is one follower against neighbours
+    that agree among themselves. See the class for the isolation rules.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 from scipy.stats import chi2
@@ -29,8 +39,12 @@ class FdiConfig:
     window: int = 10
     min_samples: int = 5
     dof_per_sample: int = 2
+    sensor_test: str = "prediction"
 
     def __post_init__(self) -> None:
+        if self.sensor_test not in SENSOR_TESTS:
+            raise ValueError(f"sensor_test must be one of {', '.join(SENSOR_TESTS)}, "
+                             f"got {self.sensor_test!r}")
         if not self.loc_timeout_s > 0 or not self.cn_timeout_s > 0:
             raise ValueError("timeouts must be > 0")
         if not 0.0 < self.alpha < 1.0:
@@ -102,3 +116,134 @@ class WindowedChiSquare:
     @property
     def alarm(self) -> bool:
         return self.ready and self.statistic > self.thresholds[self.samples]
+
+
+# -- the sensor test: one interface, registered once ---------------------------------
+
+NeighbourObservation = tuple[np.ndarray, np.ndarray]
+"""(z, R): a neighbour's position observation of this step and its covariance."""
+
+
+class SensorTest(Protocol):
+    """Decides whether a follower's own sensor is faulty. Two hooks, each a step stage:
+    `at_begin` sees the own observation and the neighbours' last estimates (before the
+    own observation is used), `at_round` the neighbours' observations of this step (after
+    the first round's messages came in; a decision there takes effect next step). Each
+    returns the new isolation state, or None when it does not change."""
+
+    needs_predictions: bool
+    """True: `at_begin` wants the neighbours' predictions; False: `at_round` runs instead."""
+
+    def at_begin(self, isolated: bool, own: NeighbourObservation | None,
+                 predicted: dict[int, NeighbourObservation | None]) -> bool | None: ...
+
+    def at_round(self, isolated: bool, own: NeighbourObservation | None,
+                 neighbours: list[NeighbourObservation | None]) -> bool | None: ...
+
+    def statistic(self) -> float: ...
+
+
+def _d2(r0: float, r1: float, S: np.ndarray) -> float:
+    """r' S^-1 r for a 2-vector r and a 2x2 S, in closed form."""
+    (a, b), (c, d) = S.tolist()
+    return (d * r0 * r0 - (b + c) * r0 * r1 + a * r1 * r1) / (a * d - b * c)
+
+
+class PredictionTest:
+    """The paper's pairwise test: own observation against each neighbour's prediction.
+
+    `predicted[j]` is neighbour j's last estimate predicted to now as (position,
+    position covariance), None when there is none fresh enough. Isolated when every
+    ready test alarms; taken back when none does.
+    """
+
+    needs_predictions = True
+
+    def __init__(self, config: FdiConfig, neighbours: tuple[int, ...]):
+        th = config.thresholds()
+        self.pairs = {j: WindowedChiSquare(config.window, th, config.min_samples)
+                      for j in neighbours}
+
+    def at_begin(self, isolated: bool, own: NeighbourObservation | None,
+                 predicted: dict[int, NeighbourObservation | None]) -> bool | None:
+        for j, test in self.pairs.items():
+            p = predicted.get(j)
+            d2 = None
+            if own is not None and p is not None:
+                r = own[0] - p[0]
+                d2 = _d2(float(r[0]), float(r[1]), p[1] + own[1])
+            test.push(d2)
+        tested = [t for t in self.pairs.values() if t.ready]
+        if not isolated:
+            return True if tested and all(t.alarm for t in tested) else None
+        return False if not any(t.alarm for t in tested) else None
+
+    def at_round(self, isolated: bool, own: NeighbourObservation | None,
+                 neighbours: list[NeighbourObservation | None]) -> bool | None:
+        return None
+
+    def statistic(self) -> float:
+        return min((t.statistic for t in self.pairs.values() if t.ready), default=0.0)
+
+
+class NeighbourObservationTest:
+    """Own observation against the neighbours' observations of the same step.
+
+    Two windows, each fed only in steps where both neighbours' observations of this
+    step are known:
+      `own`:    d = z_i - (z_L + z_R) / 2,  S = R_i + (R_L + R_R) / 4  (own vs the two)
+      `pair`:   d = z_L - z_R,              S = R_L + R_R              (the two vs each other)
+    A target manoeuvre moves all three observations alike and cancels from both.
+
+    Isolation rules (so that isolation can never blind the fleet):
+      - isolate only when `own` alarms and `pair` is ready and quiet: one follower
+        against two neighbours that agree among themselves;
+      - only with both neighbours' observations in hand: a neighbour that is itself
+        isolated (or without observations) fuses none, so no two ring neighbours are
+        isolated together and at most a minority of any neighbourhood is;
+      - take the sensor back as soon as `own` stops alarming, or the evidence is
+        suspect: the neighbours disagree (`pair` alarms) or too few samples are left.
+    Common-mode evidence (everyone off the prediction alike) enters neither window.
+    """
+
+    needs_predictions = False
+
+    def __init__(self, config: FdiConfig, neighbours: tuple[int, ...]):
+        th = config.thresholds()
+        self.own = WindowedChiSquare(config.window, th, config.min_samples)
+        self.pair = WindowedChiSquare(config.window, th, config.min_samples)
+
+    def at_begin(self, isolated: bool, own: NeighbourObservation | None,
+                 predicted: dict[int, NeighbourObservation | None]) -> bool | None:
+        return None
+
+    def at_round(self, isolated: bool, own: NeighbourObservation | None,
+                 neighbours: list[NeighbourObservation | None]) -> bool | None:
+        both = len(neighbours) == 2 and neighbours[0] is not None and neighbours[1] is not None
+        d_own = d_pair = None
+        if both:
+            (zL, RL), (zR, RR) = neighbours  # type: ignore[misc]
+            r = zL - zR
+            d_pair = _d2(float(r[0]), float(r[1]), RL + RR)
+            if own is not None:
+                r = own[0] - 0.5 * (zL + zR)
+                d_own = _d2(float(r[0]), float(r[1]), own[1] + 0.25 * (RL + RR))
+        self.own.push(d_own)
+        self.pair.push(d_pair)
+        if not isolated:
+            if both and self.own.alarm and self.pair.ready and not self.pair.alarm:
+                return True
+            return None
+        if not self.own.alarm or self.pair.alarm:
+            return False
+        return None
+
+    def statistic(self) -> float:
+        return self.own.statistic
+
+
+SENSOR_TESTS: dict[str, Callable[[FdiConfig, tuple[int, ...]], SensorTest]] = {
+    "prediction": PredictionTest,
+    "neighbours": NeighbourObservationTest,
+}
+"""Every sensor test by its scenario name (`[fdi] sensor_test`)."""

@@ -20,9 +20,16 @@ from typing import Literal
 import numpy as np
 
 from fleettrack.core import fusion, models
-from fleettrack.core.fdi import TIME_EPS_S, FdiConfig, TimeoutDetector, WindowedChiSquare
+from fleettrack.core.fdi import (
+    SENSOR_TESTS,
+    TIME_EPS_S,
+    FdiConfig,
+    NeighbourObservation,
+    TimeoutDetector,
+    WindowedChiSquare,
+)
 from fleettrack.core.formation import Formation
-from fleettrack.core.kalman import TrackFilter, innovation_d2
+from fleettrack.core.kalman import TrackFilter, predict_state, predicted_position
 from fleettrack.core.types import (
     FINAL_STAGE,
     Contribution,
@@ -70,6 +77,14 @@ class FollowerConfig:
             raise ValueError(f"a ring needs n >= 3 followers, got {self.n}")
         if not 1 <= self.uav <= self.n:
             raise ValueError(f"uav must be 1..{self.n}, got {self.uav}")
+        if not SENSOR_TESTS[self.fdi.sensor_test].needs_predictions and self.fusion.rounds == 0:
+            raise ValueError(f"the {self.fdi.sensor_test!r} sensor test needs the neighbours' "
+                             "first-round messages: fusion rule 'local' has none")
+
+    @property
+    def prior_weight(self) -> float:
+        """First-round messages carry the prior's information divided by this (ICF: N)."""
+        return float(self.n) if self.fusion.rule == "icf" else 1.0
 
     @property
     def neighbours(self) -> tuple[int, int]:
@@ -127,21 +142,28 @@ class Follower:
         self.cn = {
             j: TimeoutDetector(fdi.cn_timeout_s, last_heard_s=t0_s) for j in config.neighbours
         }
-        self.pair_tests = {
-            j: WindowedChiSquare(fdi.window, thresholds, fdi.min_samples) for j in config.neighbours
-        }
+        del thresholds
+        self.sensor_test = SENSOR_TESTS[fdi.sensor_test](fdi, config.neighbours)
+        self._pending_isolation: bool | None = None  # decided in a round, applied next step
+        self._prev_t_s = t0_s
         self.isolated = False
         self.neighbour_finals: dict[int, Estimate] = {}
         self.counters = FollowerCounters()
         self.final: Estimate | None = None
         self._round: _Round | None = None
         self._last_obs_s = -np.inf
+        self._own_obs: NeighbourObservation | None = None
 
     # -- the step ---------------------------------------------------------------
 
     @property
     def t_s(self) -> float:
         return self.filter.t_s
+
+    @property
+    def pair_tests(self) -> dict[int, WindowedChiSquare]:
+        """The paper's per-neighbour windows (the prediction sensor test only)."""
+        return getattr(self.sensor_test, "pairs", {})
 
     @property
     def in_step(self) -> bool:
@@ -168,11 +190,13 @@ class Follower:
             self._last_obs_s = observation.t_s
         self._timeouts(t_s, verdicts)
 
+        self._prev_t_s = self.filter.t_s
         self.filter.predict_to(t_s)
         z = R = None
         if observation is not None:
             z = np.array(observation.z_m)
             R = np.diag(observation.var_m2)
+        self._own_obs = None if z is None or R is None else (z, R)
         self._sensor_test(t_s, z, R, verdicts)
         use = z is not None and not self.isolated
         if z is not None and not use:
@@ -241,6 +265,8 @@ class Follower:
         cfg = self.config
         got = rnd.inbox.pop(rnd.stage, {})
         neighbours = [got[j] for j in cfg.neighbours if j in got]
+        if rnd.stage == 0 and not self.sensor_test.needs_predictions:
+            self._round_sensor_test(got)
         if cfg.fusion.rule == "icf":
             assert rnd.packed is not None
             rnd.packed = fusion.consensus_packed(
@@ -302,24 +328,50 @@ class Follower:
     def _sensor_test(
         self, t_s: float, z: FloatArray | None, R: FloatArray | None, verdicts: list[Verdict]
     ) -> None:
-        """Test z against each neighbour's prediction; all disagree -> own sensor faulty."""
+        """The sensor test's begin-of-step hook, and a decision from the last step's round."""
         cfg = self.config
-        for j, test in self.pair_tests.items():
-            d2 = None
+        own = None if z is None or R is None else (z, R)
+        change = self._pending_isolation
+        self._pending_isolation = None
+        if self.sensor_test.needs_predictions:
+            predicted: dict[int, NeighbourObservation | None] = {}
+            for j in cfg.neighbours:
+                prev = self.neighbour_finals.get(j)
+                p = None
+                if own is not None and prev is not None:
+                    age = t_s - prev.t_s
+                    if TIME_EPS_S < age <= cfg.fdi.cn_timeout_s + TIME_EPS_S:
+                        p = predicted_position(cfg.model, prev.x, prev.P, age)
+                predicted[j] = p
+            change = self.sensor_test.at_begin(self.isolated, own, predicted)
+        self._set_isolation(t_s, change, verdicts)
+
+    def _round_sensor_test(self, got: dict[int, Message]) -> None:
+        """The neighbours' observations of this step, from their first-round messages."""
+        cfg = self.config
+        rnd = self._round
+        assert rnd is not None
+        seen: list[NeighbourObservation | None] = []
+        for j in cfg.neighbours:
+            m = got.get(j)
             prev = self.neighbour_finals.get(j)
-            if z is not None and prev is not None:
-                age = t_s - prev.t_s
-                if TIME_EPS_S < age <= cfg.fdi.cn_timeout_s + TIME_EPS_S:
-                    d2 = innovation_d2(cfg.model, prev.x, prev.P, age, z, R)
-            test.push(d2)
-        tested = [t for t in self.pair_tests.values() if t.ready]
-        if not self.isolated:
-            if tested and all(t.alarm for t in tested):
-                self.isolated = True
-                stat = min(t.statistic for t in tested)
-                verdicts.append(
-                    Verdict(t_s, cfg.uav, FaultKind.SENSOR, VerdictState.DETECTED, cfg.uav, 0, stat)
-                )
-        elif not any(t.alarm for t in tested):
-            self.isolated = False
-            verdicts.append(Verdict(t_s, cfg.uav, FaultKind.SENSOR, VerdictState.CLEARED, cfg.uav))
+            obs = None
+            if m is not None and prev is not None and abs(prev.t_s - self._prev_t_s) <= TIME_EPS_S:
+                xp, Pp = predict_state(cfg.model, prev.x, prev.P, rnd.t_s - prev.t_s)
+                obs = fusion.observation_of(m, xp, Pp, cfg.prior_weight)
+            seen.append(obs)
+        own = self._own_obs
+        change = self.sensor_test.at_round(self.isolated, own, seen)
+        if change is not None and change != self.isolated:
+            self._pending_isolation = change
+
+    def _set_isolation(self, t_s: float, change: bool | None, verdicts: list[Verdict]) -> None:
+        if change is None or change == self.isolated:
+            return
+        uav = self.config.uav
+        self.isolated = change
+        if change:
+            verdicts.append(Verdict(t_s, uav, FaultKind.SENSOR, VerdictState.DETECTED, uav, 0,
+                                    self.sensor_test.statistic()))
+        else:
+            verdicts.append(Verdict(t_s, uav, FaultKind.SENSOR, VerdictState.CLEARED, uav))

@@ -66,6 +66,33 @@ def contribution_values(message: Estimate | Contribution) -> tuple[float, ...]:
     return pack_information(*to_information(message.x, message.P))
 
 
+OBSERVATION_INFO_RTOL = 1e-6
+"""Observation information below this fraction of the message's own counts as none."""
+
+
+def observation_of(message: Estimate | Contribution, prior_x: FloatArray, prior_P: FloatArray,
+                   weight_n: float) -> tuple[FloatArray, FloatArray] | None:
+    """The position observation (z, R) a neighbour fused into its first-round message,
+    recovered from the message and the neighbour's prior (its last final estimate,
+    predicted to now: every follower's prior is exactly that).
+
+    A first-round message is, in information form, the prior's information scaled by
+    1 / weight_n (ICF: 1/N; CI: 1) plus the observation's, H'R^-1 H and H'R^-1 z, so
+    the difference of the two is the observation. None when the neighbour fused none
+    (no observation, or its sensor isolated).
+    """
+    n = prior_x.shape[0]
+    v, V = unpack_information(contribution_values(message), n)
+    Vp = symmetrize(np.linalg.inv(weight_n * prior_P))
+    dV = V[:2, :2] - Vp[:2, :2]
+    floor = OBSERVATION_INFO_RTOL * (abs(V[0, 0]) + abs(V[1, 1]))
+    if not (dV[0, 0] > floor and dV[1, 1] > floor):
+        return None
+    dv = v[:2] - (Vp @ prior_x)[:2]
+    R = symmetrize(np.linalg.inv(dV))
+    return R @ dv, R
+
+
 def consensus_packed(
     own: Sequence[float],
     neighbours: Sequence[Sequence[float]],

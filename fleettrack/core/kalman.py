@@ -119,3 +119,10 @@ def innovation_d2(model: models.MotionModel, x: FloatArray, P: FloatArray, dt: f
     r0, r1 = (z - (Fp @ x + up)).tolist()
     (a, b), (c, d) = (Fp @ P @ Fp.T + Qp + R).tolist()
     return (d * r0 * r0 - (b + c) * r0 * r1 + a * r1 * r1) / (a * d - b * c)
+
+
+def predicted_position(model: models.MotionModel, x: FloatArray, P: FloatArray, dt: float
+                       ) -> tuple[FloatArray, FloatArray]:
+    """The position an estimate (x, P) predicts after dt, with its 2x2 covariance."""
+    Fp, Qp, up = _position_prediction(model, dt)
+    return Fp @ x + up, Fp @ P @ Fp.T + Qp

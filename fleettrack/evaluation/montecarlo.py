@@ -69,7 +69,8 @@ def evaluate(scenario: Scenario, runs: int, seed: int,
         # Same seeds without the faults: the yardstick for "RMSE after isolation".
         clean_world = generate(scenario.without_faults(), runs, seed, truth=truth)
         clean = run_batch(clean_world, progress=step_cb(steps))
-        for entry, fault in zip(summary["fdi"]["faults"], scenario.faults, strict=True):
+        for entry, fault in zip(summary["fdi"]["faults"][:len(scenario.faults)], scenario.faults,
+                                strict=True):
             if fault.kind is not FaultKind.SENSOR:
                 continue
             after = (world.t_s >= fault.start_s + 1.0) & (world.t_s < fault.end_s)

@@ -66,12 +66,19 @@ class World:
 
 
 def fault_labels(scenario: Scenario) -> tuple[FaultLabel, ...]:
+    """The scheduled faults, then the observation schedule's gaps (every follower's LOC)."""
     end = scenario.duration_s
-    return tuple(
+    labels = [
         FaultLabel(i, f.type, f.kind, f.uavs, f.start_s, min(f.end_s, end + scenario.dt_s),
                    f.direction)
         for i, f in enumerate(scenario.faults)
-    )
+    ]
+    everyone = tuple(range(1, scenario.n_uavs + 1))
+    for a, b in scenario.sensor.gaps_s:
+        if a < end:
+            labels.append(FaultLabel(len(labels), "gap", FaultKind.LOC, everyone, a,
+                                     min(b, end + scenario.dt_s)))
+    return tuple(labels)
 
 
 def generate(scenario: Scenario, runs: int, seed: int, first_run: int = 0,
@@ -89,6 +96,9 @@ def generate(scenario: Scenario, runs: int, seed: int, first_run: int = 0,
     rngs = [np.random.default_rng(c) for c in children]
 
     n_state = 2 * order
+    path = scenario.target.manoeuvre
+    if truth is None and path is not None:
+        truth = path.truth(scenario.target.position_m, dt, K, order)
     if truth is None:
         L0 = np.linalg.cholesky(P0)
         LQ = np.linalg.cholesky(Q1 + 1e-300 * np.eye(order)) if np.any(Q1) else np.zeros_like(Q1)
@@ -111,6 +121,7 @@ def generate(scenario: Scenario, runs: int, seed: int, first_run: int = 0,
     noise = np.stack([r.standard_normal((K, N, 2)) for r in rngs]) * sigma
     z = pos + noise
     delivered = np.ones((runs, K, N), dtype=bool)
+    delivered &= scenario.sensor.schedule(t, dt)[None, :, None]
     link_ok = np.ones((runs, K, stages, N, 2), dtype=bool)
     if scenario.links.loss_p > 0:
         draws = np.stack([r.random((K, stages, N, 2)) for r in rngs])

@@ -14,9 +14,10 @@ from pathlib import Path
 from typing import Any
 
 from fleettrack.core import models
-from fleettrack.core.fdi import FdiConfig
+from fleettrack.core.fdi import SENSOR_TESTS, FdiConfig
 from fleettrack.core.follower import FollowerConfig, FusionConfig, ring_neighbours
 from fleettrack.core.types import FaultKind
+from fleettrack.paths import MAX_ACCEL_MPS2, MAX_SPEED_MPS, Leg, ManoeuvrePath
 
 FAULT_TYPES: dict[str, FaultKind] = {
     "loc": FaultKind.LOC,
@@ -49,11 +50,33 @@ class TargetSpec:
     init_sigma_mps: float = 3.0
     from_tlog: str | None = None
     tlog_sysid: int | None = None
+    path: str = "model"
+    """Where the truth comes from: "model" (drawn from the motion model) or "manoeuvre"."""
+    manoeuvre: ManoeuvrePath | None = None
+    max_gap_s: float = 5.0
+    """A capture's fixes further apart than this are a fix gap (reported, not scored)."""
 
 
 @dataclass(frozen=True, slots=True)
 class SensorSpec:
     sigma_m: float = 3.0
+    rate_hz: float | None = None
+    """Observations per second (None: one every step)."""
+    gaps_s: tuple[tuple[float, float], ...] = ()
+    """[start, end) intervals in which no follower gets an observation."""
+
+    def schedule(self, t_s: Any, dt_s: float) -> Any:
+        """(K,) bool: an observation is due at step times `t_s`."""
+        import numpy as np
+
+        due = np.ones(t_s.shape, dtype=bool)
+        if self.rate_hz is not None:
+            every = int(round(1.0 / (self.rate_hz * dt_s)))
+            k = np.rint(t_s / dt_s).astype(np.int64)
+            due &= k % every == 0
+        for a, b in self.gaps_s:
+            due &= ~((t_s >= a - 1e-9) & (t_s < b - 1e-9))
+        return due
 
 
 @dataclass(frozen=True, slots=True)
@@ -317,6 +340,65 @@ def _fault(t: _Table, n: int) -> FaultSpec:
     return spec
 
 
+_LEG_FIELDS = {"duration_s", "speed_mps", "turn_deg_s", "course_deg"}
+
+
+def _manoeuvre(target: _Table, wanted: bool) -> ManoeuvrePath | None:
+    raw = target._raw("legs")
+    accel = target.number("accel_mps2", 2.0, lo=0.0, lo_open=True, hi=MAX_ACCEL_MPS2)
+    course = target.number("course_deg", 0.0)
+    repeat = target.boolean("repeat", True)
+    if not wanted:
+        if raw is not None:
+            raise ScenarioError("target.legs: only a path = \"manoeuvre\" target has legs")
+        return None
+    if not isinstance(raw, list) or not raw:
+        raise ScenarioError("target.legs: a manoeuvre path needs [[target.legs]] tables "
+                            "(duration_s, speed_mps, turn_deg_s, course_deg)")
+    legs = []
+    for i, item in enumerate(raw):
+        t = _Table(item, f"target.legs[{i}]")
+        t.check_unknown(_LEG_FIELDS)
+        if t._raw("duration_s") is None:
+            raise ScenarioError(f"{t._name('duration_s')}: missing (seconds the leg lasts)")
+        c = t._raw("course_deg")
+        legs.append(Leg(
+            duration_s=t.number("duration_s", 0.0, lo=0.0, lo_open=True),
+            speed_mps=t.number("speed_mps", 0.0, lo=0.0, hi=MAX_SPEED_MPS),
+            turn_deg_s=t.number("turn_deg_s", 0.0, lo=-180.0, hi=180.0),
+            course_deg=None if c is None else t.number("course_deg", 0.0),
+        ))
+    try:
+        return ManoeuvrePath(tuple(legs), accel_mps2=accel, course_deg=course, repeat=repeat)
+    except ValueError as exc:
+        raise ScenarioError(f"target.{exc}") from None
+
+
+def _sensor(sensor: _Table, dt: float, duration: float) -> SensorSpec:
+    sigma = sensor.number("sigma_m", 3.0, lo=0.0, lo_open=True)
+    rate = sensor._raw("rate_hz")
+    if rate is not None:
+        rate = sensor.number("rate_hz", 0.0, lo=0.0, lo_open=True, hi=1.0 / dt + 1e-9)
+        every = 1.0 / (rate * dt)
+        if abs(every - round(every)) > 1e-6:
+            raise ScenarioError(
+                f"sensor.rate_hz: {rate:g} Hz is not a whole number of steps of {dt:g} s "
+                f"(use {1.0 / (dt * max(1, round(every))):g} Hz or change run.dt_s)")
+    raw = sensor._raw("gaps_s")
+    gaps: list[tuple[float, float]] = []
+    if raw is not None:
+        if not isinstance(raw, list):
+            raise ScenarioError("sensor.gaps_s: must be a list of [start_s, end_s] pairs")
+        for i, g in enumerate(raw):
+            ok = (isinstance(g, list) and len(g) == 2
+                  and all(isinstance(e, int | float) and not isinstance(e, bool) for e in g))
+            if not ok or not 0 <= g[0] < g[1]:
+                raise ScenarioError(f"sensor.gaps_s[{i}]: must be [start_s, end_s] with "
+                                    f"0 <= start_s < end_s, got {g!r}")
+            gaps.append((float(g[0]), float(g[1])))
+    return SensorSpec(sigma_m=sigma, rate_hz=rate, gaps_s=tuple(gaps))
+
+
 def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | None = None
                    ) -> Scenario:
     top = _Table(data, "")
@@ -343,7 +425,14 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         init_sigma_mps=target.number("init_sigma_mps", 3.0, lo=0.0, lo_open=True),
         from_tlog=target.string("from_tlog", None),
         tlog_sysid=target.integer("tlog_sysid", 0, lo=0, hi=255) or None,
+        path=target.choice("path", "model", ("model", "manoeuvre")),
+        max_gap_s=target.number("max_gap_s", 5.0, lo=0.0, lo_open=True),
     )
+    tgt = replace(tgt, manoeuvre=_manoeuvre(target, tgt.path == "manoeuvre"))
+    if tgt.manoeuvre is not None and tgt.from_tlog is not None:
+        raise ScenarioError("target.path: \"manoeuvre\" and target.from_tlog both give the "
+                            "target's path: keep one")
+    sens = _sensor(sensor, dt, duration)
     rule = fus.choice("rule", "icf", ("icf", "ci", "local"))
     window = fdi.integer("window", 10, lo=1, hi=1000)
     min_samples = fdi.integer("min_samples", min(5, window), lo=1, hi=1000)
@@ -361,7 +450,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         radius_m=fleet.number("radius_m", 30.0, lo=0.0),
         seed=run.integer("seed", 1, lo=0),
         target=tgt,
-        sensor=SensorSpec(sigma_m=sensor.number("sigma_m", 3.0, lo=0.0, lo_open=True)),
+        sensor=sens,
         links=LinkSpec(
             loss_p=links.number("loss_p", 0.0, lo=0.0, hi=1.0),
             latency_ms=links.number("latency_ms", 0.0, lo=0.0),
@@ -374,6 +463,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
             alpha=fdi.number("alpha", 0.0001, lo=0.0, lo_open=True, hi=0.5),
             window=window,
             min_samples=min_samples,
+            sensor_test=fdi.choice("sensor_test", "prediction", tuple(SENSOR_TESTS)),
         ),
         home=Home(
             lat_deg=home.number("lat_deg", 47.397742, lo=-90.0, hi=90.0),
@@ -382,6 +472,17 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         ),
         path=path,
     )
+    if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule == "local":
+        raise ScenarioError("fdi.sensor_test: \"neighbours\" compares each follower with what "
+                            "its neighbours observed, which fusion.rule \"local\" never sends; "
+                            "use sensor_test = \"prediction\" or fusion icf / ci")
+    if sens.rate_hz is not None:
+        period = 1.0 / sens.rate_hz
+        if scenario.fdi.loc_timeout_s <= period:
+            raise ScenarioError(
+                f"fdi.loc_timeout_s: {scenario.fdi.loc_timeout_s:g} s is not longer than the "
+                f"observation period {period:g} s (sensor.rate_hz {sens.rate_hz:g}): every "
+                f"follower would report LOC between observations; set it above {period:g}")
     raw_faults = top._raw("faults")
     if raw_faults is None:
         raw_faults = []
