@@ -100,5 +100,22 @@ def print_summary(summary: dict) -> None:
                           f"{f['rmse_after_isolation_m']:.3f} m vs fault-free "
                           f"{f['fault_free_rmse_m']:.3f} m "
                           f"(x{f['after_isolation_ratio_to_fault_free']:.3f})")
+    _print_target(summary.get("tracking"))
     if "seconds" in summary:
         out.print(f"[dim]{summary['seconds']:.2f} s[/]")
+
+
+def _print_target(tr: dict | None) -> None:
+    """Error against the target itself; red when a follower lost it (issue 12's figures)."""
+    if not tr:
+        return
+    style = "" if tr["good"] else "[bold red]"
+    end = "" if tr["good"] else "[/]"
+    rec = "-" if tr["recovery_s"] is None else f"{tr['recovery_s']:.1f} s"
+    out.print(f"{style}target: max error {_f(tr['max_error_m'], 2)} m (limit "
+              f"{tr['threshold_m']:g} m), lost-track runs {tr['lost_track_runs']}, "
+              f"lost-track node-steps {100 * tr['lost_track_fraction']:.3f} %, recovery "
+              f"{rec}{end}")
+    if tr["unscored_s"]:
+        out.print(f"[yellow]not scored: {tr['unscored_s']:.1f} s "
+                  f"({100 * tr['unscored_fraction']:.1f} %) in observation or fix gaps[/]")

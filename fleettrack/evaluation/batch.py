@@ -83,6 +83,8 @@ def run_batch(world: World, record: bool = False,
     isolated = np.zeros((R, N), dtype=bool)
     win_vals = np.zeros((W, 2, R, N))
     win_present = np.zeros((W, 2, R, N), dtype=np.int64)
+    neighbour_test = fdi.sensor_test == "neighbours"
+    min_samples = fdi.min_samples
     nb_has = np.zeros((2, R, N), dtype=bool)
     nb_t = np.zeros((2, R, N))
     # neighbours' last final estimates as received, per side: (o + len(P), A, R, N)
@@ -99,6 +101,7 @@ def run_batch(world: World, record: bool = False,
     for k in range(K):
         t = float(world.t_s[k])
         dt = t - t_prev
+        t_before = t_prev
         t_prev = t
         delivered = dels[k]
         z = zs[k]
@@ -113,24 +116,57 @@ def run_batch(world: World, record: bool = False,
         # -- predict --
         x, P = ops.predict(x, P, dt)
 
-        # -- pairwise sensor tests against each neighbour's last final, predicted --
         slot = k % W
-        for side in range(2):
-            age = t - nb_t[side]
-            ok = delivered & nb_has[side] & (age > TIME_EPS_S) & (age <= cn_limit)
-            px, pP = ops.predict_age(tuple(nb[side][:o]), tuple(nb[side][o:]), age)
-            r = z - px[0]
-            d2 = r * r / (pP[0] + var)
-            win_vals[slot, side] = np.where(ok, d2[0] + d2[1], 0.0)
-            win_present[slot, side] = ok
-        count = win_present.sum(axis=0)
-        stat = win_vals.sum(axis=0)
-        tested = count >= fdi.min_samples
-        alarm = tested & (stat > thresholds[count])
-        all_alarm = (tested[0] | tested[1]) & (alarm[0] | ~tested[0]) & (alarm[1] | ~tested[1])
-        any_alarm = alarm[0] | alarm[1]
-        isolated = np.where(isolated, any_alarm, all_alarm)
-        use = delivered & ~isolated
+        if neighbour_test:
+            use = delivered & ~isolated
+            # -- own observation against the neighbours' of this step (NeighbourObservationTest):
+            # a neighbour's is known when its first-round message came in, its last final was
+            # of the previous step (its prior) and it fused an observation --
+            avail = [
+                link[0, side] & nb_has[side] & (np.abs(nb_t[side] - t_before) <= TIME_EPS_S)
+                & np.take(use, sides[side], axis=-1)
+                for side in range(2)
+            ]
+            both = avail[0] & avail[1]
+            zL = np.take(z, left, axis=-1)
+            zR = np.take(z, right, axis=-1)
+            vL = np.take(var, left, axis=-1)
+            vR = np.take(var, right, axis=-1)
+            rp = zL - zR
+            dp = rp * rp / (vL + vR)
+            ro = z - 0.5 * (zL + zR)
+            do = ro * ro / (var + 0.25 * (vL + vR))
+            own_ok = both & delivered
+            win_vals[slot, 0] = np.where(own_ok, do[0] + do[1], 0.0)
+            win_present[slot, 0] = own_ok
+            win_vals[slot, 1] = np.where(both, dp[0] + dp[1], 0.0)
+            win_present[slot, 1] = both
+            count = win_present.sum(axis=0)
+            stat = win_vals.sum(axis=0)
+            ready = count >= min_samples
+            alarm = ready & (stat > thresholds[count])
+            own_alarm, pair_ready, pair_alarm = alarm[0], ready[1], alarm[1]
+            next_isolated = np.where(isolated, own_alarm & ~pair_alarm,
+                                     both & own_alarm & pair_ready & ~pair_alarm)
+        else:
+            # -- pairwise sensor tests against each neighbour's last final, predicted --
+            for side in range(2):
+                age = t - nb_t[side]
+                ok = delivered & nb_has[side] & (age > TIME_EPS_S) & (age <= cn_limit)
+                px, pP = ops.predict_age(tuple(nb[side][:o]), tuple(nb[side][o:]), age)
+                r = z - px[0]
+                d2 = r * r / (pP[0] + var)
+                win_vals[slot, side] = np.where(ok, d2[0] + d2[1], 0.0)
+                win_present[slot, side] = ok
+            count = win_present.sum(axis=0)
+            stat = win_vals.sum(axis=0)
+            tested = count >= min_samples
+            alarm = tested & (stat > thresholds[count])
+            all_alarm = ((tested[0] | tested[1]) & (alarm[0] | ~tested[0])
+                         & (alarm[1] | ~tested[1]))
+            any_alarm = alarm[0] | alarm[1]
+            isolated = np.where(isolated, any_alarm, all_alarm)
+            use = delivered & ~isolated
 
         # -- local update, fusion --
         if rule == "icf":
@@ -192,6 +228,8 @@ def run_batch(world: World, record: bool = False,
         out_pos[k] = x[0]
         out_var[k] = P[0]
         out_sensor[k] = isolated
+        if neighbour_test:
+            isolated = next_isolated  # decided in this step's first round, used from the next
         if record:
             rec.append((x, P))
         if progress is not None and (k + 1) % 100 == 0:

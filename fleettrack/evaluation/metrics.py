@@ -207,3 +207,64 @@ def score_tracking(err2: np.ndarray, nees: np.ndarray, meas_err2: np.ndarray,
 
 def _finite_or_none(v: float) -> float | None:
     return float(v) if np.isfinite(v) else None
+
+
+LOST_TRACK_SIGMAS = 5.0
+"""A follower has lost the target when its error exceeds this many sensor sigmas ..."""
+LOST_TRACK_S = 2.0
+"""... for longer than this."""
+TRACKING_FROM_S = 5.0
+"""The first seconds of a run (the fleet converging from its prior) are not judged."""
+
+
+def score_target(err2: np.ndarray, t_s: np.ndarray, scored: np.ndarray, sigma_m: float,
+                 dt_s: float) -> dict:
+    """Error against the target itself, run by run: did any follower lose it?
+
+    err2 (K, R, N) squared 2-D errors of the published estimates against the truth
+    (NaN: no estimate); scored (K,) steps that count (the truth is known there: not in
+    an observation or fix gap). Judged from `TRACKING_FROM_S` on. A lost-track episode
+    is a stretch of judged steps with error > `LOST_TRACK_SIGMAS` sigma; a run lost the
+    target when any follower's episode lasted longer than `LOST_TRACK_S`.
+    """
+    judged = scored & (t_s >= TRACKING_FROM_S - 1e-9)
+    limit = LOST_TRACK_SIGMAS * sigma_m
+    K, R, N = err2.shape
+    out: dict = {"threshold_m": limit, "judged_from_s": TRACKING_FROM_S,
+                 "lost_after_s": LOST_TRACK_S}
+    e2 = err2[judged]
+    present = ~np.isnan(e2)
+    out["max_error_m"] = float(np.sqrt(np.max(e2[present]))) if present.any() else None
+    bad = np.zeros((K, R, N), dtype=bool)
+    with np.errstate(invalid="ignore"):
+        bad[judged] = e2 > limit * limit
+    n_judged = int(present.sum())
+    out["lost_track_fraction"] = float(bad.sum() / n_judged) if n_judged else 0.0
+    # episodes: rising and falling edges along time, per (run, follower)
+    pad = np.zeros((1, R, N), dtype=bool)
+    edges = np.diff(np.concatenate([pad, bad, pad]).astype(np.int8), axis=0)
+    starts = np.argwhere(edges == 1)  # (k, r, n)
+    ends = np.argwhere(edges == -1)
+    order_s = np.lexsort((starts[:, 0], starts[:, 2], starts[:, 1]))
+    order_e = np.lexsort((ends[:, 0], ends[:, 2], ends[:, 1]))
+    starts, ends = starts[order_s], ends[order_e]
+    lengths_s = (ends[:, 0] - starts[:, 0]) * dt_s
+    lost = lengths_s > LOST_TRACK_S + 1e-9
+    out["lost_track_runs"] = int(np.unique(starts[lost, 1]).size)
+    out["lost_track_episodes"] = int(starts.shape[0])
+    out["recovery_s"] = float(np.median(lengths_s)) if lengths_s.size else None
+    in_window = t_s >= TRACKING_FROM_S - 1e-9
+    out["unscored_s"] = float(np.sum(in_window & ~scored) * dt_s)
+    out["unscored_fraction"] = (float(np.sum(in_window & ~scored) / np.sum(in_window))
+                                if in_window.any() else 0.0)
+    out["good"] = bool(out["lost_track_runs"] == 0 and out["max_error_m"] is not None
+                       and out["max_error_m"] < limit)
+    return out
+
+
+def in_intervals(t_s: np.ndarray, intervals: Sequence[tuple[float, float]]) -> np.ndarray:
+    """(K,) bool: t inside any [start, end)."""
+    out = np.zeros(t_s.shape, dtype=bool)
+    for a, b in intervals:
+        out |= (t_s >= a - 1e-9) & (t_s < b - 1e-9)
+    return out

@@ -25,11 +25,22 @@ def onsets_of(result: BatchResult, world: World) -> metrics.Onsets:
     ])
 
 
-def score_world(world: World, result: BatchResult) -> dict:
+def unscored(world: World, truth_gaps_s: tuple[tuple[float, float], ...] = ()) -> np.ndarray:
+    """(K,) steps left out of every score: observation gaps (no follower sees the target)
+    and a capture's fix gaps (its truth there is interpolated, not known)."""
+    gaps = tuple(world.scenario.sensor.gaps_s) + tuple(truth_gaps_s)
+    return metrics.in_intervals(world.t_s, gaps)
+
+
+def score_world(world: World, result: BatchResult,
+                truth_gaps_s: tuple[tuple[float, float], ...] = ()) -> dict:
     sc = world.scenario
-    window = world.t_s >= sc.score_from_s - 1e-9
+    skip = unscored(world, truth_gaps_s)
+    window = (world.t_s >= sc.score_from_s - 1e-9) & ~skip
     out = metrics.score_tracking(result.err2, result.nees, result.meas_err2,
                                  result.central_err2, window)
+    out["tracking"] = metrics.score_target(result.err2, world.t_s, ~skip, sc.sensor.sigma_m,
+                                           sc.dt_s)
     grace = metrics.grace_s(sc.dt_s, sc.fdi.loc_timeout_s, sc.fdi.cn_timeout_s, sc.fdi.window)
     out["fdi"] = metrics.score_fdi(onsets_of(result, world), world.labels, world.runs,
                                    sc.n_uavs, world.steps, grace)
@@ -38,8 +49,10 @@ def score_world(world: World, result: BatchResult) -> dict:
 
 def evaluate(scenario: Scenario, runs: int, seed: int,
              progress: Callable[[str, int, int], None] | None = None,
-             truth: np.ndarray | None = None) -> dict:
-    """Simulate `runs` runs and score them; returns the JSON-ready summary."""
+             truth: np.ndarray | None = None,
+             truth_gaps_s: tuple[tuple[float, float], ...] = ()) -> dict:
+    """Simulate `runs` runs and score them; returns the JSON-ready summary. `truth` replaces
+    the target path (a capture's), `truth_gaps_s` are its fix gaps (left out of the score)."""
     started = time.perf_counter()
     steps = scenario.steps
     sensor_faults = [f for f in scenario.faults if f.kind is FaultKind.SENSOR]
@@ -63,7 +76,7 @@ def evaluate(scenario: Scenario, runs: int, seed: int,
         "score_window_s": [scenario.score_from_s, scenario.duration_s],
         "fusion": {"rule": scenario.fusion.rule, "iterations": scenario.fusion.iterations},
         "fdi_config": asdict(scenario.fdi),
-        **score_world(world, result),
+        **score_world(world, result, truth_gaps_s),
     }
     if sensor_faults:
         # Same seeds without the faults: the yardstick for "RMSE after isolation".
@@ -73,7 +86,8 @@ def evaluate(scenario: Scenario, runs: int, seed: int,
                                 strict=True):
             if fault.kind is not FaultKind.SENSOR:
                 continue
-            after = (world.t_s >= fault.start_s + 1.0) & (world.t_s < fault.end_s)
+            after = ((world.t_s >= fault.start_s + 1.0) & (world.t_s < fault.end_s)
+                     & ~unscored(world, truth_gaps_s))
             entry["rmse_after_isolation_m"] = float(metrics.rmse(result.err2[after]))
             entry["fault_free_rmse_m"] = float(metrics.rmse(clean.err2[after]))
             entry["after_isolation_ratio_to_fault_free"] = (
