@@ -197,4 +197,50 @@ def truth_from_tlog(path: str | Path, scenario: Scenario, sysid: int | None = No
     return out
 
 
-__all__ = ["DEFAULT_MAX_SPEED_MPS", "DEFAULT_SMOOTH_S", "Fixes", "read_fixes", "truth_from_tlog"]
+DEFAULT_MAX_GAP_S = 5.0
+"""Fixes further apart than this are a fix gap: the path in it is invented by the smoothing."""
+
+
+def fix_gaps(fx: Fixes, max_gap_s: float = DEFAULT_MAX_GAP_S) -> tuple[tuple[float, float], ...]:
+    """[start, end) of every stretch longer than `max_gap_s` without a fix, in seconds from
+    the first fix (the simulation clock of `truth_from_tlog`)."""
+    if not max_gap_s > 0:
+        raise ValueError(f"max_gap_s must be > 0, got {max_gap_s!r}")
+    d = np.diff(fx.t_s)
+    idx = np.flatnonzero(d > max_gap_s)
+    return tuple((float(fx.t_s[i]), float(fx.t_s[i + 1])) for i in idx)
+
+
+@dataclass(frozen=True)
+class CaptureTruth:
+    """A capture as the target: its truth on the simulation clock, and what is not known."""
+
+    truth: np.ndarray  # (steps, 2 * order)
+    capture_s: float  # seconds from the first fix to the last
+    gaps_s: tuple[tuple[float, float], ...]  # fix gaps: truth there interpolated, not scored
+
+    def describe(self, path: str | Path) -> str:
+        if not self.gaps_s:
+            return f"{path}: {self.capture_s:.1f} s of fixes, no fix gap"
+        total = sum(b - a for a, b in self.gaps_s)
+        spans = ", ".join(f"{a:.1f}-{b:.1f} s" for a, b in self.gaps_s)
+        return (f"{path}: {self.capture_s:.1f} s of fixes, {len(self.gaps_s)} fix gap(s) of "
+                f"{total:.1f} s in all ({spans}): the path there is interpolated and not scored")
+
+
+def capture_truth(path: str | Path, scenario: Scenario, sysid: int | None = None, *,
+                  max_gap_s: float | None = None, smooth_s: float | None = DEFAULT_SMOOTH_S
+                  ) -> CaptureTruth:
+    """`truth_from_tlog` with the capture's length and its fix gaps (longer than `max_gap_s`,
+    default the scenario's `target.max_gap_s`), each gap logged as a warning."""
+    fx = read_fixes(path, sysid)
+    gap = scenario.target.max_gap_s if max_gap_s is None else max_gap_s
+    gaps = fix_gaps(fx, gap)
+    for a, b in gaps:
+        log.warning("%s: no fix from %.1f s to %.1f s (%.1f s > %g s): the target path there "
+                    "is interpolated and left out of the score", path, a, b, b - a, gap)
+    truth = truth_from_tlog(path, scenario, sysid, smooth_s=smooth_s)
+    return CaptureTruth(truth, float(fx.t_s[-1]), gaps)
+
+
+__all__ = ["CaptureTruth", "DEFAULT_MAX_GAP_S", "capture_truth", "fix_gaps", "DEFAULT_MAX_SPEED_MPS", "DEFAULT_SMOOTH_S", "Fixes", "read_fixes", "truth_from_tlog"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -12,8 +13,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--runs", type=int, default=200, help="number of runs (default 200)")
     parser.add_argument("--seed", type=int, default=1, help="master seed (default 1)")
     parser.add_argument("--json", metavar="PATH", help="write the full figures as JSON here")
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="seconds to fly (default: the scenario's run.duration_s)")
     parser.add_argument("--target-from", metavar="TLOG",
-                        help="use a real capture's position stream as the target's truth")
+                        help="use a real capture's position stream as the target's truth "
+                             "(default: the scenario's target.from_tlog, if it has one)")
     parser.add_argument("--target-sysid", type=int, default=None,
                         help="system id of the position stream in --target-from")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -32,17 +36,32 @@ def run(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         console.error(str(exc))
         return 2
+    if args.duration is not None:
+        if not args.duration >= scenario.dt_s:
+            console.error(f"--duration must be at least one step ({scenario.dt_s:g} s), got "
+                          f"{args.duration:g}")
+            return 2
+        scenario = dataclasses.replace(
+            scenario, duration_s=args.duration,
+            score_from_s=min(scenario.score_from_s, args.duration))
     truth = None
-    if args.target_from:
-        from fleettrack.targets import truth_from_tlog
+    gaps: tuple[tuple[float, float], ...] = ()
+    source = args.target_from or scenario.target.from_tlog
+    if source:
+        from fleettrack.targets import capture_truth
 
         try:
-            truth = truth_from_tlog(args.target_from, scenario, args.target_sysid)
+            capture = capture_truth(source, scenario, args.target_sysid
+                                    or scenario.target.tlog_sysid)
         except ValueError as exc:  # no usable position stream: the message names the file
             console.error(str(exc))
             return 2
+        truth, gaps = capture.truth, capture.gaps_s
+        console.note(f"target path from {capture.describe(source)}")
     with console.progress(f"montecarlo {scenario.name}", quiet=args.quiet) as bar:
-        summary = evaluate(scenario, args.runs, args.seed, progress=bar.update, truth=truth)
+        summary = evaluate(scenario, args.runs, args.seed, progress=bar.update, truth=truth,
+                           truth_gaps_s=gaps)
+    summary["target_from"] = source
     console.print_summary(summary)
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")
