@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
 MAX_SPEED_MPS = 10.0
 MAX_ACCEL_MPS2 = 3.0
 _SUBSTEPS = 10

@@ -243,4 +243,5 @@ def capture_truth(path: str | Path, scenario: Scenario, sysid: int | None = None
     return CaptureTruth(truth, float(fx.t_s[-1]), gaps)
 
 
-__all__ = ["CaptureTruth", "DEFAULT_MAX_GAP_S", "capture_truth", "fix_gaps", "DEFAULT_MAX_SPEED_MPS", "DEFAULT_SMOOTH_S", "Fixes", "read_fixes", "truth_from_tlog"]
+__all__ = ["DEFAULT_MAX_GAP_S", "DEFAULT_MAX_SPEED_MPS", "DEFAULT_SMOOTH_S", "CaptureTruth",
+           "Fixes", "capture_truth", "fix_gaps", "read_fixes", "truth_from_tlog"]

@@ -139,6 +139,15 @@ VARIANTS = {
         "nominal", 20.0, faults=(fault("drift", (3,), 6.0, end_s=14.0, x_m=1.5, y_m=-1.0),)),
     "bias-lti-with-end": lambda: scenario(
         "paper-lti", 20.0, faults=(fault("bias", (2,), 6.0, end_s=12.0, x_m=10.0),)),
+    "neighbour-test-ci": lambda: scenario(
+        "manoeuvre-bias", 40.0, fusion=FusionConfig(rule="ci")),
+    "neighbour-test-with-loss": lambda: scenario(
+        "manoeuvre-bias", 40.0, links=dataclasses.replace(
+            load_scenario(SCENARIO_DIR / "paper.toml").links, loss_p=0.2),
+        faults=load_scenario(SCENARIO_DIR / "manoeuvre-bias.toml").faults[:1] + (
+            fault("bias", (2,), 15.0, end_s=30.0, x_m=10.0),
+            fault("loc", (6,), 5.0, end_s=12.0),
+            fault("intermittent", (4,), 2.0, p=0.3))),
     "sensor-zoo": lambda: scenario(
         "nominal", 20.0, faults=(
             fault("stuck", (4,), 8.0, end_s=12.0),

@@ -40,6 +40,9 @@ class FdiConfig:
     min_samples: int = 5
     dof_per_sample: int = 2
     sensor_test: str = "prediction"
+    clear_alpha: float = 0.05
+    """Neighbour test: the sensor is taken back once every own window is below its
+    1 - clear_alpha quantile (hysteresis: a fault that stays keeps it out)."""
 
     def __post_init__(self) -> None:
         if self.sensor_test not in SENSOR_TESTS:
@@ -52,11 +55,12 @@ class FdiConfig:
         if self.window < 1 or not 1 <= self.min_samples <= self.window:
             raise ValueError("need window >= 1 and 1 <= min_samples <= window")
 
-    def thresholds(self) -> np.ndarray:
+    def thresholds(self, alpha: float | None = None) -> np.ndarray:
         """Chi-square threshold for a window holding c samples, c = 0..window."""
         c = np.arange(self.window + 1)
         th = np.full(self.window + 1, np.inf)
-        th[1:] = chi2.ppf(1.0 - self.alpha, self.dof_per_sample * c[1:])
+        a = self.alpha if alpha is None else alpha
+        th[1:] = chi2.ppf(1.0 - a, self.dof_per_sample * c[1:])
         return th
 
 
@@ -187,30 +191,33 @@ class PredictionTest:
 
 
 class NeighbourObservationTest:
-    """Own observation against the neighbours' observations of the same step.
+    """Own observation against each neighbour's observation of the same step.
 
-    Two windows, each fed only in steps where both neighbours' observations of this
-    step are known:
-      `own`:    d = z_i - (z_L + z_R) / 2,  S = R_i + (R_L + R_R) / 4  (own vs the two)
-      `pair`:   d = z_L - z_R,              S = R_L + R_R              (the two vs each other)
-    A target manoeuvre moves all three observations alike and cancels from both.
+    Three windows, each fed only in steps where both neighbours' observations of this
+    step are known (and, for the first two, the own one):
+      `own[s]`: d = z_i - z_s,   S = R_i + R_s   (own vs the left, the right neighbour)
+      `pair`:   d = z_L - z_R,   S = R_L + R_R   (the two neighbours vs each other)
+    A target manoeuvre moves all three observations alike and cancels from every one.
 
     Isolation rules (so that isolation can never blind the fleet):
-      - isolate only when `own` alarms and `pair` is ready and quiet: one follower
-        against two neighbours that agree among themselves;
+      - isolate only when both `own` windows alarm and `pair` is ready and quiet: one
+        follower against two neighbours that agree among themselves (a follower next to
+        a faulty one disagrees with it, but not with its other neighbour);
       - only with both neighbours' observations in hand: a neighbour that is itself
         isolated (or without observations) fuses none, so no two ring neighbours are
         isolated together and at most a minority of any neighbourhood is;
-      - take the sensor back as soon as `own` stops alarming, or the evidence is
-        suspect: the neighbours disagree (`pair` alarms) or too few samples are left.
-    Common-mode evidence (everyone off the prediction alike) enters neither window.
+      - take the sensor back once the evidence is healthy again (every `own` window
+        below its 1 - clear_alpha quantile: hysteresis against flapping) or suspect:
+        the neighbours disagree (`pair` alarms) or too few samples are left.
+    Common-mode evidence (everyone off the prediction alike) enters no window.
     """
 
     needs_predictions = False
 
     def __init__(self, config: FdiConfig, neighbours: tuple[int, ...]):
         th = config.thresholds()
-        self.own = WindowedChiSquare(config.window, th, config.min_samples)
+        self.clear_thresholds = config.thresholds(config.clear_alpha)
+        self.own = [WindowedChiSquare(config.window, th, config.min_samples) for _ in range(2)]
         self.pair = WindowedChiSquare(config.window, th, config.min_samples)
 
     def at_begin(self, isolated: bool, own: NeighbourObservation | None,
@@ -220,26 +227,32 @@ class NeighbourObservationTest:
     def at_round(self, isolated: bool, own: NeighbourObservation | None,
                  neighbours: list[NeighbourObservation | None]) -> bool | None:
         both = len(neighbours) == 2 and neighbours[0] is not None and neighbours[1] is not None
-        d_own = d_pair = None
+        d_own: list[float | None] = [None, None]
+        d_pair = None
         if both:
             (zL, RL), (zR, RR) = neighbours  # type: ignore[misc]
             r = zL - zR
             d_pair = _d2(float(r[0]), float(r[1]), RL + RR)
             if own is not None:
-                r = own[0] - 0.5 * (zL + zR)
-                d_own = _d2(float(r[0]), float(r[1]), own[1] + 0.25 * (RL + RR))
-        self.own.push(d_own)
+                for s, (zs, Rs) in enumerate(((zL, RL), (zR, RR))):
+                    r = own[0] - zs
+                    d_own[s] = _d2(float(r[0]), float(r[1]), own[1] + Rs)
+        for test, d2 in zip(self.own, d_own, strict=True):
+            test.push(d2)
         self.pair.push(d_pair)
         if not isolated:
-            if both and self.own.alarm and self.pair.ready and not self.pair.alarm:
+            if (both and self.own[0].alarm and self.own[1].alarm and self.pair.ready
+                    and not self.pair.alarm):
                 return True
             return None
-        if not self.own.alarm or self.pair.alarm:
+        healthy = all(not t.ready or t.statistic <= self.clear_thresholds[t.samples]
+                      for t in self.own)
+        if healthy or self.pair.alarm or not all(t.ready for t in self.own):
             return False
         return None
 
     def statistic(self) -> float:
-        return self.own.statistic
+        return min(t.statistic for t in self.own)
 
 
 SENSOR_TESTS: dict[str, Callable[[FdiConfig, tuple[int, ...]], SensorTest]] = {

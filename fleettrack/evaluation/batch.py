@@ -85,6 +85,10 @@ def run_batch(world: World, record: bool = False,
     win_present = np.zeros((W, 2, R, N), dtype=np.int64)
     neighbour_test = fdi.sensor_test == "neighbours"
     min_samples = fdi.min_samples
+    if neighbour_test:  # own vs left, own vs right, left vs right
+        win_vals = np.zeros((W, 3, R, N))
+        win_present = np.zeros((W, 3, R, N), dtype=np.int64)
+        clear_th = fdi.thresholds(fdi.clear_alpha)
     nb_has = np.zeros((2, R, N), dtype=bool)
     nb_t = np.zeros((2, R, N))
     # neighbours' last final estimates as received, per side: (o + len(P), A, R, N)
@@ -134,19 +138,26 @@ def run_batch(world: World, record: bool = False,
             vR = np.take(var, right, axis=-1)
             rp = zL - zR
             dp = rp * rp / (vL + vR)
-            ro = z - 0.5 * (zL + zR)
-            do = ro * ro / (var + 0.25 * (vL + vR))
+            rl = z - zL
+            dl = rl * rl / (var + vL)
+            rr = z - zR
+            dr = rr * rr / (var + vR)
             own_ok = both & delivered
-            win_vals[slot, 0] = np.where(own_ok, do[0] + do[1], 0.0)
+            win_vals[slot, 0] = np.where(own_ok, dl[0] + dl[1], 0.0)
             win_present[slot, 0] = own_ok
-            win_vals[slot, 1] = np.where(both, dp[0] + dp[1], 0.0)
-            win_present[slot, 1] = both
+            win_vals[slot, 1] = np.where(own_ok, dr[0] + dr[1], 0.0)
+            win_present[slot, 1] = own_ok
+            win_vals[slot, 2] = np.where(both, dp[0] + dp[1], 0.0)
+            win_present[slot, 2] = both
             count = win_present.sum(axis=0)
             stat = win_vals.sum(axis=0)
             ready = count >= min_samples
             alarm = ready & (stat > thresholds[count])
-            own_alarm, pair_ready, pair_alarm = alarm[0], ready[1], alarm[1]
-            next_isolated = np.where(isolated, own_alarm & ~pair_alarm,
+            calm = ~ready | (stat <= clear_th[count])
+            own_alarm = alarm[0] & alarm[1]
+            pair_ready, pair_alarm = ready[2], alarm[2]
+            keep = ready[0] & ready[1] & ~(calm[0] & calm[1]) & ~pair_alarm
+            next_isolated = np.where(isolated, keep,
                                      both & own_alarm & pair_ready & ~pair_alarm)
         else:
             # -- pairwise sensor tests against each neighbour's last final, predicted --
