@@ -29,12 +29,23 @@ def scenario(stem: str, duration_s: float = 30.0, **changes) -> Scenario:
     return dataclasses.replace(sc, **changes)
 
 
+def stiff(stem: str, duration_s: float) -> Scenario:
+    sc = scenario(stem, duration_s)
+    return dataclasses.replace(sc, target=dataclasses.replace(sc.target, q_a=0.01))
+
+
 def fault(type_: str, uavs: tuple[int, ...], start_s: float, **kw) -> FaultSpec:
     return FaultSpec(type=type_, uavs=uavs, start_s=start_s, **kw)
 
 
 def flag_states(ref: RunResult, world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The reference's verdict events replayed into (K, N) LOC, (K, N, 2) CN, (K, N) SENSOR."""
+    return flag_states_all(ref, world)[:3]
+
+
+def flag_states_all(ref: RunResult, world: World
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """... and (K, N) TRACK (lost track)."""
     sc = world.scenario
     K, N = world.steps, sc.n_uavs
     loc = np.zeros((K, N), dtype=bool)
@@ -49,6 +60,8 @@ def flag_states(ref: RunResult, world: World) -> tuple[np.ndarray, np.ndarray, n
     state_loc = np.zeros(N, dtype=bool)
     state_cn = np.zeros((N, 2), dtype=bool)
     state_sensor = np.zeros(N, dtype=bool)
+    track = np.zeros((K, N), dtype=bool)
+    state_track = np.zeros(N, dtype=bool)
     for k in range(K):
         for v in changes.get(k, []):
             on = v.state is VerdictState.DETECTED
@@ -60,12 +73,15 @@ def flag_states(ref: RunResult, world: World) -> tuple[np.ndarray, np.ndarray, n
                 side = ring_neighbours(v.reporter, N).index(v.peer)
                 assert state_cn[i, side] != on
                 state_cn[i, side] = on
+            elif v.kind is FaultKind.TRACK:
+                assert state_track[i] != on
+                state_track[i] = on
             else:
                 assert v.kind is FaultKind.SENSOR
                 assert state_sensor[i] != on
                 state_sensor[i] = on
-        loc[k], cn[k], sensor[k] = state_loc, state_cn, state_sensor
-    return loc, cn, sensor
+        loc[k], cn[k], sensor[k], track[k] = state_loc, state_cn, state_sensor, state_track
+    return loc, cn, sensor, track
 
 
 def centralized_err2(world: World, run: int) -> np.ndarray:
@@ -98,7 +114,9 @@ def check_against_reference(sc: Scenario, runs: int = RUNS, seed: int = SEED) ->
         ref = run_reference(world, r)
         np.testing.assert_allclose(batch.x[:, r], ref.x, rtol=TOL, atol=TOL)
         np.testing.assert_allclose(batch.P[:, r], ref.P, rtol=TOL, atol=TOL)
-        loc, cn, sensor = flag_states(ref, world)
+        loc, cn, sensor, track = flag_states_all(ref, world)
+        assert batch.lost is not None
+        np.testing.assert_array_equal(batch.lost[:, r], track)
         np.testing.assert_array_equal(batch.loc[:, r], loc)
         np.testing.assert_array_equal(batch.cn[:, r], cn)
         np.testing.assert_array_equal(batch.sensor[:, r], sensor)
@@ -148,6 +166,11 @@ VARIANTS = {
             fault("bias", (2,), 15.0, end_s=30.0, x_m=10.0),
             fault("loc", (6,), 5.0, end_s=12.0),
             fault("intermittent", (4,), 2.0, p=0.3))),
+    # a filter too stiff for the target (q_a 0.01 on 3 m/s^2 manoeuvres) loses the track:
+    # lost-track tests, re-initialisations and TRACK verdicts must agree too
+    "lost-track-stiff-filter": lambda: stiff("manoeuvre-bias", 60.0),
+    "lost-track-stiff-filter-ci": lambda: dataclasses.replace(
+        stiff("manoeuvre", 60.0), fusion=FusionConfig(rule="ci")),
     "sensor-zoo": lambda: scenario(
         "nominal", 20.0, faults=(
             fault("stuck", (4,), 8.0, end_s=12.0),
@@ -162,7 +185,9 @@ VARIANTS = {
 
 @pytest.mark.parametrize("name", list(VARIANTS))
 def test_batch_equals_reference_on_variants(name: str) -> None:
-    check_against_reference(VARIANTS[name]())
+    batch = check_against_reference(VARIANTS[name]())
+    if name.startswith("lost-track"):  # not vacuous: the track was lost and re-initialised
+        assert batch.lost is not None and batch.lost.any()
 
 
 def test_batch_detects_what_it_should_on_the_paper_case() -> None:

@@ -41,6 +41,9 @@ class FdiConfig:
     dof_per_sample: int = 2
     sensor_test: str = "prediction"
     clear_alpha: float = 0.05
+    lost_alpha: float = 1e-6
+    """Lost track: the own observations' windowed innovation test against the own estimate
+    at this level (the neighbour sensor test only: it knows the sensor is not at fault)."""
     """Neighbour test: the sensor is taken back once every own window is below its
     1 - clear_alpha quantile (hysteresis: a fault that stays keeps it out)."""
 
@@ -94,6 +97,10 @@ class WindowedChiSquare:
     _values: list[float] = field(default_factory=list)
     _present: list[bool] = field(default_factory=list)
 
+    def reset(self) -> None:
+        self._values.clear()
+        self._present.clear()
+
     def push(self, d2: float | None) -> None:
         self._values.append(0.0 if d2 is None else d2)
         self._present.append(d2 is not None)
@@ -137,6 +144,11 @@ class SensorTest(Protocol):
 
     needs_predictions: bool
     """True: `at_begin` wants the neighbours' predictions; False: `at_round` runs instead."""
+    tells_lost_track: bool
+    """True when `own_sensor_suspect` can vouch for the sensor, so that a follower whose
+    estimate no longer explains its observations knows its track, not its sensor, is bad."""
+
+    def own_sensor_suspect(self) -> bool: ...
 
     def at_begin(self, isolated: bool, own: NeighbourObservation | None,
                  predicted: dict[int, NeighbourObservation | None]) -> bool | None: ...
@@ -162,6 +174,7 @@ class PredictionTest:
     """
 
     needs_predictions = True
+    tells_lost_track = False  # every prediction is lost alike: it cannot vouch for the sensor
 
     def __init__(self, config: FdiConfig, neighbours: tuple[int, ...]):
         th = config.thresholds()
@@ -189,6 +202,9 @@ class PredictionTest:
     def statistic(self) -> float:
         return min((t.statistic for t in self.pairs.values() if t.ready), default=0.0)
 
+    def own_sensor_suspect(self) -> bool:
+        return True
+
 
 class NeighbourObservationTest:
     """Own observation against each neighbour's observation of the same step.
@@ -213,6 +229,7 @@ class NeighbourObservationTest:
     """
 
     needs_predictions = False
+    tells_lost_track = True
 
     def __init__(self, config: FdiConfig, neighbours: tuple[int, ...]):
         th = config.thresholds()
@@ -253,6 +270,10 @@ class NeighbourObservationTest:
 
     def statistic(self) -> float:
         return min(t.statistic for t in self.own)
+
+    def own_sensor_suspect(self) -> bool:
+        """The own observations disagree with a neighbour's (as of the last round)."""
+        return self.own[0].alarm or self.own[1].alarm
 
 
 SENSOR_TESTS: dict[str, Callable[[FdiConfig, tuple[int, ...]], SensorTest]] = {

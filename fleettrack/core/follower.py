@@ -96,6 +96,11 @@ def ring_neighbours(uav: int, n: int) -> tuple[int, int]:
     return (uav - 2) % n + 1, uav % n + 1
 
 
+def _d2_2x2(r0: float, r1: float, S: FloatArray) -> float:
+    (a, b), (c, d) = S.tolist()
+    return (d * r0 * r0 - (b + c) * r0 * r1 + a * r1 * r1) / (a * d - b * c)
+
+
 @dataclass(slots=True)
 class FollowerCounters:
     steps: int = 0
@@ -105,6 +110,7 @@ class FollowerCounters:
     messages_in: int = 0
     messages_stale: int = 0
     messages_foreign: int = 0
+    reinitialised: int = 0
 
 
 Message = Estimate | Contribution
@@ -145,6 +151,12 @@ class Follower:
         del thresholds
         self.sensor_test = SENSOR_TESTS[fdi.sensor_test](fdi, config.neighbours)
         self._pending_isolation: bool | None = None  # decided in a round, applied next step
+        self.lost_test = WindowedChiSquare(fdi.window, fdi.thresholds(fdi.lost_alpha),
+                                           fdi.min_samples)
+        self.lost_track = False
+        self._reinit = False  # this step's final is re-initialised from the observations
+        self._round_obs: list[NeighbourObservation | None] = []
+        self._P0 = np.array(P0, dtype=float)
         self._prev_t_s = t0_s
         self.isolated = False
         self.neighbour_finals: dict[int, Estimate] = {}
@@ -197,7 +209,9 @@ class Follower:
             z = np.array(observation.z_m)
             R = np.diag(observation.var_m2)
         self._own_obs = None if z is None or R is None else (z, R)
+        self._round_obs = []
         self._sensor_test(t_s, z, R, verdicts)
+        self._lost_track_test(t_s, verdicts)
         use = z is not None and not self.isolated
         if z is not None and not use:
             self.counters.observations_isolated += 1
@@ -303,6 +317,8 @@ class Follower:
 
     def _finish(self, x: FloatArray, P: FloatArray) -> Estimate:
         assert self._round is not None
+        if self._reinit:
+            x, P = self._reinitialised(x)
         self.filter.set_state(x, P)
         final = Estimate(self.config.uav, self._round.t_s, FINAL_STAGE, x.copy(), P.copy())
         self.final = final
@@ -360,10 +376,59 @@ class Follower:
                 xp, Pp = predict_state(cfg.model, prev.x, prev.P, rnd.t_s - prev.t_s)
                 obs = fusion.observation_of(m, xp, Pp, cfg.prior_weight)
             seen.append(obs)
+        self._round_obs = seen
         own = self._own_obs
         change = self.sensor_test.at_round(self.isolated, own, seen)
         if change is not None and change != self.isolated:
             self._pending_isolation = change
+
+    def _lost_track_test(self, t_s: float, verdicts: list[Verdict]) -> None:
+        """Does the estimate still explain the own observations? A windowed innovation test
+        of the own observation against the own prediction (with the sensor vouched for by
+        the neighbours: otherwise it is the sensor test's business). When it fails, this
+        step's final estimate is re-initialised from the observations of the step (own and
+        neighbours'), and a TRACK verdict says so; cleared once the test is quiet again."""
+        self._reinit = False
+        if not self.sensor_test.tells_lost_track:
+            return
+        own = self._own_obs
+        d2 = None
+        if own is not None and not self.isolated:
+            z, R = own
+            x, P = self.filter.x, self.filter.P
+            d2 = _d2_2x2(float(z[0] - x[0]), float(z[1] - x[1]), P[:2, :2] + R)
+        test = self.lost_test
+        test.push(d2)
+        uav = self.config.uav
+        if d2 is not None and test.alarm and not self.sensor_test.own_sensor_suspect():
+            self._reinit = True
+            test.reset()
+            self.counters.reinitialised += 1
+            if not self.lost_track:
+                self.lost_track = True
+                verdicts.append(Verdict(t_s, uav, FaultKind.TRACK, VerdictState.DETECTED, uav))
+        elif self.lost_track and test.ready and not test.alarm:
+            self.lost_track = False
+            verdicts.append(Verdict(t_s, uav, FaultKind.TRACK, VerdictState.CLEARED, uav))
+
+    def _reinitialised(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """A fresh start at the information-weighted mean of this step's observations (own
+        and neighbours'), with the prior's velocity uncertainty; the velocity is kept."""
+        obs = [o for o in [self._own_obs, *self._round_obs] if o is not None]
+        info = np.zeros((2, 2))
+        iz = np.zeros(2)
+        for z, R in obs:
+            Ri = np.linalg.inv(R)
+            info += Ri
+            iz += Ri @ z
+        Pz = np.linalg.inv(info)
+        x = x.copy()
+        x[:2] = Pz @ iz
+        P = self._P0.copy()
+        P[:2, :] = 0.0
+        P[:, :2] = 0.0
+        P[:2, :2] = Pz
+        return x, P
 
     def _set_isolation(self, t_s: float, change: bool | None, verdicts: list[Verdict]) -> None:
         if change is None or change == self.isolated:

@@ -30,6 +30,7 @@ class FaultKind(enum.IntEnum):
     SENSOR = 3  # a follower's own observations are wrong (bias, drift, stuck, ...)
     INTERMITTENT = 4  # observations lost at random (Bernoulli or bursts)
     PROCESS = 5  # a process died or restarted
+    TRACK = 6  # a follower's estimate no longer explains its observations: re-initialised
 
 
 class VerdictState(enum.IntEnum):

@@ -35,6 +35,8 @@ class BatchResult:
     loc: np.ndarray  # (K, R, N) LOC flag state after each step's check
     cn: np.ndarray  # (K, R, N, 2) CN flag state (from left, right neighbour)
     sensor: np.ndarray  # (K, R, N) own sensor isolated
+    lost: np.ndarray | None = None  # (K, R, N) lost-track state (TRACK verdicts)
+    reinit: np.ndarray | None = None  # (K, R, N) final estimate re-initialised this step
     x: np.ndarray | None = None  # (K, R, N, n) published estimates, when recorded
     P: np.ndarray | None = None  # (K, R, N, n, n)
 
@@ -89,6 +91,14 @@ def run_batch(world: World, record: bool = False,
         win_vals = np.zeros((W, 3, R, N))
         win_present = np.zeros((W, 3, R, N), dtype=np.int64)
         clear_th = fdi.thresholds(fdi.clear_alpha)
+    lost_th = fdi.thresholds(fdi.lost_alpha)
+    lwin_vals = np.zeros((W, R, N))
+    lwin_present = np.zeros((W, R, N), dtype=np.int64)
+    lost = np.zeros((R, N), dtype=bool)
+    own_suspect = np.zeros((R, N), dtype=bool)
+    out_lost = np.zeros((K, R, N), dtype=bool)
+    out_reinit = np.zeros((K, R, N), dtype=bool)
+    vel_var0 = P0[2, 2] if o == 2 else 0.0
     nb_has = np.zeros((2, R, N), dtype=bool)
     nb_t = np.zeros((2, R, N))
     # neighbours' last final estimates as received, per side: (o + len(P), A, R, N)
@@ -159,6 +169,24 @@ def run_batch(world: World, record: bool = False,
             keep = ready[0] & ready[1] & ~(calm[0] & calm[1]) & ~pair_alarm
             next_isolated = np.where(isolated, keep,
                                      both & own_alarm & pair_ready & ~pair_alarm)
+            # -- lost track: the own observation against the own prediction, windowed;
+            # the sensor vouched for by the last round's neighbour windows --
+            lit = delivered & ~isolated
+            rl = z - x[0]
+            dl2 = rl * rl / (P[0] + var)
+            lwin_vals[slot] = np.where(lit, dl2[0] + dl2[1], 0.0)
+            lwin_present[slot] = lit
+            lcount = lwin_present.sum(axis=0)
+            lready = lcount >= min_samples
+            lalarm = lready & (lwin_vals.sum(axis=0) > lost_th[lcount])
+            reinit = lit & lalarm & ~own_suspect
+            if reinit.any():
+                lwin_vals[:, reinit] = 0.0
+                lwin_present[:, reinit] = 0
+            lost = np.where(reinit, True, np.where(lost & lready & ~lalarm, False, lost))
+            own_suspect = alarm[0] | alarm[1]
+            out_lost[k] = lost
+            out_reinit[k] = reinit
         else:
             # -- pairwise sensor tests against each neighbour's last final, predicted --
             for side in range(2):
@@ -225,6 +253,18 @@ def run_batch(world: World, record: bool = False,
                 P = ops.inv(tuple(fused[o:]))
                 x = ops.matvec(P, tuple(fused[:o]))
 
+        if neighbour_test and reinit.any():
+            # re-initialised finals: the information-weighted mean of this step's
+            # observations (own and the neighbours' known ones), the prior's velocity spread
+            info = 1.0 / var + avail[0] / vL + avail[1] / vR
+            zmean = (z / var + avail[0] * zL / vL + avail[1] * zR / vR) / info
+            x = (np.where(reinit, zmean, x[0]), *x[1:])
+            if o == 2:
+                P = (np.where(reinit, 1.0 / info, P[0]), np.where(reinit, 0.0, P[1]),
+                     np.where(reinit, vel_var0, P[2]))
+            else:
+                P = (np.where(reinit, 1.0 / info, P[0]),)
+
         # -- who heard whom this step (any stage), and the finals received --
         heard = link.any(axis=0)  # (2, R, N)
         last_heard = np.where(heard, t, last_heard)
@@ -259,7 +299,8 @@ def run_batch(world: World, record: bool = False,
         rec_x = np.stack([f[0] for f in full])
         rec_P = np.stack([f[1] for f in full])
     return BatchResult(out_err2, out_nees, out_meas, out_cerr2, out_loc,
-                       out_cn.transpose(0, 2, 3, 1), out_sensor, rec_x, rec_P)
+                       out_cn.transpose(0, 2, 3, 1), out_sensor, out_lost, out_reinit,
+                       rec_x, rec_P)
 
 
 def centralized_err2(sc: Scenario, t_s: np.ndarray, zs: np.ndarray, dels: np.ndarray,

@@ -98,7 +98,8 @@ def score_fdi(onsets: Onsets, labels: Sequence[FaultLabel], runs: int, n: int, s
     faults = []
     for label in labels:
         faults.append(_score_label(label, onsets, runs, n, grace))
-    false = ~matched
+    # TRACK verdicts (lost track, re-initialised) answer no fault label: scored under tracking
+    false = ~matched & np.isin(onsets.kind, [int(k) for k in COMPATIBLE])
     by_kind = {
         k.name: float(np.sum(false & (onsets.kind == int(k))) / (runs * n * steps) * 1e4)
         for k in (FaultKind.LOC, FaultKind.CN, FaultKind.SENSOR)
@@ -218,7 +219,7 @@ TRACKING_FROM_S = 5.0
 
 
 def score_target(err2: np.ndarray, t_s: np.ndarray, scored: np.ndarray, sigma_m: float,
-                 dt_s: float) -> dict:
+                 dt_s: float, reinit: np.ndarray | None = None) -> dict:
     """Error against the target itself, run by run: did any follower lose it?
 
     err2 (K, R, N) squared 2-D errors of the published estimates against the truth
@@ -257,6 +258,10 @@ def score_target(err2: np.ndarray, t_s: np.ndarray, scored: np.ndarray, sigma_m:
     out["unscored_s"] = float(np.sum(in_window & ~scored) * dt_s)
     out["unscored_fraction"] = (float(np.sum(in_window & ~scored) / np.sum(in_window))
                                 if in_window.any() else 0.0)
+    if reinit is not None:  # (K, R, N) a follower re-initialised its track this step
+        out["reinitialisations"] = int(reinit.sum())
+        out["reinitialisations_per_10k_steps"] = float(reinit.sum() / reinit.size * 1e4)
+        out["reinitialised_runs"] = int(reinit.any(axis=(0, 2)).sum())
     out["good"] = bool(out["lost_track_runs"] == 0 and out["max_error_m"] is not None
                        and out["max_error_m"] < limit)
     return out

@@ -40,7 +40,7 @@ def score_world(world: World, result: BatchResult,
     out = metrics.score_tracking(result.err2, result.nees, result.meas_err2,
                                  result.central_err2, window)
     out["tracking"] = metrics.score_target(result.err2, world.t_s, ~skip, sc.sensor.sigma_m,
-                                           sc.dt_s)
+                                           sc.dt_s, result.reinit)
     grace = metrics.grace_s(sc.dt_s, sc.fdi.loc_timeout_s, sc.fdi.cn_timeout_s, sc.fdi.window)
     out["fdi"] = metrics.score_fdi(onsets_of(result, world), world.labels, world.runs,
                                    sc.n_uavs, world.steps, grace)
