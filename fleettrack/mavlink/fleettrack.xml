@@ -32,6 +32,9 @@
       <entry value="5" name="FLEETTRACK_FAULT_KIND_PROCESS">
         <description>A process died or restarted.</description>
       </entry>
+      <entry value="6" name="FLEETTRACK_FAULT_KIND_TRACK">
+        <description>Lost track: the follower's estimate no longer explained its observations (which agree with its neighbours'); it re-initialised from them.</description>
+      </entry>
     </enum>
     <enum name="FLEETTRACK_VERDICT_STATE">
       <description>Whether an FDI verdict raises or clears an alarm.</description>

@@ -35,7 +35,7 @@ clock of a run), ``sent_unix_s`` is the publisher's wall clock at publish time
 ``event``
     ``{"v":1, "uav":3, "seq":7, "t_s":20.4, "sent_unix_s":..., "event":"detected",
     "kind":"sensor", "subject":2, "peer":0, "statistic":31.5}``
-    (``event`` in detected|isolated|cleared; ``kind`` in loc|cn|sensor|intermittent|process)
+    (``event`` in detected|isolated|cleared; ``kind`` in loc|cn|sensor|intermittent|process|track)
 ``status`` (both uav and sim)
     ``{"v":1, "status":"online", "client":"uav-3", "reason":"connected"}``
 ``truth``
@@ -71,7 +71,7 @@ FAULT_KINDS = ("loc", "cn", "bias", "drift", "stuck", "noise", "loss")
 """Kinds of fault a command can inject (`clear` also accepts ``"all"``)."""
 
 EVENT_NAMES = ("detected", "isolated", "cleared")
-VERDICT_KINDS = ("loc", "cn", "sensor", "intermittent", "process")
+VERDICT_KINDS = ("loc", "cn", "sensor", "intermittent", "process", "track")
 
 _LEVEL_BAD = re.compile(r"[/+#\x00]")
 

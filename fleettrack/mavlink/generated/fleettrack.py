@@ -371,8 +371,10 @@ FLEETTRACK_FAULT_KIND_INTERMITTENT = 4
 enums["FLEETTRACK_FAULT_KIND"][4] = EnumEntry("FLEETTRACK_FAULT_KIND_INTERMITTENT", """Observations are lost at random (Bernoulli or Gilbert-Elliott bursts).""")
 FLEETTRACK_FAULT_KIND_PROCESS = 5
 enums["FLEETTRACK_FAULT_KIND"][5] = EnumEntry("FLEETTRACK_FAULT_KIND_PROCESS", """A process died or restarted.""")
-FLEETTRACK_FAULT_KIND_ENUM_END = 6
-enums["FLEETTRACK_FAULT_KIND"][6] = EnumEntry("FLEETTRACK_FAULT_KIND_ENUM_END", """""")
+FLEETTRACK_FAULT_KIND_TRACK = 6
+enums["FLEETTRACK_FAULT_KIND"][6] = EnumEntry("FLEETTRACK_FAULT_KIND_TRACK", """Lost track: the follower's estimate no longer explained its observations (which agree with its neighbours'); it re-initialised from them.""")
+FLEETTRACK_FAULT_KIND_ENUM_END = 7
+enums["FLEETTRACK_FAULT_KIND"][7] = EnumEntry("FLEETTRACK_FAULT_KIND_ENUM_END", """""")
 
 # FLEETTRACK_VERDICT_STATE
 enums["FLEETTRACK_VERDICT_STATE"] = Enum()
