@@ -463,7 +463,10 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
             alpha=fdi.number("alpha", 0.0001, lo=0.0, lo_open=True, hi=0.5),
             window=window,
             min_samples=min_samples,
-            sensor_test=fdi.choice("sensor_test", "prediction", tuple(SENSOR_TESTS)),
+            # the neighbour-observation test, which no manoeuvre fools, unless there is
+            # nothing to compare with (fusion "local" sends no first-round messages)
+            sensor_test=fdi.choice("sensor_test", "prediction" if rule == "local"
+                                   else "neighbours", tuple(SENSOR_TESTS)),
         ),
         home=Home(
             lat_deg=home.number("lat_deg", 47.397742, lo=-90.0, hi=90.0),
