@@ -159,7 +159,7 @@ class SensorTest(Protocol):
     def statistic(self) -> float: ...
 
 
-def _d2(r0: float, r1: float, S: np.ndarray) -> float:
+def mahalanobis2(r0: float, r1: float, S: np.ndarray) -> float:
     """r' S^-1 r for a 2-vector r and a 2x2 S, in closed form."""
     (a, b), (c, d) = S.tolist()
     return (d * r0 * r0 - (b + c) * r0 * r1 + a * r1 * r1) / (a * d - b * c)
@@ -188,7 +188,7 @@ class PredictionTest:
             d2 = None
             if own is not None and p is not None:
                 r = own[0] - p[0]
-                d2 = _d2(float(r[0]), float(r[1]), p[1] + own[1])
+                d2 = mahalanobis2(float(r[0]), float(r[1]), p[1] + own[1])
             test.push(d2)
         tested = [t for t in self.pairs.values() if t.ready]
         if not isolated:
@@ -249,11 +249,11 @@ class NeighbourObservationTest:
         if both:
             (zL, RL), (zR, RR) = neighbours  # type: ignore[misc]
             r = zL - zR
-            d_pair = _d2(float(r[0]), float(r[1]), RL + RR)
+            d_pair = mahalanobis2(float(r[0]), float(r[1]), RL + RR)
             if own is not None:
                 for s, (zs, Rs) in enumerate(((zL, RL), (zR, RR))):
                     r = own[0] - zs
-                    d_own[s] = _d2(float(r[0]), float(r[1]), own[1] + Rs)
+                    d_own[s] = mahalanobis2(float(r[0]), float(r[1]), own[1] + Rs)
         for test, d2 in zip(self.own, d_own, strict=True):
             test.push(d2)
         self.pair.push(d_pair)

@@ -10,6 +10,14 @@ fusion the round messages are `Contribution`s, packed as the wire carries
 them, and a round averages them entry by entry. Nothing here reads a clock
 or touches a socket: the shell decides when a round is over (all expected
 neighbours heard, or the next tick came).
+
+The sensor test is a collaborator (`fdi.SENSOR_TESTS`, by `FdiConfig.sensor_test`).
+The neighbour-observation test reads the neighbours' observations of this step
+out of their first-round messages (`fusion.observation_of`: a message minus the
+neighbour's prior, which is its last final predicted to now); its decision takes
+effect from the next step. With it, a follower also watches for a lost track
+(`_lost_track_test`) and re-initialises its final estimate from the step's
+observations, so every follower's prior stays its last final, predicted.
 """
 
 from __future__ import annotations
@@ -27,6 +35,7 @@ from fleettrack.core.fdi import (
     NeighbourObservation,
     TimeoutDetector,
     WindowedChiSquare,
+    mahalanobis2,
 )
 from fleettrack.core.formation import Formation
 from fleettrack.core.kalman import TrackFilter, predict_state, predicted_position
@@ -96,11 +105,6 @@ def ring_neighbours(uav: int, n: int) -> tuple[int, int]:
     return (uav - 2) % n + 1, uav % n + 1
 
 
-def _d2_2x2(r0: float, r1: float, S: FloatArray) -> float:
-    (a, b), (c, d) = S.tolist()
-    return (d * r0 * r0 - (b + c) * r0 * r1 + a * r1 * r1) / (a * d - b * c)
-
-
 @dataclass(slots=True)
 class FollowerCounters:
     steps: int = 0
@@ -143,12 +147,10 @@ class Follower:
         self.filter = TrackFilter(config.model, x0, P0, t0_s)
         self.formation = Formation(config.n, config.radius_m)
         fdi = config.fdi
-        thresholds = fdi.thresholds()
         self.loc = TimeoutDetector(fdi.loc_timeout_s, last_heard_s=t0_s)
         self.cn = {
             j: TimeoutDetector(fdi.cn_timeout_s, last_heard_s=t0_s) for j in config.neighbours
         }
-        del thresholds
         self.sensor_test = SENSOR_TESTS[fdi.sensor_test](fdi, config.neighbours)
         self._pending_isolation: bool | None = None  # decided in a round, applied next step
         self.lost_test = WindowedChiSquare(fdi.window, fdi.thresholds(fdi.lost_alpha),
@@ -396,7 +398,7 @@ class Follower:
         if own is not None and not self.isolated:
             z, R = own
             x, P = self.filter.x, self.filter.P
-            d2 = _d2_2x2(float(z[0] - x[0]), float(z[1] - x[1]), P[:2, :2] + R)
+            d2 = mahalanobis2(float(z[0] - x[0]), float(z[1] - x[1]), P[:2, :2] + R)
         test = self.lost_test
         test.push(d2)
         uav = self.config.uav
