@@ -41,7 +41,7 @@ class FdiConfig:
     dof_per_sample: int = 2
     sensor_test: str = "prediction"
     clear_alpha: float = 0.05
-    lost_alpha: float = 1e-6
+    lost_alpha: float = 1e-9
     """Lost track: the own observations' windowed innovation test against the own estimate
     at this level (the neighbour sensor test only: it knows the sensor is not at fault)."""
     """Neighbour test: the sensor is taken back once every own window is below its
