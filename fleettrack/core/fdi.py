@@ -272,8 +272,11 @@ class NeighbourObservationTest:
         return min(t.statistic for t in self.own)
 
     def own_sensor_suspect(self) -> bool:
-        """The own observations disagree with a neighbour's (as of the last round)."""
-        return self.own[0].alarm or self.own[1].alarm
+        """Unless both neighbours vouch for the own observations (as of the last round: both
+        own windows ready and calm, below the clearing quantile), the sensor is suspect: a
+        fresh bias must not read as a lost track before its own windows alarm."""
+        return not all(t.ready and t.statistic <= self.clear_thresholds[t.samples]
+                       for t in self.own)
 
 
 SENSOR_TESTS: dict[str, Callable[[FdiConfig, tuple[int, ...]], SensorTest]] = {

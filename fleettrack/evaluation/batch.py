@@ -95,7 +95,7 @@ def run_batch(world: World, record: bool = False,
     lwin_vals = np.zeros((W, R, N))
     lwin_present = np.zeros((W, R, N), dtype=np.int64)
     lost = np.zeros((R, N), dtype=bool)
-    own_suspect = np.zeros((R, N), dtype=bool)
+    own_suspect = np.ones((R, N), dtype=bool)
     out_lost = np.zeros((K, R, N), dtype=bool)
     out_reinit = np.zeros((K, R, N), dtype=bool)
     vel_var0 = P0[2, 2] if o == 2 else 0.0
@@ -184,7 +184,9 @@ def run_batch(world: World, record: bool = False,
                 lwin_vals[:, reinit] = 0.0
                 lwin_present[:, reinit] = 0
             lost = np.where(reinit, True, np.where(lost & lready & ~lalarm, False, lost))
-            own_suspect = alarm[0] | alarm[1]
+            # vouched for: both own windows ready and calm (NeighbourObservationTest)
+            own_suspect = ~(ready[0] & ready[1] & (stat[0] <= clear_th[count[0]])
+                            & (stat[1] <= clear_th[count[1]]))
             out_lost[k] = lost
             out_reinit[k] = reinit
         else:
