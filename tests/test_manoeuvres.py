@@ -321,3 +321,28 @@ def test_real_ardusub_path_as_target_with_the_neighbour_test() -> None:
     s = evaluate(sc, 4, 2, truth=cap.truth, truth_gaps_s=cap.gaps_s)
     assert s["tracking"]["lost_track_runs"] == 0 and s["tracking"]["good"]
     assert s["fdi"]["false_alarms_by_kind_per_10k_steps"]["SENSOR"] < 3.0
+
+
+def test_a_lost_track_is_noticed_reinitialised_and_said() -> None:
+    """The target jumps 60 m (as if it had flown unseen through a long gap): observations
+    that agree with each other no longer fit any follower's estimate; each re-initialises
+    from them, says so with a TRACK verdict, and clears it once its estimate fits again."""
+    rng = np.random.default_rng(7)
+    s = scene(6)
+    jump = (60.0, 0.0)
+    for k in range(1, 400):
+        t = k * DT
+        s.step(t, {i: obs(rng, t, jump if k >= 200 else (0.0, 0.0)) for i in range(1, 7)})
+        if k == 199:
+            assert not [v for v in s.verdicts if v.kind is FaultKind.TRACK]
+    track = [(v.reporter, v.state, v.t_s) for v in s.verdicts if v.kind is FaultKind.TRACK]
+    detected = [(r, t_s) for r, st, t_s in track if st is VerdictState.DETECTED]
+    assert sorted(r for r, _ in detected) == [1, 2, 3, 4, 5, 6], track
+    assert all(20.0 - 1e-9 <= t_s <= 21.0 for _, t_s in detected)
+    assert sorted(r for r, st, _ in track if st is VerdictState.CLEARED) == [1, 2, 3, 4, 5, 6]
+    assert sensor_verdicts(s) == []  # common-mode: nobody's sensor is blamed
+    for f in s.followers:
+        assert 1 <= f.counters.reinitialised <= 2
+        assert f.final is not None
+        truth = stop_and_go(f.final.t_s) + np.array(jump)
+        assert np.linalg.norm(f.final.x[:2] - truth) < 5.0
