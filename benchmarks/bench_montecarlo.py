@@ -10,7 +10,10 @@
     objects on filterpy, fusion and FDI in plain Python), for --reference-runs
     runs, extrapolated linearly to --runs, and the ratio to (a);
 (c) the per-follower core's step time: `Follower.begin_step` plus the fusion
-    rounds (`advance`), per follower per step, in microseconds.
+    rounds (`advance`), per follower per step, in microseconds;
+(d) with --baseline DIR (a checkout of older code, e.g. `git worktree add /tmp/old
+    COMMIT`): (a) of that code in a subprocess, alternating with this code's, and the
+    ratio new / old of the best times (same machine, same run).
 """
 
 from __future__ import annotations
@@ -100,6 +103,28 @@ def core_step_us(world: World, steps: int) -> tuple[float, float, float]:
     return 1e6 * t_begin / n, 1e6 * t_advance / n, 1e6 * (t_begin + t_advance) / n
 
 
+_TIME_EVALUATE = """
+import sys, time
+sys.path.insert(0, '.')
+from fleettrack.evaluation.montecarlo import evaluate
+from fleettrack.scenario import load_scenario
+sc = load_scenario(sys.argv[1])
+evaluate(sc, 5, int(sys.argv[3]))
+t0 = time.perf_counter()
+evaluate(sc, int(sys.argv[2]), int(sys.argv[3]))
+print(time.perf_counter() - t0)
+"""
+
+
+def time_tree(tree: Path, scenario: str, runs: int, seed: int) -> float:
+    """Seconds of one `evaluate()` of `runs` runs by the code in `tree` (a fresh process)."""
+    import subprocess
+
+    out = subprocess.run([sys.executable, "-c", _TIME_EVALUATE, scenario, str(runs), str(seed)],
+                         cwd=tree, check=True, capture_output=True, text=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=200, help="Monte Carlo runs (default 200)")
@@ -110,6 +135,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="runs of the per-follower core to extrapolate from (default 2)")
     parser.add_argument("--core-steps", type=int, default=400,
                         help="steps of the core step-time measurement (default 400)")
+    parser.add_argument("--baseline", type=Path, default=None, metavar="DIR",
+                        help="also time (a) with the code checked out in DIR, alternating")
     args = parser.parse_args(argv)
     scenario = load_scenario(args.scenario)
 
@@ -153,6 +180,19 @@ def main(argv: list[str] | None = None) -> int:
     table.add_row("(c) core step total", "", f"{step_us:.1f}",
                   f"budget at {1 / scenario.dt_s:g} Hz: {1e6 * scenario.dt_s:.0f} us")
     console.print(table)
+    if args.baseline is not None:
+        here = Path(__file__).resolve().parents[1]
+        scen = str(Path(args.scenario).resolve())
+        old: list[float] = []
+        new: list[float] = []
+        for _ in range(args.repeat):
+            old.append(time_tree(args.baseline, scen, args.runs, args.seed))
+            new.append(time_tree(here, scen, args.runs, args.seed))
+        console.print(f"(d) evaluate() of {args.runs} runs, fresh processes, alternating: "
+                      f"baseline {args.baseline} best {min(old):.2f} s "
+                      f"({', '.join(f'{t:.2f}' for t in old)}), this code best {min(new):.2f} s "
+                      f"({', '.join(f'{t:.2f}' for t in new)}): ratio new / old "
+                      f"{min(new) / min(old):.2f}")
     return 0
 
 
