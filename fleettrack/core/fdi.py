@@ -2,17 +2,26 @@
 
 - `TimeoutDetector`: LOC (no observation) and CN (no message from a
   neighbour) show as silence longer than a timeout, on the data's clock.
-- `WindowedChiSquare`: a windowed sum of normalised squared residuals; one
-  per neighbour, testing the follower's own observation against that
-  neighbour's prediction. A follower declares its own sensor faulty only when
-  every neighbour it can test against disagrees (a test against the fused
-  prediction would blame the healthy neighbours too), isolates the
-  observation (stops fusing it) and takes it back when all agree again.
+- `WindowedChiSquare`: a windowed sum of normalised squared residuals.
+- The sensor test, a collaborator chosen by `FdiConfig.sensor_test` from
+  `SENSOR_TESTS` (one interface, `SensorTest`, registered once):
+  - `PredictionTest` ("prediction", the paper's): one window per neighbour,
+    the follower's own observation against that neighbour's last estimate
+    predicted to now. Its own sensor is faulty when every neighbour it can
+    test against disagrees. A target manoeuvre breaks every prediction at
+    once, so on a manoeuvring target it blames healthy sensors.
+  - `NeighbourObservationTest` ("neighbours"): the follower's observation
+    against what its two neighbours observed in the same step (recovered
+    from their first fusion-round messages), and the neighbours against each
+    other. A manoeuvre moves every observation alike and cancels out of
+    both differences; a faulty sensor is one follower against neighbours
+    that agree among themselves. See the class for the isolation rules.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -30,8 +39,18 @@ class FdiConfig:
     window: int = 10
     min_samples: int = 5
     dof_per_sample: int = 2
+    sensor_test: str = "prediction"
+    clear_alpha: float = 0.05
+    lost_alpha: float = 1e-9
+    """Lost track: the own observations' windowed innovation test against the own estimate
+    at this level (the neighbour sensor test only: it knows the sensor is not at fault)."""
+    """Neighbour test: the sensor is taken back once every own window is below its
+    1 - clear_alpha quantile (hysteresis: a fault that stays keeps it out)."""
 
     def __post_init__(self) -> None:
+        if self.sensor_test not in SENSOR_TESTS:
+            raise ValueError(f"sensor_test must be one of {', '.join(SENSOR_TESTS)}, "
+                             f"got {self.sensor_test!r}")
         if not self.loc_timeout_s > 0 or not self.cn_timeout_s > 0:
             raise ValueError("timeouts must be > 0")
         if not 0.0 < self.alpha < 1.0:
@@ -39,11 +58,12 @@ class FdiConfig:
         if self.window < 1 or not 1 <= self.min_samples <= self.window:
             raise ValueError("need window >= 1 and 1 <= min_samples <= window")
 
-    def thresholds(self) -> np.ndarray:
+    def thresholds(self, alpha: float | None = None) -> np.ndarray:
         """Chi-square threshold for a window holding c samples, c = 0..window."""
         c = np.arange(self.window + 1)
         th = np.full(self.window + 1, np.inf)
-        th[1:] = chi2.ppf(1.0 - self.alpha, self.dof_per_sample * c[1:])
+        a = self.alpha if alpha is None else alpha
+        th[1:] = chi2.ppf(1.0 - a, self.dof_per_sample * c[1:])
         return th
 
 
@@ -77,6 +97,10 @@ class WindowedChiSquare:
     _values: list[float] = field(default_factory=list)
     _present: list[bool] = field(default_factory=list)
 
+    def reset(self) -> None:
+        self._values.clear()
+        self._present.clear()
+
     def push(self, d2: float | None) -> None:
         self._values.append(0.0 if d2 is None else d2)
         self._present.append(d2 is not None)
@@ -103,3 +127,160 @@ class WindowedChiSquare:
     @property
     def alarm(self) -> bool:
         return self.ready and self.statistic > self.thresholds[self.samples]
+
+
+# -- the sensor test: one interface, registered once ---------------------------------
+
+NeighbourObservation = tuple[np.ndarray, np.ndarray]
+"""(z, R): a neighbour's position observation of this step and its covariance."""
+
+
+class SensorTest(Protocol):
+    """Decides whether a follower's own sensor is faulty. Two hooks, each a step stage:
+    `at_begin` sees the own observation and the neighbours' last estimates (before the
+    own observation is used), `at_round` the neighbours' observations of this step (after
+    the first round's messages came in; a decision there takes effect next step). Each
+    returns the new isolation state, or None when it does not change."""
+
+    needs_predictions: bool
+    """True: `at_begin` wants the neighbours' predictions; False: `at_round` runs instead."""
+    tells_lost_track: bool
+    """True when `own_sensor_suspect` can vouch for the sensor, so that a follower whose
+    estimate no longer explains its observations knows its track, not its sensor, is bad."""
+
+    def own_sensor_suspect(self) -> bool: ...
+
+    def at_begin(self, isolated: bool, own: NeighbourObservation | None,
+                 predicted: dict[int, NeighbourObservation | None]) -> bool | None: ...
+
+    def at_round(self, isolated: bool, own: NeighbourObservation | None,
+                 neighbours: list[NeighbourObservation | None]) -> bool | None: ...
+
+    def statistic(self) -> float: ...
+
+
+def mahalanobis2(r0: float, r1: float, S: np.ndarray) -> float:
+    """r' S^-1 r for a 2-vector r and a 2x2 S, in closed form."""
+    (a, b), (c, d) = S.tolist()
+    return float((d * r0 * r0 - (b + c) * r0 * r1 + a * r1 * r1) / (a * d - b * c))
+
+
+class PredictionTest:
+    """The paper's pairwise test: own observation against each neighbour's prediction.
+
+    `predicted[j]` is neighbour j's last estimate predicted to now as (position,
+    position covariance), None when there is none fresh enough. Isolated when every
+    ready test alarms; taken back when none does.
+    """
+
+    needs_predictions = True
+    tells_lost_track = False  # every prediction is lost alike: it cannot vouch for the sensor
+
+    def __init__(self, config: FdiConfig, neighbours: tuple[int, ...]):
+        th = config.thresholds()
+        self.pairs = {j: WindowedChiSquare(config.window, th, config.min_samples)
+                      for j in neighbours}
+
+    def at_begin(self, isolated: bool, own: NeighbourObservation | None,
+                 predicted: dict[int, NeighbourObservation | None]) -> bool | None:
+        for j, test in self.pairs.items():
+            p = predicted.get(j)
+            d2 = None
+            if own is not None and p is not None:
+                r = own[0] - p[0]
+                d2 = mahalanobis2(float(r[0]), float(r[1]), p[1] + own[1])
+            test.push(d2)
+        tested = [t for t in self.pairs.values() if t.ready]
+        if not isolated:
+            return True if tested and all(t.alarm for t in tested) else None
+        return False if not any(t.alarm for t in tested) else None
+
+    def at_round(self, isolated: bool, own: NeighbourObservation | None,
+                 neighbours: list[NeighbourObservation | None]) -> bool | None:
+        return None
+
+    def statistic(self) -> float:
+        return min((t.statistic for t in self.pairs.values() if t.ready), default=0.0)
+
+    def own_sensor_suspect(self) -> bool:
+        return True
+
+
+class NeighbourObservationTest:
+    """Own observation against each neighbour's observation of the same step.
+
+    Three windows, each fed only in steps where both neighbours' observations of this
+    step are known (and, for the first two, the own one):
+      `own[s]`: d = z_i - z_s,   S = R_i + R_s   (own vs the left, the right neighbour)
+      `pair`:   d = z_L - z_R,   S = R_L + R_R   (the two neighbours vs each other)
+    A target manoeuvre moves all three observations alike and cancels from every one.
+
+    Isolation rules (so that isolation can never blind the fleet):
+      - isolate only when both `own` windows alarm and `pair` is ready and quiet: one
+        follower against two neighbours that agree among themselves (a follower next to
+        a faulty one disagrees with it, but not with its other neighbour);
+      - only with both neighbours' observations in hand: a neighbour that is itself
+        isolated (or without observations) fuses none, so no two ring neighbours are
+        isolated together and at most a minority of any neighbourhood is;
+      - take the sensor back once the evidence is healthy again (every `own` window
+        below its 1 - clear_alpha quantile: hysteresis against flapping) or suspect:
+        the neighbours disagree (`pair` alarms) or too few samples are left.
+    Common-mode evidence (everyone off the prediction alike) enters no window.
+    """
+
+    needs_predictions = False
+    tells_lost_track = True
+
+    def __init__(self, config: FdiConfig, neighbours: tuple[int, ...]):
+        th = config.thresholds()
+        self.clear_thresholds = config.thresholds(config.clear_alpha)
+        self.own = [WindowedChiSquare(config.window, th, config.min_samples) for _ in range(2)]
+        self.pair = WindowedChiSquare(config.window, th, config.min_samples)
+
+    def at_begin(self, isolated: bool, own: NeighbourObservation | None,
+                 predicted: dict[int, NeighbourObservation | None]) -> bool | None:
+        return None
+
+    def at_round(self, isolated: bool, own: NeighbourObservation | None,
+                 neighbours: list[NeighbourObservation | None]) -> bool | None:
+        both = len(neighbours) == 2 and neighbours[0] is not None and neighbours[1] is not None
+        d_own: list[float | None] = [None, None]
+        d_pair = None
+        if both:
+            (zL, RL), (zR, RR) = neighbours  # type: ignore[misc]
+            r = zL - zR
+            d_pair = mahalanobis2(float(r[0]), float(r[1]), RL + RR)
+            if own is not None:
+                for s, (zs, Rs) in enumerate(((zL, RL), (zR, RR))):
+                    r = own[0] - zs
+                    d_own[s] = mahalanobis2(float(r[0]), float(r[1]), own[1] + Rs)
+        for test, d2 in zip(self.own, d_own, strict=True):
+            test.push(d2)
+        self.pair.push(d_pair)
+        if not isolated:
+            if (both and self.own[0].alarm and self.own[1].alarm and self.pair.ready
+                    and not self.pair.alarm):
+                return True
+            return None
+        healthy = all(not t.ready or t.statistic <= self.clear_thresholds[t.samples]
+                      for t in self.own)
+        if healthy or self.pair.alarm or not all(t.ready for t in self.own):
+            return False
+        return None
+
+    def statistic(self) -> float:
+        return min(t.statistic for t in self.own)
+
+    def own_sensor_suspect(self) -> bool:
+        """Unless both neighbours vouch for the own observations (as of the last round: both
+        own windows ready and calm, below the clearing quantile), the sensor is suspect: a
+        fresh bias must not read as a lost track before its own windows alarm."""
+        return not all(t.ready and t.statistic <= self.clear_thresholds[t.samples]
+                       for t in self.own)
+
+
+SENSOR_TESTS: dict[str, type[PredictionTest] | type[NeighbourObservationTest]] = {
+    "prediction": PredictionTest,
+    "neighbours": NeighbourObservationTest,
+}
+"""Every sensor test by its scenario name (`[fdi] sensor_test`)."""

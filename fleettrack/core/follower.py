@@ -10,6 +10,14 @@ fusion the round messages are `Contribution`s, packed as the wire carries
 them, and a round averages them entry by entry. Nothing here reads a clock
 or touches a socket: the shell decides when a round is over (all expected
 neighbours heard, or the next tick came).
+
+The sensor test is a collaborator (`fdi.SENSOR_TESTS`, by `FdiConfig.sensor_test`).
+The neighbour-observation test reads the neighbours' observations of this step
+out of their first-round messages (`fusion.observation_of`: a message minus the
+neighbour's prior, which is its last final predicted to now); its decision takes
+effect from the next step. With it, a follower also watches for a lost track
+(`_lost_track_test`) and re-initialises its final estimate from the step's
+observations, so every follower's prior stays its last final, predicted.
 """
 
 from __future__ import annotations
@@ -21,9 +29,17 @@ from typing import Literal
 import numpy as np
 
 from fleettrack.core import fusion, models
-from fleettrack.core.fdi import TIME_EPS_S, FdiConfig, TimeoutDetector, WindowedChiSquare
+from fleettrack.core.fdi import (
+    SENSOR_TESTS,
+    TIME_EPS_S,
+    FdiConfig,
+    NeighbourObservation,
+    TimeoutDetector,
+    WindowedChiSquare,
+    mahalanobis2,
+)
 from fleettrack.core.formation import Formation
-from fleettrack.core.kalman import TrackFilter, innovation_d2
+from fleettrack.core.kalman import TrackFilter, predict_state, predicted_position
 from fleettrack.core.types import (
     FINAL_STAGE,
     Contribution,
@@ -71,6 +87,14 @@ class FollowerConfig:
             raise ValueError(f"a ring needs n >= 3 followers, got {self.n}")
         if not 1 <= self.uav <= self.n:
             raise ValueError(f"uav must be 1..{self.n}, got {self.uav}")
+        if not SENSOR_TESTS[self.fdi.sensor_test].needs_predictions and self.fusion.rounds == 0:
+            raise ValueError(f"the {self.fdi.sensor_test!r} sensor test needs the neighbours' "
+                             "first-round messages: fusion rule 'local' has none")
+
+    @property
+    def prior_weight(self) -> float:
+        """First-round messages carry the prior's information divided by this (ICF: N)."""
+        return float(self.n) if self.fusion.rule == "icf" else 1.0
 
     @property
     def neighbours(self) -> tuple[int, int]:
@@ -91,6 +115,7 @@ class FollowerCounters:
     messages_in: int = 0
     messages_stale: int = 0
     messages_foreign: int = 0
+    reinitialised: int = 0
 
 
 Message = Estimate | Contribution
@@ -137,26 +162,37 @@ class Follower:
         self.filter = TrackFilter(config.model, x0, P0, t0_s)
         self.formation = Formation(config.n, config.radius_m)
         fdi = config.fdi
-        thresholds = fdi.thresholds()
         self.loc = TimeoutDetector(fdi.loc_timeout_s, last_heard_s=t0_s)
         self.cn = {
             j: TimeoutDetector(fdi.cn_timeout_s, last_heard_s=t0_s) for j in config.neighbours
         }
-        self.pair_tests = {
-            j: WindowedChiSquare(fdi.window, thresholds, fdi.min_samples) for j in config.neighbours
-        }
+        self.sensor_test = SENSOR_TESTS[fdi.sensor_test](fdi, config.neighbours)
+        self._pending_isolation: bool | None = None  # decided in a round, applied next step
+        self.lost_test = WindowedChiSquare(fdi.window, fdi.thresholds(fdi.lost_alpha),
+                                           fdi.min_samples)
+        self.lost_track = False
+        self._reinit = False  # this step's final is re-initialised from the observations
+        self._round_obs: list[NeighbourObservation | None] = []
+        self._P0 = np.array(P0, dtype=float)
+        self._prev_t_s = t0_s
         self.isolated = False
         self.neighbour_finals: dict[int, Estimate] = {}
         self.counters = FollowerCounters()
         self.final: Estimate | None = None
         self._round: _Round | None = None
         self._last_obs_s = -np.inf
+        self._own_obs: NeighbourObservation | None = None
 
     # -- the step ---------------------------------------------------------------
 
     @property
     def t_s(self) -> float:
         return self.filter.t_s
+
+    @property
+    def pair_tests(self) -> dict[int, WindowedChiSquare]:
+        """The paper's per-neighbour windows (the prediction sensor test only)."""
+        return getattr(self.sensor_test, "pairs", {})
 
     @property
     def in_step(self) -> bool:
@@ -183,12 +219,16 @@ class Follower:
             self._last_obs_s = observation.t_s
         self._timeouts(t_s, verdicts)
 
+        self._prev_t_s = self.filter.t_s
         self.filter.predict_to(t_s)
         z = R = None
         if observation is not None:
             z = np.array(observation.z_m)
             R = np.diag(observation.var_m2)
+        self._own_obs = None if z is None or R is None else (z, R)
+        self._round_obs = []
         self._sensor_test(t_s, z, R, verdicts)
+        self._lost_track_test(t_s, verdicts)
         use = z is not None and not self.isolated
         if z is not None and not use:
             self.counters.observations_isolated += 1
@@ -258,6 +298,8 @@ class Follower:
         cfg = self.config
         got = rnd.inbox.pop(rnd.stage, {})
         neighbours = [got[j] for j in cfg.neighbours if j in got]
+        if rnd.stage == 0 and not self.sensor_test.needs_predictions:
+            self._round_sensor_test(got)
         if cfg.fusion.rule == "icf":
             assert rnd.packed is not None
             rnd.packed = fusion.consensus_packed(
@@ -314,6 +356,8 @@ class Follower:
 
     def _finish(self, x: FloatArray, P: FloatArray) -> Estimate:
         assert self._round is not None
+        if self._reinit:
+            x, P = self._reinitialised(x)
         self.filter.set_state(x, P)
         final = Estimate(self.config.uav, self._round.t_s, FINAL_STAGE, x.copy(), P.copy())
         self.final = final
@@ -339,24 +383,99 @@ class Follower:
     def _sensor_test(
         self, t_s: float, z: FloatArray | None, R: FloatArray | None, verdicts: list[Verdict]
     ) -> None:
-        """Test z against each neighbour's prediction; all disagree -> own sensor faulty."""
+        """The sensor test's begin-of-step hook, and a decision from the last step's round."""
         cfg = self.config
-        for j, test in self.pair_tests.items():
-            d2 = None
+        own = None if z is None or R is None else (z, R)
+        change = self._pending_isolation
+        self._pending_isolation = None
+        if self.sensor_test.needs_predictions:
+            predicted: dict[int, NeighbourObservation | None] = {}
+            for j in cfg.neighbours:
+                prev = self.neighbour_finals.get(j)
+                p = None
+                if own is not None and prev is not None:
+                    age = t_s - prev.t_s
+                    if TIME_EPS_S < age <= cfg.fdi.cn_timeout_s + TIME_EPS_S:
+                        p = predicted_position(cfg.model, prev.x, prev.P, age)
+                predicted[j] = p
+            change = self.sensor_test.at_begin(self.isolated, own, predicted)
+        self._set_isolation(t_s, change, verdicts)
+
+    def _round_sensor_test(self, got: dict[int, Message]) -> None:
+        """The neighbours' observations of this step, from their first-round messages."""
+        cfg = self.config
+        rnd = self._round
+        assert rnd is not None
+        seen: list[NeighbourObservation | None] = []
+        for j in cfg.neighbours:
+            m = got.get(j)
             prev = self.neighbour_finals.get(j)
-            if z is not None and R is not None and prev is not None:
-                age = t_s - prev.t_s
-                if TIME_EPS_S < age <= cfg.fdi.cn_timeout_s + TIME_EPS_S:
-                    d2 = innovation_d2(cfg.model, prev.x, prev.P, age, z, R)
-            test.push(d2)
-        tested = [t for t in self.pair_tests.values() if t.ready]
-        if not self.isolated:
-            if tested and all(t.alarm for t in tested):
-                self.isolated = True
-                stat = min(t.statistic for t in tested)
-                verdicts.append(
-                    Verdict(t_s, cfg.uav, FaultKind.SENSOR, VerdictState.DETECTED, cfg.uav, 0, stat)
-                )
-        elif not any(t.alarm for t in tested):
-            self.isolated = False
-            verdicts.append(Verdict(t_s, cfg.uav, FaultKind.SENSOR, VerdictState.CLEARED, cfg.uav))
+            obs = None
+            if m is not None and prev is not None and abs(prev.t_s - self._prev_t_s) <= TIME_EPS_S:
+                xp, Pp = predict_state(cfg.model, prev.x, prev.P, rnd.t_s - prev.t_s)
+                obs = fusion.observation_of(m, xp, Pp, cfg.prior_weight)
+            seen.append(obs)
+        self._round_obs = seen
+        own = self._own_obs
+        change = self.sensor_test.at_round(self.isolated, own, seen)
+        if change is not None and change != self.isolated:
+            self._pending_isolation = change
+
+    def _lost_track_test(self, t_s: float, verdicts: list[Verdict]) -> None:
+        """Does the estimate still explain the own observations? A windowed innovation test
+        of the own observation against the own prediction (with the sensor vouched for by
+        the neighbours: otherwise it is the sensor test's business). When it fails, this
+        step's final estimate is re-initialised from the observations of the step (own and
+        neighbours'), and a TRACK verdict says so; cleared once the test is quiet again."""
+        self._reinit = False
+        if not self.sensor_test.tells_lost_track:
+            return
+        own = self._own_obs
+        d2 = None
+        if own is not None and not self.isolated:
+            z, R = own
+            x, P = self.filter.x, self.filter.P
+            d2 = mahalanobis2(float(z[0] - x[0]), float(z[1] - x[1]), P[:2, :2] + R)
+        test = self.lost_test
+        test.push(d2)
+        uav = self.config.uav
+        if d2 is not None and test.alarm and not self.sensor_test.own_sensor_suspect():
+            self._reinit = True
+            test.reset()
+            self.counters.reinitialised += 1
+            if not self.lost_track:
+                self.lost_track = True
+                verdicts.append(Verdict(t_s, uav, FaultKind.TRACK, VerdictState.DETECTED, uav))
+        elif self.lost_track and test.ready and not test.alarm:
+            self.lost_track = False
+            verdicts.append(Verdict(t_s, uav, FaultKind.TRACK, VerdictState.CLEARED, uav))
+
+    def _reinitialised(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """A fresh start at the information-weighted mean of this step's observations (own
+        and neighbours'), with the prior's velocity uncertainty; the velocity is kept."""
+        obs = [o for o in [self._own_obs, *self._round_obs] if o is not None]
+        info = np.zeros((2, 2))
+        iz = np.zeros(2)
+        for z, R in obs:
+            Ri = np.linalg.inv(R)
+            info += Ri
+            iz += Ri @ z
+        Pz = np.linalg.inv(info)
+        x = x.copy()
+        x[:2] = Pz @ iz
+        P = self._P0.copy()
+        P[:2, :] = 0.0
+        P[:, :2] = 0.0
+        P[:2, :2] = Pz
+        return x, P
+
+    def _set_isolation(self, t_s: float, change: bool | None, verdicts: list[Verdict]) -> None:
+        if change is None or change == self.isolated:
+            return
+        uav = self.config.uav
+        self.isolated = change
+        if change:
+            verdicts.append(Verdict(t_s, uav, FaultKind.SENSOR, VerdictState.DETECTED, uav, 0,
+                                    self.sensor_test.statistic()))
+        else:
+            verdicts.append(Verdict(t_s, uav, FaultKind.SENSOR, VerdictState.CLEARED, uav))

@@ -35,6 +35,8 @@ class BatchResult:
     loc: np.ndarray  # (K, R, N) LOC flag state after each step's check
     cn: np.ndarray  # (K, R, N, 2) CN flag state (from left, right neighbour)
     sensor: np.ndarray  # (K, R, N) own sensor isolated
+    lost: np.ndarray | None = None  # (K, R, N) lost-track state (TRACK verdicts)
+    reinit: np.ndarray | None = None  # (K, R, N) final estimate re-initialised this step
     x: np.ndarray | None = None  # (K, R, N, n) published estimates, when recorded
     P: np.ndarray | None = None  # (K, R, N, n, n)
 
@@ -83,6 +85,20 @@ def run_batch(world: World, record: bool = False,
     isolated = np.zeros((R, N), dtype=bool)
     win_vals = np.zeros((W, 2, R, N))
     win_present = np.zeros((W, 2, R, N), dtype=np.int64)
+    neighbour_test = fdi.sensor_test == "neighbours"
+    min_samples = fdi.min_samples
+    if neighbour_test:  # own vs left, own vs right, left vs right
+        win_vals = np.zeros((W, 3, R, N))
+        win_present = np.zeros((W, 3, R, N), dtype=np.int64)
+        clear_th = fdi.thresholds(fdi.clear_alpha)
+    lost_th = fdi.thresholds(fdi.lost_alpha)
+    lwin_vals = np.zeros((W, R, N))
+    lwin_present = np.zeros((W, R, N), dtype=np.int64)
+    lost = np.zeros((R, N), dtype=bool)
+    own_suspect = np.ones((R, N), dtype=bool)
+    out_lost = np.zeros((K, R, N), dtype=bool)
+    out_reinit = np.zeros((K, R, N), dtype=bool)
+    vel_var0 = P0[2, 2] if o == 2 else 0.0
     nb_has = np.zeros((2, R, N), dtype=bool)
     nb_t = np.zeros((2, R, N))
     # neighbours' last final estimates as received, per side: (o + len(P), A, R, N)
@@ -99,6 +115,7 @@ def run_batch(world: World, record: bool = False,
     for k in range(K):
         t = float(world.t_s[k])
         dt = t - t_prev
+        t_before = t_prev
         t_prev = t
         delivered = dels[k]
         z = zs[k]
@@ -113,24 +130,84 @@ def run_batch(world: World, record: bool = False,
         # -- predict --
         x, P = ops.predict(x, P, dt)
 
-        # -- pairwise sensor tests against each neighbour's last final, predicted --
         slot = k % W
-        for side in range(2):
-            age = t - nb_t[side]
-            ok = delivered & nb_has[side] & (age > TIME_EPS_S) & (age <= cn_limit)
-            px, pP = ops.predict_age(tuple(nb[side][:o]), tuple(nb[side][o:]), age)
-            r = z - px[0]
-            d2 = r * r / (pP[0] + var)
-            win_vals[slot, side] = np.where(ok, d2[0] + d2[1], 0.0)
-            win_present[slot, side] = ok
-        count = win_present.sum(axis=0)
-        stat = win_vals.sum(axis=0)
-        tested = count >= fdi.min_samples
-        alarm = tested & (stat > thresholds[count])
-        all_alarm = (tested[0] | tested[1]) & (alarm[0] | ~tested[0]) & (alarm[1] | ~tested[1])
-        any_alarm = alarm[0] | alarm[1]
-        isolated = np.where(isolated, any_alarm, all_alarm)
-        use = delivered & ~isolated
+        if neighbour_test:
+            use = delivered & ~isolated
+            # -- own observation against the neighbours' of this step (NeighbourObservationTest):
+            # a neighbour's is known when its first-round message came in, its last final was
+            # of the previous step (its prior) and it fused an observation --
+            avail = [
+                link[0, side] & nb_has[side] & (np.abs(nb_t[side] - t_before) <= TIME_EPS_S)
+                & np.take(use, sides[side], axis=-1)
+                for side in range(2)
+            ]
+            both = avail[0] & avail[1]
+            zL = np.take(z, left, axis=-1)
+            zR = np.take(z, right, axis=-1)
+            vL = np.take(var, left, axis=-1)
+            vR = np.take(var, right, axis=-1)
+            rp = zL - zR
+            dp = rp * rp / (vL + vR)
+            rl = z - zL
+            dl = rl * rl / (var + vL)
+            rr = z - zR
+            dr = rr * rr / (var + vR)
+            own_ok = both & delivered
+            win_vals[slot, 0] = np.where(own_ok, dl[0] + dl[1], 0.0)
+            win_present[slot, 0] = own_ok
+            win_vals[slot, 1] = np.where(own_ok, dr[0] + dr[1], 0.0)
+            win_present[slot, 1] = own_ok
+            win_vals[slot, 2] = np.where(both, dp[0] + dp[1], 0.0)
+            win_present[slot, 2] = both
+            count = win_present.sum(axis=0)
+            stat = win_vals.sum(axis=0)
+            ready = count >= min_samples
+            alarm = ready & (stat > thresholds[count])
+            calm = ~ready | (stat <= clear_th[count])
+            own_alarm = alarm[0] & alarm[1]
+            pair_ready, pair_alarm = ready[2], alarm[2]
+            keep = ready[0] & ready[1] & ~(calm[0] & calm[1]) & ~pair_alarm
+            next_isolated = np.where(isolated, keep,
+                                     both & own_alarm & pair_ready & ~pair_alarm)
+            # -- lost track: the own observation against the own prediction, windowed;
+            # the sensor vouched for by the last round's neighbour windows --
+            lit = delivered & ~isolated
+            rl = z - x[0]
+            dl2 = rl * rl / (P[0] + var)
+            lwin_vals[slot] = np.where(lit, dl2[0] + dl2[1], 0.0)
+            lwin_present[slot] = lit
+            lcount = lwin_present.sum(axis=0)
+            lready = lcount >= min_samples
+            lalarm = lready & (lwin_vals.sum(axis=0) > lost_th[lcount])
+            reinit = lit & lalarm & ~own_suspect
+            if reinit.any():
+                lwin_vals[:, reinit] = 0.0
+                lwin_present[:, reinit] = 0
+            lost = np.where(reinit, True, np.where(lost & lready & ~lalarm, False, lost))
+            # vouched for: both own windows ready and calm (NeighbourObservationTest)
+            own_suspect = ~(ready[0] & ready[1] & (stat[0] <= clear_th[count[0]])
+                            & (stat[1] <= clear_th[count[1]]))
+            out_lost[k] = lost
+            out_reinit[k] = reinit
+        else:
+            # -- pairwise sensor tests against each neighbour's last final, predicted --
+            for side in range(2):
+                age = t - nb_t[side]
+                ok = delivered & nb_has[side] & (age > TIME_EPS_S) & (age <= cn_limit)
+                px, pP = ops.predict_age(tuple(nb[side][:o]), tuple(nb[side][o:]), age)
+                r = z - px[0]
+                d2 = r * r / (pP[0] + var)
+                win_vals[slot, side] = np.where(ok, d2[0] + d2[1], 0.0)
+                win_present[slot, side] = ok
+            count = win_present.sum(axis=0)
+            stat = win_vals.sum(axis=0)
+            tested = count >= min_samples
+            alarm = tested & (stat > thresholds[count])
+            all_alarm = ((tested[0] | tested[1]) & (alarm[0] | ~tested[0])
+                         & (alarm[1] | ~tested[1]))
+            any_alarm = alarm[0] | alarm[1]
+            isolated = np.where(isolated, any_alarm, all_alarm)
+            use = delivered & ~isolated
 
         # -- local update, fusion --
         if rule == "icf":
@@ -178,6 +255,18 @@ def run_batch(world: World, record: bool = False,
                 P = ops.inv(tuple(fused[o:]))
                 x = ops.matvec(P, tuple(fused[:o]))
 
+        if neighbour_test and reinit.any():
+            # re-initialised finals: the information-weighted mean of this step's
+            # observations (own and the neighbours' known ones), the prior's velocity spread
+            info = 1.0 / var + avail[0] / vL + avail[1] / vR
+            zmean = (z / var + avail[0] * zL / vL + avail[1] * zR / vR) / info
+            x = (np.where(reinit, zmean, x[0]), *x[1:])
+            if o == 2:
+                P = (np.where(reinit, 1.0 / info, P[0]), np.where(reinit, 0.0, P[1]),
+                     np.where(reinit, vel_var0, P[2]))
+            else:
+                P = (np.where(reinit, 1.0 / info, P[0]),)
+
         # -- who heard whom this step (any stage), and the finals received --
         heard = link.any(axis=0)  # (2, R, N)
         last_heard = np.where(heard, t, last_heard)
@@ -192,6 +281,8 @@ def run_batch(world: World, record: bool = False,
         out_pos[k] = x[0]
         out_var[k] = P[0]
         out_sensor[k] = isolated
+        if neighbour_test:
+            isolated = next_isolated  # decided in this step's first round, used from the next
         if record:
             rec.append((x, P))
         if progress is not None and (k + 1) % 100 == 0:
@@ -210,7 +301,8 @@ def run_batch(world: World, record: bool = False,
         rec_x = np.stack([f[0] for f in full])
         rec_P = np.stack([f[1] for f in full])
     return BatchResult(out_err2, out_nees, out_meas, out_cerr2, out_loc,
-                       out_cn.transpose(0, 2, 3, 1), out_sensor, rec_x, rec_P)
+                       out_cn.transpose(0, 2, 3, 1), out_sensor, out_lost, out_reinit,
+                       rec_x, rec_P)
 
 
 def centralized_err2(sc: Scenario, t_s: np.ndarray, zs: np.ndarray, dels: np.ndarray,
