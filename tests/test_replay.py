@@ -56,15 +56,60 @@ def test_parse_destination() -> None:
 def test_build_schedule_scales_and_never_goes_back() -> None:
     recs = [_rec(t, bytes([0xFD, i])) for i, t in enumerate([10_000_000, 10_500_000,
                                                              10_400_000, 12_000_000])]
+    # clamp: the record stamped 0.1 s back goes at once; the next keeps its own time
     assert replay.build_schedule(recs, 1.0) == [(0.0, recs[0].raw), (0.5, recs[1].raw),
-                                                (0.5, recs[2].raw), (2.1, recs[3].raw)]
+                                                (0.5, recs[2].raw), (2.0, recs[3].raw)]
     fast = replay.build_schedule(recs, 20.0)
-    assert [round(o, 6) for o, _ in fast] == [0.0, 0.025, 0.025, 0.105]
+    assert [round(o, 6) for o, _ in fast] == [0.0, 0.025, 0.025, 0.1]
     capped = replay.build_schedule(recs, 1.0, max_gap_s=0.2)
     assert [round(o, 6) for o, _ in capped] == [0.0, 0.2, 0.2, 0.4]
+    plan = replay.plan_schedule(recs, 1.0)
+    assert (plan.steps_back, plan.clamped, round(plan.clamped_s, 6)) == (1, 1, 0.1)
     assert replay.build_schedule([], 2.0) == []
     with pytest.raises(ValueError, match="speed"):
         replay.build_schedule(recs, 0)
+
+
+def _v2(sysid: int, tag: int) -> bytes:
+    return bytes([0xFD, 1, 0, 0, 0, sysid, 1, 0, 0, 0, tag, 0, 0])
+
+
+def test_schedule_per_source_keeps_each_vehicles_time() -> None:
+    """Two vehicles, the second written 0.5 s late: per source, each record goes at its own
+    stamp (time order across the two); the schedule is as long as the capture, not longer."""
+    recs = []
+    for k in range(10):
+        recs.append(_rec(1_000_000 + k * 100_000, _v2(1, k)))
+        if k >= 5:
+            recs.append(_rec(1_000_000 + (k - 5) * 100_000 + 50_000, _v2(2, k)))
+    plan = replay.plan_schedule(recs, 2.0, backward=replay.PER_SOURCE)
+    offsets = [o for o, _ in plan.entries]
+    assert offsets == sorted(offsets)
+    expected = sorted(recs, key=lambda r: r.t_us)
+    assert [raw for _, raw in plan.entries] == [r.raw for r in expected]
+    for (o, _), r in zip(plan.entries, expected, strict=True):
+        assert o == pytest.approx((r.t_us - 1_000_000) / 1e6 / 2.0)
+    assert plan.steps_back == 5 and plan.reordered == 5 and plan.clamped == 0
+    clamp = replay.plan_schedule(recs, 2.0, backward=replay.CLAMP)
+    assert [raw for _, raw in clamp.entries] == [r.raw for r in recs]
+    assert clamp.duration_s == pytest.approx(0.45) == plan.duration_s
+    assert clamp.clamped == 5
+
+
+def test_implausible_stamp_is_retimed_and_gaps_are_capped() -> None:
+    from fleettrack.tlog.reader import check_times
+
+    recs = [_rec(1_000_000 + k * 100_000, _v2(1, k)) for k in range(20)]
+    recs[7] = _rec(recs[7].t_us ^ (1 << 60), recs[7].raw)  # a flipped bit: 36,000 years on
+    times = check_times(recs)
+    assert times.implausible == (7,)
+    plan = replay.plan_schedule(replay.repair_times(recs, times.plausible_t_us), 1.0,
+                                max_gap_s=replay.DEFAULT_MAX_GAP_S)
+    assert plan.duration_s == pytest.approx(1.9) and plan.gaps_shortened == 0
+    clean = [_rec(1_000_000 + k * 100_000, _v2(1, k)) for k in range(20)]
+    jump = [*clean[:10], *(_rec(r.t_us + 3_600_000_000, r.raw) for r in clean[10:])]
+    plan = replay.plan_schedule(jump, 1.0, max_gap_s=replay.DEFAULT_MAX_GAP_S)
+    assert plan.gaps_shortened == 1 and plan.duration_s == pytest.approx(1.8 + 5.0)
 
 
 def test_select_records_never_picks_invalid_packets() -> None:

@@ -26,6 +26,7 @@ import argparse
 import contextlib
 import json
 import logging
+import math
 import random
 import signal
 import socket
@@ -115,30 +116,133 @@ def select_records(
     return out
 
 
-def build_schedule(
-    records: Sequence[TlogRecord], speed: float, *, max_gap_s: float | None = None
-) -> list[tuple[float, bytes]]:
-    """(offset_s, raw) per record: recorded time since the first record, divided by `speed`.
+DEFAULT_MAX_GAP_S = 5.0
+"""Silences longer than this (capture seconds) are shortened to it, with a warning: a
+capture with a clock jump (or a stamp the neighbour check could not place) must not
+leave a replay waiting for years. `--max-gap` changes it (`inf` keeps every silence)."""
 
-    Offsets never decrease (a timestamp that steps back is sent at once after its
-    predecessor); with `max_gap_s`, longer silences in the capture are shortened to it
-    (in capture seconds, before scaling). Pure."""
-    if not speed > 0:
-        raise ValueError(f"speed must be > 0, got {speed!r}")
+PER_SOURCE = "per-source"
+CLAMP = "clamp"
+BACKWARD_POLICIES = (PER_SOURCE, CLAMP)
+"""What a replay does where the capture's time steps back (interleaved vehicles, a
+recorder that writes late): `per-source` sends each source's (system/component's)
+records at their own times, in time order across sources (a source's own step back is
+clamped); `clamp` keeps file order and sends a record stamped before the latest time
+seen at once, at that latest time."""
+
+
+@dataclass(frozen=True, slots=True)
+class Schedule:
+    """The forward schedule a replay keeps, and what it changed to make it forward."""
+
+    entries: list[tuple[float, bytes]]  # (offset_s, raw), offsets never decrease
+    order: list[int]  # index into the selected records of each entry
+    backward: str
+    steps_back: int  # backward steps between consecutive records, in file order
+    reordered: int  # per-source: records sent before a record that precedes them in the file
+    clamped: int  # records sent later than their stamp (clamped forward)
+    clamped_s: float  # capture seconds they were moved, in all
+    gaps_shortened: int
+    gaps_removed_s: float  # capture seconds of silence cut by the max gap
+    max_gap_s: float | None
+
+    @property
+    def duration_s(self) -> float:
+        return self.entries[-1][0] if self.entries else 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"backward": self.backward, "steps_back": self.steps_back,
+                "reordered": self.reordered, "clamped": self.clamped,
+                "clamped_s": round(self.clamped_s, 6), "gaps_shortened": self.gaps_shortened,
+                "gaps_removed_s": round(self.gaps_removed_s, 6), "max_gap_s": self.max_gap_s,
+                "duration_s": self.duration_s}
+
+
+def plan_schedule(
+    records: Sequence[TlogRecord], speed: float, *, max_gap_s: float | None = None,
+    backward: str = CLAMP,
+) -> Schedule:
+    """The forward schedule for `records` at `speed` (pure): offsets in wall seconds from the
+    first send, never decreasing, with silences longer than `max_gap_s` capture seconds cut
+    to it and backward steps handled by `backward` (`BACKWARD_POLICIES`)."""
+    if not speed > 0 or not math.isfinite(speed):
+        raise ValueError(f"speed must be a positive number, got {speed!r}")
     if max_gap_s is not None and not max_gap_s >= 0:
         raise ValueError(f"max_gap_s must be >= 0, got {max_gap_s!r}")
-    schedule: list[tuple[float, bytes]] = []
+    if backward not in BACKWARD_POLICIES:
+        raise ValueError(f"backward must be one of {', '.join(BACKWARD_POLICIES)}, "
+                         f"got {backward!r}")
+    n = len(records)
+    steps_back = sum(1 for a, b in zip(records, records[1:], strict=False) if b.t_us < a.t_us)
+    clamped = 0
+    clamped_us = 0
+    if backward == PER_SOURCE:
+        last: dict[tuple[int, int], int] = {}
+        times = []
+        for rec in records:
+            key = (rec.sysid, rec.compid)
+            t = rec.t_us
+            prev = last.get(key)
+            if prev is not None and t < prev:
+                clamped += 1
+                clamped_us += prev - t
+                t = prev
+            last[key] = t
+            times.append(t)
+        order = sorted(range(n), key=lambda i: (times[i], i))
+        reordered = 0
+        high = -1
+        for i in range(n):  # sent ahead of an earlier record of the file
+            if times[i] < high:
+                reordered += 1
+            high = max(high, times[i])
+        sorted_t = [times[i] for i in order]
+    else:
+        order = list(range(n))
+        reordered = 0
+        sorted_t = []
+        high = None
+        for rec in records:
+            t = rec.t_us
+            if high is not None and t < high:
+                clamped += 1
+                clamped_us += high - t
+                t = high
+            high = t
+            sorted_t.append(t)
+    entries: list[tuple[float, bytes]] = []
+    shortened = 0
+    removed_s = 0.0
     capture_s = 0.0
-    prev_us: int | None = None
-    for rec in records:
-        if prev_us is not None:
-            gap_s = max(0.0, (rec.t_us - prev_us) / 1e6)
-            if max_gap_s is not None:
-                gap_s = min(gap_s, max_gap_s)
+    for k, i in enumerate(order):
+        if k:
+            gap_s = (sorted_t[k] - sorted_t[k - 1]) / 1e6
+            if max_gap_s is not None and gap_s > max_gap_s:
+                shortened += 1
+                removed_s += gap_s - max_gap_s
+                gap_s = max_gap_s
             capture_s += gap_s
-        prev_us = rec.t_us
-        schedule.append((capture_s / speed, rec.raw))
-    return schedule
+        entries.append((capture_s / speed, records[i].raw))
+    return Schedule(entries, order, backward, steps_back, reordered, clamped, clamped_us / 1e6,
+                    shortened, removed_s, max_gap_s)
+
+
+def build_schedule(
+    records: Sequence[TlogRecord], speed: float, *, max_gap_s: float | None = None,
+    backward: str = CLAMP,
+) -> list[tuple[float, bytes]]:
+    """(offset_s, raw) per record: `plan_schedule`'s entries. Pure."""
+    return plan_schedule(records, speed, max_gap_s=max_gap_s, backward=backward).entries
+
+
+def repair_times(records: Sequence[TlogRecord], plausible_t_us: Sequence[int]
+                 ) -> list[TlogRecord]:
+    """The records with each implausible stamp replaced by its plausible time
+    (`fleettrack.tlog.reader.check_times`)."""
+    import dataclasses
+
+    return [rec if rec.t_us == t else dataclasses.replace(rec, t_us=t)
+            for rec, t in zip(records, plausible_t_us, strict=True)]
 
 
 def loop_period_s(schedule: Sequence[tuple[float, bytes]]) -> float:
@@ -384,7 +488,8 @@ class _Ui:
             self.err.print(f"replay: pass {pass_number + 1}, {done}/{self._total} packets",
                            highlight=False)
 
-    def summary(self, result: ReplayResult, destinations: Sequence[Destination]) -> None:
+    def summary(self, result: ReplayResult, destinations: Sequence[Destination],
+                plan: Schedule | None = None) -> None:
         if self.quiet:
             return
         from rich.table import Table
@@ -397,8 +502,13 @@ class _Ui:
         table.add_row("sent", f"{result.sent:,} packets to {', '.join(map(str, destinations))}")
         table.add_row("passes", f"{result.passes}")
         table.add_row("elapsed", f"{result.elapsed_s:.2f} s")
+        if plan is not None:
+            table.add_row("schedule kept", f"{plan.duration_s:.2f} s, forward; backward steps "
+                          f"{plan.steps_back} ({plan.backward}: {plan.reordered} reordered, "
+                          f"{plan.clamped} clamped by {plan.clamped_s:.3f} s); "
+                          f"{plan.gaps_shortened} gaps cut by {plan.gaps_removed_s:.1f} s")
         if t is not None and t.count:
-            table.add_row("lateness median / p99 / max",
+            table.add_row("lateness vs that schedule, median / p99 / max",
                           f"{t.median_ms:.3f} / {t.p99_ms:.3f} / {t.max_ms:.3f} ms")
         table.add_row("send errors", f"{result.send_errors}")
         top = sorted(result.sent_by_type.items(), key=lambda kv: -kv[1])
@@ -414,6 +524,16 @@ def _csv_types(text: str) -> frozenset[str]:
             f"--types must be comma-separated message names (e.g. HEARTBEAT,ATTITUDE), got {text!r}"
         )
     return names
+
+
+def _max_gap(text: str) -> float | None:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"--max-gap must be >= 0 seconds or 'inf', got {text!r}")
+    return None if math.isinf(value) else value
 
 
 def _speed(text: str) -> float:
@@ -490,11 +610,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="skip the first S seconds of the capture")
     parser.add_argument("--duration", dest="duration_s", type=float, default=None, metavar="S",
                         help="play only S seconds of the capture (capture time)")
-    parser.add_argument("--max-gap", dest="max_gap_s", type=float, default=None, metavar="S",
-                        help="shorten silences longer than S capture seconds to S")
-    parser.add_argument("--dialect", default=None,
-                        help="pymavlink dialect module "
-                             "(default pymavlink.dialects.v20.ardupilotmega)")
+    parser.add_argument("--max-gap", dest="max_gap_s", type=_max_gap, default=DEFAULT_MAX_GAP_S,
+                        metavar="S",
+                        help="shorten silences longer than S capture seconds to S, with a "
+                        f"warning (default {DEFAULT_MAX_GAP_S:g}; 'inf' keeps them all)")
+    parser.add_argument("--backward", choices=BACKWARD_POLICIES, default=PER_SOURCE,
+                        help="where the capture's time steps back: 'per-source' sends each "
+                        "system/component at its own times (default), 'clamp' keeps file "
+                        "order and sends a late-stamped record at once")
+    from tools.tlog_info import add_dialect_argument
+
+    add_dialect_argument(parser)
     parser.add_argument("--json", dest="json_path", type=Path, default=None, metavar="PATH",
                         help="write the result (counts, timing statistics) as JSON to PATH")
     parser.add_argument("--quiet", action="store_true", help="no progress and no summary")
@@ -506,32 +632,51 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from fleettrack.tlog.reader import load_dialect, read_tlog
+    from fleettrack.tlog.reader import check_times, read_tlog, tlog_verdict
+    from tools.tlog_info import dialect_of
 
-    err = Console(stderr=True)
+    err = Console(stderr=True, soft_wrap=True)
     path: Path = args.file
     if not path.is_file():
-        err.print(f"[red]error:[/] {path} is not a file; pass the path of a .tlog capture")
+        err.print(f"[red]error:[/] {path} is not a file; pass the path of a .tlog capture",
+                  highlight=False)
         return 2
     try:
-        dialect = load_dialect(args.dialect)
-    except (ImportError, TypeError) as exc:
-        err.print(f"[red]error:[/] cannot use dialect {args.dialect!r}: {exc}")
+        dialect = dialect_of(args)
+    except ValueError as exc:
+        err.print(f"[red]error:[/] {exc}", highlight=False)
         return 2
     if args.types is not None:
         known = {cls.msgname for cls in dialect.mavlink_map.values()}
         unknown = sorted(args.types - known)
         if unknown:
             err.print(f"[red]error:[/] --types: unknown message type(s) {', '.join(unknown)} "
-                      f"in dialect {dialect.__name__}; names look like GLOBAL_POSITION_INT")
+                      f"in dialect {dialect.__name__}; names look like GLOBAL_POSITION_INT",
+                      highlight=False)
             return 2
-    if args.duration_s is not None and not args.duration_s > 0:
-        err.print(f"[red]error:[/] --duration must be > 0 seconds, got {args.duration_s}")
+    if args.duration_s is not None and not (args.duration_s > 0
+                                            and math.isfinite(args.duration_s)):
+        err.print(f"[red]error:[/] --duration must be a positive number of seconds, got "
+                  f"{args.duration_s}", highlight=False)
+        return 2
+    if not math.isfinite(args.start_s) or args.start_s < 0:
+        err.print(f"[red]error:[/] --start must be >= 0 seconds, got {args.start_s}",
+                  highlight=False)
         return 2
 
     capture = read_tlog(path, dialect=dialect)
+    verdict = tlog_verdict(capture.counters, path.stat().st_size, dialect=dialect.__name__)
+    if verdict is not None:
+        err.print(f"[red]error:[/] {path}: {verdict}", highlight=False)
+        return 2
+    times = check_times(capture.records)
+    if times.implausible:
+        err.print(f"[yellow]warning:[/] {len(times.implausible)} record(s) of {path} carry an "
+                  f"implausible timestamp (> {times.max_skew_s:g} s from their neighbours): "
+                  "sent at their neighbours' time", highlight=False)
+    records = repair_times(capture.records, times.plausible_t_us)
     selected = select_records(
-        capture.records,
+        records,
         sysids=frozenset(args.sysids) if args.sysids else None,
         types=args.types,
         start_s=args.start_s,
@@ -539,9 +684,22 @@ def run(args: argparse.Namespace) -> int:
     )
     if not selected:
         err.print(f"[yellow]nothing to replay:[/] no valid record of {path} matches the filters "
-                  f"({capture.counters.records} records, {capture.counters.decoded} valid)")
+                  f"({capture.counters.records} records, {capture.counters.decoded} valid)",
+                  highlight=False)
         return 1
-    schedule = build_schedule(selected, args.speed, max_gap_s=args.max_gap_s)
+    plan = plan_schedule(selected, args.speed, max_gap_s=args.max_gap_s,
+                         backward=args.backward)
+    schedule = plan.entries
+    if plan.steps_back:
+        how = (f"each source sent at its own times ({plan.reordered} records ahead of file "
+               "order)" if plan.backward == PER_SOURCE else
+               f"clamped: {plan.clamped} records sent at once, {plan.clamped_s:.3f} s late")
+        err.print(f"[yellow]warning:[/] time steps back {plan.steps_back} times in the selected "
+                  f"records: {how} (--backward {plan.backward})", highlight=False)
+    if plan.gaps_shortened:
+        err.print(f"[yellow]warning:[/] {plan.gaps_shortened} silence(s) longer than "
+                  f"{plan.max_gap_s:g} s shortened to it ({plan.gaps_removed_s:.1f} capture s "
+                  "cut; --max-gap S to change, 'inf' to keep)", highlight=False)
     resigner: Resigner | None = None
     if getattr(args, "signing_key", None):
         from fleettrack.runtime import load_signing_key
@@ -573,7 +731,7 @@ def run(args: argparse.Namespace) -> int:
     stop = _StopFlag()
     stop.install()
     by_type: dict[str, int] = {}
-    names = [rec.msg_type or "?" for rec in selected]
+    names = [selected[i].msg_type or "?" for i in plan.order]
     try:
         with _Ui(args.quiet, len(schedule), args.loop) as ui:
 
@@ -585,7 +743,7 @@ def run(args: argparse.Namespace) -> int:
                                    on_sent=on_sent)
         result.send_errors = fanout.errors
         result.sent_by_type = by_type
-        ui.summary(result, args.destinations)
+        ui.summary(result, args.destinations, plan)
     finally:
         stop.restore()
         fanout.close()
@@ -603,6 +761,8 @@ def run(args: argparse.Namespace) -> int:
                         "start_s": args.start_s, "duration_s": args.duration_s},
             "selected": len(schedule),
             "schedule_duration_s": schedule[-1][0],
+            "schedule": plan.as_dict(),
+            "implausible_timestamps": len(times.implausible),
             "keeps_up": keeps_up,
             "resigned": resigner.resigned if resigner is not None else None,
             **asdict(result),

@@ -2,9 +2,16 @@
 
 Systems and components, message types with counts and rates, the duration, which
 streams carry positions (and how many of those are lat = lon = 0 "no GPS"
-placeholders), and what the reader had to skip. `summarize` is pure (records in,
-a `TlogInfo` out); rendering is in one place (`render`, rich) and `--json` gives the
-same facts to machines.
+placeholders), what the reader had to skip, and whether the timestamps are to be
+believed: a record stamped far from its neighbours (a flipped bit in the timestamp,
+which no CRC covers) is counted and shown, and left out of every duration and rate,
+which come from the plausible spans of the capture. A file that is not a tlog at all
+is called one (exit 2). `summarize` is pure (records in, a `TlogInfo` out); rendering
+is in one place (`render`, rich) and `--json` gives the same facts to machines.
+
+`fleettrack tlog split FILE` writes each fleettrack run of a concatenated run tlog to
+a file of its own. `add_dialect_argument` / `dialect_of` are the one `--dialect`
+option of the tools that read captures (this one and `replay`).
 """
 
 from __future__ import annotations
@@ -12,12 +19,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Iterable
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from types import ModuleType
+
     from fleettrack.tlog.reader import TlogCounters, TlogRecord
 
 
@@ -29,9 +38,10 @@ class _Span:
 
     def add(self, t_us: int) -> None:
         if self.count == 0:
-            self.first_us = t_us
+            self.first_us = self.last_us = t_us
         self.count += 1
-        self.last_us = t_us
+        self.first_us = min(self.first_us, t_us)
+        self.last_us = max(self.last_us, t_us)
 
     @property
     def rate_hz(self) -> float | None:
@@ -82,6 +92,8 @@ class TlogInfo:
     end_us: int | None
     duration_s: float
     counters: dict[str, Any]
+    time: dict[str, Any] = field(default_factory=dict)
+    not_a_tlog: str | None = None
     components: list[ComponentInfo] = field(default_factory=list)
     message_types: list[MessageTypeInfo] = field(default_factory=list)
     position_streams: list[PositionStreamInfo] = field(default_factory=list)
@@ -92,11 +104,21 @@ class TlogInfo:
 
 
 def summarize(
-    records: Iterable[TlogRecord], counters: TlogCounters, *, file: str = "", size_bytes: int = 0
+    records: Sequence[TlogRecord], counters: TlogCounters, *, file: str = "", size_bytes: int = 0,
+    dialect: str | None = None,
 ) -> TlogInfo:
-    """Fold a capture's records into a `TlogInfo` (pure; `counters` must be complete)."""
-    from fleettrack.tlog.reader import GLOBAL_POSITION_FIELDS, POSITION_TYPES, is_zero_fix
+    """Fold a capture's records into a `TlogInfo` (pure; `counters` must be complete).
+    Times are the plausible ones (`check_times`): an implausible stamp is replaced by its
+    neighbours' for the spans, rates and first/last times."""
+    from fleettrack.tlog.reader import (
+        GLOBAL_POSITION_FIELDS,
+        POSITION_TYPES,
+        check_times,
+        is_zero_fix,
+        tlog_verdict,
+    )
 
+    times = check_times(records)
     per_comp: dict[tuple[int, int], _Span] = {}
     comp_types: dict[tuple[int, int], set[str]] = {}
     per_type: dict[str, _Span] = {}
@@ -105,12 +127,7 @@ def summarize(
     per_pos: dict[tuple[str, int, int], _Span] = {}
     zero: dict[tuple[str, int, int], int] = {}
     bad: dict[str, int] = {}
-    start_us: int | None = None
-    end_us: int | None = None
-    for rec in records:
-        t = rec.t_us
-        start_us = t if start_us is None else min(start_us, t)
-        end_us = t if end_us is None else max(end_us, t)
+    for rec, t in zip(records, times.plausible_t_us, strict=True):
         if not rec.ok:
             key = f"{rec.msgid} from {rec.sysid}/{rec.compid} ({rec.error})"
             bad[key] = bad.get(key, 0) + 1
@@ -127,7 +144,8 @@ def summarize(
             per_pos.setdefault(pkey, _Span()).add(t)
             if is_zero_fix(rec.msg):
                 zero[pkey] = zero.get(pkey, 0) + 1
-    duration_s = 0.0 if start_us is None or end_us is None else (end_us - start_us) / 1e6
+    start_us, end_us = times.start_us, times.end_us
+    duration_s = times.duration_s
     components = [
         ComponentInfo(
             sysid=s, compid=c, records=span.count, first_s=span.first_us / 1e6,
@@ -152,7 +170,9 @@ def summarize(
     ]
     return TlogInfo(
         file=file, size_bytes=size_bytes, start_us=start_us, end_us=end_us,
-        duration_s=duration_s, counters=counters.as_dict(), components=components,
+        duration_s=duration_s, counters=counters.as_dict(), time=times.as_dict(),
+        not_a_tlog=tlog_verdict(counters, size_bytes, dialect=dialect) if file else None,
+        components=components,
         message_types=message_types, position_streams=position_streams,
         bad_by_msgid=dict(sorted(bad.items(), key=lambda kv: -kv[1])),
     )
@@ -171,7 +191,10 @@ def render(info: TlogInfo, console: Any) -> None:
     def when(t_us: int | None) -> str:
         if t_us is None:
             return "-"
-        return datetime.fromtimestamp(t_us / 1e6, UTC).isoformat(timespec="milliseconds")
+        try:
+            return datetime.fromtimestamp(t_us / 1e6, UTC).isoformat(timespec="milliseconds")
+        except (ValueError, OverflowError, OSError):  # not a date: say the number
+            return f"{t_us:,} us"
 
     c = info.counters
     overview = Table(title=f"tlog {info.file}", show_header=False)
@@ -179,7 +202,27 @@ def render(info: TlogInfo, console: Any) -> None:
     overview.add_column("value")
     overview.add_row("size", f"{info.size_bytes:,} bytes")
     overview.add_row("start / end (UTC)", f"{when(info.start_us)} / {when(info.end_us)}")
-    overview.add_row("duration", f"{info.duration_s:.1f} s")
+    tm = info.time
+    spans = len(tm.get("spans", ())) if tm else 0
+    overview.add_row("duration", f"{info.duration_s:.1f} s"
+                     + (f" (in {spans} spans, split at jumps)" if spans > 1 else ""))
+    if tm:
+        style = "yellow" if tm["implausible"] else None
+        overview.add_row("implausible timestamps",
+                         f"{tm['implausible']:,} (> {tm['max_skew_s']:g} s from their "
+                         "neighbours; left out of durations and rates)"
+                         + (f": records {', '.join(map(str, tm['implausible_records'][:8]))}"
+                            + (" ..." if tm["implausible"] > 8 else "")
+                            if tm["implausible"] else ""), style=style)
+        jumps = ", ".join(f"{j['step_s']:+.3f} s at record {j['record']}"
+                          for j in tm["jumps"][:4]) + (" ..." if len(tm["jumps"]) > 4 else "")
+        overview.add_row("time jumps", f"{tm['jumps_forward']:,} forward, "
+                         f"{tm['jumps_back']:,} back" + (f": {jumps}" if jumps else ""),
+                         style="yellow" if tm["jumps"] else None)
+        overview.add_row("steps back", f"{tm['steps_back']:,} ({tm['steps_back_s']:.3f} s "
+                         "in all)")
+        overview.add_row("message time fields", f"{tm['field_checked']:,} checked, "
+                         f"{tm['field_disagreements']:,} disagree with their record's stamp")
     overview.add_row("records", f"{c['records']:,} (MAVLink 2: {c['mavlink2']:,}, "
                                  f"MAVLink 1: {c['mavlink1']:,}, signed: {c['signed']:,})")
     overview.add_row("decoded", f"{c['decoded']:,}")
@@ -233,36 +276,84 @@ def render(info: TlogInfo, console: Any) -> None:
         console.print(bad)
 
 
+def add_dialect_argument(parser: argparse.ArgumentParser) -> None:
+    """The one `--dialect` option of the tools that read captures."""
+    from fleettrack.tlog.reader import DEFAULT_DIALECT
+
+    parser.add_argument("--dialect", default=None, metavar="MODULE",
+                        help="pymavlink dialect module to decode with (default "
+                             f"{DEFAULT_DIALECT}; a fleettrack run: "
+                             "fleettrack.mavlink.generated.fleettrack)")
+
+
+def dialect_of(args: argparse.Namespace) -> ModuleType:
+    """The dialect module `--dialect` names; ValueError (one line, what to pass) if unusable."""
+    from fleettrack.tlog.reader import load_dialect
+
+    try:
+        return load_dialect(args.dialect)
+    except (ImportError, TypeError) as exc:
+        raise ValueError(f"--dialect {args.dialect!r} is not usable ({exc}); pass a pymavlink "
+                         "dialect module, e.g. pymavlink.dialects.v20.common") from None
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="tlog_command", metavar="ACTION", required=True)
     info = sub.add_parser("info", help="summarize a capture: sources, types, rates, positions",
                           description="Summarize a .tlog capture.")
     info.add_argument("file", metavar="FILE", type=Path, help="the .tlog capture")
     info.add_argument("--json", action="store_true", help="print machine-readable JSON instead")
-    info.add_argument("--dialect", default=None,
-                      help="pymavlink dialect module to decode with "
-                           "(default pymavlink.dialects.v20.ardupilotmega)")
+    add_dialect_argument(info)
+    split = sub.add_parser("split", help="write each fleettrack run of a tlog to its own file",
+                           description="Split a tlog holding several fleettrack runs "
+                           "(concatenated captures) into one file per run.")
+    split.add_argument("file", metavar="FILE", type=Path, help="the .tlog capture")
+    split.add_argument("--out", type=Path, default=None, metavar="DIR",
+                       help="where the parts go (default: beside FILE)")
 
 
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from fleettrack.tlog.reader import TlogCounters, iter_tlog
+    from fleettrack.tlog.reader import read_tlog
 
     err = Console(stderr=True)
     path: Path = args.file
     if not path.is_file():
-        err.print(f"[red]error:[/] {path} is not a file; pass the path of a .tlog capture")
+        err.print(f"[red]error:[/] {path} is not a file; pass the path of a .tlog capture",
+                  highlight=False)
         return 2
+    if args.tlog_command == "split":
+        return _split(path, args.out or path.parent, err)
     try:
-        counters = TlogCounters()
-        records = iter_tlog(path, dialect=args.dialect, counters=counters)
-        info = summarize(records, counters, file=str(path), size_bytes=path.stat().st_size)
-    except (ImportError, TypeError) as exc:
-        err.print(f"[red]error:[/] cannot use dialect {args.dialect!r}: {exc}")
+        dialect = dialect_of(args)
+    except ValueError as exc:
+        err.print(f"[red]error:[/] {exc}", highlight=False)
         return 2
+    capture = read_tlog(path, dialect=dialect)
+    info = summarize(capture.records, capture.counters, file=str(path),
+                     size_bytes=path.stat().st_size, dialect=dialect.__name__)
     if args.json:
         sys.stdout.write(json.dumps(info.as_dict(), indent=2) + "\n")
     else:
         render(info, Console())
+    if info.not_a_tlog is not None:
+        err.print(f"[red]error:[/] {path}: {info.not_a_tlog}", highlight=False)
+        return 2
+    return 0
+
+
+def _split(path: Path, out: Path, err: Any) -> int:
+    from fleettrack.tlog.reader import split_runs
+
+    try:
+        files = split_runs(path, out)
+    except OSError as exc:
+        err.print(f"[red]error:[/] cannot write the parts to {out}: {exc.strerror}",
+                  highlight=False)
+        return 2
+    for f in files:
+        err.print(f"wrote {f}", highlight=False)
+    if len(files) < 2:
+        err.print(f"{path} holds one run (or no run header): nothing to split", highlight=False)
     return 0

@@ -28,10 +28,64 @@ from fleettrack.mavlink.generated import fleettrack as dialect
 
 HEADER_V2 = struct.Struct("<BBBBBBBHB")
 HEADER_LEN_V2 = 10
+HEADER_LEN_V1 = 6
 MAGIC_V2 = 0xFD
+MAGIC_V1 = 0xFE
+HEADER_LEN = {MAGIC_V1: HEADER_LEN_V1, MAGIC_V2: HEADER_LEN_V2}
+"""Header length by magic byte."""
 IFLAG_SIGNED = 0x01
 SIGNATURE_LEN = 13
 CRC_LEN = 2
+MIN_PROBE = 3
+"""Bytes of a packet's start (magic, length, v2 flags) that `packet_length` needs."""
+
+
+def packet_length(buf: Any, at: int) -> int | None:
+    """Length of the MAVLink 1 or 2 packet starting at `buf[at]` (needs `MIN_PROBE` bytes
+    there), or None when those bytes cannot start one (bad magic, or a v2 incompat flag
+    other than signing: MAVLink 2 says drop such a packet)."""
+    magic = buf[at]
+    if magic == MAGIC_V2:
+        flags = buf[at + 2]
+        if flags & ~IFLAG_SIGNED:
+            return None
+        return HEADER_LEN_V2 + buf[at + 1] + CRC_LEN + (SIGNATURE_LEN if flags & IFLAG_SIGNED
+                                                          else 0)
+    if magic == MAGIC_V1:
+        return HEADER_LEN_V1 + buf[at + 1] + CRC_LEN
+    return None
+
+
+def packet_ids(raw: Any) -> tuple[int, int, int, int]:
+    """(seq, system, component, message id) from a whole packet's header, v1 or v2."""
+    if raw[0] == MAGIC_V2:
+        return raw[4], raw[5], raw[6], raw[7] | (raw[8] << 8) | (raw[9] << 16)
+    return raw[2], raw[3], raw[4], raw[5]
+
+
+def is_signed(raw: Any) -> bool:
+    """Whether a whole packet carries a MAVLink 2 signature."""
+    return raw[0] == MAGIC_V2 and bool(raw[2] & IFLAG_SIGNED)
+
+
+def next_magic(buf: Any, start: int, cache: list[int]) -> int | None:
+    """Smallest offset >= `start` holding a MAVLink magic byte, or None: the scanner's step.
+
+    `cache` (two ints, initially [-1, -1]) keeps, per magic, the last hit in this buffer
+    (len(buf) for none), so that a buffer holding only one of the two magics is not
+    searched to its end again at every resync. `buf` is anything with `find`."""
+    best: int | None = None
+    n = len(buf)
+    for i, magic in enumerate((b"\xfd", b"\xfe")):
+        hit = cache[i]
+        if hit < start:
+            hit = buf.find(magic, start)
+            if hit < 0:
+                hit = n
+            cache[i] = hit
+        if hit < n and (best is None or hit < best):
+            best = hit
+    return best
 
 if dialect.mcrf4xx is not None:  # fastcrc, a dependency of pymavlink
     _crc16: Callable[[bytes], int] = dialect.mcrf4xx

@@ -34,28 +34,35 @@ from __future__ import annotations
 
 import importlib
 import logging
+import math
 import mmap
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from types import ModuleType
 from typing import Any
+
+from fleettrack.mavlink.framing import (
+    CRC_LEN,
+    HEADER_LEN,
+    MAGIC_V2,
+    MIN_PROBE,
+    SIGNATURE_LEN,
+    is_signed,
+    next_magic,
+    packet_ids,
+    packet_length,
+)
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_DIALECT = "pymavlink.dialects.v20.ardupilotmega"
 """Dialect used when the caller passes none; the project dialect can be passed instead."""
 
-MAGIC_V1 = 0xFE
-MAGIC_V2 = 0xFD
 TIMESTAMP_LEN = 8
-SIGNATURE_LEN = 13
-IFLAG_SIGNED = 0x01
-_HEADER_LEN = {MAGIC_V1: 6, MAGIC_V2: 10}
-_CRC_LEN = 2
-# timestamp + the 3 bytes (magic, len, incompat_flags) needed to know a packet's length
-_MIN_PROBE = TIMESTAMP_LEN + 3
+# timestamp + the bytes needed to know a packet's length
+_MIN_PROBE = TIMESTAMP_LEN + MIN_PROBE
 
 BAD_CRC = "bad_crc"
 """`TlogRecord.error`: the packet frames but its CRC (with the dialect's CRC_EXTRA) fails."""
@@ -98,23 +105,20 @@ class TlogRecord:
 
     @property
     def sysid(self) -> int:
-        return self.raw[5] if self.raw[0] == MAGIC_V2 else self.raw[3]
+        return packet_ids(self.raw)[1]
 
     @property
     def compid(self) -> int:
-        return self.raw[6] if self.raw[0] == MAGIC_V2 else self.raw[4]
+        return packet_ids(self.raw)[2]
 
     @property
     def seq(self) -> int:
-        return self.raw[4] if self.raw[0] == MAGIC_V2 else self.raw[2]
+        return packet_ids(self.raw)[0]
 
     @property
     def msgid(self) -> int:
         """Message id from the header, available even when the packet did not decode."""
-        raw = self.raw
-        if raw[0] == MAGIC_V2:
-            return raw[7] | (raw[8] << 8) | (raw[9] << 16)
-        return raw[5]
+        return packet_ids(self.raw)[3]
 
     @property
     def msg_type(self) -> str | None:
@@ -143,6 +147,8 @@ class TlogCounters:
     resyncs: int = 0
     truncated_tail: bool = False
     tail_bytes: int = 0
+    decoded_bytes: int = 0  # file bytes (timestamps included) in records that decoded
+    unknown_bytes: int = 0  # ... in well-placed records of ids the dialect does not know
 
     def as_dict(self) -> dict[str, int | bool]:
         return asdict(self)
@@ -210,20 +216,6 @@ def load_dialect(dialect: ModuleType | str | None = None) -> ModuleType:
             "(it has no MAVLink class); pass e.g. pymavlink.dialects.v20.common"
         )
     return module
-
-
-def packet_length(buf: Any, at: int) -> int | None:
-    """Length of the MAVLink packet starting at `buf[at]` (needs 3 bytes there), or None
-    when those bytes cannot start a packet (bad magic, unknown incompat flags)."""
-    magic = buf[at]
-    if magic == MAGIC_V2:
-        flags = buf[at + 2]
-        if flags & ~IFLAG_SIGNED:
-            return None  # a flag we do not understand: MAVLink 2 says drop the packet
-        return 10 + buf[at + 1] + _CRC_LEN + (SIGNATURE_LEN if flags & IFLAG_SIGNED else 0)
-    if magic == MAGIC_V1:
-        return 6 + buf[at + 1] + _CRC_LEN
-    return None
 
 
 # outcomes of probing one offset
@@ -362,23 +354,9 @@ class TlogParser:
 
     @staticmethod
     def _next_candidate(buf: Any, start: int, cache: list[int]) -> int | None:
-        """Smallest offset p >= start whose byte p+8 is a MAVLink magic, or None.
-
-        `cache` holds, per magic, the last hit found in this buffer (len(buf) for none),
-        so that a file holding only one of the two magics is not rescanned to its end at
-        every resync."""
-        at = start + TIMESTAMP_LEN
-        best: int | None = None
-        for i, magic in enumerate((b"\xfd", b"\xfe")):
-            hit = cache[i]
-            if hit < at:
-                hit = buf.find(magic, at)
-                if hit < 0:
-                    hit = len(buf)
-                cache[i] = hit
-            if hit < len(buf) and (best is None or hit < best):
-                best = hit
-        return None if best is None else best - TIMESTAMP_LEN
+        """Smallest offset p >= start whose byte p+8 is a MAVLink magic, or None."""
+        hit = next_magic(buf, start + TIMESTAMP_LEN, cache)
+        return None if hit is None else hit - TIMESTAMP_LEN
 
     def _time_plausible(self, t_us: int) -> bool:
         return self._last_t_us is None or abs(t_us - self._last_t_us) <= self._max_jump_us
@@ -391,7 +369,7 @@ class TlogParser:
         if avail < _MIN_PROBE:
             if not final:
                 return _NEED_MORE, None, pos
-            if avail > TIMESTAMP_LEN and buf[pos + TIMESTAMP_LEN] not in _HEADER_LEN:
+            if avail > TIMESTAMP_LEN and buf[pos + TIMESTAMP_LEN] not in HEADER_LEN:
                 return _REJECT, None, pos
             if avail >= TIMESTAMP_LEN and not self._time_plausible(
                 int.from_bytes(buf[pos : pos + TIMESTAMP_LEN], "big")
@@ -418,7 +396,7 @@ class TlogParser:
                 return _NEED_MORE, None, pos
             if not follows:
                 return _REJECT, None, pos
-        signed = raw[0] == MAGIC_V2 and bool(raw[2] & IFLAG_SIGNED)
+        signed = is_signed(raw)
         return _RECORD, TlogRecord(t_us, raw, msg, error, signed), end
 
     def _record_follows(self, buf: Any, at: int, n: int, t_us: int, final: bool) -> bool | None:
@@ -450,11 +428,11 @@ class TlogParser:
         return msg, None
 
     def _crc_ok(self, raw: bytes, msgid: int) -> bool:
-        signature = SIGNATURE_LEN if raw[0] == MAGIC_V2 and raw[2] & IFLAG_SIGNED else 0
-        body_end = len(raw) - _CRC_LEN - signature
+        signature = SIGNATURE_LEN if is_signed(raw) else 0
+        body_end = len(raw) - CRC_LEN - signature
         crc = self._dialect.x25crc(raw[1:body_end])
         crc.accumulate(bytes([self._dialect.mavlink_map[msgid].crc_extra]))
-        return crc.crc == int.from_bytes(raw[body_end : body_end + _CRC_LEN], "little")
+        return crc.crc == int.from_bytes(raw[body_end : body_end + CRC_LEN], "little")
 
     def _count(self, rec: TlogRecord) -> None:
         c = self.counters
@@ -467,10 +445,12 @@ class TlogParser:
             c.signed += 1
         if rec.error is None:
             c.decoded += 1
-        elif rec.error == BAD_CRC:
-            c.bad_crc += 1
+            c.decoded_bytes += TIMESTAMP_LEN + len(rec.raw)
         elif rec.error == UNKNOWN_MSGID:
             c.unknown_msgid += 1
+            c.unknown_bytes += TIMESTAMP_LEN + len(rec.raw)
+        elif rec.error == BAD_CRC:
+            c.bad_crc += 1
         else:
             c.undecodable += 1
         self._last_t_us = rec.t_us
@@ -521,8 +501,275 @@ def read_tlog(
     return TlogCapture(records=records, counters=counters)
 
 
+
+# -- is it a tlog at all ------------------------------------------------------------
+
+MIN_TLOG_SHARE = 0.5
+"""A file is called a tlog when at least this share of its bytes are records that
+decoded or, for ids the dialect does not know, sit where records would: the 0xFE-filled
+file, random bytes or a text file frame as bad-CRC records or garbage, and fall short."""
+
+
+def tlog_verdict(counters: TlogCounters, size_bytes: int, *, dialect: str | None = None
+                 ) -> str | None:
+    """None when a read looks like a tlog (or the file is empty), else one line saying why not,
+    with the figure the heuristic judged (`MIN_TLOG_SHARE`)."""
+    if size_bytes <= 0:
+        return None
+    good = counters.decoded_bytes + counters.unknown_bytes
+    share = good / size_bytes
+    if share >= MIN_TLOG_SHARE and counters.decoded > 0:
+        return None
+    text = (f"not a tlog: only {100 * share:.1f} % of its {size_bytes:,} bytes are MAVLink "
+            f"records that check (a tlog has >= {100 * MIN_TLOG_SHARE:.0f} %); "
+            f"{counters.records:,} framed records, {counters.decoded:,} decoded, "
+            f"{counters.bad_crc:,} with a bad CRC, {counters.skipped_bytes:,} bytes of garbage")
+    if counters.unknown_msgid > counters.decoded:
+        text += (f"; most frames have ids dialect {dialect or DEFAULT_DIALECT} does not know: "
+                 "try --dialect")
+    return text
+
+
+# -- are its timestamps plausible ---------------------------------------------------
+
+DEFAULT_MAX_SKEW_S = 5.0
+"""A record whose timestamp is further than this from its neighbours' (the median of the
+`TIME_WINDOW` records around it) is implausible: a flipped bit in the 8-byte timestamp,
+which no CRC covers. The same bound splits a capture into spans at jumps."""
+
+TIME_WINDOW = 9
+"""Records in the neighbourhood median (odd): up to 4 neighbouring bad stamps are found."""
+
+_BOOT_FIELD = "time_boot_ms"
+_UNIX_FIELD = "time_unix_usec"
+_UNIX_2001_US = 978_307_200_000_000
+
+
+@dataclass(frozen=True, slots=True)
+class TimeJump:
+    """A step between consecutive (plausible) record times larger than the skew bound."""
+
+    index: int  # the record after the step, in file order
+    step_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class TimeCheck:
+    """What the record timestamps of a capture say, and what to believe.
+
+    `implausible` lists the records whose stamp disagrees with its neighbours';
+    `plausible_t_us` is every record's time with those replaced by the neighbours'
+    median. `steps_back` counts every backward step between consecutive plausible times
+    (interleaved sources do that), `jumps_forward`/`jumps_back` the steps beyond the skew
+    bound, which split the capture into `spans_us`; `duration_s` is the spans' total.
+    `field_checked` records carry a time of their own (time_boot_ms per source, or
+    time_unix_usec); `field_disagreements` of them disagree with their stamp by more than
+    the bound."""
+
+    max_skew_s: float
+    records: int
+    implausible: tuple[int, ...]
+    plausible_t_us: tuple[int, ...]
+    steps_back: int
+    steps_back_s: float
+    jumps_forward: tuple[TimeJump, ...]
+    jumps_back: tuple[TimeJump, ...]
+    spans_us: tuple[tuple[int, int], ...]
+    duration_s: float
+    field_checked: int
+    field_disagreements: int
+
+    @property
+    def start_us(self) -> int | None:
+        return min((a for a, _ in self.spans_us), default=None)
+
+    @property
+    def end_us(self) -> int | None:
+        return max((b for _, b in self.spans_us), default=None)
+
+    def as_dict(self, *, limit: int = 50) -> dict[str, Any]:
+        """JSON-ready figures (record lists cut to `limit` entries; counts stay whole)."""
+        return {
+            "max_skew_s": self.max_skew_s,
+            "implausible": len(self.implausible),
+            "implausible_records": list(self.implausible[:limit]),
+            "steps_back": self.steps_back,
+            "steps_back_s": round(self.steps_back_s, 6),
+            "jumps_forward": len(self.jumps_forward),
+            "jumps_back": len(self.jumps_back),
+            "jumps": [{"record": j.index, "step_s": j.step_s}
+                      for j in sorted(self.jumps_forward + self.jumps_back,
+                                      key=lambda j: j.index)[:limit]],
+            "spans": [{"start_us": a, "end_us": b, "duration_s": (b - a) / 1e6}
+                      for a, b in self.spans_us[:limit]],
+            "duration_s": self.duration_s,
+            "field_checked": self.field_checked,
+            "field_disagreements": self.field_disagreements,
+        }
+
+
+def check_times(records: Sequence[TlogRecord], *, max_skew_s: float = DEFAULT_MAX_SKEW_S
+                ) -> TimeCheck:
+    """Check every record's timestamp against its neighbours' and against the time fields
+    inside its message; pure (see `TimeCheck`)."""
+    import numpy as np
+
+    if not max_skew_s > 0 or not math.isfinite(max_skew_s):
+        raise ValueError(f"max_skew_s must be a positive number, got {max_skew_s!r}")
+    n = len(records)
+    skew_us = max_skew_s * 1e6
+    t_int = [r.t_us for r in records]
+    t = np.array(t_int, dtype=np.float64)
+    bad = np.zeros(n, dtype=bool)
+    ref = t
+    if n >= 3:
+        half = TIME_WINDOW // 2
+        padded = np.concatenate([np.full(half, np.nan), t, np.full(half, np.nan)])
+        windows = np.lib.stride_tricks.sliding_window_view(padded, TIME_WINDOW)
+        ref = np.nanmedian(windows, axis=1)
+        bad = np.abs(t - ref) > skew_us
+    plausible = list(t_int)
+    for i in np.flatnonzero(bad):
+        plausible[i] = int(ref[i])
+    # time fields inside the messages: the source's boot clock, or a Unix time
+    checked = disagree = 0
+    last_boot: dict[tuple[int, int], tuple[int, int]] = {}
+    unix_like = n > 0 and float(np.median(np.array(plausible, dtype=np.float64))) > _UNIX_2001_US
+    for i, rec in enumerate(records):
+        msg = rec.msg
+        if msg is None:
+            continue
+        unix = getattr(msg, _UNIX_FIELD, None)
+        if unix_like and isinstance(unix, int) and unix > _UNIX_2001_US:
+            checked += 1
+            if abs(rec.t_us - unix) > skew_us:
+                disagree += 1
+            continue
+        boot = getattr(msg, _BOOT_FIELD, None)
+        if not isinstance(boot, int):
+            continue
+        key = (rec.sysid, rec.compid)
+        prev = last_boot.get(key)
+        last_boot[key] = (plausible[i], boot)
+        if prev is None or boot < prev[1]:
+            continue  # first of its source, or the autopilot rebooted
+        checked += 1
+        expected = prev[0] + (boot - prev[1]) * 1000
+        if abs(rec.t_us - expected) > skew_us:
+            disagree += 1
+    steps_back = 0
+    back_s = 0.0
+    fwd: list[TimeJump] = []
+    back: list[TimeJump] = []
+    spans: list[tuple[int, int]] = []
+    lo = hi = plausible[0] if n else 0
+    for i in range(1, n):
+        step = plausible[i] - plausible[i - 1]
+        if step < 0:
+            steps_back += 1
+            back_s -= step / 1e6
+        if abs(step) > skew_us:
+            (fwd if step > 0 else back).append(TimeJump(i, step / 1e6))
+            spans.append((lo, hi))
+            lo = hi = plausible[i]
+        else:
+            lo = min(lo, plausible[i])
+            hi = max(hi, plausible[i])
+    if n:
+        spans.append((lo, hi))
+    return TimeCheck(
+        max_skew_s=max_skew_s, records=n, implausible=tuple(int(i) for i in np.flatnonzero(bad)),
+        plausible_t_us=tuple(plausible), steps_back=steps_back, steps_back_s=back_s,
+        jumps_forward=tuple(fwd), jumps_back=tuple(back), spans_us=tuple(spans),
+        duration_s=sum(b - a for a, b in spans) / 1e6, field_checked=checked,
+        field_disagreements=disagree,
+    )
+
+
+# -- one run or several -------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class RunPart:
+    """One fleettrack run inside a tlog: its records [first, end) in file order."""
+
+    first: int
+    end: int
+    start_us: int
+
+
+class MultiRunError(ValueError):
+    """A tlog holds several runs (concatenated captures); the message says how to split it."""
+
+
+def run_parts(records: Sequence[TlogRecord]) -> list[RunPart]:
+    """The fleettrack runs in a capture: a new run starts at each first chunk of a run
+    header (the simulator's STATUSTEXT, `ids.RUN_INFO_STATUSTEXT_ID`, chunk 0). Records
+    before the first header belong to the first part. Empty for a capture with no header."""
+    from fleettrack.mavlink import ids
+
+    starts = []
+    for i, rec in enumerate(records):
+        m = rec.msg
+        if (m is not None and rec.sysid == ids.GROUND_SYSTEM and rec.msg_type == "STATUSTEXT"
+                and getattr(m, "id", None) == ids.RUN_INFO_STATUSTEXT_ID
+                and getattr(m, "chunk_seq", None) == 0):
+            starts.append(i)
+    if not starts:
+        return []
+    starts[0] = 0
+    ends = [*starts[1:], len(records)]
+    return [RunPart(a, b, records[a].t_us) for a, b in zip(starts, ends, strict=True)]
+
+
+RUN_DIALECT = "fleettrack.mavlink.generated.fleettrack"
+
+
+def check_one_run(path: str | os.PathLike[str], *, command: str = "this command") -> None:
+    """Raise ValueError (one line) when `path` is not a tlog, or `MultiRunError` when it holds
+    several fleettrack runs, naming the way out (`fleettrack tlog split`)."""
+    p = Path(path)
+    capture = read_tlog(p, dialect=RUN_DIALECT)
+    verdict = tlog_verdict(capture.counters, p.stat().st_size, dialect=RUN_DIALECT)
+    if verdict is not None:
+        raise ValueError(f"{p}: {verdict}")
+    parts = run_parts(capture.records)
+    if len(parts) > 1:
+        raise MultiRunError(
+            f"{p} holds {len(parts)} runs (concatenated; run headers at records "
+            f"{', '.join(str(x.first) for x in parts[:6])}{' ...' if len(parts) > 6 else ''}): "
+            f"{command} reads one run; split it with `fleettrack tlog split {p}`")
+
+
+def split_runs(path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -> list[Path]:
+    """Write each run of a multi-run tlog to `out_dir`/<stem>-<k>.tlog, byte for byte (the
+    records as stored; garbage between records is dropped). Returns the files written."""
+    p = Path(path)
+    capture = read_tlog(p, dialect=RUN_DIALECT)
+    parts = run_parts(capture.records) or [RunPart(0, len(capture.records), 0)]
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for k, part in enumerate(parts, start=1):
+        target = out / f"{p.stem}-{k}.tlog"
+        with target.open("wb") as fh:
+            for rec in capture.records[part.first:part.end]:
+                fh.write(rec.t_us.to_bytes(TIMESTAMP_LEN, "big") + rec.raw)
+        written.append(target)
+    return written
+
 __all__ = [
     "BAD_CRC",
+    "DEFAULT_MAX_SKEW_S",
+    "MultiRunError",
+    "RunPart",
+    "TimeCheck",
+    "TimeJump",
+    "check_one_run",
+    "check_times",
+    "run_parts",
+    "split_runs",
+    "tlog_verdict",
     "DEFAULT_DIALECT",
     "GLOBAL_POSITION_FIELDS",
     "LOCAL_POSITION_TYPES",

@@ -20,7 +20,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from fleettrack.tlog.reader import TIMESTAMP_LEN, packet_length
+from fleettrack.mavlink.framing import packet_length
+from fleettrack.tlog.reader import TIMESTAMP_LEN
 
 logger = logging.getLogger(__name__)
 
