@@ -6,11 +6,12 @@ import logging
 import sys
 
 from companion.config import config_from_args
-from fleettrack.runtime import apply_realtime, load_signing_key, run_async
+from fleettrack.runtime import apply_realtime, die_with_parent, load_signing_key, run_async
 from fleettrack.scenario import ScenarioError, load_scenario
 
 
 def main(argv: list[str] | None = None) -> int:
+    die_with_parent()
     cfg = config_from_args(argv)
     logging.basicConfig(level=logging.INFO,
                         format=f"%(asctime)s uav{cfg.uav} %(levelname)s %(message)s")

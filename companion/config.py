@@ -71,7 +71,11 @@ def config_from_args(argv: list[str] | None = None) -> CompanionConfig:
     a = parser.parse_args(argv)
     if not 1 <= a.id <= ids.MAX_UAV:
         parser.error(f"--id must be 1..{ids.MAX_UAV}, got {a.id}")
+    from fleettrack.launcher import check_positive, check_sysid
+
     try:
+        check_positive("--mqtt-rate", a.mqtt_rate, allow_none=False)
+        check_sysid("--target-sysid", a.target_sysid)
         ports = PortPlan(a.base_port)
         autopilot = parse_udp(a.autopilot, "--autopilot") if a.autopilot else None
     except ValueError as exc:

@@ -4,11 +4,21 @@ Used by `fleettrack up` and by the integration tests: N companion processes
 first (they wait for the simulator), then the ground/target simulator. The
 simulator's ground-station output goes to the launcher, which reads the run's
 progress from it and passes every datagram on to the user's ground station.
+
+Before anything starts, `check_spec` checks every input the processes would read
+(numbers finite and positive, ports, the signing key, the broker URL, the target
+capture and its position stream) and says what to fix in one line; the capture's
+warnings come back to the caller to show. Every child is told the launcher's pid
+(`PARENT_PID_ENV`): it asks the kernel for SIGTERM when the launcher dies
+(`fleettrack.runtime.die_with_parent`), so a launcher killed with -9 leaves no fleet
+flying.
 """
 
 from __future__ import annotations
 
 import contextlib
+import logging
+import math
 import os
 import signal
 import socket
@@ -22,6 +32,103 @@ from pathlib import Path
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.ports import PortPlan
+from fleettrack.runtime import PARENT_PID_ENV
+
+
+def check_positive(what: str, value: float | None, *, allow_none: bool = True,
+                   allow_zero: bool = False) -> None:
+    """ValueError (one line, what to pass) unless `value` is a finite positive number
+    (or None where allowed, or 0 where allowed)."""
+    if value is None:
+        if allow_none:
+            return
+        raise ValueError(f"{what} is required")
+    ok = isinstance(value, int | float) and math.isfinite(value) and (
+        value >= 0 if allow_zero else value > 0)
+    if not ok:
+        need = "a finite number >= 0" if allow_zero else "a finite number > 0"
+        raise ValueError(f"{what} must be {need}, got {value!r}")
+
+
+def check_sysid(what: str, value: int | None) -> None:
+    if value is not None and not 1 <= value <= 255:
+        raise ValueError(f"{what} must be a MAVLink system id 1..255, got {value}")
+
+
+def check_target_capture(path: str, scenario: object, sysid: int | None, *,
+                         what: str = "--target-from") -> list[str]:
+    """Check that a capture can fly as the target: a readable tlog with a position stream for
+    `sysid` (else the busiest one), the path fitted as the simulator would. Returns the
+    warnings that fit gives (zero fixes skipped, a capture shorter than the run ...);
+    ValueError, one line, when it cannot be used."""
+    from pathlib import Path as _Path
+
+    from fleettrack.targets import truth_from_tlog
+    from fleettrack.tlog.reader import read_tlog, tlog_verdict
+
+    p = _Path(path)
+    if not p.is_file():
+        raise ValueError(f"{what} {path}: no such file; pass a .tlog capture")
+    try:
+        with p.open("rb") as fh:
+            fh.read(1)
+    except OSError as exc:
+        raise ValueError(f"{what} {path}: cannot read: {exc.strerror}") from None
+    verdict = tlog_verdict(read_tlog(p).counters, p.stat().st_size)
+    if verdict is not None:
+        raise ValueError(f"{what} {path}: {verdict}")
+    warnings: list[str] = []
+
+    class _Collect(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            warnings.append(record.getMessage())
+
+    handler = _Collect(logging.WARNING)
+    log = logging.getLogger("fleettrack.targets")
+    log.addHandler(handler)
+    try:
+        truth_from_tlog(p, scenario, sysid)  # type: ignore[arg-type]
+    finally:
+        log.removeHandler(handler)
+    return warnings
+
+
+def check_spec(spec: FleetSpec, scenario: object) -> list[str]:
+    """Every input of a fleet, checked before any process starts: ValueError with a one-line
+    message saying what to fix, else the warnings to show (the target capture's)."""
+    from fleettrack.runtime import load_signing_key
+
+    check_positive("--speed", spec.speed, allow_none=False)
+    check_positive("--duration", spec.duration_s)
+    if spec.run < 0:
+        raise ValueError(f"--run must be >= 0, got {spec.run}")
+    PortPlan(spec.base_port)
+    check_sysid("--target-sysid", spec.target_sysid)
+    if spec.mqtt_url:
+        from fleettrack.telemetry.mqtt import parse_broker_url
+
+        parse_broker_url(spec.mqtt_url)
+    if not spec.fleet_name or any(c in spec.fleet_name for c in "/+#"):
+        raise ValueError(f"--fleet must be a non-empty name without '/', '+' or '#', "
+                         f"got {spec.fleet_name!r}")
+    if spec.signing_key is not None:
+        load_signing_key(str(spec.signing_key))
+    if spec.out_dir.exists() and not spec.out_dir.is_dir():
+        raise ValueError(f"--out {spec.out_dir} is a file; pass a directory for the run")
+    warnings: list[str] = []
+    target = getattr(scenario, "target", None)
+    target_from = spec.target_from or getattr(target, "from_tlog", None)
+    if target_from:
+        sysid = spec.target_sysid or getattr(target, "tlog_sysid", None)
+        if spec.duration_s is not None:
+            from dataclasses import replace
+
+            scenario = replace(scenario, duration_s=spec.duration_s,  # type: ignore[type-var]
+                               score_from_s=min(scenario.score_from_s,  # type: ignore[attr-defined]
+                                                spec.duration_s))
+        what = "--target-from" if spec.target_from else "the scenario's target.from_tlog"
+        warnings += check_target_capture(str(target_from), scenario, sysid, what=what)
+    return warnings
 
 
 @dataclass(frozen=True)
@@ -130,6 +237,7 @@ class Fleet:
         log = open(self.spec.out_dir / log_name, "wb")  # noqa: SIM115 - closed in stop()
         self._logs.append(log)
         env = dict(os.environ)
+        env[PARENT_PID_ENV] = str(os.getpid())  # the child dies with us (die_with_parent)
         root = str(Path(__file__).resolve().parents[1])
         env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
         return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env,
@@ -174,11 +282,15 @@ class Fleet:
                     self.sim_time_s = max(self.sim_time_s, m.time_boot_ms / 1000.0)
 
     def wait(self, on_progress: Callable[[float], None] | None = None,
-             timeout_s: float | None = None) -> int:
-        """Wait for the simulator to finish its run; returns its exit code."""
+             timeout_s: float | None = None,
+             should_stop: Callable[[], bool] = lambda: False) -> int:
+        """Wait for the simulator to finish its run; returns its exit code (None's stand-in,
+        -1, when `should_stop` said to stop first)."""
         assert self.sim is not None
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while self.sim.poll() is None:
+            if should_stop():
+                return -1
             self.poll_tap()
             if on_progress is not None:
                 on_progress(self.sim_time_s)
@@ -193,22 +305,25 @@ class Fleet:
         p.send_signal(sig)
         p.wait(timeout=5)
 
-    def stop(self, grace_s: float = 3.0) -> dict[str, int | None]:
-        """SIGTERM everything still running, SIGKILL what outlives the grace period."""
+    def stop(self, grace_s: float = 3.0,
+             abort: Callable[[], bool] = lambda: False) -> dict[str, int | None]:
+        """SIGTERM everything still running, SIGKILL what outlives the grace period (or
+        everything left, at once, when `abort()` becomes true meanwhile)."""
         procs = {f"uav{i}": p for i, p in self.companions.items()}
         if self.sim is not None:
             procs["sim"] = self.sim
         for p in procs.values():
             if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
+                with contextlib.suppress(ProcessLookupError):
+                    p.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + grace_s
         codes: dict[str, int | None] = {}
         for name, p in procs.items():
-            try:
-                codes[name] = p.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
+            while p.poll() is None and time.monotonic() < deadline and not abort():
+                time.sleep(0.01)
+            if p.poll() is None:
                 p.kill()
-                codes[name] = p.wait()
+            codes[name] = p.wait()
         for log in self._logs:
             log.close()
         if self.tap is not None:

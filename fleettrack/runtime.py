@@ -62,6 +62,44 @@ def load_signing_key(path: str | None) -> bytes | None:
 
 log = logging.getLogger(__name__)
 
+PARENT_PID_ENV = "FLEETTRACK_PARENT_PID"
+"""Set by the launcher in each child's environment: the pid the child must not outlive."""
+
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(sig: int = signal.SIGTERM) -> None:
+    """Ask for `sig` when the launcher that started this process dies (even by kill -9).
+
+    Linux's PR_SET_PDEATHSIG (via ctypes prctl); where there is none, a daemon thread
+    checks twice a second whether the launcher is still the parent. Then, closing the
+    race where the launcher died before the request, the parent is checked once now.
+    Nothing happens without `PARENT_PID_ENV` (a process started by hand)."""
+    expected = os.environ.get(PARENT_PID_ENV)
+    if not expected or not expected.isdigit():
+        return
+    launcher = int(expected)
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(_PR_SET_PDEATHSIG, int(sig), 0, 0, 0) != 0:
+            raise OSError(ctypes.get_errno(), "prctl")
+    except (OSError, AttributeError):
+        import threading
+
+        def watch() -> None:
+            import time
+
+            while os.getppid() == launcher:
+                time.sleep(0.5)
+            os.kill(os.getpid(), sig)
+
+        threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+    if os.getppid() != launcher:
+        os.kill(os.getpid(), sig)
+
+
 REALTIME_PRIORITY = 10
 """SCHED_FIFO priority `fleettrack up --realtime auto` asks for: above every normal
 process, below the kernel's interrupt threads (50)."""

@@ -5,12 +5,13 @@ from __future__ import annotations
 import logging
 import sys
 
-from fleettrack.runtime import apply_realtime, load_signing_key, run_async
+from fleettrack.runtime import apply_realtime, die_with_parent, load_signing_key, run_async
 from fleettrack.scenario import ScenarioError, load_scenario
 from sim.config import config_from_args
 
 
 def main(argv: list[str] | None = None) -> int:
+    die_with_parent()
     cfg = config_from_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s sim %(levelname)s %(message)s")
     try:
@@ -32,8 +33,12 @@ def main(argv: list[str] | None = None) -> int:
     if target_from:
         from fleettrack.targets import truth_from_tlog
 
-        truth = truth_from_tlog(target_from, scenario, cfg.target_sysid or
-                                scenario.target.tlog_sysid)
+        try:
+            truth = truth_from_tlog(target_from, scenario, cfg.target_sysid or
+                                    scenario.target.tlog_sysid)
+        except ValueError as exc:  # no usable position stream: the message names the file
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     seed = cfg.seed if cfg.seed is not None else scenario.seed
     world = generate(scenario, 1, seed, first_run=cfg.run, truth=truth)
     try:

@@ -84,11 +84,16 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from_args(argv: list[str] | None = None) -> SimConfig:
     parser = build_parser()
     a = parser.parse_args(argv)
-    if not a.speed > 0:
-        parser.error(f"--speed must be > 0, got {a.speed}")
-    if a.duration is not None and not a.duration > 0:
-        parser.error(f"--duration must be > 0, got {a.duration}")
+    from fleettrack.launcher import check_positive, check_sysid
+
     try:
+        check_positive("--speed", a.speed, allow_none=False)
+        check_positive("--duration", a.duration)
+        check_positive("--wait-followers", a.wait_followers, allow_none=False, allow_zero=True)
+        check_positive("--lockstep-timeout", a.lockstep_timeout, allow_none=False)
+        check_sysid("--target-sysid", a.target_sysid)
+        if a.run < 0:
+            raise ValueError(f"--run must be >= 0, got {a.run}")
         ports = PortPlan(a.base_port)
         gcs = None if a.gcs.lower() == "none" else parse_udp(a.gcs, "--gcs")
     except ValueError as exc:

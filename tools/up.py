@@ -1,11 +1,25 @@
-"""`fleettrack up`: the nine-process fleet on loopback, with progress and a score at the end."""
+"""`fleettrack up`: the nine-process fleet on loopback, with progress and a score at the end.
+
+Every input is checked before any process starts (`launcher.check_spec`): a bad
+number, port, key, broker URL or target capture is a one-line error, exit 2, and
+the capture's warnings are shown here, not only in sim.log. SIGTERM, SIGINT and
+SIGHUP stop the fleet cleanly: every process is asked to stop (the simulator
+closes its tlog and writes its stats, companions theirs), the score of what was
+flown is printed, and the exit code is 128 + the signal's number. A second signal
+while stopping kills what is left at once.
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
+import signal
 import time
 from pathlib import Path
+from types import FrameType
+from typing import Any
 
 from fleettrack.runtime import REALTIME_PRIORITY, parse_priority, realtime_permitted
 
@@ -61,32 +75,81 @@ def realtime_priority(value: str) -> int:
         raise ValueError(f"--realtime: {exc} (or 'auto', 'off')") from None
 
 
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+
+
+class _Stop:
+    """The stop signals, caught: the first asks the fleet to stop, a second one while
+    stopping makes `Fleet.stop` kill at once (no grace)."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self.again = False
+        self._saved: dict[int, Any] = {}
+
+    def __call__(self) -> bool:
+        return self.signum is not None
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        if self.signum is not None:
+            self.again = True
+        else:
+            self.signum = signum
+
+    def install(self) -> None:
+        for sig in STOP_SIGNALS:
+            with contextlib.suppress(ValueError):  # not the main thread: cannot catch
+                self._saved[sig] = signal.signal(sig, self._handle)
+
+    def restore(self) -> None:
+        for sig, handler in self._saved.items():
+            signal.signal(sig, handler)
+        self._saved.clear()
+
+
 def run(args: argparse.Namespace) -> int:
-    from fleettrack.evaluation.runlog import RunLogError, load_run, score_run
-    from fleettrack.launcher import Fleet, FleetSpec, free_base_port
+    from fleettrack.launcher import Fleet, FleetSpec, check_positive, check_spec, free_base_port
     from fleettrack.ports import parse_udp
+    from fleettrack.runtime import PARENT_PID_ENV
     from fleettrack.scenario import ScenarioError, load_scenario
     from tools import console
 
+    started = time.monotonic()
     try:
         scenario = load_scenario(args.scenario)
         gcs = None if args.gcs.lower() == "none" else parse_udp(args.gcs, "--gcs")
-    except (ScenarioError, ValueError) as exc:
-        console.error(str(exc))
-        return 2
-    if not args.speed > 0:
-        console.error(f"--speed must be > 0, got {args.speed}")
-        return 2
-    try:
+        check_positive("--speed", args.speed, allow_none=False)
+        check_positive("--duration", args.duration)
         realtime = realtime_priority(args.realtime)
-    except ValueError as exc:
+    except (ScenarioError, ValueError) as exc:
         console.error(str(exc))
         return 2
     out = Path(args.out or f"runs/{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}")
     duration = args.duration if args.duration is not None else scenario.duration_s
-    broker = None
     mqtt_url = args.mqtt
-    if mqtt_url is None:
+    embedded = mqtt_url is None
+    if mqtt_url is not None and mqtt_url.lower() == "none":
+        mqtt_url = None
+    spec = FleetSpec(
+        scenario=Path(args.scenario), n=scenario.n_uavs, out_dir=out, speed=args.speed,
+        duration_s=args.duration, seed=args.seed, run=args.run,
+        base_port=args.base_port or 15000, gcs=gcs,
+        mqtt_url=mqtt_url, fleet_name=args.fleet,
+        signing_key=Path(args.signing_key) if args.signing_key else None,
+        lockstep=not args.no_lockstep, target_from=args.target_from,
+        target_sysid=args.target_sysid, realtime=realtime,
+    )
+    try:
+        warnings = check_spec(spec, scenario)
+    except ValueError as exc:
+        console.error(str(exc))
+        return 2
+    for text in warnings:
+        console.warn(text)
+    checked_s = time.monotonic() - started
+    os.environ[PARENT_PID_ENV] = str(os.getpid())  # the broker, too, dies with us
+    broker = None
+    if embedded:
         try:
             from fleettrack.telemetry.broker import start_embedded_broker
 
@@ -95,48 +158,63 @@ def run(args: argparse.Namespace) -> int:
         except Exception as exc:  # noqa: BLE001 - MQTT is the ground's view, never required
             console.warn(f"no embedded MQTT broker ({exc}); running without MQTT")
             mqtt_url = None
-    elif mqtt_url.lower() == "none":
-        mqtt_url = None
-    spec = FleetSpec(
-        scenario=Path(args.scenario), n=scenario.n_uavs, out_dir=out, speed=args.speed,
-        duration_s=args.duration, seed=args.seed, run=args.run,
-        base_port=args.base_port or free_base_port(scenario.n_uavs), gcs=gcs,
-        mqtt_url=mqtt_url, fleet_name=args.fleet,
-        signing_key=Path(args.signing_key) if args.signing_key else None,
-        lockstep=not args.no_lockstep, target_from=args.target_from,
-        target_sysid=args.target_sysid, realtime=realtime,
-    )
+    from dataclasses import replace
+
+    spec = replace(spec, mqtt_url=mqtt_url,
+                   base_port=args.base_port or free_base_port(scenario.n_uavs))
     fleet = Fleet(spec)
     console.note(f"fleet of {scenario.n_uavs} + simulator, {scenario.name}, x{args.speed:g}, "
                  f"{duration:g} s simulated; run directory {out}"
                  + (f"; MQTT {mqtt_url}" if mqtt_url else "")
                  + (f"; real-time SCHED_FIFO {realtime}" if realtime else "; normal scheduling"))
-    started = time.monotonic()
+    stop = _Stop()
+    stop.install()
     code = 1
     try:
         fleet.start()
-        with console.progress("fleet", quiet=args.quiet) as bar:
-            code = fleet.wait(lambda t: bar.update("flying", int(t * 10), int(duration * 10)))
-    except KeyboardInterrupt:
-        console.warn("interrupted: stopping the fleet")
+        if not stop():
+            with console.progress("fleet", quiet=args.quiet) as bar:
+                code = fleet.wait(lambda t: bar.update("flying", int(t * 10),
+                                                       int(duration * 10)),
+                                  should_stop=stop)
+    except KeyboardInterrupt:  # a Ctrl-C before the handler was in place
+        stop.signum = stop.signum or signal.SIGINT
     finally:
-        codes = fleet.stop()
+        if stop.signum is not None:
+            console.warn(f"{signal.Signals(stop.signum).name}: stopping the fleet "
+                         "(a second signal kills it at once)")
+        codes = fleet.stop(grace_s=2.5, abort=lambda: stop.again)
         if broker is not None:
             broker.stop()
+        stop.restore()
     wall = time.monotonic() - started
-    (out / "processes.json").write_text(json.dumps({"exit_codes": codes, "wall_s": wall},
-                                                   indent=2) + "\n")
+    (out / "processes.json").write_text(json.dumps(
+        {"exit_codes": codes, "wall_s": wall, "checked_s": checked_s,
+         "signal": signal.Signals(stop.signum).name if stop.signum else None},
+        indent=2) + "\n")
+    failed = 128 + stop.signum if stop.signum is not None else 1
+    from fleettrack.evaluation.runlog import RunLogError, load_run, score_run
+
     tlog = out / "run.tlog"
     if not tlog.exists():
         console.error(f"no tlog was written; see {out}/sim.log")
-        return 1
+        return failed
     try:
         summary = score_run(load_run(tlog))
     except RunLogError as exc:
-        console.error(str(exc))
-        return 1
+        console.error(f"{exc} (the run was stopped before its first step)" if stop.signum
+                      else str(exc))
+        return failed
     summary["wall_s"] = wall
+    if stop.signum is not None:
+        summary["stopped_by"] = signal.Signals(stop.signum).name
     (out / "score.json").write_text(json.dumps(summary, indent=2) + "\n")
     console.print_summary(summary)
+    if stop.signum is not None:
+        flown = summary["score_window_s"][1]
+        console.warn(f"stopped by {signal.Signals(stop.signum).name} after {flown:g} s of "
+                     f"{duration:g} s: the score above is of what was flown")
+        return failed
     console.note(f"run directory: {out} (run.tlog, score.json, logs)")
     return 0 if code == 0 else 1
+

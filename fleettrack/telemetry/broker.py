@@ -360,6 +360,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=1883)
     args = parser.parse_args(argv)
+    from fleettrack.runtime import die_with_parent
+
+    die_with_parent()  # started by `fleettrack up`: not to outlive it
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(message)s")
     asyncio.run(_serve(args.host, args.port))
     return 0
