@@ -25,9 +25,12 @@ def run(args: argparse.Namespace) -> int:
         console.error(f"{tlog}: no such file")
         return 2
     started = time.perf_counter()
+    from fleettrack.tlog.reader import check_one_run
+
     try:
+        check_one_run(tlog, command="report")  # not a tlog, or several runs: say so
         report = make_report(tlog, args.out)
-    except RunLogError as exc:
+    except (RunLogError, ValueError) as exc:
         console.error(str(exc))
         return 2
     for path in report.figures.values():

@@ -411,10 +411,13 @@ def run(args: argparse.Namespace) -> int:
     if not args.tolerance >= 0:
         console.error(f"--tolerance must be >= 0, got {args.tolerance}")
         return 2
+    from fleettrack.tlog.reader import check_one_run
+
     try:
+        check_one_run(path, command="rerun")  # not a tlog, or several runs: say so
         scenario = load_scenario(args.scenario) if args.scenario else None
         result = rerun(path, scenario, args.tolerance, args.strict)
-    except (RerunError, ScenarioError) as exc:
+    except (ValueError, ScenarioError) as exc:
         console.error(str(exc))
         return 2
     print_result(result)

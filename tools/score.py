@@ -20,7 +20,7 @@ def resolve_tlog(path: str) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fleettrack.evaluation.runlog import RunLogError, load_run, score_run
+    from fleettrack.evaluation.runlog import load_run, score_run
     from fleettrack.scenario import ScenarioError, load_scenario
     from tools import console
 
@@ -28,10 +28,13 @@ def run(args: argparse.Namespace) -> int:
     if not path.exists():
         console.error(f"{path}: no such file")
         return 2
+    from fleettrack.tlog.reader import check_one_run
+
     try:
+        check_one_run(path, command="score")  # not a tlog, or several runs: say so
         scenario = load_scenario(args.scenario) if args.scenario else None
         summary = score_run(load_run(path, scenario))
-    except (RunLogError, ScenarioError) as exc:
+    except (ValueError, ScenarioError) as exc:
         console.error(str(exc))
         return 2
     console.print_summary(summary)

@@ -725,20 +725,80 @@ def run_parts(records: Sequence[TlogRecord]) -> list[RunPart]:
 RUN_DIALECT = "fleettrack.mavlink.generated.fleettrack"
 
 
+def _quick_parts(data: bytes, dialect: ModuleType) -> tuple[list[int], float] | None:
+    """A fast look at a cleanly framed capture: (record indices of the run headers, share of sampled records whose
+    CRC checks), hopping from record to record by the header lengths and decoding only
+    the STATUSTEXTs of the ground system. None when the framing is not clean (garbage,
+    a cut record): then only the full reader can tell."""
+    from fleettrack.mavlink import ids
+    from fleettrack.mavlink.framing import crc16
+
+    n = len(data)
+    pos = 0
+    offsets = []
+    headers: list[int] = []
+    mav = dialect.MAVLink(None)
+    status_id = getattr(dialect, "MAVLINK_MSG_ID_STATUSTEXT", 253)
+    while pos < n:
+        if n - pos < _MIN_PROBE:
+            return None
+        plen = packet_length(data, pos + TIMESTAMP_LEN)
+        end = pos + TIMESTAMP_LEN + (plen or 0)
+        if plen is None or end > n:
+            return None
+        raw = data[pos + TIMESTAMP_LEN:end]
+        _, sysid, _, msgid = packet_ids(raw)
+        if msgid == status_id and sysid == ids.GROUND_SYSTEM:
+            try:
+                m = mav.decode(bytearray(raw))
+            except Exception:  # noqa: BLE001 - a bad record: not a header
+                m = None
+            if (m is not None and getattr(m, "id", None) == ids.RUN_INFO_STATUSTEXT_ID
+                    and getattr(m, "chunk_seq", None) == 0):
+                headers.append(len(offsets))
+        offsets.append(pos)
+        pos = end
+    if not offsets:
+        return None
+    step = max(1, len(offsets) // 256)
+    good = tried = 0
+    for at in offsets[::step]:
+        raw = data[at + TIMESTAMP_LEN:at + TIMESTAMP_LEN + packet_length(data,
+                                                                         at + TIMESTAMP_LEN)]
+        cls = dialect.mavlink_map.get(packet_ids(raw)[3])
+        if cls is None:
+            continue
+        tried += 1
+        body_end = len(raw) - CRC_LEN - (SIGNATURE_LEN if is_signed(raw) else 0)
+        crc = crc16(bytes(raw[1:body_end]) + bytes([cls.crc_extra]))
+        good += crc == int.from_bytes(raw[body_end:body_end + CRC_LEN], "little")
+    return headers, (good / tried if tried else 0.0)
+
+
 def check_one_run(path: str | os.PathLike[str], *, command: str = "this command") -> None:
     """Raise ValueError (one line) when `path` is not a tlog, or `MultiRunError` when it holds
-    several fleettrack runs, naming the way out (`fleettrack tlog split`)."""
+    several fleettrack runs, naming the way out (`fleettrack tlog split`).
+
+    A cleanly framed file is judged by a fast hop through its records (sampled CRCs, the
+    run headers); anything else by the full reader."""
     p = Path(path)
-    capture = read_tlog(p, dialect=RUN_DIALECT)
-    verdict = tlog_verdict(capture.counters, p.stat().st_size, dialect=RUN_DIALECT)
-    if verdict is not None:
-        raise ValueError(f"{p}: {verdict}")
-    parts = run_parts(capture.records)
-    if len(parts) > 1:
+    data = p.read_bytes()
+    quick = _quick_parts(data, load_dialect(RUN_DIALECT))
+    if quick is not None and quick[1] >= MIN_TLOG_SHARE:
+        firsts_at = quick[0]
+    else:
+        capture = read_tlog(data, dialect=RUN_DIALECT)
+        verdict = tlog_verdict(capture.counters, len(data), dialect=RUN_DIALECT)
+        if verdict is not None:
+            raise ValueError(f"{p}: {verdict}")
+        firsts_at = [x.first for x in run_parts(capture.records)]
+    count = len(firsts_at)
+    firsts = "run headers at records " + ", ".join(map(str, firsts_at[:6])) + (
+        " ..." if count > 6 else "")
+    if count > 1:
         raise MultiRunError(
-            f"{p} holds {len(parts)} runs (concatenated; run headers at records "
-            f"{', '.join(str(x.first) for x in parts[:6])}{' ...' if len(parts) > 6 else ''}): "
-            f"{command} reads one run; split it with `fleettrack tlog split {p}`")
+            f"{p} holds {count} runs (concatenated captures; {firsts}): {command} reads one "
+            f"run; split it with `fleettrack tlog split {p}`")
 
 
 def split_runs(path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -> list[Path]:
