@@ -249,6 +249,7 @@ class TlogParser:
         self._max_jump_us = int(max_time_jump_s * 1e6)
         self.counters = counters if counters is not None else TlogCounters()
         self._last_t_us: int | None = None
+        self._before_t_us: int | None = None
         self._buf = bytearray()
         self._skipping = False  # the stream ended (so far) inside a run of garbage
         self._pending_skip = 0  # garbage bytes already consumed in that run
@@ -306,7 +307,7 @@ class TlogParser:
                     pos = n if final else max(pos, n - TIMESTAMP_LEN)
                     break
                 pos = nxt
-            kind, rec, end = self._probe(buf, pos, n, final)
+            kind, rec, end = self._probe(buf, pos, n, final, chained=skip_from is None)
             if kind == _RECORD:
                 assert rec is not None
                 if skip_from is not None:
@@ -359,9 +360,12 @@ class TlogParser:
         return None if hit is None else hit - TIMESTAMP_LEN
 
     def _time_plausible(self, t_us: int) -> bool:
-        return self._last_t_us is None or abs(t_us - self._last_t_us) <= self._max_jump_us
+        """Near the last record's stamp, or the one before it (the last may be the wild one)."""
+        last, before = self._last_t_us, self._before_t_us
+        return (last is None or abs(t_us - last) <= self._max_jump_us
+                or (before is not None and abs(t_us - before) <= self._max_jump_us))
 
-    def _probe(self, buf: Any, pos: int, n: int, final: bool
+    def _probe(self, buf: Any, pos: int, n: int, final: bool, *, chained: bool = False
                ) -> tuple[int, TlogRecord | None, int]:
         """Is there a record at `pos`? -> (_RECORD, record, end) / _REJECT / _PARTIAL (looks
         like a record cut by EOF; final only) / _NEED_MORE (cannot tell yet; not final)."""
@@ -389,9 +393,15 @@ class TlogParser:
         msg, error = self._decode(raw)
         if error is not None:
             # An unverifiable frame is a record only where a record would be.
-            if not self._time_plausible(t_us):
+            # Its stamp is near the last record's, or (a flipped bit in the stamp, which no
+            # CRC covers) it starts right where the last record ended and the next
+            # record follows it in time with the last one.
+            time_ok = self._time_plausible(t_us)
+            if not time_ok and not (chained and self._last_t_us is not None):
                 return _REJECT, None, pos
-            follows = self._record_follows(buf, end, n, t_us, final)
+            ref_us = t_us if time_ok else self._last_t_us
+            assert ref_us is not None
+            follows = self._record_follows(buf, end, n, ref_us, final)
             if follows is None:
                 return _NEED_MORE, None, pos
             if not follows:
@@ -400,14 +410,31 @@ class TlogParser:
         return _RECORD, TlogRecord(t_us, raw, msg, error, signed), end
 
     def _record_follows(self, buf: Any, at: int, n: int, t_us: int, final: bool) -> bool | None:
-        """Does a record (plausibly) start at `at`? None: cannot tell yet."""
+        """Does a record (plausibly) start at `at`: its header frames and its stamp is near
+        `t_us`, or it is a whole packet whose CRC checks? None: cannot tell yet."""
         if n - at < _MIN_PROBE:
             # EOF (or a cut record) right after: as good as it gets at the end
             return True if final else None
-        if packet_length(buf, at + TIMESTAMP_LEN) is None:
+        plen = packet_length(buf, at + TIMESTAMP_LEN)
+        if plen is None:
             return False
         t_next = int.from_bytes(buf[at : at + TIMESTAMP_LEN], "big")
-        return abs(t_next - t_us) <= self._max_jump_us
+        if abs(t_next - t_us) <= self._max_jump_us:
+            return True
+        # the next stamp is wild (a flipped bit?): the next packet checks, or the record
+        # after it frames and is stamped near `t_us`
+        end = at + TIMESTAMP_LEN + plen
+        if end > n:
+            return None if not final else False
+        _, error = self._decode(bytes(buf[at + TIMESTAMP_LEN : end]))
+        if error is None:
+            return True
+        if n - end < _MIN_PROBE:
+            return True if final else None
+        if packet_length(buf, end + TIMESTAMP_LEN) is None:
+            return False
+        t_after = int.from_bytes(buf[end : end + TIMESTAMP_LEN], "big")
+        return abs(t_after - t_us) <= self._max_jump_us
 
     def _decode(self, raw: bytes) -> tuple[Any | None, str | None]:
         try:
@@ -453,6 +480,7 @@ class TlogParser:
             c.bad_crc += 1
         else:
             c.undecodable += 1
+        self._before_t_us = self._last_t_us
         self._last_t_us = rec.t_us
 
 
