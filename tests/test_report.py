@@ -44,3 +44,25 @@ def test_html_embeds_the_figures_and_the_tables(report_dir):
 
 def test_missing_run(tmp_path):
     assert main(["report", str(tmp_path / "nope")]) == 2
+
+
+def test_no_header_of_the_summary_table_is_clipped():
+    """Each header's text fits inside its cell (the "slot err m (median)" header was cut)."""
+    from fleettrack.report.figures import summary_figure
+
+    uav = {"id": 1, "rmse_measurement_m": 3.14159, "rmse_estimate_m": 1.23456,
+           "ratio_to_centralized": 1.05, "nees": 0.98, "formation_median_m": 12.3,
+           "estimates_published": 1234}
+    summary = {"uavs": [dict(uav, id=i) for i in range(1, 9)],
+               "mean": {k: v for k, v in uav.items() if k != "id"},
+               "centralized": {"rmse_m": 1.1}, "score_window_s": [20.0, 120.0],
+               "scenario": "paper"}
+    fig, table = summary_figure(summary)
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    headers = [cell for (row, _), cell in table.get_celld().items() if row == 0]
+    assert len(headers) == 7
+    for cell in headers:
+        text = cell.get_text().get_window_extent(renderer)
+        box = cell.get_window_extent(renderer)
+        assert box.x0 <= text.x0 and text.x1 <= box.x1, cell.get_text().get_text()

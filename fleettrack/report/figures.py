@@ -311,6 +311,12 @@ def summary_rows(summary: dict) -> tuple[list[str], list[list[str]]]:
 
 
 def summary_table(summary: dict, path: Path) -> Path:
+    fig, _ = summary_figure(summary)
+    return _save(fig, path)
+
+
+def summary_figure(summary: dict) -> tuple[Any, Any]:
+    """The score table as a figure: (figure, its matplotlib table)."""
     plt = _plt()
     head, rows = summary_rows(summary)
     fig, ax = plt.subplots(figsize=(9, 0.32 * (len(rows) + 3) + 0.6))
@@ -318,16 +324,18 @@ def summary_table(summary: dict, path: Path) -> Path:
     table = ax.table(cellText=rows, colLabels=head, loc="center", cellLoc="right")
     table.auto_set_font_size(False)
     table.set_fontsize(9)
-    table.scale(1, 1.3)
     for j in range(len(head)):
         table[0, j].set_text_props(weight="bold")
         table[len(rows), j].set_text_props(weight="bold")
+    # each column as wide as its widest cell (bold header included), so no header is cut
+    table.auto_set_column_width(list(range(len(head))))
+    table.scale(1, 1.3)
     cent = summary.get("centralized", {}).get("rmse_m")
     lo, hi = summary["score_window_s"]
     ax.set_title(f"{summary.get('scenario', '?')}: scored {lo:g}-{hi:g} s; centralized KF "
                  f"{'-' if cent is None else f'{cent:.3f}'} m", fontsize=10)
     fig.tight_layout()
-    return _save(fig, path)
+    return fig, table
 
 
 FIGURES = {
