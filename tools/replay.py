@@ -618,9 +618,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="where the capture's time steps back: 'per-source' sends each "
                         "system/component at its own times (default), 'clamp' keeps file "
                         "order and sends a late-stamped record at once")
+    from fleettrack.runtime import add_realtime_argument
     from tools.tlog_info import add_dialect_argument
 
     add_dialect_argument(parser)
+    add_realtime_argument(parser)  # a loaded machine's scheduler is the lateness tail
     parser.add_argument("--json", dest="json_path", type=Path, default=None, metavar="PATH",
                         help="write the result (counts, timing statistics) as JSON to PATH")
     parser.add_argument("--quiet", action="store_true", help="no progress and no summary")
@@ -728,6 +730,12 @@ def run(args: argparse.Namespace) -> int:
             if signed is not None:
                 fanout.send(signed)
 
+    if getattr(args, "realtime", 0):
+        from fleettrack.runtime import apply_realtime
+
+        why = apply_realtime(args.realtime)
+        if why is not None:
+            err.print(f"[yellow]warning:[/] --realtime: {why}", highlight=False)
     stop = _StopFlag()
     stop.install()
     by_type: dict[str, int] = {}
