@@ -25,6 +25,7 @@ lateness tail; `--realtime 0` shows that.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import socket
 import subprocess
@@ -131,10 +132,8 @@ def main() -> int:
 
     def drain() -> None:
         while not stop.is_set():
-            try:
+            with contextlib.suppress(OSError):
                 sink.recv(65536)
-            except OSError:
-                pass
 
     threading.Thread(target=drain, daemon=True).start()
     results = {}

@@ -384,13 +384,15 @@ class Totals:
 
 def check_corpus(corpus: list[Capture], workdir: Path, *, up_every: int = 0,
                  report_every: int = 1, bound_s: float = 60.0,
-                 progress: Callable[[int, int], None] | None = None) -> Totals:
-    """Every command on every capture of `corpus` (files written under `workdir`)."""
+                 progress: Callable[[int, int], None] | None = None,
+                 totals: Totals | None = None) -> Totals:
+    """Every command on every capture of `corpus` (files written under `workdir`), counted
+    into `totals` (a new one by default; pass one to watch it grow)."""
     workdir.mkdir(parents=True, exist_ok=True)
     scenario = short_scenario(workdir)
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
-    totals = Totals()
+    totals = totals if totals is not None else Totals()
     try:
         for k, cap in enumerate(corpus):
             path = workdir / f"{cap.name}.tlog"

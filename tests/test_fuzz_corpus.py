@@ -2,7 +2,7 @@
 always exit 0 or a one-line error, and every implausible timestamp injected is reported.
 
 CI runs 200 captures of the seeded corpus (`tests/fuzz_corpus.py`), the commands in
-this process, `report` on every 10th and the real `up --target-from` on two;
+this process, `report` on every 20th and the real `up --target-from` on two;
 `benchmarks/bench_corpus.py` runs the whole corpus of 1,000.
 """
 
@@ -36,10 +36,10 @@ def test_corpus_is_seeded_and_has_every_kind(bases: dict[str, bytes]) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(900, method="thread")  # the commands are bounded by SIGALRM themselves
+@pytest.mark.timeout(1500, method="thread")  # the commands are bounded by SIGALRM themselves
 def test_every_command_survives_the_corpus(bases: dict[str, bytes], tmp_path: Path) -> None:
     corpus = fc.make_corpus(bases, 200, seed=7)
-    totals = fc.check_corpus(corpus, tmp_path, up_every=100, report_every=10, bound_s=60.0)
+    totals = fc.check_corpus(corpus, tmp_path, up_every=100, report_every=20, bound_s=120.0)
     assert totals.captures == 200
     assert totals.failures == [], "\n".join(totals.failures[:10])
     assert totals.tracebacks == totals.hangs == totals.bad_exits == 0

@@ -10,6 +10,7 @@ the embedded MQTT broker, and nothing else on the machine.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -139,7 +140,5 @@ def _reap(proc: subprocess.Popen[bytes], fleet: set[int]) -> None:
         proc.wait()
     for pid in fleet:
         if _alive(pid):
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass

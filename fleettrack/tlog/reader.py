@@ -657,8 +657,8 @@ def check_times(records: Sequence[TlogRecord], *, max_skew_s: float = DEFAULT_MA
         ref = np.nanmedian(windows, axis=1)
         bad = np.abs(t - ref) > skew_us
     plausible = list(t_int)
-    for i in np.flatnonzero(bad):
-        plausible[i] = int(ref[i])
+    for j in np.flatnonzero(bad):
+        plausible[int(j)] = int(ref[j])
     # time fields inside the messages: the source's boot clock, or a Unix time
     checked = disagree = 0
     last_boot: dict[tuple[int, int], tuple[int, int]] = {}
@@ -754,16 +754,16 @@ RUN_DIALECT = "fleettrack.mavlink.generated.fleettrack"
 
 
 def _quick_parts(data: bytes, dialect: ModuleType) -> tuple[list[int], float] | None:
-    """A fast look at a cleanly framed capture: (record indices of the run headers, share of sampled records whose
-    CRC checks), hopping from record to record by the header lengths and decoding only
-    the STATUSTEXTs of the ground system. None when the framing is not clean (garbage,
-    a cut record): then only the full reader can tell."""
+    """A fast look at a cleanly framed capture: (record indices of the run headers, share
+    of sampled records whose CRC checks), hopping from record to record by the header
+    lengths and decoding only the STATUSTEXTs of the ground system. None when the framing
+    is not clean (garbage, a cut record): then only the full reader can tell."""
     from fleettrack.mavlink import ids
     from fleettrack.mavlink.framing import crc16
 
     n = len(data)
     pos = 0
-    offsets = []
+    offsets: list[int] = []
     headers: list[int] = []
     mav = dialect.MAVLink(None)
     status_id = getattr(dialect, "MAVLINK_MSG_ID_STATUSTEXT", 253)
@@ -791,8 +791,8 @@ def _quick_parts(data: bytes, dialect: ModuleType) -> tuple[list[int], float] | 
     step = max(1, len(offsets) // 256)
     good = tried = 0
     for at in offsets[::step]:
-        raw = data[at + TIMESTAMP_LEN:at + TIMESTAMP_LEN + packet_length(data,
-                                                                         at + TIMESTAMP_LEN)]
+        raw = data[at + TIMESTAMP_LEN:at + TIMESTAMP_LEN + (packet_length(data, at +
+                                                                          TIMESTAMP_LEN) or 0)]
         cls = dialect.mavlink_map.get(packet_ids(raw)[3])
         if cls is None:
             continue
