@@ -317,7 +317,7 @@ def run(args: argparse.Namespace) -> int:
 
     from fleettrack.tlog.reader import read_tlog
 
-    err = Console(stderr=True)
+    err = Console(stderr=True, soft_wrap=True)
     path: Path = args.file
     if not path.is_file():
         err.print(f"[red]error:[/] {path} is not a file; pass the path of a .tlog capture",
