@@ -199,8 +199,12 @@ def run(args: argparse.Namespace) -> int:
     if not tlog.exists():
         console.error(f"no tlog was written; see {out}/sim.log")
         return failed
+    import warnings
+
     try:
-        summary = score_run(load_run(tlog))
+        with warnings.catch_warnings():  # a run stopped early has an empty scoring window
+            warnings.simplefilter("ignore", RuntimeWarning)
+            summary = score_run(load_run(tlog))
     except RunLogError as exc:
         console.error(f"{exc} (the run was stopped before its first step)" if stop.signum
                       else str(exc))
@@ -211,9 +215,11 @@ def run(args: argparse.Namespace) -> int:
     (out / "score.json").write_text(json.dumps(summary, indent=2) + "\n")
     console.print_summary(summary)
     if stop.signum is not None:
-        flown = summary["score_window_s"][1]
+        lo, flown = summary["score_window_s"]
         console.warn(f"stopped by {signal.Signals(stop.signum).name} after {flown:g} s of "
-                     f"{duration:g} s: the score above is of what was flown")
+                     f"{duration:g} s: the score above is of what was flown"
+                     + (f" (scoring starts at {lo:g} s: nothing scored yet)" if flown < lo
+                        else ""))
         return failed
     console.note(f"run directory: {out} (run.tlog, score.json, logs)")
     return 0 if code == 0 else 1
