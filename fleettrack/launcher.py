@@ -305,10 +305,13 @@ class Fleet:
         p.send_signal(sig)
         p.wait(timeout=5)
 
-    def stop(self, grace_s: float = 3.0,
+    def stop(self, grace_s: float = 5.0,
              abort: Callable[[], bool] = lambda: False) -> dict[str, int | None]:
         """SIGTERM everything still running, SIGKILL what outlives the grace period (or
-        everything left, at once, when `abort()` becomes true meanwhile)."""
+        everything left, at once, when `abort()` becomes true meanwhile).
+
+        The default grace is long: a companion whose simulator has been gone for a while
+        takes 2.5-4 s to exit on SIGTERM (measured on a loaded 2-core machine)."""
         procs = {f"uav{i}": p for i, p in self.companions.items()}
         if self.sim is not None:
             procs["sim"] = self.sim
