@@ -42,12 +42,15 @@ def run(args: argparse.Namespace) -> int:
     if not path.exists():
         console.error(f"{path}: no such file")
         return 2
+    from fleettrack.tlog.reader import check_one_run
+
     try:
+        check_one_run(path, command="score")  # not a tlog, or several runs: say so
         scenario = load_scenario(args.scenario) if args.scenario else None
         run = load_run(path, scenario)
         summary = score_run(run)
         summary["tracking"] = tracking_of(run)
-    except (RunLogError, ScenarioError) as exc:
+    except (RunLogError, ValueError, ScenarioError) as exc:
         console.error(str(exc))
         return 2
     console.print_summary(summary)

@@ -61,11 +61,63 @@ MSG_FLEET_FAULT_LABEL = dialect.MAVLINK_MSG_ID_FLEET_FAULT_LABEL
 MSG_FLEET_DROP = dialect.MAVLINK_MSG_ID_FLEET_DROP
 DIALECT_MODULE = dialect.__name__
 """The generated dialect's import name (what `tlog.reader.iter_tlog(dialect=...)` takes)."""
+HEADER_LEN = {MAGIC_V1: HEADER_LEN_V1, MAGIC_V2: HEADER_LEN_V2}
+"""Header length by magic byte."""
+MIN_PROBE = 3
+"""Bytes of a packet's start (magic, length, v2 flags) that `packet_length` needs."""
+
+
+def packet_length(buf: Any, at: int) -> int | None:
+    """Length of the MAVLink 1 or 2 packet starting at `buf[at]` (needs `MIN_PROBE` bytes
+    there), or None when those bytes cannot start one (bad magic, or a v2 incompat flag
+    other than signing: MAVLink 2 says drop such a packet)."""
+    magic = buf[at]
+    if magic == MAGIC_V2:
+        flags = buf[at + 2]
+        if flags & ~IFLAG_SIGNED:
+            return None
+        return HEADER_LEN_V2 + buf[at + 1] + CRC_LEN + (SIGNATURE_LEN if flags & IFLAG_SIGNED
+                                                          else 0)
+    if magic == MAGIC_V1:
+        return HEADER_LEN_V1 + buf[at + 1] + CRC_LEN
+    return None
+
+
+def packet_ids(raw: Any) -> tuple[int, int, int, int]:
+    """(seq, system, component, message id) from a whole packet's header, v1 or v2."""
+    if raw[0] == MAGIC_V2:
+        return raw[4], raw[5], raw[6], raw[7] | (raw[8] << 8) | (raw[9] << 16)
+    return raw[2], raw[3], raw[4], raw[5]
+
+
+def is_signed(raw: Any) -> bool:
+    """Whether a whole packet carries a MAVLink 2 signature."""
+    return raw[0] == MAGIC_V2 and bool(raw[2] & IFLAG_SIGNED)
+
+
+def next_magic(buf: Any, start: int, cache: list[int]) -> int | None:
+    """Smallest offset >= `start` holding a MAVLink magic byte, or None: the scanner's step.
+
+    `cache` (two ints, initially [-1, -1]) keeps, per magic, the last hit in this buffer
+    (len(buf) for none), so that a buffer holding only one of the two magics is not
+    searched to its end again at every resync. `buf` is anything with `find`."""
+    best: int | None = None
+    n = len(buf)
+    for i, magic in enumerate((b"\xfd", b"\xfe")):
+        hit = cache[i]
+        if hit < start:
+            hit = buf.find(magic, start)
+            if hit < 0:
+                hit = n
+            cache[i] = hit
+        if hit < n and (best is None or hit < best):
+            best = hit
+    return best
 
 if dialect.mcrf4xx is not None:  # fastcrc, a dependency of pymavlink
-    _crc16: Callable[[bytes], int] = dialect.mcrf4xx
+    crc16: Callable[[bytes], int] = dialect.mcrf4xx
 else:  # pragma: no cover - pure Python fallback, as pymavlink has
-    def _crc16(data: bytes) -> int:
+    def crc16(data: bytes) -> int:
         return int(dialect.x25crc(data).crc)
 
 
@@ -176,7 +228,7 @@ class FieldReader:
         magic = frame[0]
         sig = SIGNATURE_LEN if magic == MAGIC_V2 and frame[2] & IFLAG_SIGNED else 0
         body_end = len(frame) - CRC_LEN - sig
-        if _crc16(frame[1:body_end] + self.crc_extra) != frame[body_end] | frame[body_end + 1] << 8:
+        if crc16(frame[1:body_end] + self.crc_extra) != frame[body_end] | frame[body_end + 1] << 8:
             raise FrameError("invalid MAVLink CRC")
         payload = frame[header_len(magic):body_end]
         size = self.wire.size
@@ -258,7 +310,7 @@ class Layout:
         if len(frame) != end + (CRC_LEN + SIGNATURE_LEN if signed else CRC_LEN):
             raise FrameError(f"frame of {len(frame)} bytes does not fit payload length {mlen}")
         crc = frame[end] | (frame[end + 1] << 8)
-        if _crc16(frame[1:end] + self.crc_extra) != crc:
+        if crc16(frame[1:end] + self.crc_extra) != crc:
             raise FrameError(f"invalid MAVLink CRC in msgID {self.msgid} 0x{crc:04x}")
         if mlen < self.size:  # MAVLink 2 drops trailing zero bytes: put them back
             return self.wire.unpack(frame[HEADER_LEN_V2:end] + bytes(self.size - mlen))
@@ -344,7 +396,7 @@ def frame_payload(layout: Layout, payload: bytes, seq: int, system: int, compone
     head = HEADER_V2.pack(MAGIC_V2, len(payload), flags, 0, seq, system, component,
                           msgid & 0xFFFF, msgid >> 16)
     body = head + payload
-    out = body + _crc16(body[1:] + layout.crc_extra).to_bytes(2, "little")
+    out = body + crc16(body[1:] + layout.crc_extra).to_bytes(2, "little")
     if signing is not None:
         key, link_id, timestamp = signing
         out += bytes([link_id]) + timestamp.to_bytes(6, "little")

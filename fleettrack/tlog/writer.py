@@ -19,7 +19,8 @@ from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
 
-from fleettrack.tlog.reader import TIMESTAMP_LEN, packet_length
+from fleettrack.mavlink.framing import packet_length
+from fleettrack.tlog.reader import TIMESTAMP_LEN
 
 logger = logging.getLogger(__name__)
 
