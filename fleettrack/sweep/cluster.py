@@ -1,0 +1,164 @@
+"""The Dask shell: plan tasks, submit them, store each cell as it arrives.
+
+The only module that imports Dask. A `LocalCluster` of worker processes by
+default, or a running scheduler by address. Dask reruns the tasks of a worker
+that dies; cells are stored by index once each (`SweepDir.write_cell`), so a
+task that ran twice adds nothing twice.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import time
+import uuid
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from fleettrack.sweep.plan import cell_cost, chunk
+from fleettrack.sweep.spec import Cell, SweepError, SweepSpec
+from fleettrack.sweep.store import SweepDir
+from fleettrack.sweep.work import run_cells
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SweepRun:
+    total: int  # cells in the grid
+    skipped: int  # already in DIR before this run
+    computed: int  # finished and stored by this run
+    duplicates: int  # results that arrived for a cell already stored (dropped)
+    tasks: int
+    workers: int  # worker threads that took tasks
+    wall_s: float  # from the first task submitted to the last cell stored
+    compute_s: float  # sum of evaluate() times of the cells stored
+    table: tuple[Path, Path] | None  # (parquet, csv)
+
+
+@dataclass(frozen=True)
+class Hooks:
+    """Callbacks for the shell's progress display; all optional."""
+
+    started: Callable[[int, int, int, int], None] | None = None  # total, skipped, tasks, workers
+    cells: Callable[[int], None] | None = None  # this many more cells stored
+
+
+def default_workers() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+@contextlib.contextmanager
+def connect(scheduler: str | None, workers: int | None, timeout_s: float = 60.0
+            ) -> Iterator[Any]:
+    """A Client on a fresh LocalCluster (processes, one thread each) or on `scheduler`."""
+    from distributed import Client, LocalCluster
+
+    if scheduler is None:
+        n = workers or default_workers()
+        with LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                          host="127.0.0.1", dashboard_address=None,
+                          silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+            yield client
+        return
+    try:
+        client = Client(scheduler, timeout=timeout_s)
+    except (OSError, TimeoutError) as exc:
+        raise SweepError(f"--scheduler {scheduler}: no scheduler answered ({exc}); start one "
+                         f"with `dask scheduler` or check the address") from None
+    try:
+        try:
+            client.wait_for_workers(workers or 1, timeout=timeout_s)
+        except TimeoutError:
+            raise SweepError(f"--scheduler {scheduler}: fewer than {workers or 1} worker(s) "
+                             f"joined in {timeout_s:.0f} s; start them with "
+                             f"`dask worker {scheduler}`") from None
+        yield client
+    finally:
+        client.close()
+
+
+def worker_threads(client: Any) -> int:
+    info = client.scheduler_info()
+    return max(1, sum(int(w.get("nthreads", 1)) for w in info["workers"].values()))
+
+
+def run_sweep(spec: SweepSpec, cells: Sequence[Cell], out: str | Path, *,
+              scheduler: str | None = None, workers: int | None = None,
+              tasks_per_worker: int = 8, hooks: Hooks = Hooks(),
+              client: Any = None) -> SweepRun:
+    """Run the cells of `spec` not yet in `out`, store each, write the table.
+
+    `client`: use this Dask client instead of connecting (tests, benchmarks).
+    """
+    store = SweepDir.open(out, spec)
+    done = store.done()
+    todo = [c for c in cells if c.index not in done]
+    computed = duplicates = tasks = threads = 0
+    compute_s = wall_s = 0.0
+    if todo:
+        with contextlib.ExitStack() as stack:
+            if client is None:
+                client = stack.enter_context(connect(scheduler, workers))
+            threads = worker_threads(client)
+            plan = chunk([cell_cost(c.scenario, spec.runs) for c in todo], threads,
+                         tasks_per_worker)
+            tasks = len(plan)
+            if hooks.started:
+                hooks.started(len(cells), len(cells) - len(todo), tasks, threads)
+            by_index = {c.index: c for c in todo}
+            token = uuid.uuid4().hex[:8]
+            t0 = time.perf_counter()
+            futures = [
+                client.submit(run_cells,
+                              [(todo[i].index, todo[i].data, todo[i].scenario.name) for i in r],
+                              spec.runs, spec.seed, key=f"fleettrack-sweep-{token}-{n}",
+                              pure=False)
+                for n, r in enumerate(plan)
+            ]
+            for result in _results(futures):
+                new = 0
+                for index, summary, pid in result:
+                    if store.write_cell(by_index[index], summary, ran_on=pid):
+                        new += 1
+                        compute_s += float(summary["seconds"])
+                    else:
+                        duplicates += 1
+                computed += new
+                if hooks.cells and new:
+                    hooks.cells(new)
+            wall_s = time.perf_counter() - t0
+    paths = store.write_table(cells)
+    return SweepRun(len(cells), len(cells) - len(todo), computed, duplicates, tasks, threads,
+                    wall_s, compute_s, paths)
+
+
+def _results(futures: list[Any]) -> Iterator[Any]:
+    from distributed import as_completed
+
+    pending = as_completed(futures, with_results=True, raise_errors=False)
+    for future, result in pending:
+        if future.status == "error":
+            for f in futures:
+                f.cancel()
+            _raise_task_error(result)
+        future.release()
+        yield result
+
+
+def _raise_task_error(exc: BaseException) -> None:
+    from distributed.scheduler import KilledWorker
+
+    if isinstance(exc, KilledWorker):
+        raise SweepError(f"a task's workers kept dying ({exc}); the cells stored so far are "
+                         f"kept, rerun the same command to resume") from None
+    if isinstance(exc, ModuleNotFoundError) and "fleettrack" in str(exc):
+        raise SweepError("the workers cannot import fleettrack: install it (same version) "
+                         "where `dask worker` runs") from None
+    raise exc
