@@ -16,6 +16,7 @@ from collections.abc import Sequence
 # subcommand -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "montecarlo": ("tools.montecarlo", "evaluate a scenario offline over N seeded runs"),
+    "sweep": ("tools.sweep", "parameter grid of Monte Carlo cells on Dask (or `sweep plot`)"),
     "up": ("tools.up", "start the nine-process fleet on loopback and score the run"),
     "score": ("tools.score", "score a run from its tlog alone"),
     "tlog": ("tools.tlog_info", "inspect a tlog capture (fleettrack tlog info FILE)"),

@@ -60,10 +60,12 @@ def connect(scheduler: str | None, workers: int | None, timeout_s: float = 60.0
     """A Client on a fresh LocalCluster (processes, one thread each) or on `scheduler`."""
     from distributed import Client, LocalCluster
 
+    # distributed sets its own loggers to INFO at import; follow the application's level
+    logging.getLogger("distributed").setLevel(logging.getLogger().getEffectiveLevel())
     if scheduler is None:
         n = workers or default_workers()
         with LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                          host="127.0.0.1", dashboard_address=None,
+                          host="127.0.0.1", dashboard_address="127.0.0.1:0",
                           silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
             yield client
         return
@@ -162,3 +164,98 @@ def _raise_task_error(exc: BaseException) -> None:
         raise SweepError("the workers cannot import fleettrack: install it (same version) "
                          "where `dask worker` runs") from None
     raise exc
+
+
+class LoopbackCluster:
+    """A real `dask scheduler` and `dask worker` processes on 127.0.0.1 (tests, benchmarks).
+
+    Ports are the system's choice (port 0); the scheduler's address comes from its
+    scheduler file. Workers run without a nanny, one thread each, so that killing
+    one's process kills that worker and nothing restarts it.
+    """
+
+    def __init__(self, workers: int, work_dir: Path, timeout_s: float = 90.0):
+        self.n = workers
+        self.dir = Path(work_dir)
+        self.timeout_s = timeout_s
+        self.address = ""
+        self.scheduler: Any = None
+        self.workers: dict[str, Any] = {}
+        self.client: Any = None
+        self._logs: list[Any] = []
+
+    def _spawn(self, name: str, args: list[str]) -> Any:
+        import subprocess
+        import sys
+
+        logf = open(self.dir / f"{name}.log", "ab")  # noqa: SIM115 - closed in close()
+        self._logs.append(logf)
+        return subprocess.Popen([sys.executable, "-m", "dask", *args], stdout=logf,
+                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+
+    def start(self) -> LoopbackCluster:
+        import json
+
+        from distributed import Client
+
+        self.dir.mkdir(parents=True, exist_ok=True)
+        sfile = self.dir / "scheduler.json"
+        sfile.unlink(missing_ok=True)
+        self.scheduler = self._spawn("scheduler", [
+            "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+            "--scheduler-file", str(sfile)])
+        deadline = time.monotonic() + self.timeout_s
+        while not sfile.is_file():
+            if self.scheduler.poll() is not None or time.monotonic() > deadline:
+                self.close()
+                raise RuntimeError(f"dask scheduler did not start; see {self.dir}/scheduler.log")
+            time.sleep(0.05)
+        self.address = json.loads(sfile.read_text())["address"]
+        for i in range(self.n):
+            self.add_worker(f"w{i}")
+        self.client = Client(self.address, timeout=self.timeout_s)
+        self.client.wait_for_workers(self.n, timeout=self.timeout_s)
+        return self
+
+    def add_worker(self, name: str) -> None:
+        self.workers[name] = self._spawn(name, [
+            "worker", self.address, "--name", name, "--nthreads", "1", "--no-nanny",
+            "--host", "127.0.0.1", "--no-dashboard"])
+
+    def address_of(self, name: str) -> str:
+        for addr, info in self.client.scheduler_info()["workers"].items():
+            if info.get("name") == name:
+                return str(addr)
+        raise KeyError(name)
+
+    def kill(self, name: str) -> None:
+        """SIGKILL one worker process: no goodbye to the scheduler."""
+        proc = self.workers.pop(name)
+        proc.kill()
+        proc.wait(timeout=self.timeout_s)
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.close()
+            self.client = None
+        procs = [*self.workers.values(), *([self.scheduler] if self.scheduler else [])]
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except Exception:  # noqa: BLE001 - a stuck process is killed, nothing to report
+                p.kill()
+                p.wait()
+        self.workers.clear()
+        self.scheduler = None
+        for f in self._logs:
+            f.close()
+        self._logs.clear()
+
+    def __enter__(self) -> LoopbackCluster:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -187,9 +187,9 @@ def set_field(data: dict[str, Any], field_name: str, value: Any) -> None:
     parts = _split(field_name)
     for depth, (key, index) in enumerate(parts):
         last = depth == len(parts) - 1
-        where = ".".join(f"{k}[{i}]" if i is not None else k for k, i in parts[:depth + 1])
         if not isinstance(node, dict):
-            raise SweepError(f"axes.\"{field_name}\": {where} is inside a value, not a table")
+            where = ".".join(f"{k}[{i}]" if i is not None else k for k, i in parts[:depth])
+            raise SweepError(f"axes.\"{field_name}\": {where} holds a value, not a table")
         if index is None:
             if last:
                 node[key] = copy.deepcopy(value)

@@ -53,7 +53,8 @@ class SweepDir:
                 raise SweepError(f"{stored}: unreadable ({exc}); remove DIR or use another "
                                  f"--out") from None
             if theirs != mine:
-                raise SweepError(f"--out {p}: holds a different sweep ({_difference(theirs, mine)}); "
+                why = _difference(theirs, mine)
+                raise SweepError(f"--out {p}: holds a different sweep ({why}); "
                                  f"use another --out, or remove {p} to start over")
         elif p.is_dir() and any(p.iterdir()):
             raise SweepError(f"--out {p}: not empty and holds no {SPEC_FILE}; "
