@@ -21,7 +21,7 @@ from typing import Any
 from fleettrack.sweep.plan import cell_cost, chunk
 from fleettrack.sweep.spec import Cell, SweepError, SweepSpec
 from fleettrack.sweep.store import SweepDir
-from fleettrack.sweep.work import run_cells
+from fleettrack.sweep.work import ready, run_cells
 
 log = logging.getLogger(__name__)
 
@@ -108,6 +108,7 @@ def run_sweep(spec: SweepSpec, cells: Sequence[Cell], out: str | Path, *,
         with contextlib.ExitStack() as stack:
             if client is None:
                 client = stack.enter_context(connect(scheduler, workers))
+            _warm(client)
             threads = worker_threads(client)
             plan = chunk([cell_cost(c.scenario, spec.runs) for c in todo], threads,
                          tasks_per_worker)
@@ -139,6 +140,13 @@ def run_sweep(spec: SweepSpec, cells: Sequence[Cell], out: str | Path, *,
     paths = store.write_table(cells)
     return SweepRun(len(cells), len(cells) - len(todo), computed, duplicates, tasks, threads,
                     wall_s, compute_s, paths)
+
+
+def _warm(client: Any) -> None:
+    try:
+        client.run(ready)
+    except ModuleNotFoundError as exc:
+        _raise_task_error(exc)
 
 
 def _results(futures: list[Any]) -> Iterator[Any]:

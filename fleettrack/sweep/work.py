@@ -24,3 +24,10 @@ def run_cells(cells: Sequence[CellPayload], runs: int, seed: int
         summary = evaluate(scenario_of(data, name), runs, seed)
         out.append((index, summary, os.getpid()))
     return out
+
+
+def ready() -> int:
+    """Run on every worker before the sweep: importing this module loads the engine once
+    (a second or two on a busy machine), outside the timed sweep, and fails early where
+    fleettrack is missing."""
+    return os.getpid()
