@@ -396,3 +396,16 @@ def test_a_worker_killed_mid_sweep_changes_nothing(tmp_path: Path, cluster, grid
     rows = table.read(out)
     assert [r["cell"] for r in rows] == list(range(8))  # complete, no duplicate
     assert exact(rows) == exact(oracle)
+
+
+def test_task_failures_say_what_to_do() -> None:
+    from distributed.scheduler import KilledWorker
+
+    from fleettrack.sweep.cluster import _raise_task_error
+
+    with pytest.raises(SweepError, match="kept dying.*rerun the same command to resume"):
+        _raise_task_error(KilledWorker("fleettrack-sweep-x-0", None, 3))
+    with pytest.raises(SweepError, match="workers cannot import fleettrack"):
+        _raise_task_error(ModuleNotFoundError("No module named 'fleettrack'"))
+    with pytest.raises(ZeroDivisionError):  # anything else is a bug: raised as it is
+        _raise_task_error(ZeroDivisionError("x"))

@@ -125,17 +125,21 @@ def run_sweep(spec: SweepSpec, cells: Sequence[Cell], out: str | Path, *,
                               pure=False)
                 for n, r in enumerate(plan)
             ]
-            for result in _results(futures):
-                new = 0
-                for index, summary, pid in result:
-                    if store.write_cell(by_index[index], summary, ran_on=pid):
-                        new += 1
-                        compute_s += float(summary["seconds"])
-                    else:
-                        duplicates += 1
-                computed += new
-                if hooks.cells and new:
-                    hooks.cells(new)
+            try:
+                for result in _results(futures):
+                    new = 0
+                    for index, summary, pid in result:
+                        if store.write_cell(by_index[index], summary, ran_on=pid):
+                            new += 1
+                            compute_s += float(summary["seconds"])
+                        else:
+                            duplicates += 1
+                    computed += new
+                    if hooks.cells and new:
+                        hooks.cells(new)
+            except BaseException:
+                store.write_table(cells)  # what is done so far; rerunning resumes
+                raise
             wall_s = time.perf_counter() - t0
     paths = store.write_table(cells)
     return SweepRun(len(cells), len(cells) - len(todo), computed, duplicates, tasks, threads,
@@ -152,22 +156,23 @@ def _warm(client: Any) -> None:
 def _results(futures: list[Any]) -> Iterator[Any]:
     from distributed import as_completed
 
-    pending = as_completed(futures, with_results=True, raise_errors=False)
-    for future, result in pending:
-        if future.status == "error":
-            for f in futures:
-                f.cancel()
-            _raise_task_error(result)
-        future.release()
-        yield result
+    try:
+        for future, result in as_completed(futures, with_results=True):
+            future.release()
+            yield result
+    except Exception as exc:
+        for f in futures:
+            f.cancel()
+        _raise_task_error(exc)
 
 
 def _raise_task_error(exc: BaseException) -> None:
     from distributed.scheduler import KilledWorker
 
     if isinstance(exc, KilledWorker):
-        raise SweepError(f"a task's workers kept dying ({exc}); the cells stored so far are "
-                         f"kept, rerun the same command to resume") from None
+        raise SweepError(f"the workers running task {exc.args[0]} kept dying (out of memory, "
+                         f"or killed); the cells stored so far are kept, rerun the same "
+                         f"command to resume") from None
     if isinstance(exc, ModuleNotFoundError) and "fleettrack" in str(exc):
         raise SweepError("the workers cannot import fleettrack: install it (same version) "
                          "where `dask worker` runs") from None

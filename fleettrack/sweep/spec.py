@@ -86,8 +86,13 @@ class Cell:
         return f"c{self.index:06d}"
 
     def label(self) -> str:
-        inner = ", ".join(f"{f}={_show(v)}" for f, v in self.values)
-        return f"cell {self.index} ({inner})" if inner else f"cell {self.index}"
+        return cell_label(self.index, self.values)
+
+
+def cell_label(index: int, values: Sequence[tuple[str, Any]]) -> str:
+    """How messages name a cell: `cell 3 (fleet.uavs=16, fusion.rule="ci")`."""
+    inner = ", ".join(f"{f}={_show(v)}" for f, v in values)
+    return f"cell {index} ({inner})" if inner else f"cell {index}"
 
 
 def _show(v: Any) -> str:
@@ -214,7 +219,7 @@ def expand(spec: SweepSpec) -> list[Cell]:
     for index, combo in enumerate(itertools.product(*grids)):
         values = tuple((a.field, v) for a, v in zip(spec.axes, combo, strict=True))
         data = copy.deepcopy(spec.base)
-        label = Cell(index, values, {}, Scenario(name="")).label()
+        label = cell_label(index, values)
         try:
             for f, v in values:
                 set_field(data, f, v)
