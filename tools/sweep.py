@@ -81,7 +81,8 @@ def run(args: argparse.Namespace) -> int:
         try:
             result = run_sweep(spec, cells, args.out, scheduler=args.scheduler,
                                workers=args.workers,
-                               hooks=Hooks(started=display.started, cells=display.cells))
+                               hooks=Hooks(connecting=display.connecting,
+                                           started=display.started, cells=display.cells))
         except SweepError as exc:
             display.close()
             console.error(str(exc))
@@ -119,6 +120,12 @@ class _Display:
         if self._bar is not None:
             self._bar.stop()
             self._bar = None
+
+    def connecting(self, what: str) -> None:
+        from tools import console
+
+        if not self.quiet:
+            console.note(f"sweep: {what}")
 
     def started(self, total: int, skipped: int, tasks: int, workers: int) -> None:
         import sys

@@ -43,6 +43,7 @@ class SweepRun:
 class Hooks:
     """Callbacks for the shell's progress display; all optional."""
 
+    connecting: Callable[[str], None] | None = None  # what is being started or joined
     started: Callable[[int, int, int, int], None] | None = None  # total, skipped, tasks, workers
     cells: Callable[[int], None] | None = None  # this many more cells stored
 
@@ -55,8 +56,8 @@ def default_workers() -> int:
 
 
 @contextlib.contextmanager
-def connect(scheduler: str | None, workers: int | None, timeout_s: float = 60.0
-            ) -> Iterator[Any]:
+def connect(scheduler: str | None, workers: int | None, timeout_s: float = 60.0,
+            connect_timeout_s: float = 15.0) -> Iterator[Any]:
     """A Client on a fresh LocalCluster (processes, one thread each) or on `scheduler`."""
     from distributed import Client, LocalCluster
 
@@ -70,7 +71,7 @@ def connect(scheduler: str | None, workers: int | None, timeout_s: float = 60.0
             yield client
         return
     try:
-        client = Client(scheduler, timeout=timeout_s)
+        client = Client(scheduler, timeout=connect_timeout_s)
     except (OSError, TimeoutError) as exc:
         raise SweepError(f"--scheduler {scheduler}: no scheduler answered ({exc}); start one "
                          f"with `dask scheduler` or check the address") from None
@@ -107,6 +108,10 @@ def run_sweep(spec: SweepSpec, cells: Sequence[Cell], out: str | Path, *,
     if todo:
         with contextlib.ExitStack() as stack:
             if client is None:
+                if hooks.connecting:
+                    hooks.connecting(f"joining {scheduler}" if scheduler else
+                                     f"starting {workers or default_workers()} local worker "
+                                     f"processes")
                 client = stack.enter_context(connect(scheduler, workers))
             _warm(client)
             threads = worker_threads(client)
