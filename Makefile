@@ -5,7 +5,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint bench venv clean
+.PHONY: demo test docker-test lint bench venv clean
 
 venv: $(STAMP)
 
@@ -21,6 +21,12 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest
+
+# The fleet under a real Docker engine (docker/ci.py): installs the engine if it
+# is missing, starts and stops its own daemon, builds the images, flies two
+# short compose runs and checks their scores, and leaves no container behind.
+docker-test: $(STAMP)
+	$(PY) docker/ci.py
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

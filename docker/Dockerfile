@@ -1,4 +1,3 @@
-# syntax=docker/dockerfile:1
 # The fleettrack image: one image for the simulator (python -m sim), the
 # companions (python -m companion) and the tools (fleettrack score/report/...).
 #
@@ -7,7 +6,15 @@
 #
 # Needs BuildKit (the default builder of Docker Engine >= 23 and of compose v2;
 # with older tools set DOCKER_BUILDKIT=1): the final stage mounts the wheels
-# from the builder instead of copying them, so they never become a layer.
+# from the builder instead of copying them, so they never become a layer. The
+# Dockerfile syntax built into the engine is enough: no frontend is pulled.
+#
+# PYTHON_IMAGE is the base of both stages: any Debian-like image with Python
+# >= 3.11 and its venv module (python3 -m venv), groupadd and useradd. CI builds
+# one locally where the upstream image cannot be pulled (see docker/README.md).
+# A CA bundle for pip (a TLS-intercepting proxy) can be passed to the builder as
+# the build secret `pip-cert` (docker build --secret id=pip-cert,src=FILE): it is
+# mounted for the `pip wheel` steps only and never becomes part of a layer.
 
 ARG PYTHON_IMAGE=python:3.11-slim
 
@@ -15,24 +22,33 @@ ARG PYTHON_IMAGE=python:3.11-slim
 FROM ${PYTHON_IMAGE} AS builder
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_NO_CACHE_DIR=1
-# A compiler only for a dependency that ships no wheel for this platform;
-# none of it reaches the final image.
-RUN apt-get update \
-    && apt-get install -y --no-install-recommends build-essential \
-    && rm -rf /var/lib/apt/lists/*
+RUN python3 -m venv /build
 WORKDIR /src
 # Dependencies first, from pyproject.toml alone, so that editing the source
-# does not rebuild them.
+# does not rebuild them. A compiler is installed only if a dependency ships no
+# wheel for this platform; none of it reaches the final image.
 COPY pyproject.toml ./
-RUN python -c "import tomllib; d = tomllib.load(open('pyproject.toml', 'rb')); \
-print('\n'.join(d['project']['dependencies']))" > requirements.txt \
-    && pip wheel --wheel-dir /wheels -r requirements.txt
+RUN --mount=type=secret,id=pip-cert \
+    set -e; \
+    if [ -s /run/secrets/pip-cert ]; then export PIP_CERT=/run/secrets/pip-cert; fi; \
+    /build/bin/python -c "import tomllib; d = tomllib.load(open('pyproject.toml', 'rb')); \
+print('\n'.join(d['project']['dependencies']))" > requirements.txt; \
+    if ! /build/bin/pip wheel --prefer-binary --wheel-dir /wheels -r requirements.txt; then \
+        echo "a dependency needs compiling: installing build-essential in the builder" >&2; \
+        apt-get update; \
+        apt-get install -y --no-install-recommends build-essential python3-dev; \
+        rm -rf /var/lib/apt/lists/*; \
+        /build/bin/pip wheel --prefer-binary --wheel-dir /wheels -r requirements.txt; \
+    fi
 COPY README.md ./
 COPY fleettrack ./fleettrack
 COPY companion ./companion
 COPY sim ./sim
 COPY tools ./tools
-RUN pip wheel --no-deps --wheel-dir /wheels .
+RUN --mount=type=secret,id=pip-cert \
+    set -e; \
+    if [ -s /run/secrets/pip-cert ]; then export PIP_CERT=/run/secrets/pip-cert; fi; \
+    /build/bin/pip wheel --no-deps --wheel-dir /wheels .
 
 # --- final: the installed wheels, a non-root user, the scenarios ------------------
 FROM ${PYTHON_IMAGE}
@@ -43,12 +59,29 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_NO_CACHE_DIR=1 \
     MPLBACKEND=Agg \
-    MPLCONFIGDIR=/tmp/matplotlib
+    MPLCONFIGDIR=/tmp/matplotlib \
+    VIRTUAL_ENV=/opt/fleettrack \
+    PATH=/opt/fleettrack/bin:$PATH
 RUN groupadd --system --gid 10001 fleet \
     && useradd --system --uid 10001 --gid fleet --create-home --home-dir /home/fleet \
        --shell /usr/sbin/nologin fleet
-RUN --mount=type=bind,from=builder,source=/wheels,target=/wheels \
-    pip install --no-index --find-links=/wheels fleettrack \
+# The project in a virtual environment of its own (a distribution's Python may
+# refuse system-wide pip installs); `python` and `fleettrack` are on PATH. The
+# builder's pip installs into it, so the image has no pip. The dependencies'
+# test suites (~60 MB) are left out, and bytecode is compiled on both cores for
+# everything but pymavlink's generated dialects, which the fleet never imports
+# (the tools' default, v20/ardupilotmega, is compiled).
+RUN --mount=type=bind,from=builder,source=/build,target=/build \
+    --mount=type=bind,from=builder,source=/wheels,target=/wheels \
+    python3 -m venv --without-pip /opt/fleettrack \
+    && /build/bin/pip --python /opt/fleettrack/bin/python install --no-compile --no-index \
+       --find-links=/wheels fleettrack \
+    && find /opt/fleettrack/lib -depth -type d -name tests -path '*/site-packages/*/tests' \
+       -exec rm -rf {} + \
+    && python -m compileall -q -j 0 -x '/pymavlink/dialects/' /opt/fleettrack/lib \
+    && python -m compileall -q /opt/fleettrack/lib/python3*/site-packages/pymavlink/dialects/__init__.py \
+       /opt/fleettrack/lib/python3*/site-packages/pymavlink/dialects/v20/__init__.py \
+       /opt/fleettrack/lib/python3*/site-packages/pymavlink/dialects/v20/ardupilotmega.py \
     && python -c "import fleettrack, companion, sim, tools, numpy, scipy, pymavlink, uvloop"
 WORKDIR /app
 COPY scenarios ./scenarios

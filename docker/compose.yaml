@@ -11,8 +11,11 @@
 #   GCS=udp:host.docker.internal:14550  (the docker host, also on Linux; or none)
 #   WAIT_FOLLOWERS=30  RUNS=runs (named volume; a path such as ../runs bind-mounts)
 #   FLEET_USER=10001:10001  MQTT_HOST_PORT=11883 (the broker on the host's loopback)
-#   REALTIME=0 (off; e.g. 10: SCHED_FIFO priority of the nine processes, which the
-#     rtprio limit below permits where the engine grants containers real-time time)
+#   REALTIME=0 (off; e.g. 10: SCHED_FIFO priority of the nine processes) and
+#   RTPRIO=0 (their rtprio limit: raise it, e.g. to 99, for REALTIME where the engine
+#     may set it and grants containers real-time CPU time)
+#   PYTHON_IMAGE=python:3.11-slim (base of the image)  MQTT_IMAGE=eclipse-mosquitto:2
+#   RUNS_VOLUME=fleettrack-runs (name of the runs volume)
 # The fleet size is the scenario's: this file has services for 8 companions.
 
 x-fleettrack: &fleettrack
@@ -20,10 +23,15 @@ x-fleettrack: &fleettrack
   build:
     context: ..
     dockerfile: docker/Dockerfile
+    args:
+      PYTHON_IMAGE: ${PYTHON_IMAGE:-python:3.11-slim}
   init: true
   user: ${FLEET_USER:-10001:10001}
+  # the highest SCHED_FIFO priority the fleet user may ask for (REALTIME); 0, the
+  # engine's usual limit, works everywhere; raising it needs an engine that may
+  # (e.g. RTPRIO=99 REALTIME=10)
   ulimits:
-    rtprio: 99
+    rtprio: ${RTPRIO:-0}
   networks: [fleet]
   volumes:
     - ${RUNS:-runs}:/runs
@@ -45,7 +53,7 @@ x-companion: &companion
 
 services:
   mosquitto:
-    image: eclipse-mosquitto:2
+    image: ${MQTT_IMAGE:-eclipse-mosquitto:2}
     # anonymous clients on 1883, nothing stored: the ground's view, never the flight path
     command: [sh, -c, "printf 'listener 1883\\nallow_anonymous true\\npersistence false\\n' > /tmp/fleettrack-mosquitto.conf && exec mosquitto -c /tmp/fleettrack-mosquitto.conf"]
     networks: [fleet]
@@ -160,4 +168,4 @@ networks:
 
 volumes:
   runs:
-    name: fleettrack-runs
+    name: ${RUNS_VOLUME:-fleettrack-runs}

@@ -1,7 +1,8 @@
 """docker/: the compose file describes the fleet, and its commands fly it.
 
-There is no Docker engine here, so the image is never built and no container
-runs. What can fail without one:
+The fast, engine-less checks: the image is not built and no container runs
+here (`make docker-test`, docker/ci.py, does that with a real engine). What can
+fail without one:
 
 (a) `docker-compose config` accepts docker/compose.yaml, and the fleet it
     describes is the right one (services, commands, one network, the runs
@@ -57,6 +58,7 @@ DEFAULTS = {
     "MQTT_URL": "mqtt://mosquitto:1883",
     "BASE_PORT": "15000",
     "REALTIME": "0",
+    "RTPRIO": "0",
 }
 # compose value -> native value, for the options that name hosts
 HOST_OPTIONS = {"--bind": "0.0.0.0", "--sim-host": "sim", "--uav-host": "uav{id}"}
@@ -169,6 +171,12 @@ def check_fleet(cfg: dict, expect: dict[str, str]) -> None:
     assert set().union(*nets.values()) <= set(cfg.get("networks") or {"default": None})
     for name in ["sim", *UAVS]:
         assert "/runs" in mount_targets(services[name]), (name, services[name].get("volumes"))
+    # real-time priority is a setting: the rtprio limit the engine must be able to set
+    for name in ["sim", *UAVS]:
+        ulimits = services[name].get("ulimits") or {}
+        rtprio = ulimits.get("rtprio", 0)
+        rtprio = rtprio.get("hard", 0) if isinstance(rtprio, dict) else rtprio
+        assert str(rtprio) == expect.get("RTPRIO", "0"), (name, ulimits)
     for name in FLEET_SERVICES:
         hc = services[name].get("healthcheck")
         assert hc and not hc.get("disable") and hc["test"][0] in ("CMD", "CMD-SHELL"), (name, hc)
@@ -215,10 +223,21 @@ def test_compose_file_describes_the_fleet() -> None:
 def test_compose_file_follows_the_environment() -> None:
     env = {"SCENARIO": "scenarios/nominal.toml", "SPEED": "2.5", "DURATION": "30",
            "FLEET": "blue", "MQTT_URL": "mqtt://broker.example:1883", "BASE_PORT": "16000",
-           "RUN": "r7", "REALTIME": "10"}
+           "RUN": "r7", "REALTIME": "10", "RTPRIO": "99"}
     cfg = load_compose(env)
     check_fleet(cfg, env)
     assert options(cfg["services"]["sim"]["command"])["--out"] == "/runs/r7"
+    # what CI sets where the upstream images cannot be pulled (docker/ci.py)
+    cfg = load_compose({"IMAGE": "fleettrack:ci", "PYTHON_IMAGE": "local/python:bookworm",
+                        "MQTT_IMAGE": "local/mosquitto", "RUNS_VOLUME": "ci-runs"})
+    assert cfg["services"]["sim"]["image"] == "fleettrack:ci"
+    assert cfg["services"]["sim"]["build"]["args"]["PYTHON_IMAGE"] == "local/python:bookworm"
+    assert cfg["services"]["mosquitto"]["image"] == "local/mosquitto"
+    assert cfg["volumes"]["runs"]["name"] == "ci-runs"
+    # and what a user gets without any of it
+    cfg = load_compose({})
+    assert cfg["services"]["uav1"]["build"]["args"]["PYTHON_IMAGE"] == "python:3.11-slim"
+    assert cfg["volumes"]["runs"]["name"] == "fleettrack-runs"
 
 
 def test_docker_compose_config_accepts_it() -> None:
@@ -234,7 +253,7 @@ def test_docker_compose_config_accepts_it() -> None:
     check_fleet(interpolate(yaml.safe_load(done.stdout), {}), DEFAULTS)
     env = {"SCENARIO": "scenarios/bias.toml", "SPEED": "1", "DURATION": "60", "FLEET": "red",
            "MQTT_URL": "mqtt://mosquitto:1883", "BASE_PORT": "17000", "RUNS": "../runs",
-           "GCS": "none", "REALTIME": "0"}
+           "GCS": "none", "REALTIME": "10", "RTPRIO": "50"}
     done = compose_config(env)
     assert done.returncode == 0, done.stderr
     cfg = interpolate(yaml.safe_load(done.stdout), {})
@@ -248,12 +267,17 @@ def test_docker_compose_config_accepts_it() -> None:
 
 def test_image_build_files() -> None:
     text = DOCKERFILE.read_text()
+    # the engine's built-in Dockerfile syntax: a `# syntax=` line would pull a frontend
+    assert not re.search(r"^#\s*syntax\s*=", text, re.M | re.I)
     stages = re.findall(r"^FROM\s+(\S+)(?:\s+AS\s+(\w+))?", text, re.M | re.I)
     assert len(stages) >= 2 and stages[0][1] == "builder", stages
     assert "ARG PYTHON_IMAGE=python:3.11-slim" in text
     assert "pip wheel" in text and "--no-index" in text
     final = text[text.rindex("\nFROM "):]
     assert "build-essential" not in final and "from=builder" in final
+    # a CA bundle reaches the builder's pip as a build secret, never the final stage
+    assert "type=secret,id=pip-cert" in text[:text.rindex("\nFROM ")]
+    assert "secret" not in final and "PIP_CERT" not in final
     for needle in ("USER fleet", "WORKDIR /app", "COPY scenarios", 'VOLUME ["/runs"]'):
         assert needle in final, needle
     # every COPY from the context names something that exists and .dockerignore lets in
@@ -262,6 +286,8 @@ def test_image_build_files() -> None:
     for src in re.findall(r"^COPY\s+(?!--from)(?:--\S+\s+)*(\S+)\s+\S+$", text, re.M):
         assert (ROOT / src).exists(), src
         assert any(src == a or src.startswith(a + "/") for a in allowed), src
+    broker = (DOCKER / "broker.Dockerfile").read_text()
+    assert re.search(r"^ARG BASE_IMAGE=", broker, re.M) and "mosquitto-clients" in broker
     assert os.access(ENTRYPOINT, os.X_OK)
     assert subprocess.run(["sh", "-n", str(ENTRYPOINT)], timeout=10).returncode == 0
 

@@ -1,0 +1,967 @@
+#!/usr/bin/env python3
+"""The fleet under a real Docker engine, end to end: `make docker-test`.
+
+On a bare Debian machine with no standard input, as root:
+
+1. installs what is missing (Debian's docker.io and docker-compose; mmdebstrap
+   only when a base image must be made);
+2. starts its own dockerd when none answers, and stops it at the end, also
+   after a failure or a signal (a pid file left by a killed run is handled);
+3. uses the upstream base and broker images (python:3.11-slim,
+   eclipse-mosquitto:2) when they are here or can be pulled, and otherwise
+   builds local stand-ins: the base with mmdebstrap from the Debian mirror apt
+   uses, the broker from Debian's mosquitto on that base;
+4. builds the project image (docker/Dockerfile; the machine's CA bundle, if
+   PIP_CERT names one, goes to pip as a build secret, never into a layer) and
+   checks its size and that its final stage has no build tools;
+5. run 1: `docker compose -f docker/compose.yaml up --exit-code-from sim` of a
+   short paper.toml flight; reads the score from the runs volume; every
+   follower within 20 % of the Monte Carlo figure, both faults detected;
+6. run 2: nominal.toml; uav5's container is stopped mid-flight and started
+   again: both its ring neighbours must flag it (CN) within 1 s of its last
+   estimate, the score shows its gap, and it rejoins (estimates again, the
+   neighbours clear it);
+7. removes every container, network and volume it made (`down -v`), checks
+   that none is left, and stops the daemon it started. Images stay as the
+   build cache of the next run (--cold removes them first).
+
+Progress goes to stderr with timings; the logs of every step are kept in
+runs/docker-ci/. The last line is `docker-test: N passed, M failed`.
+
+    .venv/bin/python docker/ci.py [--cold] [--keep-daemon]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tarfile
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import IO, Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+COMPOSE_FILE = ROOT / "docker" / "compose.yaml"
+DOCKERFILE = ROOT / "docker" / "Dockerfile"
+BROKER_DOCKERFILE = ROOT / "docker" / "broker.Dockerfile"
+
+PROJECT = "fleettrack-ci"
+IMAGE = "fleettrack:ci"
+RUNS_VOLUME = "fleettrack-ci-runs"
+FLEET = "ci"
+UPSTREAM_BASE = "python:3.11-slim"
+UPSTREAM_BROKER = "eclipse-mosquitto:2"
+BASE_PACKAGES = "passwd,python3,python3-venv,ca-certificates"
+
+MAX_IMAGE_MB = 700.0
+MC_TOLERANCE = 0.20
+FLAG_WITHIN_S = 1.0
+BUILD_TOOLS = ("gcc", "cc", "c++", "g++", "make", "ld", "as", "cpp")
+
+log = logging.getLogger("docker-ci")
+
+
+class Failure(Exception):
+    """A step could not be done; the message says what to fix."""
+
+
+# --- small helpers ---------------------------------------------------------------
+
+class _Elapsed(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        return f"[{record.created - _T0_WALL:6.1f} s] {record.getMessage()}"
+
+
+_T0_WALL = time.time()
+
+
+def run(cmd: Sequence[str], *, timeout: float, env: dict[str, str] | None = None,
+        check: bool = True, out: IO[str] | None = None, input_file: IO[bytes] | None = None,
+        quiet: bool = False) -> subprocess.CompletedProcess[str]:
+    """Run a command with no terminal input; its output goes to `out` or is captured."""
+    if not quiet:
+        log.debug("$ %s", " ".join(cmd))
+    try:
+        done = subprocess.run(list(cmd), stdin=input_file or subprocess.DEVNULL, env=env,
+                              stdout=out if out is not None else subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired as exc:
+        raise Failure(f"`{' '.join(cmd[:4])} ...` did not finish in {timeout:.0f} s") from exc
+    except FileNotFoundError as exc:
+        raise Failure(f"{cmd[0]} is not installed") from exc
+    if check and done.returncode != 0:
+        tail = (done.stdout or "").strip().splitlines()[-15:]
+        raise Failure(f"`{' '.join(cmd[:5])} ...` exited with {done.returncode}"
+                      + ("\n  " + "\n  ".join(tail) if tail else ""))
+    return done
+
+
+def tail_of(path: Path, lines: int = 25) -> str:
+    try:
+        text = path.read_text(errors="replace").splitlines()[-lines:]
+    except OSError:
+        return ""
+    return "\n  ".join(["", *text])
+
+
+def free_loopback_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def os_release() -> dict[str, str]:
+    out = {}
+    with contextlib.suppress(OSError):
+        for line in Path("/etc/os-release").read_text().splitlines():
+            key, _, value = line.partition("=")
+            out[key] = value.strip().strip('"')
+    return out
+
+
+def debian_mirror() -> str:
+    """The first Debian archive apt is configured with (deb822 or one-line sources)."""
+    sources = [Path("/etc/apt/sources.list"), *sorted(Path("/etc/apt/sources.list.d").glob("*"))]
+    for path in sources:
+        try:
+            text = path.read_text()
+        except OSError:
+            continue
+        if path.suffix == ".sources":
+            for block in text.split("\n\n"):
+                fields = dict(re.findall(r"^(\w[\w-]*):\s*(.+)$", block, re.M))
+                if "deb" in fields.get("Types", "").split() and fields.get("Enabled") != "no":
+                    for uri in fields.get("URIs", "").split():
+                        if "security" not in uri:
+                            return uri
+        else:
+            for m in re.finditer(r"^deb\s+(?:\[[^]]*\]\s+)?(\S+)", text, re.M):
+                if "security" not in m.group(1):
+                    return m.group(1)
+    return "http://deb.debian.org/debian"
+
+
+@dataclass
+class Report:
+    """What passed and failed, the timings and the figures."""
+
+    checks: list[tuple[str, bool, str]] = field(default_factory=list)
+    timings_s: dict[str, float] = field(default_factory=dict)
+    figures: dict[str, Any] = field(default_factory=dict)
+
+    def check(self, name: str, ok: bool, detail: str) -> bool:
+        self.checks.append((name, ok, detail))
+        (log.info if ok else log.error)("%s %s: %s", "PASS" if ok else "FAIL", name, detail)
+        return ok
+
+    @property
+    def failed(self) -> int:
+        return sum(not ok for _, ok, _ in self.checks)
+
+
+@contextlib.contextmanager
+def step(report: Report, name: str) -> Iterator[None]:
+    log.info("%s ...", name)
+    t0 = time.monotonic()
+    try:
+        yield
+    finally:
+        report.timings_s[name] = round(time.monotonic() - t0, 1)
+        log.info("%s: %.1f s", name, report.timings_s[name])
+
+
+# --- 1. tools ---------------------------------------------------------------------
+
+def apt_install(packages: list[str], out: IO[str]) -> None:
+    if os.geteuid() != 0:
+        raise Failure(f"missing {' '.join(packages)}: install them (apt-get install "
+                      f"{' '.join(packages)}) or run as root")
+    env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+    cmd = ["apt-get", "install", "-y", "-qq", "--no-install-recommends", *packages]
+    if run(cmd, timeout=600, env=env, check=False, out=out).returncode != 0:
+        # no package lists yet, or old ones: fetch them once and try again
+        run(["apt-get", "update", "-qq"], timeout=300, env=env, out=out)
+        run(cmd, timeout=600, env=env, out=out)
+
+
+@dataclass
+class Tools:
+    docker: str
+    dockerd: str | None
+    compose: list[str]
+    env: dict[str, str]
+
+    @staticmethod
+    def find(work: Path) -> Tools:
+        # Debian's CLI first: a newer `docker` earlier on PATH may lack buildx, which
+        # DOCKER_BUILDKIT=1 then needs
+        docker = "/usr/bin/docker" if os.access("/usr/bin/docker", os.X_OK) else shutil.which(
+            "docker")
+        dockerd = shutil.which("dockerd") or (
+            "/usr/sbin/dockerd" if os.access("/usr/sbin/dockerd", os.X_OK) else None)
+        need = []
+        if docker is None or dockerd is None:
+            need.append("docker.io")
+        compose = None if need else Tools._compose(docker)
+        if compose is None:
+            need.append("docker-compose")
+        if need:
+            with open(work / "apt.log", "a") as out:
+                log.info("installing %s", " ".join(need))
+                apt_install(need, out)
+            docker = "/usr/bin/docker"
+            dockerd = shutil.which("dockerd") or "/usr/sbin/dockerd"
+            compose = Tools._compose(docker)
+        if compose is None or docker is None:
+            raise Failure("no docker compose after installing docker.io and docker-compose")
+        env = dict(os.environ)
+        env.update(DOCKER_BUILDKIT="1", COMPOSE_DOCKER_CLI_BUILD="1",
+                   PATH=f"{Path(docker).parent}{os.pathsep}{os.environ.get('PATH', '')}")
+        return Tools(docker, dockerd, compose, env)
+
+    @staticmethod
+    def _compose(docker: str | None) -> list[str] | None:
+        if docker and subprocess.run([docker, "compose", "version"], capture_output=True,
+                                     stdin=subprocess.DEVNULL, timeout=30).returncode == 0:
+            return [docker, "compose"]
+        exe = shutil.which("docker-compose")
+        return [exe] if exe else None
+
+    def d(self, *args: str, timeout: float = 120, check: bool = True,
+          out: IO[str] | None = None) -> subprocess.CompletedProcess[str]:
+        return run([self.docker, *args], timeout=timeout, env=self.env, check=check, out=out)
+
+
+# --- 2. the daemon ------------------------------------------------------------------
+
+def _comm(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/comm").read_text().strip()
+    except OSError:
+        return ""
+
+
+def _pid_in(path: Path) -> int:
+    try:
+        return int(path.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+class Daemon:
+    """dockerd, started here when none answers, and stopped at the end."""
+
+    CONTAINERD_PID = Path("/var/run/docker/containerd/containerd.pid")
+
+    def __init__(self, tools: Tools, state: Path) -> None:
+        self.tools = tools
+        self.state = state
+        self.pidfile = state / "dockerd.pid"
+        self.logfile = state / "dockerd.log"
+        self.pid = 0
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._made_bridge = False
+
+    def answers(self, timeout_s: float = 20) -> bool:
+        try:
+            return subprocess.run([self.tools.docker, "version", "--format", "{{.Server.Version}}"],
+                                  capture_output=True, stdin=subprocess.DEVNULL, env=self.tools.env,
+                                  timeout=timeout_s).returncode == 0
+        except subprocess.TimeoutExpired:
+            return False
+
+    def ensure(self) -> bool:
+        """True when this run started the daemon (and so must stop it)."""
+        old = _pid_in(self.pidfile)
+        if old and _comm(old) == "dockerd":
+            # left running by an earlier run of this script that was killed: ours to stop
+            log.info("adopting dockerd %d left by an earlier run (%s)", old, self.pidfile)
+            self.pid = old
+            if not self._wait_answer(60):
+                raise Failure(f"dockerd {old} from {self.pidfile} does not answer; "
+                              f"stop it (kill {old}) and run again")
+            return True
+        if old:
+            log.info("removing stale pid file %s (pid %d is gone)", self.pidfile, old)
+            self.pidfile.unlink(missing_ok=True)
+        if self.answers():
+            log.info("using the Docker daemon that is already running")
+            return False
+        if self.tools.dockerd is None:
+            raise Failure("no Docker daemon answers and dockerd is not installed")
+        if os.geteuid() != 0:
+            raise Failure("no Docker daemon answers; start one (or run as root so this "
+                          "script can start dockerd)")
+        cpid = _pid_in(self.CONTAINERD_PID)
+        if cpid and _comm(cpid) != "containerd":
+            log.info("removing stale pid file %s", self.CONTAINERD_PID)
+            self.CONTAINERD_PID.unlink(missing_ok=True)
+        self._made_bridge = not Path("/sys/class/net/docker0").exists()
+        self.state.mkdir(parents=True, exist_ok=True)
+        logf = open(self.logfile, "ab")  # noqa: SIM115 - the daemon keeps it
+        self._proc = subprocess.Popen([self.tools.dockerd, "--pidfile", str(self.pidfile)],
+                                      stdin=subprocess.DEVNULL, stdout=logf,
+                                      stderr=subprocess.STDOUT, start_new_session=True)
+        logf.close()
+        self.pid = self._proc.pid
+        if not self._wait_answer(60):
+            self.stop()
+            raise Failure(f"dockerd did not come up in 60 s; its log:{tail_of(self.logfile)}")
+        log.info("started dockerd (pid %d, log %s)", self.pid, self.logfile)
+        return True
+
+    def _wait_answer(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self._proc is not None and self._proc.poll() is not None:
+                return False
+            if self.answers(5):
+                return True
+            time.sleep(0.2)
+        return False
+
+    def stop(self) -> None:
+        if not self.pid:
+            return
+        containerd = _pid_in(self.CONTAINERD_PID)
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(self.pid, signal.SIGTERM)
+        if not self._wait_gone(self.pid, 30):
+            log.warning("dockerd %d did not stop in 30 s: killing it", self.pid)
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, signal.SIGKILL)
+            self._wait_gone(self.pid, 10)
+        # dockerd stops the containerd it started; after a kill it may be left over
+        if containerd and _comm(containerd) == "containerd":
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(containerd, signal.SIGTERM)
+            self._wait_gone(containerd, 10)
+        if self._proc is not None:
+            self._proc.wait(timeout=5)
+        self.pidfile.unlink(missing_ok=True)
+        if self._made_bridge and Path("/sys/class/net/docker0").exists() and shutil.which("ip"):
+            subprocess.run(["ip", "link", "delete", "docker0"], capture_output=True,
+                           stdin=subprocess.DEVNULL, timeout=10)
+        log.info("stopped dockerd %d", self.pid)
+        self.pid = 0
+
+    def _wait_gone(self, pid: int, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self._proc is not None and pid == self._proc.pid:
+                if self._proc.poll() is not None:
+                    return True
+            elif not Path(f"/proc/{pid}").exists() or _comm(pid) in ("", "zombie"):
+                return True
+            time.sleep(0.1)
+        return False
+
+
+# --- 3/4. images ----------------------------------------------------------------------
+
+def image_exists(tools: Tools, ref: str) -> bool:
+    return tools.d("image", "inspect", ref, timeout=30, check=False).returncode == 0
+
+
+def upstream_or_local(tools: Tools, upstream: str, local: str, work: Path) -> str | None:
+    """`upstream` when it is here or can be pulled, `local` when that was built earlier,
+    else None (build it)."""
+    if image_exists(tools, upstream):
+        log.info("%s is here", upstream)
+        return upstream
+    with open(work / "pull.log", "a") as out:
+        pulled = tools.d("pull", upstream, timeout=300, check=False, out=out).returncode == 0
+    if pulled:
+        log.info("pulled %s", upstream)
+        return upstream
+    if image_exists(tools, local):
+        log.info("%s cannot be pulled; using %s, built by an earlier run", upstream, local)
+        return local
+    log.info("%s cannot be pulled (no registry); building %s", upstream, local)
+    return None
+
+
+def build_base(tools: Tools, tag: str, work: Path) -> None:
+    """A Debian base with Python and venv: mmdebstrap from apt's mirror, then docker import."""
+    if shutil.which("mmdebstrap") is None:
+        with open(work / "apt.log", "a") as out:
+            log.info("installing mmdebstrap")
+            apt_install(["mmdebstrap"], out)
+    suite = os_release().get("VERSION_CODENAME") or "bookworm"
+    mirror = debian_mirror()
+    cmd = ["mmdebstrap", "--quiet", "--variant=apt", f"--include={BASE_PACKAGES}",
+           '--aptopt=Acquire::Check-Valid-Until "false"',
+           "--dpkgopt=path-exclude=/usr/share/man/*", "--dpkgopt=path-exclude=/usr/share/doc/*",
+           "--dpkgopt=path-include=/usr/share/doc/*/copyright",
+           "--dpkgopt=path-exclude=/usr/share/locale/*", "--dpkgopt=path-exclude=/usr/share/info/*",
+           suite, "-", mirror]
+    log.info("mmdebstrap %s from %s: %s", suite, mirror, BASE_PACKAGES)
+    with open(work / "base.log", "w") as errf:
+        strap = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                 stderr=errf)
+        assert strap.stdout is not None
+        try:
+            imp = subprocess.run([tools.docker, "import", "--change", "ENV LANG=C.UTF-8",
+                                  "--change", 'CMD ["python3"]', "-", tag], stdin=strap.stdout,
+                                 stdout=errf, stderr=subprocess.STDOUT, env=tools.env,
+                                 timeout=600)
+        finally:
+            strap.stdout.close()
+            code = strap.wait(timeout=600)
+    if code != 0 or imp.returncode != 0:
+        raise Failure(f"building the base image failed (mmdebstrap {code}, import "
+                      f"{imp.returncode}):{tail_of(work / 'base.log')}")
+
+
+def start_broker_build(tools: Tools, tag: str, base: str, work: Path) -> subprocess.Popen[str]:
+    logf = open(work / "broker-build.log", "w")  # noqa: SIM115 - closed by the caller's wait
+    dockerfile = open(BROKER_DOCKERFILE, "rb")  # noqa: SIM115
+    proc = subprocess.Popen([tools.docker, "build", "-t", tag, "--build-arg",
+                             f"BASE_IMAGE={base}", "-"], stdin=dockerfile, stdout=logf,
+                            stderr=subprocess.STDOUT, env=tools.env, text=True)
+    dockerfile.close()
+    logf.close()
+    return proc
+
+
+def build_project(tools: Tools, base: str, work: Path) -> None:
+    cmd = ["build", "--progress=plain", "-f", str(DOCKERFILE), "-t", IMAGE,
+           "--build-arg", f"PYTHON_IMAGE={base}"]
+    cert = os.environ.get("PIP_CERT")
+    if cert and Path(cert).is_file():
+        cmd += ["--secret", f"id=pip-cert,src={cert}"]
+    with open(work / "build.log", "w") as out:
+        done = tools.d(*cmd, str(ROOT), timeout=900, check=False, out=out)
+    if done.returncode != 0:
+        raise Failure(f"docker build failed ({work / 'build.log'}):{tail_of(work / 'build.log')}")
+    cached = (work / "build.log").read_text(errors="replace").count(" CACHED")
+    log.info("built %s (%d cached steps)", IMAGE, cached)
+
+
+def check_image(tools: Tools, report: Report) -> None:
+    size_mb = int(tools.d("image", "inspect", "-f", "{{.Size}}", IMAGE).stdout.strip()) / 1e6
+    report.figures["image_mb"] = round(size_mb, 1)
+    report.check("image size", size_mb <= MAX_IMAGE_MB, f"{size_mb:.0f} MB (<= {MAX_IMAGE_MB:.0f})")
+    probe = "; ".join(f"command -v {t}" for t in BUILD_TOOLS)
+    found = tools.d("run", "--rm", "--network", "none", "--entrypoint", "sh", IMAGE, "-c",
+                    f"{probe}; ls /run/secrets 2>/dev/null; true").stdout.split()
+    report.check("no build tools or secrets in the image", not found,
+                 "none of " + ", ".join(BUILD_TOOLS) if not found else " ".join(found))
+
+
+# --- 5/6. the compose runs --------------------------------------------------------------
+
+def compose_variables() -> set[str]:
+    text = COMPOSE_FILE.read_text()
+    return {m.group(1) for m in re.finditer(r"\$\{(\w+)", text)}
+
+
+@dataclass
+class Compose:
+    tools: Tools
+    base_image: str
+    broker_image: str
+    work: Path
+    mqtt_port: int = field(default_factory=free_loopback_port)
+
+    def env(self, **settings: str) -> dict[str, str]:
+        env = {k: v for k, v in self.tools.env.items() if k not in compose_variables()}
+        env.update(IMAGE=IMAGE, PYTHON_IMAGE=self.base_image, MQTT_IMAGE=self.broker_image,
+                   RUNS_VOLUME=RUNS_VOLUME, MQTT_HOST_PORT=str(self.mqtt_port), GCS="none",
+                   FLEET=FLEET, WAIT_FOLLOWERS="90")
+        env.update(settings)
+        return env
+
+    def cmd(self, *args: str) -> list[str]:
+        return [*self.tools.compose, "-p", PROJECT, "-f", str(COMPOSE_FILE), *args]
+
+    def run(self, *args: str, env: dict[str, str], timeout: float = 120,
+            check: bool = True, out: IO[str] | None = None) -> subprocess.CompletedProcess[str]:
+        return run(self.cmd(*args), timeout=timeout, env=env, check=check, out=out)
+
+    def containers(self) -> dict[str, str]:
+        """service -> container id, from the engine's labels (quicker than compose ps)."""
+        done = self.tools.d("ps", "-a", "--filter", f"label=com.docker.compose.project={PROJECT}",
+                            "--format", '{{.Label "com.docker.compose.service"}} {{.ID}}')
+        return dict(line.split() for line in done.stdout.splitlines() if line.strip())
+
+    def up_attached(self, env: dict[str, str], logname: str, timeout_s: float) -> int:
+        """`up --exit-code-from sim`: the fleet's output to a log, the simulator's shown."""
+        logpath = self.work / logname
+        with open(logpath, "w") as logf:
+            proc = subprocess.Popen(self.cmd("up", "--no-build", "--no-color",
+                                             "--exit-code-from", "sim"),
+                                    stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                    stderr=subprocess.STDOUT, env=env, text=True)
+            assert proc.stdout is not None
+            timed_out = threading.Event()
+
+            def stop_it() -> None:
+                timed_out.set()
+                proc.send_signal(signal.SIGINT)  # compose stops the containers
+
+            timer = threading.Timer(timeout_s, stop_it)
+            timer.start()
+            try:
+                for line in proc.stdout:
+                    logf.write(line)
+                    if re.match(r"^(sim[-_]1|sim)\s*\|", line) or "exited with code" in line:
+                        log.info("  %s", line.rstrip()[:160])
+                code = proc.wait(timeout=60)
+            finally:
+                timer.cancel()
+                if proc.poll() is None:
+                    proc.kill()
+                    proc.wait()
+        if timed_out.is_set():
+            raise Failure(f"the compose run did not end in {timeout_s:.0f} s:{tail_of(logpath)}")
+        return code
+
+    def read_run(self, run_name: str) -> Path:
+        """The run directory, read from the runs volume by a throwaway container."""
+        dest = self.work / run_name
+        shutil.rmtree(dest, ignore_errors=True)
+        tarball = self.work / f"{run_name}.tar"
+        with open(tarball, "wb") as out:
+            done = subprocess.run([self.tools.docker, "run", "--rm", "--network", "none",
+                                   "--entrypoint", "tar", "-v", f"{RUNS_VOLUME}:/runs:ro", IMAGE,
+                                   "-C", "/runs", "-cf", "-", run_name],
+                                  stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.PIPE,
+                                  env=self.tools.env, timeout=120)
+        if done.returncode != 0:
+            raise Failure(f"cannot read {run_name} from volume {RUNS_VOLUME}: "
+                          f"{done.stderr.decode(errors='replace').strip()}")
+        with tarfile.open(tarball) as tar:
+            for member in tar.getmembers():
+                if not (member.isfile() or member.isdir()) or member.name.startswith(("/", "..")):
+                    raise Failure(f"unexpected entry {member.name!r} in the runs volume")
+            tar.extractall(self.work)  # noqa: S202 - checked above
+        tarball.unlink()
+        return dest
+
+    def logs(self, env: dict[str, str], name: str) -> None:
+        with open(self.work / name, "w") as out:
+            self.run("logs", "--no-color", "-t", env=env, check=False, timeout=120, out=out)
+
+    def down(self, env: dict[str, str]) -> None:
+        with open(self.work / "down.log", "a") as out:
+            self.run("down", "-v", "--remove-orphans", "-t", "5", env=env, check=False,
+                     timeout=180, out=out)
+
+
+class ClockWatch:
+    """The simulator's clock and one companion's estimates, from the fleet's broker (read
+    inside the broker's container with mosquitto_sub: nothing leaves the compose network)."""
+
+    def __init__(self, tools: Tools, broker_container: str, uav: int) -> None:
+        self.t_s = -1.0  # the simulator's latest truth message
+        self.uav_t_s = -1.0  # the companion's latest state message
+        self._truth = f"fleettrack/{FLEET}/sim/truth"
+        self._state = f"fleettrack/{FLEET}/uav/{uav}/state"
+        self._cmd = [tools.docker, "exec", broker_container, "mosquitto_sub", "-h", "127.0.0.1",
+                     "-p", "1883", "-v", "-t", self._truth, "-t", self._state]
+        self._env = tools.env
+        self._closed = threading.Event()
+        self._proc: subprocess.Popen[str] | None = None
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        # the broker may not listen yet when the first subscriber starts: start it again
+        while not self._closed.is_set():
+            self._proc = subprocess.Popen(self._cmd, stdin=subprocess.DEVNULL,
+                                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                          env=self._env, text=True)
+            assert self._proc.stdout is not None
+            for line in self._proc.stdout:
+                topic, _, payload = line.partition(" ")
+                with contextlib.suppress(ValueError, KeyError, TypeError):
+                    t_s = float(json.loads(payload)["t_s"])
+                    if topic == self._truth:
+                        self.t_s = max(self.t_s, t_s)
+                    elif topic == self._state:
+                        self.uav_t_s = t_s
+            self._proc.wait()
+            self._closed.wait(0.2)
+
+    def wait(self, what: str, cond: Any, timeout_s: float, sim_alive: Any) -> float:
+        deadline = time.monotonic() + timeout_s
+        while not cond():
+            if time.monotonic() > deadline:
+                raise Failure(f"timed out after {timeout_s:.0f} s waiting for {what} "
+                              f"(simulator at t={self.t_s} s)")
+            if not sim_alive():
+                raise Failure(f"the simulator exited while waiting for {what}")
+            time.sleep(0.02)
+        return self.t_s
+
+    def close(self) -> None:
+        self._closed.set()
+        proc = self._proc
+        if proc is not None and proc.poll() is None:
+            proc.terminate()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                proc.wait(timeout=5)
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        self._thread.join(timeout=5)
+
+
+# --- the checks --------------------------------------------------------------------------
+
+def monte_carlo(scenario_path: Path, duration_s: float, runs: int) -> dict:
+    from fleettrack.evaluation.montecarlo import evaluate
+    from fleettrack.scenario import load_scenario
+
+    sc = load_scenario(scenario_path)
+    return evaluate(replace(sc, duration_s=duration_s), runs, sc.seed)
+
+
+def check_paper_run(run_dir: Path, mc: dict, report: Report, n: int) -> None:
+    score_path = run_dir / "score.json"
+    if not report.check("run 1 scored in the volume", score_path.is_file(), str(score_path)):
+        return
+    score = json.loads(score_path.read_text())
+    mc_rmse = {u["id"]: u["rmse_estimate_m"] for u in mc["uavs"]}
+    ratios = {u["id"]: u["rmse_estimate_m"] / mc_rmse[u["id"]] for u in score["uavs"]}
+    report.figures["run1_rmse_m"] = {u["id"]: round(u["rmse_estimate_m"], 3) for u in score["uavs"]}
+    report.figures["run1_mc_rmse_m"] = {k: round(v, 3) for k, v in mc_rmse.items()}
+    report.figures["run1_ratio_to_mc"] = {k: round(v, 3) for k, v in ratios.items()}
+    worst = max(ratios.items(), key=lambda kv: abs(kv[1] - 1.0))
+    report.check("run 1 every follower within 20 % of Monte Carlo",
+                 len(ratios) == n and all(abs(r - 1.0) <= MC_TOLERANCE for r in ratios.values()),
+                 f"worst UAV-{worst[0]} at {100 * (worst[1] - 1):+.1f} % "
+                 f"({' '.join(f'{k}:{v:.2f}' for k, v in sorted(ratios.items()))})")
+    faults = score["fdi"]["faults"]
+    summary = [(f["type"], f["uav"], f["detected_fraction"], f["median_delay_s"]) for f in faults]
+    report.figures["run1_faults"] = summary
+    report.check("run 1 faults detected",
+                 bool(faults) and all(f["detected_fraction"] == 1.0 for f in faults),
+                 "; ".join(f"{t} {u}: detected {d:.0%}, median delay {m} s"
+                           for t, u, d, m in summary))
+    report.check("run 1 every follower joined",
+                 score["missing"] == [] and len(score["joined"]) == n,
+                 f"missing {score['missing']}")
+    stats = [i for i in range(1, n + 1) if not (run_dir / f"uav{i}-stats.json").is_file()]
+    report.check("run 1 companions stopped cleanly (stats written)", not stats,
+                 "all stats written" if not stats else f"no stats from {stats}")
+
+
+def check_restart_run(run_dir: Path, stopped: int, seen: dict[str, float], report: Report,
+                      n: int) -> None:
+    import numpy as np
+
+    from fleettrack.core.follower import ring_neighbours
+    from fleettrack.core.types import FaultKind, VerdictState
+    from fleettrack.evaluation.runlog import load_run
+
+    score_path = run_dir / "score.json"
+    if not report.check("run 2 scored in the volume", score_path.is_file(), str(score_path)):
+        return
+    score = json.loads(score_path.read_text())
+    run = load_run(run_dir / "run.tlog")
+    t = run.t_s
+    published = ~np.isnan(run.est_x[:, stopped - 1, 0])
+    idx = np.flatnonzero(published)
+    if not report.check(f"run 2 UAV-{stopped} published before and after", idx.size > 2,
+                        f"{idx.size} estimates"):
+        return
+    gaps = np.diff(t[idx])
+    k = int(np.argmax(gaps))
+    t_gone, t_back = float(t[idx[k]]), float(t[idx[k + 1]])
+    report.figures["run2_gap_s"] = [round(t_gone, 2), round(t_back, 2)]
+    report.figures["run2_stop_seen_s"] = seen
+    per_uav = {u["id"]: u["estimates_published"] for u in score["uavs"]}
+    report.check(f"run 2 the score shows UAV-{stopped}'s gap",
+                 t_back - t_gone >= 1.0 and per_uav[stopped] < min(
+                     v for i, v in per_uav.items() if i != stopped),
+                 f"no estimate from t={t_gone:.1f} to t={t_back:.1f} s; published "
+                 f"{per_uav[stopped]} vs >= {min(v for i, v in per_uav.items() if i != stopped)} "
+                 "by the others")
+    neighbours = ring_neighbours(stopped, n)
+    flagged: dict[int, float] = {}
+    cleared: dict[int, float] = {}
+    for tv, reporter, kind, state, subject, peer in run.verdicts:
+        if reporter not in neighbours or kind is not FaultKind.CN or stopped not in (subject, peer):
+            continue
+        if state is VerdictState.DETECTED and tv >= t_gone - 1e-6 and tv < t_back:
+            flagged.setdefault(reporter, tv - t_gone)
+        if state is VerdictState.CLEARED and tv >= t_back - 1e-6:
+            cleared.setdefault(reporter, tv - t_back)
+    report.figures["run2_flagged_after_s"] = {k: round(v, 2) for k, v in flagged.items()}
+    report.figures["run2_cleared_after_rejoin_s"] = {k: round(v, 2) for k, v in cleared.items()}
+    report.check(f"run 2 both neighbours flag UAV-{stopped} within 1 s",
+                 set(flagged) == set(neighbours)
+                 and all(d <= FLAG_WITHIN_S for d in flagged.values()),
+                 ", ".join(f"UAV-{r} after {flagged[r]:.2f} s" if r in flagged else
+                           f"UAV-{r} never" for r in neighbours)
+                 + f" (from its last estimate at t={t_gone:.1f} s)")
+    report.check(f"run 2 UAV-{stopped} rejoins",
+                 set(cleared) == set(neighbours) and score["missing"] == []
+                 and score["joined"].get(str(stopped)) is not None,
+                 f"estimates again from t={t_back:.1f} s; cleared by "
+                 + ", ".join(f"UAV-{r} after {cleared[r]:.2f} s" if r in cleared else
+                             f"UAV-{r} never" for r in neighbours))
+    sel = t >= 3.0  # past the filters' start-up
+    err = np.linalg.norm(run.est_x[sel, :, :2] - run.truth[sel, None, :2], axis=-1)
+    others = {i + 1: float(np.sqrt(np.nanmean(err[:, i] ** 2))) for i in range(n)
+              if i + 1 != stopped}
+    worst = max(others.items(), key=lambda kv: kv[1])
+    report.figures["run2_rmse_others_m"] = {k: round(v, 3) for k, v in others.items()}
+    report.check("run 2 the others keep tracking", worst[1] < 1.0,
+                 f"worst RMSE from t=3 s: UAV-{worst[0]} {worst[1]:.3f} m")
+
+
+# --- the whole story ------------------------------------------------------------------------
+
+def leftovers(tools: Tools) -> list[str]:
+    label = f"label=com.docker.compose.project={PROJECT}"
+    found = []
+    for kind, args in (("container", ["ps", "-aq", "--filter", label]),
+                       ("network", ["network", "ls", "-q", "--filter", label]),
+                       ("volume", ["volume", "ls", "-q", "--filter", f"name=^{RUNS_VOLUME}$"])):
+        found += [f"{kind} {x}" for x in tools.d(*args, check=False).stdout.split()]
+    return found
+
+
+def remove_leftovers(tools: Tools) -> None:
+    for item in leftovers(tools):
+        kind, ident = item.split()
+        args = {"container": ["rm", "-f"], "network": ["network", "rm"],
+                "volume": ["volume", "rm", "-f"]}[kind]
+        tools.d(*args, ident, check=False)
+
+
+def flights(tools: Tools, args: argparse.Namespace, work: Path, report: Report) -> None:
+    if args.cold:
+        with step(report, "cold start: removing this script's images and the build cache"):
+            for ref in (IMAGE, args.local_base, args.local_broker):
+                tools.d("rmi", "-f", ref, check=False)
+            tools.d("builder", "prune", "-af", timeout=300, check=False)
+
+    with step(report, "base and broker images"):
+        base = upstream_or_local(tools, args.base, args.local_base, work)
+        if base is None:
+            build_base(tools, args.local_base, work)
+            base = args.local_base
+        broker = upstream_or_local(tools, UPSTREAM_BROKER, args.local_broker, work)
+        broker_build = None
+        if broker is None:
+            broker_build = start_broker_build(tools, args.local_broker, base, work)
+            broker = args.local_broker
+    report.figures["base_image"], report.figures["broker_image"] = base, broker
+
+    with step(report, f"project image {IMAGE} (base {base})"):
+        try:
+            build_project(tools, base, work)
+        finally:
+            if broker_build is not None:
+                if broker_build.wait(timeout=600) != 0:
+                    raise Failure("building the broker image failed:"
+                                  + tail_of(work / "broker-build.log"))
+                log.info("built %s", broker)
+        check_image(tools, report)
+
+    from fleettrack.scenario import load_scenario
+
+    compose = Compose(tools, base, broker, work)
+    n = load_scenario(ROOT / "scenarios" / "paper.toml").n_uavs
+    env1 = compose.env(SCENARIO="scenarios/paper.toml", SPEED=str(args.speed),
+                       DURATION=str(args.duration), RUN="ci-paper")
+    if 1 in args.runs:
+        flight_paper(compose, env1, args, report, n)
+    if 2 in args.runs:
+        flight_restart(tools, compose, args, work, report, n)
+
+
+def flight_paper(compose: Compose, env1: dict[str, str], args: argparse.Namespace,
+                 report: Report, n: int) -> None:
+    try:
+        with step(report, f"run 1: compose up, paper.toml, {args.duration:g} s at x{args.speed:g}"):
+            remove_leftovers(compose.tools)
+            code = compose.up_attached(env1, "run1-compose.log", timeout_s=300)
+            report.check("run 1 exit code from the simulator", code == 0,
+                         f"docker compose up --exit-code-from sim: {code}")
+            run_dir = compose.read_run("ci-paper")
+        with step(report, "run 1: checking the score against Monte Carlo"):
+            mc = monte_carlo(ROOT / "scenarios" / "paper.toml", args.duration, args.mc_runs)
+            check_paper_run(run_dir, mc, report, n)
+    finally:
+        compose.down(env1)
+
+
+def flight_restart(tools: Tools, compose: Compose, args: argparse.Namespace, work: Path,
+                   report: Report, n: int) -> None:
+    env2 = compose.env(SCENARIO="scenarios/nominal.toml", SPEED=str(args.restart_speed),
+                       DURATION=str(args.restart_duration), RUN="ci-restart")
+    stopped = args.stop_uav
+    seen: dict[str, float] = {}
+    watch = None
+    try:
+        with step(report, f"run 2: uav{stopped} stopped mid-flight and started again"):
+            remove_leftovers(tools)
+            with open(work / "run2-compose.log", "w") as out:
+                compose.run("up", "-d", "--no-build", env=env2, out=out, timeout=180)
+            log.info("  the fleet is up (detached)")
+            ids = compose.containers()
+            missing = {"sim", "mosquitto", f"uav{stopped}"} - set(ids)
+            if missing:
+                raise Failure(f"compose up -d started no container for {sorted(missing)}")
+            sim, uav = ids["sim"], ids[f"uav{stopped}"]
+            watch = ClockWatch(tools, ids["mosquitto"], stopped)
+
+            def sim_alive() -> bool:
+                state = tools.d("inspect", "-f", "{{.State.Running}}", sim, check=False)
+                return state.stdout.strip() == "true"
+
+            w = watch
+            seen["stop_at_s"] = w.wait(f"t={args.stop_at} s", lambda: w.t_s >= args.stop_at,
+                                       120, sim_alive)
+            tools.d("stop", "-t", "5", uav)  # SIGTERM, as `docker compose stop uav5`
+            seen["stopped_by_s"] = w.t_s
+            log.info("  uav%d stopped at sim t=%.1f..%.1f s", stopped, seen["stop_at_s"],
+                     seen["stopped_by_s"])
+            seen["start_at_s"] = w.wait(f"t={seen['stopped_by_s'] + args.gap:.1f} s",
+                                        lambda: w.t_s >= seen["stopped_by_s"] + args.gap,
+                                        60, sim_alive)
+            tools.d("start", uav)
+            log.info("  uav%d started again at sim t=%.1f s", stopped, seen["start_at_s"])
+            seen["rejoined_s"] = w.wait(f"uav{stopped} to publish again",
+                                        lambda: w.uav_t_s > seen["start_at_s"], 120, sim_alive)
+            log.info("  uav%d estimates again at sim t=%.1f s", stopped, w.uav_t_s)
+            seen["end_at_s"] = w.wait("the fleet to run on", lambda: w.t_s >= seen[
+                "rejoined_s"] + args.after, 60, sim_alive)
+            # the run ends as a user ends it: SIGTERM to the simulator, which closes the
+            # tlog; its container's entry point scores it and exits with the status
+            tools.d("stop", "-t", "20", sim, timeout=60)
+            code = int(tools.d("wait", sim, timeout=120).stdout.strip() or -1)
+            report.check("run 2 exit code from the simulator", code == 0,
+                         f"sim stopped at t={seen['end_at_s']:.1f} s, exited {code}")
+            run_dir = compose.read_run("ci-restart")
+        with step(report, "run 2: checking the gap and the rejoin"):
+            check_restart_run(run_dir, stopped, seen, report, n)
+    finally:
+        if watch is not None:
+            watch.close()
+        compose.logs(env2, "run2-fleet.log")
+        compose.down(env2)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 epilog="\n".join(__doc__.splitlines()[2:]))
+    ap.add_argument("--cold", action="store_true",
+                    help="remove this script's images and the build cache first (a cold run)")
+    ap.add_argument("--runs", type=lambda s: {int(x) for x in s.split(",")}, default={1, 2},
+                    metavar="1,2", help="which of the two runs to fly (default both)")
+    ap.add_argument("--keep-daemon", action="store_true",
+                    help="leave a dockerd this script started running")
+    ap.add_argument("--base", default=os.environ.get("PYTHON_IMAGE", UPSTREAM_BASE),
+                    help=f"base image to try first (default {UPSTREAM_BASE})")
+    ap.add_argument("--duration", type=float, default=40.0,
+                    help="run 1: simulated seconds of paper.toml (default 40)")
+    ap.add_argument("--speed", type=float, default=10.0, help="run 1: speed factor (default 10)")
+    ap.add_argument("--mc-runs", type=int, default=200, help="Monte Carlo runs (default 200)")
+    ap.add_argument("--restart-duration", type=float, default=120.0,
+                    help="run 2: longest run of nominal.toml, simulated seconds (default 120;"
+                    " the run is stopped once the companion is back)")
+    ap.add_argument("--restart-speed", type=float, default=5.0,
+                    help="run 2: speed factor (default 5)")
+    ap.add_argument("--stop-uav", type=int, default=5, help="run 2: the companion stopped")
+    ap.add_argument("--stop-at", type=float, default=5.0,
+                    help="run 2: simulated time to stop it at (default 5)")
+    ap.add_argument("--gap", type=float, default=2.0,
+                    help="run 2: simulated seconds it stays stopped (default 2)")
+    ap.add_argument("--after", type=float, default=3.0,
+                    help="run 2: simulated seconds the run goes on once it is back (default 3)")
+    ap.add_argument("--work", type=Path, default=ROOT / "runs" / "docker-ci",
+                    help="logs and the runs read back (default runs/docker-ci)")
+    args = ap.parse_args(argv)
+    codename = os_release().get("VERSION_CODENAME") or "bookworm"
+    args.local_base = f"fleettrack-ci/python:{codename}"
+    args.local_broker = f"fleettrack-ci/mosquitto:{codename}"
+    if not 1 <= args.stop_uav <= 8:
+        ap.error("--stop-uav must be 1..8 (the compose file's companions)")
+    if args.stop_at + args.gap + args.after + 10 >= args.restart_duration:
+        ap.error("--restart-duration must leave 10 s past --stop-at + --gap + --after")
+
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_Elapsed())
+    logging.basicConfig(level=logging.INFO, handlers=[handler])
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        raise SystemExit(128 + signum)
+
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, on_signal)
+
+    shutil.rmtree(args.work, ignore_errors=True)
+    args.work.mkdir(parents=True)
+    state = Path("/run/fleettrack-docker-ci") if os.geteuid() == 0 else args.work / "daemon"
+    report = Report()
+    t0 = time.monotonic()
+    daemon: Daemon | None = None
+    tools: Tools | None = None
+    ours = False
+    error = None
+    try:
+        with step(report, "tools (docker.io, docker-compose)"):
+            tools = Tools.find(args.work)
+        with step(report, "Docker daemon"):
+            daemon = Daemon(tools, state)
+            ours = daemon.ensure()
+        flights(tools, args, args.work, report)
+    except Failure as exc:
+        error = str(exc)
+    except BaseException as exc:  # a signal or a bug: clean up, then report it
+        error = f"{type(exc).__name__}: {exc}"
+        if not isinstance(exc, (SystemExit, KeyboardInterrupt)):
+            logging.exception("unexpected error")
+    finally:
+        with contextlib.suppress(BaseException):
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        t_clean = time.monotonic()
+        if tools is not None and daemon is not None and daemon.answers(10):
+            left = leftovers(tools)
+            if left:
+                remove_leftovers(tools)
+            report.check("nothing left behind (containers, networks, volume)", not left,
+                         "none" if not left else " ".join(left))
+        if daemon is not None and ours and not args.keep_daemon:
+            daemon.stop()
+            alive = [p for p in (daemon.pid,) if p and Path(f"/proc/{p}").exists()]
+            report.check("the daemon this run started is stopped", not alive,
+                         "dockerd gone" if not alive else f"still running: {alive}")
+        report.timings_s["cleanup"] = round(time.monotonic() - t_clean, 1)
+    report.timings_s["total"] = round(time.monotonic() - t0, 1)
+    if error:
+        report.check("docker test ran to the end", False, error)
+    summary = {"checks": [{"name": c, "ok": ok, "detail": d} for c, ok, d in report.checks],
+               "timings_s": report.timings_s, "figures": report.figures}
+    (args.work / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    log.info("timings: %s", ", ".join(f"{k} {v:.1f} s" for k, v in report.timings_s.items()))
+    log.info("summary: %s", args.work / "summary.json")
+    passed = len(report.checks) - report.failed
+    print(f"docker-test: {passed} passed, {report.failed} failed", flush=True)
+    return 1 if report.failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
