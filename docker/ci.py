@@ -34,6 +34,7 @@ runs/docker-ci/. The last line is `docker-test: N passed, M failed`.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import contextlib
 import json
 import logging
@@ -564,16 +565,18 @@ class Compose:
 
 
 class ClockWatch:
-    """The simulator's clock and one companion's estimates, from the fleet's broker (read
-    inside the broker's container with mosquitto_sub: nothing leaves the compose network)."""
+    """The run's clock and one companion's estimates, from the fleet's broker (read inside
+    the broker's container with mosquitto_sub: nothing leaves the compose network). The
+    clock is the latest simulation time in the simulator's truth or any companion's state,
+    so one publisher falling behind does not stop it."""
 
     def __init__(self, tools: Tools, broker_container: str, uav: int) -> None:
-        self.t_s = -1.0  # the simulator's latest truth message
+        self.t_s = -1.0  # the latest simulation time seen
         self.uav_t_s = -1.0  # the companion's latest state message
         self._truth = f"fleettrack/{FLEET}/sim/truth"
         self._state = f"fleettrack/{FLEET}/uav/{uav}/state"
         self._cmd = [tools.docker, "exec", broker_container, "mosquitto_sub", "-h", "127.0.0.1",
-                     "-p", "1883", "-v", "-t", self._truth, "-t", self._state]
+                     "-p", "1883", "-v", "-t", self._truth, "-t", f"fleettrack/{FLEET}/uav/+/state"]
         self._env = tools.env
         self._closed = threading.Event()
         self._proc: subprocess.Popen[str] | None = None
@@ -591,9 +594,8 @@ class ClockWatch:
                 topic, _, payload = line.partition(" ")
                 with contextlib.suppress(ValueError, KeyError, TypeError):
                     t_s = float(json.loads(payload)["t_s"])
-                    if topic == self._truth:
-                        self.t_s = max(self.t_s, t_s)
-                    elif topic == self._state:
+                    self.t_s = max(self.t_s, t_s)
+                    if topic == self._state:
                         self.uav_t_s = t_s
             self._proc.wait()
             self._closed.wait(0.2)
@@ -624,12 +626,14 @@ class ClockWatch:
 
 # --- the checks --------------------------------------------------------------------------
 
-def monte_carlo(scenario_path: Path, duration_s: float, runs: int) -> dict:
+def monte_carlo(scenario_path: Path, duration_s: float, runs: int) -> tuple[dict, int]:
+    """The offline evaluator's figures for the scenario cut to `duration_s`, and its
+    number of followers."""
     from fleettrack.evaluation.montecarlo import evaluate
     from fleettrack.scenario import load_scenario
 
     sc = load_scenario(scenario_path)
-    return evaluate(replace(sc, duration_s=duration_s), runs, sc.seed)
+    return evaluate(replace(sc, duration_s=duration_s), runs, sc.seed), sc.n_uavs
 
 
 def check_paper_run(run_dir: Path, mc: dict, report: Report, n: int) -> None:
@@ -748,6 +752,18 @@ def remove_leftovers(tools: Tools) -> None:
 
 
 def flights(tools: Tools, args: argparse.Namespace, work: Path, report: Report) -> None:
+    # the oracle of run 1, computed while the images build
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
+    mc_future = pool.submit(monte_carlo, ROOT / "scenarios" / "paper.toml", args.duration,
+                            args.mc_runs)
+    try:
+        _flights(tools, args, work, report, mc_future)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _flights(tools: Tools, args: argparse.Namespace, work: Path, report: Report,
+             mc_future: concurrent.futures.Future[tuple[dict, int]]) -> None:
     if args.cold:
         with step(report, "cold start: removing this script's images and the build cache"):
             for ref in (IMAGE, args.local_base, args.local_broker):
@@ -777,29 +793,26 @@ def flights(tools: Tools, args: argparse.Namespace, work: Path, report: Report) 
                 log.info("built %s", broker)
         check_image(tools, report)
 
-    from fleettrack.scenario import load_scenario
-
     compose = Compose(tools, base, broker, work)
-    n = load_scenario(ROOT / "scenarios" / "paper.toml").n_uavs
     env1 = compose.env(SCENARIO="scenarios/paper.toml", SPEED=str(args.speed),
                        DURATION=str(args.duration), RUN="ci-paper")
+    mc, n = mc_future.result(timeout=600)
     if 1 in args.runs:
-        flight_paper(compose, env1, args, report, n)
+        flight_paper(compose, env1, args, report, n, mc)
     if 2 in args.runs:
         flight_restart(tools, compose, args, work, report, n)
 
 
 def flight_paper(compose: Compose, env1: dict[str, str], args: argparse.Namespace,
-                 report: Report, n: int) -> None:
+                 report: Report, n: int, mc: dict) -> None:
     try:
         with step(report, f"run 1: compose up, paper.toml, {args.duration:g} s at x{args.speed:g}"):
             remove_leftovers(compose.tools)
-            code = compose.up_attached(env1, "run1-compose.log", timeout_s=300)
+            code = compose.up_attached(env1, "run1-compose.log", timeout_s=600)
             report.check("run 1 exit code from the simulator", code == 0,
                          f"docker compose up --exit-code-from sim: {code}")
             run_dir = compose.read_run("ci-paper")
         with step(report, "run 1: checking the score against Monte Carlo"):
-            mc = monte_carlo(ROOT / "scenarios" / "paper.toml", args.duration, args.mc_runs)
             check_paper_run(run_dir, mc, report, n)
     finally:
         compose.down(env1)
@@ -831,7 +844,7 @@ def flight_restart(tools: Tools, compose: Compose, args: argparse.Namespace, wor
 
             w = watch
             seen["stop_at_s"] = w.wait(f"t={args.stop_at} s", lambda: w.t_s >= args.stop_at,
-                                       120, sim_alive)
+                                       600, sim_alive)
             tools.d("stop", "-t", "5", uav)  # SIGTERM, as `docker compose stop uav5`
             seen["stopped_by_s"] = w.t_s
             log.info("  uav%d stopped at sim t=%.1f..%.1f s", stopped, seen["stop_at_s"],
@@ -842,14 +855,20 @@ def flight_restart(tools: Tools, compose: Compose, args: argparse.Namespace, wor
             tools.d("start", uav)
             log.info("  uav%d started again at sim t=%.1f s", stopped, seen["start_at_s"])
             seen["rejoined_s"] = w.wait(f"uav{stopped} to publish again",
-                                        lambda: w.uav_t_s > seen["start_at_s"], 120, sim_alive)
+                                        lambda: w.uav_t_s > seen["start_at_s"], 600, sim_alive)
             log.info("  uav%d estimates again at sim t=%.1f s", stopped, w.uav_t_s)
+            seen["rejoined_s"] = max(seen["rejoined_s"], w.uav_t_s)
             seen["end_at_s"] = w.wait("the fleet to run on", lambda: w.t_s >= seen[
-                "rejoined_s"] + args.after, 60, sim_alive)
+                "rejoined_s"] + args.after, 300, sim_alive)
             # the run ends as a user ends it: SIGTERM to the simulator, which closes the
             # tlog; its container's entry point scores it and exits with the status
-            tools.d("stop", "-t", "20", sim, timeout=60)
-            code = int(tools.d("wait", sim, timeout=120).stdout.strip() or -1)
+            # (a signal, not `docker stop`: its kill deadline would also cover the scoring)
+            tools.d("kill", "--signal", "TERM", sim)
+            try:
+                code = int(tools.d("wait", sim, timeout=300).stdout.strip() or -1)
+            except Failure as exc:
+                raise Failure("the simulator's container did not exit within 300 s of "
+                              "SIGTERM") from exc
             report.check("run 2 exit code from the simulator", code == 0,
                          f"sim stopped at t={seen['end_at_s']:.1f} s, exited {code}")
             run_dir = compose.read_run("ci-restart")
