@@ -406,6 +406,8 @@ def build_base(tools: Tools, tag: str, work: Path) -> None:
     mirror = debian_mirror()
     cmd = ["mmdebstrap", "--quiet", "--variant=apt", f"--include={BASE_PACKAGES}",
            '--aptopt=Acquire::Check-Valid-Until "false"',
+           # a throwaway tree that becomes an image: no fsync per unpacked file
+           "--dpkgopt=force-unsafe-io",
            "--dpkgopt=path-exclude=/usr/share/man/*", "--dpkgopt=path-exclude=/usr/share/doc/*",
            "--dpkgopt=path-include=/usr/share/doc/*/copyright",
            "--dpkgopt=path-exclude=/usr/share/locale/*", "--dpkgopt=path-exclude=/usr/share/info/*",
