@@ -5,7 +5,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-fast lint bench venv clean
+.PHONY: demo test test-fast docker-test lint bench venv clean
 
 venv: $(STAMP)
 
@@ -26,6 +26,12 @@ test: $(STAMP)
 # on every core.
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not fleet and not slow" -n auto
+
+# The fleet under a real Docker engine (docker/ci.py): installs the engine if it
+# is missing, starts and stops its own daemon, builds the images, flies two
+# short compose runs and checks their scores, and leaves no container behind.
+docker-test: $(STAMP)
+	$(PY) docker/ci.py
 
 lint: $(STAMP)
 	$(PY) -m ruff check .
