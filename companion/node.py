@@ -111,6 +111,7 @@ class CompanionNode:
         self.tick_period_wall = 0.05
         self.counters: collections.Counter[str] = collections.Counter()
         self.internal_errors = 0
+        self.vehicle_m: tuple[float, float] | None = None  # own autopilot's position, E/N m
         self.latency_s: collections.deque[float] = collections.deque(maxlen=200_000)
         # observation in -> this follower's own first estimate message out (its processing)
         self.local_latency_s: collections.deque[float] = collections.deque(maxlen=200_000)
@@ -261,6 +262,7 @@ class CompanionNode:
                 estimates |= self._on_estimate(msg, src, comp)
             elif name == "LOCAL_POSITION_NED":
                 if src == self.uav and comp == ids.AUTOPILOT_COMPONENT:
+                    self.vehicle_m = (msg.y, msg.x)  # east, north (for the ground's view)
                     self._on_tick(msg.time_boot_ms / 1000.0, now)
                 else:
                     self.counters["foreign"] += 1

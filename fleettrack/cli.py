@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("tools.report", "render the paper's figures from a run"),
     "inject": ("tools.inject", "send a live fault command to a running fleet"),
     "watch": ("tools.watch", "live terminal dashboard of a running fleet"),
+    "web": ("tools.web", "live view of a running fleet (or a replayed tlog) in a browser"),
     "keygen": ("tools.keygen", "write a new MAVLink 2 signing key file for a fleet"),
     "demo": ("tools.demo", "the main job: run paper.toml and print the summary"),
 }

@@ -428,11 +428,16 @@ class CompanionTelemetry:
         since = dict(self._since)
         sent = time.time()
         x, P = est.x, est.P
+        pos = getattr(node, "vehicle_m", None)
+        try:
+            slot: tuple[float, float] | None = f.setpoint().position_m
+        except (RuntimeError, ValueError):
+            slot = None
 
         def build() -> dict[str, Any]:
             # The dict `topics.state_payload` builds, without its schema check: this runs for
             # every step of every follower (the tests check it against the builder and the schema).
-            return {
+            out: dict[str, Any] = {
                 "v": VERSION, "uav": uav, "seq": seq, "t_s": t, "x": x.tolist(),
                 "P": P.tolist(),
                 "fdi": [verdict_entry(k, s, p, since.get((k, p), t)) for k, s, p in fdi],
@@ -441,6 +446,11 @@ class CompanionTelemetry:
                          for j, (age, loss) in link.items()},
                 "counters": counters, "sent_unix_s": sent,
             }
+            if pos is not None:
+                out["pos_m"] = [float(pos[0]), float(pos[1])]
+            if slot is not None:
+                out["slot_m"] = [float(slot[0]), float(slot[1])]
+            return out
 
         self.outbox.put(self.state_topic, build, qos=STATE_QOS)
 

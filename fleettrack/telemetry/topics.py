@@ -31,7 +31,8 @@ clock of a run), ``sent_unix_s`` is the publisher's wall clock at publish time
     "fdi":[{"kind":"cn", "subject":3, "peer":4, "since_t_s":10.2}],   # active verdicts
     "heard":[2, 4],                              # neighbours heard recently
     "link":{"2":{"age_s":0.1, "loss":0.02}},     # per-neighbour link health
-    "counters":{"obs_rx":120, "nbr_rx":230, "bad_rx":0, "mqtt_dropped":0}}``
+    "counters":{"obs_rx":120, "nbr_rx":230, "bad_rx":0, "mqtt_dropped":0},
+    "pos_m":[e, n], "slot_m":[e, n]}``          # optional: vehicle position, formation slot
 ``event``
     ``{"v":1, "uav":3, "seq":7, "t_s":20.4, "sent_unix_s":..., "event":"detected",
     "kind":"sensor", "subject":2, "peer":0, "statistic":31.5}``
@@ -225,6 +226,8 @@ def state_payload(
     link: Mapping[int, Mapping[str, float]] | None = None,
     counters: Mapping[str, int] | None = None,
     sent_unix_s: float | None = None,
+    pos_m: Sequence[float] | None = None,
+    slot_m: Sequence[float] | None = None,
 ) -> dict[str, Any]:
     """A follower's state message. `x`/`P` may be numpy arrays; `fdi` entries are
     ``{"kind", "subject", "peer", "since_t_s"}`` (see `verdict_entry`)."""
@@ -249,6 +252,10 @@ def state_payload(
     }
     if sent_unix_s is not None:
         payload["sent_unix_s"] = _f("sent_unix_s", sent_unix_s)
+    if pos_m is not None:
+        payload["pos_m"] = _vec("pos_m", pos_m)
+    if slot_m is not None:
+        payload["slot_m"] = _vec("slot_m", slot_m)
     validate("state", payload)
     return payload
 

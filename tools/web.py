@@ -1,0 +1,110 @@
+"""`fleettrack web`: the fleet's live view in a browser (map, estimates, links, faults).
+
+    fleettrack web [--mqtt URL] [--fleet NAME] [--port 8080]   live, from the fleet's MQTT
+    fleettrack web --tlog RUN.tlog [--speed 2]                 a recorded run, replayed
+
+Serves one page on http://127.0.0.1:PORT/ (every asset from the project: no CDN,
+no map tiles) that updates over a WebSocket. Bad arguments and an unreadable
+tlog are reported before anything starts (exit 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import signal
+import sys
+
+DEFAULT_URL = "mqtt://127.0.0.1:1883"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--mqtt", default=DEFAULT_URL, metavar="URL",
+                        help=f"broker URL, mqtt://[user:pass@]host:port (default {DEFAULT_URL})")
+    parser.add_argument("--fleet", default="default", help="fleet name (default 'default')")
+    parser.add_argument("--port", type=int, default=8080,
+                        help="HTTP port (default 8080; 0: any free port, printed)")
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="address to serve on (default 127.0.0.1: this machine only)")
+    parser.add_argument("--tlog", default=None, metavar="RUN.tlog",
+                        help="replay a recorded run instead of the live fleet")
+    parser.add_argument("--speed", type=float, default=1.0,
+                        help="--tlog: replay speed at start (default 1)")
+    parser.add_argument("--paused", action="store_true", help="--tlog: start paused")
+
+
+def config_from_args(args: argparse.Namespace):  # -> WebConfig
+    """Check everything and build the server's configuration (ValueError says what to fix)."""
+    from fleettrack.telemetry.topics import Topics
+    from fleettrack.web.server import WebConfig
+
+    if not 0 <= args.port <= 65535:
+        raise ValueError(f"--port must be 0..65535, got {args.port}")
+    Topics(args.fleet)
+    timeline = None
+    if args.tlog is not None:
+        from pathlib import Path
+
+        from fleettrack.evaluation.runlog import RunLogError, load_run
+        from fleettrack.web.replay import Timeline
+
+        if not 0 < args.speed <= 1000:
+            raise ValueError(f"--speed must be in (0, 1000], got {args.speed:g}")
+        path = Path(args.tlog)
+        if not path.is_file():
+            raise ValueError(f"--tlog: no such file: {path}")
+        try:
+            timeline = Timeline(load_run(path))
+        except RunLogError as exc:
+            raise ValueError(f"--tlog: {exc}") from None
+    else:
+        from fleettrack.telemetry.mqtt import parse_broker_url
+
+        parse_broker_url(args.mqtt)
+    return WebConfig(host=args.host, port=args.port, mqtt_url=None if timeline else args.mqtt,
+                     fleet=args.fleet, timeline=timeline, replay_speed=args.speed,
+                     replay_autoplay=not args.paused)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tools import console
+
+    try:
+        config = config_from_args(args)
+    except ValueError as exc:
+        console.error(f"fleettrack web: {exc}")
+        return 2
+    from fleettrack.web.server import WebServer
+
+    server = WebServer(config)
+    what = (f"replay of {args.tlog}" if config.timeline else
+            f"live fleet '{config.fleet}' from {config.mqtt_url}")
+
+    def ready(port: int) -> None:
+        # one line on stdout, flushed: `fleettrack up --web` and the tests read it
+        print(f"fleettrack web: serving http://{config.host}:{port}/ ({what})", flush=True)
+
+    async def serve() -> None:
+        task = asyncio.current_task()
+        assert task is not None
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):  # a clean, quick stop on either
+            loop.add_signal_handler(sig, task.cancel)
+        with contextlib.suppress(asyncio.CancelledError):
+            await server.run(ready)
+
+    try:
+        asyncio.run(serve())
+    except OSError as exc:  # the port is taken, or the address is not ours
+        console.error(f"fleettrack web: cannot serve on {config.host}:{config.port}: {exc}")
+        return 1
+    except KeyboardInterrupt:
+        return 0
+    return 0
+
+
+if __name__ == "__main__":
+    from fleettrack.cli import main
+
+    sys.exit(main(["web", *sys.argv[1:]]))
