@@ -190,16 +190,18 @@ class ReplayClock:
     playing: bool = False
     _wall_s: float | None = None
     _reset: bool = False
+    _played_s: float = 0.0  # simulation time played into the view so far
 
     def advance(self, now_s: float) -> tuple[float, float, bool]:
         """(t0, t1, reset): the interval of simulation time to play since the last call;
         reset: the view must start over (a seek backwards), then play ``(-1, t1]``."""
-        t0 = self.t_s
+        t0 = self._played_s
         if self.playing and self._wall_s is not None:
             self.t_s = min(self.t_end_s, self.t_s + (now_s - self._wall_s) * self.speed)
             if self.t_s >= self.t_end_s:
                 self.playing = False
         self._wall_s = now_s
+        self._played_s = self.t_s
         reset, self._reset = self._reset, False
         return (-1.0 if reset else t0), self.t_s, reset
 

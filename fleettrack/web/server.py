@@ -41,6 +41,9 @@ STATIC = Path(__file__).resolve().parent / "static"
 ASSETS = {"/": "index.html", "/app.js": "app.js", "/style.css": "style.css"}
 _TYPES = {".html": "text/html", ".js": "text/javascript", ".css": "text/css"}
 ACK_TIMEOUT_S = 5.0
+FAVICON = (b'<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 16 16">'
+           b'<circle cx="8" cy="8" r="6" fill="none" stroke="#1d2430" stroke-width="2"/>'
+           b'<circle cx="8" cy="8" r="2" fill="#e02020"/></svg>')
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,6 +90,7 @@ class WebServer:
         for route in ASSETS:
             app.router.add_get(route, self._asset)
         app.router.add_get("/ws", self._socket)
+        app.router.add_get("/favicon.ico", self._favicon)
         return app
 
     async def _asset(self, request: web.Request) -> web.Response:
@@ -94,6 +98,9 @@ class WebServer:
         body = (STATIC / name).read_bytes()
         return web.Response(body=body, content_type=_TYPES[Path(name).suffix],
                             headers={"Cache-Control": "no-cache"})
+
+    async def _favicon(self, request: web.Request) -> web.Response:
+        return web.Response(body=FAVICON, content_type="image/svg+xml")
 
     def _hello(self) -> dict[str, Any]:
         return {"type": "hello", "mode": "replay" if self.replay else "live",

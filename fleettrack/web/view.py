@@ -161,6 +161,7 @@ class FleetView:
         self.faults: list[dict[str, Any]] = []
         self.sim_online: bool | None = None
         self.broker: bool | None = None
+        self._broker_seen = False
         self.commands: dict[str, Command] = {}
         self.notices: collections.deque[tuple[float, str]] = collections.deque(
             maxlen=MAX_NOTICES)
@@ -207,6 +208,7 @@ class FleetView:
             f.last_unix_s = now_unix_s
             if message == "state":
                 self._state(f, obj)
+                self._check_flagged(now_unix_s)
             elif message == "event":
                 peer = f"-{obj['peer']}" if obj.get("peer") else ""
                 f.last_event = f"{obj['event']} {obj['kind']} {obj['subject']}{peer}"
@@ -220,8 +222,7 @@ class FleetView:
         elif message == "status":
             online = obj["status"] == "online"
             if online != self.sim_online:
-                if self.sim_online is not None:
-                    self.note(now_unix_s, "simulator online" if online else "simulator offline")
+                self.note(now_unix_s, "simulator online" if online else "simulator offline")
                 self.sim_online = online
                 self._changed = True
         elif message == "ack":
@@ -297,11 +298,14 @@ class FleetView:
         if connected == self.broker:
             return
         if connected:
-            self.note(now_unix_s, "broker connected" if self.broker is None else
-                      "broker connection back")
-        else:
+            self.note(now_unix_s, "broker connection back" if self._broker_seen else
+                      "broker connected")
+            self._broker_seen = True
+        elif self._broker_seen:
             self.note(now_unix_s, "broker connection lost, reconnecting"
                       + (f" ({detail})" if detail else ""))
+        else:
+            self.note(now_unix_s, "connecting to the broker" + (f" ({detail})" if detail else ""))
         self.broker = connected
         self._changed = True
 

@@ -11,7 +11,7 @@ const S = {
   series: new Map(), cmdTimes: new Map(), connected: false, n: 0,
 };
 // figures for tests and benchmarks (read with JavaScript from the driver)
-const stats = { frames: 0, renders: 0, bytes: 0, lat: [], connects: 0, errors: [] };
+const stats = { frames: 0, renders: 0, renderMs: 0, bytes: 0, lat: [], connects: 0, errors: [] };
 window.ftStats = stats;
 window.ftState = S;
 
@@ -83,7 +83,7 @@ function frame(f) {
     if (u.sent && !f.full) stats.lat.push(nowS - u.sent);
     let s = S.series.get(u.uav);
     if (!s) { s = []; S.series.set(u.uav, s); }
-    for (const p of u.series) s.push(p);
+    for (const p of u.series) if (!s.length || p[0] > s[s.length - 1][0]) s.push(p);
     if (s.length > SERIES_KEEP) s.splice(0, s.length - SERIES_KEEP);
   }
   if (stats.lat.length > 20000) stats.lat.splice(0, 10000);
@@ -110,7 +110,7 @@ function frame(f) {
 
 function render() {
   renderQueued = false;
-  stats.renders += 1;
+  const t0 = performance.now();
   header();
   drawMap();
   drawInset();
@@ -118,6 +118,8 @@ function render() {
   commands();
   drawSeries();
   replayBar();
+  stats.renders += 1;
+  stats.renderMs += performance.now() - t0;
 }
 
 function header() {
@@ -320,7 +322,9 @@ function drawSeries() {
   let tMax = -Infinity;
   for (const s of S.series.values()) if (s.length) tMax = Math.max(tMax, s[s.length - 1][0]);
   if (!isFinite(tMax)) return;
-  const t0 = tMax - SERIES_SPAN_S;
+  let tMin = Infinity;
+  for (const s of S.series.values()) if (s.length) tMin = Math.min(tMin, s[0][0]);
+  const t0 = Math.max(tMax - SERIES_SPAN_S, tMin);
   const vals = [];
   for (const s of S.series.values()) for (const p of s) if (p[0] >= t0) vals.push(p[1]);
   vals.sort((a, b) => a - b);

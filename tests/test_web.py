@@ -1,0 +1,423 @@
+"""The browser view: its pure parts (view state, replay, requests), the server, a real browser.
+
+The pure parts are driven with schema-valid messages; the server is started in
+replay mode on a recorded run and read over a real WebSocket; the browser test
+flies a real fleet with a real mosquitto and drives headless Chromium: eight
+followers on the page, a CN injected from the page drawn as a cut link and
+flagged, no request leaving loopback, and a screenshot for the README.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from fleettrack.telemetry.topics import (
+    Topics,
+    ack_payload,
+    encode,
+    faults_payload,
+    state_payload,
+    status_payload,
+    truth_payload,
+    validate,
+    verdict_entry,
+)
+from fleettrack.web.commands import RequestError, describe, fault_command, replay_request
+from fleettrack.web.replay import ReplayClock, Timeline
+from fleettrack.web.view import CHI2_2D_95, FleetView, ellipse95, nees2
+from tools.inject import command_from_words
+
+T = Topics("default")
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _state(uav: int, t_s: float, x: list[float], P: Any = None, **kw: Any) -> bytes:
+    P = np.diag([1.0, 4.0, 0.1, 0.1]) if P is None else P
+    link = kw.pop("link", {uav % 8 + 1: {"age_s": 0.1, "loss": 0.0}})
+    return encode(state_payload(uav=uav, seq=int(t_s * 10), t_s=t_s, x=x, P=P, link=link,
+                                sent_unix_s=1000.0 + t_s, **kw))
+
+
+def _truth(t_s: float, e: float, n: float, v: tuple[float, float] = (8.0, 6.0)) -> bytes:
+    return encode(truth_payload(t_s=t_s, x_m=[e, n], v_mps=list(v)))
+
+
+# --------------------------------------------------------------------------- the math
+
+
+def test_ellipse95_matches_the_eigen_decomposition() -> None:
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        A = rng.normal(size=(2, 2))
+        P = A @ A.T + 0.01 * np.eye(2)
+        a, b, angle = ellipse95(P.tolist())
+        w, V = np.linalg.eigh(P)
+        assert a == pytest.approx(math.sqrt(CHI2_2D_95 * w[1]), rel=1e-9)
+        assert b == pytest.approx(math.sqrt(CHI2_2D_95 * w[0]), rel=1e-9)
+        major = np.array([math.cos(angle), math.sin(angle)])
+        assert abs(major @ V[:, 1]) == pytest.approx(1.0, abs=1e-9)  # along the big axis
+
+
+def test_nees_is_the_mahalanobis_distance_per_dimension() -> None:
+    P = [[4.0, 1.0], [1.0, 2.0]]
+    e = (1.5, -0.5)
+    want = float(np.array(e) @ np.linalg.inv(np.array(P)) @ np.array(e)) / 2
+    assert nees2(e, P) == pytest.approx(want, rel=1e-12)
+    assert nees2(e, [[1.0, 1.0], [1.0, 1.0]]) is None  # singular: no NEES
+
+
+# --------------------------------------------------------------------------- the view
+
+
+def test_view_scores_estimates_against_the_truth_and_marks_faults() -> None:
+    v = FleetView(T)
+    v.apply(T.sim_status, encode(status_payload(True, "sim")), 0.0)
+    v.apply(T.sim_truth, _truth(1.0, 10.0, 20.0), 0.0)
+    # the estimate is 0.1 s after the truth sample: the truth is moved on by its velocity
+    v.apply(T.uav_state(3), _state(3, 1.1, [10.8 + 3.0, 20.6 + 4.0, 8, 6],
+                                   pos_m=[40.0, 20.0], slot_m=[41.0, 21.0]), 5.0)
+    f = v.followers[3]
+    assert f.err_m == pytest.approx(5.0)
+    assert f.nees == pytest.approx((9 / 1 + 16 / 4) / 2)
+    v.apply(T.uav_state(3), _state(3, 1.2, [11.6, 21.2, 8, 6]), 5.1)
+    assert f.rmse_m == pytest.approx(math.sqrt(25 / 2))
+    assert (f.pos_m, f.slot_m) == (None, None)  # the newest state had none
+    # faults: the simulator cuts 3-4, FDI flags it, 5 loses its sensor and isolates it
+    v.apply(T.sim_faults, encode({"v": 1, "t_s": 2.0, "active": [
+        {"kind": "cn", "uav": 4, "peer": 3}, {"kind": "bias", "uav": 5, "x": 10.0, "y": 0.0}]}),
+        6.0)
+    v.apply(T.uav_state(4), _state(4, 2.0, [0, 0, 0, 0], link={3: {}, 5: {}},
+                                   fdi=[verdict_entry("cn", 4, 3, 1.9)]), 6.0)
+    v.apply(T.uav_state(5), _state(5, 2.0, [0, 0, 0, 0], link={4: {}, 6: {}},
+                                   fdi=[verdict_entry("sensor", 5, 0, 1.9)]), 6.0)
+    links = {(lk["a"], lk["b"]): lk for lk in v.links()}
+    assert links[(3, 4)]["cut"] and links[(3, 4)]["flagged"]
+    assert not links[(4, 5)]["cut"] and not links[(4, 5)]["flagged"]
+    assert v.fault_marks() == {4: ["CN 4-3"], 5: ["SENSOR isolated"]}
+
+
+def test_frames_carry_what_changed_and_a_snapshot_everything() -> None:
+    v = FleetView(T)
+    for uav in (1, 2):
+        v.apply(T.uav_state(uav), _state(uav, 0.1, [0, 0, 0, 0]), 1.0)
+    first = v.frame(1.0)
+    assert [u["uav"] for u in first["uavs"]] == [1, 2] and "faults" in first
+    v.apply(T.uav_state(2), _state(2, 0.2, [0, 0, 0, 0]), 1.1)
+    second = v.frame(1.1)
+    assert [u["uav"] for u in second["uavs"]] == [2]
+    assert "faults" not in second  # nothing of the slow part changed
+    assert not v.dirty and v.frame(1.2)["uavs"] == []
+    snap = v.snapshot(1.3)
+    assert snap["full"] and snap["reset"] and [u["uav"] for u in snap["uavs"]] == [1, 2]
+    json.dumps(snap, allow_nan=False)
+    # bad input is counted, never raised
+    assert not v.apply(T.uav_state(1), b"{not json", 2.0)
+    assert not v.apply(T.uav_state(1), b'{"v": 1}', 2.0)
+    assert not v.apply("elsewhere/uav/1/state", _state(1, 1.0, [0, 0, 0, 0]), 2.0)
+    assert v.bad_messages == 2
+
+
+def test_a_new_run_restarts_the_scores_and_says_so() -> None:
+    v = FleetView(T)
+    v.apply(T.sim_truth, _truth(50.0, 0, 0, (0, 0)), 0.0)
+    v.apply(T.uav_state(1), _state(1, 50.0, [1, 0, 0, 0]), 0.0)
+    assert v.followers[1].n_scored == 1
+    v.apply(T.sim_status, encode(status_payload(False, "sim")), 1.0)
+    v.apply(T.sim_status, encode(status_payload(True, "sim")), 2.0)
+    v.apply(T.sim_truth, _truth(0.1, 0, 0, (0, 0)), 2.1)
+    assert v.followers[1].n_scored == 0 and len(v.truth) == 1
+    texts = [text for _, text in v.notices]
+    assert "simulator offline" in texts and "simulator online" in texts
+    assert any("restarted" in text for text in texts)
+    assert v.frame(2.2)["reset"]
+
+
+def test_broker_changes_are_told() -> None:
+    v = FleetView(T)
+    v.set_broker(False, 0.0, "refused")
+    v.set_broker(True, 1.0)
+    v.set_broker(True, 1.5)  # no change: nothing new
+    v.set_broker(False, 2.0)
+    v.set_broker(True, 3.0)
+    assert [t for _, t in v.notices] == ["connecting to the broker (refused)", "broker connected",
+                                         "broker connection lost, reconnecting",
+                                         "broker connection back"]
+
+
+def test_a_command_is_acknowledged_then_flagged_or_expires() -> None:
+    v = FleetView(T)
+    cmd = fault_command({"action": "inject", "kind": "loc", "uav": 2}, command_id="abc")
+    v.command_sent(cmd, describe(cmd), 10.0)
+    v.apply(T.sim_ack, encode(ack_payload("other", True)), 10.1)  # not ours
+    assert v.commands["abc"].ack_unix_s is None
+    v.apply(T.sim_ack, encode(ack_payload("abc", True)), 10.2)
+    v.apply(T.uav_state(2), _state(2, 5.0, [0, 0, 0, 0], fdi=[verdict_entry("cn", 2, 3)]), 10.5)
+    assert v.commands["abc"].flagged_unix_s is None  # a CN is not the LOC we injected
+    v.apply(T.uav_state(2), _state(2, 5.1, [0, 0, 0, 0], fdi=[verdict_entry("loc", 2)]), 10.9)
+    c = v.commands["abc"].as_dict()
+    assert (c["ok"], c["ack"], c["flagged"]) == (True, 10.2, 10.9)
+    lost = fault_command({"action": "inject", "kind": "cn", "uav": 2, "peer": 3}, "def")
+    v.command_sent(lost, describe(lost), 20.0)
+    assert not v.expire_commands(24.0, 5.0)
+    assert v.expire_commands(25.5, 5.0)
+    assert v.commands["def"].ok is False and "no acknowledgement" in v.commands["def"].error
+
+
+# --------------------------------------------------------------------------- requests
+
+
+@pytest.mark.parametrize(("request_", "words", "options"), [
+    ({"kind": "loc", "uav": 5}, ["loc", "5"], {}),
+    ({"kind": "cn", "uav": "3", "peer": 4}, ["cn", "3", "4"], {}),
+    ({"kind": "bias", "uav": 2, "x": "10"}, ["bias", "2"], {"x": 10.0}),
+    ({"action": "clear", "kind": "all"}, ["clear", "all"], {}),
+    ({"action": "clear", "kind": "cn", "uav": 3, "peer": 4}, ["clear", "cn", "3", "4"], {}),
+])
+def test_page_requests_are_the_clis_commands(request_: dict, words: list[str],
+                                             options: dict) -> None:
+    page = fault_command(request_, command_id="same")
+    cli = command_from_words(words, command_id="same", **options)
+    assert page.to_payload() == cli.to_payload()
+
+
+@pytest.mark.parametrize(("request_", "field"), [
+    ({"kind": "cn", "uav": 3}, "peer"),
+    ({"kind": "loc", "uav": "five"}, "uav"),
+    ({"kind": "bias", "uav": 2}, "x"),
+    ({"kind": "meteor", "uav": 2}, "kind"),
+    ({"kind": "loc", "uav": 2.5}, "uav"),
+])
+def test_bad_page_requests_say_what_to_fix(request_: dict, field: str) -> None:
+    with pytest.raises(RequestError, match=field):
+        fault_command(request_)
+
+
+def test_replay_requests() -> None:
+    assert replay_request({"action": "seek", "value": "12.5"}).value == 12.5
+    for bad in ({"action": "rewind"}, {"action": "speed"}, {"action": "speed", "value": 0},
+                {"action": "seek", "value": "nan"}):
+        with pytest.raises(RequestError):
+            replay_request(bad)
+
+
+# --------------------------------------------------------------------------- replay
+
+
+def test_replay_clock_plays_pauses_speeds_and_seeks() -> None:
+    c = ReplayClock(t_end_s=10.0)
+    assert c.advance(100.0) == (0.0, 0.0, False)  # paused
+    c.play(100.0)
+    assert c.advance(101.0) == (0.0, 1.0, False)
+    c.set_speed(4.0)
+    assert c.advance(101.5) == (1.0, 3.0, False)
+    c.pause()
+    assert c.advance(110.0) == (3.0, 3.0, False)
+    c.seek(8.0)  # forwards: the skipped part is played
+    assert c.advance(110.0) == (3.0, 8.0, False)
+    c.seek(2.0)  # backwards: start over
+    assert c.advance(110.0) == (-1.0, 2.0, True)
+    c.play(110.0)
+    assert c.advance(120.0)[1] == 10.0 and not c.playing  # stops at the end
+    c.play(121.0)  # from the end: again from the start
+    assert c.advance(121.0) == (-1.0, 0.0, True)
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from tests.fleet_helpers import fly_short_run
+
+    return fly_short_run(tmp_path_factory)
+
+
+@pytest.mark.fleet
+def test_timeline_replays_the_recorded_run_into_the_view(short_run: Path) -> None:
+    from fleettrack.evaluation.runlog import load_run
+
+    run = load_run(short_run)
+    timeline = Timeline(run)
+    messages = timeline.between(-1.0, timeline.t_end_s)
+    assert [m[0] for m in messages] == sorted(m[0] for m in messages)
+    for _t, name, _uav, obj in messages:
+        validate(name, obj)
+    # pieces played one after another give the same messages as the whole
+    cuts = [-1.0, 3.05, 3.05, 10.0, 17.3, timeline.t_end_s]
+    pieces = [m for a, b in zip(cuts, cuts[1:], strict=False) for m in timeline.between(a, b)]
+    assert len(pieces) == len(messages)
+    view = FleetView(T)
+    for _t, name, uav, obj in messages:
+        view.apply_message(name, uav, obj, 0.0)
+    assert sorted(view.followers) == list(range(1, 9))
+    # the paper run's CN 3-4 and LOC 5 (from 20 s) are cut, flagged and marked
+    links = {(lk["a"], lk["b"]): lk for lk in view.links()}
+    assert links[(3, 4)]["cut"] and links[(3, 4)]["flagged"]
+    assert "LOC" in view.fault_marks()[5]
+    # the view's RMSE so far is the recorded error's, on the view's 10 Hz samples
+    for i in range(8):
+        err = np.hypot(*(run.est_x[:, i, :2] - run.truth[:, :2]).T)
+        want = math.sqrt(np.nanmean(err[timeline.stride - 1::timeline.stride] ** 2))
+        assert view.followers[i + 1].rmse_m == pytest.approx(want, rel=1e-6)
+
+
+@pytest.mark.fleet
+def test_server_replays_over_a_websocket(short_run: Path) -> None:
+    import aiohttp
+
+    from fleettrack.evaluation.runlog import load_run
+    from fleettrack.web.server import WebConfig, WebServer
+
+    server = WebServer(WebConfig(port=0, mqtt_url=None, timeline=Timeline(load_run(short_run)),
+                                 replay_speed=20.0))
+
+    async def main() -> dict[str, Any]:
+        ready = asyncio.Event()
+        seen: dict[str, Any] = {"uavs": set(), "frames": 0}
+        async with asyncio.TaskGroup() as tg:
+            task = tg.create_task(server.run(lambda _port: ready.set()))
+            async with asyncio.timeout(10):
+                await ready.wait()
+            base = f"http://127.0.0.1:{server.port}"
+            async with aiohttp.ClientSession() as http:
+                for path, kind in (("/", "text/html"), ("/app.js", "text/javascript"),
+                                   ("/style.css", "text/css")):
+                    async with http.get(base + path) as r:
+                        assert r.status == 200 and r.content_type == kind
+                async with http.ws_connect(base + "/ws") as ws:
+                    hello = await ws.receive_json()
+                    assert hello["mode"] == "replay"
+                    await ws.send_json({"type": "inject", "kind": "loc", "uav": 1})
+                    async with asyncio.timeout(20):
+                        async for msg in ws:
+                            obj = json.loads(msg.data)
+                            if obj["type"] == "error":
+                                seen["error"] = obj["text"]
+                                continue
+                            seen["frames"] += 1
+                            seen["uavs"] |= {u["uav"] for u in obj["uavs"]}
+                            seen["replay"] = obj.get("replay", seen.get("replay"))
+                            if seen["replay"]["t"] > 5.0 and len(seen["uavs"]) == 8:
+                                break
+                    await ws.send_json({"type": "replay", "action": "seek", "value": 1.0})
+                    async with asyncio.timeout(10):
+                        async for msg in ws:
+                            obj = json.loads(msg.data)
+                            if obj.get("reset"):
+                                seen["reset_t"] = obj["replay"]["t"]
+                                break
+            task.cancel()
+        return seen
+
+    seen = asyncio.run(main())
+    assert seen["uavs"] == set(range(1, 9))
+    assert "replay" in seen["error"]  # fault buttons refused in a replay, with the reason
+    assert 1.0 <= seen["reset_t"] < 5.0  # back to 1 s (then playing on at 20x)
+
+
+# --------------------------------------------------------------------------- a real browser
+
+def _need_browser_and_broker() -> None:
+    from fleettrack.telemetry.broker import find_mosquitto
+    from tests.web_helpers import browser_paths
+
+    missing = [name for name, ok in (("mosquitto", find_mosquitto() is not None),
+                                     ("chromium and chromium-driver", browser_paths() is not None))
+               if not ok]
+    if missing:
+        if os.environ.get("CI"):
+            pytest.fail(f"{' and '.join(missing)} missing but CI is set (.ci/run installs them)")
+        pytest.skip(f"{' and '.join(missing)} not installed")
+
+
+def _until(pred: Any, timeout_s: float, what: str, driver: Any = None) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = pred()
+        if value:
+            return value
+        time.sleep(0.1)
+    page = ""
+    if driver is not None:  # what the page said, for the failure message
+        page = driver.execute_script("return document.body.innerText.slice(0, 3000)")
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}\n{page}")
+
+
+@pytest.mark.fleet
+@pytest.mark.timeout(240)
+def test_the_page_in_a_real_browser_against_a_live_fleet(tmp_path: Path) -> None:
+    """8 followers on the page; CN 6-7 injected from the page: acknowledged, drawn as a cut
+    link, flagged in the verdicts; nothing requested off loopback; a screenshot."""
+    _need_browser_and_broker()
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import Select
+
+    from fleettrack.launcher import Fleet
+    from fleettrack.telemetry.broker import MosquittoProcess
+    from tests.fleet_helpers import fleet_spec
+    from tests.web_helpers import WebProcess, chromium, off_loopback, requested_urls
+
+    out = tmp_path / "run"
+    with MosquittoProcess() as broker, \
+            WebProcess(["--mqtt", broker.url], tmp_path / "web.log") as web:
+        url = web.wait_ready()
+        spec = dataclasses.replace(
+            fleet_spec(out, ROOT / "scenarios" / "nominal.toml", duration_s=150.0, speed=2.0),
+            mqtt_url=broker.url)
+        fleet = Fleet(spec)
+        fleet.start()
+        try:
+            with chromium() as driver:
+                driver.get(url)
+                rows = "#followers tbody tr"
+                _until(lambda: len(driver.find_elements(By.CSS_SELECTOR, rows)) == 8, 60,
+                       "8 followers on the page")
+                _until(lambda: driver.execute_script(
+                    "return [...ftState.uavs.values()].every(u => u.pos && u.slot && u.rmse)"),
+                    30, "positions, slots and scores of every follower")
+                _until(lambda: len(driver.find_elements(By.CSS_SELECTOR, "ellipse.ell")) == 8, 5,
+                       "8 ellipses")
+                assert len(driver.find_elements(By.CSS_SELECTOR, "g.follower")) == 8
+                assert len(driver.find_elements(By.CSS_SELECTOR, "rect.slot")) == 8
+                assert not driver.find_elements(By.CSS_SELECTOR, ".link.cut")
+                Select(driver.find_element(By.ID, "f-uav")).select_by_visible_text("6")
+                Select(driver.find_element(By.ID, "f-peer")).select_by_visible_text("7")
+                driver.find_element(By.ID, "btn-cn").click()
+                # the page redraws many times a second: read it in one script, not by handles
+                ack = _until(lambda: driver.execute_script(
+                    "return [...document.querySelectorAll('#cmdlog li.acked')]"
+                    ".map(li => li.textContent)"), 10, "the acknowledgement", driver)
+                assert "inject CN 6-7: acknowledged in" in ack[0]
+                _until(lambda: driver.execute_script(
+                    "return document.querySelectorAll(\".link.cut[data-a='6'][data-b='7']\")"
+                    ".length"), 10, "the cut link 6-7 drawn")
+                assert len(driver.find_elements(By.CSS_SELECTOR, ".link.cut")) == 1
+                verdicts = _until(lambda: driver.execute_script(
+                    "return [...document.querySelectorAll('#followers td.verdicts')]"
+                    ".map(td => td.textContent).filter(t => t.includes('CN'))"), 15,
+                    "the CN verdict in the table")
+                assert set(verdicts) <= {"CN 6-7", "CN 7-6"}, verdicts
+                _until(lambda: "flagged in" in driver.execute_script(
+                    "return document.getElementById('cmdlog').textContent"), 10,
+                    "the command flagged")
+                time.sleep(1.0)  # a little more of the error series for the picture
+                docs = ROOT / "docs"
+                docs.mkdir(exist_ok=True)
+                driver.save_screenshot(str(tmp_path / "web.png"))
+                if os.environ.get("FLEETTRACK_SCREENSHOT"):  # refresh the README's picture
+                    driver.save_screenshot(str(docs / "web.png"))
+                assert (tmp_path / "web.png").stat().st_size > 10_000
+                urls = requested_urls(driver)
+                assert any(u.startswith("ws://127.0.0.1") for u in urls), urls
+                assert off_loopback(urls) == []
+                errors = driver.execute_script("return ftStats.errors")
+                assert errors == []
+        finally:
+            fleet.stop()
