@@ -79,6 +79,56 @@ def test_nees_is_the_mahalanobis_distance_per_dimension() -> None:
 # --------------------------------------------------------------------------- the view
 
 
+def _mutations(obj: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
+    """A copy of a state with one random field replaced by a random, often wrong, value."""
+    import copy
+
+    out = copy.deepcopy(obj)
+    junk = [None, True, -1, 0, 1, 256, 1.5, float("nan"), "x", "3", [], [1.0], [1, 2, 3],
+            {}, {"a": 1}, [[1.0]], list(range(17)), -0.5, 2.0]
+    paths = [("v",), ("uav",), ("seq",), ("t_s",), ("sent_unix_s",), ("x",), ("P",),
+             ("P", 0), ("P", 0, 1), ("x", 2), ("fdi",), ("fdi", 0), ("fdi", 0, "kind"),
+             ("fdi", 0, "subject"), ("fdi", 0, "peer"), ("fdi", 0, "since_t_s"),
+             ("fdi", 0, "extra"), ("heard",), ("heard", 0), ("link",), ("link", "2"),
+             ("link", "2", "age_s"), ("link", "2", "loss"), ("link", "2", "snr"),
+             ("link", "x"), ("link", "1234"), ("counters",), ("counters", "obs_rx"),
+             ("pos_m",), ("slot_m",), ("slot_m", 1), ("extra",)]
+    path = paths[rng.integers(len(paths))]
+    value = junk[rng.integers(len(junk))]
+    target = out
+    for key in path[:-1]:
+        target = target[key]
+    if rng.random() < 0.1 and path[-1] in target and isinstance(target, dict):
+        del target[path[-1]]
+    else:
+        target[path[-1]] = value
+    return out
+
+
+def test_the_quick_state_check_is_the_schema() -> None:
+    """Oracle: `state_ok` accepts exactly what `validate("state", ...)` accepts."""
+    from fleettrack.telemetry.topics import PayloadError
+    from fleettrack.web.view import state_ok
+
+    base = json.loads(_state(3, 1.0, [1, 2, 3, 4], fdi=[verdict_entry("cn", 3, 2, 0.5)],
+                             heard=[4], pos_m=[1.0, 2.0], slot_m=[3.0, 4.0],
+                             link={2: {"age_s": 0.1, "loss": 0.5}, 4: {"age_s": 0.0}},
+                             counters={"obs_rx": 3}))
+    assert state_ok(base)
+    rng = np.random.default_rng(19)
+    accepted = rejected = 0
+    for _ in range(3000):
+        obj = _mutations(base, rng)
+        try:
+            validate("state", obj)
+            want = True
+        except PayloadError:
+            want = False
+        assert state_ok(obj) is want, obj
+        accepted, rejected = accepted + want, rejected + (not want)
+    assert accepted > 300 and rejected > 1000  # both sides were exercised
+
+
 def test_view_scores_estimates_against_the_truth_and_marks_faults() -> None:
     v = FleetView(T)
     v.apply(T.sim_status, encode(status_payload(True, "sim")), 0.0)
@@ -125,6 +175,29 @@ def test_frames_carry_what_changed_and_a_snapshot_everything() -> None:
     assert not v.apply(T.uav_state(1), b'{"v": 1}', 2.0)
     assert not v.apply("elsewhere/uav/1/state", _state(1, 1.0, [0, 0, 0, 0]), 2.0)
     assert v.bad_messages == 2
+
+
+def test_frames_a_page_has_not_taken_merge_into_one() -> None:
+    from fleettrack.web.view import merge_frames
+
+    v = FleetView(T)
+    v.apply(T.sim_truth, _truth(1.0, 0, 0), 0.0)
+    v.apply(T.uav_state(1), _state(1, 1.0, [1, 0, 0, 0]), 0.0)
+    a = v.frame(0.0)
+    v.apply(T.sim_truth, _truth(1.1, 0.8, 0.6), 0.1)
+    v.apply(T.uav_state(1), _state(1, 1.1, [0.8, 1.6, 0, 0]), 0.1)
+    v.apply(T.uav_state(2), _state(2, 1.1, [0.8, 0.6, 0, 0]), 0.1)
+    b = v.frame(0.1)
+    m = merge_frames(a, b)
+    assert [u["uav"] for u in m["uavs"]] == [1, 2]
+    assert m["uavs"][0]["x"] == [0.8, 1.6]  # the newer state
+    assert [p[0] for p in m["uavs"][0]["series"]] == [1.0, 1.1]  # both errors
+    assert [p[0] for p in m["truth"]] == [1.0, 1.1]
+    assert "faults" in m  # the older frame's slow part stays when the newer has none
+    assert merge_frames(None, b) is b
+    v.mark_reset()
+    c = v.frame(0.2)
+    assert merge_frames(m, c) is c  # a reset replaces what the page had not taken
 
 
 def test_a_new_run_restarts_the_scores_and_says_so() -> None:
@@ -301,6 +374,7 @@ def test_server_replays_over_a_websocket(short_run: Path) -> None:
                             if obj["type"] == "error":
                                 seen["error"] = obj["text"]
                                 continue
+                            await ws.send_json({"type": "ready"})  # as the page, once drawn
                             seen["frames"] += 1
                             seen["uavs"] |= {u["uav"] for u in obj["uavs"]}
                             seen["replay"] = obj.get("replay", seen.get("replay"))
@@ -310,6 +384,7 @@ def test_server_replays_over_a_websocket(short_run: Path) -> None:
                     async with asyncio.timeout(10):
                         async for msg in ws:
                             obj = json.loads(msg.data)
+                            await ws.send_json({"type": "ready"})
                             if obj.get("reset"):
                                 seen["reset_t"] = obj["replay"]["t"]
                                 break

@@ -45,6 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "or a real-time limit, `ulimit -r`; otherwise off). It runs each "
                         "process's step to completion: on a small machine the fleet is then "
                         "faster and its latency tail much shorter")
+    parser.add_argument("--web", nargs="?", type=int, const=8080, default=None, metavar="PORT",
+                        help="serve the live view in a browser beside the fleet, on "
+                        "http://127.0.0.1:PORT/ (default port 8080; see `fleettrack web`)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -82,6 +85,10 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         console.error(str(exc))
         return 2
+    if args.web is not None and not (0 <= args.web <= 65535 and args.mqtt != "none"):
+        console.error("--web needs MQTT (not --mqtt none) and a port 0..65535, "
+                      f"got port {args.web}")
+        return 2
     out = Path(args.out or f"runs/{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}")
     duration = args.duration if args.duration is not None else scenario.duration_s
     broker = None
@@ -113,7 +120,14 @@ def run(args: argparse.Namespace) -> int:
                  + (f"; real-time SCHED_FIFO {realtime}" if realtime else "; normal scheduling"))
     started = time.monotonic()
     code = 1
+    web = None
     try:
+        if args.web is not None and mqtt_url:
+            from tools.web import spawn
+
+            out.mkdir(parents=True, exist_ok=True)
+            web = spawn(mqtt_url, args.fleet, args.web, out / "web.log")
+            console.note(f"live view: http://127.0.0.1:{args.web}/ (log {out}/web.log)")
         fleet.start()
         with console.progress("fleet", quiet=args.quiet) as bar:
             code = fleet.wait(lambda t: bar.update("flying", int(t * 10), int(duration * 10)))
@@ -121,6 +135,9 @@ def run(args: argparse.Namespace) -> int:
         console.warn("interrupted: stopping the fleet")
     finally:
         codes = fleet.stop()
+        if web is not None:
+            web.terminate()
+            web.wait(timeout=5)
         if broker is not None:
             broker.stop()
     wall = time.monotonic() - started

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import os
 import signal
 import sys
 
@@ -108,3 +109,19 @@ if __name__ == "__main__":
     from fleettrack.cli import main
 
     sys.exit(main(["web", *sys.argv[1:]]))
+
+
+def spawn(mqtt_url: str, fleet: str, port: int, log_path: str | os.PathLike[str]):
+    """`fleettrack web` beside a fleet (for `fleettrack up --web`): a child process logging
+    to `log_path`; stop it with ``terminate()``."""
+    import subprocess
+    from pathlib import Path
+
+    root = str(Path(__file__).resolve().parents[1])
+    env = dict(os.environ)
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    with open(log_path, "wb") as log:
+        return subprocess.Popen(
+            [sys.executable, "-m", "fleettrack", "web", "--mqtt", mqtt_url, "--fleet", fleet,
+             "--port", str(port)], stdout=log, stderr=subprocess.STDOUT, env=env,
+            start_new_session=True)

@@ -33,7 +33,7 @@ from aiohttp import WSMsgType, web
 from fleettrack.telemetry.topics import Topics
 from fleettrack.web.commands import RequestError, describe, fault_command, replay_request
 from fleettrack.web.replay import ReplayClock, Timeline
-from fleettrack.web.view import FleetView
+from fleettrack.web.view import FleetView, merge_frames
 
 log = logging.getLogger(__name__)
 
@@ -61,13 +61,23 @@ class WebConfig:
     send_timeout_s: float = 2.0
 
 
+@dataclass(slots=True)
+class _Page:
+    """One open page: it takes its next frame once it says it drew the last (``ready``);
+    what changed meanwhile waits, merged, in `pending`. A slow browser so never has a
+    queue of stale frames: it gets the newest state, late but whole."""
+
+    ready: bool = False
+    pending: dict[str, Any] | None = None
+
+
 class WebServer:
     def __init__(self, config: WebConfig, clock: Callable[[], float] = time.time) -> None:
         self.config = config
         self.topics = Topics(config.fleet)
         self.clock = clock
         self.view = FleetView(self.topics)
-        self.pages: set[web.WebSocketResponse] = set()
+        self.pages: dict[web.WebSocketResponse, _Page] = {}
         self.wake = asyncio.Event()
         self.client: Any = None
         self.replay: ReplayClock | None = None
@@ -111,13 +121,13 @@ class WebServer:
         await ws.prepare(request)
         await ws.send_str(json.dumps(self._hello()))
         await ws.send_str(self._encode(self._frame(full=True, peek=True)))
-        self.pages.add(ws)
+        self.pages[ws] = _Page()
         try:
             async for msg in ws:
                 if msg.type == WSMsgType.TEXT:
                     await self._request(ws, msg.data)
         finally:
-            self.pages.discard(ws)
+            self.pages.pop(ws, None)
         return ws
 
     async def _request(self, ws: web.WebSocketResponse, text: str) -> None:
@@ -126,7 +136,13 @@ class WebServer:
             if not isinstance(req, dict):
                 raise RequestError("a request must be a JSON object")
             kind = req.get("type")
-            if kind == "inject":
+            if kind == "ready":
+                page = self.pages.get(ws)
+                if page is not None:
+                    page.ready = True
+                    if page.pending is None:
+                        return
+            elif kind == "inject":
                 self._inject(req)
             elif kind == "replay":
                 self._control(req)
@@ -192,20 +208,30 @@ class WebServer:
             last = time.monotonic()
             if not self.pages:
                 continue
-            try:
-                text = self._encode(self._frame())
-            except ValueError as exc:  # a non-finite number: our bug, do not kill the view
-                log.warning("frame not sent: %s", exc)
-                continue
-            await asyncio.gather(*(self._send(ws, text) for ws in list(self.pages)))
-            self.frames_sent += 1
+            frame = self._frame() if self.view.dirty or self.replay else None
+            sends = []
+            for ws, page in list(self.pages.items()):
+                if frame is not None:
+                    page.pending = merge_frames(page.pending, frame)
+                if page.ready and page.pending is not None:
+                    try:
+                        text = self._encode(page.pending)
+                    except ValueError as exc:  # a non-finite number: our bug; keep the view
+                        log.warning("frame not sent: %s", exc)
+                        page.pending = None
+                        continue
+                    page.ready, page.pending = False, None
+                    sends.append(self._send(ws, text))
+            if sends:
+                await asyncio.gather(*sends)
+                self.frames_sent += len(sends)
 
     async def _send(self, ws: web.WebSocketResponse, text: str) -> None:
         try:
             async with asyncio.timeout(self.config.send_timeout_s):
                 await ws.send_str(text)
         except (TimeoutError, ConnectionError, RuntimeError):
-            self.pages.discard(ws)  # a page that cannot keep up is dropped; it reconnects
+            self.pages.pop(ws, None)  # a page that cannot take a frame is dropped; it reconnects
             with contextlib.suppress(Exception):
                 await ws.close()
 

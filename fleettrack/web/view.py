@@ -17,7 +17,9 @@ messages as objects through `apply_message`, so live and replay pages are one.
 from __future__ import annotations
 
 import collections
+import json
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -28,6 +30,7 @@ from fleettrack.telemetry.topics import (
     Topics,
     decode_message,
     parse_topic,
+    validate,
 )
 
 CHI2_2D_95 = 5.991464547107979
@@ -45,6 +48,78 @@ RESTART_BACK_S = 1.0
 MAX_NOTICES = 20
 SERIES_HISTORY = 1200
 """Error samples per follower a page that connects late gets."""
+
+
+_STATE_KEYS = frozenset({"v", "uav", "seq", "t_s", "sent_unix_s", "x", "P", "fdi", "heard", "link",
+                         "counters", "pos_m", "slot_m"})
+_STATE_REQUIRED = ("v", "uav", "seq", "t_s", "x", "P", "fdi", "heard", "link", "counters")
+_VERDICT_KEYS = frozenset({"kind", "subject", "peer", "since_t_s"})
+_VERDICTS = frozenset({"loc", "cn", "sensor", "intermittent", "process"})
+_LINK_KEY = re.compile(r"^[0-9]{1,3}$")  # the schema's propertyNames pattern, searched as it is
+
+
+def _num(v: Any) -> bool:
+    return (type(v) is float and math.isfinite(v)) or type(v) is int
+
+
+def _int_in(v: Any, lo: int, hi: int) -> bool:
+    return type(v) is int and lo <= v <= hi
+
+
+def _vector(v: Any, lo: int = 1, hi: int = 16) -> bool:
+    return type(v) is list and lo <= len(v) <= hi and all(_num(e) for e in v)
+
+
+def state_ok(obj: Any) -> bool:
+    """Whether `obj` is a valid ``state`` message: the schema's rules written out, about
+    ten times quicker than `validate("state", ...)` (pinned to it by the tests). The view
+    checks every state with it: at x10 a fleet of 8 publishes 800 a second."""
+    if type(obj) is not dict or not _STATE_KEYS.issuperset(obj):
+        return False
+    if any(k not in obj for k in _STATE_REQUIRED):
+        return False
+    if obj["v"] != 1 or not _int_in(obj["uav"], 1, 255):  # const as the validator reads it
+        return False
+    if type(obj["seq"]) is not int or obj["seq"] < 0 or not _num(obj["t_s"]):
+        return False
+    if "sent_unix_s" in obj and not _num(obj["sent_unix_s"]):
+        return False
+    P = obj["P"]
+    if not _vector(obj["x"]) or type(P) is not list or not 1 <= len(P) <= 16 or \
+            not all(_vector(row) for row in P):
+        return False
+    for key in ("pos_m", "slot_m"):
+        if key in obj and not _vector(obj[key], 2, 3):
+            return False
+    fdi = obj["fdi"]
+    if type(fdi) is not list:
+        return False
+    for v in fdi:
+        if type(v) is not dict or not _VERDICT_KEYS.issuperset(v) or "kind" not in v or \
+                "subject" not in v:
+            return False
+        if type(v["kind"]) is not str or v["kind"] not in _VERDICTS or \
+                not _int_in(v["subject"], 1, 255):
+            return False
+        if ("peer" in v and not _int_in(v["peer"], 0, 255)) or \
+                ("since_t_s" in v and not _num(v["since_t_s"])):
+            return False
+    heard = obj["heard"]
+    if type(heard) is not list or not all(_int_in(h, 1, 255) for h in heard):
+        return False
+    link = obj["link"]
+    if type(link) is not dict:
+        return False
+    for key, health in link.items():
+        if not _LINK_KEY.search(key) or type(health) is not dict:
+            return False
+        for name, value in health.items():
+            if not _num(value):
+                return False
+            if name == "age_s" and value < 0 or name == "loss" and not 0 <= value <= 1:
+                return False
+    counters = obj["counters"]
+    return type(counters) is dict and all(type(c) is int and c >= 0 for c in counters.values())
 
 
 def ellipse95(P: list[list[float]]) -> tuple[float, float, float]:
@@ -182,8 +257,14 @@ class FleetView:
         if ref is None or ref.message == "cmd_fault":
             return False
         try:
-            obj = decode_message(ref.message, payload)
-        except PayloadError as exc:
+            if ref.message == "state":  # the stream: the quick check (same rules)
+                obj = json.loads(payload)
+                if not state_ok(obj):
+                    validate("state", obj)  # says what is wrong
+                    raise PayloadError("not a valid state")  # pragma: no cover - same rules
+            else:
+                obj = decode_message(ref.message, payload)
+        except (PayloadError, ValueError) as exc:
             self.bad_messages += 1
             self.last_bad = f"{topic}: {exc}"[:200]
             return False
@@ -429,3 +510,24 @@ class FleetView:
                 "messages": self.messages, "bad": self.bad_messages,
             })
         return out
+
+
+def merge_frames(old: dict[str, Any] | None, new: dict[str, Any],
+                 keep: int = SERIES_HISTORY) -> dict[str, Any]:
+    """Two frames as one, for a page that has not taken the older one yet (the server sends
+    a page its next frame only once it has drawn the last): the newer state of each
+    follower with both error series, both truth pieces, the newer slow parts."""
+    if old is None or new.get("reset"):
+        return new
+    uavs = {u["uav"]: u for u in old["uavs"]}
+    for u in new["uavs"]:
+        prev = uavs.get(u["uav"])
+        if prev is not None:
+            u = {**u, "series": (prev["series"] + u["series"])[-keep:]}
+        uavs[u["uav"]] = u
+    out = {**old, **new}
+    out["uavs"] = [uavs[k] for k in sorted(uavs)]
+    out["truth"] = (old["truth"] + new["truth"])[-TRUTH_HISTORY:]
+    out["full"] = bool(old.get("full") or new.get("full"))
+    out["reset"] = bool(old.get("reset"))
+    return out

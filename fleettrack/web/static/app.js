@@ -22,6 +22,8 @@ const SERIES_SPAN_S = 60;
 let ws = null;
 let retry = 500;
 let renderQueued = false;
+let lastSeries = -1e9;
+const TRACK_DRAWN = 600;  // truth points drawn (the newest): the map shows the formation
 
 function colour(uav) {
   const n = Math.max(S.n, 8);
@@ -116,10 +118,11 @@ function render() {
   drawInset();
   table();
   commands();
-  drawSeries();
+  if (t0 - lastSeries > 200) { drawSeries(); lastSeries = t0; }  // the slow part, at 5 Hz
   replayBar();
   stats.renders += 1;
   stats.renderMs += performance.now() - t0;
+  if (ws && ws.readyState === WebSocket.OPEN) ws.send('{"type":"ready"}');  // drawn: next frame
 }
 
 function header() {
@@ -181,9 +184,8 @@ function drawMap() {
   const T = frameOf(svg, pts, 40);
   const out = [];
   if (S.truth.length > 1) {
-    const step = Math.max(1, Math.floor(S.truth.length / 1500));
     let d = "";
-    for (let i = 0; i < S.truth.length; i += step) d += `${T.px(S.truth[i][1]).toFixed(1)},${T.py(S.truth[i][2]).toFixed(1)} `;
+    for (let i = Math.max(0, S.truth.length - TRACK_DRAWN); i < S.truth.length; i++) d += `${T.px(S.truth[i][1]).toFixed(1)},${T.py(S.truth[i][2]).toFixed(1)} `;
     out.push(`<polyline class="truth" points="${d}"/>`);
   }
   for (const l of S.links) {
