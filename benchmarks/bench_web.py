@@ -166,35 +166,49 @@ def fly(out: Path, url: str, speed: float, duration: float, page: bool) -> dict[
     return result
 
 
-async def publish_synthetic(url: str, n: int, rate_hz: float, stop: threading.Event) -> None:
+async def publish_synthetic(url: str, n: int, rate_hz: float, stop: threading.Event,
+                            counts: dict[str, float] | None = None) -> None:
+    """n followers' states (and truth) at `rate_hz` each, stamped just before they are
+    handed to the client; a tick waits for the last one's queue to drain, so a publisher
+    that cannot keep up publishes less (counted), never late."""
     from fleettrack.telemetry.mqtt import TelemetryClient
+    from fleettrack.telemetry.topics import encode
 
     topics = Topics("default")
     client = TelemetryClient(url, "bench-synthetic", queue_size=100000)
-    P = np.diag([0.2, 0.2, 0.05, 0.05])
+    P = np.diag([0.2, 0.2, 0.05, 0.05]).tolist()
+    # one payload checked by the builder; the rest formed the same way, without the check
+    state_payload(uav=1, seq=0, t_s=0.0, x=[0, 0, 8, 6], P=P, pos_m=[0, 0], slot_m=[0, 0])
     runner = asyncio.create_task(client.run())
-    async with asyncio.timeout(10):
+    async with asyncio.timeout(20):
         await client.wait_connected()
     k = 0
     t_start = time.monotonic()
+    sent = 0
     try:
         while not stop.is_set():
             t = k / rate_hz
             centre = (8.0 * t, 6.0 * t)
-            now = time.time()
             client.publish(topics.sim_truth, truth_payload(t_s=t, x_m=centre, v_mps=(8, 6),
-                                                           sent_unix_s=now))
+                                                           sent_unix_s=time.time()))
             for i in range(1, n + 1):
                 a = 2 * math.pi * (i - 1) / n
-                slot = (centre[0] + 60 * math.cos(a), centre[1] + 60 * math.sin(a))
+                slot = [centre[0] + 60 * math.cos(a), centre[1] + 60 * math.sin(a)]
                 left, right = (i - 2) % n + 1, i % n + 1
-                client.publish(topics.uav_state(i), state_payload(
-                    uav=i, seq=k, t_s=t, x=[centre[0] + 0.3 * math.sin(t + i), centre[1], 8, 6],
-                    P=P, heard=[left, right], link={left: {"age_s": 0.1}, right: {"age_s": 0.1}},
-                    pos_m=slot, slot_m=slot, sent_unix_s=time.time()))
+                client.publish(topics.uav_state(i), encode({
+                    "v": 1, "uav": i, "seq": k, "t_s": t,
+                    "x": [centre[0] + 0.3 * math.sin(t + i), centre[1], 8.0, 6.0], "P": P,
+                    "fdi": [], "heard": [left, right],
+                    "link": {str(left): {"age_s": 0.1}, str(right): {"age_s": 0.1}},
+                    "counters": {}, "pos_m": slot, "slot_m": slot, "sent_unix_s": time.time()}))
+                sent += 1
             k += 1
+            while client.stats.queued and not stop.is_set():
+                await asyncio.sleep(0.002)
             await asyncio.sleep(max(0.0, t_start + k / rate_hz - time.monotonic()))
     finally:
+        if counts is not None:
+            counts["states_per_s"] = sent / (time.monotonic() - t_start)
         runner.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await runner
@@ -202,8 +216,9 @@ async def publish_synthetic(url: str, n: int, rate_hz: float, stop: threading.Ev
 
 def synthetic(url: str, n: int, out: Path) -> dict[str, Any]:
     stop = threading.Event()
-    pub = threading.Thread(target=lambda: asyncio.run(publish_synthetic(url, n, 10.0, stop)),
-                           daemon=True)
+    counts: dict[str, float] = {}
+    pub = threading.Thread(
+        target=lambda: asyncio.run(publish_synthetic(url, n, 10.0, stop, counts)), daemon=True)
     with WebProcess(["--mqtt", url], out / f"web{n}.log") as web:
         web_url = web.wait_ready()
         pub.start()
@@ -222,6 +237,7 @@ def synthetic(url: str, n: int, out: Path) -> dict[str, Any]:
         finally:
             stop.set()
             pub.join(timeout=10)
+    res["published_states_per_s"] = counts.get("states_per_s")
     return res
 
 
@@ -231,7 +247,8 @@ def fmt(v: Any, spec: str = ".1f") -> str:
 
 def show_page(name: str, p: dict[str, Any], goal_hz: float) -> None:
     print(f"{name}: page {p['renders_per_s']:.1f} updates/s (goal >= {goal_hz:g}: "
-          f"{'met' if p['renders_per_s'] >= goal_hz else 'NOT met'}), frames {p['frames_per_s']:.1f}/s, "
+          f"{'met' if p['renders_per_s'] >= goal_hz else 'NOT met'}), "
+          f"frames {p['frames_per_s']:.1f}/s, "
           f"{p['ms_per_render']:.1f} ms per update, {p['kB_per_s']:.0f} kB/s; browser CPU: main "
           f"thread {100 * p['main_thread_cpu']:.0f} %, Chromium processes "
           f"{fmt(100 * p['chromium_tree_cpu'] if 'chromium_tree_cpu' in p else None, '.0f')} % "
@@ -245,6 +262,7 @@ def main() -> int:
     ap.add_argument("--speed", type=float, default=10.0)
     ap.add_argument("--duration", type=float, default=200.0, help="simulated s per flight")
     ap.add_argument("--synthetic", type=int, default=64, help="followers of the synthetic run")
+    ap.add_argument("--only-synthetic", action="store_true", help="skip the fleet flights")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     print(f"{os.cpu_count()} cores; paper.toml x{args.speed:g}, {args.duration:g} s simulated "
@@ -252,6 +270,12 @@ def main() -> int:
     results: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp, MosquittoProcess() as broker:
         base = Path(tmp)
+        if args.only_synthetic:
+            results["synthetic"] = s = synthetic(broker.url, args.synthetic, base)
+            show_page(f"{args.synthetic} followers (synthetic, 10 Hz each: "
+                      f"{fmt(s['published_states_per_s'], '.0f')} states/s published)", s, 2.0)
+            print(f"requests off loopback: {len(s['off_loopback'])}")
+            return 0
         for name, page in (("A_no_page", False), ("B_page", True)):
             out = base / name
             results[name] = r = fly(out, broker.url, args.speed, args.duration, page)
@@ -265,11 +289,13 @@ def main() -> int:
             print(f"fault {key} from the page: acknowledged {fmt(f['ack_ms'], '.0f')} ms (goal "
                   f"<= 1000), flagged {fmt(f['flagged_ms'], '.0f')} ms (goal <= 1500)", flush=True)
         a = results["A_no_page"]
-        print(f"fleet with the page / without: speed x{b['speed_achieved'] / a['speed_achieved']:.3f}, "
+        print("fleet with the page / without: speed "
+              f"x{b['speed_achieved'] / a['speed_achieved']:.3f}, "
               f"latency p50 x{b['latency_p50_ms'] / a['latency_p50_ms']:.2f}, p99 "
               f"x{b['latency_p99_ms'] / a['latency_p99_ms']:.2f}", flush=True)
         results["synthetic"] = s = synthetic(broker.url, args.synthetic, base)
-        show_page(f"{args.synthetic} followers (synthetic, 10 Hz each)", s, 2.0)
+        show_page(f"{args.synthetic} followers (synthetic, 10 Hz each: "
+                  f"{fmt(s['published_states_per_s'], '.0f')} states/s published)", s, 2.0)
         off = b["off_loopback"] + s["off_loopback"]
         print(f"requests off loopback: {len(off)} {off[:3]}", flush=True)
     if args.json:

@@ -25,7 +25,6 @@ from fleettrack.telemetry.topics import (
     Topics,
     ack_payload,
     encode,
-    faults_payload,
     state_payload,
     status_payload,
     truth_payload,
@@ -483,11 +482,9 @@ def test_the_page_in_a_real_browser_against_a_live_fleet(tmp_path: Path) -> None
                     "return document.getElementById('cmdlog').textContent"), 10,
                     "the command flagged")
                 time.sleep(1.0)  # a little more of the error series for the picture
-                docs = ROOT / "docs"
-                docs.mkdir(exist_ok=True)
                 driver.save_screenshot(str(tmp_path / "web.png"))
                 if os.environ.get("FLEETTRACK_SCREENSHOT"):  # refresh the README's picture
-                    driver.save_screenshot(str(docs / "web.png"))
+                    driver.save_screenshot(str(ROOT / "docs" / "web.png"))
                 assert (tmp_path / "web.png").stat().st_size > 10_000
                 urls = requested_urls(driver)
                 assert any(u.startswith("ws://127.0.0.1") for u in urls), urls

@@ -366,9 +366,9 @@ class FleetView:
         """The truth at `t_s`: the nearest sample, moved on by the latest velocity."""
         if not self.truth:
             return None
-        for t, e, n in reversed(self.truth):  # states come in near the newest truth
-            if t <= t_s + 1e-9 or t == self.truth[0][0]:
-                break
+        # states come in near the newest truth: search back from it
+        best = next((s for s in reversed(self.truth) if s[0] <= t_s + 1e-9), self.truth[0])
+        t, e, n = best
         if abs(t - t_s) > TRUTH_MATCH_S:
             return None
         dt = t_s - t

@@ -23,6 +23,7 @@ let ws = null;
 let retry = 500;
 let renderQueued = false;
 let lastSeries = -1e9;
+let lastTable = -1e9;
 const TRACK_DRAWN = 600;  // truth points drawn (the newest): the map shows the formation
 
 function colour(uav) {
@@ -116,7 +117,7 @@ function render() {
   header();
   drawMap();
   drawInset();
-  table();
+  if (t0 - lastTable > 250) { table(); lastTable = t0; }  // numbers read at 4 Hz are enough
   commands();
   if (t0 - lastSeries > 200) { drawSeries(); lastSeries = t0; }  // the slow part, at 5 Hz
   replayBar();
@@ -380,6 +381,6 @@ $("rp-play").addEventListener("click", () => send({ type: "replay", action: "pla
 $("rp-pause").addEventListener("click", () => send({ type: "replay", action: "pause" }));
 $("rp-speed").addEventListener("change", (e) => send({ type: "replay", action: "speed", value: Number(e.target.value) }));
 $("rp-slider").addEventListener("change", (e) => send({ type: "replay", action: "seek", value: Number(e.target.value) }));
-setInterval(() => { if (S.connected) table(); }, 500);  // message ages move on between frames
+setInterval(() => { if (S.connected) { table(); lastTable = performance.now(); } }, 500);  // ages move on
 
 connect();
