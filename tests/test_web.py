@@ -493,3 +493,47 @@ def test_the_page_in_a_real_browser_against_a_live_fleet(tmp_path: Path) -> None
                 assert errors == []
         finally:
             fleet.stop()
+
+
+def test_the_server_tells_the_page_when_the_broker_goes_and_comes_back() -> None:
+    """A real mosquitto stopped and started on the same port: the view says so, and a
+    state published after the restart reaches it (the MQTT client reconnected by itself)."""
+    from fleettrack.telemetry.broker import MosquittoProcess, find_mosquitto
+    from fleettrack.telemetry.mqtt import TelemetryClient
+    from fleettrack.web.server import WebConfig, WebServer
+
+    if find_mosquitto() is None:
+        if os.environ.get("CI"):
+            pytest.fail("mosquitto missing but CI is set")
+        pytest.skip("mosquitto not installed")
+
+    async def until(pred: Any, what: str, timeout_s: float = 15.0) -> None:
+        try:
+            async with asyncio.timeout(timeout_s):
+                while not pred():
+                    await asyncio.sleep(0.02)
+        except TimeoutError:
+            raise AssertionError(f"timed out waiting for {what}") from None
+
+    with MosquittoProcess() as broker:
+        server = WebServer(WebConfig(port=0, mqtt_url=broker.url))
+        texts = lambda: [t for _, t in server.view.notices]  # noqa: E731
+
+        async def main() -> None:
+            async with asyncio.TaskGroup() as tg:
+                task = tg.create_task(server.run())
+                await until(lambda: server.view.broker, "the first connection")
+                await asyncio.to_thread(broker.stop)
+                await until(lambda: any(t.startswith("broker connection lost, reconnecting")
+                                        for t in texts()), "the lost notice")
+                await asyncio.to_thread(broker.start)
+                await until(lambda: "broker connection back" in texts(), "the back notice")
+                pub = TelemetryClient(broker.url, "test-pub", timeout_s=3.0)
+                runner = tg.create_task(pub.run())
+                await until(lambda: pub.connected, "the publisher")
+                pub.publish(T.uav_state(4), _state(4, 1.0, [0, 0, 0, 0]))
+                await until(lambda: 4 in server.view.followers, "a state after the restart")
+                runner.cancel()
+                task.cancel()
+
+        asyncio.run(main())
