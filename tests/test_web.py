@@ -411,6 +411,11 @@ def _need_browser_and_broker() -> None:
         pytest.skip(f"{' and '.join(missing)} not installed")
 
 
+HANG_S = 40.0
+"""Bound on each wait of the browser test: a guard against hanging, not a speed goal
+(the speeds are bench_web's; on a loaded machine an ack has taken 8 s)."""
+
+
 def _until(pred: Any, timeout_s: float, what: str, driver: Any = None) -> Any:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -467,19 +472,19 @@ def test_the_page_in_a_real_browser_against_a_live_fleet(tmp_path: Path) -> None
                 # the page redraws many times a second: read it in one script, not by handles
                 ack = _until(lambda: driver.execute_script(
                     "return [...document.querySelectorAll('#cmdlog li.acked')]"
-                    ".map(li => li.textContent)"), 10, "the acknowledgement", driver)
+                    ".map(li => li.textContent)"), HANG_S, "the acknowledgement", driver)
                 assert "inject CN 6-7: acknowledged in" in ack[0]
                 _until(lambda: driver.execute_script(
                     "return document.querySelectorAll(\".link.cut[data-a='6'][data-b='7']\")"
-                    ".length"), 10, "the cut link 6-7 drawn")
+                    ".length"), HANG_S, "the cut link 6-7 drawn")
                 assert len(driver.find_elements(By.CSS_SELECTOR, ".link.cut")) == 1
                 verdicts = _until(lambda: driver.execute_script(
                     "return [...document.querySelectorAll('#followers td.verdicts')]"
-                    ".map(td => td.textContent).filter(t => t.includes('CN'))"), 15,
+                    ".map(td => td.textContent).filter(t => t.includes('CN'))"), HANG_S,
                     "the CN verdict in the table")
                 assert set(verdicts) <= {"CN 6-7", "CN 7-6"}, verdicts
                 _until(lambda: "flagged in" in driver.execute_script(
-                    "return document.getElementById('cmdlog').textContent"), 10,
+                    "return document.getElementById('cmdlog').textContent"), HANG_S,
                     "the command flagged")
                 time.sleep(1.0)  # a little more of the error series for the picture
                 driver.save_screenshot(str(tmp_path / "web.png"))

@@ -123,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
     web = None
     try:
         if args.web is not None and mqtt_url:
-            from tools.web import spawn
+            from .web import spawn
 
             out.mkdir(parents=True, exist_ok=True)
             web = spawn(mqtt_url, args.fleet, args.web, out / "web.log")

@@ -69,7 +69,7 @@ def config_from_args(args: argparse.Namespace):  # -> WebConfig
 
 
 def run(args: argparse.Namespace) -> int:
-    from tools import console
+    from . import console
 
     try:
         config = config_from_args(args)
