@@ -75,6 +75,7 @@ class CompanionNode:
         self.counters = self.tracking.counters
         self.internal_errors = 0
         # observation in -> published estimate out; -> own first message out
+        self.vehicle_m: tuple[float, float] | None = None  # own autopilot's position, E/N m
         self.latency_s: collections.deque[float] = collections.deque(maxlen=200_000)
         self.local_latency_s: collections.deque[float] = collections.deque(maxlen=200_000)
         self.verdicts: list[Verdict] = []
@@ -219,6 +220,7 @@ class CompanionNode:
 
     def _on_autopilot(self, name: str, msg: Any, now: float) -> None:
         if name == "LOCAL_POSITION_NED":
+            self.vehicle_m = (msg.y, msg.x)  # east, north (for the ground's view)
             if not self.cfg.free:
                 self.tracking.tick(msg.time_boot_ms / 1000.0, now)
         elif self.bringup.on_message(time.monotonic(), name, msg):

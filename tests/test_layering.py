@@ -21,10 +21,10 @@ APPLICATION = {"tools", "sim", "companion", "tests", "benchmarks"}
 
 RANK = {
     "core": 0,
-    "ports": 1, "ratelog": 1, "runtime": 1, "mavlink": 1, "faults": 1, "tlog": 2, "router": 2,
+    "ports": 1, "ratelog": 1, "runtime": 1, "mavlink": 1, "faults": 1, "paths": 1, "tlog": 2, "router": 2,
     "scenario": 3, "sim": 3,
     "evaluation": 4, "telemetry": 4, "targets": 4, "launcher": 4,
-    "report": 5, "sweep": 5,
+    "report": 5, "sweep": 5, "web": 5,
     "cli": 6, "__main__": 6, "__init__": 6,
 }
 """fleettrack.<name> may import fleettrack.<other> only when RANK[other] <= RANK[name]."""
@@ -160,7 +160,7 @@ def test_the_package_installs_every_library_package_and_no_tools_package() -> No
 
 
 FRAMING_OWNERS = ("fleettrack/mavlink/",)
-NOT_YET_ON_FRAMING = {"fleettrack/tlog/reader.py"}
+NOT_YET_ON_FRAMING: set[str] = set()
 """Files still to move onto fleettrack.mavlink.framing (the tlog reader: under way)."""
 
 

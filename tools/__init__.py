@@ -17,6 +17,7 @@ _COMMANDS = {
     "report": ("report", "render the paper's figures from a run"),
     "inject": ("inject", "send a live fault command to a running fleet"),
     "watch": ("watch", "live terminal dashboard of a running fleet"),
+    "web": ("web", "live view of a running fleet (or a replayed tlog) in a browser"),
     "keygen": ("keygen", "write a new MAVLink 2 signing key file for a fleet"),
     "demo": ("demo", "the main job: run paper.toml and print the summary"),
 }
