@@ -68,6 +68,7 @@ from fleettrack.core.types import (
 )
 from fleettrack.mavlink import framing
 from fleettrack.mavlink.framing import (
+    CRC_LEN,
     HEADER_LEN_V2,
     IFLAG_SIGNED,
     MAGIC_V1,
@@ -83,6 +84,7 @@ from fleettrack.mavlink.geo import Home
 
 logger = logging.getLogger(__name__)
 _T = TypeVar("_T")
+_SIGNED_TAIL = CRC_LEN + SIGNATURE_LEN
 
 __all__ = [
     "Codec",
@@ -471,8 +473,9 @@ class Codec:
             iflags = data[i + 2]
             if iflags & ~IFLAG_SIGNED:
                 break
-            end = i + frame_length(MAGIC_V2, data[i + 1], iflags)
-            msgid = frame_msgid(data, i)
+            # framing.frame_length and frame_msgid, written out: the fleet's hottest loop
+            end = i + HEADER_LEN_V2 + data[i + 1] + (_SIGNED_TAIL if iflags else CRC_LEN)
+            msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
             decoder = decoders.get(msgid)
             if end > n or decoder is None:
                 break
