@@ -63,7 +63,7 @@ class Ground:
         self._addr: dict[int, Addr] = {}
         # lockstep runs at any speed: ground stations get their streams at wall rates
         self.links = PeerLinks(self.services, self.home, self._out, self._send,
-                               None if cfg.plain else time.monotonic)
+                               None if cfg.plain else time.monotonic, signing_key)
         self.schedule = ScheduledLabels(scenario.faults)
         self.stop, self._barrier = asyncio.Event(), asyncio.Event()
         self.finished, self.barrier_timeouts, self.wall_s = False, 0, 0.0
@@ -272,15 +272,17 @@ class Ground:
             self._out.queue(self._hub, addr, raw)
 
     def _on_autopilot(self, i: int, data: bytes, addr: Any) -> None:
-        srv, tr = self.services[i], self._ap[i]
-        if addr != self._addr[i]:  # another peer (a ground station on this port)
-            self.links.on_autopilot(i, data, addr, self.t_s, tr)
-            return
-        c = self.autopilot_codecs[i]
+        """Record all that reaches autopilot port i; the companion's is acted on here."""
+        srv, tr, c = self.services[i], self._ap[i], self.autopilot_codecs[i]
         now_us = int(time.time() * 1e6)
-        for msg in c.decode(data, now_s=now_us / 1e6 if self.key else None):
+        companion = addr == self._addr[i]
+        msgs = (c.decode(data, now_s=now_us / 1e6 if self.key else None) if companion
+                else self.links.on_autopilot(i, data, addr, self.t_s, tr))
+        for msg in msgs:
             self.received[msg.get_type()] += 1
             self._record(bytes(msg.get_msgbuf()), now_us)
+            if not companion:
+                continue
             if msg.get_srcSystem() != i:
                 self.hub.drops["foreign"] += 1
                 continue

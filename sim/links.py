@@ -52,18 +52,22 @@ def target_heartbeat() -> Any:
 
 class PeerLinks:
     def __init__(self, services: dict[int, CopterService], home: Home, outbox: Outbox,
-                 send: Callable[..., None], clock: Callable[[], float] | None = None):
+                 send: Callable[..., None], clock: Callable[[], float] | None = None,
+                 key: bytes | None = None):
         self.services = services
         self.home = home
         self.out = outbox
         self.send = send  # Ground._send(codec, msg, addr, transport, record=...)
         self.clock = clock  # paces the streams (None: simulation time)
-        self.target = mc.Codec(ids.TARGET_SYSTEM, TARGET_COMPONENT)
+        # the target's GLOBAL_POSITION_INT is recorded: signed as the run's other records
+        self.target = mc.Codec(ids.TARGET_SYSTEM, TARGET_COMPONENT, signing_key=key)
         self.ground: dict[Addr, None] = {}  # ground port peers: --gcs and whoever talks to it
         self.peers: Counter[str] = Counter()
         self.transport: asyncio.DatagramTransport | None = None
         self._codecs: dict[tuple[int, Any], mc.Codec] = {}
         self._rx = mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT)
+        # what other peers send to autopilot port i (counted with the port's codec in stats)
+        self.port_rx = {i: mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT) for i in services}
 
     def codec(self, uav: int, peer: Any) -> mc.Codec:
         c = self._codecs.get((uav, peer))
@@ -74,13 +78,15 @@ class PeerLinks:
     # -- other peers of an autopilot port ----------------------------------------
 
     def on_autopilot(self, uav: int, data: bytes, addr: Addr, t_s: float,
-                     tr: asyncio.DatagramTransport) -> None:
+                     tr: asyncio.DatagramTransport) -> list[Any]:
+        """Another peer's datagram on autopilot port `uav`: answered; its messages returned."""
         srv = self.services[uav]
         srv.link(addr)  # SITL streams to whoever talks to it
-        for msg in self._rx.decode(data):
-            self.peers[f"received_{msg.get_type()}"] += 1
+        msgs = self.port_rx[uav].decode(data)
+        for msg in msgs:
             for reply in srv.handle(msg, t_s, addr):
                 self._to_peer(uav, addr, reply, tr)
+        return msgs
 
     def autopilot_streams(self, uav: int, t_s: float, skip: Addr,
                           tr: asyncio.DatagramTransport) -> None:

@@ -8,8 +8,9 @@ message received on the hub and on the companion links of the autopilot
 ports. Per type, tlog count = sent - sent_unrecorded + received, where
 `sent_unrecorded` holds the ground link's vehicle streams, the target's
 HEARTBEAT and the hub's FLEET_SYNC announcements (derivable from the recorded
-estimates). Other peers' traffic (a ground station on an autopilot or the
-ground port) is counted in `peers`, not recorded. Forwarded estimates are the
+estimates). What other peers send to an autopilot port is recorded and
+counted as received too; the ground port's traffic and the replies to other
+peers are counted in `peers`, not recorded. Forwarded estimates are the
 received bytes passed on, not recorded again: forwarded = routed
 FLEET_ESTIMATEs x 2 neighbours - FLEET_DROP records, where routed = received
 FLEET_ESTIMATE - drops["foreign"]. On SIGTERM the run ends with a closing
@@ -58,9 +59,16 @@ def stats_of(g: Any) -> dict[str, Any]:
                                 "counters": s.counters} for i, s in g.services.items()},
         "codec": {
             "hub": g.ground.counters.as_dict(),
-            "autopilots": {str(i): c.counters.as_dict() for i, c in g.autopilot_codecs.items()},
+            # everything that reached autopilot port i: its companion link and other peers
+            "autopilots": {str(i): _sum(c.counters.as_dict(),
+                                        g.links.port_rx[i].counters.as_dict())
+                           for i, c in g.autopilot_codecs.items()},
         },
     }
+
+
+def _sum(a: dict[str, int], b: dict[str, int]) -> dict[str, int]:
+    return {k: a.get(k, 0) + b.get(k, 0) for k in {**a, **b}}
 
 
 def write_stats(g: Any) -> None:
