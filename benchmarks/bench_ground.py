@@ -20,7 +20,6 @@ import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -94,8 +93,9 @@ def main() -> int:
         fleet_sock.close()
         station.close()
     lat = np.array(lat_ms)
-    print(f"router latency over {lat.size} of {datagrams} datagrams: p50 {np.percentile(lat, 50):.3f} ms, "
-          f"p99 {np.percentile(lat, 99):.3f} ms, max {lat.max():.3f} ms")
+    print(f"router latency over {lat.size} of {datagrams} datagrams: "
+          f"p50 {np.percentile(lat, 50):.3f} ms, p99 {np.percentile(lat, 99):.3f} ms, "
+          f"max {lat.max():.3f} ms")
     print(f"station got {received} messages from {sorted(last_seq)}; lost by sequence: {lost} "
           f"({100.0 * lost / max(1, received + lost):.2f} %); FLEET_* messages: {own}")
     print("per type:", dict(sorted(per_type.items())))

@@ -15,8 +15,15 @@ from fleettrack.sim.autopilot import CopterService
 from fleettrack.sim.faultbook import CommandRecord, FaultBook, LabelRecord
 from fleettrack.sim.hub import Dropped, Forward, Hub, Sync
 from fleettrack.sim.params import ParamError, ParamTable, copter_params
-from fleettrack.sim.vehicle import (TRANSITIONS, CopterMode, Event, Phase, Result, Vehicle,
-                                    VehicleRefused)
+from fleettrack.sim.vehicle import (
+    TRANSITIONS,
+    CopterMode,
+    Event,
+    Phase,
+    Result,
+    Vehicle,
+    VehicleRefused,
+)
 from fleettrack.telemetry.topics import FaultCommand
 
 d = mc.dialect
@@ -262,3 +269,12 @@ def test_set_mode_message_is_acked_with_its_message_id():
     out = srv.handle(d.MAVLink_set_mode_message(2, 1, 5), 0.0, "gcs")
     assert out[0].command == d.MAVLINK_MSG_ID_SET_MODE and out[0].result == 0
     assert srv.vehicle.mode is CopterMode.LOITER
+
+
+def test_parameters_change_how_the_airframe_flies():
+    srv = _service()
+    srv.handle(d.MAVLink_param_set_message(2, 1, b"RTL_ALT", 3000.0, 9), 0.0, "gcs")
+    assert srv.vehicle.limits.rtl_alt_m == 30.0
+    out = srv.handle(d.MAVLink_param_set_message(2, 1, b"RTL_ALT", -1.0, 9), 0.0, "gcs")
+    assert out[0].param_value == 3000.0  # refused: the value stays, and says why
+    assert any(m.get_type() == "STATUSTEXT" for m in out)

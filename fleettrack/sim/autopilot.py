@@ -445,7 +445,17 @@ class CopterService:
             self.params.set(name, float(msg.param_value))
         except ParamError as exc:
             self.vehicle.messages.append(str(exc)[:50])
+        self._apply_params()
         return [self._param_value(index), *self.statustexts()]
+
+    def _apply_params(self) -> None:
+        """The parameters the airframe flies by (cm and cm/s, as ArduCopter's)."""
+        from dataclasses import replace
+        p = self.params
+        self.vehicle.limits = replace(
+            self.vehicle.limits, rtl_alt_m=p.get("RTL_ALT") / 100,
+            land_mps=p.get("LAND_SPEED") / 100, climb_mps=p.get("WPNAV_SPEED_UP") / 100,
+            land_high_mps=p.get("WPNAV_SPEED_DN") / 100)
 
     # missions
 

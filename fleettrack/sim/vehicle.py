@@ -132,7 +132,8 @@ class AirframeLimits:
     kp: float = 1.2  # 1/s^2 per m (with kd a critically damped response)
     kd: float = 2.2  # 1/s
     climb_mps: float = 2.5  # WPNAV_SPEED_UP
-    land_mps: float = 0.5  # LAND_SPEED
+    land_mps: float = 0.5  # LAND_SPEED (below 10 m)
+    land_high_mps: float = 1.5  # WPNAV_SPEED_DN, ArduCopter's descent above 10 m
     rtl_alt_m: float = 15.0  # RTL_ALT
     battery_s: float = 1200.0  # full to empty while armed
     battery_idle_s: float = 36000.0  # full to empty while disarmed
@@ -278,7 +279,7 @@ class Vehicle:
         else:
             target = self.hold_m
         if self.phase is Phase.LANDING:
-            climb = -lim.land_mps if pz > 10.0 else -lim.land_mps
+            climb = -lim.land_high_mps if pz > 10.0 else -lim.land_mps
         else:
             err = self.target_alt_m - pz
             climb = max(-lim.climb_mps, min(lim.climb_mps, 1.0 * err))
