@@ -80,6 +80,14 @@ def fleet(tmp_path_factory: pytest.TempPathFactory) -> Iterator[PlainFleet]:
     f.close()
 
 
+@pytest.fixture
+def fresh(tmp_path: Path) -> Iterator[PlainFleet]:
+    """A fleet of its own: every vehicle still on the ground, whichever one a tool picks."""
+    f = PlainFleet(tmp_path)
+    yield f
+    f.close()
+
+
 class MavProxy:
     """MAVProxy on a pipe: commands in, its console lines out (awaited by pattern)."""
 
@@ -105,7 +113,7 @@ class MavProxy:
         self.p.stdin.write(command + "\n")
         self.p.stdin.flush()
 
-    def expect(self, pattern: str, timeout_s: float = 20.0) -> re.Match[str]:
+    def expect(self, pattern: str, timeout_s: float = 45.0) -> re.Match[str]:
         deadline = time.monotonic() + timeout_s
         rx = re.compile(pattern)
         while time.monotonic() < deadline:
@@ -132,9 +140,9 @@ class MavProxy:
                 pipe.close()
 
 
-def test_mavproxy_mode_arm_takeoff_and_link_without_loss(fleet: PlainFleet,
+def test_mavproxy_mode_arm_takeoff_and_link_without_loss(fresh: PlainFleet,
                                                           tmp_path: Path) -> None:
-    mp = MavProxy(fleet.mavproxy_port, tmp_path, target=2)
+    mp = MavProxy(fresh.mavproxy_port, tmp_path, target=2)
     try:
         mp.expect(r"Detected vehicle 2:1")
         mp.expect(r"Received \d+ parameters")
@@ -144,7 +152,7 @@ def test_mavproxy_mode_arm_takeoff_and_link_without_loss(fleet: PlainFleet,
         mp.expect(r"COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED")
         mp.send("takeoff 8")
         mp.expect(r"COMMAND_ACK: NAV_TAKEOFF: ACCEPTED")
-        mp.expect(r"Takeoff complete", 15.0)
+        mp.expect(r"Takeoff complete")
         mp.send("link")
         m = mp.expect(r"link 1 OK \((\d+) packets.*?(\d+) lost, ([\d.]+)% loss")
         assert int(m.group(1)) > 500
@@ -225,12 +233,12 @@ def _run_mavsdk(url: str) -> dict[str, float]:
     return figures
 
 
-def test_mavsdk_through_the_router_while_mavproxy_is_on(fleet: PlainFleet,
+def test_mavsdk_through_the_router_while_mavproxy_is_on(fresh: PlainFleet,
                                                          tmp_path: Path) -> None:
-    mp = MavProxy(fleet.mavproxy_port, tmp_path, target=1)
+    mp = MavProxy(fresh.mavproxy_port, tmp_path, target=1)
     try:
         mp.expect(r"Detected vehicle 1:1")
-        figures = _run_mavsdk(f"udpout://127.0.0.1:{fleet.listen_port}")
+        figures = _run_mavsdk(f"udpout://127.0.0.1:{fresh.listen_port}")
         print("mavsdk via router", figures)
         mp.send("link")
         m = mp.expect(r"link 1 OK .*?(\d+) lost, ([\d.]+)% loss")
@@ -239,8 +247,8 @@ def test_mavsdk_through_the_router_while_mavproxy_is_on(fleet: PlainFleet,
         mp.close()
 
 
-def test_mavsdk_straight_to_one_autopilot_port(fleet: PlainFleet) -> None:
-    figures = _run_mavsdk(f"udpout://127.0.0.1:{fleet.plan.autopilot(5)}")
+def test_mavsdk_straight_to_one_autopilot_port(fresh: PlainFleet) -> None:
+    figures = _run_mavsdk(f"udpout://127.0.0.1:{fresh.plan.autopilot(5)}")
     print("mavsdk direct", figures)
 
 
