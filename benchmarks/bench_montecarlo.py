@@ -182,12 +182,16 @@ def main(argv: list[str] | None = None) -> int:
     console.print(table)
     if args.baseline is not None:
         here = Path(__file__).resolve().parents[1]
-        scen = str(Path(args.scenario).resolve())
         old: list[float] = []
         new: list[float] = []
+
+        def scen(tree: Path) -> str:  # each tree its own copy (its parser, its fields)
+            p = Path(args.scenario)
+            return str(p if p.is_absolute() else (tree / p).resolve())
+
         for _ in range(args.repeat):
-            old.append(time_tree(args.baseline, scen, args.runs, args.seed))
-            new.append(time_tree(here, scen, args.runs, args.seed))
+            old.append(time_tree(args.baseline, scen(args.baseline), args.runs, args.seed))
+            new.append(time_tree(here, scen(here), args.runs, args.seed))
         console.print(f"(d) evaluate() of {args.runs} runs, fresh processes, alternating: "
                       f"baseline {args.baseline} best {min(old):.2f} s "
                       f"({', '.join(f'{t:.2f}' for t in old)}), this code best {min(new):.2f} s "
