@@ -6,7 +6,13 @@ import logging
 import sys
 
 from companion.config import config_from_args
-from fleettrack.runtime import apply_realtime, die_with_parent, load_signing_key, run_async
+from fleettrack.runtime import (
+    apply_realtime,
+    die_with_parent,
+    exit_process,
+    load_signing_key,
+    run_async,
+)
 from fleettrack.scenario import ScenarioError, load_scenario
 
 
@@ -39,4 +45,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import os
 import signal
@@ -66,6 +67,20 @@ PARENT_PID_ENV = "FLEETTRACK_PARENT_PID"
 """Set by the launcher in each child's environment: the pid the child must not outlive."""
 
 _PR_SET_PDEATHSIG = 1
+
+
+def exit_process(code: int) -> None:
+    """End a fleet process at once with `code`, after flushing logs and standard streams.
+
+    A process shell calls this once its own cleanup (stats, tlog) is done. It skips the
+    interpreter's teardown of numpy, scipy and the generated dialect: about 0.1-0.5 s of
+    CPU on an idle 2-core machine, and seconds on a busy one, which made a fleet's
+    companions outlive the launcher's SIGTERM grace."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # closed or gone: nothing to lose
+            stream.flush()
+    os._exit(code)
 
 
 def die_with_parent(sig: int = signal.SIGTERM) -> None:

@@ -5,7 +5,13 @@ from __future__ import annotations
 import logging
 import sys
 
-from fleettrack.runtime import apply_realtime, die_with_parent, load_signing_key, run_async
+from fleettrack.runtime import (
+    apply_realtime,
+    die_with_parent,
+    exit_process,
+    load_signing_key,
+    run_async,
+)
 from fleettrack.scenario import ScenarioError, load_scenario
 from sim.config import config_from_args
 
@@ -66,4 +72,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())
