@@ -267,8 +267,31 @@ async def run_until_stopped(
     async with asyncio.TaskGroup() as tg:
         running = [tg.create_task(factory(), name=name) for name, factory in tasks.items()]
         await stop.wait()
-        for task in running:
+        await _cancel_bounded(running)
+
+
+CANCEL_ROUNDS = 20
+CANCEL_ROUND_S = 0.25
+
+
+async def _cancel_bounded(running: list[asyncio.Task[Any]]) -> None:
+    """Cancel `running` and wait for them, cancelling again every `CANCEL_ROUND_S`.
+
+    A task can swallow one cancellation (a library's timeout racing with it, on
+    Python 3.11) and go on for ever, and then the TaskGroup would wait for ever:
+    a process that never exits, even on SIGTERM. A repeated cancel ends such a task;
+    one that outlives every round ends the process (logged), rather than hang it."""
+    pending = set(running)
+    for _ in range(CANCEL_ROUNDS):
+        for task in pending:
             task.cancel()
+        _, pending = await asyncio.wait(pending, timeout=CANCEL_ROUND_S)
+        if not pending:
+            return
+        log.warning("still ending after cancel: %s", ", ".join(t.get_name() for t in pending))
+    log.critical("tasks %s did not end within %.1f s of their cancel: exiting",
+                 ", ".join(t.get_name() for t in pending), CANCEL_ROUNDS * CANCEL_ROUND_S)
+    exit_process(70)
 
 
 async def resolve_udp(host: str, port: int, attempts: int | None = None) -> tuple[str, int]:
