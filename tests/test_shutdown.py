@@ -25,7 +25,8 @@ def test_a_task_that_swallows_one_cancel_still_ends() -> None:
         stop = asyncio.Event()
         asyncio.get_running_loop().call_later(0.05, stop.set)
         async with asyncio.timeout(10):
-            await run_until_stopped(stop, {"stubborn": stubborn, "plain": lambda: asyncio.sleep(60)})
+            await run_until_stopped(
+                stop, {"stubborn": stubborn, "plain": lambda: asyncio.sleep(60)})
 
     asyncio.run(main())
     assert swallowed == [1]
