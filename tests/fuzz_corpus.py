@@ -265,8 +265,8 @@ def run_in_process(name: str, argv: list[str], bound_s: float) -> Outcome:
         warnings.simplefilter("ignore")  # numpy's "mean of empty slice" on a short run
         try:
             with _bounded(bound_s):
-                args = build_parser().parse_args(argv)
-                code = int(args._run(args) or 0)
+                args = build_parser(argv).parse_args(argv)
+                code = int(args.handler(args) or 0)
         except Hang:
             hang = True
         except SystemExit as exc:  # argparse

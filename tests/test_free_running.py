@@ -31,7 +31,7 @@ from fleettrack.launcher import Fleet, FleetSpec, free_base_port
 from fleettrack.mavlink import codec as mc
 from fleettrack.tlog import read_tlog
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
+pytestmark = [pytest.mark.slow, pytest.mark.fleet, pytest.mark.timeout(300)]
 d = mc.dialect
 DURATION_S = 40.0
 SLOT_TOLERANCE_M = 3.0

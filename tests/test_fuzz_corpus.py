@@ -15,8 +15,9 @@ import pytest
 from tests import fuzz_corpus as fc
 from tests.fleet_helpers import fly_short_run
 
-pytestmark = pytest.mark.skipif(not fc.ARDUSUB.is_file(),
-                                reason=f"real capture not found at {fc.ARDUSUB}")
+pytestmark = [pytest.mark.fleet,  # the corpus mutates a real fleet run's tlog too
+              pytest.mark.skipif(not fc.ARDUSUB.is_file(),
+                                 reason=f"real capture not found at {fc.ARDUSUB}")]
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +67,7 @@ def test_a_hang_and_a_traceback_are_caught(tmp_path: Path) -> None:
         parser = cli.build_parser()
         original = cli.build_parser
         try:
-            cli.build_parser = lambda p=parser, f=fn: _with_run(p, f)  # type: ignore[misc]
+            cli.build_parser = lambda *_, p=parser, f=fn: _with_run(p, f)  # type: ignore[misc]
             o = fc.run_in_process(name, ["score", "x"], bound_s=0.3)
         finally:
             cli.build_parser = original  # type: ignore[misc]
@@ -79,6 +80,6 @@ def _with_run(parser, fn):
 
     class P:
         def parse_args(self, argv):
-            return argparse.Namespace(_run=fn)
+            return argparse.Namespace(handler=fn)
 
     return P()

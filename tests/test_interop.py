@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "scenarios" / "paper.toml"
 N = 8
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(150)]
+pytestmark = [pytest.mark.slow, pytest.mark.fleet, pytest.mark.timeout(150)]
 
 
 def _free_udp_port() -> int:

@@ -10,7 +10,7 @@ from fleettrack.core.types import FaultKind, VerdictState
 from tests.fleet_helpers import ROOT, fleet_spec, fly, record_and_score
 from tools.rerun import rerun
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = [pytest.mark.fleet, pytest.mark.timeout(240)]
 
 SCENARIO = ROOT / "scenarios" / "manoeuvre-bias.toml"
 

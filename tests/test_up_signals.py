@@ -138,6 +138,9 @@ def _reap(proc: subprocess.Popen[bytes], fleet: set[int]) -> None:
     if proc.poll() is None:
         proc.kill()
         proc.wait()
+    for pipe in (proc.stdout, proc.stderr):
+        if pipe is not None:
+            pipe.close()
     for pid in fleet:
         if _alive(pid):
             with contextlib.suppress(ProcessLookupError):
