@@ -342,9 +342,6 @@ class TelemetryClient:
                 finally:
                     self._connected.clear()
                     self._client = None
-                task = asyncio.current_task()
-                if task is not None and task.cancelling():
-                    raise asyncio.CancelledError  # a cancel a timeout took for its own
                 if self._connects > connected_before:
                     attempt = 0
                 else:
