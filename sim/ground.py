@@ -5,9 +5,8 @@ sends each follower its observation (FOLLOW_TARGET) and its autopilot's
 telemetry (in lockstep: the companion's clock tick), and records the truth.
 Estimates pass the hub socket, where `fleettrack.sim.hub.Hub` routes them and
 keeps the lockstep barrier; fault commands go to `fleettrack.sim.faultbook`;
-ground stations and other peers are served by `sim.links.PeerLinks`. What the
-tlog holds, and how sim-stats.json reconciles with it: `sim.stats`.
-"""
+ground stations and other peers are served by `sim.links.PeerLinks`; the tlog
+and how sim-stats.json reconciles with it: `sim.stats`."""
 
 from __future__ import annotations
 
