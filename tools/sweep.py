@@ -46,9 +46,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     plot.add_argument("--png", metavar="FILE", help="where to write (default DIR/Y_vs_X.png)")
 
 
+SWEEP_PACKAGES = ("distributed", "pyarrow", "tomli_w")
+"""What `fleettrack sweep` needs beyond the core install: the `sweep` extra."""
+
+
+def _missing_packages() -> list[str]:
+    import importlib.util
+
+    return [name for name in SWEEP_PACKAGES if importlib.util.find_spec(name) is None]
+
+
 def run(args: argparse.Namespace) -> int:
     from . import console
 
+    if missing := _missing_packages():
+        console.error(f"fleettrack sweep needs {', '.join(missing)}: install the sweep extra "
+                      "(pip install 'fleettrack[sweep]', or make venv in the checkout)")
+        return 2
     if args.spec == "plot":
         return _plot(args)
     from fleettrack.sweep import SweepError, expand, load_sweep
