@@ -80,6 +80,7 @@ def test_a_stop_signal_stops_the_fleet_cleanly(sig: int, tmp_path: Path) -> None
     proc, out = _start(tmp_path)
     fleet = fleet_pids(proc.pid)
     try:
+        recorded = (out / "run.tlog").stat().st_size  # what the recorder had at the signal
         t_signal = time.monotonic()
         proc.send_signal(sig)
         gone = _wait(lambda: not (fleet_pids(proc.pid) | {p for p in fleet
@@ -98,7 +99,9 @@ def test_a_stop_signal_stops_the_fleet_cleanly(sig: int, tmp_path: Path) -> None
     # the tlog is whole, every process wrote its stats, the score is of what was flown
     cap = read_tlog(out / "run.tlog", dialect="fleettrack.mavlink.generated.fleettrack")
     assert not cap.counters.truncated_tail and cap.counters.skipped_bytes == 0
-    assert cap.counters.bad_crc == 0 and cap.counters.records > 1000
+    assert cap.counters.bad_crc == 0
+    # nothing it had was lost: the readiness wait guaranteed > 50 kB of records
+    assert (out / "run.tlog").stat().st_size >= recorded > 50_000
     assert (out / "sim-stats.json").is_file()
     assert all((out / f"uav{i}-stats.json").is_file() for i in range(1, 9))
     score = json.loads((out / "score.json").read_text())
