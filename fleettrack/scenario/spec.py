@@ -489,16 +489,22 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     return replace(scenario, faults=faults)
 
 
+def read_toml(path: Path, what: str, error: type[Exception]) -> dict[str, Any]:
+    """A TOML file's table, or `error` in one line naming the file ("no such `what`",
+    "not valid TOML: ...")."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error(f"{path}: no such {what}") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{path}: not valid TOML: {exc}") from None
+
+
 def load_scenario(path: str | Path) -> Scenario:
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ScenarioError(f"{p}: no such scenario file") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
+    data = read_toml(p, "scenario file", ScenarioError)
     try:
         return parse_scenario(data, name=p.stem, path=str(p))
     except ScenarioError as exc:

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from fleettrack.scenario import Scenario, ScenarioError, parse_scenario
+from fleettrack.scenario.spec import read_toml
 
 MAX_CELLS = 100_000
 """A grid larger than this is refused: almost surely a typo in an axis."""
@@ -104,14 +105,7 @@ def _show(v: Any) -> str:
 
 def load_sweep(path: str | Path) -> SweepSpec:
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SweepError(f"{p}: no such sweep spec") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SweepError(f"{p}: not valid TOML: {exc}") from None
+    data = read_toml(p, "sweep spec", SweepError)
     try:
         return parse_sweep(data, spec_dir=p.parent, name=p.stem)
     except SweepError as exc:
