@@ -61,8 +61,6 @@ MSG_FLEET_FAULT_LABEL = dialect.MAVLINK_MSG_ID_FLEET_FAULT_LABEL
 MSG_FLEET_DROP = dialect.MAVLINK_MSG_ID_FLEET_DROP
 DIALECT_MODULE = dialect.__name__
 """The generated dialect's import name (what `tlog.reader.iter_tlog(dialect=...)` takes)."""
-HEADER_LEN = {MAGIC_V1: HEADER_LEN_V1, MAGIC_V2: HEADER_LEN_V2}
-"""Header length by magic byte."""
 MIN_PROBE = 3
 """Bytes of a packet's start (magic, length, v2 flags) that `packet_length` needs."""
 
@@ -74,20 +72,15 @@ def packet_length(buf: Any, at: int) -> int | None:
     magic = buf[at]
     if magic == MAGIC_V2:
         flags = buf[at + 2]
-        if flags & ~IFLAG_SIGNED:
-            return None
-        return HEADER_LEN_V2 + buf[at + 1] + CRC_LEN + (SIGNATURE_LEN if flags & IFLAG_SIGNED
-                                                          else 0)
+        return None if flags & ~IFLAG_SIGNED else frame_length(magic, buf[at + 1], flags)
     if magic == MAGIC_V1:
-        return HEADER_LEN_V1 + buf[at + 1] + CRC_LEN
+        return frame_length(magic, buf[at + 1])
     return None
 
 
 def packet_ids(raw: Any) -> tuple[int, int, int, int]:
     """(seq, system, component, message id) from a whole packet's header, v1 or v2."""
-    if raw[0] == MAGIC_V2:
-        return raw[4], raw[5], raw[6], raw[7] | (raw[8] << 8) | (raw[9] << 16)
-    return raw[2], raw[3], raw[4], raw[5]
+    return (raw[4] if raw[0] == MAGIC_V2 else raw[2]), *frame_source(raw), frame_msgid(raw)
 
 
 def is_signed(raw: Any) -> bool:

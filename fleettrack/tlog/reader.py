@@ -45,8 +45,8 @@ from typing import Any
 
 from fleettrack.mavlink.framing import (
     CRC_LEN,
-    HEADER_LEN,
     MAGIC_V2,
+    MARKERS,
     MIN_PROBE,
     SIGNATURE_LEN,
     is_signed,
@@ -373,7 +373,7 @@ class TlogParser:
         if avail < _MIN_PROBE:
             if not final:
                 return _NEED_MORE, None, pos
-            if avail > TIMESTAMP_LEN and buf[pos + TIMESTAMP_LEN] not in HEADER_LEN:
+            if avail > TIMESTAMP_LEN and buf[pos + TIMESTAMP_LEN] not in MARKERS:
                 return _REJECT, None, pos
             if avail >= TIMESTAMP_LEN and not self._time_plausible(
                 int.from_bytes(buf[pos : pos + TIMESTAMP_LEN], "big")
