@@ -282,16 +282,36 @@ async def _cancel_bounded(running: list[asyncio.Task[Any]]) -> None:
     a process that never exits, even on SIGTERM. A repeated cancel ends such a task;
     one that outlives every round ends the process (logged), rather than hang it."""
     pending = set(running)
-    for _ in range(CANCEL_ROUNDS):
+    for round_ in range(CANCEL_ROUNDS):
         for task in pending:
             task.cancel()
         _, pending = await asyncio.wait(pending, timeout=CANCEL_ROUND_S)
         if not pending:
             return
         log.warning("still ending after cancel: %s", ", ".join(t.get_name() for t in pending))
+        if round_ == 0:  # once: where each one is stuck, for whoever reads the log
+            for task in pending:
+                log.warning("%s is at:\n%s", task.get_name(), _where(task))
     log.critical("tasks %s did not end within %.1f s of their cancel: exiting",
                  ", ".join(t.get_name() for t in pending), CANCEL_ROUNDS * CANCEL_ROUND_S)
     exit_process(70)
+
+
+def _where(task: asyncio.Task[Any]) -> str:
+    """The await chain of a suspended task, outermost first (`Task.get_stack` shows
+    only the outermost frame of a suspended coroutine)."""
+    lines = []
+    awaited: Any = task.get_coro()
+    while awaited is not None:
+        frame = getattr(awaited, "cr_frame", None) or getattr(awaited, "ag_frame", None) \
+            or getattr(awaited, "gi_frame", None)
+        if frame is None:
+            lines.append(f"  awaiting {awaited!r}")
+            break
+        lines.append(f"  {frame.f_code.co_filename}:{frame.f_lineno} in {frame.f_code.co_name}")
+        awaited = getattr(awaited, "cr_await", None) or getattr(awaited, "ag_await", None) \
+            or getattr(awaited, "gi_yieldfrom", None)
+    return "\n".join(lines)
 
 
 async def resolve_udp(host: str, port: int, attempts: int | None = None) -> tuple[str, int]:

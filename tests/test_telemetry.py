@@ -404,6 +404,48 @@ def test_clean_stop_publishes_offline(amqtt_url: str) -> None:
     asyncio.run(main())
 
 
+def test_a_cancel_lost_inside_a_publish_still_ends_the_client(
+        amqtt_url: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Python 3.11's wait_for loses a cancel that lands as the PUBACK arrives: the
+    publish returns as if nothing happened. Here every publish loses it that way (the
+    real client's publish, awaited to the end). The client must still end at once;
+    before the fix its sender waited for the next message for ever, and a loaded
+    fleet's processes outlived SIGTERM."""
+    lost = []
+    make = TelemetryClient._make_client
+
+    def losing_cancels(self: TelemetryClient) -> Any:
+        client = make(self)
+        publish = client.publish
+
+        async def publish_losing_the_cancel(*args: Any, **kwargs: Any) -> None:
+            inner = asyncio.ensure_future(publish(*args, **kwargs))
+            try:
+                await asyncio.shield(inner)
+            except asyncio.CancelledError:
+                await inner  # the confirmation came with the cancel: wait_for returns it
+                lost.append(True)
+
+        client.publish = publish_losing_the_cancel  # type: ignore[method-assign]
+        return client
+
+    monkeypatch.setattr(TelemetryClient, "_make_client", losing_cancels)
+
+    async def main() -> None:
+        pub = TelemetryClient(amqtt_url, "uav-7", **FAST)
+        task = asyncio.create_task(pub.run())
+        await connected(pub)
+        for seq in range(200):  # the sender is inside a qos-1 publish when the cancel comes
+            pub.publish(T.uav_state(7), state(7, seq), qos=1)
+        await wait_until(lambda: pub.stats.sent >= 5, 5, "publishing")
+        task.cancel()
+        done, _ = await asyncio.wait([task], timeout=3)
+        assert lost, "the cancel never landed inside a publish: nothing was tested"
+        assert task in done and task.cancelled(), "the client outlived its cancel"
+
+    asyncio.run(main())
+
+
 def test_publish_never_blocks_with_broker_down_and_drains_newest() -> None:
     _need_mosquitto()
     port = free_port()

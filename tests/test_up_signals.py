@@ -103,7 +103,10 @@ def test_a_stop_signal_stops_the_fleet_cleanly(sig: int, tmp_path: Path) -> None
     # nothing it had was lost: the readiness wait guaranteed > 50 kB of records
     assert (out / "run.tlog").stat().st_size >= recorded > 50_000
     assert (out / "sim-stats.json").is_file()
-    assert all((out / f"uav{i}-stats.json").is_file() for i in range(1, 9))
+    codes = json.loads((out / "processes.json").read_text())["exit_codes"]
+    missing = [f"uav{i} (exit {codes[f'uav{i}']})" for i in range(1, 9)
+               if not (out / f"uav{i}-stats.json").is_file()]
+    assert not missing, f"no stats from {missing}: killed after the grace? see their logs"
     score = json.loads((out / "score.json").read_text())
     assert score["stopped_by"] == signal.Signals(sig).name
     assert 0 < score["score_window_s"][1] < 60

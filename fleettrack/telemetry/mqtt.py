@@ -425,6 +425,7 @@ class TelemetryClient:
         while True:
             if subscribed != self._subscriptions:
                 await self._sync_subscriptions(client, subscribed)
+                _honour_cancel()
             if not self._out:
                 self._out_ready.clear()
                 await self._out_ready.wait()
@@ -440,6 +441,7 @@ class TelemetryClient:
                     self._dropped += 1
                 raise
             self._sent += 1
+            _honour_cancel()
 
     def _wanted(self, topic: str) -> bool:
         """Whether `topic` matches one of our own subscription filters (cached)."""
@@ -453,6 +455,7 @@ class TelemetryClient:
 
     async def _receiver(self, client: aiomqtt.Client) -> None:
         async for message in client.messages:
+            _honour_cancel()
             payload = message.payload
             if isinstance(payload, str):
                 data = payload.encode()
@@ -478,3 +481,17 @@ class TelemetryClient:
                 self._rx_dropped += 1
             self._in.append(received)
             self._in_ready.set()
+
+
+def _honour_cancel() -> None:
+    """Raise CancelledError when this task was cancelled during an await that returned.
+
+    On Python 3.11, `asyncio.wait_for` (aiomqtt's publish and subscribe wait through it)
+    returns the result when the awaited future completes in the same loop pass as the
+    cancel, and the cancel is lost. The session's sender would then wait for the next
+    message for ever, its TaskGroup with it: a fleet process that outlived SIGTERM under
+    load. The cancel request is still counted on the task (`cancelling()`), so each loop
+    of the sender and receiver checks it here."""
+    task = asyncio.current_task()
+    if task is not None and task.cancelling():
+        raise asyncio.CancelledError
