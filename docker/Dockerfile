@@ -18,37 +18,43 @@
 
 ARG PYTHON_IMAGE=python:3.11-slim
 
-# --- builder: wheels of the project and of every dependency -------------------
-FROM ${PYTHON_IMAGE} AS builder
+# --- deps: wheels of every dependency, from pyproject.toml alone ----------------
+# Editing the source rebuilds neither this stage nor the final image's dependency
+# layer: a code change costs the two short project steps only.
+FROM ${PYTHON_IMAGE} AS deps
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_NO_CACHE_DIR=1
 RUN python3 -m venv /build
 WORKDIR /src
-# Dependencies first, from pyproject.toml alone, so that editing the source
-# does not rebuild them. A compiler is installed only if a dependency ships no
-# wheel for this platform; none of it reaches the final image.
+# A compiler is installed only if a dependency ships no wheel for this platform;
+# none of it reaches the final image.
 COPY pyproject.toml ./
 RUN --mount=type=secret,id=pip-cert \
     set -e; \
     if [ -s /run/secrets/pip-cert ]; then export PIP_CERT=/run/secrets/pip-cert; fi; \
+    mkdir /wheels; \
     /build/bin/python -c "import tomllib; d = tomllib.load(open('pyproject.toml', 'rb')); \
-print('\n'.join(d['project']['dependencies']))" > requirements.txt; \
-    if ! /build/bin/pip wheel --prefer-binary --wheel-dir /wheels -r requirements.txt; then \
+print('\n'.join(d['project']['dependencies']))" > /wheels/requirements.txt; \
+    /build/bin/python -c "import tomllib; d = tomllib.load(open('pyproject.toml', 'rb')); \
+print('\n'.join(d['build-system']['requires']))" > /build/build-requires.txt; \
+    /build/bin/pip install -r /build/build-requires.txt; \
+    if ! /build/bin/pip wheel --prefer-binary --wheel-dir /wheels -r /wheels/requirements.txt; then \
         echo "a dependency needs compiling: installing build-essential in the builder" >&2; \
         apt-get update; \
         apt-get install -y --no-install-recommends build-essential python3-dev; \
         rm -rf /var/lib/apt/lists/*; \
-        /build/bin/pip wheel --prefer-binary --wheel-dir /wheels -r requirements.txt; \
+        /build/bin/pip wheel --prefer-binary --wheel-dir /wheels -r /wheels/requirements.txt; \
     fi
+
+# --- project: the wheel of fleettrack itself ---------------------------------------
+FROM deps AS project
 COPY README.md ./
 COPY fleettrack ./fleettrack
 COPY companion ./companion
 COPY sim ./sim
 COPY tools ./tools
-RUN --mount=type=secret,id=pip-cert \
-    set -e; \
-    if [ -s /run/secrets/pip-cert ]; then export PIP_CERT=/run/secrets/pip-cert; fi; \
-    /build/bin/pip wheel --no-deps --wheel-dir /wheels .
+# The build backend was installed in the deps stage: nothing is fetched here.
+RUN /build/bin/pip wheel --no-deps --no-build-isolation --wheel-dir /pkg .
 
 # --- final: the installed wheels, a non-root user, the scenarios ------------------
 FROM ${PYTHON_IMAGE}
@@ -65,23 +71,31 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 RUN groupadd --system --gid 10001 fleet \
     && useradd --system --uid 10001 --gid fleet --create-home --home-dir /home/fleet \
        --shell /usr/sbin/nologin fleet
-# The project in a virtual environment of its own (a distribution's Python may
-# refuse system-wide pip installs); `python` and `fleettrack` are on PATH. The
-# builder's pip installs into it, so the image has no pip. The dependencies'
-# test suites (~60 MB) are left out, and bytecode is compiled on both cores for
+# The dependencies in a virtual environment of their own (a distribution's Python
+# may refuse system-wide pip installs); `python` and `fleettrack` are on PATH. The
+# builder's pip installs into it, so the image has no pip. The dependencies' test
+# suites (~60 MB) are left out, and bytecode is compiled on both cores for
 # everything but pymavlink's generated dialects, which the fleet never imports
 # (the tools' default, v20/ardupilotmega, is compiled).
-RUN --mount=type=bind,from=builder,source=/build,target=/build \
-    --mount=type=bind,from=builder,source=/wheels,target=/wheels \
+RUN --mount=type=bind,from=deps,source=/build,target=/build \
+    --mount=type=bind,from=deps,source=/wheels,target=/wheels \
     python3 -m venv --without-pip /opt/fleettrack \
     && /build/bin/pip --python /opt/fleettrack/bin/python install --no-compile --no-index \
-       --find-links=/wheels fleettrack \
+       --find-links=/wheels -r /wheels/requirements.txt \
     && find /opt/fleettrack/lib -depth -type d -name tests -path '*/site-packages/*/tests' \
        -exec rm -rf {} + \
     && python -m compileall -q -j 0 -x '/pymavlink/dialects/' /opt/fleettrack/lib \
     && python -m compileall -q /opt/fleettrack/lib/python3*/site-packages/pymavlink/dialects/__init__.py \
        /opt/fleettrack/lib/python3*/site-packages/pymavlink/dialects/v20/__init__.py \
-       /opt/fleettrack/lib/python3*/site-packages/pymavlink/dialects/v20/ardupilotmega.py \
+       /opt/fleettrack/lib/python3*/site-packages/pymavlink/dialects/v20/ardupilotmega.py
+# The project on top: the only layer a code change rebuilds.
+RUN --mount=type=bind,from=deps,source=/build,target=/build \
+    --mount=type=bind,from=project,source=/pkg,target=/pkg \
+    /build/bin/pip --python /opt/fleettrack/bin/python install --no-compile --no-index \
+       --no-deps /pkg/*.whl \
+    && site=$(python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])") \
+    && python -m compileall -q -j 0 "$site/fleettrack" "$site/companion" "$site/sim" \
+       "$site/fleettrack_tools" \
     && python -c "import fleettrack, companion, sim, fleettrack_tools, numpy, scipy, pymavlink, uvloop"
 WORKDIR /app
 COPY scenarios ./scenarios

@@ -270,11 +270,21 @@ def test_image_build_files() -> None:
     # the engine's built-in Dockerfile syntax: a `# syntax=` line would pull a frontend
     assert not re.search(r"^#\s*syntax\s*=", text, re.M | re.I)
     stages = re.findall(r"^FROM\s+(\S+)(?:\s+AS\s+(\w+))?", text, re.M | re.I)
-    assert len(stages) >= 2 and stages[0][1] == "builder", stages
+    assert [name for _, name in stages] == ["deps", "project", ""], stages
     assert "ARG PYTHON_IMAGE=python:3.11-slim" in text
     assert "pip wheel" in text and "--no-index" in text
     final = text[text.rindex("\nFROM "):]
-    assert "build-essential" not in final and "from=builder" in final
+    assert "build-essential" not in final
+    # the dependency layer mounts the deps stage alone, so a code change leaves it cached;
+    # the project layer after it is the only one a code change rebuilds
+    runs = re.findall(r"^RUN (.*?)(?<!\\)$", final, re.M | re.S)
+    deps_run, project_run = [r for r in runs if "--mount" in r]
+    assert "from=deps" in deps_run and "from=project" not in deps_run
+    assert "requirements.txt" in deps_run
+    assert "from=project" in project_run and "--no-deps" in project_run
+    # the deps stage sees pyproject.toml only (no source): its cache survives code edits
+    deps_stage = text[text.index(" AS deps"):text.index(" AS project")]
+    assert re.findall(r"^COPY\s+(\S+)", deps_stage, re.M) == ["pyproject.toml"]
     # a CA bundle reaches the builder's pip as a build secret, never the final stage
     assert "type=secret,id=pip-cert" in text[:text.rindex("\nFROM ")]
     assert "secret" not in final and "PIP_CERT" not in final
