@@ -75,6 +75,31 @@ def test_the_library_never_imports_the_application() -> None:
     assert bad == []
 
 
+def test_the_tools_import_each_other_by_their_installed_name() -> None:
+    """tools/ is installed as `fleettrack_tools`: `import tools...` works in the checkout
+    only (it broke `fleettrack replay` everywhere else), so tools import each other
+    relatively."""
+    bad = [f"{_where(p, line)} imports {name}" for p in _modules("tools")
+           for line, name in _imports(ast.parse(p.read_text()))
+           if name.split(".")[0] == "tools"]
+    assert bad == []
+
+
+def test_every_command_builds_its_parser_outside_the_checkout(tmp_path: Path) -> None:
+    """What a user's machine sees: the installed package, from any directory."""
+    import subprocess
+    import sys
+
+    script = ("from fleettrack.cli import build_parser, commands\n"
+              "for name in commands():\n"
+              "    build_parser([name])\n"
+              "print(len(commands()))\n")
+    done = subprocess.run([sys.executable, "-I", "-c", script], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert int(done.stdout) >= 13
+
+
 def test_library_layers_import_only_downwards() -> None:
     bad = []
     for p in _modules("fleettrack"):

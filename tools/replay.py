@@ -618,7 +618,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "system/component at its own times (default), 'clamp' keeps file "
                         "order and sends a late-stamped record at once")
     from fleettrack.runtime import add_realtime_argument
-    from tools.tlog_info import add_dialect_argument
+
+    from .tlog_info import add_dialect_argument
 
     add_dialect_argument(parser)
     add_realtime_argument(parser)  # a loaded machine's scheduler is the lateness tail
@@ -634,13 +635,13 @@ def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     from fleettrack.tlog.reader import check_times, read_tlog, tlog_verdict
-    from tools.tlog_info import dialect_of
+
+    from .tlog_info import capture_file_error, dialect_of
 
     err = Console(stderr=True, soft_wrap=True)
     path: Path = args.file
-    if not path.is_file():
-        err.print(f"[red]error:[/] {path} is not a file; pass the path of a .tlog capture",
-                  highlight=False)
+    if (problem := capture_file_error(path)) is not None:
+        err.print(f"[red]error:[/] {problem}", highlight=False)
         return 2
     try:
         dialect = dialect_of(args)

@@ -286,6 +286,13 @@ def add_dialect_argument(parser: argparse.ArgumentParser) -> None:
                              "fleettrack.mavlink.generated.fleettrack)")
 
 
+def capture_file_error(path: Path) -> str | None:
+    """Why `path` cannot be read as a capture (one line, what to pass), or None."""
+    if not path.is_file():
+        return f"{path} is not a file; pass the path of a .tlog capture"
+    return None
+
+
 def dialect_of(args: argparse.Namespace) -> ModuleType:
     """The dialect module `--dialect` names; ValueError (one line, what to pass) if unusable."""
     from fleettrack.tlog.reader import load_dialect
@@ -319,9 +326,8 @@ def run(args: argparse.Namespace) -> int:
 
     err = Console(stderr=True, soft_wrap=True)
     path: Path = args.file
-    if not path.is_file():
-        err.print(f"[red]error:[/] {path} is not a file; pass the path of a .tlog capture",
-                  highlight=False)
+    if (problem := capture_file_error(path)) is not None:
+        err.print(f"[red]error:[/] {problem}", highlight=False)
         return 2
     if args.tlog_command == "split":
         return _split(path, args.out or path.parent, err)
