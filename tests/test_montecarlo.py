@@ -155,3 +155,21 @@ def test_cli_reports_a_bad_scenario(tmp_path: Path, capsys) -> None:
     assert rc == 2
     assert "sensor.sigma_m" in capsys.readouterr().err
     assert cli.main(["montecarlo", "--scenario", str(bad), "--runs", "0", "--quiet"]) == 2
+
+
+def test_cli_takes_the_scenario_as_argument_or_option(tmp_path: Path, capsys) -> None:
+    text = (SCENARIO_DIR / "paper.toml").read_text()
+    scenario = tmp_path / "short.toml"
+    scenario.write_text(text.replace("duration_s = 120.0", "duration_s = 30.0"))
+    outs = [tmp_path / "positional.json", tmp_path / "option.json"]
+    assert cli.main(["montecarlo", str(scenario), "--runs", "2", "--json", str(outs[0]),
+                     "--quiet"]) == 0
+    assert cli.main(["montecarlo", "--scenario", str(scenario), "--runs", "2",
+                     "--json", str(outs[1]), "--quiet"]) == 0
+    first, second = (json.loads(p.read_text()) for p in outs)
+    assert first["uavs"] == second["uavs"]
+    capsys.readouterr()
+    assert cli.main(["montecarlo", "--runs", "2", "--quiet"]) == 2
+    assert "name a scenario: fleettrack montecarlo SCENARIO.toml" in capsys.readouterr().err
+    assert cli.main(["montecarlo", str(scenario), "--scenario", "other.toml", "--quiet"]) == 2
+    assert "two scenarios given" in capsys.readouterr().err

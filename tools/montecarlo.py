@@ -7,9 +7,11 @@ import dataclasses
 import json
 from pathlib import Path
 
+from .options import add_scenario_argument, scenario_path
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", required=True, metavar="FILE", help="scenario TOML file")
+    add_scenario_argument(parser)
     parser.add_argument("--runs", type=int, default=200, help="number of runs (default 200)")
     parser.add_argument("--seed", type=int, default=1, help="master seed (default 1)")
     parser.add_argument("--json", metavar="PATH", help="write the full figures as JSON here")
@@ -33,8 +35,8 @@ def run(args: argparse.Namespace) -> int:
         console.error("--runs must be at least 1")
         return 2
     try:
-        scenario = load_scenario(args.scenario)
-    except ScenarioError as exc:
+        scenario = load_scenario(scenario_path(args, "montecarlo"))
+    except (ScenarioError, ValueError) as exc:
         console.error(str(exc))
         return 2
     if args.duration is not None:

@@ -23,9 +23,11 @@ from typing import Any
 
 from fleettrack.runtime import REALTIME_PRIORITY, parse_priority, realtime_permitted
 
+from .options import add_scenario_argument, scenario_path
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", required=True, metavar="FILE", help="scenario TOML file")
+    add_scenario_argument(parser)
     parser.add_argument("--speed", type=float, default=10.0,
                         help="simulation speed factor (default 10)")
     parser.add_argument("--duration", type=float, default=None, metavar="S",
@@ -120,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
 
     started = time.monotonic()
     try:
+        args.scenario = scenario_path(args, "up")
         scenario = load_scenario(args.scenario)
         gcs = None if args.gcs.lower() == "none" else parse_udp(args.gcs, "--gcs")
         check_positive("--speed", args.speed, allow_none=False)
