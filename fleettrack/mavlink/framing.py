@@ -151,9 +151,10 @@ def frame_source(data: bytes, i: int = 0) -> tuple[int, int]:
 
 
 def next_marker(data: bytes, start: int) -> int:
-    """Index of the next MAVLink 1 or 2 start marker at or after `start`, else len(data)."""
-    found = [p for p in (data.find(b"\xfd", start), data.find(b"\xfe", start)) if p >= 0]
-    return min(found) if found else len(data)
+    """Index of the next MAVLink 1 or 2 start marker at or after `start`, else len(data):
+    `next_magic` for a one-off search (no cache kept between calls)."""
+    hit = next_magic(data, start, [-1, -1])
+    return len(data) if hit is None else hit
 
 
 class TlogScan:
