@@ -64,7 +64,7 @@ def check_target_capture(path: str, scenario: object, sysid: int | None, *,
     ValueError, one line, when it cannot be used."""
     from pathlib import Path as _Path
 
-    from fleettrack.targets import truth_from_tlog
+    from fleettrack.targets import capture_truth
     from fleettrack.tlog.reader import read_tlog, tlog_verdict
 
     p = _Path(path)
@@ -88,7 +88,7 @@ def check_target_capture(path: str, scenario: object, sysid: int | None, *,
     log = logging.getLogger("fleettrack.targets")
     log.addHandler(handler)
     try:
-        truth_from_tlog(p, scenario, sysid)  # type: ignore[arg-type]
+        capture_truth(p, scenario, sysid)  # type: ignore[arg-type]
     finally:
         log.removeHandler(handler)
     return warnings

@@ -24,8 +24,10 @@ from __future__ import annotations
 import logging
 import math
 from collections import Counter
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -33,6 +35,9 @@ from fleettrack.mavlink import framing
 from fleettrack.mavlink.geo import Home
 from fleettrack.scenario import Scenario
 from fleettrack.tlog.reader import is_zero_fix, iter_tlog
+
+if TYPE_CHECKING:
+    from fleettrack.tlog.reader import TlogRecord
 
 log = logging.getLogger(__name__)
 
@@ -63,20 +68,21 @@ class Fixes:
     origin_lon_deg: float
 
 
-def read_fixes(path: str | Path, sysid: int | None = None,
-               max_speed_mps: float = DEFAULT_MAX_SPEED_MPS) -> Fixes:
-    """The GLOBAL_POSITION_INT fixes of one system (`sysid`, else the one with the most valid
-    fixes), cleaned: zero fixes, repeated timestamps and jumps faster than `max_speed_mps`
-    skipped. ValueError, naming the file, when there is no usable stream."""
-    p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"{p}: no such capture file (target path from a tlog)")
-    if not max_speed_mps > 0:
-        raise ValueError(f"max_speed_mps must be > 0, got {max_speed_mps!r}")
-    # (sysid, compid) -> list of (record time s, boot time s, lat_e7, lon_e7, alt_mm)
-    streams: dict[tuple[int, int], list[tuple[float, float, int, int, int]]] = {}
+Rows = list[tuple[float, float, int, int, int]]
+"""One system's fixes as read: (record time s, boot time s, lat_e7, lon_e7, alt_mm)."""
+
+
+def position_streams(records: Iterable[TlogRecord], sysid: int | None = None,
+                     times_s: Iterable[float] | None = None
+                     ) -> tuple[dict[tuple[int, int], Rows], Counter[tuple[int, int]]]:
+    """The GLOBAL_POSITION_INT fixes of each (sysid, compid) in `records` (only `sysid`'s
+    when given), zero fixes counted apart. `times_s` replaces the records' own stamps (the
+    plausible times `tlog info` uses). Pure."""
+    streams: dict[tuple[int, int], Rows] = {}
     zeros: Counter[tuple[int, int]] = Counter()
-    for rec in iter_tlog(p):
+    stamps = iter(times_s) if times_s is not None else None
+    for rec in records:
+        t_s = next(stamps) if stamps is not None else rec.t_s
         m = rec.msg
         if m is None or rec.msgid != framing.MSG_GLOBAL_POSITION_INT:
             continue
@@ -87,18 +93,19 @@ def read_fixes(path: str | Path, sysid: int | None = None,
             zeros[key] += 1
             continue
         streams.setdefault(key, []).append(
-            (rec.t_s, m.time_boot_ms / 1000.0, int(m.lat), int(m.lon), int(m.alt)))
-    if not streams:
-        who = f"system {sysid}" if sysid is not None else "any system"
-        if zeros:
-            raise ValueError(
-                f"{p}: GLOBAL_POSITION_INT from {who} has only zero fixes (lat = lon = 0, "
-                f"{sum(zeros.values())} of them): no position to use as a target path")
-        raise ValueError(f"{p}: no GLOBAL_POSITION_INT from {who}: no position stream to use "
-                         "as a target path")
-    key = max(streams, key=lambda k: (len(streams[k]), -k[0], -k[1]))
-    rows = streams[key]
-    zero_count = zeros[key]
+            (t_s, m.time_boot_ms / 1000.0, int(m.lat), int(m.lon), int(m.alt)))
+    return streams, zeros
+
+
+def busiest(streams: dict[tuple[int, int], Rows]) -> tuple[int, int]:
+    """The stream a capture's target is taken from: the most fixes, then the lowest ids."""
+    return max(streams, key=lambda k: (len(streams[k]), -k[0], -k[1]))
+
+
+def clean_fixes(key: tuple[int, int], rows: Rows, zero_fixes: int = 0,
+                max_speed_mps: float = DEFAULT_MAX_SPEED_MPS) -> Fixes:
+    """One stream's fixes on its own clock, repeated timestamps and jumps faster than
+    `max_speed_mps` skipped (counted in `Fixes.jumps`). Pure; `rows` must not be empty."""
     t = _stream_clock(rows)
     lat0, lon0, alt0 = rows[0][2] / 1e7, rows[0][3] / 1e7, rows[0][4] / 1000.0
     home = Home(lat0, lon0, alt0)
@@ -118,15 +125,39 @@ def read_fixes(path: str | Path, sysid: int | None = None,
         ts.append(ti)
         es.append(e)
         ns.append(n)
-    if zero_count:
-        log.warning("%s: skipped %d zero fixes (lat = lon = 0) of system %d", p, zero_count,
-                    key[0])
-    if jumps:
-        log.warning("%s: skipped %d fixes of system %d that jump faster than %g m/s", p, jumps,
-                    key[0], max_speed_mps)
     t0 = ts[0]
-    return Fixes(key[0], np.array(ts) - t0, np.array(es), np.array(ns), zero_count, jumps,
+    return Fixes(key[0], np.array(ts) - t0, np.array(es), np.array(ns), zero_fixes, jumps,
                  lat0, lon0)
+
+
+def read_fixes(path: str | Path, sysid: int | None = None,
+               max_speed_mps: float = DEFAULT_MAX_SPEED_MPS) -> Fixes:
+    """The GLOBAL_POSITION_INT fixes of one system (`sysid`, else the one with the most valid
+    fixes), cleaned: zero fixes, repeated timestamps and jumps faster than `max_speed_mps`
+    skipped. ValueError, naming the file, when there is no usable stream."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"{p}: no such capture file (target path from a tlog)")
+    if not max_speed_mps > 0:
+        raise ValueError(f"max_speed_mps must be > 0, got {max_speed_mps!r}")
+    streams, zeros = position_streams(iter_tlog(p), sysid)
+    if not streams:
+        who = f"system {sysid}" if sysid is not None else "any system"
+        if zeros:
+            raise ValueError(
+                f"{p}: GLOBAL_POSITION_INT from {who} has only zero fixes (lat = lon = 0, "
+                f"{sum(zeros.values())} of them): no position to use as a target path")
+        raise ValueError(f"{p}: no GLOBAL_POSITION_INT from {who}: no position stream to use "
+                         "as a target path")
+    key = busiest(streams)
+    fx = clean_fixes(key, streams[key], zeros[key], max_speed_mps)
+    if fx.zero_fixes:
+        log.warning("%s: skipped %d zero fixes (lat = lon = 0) of system %d", p, fx.zero_fixes,
+                    key[0])
+    if fx.jumps:
+        log.warning("%s: skipped %d fixes of system %d that jump faster than %g m/s", p,
+                    fx.jumps, key[0], max_speed_mps)
+    return fx
 
 
 def _stream_clock(rows: list[tuple[float, float, int, int, int]]) -> list[float]:
@@ -171,7 +202,11 @@ def truth_from_tlog(path: str | Path, scenario: Scenario, sysid: int | None = No
     """
     if smooth_s is not None and not smooth_s > 0:
         raise ValueError(f"smooth_s must be > 0 (or None), got {smooth_s!r}")
-    fx = read_fixes(path, sysid, max_speed_mps)
+    return _truth_of(read_fixes(path, sysid, max_speed_mps), path, scenario, smooth_s)
+
+
+def _truth_of(fx: Fixes, path: str | Path, scenario: Scenario, smooth_s: float | None
+              ) -> np.ndarray:
     if fx.t_s.size < 2:
         raise ValueError(f"{path}: system {fx.sysid} has a single usable fix: a target path "
                          "needs at least two")
@@ -233,16 +268,20 @@ def capture_truth(path: str | Path, scenario: Scenario, sysid: int | None = None
                   max_gap_s: float | None = None, smooth_s: float | None = DEFAULT_SMOOTH_S
                   ) -> CaptureTruth:
     """`truth_from_tlog` with the capture's length and its fix gaps (longer than `max_gap_s`,
-    default the scenario's `target.max_gap_s`), each gap logged as a warning."""
+    default the scenario's `target.max_gap_s`), each gap logged as a warning. The one way
+    every command that flies a capture (montecarlo, the simulator under `up`) reads it."""
+    if smooth_s is not None and not smooth_s > 0:
+        raise ValueError(f"smooth_s must be > 0 (or None), got {smooth_s!r}")
     fx = read_fixes(path, sysid)
     gap = scenario.target.max_gap_s if max_gap_s is None else max_gap_s
     gaps = fix_gaps(fx, gap)
     for a, b in gaps:
         log.warning("%s: no fix from %.1f s to %.1f s (%.1f s > %g s): the target path there "
                     "is interpolated and left out of the score", path, a, b, b - a, gap)
-    truth = truth_from_tlog(path, scenario, sysid, smooth_s=smooth_s)
+    truth = _truth_of(fx, path, scenario, smooth_s)
     return CaptureTruth(truth, float(fx.t_s[-1]), gaps)
 
 
 __all__ = ["DEFAULT_MAX_GAP_S", "DEFAULT_MAX_SPEED_MPS", "DEFAULT_SMOOTH_S", "CaptureTruth",
-           "Fixes", "capture_truth", "fix_gaps", "read_fixes", "truth_from_tlog"]
+           "Fixes", "busiest", "capture_truth", "clean_fixes", "fix_gaps", "position_streams",
+           "read_fixes", "truth_from_tlog"]

@@ -37,14 +37,19 @@ def main(argv: list[str] | None = None) -> int:
     truth = None
     target_from = cfg.target_from or scenario.target.from_tlog
     if target_from:
-        from fleettrack.targets import truth_from_tlog
+        # the capture read as montecarlo reads it: its fix gaps logged (sim.log; `up` shows
+        # them from its own check) and carried in the run header, left out of the score
+        from fleettrack.targets import capture_truth
 
         try:
-            truth = truth_from_tlog(target_from, scenario, cfg.target_sysid or
+            capture = capture_truth(target_from, scenario, cfg.target_sysid or
                                     scenario.target.tlog_sysid)
         except ValueError as exc:  # no usable position stream: the message names the file
             print(f"error: {exc}", file=sys.stderr)
             return 2
+        logging.getLogger("sim").info("target path from %s", capture.describe(target_from))
+        truth = capture.truth
+        cfg = replace(cfg, truth_gaps_s=capture.gaps_s)
     seed = cfg.seed if cfg.seed is not None else scenario.seed
     world = generate(scenario, 1, seed, first_run=cfg.run, truth=truth)
     try:

@@ -34,6 +34,8 @@ class SimConfig:
     realtime: int = 0  # SCHED_FIFO priority, 0: normal scheduling
     plain: bool = False  # SITL-like autopilots that know nothing of the lockstep
     ground_port: int = 0  # the ground link's own port (0: any free one)
+    # the target capture's fix gaps (s on the run clock): set from the capture, not an option
+    truth_gaps_s: tuple[tuple[float, float], ...] = ()
 
     def uav_address(self, uav: int) -> str:
         return self.uav_host.format(id=uav)

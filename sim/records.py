@@ -73,5 +73,7 @@ def header_info(cfg: Any, sc: Any, world: Any) -> dict[str, Any]:
             "scenario_toml": Path(cfg.scenario_path).read_text(encoding="utf-8"),
             "seed": cfg.seed if cfg.seed is not None else sc.seed, "run": cfg.run,
             "speed": cfg.speed, "duration_s": world.steps * sc.dt_s,
-            "target_from": cfg.target_from, "target_sysid": cfg.target_sysid}
+            "target_from": cfg.target_from, "target_sysid": cfg.target_sysid,
+            # the capture's fix gaps: its truth there is interpolated, and not scored
+            "truth_gaps_s": [list(g) for g in getattr(cfg, "truth_gaps_s", ())]}
 

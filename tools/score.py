@@ -19,19 +19,6 @@ def resolve_tlog(path: str) -> Path:
     return p / "run.tlog" if p.is_dir() else p
 
 
-def tracking_of(run) -> dict:  # noqa: ANN001 - a runlog.RunRecord
-    """The `tracking` block: the estimates' error against the recorded target truth."""
-    import numpy as np
-
-    from fleettrack.evaluation import metrics
-
-    sc = run.scenario
-    truth = run.truth[:, :2]
-    err2 = ((run.est_x[:, :, :2] - truth[:, None, :]) ** 2).sum(axis=-1)[:, None, :]
-    scored = ~np.isnan(truth[:, 0]) & ~metrics.in_intervals(run.t_s, sc.sensor.gaps_s)
-    return metrics.score_target(err2, run.t_s, scored, sc.sensor.sigma_m, sc.dt_s)
-
-
 def run(args: argparse.Namespace) -> int:
     from fleettrack.evaluation.runlog import RunLogError, load_run, score_run
     from fleettrack.scenario import ScenarioError, load_scenario
@@ -48,8 +35,7 @@ def run(args: argparse.Namespace) -> int:
         check_one_run(path, command="score")  # not a tlog, or several runs: say so
         scenario = load_scenario(args.scenario) if args.scenario else None
         run = load_run(path, scenario)
-        summary = score_run(run)
-        summary["tracking"] = tracking_of(run)
+        summary = score_run(run)  # `tracking` included: error against the target itself
     except (RunLogError, ValueError, ScenarioError) as exc:
         console.error(str(exc))
         return 2

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -83,6 +84,25 @@ class PositionStreamInfo:
 
 
 @dataclass(frozen=True, slots=True)
+class FixGapsInfo:
+    """The fix gaps of one GLOBAL_POSITION_INT stream: stretches longer than `max_gap_s`
+    without a valid fix, in seconds from the stream's first fix (the clock a capture flown
+    as the target runs on: `fleettrack.targets.capture_truth` finds the same gaps)."""
+
+    sysid: int
+    compid: int
+    fixes: int  # valid fixes (zero fixes, repeats and jumps skipped)
+    span_s: float  # first fix to last
+    max_gap_s: float
+    count: int
+    total_s: float
+    longest_s: float
+    longest: tuple[float, float] | None
+    gaps: list[tuple[float, float]]
+    target: bool  # the stream `--target-from` flies when no --target-sysid is given
+
+
+@dataclass(frozen=True, slots=True)
 class TlogInfo:
     """Everything `tlog info` reports about one capture."""
 
@@ -98,6 +118,7 @@ class TlogInfo:
     message_types: list[MessageTypeInfo] = field(default_factory=list)
     position_streams: list[PositionStreamInfo] = field(default_factory=list)
     bad_by_msgid: dict[str, int] = field(default_factory=dict)
+    fix_gaps: list[FixGapsInfo] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -105,11 +126,12 @@ class TlogInfo:
 
 def summarize(
     records: Sequence[TlogRecord], counters: TlogCounters, *, file: str = "", size_bytes: int = 0,
-    dialect: str | None = None,
+    dialect: str | None = None, max_gap_s: float | None = None,
 ) -> TlogInfo:
     """Fold a capture's records into a `TlogInfo` (pure; `counters` must be complete).
     Times are the plausible ones (`check_times`): an implausible stamp is replaced by its
-    neighbours' for the spans, rates and first/last times."""
+    neighbours' for the spans, rates and first/last times. Fix gaps are those longer than
+    `max_gap_s` (default `fleettrack.targets.DEFAULT_MAX_GAP_S`)."""
     from fleettrack.tlog.reader import (
         GLOBAL_POSITION_FIELDS,
         POSITION_TYPES,
@@ -175,7 +197,37 @@ def summarize(
         components=components,
         message_types=message_types, position_streams=position_streams,
         bad_by_msgid=dict(sorted(bad.items(), key=lambda kv: -kv[1])),
+        fix_gaps=fix_gaps_of(records, [t / 1e6 for t in times.plausible_t_us], max_gap_s),
     )
+
+
+def fix_gaps_of(records: Sequence[TlogRecord], times_s: Sequence[float],
+                max_gap_s: float | None = None) -> list[FixGapsInfo]:
+    """The fix gaps of every GLOBAL_POSITION_INT stream with two valid fixes or more, read and
+    cleaned as a capture flown as the target is (`fleettrack.targets`). Pure."""
+    from fleettrack import targets
+
+    gap = targets.DEFAULT_MAX_GAP_S if max_gap_s is None else max_gap_s
+    streams, zeros = targets.position_streams(records, times_s=times_s)
+    if not streams:
+        return []
+    target = targets.busiest(streams)
+    out = []
+    for key in sorted(streams):
+        fx = targets.clean_fixes(key, streams[key], zeros[key])
+        if fx.t_s.size < 2:
+            continue
+        gaps = list(targets.fix_gaps(fx, gap))
+        lengths = [b - a for a, b in gaps]
+        i = max(range(len(gaps)), key=lengths.__getitem__) if gaps else None
+        gaps = [(round(a, 3), round(b, 3)) for a, b in gaps]
+        out.append(FixGapsInfo(
+            sysid=key[0], compid=key[1], fixes=int(fx.t_s.size),
+            span_s=round(float(fx.t_s[-1]), 3), max_gap_s=gap, count=len(gaps),
+            total_s=round(float(sum(lengths)), 3),
+            longest_s=round(lengths[i], 3) if i is not None else 0.0,
+            longest=gaps[i] if i is not None else None, gaps=gaps, target=key == target))
+    return out
 
 
 def _fmt_rate(rate: float | None) -> str:
@@ -267,6 +319,8 @@ def render(info: TlogInfo, console: Any) -> None:
         pos.add_row("(none)", "", "", "", "", "")
     console.print(pos)
 
+    render_fix_gaps(info.fix_gaps, console)
+
     if info.bad_by_msgid:
         bad = Table(title="records that did not decode")
         bad.add_column("msgid from sys/comp (why)")
@@ -274,6 +328,29 @@ def render(info: TlogInfo, console: Any) -> None:
         for key, n in info.bad_by_msgid.items():
             bad.add_row(key, f"{n:,}")
         console.print(bad)
+
+
+def render_fix_gaps(streams: Sequence[FixGapsInfo], console: Any) -> None:
+    """Per position stream: its fix gaps, yellow where it has any (the path flown there as a
+    target is interpolated, and left out of the score)."""
+    from rich.table import Table
+
+    if not streams:
+        return
+    limit = streams[0].max_gap_s
+    table = Table(title=f"fix gaps (no position fix for > {limit:g} s)",
+                  caption="times: seconds from the stream's first fix, the clock a capture "
+                  "flown as the target runs on")
+    for col in ("sys/comp", "target", "fixes", "gaps", "total (s)", "longest (s)", "when"):
+        table.add_column(col, justify="left" if col in ("target", "when") else "right")
+    for fg in streams:
+        when = ", ".join(f"{a:.1f}-{b:.1f}" for a, b in fg.gaps[:6])
+        if len(fg.gaps) > 6:
+            when += f" ... ({len(fg.gaps) - 6} more)"
+        table.add_row(f"{fg.sysid}/{fg.compid}", "yes" if fg.target else "", f"{fg.fixes:,}",
+                      str(fg.count), f"{fg.total_s:.1f}", f"{fg.longest_s:.1f}",
+                      when or "none", style="yellow" if fg.count else None)
+    console.print(table)
 
 
 def add_dialect_argument(parser: argparse.ArgumentParser) -> None:
@@ -303,6 +380,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                           description="Summarize a .tlog capture.")
     info.add_argument("file", metavar="FILE", type=Path, help="the .tlog capture")
     info.add_argument("--json", action="store_true", help="print machine-readable JSON instead")
+    info.add_argument("--max-gap", type=float, default=None, metavar="S",
+                      help="report stretches longer than S seconds without a position fix "
+                      "as fix gaps (default 5, as a scenario's target.max_gap_s)")
     add_dialect_argument(info)
     split = sub.add_parser("split", help="write each fleettrack run of a tlog to its own file",
                            description="Split a tlog holding several fleettrack runs "
@@ -325,6 +405,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.tlog_command == "split":
         return _split(path, args.out or path.parent, err)
+    if args.max_gap is not None and not (math.isfinite(args.max_gap) and args.max_gap > 0):
+        err.print(f"[red]error:[/] --max-gap must be a finite number of seconds > 0, got "
+                  f"{args.max_gap:g}", highlight=False)
+        return 2
     try:
         dialect = dialect_of(args)
     except ValueError as exc:
@@ -332,7 +416,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     capture = read_tlog(path, dialect=dialect)
     info = summarize(capture.records, capture.counters, file=str(path),
-                     size_bytes=path.stat().st_size, dialect=dialect.__name__)
+                     size_bytes=path.stat().st_size, dialect=dialect.__name__,
+                     max_gap_s=args.max_gap)
     if args.json:
         sys.stdout.write(json.dumps(info.as_dict(), indent=2) + "\n")
     else:

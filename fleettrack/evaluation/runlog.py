@@ -292,6 +292,23 @@ def _label(t0: float, t1: float, m: Any, sc: Scenario, types: dict) -> FaultLabe
     return FaultLabel(index, ftype, FaultKind(m.kind), uavs, t0, t1, direction)
 
 
+def truth_gaps_of(info: dict) -> tuple[tuple[float, float], ...]:
+    """The target capture's fix gaps the simulator put in the run header (none if absent)."""
+    raw = info.get("truth_gaps_s") or ()
+    out = []
+    for g in raw if isinstance(raw, list) else ():
+        if isinstance(g, list) and len(g) == 2 and all(isinstance(v, int | float) for v in g):
+            out.append((float(g[0]), float(g[1])))
+    return tuple(out)
+
+
+def unscored(run: RunRecord) -> np.ndarray:
+    """(K,) steps left out of the score, as montecarlo leaves them out: the scenario's
+    observation gaps and the target capture's fix gaps (truth interpolated, not known)."""
+    return metrics.in_intervals(run.t_s, (*run.scenario.sensor.gaps_s,
+                                          *truth_gaps_of(run.info)))
+
+
 def score_run(run: RunRecord) -> dict:
     sc = run.scenario
     K, N = run.est_x.shape[0], sc.n_uavs
@@ -308,8 +325,11 @@ def score_run(run: RunRecord) -> dict:
     truths = np.nan_to_num(truth)[:, :, None]
     cerr2 = centralized_err2(sc, run.t_s, zs, delivered[:, None, :], truths, var)
     cerr2[~has_truth] = np.nan
-    window = (run.t_s >= sc.score_from_s - 1e-9) & has_truth
+    skip = unscored(run)
+    window = (run.t_s >= sc.score_from_s - 1e-9) & has_truth & ~skip
     out = metrics.score_tracking(err2, nees, meas, cerr2, window)
+    out["tracking"] = metrics.score_target(err2, run.t_s, has_truth & ~skip,
+                                           sc.sensor.sigma_m, sc.dt_s)
     onsets = [(t, r, int(kd), p) for t, r, kd, st, _subj, p in run.verdicts
               if st is VerdictState.DETECTED]
     ons = metrics.Onsets(
