@@ -542,3 +542,114 @@ def test_the_server_tells_the_page_when_the_broker_goes_and_comes_back() -> None
                 task.cancel()
 
         asyncio.run(main())
+
+
+def _need_browser() -> None:
+    from tests.web_helpers import browser_paths
+
+    if browser_paths() is None:
+        if os.environ.get("CI"):
+            pytest.fail("chromium and chromium-driver missing but CI is set (.ci/run installs "
+                        "them)")
+        pytest.skip("chromium and chromium-driver not installed")
+
+
+@pytest.mark.fleet
+@pytest.mark.timeout(240)
+def test_the_replay_view_in_a_real_browser(short_run: Path, tmp_path: Path) -> None:
+    """`fleettrack web --tlog RUN.tlog --paused` on a recorded 25 s fleet run: the page
+    shows it as a replay with the eight followers and their estimates; the time shown
+    stands while paused, moves on play (faster at a higher speed), and jumps to where
+    the slider is put, forwards and back, with the followers' estimates of that time."""
+    _need_browser()
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import Select
+
+    from fleettrack.evaluation.runlog import load_run
+    from tests.web_helpers import WebProcess, chromium, off_loopback, requested_urls
+
+    t_end = float(load_run(short_run).t_s[-1])
+    with WebProcess(["--tlog", str(short_run), "--paused"], tmp_path / "web.log") as web, \
+            chromium() as driver:
+        driver.get(web.wait_ready())
+
+        def shown() -> tuple[float, float, bool]:
+            """(time, end, paused) as the replay bar shows them."""
+            text = driver.find_element(By.ID, "rp-time").text
+            now, _, rest = text.partition(" / ")
+            return float(now), float(rest.split()[0]), "(paused)" in rest
+
+        def estimates() -> list[tuple[int, float]]:
+            return driver.execute_script(
+                "return [...ftState.uavs.values()].filter(u => u.x && u.t !== null)"
+                ".map(u => [u.uav, u.t])")
+
+        def last_truth_t() -> float | None:
+            return driver.execute_script(
+                "return ftState.truth.length ? ftState.truth[ftState.truth.length - 1][0] "
+                ": null")
+
+        def seek(t_s: float) -> None:  # the slider moved and let go, as a user does
+            driver.execute_script(
+                "const s = document.getElementById('rp-slider'); s.value = arguments[0];"
+                "s.dispatchEvent(new Event('change'));", f"{t_s:.1f}")
+
+        _until(lambda: driver.find_element(By.ID, "replaybar").is_displayed(), HANG_S,
+               "the replay bar", driver)
+        assert driver.find_element(By.ID, "mode").text == "replay"
+        assert not driver.find_element(By.ID, "btn-cn").is_enabled()  # no faults in a replay
+        _until(lambda: shown()[1] > 0, HANG_S, "the run's length", driver)
+        assert shown() == (0.0, pytest.approx(t_end, abs=0.05), True)
+        time.sleep(1.0)  # paused: a second later, still at 0
+        assert shown()[0] == 0.0 and estimates() == []
+
+        # play at 1x: the time moves with the wall clock; the followers and estimates come
+        driver.find_element(By.ID, "rp-play").click()
+        _until(lambda: len(driver.find_elements(By.CSS_SELECTOR, "#followers tbody tr")) == 8,
+               HANG_S, "8 followers on the page", driver)
+        _until(lambda: len(estimates()) == 8, HANG_S, "8 estimates", driver)
+        _until(lambda: len(driver.find_elements(By.CSS_SELECTOR, "ellipse.ell")) == 8, HANG_S,
+               "8 covariance ellipses", driver)
+        assert len(driver.find_elements(By.CSS_SELECTOR, "path.est")) == 8
+        t0, w0 = shown()[0], time.monotonic()
+        # (spans of seconds: a page on a loaded machine may show the time a frame late)
+        _until(lambda: shown()[0] >= t0 + 2.0, HANG_S, "the time moving on play", driver)
+        t1, w1 = shown()[0], time.monotonic()
+        rate1 = (t1 - t0) / (w1 - w0)
+        assert not shown()[2] and 0.4 < rate1 < 1.6, (t0, t1, w1 - w0)
+
+        # speed 5x: the time shown moves about five times as fast
+        Select(driver.find_element(By.ID, "rp-speed")).select_by_visible_text("5")
+        _until(lambda: driver.execute_script("return ftState.replay.speed") == 5.0, HANG_S,
+               "the speed taken", driver)
+        t2, w2 = shown()[0], time.monotonic()
+        _until(lambda: shown()[0] >= t2 + 5.0, HANG_S, "the time moving at 5x", driver)
+        t3, w3 = shown()[0], time.monotonic()
+        rate5 = (t3 - t2) / (w3 - w2)
+        assert rate5 > 2.5 * rate1, (rate1, rate5)
+        print(f"replay rate shown: {rate1:.2f} s/s at 1x, {rate5:.2f} s/s at 5x")
+        assert t3 < t_end - 1.0, (t2, t3)  # measured before the end stopped it
+
+        # pause: the time stands
+        driver.find_element(By.ID, "rp-pause").click()
+        _until(lambda: shown()[2], HANG_S, "paused", driver)
+        t_paused = shown()[0]
+        assert t_paused < t_end - 0.5  # stopped by the pause, not by the end of the run
+        time.sleep(1.0)
+        assert shown() == (t_paused, pytest.approx(t_end, abs=0.05), True)
+
+        # the slider: forwards to 20 s, then back to 5 s; the view is of that time
+        for target in (20.0, 5.0):
+            seek(target)
+            _until(lambda target=target: abs(shown()[0] - target) < 0.05, HANG_S,
+                   f"the time at {target:g} s", driver)
+            _until(lambda target=target: len(estimates()) == 8 and all(
+                target - 0.5 <= t <= target + 1e-6 for _, t in estimates()), HANG_S,
+                f"the estimates of {target:g} s", driver)
+            assert last_truth_t() == pytest.approx(target, abs=0.1)
+            assert shown()[2]  # still paused
+        # and played on from there
+        driver.find_element(By.ID, "rp-play").click()
+        _until(lambda: shown()[0] > 5.5, HANG_S, "playing on from 5 s", driver)
+        assert driver.execute_script("return ftStats.errors") == []
+        assert off_loopback(requested_urls(driver)) == []
