@@ -630,7 +630,11 @@ def test_the_replay_view_in_a_real_browser(short_run: Path, tmp_path: Path) -> N
         print(f"replay rate shown: {rate1:.2f} s/s at 1x, {rate5:.2f} s/s at 5x")
         assert t3 < t_end - 1.0, (t2, t3)  # measured before the end stopped it
 
-        # pause: the time stands
+        # back to 1x (a click can take a second to land on a loaded machine), then pause:
+        # the time stands
+        Select(driver.find_element(By.ID, "rp-speed")).select_by_visible_text("1")
+        _until(lambda: driver.execute_script("return ftState.replay.speed") == 1.0, HANG_S,
+               "the speed back at 1x", driver)
         driver.find_element(By.ID, "rp-pause").click()
         _until(lambda: shown()[2], HANG_S, "paused", driver)
         t_paused = shown()[0]
