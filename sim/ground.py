@@ -51,7 +51,7 @@ class Ground:
         self.live = LiveFaults()
         seed = (cfg.seed or scenario.seed) + 7919 * cfg.run
         self.hub = Hub.for_run(scenario, world.link_ok[0], seed, self.live, cfg.lockstep)
-        self.book = FaultBook(self.n, len(scenario.faults), self.live)
+        self.book = FaultBook(self.n, len(scenario.faults), self.live, scenario.graph)
         self.ground, self.sensors, self.autopilot_codecs = fleet_codecs(self.n, signing_key)
         self.services = make_services(scenario, world.truth[0, 0], self.home, cfg.plain)
         self.t_s, self.step = 0.0, -1

@@ -10,7 +10,8 @@ import pytest
 from filterpy.kalman import KalmanFilter
 
 from fleettrack.core import models
-from fleettrack.core.follower import FusionConfig, ring_neighbours
+from fleettrack.core.follower import FusionConfig
+from fleettrack.core.topology import TopologySpec
 from fleettrack.core.types import FaultKind, VerdictState
 from fleettrack.evaluation.batch import BatchResult, run_batch
 from fleettrack.evaluation.reference import RunResult, run_reference
@@ -39,7 +40,7 @@ def fault(type_: str, uavs: tuple[int, ...], start_s: float, **kw) -> FaultSpec:
 
 
 def flag_states(ref: RunResult, world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The reference's verdict events replayed into (K, N) LOC, (K, N, 2) CN, (K, N) SENSOR."""
+    """The reference's verdict events replayed into (K, N) LOC, (K, N, D) CN, (K, N) SENSOR."""
     return flag_states_all(ref, world)[:3]
 
 
@@ -47,9 +48,9 @@ def flag_states_all(ref: RunResult, world: World
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """... and (K, N) TRACK (lost track)."""
     sc = world.scenario
-    K, N = world.steps, sc.n_uavs
+    K, N, D = world.steps, sc.n_uavs, sc.graph.degree()
     loc = np.zeros((K, N), dtype=bool)
-    cn = np.zeros((K, N, 2), dtype=bool)
+    cn = np.zeros((K, N, D), dtype=bool)
     sensor = np.zeros((K, N), dtype=bool)
     changes: dict[int, list] = {}
     for v in ref.verdicts:
@@ -58,7 +59,7 @@ def flag_states_all(ref: RunResult, world: World
         assert v.subject == v.reporter
         changes.setdefault(k, []).append(v)
     state_loc = np.zeros(N, dtype=bool)
-    state_cn = np.zeros((N, 2), dtype=bool)
+    state_cn = np.zeros((N, D), dtype=bool)
     state_sensor = np.zeros(N, dtype=bool)
     track = np.zeros((K, N), dtype=bool)
     state_track = np.zeros(N, dtype=bool)
@@ -70,7 +71,7 @@ def flag_states_all(ref: RunResult, world: World
                 assert state_loc[i] != on
                 state_loc[i] = on
             elif v.kind is FaultKind.CN:
-                side = ring_neighbours(v.reporter, N).index(v.peer)
+                side = sc.graph.neighbours(v.reporter).index(v.peer)
                 assert state_cn[i, side] != on
                 state_cn[i, side] = on
             elif v.kind is FaultKind.TRACK:
@@ -181,6 +182,57 @@ VARIANTS = {
             fault("link_loss", (5,), 6.0, p=0.5),
         )),
 }
+
+
+def on_graph(stem: str, duration_s: float, n: int, kind: str, k: int = 1, **changes
+             ) -> Scenario:
+    """A shipped scenario on another graph and fleet size, with faults of every kind on
+    its links and sensors (a CN fault on a link that is not a ring link)."""
+    sc = scenario(stem, duration_s, n_uavs=n, topology=TopologySpec(kind, k),
+                  radius_m=4.0 * n)
+    sc = dataclasses.replace(sc, fdi=dataclasses.replace(sc.fdi, sensor_test="neighbours"))
+    far = sc.graph.neighbours(1)[-1]  # the last slot: not a ring link
+    faults = (
+        fault("bias", (2,), 4.0, end_s=14.0, x_m=12.0),
+        fault("loc", (n,), 6.0, end_s=11.0),
+        fault("cn", (1, far), 3.0, end_s=9.0),
+        fault("cn", (3, sc.graph.neighbours(3)[0]), 5.0, direction="forward"),
+        fault("link_loss", (4,), 2.0, p=0.4),
+        fault("intermittent", (5,), 1.0, p=0.3),
+    )
+    return dataclasses.replace(sc, faults=faults, **changes)
+
+
+GRAPHS = {
+    "ring-k2-icf": lambda: on_graph("nominal", 20.0, 7, "ring-k", 2),
+    "ring-k1-is-the-ring": lambda: on_graph("nominal", 20.0, 6, "ring-k", 1),
+    "ring-k2-stiff-lost-track": lambda: on_graph(
+        "manoeuvre-bias", 40.0, 8, "ring-k", 2,
+        target=dataclasses.replace(load_scenario(SCENARIO_DIR / "manoeuvre-bias.toml").target,
+                                   q_a=0.01)),
+    "ring-k2-ci": lambda: on_graph("nominal", 20.0, 7, "ring-k", 2,
+                                    fusion=FusionConfig(rule="ci")),
+    "ring-k3-loss": lambda: on_graph(
+        "nominal", 15.0, 9, "ring-k", 3,
+        links=dataclasses.replace(load_scenario(SCENARIO_DIR / "nominal.toml").links,
+                                  loss_p=0.2)),
+    "complete-icf": lambda: on_graph("nominal", 20.0, 5, "complete"),
+    "complete-even-ci": lambda: on_graph("nominal", 20.0, 6, "complete",
+                                         fusion=FusionConfig(rule="ci")),
+    "complete-prediction-test": lambda: on_graph(
+        "paper", 20.0, 5, "complete",
+        fdi=dataclasses.replace(load_scenario(SCENARIO_DIR / "paper.toml").fdi,
+                                sensor_test="prediction")),
+}
+
+
+@pytest.mark.parametrize("name", list(GRAPHS))
+def test_batch_equals_reference_on_other_graphs(name: str) -> None:
+    sc = GRAPHS[name]()
+    batch = check_against_reference(sc)
+    assert batch.cn.any() and batch.loc.any()  # the faults were seen
+    if sc.graph.degree() > 2:  # (on the ring, the cut links leave UAV-2 nobody to ask)
+        assert batch.sensor.any()  # the bias was isolated: the d-neighbour test ran
 
 
 @pytest.mark.parametrize("name", list(VARIANTS))

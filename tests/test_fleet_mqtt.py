@@ -207,7 +207,7 @@ def test_fleet_on_the_bus_live_fault_and_last_will(tmp_path: Path) -> None:
     acks = bus.got[("ack", None)]
     assert [a["ok"] for a in acks] == [True, False, False]
     assert acks[1]["error"].startswith("kind:") and "drift" in acks[1]["error"]
-    assert "not ring neighbours" in acks[2]["error"]
+    assert "not linked in the ring topology" in acks[2]["error"]
     faults = bus.got[("faults", None)][-1]["active"]
     assert {"kind": "loc", "uav": 2} in faults and {"kind": "loc", "uav": 5} in faults
     assert {"kind": "cn", "uav": 3, "peer": 4} in faults

@@ -44,7 +44,7 @@ def test_information_round_trip(rng) -> None:
 
 
 def ring_consensus(states: list[tuple[np.ndarray, np.ndarray]], iterations: int,
-                   epsilon: float = fusion.CONSENSUS_RATE) -> list[tuple[np.ndarray, np.ndarray]]:
+                   epsilon: float = 1.0 / 3.0) -> list[tuple[np.ndarray, np.ndarray]]:
     n = len(states)
     for _ in range(iterations):
         states = [
@@ -64,9 +64,9 @@ def test_packed_consensus_is_the_matrix_step_to_the_last_bit(rng, n, k) -> None:
         return rng.standard_normal(n), A @ A.T + np.eye(n)
 
     own, neighbours = state(), [state() for _ in range(k)]
-    v, V = fusion.consensus_iteration(*own, neighbours)
+    v, V = fusion.consensus_iteration(*own, neighbours, 1.0 / 3.0)
     packed = fusion.consensus_packed(fusion.pack_information(*own),
-                                     [fusion.pack_information(*s) for s in neighbours])
+                                     [fusion.pack_information(*s) for s in neighbours], 1.0 / 3.0)
     assert packed == fusion.pack_information(v, V)  # exactly: the same operations, in order
     v2, V2 = fusion.unpack_information(packed, n)
     assert np.array_equal(v2, v) and np.array_equal(V2, V)  # V symmetric: the upper half says all

@@ -62,7 +62,7 @@ def test_strict_rerun_explains_what_differs(run_tlog, recording, baseline):
 def test_perturbed_consensus_is_reported(run_tlog, recording, monkeypatch):
     original = fusion.consensus_packed
 
-    def slower(own, neighbours, epsilon=fusion.CONSENSUS_RATE):
+    def slower(own, neighbours, epsilon=1.0 / 3.0):
         return original(own, neighbours, epsilon=0.3)
 
     monkeypatch.setattr(fusion, "consensus_packed", slower)

@@ -73,6 +73,19 @@ def test_fault_fields_are_parsed(tmp_path: Path) -> None:
     assert loss.uavs == tuple(range(1, 9)) and loss.p == 0.2
 
 
+def test_topology_is_chosen_in_the_fleet_table(tmp_path: Path) -> None:
+    p = tmp_path / "t.toml"
+    p.write_text("[fleet]\nuavs = 10\ntopology = 'ring-k'\nk = 2\n"
+                 "[[faults]]\ntype = 'cn'\nuavs = [1, 9]\n")
+    sc = load_scenario(p)
+    assert sc.graph.neighbours(1) == (10, 2, 9, 3)
+    assert sc.follower_config(1).neighbours == (10, 2, 9, 3)
+    assert sc.faults[0].uavs == (1, 9)  # two hops round the ring: an edge of ring-k
+    assert load_scenario(tmp_path / "t.toml").graph is sc.graph  # built once
+    p.write_text("[fleet]\nuavs = 5\ntopology = 'complete'\n")
+    assert load_scenario(p).graph.neighbours(3) == (2, 4, 1, 5)
+
+
 FAULT = "[[faults]]\n"
 
 BAD = {
@@ -90,7 +103,24 @@ BAD = {
     ),
     "cn between non-neighbours": (
         FAULT + "type = 'cn'\nuavs = [3, 5]\n",
-        ["faults[0].uavs", "3 and 5", "not ring neighbours"],
+        ["faults[0].uavs", "cn", "3 and 5", "not linked in the ring topology"],
+    ),
+    "cn on a non-edge of ring-k": (
+        "[fleet]\ntopology = 'ring-k'\nk = 2\n" + FAULT + "type = 'cn'\nuavs = [1, 4]\n",
+        ["faults[0].uavs", "cn", "1 and 4", "not linked in the ring-k (k = 2) topology",
+         "neighbours of 1: 8, 2, 7, 3"],
+    ),
+    "unknown topology": (
+        "[fleet]\ntopology = 'star'\n",
+        ["fleet.topology", "'star'", "ring", "ring-k", "complete"],
+    ),
+    "ring-k too dense": (
+        "[fleet]\nuavs = 4\ntopology = 'ring-k'\nk = 2\n",
+        ["fleet.topology", "k = 2", "more than 2k = 4", "complete"],
+    ),
+    "k without ring-k": (
+        "[fleet]\nk = 2\n",
+        ["fleet.k", "ring-k"],
     ),
     "cn with one follower": (
         FAULT + "type = 'cn'\nuav = 3\n",

@@ -183,7 +183,7 @@ def _variants(senders: tuple[int, ...]) -> list[tuple[int, ...]]:
 
 def rerun_follower(rec: Recording, uav: int, tolerance: float, strict: bool = False
                    ) -> FollowerDiff:
-    from fleettrack.core.follower import Follower, ring_neighbours
+    from fleettrack.core.follower import Follower
     from fleettrack.core.types import FINAL_STAGE
     from fleettrack.mavlink import codec as mc
 
@@ -191,7 +191,7 @@ def rerun_follower(rec: Recording, uav: int, tolerance: float, strict: bool = Fa
     home = sc.home
     x0, P0 = sc.prior()
     f = Follower(sc.follower_config(uav), x0, P0, 0.0)
-    neighbours = ring_neighbours(uav, sc.n_uavs)
+    neighbours = sc.graph.neighbours(uav)
     d = FollowerDiff(uav)
     mine = sorted({t_us for (u, t_us, _s) in rec.estimates if u == uav})
     if not mine:

@@ -11,8 +11,8 @@
     test against disagrees. A target manoeuvre breaks every prediction at
     once, so on a manoeuvring target it blames healthy sensors.
   - `NeighbourObservationTest` ("neighbours"): the follower's observation
-    against what its two neighbours observed in the same step (recovered
-    from their first fusion-round messages), and the neighbours against each
+    against what its neighbours observed in the same step (recovered from
+    their first fusion-round messages), and the neighbours against each
     other. A manoeuvre moves every observation alike and cancels out of
     both differences; a faulty sensor is one follower against neighbours
     that agree among themselves. See the class for the isolation rules.
@@ -206,25 +206,47 @@ class PredictionTest:
         return True
 
 
+def chain_pairs(d: int) -> tuple[tuple[int, int], ...]:
+    """The neighbour pairs (slots) the neighbour test compares with each other: each slot
+    with the next one around the neighbour list, (0, 1), (1, 2), .., (d-1, 0); on two
+    neighbours just (0, 1). Any majority of the slots holds one of these pairs whole."""
+    if d < 2:
+        return ()
+    if d == 2:
+        return ((0, 1),)
+    return tuple((s, (s + 1) % d) for s in range(d))
+
+
+def quorum(d: int) -> int:
+    """Neighbours' observations a step needs to count for the neighbour test: a majority
+    of the d neighbours (both on the ring)."""
+    return d // 2 + 1
+
+
 class NeighbourObservationTest:
     """Own observation against each neighbour's observation of the same step.
 
-    Three windows, each fed only in steps where both neighbours' observations of this
-    step are known (and, for the first two, the own one):
-      `own[s]`: d = z_i - z_s,   S = R_i + R_s   (own vs the left, the right neighbour)
-      `pair`:   d = z_L - z_R,   S = R_L + R_R   (the two neighbours vs each other)
-    A target manoeuvre moves all three observations alike and cancels from every one.
+    With d neighbours (slots s = 0..d-1, in the graph's order) and q = d // 2 + 1 (a
+    majority; on the ring d = 2, q = 2: both), windows fed only in steps where at least
+    q neighbours' observations of this step are known:
+      `own[s]`:     d = z_i - z_s,  S = R_i + R_s  (own vs neighbour s, both known)
+      `pair[a, b]`: d = z_a - z_b,  S = R_a + R_b  (neighbours vs each other, for the
+                    `chain_pairs` (a, b): on the ring the one pair left-right)
+    A target manoeuvre moves all observations alike and cancels from every one.
 
-    Isolation rules (so that isolation can never blind the fleet):
-      - isolate only when both `own` windows alarm and `pair` is ready and quiet: one
-        follower against two neighbours that agree among themselves (a follower next to
-        a faulty one disagrees with it, but not with its other neighbour);
-      - only with both neighbours' observations in hand: a neighbour that is itself
-        isolated (or without observations) fuses none, so no two ring neighbours are
-        isolated together and at most a minority of any neighbourhood is;
-      - take the sensor back once the evidence is healthy again (every `own` window
-        below its 1 - clear_alpha quantile: hysteresis against flapping) or suspect:
-        the neighbours disagree (`pair` alarms) or too few samples are left.
+    The rule: isolate when the follower disagrees with a majority of its neighbours and
+    those agree among themselves. Precisely (so that isolation can never blind the fleet):
+      - isolate only when at least q `own` windows alarm (the set A), no pair window
+        with both ends in A alarms and one of them is ready, and this step counted;
+        on the ring: both own windows alarm and the pair is ready and quiet (a follower
+        next to a faulty one disagrees with it, but not with its other neighbour);
+      - only with a majority of the neighbours' observations in hand: an isolated
+        neighbour (or one without observations) fuses none, so no two ring neighbours
+        are isolated together and at most a minority of any neighbourhood is;
+      - take the sensor back once the evidence is healthy again (at least q `own`
+        windows calm: not ready, or below their 1 - clear_alpha quantile; hysteresis
+        against flapping) or suspect: neighbours disagree (any pair window alarms) or
+        fewer than q own windows are ready.
     Common-mode evidence (everyone off the prediction alike) enters no window.
     """
 
@@ -233,38 +255,61 @@ class NeighbourObservationTest:
 
     def __init__(self, config: FdiConfig, neighbours: tuple[int, ...]):
         th = config.thresholds()
+        d = len(neighbours)
+        self.q = quorum(d)
+        self.pairs = chain_pairs(d)
         self.clear_thresholds = config.thresholds(config.clear_alpha)
-        self.own = [WindowedChiSquare(config.window, th, config.min_samples) for _ in range(2)]
-        self.pair = WindowedChiSquare(config.window, th, config.min_samples)
+        self.own = [WindowedChiSquare(config.window, th, config.min_samples) for _ in range(d)]
+        self.pair_tests = [WindowedChiSquare(config.window, th, config.min_samples)
+                           for _ in self.pairs]
+
+    @property
+    def pair(self) -> WindowedChiSquare:
+        """The ring's one pair window (left against right)."""
+        return self.pair_tests[0]
 
     def at_begin(self, isolated: bool, own: NeighbourObservation | None,
                  predicted: dict[int, NeighbourObservation | None]) -> bool | None:
         return None
 
+    def _calm(self, t: WindowedChiSquare) -> bool:
+        return not t.ready or t.statistic <= self.clear_thresholds[t.samples]
+
     def at_round(self, isolated: bool, own: NeighbourObservation | None,
                  neighbours: list[NeighbourObservation | None]) -> bool | None:
-        both = len(neighbours) == 2 and neighbours[0] is not None and neighbours[1] is not None
-        d_own: list[float | None] = [None, None]
-        d_pair = None
-        if both:
-            (zL, RL), (zR, RR) = neighbours  # type: ignore[misc]
-            r = zL - zR
-            d_pair = mahalanobis2(float(r[0]), float(r[1]), RL + RR)
+        d = len(self.own)
+        nb = list(neighbours) + [None] * (d - len(neighbours))
+        counts = sum(o is not None for o in nb[:d]) >= self.q
+        d_own: list[float | None] = [None] * d
+        d_pair: list[float | None] = [None] * len(self.pairs)
+        if counts:
+            for p, (a, b) in enumerate(self.pairs):
+                oa, ob = nb[a], nb[b]
+                if oa is not None and ob is not None:
+                    r = oa[0] - ob[0]
+                    d_pair[p] = mahalanobis2(float(r[0]), float(r[1]), oa[1] + ob[1])
             if own is not None:
-                for s, (zs, Rs) in enumerate(((zL, RL), (zR, RR))):
-                    r = own[0] - zs
-                    d_own[s] = mahalanobis2(float(r[0]), float(r[1]), own[1] + Rs)
+                for s, o in enumerate(nb[:d]):
+                    if o is not None:
+                        r = own[0] - o[0]
+                        d_own[s] = mahalanobis2(float(r[0]), float(r[1]), own[1] + o[1])
         for test, d2 in zip(self.own, d_own, strict=True):
             test.push(d2)
-        self.pair.push(d_pair)
+        for test, d2 in zip(self.pair_tests, d_pair, strict=True):
+            test.push(d2)
+        q = self.q
         if not isolated:
-            if (both and self.own[0].alarm and self.own[1].alarm and self.pair.ready
-                    and not self.pair.alarm):
+            alarmed = [t.alarm for t in self.own]
+            if not counts or sum(alarmed) < q:
+                return None
+            inside = [t for (a, b), t in zip(self.pairs, self.pair_tests, strict=True)
+                      if alarmed[a] and alarmed[b]]
+            if not any(t.alarm for t in inside) and any(t.ready for t in inside):
                 return True
             return None
-        healthy = all(not t.ready or t.statistic <= self.clear_thresholds[t.samples]
-                      for t in self.own)
-        if healthy or self.pair.alarm or not all(t.ready for t in self.own):
+        healthy = sum(self._calm(t) for t in self.own) >= q
+        if (healthy or any(t.alarm for t in self.pair_tests)
+                or sum(t.ready for t in self.own) < q):
             return False
         return None
 
@@ -272,11 +317,13 @@ class NeighbourObservationTest:
         return min(t.statistic for t in self.own)
 
     def own_sensor_suspect(self) -> bool:
-        """Unless both neighbours vouch for the own observations (as of the last round: both
-        own windows ready and calm, below the clearing quantile), the sensor is suspect: a
-        fresh bias must not read as a lost track before its own windows alarm."""
-        return not all(t.ready and t.statistic <= self.clear_thresholds[t.samples]
-                       for t in self.own)
+        """Unless a majority of the neighbours vouch for the own observations (as of the
+        last round: at least q own windows ready and calm, below the clearing quantile; on
+        the ring both), the sensor is suspect: a fresh bias must not read as a lost track
+        before its own windows alarm."""
+        vouch = sum(bool(t.ready and t.statistic <= self.clear_thresholds[t.samples])
+                    for t in self.own)
+        return vouch < self.q
 
 
 SENSOR_TESTS: dict[str, type[PredictionTest] | type[NeighbourObservationTest]] = {

@@ -40,6 +40,8 @@ from fleettrack.core.fdi import (
 )
 from fleettrack.core.formation import Formation
 from fleettrack.core.kalman import TrackFilter, predict_state, predicted_position
+from fleettrack.core.topology import Graph, TopologySpec, topology_of
+from fleettrack.core.topology import ring_neighbours as ring_neighbours  # kept importable here
 from fleettrack.core.types import (
     FINAL_STAGE,
     Contribution,
@@ -81,12 +83,14 @@ class FollowerConfig:
     fusion: FusionConfig = FusionConfig()
     fdi: FdiConfig = FdiConfig()
     radius_m: float = 30.0
+    topology: TopologySpec = TopologySpec()
 
     def __post_init__(self) -> None:
         if self.n < 3:
-            raise ValueError(f"a ring needs n >= 3 followers, got {self.n}")
+            raise ValueError(f"a fleet needs n >= 3 followers, got {self.n}")
         if not 1 <= self.uav <= self.n:
             raise ValueError(f"uav must be 1..{self.n}, got {self.uav}")
+        topology_of(self)  # an impossible graph (ring-k with 2k >= n) fails here
         if not SENSOR_TESTS[self.fdi.sensor_test].needs_predictions and self.fusion.rounds == 0:
             raise ValueError(f"the {self.fdi.sensor_test!r} sensor test needs the neighbours' "
                              "first-round messages: fusion rule 'local' has none")
@@ -97,13 +101,13 @@ class FollowerConfig:
         return float(self.n) if self.fusion.rule == "icf" else 1.0
 
     @property
-    def neighbours(self) -> tuple[int, int]:
-        return ring_neighbours(self.uav, self.n)
+    def graph(self) -> Graph:
+        return topology_of(self)
 
+    @property
+    def neighbours(self) -> tuple[int, ...]:
+        return topology_of(self).neighbours(self.uav)
 
-def ring_neighbours(uav: int, n: int) -> tuple[int, int]:
-    """Left and right neighbours of `uav` (1-based) on a ring of n."""
-    return (uav - 2) % n + 1, uav % n + 1
 
 
 @dataclass(slots=True)
@@ -159,6 +163,10 @@ _NOTHING: dict[int, Message] = {}
 class Follower:
     def __init__(self, config: FollowerConfig, x0: FloatArray, P0: FloatArray, t0_s: float = 0.0):
         self.config = config
+        graph = config.graph
+        self._weight = graph.uniform_weight(config.uav)  # consensus weight (MH), one per link
+        self._weights = dict(zip(graph.neighbours(config.uav),
+                                 graph.neighbour_weights(config.uav), strict=True))
         self.filter = TrackFilter(config.model, x0, P0, t0_s)
         self.formation = Formation(config.n, config.radius_m)
         fdi = config.fdi
@@ -302,8 +310,12 @@ class Follower:
             self._round_sensor_test(got)
         if cfg.fusion.rule == "icf":
             assert rnd.packed is not None
-            rnd.packed = fusion.consensus_packed(
-                rnd.packed, [fusion.contribution_values(e) for e in neighbours])
+            values = [fusion.contribution_values(e) for e in neighbours]
+            if self._weight is not None:
+                rnd.packed = fusion.consensus_packed(rnd.packed, values, self._weight)
+            else:
+                rnd.packed = fusion.consensus_weighted(
+                    rnd.packed, values, [self._weights[e.uav] for e in neighbours])
             rnd.stage += 1
             n = self.filter.x.shape[0]
             if rnd.stage < cfg.fusion.rounds:

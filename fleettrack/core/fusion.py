@@ -25,9 +25,6 @@ from fleettrack.core.types import (
     upper_triangle,
 )
 
-CONSENSUS_RATE = 1.0 / 3.0
-"""Consensus step epsilon: 1 / (max degree + 1) on a ring, so weights stay >= 0."""
-
 
 def symmetrize(P: FloatArray) -> FloatArray:
     return 0.5 * (P + P.T)
@@ -97,11 +94,13 @@ def observation_of(message: Estimate | Contribution, prior_x: FloatArray, prior_
 def consensus_packed(
     own: Sequence[float],
     neighbours: Sequence[Sequence[float]],
-    epsilon: float = CONSENSUS_RATE,
+    epsilon: float,
 ) -> tuple[float, ...]:
     """`consensus_iteration` on packed information (`pack_information`): the same step,
     a += eps * sum_j (a_j - a), entry by entry and in the same order of operations, so
-    the result is the packing of `consensus_iteration`'s to the last bit."""
+    the result is the packing of `consensus_iteration`'s to the last bit. `epsilon` is
+    the one weight every link of this follower carries (`Graph.uniform_weight`; 1/3 on
+    the ring)."""
     if not neighbours:
         return tuple(own)
     k = len(neighbours)
@@ -109,11 +108,24 @@ def consensus_packed(
     return tuple([a + epsilon * (s - k * a) for a, s in zip(own, sums, strict=True)])
 
 
+def consensus_weighted(
+    own: Sequence[float],
+    neighbours: Sequence[Sequence[float]],
+    weights: Sequence[float],
+) -> tuple[float, ...]:
+    """One consensus step with a weight per link: a += sum_j w_j (a_j - a), for a
+    follower whose links carry different weights (`Graph.neighbour_weights`)."""
+    out = list(own)
+    for w, values in zip(weights, neighbours, strict=True):
+        out = [a + w * (b - a0) for a, a0, b in zip(out, own, values, strict=True)]
+    return tuple(out)
+
+
 def consensus_iteration(
     v: FloatArray,
     V: FloatArray,
     neighbours: Sequence[tuple[FloatArray, FloatArray]],
-    epsilon: float = CONSENSUS_RATE,
+    epsilon: float,
 ) -> tuple[FloatArray, FloatArray]:
     """One average-consensus step: a_i += eps * sum_j (a_j - a_i) for a in (v, V)."""
     if not neighbours:

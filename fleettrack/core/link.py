@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleettrack.core.follower import ring_neighbours
+from fleettrack.core.topology import Graph, TopologySpec, build
 from fleettrack.core.types import FINAL_STAGE
 
 
@@ -48,22 +48,25 @@ class LinkEmulator:
     """Decides each follower-to-follower message: through (with a delay) or dropped."""
 
     def __init__(self, link_ok: np.ndarray, n: int, rounds: int, latency_s: float = 0.0,
-                 jitter_s: float = 0.0, seed: int = 0, live: LiveFaults | None = None):
+                 jitter_s: float = 0.0, seed: int = 0, live: LiveFaults | None = None,
+                 graph: Graph | None = None):
         self.n = n
+        self.graph = graph if graph is not None else build(TopologySpec(), n)
         self.rounds = rounds
         self.latency_s = latency_s
         self.jitter_s = jitter_s
         self.live = live if live is not None else LiveFaults()
         self._rng = np.random.default_rng(seed)
-        # link_ok: (K steps, S stages, N followers, 2 sides) for one run, flattened; a
-        # (src, dst) ring link -> its place in one stage's block
+        # link_ok: (K steps, S stages, N followers, D slots) for one run, flattened; a
+        # (src, dst) link of the graph -> its place in one stage's block (slot: src's place
+        # among dst's neighbours)
         # (a byte per decision: a lookup per message without numpy's indexing)
         steps, stages, followers, sides = link_ok.shape
         self._stride = (stages * followers * sides, followers * sides)
         self._ok = np.ascontiguousarray(link_ok, dtype=np.bool_).tobytes()
         self._steps = steps
         self._link = {(j, i): (i - 1) * sides + side for i in range(1, n + 1)
-                      for side, j in enumerate(ring_neighbours(i, n))}
+                      for side, j in enumerate(self.graph.neighbours(i))}
         self._now = Deliver(latency_s)
         self._cn = Drop("cn")
         self._loss = Drop("loss")

@@ -18,9 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleettrack.core.fdi import TIME_EPS_S
-from fleettrack.core.follower import ring_neighbours
-from fleettrack.core.fusion import CONSENSUS_RATE
+from fleettrack.core.fdi import TIME_EPS_S, chain_pairs, quorum
 from fleettrack.evaluation import algebra as al
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.world import World
@@ -33,7 +31,7 @@ class BatchResult:
     meas_err2: np.ndarray  # (K, R, N) squared measurement error, NaN where not delivered
     central_err2: np.ndarray  # (K, R) centralized KF squared error
     loc: np.ndarray  # (K, R, N) LOC flag state after each step's check
-    cn: np.ndarray  # (K, R, N, 2) CN flag state (from left, right neighbour)
+    cn: np.ndarray  # (K, R, N, D) CN flag state (from each neighbour slot; ring: left, right)
     sensor: np.ndarray  # (K, R, N) own sensor isolated
     lost: np.ndarray | None = None  # (K, R, N) lost-track state (TRACK verdicts)
     reinit: np.ndarray | None = None  # (K, R, N) final estimate re-initialised this step
@@ -54,17 +52,30 @@ def run_batch(world: World, record: bool = False,
     fdi = sc.fdi
     thresholds = fdi.thresholds()
     W = fdi.window
-    eps = CONSENSUS_RATE
     loc_limit = fdi.loc_timeout_s + TIME_EPS_S
     cn_limit = fdi.cn_timeout_s + TIME_EPS_S
-    left = np.array([ring_neighbours(i + 1, N)[0] - 1 for i in range(N)])
-    right = np.array([ring_neighbours(i + 1, N)[1] - 1 for i in range(N)])
-    sides = (left, right)
+    # the graph: neighbour slot s of follower i is sides[s][i] (0-based); a follower of a
+    # smaller degree than D has its spare slots masked off (`slot_ok`)
+    graph = sc.graph
+    D = graph.degree()
+    nbl = [graph.neighbours(i + 1) for i in range(N)]
+    sides = tuple(np.array([nb[s] - 1 if s < len(nb) else i for i, nb in enumerate(nbl)])
+                  for s in range(D))
+    slot_ok = np.array([[s < len(nb) for nb in nbl] for s in range(D)])  # (D, N)
+    Wm = graph.weights()
+    w_slot = np.array([[Wm[i, sides[s][i]] if slot_ok[s, i] else 0.0 for i in range(N)]
+                       for s in range(D)])  # (D, N) Metropolis-Hastings weight per link
+    uniform = bool(slot_ok.all()) and bool(np.all(w_slot == w_slot[0, 0]))
+    eps = float(w_slot[0, 0])  # the one weight of a regular graph (1/3 on the ring)
+    pairs = chain_pairs(D)
+    q = quorum(D)
 
     # step-major, contiguous copies of the world
     zs = np.ascontiguousarray(world.z.transpose(1, 3, 0, 2))  # (K, A, R, N)
     dels = np.ascontiguousarray(world.delivered.transpose(1, 0, 2))  # (K, R, N)
-    links = np.ascontiguousarray(world.link_ok.transpose(1, 2, 4, 0, 3))  # (K, S, 2, R, N)
+    links = np.ascontiguousarray(world.link_ok.transpose(1, 2, 4, 0, 3))  # (K, S, D, R, N)
+    if not slot_ok.all():
+        links &= slot_ok[None, None, :, None, :]
     truths = np.ascontiguousarray(world.truth[:, :, :2].transpose(1, 2, 0))  # (K, A, R)
     shape = (A, R, N)
     var = np.ascontiguousarray(np.broadcast_to(world.var_m2.T[:, None, :], shape))
@@ -81,15 +92,15 @@ def run_batch(world: World, record: bool = False,
     )
 
     last_obs = np.zeros((R, N))
-    last_heard = np.zeros((2, R, N))
+    last_heard = np.zeros((D, R, N))
     isolated = np.zeros((R, N), dtype=bool)
-    win_vals = np.zeros((W, 2, R, N))
-    win_present = np.zeros((W, 2, R, N), dtype=np.int64)
+    win_vals = np.zeros((W, D, R, N))
+    win_present = np.zeros((W, D, R, N), dtype=np.int64)
     neighbour_test = fdi.sensor_test == "neighbours"
     min_samples = fdi.min_samples
-    if neighbour_test:  # own vs left, own vs right, left vs right
-        win_vals = np.zeros((W, 3, R, N))
-        win_present = np.zeros((W, 3, R, N), dtype=np.int64)
+    if neighbour_test:  # own vs each neighbour slot, then the chain pairs (ring: left-right)
+        win_vals = np.zeros((W, D + len(pairs), R, N))
+        win_present = np.zeros((W, D + len(pairs), R, N), dtype=np.int64)
         clear_th = fdi.thresholds(fdi.clear_alpha)
     lost_th = fdi.thresholds(fdi.lost_alpha)
     lwin_vals = np.zeros((W, R, N))
@@ -99,15 +110,15 @@ def run_batch(world: World, record: bool = False,
     out_lost = np.zeros((K, R, N), dtype=bool)
     out_reinit = np.zeros((K, R, N), dtype=bool)
     vel_var0 = P0[2, 2] if o == 2 else 0.0
-    nb_has = np.zeros((2, R, N), dtype=bool)
-    nb_t = np.zeros((2, R, N))
-    # neighbours' last final estimates as received, per side: (o + len(P), A, R, N)
-    nb = [np.zeros((o + len(P), *shape)) for _ in range(2)]
+    nb_has = np.zeros((D, R, N), dtype=bool)
+    nb_t = np.zeros((D, R, N))
+    # neighbours' last final estimates as received, per slot: (o + len(P), A, R, N)
+    nb = [np.zeros((o + len(P), *shape)) for _ in range(D)]
 
     out_pos = np.empty((K, A, R, N))
     out_var = np.empty((K, A, R, N))
     out_loc = np.empty((K, R, N), dtype=bool)
-    out_cn = np.empty((K, 2, R, N), dtype=bool)
+    out_cn = np.empty((K, D, R, N), dtype=bool)
     out_sensor = np.empty((K, R, N), dtype=bool)
     rec: list[tuple[al.Vec, al.Sym]] = []
 
@@ -126,6 +137,8 @@ def run_batch(world: World, record: bool = False,
         last_obs = np.where(delivered, t, last_obs)
         out_loc[k] = t - last_obs > loc_limit
         out_cn[k] = t - last_heard > cn_limit
+        if not slot_ok.all():
+            out_cn[k] &= slot_ok[:, None, :]
 
         # -- predict --
         x, P = ops.predict(x, P, dt)
@@ -139,36 +152,45 @@ def run_batch(world: World, record: bool = False,
             avail = [
                 link[0, side] & nb_has[side] & (np.abs(nb_t[side] - t_before) <= TIME_EPS_S)
                 & np.take(use, sides[side], axis=-1)
-                for side in range(2)
+                for side in range(D)
             ]
-            both = avail[0] & avail[1]
-            zL = np.take(z, left, axis=-1)
-            zR = np.take(z, right, axis=-1)
-            vL = np.take(var, left, axis=-1)
-            vR = np.take(var, right, axis=-1)
-            rp = zL - zR
-            dp = rp * rp / (vL + vR)
-            rl = z - zL
-            dl = rl * rl / (var + vL)
-            rr = z - zR
-            dr = rr * rr / (var + vR)
-            own_ok = both & delivered
-            win_vals[slot, 0] = np.where(own_ok, dl[0] + dl[1], 0.0)
-            win_present[slot, 0] = own_ok
-            win_vals[slot, 1] = np.where(own_ok, dr[0] + dr[1], 0.0)
-            win_present[slot, 1] = own_ok
-            win_vals[slot, 2] = np.where(both, dp[0] + dp[1], 0.0)
-            win_present[slot, 2] = both
+            known = avail[0].astype(np.int64)
+            for side in range(1, D):
+                known = known + avail[side]
+            counts = known >= q  # a majority of the neighbours' observations (ring: both)
+            zs_nb = [np.take(z, sides[side], axis=-1) for side in range(D)]
+            vs_nb = [np.take(var, sides[side], axis=-1) for side in range(D)]
+            own_ok = counts & delivered
+            for side in range(D):
+                rl = z - zs_nb[side]
+                dl = rl * rl / (var + vs_nb[side])
+                fed = own_ok & avail[side]
+                win_vals[slot, side] = np.where(fed, dl[0] + dl[1], 0.0)
+                win_present[slot, side] = fed
+            for p, (a, b) in enumerate(pairs):
+                rp = zs_nb[a] - zs_nb[b]
+                dp = rp * rp / (vs_nb[a] + vs_nb[b])
+                fed = counts & avail[a] & avail[b]
+                win_vals[slot, D + p] = np.where(fed, dp[0] + dp[1], 0.0)
+                win_present[slot, D + p] = fed
             count = win_present.sum(axis=0)
             stat = win_vals.sum(axis=0)
             ready = count >= min_samples
             alarm = ready & (stat > thresholds[count])
             calm = ~ready | (stat <= clear_th[count])
-            own_alarm = alarm[0] & alarm[1]
-            pair_ready, pair_alarm = ready[2], alarm[2]
-            keep = ready[0] & ready[1] & ~(calm[0] & calm[1]) & ~pair_alarm
+            own_alarm = alarm[:D]
+            n_alarm = own_alarm.sum(axis=0)
+            inside_ok = np.ones((R, N), dtype=bool)  # no pair inside the alarmed set alarms
+            inside_any = np.zeros((R, N), dtype=bool)  # and one of them is ready
+            for p, (a, b) in enumerate(pairs):
+                inside = own_alarm[a] & own_alarm[b]
+                inside_ok &= ~(inside & alarm[D + p])
+                inside_any |= inside & ready[D + p]
+            any_pair_alarm = alarm[D:].any(axis=0)
+            keep = ((ready[:D].sum(axis=0) >= q) & ~(calm[:D].sum(axis=0) >= q)
+                    & ~any_pair_alarm)
             next_isolated = np.where(isolated, keep,
-                                     both & own_alarm & pair_ready & ~pair_alarm)
+                                     counts & (n_alarm >= q) & inside_ok & inside_any)
             # -- lost track: the own observation against the own prediction, windowed;
             # the sensor vouched for by the last round's neighbour windows --
             lit = delivered & ~isolated
@@ -184,14 +206,14 @@ def run_batch(world: World, record: bool = False,
                 lwin_vals[:, reinit] = 0.0
                 lwin_present[:, reinit] = 0
             lost = np.where(reinit, True, np.where(lost & lready & ~lalarm, False, lost))
-            # vouched for: both own windows ready and calm (NeighbourObservationTest)
-            own_suspect = ~(ready[0] & ready[1] & (stat[0] <= clear_th[count[0]])
-                            & (stat[1] <= clear_th[count[1]]))
+            # vouched for: a majority of own windows ready and calm (NeighbourObservationTest)
+            vouch = (ready[:D] & (stat[:D] <= clear_th[count[:D]])).sum(axis=0)
+            own_suspect = vouch < q
             out_lost[k] = lost
             out_reinit[k] = reinit
         else:
             # -- pairwise sensor tests against each neighbour's last final, predicted --
-            for side in range(2):
+            for side in range(D):
                 age = t - nb_t[side]
                 ok = delivered & nb_has[side] & (age > TIME_EPS_S) & (age <= cn_limit)
                 px, pP = ops.predict_age(tuple(nb[side][:o]), tuple(nb[side][o:]), age)
@@ -203,9 +225,8 @@ def run_batch(world: World, record: bool = False,
             stat = win_vals.sum(axis=0)
             tested = count >= min_samples
             alarm = tested & (stat > thresholds[count])
-            all_alarm = ((tested[0] | tested[1]) & (alarm[0] | ~tested[0])
-                         & (alarm[1] | ~tested[1]))
-            any_alarm = alarm[0] | alarm[1]
+            all_alarm = tested.any(axis=0) & (alarm | ~tested).all(axis=0)
+            any_alarm = alarm.any(axis=0)
             isolated = np.where(isolated, any_alarm, all_alarm)
             use = delivered & ~isolated
 
@@ -218,11 +239,20 @@ def run_batch(world: World, record: bool = False,
             info = np.stack(v + V)  # own consensus state
             msg = info  # stage 0 travels as (x, N P): inverting N P gives back the same V
             for stage in range(rounds):
-                okL, okR = linkf[stage, 0], linkf[stage, 1]
-                info = info + eps * (
-                    okL * (np.take(msg, left, axis=-1) - info)
-                    + okR * (np.take(msg, right, axis=-1) - info)
-                )
+                # a += sum_j w_ij (a_j - a) over the links that delivered (Metropolis-Hastings
+                # weights; one eps on a regular graph, 1/3 on the ring)
+                ok = linkf[stage]
+                if uniform:
+                    acc = ok[0] * (np.take(msg, sides[0], axis=-1) - info)
+                    for side in range(1, D):
+                        acc = acc + ok[side] * (np.take(msg, sides[side], axis=-1) - info)
+                    info = info + eps * acc
+                else:
+                    acc = (w_slot[0] * ok[0]) * (np.take(msg, sides[0], axis=-1) - info)
+                    for side in range(1, D):
+                        acc = acc + (w_slot[side] * ok[side]) * (
+                            np.take(msg, sides[side], axis=-1) - info)
+                    info = info + acc
                 v, V = tuple(info[:o]), tuple(info[o:])
                 if stage == rounds - 1:
                     break  # the last round's result is published, not sent on
@@ -241,25 +271,30 @@ def run_batch(world: World, record: bool = False,
             else:  # ci: own local posterior with the neighbours' stage-0 messages
                 inv_tr = 1.0 / al.trace_pos(lP)
                 w_own = inv_tr
-                w_L = linkf[0, 0] * np.take(inv_tr, left, axis=-1)
-                w_R = linkf[0, 1] * np.take(inv_tr, right, axis=-1)
-                total = w_own + w_L + w_R
-                w_own, w_L, w_R = w_own / total, w_L / total, w_R / total
+                w_nb = [linkf[0, side] * np.take(inv_tr, sides[side], axis=-1)
+                        for side in range(D)]
+                total = w_own
+                for w in w_nb:
+                    total = total + w
+                w_own = w_own / total
+                w_nb = [w / total for w in w_nb]
                 Vo = ops.inv(lP)
                 own = np.stack(ops.matvec(Vo, lx) + Vo)
-                fused = (
-                    w_own * own
-                    + w_L * np.take(own, left, axis=-1)
-                    + w_R * np.take(own, right, axis=-1)
-                )
+                fused = w_own * own
+                for side in range(D):
+                    fused = fused + w_nb[side] * np.take(own, sides[side], axis=-1)
                 P = ops.inv(tuple(fused[o:]))
                 x = ops.matvec(P, tuple(fused[:o]))
 
         if neighbour_test and reinit.any():
             # re-initialised finals: the information-weighted mean of this step's
             # observations (own and the neighbours' known ones), the prior's velocity spread
-            info = 1.0 / var + avail[0] / vL + avail[1] / vR
-            zmean = (z / var + avail[0] * zL / vL + avail[1] * zR / vR) / info
+            info = 1.0 / var
+            zsum = z / var
+            for side in range(D):
+                info = info + avail[side] / vs_nb[side]
+                zsum = zsum + avail[side] * zs_nb[side] / vs_nb[side]
+            zmean = zsum / info
             x = (np.where(reinit, zmean, x[0]), *x[1:])
             if o == 2:
                 P = (np.where(reinit, 1.0 / info, P[0]), np.where(reinit, 0.0, P[1]),
@@ -268,11 +303,11 @@ def run_batch(world: World, record: bool = False,
                 P = (np.where(reinit, 1.0 / info, P[0]),)
 
         # -- who heard whom this step (any stage), and the finals received --
-        heard = link.any(axis=0)  # (2, R, N)
+        heard = link.any(axis=0)  # (D, R, N)
         last_heard = np.where(heard, t, last_heard)
         fin = link[rounds]
         final = np.stack(x + P)  # what each follower publishes, one array for the gathers
-        for side in range(2):
+        for side in range(D):
             nb[side] = np.where(fin[side], np.take(final, sides[side], axis=-1), nb[side])
         nb_t = np.where(fin, t, nb_t)
         nb_has |= fin

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleettrack.core.follower import ring_neighbours
+from fleettrack.core.topology import Graph, TopologySpec, build
 from fleettrack.core.types import FaultKind
 from fleettrack.scenario.world import FaultLabel
 
@@ -66,9 +66,15 @@ def onsets_from_states(states: np.ndarray, t_s: np.ndarray, kind: FaultKind,
                   np.full(k.shape, int(kind)), peer.astype(np.int64))
 
 
-def side_peers(n: int) -> np.ndarray:
-    """(N, 2) ids of each follower's left and right neighbour."""
-    return np.array([ring_neighbours(i + 1, n) for i in range(n)])
+def side_peers(n: int, graph: Graph | None = None) -> np.ndarray:
+    """(N, D) ids of each follower's neighbours in slot order (the ring's: left, right);
+    0 in a slot a follower of a smaller degree does not use."""
+    g = graph if graph is not None else build(TopologySpec(), n)
+    out = np.zeros((n, g.degree()), dtype=np.int64)
+    for i in range(n):
+        nb = g.neighbours(i + 1)
+        out[i, :len(nb)] = nb
+    return out
 
 
 def grace_s(dt_s: float, loc_timeout_s: float, cn_timeout_s: float, window: int) -> float:

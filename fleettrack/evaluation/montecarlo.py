@@ -17,7 +17,7 @@ from fleettrack.scenario.world import World, generate
 
 def onsets_of(result: BatchResult, world: World) -> metrics.Onsets:
     t = world.t_s
-    peers = metrics.side_peers(world.scenario.n_uavs)
+    peers = metrics.side_peers(world.scenario.n_uavs, world.scenario.graph)
     return metrics.Onsets.concat([
         metrics.onsets_from_states(result.loc, t, FaultKind.LOC),
         metrics.onsets_from_states(result.cn, t, FaultKind.CN, peers),

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleettrack.core.follower import Follower, ring_neighbours
+from fleettrack.core.follower import Follower
 from fleettrack.core.types import FloatArray, Observation, Verdict
 from fleettrack.scenario.world import World
 
@@ -36,7 +36,7 @@ def run_reference(world: World, run: int) -> RunResult:
     used = np.zeros((K, N), dtype=bool)
     verdicts: list[Verdict] = []
     rounds = sc.fusion.rounds
-    sides = [ring_neighbours(i + 1, N) for i in range(N)]
+    sides = [sc.graph.neighbours(i + 1) for i in range(N)]
 
     def deliver(k: int, stage: int, messages: list) -> None:
         for i, f in enumerate(followers):

@@ -19,7 +19,6 @@ from typing import Any
 
 import numpy as np
 
-from fleettrack.core.follower import ring_neighbours
 from fleettrack.core.types import FINAL_STAGE, FaultKind, VerdictState
 from fleettrack.evaluation import metrics
 from fleettrack.evaluation.batch import centralized_err2
@@ -348,6 +347,6 @@ def score_run(run: RunRecord) -> dict:
         "missing": [i for i in range(1, N + 1) if i not in run.first_estimate_s],
         "tlog": run.counters.as_dict(),
     })
-    neighbours = {i: ring_neighbours(i, N) for i in range(1, N + 1)}
+    neighbours = {i: sc.graph.neighbours(i) for i in range(1, N + 1)}
     out["links"] = {"neighbours": {str(k): list(v) for k, v in neighbours.items()}}
     return out

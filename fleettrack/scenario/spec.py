@@ -15,7 +15,8 @@ from typing import Any, cast
 
 from fleettrack.core import models
 from fleettrack.core.fdi import SENSOR_TESTS, FdiConfig
-from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRule, ring_neighbours
+from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRule
+from fleettrack.core.topology import TOPOLOGIES, Graph, TopologySpec, build, topology_of
 from fleettrack.core.types import FaultKind
 from fleettrack.faults import SCHEDULED_TYPES
 from fleettrack.mavlink.geo import Home
@@ -116,6 +117,7 @@ class Scenario:
     score_from_s: float = 20.0
     n_uavs: int = 8
     radius_m: float = 30.0
+    topology: TopologySpec = TopologySpec()
     seed: int = 1
     target: TargetSpec = TargetSpec()
     sensor: SensorSpec = SensorSpec()
@@ -129,6 +131,11 @@ class Scenario:
     @property
     def steps(self) -> int:
         return int(round(self.duration_s / self.dt_s))
+
+    @property
+    def graph(self) -> Graph:
+        """The communication graph in force (`[fleet] topology`)."""
+        return topology_of(self)
 
     def model(self) -> models.MotionModel:
         t = self.target
@@ -145,6 +152,7 @@ class Scenario:
             fusion=self.fusion,
             fdi=self.fdi,
             radius_m=self.radius_m,
+            topology=self.topology,
         )
 
     def prior(self) -> tuple[Any, Any]:
@@ -290,7 +298,7 @@ def _uav_list(t: _Table, n: int) -> tuple[int, ...]:
     return tuple(out)
 
 
-def _fault(t: _Table, n: int) -> FaultSpec:
+def _fault(t: _Table, n: int, graph: Graph) -> FaultSpec:
     t.check_unknown(_FAULT_FIELDS)
     kind = t.choice("type", "", tuple(FAULT_TYPES))
     if not kind:
@@ -306,9 +314,11 @@ def _fault(t: _Table, n: int) -> FaultSpec:
     if kind == "cn":
         if len(uavs) != 2:
             raise ScenarioError(f"{t._name('uavs')}: cn needs two followers [a, b], got {uavs}")
-        if uavs[1] not in ring_neighbours(uavs[0], n):
+        if uavs[1] not in graph.neighbours(uavs[0]):
             raise ScenarioError(
-                f"{t._name('uavs')}: {uavs[0]} and {uavs[1]} are not ring neighbours"
+                f"{t._name('uavs')}: a cn fault cuts a link, and {uavs[0]} and {uavs[1]} are "
+                f"not linked in the {graph.spec.describe()} topology of {n} followers "
+                f"(neighbours of {uavs[0]}: {', '.join(map(str, graph.neighbours(uavs[0])))})"
             )
     spec = FaultSpec(
         type=kind,
@@ -403,6 +413,15 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     dt = run.number("dt_s", 0.1, lo=0.0, lo_open=True, hi=10.0)
     duration = run.number("duration_s", 120.0, lo=dt)
     n = fleet.integer("uavs", 8, lo=3, hi=250)
+    kind = fleet.choice("topology", "ring", tuple(TOPOLOGIES))
+    k_default = 2 if kind == "ring-k" else 1
+    topo = TopologySpec(kind, fleet.integer("k", k_default, lo=1, hi=n))
+    if kind != "ring-k" and "k" in fleet.data:
+        raise ScenarioError(f"fleet.k: only topology \"ring-k\" takes k (topology is {kind!r})")
+    try:
+        graph = build(topo, n)
+    except ValueError as exc:
+        raise ScenarioError(f"fleet.topology: {exc}") from None
     tgt = TargetSpec(
         model=target.choice("model", "cv", ("cv", "lti")),
         position_m=target.pair("position_m", (0.0, 0.0)),
@@ -438,6 +457,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         score_from_s=run.number("score_from_s", 20.0, lo=0.0, hi=duration),
         n_uavs=n,
         radius_m=fleet.number("radius_m", 30.0, lo=0.0),
+        topology=topo,
         seed=run.integer("seed", 1, lo=0),
         target=tgt,
         sensor=sens,
@@ -481,7 +501,8 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         raw_faults = []
     if not isinstance(raw_faults, list):
         raise ScenarioError("faults: must be an array of tables ([[faults]])")
-    faults = tuple(_fault(_Table(f, f"faults[{i}]"), n) for i, f in enumerate(raw_faults))
+    faults = tuple(_fault(_Table(f, f"faults[{i}]"), n, graph)
+                   for i, f in enumerate(raw_faults))
     for table in (run, fleet, target, sensor, links, fus, fdi, home):
         table.check_unknown()
     top.check_unknown({"name", "description", "run", "fleet", "target", "sensor", "links",

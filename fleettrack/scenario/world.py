@@ -16,7 +16,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleettrack.core.follower import ring_neighbours
 from fleettrack.core.types import FaultKind, FloatArray
 from fleettrack.scenario.spec import FaultSpec, Scenario
 
@@ -52,7 +51,8 @@ class World:
     z: FloatArray  # (R, K, N, 2) observations as the sensor reports them
     var_m2: FloatArray  # (N, 2) the variance each sensor reports
     delivered: BoolArray  # (R, K, N)
-    link_ok: BoolArray  # (R, K, S, N, 2): stage s message from left (0) / right (1) neighbour
+    link_ok: BoolArray  # (R, K, S, N, D): stage s message from neighbour slot d (on the ring
+    # d = 0 left, 1 right; in general the place in `scenario.graph.neighbours(i)`)
     labels: tuple[FaultLabel, ...]
 
     @property
@@ -121,9 +121,10 @@ def generate(scenario: Scenario, runs: int, seed: int, first_run: int = 0,
     z = pos + noise
     delivered = np.ones((runs, K, N), dtype=bool)
     delivered &= scenario.sensor.schedule(t, dt)[None, :, None]
-    link_ok = np.ones((runs, K, stages, N, 2), dtype=bool)
+    D = scenario.graph.degree()
+    link_ok = np.ones((runs, K, stages, N, D), dtype=bool)
     if scenario.links.loss_p > 0:
-        draws = np.stack([r.random((K, stages, N, 2)) for r in rngs])
+        draws = np.stack([r.random((K, stages, N, D)) for r in rngs])
         link_ok &= draws >= scenario.links.loss_p
 
     for fault in scenario.faults:
@@ -135,7 +136,6 @@ def generate(scenario: Scenario, runs: int, seed: int, first_run: int = 0,
 
 def _apply_fault(fault: FaultSpec, scenario: Scenario, t: FloatArray, rngs: list,
                  z: FloatArray, delivered: BoolArray, link_ok: BoolArray, sigma: float) -> None:
-    N = scenario.n_uavs
     active = (t >= fault.start_s - 1e-9) & (t < fault.end_s - 1e-9)  # (K,)
     cols = [u - 1 for u in fault.uavs]
     K = z.shape[1]
@@ -154,11 +154,12 @@ def _apply_fault(fault: FaultSpec, scenario: Scenario, t: FloatArray, rngs: list
         a, b = fault.uavs
         directed = [(a, b)] if fault.direction == "forward" else [(a, b), (b, a)]
         for src, dst in directed:
-            side = ring_neighbours(dst, N).index(src)
+            side = scenario.graph.neighbours(dst).index(src)
             link_ok[:, active, :, dst - 1, side] = False
     elif kind == "link_loss":
         S = link_ok.shape[2]
-        lost = np.stack([r.random((K, S, len(cols), 2)) < fault.p for r in rngs])
+        D = link_ok.shape[-1]
+        lost = np.stack([r.random((K, S, len(cols), D)) < fault.p for r in rngs])
         lost &= active[None, :, None, None, None]
         link_ok[:, :, :, cols, :] &= ~lost
     elif kind == "bias":

@@ -16,8 +16,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from fleettrack.core.follower import ring_neighbours
 from fleettrack.core.link import LiveFaults
+from fleettrack.core.topology import Graph, TopologySpec, build
 from fleettrack.core.types import FaultKind
 from fleettrack.faults import BY_NAME
 
@@ -82,8 +82,10 @@ class Outcome:
 
 
 class FaultBook:
-    def __init__(self, n: int, first_index: int, live: LiveFaults | None = None):
+    def __init__(self, n: int, first_index: int, live: LiveFaults | None = None,
+                 graph: Graph | None = None):
         self.n = n
+        self.graph = graph if graph is not None else build(TopologySpec(), n)
         self.live = live if live is not None else LiveFaults()
         self.active: dict[Key, tuple[int, Any, float]] = {}
         """Live faults now applied: key -> (fault index, command, onset s)."""
@@ -111,9 +113,9 @@ class FaultBook:
             b = int(cmd.peer or 0)
             if not 1 <= b <= self.n:
                 return Outcome(False, f"peer: UAV {b} is not in this fleet of {self.n}")
-            if b not in ring_neighbours(a, self.n):
-                return Outcome(False,
-                               f"peer: UAV {a} and UAV {b} are not ring neighbours: no link to cut")
+            if b not in self.graph.neighbours(a):
+                return Outcome(False, f"peer: UAV {a} and UAV {b} are not linked in the "
+                                      f"{self.graph.spec.describe()} topology: no link to cut")
             edges = frozenset({(b, a)}) if cmd.oneway else frozenset({(a, b), (b, a)})
         if cmd.action == "clear":
             if cn:

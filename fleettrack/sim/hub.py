@@ -1,7 +1,7 @@
 """The hub's routing and the lockstep barrier, as one pure object: estimates in, actions out.
 
 Every follower-to-follower FLEET_ESTIMATE passes the hub, where the link
-emulator decides whether and when it reaches each ring neighbour (a `match` on
+emulator decides whether and when it reaches each neighbour (of the graph in force) (a `match` on
 `Deliver` / `Drop`). In lockstep the clock waits, each step, for every
 member's final estimate (`complete`); a round's inputs to one follower are
 held until all of them are decided and leave together; a follower that can
@@ -21,7 +21,6 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Any
 
-from fleettrack.core.follower import ring_neighbours
 from fleettrack.core.link import Deliver, Drop, LinkEmulator, LiveFaults, step_index
 from fleettrack.core.types import FINAL_STAGE
 
@@ -64,7 +63,7 @@ class Hub:
         self.link = link
         self.dt_s = dt_s
         self.lockstep = lockstep
-        self.ring = {i: ring_neighbours(i, n) for i in range(1, n + 1)}
+        self.ring = {i: link.graph.neighbours(i) for i in range(1, n + 1)}  # the graph's
         self.joined: dict[int, float] = {}
         self.missed: Counter[int] = Counter()
         self.drops: Counter[str] = Counter()
@@ -85,7 +84,7 @@ class Hub:
         """The hub of one run of `scenario` (`link_ok`: the run's precomputed link decisions)."""
         link = LinkEmulator(link_ok, scenario.n_uavs, scenario.fusion.rounds,
                             scenario.links.latency_ms / 1e3, scenario.links.jitter_ms / 1e3,
-                            seed=seed, live=live)
+                            seed=seed, live=live, graph=scenario.graph)
         return cls(scenario.n_uavs, link, scenario.dt_s, lockstep)
 
     def join(self, uav: int, t_s: float) -> bool:

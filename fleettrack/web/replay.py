@@ -23,7 +23,6 @@ from typing import Any
 
 import numpy as np
 
-from fleettrack.core.follower import ring_neighbours
 from fleettrack.core.types import FaultKind, VerdictState
 from fleettrack.evaluation.runlog import RunRecord
 from fleettrack.telemetry.topics import FAULT_KINDS, VERSION
@@ -57,7 +56,7 @@ class Timeline:
         self.stride = max(1, round(1.0 / (rate_hz * dt)))
         self.t_s = run.t_s
         self.t_end_s = float(run.t_s[-1]) if len(run.t_s) else 0.0
-        self.neighbours = {i: sorted(set(ring_neighbours(i, self.n)) - {i})
+        self.neighbours = {i: sorted(set(run.scenario.graph.neighbours(i)) - {i})
                            for i in range(1, self.n + 1)}
         # FDI: each reporter's events, and the verdicts it has active after each of them
         self._events: list[Message] = []
