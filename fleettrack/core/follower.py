@@ -22,13 +22,13 @@ observations, so every follower's prior stays its last final, predicted.
 
 from __future__ import annotations
 
-from collections.abc import Collection
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any
 
 import numpy as np
 
-from fleettrack.core import fusion, models
+from fleettrack.core import fusion, models, rules
 from fleettrack.core.fdi import (
     SENSOR_TESTS,
     TIME_EPS_S,
@@ -40,11 +40,11 @@ from fleettrack.core.fdi import (
 )
 from fleettrack.core.formation import Formation
 from fleettrack.core.kalman import TrackFilter, predict_state, predicted_position
+from fleettrack.core.rules import FUSION_RULES, RoundMessage
 from fleettrack.core.topology import Graph, TopologySpec, topology_of
 from fleettrack.core.topology import ring_neighbours as ring_neighbours  # kept importable here
 from fleettrack.core.types import (
     FINAL_STAGE,
-    Contribution,
     Estimate,
     FaultKind,
     FloatArray,
@@ -54,24 +54,31 @@ from fleettrack.core.types import (
     VerdictState,
 )
 
-FusionRule = Literal["icf", "ci", "local"]
+FusionRuleName = str
+"""A key of `rules.FUSION_RULES` ("icf", "ci", "local", ...)."""
+FusionRule = FusionRuleName  # the name scenarios have always imported
 
 
 @dataclass(frozen=True, slots=True)
 class FusionConfig:
-    rule: FusionRule = "icf"
+    rule: FusionRuleName = "icf"
     iterations: int = 3
 
     def __post_init__(self) -> None:
-        if self.rule not in ("icf", "ci", "local"):
-            raise ValueError(f"fusion rule must be icf, ci or local, got {self.rule!r}")
-        if self.rule == "icf" and not 1 <= self.iterations <= 20:
-            raise ValueError(f"icf iterations must be 1..20, got {self.iterations}")
+        if self.rule not in FUSION_RULES:
+            raise ValueError(f"fusion rule must be one of {', '.join(FUSION_RULES)}, "
+                             f"got {self.rule!r}")
+        FUSION_RULES[self.rule].check(self.iterations, False)
+
+    @property
+    def kind(self) -> rules.FusionRule:
+        """The rule object (`rules.FUSION_RULES`)."""
+        return FUSION_RULES[self.rule]
 
     @property
     def rounds(self) -> int:
         """Message rounds per step before the final estimate."""
-        return {"icf": self.iterations, "ci": 1, "local": 0}[self.rule]
+        return FUSION_RULES[self.rule].rounds(self.iterations)
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,14 +98,16 @@ class FollowerConfig:
         if not 1 <= self.uav <= self.n:
             raise ValueError(f"uav must be 1..{self.n}, got {self.uav}")
         topology_of(self)  # an impossible graph (ring-k with 2k >= n) fails here
-        if not SENSOR_TESTS[self.fdi.sensor_test].needs_predictions and self.fusion.rounds == 0:
-            raise ValueError(f"the {self.fdi.sensor_test!r} sensor test needs the neighbours' "
-                             "first-round messages: fusion rule 'local' has none")
+        if not SENSOR_TESTS[self.fdi.sensor_test].needs_predictions:
+            try:
+                self.fusion.kind.check(self.fusion.iterations, True)
+            except ValueError as exc:
+                raise ValueError(f"the {self.fdi.sensor_test!r} sensor test: {exc}") from None
 
     @property
     def prior_weight(self) -> float:
         """First-round messages carry the prior's information divided by this (ICF: N)."""
-        return float(self.n) if self.fusion.rule == "icf" else 1.0
+        return self.fusion.kind.prior_weight(self.n)
 
     @property
     def graph(self) -> Graph:
@@ -122,8 +131,9 @@ class FollowerCounters:
     reinitialised: int = 0
 
 
-Message = Estimate | Contribution
-"""What followers exchange: ICF rounds' contributions, CI's and every step's final estimate."""
+Message = RoundMessage
+"""What followers exchange: the rule's round messages (ICF's contributions, CI's estimates)
+and every step's final estimate."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -139,8 +149,7 @@ class _Round:
     t_s: float
     stage: int
     inbox: dict[int, dict[int, Message]] = field(default_factory=dict)
-    packed: tuple[float, ...] | None = None  # ICF: this follower's contribution so far
-    own: Estimate | None = None  # CI: this follower's estimate
+    state: Any = None  # the fusion rule's round state (immutable: see `rules`)
 
 
 @dataclass(frozen=True, slots=True)
@@ -149,8 +158,8 @@ class RoundCheckpoint:
 
     round: _Round
     stage: int
-    packed: tuple[float, ...] | None
-    own: Estimate | None
+    state: Any
+    carry: Any
     inbox: dict[int, dict[int, Message]]
     x: FloatArray
     P: FloatArray
@@ -163,6 +172,8 @@ _NOTHING: dict[int, Message] = {}
 class Follower:
     def __init__(self, config: FollowerConfig, x0: FloatArray, P0: FloatArray, t0_s: float = 0.0):
         self.config = config
+        self.rule = config.fusion.kind
+        self._rounds = config.fusion.rounds
         graph = config.graph
         self._weight = graph.uniform_weight(config.uav)  # consensus weight (MH), one per link
         self._weights = dict(zip(graph.neighbours(config.uav),
@@ -182,6 +193,8 @@ class Follower:
         self._reinit = False  # this step's final is re-initialised from the observations
         self._round_obs: list[NeighbourObservation | None] = []
         self._P0 = np.array(P0, dtype=float)
+        self._x0 = np.array(x0, dtype=float)
+        self._carry: Any = None  # the fusion rule's last final round state (`rules`)
         self._prev_t_s = t0_s
         self.isolated = False
         self.neighbour_finals: dict[int, Estimate] = {}
@@ -216,7 +229,6 @@ class Follower:
         if t_s <= self.filter.t_s and self.counters.steps > 0:
             raise ValueError(f"step time {t_s} does not move past {self.filter.t_s}")
         self.counters.steps += 1
-        cfg = self.config
         verdicts: list[Verdict] = []
 
         if observation is not None and not self._fresh(observation, t_s):
@@ -245,25 +257,32 @@ class Follower:
 
         rnd = _Round(t_s=t_s, stage=0)
         self._round = rnd
-        rule = cfg.fusion.rule
-        if rule == "icf":
-            # Local contribution: v = J_prior/N x_prior + H'R^-1 z, V = J_prior/N + H'R^-1 H,
-            # i.e. 1/N times the information of an update with R/N: use filterpy's update.
-            if use:
-                assert z is not None and R is not None  # `use`: there is an observation
-                self.filter.update(z, R / cfg.n)
-            rnd.packed = fusion.pack_information(
-                *fusion.to_information(self.filter.x, cfg.n * self.filter.P))
-            message: Message = Contribution(cfg.uav, t_s, 0, self.filter.x.shape[0], rnd.packed)
-        else:
-            if use:
-                assert z is not None and R is not None
-                self.filter.update(z, R)
-            message = Estimate(cfg.uav, t_s, 0, self.filter.x.copy(), self.filter.P.copy())
-            rnd.own = message  # what CI fuses with the neighbours' estimates
-            if rule == "local":
-                message = self._finish(message.x, message.P)
+        message, rnd.state = self.rule.begin(self, t_s, use, z, R, self._carry)
+        if self._rounds == 0:
+            message = self._finish(*self.rule.final(self, rnd.state))
         return StepStart(message, tuple(verdicts))
+
+    # -- what a fusion rule sees (`rules.RuleHost`) --------------------------------
+
+    @property
+    def uav(self) -> int:
+        return self.config.uav
+
+    @property
+    def n(self) -> int:
+        return self.config.n
+
+    @property
+    def initial(self) -> tuple[FloatArray, FloatArray]:
+        return self._x0, self._P0
+
+    def consensus(self, own: Sequence[float], neighbours: Sequence[RoundMessage],
+                  values: Sequence[Sequence[float]]) -> tuple[float, ...]:
+        """a += sum_j w_ij (a_j - a) over the neighbours heard, with the graph's
+        Metropolis-Hastings weights (one eps when they are equal: the ring's 1/3)."""
+        if self._weight is not None:
+            return fusion.consensus_packed(own, values, self._weight)
+        return fusion.consensus_weighted(own, values, [self._weights[m.uav] for m in neighbours])
 
     def receive(self, estimate: Message) -> None:
         """Take a neighbour's message (any stage); unknown senders and stale rounds are counted."""
@@ -308,26 +327,12 @@ class Follower:
         neighbours = [got[j] for j in cfg.neighbours if j in got]
         if rnd.stage == 0 and not self.sensor_test.needs_predictions:
             self._round_sensor_test(got)
-        if cfg.fusion.rule == "icf":
-            assert rnd.packed is not None
-            values = [fusion.contribution_values(e) for e in neighbours]
-            if self._weight is not None:
-                rnd.packed = fusion.consensus_packed(rnd.packed, values, self._weight)
-            else:
-                rnd.packed = fusion.consensus_weighted(
-                    rnd.packed, values, [self._weights[e.uav] for e in neighbours])
-            rnd.stage += 1
-            n = self.filter.x.shape[0]
-            if rnd.stage < cfg.fusion.rounds:
-                return Contribution(cfg.uav, rnd.t_s, rnd.stage, n, rnd.packed)
-            # J = N V: the consensus average times the fleet size.
-            x, C = fusion.from_information(*fusion.unpack_information(rnd.packed, n))
-            return self._finish(x, C / cfg.n)
-        assert rnd.own is not None
-        x, P = fusion.covariance_intersection(
-            [(rnd.own.x, rnd.own.P)] + [(e.x, e.P) for e in neighbours]
-        )
-        return self._finish(x, P)
+        rnd.state = self.rule.combine(self, rnd.state, rnd.stage, neighbours)
+        rnd.stage += 1
+        if rnd.stage < self._rounds:
+            message: Message = self.rule.message(self, rnd.state, rnd.t_s, rnd.stage)
+            return message
+        return self._finish(*self.rule.final(self, rnd.state))
 
     def finish_step(self) -> Estimate:
         """Run the remaining rounds with what has arrived (the shell's deadline passed)."""
@@ -350,14 +355,14 @@ class Follower:
         rnd = self._round
         if rnd is None:
             raise RuntimeError("checkpoint outside a step")
-        return RoundCheckpoint(rnd, rnd.stage, rnd.packed, rnd.own,
+        return RoundCheckpoint(rnd, rnd.stage, rnd.state, self._carry,
                                {s: dict(d) for s, d in rnd.inbox.items()},
                                self.filter.kf.x, self.filter.kf.P, self.final)
 
     def restore(self, ckpt: RoundCheckpoint, keep: Collection[int]) -> None:
         """Back to `ckpt`, with only the messages from `keep` in that round's inbox."""
         rnd = ckpt.round
-        rnd.stage, rnd.packed, rnd.own = ckpt.stage, ckpt.packed, ckpt.own
+        rnd.stage, rnd.state, self._carry = ckpt.stage, ckpt.state, ckpt.carry
         rnd.inbox = {s: dict(d) for s, d in ckpt.inbox.items()}
         got = rnd.inbox.get(ckpt.stage, {})
         rnd.inbox[ckpt.stage] = {j: e for j, e in got.items() if j in keep}
@@ -371,6 +376,7 @@ class Follower:
         if self._reinit:
             x, P = self._reinitialised(x)
         self.filter.set_state(x, P)
+        self._carry = self._round.state
         final = Estimate(self.config.uav, self._round.t_s, FINAL_STAGE, x.copy(), P.copy())
         self.final = final
         self._round = None

@@ -20,6 +20,7 @@ import numpy as np
 
 from fleettrack.core.fdi import TIME_EPS_S, chain_pairs, quorum
 from fleettrack.evaluation import algebra as al
+from fleettrack.evaluation.batch_rules import BATCH_RULES, BatchContext
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.world import World
 
@@ -90,6 +91,8 @@ def run_batch(world: World, record: bool = False,
         if o == 1
         else (np.full(shape, diag[0]), np.zeros(shape), np.full(shape, diag[1]))
     )
+    fuser = BATCH_RULES[rule](BatchContext(ops, o, N, R, D, rounds, sides, w_slot, uniform,
+                                           eps, var, var_n, (x, P), sc.dt_s, graph.hops()))
 
     last_obs = np.zeros((R, N))
     last_heard = np.zeros((D, R, N))
@@ -230,61 +233,8 @@ def run_batch(world: World, record: bool = False,
             isolated = np.where(isolated, any_alarm, all_alarm)
             use = delivered & ~isolated
 
-        # -- local update, fusion --
-        if rule == "icf":
-            ux, uP = ops.update(x, P, z, var_n)
-            lx, lP = al.where_vec(use, ux, x), al.where_vec(use, uP, P)
-            V = ops.inv(al.scale(float(N), lP))
-            v = ops.matvec(V, lx)
-            info = np.stack(v + V)  # own consensus state
-            msg = info  # stage 0 travels as (x, N P): inverting N P gives back the same V
-            for stage in range(rounds):
-                # a += sum_j w_ij (a_j - a) over the links that delivered (Metropolis-Hastings
-                # weights; one eps on a regular graph, 1/3 on the ring)
-                ok = linkf[stage]
-                if uniform:
-                    acc = ok[0] * (np.take(msg, sides[0], axis=-1) - info)
-                    for side in range(1, D):
-                        acc = acc + ok[side] * (np.take(msg, sides[side], axis=-1) - info)
-                    info = info + eps * acc
-                else:
-                    acc = (w_slot[0] * ok[0]) * (np.take(msg, sides[0], axis=-1) - info)
-                    for side in range(1, D):
-                        acc = acc + (w_slot[side] * ok[side]) * (
-                            np.take(msg, sides[side], axis=-1) - info)
-                    info = info + acc
-                v, V = tuple(info[:o]), tuple(info[o:])
-                if stage == rounds - 1:
-                    break  # the last round's result is published, not sent on
-                # what a neighbour reconstructs from the next (x, C) message
-                mC = ops.inv(V)
-                mV = ops.inv(mC)
-                msg = np.stack(ops.matvec(mV, ops.matvec(mC, v)) + mV)
-            Cf = ops.inv(V)
-            x = ops.matvec(Cf, v)
-            P = al.scale(1.0 / N, Cf)
-        else:
-            ux, uP = ops.update(x, P, z, var)
-            lx, lP = al.where_vec(use, ux, x), al.where_vec(use, uP, P)
-            if rule == "local":
-                x, P = lx, lP
-            else:  # ci: own local posterior with the neighbours' stage-0 messages
-                inv_tr = 1.0 / al.trace_pos(lP)
-                w_own = inv_tr
-                w_nb = [linkf[0, side] * np.take(inv_tr, sides[side], axis=-1)
-                        for side in range(D)]
-                total = w_own
-                for w in w_nb:
-                    total = total + w
-                w_own = w_own / total
-                w_nb = [w / total for w in w_nb]
-                Vo = ops.inv(lP)
-                own = np.stack(ops.matvec(Vo, lx) + Vo)
-                fused = w_own * own
-                for side in range(D):
-                    fused = fused + w_nb[side] * np.take(own, sides[side], axis=-1)
-                P = ops.inv(tuple(fused[o:]))
-                x = ops.matvec(P, tuple(fused[:o]))
+        # -- local update, fusion: the rule's mirror (`batch_rules`) --
+        x, P = fuser.fuse(k, x, P, z, use, linkf)
 
         if neighbour_test and reinit.any():
             # re-initialised finals: the information-weighted mean of this step's

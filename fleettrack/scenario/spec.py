@@ -16,6 +16,7 @@ from typing import Any, cast
 from fleettrack.core import models
 from fleettrack.core.fdi import SENSOR_TESTS, FdiConfig
 from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRule
+from fleettrack.core.rules import FUSION_RULES
 from fleettrack.core.topology import TOPOLOGIES, Graph, TopologySpec, build, topology_of
 from fleettrack.core.types import FaultKind
 from fleettrack.faults import SCHEDULED_TYPES
@@ -442,7 +443,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         raise ScenarioError("target.path: \"manoeuvre\" and target.from_tlog both give the "
                             "target's path: keep one")
     sens = _sensor(sensor, dt, duration)
-    rule = cast(FusionRule, fus.choice("rule", "icf", ("icf", "ci", "local")))
+    rule = cast(FusionRule, fus.choice("rule", "icf", tuple(FUSION_RULES)))
     window = fdi.integer("window", 10, lo=1, hi=1000)
     min_samples = fdi.integer("min_samples", min(5, window), lo=1, hi=1000)
     if min_samples > window:
@@ -475,7 +476,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
             min_samples=min_samples,
             # the neighbour-observation test, which no manoeuvre fools, unless there is
             # nothing to compare with (fusion "local" sends no first-round messages)
-            sensor_test=fdi.choice("sensor_test", "prediction" if rule == "local"
+            sensor_test=fdi.choice("sensor_test", "prediction" if rule in ("local", "relay")
                                    else "neighbours", tuple(SENSOR_TESTS)),
         ),
         home=Home(
@@ -485,6 +486,10 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         ),
         path=path,
     )
+    if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule == "relay":
+        raise ScenarioError("fdi.sensor_test: \"neighbours\" reads the first-round messages "
+                            "as consensus contributions, and fusion.rule \"relay\" sends "
+                            "observations; use sensor_test = \"prediction\"")
     if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule == "local":
         raise ScenarioError("fdi.sensor_test: \"neighbours\" compares each follower with what "
                             "its neighbours observed, which fusion.rule \"local\" never sends; "

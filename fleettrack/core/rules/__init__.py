@@ -1,0 +1,102 @@
+"""Fusion rules: one interface (`FusionRule`), one registry (`FUSION_RULES`). Pure.
+
+A rule says three things about a step, and the follower (`core.follower`) does the rest
+(prediction, FDI, timeouts, the message plumbing):
+  - `begin`: the follower's first message of the step, from its prediction and the
+    observation it may use (the rule may update the filter with it), and the rule's
+    round state;
+  - `combine`: that state after a round, from the neighbours' messages of the round
+    (only those that arrived); `message`: what the follower sends next;
+  - `final`: the step's estimate (x, P) from the state after the last round.
+A rule's round state is an immutable value (a tuple, an Estimate, a frozen dataclass):
+`Follower.checkpoint` keeps it as it is, to try a round again.
+
+The scenario names the rule (`[fusion] rule`); `FUSION_RULES` maps the name to the rule
+object. A new rule is one module here plus its line in `FUSION_RULES` (and, for the
+Monte Carlo engine, its batch mirror in `fleettrack.evaluation.batch_rules`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+from fleettrack.core.kalman import TrackFilter
+from fleettrack.core.types import Contribution, Estimate, FloatArray
+
+RoundMessage = Estimate | Contribution
+"""The round messages the wire (FLEET_ESTIMATE) carries: ICF's Contribution, CI's Estimate.
+A rule may send its own message type (relay's `RelayMessage`); the rule methods take
+and give `Any` for that reason. Only rules whose messages are RoundMessages fly live."""
+
+
+class RuleHost(Protocol):
+    """The follower as a rule sees it."""
+
+    @property
+    def uav(self) -> int: ...
+
+    @property
+    def n(self) -> int: ...
+
+    @property
+    def config(self) -> Any:
+        """The follower's `FollowerConfig` (model, dt_s, graph, fusion)."""
+        ...
+
+    @property
+    def initial(self) -> tuple[FloatArray, FloatArray]:
+        """The (x0, P0) the follower started from."""
+        ...
+
+    @property
+    def filter(self) -> TrackFilter: ...
+
+    def consensus(self, own: Sequence[float], neighbours: Sequence[Any],
+                  values: Sequence[Sequence[float]]) -> tuple[float, ...]:
+        """One consensus step over the graph's weights (Metropolis-Hastings)."""
+        ...
+
+
+class FusionRule(Protocol):
+    name: str
+
+    def rounds(self, iterations: int) -> int:
+        """Message rounds per step before the final estimate."""
+        ...
+
+    def check(self, iterations: int, sensor_test_needs_rounds: bool) -> None:
+        """ValueError when the rule cannot run with these settings (a clear message)."""
+        ...
+
+    def prior_weight(self, n: int) -> float:
+        """A first-round message carries the prior's information divided by this."""
+        ...
+
+    def begin(self, host: RuleHost, t_s: float, use: bool, z: FloatArray | None,
+              R: FloatArray | None, carry: Any) -> tuple[Any, Any]:
+        """(first message, round state); `carry` is the last step's final round state
+        (None on the first step), for a rule that remembers across steps."""
+        ...
+
+    def combine(self, host: RuleHost, state: Any, stage: int,
+                neighbours: Sequence[Any]) -> Any: ...
+
+    def message(self, host: RuleHost, state: Any, t_s: float, stage: int) -> Any: ...
+
+    def final(self, host: RuleHost, state: Any) -> tuple[FloatArray, FloatArray]: ...
+
+
+def _registry() -> dict[str, FusionRule]:
+    from fleettrack.core.rules.ci import CovarianceIntersection
+    from fleettrack.core.rules.icf import InformationConsensus
+    from fleettrack.core.rules.local import LocalOnly
+    from fleettrack.core.rules.relay import ObservationRelay
+
+    rules: list[FusionRule] = [InformationConsensus(), CovarianceIntersection(), LocalOnly(),
+                               ObservationRelay()]
+    return {r.name: r for r in rules}
+
+
+FUSION_RULES: dict[str, FusionRule] = _registry()
+"""Every fusion rule by its scenario name (`[fusion] rule`)."""

@@ -1,0 +1,42 @@
+"""No fusion: each follower filters its own observations (the baseline; no rounds)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from fleettrack.core.rules import RoundMessage, RuleHost
+from fleettrack.core.types import Estimate, FloatArray
+
+
+class LocalOnly:
+    name = "local"
+
+    def rounds(self, iterations: int) -> int:
+        return 0
+
+    def check(self, iterations: int, sensor_test_needs_rounds: bool) -> None:
+        if sensor_test_needs_rounds:
+            raise ValueError("the sensor test needs the neighbours' first-round messages: "
+                             "fusion rule 'local' has none")
+
+    def prior_weight(self, n: int) -> float:
+        return 1.0
+
+    def begin(self, host: RuleHost, t_s: float, use: bool, z: FloatArray | None,
+              R: FloatArray | None, carry: object) -> tuple[RoundMessage, Estimate]:
+        f = host.filter
+        if use:
+            assert z is not None and R is not None
+            f.update(z, R)
+        own = Estimate(host.uav, t_s, 0, f.x.copy(), f.P.copy())
+        return own, own
+
+    def combine(self, host: RuleHost, state: Estimate, stage: int,
+                neighbours: Sequence[RoundMessage]) -> Estimate:
+        return state
+
+    def message(self, host: RuleHost, state: Estimate, t_s: float, stage: int) -> RoundMessage:
+        return state
+
+    def final(self, host: RuleHost, state: Estimate) -> tuple[FloatArray, FloatArray]:
+        return state.x, state.P

@@ -1,0 +1,190 @@
+"""The fusion rules' mirrors in the batch engine: one class per rule, one registry.
+
+Each mirrors `fleettrack.core.rules.<rule>` on arrays of shape (axis, run, follower)
+(the per-axis closed forms of `algebra`), and `tests/test_batch.py` holds it to the
+per-follower core. `fuse` takes a step's prediction (x, P), the observations z, which
+followers may use theirs (`use`, (R, N)), and the step's link decisions (`linkf`,
+(S, D, R, N) as floats), and returns the published estimates. A rule that keeps state
+across steps keeps it on its object (one object per `run_batch`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from fleettrack.core.rules.relay import max_delay
+from fleettrack.evaluation import algebra as al
+
+
+@dataclass(frozen=True)
+class BatchContext:
+    """What every rule mirror may read: the fleet, its graph, the sensor's variances."""
+
+    ops: al.AxisOps
+    o: int  # state order per axis
+    N: int
+    R: int
+    D: int  # neighbour slots per follower
+    rounds: int
+    sides: tuple[np.ndarray, ...]  # slot s of follower i: sides[s][i] (0-based)
+    w_slot: np.ndarray  # (D, N) Metropolis-Hastings weight per link
+    uniform: bool  # every link carries the weight eps
+    eps: float
+    var: np.ndarray  # (A, R, N)
+    var_n: np.ndarray  # var / N
+    prior: tuple[al.Vec, al.Sym]  # every follower's (x0, P0) at t = 0, per axis (A, R, N)
+    dt_s: float
+    hops: np.ndarray  # (N, N) the graph's hop counts
+
+
+class BatchRule:
+    def __init__(self, ctx: BatchContext) -> None:
+        self.ctx = ctx
+
+    def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
+             linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
+        raise NotImplementedError
+
+
+class ICFBatch(BatchRule):
+    def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
+             linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
+        c = self.ctx
+        ops, o, N, D, sides = c.ops, c.o, c.N, c.D, c.sides
+        ux, uP = ops.update(x, P, z, c.var_n)
+        lx, lP = al.where_vec(use, ux, x), al.where_vec(use, uP, P)
+        V = ops.inv(al.scale(float(N), lP))
+        v = ops.matvec(V, lx)
+        info = np.stack(v + V)  # own consensus state
+        msg = info  # stage 0 travels as (x, N P): inverting N P gives back the same V
+        for stage in range(c.rounds):
+            # a += sum_j w_ij (a_j - a) over the links that delivered (Metropolis-Hastings
+            # weights; one eps on a regular graph, 1/3 on the ring)
+            ok = linkf[stage]
+            if c.uniform:
+                acc = ok[0] * (np.take(msg, sides[0], axis=-1) - info)
+                for side in range(1, D):
+                    acc = acc + ok[side] * (np.take(msg, sides[side], axis=-1) - info)
+                info = info + c.eps * acc
+            else:
+                acc = (c.w_slot[0] * ok[0]) * (np.take(msg, sides[0], axis=-1) - info)
+                for side in range(1, D):
+                    acc = acc + (c.w_slot[side] * ok[side]) * (
+                        np.take(msg, sides[side], axis=-1) - info)
+                info = info + acc
+            v, V = tuple(info[:o]), tuple(info[o:])
+            if stage == c.rounds - 1:
+                break  # the last round's result is published, not sent on
+            # what a neighbour reconstructs from the next (x, C) message
+            mC = ops.inv(V)
+            mV = ops.inv(mC)
+            msg = np.stack(ops.matvec(mV, ops.matvec(mC, v)) + mV)
+        Cf = ops.inv(V)
+        return ops.matvec(Cf, v), al.scale(1.0 / N, Cf)
+
+
+class LocalBatch(BatchRule):
+    def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
+             linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
+        ux, uP = self.ctx.ops.update(x, P, z, self.ctx.var)
+        return al.where_vec(use, ux, x), al.where_vec(use, uP, P)
+
+
+class CIBatch(BatchRule):
+    def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
+             linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
+        # own local posterior with the neighbours' stage-0 messages
+        c = self.ctx
+        ops, o, D, sides = c.ops, c.o, c.D, c.sides
+        ux, uP = ops.update(x, P, z, c.var)
+        lx, lP = al.where_vec(use, ux, x), al.where_vec(use, uP, P)
+        inv_tr = 1.0 / al.trace_pos(lP)
+        w_own = inv_tr
+        w_nb = [linkf[0, side] * np.take(inv_tr, sides[side], axis=-1) for side in range(D)]
+        total = w_own
+        for w in w_nb:
+            total = total + w
+        w_own = w_own / total
+        w_nb = [w / total for w in w_nb]
+        Vo = ops.inv(lP)
+        own = np.stack(ops.matvec(Vo, lx) + Vo)
+        fused = w_own * own
+        for side in range(D):
+            fused = fused + w_nb[side] * np.take(own, sides[side], axis=-1)
+        Pf = ops.inv(tuple(fused[o:]))
+        return ops.matvec(Pf, tuple(fused[:o])), Pf
+
+
+class RelayBatch(BatchRule):
+    """`core.rules.relay`: per run, follower i and source j, the step through which i knows
+    j's reports (`kt`, (R, N, N)); the observations of the window kept per step; the
+    anchor (the posterior at step k - D - 1, the same step for everyone) refiltered
+    through the window with the observations each follower knows."""
+
+    def __init__(self, ctx: BatchContext) -> None:
+        super().__init__(ctx)
+        self.D = max_delay(ctx.hops, ctx.rounds)
+        self.kt = np.full((ctx.R, ctx.N, ctx.N), -1, dtype=np.int64)
+        self.anchor = ctx.prior
+        self.anchor_step = -1
+        # per window step: (R, N, 4) rows u/var_e, u/var_n, u z_e/var_e, u z_n/var_n
+        self.rows: dict[int, np.ndarray] = {}
+        self.diag = np.arange(ctx.N)
+
+    def _known(self, s: int) -> np.ndarray:
+        """(4, R, N): the summed information (east, north) and information-weighted sums
+        of the observations of step s each follower knows."""
+        mask = (self.kt >= s).astype(np.float64)  # (R, N_i, N_j)
+        return np.matmul(mask, self.rows[s]).transpose(2, 0, 1)
+
+    def _update(self, x: al.Vec, P: al.Sym, s: int) -> tuple[al.Vec, al.Sym]:
+        known = self._known(s)
+        info = known[:2]
+        has = info > 0
+        safe = np.where(has, info, 1.0)
+        ux, uP = self.ctx.ops.update(x, P, known[2:] / safe, 1.0 / safe)
+        return al.where_vec(has, ux, x), al.where_vec(has, uP, P)
+
+    def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
+             linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
+        c = self.ctx
+        ops, dt = c.ops, c.dt_s
+        # the anchor moves up to step k - D - 1 with what was known at the end of k - 1
+        ax, aP = self.anchor
+        while self.anchor_step < k - self.D - 1:
+            self.anchor_step += 1
+            ax, aP = ops.predict(ax, aP, dt)
+            ax, aP = self._update(ax, aP, self.anchor_step)
+            del self.rows[self.anchor_step]
+        self.anchor = (ax, aP)
+        # the own observation of step k
+        self.kt[:, self.diag, self.diag] = k
+        u = use.astype(np.float64)  # (R, N)
+        w = u[None] / c.var  # (A, R, N)
+        self.rows[k] = np.stack([w[0], w[1], w[0] * z[0], w[1] * z[1]], axis=-1)
+        # the rounds: every follower merges its neighbours' `known` as they were sent
+        for stage in range(c.rounds):
+            sent = self.kt
+            merged = sent.copy()
+            for side in range(c.D):
+                ok = linkf[stage, side] > 0  # (R, N)
+                theirs = np.take(sent, c.sides[side], axis=1)  # (R, N_i, N_j)
+                np.maximum(merged, np.where(ok[:, :, None], theirs, -1), out=merged)
+            self.kt = merged
+        # the final: the anchor refiltered through the window
+        for s in range(self.anchor_step + 1, k + 1):
+            ax, aP = ops.predict(ax, aP, dt)
+            ax, aP = self._update(ax, aP, s)
+        return ax, aP
+
+
+BATCH_RULES: dict[str, Callable[[BatchContext], BatchRule]] = {
+    "icf": ICFBatch,
+    "ci": CIBatch,
+    "local": LocalBatch,
+    "relay": RelayBatch,
+}
+"""Each fusion rule's batch mirror, by the rule's name (`core.rules.FUSION_RULES`)."""
