@@ -184,13 +184,13 @@ VARIANTS = {
 }
 
 
-def on_graph(stem: str, duration_s: float, n: int, kind: str, k: int = 1, **changes
-             ) -> Scenario:
+def on_graph(stem: str, duration_s: float, n: int, kind: str, k: int = 1,
+             sensor_test: str = "neighbours", **changes) -> Scenario:
     """A shipped scenario on another graph and fleet size, with faults of every kind on
     its links and sensors (a CN fault on a link that is not a ring link)."""
     sc = scenario(stem, duration_s, n_uavs=n, topology=TopologySpec(kind, k),
                   radius_m=4.0 * n)
-    sc = dataclasses.replace(sc, fdi=dataclasses.replace(sc.fdi, sensor_test="neighbours"))
+    sc = dataclasses.replace(sc, fdi=dataclasses.replace(sc.fdi, sensor_test=sensor_test))
     far = sc.graph.neighbours(1)[-1]  # the last slot: not a ring link
     faults = (
         fault("bias", (2,), 4.0, end_s=14.0, x_m=12.0),
@@ -219,6 +219,16 @@ GRAPHS = {
     "complete-icf": lambda: on_graph("nominal", 20.0, 5, "complete"),
     "complete-even-ci": lambda: on_graph("nominal", 20.0, 6, "complete",
                                          fusion=FusionConfig(rule="ci")),
+    "relay-ring": lambda: on_graph("nominal", 15.0, 8, "ring", sensor_test="prediction",
+                                   fusion=FusionConfig("relay", 3)),
+    "relay-ring-1-round-loss": lambda: on_graph(
+        "nominal", 12.0, 7, "ring", sensor_test="prediction", fusion=FusionConfig("relay", 1),
+        links=dataclasses.replace(load_scenario(SCENARIO_DIR / "nominal.toml").links,
+                                  loss_p=0.3)),
+    "relay-ring-k2": lambda: on_graph("nominal", 15.0, 9, "ring-k", 2,
+                                      sensor_test="prediction", fusion=FusionConfig("relay", 2)),
+    "relay-complete": lambda: on_graph("nominal", 15.0, 5, "complete",
+                                       sensor_test="prediction", fusion=FusionConfig("relay", 1)),
     "complete-prediction-test": lambda: on_graph(
         "paper", 20.0, 5, "complete",
         fdi=dataclasses.replace(load_scenario(SCENARIO_DIR / "paper.toml").fdi,
