@@ -115,12 +115,14 @@ def run(args: argparse.Namespace) -> int:
     from fleettrack.ports import parse_udp
     from fleettrack.runtime import PARENT_PID_ENV
     from fleettrack.scenario import ScenarioError, load_scenario
+    from fleettrack.scenario.spec import check_live
 
     from . import console
 
     started = time.monotonic()
     try:
         scenario = load_scenario(args.scenario)
+        check_live(scenario)
         gcs = None if args.gcs.lower() == "none" else parse_udp(args.gcs, "--gcs")
         check_positive("--speed", args.speed, allow_none=False)
         check_positive("--duration", args.duration)

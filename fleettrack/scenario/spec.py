@@ -515,6 +515,16 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     return replace(scenario, faults=faults)
 
 
+def check_live(scenario: Scenario) -> None:
+    """ScenarioError unless the fleet processes can fly `scenario` (its fusion rule's
+    messages have a MAVLink form)."""
+    if not scenario.fusion.kind.flies_live:
+        live = ", ".join(k for k, r in FUSION_RULES.items() if r.flies_live)
+        raise ScenarioError(f"fusion.rule: {scenario.fusion.rule!r} runs in montecarlo only "
+                            f"(its messages have no MAVLink form yet); to fly, use one of "
+                            f"{live}")
+
+
 def read_toml(path: Path, what: str, error: type[Exception]) -> dict[str, Any]:
     """A TOML file's table, or `error` in one line naming the file ("no such `what`",
     "not valid TOML: ...")."""

@@ -60,6 +60,8 @@ class RuleHost(Protocol):
 
 class FusionRule(Protocol):
     name: str
+    flies_live: bool
+    """Its round messages are RoundMessages, which companions put on the wire."""
 
     def rounds(self, iterations: int) -> int:
         """Message rounds per step before the final estimate."""

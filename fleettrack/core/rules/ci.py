@@ -12,6 +12,7 @@ from fleettrack.core.types import Estimate, FloatArray
 
 
 class CovarianceIntersection:
+    flies_live = True  # its messages are FLEET_ESTIMATEs
     name = "ci"
 
     def rounds(self, iterations: int) -> int:

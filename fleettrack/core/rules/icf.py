@@ -19,6 +19,7 @@ MAX_ITERATIONS = 20
 
 
 class InformationConsensus:
+    flies_live = True  # its messages are FLEET_ESTIMATEs
     name = "icf"
 
     def rounds(self, iterations: int) -> int:

@@ -9,6 +9,7 @@ from fleettrack.core.types import Estimate, FloatArray
 
 
 class LocalOnly:
+    flies_live = True  # its messages are FLEET_ESTIMATEs
     name = "local"
 
     def rounds(self, iterations: int) -> int:

@@ -104,6 +104,7 @@ def update_with(model_x: FloatArray, P: FloatArray, obs: Sequence[ObsValue]
 
 class ObservationRelay:
     name = "relay"
+    flies_live = False  # RelayMessage has no MAVLink message yet: montecarlo and the core only
 
     def __init__(self) -> None:
         self._delay: dict[tuple[int, int, int], int] = {}
