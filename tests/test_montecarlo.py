@@ -155,3 +155,17 @@ def test_cli_reports_a_bad_scenario(tmp_path: Path, capsys) -> None:
     assert rc == 2
     assert "sensor.sigma_m" in capsys.readouterr().err
     assert cli.main(["montecarlo", "--scenario", str(bad), "--runs", "0", "--quiet"]) == 2
+
+
+def test_runs_in_chunks_give_the_same_figures(monkeypatch) -> None:
+    """Memory is bounded by simulating the runs chunk by chunk; no figure moves."""
+    from fleettrack.evaluation import montecarlo
+
+    sc = load("bias", duration_s=40.0)  # a sensor fault: the fault-free pass is chunked too
+    whole = evaluate(sc, 5, 3)
+    monkeypatch.setattr(montecarlo, "CHUNK_NODE_STEPS", 2 * sc.n_uavs * sc.steps)
+    seen: list[int] = []
+    parts = evaluate(sc, 5, 3, progress=lambda _what, done, _total: seen.append(done))
+    whole.pop("seconds"), parts.pop("seconds")
+    assert parts == whole
+    assert seen == sorted(seen) and seen[-1] <= 2 * sc.steps and seen[-1] > 1.5 * sc.steps

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, fields
+from typing import Any
 
 import numpy as np
 
@@ -14,8 +15,53 @@ from fleettrack.evaluation.batch import BatchResult, run_batch
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.world import World, generate
 
+CHUNK_NODE_STEPS = 4_000_000
+"""Runs are simulated in chunks of about this many follower-steps (runs x followers x
+steps), and only the per-step scores are kept: the memory stays bounded (a World and the
+engine's working arrays for one chunk) whatever the number of runs. Each run is drawn
+from its own seed (`generate(first_run=...)`), so chunking changes no figure."""
 
-def onsets_of(result: BatchResult, world: World) -> metrics.Onsets:
+
+@dataclass(frozen=True)
+class Runs:
+    """What scoring reads of a World: its scenario, step times, fault labels and size."""
+
+    scenario: Scenario
+    t_s: np.ndarray
+    labels: tuple
+    runs: int
+    steps: int
+
+
+def chunked(scenario: Scenario, runs: int, seed: int, truth: np.ndarray | None,
+            progress: Callable[[int], None] | None) -> tuple[Runs, BatchResult]:
+    """All runs through the batch engine chunk by chunk (`CHUNK_NODE_STEPS`), results
+    joined along the run axis; `progress(steps done)` counts all chunks as one pass."""
+    per_run = max(1, scenario.n_uavs * scenario.steps)
+    size = max(1, min(runs, CHUNK_NODE_STEPS // per_run))
+    parts: list[BatchResult] = []
+    world: World | None = None
+    for first in range(0, runs, size):
+        n = min(size, runs - first)
+        world = generate(scenario, n, seed, first_run=first, truth=truth)
+        K = scenario.steps
+
+        def cb(steps: int, first: int = first, n: int = n, K: int = K) -> None:
+            if progress is not None:  # all chunks as one pass of K steps
+                progress((first * K + steps * n) // runs)
+
+        parts.append(run_batch(world, progress=cb if progress is not None else None))
+    assert world is not None
+    joined: dict[str, Any] = {}
+    for f in fields(BatchResult):
+        arrays = [getattr(p, f.name) for p in parts]
+        joined[f.name] = (None if arrays[0] is None else
+                          np.concatenate(arrays, axis=1) if len(arrays) > 1 else arrays[0])
+    return (Runs(scenario, world.t_s, world.labels, runs, world.steps),
+            BatchResult(**joined))
+
+
+def onsets_of(result: BatchResult, world: World | Runs) -> metrics.Onsets:
     t = world.t_s
     peers = metrics.side_peers(world.scenario.n_uavs, world.scenario.graph)
     return metrics.Onsets.concat([
@@ -25,14 +71,14 @@ def onsets_of(result: BatchResult, world: World) -> metrics.Onsets:
     ])
 
 
-def unscored(world: World, truth_gaps_s: tuple[tuple[float, float], ...] = ()) -> np.ndarray:
+def unscored(world: World | Runs, truth_gaps_s: tuple[tuple[float, float], ...] = ()) -> np.ndarray:
     """(K,) steps left out of every score: observation gaps (no follower sees the target)
     and a capture's fix gaps (its truth there is interpolated, not known)."""
     gaps = tuple(world.scenario.sensor.gaps_s) + tuple(truth_gaps_s)
     return metrics.in_intervals(world.t_s, gaps)
 
 
-def score_world(world: World, result: BatchResult,
+def score_world(world: World | Runs, result: BatchResult,
                 truth_gaps_s: tuple[tuple[float, float], ...] = ()) -> dict:
     sc = world.scenario
     skip = unscored(world, truth_gaps_s)
@@ -64,8 +110,7 @@ def evaluate(scenario: Scenario, runs: int, seed: int,
             return None
         return lambda done: progress("simulating", offset + done, total)
 
-    world = generate(scenario, runs, seed, truth=truth)
-    result = run_batch(world, progress=step_cb(0))
+    world, result = chunked(scenario, runs, seed, truth, step_cb(0))
     summary = {
         "scenario": scenario.name,
         "scenario_file": scenario.path,
@@ -80,8 +125,7 @@ def evaluate(scenario: Scenario, runs: int, seed: int,
     }
     if sensor_faults:
         # Same seeds without the faults: the yardstick for "RMSE after isolation".
-        clean_world = generate(scenario.without_faults(), runs, seed, truth=truth)
-        clean = run_batch(clean_world, progress=step_cb(steps))
+        _, clean = chunked(scenario.without_faults(), runs, seed, truth, step_cb(steps))
         for entry, fault in zip(summary["fdi"]["faults"][:len(scenario.faults)], scenario.faults,
                                 strict=True):
             if fault.kind is not FaultKind.SENSOR:
