@@ -133,10 +133,20 @@ class RelayBatch(BatchRule):
         # per window step: (R, N, 4) rows u/var_e, u/var_n, u z_e/var_e, u z_n/var_n
         self.rows: dict[int, np.ndarray] = {}
         self.diag = np.arange(ctx.N)
+        self.shared: np.ndarray | None = None  # kt[0] when every run's kt is the same
+
+    def _share(self) -> None:
+        """Runs whose links never differ (no loss; faults alike in every run) know alike:
+        then one (N, N) mask serves all runs (a plain matrix product, no per-run masks)."""
+        kt = self.kt
+        self.shared = kt[0] if bool((kt == kt[0]).all()) else None
 
     def _known(self, s: int) -> np.ndarray:
         """(4, R, N): the summed information (east, north) and information-weighted sums
         of the observations of step s each follower knows."""
+        if self.shared is not None:
+            m = (self.shared >= s).astype(np.float64)  # (N_i, N_j), every run
+            return np.matmul(m, self.rows[s]).transpose(2, 0, 1)
         mask = (self.kt >= s).astype(np.float64)  # (R, N_i, N_j)
         return np.matmul(mask, self.rows[s]).transpose(2, 0, 1)
 
@@ -154,6 +164,8 @@ class RelayBatch(BatchRule):
         ops, dt = c.ops, c.dt_s
         # the anchor moves up to step k - D - 1 with what was known at the end of k - 1
         ax, aP = self.anchor
+        if k == 0:
+            self._share()
         while self.anchor_step < k - self.D - 1:
             self.anchor_step += 1
             ax, aP = ops.predict(ax, aP, dt)
@@ -172,8 +184,11 @@ class RelayBatch(BatchRule):
             for side in range(c.D):
                 ok = linkf[stage, side] > 0  # (R, N)
                 theirs = np.take(sent, c.sides[side], axis=1)  # (R, N_i, N_j)
-                np.maximum(merged, np.where(ok[:, :, None], theirs, -1), out=merged)
+                if not ok.all():
+                    theirs = np.where(ok[:, :, None], theirs, -1)
+                np.maximum(merged, theirs, out=merged)
             self.kt = merged
+        self._share()
         # the final: the anchor refiltered through the window
         for s in range(self.anchor_step + 1, k + 1):
             ax, aP = ops.predict(ax, aP, dt)
