@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from fleettrack.core.follower import Follower, ring_neighbours  # noqa: E402
+from fleettrack.core.follower import Follower  # noqa: E402
 from fleettrack.core.types import Observation  # noqa: E402
 from fleettrack.evaluation.montecarlo import evaluate  # noqa: E402
 from fleettrack.evaluation.reference import run_reference  # noqa: E402
@@ -69,7 +69,7 @@ def core_step_us(world: World, steps: int) -> tuple[float, float, float]:
     N = sc.n_uavs
     x0, P0 = sc.prior()
     followers = [Follower(sc.follower_config(i + 1), x0, P0, 0.0) for i in range(N)]
-    sides = [ring_neighbours(i + 1, N) for i in range(N)]
+    sides = [sc.graph.neighbours(i + 1) for i in range(N)]
     rounds = sc.fusion.rounds
     t_begin = t_advance = 0.0
     steps = min(steps, world.steps)

@@ -225,6 +225,12 @@ GRAPHS = {
         "nominal", 12.0, 7, "ring", sensor_test="prediction", fusion=FusionConfig("relay", 1),
         links=dataclasses.replace(load_scenario(SCENARIO_DIR / "nominal.toml").links,
                                   loss_p=0.3)),
+    # runs know alike, then apart (losses drawn per run), then alike again
+    "relay-loss-that-ends": lambda: dataclasses.replace(
+        on_graph("nominal", 12.0, 8, "ring", sensor_test="prediction",
+                 fusion=FusionConfig("relay", 2)),
+        faults=(fault("link_loss", (3, 6), 2.0, end_s=5.0, p=0.5), fault("loc", (8,), 1.0),
+                fault("cn", (1, 2), 3.0, end_s=7.0))),
     "relay-ring-k2": lambda: on_graph("nominal", 15.0, 9, "ring-k", 2,
                                       sensor_test="prediction", fusion=FusionConfig("relay", 2)),
     "relay-complete": lambda: on_graph("nominal", 15.0, 5, "complete",

@@ -127,19 +127,23 @@ class RelayBatch(BatchRule):
     def __init__(self, ctx: BatchContext) -> None:
         super().__init__(ctx)
         self.D = max_delay(ctx.hops, ctx.rounds)
-        self.kt = np.full((ctx.R, ctx.N, ctx.N), -1, dtype=np.int64)
+        # (1, N, N) while every run knows alike (links alike in every run), else (R, N, N)
+        self.kt = np.full((1, ctx.N, ctx.N), -1, dtype=np.int64)
         self.anchor = ctx.prior
         self.anchor_step = -1
         # per window step: (R, N, 4) rows u/var_e, u/var_n, u z_e/var_e, u z_n/var_n
         self.rows: dict[int, np.ndarray] = {}
         self.diag = np.arange(ctx.N)
-        self.shared: np.ndarray | None = None  # kt[0] when every run's kt is the same
+        self.shared: np.ndarray | None = self.kt[0]  # kt[0] when every run's kt is the same
 
     def _share(self) -> None:
         """Runs whose links never differ (no loss; faults alike in every run) know alike:
-        then one (N, N) mask serves all runs (a plain matrix product, no per-run masks)."""
+        then one (N, N) knowledge matrix and mask serve all runs (a plain matrix product,
+        no per-run masks)."""
         kt = self.kt
-        self.shared = kt[0] if bool((kt == kt[0]).all()) else None
+        if kt.shape[0] > 1 and bool((kt == kt[0]).all()):
+            self.kt = kt = kt[:1].copy()
+        self.shared = kt[0] if kt.shape[0] == 1 else None
 
     def _known(self, s: int) -> np.ndarray:
         """(4, R, N): the summed information (east, north) and information-weighted sums
@@ -164,8 +168,6 @@ class RelayBatch(BatchRule):
         ops, dt = c.ops, c.dt_s
         # the anchor moves up to step k - D - 1 with what was known at the end of k - 1
         ax, aP = self.anchor
-        if k == 0:
-            self._share()
         while self.anchor_step < k - self.D - 1:
             self.anchor_step += 1
             ax, aP = ops.predict(ax, aP, dt)
@@ -179,13 +181,18 @@ class RelayBatch(BatchRule):
         self.rows[k] = np.stack([w[0], w[1], w[0] * z[0], w[1] * z[1]], axis=-1)
         # the rounds: every follower merges its neighbours' `known` as they were sent
         for stage in range(c.rounds):
+            ok = linkf[stage] > 0  # (D, R, N)
+            alike = bool((ok == ok[:, :1]).all())  # every run's links the same this round
+            if self.kt.shape[0] == 1 and not alike:
+                self.kt = np.repeat(self.kt, c.R, axis=0)
             sent = self.kt
+            if sent.shape[0] == 1:
+                ok = ok[:, :1]
             merged = sent.copy()
             for side in range(c.D):
-                ok = linkf[stage, side] > 0  # (R, N)
-                theirs = np.take(sent, c.sides[side], axis=1)  # (R, N_i, N_j)
-                if not ok.all():
-                    theirs = np.where(ok[:, :, None], theirs, -1)
+                theirs = np.take(sent, c.sides[side], axis=1)  # (R or 1, N_i, N_j)
+                if not ok[side].all():
+                    theirs = np.where(ok[side][:, :, None], theirs, -1)
                 np.maximum(merged, theirs, out=merged)
             self.kt = merged
         self._share()
