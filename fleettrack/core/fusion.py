@@ -1,4 +1,4 @@
-"""Neighbour fusion rules.
+"""The fusion rules' math (the rules themselves, one per module, are in `core.rules`).
 
 Information-weighted consensus (ICF, Kamal, Farrell & Roy-Chowdhury 2013):
 each follower forms its information contribution from its prior (weighted
