@@ -173,3 +173,17 @@ def test_cli_takes_the_scenario_as_argument_or_option(tmp_path: Path, capsys) ->
     assert "name a scenario: fleettrack montecarlo SCENARIO.toml" in capsys.readouterr().err
     assert cli.main(["montecarlo", str(scenario), "--scenario", "other.toml", "--quiet"]) == 2
     assert "two scenarios given" in capsys.readouterr().err
+
+
+def test_runs_in_chunks_give_the_same_figures(monkeypatch) -> None:
+    """Memory is bounded by simulating the runs chunk by chunk; no figure moves."""
+    from fleettrack.evaluation import montecarlo
+
+    sc = load("bias", duration_s=40.0)  # a sensor fault: the fault-free pass is chunked too
+    whole = evaluate(sc, 5, 3)
+    monkeypatch.setattr(montecarlo, "CHUNK_NODE_STEPS", 2 * sc.n_uavs * sc.steps)
+    seen: list[int] = []
+    parts = evaluate(sc, 5, 3, progress=lambda _what, done, _total: seen.append(done))
+    whole.pop("seconds"), parts.pop("seconds")
+    assert parts == whole
+    assert seen == sorted(seen) and seen[-1] <= 2 * sc.steps and seen[-1] > 1.5 * sc.steps

@@ -15,7 +15,9 @@ from typing import Any, cast
 
 from fleettrack.core import models
 from fleettrack.core.fdi import SENSOR_TESTS, FdiConfig
-from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRule, ring_neighbours
+from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRule
+from fleettrack.core.rules import FUSION_RULES
+from fleettrack.core.topology import TOPOLOGIES, Graph, TopologySpec, build, topology_of
 from fleettrack.core.types import FaultKind
 from fleettrack.faults import SCHEDULED_TYPES
 from fleettrack.mavlink.geo import Home
@@ -116,6 +118,7 @@ class Scenario:
     score_from_s: float = 20.0
     n_uavs: int = 8
     radius_m: float = 30.0
+    topology: TopologySpec = TopologySpec()
     seed: int = 1
     target: TargetSpec = TargetSpec()
     sensor: SensorSpec = SensorSpec()
@@ -129,6 +132,11 @@ class Scenario:
     @property
     def steps(self) -> int:
         return int(round(self.duration_s / self.dt_s))
+
+    @property
+    def graph(self) -> Graph:
+        """The communication graph in force (`[fleet] topology`)."""
+        return topology_of(self)
 
     def model(self) -> models.MotionModel:
         t = self.target
@@ -145,6 +153,7 @@ class Scenario:
             fusion=self.fusion,
             fdi=self.fdi,
             radius_m=self.radius_m,
+            topology=self.topology,
         )
 
     def prior(self) -> tuple[Any, Any]:
@@ -290,7 +299,7 @@ def _uav_list(t: _Table, n: int) -> tuple[int, ...]:
     return tuple(out)
 
 
-def _fault(t: _Table, n: int) -> FaultSpec:
+def _fault(t: _Table, n: int, graph: Graph) -> FaultSpec:
     t.check_unknown(_FAULT_FIELDS)
     kind = t.choice("type", "", tuple(FAULT_TYPES))
     if not kind:
@@ -306,9 +315,11 @@ def _fault(t: _Table, n: int) -> FaultSpec:
     if kind == "cn":
         if len(uavs) != 2:
             raise ScenarioError(f"{t._name('uavs')}: cn needs two followers [a, b], got {uavs}")
-        if uavs[1] not in ring_neighbours(uavs[0], n):
+        if uavs[1] not in graph.neighbours(uavs[0]):
             raise ScenarioError(
-                f"{t._name('uavs')}: {uavs[0]} and {uavs[1]} are not ring neighbours"
+                f"{t._name('uavs')}: a cn fault cuts a link, and {uavs[0]} and {uavs[1]} are "
+                f"not linked in the {graph.spec.describe()} topology of {n} followers "
+                f"(neighbours of {uavs[0]}: {', '.join(map(str, graph.neighbours(uavs[0])))})"
             )
     spec = FaultSpec(
         type=kind,
@@ -403,6 +414,15 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     dt = run.number("dt_s", 0.1, lo=0.0, lo_open=True, hi=10.0)
     duration = run.number("duration_s", 120.0, lo=dt)
     n = fleet.integer("uavs", 8, lo=3, hi=250)
+    kind = fleet.choice("topology", "ring", tuple(TOPOLOGIES))
+    k_default = 2 if kind == "ring-k" else 1
+    topo = TopologySpec(kind, fleet.integer("k", k_default, lo=1, hi=n))
+    if kind != "ring-k" and "k" in fleet.data:
+        raise ScenarioError(f"fleet.k: only topology \"ring-k\" takes k (topology is {kind!r})")
+    try:
+        graph = build(topo, n)
+    except ValueError as exc:
+        raise ScenarioError(f"fleet.topology: {exc}") from None
     tgt = TargetSpec(
         model=target.choice("model", "cv", ("cv", "lti")),
         position_m=target.pair("position_m", (0.0, 0.0)),
@@ -423,7 +443,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         raise ScenarioError("target.path: \"manoeuvre\" and target.from_tlog both give the "
                             "target's path: keep one")
     sens = _sensor(sensor, dt, duration)
-    rule = cast(FusionRule, fus.choice("rule", "icf", ("icf", "ci", "local")))
+    rule = cast(FusionRule, fus.choice("rule", "icf", tuple(FUSION_RULES)))
     window = fdi.integer("window", 10, lo=1, hi=1000)
     min_samples = fdi.integer("min_samples", min(5, window), lo=1, hi=1000)
     if min_samples > window:
@@ -438,6 +458,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         score_from_s=run.number("score_from_s", 20.0, lo=0.0, hi=duration),
         n_uavs=n,
         radius_m=fleet.number("radius_m", 30.0, lo=0.0),
+        topology=topo,
         seed=run.integer("seed", 1, lo=0),
         target=tgt,
         sensor=sens,
@@ -455,7 +476,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
             min_samples=min_samples,
             # the neighbour-observation test, which no manoeuvre fools, unless there is
             # nothing to compare with (fusion "local" sends no first-round messages)
-            sensor_test=fdi.choice("sensor_test", "prediction" if rule == "local"
+            sensor_test=fdi.choice("sensor_test", "prediction" if rule in ("local", "relay")
                                    else "neighbours", tuple(SENSOR_TESTS)),
         ),
         home=Home(
@@ -465,6 +486,10 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         ),
         path=path,
     )
+    if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule == "relay":
+        raise ScenarioError("fdi.sensor_test: \"neighbours\" reads the first-round messages "
+                            "as consensus contributions, and fusion.rule \"relay\" sends "
+                            "observations; use sensor_test = \"prediction\"")
     if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule == "local":
         raise ScenarioError("fdi.sensor_test: \"neighbours\" compares each follower with what "
                             "its neighbours observed, which fusion.rule \"local\" never sends; "
@@ -481,12 +506,23 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         raw_faults = []
     if not isinstance(raw_faults, list):
         raise ScenarioError("faults: must be an array of tables ([[faults]])")
-    faults = tuple(_fault(_Table(f, f"faults[{i}]"), n) for i, f in enumerate(raw_faults))
+    faults = tuple(_fault(_Table(f, f"faults[{i}]"), n, graph)
+                   for i, f in enumerate(raw_faults))
     for table in (run, fleet, target, sensor, links, fus, fdi, home):
         table.check_unknown()
     top.check_unknown({"name", "description", "run", "fleet", "target", "sensor", "links",
                        "fusion", "fdi", "home", "faults"})
     return replace(scenario, faults=faults)
+
+
+def check_live(scenario: Scenario) -> None:
+    """ScenarioError unless the fleet processes can fly `scenario` (its fusion rule's
+    messages have a MAVLink form)."""
+    if not scenario.fusion.kind.flies_live:
+        live = ", ".join(k for k, r in FUSION_RULES.items() if r.flies_live)
+        raise ScenarioError(f"fusion.rule: {scenario.fusion.rule!r} runs in montecarlo only "
+                            f"(its messages have no MAVLink form yet); to fly, use one of "
+                            f"{live}")
 
 
 def read_toml(path: Path, what: str, error: type[Exception]) -> dict[str, Any]:
