@@ -70,6 +70,69 @@ def test_arm_takeoff_guided_setpoint_land_disarm():
     assert v.phase is Phase.DISARMED and v.position_m[2] == 0.0 and not v.armed
 
 
+def _taking_off(alt_m: float = 20.0) -> Vehicle:
+    v = Vehicle((0.0, 0.0, 0.0))
+    v.set_mode(CopterMode.GUIDED)
+    v.arm()
+    v.takeoff(alt_m)
+    return v
+
+
+def test_a_position_target_during_the_takeoff_ends_it_and_is_flown_at_once():
+    # ArduCopter: ModeGuided::set_destination* leave the TakeOff submode for position
+    # control; the vehicle heads for the target while it finishes the climb
+    v = _taking_off(20.0)
+    t = _fly(v, 2.0)
+    assert v.phase is Phase.TAKEOFF and 3.0 < v.position_m[2] < 7.0
+    assert v.command_setpoint(Setpoint(t, (60.0, 0.0), (0.0, 0.0)), 20.0)
+    assert v.phase is Phase.FLYING and v.landed_state == d.MAV_LANDED_STATE_IN_AIR
+    t = _fly(v, 3.0, t)
+    assert v.position_m[0] > 20.0 and v.position_m[2] < 19.0  # on its way, still climbing
+    t = _fly(v, 12.0, t)
+    assert abs(v.position_m[0] - 60.0) < 1.0 and abs(v.position_m[2] - 20.0) < 0.2
+    assert not any("Takeoff complete" in m for m in v.messages)  # the takeoff was ended
+
+
+def test_a_target_below_the_takeoff_altitude_is_taken_once_off_the_ground():
+    v = _taking_off(20.0)
+    t = _fly(v, 1.0)  # about 2.5 m up
+    assert 0.0 < v.position_m[2] < 5.0
+    assert v.command_setpoint(Setpoint(t, (0.0, 40.0), (0.0, 0.0)), 8.0)
+    t = _fly(v, 3.0, t)
+    assert v.position_m[1] > 10.0  # flying, not climbing in place to 20 m first
+    _fly(v, 15.0, t)
+    assert abs(v.position_m[2] - 8.0) < 0.2 and abs(v.position_m[1] - 40.0) < 1.0
+
+
+def test_a_position_target_before_lift_off_drops_the_takeoff():
+    # ArduCopter: the position controller's ground handling while land_complete is set
+    v = _taking_off(20.0)
+    assert v.landed_state == d.MAV_LANDED_STATE_ON_GROUND  # not off the ground yet
+    assert not v.command_setpoint(Setpoint(0.0, (60.0, 0.0), (0.0, 0.0)), 20.0)
+    assert v.phase is Phase.GROUND and v.armed
+    _fly(v, 5.0)
+    assert v.position_m == (0.0, 0.0, 0.0) and v.landed_state == d.MAV_LANDED_STATE_ON_GROUND
+    v.takeoff(20.0)  # a new takeoff is accepted
+    _fly(v, 1.0)
+    assert v.phase is Phase.TAKEOFF and v.landed_state == d.MAV_LANDED_STATE_TAKEOFF
+
+
+def test_the_service_flies_a_local_setpoint_sent_during_the_takeoff():
+    srv = _service()
+    for command, p in ((d.MAV_CMD_DO_SET_MODE, (1.0, 4.0)),
+                       (d.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,)),
+                       (d.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, 20.0))):
+        assert _cmd(srv, command, *p)[0].result == d.MAV_RESULT_ACCEPTED
+    t = _fly(srv.vehicle, 2.0)
+    msg = d.MAVLink_set_position_target_local_ned_message(
+        int(t * 1000), 2, 1, d.MAV_FRAME_LOCAL_NED, 0b110111000000, 0.0, 50.0, -20.0,
+        0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    srv.handle(msg, t, "companion")
+    assert srv.vehicle.phase is Phase.FLYING and srv.vehicle.setpoint is not None
+    _fly(srv.vehicle, 3.0, t)
+    assert srv.vehicle.position_m[0] > 15.0  # east: the NED target's y
+
+
 def test_setpoints_ignored_outside_guided_and_rtl_returns_home():
     v = Vehicle.flying((50.0, 0.0, 20.0), mode=CopterMode.LOITER)
     assert not v.command_setpoint(Setpoint(0.0, (0.0, 90.0), (0.0, 0.0)))

@@ -47,6 +47,8 @@ class Event(enum.Enum):
     LAND = "land"  # LAND mode, or RTL arriving over home
     TOUCHDOWN = "touchdown"  # on the ground: ArduCopter then disarms by itself
     AIRBORNE = "airborne"  # a setpoint/mode takes the vehicle off the landing path
+    DESTINATION = "destination"  # a GUIDED position target while off the ground
+    DESTINATION_ON_GROUND = "destination_on_ground"  # ... before lift-off
 
 
 class Result(enum.IntEnum):
@@ -81,6 +83,14 @@ TRANSITIONS: dict[tuple[Phase, Event], Phase] = {
     (Phase.TAKEOFF, Event.CLIMBED): Phase.FLYING,
     (Phase.TAKEOFF, Event.LAND): Phase.LANDING,
     (Phase.TAKEOFF, Event.FORCE_DISARM): Phase.DISARMED,
+    # ArduCopter's ModeGuided::set_destination* leave the TakeOff submode for position
+    # control: off the ground the vehicle flies to the target at once (the takeoff
+    # altitude forgotten); before lift-off (land_complete) the position controller
+    # only runs its ground handling, motors at ground idle: the takeoff is over.
+    (Phase.TAKEOFF, Event.DESTINATION): Phase.FLYING,
+    (Phase.TAKEOFF, Event.DESTINATION_ON_GROUND): Phase.GROUND,
+    (Phase.GROUND, Event.DESTINATION_ON_GROUND): Phase.GROUND,
+    (Phase.FLYING, Event.DESTINATION): Phase.FLYING,
     (Phase.FLYING, Event.ARM): Phase.FLYING,
     (Phase.FLYING, Event.LAND): Phase.LANDING,
     (Phase.FLYING, Event.FORCE_DISARM): Phase.DISARMED,
@@ -174,7 +184,15 @@ class Vehicle:
         return self.phase is not Phase.DISARMED
 
     @property
+    def lifted_off(self) -> bool:
+        """Off the ground (ArduCopter's `land_complete` cleared): armed and above home."""
+        return self.phase not in (Phase.DISARMED, Phase.GROUND) and self.position_m[2] > 0.0
+
+    @property
     def landed_state(self) -> int:
+        """MAV_LANDED_STATE; ON_GROUND until lift-off, as ArduCopter reports `land_complete`."""
+        if self.phase is Phase.TAKEOFF and not self.lifted_off:
+            return LANDED_STATE[Phase.GROUND]
         return LANDED_STATE[self.phase]
 
     def _move(self, event: Event) -> Phase:
@@ -237,9 +255,22 @@ class Vehicle:
         self.hold_m = self.position_m[:2]
 
     def command_setpoint(self, sp: Setpoint, alt_m: float | None = None) -> bool:
-        """A position setpoint; obeyed (True) only when armed, in the air and in GUIDED."""
-        if not (MODE_RULES[self.mode].setpoints and self.phase in (Phase.FLYING, Phase.TAKEOFF)):
+        """A position target (SET_POSITION_TARGET_*, DO_REPOSITION); True if it is flown.
+
+        Obeyed only when armed and in GUIDED. As ArduCopter's `set_destination`, one that
+        arrives during a takeoff ends it: off the ground the vehicle flies to the target
+        (its altitude, when given, replaces the takeoff altitude); before lift-off the
+        takeoff is dropped and the vehicle stays on the ground, armed (False).
+        """
+        if not MODE_RULES[self.mode].setpoints or self.phase not in (
+                Phase.GROUND, Phase.TAKEOFF, Phase.FLYING):
             return False
+        if not self.lifted_off:
+            self._move(Event.DESTINATION_ON_GROUND)
+            self.setpoint = None
+            self.target_alt_m = 0.0
+            return False
+        self._move(Event.DESTINATION)
         self.setpoint = sp
         if alt_m is not None and alt_m > 0:
             self.target_alt_m = alt_m
