@@ -11,7 +11,8 @@ for before the health wait (an autopilot is free to stream nothing by default).
 
 `TRANSITIONS` lists every (phase, event) -> phase move; the autopilot type
 picks the order of the guided switch (PX4 enters offboard only at altitude,
-with setpoints already streaming). Events are level-triggered: after every
+with setpoints already streaming; ArduCopter flies the slot, FLY, as soon as it is
+off the ground, since a position target ends its GUIDED takeoff). Events are level-triggered: after every
 input `poll(now)` checks what the current phase waits for against the latest
 vehicle view (`VehicleView`), fires the event and moves on, so a vehicle that
 is already armed or airborne (a companion restarted in flight) passes through
@@ -49,10 +50,13 @@ CLIMB_FRACTION = 0.9
 """Take-off is complete at this fraction of the commanded altitude (ArduPilot's own rule
 is 'within a metre or so'; this works for any altitude)."""
 LANDED_ALT_M = 0.5
-NAV_FRACTION = 0.5
-"""Setpoints start at this fraction of the take-off altitude: the vehicle finishes its
-climb on the way to its slot (the setpoints carry the flight altitude), instead of
-climbing in place while its slot moves away with the target."""
+NAV_ALT_M = 2.0
+"""ArduPilot: the slot is flown (FLY) from this height above home, once the autopilot no
+longer says ON_GROUND. A position target ends ArduCopter's GUIDED takeoff
+(`ModeGuided::set_destination`) and the vehicle finishes the climb on its way to the
+slot (the setpoints carry the flight altitude), instead of climbing in place while the
+slot moves away with the target. Not before lift-off: while ArduCopter's `land_complete`
+is set, a position target ends the takeoff with the vehicle still on the ground."""
 
 GPS_FIX_3D = 3
 HEALTH_BITS = dialect.MAV_SYS_STATUS_SENSOR_GPS | dialect.MAV_SYS_STATUS_AHRS
@@ -80,6 +84,7 @@ class Event(enum.Enum):
     GUIDED = "guided"
     ARMED = "armed"
     TAKEOFF_ACCEPTED = "takeoff_accepted"
+    LIFTED_OFF = "lifted_off"  # off the ground, NAV_ALT_M up
     AT_ALTITUDE = "at_altitude"
     LAND = "land"
     LANDED = "landed"
@@ -100,7 +105,7 @@ _ARDUPILOT_ORDER = {  # GUIDED first: ArduCopter takes off only in GUIDED, once 
     (P.WAIT_HEALTH, E.HEALTHY): P.SET_GUIDED,
     (P.SET_GUIDED, E.GUIDED): P.ARM,
     (P.ARM, E.ARMED): P.TAKEOFF,
-    (P.CLIMB, E.AT_ALTITUDE): P.FLY,
+    (P.CLIMB, E.LIFTED_OFF): P.FLY,  # a position target ends the takeoff: climbs on the way
 }
 _GUIDED_LAST_ORDER = {  # PX4: arm, take off (AUTO.TAKEOFF), then offboard at altitude
     (P.WAIT_HEALTH, E.HEALTHY): P.ARM,
@@ -263,12 +268,8 @@ class Bringup:
 
     @property
     def wants_setpoints(self) -> bool:
-        """FLY; CLIMB above NAV_FRACTION of the altitude; and before offboard on PX4,
-        which takes it only while setpoints stream."""
-        alt = self.view.relative_alt_m
+        """FLY; and before offboard on PX4, which takes it only while setpoints stream."""
         return self.phase is P.FLY or (
-            self.phase is P.CLIMB and alt is not None
-            and alt >= NAV_FRACTION * self.config.altitude_m) or (
             self.phase is P.SET_GUIDED and self.config.autopilot.guided_after_takeoff)
 
     @property
@@ -329,9 +330,13 @@ class Bringup:
         if ph is P.TAKEOFF:
             at_alt = alt is not None and alt >= CLIMB_FRACTION * self.config.altitude_m
             return E.TAKEOFF_ACCEPTED if v.takeoff_accepted or (v.armed and at_alt) else None
-        if ph is P.CLIMB:
+        if ph is P.CLIMB:  # the table says which one this autopilot type waits for
             at_alt = alt is not None and alt >= CLIMB_FRACTION * self.config.altitude_m
-            return E.AT_ALTITUDE if at_alt else None
+            lifted = alt is not None and alt >= NAV_ALT_M and v.on_ground is not True
+            for event, seen in ((E.AT_ALTITUDE, at_alt), (E.LIFTED_OFF, lifted)):
+                if seen and (ph, event) in self.table:
+                    return event
+            return None
         if ph is P.LAND:
             if not v.armed:
                 return E.DISARMED

@@ -13,6 +13,7 @@ from companion.autopilots import ARDUCOPTER, AUTOPILOT_TYPES, PX4, autopilot_typ
 from companion.bringup import (
     ARMED_FLAG,
     HEALTH_BITS,
+    NAV_ALT_M,
     Bringup,
     BringupConfig,
     Command,
@@ -154,13 +155,32 @@ def test_px4_streams_setpoints_before_it_asks_for_offboard() -> None:
     assert not b2.wants_setpoints and not b2.airborne
 
 
-def test_setpoints_start_half_way_up_the_climb() -> None:
+def test_ardupilot_flies_the_slot_once_off_the_ground_not_at_altitude() -> None:
+    # a position target ends ArduCopter's GUIDED takeoff: the vehicle climbs on its way;
+    # one sent before lift-off would end the takeoff on the ground
     b = Bringup(BringupConfig(ARDUCOPTER, 20.0, ()))
     b.phase = Phase.CLIMB
-    b.on_global_position(109.0, 9.0)
-    assert not b.wants_setpoints
-    b.on_global_position(110.0, 10.0)
-    assert b.wants_setpoints
+    b.on_heartbeat(0.0, ARMED_FLAG, 4)
+    b.on_extended_sys_state(d.MAV_LANDED_STATE_ON_GROUND)
+    b.on_global_position(102.5, 2.5)  # a stale ON_GROUND: wait
+    b.poll(0.0)
+    assert b.phase is Phase.CLIMB and not b.wants_setpoints
+    b.on_extended_sys_state(d.MAV_LANDED_STATE_TAKEOFF)
+    b.on_global_position(101.5, 1.5)  # off the ground, below NAV_ALT_M: wait
+    b.poll(0.1)
+    assert b.phase is Phase.CLIMB and not b.wants_setpoints
+    b.on_global_position(102.0, NAV_ALT_M)
+    b.poll(0.2)
+    assert b.phase is Phase.FLY and b.wants_setpoints
+    px4 = Bringup(BringupConfig(PX4, 20.0, ()))
+    px4.phase = Phase.CLIMB
+    px4.on_heartbeat(0.0, ARMED_FLAG, 0)
+    px4.on_global_position(110.0, 10.0)
+    px4.poll(0.0)
+    assert px4.phase is Phase.CLIMB and not px4.wants_setpoints  # PX4: offboard at altitude
+    px4.on_global_position(118.0, 18.0)
+    px4.poll(0.1)
+    assert px4.phase is Phase.SET_GUIDED
 
 
 def test_a_refused_command_is_sent_again_with_the_confirmation_counted() -> None:

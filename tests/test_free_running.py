@@ -47,7 +47,7 @@ LANDING_MARGIN_S = 30.0
 """The simulator runs this much longer than the scored flight: the companions land in it."""
 SLOT_TOLERANCE_M = 3.0
 REACHED_BY_S = 30.0
-"""Slots reached by then (the 20 s goal: see the xfail below), and kept from then on."""
+"""Slots reached by then, and kept from then on (the 20 s goal has its own test)."""
 FAST_LANDING = {"LAND_SPEED": 200.0, "WPNAV_SPEED_DN": 500.0}
 """ArduCopter's upper bounds (cm/s): 20 m down in about 7 s instead of 27 s."""
 
@@ -282,13 +282,11 @@ def test_they_take_off_reach_their_slots_and_stay_there(free_run) -> None:
         assert np.median(err[t >= REACHED_BY_S]) < SLOT_TOLERANCE_M, i
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 14's 20 s goal, not met against the SITL-like autopilots: as ArduCopter's guided "
-    "takeoff, they hold position until the takeoff altitude is reached (about 10.5 s into "
-    "the run), then chase paper.toml's target, by then about 110 m away; slots reached "
-    "at about 27.5 s"))
 def test_they_take_off_and_reach_their_slots_within_20s(free_run) -> None:
+    # the setpoints start once off the ground and end the GUIDED takeoff (as ArduCopter's
+    # set_destination does): the vehicles climb on their way to the slots
     times = {i: reached_s(free_run, i) for i in range(1, 9)}
+    print("slot reached at (s):", times)
     assert all(t is not None and t <= 20.0 for t in times.values()), times
 
 
