@@ -9,16 +9,16 @@ the guided mode, arm, take off, and fly the formation slot. It lands on a
 The health messages are among the requested streams, so the streams are asked
 for before the health wait (an autopilot is free to stream nothing by default).
 
-`TRANSITIONS` lists every (phase, event) -> phase move; the autopilot type
-picks the order of the guided switch (PX4 enters offboard only at altitude,
-with setpoints already streaming; ArduCopter flies the slot, FLY, as soon as it is
-off the ground, since a position target ends its GUIDED takeoff). Events are level-triggered: after every
-input `poll(now)` checks what the current phase waits for against the latest
-vehicle view (`VehicleView`), fires the event and moves on, so a vehicle that
-is already armed or airborne (a companion restarted in flight) passes through
-the phases at once. A phase waiting on a command re-sends it every `RETRY_S`
-with the COMMAND_LONG confirmation counter incremented. Nothing here reads a
-clock or a socket: time is an argument, commands come out as values.
+`TRANSITIONS` lists every (phase, event) -> phase move; the autopilot type picks the
+order of the guided switch (PX4 enters offboard only at altitude, with setpoints already
+streaming; ArduCopter flies the slot, FLY, as soon as it is off the ground, since a
+position target ends its GUIDED takeoff). Events are level-triggered: after every input
+`poll(now)` checks what the current phase waits for against the latest vehicle view
+(`VehicleView`), fires the event and moves on, so a vehicle that is already armed or
+airborne (a companion restarted in flight) passes through the phases at once. A phase
+waiting on a command re-sends it every `RETRY_S` with the COMMAND_LONG confirmation
+counter incremented. Nothing here reads a clock or a socket: time is an argument,
+commands come out as values.
 """
 
 from __future__ import annotations
