@@ -185,8 +185,10 @@ class Vehicle:
 
     @property
     def lifted_off(self) -> bool:
-        """Off the ground (ArduCopter's `land_complete` cleared): armed and above home."""
-        return self.phase not in (Phase.DISARMED, Phase.GROUND) and self.position_m[2] > 0.0
+        """Off the ground (ArduCopter's `land_complete` cleared): flying or landing, or
+        taking off and above home."""
+        return self.phase in (Phase.FLYING, Phase.LANDING) or (
+            self.phase is Phase.TAKEOFF and self.position_m[2] > 0.0)
 
     @property
     def landed_state(self) -> int:
