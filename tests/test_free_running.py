@@ -287,6 +287,12 @@ def test_they_take_off_and_reach_their_slots_within_20s(free_run) -> None:
     # set_destination does): the vehicles climb on their way to the slots
     times = {i: reached_s(free_run, i) for i in range(1, 9)}
     print("slot reached at (s):", times)
+    worst = {}
+    for i in range(1, 9):  # how far the slot got away during the climb (the vehicles boot
+        t, err, _ = _slot_errors(free_run, i)  # under their slots)
+        climbing = t <= (times[i] if times[i] is not None else t[-1])
+        worst[i] = round(float(err[climbing].max()), 1)
+    print("largest horizontal distance from the slot before reaching it (m):", worst)
     assert all(t is not None and t <= 20.0 for t in times.values()), times
 
 
