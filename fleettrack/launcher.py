@@ -25,13 +25,13 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
-from fleettrack.ports import PortPlan
+from fleettrack.ports import MAX_BASE_PORT, PortPlan, check_fleet_size
 from fleettrack.router import UdpRouter
 from fleettrack.runtime import PARENT_PID_ENV
 
@@ -94,6 +94,40 @@ def check_target_capture(path: str, scenario: object, sysid: int | None, *,
     return warnings
 
 
+_LOOPBACK = {"127.0.0.1", "localhost", "0.0.0.0", "::1"}
+
+
+def check_ports(spec: FleetSpec) -> PortPlan:
+    """The fleet's size and port plan, checked before any process starts: at most
+    `MAX_FLEET` followers, the plan inside 1024..65535, and the ground-station output
+    not on one of the plan's ports. ValueError, one line, naming what to change."""
+    check_fleet_size(spec.n, "fleet.uavs")
+    try:
+        plan = PortPlan(spec.base_port)
+    except ValueError as exc:
+        raise ValueError(f"--base-port: {exc}") from None
+    ports = plan.ports(spec.n)
+    if spec.gcs is not None and spec.gcs[0] in _LOOPBACK and spec.gcs[1] in ports:
+        raise ValueError(
+            f"--gcs port {spec.gcs[1]} is {ports[spec.gcs[1]]}'s in the fleet's port plan "
+            f"(--base-port {plan.base}: {plan.base}..{plan.top(spec.n)}); pass another --gcs "
+            "port or another --base-port")
+    return plan
+
+
+def check_ports_free(plan: PortPlan, n: int, host: str = "127.0.0.1") -> None:
+    """ValueError (one line) naming the first port of the plan that something else holds."""
+    for port, role in plan.ports(n).items():
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind((host, port))
+            except OSError as exc:
+                raise ValueError(
+                    f"--base-port {plan.base}: UDP port {port} ({role}) is in use on {host} "
+                    f"({exc.strerror}); pass another --base-port, or none for a free range"
+                ) from None
+
+
 def check_spec(spec: FleetSpec, scenario: object) -> list[str]:
     """Every input of a fleet, checked before any process starts: ValueError with a one-line
     message saying what to fix, else the warnings to show (the target capture's)."""
@@ -103,7 +137,7 @@ def check_spec(spec: FleetSpec, scenario: object) -> list[str]:
     check_positive("--duration", spec.duration_s)
     if spec.run < 0:
         raise ValueError(f"--run must be >= 0, got {spec.run}")
-    PortPlan(spec.base_port)
+    check_ports(spec)
     check_sysid("--target-sysid", spec.target_sysid)
     if spec.mqtt_url:
         from fleettrack.telemetry.mqtt import parse_broker_url
@@ -201,12 +235,16 @@ def precompile() -> None:
         compileall.compile_dir(str(root / pkg), quiet=2)
 
 
-def free_base_port(n: int, start: int = 20000, stop: int = 60000) -> int:
-    """A base port whose whole plan (hub, autopilots, companions) is free on 127.0.0.1."""
-    for base in range(start + (os.getpid() % 200) * 100, stop, 100):
+def free_base_port(n: int, start: int = 20000, stop: int = 60000,
+                   avoid: Collection[int] = ()) -> int:
+    """A base port whose whole plan (hub, autopilots, companions) is free on 127.0.0.1 and
+    holds none of the ports in `avoid` (the ground-station output's, say)."""
+    check_fleet_size(n, "fleet.uavs")
+    for base in range(start + (os.getpid() % 200) * 100, min(stop, MAX_BASE_PORT + 1), 100):
         plan = PortPlan(base)
-        ports = [plan.hub] + [plan.autopilot(i) for i in range(1, n + 1)] + [
-            plan.companion(i) for i in range(1, n + 1)]
+        ports = list(plan.ports(n))
+        if not set(ports).isdisjoint(avoid):
+            continue
         socks = []
         try:
             for p in ports:

@@ -130,7 +130,7 @@ BAD = {
     ),
     "too few uavs": (
         "[fleet]\nuavs = 2\n",
-        ["fleet.uavs", "3..250"],
+        ["fleet.uavs", "3..99"],
     ),
     "probability above one": (
         "[links]\nloss_p = 1.5\n",

@@ -107,7 +107,7 @@ def test_base_is_found_beside_the_spec(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(("axes", "message"), [
     ('"fleet.uavs" = [8, 2]',
-     'cell 1 (fleet.uavs=2): fleet.uavs: must be in 3..250, got 2'),
+     'cell 1 (fleet.uavs=2): fleet.uavs: must be in 3..99, got 2'),
     ('"fleet.uavs" = [8, 4]',
      'cell 1 (fleet.uavs=4): faults[1].uav: 5 is not a follower id 1..4 (or "all")'),
     ('"fusion.rule" = ["icf", "bogus"]',
@@ -156,7 +156,7 @@ def test_the_cli_rejects_a_bad_cell_before_anything_runs(tmp_path: Path, capsys)
     spec = write_spec(tmp_path, f'base = "{PAPER}"\nruns = 2\n[axes]\n"fleet.uavs" = [8, 2]\n')
     out = tmp_path / "out"
     assert cli.main(["sweep", str(spec), "--out", str(out)]) == 2
-    assert "cell 1 (fleet.uavs=2): fleet.uavs: must be in 3..250" in capsys.readouterr().err
+    assert "cell 1 (fleet.uavs=2): fleet.uavs: must be in 3..99" in capsys.readouterr().err
     assert not out.exists()
 
 

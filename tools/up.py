@@ -1,7 +1,10 @@
-"""`fleettrack up`: the nine-process fleet on loopback, with progress and a score at the end.
+"""`fleettrack up`: the fleet on loopback (N companions and the simulator: nine processes
+for the paper's eight followers, up to 100), with progress and a score at the end.
 
 Every input is checked before any process starts (`launcher.check_spec`): a bad
-number, port, key, broker URL or target capture is a one-line error, exit 2, and
+number, a fleet beyond 99 followers, a port plan outside 1024..65535 or holding the
+ground station's port or a port in use, a key, broker URL or target capture is a one-line
+error, exit 2, and
 the capture's warnings are shown here, not only in sim.log. SIGTERM, SIGINT and
 SIGHUP stop the fleet cleanly: every process is asked to stop (the simulator
 closes its tlog and writes its stats, companions theirs), the score of what was
@@ -36,7 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=None, help="seed (default: the scenario's)")
     parser.add_argument("--run", type=int, default=0, help="Monte Carlo run index to fly")
     parser.add_argument("--base-port", type=int, default=None,
-                        help="base UDP port (default: a free range)")
+                        help="base UDP port of the fleet's plan: base, base+11..19 and "
+                        "base+21..29 for followers 1..9, base+210..299 and base+410..499 for "
+                        "10..99 (default: a free range)")
     parser.add_argument("--gcs", default="udp:127.0.0.1:14550",
                         help="ground-station output, udp:HOST:PORT or 'none' "
                         "(default udp:127.0.0.1:14550: QGroundControl, MAVProxy)")
@@ -53,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--target-sysid", type=int, default=None,
                         help="system id of the position stream in --target-from")
     parser.add_argument("--realtime", default="auto", metavar="PRIO|auto|off",
-                        help="real-time (SCHED_FIFO) scheduling of the nine processes: a "
+                        help="real-time (SCHED_FIFO) scheduling of the fleet's processes: a "
                         "priority 1..99, 'off', or 'auto' (default: priority "
                         f"{REALTIME_PRIORITY} where permitted, i.e. as root, with CAP_SYS_NICE "
                         "or a real-time limit, `ulimit -r`; otherwise off). It runs each "
@@ -111,8 +116,15 @@ class _Stop:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fleettrack.launcher import Fleet, FleetSpec, check_positive, check_spec, free_base_port
-    from fleettrack.ports import parse_udp
+    from fleettrack.launcher import (
+        Fleet,
+        FleetSpec,
+        check_ports_free,
+        check_positive,
+        check_spec,
+        free_base_port,
+    )
+    from fleettrack.ports import PortPlan, parse_udp
     from fleettrack.runtime import PARENT_PID_ENV
     from fleettrack.scenario import ScenarioError, load_scenario
 
@@ -147,8 +159,18 @@ def run(args: argparse.Namespace) -> int:
         lockstep=not args.no_lockstep, target_from=args.target_from,
         target_sysid=args.target_sysid, realtime=realtime,
     )
+    from dataclasses import replace
+
     try:
+        if args.base_port is None:  # a free range (without the ground station's port)
+            spec = replace(spec, base_port=free_base_port(
+                scenario.n_uavs, avoid=() if gcs is None else (gcs[1],)))
         capture_warnings = check_spec(spec, scenario)
+        if args.base_port is not None:
+            check_ports_free(PortPlan(args.base_port), scenario.n_uavs)
+    except OSError as exc:
+        console.error(f"{exc}; pass a --base-port")
+        return 2
     except ValueError as exc:
         console.error(str(exc))
         return 2
@@ -166,10 +188,7 @@ def run(args: argparse.Namespace) -> int:
         except Exception as exc:  # noqa: BLE001 - MQTT is the ground's view, never required
             console.warn(f"no embedded MQTT broker ({exc}); running without MQTT")
             mqtt_url = None
-    from dataclasses import replace
-
-    spec = replace(spec, mqtt_url=mqtt_url,
-                   base_port=args.base_port or free_base_port(scenario.n_uavs))
+    spec = replace(spec, mqtt_url=mqtt_url)
     fleet = Fleet(spec)
     console.note(f"fleet of {scenario.n_uavs} + simulator, {scenario.name}, x{args.speed:g}, "
                  f"{duration:g} s simulated; run directory {out}"

@@ -45,6 +45,15 @@ class Endpoint:
             raise ValueError(f"invalid MAVLink ids {self.system}/{self.component}")
 
 
+def check_fleet_size(n: int, what: str = "fleet.uavs") -> int:
+    """`n` if a fleet of `n` followers has system ids (1..MAX_UAV), else ValueError in one
+    line naming `what` and the limit."""
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_UAV:
+        raise ValueError(f"{what}: a fleet has 1..{MAX_UAV} followers (MAVLink system ids "
+                         f"1..{MAX_UAV}; {TARGET_SYSTEM} is the target's), got {n!r}")
+    return n
+
+
 def _check_uav(uav: int) -> int:
     if not 1 <= uav <= MAX_UAV:
         raise ValueError(f"UAV id must be 1..{MAX_UAV}, got {uav}")
@@ -78,5 +87,5 @@ def fleet_systems(n_uav: int) -> frozenset[int]:
 
     Suitable as a Codec's `allowed_systems`.
     """
-    _check_uav(n_uav)
+    check_fleet_size(n_uav, "fleet size")
     return frozenset(range(1, n_uav + 1)) | {TARGET_SYSTEM, GROUND_SYSTEM}

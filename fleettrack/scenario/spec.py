@@ -19,6 +19,7 @@ from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRule, r
 from fleettrack.core.types import FaultKind
 from fleettrack.faults import SCHEDULED_TYPES
 from fleettrack.mavlink.geo import Home
+from fleettrack.mavlink.ids import MAX_UAV
 from fleettrack.paths import MAX_ACCEL_MPS2, MAX_SPEED_MPS, Leg, ManoeuvrePath
 
 FAULT_TYPES: dict[str, FaultKind] = SCHEDULED_TYPES
@@ -402,7 +403,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     home = top.table("home")
     dt = run.number("dt_s", 0.1, lo=0.0, lo_open=True, hi=10.0)
     duration = run.number("duration_s", 120.0, lo=dt)
-    n = fleet.integer("uavs", 8, lo=3, hi=250)
+    n = fleet.integer("uavs", 8, lo=3, hi=MAX_UAV)  # followers are MAVLink systems 1..99
     tgt = TargetSpec(
         model=target.choice("model", "cv", ("cv", "lti")),
         position_m=target.pair("position_m", (0.0, 0.0)),

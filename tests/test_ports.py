@@ -1,0 +1,129 @@
+"""The port plan and the system ids of fleets up to 99 followers, checked before anything starts."""
+
+from __future__ import annotations
+
+import socket
+import time
+from pathlib import Path
+
+import pytest
+
+from fleettrack.cli import main
+from fleettrack.launcher import FleetSpec, check_ports, check_ports_free, free_base_port
+from fleettrack.mavlink import ids
+from fleettrack.ports import MAX_BASE_PORT, MAX_FLEET, SPAN, PortPlan
+from fleettrack.scenario import ScenarioError, load_scenario
+
+REPO = Path(__file__).resolve().parents[1]
+NOMINAL = REPO / "scenarios" / "nominal.toml"
+
+
+def _scenario(tmp_path: Path, uavs: int) -> Path:
+    text = NOMINAL.read_text().replace("uavs = 8", f"uavs = {uavs}")
+    path = tmp_path / f"n{uavs}.toml"
+    path.write_text(text)
+    return path
+
+
+def test_the_eight_follower_layout_is_kept() -> None:
+    plan = PortPlan(15000)
+    assert plan.hub == 15000
+    assert [plan.autopilot(i) for i in range(1, 9)] == list(range(15011, 15019))
+    assert [plan.companion(i) for i in range(1, 9)] == list(range(15021, 15029))
+
+
+@pytest.mark.parametrize("n", [3, 8, 9, 10, 16, 32, 64, MAX_FLEET])
+def test_every_plan_up_to_99_has_distinct_ports_inside_its_span(n: int) -> None:
+    for base in (1024, 15000, MAX_BASE_PORT):
+        plan = PortPlan(base)
+        ports = plan.ports(n)
+        assert len(ports) == 2 * n + 1  # no two roles share a port
+        assert min(ports) == base and plan.top(n) <= base + SPAN <= 65535
+        assert sorted(v for v in ports.values() if v.startswith("companion")) == sorted(
+            f"companion {i}" for i in range(1, n + 1))
+    assert PortPlan(MAX_BASE_PORT).top(MAX_FLEET) == 65535
+
+
+def test_plans_and_ids_refuse_what_does_not_fit() -> None:
+    with pytest.raises(ValueError, match=rf"base port must be 1024\.\.{MAX_BASE_PORT}"):
+        PortPlan(MAX_BASE_PORT + 1)
+    with pytest.raises(ValueError, match="base port"):
+        PortPlan(80)
+    with pytest.raises(ValueError, match=r"UAV id must be 1\.\.99"):
+        PortPlan().companion(100)
+    with pytest.raises(ValueError, match=r"fleet\.uavs: a fleet has 1\.\.99 followers.*got 100"):
+        PortPlan().ports(100)
+    with pytest.raises(ValueError, match=r"1\.\.99"):
+        ids.fleet_systems(100)
+    assert ids.fleet_systems(99) == frozenset(range(1, 100)) | {100, 250}
+
+
+def test_the_scenario_refuses_more_than_99_followers(tmp_path: Path) -> None:
+    assert load_scenario(_scenario(tmp_path, 99)).n_uavs == 99
+    with pytest.raises(ScenarioError, match=r"fleet\.uavs: must be in 3\.\.99, got 100"):
+        load_scenario(_scenario(tmp_path, 100))
+
+
+def test_ground_station_port_inside_the_plan_is_refused(tmp_path: Path) -> None:
+    spec = FleetSpec(scenario=NOMINAL, n=16, out_dir=tmp_path, base_port=20000,
+                     gcs=("127.0.0.1", 20412))
+    with pytest.raises(ValueError, match=r"--gcs port 20412 is companion 12's .*20000\.\.20416"):
+        check_ports(spec)
+    # the same port on another host, or a fleet too small to reach it, is fine
+    check_ports(FleetSpec(scenario=NOMINAL, n=16, out_dir=tmp_path, base_port=20000,
+                          gcs=("10.0.0.7", 20412)))
+    check_ports(FleetSpec(scenario=NOMINAL, n=11, out_dir=tmp_path, base_port=20000,
+                          gcs=("127.0.0.1", 20412)))
+    with pytest.raises(ValueError, match=r"--base-port: base port must be"):
+        check_ports(FleetSpec(scenario=NOMINAL, n=8, out_dir=tmp_path, base_port=65400))
+
+
+def test_a_held_port_is_named() -> None:
+    base = free_base_port(16)
+    plan = PortPlan(base)
+    check_ports_free(plan, 16)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", plan.autopilot(12)))
+        with pytest.raises(ValueError, match=rf"UDP port {plan.autopilot(12)} \(autopilot 12\) "
+                           "is in use"):
+            check_ports_free(plan, 16)
+
+
+def test_free_base_port_avoids_the_given_ports() -> None:
+    base = free_base_port(32)
+    taken = PortPlan(base).companion(32)
+    other = free_base_port(32, avoid=(taken,))
+    assert taken not in PortPlan(other).ports(32)
+
+
+def _refused(tmp_path: Path, capsys: pytest.CaptureFixture[str], scenario: Path,
+             *extra: str) -> str:
+    out = tmp_path / "run"
+    started = time.monotonic()
+    code = main(["up", "--scenario", str(scenario), "--out", str(out), "--quiet", *extra])
+    assert code == 2
+    assert time.monotonic() - started < 30  # a refusal, not a flight
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and err[0].startswith("error:"), err
+    assert not out.exists()  # nothing started
+    return err[0]
+
+
+def test_up_refuses_a_fleet_beyond_99(tmp_path: Path,
+                                      capsys: pytest.CaptureFixture[str]) -> None:
+    err = _refused(tmp_path, capsys, _scenario(tmp_path, 120))
+    assert "fleet.uavs" in err and "3..99" in err and "120" in err
+
+
+def test_up_refuses_bad_base_ports(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    n16 = _scenario(tmp_path, 16)
+    err = _refused(tmp_path, capsys, n16, "--base-port", "65300")
+    assert "--base-port" in err and str(MAX_BASE_PORT) in err
+    base = free_base_port(16)
+    err = _refused(tmp_path, capsys, n16, "--base-port", str(base),
+                   "--gcs", f"udp:127.0.0.1:{base + 416}")
+    assert f"--gcs port {base + 416} is companion 16's" in err
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", base + 413))
+        err = _refused(tmp_path, capsys, n16, "--base-port", str(base), "--gcs", "none")
+    assert f"UDP port {base + 413} (companion 13) is in use" in err
