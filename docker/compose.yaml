@@ -1,5 +1,5 @@
-# The nine-process fleet under docker compose: the ground/target simulator,
-# eight companions (one per follower UAV) and a mosquitto broker, on one
+# The fleet under docker compose: the ground/target simulator, 8 companions
+# (one per follower UAV) and a mosquitto broker, on one
 # network, peers addressed by service name. See docker/README.md.
 #
 #   docker compose -f docker/compose.yaml up --build --exit-code-from sim
@@ -11,12 +11,14 @@
 #   GCS=udp:host.docker.internal:14550  (the docker host, also on Linux; or none)
 #   WAIT_FOLLOWERS=30  RUNS=runs (named volume; a path such as ../runs bind-mounts)
 #   FLEET_USER=10001:10001  MQTT_HOST_PORT=11883 (the broker on the host's loopback)
-#   REALTIME=0 (off; e.g. 10: SCHED_FIFO priority of the nine processes) and
+#   REALTIME=0 (off; e.g. 10: SCHED_FIFO priority of the fleet's processes) and
 #   RTPRIO=0 (their rtprio limit: raise it, e.g. to 99, for REALTIME where the engine
 #     may set it and grants containers real-time CPU time)
 #   PYTHON_IMAGE=python:3.11-slim (base of the image)  MQTT_IMAGE=eclipse-mosquitto:2
 #   RUNS_VOLUME=fleettrack-runs (name of the runs volume)
 # The fleet size is the scenario's: this file has services for 8 companions.
+# Written by `fleettrack compose --uavs 8` (tools/compose.py): change that and
+# regenerate, rather than editing this file; tests/test_compose.py checks they agree.
 
 x-fleettrack: &fleettrack
   image: ${IMAGE:-fleettrack:latest}
@@ -43,9 +45,10 @@ x-companion: &companion
   depends_on:
     mosquitto:
       condition: service_started
-  # healthy once the companion has bound its UDP port (companion i = base + 20 + i)
+  # healthy once the companion has bound its UDP port (companion i: base + 20 + i,
+  # from 10 on base + 400 + i)
   healthcheck:
-    test: [CMD, python, -c, "import sys; b = ${BASE_PORT:-15000}; p = {int(l.split()[1].rsplit(':', 1)[1], 16) for l in open('/proc/net/udp').readlines()[1:]}; sys.exit(0 if p & set(range(b + 21, b + 30)) else 1)"]
+    test: [CMD, python, -c, "import sys; b = ${BASE_PORT:-15000}; p = {int(l.split()[1].rsplit(':', 1)[1], 16) for l in open('/proc/net/udp').readlines()[1:]}; sys.exit(0 if p & (set(range(b + 21, b + 30)) | set(range(b + 410, b + 500))) else 1)"]
     interval: 5s
     timeout: 5s
     retries: 3
@@ -60,7 +63,8 @@ services:
     ports:
       - "127.0.0.1:${MQTT_HOST_PORT:-11883}:1883"
     healthcheck:
-      test: [CMD, mosquitto_sub, -h, 127.0.0.1, -p, "1883", -t, "$$SYS/broker/uptime", -C, "1", -W, "3"]
+      test: [CMD, mosquitto_sub, -h, 127.0.0.1, -p, "1883", -t, "$$SYS/broker/uptime",
+             -C, "1", -W, "3"]
       interval: 5s
       timeout: 5s
       retries: 3

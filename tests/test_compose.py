@@ -31,6 +31,7 @@ from typing import Any
 
 import pytest
 
+from fleettrack.cli import main
 from fleettrack.evaluation.runlog import load_run, score_run
 from fleettrack.launcher import free_base_port
 from fleettrack.mavlink import codec as mc
@@ -126,8 +127,10 @@ def mount_targets(svc: dict) -> set[str]:
     return out
 
 
-def check_fleet(cfg: dict, expect: dict[str, str]) -> None:
+def check_fleet(cfg: dict, expect: dict[str, str], uavs: list[str] = UAVS) -> None:
     """The fleet compose describes: what every service runs, and how they meet."""
+    UAVS = uavs  # noqa: N806 - the fleet checked: the committed file's, or a generated one
+    FLEET_SERVICES = ["sim", *UAVS, "mosquitto"]  # noqa: N806
     services = cfg["services"]
     assert set(FLEET_SERVICES) <= set(services), sorted(services)
     sim = services["sim"]
@@ -148,7 +151,8 @@ def check_fleet(cfg: dict, expect: dict[str, str]) -> None:
     assert out.startswith("/runs/"), out
     # the entry point scores the run the simulator wrote
     assert sim["environment"]["SCORE_RUN"] == out
-    assert set(UAVS) <= set(sim["depends_on"]), sim.get("depends_on")
+    assert set(UAVS) | {"mosquitto"} == set(sim["depends_on"]), sim.get("depends_on")
+    assert sorted(n for n in services if n.startswith("uav")) == sorted(UAVS)
     for i, name in enumerate(UAVS, start=1):
         argv = [str(a) for a in services[name]["command"]]
         assert argv[:3] == ["python", "-m", "companion"], (name, argv)
@@ -263,6 +267,44 @@ def test_docker_compose_config_accepts_it() -> None:
     sources = [v["source"] if isinstance(v, dict) else str(v).split(":")[0] for v in vols]
     assert str(ROOT / "runs") in sources, vols
     assert options(cfg["services"]["sim"]["command"])["--gcs"] == "none"
+
+
+def test_the_committed_file_is_the_generators_output(tmp_path: Path) -> None:
+    from tools.compose import render
+
+    assert render(N).encode() == COMPOSE.read_bytes()
+    out = tmp_path / "compose.yaml"
+    assert main(["compose", "--uavs", str(N), "--out", str(out)]) == 0
+    assert out.read_bytes() == COMPOSE.read_bytes()
+
+
+@needs_yaml
+@pytest.mark.parametrize("n", [3, 16, 32, 99])
+def test_the_generated_file_describes_a_fleet_of_n(n: int) -> None:
+    from tools.compose import render
+
+    cfg = interpolate(yaml.safe_load(render(n)), {})
+    check_fleet(cfg, DEFAULTS, [f"uav{i}" for i in range(1, n + 1)])
+    # each companion's healthcheck sees its own port, whatever its id (one per container)
+    test = [str(a) for a in cfg["services"][f"uav{n}"]["healthcheck"]["test"]]
+    assert test[:3] == ["CMD", "python", "-c"]
+    port = free_base_port(n)
+    from fleettrack.ports import PortPlan
+
+    own = PortPlan(port).companion(n)
+    code = test[3].replace("open('/proc/net/udp').readlines()[1:]", "LINES").replace(
+        "b = 15000", f"b = {port}")
+    for bound, healthy in (([own], 0), ([own + 1000], 1)):
+        lines = [f"0: 00000000:{p:04X} 00000000:0000" for p in bound]
+        with pytest.raises(SystemExit) as exit_:
+            exec(code, {"LINES": lines})  # noqa: S102 - the file's own check, on given lines
+        assert exit_.value.code == healthy, (n, bound)
+
+
+def test_compose_refuses_a_fleet_without_ids(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["compose", "--uavs", "100"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--uavs must be 3..99" in err[0], err
 
 
 def test_image_build_files() -> None:
