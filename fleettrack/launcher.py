@@ -166,6 +166,22 @@ def check_spec(spec: FleetSpec, scenario: object) -> list[str]:
     return warnings
 
 
+def follower_wait_s(n: int) -> float:
+    """How long the simulator waits for a fleet of `n` companions to come up (wall s).
+
+    Each process spends about a second of CPU importing (numpy, filterpy and scipy, the
+    dialect) before it binds its port and says hello; they all start at once, so on a
+    2-core machine the last of 32 companions is up after some 20 s, longer when the
+    machine is busy. The simulator starts as soon as all have joined: the wait only
+    bounds how long a companion that never comes is waited for."""
+    return 10.0 + 1.5 * n
+
+
+def stop_grace_s(n: int) -> float:
+    """Wall seconds a fleet of `n` companions gets to exit on SIGTERM (stats written)."""
+    return 2.5 + 0.1 * n
+
+
 @dataclass(frozen=True)
 class FleetSpec:
     scenario: Path
@@ -183,9 +199,17 @@ class FleetSpec:
     lockstep: bool = True
     target_from: str | None = None
     target_sysid: int | None = None
-    realtime: int = 0  # SCHED_FIFO priority of all nine processes; 0: normal scheduling
+    realtime: int = 0  # SCHED_FIFO priority of all the processes; 0: normal scheduling
+    wait_followers_s: float | None = None
+    """Wall seconds the simulator waits for every companion before it starts without the
+    late ones; None: `follower_wait_s(n)`, which grows with the fleet."""
     extra_sim_args: tuple[str, ...] = ()
     extra_companion_args: tuple[str, ...] = ()
+
+    @property
+    def join_wait_s(self) -> float:
+        return self.wait_followers_s if self.wait_followers_s is not None else (
+            follower_wait_s(self.n))
 
     def companion_args(self, uav: int) -> list[str]:
         a = [sys.executable, "-m", "companion", "--id", str(uav), "--scenario", str(self.scenario),
@@ -202,7 +226,8 @@ class FleetSpec:
     def sim_args(self, gcs_port: int) -> list[str]:
         a = [sys.executable, "-m", "sim", "--scenario", str(self.scenario), "--speed",
              str(self.speed), "--base-port", str(self.base_port), "--out", str(self.out_dir),
-             "--run", str(self.run), "--gcs", f"udp:127.0.0.1:{gcs_port}"]
+             "--run", str(self.run), "--gcs", f"udp:127.0.0.1:{gcs_port}",
+             "--wait-followers", f"{self.join_wait_s:g}"]
         if self.duration_s is not None:
             a += ["--duration", str(self.duration_s)]
         if self.seed is not None:

@@ -32,7 +32,7 @@ _TEMPLATE = r"""# The fleet under docker compose: the ground/target simulator, @
 #   SCENARIO=scenarios/paper.toml  SPEED=10  DURATION=120  FLEET=default
 #   MQTT_URL=mqtt://mosquitto:1883  BASE_PORT=15000  RUN=latest
 #   GCS=udp:host.docker.internal:14550  (the docker host, also on Linux; or none)
-#   WAIT_FOLLOWERS=30  RUNS=runs (named volume; a path such as ../runs bind-mounts)
+#   WAIT_FOLLOWERS=@WAIT@  RUNS=runs (named volume; a path such as ../runs bind-mounts)
 #   FLEET_USER=10001:10001  MQTT_HOST_PORT=11883 (the broker on the host's loopback)
 #   REALTIME=0 (off; e.g. 10: SCHED_FIFO priority of the fleet's processes) and
 #   RTPRIO=0 (their rtprio limit: raise it, e.g. to 99, for REALTIME where the engine
@@ -99,7 +99,7 @@ services:
               --speed, "${SPEED:-10}", --duration, "${DURATION:-120}",
               --base-port, "${BASE_PORT:-15000}", --bind, 0.0.0.0, --uav-host, "uav{id}",
               --gcs, "${GCS:-udp:host.docker.internal:14550}",
-              --wait-followers, "${WAIT_FOLLOWERS:-30}",
+              --wait-followers, "${WAIT_FOLLOWERS:-@WAIT@}",
               --mqtt, "${MQTT_URL:-mqtt://mosquitto:1883}", --fleet, "${FLEET:-default}",
               --realtime, "${REALTIME:-0}",
               --out, "/runs/${RUN:-latest}"]
@@ -164,8 +164,11 @@ def render(n: int) -> str:
     if isinstance(n, bool) or not isinstance(n, int) or not 3 <= n <= MAX_UAV:
         raise ValueError(f"--uavs must be 3..{MAX_UAV} (a scenario's fleet.uavs), got {n!r}")
     uavs = range(1, n + 1)
+    from fleettrack.launcher import follower_wait_s
+
     parts = {
         "@N@": str(n),
+        "@WAIT@": f"{max(30.0, follower_wait_s(n)):g}",  # the companions' start, in parallel
         "@COMPANION_BOUND@": _COMPANION_BOUND,
         "@HUB_BOUND@": _HUB_BOUND,
         "@BOUND@": _BOUND,

@@ -123,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
         check_positive,
         check_spec,
         free_base_port,
+        stop_grace_s,
     )
     from fleettrack.ports import PortPlan, parse_udp
     from fleettrack.runtime import PARENT_PID_ENV
@@ -217,7 +218,7 @@ def run(args: argparse.Namespace) -> int:
         if stop.signum is not None:
             console.warn(f"{signal.Signals(stop.signum).name}: stopping the fleet "
                          "(a second signal kills it at once)")
-        codes = fleet.stop(grace_s=2.5, abort=lambda: stop.again)
+        codes = fleet.stop(grace_s=stop_grace_s(scenario.n_uavs), abort=lambda: stop.again)
         if web is not None:
             web.terminate()
             web.wait(timeout=5)
