@@ -33,27 +33,21 @@ graph and its k-neighbour variant here.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
 from fleettrack.core.models import MotionModel
+from fleettrack.core.types import FloatArray
 
-FloatArray = np.ndarray
 GraphLike = Any
 """An (n, n) adjacency (nonzero: linked), an object with `n` and `neighbours(uav)`, or
 a pair (n, neighbours) with neighbours(uav) -> iterable of 1-based ids."""
 
 MAX_ITERATIONS = 200_000
 TOLERANCE = 1e-12
-
-
-class _HasNeighbours(Protocol):
-    n: int
-
-    def neighbours(self, uav: int) -> Iterable[int]: ...
+"""The Riccati iteration stops when the posterior of x(t) moves less than this, relative."""
 
 
 # -- graphs ------------------------------------------------------------------------------
@@ -193,9 +187,10 @@ def _steady_state(F1: FloatArray, Q1: FloatArray, info: FloatArray,
 
 
 def _prior_augmented(F1: FloatArray, Q1: FloatArray, P0: FloatArray, lags: int) -> FloatArray:
-    """Joint covariance of [x(0), x(-1), ..., x(-lags)] with x(0) ~ P0 and the lags
-    independent, large (they are never observed in the finite-horizon run: only their
-    block structure matters for the shift)."""
+    """Covariance of [x(0), x(-1), ..., x(-lags)] to start the finite-horizon run: x(0) ~ P0;
+    the earlier blocks are placeholders (independent, P0), never observed (an observation
+    of block l at step k is z(k - l), which exists from k = l on), which the shift only
+    moves further back: they never reach x(k)."""
     m = F1.shape[0]
     size = m * (lags + 1)
     P = np.zeros((size, size))
@@ -241,8 +236,8 @@ def delayed_information_bound(graph: GraphLike, rounds: int, model: MotionModel,
     per follower or (n, 2) per follower and axis (east, north)."""
     hops = hop_distances(graph)
     n = hops.shape[0]
-    var = np.broadcast_to(np.asarray(var_m2, dtype=float).reshape(
-        (-1, 1) if np.ndim(var_m2) == 1 else np.shape(var_m2) or (1, 1)), (n, 2))
+    v = np.asarray(var_m2, dtype=float)
+    var = np.broadcast_to(v[:, None] if v.ndim == 1 else v, (n, 2))  # (n, axes)
     if not np.all(var > 0):
         raise ValueError("observation variances must be > 0")
     lag = delays(hops, rounds)
@@ -259,7 +254,7 @@ def delayed_information_bound(graph: GraphLike, rounds: int, model: MotionModel,
         total = 0.0
         for axis in range(2):
             heard = lags >= 0
-            info = np.bincount(lags[heard], weights=1.0 / var[heard, axis])
+            info = np.bincount(lags[heard], weights=1.0 / var[heard, axis]).astype(float)
             total += position_variance(info)
         return float(np.sqrt(total))
 
@@ -276,7 +271,8 @@ def finite_horizon_variance(graph: GraphLike, rounds: int, model: MotionModel, d
     computation."""
     lag = delays(hop_distances(graph), rounds)[uav - 1]
     heard = lag >= 0
-    info = np.bincount(lag[heard], weights=np.full(int(heard.sum()), 1.0 / var_m2))
+    info = np.bincount(lag[heard], weights=np.full(int(heard.sum()), 1.0 / var_m2)).astype(
+        float)
     return float(_steady_state(model.F1(dt_s), model.Q1(dt_s), info, P0, steps)[0, 0])
 
 
@@ -306,5 +302,3 @@ def _scenario_graph(scenario: Any) -> GraphLike:
         return ring(scenario.n_uavs)
     return topo.topology_of(scenario)
 
-
-NeighbourFunction = Callable[[int], Iterable[int]]
