@@ -36,6 +36,7 @@ from fleettrack.evaluation.runlog import load_run, score_run
 from fleettrack.launcher import free_base_port
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
+from fleettrack.ports import PortPlan
 
 try:
     import yaml
@@ -129,10 +130,9 @@ def mount_targets(svc: dict) -> set[str]:
 
 def check_fleet(cfg: dict, expect: dict[str, str], uavs: list[str] = UAVS) -> None:
     """The fleet compose describes: what every service runs, and how they meet."""
-    UAVS = uavs  # noqa: N806 - the fleet checked: the committed file's, or a generated one
-    FLEET_SERVICES = ["sim", *UAVS, "mosquitto"]  # noqa: N806
+    fleet_services = ["sim", *uavs, "mosquitto"]
     services = cfg["services"]
-    assert set(FLEET_SERVICES) <= set(services), sorted(services)
+    assert set(fleet_services) <= set(services), sorted(services)
     sim = services["sim"]
     argv = [str(a) for a in sim["command"]]
     assert argv[:3] == ["python", "-m", "sim"], argv
@@ -151,9 +151,9 @@ def check_fleet(cfg: dict, expect: dict[str, str], uavs: list[str] = UAVS) -> No
     assert out.startswith("/runs/"), out
     # the entry point scores the run the simulator wrote
     assert sim["environment"]["SCORE_RUN"] == out
-    assert set(UAVS) | {"mosquitto"} == set(sim["depends_on"]), sim.get("depends_on")
-    assert sorted(n for n in services if n.startswith("uav")) == sorted(UAVS)
-    for i, name in enumerate(UAVS, start=1):
+    assert set(uavs) | {"mosquitto"} == set(sim["depends_on"]), sim.get("depends_on")
+    assert sorted(n for n in services if n.startswith("uav")) == sorted(uavs)
+    for i, name in enumerate(uavs, start=1):
         argv = [str(a) for a in services[name]["command"]]
         assert argv[:3] == ["python", "-m", "companion"], (name, argv)
         co = options(argv)
@@ -169,19 +169,19 @@ def check_fleet(cfg: dict, expect: dict[str, str], uavs: list[str] = UAVS) -> No
     conf = " ".join(str(a) for a in mosquitto.get("command", []))
     assert "listener 1883" in conf and "allow_anonymous true" in conf, conf
     # one network for all; outputs on the runs volume; every process has a healthcheck
-    nets = {name: networks_of(services[name]) for name in FLEET_SERVICES}
+    nets = {name: networks_of(services[name]) for name in fleet_services}
     assert len(set().union(*nets.values())) == 1, nets
     assert all(len(n) == 1 for n in nets.values()), nets
     assert set().union(*nets.values()) <= set(cfg.get("networks") or {"default": None})
-    for name in ["sim", *UAVS]:
+    for name in ["sim", *uavs]:
         assert "/runs" in mount_targets(services[name]), (name, services[name].get("volumes"))
     # real-time priority is a setting: the rtprio limit the engine must be able to set
-    for name in ["sim", *UAVS]:
+    for name in ["sim", *uavs]:
         ulimits = services[name].get("ulimits") or {}
         rtprio = ulimits.get("rtprio", 0)
         rtprio = rtprio.get("hard", 0) if isinstance(rtprio, dict) else rtprio
         assert str(rtprio) == expect.get("RTPRIO", "0"), (name, ulimits)
-    for name in FLEET_SERVICES:
+    for name in fleet_services:
         hc = services[name].get("healthcheck")
         assert hc and not hc.get("disable") and hc["test"][0] in ("CMD", "CMD-SHELL"), (name, hc)
 
@@ -288,9 +288,7 @@ def test_the_generated_file_describes_a_fleet_of_n(n: int) -> None:
     # each companion's healthcheck sees its own port, whatever its id (one per container)
     test = [str(a) for a in cfg["services"][f"uav{n}"]["healthcheck"]["test"]]
     assert test[:3] == ["CMD", "python", "-c"]
-    port = free_base_port(n)
-    from fleettrack.ports import PortPlan
-
+    port = 20000
     own = PortPlan(port).companion(n)
     code = test[3].replace("open('/proc/net/udp').readlines()[1:]", "LINES").replace(
         "b = 15000", f"b = {port}")
