@@ -127,3 +127,24 @@ def test_up_refuses_bad_base_ports(tmp_path: Path, capsys: pytest.CaptureFixture
         s.bind(("127.0.0.1", base + 413))
         err = _refused(tmp_path, capsys, n16, "--base-port", str(base), "--gcs", "none")
     assert f"UDP port {base + 413} (companion 13) is in use" in err
+
+
+def test_the_simulator_waits_longer_for_a_larger_fleet(tmp_path: Path) -> None:
+    from fleettrack.launcher import follower_wait_s, stop_grace_s
+    from sim.config import config_from_args
+
+    waits = {}
+    for n in (8, 32, 99):
+        spec = FleetSpec(scenario=NOMINAL, n=n, out_dir=tmp_path, base_port=20000, gcs=None)
+        argv = spec.sim_args(40000)
+        cfg = config_from_args(argv[3:])
+        waits[n] = cfg.wait_followers_s
+        assert cfg.wait_followers_s == follower_wait_s(n) == spec.join_wait_s
+        assert stop_grace_s(n) >= 2.5
+    assert waits[8] < waits[32] < waits[99]
+    # a test's own wait (extra arguments come last) still wins
+    spec = FleetSpec(scenario=NOMINAL, n=8, out_dir=tmp_path, gcs=None,
+                     extra_sim_args=("--wait-followers", "90"))
+    assert config_from_args(spec.sim_args(40000)[3:]).wait_followers_s == 90.0
+    spec = FleetSpec(scenario=NOMINAL, n=8, out_dir=tmp_path, gcs=None, wait_followers_s=3.0)
+    assert config_from_args(spec.sim_args(40000)[3:]).wait_followers_s == 3.0
