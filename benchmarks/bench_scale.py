@@ -14,9 +14,11 @@ core has one, else the scenario's choices) or `--rules`. Topologies: `ring` and
 flown (the bound is still printed for the others).
 
 Columns: bound x (the bound's fleet-mean RMSE over its centralized one, with the
-rule's rounds per step), MC x (the Monte Carlo's), MC/bound, NEES (goal 0.7-1.3),
-mean RMSE, msgs (messages each follower sends per step: its round messages and its
-final estimate) and deliv (what it receives: the same times its neighbours).
+rule's rounds per step), MC x (the Monte Carlo's), MC/bound, worst x (the worst
+follower's ratio), NEES (goal 0.7-1.3), mean RMSE, msgs (messages each follower sends
+per step: its round messages and its final estimate), deliv (what it receives: the
+same times its neighbours), the seconds each figure took and the process's peak
+resident memory so far.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import resource
 import sys
 import time
 from pathlib import Path
@@ -46,7 +49,7 @@ from fleettrack.evaluation.montecarlo import evaluate  # noqa: E402
 from fleettrack.scenario import ScenarioError  # noqa: E402
 from fleettrack.scenario.spec import parse_scenario, read_toml  # noqa: E402
 
-out = Console(width=150)
+out = Console(width=170)
 
 
 def registered_rules() -> list[str]:
@@ -114,8 +117,8 @@ def main() -> int:
     bounds: dict[tuple[Any, ...], tuple[Any, float]] = {}
     table = Table(title=f"{Path(args.scenario).stem}: decentralized / centralized RMSE against "
                   f"the delayed-information bound ({args.runs} runs, seed {args.seed})")
-    for col in ("topology", "N", "rule", "rounds", "bound x", "MC x", "MC/bound", "NEES",
-                "mean RMSE m", "msgs", "deliv", "bound s", "MC s"):
+    for col in ("topology", "N", "rule", "rounds", "bound x", "MC x", "MC/bound", "worst x",
+                "NEES", "mean RMSE m", "msgs", "deliv", "bound s", "MC s", "peak MB"):
         table.add_column(col, justify="left" if col in ("topology", "rule") else "right")
     started = time.perf_counter()
     for topology in args.topologies:
@@ -145,6 +148,8 @@ def main() -> int:
                     row.update(mc_s=time.perf_counter() - t0,
                                mc_ratio=mc["mean"]["ratio_to_centralized"],
                                nees=mc["mean"]["nees"], mc_rmse_m=mc["mean"]["rmse_estimate_m"],
+                               mc_worst=mc["mean"]["worst_ratio_to_centralized"],
+                               peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                                mc_centralized_m=mc["centralized"]["rmse_m"])
                     row["mc_over_bound"] = row["mc_ratio"] / b.mean_ratio
                 rows.append(row)
@@ -153,9 +158,9 @@ def main() -> int:
                     return "-" if key not in r else format(r[key], fmt)
 
                 table.add_row(row["topology"], str(n), rule, str(rounds),
-                              f("bound_ratio"), f("mc_ratio"), f("mc_over_bound"), f("nees", ".2f"),
-                              f("mc_rmse_m"), str(msgs), str(msgs * degree), f("bound_s", ".2f"),
-                              f("mc_s", ".1f"))
+                              f("bound_ratio"), f("mc_ratio"), f("mc_over_bound"), f("mc_worst"),
+                              f("nees", ".2f"), f("mc_rmse_m"), str(msgs), str(msgs * degree),
+                              f("bound_s", ".2f"), f("mc_s", ".1f"), f("peak_mb", ".0f"))
                 if flown is None and not args.bound_only:
                     row["note"] = "no [fleet] topology in this tree: bound only"
     out.print(table)
