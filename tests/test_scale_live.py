@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -69,3 +70,29 @@ def test_sixteen_followers_fly_and_each_scores_as_offline(tmp_path: Path) -> Non
     offline = evaluate(dataclasses.replace(sc, duration_s=DURATION_S), 1, sc.seed)
     for u in offline["uavs"]:
         assert live[u["id"]] == pytest.approx(u["rmse_estimate_m"], rel=0.05), (u, live)
+
+
+@pytest.mark.slow
+@pytest.mark.fleet
+@pytest.mark.timeout(180)
+def test_up_in_process_leaves_the_environment_as_it_found_it(tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch
+                                                             ) -> None:
+    """`up` marks its children with its pid (they die with it); run inside another program
+    (a test), it must not leave that mark for the program's later children, which would
+    take a launcher that is not their parent for a dead one and stop at once."""
+    from fleettrack.cli import main
+    from fleettrack.runtime import PARENT_PID_ENV
+
+    monkeypatch.delenv(PARENT_PID_ENV, raising=False)
+    text = (ROOT / "scenarios" / "nominal.toml").read_text().replace("uavs = 8", "uavs = 3")
+    scenario = tmp_path / "three.toml"
+    scenario.write_text(text.replace('name = "nominal"', 'name = "three"'))
+    code = main(["up", str(scenario), "--duration", "3", "--speed", "10", "--mqtt", "none",
+                 "--gcs", "none", "--quiet", "--out", str(tmp_path / "run")])
+    assert code == 0
+    assert PARENT_PID_ENV not in os.environ
+    monkeypatch.setenv(PARENT_PID_ENV, "12345")  # a launcher above us: kept
+    assert main(["up", str(scenario), "--duration", "3", "--speed", "10", "--mqtt", "none",
+                 "--gcs", "none", "--quiet", "--out", str(tmp_path / "run2")]) == 0
+    assert os.environ[PARENT_PID_ENV] == "12345"

@@ -181,7 +181,10 @@ def run(args: argparse.Namespace) -> int:
     for text in capture_warnings:
         console.warn(text)
     checked_s = time.monotonic() - started
-    os.environ[PARENT_PID_ENV] = str(os.getpid())  # the broker, too, dies with us
+    # the broker and the web view, too, die with us (for this run only: `up` may run inside
+    # another program, a test, whose later children must not inherit it)
+    saved_parent = os.environ.get(PARENT_PID_ENV)
+    os.environ[PARENT_PID_ENV] = str(os.getpid())
     broker = None
     if embedded:
         try:
@@ -228,6 +231,10 @@ def run(args: argparse.Namespace) -> int:
         if broker is not None:
             broker.stop()
         stop.restore()
+        if saved_parent is None:
+            os.environ.pop(PARENT_PID_ENV, None)
+        else:
+            os.environ[PARENT_PID_ENV] = saved_parent
     wall = time.monotonic() - started
     (out / "processes.json").write_text(json.dumps(
         {"exit_codes": codes, "wall_s": wall, "checked_s": checked_s,
