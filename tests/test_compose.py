@@ -31,10 +31,12 @@ from typing import Any
 
 import pytest
 
+from fleettrack.cli import main
 from fleettrack.evaluation.runlog import load_run, score_run
 from fleettrack.launcher import free_base_port
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
+from fleettrack.ports import PortPlan
 
 try:
     import yaml
@@ -126,10 +128,11 @@ def mount_targets(svc: dict) -> set[str]:
     return out
 
 
-def check_fleet(cfg: dict, expect: dict[str, str]) -> None:
+def check_fleet(cfg: dict, expect: dict[str, str], uavs: list[str] = UAVS) -> None:
     """The fleet compose describes: what every service runs, and how they meet."""
+    fleet_services = ["sim", *uavs, "mosquitto"]
     services = cfg["services"]
-    assert set(FLEET_SERVICES) <= set(services), sorted(services)
+    assert set(fleet_services) <= set(services), sorted(services)
     sim = services["sim"]
     argv = [str(a) for a in sim["command"]]
     assert argv[:3] == ["python", "-m", "sim"], argv
@@ -148,8 +151,9 @@ def check_fleet(cfg: dict, expect: dict[str, str]) -> None:
     assert out.startswith("/runs/"), out
     # the entry point scores the run the simulator wrote
     assert sim["environment"]["SCORE_RUN"] == out
-    assert set(UAVS) <= set(sim["depends_on"]), sim.get("depends_on")
-    for i, name in enumerate(UAVS, start=1):
+    assert set(uavs) | {"mosquitto"} == set(sim["depends_on"]), sim.get("depends_on")
+    assert sorted(n for n in services if n.startswith("uav")) == sorted(uavs)
+    for i, name in enumerate(uavs, start=1):
         argv = [str(a) for a in services[name]["command"]]
         assert argv[:3] == ["python", "-m", "companion"], (name, argv)
         co = options(argv)
@@ -165,19 +169,19 @@ def check_fleet(cfg: dict, expect: dict[str, str]) -> None:
     conf = " ".join(str(a) for a in mosquitto.get("command", []))
     assert "listener 1883" in conf and "allow_anonymous true" in conf, conf
     # one network for all; outputs on the runs volume; every process has a healthcheck
-    nets = {name: networks_of(services[name]) for name in FLEET_SERVICES}
+    nets = {name: networks_of(services[name]) for name in fleet_services}
     assert len(set().union(*nets.values())) == 1, nets
     assert all(len(n) == 1 for n in nets.values()), nets
     assert set().union(*nets.values()) <= set(cfg.get("networks") or {"default": None})
-    for name in ["sim", *UAVS]:
+    for name in ["sim", *uavs]:
         assert "/runs" in mount_targets(services[name]), (name, services[name].get("volumes"))
     # real-time priority is a setting: the rtprio limit the engine must be able to set
-    for name in ["sim", *UAVS]:
+    for name in ["sim", *uavs]:
         ulimits = services[name].get("ulimits") or {}
         rtprio = ulimits.get("rtprio", 0)
         rtprio = rtprio.get("hard", 0) if isinstance(rtprio, dict) else rtprio
         assert str(rtprio) == expect.get("RTPRIO", "0"), (name, ulimits)
-    for name in FLEET_SERVICES:
+    for name in fleet_services:
         hc = services[name].get("healthcheck")
         assert hc and not hc.get("disable") and hc["test"][0] in ("CMD", "CMD-SHELL"), (name, hc)
 
@@ -263,6 +267,42 @@ def test_docker_compose_config_accepts_it() -> None:
     sources = [v["source"] if isinstance(v, dict) else str(v).split(":")[0] for v in vols]
     assert str(ROOT / "runs") in sources, vols
     assert options(cfg["services"]["sim"]["command"])["--gcs"] == "none"
+
+
+def test_the_committed_file_is_the_generators_output(tmp_path: Path) -> None:
+    from tools.compose import render
+
+    assert render(N).encode() == COMPOSE.read_bytes()
+    out = tmp_path / "compose.yaml"
+    assert main(["compose", "--uavs", str(N), "--out", str(out)]) == 0
+    assert out.read_bytes() == COMPOSE.read_bytes()
+
+
+@needs_yaml
+@pytest.mark.parametrize("n", [3, 16, 32, 99])
+def test_the_generated_file_describes_a_fleet_of_n(n: int) -> None:
+    from tools.compose import render
+
+    cfg = interpolate(yaml.safe_load(render(n)), {})
+    check_fleet(cfg, DEFAULTS, [f"uav{i}" for i in range(1, n + 1)])
+    # each companion's healthcheck sees its own port, whatever its id (one per container)
+    test = [str(a) for a in cfg["services"][f"uav{n}"]["healthcheck"]["test"]]
+    assert test[:3] == ["CMD", "python", "-c"]
+    port = 20000
+    own = PortPlan(port).companion(n)
+    code = test[3].replace("open('/proc/net/udp').readlines()[1:]", "LINES").replace(
+        "b = 15000", f"b = {port}")
+    for bound, healthy in (([own], 0), ([own + 1000], 1)):
+        lines = [f"0: 00000000:{p:04X} 00000000:0000" for p in bound]
+        with pytest.raises(SystemExit) as exit_:
+            exec(code, {"LINES": lines})  # noqa: S102 - the file's own check, on given lines
+        assert exit_.value.code == healthy, (n, bound)
+
+
+def test_compose_refuses_a_fleet_without_ids(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["compose", "--uavs", "100"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--uavs must be 3..99" in err[0], err
 
 
 def test_image_build_files() -> None:

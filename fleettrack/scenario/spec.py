@@ -21,6 +21,7 @@ from fleettrack.core.topology import TOPOLOGIES, Graph, TopologySpec, build, top
 from fleettrack.core.types import FaultKind
 from fleettrack.faults import SCHEDULED_TYPES
 from fleettrack.mavlink.geo import Home
+from fleettrack.mavlink.ids import MAX_UAV
 from fleettrack.paths import MAX_ACCEL_MPS2, MAX_SPEED_MPS, Leg, ManoeuvrePath
 
 FAULT_TYPES: dict[str, FaultKind] = SCHEDULED_TYPES
@@ -413,7 +414,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     home = top.table("home")
     dt = run.number("dt_s", 0.1, lo=0.0, lo_open=True, hi=10.0)
     duration = run.number("duration_s", 120.0, lo=dt)
-    n = fleet.integer("uavs", 8, lo=3, hi=250)
+    n = fleet.integer("uavs", 8, lo=3, hi=MAX_UAV)  # followers are MAVLink systems 1..99
     kind = fleet.choice("topology", "ring", tuple(TOPOLOGIES))
     k_default = 2 if kind == "ring-k" else 1
     topo = TopologySpec(kind, fleet.integer("k", k_default, lo=1, hi=n))
