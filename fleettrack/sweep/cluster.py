@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import subprocess
 import time
 import uuid
 from collections.abc import Callable, Iterator, Sequence
@@ -184,6 +185,10 @@ def _raise_task_error(exc: BaseException) -> None:
     raise exc
 
 
+CLOSE_GRACE_S = 5.0
+"""How long a cluster process may take to exit on SIGTERM before it is killed."""
+
+
 class LoopbackCluster:
     """A real `dask scheduler` and `dask worker` processes on 127.0.0.1 (tests, benchmarks).
 
@@ -203,7 +208,6 @@ class LoopbackCluster:
         self._logs: list[Any] = []
 
     def _spawn(self, name: str, args: list[str]) -> Any:
-        import subprocess
         import sys
 
         logf = open(self.dir / f"{name}.log", "ab")  # noqa: SIM115 - closed in close()
@@ -256,16 +260,18 @@ class LoopbackCluster:
         if self.client is not None:
             self.client.close()
             self.client = None
-        procs = [*self.workers.values(), *([self.scheduler] if self.scheduler else [])]
-        for p in procs:
-            if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=20)
-            except Exception:  # noqa: BLE001 - a stuck process is killed, nothing to report
-                p.kill()
-                p.wait()
+        # Workers first, the scheduler once they are gone: a worker stopped after its
+        # scheduler spends its connect timeout (about 20 s) trying to say goodbye.
+        for group in (list(self.workers.values()), [self.scheduler] if self.scheduler else []):
+            for p in group:
+                if p.poll() is None:
+                    p.terminate()
+            for p in group:
+                try:
+                    p.wait(timeout=CLOSE_GRACE_S)
+                except subprocess.TimeoutExpired:  # stuck: killed, nothing to report
+                    p.kill()
+                    p.wait()
         self.workers.clear()
         self.scheduler = None
         for f in self._logs:
