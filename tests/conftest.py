@@ -6,6 +6,7 @@ import dataclasses
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -102,6 +103,13 @@ def observe(rng: np.random.Generator, t_s: float, sigma_m: float = 3.0,
             truth: Callable[[float], np.ndarray] = cv_truth) -> Observation:
     z = truth(t_s) + np.asarray(offset_m) + sigma_m * rng.standard_normal(2)
     return Observation(t_s, (float(z[0]), float(z[1])), (sigma_m**2, sigma_m**2))
+
+
+def inner_loop(values: Iterable[Any], fast: set[str], key: Callable[[Any], str] = str) -> list[Any]:
+    """Parameters for a parametrized test: those named in `fast` run in `make test-fast`,
+    the others are marked `slow` (the whole set still runs in `make test`)."""
+    return [pytest.param(v, id=key(v), marks=() if key(v) in fast else pytest.mark.slow)
+            for v in values]
 
 
 # --------------------------------------------------------------------------- the `fleet` marker

@@ -18,7 +18,7 @@ from fleettrack.evaluation.reference import RunResult, run_reference
 from fleettrack.evaluation.world import World, generate
 from fleettrack.scenario import Scenario, load_scenario
 from fleettrack.scenario.spec import FaultSpec
-from tests.conftest import SCENARIO_DIR, SHIPPED_SCENARIOS, shortened
+from tests.conftest import SCENARIO_DIR, SHIPPED_SCENARIOS, inner_loop, shortened
 
 TOL = 1e-9
 RUNS = 2
@@ -134,7 +134,9 @@ def check_against_reference(sc: Scenario, runs: int = RUNS, seed: int = SEED) ->
     return batch
 
 
-@pytest.mark.parametrize("path", SHIPPED_SCENARIOS, ids=lambda p: p.stem)
+@pytest.mark.parametrize("path", inner_loop(SHIPPED_SCENARIOS, {"paper", "nominal", "bias",
+                                                                   "intermittent", "gaps"},
+                                             key=lambda p: p.stem))
 def test_batch_equals_reference_on_shipped_scenarios(path: Path) -> None:
     sc = shortened(load_scenario(path), 30.0)
     batch = check_against_reference(sc)
@@ -242,7 +244,8 @@ GRAPHS = {
 }
 
 
-@pytest.mark.parametrize("name", list(GRAPHS))
+@pytest.mark.parametrize("name", inner_loop(GRAPHS, {"ring-k2-icf", "ring-k1-is-the-ring",
+                                                      "complete-icf", "relay-ring"}))
 def test_batch_equals_reference_on_other_graphs(name: str) -> None:
     sc = GRAPHS[name]()
     batch = check_against_reference(sc)
@@ -251,7 +254,9 @@ def test_batch_equals_reference_on_other_graphs(name: str) -> None:
         assert batch.sensor.any()  # the bias was isolated: the d-neighbour test ran
 
 
-@pytest.mark.parametrize("name", list(VARIANTS))
+@pytest.mark.parametrize("name", inner_loop(VARIANTS, {
+    "paper-ci", "paper-local", "paper-lti-ci", "link-loss-icf", "drift-with-end",
+    "sensor-zoo", "icf-1-iteration", "bias-lti-with-end"}))
 def test_batch_equals_reference_on_variants(name: str) -> None:
     batch = check_against_reference(VARIANTS[name]())
     if name.startswith("lost-track"):  # not vacuous: the track was lost and re-initialised

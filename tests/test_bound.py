@@ -23,6 +23,7 @@ from fleettrack.evaluation.bound import (
     ring_k,
     scenario_bound,
 )
+from tests.conftest import inner_loop
 
 MODEL = ConstantVelocity(0.01)
 DT = 0.1
@@ -84,7 +85,7 @@ GRAPHS = {
 }
 
 
-@pytest.mark.parametrize("name", GRAPHS)
+@pytest.mark.parametrize("name", inner_loop(GRAPHS, {"path-5"}))
 @pytest.mark.parametrize("rounds", [1, 2])
 def test_the_lag_augmented_filter_is_the_direct_conditional_variance(name: str,
                                                                      rounds: int) -> None:

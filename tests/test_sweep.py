@@ -308,6 +308,7 @@ def grid(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[dict[str,
     return spec, oracle_rows(spec)
 
 
+@pytest.mark.slow  # real Dask processes
 def test_a_real_cluster_gives_the_single_process_table(tmp_path: Path, cluster, grid,
                                                        capsys) -> None:
     spec, oracle = grid
@@ -329,6 +330,7 @@ def test_a_real_cluster_gives_the_single_process_table(tmp_path: Path, cluster, 
     assert exact([mc_row]) == exact([{k: rows[5][k] for k in mc_row}])
 
 
+@pytest.mark.slow  # real Dask processes
 def test_resuming_runs_only_the_missing_cells(tmp_path: Path, cluster, grid) -> None:
     from fleettrack.sweep.cluster import run_sweep
 
@@ -349,6 +351,7 @@ def test_resuming_runs_only_the_missing_cells(tmp_path: Path, cluster, grid) -> 
     assert (third.computed, third.tasks) == (0, 0)
 
 
+@pytest.mark.slow  # real Dask processes
 def test_the_default_local_cluster_gives_the_same_table(tmp_path: Path, grid) -> None:
     spec, oracle = grid
     out = tmp_path / "out"
@@ -356,6 +359,7 @@ def test_the_default_local_cluster_gives_the_same_table(tmp_path: Path, grid) ->
     assert exact(table.read(out)) == exact(oracle)
 
 
+@pytest.mark.slow  # real Dask processes
 def test_a_worker_killed_mid_sweep_changes_nothing(tmp_path: Path, cluster, grid) -> None:
     """Last in the file: it leaves the module's cluster with one worker."""
     from fleettrack.sweep.cluster import run_sweep
