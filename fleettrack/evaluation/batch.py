@@ -118,8 +118,10 @@ def run_batch(world: World, record: bool = False,
     # neighbours' last final estimates as received, per slot: (o + len(P), A, R, N)
     nb = [np.zeros((o + len(P), *shape)) for _ in range(D)]
 
-    out_pos = np.empty((K, A, R, N))
-    out_var = np.empty((K, A, R, N))
+    # the scores, per step on the step's small arrays (no (K, A, R, N) temporaries)
+    out_err2 = np.empty((K, R, N))
+    out_nees = np.empty((K, R, N))
+    out_meas = np.empty((K, R, N))
     out_loc = np.empty((K, R, N), dtype=bool)
     out_cn = np.empty((K, D, R, N), dtype=bool)
     out_sensor = np.empty((K, R, N), dtype=bool)
@@ -263,8 +265,17 @@ def run_batch(world: World, record: bool = False,
         nb_has |= fin
 
         # -- kept for the scores, computed for all steps at once after the loop --
-        out_pos[k] = x[0]
-        out_var[k] = P[0]
+        tk = truths[k][:, :, None]
+        e2 = x[0] - tk
+        e2 *= e2
+        np.add(e2[0], e2[1], out=out_err2[k])
+        e2 /= P[0]
+        np.add(e2[0], e2[1], out=out_nees[k])
+        out_nees[k] /= A
+        m2 = z - tk
+        m2 *= m2
+        np.add(m2[0], m2[1], out=out_meas[k])
+        out_meas[k][~delivered] = np.nan
         out_sensor[k] = isolated
         if neighbour_test:
             isolated = next_isolated  # decided in this step's first round, used from the next
@@ -273,12 +284,6 @@ def run_batch(world: World, record: bool = False,
         if progress is not None and (k + 1) % 100 == 0:
             progress(k + 1)
 
-    e2 = (out_pos - truths[:, :, :, None]) ** 2  # (K, A, R, N)
-    out_err2 = e2[:, 0] + e2[:, 1]
-    n2 = e2 / out_var
-    out_nees = (n2[:, 0] + n2[:, 1]) / A
-    me2 = (zs - truths[:, :, :, None]) ** 2
-    out_meas = np.where(dels, me2[:, 0] + me2[:, 1], np.nan)
     out_cerr2 = centralized_err2(sc, world.t_s, zs, dels, truths, var)
     rec_x = rec_P = None
     if record:
