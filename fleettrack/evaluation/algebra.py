@@ -32,6 +32,33 @@ class AxisOps(Protocol):
     def update(self, x: Vec, P: Sym, z: np.ndarray, r: np.ndarray) -> tuple[Vec, Sym]: ...
 
 
+class Gather:
+    """Neighbour slot s of follower i is follower `sides[s][i]`: `gather(a, s)` is
+    `np.take(a, sides[s], axis=-1)`. A slot that is a cyclic shift of the followers (every
+    slot of the ring, ring-k and the complete graph) is two slice copies, three to four times
+    faster than `take` on these shapes; any other slot falls back to `take`."""
+
+    def __init__(self, sides: tuple[np.ndarray, ...]) -> None:
+        self.sides = sides
+        n = len(sides[0]) if sides else 0
+        ids = np.arange(n)
+        self.shift: list[int | None] = []
+        for idx in sides:
+            c = int(idx[0]) if n else 0
+            self.shift.append(c if np.array_equal(idx, (ids + c) % n) else None)
+
+    def gather(self, a: np.ndarray, side: int, out: np.ndarray | None = None) -> np.ndarray:
+        c = self.shift[side]
+        if c is None:
+            return np.take(a, self.sides[side], axis=-1, out=out)
+        if out is None:
+            out = np.empty_like(a)
+        n = a.shape[-1]
+        out[..., : n - c] = a[..., c:]
+        out[..., n - c :] = a[..., :c]
+        return out
+
+
 def where_vec(mask: np.ndarray, a: Vec, b: Vec) -> Vec:
     return tuple(np.where(mask, ai, bi) for ai, bi in zip(a, b, strict=True))
 

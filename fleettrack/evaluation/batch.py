@@ -91,8 +91,10 @@ def run_batch(world: World, record: bool = False,
         if o == 1
         else (np.full(shape, diag[0]), np.zeros(shape), np.full(shape, diag[1]))
     )
+    nbr = al.Gather(sides)
     fuser = BATCH_RULES[rule](BatchContext(ops, o, N, R, D, rounds, sides, w_slot, uniform,
-                                           eps, var, var_n, (x, P), sc.dt_s, graph.hops()))
+                                           eps, var, var_n, (x, P), sc.dt_s, graph.hops(),
+                                           nbr))
 
     last_obs = np.zeros((R, N))
     last_heard = np.zeros((D, R, N))
@@ -260,7 +262,7 @@ def run_batch(world: World, record: bool = False,
         fin = link[rounds]
         final = np.stack(x + P)  # what each follower publishes, one array for the gathers
         for side in range(D):
-            nb[side] = np.where(fin[side], np.take(final, sides[side], axis=-1), nb[side])
+            np.copyto(nb[side], nbr.gather(final, side), where=fin[side])
         nb_t = np.where(fin, t, nb_t)
         nb_has |= fin
 

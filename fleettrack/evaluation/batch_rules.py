@@ -38,6 +38,7 @@ class BatchContext:
     prior: tuple[al.Vec, al.Sym]  # every follower's (x0, P0) at t = 0, per axis (A, R, N)
     dt_s: float
     hops: np.ndarray  # (N, N) the graph's hop counts
+    nbr: al.Gather  # `take` along the follower axis by neighbour slot, fast on shifts
 
 
 class BatchRule:
@@ -60,21 +61,23 @@ class ICFBatch(BatchRule):
         v = ops.matvec(V, lx)
         info = np.stack(v + V)  # own consensus state
         msg = info  # stage 0 travels as (x, N P): inverting N P gives back the same V
+        acc = np.empty_like(info)
+        buf = np.empty_like(info)
+        gather = c.nbr.gather
         for stage in range(c.rounds):
             # a += sum_j w_ij (a_j - a) over the links that delivered (Metropolis-Hastings
-            # weights; one eps on a regular graph, 1/3 on the ring)
+            # weights; one eps on a regular graph, 1/3 on the ring); in place, in the order
+            # of `a + eps * (ok_0 (a_0 - a) + ok_1 (a_1 - a) + ...)`
             ok = linkf[stage]
+            for side in range(D):
+                d = gather(msg, side, acc if side == 0 else buf)
+                d -= info
+                d *= ok[side] if c.uniform else c.w_slot[side] * ok[side]
+                if side:
+                    acc += d
             if c.uniform:
-                acc = ok[0] * (np.take(msg, sides[0], axis=-1) - info)
-                for side in range(1, D):
-                    acc = acc + ok[side] * (np.take(msg, sides[side], axis=-1) - info)
-                info = info + c.eps * acc
-            else:
-                acc = (c.w_slot[0] * ok[0]) * (np.take(msg, sides[0], axis=-1) - info)
-                for side in range(1, D):
-                    acc = acc + (c.w_slot[side] * ok[side]) * (
-                        np.take(msg, sides[side], axis=-1) - info)
-                info = info + acc
+                acc *= c.eps
+            info += acc  # msg may be info (stage 0): every gather of this stage is done
             v, V = tuple(info[:o]), tuple(info[o:])
             if stage == c.rounds - 1:
                 break  # the last round's result is published, not sent on
