@@ -117,8 +117,11 @@ def generate(scenario: Scenario, runs: int, seed: int, first_run: int = 0,
             r.standard_normal((K, 2, order))
 
     pos = truth_arr[:, :, None, :2]  # (R,K,1,2)
-    noise = np.stack([r.standard_normal((K, N, 2)) for r in rngs]) * sigma
-    z = pos + noise
+    z = np.empty((runs, K, N, 2))
+    for i, r in enumerate(rngs):  # each run's noise drawn straight into place
+        r.standard_normal(out=z[i])
+    z *= sigma
+    z += pos
     delivered = np.ones((runs, K, N), dtype=bool)
     delivered &= scenario.sensor.schedule(t, dt)[None, :, None]
     D = scenario.graph.degree()
