@@ -14,7 +14,7 @@ the last axis.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -40,9 +40,21 @@ class BatchResult:
     P: np.ndarray | None = None  # (K, R, N, n, n)
 
 
+def empty_result(K: int, R: int, N: int, D: int) -> BatchResult:
+    """Uninitialised score arrays for K steps, R runs, N followers of degree D (lost and
+    reinit zeroed: the prediction test never writes them)."""
+    return BatchResult(np.empty((K, R, N)), np.empty((K, R, N)), np.empty((K, R, N)),
+                       np.empty((K, R)), np.empty((K, R, N), dtype=bool),
+                       np.empty((K, R, N, D), dtype=bool), np.empty((K, R, N), dtype=bool),
+                       np.zeros((K, R, N), dtype=bool), np.zeros((K, R, N), dtype=bool))
+
+
 def run_batch(world: World, record: bool = False,
-              progress: Callable[[int], None] | None = None) -> BatchResult:
-    """Run every run of `world`; `progress(steps_done)` is called every 100 steps."""
+              progress: Callable[[int], None] | None = None,
+              out: BatchResult | None = None) -> BatchResult:
+    """Run every run of `world`; `progress(steps_done)` is called every 100 steps. `out`
+    (from `empty_result`, or views of a larger one along the run axis) receives the
+    scores in place of new arrays."""
     sc = world.scenario
     ops = al.axis_ops(sc.model())
     o = ops.order
@@ -112,8 +124,6 @@ def run_batch(world: World, record: bool = False,
     lwin_present = np.zeros((W, R, N), dtype=np.int64)
     lost = np.zeros((R, N), dtype=bool)
     own_suspect = np.ones((R, N), dtype=bool)
-    out_lost = np.zeros((K, R, N), dtype=bool)
-    out_reinit = np.zeros((K, R, N), dtype=bool)
     vel_var0 = P0[2, 2] if o == 2 else 0.0
     nb_has = np.zeros((D, R, N), dtype=bool)
     nb_t = np.zeros((D, R, N))
@@ -121,12 +131,13 @@ def run_batch(world: World, record: bool = False,
     nb = [np.zeros((o + len(P), *shape)) for _ in range(D)]
 
     # the scores, per step on the step's small arrays (no (K, A, R, N) temporaries)
-    out_err2 = np.empty((K, R, N))
-    out_nees = np.empty((K, R, N))
-    out_meas = np.empty((K, R, N))
-    out_loc = np.empty((K, R, N), dtype=bool)
-    out_cn = np.empty((K, D, R, N), dtype=bool)
-    out_sensor = np.empty((K, R, N), dtype=bool)
+    if out is None:
+        out = empty_result(K, R, N, D)
+    out_err2, out_nees, out_meas = out.err2, out.nees, out.meas_err2
+    out_loc, out_sensor = out.loc, out.sensor
+    out_cn = out.cn.transpose(0, 3, 1, 2)  # written per step as (D, R, N)
+    assert out.lost is not None and out.reinit is not None
+    out_lost, out_reinit = out.lost, out.reinit
     rec: list[tuple[al.Vec, al.Sym]] = []
 
     t_prev = 0.0
@@ -286,15 +297,13 @@ def run_batch(world: World, record: bool = False,
         if progress is not None and (k + 1) % 100 == 0:
             progress(k + 1)
 
-    out_cerr2 = centralized_err2(sc, world.t_s, zs, dels, truths, var)
+    out.central_err2[...] = centralized_err2(sc, world.t_s, zs, dels, truths, var)
     rec_x = rec_P = None
     if record:
         full = [al.to_full(xk, Pk, o) for xk, Pk in rec]
         rec_x = np.stack([f[0] for f in full])
         rec_P = np.stack([f[1] for f in full])
-    return BatchResult(out_err2, out_nees, out_meas, out_cerr2, out_loc,
-                       out_cn.transpose(0, 2, 3, 1), out_sensor, out_lost, out_reinit,
-                       rec_x, rec_P)
+    return replace(out, x=rec_x, P=rec_P) if record else out
 
 
 def centralized_err2(sc: Scenario, t_s: np.ndarray, zs: np.ndarray, dels: np.ndarray,

@@ -54,7 +54,7 @@ class ICFBatch(BatchRule):
     def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
              linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
         c = self.ctx
-        ops, o, N, D, sides = c.ops, c.o, c.N, c.D, c.sides
+        ops, o, N, D = c.ops, c.o, c.N, c.D
         ux, uP = ops.update(x, P, z, c.var_n)
         lx, lP = al.where_vec(use, ux, x), al.where_vec(use, uP, P)
         V = ops.inv(al.scale(float(N), lP))

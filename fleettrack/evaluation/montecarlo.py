@@ -5,13 +5,12 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
-from typing import Any
 
 import numpy as np
 
 from fleettrack.core.types import FaultKind
 from fleettrack.evaluation import metrics
-from fleettrack.evaluation.batch import BatchResult, run_batch
+from fleettrack.evaluation.batch import BatchResult, empty_result, run_batch
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.world import World, generate
 
@@ -39,7 +38,8 @@ def chunked(scenario: Scenario, runs: int, seed: int, truth: np.ndarray | None,
     joined along the run axis; `progress(steps done)` counts all chunks as one pass."""
     per_run = max(1, scenario.n_uavs * scenario.steps)
     size = max(1, min(runs, CHUNK_NODE_STEPS // per_run))
-    parts: list[BatchResult] = []
+    # every chunk writes its scores straight into its runs' slice of the whole
+    full = empty_result(scenario.steps, runs, scenario.n_uavs, scenario.graph.degree())
     world: World | None = None
     for first in range(0, runs, size):
         n = min(size, runs - first)
@@ -50,15 +50,12 @@ def chunked(scenario: Scenario, runs: int, seed: int, truth: np.ndarray | None,
             if progress is not None:  # all chunks as one pass of K steps
                 progress((first * K + steps * n) // runs)
 
-        parts.append(run_batch(world, progress=cb if progress is not None else None))
+        view = BatchResult(**{f.name: (None if getattr(full, f.name) is None
+                                       else getattr(full, f.name)[:, first:first + n])
+                              for f in fields(BatchResult)})
+        run_batch(world, progress=cb if progress is not None else None, out=view)
     assert world is not None
-    joined: dict[str, Any] = {}
-    for f in fields(BatchResult):
-        arrays = [getattr(p, f.name) for p in parts]
-        joined[f.name] = (None if arrays[0] is None else
-                          np.concatenate(arrays, axis=1) if len(arrays) > 1 else arrays[0])
-    return (Runs(scenario, world.t_s, world.labels, runs, world.steps),
-            BatchResult(**joined))
+    return Runs(scenario, world.t_s, world.labels, runs, world.steps), full
 
 
 def onsets_of(result: BatchResult, world: World | Runs) -> metrics.Onsets:
