@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
@@ -50,9 +50,9 @@ def chunked(scenario: Scenario, runs: int, seed: int, truth: np.ndarray | None,
             if progress is not None:  # all chunks as one pass of K steps
                 progress((first * K + steps * n) // runs)
 
-        view = BatchResult(**{f.name: (None if getattr(full, f.name) is None
-                                       else getattr(full, f.name)[:, first:first + n])
-                              for f in fields(BatchResult)})
+        view = replace(full, **{f.name: getattr(full, f.name)[:, first:first + n]
+                                for f in fields(BatchResult)
+                                if getattr(full, f.name) is not None})
         run_batch(world, progress=cb if progress is not None else None, out=view)
     assert world is not None
     return Runs(scenario, world.t_s, world.labels, runs, world.steps), full
