@@ -27,6 +27,10 @@ class AxisOps(Protocol):
 
     def predict(self, x: Vec, P: Sym, dt: float) -> tuple[Vec, Sym]: ...
     def predict_age(self, x: Vec, P: Sym, age: np.ndarray) -> tuple[Vec, Sym]: ...
+    def predict_pos(self, x: Vec, P: Sym, age: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`predict_age`'s position and its variance only (x[0], P[0]), bit for bit."""
+        ...
+
     def inv(self, P: Sym) -> Sym: ...
     def matvec(self, P: Sym, x: Vec) -> Vec: ...
     def update(self, x: Vec, P: Sym, z: np.ndarray, r: np.ndarray) -> tuple[Vec, Sym]: ...
@@ -91,6 +95,12 @@ class CVOps:
             p11 + q * a,
         )
 
+    def predict_pos(self, x: Vec, P: Sym, age: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a = age
+        p00, p01, p11 = P
+        n01 = p01 + a * p11
+        return x[0] + a * x[1], p00 + a * p01 + a * n01 + self.q * (a * a * a / 3.0)
+
     def inv(self, P: Sym) -> Sym:
         p00, p01, p11 = P
         det = p00 * p11 - p01 * p01
@@ -136,6 +146,10 @@ class LTIOps:
         q = m.q_m2 * age / m.dt0_s
         b = np.array(m.b_mps).reshape((2,) + (1,) * (x[0].ndim - 1))
         return (a * x[0] + b * age,), (a * P[0] * a + q,)
+
+    def predict_pos(self, x: Vec, P: Sym, age: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        (px,), (pP,) = self.predict_age(x, P, age)
+        return px, pP
 
     def inv(self, P: Sym) -> Sym:
         return (1.0 / P[0],)

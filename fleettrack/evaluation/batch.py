@@ -234,9 +234,9 @@ def run_batch(world: World, record: bool = False,
             for side in range(D):
                 age = t - nb_t[side]
                 ok = delivered & nb_has[side] & (age > TIME_EPS_S) & (age <= cn_limit)
-                px, pP = ops.predict_age(tuple(nb[side][:o]), tuple(nb[side][o:]), age)
-                r = z - px[0]
-                d2 = r * r / (pP[0] + var)
+                px, pP = ops.predict_pos(tuple(nb[side][:o]), tuple(nb[side][o:]), age)
+                r = z - px
+                d2 = r * r / (pP + var)
                 win_vals[slot, side] = np.where(ok, d2[0] + d2[1], 0.0)
                 win_present[slot, side] = ok
             count = win_present.sum(axis=0)
