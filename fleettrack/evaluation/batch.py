@@ -86,9 +86,9 @@ def run_batch(world: World, record: bool = False,
     # step-major, contiguous copies of the world
     zs = np.ascontiguousarray(world.z.transpose(1, 3, 0, 2))  # (K, A, R, N)
     dels = np.ascontiguousarray(world.delivered.transpose(1, 0, 2))  # (K, R, N)
-    links = np.ascontiguousarray(world.link_ok.transpose(1, 2, 4, 0, 3))  # (K, S, D, R, N)
-    if not slot_ok.all():
-        links &= slot_ok[None, None, :, None, :]
+    # the links step by step (a whole-world transposed copy costs more than the loop's use)
+    links = world.link_ok.transpose(1, 2, 4, 0, 3)  # (K, S, D, R, N), a view
+    full_degree = bool(slot_ok.all())
     truths = np.ascontiguousarray(world.truth[:, :, :2].transpose(1, 2, 0))  # (K, A, R)
     shape = (A, R, N)
     var = np.ascontiguousarray(np.broadcast_to(world.var_m2.T[:, None, :], shape))
@@ -148,7 +148,9 @@ def run_batch(world: World, record: bool = False,
         t_prev = t
         delivered = dels[k]
         z = zs[k]
-        link = links[k]
+        link = links[k].copy()  # C order; its own, so the mask below never reaches the world
+        if not full_degree:
+            link &= slot_ok[None, :, None, :]
         linkf = link.astype(np.float64)
 
         # -- timeouts (LOC: own observations; CN: anything from a neighbour) --
