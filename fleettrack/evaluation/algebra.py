@@ -31,8 +31,14 @@ class AxisOps(Protocol):
         """`predict_age`'s position and its variance only (x[0], P[0]), bit for bit."""
         ...
 
-    def inv(self, P: Sym) -> Sym: ...
-    def matvec(self, P: Sym, x: Vec) -> Vec: ...
+    def inv(self, P: Sym, out: Sym | None = None) -> Sym:
+        """P^-1; into `out` (arrays sharing no memory with P) when given."""
+        ...
+
+    def matvec(self, P: Sym, x: Vec, out: Vec | None = None) -> Vec:
+        """P x; into `out` (sharing no memory with P or x) when given."""
+        ...
+
     def update(self, x: Vec, P: Sym, z: np.ndarray, r: np.ndarray) -> tuple[Vec, Sym]: ...
 
 
@@ -101,14 +107,27 @@ class CVOps:
         n01 = p01 + a * p11
         return x[0] + a * x[1], p00 + a * p01 + a * n01 + self.q * (a * a * a / 3.0)
 
-    def inv(self, P: Sym) -> Sym:
+    def inv(self, P: Sym, out: Sym | None = None) -> Sym:
         p00, p01, p11 = P
-        det = p00 * p11 - p01 * p01
-        return p11 / det, -p01 / det, p00 / det
+        det = p00 * p11
+        det -= p01 * p01
+        if out is None:
+            return p11 / det, -p01 / det, p00 / det
+        np.divide(p11, det, out=out[0])
+        np.negative(p01, out=out[1])
+        np.divide(out[1], det, out=out[1])
+        np.divide(p00, det, out=out[2])
+        return out
 
-    def matvec(self, P: Sym, x: Vec) -> Vec:
+    def matvec(self, P: Sym, x: Vec, out: Vec | None = None) -> Vec:
         p00, p01, p11 = P
-        return p00 * x[0] + p01 * x[1], p01 * x[0] + p11 * x[1]
+        if out is None:
+            return p00 * x[0] + p01 * x[1], p01 * x[0] + p11 * x[1]
+        np.multiply(p00, x[0], out=out[0])
+        np.add(out[0], p01 * x[1], out=out[0])
+        np.multiply(p01, x[0], out=out[1])
+        np.add(out[1], p11 * x[1], out=out[1])
+        return out
 
     def update(self, x: Vec, P: Sym, z: np.ndarray, r: np.ndarray) -> tuple[Vec, Sym]:
         # Scalar position measurement: K = P H' / S, S = p00 + r; Joseph form
@@ -151,11 +170,17 @@ class LTIOps:
         (px,), (pP,) = self.predict_age(x, P, age)
         return px, pP
 
-    def inv(self, P: Sym) -> Sym:
-        return (1.0 / P[0],)
+    def inv(self, P: Sym, out: Sym | None = None) -> Sym:
+        if out is None:
+            return (1.0 / P[0],)
+        np.divide(1.0, P[0], out=out[0])
+        return out
 
-    def matvec(self, P: Sym, x: Vec) -> Vec:
-        return (P[0] * x[0],)
+    def matvec(self, P: Sym, x: Vec, out: Vec | None = None) -> Vec:
+        if out is None:
+            return (P[0] * x[0],)
+        np.multiply(P[0], x[0], out=out[0])
+        return out
 
     def update(self, x: Vec, P: Sym, z: np.ndarray, r: np.ndarray) -> tuple[Vec, Sym]:
         p00 = P[0]

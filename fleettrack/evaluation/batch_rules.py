@@ -57,13 +57,16 @@ class ICFBatch(BatchRule):
         ops, o, N, D = c.ops, c.o, c.N, c.D
         ux, uP = ops.update(x, P, z, c.var_n)
         lx, lP = al.where_vec(use, ux, x), al.where_vec(use, uP, P)
-        V = ops.inv(al.scale(float(N), lP))
-        v = ops.matvec(V, lx)
-        info = np.stack(v + V)  # own consensus state
+        info = np.empty((o + len(P), *x[0].shape))  # own consensus state (v, V), in place
+        V = ops.inv(al.scale(float(N), lP), out=tuple(info[o:]))
+        v = ops.matvec(V, lx, out=tuple(info[:o]))
         msg = info  # stage 0 travels as (x, N P): inverting N P gives back the same V
         acc = np.empty_like(info)
         buf = np.empty_like(info)
+        sent = np.empty_like(info)  # the later stages' messages
         gather = c.nbr.gather
+        # links that all delivered need no mask (x * 1.0 is x, bit for bit)
+        whole = np.asarray(linkf.all(axis=(2, 3))) if c.uniform else None
         for stage in range(c.rounds):
             # a += sum_j w_ij (a_j - a) over the links that delivered (Metropolis-Hastings
             # weights; one eps on a regular graph, 1/3 on the ring); in place, in the order
@@ -72,7 +75,10 @@ class ICFBatch(BatchRule):
             for side in range(D):
                 d = gather(msg, side, acc if side == 0 else buf)
                 d -= info
-                d *= ok[side] if c.uniform else c.w_slot[side] * ok[side]
+                if whole is None:
+                    d *= c.w_slot[side] * ok[side]
+                elif not whole[stage, side]:
+                    d *= ok[side]
                 if side:
                     acc += d
             if c.uniform:
@@ -83,8 +89,9 @@ class ICFBatch(BatchRule):
                 break  # the last round's result is published, not sent on
             # what a neighbour reconstructs from the next (x, C) message
             mC = ops.inv(V)
-            mV = ops.inv(mC)
-            msg = np.stack(ops.matvec(mV, ops.matvec(mC, v)) + mV)
+            mV = ops.inv(mC, out=tuple(sent[o:]))
+            ops.matvec(mV, ops.matvec(mC, v), out=tuple(sent[:o]))
+            msg = sent  # read by the next stage's gathers before it is written again
         Cf = ops.inv(V)
         return ops.matvec(Cf, v), al.scale(1.0 / N, Cf)
 
