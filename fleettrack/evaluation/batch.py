@@ -84,7 +84,7 @@ def run_batch(world: World, record: bool = False,
     q = quorum(D)
 
     # step-major, contiguous copies of the world
-    zs = np.ascontiguousarray(world.z.transpose(1, 3, 0, 2))  # (K, A, R, N)
+    zs = world.z.transpose(1, 3, 0, 2)  # (K, A, R, N), a view: each step copied in turn
     dels = np.ascontiguousarray(world.delivered.transpose(1, 0, 2))  # (K, R, N)
     # the links step by step (a whole-world transposed copy costs more than the loop's use)
     links = world.link_ok.transpose(1, 2, 4, 0, 3)  # (K, S, D, R, N), a view
@@ -147,7 +147,7 @@ def run_batch(world: World, record: bool = False,
         t_before = t_prev
         t_prev = t
         delivered = dels[k]
-        z = zs[k]
+        z = np.ascontiguousarray(zs[k])
         link = links[k].copy()  # C order; its own, so the mask below never reaches the world
         if not full_degree:
             link &= slot_ok[None, :, None, :]
@@ -312,7 +312,8 @@ def centralized_err2(sc: Scenario, t_s: np.ndarray, zs: np.ndarray, dels: np.nda
                      truths: np.ndarray, var: np.ndarray) -> np.ndarray:
     """The optimum: one KF per run over every delivered observation; squared errors (K, R).
 
-    zs (K, A, R, N), dels (K, R, N), truths (K, A, R), var (A, R, N).
+    zs (K, A, R, N) (a view will do: each step is made contiguous in turn), dels (K, R, N),
+    truths (K, A, R), var (A, R, N).
     """
     ops = al.axis_ops(sc.model())
     o = ops.order
@@ -332,7 +333,7 @@ def centralized_err2(sc: Scenario, t_s: np.ndarray, zs: np.ndarray, dels: np.nda
         # the N scalar updates of one step collapse into one with the summed information
         dinfo = dels[k] / var
         info = dinfo.sum(axis=-1)
-        zbar = (dinfo * zs[k]).sum(axis=-1)
+        zbar = (dinfo * np.ascontiguousarray(zs[k])).sum(axis=-1)
         has = info > 0
         safe = np.where(has, info, 1.0)
         ux, uP = ops.update(x, P, zbar / safe, 1.0 / safe)
