@@ -113,6 +113,7 @@ def run_batch(world: World, record: bool = False,
     isolated = np.zeros((R, N), dtype=bool)
     win_vals = np.zeros((W, D, R, N))
     win_present = np.zeros((W, D, R, N), dtype=np.int64)
+    win_count = np.zeros((D, R, N), dtype=np.int64)  # win_present summed over the window
     neighbour_test = fdi.sensor_test == "neighbours"
     min_samples = fdi.min_samples
     if neighbour_test:  # own vs each neighbour slot, then the chain pairs (ring: left-right)
@@ -233,6 +234,7 @@ def run_batch(world: World, record: bool = False,
             out_reinit[k] = reinit
         else:
             # -- pairwise sensor tests against each neighbour's last final, predicted --
+            win_count -= win_present[slot]  # the window's sample count kept running (exact)
             for side in range(D):
                 age = t - nb_t[side]
                 ok = delivered & nb_has[side] & (age > TIME_EPS_S) & (age <= cn_limit)
@@ -241,7 +243,8 @@ def run_batch(world: World, record: bool = False,
                 d2 = r * r / (pP + var)
                 win_vals[slot, side] = np.where(ok, d2[0] + d2[1], 0.0)
                 win_present[slot, side] = ok
-            count = win_present.sum(axis=0)
+            win_count += win_present[slot]
+            count = win_count
             stat = win_vals.sum(axis=0)
             tested = count >= min_samples
             alarm = tested & (stat > thresholds[count])

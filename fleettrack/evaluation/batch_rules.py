@@ -41,6 +41,15 @@ class BatchContext:
     nbr: al.Gather  # `take` along the follower axis by neighbour slot, fast on shifts
 
 
+def use_where(use: np.ndarray, ux: al.Vec, uP: al.Sym, x: al.Vec, P: al.Sym
+              ) -> tuple[al.Vec, al.Sym]:
+    """The update where `use`, the prediction elsewhere (no copies when every follower
+    uses its observation)."""
+    if use.all():
+        return ux, uP
+    return al.where_vec(use, ux, x), al.where_vec(use, uP, P)
+
+
 class BatchRule:
     def __init__(self, ctx: BatchContext) -> None:
         self.ctx = ctx
@@ -56,7 +65,7 @@ class ICFBatch(BatchRule):
         c = self.ctx
         ops, o, N, D = c.ops, c.o, c.N, c.D
         ux, uP = ops.update(x, P, z, c.var_n)
-        lx, lP = al.where_vec(use, ux, x), al.where_vec(use, uP, P)
+        lx, lP = use_where(use, ux, uP, x, P)
         info = np.empty((o + len(P), *x[0].shape))  # own consensus state (v, V), in place
         V = ops.inv(al.scale(float(N), lP), out=tuple(info[o:]))
         v = ops.matvec(V, lx, out=tuple(info[:o]))
@@ -100,7 +109,7 @@ class LocalBatch(BatchRule):
     def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
              linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
         ux, uP = self.ctx.ops.update(x, P, z, self.ctx.var)
-        return al.where_vec(use, ux, x), al.where_vec(use, uP, P)
+        return use_where(use, ux, uP, x, P)
 
 
 class CIBatch(BatchRule):
@@ -110,7 +119,7 @@ class CIBatch(BatchRule):
         c = self.ctx
         ops, o, D, sides = c.ops, c.o, c.D, c.sides
         ux, uP = ops.update(x, P, z, c.var)
-        lx, lP = al.where_vec(use, ux, x), al.where_vec(use, uP, P)
+        lx, lP = use_where(use, ux, uP, x, P)
         inv_tr = 1.0 / al.trace_pos(lP)
         w_own = inv_tr
         w_nb = [linkf[0, side] * np.take(inv_tr, sides[side], axis=-1) for side in range(D)]
