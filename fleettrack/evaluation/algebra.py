@@ -132,16 +132,40 @@ class CVOps:
     def update(self, x: Vec, P: Sym, z: np.ndarray, r: np.ndarray) -> tuple[Vec, Sym]:
         # Scalar position measurement: K = P H' / S, S = p00 + r; Joseph form
         # P = (I - K H) P (I - K H)' + K r K' keeps P symmetric positive definite.
+        # In place on a few temporaries, each product and sum in the order of
+        #   n00 = a a p00 + k0 k0 r,  n01 = a (p01 - k1 p00) + k0 k1 r,
+        #   n11 = p11 - 2 k1 p01 + k1 k1 p00 + k1 k1 r,  a = 1 - k0
+        # (left to right), so the result is bit for bit that of the written-out forms.
         p00, p01, p11 = P
-        S = p00 + r
-        k0 = p00 / S
-        k1 = p01 / S
+        k1 = p00 + r  # S
+        k0 = p00 / k1
+        np.divide(p01, k1, out=k1)
         y = z - x[0]
+        nx0 = k0 * y
+        nx0 += x[0]
+        nx1 = np.multiply(k1, y, out=y)
+        nx1 += x[1]
         a = 1.0 - k0
-        n00 = a * a * p00 + k0 * k0 * r
-        n01 = a * (p01 - k1 * p00) + k0 * k1 * r
-        n11 = p11 - 2.0 * k1 * p01 + k1 * k1 * p00 + k1 * k1 * r
-        return (x[0] + k0 * y, x[1] + k1 * y), (n00, n01, n11)
+        n00 = a * a
+        n00 *= p00
+        t = k0 * k0
+        t *= r
+        n00 += t
+        n01 = np.multiply(k1, p00, out=t)
+        np.subtract(p01, n01, out=n01)
+        n01 *= a
+        np.multiply(k0, k1, out=a)
+        a *= r
+        n01 += a
+        np.multiply(k1, 2.0, out=k0)
+        k0 *= p01
+        n11 = p11 - k0
+        np.multiply(k1, k1, out=a)
+        np.multiply(a, p00, out=k0)
+        n11 += k0
+        a *= r
+        n11 += a
+        return (nx0, nx1), (n00, n01, n11)
 
 
 class LTIOps:
