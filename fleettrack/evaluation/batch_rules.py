@@ -177,6 +177,8 @@ class RelayBatch(BatchRule):
         known = self._known(s)
         info = known[:2]
         has = info > 0
+        if has.all():  # every follower knows an observation of step s: no masks
+            return self.ctx.ops.update(x, P, known[2:] / info, 1.0 / info)
         safe = np.where(has, info, 1.0)
         ux, uP = self.ctx.ops.update(x, P, known[2:] / safe, 1.0 / safe)
         return al.where_vec(has, ux, x), al.where_vec(has, uP, P)
