@@ -27,9 +27,46 @@ class AxisOps(Protocol):
 
     def predict(self, x: Vec, P: Sym, dt: float) -> tuple[Vec, Sym]: ...
     def predict_age(self, x: Vec, P: Sym, age: np.ndarray) -> tuple[Vec, Sym]: ...
-    def inv(self, P: Sym) -> Sym: ...
-    def matvec(self, P: Sym, x: Vec) -> Vec: ...
+    def predict_pos(self, x: Vec, P: Sym, age: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`predict_age`'s position and its variance only (x[0], P[0]), bit for bit."""
+        ...
+
+    def inv(self, P: Sym, out: Sym | None = None) -> Sym:
+        """P^-1; into `out` (arrays sharing no memory with P) when given."""
+        ...
+
+    def matvec(self, P: Sym, x: Vec, out: Vec | None = None) -> Vec:
+        """P x; into `out` (sharing no memory with P or x) when given."""
+        ...
+
     def update(self, x: Vec, P: Sym, z: np.ndarray, r: np.ndarray) -> tuple[Vec, Sym]: ...
+
+
+class Gather:
+    """Neighbour slot s of follower i is follower `sides[s][i]`: `gather(a, s)` is
+    `np.take(a, sides[s], axis=-1)`. A slot that is a cyclic shift of the followers (every
+    slot of the ring, ring-k and the complete graph) is two slice copies, three to four times
+    faster than `take` on these shapes; any other slot falls back to `take`."""
+
+    def __init__(self, sides: tuple[np.ndarray, ...]) -> None:
+        self.sides = sides
+        n = len(sides[0]) if sides else 0
+        ids = np.arange(n)
+        self.shift: list[int | None] = []
+        for idx in sides:
+            c = int(idx[0]) if n else 0
+            self.shift.append(c if np.array_equal(idx, (ids + c) % n) else None)
+
+    def gather(self, a: np.ndarray, side: int, out: np.ndarray | None = None) -> np.ndarray:
+        c = self.shift[side]
+        if c is None:
+            return np.take(a, self.sides[side], axis=-1, out=out)
+        if out is None:
+            out = np.empty_like(a)
+        n = a.shape[-1]
+        out[..., : n - c] = a[..., c:]
+        out[..., n - c :] = a[..., :c]
+        return out
 
 
 def where_vec(mask: np.ndarray, a: Vec, b: Vec) -> Vec:
@@ -64,28 +101,71 @@ class CVOps:
             p11 + q * a,
         )
 
-    def inv(self, P: Sym) -> Sym:
+    def predict_pos(self, x: Vec, P: Sym, age: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        a = age
         p00, p01, p11 = P
-        det = p00 * p11 - p01 * p01
-        return p11 / det, -p01 / det, p00 / det
+        n01 = p01 + a * p11
+        return x[0] + a * x[1], p00 + a * p01 + a * n01 + self.q * (a * a * a / 3.0)
 
-    def matvec(self, P: Sym, x: Vec) -> Vec:
+    def inv(self, P: Sym, out: Sym | None = None) -> Sym:
         p00, p01, p11 = P
-        return p00 * x[0] + p01 * x[1], p01 * x[0] + p11 * x[1]
+        det = p00 * p11
+        det -= p01 * p01
+        if out is None:
+            return p11 / det, -p01 / det, p00 / det
+        np.divide(p11, det, out=out[0])
+        np.negative(p01, out=out[1])
+        np.divide(out[1], det, out=out[1])
+        np.divide(p00, det, out=out[2])
+        return out
+
+    def matvec(self, P: Sym, x: Vec, out: Vec | None = None) -> Vec:
+        p00, p01, p11 = P
+        if out is None:
+            return p00 * x[0] + p01 * x[1], p01 * x[0] + p11 * x[1]
+        np.multiply(p00, x[0], out=out[0])
+        np.add(out[0], p01 * x[1], out=out[0])
+        np.multiply(p01, x[0], out=out[1])
+        np.add(out[1], p11 * x[1], out=out[1])
+        return out
 
     def update(self, x: Vec, P: Sym, z: np.ndarray, r: np.ndarray) -> tuple[Vec, Sym]:
         # Scalar position measurement: K = P H' / S, S = p00 + r; Joseph form
         # P = (I - K H) P (I - K H)' + K r K' keeps P symmetric positive definite.
+        # In place on a few temporaries, each product and sum in the order of
+        #   n00 = a a p00 + k0 k0 r,  n01 = a (p01 - k1 p00) + k0 k1 r,
+        #   n11 = p11 - 2 k1 p01 + k1 k1 p00 + k1 k1 r,  a = 1 - k0
+        # (left to right), so the result is bit for bit that of the written-out forms.
         p00, p01, p11 = P
-        S = p00 + r
-        k0 = p00 / S
-        k1 = p01 / S
+        k1 = p00 + r  # S
+        k0 = p00 / k1
+        np.divide(p01, k1, out=k1)
         y = z - x[0]
+        nx0 = k0 * y
+        nx0 += x[0]
+        nx1 = np.multiply(k1, y, out=y)
+        nx1 += x[1]
         a = 1.0 - k0
-        n00 = a * a * p00 + k0 * k0 * r
-        n01 = a * (p01 - k1 * p00) + k0 * k1 * r
-        n11 = p11 - 2.0 * k1 * p01 + k1 * k1 * p00 + k1 * k1 * r
-        return (x[0] + k0 * y, x[1] + k1 * y), (n00, n01, n11)
+        n00 = a * a
+        n00 *= p00
+        t = k0 * k0
+        t *= r
+        n00 += t
+        n01 = np.multiply(k1, p00, out=t)
+        np.subtract(p01, n01, out=n01)
+        n01 *= a
+        np.multiply(k0, k1, out=a)
+        a *= r
+        n01 += a
+        np.multiply(k1, 2.0, out=k0)
+        k0 *= p01
+        n11 = p11 - k0
+        np.multiply(k1, k1, out=a)
+        np.multiply(a, p00, out=k0)
+        n11 += k0
+        a *= r
+        n11 += a
+        return (nx0, nx1), (n00, n01, n11)
 
 
 class LTIOps:
@@ -110,11 +190,21 @@ class LTIOps:
         b = np.array(m.b_mps).reshape((2,) + (1,) * (x[0].ndim - 1))
         return (a * x[0] + b * age,), (a * P[0] * a + q,)
 
-    def inv(self, P: Sym) -> Sym:
-        return (1.0 / P[0],)
+    def predict_pos(self, x: Vec, P: Sym, age: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        (px,), (pP,) = self.predict_age(x, P, age)
+        return px, pP
 
-    def matvec(self, P: Sym, x: Vec) -> Vec:
-        return (P[0] * x[0],)
+    def inv(self, P: Sym, out: Sym | None = None) -> Sym:
+        if out is None:
+            return (1.0 / P[0],)
+        np.divide(1.0, P[0], out=out[0])
+        return out
+
+    def matvec(self, P: Sym, x: Vec, out: Vec | None = None) -> Vec:
+        if out is None:
+            return (P[0] * x[0],)
+        np.multiply(P[0], x[0], out=out[0])
+        return out
 
     def update(self, x: Vec, P: Sym, z: np.ndarray, r: np.ndarray) -> tuple[Vec, Sym]:
         p00 = P[0]

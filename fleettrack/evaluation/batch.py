@@ -14,7 +14,7 @@ the last axis.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -40,9 +40,21 @@ class BatchResult:
     P: np.ndarray | None = None  # (K, R, N, n, n)
 
 
+def empty_result(K: int, R: int, N: int, D: int) -> BatchResult:
+    """Uninitialised score arrays for K steps, R runs, N followers of degree D (lost and
+    reinit zeroed: the prediction test never writes them)."""
+    return BatchResult(np.empty((K, R, N)), np.empty((K, R, N)), np.empty((K, R, N)),
+                       np.empty((K, R)), np.empty((K, R, N), dtype=bool),
+                       np.empty((K, R, N, D), dtype=bool), np.empty((K, R, N), dtype=bool),
+                       np.zeros((K, R, N), dtype=bool), np.zeros((K, R, N), dtype=bool))
+
+
 def run_batch(world: World, record: bool = False,
-              progress: Callable[[int], None] | None = None) -> BatchResult:
-    """Run every run of `world`; `progress(steps_done)` is called every 100 steps."""
+              progress: Callable[[int], None] | None = None,
+              out: BatchResult | None = None) -> BatchResult:
+    """Run every run of `world`; `progress(steps_done)` is called every 100 steps. `out`
+    (from `empty_result`, or views of a larger one along the run axis) receives the
+    scores in place of new arrays."""
     sc = world.scenario
     ops = al.axis_ops(sc.model())
     o = ops.order
@@ -72,11 +84,11 @@ def run_batch(world: World, record: bool = False,
     q = quorum(D)
 
     # step-major, contiguous copies of the world
-    zs = np.ascontiguousarray(world.z.transpose(1, 3, 0, 2))  # (K, A, R, N)
+    zs = world.z.transpose(1, 3, 0, 2)  # (K, A, R, N), a view: each step copied in turn
     dels = np.ascontiguousarray(world.delivered.transpose(1, 0, 2))  # (K, R, N)
-    links = np.ascontiguousarray(world.link_ok.transpose(1, 2, 4, 0, 3))  # (K, S, D, R, N)
-    if not slot_ok.all():
-        links &= slot_ok[None, None, :, None, :]
+    # the links step by step (a whole-world transposed copy costs more than the loop's use)
+    links = world.link_ok.transpose(1, 2, 4, 0, 3)  # (K, S, D, R, N), a view
+    full_degree = bool(slot_ok.all())
     truths = np.ascontiguousarray(world.truth[:, :, :2].transpose(1, 2, 0))  # (K, A, R)
     shape = (A, R, N)
     var = np.ascontiguousarray(np.broadcast_to(world.var_m2.T[:, None, :], shape))
@@ -91,14 +103,17 @@ def run_batch(world: World, record: bool = False,
         if o == 1
         else (np.full(shape, diag[0]), np.zeros(shape), np.full(shape, diag[1]))
     )
+    nbr = al.Gather(sides)
     fuser = BATCH_RULES[rule](BatchContext(ops, o, N, R, D, rounds, sides, w_slot, uniform,
-                                           eps, var, var_n, (x, P), sc.dt_s, graph.hops()))
+                                           eps, var, var_n, (x, P), sc.dt_s, graph.hops(),
+                                           nbr))
 
     last_obs = np.zeros((R, N))
     last_heard = np.zeros((D, R, N))
     isolated = np.zeros((R, N), dtype=bool)
     win_vals = np.zeros((W, D, R, N))
     win_present = np.zeros((W, D, R, N), dtype=np.int64)
+    win_count = np.zeros((D, R, N), dtype=np.int64)  # win_present summed over the window
     neighbour_test = fdi.sensor_test == "neighbours"
     min_samples = fdi.min_samples
     if neighbour_test:  # own vs each neighbour slot, then the chain pairs (ring: left-right)
@@ -110,19 +125,20 @@ def run_batch(world: World, record: bool = False,
     lwin_present = np.zeros((W, R, N), dtype=np.int64)
     lost = np.zeros((R, N), dtype=bool)
     own_suspect = np.ones((R, N), dtype=bool)
-    out_lost = np.zeros((K, R, N), dtype=bool)
-    out_reinit = np.zeros((K, R, N), dtype=bool)
     vel_var0 = P0[2, 2] if o == 2 else 0.0
     nb_has = np.zeros((D, R, N), dtype=bool)
     nb_t = np.zeros((D, R, N))
     # neighbours' last final estimates as received, per slot: (o + len(P), A, R, N)
     nb = [np.zeros((o + len(P), *shape)) for _ in range(D)]
 
-    out_pos = np.empty((K, A, R, N))
-    out_var = np.empty((K, A, R, N))
-    out_loc = np.empty((K, R, N), dtype=bool)
-    out_cn = np.empty((K, D, R, N), dtype=bool)
-    out_sensor = np.empty((K, R, N), dtype=bool)
+    # the scores, per step on the step's small arrays (no (K, A, R, N) temporaries)
+    if out is None:
+        out = empty_result(K, R, N, D)
+    out_err2, out_nees, out_meas = out.err2, out.nees, out.meas_err2
+    out_loc, out_sensor = out.loc, out.sensor
+    out_cn = out.cn.transpose(0, 3, 1, 2)  # written per step as (D, R, N)
+    assert out.lost is not None and out.reinit is not None
+    out_lost, out_reinit = out.lost, out.reinit
     rec: list[tuple[al.Vec, al.Sym]] = []
 
     t_prev = 0.0
@@ -132,8 +148,10 @@ def run_batch(world: World, record: bool = False,
         t_before = t_prev
         t_prev = t
         delivered = dels[k]
-        z = zs[k]
-        link = links[k]
+        z = np.ascontiguousarray(zs[k])
+        link = links[k].copy()  # C order; its own, so the mask below never reaches the world
+        if not full_degree:
+            link &= slot_ok[None, :, None, :]
         linkf = link.astype(np.float64)
 
         # -- timeouts (LOC: own observations; CN: anything from a neighbour) --
@@ -216,15 +234,17 @@ def run_batch(world: World, record: bool = False,
             out_reinit[k] = reinit
         else:
             # -- pairwise sensor tests against each neighbour's last final, predicted --
+            win_count -= win_present[slot]  # the window's sample count kept running (exact)
             for side in range(D):
                 age = t - nb_t[side]
                 ok = delivered & nb_has[side] & (age > TIME_EPS_S) & (age <= cn_limit)
-                px, pP = ops.predict_age(tuple(nb[side][:o]), tuple(nb[side][o:]), age)
-                r = z - px[0]
-                d2 = r * r / (pP[0] + var)
+                px, pP = ops.predict_pos(tuple(nb[side][:o]), tuple(nb[side][o:]), age)
+                r = z - px
+                d2 = r * r / (pP + var)
                 win_vals[slot, side] = np.where(ok, d2[0] + d2[1], 0.0)
                 win_present[slot, side] = ok
-            count = win_present.sum(axis=0)
+            win_count += win_present[slot]
+            count = win_count
             stat = win_vals.sum(axis=0)
             tested = count >= min_samples
             alarm = tested & (stat > thresholds[count])
@@ -258,13 +278,22 @@ def run_batch(world: World, record: bool = False,
         fin = link[rounds]
         final = np.stack(x + P)  # what each follower publishes, one array for the gathers
         for side in range(D):
-            nb[side] = np.where(fin[side], np.take(final, sides[side], axis=-1), nb[side])
+            np.copyto(nb[side], nbr.gather(final, side), where=fin[side])
         nb_t = np.where(fin, t, nb_t)
         nb_has |= fin
 
         # -- kept for the scores, computed for all steps at once after the loop --
-        out_pos[k] = x[0]
-        out_var[k] = P[0]
+        tk = truths[k][:, :, None]
+        e2 = x[0] - tk
+        e2 *= e2
+        np.add(e2[0], e2[1], out=out_err2[k])
+        e2 /= P[0]
+        np.add(e2[0], e2[1], out=out_nees[k])
+        out_nees[k] /= A
+        m2 = z - tk
+        m2 *= m2
+        np.add(m2[0], m2[1], out=out_meas[k])
+        out_meas[k][~delivered] = np.nan
         out_sensor[k] = isolated
         if neighbour_test:
             isolated = next_isolated  # decided in this step's first round, used from the next
@@ -273,28 +302,21 @@ def run_batch(world: World, record: bool = False,
         if progress is not None and (k + 1) % 100 == 0:
             progress(k + 1)
 
-    e2 = (out_pos - truths[:, :, :, None]) ** 2  # (K, A, R, N)
-    out_err2 = e2[:, 0] + e2[:, 1]
-    n2 = e2 / out_var
-    out_nees = (n2[:, 0] + n2[:, 1]) / A
-    me2 = (zs - truths[:, :, :, None]) ** 2
-    out_meas = np.where(dels, me2[:, 0] + me2[:, 1], np.nan)
-    out_cerr2 = centralized_err2(sc, world.t_s, zs, dels, truths, var)
+    out.central_err2[...] = centralized_err2(sc, world.t_s, zs, dels, truths, var)
     rec_x = rec_P = None
     if record:
         full = [al.to_full(xk, Pk, o) for xk, Pk in rec]
         rec_x = np.stack([f[0] for f in full])
         rec_P = np.stack([f[1] for f in full])
-    return BatchResult(out_err2, out_nees, out_meas, out_cerr2, out_loc,
-                       out_cn.transpose(0, 2, 3, 1), out_sensor, out_lost, out_reinit,
-                       rec_x, rec_P)
+    return replace(out, x=rec_x, P=rec_P) if record else out
 
 
 def centralized_err2(sc: Scenario, t_s: np.ndarray, zs: np.ndarray, dels: np.ndarray,
                      truths: np.ndarray, var: np.ndarray) -> np.ndarray:
     """The optimum: one KF per run over every delivered observation; squared errors (K, R).
 
-    zs (K, A, R, N), dels (K, R, N), truths (K, A, R), var (A, R, N).
+    zs (K, A, R, N) (a view will do: each step is made contiguous in turn), dels (K, R, N),
+    truths (K, A, R), var (A, R, N).
     """
     ops = al.axis_ops(sc.model())
     o = ops.order
@@ -314,7 +336,7 @@ def centralized_err2(sc: Scenario, t_s: np.ndarray, zs: np.ndarray, dels: np.nda
         # the N scalar updates of one step collapse into one with the summed information
         dinfo = dels[k] / var
         info = dinfo.sum(axis=-1)
-        zbar = (dinfo * zs[k]).sum(axis=-1)
+        zbar = (dinfo * np.ascontiguousarray(zs[k])).sum(axis=-1)
         has = info > 0
         safe = np.where(has, info, 1.0)
         ux, uP = ops.update(x, P, zbar / safe, 1.0 / safe)

@@ -38,6 +38,16 @@ class BatchContext:
     prior: tuple[al.Vec, al.Sym]  # every follower's (x0, P0) at t = 0, per axis (A, R, N)
     dt_s: float
     hops: np.ndarray  # (N, N) the graph's hop counts
+    nbr: al.Gather  # `take` along the follower axis by neighbour slot, fast on shifts
+
+
+def use_where(use: np.ndarray, ux: al.Vec, uP: al.Sym, x: al.Vec, P: al.Sym
+              ) -> tuple[al.Vec, al.Sym]:
+    """The update where `use`, the prediction elsewhere (no copies when every follower
+    uses its observation)."""
+    if use.all():
+        return ux, uP
+    return al.where_vec(use, ux, x), al.where_vec(use, uP, P)
 
 
 class BatchRule:
@@ -53,35 +63,44 @@ class ICFBatch(BatchRule):
     def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
              linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
         c = self.ctx
-        ops, o, N, D, sides = c.ops, c.o, c.N, c.D, c.sides
+        ops, o, N, D = c.ops, c.o, c.N, c.D
         ux, uP = ops.update(x, P, z, c.var_n)
-        lx, lP = al.where_vec(use, ux, x), al.where_vec(use, uP, P)
-        V = ops.inv(al.scale(float(N), lP))
-        v = ops.matvec(V, lx)
-        info = np.stack(v + V)  # own consensus state
+        lx, lP = use_where(use, ux, uP, x, P)
+        info = np.empty((o + len(P), *x[0].shape))  # own consensus state (v, V), in place
+        V = ops.inv(al.scale(float(N), lP), out=tuple(info[o:]))
+        v = ops.matvec(V, lx, out=tuple(info[:o]))
         msg = info  # stage 0 travels as (x, N P): inverting N P gives back the same V
+        acc = np.empty_like(info)
+        buf = np.empty_like(info)
+        sent = np.empty_like(info)  # the later stages' messages
+        gather = c.nbr.gather
+        # links that all delivered need no mask (x * 1.0 is x, bit for bit)
+        whole = np.asarray(linkf.all(axis=(2, 3))) if c.uniform else None
         for stage in range(c.rounds):
             # a += sum_j w_ij (a_j - a) over the links that delivered (Metropolis-Hastings
-            # weights; one eps on a regular graph, 1/3 on the ring)
+            # weights; one eps on a regular graph, 1/3 on the ring); in place, in the order
+            # of `a + eps * (ok_0 (a_0 - a) + ok_1 (a_1 - a) + ...)`
             ok = linkf[stage]
+            for side in range(D):
+                d = gather(msg, side, acc if side == 0 else buf)
+                d -= info
+                if whole is None:
+                    d *= c.w_slot[side] * ok[side]
+                elif not whole[stage, side]:
+                    d *= ok[side]
+                if side:
+                    acc += d
             if c.uniform:
-                acc = ok[0] * (np.take(msg, sides[0], axis=-1) - info)
-                for side in range(1, D):
-                    acc = acc + ok[side] * (np.take(msg, sides[side], axis=-1) - info)
-                info = info + c.eps * acc
-            else:
-                acc = (c.w_slot[0] * ok[0]) * (np.take(msg, sides[0], axis=-1) - info)
-                for side in range(1, D):
-                    acc = acc + (c.w_slot[side] * ok[side]) * (
-                        np.take(msg, sides[side], axis=-1) - info)
-                info = info + acc
+                acc *= c.eps
+            info += acc  # msg may be info (stage 0): every gather of this stage is done
             v, V = tuple(info[:o]), tuple(info[o:])
             if stage == c.rounds - 1:
                 break  # the last round's result is published, not sent on
             # what a neighbour reconstructs from the next (x, C) message
             mC = ops.inv(V)
-            mV = ops.inv(mC)
-            msg = np.stack(ops.matvec(mV, ops.matvec(mC, v)) + mV)
+            mV = ops.inv(mC, out=tuple(sent[o:]))
+            ops.matvec(mV, ops.matvec(mC, v), out=tuple(sent[:o]))
+            msg = sent  # read by the next stage's gathers before it is written again
         Cf = ops.inv(V)
         return ops.matvec(Cf, v), al.scale(1.0 / N, Cf)
 
@@ -90,7 +109,7 @@ class LocalBatch(BatchRule):
     def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
              linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
         ux, uP = self.ctx.ops.update(x, P, z, self.ctx.var)
-        return al.where_vec(use, ux, x), al.where_vec(use, uP, P)
+        return use_where(use, ux, uP, x, P)
 
 
 class CIBatch(BatchRule):
@@ -100,7 +119,7 @@ class CIBatch(BatchRule):
         c = self.ctx
         ops, o, D, sides = c.ops, c.o, c.D, c.sides
         ux, uP = ops.update(x, P, z, c.var)
-        lx, lP = al.where_vec(use, ux, x), al.where_vec(use, uP, P)
+        lx, lP = use_where(use, ux, uP, x, P)
         inv_tr = 1.0 / al.trace_pos(lP)
         w_own = inv_tr
         w_nb = [linkf[0, side] * np.take(inv_tr, sides[side], axis=-1) for side in range(D)]
@@ -158,6 +177,8 @@ class RelayBatch(BatchRule):
         known = self._known(s)
         info = known[:2]
         has = info > 0
+        if has.all():  # every follower knows an observation of step s: no masks
+            return self.ctx.ops.update(x, P, known[2:] / info, 1.0 / info)
         safe = np.where(has, info, 1.0)
         ux, uP = self.ctx.ops.update(x, P, known[2:] / safe, 1.0 / safe)
         return al.where_vec(has, ux, x), al.where_vec(has, uP, P)
