@@ -18,26 +18,31 @@
 
 ARG PYTHON_IMAGE=python:3.11-slim
 
-# --- deps: wheels of every dependency, from pyproject.toml alone ----------------
+# --- requirements: the dependency lists alone, read from pyproject.toml ------------
+# The deps stage copies these two files, so an edit of pyproject.toml that leaves
+# them as they were (a new package, a version) keeps its cache.
+FROM ${PYTHON_IMAGE} AS requirements
+WORKDIR /src
+COPY pyproject.toml ./
+RUN mkdir /req \
+    && python3 -c "import tomllib; d = tomllib.load(open('pyproject.toml', 'rb')); \
+open('/req/requirements.txt', 'w').write('\n'.join(d['project']['dependencies']) + '\n'); \
+open('/req/build-requires.txt', 'w').write('\n'.join(d['build-system']['requires']) + '\n')"
+
+# --- deps: wheels of every dependency ------------------------------------------------
 # Editing the source rebuilds neither this stage nor the final image's dependency
 # layer: a code change costs the two short project steps only.
 FROM ${PYTHON_IMAGE} AS deps
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_NO_CACHE_DIR=1
 RUN python3 -m venv /build
-WORKDIR /src
 # A compiler is installed only if a dependency ships no wheel for this platform;
 # none of it reaches the final image.
-COPY pyproject.toml ./
+COPY --from=requirements /req/ /wheels/
 RUN --mount=type=secret,id=pip-cert \
     set -e; \
     if [ -s /run/secrets/pip-cert ]; then export PIP_CERT=/run/secrets/pip-cert; fi; \
-    mkdir /wheels; \
-    /build/bin/python -c "import tomllib; d = tomllib.load(open('pyproject.toml', 'rb')); \
-print('\n'.join(d['project']['dependencies']))" > /wheels/requirements.txt; \
-    /build/bin/python -c "import tomllib; d = tomllib.load(open('pyproject.toml', 'rb')); \
-print('\n'.join(d['build-system']['requires']))" > /build/build-requires.txt; \
-    /build/bin/pip install -r /build/build-requires.txt; \
+    /build/bin/pip install -r /wheels/build-requires.txt; \
     if ! /build/bin/pip wheel --prefer-binary --wheel-dir /wheels -r /wheels/requirements.txt; then \
         echo "a dependency needs compiling: installing build-essential in the builder" >&2; \
         apt-get update; \
@@ -48,7 +53,8 @@ print('\n'.join(d['build-system']['requires']))" > /build/build-requires.txt; \
 
 # --- project: the wheel of fleettrack itself ---------------------------------------
 FROM deps AS project
-COPY README.md ./
+WORKDIR /src
+COPY pyproject.toml README.md ./
 COPY fleettrack ./fleettrack
 COPY companion ./companion
 COPY sim ./sim

@@ -310,7 +310,7 @@ def test_image_build_files() -> None:
     # the engine's built-in Dockerfile syntax: a `# syntax=` line would pull a frontend
     assert not re.search(r"^#\s*syntax\s*=", text, re.M | re.I)
     stages = re.findall(r"^FROM\s+(\S+)(?:\s+AS\s+(\w+))?", text, re.M | re.I)
-    assert [name for _, name in stages] == ["deps", "project", ""], stages
+    assert [name for _, name in stages] == ["requirements", "deps", "project", ""], stages
     assert "ARG PYTHON_IMAGE=python:3.11-slim" in text
     assert "pip wheel" in text and "--no-index" in text
     final = text[text.rindex("\nFROM "):]
@@ -322,9 +322,10 @@ def test_image_build_files() -> None:
     assert "from=deps" in deps_run and "from=project" not in deps_run
     assert "requirements.txt" in deps_run
     assert "from=project" in project_run and "--no-deps" in project_run
-    # the deps stage sees pyproject.toml only (no source): its cache survives code edits
+    # the deps stage sees the requirement lists only (no source, not even pyproject.toml):
+    # its cache survives code edits and edits of pyproject.toml that keep the requirements
     deps_stage = text[text.index(" AS deps"):text.index(" AS project")]
-    assert re.findall(r"^COPY\s+(\S+)", deps_stage, re.M) == ["pyproject.toml"]
+    assert re.findall(r"^COPY\s+(.+)$", deps_stage, re.M) == ["--from=requirements /req/ /wheels/"]
     # a CA bundle reaches the builder's pip as a build secret, never the final stage
     assert "type=secret,id=pip-cert" in text[:text.rindex("\nFROM ")]
     assert "secret" not in final and "PIP_CERT" not in final
