@@ -105,6 +105,23 @@ def observe(rng: np.random.Generator, t_s: float, sigma_m: float = 3.0,
     return Observation(t_s, (float(z[0]), float(z[1])), (sigma_m**2, sigma_m**2))
 
 
+def filterpy_filter(sc: Any) -> tuple[Any, np.ndarray]:
+    """A plain filterpy Kalman filter at the scenario's prior with its motion model, and
+    the model's input vector: the reference the engine's filters are held to."""
+    from filterpy.kalman import KalmanFilter
+
+    from fleettrack.core import models
+
+    model = sc.model()
+    x0, P0 = sc.prior()
+    kf = KalmanFilter(dim_x=x0.size, dim_z=2)
+    kf.x, kf.P = x0.copy(), P0.copy()
+    kf.H = models.position_H(model.order)
+    kf.F, kf.Q = models.F(model, sc.dt_s), models.Q(model, sc.dt_s)
+    kf.B = np.eye(x0.size)
+    return kf, models.u(model, sc.dt_s)
+
+
 def inner_loop(values: Iterable[Any], fast: set[str], key: Callable[[Any], str] = str) -> list[Any]:
     """Parameters for a parametrized test: those named in `fast` run in `make test-fast`,
     the others are marked `slow` (the whole set still runs in `make test`)."""

@@ -7,9 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from filterpy.kalman import KalmanFilter
 
-from fleettrack.core import models
 from fleettrack.core.follower import FusionConfig
 from fleettrack.core.topology import TopologySpec
 from fleettrack.core.types import FaultKind, VerdictState
@@ -18,7 +16,7 @@ from fleettrack.evaluation.reference import RunResult, run_reference
 from fleettrack.evaluation.world import World, generate
 from fleettrack.scenario import Scenario, load_scenario
 from fleettrack.scenario.spec import FaultSpec
-from tests.conftest import SCENARIO_DIR, SHIPPED_SCENARIOS, inner_loop, shortened
+from tests.conftest import SCENARIO_DIR, SHIPPED_SCENARIOS, filterpy_filter, inner_loop, shortened
 
 TOL = 1e-9
 RUNS = 2
@@ -88,14 +86,7 @@ def flag_states_all(ref: RunResult, world: World
 def centralized_err2(world: World, run: int) -> np.ndarray:
     """A plain filterpy KF over every delivered observation (sequential updates)."""
     sc = world.scenario
-    model = sc.model()
-    x0, P0 = sc.prior()
-    kf = KalmanFilter(dim_x=x0.size, dim_z=2)
-    kf.x, kf.P = x0.copy(), P0.copy()
-    kf.H = models.position_H(model.order)
-    kf.F, kf.Q = models.F(model, sc.dt_s), models.Q(model, sc.dt_s)
-    kf.B = np.eye(x0.size)
-    u = models.u(model, sc.dt_s)
+    kf, u = filterpy_filter(sc)
     out = np.empty(world.steps)
     for k in range(world.steps):
         kf.predict(u=u)

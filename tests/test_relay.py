@@ -9,9 +9,7 @@ import math
 
 import numpy as np
 import pytest
-from filterpy.kalman import KalmanFilter
 
-from fleettrack.core import models
 from fleettrack.core.follower import FusionConfig
 from fleettrack.core.rules.relay import max_delay
 from fleettrack.core.topology import TopologySpec
@@ -20,7 +18,7 @@ from fleettrack.evaluation.reference import run_reference
 from fleettrack.evaluation.world import World, generate
 from fleettrack.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
 from fleettrack.scenario.spec import FaultSpec
-from tests.conftest import SCENARIO_DIR
+from tests.conftest import SCENARIO_DIR, filterpy_filter
 
 TOL = 1e-9
 
@@ -37,14 +35,7 @@ def filter_over(world: World, run: int, known: np.ndarray, k: int) -> tuple[np.n
     """A plain filterpy KF from the prior through step k over the delivered observations
     (t, j) with known[t, j] (sequential updates)."""
     sc = world.scenario
-    model = sc.model()
-    x0, P0 = sc.prior()
-    kf = KalmanFilter(dim_x=x0.size, dim_z=2)
-    kf.x, kf.P = x0.copy(), P0.copy()
-    kf.H = models.position_H(model.order)
-    kf.F, kf.Q = models.F(model, sc.dt_s), models.Q(model, sc.dt_s)
-    kf.B = np.eye(x0.size)
-    u = models.u(model, sc.dt_s)
+    kf, u = filterpy_filter(sc)
     for t in range(k + 1):
         kf.predict(u=u)
         for j in range(sc.n_uavs):

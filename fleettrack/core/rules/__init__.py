@@ -89,6 +89,17 @@ class FusionRule(Protocol):
     def final(self, host: RuleHost, state: Any) -> tuple[FloatArray, FloatArray]: ...
 
 
+def own_estimate(host: RuleHost, t_s: float, use: bool, z: FloatArray | None,
+                 R: FloatArray | None) -> Estimate:
+    """The follower's filter updated with its own observation (when it uses it), as the
+    estimate a rule that fuses estimates starts from (CI, local)."""
+    f = host.filter
+    if use:
+        assert z is not None and R is not None
+        f.update(z, R)
+    return Estimate(host.uav, t_s, 0, f.x.copy(), f.P.copy())
+
+
 def _registry() -> dict[str, FusionRule]:
     from fleettrack.core.rules.ci import CovarianceIntersection
     from fleettrack.core.rules.icf import InformationConsensus

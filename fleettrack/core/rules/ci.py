@@ -7,7 +7,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from fleettrack.core import fusion
-from fleettrack.core.rules import RoundMessage, RuleHost
+from fleettrack.core.rules import RoundMessage, RuleHost, own_estimate
 from fleettrack.core.types import Estimate, FloatArray
 
 
@@ -26,11 +26,7 @@ class CovarianceIntersection:
 
     def begin(self, host: RuleHost, t_s: float, use: bool, z: FloatArray | None,
               R: FloatArray | None, carry: object) -> tuple[RoundMessage, Estimate]:
-        f = host.filter
-        if use:
-            assert z is not None and R is not None
-            f.update(z, R)
-        own = Estimate(host.uav, t_s, 0, f.x.copy(), f.P.copy())
+        own = own_estimate(host, t_s, use, z, R)
         return own, own  # the follower's estimate: what CI fuses with the neighbours'
 
     def combine(self, host: RuleHost, state: Estimate, stage: int,

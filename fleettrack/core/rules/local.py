@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from fleettrack.core.rules import RoundMessage, RuleHost
+from fleettrack.core.rules import RoundMessage, RuleHost, own_estimate
 from fleettrack.core.types import Estimate, FloatArray
 
 
@@ -25,11 +25,7 @@ class LocalOnly:
 
     def begin(self, host: RuleHost, t_s: float, use: bool, z: FloatArray | None,
               R: FloatArray | None, carry: object) -> tuple[RoundMessage, Estimate]:
-        f = host.filter
-        if use:
-            assert z is not None and R is not None
-            f.update(z, R)
-        own = Estimate(host.uav, t_s, 0, f.x.copy(), f.P.copy())
+        own = own_estimate(host, t_s, use, z, R)
         return own, own
 
     def combine(self, host: RuleHost, state: Estimate, stage: int,
