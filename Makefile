@@ -5,6 +5,12 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
+# Some machines set PYTHONDONTWRITEBYTECODE=1 for everything. Under make, Python
+# caches bytecode as usual: otherwise every process (nine per fleet flight, and
+# every pytest worker) compiles the 1.8 MB generated dialect and pytest rewrites
+# every test module again on each run.
+unexport PYTHONDONTWRITEBYTECODE
+
 .PHONY: demo test test-fast docker-test lint bench venv clean
 
 venv: $(STAMP)

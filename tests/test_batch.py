@@ -125,8 +125,7 @@ def check_against_reference(sc: Scenario, runs: int = RUNS, seed: int = SEED) ->
     return batch
 
 
-@pytest.mark.parametrize("path", inner_loop(SHIPPED_SCENARIOS, {"paper", "nominal", "bias",
-                                                                   "intermittent", "gaps"},
+@pytest.mark.parametrize("path", inner_loop(SHIPPED_SCENARIOS, {"paper", "intermittent"},
                                              key=lambda p: p.stem))
 def test_batch_equals_reference_on_shipped_scenarios(path: Path) -> None:
     sc = shortened(load_scenario(path), 30.0)

@@ -6,7 +6,6 @@ leaves them out. The capture is the real ArduSub one with two fix dropouts cut i
 from __future__ import annotations
 
 import json
-import struct
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +18,7 @@ from fleettrack.launcher import free_base_port
 from fleettrack.mavlink import framing
 from fleettrack.scenario import load_scenario
 from fleettrack.targets import capture_truth, read_fixes
-from fleettrack.tlog import read_tlog
+from fleettrack.tlog import TlogWriter, read_tlog
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = REPO.parent / "shared" / "data" / "ardusub_small.tlog"
@@ -33,16 +32,15 @@ DROPOUTS_S = ((30.0, 45.0), (100.0, 108.0))
 def cut_capture(path: Path, dropouts_s=DROPOUTS_S) -> Path:
     """The real capture with its position fixes removed inside `dropouts_s` (by the
     autopilot's boot clock, the one the target path runs on); every other record kept."""
-    out = bytearray()
     boot0 = None
-    for rec in read_tlog(SMALL).records:
-        if rec.ok and rec.msgid == framing.MSG_GLOBAL_POSITION_INT and rec.msg.lat:
-            boot0 = rec.msg.time_boot_ms / 1e3 if boot0 is None else boot0
-            t = rec.msg.time_boot_ms / 1e3 - boot0
-            if any(a <= t < b for a, b in dropouts_s):
-                continue
-        out += struct.pack(">Q", rec.t_us) + rec.raw
-    path.write_bytes(bytes(out))
+    with TlogWriter(path) as tlog:
+        for rec in read_tlog(SMALL).records:
+            if rec.ok and rec.msgid == framing.MSG_GLOBAL_POSITION_INT and rec.msg.lat:
+                boot0 = rec.msg.time_boot_ms / 1e3 if boot0 is None else boot0
+                t = rec.msg.time_boot_ms / 1e3 - boot0
+                if any(a <= t < b for a, b in dropouts_s):
+                    continue
+            tlog.write(rec.t_us, rec.raw, framed=True)
     return path
 
 
@@ -60,6 +58,7 @@ def test_the_cut_capture_has_the_two_gaps_montecarlo_finds(cut: Path) -> None:
     assert capture_truth(SMALL, sc).gaps_s == ()  # the capture itself has none
 
 
+@pytest.mark.slow  # reads the real capture four times (~2 s)
 def test_tlog_info_lists_the_fix_gaps_in_json_and_text(
         cut: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("COLUMNS", "200")  # table cells unwrapped

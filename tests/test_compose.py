@@ -244,6 +244,7 @@ def test_compose_file_follows_the_environment() -> None:
     assert cfg["volumes"]["runs"]["name"] == "fleettrack-runs"
 
 
+@pytest.mark.slow  # runs docker-compose, a Python program (~1.5 s)
 def test_docker_compose_config_accepts_it() -> None:
     done = compose_config({}, "-q")
     assert done.returncode == 0, done.stderr

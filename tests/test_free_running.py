@@ -23,7 +23,6 @@ import json
 import math
 import signal
 import socket
-import struct
 import threading
 import time
 from dataclasses import dataclass
@@ -38,7 +37,7 @@ from fleettrack.launcher import Fleet, FleetSpec, free_base_port
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.ports import PortPlan
-from fleettrack.tlog import read_tlog
+from fleettrack.tlog import TlogWriter, read_tlog
 
 pytestmark = [pytest.mark.slow, pytest.mark.fleet, pytest.mark.timeout(300)]
 d = mc.dialect
@@ -185,12 +184,11 @@ def _commands(records: list, n: int) -> dict[int, list[tuple[float, int, int]]]:
 
 def _first(records: list, until_s: float, path: Path) -> Path:
     """The run's tlog up to its step at `until_s`: the flight before the shutdown."""
-    blob = bytearray()
-    for r in records:
-        if r.msg.get_type() == "FLEET_TRUTH" and mc.truth_from_msg(r.msg).t_s > until_s + 1e-6:
-            break
-        blob += struct.pack(">Q", r.t_us) + r.raw
-    path.write_bytes(bytes(blob))
+    with TlogWriter(path) as tlog:
+        for r in records:
+            if r.msg.get_type() == "FLEET_TRUTH" and mc.truth_from_msg(r.msg).t_s > until_s + 1e-6:
+                break
+            tlog.write(r.t_us, r.raw, framed=True)
     return path
 
 

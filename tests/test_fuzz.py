@@ -183,6 +183,7 @@ def test_every_own_packet_decodes_and_every_signed_one_verifies() -> None:
 SIGNED_STREAMS = {(p[5], p[6]) for p in OWN_SIGNED}  # (system, component) of each signer
 
 
+@pytest.mark.slow  # 20k datagrams, then a memory check (~1.5 s)
 def test_codec_memory_stays_flat_under_20k_bad_datagrams() -> None:
     rng = random.Random(7)
     batch = [mutate(rng, rng.choice(ALL)) for _ in range(4500)]
@@ -214,6 +215,7 @@ CAPTURE_HEAD = CAPTURE.read_bytes()[:30_000] if HAVE_CAPTURE else b""
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**32 - 1), n_mutations=st.integers(1, 12),
        chunk=st.integers(1, 5000))
+@pytest.mark.slow  # 150 damaged captures (~2 s)
 def test_tlog_reader_takes_damaged_captures(seed: int, n_mutations: int, chunk: int) -> None:
     rng = random.Random(seed)
     data = bytearray(CAPTURE_HEAD[: rng.randrange(1, len(CAPTURE_HEAD))])

@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import ast
+import functools
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
@@ -47,6 +48,17 @@ def _modules(*tops: str) -> Iterator[Path]:
                 yield path
 
 
+@functools.cache
+def _source(path: Path) -> tuple[str, ast.Module]:
+    """A file's text and syntax tree, read once for every test here."""
+    text = path.read_text()
+    return text, ast.parse(text)
+
+
+def _tree(path: Path) -> ast.Module:
+    return _source(path)[1]
+
+
 def _imports(tree: ast.AST) -> Iterator[tuple[int, str]]:
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
@@ -70,7 +82,7 @@ def _unit(path: Path) -> str:
 
 def test_the_library_never_imports_the_application() -> None:
     bad = [f"{_where(p, line)} imports {name}" for p in _modules("fleettrack")
-           for line, name in _imports(ast.parse(p.read_text()))
+           for line, name in _imports(_tree(p))
            if name.split(".")[0] in APPLICATION]
     assert bad == []
 
@@ -80,7 +92,7 @@ def test_the_tools_import_each_other_by_their_installed_name() -> None:
     only (it broke `fleettrack replay` everywhere else), so tools import each other
     relatively."""
     bad = [f"{_where(p, line)} imports {name}" for p in _modules("tools")
-           for line, name in _imports(ast.parse(p.read_text()))
+           for line, name in _imports(_tree(p))
            if name.split(".")[0] == "tools"]
     assert bad == []
 
@@ -105,7 +117,7 @@ def test_library_layers_import_only_downwards() -> None:
     for p in _modules("fleettrack"):
         unit = _unit(p)
         assert unit in RANK, f"{p.relative_to(ROOT)}: give `{unit}` a rank in RANK"
-        for line, name in _imports(ast.parse(p.read_text())):
+        for line, name in _imports(_tree(p)):
             parts = name.split(".")
             if parts[0] != "fleettrack" or len(parts) < 2 or parts[1] not in RANK:
                 continue
@@ -118,7 +130,7 @@ def test_library_layers_import_only_downwards() -> None:
 def test_the_core_has_no_clock_socket_or_event_loop() -> None:
     bad = []
     for p in _modules("fleettrack/core"):
-        for line, name in _imports(ast.parse(p.read_text())):
+        for line, name in _imports(_tree(p)):
             top = name.split(".")[0]
             if top in CORE_FORBIDDEN:
                 bad.append(f"{_where(p, line)} imports {name}")
@@ -129,7 +141,7 @@ def test_the_core_has_no_clock_socket_or_event_loop() -> None:
 
 def test_the_simulator_and_companions_do_not_depend_on_scoring() -> None:
     bad = [f"{_where(p, line)} imports {name}" for p in _modules("sim", "companion")
-           for line, name in _imports(ast.parse(p.read_text()))
+           for line, name in _imports(_tree(p))
            if name.startswith(("fleettrack.evaluation", "tools"))]
     assert bad == []
 
@@ -154,7 +166,7 @@ def _defined_private(tree: ast.AST) -> set[str]:
 
 
 def _private_reaches(path: Path) -> Iterator[str]:
-    tree = ast.parse(path.read_text())
+    tree = _tree(path)
     own = _defined_private(tree) | PYMAVLINK_INTERNALS.get(str(path.relative_to(ROOT)), set())
     for node in ast.walk(tree):
         if not isinstance(node, ast.Attribute):
@@ -195,8 +207,7 @@ def _wire_literals(path: Path) -> Iterator[str]:
     from fleettrack.mavlink import framing
 
     ids = {v for k, v in vars(framing).items() if k.startswith("MSG_")}
-    text = path.read_text()
-    tree = ast.parse(text)
+    text, tree = _source(path)
     for node in ast.walk(tree):
         if isinstance(node, ast.Constant) and type(node.value) is int:
             if node.value >= 42000 and node.value in ids:
@@ -206,10 +217,12 @@ def _wire_literals(path: Path) -> Iterator[str]:
                 if seg.lower() in ("0xfd", "0xfe"):
                     yield f"{_where(path, node.lineno)}: {seg}"
         if isinstance(node, ast.Compare):
-            names = [ast.unparse(x) for x in (node.left, *node.comparators)]
             numbers = [x for x in (node.left, *node.comparators)
                        if isinstance(x, ast.Constant) and type(x.value) is int]
-            if numbers and any(n.split(".")[-1] in ("mid", "msgid", "msg_id") for n in names):
+            if not numbers:
+                continue
+            names = [ast.unparse(x) for x in (node.left, *node.comparators)]
+            if any(n.split(".")[-1] in ("mid", "msgid", "msg_id") for n in names):
                 yield f"{_where(path, node.lineno)}: {ast.unparse(node)}"
 
 

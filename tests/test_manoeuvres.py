@@ -23,7 +23,7 @@ from fleettrack.evaluation.world import generate
 from fleettrack.paths import Leg, ManoeuvrePath
 from fleettrack.scenario import ScenarioError, load_scenario, parse_scenario
 from fleettrack.targets import capture_truth, fix_gaps, read_fixes
-from tests.conftest import SCENARIO_DIR, Scene, shortened
+from tests.conftest import SCENARIO_DIR, Scene, inner_loop, shortened
 from tests.test_targets import SMALL, write_capture
 
 DT = 0.1
@@ -153,7 +153,7 @@ def sensor_verdicts(s: Scene) -> list[tuple[int, VerdictState, float]]:
     return [(v.reporter, v.state, v.t_s) for v in s.verdicts if v.kind is FaultKind.SENSOR]
 
 
-@pytest.mark.parametrize("rule", ["icf", "ci"])
+@pytest.mark.parametrize("rule", inner_loop(["icf", "ci"], {"icf"}))
 def test_a_manoeuvre_isolates_nobody(rule: str) -> None:
     rng = np.random.default_rng(1)
     s = scene(6, rule)
@@ -255,7 +255,7 @@ def test_manoeuvring_scenarios_never_lose_the_target(stem: str) -> None:
         assert tr["unscored_s"] == pytest.approx(65.0)
 
 
-@pytest.mark.parametrize("stem", ["manoeuvre-bias", "turns-bias"])
+@pytest.mark.parametrize("stem", inner_loop(["manoeuvre-bias", "turns-bias"], {"turns-bias"}))
 def test_bias_during_manoeuvres_is_found_on_the_right_follower(stem: str) -> None:
     s = evaluate(load_scenario(SCENARIO_DIR / f"{stem}.toml"), 8, 6)
     (f,) = [f for f in s["fdi"]["faults"] if f["type"] == "bias"]
@@ -283,6 +283,7 @@ def test_fix_gaps_are_found_reported_and_not_scored(tmp_path: Path, caplog) -> N
 
 
 @pytest.mark.skipif(not SMALL.exists(), reason="real capture not available")
+@pytest.mark.slow  # reads the real capture (~1.3 s)
 def test_montecarlo_flies_the_scenarios_capture_for_the_asked_duration(tmp_path: Path,
                                                                         monkeypatch) -> None:
     repo = SCENARIO_DIR.parent

@@ -160,6 +160,7 @@ def test_real_capture_loads_as_a_plausible_path():
 
 
 @pytest.mark.skipif(not SMALL.exists(), reason="real capture not available")
+@pytest.mark.slow  # a Monte Carlo over the real capture (~1 s)
 def test_fleet_tracks_the_real_capture_well():
     """The goal: every follower's estimate RMSE < 0.5 x the raw measurement RMSE."""
     from fleettrack.evaluation.montecarlo import evaluate

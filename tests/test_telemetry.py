@@ -783,6 +783,7 @@ def test_watch_once_without_broker_exits_nonzero(capsys: pytest.CaptureFixture[s
 # paho-mqtt 2.2 does not close its socket when the TLS handshake fails (`_ssl_wrap_socket`);
 # CPython closes it on collection, with a ResourceWarning that pytest reports as unraisable.
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+@pytest.mark.slow  # makes a CA and starts a TLS broker (~1.4 s)
 def test_mqtts_with_ca_file(tmp_path: Any) -> None:
     import gc
     import shutil
