@@ -265,7 +265,13 @@ def free_base_port(n: int, start: int = 20000, stop: int = 60000,
     """A base port whose whole plan (hub, autopilots, companions) is free on 127.0.0.1 and
     holds none of the ports in `avoid` (the ground-station output's, say)."""
     check_fleet_size(n, "fleet.uavs")
-    for base in range(start + (os.getpid() % 200) * 100, min(stop, MAX_BASE_PORT + 1), 100):
+    # Bases on a grid as wide as the plan (100 ports up to 9 followers, 500 beyond), so two
+    # launchers looking at the same moment never pick overlapping plans of one size.
+    step = (PortPlan(start).top(n) - start) // 100 * 100 + 100
+    slots = max(1, (min(stop, MAX_BASE_PORT + 1) - start) // step)
+    first = os.getpid() % slots  # launchers in other processes start elsewhere
+    for slot in range(slots):
+        base = start + (first + slot) % slots * step
         plan = PortPlan(base)
         ports = list(plan.ports(n))
         if not set(ports).isdisjoint(avoid):

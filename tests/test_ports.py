@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import socket
 import time
 from pathlib import Path
@@ -94,6 +95,26 @@ def test_free_base_port_avoids_the_given_ports() -> None:
     taken = PortPlan(base).companion(32)
     other = free_base_port(32, avoid=(taken,))
     assert taken not in PortPlan(other).ports(32)
+
+
+@pytest.mark.parametrize("n", [8, 16, 99])
+def test_free_base_ports_of_one_size_never_overlap(n: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two launchers (other pids) looking at the same moment pick disjoint plans."""
+    bases = set()
+    for pid in range(40):
+        monkeypatch.setattr(os, "getpid", lambda pid=pid: 1000 + pid)
+        bases.add(free_base_port(n))
+    plans = [set(PortPlan(b).ports(n)) for b in sorted(bases)]
+    assert len(plans) > 1
+    assert all(a.isdisjoint(b) for i, a in enumerate(plans) for b in plans[i + 1:])
+
+
+def test_free_base_port_wraps_past_a_busy_last_range(monkeypatch: pytest.MonkeyPatch) -> None:
+    start, stop = 40000, 41000  # two 500-port slots for 16 followers
+    monkeypatch.setattr(os, "getpid", lambda: 1)  # begins at the second slot
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", PortPlan(start + 500).hub))
+        assert free_base_port(16, start=start, stop=stop) == start
 
 
 def _refused(tmp_path: Path, capsys: pytest.CaptureFixture[str], scenario: Path,
