@@ -98,8 +98,9 @@ def centralized_err2(world: World, run: int) -> np.ndarray:
     return out
 
 
-def check_against_reference(sc: Scenario, runs: int = RUNS, seed: int = SEED) -> BatchResult:
-    world = generate(sc, runs, seed)
+def check_against_reference(sc: Scenario, runs: int = RUNS, seed: int = SEED,
+                            positions: np.ndarray | None = None) -> BatchResult:
+    world = generate(sc, runs, seed, positions=positions)
     batch = run_batch(world, record=True)
     assert batch.x is not None and batch.P is not None
     for r in range(runs):

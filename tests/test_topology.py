@@ -58,7 +58,7 @@ def test_ring_is_the_papers_and_ring_k_and_complete_grow_it() -> None:
     assert full.uniform_weight(2) == 1.0 / 6.0
     assert int(ring.hops().max()) == 4 and int(k2.hops().max()) == 2
     assert int(full.hops().max()) == 1
-    assert set(TOPOLOGIES) == {"ring", "ring-k", "complete"}
+    assert set(TOPOLOGIES) == {"ring", "ring-k", "range", "complete"}
 
 
 def test_weighted_consensus_is_the_uniform_one_when_weights_agree() -> None:

@@ -185,6 +185,7 @@ class Follower:
         self.cn = {
             j: TimeoutDetector(fdi.cn_timeout_s, last_heard_s=t0_s) for j in config.neighbours
         }
+        self._in_force = frozenset(config.neighbours)  # the links of the graph in force
         self.sensor_test = SENSOR_TESTS[fdi.sensor_test](fdi, config.neighbours)
         self._pending_isolation: bool | None = None  # decided in a round, applied next step
         self.lost_test = WindowedChiSquare(fdi.window, fdi.thresholds(fdi.lost_alpha),
@@ -203,6 +204,25 @@ class Follower:
         self._round: _Round | None = None
         self._last_obs_s = -np.inf
         self._own_obs: NeighbourObservation | None = None
+
+    # -- the graph in force (a range topology: it follows the positions) -----------
+
+    def set_links(self, t_s: float, graph: Graph) -> None:
+        """The graph in force from step `t_s` on (`topology.in_force`), before its
+        `begin_step`: the consensus weights become its Metropolis-Hastings weights; a link
+        out of range is not waited for and its CN timeout is held off (heard at `t_s`: it
+        is not silent, it is away); with no link in force the follower is a fleet of one
+        (`n` is 1: information-weighted consensus is then its local filter)."""
+        if self._round is not None:
+            raise RuntimeError("set_links inside a step")
+        uav = self.config.uav
+        nb = graph.neighbours(uav)
+        self._in_force = frozenset(nb)
+        self._weight = graph.uniform_weight(uav) if nb else None
+        self._weights = dict(zip(nb, graph.neighbour_weights(uav), strict=True))
+        for j, det in self.cn.items():
+            if j not in self._in_force:
+                det.heard(t_s)
 
     # -- the step ---------------------------------------------------------------
 
@@ -270,7 +290,8 @@ class Follower:
 
     @property
     def n(self) -> int:
-        return self.config.n
+        """The fleet size the rule sees: 1 when no link is in force (`set_links`)."""
+        return self.config.n if self._in_force else 1
 
     @property
     def initial(self) -> tuple[FloatArray, FloatArray]:
@@ -305,7 +326,7 @@ class Follower:
 
     def expected(self) -> tuple[int, ...]:
         """Neighbours whose message for the current round is worth waiting for."""
-        return tuple(j for j, det in self.cn.items() if not det.active)
+        return tuple(j for j, det in self.cn.items() if not det.active and j in self._in_force)
 
     def round_complete(self) -> bool:
         rnd = self._round
@@ -313,7 +334,7 @@ class Follower:
             return True
         got = rnd.inbox.get(rnd.stage, _NOTHING)
         for j, det in self.cn.items():  # noqa: SIM110 - expected(), without building it
-            if j not in got and not det.active:
+            if j not in got and not det.active and j in self._in_force:
                 return False
         return True
 
@@ -324,7 +345,7 @@ class Follower:
             raise RuntimeError("advance outside a step")
         cfg = self.config
         got = rnd.inbox.pop(rnd.stage, {})
-        neighbours = [got[j] for j in cfg.neighbours if j in got]
+        neighbours = [got[j] for j in cfg.neighbours if j in got and j in self._in_force]
         if rnd.stage == 0 and not self.sensor_test.needs_predictions:
             self._round_sensor_test(got)
         rnd.state = self.rule.combine(self, rnd.state, rnd.stage, neighbours)

@@ -4,14 +4,24 @@ A `Topology` answers three questions for a fleet of n followers (ids 1..n):
 `neighbours(uav)` (in a fixed order: a neighbour's place in it is its *slot*,
 the index the link arrays of the World and the batch engine use), `edges()`
 (the undirected links) and `weights()` (the consensus weights). The kind is
-chosen in the scenario, `[fleet] topology = "ring" | "ring-k" | "complete"`
-(with `k` for ring-k), from the one registry `TOPOLOGIES`; `topology_of`
-builds it from a scenario or a follower config.
+chosen in the scenario, `[fleet] topology = "ring" | "ring-k" | "range" |
+"complete"` (with `k` for ring-k, `range_m` for range), from the one registry
+`TOPOLOGIES`; `topology_of` builds it from a scenario or a follower config.
 
 Kinds:
   - `ring`: the paper's and the default; neighbours (left, right).
   - `ring-k`: each follower linked to its k nearest on each side; neighbours
     ordered by ring distance, left before right (k = 1 is the ring).
+  - `range`: followers within `range_m` metres of each other, from their positions
+    (`links_in_range`). The graph a scenario names (its *slot graph*: the slots of
+    the link arrays, the edges a CN fault may cut) is the range graph of the
+    formation the followers fly, slot i of n on the circle of `radius_m` (a rigid
+    shape that moves with the target, so this is also the graph of every step while
+    they hold it). As they move, `in_force(slots, positions)` gives the step's graph:
+    the slot graph's links still within range. Neighbours are ordered as ring-k's
+    (ring distance, left before right). A pair that comes within range without a
+    slot link is refused (`OutOfSlots`): the slot graph must hold every link a run
+    can have.
   - `complete`: everyone linked to everyone, ordered the same way.
 
 Consensus weights are Metropolis-Hastings: w_ij = 1 / (1 + max(d_i, d_j)) on an
@@ -24,7 +34,8 @@ which the followers know; no global bound on the degree is needed, unlike a
 fixed epsilon (1 / (max degree + 1) would slow every sparse part of the graph). On a ring
 every degree is 2 and every w_ij = 1/3, the paper's fixed rate, so the paper's
 figures do not move. A missing message (a lost link) leaves its weight with
-the receiver (a += w_ij (a_j - a) over the neighbours heard).
+the receiver (a += w_ij (a_j - a) over the neighbours heard). On a graph that
+changes (range), the weights are those of the step's graph, from its degrees.
 """
 
 from __future__ import annotations
@@ -36,15 +47,18 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from fleettrack.core.formation import Formation
 from fleettrack.core.types import FloatArray
 
 
 @dataclass(frozen=True, slots=True)
 class TopologySpec:
-    """The graph as a scenario names it: `kind` from `TOPOLOGIES`, `k` for ring-k."""
+    """The graph as a scenario names it: `kind` from `TOPOLOGIES`, `k` for ring-k,
+    `range_m` (metres) for range."""
 
     kind: str = "ring"
     k: int = 1
+    range_m: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in TOPOLOGIES:
@@ -52,9 +66,20 @@ class TopologySpec:
                              f"got {self.kind!r}")
         if self.k < 1:
             raise ValueError(f"topology k must be >= 1, got {self.k}")
+        if self.kind == "range" and not self.range_m > 0:
+            raise ValueError(f"topology range needs range_m > 0 (metres), got {self.range_m}")
+
+    @property
+    def dynamic(self) -> bool:
+        """The graph in force follows the followers' positions (`in_force`)."""
+        return self.kind == "range"
 
     def describe(self) -> str:
-        return f"ring-k (k = {self.k})" if self.kind == "ring-k" else self.kind
+        if self.kind == "ring-k":
+            return f"ring-k (k = {self.k})"
+        if self.kind == "range":
+            return f"range ({self.range_m:g} m)"
+        return self.kind
 
 
 class Topology(Protocol):
@@ -141,6 +166,23 @@ class Graph:
                 frontier = nxt
         return out
 
+    def adjacency(self) -> np.ndarray:
+        """(n, n) bool: linked."""
+        adj = np.zeros((self.n, self.n), dtype=bool)
+        for a, b in self._edges:
+            adj[a - 1, b - 1] = adj[b - 1, a - 1] = True
+        return adj
+
+    def slot_mask(self, sub: Graph) -> np.ndarray:
+        """(degree, n) bool: slot s of follower i (this graph's) is a link of `sub`."""
+        D = self.degree()
+        out = np.zeros((D, self.n), dtype=bool)
+        for i, nb in enumerate(self._lists, start=1):
+            keep = sub.neighbours(i)
+            for s, j in enumerate(nb):
+                out[s, i - 1] = j in keep
+        return out
+
     def __repr__(self) -> str:
         return f"Graph({self.spec.describe()}, n={self.n})"
 
@@ -177,12 +219,75 @@ def complete(spec: TopologySpec, n: int) -> Graph:
     return Graph(spec, tuple(_by_ring_distance(i, n, n // 2) for i in range(1, n + 1)))
 
 
-TOPOLOGIES: dict[str, Callable[[TopologySpec, int], Graph]] = {
-    "ring": ring,
-    "ring-k": ring_k,
-    "complete": complete,
+def links_in_range(positions: FloatArray, range_m: float) -> np.ndarray:
+    """(..., n, n) bool: followers i != j within `range_m` metres, from positions
+    (..., n, 2) (east, north, metres)."""
+    p = np.asarray(positions, dtype=np.float64)
+    d = p[..., :, None, :] - p[..., None, :, :]
+    near = np.einsum("...ijk,...ijk->...ij", d, d) <= range_m * range_m
+    n = p.shape[-2]
+    near[..., np.arange(n), np.arange(n)] = False
+    return near
+
+
+def _lists_of(adj: np.ndarray) -> tuple[tuple[int, ...], ...]:
+    """Neighbour lists of an adjacency, each in ring-k's order (ring distance, left
+    before right)."""
+    n = adj.shape[0]
+    return tuple(tuple(j for j in _by_ring_distance(i, n, n // 2) if adj[i - 1, j - 1])
+                 for i in range(1, n + 1))
+
+
+def formation_layout(n: int, radius_m: float) -> FloatArray:
+    """(n, 2) the followers' formation slots around the target (the target at 0, 0)."""
+    f = Formation(n, radius_m)
+    return np.array([f.slot_offset(i) for i in range(1, n + 1)])
+
+
+def range_graph(spec: TopologySpec, n: int, positions: FloatArray | None = None) -> Graph:
+    """Links within `spec.range_m` at `positions` ((n, 2); required)."""
+    if positions is None:
+        raise ValueError("topology range needs the followers' positions")
+    p = np.asarray(positions, dtype=np.float64)
+    if p.shape != (n, 2):
+        raise ValueError(f"topology range: positions must be ({n}, 2), got {p.shape}")
+    return Graph(spec, _lists_of(links_in_range(p, spec.range_m)))
+
+
+class OutOfSlots(ValueError):
+    """Two followers came within range without a link in the slot graph."""
+
+
+def in_force(slots: Graph, positions: FloatArray) -> Graph:
+    """The graph in force at `positions` ((n, 2)): the links of `slots` (a range graph)
+    between followers still within range. Raises OutOfSlots when a pair within range
+    has no slot link (the slot graph must hold every link a run can have)."""
+    near = links_in_range(positions, slots.spec.range_m)
+    adj = slots.adjacency()
+    extra = near & ~adj
+    if extra.any():
+        a, b = (int(v) + 1 for v in np.argwhere(extra)[0])
+        raise OutOfSlots(f"followers {a} and {b} come within {slots.spec.range_m:g} m but are "
+                         f"not linked on the formation ({slots.spec.describe()}): the slot "
+                         f"graph must hold every link a run can have")
+    return Graph(slots.spec, _lists_of(near))
+
+
+def _fixed(make: Callable[[TopologySpec, int], Graph]
+           ) -> Callable[[TopologySpec, int, FloatArray | None], Graph]:
+    def build_fixed(spec: TopologySpec, n: int, positions: FloatArray | None = None) -> Graph:
+        return make(spec, n)
+    return build_fixed
+
+
+TOPOLOGIES: dict[str, Callable[[TopologySpec, int, FloatArray | None], Graph]] = {
+    "ring": _fixed(ring),
+    "ring-k": _fixed(ring_k),
+    "range": range_graph,
+    "complete": _fixed(complete),
 }
-"""Every graph kind by its scenario name (`[fleet] topology`): spec, n -> the graph."""
+"""Every graph kind by its scenario name (`[fleet] topology`): spec, n, positions (n, 2)
+or None -> the graph (only range reads the positions)."""
 
 
 def ring_neighbours(uav: int, n: int) -> tuple[int, int]:
@@ -191,16 +296,19 @@ def ring_neighbours(uav: int, n: int) -> tuple[int, int]:
 
 
 @lru_cache(maxsize=64)
-def build(spec: TopologySpec, n: int) -> Graph:
-    """The graph of `spec` over n followers (cached: graphs are immutable)."""
-    return TOPOLOGIES[spec.kind](spec, n)
+def build(spec: TopologySpec, n: int, radius_m: float = 0.0) -> Graph:
+    """The graph of `spec` over n followers (cached: graphs are immutable); a range graph
+    is that of the formation on the circle of `radius_m`."""
+    layout = formation_layout(n, radius_m) if spec.dynamic else None
+    return TOPOLOGIES[spec.kind](spec, n, layout)
 
 
 def topology_of(holder: Any) -> Graph:
-    """The graph in force for a Scenario (`topology`, `n_uavs`) or a FollowerConfig
-    (`topology`, `n`)."""
+    """The graph for a Scenario (`topology`, `n_uavs`, `radius_m`) or a FollowerConfig
+    (`topology`, `n`, `radius_m`): on a range topology, the slot graph."""
     spec = getattr(holder, "topology", None) or TopologySpec()
     n = getattr(holder, "n_uavs", None)
     if n is None:
         n = holder.n
-    return build(spec, int(n))
+    radius = float(getattr(holder, "radius_m", 0.0)) if spec.dynamic else 0.0
+    return build(spec, int(n), radius)

@@ -20,7 +20,7 @@ import numpy as np
 
 from fleettrack.core.fdi import TIME_EPS_S, chain_pairs, quorum
 from fleettrack.evaluation import algebra as al
-from fleettrack.evaluation.batch_rules import BATCH_RULES, BatchContext
+from fleettrack.evaluation.batch_rules import BATCH_RULES, BatchContext, use_where
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.world import World
 
@@ -78,7 +78,9 @@ def run_batch(world: World, record: bool = False,
     Wm = graph.weights()
     w_slot = np.array([[Wm[i, sides[s][i]] if slot_ok[s, i] else 0.0 for i in range(N)]
                        for s in range(D)])  # (D, N) Metropolis-Hastings weight per link
-    uniform = bool(slot_ok.all()) and bool(np.all(w_slot == w_slot[0, 0]))
+    in_range = world.in_range  # (K, D, N) the graph in force per step (range), or None
+    uniform = (in_range is None and bool(slot_ok.all())
+               and bool(np.all(w_slot == w_slot[0, 0])))
     eps = float(w_slot[0, 0])  # the one weight of a regular graph (1/3 on the ring)
     pairs = chain_pairs(D)
     q = quorum(D)
@@ -141,6 +143,7 @@ def run_batch(world: World, record: bool = False,
     out_lost, out_reinit = out.lost, out.reinit
     rec: list[tuple[al.Vec, al.Sym]] = []
 
+    force = _InForce(sides, slot_ok) if in_range is not None else None
     t_prev = 0.0
     for k in range(K):
         t = float(world.t_s[k])
@@ -148,6 +151,12 @@ def run_batch(world: World, record: bool = False,
         t_before = t_prev
         t_prev = t
         delivered = dels[k]
+        if force is not None:
+            assert in_range is not None
+            # the step's graph: its Metropolis-Hastings weights (in place, read by the
+            # rule), and a link out of range is not silent (its CN timeout held off)
+            force.at(in_range[k], w_slot)
+            last_heard = np.where(force.mask[:, None, :], last_heard, t)
         z = np.ascontiguousarray(zs[k])
         link = links[k].copy()  # C order; its own, so the mask below never reaches the world
         if not full_degree:
@@ -254,7 +263,11 @@ def run_batch(world: World, record: bool = False,
             use = delivered & ~isolated
 
         # -- local update, fusion: the rule's mirror (`batch_rules`) --
-        x, P = fuser.fuse(k, x, P, z, use, linkf)
+        if force is not None and force.alone.any() and fuser.alone_is_local:
+            x, P = force.alone_local(ops, fuser.fuse(k, x, P, z, use, linkf), x, P, z, use,
+                                     var)
+        else:
+            x, P = fuser.fuse(k, x, P, z, use, linkf)
 
         if neighbour_test and reinit.any():
             # re-initialised finals: the information-weighted mean of this step's
@@ -309,6 +322,38 @@ def run_batch(world: World, record: bool = False,
         rec_x = np.stack([f[0] for f in full])
         rec_P = np.stack([f[1] for f in full])
     return replace(out, x=rec_x, P=rec_P) if record else out
+
+
+class _InForce:
+    """A range topology's graph in force, step by step, in the engine's slot layout."""
+
+    def __init__(self, sides: tuple[np.ndarray, ...], slot_ok: np.ndarray):
+        self.sides = np.stack(sides)  # (D, N)
+        self.slot_ok = slot_ok
+        self.mask = np.zeros_like(slot_ok)
+        self.alone = np.zeros(slot_ok.shape[1], dtype=bool)
+        self._seen: np.ndarray | None = None
+
+    def at(self, mask: np.ndarray, w_slot: np.ndarray) -> None:
+        """Take the step's slot mask (D, N); on a change, rewrite `w_slot` in place with
+        the Metropolis-Hastings weights of the graph it describes."""
+        if self._seen is not None and np.array_equal(mask, self._seen):
+            return
+        self._seen = mask
+        self.mask = mask & self.slot_ok
+        deg = self.mask.sum(axis=0)  # (N,)
+        w = 1.0 / (1.0 + np.maximum(deg[None, :], deg[self.sides]))
+        np.copyto(w_slot, np.where(self.mask, w, 0.0))
+        self.alone = deg == 0
+
+    def alone_local(self, ops: al.AxisOps, fused: tuple[al.Vec, al.Sym], x: al.Vec,
+                    P: al.Sym, z: np.ndarray, use: np.ndarray, var: np.ndarray
+                    ) -> tuple[al.Vec, al.Sym]:
+        """A follower with no link in force runs its local filter (a fleet of one)."""
+        ux, uP = ops.update(x, P, z, var)
+        lx, lP = use_where(use, ux, uP, x, P)
+        fx, fP = fused
+        return (al.where_vec(self.alone, lx, fx), al.where_vec(self.alone, lP, fP))
 
 
 def centralized_err2(sc: Scenario, t_s: np.ndarray, zs: np.ndarray, dels: np.ndarray,

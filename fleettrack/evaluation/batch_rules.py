@@ -51,6 +51,11 @@ def use_where(use: np.ndarray, ux: al.Vec, uP: al.Sym, x: al.Vec, P: al.Sym
 
 
 class BatchRule:
+    alone_is_local = False
+    """Where a follower has no link in force (range), the engine replaces this rule's
+    result by the local filter's: the per-follower core's rule, run as a fleet of one,
+    gives exactly that (ICF: its N is 1)."""
+
     def __init__(self, ctx: BatchContext) -> None:
         self.ctx = ctx
 
@@ -60,6 +65,8 @@ class BatchRule:
 
 
 class ICFBatch(BatchRule):
+    alone_is_local = True
+
     def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
              linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
         c = self.ctx

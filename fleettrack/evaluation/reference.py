@@ -3,7 +3,9 @@
 This is the oracle the vectorized engine is checked against, and the
 plainest statement of how a step runs: every follower begins the step, then
 each fusion round delivers the stage's messages the link decisions let
-through, then the final estimates go to the neighbours.
+through, then the final estimates go to the neighbours. On a range topology each
+follower is told the step's graph, computed here from the positions
+(`topology.in_force`), independently of the World's slot mask.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fleettrack.core.follower import Follower
+from fleettrack.core.topology import in_force
 from fleettrack.core.types import FloatArray, Observation, Verdict
 from fleettrack.scenario.world import World
 
@@ -44,8 +47,15 @@ def run_reference(world: World, run: int) -> RunResult:
                 if world.link_ok[run, k, stage, i, side]:
                     f.receive(messages[j - 1])
 
+    slots = sc.graph
+    dynamic = world.positions is not None
     for k in range(K):
         t = float(world.t_s[k])
+        if dynamic:  # a range topology: the step's graph, from the followers' positions
+            assert world.positions is not None
+            now = in_force(slots, world.positions[k])
+            for f in followers:
+                f.set_links(t, now)
         messages = []
         for i, f in enumerate(followers):
             obs = None

@@ -417,11 +417,20 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     n = fleet.integer("uavs", 8, lo=3, hi=MAX_UAV)  # followers are MAVLink systems 1..99
     kind = fleet.choice("topology", "ring", tuple(TOPOLOGIES))
     k_default = 2 if kind == "ring-k" else 1
-    topo = TopologySpec(kind, fleet.integer("k", k_default, lo=1, hi=n))
     if kind != "ring-k" and "k" in fleet.data:
         raise ScenarioError(f"fleet.k: only topology \"ring-k\" takes k (topology is {kind!r})")
+    if kind != "range" and "range_m" in fleet.data:
+        raise ScenarioError(f"fleet.range_m: only topology \"range\" takes range_m "
+                            f"(topology is {kind!r})")
+    if kind == "range" and "range_m" not in fleet.data:
+        raise ScenarioError("fleet.range_m: topology \"range\" needs range_m, the link range "
+                            "in metres (e.g. range_m = 40)")
+    radius = fleet.number("radius_m", 30.0, lo=0.0)
+    topo = TopologySpec(kind, fleet.integer("k", k_default, lo=1, hi=n),
+                        fleet.number("range_m", 0.0, lo=0.0, lo_open=True)
+                        if kind == "range" else 0.0)
     try:
-        graph = build(topo, n)
+        graph = build(topo, n, radius)
     except ValueError as exc:
         raise ScenarioError(f"fleet.topology: {exc}") from None
     tgt = TargetSpec(
@@ -458,7 +467,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         duration_s=duration,
         score_from_s=run.number("score_from_s", 20.0, lo=0.0, hi=duration),
         n_uavs=n,
-        radius_m=fleet.number("radius_m", 30.0, lo=0.0),
+        radius_m=radius,
         topology=topo,
         seed=run.integer("seed", 1, lo=0),
         target=tgt,
@@ -518,7 +527,12 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
 
 def check_live(scenario: Scenario) -> None:
     """ScenarioError unless the fleet processes can fly `scenario` (its fusion rule's
-    messages have a MAVLink form)."""
+    messages have a MAVLink form, its graph is fixed)."""
+    if scenario.topology.dynamic:
+        fixed = ", ".join(k for k in TOPOLOGIES if k != scenario.topology.kind)
+        raise ScenarioError(f"fleet.topology: {scenario.topology.kind!r} runs in montecarlo only "
+                            f"(the simulator does not yet link followers by their autopilots' "
+                            f"positions); to fly, use one of {fixed}")
     if not scenario.fusion.kind.flies_live:
         live = ", ".join(k for k, r in FUSION_RULES.items() if r.flies_live)
         raise ScenarioError(f"fusion.rule: {scenario.fusion.rule!r} runs in montecarlo only "

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fleettrack.core.topology import formation_layout, in_force
 from fleettrack.core.types import FaultKind, FloatArray
 from fleettrack.scenario.spec import FaultSpec, Scenario
 
@@ -54,6 +55,13 @@ class World:
     link_ok: BoolArray  # (R, K, S, N, D): stage s message from neighbour slot d (on the ring
     # d = 0 left, 1 right; in general the place in `scenario.graph.neighbours(i)`)
     labels: tuple[FaultLabel, ...]
+    # a range topology: the followers' positions (K, N, 2), east/north metres, every run
+    # alike (the batch engine's followers hold their formation slots around the moving
+    # target, a rigid shape: the distances between them, hence the graph, do not depend
+    # on the run's target path), and the graph in force per step as a slot mask
+    # (K, D, N) (`topology.in_force`; link_ok is already masked with it). None otherwise.
+    positions: FloatArray | None = None
+    in_range: BoolArray | None = None
 
     @property
     def runs(self) -> int:
@@ -80,9 +88,32 @@ def fault_labels(scenario: Scenario) -> tuple[FaultLabel, ...]:
     return tuple(labels)
 
 
+def follower_positions(scenario: Scenario, K: int) -> FloatArray:
+    """(K, N, 2) where the batch engine's followers are: their formation slots around the
+    target, relative to it (the target's own motion moves them all alike and changes no
+    distance between them)."""
+    layout = formation_layout(scenario.n_uavs, scenario.radius_m)
+    return np.broadcast_to(layout, (K, *layout.shape))
+
+
+def graphs_in_force(scenario: Scenario, positions: FloatArray) -> BoolArray:
+    """(K, D, N) slot mask of the graph in force at each step's positions (K, N, 2): the
+    graph is recomputed from the positions wherever they changed since the step before."""
+    slots = scenario.graph
+    K = positions.shape[0]
+    out = np.empty((K, slots.degree(), scenario.n_uavs), dtype=bool)
+    for k in range(K):
+        if k and np.array_equal(positions[k], positions[k - 1]):
+            out[k] = out[k - 1]
+        else:
+            out[k] = slots.slot_mask(in_force(slots, positions[k]))
+    return out
+
+
 def generate(scenario: Scenario, runs: int, seed: int, first_run: int = 0,
-             truth: FloatArray | None = None) -> World:
-    """Draw `runs` runs (indices first_run.. of seed `seed`). `truth` overrides the target path."""
+             truth: FloatArray | None = None, positions: FloatArray | None = None) -> World:
+    """Draw `runs` runs (indices first_run.. of seed `seed`). `truth` overrides the target path;
+    `positions` ((K, N, 2), a range topology only) the followers' formation slots."""
     model = scenario.model()
     K, N, dt = scenario.steps, scenario.n_uavs, scenario.dt_s
     stages = scenario.fusion.rounds + 1
@@ -126,6 +157,18 @@ def generate(scenario: Scenario, runs: int, seed: int, first_run: int = 0,
     delivered &= scenario.sensor.schedule(t, dt)[None, :, None]
     D = scenario.graph.degree()
     link_ok = np.ones((runs, K, stages, N, D), dtype=bool)
+    in_range = None
+    if scenario.topology.dynamic:
+        positions = (follower_positions(scenario, K) if positions is None
+                     else np.asarray(positions, dtype=np.float64))
+        if positions.shape != (K, N, 2):
+            raise ValueError(f"positions must be (steps, uavs, 2) = ({K}, {N}, 2), "
+                             f"got {positions.shape}")
+        in_range = graphs_in_force(scenario, positions)
+        link_ok &= in_range[None, :, None, :, :].transpose(0, 1, 2, 4, 3)
+    elif positions is not None:
+        raise ValueError(f"positions set the graph of a range topology only "
+                         f"(this one is {scenario.topology.describe()})")
     if scenario.links.loss_p > 0:
         draws = np.stack([r.random((K, stages, N, D)) for r in rngs])
         link_ok &= draws >= scenario.links.loss_p
@@ -134,7 +177,8 @@ def generate(scenario: Scenario, runs: int, seed: int, first_run: int = 0,
         _apply_fault(fault, scenario, t, rngs, z, delivered, link_ok, sigma)
 
     var = np.full((N, 2), sigma**2)
-    return World(scenario, t, truth_arr, z, var, delivered, link_ok, fault_labels(scenario))
+    return World(scenario, t, truth_arr, z, var, delivered, link_ok, fault_labels(scenario),
+                 positions, in_range)
 
 
 def _apply_fault(fault: FaultSpec, scenario: Scenario, t: FloatArray, rngs: list,
