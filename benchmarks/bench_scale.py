@@ -9,9 +9,11 @@ follower per step and how long each figure took.
 
 The fleet of N flies `--scenario` (default nominal.toml) with fleet.uavs = N and the
 issue's radius 4N m. The rules are the scenario's registry (`FUSION_RULES` where the
-core has one, else the scenario's choices) or `--rules`. Topologies: `ring` and
-`ring-k:K`; where the scenario has no `[fleet] topology` field, only the ring can be
-flown (the bound is still printed for the others).
+core has one, else the scenario's choices) or `--rules`. Topologies: `ring`,
+`ring-k:K` and `range:R` (links within R metres of the formation: on radius 4N m,
+R = 55 gives two neighbours on each side at every N >= 8); where the scenario has no
+`[fleet] topology` field, only the ring can be flown (the bound is still printed for the
+others).
 
 Columns: bound x (the bound's fleet-mean RMSE over its centralized one, with the
 rule's rounds per step), MC x (the Monte Carlo's), MC/bound, worst x (the worst
@@ -63,20 +65,35 @@ def registered_rules() -> list[str]:
     return [r for r in names if r != "local"]
 
 
-def parse_topology(text: str) -> tuple[str, int]:
+Topo = tuple[str, float]  # ("ring", 1), ("ring-k", K) or ("range", R metres)
+
+
+def parse_topology(text: str) -> Topo:
     if text == "ring":
         return "ring", 1
-    kind, _, k = text.partition(":")
-    if kind != "ring-k" or not k.isdigit() or int(k) < 1:
-        raise argparse.ArgumentTypeError(f"topology must be ring or ring-k:K, got {text!r}")
-    return "ring-k", int(k)
+    kind, _, v = text.partition(":")
+    if kind == "ring-k" and v.isdigit() and int(v) >= 1:
+        return "ring-k", int(v)
+    if kind == "range":
+        try:
+            r = float(v)
+        except ValueError:
+            r = 0.0
+        if r > 0:
+            return "range", r
+    raise argparse.ArgumentTypeError(f"topology must be ring, ring-k:K (K >= 1) or range:R "
+                                     f"(R > 0 metres), got {text!r}")
 
 
-def describe(topology: tuple[str, int]) -> str:
-    return "ring" if topology[0] == "ring" else f"ring-k (k={topology[1]})"
+def describe(topology: Topo) -> str:
+    if topology[0] == "ring":
+        return "ring"
+    if topology[0] == "range":
+        return f"range ({topology[1]:g} m)"
+    return f"ring-k (k={topology[1]})"
 
 
-def scenario_for(base: dict[str, Any], n: int, rule: str, topology: tuple[str, int]) -> Any:
+def scenario_for(base: dict[str, Any], n: int, rule: str, topology: Topo) -> Any:
     """The base scenario with n followers on radius 4n m, `rule`, and the topology; None when
     this tree's scenarios cannot name the topology."""
     data = copy.deepcopy(base)
@@ -85,17 +102,21 @@ def scenario_for(base: dict[str, Any], n: int, rule: str, topology: tuple[str, i
     data.setdefault("fusion", {})["rule"] = rule
     if topology[0] != "ring":
         fleet["topology"] = topology[0]
-        fleet["k"] = topology[1]
+        fleet["range_m" if topology[0] == "range" else "k"] = topology[1]
     try:
         return parse_scenario(data, name=f"{data.get('name', 'scenario')}-{n}")
     except ScenarioError as exc:
-        if "topology" in str(exc) or "fleet.k" in str(exc):
+        if "topology" in str(exc) or "fleet.k" in str(exc) or "fleet.range_m" in str(exc):
             return None
         raise
 
 
-def graph_of(n: int, topology: tuple[str, int]) -> np.ndarray:
-    return ring(n) if topology[0] == "ring" else ring_k(n, topology[1])
+def graph_of(n: int, topology: Topo) -> np.ndarray:
+    if topology[0] == "range":  # the formation's range graph (the scenario's own)
+        from fleettrack.core.topology import TopologySpec, build
+
+        return adjacency(build(TopologySpec("range", range_m=float(topology[1])), n, 4.0 * n))
+    return ring(n) if topology[0] == "ring" else ring_k(n, int(topology[1]))
 
 
 def main() -> int:
@@ -103,7 +124,7 @@ def main() -> int:
     ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "nominal.toml"))
     ap.add_argument("--sizes", type=int, nargs="+", default=[8, 16, 32, 64])
     ap.add_argument("--topologies", type=parse_topology, nargs="+",
-                    default=[("ring", 1), ("ring-k", 2)], metavar="ring|ring-k:K")
+                    default=[("ring", 1), ("ring-k", 2)], metavar="ring|ring-k:K|range:R")
     ap.add_argument("--rules", nargs="+", default=None,
                     help="fusion rules (default: every registered rule but local)")
     ap.add_argument("--runs", type=int, default=20, help="Monte Carlo runs (default 20)")

@@ -272,3 +272,32 @@ def test_montecarlo_on_range() -> None:
                                         sensor_test="prediction"))
     out = evaluate(sc, 4, 1)
     assert out["mean"]["ratio_to_centralized"] < 1.05
+
+
+def test_fleet_processes_refuse_range_before_starting(tmp_path, capsys) -> None:
+    import argparse
+    import subprocess
+    import sys
+
+    from tools import up
+    p = tmp_path / "range.toml"
+    p.write_text('[fleet]\ntopology = "range"\nrange_m = 40\n')
+    parser = argparse.ArgumentParser()
+    up.add_arguments(parser)
+    assert up.run(parser.parse_args(["--scenario", str(p)])) == 2
+    assert "fleet.topology: 'range' runs in montecarlo only" in capsys.readouterr().err
+    done = subprocess.run([sys.executable, "-m", "companion", "--scenario", str(p), "--id", "1"],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    assert "fleet.topology: 'range' runs in montecarlo only" in done.stderr
+    assert len(done.stderr.strip().splitlines()) == 1
+
+
+def test_the_bound_on_a_range_graph_is_its_static_graphs() -> None:
+    from fleettrack.evaluation.bound import ring_k, scenario_bound
+
+    sc = ranged("nominal", 10.0, n=16)
+    b = scenario_bound(sc)
+    k2 = scenario_bound(sc, graph=ring_k(16, 2))
+    assert b.mean_ratio == pytest.approx(k2.mean_ratio, rel=1e-12)
+    assert 1.0 < b.mean_ratio < 1.02  # the table: 1.01 at N = 16

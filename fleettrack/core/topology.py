@@ -224,7 +224,7 @@ def links_in_range(positions: FloatArray, range_m: float) -> np.ndarray:
     (..., n, 2) (east, north, metres)."""
     p = np.asarray(positions, dtype=np.float64)
     d = p[..., :, None, :] - p[..., None, :, :]
-    near = np.einsum("...ijk,...ijk->...ij", d, d) <= range_m * range_m
+    near: np.ndarray = np.einsum("...ijk,...ijk->...ij", d, d) <= range_m * range_m
     n = p.shape[-2]
     near[..., np.arange(n), np.arange(n)] = False
     return near
