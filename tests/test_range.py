@@ -23,7 +23,7 @@ from fleettrack.evaluation.montecarlo import evaluate
 from fleettrack.evaluation.world import generate
 from fleettrack.scenario import Scenario, load_scenario
 from fleettrack.scenario.spec import ScenarioError, check_live, parse_scenario
-from tests.conftest import SCENARIO_DIR, filterpy_filter
+from tests.conftest import SCENARIO_DIR, filterpy_filter, inner_loop
 from tests.test_batch import check_against_reference, fault, scenario
 
 R_M = 55.0  # on a circle of radius 4N m: two followers on each side (chords 45-50 m, 59+ m)
@@ -225,7 +225,7 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("name", inner_loop(CASES, {"icf-neighbour-test", "relay"}))
 def test_batch_equals_reference_on_a_moving_range_graph(name: str) -> None:
     sc = CASES[name]()
     batch = check_against_reference(sc, positions=moving(sc))
@@ -274,10 +274,8 @@ def test_montecarlo_on_range() -> None:
     assert out["mean"]["ratio_to_centralized"] < 1.05
 
 
-def test_fleet_processes_refuse_range_before_starting(tmp_path, capsys) -> None:
+def test_up_refuses_range_before_starting(tmp_path, capsys) -> None:
     import argparse
-    import subprocess
-    import sys
 
     from tools import up
     p = tmp_path / "range.toml"
@@ -286,6 +284,15 @@ def test_fleet_processes_refuse_range_before_starting(tmp_path, capsys) -> None:
     up.add_arguments(parser)
     assert up.run(parser.parse_args(["--scenario", str(p)])) == 2
     assert "fleet.topology: 'range' runs in montecarlo only" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_companion_refuses_range_before_starting(tmp_path) -> None:
+    import subprocess
+    import sys
+
+    p = tmp_path / "range.toml"
+    p.write_text('[fleet]\ntopology = "range"\nrange_m = 40\n')
     done = subprocess.run([sys.executable, "-m", "companion", "--scenario", str(p), "--id", "1"],
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2
