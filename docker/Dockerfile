@@ -52,6 +52,9 @@ RUN --mount=type=secret,id=pip-cert \
     fi
 
 # --- project: the wheel of fleettrack itself ---------------------------------------
+# The build backend was installed in the deps stage and is called directly (PEP 517
+# build_wheel): nothing is fetched, and the metadata is not prepared twice as a
+# `pip wheel` would.
 FROM deps AS project
 WORKDIR /src
 COPY pyproject.toml README.md ./
@@ -59,8 +62,8 @@ COPY fleettrack ./fleettrack
 COPY companion ./companion
 COPY sim ./sim
 COPY tools ./tools
-# The build backend was installed in the deps stage: nothing is fetched here.
-RUN /build/bin/pip wheel --no-deps --no-build-isolation --wheel-dir /pkg .
+RUN mkdir /pkg && /build/bin/python -c "from setuptools import build_meta as b; \
+print(b.build_wheel('/pkg'))" > /dev/null
 
 # --- final: the installed wheels, a non-root user, the scenarios ------------------
 FROM ${PYTHON_IMAGE}
@@ -94,6 +97,13 @@ RUN --mount=type=bind,from=deps,source=/build,target=/build \
     && python -m compileall -q /opt/fleettrack/lib/python3*/site-packages/pymavlink/dialects/__init__.py \
        /opt/fleettrack/lib/python3*/site-packages/pymavlink/dialects/v20/__init__.py \
        /opt/fleettrack/lib/python3*/site-packages/pymavlink/dialects/v20/ardupilotmega.py
+# What rarely changes before the project, so that a code change rebuilds one layer.
+COPY docker/entrypoint.sh /usr/local/bin/fleettrack-entrypoint
+RUN chmod 0755 /usr/local/bin/fleettrack-entrypoint \
+    && mkdir -p /runs \
+    && chown fleet:fleet /runs
+WORKDIR /app
+COPY scenarios ./scenarios
 # The project on top: the only layer a code change rebuilds.
 RUN --mount=type=bind,from=deps,source=/build,target=/build \
     --mount=type=bind,from=project,source=/pkg,target=/pkg \
@@ -103,12 +113,6 @@ RUN --mount=type=bind,from=deps,source=/build,target=/build \
     && python -m compileall -q -j 0 "$site/fleettrack" "$site/companion" "$site/sim" \
        "$site/fleettrack_tools" \
     && python -c "import fleettrack, companion, sim, fleettrack_tools, numpy, scipy, pymavlink, uvloop"
-WORKDIR /app
-COPY scenarios ./scenarios
-COPY docker/entrypoint.sh /usr/local/bin/fleettrack-entrypoint
-RUN chmod 0755 /usr/local/bin/fleettrack-entrypoint \
-    && mkdir -p /runs \
-    && chown fleet:fleet /runs
 USER fleet
 # Outputs: each run directory (run.tlog, score.json, stats) goes under /runs.
 VOLUME ["/runs"]

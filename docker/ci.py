@@ -36,10 +36,12 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import contextlib
+import hashlib
 import json
 import logging
 import os
 import re
+import resource
 import shutil
 import signal
 import socket
@@ -60,14 +62,17 @@ COMPOSE_FILE = ROOT / "docker" / "compose.yaml"
 DOCKERFILE = ROOT / "docker" / "Dockerfile"
 BROKER_DOCKERFILE = ROOT / "docker" / "broker.Dockerfile"
 
-PROJECT = "fleettrack-ci"
+PROJECT = "fleettrack-ci"  # run 1
+PROJECT_RESTART = "fleettrack-ci-restart"  # run 2
 IMAGE = "fleettrack:ci"
 RUNS_VOLUME = "fleettrack-ci-runs"
+RUNS_VOLUME_RESTART = "fleettrack-ci-restart-runs"
 FLEET = "ci"
 UPSTREAM_BASE = "python:3.11-slim"
 UPSTREAM_BROKER = "eclipse-mosquitto:2"
 BASE_PACKAGES = "passwd,python3,python3-venv,ca-certificates"
 
+FLEET_PROCESSES = 10  # the simulator, 8 companions, the broker
 MAX_IMAGE_MB = 700.0
 MC_TOLERANCE = 0.20
 FLAG_WITHIN_S = 1.0
@@ -78,6 +83,10 @@ log = logging.getLogger("docker-ci")
 
 class Failure(Exception):
     """A step could not be done; the message says what to fix."""
+
+
+# set when the run is being stopped (a failure elsewhere, a signal): waits end early
+ABORT = threading.Event()
 
 
 # --- small helpers ---------------------------------------------------------------
@@ -158,16 +167,22 @@ def debian_mirror() -> str:
 
 @dataclass
 class Report:
-    """What passed and failed, the timings and the figures."""
+    """What passed and failed, the timings, the timeline and the figures."""
 
     checks: list[tuple[str, bool, str]] = field(default_factory=list)
     timings_s: dict[str, float] = field(default_factory=dict)
+    timeline_s: dict[str, float] = field(default_factory=dict)
     figures: dict[str, Any] = field(default_factory=dict)
 
     def check(self, name: str, ok: bool, detail: str) -> bool:
         self.checks.append((name, ok, detail))
         (log.info if ok else log.error)("%s %s: %s", "PASS" if ok else "FAIL", name, detail)
         return ok
+
+    def mark(self, name: str) -> None:
+        """A point of the timeline (seconds since the start), shown as it happens."""
+        self.timeline_s[name] = round(time.time() - _T0_WALL, 2)
+        log.info("  - %s", name)
 
     @property
     def failed(self) -> int:
@@ -234,10 +249,18 @@ class Tools:
                    PATH=f"{Path(docker).parent}{os.pathsep}{os.environ.get('PATH', '')}")
         return Tools(docker, dockerd, compose, env)
 
+    # where the CLI looks for its plugins (docker compose v2 is one)
+    PLUGIN_DIRS = (Path.home() / ".docker" / "cli-plugins",
+                   *(Path(p) / "docker" / "cli-plugins" for p in (
+                       "/usr/local/lib", "/usr/local/libexec", "/usr/lib", "/usr/libexec")))
+
     @staticmethod
     def _compose(docker: str | None) -> list[str] | None:
-        if docker and subprocess.run([docker, "compose", "version"], capture_output=True,
-                                     stdin=subprocess.DEVNULL, timeout=30).returncode == 0:
+        # `docker compose` (v2) where the plugin is installed, else docker-compose (v1)
+        plugin = any((d / "docker-compose").is_file() for d in Tools.PLUGIN_DIRS)
+        if docker and plugin and subprocess.run([docker, "compose", "version"],
+                                                capture_output=True, stdin=subprocess.DEVNULL,
+                                                timeout=30).returncode == 0:
             return [docker, "compose"]
         exe = shutil.which("docker-compose")
         return [exe] if exe else None
@@ -263,14 +286,106 @@ def _pid_in(path: Path) -> int:
         return 0
 
 
+def _pings(path: str) -> bool:
+    """The Docker API at the unix socket `path` answers GET /_ping with 200 OK."""
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.settimeout(2.0)
+            s.connect(path)
+            s.sendall(b"GET /_ping HTTP/1.0\r\nHost: docker\r\n\r\n")
+            return s.recv(64).split(b"\r\n", 1)[0].split()[1:2] == [b"200"]
+    except (OSError, IndexError):
+        return False
+
+
+class CpuShare:
+    """The CPU weight of the engine's cgroup while the test runs (cgroup v1).
+
+    With the cgroupfs driver every container's cpu group sits under one parent,
+    /docker, and that parent weighs as much as one process outside it: on a busy
+    machine the whole fleet gets the share of one native process (at load 14 its
+    companions took 20-30 s to start, 4 s natively). For the run the parent weighs
+    as much as the fleet's processes do natively (`processes` x 1024), and a dockerd
+    started here runs in it too (with containerd, the shims and runc: they start
+    and stop the containers, on the path of every step). The weight it had is put
+    back at the end. Nothing is changed where there is no cgroup v1 cpu hierarchy
+    or it is not writable, or with processes=0."""
+
+    ROOT = Path("/sys/fs/cgroup/cpu")
+    PARENT = ROOT / "docker"
+
+    def __init__(self, processes: int) -> None:
+        self.processes = processes
+        self.old: str | None = None
+        self.made = False
+
+    @property
+    def active(self) -> bool:
+        return self.old is not None
+
+    def raise_(self) -> str:
+        if self.processes <= 0:
+            return "left as it is (--cpu-weight 0)"
+        if not (self.ROOT / "cpu.shares").is_file():
+            return "no cgroup v1 cpu hierarchy here: left as it is"
+        try:
+            if not self.PARENT.is_dir():
+                self.PARENT.mkdir()
+                self.made = True
+            old = (self.PARENT / "cpu.shares").read_text().strip()
+            new = str(1024 * self.processes)
+            (self.PARENT / "cpu.shares").write_text(new)
+        except OSError as exc:
+            return f"left as it is ({self.PARENT}: {exc.strerror})"
+        self.old = old
+        return f"{self.PARENT}/cpu.shares {old} -> {new}"
+
+    def wrap(self, cmd: list[str]) -> list[str]:
+        """`cmd` started in the engine's cgroup (a shell moves itself there, then execs)."""
+        if not self.active:
+            return cmd
+        return ["sh", "-c", f'echo $$ > {self.PARENT}/cgroup.procs && exec "$@"', "sh", *cmd]
+
+    def restore(self) -> None:
+        if self.old is None:
+            return
+        with contextlib.suppress(OSError):
+            (self.PARENT / "cpu.shares").write_text(self.old)
+        if self.made:
+            with contextlib.suppress(OSError):
+                self.PARENT.rmdir()
+        self.old = None
+
+
+def containers_cpu_s() -> float | None:
+    """CPU seconds used so far by everything in the engine's cgroup parent (the
+    containers and BuildKit's steps), or None where it cannot be read."""
+    with contextlib.suppress(OSError, ValueError):
+        return int(Path("/sys/fs/cgroup/cpuacct/docker/cpuacct.usage").read_text()) / 1e9
+    with contextlib.suppress(OSError, ValueError, StopIteration):
+        stat = Path("/sys/fs/cgroup/docker/cpu.stat").read_text().split()
+        return int(stat[stat.index("usage_usec") + 1]) / 1e6
+    return None
+
+
+def process_cpu_s(pid: int) -> float:
+    """CPU seconds of a process and of its children it has waited for."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return 0.0
+    return sum(int(f) for f in fields[11:15]) / os.sysconf("SC_CLK_TCK")
+
+
 class Daemon:
     """dockerd, started here when none answers, and stopped at the end."""
 
     CONTAINERD_PID = Path("/var/run/docker/containerd/containerd.pid")
 
-    def __init__(self, tools: Tools, state: Path) -> None:
+    def __init__(self, tools: Tools, state: Path, share: CpuShare) -> None:
         self.tools = tools
         self.state = state
+        self.share = share
         self.pidfile = state / "dockerd.pid"
         self.logfile = state / "dockerd.log"
         self.pid = 0
@@ -299,7 +414,8 @@ class Daemon:
         if old:
             log.info("removing stale pid file %s (pid %d is gone)", self.pidfile, old)
             self.pidfile.unlink(missing_ok=True)
-        if self.answers():
+        sock = None if os.environ.get("DOCKER_HOST") else "/var/run/docker.sock"
+        if (_pings(sock) if sock and Path(sock).exists() else sock is None and self.answers()):
             log.info("using the Docker daemon that is already running")
             return False
         if self.tools.dockerd is None:
@@ -314,7 +430,8 @@ class Daemon:
         self._made_bridge = not Path("/sys/class/net/docker0").exists()
         self.state.mkdir(parents=True, exist_ok=True)
         logf = open(self.logfile, "ab")  # noqa: SIM115 - the daemon keeps it
-        self._proc = subprocess.Popen([self.tools.dockerd, "--pidfile", str(self.pidfile)],
+        self._proc = subprocess.Popen(self.share.wrap([self.tools.dockerd, "--pidfile",
+                                                       str(self.pidfile)]),
                                       stdin=subprocess.DEVNULL, stdout=logf,
                                       stderr=subprocess.STDOUT, start_new_session=True)
         logf.close()
@@ -326,13 +443,16 @@ class Daemon:
         return True
 
     def _wait_answer(self, timeout_s: float) -> bool:
+        # the daemon's own socket, asked every 20 ms (a `docker version` per try costs
+        # more than the wait); a DOCKER_HOST elsewhere is asked through the CLI
+        sock = None if os.environ.get("DOCKER_HOST") else "/var/run/docker.sock"
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self._proc is not None and self._proc.poll() is not None:
                 return False
-            if self.answers(5):
+            if (_pings(sock) if sock else False) or (sock is None and self.answers(5)):
                 return True
-            time.sleep(0.2)
+            time.sleep(0.02 if sock else 0.2)
         return False
 
     def stop(self) -> None:
@@ -384,7 +504,7 @@ def upstream_or_local(tools: Tools, upstream: str, local: str, work: Path) -> st
     if image_exists(tools, upstream):
         log.info("%s is here", upstream)
         return upstream
-    with open(work / "pull.log", "a") as out:
+    with open(work / f"pull-{re.sub(r'[^A-Za-z0-9.-]+', '_', upstream)}.log", "a") as out:
         pulled = tools.d("pull", upstream, timeout=300, check=False, out=out).returncode == 0
     if pulled:
         log.info("pulled %s", upstream)
@@ -441,9 +561,68 @@ def start_broker_build(tools: Tools, tag: str, base: str, work: Path) -> subproc
     return proc
 
 
-def build_project(tools: Tools, base: str, work: Path) -> None:
+# The build context of docker/Dockerfile as docker/.dockerignore allows it: these paths
+# less the patterns below. The digest of what is in them (and of the Dockerfile, the
+# .dockerignore and the base image's id) is the project image's label: when the image
+# carries the label of the current tree, nothing needs building.
+CONTEXT_EXCLUDED_DIRS = ("__pycache__",)
+CONTEXT_EXCLUDED_SUFFIXES = (".pyc", ".pyo")
+CONTEXT_EXCLUDED_DIR_SUFFIXES = (".egg-info",)
+KNOWN_EXCLUSIONS = {"**/__pycache__", "**/*.py[co]", "**/*.egg-info"}
+INPUTS_LABEL = "org.fleettrack.ci.inputs"
+
+
+def context_digest(base_id: str) -> str | None:
+    """sha256 of the project image's inputs, or None when .dockerignore says something
+    this reading does not follow (then the image is always built)."""
+    ignore = ROOT / ".dockerignore"
+    try:
+        lines = [ln.strip() for ln in ignore.read_text().splitlines()]
+    except OSError:
+        return None
+    lines = [ln for ln in lines if ln and not ln.startswith("#")]
+    if not lines or lines[0] != "*":
+        return None
+    allowed = [ln[1:].rstrip("/") for ln in lines[1:] if ln.startswith("!")]
+    if any(ln not in KNOWN_EXCLUSIONS for ln in lines[1:] if not ln.startswith("!")) or any(
+            "*" in a or "?" in a or "[" in a for a in allowed):
+        return None
+    h = hashlib.sha256()
+    for fixed in (DOCKERFILE, ignore):
+        h.update(fixed.read_bytes())
+    h.update(base_id.encode())
+    for top in sorted(allowed):
+        path = ROOT / top
+        files = [path] if path.is_file() else sorted(
+            f for f in path.rglob("*")
+            if f.is_file() and not f.name.endswith(CONTEXT_EXCLUDED_SUFFIXES)
+            and not any(part in CONTEXT_EXCLUDED_DIRS or part.endswith(
+                CONTEXT_EXCLUDED_DIR_SUFFIXES) for part in f.relative_to(path).parts[:-1]))
+        for f in files:
+            rel = f.relative_to(ROOT).as_posix()
+            h.update(f"{rel}\0{f.stat().st_mode & 0o111:o}\0{f.stat().st_size}\0".encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def image_label(tools: Tools, ref: str, label: str) -> str | None:
+    done = tools.d("image", "inspect", "-f", f'{{{{index .Config.Labels "{label}"}}}}', ref,
+                   timeout=30, check=False)
+    return done.stdout.strip() if done.returncode == 0 else None
+
+
+def build_project(tools: Tools, base: str, work: Path, report: Report) -> None:
+    base_id = tools.d("image", "inspect", "-f", "{{.Id}}", base, timeout=30).stdout.strip()
+    digest = context_digest(base_id)
+    if digest is not None and image_label(tools, IMAGE, INPUTS_LABEL) == digest:
+        log.info("%s is up to date (inputs %s, base %s): not built", IMAGE, digest[:12],
+                 base_id[7:19])
+        report.figures["project_image_built"] = False
+        return
     cmd = ["build", "--progress=plain", "-f", str(DOCKERFILE), "-t", IMAGE,
            "--build-arg", f"PYTHON_IMAGE={base}"]
+    if digest is not None:
+        cmd += ["--label", f"{INPUTS_LABEL}={digest}"]
     cert = os.environ.get("PIP_CERT")
     if cert and Path(cert).is_file():
         cmd += ["--secret", f"id=pip-cert,src={cert}"]
@@ -451,14 +630,25 @@ def build_project(tools: Tools, base: str, work: Path) -> None:
         done = tools.d(*cmd, str(ROOT), timeout=900, check=False, out=out)
     if done.returncode != 0:
         raise Failure(f"docker build failed ({work / 'build.log'}):{tail_of(work / 'build.log')}")
-    cached = (work / "build.log").read_text(errors="replace").count(" CACHED")
-    log.info("built %s (%d cached steps)", IMAGE, cached)
+    text = (work / "build.log").read_text(errors="replace")
+    steps = re.findall(r"^#\d+ \[(?!internal)([^\]]+)\] .*?$", text, re.M)
+    cached = text.count(" CACHED")
+    slow = sorted(((float(s), n) for n, s in re.findall(
+        r"^#(\d+) DONE (\d+\.\d+)s$", text, re.M)), reverse=True)[:3]
+    report.figures["project_image_built"] = True
+    log.info("built %s (%d steps, %d cached; longest: %s)", IMAGE, len(set(steps)), cached,
+             ", ".join(f"#{n} {t:.1f} s" for t, n in slow))
 
 
-def check_image(tools: Tools, report: Report) -> None:
+def check_image_size(tools: Tools, report: Report) -> None:
     size_mb = int(tools.d("image", "inspect", "-f", "{{.Size}}", IMAGE).stdout.strip()) / 1e6
     report.figures["image_mb"] = round(size_mb, 1)
     report.check("image size", size_mb <= MAX_IMAGE_MB, f"{size_mb:.0f} MB (<= {MAX_IMAGE_MB:.0f})")
+
+
+def check_image_tools(tools: Tools, report: Report) -> None:
+    """No compiler, linker or assembler and no secret in the final stage (a container of
+    the image, run beside the first flight)."""
     probe = "; ".join(f"command -v {t}" for t in BUILD_TOOLS)
     found = tools.d("run", "--rm", "--network", "none", "--entrypoint", "sh", IMAGE, "-c",
                     f"{probe}; ls /run/secrets 2>/dev/null; true").stdout.split()
@@ -475,22 +665,27 @@ def compose_variables() -> set[str]:
 
 @dataclass
 class Compose:
+    """One compose project of the fleet: its own network, runs volume and broker port, so
+    that the second run can come up while the first one is scored and taken down."""
+
     tools: Tools
     base_image: str
     broker_image: str
     work: Path
+    project: str
+    runs_volume: str
     mqtt_port: int = field(default_factory=free_loopback_port)
 
     def env(self, **settings: str) -> dict[str, str]:
         env = {k: v for k, v in self.tools.env.items() if k not in compose_variables()}
         env.update(IMAGE=IMAGE, PYTHON_IMAGE=self.base_image, MQTT_IMAGE=self.broker_image,
-                   RUNS_VOLUME=RUNS_VOLUME, MQTT_HOST_PORT=str(self.mqtt_port), GCS="none",
+                   RUNS_VOLUME=self.runs_volume, MQTT_HOST_PORT=str(self.mqtt_port), GCS="none",
                    FLEET=FLEET, WAIT_FOLLOWERS="90")
         env.update(settings)
         return env
 
     def cmd(self, *args: str) -> list[str]:
-        return [*self.tools.compose, "-p", PROJECT, "-f", str(COMPOSE_FILE), *args]
+        return [*self.tools.compose, "-p", self.project, "-f", str(COMPOSE_FILE), *args]
 
     def run(self, *args: str, env: dict[str, str], timeout: float = 120,
             check: bool = True, out: IO[str] | None = None) -> subprocess.CompletedProcess[str]:
@@ -498,72 +693,124 @@ class Compose:
 
     def containers(self) -> dict[str, str]:
         """service -> container id, from the engine's labels (quicker than compose ps)."""
-        done = self.tools.d("ps", "-a", "--filter", f"label=com.docker.compose.project={PROJECT}",
+        done = self.tools.d("ps", "-a", "--filter",
+                            f"label=com.docker.compose.project={self.project}",
                             "--format", '{{.Label "com.docker.compose.service"}} {{.ID}}')
         return dict(line.split() for line in done.stdout.splitlines() if line.strip())
 
-    def up_attached(self, env: dict[str, str], logname: str, timeout_s: float) -> int:
-        """`up --exit-code-from sim`: the fleet's output to a log, the simulator's shown."""
-        logpath = self.work / logname
-        with open(logpath, "w") as logf:
-            proc = subprocess.Popen(self.cmd("up", "--no-build", "--no-color",
-                                             "--exit-code-from", "sim"),
-                                    stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                    stderr=subprocess.STDOUT, env=env, text=True)
-            assert proc.stdout is not None
-            timed_out = threading.Event()
-
-            def stop_it() -> None:
-                timed_out.set()
-                proc.send_signal(signal.SIGINT)  # compose stops the containers
-
-            timer = threading.Timer(timeout_s, stop_it)
-            timer.start()
-            try:
-                for line in proc.stdout:
-                    logf.write(line)
-                    if re.match(r"^(sim[-_]1|sim)\s*\|", line) or "exited with code" in line:
-                        log.info("  %s", line.rstrip()[:160])
-                code = proc.wait(timeout=60)
-            finally:
-                timer.cancel()
-                if proc.poll() is None:
-                    proc.kill()
-                    proc.wait()
-        if timed_out.is_set():
-            raise Failure(f"the compose run did not end in {timeout_s:.0f} s:{tail_of(logpath)}")
-        return code
-
-    def read_run(self, run_name: str) -> Path:
-        """The run directory, read from the runs volume by a throwaway container."""
+    def read_run(self, container: str, run_name: str) -> Path:
+        """The run directory, copied out of the runs volume through the (stopped)
+        simulator's container: no container is started for it."""
         dest = self.work / run_name
         shutil.rmtree(dest, ignore_errors=True)
         tarball = self.work / f"{run_name}.tar"
         with open(tarball, "wb") as out:
-            done = subprocess.run([self.tools.docker, "run", "--rm", "--network", "none",
-                                   "--entrypoint", "tar", "-v", f"{RUNS_VOLUME}:/runs:ro", IMAGE,
-                                   "-C", "/runs", "-cf", "-", run_name],
+            done = subprocess.run([self.tools.docker, "cp", f"{container}:/runs/{run_name}", "-"],
                                   stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.PIPE,
                                   env=self.tools.env, timeout=120)
         if done.returncode != 0:
-            raise Failure(f"cannot read {run_name} from volume {RUNS_VOLUME}: "
+            raise Failure(f"cannot read {run_name} from volume {self.runs_volume}: "
                           f"{done.stderr.decode(errors='replace').strip()}")
         with tarfile.open(tarball) as tar:
             for member in tar.getmembers():
-                if not (member.isfile() or member.isdir()) or member.name.startswith(("/", "..")):
+                if not (member.isfile() or member.isdir()) or member.name.startswith(("/", "..")) \
+                        or ".." in Path(member.name).parts:
                     raise Failure(f"unexpected entry {member.name!r} in the runs volume")
             tar.extractall(self.work)  # noqa: S202 - checked above
         tarball.unlink()
         return dest
 
-    def logs(self, env: dict[str, str], name: str) -> None:
-        with open(self.work / name, "w") as out:
-            self.run("logs", "--no-color", "-t", env=env, check=False, timeout=120, out=out)
+    def logs(self, name: str) -> None:
+        """Every container's log (docker logs, in parallel: quicker than compose logs)."""
+        ids = self.containers()
+        with concurrent.futures.ThreadPoolExecutor(max_workers=len(ids) or 1) as pool:
+            texts = pool.map(lambda cid: self.tools.d("logs", "-t", cid, check=False,
+                                                      timeout=60).stdout, ids.values())
+            with open(self.work / name, "w") as out:
+                for service, text in zip(ids, texts, strict=True):
+                    out.writelines(f"{service} | {line}\n" for line in text.splitlines())
 
     def down(self, env: dict[str, str]) -> None:
-        with open(self.work / "down.log", "a") as out:
+        with open(self.work / f"down-{self.project}.log", "a") as out:
             self.run("down", "-v", "--remove-orphans", "-t", "5", env=env, check=False,
                      timeout=180, out=out)
+
+
+class PaperRun:
+    """Run 1: `compose up --exit-code-from sim` of a short paper.toml flight, attached.
+    The simulator's lines are shown and timed; `flown` is set once its flight is over
+    (the scoring and the teardown follow), so the next run may start then."""
+
+    def __init__(self, compose: Compose, env: dict[str, str], report: Report, n: int,
+                 timeout_s: float) -> None:
+        self.compose, self.env, self.report, self.n = compose, env, report, n
+        self.timeout_s = timeout_s
+        self.flown = threading.Event()
+        self.timed_out = threading.Event()
+        self.logpath = compose.work / "run1-compose.log"
+        self.proc: subprocess.Popen[str] | None = None
+        self._reader: threading.Thread | None = None
+        self._timer: threading.Timer | None = None
+        self._joined: set[str] = set()
+
+    def start(self) -> None:
+        self.proc = subprocess.Popen(self.compose.cmd("up", "--no-build", "--no-color",
+                                                      "--exit-code-from", "sim"),
+                                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, env=self.env, text=True)
+        self._timer = threading.Timer(self.timeout_s, self._stop_it)
+        self._timer.start()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _stop_it(self) -> None:
+        self.timed_out.set()
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)  # compose stops the containers
+
+    def _read(self) -> None:
+        assert self.proc is not None and self.proc.stdout is not None
+        mark = self.report.mark
+        with open(self.logpath, "w") as logf:
+            for line in self.proc.stdout:
+                logf.write(line)
+                if line.startswith("Attaching to"):
+                    mark("run 1: containers started")
+                if not (re.match(r"^(sim[-_]1|sim)\s*\|", line) or "exited with code" in line):
+                    continue
+                log.info("  %s", line.rstrip()[:160])
+                if m := re.search(r"UAV (\d+) joined", line):
+                    self._joined.add(m.group(1))
+                    if len(self._joined) == self.n:
+                        mark(f"run 1: all {self.n} followers joined")
+                elif " MQTT " in line and "connected" in line:
+                    mark("run 1: simulator up")
+                elif "run over" in line:
+                    mark("run 1: flight over")
+                    self.flown.set()
+                elif "wrote /runs/" in line:
+                    mark("run 1: scored")
+        self.flown.set()
+
+    def finish(self) -> int:
+        """The exit code of `compose up` (the simulator's), once every container stopped."""
+        assert self.proc is not None and self._reader is not None and self._timer is not None
+        try:
+            code = self.proc.wait(timeout=self.timeout_s + 60)
+            self._reader.join(timeout=30)
+        finally:
+            self._timer.cancel()
+            self.kill()
+        self.report.mark("run 1: fleet stopped")
+        if self.timed_out.is_set():
+            raise Failure(f"the compose run did not end in {self.timeout_s:.0f} s:"
+                          f"{tail_of(self.logpath)}")
+        return code
+
+    def kill(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
 
 
 class ClockWatch:
@@ -572,7 +819,7 @@ class ClockWatch:
     clock is the latest simulation time in the simulator's truth or any companion's state,
     so one publisher falling behind does not stop it."""
 
-    def __init__(self, tools: Tools, broker_container: str, uav: int) -> None:
+    def __init__(self, tools: Tools, broker_container: str, uav: int, log_path: Path) -> None:
         self.t_s = -1.0  # the latest simulation time seen
         self.uav_t_s = -1.0  # the companion's latest state message
         self._truth = f"fleettrack/{FLEET}/sim/truth"
@@ -580,6 +827,7 @@ class ClockWatch:
         self._cmd = [tools.docker, "exec", broker_container, "mosquitto_sub", "-h", "127.0.0.1",
                      "-p", "1883", "-v", "-t", self._truth, "-t", f"fleettrack/{FLEET}/uav/+/state"]
         self._env = tools.env
+        self._log_path = log_path  # every message seen, with its time of arrival
         self._closed = threading.Event()
         self._proc: subprocess.Popen[str] | None = None
         self._thread = threading.Thread(target=self._read, daemon=True)
@@ -587,29 +835,38 @@ class ClockWatch:
 
     def _read(self) -> None:
         # the broker may not listen yet when the first subscriber starts: start it again
-        while not self._closed.is_set():
-            self._proc = subprocess.Popen(self._cmd, stdin=subprocess.DEVNULL,
-                                          stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                                          env=self._env, text=True)
-            assert self._proc.stdout is not None
-            for line in self._proc.stdout:
-                topic, _, payload = line.partition(" ")
-                with contextlib.suppress(ValueError, KeyError, TypeError):
-                    t_s = float(json.loads(payload)["t_s"])
-                    self.t_s = max(self.t_s, t_s)
-                    if topic == self._state:
-                        self.uav_t_s = t_s
-            self._proc.wait()
-            self._closed.wait(0.2)
+        with open(self._log_path, "w") as out:
+            while not self._closed.is_set():
+                self._proc = subprocess.Popen(self._cmd, stdin=subprocess.DEVNULL,
+                                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                              env=self._env, text=True)
+                assert self._proc.stdout is not None
+                for line in self._proc.stdout:
+                    topic, _, payload = line.partition(" ")
+                    with contextlib.suppress(ValueError, KeyError, TypeError):
+                        t_s = float(json.loads(payload)["t_s"])
+                        self.t_s = max(self.t_s, t_s)
+                        if topic == self._state:
+                            self.uav_t_s = t_s
+                        out.write(f"{time.time() - _T0_WALL:.3f} {topic} t={t_s:.2f}\n")
+                self._proc.wait()
+                self._closed.wait(0.2)
 
     def wait(self, what: str, cond: Any, timeout_s: float, sim_alive: Any) -> float:
         deadline = time.monotonic() + timeout_s
+        next_alive = 0.0
         while not cond():
-            if time.monotonic() > deadline:
+            now = time.monotonic()
+            if now > deadline:
                 raise Failure(f"timed out after {timeout_s:.0f} s waiting for {what} "
                               f"(simulator at t={self.t_s} s)")
-            if not sim_alive():
-                raise Failure(f"the simulator exited while waiting for {what}")
+            if ABORT.is_set():
+                raise Failure(f"stopped while waiting for {what}")
+            # the container's state through the CLI: a process each time, so twice a second
+            if now >= next_alive:
+                if not sim_alive():
+                    raise Failure(f"the simulator exited while waiting for {what}")
+                next_alive = now + 0.5
             time.sleep(0.02)
         return self.t_s
 
@@ -735,37 +992,49 @@ def check_restart_run(run_dir: Path, stopped: int, seen: dict[str, float], repor
 
 # --- the whole story ------------------------------------------------------------------------
 
+PROJECTS = ((PROJECT, RUNS_VOLUME), (PROJECT_RESTART, RUNS_VOLUME_RESTART))
+
+
 def leftovers(tools: Tools) -> list[str]:
-    label = f"label=com.docker.compose.project={PROJECT}"
     found = []
-    for kind, args in (("container", ["ps", "-aq", "--filter", label]),
-                       ("network", ["network", "ls", "-q", "--filter", label]),
-                       ("volume", ["volume", "ls", "-q", "--filter", f"name=^{RUNS_VOLUME}$"])):
-        found += [f"{kind} {x}" for x in tools.d(*args, check=False).stdout.split()]
+    for project, volume in PROJECTS:
+        label = f"label=com.docker.compose.project={project}"
+        for kind, args in (("container", ["ps", "-aq", "--filter", label]),
+                           ("network", ["network", "ls", "-q", "--filter", label]),
+                           ("volume", ["volume", "ls", "-q", "--filter", f"name=^{volume}$"])):
+            found += [f"{kind} {x}" for x in tools.d(*args, check=False).stdout.split()]
     return found
 
 
 def remove_leftovers(tools: Tools) -> None:
-    for item in leftovers(tools):
-        kind, ident = item.split()
-        args = {"container": ["rm", "-f"], "network": ["network", "rm"],
-                "volume": ["volume", "rm", "-f"]}[kind]
-        tools.d(*args, ident, check=False)
+    items = leftovers(tools)
+    for kind, args in (("container", ["rm", "-f", "-v"]), ("network", ["network", "rm"]),
+                       ("volume", ["volume", "rm", "-f"])):
+        ids = [item.split()[1] for item in items if item.split()[0] == kind]
+        if ids:
+            tools.d(*args, *ids, check=False)
 
 
-def flights(tools: Tools, args: argparse.Namespace, work: Path, report: Report) -> None:
-    # the oracle of run 1, computed while the images build
-    pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
-    mc_future = pool.submit(monte_carlo, ROOT / "scenarios" / "paper.toml", args.duration,
-                            args.mc_runs)
+def followers_of(scenario: Path) -> int:
+    from fleettrack.scenario import load_scenario
+
+    return load_scenario(scenario).n_uavs
+
+
+def _in_background(report: Report, what: str, fn: Any, *args: Any) -> None:
+    """A part run in a thread of its own: its failure becomes a failed check."""
     try:
-        _flights(tools, args, work, report, mc_future)
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+        fn(*args)
+    except Failure as exc:
+        report.check(f"{what} ran to the end", False, str(exc))
+    except Exception as exc:  # a bug: reported, the other parts go on
+        logging.exception("unexpected error in %s", what)
+        report.check(f"{what} ran to the end", False, f"{type(exc).__name__}: {exc}")
 
 
-def _flights(tools: Tools, args: argparse.Namespace, work: Path, report: Report,
-             mc_future: concurrent.futures.Future[tuple[dict, int]]) -> None:
+def flights(tools: Tools, args: argparse.Namespace, work: Path, report: Report,
+            mc_future: concurrent.futures.Future[tuple[dict, int]],
+            pool: concurrent.futures.ThreadPoolExecutor) -> None:
     if args.cold:
         with step(report, "cold start: removing this script's images and the build cache"):
             for ref in (IMAGE, args.local_base, args.local_broker):
@@ -773,11 +1042,14 @@ def _flights(tools: Tools, args: argparse.Namespace, work: Path, report: Report,
             tools.d("builder", "prune", "-af", timeout=300, check=False)
 
     with step(report, "base and broker images"):
-        base = upstream_or_local(tools, args.base, args.local_base, work)
+        # both looked up (and, where a registry answers, pulled) at once
+        base_f = pool.submit(upstream_or_local, tools, args.base, args.local_base, work)
+        broker_f = pool.submit(upstream_or_local, tools, UPSTREAM_BROKER, args.local_broker, work)
+        base = base_f.result()
         if base is None:
             build_base(tools, args.local_base, work)
             base = args.local_base
-        broker = upstream_or_local(tools, UPSTREAM_BROKER, args.local_broker, work)
+        broker = broker_f.result()
         broker_build = None
         if broker is None:
             broker_build = start_broker_build(tools, args.local_broker, base, work)
@@ -786,79 +1058,117 @@ def _flights(tools: Tools, args: argparse.Namespace, work: Path, report: Report,
 
     with step(report, f"project image {IMAGE} (base {base})"):
         try:
-            build_project(tools, base, work)
+            build_project(tools, base, work, report)
         finally:
             if broker_build is not None:
                 if broker_build.wait(timeout=600) != 0:
                     raise Failure("building the broker image failed:"
                                   + tail_of(work / "broker-build.log"))
                 log.info("built %s", broker)
-        check_image(tools, report)
+        check_image_size(tools, report)
 
-    compose = Compose(tools, base, broker, work)
-    env1 = compose.env(SCENARIO="scenarios/paper.toml", SPEED=str(args.speed),
-                       DURATION=str(args.duration), RUN="ci-paper")
-    mc, n = mc_future.result(timeout=600)
-    if 1 in args.runs:
-        flight_paper(compose, env1, args, report, n, mc)
-    if 2 in args.runs:
-        flight_restart(tools, compose, args, work, report, n)
+    remove_leftovers(tools)  # of a run killed before it could clean up
+    background = [pool.submit(_in_background, report, "the image check", check_image_tools,
+                              tools, report)]
+    paper = Compose(tools, base, broker, work, PROJECT, RUNS_VOLUME)
+    restart = Compose(tools, base, broker, work, PROJECT_RESTART, RUNS_VOLUME_RESTART)
+
+    def start_run2() -> None:
+        background.append(pool.submit(_in_background, report, "run 2", flight_restart, tools,
+                                      restart, args, work, report))
+
+    try:
+        if 1 in args.runs:
+            # run 2 comes up as soon as run 1's flight is over, beside its scoring and teardown
+            flight_paper(paper, args, report, mc_future,
+                         start_run2 if 2 in args.runs else lambda: None)
+        elif 2 in args.runs:
+            start_run2()
+    except BaseException:
+        ABORT.set()
+        raise
+    finally:
+        for f in background:
+            f.result()
 
 
-def flight_paper(compose: Compose, env1: dict[str, str], args: argparse.Namespace,
-                 report: Report, n: int, mc: dict) -> None:
+def flight_paper(compose: Compose, args: argparse.Namespace, report: Report,
+                 mc_future: concurrent.futures.Future[tuple[dict, int]],
+                 start_next: Any) -> None:
+    n = followers_of(ROOT / "scenarios" / "paper.toml")
+    env = compose.env(SCENARIO="scenarios/paper.toml", SPEED=str(args.speed),
+                      DURATION=str(args.duration), RUN="ci-paper")
+    up = PaperRun(compose, env, report, n, timeout_s=600)
+    started_next = False
     try:
         with step(report, f"run 1: compose up, paper.toml, {args.duration:g} s at x{args.speed:g}"):
-            remove_leftovers(compose.tools)
-            code = compose.up_attached(env1, "run1-compose.log", timeout_s=600)
+            up.start()
+            while not up.flown.wait(0.5):
+                if ABORT.is_set():
+                    raise Failure("run 1 stopped")
+            start_next()
+            started_next = True
+            code = up.finish()
             report.check("run 1 exit code from the simulator", code == 0,
                          f"docker compose up --exit-code-from sim: {code}")
-            run_dir = compose.read_run("ci-paper")
+            sim = compose.containers().get("sim")
+            if sim is None:
+                raise Failure("run 1 left no simulator container to read the run from")
+            run_dir = compose.read_run(sim, "ci-paper")
+            report.mark("run 1: run read from the volume")
         with step(report, "run 1: checking the score against Monte Carlo"):
+            mc, _ = mc_future.result(timeout=600)
             check_paper_run(run_dir, mc, report, n)
     finally:
-        compose.down(env1)
+        if not started_next:
+            start_next()  # run 2 is flown even when run 1 failed
+        up.kill()
+        compose.down(env)
+        report.mark("run 1: taken down")
 
 
 def flight_restart(tools: Tools, compose: Compose, args: argparse.Namespace, work: Path,
-                   report: Report, n: int) -> None:
+                   report: Report) -> None:
+    n = followers_of(ROOT / "scenarios" / "nominal.toml")
     env2 = compose.env(SCENARIO="scenarios/nominal.toml", SPEED=str(args.restart_speed),
                        DURATION=str(args.restart_duration), RUN="ci-restart")
     stopped = args.stop_uav
     seen: dict[str, float] = {}
     watch = None
+    mark = report.mark
     try:
         with step(report, f"run 2: uav{stopped} stopped mid-flight and started again"):
-            remove_leftovers(tools)
             with open(work / "run2-compose.log", "w") as out:
                 compose.run("up", "-d", "--no-build", env=env2, out=out, timeout=180)
-            log.info("  the fleet is up (detached)")
+            mark("run 2: fleet up (detached)")
             ids = compose.containers()
             missing = {"sim", "mosquitto", f"uav{stopped}"} - set(ids)
             if missing:
                 raise Failure(f"compose up -d started no container for {sorted(missing)}")
             sim, uav = ids["sim"], ids[f"uav{stopped}"]
-            watch = ClockWatch(tools, ids["mosquitto"], stopped)
+            watch = ClockWatch(tools, ids["mosquitto"], stopped, work / "run2-clock.log")
 
             def sim_alive() -> bool:
                 state = tools.d("inspect", "-f", "{{.State.Running}}", sim, check=False)
                 return state.stdout.strip() == "true"
 
             w = watch
+            w.wait("the clock to start", lambda: w.t_s > 0, 600, sim_alive)
+            mark("run 2: clock running")
             seen["stop_at_s"] = w.wait(f"t={args.stop_at} s", lambda: w.t_s >= args.stop_at,
                                        600, sim_alive)
             tools.d("stop", "-t", "5", uav)  # SIGTERM, as `docker compose stop uav5`
             seen["stopped_by_s"] = w.t_s
-            log.info("  uav%d stopped at sim t=%.1f..%.1f s", stopped, seen["stop_at_s"],
-                     seen["stopped_by_s"])
+            mark(f"run 2: uav{stopped} stopped at sim t={seen['stop_at_s']:.1f}.."
+                 f"{seen['stopped_by_s']:.1f} s")
             seen["start_at_s"] = w.wait(f"t={seen['stopped_by_s'] + args.gap:.1f} s",
                                         lambda: w.t_s >= seen["stopped_by_s"] + args.gap,
                                         60, sim_alive)
             tools.d("start", uav)
-            log.info("  uav%d started again at sim t=%.1f s", stopped, seen["start_at_s"])
+            mark(f"run 2: uav{stopped} started again at sim t={seen['start_at_s']:.1f} s")
             seen["rejoined_s"] = w.wait(f"uav{stopped} to publish again",
                                         lambda: w.uav_t_s > seen["start_at_s"], 600, sim_alive)
-            log.info("  uav%d estimates again at sim t=%.1f s", stopped, w.uav_t_s)
+            mark(f"run 2: uav{stopped} estimates again at sim t={w.uav_t_s:.1f} s")
             seen["rejoined_s"] = max(seen["rejoined_s"], w.uav_t_s)
             seen["end_at_s"] = w.wait("the fleet to run on", lambda: w.t_s >= seen[
                 "rejoined_s"] + args.after, 300, sim_alive)
@@ -866,21 +1176,38 @@ def flight_restart(tools: Tools, compose: Compose, args: argparse.Namespace, wor
             # tlog; its container's entry point scores it and exits with the status
             # (a signal, not `docker stop`: its kill deadline would also cover the scoring)
             tools.d("kill", "--signal", "TERM", sim)
+            mark(f"run 2: simulator sent SIGTERM at sim t={seen['end_at_s']:.1f} s")
             try:
                 code = int(tools.d("wait", sim, timeout=300).stdout.strip() or -1)
             except Failure as exc:
                 raise Failure("the simulator's container did not exit within 300 s of "
                               "SIGTERM") from exc
+            mark("run 2: simulator scored the run and exited")
             report.check("run 2 exit code from the simulator", code == 0,
                          f"sim stopped at t={seen['end_at_s']:.1f} s, exited {code}")
-            run_dir = compose.read_run("ci-restart")
-        with step(report, "run 2: checking the gap and the rejoin"):
-            check_restart_run(run_dir, stopped, seen, report, n)
+            run_dir = compose.read_run(sim, "ci-restart")
+            mark("run 2: run read from the volume")
+        # the logs and the teardown beside the checks
+        teardown = threading.Thread(target=_logs_and_down, args=(compose, env2, watch, report))
+        teardown.start()
+        watch = None
+        try:
+            with step(report, "run 2: checking the gap and the rejoin"):
+                check_restart_run(run_dir, stopped, seen, report, n)
+        finally:
+            teardown.join()
     finally:
         if watch is not None:
-            watch.close()
-        compose.logs(env2, "run2-fleet.log")
-        compose.down(env2)
+            _logs_and_down(compose, env2, watch, report)
+
+
+def _logs_and_down(compose: Compose, env: dict[str, str], watch: ClockWatch | None,
+                   report: Report) -> None:
+    if watch is not None:
+        watch.close()
+    compose.logs("run2-fleet.log")
+    compose.down(env)
+    report.mark("run 2: taken down")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -911,6 +1238,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="run 2: simulated seconds it stays stopped (default 2)")
     ap.add_argument("--after", type=float, default=3.0,
                     help="run 2: simulated seconds the run goes on once it is back (default 3)")
+    ap.add_argument("--cpu-weight", type=int, default=FLEET_PROCESSES, metavar="N",
+                    help="CPU weight of the engine's cgroup during the run, in processes "
+                    f"(cgroup v1; default {FLEET_PROCESSES}, as the fleet's processes weigh "
+                    "natively; 0: leave it as it is)")
     ap.add_argument("--work", type=Path, default=ROOT / "runs" / "docker-ci",
                     help="logs and the runs read back (default runs/docker-ci)")
     args = ap.parse_args(argv)
@@ -939,15 +1270,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.monotonic()
     daemon: Daemon | None = None
     tools: Tools | None = None
+    share = CpuShare(args.cpu_weight)
+    cpu0 = containers_cpu_s()
+    cpu: dict[str, float | None] = {}
+    engine_s, engine_known = 0.0, False
     ours = False
     error = None
+    # the oracle of run 1 (CPU, no engine) from the start, beside the daemon and the images
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=8, thread_name_prefix="ci")
+    mc_future = pool.submit(monte_carlo, ROOT / "scenarios" / "paper.toml", args.duration,
+                            args.mc_runs)
     try:
         with step(report, "tools (docker.io, docker-compose)"):
             tools = Tools.find(args.work)
         with step(report, "Docker daemon"):
-            daemon = Daemon(tools, state)
+            log.info("CPU weight of the engine's cgroup: %s", share.raise_())
+            daemon = Daemon(tools, state, share)
             ours = daemon.ensure()
-        flights(tools, args, args.work, report)
+            driver = tools.d("info", "-f", "{{.CgroupDriver}}", check=False).stdout.strip()
+            if share.active and driver != "cgroupfs":
+                share.restore()  # the containers are not under /docker
+                log.info("cgroup driver %s: the weight is put back", driver or "?")
+        flights(tools, args, args.work, report, mc_future, pool)
     except Failure as exc:
         error = str(exc)
     except BaseException as exc:  # a signal or a bug: clean up, then report it
@@ -959,25 +1303,54 @@ def main(argv: Sequence[str] | None = None) -> int:
             signal.signal(signal.SIGINT, signal.SIG_IGN)
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
         t_clean = time.monotonic()
+        if error:
+            ABORT.set()
+        pool.shutdown(wait=True, cancel_futures=True)  # the parts in threads end (bounded)
         if tools is not None and daemon is not None and daemon.answers(10):
             left = leftovers(tools)
             if left:
                 remove_leftovers(tools)
-            report.check("nothing left behind (containers, networks, volume)", not left,
+            report.check("nothing left behind (containers, networks, volumes)", not left,
                          "none" if not left else " ".join(left))
+        c1 = containers_cpu_s()
+        cpu["containers"] = None if cpu0 is None or c1 is None else c1 - cpu0
+        if daemon is not None and daemon.pid:  # a daemon this run started or adopted
+            engine_s = process_cpu_s(daemon.pid) + process_cpu_s(_pid_in(Daemon.CONTAINERD_PID))
+            engine_known = True
         if daemon is not None and ours and not args.keep_daemon:
+            pids = [daemon.pid, _pid_in(Daemon.CONTAINERD_PID)]
             daemon.stop()
-            alive = [p for p in (daemon.pid,) if p and Path(f"/proc/{p}").exists()]
+            alive = [p for p in pids if p and _comm(p) in ("dockerd", "containerd")]
             report.check("the daemon this run started is stopped", not alive,
                          "dockerd gone" if not alive else f"still running: {alive}")
+        share.restore()  # once the engine has left the cgroup
         report.timings_s["cleanup"] = round(time.monotonic() - t_clean, 1)
+        report.mark("done")
     report.timings_s["total"] = round(time.monotonic() - t0, 1)
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(
+        resource.RUSAGE_CHILDREN)
+    cpu["this script"] = me.ru_utime + me.ru_stime
+    # the waited-for children: compose and the docker CLI, and dockerd once it is stopped
+    # (a daemon that was not ours, or is kept, is not among them)
+    stopped_ours = ours and not args.keep_daemon
+    cpu["compose and docker CLI"] = kids.ru_utime + kids.ru_stime - (
+        engine_s if stopped_ours else 0.0)
+    cpu["engine (dockerd, containerd)"] = engine_s if engine_known else None
+    report.figures["cpu_s"] = {k: None if v is None else round(v, 1) for k, v in cpu.items()}
+    known = sum(v for v in cpu.values() if v is not None)
+    log.info("CPU: %s; %.1f s in all over %.1f s (%.2f of %d cores)",
+             ", ".join(f"{k} {v:.1f} s" for k, v in cpu.items() if v is not None), known,
+             report.timings_s["total"], known / max(report.timings_s["total"], 1e-9),
+             os.cpu_count() or 1)
     if error:
         report.check("docker test ran to the end", False, error)
     summary = {"checks": [{"name": c, "ok": ok, "detail": d} for c, ok, d in report.checks],
-               "timings_s": report.timings_s, "figures": report.figures}
+               "timings_s": report.timings_s, "timeline_s": report.timeline_s,
+               "figures": report.figures}
     (args.work / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     log.info("timings: %s", ", ".join(f"{k} {v:.1f} s" for k, v in report.timings_s.items()))
+    log.info("timeline: %s", ", ".join(f"{v:.1f} {k}" for k, v in sorted(
+        report.timeline_s.items(), key=lambda kv: kv[1])))
     log.info("summary: %s", args.work / "summary.json")
     passed = len(report.checks) - report.failed
     print(f"docker-test: {passed} passed, {report.failed} failed", flush=True)
