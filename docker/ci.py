@@ -207,7 +207,9 @@ def apt_install(packages: list[str], out: IO[str]) -> None:
         raise Failure(f"missing {' '.join(packages)}: install them (apt-get install "
                       f"{' '.join(packages)}) or run as root")
     env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-    cmd = ["apt-get", "install", "-y", "-qq", "--no-install-recommends", *packages]
+    # no fsync per unpacked file (a machine set up for CI; a crash means a new one)
+    cmd = ["apt-get", "install", "-y", "-qq", "--no-install-recommends",
+           "-o", "Dpkg::Options::=--force-unsafe-io", *packages]
     if run(cmd, timeout=600, env=env, check=False, out=out).returncode != 0:
         # no package lists yet, or old ones: fetch them once and try again
         run(["apt-get", "update", "-qq"], timeout=300, env=env, out=out)
@@ -235,6 +237,12 @@ class Tools:
         compose = None if need else Tools._compose(docker)
         if compose is None:
             need.append("docker-compose")
+        if need and shutil.which("mmdebstrap") is None and not Path(
+                "/var/lib/docker/image").is_dir():
+            # a machine that never ran the engine has no base image either: where no
+            # registry answers, the base is made with mmdebstrap, so it comes in the
+            # same install (one apt run, not two)
+            need.append("mmdebstrap")
         if need:
             with open(work / "apt.log", "a") as out:
                 log.info("installing %s", " ".join(need))
@@ -735,6 +743,11 @@ class Compose:
             self.run("down", "-v", "--remove-orphans", "-t", "5", env=env, check=False,
                      timeout=180, out=out)
 
+    def remove(self) -> None:
+        """What `down -v` removes, in three engine calls (containers killed: their run
+        has been read): quicker than compose's one-by-one teardown."""
+        remove_project(self.tools, self.project, self.runs_volume)
+
 
 class PaperRun:
     """Run 1: `compose up --exit-code-from sim` of a short paper.toml flight, attached.
@@ -995,24 +1008,35 @@ def check_restart_run(run_dir: Path, stopped: int, seen: dict[str, float], repor
 PROJECTS = ((PROJECT, RUNS_VOLUME), (PROJECT_RESTART, RUNS_VOLUME_RESTART))
 
 
+def project_items(tools: Tools, project: str, volume: str) -> list[tuple[str, str]]:
+    """(kind, id) of every container and network of a compose project, and its volume."""
+    label = f"label=com.docker.compose.project={project}"
+    asks = (("container", ["ps", "-aq", "--filter", label]),
+            ("network", ["network", "ls", "-q", "--filter", label]),
+            ("volume", ["volume", "ls", "-q", "--filter", f"name=^{volume}$"]))
+    with concurrent.futures.ThreadPoolExecutor(max_workers=len(asks)) as pool:
+        outs = pool.map(lambda a: tools.d(*a[1], check=False).stdout.split(), asks)
+        return [(kind, x) for (kind, _), ids in zip(asks, outs, strict=True) for x in ids]
+
+
+def remove_project(tools: Tools, project: str, volume: str) -> None:
+    items = project_items(tools, project, volume)
+    for kind, args in (("container", ["rm", "-f", "-v"]), ("network", ["network", "rm"]),
+                       ("volume", ["volume", "rm", "-f"])):
+        ids = [x for k, x in items if k == kind]
+        if ids:
+            tools.d(*args, *ids, check=False)
+
+
 def leftovers(tools: Tools) -> list[str]:
-    found = []
-    for project, volume in PROJECTS:
-        label = f"label=com.docker.compose.project={project}"
-        for kind, args in (("container", ["ps", "-aq", "--filter", label]),
-                           ("network", ["network", "ls", "-q", "--filter", label]),
-                           ("volume", ["volume", "ls", "-q", "--filter", f"name=^{volume}$"])):
-            found += [f"{kind} {x}" for x in tools.d(*args, check=False).stdout.split()]
-    return found
+    with concurrent.futures.ThreadPoolExecutor(max_workers=len(PROJECTS)) as pool:
+        found = pool.map(lambda pv: project_items(tools, *pv), PROJECTS)
+        return [f"{kind} {x}" for items in found for kind, x in items]
 
 
 def remove_leftovers(tools: Tools) -> None:
-    items = leftovers(tools)
-    for kind, args in (("container", ["rm", "-f", "-v"]), ("network", ["network", "rm"]),
-                       ("volume", ["volume", "rm", "-f"])):
-        ids = [item.split()[1] for item in items if item.split()[0] == kind]
-        if ids:
-            tools.d(*args, *ids, check=False)
+    for project, volume in PROJECTS:
+        remove_project(tools, project, volume)
 
 
 def followers_of(scenario: Path) -> int:
@@ -1206,7 +1230,7 @@ def _logs_and_down(compose: Compose, env: dict[str, str], watch: ClockWatch | No
     if watch is not None:
         watch.close()
     compose.logs("run2-fleet.log")
-    compose.down(env)
+    compose.remove()
     report.mark("run 2: taken down")
 
 
