@@ -4,29 +4,38 @@
 On a bare Debian machine with no standard input, as root:
 
 1. installs what is missing (Debian's docker.io and docker-compose; mmdebstrap
-   only when a base image must be made);
+   only when a base image must be made: on a machine that never ran the engine
+   and reaches no registry, the base is made while the engine installs);
 2. starts its own dockerd when none answers, and stops it at the end, also
    after a failure or a signal (a pid file left by a killed run is handled);
+   on cgroup v1 the engine's cgroup weighs as much as the fleet's ten processes
+   do natively for the run (--cpu-weight);
 3. uses the upstream base and broker images (python:3.11-slim,
    eclipse-mosquitto:2) when they are here or can be pulled, and otherwise
    builds local stand-ins: the base with mmdebstrap from the Debian mirror apt
    uses, the broker from Debian's mosquitto on that base;
 4. builds the project image (docker/Dockerfile; the machine's CA bundle, if
-   PIP_CERT names one, goes to pip as a build secret, never into a layer) and
-   checks its size and that its final stage has no build tools;
+   PIP_CERT names one, goes to pip as a build secret, never into a layer), not
+   at all when the image carries the digest of its current inputs, and checks
+   its size and that its final stage has no build tools (beside run 1);
 5. run 1: `docker compose -f docker/compose.yaml up --exit-code-from sim` of a
    short paper.toml flight; reads the score from the runs volume; every
-   follower within 20 % of the Monte Carlo figure, both faults detected;
-6. run 2: nominal.toml; uav5's container is stopped mid-flight and started
+   follower within 20 % of the Monte Carlo figure (computed from the start,
+   beside the daemon and the images), both faults detected;
+6. run 2, a compose project of its own that comes up as soon as run 1's flight
+   is over: nominal.toml; uav5's container is stopped mid-flight and started
    again: both its ring neighbours must flag it (CN) within 1 s of its last
    estimate, the score shows its gap, and it rejoins (estimates again, the
    neighbours clear it);
-7. removes every container, network and volume it made (`down -v`), checks
-   that none is left, and stops the daemon it started. Images stay as the
-   build cache of the next run (--cold removes them first).
+7. removes every container, network and volume it made (run 1 `down -v`,
+   run 2 beside its checks), checks that none is left, and stops the daemon it
+   started. Images stay as the build cache of the next run (--cold removes
+   them first).
 
-Progress goes to stderr with timings; the logs of every step are kept in
-runs/docker-ci/. The last line is `docker-test: N passed, M failed`.
+Progress goes to stderr with timings and a timeline of each run's phases, and
+the CPU seconds used (containers, engine, compose and CLI, this script); the logs
+of every step are kept in runs/docker-ci/ (summary.json has every figure). The
+last line is `docker-test: N passed, M failed`.
 
     .venv/bin/python docker/ci.py [--cold] [--keep-daemon]
 """
@@ -524,32 +533,104 @@ def upstream_or_local(tools: Tools, upstream: str, local: str, work: Path) -> st
     return None
 
 
-def build_base(tools: Tools, tag: str, work: Path) -> None:
-    """A Debian base with Python and venv: mmdebstrap from apt's mirror, then docker import."""
+def mmdebstrap_cmd(out: str) -> list[str]:
+    """mmdebstrap of the local base (Debian with Python and venv, from apt's mirror) into
+    `out` (a tarball's path, or - for stdout)."""
+    suite = os_release().get("VERSION_CODENAME") or "bookworm"
+    return ["mmdebstrap", "--quiet", "--variant=apt", f"--include={BASE_PACKAGES}",
+            '--aptopt=Acquire::Check-Valid-Until "false"',
+            # a throwaway tree that becomes an image: no fsync per unpacked file
+            "--dpkgopt=force-unsafe-io",
+            *(f"--dpkgopt=path-exclude=/usr/share/{d}/*" for d in ("man", "doc", "locale", "info")),
+            "--dpkgopt=path-include=/usr/share/doc/*/copyright",
+            suite, out, debian_mirror()]
+
+
+IMPORT_CHANGES = ("--change", "ENV LANG=C.UTF-8", "--change", 'CMD ["python3"]')
+
+
+class EarlyBase:
+    """On a machine that never ran the engine and reaches no registry, the local base is
+    certainly needed: mmdebstrap makes it into a tarball while apt installs the engine
+    (the two are the longest steps of a cold run), and the tarball is imported once the
+    daemon is up."""
+
+    def __init__(self, work: Path) -> None:
+        self.tarball = work / "base.tar"
+        self.logpath = work / "base.log"
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.t0 = 0.0
+
+    @staticmethod
+    def wanted() -> bool:
+        if os.geteuid() != 0 or shutil.which("dockerd") or os.access("/usr/sbin/dockerd", os.X_OK):
+            return False
+        if Path("/var/lib/docker/image").is_dir() or Path("/etc/docker/daemon.json").exists():
+            return False  # images may be here, or a registry mirror configured
+        try:
+            socket.getaddrinfo("registry-1.docker.io", 443)
+        except OSError:
+            return True
+        return False
+
+    def start(self) -> None:
+        if shutil.which("mmdebstrap") is None:
+            with open(self.tarball.parent / "apt.log", "a") as out:
+                log.info("installing mmdebstrap (no registry here: the base is made locally)")
+                apt_install(["mmdebstrap"], out)
+        cmd = mmdebstrap_cmd(str(self.tarball))
+        log.info("mmdebstrap %s into %s, beside the engine's install", cmd[-3], self.tarball)
+        self.t0 = time.monotonic()
+        with open(self.logpath, "w") as errf:
+            self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=errf,
+                                         stderr=subprocess.STDOUT)
+
+    def import_(self, tools: Tools, tag: str) -> None:
+        assert self.proc is not None
+        try:
+            code = self.proc.wait(timeout=900)
+        except subprocess.TimeoutExpired as exc:
+            self.proc.kill()
+            raise Failure("mmdebstrap did not finish in 900 s") from exc
+        log.info("mmdebstrap done after %.1f s", time.monotonic() - self.t0)
+        if code != 0:
+            raise Failure(f"building the base image failed (mmdebstrap {code}):"
+                          f"{tail_of(self.logpath)}")
+        with open(self.tarball, "rb") as tar, open(self.logpath, "a") as errf:
+            imp = subprocess.run([tools.docker, "import", *IMPORT_CHANGES, "-", tag], stdin=tar,
+                                 stdout=errf, stderr=subprocess.STDOUT, env=tools.env,
+                                 timeout=600)
+        self.discard()
+        if imp.returncode != 0:
+            raise Failure(f"importing the base image failed:{tail_of(self.logpath)}")
+
+    def discard(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self.tarball.unlink(missing_ok=True)
+
+
+def build_base(tools: Tools, tag: str, work: Path, early: EarlyBase | None = None) -> None:
+    """A Debian base with Python and venv: mmdebstrap from apt's mirror, then docker import
+    (of the tarball made beside the engine's install, where there is one)."""
+    if early is not None and early.proc is not None:
+        early.import_(tools, tag)
+        return
     if shutil.which("mmdebstrap") is None:
         with open(work / "apt.log", "a") as out:
             log.info("installing mmdebstrap")
             apt_install(["mmdebstrap"], out)
-    suite = os_release().get("VERSION_CODENAME") or "bookworm"
-    mirror = debian_mirror()
-    cmd = ["mmdebstrap", "--quiet", "--variant=apt", f"--include={BASE_PACKAGES}",
-           '--aptopt=Acquire::Check-Valid-Until "false"',
-           # a throwaway tree that becomes an image: no fsync per unpacked file
-           "--dpkgopt=force-unsafe-io",
-           "--dpkgopt=path-exclude=/usr/share/man/*", "--dpkgopt=path-exclude=/usr/share/doc/*",
-           "--dpkgopt=path-include=/usr/share/doc/*/copyright",
-           "--dpkgopt=path-exclude=/usr/share/locale/*", "--dpkgopt=path-exclude=/usr/share/info/*",
-           suite, "-", mirror]
-    log.info("mmdebstrap %s from %s: %s", suite, mirror, BASE_PACKAGES)
+    cmd = mmdebstrap_cmd("-")
+    log.info("mmdebstrap %s from %s: %s", cmd[-3], cmd[-1], BASE_PACKAGES)
     with open(work / "base.log", "w") as errf:
         strap = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                  stderr=errf)
         assert strap.stdout is not None
         try:
-            imp = subprocess.run([tools.docker, "import", "--change", "ENV LANG=C.UTF-8",
-                                  "--change", 'CMD ["python3"]', "-", tag], stdin=strap.stdout,
-                                 stdout=errf, stderr=subprocess.STDOUT, env=tools.env,
-                                 timeout=600)
+            imp = subprocess.run([tools.docker, "import", *IMPORT_CHANGES, "-", tag],
+                                 stdin=strap.stdout, stdout=errf, stderr=subprocess.STDOUT,
+                                 env=tools.env, timeout=600)
         finally:
             strap.stdout.close()
             code = strap.wait(timeout=600)
@@ -1058,7 +1139,7 @@ def _in_background(report: Report, what: str, fn: Any, *args: Any) -> None:
 
 def flights(tools: Tools, args: argparse.Namespace, work: Path, report: Report,
             mc_future: concurrent.futures.Future[tuple[dict, int]],
-            pool: concurrent.futures.ThreadPoolExecutor) -> None:
+            pool: concurrent.futures.ThreadPoolExecutor, early: EarlyBase | None) -> None:
     if args.cold:
         with step(report, "cold start: removing this script's images and the build cache"):
             for ref in (IMAGE, args.local_base, args.local_broker):
@@ -1071,8 +1152,10 @@ def flights(tools: Tools, args: argparse.Namespace, work: Path, report: Report,
         broker_f = pool.submit(upstream_or_local, tools, UPSTREAM_BROKER, args.local_broker, work)
         base = base_f.result()
         if base is None:
-            build_base(tools, args.local_base, work)
+            build_base(tools, args.local_base, work, early)
             base = args.local_base
+        elif early is not None:
+            early.discard()
         broker = broker_f.result()
         broker_build = None
         if broker is None:
@@ -1304,7 +1387,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=8, thread_name_prefix="ci")
     mc_future = pool.submit(monte_carlo, ROOT / "scenarios" / "paper.toml", args.duration,
                             args.mc_runs)
+    early = None
     try:
+        if EarlyBase.wanted():
+            with step(report, "local base started (mmdebstrap)"):
+                early = EarlyBase(args.work)
+                early.start()
         with step(report, "tools (docker.io, docker-compose)"):
             tools = Tools.find(args.work)
         with step(report, "Docker daemon"):
@@ -1315,7 +1403,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if share.active and driver != "cgroupfs":
                 share.restore()  # the containers are not under /docker
                 log.info("cgroup driver %s: the weight is put back", driver or "?")
-        flights(tools, args, args.work, report, mc_future, pool)
+        flights(tools, args, args.work, report, mc_future, pool, early)
     except Failure as exc:
         error = str(exc)
     except BaseException as exc:  # a signal or a bug: clean up, then report it
@@ -1330,6 +1418,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if error:
             ABORT.set()
         pool.shutdown(wait=True, cancel_futures=True)  # the parts in threads end (bounded)
+        if early is not None:
+            early.discard()
         if tools is not None and daemon is not None and daemon.answers(10):
             left = leftovers(tools)
             if left:
