@@ -231,6 +231,9 @@ class Tools:
     dockerd: str | None
     compose: list[str]
     env: dict[str, str]
+    # how compose is started: in the engine's cgroup where its weight was raised (it
+    # brings the fleet up and down, as the launcher does natively)
+    wrap: Any = field(default=lambda cmd: cmd)
 
     @staticmethod
     def find(work: Path) -> Tools:
@@ -774,7 +777,8 @@ class Compose:
         return env
 
     def cmd(self, *args: str) -> list[str]:
-        return [*self.tools.compose, "-p", self.project, "-f", str(COMPOSE_FILE), *args]
+        return list(self.tools.wrap([*self.tools.compose, "-p", self.project, "-f",
+                                     str(COMPOSE_FILE), *args]))
 
     def run(self, *args: str, env: dict[str, str], timeout: float = 120,
             check: bool = True, out: IO[str] | None = None) -> subprocess.CompletedProcess[str]:
@@ -1403,6 +1407,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if share.active and driver != "cgroupfs":
                 share.restore()  # the containers are not under /docker
                 log.info("cgroup driver %s: the weight is put back", driver or "?")
+            tools.wrap = share.wrap
         flights(tools, args, args.work, report, mc_future, pool, early)
     except Failure as exc:
         error = str(exc)
