@@ -327,8 +327,9 @@ class CpuShare:
     companions took 20-30 s to start, 4 s natively). For the run the parent weighs
     as much as the fleet's processes do natively (`processes` x 1024), and a dockerd
     started here runs in it too (with containerd, the shims and runc: they start
-    and stop the containers, on the path of every step). The weight it had is put
-    back at the end. Nothing is changed where there is no cgroup v1 cpu hierarchy
+    and stop the containers, on the path of every step), and so does compose (it
+    brings the fleet up and down, as the launcher does natively). The weight it had
+    is put back at the end. Nothing is changed where there is no cgroup v1 cpu hierarchy
     or it is not writable, or with processes=0."""
 
     ROOT = Path("/sys/fs/cgroup/cpu")
@@ -843,6 +844,7 @@ class PaperRun:
                  timeout_s: float) -> None:
         self.compose, self.env, self.report, self.n = compose, env, report, n
         self.timeout_s = timeout_s
+        self.joined = threading.Event()
         self.flown = threading.Event()
         self.timed_out = threading.Event()
         self.logpath = compose.work / "run1-compose.log"
@@ -881,13 +883,16 @@ class PaperRun:
                     self._joined.add(m.group(1))
                     if len(self._joined) == self.n:
                         mark(f"run 1: all {self.n} followers joined")
+                        self.joined.set()
                 elif " MQTT " in line and "connected" in line:
                     mark("run 1: simulator up")
                 elif "run over" in line:
                     mark("run 1: flight over")
+                    self.joined.set()
                     self.flown.set()
                 elif "wrote /runs/" in line:
                     mark("run 1: scored")
+        self.joined.set()
         self.flown.set()
 
     def finish(self) -> int:
@@ -1018,6 +1023,13 @@ def check_paper_run(run_dir: Path, mc: dict, report: Report, n: int) -> None:
     report.check("run 1 every follower joined",
                  score["missing"] == [] and len(score["joined"]) == n,
                  f"missing {score['missing']}")
+    with contextlib.suppress(OSError, ValueError):
+        sim = json.loads((run_dir / "sim-stats.json").read_text())
+        report.figures["run1_sim"] = {k: sim.get(k) for k in (
+            "speed_achieved", "wall_s", "barrier_timeouts", "pace_resets")}
+        log.info("run 1 simulator: x%.1f achieved over %.1f s, %s barrier timeouts",
+                 sim.get("speed_achieved") or 0.0, sim.get("wall_s") or 0.0,
+                 sim.get("barrier_timeouts"))
     stats = [i for i in range(1, n + 1) if not (run_dir / f"uav{i}-stats.json").is_file()]
     report.check("run 1 companions stopped cleanly (stats written)", not stats,
                  "all stats written" if not stats else f"no stats from {stats}")
@@ -1214,7 +1226,10 @@ def flight_paper(compose: Compose, args: argparse.Namespace, report: Report,
     try:
         with step(report, f"run 1: compose up, paper.toml, {args.duration:g} s at x{args.speed:g}"):
             up.start()
-            while not up.flown.wait(0.5):
+            # run 2 comes up once run 1's flight is over (beside its scoring and teardown)
+            # or, with --run2-at joined, once its start-up is over (beside its flight)
+            ready = up.joined if args.run2_at == "joined" else up.flown
+            while not ready.wait(0.5):
                 if ABORT.is_set():
                     raise Failure("run 1 stopped")
             start_next()
@@ -1342,6 +1357,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     " the run is stopped once the companion is back)")
     ap.add_argument("--restart-speed", type=float, default=5.0,
                     help="run 2: speed factor (default 5)")
+    ap.add_argument("--run2-at", choices=("flown", "joined"), default="flown",
+                    help="when run 2 comes up: once run 1's flight is over (default: the "
+                    "flights never share the CPU) or once run 1's followers have all "
+                    "joined (its start-up beside run 1's flight; as quick at load 9-12)")
     ap.add_argument("--stop-uav", type=int, default=5, help="run 2: the companion stopped")
     ap.add_argument("--stop-at", type=float, default=5.0,
                     help="run 2: simulated time to stop it at (default 5)")
