@@ -829,6 +829,12 @@ class Compose:
             self.run("down", "-v", "--remove-orphans", "-t", "5", env=env, check=False,
                      timeout=180, out=out)
 
+    def create(self, env: dict[str, str]) -> None:
+        """`up --no-start`: the network, the volume and the containers, none started."""
+        with open(self.work / f"create-{self.project}.log", "w") as out:
+            self.run("up", "--no-start", "--no-build", env=env, out=out, timeout=180)
+        log.info("  %s: containers created", self.project)
+
     def remove(self) -> None:
         """What `down -v` removes, in three engine calls (containers killed: their run
         has been read): quicker than compose's one-by-one teardown."""
@@ -1196,15 +1202,23 @@ def flights(tools: Tools, args: argparse.Namespace, work: Path, report: Report,
     paper = Compose(tools, base, broker, work, PROJECT, RUNS_VOLUME)
     restart = Compose(tools, base, broker, work, PROJECT_RESTART, RUNS_VOLUME_RESTART)
 
+    created: list[concurrent.futures.Future[Any]] = []
+
+    def create_run2() -> None:
+        # run 2's network, volume and containers made (not started) beside run 1's flight:
+        # engine work only, no process starts up; `up -d` then only starts them
+        if 2 in args.runs and not created:
+            created.append(pool.submit(restart.create, restart_env(restart, args)))
+
     def start_run2() -> None:
         background.append(pool.submit(_in_background, report, "run 2", flight_restart, tools,
-                                      restart, args, work, report))
+                                      restart, args, work, report, created))
 
     try:
         if 1 in args.runs:
             # run 2 comes up as soon as run 1's flight is over, beside its scoring and teardown
             flight_paper(paper, args, report, mc_future,
-                         start_run2 if 2 in args.runs else lambda: None)
+                         start_run2 if 2 in args.runs else lambda: None, create_run2)
         elif 2 in args.runs:
             start_run2()
     except BaseException:
@@ -1217,7 +1231,7 @@ def flights(tools: Tools, args: argparse.Namespace, work: Path, report: Report,
 
 def flight_paper(compose: Compose, args: argparse.Namespace, report: Report,
                  mc_future: concurrent.futures.Future[tuple[dict, int]],
-                 start_next: Any) -> None:
+                 start_next: Any, prepare_next: Any) -> None:
     n = followers_of(ROOT / "scenarios" / "paper.toml")
     env = compose.env(SCENARIO="scenarios/paper.toml", SPEED=str(args.speed),
                       DURATION=str(args.duration), RUN="ci-paper")
@@ -1228,8 +1242,11 @@ def flight_paper(compose: Compose, args: argparse.Namespace, report: Report,
             up.start()
             # run 2 comes up once run 1's flight is over (beside its scoring and teardown)
             # or, with --run2-at joined, once its start-up is over (beside its flight)
-            ready = up.joined if args.run2_at == "joined" else up.flown
-            while not ready.wait(0.5):
+            while not up.joined.wait(0.5):
+                if ABORT.is_set():
+                    raise Failure("run 1 stopped")
+            prepare_next()
+            while not (up.joined if args.run2_at == "joined" else up.flown).wait(0.5):
                 if ABORT.is_set():
                     raise Failure("run 1 stopped")
             start_next()
@@ -1253,11 +1270,17 @@ def flight_paper(compose: Compose, args: argparse.Namespace, report: Report,
         report.mark("run 1: taken down")
 
 
-def flight_restart(tools: Tools, compose: Compose, args: argparse.Namespace, work: Path,
-                   report: Report) -> None:
-    n = followers_of(ROOT / "scenarios" / "nominal.toml")
-    env2 = compose.env(SCENARIO="scenarios/nominal.toml", SPEED=str(args.restart_speed),
+def restart_env(compose: Compose, args: argparse.Namespace) -> dict[str, str]:
+    return compose.env(SCENARIO="scenarios/nominal.toml", SPEED=str(args.restart_speed),
                        DURATION=str(args.restart_duration), RUN="ci-restart")
+
+
+def flight_restart(tools: Tools, compose: Compose, args: argparse.Namespace, work: Path,
+                   report: Report, created: list[concurrent.futures.Future[Any]]) -> None:
+    n = followers_of(ROOT / "scenarios" / "nominal.toml")
+    env2 = restart_env(compose, args)
+    for f in created:
+        f.result()  # made beside run 1's flight: `up -d` starts them
     stopped = args.stop_uav
     seen: dict[str, float] = {}
     watch = None
