@@ -480,9 +480,22 @@ class Daemon:
         if not self.pid:
             return
         containerd = _pid_in(self.CONTAINERD_PID)
+        try:
+            log_at = self.logfile.stat().st_size
+        except OSError:
+            log_at = -1
         with contextlib.suppress(ProcessLookupError):
             os.kill(self.pid, signal.SIGTERM)
-        if not self._wait_gone(self.pid, 30):
+        # dockerd 20.10 logs "Daemon shutdown complete", then spends a second trying to
+        # reach the containerd it has just stopped before it exits: once its shutdown is
+        # complete (and containerd gone) that second is cut short
+        deadline = time.monotonic() + 30
+        while log_at >= 0 and time.monotonic() < deadline and not self._wait_gone(self.pid, 0.05):
+            if self._shut_down(log_at) and not (containerd and _comm(containerd) == "containerd"):
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(self.pid, signal.SIGKILL)
+                break
+        if not self._wait_gone(self.pid, max(0.0, deadline - time.monotonic())):
             log.warning("dockerd %d did not stop in 30 s: killing it", self.pid)
             with contextlib.suppress(ProcessLookupError):
                 os.kill(self.pid, signal.SIGKILL)
@@ -500,6 +513,15 @@ class Daemon:
                            stdin=subprocess.DEVNULL, timeout=10)
         log.info("stopped dockerd %d", self.pid)
         self.pid = 0
+
+    def _shut_down(self, log_at: int) -> bool:
+        """The daemon's log says, past offset `log_at`, that its shutdown is complete."""
+        try:
+            with open(self.logfile, "rb") as f:
+                f.seek(log_at)
+                return b"Daemon shutdown complete" in f.read()
+        except OSError:
+            return False
 
     def _wait_gone(self, pid: int, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -1389,8 +1411,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="run 2: simulated time to stop it at (default 5)")
     ap.add_argument("--gap", type=float, default=2.0,
                     help="run 2: simulated seconds it stays stopped (default 2)")
-    ap.add_argument("--after", type=float, default=3.0,
-                    help="run 2: simulated seconds the run goes on once it is back (default 3)")
+    ap.add_argument("--after", type=float, default=1.5,
+                    help="run 2: simulated seconds the run goes on once it is back (default "
+                    "1.5; its neighbours clear it 0.1 s after its first estimate)")
     ap.add_argument("--cpu-weight", type=int, default=FLEET_PROCESSES, metavar="N",
                     help="CPU weight of the engine's cgroup during the run, in processes "
                     f"(cgroup v1; default {FLEET_PROCESSES}, as the fleet's processes weigh "
