@@ -815,10 +815,17 @@ class Compose:
         return dict(line.split() for line in done.stdout.splitlines() if line.strip())
 
     def read_run(self, container: str, run_name: str) -> Path:
-        """The run directory, copied out of the runs volume through the (stopped)
-        simulator's container: no container is started for it."""
+        """The run directory, copied out of the runs volume: from the volume's own
+        directory where the engine runs on this machine (no engine call but one
+        inspect), else through the (stopped) simulator's container with docker cp."""
         dest = self.work / run_name
         shutil.rmtree(dest, ignore_errors=True)
+        mount = self.tools.d("volume", "inspect", "-f", "{{.Mountpoint}}", self.runs_volume,
+                             check=False, timeout=30).stdout.strip()
+        src = Path(mount) / run_name if mount and not os.environ.get("DOCKER_HOST") else None
+        if src is not None and src.is_dir() and not any(p.is_symlink() for p in src.rglob("*")):
+            shutil.copytree(src, dest)
+            return dest
         tarball = self.work / f"{run_name}.tar"
         with open(tarball, "wb") as out:
             done = subprocess.run([self.tools.docker, "cp", f"{container}:/runs/{run_name}", "-"],
