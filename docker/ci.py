@@ -365,7 +365,9 @@ class CpuShare:
         """`cmd` started in the engine's cgroup (a shell moves itself there, then execs)."""
         if not self.active:
             return cmd
-        return ["sh", "-c", f'echo $$ > {self.PARENT}/cgroup.procs && exec "$@"', "sh", *cmd]
+        # a move that fails leaves the command where it was, never stops it
+        return ["sh", "-c", f'echo $$ 2>/dev/null > {self.PARENT}/cgroup.procs; exec "$@"', "sh",
+                *cmd]
 
     def restore(self) -> None:
         if self.old is None:
