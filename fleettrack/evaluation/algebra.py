@@ -41,6 +41,14 @@ class AxisOps(Protocol):
 
     def update(self, x: Vec, P: Sym, z: np.ndarray, r: np.ndarray) -> tuple[Vec, Sym]: ...
 
+    def update_info(self, x: Vec, P: Sym, info: np.ndarray, b: np.ndarray
+                    ) -> tuple[Vec, Sym]:
+        """The update with position observations given as their summed information `info`
+        (1/r, 0 where there are none) and information-weighted sum `b` (sum z/r): the same
+        filter as `update(x, P, b / info, 1 / info)` up to rounding, and no change where
+        info is 0, with no masks and no division by the information."""
+        ...
+
 
 class Gather:
     """Neighbour slot s of follower i is follower `sides[s][i]`: `gather(a, s)` is
@@ -167,6 +175,31 @@ class CVOps:
         n11 += a
         return (nx0, nx1), (n00, n01, n11)
 
+    def update_info(self, x: Vec, P: Sym, info: np.ndarray, b: np.ndarray
+                    ) -> tuple[Vec, Sym]:
+        # with c = 1 / (1 + p00 I): K = P H' I c, K (z - x0) = P H' c (b - I x0) and
+        # (I - K H) P = [[p00 c, p01 c], [., p11 - p01 p01 I c]] (upper triangle: symmetric;
+        # its determinant is c det P, so it stays positive); c = 1 and nothing moves at I = 0
+        p00, p01, p11 = P
+        x0, x1 = x
+        c = p00 * info
+        c += 1.0
+        np.divide(1.0, c, out=c)
+        y = info * x0
+        np.subtract(b, y, out=y)
+        y *= c  # c (b - I x0)
+        nx0 = p00 * y
+        nx0 += x0
+        nx1 = np.multiply(p01, y, out=y)
+        nx1 += x1
+        n00 = p00 * c
+        n01 = p01 * c
+        c *= info
+        c *= p01
+        c *= p01
+        n11 = np.subtract(p11, c, out=c)
+        return (nx0, nx1), (n00, n01, n11)
+
 
 class LTIOps:
     """Order 1, x' = a x + b dt, a = (1 - gamma)^(dt/dt0), Q = q dt/dt0."""
@@ -211,6 +244,13 @@ class LTIOps:
         k0 = p00 / (p00 + r)
         a = 1.0 - k0
         return (x[0] + k0 * (z - x[0]),), (a * a * p00 + k0 * k0 * r,)
+
+    def update_info(self, x: Vec, P: Sym, info: np.ndarray, b: np.ndarray
+                    ) -> tuple[Vec, Sym]:
+        # c = 1 / (1 + p00 I): x0 + p00 c (b - I x0), p00 c (see CVOps.update_info)
+        p00 = P[0]
+        c = 1.0 / (1.0 + p00 * info)
+        return (x[0] + p00 * (c * (b - info * x[0])),), (p00 * c,)
 
 
 def axis_ops(model: models.MotionModel) -> AxisOps:

@@ -148,10 +148,21 @@ class RelayBatch(BatchRule):
         self.D = max_delay(ctx.hops, ctx.rounds)
         # (1, N, N) while every run knows alike (links alike in every run), else (R, N, N)
         self.kt = np.full((1, ctx.N, ctx.N), -1, dtype=np.int64)
-        self.anchor = ctx.prior
+        x0, P0 = ctx.prior
+        # both axes alike (one variance, one prior covariance): the two axes' covariances
+        # stay equal (the same operations on the same numbers), so one axis's is kept
+        # (leading axis 1, broadcast against the states' 2) and every step's information
+        # is summed once
+        self.alike = bool(np.array_equal(ctx.var[0], ctx.var[1])) and all(
+            np.array_equal(p[0], p[1]) for p in P0)
+        self.anchor = (x0, tuple(p[:1] for p in P0)) if self.alike else ctx.prior
         self.anchor_step = -1
         # per window step: (R, N, 4) rows u/var_e, u/var_n, u z_e/var_e, u z_n/var_n
+        # ((R, N, 3) u/var, u z_e/var, u z_n/var when the axes are alike)
         self.rows: dict[int, np.ndarray] = {}
+        # the first refilter pass of the last step, (step, x, P): the next anchor (the anchor
+        # moves with what was known at the end of the last step, which that pass used)
+        self.first: tuple[int, al.Vec, al.Sym] | None = None
         self.diag = np.arange(ctx.N)
         self.shared: np.ndarray | None = self.kt[0]  # kt[0] when every run's kt is the same
 
@@ -167,21 +178,18 @@ class RelayBatch(BatchRule):
     def _known(self, s: int) -> np.ndarray:
         """(4, R, N): the summed information (east, north) and information-weighted sums
         of the observations of step s each follower knows."""
-        if self.shared is not None:
-            m = (self.shared >= s).astype(np.float64)  # (N_i, N_j), every run
+        # (R, N_j, 4) @ (N_i, N_j) masks: small products, each on one thread (one large
+        # product would be split over threads, which costs more than it gains here)
+        if self.shared is not None:  # one (N_i, N_j) mask for every run
+            m = (self.shared >= s).astype(np.float64)
             return np.matmul(m, self.rows[s]).transpose(2, 0, 1)
         mask = (self.kt >= s).astype(np.float64)  # (R, N_i, N_j)
         return np.matmul(mask, self.rows[s]).transpose(2, 0, 1)
 
     def _update(self, x: al.Vec, P: al.Sym, s: int) -> tuple[al.Vec, al.Sym]:
         known = self._known(s)
-        info = known[:2]
-        has = info > 0
-        if has.all():  # every follower knows an observation of step s: no masks
-            return self.ctx.ops.update(x, P, known[2:] / info, 1.0 / info)
-        safe = np.where(has, info, 1.0)
-        ux, uP = self.ctx.ops.update(x, P, known[2:] / safe, 1.0 / safe)
-        return al.where_vec(has, ux, x), al.where_vec(has, uP, P)
+        a = 1 if self.alike else 2
+        return self.ctx.ops.update_info(x, P, known[:a], known[a:])
 
     def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
              linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
@@ -191,15 +199,19 @@ class RelayBatch(BatchRule):
         ax, aP = self.anchor
         while self.anchor_step < k - self.D - 1:
             self.anchor_step += 1
-            ax, aP = ops.predict(ax, aP, dt)
-            ax, aP = self._update(ax, aP, self.anchor_step)
+            if self.first is not None and self.first[0] == self.anchor_step:
+                _, ax, aP = self.first
+            else:
+                ax, aP = ops.predict(ax, aP, dt)
+                ax, aP = self._update(ax, aP, self.anchor_step)
             del self.rows[self.anchor_step]
         self.anchor = (ax, aP)
         # the own observation of step k
         self.kt[:, self.diag, self.diag] = k
         u = use.astype(np.float64)  # (R, N)
         w = u[None] / c.var  # (A, R, N)
-        self.rows[k] = np.stack([w[0], w[1], w[0] * z[0], w[1] * z[1]], axis=-1)
+        self.rows[k] = np.stack([w[0], w[0] * z[0], w[1] * z[1]] if self.alike else
+                                [w[0], w[1], w[0] * z[0], w[1] * z[1]], axis=-1)
         # the rounds: every follower merges its neighbours' `known` as they were sent
         for stage in range(c.rounds):
             ok = linkf[stage] > 0  # (D, R, N)
@@ -221,6 +233,10 @@ class RelayBatch(BatchRule):
         for s in range(self.anchor_step + 1, k + 1):
             ax, aP = ops.predict(ax, aP, dt)
             ax, aP = self._update(ax, aP, s)
+            if s == self.anchor_step + 1:
+                self.first = (s, ax, aP)
+        if self.alike:
+            aP = tuple(np.broadcast_to(p, ax[0].shape) for p in aP)
         return ax, aP
 
 
