@@ -6,6 +6,8 @@ follower per step and how long each figure took.
     .venv/bin/python benchmarks/bench_scale.py                       # 20 runs, every rule
     .venv/bin/python benchmarks/bench_scale.py --runs 200 --rules icf ci --sizes 8 64
     .venv/bin/python benchmarks/bench_scale.py --bound-only          # the bound table alone
+    .venv/bin/python benchmarks/bench_scale.py --out study.json      # and keep the study
+    .venv/bin/fleettrack report study.json                           # its ratio-vs-N figure
 
 The fleet of N flies `--scenario` (default nominal.toml) with fleet.uavs = N and the
 issue's radius 4N m. The rules are the scenario's registry (`FUSION_RULES` where the
@@ -19,13 +21,16 @@ follower's ratio), NEES (goal 0.7-1.3), mean RMSE, msgs (messages each follower 
 per step: its round messages and its final estimate), deliv (what it receives: the
 same times its neighbours), the seconds each figure took and the process's peak
 resident memory so far.
+
+`--out FILE` writes the study (`fleettrack.report.study`: JSON, or CSV when FILE ends in
+.csv; one row per topology x N x rule: ratio, NEES, bound, messages, ...), which
+`fleettrack report FILE` draws as the ratio against N with the bound as the reference.
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
-import json
 import resource
 import sys
 import time
@@ -46,6 +51,7 @@ from fleettrack.evaluation.bound import (  # noqa: E402
     ring_k,
 )
 from fleettrack.evaluation.montecarlo import evaluate  # noqa: E402
+from fleettrack.report.study import Study, StudyRow, write_study  # noqa: E402
 from fleettrack.scenario import ScenarioError  # noqa: E402
 from fleettrack.scenario.spec import parse_scenario, read_toml  # noqa: E402
 
@@ -109,7 +115,9 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=20, help="Monte Carlo runs (default 20)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--bound-only", action="store_true", help="the bound table, no Monte Carlo")
-    ap.add_argument("--json", default=None, metavar="FILE", help="write the rows here")
+    ap.add_argument("--out", "--json", dest="out", default=None, metavar="FILE",
+                    help="write the study here (JSON, or CSV for a .csv name), for "
+                         "`fleettrack report FILE`")
     args = ap.parse_args()
     base = read_toml(Path(args.scenario), "scenario file", ScenarioError)
     rules = args.rules or registered_rules()
@@ -174,9 +182,23 @@ def main() -> int:
         out.print("topologies other than the ring: bound only (this tree's scenarios have no "
                   "[fleet] topology)", markup=False)
     out.print(f"total {time.perf_counter() - started:.1f} s")
-    if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")
+    if args.out:
+        path = write_study(study_of(rows, Path(args.scenario).stem, args.runs, args.seed),
+                           args.out)
+        out.print(f"wrote {path}")
     return 0
+
+
+def study_of(rows: list[dict[str, Any]], scenario: str, runs: int, seed: int) -> Study:
+    """The table's rows as a study file's (`fleettrack.report.study`)."""
+    return Study(tuple(StudyRow(
+        topology=r["topology"], n=r["n"], rule=r["rule"], rounds=r["rounds"],
+        bound=r["bound_ratio"], ratio=r.get("mc_ratio"), nees=r.get("nees"),
+        messages_sent=r["messages_sent"], messages_received=r["messages_received"],
+        rmse_m=r.get("mc_rmse_m"), bound_rmse_m=r["bound_rmse_m"],
+        centralized_m=r.get("mc_centralized_m"),
+        worst_ratio=r.get("mc_worst"), seconds=r.get("mc_s")) for r in rows),
+        scenario, runs, seed)
 
 
 if __name__ == "__main__":

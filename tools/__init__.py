@@ -15,7 +15,7 @@ _COMMANDS = {
     "tlog": ("tlog_info", "inspect a tlog capture (fleettrack tlog info FILE)"),
     "replay": ("replay", "play a tlog capture over UDP at its recorded timing"),
     "rerun": ("rerun", "feed a recorded run back through the core and diff"),
-    "report": ("report", "render the paper's figures from a run"),
+    "report": ("report", "render the paper's figures from a run, or a scale study's ratio-vs-N"),
     "inject": ("inject", "send a live fault command to a running fleet"),
     "watch": ("watch", "live terminal dashboard of a running fleet"),
     "web": ("web", "live view of a running fleet (or a replayed tlog) in a browser"),

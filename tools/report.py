@@ -1,15 +1,22 @@
-"""`fleettrack report RUN.tlog|RUN_DIR`: the paper's figures and an HTML page for one run."""
+"""`fleettrack report RUN.tlog|RUN_DIR|STUDY.json|STUDY.csv`: the paper's figures and an HTML
+page for one run, or the ratio-against-N figure of a scale study."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
+STUDY_SUFFIXES = (".json", ".csv")
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run", metavar="RUN", help="the run's tlog or its run directory")
+    parser.add_argument("run", metavar="RUN",
+                        help="the run's tlog or its run directory; or a scale study (.json or "
+                             ".csv from benchmarks/bench_scale.py --out): the figure of the "
+                             "decentralized/centralized ratio against N, with the bound")
     parser.add_argument("--out", metavar="DIR",
-                        help="where to write the PNGs and report.html (default RUN_DIR/report)")
+                        help="where to write the PNGs and report.html (default RUN_DIR/report; "
+                             "for a study, STUDY-report/ beside it)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -21,6 +28,8 @@ def run(args: argparse.Namespace) -> int:
     from . import console
 
     p = Path(args.run)
+    if p.suffix.lower() in STUDY_SUFFIXES and not p.is_dir():
+        return study(p, args.out)
     tlog = p / "run.tlog" if p.is_dir() else p
     if not tlog.exists():
         console.error(f"{tlog}: no such file")
@@ -37,4 +46,22 @@ def run(args: argparse.Namespace) -> int:
     for path in report.figures.values():
         console.note(f"wrote {path}")
     console.note(f"wrote {report.html}  ({time.perf_counter() - started:.1f} s)")
+    return 0
+
+
+def study(path: Path, out: str | None) -> int:
+    from fleettrack.report.study import StudyError, study_report
+
+    from . import console
+
+    if not path.exists():
+        console.error(f"{path}: no such file")
+        return 2
+    try:
+        figures = study_report(path, out)
+    except StudyError as exc:
+        console.error(str(exc))
+        return 2
+    for written in figures.values():
+        console.note(f"wrote {written}")
     return 0
