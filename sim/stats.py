@@ -11,8 +11,9 @@ HEARTBEAT and the hub's FLEET_SYNC announcements (derivable from the recorded
 estimates). What other peers send to an autopilot port is recorded and
 counted as received too; the ground port's traffic and the replies to other
 peers are counted in `peers`, not recorded. Forwarded estimates are the
-received bytes passed on, not recorded again: forwarded = routed
-FLEET_ESTIMATEs x 2 neighbours - FLEET_DROP records, where routed = received
+received bytes passed on, not recorded again: forwarded = the sum over routed
+FLEET_ESTIMATEs of the sender's neighbours in the fleet's graph (routed x the degree on a
+regular graph: 2 on the ring, 2k on ring-k) - FLEET_DROP records, where routed = received
 FLEET_ESTIMATE - drops["foreign"]. On SIGTERM the run ends with a closing
 STATUSTEXT (id `ids.RUN_END_STATUSTEXT_ID`) and the tlog is flushed and
 fsynced; on SIGKILL at most the unflushed last half second is lost and the

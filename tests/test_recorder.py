@@ -8,6 +8,7 @@ and how the counters reconcile with it is documented in sim/stats.py.
 from __future__ import annotations
 
 import json
+import tomllib
 from collections import Counter
 
 import pytest
@@ -18,6 +19,7 @@ import test_process_faults as faults
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.mavlink.ids import RUN_END_STATUSTEXT_ID
+from fleettrack.scenario.spec import parse_scenario
 from fleettrack.sim.autopilot import DEFAULT_INTERVALS_S
 from fleettrack.tlog import read_tlog
 from fleettrack.tlog.reader import TIMESTAMP_LEN
@@ -61,12 +63,14 @@ def test_sigterm_tlog_reconciles_exactly_with_sim_stats(restart_fleet: RestartSt
     target_gpi = sum(1 for r in cap.records if r.ok and r.sysid == ids.TARGET_SYSTEM
                      and r.msg.get_type() == "GLOBAL_POSITION_INT")
     assert target_gpi > 0
-    # forwarded estimates are not recorded again: forwarded = routed x 2 - drops
+    # forwarded estimates are not recorded again: forwarded = routed x degree - drops
+    # (the small scenario's graph is regular)
+    degree = parse_scenario(tomllib.loads(faults.SMALL_SCENARIO)).graph.degree()
     drops = stats["drops"]
     routed = received["FLEET_ESTIMATE"] - drops.get("foreign", 0)
     drop_records = _types(cap)["FLEET_DROP"]
     assert sum(v for k, v in drops.items() if k != "foreign") == drop_records
-    assert stats["forwarded"] == 2 * routed - drop_records
+    assert stats["forwarded"] == degree * routed - drop_records
 
 
 def test_sigterm_flushes_the_tlog_with_a_closing_record(restart_fleet: RestartStory) -> None:

@@ -197,6 +197,18 @@ def test_cost_grows_with_runs_followers_and_a_second_pass(tmp_path: Path) -> Non
     assert cell_cost(bias.scenario, 2) == 2 * cell_cost(a.scenario, 2)  # fault-free pass too
 
 
+def test_relay_costs_its_window_refilter(tmp_path: Path) -> None:
+    """relay refilters D + 1 steps (D = ceil(diameter / rounds) - 1) and merges: on the ring
+    of 8 (diameter 4, 3 rounds) D = 1, of 64 (diameter 32) D = 10; ICF is 3 rounds + 1."""
+    spec = load_sweep(write_spec(tmp_path, f'base = "{PAPER}"\nruns = 2\n[axes]\n'
+                                           f'"fleet.uavs" = [8, 64]\n'
+                                           f'"fusion.rule" = ["icf", "relay"]\n'))
+    cost = {(c.scenario.n_uavs, c.scenario.fusion.rule): cell_cost(c.scenario, 1)
+            for c in expand(spec)}
+    per = {key: v / (key[0] * 1200) for key, v in cost.items()}  # per follower-step
+    assert per == {(8, "icf"): 4, (64, "icf"): 4, (8, "relay"): 3, (64, "relay"): 12}
+
+
 def test_throughput_rate_and_time_left() -> None:
     meter = Throughput(total=100, skipped=40, window_s=60.0)
     meter.start(1000.0)

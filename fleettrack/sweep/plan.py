@@ -24,10 +24,25 @@ from collections.abc import Sequence
 from fleettrack.scenario import Scenario
 
 
+def fusion_stages(scenario: Scenario) -> int:
+    """Filter-sized stages of the fusion rule per follower and step: ICF its rounds and the
+    local update; relay the D + 1 passes of its window refilter (D from the graph and the
+    rounds, `core.rules.relay.max_delay`) and the merge of what its neighbours know; CI and
+    local an update and a fusion."""
+    rule = scenario.fusion.rule
+    if rule == "icf":
+        return scenario.fusion.rounds + 1
+    if rule == "relay":
+        from fleettrack.core.rules.relay import max_delay
+
+        return max_delay(scenario.graph.hops(), scenario.fusion.rounds) + 2
+    return 2
+
+
 def cell_cost(scenario: Scenario, runs: int) -> float:
     """Relative compute of one cell: runs x steps x followers x fusion stages x passes."""
     passes = 2 if any(f.kind.name == "SENSOR" for f in scenario.faults) else 1
-    stages = scenario.fusion.rounds + 1 if scenario.fusion.rule == "icf" else 2
+    stages = fusion_stages(scenario)
     return float(runs * scenario.steps * scenario.n_uavs * stages * passes)
 
 
