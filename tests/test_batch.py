@@ -228,6 +228,8 @@ GRAPHS = {
                                       sensor_test="prediction", fusion=FusionConfig("relay", 2)),
     "relay-complete": lambda: on_graph("nominal", 15.0, 5, "complete",
                                        sensor_test="prediction", fusion=FusionConfig("relay", 1)),
+    "relay-lti": lambda: on_graph("paper-lti", 12.0, 7, "ring", sensor_test="prediction",
+                                  fusion=FusionConfig("relay", 2)),
     "complete-prediction-test": lambda: on_graph(
         "paper", 20.0, 5, "complete",
         fdi=dataclasses.replace(load_scenario(SCENARIO_DIR / "paper.toml").fdi,
@@ -243,6 +245,22 @@ def test_batch_equals_reference_on_other_graphs(name: str) -> None:
     assert batch.cn.any() and batch.loc.any()  # the faults were seen
     if sc.graph.degree() > 2:  # (on the ring, the cut links leave UAV-2 nobody to ask)
         assert batch.sensor.any()  # the bias was isolated: the d-neighbour test ran
+
+
+def test_relay_batch_keeps_both_axes_apart_where_they_differ(monkeypatch) -> None:
+    """The relay mirror keeps one axis's covariance when both axes are alike (always, with
+    one sensor sigma); its two-axis path, forced here, is held to the core too."""
+    from fleettrack.evaluation import batch_rules
+
+    init = batch_rules.RelayBatch.__init__
+
+    def apart(self, ctx):
+        init(self, ctx)
+        self.alike = False
+        self.anchor = ctx.prior
+
+    monkeypatch.setattr(batch_rules.RelayBatch, "__init__", apart)
+    check_against_reference(GRAPHS["relay-loss-that-ends"]())
 
 
 @pytest.mark.parametrize("name", inner_loop(VARIANTS, {
