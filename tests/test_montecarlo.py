@@ -187,3 +187,27 @@ def test_runs_in_chunks_give_the_same_figures(monkeypatch) -> None:
     whole.pop("seconds"), parts.pop("seconds")
     assert parts == whole
     assert seen == sorted(seen) and seen[-1] <= 2 * sc.steps and seen[-1] > 1.5 * sc.steps
+
+
+def test_relay_runs_in_larger_chunks_and_the_same_figures(monkeypatch) -> None:
+    """The relay mirror asks for chunks of `chunk_scale` times the runs; the figures do not
+    depend on the chunks (here 2 runs each, with link loss: runs that know apart)."""
+    from fleettrack.evaluation import montecarlo
+    from fleettrack.evaluation.batch_rules import BATCH_RULES
+
+    sc = load("nominal", duration_s=25.0)
+    sc = dataclasses.replace(sc, fusion=dataclasses.replace(sc.fusion, rule="relay"),
+                             fdi=dataclasses.replace(sc.fdi, sensor_test="prediction"),
+                             links=dataclasses.replace(sc.links, loss_p=0.2))
+    scale = BATCH_RULES["relay"].chunk_scale
+    assert scale > 1
+    whole = evaluate(sc, 5, 3)
+    sizes: list[int] = []
+    generate = montecarlo.generate
+    monkeypatch.setattr(montecarlo, "generate",
+                        lambda s, n, *a, **k: sizes.append(n) or generate(s, n, *a, **k))
+    monkeypatch.setattr(montecarlo, "CHUNK_NODE_STEPS", 2 * sc.n_uavs * sc.steps // scale)
+    parts = evaluate(sc, 5, 3)
+    whole.pop("seconds"), parts.pop("seconds")
+    assert sizes == [2, 2, 1]
+    assert parts == whole

@@ -10,7 +10,6 @@ across steps keeps it on its object (one object per `run_batch`).
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -51,6 +50,11 @@ def use_where(use: np.ndarray, ux: al.Vec, uP: al.Sym, x: al.Vec, P: al.Sym
 
 
 class BatchRule:
+    chunk_scale = 1
+    """Monte Carlo chunks of this many times `montecarlo.CHUNK_NODE_STEPS` follower-steps
+    for this rule: a rule whose step is many passes over small arrays runs faster on more
+    runs at once (less per-operation overhead), at the memory of a larger chunk."""
+
     def __init__(self, ctx: BatchContext) -> None:
         self.ctx = ctx
 
@@ -142,6 +146,10 @@ class RelayBatch(BatchRule):
     j's reports (`kt`, (R, N, N)); the observations of the window kept per step; the
     anchor (the posterior at step k - D - 1, the same step for everyone) refiltered
     through the window with the observations each follower knows."""
+
+    # D + 1 refilter passes per step over (A, R, N) arrays: 4 x the runs per chunk cut the
+    # N = 64 x 200-run Monte Carlo by about a quarter for about 100 MB more at its peak
+    chunk_scale = 4
 
     def __init__(self, ctx: BatchContext) -> None:
         super().__init__(ctx)
@@ -240,7 +248,7 @@ class RelayBatch(BatchRule):
         return ax, aP
 
 
-BATCH_RULES: dict[str, Callable[[BatchContext], BatchRule]] = {
+BATCH_RULES: dict[str, type[BatchRule]] = {
     "icf": ICFBatch,
     "ci": CIBatch,
     "local": LocalBatch,

@@ -11,13 +11,15 @@ import numpy as np
 from fleettrack.core.types import FaultKind
 from fleettrack.evaluation import metrics
 from fleettrack.evaluation.batch import BatchResult, empty_result, run_batch
+from fleettrack.evaluation.batch_rules import BATCH_RULES
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.world import World, generate
 
 CHUNK_NODE_STEPS = 4_000_000
 """Runs are simulated in chunks of about this many follower-steps (runs x followers x
 steps), and only the per-step scores are kept: the memory stays bounded (a World and the
-engine's working arrays for one chunk) whatever the number of runs. Each run is drawn
+engine's working arrays for one chunk) whatever the number of runs (a rule's mirror may
+ask for larger chunks: `BatchRule.chunk_scale`). Each run is drawn
 from its own seed (`generate(first_run=...)`), so chunking changes no figure."""
 
 
@@ -37,7 +39,8 @@ def chunked(scenario: Scenario, runs: int, seed: int, truth: np.ndarray | None,
     """All runs through the batch engine chunk by chunk (`CHUNK_NODE_STEPS`), results
     joined along the run axis; `progress(steps done)` counts all chunks as one pass."""
     per_run = max(1, scenario.n_uavs * scenario.steps)
-    size = max(1, min(runs, CHUNK_NODE_STEPS // per_run))
+    budget = CHUNK_NODE_STEPS * BATCH_RULES[scenario.fusion.rule].chunk_scale
+    size = max(1, min(runs, budget // per_run))
     # every chunk writes its scores straight into its runs' slice of the whole
     full = empty_result(scenario.steps, runs, scenario.n_uavs, scenario.graph.degree())
     world: World | None = None
