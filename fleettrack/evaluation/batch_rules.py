@@ -49,6 +49,14 @@ def use_where(use: np.ndarray, ux: al.Vec, uP: al.Sym, x: al.Vec, P: al.Sym
     return al.where_vec(use, ux, x), al.where_vec(use, uP, P)
 
 
+def own_posterior(ctx: BatchContext, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
+                  var: np.ndarray) -> tuple[al.Vec, al.Sym]:
+    """Each follower's prediction updated with its own observation (variance `var`)
+    where it uses it: the start of the ICF, CI and local steps (`rules.own_estimate`)."""
+    ux, uP = ctx.ops.update(x, P, z, var)
+    return use_where(use, ux, uP, x, P)
+
+
 class BatchRule:
     alone_is_local = False
     """Where a follower has no link in force (range), the engine replaces this rule's
@@ -75,8 +83,7 @@ class ICFBatch(BatchRule):
              linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
         c = self.ctx
         ops, o, N, D = c.ops, c.o, c.N, c.D
-        ux, uP = ops.update(x, P, z, c.var_n)
-        lx, lP = use_where(use, ux, uP, x, P)
+        lx, lP = own_posterior(c, x, P, z, use, c.var_n)
         info = np.empty((o + len(P), *x[0].shape))  # own consensus state (v, V), in place
         V = ops.inv(al.scale(float(N), lP), out=tuple(info[o:]))
         v = ops.matvec(V, lx, out=tuple(info[:o]))
@@ -119,8 +126,7 @@ class ICFBatch(BatchRule):
 class LocalBatch(BatchRule):
     def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
              linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
-        ux, uP = self.ctx.ops.update(x, P, z, self.ctx.var)
-        return use_where(use, ux, uP, x, P)
+        return own_posterior(self.ctx, x, P, z, use, self.ctx.var)
 
 
 class CIBatch(BatchRule):
@@ -129,8 +135,7 @@ class CIBatch(BatchRule):
         # own local posterior with the neighbours' stage-0 messages
         c = self.ctx
         ops, o, D, sides = c.ops, c.o, c.D, c.sides
-        ux, uP = ops.update(x, P, z, c.var)
-        lx, lP = use_where(use, ux, uP, x, P)
+        lx, lP = own_posterior(c, x, P, z, use, c.var)
         inv_tr = 1.0 / al.trace_pos(lP)
         w_own = inv_tr
         w_nb = [linkf[0, side] * np.take(inv_tr, sides[side], axis=-1) for side in range(D)]
