@@ -31,7 +31,9 @@ def run_async(main: Coroutine[Any, Any, Any]) -> Any:
         return runner(main)
     import cProfile
 
-    prof = cProfile.Profile()
+    import time
+
+    prof = cProfile.Profile(time.process_time)  # CPU time: the idle waits are not counted
     try:
         return prof.runcall(runner, main)
     finally:

@@ -14,7 +14,8 @@
 MQTT is the ground's view, never the flight path. The hooks the shells call on
 their hot path (`SimTelemetry.truth`, `CompanionTelemetry.state`, `.event`) only
 read a few values and queue a closure; building, validating and encoding the
-payload runs in a separate event-loop callback right after (`_Outbox`), and
+payload runs in the client's sender task as the message goes out (`_Outbox`; a
+message the full queue drops first is never built), and
 `TelemetryClient.publish` itself never waits for the network. A broker that is
 down, slow or restarting changes nothing the fleet computes.
 
@@ -25,7 +26,6 @@ the same run publishes the same sequence numbers at any speed.
 
 from __future__ import annotations
 
-import asyncio
 import collections
 import functools
 import logging
@@ -73,7 +73,6 @@ LINK_LOSS_GAIN = 0.1
 """Weight of the newest step in a neighbour's link-loss average (about a 10-step memory)."""
 
 _TIME_EPS_S = 1e-6
-_PUMP_BATCH = 64  # payloads built per loop callback before yielding to the flight path
 
 
 class FaultHost(Protocol):
@@ -114,56 +113,25 @@ def client_id(fleet: str, name: str) -> str:
 
 
 class _Outbox:
-    """Payload closures waiting to be built and handed to the client, off the caller's path.
+    """Payload closures handed to the client, to be built and encoded as they go out.
 
-    `put()` appends and, once per batch, schedules `flush()` with `loop.call_soon`,
-    so the shell's datagram handler returns first. Bounded: beyond `max_pending`
-    the oldest closure is dropped and counted. Outside a running loop (tests),
-    `put()` flushes at once.
+    `TelemetryClient.publish` takes the closure itself (a lazy payload): it is called
+    by the client's sender task when the message is sent, off the caller's path, and
+    never for a message the full queue drops first. A closure that fails
+    (`PayloadError`, ValueError: our bug or a non-finite value) is counted in `bad`.
     """
 
-    def __init__(self, client: TelemetryClient, max_pending: int = 512) -> None:
+    def __init__(self, client: TelemetryClient) -> None:
         self.client = client
-        self.max_pending = max_pending
-        self._items: collections.deque[tuple[str, Callable[[], Mapping[str, Any]], int, bool]] = (
-            collections.deque())
-        self._scheduled = False
-        self.dropped = 0
-        self.bad = 0
-        self._log = RateLimitedLog(log)
+        self.dropped = 0  # the client's queue bound is the only one: kept for the stats
+
+    @property
+    def bad(self) -> int:
+        return self.client.stats.bad
 
     def put(self, topic: str, build: Callable[[], Mapping[str, Any]], qos: int = 0,
             retain: bool = False) -> None:
-        if len(self._items) >= self.max_pending:
-            self._items.popleft()
-            self.dropped += 1
-        self._items.append((topic, build, qos, retain))
-        if not self._scheduled:
-            self._schedule()
-
-    def _schedule(self) -> None:
-        try:
-            loop = asyncio.get_running_loop()
-        except RuntimeError:
-            self.flush()
-            return
-        self._scheduled = True
-        loop.call_soon(self.flush)
-
-    def flush(self) -> None:
-        """Build and publish up to a batch; the rest goes to the next loop callback."""
-        self._scheduled = False
-        for _ in range(_PUMP_BATCH):
-            if not self._items:
-                return
-            topic, build, qos, retain = self._items.popleft()
-            try:
-                self.client.publish(topic, build(), qos=qos, retain=retain)
-            except (PayloadError, ValueError) as exc:  # our bug or a non-finite value: count it
-                self.bad += 1
-                self._log.warning("telemetry payload for %s not sent: %s", topic, exc)
-        if self._items:
-            self._schedule()
+        self.client.publish(topic, build, qos=qos, retain=retain)
 
 
 def _finite(value: float, bound: float = 1e300) -> float:
@@ -437,13 +405,13 @@ class CompanionTelemetry:
             "rounds_timed_out": c.get("rounds_timed_out", 0),
             "bad_rx": cc.malformed + cc.rejected + c.get("rejected", 0) + c.get("foreign", 0),
             "internal_errors": node.internal_errors,
-            "mqtt_dropped": self.client.stats.dropped + self.outbox.dropped,
+            "mqtt_dropped": self.client.dropped + self.outbox.dropped,
         }
         seq = self._state_seq
         self._state_seq += 1
         since = dict(self._since)
         sent = time.time()
-        x, P = est.x, est.P
+        x, P = est.x.tolist(), est.P.tolist()  # now: the payload is built when it goes out
         pos = getattr(node, "vehicle_m", None)
         try:
             slot: tuple[float, float] | None = f.setpoint().position_m
@@ -454,8 +422,7 @@ class CompanionTelemetry:
             # The dict `topics.state_payload` builds, without its schema check: this runs for
             # every step of every follower (the tests check it against the builder and the schema).
             out: dict[str, Any] = {
-                "v": VERSION, "uav": uav, "seq": seq, "t_s": t, "x": x.tolist(),
-                "P": P.tolist(),
+                "v": VERSION, "uav": uav, "seq": seq, "t_s": t, "x": x, "P": P,
                 "fdi": [verdict_entry(k, s, p, since.get((k, p), t)) for k, s, p in fdi],
                 "heard": heard,
                 "link": {str(j): {"age_s": age, "loss": min(1.0, max(0.0, loss))}

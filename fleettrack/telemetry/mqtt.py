@@ -44,7 +44,7 @@ from urllib.parse import unquote, urlsplit
 import aiomqtt
 
 from fleettrack.ratelog import RateLimitedLog
-from fleettrack.telemetry.topics import encode, status_payload
+from fleettrack.telemetry.topics import PayloadError, encode, status_payload
 
 log = logging.getLogger(__name__)
 
@@ -137,6 +137,7 @@ class TelemetryStats:
     connects: int  # successful connections (1 + reconnects)
     connect_failures: int
     last_error: str
+    bad: int = 0  # lazy payloads that could not be built or encoded, not sent
 
 
 def topic_matches(topic: str, topic_filter: str) -> bool:
@@ -163,12 +164,30 @@ def backoff_delay_s(attempt: int, rng: random.Random, initial_s: float = 0.1,
     return step * rng.uniform(0.5, 1.0)
 
 
-@dataclass(slots=True)
 class _Outgoing:
-    topic: str
-    payload: bytes
-    qos: int
-    retain: bool
+    """A queued message. Its payload is bytes, or a callable giving the mapping, built and
+    encoded the first time `payload` is read: by the sender as it goes out, so a message
+    dropped from a full queue before then is never built (PayloadError/ValueError if the
+    callable's payload cannot be encoded)."""
+
+    __slots__ = ("topic", "_data", "_build", "qos", "retain")
+
+    def __init__(self, topic: str, payload: bytes | Callable[[], Mapping[str, Any]], qos: int,
+                 retain: bool) -> None:
+        self.topic, self.qos, self.retain = topic, qos, retain
+        if callable(payload):
+            self._data: bytes | None = None
+            self._build: Callable[[], Mapping[str, Any]] | None = payload
+        else:
+            self._data, self._build = payload, None
+
+    @property
+    def payload(self) -> bytes:
+        if self._data is None:
+            assert self._build is not None
+            self._data = encode(self._build())
+            self._build = None
+        return self._data
 
 
 class _MessageIterator:
@@ -253,26 +272,35 @@ class TelemetryClient:
         self._rx_dropped = 0
         self._unmatched = 0
         self._callback_errors = 0
+        self._bad = 0
         self._connects = 0
         self._connect_failures = 0
         self._last_error = ""
         self._conn_log = RateLimitedLog(log)
         self._cb_log = RateLimitedLog(log)
+        self._bad_log = RateLimitedLog(log)
 
     # ------------------------------------------------------------------ caller API
 
-    def publish(self, topic: str, payload: Payload, qos: int = 0, retain: bool = False) -> None:
+    def publish(self, topic: str, payload: Payload | Callable[[], Mapping[str, Any]],
+                qos: int = 0, retain: bool = False) -> None:
         """Queue a message; returns at once, connected or not. A mapping is JSON-encoded.
 
-        Call from the event loop's thread. When the queue is full the oldest
+        A callable payload is lazy: it is called for its mapping (then JSON-encoded) only
+        when the message goes out, so one dropped first is never built; one that cannot
+        be built or encoded (`PayloadError`, ValueError) is counted in `stats.bad` and
+        skipped. Call from the event loop's thread. When the queue is full the oldest
         queued message is dropped (counted in `stats.dropped`).
         """
         if qos not in (0, 1, 2):
             raise ValueError(f"qos must be 0, 1 or 2, got {qos!r}")
+        data: bytes | Callable[[], Mapping[str, Any]]
         if isinstance(payload, Mapping):
             data = encode(payload)
         elif isinstance(payload, str):
             data = payload.encode()
+        elif callable(payload):
+            data = payload
         else:
             data = bytes(payload)
         if len(self._out) >= self._out_max:
@@ -322,7 +350,13 @@ class TelemetryClient:
             connects=self._connects,
             connect_failures=self._connect_failures,
             last_error=self._last_error,
+            bad=self._bad,
         )
+
+    @property
+    def dropped(self) -> int:
+        """`stats.dropped` without building the whole snapshot (read on hot paths)."""
+        return self._dropped
 
     # ------------------------------------------------------------------ the task
 
@@ -409,7 +443,12 @@ class TelemetryClient:
             async with asyncio.timeout(min(1.0, self._timeout_s)):
                 while self._out:
                     item = self._out.popleft()
-                    await client.publish(item.topic, item.payload, item.qos, item.retain)
+                    try:
+                        payload = item.payload
+                    except (PayloadError, ValueError):
+                        self._bad += 1
+                        continue
+                    await client.publish(item.topic, payload, item.qos, item.retain)
                     self._sent += 1
                 if self.status_topic:
                     offline = encode(status_payload(False, self.client_id, "shutdown"))
@@ -432,7 +471,13 @@ class TelemetryClient:
                 continue
             item = self._out.popleft()
             try:
-                await client.publish(item.topic, item.payload, item.qos, item.retain)
+                payload = item.payload  # a lazy one is built here, as it goes out
+            except (PayloadError, ValueError) as exc:  # the caller's bug or a non-finite value
+                self._bad += 1
+                self._bad_log.warning("payload for %s not sent: %s", item.topic, exc)
+                continue
+            try:
+                await client.publish(item.topic, payload, item.qos, item.retain)
             except BaseException:
                 # Not confirmed: put it back at the front unless newer ones filled the queue.
                 if len(self._out) < self._out_max:
