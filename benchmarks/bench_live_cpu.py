@@ -7,10 +7,11 @@ Wall speed on a shared machine says little about a change: it moves with the oth
 work on the cores. CPU seconds per step move much less, so this flies `fleettrack up`
 (`--speed` 10, the embedded broker unless `--mqtt none`, `--gcs none`) from this tree
 and from the baseline revision (`git archive` into a temporary directory), alternately,
-`--repeat` times each, and reads every process's user and system CPU from /proc while
-it flies. The window is the simulator's run (from its log's end and sim-stats.json's
-wall time), its first and last 0.2 s left out; a process's CPU in it is divided by the
-steps run. Printed per kind (simulator, companion, broker, `up` itself): ms per step
+`--repeat` times each. The simulator and each companion count their own CPU from their first step
+to their exit (`cpu_flying_s` in their stats files), divided here by the steps run; the
+broker's and `up`'s are read from /proc while the simulator runs (from its log's end and
+sim-stats.json's wall time; sampled by this process, which a busy machine may starve:
+approximate). Printed per kind (simulator, companion, broker, `up` itself): ms per step
 per process and for all of that kind, the median over the flights, and new/old.
 """
 
@@ -110,9 +111,15 @@ def fly(tree: Path, scenario: str, speed: float, duration: float, mqtt: str | No
     t0, t1 = t_end - sim["wall_s"] + 0.2, t_end - 0.2
     steps_per_s = sim["steps_run"] / sim["wall_s"]
     per_kind: dict[str, list[float]] = {k: [] for k in KINDS}
+    # the simulator and the companions count their own CPU from their first step on
+    steps_run = sim["steps_run"]
+    per_kind["sim"].append(sim["cpu_flying_s"] / steps_run * 1e3)
+    for path in sorted(out.glob("uav*-stats.json")):
+        per_kind["companion"].append(
+            json.loads(path.read_text())["cpu_flying_s"] / steps_run * 1e3)
     for pid, series in samples.items():
         kind = kinds.get(pid)
-        if kind is None:
+        if kind not in ("broker", "up"):
             continue
         inside = [s for s in series if t0 <= s[0] <= t1]
         if len(inside) < 2 or inside[-1][0] - inside[0][0] < 1.0:

@@ -69,6 +69,7 @@ class Ground:
         self.finished, self.barrier_timeouts, self.wall_s = False, 0, 0.0
         self.pacer: Pacer | None = None
         self.cpu_at_start_s = time.process_time()
+        self._var = [(float(v[0]), float(v[1])) for v in world.var_m2]  # each sensor's, m^2
 
     def _uavs(self) -> range:
         return range(1, self.n + 1)
@@ -187,18 +188,19 @@ class Ground:
             self._record_only(records.scheduled_label_msg(t, idx, f, start))
         truth = self.world.truth[0, k]
         self._record_only(mc.truth_msg(t, _truth4(truth), self.home))
+        # this step's rows as Python values at once (not a numpy scalar per follower)
+        delivered, zs = self.world.delivered[0, k].tolist(), self.world.z[0, k].tolist()
         for i in self._uavs():
             srv, tr, addr = self.services[i], self._ap[i], self._addr[i]
             for _ in range(2):
                 srv.vehicle.step(dt / 2.0, t)
             for raw in self.hub.take_held(i):  # last step's finals, ahead of the tick
                 self._out.queue(tr, addr, raw)
-            z = decide_observation(bool(self.world.delivered[0, k, i - 1]),
-                                   tuple(self.world.z[0, k, i - 1]), i, self.live)
+            z = decide_observation(delivered[i - 1], tuple(zs[i - 1]), i, self.live)
             if z is not None:
                 lat, lon, alt = self.home.from_enu(z[0], z[1], 0.0)
-                var = (float(self.world.var_m2[i - 1][0]), float(self.world.var_m2[i - 1][1]))
-                self._send(self.sensors[i], mc.follow_target_msg(t, lat, lon, alt, var), addr, tr)
+                self._send(self.sensors[i], mc.follow_target_msg(t, lat, lon, alt,
+                                                                 self._var[i - 1]), addr, tr)
             c = self.autopilot_codecs[i]
             # lockstep: the companion's clock, a tick every step; plain: as the link asked
             names = srv.link(addr).due(t) if self.cfg.plain else lockstep_stream(k)
