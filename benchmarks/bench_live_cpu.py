@@ -12,7 +12,8 @@ to their exit (`cpu_flying_s` in their stats files), divided here by the steps r
 broker's and `up`'s are read from /proc while the simulator runs (from its log's end and
 sim-stats.json's wall time; sampled by this process, which a busy machine may starve:
 approximate). Printed per kind (simulator, companion, broker, `up` itself): ms per step
-per process and for all of that kind, the median over the flights, and new/old.
+per process and for all of that kind, the median over the flights, and new/old; and the
+context switches per step of a simulator and a companion (their wake-ups, roughly).
 """
 
 from __future__ import annotations
@@ -114,9 +115,11 @@ def fly(tree: Path, scenario: str, speed: float, duration: float, mqtt: str | No
     # the simulator and the companions count their own CPU from their first step on
     steps_run = sim["steps_run"]
     per_kind["sim"].append(sim["cpu_flying_s"] / steps_run * 1e3)
+    switches = {"sim": [sim.get("context_switches_flying", 0) / steps_run], "companion": []}
     for path in sorted(out.glob("uav*-stats.json")):
-        per_kind["companion"].append(
-            json.loads(path.read_text())["cpu_flying_s"] / steps_run * 1e3)
+        comp = json.loads(path.read_text())
+        per_kind["companion"].append(comp["cpu_flying_s"] / steps_run * 1e3)
+        switches["companion"].append(comp.get("context_switches_flying", 0) / steps_run)
     for pid, series in samples.items():
         kind = kinds.get(pid)
         if kind not in ("broker", "up"):
@@ -128,6 +131,7 @@ def fly(tree: Path, scenario: str, speed: float, duration: float, mqtt: str | No
         steps = (b[0] - a[0]) * steps_per_s
         per_kind[kind].append(((b[1] - a[1]) + (b[2] - a[2])) / steps * 1e3)
     return {"speed": sim["speed_achieved"], "steps": sim["steps_run"], "per_kind": per_kind,
+            "switches": {k: statistics.mean(v) for k, v in switches.items() if v},
             "load": os.getloadavg()[0]}
 
 
@@ -181,6 +185,11 @@ def main() -> int:
               f"{alls['old']:8.2f} {alls['new']:8.2f} {alls['new'] / alls['old']:8.3f}")
     print(f"  {'all':10s} {'':3s} {'':9s} {'':9s} {totals['old']:8.2f} {totals['new']:8.2f} "
           f"{totals['new'] / totals['old']:8.3f}")
+    for kind in ("sim", "companion"):
+        wakes = {name: statistics.median(f["switches"].get(kind, 0.0) for f in results[name])
+                 for name in results}
+        print(f"  context switches per step, each {kind} (median; 0: not counted by that tree): "
+              f"old {wakes['old']:.1f}, new {wakes['new']:.1f}")
     speeds = {name: statistics.median(f["speed"] for f in results[name]) for name in results}
     print(f"  speed reached (median): old {speeds['old']:.2f}x, new {speeds['new']:.2f}x")
     return 0

@@ -33,7 +33,7 @@ from fleettrack.core.types import Estimate, Verdict
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.mavlink.geo import Home
-from fleettrack.runtime import resolve_udp, run_until_stopped, udp_socket
+from fleettrack.runtime import context_switches, resolve_udp, run_until_stopped, udp_socket
 from fleettrack.scenario import Scenario
 
 log = logging.getLogger(__name__)
@@ -85,6 +85,7 @@ class CompanionNode:
         self._timer: asyncio.TimerHandle | None = None
         self.started_s = time.monotonic()
         self.cpu_at_first_tick_s: float | None = None
+        self.switches_at_first_tick = 0
         self.stop = asyncio.Event()
 
     @property
@@ -269,6 +270,7 @@ class CompanionNode:
             self.counters["sent"] += 1
         if self.cpu_at_first_tick_s is None:
             self.cpu_at_first_tick_s = time.process_time()
+            self.switches_at_first_tick = context_switches()
         if e.obs_wall is not None:
             if est.is_final:
                 self.latency_s.append(time.perf_counter() - e.obs_wall)

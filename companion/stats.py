@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from fleettrack.runtime import scheduling
+from fleettrack.runtime import context_switches, scheduling
 
 if TYPE_CHECKING:
     from companion.node import CompanionNode
@@ -45,6 +45,9 @@ def node_stats(node: CompanionNode) -> dict[str, Any]:
         # CPU seconds of this process, and those spent since the run's first step
         "cpu_s": cpu,
         "cpu_flying_s": cpu - node.cpu_at_first_tick_s if node.cpu_at_first_tick_s else 0.0,
+        # its wake-ups, roughly, since then
+        "context_switches_flying": (context_switches() - node.switches_at_first_tick
+                                    if node.cpu_at_first_tick_s else 0),
         "steps": f.counters.steps,
         "counters": dict(node.counters),
         "core": {k: getattr(f.counters, k) for k in f.counters.__dataclass_fields__},

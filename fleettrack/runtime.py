@@ -30,7 +30,6 @@ def run_async(main: Coroutine[Any, Any, Any]) -> Any:
     if not profile_dir:
         return runner(main)
     import cProfile
-
     import time
 
     prof = cProfile.Profile(time.process_time)  # CPU time: the idle waits are not counted
@@ -40,6 +39,14 @@ def run_async(main: Coroutine[Any, Any, Any]) -> Any:
         name = Path(sys.argv[0]).parent.name if sys.argv[0].endswith("__main__.py") else "proc"
         Path(profile_dir).mkdir(parents=True, exist_ok=True)
         prof.dump_stats(str(Path(profile_dir) / f"{name}-{os.getpid()}.prof"))
+
+
+def context_switches() -> int:
+    """This process's context switches so far (voluntary and not): its wake-ups, roughly."""
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return int(ru.ru_nvcsw + ru.ru_nivcsw)
 
 
 def load_signing_key(path: str | None) -> bytes | None:

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any
 from fleettrack.core.link import LiveFaults, decide_observation
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink.geo import Home
-from fleettrack.runtime import resolve_udp, run_until_stopped, udp_socket
+from fleettrack.runtime import context_switches, resolve_udp, run_until_stopped, udp_socket
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.world import World
 from fleettrack.sim.clock import CATCH_UP_S, Pacer
@@ -69,6 +69,7 @@ class Ground:
         self.finished, self.barrier_timeouts, self.wall_s = False, 0, 0.0
         self.pacer: Pacer | None = None
         self.cpu_at_start_s = time.process_time()
+        self.switches_at_start = context_switches()
         self._var = [(float(v[0]), float(v[1])) for v in world.var_m2]  # each sensor's, m^2
 
     def _uavs(self) -> range:
@@ -152,6 +153,7 @@ class Ground:
             log.warning("starting without UAV %s (no heartbeat yet)", missing)
         start = loop.time()
         self.cpu_at_start_s = time.process_time()
+        self.switches_at_start = context_switches()
         period = self.dt / self.cfg.speed
         # lockstep: a slow stretch is made up, a long wait for a silent follower is not;
         # free-running: the world keeps wall time

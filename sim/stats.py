@@ -24,7 +24,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from fleettrack.runtime import scheduling
+from fleettrack.runtime import context_switches, scheduling
 
 
 def stats_of(g: Any) -> dict[str, Any]:
@@ -34,6 +34,7 @@ def stats_of(g: Any) -> dict[str, Any]:
         "scenario": g.sc.name,
         "cpu_s": time.process_time(),
         "cpu_flying_s": time.process_time() - g.cpu_at_start_s,
+        "context_switches_flying": context_switches() - g.switches_at_start,
         "steps_run": steps,
         "lockstep": g.cfg.lockstep,
         "plain": g.cfg.plain,
