@@ -825,3 +825,37 @@ def test_mqtts_with_ca_file(tmp_path: Any) -> None:
         asyncio.run(main(m.url))
     with pytest.raises(ValueError, match="mqtts"):
         TelemetryClient("mqtt://127.0.0.1:1", "x", tls=TlsOptions(insecure=True))
+
+
+def test_lazy_payloads_are_built_once_as_they_go_out_and_never_when_dropped(
+        amqtt_url: str) -> None:
+    """A callable payload is built by the sender (once), never for a message the full queue
+    dropped; one that cannot be encoded is counted in `stats.bad` and the rest still go."""
+    topic = T.uav_state(5)
+    built: list[int] = []
+
+    def lazy(i: int, value: float = 1.0) -> Callable[[], dict[str, Any]]:
+        def build() -> dict[str, Any]:
+            built.append(i)
+            return {"i": i, "v": value}
+        return build
+
+    async def main() -> None:
+        got: list[dict[str, Any]] = []
+        client = TelemetryClient(amqtt_url, "lazy-5", queue_size=10,
+                                 on_message=lambda m: got.append(decode(m.payload)), **FAST)
+        client.subscribe(topic, qos=1)
+        for i in range(30):  # not connected yet: the queue keeps the newest 10, unbuilt
+            client.publish(topic, lazy(i), qos=1)
+        assert built == [] and (client.stats.queued, client.dropped) == (10, 20)
+        client.publish(topic, lazy(-1, math.nan), qos=1)  # not JSON: counted, not sent
+        client.publish(topic, lazy(99), qos=1)
+        async with asyncio.TaskGroup() as tg:
+            task = tg.create_task(client.run())
+            await wait_until(lambda: bool(got) and got[-1]["i"] == 99, 10, "the last message")
+            task.cancel()
+        assert [m["i"] for m in got] == [*range(22, 30), 99]
+        assert built == [*range(22, 30), -1, 99]  # each once, in order, the dropped never
+        assert client.stats.bad == 1 and client.stats.sent == 9
+
+    asyncio.run(main())
