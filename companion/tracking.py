@@ -42,11 +42,11 @@ log = logging.getLogger(__name__)
 
 GRACE_FRACTION, GRACE_MIN_S = 0.3, 0.02
 """A round waits this fraction of a step for a missing neighbour, never less than the minimum."""
-LOCKSTEP_GRACE_S = 1.0
+LOCKSTEP_GRACE_S = 0.6
 """Under a lockstep hub (FLEET_SYNC seen) the timer only guards against a dead hub. It is
-twice the simulator's barrier timeout (0.5 s by default), so on a starved machine the
-simulator, which knows what was delivered, ends a late step, never a companion's timer
-(which would fuse a delivered message a round late)."""
+longer than the simulator's barrier timeout (0.5 s by default, from before the step's tick
+went out), so on a starved machine the simulator, which knows what was delivered, ends a
+late step, never a companion's timer (which would fuse a delivered message a round late)."""
 FREE_LAG_FRACTION = 0.3
 """The free clock runs a step this fraction of dt after its time: its observation is in."""
 MAX_OBSERVATION_AGE_S = 1.0

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from companion.tracking import LOCKSTEP_GRACE_S
 from fleettrack.core.types import FaultKind, VerdictState
 from fleettrack.evaluation.runlog import RunRecord, load_run
 from fleettrack.launcher import Fleet
@@ -94,10 +95,11 @@ class Listened:
     statustext: list[str] = field(default_factory=list)
 
 
-def listen(ports: list[int], seconds: float, settle_s: float = 1.2) -> Listened:
+def listen(ports: list[int], seconds: float,
+           settle_s: float = LOCKSTEP_GRACE_S + 0.9) -> Listened:
     """Bind `ports` and decode what arrives; the first `settle_s` are not counted: the step
-    under way when the sim died still ends (its fusion rounds time out, 3 x 0.25 s, then
-    its estimate and setpoint go out). No new step, no new setpoint after that."""
+    under way when the sim died still ends (its dead-hub guard, LOCKSTEP_GRACE_S, ends its
+    rounds, then its estimate and setpoint go out). No new step, no new setpoint after that."""
     socks = []
     for p in ports:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
