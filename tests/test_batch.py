@@ -126,7 +126,7 @@ def check_against_reference(sc: Scenario, runs: int = RUNS, seed: int = SEED,
     return batch
 
 
-@pytest.mark.parametrize("path", inner_loop(SHIPPED_SCENARIOS, {"paper", "intermittent"},
+@pytest.mark.parametrize("path", inner_loop(SHIPPED_SCENARIOS, {"paper"},
                                              key=lambda p: p.stem))
 def test_batch_equals_reference_on_shipped_scenarios(path: Path) -> None:
     sc = shortened(load_scenario(path), 30.0)
@@ -237,8 +237,7 @@ GRAPHS = {
 }
 
 
-@pytest.mark.parametrize("name", inner_loop(GRAPHS, {"ring-k2-icf", "ring-k1-is-the-ring",
-                                                      "complete-icf", "relay-ring"}))
+@pytest.mark.parametrize("name", inner_loop(GRAPHS, {"ring-k2-icf", "relay-ring"}))
 def test_batch_equals_reference_on_other_graphs(name: str) -> None:
     sc = GRAPHS[name]()
     batch = check_against_reference(sc)
@@ -264,8 +263,7 @@ def test_relay_batch_keeps_both_axes_apart_where_they_differ(monkeypatch) -> Non
 
 
 @pytest.mark.parametrize("name", inner_loop(VARIANTS, {
-    "paper-ci", "paper-local", "paper-lti-ci", "link-loss-icf", "drift-with-end",
-    "sensor-zoo", "icf-1-iteration", "bias-lti-with-end"}))
+    "paper-ci", "link-loss-icf", "sensor-zoo", "bias-lti-with-end"}))
 def test_batch_equals_reference_on_variants(name: str) -> None:
     batch = check_against_reference(VARIANTS[name]())
     if name.startswith("lost-track"):  # not vacuous: the track was lost and re-initialised

@@ -49,6 +49,7 @@ def cut(tmp_path_factory) -> Path:
     return cut_capture(tmp_path_factory.mktemp("capture") / "cut.tlog")
 
 
+@pytest.mark.slow  # cuts and reads the real capture (~1.2 s)
 def test_the_cut_capture_has_the_two_gaps_montecarlo_finds(cut: Path) -> None:
     sc = load_scenario(REAL_FLIGHT)
     gaps = capture_truth(cut, sc).gaps_s

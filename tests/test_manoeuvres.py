@@ -315,6 +315,7 @@ def test_montecarlo_refuses_a_missing_capture(tmp_path: Path, capsys) -> None:
                      "--duration", "0"]) == 2
 
 
+@pytest.mark.slow  # a Monte Carlo over the real capture (~0.6 s)
 @pytest.mark.skipif(not SMALL.exists(), reason="real capture not available")
 def test_real_ardusub_path_as_target_with_the_neighbour_test() -> None:
     sc = shortened(load_scenario(SCENARIO_DIR / "real-flight.toml"), 120.0)

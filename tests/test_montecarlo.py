@@ -175,6 +175,7 @@ def test_cli_takes_the_scenario_as_argument_or_option(tmp_path: Path, capsys) ->
     assert "two scenarios given" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # the same runs twice, in chunks and whole (~0.9 s)
 def test_runs_in_chunks_give_the_same_figures(monkeypatch) -> None:
     """Memory is bounded by simulating the runs chunk by chunk; no figure moves."""
     from fleettrack.evaluation import montecarlo

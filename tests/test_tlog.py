@@ -227,6 +227,7 @@ def test_zero_fixes_are_reported_not_dropped(captures: dict) -> None:
     assert len(small_gpi) == 792
 
 
+@pytest.mark.slow  # the real capture in 64 chunks (~1.2 s)
 @needs_data
 def test_incremental_parser_agrees_with_whole_file_walk(captures: dict) -> None:
     data = SMALL.read_bytes()

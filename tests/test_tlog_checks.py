@@ -178,6 +178,7 @@ def test_up_refuses_bad_input_before_any_process_starts(
     assert took < 30  # a refusal, not a flight (the 2 s figure is in bench_corpus)
 
 
+@pytest.mark.slow  # reads the real capture in full (~0.9 s)
 @needs_data
 def test_up_refuses_a_capture_without_the_named_stream(tmp_path: Path,
                                                        capsys: pytest.CaptureFixture[str]) -> None:
