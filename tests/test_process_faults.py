@@ -97,9 +97,11 @@ class Listened:
 
 def listen(ports: list[int], seconds: float,
            settle_s: float = LOCKSTEP_GRACE_S + 0.9) -> Listened:
-    """Bind `ports` and decode what arrives; the first `settle_s` are not counted: the step
-    under way when the sim died still ends (its dead-hub guard, LOCKSTEP_GRACE_S, ends its
-    rounds, then its estimate and setpoint go out). No new step, no new setpoint after that."""
+    """Bind `ports` and decode what arrives. Messages of the first `settle_s` are not
+    counted: the step under way when the sim died still ends (its dead-hub guard,
+    LOCKSTEP_GRACE_S, ends its rounds, then its estimate and setpoint go out). No new step,
+    no new setpoint after that. Verdicts and status texts are kept from the start: each
+    is said once, whenever the companion notices the simulator is gone."""
     socks = []
     for p in ports:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -114,11 +116,11 @@ def listen(ports: list[int], seconds: float,
             ready, _, _ = select.select(socks, [], [], left)
             for s in ready:
                 data = s.recv(65536)
-                if time.monotonic() - start < settle_s:
-                    continue
+                settled = time.monotonic() - start >= settle_s
                 for m in codec.decode(data):
-                    key = (m.get_srcSystem(), m.get_type())
-                    out.counts[key] = out.counts.get(key, 0) + 1
+                    if settled:
+                        key = (m.get_srcSystem(), m.get_type())
+                        out.counts[key] = out.counts.get(key, 0) + 1
                     if m.get_type() == "FLEET_VERDICT":
                         out.verdicts.append((m.reporter, m.kind, m.state))
                     elif m.get_type() == "STATUSTEXT":
@@ -198,7 +200,7 @@ def _fly_story(tmp_path_factory: pytest.TempPathFactory) -> RestartStory:
         assert fleet.sim is not None
         fleet.sim.kill()
         fleet.sim.wait(timeout=5)
-        story.listened = listen([plan.hub] + [plan.autopilot(i) for i in range(1, N + 1)], 3.5)
+        story.listened = listen([plan.hub] + [plan.autopilot(i) for i in range(1, N + 1)], 4.0)
         # a new simulator: the same scenario from t = 0, recorded in run2
         story.run2.mkdir()
         fleet.spec = replace(spec, out_dir=story.run2)
