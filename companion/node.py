@@ -7,10 +7,10 @@ the vehicle up and lands it. This shell moves bytes and time between them.
 
 One UDP socket. In: the sensor's FOLLOW_TARGET (system = our id, component 100)
 or the target's GLOBAL_POSITION_INT; the autopilot's telemetry (with the free
-clock only from the autopilot's address); neighbours' FLEET_ESTIMATE via the
-hub; COMMAND_LONG NAV_LAND to this companion. Out: FLEET_ESTIMATE, FLEET_VERDICT,
-STATUSTEXT to the hub; commands and setpoints (once flying) to the autopilot;
-HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER, component 191) to both.
+clock only from the autopilot's address); neighbours' FLEET_ESTIMATE, FLEET_SYNC
+and (range) FLEET_LINKS via the hub; COMMAND_LONG NAV_LAND to this companion. Out:
+FLEET_ESTIMATE, FLEET_VERDICT, STATUSTEXT to the hub; commands and setpoints (once
+flying) to the autopilot; HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER, 191) to both.
 """
 
 from __future__ import annotations
@@ -198,6 +198,8 @@ class CompanionNode:
                     m, h, self.var), msg, now)
             elif name == "FLEET_SYNC" and src == ids.GROUND_SYSTEM:
                 tr.sync(msg.time_usec / 1e6, msg.stage)
+            elif name == "FLEET_LINKS" and src == ids.GROUND_SYSTEM:
+                tr.links(msg)  # a range topology: the step's links in force, before its tick
             elif name == "COMMAND_LONG" and msg.target_system == self.uav and (
                     msg.target_component == ids.COMPANION_COMPONENT):
                 self._on_command(msg, addr)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import collections
 import logging
 from dataclasses import dataclass
+from typing import Any
 
 from companion import clock as clk
 from fleettrack.core.follower import Follower
@@ -35,7 +36,7 @@ from fleettrack.core.types import (
     VerdictState,
 )
 from fleettrack.mavlink import ids
-from fleettrack.mavlink.codec import EstimateFlags
+from fleettrack.mavlink.codec import EstimateFlags, links_from_msg
 from fleettrack.scenario import Scenario
 
 log = logging.getLogger(__name__)
@@ -97,6 +98,7 @@ class Tracking:
         self.lockstep = False  # a lockstep hub's FLEET_SYNC was seen
         self._obs_wall: float | None = None
         self._timer_key: tuple[float, int] | None = None
+        self._links: tuple[float, dict[int, int]] | None = None  # the hub's last FLEET_LINKS
         self._out: list[Output] = []
 
     def drain(self) -> list[Output]:
@@ -138,6 +140,19 @@ class Tracking:
             c.saw(est.t_s, now)  # no observation yet (LOC from the start): the neighbours' time
         self.counters["neighbour_messages"] += 1
         self.follower.receive(est)
+
+    def links(self, msg: Any) -> None:
+        """A range topology: the hub's FLEET_LINKS, this follower's links in force at the
+        step about to tick (sent just before it); the step runs on them (`_take_links`)."""
+        try:
+            t_s, uav, degrees = links_from_msg(msg)
+        except ValueError:
+            self.counters["rejected"] += 1
+            return
+        if uav != self.uav:
+            self.counters["foreign"] += 1
+            return
+        self._links = (t_s, degrees)
 
     def tick(self, t_s: float, now: float) -> None:
         """Lockstep: the autopilot's LOCAL_POSITION_NED at run time t_s."""
@@ -207,6 +222,7 @@ class Tracking:
         if t_s <= f.t_s and f.counters.steps > 0:
             return
         obs = self._take_observation(t_s, f)
+        self._take_links(t_s, f)
         start = f.begin_step(t_s, obs)
         msg = start.message  # the neighbours wait for this one: it goes first
         if msg.is_final:  # no rounds (local fusion): the step is done
@@ -244,6 +260,21 @@ class Tracking:
         self._obs_wall = min(w for _, w in fresh)
         x, t_x, model = f.filter.x, f.filter.t_s, f.config.model
         return combine([observation_at(model, x, t_x, o, t_s) for o, _ in fresh])
+
+    def _take_links(self, t_s: float, f: Follower) -> None:
+        """The step's graph in force, from the hub's last FLEET_LINKS (one of an earlier
+        step, if this step's did not come, counted `links_stale`): the Metropolis-Hastings
+        weights from the degrees, and the neighbours to wait for."""
+        if self._links is None:
+            return
+        t_links, degrees = self._links
+        if abs(t_links - t_s) > 1e-6:
+            self.counters["links_stale"] += 1
+        try:
+            f.set_neighbours(t_s, degrees)
+        except ValueError:  # a neighbour the slot graph does not hold: not ours to trust
+            self.counters["rejected"] += 1
+            self._links = None
 
     def pump(self) -> None:
         """Run every round whose inputs are all in; else ask for the round's timer."""

@@ -1,7 +1,8 @@
 """The ground/target simulator process: a thin asyncio shell around pure objects.
 
 Per step it advances the simulated autopilots (`fleettrack.sim.autopilot`),
-sends each follower its observation (FOLLOW_TARGET) and its autopilot's
+sends each follower its links in force (a range topology: FLEET_LINKS, from the
+autopilots' positions), its observation (FOLLOW_TARGET) and its autopilot's
 telemetry (in lockstep: the companion's clock tick), and records the truth.
 Estimates pass the hub socket, where `fleettrack.sim.hub.Hub` routes them and
 keeps the lockstep barrier; fault commands go to `fleettrack.sim.faultbook`;
@@ -59,8 +60,7 @@ class Ground:
         self.records = self.unrecordable = 0
         self._out = Outbox()
         self._hub: asyncio.DatagramTransport | None = None
-        self._ap: dict[int, asyncio.DatagramTransport] = {}
-        self._addr: dict[int, Addr] = {}
+        self._ap, self._addr = dict[int, asyncio.DatagramTransport](), dict[int, Addr]()
         # lockstep runs at any speed: ground stations get their streams at wall rates
         self.links = PeerLinks(self.services, self.home, self._out, self._send,
                                None if cfg.plain else time.monotonic, signing_key)
@@ -68,8 +68,7 @@ class Ground:
         self.stop, self._barrier = asyncio.Event(), asyncio.Event()
         self.finished, self.barrier_timeouts, self.wall_s = False, 0, 0.0
         self.pacer: Pacer | None = None
-        self.cpu_at_start_s = time.process_time()
-        self.switches_at_start = context_switches()
+        self.cpu_at_start_s, self.switches_at_start = time.process_time(), context_switches()
         self._var = [(float(v[0]), float(v[1])) for v in world.var_m2]  # each sensor's, m^2
 
     def _uavs(self) -> range:
@@ -163,7 +162,6 @@ class Ground:
             if wait > 0:
                 await asyncio.sleep(wait)
             self._barrier.clear()
-            self.hub.begin_step(k)
             self._tick(k)
             if self.cfg.lockstep:
                 await self._await_finals()
@@ -188,16 +186,17 @@ class Ground:
         dt, self.t_s, self.step = t - self.t_s, t, k
         for idx, f, start in self.schedule.due(t):
             self._record_only(records.scheduled_label_msg(t, idx, f, start))
-        truth = self.world.truth[0, k]
-        self._record_only(mc.truth_msg(t, _truth4(truth), self.home))
+        truth = records.truth4(self.world.truth[0, k])
+        self._record_only(mc.truth_msg(t, truth, self.home))
         # this step's rows as Python values at once (not a numpy scalar per follower)
         delivered, zs = self.world.delivered[0, k].tolist(), self.world.z[0, k].tolist()
+        self.hub.begin_step(k, self.links.fly(dt, t))  # range: links from these
         for i in self._uavs():
             srv, tr, addr = self.services[i], self._ap[i], self._addr[i]
-            for _ in range(2):
-                srv.vehicle.step(dt / 2.0, t)
             for raw in self.hub.take_held(i):  # last step's finals, ahead of the tick
                 self._out.queue(tr, addr, raw)
+            if (links := self.hub.links(i)) is not None:  # range: this step's, ahead too
+                self._send(self.ground, mc.links_msg(t, i, links), addr, tr)
             z = decide_observation(delivered[i - 1], tuple(zs[i - 1]), i, self.live)
             if z is not None:
                 lat, lon, alt = self.home.from_enu(z[0], z[1], 0.0)
@@ -212,7 +211,7 @@ class Ground:
             self._out.flush_one(tr, addr)  # off at once: follower i starts its step
         self.links.ground_tick(t, k, truth, max(1, round(1.0 / (self.cfg.gcs_rate_hz * self.dt))))
         if self.telemetry is not None:
-            self.telemetry.truth(t, _truth4(truth), self.live)
+            self.telemetry.truth(t, truth, self.live)
 
     # -- live fault commands ----------------------------------------------------
 
@@ -298,7 +297,3 @@ class Ground:
         self.writer.close()
         write_stats(self)
 
-
-def _truth4(x: Any) -> list[float]:
-    return [float(x[0]), float(x[1]), float(x[2]) if len(x) > 2 else 0.0,
-            float(x[3]) if len(x) > 3 else 0.0]

@@ -75,6 +75,17 @@ class PeerLinks:
             c = self._codecs[(uav, peer)] = mc.Codec(uav, ids.AUTOPILOT_COMPONENT)
         return c
 
+    def fly(self, dt: float, t: float) -> list[tuple[float, float]]:
+        """Fly every simulated autopilot to time t (two half steps); their east/north
+        positions, follower 1 first (where a range topology's links come from)."""
+        out = []
+        for srv in self.services.values():
+            v = srv.vehicle
+            v.step(dt / 2.0, t)
+            v.step(dt / 2.0, t)
+            out.append(v.position_m[:2])
+        return out
+
     # -- other peers of an autopilot port ----------------------------------------
 
     def on_autopilot(self, uav: int, data: bytes, addr: Addr, t_s: float,

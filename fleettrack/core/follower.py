@@ -22,7 +22,7 @@ observations, so every follower's prior stays its last final, predicted.
 
 from __future__ import annotations
 
-from collections.abc import Collection, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -41,7 +41,7 @@ from fleettrack.core.fdi import (
 from fleettrack.core.formation import Formation
 from fleettrack.core.kalman import TrackFilter, predict_state, predicted_position
 from fleettrack.core.rules import FUSION_RULES, RoundMessage
-from fleettrack.core.topology import Graph, TopologySpec, topology_of
+from fleettrack.core.topology import Graph, TopologySpec, mh_weight, topology_of
 from fleettrack.core.topology import ring_neighbours as ring_neighbours  # kept importable here
 from fleettrack.core.types import (
     FINAL_STAGE,
@@ -213,13 +213,30 @@ class Follower:
         out of range is not waited for and its CN timeout is held off (heard at `t_s`: it
         is not silent, it is away); with no link in force the follower is a fleet of one
         (`n` is 1: information-weighted consensus is then its local filter)."""
-        if self._round is not None:
-            raise RuntimeError("set_links inside a step")
         uav = self.config.uav
         nb = graph.neighbours(uav)
+        self._set_in_force(t_s, nb, graph.neighbour_weights(uav))
+
+    def set_neighbours(self, t_s: float, degrees: Mapping[int, int]) -> None:
+        """`set_links` from this follower's own view of the graph in force: its neighbours
+        in force and their degrees (what a live companion is told each step); the same
+        weights, w_ij = 1 / (1 + max(d_i, d_j)) with d_i the number of them."""
+        unknown = set(degrees) - set(self.cn)
+        if unknown:
+            raise ValueError(f"uav {self.config.uav}: {sorted(unknown)} are not among its "
+                             f"slot neighbours {self.config.neighbours}")
+        own = len(degrees)
+        nb = tuple(j for j in self.config.neighbours if j in degrees)
+        self._set_in_force(t_s, nb, tuple(mh_weight(own, degrees[j]) for j in nb))
+
+    def _set_in_force(self, t_s: float, nb: tuple[int, ...],
+                      weights: tuple[float, ...]) -> None:
+        if self._round is not None:
+            raise RuntimeError("set_links inside a step")
         self._in_force = frozenset(nb)
-        self._weight = graph.uniform_weight(uav) if nb else None
-        self._weights = dict(zip(nb, graph.neighbour_weights(uav), strict=True))
+        self._weights = dict(zip(nb, weights, strict=True))
+        w = set(weights)
+        self._weight = w.pop() if len(w) == 1 else None
         for j, det in self.cn.items():
             if j not in self._in_force:
                 det.heard(t_s)

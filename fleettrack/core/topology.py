@@ -21,7 +21,8 @@ Kinds:
     the slot graph's links still within range. Neighbours are ordered as ring-k's
     (ring distance, left before right). A pair that comes within range without a
     slot link is refused (`OutOfSlots`): the slot graph must hold every link a run
-    can have.
+    can have; the live simulator's hub ignores such pairs and counts them
+    (`split_in_range`), as its autopilots take off and fly from elsewhere.
   - `complete`: everyone linked to everyone, ordered the same way.
 
 Consensus weights are Metropolis-Hastings: w_ij = 1 / (1 + max(d_i, d_j)) on an
@@ -105,6 +106,11 @@ class Topology(Protocol):
         ...
 
 
+def mh_weight(d_i: int, d_j: int) -> float:
+    """The Metropolis-Hastings weight of a link between followers of degrees d_i, d_j."""
+    return 1.0 / (1.0 + max(d_i, d_j))
+
+
 class Graph:
     """A fixed graph from its neighbour lists; the kinds below only build the lists."""
 
@@ -120,7 +126,7 @@ class Graph:
         deg = [len(nb) for nb in lists]
         W = np.zeros((self.n, self.n))
         for a, b in self._edges:
-            W[a - 1, b - 1] = W[b - 1, a - 1] = 1.0 / (1.0 + max(deg[a - 1], deg[b - 1]))
+            W[a - 1, b - 1] = W[b - 1, a - 1] = mh_weight(deg[a - 1], deg[b - 1])
         W[np.diag_indices(self.n)] = 1.0 - W.sum(axis=1)
         W.setflags(write=False)
         self._W = W
@@ -258,19 +264,29 @@ class OutOfSlots(ValueError):
     """Two followers came within range without a link in the slot graph."""
 
 
+def split_in_range(slots: Graph, positions: FloatArray
+                   ) -> tuple[Graph, tuple[tuple[int, int], ...]]:
+    """The graph in force at `positions` ((n, 2)): the links of `slots` (a range graph)
+    between followers still within range; and the pairs (a, b), a < b, within range
+    that `slots` does not link (what `in_force` refuses, and the live hub ignores)."""
+    near = links_in_range(positions, slots.spec.range_m)
+    adj = slots.adjacency()
+    extra = np.argwhere(np.triu(near & ~adj))
+    pairs = tuple((int(a) + 1, int(b) + 1) for a, b in extra)
+    return Graph(slots.spec, _lists_of(near & adj)), pairs
+
+
 def in_force(slots: Graph, positions: FloatArray) -> Graph:
     """The graph in force at `positions` ((n, 2)): the links of `slots` (a range graph)
     between followers still within range. Raises OutOfSlots when a pair within range
     has no slot link (the slot graph must hold every link a run can have)."""
-    near = links_in_range(positions, slots.spec.range_m)
-    adj = slots.adjacency()
-    extra = near & ~adj
-    if extra.any():
-        a, b = (int(v) + 1 for v in np.argwhere(extra)[0])
+    graph, extra = split_in_range(slots, positions)
+    if extra:
+        a, b = extra[0]
         raise OutOfSlots(f"followers {a} and {b} come within {slots.spec.range_m:g} m but are "
                          f"not linked on the formation ({slots.spec.describe()}): the slot "
                          f"graph must hold every link a run can have")
-    return Graph(slots.spec, _lists_of(near))
+    return graph
 
 
 def _fixed(make: Callable[[TopologySpec, int], Graph]

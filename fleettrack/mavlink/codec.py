@@ -48,7 +48,7 @@ import hmac
 import logging
 import math
 import struct
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Protocol, TypeVar
 
@@ -71,6 +71,7 @@ from fleettrack.mavlink.framing import (
     CRC_LEN,
     HEADER_LEN_V2,
     IFLAG_SIGNED,
+    LINKS_MAX,
     MAGIC_V1,
     MAGIC_V2,
     MARKERS,
@@ -108,6 +109,8 @@ __all__ = [
     "fault_label_msg",
     "follow_target_msg",
     "global_position_int_msg",
+    "links_from_msg",
+    "links_msg",
     "observation_from_follow_target",
     "observation_from_global_position_int",
     "s_to_usec",
@@ -1085,6 +1088,31 @@ def drop_msg(t_s: float, src: int, dst: int, msgid: int, reason: DropReason,
 def sync_msg(t_s: float, stage: int) -> Message:
     """FLEET_SYNC: (lockstep simulation) every message of `stage` at step `t_s` is routed."""
     return dialect.MAVLink_fleet_sync_message(s_to_usec(t_s), _uint("stage", stage, 8))
+
+
+def links_msg(t_s: float, uav_id: int, degrees: Mapping[int, int]) -> Message:
+    """FLEET_LINKS: follower `uav_id`'s links in force at step `t_s`, each neighbour in force
+    with its own degree (`degrees`: neighbour -> degree, in the order to carry)."""
+    if len(degrees) > LINKS_MAX:
+        raise ValueError(f"FLEET_LINKS carries at most {LINKS_MAX} neighbours, got "
+                         f"{len(degrees)}")
+    pad = [0] * (LINKS_MAX - len(degrees))
+    nbs = [_uint("neighbour", j, 8) for j in degrees] + pad
+    degs = [_uint("degree", d, 8) for d in degrees.values()] + pad
+    return dialect.MAVLink_fleet_links_message(s_to_usec(t_s), _uint("uav_id", uav_id, 8),
+                                               len(degrees), nbs, degs)
+
+
+def links_from_msg(msg: Any) -> tuple[float, int, dict[int, int]]:
+    """A FLEET_LINKS as (step time, follower, {neighbour: degree}); ValueError if malformed
+    (a count beyond the arrays, a neighbour 0 or listed twice, or one of degree 0)."""
+    count = int(msg.count)
+    if count > LINKS_MAX:
+        raise ValueError(f"FLEET_LINKS count {count} > {LINKS_MAX}")
+    nbs, degs = list(msg.neighbours[:count]), list(msg.degrees[:count])
+    if 0 in nbs or 0 in degs or len(set(nbs)) != count:
+        raise ValueError(f"FLEET_LINKS neighbours {nbs} / degrees {degs}: malformed")
+    return usec_to_s(msg.time_usec), int(msg.uav_id), dict(zip(nbs, degs, strict=True))
 
 
 def counters_msg(

@@ -4,7 +4,7 @@
   target tracking (neighbour estimates with full covariance, FDI verdicts, ground
   truth, fault labels, link drops, health counters, live fault commands).
 
-  Message ids 42100..42119 are reserved for this dialect (42100..42106 used);
+  Message ids 42100..42119 are reserved for this dialect (42100..42107 and 42110 used);
   they collide with no message of common.xml nor of any dialect shipped with
   pymavlink 2.4.50. Regenerate the Python module with
   `python -m fleettrack.mavlink.regenerate` (or `make dialect`).
@@ -190,6 +190,14 @@
       <description>Lockstep simulation only: every message of this fusion stage of this step has been routed (delivered or dropped), so a follower waiting for a neighbour's message of this stage can stop waiting. Sent by the simulator's link hub; a real fleet has no such message and falls back on timeouts.</description>
       <field type="uint64_t" name="time_usec" units="us">Simulation time of the step.</field>
       <field type="uint8_t" name="stage">Fusion stage (0..254) that is complete.</field>
+    </message>
+    <message id="42110" name="FLEET_LINKS">
+      <description>Range topology, simulation only: the links of one follower in force at this step, as its radio would report them. The simulator's link hub decides them from the autopilots' positions (followers within range whose link the scenario's slot graph holds) and sends each follower its own, just before the step's clock tick; the follower weighs its consensus (Metropolis-Hastings, from the degrees) and waits for these neighbours only.</description>
+      <field type="uint64_t" name="time_usec" units="us">Simulation time of the step.</field>
+      <field type="uint8_t" name="uav_id">Follower the report is for (its MAVLink system id).</field>
+      <field type="uint8_t" name="count">Neighbours in force (its degree this step), 0..32: the first count entries of the arrays are used, the rest are 0.</field>
+      <field type="uint8_t[32]" name="neighbours">System ids of the neighbours in force.</field>
+      <field type="uint8_t[32]" name="degrees">Each of those neighbours' own degree this step (same order).</field>
     </message>
   </messages>
 </mavlink>

@@ -59,6 +59,10 @@ MSG_FLEET_VERDICT = dialect.MAVLINK_MSG_ID_FLEET_VERDICT
 MSG_FLEET_TRUTH = dialect.MAVLINK_MSG_ID_FLEET_TRUTH
 MSG_FLEET_FAULT_LABEL = dialect.MAVLINK_MSG_ID_FLEET_FAULT_LABEL
 MSG_FLEET_DROP = dialect.MAVLINK_MSG_ID_FLEET_DROP
+MSG_FLEET_LINKS = dialect.MAVLINK_MSG_ID_FLEET_LINKS
+LINKS_MAX = dialect.MAVLink_fleet_links_message.array_lengths[
+    dialect.MAVLink_fleet_links_message.fieldnames.index("neighbours")]
+"""The most neighbours one FLEET_LINKS carries (its arrays' length)."""
 DIALECT_MODULE = dialect.__name__
 """The generated dialect's import name (what `tlog.reader.iter_tlog(dialect=...)` takes)."""
 MIN_PROBE = 3

@@ -527,12 +527,13 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
 
 def check_live(scenario: Scenario) -> None:
     """ScenarioError unless the fleet processes can fly `scenario` (its fusion rule's
-    messages have a MAVLink form, its graph is fixed)."""
-    if scenario.topology.dynamic:
-        fixed = ", ".join(k for k in TOPOLOGIES if k != scenario.topology.kind)
-        raise ScenarioError(f"fleet.topology: {scenario.topology.kind!r} runs in montecarlo only "
-                            f"(the simulator does not yet link followers by their autopilots' "
-                            f"positions); to fly, use one of {fixed}")
+    messages have a MAVLink form; a range topology's links fit FLEET_LINKS)."""
+    from fleettrack.mavlink.framing import LINKS_MAX  # the dialect: only when flying
+    degree = scenario.graph.degree()
+    if scenario.topology.dynamic and degree > LINKS_MAX:
+        raise ScenarioError(f"fleet.range_m: {scenario.topology.range_m:g} m links a follower "
+                            f"to {degree} others on the formation; a live flight tells each "
+                            f"at most {LINKS_MAX} (FLEET_LINKS): lower range_m")
     if not scenario.fusion.kind.flies_live:
         live = ", ".join(k for k, r in FUSION_RULES.items() if r.flies_live)
         raise ScenarioError(f"fusion.rule: {scenario.fusion.rule!r} runs in montecarlo only "

@@ -9,6 +9,18 @@ wait for a dropped or absent neighbour's message gets a FLEET_SYNC once the
 whole stage is routed. A member that misses `MISSES_TO_DROP` barriers in a
 row is no longer waited for.
 
+On a range topology (`spec.dynamic`) the shell gives `begin_step` the
+autopilots' positions and the hub decides the step's graph in force from them
+(`topology.split_in_range`): the slot graph's links between followers within
+range. A message on a slot link out of range carries nothing: it is counted
+(`drops["range"]`, apart from loss and CN), not recorded (the step's FLEET_LINKS
+say it), and not waited for. A pair within range that the slot graph does not
+link (autopilots taking off from elsewhere, a follower astray) is ignored and
+counted (`extra_pairs`, pair-steps): the slot graph bounds the links, as it
+bounds the link arrays of the Monte Carlo engine. `links(uav)` is what follower
+`uav` is told before its tick (FLEET_LINKS): its neighbours in force and their
+degrees.
+
 The shell feeds `begin_step`, `route` and `end_step`, and carries out the
 actions: `Forward` (now, or after `delay_s`), `Dropped` (record it), `Sync`
 (send FLEET_SYNC to `dsts`); finals of this step ride with the next tick
@@ -21,7 +33,10 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from fleettrack.core.link import Deliver, Drop, LinkEmulator, LiveFaults, step_index
+from fleettrack.core.topology import split_in_range
 from fleettrack.core.types import FINAL_STAGE
 
 MISSES_TO_DROP = 3
@@ -63,7 +78,15 @@ class Hub:
         self.link = link
         self.dt_s = dt_s
         self.lockstep = lockstep
+        self.slots = link.graph
         self.ring = {i: link.graph.neighbours(i) for i in range(1, n + 1)}  # the graph's
+        # the links in force this step (a range topology: from the positions; else the graph)
+        self.in_force = {i: frozenset(nb) for i, nb in self.ring.items()}
+        self._degree = {i: len(nb) for i, nb in self.ring.items()}
+        self._edges = link.graph.edges()
+        self.links_changed = 0  # slot links that went out of range or came back, summed
+        self.graph_changes = 0  # steps whose graph in force differs from the step before
+        self.extra_pairs = 0  # pair-steps within range without a slot link (ignored)
         self.joined: dict[int, float] = {}
         self.missed: Counter[int] = Counter()
         self.drops: Counter[str] = Counter()
@@ -94,14 +117,43 @@ class Hub:
         self.joined[uav] = t_s
         return True
 
-    def begin_step(self, k: int) -> None:
+    @property
+    def dynamic(self) -> bool:
+        return self.slots.spec.dynamic
+
+    def _set_positions(self, positions: Any) -> None:
+        """A range topology: the graph in force from the autopilots' positions."""
+        graph, extra = split_in_range(self.slots, np.asarray(positions, dtype=np.float64))
+        self.extra_pairs += len(extra)
+        edges = graph.edges()
+        changed = len(edges ^ self._edges)
+        if changed:
+            self.links_changed += changed
+            self.graph_changes += 1
+            self._edges = edges
+            self.in_force = {i: frozenset(graph.neighbours(i)) for i in self.ring}
+            self._degree = {i: len(graph.neighbours(i)) for i in self.ring}
+
+    def links(self, uav: int) -> dict[int, int] | None:
+        """Follower `uav`'s neighbours in force, in slot order, each with its degree (what
+        it is told before its tick); None on a fixed graph (nothing to tell)."""
+        if not self.dynamic:
+            return None
+        nb = self.in_force[uav]
+        return {j: self._degree[j] for j in self.ring[uav] if j in nb}
+
+    def begin_step(self, k: int, positions: Any = None) -> None:
+        """Step k begins; `positions` ((n, 2) east/north metres, follower 1 first): where
+        the autopilots are, which a range topology's links follow (else unused)."""
+        if positions is not None and self.dynamic:
+            self._set_positions(positions)
         self.step = k
         self.finals = set()
         self._stage_seen = {}
         self._stage_synced = set()
         self._stage_dropped = {}
         self.members = {i for i in self.joined if self.missed[i] < MISSES_TO_DROP}
-        self._expected = {i: sum(j in self.members for j in self.ring[i])
+        self._expected = {i: sum(j in self.members for j in self.in_force[i])
                           for i in range(1, self.n + 1)}
         self._inputs = {}
 
@@ -138,7 +190,11 @@ class Hub:
             self.missed[src] = 0
         this_step = self.lockstep and step == self.step
         this_round = this_step and stage != FINAL_STAGE
+        reach = self.in_force[src]
         for dst in self.ring[src]:
+            if dst not in reach:  # out of range: nothing reaches it, nobody waits for it
+                self.drops["range"] += 1
+                continue
             match self.link.decide(src, dst, stage, step):
                 case Deliver(delay_s=delay):
                     self.forwarded += 1
@@ -204,7 +260,7 @@ class Hub:
         # only followers that may be waiting: one of their messages was dropped, or a
         # neighbour is not (or no longer) among the followers the clock waits for
         waiting = set(self._stage_dropped.get(stage, ()))
-        waiting |= {i for i in self.joined if any(j not in members for j in self.ring[i])}
+        waiting |= {i for i in self.joined if any(j not in members for j in self.in_force[i])}
         waiting &= set(self.joined)
         if waiting:
             out.append(Sync(stage, tuple(sorted(waiting)),
