@@ -36,7 +36,7 @@ from fleettrack.core.types import (
     VerdictState,
 )
 from fleettrack.mavlink import ids
-from fleettrack.mavlink.codec import EstimateFlags, links_from_msg
+from fleettrack.mavlink.codec import EstimateFlags, LinksFlags, links_from_msg
 from fleettrack.scenario import Scenario
 
 log = logging.getLogger(__name__)
@@ -95,7 +95,7 @@ class Tracking:
         self.follower = self._new_follower(0.0)
         self.pending: list[tuple[Observation, float]] = []  # (observation, wall time in)
         self.counters: collections.Counter[str] = collections.Counter()
-        self.lockstep = False  # a lockstep hub's FLEET_SYNC was seen
+        self.lockstep = False  # a lockstep hub's FLEET_SYNC (or LOCKSTEP FLEET_LINKS) was seen
         self._obs_wall: float | None = None
         self._timer_key: tuple[float, int] | None = None
         self._links: tuple[float, dict[int, int]] | None = None  # the hub's last FLEET_LINKS
@@ -152,6 +152,8 @@ class Tracking:
         if uav != self.uav:
             self.counters["foreign"] += 1
             return
+        if msg.flags & LinksFlags.LOCKSTEP:
+            self.lockstep = True  # a lockstep hub: the round timer only guards against its death
         self._links = (t_s, degrees)
 
     def tick(self, t_s: float, now: float) -> None:

@@ -70,6 +70,7 @@ class Ground:
         self.pacer: Pacer | None = None
         self.cpu_at_start_s, self.switches_at_start = time.process_time(), context_switches()
         self._var = [(float(v[0]), float(v[1])) for v in world.var_m2]  # each sensor's, m^2
+        self._lockstep = mc.LinksFlags.LOCKSTEP if cfg.lockstep else mc.LinksFlags.NONE
 
     def _uavs(self) -> range:
         return range(1, self.n + 1)
@@ -196,7 +197,7 @@ class Ground:
             for raw in self.hub.take_held(i):  # last step's finals, ahead of the tick
                 self._out.queue(tr, addr, raw)
             if (links := self.hub.links(i)) is not None:  # range: this step's, ahead too
-                self._send(self.ground, mc.links_msg(t, i, links), addr, tr)
+                self._send(self.ground, mc.links_msg(t, i, links, self._lockstep), addr, tr)
             z = decide_observation(delivered[i - 1], tuple(zs[i - 1]), i, self.live)
             if z is not None:
                 lat, lon, alt = self.home.from_enu(z[0], z[1], 0.0)

@@ -13,8 +13,9 @@ counted as received too; the ground port's traffic and the replies to other
 peers are counted in `peers`, not recorded. Forwarded estimates are the
 received bytes passed on, not recorded again: forwarded = the sum over routed
 FLEET_ESTIMATEs of the sender's neighbours in the fleet's graph (routed x the degree on a
-regular graph: 2 on the ring, 2k on ring-k) - FLEET_DROP records, where routed = received
-FLEET_ESTIMATE - drops["foreign"]. On SIGTERM the run ends with a closing
+regular graph: 2 on the ring, 2k on ring-k) - FLEET_DROP records - drops["range"] (on a
+range topology, messages on slot links out of range: not recorded, the step's FLEET_LINKS
+say which), where routed = received FLEET_ESTIMATE - drops["foreign"]. On SIGTERM the run ends with a closing
 STATUSTEXT (id `ids.RUN_END_STATUSTEXT_ID`) and the tlog is flushed and
 fsynced; on SIGKILL at most the unflushed last half second is lost and the
 file ends on a whole record.
@@ -55,6 +56,10 @@ def stats_of(g: Any) -> dict[str, Any]:
         "peers": dict(g.links.peers),
         "forwarded": g.hub.forwarded,
         "drops": dict(g.hub.drops),
+        # a range topology: slot links that went out of range or came back (summed), steps
+        # whose graph in force changed, pair-steps within range without a slot link (ignored)
+        "links": ({"changed": g.hub.links_changed, "graph_changes": g.hub.graph_changes,
+                   "extra_pairs": g.hub.extra_pairs} if g.hub.dynamic else None),
         "records": g.records,
         "unrecordable": g.unrecordable,
         "autopilots": {str(i): {"mode": s.vehicle.mode.name, "phase": s.vehicle.phase.value,

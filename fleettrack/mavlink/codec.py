@@ -92,6 +92,7 @@ __all__ = [
     "CodecCounters",
     "Decoded",
     "DropReason",
+    "LinksFlags",
     "EstimateFlags",
     "EstimateFrame",
     "FaultAction",
@@ -1090,9 +1091,16 @@ def sync_msg(t_s: float, stage: int) -> Message:
     return dialect.MAVLink_fleet_sync_message(s_to_usec(t_s), _uint("stage", stage, 8))
 
 
-def links_msg(t_s: float, uav_id: int, degrees: Mapping[int, int]) -> Message:
+class LinksFlags(enum.IntFlag):
+    NONE = 0
+    LOCKSTEP = 1
+
+
+def links_msg(t_s: float, uav_id: int, degrees: Mapping[int, int],
+              flags: LinksFlags = LinksFlags.NONE) -> Message:
     """FLEET_LINKS: follower `uav_id`'s links in force at step `t_s`, each neighbour in force
-    with its own degree (`degrees`: neighbour -> degree, in the order to carry)."""
+    with its own degree (`degrees`: neighbour -> degree, in the order to carry); `flags`:
+    LOCKSTEP when the hub keeps a lockstep barrier."""
     if len(degrees) > LINKS_MAX:
         raise ValueError(f"FLEET_LINKS carries at most {LINKS_MAX} neighbours, got "
                          f"{len(degrees)}")
@@ -1100,12 +1108,13 @@ def links_msg(t_s: float, uav_id: int, degrees: Mapping[int, int]) -> Message:
     nbs = [_uint("neighbour", j, 8) for j in degrees] + pad
     degs = [_uint("degree", d, 8) for d in degrees.values()] + pad
     return dialect.MAVLink_fleet_links_message(s_to_usec(t_s), _uint("uav_id", uav_id, 8),
-                                               len(degrees), nbs, degs)
+                                               int(flags), len(degrees), nbs, degs)
 
 
 def links_from_msg(msg: Any) -> tuple[float, int, dict[int, int]]:
-    """A FLEET_LINKS as (step time, follower, {neighbour: degree}); ValueError if malformed
-    (a count beyond the arrays, a neighbour 0 or listed twice, or one of degree 0)."""
+    """A FLEET_LINKS as (step time, follower, {neighbour: degree}) (its flags: `msg.flags`);
+    ValueError if malformed (a count beyond the arrays, a neighbour 0 or listed twice, or
+    one of degree 0)."""
     count = int(msg.count)
     if count > LINKS_MAX:
         raise ValueError(f"FLEET_LINKS count {count} > {LINKS_MAX}")

@@ -105,6 +105,12 @@
         <description>The link's queue was full.</description>
       </entry>
     </enum>
+    <enum name="FLEETTRACK_LINKS_FLAGS" bitmask="true">
+      <description>About the simulator that sent a FLEET_LINKS.</description>
+      <entry value="1" name="FLEETTRACK_LINKS_FLAGS_LOCKSTEP">
+        <description>Its link hub keeps a lockstep barrier: a round's inputs all arrive, or a FLEET_SYNC says they will not, however long the machine takes; the follower's round timer only guards against a dead hub.</description>
+      </entry>
+    </enum>
     <enum name="FLEETTRACK_FAULT_ACTION">
       <description>What a live fault command asks for.</description>
       <entry value="1" name="FLEETTRACK_FAULT_ACTION_INJECT">
@@ -195,6 +201,7 @@
       <description>Range topology, simulation only: the links of one follower in force at this step, as its radio would report them. The simulator's link hub decides them from the autopilots' positions (followers within range whose link the scenario's slot graph holds) and sends each follower its own, just before the step's clock tick; the follower weighs its consensus (Metropolis-Hastings, from the degrees) and waits for these neighbours only.</description>
       <field type="uint64_t" name="time_usec" units="us">Simulation time of the step.</field>
       <field type="uint8_t" name="uav_id">Follower the report is for (its MAVLink system id).</field>
+      <field type="uint8_t" name="flags" enum="FLEETTRACK_LINKS_FLAGS" display="bitmask">About the simulator.</field>
       <field type="uint8_t" name="count">Neighbours in force (its degree this step), 0..32: the first count entries of the arrays are used, the rest are 0.</field>
       <field type="uint8_t[32]" name="neighbours">System ids of the neighbours in force.</field>
       <field type="uint8_t[32]" name="degrees">Each of those neighbours' own degree this step (same order).</field>

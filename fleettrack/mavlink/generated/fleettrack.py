@@ -442,6 +442,14 @@ enums["FLEETTRACK_DROP_REASON"][5] = EnumEntry("FLEETTRACK_DROP_REASON_QUEUE", "
 FLEETTRACK_DROP_REASON_ENUM_END = 6
 enums["FLEETTRACK_DROP_REASON"][6] = EnumEntry("FLEETTRACK_DROP_REASON_ENUM_END", """""")
 
+# FLEETTRACK_LINKS_FLAGS
+enums["FLEETTRACK_LINKS_FLAGS"] = Enum()
+enums["FLEETTRACK_LINKS_FLAGS"].bitmask = True
+FLEETTRACK_LINKS_FLAGS_LOCKSTEP = 1
+enums["FLEETTRACK_LINKS_FLAGS"][1] = EnumEntry("FLEETTRACK_LINKS_FLAGS_LOCKSTEP", """Its link hub keeps a lockstep barrier: a round's inputs all arrive, or a FLEET_SYNC says they will not, however long the machine takes; the follower's round timer only guards against a dead hub.""")
+FLEETTRACK_LINKS_FLAGS_ENUM_END = 2
+enums["FLEETTRACK_LINKS_FLAGS"][2] = EnumEntry("FLEETTRACK_LINKS_FLAGS_ENUM_END", """""")
+
 # FLEETTRACK_FAULT_ACTION
 enums["FLEETTRACK_FAULT_ACTION"] = Enum()
 enums["FLEETTRACK_FAULT_ACTION"].bitmask = False
@@ -7002,34 +7010,35 @@ class MAVLink_fleet_links_message(MAVLink_message):
 
     id = MAVLINK_MSG_ID_FLEET_LINKS
     msgname = "FLEET_LINKS"
-    fieldnames = ["time_usec", "uav_id", "count", "neighbours", "degrees"]
-    ordered_fieldnames = ["time_usec", "uav_id", "count", "neighbours", "degrees"]
-    fieldtypes = ["uint64_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t"]
-    fielddisplays_by_name: Dict[str, str] = {}
-    fieldenums_by_name: Dict[str, str] = {}
+    fieldnames = ["time_usec", "uav_id", "flags", "count", "neighbours", "degrees"]
+    ordered_fieldnames = ["time_usec", "uav_id", "flags", "count", "neighbours", "degrees"]
+    fieldtypes = ["uint64_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t"]
+    fielddisplays_by_name: Dict[str, str] = {"flags": "bitmask"}
+    fieldenums_by_name: Dict[str, str] = {"flags": "FLEETTRACK_LINKS_FLAGS"}
     fieldunits_by_name: Dict[str, str] = {"time_usec": "us"}
-    native_format = bytearray(b"<QBBBB")
-    orders = [0, 1, 2, 3, 4]
-    lengths = [1, 1, 1, 32, 32]
-    array_lengths = [0, 0, 0, 32, 32]
-    crc_extra = 157
-    unpacker = struct.Struct("<QBB32B32B")
+    native_format = bytearray(b"<QBBBBB")
+    orders = [0, 1, 2, 3, 4, 5]
+    lengths = [1, 1, 1, 1, 32, 32]
+    array_lengths = [0, 0, 0, 0, 32, 32]
+    crc_extra = 110
+    unpacker = struct.Struct("<QBBB32B32B")
     instance_field = None
     instance_offset = -1
 
-    def __init__(self, time_usec: int, uav_id: int, count: int, neighbours: Sequence[int], degrees: Sequence[int]):
+    def __init__(self, time_usec: int, uav_id: int, flags: int, count: int, neighbours: Sequence[int], degrees: Sequence[int]):
         MAVLink_message.__init__(self, MAVLink_fleet_links_message.id, MAVLink_fleet_links_message.msgname)
         self._fieldnames = MAVLink_fleet_links_message.fieldnames
         self._instance_field = MAVLink_fleet_links_message.instance_field
         self._instance_offset = MAVLink_fleet_links_message.instance_offset
         self.time_usec = time_usec
         self.uav_id = uav_id
+        self.flags = flags
         self.count = count
         self.neighbours = neighbours
         self.degrees = degrees
 
     def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
-        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.uav_id, self.count, self.neighbours[0], self.neighbours[1], self.neighbours[2], self.neighbours[3], self.neighbours[4], self.neighbours[5], self.neighbours[6], self.neighbours[7], self.neighbours[8], self.neighbours[9], self.neighbours[10], self.neighbours[11], self.neighbours[12], self.neighbours[13], self.neighbours[14], self.neighbours[15], self.neighbours[16], self.neighbours[17], self.neighbours[18], self.neighbours[19], self.neighbours[20], self.neighbours[21], self.neighbours[22], self.neighbours[23], self.neighbours[24], self.neighbours[25], self.neighbours[26], self.neighbours[27], self.neighbours[28], self.neighbours[29], self.neighbours[30], self.neighbours[31], self.degrees[0], self.degrees[1], self.degrees[2], self.degrees[3], self.degrees[4], self.degrees[5], self.degrees[6], self.degrees[7], self.degrees[8], self.degrees[9], self.degrees[10], self.degrees[11], self.degrees[12], self.degrees[13], self.degrees[14], self.degrees[15], self.degrees[16], self.degrees[17], self.degrees[18], self.degrees[19], self.degrees[20], self.degrees[21], self.degrees[22], self.degrees[23], self.degrees[24], self.degrees[25], self.degrees[26], self.degrees[27], self.degrees[28], self.degrees[29], self.degrees[30], self.degrees[31]), force_mavlink1=force_mavlink1)
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.uav_id, self.flags, self.count, self.neighbours[0], self.neighbours[1], self.neighbours[2], self.neighbours[3], self.neighbours[4], self.neighbours[5], self.neighbours[6], self.neighbours[7], self.neighbours[8], self.neighbours[9], self.neighbours[10], self.neighbours[11], self.neighbours[12], self.neighbours[13], self.neighbours[14], self.neighbours[15], self.neighbours[16], self.neighbours[17], self.neighbours[18], self.neighbours[19], self.neighbours[20], self.neighbours[21], self.neighbours[22], self.neighbours[23], self.neighbours[24], self.neighbours[25], self.neighbours[26], self.neighbours[27], self.neighbours[28], self.neighbours[29], self.neighbours[30], self.neighbours[31], self.degrees[0], self.degrees[1], self.degrees[2], self.degrees[3], self.degrees[4], self.degrees[5], self.degrees[6], self.degrees[7], self.degrees[8], self.degrees[9], self.degrees[10], self.degrees[11], self.degrees[12], self.degrees[13], self.degrees[14], self.degrees[15], self.degrees[16], self.degrees[17], self.degrees[18], self.degrees[19], self.degrees[20], self.degrees[21], self.degrees[22], self.degrees[23], self.degrees[24], self.degrees[25], self.degrees[26], self.degrees[27], self.degrees[28], self.degrees[29], self.degrees[30], self.degrees[31]), force_mavlink1=force_mavlink1)
 
 
 # Define name on the class for backwards compatibility (it is now msgname).
@@ -17973,7 +17982,7 @@ class MAVLink(object):
         """
         self.send(self.fleet_sync_encode(time_usec, stage), force_mavlink1=force_mavlink1)
 
-    def fleet_links_encode(self, time_usec: int, uav_id: int, count: int, neighbours: Sequence[int], degrees: Sequence[int]) -> MAVLink_fleet_links_message:
+    def fleet_links_encode(self, time_usec: int, uav_id: int, flags: int, count: int, neighbours: Sequence[int], degrees: Sequence[int]) -> MAVLink_fleet_links_message:
         """
         Range topology, simulation only: the links of one follower in force at
         this step, as its radio would report them. The simulator's
@@ -17986,14 +17995,15 @@ class MAVLink(object):
 
         time_usec                 : Simulation time of the step. [us] (type:uint64_t)
         uav_id                    : Follower the report is for (its MAVLink system id). (type:uint8_t)
+        flags                     : About the simulator. (type:uint8_t, values:FLEETTRACK_LINKS_FLAGS)
         count                     : Neighbours in force (its degree this step), 0..32: the first count entries of the arrays are used, the rest are 0. (type:uint8_t)
         neighbours                : System ids of the neighbours in force. (type:uint8_t)
         degrees                   : Each of those neighbours' own degree this step (same order). (type:uint8_t)
 
         """
-        return MAVLink_fleet_links_message(time_usec, uav_id, count, neighbours, degrees)
+        return MAVLink_fleet_links_message(time_usec, uav_id, flags, count, neighbours, degrees)
 
-    def fleet_links_send(self, time_usec: int, uav_id: int, count: int, neighbours: Sequence[int], degrees: Sequence[int], force_mavlink1: bool = False) -> None:
+    def fleet_links_send(self, time_usec: int, uav_id: int, flags: int, count: int, neighbours: Sequence[int], degrees: Sequence[int], force_mavlink1: bool = False) -> None:
         """
         Range topology, simulation only: the links of one follower in force at
         this step, as its radio would report them. The simulator's
@@ -18006,12 +18016,13 @@ class MAVLink(object):
 
         time_usec                 : Simulation time of the step. [us] (type:uint64_t)
         uav_id                    : Follower the report is for (its MAVLink system id). (type:uint8_t)
+        flags                     : About the simulator. (type:uint8_t, values:FLEETTRACK_LINKS_FLAGS)
         count                     : Neighbours in force (its degree this step), 0..32: the first count entries of the arrays are used, the rest are 0. (type:uint8_t)
         neighbours                : System ids of the neighbours in force. (type:uint8_t)
         degrees                   : Each of those neighbours' own degree this step (same order). (type:uint8_t)
 
         """
-        self.send(self.fleet_links_encode(time_usec, uav_id, count, neighbours, degrees), force_mavlink1=force_mavlink1)
+        self.send(self.fleet_links_encode(time_usec, uav_id, flags, count, neighbours, degrees), force_mavlink1=force_mavlink1)
 
     def sys_status_encode(self, onboard_control_sensors_present: int, onboard_control_sensors_enabled: int, onboard_control_sensors_health: int, load: int, voltage_battery: int, current_battery: int, battery_remaining: int, drop_rate_comm: int, errors_comm: int, errors_count1: int, errors_count2: int, errors_count3: int, errors_count4: int, onboard_control_sensors_present_extended: int = 0, onboard_control_sensors_enabled_extended: int = 0, onboard_control_sensors_health_extended: int = 0) -> MAVLink_sys_status_message:
         """
