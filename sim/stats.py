@@ -15,8 +15,8 @@ received bytes passed on, not recorded again: forwarded = the sum over routed
 FLEET_ESTIMATEs of the sender's neighbours in the fleet's graph (routed x the degree on a
 regular graph: 2 on the ring, 2k on ring-k) - FLEET_DROP records - drops["range"] (on a
 range topology, messages on slot links out of range: not recorded, the step's FLEET_LINKS
-say which), where routed = received FLEET_ESTIMATE - drops["foreign"]. On SIGTERM the run ends with a closing
-STATUSTEXT (id `ids.RUN_END_STATUSTEXT_ID`) and the tlog is flushed and
+say which), where routed = received FLEET_ESTIMATE - drops["foreign"]. On SIGTERM the
+run ends with a closing STATUSTEXT (id `ids.RUN_END_STATUSTEXT_ID`) and the tlog is flushed and
 fsynced; on SIGKILL at most the unflushed last half second is lost and the
 file ends on a whole record.
 """

@@ -138,11 +138,21 @@ def test_a_cn_fault_must_be_on_a_slot_link() -> None:
                                      "uavs = [1, 5]\nstart_s = 5\n"), "t")
 
 
-def test_live_refuses_range() -> None:
-    sc = parse('topology = "range"\nrange_m = 55')
-    with pytest.raises(ScenarioError, match=r"^fleet.topology: 'range' runs in montecarlo only "
-                                            r".*to fly, use one of ring, ring-k, complete$"):
-        check_live(sc)
+def test_live_takes_range_within_what_fleet_links_carries() -> None:
+    check_live(parse('topology = "range"\nrange_m = 55'))  # flies: no error
+    with pytest.raises(ScenarioError, match=r"^fleet.range_m: 1000 m links a follower to 7 "
+                                            r"others .*at most 6 "):
+        with_links_max(6, lambda: check_live(parse('topology = "range"\nrange_m = 1000')))
+
+
+def with_links_max(n: int, f) -> None:
+    from fleettrack.mavlink import framing
+    old = framing.LINKS_MAX
+    framing.LINKS_MAX = n
+    try:
+        f()
+    finally:
+        framing.LINKS_MAX = old
 
 
 # -- the World and the batch engine ------------------------------------------------
@@ -274,30 +284,17 @@ def test_montecarlo_on_range() -> None:
     assert out["mean"]["ratio_to_centralized"] < 1.05
 
 
-def test_up_refuses_range_before_starting(tmp_path, capsys) -> None:
+def test_up_takes_range_and_still_refuses_relay(tmp_path, capsys) -> None:
     import argparse
 
     from tools import up
     p = tmp_path / "range.toml"
-    p.write_text('[fleet]\ntopology = "range"\nrange_m = 40\n')
+    p.write_text('[fleet]\ntopology = "range"\nrange_m = 40\n[fusion]\nrule = "relay"\n')
     parser = argparse.ArgumentParser()
     up.add_arguments(parser)
     assert up.run(parser.parse_args(["--scenario", str(p)])) == 2
-    assert "fleet.topology: 'range' runs in montecarlo only" in capsys.readouterr().err
-
-
-@pytest.mark.slow
-def test_companion_refuses_range_before_starting(tmp_path) -> None:
-    import subprocess
-    import sys
-
-    p = tmp_path / "range.toml"
-    p.write_text('[fleet]\ntopology = "range"\nrange_m = 40\n')
-    done = subprocess.run([sys.executable, "-m", "companion", "--scenario", str(p), "--id", "1"],
-                          capture_output=True, text=True, timeout=60)
-    assert done.returncode == 2
-    assert "fleet.topology: 'range' runs in montecarlo only" in done.stderr
-    assert len(done.stderr.strip().splitlines()) == 1
+    err = capsys.readouterr().err
+    assert "fusion.rule: 'relay' runs in montecarlo only" in err and "topology" not in err
 
 
 def test_the_bound_on_a_range_graph_is_its_static_graphs() -> None:
