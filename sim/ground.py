@@ -66,7 +66,7 @@ class Ground:
                                None if cfg.plain else time.monotonic, signing_key)
         self.schedule = ScheduledLabels(scenario.faults)
         self.stop, self._barrier = asyncio.Event(), asyncio.Event()
-        self.finished, self.barrier_timeouts, self.wall_s = False, 0, 0.0
+        self.finished, self.timed_out, self.wall_s = False, list[int](), 0.0  # steps
         self.pacer: Pacer | None = None
         self.cpu_at_start_s, self.switches_at_start = time.process_time(), context_switches()
         self._var = [(float(v[0]), float(v[1])) for v in world.var_m2]  # each sensor's, m^2
@@ -178,7 +178,7 @@ class Ground:
                     self._barrier.clear()
                     await self._barrier.wait()
         except TimeoutError:
-            self.barrier_timeouts += 1
+            self.timed_out.append(self.step)
         for i in self.hub.end_step():
             log.warning("UAV %d silent for several steps: the clock no longer waits", i)
 

@@ -43,7 +43,8 @@ def stats_of(g: Any) -> dict[str, Any]:
         "speed_requested": g.cfg.speed,
         "wall_s": g.wall_s,
         "speed_achieved": steps * g.dt / g.wall_s if g.wall_s else None,
-        "barrier_timeouts": g.barrier_timeouts,
+        "barrier_timeouts": len(g.timed_out),
+        "barrier_timeout_steps": g.timed_out[:100],  # the first ones (0-based steps)
         "pace_resets": g.pacer.resets if g.pacer is not None else 0,
         "scheduling": scheduling(),
         "steps_planned": g.steps,
