@@ -304,3 +304,21 @@ def test_range_links_drop_and_come_back_as_the_autopilots_move(tmp_path: Path) -
     for i in range(1, 17):
         c = json.loads((out / f"uav{i}-stats.json").read_text())["counters"]
         assert c.get("links_stale", 0) == 0 and c.get("rejected", 0) == 0, (i, c)
+    # the companions ran on those graphs: the Monte Carlo engine given the autopilots'
+    # recorded positions (float32: a pair within rounding of 49 m may link otherwise for
+    # a step) gives the live estimates, which the formation's graph (run 0) does not
+    from fleettrack.evaluation.batch import run_batch
+    from fleettrack.evaluation.runlog import load_run
+    from fleettrack.evaluation.world import generate
+    run = load_run(out / "run.tlog")
+    K = run.est_x.shape[0]
+    upto = min([K, *sim["barrier_timeout_steps"]])
+    moved = run_batch(generate(sc, 1, sc.seed, positions=run.uav_pos[:K].astype(np.float64)),
+                      record=True).x
+    still = run_batch(generate(sc, 1, sc.seed), record=True).x
+    assert moved is not None and still is not None
+
+    def off(x: np.ndarray) -> np.ndarray:  # per step: is any follower's estimate 1 cm off
+        return (np.abs(run.est_x[:upto, :, :2] - x[:upto, 0, :, :2]) > 0.01).any(axis=(1, 2))
+    assert off(moved).mean() <= 0.03 and off(still).mean() > 0.3, (
+        upto, off(moved).mean(), off(still).mean())
