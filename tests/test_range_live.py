@@ -269,9 +269,11 @@ def test_range_16_flies_as_monte_carlo_run_0(tmp_path: Path) -> None:
     full = [k for k in range(K) if all(len(told[(k, i)]) == 4 for i in range(1, 17))]
     first_change = next((k for k in range(K) if k not in full), K)
     assert first_change >= 100, first_change  # every link holds 10 s at least
-    # a step the simulator ended on its barrier timeout (a starved machine: a round cut
-    # short, the companions' fallback) is not run 0's either: compare up to the first one
-    upto = min([first_change, *sim["barrier_timeout_steps"]])
+    # a step the simulator ended on its barrier timeout is not run 0's either: a starved
+    # machine (the simulator itself held off the CPU for a second or more) cuts rounds
+    # short. The companions' dead-hub guard (0.6 s) can end the step before it, while the
+    # simulator is not running: compare up to two steps before the first one
+    upto = min([first_change, *(k - 2 for k in sim["barrier_timeout_steps"])])
     assert upto >= 20, (upto, sim["barrier_timeout_steps"])
     mc0 = run_batch(generate(sc, 1, sc.seed), record=True).x
     assert mc0 is not None
@@ -312,7 +314,7 @@ def test_range_links_drop_and_come_back_as_the_autopilots_move(tmp_path: Path) -
     from fleettrack.evaluation.world import generate
     run = load_run(out / "run.tlog")
     K = run.est_x.shape[0]
-    upto = min([K, *sim["barrier_timeout_steps"]])
+    upto = min([K, *(k - 2 for k in sim["barrier_timeout_steps"])])  # as above
     moved = run_batch(generate(sc, 1, sc.seed, positions=run.uav_pos[:K].astype(np.float64)),
                       record=True).x
     still = run_batch(generate(sc, 1, sc.seed), record=True).x
