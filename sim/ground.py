@@ -196,8 +196,8 @@ class Ground:
             srv, tr, addr = self.services[i], self._ap[i], self._addr[i]
             for raw in self.hub.take_held(i):  # last step's finals, ahead of the tick
                 self._out.queue(tr, addr, raw)
-            if (links := self.hub.links(i)) is not None:  # range: this step's, ahead too
-                self._send(self.ground, mc.links_msg(t, i, links, self._lockstep), addr, tr)
+            for msg in records.ahead_of_tick(self.hub, i, t, t - dt, self._lockstep):
+                self._send(self.ground, msg, addr, tr)  # range links, lockstep: before the tick
             z = decide_observation(delivered[i - 1], tuple(zs[i - 1]), i, self.live)
             if z is not None:
                 lat, lon, alt = self.home.from_enu(z[0], z[1], 0.0)

@@ -9,10 +9,12 @@ from __future__ import annotations
 import json
 from typing import Any
 
+from fleettrack.core.types import FINAL_STAGE
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.scenario import FaultSpec
 from fleettrack.sim.faultbook import CommandRecord, LabelRecord
+from fleettrack.sim.hub import Hub
 
 dialect = mc.dialect
 
@@ -83,3 +85,17 @@ def truth4(x: Any) -> list[float]:
     """The target's state as FLEET_TRUTH's four numbers (a position-only model: no velocity)."""
     return [float(x[0]), float(x[1]), float(x[2]) if len(x) > 2 else 0.0,
             float(x[3]) if len(x) > 3 else 0.0]
+
+
+def ahead_of_tick(hub: Hub, uav: int, t: float, t_last: float, flags: mc.LinksFlags
+                  ) -> list[Any]:
+    """What follower `uav` is told just before its tick at `t`: its links in force (a range
+    topology's FLEET_LINKS) and, as `hub.tells_lockstep` asks, the lockstep announcement
+    (FLEET_SYNC of the finals of the step at `t_last`: a companion that sees it keeps its
+    round timer as a dead-hub guard only; stage 255 matches no round, so it ends none)."""
+    out = []
+    if (links := hub.links(uav)) is not None:
+        out.append(mc.links_msg(t, uav, links, flags))
+    if hub.tells_lockstep(uav):
+        out.append(mc.sync_msg(max(t_last, 0.0), FINAL_STAGE))
+    return out

@@ -26,7 +26,7 @@ from companion.tracking import Alarm, Emit, Timer, Tracking
 from fleettrack.core import models
 from fleettrack.core.kalman import TrackFilter
 from fleettrack.core.timestamps import combine, observation_at
-from fleettrack.core.types import Observation
+from fleettrack.core.types import FINAL_STAGE, Observation
 from fleettrack.mavlink import codec as mc
 from fleettrack.scenario import load_scenario
 
@@ -447,6 +447,23 @@ def test_lockstep_tracking_drops_an_observation_of_another_tick() -> None:
     tr.observation(Observation(0.1, (1.0, 1.0), (9.0, 9.0)), 0.03)  # its step is past
     assert tr.counters["late"] == 2
     assert not any(isinstance(o, Alarm) for o in tr.drain())
+
+
+def test_the_lockstep_announcement_turns_the_round_timer_into_a_dead_hub_guard() -> None:
+    from companion.tracking import GRACE_MIN_S, LOCKSTEP_GRACE_S
+
+    def first_timer(announce: bool) -> Timer:
+        tr = Tracking(load_scenario(PAPER), 1, free=False)
+        if announce:  # what the simulator puts ahead of the first tick: ends no round
+            tr.sync(0.0, FINAL_STAGE)
+        tr.tick(0.1, 0.0)
+        tr.pump()
+        assert tr.follower.in_step and tr.counters["rounds_synced"] == 0
+        return next(o for o in tr.drain() if isinstance(o, Timer))
+
+    told, untold = first_timer(True), first_timer(False)
+    assert told.key == (0.1, -1) and told.delay_s == LOCKSTEP_GRACE_S  # one a step
+    assert untold.key == (0.1, 0) and untold.delay_s == GRACE_MIN_S  # one a round
 
 
 # -- the shell, in-process (no socket) ---------------------------------------------------

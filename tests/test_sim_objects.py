@@ -13,7 +13,7 @@ from fleettrack.mavlink.geo import Home
 from fleettrack.router import Link, Routes
 from fleettrack.sim.autopilot import CopterService
 from fleettrack.sim.faultbook import CommandRecord, FaultBook, LabelRecord
-from fleettrack.sim.hub import Dropped, Forward, Hub, Sync
+from fleettrack.sim.hub import LOCKSTEP_TOLD_EVERY, Dropped, Forward, Hub, Sync
 from fleettrack.sim.params import ParamError, ParamTable, copter_params
 from fleettrack.sim.vehicle import (
     TRANSITIONS,
@@ -279,6 +279,20 @@ def test_silent_member_is_dropped_after_three_misses():
     assert dropped == [4]
     hub.begin_step(3)
     assert hub.members == {1, 2, 3}
+
+
+def test_a_lockstep_hub_tells_each_follower_on_its_first_tick_and_every_tenth_step():
+    hub = _hub()
+    told = []
+    for k in range(25):
+        hub.begin_step(k)
+        asking = (1, 2, 3) if k < 13 else (1, 2, 3, 4)  # 4's first tick is at step 13
+        told.append([i for i in asking if hub.tells_lockstep(i)])
+    assert told[0] == [1, 2, 3] and told[10] == [1, 2, 3] and told[20] == [1, 2, 3, 4]
+    assert told[13] == [4]
+    assert all(told[k] == [] for k in range(25) if k % LOCKSTEP_TOLD_EVERY and k != 13)
+    free = _hub(lockstep=False)
+    assert not any(free.tells_lockstep(i) for i in range(1, 5))
 
 
 # -- fault book --------------------------------------------------------------------

@@ -43,6 +43,10 @@ MISSES_TO_DROP = 3
 """A follower that misses this many step barriers in a row is no longer waited for."""
 
 
+LOCKSTEP_TOLD_EVERY = 10
+"""A lockstep hub says so to each follower on its first tick and every this many steps."""
+
+
 @dataclass(frozen=True, slots=True)
 class Forward:
     dst: int
@@ -88,6 +92,7 @@ class Hub:
         self.graph_changes = 0  # steps whose graph in force differs from the step before
         self.extra_pairs = 0  # pair-steps within range without a slot link (ignored)
         self.joined: dict[int, float] = {}
+        self._told: set[int] = set()  # followers told the hub is lockstep
         self.missed: Counter[int] = Counter()
         self.drops: Counter[str] = Counter()
         self.forwarded = 0
@@ -133,6 +138,18 @@ class Hub:
             self._edges = edges
             self.in_force = {i: frozenset(graph.neighbours(i)) for i in self.ring}
             self._degree = {i: len(graph.neighbours(i)) for i in self.ring}
+
+    def tells_lockstep(self, uav: int) -> bool:
+        """Whether follower `uav`'s tick of this step is to carry the lockstep announcement
+        (a FLEET_SYNC of the last step's finals, all routed when a tick goes out): on its
+        first tick and every `LOCKSTEP_TOLD_EVERY` steps after, so a companion that
+        started or restarted keeps the round timer off (it only guards against a dead hub)
+        from then on, before a round of its can time out where nothing was dropped."""
+        if not self.lockstep:
+            return False
+        first = uav not in self._told
+        self._told.add(uav)
+        return first or self.step % LOCKSTEP_TOLD_EVERY == 0
 
     def links(self, uav: int) -> dict[int, int] | None:
         """Follower `uav`'s neighbours in force, in slot order, each with its degree (what
