@@ -7,10 +7,10 @@ the vehicle up and lands it. This shell moves bytes and time between them.
 
 One UDP socket. In: the sensor's FOLLOW_TARGET (system = our id, component 100)
 or the target's GLOBAL_POSITION_INT; the autopilot's telemetry (with the free
-clock only from the autopilot's address); neighbours' FLEET_ESTIMATE via the
-hub; COMMAND_LONG NAV_LAND to this companion. Out: FLEET_ESTIMATE, FLEET_VERDICT,
-STATUSTEXT to the hub; commands and setpoints (once flying) to the autopilot;
-HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER, component 191) to both.
+clock only from the autopilot's address); neighbours' FLEET_ESTIMATE (or FLEET_RELAY
+parts) via the hub; COMMAND_LONG NAV_LAND to this companion. Out: FLEET_ESTIMATE (or
+FLEET_RELAY), FLEET_VERDICT, STATUSTEXT to the hub; commands and setpoints (once
+flying) to the autopilot; HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER, component 191) to both.
 """
 
 from __future__ import annotations
@@ -178,16 +178,11 @@ class CompanionNode:
         msgs: list[Any] = self.codec.decode(data, now_s=time.time() if self.key else None)
         for msg in msgs:
             name, src, comp = msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent()
-            if name == "FLEET_ESTIMATE":
+            if name == "FLEET_ESTIMATE" or name == "FLEET_RELAY":
                 if comp != ids.COMPANION_COMPONENT or msg.uav_id != src:
                     self.counters["foreign"] += 1
                     continue
-                try:
-                    tr.estimate(mc.message_from_msg(msg, decoded=True), now)
-                except ValueError:
-                    self.counters["rejected"] += 1
-                    continue
-                estimates = True
+                estimates |= tr.neighbour(msg, now)
             elif name == "FOLLOW_TARGET":
                 if src == self.uav and comp == ids.SENSOR_COMPONENT:
                     self._observation(mc.observation_from_follow_target, msg, now)
@@ -265,9 +260,10 @@ class CompanionNode:
     def _emit(self, e: Emit) -> None:
         est = e.message
         if self._hub is not None and self._transport is not None:
-            self._transport.sendto(self.codec.encode_estimate(
-                est, e.flags, now_s=time.time() if self.key else None), self._hub)
-            self.counters["sent"] += 1
+            for raw in self.codec.encode_round(est, e.flags, self.sc.dt_s,
+                                               now_s=time.time() if self.key else None):
+                self._transport.sendto(raw, self._hub)
+                self.counters["sent"] += 1
         if self.cpu_at_first_tick_s is None:
             self.cpu_at_first_tick_s = time.process_time()
             self.switches_at_first_tick = context_switches()

@@ -21,10 +21,12 @@ from __future__ import annotations
 import collections
 import logging
 from dataclasses import dataclass
+from typing import Any
 
 from companion import clock as clk
 from fleettrack.core.follower import Follower
 from fleettrack.core.kalman import predict_state
+from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.timestamps import combine, observation_at
 from fleettrack.core.types import (
     Contribution,
@@ -34,6 +36,7 @@ from fleettrack.core.types import (
     Verdict,
     VerdictState,
 )
+from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.mavlink.codec import EstimateFlags
 from fleettrack.scenario import Scenario
@@ -55,7 +58,7 @@ MAX_OBSERVATION_AGE_S = 1.0
 
 @dataclass(frozen=True, slots=True)
 class Emit:
-    message: Estimate | Contribution
+    message: Estimate | Contribution | RelayMessage
     flags: int = 0
     obs_wall: float | None = None
     first: bool = False  # the step's first message (the local latency ends here)
@@ -95,6 +98,7 @@ class Tracking:
         self.pending: list[tuple[Observation, float]] = []  # (observation, wall time in)
         self.counters: collections.Counter[str] = collections.Counter()
         self.lockstep = False  # a lockstep hub's FLEET_SYNC was seen
+        self.parts = mc.RelayAssembler(self.counters)  # FLEET_RELAY parts, until whole
         self._obs_wall: float | None = None
         self._timer_key: tuple[float, int] | None = None
         self._out: list[Output] = []
@@ -132,7 +136,29 @@ class Tracking:
             self.pending.clear()  # lockstep: the step takes the latest, at its own time
         self.pending.append((obs, now))
 
-    def estimate(self, est: Estimate | Contribution, now: float) -> None:
+    def neighbour(self, msg: Any, now: float) -> bool:
+        """A neighbour's decoded FLEET_ESTIMATE or FLEET_RELAY part; True when it completed
+        a message the follower took (bad values are counted `rejected`, bad parts
+        `relay_malformed`, and dropped)."""
+        if msg.get_type() == "FLEET_ESTIMATE":
+            try:
+                self.estimate(mc.message_from_msg(msg, decoded=True), now)
+            except ValueError:
+                self.counters["rejected"] += 1
+                return False
+            return True
+        whole = self.parts.add(msg.uav_id, msg.time_usec, msg.stage, msg.part, msg.parts, msg)
+        if whole is None:
+            return False
+        try:
+            relay = mc.relay_from_parts(whole, self.sc.n_uavs, self.sc.dt_s)
+        except ValueError:
+            self.counters["relay_malformed"] += 1
+            return False
+        self.estimate(relay, now)
+        return True
+
+    def estimate(self, est: Estimate | Contribution | RelayMessage, now: float) -> None:
         c = self.clock
         if isinstance(c, clk.FreeClock) and est.is_final and not c.synced:
             c.saw(est.t_s, now)  # no observation yet (LOC from the start): the neighbours' time
@@ -259,7 +285,7 @@ class Tracking:
                          else max(GRACE_FRACTION * self.clock.period_wall_s, GRACE_MIN_S))
                 self._out.append(Timer(key, delay))
 
-    def _emit(self, est: Estimate | Contribution) -> None:
+    def _emit(self, est: Estimate | Contribution | RelayMessage) -> None:
         if est.is_final:
             self._out.append(Emit(est, self.flags(), self._obs_wall))
             self._obs_wall = None

@@ -72,9 +72,6 @@ class Ground:
         self.switches_at_start = context_switches()
         self._var = [(float(v[0]), float(v[1])) for v in world.var_m2]  # each sensor's, m^2
 
-    def _uavs(self) -> range:
-        return range(1, self.n + 1)
-
     @property
     def joined(self) -> dict[int, float]:
         return self.hub.joined
@@ -120,7 +117,7 @@ class Ground:
         self.links.transport, _ = await loop.create_datagram_endpoint(
             lambda: _Endpoint(lambda d, a: self.links.on_ground(d, a, self.t_s)),
             sock=udp_socket(bind, self.cfg.ground_port))
-        for i in self._uavs():
+        for i in range(1, self.n + 1):
             self._ap[i], _ = await loop.create_datagram_endpoint(
                 functools.partial(_Endpoint, functools.partial(self._on_autopilot, i)),
                 sock=udp_socket(bind, self.cfg.ports.autopilot(i)))
@@ -149,7 +146,7 @@ class Ground:
         deadline = loop.time() + self.cfg.wait_followers_s
         while len(self.joined) < self.n and loop.time() < deadline and not self.stop.is_set():
             await asyncio.sleep(0.05)
-        if missing := [i for i in self._uavs() if i not in self.joined]:
+        if missing := [i for i in range(1, self.n + 1) if i not in self.joined]:
             log.warning("starting without UAV %s (no heartbeat yet)", missing)
         start = loop.time()
         self.cpu_at_start_s = time.process_time()
@@ -189,10 +186,10 @@ class Ground:
         for idx, f, start in self.schedule.due(t):
             self._record_only(records.scheduled_label_msg(t, idx, f, start))
         truth = self.world.truth[0, k]
-        self._record_only(mc.truth_msg(t, _truth4(truth), self.home))
+        self._record_only(mc.truth_msg(t, records.truth4(truth), self.home))
         # this step's rows as Python values at once (not a numpy scalar per follower)
         delivered, zs = self.world.delivered[0, k].tolist(), self.world.z[0, k].tolist()
-        for i in self._uavs():
+        for i in range(1, self.n + 1):
             srv, tr, addr = self.services[i], self._ap[i], self._addr[i]
             for _ in range(2):
                 srv.vehicle.step(dt / 2.0, t)
@@ -212,7 +209,7 @@ class Ground:
             self._out.flush_one(tr, addr)  # off at once: follower i starts its step
         self.links.ground_tick(t, k, truth, max(1, round(1.0 / (self.cfg.gcs_rate_hz * self.dt))))
         if self.telemetry is not None:
-            self.telemetry.truth(t, _truth4(truth), self.live)
+            self.telemetry.truth(t, records.truth4(truth), self.live)
 
     # -- live fault commands ----------------------------------------------------
 
@@ -241,6 +238,8 @@ class Ground:
             if name == "FLEET_ESTIMATE":
                 self._act(self.hub.route(src, msg.uav_id, msg.stage, msg.time_usec, raw,
                                          self.t_s))
+            elif name == "FLEET_RELAY":
+                self._act(self.hub.route_part(src, msg, raw, self.t_s))
             elif name == "HEARTBEAT" and self.hub.join(src, self.t_s):
                 log.info("UAV %d joined at t=%.1f s", src, self.t_s)
             elif self.telemetry is not None and name == "FLEET_VERDICT":
@@ -298,7 +297,3 @@ class Ground:
         self.writer.close()
         write_stats(self)
 
-
-def _truth4(x: Any) -> list[float]:
-    return [float(x[0]), float(x[1]), float(x[2]) if len(x) > 2 else 0.0,
-            float(x[3]) if len(x) > 3 else 0.0]

@@ -8,8 +8,7 @@ from __future__ import annotations
 
 import asyncio
 
-DATAGRAM_BUDGET = 8192
-"""Most bytes of MAVLink packets batched into one UDP datagram."""
+from fleettrack.mavlink.framing import DATAGRAM_BUDGET, split_frames
 
 Addr = tuple[str, int]
 
@@ -47,11 +46,13 @@ class Outbox:
 def send(tr: asyncio.DatagramTransport, addr: Addr, packets: list[bytes]) -> None:
     chunk: list[bytes] = []
     size = 0
-    for raw in packets:
-        if size + len(raw) > DATAGRAM_BUDGET and chunk:
-            tr.sendto(b"".join(chunk), addr)
-            chunk, size = [], 0
-        chunk.append(raw)
-        size += len(raw)
+    for item in packets:
+        # a relay round message's parts come as one item: cut into packets when too big
+        for raw in (split_frames(item) if len(item) > DATAGRAM_BUDGET else (item,)):
+            if size + len(raw) > DATAGRAM_BUDGET and chunk:
+                tr.sendto(b"".join(chunk), addr)
+                chunk, size = [], 0
+            chunk.append(raw)
+            size += len(raw)
     if chunk:
         tr.sendto(b"".join(chunk), addr)

@@ -77,3 +77,9 @@ def header_info(cfg: Any, sc: Any, world: Any) -> dict[str, Any]:
             # the capture's fix gaps: its truth there is interpolated, and not scored
             "truth_gaps_s": [list(g) for g in getattr(cfg, "truth_gaps_s", ())]}
 
+
+
+def truth4(x: Any) -> list[float]:
+    """The target's state as FLEET_TRUTH carries it: east, north and (CV) velocities, 0 else."""
+    return [float(x[0]), float(x[1]), float(x[2]) if len(x) > 2 else 0.0,
+            float(x[3]) if len(x) > 3 else 0.0]

@@ -41,6 +41,7 @@ from fleettrack.core.fdi import (
 from fleettrack.core.formation import Formation
 from fleettrack.core.kalman import TrackFilter, predict_state, predicted_position
 from fleettrack.core.rules import FUSION_RULES, RoundMessage
+from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.topology import Graph, TopologySpec, topology_of
 from fleettrack.core.topology import ring_neighbours as ring_neighbours  # kept importable here
 from fleettrack.core.types import (
@@ -131,9 +132,9 @@ class FollowerCounters:
     reinitialised: int = 0
 
 
-Message = RoundMessage
-"""What followers exchange: the rule's round messages (ICF's contributions, CI's estimates)
-and every step's final estimate."""
+Message = RoundMessage | RelayMessage
+"""What followers exchange: the rule's round messages (ICF's contributions, CI's estimates,
+relay's observations) and every step's final estimate."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -450,7 +451,8 @@ class Follower:
             m = got.get(j)
             prev = self.neighbour_finals.get(j)
             obs = None
-            if m is not None and prev is not None and abs(prev.t_s - self._prev_t_s) <= TIME_EPS_S:
+            if (m is not None and prev is not None and not isinstance(m, RelayMessage)
+                    and abs(prev.t_s - self._prev_t_s) <= TIME_EPS_S):
                 xp, Pp = predict_state(cfg.model, prev.x, prev.P, rnd.t_s - prev.t_s)
                 obs = fusion.observation_of(m, xp, Pp, cfg.prior_weight)
             seen.append(obs)

@@ -16,7 +16,7 @@ import numpy as np
 
 from fleettrack.core.follower import Follower
 from fleettrack.core.topology import in_force
-from fleettrack.core.types import FloatArray, Observation, Verdict
+from fleettrack.core.types import Estimate, FloatArray, Observation, Verdict
 from fleettrack.scenario.world import World
 
 
@@ -72,6 +72,7 @@ def run_reference(world: World, run: int) -> RunResult:
             messages = [f.advance() for f in followers]
         deliver(k, rounds, messages)
         for i, m in enumerate(messages):
+            assert isinstance(m, Estimate)  # the step's final
             xs[k, i] = m.x
             Ps[k, i] = m.P
     return RunResult(xs, Ps, tuple(verdicts), used)

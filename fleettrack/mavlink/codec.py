@@ -48,12 +48,15 @@ import hmac
 import logging
 import math
 import struct
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
+from fleettrack.core.rules.relay import RelayMessage
+from fleettrack.core.rules.relay import step_index as relay_step_index
 from fleettrack.core.types import (
     FINAL_STAGE,
     Contribution,
@@ -93,6 +96,8 @@ __all__ = [
     "DropReason",
     "EstimateFlags",
     "EstimateFrame",
+    "RelayAssembler",
+    "RelayFrame",
     "FaultAction",
     "FaultLabelState",
     "FaultSource",
@@ -110,6 +115,8 @@ __all__ = [
     "global_position_int_msg",
     "observation_from_follow_target",
     "observation_from_global_position_int",
+    "relay_from_parts",
+    "relay_payloads",
     "s_to_usec",
     "signing_timestamp",
     "truth_from_msg",
@@ -319,6 +326,7 @@ _VALUE_CHECKS: dict[int, Callable[[Any], bool]] = {
     dialect.MAVLINK_MSG_ID_FLEET_VERDICT: _check_verdict,
     dialect.MAVLINK_MSG_ID_FLEET_TRUTH: _check_truth,
     dialect.MAVLINK_MSG_ID_FLEET_FAULT_COMMAND: _check_fault_command,
+    dialect.MAVLINK_MSG_ID_FLEET_RELAY: lambda m: _check_relay(m),
 }
 
 
@@ -375,6 +383,7 @@ class Codec:
         self._decoders = dict(_DECODERS)
         if light_estimates:
             self._decoders[_ESTIMATE_ID] = _light_estimate
+            self._decoders[_RELAY_ID] = _light_relay
         self._stream_buf = b""
         self._stream_bad_run = False
 
@@ -449,6 +458,27 @@ class Codec:
                                     self.component_id, self._signature(now_s))
         tx.seq = (tx.seq + 1) % 256
         return buf
+
+    def encode_relay(self, msg: RelayMessage, dt_s: float, *, now_s: float | None = None
+                     ) -> list[bytes]:
+        """The FLEET_RELAY frames of one relay round message, one per part, in order
+        (`relay_payloads`; dt_s: the run's step, to write steps as lags)."""
+        tx = self._tx
+        out = []
+        for payload in relay_payloads(msg, dt_s):
+            out.append(framing.relay_frame(payload, tx.seq, self.system_id, self.component_id,
+                                           self._signature(now_s)))
+            tx.seq = (tx.seq + 1) % 256
+        return out
+
+    def encode_round(self, msg: Estimate | Contribution | RelayMessage, flags: int, dt_s: float,
+                     *, now_s: float | None = None, budget: int = framing.DATAGRAM_BUDGET
+                     ) -> list[bytes]:
+        """A follower's message as datagrams: one FLEET_ESTIMATE, or a relay message's
+        parts batched into datagrams of at most `budget` bytes (one, but for a large fleet)."""
+        if isinstance(msg, RelayMessage):
+            return batch(self.encode_relay(msg, dt_s, now_s=now_s), budget)
+        return [self.encode_estimate(msg, flags, now_s=now_s)]
 
     def decode(self, datagram: bytes, *, now_s: float | None = None) -> list[Decoded]:
         """Every valid message in one datagram; everything else is counted and dropped.
@@ -853,6 +883,206 @@ def _light_estimate(frame: bytes, signed: bool) -> EstimateFrame:
 
 _ESTIMATE_ID = dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE
 _DECODERS = {msgid: layout.message for msgid, layout in framing.LAYOUTS.items()}
+
+
+# --- FLEET_RELAY ---
+
+def batch(frames: Sequence[bytes], budget: int = framing.DATAGRAM_BUDGET) -> list[bytes]:
+    """Frames joined into datagrams of at most `budget` bytes (a frame is never cut)."""
+    out: list[bytes] = []
+    chunk: list[bytes] = []
+    size = 0
+    for raw in frames:
+        if size + len(raw) > budget and chunk:
+            out.append(b"".join(chunk))
+            chunk, size = [], 0
+        chunk.append(raw)
+        size += len(raw)
+    if chunk:
+        out.append(b"".join(chunk))
+    return out
+
+
+def relay_payloads(msg: RelayMessage, dt_s: float) -> list[bytes]:
+    """A relay round message's parts (`framing.relay_payloads`): steps as lags from the
+    message's step (known older than 254 steps, or none: `RELAY_NO_STEP`), sources as
+    uint8, z and variances as float32 (to 2^-24 relative: 60 µm at 1 km, far inside the
+    degE7 of the observation's own FOLLOW_TARGET). ValueError for what does not fit."""
+    k = relay_step_index(msg.t_s, dt_s)
+    none = framing.RELAY_NO_STEP
+    lags = []
+    for j, s in enumerate(msg.known):
+        if s > k:
+            raise ValueError(f"relay: known[{j}] = {s} is after the message's step {k}")
+        lags.append(none if s < 0 or k - s >= none else k - s)
+    records = []
+    for (src, step), (ze, zn, ve, vn) in msg.obs:
+        lag = k - step
+        if not 0 <= lag < none:
+            raise ValueError(f"relay: observation of step {step} is not within 254 steps "
+                             f"before the message's step {k}")
+        records.append((lag, _uint("source", src, 8), _f32("z", ze), _f32("z", zn),
+                        _f32("var", ve), _f32("var", vn)))
+    try:
+        return framing.relay_payloads(s_to_usec(msg.t_s), _uint("uav", msg.uav, 8),
+                                      _uint("stage", msg.stage, 8), bytes(lags), records)
+    except struct.error as exc:
+        raise ValueError(f"cannot encode FLEET_RELAY: {exc}") from exc
+
+
+class RelayFrame:
+    """A received FLEET_RELAY part (the codec's light form): its header fields under their
+    MAVLink names, its data bytes and the frame (to record and forward)."""
+
+    __slots__ = ("time_usec", "part", "parts", "uav_id", "stage", "n_known", "n_obs",
+                 "data", "_frame", "_signed", "_link_id", "_records")
+
+    def __init__(self, head: tuple[int, ...], data: bytes, frame: bytes):
+        (self.time_usec, self.part, self.parts, self.uav_id, self.stage, self.n_known,
+         self.n_obs) = head
+        self.data = data
+        self._frame = frame
+        self._signed = False
+        self._link_id = None
+        self._records: tuple[bytes, list[tuple[int, int, float, float, float, float]]] | None
+        self._records = None
+
+    def records(self) -> tuple[bytes, list[tuple[int, int, float, float, float, float]]]:
+        """(known lags, observation records) of this part (ValueError if they overrun)."""
+        if self._records is None:
+            self._records = framing.relay_records(self.data, self.n_known, self.n_obs)
+        return self._records
+
+    def get_type(self) -> str:
+        return "FLEET_RELAY"
+
+    def get_msgId(self) -> int:  # noqa: N802 - pymavlink's name
+        return _RELAY_ID
+
+    def get_srcSystem(self) -> int:  # noqa: N802
+        return self._frame[5]
+
+    def get_srcComponent(self) -> int:  # noqa: N802
+        return self._frame[6]
+
+    def get_seq(self) -> int:
+        return self._frame[4]
+
+    def get_signed(self) -> bool:
+        return self._signed
+
+    def get_msgbuf(self) -> bytes:
+        return self._frame
+
+    def __repr__(self) -> str:
+        return (f"RelayFrame(uav_id={self.uav_id}, time_usec={self.time_usec}, "
+                f"stage={self.stage}, part={self.part}/{self.parts})")
+
+
+def _light_relay(frame: bytes, signed: bool) -> RelayFrame:
+    head, data = framing.relay_unpack(frame, signed)
+    return RelayFrame(head, data, frame)
+
+
+def _check_relay(m: Any) -> bool:
+    """A part whose counts are coherent and whose numbers are finite, variances positive."""
+    if not (m.part < m.parts and m.stage != FINAL_STAGE and (m.part == 0 or m.n_known == 0)):
+        return False
+    if isinstance(m, RelayFrame):
+        try:
+            _, records = m.records()
+        except ValueError:
+            return False
+    else:  # pymavlink's object (a codec without light_estimates)
+        data = bytes(m.data)
+        try:
+            _, records = framing.relay_records(data, m.n_known, m.n_obs)
+        except ValueError:
+            return False
+    return all(_finite(*r[2:]) and r[4] > 0 and r[5] > 0 for r in records)
+
+
+class RelayAssembler:
+    """Parts of relay round messages in, whole messages out: pure, one per receiver.
+
+    A message is (sender, time_usec, stage); its parts may come in any order, in any
+    datagrams. `add` gives the parts' items in order once the last one is in. Only the
+    sender's newest step is kept open: a part of an older step, a duplicate or a part
+    count that disagrees with the message's is counted in `counters` and dropped, and a
+    message still missing parts when its sender moves on to a newer step is counted
+    `relay_incomplete` (it is lost, as the link emulator loses a whole message)."""
+
+    def __init__(self, counters: Counter[str] | None = None):
+        self.counters: Counter[str] = counters if counters is not None else Counter()
+        self._newest: dict[int, int] = {}
+        self._open: dict[tuple[int, int, int], tuple[int, dict[int, Any]]] = {}
+
+    def add(self, src: int, time_usec: int, stage: int, part: int, parts: int, item: Any
+            ) -> list[Any] | None:
+        newest = self._newest.get(src)
+        if newest is not None and time_usec < newest:
+            self.counters["relay_stale_part"] += 1
+            return None
+        if newest is None or time_usec > newest:
+            self._newest[src] = time_usec
+            for key in [k for k in self._open if k[0] == src]:
+                del self._open[key]
+                self.counters["relay_incomplete"] += 1
+        if parts == 1:
+            if part == 0:
+                return [item]
+            self.counters["relay_malformed"] += 1
+            return None
+        key = (src, time_usec, stage)
+        entry = self._open.get(key)
+        if entry is None:
+            entry = self._open[key] = (parts, {})
+        if entry[0] != parts or part >= parts:
+            del self._open[key]
+            self.counters["relay_malformed"] += 1
+            return None
+        got = entry[1]
+        if part in got:
+            self.counters["relay_duplicate_part"] += 1
+            return None
+        got[part] = item
+        if len(got) < parts:
+            return None
+        del self._open[key]
+        return [got[i] for i in range(parts)]
+
+
+def relay_from_parts(parts: Sequence[Any], n: int, dt_s: float) -> RelayMessage:
+    """The relay round message of its whole set of parts (`RelayAssembler`), in a fleet of
+    `n`: ValueError if they disagree, or name a follower or a step the fleet has not."""
+    head = parts[0]
+    t_s = usec_to_s(head.time_usec)
+    k = relay_step_index(t_s, dt_s)
+    lags, _ = _records_of(head)
+    if len(lags) != n:
+        raise ValueError(f"relay: {len(lags)} known lags in a fleet of {n}")
+    none = framing.RELAY_NO_STEP
+    known = tuple(-1 if lag == none else k - lag for lag in lags)
+    if min(known, default=0) < -1:
+        raise ValueError("relay: a known lag reaches before the run's first step")
+    obs = []
+    for p in parts:
+        if (p.uav_id, p.time_usec, p.stage) != (head.uav_id, head.time_usec, head.stage):
+            raise ValueError("relay: parts of different messages")
+        for lag, src, ze, zn, ve, vn in _records_of(p)[1]:
+            if not 1 <= src <= n or lag > k:
+                raise ValueError(f"relay: observation of follower {src}, step {k - lag}")
+            obs.append(((src, k - lag), (ze, zn, ve, vn)))
+    return RelayMessage(int(head.uav_id), t_s, int(head.stage), known, tuple(obs))
+
+
+def _records_of(p: Any) -> tuple[bytes, list[tuple[int, int, float, float, float, float]]]:
+    if isinstance(p, RelayFrame):
+        return p.records()
+    return framing.relay_records(bytes(p.data), p.n_known, p.n_obs)
+
+
+_RELAY_ID = dialect.MAVLINK_MSG_ID_FLEET_RELAY
 
 
 def estimate_flags(msg: Any) -> EstimateFlags:

@@ -4,7 +4,7 @@
   target tracking (neighbour estimates with full covariance, FDI verdicts, ground
   truth, fault labels, link drops, health counters, live fault commands).
 
-  Message ids 42100..42119 are reserved for this dialect (42100..42106 used);
+  Message ids 42100..42119 are reserved for this dialect (42100..42108 used);
   they collide with no message of common.xml nor of any dialect shipped with
   pymavlink 2.4.50. Regenerate the Python module with
   `python -m fleettrack.mavlink.regenerate` (or `make dialect`).
@@ -190,6 +190,17 @@
       <description>Lockstep simulation only: every message of this fusion stage of this step has been routed (delivered or dropped), so a follower waiting for a neighbour's message of this stage can stop waiting. Sent by the simulator's link hub; a real fleet has no such message and falls back on timeouts.</description>
       <field type="uint64_t" name="time_usec" units="us">Simulation time of the step.</field>
       <field type="uint8_t" name="stage">Fusion stage (0..254) that is complete.</field>
+    </message>
+    <message id="42108" name="FLEET_RELAY">
+      <description>One part of a relay round message (fusion rule "relay"): the observations a follower knows from the last D + 1 steps and, per follower, the step through which it knows that follower's reports. A round message is cut into parts of at most 239 data bytes; a receiver (and the simulator's link hub) uses a message only once all its parts of (uav_id, time_usec, stage) are in. Data layout (little-endian, see fleettrack.mavlink.framing): part 0 begins with n_known uint8 lags of `known` (follower j's at index j - 1: the step is the message's step minus the lag; 255: none), then every part holds n_obs records of 18 bytes: step lag uint8 (from the message's step), source follower uint8, z_east, z_north [m], var_east, var_north [m^2] as float32.</description>
+      <field type="uint64_t" name="time_usec" units="us">Simulation time of the sender's step.</field>
+      <field type="uint16_t" name="part">0-based index of this part.</field>
+      <field type="uint16_t" name="parts">Number of parts of the round message (1..65535).</field>
+      <field type="uint8_t" name="uav_id">Follower that sent the message (its MAVLink system id).</field>
+      <field type="uint8_t" name="stage">Consensus round of this step (0..254).</field>
+      <field type="uint8_t" name="n_known">Lags of `known` at the start of this part's data (part 0 only: the fleet size; 0 in the other parts).</field>
+      <field type="uint8_t" name="n_obs">Observation records in this part's data.</field>
+      <field type="uint8_t[239]" name="data">n_known known lags, then n_obs observation records; the rest is zero (MAVLink 2 drops trailing zeros on the wire).</field>
     </message>
   </messages>
 </mavlink>

@@ -59,8 +59,11 @@ MSG_FLEET_VERDICT = dialect.MAVLINK_MSG_ID_FLEET_VERDICT
 MSG_FLEET_TRUTH = dialect.MAVLINK_MSG_ID_FLEET_TRUTH
 MSG_FLEET_FAULT_LABEL = dialect.MAVLINK_MSG_ID_FLEET_FAULT_LABEL
 MSG_FLEET_DROP = dialect.MAVLINK_MSG_ID_FLEET_DROP
+MSG_FLEET_RELAY = dialect.MAVLINK_MSG_ID_FLEET_RELAY
 DIALECT_MODULE = dialect.__name__
 """The generated dialect's import name (what `tlog.reader.iter_tlog(dialect=...)` takes)."""
+DATAGRAM_BUDGET = 8192
+"""Most bytes of MAVLink packets the fleet batches into one UDP datagram."""
 MIN_PROBE = 3
 """Bytes of a packet's start (magic, length, v2 flags) that `packet_length` needs."""
 
@@ -401,3 +404,98 @@ def frame_payload(layout: Layout, payload: bytes, seq: int, system: int, compone
 LAYOUTS: dict[int, Layout] = {msgid: Layout(cls) for msgid, cls in dialect.mavlink_map.items()
                               if "char" not in cls.fieldtypes}
 """Every message of the dialect without a char field, by id."""
+
+
+# -- FLEET_RELAY: a relay round message cut into parts ----------------------------------
+
+RELAY_HEADER = struct.Struct("<QHHBBBB")
+"""A part's fields before its data: time_usec, part, parts, uav_id, stage, n_known, n_obs."""
+RELAY_DATA_LEN = 239
+"""Data bytes of one part: `n_known` known lags (part 0), then `n_obs` records."""
+RELAY_RECORD = struct.Struct("<BBffff")
+"""One observation: step lag (from the message's step), source, z east, z north [m],
+var east, var north [m^2] (float32)."""
+RELAY_NO_STEP = 255
+"""A known lag meaning "nothing known" (or more than 254 steps ago)."""
+RELAY_MAX_PARTS = 65535
+_RELAY_LAYOUT = LAYOUTS[MSG_FLEET_RELAY]
+_RELAY_PAYLOAD_LEN = RELAY_HEADER.size + RELAY_DATA_LEN
+assert _RELAY_LAYOUT.size == _RELAY_PAYLOAD_LEN  # the dialect's FLEET_RELAY is this layout
+RELAY_PER_PART = RELAY_DATA_LEN // RELAY_RECORD.size
+"""Records in a part after the first (13)."""
+
+
+def relay_payloads(time_usec: int, uav: int, stage: int, known_lags: bytes,
+                   records: Sequence[tuple[int, int, float, float, float, float]]
+                   ) -> list[bytes]:
+    """The payloads of one relay round message's parts, in order: part 0 holds the known
+    lags and as many records as fit after them, every later part `RELAY_PER_PART` records.
+    struct.error for a value that does not fit its field; ValueError for a message too
+    large for `RELAY_MAX_PARTS` parts or for `n_known`."""
+    n_known = len(known_lags)
+    if n_known > RELAY_DATA_LEN or n_known > 255:
+        raise ValueError(f"relay: {n_known} known lags do not fit a part")
+    first = (RELAY_DATA_LEN - n_known) // RELAY_RECORD.size
+    rest = max(0, len(records) - first)
+    parts = 1 + -(-rest // RELAY_PER_PART)
+    if parts > RELAY_MAX_PARTS:
+        raise ValueError(f"relay: {len(records)} observations need {parts} parts, "
+                         f"more than {RELAY_MAX_PARTS}")
+    pack = RELAY_RECORD.pack
+    out = []
+    start = 0
+    for part in range(parts):
+        take = first if part == 0 else RELAY_PER_PART
+        chunk = records[start:start + take]
+        start += take
+        data = (known_lags if part == 0 else b"") + b"".join(pack(*r) for r in chunk)
+        head = RELAY_HEADER.pack(time_usec, part, parts, uav, stage,
+                                 n_known if part == 0 else 0, len(chunk))
+        out.append(head + data + bytes(RELAY_DATA_LEN - len(data)))
+    return out
+
+
+def relay_frame(payload: bytes, seq: int, system: int, component: int,
+                signing: tuple[bytes, int, int] | None = None) -> bytes:
+    """One MAVLink 2 frame of a FLEET_RELAY payload (`relay_payloads`)."""
+    return frame_payload(_RELAY_LAYOUT, payload, seq, system, component, signing)
+
+
+def relay_unpack(frame: bytes, signed: bool) -> tuple[tuple[int, ...], bytes]:
+    """(header fields as `RELAY_HEADER`, the data bytes) of one whole FLEET_RELAY frame;
+    FrameError if its length or CRC is wrong, or its counts overrun the data."""
+    mlen = frame[1]
+    end = HEADER_LEN_V2 + mlen
+    if len(frame) != end + (CRC_LEN + SIGNATURE_LEN if signed else CRC_LEN):
+        raise FrameError(f"frame of {len(frame)} bytes does not fit payload length {mlen}")
+    if crc16(frame[1:end] + _RELAY_LAYOUT.crc_extra) != frame[end] | (frame[end + 1] << 8):
+        raise FrameError(f"invalid MAVLink CRC in msgID {MSG_FLEET_RELAY}")
+    payload = frame[HEADER_LEN_V2:end]
+    if mlen < _RELAY_PAYLOAD_LEN:  # MAVLink 2 drops trailing zero bytes: put them back
+        payload += bytes(_RELAY_PAYLOAD_LEN - mlen)
+    head = RELAY_HEADER.unpack_from(payload)
+    return head, payload[RELAY_HEADER.size:_RELAY_PAYLOAD_LEN]
+
+
+def relay_records(data: bytes, n_known: int, n_obs: int
+                  ) -> tuple[bytes, list[tuple[int, int, float, float, float, float]]]:
+    """(known lags, records) of one part's data; ValueError if the counts overrun it."""
+    end = n_known + n_obs * RELAY_RECORD.size
+    if end > len(data):
+        raise ValueError(f"relay part: {n_known} lags and {n_obs} records overrun "
+                         f"{len(data)} data bytes")
+    return data[:n_known], list(RELAY_RECORD.iter_unpack(data[n_known:end]))
+
+
+def split_frames(buf: bytes) -> list[bytes]:
+    """Consecutive whole MAVLink packets of `buf`, each on its own (ValueError if `buf` is
+    not packets back to back): to cut an oversized batch into datagrams."""
+    out = []
+    i = 0
+    while i < len(buf):
+        n = packet_length(buf, i) if len(buf) - i >= MIN_PROBE else None
+        if n is None or i + n > len(buf):
+            raise ValueError(f"no whole MAVLink packet at byte {i}")
+        out.append(buf[i:i + n])
+        i += n
+    return out

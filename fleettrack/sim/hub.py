@@ -9,7 +9,9 @@ wait for a dropped or absent neighbour's message gets a FLEET_SYNC once the
 whole stage is routed. A member that misses `MISSES_TO_DROP` barriers in a
 row is no longer waited for.
 
-The shell feeds `begin_step`, `route` and `end_step`, and carries out the
+A relay round message comes in parts (FLEET_RELAY): `route_part` holds them until the
+message is whole and routes it as one. The shell feeds `begin_step`, `route` (or
+`route_part`) and `end_step`, and carries out the
 actions: `Forward` (now, or after `delay_s`), `Dropped` (record it), `Sync`
 (send FLEET_SYNC to `dsts`); finals of this step ride with the next tick
 (`take_held`).
@@ -23,6 +25,7 @@ from typing import Any
 
 from fleettrack.core.link import Deliver, Drop, LinkEmulator, LiveFaults, step_index
 from fleettrack.core.types import FINAL_STAGE
+from fleettrack.mavlink.codec import RelayAssembler
 
 MISSES_TO_DROP = 3
 """A follower that misses this many step barriers in a row is no longer waited for."""
@@ -77,6 +80,7 @@ class Hub:
         self._stage_dropped: dict[int, set[int]] = {}
         self._expected: dict[int, int] = {}
         self._inputs: dict[tuple[int, int], list[bytes | None]] = {}
+        self.parts = RelayAssembler(self.drops)  # FLEET_RELAY parts, until a message is whole
 
     @classmethod
     def for_run(cls, scenario: Any, link_ok: Any, seed: int, live: LiveFaults,
@@ -161,6 +165,18 @@ class Hub:
             # after this message's forwards: tell everyone once the whole stage is routed
             self._stage_routed(step, stage, src, t_s, out)
         return out
+
+    def route_part(self, src: int, part: Any, raw: bytes, t_s: float) -> list[Action] | None:
+        """One FLEET_RELAY part from system `src`: held until its message is whole, which is
+        then routed as one message (`route`: one link decision per neighbour, so a message
+        is delivered or lost whole, as in the core); its parts travel back to back."""
+        if part.uav_id != src or src not in self.ring:
+            self.drops["foreign"] += 1
+            return None
+        whole = self.parts.add(src, part.time_usec, part.stage, part.part, part.parts, raw)
+        if whole is None:
+            return []
+        return self.route(src, src, part.stage, part.time_usec, b"".join(whole), t_s)
 
     def _input(self, stage: int, dst: int, raw: bytes | None, out: list[Action]) -> None:
         """One of `dst`'s inputs of this round is decided (`raw` None: dropped).

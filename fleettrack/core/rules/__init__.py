@@ -26,8 +26,9 @@ from fleettrack.core.types import Contribution, Estimate, FloatArray
 
 RoundMessage = Estimate | Contribution
 """The round messages the wire (FLEET_ESTIMATE) carries: ICF's Contribution, CI's Estimate.
-A rule may send its own message type (relay's `RelayMessage`); the rule methods take
-and give `Any` for that reason. Only rules whose messages are RoundMessages fly live."""
+A rule may send its own message type (relay's `RelayMessage`, which FLEET_RELAY carries);
+the rule methods take and give `Any` for that reason. A rule flies live when its messages
+have a wire form in `fleettrack.mavlink.codec`."""
 
 
 class RuleHost(Protocol):
@@ -61,7 +62,7 @@ class RuleHost(Protocol):
 class FusionRule(Protocol):
     name: str
     flies_live: bool
-    """Its round messages are RoundMessages, which companions put on the wire."""
+    """Its round messages have a wire form, which companions put on the wire."""
 
     def rounds(self, iterations: int) -> int:
         """Message rounds per step before the final estimate."""

@@ -50,6 +50,11 @@ class RelayMessage:
     obs: tuple[tuple[ObsKey, ObsValue], ...]
 
     @property
+    def is_final(self) -> bool:
+        """Never: a round message (the step's final estimate is an `Estimate`)."""
+        return False
+
+    @property
     def floats(self) -> int:
         """Numbers on the wire: the N steps, and per observation step, source, z, var."""
         return len(self.known) + 6 * len(self.obs)
@@ -104,7 +109,7 @@ def update_with(model_x: FloatArray, P: FloatArray, obs: Sequence[ObsValue]
 
 class ObservationRelay:
     name = "relay"
-    flies_live = False  # RelayMessage has no MAVLink message yet: montecarlo and the core only
+    flies_live = True  # FLEET_RELAY carries a RelayMessage, in parts (`mavlink.codec`)
 
     def __init__(self) -> None:
         self._delay: dict[tuple[int, int, int], int] = {}

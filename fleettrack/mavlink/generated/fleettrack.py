@@ -6418,6 +6418,7 @@ MAVLINK_MSG_ID_FLEET_DROP = 42104
 MAVLINK_MSG_ID_FLEET_COUNTERS = 42105
 MAVLINK_MSG_ID_FLEET_FAULT_COMMAND = 42106
 MAVLINK_MSG_ID_FLEET_SYNC = 42107
+MAVLINK_MSG_ID_FLEET_RELAY = 42108
 MAVLINK_MSG_ID_SYS_STATUS = 1
 MAVLINK_MSG_ID_SYSTEM_TIME = 2
 MAVLINK_MSG_ID_PING = 4
@@ -6986,6 +6987,62 @@ class MAVLink_fleet_sync_message(MAVLink_message):
 # Define name on the class for backwards compatibility (it is now msgname).
 # Done with setattr to hide the class variable from mypy.
 setattr(MAVLink_fleet_sync_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_fleet_relay_message(MAVLink_message):
+    """
+    One part of a relay round message (fusion rule "relay"): the
+    observations a follower knows from the last D + 1 steps and, per
+    follower, the step through which it knows that follower's reports.
+    A round message is cut into parts of at most 239 data bytes; a
+    receiver (and the simulator's link hub) uses a message only once
+    all its parts of (uav_id, time_usec, stage) are in. Data layout
+    (little-endian, see fleettrack.mavlink.framing): part 0 begins
+    with n_known uint8 lags of `known` (follower j's at index j - 1:
+    the step is the message's step minus the lag; 255: none), then
+    every part holds n_obs records of 18 bytes: step lag uint8 (from
+    the message's step), source follower uint8, z_east, z_north [m],
+    var_east, var_north [m^2] as float32.
+    """
+
+    id = MAVLINK_MSG_ID_FLEET_RELAY
+    msgname = "FLEET_RELAY"
+    fieldnames = ["time_usec", "part", "parts", "uav_id", "stage", "n_known", "n_obs", "data"]
+    ordered_fieldnames = ["time_usec", "part", "parts", "uav_id", "stage", "n_known", "n_obs", "data"]
+    fieldtypes = ["uint64_t", "uint16_t", "uint16_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t"]
+    fielddisplays_by_name: Dict[str, str] = {}
+    fieldenums_by_name: Dict[str, str] = {}
+    fieldunits_by_name: Dict[str, str] = {"time_usec": "us"}
+    native_format = bytearray(b"<QHHBBBBB")
+    orders = [0, 1, 2, 3, 4, 5, 6, 7]
+    lengths = [1, 1, 1, 1, 1, 1, 1, 239]
+    array_lengths = [0, 0, 0, 0, 0, 0, 0, 239]
+    crc_extra = 134
+    unpacker = struct.Struct("<QHHBBBB239B")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, time_usec: int, part: int, parts: int, uav_id: int, stage: int, n_known: int, n_obs: int, data: Sequence[int]):
+        MAVLink_message.__init__(self, MAVLink_fleet_relay_message.id, MAVLink_fleet_relay_message.msgname)
+        self._fieldnames = MAVLink_fleet_relay_message.fieldnames
+        self._instance_field = MAVLink_fleet_relay_message.instance_field
+        self._instance_offset = MAVLink_fleet_relay_message.instance_offset
+        self.time_usec = time_usec
+        self.part = part
+        self.parts = parts
+        self.uav_id = uav_id
+        self.stage = stage
+        self.n_known = n_known
+        self.n_obs = n_obs
+        self.data = data
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.part, self.parts, self.uav_id, self.stage, self.n_known, self.n_obs, self.data[0], self.data[1], self.data[2], self.data[3], self.data[4], self.data[5], self.data[6], self.data[7], self.data[8], self.data[9], self.data[10], self.data[11], self.data[12], self.data[13], self.data[14], self.data[15], self.data[16], self.data[17], self.data[18], self.data[19], self.data[20], self.data[21], self.data[22], self.data[23], self.data[24], self.data[25], self.data[26], self.data[27], self.data[28], self.data[29], self.data[30], self.data[31], self.data[32], self.data[33], self.data[34], self.data[35], self.data[36], self.data[37], self.data[38], self.data[39], self.data[40], self.data[41], self.data[42], self.data[43], self.data[44], self.data[45], self.data[46], self.data[47], self.data[48], self.data[49], self.data[50], self.data[51], self.data[52], self.data[53], self.data[54], self.data[55], self.data[56], self.data[57], self.data[58], self.data[59], self.data[60], self.data[61], self.data[62], self.data[63], self.data[64], self.data[65], self.data[66], self.data[67], self.data[68], self.data[69], self.data[70], self.data[71], self.data[72], self.data[73], self.data[74], self.data[75], self.data[76], self.data[77], self.data[78], self.data[79], self.data[80], self.data[81], self.data[82], self.data[83], self.data[84], self.data[85], self.data[86], self.data[87], self.data[88], self.data[89], self.data[90], self.data[91], self.data[92], self.data[93], self.data[94], self.data[95], self.data[96], self.data[97], self.data[98], self.data[99], self.data[100], self.data[101], self.data[102], self.data[103], self.data[104], self.data[105], self.data[106], self.data[107], self.data[108], self.data[109], self.data[110], self.data[111], self.data[112], self.data[113], self.data[114], self.data[115], self.data[116], self.data[117], self.data[118], self.data[119], self.data[120], self.data[121], self.data[122], self.data[123], self.data[124], self.data[125], self.data[126], self.data[127], self.data[128], self.data[129], self.data[130], self.data[131], self.data[132], self.data[133], self.data[134], self.data[135], self.data[136], self.data[137], self.data[138], self.data[139], self.data[140], self.data[141], self.data[142], self.data[143], self.data[144], self.data[145], self.data[146], self.data[147], self.data[148], self.data[149], self.data[150], self.data[151], self.data[152], self.data[153], self.data[154], self.data[155], self.data[156], self.data[157], self.data[158], self.data[159], self.data[160], self.data[161], self.data[162], self.data[163], self.data[164], self.data[165], self.data[166], self.data[167], self.data[168], self.data[169], self.data[170], self.data[171], self.data[172], self.data[173], self.data[174], self.data[175], self.data[176], self.data[177], self.data[178], self.data[179], self.data[180], self.data[181], self.data[182], self.data[183], self.data[184], self.data[185], self.data[186], self.data[187], self.data[188], self.data[189], self.data[190], self.data[191], self.data[192], self.data[193], self.data[194], self.data[195], self.data[196], self.data[197], self.data[198], self.data[199], self.data[200], self.data[201], self.data[202], self.data[203], self.data[204], self.data[205], self.data[206], self.data[207], self.data[208], self.data[209], self.data[210], self.data[211], self.data[212], self.data[213], self.data[214], self.data[215], self.data[216], self.data[217], self.data[218], self.data[219], self.data[220], self.data[221], self.data[222], self.data[223], self.data[224], self.data[225], self.data[226], self.data[227], self.data[228], self.data[229], self.data[230], self.data[231], self.data[232], self.data[233], self.data[234], self.data[235], self.data[236], self.data[237], self.data[238]), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_fleet_relay_message, "name", mavlink_msg_deprecated_name_property())
 
 
 class MAVLink_sys_status_message(MAVLink_message):
@@ -17069,6 +17126,7 @@ mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_FLEET_COUNTERS: MAVLink_fleet_counters_message,
     MAVLINK_MSG_ID_FLEET_FAULT_COMMAND: MAVLink_fleet_fault_command_message,
     MAVLINK_MSG_ID_FLEET_SYNC: MAVLink_fleet_sync_message,
+    MAVLINK_MSG_ID_FLEET_RELAY: MAVLink_fleet_relay_message,
     MAVLINK_MSG_ID_SYS_STATUS: MAVLink_sys_status_message,
     MAVLINK_MSG_ID_SYSTEM_TIME: MAVLink_system_time_message,
     MAVLINK_MSG_ID_PING: MAVLink_ping_message,
@@ -17922,6 +17980,62 @@ class MAVLink(object):
 
         """
         self.send(self.fleet_sync_encode(time_usec, stage), force_mavlink1=force_mavlink1)
+
+    def fleet_relay_encode(self, time_usec: int, part: int, parts: int, uav_id: int, stage: int, n_known: int, n_obs: int, data: Sequence[int]) -> MAVLink_fleet_relay_message:
+        """
+        One part of a relay round message (fusion rule "relay"): the
+        observations a follower knows from the last D + 1 steps and,
+        per follower, the step through which it knows that follower's
+        reports. A round message is cut into parts of at most 239 data
+        bytes; a receiver (and the simulator's link hub) uses a
+        message only once all its parts of (uav_id, time_usec, stage)
+        are in. Data layout (little-endian, see
+        fleettrack.mavlink.framing): part 0 begins with n_known uint8
+        lags of `known` (follower j's at index j - 1: the step is the
+        message's step minus the lag; 255: none), then every part
+        holds n_obs records of 18 bytes: step lag uint8 (from the
+        message's step), source follower uint8, z_east, z_north [m],
+        var_east, var_north [m^2] as float32.
+
+        time_usec                 : Simulation time of the sender's step. [us] (type:uint64_t)
+        part                      : 0-based index of this part. (type:uint16_t)
+        parts                     : Number of parts of the round message (1..65535). (type:uint16_t)
+        uav_id                    : Follower that sent the message (its MAVLink system id). (type:uint8_t)
+        stage                     : Consensus round of this step (0..254). (type:uint8_t)
+        n_known                   : Lags of `known` at the start of this part's data (part 0 only: the fleet size; 0 in the other parts). (type:uint8_t)
+        n_obs                     : Observation records in this part's data. (type:uint8_t)
+        data                      : n_known known lags, then n_obs observation records; the rest is zero (MAVLink 2 drops trailing zeros on the wire). (type:uint8_t)
+
+        """
+        return MAVLink_fleet_relay_message(time_usec, part, parts, uav_id, stage, n_known, n_obs, data)
+
+    def fleet_relay_send(self, time_usec: int, part: int, parts: int, uav_id: int, stage: int, n_known: int, n_obs: int, data: Sequence[int], force_mavlink1: bool = False) -> None:
+        """
+        One part of a relay round message (fusion rule "relay"): the
+        observations a follower knows from the last D + 1 steps and,
+        per follower, the step through which it knows that follower's
+        reports. A round message is cut into parts of at most 239 data
+        bytes; a receiver (and the simulator's link hub) uses a
+        message only once all its parts of (uav_id, time_usec, stage)
+        are in. Data layout (little-endian, see
+        fleettrack.mavlink.framing): part 0 begins with n_known uint8
+        lags of `known` (follower j's at index j - 1: the step is the
+        message's step minus the lag; 255: none), then every part
+        holds n_obs records of 18 bytes: step lag uint8 (from the
+        message's step), source follower uint8, z_east, z_north [m],
+        var_east, var_north [m^2] as float32.
+
+        time_usec                 : Simulation time of the sender's step. [us] (type:uint64_t)
+        part                      : 0-based index of this part. (type:uint16_t)
+        parts                     : Number of parts of the round message (1..65535). (type:uint16_t)
+        uav_id                    : Follower that sent the message (its MAVLink system id). (type:uint8_t)
+        stage                     : Consensus round of this step (0..254). (type:uint8_t)
+        n_known                   : Lags of `known` at the start of this part's data (part 0 only: the fleet size; 0 in the other parts). (type:uint8_t)
+        n_obs                     : Observation records in this part's data. (type:uint8_t)
+        data                      : n_known known lags, then n_obs observation records; the rest is zero (MAVLink 2 drops trailing zeros on the wire). (type:uint8_t)
+
+        """
+        self.send(self.fleet_relay_encode(time_usec, part, parts, uav_id, stage, n_known, n_obs, data), force_mavlink1=force_mavlink1)
 
     def sys_status_encode(self, onboard_control_sensors_present: int, onboard_control_sensors_enabled: int, onboard_control_sensors_health: int, load: int, voltage_battery: int, current_battery: int, battery_remaining: int, drop_rate_comm: int, errors_comm: int, errors_count1: int, errors_count2: int, errors_count3: int, errors_count4: int, onboard_control_sensors_present_extended: int = 0, onboard_control_sensors_enabled_extended: int = 0, onboard_control_sensors_health_extended: int = 0) -> MAVLink_sys_status_message:
         """
