@@ -96,15 +96,8 @@ def test_relay_refuses_the_neighbour_sensor_test() -> None:
     assert sc.fdi.sensor_test == "prediction" and sc.fusion.rounds == 3
 
 
-def test_fleet_processes_refuse_relay_before_starting(tmp_path) -> None:
+def test_fleet_processes_take_relay() -> None:
+    """relay flies live (FLEET_RELAY, tests/test_relay_wire.py and test_relay_live.py)."""
     from fleettrack.scenario.spec import check_live
-    sc = parse_scenario({"fusion": {"rule": "relay"}})
-    with pytest.raises(ScenarioError, match="montecarlo only.*icf, ci, local"):
-        check_live(sc)
+    check_live(parse_scenario({"fusion": {"rule": "relay"}}))
     check_live(parse_scenario({}))
-    from tools import up
-    p = tmp_path / "relay.toml"
-    p.write_text("[fusion]\nrule = 'relay'\n")
-    parser = __import__("argparse").ArgumentParser()
-    up.add_arguments(parser)
-    assert up.run(parser.parse_args(["--scenario", str(p)])) == 2
