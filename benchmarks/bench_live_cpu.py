@@ -2,6 +2,8 @@
 
     .venv/bin/python benchmarks/bench_live_cpu.py                       # vs main, nominal-16
     .venv/bin/python benchmarks/bench_live_cpu.py --baseline HEAD~3 --repeat 4 --mqtt none
+    .venv/bin/python benchmarks/bench_live_cpu.py --scenario scenarios/relay-16.toml \
+        --baseline-scenario scenarios/nominal-16.toml     # relay vs ICF, this tree
 
 Wall speed on a shared machine says little about a change: it moves with the other
 work on the cores. CPU seconds per step move much less, so this flies `fleettrack up`
@@ -116,10 +118,13 @@ def fly(tree: Path, scenario: str, speed: float, duration: float, mqtt: str | No
     steps_run = sim["steps_run"]
     per_kind["sim"].append(sim["cpu_flying_s"] / steps_run * 1e3)
     switches = {"sim": [sim.get("context_switches_flying", 0) / steps_run], "companion": []}
+    datagrams: dict[str, list[float]] = {"in": [], "out": []}
     for path in sorted(out.glob("uav*-stats.json")):
         comp = json.loads(path.read_text())
         per_kind["companion"].append(comp["cpu_flying_s"] / steps_run * 1e3)
         switches["companion"].append(comp.get("context_switches_flying", 0) / steps_run)
+        datagrams["in"].append(comp["codec"]["received"] / comp["steps"])
+        datagrams["out"].append(comp["counters"].get("sent", 0) / comp["steps"])
     for pid, series in samples.items():
         kind = kinds.get(pid)
         if kind not in ("broker", "up"):
@@ -132,6 +137,7 @@ def fly(tree: Path, scenario: str, speed: float, duration: float, mqtt: str | No
         per_kind[kind].append(((b[1] - a[1]) + (b[2] - a[2])) / steps * 1e3)
     return {"speed": sim["speed_achieved"], "steps": sim["steps_run"], "per_kind": per_kind,
             "switches": {k: statistics.mean(v) for k, v in switches.items() if v},
+            "datagrams": {k: statistics.mean(v) for k, v in datagrams.items() if v},
             "load": os.getloadavg()[0]}
 
 
@@ -143,6 +149,9 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=40.0, help="simulated s (default 40)")
     ap.add_argument("--mqtt", default=None, help="'none', or a broker URL (default: embedded)")
     ap.add_argument("--repeat", type=int, default=3, help="flights of each tree (default 3)")
+    ap.add_argument("--baseline-scenario", default=None, metavar="FILE",
+                    help="compare this tree flying FILE (old) with --scenario (new), "
+                         "instead of two trees (e.g. a fusion rule against another)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         old_tree = Path(tmp) / "baseline"
@@ -154,12 +163,18 @@ def main() -> int:
         rev = subprocess.run(["git", "rev-parse", "--short", args.baseline], cwd=ROOT,
                              check=True, capture_output=True, text=True).stdout.strip()
         trees = {"old": old_tree, "new": ROOT}
+        scenarios = {"old": args.scenario, "new": args.scenario}
+        what = f"old = {args.baseline} ({rev}), new = this tree"
+        if args.baseline_scenario is not None:
+            trees["old"] = ROOT
+            scenarios["old"] = args.baseline_scenario
+            what = f"old = {args.baseline_scenario}, new = {args.scenario}, both this tree"
         results: dict[str, list[dict]] = {"old": [], "new": []}
         print(f"{args.scenario} at {args.speed:g}x, {args.duration:g} s simulated, MQTT "
-              f"{args.mqtt or 'embedded'}; old = {args.baseline} ({rev}), new = this tree")
+              f"{args.mqtt or 'embedded'}; {what}")
         for r in range(args.repeat):
             for name, tree in trees.items():
-                res = fly(tree, args.scenario, args.speed, args.duration, args.mqtt,
+                res = fly(tree, scenarios[name], args.speed, args.duration, args.mqtt,
                           Path(tmp) / f"{name}-{r}")
                 results[name].append(res)
                 parts = ", ".join(f"{k} {sum(v):.2f}" for k, v in res["per_kind"].items() if v)
@@ -190,6 +205,11 @@ def main() -> int:
                  for name in results}
         print(f"  context switches per step, each {kind} (median; 0: not counted by that tree): "
               f"old {wakes['old']:.1f}, new {wakes['new']:.1f}")
+    grams = {name: [statistics.median(f["datagrams"].get(d, 0.0) for f in results[name])
+                    for d in ("in", "out")] for name in results}
+    print(f"  datagrams per step, each companion (median; all it received / sent): "
+          f"old {grams['old'][0]:.1f} in, {grams['old'][1]:.1f} out; "
+          f"new {grams['new'][0]:.1f} in, {grams['new'][1]:.1f} out")
     speeds = {name: statistics.median(f["speed"] for f in results[name]) for name in results}
     print(f"  speed reached (median): old {speeds['old']:.2f}x, new {speeds['new']:.2f}x")
     return 0

@@ -124,8 +124,12 @@ def test_what_does_not_fit_the_wire_is_refused_at_the_sender():
         tx.encode_relay(RelayMessage(1, 100.0, 0, (5,), (((1, 300), (1.0, 1.0, 1.0, 1.0)),)), DT)
     with pytest.raises(ValueError, match="after the message's step"):
         tx.encode_relay(RelayMessage(1, 0.1, 0, (3,), ()), DT)
-    with pytest.raises(ValueError, match="fit a float32"):
+    with pytest.raises(ValueError, match="too large"):
         tx.encode_relay(RelayMessage(1, 0.1, 0, (0,), (((1, 0), (1e39, 1.0, 1.0, 1.0)),)), DT)
+    with pytest.raises(ValueError, match="not finite"):
+        tx.encode_relay(RelayMessage(1, 0.1, 0, (0,), (((1, 0), (np.nan, 1.0, 1.0, 1.0)),)), DT)
+    with pytest.raises(ValueError, match="cannot encode FLEET_RELAY"):
+        tx.encode_relay(RelayMessage(1, 0.1, 0, (0,), (((256, 0), (1.0, 1.0, 1.0, 1.0)),)), DT)
 
 
 # -- malformed and lost parts: counted and dropped, never raised -----------------------
@@ -143,19 +147,25 @@ def _forged(time_usec: int, part: int, parts: int, uav: int, n_known: int, n_obs
 
 
 def test_malformed_parts_are_counted_and_dropped():
+    """The codec refuses parts whose counts are incoherent (`bad_value`); the numbers are
+    read when the message is whole, by the follower that fuses it (the hub only forwards):
+    a NaN or a zero variance makes the message malformed there."""
     rx = mc.Codec(1, ids.COMPANION_COMPONENT, light_estimates=True)
     rec = framing.RELAY_RECORD.pack
     bad = [
         _forged(100_000, 2, 2, 3, 0, 0, b""),  # part index beyond the count
         _forged(100_000, 1, 3, 3, 4, 0, b"\0" * 4),  # known lags outside part 0
         _forged(100_000, 0, 1, 3, 4, 20, b"\0" * 4),  # counts overrun the data
-        _forged(100_000, 0, 1, 3, 1, 1, b"\0" + rec(0, 1, float("nan"), 0.0, 9.0, 9.0)),
-        _forged(100_000, 0, 1, 3, 1, 1, b"\0" + rec(0, 1, 0.0, 0.0, 0.0, 9.0)),  # var 0
         _forged(100_000, 0, 1, 3, 0, 0, b"", stage=FINAL_STAGE),  # a relay part is no final
     ]
     for frame in bad:
         assert rx.decode(frame) == []
     assert rx.counters.bad_value == len(bad)
+    for values in ((float("nan"), 0.0, 9.0, 9.0), (0.0, 0.0, 0.0, 9.0),
+                   (0.0, float("inf"), 9.0, 9.0), (0.0, 0.0, 9.0, float("nan"))):
+        (p,) = rx.decode(_forged(100_000, 0, 1, 3, 1, 1, b"\0" + rec(0, 1, *values)))
+        with pytest.raises(ValueError, match="observation"):
+            mc.relay_from_parts([p], 1, DT)
     good = _parts(RelayMessage(3, 0.1, 0, (-1, -1, 0), ()))[0]
     broken = bytearray(good)
     broken[-1] ^= 0xFF

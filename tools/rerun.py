@@ -1,7 +1,8 @@
 """`fleettrack rerun RUN.tlog`: feed a recorded run back through fresh cores and diff.
 
 The run's tlog holds every observation delivered to each follower, every
-FLEET_ESTIMATE each follower sent (all fusion stages) and, for each, the
+FLEET_ESTIMATE (or relay message, FLEET_RELAY parts) each follower sent (all fusion
+stages) and, for each, the
 destinations the link emulator dropped it for. A fresh `Follower` per UAV,
 configured from the recorded scenario, is driven exactly as the live companion
 drove its core: on each autopilot tick `begin_step` with that tick's
@@ -77,6 +78,8 @@ def read_recording(path: str | Path, scenario: Any = None) -> Recording:
     observations: dict[tuple[int, int], Any] = {}
     estimates: dict[tuple[int, int, int], Any] = {}
     dropped: set[tuple[int, int, int, int]] = set()
+    relays: list[list[Any]] = []  # FLEET_RELAY messages, whole (read once the scenario is)
+    parts = mc.RelayAssembler()
     for rec in iter_tlog(path, dialect=framing.DIALECT_MODULE):
         m = rec.msg
         if m is None:
@@ -89,6 +92,11 @@ def read_recording(path: str | Path, scenario: Any = None) -> Recording:
                 except ValueError:
                     continue
                 estimates[(src, int(m.time_usec), int(m.stage))] = est
+        elif mid == framing.MSG_FLEET_RELAY:
+            if comp == ids.COMPANION_COMPONENT and m.uav_id == src:
+                whole = parts.add(src, m.time_usec, m.stage, m.part, m.parts, m)
+                if whole is not None:
+                    relays.append(whole)
         elif mid == framing.MSG_FLEET_DROP:
             dropped.add((int(m.src), int(m.dst), int(m.time_usec), int(getattr(m, "stage", 0))))
         elif mid == framing.MSG_LOCAL_POSITION_NED:
@@ -110,6 +118,12 @@ def read_recording(path: str | Path, scenario: Any = None) -> Recording:
             scenario = scenario_from_header(info)
     except RunLogError as exc:
         raise RerunError(f"{path}: {exc}") from None
+    for whole in relays:
+        try:
+            relay = mc.relay_from_parts(whole, scenario.n_uavs, scenario.dt_s)
+        except ValueError:
+            continue
+        estimates[(relay.uav, whole[0].time_usec, relay.stage)] = relay
     if not estimates:
         raise RerunError(f"{path}: the run recorded no FLEET_ESTIMATE: nothing to compare")
     for t in ticks.values():
@@ -161,7 +175,11 @@ class RerunResult:
 
 def _max_diff(a: Any, b: Any) -> tuple[float, float]:
     """Largest differences of x and P; a consensus message recorded in the other form
-    (a tlog of an older release sent covariances) is compared after conversion."""
+    (a tlog of an older release sent covariances) is compared after conversion. A relay
+    message: its observations' largest difference once `a` is rounded as the wire
+    rounds it (`codec.relay_payloads`), infinite if they are not the same observations."""
+    if not hasattr(a, "x"):
+        return _relay_diff(a, b)
     if a.x.shape != b.x.shape:
         return math.inf, math.inf
     bx, bP = b.x, b.P
@@ -174,6 +192,15 @@ def _max_diff(a: Any, b: Any) -> tuple[float, float]:
         except np.linalg.LinAlgError:
             return math.inf, math.inf
     return float(np.max(np.abs(a.x - bx))), float(np.max(np.abs(a.P - bP)))
+
+
+def _relay_diff(a: Any, b: Any) -> tuple[float, float]:
+    if hasattr(b, "x") or [key for key, _ in a.obs] != [key for key, _ in b.obs]:
+        return math.inf, math.inf
+    if not a.obs:
+        return 0.0, 0.0
+    wire = np.array([v for _, v in a.obs], dtype=np.float32).astype(np.float64)
+    return float(np.max(np.abs(wire - np.array([v for _, v in b.obs])))), 0.0
 
 
 def _variants(senders: tuple[int, ...]) -> list[tuple[int, ...]]:

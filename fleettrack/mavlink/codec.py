@@ -915,18 +915,17 @@ def relay_payloads(msg: RelayMessage, dt_s: float) -> list[bytes]:
         if s > k:
             raise ValueError(f"relay: known[{j}] = {s} is after the message's step {k}")
         lags.append(none if s < 0 or k - s >= none else k - s)
-    records = []
-    for (src, step), (ze, zn, ve, vn) in msg.obs:
-        lag = k - step
-        if not 0 <= lag < none:
+    records = [(k - step, src, *v) for (src, step), v in msg.obs]
+    for (_src, step), _v in msg.obs:  # (a loop of comparisons: the message's hot path)
+        if not 0 <= k - step < none:
             raise ValueError(f"relay: observation of step {step} is not within 254 steps "
                              f"before the message's step {k}")
-        records.append((lag, _uint("source", src, 8), _f32("z", ze), _f32("z", zn),
-                        _f32("var", ve), _f32("var", vn)))
+    if records and not _finite(*(x for r in records for x in r[2:])):
+        raise ValueError("relay: an observation is not finite")
     try:
         return framing.relay_payloads(s_to_usec(msg.t_s), _uint("uav", msg.uav, 8),
                                       _uint("stage", msg.stage, 8), bytes(lags), records)
-    except struct.error as exc:
+    except (struct.error, OverflowError) as exc:  # a source > 255, a value beyond float32
         raise ValueError(f"cannot encode FLEET_RELAY: {exc}") from exc
 
 
@@ -985,21 +984,11 @@ def _light_relay(frame: bytes, signed: bool) -> RelayFrame:
 
 
 def _check_relay(m: Any) -> bool:
-    """A part whose counts are coherent and whose numbers are finite, variances positive."""
-    if not (m.part < m.parts and m.stage != FINAL_STAGE and (m.part == 0 or m.n_known == 0)):
-        return False
-    if isinstance(m, RelayFrame):
-        try:
-            _, records = m.records()
-        except ValueError:
-            return False
-    else:  # pymavlink's object (a codec without light_estimates)
-        data = bytes(m.data)
-        try:
-            _, records = framing.relay_records(data, m.n_known, m.n_obs)
-        except ValueError:
-            return False
-    return all(_finite(*r[2:]) and r[4] > 0 and r[5] > 0 for r in records)
+    """A part whose counts are coherent (they fit its data, known lags in part 0 only).
+    Its numbers are checked when its message is whole (`relay_from_parts`), by the
+    follower that fuses it: the hub, which only forwards parts, does not read them."""
+    return (m.part < m.parts and m.stage != FINAL_STAGE and (m.part == 0 or m.n_known == 0)
+            and m.n_known + m.n_obs * framing.RELAY_RECORD.size <= framing.RELAY_DATA_LEN)
 
 
 class RelayAssembler:
@@ -1065,15 +1054,19 @@ def relay_from_parts(parts: Sequence[Any], n: int, dt_s: float) -> RelayMessage:
     known = tuple(-1 if lag == none else k - lag for lag in lags)
     if min(known, default=0) < -1:
         raise ValueError("relay: a known lag reaches before the run's first step")
-    obs = []
+    records = []
     for p in parts:
         if (p.uav_id, p.time_usec, p.stage) != (head.uav_id, head.time_usec, head.stage):
             raise ValueError("relay: parts of different messages")
-        for lag, src, ze, zn, ve, vn in _records_of(p)[1]:
-            if not 1 <= src <= n or lag > k:
-                raise ValueError(f"relay: observation of follower {src}, step {k - lag}")
-            obs.append(((src, k - lag), (ze, zn, ve, vn)))
-    return RelayMessage(int(head.uav_id), t_s, int(head.stage), known, tuple(obs))
+        records += _records_of(p)[1]
+    for lag, src, _ze, _zn, ve, vn in records:
+        if not (1 <= src <= n and lag <= k and ve > 0 and vn > 0):  # (NaN fails too)
+            raise ValueError(f"relay: observation of follower {src}, step {k - lag}, "
+                             f"variances {ve}, {vn}")
+    if records and not _finite(*(x for r in records for x in r[2:])):
+        raise ValueError("relay: an observation is not finite")
+    obs = tuple(((r[1], k - r[0]), r[2:]) for r in records)
+    return RelayMessage(int(head.uav_id), t_s, int(head.stage), known, obs)
 
 
 def _records_of(p: Any) -> tuple[bytes, list[tuple[int, int, float, float, float, float]]]:
