@@ -45,6 +45,7 @@ from __future__ import annotations
 import enum
 import hashlib
 import hmac
+import itertools
 import logging
 import math
 import struct
@@ -910,18 +911,19 @@ def relay_payloads(msg: RelayMessage, dt_s: float) -> list[bytes]:
     degE7 of the observation's own FOLLOW_TARGET). ValueError for what does not fit."""
     k = relay_step_index(msg.t_s, dt_s)
     none = framing.RELAY_NO_STEP
-    lags = []
-    for j, s in enumerate(msg.known):
-        if s > k:
-            raise ValueError(f"relay: known[{j}] = {s} is after the message's step {k}")
-        lags.append(none if s < 0 or k - s >= none else k - s)
+    if msg.known and max(msg.known) > k:
+        raise ValueError(f"relay: known {max(msg.known)} is after the message's step {k}")
+    lags = [none if s < 0 or k - s >= none else k - s for s in msg.known]
     records = [(k - step, src, *v) for (src, step), v in msg.obs]
-    for (_src, step), _v in msg.obs:  # (a loop of comparisons: the message's hot path)
-        if not 0 <= k - step < none:
-            raise ValueError(f"relay: observation of step {step} is not within 254 steps "
-                             f"before the message's step {k}")
-    if records and not _finite(*(x for r in records for x in r[2:])):
-        raise ValueError("relay: an observation is not finite")
+    if records:
+        steps = [r[0] for r in records]
+        if min(steps) < 0 or max(steps) >= none:
+            raise ValueError(f"relay: an observation is not within 254 steps before the "
+                             f"message's step {k}")
+        # any NaN or infinity makes the sum non-finite (and a sum that overflows does not
+        # fit float32 either)
+        if not math.isfinite(sum(itertools.chain.from_iterable(v for _, v in msg.obs))):
+            raise ValueError("relay: an observation is not finite")
     try:
         return framing.relay_payloads(s_to_usec(msg.t_s), _uint("uav", msg.uav, 8),
                                       _uint("stage", msg.stage, 8), bytes(lags), records)

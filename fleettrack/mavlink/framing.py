@@ -26,6 +26,7 @@ does those); a bad frame raises `FrameError`.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import operator
 import re
 import struct
@@ -441,18 +442,30 @@ def relay_payloads(time_usec: int, uav: int, stage: int, known_lags: bytes,
     if parts > RELAY_MAX_PARTS:
         raise ValueError(f"relay: {len(records)} observations need {parts} parts, "
                          f"more than {RELAY_MAX_PARTS}")
-    pack = RELAY_RECORD.pack
     out = []
     start = 0
     for part in range(parts):
         take = first if part == 0 else RELAY_PER_PART
         chunk = records[start:start + take]
         start += take
-        data = (known_lags if part == 0 else b"") + b"".join(pack(*r) for r in chunk)
+        data = _records_struct(len(chunk)).pack(*itertools.chain.from_iterable(chunk))
+        if part == 0:
+            data = known_lags + data
         head = RELAY_HEADER.pack(time_usec, part, parts, uav, stage,
                                  n_known if part == 0 else 0, len(chunk))
         out.append(head + data + bytes(RELAY_DATA_LEN - len(data)))
     return out
+
+
+_RECORDS_STRUCTS: dict[int, struct.Struct] = {}
+
+
+def _records_struct(n: int) -> struct.Struct:
+    """The layout of n records back to back (one pack call for a part's records)."""
+    st = _RECORDS_STRUCTS.get(n)
+    if st is None:
+        st = _RECORDS_STRUCTS[n] = struct.Struct("<" + RELAY_RECORD.format[1:] * n)
+    return st
 
 
 def relay_frame(payload: bytes, seq: int, system: int, component: int,
