@@ -309,6 +309,7 @@ def test_fault_command_roundtrip(t, action, kind, uav, peer, vx, vy) -> None:
 def test_every_dialect_message_has_a_roundtrip_test() -> None:
     tested = {"FLEET_ESTIMATE", "FLEET_VERDICT", "FLEET_TRUTH", "FLEET_FAULT_LABEL"}
     tested |= {"FLEET_DROP", "FLEET_COUNTERS", "FLEET_FAULT_COMMAND", "FLEET_SYNC"}
+    tested |= {"FLEET_RELAY"}  # tests/test_relay_wire.py
     assert set(_message_ids(DIALECT_XML).values()) == tested
 
 
