@@ -256,7 +256,8 @@ class Ground:
                 case Forward():
                     loop.call_later(a.delay_s, self._forward, a.raw, self._addr[a.dst])
                 case Dropped():
-                    self._record_only(records.drop_msg(a.t_s, a.src, a.dst, a.stage, a.reason))
+                    self._record_only(records.drop_msg(a.t_s, a.src, a.dst, a.stage, a.reason,
+                                                   a.msgid))
                 case Sync():
                     sync = mc.sync_msg(self.t_s, a.stage)
                     for i in a.dsts:

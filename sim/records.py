@@ -61,9 +61,10 @@ def live_record_msg(r: CommandRecord | LabelRecord) -> Any:
     raise TypeError(f"not a fault record: {r!r}")
 
 
-def drop_msg(t_s: float, src: int, dst: int, stage: int, reason: str) -> Any:
+def drop_msg(t_s: float, src: int, dst: int, stage: int, reason: str,
+             msgid: int = dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE) -> Any:
     why = mc.DropReason.CN if reason == "cn" else mc.DropReason.LOSS
-    return mc.drop_msg(t_s, src, dst, dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE, why, stage=stage)
+    return mc.drop_msg(t_s, src, dst, msgid, why, stage=stage)
 
 
 def header_info(cfg: Any, sc: Any, world: Any) -> dict[str, Any]:

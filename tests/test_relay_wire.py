@@ -250,7 +250,9 @@ def test_hub_loses_a_relay_message_whole_on_a_cut_link():
     for i in range(1, 5):
         for p, raw in _hub_parts(relay_message(4, 2, 0, rng, uav=i)):
             out += hub.route_part(i, p, raw, 0.1) or []
-    assert sum(isinstance(a, Dropped) for a in out) == 8  # one per (sender, neighbour)
+    drops = [a for a in out if isinstance(a, Dropped)]
+    assert len(drops) == 8  # one per (sender, neighbour), recorded as FLEET_RELAY's
+    assert {a.msgid for a in drops} == {framing.MSG_FLEET_RELAY}
     assert not any(isinstance(a, Forward) for a in out)
     p, raw = _hub_parts(relay_message(4, 2, 0, rng, uav=2))[0]
     assert hub.route_part(3, p, raw, 0.1) is None and hub.drops["foreign"] == 1

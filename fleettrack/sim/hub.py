@@ -26,6 +26,7 @@ from typing import Any
 from fleettrack.core.link import Deliver, Drop, LinkEmulator, LiveFaults, step_index
 from fleettrack.core.types import FINAL_STAGE
 from fleettrack.mavlink.codec import RelayAssembler
+from fleettrack.mavlink.framing import MSG_FLEET_ESTIMATE, MSG_FLEET_RELAY
 
 MISSES_TO_DROP = 3
 """A follower that misses this many step barriers in a row is no longer waited for."""
@@ -45,6 +46,7 @@ class Dropped:
     dst: int
     stage: int
     reason: str
+    msgid: int = MSG_FLEET_ESTIMATE  # the dropped message's (FLEET_RELAY: a whole one)
 
 
 @dataclass(frozen=True, slots=True)
@@ -130,7 +132,7 @@ class Hub:
         return self._held.pop(dst, [])
 
     def route(self, src: int, uav_id: int, stage: int, time_usec: int, raw: bytes,
-              t_s: float) -> list[Action] | None:
+              t_s: float, msgid: int = MSG_FLEET_ESTIMATE) -> list[Action] | None:
         """Route one estimate from system `src`; None if it is foreign (dropped, counted)."""
         if uav_id != src or src not in self.ring:
             self.drops["foreign"] += 1
@@ -160,7 +162,7 @@ class Hub:
                         self._stage_dropped.setdefault(stage, set()).add(dst)
                         self._input(stage, dst, None, out)
                     self.drops[reason] += 1
-                    out.append(Dropped(time_usec / 1e6, src, dst, stage, reason))
+                    out.append(Dropped(time_usec / 1e6, src, dst, stage, reason, msgid))
         if this_round:
             # after this message's forwards: tell everyone once the whole stage is routed
             self._stage_routed(step, stage, src, t_s, out)
@@ -176,7 +178,8 @@ class Hub:
         whole = self.parts.add(src, part.time_usec, part.stage, part.part, part.parts, raw)
         if whole is None:
             return []
-        return self.route(src, src, part.stage, part.time_usec, b"".join(whole), t_s)
+        return self.route(src, src, part.stage, part.time_usec, b"".join(whole), t_s,
+                          MSG_FLEET_RELAY)
 
     def _input(self, stage: int, dst: int, raw: bytes | None, out: list[Action]) -> None:
         """One of `dst`'s inputs of this round is decided (`raw` None: dropped).
