@@ -199,6 +199,7 @@ class Tracking:
         self._timer_key = None
         self.follower = self._new_follower(t_s)
         self.pending.clear()
+        self.parts = mc.RelayAssembler(self.counters)  # the old run's newest steps are gone
         self._out.append(Restarted(t_s))
         self._out.append(Notice(f"uav{self.uav}: clock reset to {t_s:.1f} s, filter restarted"))
 

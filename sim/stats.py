@@ -55,6 +55,7 @@ def stats_of(g: Any) -> dict[str, Any]:
         "peers": dict(g.links.peers),
         "forwarded": g.hub.forwarded,
         "drops": dict(g.hub.drops),
+        "relay_parts": dict(g.hub.parts.counters),  # incomplete, malformed, duplicate, stale
         "records": g.records,
         "unrecordable": g.unrecordable,
         "autopilots": {str(i): {"mode": s.vehicle.mode.name, "phase": s.vehicle.phase.value,

@@ -108,6 +108,7 @@ def test_relay_flies_the_papers_faults_with_link_loss_as_in_the_core(tmp_path: P
                 if rec.ok and rec.msg.get_msgId() == framing.MSG_FLEET_RELAY)
     assert parts == sim["received"]["FLEET_RELAY"] >= 8 * 3 * 250 * 0.9
     assert sim["records"] == run.counters.records  # type: ignore[attr-defined]
+    assert sim["relay_parts"] == {}, sim["relay_parts"]  # every message came whole
     # and fed back through fresh cores (relay messages reassembled from the tlog's parts),
     # the run is reproduced exactly: what was delivered, fused as the core fuses it
     from tools.rerun import rerun

@@ -317,3 +317,21 @@ def test_relay_flies_live_and_the_shipped_scenario_is_nominal_16_with_relay():
     assert sc.fusion.rule == "relay" and sc.fdi.sensor_test == "prediction"
     assert (sc.n_uavs, sc.radius_m, sc.duration_s, sc.seed) == (
         nominal.n_uavs, nominal.radius_m, nominal.duration_s, nominal.seed)
+
+
+def test_after_a_clock_reset_relay_messages_of_the_new_run_are_taken():
+    """The simulator restarted (its clock went back): the assembler forgets the old run's
+    steps, or every part of the new run would look older than the last one seen."""
+    tr = _tracking()
+    rx = mc.Codec(2, ids.COMPANION_COMPONENT, light_estimates=True)
+    tr.tick(5.0, 0.1)
+    late = RelayMessage(1, 5.0, 0, (49, -1, -1, -1), ())
+    (p,) = [p for f in _parts(late) for p in rx.decode(f)]
+    assert tr.neighbour(p, 0.1)
+    for t in (0.1, 0.2, 0.3):  # the clock went back (three ticks in a row): a new run
+        tr.tick(t, 0.2 + t)
+    assert tr.counters["clock_resets"] == 1
+    now = RelayMessage(1, tr.follower.t_s, 0, (2, -1, -1, -1), ())
+    (q,) = [p for f in _parts(now) for p in rx.decode(f)]
+    assert tr.neighbour(q, 0.6) and 1 in tr.follower._round.inbox[0]
+    assert tr.counters["relay_stale_part"] == 0

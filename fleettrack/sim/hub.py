@@ -82,7 +82,7 @@ class Hub:
         self._stage_dropped: dict[int, set[int]] = {}
         self._expected: dict[int, int] = {}
         self._inputs: dict[tuple[int, int], list[bytes | None]] = {}
-        self.parts = RelayAssembler(self.drops)  # FLEET_RELAY parts, until a message is whole
+        self.parts = RelayAssembler()  # FLEET_RELAY parts, until a message is whole
 
     @classmethod
     def for_run(cls, scenario: Any, link_ok: Any, seed: int, live: LiveFaults,
