@@ -72,9 +72,6 @@ class Ground:
         self._var = [(float(v[0]), float(v[1])) for v in world.var_m2]  # each sensor's, m^2
         self._lockstep = mc.LinksFlags.LOCKSTEP if cfg.lockstep else mc.LinksFlags.NONE
 
-    def _uavs(self) -> range:
-        return range(1, self.n + 1)
-
     @property
     def joined(self) -> dict[int, float]:
         return self.hub.joined
@@ -120,7 +117,7 @@ class Ground:
         self.links.transport, _ = await loop.create_datagram_endpoint(
             lambda: _Endpoint(lambda d, a: self.links.on_ground(d, a, self.t_s)),
             sock=udp_socket(bind, self.cfg.ground_port))
-        for i in self._uavs():
+        for i in range(1, self.n + 1):
             self._ap[i], _ = await loop.create_datagram_endpoint(
                 functools.partial(_Endpoint, functools.partial(self._on_autopilot, i)),
                 sock=udp_socket(bind, self.cfg.ports.autopilot(i)))
@@ -149,7 +146,7 @@ class Ground:
         deadline = loop.time() + self.cfg.wait_followers_s
         while len(self.joined) < self.n and loop.time() < deadline and not self.stop.is_set():
             await asyncio.sleep(0.05)
-        if missing := [i for i in self._uavs() if i not in self.joined]:
+        if missing := [i for i in range(1, self.n + 1) if i not in self.joined]:
             log.warning("starting without UAV %s (no heartbeat yet)", missing)
         start = loop.time()
         self.cpu_at_start_s = time.process_time()
@@ -192,7 +189,7 @@ class Ground:
         # this step's rows as Python values at once (not a numpy scalar per follower)
         delivered, zs = self.world.delivered[0, k].tolist(), self.world.z[0, k].tolist()
         self.hub.begin_step(k, self.links.fly(dt, t))  # range: links from these
-        for i in self._uavs():
+        for i in range(1, self.n + 1):
             srv, tr, addr = self.services[i], self._ap[i], self._addr[i]
             for raw in self.hub.take_held(i):  # last step's finals, ahead of the tick
                 self._out.queue(tr, addr, raw)
@@ -241,6 +238,8 @@ class Ground:
             if name == "FLEET_ESTIMATE":
                 self._act(self.hub.route(src, msg.uav_id, msg.stage, msg.time_usec, raw,
                                          self.t_s))
+            elif name == "FLEET_RELAY":
+                self._act(self.hub.route_part(src, msg, raw, self.t_s))
             elif name == "HEARTBEAT" and self.hub.join(src, self.t_s):
                 log.info("UAV %d joined at t=%.1f s", src, self.t_s)
             elif self.telemetry is not None and name == "FLEET_VERDICT":
@@ -257,7 +256,8 @@ class Ground:
                 case Forward():
                     loop.call_later(a.delay_s, self._forward, a.raw, self._addr[a.dst])
                 case Dropped():
-                    self._record_only(records.drop_msg(a.t_s, a.src, a.dst, a.stage, a.reason))
+                    self._record_only(records.drop_msg(a.t_s, a.src, a.dst, a.stage, a.reason,
+                                                   a.msgid))
                 case Sync():
                     sync = mc.sync_msg(self.t_s, a.stage)
                     for i in a.dsts:

@@ -63,9 +63,10 @@ def live_record_msg(r: CommandRecord | LabelRecord) -> Any:
     raise TypeError(f"not a fault record: {r!r}")
 
 
-def drop_msg(t_s: float, src: int, dst: int, stage: int, reason: str) -> Any:
+def drop_msg(t_s: float, src: int, dst: int, stage: int, reason: str,
+             msgid: int = dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE) -> Any:
     why = mc.DropReason.CN if reason == "cn" else mc.DropReason.LOSS
-    return mc.drop_msg(t_s, src, dst, dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE, why, stage=stage)
+    return mc.drop_msg(t_s, src, dst, msgid, why, stage=stage)
 
 
 def header_info(cfg: Any, sc: Any, world: Any) -> dict[str, Any]:
@@ -82,7 +83,7 @@ def header_info(cfg: Any, sc: Any, world: Any) -> dict[str, Any]:
 
 
 def truth4(x: Any) -> list[float]:
-    """The target's state as FLEET_TRUTH's four numbers (a position-only model: no velocity)."""
+    """The target's state as FLEET_TRUTH carries it: east, north and (CV) velocities, 0 else."""
     return [float(x[0]), float(x[1]), float(x[2]) if len(x) > 2 else 0.0,
             float(x[3]) if len(x) > 3 else 0.0]
 

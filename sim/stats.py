@@ -61,6 +61,7 @@ def stats_of(g: Any) -> dict[str, Any]:
         # whose graph in force changed, pair-steps within range without a slot link (ignored)
         "links": ({"changed": g.hub.links_changed, "graph_changes": g.hub.graph_changes,
                    "extra_pairs": g.hub.extra_pairs} if g.hub.dynamic else None),
+        "relay_parts": dict(g.hub.parts.counters),  # incomplete, malformed, duplicate, stale
         "records": g.records,
         "unrecordable": g.unrecordable,
         "autopilots": {str(i): {"mode": s.vehicle.mode.name, "phase": s.vehicle.phase.value,

@@ -21,7 +21,9 @@ bounds the link arrays of the Monte Carlo engine. `links(uav)` is what follower
 `uav` is told before its tick (FLEET_LINKS): its neighbours in force and their
 degrees.
 
-The shell feeds `begin_step`, `route` and `end_step`, and carries out the
+A relay round message comes in parts (FLEET_RELAY): `route_part` holds them until the
+message is whole and routes it as one. The shell feeds `begin_step`, `route` (or
+`route_part`) and `end_step`, and carries out the
 actions: `Forward` (now, or after `delay_s`), `Dropped` (record it), `Sync`
 (send FLEET_SYNC to `dsts`); finals of this step ride with the next tick
 (`take_held`).
@@ -38,6 +40,8 @@ import numpy as np
 from fleettrack.core.link import Deliver, Drop, LinkEmulator, LiveFaults, step_index
 from fleettrack.core.topology import split_in_range
 from fleettrack.core.types import FINAL_STAGE
+from fleettrack.mavlink.codec import RelayAssembler
+from fleettrack.mavlink.framing import MSG_FLEET_ESTIMATE, MSG_FLEET_RELAY
 
 MISSES_TO_DROP = 3
 """A follower that misses this many step barriers in a row is no longer waited for."""
@@ -61,6 +65,7 @@ class Dropped:
     dst: int
     stage: int
     reason: str
+    msgid: int = MSG_FLEET_ESTIMATE  # the dropped message's (FLEET_RELAY: a whole one)
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,6 +110,7 @@ class Hub:
         self._stage_dropped: dict[int, set[int]] = {}
         self._expected: dict[int, int] = {}
         self._inputs: dict[tuple[int, int], list[bytes | None]] = {}
+        self.parts = RelayAssembler()  # FLEET_RELAY parts, until a message is whole
 
     @classmethod
     def for_run(cls, scenario: Any, link_ok: Any, seed: int, live: LiveFaults,
@@ -195,7 +201,7 @@ class Hub:
         return self._held.pop(dst, [])
 
     def route(self, src: int, uav_id: int, stage: int, time_usec: int, raw: bytes,
-              t_s: float) -> list[Action] | None:
+              t_s: float, msgid: int = MSG_FLEET_ESTIMATE) -> list[Action] | None:
         """Route one estimate from system `src`; None if it is foreign (dropped, counted)."""
         if uav_id != src or src not in self.ring:
             self.drops["foreign"] += 1
@@ -229,11 +235,24 @@ class Hub:
                         self._stage_dropped.setdefault(stage, set()).add(dst)
                         self._input(stage, dst, None, out)
                     self.drops[reason] += 1
-                    out.append(Dropped(time_usec / 1e6, src, dst, stage, reason))
+                    out.append(Dropped(time_usec / 1e6, src, dst, stage, reason, msgid))
         if this_round:
             # after this message's forwards: tell everyone once the whole stage is routed
             self._stage_routed(step, stage, src, t_s, out)
         return out
+
+    def route_part(self, src: int, part: Any, raw: bytes, t_s: float) -> list[Action] | None:
+        """One FLEET_RELAY part from system `src`: held until its message is whole, which is
+        then routed as one message (`route`: one link decision per neighbour, so a message
+        is delivered or lost whole, as in the core); its parts travel back to back."""
+        if part.uav_id != src or src not in self.ring:
+            self.drops["foreign"] += 1
+            return None
+        whole = self.parts.add(src, part.time_usec, part.stage, part.part, part.parts, raw)
+        if whole is None:
+            return []
+        return self.route(src, src, part.stage, part.time_usec, b"".join(whole), t_s,
+                          MSG_FLEET_RELAY)
 
     def _input(self, stage: int, dst: int, raw: bytes | None, out: list[Action]) -> None:
         """One of `dst`'s inputs of this round is decided (`raw` None: dropped).
