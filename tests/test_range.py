@@ -284,17 +284,23 @@ def test_montecarlo_on_range() -> None:
     assert out["mean"]["ratio_to_centralized"] < 1.05
 
 
-def test_up_takes_range_and_still_refuses_relay(tmp_path, capsys) -> None:
+def test_up_takes_range_with_relay_and_refuses_more_links_than_fleet_links_carries(
+        tmp_path, capsys) -> None:
     import argparse
 
+    from fleettrack.scenario.spec import check_live
     from tools import up
     p = tmp_path / "range.toml"
-    p.write_text('[fleet]\ntopology = "range"\nrange_m = 40\n[fusion]\nrule = "relay"\n')
+    p.write_text('[fleet]\ntopology = "range"\nrange_m = 40\n[fusion]\nrule = "relay"\n'
+                 '[fdi]\nsensor_test = "prediction"\n')
+    check_live(load_scenario(p))  # every rule flies on a range topology
+    p.write_text('[fleet]\nuavs = 40\ntopology = "range"\nrange_m = 10000\n')
     parser = argparse.ArgumentParser()
     up.add_arguments(parser)
-    assert up.run(parser.parse_args(["--scenario", str(p)])) == 2
+    assert up.run(parser.parse_args(["--scenario", str(p)])) == 2  # before anything starts
     err = capsys.readouterr().err
-    assert "fusion.rule: 'relay' runs in montecarlo only" in err and "topology" not in err
+    assert "fleet.range_m: 10000 m links a follower to 39 others" in err
+    assert "lower range_m" in err
 
 
 def test_the_bound_on_a_range_graph_is_its_static_graphs() -> None:
