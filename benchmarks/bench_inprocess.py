@@ -39,14 +39,26 @@ HOST = "127.0.0.1"
 
 
 class MemoryNet:
-    """Datagrams between endpoints of one loop, delivered in order on the next loop turn."""
+    """Datagrams between endpoints of one loop, delivered in order on the next loop turn.
+
+    Each endpoint is bound with a role ("sim" or "companion"); the CPU time its
+    datagrams take to handle is summed per role (`cpu_s`)."""
 
     def __init__(self) -> None:
         self.endpoints: dict[tuple[str, int], Any] = {}
         self.datagrams = 0
+        self.cpu_s: dict[str, float] = {"sim": 0.0, "companion": 0.0}
 
-    def bind(self, port: int, protocol: Any) -> MemoryTransport:
-        self.endpoints[(HOST, port)] = protocol
+    def bind(self, port: int, protocol: Any, role: str = "sim") -> MemoryTransport:
+        receive = protocol.datagram_received
+        cpu_s = self.cpu_s
+
+        def timed(data: bytes, addr: tuple[str, int]) -> None:
+            c0 = time.process_time()
+            receive(data, addr)
+            cpu_s[role] += time.process_time() - c0
+
+        self.endpoints[(HOST, port)] = timed
         return MemoryTransport(self, (HOST, port))
 
 
@@ -59,8 +71,7 @@ class MemoryTransport:
         protocol = self.net.endpoints.get(addr)
         if protocol is not None:
             self.net.datagrams += 1
-            asyncio.get_running_loop().call_soon(protocol.datagram_received, bytes(data),
-                                                 self.local)
+            asyncio.get_running_loop().call_soon(protocol, bytes(data), self.local)
 
     def close(self) -> None:
         pass
@@ -78,12 +89,18 @@ class MemoryGround(Ground):
             endpoint = _Endpoint(lambda d, a, i=i: self._on_autopilot(i, d, a))
             self._ap[i] = self.net.bind(self.cfg.ports.autopilot(i), endpoint)
 
+    def _tick(self, k: int) -> None:
+        c0 = time.process_time()
+        super()._tick(k)
+        self.net.cpu_s["sim"] += time.process_time() - c0
+
 
 class MemoryCompanion(CompanionNode):
     net: MemoryNet
 
     async def open(self) -> None:
-        self._transport = self.net.bind(self.cfg.ports.companion(self.uav), _Socket(self))
+        self._transport = self.net.bind(self.cfg.ports.companion(self.uav), _Socket(self),
+                                        "companion")
         self._hub = self.cfg.hub_address()
         self._autopilot = self.cfg.autopilot_address()
 
@@ -117,7 +134,8 @@ def fly(scenario_path: Path, duration_s: float, out: Path) -> dict:
 
     run_async(main())
     steps = ground.step + 1
-    return {"steps": steps, "datagrams": net.datagrams, "records": ground.records}
+    return {"steps": steps, "datagrams": net.datagrams, "records": ground.records,
+            "companions": sc.n_uavs, "cpu_s": net.cpu_s}
 
 
 def main() -> int:
@@ -135,17 +153,24 @@ def main() -> int:
             res = fly(Path(args.scenario), args.duration, Path(tmp))
             cpu = time.process_time() - c0
         per_step_ms = cpu / res["steps"] * 1e3
+        companion_ms = res["cpu_s"]["companion"] / res["steps"] / res["companions"] * 1e3
+        sim_ms = res["cpu_s"]["sim"] / res["steps"] * 1e3
         print(f"run {r + 1}: {res['steps']} steps, {res['datagrams']} datagrams, "
-              f"{per_step_ms:.2f} ms CPU per step (all nine)")
+              f"{per_step_ms:.2f} ms CPU per step (all {res['companions'] + 1}); datagrams "
+              f"handled per step: {companion_ms:.3f} ms each companion, {sim_ms:.3f} ms the "
+              f"simulator's with its ticks (start-up and the loop: the rest)")
         if best is None or per_step_ms < best["per_step_ms"]:
             best = {"per_step_ms": per_step_ms, "steps": res["steps"],
                     "datagrams_per_step": res["datagrams"] / res["steps"],
-                    "records_per_step": res["records"] / res["steps"]}
+                    "records_per_step": res["records"] / res["steps"],
+                    "companion_ms": companion_ms, "sim_datagrams_ms": sim_ms}
     assert best is not None
     sim_s = 0.1 * best["steps"]
     print(f"best: {best['per_step_ms']:.2f} ms of Python per step for the whole fleet; "
           f"{best['per_step_ms'] * best['steps'] / sim_s / 1e3:.3f} CPU s per simulated second; "
-          f"{best['datagrams_per_step']:.1f} datagrams per step")
+          f"{best['datagrams_per_step']:.1f} datagrams per step; per step, a companion's "
+          f"datagrams {best['companion_ms']:.3f} ms, the simulator's "
+          f"{best['sim_datagrams_ms']:.3f} ms")
     if args.profile:
         with tempfile.TemporaryDirectory() as tmp:
             prof = cProfile.Profile()

@@ -294,3 +294,21 @@ def test_icf_rounds_travel_in_information_form_and_covariance_form_fuses_the_sam
         assert a.stage == b.stage == FINAL_STAGE and not a.information
         np.testing.assert_allclose(a.x, b.x, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(a.P, b.P, rtol=1e-9, atol=1e-12)
+
+
+def test_inverse_is_numpys_inverse_bit_for_bit():
+    """The fast path calls the kernel np.linalg.inv calls: the same bits, any float
+    matrix (SPD or not, a transposed view); singular ones still raise, and a non-finite
+    one gives what numpy gives."""
+    rng = np.random.default_rng(7)
+    for n in (2, 4, 6):
+        for _ in range(50):
+            A = rng.standard_normal((n, n)) * 10.0 ** rng.uniform(-3, 3)
+            for M in (A, A @ A.T + 1e-3 * np.eye(n), A.T):
+                assert np.array_equal(fusion.inverse(M), np.linalg.inv(M))
+    for singular in (np.ones((4, 4)), np.zeros((2, 2))):
+        with pytest.raises(np.linalg.LinAlgError):
+            fusion.inverse(singular)
+    odd = np.diag([1.0, np.inf])
+    assert np.array_equal(fusion.inverse(odd), np.linalg.inv(odd))
+    assert np.array_equal(fusion.inverse(np.eye(3, dtype=np.float32)), np.eye(3))

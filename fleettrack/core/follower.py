@@ -185,6 +185,7 @@ class Follower:
         self.cn = {
             j: TimeoutDetector(fdi.cn_timeout_s, last_heard_s=t0_s) for j in config.neighbours
         }
+        self._neighbours = config.neighbours  # the slot graph's (a property: computed once)
         self._in_force = frozenset(config.neighbours)  # the links of the graph in force
         self.sensor_test = SENSOR_TESTS[fdi.sensor_test](fdi, config.neighbours)
         self._pending_isolation: bool | None = None  # decided in a round, applied next step
@@ -264,7 +265,8 @@ class Follower:
         z = R = None
         if observation is not None:
             z = np.array(observation.z_m)
-            R = np.diag(observation.var_m2)
+            v0, v1 = observation.var_m2
+            R = np.array([[v0, 0.0], [0.0, v1]])  # np.diag(var_m2), at a third of its cost
         self._own_obs = None if z is None or R is None else (z, R)
         self._round_obs = []
         self._sensor_test(t_s, z, R, verdicts)
@@ -343,9 +345,8 @@ class Follower:
         rnd = self._round
         if rnd is None:
             raise RuntimeError("advance outside a step")
-        cfg = self.config
         got = rnd.inbox.pop(rnd.stage, {})
-        neighbours = [got[j] for j in cfg.neighbours if j in got and j in self._in_force]
+        neighbours = [got[j] for j in self._neighbours if j in got and j in self._in_force]
         if rnd.stage == 0 and not self.sensor_test.needs_predictions:
             self._round_sensor_test(got)
         rnd.state = self.rule.combine(self, rnd.state, rnd.stage, neighbours)
@@ -429,7 +430,7 @@ class Follower:
         self._pending_isolation = None
         if self.sensor_test.needs_predictions:
             predicted: dict[int, NeighbourObservation | None] = {}
-            for j in cfg.neighbours:
+            for j in self._neighbours:
                 prev = self.neighbour_finals.get(j)
                 p = None
                 if own is not None and prev is not None:
@@ -446,7 +447,7 @@ class Follower:
         rnd = self._round
         assert rnd is not None
         seen: list[NeighbourObservation | None] = []
-        for j in cfg.neighbours:
+        for j in self._neighbours:
             m = got.get(j)
             prev = self.neighbour_finals.get(j)
             obs = None

@@ -12,8 +12,9 @@ consistent for any (unknown) cross-correlation; more conservative.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
-from typing import cast
+from typing import Any, cast
 
 import numpy as np
 
@@ -25,20 +26,40 @@ from fleettrack.core.types import (
     upper_triangle,
 )
 
+_umath_linalg: Any
+try:  # the kernel np.linalg.inv runs after its checks (a third of its cost on a 4x4)
+    from numpy.linalg import _umath_linalg
+except ImportError:  # pragma: no cover - a numpy without it: the public function
+    _umath_linalg = None
+
 
 def symmetrize(P: FloatArray) -> FloatArray:
     return 0.5 * (P + P.T)
 
 
+def inverse(A: FloatArray) -> FloatArray:
+    """np.linalg.inv(A) of a float matrix, bit for bit (the same LAPACK kernel), without
+    the checks around it, which cost twice the inversion of a 4x4 (a follower inverts
+    two a step). A singular or non-finite A goes the public way: LinAlgError."""
+    if _umath_linalg is not None and A.dtype == np.float64 and A.ndim == 2:
+        try:
+            out = cast(FloatArray, _umath_linalg.inv(A, signature="d->d"))
+        except RuntimeWarning:  # singular, with warnings raised as errors
+            return cast(FloatArray, np.linalg.inv(A))
+        if math.isfinite(sum(out.ravel().tolist())):
+            return out
+    return cast(FloatArray, np.linalg.inv(A))
+
+
 def to_information(x: FloatArray, P: FloatArray) -> tuple[FloatArray, FloatArray]:
     """(x, P) -> (v, V) with V = P^-1, v = V x."""
-    V = symmetrize(cast(FloatArray, np.linalg.inv(P)))
+    V = symmetrize(inverse(P))
     return V @ x, V
 
 
 def from_information(v: FloatArray, V: FloatArray) -> tuple[FloatArray, FloatArray]:
     """(v, V) -> (x, P) with P = V^-1, x = P v."""
-    P = symmetrize(cast(FloatArray, np.linalg.inv(V)))
+    P = symmetrize(inverse(V))
     return P @ v, P
 
 
@@ -81,13 +102,13 @@ def observation_of(message: Estimate | Contribution, prior_x: FloatArray, prior_
     """
     n = prior_x.shape[0]
     v, V = unpack_information(contribution_values(message), n)
-    Vp = symmetrize(cast(FloatArray, np.linalg.inv(weight_n * prior_P)))
+    Vp = symmetrize(inverse(weight_n * prior_P))
     dV = V[:2, :2] - Vp[:2, :2]
     floor = OBSERVATION_INFO_RTOL * (abs(V[0, 0]) + abs(V[1, 1]))
     if not (dV[0, 0] > floor and dV[1, 1] > floor):
         return None
     dv = v[:2] - (Vp @ prior_x)[:2]
-    R = symmetrize(cast(FloatArray, np.linalg.inv(dV)))
+    R = symmetrize(inverse(dV))
     return R @ dv, R
 
 

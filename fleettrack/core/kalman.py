@@ -39,6 +39,7 @@ class TrackFilter:
         self.kf.inv = inv_2x2  # filterpy's hook for S^-1: S is 2x2 (a position observation)
         self._B = np.eye(n)
         self.t_s = float(t0_s)
+        self._step: tuple[float, tuple[FloatArray, FloatArray, FloatArray]] | None = None
 
     @property
     def x(self) -> FloatArray:
@@ -53,7 +54,14 @@ class TrackFilter:
         self.kf.P = np.array(P, dtype=float)
 
     def matrices(self, dt: float) -> tuple[FloatArray, FloatArray, FloatArray]:
-        return step_matrices(self.model, dt)
+        """`step_matrices` of this filter's model; the last step's kept (a fleet steps by
+        one dt: no cache lookup, which hashes the model, a step)."""
+        last = self._step
+        if last is not None and last[0] == dt:
+            return last[1]
+        mats = step_matrices(self.model, dt)
+        self._step = (dt, mats)
+        return mats
 
     def predict_to(self, t_s: float) -> None:
         """Propagate the state to `t_s`: x = F x + B u, P = F P F' + Q."""

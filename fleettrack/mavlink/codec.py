@@ -723,6 +723,19 @@ def _trusted(cls: type[_T], setters: tuple[Any, ...], *values: Any) -> _T:
     return obj
 
 
+def _trusted_contribution(uav: int, t_s: float, stage: int, dim: int,
+                          values: tuple[float, ...]) -> Contribution:
+    """`_trusted(Contribution, ...)` written out: a companion reads six a step."""
+    obj = object.__new__(Contribution)
+    s_uav, s_t, s_stage, s_dim, s_values = _CONTRIBUTION_SETTERS
+    s_uav(obj, uav)
+    s_t(obj, t_s)
+    s_stage(obj, stage)
+    s_dim(obj, dim)
+    s_values(obj, values)
+    return obj
+
+
 def _wire_arrays(est: Estimate | Contribution) -> tuple[int, list[float], list[float]]:
     """(dim, x padded to 4, P's upper triangle padded to 10) as FLEET_ESTIMATE carries them."""
     n = est.dim if isinstance(est, Contribution) else est.x.shape[0]
@@ -778,7 +791,7 @@ def message_from_msg(msg: Any, *, decoded: bool = False) -> Estimate | Contribut
         values = (*msg.x[:n], *msg.cov[: _UPPER_LEN[n]])
         args = (int(msg.uav_id), usec_to_s(msg.time_usec), int(msg.stage), n, values)
         if decoded:
-            return _trusted(Contribution, _CONTRIBUTION_SETTERS, *args)
+            return _trusted_contribution(*args)
         return Contribution(*args)
     return estimate_from_msg(msg, decoded=decoded)
 
