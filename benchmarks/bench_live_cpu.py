@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_live_cpu.py                       # vs main, nominal-16
     .venv/bin/python benchmarks/bench_live_cpu.py --baseline HEAD~3 --repeat 4 --mqtt none
+    .venv/bin/python benchmarks/bench_live_cpu.py --new HEAD                # a commit, not the tree
 
 Wall speed on a shared machine says little about a change: it moves with the other
 work on the cores. CPU seconds per step move much less, so this flies `fleettrack up`
@@ -138,6 +139,8 @@ def fly(tree: Path, scenario: str, speed: float, duration: float, mqtt: str | No
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--baseline", default="main", help="git revision to compare (default main)")
+    ap.add_argument("--new", default=None, metavar="REV",
+                    help="a git revision as the new side (default: this tree as it is)")
     ap.add_argument("--scenario", default="scenarios/nominal-16.toml")
     ap.add_argument("--speed", type=float, default=10.0)
     ap.add_argument("--duration", type=float, default=40.0, help="simulated s (default 40)")
@@ -145,18 +148,23 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=3, help="flights of each tree (default 3)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        old_tree = Path(tmp) / "baseline"
-        old_tree.mkdir()
-        archive = subprocess.run(["git", "archive", args.baseline], cwd=ROOT, check=True,
-                                 capture_output=True).stdout
-        with tarfile.open(fileobj=__import__("io").BytesIO(archive)) as tar:
-            tar.extractall(old_tree, filter="data")
-        rev = subprocess.run(["git", "rev-parse", "--short", args.baseline], cwd=ROOT,
-                             check=True, capture_output=True, text=True).stdout.strip()
-        trees = {"old": old_tree, "new": ROOT}
+        def unpack(rev: str, name: str) -> tuple[Path, str]:
+            tree = Path(tmp) / name
+            tree.mkdir()
+            archive = subprocess.run(["git", "archive", rev], cwd=ROOT, check=True,
+                                     capture_output=True).stdout
+            with tarfile.open(fileobj=__import__("io").BytesIO(archive)) as tar:
+                tar.extractall(tree, filter="data")
+            short = subprocess.run(["git", "rev-parse", "--short", rev], cwd=ROOT,
+                                   check=True, capture_output=True, text=True).stdout.strip()
+            return tree, short
+
+        old_tree, rev = unpack(args.baseline, "baseline")
+        new_tree, new_rev = unpack(args.new, "new") if args.new else (ROOT, "this tree")
+        trees = {"old": old_tree, "new": new_tree}
         results: dict[str, list[dict]] = {"old": [], "new": []}
         print(f"{args.scenario} at {args.speed:g}x, {args.duration:g} s simulated, MQTT "
-              f"{args.mqtt or 'embedded'}; old = {args.baseline} ({rev}), new = this tree")
+              f"{args.mqtt or 'embedded'}; old = {args.baseline} ({rev}), new = {new_rev}")
         for r in range(args.repeat):
             for name, tree in trees.items():
                 res = fly(tree, args.scenario, args.speed, args.duration, args.mqtt,
