@@ -256,7 +256,7 @@ def test_relay_batch_keeps_both_axes_apart_where_they_differ(monkeypatch) -> Non
     def apart(self, ctx):
         init(self, ctx)
         self.alike = False
-        self.anchor = ctx.prior
+        self._layout()
 
     monkeypatch.setattr(batch_rules.RelayBatch, "__init__", apart)
     check_against_reference(GRAPHS["relay-loss-that-ends"]())

@@ -49,6 +49,15 @@ class AxisOps(Protocol):
         info is 0, with no masks and no division by the information."""
         ...
 
+    def predict_update_info(self, x: Vec, P: Sym, dt: float, info: np.ndarray, b: np.ndarray,
+                            out: tuple[np.ndarray, ...] | None = None,
+                            tmp: tuple[np.ndarray, ...] | None = None) -> tuple[Vec, Sym]:
+        """`update_info(*predict(x, P, dt), info, b)` up to rounding. The results go into
+        `out` (the state's then the covariance's arrays, sharing no memory with the inputs)
+        when given, with `tmp` (two arrays of the covariance's shape, two of the state's) as
+        scratch; either may be ignored: use the returned arrays."""
+        ...
+
 
 class Gather:
     """Neighbour slot s of follower i is follower `sides[s][i]`: `gather(a, s)` is
@@ -200,6 +209,52 @@ class CVOps:
         n11 = np.subtract(p11, c, out=c)
         return (nx0, nx1), (n00, n01, n11)
 
+    def predict_update_info(self, x: Vec, P: Sym, dt: float, info: np.ndarray, b: np.ndarray,
+                            out: tuple[np.ndarray, ...] | None = None,
+                            tmp: tuple[np.ndarray, ...] | None = None) -> tuple[Vec, Sym]:
+        # predict's and update_info's forms, every operation into a given array (a new array
+        # per operation costs as much as the operation again on these sizes); the state is
+        # updated with the new covariance's first column: K (z - x0) = P+ H' (b - I x0)
+        x0, x1 = x
+        p00, p01, p11 = P
+        if out is None:
+            ps = np.broadcast_shapes(p00.shape, info.shape)
+            out = (np.empty_like(x0), np.empty_like(x1), np.empty(ps), np.empty(ps),
+                   np.empty(ps))
+        if tmp is None:
+            tmp = (np.empty(out[2].shape), np.empty(out[2].shape), np.empty_like(x0),
+                   np.empty_like(x0))
+        ox0, ox1, o00, o01, o11 = out
+        h0, h1, f0, f1 = tmp
+        q = self.q
+        np.multiply(p11, dt, out=h0)
+        h0 += p01  # n01 = p01 + dt p11
+        np.multiply(p01, dt, out=h1)
+        h1 += p00
+        np.multiply(h0, dt, out=o00)
+        o00 += h1
+        o00 += q * (dt * dt * dt / 3.0)  # predicted p00
+        h0 += q * (dt * dt / 2.0)  # predicted p01
+        np.add(p11, q * dt, out=h1)  # predicted p11
+        np.multiply(o00, info, out=o01)
+        o01 += 1.0
+        np.divide(1.0, o01, out=o01)  # c = 1 / (1 + p00 I)
+        np.multiply(o01, info, out=o11)
+        o11 *= h0
+        o11 *= h0
+        np.subtract(h1, o11, out=o11)  # p11 - p01 p01 I c
+        o00 *= o01  # p00 c
+        np.multiply(h0, o01, out=o01)  # p01 c
+        np.multiply(x1, dt, out=f0)
+        f0 += x0  # predicted x0
+        np.multiply(info, f0, out=f1)
+        np.subtract(b, f1, out=f1)  # b - I x0
+        np.multiply(o00, f1, out=ox0)
+        ox0 += f0
+        np.multiply(o01, f1, out=ox1)
+        ox1 += x1
+        return (ox0, ox1), (o00, o01, o11)
+
 
 class LTIOps:
     """Order 1, x' = a x + b dt, a = (1 - gamma)^(dt/dt0), Q = q dt/dt0."""
@@ -251,6 +306,11 @@ class LTIOps:
         p00 = P[0]
         c = 1.0 / (1.0 + p00 * info)
         return (x[0] + p00 * (c * (b - info * x[0])),), (p00 * c,)
+
+    def predict_update_info(self, x: Vec, P: Sym, dt: float, info: np.ndarray, b: np.ndarray,
+                            out: tuple[np.ndarray, ...] | None = None,
+                            tmp: tuple[np.ndarray, ...] | None = None) -> tuple[Vec, Sym]:
+        return self.update_info(*self.predict(x, P, dt), info, b)
 
 
 def axis_ops(model: models.MotionModel) -> AxisOps:

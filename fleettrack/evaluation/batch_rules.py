@@ -157,7 +157,13 @@ class RelayBatch(BatchRule):
     """`core.rules.relay`: per run, follower i and source j, the step through which i knows
     j's reports (`kt`, (R, N, N)); the observations of the window kept per step; the
     anchor (the posterior at step k - D - 1, the same step for everyone) refiltered
-    through the window with the observations each follower knows."""
+    through the window with the observations each follower knows.
+
+    Where runs agree, one copy serves them all (a leading run axis of 1, broadcast): the
+    knowledge `kt` while every run's links are alike, and a step's information (1/var) while
+    every run uses its observations alike. A step's known sums are then one matrix product
+    for every run at once, (rows, N_j) @ (N_j, N_i). (The covariances are kept per run: a
+    false alarm's isolation in one run sets its covariances apart for good.)"""
 
     # D + 1 refilter passes per step over (A, R, N) arrays: 4 x the runs per chunk cut the
     # N = 64 x 200-run Monte Carlo by about a quarter for about 100 MB more at its peak
@@ -175,16 +181,39 @@ class RelayBatch(BatchRule):
         # is summed once
         self.alike = bool(np.array_equal(ctx.var[0], ctx.var[1])) and all(
             np.array_equal(p[0], p[1]) for p in P0)
-        self.anchor = (x0, tuple(p[:1] for p in P0)) if self.alike else ctx.prior
         self.anchor_step = -1
-        # per window step: (R, N, 4) rows u/var_e, u/var_n, u z_e/var_e, u z_n/var_n
-        # ((R, N, 3) u/var, u z_e/var, u z_n/var when the axes are alike)
-        self.rows: dict[int, np.ndarray] = {}
+        # per window step: the information rows u/var ((a, 1, N) when alike in every run,
+        # else (a, R, N); a = 1 when the axes are alike, else 2) over the weighted
+        # observations u z/var (A, R, N), one contiguous (rows, N) array for the products
+        self.rows: dict[int, tuple[np.ndarray, int]] = {}
         # the first refilter pass of the last step, (step, x, P): the next anchor (the anchor
         # moves with what was known at the end of the last step, which that pass used)
         self.first: tuple[int, al.Vec, al.Sym] | None = None
         self.diag = np.arange(ctx.N)
         self.shared: np.ndarray | None = self.kt[0]  # kt[0] when every run's kt is the same
+        # rows per product: at most 2^18 multiply-adds each, which OpenBLAS runs on one thread
+        # (a larger product is split over threads, which costs several times the CPU on
+        # these sizes; the runs' rows are independent, so the blocks give the same sums)
+        self.block = max(1, (1 << 18) // (ctx.N * ctx.N))
+        self._layout()
+
+    def _layout(self) -> None:
+        """What follows from `alike` (the axes' covariances kept once): the anchor, the
+        information rows and the working arrays."""
+        ctx = self.ctx
+        x0, P0 = ctx.prior
+        self.a = 1 if self.alike else 2  # the information rows per step and run
+        # the variances as every run has them, when they are alike in every run (a sensor's
+        # variance is the scenario's: always, in a World)
+        var = ctx.var[: self.a]
+        self.var1 = var[:, :1] if bool((var == var[:, :1]).all()) else None
+        self.anchor = (x0, tuple(p[: self.a] for p in P0))
+        self._out: dict[int, np.ndarray] = {}  # the products' results, by their row count
+        # the refilter's working arrays: two sets of results (the passes between the first
+        # and the last alternate between them) and the scratch of a pass
+        xs, ps = (2, ctx.R, ctx.N), (self.a, ctx.R, ctx.N)
+        self._sets = [tuple(np.empty(sh) for sh in (xs, xs, ps, ps, ps)) for _ in range(2)]
+        self._tmp = tuple(np.empty(sh) for sh in (ps, ps, xs, xs))
 
     def _share(self) -> None:
         """Runs whose links never differ (no loss; faults alike in every run) know alike:
@@ -195,26 +224,37 @@ class RelayBatch(BatchRule):
             self.kt = kt = kt[:1].copy()
         self.shared = kt[0] if kt.shape[0] == 1 else None
 
-    def _known(self, s: int) -> np.ndarray:
-        """(4, R, N): the summed information (east, north) and information-weighted sums
-        of the observations of step s each follower knows."""
-        # (R, N_j, 4) @ (N_i, N_j) masks: small products, each on one thread (one large
-        # product would be split over threads, which costs more than it gains here)
+    def _known(self, s: int) -> tuple[np.ndarray, np.ndarray]:
+        """The summed information (a, 1 or R, N) and information-weighted sums of the
+        observations (A, R, N) of step s each follower knows."""
+        c = self.ctx
+        rows, r = self.rows[s]
+        n_info = self.a * r
         if self.shared is not None:  # one (N_i, N_j) mask for every run
-            m = (self.shared >= s).astype(np.float64)
-            return np.matmul(m, self.rows[s]).transpose(2, 0, 1)
+            mt = (self.shared >= s).astype(np.float64).T  # (N_j, N_i)
+            out = self._out.get(rows.shape[0])
+            if out is None:
+                out = self._out[rows.shape[0]] = np.empty_like(rows)
+            b = self.block
+            for i in range(0, rows.shape[0], b):
+                np.matmul(rows[i:i + b], mt, out=out[i:i + b])
+            return out[:n_info].reshape(self.a, r, c.N), out[n_info:].reshape(2, c.R, c.N)
         mask = (self.kt >= s).astype(np.float64)  # (R, N_i, N_j)
-        return np.matmul(mask, self.rows[s]).transpose(2, 0, 1)
+        info = np.broadcast_to(rows[:n_info].reshape(self.a, r, c.N), (self.a, c.R, c.N))
+        per_run = np.concatenate([info, rows[n_info:].reshape(2, c.R, c.N)])
+        known = np.matmul(mask, per_run.transpose(1, 2, 0))  # (R, N_i, a + 2)
+        known = known.transpose(2, 0, 1)
+        return known[: self.a], known[self.a:]
 
-    def _update(self, x: al.Vec, P: al.Sym, s: int) -> tuple[al.Vec, al.Sym]:
-        known = self._known(s)
-        a = 1 if self.alike else 2
-        return self.ctx.ops.update_info(x, P, known[:a], known[a:])
+    def _step(self, x: al.Vec, P: al.Sym, s: int, out: tuple[np.ndarray, ...] | None = None
+              ) -> tuple[al.Vec, al.Sym]:
+        """x, P predicted to step s and updated with what is known of it (into `out`)."""
+        info, b = self._known(s)
+        return self.ctx.ops.predict_update_info(x, P, self.ctx.dt_s, info, b, out, self._tmp)
 
     def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
              linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
         c = self.ctx
-        ops, dt = c.ops, c.dt_s
         # the anchor moves up to step k - D - 1 with what was known at the end of k - 1
         ax, aP = self.anchor
         while self.anchor_step < k - self.D - 1:
@@ -222,16 +262,23 @@ class RelayBatch(BatchRule):
             if self.first is not None and self.first[0] == self.anchor_step:
                 _, ax, aP = self.first
             else:
-                ax, aP = ops.predict(ax, aP, dt)
-                ax, aP = self._update(ax, aP, self.anchor_step)
+                ax, aP = self._step(ax, aP, self.anchor_step)
             del self.rows[self.anchor_step]
         self.anchor = (ax, aP)
         # the own observation of step k
         self.kt[:, self.diag, self.diag] = k
         u = use.astype(np.float64)  # (R, N)
+        if self.var1 is not None and bool((use == use[:1]).all()):
+            info = u[None, :1] / self.var1  # (a, 1, N): every run alike
+        else:
+            info = u[None] / c.var[: self.a]  # (a, R, N)
         w = u[None] / c.var  # (A, R, N)
-        self.rows[k] = np.stack([w[0], w[0] * z[0], w[1] * z[1]] if self.alike else
-                                [w[0], w[1], w[0] * z[0], w[1] * z[1]], axis=-1)
+        wz = w * z
+        r = info.shape[1]
+        rows = np.empty((self.a * r + 2 * c.R, c.N))
+        rows[: self.a * r] = info.reshape(-1, c.N)
+        rows[self.a * r:] = wz.reshape(-1, c.N)
+        self.rows[k] = (rows, r)
         # the rounds: every follower merges its neighbours' `known` as they were sent
         for stage in range(c.rounds):
             ok = linkf[stage] > 0  # (D, R, N)
@@ -249,15 +296,16 @@ class RelayBatch(BatchRule):
                 np.maximum(merged, theirs, out=merged)
             self.kt = merged
         self._share()
-        # the final: the anchor refiltered through the window
-        for s in range(self.anchor_step + 1, k + 1):
-            ax, aP = ops.predict(ax, aP, dt)
-            ax, aP = self._update(ax, aP, s)
-            if s == self.anchor_step + 1:
+        # the final: the anchor refiltered through the window; the first pass (the next
+        # anchor) and the last (published) into new arrays, the passes between them into the
+        # working sets (none of which is the anchor or what a pass reads)
+        first = self.anchor_step + 1
+        for s in range(first, k + 1):
+            out = None if s in (first, k) else self._sets[s % 2]
+            ax, aP = self._step(ax, aP, s, out)
+            if s == first:
                 self.first = (s, ax, aP)
-        if self.alike:
-            aP = tuple(np.broadcast_to(p, ax[0].shape) for p in aP)
-        return ax, aP
+        return ax, tuple(np.broadcast_to(p, ax[0].shape) for p in aP)
 
 
 BATCH_RULES: dict[str, type[BatchRule]] = {
