@@ -196,6 +196,10 @@ def on_graph(stem: str, duration_s: float, n: int, kind: str, k: int = 1,
     return dataclasses.replace(sc, faults=faults, **changes)
 
 
+def without_loss(sc: Scenario) -> Scenario:
+    return dataclasses.replace(sc, faults=tuple(f for f in sc.faults if f.type != "link_loss"))
+
+
 GRAPHS = {
     "ring-k2-icf": lambda: on_graph("nominal", 20.0, 7, "ring-k", 2),
     "ring-k1-is-the-ring": lambda: on_graph("nominal", 20.0, 6, "ring-k", 1),
@@ -226,6 +230,10 @@ GRAPHS = {
                 fault("cn", (1, 2), 3.0, end_s=7.0))),
     "relay-ring-k2": lambda: on_graph("nominal", 15.0, 9, "ring-k", 2,
                                       sensor_test="prediction", fusion=FusionConfig("relay", 2)),
+    # no link loss: every run knows alike (one mask for all), with the CN faults' holes
+    "relay-ring-k2-no-loss": lambda: without_loss(on_graph(
+        "nominal", 15.0, 9, "ring-k", 2, sensor_test="prediction",
+        fusion=FusionConfig("relay", 1))),  # one round: a window of D = 1
     "relay-complete": lambda: on_graph("nominal", 15.0, 5, "complete",
                                        sensor_test="prediction", fusion=FusionConfig("relay", 1)),
     "relay-lti": lambda: on_graph("paper-lti", 12.0, 7, "ring", sensor_test="prediction",
@@ -260,6 +268,35 @@ def test_relay_batch_keeps_both_axes_apart_where_they_differ(monkeypatch) -> Non
 
     monkeypatch.setattr(batch_rules.RelayBatch, "__init__", apart)
     check_against_reference(GRAPHS["relay-loss-that-ends"]())
+
+
+def test_relay_batch_takes_every_path_to_the_known_sums(monkeypatch) -> None:
+    """The relay mirror sums what each follower knows of a step as differences of prefix
+    sums where each knows one run of followers (the same shifted run for every follower, or
+    not), as a product with the mask where not, and per run where the runs' links differ:
+    each path is taken in these cases, which are held to the core."""
+    from fleettrack.evaluation import batch_rules
+
+    taken: set[str] = set()
+    spans_of, known = batch_rules.RelayBatch._spans_of, batch_rules.RelayBatch._known
+
+    def record_spans(self, m):
+        spans = spans_of(self, m)
+        taken.add("product" if spans is None else
+                  "shifted runs" if isinstance(spans, tuple) else "runs")
+        return spans
+
+    def record_known(self, s):
+        if self.shared is None:
+            taken.add("per run")
+        return known(self, s)
+
+    monkeypatch.setattr(batch_rules.RelayBatch, "_spans_of", record_spans)
+    monkeypatch.setattr(batch_rules.RelayBatch, "_known", record_known)
+    check_against_reference(GRAPHS["relay-ring-k2-no-loss"]())
+    assert taken == {"product", "shifted runs", "runs"}
+    check_against_reference(GRAPHS["relay-ring"]())  # a link loss: the runs know apart
+    assert "per run" in taken
 
 
 @pytest.mark.parametrize("name", inner_loop(VARIANTS, {

@@ -195,6 +195,11 @@ class RelayBatch(BatchRule):
         # (a larger product is split over threads, which costs several times the CPU on
         # these sizes; the runs' rows are independent, so the blocks give the same sums)
         self.block = max(1, (1 << 18) // (ctx.N * ctx.N))
+        # where every follower's known sources are one run of followers in the ring's order
+        # (the ring and ring-k without faults), a step's sums are differences of its prefix
+        # sums (O(N) per follower, not O(N^2)); the runs by mask, the prefix sums by step
+        self._spans: dict[bytes, tuple[int, int] | np.ndarray | None] = {}
+        self._prefixes: dict[int, np.ndarray] = {}
         self._layout()
 
     def _layout(self) -> None:
@@ -231,13 +236,26 @@ class RelayBatch(BatchRule):
         rows, r = self.rows[s]
         n_info = self.a * r
         if self.shared is not None:  # one (N_i, N_j) mask for every run
-            mt = (self.shared >= s).astype(np.float64).T  # (N_j, N_i)
+            m = self.shared >= s
             out = self._out.get(rows.shape[0])
             if out is None:
                 out = self._out[rows.shape[0]] = np.empty_like(rows)
-            b = self.block
-            for i in range(0, rows.shape[0], b):
-                np.matmul(rows[i:i + b], mt, out=out[i:i + b])
+                self._out[-rows.shape[0]] = np.empty_like(rows)
+            spans = self._spans_of(m)
+            if spans is not None:  # every follower knows a run of followers
+                S = self._prefix(s)
+                if isinstance(spans, tuple):  # runs of one length, shifted with the follower
+                    d, n = spans
+                    np.subtract(S[:, d + n:d + n + c.N], S[:, d:d + c.N], out=out)
+                else:  # (2, N): the runs [lo, hi)
+                    np.take(S, spans[1], axis=1, out=out, mode="clip")
+                    out -= np.take(S, spans[0], axis=1, out=self._out[-rows.shape[0]],
+                                   mode="clip")
+            else:
+                mt = m.astype(np.float64).T  # (N_j, N_i)
+                b = self.block
+                for i in range(0, rows.shape[0], b):
+                    np.matmul(rows[i:i + b], mt, out=out[i:i + b])
             return out[:n_info].reshape(self.a, r, c.N), out[n_info:].reshape(2, c.R, c.N)
         mask = (self.kt >= s).astype(np.float64)  # (R, N_i, N_j)
         info = np.broadcast_to(rows[:n_info].reshape(self.a, r, c.N), (self.a, c.R, c.N))
@@ -245,6 +263,37 @@ class RelayBatch(BatchRule):
         known = np.matmul(mask, per_run.transpose(1, 2, 0))  # (R, N_i, a + 2)
         known = known.transpose(2, 0, 1)
         return known[: self.a], known[self.a:]
+
+    def _spans_of(self, m: np.ndarray) -> tuple[int, int] | np.ndarray | None:
+        """The runs of `circular_spans(m)` as (d, n) where follower i's is [i + d, i + d + n)
+        (a circulant mask), else as (lo, hi) (2, N), or None; kept by mask (a fault-free
+        graph's masks recur every step)."""
+        key = m.tobytes()
+        if key not in self._spans:
+            if len(self._spans) >= 1024:
+                self._spans.clear()
+            spans = circular_spans(m)
+            if spans is not None:
+                lo, hi = spans
+                n = hi - lo
+                d = (lo - np.arange(len(lo))) % len(lo)  # (a run of all may start anywhere)
+                if bool((n == n[0]).all()) and (n[0] == len(lo) or bool((d == d[0]).all())):
+                    self._spans[key] = (int(d[0]) if n[0] < len(lo) else 0, int(n[0]))
+                    return self._spans[key]
+                spans = np.stack(spans)
+            self._spans[key] = spans
+        return self._spans[key]
+
+    def _prefix(self, s: int) -> np.ndarray:
+        """The prefix sums of step s's rows over the followers, three times round the ring:
+        (rows, 3 N), column m the sum of the first m (a run [lo, hi) sums to S[hi] - S[lo])."""
+        rows, r = self.rows[s]
+        if s not in self._prefixes:
+            S = np.empty((rows.shape[0], 3 * rows.shape[1]))
+            S[:, 0] = 0.0
+            np.cumsum(np.concatenate([rows, rows, rows], axis=1)[:, :-1], axis=1, out=S[:, 1:])
+            self._prefixes[s] = S
+        return self._prefixes[s]
 
     def _step(self, x: al.Vec, P: al.Sym, s: int, out: tuple[np.ndarray, ...] | None = None
               ) -> tuple[al.Vec, al.Sym]:
@@ -264,6 +313,7 @@ class RelayBatch(BatchRule):
             else:
                 ax, aP = self._step(ax, aP, self.anchor_step)
             del self.rows[self.anchor_step]
+            self._prefixes.pop(self.anchor_step, None)
         self.anchor = (ax, aP)
         # the own observation of step k
         self.kt[:, self.diag, self.diag] = k
@@ -306,6 +356,18 @@ class RelayBatch(BatchRule):
             if s == first:
                 self.first = (s, ax, aP)
         return ax, tuple(np.broadcast_to(p, ax[0].shape) for p in aP)
+
+
+def circular_spans(m: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Each row's ones in `m` (N_i, N_j) as one circular run of columns [lo, hi) (hi up to
+    2 N - 1: the run wraps round), as (lo, hi), each (N_i,); None if a row's ones are not one
+    run. A row of none is [0, 0), a row of all [0, N)."""
+    n = m.sum(axis=1)
+    starts = m & ~np.roll(m, 1, axis=1)  # a one after a zero, circularly
+    if bool((starts.sum(axis=1) > 1).any()):
+        return None
+    lo = np.where(n == m.shape[1], 0, starts.argmax(axis=1))
+    return lo, lo + n
 
 
 BATCH_RULES: dict[str, type[BatchRule]] = {
