@@ -291,7 +291,10 @@ def run_batch(world: World, record: bool = False,
         fin = link[rounds]
         final = np.stack(x + P)  # what each follower publishes, one array for the gathers
         for side in range(D):
-            np.copyto(nb[side], nbr.gather(final, side), where=fin[side])
+            if fin[side].all():  # (no loss: straight into the slot's copy)
+                nbr.gather(final, side, nb[side])
+            else:
+                np.copyto(nb[side], nbr.gather(final, side), where=fin[side])
         nb_t = np.where(fin, t, nb_t)
         nb_has |= fin
 
