@@ -190,9 +190,27 @@ def test_runs_in_chunks_give_the_same_figures(monkeypatch) -> None:
     assert seen == sorted(seen) and seen[-1] <= 2 * sc.steps and seen[-1] > 1.5 * sc.steps
 
 
-def test_relay_runs_in_larger_chunks_and_the_same_figures(monkeypatch) -> None:
-    """The relay mirror asks for chunks of `chunk_scale` times the runs; the figures do not
-    depend on the chunks (here 2 runs each, with link loss: runs that know apart)."""
+def assert_same_figures(a, b, rel: float) -> None:
+    """Two summaries alike: the same keys and texts, numbers within `rel`."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys()
+        for key in a:
+            assert_same_figures(a[key], b[key], rel)
+    elif isinstance(a, (list, tuple)):
+        assert isinstance(b, (list, tuple)) and len(a) == len(b)
+        for x, y in zip(a, b, strict=True):
+            assert_same_figures(x, y, rel)
+    elif isinstance(a, float) and not isinstance(a, bool):
+        assert b == pytest.approx(a, rel=rel, abs=1e-300, nan_ok=True)
+    else:
+        assert a == b
+
+
+def test_relay_figures_do_not_depend_on_the_chunks(monkeypatch) -> None:
+    """The relay mirror's chunks are `chunk_scale` times the runs; the figures do not
+    depend on the chunks (here 2 runs each, with link loss: runs that know apart) beyond
+    rounding: a chunk whose runs know alike sums what they know as differences of prefix
+    sums, one whose runs know apart as per-run products (`RelayBatch._known`)."""
     from fleettrack.evaluation import montecarlo
     from fleettrack.evaluation.batch_rules import BATCH_RULES
 
@@ -201,7 +219,6 @@ def test_relay_runs_in_larger_chunks_and_the_same_figures(monkeypatch) -> None:
                              fdi=dataclasses.replace(sc.fdi, sensor_test="prediction"),
                              links=dataclasses.replace(sc.links, loss_p=0.2))
     scale = BATCH_RULES["relay"].chunk_scale
-    assert scale > 1
     whole = evaluate(sc, 5, 3)
     sizes: list[int] = []
     generate = montecarlo.generate
@@ -211,4 +228,4 @@ def test_relay_runs_in_larger_chunks_and_the_same_figures(monkeypatch) -> None:
     parts = evaluate(sc, 5, 3)
     whole.pop("seconds"), parts.pop("seconds")
     assert sizes == [2, 2, 1]
-    assert parts == whole
+    assert_same_figures(parts, whole, rel=1e-12)

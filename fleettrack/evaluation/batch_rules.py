@@ -165,9 +165,10 @@ class RelayBatch(BatchRule):
     for every run at once, (rows, N_j) @ (N_j, N_i). (The covariances are kept per run: a
     false alarm's isolation in one run sets its covariances apart for good.)"""
 
-    # D + 1 refilter passes per step over (A, R, N) arrays: 4 x the runs per chunk cut the
-    # N = 64 x 200-run Monte Carlo by about a quarter for about 100 MB more at its peak
-    chunk_scale = 4
+    # the default chunk (about 50 runs at N = 64): with the passes in place, the working set
+    # of a larger one (200 runs: some 30 arrays of 200 kB per pass) left the caches and cost
+    # more than its fewer operations saved (docs/performance.md, the Monte Carlo at scale)
+    chunk_scale = 1
 
     def __init__(self, ctx: BatchContext) -> None:
         super().__init__(ctx)

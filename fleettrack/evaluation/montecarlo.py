@@ -20,7 +20,8 @@ CHUNK_NODE_STEPS = 4_000_000
 steps), and only the per-step scores are kept: the memory stays bounded (a World and the
 engine's working arrays for one chunk) whatever the number of runs (a rule's mirror may
 ask for larger chunks: `BatchRule.chunk_scale`). Each run is drawn
-from its own seed (`generate(first_run=...)`), so chunking changes no figure."""
+from its own seed (`generate(first_run=...)`), so chunking changes no figure (the relay
+rule's only by rounding, about 1e-15, where its runs' links differ: `RelayBatch._known`)."""
 
 
 @dataclass(frozen=True)
