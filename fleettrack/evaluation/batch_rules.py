@@ -273,15 +273,16 @@ class RelayBatch(BatchRule):
         if key not in self._spans:
             if len(self._spans) >= 1024:
                 self._spans.clear()
-            spans = circular_spans(m)
-            if spans is not None:
-                lo, hi = spans
+            runs = circular_spans(m)
+            spans: tuple[int, int] | np.ndarray | None = None
+            if runs is not None:
+                lo, hi = runs
                 n = hi - lo
                 d = (lo - np.arange(len(lo))) % len(lo)  # (a run of all may start anywhere)
                 if bool((n == n[0]).all()) and (n[0] == len(lo) or bool((d == d[0]).all())):
-                    self._spans[key] = (int(d[0]) if n[0] < len(lo) else 0, int(n[0]))
-                    return self._spans[key]
-                spans = np.stack(spans)
+                    spans = (int(d[0]) if n[0] < len(lo) else 0, int(n[0]))
+                else:
+                    spans = np.stack(runs)
             self._spans[key] = spans
         return self._spans[key]
 
