@@ -20,7 +20,7 @@ import numpy as np
 
 from fleettrack.core.fdi import TIME_EPS_S, chain_pairs, quorum
 from fleettrack.evaluation import algebra as al
-from fleettrack.evaluation.batch_rules import BATCH_RULES, BatchContext, use_where
+from fleettrack.evaluation.batch_rules import BATCH_RULES, BatchContext, own_posterior
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.world import World
 
@@ -353,8 +353,7 @@ class _InForce:
                     P: al.Sym, z: np.ndarray, use: np.ndarray, var: np.ndarray
                     ) -> tuple[al.Vec, al.Sym]:
         """A follower with no link in force runs its local filter (a fleet of one)."""
-        ux, uP = ops.update(x, P, z, var)
-        lx, lP = use_where(use, ux, uP, x, P)
+        lx, lP = own_posterior(ops, x, P, z, use, var)
         fx, fP = fused
         return (al.where_vec(self.alone, lx, fx), al.where_vec(self.alone, lP, fP))
 

@@ -49,11 +49,11 @@ def use_where(use: np.ndarray, ux: al.Vec, uP: al.Sym, x: al.Vec, P: al.Sym
     return al.where_vec(use, ux, x), al.where_vec(use, uP, P)
 
 
-def own_posterior(ctx: BatchContext, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
+def own_posterior(ops: al.AxisOps, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
                   var: np.ndarray) -> tuple[al.Vec, al.Sym]:
     """Each follower's prediction updated with its own observation (variance `var`)
     where it uses it: the start of the ICF, CI and local steps (`rules.own_estimate`)."""
-    ux, uP = ctx.ops.update(x, P, z, var)
+    ux, uP = ops.update(x, P, z, var)
     return use_where(use, ux, uP, x, P)
 
 
@@ -83,7 +83,7 @@ class ICFBatch(BatchRule):
              linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
         c = self.ctx
         ops, o, N, D = c.ops, c.o, c.N, c.D
-        lx, lP = own_posterior(c, x, P, z, use, c.var_n)
+        lx, lP = own_posterior(c.ops, x, P, z, use, c.var_n)
         info = np.empty((o + len(P), *x[0].shape))  # own consensus state (v, V), in place
         V = ops.inv(al.scale(float(N), lP), out=tuple(info[o:]))
         v = ops.matvec(V, lx, out=tuple(info[:o]))
@@ -126,7 +126,7 @@ class ICFBatch(BatchRule):
 class LocalBatch(BatchRule):
     def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
              linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
-        return own_posterior(self.ctx, x, P, z, use, self.ctx.var)
+        return own_posterior(self.ctx.ops, x, P, z, use, self.ctx.var)
 
 
 class CIBatch(BatchRule):
@@ -135,7 +135,7 @@ class CIBatch(BatchRule):
         # own local posterior with the neighbours' stage-0 messages
         c = self.ctx
         ops, o, D, sides = c.ops, c.o, c.D, c.sides
-        lx, lP = own_posterior(c, x, P, z, use, c.var)
+        lx, lP = own_posterior(c.ops, x, P, z, use, c.var)
         inv_tr = 1.0 / al.trace_pos(lP)
         w_own = inv_tr
         w_nb = [linkf[0, side] * np.take(inv_tr, sides[side], axis=-1) for side in range(D)]
