@@ -186,13 +186,15 @@ def test_fleet_on_the_bus_live_fault_and_last_will(tmp_path: Path) -> None:
         assert await asyncio.to_thread(_inject, url, "drift", "3", "--x", "0.5") == 1
         assert await asyncio.to_thread(_inject, url, "cn", "2", "6") == 1  # not neighbours
         await bus.until(lambda: bool(bus.events(2, "loc")), 10, "UAV-2 to flag LOC")
-        await bus.until(lambda: bool(bus.events(5, "loc")) and bool(bus.events(3, "cn"))
-                        and bool(bus.events(4, "cn")), 30, "the paper's LOC/CN verdicts")
         await bus.until(lambda: (bus.status(KILLED) or {}).get("status") == "online", 5,
                         "UAV-7 online")
-        await asyncio.to_thread(fleet.kill_companion, KILLED)  # SIGKILL: no goodbye
+        # SIGKILL, no goodbye: at about 6 s of the run's 25, so that its neighbours flag it
+        # well before their last states (2 s of wall time at 10x, not the last 0.4 s)
+        await asyncio.to_thread(fleet.kill_companion, KILLED)
         await bus.until(lambda: (bus.status(KILLED) or {}).get("status") == "offline", 5,
                         "UAV-7's last will")
+        await bus.until(lambda: bool(bus.events(5, "loc")) and bool(bus.events(3, "cn"))
+                        and bool(bus.events(4, "cn")), 30, "the paper's LOC/CN verdicts")
 
     with MosquittoProcess() as broker:
         url = broker.url
@@ -222,6 +224,8 @@ def test_fleet_on_the_bus_live_fault_and_last_will(tmp_path: Path) -> None:
     assert last3["heard"] == [2] and last3["link"]["4"]["loss"] > 0.9  # CN 3-4 from 20 s
     assert last3["link"]["2"]["loss"] < 0.2 and last3["link"]["2"]["age_s"] <= 0.1 + 1e-9
     assert KILLED not in last6["heard"] and last6["link"][str(KILLED)]["age_s"] > 0.35
+    assert KILLED in [e["peer"] for e in bus.events(6, "cn")]  # the dead one, flagged
+    assert KILLED in [e["peer"] for e in bus.events(8, "cn")]
     for u in UAVS:
         seqs = [s["seq"] for s in bus.got[("state", u)]]
         assert seqs == list(range(len(seqs))), f"UAV-{u}: states lost or out of order"
