@@ -81,11 +81,11 @@ class MemoryGround(Ground):
     net: MemoryNet
 
     async def open(self) -> None:
-        for i in self._uavs():
+        for i in range(1, self.n + 1):
             self._addr[i] = (HOST, self.cfg.ports.companion(i))
         self._gcs_addr = None
         self._hub = self.net.bind(self.cfg.ports.hub, _Endpoint(self._on_hub))
-        for i in self._uavs():
+        for i in range(1, self.n + 1):
             endpoint = _Endpoint(lambda d, a, i=i: self._on_autopilot(i, d, a))
             self._ap[i] = self.net.bind(self.cfg.ports.autopilot(i), endpoint)
 
