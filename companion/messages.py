@@ -32,8 +32,9 @@ def counters_msg(node: CompanionNode) -> Any:
                            bad_crc=c.bad_crc, unknown=c.unknown_msgid, published=n["published"])
 
 
-def setpoint_msg(sp: Setpoint, uav: int, altitude_m: float, home: Home | None) -> Any:
-    """The formation slot as a position + velocity setpoint.
+def setpoint_msg(sp: Setpoint, uav: int, altitude_m: float, home: Home | None) -> mc.Packed:
+    """The formation slot as a position + velocity setpoint (sent every step: `mc.Packed`,
+    its arguments, which the codec packs to the frame the message object would give).
 
     With `home`: SET_POSITION_TARGET_GLOBAL_INT (relative altitude), what a real
     autopilot needs, since its local frame's origin is its own EKF origin. Without:
@@ -43,10 +44,11 @@ def setpoint_msg(sp: Setpoint, uav: int, altitude_m: float, home: Home | None) -
     ms = int(round(sp.t_s * 1000))
     if home is not None:
         lat, lon, _ = home.from_enu(e, n, 0.0)
-        return d.MAVLink_set_position_target_global_int_message(
-            ms, uav, ids.AUTOPILOT_COMPONENT, d.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-            TYPE_MASK_POS_VEL, round(lat * 1e7), round(lon * 1e7), altitude_m, vn, ve, 0.0,
-            0.0, 0.0, 0.0, 0.0, 0.0)
-    return d.MAVLink_set_position_target_local_ned_message(
-        ms, uav, ids.AUTOPILOT_COMPONENT, d.MAV_FRAME_LOCAL_NED, TYPE_MASK_POS_VEL,
-        n, e, -altitude_m, vn, ve, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        return mc.Packed(
+            d.MAVLink_set_position_target_global_int_message, ms, uav, ids.AUTOPILOT_COMPONENT,
+            d.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, TYPE_MASK_POS_VEL, round(lat * 1e7),
+            round(lon * 1e7), altitude_m, vn, ve, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    return mc.Packed(
+        d.MAVLink_set_position_target_local_ned_message, ms, uav, ids.AUTOPILOT_COMPONENT,
+        d.MAV_FRAME_LOCAL_NED, TYPE_MASK_POS_VEL, n, e, -altitude_m, vn, ve, 0.0, 0.0, 0.0,
+        0.0, 0.0, 0.0)

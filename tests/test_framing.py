@@ -8,7 +8,7 @@ import struct
 import pytest
 
 from fleettrack.mavlink import framing
-from fleettrack.mavlink.codec import Codec, _NullFile
+from fleettrack.mavlink.codec import Codec, Packed, _NullFile
 from fleettrack.mavlink.generated import fleettrack as dialect
 
 INT_RANGES = {
@@ -99,6 +99,53 @@ def test_signed_frames_equal_pymavlink():
         ours = layout.message(got, signed=True)
         assert ours.get_link_id() == 4
         assert _fields(ours) == _fields(rx.decode(bytearray(want))), layout.cls.msgname
+
+
+def _random_args(cls: type, rng: random.Random, zeros: bool) -> list:
+    lengths = [cls.array_lengths[cls.ordered_fieldnames.index(n)] for n in cls.fieldnames]
+    return [[_value(rng, t, zeros) for _ in range(n)] if n > 1 else _value(rng, t, zeros)
+            for t, n in zip(cls.fieldtypes, lengths, strict=True)]
+
+
+@pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
+def test_packed_arguments_encode_to_pymavlinks_bytes(signed):
+    """`Packed(cls, *args)` through `Codec.encode` gives the bytes pymavlink packs of
+    `cls(*args)`, signed too, for every message without arrays; those with arrays refuse."""
+    rng = random.Random(11)
+    key = bytes(range(32)) if signed else None
+    mav = dialect.MAVLink(_NullFile(), 9, 191)
+    if key is not None:
+        mav.signing.secret_key, mav.signing.link_id, mav.signing.sign_outgoing = key, 0, True
+    ours = Codec(9, 191, signing_key=key)
+    tried = 0
+    for msgid in LAYOUT_IDS:
+        layout = framing.LAYOUTS[msgid]
+        for zeros in (False, True):
+            args = _random_args(layout.cls, rng, zeros)
+            packed = Packed(layout.cls, *args)
+            if any(layout.cls.array_lengths):
+                with pytest.raises(ValueError, match="array"):
+                    ours.encode(packed)
+                continue
+            mav.seq = ours._tx.seq
+            if key is not None:
+                mav.signing.timestamp = ours.signing_timestamp
+            want = bytes(layout.cls(*args).pack(mav))
+            got = ours.encode(packed, now_s=1.8e9 if signed else None)
+            if key is not None:  # the same timestamp: ours took it from now_s
+                mav.signing.timestamp = int.from_bytes(got[-12:-6], "little")
+                mav.seq = got[4]
+                want = bytes(layout.cls(*args).pack(mav))
+            assert got == want, layout.cls.msgname
+            back = layout.message(got, signed=signed)
+            assert _fields(back) == _fields(packed.message()), layout.cls.msgname
+            tried += 1
+    assert tried > 50
+    sp = dialect.MAVLink_set_position_target_local_ned_message
+    with pytest.raises(ValueError, match="cannot encode"):  # a value that misfits its field
+        ours.encode(Packed(sp, 1, 300, *[0] * 14))
+    with pytest.raises(ValueError, match="cannot encode"):  # too few arguments
+        ours.encode(Packed(sp, 1, 2))
 
 
 def test_bad_checksum_and_length_raise_frame_error():

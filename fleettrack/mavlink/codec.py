@@ -105,6 +105,7 @@ __all__ = [
     "FaultLabelState",
     "FaultSource",
     "Message",
+    "Packed",
     "TargetTruth",
     "counters_msg",
     "dialect",
@@ -408,7 +409,7 @@ class Codec:
 
     # -- encode --
 
-    def encode(self, msg: Message, *, now_s: float | None = None) -> bytes:
+    def encode(self, msg: Message | Packed, *, now_s: float | None = None) -> bytes:
         """One MAVLink 2 packet. `now_s`: Unix time [s] for the signing timestamp.
 
         When signing, pass the shell's wall clock (`time.time()`) at least with the
@@ -419,12 +420,22 @@ class Codec:
         (our bug, not the network's).
         """
         tx = self._tx
+        buf: bytes
+        if isinstance(msg, Packed):  # a message by its arguments: packed, no object built
+            try:
+                payload = msg.layout.pack_args(msg.args)
+            except (struct.error, OverflowError, TypeError) as exc:
+                raise ValueError(f"cannot encode {msg.get_type()}: {exc}") from exc
+            buf = framing.frame_payload(msg.layout, payload, tx.seq, self.system_id,
+                                        self.component_id, self._signature(now_s))
+            tx.seq = (tx.seq + 1) % 256
+            return buf
         layout = framing.LAYOUTS.get(msg.id)
         try:
             if layout is None or layout.cls is not type(msg):  # not of this dialect
                 if self._key is not None and now_s is not None:
                     tx.signing.timestamp = max(tx.signing.timestamp, signing_timestamp(now_s))
-                buf: bytes = msg.pack(tx)  # pymavlink signs and counts the timestamp on
+                buf = msg.pack(tx)  # pymavlink signs and counts the timestamp on
             else:
                 buf = framing.frame(layout, msg, tx.seq, self.system_id, self.component_id,
                                     self._signature(now_s))
@@ -700,6 +711,26 @@ class Codec:
         setattr(self.counters, counter, value)
         if value & (value - 1) == 0:  # 1st, 2nd, 4th, 8th, ... occurrence
             logger.warning("dropped input (%s #%d): %s", counter, value, detail)
+
+
+class Packed:
+    """A message of the dialect (no array or char field) given by its generated class and
+    constructor arguments, in the constructor's order, for `Codec.encode` to pack straight
+    into the frame that message object would give (same bytes): for a message sent every
+    step (a companion's setpoint), without building and framing pymavlink's object."""
+
+    __slots__ = ("layout", "args")
+
+    def __init__(self, cls: Any, *args: Any):
+        self.layout = framing.LAYOUTS[cls.id]
+        self.args = args
+
+    def get_type(self) -> str:
+        return str(self.layout.cls.msgname)
+
+    def message(self) -> Message:
+        """The pymavlink message object these arguments make."""
+        return self.layout.cls(*self.args)
 
 
 # --- conversions: helpers ---

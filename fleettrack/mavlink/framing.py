@@ -265,7 +265,7 @@ class Layout:
     """How one message id goes on the wire, read from its generated class."""
 
     __slots__ = ("cls", "msgid", "crc_extra", "wire", "size", "names", "arrange", "get_wire",
-                 "flatten", "base", "build")
+                 "flatten", "base", "build", "args_to_wire")
 
     def __init__(self, cls: Any):
         self.cls = cls
@@ -287,6 +287,13 @@ class Layout:
         self.get_wire = operator.attrgetter(*wire_names) if len(wire_names) > 1 else (
             lambda m, _n=wire_names[0]: (getattr(m, _n),))
         self.flatten = tuple(cls.array_lengths) if any(cls.array_lengths) else None
+        # constructor arguments (`names` order) -> the wire struct's items, for a message
+        # without arrays (`pack_args`)
+        self.args_to_wire: Callable[[Sequence[Any]], Sequence[Any]] | None = None
+        if self.flatten is None:
+            order = [self.names.index(w) for w in wire_names]
+            self.args_to_wire = (operator.itemgetter(*order) if len(order) > 1
+                                 else lambda a, _i=order[0]: (a[_i],))
         # what MAVLink_message.__init__ and the generated __init__ set besides the fields
         proto = cls.__new__(cls)
         dialect.MAVLink_message.__init__(proto, cls.id, cls.msgname)
@@ -357,6 +364,18 @@ def build(items, frame, signed):
         return env["build"]  # type: ignore[no-any-return]
 
     # -- pack --
+
+    def pack_args(self, args: Sequence[Any]) -> bytes:
+        """The full payload of the message the generated constructor would make of `args`
+        (its arguments, in order), without making it: the bytes `payload` gives for that
+        message. Messages without array fields only (ValueError otherwise); struct.error
+        if a value misfits."""
+        if self.args_to_wire is None:
+            raise ValueError(f"{self.cls.msgname} has array fields: build its message")
+        if len(args) != len(self.names):
+            raise struct.error(f"{self.cls.msgname} takes {len(self.names)} fields, "
+                               f"got {len(args)}")
+        return self.wire.pack(*self.args_to_wire(args))
 
     def payload(self, msg: Any) -> bytes:
         """The full (untruncated) payload of `msg`; struct.error/TypeError if a field misfits."""
