@@ -462,11 +462,15 @@ class Codec:
         """`encode(estimate_to_msg(est, flags))` without building the message object:
         the fleet's most frequent packet, packed straight from the estimate's arrays
         (or a contribution's values, which are the wire's already)."""
-        n, x, cov = _wire_arrays(est)  # ValueError for a dimension the wire has no room for
-        flags = int(flags) | (_INFORMATION_FORM if est.information else 0)
         try:
-            payload = _ESTIMATE_WIRE.pack(s_to_usec(est.t_s), *x, *cov, est.uav, est.stage, n,
-                                          flags)
+            if type(est) is Contribution and est.dim == 4:  # 4 + 10 values: x and cov as sent
+                payload = _ESTIMATE_WIRE.pack(s_to_usec(est.t_s), *est.values, est.uav,
+                                              est.stage, 4, int(flags) | _INFORMATION_FORM)
+            else:
+                n, x, cov = _wire_arrays(est)  # ValueError for a dimension the wire lacks
+                payload = _ESTIMATE_WIRE.pack(
+                    s_to_usec(est.t_s), *x, *cov, est.uav, est.stage, n,
+                    int(flags) | (_INFORMATION_FORM if est.information else 0))
         except struct.error as exc:
             raise ValueError(f"cannot encode FLEET_ESTIMATE: {exc}") from exc
         tx = self._tx
