@@ -68,7 +68,8 @@ class CompanionNode:
         self.home = Home(scenario.home.lat_deg, scenario.home.lon_deg, scenario.home.alt_m)
         allowed = ids.fleet_systems(scenario.n_uavs) | {cfg.target_sysid, ids.GROUND_SYSTEM}
         self.codec = mc.Codec(cfg.uav, ids.COMPANION_COMPONENT, signing_key=signing_key,
-                              allowed_systems=frozenset(allowed), light_estimates=True)
+                              allowed_systems=frozenset(allowed), light_estimates=True,
+                              light_ids=mc.TICK_MESSAGES)
         self.var = (scenario.sensor.sigma_m**2, scenario.sensor.sigma_m**2)
         self.bringup = Bringup(BringupConfig(autopilot_type(cfg.autopilot_type), cfg.altitude_m,
                                              standard_streams(1.0 / scenario.dt_s)))

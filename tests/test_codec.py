@@ -803,3 +803,58 @@ def test_contribution_goes_on_the_wire_in_information_form(n):
     (msg,) = Codec(4, 191).decode(a.encode_estimate(final))
     back = message_from_msg(msg)
     assert isinstance(back, Estimate) and np.array_equal(back.P, V) and not back.information
+
+
+def _tick_frames(key: bytes | None) -> list[bytes]:
+    """A lockstep tick's messages: an observation and a LOCAL_POSITION_NED, some bad."""
+    home = Home(47.0, 8.0, 400.0)
+    sensor, ap = Codec(2, 100, signing_key=key), Codec(2, 1, signing_key=key)
+    out = []
+    for k in range(3):
+        lat, lon, alt = home.from_enu(10.0 * k, -3.5 * k, 0.0)
+        out.append(sensor.encode(follow_target_msg(0.1 * k, lat, lon, alt, (0.25, 0.5),
+                                                   vel_ned_mps=(1.0, -2.0, 0.0)), now_s=1.8e9))
+        out.append(ap.encode(dialect.MAVLink_local_position_ned_message(
+            100 * k, 1.5 * k, -2.25, -30.0, 0.5, 0.25, 0.0), now_s=1.8e9))
+    bad_crc = bytearray(out[1])
+    bad_crc[12] ^= 0x55
+    bad_sig = bytearray(out[3])
+    bad_sig[-1] ^= 0x01
+    return [*out, bytes(bad_crc), bytes(bad_sig), _follow_target(900_000_001, 0)]
+
+
+@pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
+def test_light_frames_are_the_messages_fields(signed: bool) -> None:
+    """`light_ids`: FOLLOW_TARGET and LOCAL_POSITION_NED as `LightFrame`s with pymavlink's
+    values; a bad CRC, a bad signature or a bad value is refused and counted the same."""
+    from fleettrack.mavlink.codec import TICK_MESSAGES
+
+    key = bytes(range(32)) if signed else None
+    frames = _tick_frames(key)
+    for batched in (True, False):  # one datagram, and one frame a datagram
+        full = Codec(2, 191, signing_key=key)
+        light = Codec(2, 191, signing_key=key, light_ids=TICK_MESSAGES)
+        for data in [b"".join(frames)] if batched else frames:
+            a, b = full.decode(data, now_s=1.8e9), light.decode(data, now_s=1.8e9)
+            assert full.counters == light.counters
+            assert [m.get_type() for m in a] == [m.get_type() for m in b]
+            for m, f in zip(a, b, strict=True):
+                _same_light_frame(m, f)
+        c = light.counters  # the bad ones were there, and refused (as by `full`: above)
+        assert c.decoded == 6 and c.bad_crc >= 1
+        assert (c.bad_value, c.unsigned, c.bad_signature) == ((0, 1, 1) if signed else (1, 0, 0))
+
+
+def _same_light_frame(m, f) -> None:
+    from fleettrack.mavlink.codec import LightFrame
+
+    assert isinstance(f, LightFrame) and f.get_msgId() == m.get_msgId()
+    for name in m.get_fieldnames():
+        want = getattr(m, name)
+        assert getattr(f, name) == (tuple(want) if isinstance(want, list) else want)
+    assert (f.get_srcSystem(), f.get_srcComponent(), f.get_seq(), f.get_signed()) == (
+        m.get_srcSystem(), m.get_srcComponent(), m.get_seq(), m.get_signed())
+    assert bytes(f.get_msgbuf()) == bytes(m.get_msgbuf())
+    if m.get_type() == "FOLLOW_TARGET":
+        home = Home(47.0, 8.0, 400.0)
+        assert observation_from_follow_target(f, home) == observation_from_follow_target(m, home)

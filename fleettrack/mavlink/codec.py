@@ -99,6 +99,7 @@ __all__ = [
     "LinksFlags",
     "EstimateFlags",
     "EstimateFrame",
+    "LightFrame",
     "RelayAssembler",
     "RelayFrame",
     "FaultAction",
@@ -347,7 +348,8 @@ class Codec:
     `decode(datagram, now_s=...)` gives the messages in one datagram and counts
     the rest in `counters`. Not thread-safe; one codec per process (or per link).
     With `light_estimates`, decode gives each FLEET_ESTIMATE as an `EstimateFrame`
-    (its fields and frame, no pymavlink object): for the fleet's own hot paths.
+    (its fields and frame, no pymavlink object): for the fleet's own hot paths; with
+    `light_ids`, each message of those ids as a `LightFrame` (the same idea, any id).
     """
 
     def __init__(
@@ -359,6 +361,7 @@ class Codec:
         link_id: int = 0,
         allowed_systems: frozenset[int] | None = None,
         light_estimates: bool = False,
+        light_ids: frozenset[int] = frozenset(),
     ) -> None:
         if not 1 <= system_id <= 255:
             raise ValueError(f"system_id must be 1..255, got {system_id}")
@@ -386,10 +389,12 @@ class Codec:
         self._rx = dialect.MAVLink(_NullFile(), system_id, component_id)
         self._streams: dict[tuple[int, int, int], int] = {}
         # MAVLink 2 frame -> message, by id (the rest: pymavlink's decoder)
-        self._decoders = dict(_DECODERS)
+        self._decoders: dict[int, Callable[[bytes, bool], Any]] = dict(_DECODERS)
         if light_estimates:
             self._decoders[_ESTIMATE_ID] = _light_estimate
             self._decoders[_RELAY_ID] = _light_relay
+        for msgid in light_ids:  # KeyError: not a message of the dialect without char fields
+            self._decoders[msgid] = light_decoder(msgid)
         self._stream_buf = b""
         self._stream_bad_run = False
 
@@ -932,6 +937,75 @@ class Decoded(Protocol):
 
 def _light_estimate(frame: bytes, signed: bool) -> EstimateFrame:
     return EstimateFrame(_ESTIMATE_LAYOUT.unpack(frame, signed), frame)
+
+
+class LightFrame:
+    """A received message without pymavlink's object (`Codec(light_ids=...)`): its fields
+    under their MAVLink names (arrays as tuples), its frame, and the `MAVLink_message`
+    methods its readers call, as `EstimateFrame` has for FLEET_ESTIMATE. One subclass per
+    message id (`light_decoder`); for the messages a companion reads every step."""
+
+    __slots__ = ("_frame", "_signed", "_link_id")
+    _frame: bytes
+    _signed: bool
+    _link_id: int | None
+    msgname: str = ""
+    msgid: int = -1
+
+    def get_type(self) -> str:
+        return self.msgname
+
+    def get_msgId(self) -> int:  # noqa: N802 - pymavlink's name
+        return self.msgid
+
+    def get_srcSystem(self) -> int:  # noqa: N802
+        return self._frame[5]
+
+    def get_srcComponent(self) -> int:  # noqa: N802
+        return self._frame[6]
+
+    def get_seq(self) -> int:
+        return self._frame[4]
+
+    def get_signed(self) -> bool:
+        return self._signed
+
+    def get_msgbuf(self) -> bytes:
+        return self._frame
+
+    def __repr__(self) -> str:
+        return f"Light({self.msgname} from {self._frame[5]}/{self._frame[6]})"
+
+
+def light_decoder(msgid: int) -> Callable[[bytes, bool], LightFrame]:
+    """`decode(frame, signed)`: the `LightFrame` of one whole MAVLink 2 frame of `msgid`
+    (FrameError if its length or CRC is wrong), with the values pymavlink's message has."""
+    layout = framing.LAYOUTS[msgid]
+    names = layout.names
+    cls = type(f"Light_{layout.cls.msgname}", (LightFrame,),
+               {"__slots__": names, "msgname": layout.cls.msgname, "msgid": msgid})
+    sets = "\n".join(f"    m.{name} = items[{start}]" if n == 1
+                     else f"    m.{name} = items[{start}:{start + n}]"
+                     for name, (start, n) in zip(names, layout.arrange, strict=True))
+    source = f"""
+def decode(frame, signed):
+    items = unpack(frame, signed)
+    m = new(cls)
+{sets}
+    m._frame = frame
+    m._signed = False
+    m._link_id = None
+    return m
+"""
+    env: dict[str, Any] = {"unpack": layout.unpack, "new": object.__new__, "cls": cls}
+    exec(source, env)  # noqa: S102 - our own text, from the generated tables
+    return env["decode"]  # type: ignore[no-any-return]
+
+
+TICK_MESSAGES = frozenset({dialect.MAVLINK_MSG_ID_FOLLOW_TARGET,
+                           dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED})
+"""What reaches a lockstep companion every step besides estimates: its observation and
+its autopilot's clock tick (`Codec(light_ids=TICK_MESSAGES)`)."""
 
 
 _ESTIMATE_ID = dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE
