@@ -9,14 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleettrack.core import models
-from fleettrack.core.kalman import (
-    LateObservationError,
-    TrackFilter,
-    innovation_d2,
-    inv_2x2,
-    predict_state,
-    step_matrices,
-)
+from fleettrack.core.kalman import LateObservationError, TrackFilter, innovation_d2, predict_state
 from fleettrack.core.types import FaultKind, Observation, VerdictState
 from tests.conftest import make_scene, observe
 
@@ -72,32 +65,6 @@ def test_equals_filterpy_used_directly(model, rng) -> None:
             np.testing.assert_allclose(ours.x, ref.x, rtol=1e-12, atol=1e-12)
             np.testing.assert_allclose(ours.P, ref.P, rtol=1e-12, atol=1e-12)
     assert ours.t_s == pytest.approx(t_prev)
-
-
-@pytest.mark.parametrize("model", MODELS, ids=MODEL_IDS)
-def test_written_out_equations_are_filterpys_bit_for_bit(model, rng) -> None:
-    """`predict_to`/`update` write filterpy's predict/update out: the same bits as its own
-    methods called with the same matrices and inverse (the old `TrackFilter` code path)."""
-    n = 2 * model.order
-    x0 = rng.normal(0.0, 5.0, n)
-    P0 = random_spd(rng, n)
-    ours = TrackFilter(model, x0, P0, t0_s=3.0)
-    ref = KalmanFilter(dim_x=n, dim_z=2)
-    ref.x, ref.P, ref.H, ref.inv = x0.copy(), P0.copy(), models.position_H(model.order), inv_2x2
-    B = np.eye(n)
-    t_prev = 3.0
-    for t, z, R in sequence(rng, 300):
-        F, Q, Bu = step_matrices(model, (t + 3.0) - t_prev)
-        t_prev = t + 3.0
-        ref.predict(u=Bu, B=B, F=F, Q=Q)
-        ours.predict_to(t_prev)
-        assert ours.x.tobytes() == ref.x.tobytes() and ours.P.tobytes() == ref.P.tobytes()
-        if z is not None:
-            ref.update(z, R=R)
-            ours.update(z, R)
-            assert ours.x.tobytes() == ref.x.tobytes() and ours.P.tobytes() == ref.P.tobytes()
-    with pytest.raises(np.linalg.LinAlgError):  # a singular S still raises, as filterpy's
-        ours.update(np.zeros(2), -ours.P[:2, :2])
 
 
 @pytest.mark.parametrize("model", MODELS, ids=MODEL_IDS)

@@ -1,12 +1,5 @@
 """The per-follower filter: filterpy's KalmanFilter with timestamps.
 
-`predict_to` and `update` run filterpy's `predict` and `update` equations, the
-same numpy calls in the same order (so the same bits, which tests/test_kalman.py
-checks against filterpy's own methods), on the filter object's `x` and `P`,
-without what a follower never reads: `update`'s `reshape_z` and `deepcopy(z)`,
-the prior/posterior copies, the fading-memory factor (1.0) and the per-call
-argument defaults. That was a third of a live companion's filter time.
-
 The filter owns its time `t_s`. `predict_to(t)` derives dt from timestamps
 (variable dt); an observation older than the filter's time is refused, never
 fused as if it were new.
@@ -19,7 +12,6 @@ import math
 from typing import cast
 
 import numpy as np
-from numpy import dot
 
 from fleettrack.core import models
 from fleettrack.core.types import FloatArray
@@ -46,9 +38,6 @@ class TrackFilter:
         self.kf.H = models.position_H(model.order)
         self.kf.inv = inv_2x2  # filterpy's hook for S^-1: S is 2x2 (a position observation)
         self._B = np.eye(n)
-        self._I = np.eye(n)
-        self._H = self.kf.H
-        self._HT = self._H.T
         self.t_s = float(t0_s)
         self._step: tuple[float, tuple[FloatArray, FloatArray, FloatArray]] | None = None
 
@@ -81,23 +70,12 @@ class TrackFilter:
             raise LateObservationError(f"t={t_s} is before the filter time {self.t_s}")
         if dt > 0:
             F, Q, Bu = self.matrices(dt)
-            kf = self.kf  # filterpy's predict(u=Bu, B=self._B, F=F, Q=Q), written out
-            kf.x = dot(F, kf.x) + dot(self._B, Bu)
-            kf.P = dot(dot(F, kf.P), F.T) + Q
+            self.kf.predict(u=Bu, B=self._B, F=F, Q=Q)
             self.t_s = t_s
 
     def update(self, z: FloatArray, R: FloatArray) -> None:
-        """Measurement update (filterpy's Joseph form, kept for numerical symmetry): its
-        `update(z, R=R)`, written out, for a position observation z of shape (2,)."""
-        kf, H = self.kf, self._H
-        x, P = kf.x, kf.P
-        y = z - dot(H, x)
-        PHT = dot(P, self._HT)
-        S = dot(H, PHT) + R
-        K = dot(PHT, inv_2x2(S))
-        kf.x = x + dot(K, y)
-        I_KH = self._I - dot(K, H)
-        kf.P = dot(dot(I_KH, P), I_KH.T) + dot(dot(K, R), K.T)
+        """Measurement update (filterpy's Joseph form, kept for numerical symmetry)."""
+        self.kf.update(z, R=R)
 
 
 def inv_2x2(S: FloatArray) -> FloatArray:
