@@ -193,13 +193,14 @@ RANGE_16 = ROOT / "scenarios" / "range-16.toml"
 DURATION_S, SCORE_FROM_S = 20.0, 8.0
 
 
-def fly_range_16(tmp_path: Path, range_m: float, duration_s: float = DURATION_S
-                 ) -> tuple[Path, Scenario]:
+def fly_range_16(tmp_path: Path, range_m: float, duration_s: float = DURATION_S,
+                 rule: str = "icf") -> tuple[Path, Scenario]:
     from fleettrack.scenario import load_scenario
     from tests.fleet_helpers import fleet_spec, fly
     text = RANGE_16.read_text().replace("duration_s = 120.0", f"duration_s = {duration_s}")
     text = text.replace("score_from_s = 20.0", f"score_from_s = {SCORE_FROM_S}")
     text = text.replace("range_m = 55.0", f"range_m = {range_m}")
+    text = text.replace('rule = "icf"', f'rule = "{rule}"')
     scenario = tmp_path / "range-16.toml"
     scenario.write_text(text)
     out = tmp_path / "run"
@@ -289,12 +290,16 @@ def test_range_16_flies_as_monte_carlo_run_0(tmp_path: Path) -> None:
 @pytest.mark.slow
 @pytest.mark.fleet
 @pytest.mark.timeout(300)
-def test_range_links_drop_and_come_back_as_the_autopilots_move(tmp_path: Path) -> None:
+@pytest.mark.parametrize("rule", ["icf", "relay"])
+def test_range_links_drop_and_come_back_as_the_autopilots_move(tmp_path: Path, rule: str
+                                                               ) -> None:
     """range 49 m, a hair above the 49.0 m chord to the second neighbour: as each autopilot
     follows its own estimate's slot, second-neighbour links go out of range and come back.
     Every companion is told the links of its step's positions, and nothing is waited for
-    in vain (no barrier timeout)."""
-    out, sc = fly_range_16(tmp_path, 49.0)
+    in vain (no barrier timeout). Both a consensus rule and the observation relay (whose
+    observations then take other paths, some too late for its window) fly it."""
+    out, sc = fly_range_16(tmp_path, 49.0, rule=rule)
+    assert sc.fusion.rule == rule
     sim = json.loads((out / "sim-stats.json").read_text())
     assert sim["finished"] and sim["missing"] == []
     links = sim["links"]
