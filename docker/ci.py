@@ -22,8 +22,8 @@ On a bare Debian machine with no standard input, as root:
    short paper.toml flight; reads the score from the runs volume; every
    follower within 20 % of the Monte Carlo figure (computed from the start,
    beside the daemon and the images), both faults detected;
-6. run 2, a compose project of its own that comes up as soon as run 1's flight
-   is over: nominal.toml; uav5's container is stopped mid-flight and started
+6. run 2, a compose project of its own that comes up as soon as run 1 is taken
+   down: nominal.toml; uav5's container is stopped mid-flight and started
    again: both its ring neighbours must flag it (CN) within 1 s of its last
    estimate, the score shows its gap, and it rejoins (estimates again, the
    neighbours clear it);
@@ -186,7 +186,7 @@ def flights(tools: Tools, args: argparse.Namespace, work: Path, report: Report,
 
     try:
         if 1 in args.runs:
-            # run 2 comes up as soon as run 1's flight is over, beside its scoring and teardown
+            # run 2 comes up once run 1 is taken down (--run2-at: or sooner, beside it)
             flight_paper(paper, args, report, mc_future,
                          start_run2 if 2 in args.runs else lambda: None, create_run2)
         elif 2 in args.runs:
@@ -210,17 +210,19 @@ def flight_paper(compose: Compose, args: argparse.Namespace, report: Report,
     try:
         with step(report, f"run 1: compose up, paper.toml, {args.duration:g} s at x{args.speed:g}"):
             up.start()
-            # run 2 comes up once run 1's flight is over (beside its scoring and teardown)
-            # or, with --run2-at joined, once its start-up is over (beside its flight)
+            # run 2 comes up once run 1 is taken down (by default: see --run2-at), or once
+            # its flight is over (beside its scoring and teardown), or once its start-up
+            # is over (beside its flight)
             while not up.joined.wait(0.5):
                 if ABORT.is_set():
                     raise Failure("run 1 stopped")
             prepare_next()
-            while not (up.joined if args.run2_at == "joined" else up.flown).wait(0.5):
-                if ABORT.is_set():
-                    raise Failure("run 1 stopped")
-            start_next()
-            started_next = True
+            if args.run2_at != "down":
+                while not (up.joined if args.run2_at == "joined" else up.flown).wait(0.5):
+                    if ABORT.is_set():
+                        raise Failure("run 1 stopped")
+                start_next()
+                started_next = True
             code = up.finish()
             report.check("run 1 exit code from the simulator", code == 0,
                          f"docker compose up --exit-code-from sim: {code}")
@@ -233,11 +235,11 @@ def flight_paper(compose: Compose, args: argparse.Namespace, report: Report,
             mc, _ = mc_future.result(timeout=600)
             check_paper_run(run_dir, mc, report, n)
     finally:
-        if not started_next:
-            start_next()  # run 2 is flown even when run 1 failed
         up.kill()
         compose.down(env)
         report.mark("run 1: taken down")
+        if not started_next:
+            start_next()  # also when run 1 failed
 
 
 def restart_env(compose: Compose, args: argparse.Namespace) -> dict[str, str]:
@@ -350,10 +352,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                     " the run is stopped once the companion is back)")
     ap.add_argument("--restart-speed", type=float, default=5.0,
                     help="run 2: speed factor (default 5)")
-    ap.add_argument("--run2-at", choices=("flown", "joined"), default="flown",
-                    help="when run 2 comes up: once run 1's flight is over (default: the "
-                    "flights never share the CPU) or once run 1's followers have all "
-                    "joined (its start-up beside run 1's flight; as quick at load 9-12)")
+    ap.add_argument("--run2-at", choices=("down", "flown", "joined"), default="down",
+                    help="when run 2 comes up: once run 1 is taken down (default: once, "
+                    "run 2's containers starting while run 1's were stopped stalled the "
+                    "engine for 9 minutes), once run 1's flight is over (beside its "
+                    "teardown), or once run 1's followers have all joined (beside its "
+                    "flight)")
     ap.add_argument("--stop-uav", type=int, default=5, help="run 2: the companion stopped")
     ap.add_argument("--stop-at", type=float, default=5.0,
                     help="run 2: simulated time to stop it at (default 5)")
@@ -439,11 +443,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         if early is not None:
             early.discard()
         if tools is not None and daemon is not None and daemon.answers(10):
-            left = leftovers(tools)
-            if left:
-                remove_leftovers(tools)
+            try:  # an engine that answers a ping may still hang on a listing
+                left = leftovers(tools)
+                if left:
+                    remove_leftovers(tools)
+                found = "none" if not left else " ".join(left)
+            except Failure as exc:  # the daemon is still stopped below
+                left, found = ["?"], f"could not be listed: {exc}"
             report.check("nothing left behind (containers, networks, volumes)", not left,
-                         "none" if not left else " ".join(left))
+                         found)
         c1 = containers_cpu_s()
         cpu["containers"] = None if cpu0 is None or c1 is None else c1 - cpu0
         if daemon is not None and daemon.pid:  # a daemon this run started or adopted
