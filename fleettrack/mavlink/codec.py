@@ -871,74 +871,6 @@ def message_from_msg(msg: Any, *, decoded: bool = False) -> Estimate | Contribut
     return estimate_from_msg(msg, decoded=decoded)
 
 
-class EstimateFrame:
-    """A received FLEET_ESTIMATE without pymavlink's message object (`light_estimates`).
-
-    The fleet's most frequent packet, decoded to what its readers use: the
-    message's fields under their MAVLink names (`x` and `cov` as tuples), its
-    sender and the frame itself, to record and forward. It answers the
-    `MAVLink_message` methods those readers call, so `estimate_from_msg` and a
-    loop dispatching on `get_type()` take it as they take the message.
-    """
-
-    __slots__ = ("time_usec", "x", "cov", "uav_id", "stage", "dim", "flags", "_frame",
-                 "_signed", "_link_id")
-
-    def __init__(self, items: tuple[Any, ...], frame: bytes):
-        self.time_usec = items[0]
-        self.x = items[1:5]
-        self.cov = items[5:15]
-        self.uav_id, self.stage, self.dim, self.flags = items[15:]
-        self._frame = frame
-        self._signed = False
-        self._link_id = None
-
-    def get_type(self) -> str:
-        return "FLEET_ESTIMATE"
-
-    def get_msgId(self) -> int:  # noqa: N802 - pymavlink's name
-        return _ESTIMATE_ID
-
-    def get_srcSystem(self) -> int:  # noqa: N802
-        return self._frame[5]
-
-    def get_srcComponent(self) -> int:  # noqa: N802
-        return self._frame[6]
-
-    def get_seq(self) -> int:
-        return self._frame[4]
-
-    def get_signed(self) -> bool:
-        return self._signed
-
-    def get_msgbuf(self) -> bytes:
-        return self._frame
-
-    def __repr__(self) -> str:
-        return (f"EstimateFrame(uav_id={self.uav_id}, time_usec={self.time_usec}, "
-                f"stage={self.stage}, dim={self.dim}, flags={self.flags})")
-
-
-class Decoded(Protocol):
-    """What `Codec.decode` and `Codec.feed` return: pymavlink's message object, or, for a
-    FLEET_ESTIMATE when the codec was made with `light_estimates`, an `EstimateFrame`.
-    Both answer these `MAVLink_message` methods and carry the message's fields under
-    their MAVLink names (typed by the dialect, not here: hence `__getattr__`)."""
-
-    def get_type(self) -> str: ...
-    def get_msgId(self) -> int: ...  # noqa: N802 - pymavlink's names
-    def get_srcSystem(self) -> int: ...  # noqa: N802
-    def get_srcComponent(self) -> int: ...  # noqa: N802
-    def get_seq(self) -> int: ...
-    def get_signed(self) -> bool: ...
-    def get_msgbuf(self) -> bytes | bytearray: ...
-    def __getattr__(self, name: str) -> Any: ...
-
-
-def _light_estimate(frame: bytes, signed: bool) -> EstimateFrame:
-    return EstimateFrame(_ESTIMATE_LAYOUT.unpack(frame, signed), frame)
-
-
 class LightFrame:
     """A received message without pymavlink's object (`Codec(light_ids=...)`): its fields
     under their MAVLink names (arrays as tuples), its frame, and the `MAVLink_message`
@@ -975,6 +907,53 @@ class LightFrame:
 
     def __repr__(self) -> str:
         return f"Light({self.msgname} from {self._frame[5]}/{self._frame[6]})"
+
+
+class EstimateFrame(LightFrame):
+    """A received FLEET_ESTIMATE without pymavlink's message object (`light_estimates`).
+
+    The fleet's most frequent packet, decoded to what its readers use: the
+    message's fields under their MAVLink names (`x` and `cov` as tuples), its
+    sender and the frame itself, to record and forward. It answers the
+    `MAVLink_message` methods those readers call, so `estimate_from_msg` and a
+    loop dispatching on `get_type()` take it as they take the message.
+    """
+
+    __slots__ = ("time_usec", "x", "cov", "uav_id", "stage", "dim", "flags")
+    msgname, msgid = "FLEET_ESTIMATE", dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE
+
+    def __init__(self, items: tuple[Any, ...], frame: bytes):
+        self.time_usec = items[0]
+        self.x = items[1:5]
+        self.cov = items[5:15]
+        self.uav_id, self.stage, self.dim, self.flags = items[15:]
+        self._frame = frame
+        self._signed = False
+        self._link_id = None
+
+    def __repr__(self) -> str:
+        return (f"EstimateFrame(uav_id={self.uav_id}, time_usec={self.time_usec}, "
+                f"stage={self.stage}, dim={self.dim}, flags={self.flags})")
+
+
+class Decoded(Protocol):
+    """What `Codec.decode` and `Codec.feed` return: pymavlink's message object, or, for a
+    FLEET_ESTIMATE when the codec was made with `light_estimates`, an `EstimateFrame`.
+    Both answer these `MAVLink_message` methods and carry the message's fields under
+    their MAVLink names (typed by the dialect, not here: hence `__getattr__`)."""
+
+    def get_type(self) -> str: ...
+    def get_msgId(self) -> int: ...  # noqa: N802 - pymavlink's names
+    def get_srcSystem(self) -> int: ...  # noqa: N802
+    def get_srcComponent(self) -> int: ...  # noqa: N802
+    def get_seq(self) -> int: ...
+    def get_signed(self) -> bool: ...
+    def get_msgbuf(self) -> bytes | bytearray: ...
+    def __getattr__(self, name: str) -> Any: ...
+
+
+def _light_estimate(frame: bytes, signed: bool) -> EstimateFrame:
+    return EstimateFrame(_ESTIMATE_LAYOUT.unpack(frame, signed), frame)
 
 
 def light_decoder(msgid: int) -> Callable[[bytes, bool], LightFrame]:
@@ -1057,12 +1036,13 @@ def relay_payloads(msg: RelayMessage, dt_s: float) -> list[bytes]:
         raise ValueError(f"cannot encode FLEET_RELAY: {exc}") from exc
 
 
-class RelayFrame:
+class RelayFrame(LightFrame):
     """A received FLEET_RELAY part (the codec's light form): its header fields under their
     MAVLink names, its data bytes and the frame (to record and forward)."""
 
     __slots__ = ("time_usec", "part", "parts", "uav_id", "stage", "n_known", "n_obs",
-                 "data", "_frame", "_signed", "_link_id", "_records")
+                 "data", "_records")
+    msgname, msgid = "FLEET_RELAY", dialect.MAVLINK_MSG_ID_FLEET_RELAY
 
     def __init__(self, head: tuple[int, ...], data: bytes, frame: bytes):
         (self.time_usec, self.part, self.parts, self.uav_id, self.stage, self.n_known,
@@ -1079,27 +1059,6 @@ class RelayFrame:
         if self._records is None:
             self._records = framing.relay_records(self.data, self.n_known, self.n_obs)
         return self._records
-
-    def get_type(self) -> str:
-        return "FLEET_RELAY"
-
-    def get_msgId(self) -> int:  # noqa: N802 - pymavlink's name
-        return _RELAY_ID
-
-    def get_srcSystem(self) -> int:  # noqa: N802
-        return self._frame[5]
-
-    def get_srcComponent(self) -> int:  # noqa: N802
-        return self._frame[6]
-
-    def get_seq(self) -> int:
-        return self._frame[4]
-
-    def get_signed(self) -> bool:
-        return self._signed
-
-    def get_msgbuf(self) -> bytes:
-        return self._frame
 
     def __repr__(self) -> str:
         return (f"RelayFrame(uav_id={self.uav_id}, time_usec={self.time_usec}, "
