@@ -91,6 +91,7 @@ class Listened:
     """What reached the dead simulator's ports, by (system, message type)."""
 
     counts: dict[tuple[int, str], int] = field(default_factory=dict)
+    steps: dict[tuple[int, str], list[int]] = field(default_factory=dict)  # step times, ms
     verdicts: list[tuple[int, int, int]] = field(default_factory=list)  # (reporter, kind, state)
     statustext: list[str] = field(default_factory=list)
 
@@ -98,10 +99,12 @@ class Listened:
 def listen(ports: list[int], seconds: float,
            settle_s: float = LOCKSTEP_GRACE_S + 0.9) -> Listened:
     """Bind `ports` and decode what arrives. Messages of the first `settle_s` are not
-    counted: the step under way when the sim died still ends (its dead-hub guard,
-    LOCKSTEP_GRACE_S, ends its rounds, then its estimate and setpoint go out). No new step,
-    no new setpoint after that. Verdicts and status texts are kept from the start: each
-    is said once, whenever the companion notices the simulator is gone."""
+    counted. The step under way when the sim died may still end, however late a loaded
+    machine runs it (its dead-hub guard, LOCKSTEP_GRACE_S, ends its rounds, then its
+    estimate and setpoint go out), so the step times of setpoints and estimates are kept
+    from the start (`steps`): no step after that one. Verdicts and status texts are kept
+    from the start too: each is said once, whenever the companion notices the simulator
+    is gone."""
     socks = []
     for p in ports:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -118,6 +121,12 @@ def listen(ports: list[int], seconds: float,
                 data = s.recv(65536)
                 settled = time.monotonic() - start >= settle_s
                 for m in codec.decode(data):
+                    if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+                        out.steps.setdefault((m.get_srcSystem(), m.get_type()), []).append(
+                            m.time_boot_ms)
+                    elif m.get_type() == "FLEET_ESTIMATE":
+                        out.steps.setdefault((m.get_srcSystem(), m.get_type()), []).append(
+                            round(m.time_usec / 1000))
                     if settled:
                         key = (m.get_srcSystem(), m.get_type())
                         out.counts[key] = out.counts.get(key, 0) + 1
@@ -284,8 +293,11 @@ def test_companions_hold_their_setpoint_and_report_the_lost_simulator(
     assert heard is not None
     for uav in range(1, N + 1):
         assert heard.counts.get((uav, "HEARTBEAT"), 0) >= 2, heard.counts  # still alive
-        assert heard.counts.get((uav, "SET_POSITION_TARGET_LOCAL_NED"), 0) == 0  # held
-        assert heard.counts.get((uav, "FLEET_ESTIMATE"), 0) == 0
+        # held: at most the step under way when the sim died ends, and no step after it
+        setpoints = heard.steps.get((uav, "SET_POSITION_TARGET_LOCAL_NED"), [])
+        estimates = heard.steps.get((uav, "FLEET_ESTIMATE"), [])
+        assert len(setpoints) <= 1 and len({*setpoints, *estimates}) <= 1, (
+            uav, setpoints, estimates)
         assert (uav, int(FaultKind.PROCESS), int(VerdictState.DETECTED)) in heard.verdicts
     assert sum("simulator lost" in t for t in heard.statustext) == N
     for uav in range(1, N + 1):
