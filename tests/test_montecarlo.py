@@ -229,3 +229,25 @@ def test_relay_figures_do_not_depend_on_the_chunks(monkeypatch) -> None:
     whole.pop("seconds"), parts.pop("seconds")
     assert sizes == [2, 2, 1]
     assert_same_figures(parts, whole, rel=1e-12)
+
+
+def test_a_study_runs_on_small_pages_and_puts_numpy_back(monkeypatch) -> None:
+    """Inside `evaluate` numpy no longer asks for huge pages (the kernel's compaction cost
+    more than the engine; docs/performance.md), and afterwards numpy is as it was."""
+    import numpy as np
+
+    from fleettrack.evaluation import montecarlo
+
+    state = np._core.multiarray
+    seen: list[bool] = []
+    real = montecarlo.run_batch
+    monkeypatch.setattr(montecarlo, "run_batch",
+                        lambda *a, **kw: (seen.append(state._get_madvise_hugepage()),
+                                          real(*a, **kw))[1])
+    before = state._set_madvise_hugepage(True)
+    try:
+        evaluate(load("nominal", duration_s=25.0), 2, 1)
+        assert seen and not any(seen)
+        assert state._get_madvise_hugepage() is True
+    finally:
+        state._set_madvise_hugepage(before)
