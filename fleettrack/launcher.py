@@ -260,14 +260,33 @@ def precompile() -> None:
         compileall.compile_dir(str(root / pkg), quiet=2)
 
 
-def free_base_port(n: int, start: int = 20000, stop: int = 60000,
+def ephemeral_ports() -> range:
+    """The ports the kernel gives a socket bound to port 0, or one that sends unbound
+    (Linux's ip_local_port_range; elsewhere IANA's dynamic range)."""
+    try:
+        low, high = map(int, Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+    except (OSError, ValueError):
+        low, high = 49152, 65535
+    return range(low, high + 1)
+
+
+def free_base_port(n: int, start: int = 20000, stop: int | None = None,
                    avoid: Collection[int] = ()) -> int:
     """A base port whose whole plan (hub, autopilots, companions) is free on 127.0.0.1 and
-    holds none of the ports in `avoid` (the ground-station output's, say)."""
+    holds none of the ports in `avoid` (the ground-station output's, say).
+
+    By default (`stop` None) the plan lies below the kernel's ephemeral ports, where
+    nothing takes a port of it between this check and the fleet's binds: a socket
+    bound to port 0 (a ground station, a test's listener) once took the port the
+    simulator was about to bind. Where no plan fits below them, bases go up to 60000."""
     check_fleet_size(n, "fleet.uavs")
+    span = PortPlan(start).top(n) - start
     # Bases on a grid as wide as the plan (100 ports up to 9 followers, 500 beyond), so two
     # launchers looking at the same moment never pick overlapping plans of one size.
-    step = (PortPlan(start).top(n) - start) // 100 * 100 + 100
+    step = span // 100 * 100 + 100
+    if stop is None:
+        below = ephemeral_ports().start - span
+        stop = below if below - start >= step else 60000
     slots = max(1, (min(stop, MAX_BASE_PORT + 1) - start) // step)
     first = os.getpid() % slots  # launchers in other processes start elsewhere
     for slot in range(slots):

@@ -39,6 +39,10 @@ PYMAVLINK_INTERNALS = {"fleettrack/mavlink/framing.py": {
     "_instance_offset"}}
 """framing builds and packs pymavlink's message objects as pymavlink itself does: the one
 place that knows their attributes (a pymavlink upgrade is checked by tests/test_framing.py)."""
+NUMPY_INTERNALS = {"fleettrack/evaluation/montecarlo.py": {"_core"}}
+"""`small_pages` turns numpy's huge-page advice off at run time, which only numpy's own
+`_core.multiarray._set_madvise_hugepage` does (looked up, so a numpy without it still
+runs; tests/test_montecarlo.py checks it takes effect)."""
 
 
 def _modules(*tops: str) -> Iterator[Path]:
@@ -167,7 +171,9 @@ def _defined_private(tree: ast.AST) -> set[str]:
 
 def _private_reaches(path: Path) -> Iterator[str]:
     tree = _tree(path)
-    own = _defined_private(tree) | PYMAVLINK_INTERNALS.get(str(path.relative_to(ROOT)), set())
+    where = str(path.relative_to(ROOT))
+    own = (_defined_private(tree) | PYMAVLINK_INTERNALS.get(where, set())
+           | NUMPY_INTERNALS.get(where, set()))
     for node in ast.walk(tree):
         if not isinstance(node, ast.Attribute):
             continue

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from fleettrack import launcher
 from fleettrack.cli import main
 from fleettrack.launcher import FleetSpec, check_ports, check_ports_free, free_base_port
 from fleettrack.mavlink import ids
@@ -107,6 +108,21 @@ def test_free_base_ports_of_one_size_never_overlap(n: int, monkeypatch: pytest.M
     plans = [set(PortPlan(b).ports(n)) for b in sorted(bases)]
     assert len(plans) > 1
     assert all(a.isdisjoint(b) for i, a in enumerate(plans) for b in plans[i + 1:])
+
+
+@pytest.mark.parametrize("n", [4, 16, 99])
+def test_free_plans_lie_below_the_ephemeral_ports(n: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """No socket bound to port 0 can take a port of the plan before the fleet binds it;
+    where the ephemeral ports leave no room below, the plans go where they used to."""
+    for pid in range(60, 400, 70):  # launchers that used to start high in 20000-60000
+        monkeypatch.setattr(os, "getpid", lambda pid=pid: pid)
+        base = free_base_port(n)
+        assert max(PortPlan(base).ports(n)) < launcher.ephemeral_ports().start
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))  # what the kernel hands out: never in a plan
+        assert s.getsockname()[1] in launcher.ephemeral_ports()
+    monkeypatch.setattr(launcher, "ephemeral_ports", lambda: range(20050, 65536))
+    assert 20000 <= free_base_port(n) < 60000
 
 
 def test_free_base_port_wraps_past_a_busy_last_range(monkeypatch: pytest.MonkeyPatch) -> None:
