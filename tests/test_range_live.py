@@ -223,7 +223,8 @@ def recorded_links(tlog: Path, dt_s: float) -> dict[tuple[int, int], dict[int, i
 
 def check_links_follow_positions(out: Path, sc: Scenario) -> int:
     """Every step's FLEET_LINKS are the graph in force at the autopilots' recorded
-    positions; the number of slot-link changes."""
+    positions (but for pairs within float32 rounding of the range); the number of
+    slot-link changes they tell."""
     from fleettrack.evaluation.runlog import load_run
     run = load_run(out / "run.tlog")
     told = recorded_links(out / "run.tlog", sc.dt_s)
@@ -237,11 +238,16 @@ def check_links_follow_positions(out: Path, sc: Scenario) -> int:
         d = np.linalg.norm(p[:, None] - p[None], axis=-1)
         for i in range(1, 17):
             want = {j: len(graph.neighbours(j)) for j in graph.neighbours(i)}
-            if want != told[(k, i)]:  # only a pair within float32 rounding of the range
-                near = [abs(d[i - 1, j - 1] - sc.topology.range_m) for j in g.neighbours(i)]
+            if want != told[(k, i)]:  # only a pair within float32 rounding of the range:
+                # one of i's own slot links, or a neighbour's (which sets that one's degree)
+                ends = {i, *g.neighbours(i)}
+                near = [abs(d[a - 1, b - 1] - sc.topology.range_m) for a, b in g.edges()
+                        if a in ends or b in ends]
                 assert min(near) < 1e-3, (k, i, want, told[(k, i)])
-        changes += len(graph.edges() ^ before)
-        before = graph.edges()
+        # the links told: a pair within rounding of the range counts as the hub decided it
+        edges = {(min(i, j), max(i, j)) for i in range(1, 17) for j in told[(k, i)]}
+        changes += len(edges ^ before)
+        before = edges
     return changes
 
 
