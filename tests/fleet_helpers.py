@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from fleettrack.evaluation.runlog import RunRecord, load_run, score_run
@@ -28,6 +29,23 @@ def fly(spec: FleetSpec, timeout_s: float = 120.0) -> tuple[Fleet, dict[str, int
     finally:
         codes = fleet.stop()
     return fleet, codes
+
+
+def fly_to_the_end(spec: FleetSpec, timeout_s: float) -> dict:
+    """Fly `spec`: the simulator ends its run, every process exits 0, and every follower
+    was there (`missing` empty); the simulator's stats."""
+    out = spec.out_dir
+    fleet = Fleet(spec)
+    try:
+        fleet.start()
+        code = fleet.wait(timeout_s=timeout_s)
+    finally:
+        codes = fleet.stop()
+    assert code == 0, (out / "sim.log").read_text()[-3000:]
+    assert codes == {**{f"uav{i}": 0 for i in range(1, spec.n + 1)}, "sim": 0}, codes
+    sim = json.loads((out / "sim-stats.json").read_text())
+    assert sim["finished"] and sim["missing"] == [], sim
+    return sim
 
 
 def record_and_score(out: Path) -> tuple[RunRecord, dict]:

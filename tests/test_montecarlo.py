@@ -239,11 +239,14 @@ def test_a_study_runs_on_small_pages_and_puts_numpy_back(monkeypatch) -> None:
     from fleettrack.evaluation import montecarlo
 
     state = np._core.multiarray
-    seen: list[bool] = []
+    seen: list[bool] = []  # numpy's huge-page advice as each chunk ran
     real = montecarlo.run_batch
-    monkeypatch.setattr(montecarlo, "run_batch",
-                        lambda *a, **kw: (seen.append(state._get_madvise_hugepage()),
-                                          real(*a, **kw))[1])
+
+    def run_batch(*args, **kw):  # the engine, noting the setting first
+        seen.append(state._get_madvise_hugepage())
+        return real(*args, **kw)
+
+    monkeypatch.setattr(montecarlo, "run_batch", run_batch)
     before = state._set_madvise_hugepage(True)
     try:
         evaluate(load("nominal", duration_s=25.0), 2, 1)

@@ -96,6 +96,11 @@ class Listened:
     statustext: list[str] = field(default_factory=list)
 
 
+STEP_MS = {"SET_POSITION_TARGET_LOCAL_NED": lambda m: m.time_boot_ms,
+           "FLEET_ESTIMATE": lambda m: round(m.time_usec / 1000)}
+"""The step time (ms) a companion's setpoint or estimate carries."""
+
+
 def listen(ports: list[int], seconds: float,
            settle_s: float = LOCKSTEP_GRACE_S + 0.9) -> Listened:
     """Bind `ports` and decode what arrives. Messages of the first `settle_s` are not
@@ -121,12 +126,10 @@ def listen(ports: list[int], seconds: float,
                 data = s.recv(65536)
                 settled = time.monotonic() - start >= settle_s
                 for m in codec.decode(data):
-                    if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+                    step_ms = STEP_MS.get(m.get_type())
+                    if step_ms is not None:
                         out.steps.setdefault((m.get_srcSystem(), m.get_type()), []).append(
-                            m.time_boot_ms)
-                    elif m.get_type() == "FLEET_ESTIMATE":
-                        out.steps.setdefault((m.get_srcSystem(), m.get_type()), []).append(
-                            round(m.time_usec / 1000))
+                            step_ms(m))
                     if settled:
                         key = (m.get_srcSystem(), m.get_type())
                         out.counts[key] = out.counts.get(key, 0) + 1

@@ -18,11 +18,11 @@ import pytest
 
 from fleettrack.core.types import FaultKind, VerdictState
 from fleettrack.evaluation.montecarlo import evaluate
-from fleettrack.launcher import Fleet, FleetSpec, free_base_port
+from fleettrack.launcher import FleetSpec, free_base_port
 from fleettrack.mavlink import framing
 from fleettrack.scenario import load_scenario
 from fleettrack.tlog.reader import iter_tlog
-from tests.fleet_helpers import record_and_score
+from tests.fleet_helpers import fly_to_the_end, record_and_score
 
 ROOT = Path(__file__).resolve().parents[1]
 REL = 1e-3
@@ -49,16 +49,7 @@ def _fly(scenario: Path, out: Path, n: int) -> tuple[dict, dict, object]:
     spec = FleetSpec(scenario=scenario, n=n, out_dir=out, speed=10.0,
                      base_port=free_base_port(n), gcs=None, mqtt_url=None,
                      wait_followers_s=max(60.0, 4.0 * n))
-    fleet = Fleet(spec)
-    try:
-        fleet.start()
-        code = fleet.wait(timeout_s=240.0)
-    finally:
-        codes = fleet.stop()
-    assert code == 0, (out / "sim.log").read_text()[-3000:]
-    assert codes == {**{f"uav{i}": 0 for i in range(1, n + 1)}, "sim": 0}, codes
-    sim = json.loads((out / "sim-stats.json").read_text())
-    assert sim["finished"] and sim["missing"] == [], sim
+    sim = fly_to_the_end(spec, timeout_s=240.0)
     run, score = record_and_score(out)
     assert sorted(score["joined"], key=int) == [str(i) for i in range(1, n + 1)]
     return sim, score, run

@@ -10,7 +10,6 @@ same run (Monte Carlo run 0 of the same seed: the same truth and noise).
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from pathlib import Path
 
@@ -18,10 +17,10 @@ import numpy as np
 import pytest
 
 from fleettrack.evaluation.montecarlo import evaluate
-from fleettrack.launcher import Fleet, FleetSpec, free_base_port
+from fleettrack.launcher import FleetSpec, free_base_port
 from fleettrack.ports import PortPlan
 from fleettrack.scenario import load_scenario
-from tests.fleet_helpers import record_and_score
+from tests.fleet_helpers import fly_to_the_end, record_and_score
 
 ROOT = Path(__file__).resolve().parents[1]
 NOMINAL_16 = ROOT / "scenarios" / "nominal-16.toml"
@@ -46,18 +45,9 @@ def test_sixteen_followers_fly_and_each_scores_as_offline(tmp_path: Path) -> Non
     spec = FleetSpec(scenario=scenario, n=N, out_dir=out, speed=10.0, base_port=base,
                      gcs=None, mqtt_url=None)
     assert spec.join_wait_s > 30.0  # grows with the fleet: 17 processes start at once
-    fleet = Fleet(spec)
-    try:
-        fleet.start()
-        code = fleet.wait(timeout_s=150.0)
-    finally:
-        codes = fleet.stop()
-    assert code == 0, (out / "sim.log").read_text()[-3000:]
-    assert codes == {**{f"uav{i}": 0 for i in range(1, N + 1)}, "sim": 0}, codes
-    sim = json.loads((out / "sim-stats.json").read_text())
     # (a barrier timeout, a step cut short by a busy machine, is not what this checks: the
     # comparison with the offline run below is)
-    assert sim["finished"] and sim["missing"] == [], sim
+    fly_to_the_end(spec, timeout_s=150.0)
     _, score = record_and_score(out)
     assert score["missing"] == []
     # every companion was up before the first step: nobody joined late
