@@ -1,9 +1,13 @@
 # The two commands: `make demo` (the main job) and `make test` (the tests).
-# Each creates .venv from pyproject.toml when it is missing or out of date.
+# Each creates .venv from the lock (requirements/lock.txt: exact versions and
+# hashes of every dependency, dev and sweep included) when it is missing or out
+# of date; `make lock` renews the lock from pyproject.toml's ranges.
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+LOCK   := requirements/lock.txt
+IMAGE_LOCK := requirements/image.txt
 
 # Some machines set PYTHONDONTWRITEBYTECODE=1 for everything. Under make, Python
 # caches bytecode as usual: otherwise every process (nine per fleet flight, and
@@ -11,14 +15,17 @@ STAMP  := $(VENV)/.installed
 # every test module again on each run.
 unexport PYTHONDONTWRITEBYTECODE
 
-.PHONY: demo test test-fast docker-test lint bench venv clean
+.PHONY: demo test test-fast docker-test lint lock bench venv clean dialect
 
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml
+# Every package, pip, setuptools and wheel included, comes from the lock with its
+# hash checked; the project itself is installed on top with no resolving and the
+# locked setuptools (no build isolation, so nothing unpinned is fetched).
+$(STAMP): $(LOCK) pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[dev]'
+	$(PY) -m pip install --quiet --require-hashes -r $(LOCK)
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
 	$(PY) -m compileall -q fleettrack companion sim tools >/dev/null
 	touch $(STAMP)
 
@@ -43,10 +50,22 @@ lint: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m mypy fleettrack companion sim tools
 
+# Renews both locks from pyproject.toml (pip-tools; needs the package index, and
+# takes minutes): the venv's (every extra) and the image's (runtime only, held
+# to the venv's versions). Pins that still fit the ranges are kept; `make lock
+# UPGRADE=1` takes the newest releases. tests/test_lock.py fails while
+# pyproject.toml, the two locks and the venv disagree.
+PIP_COMPILE = $(VENV)/bin/pip-compile --quiet --generate-hashes --allow-unsafe --strip-extras \
+	--no-emit-index-url --no-emit-find-links --all-build-deps
+lock: $(STAMP)
+	CUSTOM_COMPILE_COMMAND="make lock" $(PIP_COMPILE) --all-extras $(if $(UPGRADE),--upgrade) -o $(LOCK) pyproject.toml
+	CUSTOM_COMPILE_COMMAND="make lock" $(PIP_COMPILE) -c $(LOCK) -o $(IMAGE_LOCK) pyproject.toml
+
 bench: $(STAMP)
 	$(PY) benchmarks/bench_montecarlo.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
+
 dialect: $(STAMP)
 	$(PY) -m fleettrack.mavlink.regenerate

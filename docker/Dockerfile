@@ -18,20 +18,22 @@
 
 ARG PYTHON_IMAGE=python:3.11-slim
 
-# --- requirements: the dependency lists alone, read from pyproject.toml ------------
-# The deps stage copies these two files, so an edit of pyproject.toml that leaves
-# them as they were (a new package, a version) keeps its cache.
+# --- requirements: the image's lock, split ----------------------------------------
+# requirements/image.txt (make lock) pins, with their hashes, the runtime
+# dependencies and the build backend at the versions of the venv's lock. It is
+# split here (docker/split_lock.py) into the build backend, the runtime wheels
+# with their hashes, and the same pins without them for the final install from
+# the wheels already checked. The deps stage copies these files alone, so a code
+# change keeps its cache.
 FROM ${PYTHON_IMAGE} AS requirements
 WORKDIR /src
-COPY pyproject.toml ./
-RUN mkdir /req \
-    && python3 -c "import tomllib; d = tomllib.load(open('pyproject.toml', 'rb')); \
-open('/req/requirements.txt', 'w').write('\n'.join(d['project']['dependencies']) + '\n'); \
-open('/req/build-requires.txt', 'w').write('\n'.join(d['build-system']['requires']) + '\n')"
+COPY pyproject.toml requirements/image.txt docker/split_lock.py ./
+RUN python3 split_lock.py pyproject.toml image.txt /req
 
 # --- deps: wheels of every dependency ------------------------------------------------
 # Editing the source rebuilds neither this stage nor the final image's dependency
-# layer: a code change costs the two short project steps only.
+# layer: a code change costs the two short project steps only. Every download is
+# checked against the lock's hashes.
 FROM ${PYTHON_IMAGE} AS deps
 ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_NO_CACHE_DIR=1
@@ -42,13 +44,15 @@ COPY --from=requirements /req/ /wheels/
 RUN --mount=type=secret,id=pip-cert \
     set -e; \
     if [ -s /run/secrets/pip-cert ]; then export PIP_CERT=/run/secrets/pip-cert; fi; \
-    /build/bin/pip install -r /wheels/build-requires.txt; \
-    if ! /build/bin/pip wheel --prefer-binary --wheel-dir /wheels -r /wheels/requirements.txt; then \
+    /build/bin/pip install --require-hashes --no-deps -r /wheels/build.txt; \
+    if ! /build/bin/pip wheel --require-hashes --no-deps --prefer-binary --wheel-dir /wheels \
+            -r /wheels/runtime.txt; then \
         echo "a dependency needs compiling: installing build-essential in the builder" >&2; \
         apt-get update; \
         apt-get install -y --no-install-recommends build-essential python3-dev; \
         rm -rf /var/lib/apt/lists/*; \
-        /build/bin/pip wheel --prefer-binary --wheel-dir /wheels -r /wheels/requirements.txt; \
+        /build/bin/pip wheel --require-hashes --no-deps --prefer-binary --wheel-dir /wheels \
+            -r /wheels/runtime.txt; \
     fi
 
 # --- project: the wheel of fleettrack itself ---------------------------------------
@@ -57,7 +61,7 @@ RUN --mount=type=secret,id=pip-cert \
 # `pip wheel` would.
 FROM deps AS project
 WORKDIR /src
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md LICENSE ./
 COPY fleettrack ./fleettrack
 COPY companion ./companion
 COPY sim ./sim
@@ -90,7 +94,7 @@ RUN --mount=type=bind,from=deps,source=/build,target=/build \
     --mount=type=bind,from=deps,source=/wheels,target=/wheels \
     python3 -m venv --without-pip /opt/fleettrack \
     && /build/bin/pip --python /opt/fleettrack/bin/python install --no-compile --no-index \
-       --find-links=/wheels -r /wheels/requirements.txt \
+       --no-deps --find-links=/wheels -r /wheels/pins.txt \
     && find /opt/fleettrack/lib -depth -type d -name tests -path '*/site-packages/*/tests' \
        -exec rm -rf {} + \
     && python -m compileall -q -j 0 -x '/pymavlink/dialects/' /opt/fleettrack/lib \

@@ -96,6 +96,7 @@ from ci_images import (
     build_project,
     check_image_size,
     check_image_tools,
+    check_image_versions,
     start_broker_build,
     upstream_or_local,
 )
@@ -168,7 +169,9 @@ def flights(tools: Tools, args: argparse.Namespace, work: Path, report: Report,
 
     remove_leftovers(tools)  # of a run killed before it could clean up
     background = [pool.submit(_in_background, report, "the image check", check_image_tools,
-                              tools, report)]
+                              tools, report),
+                  pool.submit(_in_background, report, "the image's versions",
+                              check_image_versions, tools, report)]
     paper = Compose(tools, base, broker, work, PROJECT, RUNS_VOLUME)
     restart = Compose(tools, base, broker, work, PROJECT_RESTART, RUNS_VOLUME_RESTART)
 

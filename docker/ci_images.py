@@ -9,6 +9,7 @@ import shutil
 import socket
 import subprocess
 import time
+import tomllib
 from pathlib import Path
 
 from ci_base import (
@@ -255,6 +256,36 @@ def check_image_size(tools: Tools, report: Report) -> None:
     size_mb = int(tools.d("image", "inspect", "-f", "{{.Size}}", IMAGE).stdout.strip()) / 1e6
     report.figures["image_mb"] = round(size_mb, 1)
     report.check("image size", size_mb <= MAX_IMAGE_MB, f"{size_mb:.0f} MB (<= {MAX_IMAGE_MB:.0f})")
+
+
+IMAGE_LOCK = ROOT / "requirements" / "image.txt"
+_PIN = re.compile(r"^([A-Za-z0-9][A-Za-z0-9._-]*)==([^\s\\;]+)", re.M)
+_LIST_DISTRIBUTIONS = ("import importlib.metadata as m\n"
+                       "for d in m.distributions(): print(f\"{d.metadata['Name']}=={d.version}\")")
+
+
+def _canonical(name: str) -> str:
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+def check_image_versions(tools: Tools, report: Report) -> None:
+    """The image holds exactly the lock's runtime pins (requirements/image.txt, the
+    venv's versions) and the project: no more, no less, no other version."""
+    locked = {_canonical(n): v for n, v in _PIN.findall(IMAGE_LOCK.read_text())}
+    backend = {_canonical(re.split(r"[<>=!~;\[ ]", r)[0]) for r in tomllib.loads(
+        (ROOT / "pyproject.toml").read_text())["build-system"]["requires"]}
+    out = tools.d("run", "--rm", "--network", "none", "--entrypoint", "python", IMAGE, "-c",
+                  _LIST_DISTRIBUTIONS).stdout
+    installed = {_canonical(n): v for n, v in _PIN.findall(out)}
+    installed.pop("fleettrack", None)
+    wanted = {n: v for n, v in locked.items() if n not in backend}
+    wrong = sorted(f"{n} {installed.get(n)} (lock {v})" for n, v in wanted.items()
+                   if installed.get(n) != v)
+    extra = sorted(f"{n} {v}" for n, v in installed.items() if n not in wanted)
+    report.figures["image_packages"] = len(installed)
+    report.check("the image holds the lock's versions", not wrong and not extra,
+                 f"{len(installed)} packages as in {IMAGE_LOCK.name}" if not wrong and not extra
+                 else "; ".join(wrong + [f"not in the lock: {e}" for e in extra]))
 
 
 def check_image_tools(tools: Tools, report: Report) -> None:

@@ -87,8 +87,10 @@ class ConstantVelocity:
 
     def Q1(self, dt: float) -> FloatArray:
         # Discretised continuous white-noise acceleration (van Loan, exact).
-        q = self.q_a
-        return q * np.array([[dt**3 / 3.0, dt**2 / 2.0], [dt**2 / 2.0, dt]])
+        # The dtype named: numpy types an array built from nested lists as dtype[Any],
+        # and arithmetic on that as Any.
+        unit = np.array([[dt**3 / 3.0, dt**2 / 2.0], [dt**2 / 2.0, dt]], dtype=np.float64)
+        return self.q_a * unit
 
     def u1(self, dt: float) -> FloatArray:
         return np.zeros((AXES, 2))
