@@ -128,6 +128,24 @@ def check_ports_free(plan: PortPlan, n: int, host: str = "127.0.0.1") -> None:
                 ) from None
 
 
+def check_tcp_port_free(what: str, port: int, host: str = "127.0.0.1") -> None:
+    """ValueError (one line, what to pass) if a TCP server cannot listen on `host`:`port`
+    (0, any free port, always can). Bound as aiohttp binds (SO_REUSEADDR), so a port
+    only in TIME_WAIT counts as free, and one that another server listens on as taken."""
+    if port == 0:
+        return
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+            s.listen(1)
+        except OSError as exc:
+            raise ValueError(
+                f"{what} {port}: TCP port {port} is in use on {host} ({exc.strerror}); "
+                f"stop what serves on it, or pass another {what} port (0: any free one)"
+            ) from None
+
+
 def check_spec(spec: FleetSpec, scenario: object) -> list[str]:
     """Every input of a fleet, checked before any process starts: ValueError with a one-line
     message saying what to fix, else the warnings to show (the target capture's)."""

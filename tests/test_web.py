@@ -363,7 +363,8 @@ def test_server_replays_over_a_websocket(short_run: Path) -> None:
                                    ("/style.css", "text/css")):
                     async with http.get(base + path) as r:
                         assert r.status == 200 and r.content_type == kind
-                async with http.ws_connect(base + "/ws") as ws:
+                token = await _page_token(http, base)
+                async with http.ws_connect(f"{base}/ws?token={token}") as ws:
                     hello = await ws.receive_json()
                     assert hello["mode"] == "replay"
                     await ws.send_json({"type": "inject", "kind": "loc", "uav": 1})

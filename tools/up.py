@@ -3,13 +3,14 @@ for the paper's eight followers, up to 100), with progress and a score at the en
 
 Every input is checked before any process starts (`launcher.check_spec`): a bad
 number, a fleet beyond 99 followers, a port plan outside 1024..65535 or holding the
-ground station's port or a port in use, a key, broker URL or target capture is a one-line
-error, exit 2, and
-the capture's warnings are shown here, not only in sim.log. SIGTERM, SIGINT and
-SIGHUP stop the fleet cleanly: every process is asked to stop (the simulator
-closes its tlog and writes its stats, companions theirs), the score of what was
-flown is printed, and the exit code is 128 + the signal's number. A second signal
-while stopping kills what is left at once.
+ground station's port or a port in use, a busy `--web` port, a key, broker URL or target
+capture is a one-line error, exit 2, and the capture's warnings are shown here, not
+only in sim.log. SIGTERM, SIGINT and SIGHUP stop the fleet cleanly: every process is
+asked to stop (the simulator closes its tlog and writes its stats, companions theirs),
+the score of what was flown is printed, and the exit code is 128 + the signal's number.
+A second signal while stopping kills what is left at once. With `--web` the live view
+serves before anything flies (else exit 2 with its error) and dies with the launcher,
+even with its kill -9.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import contextlib
 import json
 import os
 import signal
+import subprocess
 import time
 from pathlib import Path
 from types import FrameType
@@ -124,6 +126,7 @@ def run(args: argparse.Namespace) -> int:
         check_ports_free,
         check_positive,
         check_spec,
+        check_tcp_port_free,
         free_base_port,
         stop_grace_s,
     )
@@ -174,6 +177,8 @@ def run(args: argparse.Namespace) -> int:
         capture_warnings = check_spec(spec, scenario)
         if args.base_port is not None:
             check_ports_free(PortPlan(args.base_port), scenario.n_uavs)
+        if args.web is not None:  # another fleet's view would answer on our URL
+            check_tcp_port_free("--web", args.web)
     except OSError as exc:
         console.error(f"{exc}; pass a --base-port")
         return 2
@@ -207,13 +212,19 @@ def run(args: argparse.Namespace) -> int:
     stop.install()
     code = 1
     web = None
+    web_error = None
     try:
         if args.web is not None and mqtt_url:
-            from .web import spawn
+            from .web import spawn, wait_serving
 
             out.mkdir(parents=True, exist_ok=True)
             web = spawn(mqtt_url, args.fleet, args.web, out / "web.log")
-            console.note(f"live view: http://127.0.0.1:{args.web}/ (log {out}/web.log)")
+            try:  # serving before anything flies (the port may have been taken since)
+                url = wait_serving(web, out / "web.log")
+            except ValueError as exc:
+                web_error = f"--web {args.web}: the live view did not start: {exc}"
+                raise
+            console.note(f"live view: {url} (log {out}/web.log)")
         fleet.start()
         if not stop():
             with console.progress("fleet", quiet=args.quiet) as bar:
@@ -222,6 +233,9 @@ def run(args: argparse.Namespace) -> int:
                                   should_stop=stop)
     except KeyboardInterrupt:  # a Ctrl-C before the handler was in place
         stop.signum = stop.signum or signal.SIGINT
+    except ValueError:
+        if web_error is None:
+            raise
     finally:
         if stop.signum is not None:
             console.warn(f"{signal.Signals(stop.signum).name}: stopping the fleet "
@@ -229,7 +243,11 @@ def run(args: argparse.Namespace) -> int:
         codes = fleet.stop(grace_s=stop_grace_s(scenario.n_uavs), abort=lambda: stop.again)
         if web is not None:
             web.terminate()
-            web.wait(timeout=5)
+            try:
+                web.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                web.kill()
+                web.wait()
         if broker is not None:
             broker.stop()
         stop.restore()
@@ -237,6 +255,9 @@ def run(args: argparse.Namespace) -> int:
             os.environ.pop(PARENT_PID_ENV, None)
         else:
             os.environ[PARENT_PID_ENV] = saved_parent
+    if web_error is not None:
+        console.error(web_error)
+        return 2
     wall = time.monotonic() - started
     (out / "processes.json").write_text(json.dumps(
         {"exit_codes": codes, "wall_s": wall, "checked_s": checked_s,

@@ -14,8 +14,10 @@ import argparse
 import asyncio
 import contextlib
 import os
+import re
 import signal
 import sys
+import time
 
 DEFAULT_URL = "mqtt://127.0.0.1:1883"
 
@@ -76,8 +78,10 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         console.error(f"fleettrack web: {exc}")
         return 2
+    from fleettrack.runtime import die_with_parent
     from fleettrack.web.server import WebServer
 
+    die_with_parent()  # started by `fleettrack up --web`: not to outlive it, even its kill -9
     server = WebServer(config)
     what = (f"replay of {args.tlog}" if config.timeline else
             f"live fleet '{config.fleet}' from {config.mqtt_url}")
@@ -111,9 +115,18 @@ if __name__ == "__main__":
     sys.exit(main(["web", *sys.argv[1:]]))
 
 
+SERVING = re.compile(r"fleettrack web: serving (http://\S+)")
+
+
 def spawn(mqtt_url: str, fleet: str, port: int, log_path: str | os.PathLike[str]):
     """`fleettrack web` beside a fleet (for `fleettrack up --web`): a child process logging
-    to `log_path`; stop it with ``terminate()``."""
+    to `log_path`; stop it with ``terminate()``.
+
+    The child dies with the launcher, even when the launcher is killed with -9: `up` puts
+    its pid in the environment (`PARENT_PID_ENV`) and `run` asks the kernel for SIGTERM on
+    its death (`die_with_parent`: PR_SET_PDEATHSIG through ctypes, as every other process
+    of the fleet does; a watcher thread where there is no prctl). A pipe watched for EOF
+    would be portable too, but would be a second mechanism beside the fleet's one."""
     import subprocess
     from pathlib import Path
 
@@ -125,3 +138,24 @@ def spawn(mqtt_url: str, fleet: str, port: int, log_path: str | os.PathLike[str]
             [sys.executable, "-m", "fleettrack", "web", "--mqtt", mqtt_url, "--fleet", fleet,
              "--port", str(port)], stdout=log, stderr=subprocess.STDOUT, env=env,
             start_new_session=True)
+
+
+def wait_serving(proc, log_path: str | os.PathLike[str], timeout_s: float = 30.0) -> str:
+    """The URL a `spawn`ed web process serves once it says so in its log; ValueError (one
+    line: the log's last line) if it exits first or says nothing within `timeout_s`."""
+    from pathlib import Path
+
+    path = Path(log_path)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        text = path.read_text(errors="replace") if path.exists() else ""
+        found = SERVING.search(text)
+        if found:
+            return found.group(1)
+        lines = [line for line in text.splitlines() if line.strip()]
+        if proc.poll() is not None:
+            raise ValueError(lines[-1] if lines else
+                             f"fleettrack web exited with {proc.returncode} (log {path})")
+        if time.monotonic() > deadline:
+            raise ValueError(f"fleettrack web did not serve within {timeout_s:g} s (log {path})")
+        time.sleep(0.05)

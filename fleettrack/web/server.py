@@ -14,12 +14,19 @@ when the broker goes away and comes back). In replay mode a replay task takes
 the MQTT client's place and feeds the recorded run's messages into the same
 view. Pages are served on loopback by default; every asset comes from
 `fleettrack/web/static/` (no CDN, no map tiles).
+
+Only the fleet's own page talks to it (`fleettrack.web.origin`): a request whose
+`Host` is not this server's gets 421 (DNS rebinding), a WebSocket from another
+`Origin` or without the run's token (carried by the served page) gets 403, and
+each refusal is counted (`refusals`). A frame that cannot be encoded as strict
+JSON is dropped and counted (`frames_dropped`), never sent.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import json
 import logging
 import time
@@ -30,8 +37,10 @@ from typing import Any
 
 from aiohttp import WSMsgType, web
 
+from fleettrack.ratelog import RateLimitedLog
 from fleettrack.telemetry.topics import Topics
 from fleettrack.web.commands import RequestError, describe, fault_command, replay_request
+from fleettrack.web.origin import REFUSALS, OriginPolicy
 from fleettrack.web.replay import ReplayClock, Timeline
 from fleettrack.web.view import FleetView, merge_frames
 
@@ -41,6 +50,11 @@ STATIC = Path(__file__).resolve().parent / "static"
 ASSETS = {"/": "index.html", "/app.js": "app.js", "/style.css": "style.css"}
 _TYPES = {".html": "text/html", ".js": "text/javascript", ".css": "text/css"}
 ACK_TIMEOUT_S = 5.0
+TOKEN_MARK = b"{{token}}"
+"""Where index.html carries the run's token (see `fleettrack.web.origin`)."""
+HEADERS = {"Cache-Control": "no-cache", "X-Frame-Options": "DENY",
+           "Content-Security-Policy": "frame-ancestors 'none'"}
+"""On every asset: no page of another origin frames ours (and clicks its buttons)."""
 FAVICON = (b'<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 16 16">'
            b'<circle cx="8" cy="8" r="6" fill="none" stroke="#1d2430" stroke-width="2"/>'
            b'<circle cx="8" cy="8" r="2" fill="#e02020"/></svg>')
@@ -91,23 +105,49 @@ class WebServer:
                 rx_queue_size=10000, timeout_s=3.0, backoff_initial_s=0.1, backoff_max_s=2.0)
             self.client.subscribe(self.topics.everything, qos=0)
         self.frames_sent = 0
+        self.frames_dropped = 0
+        """Frames not sent: they could not be encoded as strict JSON (a bug, or bad input)."""
         self.port: int | None = None
+        self.policy = OriginPolicy(config.host, config.port)  # the port is set once bound
+        self.refusals = dict.fromkeys(REFUSALS, 0)
+        self._refusal_log = RateLimitedLog(log)
+        self._frame_log = RateLimitedLog(log)
 
     # -- the app ------------------------------------------------------------------------
 
     def app(self) -> web.Application:
-        app = web.Application()
+        app = web.Application(middlewares=[self._guard])
         for route in ASSETS:
             app.router.add_get(route, self._asset)
         app.router.add_get("/ws", self._socket)
         app.router.add_get("/favicon.ico", self._favicon)
         return app
 
+    @web.middleware
+    async def _guard(self, request: web.Request, handler: Any) -> web.StreamResponse:
+        """Every request: Host checked; on /ws, Origin and token too (see the module doc)."""
+        socket = request.path == "/ws"
+        refusal = self.policy.check(request.headers.get("Host"), request.headers.get("Origin"),
+                                    request.query.get("token"), socket=socket)
+        if refusal is None:
+            return await handler(request)
+        self.refusals[refusal] += 1
+        self._refusal_log.warning(
+            "refused %s %s: %s (Host %r, Origin %r; %d refused so far)", request.method,
+            request.path, refusal, request.headers.get("Host"), request.headers.get("Origin"),
+            sum(self.refusals.values()))
+        if refusal == "host":
+            return web.Response(status=421, text="421: this server does not serve that Host\n")
+        return web.Response(status=403, text=f"403: {refusal} refused\n")
+
     async def _asset(self, request: web.Request) -> web.Response:
         name = ASSETS[request.path]
         body = (STATIC / name).read_bytes()
-        return web.Response(body=body, content_type=_TYPES[Path(name).suffix],
-                            headers={"Cache-Control": "no-cache"})
+        headers = HEADERS
+        if name == "index.html":  # the run's token; a page of another origin cannot read it
+            body = body.replace(TOKEN_MARK, self.policy.token.encode())
+            headers = {**HEADERS, "Cache-Control": "no-store"}
+        return web.Response(body=body, content_type=_TYPES[Path(name).suffix], headers=headers)
 
     async def _favicon(self, request: web.Request) -> web.Response:
         return web.Response(body=FAVICON, content_type="image/svg+xml")
@@ -120,7 +160,9 @@ class WebServer:
         ws = web.WebSocketResponse(heartbeat=10.0)
         await ws.prepare(request)
         await ws.send_str(json.dumps(self._hello()))
-        await ws.send_str(self._encode(self._frame(full=True, peek=True)))
+        first = self._encode_or_drop(self._frame(full=True, peek=True))
+        if first is not None:
+            await ws.send_str(first)
         self.pages[ws] = _Page()
         try:
             async for msg in ws:
@@ -196,6 +238,17 @@ class WebServer:
     def _encode(frame: dict[str, Any]) -> str:
         return json.dumps(frame, separators=(",", ":"), allow_nan=False)
 
+    def _encode_or_drop(self, frame: dict[str, Any]) -> str | None:
+        """The frame as strict JSON; None, counted and logged, when it holds a non-finite
+        number (the view refuses what would make one; this is the second line)."""
+        try:
+            return self._encode(frame)
+        except ValueError as exc:
+            self.frames_dropped += 1
+            self._frame_log.warning("frame not sent: %s (%d dropped so far)", exc,
+                                    self.frames_dropped)
+            return None
+
     async def _pusher(self) -> None:
         period = 1.0 / self.config.frame_hz
         last = 0.0
@@ -214,10 +267,8 @@ class WebServer:
                 if frame is not None:
                     page.pending = merge_frames(page.pending, frame)
                 if page.ready and page.pending is not None:
-                    try:
-                        text = self._encode(page.pending)
-                    except ValueError as exc:  # a non-finite number: our bug; keep the view
-                        log.warning("frame not sent: %s", exc)
+                    text = self._encode_or_drop(page.pending)
+                    if text is None:
                         page.pending = None
                         continue
                     page.ready, page.pending = False, None
@@ -289,6 +340,7 @@ class WebServer:
             server = getattr(site, "_server", None)
             sockets = getattr(server, "sockets", None) or []
             self.port = sockets[0].getsockname()[1] if sockets else self.config.port
+            self.policy = dataclasses.replace(self.policy, port=self.port)
             if ready is not None:
                 ready(self.port)
             async with asyncio.TaskGroup() as tg:

@@ -49,6 +49,18 @@ MAX_NOTICES = 20
 SERIES_HISTORY = 1200
 """Error samples per follower a page that connects late gets."""
 
+POSITION_LIMIT_M = 1e7
+"""Largest coordinate (m; m/s for velocities) the view takes from a state or the truth:
+10,000 km, beyond any fleet's area. Finite is not enough: with x = 1e300 the squared
+error, so the RMSE, is infinite, and no frame holding it can be sent as JSON."""
+VARIANCE_LIMIT = POSITION_LIMIT_M ** 2
+"""Largest covariance entry (m^2) the view takes; the diagonal must not be negative."""
+TIME_LIMIT_S = 1e9
+"""Largest simulation time (s, about 30 years) the view takes."""
+NUMBER_LIMIT = 2.0 ** 53
+"""Largest other number (wall-clock times, link health, counters) the view takes: the
+largest integer a page's JavaScript holds exactly."""
+
 
 _STATE_KEYS = frozenset({"v", "uav", "seq", "t_s", "sent_unix_s", "x", "P", "fdi", "heard", "link",
                          "counters", "pos_m", "slot_m"})
@@ -122,6 +134,40 @@ def state_ok(obj: Any) -> bool:
     return type(counters) is dict and all(type(c) is int and c >= 0 for c in counters.values())
 
 
+def _beyond(values: Any, limit: float) -> float | None:
+    """The first of `values` (numbers, already checked finite) beyond +-`limit`, else None."""
+    return next((v for v in values if abs(v) > limit), None)
+
+
+def out_of_range(message: str, obj: Mapping[str, Any]) -> str | None:
+    """Why a schema-valid message holds a number beyond what is physical (see the limits
+    above), one line; None when every number it gives the view is in range."""
+    what: list[tuple[str, Any, float]] = [("t_s", (obj.get("t_s", 0.0),), TIME_LIMIT_S),
+                                          ("sent_unix_s", (obj.get("sent_unix_s", 0.0),),
+                                           NUMBER_LIMIT)]
+    if message == "state":
+        P = obj["P"]
+        negative = next((i for i, row in enumerate(P) if i < len(row) and row[i] < 0), None)
+        if negative is not None:
+            return f"P[{negative}][{negative}] = {P[negative][negative]:g}: a negative variance"
+        what += [("x", obj["x"], POSITION_LIMIT_M),
+                 ("P", (v for row in P for v in row), VARIANCE_LIMIT),
+                 ("pos_m", obj.get("pos_m", ()), POSITION_LIMIT_M),
+                 ("slot_m", obj.get("slot_m", ()), POSITION_LIMIT_M),
+                 ("fdi since_t_s", (v.get("since_t_s", 0.0) for v in obj["fdi"]), TIME_LIMIT_S),
+                 ("link", (h for health in obj["link"].values() for h in health.values()),
+                  NUMBER_LIMIT),
+                 ("counters", obj["counters"].values(), NUMBER_LIMIT)]
+    elif message == "truth":
+        what += [("x_m", obj["x_m"], POSITION_LIMIT_M),
+                 ("v_mps", obj.get("v_mps", ()), POSITION_LIMIT_M)]
+    for name, values, limit in what:
+        bad = _beyond(values, limit)
+        if bad is not None:
+            return f"{name} holds {bad:g}, beyond the physical limit {limit:g}"
+    return None
+
+
 def ellipse95(P: list[list[float]]) -> tuple[float, float, float]:
     """Semi-axes (m) and angle (rad, from east, counter-clockwise) of the 95 % ellipse
     of the position block of `P`."""
@@ -140,7 +186,8 @@ def nees2(err: tuple[float, float], P: list[list[float]]) -> float | None:
     if not det > 0:
         return None
     ex, ey = err
-    return (c * ex * ex - 2.0 * b * ex * ey + a * ey * ey) / det / 2.0
+    nees = (c * ex * ex - 2.0 * b * ex * ey + a * ey * ey) / det / 2.0
+    return nees if math.isfinite(nees) else None  # a near-singular P: no NEES
 
 
 @dataclass
@@ -242,6 +289,8 @@ class FleetView:
             maxlen=MAX_NOTICES)
         self.messages = 0
         self.bad_messages = 0
+        self.out_of_range = 0
+        """Of `bad_messages`, those schema-valid but holding a number out of range."""
         self.last_bad = ""
         self.runs = 1
         self._dirty: set[int] = set()
@@ -268,12 +317,19 @@ class FleetView:
             self.bad_messages += 1
             self.last_bad = f"{topic}: {exc}"[:200]
             return False
-        self.apply_message(ref.message, ref.uav, obj, now_unix_s)
-        return True
+        return self.apply_message(ref.message, ref.uav, obj, now_unix_s)
 
     def apply_message(self, message: str, uav: int | None, obj: Mapping[str, Any],
-                      now_unix_s: float) -> None:
-        """Fold one schema-valid message object in (the replay calls this directly)."""
+                      now_unix_s: float) -> bool:
+        """Fold one schema-valid message object in (the replay calls this directly);
+        False, counted, when a number in it is out of physical range (`out_of_range`)."""
+        reason = out_of_range(message, obj)
+        if reason is not None:
+            self.bad_messages += 1
+            self.out_of_range += 1
+            self.last_bad = (f"{message}" + (f" of UAV {uav}" if uav is not None else "")
+                             + f": {reason}")[:200]
+            return False
         self.messages += 1
         if uav is not None:
             f = self._follower(uav)
@@ -285,7 +341,7 @@ class FleetView:
                         self.note(now_unix_s, f"UAV {uav} {'back online' if online else 'offline'}")
                 f.online = online
                 self._dirty.add(uav)
-                return
+                return True
             f.last_unix_s = now_unix_s
             if message == "state":
                 self._state(f, obj)
@@ -294,7 +350,7 @@ class FleetView:
                 peer = f"-{obj['peer']}" if obj.get("peer") else ""
                 f.last_event = f"{obj['event']} {obj['kind']} {obj['subject']}{peer}"
             self._dirty.add(uav)
-            return
+            return True
         if message == "truth":
             self._truth(obj, now_unix_s)
         elif message == "faults":
@@ -312,6 +368,7 @@ class FleetView:
                 cmd.ack_unix_s, cmd.ok, cmd.error = now_unix_s, obj["ok"], obj.get("error")
                 self._changed = True
         self._check_flagged(now_unix_s)
+        return True
 
     def _follower(self, uav: int) -> Follower:
         f = self.followers.get(uav)

@@ -36,7 +36,11 @@ function esc(s) { return String(s).replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<
 // -------------------------------------------------------------------- connection
 
 function connect() {
-  const url = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`;
+  // the run's token, which the server put in this page: /ws wants it (a page of another
+  // origin cannot read ours, so it cannot send it)
+  const token = document.querySelector('meta[name="ft-token"]').content;
+  const url = `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws` +
+    `?token=${encodeURIComponent(token)}`;
   ws = new WebSocket(url);
   ws.onopen = () => {
     S.connected = true; retry = 500; stats.connects += 1;
