@@ -397,6 +397,13 @@ def test_server_replays_over_a_websocket(short_run: Path) -> None:
     assert 1.0 <= seen["reset_t"] < 5.0  # back to 1 s (then playing on at 20x)
 
 
+async def _page_token(http: Any, base: str) -> str:
+    from tests.web_helpers import page_token
+
+    async with http.get(base + "/") as r:
+        return page_token(await r.text())
+
+
 # --------------------------------------------------------------------------- a real browser
 
 def _need_browser_and_broker() -> None:

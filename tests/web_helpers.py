@@ -36,9 +36,21 @@ def browser_paths() -> tuple[str, str] | None:
     return (browser, driver) if browser and driver else None
 
 
+TOKEN = re.compile(r'<meta name="ft-token" content="([A-Za-z0-9_-]+)">')
+
+
+def page_token(html: str) -> str:
+    """The run's token that the served page carries (what /ws wants)."""
+    found = TOKEN.search(html)
+    if found is None:
+        raise AssertionError("the page carries no token")
+    return found.group(1)
+
+
 @contextlib.contextmanager
-def chromium() -> Iterator[object]:
-    """A headless Chromium under selenium, with a fresh profile and the network log on."""
+def chromium(extra_flags: Sequence[str] = ()) -> Iterator[object]:
+    """A headless Chromium under selenium, with a fresh profile and the network log on
+    (`extra_flags`: more command-line switches, e.g. ``--host-resolver-rules``)."""
     os.environ.setdefault("SE_OFFLINE", "true")  # selenium's manager downloads nothing
     from selenium import webdriver
 
@@ -49,7 +61,7 @@ def chromium() -> Iterator[object]:
     profile = tempfile.mkdtemp(prefix="ft-chromium-")
     opts = webdriver.ChromeOptions()
     opts.binary_location = paths[0]
-    for flag in CHROMIUM_FLAGS:
+    for flag in (*CHROMIUM_FLAGS, *extra_flags):
         opts.add_argument(flag)
     opts.add_argument(f"--user-data-dir={profile}")
     opts.set_capability("goog:loggingPrefs", {"performance": "ALL", "browser": "ALL"})

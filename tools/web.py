@@ -12,10 +12,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import os
 import re
-import signal
 import sys
 import time
 
@@ -78,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         console.error(f"fleettrack web: {exc}")
         return 2
-    from fleettrack.runtime import die_with_parent
+    from fleettrack.runtime import die_with_parent, run_until_stopped
     from fleettrack.web.server import WebServer
 
     die_with_parent()  # started by `fleettrack up --web`: not to outlive it, even its kill -9
@@ -91,13 +89,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"fleettrack web: serving http://{config.host}:{port}/ ({what})", flush=True)
 
     async def serve() -> None:
-        task = asyncio.current_task()
-        assert task is not None
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGTERM, signal.SIGINT):  # a clean, quick stop on either
-            loop.add_signal_handler(sig, task.cancel)
-        with contextlib.suppress(asyncio.CancelledError):
-            await server.run(ready)
+        # SIGTERM and SIGINT stop it cleanly and quickly; each task's cancel is repeated,
+        # bounded, as in every fleet process (a cancel lost in the MQTT client's reconnect
+        # once left a view running after `up` was killed)
+        async with server.serving(ready):
+            await run_until_stopped(asyncio.Event(), server.tasks())
 
     try:
         asyncio.run(serve())

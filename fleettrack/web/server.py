@@ -30,7 +30,7 @@ import dataclasses
 import json
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable, Coroutine
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -330,8 +330,11 @@ class WebServer:
 
     # -- run ----------------------------------------------------------------------------
 
-    async def run(self, ready: Callable[[int], None] | None = None) -> None:
-        """Serve until cancelled; `ready(port)` once the site listens."""
+    @contextlib.asynccontextmanager
+    async def serving(self, ready: Callable[[int], None] | None = None) -> AsyncIterator[int]:
+        """The HTTP site, listening (its port; `ready(port)` once it listens) until the
+        block ends; then the pages are closed and the site stopped. OSError if it cannot
+        listen (the port is taken, the address is not ours)."""
         runner = web.AppRunner(self.app(), handle_signals=False, access_log=None)
         await runner.setup()
         try:
@@ -343,16 +346,30 @@ class WebServer:
             self.policy = dataclasses.replace(self.policy, port=self.port)
             if ready is not None:
                 ready(self.port)
-            async with asyncio.TaskGroup() as tg:
-                tg.create_task(self._pusher(), name="web-pusher")
-                if self.replay is not None:
-                    tg.create_task(self._replayer(), name="web-replay")
-                elif self.client is not None:
-                    tg.create_task(self.client.run(), name="web-mqtt")
-                    tg.create_task(self._broker_watch(), name="web-broker-watch")
-                    tg.create_task(self._commands_watch(), name="web-commands")
+            yield self.port
         finally:
             for ws in list(self.pages):
                 with contextlib.suppress(Exception):
                     await ws.close()
             await runner.cleanup()
+
+    def tasks(self) -> dict[str, Callable[[], Coroutine[Any, Any, None]]]:
+        """The server's named tasks, to run while `serving` (each runs until cancelled)."""
+        tasks: dict[str, Callable[[], Coroutine[Any, Any, None]]] = {
+            "web-pusher": self._pusher}
+        if self.replay is not None:
+            tasks["web-replay"] = self._replayer
+        elif self.client is not None:
+            tasks["web-mqtt"] = self.client.run
+            tasks["web-broker-watch"] = self._broker_watch
+            tasks["web-commands"] = self._commands_watch
+        return tasks
+
+    async def run(self, ready: Callable[[int], None] | None = None) -> None:
+        """Serve until cancelled; `ready(port)` once the site listens. (`fleettrack web`
+        runs `tasks` under `fleettrack.runtime.run_until_stopped` instead: a task that
+        swallows a cancel, as the MQTT client's connect can on Python 3.11, is cancelled
+        again there rather than holding the process.)"""
+        async with self.serving(ready), asyncio.TaskGroup() as tg:
+            for name, task in self.tasks().items():
+                tg.create_task(task(), name=name)

@@ -164,7 +164,9 @@ def out_of_range(message: str, obj: Mapping[str, Any]) -> str | None:
     for name, values, limit in what:
         bad = _beyond(values, limit)
         if bad is not None:
-            return f"{name} holds {bad:g}, beyond the physical limit {limit:g}"
+            shown = f"{bad:g}" if isinstance(bad, float) else \
+                f"an integer of {bad.bit_length()} bits"
+            return f"{name} holds {shown}, beyond the physical limit {limit:g}"
     return None
 
 
