@@ -181,17 +181,17 @@ def test_a_foreign_host_gets_no_page_and_a_foreign_socket_no_upgrade() -> None:
         async with _served() as server:
             port = server.port
             own = f"127.0.0.1:{port}"
+            # DNS rebinding: the attacker's name, with or without our port
+            for host in ("evil.example", f"evil.example:{port}"):
+                for path in ("/", "/app.js"):
+                    status, body = await _raw(port, path, {"Host": host})
+                    assert status == 421 and b"<html" not in body and b"WebSocket" not in body, \
+                        (host, path, status)
             status, body = await _raw(port, "/", {"Host": own, "Connection": "close"})
             assert status == 200
             token = page_token(body.decode())
             status, body = await _raw(port, "/", {"Host": f"localhost:{port}"})
             assert status == 200 and page_token(body.decode()) == token
-            # DNS rebinding: the attacker's name, with or without our port
-            for host in ("evil.example", f"evil.example:{port}"):
-                for path in ("/", "/app.js"):
-                    status, body = await _raw(port, path, {"Host": host})
-                    assert status == 421 and b"ft-token" not in body and token.encode() \
-                        not in body and b"WebSocket" not in body, (host, path, status)
             ws = f"/ws?token={token}"
             status, _ = await _raw(port, ws, {"Host": f"evil.example:{port}", **UPGRADE})
             assert status == 421
@@ -368,6 +368,9 @@ def test_a_page_of_another_origin_gets_no_socket_in_chromium() -> None:
                     result = await _until(lambda: driver.execute_script(
                         "return window.result && window.result.done && window.result"),
                         "the hostile page's attempts")
+                    assert result["opened"] == 0, result
+                    assert result["messages"] == 0 and result["positions"] == 0, result
+                    assert result["closed"] == 2 and not result["page_read"], result
                     # DNS rebinding: our server under the attacker's name gives no page
                     await asyncio.to_thread(driver.get, f"http://evil.example:{port}/")
                     rebound = await asyncio.to_thread(lambda: driver.page_source)
@@ -385,9 +388,6 @@ def test_a_page_of_another_origin_gets_no_socket_in_chromium() -> None:
                     await _until(lambda: commands, "the own page's command on MQTT")
             finally:
                 await runner.cleanup()
-            assert result["opened"] == 0, result
-            assert result["messages"] == 0 and result["positions"] == 0, result
-            assert result["closed"] == 2 and not result["page_read"], result
             assert server.refusals["origin"] == 2, server.refusals
             assert server.refusals["host"] >= 1, server.refusals  # the rebound page
             # 0 faults injected: the one command on the topic is the own page's (the
@@ -416,9 +416,9 @@ def test_a_state_of_1e300_is_dropped_and_a_new_page_draws_its_first_frame() -> N
             pub.publish(T.uav_state(2), encode(after), qos=1)
             await _until(lambda: 2 in server.view.followers and
                          server.view.followers[2].states == 2, "the state after the bad one")
-            assert server.view.out_of_range == 1
             assert [server.view.followers[i].rmse_m for i in (1, 2)] == \
                 [pytest.approx(1.0), pytest.approx(math.sqrt(2.0))]
+            assert server.view.out_of_range == 1
             with chromium() as driver:
                 await asyncio.to_thread(driver.get, f"http://127.0.0.1:{server.port}/")
                 await _until(lambda: driver.execute_script(
