@@ -431,3 +431,33 @@ def test_a_state_of_1e300_is_dropped_and_a_new_page_draws_its_first_frame() -> N
 
     with MosquittoProcess() as broker:
         asyncio.run(main(broker.url))
+
+
+# --------------------------------------------------------------------------- presence
+
+
+def test_a_spoofed_retained_offline_status_does_not_stick() -> None:
+    """Anyone may publish a retained "offline" on the broker; the view believes the data:
+    the next truth (a state, for a follower) says the process is online, for a page that
+    connects later too, while a process really gone (no data after) stays offline."""
+    from fleettrack.telemetry.topics import status_payload
+
+    v = FleetView(T)
+    v.apply(T.sim_status, encode(status_payload(True, "sim")), 0.0)
+    v.apply(T.uav_status(1), encode(status_payload(True, "uav-1")), 0.0)
+    v.apply(T.uav_status(2), encode(status_payload(True, "uav-2")), 0.0)
+    v.apply(T.sim_truth, _truth(1.0, 100.0, 200.0), 0.1)
+    spoof = encode(status_payload(False, "sim", "will"))
+    assert v.apply(T.sim_status, spoof, 0.2) and v.sim_online is False
+    assert v.apply(T.uav_status(1), encode(status_payload(False, "uav-1", "will")), 0.2)
+    assert v.apply(T.uav_status(2), encode(status_payload(False, "uav-2", "will")), 0.2)
+    v.apply(T.sim_truth, _truth(1.1, 100.0, 200.0), 0.3)
+    v.apply(T.uav_state(1), encode(_state_obj(1, 1.1, [100.0, 200.0, 0, 0])), 0.3)
+    assert v.sim_online is True and v.followers[1].online is True
+    assert v.followers[2].online is False  # really gone: nothing of it came after
+    snap = v.snapshot(0.4)
+    assert snap["sim"] is True
+    assert {u["uav"]: u["online"] for u in snap["uavs"]} == {1: True, 2: False}
+    texts = [t for _, t in v.notices]
+    assert texts[-2:] == ["simulator online (its truth arrives)",
+                          "UAV 1 back online (its states arrive)"]

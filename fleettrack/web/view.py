@@ -8,6 +8,10 @@ verdicts, the links between neighbours (cut when the simulator says so,
 flagged when a follower's FDI says so), the active faults, presence, and the
 fault commands the page sent with their acknowledgements.
 
+Presence is the retained ``status`` messages, and the data itself: a follower whose
+states arrive, a simulator whose truth arrives, is online whatever the last status
+said, so a spoofed retained "offline" (the broker takes anyone's) does not stick.
+
 `frame(now_unix_s)` returns what changed since the previous frame as one
 JSON-ready dict (``full=True``: everything, for a page that just connected);
 the web server sends it over the WebSocket. The replay feeds the same
@@ -345,6 +349,9 @@ class FleetView:
                 self._dirty.add(uav)
                 return True
             f.last_unix_s = now_unix_s
+            if f.online is False:  # its data is arriving: an "offline" (spoofed?) is past
+                f.online = self._changed = True
+                self.note(now_unix_s, f"UAV {uav} back online (its {message}s arrive)")
             if message == "state":
                 self._state(f, obj)
                 self._check_flagged(now_unix_s)
@@ -354,6 +361,9 @@ class FleetView:
             self._dirty.add(uav)
             return True
         if message == "truth":
+            if self.sim_online is False:  # as for a follower: the truth is the live sign
+                self.sim_online = self._changed = True
+                self.note(now_unix_s, "simulator online (its truth arrives)")
             self._truth(obj, now_unix_s)
         elif message == "faults":
             self.faults = list(obj["active"])
