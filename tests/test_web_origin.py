@@ -65,9 +65,29 @@ def test_host_names_the_bound_address_and_nothing_else() -> None:
         assert anywhere.host_ok(ok), ok
     for bad in ("evil.example:8080", "10.0.0.7.nip.io:8080", "10.0.0.7:80"):
         assert not anywhere.host_ok(bad), bad
+    # what the operator allows beside it: an SSH tunnel's local end, a proxy's name
+    tunnel = OriginPolicy("127.0.0.1", 8080, "t", allowed=("localhost:9000", "view.lan"))
+    assert tunnel.host_ok("localhost:9000") and tunnel.host_ok("view.lan:80")
+    assert tunnel.host_ok("127.0.0.1:8080") and not tunnel.host_ok("localhost:9001")
+    assert tunnel.check("localhost:9000", "http://localhost:9000", "t", socket=True) is None
+    with pytest.raises(ValueError, match="--allow-host"):
+        OriginPolicy("127.0.0.1", 8080, allowed=("http://x/",))
     v6 = OriginPolicy("::1", 8080, "t")
     assert v6.loopback and v6.host_ok("[::1]:8080") and v6.host_ok("127.0.0.1:8080")
     assert split_host("[::1]") == ("[::1]", 80) and split_host("a:b") is None
+
+
+def test_a_bad_allow_host_is_an_error_before_serving() -> None:
+    import argparse
+
+    from tools.web import add_arguments, config_from_args
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    config = config_from_args(parser.parse_args(["--allow-host", "localhost:9000"]))
+    assert config.allowed_hosts == ("localhost:9000",)
+    with pytest.raises(ValueError, match="--allow-host must be host"):
+        config_from_args(parser.parse_args(["--allow-host", "evil.example/x"]))
 
 
 def test_the_socket_wants_the_pages_own_origin_and_the_token() -> None:

@@ -2,6 +2,7 @@
 
     fleettrack web [--mqtt URL] [--fleet NAME] [--port 8080]   live, from the fleet's MQTT
     fleettrack web --tlog RUN.tlog [--speed 2]                 a recorded run, replayed
+    fleettrack web --allow-host localhost:9000                 behind an SSH tunnel
 
 Serves one page on http://127.0.0.1:PORT/ (every asset from the project: no CDN,
 no map tiles) that updates over a WebSocket. Bad arguments and an unreadable
@@ -28,6 +29,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="HTTP port (default 8080; 0: any free port, printed)")
     parser.add_argument("--host", default="127.0.0.1",
                         help="address to serve on (default 127.0.0.1: this machine only)")
+    parser.add_argument("--allow-host", action="append", default=[], metavar="HOST[:PORT]",
+                        help="also answer requests for this Host (repeatable), e.g. an SSH "
+                        "tunnel's localhost:9000; any other Host than the bound address's "
+                        "gets 421 (no DNS rebinding)")
     parser.add_argument("--tlog", default=None, metavar="RUN.tlog",
                         help="replay a recorded run instead of the live fleet")
     parser.add_argument("--speed", type=float, default=1.0,
@@ -42,6 +47,10 @@ def config_from_args(args: argparse.Namespace):  # -> WebConfig
 
     if not 0 <= args.port <= 65535:
         raise ValueError(f"--port must be 0..65535, got {args.port}")
+    from fleettrack.web.origin import OriginPolicy
+
+    allowed = tuple(getattr(args, "allow_host", ()) or ())
+    OriginPolicy(args.host, args.port, allowed=allowed)  # --allow-host checked
     Topics(args.fleet)
     timeline = None
     if args.tlog is not None:
@@ -65,7 +74,7 @@ def config_from_args(args: argparse.Namespace):  # -> WebConfig
         parse_broker_url(args.mqtt)
     return WebConfig(host=args.host, port=args.port, mqtt_url=None if timeline else args.mqtt,
                      fleet=args.fleet, timeline=timeline, replay_speed=args.speed,
-                     replay_autoplay=not args.paused)
+                     replay_autoplay=not args.paused, allowed_hosts=allowed)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -8,8 +8,9 @@ a name the attacker controls. So `OriginPolicy` checks, for every request:
 - **Host** names the address the server is bound to, with its port: for a loopback
   bind ``127.0.0.1``, ``localhost`` or ``[::1]``; for a wildcard bind (``0.0.0.0``,
   ``::``) any IP literal or ``localhost`` (an IP literal cannot be rebound; a name
-  can); otherwise the bound host itself. A rebound name (``Host: evil.example``)
-  gets no page.
+  can); otherwise the bound host itself; and any ``host[:port]`` the operator
+  allowed (``fleettrack web --allow-host``: an SSH tunnel's ``localhost:9000``, a
+  reverse proxy's name). A rebound name (``Host: evil.example``) gets no page.
 - **Origin**, on ``/ws``, is the page's own (``http://`` + the request's Host). A
   browser always sends it on a WebSocket handshake (RFC 6455 4.1); a client that is
   not a browser may leave it out, and is then held by the token alone.
@@ -87,6 +88,13 @@ class OriginPolicy:
     host: str
     port: int
     token: str = field(default_factory=new_token)
+    allowed: tuple[str, ...] = ()
+    """More Host values to accept, ``host[:port]`` (port 80 if absent)."""
+
+    def __post_init__(self) -> None:
+        bad = [h for h in self.allowed if split_host(h) is None]
+        if bad:
+            raise ValueError(f"--allow-host must be host[:port], got {bad[0]!r}")
 
     @property
     def loopback(self) -> bool:
@@ -101,7 +109,11 @@ class OriginPolicy:
     def host_ok(self, value: str | None) -> bool:
         """Whether a Host header names this server (see the module docstring)."""
         parsed = split_host(value) if value else None
-        if parsed is None or parsed[1] != self.port:
+        if parsed is None:
+            return False
+        if any(split_host(h) == parsed for h in self.allowed):
+            return True
+        if parsed[1] != self.port:
             return False
         name = parsed[0]
         bound = _bound_name(self.host)

@@ -73,6 +73,8 @@ class WebConfig:
     replay_autoplay: bool = True
     frame_hz: float = 30.0
     send_timeout_s: float = 2.0
+    allowed_hosts: tuple[str, ...] = ()
+    """Host values accepted beside the bound address's (`OriginPolicy.allowed`)."""
 
 
 @dataclass(slots=True)
@@ -108,7 +110,8 @@ class WebServer:
         self.frames_dropped = 0
         """Frames not sent: they could not be encoded as strict JSON (a bug, or bad input)."""
         self.port: int | None = None
-        self.policy = OriginPolicy(config.host, config.port)  # the port is set once bound
+        self.policy = OriginPolicy(config.host, config.port,  # the port is set once bound
+                                   allowed=config.allowed_hosts)
         self.refusals = dict.fromkeys(REFUSALS, 0)
         self._refusal_log = RateLimitedLog(log)
         self._frame_log = RateLimitedLog(log)
