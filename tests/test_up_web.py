@@ -102,6 +102,30 @@ def test_up_with_a_busy_web_port_fails_before_starting_anything(tmp_path: Path) 
     assert not out.exists()  # no process was started: no run directory, no log
 
 
+@pytest.mark.timeout(120)
+def test_up_when_the_view_cannot_serve_after_all(tmp_path: Path,
+                                                 monkeypatch: pytest.MonkeyPatch,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """The port taken between the check and the view's bind (the check is skipped here):
+    the view's own error, exit 2, and nothing flies."""
+    from fleettrack.cli import main
+
+    monkeypatch.setattr("fleettrack.launcher.check_tcp_port_free", lambda *a, **k: None)
+    out = tmp_path / "run"
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        port = s.getsockname()[1]
+        code = main(_up(_small_scenario(tmp_path), out, port)[3:])
+    err = capsys.readouterr().err
+    assert code == 2, err[-2000:]
+    line = next(t for t in err.splitlines() if "did not start" in t)
+    assert line.startswith(f"error: --web {port}: the live view did not start: fleettrack "
+                           f"web: cannot serve on 127.0.0.1:{port}") and "in use" in line, err
+    assert "live view: http" not in err
+    assert sorted(p.name for p in out.iterdir()) == ["web.log"]  # no process but the view's
+
+
 @pytest.mark.slow
 @pytest.mark.fleet
 @pytest.mark.timeout(180)

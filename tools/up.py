@@ -219,23 +219,22 @@ def run(args: argparse.Namespace) -> int:
 
             out.mkdir(parents=True, exist_ok=True)
             web = spawn(mqtt_url, args.fleet, args.web, out / "web.log")
+            url = None
             try:  # serving before anything flies (the port may have been taken since)
-                url = wait_serving(web, out / "web.log")
+                url = wait_serving(web, out / "web.log", should_stop=stop)
             except ValueError as exc:
                 web_error = f"--web {args.web}: the live view did not start: {exc}"
-                raise
-            console.note(f"live view: {url} (log {out}/web.log)")
-        fleet.start()
-        if not stop():
+            if url is not None:
+                console.note(f"live view: {url} (log {out}/web.log)")
+        if web_error is None:
+            fleet.start()
+        if web_error is None and not stop():
             with console.progress("fleet", quiet=args.quiet) as bar:
                 code = fleet.wait(lambda t: bar.update("flying", int(t * 10),
                                                        int(duration * 10)),
                                   should_stop=stop)
     except KeyboardInterrupt:  # a Ctrl-C before the handler was in place
         stop.signum = stop.signum or signal.SIGINT
-    except ValueError:
-        if web_error is None:
-            raise
     finally:
         if stop.signum is not None:
             console.warn(f"{signal.Signals(stop.signum).name}: stopping the fleet "

@@ -145,22 +145,25 @@ def spawn(mqtt_url: str, fleet: str, port: int, log_path: str | os.PathLike[str]
             start_new_session=True)
 
 
-def wait_serving(proc, log_path: str | os.PathLike[str], timeout_s: float = 30.0) -> str:
+def wait_serving(proc, log_path: str | os.PathLike[str], timeout_s: float = 30.0,
+                 should_stop=lambda: False) -> str | None:
     """The URL a `spawn`ed web process serves once it says so in its log; ValueError (one
-    line: the log's last line) if it exits first or says nothing within `timeout_s`."""
+    line: the log's last line) if it exits first or says nothing within `timeout_s`;
+    None at once when `should_stop()` (a stop signal meanwhile)."""
     from pathlib import Path
 
     path = Path(log_path)
     deadline = time.monotonic() + timeout_s
-    while True:
+    while not should_stop():
         text = path.read_text(errors="replace") if path.exists() else ""
         found = SERVING.search(text)
         if found:
             return found.group(1)
         lines = [line for line in text.splitlines() if line.strip()]
         if proc.poll() is not None:
-            raise ValueError(lines[-1] if lines else
+            raise ValueError(lines[-1].removeprefix("error: ") if lines else
                              f"fleettrack web exited with {proc.returncode} (log {path})")
         if time.monotonic() > deadline:
             raise ValueError(f"fleettrack web did not serve within {timeout_s:g} s (log {path})")
         time.sleep(0.05)
+    return None
