@@ -481,3 +481,19 @@ def test_a_spoofed_retained_offline_status_does_not_stick() -> None:
     texts = [t for _, t in v.notices]
     assert texts[-2:] == ["simulator online (its truth arrives)",
                           "UAV 1 back online (its states arrive)"]
+
+
+def test_the_terminal_dashboard_believes_the_data_too() -> None:
+    """`fleettrack watch` folds presence as the web view does."""
+    from fleettrack.telemetry.topics import status_payload
+    from tools.watch import DashboardModel
+
+    m = DashboardModel(T)
+    m.apply(T.sim_status, encode(status_payload(False, "sim", "will")), 0.0)  # the spoof
+    m.apply(T.uav_status(1), encode(status_payload(False, "uav-1", "will")), 0.0)
+    m.apply(T.uav_status(2), encode(status_payload(False, "uav-2", "will")), 0.0)
+    assert m.sim_online is False and m.uavs[1].online is False
+    m.apply(T.sim_truth, _truth(1.0, 100.0, 200.0), 0.1)
+    m.apply(T.uav_state(1), encode(_state_obj(1, 1.0, [100.0, 200.0, 0, 0])), 0.1)
+    assert m.sim_online is True and m.uavs[1].online is True
+    assert m.uavs[2].online is False

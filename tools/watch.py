@@ -89,6 +89,8 @@ class DashboardModel:
                 view.status_reason = obj.get("reason", "")
                 return True
             view.last_heard_unix_s = now_unix_s
+            if view.online is False:  # its data arrives: a (spoofed?) "offline" is past
+                view.online, view.status_reason = True, f"its {ref.message}s arrive"
             if ref.message == "state":
                 view.t_s = obj["t_s"]
                 view.x = obj["x"]
@@ -102,6 +104,8 @@ class DashboardModel:
                 view.last_event = f"{obj['event']} {obj['kind']} {obj['subject']}{peer}"
             return True
         if ref.message == "truth":
+            if self.sim_online is False:  # as for a follower: the truth is the live sign
+                self.sim_online = True
             self.truth.append((obj["t_s"], obj["x_m"]))
         elif ref.message == "faults":
             self.faults = obj["active"]
