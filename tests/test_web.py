@@ -363,7 +363,8 @@ def test_server_replays_over_a_websocket(short_run: Path) -> None:
                                    ("/style.css", "text/css")):
                     async with http.get(base + path) as r:
                         assert r.status == 200 and r.content_type == kind
-                async with http.ws_connect(base + "/ws") as ws:
+                token = await _page_token(http, base)
+                async with http.ws_connect(f"{base}/ws?token={token}") as ws:
                     hello = await ws.receive_json()
                     assert hello["mode"] == "replay"
                     await ws.send_json({"type": "inject", "kind": "loc", "uav": 1})
@@ -394,6 +395,13 @@ def test_server_replays_over_a_websocket(short_run: Path) -> None:
     assert seen["uavs"] == set(range(1, 9))
     assert "replay" in seen["error"]  # fault buttons refused in a replay, with the reason
     assert 1.0 <= seen["reset_t"] < 5.0  # back to 1 s (then playing on at 20x)
+
+
+async def _page_token(http: Any, base: str) -> str:
+    from tests.web_helpers import page_token
+
+    async with http.get(base + "/") as r:
+        return page_token(await r.text())
 
 
 # --------------------------------------------------------------------------- a real browser

@@ -2,6 +2,7 @@
 
     fleettrack web [--mqtt URL] [--fleet NAME] [--port 8080]   live, from the fleet's MQTT
     fleettrack web --tlog RUN.tlog [--speed 2]                 a recorded run, replayed
+    fleettrack web --allow-host localhost:9000                 behind an SSH tunnel
 
 Serves one page on http://127.0.0.1:PORT/ (every asset from the project: no CDN,
 no map tiles) that updates over a WebSocket. Bad arguments and an unreadable
@@ -12,10 +13,10 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import os
-import signal
+import re
 import sys
+import time
 
 DEFAULT_URL = "mqtt://127.0.0.1:1883"
 
@@ -28,6 +29,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="HTTP port (default 8080; 0: any free port, printed)")
     parser.add_argument("--host", default="127.0.0.1",
                         help="address to serve on (default 127.0.0.1: this machine only)")
+    parser.add_argument("--allow-host", action="append", default=[], metavar="HOST[:PORT]",
+                        help="also answer requests for this Host (repeatable), e.g. an SSH "
+                        "tunnel's localhost:9000; any other Host than the bound address's "
+                        "gets 421 (no DNS rebinding)")
     parser.add_argument("--tlog", default=None, metavar="RUN.tlog",
                         help="replay a recorded run instead of the live fleet")
     parser.add_argument("--speed", type=float, default=1.0,
@@ -42,6 +47,10 @@ def config_from_args(args: argparse.Namespace):  # -> WebConfig
 
     if not 0 <= args.port <= 65535:
         raise ValueError(f"--port must be 0..65535, got {args.port}")
+    from fleettrack.web.origin import OriginPolicy
+
+    allowed = tuple(getattr(args, "allow_host", ()) or ())
+    OriginPolicy(args.host, args.port, allowed=allowed)  # --allow-host checked
     Topics(args.fleet)
     timeline = None
     if args.tlog is not None:
@@ -65,7 +74,7 @@ def config_from_args(args: argparse.Namespace):  # -> WebConfig
         parse_broker_url(args.mqtt)
     return WebConfig(host=args.host, port=args.port, mqtt_url=None if timeline else args.mqtt,
                      fleet=args.fleet, timeline=timeline, replay_speed=args.speed,
-                     replay_autoplay=not args.paused)
+                     replay_autoplay=not args.paused, allowed_hosts=allowed)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -76,8 +85,10 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         console.error(f"fleettrack web: {exc}")
         return 2
+    from fleettrack.runtime import die_with_parent, run_until_stopped
     from fleettrack.web.server import WebServer
 
+    die_with_parent()  # started by `fleettrack up --web`: not to outlive it, even its kill -9
     server = WebServer(config)
     what = (f"replay of {args.tlog}" if config.timeline else
             f"live fleet '{config.fleet}' from {config.mqtt_url}")
@@ -87,13 +98,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"fleettrack web: serving http://{config.host}:{port}/ ({what})", flush=True)
 
     async def serve() -> None:
-        task = asyncio.current_task()
-        assert task is not None
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGTERM, signal.SIGINT):  # a clean, quick stop on either
-            loop.add_signal_handler(sig, task.cancel)
-        with contextlib.suppress(asyncio.CancelledError):
-            await server.run(ready)
+        # SIGTERM and SIGINT stop it cleanly and quickly; each task's cancel is repeated,
+        # bounded, as in every fleet process (a cancel lost in the MQTT client's reconnect
+        # once left a view running after `up` was killed)
+        async with server.serving(ready):
+            await run_until_stopped(asyncio.Event(), server.tasks())
 
     try:
         asyncio.run(serve())
@@ -111,9 +120,18 @@ if __name__ == "__main__":
     sys.exit(main(["web", *sys.argv[1:]]))
 
 
+SERVING = re.compile(r"fleettrack web: serving (http://\S+)")
+
+
 def spawn(mqtt_url: str, fleet: str, port: int, log_path: str | os.PathLike[str]):
     """`fleettrack web` beside a fleet (for `fleettrack up --web`): a child process logging
-    to `log_path`; stop it with ``terminate()``."""
+    to `log_path`; stop it with ``terminate()``.
+
+    The child dies with the launcher, even when the launcher is killed with -9: `up` puts
+    its pid in the environment (`PARENT_PID_ENV`) and `run` asks the kernel for SIGTERM on
+    its death (`die_with_parent`: PR_SET_PDEATHSIG through ctypes, as every other process
+    of the fleet does; a watcher thread where there is no prctl). A pipe watched for EOF
+    would be portable too, but would be a second mechanism beside the fleet's one."""
     import subprocess
     from pathlib import Path
 
@@ -125,3 +143,27 @@ def spawn(mqtt_url: str, fleet: str, port: int, log_path: str | os.PathLike[str]
             [sys.executable, "-m", "fleettrack", "web", "--mqtt", mqtt_url, "--fleet", fleet,
              "--port", str(port)], stdout=log, stderr=subprocess.STDOUT, env=env,
             start_new_session=True)
+
+
+def wait_serving(proc, log_path: str | os.PathLike[str], timeout_s: float = 30.0,
+                 should_stop=lambda: False) -> str | None:
+    """The URL a `spawn`ed web process serves once it says so in its log; ValueError (one
+    line: the log's last line) if it exits first or says nothing within `timeout_s`;
+    None at once when `should_stop()` (a stop signal meanwhile)."""
+    from pathlib import Path
+
+    path = Path(log_path)
+    deadline = time.monotonic() + timeout_s
+    while not should_stop():
+        text = path.read_text(errors="replace") if path.exists() else ""
+        found = SERVING.search(text)
+        if found:
+            return found.group(1)
+        lines = [line for line in text.splitlines() if line.strip()]
+        if proc.poll() is not None:
+            raise ValueError(lines[-1].removeprefix("error: ") if lines else
+                             f"fleettrack web exited with {proc.returncode} (log {path})")
+        if time.monotonic() > deadline:
+            raise ValueError(f"fleettrack web did not serve within {timeout_s:g} s (log {path})")
+        time.sleep(0.05)
+    return None
