@@ -71,3 +71,12 @@ def fly_short_run(tmp_path_factory) -> Path:
     assert code == 0, (out / "sim.log").read_text()
     assert tlog.exists()
     return tlog
+
+
+def process_alive(pid: int) -> bool:
+    """True while `pid` runs (a zombie, dead but not yet reaped, counts as gone)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"

@@ -23,6 +23,7 @@ import pytest
 
 from fleettrack.runtime import PARENT_PID_ENV
 from fleettrack.tlog import read_tlog
+from tests.fleet_helpers import process_alive
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(120)]
 
@@ -85,7 +86,7 @@ def test_a_stop_signal_stops_the_fleet_cleanly(sig: int, tmp_path: Path) -> None
         proc.send_signal(sig)
         gone = _wait(lambda: not (fleet_pids(proc.pid) | {p for p in fleet
                                                           if Path(f"/proc/{p}").exists()
-                                                          and _alive(p)}), 3.0)
+                                                          and process_alive(p)}), 3.0)
         gone_s = time.monotonic() - t_signal
         stdout, stderr = proc.communicate(timeout=30)
     finally:
@@ -122,21 +123,14 @@ def test_a_launcher_killed_with_9_takes_its_fleet_along(tmp_path: Path) -> None:
         t_kill = time.monotonic()
         proc.kill()
         proc.wait(timeout=10)
-        gone = _wait(lambda: not any(_alive(p) for p in fleet), 3.0)
+        gone = _wait(lambda: not any(process_alive(p) for p in fleet), 3.0)
         gone_s = time.monotonic() - t_kill
     finally:
         _reap(proc, fleet)
     assert gone, f"fleet processes alive 3 s after kill -9 of the launcher: " \
-        f"{sorted(p for p in fleet if _alive(p))}"
+        f"{sorted(p for p in fleet if process_alive(p))}"
     assert gone_s < 2.5
 
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
 
 
 def _reap(proc: subprocess.Popen[bytes], fleet: set[int]) -> None:
@@ -148,6 +142,6 @@ def _reap(proc: subprocess.Popen[bytes], fleet: set[int]) -> None:
         if pipe is not None:
             pipe.close()
     for pid in fleet:
-        if _alive(pid):
+        if process_alive(pid):
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)

@@ -22,6 +22,7 @@ import pytest
 
 from fleettrack.launcher import check_tcp_port_free
 from fleettrack.telemetry.broker import free_port
+from tests.fleet_helpers import process_alive
 from tests.test_up_signals import fleet_pids
 
 REPO = Path(__file__).resolve().parents[1]
@@ -49,13 +50,6 @@ def _until(cond: Callable[[], bool], timeout_s: float, step_s: float = 0.05) -> 
         time.sleep(step_s)
     return bool(cond())
 
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
 
 
 def _port_free(port: int) -> bool:
@@ -156,15 +150,15 @@ def test_the_web_process_dies_with_a_launcher_killed_with_9(tmp_path: Path) -> N
         proc.kill()  # SIGKILL: the launcher cleans up nothing
         proc.wait(timeout=10)
         t_kill = time.monotonic()
-        gone = _until(lambda: not any(_alive(p) for p in web) and _port_free(port), 10.0)
+        gone = _until(lambda: not any(process_alive(p) for p in web) and _port_free(port), 10.0)
         gone_s = time.monotonic() - t_kill
-        assert gone, f"the web process {sorted(p for p in web if _alive(p))} of " \
+        assert gone, f"the web process {sorted(p for p in web if process_alive(p))} of " \
             f"{sorted(web)} outlived the launcher's kill -9 " \
             f"(port {port} {'free' if _port_free(port) else 'still taken'})"
         assert not _serves(port)
         print(f"web process gone and port {port} free {gone_s:.2f} s after kill -9")
         found |= fleet_pids(launcher)
-        assert _until(lambda: not any(_alive(p) for p in found), 10.0)  # the rest, too
+        assert _until(lambda: not any(process_alive(p) for p in found), 10.0)  # the rest, too
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -172,6 +166,6 @@ def test_the_web_process_dies_with_a_launcher_killed_with_9(tmp_path: Path) -> N
         if proc.stderr is not None:
             proc.stderr.close()
         for pid in found | fleet_pids(launcher):  # whatever the test found: nothing left
-            if _alive(pid):
+            if process_alive(pid):
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGKILL)

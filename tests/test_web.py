@@ -34,6 +34,7 @@ from fleettrack.telemetry.topics import (
 from fleettrack.web.commands import RequestError, describe, fault_command, replay_request
 from fleettrack.web.replay import ReplayClock, Timeline
 from fleettrack.web.view import CHI2_2D_95, FleetView, ellipse95, nees2
+from tests.web_helpers import need_browser_and_broker
 from tools.inject import command_from_words
 
 T = Topics("default")
@@ -406,17 +407,6 @@ async def _page_token(http: Any, base: str) -> str:
 
 # --------------------------------------------------------------------------- a real browser
 
-def _need_browser_and_broker() -> None:
-    from fleettrack.telemetry.broker import find_mosquitto
-    from tests.web_helpers import browser_paths
-
-    missing = [name for name, ok in (("mosquitto", find_mosquitto() is not None),
-                                     ("chromium and chromium-driver", browser_paths() is not None))
-               if not ok]
-    if missing:
-        if os.environ.get("CI"):
-            pytest.fail(f"{' and '.join(missing)} missing but CI is set (.ci/run installs them)")
-        pytest.skip(f"{' and '.join(missing)} not installed")
 
 
 HANG_S = 40.0
@@ -442,7 +432,7 @@ def _until(pred: Any, timeout_s: float, what: str, driver: Any = None) -> Any:
 def test_the_page_in_a_real_browser_against_a_live_fleet(tmp_path: Path) -> None:
     """8 followers on the page; CN 6-7 injected from the page: acknowledged, drawn as a cut
     link, flagged in the verdicts; nothing requested off loopback; a screenshot."""
-    _need_browser_and_broker()
+    need_browser_and_broker()
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import Select
 

@@ -18,7 +18,6 @@ import asyncio
 import contextlib
 import json
 import math
-import os
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
@@ -27,6 +26,7 @@ import pytest
 from fleettrack.telemetry.topics import Topics, encode, state_payload, truth_payload
 from fleettrack.web.origin import OriginPolicy, split_host
 from fleettrack.web.view import POSITION_LIMIT_M, FleetView, nees2
+from tests.web_helpers import need_browser_and_broker
 
 T = Topics("default")
 HANG_S = 40.0
@@ -299,17 +299,6 @@ attack();
 </script></body></html>"""
 
 
-def _need_browser_and_broker() -> None:
-    from fleettrack.telemetry.broker import find_mosquitto
-    from tests.web_helpers import browser_paths
-
-    missing = [name for name, ok in (("mosquitto", find_mosquitto() is not None),
-                                     ("chromium and chromium-driver", browser_paths() is not None))
-               if not ok]
-    if missing:
-        if os.environ.get("CI"):
-            pytest.fail(f"{' and '.join(missing)} missing but CI is set (.ci/run installs them)")
-        pytest.skip(f"{' and '.join(missing)} not installed")
 
 
 async def _until(pred: Callable[[], Any], what: str, timeout_s: float = HANG_S) -> Any:
@@ -357,7 +346,7 @@ def _publish_fleet(pub: Any, uavs: range) -> None:
 def test_a_page_of_another_origin_gets_no_socket_in_chromium() -> None:
     """A page from http://127.0.0.2 and one under a rebound name: no WebSocket, 0 faults
     injected, 0 positions read; the view's own page connects and its command goes out."""
-    _need_browser_and_broker()
+    need_browser_and_broker()
     from aiohttp import web
 
     from fleettrack.telemetry.broker import MosquittoProcess
@@ -422,7 +411,7 @@ def test_a_page_of_another_origin_gets_no_socket_in_chromium() -> None:
 
 @pytest.mark.timeout(180)
 def test_a_state_of_1e300_is_dropped_and_a_new_page_draws_its_first_frame() -> None:
-    _need_browser_and_broker()
+    need_browser_and_broker()
     from fleettrack.telemetry.broker import MosquittoProcess
     from tests.web_helpers import chromium
 

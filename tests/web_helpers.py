@@ -19,6 +19,8 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from urllib.parse import urlsplit
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 CHROMIUM_FLAGS = (
@@ -38,6 +40,19 @@ def browser_paths() -> tuple[str, str] | None:
 
 TOKEN = re.compile(r'<meta name="ft-token" content="([A-Za-z0-9_-]+)">')
 
+
+
+def need_browser_and_broker() -> None:
+    """Skip without mosquitto or Chromium and its driver, fail under CI (which installs them)."""
+    from fleettrack.telemetry.broker import find_mosquitto
+
+    missing = [name for name, ok in (("mosquitto", find_mosquitto() is not None),
+                                     ("chromium and chromium-driver", browser_paths() is not None))
+               if not ok]
+    if missing:
+        if os.environ.get("CI"):
+            pytest.fail(f"{' and '.join(missing)} missing but CI is set (.ci/run installs them)")
+        pytest.skip(f"{' and '.join(missing)} not installed")
 
 def page_token(html: str) -> str:
     """The run's token that the served page carries (what /ws wants)."""
