@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from fleettrack.core import fusion, models, rules
+from fleettrack.core.admission import NeighbourAdmission
 from fleettrack.core.fdi import (
     SENSOR_TESTS,
     TIME_EPS_S,
@@ -129,6 +130,7 @@ class FollowerCounters:
     messages_in: int = 0
     messages_stale: int = 0
     messages_foreign: int = 0
+    messages_implausible: int = 0  # refused by `admission` (state, covariance or time)
     reinitialised: int = 0
 
 
@@ -189,6 +191,7 @@ class Follower:
         self._neighbours = config.neighbours  # the slot graph's (a property: computed once)
         self._in_force = frozenset(config.neighbours)  # the links of the graph in force
         self.sensor_test = SENSOR_TESTS[fdi.sensor_test](fdi, config.neighbours)
+        self.admission = NeighbourAdmission(config.uav, config.neighbours, config.dt_s)
         self._pending_isolation: bool | None = None  # decided in a round, applied next step
         self.lost_test = WindowedChiSquare(fdi.window, fdi.thresholds(fdi.lost_alpha),
                                            fdi.min_samples)
@@ -277,6 +280,7 @@ class Follower:
             self.loc.heard(observation.t_s)
             self._last_obs_s = observation.t_s
         self._timeouts(t_s, verdicts)
+        verdicts.extend(self.admission.verdicts(t_s))
 
         self._prev_t_s = self.filter.t_s
         self.filter.predict_to(t_s)
@@ -326,10 +330,14 @@ class Follower:
         return fusion.consensus_weighted(own, values, [self._weights[m.uav] for m in neighbours])
 
     def receive(self, estimate: Message) -> None:
-        """Take a neighbour's message (any stage); unknown senders and stale rounds are counted."""
+        """Take a neighbour's message (any stage); unknown senders, stale rounds and
+        messages whose numbers cannot be (`admission`: the sender is flagged) are counted."""
         j = estimate.uav
         if j not in self.cn:
             self.counters.messages_foreign += 1
+            return
+        if not self.admission.admit(estimate, self.filter.t_s, self.counters.steps > 0):
+            self.counters.messages_implausible += 1
             return
         self.counters.messages_in += 1
         self.cn[j].heard(estimate.t_s)

@@ -1,0 +1,109 @@
+"""Which neighbour messages may reach fusion: physical plausibility, and the flag. Sans-IO.
+
+A signature says who sent a message, not that its numbers are true: a neighbour with
+a bug, or anyone in an unsigned fleet, can send a state of 1e30, a negative variance
+or a time a million seconds ahead. One such message fused poisons every follower, and
+one final estimate from the far future would keep the CN detector hearing its sender
+for ever. `NeighbourAdmission` refuses such a message before the follower takes it
+(`reason`, against the rows of `core.limits`), and flags the neighbour whose messages
+it refused, as a faulty sensor is flagged: a SENSOR verdict whose subject (and peer) is
+that neighbour, raised at the follower's next step and cleared once its messages have
+been plausible for `CLEAR_AFTER_S`. The neighbour's plausible messages are still fused:
+a forger who speaks in a neighbour's name does not silence it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from fleettrack.core.limits import (
+    ahead_max_s,
+    implausible_observations,
+    implausible_state,
+)
+from fleettrack.core.rules.relay import RelayMessage
+from fleettrack.core.types import (
+    Contribution,
+    Estimate,
+    FaultKind,
+    Verdict,
+    VerdictState,
+    upper_triangle,
+)
+
+CLEAR_AFTER_S = 2.0
+"""A flagged neighbour is cleared after this long without an implausible message."""
+
+Message = Estimate | Contribution | RelayMessage
+
+
+def untimely(msg: Message, t_step_s: float, dt_s: float) -> str | None:
+    """Why `msg`'s time cannot be a neighbour's at a follower whose step is `t_step_s`:
+    before the run, or further ahead than `limits.ahead_max_s`; else None."""
+    if msg.t_s < 0.0:
+        return f"time {msg.t_s:g} s before the run"
+    if msg.t_s > t_step_s + ahead_max_s(dt_s):
+        return f"time {msg.t_s:g} s ahead of the step at {t_step_s:g} s"
+    return None
+
+
+def implausible(msg: Message) -> str | None:
+    """Why `msg`'s numbers cannot be a real neighbour's (its state or covariance beyond
+    `core.limits`, a covariance not positive definite), or None."""
+    if isinstance(msg, RelayMessage):
+        return implausible_observations([v for _, v in msg.obs])
+    if isinstance(msg, Contribution):
+        n = msg.dim
+        return implausible_state(msg.values[:n], msg.values[n:], True)
+    n = msg.x.shape[0]
+    return implausible_state(msg.x.tolist(), msg.P[upper_triangle(n)].tolist(),
+                             msg.information)
+
+
+class NeighbourAdmission:
+    """One follower's gate for its neighbours' messages, and the flags it raised."""
+
+    def __init__(self, reporter: int, neighbours: Iterable[int], dt_s: float) -> None:
+        self.reporter = reporter
+        self.dt_s = dt_s
+        self.rejected: dict[int, int] = dict.fromkeys(neighbours, 0)
+        self.flagged: set[int] = set()
+        self._last_rejected_s: dict[int, float] = {}
+        self._new: dict[int, str] = {}  # rejected since the last step: neighbour -> reason
+        self.last_reason: str | None = None
+
+    def admit(self, msg: Message, t_step_s: float, started: bool = True) -> bool:
+        """True if `msg` may be fused; else it is counted against its sender. Before the
+        follower's first step (`started` False) its step time says nothing yet (a follower
+        that joins a run late hears its neighbours ahead of it): a message from ahead is
+        refused but not held against its sender."""
+        reason = untimely(msg, t_step_s, self.dt_s)
+        if reason is not None and not started:
+            return False
+        if reason is None:
+            reason = implausible(msg)
+        if reason is None:
+            return True
+        j = msg.uav
+        self.rejected[j] = self.rejected.get(j, 0) + 1
+        self._last_rejected_s[j] = t_step_s
+        self._new.setdefault(j, reason)
+        self.last_reason = reason
+        return False
+
+    def verdicts(self, t_s: float) -> list[Verdict]:
+        """At a step's begin: DETECTED for each neighbour newly caught sending what cannot
+        be, CLEARED for each flagged one quiet for `CLEAR_AFTER_S`."""
+        out: list[Verdict] = []
+        for j in sorted(self._new):
+            if j not in self.flagged:
+                self.flagged.add(j)
+                out.append(Verdict(t_s, self.reporter, FaultKind.SENSOR,
+                                   VerdictState.DETECTED, j, j, float(self.rejected[j])))
+        self._new.clear()
+        for j in sorted(self.flagged):
+            if t_s - self._last_rejected_s[j] >= CLEAR_AFTER_S:
+                self.flagged.discard(j)
+                out.append(Verdict(t_s, self.reporter, FaultKind.SENSOR,
+                                   VerdictState.CLEARED, j, j))
+        return out

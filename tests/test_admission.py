@@ -1,0 +1,265 @@
+"""Forged or buggy neighbour estimates: refused before fusion, counted, the sender flagged.
+
+The attack of issue 29: estimates "from UAV 4" with a state of 1e30, negative variances,
+a covariance that is not positive definite, or a final estimate stamped t = 1e6 s, sent to
+UAV 3 alongside UAV 4's real ones. The fleet here is the per-follower core run over a
+sampled world, as `evaluation.reference` runs it, with the forgeries slipped into UAV 3's
+inbox at every round of every step from t = 10 s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+from fleettrack.core.admission import CLEAR_AFTER_S, implausible, untimely
+from fleettrack.core.follower import Follower
+from fleettrack.core.limits import LIMITS, check, cholesky
+from fleettrack.core.rules.relay import RelayMessage
+from fleettrack.core.types import (
+    FINAL_STAGE,
+    Contribution,
+    Estimate,
+    FaultKind,
+    Observation,
+    Verdict,
+    VerdictState,
+)
+from fleettrack.scenario import load_scenario
+from fleettrack.scenario.world import World, generate
+from tests.conftest import shortened
+
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+FORGE_FROM_S = 10.0
+VICTIM, SPOOFED = 3, 4
+
+Message = Estimate | Contribution | RelayMessage
+Forge = Callable[[Message], Message | None]
+"""A forged copy of a real message, or None (nothing forged this time)."""
+
+
+def _huge(m: Message) -> Message:
+    if isinstance(m, Contribution):
+        return dataclasses.replace(m, values=(1e30,) * m.dim + m.values[m.dim:])
+    assert isinstance(m, Estimate)
+    return dataclasses.replace(m, x=np.full_like(m.x, 1e30))
+
+
+def _negative_variance(m: Message) -> Message:
+    if isinstance(m, Contribution):
+        return dataclasses.replace(m, values=m.values[:m.dim] + tuple(-abs(v) - 1.0
+                                                                       for v in m.values[m.dim:]))
+    assert isinstance(m, Estimate)
+    return dataclasses.replace(m, P=-np.abs(m.P) - np.eye(m.P.shape[0]))
+
+
+def _not_pd(m: Message) -> Message:
+    """Positive variances, but a correlation beyond 1: the matrix is indefinite."""
+    if isinstance(m, Contribution):
+        P = m.P
+        P[0, 1] = P[1, 0] = 10.0 * (P[0, 0] + P[1, 1])
+        n = m.dim
+        iu = np.triu_indices(n)
+        return dataclasses.replace(m, values=m.values[:n] + tuple(P[iu].tolist()))
+    assert isinstance(m, Estimate)
+    P = m.P.copy()
+    P[0, 1] = P[1, 0] = 10.0 * (P[0, 0] + P[1, 1])
+    return dataclasses.replace(m, P=P)
+
+
+def _far_future(m: Message) -> Message:
+    """A final estimate, true in its numbers, stamped t = 1e6 s."""
+    if isinstance(m, Contribution):
+        return dataclasses.replace(m, t_s=1e6)
+    assert isinstance(m, Estimate)
+    return dataclasses.replace(m, t_s=1e6, stage=FINAL_STAGE, information=False)
+
+
+FORGERIES: dict[str, Forge] = {
+    "huge state": _huge,
+    "negative variance": _negative_variance,
+    "not positive definite": _not_pd,
+    "far future": _far_future,
+}
+
+
+@dataclasses.dataclass
+class Flight:
+    rmse: np.ndarray  # (N,) 2-D position RMSE over t >= score_from_s
+    verdicts: list[Verdict]
+    followers: list[Follower]
+    forged: int
+
+
+def _fly(world: World, forge: Forge | None, cut_from_s: float | None = None) -> Flight:
+    """`run_reference`'s loop, with forged copies of UAV 4's messages (made from its real
+    ones) delivered to UAV 3 after each real one; from `cut_from_s`, the link 4 -> 3 cut."""
+    sc = world.scenario
+    N, K, run = sc.n_uavs, world.steps, 0
+    x0, P0 = sc.prior()
+    followers = [Follower(sc.follower_config(i + 1), x0, P0, 0.0) for i in range(N)]
+    sides = [sc.graph.neighbours(i + 1) for i in range(N)]
+    verdicts: list[Verdict] = []
+    xs = np.empty((K, N, 2))
+    forged = 0
+
+    def deliver(k: int, stage: int, messages: list[Message]) -> None:
+        nonlocal forged
+        t = float(world.t_s[k])
+        for i, f in enumerate(followers):
+            for side, j in enumerate(sides[i]):
+                cut = cut_from_s is not None and t >= cut_from_s and (i + 1, j) == (VICTIM,
+                                                                                   SPOOFED)
+                if world.link_ok[run, k, stage, i, side] and not cut:
+                    f.receive(messages[j - 1])
+                if forge is not None and t >= FORGE_FROM_S and (i + 1, j) == (VICTIM, SPOOFED):
+                    fake = forge(messages[j - 1])
+                    if fake is not None:
+                        f.receive(fake)
+                        forged += 1
+
+    for k in range(K):
+        t = float(world.t_s[k])
+        messages: list[Message] = []
+        for i, f in enumerate(followers):
+            obs = None
+            if world.delivered[run, k, i]:
+                z = world.z[run, k, i]
+                obs = Observation(t, (float(z[0]), float(z[1])), tuple(world.var_m2[i]))
+            start = f.begin_step(t, obs)
+            verdicts.extend(start.verdicts)
+            messages.append(start.message)
+        for stage in range(sc.fusion.rounds):
+            deliver(k, stage, messages)
+            messages = [f.advance() for f in followers]
+        deliver(k, sc.fusion.rounds, messages)
+        for i, m in enumerate(messages):
+            assert isinstance(m, Estimate)
+            xs[k, i] = m.x[:2]
+    scored = world.t_s >= sc.score_from_s
+    err = xs[scored] - world.truth[run, scored][:, None, :2]
+    rmse = np.sqrt(np.mean(np.sum(err**2, axis=-1), axis=0))
+    return Flight(rmse, verdicts, followers, forged)
+
+
+@pytest.fixture(scope="module")
+def world() -> World:
+    sc = shortened(load_scenario(ROOT / "scenarios" / "nominal.toml"), 30.0)
+    sc = dataclasses.replace(sc, score_from_s=FORGE_FROM_S)
+    return generate(sc, runs=1, seed=7)
+
+
+@pytest.fixture(scope="module")
+def clean(world: World) -> Flight:
+    return _fly(world, None)
+
+
+@pytest.mark.parametrize("kind", list(FORGERIES))
+def test_a_forged_estimate_is_refused_counted_and_its_sender_flagged(world, clean, kind):
+    flight = _fly(world, FORGERIES[kind])
+    victim = flight.followers[VICTIM - 1]
+    # every forgery refused before fusion, and counted
+    assert flight.forged > 0
+    assert victim.counters.messages_implausible == flight.forged
+    assert victim.admission.rejected[SPOOFED] == flight.forged
+    assert sum(f.counters.messages_implausible for f in flight.followers) == flight.forged
+    # no follower's RMSE moves by more than 5 % (it does not move at all: the real
+    # messages are the ones fused)
+    assert np.all(np.abs(flight.rmse / clean.rmse - 1.0) <= 0.05), (flight.rmse, clean.rmse)
+    # the spoofed neighbour flagged by the victim, as a faulty sensor is, within 1 s
+    flags = [v for v in flight.verdicts if v.kind is FaultKind.SENSOR and v.subject == SPOOFED
+             and v.reporter == VICTIM and v.state is VerdictState.DETECTED]
+    assert flags, flight.verdicts
+    assert flags[0].t_s - FORGE_FROM_S <= 1.0
+    assert flags[0].peer == SPOOFED
+    # nobody else flagged anything the clean flight did not
+    others = [v for v in flight.verdicts if v not in flags]
+    assert [(v.reporter, v.kind, v.state) for v in others] == [
+        (v.reporter, v.kind, v.state) for v in clean.verdicts]
+
+
+def test_a_final_estimate_from_the_far_future_does_not_disable_cn_detection(world):
+    """One forged final stamped t = 1e6 s at t = 10 s, then the link 4 -> 3 cut at 20 s:
+    UAV 3 still detects the CN of UAV 4 within its timeout."""
+    once = {"sent": False}
+
+    def one_forgery(m: Message) -> Message | None:
+        if once["sent"] or not isinstance(m, Estimate) or not m.is_final:
+            return None
+        once["sent"] = True
+        return _far_future(m)
+
+    cut_s = 20.0
+    flight = _fly(world, one_forgery, cut_from_s=cut_s)
+    assert once["sent"]
+    cn = [v for v in flight.verdicts if v.kind is FaultKind.CN and v.reporter == VICTIM
+          and v.peer == SPOOFED and v.state is VerdictState.DETECTED]
+    timeout = world.scenario.fdi.cn_timeout_s
+    assert cn and cut_s <= cn[0].t_s <= cut_s + timeout + 2 * world.scenario.dt_s, cn
+    assert flight.followers[VICTIM - 1].counters.messages_implausible == 1
+    assert flight.followers[VICTIM - 1].neighbour_finals[SPOOFED].t_s < 1e6
+
+
+def test_a_flag_clears_once_the_neighbour_is_plausible_again(world):
+    """Forgeries only between 10 s and 12 s: the flag is raised, then cleared
+    CLEAR_AFTER_S after the last one."""
+    def window(m: Message) -> Message | None:
+        return _huge(m) if m.t_s < 12.0 else None
+
+    flight = _fly(world, window)
+    mine = [(v.state, v.t_s) for v in flight.verdicts
+            if v.kind is FaultKind.SENSOR and v.subject == SPOOFED and v.reporter == VICTIM]
+    assert [s for s, _ in mine] == [VerdictState.DETECTED, VerdictState.CLEARED]
+    assert 12.0 + CLEAR_AFTER_S - 0.2 <= mine[1][1] <= 12.0 + CLEAR_AFTER_S + 0.2
+
+
+def test_plausible_messages_pass_and_each_bad_number_has_its_reason():
+    x = np.array([100.0, -50.0, 8.0, 6.0])
+    P = np.diag([4.0, 4.0, 1.0, 1.0])
+    good = Estimate(4, 1.0, FINAL_STAGE, x, P)
+    assert implausible(good) is None and untimely(good, 1.0, 0.1) is None
+    assert "position" in str(implausible(dataclasses.replace(good, x=x * 1e30)))
+    fast = x.copy()
+    fast[2] = 1e5
+    assert "velocity" in str(implausible(dataclasses.replace(good, x=fast)))
+    assert "positive definite" in str(implausible(dataclasses.replace(good, P=-P)))
+    assert "variance" in str(implausible(dataclasses.replace(good, P=P * 1e20)))
+    assert "ahead" in str(untimely(dataclasses.replace(good, t_s=1e6), 1.0, 0.1))
+    assert untimely(dataclasses.replace(good, t_s=1.2), 1.0, 0.1) is None  # a step ahead
+    # information form: the state is Y^-1 (Y x)
+    Y = np.linalg.inv(P)
+    info = Estimate(4, 1.0, 0, Y @ x, Y, information=True)
+    assert implausible(info) is None
+    assert "position" in str(implausible(dataclasses.replace(info, x=Y @ (x * 1e30))))
+    relay = RelayMessage(4, 1.0, 0, (0, 0, 0), (((1, 0), (1.0, 2.0, 9.0, 9.0)),))
+    assert implausible(relay) is None
+    bad = RelayMessage(4, 1.0, 0, (0, 0, 0), (((1, 0), (1e30, 2.0, 9.0, 9.0)),))
+    assert "observation" in str(implausible(bad))
+    bad = RelayMessage(4, 1.0, 0, (0, 0, 0), (((1, 0), (1.0, 2.0, -9.0, 9.0)),))
+    assert "variance" in str(implausible(bad))
+
+
+def test_cholesky_is_numpys_and_refuses_what_is_not_positive_definite(rng):
+    for n in (2, 4):
+        for _ in range(20):
+            A = rng.standard_normal((n, n))
+            S = A @ A.T + 0.1 * np.eye(n)
+            iu = np.triu_indices(n)
+            L = cholesky(S[iu].tolist(), n)
+            assert L is not None
+            np.testing.assert_allclose(np.array(L).reshape(n, n), np.linalg.cholesky(S),
+                                       rtol=1e-12, atol=1e-12)
+            assert cholesky((-S)[iu].tolist(), n) is None
+
+
+def test_limits_name_the_field_and_the_range():
+    with pytest.raises(ValueError) as exc:
+        check("x", 1e39, "bias_m")
+    assert str(exc.value).startswith("x: must be in [-10000, 10000] m")
+    assert "\n" not in str(exc.value)
+    assert check("x", 10.0, "bias_m") == 10.0
+    for limit in LIMITS.values():
+        assert limit.lo <= limit.hi
