@@ -14,7 +14,7 @@ from fleettrack.runtime import (
     run_async,
 )
 from fleettrack.scenario import ScenarioError, load_scenario
-from fleettrack.scenario.spec import check_live
+from fleettrack.scenario.spec import check_flight
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -24,7 +24,7 @@ def main(argv: list[str] | None = None) -> int:
                         format=f"%(asctime)s uav{cfg.uav} %(levelname)s %(message)s")
     try:
         scenario = load_scenario(cfg.scenario_path)
-        check_live(scenario)
+        scenario = check_flight(scenario)
         key = load_signing_key(cfg.signing_key_file)
     except (ScenarioError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)

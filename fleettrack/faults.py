@@ -15,6 +15,8 @@ Columns:
 - `command`: may be sent as a live fault command.
 - `needs_peer`: the command names a second follower (a link's other end).
 - `vector`: the command needs a non-zero (x, y) (metres, or metres per second).
+- `magnitude`: the row of `core.limits.LIMITS` its size (x and y, or factor) must lie
+  in, in a scenario and in a live command ("" if it has none).
 - `summary`: one line for help texts.
 """
 
@@ -34,6 +36,7 @@ class FaultType:
     command: bool = True
     needs_peer: bool = False
     vector: bool = False
+    magnitude: str = ""
 
 
 REGISTRY: tuple[FaultType, ...] = (
@@ -44,12 +47,14 @@ REGISTRY: tuple[FaultType, ...] = (
               "observations lost at random (Bernoulli or Gilbert bursts)", command=False),
     FaultType("link_loss", FaultKind.CN, "neighbour messages lost at random", command=False),
     FaultType("bias", FaultKind.SENSOR, "constant offset (x, y) m on the observations",
-              vector=True),
-    FaultType("drift", FaultKind.SENSOR, "offset growing at (x, y) m/s", vector=True),
+              vector=True, magnitude="bias_m"),
+    FaultType("drift", FaultKind.SENSOR, "offset growing at (x, y) m/s", vector=True,
+              magnitude="drift_mps"),
     FaultType("stuck", FaultKind.SENSOR, "observations frozen at the last value"),
-    FaultType("noise", FaultKind.SENSOR, "observation noise variance times `factor`"),
+    FaultType("noise", FaultKind.SENSOR, "observation noise variance times `factor`",
+              magnitude="noise_factor"),
     FaultType("spike", FaultKind.SENSOR, "offset (x, y) m on a fraction p of observations",
-              command=False),
+              command=False, magnitude="bias_m"),
     FaultType("loss", FaultKind.INTERMITTENT, "each observation lost with probability p",
               scheduled=False),
 )

@@ -13,6 +13,7 @@ from fleettrack.runtime import (
     run_async,
 )
 from fleettrack.scenario import ScenarioError, load_scenario
+from fleettrack.scenario.spec import check_flight
 from sim.config import config_from_args
 
 
@@ -20,8 +21,8 @@ def main(argv: list[str] | None = None) -> int:
     die_with_parent()
     cfg = config_from_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s sim %(levelname)s %(message)s")
-    try:
-        scenario = load_scenario(cfg.scenario_path)
+    try:  # the checks `up` makes (a live form, the --duration, the size)
+        scenario = check_flight(load_scenario(cfg.scenario_path), cfg.duration_s)
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -31,9 +32,6 @@ def main(argv: list[str] | None = None) -> int:
     from fleettrack.tlog.writer import TlogWriter
     from sim.ground import Ground
 
-    if cfg.duration_s is not None:
-        scenario = replace(scenario, duration_s=cfg.duration_s,
-                           score_from_s=min(scenario.score_from_s, cfg.duration_s))
     truth = None
     target_from = cfg.target_from or scenario.target.from_tlog
     if target_from:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
@@ -28,6 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from fleettrack.evaluation.montecarlo import evaluate
     from fleettrack.scenario import ScenarioError, load_scenario
+    from fleettrack.scenario.spec import with_duration
 
     from . import console
 
@@ -39,14 +39,11 @@ def run(args: argparse.Namespace) -> int:
     except (ScenarioError, ValueError) as exc:
         console.error(str(exc))
         return 2
-    if args.duration is not None:
-        if not args.duration >= scenario.dt_s:
-            console.error(f"--duration must be at least one step ({scenario.dt_s:g} s), got "
-                          f"{args.duration:g}")
-            return 2
-        scenario = dataclasses.replace(
-            scenario, duration_s=args.duration,
-            score_from_s=min(scenario.score_from_s, args.duration))
+    try:
+        scenario = with_duration(scenario, args.duration, args.runs)
+    except ScenarioError as exc:
+        console.error(str(exc))
+        return 2
     truth = None
     gaps: tuple[tuple[float, float], ...] = ()
     source = args.target_from or scenario.target.from_tlog

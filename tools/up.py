@@ -130,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
     from fleettrack.ports import PortPlan, parse_udp
     from fleettrack.runtime import PARENT_PID_ENV
     from fleettrack.scenario import ScenarioError, load_scenario
-    from fleettrack.scenario.spec import check_live
+    from fleettrack.scenario.spec import check_flight
 
     from . import console
 
@@ -138,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         args.scenario = scenario_path(args, "up")
         scenario = load_scenario(args.scenario)
-        check_live(scenario)
+        check_flight(scenario, args.duration)  # as python -m sim and -m companion check it
         gcs = None if args.gcs.lower() == "none" else parse_udp(args.gcs, "--gcs")
         check_positive("--speed", args.speed, allow_none=False)
         check_positive("--duration", args.duration)

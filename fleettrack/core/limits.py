@@ -67,6 +67,7 @@ LIMITS: dict[str, Limit] = {
     # scenario
     "dt_s": Limit(1e-3, 10.0, "s"),
     "duration_s": Limit(0.0, 1e6, "s", lo_open=True),
+    "time_s": Limit(0.0, 1e6, "s"),
     "radius_m": Limit(0.0, 1e4, "m"),
     "range_m": Limit(0.0, 1e5, "m", lo_open=True),
     "q_a": Limit(0.0, 1e4, "m^2/s^3"),
@@ -86,10 +87,14 @@ DESCRIPTION_MAX_CHARS = 10_000
 NAME_MAX_CHARS = 100
 NAME_FORBIDDEN = ("/", "\\", "\0")
 """A scenario's name names its run directory: no separators, no NUL, not "." or ".."."""
-STEP_FLOATS_MAX = 2e9
-"""Steps x followers x runs x 40 floats (state, covariance, errors) a study may hold:
-16 GB of float64, the most a run of this kind can ask of a machine."""
 FLOATS_PER_FOLLOWER_STEP = 40
+"""What a study holds per follower and step, in float64s (state, covariance, observations,
+link decisions, errors): about what the batch engine and a run's score allocate."""
+FLOATS_KEPT_PER_RUN = 5
+"""What a Monte Carlo study keeps of each run per follower and step (its scores)."""
+MEMORY_MAX_BYTES = 4 * 2**30
+"""The most a scenario's steps x followers x runs may ask for (4 GiB): beyond it a run
+would not fit beside the rest of a fleet on a small machine; refused with the number."""
 
 
 def check(name: str, value: float, kind: str | None = None) -> float:

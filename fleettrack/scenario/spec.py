@@ -13,13 +13,13 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, cast
 
-from fleettrack.core import models
+from fleettrack.core import limits, models
 from fleettrack.core.fdi import SENSOR_TESTS, FdiConfig
 from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRule
 from fleettrack.core.rules import FUSION_RULES
 from fleettrack.core.topology import TOPOLOGIES, Graph, TopologySpec, build, topology_of
 from fleettrack.core.types import FaultKind
-from fleettrack.faults import SCHEDULED_TYPES
+from fleettrack.faults import BY_NAME, SCHEDULED_TYPES
 from fleettrack.mavlink.geo import Home
 from fleettrack.mavlink.ids import MAX_UAV
 from fleettrack.paths import MAX_ACCEL_MPS2, MAX_SPEED_MPS, Leg, ManoeuvrePath
@@ -195,7 +195,10 @@ class _Table:
         return self.data.get(key)
 
     def number(self, key: str, default: float, *, lo: float | None = None,
-               hi: float | None = None, lo_open: bool = False) -> float:
+               hi: float | None = None, lo_open: bool = False, limit: str | None = None
+               ) -> float:
+        """A number within [lo, hi] and, with `limit`, within that row of
+        `core.limits.LIMITS` (its physical range)."""
         v = self._raw(key)
         if v is None:
             return default
@@ -207,6 +210,8 @@ class _Table:
             raise ScenarioError(f"{self._name(key)}: must be {op} {lo}, got {v}")
         if hi is not None and v > hi:
             raise ScenarioError(f"{self._name(key)}: must be <= {hi}, got {v}")
+        if limit is not None:
+            _limited(self._name(key), v, limit)
         return v
 
     def integer(self, key: str, default: int, *, lo: int | None = None,
@@ -246,7 +251,8 @@ class _Table:
             raise ScenarioError(f"{self._name(key)}: must be true or false, got {v!r}")
         return v
 
-    def pair(self, key: str, default: tuple[float, float]) -> tuple[float, float]:
+    def pair(self, key: str, default: tuple[float, float], limit: str) -> tuple[float, float]:
+        """[east, north], each within the row `limit` of `core.limits.LIMITS`."""
         v = self._raw(key)
         if v is None:
             return default
@@ -257,6 +263,8 @@ class _Table:
             or not all(math.isfinite(e) for e in v)
         ):
             raise ScenarioError(f"{self._name(key)}: must be [east, north] numbers, got {v!r}")
+        for e in v:
+            _limited(self._name(key), float(e), limit)
         return float(v[0]), float(v[1])
 
     def table(self, key: str) -> _Table:
@@ -270,6 +278,13 @@ class _Table:
             raise ScenarioError(
                 f"{self._name(sorted(extra)[0])}: unknown field (known here: {known})"
             )
+
+
+def _limited(name: str, value: float, limit: str) -> float:
+    try:
+        return limits.check(name, value, limit)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
 
 
 _FAULT_FIELDS = {
@@ -309,8 +324,8 @@ def _fault(t: _Table, n: int, graph: Graph) -> FaultSpec:
         uavs: tuple[int, ...] = tuple(range(1, n + 1))
     else:
         uavs = _uav_list(t, n)
-    start = t.number("start_s", 0.0, lo=0.0)
-    end = t.number("end_s", math.inf, lo=0.0)
+    start = t.number("start_s", 0.0, lo=0.0, limit="time_s")
+    end = t.number("end_s", math.inf, lo=0.0, limit="time_s")
     if end <= start:
         raise ScenarioError(f"{t._name('end_s')}: must be after start_s ({start}), got {end}")
     if kind == "cn":
@@ -333,9 +348,10 @@ def _fault(t: _Table, n: int, graph: Graph) -> FaultSpec:
         burst=t.boolean("burst", False),
         p_enter=t.number("p_enter", 0.05, lo=0.0, hi=1.0),
         p_exit=t.number("p_exit", 0.5, lo=0.0, hi=1.0, lo_open=True),
-        x_m=t.number("x_m", 0.0),
-        y_m=t.number("y_m", 0.0),
-        factor=t.number("factor", 10.0 if kind == "noise" else 1.0, lo=1.0),
+        x_m=t.number("x_m", 0.0, limit=BY_NAME[kind].magnitude or "bias_m"),
+        y_m=t.number("y_m", 0.0, limit=BY_NAME[kind].magnitude or "bias_m"),
+        factor=t.number("factor", 10.0 if kind == "noise" else 1.0, lo=1.0,
+                        limit="noise_factor"),
     )
     if kind in ("bias", "drift", "spike") and spec.x_m == 0 and spec.y_m == 0:
         raise ScenarioError(f"{t.path}: {kind} needs x_m and/or y_m (metres, or m/s for drift)")
@@ -365,7 +381,7 @@ def _manoeuvre(target: _Table, wanted: bool) -> ManoeuvrePath | None:
             raise ScenarioError(f"{t._name('duration_s')}: missing (seconds the leg lasts)")
         c = t._raw("course_deg")
         legs.append(Leg(
-            duration_s=t.number("duration_s", 0.0, lo=0.0, lo_open=True),
+            duration_s=t.number("duration_s", 0.0, lo=0.0, lo_open=True, limit="duration_s"),
             speed_mps=t.number("speed_mps", 0.0, lo=0.0, hi=MAX_SPEED_MPS),
             turn_deg_s=t.number("turn_deg_s", 0.0, lo=-180.0, hi=180.0),
             course_deg=None if c is None else t.number("course_deg", 0.0),
@@ -377,7 +393,7 @@ def _manoeuvre(target: _Table, wanted: bool) -> ManoeuvrePath | None:
 
 
 def _sensor(sensor: _Table, dt: float, duration: float) -> SensorSpec:
-    sigma = sensor.number("sigma_m", 3.0, lo=0.0, lo_open=True)
+    sigma = sensor.number("sigma_m", 3.0, lo=0.0, lo_open=True, limit="sigma_m")
     rate = sensor._raw("rate_hz")
     if rate is not None:
         rate = sensor.number("rate_hz", 0.0, lo=0.0, lo_open=True, hi=1.0 / dt + 1e-9)
@@ -394,9 +410,10 @@ def _sensor(sensor: _Table, dt: float, duration: float) -> SensorSpec:
         for i, g in enumerate(raw):
             ok = (isinstance(g, list) and len(g) == 2
                   and all(isinstance(e, int | float) and not isinstance(e, bool) for e in g))
-            if not ok or not 0 <= g[0] < g[1]:
+            if not ok or not 0 <= g[0] < g[1] <= limits.LIMITS["time_s"].hi:
                 raise ScenarioError(f"sensor.gaps_s[{i}]: must be [start_s, end_s] with "
-                                    f"0 <= start_s < end_s, got {g!r}")
+                                    f"0 <= start_s < end_s <= "
+                                    f"{limits.LIMITS['time_s'].hi:g}, got {g!r}")
             gaps.append((float(g[0]), float(g[1])))
     return SensorSpec(sigma_m=sigma, rate_hz=rate, gaps_s=tuple(gaps))
 
@@ -412,8 +429,8 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     fus = top.table("fusion")
     fdi = top.table("fdi")
     home = top.table("home")
-    dt = run.number("dt_s", 0.1, lo=0.0, lo_open=True, hi=10.0)
-    duration = run.number("duration_s", 120.0, lo=dt)
+    dt = run.number("dt_s", 0.1, lo=0.0, lo_open=True, limit="dt_s")
+    duration = run.number("duration_s", 120.0, lo=dt, limit="duration_s")
     n = fleet.integer("uavs", 8, lo=3, hi=MAX_UAV)  # followers are MAVLink systems 1..99
     kind = fleet.choice("topology", "ring", tuple(TOPOLOGIES))
     k_default = 2 if kind == "ring-k" else 1
@@ -425,9 +442,9 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     if kind == "range" and "range_m" not in fleet.data:
         raise ScenarioError("fleet.range_m: topology \"range\" needs range_m, the link range "
                             "in metres (e.g. range_m = 40)")
-    radius = fleet.number("radius_m", 30.0, lo=0.0)
+    radius = fleet.number("radius_m", 30.0, lo=0.0, limit="radius_m")
     topo = TopologySpec(kind, fleet.integer("k", k_default, lo=1, hi=n),
-                        fleet.number("range_m", 0.0, lo=0.0, lo_open=True)
+                        fleet.number("range_m", 0.0, lo=0.0, lo_open=True, limit="range_m")
                         if kind == "range" else 0.0)
     try:
         graph = build(topo, n, radius)
@@ -435,18 +452,20 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         raise ScenarioError(f"fleet.topology: {exc}") from None
     tgt = TargetSpec(
         model=target.choice("model", "cv", ("cv", "lti")),
-        position_m=target.pair("position_m", (0.0, 0.0)),
-        velocity_mps=target.pair("velocity_mps", (8.0, 6.0)),
-        q_a=target.number("q_a", 0.01, lo=0.0),
+        position_m=target.pair("position_m", (0.0, 0.0), "position_m"),
+        velocity_mps=target.pair("velocity_mps", (8.0, 6.0), "velocity_mps"),
+        q_a=target.number("q_a", 0.01, lo=0.0, limit="q_a"),
         gamma=target.number("gamma", 0.001, lo=0.0, lo_open=True, hi=0.999999),
-        b_mps=target.pair("b_mps", (8.0, 6.0)),
-        q_m2=target.number("q_m2", 0.01, lo=0.0),
-        init_sigma_m=target.number("init_sigma_m", 10.0, lo=0.0, lo_open=True),
-        init_sigma_mps=target.number("init_sigma_mps", 3.0, lo=0.0, lo_open=True),
+        b_mps=target.pair("b_mps", (8.0, 6.0), "velocity_mps"),
+        q_m2=target.number("q_m2", 0.01, lo=0.0, limit="q_m2"),
+        init_sigma_m=target.number("init_sigma_m", 10.0, lo=0.0, lo_open=True,
+                                   limit="init_sigma_m"),
+        init_sigma_mps=target.number("init_sigma_mps", 3.0, lo=0.0, lo_open=True,
+                                     limit="init_sigma_mps"),
         from_tlog=target.string("from_tlog", None),
         tlog_sysid=target.integer("tlog_sysid", 0, lo=0, hi=255) or None,
         path=target.choice("path", "model", ("model", "manoeuvre")),
-        max_gap_s=target.number("max_gap_s", 5.0, lo=0.0, lo_open=True),
+        max_gap_s=target.number("max_gap_s", 5.0, lo=0.0, lo_open=True, limit="max_gap_s"),
     )
     tgt = replace(tgt, manoeuvre=_manoeuvre(target, tgt.path == "manoeuvre"))
     if tgt.manoeuvre is not None and tgt.from_tlog is not None:
@@ -461,8 +480,8 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
             f"fdi.min_samples: must be <= fdi.window ({window}), got {min_samples}"
         )
     scenario = Scenario(
-        name=str(top.string("name", name)),
-        description=str(top.string("description", "")),
+        name=_run_name(str(top.string("name", name))),
+        description=_description(str(top.string("description", ""))),
         dt_s=dt,
         duration_s=duration,
         score_from_s=run.number("score_from_s", 20.0, lo=0.0, hi=duration),
@@ -474,14 +493,16 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         sensor=sens,
         links=LinkSpec(
             loss_p=links.number("loss_p", 0.0, lo=0.0, hi=1.0),
-            latency_ms=links.number("latency_ms", 0.0, lo=0.0),
-            jitter_ms=links.number("jitter_ms", 0.0, lo=0.0),
+            latency_ms=links.number("latency_ms", 0.0, lo=0.0, limit="latency_ms"),
+            jitter_ms=links.number("jitter_ms", 0.0, lo=0.0, limit="latency_ms"),
         ),
         fusion=FusionConfig(rule=rule, iterations=fus.integer("iterations", 3, lo=1, hi=20)),
         fdi=FdiConfig(
-            loc_timeout_s=fdi.number("loc_timeout_s", 0.35, lo=0.0, lo_open=True),
-            cn_timeout_s=fdi.number("cn_timeout_s", 0.35, lo=0.0, lo_open=True),
-            alpha=fdi.number("alpha", 0.0001, lo=0.0, lo_open=True, hi=0.5),
+            loc_timeout_s=fdi.number("loc_timeout_s", 0.35, lo=0.0, lo_open=True,
+                                     limit="timeout_s"),
+            cn_timeout_s=fdi.number("cn_timeout_s", 0.35, lo=0.0, lo_open=True,
+                                    limit="timeout_s"),
+            alpha=fdi.number("alpha", 0.0001, lo=0.0, lo_open=True, hi=0.5, limit="alpha"),
             window=window,
             min_samples=min_samples,
             # the neighbour-observation test, which no manoeuvre fools, unless there is
@@ -492,7 +513,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         home=Home(
             lat_deg=home.number("lat_deg", 47.397742, lo=-90.0, hi=90.0),
             lon_deg=home.number("lon_deg", 8.545594, lo=-180.0, hi=180.0),
-            alt_m=home.number("alt_m", 488.0),
+            alt_m=home.number("alt_m", 488.0, limit="home_alt_m"),
         ),
         path=path,
     )
@@ -522,7 +543,63 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         table.check_unknown()
     top.check_unknown({"name", "description", "run", "fleet", "target", "sensor", "links",
                        "fusion", "fdi", "home", "faults"})
-    return replace(scenario, faults=faults)
+    scenario = replace(scenario, faults=faults)
+    check_size(scenario)
+    return scenario
+
+
+def _run_name(name: str) -> str:
+    """The name names the run directory (`runs/NAME-...`): it must stay a file name."""
+    try:
+        return limits.check_name("name", name)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
+
+
+def _description(text: str) -> str:
+    if len(text) > limits.DESCRIPTION_MAX_CHARS:
+        raise ScenarioError(f"description: must be at most {limits.DESCRIPTION_MAX_CHARS} "
+                            f"characters, got {len(text)}")
+    return text
+
+
+def check_size(scenario: Scenario, runs: int = 1) -> None:
+    """ScenarioError, with the number, unless `runs` runs of `scenario` fit in
+    `limits.MEMORY_MAX_BYTES`: steps x followers x (the working floats of one run, and
+    what a study keeps of each run), float64s (`limits.FLOATS_PER_FOLLOWER_STEP`,
+    `limits.FLOATS_KEPT_PER_RUN`)."""
+    runs = max(1, runs)
+    cells = scenario.steps * scenario.n_uavs
+    need = cells * (limits.FLOATS_PER_FOLLOWER_STEP + limits.FLOATS_KEPT_PER_RUN * runs) * 8
+    if need > limits.MEMORY_MAX_BYTES:
+        raise ScenarioError(
+            f"run: {scenario.steps} steps x {scenario.n_uavs} followers x {runs} run(s) need "
+            f"about {need / 2**30:.3g} GiB, more than the {limits.MEMORY_MAX_BYTES / 2**30:g} "
+            f"GiB allowed: shorten run.duration_s, lengthen run.dt_s or run fewer runs")
+
+
+def with_duration(scenario: Scenario, duration_s: float | None, runs: int = 1) -> Scenario:
+    """`scenario` flown for `duration_s` (a --duration; None: its own), checked as the
+    file's run.duration_s is (at least one step, within its limit) and for size."""
+    if duration_s is not None:
+        try:
+            limits.check("--duration", duration_s, "duration_s")
+        except ValueError as exc:
+            raise ScenarioError(str(exc)) from None
+        if duration_s < scenario.dt_s:
+            raise ScenarioError(f"--duration: {duration_s:g} s is shorter than one step "
+                                f"(run.dt_s = {scenario.dt_s:g} s)")
+        scenario = replace(scenario, duration_s=duration_s,
+                           score_from_s=min(scenario.score_from_s, duration_s))
+    check_size(scenario, runs)
+    return scenario
+
+
+def check_flight(scenario: Scenario, duration_s: float | None = None) -> Scenario:
+    """Every scenario check a live flight makes (`up`, `python -m sim`, `python -m
+    companion` alike): the scenario as flown for `duration_s`, or ScenarioError."""
+    check_live(scenario)
+    return with_duration(scenario, duration_s)
 
 
 def check_live(scenario: Scenario) -> None:

@@ -63,7 +63,8 @@ from dataclasses import dataclass
 from importlib import resources
 from typing import Any, Literal
 
-from fleettrack.faults import COMMAND_KINDS, REGISTRY
+from fleettrack.core import limits
+from fleettrack.faults import BY_NAME, COMMAND_KINDS, REGISTRY
 from fleettrack.faults import VERDICT_KINDS as VERDICT_KINDS
 
 ROOT = "fleettrack"
@@ -425,6 +426,7 @@ class FaultCommand:
             raise FaultCommandError("oneway", f"must be true or false, got {self.oneway!r}")
         if self.action == "clear":
             return
+        self._check_limits()
         if self.kind in _VECTOR and self.x == 0 and self.y == 0:
             raise FaultCommandError("x", f"a {self.kind} fault needs a non-zero x or y")
         if self.kind == "noise" and (self.factor is None or self.factor <= 1):
@@ -433,6 +435,22 @@ class FaultCommand:
             raise FaultCommandError("p", f"loss needs 0 < p <= 1, got {self.p!r}")
         if self.duration_s is not None and self.duration_s <= 0:
             raise FaultCommandError("duration_s", f"must be positive, got {self.duration_s!r}")
+
+    def _check_limits(self) -> None:
+        """Physical ranges (`core.limits`): finite is not enough, 1e39 kills a float32."""
+        row = BY_NAME[self.kind].magnitude
+        checks: list[tuple[str, float | None, str]] = [
+            ("duration_s", self.duration_s, "fault_duration_s")]
+        if row and self.kind in _VECTOR:
+            checks += [("x", self.x, row), ("y", self.y, row)]
+        elif row:
+            checks.append(("factor", self.factor, row))
+        for name, value, kind in checks:
+            if value is not None:
+                try:
+                    limits.check(name, value, kind)
+                except ValueError as exc:
+                    raise FaultCommandError(name, str(exc).removeprefix(f"{name}: ")) from None
 
     def params(self) -> dict[str, Any]:
         """The fault's parameters (no v/id/action), as listed in sim/faults."""
