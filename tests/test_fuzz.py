@@ -21,6 +21,7 @@ import time
 import tracemalloc
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -386,3 +387,215 @@ def test_every_process_port_takes_fuzz(tmp_path: Path) -> None:
     cap = read_tlog(tmp_path / "run.tlog", dialect=mc.dialect)
     assert cap.counters.records == sim_stats["records"]
     assert sum(sim_stats["received"].values()) == sum(cc["decoded"] for cc in codecs.values())
+
+
+# -- numbers that enter: commands, scenarios, captures (issue 29) ------------------------
+
+EXTREME = (1e39, -1e39, 1e300, -1e300, 1e-300, -1e-300, 3.5e38, 1e30, 1e12, 1e6, 1e-9,
+           0.0, -0.0, -1.0, 2**63 - 1, -(2**63), float("nan"), float("inf"), float("-inf"))
+"""Values an attacker or a typo gives: beyond float32, tiny, negative, not finite."""
+
+
+def _one_line(message: str) -> None:
+    assert message and "\n" not in message and "Traceback" not in message, message
+
+
+@pytest.mark.parametrize("path", ["cli", "mqtt", "web"])
+def test_bias_beyond_float32_is_refused_naming_the_field_and_range(path: str) -> None:
+    """`inject bias 2 --x 1e39` killed the simulator at its next step; now every command
+    path refuses it with one line naming x and its range."""
+    from fleettrack.telemetry.topics import FaultCommandError, parse_fault_command
+    from fleettrack.web.commands import RequestError, fault_command
+    from tools.inject import command_from_words
+
+    with pytest.raises((FaultCommandError, RequestError)) as exc:
+        if path == "cli":
+            command_from_words(["bias", "2"], x=1e39)
+        elif path == "mqtt":
+            parse_fault_command(json.dumps(
+                {"v": 1, "id": "a", "action": "inject", "kind": "bias", "uav": 2, "x": 1e39}))
+        else:
+            fault_command({"action": "inject", "kind": "bias", "uav": 2, "x": 1e39})
+    message = str(exc.value)
+    _one_line(message)
+    assert "x" in message and "[-10000, 10000] m" in message and "1e+39" in message
+
+
+def test_inject_command_line_refuses_bias_beyond_float32() -> None:
+    """The real command: exit 2 and one line, before any broker is asked."""
+    proc = subprocess.run([sys.executable, "-m", "fleettrack", "inject", "bias", "2", "--x",
+                           "1e39", "--mqtt", "mqtt://127.0.0.1:1", "--timeout", "1"],
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "x: must be in [-10000, 10000] m" in lines[0], proc.stderr
+
+
+_CMD_KINDS = ("bias", "drift", "noise", "loss", "loc", "stuck", "cn")
+
+
+@settings(max_examples=600, deadline=None, derandomize=True)
+@given(kind=st.sampled_from(_CMD_KINDS), field=st.sampled_from(("x", "y", "factor", "p",
+                                                                 "duration_s")),
+       value=st.one_of(st.sampled_from(EXTREME), st.floats(), st.integers(-2**70, 2**70)))
+def test_mutated_command_payloads_are_refused_in_one_line_or_fit_the_limits(
+        kind: str, field: str, value: float) -> None:
+    from fleettrack.core.limits import LIMITS
+    from fleettrack.faults import BY_NAME
+    from fleettrack.telemetry.topics import FaultCommandError, parse_fault_command
+
+    payload: dict = {"v": 1, "id": "f", "action": "inject", "kind": kind, "uav": 2}
+    payload.update({"bias": {"x": 5.0}, "drift": {"x": 0.5}, "noise": {"factor": 4.0},
+                    "loss": {"p": 0.5}, "cn": {"peer": 3}}.get(kind, {}))
+    payload[field] = value
+    try:
+        raw = json.dumps(payload)
+    except ValueError:
+        return
+    try:
+        cmd = parse_fault_command(raw)
+    except FaultCommandError as exc:
+        _one_line(str(exc))
+        assert str(exc).startswith(f"{exc.field}: ")
+        return
+    row = BY_NAME[kind].magnitude
+    if row and BY_NAME[kind].vector:
+        assert LIMITS[row].contains(cmd.x) and LIMITS[row].contains(cmd.y)
+    if row == "noise_factor":
+        assert cmd.factor is not None and LIMITS[row].contains(cmd.factor)
+    if cmd.duration_s is not None:
+        assert LIMITS["fault_duration_s"].contains(cmd.duration_s)
+    for v in (cmd.x, cmd.y, cmd.p or 0.0, cmd.factor or 0.0, cmd.duration_s or 0.0):
+        assert abs(v) <= mc.FLT_MAX  # every number fits the float32 it may travel as
+
+
+def _numeric_leaves(obj: object, path: tuple = ()) -> Iterable[tuple]:
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from _numeric_leaves(v, (*path, k))
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            yield from _numeric_leaves(v, (*path, i))
+    elif isinstance(obj, int | float) and not isinstance(obj, bool):
+        yield path
+
+
+def _base_scenario() -> dict:
+    import tomllib
+
+    data = tomllib.loads((ROOT / "scenarios" / "paper.toml").read_text())
+    data["faults"].append({"type": "bias", "uav": 2, "start_s": 30.0, "x_m": 10.0})
+    data["faults"].append({"type": "noise", "uav": 6, "start_s": 40.0, "end_s": 50.0,
+                           "factor": 4.0})
+    data["home"] = {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0}
+    data["target"].update({"init_sigma_m": 10.0, "init_sigma_mps": 3.0})
+    data["links"] = {"loss_p": 0.0, "latency_ms": 0.0}
+    return data
+
+
+BASE_SCENARIO = _base_scenario()
+SCENARIO_NUMBERS = sorted(_numeric_leaves(BASE_SCENARIO), key=str)
+NASTY_NAMES = ("../../x", "a/b", "x\0y", "..", ".", "a\\b", "n" * 500, "ok-name")
+
+
+def _set(data: dict, path: tuple, value: object) -> None:
+    node: Any = data
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = value
+
+
+@settings(max_examples=1000, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(changes=st.lists(st.tuples(st.sampled_from(SCENARIO_NUMBERS),
+                                  st.one_of(st.sampled_from(EXTREME), st.floats(),
+                                            st.integers(-2**63, 2**63 - 1),
+                                            *[st.floats(0.01, 100.0)] * 4,
+                                            *[st.integers(1, 8)] * 2)),
+                        min_size=1, max_size=3),
+       name=st.sampled_from(NASTY_NAMES + ("fuzz",) * 12),
+       long_description=st.sampled_from((False,) * 9 + (True,)))
+def test_mutated_scenarios_are_refused_in_one_line_or_build_their_world(
+        changes: list, name: str, long_description: bool) -> None:
+    """Mutated scenario numbers (and names, descriptions): every refusal is one line naming
+    a field, and every accepted scenario is physical, fits in memory and builds its world
+    and its followers without error."""
+    import copy
+    import dataclasses
+    import warnings
+
+    from fleettrack.core.follower import Follower
+    from fleettrack.core.limits import LIMITS, MEMORY_MAX_BYTES
+    from fleettrack.scenario import ScenarioError
+    from fleettrack.scenario.spec import parse_scenario
+    from fleettrack.scenario.world import generate
+
+    data = copy.deepcopy(BASE_SCENARIO)
+    for path, value in changes:
+        _set(data, path, value)
+    data["name"] = name
+    if long_description:
+        data["description"] = "d" * 1_000_000
+    try:
+        sc = parse_scenario(data)
+    except ScenarioError as exc:
+        _one_line(str(exc))
+        return
+    assert "/" not in sc.name and "\0" not in sc.name and sc.name not in (".", "..")
+    assert len(sc.description) <= 10_000
+    assert sc.steps * sc.n_uavs * 45 * 8 <= MEMORY_MAX_BYTES
+    for v in (*sc.target.position_m, *sc.target.velocity_mps):
+        assert abs(v) <= LIMITS["position_m"].hi
+    assert LIMITS["home_alt_m"].contains(sc.home.alt_m)
+    short = dataclasses.replace(sc, duration_s=min(sc.duration_s, 20 * sc.dt_s))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # an overflow in the world is a failure too
+        world = generate(short, 1, 1)
+        assert np.all(np.isfinite(world.truth)) and np.all(np.isfinite(world.z))
+        x0, P0 = short.prior()
+        for uav in range(1, short.n_uavs + 1):
+            Follower(short.follower_config(uav), x0, P0, 0.0)
+
+
+@pytest.mark.parametrize("command", ["score", "rerun"])
+def test_dev_zero_is_refused_within_a_second(command: str) -> None:
+    """`score /dev/zero` and `rerun /dev/zero` read until the OOM killer came (13.8 and
+    23.1 GB). The process here runs under a 2 GiB address-space limit, so the old code
+    fails fast (MemoryError) instead of eating the machine."""
+    import resource
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (2 * 2**30, 2 * 2**30))
+
+    proc = subprocess.run([sys.executable, "-m", "fleettrack", command, "/dev/zero"],
+                          capture_output=True, text=True, timeout=120, cwd=ROOT,
+                          preexec_fn=limit)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "/dev/zero" in lines[0] and "not a capture" in lines[0], lines
+    # and the refusal itself takes well under a second (timed in this process: the
+    # subprocess's time is mostly its imports)
+    from fleettrack.tlog.reader import check_one_run
+
+    started = time.perf_counter()
+    with pytest.raises(ValueError, match="is a device, not a capture"):
+        check_one_run("/dev/zero", command=command)
+    assert time.perf_counter() - started <= 1.0
+
+
+def test_a_file_of_zeros_is_refused_without_reading_it_whole(tmp_path: Path) -> None:
+    from fleettrack.tlog.reader import check_capture_file, check_one_run
+
+    path = tmp_path / "zeros.tlog"
+    with path.open("wb") as fh:
+        fh.truncate(64 * 2**20)  # 64 MiB of zeros, sparse
+    started = time.perf_counter()
+    with pytest.raises(ValueError, match="does not start like a capture"):
+        check_one_run(path)
+    assert time.perf_counter() - started <= 1.0
+    with pytest.raises(ValueError, match="is a directory"):
+        check_capture_file(tmp_path)
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    with pytest.raises(ValueError, match="is a pipe"):
+        check_capture_file(fifo)  # (never opened: a FIFO with no writer would block)

@@ -63,6 +63,7 @@ LIMITS: dict[str, Limit] = {
     "bias_m": Limit(-1e4, 1e4, "m"),
     "drift_mps": Limit(-1e2, 1e2, "m/s"),
     "noise_factor": Limit(1.0, 1e6),
+    "probability": Limit(0.0, 1.0),
     "fault_duration_s": Limit(0.0, 1e6, "s", lo_open=True),
     # scenario
     "dt_s": Limit(1e-3, 10.0, "s"),

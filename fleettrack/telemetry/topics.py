@@ -439,12 +439,11 @@ class FaultCommand:
     def _check_limits(self) -> None:
         """Physical ranges (`core.limits`): finite is not enough, 1e39 kills a float32."""
         row = BY_NAME[self.kind].magnitude
+        vector = row if self.kind in _VECTOR else "bias_m"  # (a kind without x, y: ignored)
         checks: list[tuple[str, float | None, str]] = [
+            ("x", self.x, vector), ("y", self.y, vector), ("p", self.p, "probability"),
+            ("factor", self.factor, "noise_factor"),
             ("duration_s", self.duration_s, "fault_duration_s")]
-        if row and self.kind in _VECTOR:
-            checks += [("x", self.x, row), ("y", self.y, row)]
-        elif row:
-            checks.append(("factor", self.factor, row))
         for name, value, kind in checks:
             if value is not None:
                 try:

@@ -803,13 +803,50 @@ def _quick_parts(data: bytes, dialect: ModuleType) -> tuple[list[int], float] | 
     return headers, (good / tried if tried else 0.0)
 
 
+CAPTURE_MAX_BYTES = 4 * 2**30
+"""The largest capture a command reads whole (4 GiB)."""
+HEAD_BYTES = 64 * 1024
+"""How much of a file's start must hold a MAVLink start marker past a record's timestamp
+for the file to be taken for a capture."""
+
+
+def check_capture_file(path: str | os.PathLike[str]) -> int:
+    """The size of `path` if it can be a capture, else ValueError in one line, decided
+    without reading it whole: a regular file (not a device such as /dev/zero, a FIFO or
+    a directory), at most `CAPTURE_MAX_BYTES`, whose first `HEAD_BYTES` hold a MAVLink
+    start marker where a packet can begin (after an 8-byte timestamp)."""
+    import stat
+
+    p = Path(path)
+    try:
+        st = p.stat()
+    except OSError as exc:
+        raise ValueError(f"{p}: cannot read it ({exc.strerror or exc})") from None
+    if not stat.S_ISREG(st.st_mode):
+        kind = ("a directory" if stat.S_ISDIR(st.st_mode) else
+                "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else
+                "a pipe" if stat.S_ISFIFO(st.st_mode) else "not a regular file")
+        raise ValueError(f"{p}: is {kind}, not a capture (a .tlog file)")
+    if st.st_size > CAPTURE_MAX_BYTES:
+        raise ValueError(f"{p}: {st.st_size / 2**30:.1f} GiB is more than the "
+                         f"{CAPTURE_MAX_BYTES / 2**30:g} GiB a capture may be; split it first")
+    with p.open("rb") as fh:
+        head = fh.read(HEAD_BYTES)
+    if not any(bytes([m]) in head[TIMESTAMP_LEN:] for m in MARKERS):
+        raise ValueError(f"{p}: does not start like a capture (no MAVLink packet in its "
+                         f"first {len(head)} bytes): not a tlog")
+    return st.st_size
+
+
 def check_one_run(path: str | os.PathLike[str], *, command: str = "this command") -> None:
     """Raise ValueError (one line) when `path` is not a tlog, or `MultiRunError` when it holds
     several fleettrack runs, naming the way out (`fleettrack tlog split`).
 
     A cleanly framed file is judged by a fast hop through its records (sampled CRCs, the
-    run headers); anything else by the full reader."""
+    run headers); anything else by the full reader. What is no regular file, or does not
+    start like one, is refused before it is read (`check_capture_file`)."""
     p = Path(path)
+    check_capture_file(p)
     data = p.read_bytes()
     quick = _quick_parts(data, load_dialect(RUN_DIALECT))
     if quick is not None and quick[1] >= MIN_TLOG_SHARE:
@@ -853,6 +890,7 @@ __all__ = [
     "RunPart",
     "TimeCheck",
     "TimeJump",
+    "check_capture_file",
     "check_one_run",
     "check_times",
     "run_parts",
