@@ -263,3 +263,59 @@ def test_limits_name_the_field_and_the_range():
     assert check("x", 10.0, "bias_m") == 10.0
     for limit in LIMITS.values():
         assert limit.lo <= limit.hi
+
+
+# -- the companion: real MAVLink framing, the codec's decode, the same admission ----------
+
+
+def test_a_companion_refuses_forged_estimates_off_the_wire_and_flags_the_sender(tmp_path):
+    """Forged FLEET_ESTIMATE datagrams "from UAV 4" (its ids, unsigned, as in the attack)
+    into companion 3's port handler: finite, so the codec passes them; the core's admission
+    refuses each one, counts it, and the next tick flags UAV 4."""
+    import asyncio
+
+    from companion.config import CompanionConfig
+    from companion.node import CompanionNode
+    from fleettrack.mavlink import codec as mc
+    from fleettrack.mavlink import ids
+
+    sc_path = tmp_path / "four.toml"
+    sc_path.write_text((ROOT / "scenarios" / "nominal.toml").read_text()
+                       .replace("uavs = 8", "uavs = 4"))
+    node = CompanionNode(CompanionConfig(uav=VICTIM, scenario_path=str(sc_path)),
+                         load_scenario(sc_path))
+    x = np.array([1.0, 2.0, 8.0, 6.0])
+    P = np.diag([4.0, 4.0, 1.0, 1.0])
+
+    def wire(est: Estimate) -> bytes:
+        return mc.Codec(SPOOFED, ids.COMPANION_COMPONENT).encode(mc.estimate_to_msg(est))
+
+    def tick(t_s: float) -> bytes:
+        msg = mc.dialect.MAVLink_local_position_ned_message(round(t_s * 1000), 0, 0, 0, 0, 0, 0)
+        return mc.Codec(VICTIM, ids.AUTOPILOT_COMPONENT).encode(msg)
+
+    real = Estimate(SPOOFED, 0.1, FINAL_STAGE, x, P)
+    P_not_pd = P.copy()
+    P_not_pd[0, 1] = P_not_pd[1, 0] = 100.0
+    forged = [
+        Estimate(SPOOFED, 0.1, FINAL_STAGE, np.full(4, 1e30), P),
+        Estimate(SPOOFED, 0.1, FINAL_STAGE, x, -P),
+        Estimate(SPOOFED, 0.1, FINAL_STAGE, x, P_not_pd),
+        Estimate(SPOOFED, 1e6, FINAL_STAGE, x, P),
+    ]
+
+    async def go() -> None:
+        node.on_datagram(tick(0.1), ("127.0.0.1", 1))
+        for est in [real, *forged]:
+            node.on_datagram(wire(est), ("127.0.0.1", 1))
+        node.on_datagram(tick(0.2), ("127.0.0.1", 1))
+
+    asyncio.run(go())
+    f = node.follower
+    assert node.codec.counters.bad_value == 0  # finite: the codec let them through
+    assert f.counters.messages_implausible == len(forged)
+    assert f.counters.messages_in == 1
+    assert f.neighbour_finals[SPOOFED].t_s == pytest.approx(0.1)  # not the one from 1e6 s
+    flags = [v for v in node.verdicts if v.kind is FaultKind.SENSOR and v.subject == SPOOFED]
+    assert [(v.reporter, v.state, v.t_s) for v in flags] == [
+        (VICTIM, VerdictState.DETECTED, pytest.approx(0.2))]
