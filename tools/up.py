@@ -138,10 +138,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         args.scenario = scenario_path(args, "up")
         scenario = load_scenario(args.scenario)
+        check_positive("--duration", args.duration)
         check_flight(scenario, args.duration)  # as python -m sim and -m companion check it
         gcs = None if args.gcs.lower() == "none" else parse_udp(args.gcs, "--gcs")
         check_positive("--speed", args.speed, allow_none=False)
-        check_positive("--duration", args.duration)
         realtime = realtime_priority(args.realtime)
     except (ScenarioError, ValueError) as exc:
         console.error(str(exc))
