@@ -10,6 +10,7 @@ inbox at every round of every step from t = 10 s.
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -319,3 +320,91 @@ def test_a_companion_refuses_forged_estimates_off_the_wire_and_flags_the_sender(
     flags = [v for v in node.verdicts if v.kind is FaultKind.SENSOR and v.subject == SPOOFED]
     assert [(v.reporter, v.state, v.t_s) for v in flags] == [
         (VICTIM, VerdictState.DETECTED, pytest.approx(0.2))]
+
+
+# -- one live check: a real fleet, forgeries on companion 3's port -------------------------
+
+
+LIVE_N = 4
+LIVE_SCENARIO = (ROOT / "scenarios" / "nominal.toml").read_text() \
+    .replace("uavs = 8", f"uavs = {LIVE_N}").replace("score_from_s = 20.0", "score_from_s = 3.0")
+
+
+def _live_forgeries(attacker, k: int) -> list:
+    """Every kind of forgery, "from UAV 4" to companion 3, aimed at step k: a state of
+    1e30, negative variances, a covariance that is not positive definite (at stage 0 and
+    final), and a true final estimate stamped t = 1e6 s."""
+    from fleettrack.mavlink import codec as mc
+    from fleettrack.mavlink import ids
+
+    k = min(k, len(attacker.t_s) - 1)
+    t = float(attacker.t_s[k])
+    x = np.array(attacker.truth[k], dtype=float)
+    P = np.eye(4)
+    not_pd = P.copy()
+    not_pd[0, 1] = not_pd[1, 0] = 5.0
+    sender = (SPOOFED, ids.COMPANION_COMPONENT)
+    out = []
+    for stage in (0, FINAL_STAGE):
+        for est in (Estimate(SPOOFED, t, stage, np.full(4, 1e30), P),
+                    Estimate(SPOOFED, t, stage, x, -P),
+                    Estimate(SPOOFED, t, stage, x, not_pd)):
+            out.append((VICTIM, sender, mc.estimate_to_msg(est)))
+    out.append((VICTIM, sender, mc.estimate_to_msg(Estimate(SPOOFED, 1e6, FINAL_STAGE, x, P))))
+    return out
+
+
+@pytest.mark.fleet
+@pytest.mark.timeout(240)
+def test_a_live_fleet_refuses_forged_estimates_and_flags_the_sender(tmp_path) -> None:
+    """The attack of issue 29 on a real unsigned fleet (4 followers, lockstep): forged
+    estimates on companion 3's port at ten times the step rate. Every one is refused and
+    counted by companion 3, which flags UAV 4 within 1 s; no estimate changes (the rerun
+    of the recorded run, which never saw the forgeries, is identical) and every RMSE stays
+    that of a clean fleet."""
+    import json
+    import types
+
+    from benchmarks.bench_spoof import Attacker, rmse_per_uav
+    from fleettrack.launcher import Fleet
+    from tests.fleet_helpers import fleet_spec
+    from tools.rerun import rerun
+
+    scenario = tmp_path / "four.toml"
+    scenario.write_text(LIVE_SCENARIO)
+    spec = fleet_spec(tmp_path / "run", scenario=scenario, duration_s=20.0, speed=2.0,
+                      extra_sim_args=("--wait-followers", "90"))
+    fleet = Fleet(spec)
+    attacker = None
+    started_s = None
+    try:
+        fleet.start()
+        deadline = time.monotonic() + 90
+        while fleet.sim_time_s < 1.0 and time.monotonic() < deadline:
+            fleet.poll_tap()
+            time.sleep(0.02)
+        sc = load_scenario(scenario)
+        attacker = Attacker(scenario=sc, seed=sc.seed, base_port=spec.base_port,
+                            speed=spec.speed, sim_time=lambda: fleet.sim_time_s)
+        attacker.forgeries = types.MethodType(_live_forgeries, attacker)  # type: ignore
+        started_s = fleet.sim_time_s
+        attacker.start()
+        code = fleet.wait(timeout_s=180)
+    finally:
+        if attacker is not None:
+            attacker.join()
+        codes = fleet.stop()
+    out = spec.out_dir
+    assert code == 0 and set(codes.values()) == {0}, codes
+    sent = attacker.sent["forged"]
+    assert sent > 1000, attacker.sent
+    st = json.loads((out / f"uav{VICTIM}-stats.json").read_text())
+    refused = st["core"]["messages_implausible"]
+    assert 0.95 * sent <= refused <= sent, (refused, sent, st["codec"])
+    flags = [v for v in st["verdicts"] if v["kind"] == "SENSOR" and v["subject"] == SPOOFED
+             and v["state"] == "DETECTED"]
+    assert flags and flags[0]["t_s"] - started_s <= 1.0, (started_s, st["verdicts"])
+    result = rerun(out / "run.tlog")
+    assert result.identical, [(f.uav, f.verdict, f.why) for f in result.followers]
+    rmse = rmse_per_uav(out, 3.0)
+    assert all(r < 1.0 for r in rmse), rmse
