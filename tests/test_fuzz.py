@@ -11,8 +11,10 @@ inside it, which counts once more). An empty UDP datagram is counted in `receive
 from __future__ import annotations
 
 import json
+import math
 import os
 import random
+import re
 import signal
 import socket
 import subprocess
@@ -599,3 +601,67 @@ def test_a_file_of_zeros_is_refused_without_reading_it_whole(tmp_path: Path) -> 
     os.mkfifo(fifo)
     with pytest.raises(ValueError, match="is a pipe"):
         check_capture_file(fifo)  # (never opened: a FIFO with no writer would block)
+
+
+@pytest.mark.parametrize("raw", [
+    "[" * 200_000 + "]" * 200_000,  # nested 200k deep
+    '{"v": 1, "action": "inject", "kind": "bias", "uav": 2, "x": ' + "9" * 5000 + "}",
+    '{"v": 1, "action": "inject", "kind": "bias", "uav": 2, "x": 1e400}',
+    "{" + " " * (2 << 20) + "}",  # 2 MiB
+])
+def test_payloads_python_cannot_read_are_refused_in_one_line(raw: str) -> None:
+    """They got no acknowledgement: json raised RecursionError or ValueError past decode."""
+    from fleettrack.telemetry.topics import PayloadError, parse_fault_command
+
+    with pytest.raises(PayloadError) as exc:
+        parse_fault_command(raw)
+    _one_line(str(exc.value))
+
+
+def _mutated_payloads(rng: random.Random, n: int) -> Iterable[bytes]:
+    """Valid cmd/fault payloads of every kind, with bytes flipped, cut, inserted, numbers
+    swapped for extreme ones."""
+    bases = [json.dumps(p).encode() for p in (
+        {"v": 1, "id": "a", "action": "inject", "kind": "bias", "uav": 2, "x": 10.0},
+        {"v": 1, "id": "b", "action": "inject", "kind": "drift", "uav": 3, "y": 0.5},
+        {"v": 1, "id": "c", "action": "inject", "kind": "cn", "uav": 3, "peer": 4},
+        {"v": 1, "id": "d", "action": "inject", "kind": "noise", "uav": 1, "factor": 5.0,
+         "duration_s": 10.0},
+        {"v": 1, "id": "e", "action": "inject", "kind": "loss", "uav": 1, "p": 0.5},
+        {"v": 1, "id": "f", "action": "clear", "kind": "all"},
+    )]
+    numbers = [repr(v).encode() for v in EXTREME if math.isfinite(v)] + [b"9" * 5000]
+    for _ in range(n):
+        p = bytearray(rng.choice(bases))
+        op = rng.randrange(4)
+        if op == 0:
+            p[rng.randrange(len(p))] = rng.randrange(256)
+        elif op == 1:
+            p = p[: rng.randrange(1, len(p))]
+        elif op == 2:
+            at = rng.randrange(len(p))
+            p[at:at] = rng.choice([b"[", b"{", b'"', b",", b"-", b"e9", b"\\u0000"])
+        else:
+            digits = [m for m in re.finditer(rb"-?\d+(\.\d+)?", bytes(p))]
+            if digits:
+                m = rng.choice(digits)
+                p[m.start():m.end()] = rng.choice(numbers)
+        yield bytes(p)
+
+
+def test_mutated_command_payloads_get_an_answer_every_time() -> None:
+    """20,000 mutated cmd/fault payloads (seeded): each parses to a command whose numbers
+    fit float32, or is refused with a one-line `PayloadError`; nothing else escapes."""
+    from fleettrack.telemetry.topics import PayloadError, parse_fault_command
+
+    accepted = 0
+    for raw in _mutated_payloads(random.Random(29), 20_000):
+        try:
+            cmd = parse_fault_command(raw)
+        except PayloadError as exc:
+            _one_line(str(exc))
+            continue
+        accepted += 1
+        for v in (cmd.x, cmd.y, cmd.p or 0.0, cmd.factor or 0.0, cmd.duration_s or 0.0):
+            assert abs(v) <= mc.FLT_MAX
+    assert 100 < accepted < 19_000  # the mutations exercise both sides

@@ -185,12 +185,25 @@ def encode(payload: Mapping[str, Any]) -> bytes:
         raise PayloadError(f"payload holds a non-finite number: {exc}") from None
 
 
+PAYLOAD_MAX_BYTES = 1 << 20
+"""A received payload larger than this (1 MiB; a command is a few hundred bytes) is
+refused unread."""
+
+
 def decode(data: bytes | bytearray | str) -> dict[str, Any]:
-    """Parse a received payload into a JSON object, or raise `PayloadError`."""
+    """Parse a received payload into a JSON object, or raise `PayloadError` (too large,
+    not JSON, nested too deep, an integer of more digits than Python converts)."""
+    if len(data) > PAYLOAD_MAX_BYTES:
+        raise PayloadError(f"payload of {len(data)} bytes is larger than "
+                           f"{PAYLOAD_MAX_BYTES} bytes")
     try:
         obj = json.loads(data)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise PayloadError(f"not JSON: {exc}") from None
+    except RecursionError:
+        raise PayloadError("not JSON this program reads: nested too deep") from None
+    except ValueError as exc:  # an integer beyond sys.get_int_max_str_digits()
+        raise PayloadError(f"not JSON this program reads: {str(exc).split(';')[0]}") from None
     if not isinstance(obj, dict):
         raise PayloadError(f"payload must be a JSON object, got {type(obj).__name__}")
     return obj
@@ -354,7 +367,9 @@ class FaultCommandError(PayloadError):
     """A fault command is malformed; `field` names the culprit."""
 
     def __init__(self, field: str, message: str) -> None:
-        super().__init__(f"{field}: {message}")
+        # a field name from the network may hold anything: quoted unless a plain name
+        shown = field if field.isidentifier() else repr(field[:64])
+        super().__init__(f"{shown}: {message}")
         self.field = field
 
 
