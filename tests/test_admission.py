@@ -408,3 +408,52 @@ def test_a_live_fleet_refuses_forged_estimates_and_flags_the_sender(tmp_path) ->
     assert result.identical, [(f.uav, f.verdict, f.why) for f in result.followers]
     rmse = rmse_per_uav(out, 3.0)
     assert all(r < 1.0 for r in rmse), rmse
+
+
+def test_a_recorded_estimate_from_the_far_future_sizes_nothing(tmp_path) -> None:
+    """A forged FLEET_ESTIMATE stamped far ahead that reached the recorder: the scorer
+    sized its arrays by it before (t = 1e6 s: 10^7 steps, 8.6 GB; here 1e5 s, which
+    asked for under 1 GB); now the truth bounds them."""
+    from fleettrack.evaluation.runlog import load_run
+    from fleettrack.mavlink import codec as mc
+    from fleettrack.mavlink import ids
+    from fleettrack.mavlink.geo import Home
+    from sim.records import header_msgs
+
+    text = (ROOT / "scenarios" / "nominal.toml").read_text().replace("uavs = 8", "uavs = 4") \
+        .replace("score_from_s = 20.0", "score_from_s = 0.0")
+    sc = load_scenario_text(tmp_path, text)
+    home = Home(sc.home.lat_deg, sc.home.lon_deg, sc.home.alt_m)
+    ground = mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT)
+    out = bytearray()
+    t_us = 10**15
+
+    def put(codec: mc.Codec, msg) -> None:
+        nonlocal t_us
+        t_us += 1000
+        out.extend(t_us.to_bytes(8, "big") + codec.encode(msg))
+
+    for m in header_msgs({"scenario": "four", "scenario_toml": text, "seed": 1}):
+        put(ground, m)
+    P = np.eye(4)
+    for k in range(10):
+        t = (k + 1) * sc.dt_s
+        x = np.array([8.0 * t, 6.0 * t, 8.0, 6.0])
+        put(ground, mc.truth_msg(t, x, home))
+        for uav in range(1, 5):
+            put(mc.Codec(uav, ids.COMPANION_COMPONENT),
+                mc.estimate_to_msg(Estimate(uav, t, FINAL_STAGE, x + 0.1, P)))
+    put(mc.Codec(SPOOFED, ids.COMPANION_COMPONENT),
+        mc.estimate_to_msg(Estimate(SPOOFED, 1e5, FINAL_STAGE, np.zeros(4), P)))
+    path = tmp_path / "run.tlog"
+    path.write_bytes(bytes(out))
+    run = load_run(path)
+    assert run.est_x.shape[0] == 10 and run.truth.shape[0] == 10
+    np.testing.assert_allclose(run.est_x[:, SPOOFED - 1, 0], 8.0 * sc.dt_s * np.arange(1, 11)
+                               + 0.1)  # its real estimates, not the forged one
+
+
+def load_scenario_text(tmp_path, text: str):
+    p = tmp_path / "four.toml"
+    p.write_text(text)
+    return load_scenario(p)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -149,6 +150,16 @@ def _robust_messages(path: str | Path) -> tuple[list[tuple[int, int, int, Any]],
     return out, counters
 
 
+def _recorded_steps(truth: Mapping[int, Any], est_steps: list[int], sc: Scenario) -> int:
+    """How many steps the run's arrays hold: through the last step with the truth (the
+    simulator's own record), else with an estimate. A step far beyond both the truth and
+    the scenario's length (a forged or broken time stamp: one FLEET_ESTIMATE at t = 1e6 s
+    asked for 10^7 steps of arrays) sizes nothing; its records are left out."""
+    bound = max(truth) + 2 if truth else 2 * sc.steps + 1
+    steps = [k for k in (*truth, *est_steps) if k < bound]
+    return max([*steps, -1]) + 1
+
+
 def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
     chunks: dict[int, bytes] = {}
     truth: dict[int, list[float]] = {}
@@ -217,7 +228,7 @@ def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
     info = run_header(chunks)
     sc = scenario
     home = sc.home
-    K = max([*truth.keys(), *(k for k, _ in est), -1]) + 1
+    K = _recorded_steps(truth, [k for k, _ in est], sc)
     if K <= 0:
         raise RunLogError(f"{path}: the run recorded no step")
     N = sc.n_uavs
