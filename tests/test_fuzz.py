@@ -665,3 +665,78 @@ def test_mutated_command_payloads_get_an_answer_every_time() -> None:
         for v in (cmd.x, cmd.y, cmd.p or 0.0, cmd.factor or 0.0, cmd.duration_s or 0.0):
             assert abs(v) <= mc.FLT_MAX
     assert 100 < accepted < 19_000  # the mutations exercise both sides
+
+
+def _scenario_file(tmp_path: Path, name: str, text: str | bytes) -> Path:
+    p = tmp_path / name
+    if isinstance(text, bytes):
+        p.write_bytes(text)
+    else:
+        p.write_text(text)
+    return p
+
+
+NOMINAL = (ROOT / "scenarios" / "nominal.toml").read_text()
+
+
+@pytest.mark.parametrize("case", ["dev-zero", "deep", "nul", "huge", "binary", "too-big",
+                                  "name", "dt-1e-9", "duration-1e12", "alpha-1e-300"])
+def test_bad_scenario_files_are_refused_in_one_line(tmp_path: Path, case: str) -> None:
+    from fleettrack.scenario import ScenarioError, load_scenario
+
+    path: Path | str
+    if case == "dev-zero":
+        path = "/dev/zero"
+    else:
+        text: str | bytes = {
+            "deep": "a = " + "[" * 100_000 + "]" * 100_000,
+            "nul": NOMINAL.replace('model = "cv"', 'model = "cv"\nfrom_tlog = "a\\u0000b"'),
+            "huge": "# " + "x" * (2 << 20),
+            "binary": b"\xff\xfe" * 100,
+            "too-big": NOMINAL.replace("dt_s = 0.1", "dt_s = 0.001")
+            .replace("duration_s = 120.0", "duration_s = 1000000.0"),
+            "name": NOMINAL.replace('name = "nominal"', 'name = "../../x"'),
+            "dt-1e-9": NOMINAL.replace("dt_s = 0.1", "dt_s = 1e-9"),
+            "duration-1e12": NOMINAL.replace("duration_s = 120.0", "duration_s = 1e12"),
+            "alpha-1e-300": NOMINAL.replace("alpha = 0.0001", "alpha = 1e-300"),
+        }[case]
+        path = _scenario_file(tmp_path, "bad.toml", text)
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(path)
+    _one_line(str(exc.value))
+    if case == "too-big":
+        assert "GiB" in str(exc.value) and "1000000000 steps" in str(exc.value)
+
+
+@pytest.mark.parametrize(("argv", "expected"), [
+    (["-m", "sim", "--scenario", "{short}", "--duration", "2"], "shorter than one step"),
+    (["-m", "sim", "--scenario", "{name}"], "name: must be printable"),
+    (["-m", "companion", "--id", "1", "--scenario", "{name}"], "name: must be printable"),
+    (["-m", "fleettrack", "montecarlo", "{short}", "--duration", "2", "--runs", "1"],
+     "shorter than one step"),
+    (["-m", "fleettrack", "montecarlo", "{nominal}", "--runs", "1000000"],
+     "x 1000000 run(s) need about"),
+])
+def test_the_process_entry_points_run_the_same_checks_as_up(tmp_path: Path, argv: list[str],
+                                                             expected: str) -> None:
+    """`python -m sim` had none of `up`'s checks: dt_s = 10 with --duration 2 raised an
+    IndexError, a name of ../../x wrote outside runs/. Each now exits 2 with one line."""
+    files = {
+        "short": _scenario_file(tmp_path, "short.toml", NOMINAL.replace("dt_s = 0.1", "dt_s = 10")
+                                .replace("duration_s = 120.0", "duration_s = 100.0")
+                                .replace("score_from_s = 20.0", "score_from_s = 0.0")
+                                .replace("loc_timeout_s = 0.35", "loc_timeout_s = 20")),
+        "name": _scenario_file(tmp_path, "name.toml",
+                               NOMINAL.replace('name = "nominal"', 'name = "../../x"')),
+        "nominal": ROOT / "scenarios" / "nominal.toml",
+    }
+    args = [a.format(**{k: str(v) for k, v in files.items()}) for a in argv]
+    if args[1] == "sim":
+        args += ["--out", str(tmp_path / "out")]
+    proc = subprocess.run([sys.executable, *args], capture_output=True, text=True,
+                          timeout=120, cwd=tmp_path,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-3000:])
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "error" in lines[0] and expected in lines[0], proc.stderr
+    assert not list(tmp_path.parent.glob("x-*")), "wrote outside its directory"

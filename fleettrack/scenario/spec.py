@@ -241,6 +241,8 @@ class _Table:
             return default
         if not isinstance(v, str):
             raise ScenarioError(f"{self._name(key)}: must be a string, got {v!r}")
+        if "\0" in v:
+            raise ScenarioError(f"{self._name(key)}: must not hold a NUL character")
         return v
 
     def boolean(self, key: str, default: bool) -> bool:
@@ -618,17 +620,36 @@ def check_live(scenario: Scenario) -> None:
                             f"{live}")
 
 
+TOML_MAX_BYTES = 1 << 20
+"""A scenario or sweep file larger than this (1 MiB) is refused unread."""
+
+
 def read_toml(path: Path, what: str, error: type[Exception]) -> dict[str, Any]:
     """A TOML file's table, or `error` in one line naming the file ("no such `what`",
-    "not valid TOML: ...")."""
+    "not a regular file", too large, "not valid TOML: ...", nested too deep)."""
+    import stat
+
     try:
-        text = path.read_text(encoding="utf-8")
+        st = path.stat()
     except FileNotFoundError:
         raise error(f"{path}: no such {what}") from None
+    except OSError as exc:
+        raise error(f"{path}: cannot read it ({exc.strerror or exc})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise error(f"{path}: not a regular file (a {what} is a TOML file)")
+    if st.st_size > TOML_MAX_BYTES:
+        raise error(f"{path}: {st.st_size} bytes, more than the {TOML_MAX_BYTES} a {what} "
+                    f"may have")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise error(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise error(f"{path}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise error(f"{path}: not a TOML file this program reads: nested too deep") from None
 
 
 def load_scenario(path: str | Path) -> Scenario:
