@@ -528,6 +528,7 @@ def test_mutated_scenarios_are_refused_in_one_line_or_build_their_world(
 
     from fleettrack.core.follower import Follower
     from fleettrack.core.limits import LIMITS, MEMORY_MAX_BYTES
+    from fleettrack.evaluation.batch import run_batch
     from fleettrack.scenario import ScenarioError
     from fleettrack.scenario.spec import parse_scenario
     from fleettrack.scenario.world import generate
@@ -557,6 +558,8 @@ def test_mutated_scenarios_are_refused_in_one_line_or_build_their_world(
         x0, P0 = short.prior()
         for uav in range(1, short.n_uavs + 1):
             Follower(short.follower_config(uav), x0, P0, 0.0)
+        result = run_batch(world)  # and the engine flies it (montecarlo's, held to the core)
+        assert np.all(np.isfinite(result.err2))
 
 
 @pytest.mark.parametrize("command", ["score", "rerun"])
