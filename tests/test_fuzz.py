@@ -683,7 +683,8 @@ NOMINAL = (ROOT / "scenarios" / "nominal.toml").read_text()
 
 
 @pytest.mark.parametrize("case", ["dev-zero", "deep", "nul", "huge", "binary", "too-big",
-                                  "name", "dt-1e-9", "duration-1e12", "alpha-1e-300"])
+                                  "name", "dt-1e-9", "duration-1e12", "alpha-1e-300",
+                                  "far"])
 def test_bad_scenario_files_are_refused_in_one_line(tmp_path: Path, case: str) -> None:
     from fleettrack.scenario import ScenarioError, load_scenario
 
@@ -702,6 +703,11 @@ def test_bad_scenario_files_are_refused_in_one_line(tmp_path: Path, case: str) -
             "dt-1e-9": NOMINAL.replace("dt_s = 0.1", "dt_s = 1e-9"),
             "duration-1e12": NOMINAL.replace("duration_s = 120.0", "duration_s = 1e12"),
             "alpha-1e-300": NOMINAL.replace("alpha = 0.0001", "alpha = 1e-300"),
+            # 10 m/s for 2e5 s, with its random walk: far beyond what a follower believes
+            "far": NOMINAL.replace("dt_s = 0.1", "dt_s = 1.0")
+            .replace("duration_s = 120.0", "duration_s = 200000.0")
+            .replace("loc_timeout_s = 0.35", "loc_timeout_s = 3.5")
+            .replace("cn_timeout_s = 0.35", "cn_timeout_s = 3.5"),
         }[case]
         path = _scenario_file(tmp_path, "bad.toml", text)
     with pytest.raises(ScenarioError) as exc:
@@ -709,6 +715,8 @@ def test_bad_scenario_files_are_refused_in_one_line(tmp_path: Path, case: str) -
     _one_line(str(exc.value))
     if case == "too-big":
         assert "GiB" in str(exc.value) and "1000000000 steps" in str(exc.value)
+    if case == "far":
+        assert "the target may reach" in str(exc.value), exc.value
 
 
 @pytest.mark.parametrize(("argv", "expected"), [

@@ -46,8 +46,9 @@ POSITION_MAX_M = 1e6
 SPEED_MAX_MPS = 1e3
 VARIANCE_MAX_M2 = 1e12
 """A variance of (1000 km)^2: beyond it the estimate says nothing."""
-INFORMATION_MAX = 1e12
-"""An information (inverse variance) entry: a variance of at least 1e-12 m^2."""
+INFORMATION_MAX = 1e18
+"""An information (inverse variance) entry: a variance of at least 1e-18 m^2 (a long run
+without process noise shrinks a filter's variances with every step)."""
 AHEAD_MAX_S = 1.0
 """A neighbour's message may be stamped at most this far (or two steps, if longer) ahead
 of the follower's step: lockstep keeps neighbours within a step, a free clock within a
@@ -71,11 +72,11 @@ LIMITS: dict[str, Limit] = {
     "time_s": Limit(0.0, 1e6, "s"),
     "radius_m": Limit(0.0, 1e4, "m"),
     "range_m": Limit(0.0, 1e5, "m", lo_open=True),
-    "q_a": Limit(0.0, 1e4, "m^2/s^3"),
+    "q_a": Limit(0.0, 100.0, "m^2/s^3"),
     "q_m2": Limit(0.0, 1e6, "m^2"),
-    "sigma_m": Limit(0.0, 1e4, "m", lo_open=True),
-    "init_sigma_m": Limit(0.0, 1e5, "m", lo_open=True),
-    "init_sigma_mps": Limit(0.0, 1e3, "m/s", lo_open=True),
+    "sigma_m": Limit(1e-3, 1e4, "m"),
+    "init_sigma_m": Limit(1e-3, 1e5, "m"),
+    "init_sigma_mps": Limit(1e-3, 1e3, "m/s"),
     "home_alt_m": Limit(-500.0, 1e5, "m"),
     "alpha": Limit(1e-12, 0.5),
     "timeout_s": Limit(0.0, 1e4, "s", lo_open=True),

@@ -547,7 +547,35 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
                        "fusion", "fdi", "home", "faults"})
     scenario = replace(scenario, faults=faults)
     check_size(scenario)
+    check_extent(scenario)
     return scenario
+
+
+def check_extent(scenario: Scenario) -> None:
+    """ScenarioError unless the target, as the scenario draws it, stays within the
+    position and speed rows of `core.limits` for the whole run (start, drift and three
+    standard deviations of its process noise): beyond them a follower would take its own
+    neighbours' true estimates for forgeries. A capture's path is not judged here."""
+    t = scenario.target
+    if t.from_tlog is not None:
+        return
+    T = scenario.duration_s
+    p0 = math.hypot(*t.position_m)
+    pos_max, speed_max = limits.LIMITS["position_m"].hi, limits.LIMITS["velocity_mps"].hi
+    if t.path == "manoeuvre":
+        reach, speed = p0 + MAX_SPEED_MPS * T, MAX_SPEED_MPS
+    elif t.model == "lti":
+        reach = p0 + math.hypot(*t.b_mps) * T + 3.0 * math.sqrt(t.q_m2 * scenario.steps)
+        speed = 0.0
+    else:
+        v0 = math.hypot(*t.velocity_mps)
+        speed = v0 + 3.0 * math.sqrt(t.q_a * T)
+        reach = p0 + v0 * T + 3.0 * math.sqrt(t.q_a * T**3 / 3.0)
+    if reach > pos_max or speed > speed_max:
+        raise ScenarioError(
+            f"run.duration_s: over {T:g} s the target may reach {reach:.3g} m from home at "
+            f"{speed:.3g} m/s, beyond the {pos_max:g} m and {speed_max:g} m/s a follower "
+            f"believes (target position_m, velocity_mps, q_a): shorten the run")
 
 
 def _run_name(name: str) -> str:
