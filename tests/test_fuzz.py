@@ -439,7 +439,8 @@ _CMD_KINDS = ("bias", "drift", "noise", "loss", "loc", "stuck", "cn")
 @settings(max_examples=600, deadline=None, derandomize=True)
 @given(kind=st.sampled_from(_CMD_KINDS), field=st.sampled_from(("x", "y", "factor", "p",
                                                                  "duration_s")),
-       value=st.one_of(st.sampled_from(EXTREME), st.floats(), st.integers(-2**70, 2**70)))
+       value=st.one_of(st.sampled_from(EXTREME), st.floats(), st.integers(-2**70, 2**70),
+                       st.integers(-10**400, 10**400)))
 def test_mutated_command_payloads_are_refused_in_one_line_or_fit_the_limits(
         kind: str, field: str, value: float) -> None:
     from fleettrack.core.limits import LIMITS
@@ -512,6 +513,7 @@ def _set(data: dict, path: tuple, value: object) -> None:
 @given(changes=st.lists(st.tuples(st.sampled_from(SCENARIO_NUMBERS),
                                   st.one_of(st.sampled_from(EXTREME), st.floats(),
                                             st.integers(-2**63, 2**63 - 1),
+                                            st.integers(-10**400, 10**400),
                                             *[st.floats(0.01, 100.0)] * 4,
                                             *[st.integers(1, 8)] * 2)),
                         min_size=1, max_size=3),
@@ -610,6 +612,7 @@ def test_a_file_of_zeros_is_refused_without_reading_it_whole(tmp_path: Path) -> 
     "[" * 200_000 + "]" * 200_000,  # nested 200k deep
     '{"v": 1, "action": "inject", "kind": "bias", "uav": 2, "x": ' + "9" * 5000 + "}",
     '{"v": 1, "action": "inject", "kind": "bias", "uav": 2, "x": 1e400}',
+    '{"v": 1, "action": "inject", "kind": "bias", "uav": 2, "x": 1' + "0" * 400 + "}",
     "{" + " " * (2 << 20) + "}",  # 2 MiB
 ])
 def test_payloads_python_cannot_read_are_refused_in_one_line(raw: str) -> None:
@@ -633,7 +636,8 @@ def _mutated_payloads(rng: random.Random, n: int) -> Iterable[bytes]:
         {"v": 1, "id": "e", "action": "inject", "kind": "loss", "uav": 1, "p": 0.5},
         {"v": 1, "id": "f", "action": "clear", "kind": "all"},
     )]
-    numbers = [repr(v).encode() for v in EXTREME if math.isfinite(v)] + [b"9" * 5000]
+    numbers = [repr(v).encode() for v in EXTREME if math.isfinite(v)] + [b"9" * 5000,
+                                                                          b"1" + b"0" * 400]
     for _ in range(n):
         p = bytearray(rng.choice(bases))
         op = rng.randrange(4)

@@ -99,14 +99,32 @@ MEMORY_MAX_BYTES = 4 * 2**30
 would not fit beside the rest of a fleet on a small machine; refused with the number."""
 
 
+def finite_number(value: object) -> bool:
+    """A real, finite number that fits a float: not a bool, NaN, an infinity, or an
+    integer too large for a float (JSON and TOML integers may have hundreds of digits)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
+
+
+def shown(value: object, limit: int = 40) -> str:
+    """`repr(value)`, cut to `limit` characters (a 4000-digit integer stays one short line)."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
 def check(name: str, value: float, kind: str | None = None) -> float:
     """`value` if it lies in `LIMITS[kind or name]`, else ValueError "name: must be in ...".
-    Booleans and non-numbers are refused too."""
+    Booleans, non-numbers and integers too large for a float are refused too."""
     limit = LIMITS[kind or name]
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ValueError(f"{name}: must be a number in {limit.describe()}, got {value!r}")
+    if not finite_number(value):
+        raise ValueError(f"{name}: must be a finite number in {limit.describe()}, "
+                         f"got {shown(value)}")
     if not limit.contains(float(value)):
-        raise ValueError(f"{name}: must be in {limit.describe()}, got {value!r}")
+        raise ValueError(f"{name}: must be in {limit.describe()}, got {shown(value)}")
     return float(value)
 
 

@@ -202,8 +202,9 @@ class _Table:
         v = self._raw(key)
         if v is None:
             return default
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise ScenarioError(f"{self._name(key)}: must be a finite number, got {v!r}")
+        if not limits.finite_number(v):
+            raise ScenarioError(f"{self._name(key)}: must be a finite number, "
+                                f"got {limits.shown(v)}")
         v = float(v)
         if lo is not None and (v < lo or (lo_open and v == lo)):
             op = ">" if lo_open else ">="
@@ -222,7 +223,8 @@ class _Table:
         if isinstance(v, bool) or not isinstance(v, int):
             raise ScenarioError(f"{self._name(key)}: must be an integer, got {v!r}")
         if (lo is not None and v < lo) or (hi is not None and v > hi):
-            raise ScenarioError(f"{self._name(key)}: must be in {lo}..{hi}, got {v}")
+            raise ScenarioError(f"{self._name(key)}: must be in {lo}..{hi}, "
+                                f"got {limits.shown(v)}")
         return v
 
     def choice(self, key: str, default: str, allowed: tuple[str, ...]) -> str:
@@ -261,10 +263,10 @@ class _Table:
         if (
             not isinstance(v, list)
             or len(v) != 2
-            or not all(isinstance(e, int | float) and not isinstance(e, bool) for e in v)
-            or not all(math.isfinite(e) for e in v)
+            or not all(limits.finite_number(e) for e in v)
         ):
-            raise ScenarioError(f"{self._name(key)}: must be [east, north] numbers, got {v!r}")
+            raise ScenarioError(f"{self._name(key)}: must be [east, north] numbers, "
+                                f"got {limits.shown(v)}")
         for e in v:
             _limited(self._name(key), float(e), limit)
         return float(v[0]), float(v[1])
@@ -415,7 +417,7 @@ def _sensor(sensor: _Table, dt: float, duration: float) -> SensorSpec:
             if not ok or not 0 <= g[0] < g[1] <= limits.LIMITS["time_s"].hi:
                 raise ScenarioError(f"sensor.gaps_s[{i}]: must be [start_s, end_s] with "
                                     f"0 <= start_s < end_s <= "
-                                    f"{limits.LIMITS['time_s'].hi:g}, got {g!r}")
+                                    f"{limits.LIMITS['time_s'].hi:g}, got {limits.shown(g)}")
             gaps.append((float(g[0]), float(g[1])))
     return SensorSpec(sigma_m=sigma, rate_hz=rate, gaps_s=tuple(gaps))
 
@@ -490,7 +492,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         n_uavs=n,
         radius_m=radius,
         topology=topo,
-        seed=run.integer("seed", 1, lo=0),
+        seed=run.integer("seed", 1, lo=0, hi=2**63 - 1),
         target=tgt,
         sensor=sens,
         links=LinkSpec(

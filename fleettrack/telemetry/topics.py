@@ -431,12 +431,9 @@ class FaultCommand:
             raise FaultCommandError("peer", f"only a cn fault has a peer, not {self.kind}")
         for name in ("x", "y", "p", "factor", "duration_s"):
             value = getattr(self, name)
-            if value is not None and (
-                isinstance(value, bool)
-                or not isinstance(value, int | float)
-                or not math.isfinite(value)
-            ):
-                raise FaultCommandError(name, f"must be a finite number, got {value!r}")
+            if value is not None and not limits.finite_number(value):
+                raise FaultCommandError(name, f"must be a finite number, "
+                                              f"got {limits.shown(value)}")
         if not isinstance(self.oneway, bool):
             raise FaultCommandError("oneway", f"must be true or false, got {self.oneway!r}")
         if self.action == "clear":
@@ -502,7 +499,7 @@ def _check_uav(field: str, value: Any) -> None:
     if value is None:
         raise FaultCommandError(field, "is required")
     if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 255:
-        raise FaultCommandError(field, f"must be an integer 1..255, got {value!r}")
+        raise FaultCommandError(field, f"must be an integer 1..255, got {limits.shown(value)}")
 
 
 def parse_fault_command(payload: bytes | bytearray | str | Mapping[str, Any]) -> FaultCommand:
