@@ -755,3 +755,24 @@ def test_the_process_entry_points_run_the_same_checks_as_up(tmp_path: Path, argv
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "error" in lines[0] and expected in lines[0], proc.stderr
     assert not list(tmp_path.parent.glob("x-*")), "wrote outside its directory"
+
+
+def test_observations_beyond_physical_ranges_are_counted_and_dropped() -> None:
+    """A FOLLOW_TARGET at an altitude of 1e38 m or with a variance of 1e30 m^2 is a bad
+    value to the codec; one 2000 km from home is refused by the conversion."""
+    home = Home(47.3977, 8.5456, 488.0)
+    rx = mc.Codec(3, ids.COMPANION_COMPONENT)
+    tx = mc.Codec(3, ids.SENSOR_COMPONENT)
+    lat, lon, alt = home.from_enu(10.0, 20.0, 0.0)
+    good = mc.follow_target_msg(1.0, lat, lon, alt, (9.0, 9.0))
+    assert len(rx.decode(tx.encode(good))) == 1
+    for bad in (mc.follow_target_msg(1.0, lat, lon, 1e38, (9.0, 9.0)),
+                mc.follow_target_msg(1.0, lat, lon, alt, (1e30, 9.0))):
+        assert rx.decode(tx.encode(bad)) == []
+    assert rx.counters.bad_value == 2
+    far = home.from_enu(2e6, 0.0, 0.0)
+    (msg,) = rx.decode(tx.encode(mc.follow_target_msg(1.0, far[0], far[1], alt, (9.0, 9.0))))
+    with pytest.raises(ValueError, match="outside"):
+        mc.observation_from_follow_target(msg, home)
+    assert mc.observation_from_follow_target(rx.decode(tx.encode(good))[0], home).z_m == \
+        pytest.approx((10.0, 20.0), abs=0.05)

@@ -78,6 +78,7 @@ LIMITS: dict[str, Limit] = {
     "init_sigma_m": Limit(1e-3, 1e5, "m"),
     "init_sigma_mps": Limit(1e-3, 1e3, "m/s"),
     "home_alt_m": Limit(-500.0, 1e5, "m"),
+    "altitude_m": Limit(-1e4, 1e5, "m"),  # an observed target's (ellipsoid height)
     "alpha": Limit(1e-12, 0.5),
     "timeout_s": Limit(0.0, 1e4, "s", lo_open=True),
     "latency_ms": Limit(0.0, 6e4, "ms"),

@@ -56,6 +56,7 @@ from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
+from fleettrack.core.limits import LIMITS
 from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.rules.relay import step_index as relay_step_index
 from fleettrack.core.types import (
@@ -289,8 +290,14 @@ def _lat_lon_ok(lat_e7: int, lon_e7: int) -> bool:
     return abs(lat_e7) <= 900_000_000 and abs(lon_e7) <= 1_800_000_000
 
 
+_ALTITUDE = LIMITS["altitude_m"]
+_VARIANCE_MAX = LIMITS["variance_m2"].hi
+
+
 def _check_follow_target(m: Any) -> bool:
-    return _lat_lon_ok(m.lat, m.lon) and _finite(m.alt, *m.position_cov)
+    """Position on the globe, a physical altitude, variances (<= 0: unknown) in range."""
+    return (_lat_lon_ok(m.lat, m.lon) and _finite(m.alt, *m.position_cov)
+            and _ALTITUDE.contains(m.alt) and max(m.position_cov) <= _VARIANCE_MAX)
 
 
 def _check_global_position_int(m: Any) -> bool:
@@ -1263,6 +1270,7 @@ def observation_from_follow_target(
     if not msg.est_capabilities & FOLLOW_TARGET_CAP_POS:
         raise ValueError("FOLLOW_TARGET without the position capability bit")
     east, north, _ = home.to_enu(msg.lat / 1e7, msg.lon / 1e7, float(msg.alt))
+    _near_home(east, north)
     var = (float(msg.position_cov[1]), float(msg.position_cov[0]))
     if not (var[0] > 0 and var[1] > 0):
         if default_var_m2 is None:
@@ -1305,7 +1313,19 @@ def observation_from_global_position_int(
 ) -> Observation:
     """Observation from a GLOBAL_POSITION_INT (which has no covariance: `var_m2` given)."""
     east, north, _ = home.to_enu(msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1000)
+    _near_home(east, north)
     return Observation(t_s=msg.time_boot_ms / 1000, z_m=(east, north), var_m2=var_m2)
+
+
+_POSITION = LIMITS["position_m"]
+
+
+def _near_home(east: float, north: float) -> None:
+    """ValueError unless an observed position lies in `limits`' position row around home
+    (beyond it the local ENU frame, and every follower's estimate, mean nothing)."""
+    if not (_POSITION.contains(east) and _POSITION.contains(north)):
+        raise ValueError(f"observation ({east:.0f}, {north:.0f}) m from home is outside "
+                         f"{_POSITION.describe()}")
 
 
 # --- FLEET_TRUTH ---
