@@ -133,7 +133,7 @@ def run(args: argparse.Namespace) -> int:
     from fleettrack.ports import PortPlan, parse_udp
     from fleettrack.runtime import PARENT_PID_ENV
     from fleettrack.scenario import ScenarioError, load_scenario
-    from fleettrack.scenario.spec import check_live
+    from fleettrack.scenario.spec import check_flight
 
     from . import console
 
@@ -141,10 +141,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         args.scenario = scenario_path(args, "up")
         scenario = load_scenario(args.scenario)
-        check_live(scenario)
+        check_positive("--duration", args.duration)
+        check_flight(scenario, args.duration)  # as python -m sim and -m companion check it
         gcs = None if args.gcs.lower() == "none" else parse_udp(args.gcs, "--gcs")
         check_positive("--speed", args.speed, allow_none=False)
-        check_positive("--duration", args.duration)
         realtime = realtime_priority(args.realtime)
     except (ScenarioError, ValueError) as exc:
         console.error(str(exc))

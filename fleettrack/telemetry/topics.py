@@ -63,7 +63,8 @@ from dataclasses import dataclass
 from importlib import resources
 from typing import Any, Literal
 
-from fleettrack.faults import COMMAND_KINDS, REGISTRY
+from fleettrack.core import limits
+from fleettrack.faults import BY_NAME, COMMAND_KINDS, REGISTRY
 from fleettrack.faults import VERDICT_KINDS as VERDICT_KINDS
 
 ROOT = "fleettrack"
@@ -184,12 +185,25 @@ def encode(payload: Mapping[str, Any]) -> bytes:
         raise PayloadError(f"payload holds a non-finite number: {exc}") from None
 
 
+PAYLOAD_MAX_BYTES = 1 << 20
+"""A received payload larger than this (1 MiB; a command is a few hundred bytes) is
+refused unread."""
+
+
 def decode(data: bytes | bytearray | str) -> dict[str, Any]:
-    """Parse a received payload into a JSON object, or raise `PayloadError`."""
+    """Parse a received payload into a JSON object, or raise `PayloadError` (too large,
+    not JSON, nested too deep, an integer of more digits than Python converts)."""
+    if len(data) > PAYLOAD_MAX_BYTES:
+        raise PayloadError(f"payload of {len(data)} bytes is larger than "
+                           f"{PAYLOAD_MAX_BYTES} bytes")
     try:
         obj = json.loads(data)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise PayloadError(f"not JSON: {exc}") from None
+    except RecursionError:
+        raise PayloadError("not JSON this program reads: nested too deep") from None
+    except ValueError as exc:  # an integer beyond sys.get_int_max_str_digits()
+        raise PayloadError(f"not JSON this program reads: {str(exc).split(';')[0]}") from None
     if not isinstance(obj, dict):
         raise PayloadError(f"payload must be a JSON object, got {type(obj).__name__}")
     return obj
@@ -353,7 +367,9 @@ class FaultCommandError(PayloadError):
     """A fault command is malformed; `field` names the culprit."""
 
     def __init__(self, field: str, message: str) -> None:
-        super().__init__(f"{field}: {message}")
+        # a field name from the network may hold anything: quoted unless a plain name
+        shown = field if field.isidentifier() else repr(field[:64])
+        super().__init__(f"{shown}: {message}")
         self.field = field
 
 
@@ -415,16 +431,14 @@ class FaultCommand:
             raise FaultCommandError("peer", f"only a cn fault has a peer, not {self.kind}")
         for name in ("x", "y", "p", "factor", "duration_s"):
             value = getattr(self, name)
-            if value is not None and (
-                isinstance(value, bool)
-                or not isinstance(value, int | float)
-                or not math.isfinite(value)
-            ):
-                raise FaultCommandError(name, f"must be a finite number, got {value!r}")
+            if value is not None and not limits.finite_number(value):
+                raise FaultCommandError(name, f"must be a finite number, "
+                                              f"got {limits.shown(value)}")
         if not isinstance(self.oneway, bool):
             raise FaultCommandError("oneway", f"must be true or false, got {self.oneway!r}")
         if self.action == "clear":
             return
+        self._check_limits()
         if self.kind in _VECTOR and self.x == 0 and self.y == 0:
             raise FaultCommandError("x", f"a {self.kind} fault needs a non-zero x or y")
         if self.kind == "noise" and (self.factor is None or self.factor <= 1):
@@ -433,6 +447,21 @@ class FaultCommand:
             raise FaultCommandError("p", f"loss needs 0 < p <= 1, got {self.p!r}")
         if self.duration_s is not None and self.duration_s <= 0:
             raise FaultCommandError("duration_s", f"must be positive, got {self.duration_s!r}")
+
+    def _check_limits(self) -> None:
+        """Physical ranges (`core.limits`): finite is not enough, 1e39 kills a float32."""
+        row = BY_NAME[self.kind].magnitude
+        vector = row if self.kind in _VECTOR else "bias_m"  # (a kind without x, y: ignored)
+        checks: list[tuple[str, float | None, str]] = [
+            ("x", self.x, vector), ("y", self.y, vector), ("p", self.p, "probability"),
+            ("factor", self.factor, "noise_factor"),
+            ("duration_s", self.duration_s, "fault_duration_s")]
+        for name, value, kind in checks:
+            if value is not None:
+                try:
+                    limits.check(name, value, kind)
+                except ValueError as exc:
+                    raise FaultCommandError(name, str(exc).removeprefix(f"{name}: ")) from None
 
     def params(self) -> dict[str, Any]:
         """The fault's parameters (no v/id/action), as listed in sim/faults."""
@@ -470,7 +499,7 @@ def _check_uav(field: str, value: Any) -> None:
     if value is None:
         raise FaultCommandError(field, "is required")
     if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 255:
-        raise FaultCommandError(field, f"must be an integer 1..255, got {value!r}")
+        raise FaultCommandError(field, f"must be an integer 1..255, got {limits.shown(value)}")
 
 
 def parse_fault_command(payload: bytes | bytearray | str | Mapping[str, Any]) -> FaultCommand:
