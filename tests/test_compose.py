@@ -321,12 +321,14 @@ def test_image_build_files() -> None:
     runs = re.findall(r"^RUN (.*?)(?<!\\)$", final, re.M | re.S)
     deps_run, project_run = [r for r in runs if "--mount" in r]
     assert "from=deps" in deps_run and "from=project" not in deps_run
-    assert "requirements.txt" in deps_run
+    assert "pins.txt" in deps_run  # the image lock's pins (docker/split_lock.py)
     assert "from=project" in project_run and "--no-deps" in project_run
     # the deps stage sees the requirement lists only (no source, not even pyproject.toml):
     # its cache survives code edits and edits of pyproject.toml that keep the requirements
     deps_stage = text[text.index(" AS deps"):text.index(" AS project")]
     assert re.findall(r"^COPY\s+(.+)$", deps_stage, re.M) == ["--from=requirements /req/ /wheels/"]
+    # every download is checked against the lock's hashes (requirements/image.txt)
+    assert deps_stage.count("--require-hashes") == 3, deps_stage
     # a CA bundle reaches the builder's pip as a build secret, never the final stage
     assert "type=secret,id=pip-cert" in text[:text.rindex("\nFROM ")]
     assert "secret" not in final and "PIP_CERT" not in final
@@ -335,7 +337,10 @@ def test_image_build_files() -> None:
     # every COPY from the context names something that exists and .dockerignore lets in
     allowed = [line[1:].rstrip("/") for line in (ROOT / ".dockerignore").read_text().splitlines()
                if line.startswith("!")]
-    for src in re.findall(r"^COPY\s+(?!--from)(?:--\S+\s+)*(\S+)\s+\S+$", text, re.M):
+    copies = re.findall(r"^COPY[ \t]+(?!--from)(?:--\S+[ \t]+)*((?:\S+[ \t]+)+)\S+$", text,
+                        re.M)
+    assert any("requirements/image.txt" in c for c in copies), copies
+    for src in (s for c in copies for s in c.split()):
         assert (ROOT / src).exists(), src
         assert any(src == a or src.startswith(a + "/") for a in allowed), src
     broker = (DOCKER / "broker.Dockerfile").read_text()
