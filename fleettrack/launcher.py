@@ -17,6 +17,7 @@ flying.
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import math
 import os
@@ -344,8 +345,12 @@ class Fleet:
         self.tap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.tap.bind(("127.0.0.1", 0))
         self.tap.setblocking(False)
-        self.router = UdpRouter(self.tap, [self.spec.gcs] if self.spec.gcs is not None else [])
-        self.router.start()  # two-way ground link: fleettrack/router.py
+        from fleettrack.runtime import load_signing_key
+        key = load_signing_key(str(self.spec.signing_key) if self.spec.signing_key else None)
+        # two-way ground link (fleettrack/router.py), signed as the fleet is
+        self.router = UdpRouter(self.tap, [self.spec.gcs] if self.spec.gcs is not None else [],
+                                signing_key=key)
+        self.router.start()
         for i in uavs if uavs is not None else range(1, self.spec.n + 1):
             self.start_companion(i)
         if start_sim:
@@ -428,6 +433,10 @@ class Fleet:
             log.close()
         if self.router is not None:
             self.router.stop()
+            # what the ground link took and refused, beside the other processes' stats
+            with contextlib.suppress(OSError):
+                (self.spec.out_dir / "router-stats.json").write_text(
+                    json.dumps(self.router.stats(), indent=2) + "\n")
             self.router = None
         if self.tap is not None:
             self.tap.close()

@@ -13,6 +13,13 @@ on two sockets in a thread of its own, forwarding each datagram as it arrives
 
 The bytes are passed on unchanged, so each vehicle's sequence counter on the
 ground link reaches every station intact (MAVProxy `link` shows the real loss).
+
+With the fleet's signing key (a signed fleet: `up --signing-key`), both sides check
+signatures with the codec's signing (`fleettrack.mavlink.codec`): a packet that is
+unsigned (but RADIO_STATUS, as ArduPilot), badly signed or replayed is refused and
+counted (`UdpRouter.stats()`; `up` writes them to router-stats.json), never passed on.
+A station signs with the same key (docs/simulator.md: MAVProxy, pymavlink, MAVSDK);
+signed bytes pass unchanged, so the simulator checks them again.
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ import logging
 import selectors
 import socket
 import threading
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any
@@ -72,7 +80,7 @@ class UdpRouter:
 
     def __init__(self, fleet_sock: socket.socket, outputs: list[Addr],
                  ground_sock: socket.socket | None = None, own_messages: bool = False,
-                 listen_port: int = 0):
+                 listen_port: int = 0, signing_key: bytes | None = None):
         self.fleet_sock = fleet_sock
         self._own_ground = ground_sock is None
         self.ground_sock = ground_sock or socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -81,7 +89,9 @@ class UdpRouter:
         self.routes = Routes(own_messages)
         for addr in outputs:
             self.routes.add(Link("ground", addr))
-        self._codec = {side: mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT)
+        self.signing = signing_key is not None
+        self._codec = {side: mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT,
+                                      signing_key=signing_key)
                        for side in ("fleet", "ground")}
         self.sim_time_s = 0.0
         self._stop = threading.Event()
@@ -113,11 +123,17 @@ class UdpRouter:
                     self.on_datagram(key.data, data, addr)
         sel.close()
 
+    def stats(self) -> dict[str, Any]:
+        """Routing counters and, per side, what the codec took and refused."""
+        return {"signing": self.signing, "routes": dict(self.routes.counters),
+                "codec": {side: c.counters.as_dict() for side, c in self._codec.items()}}
+
     def on_datagram(self, side: str, data: bytes, addr: Addr) -> None:
         src = Link(side, addr)
         out: dict[Link, list[bytes]] = {}
         msg: Any
-        for msg in self._codec[side].decode(data):
+        now_s = time.time() if self.signing else None  # signing: refuse stale new streams
+        for msg in self._codec[side].decode(data, now_s=now_s):
             name = msg.get_type()
             if side == "fleet" and name == "GLOBAL_POSITION_INT" \
                     and msg.get_srcSystem() == ids.TARGET_SYSTEM:
@@ -152,9 +168,14 @@ def main(argv: list[str] | None = None) -> int:
                    help="also take ground stations that connect here (MAVSDK udpout://)")
     p.add_argument("--own-messages", action="store_true",
                    help="pass the project's FLEET_* messages to the ground too")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="the fleet's MAVLink 2 signing key file: refuse (and count) what is "
+                   "not signed with it, on both sides")
     a = p.parse_args(argv)
+    from fleettrack.runtime import load_signing_key
     try:
         outs = [parse_udp(o, "--out") for o in a.out]
+        key = load_signing_key(a.signing_key)
     except ValueError as exc:
         p.error(str(exc))
     fleet = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -162,7 +183,8 @@ def main(argv: list[str] | None = None) -> int:
         fleet.bind(("127.0.0.1", a.fleet_port))
     except OSError as exc:
         p.error(f"--fleet-port {a.fleet_port}: {exc.strerror}")
-    router = UdpRouter(fleet, outs, own_messages=a.own_messages, listen_port=a.listen)
+    router = UdpRouter(fleet, outs, own_messages=a.own_messages, listen_port=a.listen,
+                       signing_key=key)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s router %(message)s")
     log.info("fleet on :%d, ground on :%d, outputs %s", a.fleet_port,
              router.ground_sock.getsockname()[1], outs)
@@ -172,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     with contextlib.suppress(KeyboardInterrupt):
         done.wait()
     router.stop()
+    log.info("stats %s", router.stats())
     fleet.close()
     return 0
 

@@ -4,12 +4,21 @@ autopilot ports (a ground station pointed at one vehicle, as at SITL).
 Each (vehicle, peer) pair has its own codec, so its own sequence counter: MAVProxy
 `link` counts loss per link. Nothing here is recorded in the tlog but the target's
 GLOBAL_POSITION_INT (through `send`); the rest is counted in `peers`.
+
+A signed fleet signs these links too, as ArduPilot does once signing is on: what the
+ground port and an autopilot port send is signed with the fleet's key, and what they
+receive unsigned (but RADIO_STATUS) or badly signed is refused before any vehicle sees
+it, counted in `ground_rx` and `port_rx` (sim-stats.json `codec.ground`,
+`codec.autopilots`). Who may command a vehicle: a ground station on the ground port,
+the companion or a ground station on the vehicle's own autopilot port; signed, in a
+signed fleet. The hub port acts on no command.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import time
 from collections import Counter
 from collections.abc import Callable
 from typing import Any
@@ -61,18 +70,22 @@ class PeerLinks:
         self.clock = clock  # paces the streams (None: simulation time)
         # the target's GLOBAL_POSITION_INT is recorded: signed as the run's other records
         self.target = mc.Codec(ids.TARGET_SYSTEM, TARGET_COMPONENT, signing_key=key)
+        self.key = key
         self.ground: dict[Addr, None] = {}  # ground port peers: --gcs and whoever talks to it
         self.peers: Counter[str] = Counter()
         self.transport: asyncio.DatagramTransport | None = None
         self._codecs: dict[tuple[int, Any], mc.Codec] = {}
-        self._rx = mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT)
+        # what ground stations send to the ground port (sim-stats.json codec.ground)
+        self.ground_rx = mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT, signing_key=key)
         # what other peers send to autopilot port i (counted with the port's codec in stats)
-        self.port_rx = {i: mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT) for i in services}
+        self.port_rx = {i: mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT, signing_key=key)
+                        for i in services}
 
     def codec(self, uav: int, peer: Any) -> mc.Codec:
         c = self._codecs.get((uav, peer))
-        if c is None:  # a ground station's link: unsigned, its own sequence
-            c = self._codecs[(uav, peer)] = mc.Codec(uav, ids.AUTOPILOT_COMPONENT)
+        if c is None:  # a ground station's link: its own sequence, signed in a signed fleet
+            c = self._codecs[(uav, peer)] = mc.Codec(uav, ids.AUTOPILOT_COMPONENT,
+                                                     signing_key=self.key)
         return c
 
     def fly(self, dt: float, t: float) -> list[tuple[float, float]]:
@@ -93,7 +106,7 @@ class PeerLinks:
         """Another peer's datagram on autopilot port `uav`: answered; its messages returned."""
         srv = self.services[uav]
         srv.link(addr)  # SITL streams to whoever talks to it
-        msgs = self.port_rx[uav].decode(data)
+        msgs = self.port_rx[uav].decode(data, now_s=time.time() if self.key else None)
         for msg in msgs:
             for reply in srv.handle(msg, t_s, addr):
                 self._to_peer(uav, addr, reply, tr)
@@ -108,14 +121,15 @@ class PeerLinks:
 
     def _to_peer(self, uav: int, peer: Addr, msg: Any, tr: asyncio.DatagramTransport) -> None:
         self.peers[f"sent_{msg.get_type()}"] += 1
-        self.out.queue(tr, peer, self.codec(uav, peer).encode(msg))
+        self.out.queue(tr, peer, self.codec(uav, peer).encode(
+            msg, now_s=time.time() if self.key else None))
 
     # -- the ground port ------------------------------------------------------------
 
     def on_ground(self, data: bytes, addr: Addr, t_s: float) -> None:
         """A ground station's messages: each to the vehicle(s) it addresses, replies back."""
         self.ground.setdefault(addr, None)
-        for msg in self._rx.decode(data):
+        for msg in self.ground_rx.decode(data, now_s=time.time() if self.key else None):
             self.peers[f"ground_{msg.get_type()}"] += 1
             for i, srv in self.services.items():
                 for reply in srv.handle(msg, t_s, addr):

@@ -68,6 +68,7 @@ def stats_of(g: Any) -> dict[str, Any]:
                                 "counters": s.counters} for i, s in g.services.items()},
         "codec": {
             "hub": g.ground.counters.as_dict(),
+            "ground": g.links.ground_rx.counters.as_dict(),  # the ground port's stations
             # everything that reached autopilot port i: its companion link and other peers
             "autopilots": {str(i): _sum(c.counters.as_dict(),
                                         g.links.port_rx[i].counters.as_dict())

@@ -27,7 +27,9 @@ strictly greater than the last one accepted on its stream, and a new stream
 is accepted only if at most one minute behind the local clock. Unlike
 pymavlink's `check_signature`, a stream's timestamp is only advanced by a
 packet whose signature verifies, so forged packets cannot lock a stream out.
-With a key set, unsigned packets (MAVLink 1 included) are rejected (`unsigned`);
+With a key set, unsigned packets (MAVLink 1 included) are rejected (`unsigned`),
+except the ids in `UNSIGNED_ACCEPTED` (RADIO_STATUS, as ArduPilot's
+`accept_unsigned_callback`: a telemetry radio inserts it unsigned);
 without a key, signed packets are accepted unverified. Outgoing timestamps are
 max(caller's clock, last outgoing + 1, newest accepted incoming), so they
 increase strictly even when `now_s` does not.
@@ -107,7 +109,10 @@ __all__ = [
     "FaultSource",
     "Message",
     "Packed",
+    "SETPOINT_LIMITS",
+    "SetpointLimits",
     "TargetTruth",
+    "UNSIGNED_ACCEPTED",
     "counters_msg",
     "dialect",
     "drop_msg",
@@ -137,6 +142,10 @@ Message = dialect.MAVLink_message
 """A decoded or built MAVLink message (pymavlink's generated message class)."""
 
 KEY_LEN = 32
+
+UNSIGNED_ACCEPTED: frozenset[int] = frozenset({dialect.MAVLINK_MSG_ID_RADIO_STATUS})
+"""What a signing codec takes unsigned, as ArduPilot once signing is on: RADIO_STATUS only
+(a SiK radio inserts it into the stream; it commands nothing)."""
 
 SIGNING_EPOCH_UNIX_S = 1_420_070_400
 """2015-01-01T00:00:00Z, the origin of MAVLink signing timestamps, in Unix seconds."""
@@ -326,6 +335,57 @@ def _check_fault_command(m: Any) -> bool:
     )
 
 
+@dataclass(frozen=True, slots=True)
+class SetpointLimits:
+    """What a position target may ask of a simulated or real multicopter, per axis.
+
+    Far beyond any flight (a fleet flies within a few km of home at tens of m/s), well
+    inside what the vehicle model computes with: a setpoint outside is refused
+    (`bad_value`), never flown. NaN or infinity is outside every range."""
+
+    local_xy_m: float = 1e6  # SET_POSITION_TARGET_LOCAL_NED x, y (1000 km)
+    alt_m: float = 1e5  # local z and global alt, either sign (100 km)
+    speed_mps: float = 1e3  # each of vx, vy, vz
+    accel_mps2: float = 1e3  # each of afx, afy, afz
+    yaw_rad: float = 1e3  # yaw and yaw_rate (rad/s), when the type mask uses them
+
+
+SETPOINT_LIMITS = SetpointLimits()
+
+_IGNORE_YAW = 0x400  # POSITION_TARGET_TYPEMASK_YAW_IGNORE
+_IGNORE_YAW_RATE = 0x800  # POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+
+
+def _within(limit: float, *values: float) -> bool:
+    # `not abs(v) <= limit` is true for NaN too
+    return all(abs(v) <= limit for v in values)
+
+
+def _setpoint_motion_ok(m: Any) -> bool:
+    """Velocity, acceleration and (if used) yaw of a SET_POSITION_TARGET_*: within limits.
+
+    Position, velocity and acceleration are checked whatever the type mask says (ground
+    stations send 0 in the fields they ignore; a model that read a NaN there would die);
+    yaw and yaw rate, which stations do leave NaN, only when the mask uses them."""
+    lim = SETPOINT_LIMITS
+    mask = m.type_mask
+    return (_within(lim.speed_mps, m.vx, m.vy, m.vz)
+            and _within(lim.accel_mps2, m.afx, m.afy, m.afz)
+            and (mask & _IGNORE_YAW or _within(lim.yaw_rad, m.yaw))
+            and (mask & _IGNORE_YAW_RATE or _within(lim.yaw_rad, m.yaw_rate)))
+
+
+def _check_setpoint_local(m: Any) -> bool:
+    lim = SETPOINT_LIMITS
+    return (_within(lim.local_xy_m, m.x, m.y) and _within(lim.alt_m, m.z)
+            and _setpoint_motion_ok(m))
+
+
+def _check_setpoint_global(m: Any) -> bool:
+    return (_lat_lon_ok(m.lat_int, m.lon_int) and _within(SETPOINT_LIMITS.alt_m, m.alt)
+            and _setpoint_motion_ok(m))
+
+
 _VALUE_CHECKS: dict[int, Callable[[Any], bool]] = {
     dialect.MAVLINK_MSG_ID_FOLLOW_TARGET: _check_follow_target,
     dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _check_global_position_int,
@@ -334,6 +394,8 @@ _VALUE_CHECKS: dict[int, Callable[[Any], bool]] = {
     dialect.MAVLINK_MSG_ID_FLEET_TRUTH: _check_truth,
     dialect.MAVLINK_MSG_ID_FLEET_FAULT_COMMAND: _check_fault_command,
     dialect.MAVLINK_MSG_ID_FLEET_RELAY: lambda m: _check_relay(m),
+    dialect.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: _check_setpoint_local,
+    dialect.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: _check_setpoint_global,
 }
 
 
@@ -676,12 +738,15 @@ class Codec:
         """None if `msg` passes signing, sender and value checks, else the counter to bump."""
         if self._key is not None:
             if not signed:
-                return "unsigned"
-            problem = self._check_signature(frame, src_system, msg.get_srcComponent(), now_s)
-            if problem is not None:
-                return problem
-            msg._signed = True
-            msg._link_id = frame[-SIGNATURE_LEN]
+                if msgid not in UNSIGNED_ACCEPTED:
+                    return "unsigned"
+            else:
+                problem = self._check_signature(frame, src_system, msg.get_srcComponent(),
+                                                now_s)
+                if problem is not None:
+                    return problem
+                msg._signed = True
+                msg._link_id = frame[-SIGNATURE_LEN]
         if self.allowed_systems is not None and src_system not in self.allowed_systems:
             return "foreign_system"
         check = _VALUE_CHECKS.get(msgid)

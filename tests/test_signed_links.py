@@ -1,0 +1,320 @@
+"""A signed fleet signs its ground and autopilot links too (issue 29), and no value sent
+to an autopilot kills the simulator.
+
+A real simulator (`python -m sim`, the fleet's vehicles flying GUIDED, no companions:
+`--no-lockstep --wait-followers 0`) with `--signing-key`, its ground output through a
+`fleettrack.router.UdpRouter` holding the same key, as `fleettrack up` runs it. An
+attacker without the key sends the commands of the issue (force disarm, NAV_LAND, RTL,
+DO_SET_MODE, SET_MODE) to the router's ground port, to the simulator's own ground port
+and to autopilot ports; none is obeyed, each is counted. Ground stations with the key
+(MAVProxy's `signing key PASSPHRASE`, pymavlink's `setup_signing`) command as usual.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fleettrack.launcher import free_base_port
+from fleettrack.mavlink import codec as mc
+from fleettrack.ports import PortPlan
+from fleettrack.router import UdpRouter
+from fleettrack.runtime import load_signing_key
+from tools.keygen import passphrase_key, write_key
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "scenarios" / "paper.toml"
+N = 8
+PASSPHRASE = "fleet-29-passphrase"
+d = mc.dialect
+GUIDED, LOITER, LAND = 4, 5, 9
+ARMED = d.MAV_MODE_FLAG_SAFETY_ARMED
+
+pytestmark = [pytest.mark.slow, pytest.mark.fleet, pytest.mark.timeout(120)]
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Station:
+    """A ground-station socket with its own codec (signed when given the key)."""
+
+    def __init__(self, key: bytes | None, sysid: int = 254, port: int = 0):
+        self.codec = mc.Codec(sysid, 190, signing_key=key)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.settimeout(0.2)
+        self.port = int(self.sock.getsockname()[1])
+
+    def send(self, msg: Any, addr: tuple[str, int]) -> None:
+        self.sock.sendto(self.codec.encode(msg, now_s=time.time()), addr)
+
+    def until(self, pred: Any, timeout_s: float = 20.0) -> Any:
+        """The first message `pred` takes, within `timeout_s` (else AssertionError)."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                data, _ = self.sock.recvfrom(65536)
+            except TimeoutError:
+                continue
+            for m in self.codec.decode(data, now_s=time.time()):
+                if pred(m):
+                    return m
+        raise AssertionError("no such message in time")
+
+    def heartbeat_of(self, uav: int, timeout_s: float = 20.0) -> Any:
+        return self.until(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == uav
+                          and m.get_srcComponent() == 1, timeout_s)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class SimFleet:
+    """The simulator and (signed fleets) the router to its ground output."""
+
+    def __init__(self, tmp: Path, key_file: Path | None, outputs: int = 1):
+        self.tmp = tmp
+        self.key = load_signing_key(str(key_file)) if key_file else None
+        self.plan = PortPlan(free_base_port(N))
+        self.fleet_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.fleet_sock.bind(("127.0.0.1", 0))
+        self.outputs = [_free_udp_port() for _ in range(outputs)]
+        self.router = UdpRouter(self.fleet_sock, [("127.0.0.1", p) for p in self.outputs],
+                                signing_key=self.key)
+        self.listen = ("127.0.0.1", self.router.ground_sock.getsockname()[1])
+        self.router.start()
+        self.ground_port = _free_udp_port()
+        self.log = open(tmp / "sim.log", "wb")  # noqa: SIM115 - closed in close()
+        args = [sys.executable, "-m", "sim", "--scenario", str(PAPER), "--no-lockstep",
+                "--duration", "300", "--speed", "1", "--base-port", str(self.plan.base),
+                "--wait-followers", "0", "--ground-port", str(self.ground_port),
+                "--gcs", f"udp:127.0.0.1:{self.fleet_sock.getsockname()[1]}",
+                "--out", str(tmp / "run")]
+        if key_file is not None:
+            args += ["--signing-key", str(key_file)]
+        self.sim = subprocess.Popen(args, cwd=ROOT, stdout=self.log, stderr=subprocess.STDOUT)
+
+    def autopilot(self, uav: int) -> tuple[str, int]:
+        return ("127.0.0.1", self.plan.autopilot(uav))
+
+    def stop(self) -> dict[str, Any]:
+        """Stop the simulator (SIGTERM); its sim-stats.json."""
+        if self.sim.poll() is None:
+            self.sim.send_signal(signal.SIGTERM)
+        try:
+            self.sim.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            self.sim.kill()
+            self.sim.wait()
+        path = self.tmp / "run" / "sim-stats.json"
+        return json.loads(path.read_text()) if path.exists() else {}
+
+    def close(self) -> None:
+        self.stop()
+        self.router.stop()
+        self.fleet_sock.close()
+        self.log.close()
+
+
+@pytest.fixture
+def key_file(tmp_path: Path) -> Path:
+    path = tmp_path / "fleet.key"
+    write_key(path, key=passphrase_key(PASSPHRASE))  # as `fleettrack keygen --passphrase`
+    return path
+
+
+@pytest.fixture
+def signed(tmp_path: Path, key_file: Path) -> Iterator[SimFleet]:
+    f = SimFleet(tmp_path, key_file, outputs=2)
+    yield f
+    f.close()
+
+
+def _long(uav: int, command: int, *p: float, component: int = 1) -> Any:
+    params = (list(p) + [0.0] * 7)[:7]
+    return d.MAVLink_command_long_message(uav, component, command, 0, *params)
+
+
+def _attacks(uav: int) -> list[Any]:
+    """The issue's unsigned commands to vehicle `uav`: each would take it out of GUIDED
+    flight (disarmed, landing, home-bound or in another mode)."""
+    return [
+        _long(uav, d.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196),  # force disarm
+        _long(uav, d.MAV_CMD_NAV_LAND),
+        _long(uav, d.MAV_CMD_NAV_LAND, component=191),  # addressed to the companion
+        _long(uav, d.MAV_CMD_NAV_RETURN_TO_LAUNCH),
+        _long(uav, d.MAV_CMD_DO_SET_MODE, d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, LAND),
+        d.MAVLink_set_mode_message(uav, d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, LAND),
+    ]
+
+
+def _request(uav: int) -> Any:
+    """A harmless command that is answered: the sentinel after the attacks."""
+    return _long(uav, d.MAV_CMD_REQUEST_MESSAGE, d.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+
+
+def _acked(station: Station, uav: int, command: int) -> Any:
+    return station.until(lambda m: m.get_type() == "COMMAND_ACK" and m.get_srcSystem() == uav
+                         and m.command == command)
+
+
+def test_a_signed_fleet_obeys_no_unsigned_command_on_any_port(signed: SimFleet) -> None:
+    observer = Station(signed.key, port=signed.outputs[0])
+    attacker = Station(None, sysid=255)
+    sentinel = Station(signed.key, sysid=253)
+    try:
+        for uav in range(1, N + 1):  # the fleet is up, every vehicle flying GUIDED
+            hb = observer.heartbeat_of(uav)
+            assert hb.custom_mode == GUIDED and hb.base_mode & ARMED
+        paths = {  # vehicles attacked on each path
+            "router": (signed.listen, (1, 2, 3)),
+            "sim ground port": (("127.0.0.1", signed.ground_port), (4, 5)),
+        }
+        sent = {name: 0 for name in paths}
+        for name, (addr, uavs) in paths.items():
+            for uav in uavs:
+                for msg in _attacks(uav) * 3:
+                    attacker.send(msg, addr)
+                    sent[name] += 1
+        for uav in (6, 7):  # straight to the vehicle's own autopilot port
+            for msg in _attacks(uav) * 3:
+                attacker.send(msg, signed.autopilot(uav))
+        # The same path signed: answered, so everything sent before was handled.
+        for addr, uav in [(signed.listen, 1), (("127.0.0.1", signed.ground_port), 4),
+                          (signed.autopilot(6), 6), (signed.autopilot(7), 7)]:
+            sentinel.send(_request(uav), addr)
+            ack = _acked(sentinel, uav, d.MAV_CMD_REQUEST_MESSAGE)
+            assert ack.result == d.MAV_RESULT_ACCEPTED
+        for uav in range(1, N):
+            hb = observer.heartbeat_of(uav)
+            assert hb.custom_mode == GUIDED, f"UAV {uav} left GUIDED: {hb}"
+            assert hb.base_mode & ARMED, f"UAV {uav} was disarmed"
+        routed = signed.router.stats()["codec"]["ground"]
+        assert routed["unsigned"] >= sent["router"]
+        st = signed.stop()
+        for uav in range(1, N):
+            ap = st["autopilots"][str(uav)]
+            assert (ap["mode"], ap["phase"]) == ("GUIDED", "flying"), (uav, ap)
+            assert not any(k.startswith("command_") and k != "command_accepted"
+                           for k in ap["counters"]), ap["counters"]
+        assert st["codec"]["ground"]["unsigned"] >= sent["sim ground port"]
+        for uav in (6, 7):
+            assert st["codec"]["autopilots"][str(uav)]["unsigned"] >= len(_attacks(uav)) * 3
+    finally:
+        for s in (observer, attacker, sentinel):
+            s.close()
+
+
+def test_radio_status_is_the_one_unsigned_message_a_signed_link_takes() -> None:
+    key = passphrase_key(PASSPHRASE)
+    tx = mc.Codec(51, 68)  # a SiK radio: unsigned
+    radio = tx.encode(d.MAVLink_radio_status_message(200, 190, 50, 40, 30, 0, 0))
+    land = tx.encode(_long(1, d.MAV_CMD_NAV_LAND))
+    rx = mc.Codec(1, 1, signing_key=key)
+    got = rx.decode(radio + land)
+    assert [m.get_type() for m in got] == ["RADIO_STATUS"]
+    assert rx.counters.unsigned == 1
+    signed_land = mc.Codec(255, 190, signing_key=key).encode(_long(1, d.MAV_CMD_NAV_LAND),
+                                                           now_s=time.time())
+    assert [m.get_type() for m in rx.decode(signed_land, now_s=time.time())] == [
+        "COMMAND_LONG"]
+
+
+def test_mavproxy_and_pymavlink_with_the_key_command_a_signed_fleet(
+        signed: SimFleet, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from test_interop import MavProxy
+
+    observer = Station(signed.key, port=signed.outputs[0])
+    mp = MavProxy(signed.outputs[1], tmp_path, target=3)
+    try:
+        mp.expect(r"Detected vehicle 3:1")
+        # without the key its packets (heartbeats, the parameter download) are refused
+        deadline = time.monotonic() + 20
+        while signed.router.stats()["codec"]["ground"]["unsigned"] == 0:
+            assert time.monotonic() < deadline, "MAVProxy's unsigned packets not counted"
+            time.sleep(0.05)
+        mp.send(f"signing key {PASSPHRASE}")
+        mp.expect(r"Setup signing key")
+        mp.send("mode LOITER")
+        mp.expect(r"COMMAND_ACK: DO_SET_MODE: ACCEPTED")
+        deadline = time.monotonic() + 20
+        while observer.heartbeat_of(3).custom_mode != LOITER:
+            assert time.monotonic() < deadline, "MAVProxy's mode change not flown"
+    finally:
+        mp.close()
+        observer.close()
+    # pymavlink's own signing (mavutil.setup_signing), straight to autopilot port 4
+    observer = Station(signed.key, port=signed.outputs[0])
+    monkeypatch.setenv("MAVLINK20", "1")
+    from pymavlink import mavutil
+    mavutil.set_dialect("ardupilotmega")
+    conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{signed.plan.autopilot(4)}",
+                                      source_system=252, source_component=190)
+    try:
+        conn.setup_signing(signed.key, sign_outgoing=True)
+        conn.mav.command_long_send(4, 1, d.MAV_CMD_DO_SET_MODE, 0,
+                                   d.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, LOITER, 0, 0, 0, 0, 0)
+        ack = conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=20)
+        assert ack is not None and ack.command == d.MAV_CMD_DO_SET_MODE
+        assert ack.result == d.MAV_RESULT_ACCEPTED
+        assert ack.get_signed()  # the autopilot port signs what it sends back
+        while (hb := observer.heartbeat_of(4)).custom_mode != LOITER:
+            pass
+        assert hb.base_mode & ARMED
+    finally:
+        conn.close()
+        observer.close()
+
+
+def test_a_burst_of_nan_setpoints_leaves_the_simulator_alive(tmp_path: Path) -> None:
+    fleet = SimFleet(tmp_path, None)
+    observer = Station(None, port=fleet.outputs[0])
+    attacker = Station(None, sysid=255)
+    try:
+        observer.heartbeat_of(6)
+        nan, inf = float("nan"), float("inf")
+        bad = [  # NaN, infinite and absurd targets, local and global
+            d.MAVLink_set_position_target_local_ned_message(
+                0, 6, 1, d.MAV_FRAME_LOCAL_NED, 0, nan, nan, -20, nan, 0, 0, 0, 0, 0, 0, 0),
+            d.MAVLink_set_position_target_local_ned_message(
+                0, 6, 1, d.MAV_FRAME_LOCAL_NED, 0, 10, 10, -20, inf, -inf, 0, 0, 0, 0, 0, 0),
+            d.MAVLink_set_position_target_local_ned_message(
+                0, 6, 1, d.MAV_FRAME_LOCAL_NED, 0, 3e38, -3e38, -20, 0, 0, 0, 0, 0, 0, 0, 0),
+            d.MAVLink_set_position_target_global_int_message(
+                0, 6, 1, d.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0, 473977000, 85456000, nan,
+                0, 0, 0, 0, 0, 0, 0, 0),
+        ]
+        burst = 400
+        for k in range(burst):
+            attacker.send(bad[k % len(bad)], fleet.autopilot(6))
+        for k in range(40):  # and through the ground port
+            attacker.send(bad[k % len(bad)], ("127.0.0.1", fleet.ground_port))
+        attacker.send(_request(6), fleet.autopilot(6))
+        _acked(attacker, 6, d.MAV_CMD_REQUEST_MESSAGE)
+        t0 = observer.until(lambda m: m.get_type() == "GLOBAL_POSITION_INT"
+                            and m.get_srcSystem() == 100).time_boot_ms
+        pos = observer.until(lambda m: m.get_type() == "LOCAL_POSITION_NED"
+                             and m.get_srcSystem() == 6 and m.time_boot_ms > t0 + 2000)
+        assert all(abs(v) < 1e4 for v in (pos.x, pos.y, pos.z, pos.vx, pos.vy, pos.vz))
+        assert fleet.sim.poll() is None, "the simulator died"
+        st = fleet.stop()
+        assert fleet.sim.returncode == 0
+        assert st["codec"]["autopilots"]["6"]["bad_value"] >= burst
+        assert st["codec"]["ground"]["bad_value"] >= 40
+    finally:
+        observer.close()
+        attacker.close()
+        fleet.close()
