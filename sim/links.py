@@ -105,8 +105,9 @@ class PeerLinks:
                      tr: asyncio.DatagramTransport) -> list[Any]:
         """Another peer's datagram on autopilot port `uav`: answered; its messages returned."""
         srv = self.services[uav]
-        srv.link(addr)  # SITL streams to whoever talks to it
         msgs = self.port_rx[uav].decode(data, now_s=time.time() if self.key else None)
+        if msgs:  # SITL streams to whoever talks to it (a refused packet opens no link)
+            srv.link(addr)
         for msg in msgs:
             for reply in srv.handle(msg, t_s, addr):
                 self._to_peer(uav, addr, reply, tr)
@@ -128,8 +129,10 @@ class PeerLinks:
 
     def on_ground(self, data: bytes, addr: Addr, t_s: float) -> None:
         """A ground station's messages: each to the vehicle(s) it addresses, replies back."""
-        self.ground.setdefault(addr, None)
-        for msg in self.ground_rx.decode(data, now_s=time.time() if self.key else None):
+        msgs = self.ground_rx.decode(data, now_s=time.time() if self.key else None)
+        if msgs:  # a refused packet (unsigned, in a signed fleet) opens no link
+            self.ground.setdefault(addr, None)
+        for msg in msgs:
             self.peers[f"ground_{msg.get_type()}"] += 1
             for i, srv in self.services.items():
                 for reply in srv.handle(msg, t_s, addr):

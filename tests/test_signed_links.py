@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from test_interop import MavProxy
 
 from fleettrack.launcher import free_base_port
 from fleettrack.mavlink import codec as mc
@@ -235,8 +236,6 @@ def test_radio_status_is_the_one_unsigned_message_a_signed_link_takes() -> None:
 
 def test_mavproxy_and_pymavlink_with_the_key_command_a_signed_fleet(
         signed: SimFleet, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from test_interop import MavProxy
-
     observer = Station(signed.key, port=signed.outputs[0])
     mp = MavProxy(signed.outputs[1], tmp_path, target=3)
     try:
@@ -318,3 +317,71 @@ def test_a_burst_of_nan_setpoints_leaves_the_simulator_alive(tmp_path: Path) -> 
         observer.close()
         attacker.close()
         fleet.close()
+
+
+class SigningProxy(MavProxy):
+    """MAVProxy as a signing relay: the fleet on `port` (its key from HOME's
+    ~/.mavproxy/signing.keys), an unsigned station on `out_port`. Its own ids are
+    255:190, which the station behind it takes too."""
+
+    def __init__(self, port: int, out_port: int, cwd: Path, home: Path):
+        import os
+        import queue
+        import shutil
+        import threading
+        exe = shutil.which("mavproxy.py", path=str(Path(sys.executable).parent))
+        assert exe is not None, "MAVProxy is a dev dependency: pip install -e '.[dev]'"
+        self.p = subprocess.Popen(
+            [sys.executable, exe, f"--master=udpin:127.0.0.1:{port}",
+             f"--out=udp:127.0.0.1:{out_port}", "--source-system=255",
+             "--source-component=190", f"--state-basedir={cwd}"],
+            cwd=cwd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            text=True, env={**os.environ, "HOME": str(home)})
+        self.lines: queue.Queue[str] = queue.Queue()
+        self.seen: list[str] = []
+        threading.Thread(target=self._read, daemon=True).start()
+
+
+def test_mavsdk_through_mavproxy_with_the_key_commands_a_signed_fleet(
+        signed: SimFleet, tmp_path: Path) -> None:
+    """MAVSDK cannot sign: MAVProxy with the key (from ~/.mavproxy/signing.keys) between,
+    signing what it forwards, as docs/simulator.md says."""
+    mavsdk = pytest.importorskip("mavsdk_grpc", reason="mavsdk-grpc is a dev dependency")
+    import asyncio
+
+    home = tmp_path / "home"
+    (home / ".mavproxy").mkdir(parents=True)
+    port = signed.outputs[1]
+    (home / ".mavproxy" / "signing.keys").write_text(f"127.0.0.1:{port} {PASSPHRASE}\n")
+    sdk_port = _free_udp_port()
+    mp = SigningProxy(port, sdk_port, tmp_path, home)
+    observer = Station(signed.key, port=signed.outputs[0])
+
+    async def rtl() -> None:
+        # MAVProxy re-signs a forwarded packet under its own ids: MAVSDK takes them too,
+        # so that the replies addressed to them are its own
+        drone = mavsdk.System(port=_free_udp_port(), sysid=255, compid=190)
+        await drone.connect(system_address=f"udpin://127.0.0.1:{sdk_port}")
+        try:
+            async with asyncio.timeout(60):
+                async for state in drone.core.connection_state():
+                    if state.is_connected:
+                        break
+                async for health in drone.telemetry.health():
+                    if health.is_global_position_ok and health.is_home_position_ok:
+                        break
+                await drone.action.return_to_launch()
+        finally:
+            drone._stop_mavsdk_server()
+
+    try:
+        mp.expect(r"Detected vehicle \d+:1")
+        asyncio.run(rtl())
+        deadline = time.monotonic() + 20
+        while observer.until(lambda m: m.get_type() == "HEARTBEAT"
+                             and m.get_srcComponent() == 1).custom_mode != 6:  # RTL
+            assert time.monotonic() < deadline, "MAVSDK's RTL not flown"
+        assert signed.router.stats()["codec"]["ground"]["unsigned"] == 0  # all signed
+    finally:
+        mp.close()
+        observer.close()

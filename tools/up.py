@@ -271,6 +271,21 @@ def run(args: argparse.Namespace) -> int:
                      + (f" (scoring starts at {lo:g} s: nothing scored yet)" if flown < lo
                         else ""))
         return failed
+    if code != 0:  # the simulator died: the table above is of what it flew; say why
+        console.error(f"the simulator exited with code {code}: {_last_line(out / 'sim.log')} "
+                      f"(see {out}/sim.log)")
+        return 1
     console.note(f"run directory: {out} (run.tlog, score.json, logs)")
-    return 0 if code == 0 else 1
+    return 0
+
+
+def _last_line(log: Path, tail_bytes: int = 4096) -> str:
+    """The last non-empty line of a process's log (its error, after a traceback)."""
+    try:
+        with log.open("rb") as f:
+            f.seek(max(0, log.stat().st_size - tail_bytes))
+            lines = f.read().decode("utf-8", "replace").splitlines()
+    except OSError:
+        return "no log"
+    return next((ln.strip() for ln in reversed(lines) if ln.strip()), "empty log")
 
