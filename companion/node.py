@@ -9,7 +9,8 @@ One UDP socket. In: the sensor's FOLLOW_TARGET (system = our id, component 100)
 or the target's GLOBAL_POSITION_INT; the autopilot's telemetry (with the free
 clock only from the autopilot's address); neighbours' FLEET_ESTIMATE (or FLEET_RELAY
 parts), FLEET_SYNC and (range) FLEET_LINKS via the hub; COMMAND_LONG NAV_LAND to this
-companion. Out: FLEET_ESTIMATE (or FLEET_RELAY), FLEET_VERDICT, STATUSTEXT to the hub;
+companion from the ground (system 250; a neighbour's is refused). Out: FLEET_ESTIMATE
+(or FLEET_RELAY), FLEET_VERDICT, STATUSTEXT to the hub;
 commands and setpoints (once flying) to the autopilot; HEARTBEAT
 (MAV_TYPE_ONBOARD_CONTROLLER, component 191) to both.
 """
@@ -199,7 +200,10 @@ class CompanionNode:
                 tr.links(msg)  # a range topology: the step's links in force, before its tick
             elif name == "COMMAND_LONG" and msg.target_system == self.uav and (
                     msg.target_component == ids.COMPANION_COMPONENT):
-                self._on_command(msg, addr)
+                if src == ids.GROUND_SYSTEM:  # the ground commands; neighbours never
+                    self._on_command(msg, addr)
+                else:
+                    self.counters["foreign"] += 1
             elif name in _AUTOPILOT_MESSAGES:
                 if src == self.uav and comp == ids.AUTOPILOT_COMPONENT and (
                         not self.cfg.free or addr == self._autopilot):  # free: its link only

@@ -40,7 +40,13 @@ d = mc.dialect
 GUIDED, LOITER, LAND = 4, 5, 9
 ARMED = d.MAV_MODE_FLAG_SAFETY_ARMED
 
-pytestmark = [pytest.mark.slow, pytest.mark.fleet, pytest.mark.timeout(120)]
+
+
+def _fleet(test: Any) -> Any:
+    """A test that starts a simulator (the others here are in-process)."""
+    for mark in (pytest.mark.slow, pytest.mark.fleet, pytest.mark.timeout(120)):
+        test = mark(test)
+    return test
 
 
 def _free_udp_port() -> int:
@@ -172,6 +178,7 @@ def _acked(station: Station, uav: int, command: int) -> Any:
                          and m.command == command)
 
 
+@_fleet
 def test_a_signed_fleet_obeys_no_unsigned_command_on_any_port(signed: SimFleet) -> None:
     observer = Station(signed.key, port=signed.outputs[0])
     attacker = Station(None, sysid=255)
@@ -234,6 +241,7 @@ def test_radio_status_is_the_one_unsigned_message_a_signed_link_takes() -> None:
         "COMMAND_LONG"]
 
 
+@_fleet
 def test_mavproxy_and_pymavlink_with_the_key_command_a_signed_fleet(
         signed: SimFleet, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     observer = Station(signed.key, port=signed.outputs[0])
@@ -278,6 +286,7 @@ def test_mavproxy_and_pymavlink_with_the_key_command_a_signed_fleet(
         observer.close()
 
 
+@_fleet
 def test_a_burst_of_nan_setpoints_leaves_the_simulator_alive(tmp_path: Path) -> None:
     fleet = SimFleet(tmp_path, None)
     observer = Station(None, port=fleet.outputs[0])
@@ -342,6 +351,7 @@ class SigningProxy(MavProxy):
         threading.Thread(target=self._read, daemon=True).start()
 
 
+@_fleet
 def test_mavsdk_through_mavproxy_with_the_key_commands_a_signed_fleet(
         signed: SimFleet, tmp_path: Path) -> None:
     """MAVSDK cannot sign: MAVProxy with the key (from ~/.mavproxy/signing.keys) between,
@@ -385,3 +395,36 @@ def test_mavsdk_through_mavproxy_with_the_key_commands_a_signed_fleet(
     finally:
         mp.close()
         observer.close()
+
+
+def test_a_companion_lands_on_the_ground_s_command_never_a_neighbour_s() -> None:
+    from companion.bringup import ARMED_FLAG, Phase
+    from companion.config import CompanionConfig
+    from companion.node import CompanionNode
+    from fleettrack.mavlink import ids
+    from fleettrack.scenario import load_scenario
+
+    node = CompanionNode(CompanionConfig(uav=1, scenario_path=str(PAPER), clock="free"),
+                         load_scenario(PAPER))
+    ap = mc.Codec(1, ids.AUTOPILOT_COMPONENT)
+    hb = d.MAVLink_heartbeat_message(d.MAV_TYPE_QUADROTOR, d.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                                     1 | ARMED_FLAG, GUIDED, d.MAV_STATE_ACTIVE, 3)
+    gpi = d.MAVLink_global_position_int_message(0, 0, 0, 120_000, 20_000, 0, 0, 0, 65535)
+    ack = d.MAVLink_command_ack_message(d.MAV_CMD_SET_MESSAGE_INTERVAL,
+                                        d.MAV_RESULT_ACCEPTED, 0, 0, 1, 191)
+    node._autopilot = ("127.0.0.1", 9)
+    node.on_datagram(ap.encode(hb) + ap.encode(gpi), ("127.0.0.1", 9))
+    node.on_datagram(b"".join(ap.encode(ack) for _ in range(4)), ("127.0.0.1", 9))
+    for _ in range(3):
+        node.on_datagram(ap.encode(hb) + ap.encode(gpi), ("127.0.0.1", 9))
+    assert node.bringup.phase is Phase.FLY
+    land = _long(1, d.MAV_CMD_NAV_LAND, component=ids.COMPANION_COMPONENT)
+    foreign = node.counters["foreign"]
+    for sender in (mc.Codec(2, ids.COMPANION_COMPONENT),  # a neighbour
+                   mc.Codec(ids.TARGET_SYSTEM, 1)):
+        node.on_datagram(sender.encode(land), ("127.0.0.1", 15012))
+    assert node.bringup.phase is Phase.FLY
+    assert node.counters["foreign"] == foreign + 2
+    node.on_datagram(mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT).encode(land),
+                     ("127.0.0.1", 14550))
+    assert node.bringup.phase is Phase.LAND
