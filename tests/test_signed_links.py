@@ -428,3 +428,23 @@ def test_a_companion_lands_on_the_ground_s_command_never_a_neighbour_s() -> None
     node.on_datagram(mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT).encode(land),
                      ("127.0.0.1", 14550))
     assert node.bringup.phase is Phase.LAND
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_up_names_a_dead_simulator_in_an_error_line(tmp_path: Path) -> None:
+    """The simulator dies mid-run (here SIGKILL): `up` ends with exit 1 and an error line
+    naming it, not with only a table of what was flown."""
+    from test_up_signals import _start, _wait, fleet_pids
+
+    proc, _ = _start(tmp_path)
+    sims = [pid for pid in fleet_pids(proc.pid)
+            if b"sim" in Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")]
+    assert len(sims) == 1
+    import os
+    os.kill(sims[0], signal.SIGKILL)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1
+    lines = [ln for ln in err.decode().splitlines() if ln.startswith("error:")]
+    assert lines and "the simulator exited with code -9" in lines[-1], err.decode()[-2000:]
+    assert _wait(lambda: not fleet_pids(proc.pid), 10)
