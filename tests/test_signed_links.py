@@ -448,3 +448,32 @@ def test_up_names_a_dead_simulator_in_an_error_line(tmp_path: Path) -> None:
     lines = [ln for ln in err.decode().splitlines() if ln.startswith("error:")]
     assert lines and "the simulator exited with code -9" in lines[-1], err.decode()[-2000:]
     assert _wait(lambda: not fleet_pids(proc.pid), 10)
+
+
+def test_keygen_passphrase_gives_mavproxy_s_key(tmp_path: Path,
+                                                monkeypatch: pytest.MonkeyPatch,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """`fleettrack keygen --passphrase` reads the passphrase from stdin and writes the key
+    MAVProxy's `signing key PASSPHRASE` derives (its own function is the oracle)."""
+    import argparse
+    import io
+
+    from MAVProxy.modules.mavproxy_signing import SigningModule
+
+    from tools import keygen
+
+    parser = argparse.ArgumentParser()
+    keygen.add_arguments(parser)
+    path = tmp_path / "fleet.key"
+    monkeypatch.setattr(sys, "stdin", io.StringIO(PASSPHRASE + "\n"))
+    assert keygen.run(parser.parse_args([str(path), "--passphrase"])) == 0
+    assert PASSPHRASE not in path.read_text()
+    assert load_signing_key(str(path)) == SigningModule.passphrase_to_key(None, PASSPHRASE)
+    assert path.stat().st_mode & 0o777 == 0o600
+    capsys.readouterr()
+    for bad in ("short", "two words here", "pässphrase-long"):
+        monkeypatch.setattr(sys, "stdin", io.StringIO(bad + "\n"))
+        assert keygen.run(parser.parse_args([str(tmp_path / "x.key"), "--passphrase"])) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: the passphrase") and err.count("\n") == 1, err
+        assert not (tmp_path / "x.key").exists()
