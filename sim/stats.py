@@ -10,18 +10,19 @@ ports. Per type, tlog count = sent - sent_unrecorded + received, where
 HEARTBEAT and the hub's FLEET_SYNC announcements (derivable from the recorded
 estimates). What other peers send to an autopilot port is recorded and
 counted as received too; the ground port's traffic and the replies to other
-peers are counted in `peers`, not recorded. What each port's codec refused (malformed,
-unsigned in a signed fleet, bad values such as a NaN setpoint) is in `codec`: the hub,
-the ground port (`ground`) and each autopilot port (its companion and other peers).
-Forwarded estimates are the received bytes passed on, not recorded again: forwarded =
-the sum over routed FLEET_ESTIMATEs of the sender's neighbours in the fleet's graph
-(routed x the degree on a regular graph: 2 on the ring, 2k on ring-k) - FLEET_DROP
-records - drops["range"] (on a range topology, messages on slot links out of range: not
-recorded, the step's FLEET_LINKS
+peers are counted in `peers`, not recorded. Forwarded estimates are the
+received bytes passed on, not recorded again: forwarded = the sum over routed
+FLEET_ESTIMATEs of the sender's neighbours in the fleet's graph (routed x the degree on a
+regular graph: 2 on the ring, 2k on ring-k) - FLEET_DROP records - drops["range"] (on a
+range topology, messages on slot links out of range: not recorded, the step's FLEET_LINKS
 say which), where routed = received FLEET_ESTIMATE - drops["foreign"]. On SIGTERM the
 run ends with a closing STATUSTEXT (id `ids.RUN_END_STATUSTEXT_ID`) and the tlog is flushed and
 fsynced; on SIGKILL at most the unflushed last half second is lost and the
 file ends on a whole record.
+
+What each port's codec refused (malformed, unsigned in a signed fleet, bad values such
+as a NaN setpoint) is in `codec`: the hub, the ground port (`ground`) and each autopilot
+port (its companion and other peers, summed).
 """
 
 from __future__ import annotations
