@@ -477,3 +477,53 @@ def test_keygen_passphrase_gives_mavproxy_s_key(tmp_path: Path,
         err = capsys.readouterr().err
         assert err.startswith("error: the passphrase") and err.count("\n") == 1, err
         assert not (tmp_path / "x.key").exists()
+
+
+LOCAL_FIELDS = ("x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz")
+YAW_IGNORED = 0x400 | 0x800
+
+
+def _local(**kw: float) -> Any:
+    f = dict.fromkeys(LOCAL_FIELDS, 0.0) | {"z": -20.0, "yaw": 0.0, "yaw_rate": 0.0}
+    mask = int(kw.pop("type_mask", 0))
+    f |= kw
+    return d.MAVLink_set_position_target_local_ned_message(
+        1000, 1, 1, d.MAV_FRAME_LOCAL_NED, mask, *(f[k] for k in LOCAL_FIELDS),
+        f["yaw"], f["yaw_rate"])
+
+
+def test_setpoints_out_of_physical_range_are_refused_before_any_vehicle() -> None:
+    from companion.messages import setpoint_msg
+    from fleettrack.core.types import Setpoint
+    from fleettrack.mavlink.geo import Home
+
+    tx = mc.Codec(1, 191)
+
+    def taken(msg: Any) -> bool:
+        rx = mc.Codec(1, 1)
+        out = rx.decode(tx.encode(msg))
+        assert len(out) + rx.counters.bad_value == 1
+        return bool(out)
+
+    sp = Setpoint(12.0, (35.0, -40.0), (3.0, -2.0))  # what the companion sends: taken
+    assert taken(setpoint_msg(sp, 1, 20.0, None))
+    assert taken(setpoint_msg(sp, 1, 20.0, Home(47.3977, 8.5456, 25.0)))
+    assert taken(_local(x=9e5, vx=900.0, afz=-900.0))  # large, still physical
+    lim = mc.SETPOINT_LIMITS
+    for field in LOCAL_FIELDS:
+        big = 2 * max(lim.local_xy_m, lim.alt_m, lim.speed_mps, lim.accel_mps2)
+        for bad in (float("nan"), float("inf"), -float("inf"), 3e38, -big):
+            assert not taken(_local(**{field: bad})), (field, bad)
+    nan = float("nan")
+    assert taken(_local(yaw=nan, yaw_rate=nan, type_mask=YAW_IGNORED))  # ignored: left NaN
+    assert not taken(_local(yaw=nan, type_mask=0x800))
+    assert not taken(_local(yaw_rate=nan, type_mask=0x400))
+
+    def global_int(lat: int, lon: int, alt: float) -> Any:
+        return d.MAVLink_set_position_target_global_int_message(
+            0, 1, 1, d.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0, lat, lon, alt, *[0.0] * 8)
+
+    assert taken(global_int(473977000, 85456000, 20.0))
+    for lat, lon, alt in [(473977000, 85456000, nan), (910000000, 0, 20.0),
+                          (0, 1810000000, 20.0), (0, 0, 1e6)]:
+        assert not taken(global_int(lat, lon, alt)), (lat, lon, alt)
