@@ -105,6 +105,16 @@ def test_every_packet_of_a_signed_run_is_signed(clean_signed) -> None:
 
 
 @pytest.mark.fleet
+def test_the_launcher_s_ground_router_checks_signatures_too(clean_signed) -> None:
+    out, _ = clean_signed
+    st = _stats(out, "router-stats.json")
+    assert st["signing"] is True
+    fleet = st["codec"]["fleet"]  # the simulator's ground link: all signed with the key
+    assert fleet["decoded"] > 100
+    assert fleet["unsigned"] == fleet["bad_signature"] == fleet["replayed"] == 0
+
+
+@pytest.mark.fleet
 def test_spoofing_a_signed_fleet_changes_nothing(clean_signed, attacked_signed) -> None:
     clean_out, _ = clean_signed
     out, codes, sent, n_replays = attacked_signed
