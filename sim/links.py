@@ -11,7 +11,9 @@ receive unsigned (but RADIO_STATUS) or badly signed is refused before any vehicl
 it, counted in `ground_rx` and `port_rx` (sim-stats.json `codec.ground`,
 `codec.autopilots`). Who may command a vehicle: a ground station on the ground port,
 the companion or a ground station on the vehicle's own autopilot port; signed, in a
-signed fleet. The hub port acts on no command.
+signed fleet. The hub port acts on no command, and no port on a message with another
+follower's system id (`peers["refused_follower_ids"]`): a neighbour, even signed,
+commands no vehicle.
 """
 
 from __future__ import annotations
@@ -109,9 +111,19 @@ class PeerLinks:
         if msgs:  # SITL streams to whoever talks to it (a refused packet opens no link)
             srv.link(addr)
         for msg in msgs:
-            for reply in srv.handle(msg, t_s, addr):
-                self._to_peer(uav, addr, reply, tr)
+            if self._station(msg, uav):
+                for reply in srv.handle(msg, t_s, addr):
+                    self._to_peer(uav, addr, reply, tr)
         return msgs
+
+    def _station(self, msg: Any, uav: int | None = None) -> bool:
+        """Whether `msg` is a station's, to act on: never one with another follower's
+        system id (a neighbour commands no vehicle; no follower talks to the ground port)."""
+        src = msg.get_srcSystem()
+        if src != uav and src in self.services:
+            self.peers["refused_follower_ids"] += 1
+            return False
+        return True
 
     def autopilot_streams(self, uav: int, t_s: float, skip: Addr,
                           tr: asyncio.DatagramTransport) -> None:
@@ -134,6 +146,8 @@ class PeerLinks:
             self.ground.setdefault(addr, None)
         for msg in msgs:
             self.peers[f"ground_{msg.get_type()}"] += 1
+            if not self._station(msg):
+                continue
             for i, srv in self.services.items():
                 for reply in srv.handle(msg, t_s, addr):
                     self.send(self.codec(i, addr), reply, addr, self.transport, record=False)

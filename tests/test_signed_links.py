@@ -58,8 +58,9 @@ def _free_udp_port() -> int:
 class Station:
     """A ground-station socket with its own codec (signed when given the key)."""
 
-    def __init__(self, key: bytes | None, sysid: int = 254, port: int = 0):
-        self.codec = mc.Codec(sysid, 190, signing_key=key)
+    def __init__(self, key: bytes | None, sysid: int = 254, port: int = 0,
+                 component: int = 190):
+        self.codec = mc.Codec(sysid, component, signing_key=key)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", port))
         self.sock.settimeout(0.2)
@@ -183,6 +184,7 @@ def test_a_signed_fleet_obeys_no_unsigned_command_on_any_port(signed: SimFleet) 
     observer = Station(signed.key, port=signed.outputs[0])
     attacker = Station(None, sysid=255)
     sentinel = Station(signed.key, sysid=253)
+    neighbour = Station(signed.key, sysid=2, component=191)  # follower 2's companion
     try:
         for uav in range(1, N + 1):  # the fleet is up, every vehicle flying GUIDED
             hb = observer.heartbeat_of(uav)
@@ -200,6 +202,17 @@ def test_a_signed_fleet_obeys_no_unsigned_command_on_any_port(signed: SimFleet) 
         for uav in (6, 7):  # straight to the vehicle's own autopilot port
             for msg in _attacks(uav) * 3:
                 attacker.send(msg, signed.autopilot(uav))
+        # A neighbour (follower 2's companion ids) with the key commands no other vehicle.
+        from_neighbour = 0
+        for link, (addr, uav) in enumerate([
+                (signed.listen, 3), (("127.0.0.1", signed.ground_port), 5),
+                (signed.autopilot(6), 6), (signed.autopilot(7), 7)]):
+            # a signed stream per path: the router's copies may reach the simulator after
+            # the direct ones, which MAVLink's replay check would take for replays
+            neighbour.codec = mc.Codec(2, 191, signing_key=signed.key, link_id=link)
+            for msg in _attacks(uav):
+                neighbour.send(msg, addr)
+                from_neighbour += 1
         # The same path signed: answered, so everything sent before was handled.
         for addr, uav in [(signed.listen, 1), (("127.0.0.1", signed.ground_port), 4),
                           (signed.autopilot(6), 6), (signed.autopilot(7), 7)]:
@@ -221,8 +234,9 @@ def test_a_signed_fleet_obeys_no_unsigned_command_on_any_port(signed: SimFleet) 
         assert st["codec"]["ground"]["unsigned"] >= sent["sim ground port"]
         for uav in (6, 7):
             assert st["codec"]["autopilots"][str(uav)]["unsigned"] >= len(_attacks(uav)) * 3
+        assert st["peers"]["refused_follower_ids"] >= from_neighbour
     finally:
-        for s in (observer, attacker, sentinel):
+        for s in (observer, attacker, sentinel, neighbour):
             s.close()
 
 
