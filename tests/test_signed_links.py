@@ -6,8 +6,11 @@ A real simulator (`python -m sim`, the fleet's vehicles flying GUIDED, no compan
 `fleettrack.router.UdpRouter` holding the same key, as `fleettrack up` runs it. An
 attacker without the key sends the commands of the issue (force disarm, NAV_LAND, RTL,
 DO_SET_MODE, SET_MODE) to the router's ground port, to the simulator's own ground port
-and to autopilot ports; none is obeyed, each is counted. Ground stations with the key
-(MAVProxy's `signing key PASSPHRASE`, pymavlink's `setup_signing`) command as usual.
+and to autopilot ports, and a neighbour with the key sends them under follower 2's ids;
+none is obeyed, each is counted. Ground stations with the key (MAVProxy's `signing key
+PASSPHRASE` or signing.keys, pymavlink's `setup_signing`, MAVSDK behind a signing
+MAVProxy) command as usual. 400 NaN and absurd setpoints leave the simulator alive;
+`up` names a dead simulator in an error line.
 """
 
 from __future__ import annotations
@@ -39,7 +42,6 @@ PASSPHRASE = "fleet-29-passphrase"
 d = mc.dialect
 GUIDED, LOITER, LAND = 4, 5, 9
 ARMED = d.MAV_MODE_FLAG_SAFETY_ARMED
-
 
 
 def _fleet(test: Any) -> Any:
@@ -81,6 +83,17 @@ class Station:
                 if pred(m):
                     return m
         raise AssertionError("no such message in time")
+
+    def drain(self) -> None:
+        """Drop what is queued: the next message read was sent from now on."""
+        self.sock.setblocking(False)
+        try:
+            while True:
+                self.sock.recvfrom(65536)
+        except BlockingIOError:
+            pass
+        finally:
+            self.sock.settimeout(0.2)
 
     def heartbeat_of(self, uav: int, timeout_s: float = 20.0) -> Any:
         return self.until(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == uav
@@ -219,14 +232,15 @@ def test_a_signed_fleet_obeys_no_unsigned_command_on_any_port(signed: SimFleet) 
             sentinel.send(_request(uav), addr)
             ack = _acked(sentinel, uav, d.MAV_CMD_REQUEST_MESSAGE)
             assert ack.result == d.MAV_RESULT_ACCEPTED
-        for uav in range(1, N):
+        observer.drain()  # heartbeats from before the attacks were handled
+        for uav in range(1, N + 1):
             hb = observer.heartbeat_of(uav)
             assert hb.custom_mode == GUIDED, f"UAV {uav} left GUIDED: {hb}"
             assert hb.base_mode & ARMED, f"UAV {uav} was disarmed"
         routed = signed.router.stats()["codec"]["ground"]
         assert routed["unsigned"] >= sent["router"]
         st = signed.stop()
-        for uav in range(1, N):
+        for uav in range(1, N + 1):
             ap = st["autopilots"][str(uav)]
             assert (ap["mode"], ap["phase"]) == ("GUIDED", "flying"), (uav, ap)
             assert not any(k.startswith("command_") and k != "command_accepted"
@@ -379,7 +393,6 @@ def test_mavsdk_through_mavproxy_with_the_key_commands_a_signed_fleet(
     (home / ".mavproxy" / "signing.keys").write_text(f"127.0.0.1:{port} {PASSPHRASE}\n")
     sdk_port = _free_udp_port()
     mp = SigningProxy(port, sdk_port, tmp_path, home)
-    observer = Station(signed.key, port=signed.outputs[0])
 
     async def rtl() -> None:
         # MAVProxy re-signs a forwarded packet under its own ids: MAVSDK takes them too,
@@ -395,20 +408,20 @@ def test_mavsdk_through_mavproxy_with_the_key_commands_a_signed_fleet(
                     if health.is_global_position_ok and health.is_home_position_ok:
                         break
                 await drone.action.return_to_launch()
+                async for mode in drone.telemetry.flight_mode():
+                    if mode.name == "RETURN_TO_LAUNCH":
+                        break
         finally:
             drone._stop_mavsdk_server()
 
     try:
         mp.expect(r"Detected vehicle \d+:1")
         asyncio.run(rtl())
-        deadline = time.monotonic() + 20
-        while observer.until(lambda m: m.get_type() == "HEARTBEAT"
-                             and m.get_srcComponent() == 1).custom_mode != 6:  # RTL
-            assert time.monotonic() < deadline, "MAVSDK's RTL not flown"
         assert signed.router.stats()["codec"]["ground"]["unsigned"] == 0  # all signed
     finally:
         mp.close()
-        observer.close()
+    modes = [ap["mode"] for ap in signed.stop()["autopilots"].values()]
+    assert sorted(modes) == ["GUIDED"] * (N - 1) + ["RTL"], modes  # MAVSDK's vehicle
 
 
 def test_a_companion_lands_on_the_ground_s_command_never_a_neighbour_s() -> None:
