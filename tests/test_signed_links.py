@@ -103,6 +103,38 @@ class Station:
         self.sock.close()
 
 
+class Proxy(MavProxy):
+    """MAVProxy (the tests' driver) with these arguments and environment, whose console
+    reader is joined before its pipes close."""
+
+    def __init__(self, args: list[str], cwd: Path, env: dict[str, str] | None = None):
+        import queue
+        import shutil
+        import threading
+        exe = shutil.which("mavproxy.py", path=str(Path(sys.executable).parent))
+        assert exe is not None, "MAVProxy is a dev dependency: pip install -e '.[dev]'"
+        self.p = subprocess.Popen(
+            [sys.executable, exe, *args, f"--state-basedir={cwd}"], cwd=cwd,
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            text=True, env=env)
+        self.lines: queue.Queue[str] = queue.Queue()
+        self.seen: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def close(self) -> None:
+        self.p.terminate()
+        try:
+            self.p.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self.p.kill()
+            self.p.wait()
+        self._reader.join(timeout=5)  # it ends at the pipe's end of file
+        for pipe in (self.p.stdin, self.p.stdout):
+            if pipe is not None:
+                pipe.close()
+
+
 class SimFleet:
     """The simulator and (signed fleets) the router to its ground output."""
 
@@ -273,7 +305,8 @@ def test_radio_status_is_the_one_unsigned_message_a_signed_link_takes() -> None:
 def test_mavproxy_and_pymavlink_with_the_key_command_a_signed_fleet(
         signed: SimFleet, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     observer = Station(signed.key, port=signed.outputs[0])
-    mp = MavProxy(signed.outputs[1], tmp_path, target=3)
+    mp = Proxy([f"--master=udpin:127.0.0.1:{signed.outputs[1]}", "--target-system=3"],
+               tmp_path)
     try:
         mp.expect(r"Detected vehicle 3:1")
         # without the key its packets (heartbeats, the parameter download) are refused
@@ -356,29 +389,6 @@ def test_a_burst_of_nan_setpoints_leaves_the_simulator_alive(tmp_path: Path) -> 
         fleet.close()
 
 
-class SigningProxy(MavProxy):
-    """MAVProxy as a signing relay: the fleet on `port` (its key from HOME's
-    ~/.mavproxy/signing.keys), an unsigned station on `out_port`. Its own ids are
-    255:190, which the station behind it takes too."""
-
-    def __init__(self, port: int, out_port: int, cwd: Path, home: Path):
-        import os
-        import queue
-        import shutil
-        import threading
-        exe = shutil.which("mavproxy.py", path=str(Path(sys.executable).parent))
-        assert exe is not None, "MAVProxy is a dev dependency: pip install -e '.[dev]'"
-        self.p = subprocess.Popen(
-            [sys.executable, exe, f"--master=udpin:127.0.0.1:{port}",
-             f"--out=udp:127.0.0.1:{out_port}", "--source-system=255",
-             "--source-component=190", f"--state-basedir={cwd}"],
-            cwd=cwd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-            text=True, env={**os.environ, "HOME": str(home)})
-        self.lines: queue.Queue[str] = queue.Queue()
-        self.seen: list[str] = []
-        threading.Thread(target=self._read, daemon=True).start()
-
-
 @_fleet
 def test_mavsdk_through_mavproxy_with_the_key_commands_a_signed_fleet(
         signed: SimFleet, tmp_path: Path) -> None:
@@ -392,7 +402,12 @@ def test_mavsdk_through_mavproxy_with_the_key_commands_a_signed_fleet(
     port = signed.outputs[1]
     (home / ".mavproxy" / "signing.keys").write_text(f"127.0.0.1:{port} {PASSPHRASE}\n")
     sdk_port = _free_udp_port()
-    mp = SigningProxy(port, sdk_port, tmp_path, home)
+    import os
+
+    # MAVProxy as a signing relay, its ids 255:190, which MAVSDK behind it takes too
+    mp = Proxy([f"--master=udpin:127.0.0.1:{port}", f"--out=udp:127.0.0.1:{sdk_port}",
+                "--source-system=255", "--source-component=190"], tmp_path,
+               env={**os.environ, "HOME": str(home)})
 
     async def rtl() -> None:
         # MAVProxy re-signs a forwarded packet under its own ids: MAVSDK takes them too,
