@@ -4,12 +4,23 @@ autopilot ports (a ground station pointed at one vehicle, as at SITL).
 Each (vehicle, peer) pair has its own codec, so its own sequence counter: MAVProxy
 `link` counts loss per link. Nothing here is recorded in the tlog but the target's
 GLOBAL_POSITION_INT (through `send`); the rest is counted in `peers`.
+
+A signed fleet signs these links too, as ArduPilot does once signing is on: what the
+ground port and an autopilot port send is signed with the fleet's key, and what they
+receive unsigned (but RADIO_STATUS) or badly signed is refused before any vehicle sees
+it, counted in `ground_rx` and `port_rx` (sim-stats.json `codec.ground`,
+`codec.autopilots`). Who may command a vehicle: a ground station on the ground port,
+the companion or a ground station on the vehicle's own autopilot port; signed, in a
+signed fleet. The hub port acts on no command, and no port on a message with another
+follower's system id (`peers["refused_follower_ids"]`): a neighbour, even signed,
+commands no vehicle.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import time
 from collections import Counter
 from collections.abc import Callable
 from typing import Any
@@ -61,18 +72,22 @@ class PeerLinks:
         self.clock = clock  # paces the streams (None: simulation time)
         # the target's GLOBAL_POSITION_INT is recorded: signed as the run's other records
         self.target = mc.Codec(ids.TARGET_SYSTEM, TARGET_COMPONENT, signing_key=key)
+        self.key = key
         self.ground: dict[Addr, None] = {}  # ground port peers: --gcs and whoever talks to it
         self.peers: Counter[str] = Counter()
         self.transport: asyncio.DatagramTransport | None = None
         self._codecs: dict[tuple[int, Any], mc.Codec] = {}
-        self._rx = mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT)
+        # what ground stations send to the ground port (sim-stats.json codec.ground)
+        self.ground_rx = mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT, signing_key=key)
         # what other peers send to autopilot port i (counted with the port's codec in stats)
-        self.port_rx = {i: mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT) for i in services}
+        self.port_rx = {i: mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT, signing_key=key)
+                        for i in services}
 
     def codec(self, uav: int, peer: Any) -> mc.Codec:
         c = self._codecs.get((uav, peer))
-        if c is None:  # a ground station's link: unsigned, its own sequence
-            c = self._codecs[(uav, peer)] = mc.Codec(uav, ids.AUTOPILOT_COMPONENT)
+        if c is None:  # a ground station's link: its own sequence, signed in a signed fleet
+            c = self._codecs[(uav, peer)] = mc.Codec(uav, ids.AUTOPILOT_COMPONENT,
+                                                     signing_key=self.key)
         return c
 
     def fly(self, dt: float, t: float) -> list[tuple[float, float]]:
@@ -92,12 +107,23 @@ class PeerLinks:
                      tr: asyncio.DatagramTransport) -> list[Any]:
         """Another peer's datagram on autopilot port `uav`: answered; its messages returned."""
         srv = self.services[uav]
-        srv.link(addr)  # SITL streams to whoever talks to it
-        msgs = self.port_rx[uav].decode(data)
+        msgs = self.port_rx[uav].decode(data, now_s=time.time() if self.key else None)
+        if msgs:  # SITL streams to whoever talks to it (a refused packet opens no link)
+            srv.link(addr)
         for msg in msgs:
-            for reply in srv.handle(msg, t_s, addr):
-                self._to_peer(uav, addr, reply, tr)
+            if self._station(msg, uav):
+                for reply in srv.handle(msg, t_s, addr):
+                    self._to_peer(uav, addr, reply, tr)
         return msgs
+
+    def _station(self, msg: Any, uav: int | None = None) -> bool:
+        """Whether `msg` is a station's, to act on: never one with another follower's
+        system id (a neighbour commands no vehicle; no follower talks to the ground port)."""
+        src = msg.get_srcSystem()
+        if src != uav and src in self.services:
+            self.peers["refused_follower_ids"] += 1
+            return False
+        return True
 
     def autopilot_streams(self, uav: int, t_s: float, skip: Addr,
                           tr: asyncio.DatagramTransport) -> None:
@@ -108,15 +134,20 @@ class PeerLinks:
 
     def _to_peer(self, uav: int, peer: Addr, msg: Any, tr: asyncio.DatagramTransport) -> None:
         self.peers[f"sent_{msg.get_type()}"] += 1
-        self.out.queue(tr, peer, self.codec(uav, peer).encode(msg))
+        self.out.queue(tr, peer, self.codec(uav, peer).encode(
+            msg, now_s=time.time() if self.key else None))
 
     # -- the ground port ------------------------------------------------------------
 
     def on_ground(self, data: bytes, addr: Addr, t_s: float) -> None:
         """A ground station's messages: each to the vehicle(s) it addresses, replies back."""
-        self.ground.setdefault(addr, None)
-        for msg in self._rx.decode(data):
+        msgs = self.ground_rx.decode(data, now_s=time.time() if self.key else None)
+        if msgs:  # a refused packet (unsigned, in a signed fleet) opens no link
+            self.ground.setdefault(addr, None)
+        for msg in msgs:
             self.peers[f"ground_{msg.get_type()}"] += 1
+            if not self._station(msg):
+                continue
             for i, srv in self.services.items():
                 for reply in srv.handle(msg, t_s, addr):
                     self.send(self.codec(i, addr), reply, addr, self.transport, record=False)

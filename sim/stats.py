@@ -19,6 +19,10 @@ say which), where routed = received FLEET_ESTIMATE - drops["foreign"]. On SIGTER
 run ends with a closing STATUSTEXT (id `ids.RUN_END_STATUSTEXT_ID`) and the tlog is flushed and
 fsynced; on SIGKILL at most the unflushed last half second is lost and the
 file ends on a whole record.
+
+What each port's codec refused (malformed, unsigned in a signed fleet, bad values such
+as a NaN setpoint) is in `codec`: the hub, the ground port (`ground`) and each autopilot
+port (its companion and other peers, summed).
 """
 
 from __future__ import annotations
@@ -68,6 +72,7 @@ def stats_of(g: Any) -> dict[str, Any]:
                                 "counters": s.counters} for i, s in g.services.items()},
         "codec": {
             "hub": g.ground.counters.as_dict(),
+            "ground": g.links.ground_rx.counters.as_dict(),  # the ground port's stations
             # everything that reached autopilot port i: its companion link and other peers
             "autopilots": {str(i): _sum(c.counters.as_dict(),
                                         g.links.port_rx[i].counters.as_dict())
