@@ -6,7 +6,8 @@ turns the name into the DO_SET_MODE parameters and reads the HEARTBEAT's
 `AUTOPILOT_TYPES`.
 
 - ArduPilot Copter: `custom_mode` is the mode number itself (ArduCopter's
-  `Mode::Number`: STABILIZE 0, GUIDED 4, LOITER 5, RTL 6, LAND 9). DO_SET_MODE
+  `Mode::Number`: STABILIZE 0, ALT_HOLD 2, AUTO 3, GUIDED 4, LOITER 5, RTL 6, LAND 9,
+  POSHOLD 16, BRAKE 17). DO_SET_MODE
   takes param1 = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, param2 = the number.
 - PX4: `custom_mode` packs a main mode in bits 16..23 and a sub mode in bits
   24..31 (`px4_custom_mode.h`: MANUAL 1, ALTCTL 2, POSCTL 3, AUTO 4, ACRO 5,
@@ -78,7 +79,7 @@ def _px4(main: int, sub: int = 0) -> int:
 ARDUCOPTER = AutopilotType(
     "ardupilot", MAV_AUTOPILOT_ARDUPILOTMEGA,
     {"stabilize": 0, "acro": 1, "alt_hold": 2, "auto": 3, "guided": 4, "loiter": 5,
-     "rtl": 6, "circle": 7, "land": 9, "brake": 17, "smart_rtl": 21})
+     "rtl": 6, "circle": 7, "land": 9, "poshold": 16, "brake": 17, "smart_rtl": 21})
 
 PX4 = AutopilotType(
     "px4", MAV_AUTOPILOT_PX4,

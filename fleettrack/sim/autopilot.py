@@ -19,8 +19,9 @@ from typing import Any
 
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink.geo import Home
+from fleettrack.sim import guided
 from fleettrack.sim.params import ParamError, ParamTable, copter_params
-from fleettrack.sim.vehicle import CopterMode, Result, Vehicle, VehicleRefused
+from fleettrack.sim.vehicle import MODE_RULES, CopterMode, Result, Vehicle, VehicleRefused
 
 dialect = mc.dialect
 Message = Any
@@ -62,7 +63,16 @@ _SENSORS = (dialect.MAV_SYS_STATUS_SENSOR_3D_GYRO | dialect.MAV_SYS_STATUS_SENSO
             | dialect.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | dialect.MAV_SYS_STATUS_AHRS
             | dialect.MAV_SYS_STATUS_SENSOR_BATTERY | dialect.MAV_SYS_STATUS_PREARM_CHECK)
 
-_POSITION_MODES = {CopterMode.GUIDED, CopterMode.LOITER, CopterMode.RTL}
+_POSITION_MODES = {mode for mode, rule in MODE_RULES.items() if rule.needs_position}
+"""HEARTBEAT's GUIDED_ENABLED flag: ArduCopter sets it in the modes that navigate."""
+
+OWN_COMPONENTS = (0, dialect.MAV_COMP_ID_AUTOPILOT1)
+"""A command's target_component this autopilot acts on: broadcast, or itself."""
+
+SETPOINT_LEAD_MAX_S = 0.5
+"""A setpoint stamped (time_boot_ms) at most this long before now is taken as meant
+then (a lockstep companion's, a step late); any other stamp (a station's own boot
+clock) as now, which is when ArduCopter starts flying a target."""
 
 DATA_STREAMS: dict[int, tuple[str, ...]] = {
     dialect.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
@@ -127,6 +137,7 @@ class CopterService:
             dialect.MAV_CMD_NAV_LAND: lambda *a: self._to_mode(CopterMode.LAND),
             dialect.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda *a: self._to_mode(CopterMode.RTL),
             dialect.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_interval,
+            dialect.MAV_CMD_GET_MESSAGE_INTERVAL: self._cmd_get_interval,
             dialect.MAV_CMD_REQUEST_MESSAGE: self._cmd_request,
             dialect.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
                 lambda *a: (Result.ACCEPTED, [self.build("AUTOPILOT_VERSION", a[-1])]),
@@ -289,11 +300,21 @@ class CopterService:
         self._link_now = key
         return handler(self, msg, now_s)
 
+    def _for_another_component(self, msg: Message) -> bool:
+        if msg.target_component in OWN_COMPONENTS:
+            return False
+        self._count("command_other_component")
+        return True
+
     def _on_command_long(self, msg: Message, now_s: float) -> list[Message]:
+        if self._for_another_component(msg):
+            return []
         return self._command(msg, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4,
                                                 msg.param5, msg.param6, msg.param7), now_s)
 
     def _on_command_int(self, msg: Message, now_s: float) -> list[Message]:
+        if self._for_another_component(msg):
+            return []
         if msg.command == dialect.MAV_CMD_DO_REPOSITION:
             return self._reposition(msg, now_s)
         return self._command(msg, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4,
@@ -317,14 +338,22 @@ class CopterService:
         return [ack, *extra, *self.statustexts()]
 
     def _reposition(self, msg: Message, now_s: float) -> list[Message]:
+        """DO_REPOSITION in its frame (MAVSDK's goto_location: GLOBAL, AMSL altitude)."""
         v = self.vehicle
-        from fleettrack.core.types import Setpoint
-        e, n, _ = self.home.to_enu(msg.x / 1e7, msg.y / 1e7, self.home.alt_m)
-        ok = v.command_setpoint(Setpoint(now_s, (e, n), (0.0, 0.0)),
-                                msg.z if math.isfinite(msg.z) else None)
-        result = Result.ACCEPTED if ok else Result.DENIED
+        read = guided.reposition(msg, v, self.home, v.mode is CopterMode.GUIDED, now_s)
+        result = read.result
+        if read.target is not None:
+            try:
+                if read.change_mode and v.mode is not CopterMode.GUIDED:
+                    v.set_mode(CopterMode.GUIDED)
+                result = Result.ACCEPTED if v.command_target(read.target) else Result.DENIED
+            except VehicleRefused as exc:
+                result = Result.FAILED
+                v.messages.append(exc.reason)
+        self._count(f"command_{result.name.lower()}")
         return [dialect.MAVLink_command_ack_message(msg.command, int(result), 0, 0,
-                                                    msg.get_srcSystem(), msg.get_srcComponent())]
+                                                    msg.get_srcSystem(), msg.get_srcComponent()),
+                *self.statustexts()]
 
     def _cmd_arm(self, p1: float, p2: float, *rest: float) -> tuple[Result, list[Message]]:
         if p1 >= 0.5:
@@ -372,6 +401,16 @@ class CopterService:
             self.link(self._link_now).set_interval(name, p2 / 1e6 if p2 > 0 else None, now_s)
         return Result.ACCEPTED, []
 
+    def _cmd_get_interval(self, p1: float, *rest: float) -> tuple[Result, list[Message]]:
+        """MESSAGE_INTERVAL for this link, as ArduPilot: -1 when not streamed, 0 and
+        FAILED for a message it does not know."""
+        name = self._name_of(int(p1))
+        if name is None or name not in self._builders:
+            return Result.FAILED, [dialect.MAVLink_message_interval_message(int(p1), 0)]
+        every = self.link(self._link_now).intervals_s.get(name)
+        us = -1 if every is None else int(round(every * 1e6))
+        return Result.ACCEPTED, [dialect.MAVLink_message_interval_message(int(p1), us)]
+
     def _cmd_request(self, p1: float, *rest: float) -> tuple[Result, list[Message]]:
         name = self._name_of(int(p1))
         if name is None or name not in self._builders:
@@ -389,6 +428,14 @@ class CopterService:
                 link.set_interval(name, every, now_s)
         return []
 
+    def _on_timesync(self, msg: Message, now_s: float) -> list[Message]:
+        """As ArduPilot: a request (tc1 0) is answered with tc1 = own time (ns since boot:
+        here simulation time) and ts1 echoed; a reply to someone else's is not ours."""
+        if msg.tc1 != 0:
+            return []
+        self._count("timesync")
+        return [dialect.MAVLink_timesync_message(int(now_s * 1e9), msg.ts1)]
+
     def _on_set_mode(self, msg: Message, now_s: float) -> list[Message]:
         try:
             result, _ = self._cmd_set_mode(float(msg.base_mode), float(msg.custom_mode))
@@ -400,18 +447,29 @@ class CopterService:
                 *self.statustexts()]
 
     def _on_setpoint_local(self, msg: Message, now_s: float) -> list[Message]:
-        from fleettrack.core.types import Setpoint
-        sp = Setpoint(msg.time_boot_ms / 1000.0, (msg.y, msg.x), (msg.vy, msg.vx))
-        alt = -msg.z if msg.z < 0 else None
-        if not self.vehicle.command_setpoint(sp, alt):
-            self._count("setpoint_ignored")
-        return []
+        return self._setpoint(guided.local_target(msg, self.vehicle, self._meant(msg, now_s)),
+                              now_s)
 
     def _on_setpoint_global(self, msg: Message, now_s: float) -> list[Message]:
-        from fleettrack.core.types import Setpoint
-        e, n, _ = self.home.to_enu(msg.lat_int / 1e7, msg.lon_int / 1e7, msg.alt)
-        sp = Setpoint(msg.time_boot_ms / 1000.0, (e, n), (msg.vy, msg.vx))
-        if not self.vehicle.command_setpoint(sp, msg.alt if msg.alt > 0 else None):
+        return self._setpoint(guided.global_target(msg, self.vehicle, self.home,
+                                                   self._meant(msg, now_s)), now_s)
+
+    @staticmethod
+    def _meant(msg: Message, now_s: float) -> float:
+        stamp_s = msg.time_boot_ms / 1000.0
+        return stamp_s if 0.0 <= now_s - stamp_s <= SETPOINT_LEAD_MAX_S else now_s
+
+    def _setpoint(self, read: guided.Decoded, now_s: float) -> list[Message]:
+        """SET_POSITION_TARGET_*: flown in GUIDED; one it cannot fly stops it there."""
+        v = self.vehicle
+        if not MODE_RULES[v.mode].setpoints:  # ArduCopter: not in a guided mode, ignored
+            self._count("setpoint_ignored")
+        elif read is None:
+            self._count("setpoint_force_ignored")
+        elif isinstance(read, guided.Stop):
+            self._count("setpoint_refused")
+            v.guided_stop(now_s)
+        elif not v.command_target(read):
             self._count("setpoint_ignored")
         return []
 
@@ -455,7 +513,7 @@ class CopterService:
         self.vehicle.limits = replace(
             self.vehicle.limits, rtl_alt_m=p.get("RTL_ALT") / 100,
             land_mps=p.get("LAND_SPEED") / 100, climb_mps=p.get("WPNAV_SPEED_UP") / 100,
-            land_high_mps=p.get("WPNAV_SPEED_DN") / 100)
+            land_high_mps=p.get("WPNAV_SPEED_DN") / 100, guided_timeout_s=p.get("GUID_TIMEOUT"))
 
     # missions
 
@@ -538,6 +596,7 @@ class CopterService:
         "COMMAND_LONG": _on_command_long,
         "COMMAND_INT": _on_command_int,
         "SET_MODE": _on_set_mode,
+        "TIMESYNC": _on_timesync,
         "REQUEST_DATA_STREAM": _on_data_stream,
         "SET_POSITION_TARGET_LOCAL_NED": _on_setpoint_local,
         "SET_POSITION_TARGET_GLOBAL_INT": _on_setpoint_global,

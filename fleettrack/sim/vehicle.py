@@ -22,10 +22,24 @@ class CopterMode(enum.IntEnum):
     """ArduCopter's custom_mode numbers (ArduCopter/mode.h, `Mode::Number`)."""
 
     STABILIZE = 0
+    ALT_HOLD = 2
     GUIDED = 4
     LOITER = 5
     RTL = 6
     LAND = 9
+    POSHOLD = 16
+    BRAKE = 17
+
+
+class Flight(enum.Enum):
+    """How a mode flies the airframe horizontally once in the air (no RC input: sticks
+    centred, as a ground station without a joystick leaves them)."""
+
+    HOLD = "hold"  # hold the position where the mode was entered (LOITER, POSHOLD)
+    GUIDED = "guided"  # the GUIDED target (`GuidedTarget`), else hold
+    RTL = "rtl"  # climb to RTL_ALT, fly home, land
+    BRAKE = "brake"  # decelerate at once, hold where stopped (ArduCopter's ModeBrake)
+    DRIFT = "drift"  # no position control: level attitude, air drag slows it (ALT_HOLD)
 
 
 class Phase(enum.Enum):
@@ -116,19 +130,31 @@ REFUSALS: dict[tuple[Phase, Event], tuple[Result, str]] = {
 
 @dataclass(frozen=True, slots=True)
 class ModeRule:
-    arm: bool  # may arm in this mode (ArduCopter: not in RTL or LAND)
+    arm: bool  # may arm in this mode (ArduCopter: not in RTL, LAND or BRAKE)
     takeoff: bool  # NAV_TAKEOFF accepted (GUIDED only, as ArduCopter)
     setpoints: bool  # SET_POSITION_TARGET_* obeyed (GUIDED only)
     needs_position: bool  # needs a GPS fix to enter or arm in
+    flight: Flight = Flight.HOLD
+    ends_landing: bool = False  # entered while landing: the descent stops, it hovers
 
 
 MODE_RULES: dict[CopterMode, ModeRule] = {
     CopterMode.STABILIZE: ModeRule(arm=True, takeoff=False, setpoints=False, needs_position=False),
-    CopterMode.GUIDED: ModeRule(arm=True, takeoff=True, setpoints=True, needs_position=True),
-    CopterMode.LOITER: ModeRule(arm=True, takeoff=False, setpoints=False, needs_position=True),
-    CopterMode.RTL: ModeRule(arm=False, takeoff=False, setpoints=False, needs_position=True),
+    CopterMode.ALT_HOLD: ModeRule(arm=True, takeoff=False, setpoints=False, needs_position=False,
+                                  flight=Flight.DRIFT, ends_landing=True),
+    CopterMode.GUIDED: ModeRule(arm=True, takeoff=True, setpoints=True, needs_position=True,
+                                flight=Flight.GUIDED, ends_landing=True),
+    CopterMode.LOITER: ModeRule(arm=True, takeoff=False, setpoints=False, needs_position=True,
+                                ends_landing=True),
+    CopterMode.RTL: ModeRule(arm=False, takeoff=False, setpoints=False, needs_position=True,
+                             flight=Flight.RTL),
     CopterMode.LAND: ModeRule(arm=False, takeoff=False, setpoints=False, needs_position=False),
+    CopterMode.POSHOLD: ModeRule(arm=True, takeoff=False, setpoints=False, needs_position=True,
+                                 ends_landing=True),
+    CopterMode.BRAKE: ModeRule(arm=False, takeoff=False, setpoints=False, needs_position=True,
+                               flight=Flight.BRAKE, ends_landing=True),
 }
+"""Each mode's rules; a new mode is one row here (and its number in `CopterMode`)."""
 
 LANDED_STATE = {Phase.DISARMED: 1, Phase.GROUND: 1, Phase.TAKEOFF: 3, Phase.FLYING: 2,
                 Phase.LANDING: 4}
@@ -147,6 +173,38 @@ class AirframeLimits:
     rtl_alt_m: float = 15.0  # RTL_ALT
     battery_s: float = 1200.0  # full to empty while armed
     battery_idle_s: float = 36000.0  # full to empty while disarmed
+    guided_timeout_s: float = 3.0  # GUID_TIMEOUT: a velocity/acceleration target expires
+    yaw_rate_max_rps: float = math.pi / 2  # how fast a commanded heading is turned to
+    drag_per_s: float = 0.3  # ALT_HOLD with the sticks centred: only drag slows it
+
+
+@dataclass(frozen=True, slots=True)
+class GuidedTarget:
+    """A GUIDED target as ArduCopter's ModeGuided keeps it: local ENU, m, m/s, m/s^2.
+
+    Which fields are set is the sub-mode (`ModeGuided::SubMode`): a position alone
+    (`set_destination`), a position and velocity, with an acceleration or not
+    (`set_destination_posvelaccel`), a velocity with or without an acceleration
+    (`set_velaccel`), an acceleration alone (`set_accel`). A velocity carries the
+    position target on from `t_s`, when it arrived; velocity and acceleration expire
+    after GUID_TIMEOUT without an update (the position stays). `yaw_rad` is the heading
+    to turn to (from north, clockwise); `yaw_rate_rps` a turn rate.
+    """
+
+    t_s: float
+    position_m: tuple[float, float, float] | None = None
+    velocity_mps: tuple[float, float, float] | None = None
+    accel_mps2: tuple[float, float, float] | None = None
+    yaw_rad: float | None = None
+    yaw_rate_rps: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.position_m is None and self.velocity_mps is None and self.accel_mps2 is None:
+            raise ValueError("a GUIDED target needs a position, a velocity or an acceleration")
+        for name in ("position_m", "velocity_mps", "accel_mps2"):
+            v = getattr(self, name)
+            if v is not None and not all(math.isfinite(c) for c in v):
+                raise ValueError(f"GuidedTarget.{name} must be finite, got {v!r}")
 
 
 @dataclass
@@ -160,7 +218,7 @@ class Vehicle:
     velocity_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
     home_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     gps_ok: bool = True
-    setpoint: Setpoint | None = None
+    setpoint: GuidedTarget | None = None
     target_alt_m: float = 0.0
     hold_m: tuple[float, float] | None = None
     battery: float = 1.0  # remaining, 0..1
@@ -237,11 +295,13 @@ class Vehicle:
             return
         self.mode = mode
         self.setpoint = None
-        self.hold_m = self.position_m[:2]
+        # BRAKE holds where it comes to a stop, the others where they were entered
+        self.hold_m = None if rule.flight is Flight.BRAKE else self.position_m[:2]
         if mode in (CopterMode.LAND,) and self.phase in (Phase.TAKEOFF, Phase.FLYING):
             self._move(Event.LAND)
-        elif self.phase is Phase.LANDING and mode in (CopterMode.GUIDED, CopterMode.LOITER):
+        elif self.phase is Phase.LANDING and rule.ends_landing:
             self._move(Event.AIRBORNE)
+            self.target_alt_m = self.position_m[2]
         elif mode is CopterMode.RTL and self.phase is Phase.TAKEOFF:
             self.phase = Phase.FLYING  # RTL climbs on its own to RTL_ALT
         if mode is CopterMode.RTL:
@@ -257,12 +317,20 @@ class Vehicle:
         self.hold_m = self.position_m[:2]
 
     def command_setpoint(self, sp: Setpoint, alt_m: float | None = None) -> bool:
-        """A position target (SET_POSITION_TARGET_*, DO_REPOSITION); True if it is flown.
+        """A position and velocity target at `alt_m` (None or <= 0: the altitude it is
+        flying to); see `command_target`."""
+        e, n = sp.position_m
+        up = alt_m if alt_m is not None and alt_m > 0 else self.target_alt_m
+        return self.command_target(GuidedTarget(sp.t_s, (e, n, up), (*sp.velocity_mps, 0.0)))
 
-        Obeyed only when armed and in GUIDED. As ArduCopter's `set_destination`, one that
-        arrives during a takeoff ends it: off the ground the vehicle flies to the target
-        (its altitude, when given, replaces the takeoff altitude); before lift-off the
-        takeoff is dropped and the vehicle stays on the ground, armed (False).
+    def command_target(self, target: GuidedTarget) -> bool:
+        """A GUIDED target (SET_POSITION_TARGET_*, DO_REPOSITION); True if it is flown.
+
+        Obeyed only when armed and in GUIDED. As ArduCopter's `set_destination*` and
+        `set_velaccel`, one that arrives during a takeoff ends it: off the ground the
+        vehicle flies the target (a position's altitude replaces the takeoff altitude);
+        before lift-off the takeoff is dropped and the vehicle stays on the ground,
+        armed (False).
         """
         if not MODE_RULES[self.mode].setpoints or self.phase not in (
                 Phase.GROUND, Phase.TAKEOFF, Phase.FLYING):
@@ -272,11 +340,20 @@ class Vehicle:
             self.setpoint = None
             self.target_alt_m = 0.0
             return False
+        was_climbing = self.phase is Phase.TAKEOFF
         self._move(Event.DESTINATION)
-        self.setpoint = sp
-        if alt_m is not None and alt_m > 0:
-            self.target_alt_m = alt_m
+        previous, self.setpoint = self.setpoint, target
+        if target.position_m is not None:
+            self.target_alt_m = max(0.0, target.position_m[2])
+        elif was_climbing or previous is None or previous.position_m is not None:
+            self.target_alt_m = self.position_m[2]  # a velocity holds the height it starts at
         return True
+
+    def guided_stop(self, now_s: float) -> None:
+        """ArduCopter's `ModeGuided::init(true)` on a target it cannot fly: stop where it
+        is and hold (in GUIDED only; elsewhere nothing happens)."""
+        if MODE_RULES[self.mode].setpoints:
+            self.command_target(GuidedTarget(now_s, self.position_m))
 
     # -- the airframe ----------------------------------------------------------
 
@@ -293,16 +370,20 @@ class Vehicle:
                 self.position_m = (px, py, max(0.0, pz - lim.land_mps * 4 * dt))
             return
         target: tuple[float, float] | None
-        tvel = (0.0, 0.0)
-        climb = 0.0
-        if self.mode is CopterMode.GUIDED and self.setpoint is not None \
-                and self.phase is Phase.FLYING:
-            sp = self.setpoint
-            lead = max(0.0, now_s - sp.t_s)
-            target = (sp.position_m[0] + sp.velocity_mps[0] * lead,
-                      sp.position_m[1] + sp.velocity_mps[1] * lead)
-            tvel = sp.velocity_mps
-        elif self.mode is CopterMode.RTL and self.phase is Phase.FLYING:
+        tvel: tuple[float, float] | None = (0.0, 0.0)  # None: no velocity loop
+        accel = (0.0, 0.0)
+        climb_ff = 0.0
+        law = MODE_RULES[self.mode].flight
+        if law is Flight.GUIDED and self.setpoint is not None and self.phase is Phase.FLYING:
+            target, tvel, accel, climb_ff = self._guided(dt, now_s)
+        elif law is Flight.BRAKE:
+            if self.hold_m is None and math.hypot(vx, vy) < 0.2:
+                self.hold_m = (px, py)  # stopped: hold here
+            target = self.hold_m
+        elif law is Flight.DRIFT:
+            target, tvel = None, None
+            accel = (-lim.drag_per_s * vx, -lim.drag_per_s * vy)
+        elif law is Flight.RTL and self.phase is Phase.FLYING:
             target = self.home_m[:2] if pz >= self.target_alt_m - 0.5 else self.hold_m
             if math.hypot(px - self.home_m[0], py - self.home_m[1]) < 1.0 \
                     and abs(vx) + abs(vy) < 0.5 and pz >= self.target_alt_m - 0.5:
@@ -315,12 +396,14 @@ class Vehicle:
             climb = -lim.land_high_mps if pz > 10.0 else -lim.land_mps
         else:
             err = self.target_alt_m - pz
-            climb = max(-lim.climb_mps, min(lim.climb_mps, 1.0 * err))
-        if target is None:
-            ax, ay = -lim.kd * vx, -lim.kd * vy
-        else:
-            ax = lim.kp * (target[0] - px) + lim.kd * (tvel[0] - vx)
-            ay = lim.kp * (target[1] - py) + lim.kd * (tvel[1] - vy)
+            climb = max(-lim.climb_mps, min(lim.climb_mps, climb_ff + 1.0 * err))
+        ax, ay = accel
+        if target is not None:
+            ax += lim.kp * (target[0] - px)
+            ay += lim.kp * (target[1] - py)
+        if tvel is not None:
+            ax += lim.kd * (tvel[0] - vx)
+            ay += lim.kd * (tvel[1] - vy)
         if self.phase is Phase.TAKEOFF:
             ax, ay = -lim.kd * vx, -lim.kd * vy
         a = math.hypot(ax, ay)
@@ -334,8 +417,7 @@ class Vehicle:
         pz = max(0.0, pz + vz * dt)
         self.position_m = (px + vx * dt, py + vy * dt, pz)
         self.velocity_mps = (vx, vy, vz)
-        if v > 0.5:
-            self.yaw_rad = math.atan2(vx, vy)  # heading from north, clockwise
+        self._turn(dt, vx, vy)
         if self.phase is Phase.TAKEOFF and pz >= self.target_alt_m - 0.1:
             self._move(Event.CLIMBED)
             self.messages.append(f"Takeoff complete at {pz:.1f} m")
@@ -344,3 +426,43 @@ class Vehicle:
             self._move(Event.TOUCHDOWN)
             self.setpoint = None
             self.messages.append("Land complete: disarming")
+
+    def _guided(self, dt: float, now_s: float) -> tuple[
+            tuple[float, float] | None, tuple[float, float] | None, tuple[float, float], float]:
+        """The GUIDED target now: (position to hold or None, velocity to follow or None,
+        acceleration feed-forward, climb-rate feed-forward); moves `target_alt_m`."""
+        g = self.setpoint
+        assert g is not None
+        expires_s = g.t_s + self.limits.guided_timeout_s
+        fresh = now_s <= expires_s
+        zero = (0.0, 0.0, 0.0)
+        vel = g.velocity_mps if g.velocity_mps is not None and fresh else None
+        acc = g.accel_mps2 if g.accel_mps2 is not None and fresh else zero
+        if g.position_m is not None:  # position, or position and velocity (and accel)
+            # the velocity carries the position target on (until it expires)
+            lead = max(0.0, min(now_s, expires_s) - g.t_s)
+            gv = g.velocity_mps or zero
+            target = (g.position_m[0] + gv[0] * lead, g.position_m[1] + gv[1] * lead)
+            self.target_alt_m = max(0.0, g.position_m[2] + gv[2] * lead)
+            v = vel or zero
+            return target, (v[0], v[1]), (acc[0], acc[1]), v[2]
+        if g.velocity_mps is not None or not fresh:  # velocity (and accel); expired: stop
+            v = vel or zero
+            self.target_alt_m = max(0.0, self.target_alt_m + v[2] * dt)
+            return None, (v[0], v[1]), (acc[0], acc[1]), v[2]
+        return None, None, (acc[0], acc[1]), 0.0  # acceleration alone, height held
+
+    def _turn(self, dt: float, vx: float, vy: float) -> None:
+        """The heading: a GUIDED target's yaw or yaw rate, else the direction of travel."""
+        g = self.setpoint if MODE_RULES[self.mode].flight is Flight.GUIDED else None
+        if g is not None and g.yaw_rad is not None:
+            err = math.atan2(math.sin(g.yaw_rad - self.yaw_rad),
+                             math.cos(g.yaw_rad - self.yaw_rad))
+            step = self.limits.yaw_rate_max_rps * dt
+            self.yaw_rad = (self.yaw_rad + max(-step, min(step, err))) % (2 * math.pi)
+        elif g is not None and g.yaw_rate_rps is not None:
+            rate = max(-self.limits.yaw_rate_max_rps,
+                       min(self.limits.yaw_rate_max_rps, g.yaw_rate_rps))
+            self.yaw_rad = (self.yaw_rad + rate * dt) % (2 * math.pi)
+        elif math.hypot(vx, vy) > 0.5:
+            self.yaw_rad = math.atan2(vx, vy)  # heading from north, clockwise
