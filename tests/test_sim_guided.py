@@ -1,0 +1,367 @@
+"""The simulated ArduCopter read as an app written for SITL reads it, without sockets:
+type masks and frames of SET_POSITION_TARGET_* and DO_REPOSITION (ArduCopter's
+GCS_Mavlink.cpp and mode_guided.cpp), BRAKE / POSHOLD / ALT_HOLD, and the ground
+services (TIMESYNC, the message-interval query, commands for its own component only)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from fleettrack.mavlink import codec as mc
+from fleettrack.mavlink.geo import Home
+from fleettrack.sim import guided
+from fleettrack.sim.autopilot import CopterService
+from fleettrack.sim.vehicle import CopterMode, GuidedTarget, Phase, Vehicle, VehicleRefused
+
+d = mc.dialect
+HOME = Home(47.397742, 8.545594, 488.0)
+DT = 0.05
+
+VEL_ONLY = 0b110111000111  # 3527: velocity, no yaw, no yaw rate (MAVSDK offboard, MAVROS)
+POS_ONLY = 0b110111111000
+POS_VEL = 0b110111000000
+POS_ACC = 0b110000111000  # position and acceleration: not a combination ArduCopter flies
+ACC_ONLY = 0b110000111111
+POS_YAW = 0b100111111000
+
+
+def _flying_service(alt_m: float = 10.0) -> tuple[CopterService, float]:
+    """A plain autopilot armed in GUIDED and taken off to alt_m, as an app does it."""
+    srv = CopterService(1, Vehicle((0.0, 0.0, 0.0)), HOME)
+    for command, p in ((d.MAV_CMD_DO_SET_MODE, (1.0, 4.0)),
+                       (d.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,)),
+                       (d.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, alt_m))):
+        assert _cmd(srv, command, *p)[0].result == d.MAV_RESULT_ACCEPTED
+    t = 0.0
+    while srv.vehicle.phase is Phase.TAKEOFF:
+        t = _fly(srv, 0.5, t)
+    assert abs(srv.vehicle.position_m[2] - alt_m) < 0.2
+    return srv, t
+
+
+def _fly(srv: CopterService, seconds: float, t: float, every: object = None) -> float:
+    """Fly for `seconds`; `every(t)` (a message or None) is handled every 0.1 s."""
+    for k in range(int(round(seconds / DT))):
+        if every is not None and k % 2 == 0:
+            msg = every(t)  # type: ignore[operator]
+            if msg is not None:
+                srv.handle(msg, t, "gcs")
+        t += DT
+        srv.vehicle.step(DT, t)
+    return t
+
+
+def _cmd(srv: CopterService, command: int, *p: float, t: float = 0.0,
+         component: int = 1) -> list:
+    p = tuple(p) + (0.0,) * (7 - len(p))
+    msg = d.MAVLink_command_long_message(1, component, command, 0, *p)
+    msg._header.srcSystem, msg._header.srcComponent = 245, 190
+    return srv.handle(msg, t, "gcs")
+
+
+def _local(mask: int, frame: int = d.MAV_FRAME_LOCAL_NED, pos=(0.0, 0.0, 0.0),
+           vel=(0.0, 0.0, 0.0), acc=(0.0, 0.0, 0.0), yaw: float = 0.0,
+           yaw_rate: float = 0.0, t_ms: int = 0):
+    return d.MAVLink_set_position_target_local_ned_message(t_ms, 1, 1, frame, mask, *pos, *vel,
+                                                           *acc, yaw, yaw_rate)
+
+
+def _global(mask: int, frame: int, lat: float, lon: float, alt: float, vel=(0.0, 0.0, 0.0)):
+    return d.MAVLink_set_position_target_global_int_message(
+        0, 1, 1, frame, mask, round(lat * 1e7), round(lon * 1e7), alt, *vel, 0, 0, 0, 0, 0)
+
+
+def _reposition(frame: int, lat: float, lon: float, alt: float, flags: int = 1):
+    return d.MAVLink_command_int_message(1, 1, frame, d.MAV_CMD_DO_REPOSITION, 0, 0,
+                                         -1.0, float(flags), 0.0, math.nan,
+                                         round(lat * 1e7), round(lon * 1e7), alt)
+
+
+def _speed(v: Vehicle) -> float:
+    return math.hypot(v.velocity_mps[0], v.velocity_mps[1])
+
+
+# -- type masks --------------------------------------------------------------------
+
+def test_a_velocity_only_setpoint_flies_at_that_velocity_and_holds_the_altitude():
+    srv, t = _flying_service(10.0)
+    v = srv.vehicle
+    v.position_m = (0.0, -30.0, 10.0)  # not at the origin: a position loop would show
+    lowest = highest = v.position_m[2]
+    for _ in range(8):
+        t = _fly(srv, 1.0, t, every=lambda t: _local(VEL_ONLY, vel=(2.0, 0.0, 0.0)))
+        lowest, highest = min(lowest, v.position_m[2]), max(highest, v.position_m[2])
+    vn, ve = v.velocity_mps[1], v.velocity_mps[0]
+    assert abs(vn - 2.0) <= 0.2 and abs(ve) < 0.05
+    assert v.position_m[1] > -30.0 + 12.0  # north all along, never to the origin
+    assert abs(v.position_m[0]) < 0.1
+    assert lowest >= 9.0 and highest <= 11.0
+
+
+def test_a_velocity_expires_after_guid_timeout_and_the_vehicle_stops():
+    srv, t = _flying_service(10.0)
+    srv.handle(_local(VEL_ONLY, vel=(0.0, 3.0, 0.0)), t, "gcs")
+    t = _fly(srv, 2.5, t)
+    assert _speed(srv.vehicle) > 2.5  # still flying it, 2.5 s after the last one
+    t = _fly(srv, 3.0, t)
+    assert _speed(srv.vehicle) < 0.1  # GUID_TIMEOUT 3 s: velocity target zeroed
+
+
+def test_position_only_position_velocity_and_climb_rate():
+    srv, t = _flying_service(10.0)
+    srv.handle(_local(POS_ONLY, pos=(40.0, -20.0, -15.0)), t, "gcs")
+    t = _fly(srv, 25.0, t)
+    e, n, u = srv.vehicle.position_m
+    assert abs(n - 40.0) < 0.5 and abs(e + 20.0) < 0.5 and abs(u - 15.0) < 0.2
+    # velocity only, climbing at 1 m/s: up, not to some altitude
+    t = _fly(srv, 3.0, t, every=lambda t: _local(VEL_ONLY, vel=(0.0, 0.0, -1.0)))
+    assert 17.0 < srv.vehicle.position_m[2] < 18.5
+    assert abs(srv.vehicle.velocity_mps[2] - 1.0) < 0.05
+
+
+def test_an_acceleration_alone_accelerates_and_position_with_acceleration_stops_it():
+    srv, t = _flying_service(10.0)
+    t = _fly(srv, 2.0, t, every=lambda t: _local(ACC_ONLY, acc=(1.0, 0.0, 0.0)))
+    assert 1.6 < srv.vehicle.velocity_mps[1] < 2.4  # 1 m/s^2 north for 2 s
+    srv.handle(_local(POS_ACC, pos=(100.0, 0.0, -10.0), acc=(1.0, 0.0, 0.0)), t, "gcs")
+    assert srv.counters["setpoint_refused"] == 1
+    t = _fly(srv, 8.0, t)
+    assert _speed(srv.vehicle) < 0.1 and srv.vehicle.position_m[1] < 10.0  # stopped, held
+    assert srv.vehicle.mode is CopterMode.GUIDED
+
+
+def test_a_force_setpoint_is_ignored_and_an_unknown_frame_stops():
+    srv, t = _flying_service(10.0)
+    t = _fly(srv, 2.0, t, every=lambda t: _local(VEL_ONLY, vel=(3.0, 0.0, 0.0)))
+    srv.handle(_local(ACC_ONLY | guided.FORCE_SET, acc=(5.0, 0.0, 0.0)), t, "gcs")
+    assert srv.counters["setpoint_force_ignored"] == 1
+    assert srv.vehicle.setpoint is not None and srv.vehicle.setpoint.velocity_mps is not None
+    srv.handle(_local(VEL_ONLY, frame=d.MAV_FRAME_GLOBAL, vel=(3.0, 0.0, 0.0)), t, "gcs")
+    assert srv.counters["setpoint_refused"] == 1
+    _fly(srv, 6.0, t)
+    assert _speed(srv.vehicle) < 0.1
+
+
+def test_setpoints_outside_guided_are_ignored():
+    srv, t = _flying_service(10.0)
+    _cmd(srv, d.MAV_CMD_DO_SET_MODE, 1, CopterMode.LOITER)
+    srv.handle(_local(VEL_ONLY, vel=(3.0, 0.0, 0.0)), t, "gcs")
+    _fly(srv, 3.0, t)
+    assert _speed(srv.vehicle) < 0.1 and srv.counters["setpoint_ignored"] == 1
+
+
+# -- frames --------------------------------------------------------------------------
+
+def _fly_east(srv: CopterService, t: float) -> float:
+    """Fly east for a while, then stop: the heading stays east (90 degrees)."""
+    t = _fly(srv, 4.0, t, every=lambda t: _local(VEL_ONLY, vel=(0.0, 3.0, 0.0)))
+    t = _fly(srv, 4.0, t, every=lambda t: _local(VEL_ONLY))
+    assert abs(math.degrees(srv.vehicle.yaw_rad) - 90.0) < 1.0
+    return t
+
+
+def test_body_offset_ned_moves_along_the_heading():
+    srv, t = _flying_service(10.0)
+    t = _fly_east(srv, t)
+    e0, n0, u0 = srv.vehicle.position_m
+    srv.handle(_local(POS_ONLY, frame=d.MAV_FRAME_BODY_OFFSET_NED, pos=(20.0, 0.0, -2.0)),
+               t, "gcs")
+    _fly(srv, 20.0, t)
+    e, n, u = srv.vehicle.position_m
+    assert abs(e - (e0 + 20.0)) < 0.5 and abs(n - n0) < 0.5 and abs(u - (u0 + 2.0)) < 0.2
+
+
+def test_body_ned_velocity_turns_with_the_heading_and_local_offset_does_not():
+    srv, t = _flying_service(10.0)
+    t = _fly_east(srv, t)
+    # to the right: south; a yaw rate of 0 holds the heading (without it ArduCopter turns
+    # to face the velocity, and a body-frame velocity turns with it)
+    hold_heading = VEL_ONLY & ~guided.YAW_RATE_IGNORE
+    t = _fly(srv, 3.0, t, every=lambda t: _local(hold_heading, frame=d.MAV_FRAME_BODY_NED,
+                                               vel=(0.0, 2.0, 0.0)))
+    assert abs(srv.vehicle.velocity_mps[1] + 2.0) < 0.2 and abs(srv.vehicle.velocity_mps[0]) < 0.2
+    t = _fly(srv, 3.0, t, every=lambda t: _local(VEL_ONLY))
+    e0, n0, _ = srv.vehicle.position_m
+    srv.handle(_local(POS_ONLY, frame=d.MAV_FRAME_LOCAL_OFFSET_NED, pos=(10.0, 0.0, 0.0)),
+               t, "gcs")
+    _fly(srv, 15.0, t)
+    e, n, _ = srv.vehicle.position_m
+    assert abs(n - (n0 + 10.0)) < 0.5 and abs(e - e0) < 0.5
+
+
+def test_a_yaw_target_turns_the_vehicle():
+    srv, t = _flying_service(10.0)
+    srv.handle(_local(POS_YAW, pos=(0.0, 0.0, -10.0), yaw=math.radians(135.0)), t, "gcs")
+    _fly(srv, 3.0, t)
+    assert abs(math.degrees(srv.vehicle.yaw_rad) - 135.0) < 1.0
+
+
+def test_do_reposition_in_frame_global_reads_the_altitude_above_mean_sea_level():
+    # MAVSDK's goto_location: COMMAND_INT, frame GLOBAL, z above mean sea level
+    srv, t = _flying_service(10.0)
+    lat, lon, _ = HOME.from_enu(30.0, 40.0, 0.0)
+    ack = srv.handle(_reposition(d.MAV_FRAME_GLOBAL, lat, lon, HOME.alt_m + 15.0), t, "gcs")[0]
+    assert ack.command == d.MAV_CMD_DO_REPOSITION and ack.result == d.MAV_RESULT_ACCEPTED
+    _fly(srv, 30.0, t)
+    e, n, u = srv.vehicle.position_m
+    assert abs(u - 15.0) <= 1.0 and abs(e - 30.0) < 1.0 and abs(n - 40.0) < 1.0
+
+
+@pytest.mark.parametrize("frame", [d.MAV_FRAME_GLOBAL_RELATIVE_ALT, d.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+                                   d.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                                   d.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT])
+def test_do_reposition_relative_and_terrain_altitudes_are_above_home(frame):
+    srv, t = _flying_service(10.0)
+    lat, lon, _ = HOME.from_enu(-20.0, 10.0, 0.0)
+    assert srv.handle(_reposition(frame, lat, lon, 6.0), t, "gcs")[0].result == 0
+    _fly(srv, 30.0, t)
+    assert abs(srv.vehicle.position_m[2] - 6.0) < 0.2
+
+
+def test_do_reposition_refusals_and_the_mode_change_flag():
+    srv, t = _flying_service(10.0)
+    _cmd(srv, d.MAV_CMD_DO_SET_MODE, 1, CopterMode.LOITER)
+    lat, lon, _ = HOME.from_enu(30.0, 0.0, 0.0)
+    no_flag = _reposition(d.MAV_FRAME_GLOBAL, lat, lon, HOME.alt_m + 10.0, flags=0)
+    assert srv.handle(no_flag, t, "gcs")[0].result == d.MAV_RESULT_DENIED
+    assert srv.vehicle.mode is CopterMode.LOITER
+    ok = srv.handle(_reposition(d.MAV_FRAME_GLOBAL, lat, lon, HOME.alt_m + 10.0), t, "gcs")[0]
+    assert ok.result == d.MAV_RESULT_ACCEPTED and srv.vehicle.mode is CopterMode.GUIDED
+    for bad in (_reposition(d.MAV_FRAME_LOCAL_NED, lat, lon, 10.0),
+                _reposition(d.MAV_FRAME_GLOBAL_RELATIVE_ALT, lat, lon, 0.0),  # "here": sanitized
+                _reposition(d.MAV_FRAME_GLOBAL, 0.0, 0.0, 500.0)):
+        assert srv.handle(bad, t, "gcs")[0].result == d.MAV_RESULT_DENIED
+
+
+def test_set_position_target_global_int_in_each_altitude_frame():
+    for frame, alt in ((d.MAV_FRAME_GLOBAL_INT, HOME.alt_m + 12.0),
+                       (d.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 12.0),
+                       (d.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT, 12.0)):
+        srv, t = _flying_service(10.0)
+        lat, lon, _ = HOME.from_enu(25.0, -15.0, 0.0)
+        srv.handle(_global(POS_ONLY, frame, lat, lon, alt), t, "gcs")
+        _fly(srv, 25.0, t)
+        e, n, u = srv.vehicle.position_m
+        assert abs(u - 12.0) < 0.2 and abs(e - 25.0) < 0.5 and abs(n + 15.0) < 0.5, frame
+    # position and velocity above terrain: ArduCopter's posvel controller refuses it
+    srv, t = _flying_service(10.0)
+    srv.handle(_global(POS_VEL, d.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT, lat, lon, 12.0), t, "gcs")
+    assert srv.counters["setpoint_refused"] == 1
+    # velocity only in a global message: north-east-down, never turned
+    t = _fly(srv, 4.0, t, every=lambda t: _global(VEL_ONLY, d.MAV_FRAME_GLOBAL_INT, 0, 0, 0,
+                                                 vel=(0.0, -2.0, 0.0)))
+    assert abs(srv.vehicle.velocity_mps[0] + 2.0) < 0.2
+
+
+def test_the_decoders_refuse_non_finite_values():
+    v = Vehicle.flying((0.0, 0.0, 10.0))
+    read = guided.local_target(_local(VEL_ONLY, vel=(math.nan, 0.0, 0.0)), v, 0.0)
+    assert isinstance(read, guided.Stop) and "finite" in read.reason
+    with pytest.raises(ValueError, match="finite"):
+        GuidedTarget(0.0, (math.inf, 0.0, 0.0))
+
+
+# -- modes -----------------------------------------------------------------------------
+
+def test_brake_is_accepted_stops_the_vehicle_and_holds():
+    srv, t = _flying_service(10.0)
+    t = _fly(srv, 5.0, t, every=lambda t: _local(VEL_ONLY, vel=(5.0, 0.0, 0.0)))
+    assert _speed(srv.vehicle) > 4.5
+    ack = _cmd(srv, d.MAV_CMD_DO_SET_MODE, 1, 17, t=t)[0]
+    assert ack.result == d.MAV_RESULT_ACCEPTED and srv.build("HEARTBEAT", t).custom_mode == 17
+    t = _fly(srv, 3.0, t)
+    assert _speed(srv.vehicle) < 0.1
+    stopped = srv.vehicle.position_m
+    _fly(srv, 10.0, t)
+    assert math.dist(stopped, srv.vehicle.position_m) < 0.3
+    assert srv.build("HEARTBEAT", t).base_mode & d.MAV_MODE_FLAG_GUIDED_ENABLED
+
+
+def test_brake_ends_a_landing_and_cannot_be_armed_in():
+    v = Vehicle((0.0, 0.0, 0.0), mode=CopterMode.BRAKE)
+    with pytest.raises(VehicleRefused, match="not armable"):
+        v.arm()
+    v = Vehicle.flying((0.0, 0.0, 20.0))
+    v.set_mode(CopterMode.LAND)
+    for _ in range(40):
+        v.step(DT, 0.0)
+    v.set_mode(CopterMode.BRAKE)
+    assert v.phase is Phase.FLYING
+    alt = v.position_m[2]
+    for _ in range(100):
+        v.step(DT, 0.0)
+    assert abs(v.position_m[2] - alt) < 0.2
+
+
+def test_poshold_holds_position_and_alt_hold_holds_altitude():
+    srv, t = _flying_service(10.0)
+    t = _fly(srv, 3.0, t, every=lambda t: _local(VEL_ONLY, vel=(3.0, 0.0, 0.0)))
+    entered = srv.vehicle.position_m
+    assert _cmd(srv, d.MAV_CMD_DO_SET_MODE, 1, 16, t=t)[0].result == d.MAV_RESULT_ACCEPTED
+    t = _fly(srv, 15.0, t)
+    assert math.dist(entered[:2], srv.vehicle.position_m[:2]) < 3.0 and _speed(srv.vehicle) < 0.1
+    assert abs(srv.vehicle.position_m[2] - 10.0) < 0.2
+    t = _fly(srv, 3.0, t)
+    assert _cmd(srv, d.MAV_CMD_DO_SET_MODE, 1, 4, t=t)[0].result == d.MAV_RESULT_ACCEPTED
+    t = _fly(srv, 3.0, t, every=lambda t: _local(VEL_ONLY, vel=(3.0, 0.0, 0.0)))
+    assert _cmd(srv, d.MAV_CMD_DO_SET_MODE, 1, 2, t=t)[0].result == d.MAV_RESULT_ACCEPTED
+    speed0 = _speed(srv.vehicle)
+    t = _fly(srv, 5.0, t)
+    assert 0.0 < _speed(srv.vehicle) < speed0  # no position hold: only drag slows it
+    assert abs(srv.vehicle.position_m[2] - 10.0) < 0.2
+    assert not srv.build("HEARTBEAT", t).base_mode & d.MAV_MODE_FLAG_GUIDED_ENABLED
+
+
+def test_alt_hold_needs_no_position_and_arms():
+    v = Vehicle((0.0, 0.0, 0.0), gps_ok=False)
+    v.set_mode(CopterMode.ALT_HOLD)
+    v.arm()
+    assert v.armed
+    with pytest.raises(VehicleRefused, match="position"):
+        v.set_mode(CopterMode.POSHOLD)
+
+
+# -- services --------------------------------------------------------------------------
+
+def test_timesync_requests_are_answered_with_own_time_and_the_echo():
+    srv = CopterService(1, Vehicle((0.0, 0.0, 0.0)), HOME)
+    out = srv.handle(d.MAVLink_timesync_message(0, 123_456_789), 12.5, "gcs")
+    assert [m.get_type() for m in out] == ["TIMESYNC"]
+    assert out[0].tc1 == 12_500_000_000 and out[0].ts1 == 123_456_789
+    assert srv.handle(d.MAVLink_timesync_message(5, 123), 12.5, "gcs") == []  # a reply
+
+
+def test_get_message_interval_reports_this_links_rate():
+    srv = CopterService(1, Vehicle((0.0, 0.0, 0.0)), HOME)
+    _cmd(srv, d.MAV_CMD_SET_MESSAGE_INTERVAL, d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 20_000)
+    out = _cmd(srv, d.MAV_CMD_GET_MESSAGE_INTERVAL, d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
+    assert out[0].result == d.MAV_RESULT_ACCEPTED
+    assert out[1].get_type() == "MESSAGE_INTERVAL" and out[1].interval_us == 20_000
+    _cmd(srv, d.MAV_CMD_SET_MESSAGE_INTERVAL, d.MAVLINK_MSG_ID_ATTITUDE, -1)
+    assert _cmd(srv, d.MAV_CMD_GET_MESSAGE_INTERVAL, d.MAVLINK_MSG_ID_ATTITUDE)[1].interval_us == -1
+    other = srv.handle(d.MAVLink_command_long_message(
+        1, 1, d.MAV_CMD_GET_MESSAGE_INTERVAL, 0, d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+        0, 0, 0, 0, 0, 0), 0.0, "other")
+    assert other[1].interval_us == 250_000  # another link: its own (default) rate
+    out = _cmd(srv, d.MAV_CMD_GET_MESSAGE_INTERVAL, 42999)
+    assert out[0].result == d.MAV_RESULT_FAILED and out[1].interval_us == 0
+
+
+@pytest.mark.parametrize("component", [0, 1])
+def test_commands_for_the_autopilot_or_every_component_are_executed(component):
+    srv = CopterService(1, Vehicle((0.0, 0.0, 0.0)), HOME)
+    out = _cmd(srv, d.MAV_CMD_COMPONENT_ARM_DISARM, 1, component=component)
+    assert out[0].result == d.MAV_RESULT_ACCEPTED and srv.vehicle.armed
+
+
+def test_a_command_for_another_component_is_not_executed_nor_acked():
+    srv = CopterService(1, Vehicle((0.0, 0.0, 0.0)), HOME)
+    assert _cmd(srv, d.MAV_CMD_COMPONENT_ARM_DISARM, 1, component=191) == []
+    assert not srv.vehicle.armed
+    lat, lon, _ = HOME.from_enu(10.0, 0.0, 0.0)
+    msg = d.MAVLink_command_int_message(1, 191, d.MAV_FRAME_GLOBAL, d.MAV_CMD_DO_SET_MODE,
+                                        0, 0, 1, 4, 0, 0, 0, 0, 0)
+    assert srv.handle(msg, 0.0, "gcs") == [] and srv.vehicle.mode is CopterMode.STABILIZE
+    assert srv.counters["command_other_component"] == 2
