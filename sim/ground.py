@@ -30,8 +30,15 @@ from fleettrack.sim.hub import Dropped, Forward, Hub, Sync
 from fleettrack.tlog.writer import TlogWriter
 from sim import records
 from sim.config import SimConfig
+from sim.links import (
+    STREAM_EVERY_S,
+    PeerLinks,
+    fleet_codecs,
+    lockstep_stream,
+    make_services,
+    resolve_companions,
+)
 from sim.links import Endpoint as _Endpoint
-from sim.links import PeerLinks, fleet_codecs, lockstep_stream, make_services, resolve_companions
 from sim.outbox import Outbox
 from sim.stats import write_stats
 
@@ -56,6 +63,7 @@ class Ground:
         self.ground, self.sensors, self.autopilot_codecs = fleet_codecs(self.n, signing_key)
         self.services = make_services(scenario, world.truth[0, 0], self.home, cfg.plain)
         self.t_s, self.step = 0.0, -1
+        self._tick_wall_s = 0.0  # loop time of the last step
         self.sent, self.received, self.sent_unrecorded = (Counter[str]() for _ in range(3))
         self.records = self.unrecordable = 0
         self._out = Outbox()
@@ -115,7 +123,7 @@ class Ground:
         self._hub, _ = await loop.create_datagram_endpoint(
             lambda: _Endpoint(self._on_hub), sock=udp_socket(bind, self.cfg.ports.hub))
         self.links.transport, _ = await loop.create_datagram_endpoint(
-            lambda: _Endpoint(lambda d, a: self.links.on_ground(d, a, self.t_s)),
+            lambda: _Endpoint(lambda d, a: self.links.on_ground(d, a, self.now_s())),
             sock=udp_socket(bind, self.cfg.ground_port))
         for i in range(1, self.n + 1):
             self._ap[i], _ = await loop.create_datagram_endpoint(
@@ -130,7 +138,7 @@ class Ground:
 
     async def run(self) -> None:
         await self.open()
-        tasks = {"clock": self._clock}
+        tasks = {"clock": self._clock, "streams": self._streams}
         if self.telemetry is not None:
             tasks["telemetry"] = self.telemetry.run
         try:
@@ -179,16 +187,46 @@ class Ground:
         for i in self.hub.end_step():
             log.warning("UAV %d silent for several steps: the clock no longer waits", i)
 
+    def now_s(self) -> float:
+        """Simulation time now. Plain autopilots keep wall time between the steps too (the
+        world is free-running), so what arrives between two steps is handled, and the
+        streams are stamped, at its own time; otherwise the step's time."""
+        if not self.cfg.plain or self.step < 0:
+            return self.t_s
+        since = (asyncio.get_running_loop().time() - self._tick_wall_s) * self.cfg.speed
+        return self.t_s + max(0.0, min(since, 0.999 * self.dt))
+
+    async def _streams(self) -> None:
+        """The streams between steps, so that a link asking for up to 50 Hz gets it."""
+        while True:
+            await asyncio.sleep(STREAM_EVERY_S)
+            if self.step >= 0 and not self.finished:
+                self._stream_tick()
+
+    def _stream_tick(self) -> None:
+        t = self.now_s()
+        if self.cfg.plain:
+            self.links.fly_to(t)
+        for i in range(1, self.n + 1):
+            srv, tr, addr = self.services[i], self._ap[i], self._addr[i]
+            if self.cfg.plain:  # a lockstep companion's stream is its clock tick
+                for name in srv.link(addr).due(t):
+                    self._send(self.autopilot_codecs[i], srv.build(name, t), addr, tr)
+            self.links.autopilot_streams(i, t, addr, tr)
+        self.links.ground_streams(t)
+
     def _tick(self, k: int) -> None:
         t = float(self.world.t_s[k])
         dt, self.t_s, self.step = t - self.t_s, t, k
+        self._tick_wall_s = asyncio.get_running_loop().time()
         for idx, f, start in self.schedule.due(t):
             self._record_only(records.scheduled_label_msg(t, idx, f, start))
         truth = records.truth4(self.world.truth[0, k])
         self._record_only(mc.truth_msg(t, truth, self.home))
         # this step's rows as Python values at once (not a numpy scalar per follower)
         delivered, zs = self.world.delivered[0, k].tolist(), self.world.z[0, k].tolist()
-        self.hub.begin_step(k, self.links.fly(dt, t))  # range: links from these
+        # range: links from these
+        self.hub.begin_step(k, self.links.fly_to(t) if self.cfg.plain else self.links.fly(dt, t))
         for i in range(1, self.n + 1):
             srv, tr, addr = self.services[i], self._ap[i], self._addr[i]
             for raw in self.hub.take_held(i):  # last step's finals, ahead of the tick
@@ -281,7 +319,7 @@ class Ground:
         now_us = int(time.time() * 1e6)
         companion = addr == self._addr[i]
         msgs = (c.decode(data, now_s=now_us / 1e6 if self.key else None) if companion
-                else self.links.on_autopilot(i, data, addr, self.t_s, tr))
+                else self.links.on_autopilot(i, data, addr, self.now_s(), tr))
         for msg in msgs:
             self.received[msg.get_type()] += 1
             self._record(bytes(msg.get_msgbuf()), now_us)
@@ -290,7 +328,7 @@ class Ground:
             if msg.get_srcSystem() != i:
                 self.hub.drops["foreign"] += 1
                 continue
-            for reply in srv.handle(msg, self.t_s, addr):
+            for reply in srv.handle(msg, self.now_s(), addr):
                 self._send(c, reply, addr, tr)
 
     def _finish(self) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 from collections import Counter
 from collections.abc import Callable
 from typing import Any
@@ -23,6 +24,13 @@ from sim.outbox import Outbox
 log = logging.getLogger(__name__)
 dialect = mc.dialect
 Addr = tuple[str, int]
+
+STREAM_EVERY_S = 0.02
+"""How often the streams are looked at between steps (wall time): rates up to 50 Hz."""
+
+MAX_STEP_S = 0.05
+"""Plain autopilots: the airframe's longest integration step (between simulation steps
+it is flown to the time the streams report)."""
 
 TARGET_COMPONENT = dialect.MAV_COMP_ID_USER1
 """The target's component: not 1 (MAV_COMP_ID_AUTOPILOT1), so no tool takes it for a vehicle."""
@@ -68,6 +76,7 @@ class PeerLinks:
         self._rx = mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT)
         # what other peers send to autopilot port i (counted with the port's codec in stats)
         self.port_rx = {i: mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT) for i in services}
+        self.flown_s = 0.0  # plain autopilots: flown up to this simulation time
 
     def codec(self, uav: int, peer: Any) -> mc.Codec:
         c = self._codecs.get((uav, peer))
@@ -85,6 +94,20 @@ class PeerLinks:
             v.step(dt / 2.0, t)
             out.append(v.position_m[:2])
         return out
+
+    def fly_to(self, t: float) -> list[tuple[float, float]]:
+        """Plain autopilots: fly every vehicle on from where it was flown to, to time t, in
+        steps of at most MAX_STEP_S (between the simulation's steps too, so streams at up
+        to 50 Hz report where the vehicle is); their east/north positions, as `fly`."""
+        span = t - self.flown_s
+        if span > 0:
+            n = max(1, math.ceil(span / MAX_STEP_S - 1e-9))
+            h = span / n
+            for srv in self.services.values():
+                for j in range(1, n + 1):
+                    srv.vehicle.step(h, self.flown_s + j * h)
+            self.flown_s = t
+        return [srv.vehicle.position_m[:2] for srv in self.services.values()]
 
     # -- other peers of an autopilot port ----------------------------------------
 
@@ -121,13 +144,21 @@ class PeerLinks:
                 for reply in srv.handle(msg, t_s, addr):
                     self.send(self.codec(i, addr), reply, addr, self.transport, record=False)
 
-    def ground_tick(self, t_s: float, k: int, truth: Any, target_every: int) -> None:
-        """The vehicles' streams (as each link asked) and the target's position."""
-        news = {i: srv.statustexts() for i, srv in self.services.items()}
+    def ground_streams(self, t_s: float) -> None:
+        """The vehicles' streams due on each ground link (as each link asked)."""
         clock_s = self.clock() if self.clock else None
         for gcs in self.ground:
             for i, srv in self.services.items():
-                for msg in srv.due(gcs, t_s, clock_s) + news[i]:
+                for msg in srv.due(gcs, t_s, clock_s):
+                    self.send(self.codec(i, gcs), msg, gcs, self.transport, record=False)
+
+    def ground_tick(self, t_s: float, k: int, truth: Any, target_every: int) -> None:
+        """The vehicles' streams (as each link asked) and the target's position."""
+        news = {i: srv.statustexts() for i, srv in self.services.items()}
+        self.ground_streams(t_s)
+        for gcs in self.ground:
+            for i in self.services:
+                for msg in news[i]:
                     self.send(self.codec(i, gcs), msg, gcs, self.transport, record=False)
             if k % 10 == 0:
                 self.send(self.target, target_heartbeat(), gcs, self.transport, record=False)

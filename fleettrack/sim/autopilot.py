@@ -84,6 +84,10 @@ DATA_STREAMS: dict[int, tuple[str, ...]] = {
 """REQUEST_DATA_STREAM's legacy groups (ArduPilot's SRn_ groups) -> the messages they hold."""
 
 
+MIN_INTERVAL_S = 0.02
+"""The fastest stream: 50 Hz."""
+
+
 @dataclass
 class LinkStreams:
     """One link's stream schedule: message name -> (interval s, next due s)."""
@@ -92,12 +96,12 @@ class LinkStreams:
     due_s: dict[str, float] = field(default_factory=dict)
 
     def set_interval(self, name: str, interval_s: float | None, now_s: float) -> None:
-        """None or <= 0: stop the stream."""
+        """None or <= 0: stop the stream. At most 50 Hz (ArduPilot's SRn_ range)."""
         if interval_s is None or interval_s <= 0:
             self.intervals_s.pop(name, None)
             self.due_s.pop(name, None)
         else:
-            self.intervals_s[name] = interval_s
+            self.intervals_s[name] = max(MIN_INTERVAL_S, interval_s)
             self.due_s[name] = now_s
 
     def due(self, now_s: float) -> list[str]:

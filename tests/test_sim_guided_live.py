@@ -1,0 +1,203 @@
+"""A plain simulated autopilot flown over UDP as an app written for ArduCopter SITL flies
+it: pymavlink's codec on a socket to one autopilot port of `python -m sim --plain`.
+
+Velocity-only offboard setpoints, BRAKE, DO_REPOSITION above mean sea level, TIMESYNC,
+the message-interval query, a 50 Hz stream, and a command for another component.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fleettrack.launcher import free_base_port
+from fleettrack.mavlink import codec as mc
+from fleettrack.ports import PortPlan
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "scenarios" / "paper.toml"
+N = 8
+UAV = 3
+d = mc.dialect
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(150)]
+
+VEL_ONLY = 0b110111000111  # 3527, as MAVSDK offboard and MAVROS send a velocity
+
+
+class Station:
+    """A ground station on one autopilot port: pymavlink's codec over a UDP socket."""
+
+    def __init__(self, port: int):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.addr = ("127.0.0.1", port)
+        self.codec = mc.Codec(245, 190)
+        self.last: dict[str, Any] = {}
+        self.t0 = time.monotonic()
+
+    def boot_ms(self) -> int:
+        """The station's own time since it started, which MAVSDK puts in time_boot_ms."""
+        return int((time.monotonic() - self.t0) * 1000)
+
+    def send(self, msg: Any) -> None:
+        self.sock.sendto(self.codec.encode(msg), self.addr)
+
+    def poll(self) -> list[Any]:
+        try:
+            data = self.sock.recv(65536)
+        except TimeoutError:
+            return []
+        msgs = [m for m in self.codec.decode(data) if m.get_srcSystem() == UAV]
+        for m in msgs:
+            self.last[m.get_type()] = m
+        return msgs
+
+    def wait(self, what: Callable[[Any], bool], timeout_s: float,
+             every: Callable[[], Any] | None = None) -> Any:
+        """The first message `what` accepts; `every()` (a message or None) is sent each
+        0.1 s meanwhile (a setpoint stream)."""
+        deadline = time.monotonic() + timeout_s
+        next_send = 0.0
+        while time.monotonic() < deadline:
+            if every is not None and time.monotonic() >= next_send:
+                next_send = time.monotonic() + 0.1
+                msg = every()
+                if msg is not None:
+                    self.send(msg)
+            for m in self.poll():
+                if what(m):
+                    return m
+        raise AssertionError(f"not seen within {timeout_s} s (last: {sorted(self.last)})")
+
+    def command(self, command: int, *p: float, component: int = 1) -> Any:
+        p = tuple(p) + (0.0,) * (7 - len(p))
+        self.send(d.MAVLink_command_long_message(UAV, component, command, 0, *p))
+        return self.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == command, 5.0)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _relative_alt(m: Any) -> float:
+    return m.relative_alt / 1000.0
+
+
+@pytest.fixture
+def station(tmp_path: Path) -> Iterator[Station]:
+    plan = PortPlan(free_base_port(N))
+    log = open(tmp_path / "sim.log", "wb")  # noqa: SIM115 - closed below
+    sim = subprocess.Popen(
+        [sys.executable, "-m", "sim", "--plain", "--scenario", str(PAPER), "--duration", "300",
+         "--base-port", str(plan.base), "--wait-followers", "0", "--gcs", "none",
+         "--out", str(tmp_path / "run")], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    st = Station(plan.autopilot(UAV))
+    try:
+        hb = d.MAVLink_heartbeat_message(d.MAV_TYPE_GCS, d.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3)
+        st.wait(lambda m: m.get_type() == "HEARTBEAT", 30.0, every=lambda: hb)
+        yield st
+    finally:
+        st.close()
+        sim.send_signal(signal.SIGTERM)
+        try:
+            sim.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+            sim.wait()
+        log.close()
+
+
+def test_services_timesync_interval_query_50_hz_and_the_component_check(station: Station):
+    st = station
+    st.send(d.MAVLink_timesync_message(0, 987_654_321))
+    ts = st.wait(lambda m: m.get_type() == "TIMESYNC", 5.0)
+    assert ts.ts1 == 987_654_321 and ts.tc1 > 0
+
+    ack = st.command(d.MAV_CMD_SET_MESSAGE_INTERVAL, d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 20_000)
+    assert ack.result == d.MAV_RESULT_ACCEPTED
+    st.send(d.MAVLink_command_long_message(UAV, 1, d.MAV_CMD_GET_MESSAGE_INTERVAL, 0,
+                                           d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0, 0, 0, 0, 0, 0))
+    interval = st.wait(lambda m: m.get_type() == "MESSAGE_INTERVAL", 5.0)
+    assert interval.interval_us == 20_000
+    st.wait(lambda m: m.get_type() == "GLOBAL_POSITION_INT", 2.0)
+    t0, stamps = time.monotonic(), []
+    while time.monotonic() < t0 + 2.0:
+        stamps += [m.time_boot_ms for m in st.poll() if m.get_type() == "GLOBAL_POSITION_INT"]
+    rate_hz = len(stamps) / 2.0
+    print(f"GLOBAL_POSITION_INT at {rate_hz:.1f} Hz asked 50")
+    assert 45.0 <= rate_hz <= 55.0
+    assert all(b > a for a, b in zip(stamps, stamps[1:], strict=False))  # fresh each time
+
+    # a command for the companion (191) is not the autopilot's: no ack, not executed
+    st.send(d.MAVLink_command_long_message(UAV, 191, d.MAV_CMD_DO_SET_MODE, 0,
+                                           1, 4, 0, 0, 0, 0, 0))
+    with pytest.raises(AssertionError, match="not seen"):
+        st.wait(lambda m: m.get_type() == "COMMAND_ACK", 1.0)
+    hb = st.wait(lambda m: m.get_type() == "HEARTBEAT", 3.0)
+    assert hb.custom_mode == 0  # still STABILIZE
+
+
+def test_velocity_only_offboard_brake_and_goto_above_mean_sea_level(station: Station):
+    st = station
+    st.command(d.MAV_CMD_SET_MESSAGE_INTERVAL, d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 50_000)
+    for command, p in ((d.MAV_CMD_DO_SET_MODE, (1, 4)), (d.MAV_CMD_COMPONENT_ARM_DISARM, (1,)),
+                       (d.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, 10.0))):
+        assert st.command(command, *p).result == d.MAV_RESULT_ACCEPTED, command
+    st.wait(lambda m: m.get_type() == "GLOBAL_POSITION_INT" and _relative_alt(m) > 9.8, 15.0)
+    st.command(d.MAV_CMD_REQUEST_MESSAGE, d.MAVLINK_MSG_ID_HOME_POSITION)
+    home = st.wait(lambda m: m.get_type() == "HOME_POSITION", 5.0)
+
+    # velocity only, 2 m/s north, as MAVSDK's offboard velocity example streams it
+    def vel() -> Any:
+        return d.MAVLink_set_position_target_local_ned_message(
+            st.boot_ms(), UAV, 1, d.MAV_FRAME_LOCAL_NED, VEL_ONLY, 0, 0, 0, 2.0, 0, 0,
+            0, 0, 0, 0, 0)
+    start = st.last["GLOBAL_POSITION_INT"]
+    alts: list[float] = []
+
+    def fast_enough(m: Any) -> bool:
+        if m.get_type() != "GLOBAL_POSITION_INT":
+            return False
+        alts.append(_relative_alt(m))
+        return len(alts) > 100  # 5 s at 20 Hz
+
+    end = st.wait(fast_enough, 15.0, every=vel)
+    print(f"velocity-only: vx {end.vx / 100:.2f} m/s, vy {end.vy / 100:.2f}, "
+          f"altitude {min(alts):.2f}..{max(alts):.2f} m")
+    assert abs(end.vx / 100.0 - 2.0) <= 0.2 and abs(end.vy) <= 20
+    assert max(abs(a - 10.0) for a in alts) <= 1.0
+    north_m, east_m = (end.lat - start.lat) * 0.0111, (end.lon - start.lon) * 0.0075
+    print(f"velocity-only: {north_m:.1f} m north, {east_m:.1f} m east in 5 s")
+    assert north_m > 6.0 and abs(east_m) < 1.0  # north all along, never to the origin
+
+    ack = st.command(d.MAV_CMD_DO_SET_MODE, 1, 17)
+    assert ack.result == d.MAV_RESULT_ACCEPTED  # BRAKE, which MAVSDK's hold() uses
+    stopped = st.wait(lambda m: m.get_type() == "GLOBAL_POSITION_INT"
+                      and math.hypot(m.vx, m.vy) < 10, 6.0)
+    assert st.wait(lambda m: m.get_type() == "HEARTBEAT", 3.0).custom_mode == 17
+
+    # DO_REPOSITION as MAVSDK's goto_location: COMMAND_INT, frame GLOBAL, AMSL altitude
+    target_lat = stopped.lat + 180  # about 20 m north
+    goto = d.MAVLink_command_int_message(UAV, 1, d.MAV_FRAME_GLOBAL, d.MAV_CMD_DO_REPOSITION,
+                                         0, 0, -1, 1, 0, math.nan, target_lat, stopped.lon,
+                                         home.altitude / 1000.0 + 15.0)
+    st.send(goto)
+    ack = st.wait(lambda m: m.get_type() == "COMMAND_ACK"
+                  and m.command == d.MAV_CMD_DO_REPOSITION, 5.0)
+    assert ack.result == d.MAV_RESULT_ACCEPTED
+    there = st.wait(lambda m: m.get_type() == "GLOBAL_POSITION_INT"
+                    and abs(m.lat - target_lat) < 10 and math.hypot(m.vx, m.vy) < 10
+                    and abs(m.vz) < 10, 30.0)
+    print(f"goto: relative altitude {_relative_alt(there):.2f} m, asked 15 above home")
+    assert abs(_relative_alt(there) - 15.0) <= 1.0
+    assert st.wait(lambda m: m.get_type() == "HEARTBEAT", 3.0).custom_mode == 4  # GUIDED
