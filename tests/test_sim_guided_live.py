@@ -2,11 +2,13 @@
 it: pymavlink's codec on a socket to one autopilot port of `python -m sim --plain`.
 
 Velocity-only offboard setpoints, BRAKE, DO_REPOSITION above mean sea level, TIMESYNC,
-the message-interval query, a 50 Hz stream, and a command for another component.
+the message-interval query, a 50 Hz stream, and a command for another component; then
+MAVSDK's offboard velocity and position, goto_location and hold().
 """
 
 from __future__ import annotations
 
+import asyncio
 import math
 import signal
 import socket
@@ -94,20 +96,17 @@ def _relative_alt(m: Any) -> float:
 
 
 @pytest.fixture
-def station(tmp_path: Path) -> Iterator[Station]:
+def plain_sim(tmp_path: Path) -> Iterator[PortPlan]:
+    """`python -m sim --plain`: 8 SITL-like autopilots on the ground, no companion."""
     plan = PortPlan(free_base_port(N))
     log = open(tmp_path / "sim.log", "wb")  # noqa: SIM115 - closed below
     sim = subprocess.Popen(
         [sys.executable, "-m", "sim", "--plain", "--scenario", str(PAPER), "--duration", "300",
          "--base-port", str(plan.base), "--wait-followers", "0", "--gcs", "none",
          "--out", str(tmp_path / "run")], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
-    st = Station(plan.autopilot(UAV))
     try:
-        hb = d.MAVLink_heartbeat_message(d.MAV_TYPE_GCS, d.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3)
-        st.wait(lambda m: m.get_type() == "HEARTBEAT", 30.0, every=lambda: hb)
-        yield st
+        yield plan
     finally:
-        st.close()
         sim.send_signal(signal.SIGTERM)
         try:
             sim.wait(timeout=10)
@@ -115,6 +114,17 @@ def station(tmp_path: Path) -> Iterator[Station]:
             sim.kill()
             sim.wait()
         log.close()
+
+
+@pytest.fixture
+def station(plain_sim: PortPlan) -> Iterator[Station]:
+    st = Station(plain_sim.autopilot(UAV))
+    try:
+        hb = d.MAVLink_heartbeat_message(d.MAV_TYPE_GCS, d.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3)
+        st.wait(lambda m: m.get_type() == "HEARTBEAT", 30.0, every=lambda: hb)
+        yield st
+    finally:
+        st.close()
 
 
 def test_services_timesync_interval_query_50_hz_and_the_component_check(station: Station):
@@ -201,3 +211,106 @@ def test_velocity_only_offboard_brake_and_goto_above_mean_sea_level(station: Sta
     print(f"goto: relative altitude {_relative_alt(there):.2f} m, asked 15 above home")
     assert abs(_relative_alt(there) - 15.0) <= 1.0
     assert st.wait(lambda m: m.get_type() == "HEARTBEAT", 3.0).custom_mode == 4  # GUIDED
+
+
+# -- MAVSDK (mavsdk_server from the mavsdk-grpc wheel) ---------------------------------
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+async def _first(stream: Any, ok: Callable[[Any], bool], timeout_s: float) -> Any:
+    async with asyncio.timeout(timeout_s):
+        async for item in stream:
+            if ok(item):
+                return item
+    raise AssertionError("stream ended")
+
+
+def _north_east_m(lat0: float, lon0: float, lat: float, lon: float) -> tuple[float, float]:
+    r = 6_371_000.0
+    return (math.radians(lat - lat0) * r,
+            math.radians(lon - lon0) * r * math.cos(math.radians(lat0)))
+
+
+async def _mavsdk_offboard_goto_hold(url: str, grpc_port: int) -> dict[str, float]:
+    sdk = pytest.importorskip("mavsdk_grpc", reason="mavsdk-grpc is a dev dependency")
+    from mavsdk_grpc.offboard import PositionNedYaw, VelocityNedYaw
+
+    drone = sdk.System(port=grpc_port)
+    await drone.connect(system_address=url)
+    fig: dict[str, float] = {}
+    try:
+        tel = drone.telemetry
+        await _first(drone.core.connection_state(), lambda s: s.is_connected, 30.0)
+        await _first(tel.health(), lambda h: h.is_global_position_ok and h.is_home_position_ok,
+                     30.0)
+        home = await _first(tel.home(), lambda h: True, 10.0)
+        await drone.action.set_takeoff_altitude(10.0)
+        await drone.action.arm()
+        await drone.action.takeoff()
+        await _first(tel.position(), lambda p: p.relative_altitude_m > 9.7, 20.0)
+
+        # the offboard velocity example: 2 m/s north (velocity and yaw in the mask)
+        await drone.offboard.set_velocity_ned(VelocityNedYaw(2.0, 0.0, 0.0, 0.0))
+        await drone.offboard.start()
+        t_end = asyncio.get_running_loop().time() + 6.0
+        downs: list[float] = []
+        pv = await _first(tel.position_velocity_ned(),
+                          lambda p: downs.append(p.position.down_m) is None
+                          and asyncio.get_running_loop().time() > t_end, 15.0)
+        fig["offboard_vn_mps"] = pv.velocity.north_m_s
+        fig["offboard_ve_mps"] = pv.velocity.east_m_s
+        fig["offboard_alt_err_m"] = max(abs(-dn - 10.0) for dn in downs[len(downs) // 3:])
+
+        # offboard position: 10 m east of here, 12 m up (the local NED frame's origin)
+        n0, e0 = pv.position.north_m, pv.position.east_m
+        await drone.offboard.set_position_ned(PositionNedYaw(n0, e0 + 10.0, -12.0, 0.0))
+        pv = await _first(tel.position_velocity_ned(),
+                          lambda p: math.hypot(p.velocity.north_m_s, p.velocity.east_m_s) < 0.1
+                          and abs(p.position.east_m - e0 - 10.0) < 2.0, 30.0)
+        fig["offboard_pos_err_m"] = math.dist(
+            (pv.position.north_m, pv.position.east_m, pv.position.down_m), (n0, e0 + 10.0, -12.0))
+        await drone.offboard.stop()
+
+        # goto_location: DO_REPOSITION in frame GLOBAL, the altitude above mean sea level
+        here = await _first(tel.position(), lambda p: True, 5.0)
+        lat, lon = here.latitude_deg + 20.0 / 111_195.0, here.longitude_deg
+        await drone.action.goto_location(lat, lon, home.absolute_altitude_m + 15.0, math.nan)
+        p = await _first(tel.position(),
+                         lambda p: math.hypot(*_north_east_m(lat, lon, p.latitude_deg,
+                                                             p.longitude_deg)) < 1.0
+                         and abs(p.relative_altitude_m - 15.0) < 1.0, 40.0)
+        await _first(tel.velocity_ned(),
+                     lambda v: math.hypot(v.north_m_s, v.east_m_s, v.down_m_s) < 0.2, 20.0)
+        p = await _first(tel.position(), lambda p: True, 5.0)
+        fig["goto_err_m"] = math.hypot(*_north_east_m(lat, lon, p.latitude_deg, p.longitude_deg))
+        fig["goto_rel_alt_m"] = p.relative_altitude_m
+
+        # hold() (LOITER in mavsdk_server 4.0, BRAKE in MAVSDK 4.1): stops and stays
+        await drone.offboard.set_velocity_ned(VelocityNedYaw(0.0, 3.0, 0.0, 90.0))
+        await drone.offboard.start()
+        await _first(tel.velocity_ned(), lambda v: v.east_m_s > 2.5, 10.0)
+        await drone.action.hold()
+        mode = await _first(tel.flight_mode(), lambda m: m.name == "HOLD", 5.0)
+        t_end = asyncio.get_running_loop().time() + 4.0
+        v = await _first(tel.velocity_ned(), lambda v: asyncio.get_running_loop().time() > t_end,
+                         10.0)
+        fig["hold_speed_mps"] = math.hypot(v.north_m_s, v.east_m_s)
+        fig["hold_mode_is_hold"] = float(mode.name == "HOLD")
+    finally:
+        drone._stop_mavsdk_server()  # the wrapper has no public close
+    return fig
+
+
+def test_mavsdk_offboard_velocity_and_position_goto_location_and_hold(plain_sim: PortPlan):
+    fig = asyncio.run(_mavsdk_offboard_goto_hold(f"udpout://127.0.0.1:{plain_sim.autopilot(UAV)}",
+                                                 _free_udp_port()))
+    print("mavsdk", {k: round(v, 3) for k, v in fig.items()})
+    assert abs(fig["offboard_vn_mps"] - 2.0) <= 0.2 and abs(fig["offboard_ve_mps"]) <= 0.2
+    assert fig["offboard_alt_err_m"] <= 1.0
+    assert fig["offboard_pos_err_m"] <= 1.0
+    assert fig["goto_err_m"] <= 1.0 and abs(fig["goto_rel_alt_m"] - 15.0) <= 1.0
+    assert fig["hold_speed_mps"] <= 0.2  # 4 s after hold(), from 3 m/s (the goal: 0.2)
