@@ -365,3 +365,97 @@ def test_a_command_for_another_component_is_not_executed_nor_acked():
                                         0, 0, 1, 4, 0, 0, 0, 0, 0)
     assert srv.handle(msg, 0.0, "gcs") == [] and srv.vehicle.mode is CopterMode.STABILIZE
     assert srv.counters["command_other_component"] == 2
+
+
+# -- AUTO --------------------------------------------------------------------------------
+
+REL = d.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+
+
+def _item(seq: int, command: int, east_north: tuple[float, float] | None = None,
+          alt: float = 0.0, p1: float = 0.0, p2: float = 0.0, frame: int = REL):
+    lat = lon = 0
+    if east_north is not None:
+        la, lo, _ = HOME.from_enu(*east_north, 0.0)
+        lat, lon = round(la * 1e7), round(lo * 1e7)
+    return d.MAVLink_mission_item_int_message(1, 1, seq, frame, command, 0, 1, p1, p2, 0, 0,
+                                              lat, lon, alt, 0)
+
+
+def _upload(srv: CopterService, items: list) -> None:
+    out = srv.handle(d.MAVLink_mission_count_message(1, 1, len(items), 0), 0.0, "gcs")
+    for it in items:
+        assert out[0].get_type() == "MISSION_REQUEST_INT" and out[0].seq == it.seq
+        out = srv.handle(it, 0.0, "gcs")
+    assert out[0].get_type() == "MISSION_ACK" and out[0].type == d.MAV_MISSION_ACCEPTED
+
+
+def _fly_auto(srv: CopterService, seconds: float, t: float, log: list) -> float:
+    """Fly, keeping what the service sends: (t, message) of the mission's news."""
+    for _ in range(int(round(seconds / DT))):
+        t += DT
+        srv.vehicle.step(DT, t)
+        for m in srv.statustexts():
+            log.append((t, m, srv.vehicle.position_m))
+    return t
+
+
+def test_auto_flies_the_stored_mission_and_reports_its_progress_as_sitl():
+    srv, t = _flying_service(10.0)
+    wps = [(60.0, 0.0, 10.0), (60.0, 60.0, 20.0), (0.0, 60.0, 15.0)]
+    _upload(srv, [_item(0, 16, (0.0, 0.0)),  # home: never flown
+                  _item(1, d.MAV_CMD_DO_CHANGE_SPEED, p1=1, p2=5.0, frame=d.MAV_FRAME_MISSION),
+                  _item(2, 16, wps[0][:2], wps[0][2]),
+                  _item(3, 16, wps[1][:2], wps[1][2], p1=3.0),  # hold 3 s there
+                  _item(4, 19, wps[2][:2], wps[2][2], p1=4.0),  # loiter 4 s
+                  _item(5, 20)])
+    assert srv.build("MISSION_CURRENT", t).total == 5
+    out = _cmd(srv, d.MAV_CMD_DO_SET_MODE, 1, 3, t=t)
+    assert out[0].result == d.MAV_RESULT_ACCEPTED and srv.build("HEARTBEAT", t).custom_mode == 3
+    log: list = [(t, m, srv.vehicle.position_m) for m in out[1:]]  # news ride on the ack
+    t = _fly_auto(srv, 120.0, t, log)
+    current = [m.seq for _, m, _ in log if m.get_type() == "MISSION_CURRENT"]
+    reached = [(tt, m.seq, p) for tt, m, p in log if m.get_type() == "MISSION_ITEM_REACHED"]
+    assert current == [2, 3, 4, 5]  # the NAV items, as ArduPilot reports them
+    assert [s for _, s, _ in reached] == [2, 3, 4, 5]
+    for (_, seq, pos), wp in zip(reached[:3], wps, strict=True):
+        assert math.dist(pos, wp) < 2.0 + 1e-6, seq  # within WPNAV_RADIUS
+    assert reached[2][0] - reached[1][0] > 4.0  # the loiter's 4 s (and the way there)
+    assert srv.vehicle.phase is Phase.DISARMED  # RTL: home, landed, disarmed
+    assert math.dist(srv.vehicle.position_m, (0.0, 0.0, 0.0)) < 1.5
+    texts = [m.text for _, m, _ in log if m.get_type() == "STATUSTEXT"]
+    assert "Reached command #2" in texts and "Mission complete" in texts
+    assert srv.build("MISSION_CURRENT", t).mission_state == 5  # complete
+
+
+def test_auto_keeps_the_mission_speed_and_holds_at_the_last_waypoint():
+    srv, t = _flying_service(10.0)
+    _upload(srv, [_item(0, 16, (0.0, 0.0)),
+                  _item(1, d.MAV_CMD_DO_CHANGE_SPEED, p2=4.0, frame=d.MAV_FRAME_MISSION),
+                  _item(2, 16, (0.0, 80.0), 12.0)])
+    _cmd(srv, d.MAV_CMD_DO_SET_MODE, 1, 3, t=t)
+    t = _fly(srv, 10.0, t)
+    assert abs(_speed(srv.vehicle) - 4.0) < 0.2  # DO_CHANGE_SPEED 4 m/s, mid-leg
+    t = _fly(srv, 30.0, t)
+    e, n, u = srv.vehicle.position_m
+    assert math.dist((e, n, u), (0.0, 80.0, 12.0)) < 1.0 and _speed(srv.vehicle) < 0.2
+    assert srv.vehicle.mode is CopterMode.AUTO and srv.vehicle.armed  # loiters in AUTO
+
+
+def test_auto_from_the_ground_needs_a_takeoff_and_lands_with_nav_land():
+    srv = CopterService(1, Vehicle((0.0, 0.0, 0.0)), HOME)
+    _cmd(srv, d.MAV_CMD_DO_SET_MODE, 1, 4)
+    _cmd(srv, d.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    _upload(srv, [_item(0, 16, (0.0, 0.0)), _item(1, 16, (30.0, 0.0), 10.0)])
+    ack = _cmd(srv, d.MAV_CMD_DO_SET_MODE, 1, 3)[0]
+    assert ack.result == d.MAV_RESULT_FAILED and srv.vehicle.mode is CopterMode.GUIDED
+    _upload(srv, [_item(0, 16, (0.0, 0.0)), _item(1, 22, alt=8.0),
+                  _item(2, 16, (30.0, 0.0), 10.0), _item(3, 21, (30.0, 20.0))])
+    assert _cmd(srv, d.MAV_CMD_DO_SET_MODE, 1, 3)[0].result == d.MAV_RESULT_ACCEPTED
+    log: list = []
+    _fly_auto(srv, 60.0, 0.0, log)
+    reached = [(m.seq, p) for _, m, p in log if m.get_type() == "MISSION_ITEM_REACHED"]
+    assert [s for s, _ in reached] == [1, 2, 3]
+    assert abs(reached[0][1][2] - 8.0) < 0.2  # the takeoff altitude
+    assert srv.vehicle.phase is Phase.DISARMED
+    assert math.dist(srv.vehicle.position_m, (30.0, 20.0, 0.0)) < 1.0  # landed there

@@ -20,6 +20,7 @@ from typing import Any
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink.geo import Home
 from fleettrack.sim import guided
+from fleettrack.sim import mission as auto
 from fleettrack.sim.params import ParamError, ParamTable, copter_params
 from fleettrack.sim.vehicle import MODE_RULES, CopterMode, Result, Vehicle, VehicleRefused
 
@@ -42,6 +43,7 @@ DEFAULT_INTERVALS_S: dict[str, float] = {
     "EXTENDED_SYS_STATE": 1.0,
     "BATTERY_STATUS": 1.0,
     "HOME_POSITION": 5.0,
+    "MISSION_CURRENT": 0.5,
 }
 """What a SITL streams to a new link (its SRn_ defaults, roughly), seconds between messages."""
 
@@ -76,7 +78,7 @@ clock) as now, which is when ArduCopter starts flying a target."""
 
 DATA_STREAMS: dict[int, tuple[str, ...]] = {
     dialect.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
-                                              "BATTERY_STATUS"),
+                                              "BATTERY_STATUS", "MISSION_CURRENT"),
     dialect.MAV_DATA_STREAM_POSITION: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),
     dialect.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
     dialect.MAV_DATA_STREAM_EXTRA2: ("VFR_HUD",),
@@ -173,11 +175,21 @@ class CopterService:
         return [self.build(name, now_s) for name in names]
 
     def statustexts(self) -> list[Message]:
-        """The vehicle's news since last asked, as STATUSTEXT (sent on every link)."""
-        msgs, self.vehicle.messages = self.vehicle.messages, []
-        return [dialect.MAVLink_statustext_message(dialect.MAV_SEVERITY_INFO,
-                                                   text.encode("ascii", "replace")[:50])
-                for text in msgs]
+        """The vehicle's news since last asked, as STATUSTEXT (sent on every link), and
+        AUTO's progress: MISSION_CURRENT when the item changes, MISSION_ITEM_REACHED."""
+        v = self.vehicle
+        msgs, v.messages = v.messages, []
+        events: list[tuple[str, int]] = []
+        if v.auto is not None:
+            msgs += v.auto.texts
+            events, v.auto.texts, v.auto.events = v.auto.events, [], []
+        out: list[Message] = [dialect.MAVLink_statustext_message(dialect.MAV_SEVERITY_INFO,
+                                                  text.encode("ascii", "replace")[:50])
+               for text in msgs]
+        for kind, seq in events:
+            out.append(self._mission_current(0.0) if kind == "current"
+                       else dialect.MAVLink_mission_item_reached_message(seq))
+        return out
 
     def base_mode(self) -> int:
         v = self.vehicle
@@ -248,6 +260,16 @@ class CopterService:
             int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)), n, e, -u,
             [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(now_s * 1e6))
 
+    def _mission_current(self, now_s: float) -> Message:
+        """ArduPilot's: the current item, the items but home, and AUTO's state."""
+        a = self.vehicle.auto
+        if a is None:
+            return dialect.MAVLink_mission_current_message(0, 65535, 1, 0)
+        flying = self.vehicle.mode is CopterMode.AUTO
+        state = 5 if a.finished else (3 if flying else (2 if a.current == 0 else 4))
+        return dialect.MAVLink_mission_current_message(
+            min(a.current, len(a.items) - 1), len(a.items) - 1, state, 1 if flying else 2)
+
     def _extended_sys_state(self, now_s: float) -> Message:
         return dialect.MAVLink_extended_sys_state_message(0, self.vehicle.landed_state)
 
@@ -287,6 +309,7 @@ class CopterService:
         "VFR_HUD": _vfr_hud,
         "HOME_POSITION": _home_position,
         "EXTENDED_SYS_STATE": _extended_sys_state,
+        "MISSION_CURRENT": _mission_current,
         "BATTERY_STATUS": _battery_status,
         "AUTOPILOT_VERSION": _autopilot_version,
     }
@@ -388,6 +411,8 @@ class CopterService:
         if not p2 > 0:
             return Result.DENIED, []
         self.params.set("WPNAV_SPEED", min(2000.0, p2 * 100))
+        if self.vehicle.auto is not None:
+            self.vehicle.auto.speed_mps = self.params.get("WPNAV_SPEED") / 100
         return Result.ACCEPTED, []
 
     def _name_of(self, msgid: int) -> str | None:
@@ -551,7 +576,7 @@ class CopterService:
         if msg.count > MAX_MISSION_ITEMS:
             return [self._mission_ack(msg, dialect.MAV_MISSION_NO_SPACE, mt)]
         if msg.count == 0:
-            self.mission = []
+            self._set_mission([])
             return [self._mission_ack(msg, dialect.MAV_MISSION_ACCEPTED, mt)]
         self._upload[self._link_now] = _Upload(msg.count, mt, [])
         return [dialect.MAVLink_mission_request_int_message(
@@ -573,13 +598,38 @@ class CopterService:
         if len(up.items) < up.count:
             return [dialect.MAVLink_mission_request_int_message(
                 msg.get_srcSystem(), msg.get_srcComponent(), len(up.items), up.mission_type)]
-        self.mission = up.items
+        self._set_mission(up.items)
         del self._upload[self._link_now]
         return [self._mission_ack(msg, dialect.MAV_MISSION_ACCEPTED, up.mission_type)]
 
+    def _set_mission(self, items: list[Any]) -> None:
+        """Store a mission, and what AUTO flies of it (in the vehicle's frame)."""
+        self.mission = items
+        v = self.vehicle
+        v.auto = auto.AutoMission(
+            [self._mission_item(it) for it in items],
+            speed_mps=self.params.get("WPNAV_SPEED") / 100,
+            radius_m=self.params.get("WPNAV_RADIUS") / 100) if items else None
+
+    def _mission_item(self, it: Any) -> auto.Item:
+        alt_frame = guided.ALT_FRAMES.get(int(it.frame))
+        position = None
+        if alt_frame is not None and it.command in auto.NAV_COMMANDS:
+            # ArduCopter's loc_from_cmd: latitude/longitude 0 or altitude 0: the current one
+            here = it.x == 0 and it.y == 0
+            e, n, up = guided.global_point(self.home, self.vehicle, it.x, it.y, float(it.z),
+                                           alt_frame) if not here else (0.0, 0.0, 0.0)
+            if here:
+                e = n = math.nan
+                up = float(it.z) - self.home.alt_m if alt_frame == guided.Alt.AMSL else (
+                    self.vehicle.home_m[2] + float(it.z))
+            position = (e, n, math.nan if it.z == 0 else up)
+        return auto.Item(int(it.seq), int(it.command), position, float(it.param1),
+                         float(it.param2))
+
     def _on_mission_clear(self, msg: Message, now_s: float) -> list[Message]:
         if msg.mission_type == dialect.MAV_MISSION_TYPE_MISSION:
-            self.mission = []
+            self._set_mission([])
             return [self._mission_ack(msg, dialect.MAV_MISSION_ACCEPTED, msg.mission_type)]
         return [self._mission_ack(msg, dialect.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
 

@@ -16,6 +16,7 @@ import math
 from dataclasses import dataclass, field
 
 from fleettrack.core.types import Setpoint
+from fleettrack.sim.mission import AutoMission, Leg, LegKind
 
 
 class CopterMode(enum.IntEnum):
@@ -23,6 +24,7 @@ class CopterMode(enum.IntEnum):
 
     STABILIZE = 0
     ALT_HOLD = 2
+    AUTO = 3
     GUIDED = 4
     LOITER = 5
     RTL = 6
@@ -40,6 +42,7 @@ class Flight(enum.Enum):
     RTL = "rtl"  # climb to RTL_ALT, fly home, land
     BRAKE = "brake"  # decelerate at once, hold where stopped (ArduCopter's ModeBrake)
     DRIFT = "drift"  # no position control: level attitude, air drag slows it (ALT_HOLD)
+    AUTO = "auto"  # the stored mission (`fleettrack.sim.mission.AutoMission`)
 
 
 class Phase(enum.Enum):
@@ -142,6 +145,8 @@ MODE_RULES: dict[CopterMode, ModeRule] = {
     CopterMode.STABILIZE: ModeRule(arm=True, takeoff=False, setpoints=False, needs_position=False),
     CopterMode.ALT_HOLD: ModeRule(arm=True, takeoff=False, setpoints=False, needs_position=False,
                                   flight=Flight.DRIFT, ends_landing=True),
+    CopterMode.AUTO: ModeRule(arm=False, takeoff=False, setpoints=False, needs_position=True,
+                              flight=Flight.AUTO, ends_landing=True),
     CopterMode.GUIDED: ModeRule(arm=True, takeoff=True, setpoints=True, needs_position=True,
                                 flight=Flight.GUIDED, ends_landing=True),
     CopterMode.LOITER: ModeRule(arm=True, takeoff=False, setpoints=False, needs_position=True,
@@ -225,6 +230,8 @@ class Vehicle:
     yaw_rad: float = 0.0
     messages: list[str] = field(default_factory=list)
     """STATUSTEXTs to send (the shell drains it)."""
+    auto: AutoMission | None = None
+    """The mission AUTO flies (the service sets it from the stored mission)."""
 
     @classmethod
     def flying(cls, position_m: tuple[float, float, float], mode: CopterMode = CopterMode.GUIDED,
@@ -293,6 +300,9 @@ class Vehicle:
             raise VehicleRefused(Result.FAILED, f"Mode change to {mode.name} failed: need position")
         if self.mode is mode:
             return
+        if rule.flight is Flight.AUTO and self.armed and not self.lifted_off and not (
+                self.auto is not None and self.auto.starts_with_takeoff()):
+            raise VehicleRefused(Result.FAILED, "Auto: Missing Takeoff Cmd")
         self.mode = mode
         self.setpoint = None
         # BRAKE holds where it comes to a stop, the others where they were entered
@@ -306,6 +316,14 @@ class Vehicle:
             self.phase = Phase.FLYING  # RTL climbs on its own to RTL_ALT
         if mode is CopterMode.RTL:
             self.target_alt_m = max(self.position_m[2], self.limits.rtl_alt_m)
+        if rule.flight is Flight.AUTO:
+            self.target_alt_m = self.position_m[2]
+            if self.auto is not None:
+                self.auto.start(self.position_m)
+                leg = self.auto.leg(0.0, self.position_m, False, self.limits.rtl_alt_m)
+                if leg.kind is LegKind.TAKEOFF and self.phase is Phase.GROUND:
+                    self._move(Event.TAKEOFF)
+                    self.target_alt_m = leg.point_m[2]
 
     def takeoff(self, alt_m: float) -> None:
         if not MODE_RULES[self.mode].takeoff:
@@ -384,12 +402,10 @@ class Vehicle:
             target, tvel = None, None
             accel = (-lim.drag_per_s * vx, -lim.drag_per_s * vy)
         elif law is Flight.RTL and self.phase is Phase.FLYING:
-            target = self.home_m[:2] if pz >= self.target_alt_m - 0.5 else self.hold_m
-            if math.hypot(px - self.home_m[0], py - self.home_m[1]) < 1.0 \
-                    and abs(vx) + abs(vy) < 0.5 and pz >= self.target_alt_m - 0.5:
-                self._move(Event.LAND)
-                self.hold_m = self.home_m[:2]
-                self.messages.append("RTL: landing")
+            target = self._rtl(px, py, pz, vx, vy)
+        elif law is Flight.AUTO and self.auto is not None and self.phase is not Phase.LANDING:
+            leg = self.auto.leg(now_s, self.position_m, False, lim.rtl_alt_m)
+            target, tvel = self._fly_leg(leg, px, py, pz, vx, vy)
         else:
             target = self.hold_m
         if self.phase is Phase.LANDING:
@@ -426,6 +442,8 @@ class Vehicle:
             self._move(Event.TOUCHDOWN)
             self.setpoint = None
             self.messages.append("Land complete: disarming")
+            if self.mode is CopterMode.AUTO and self.auto is not None:
+                self.auto.leg(now_s, self.position_m, True, lim.rtl_alt_m)  # landed: done
 
     def _guided(self, dt: float, now_s: float) -> tuple[
             tuple[float, float] | None, tuple[float, float] | None, tuple[float, float], float]:
@@ -466,3 +484,41 @@ class Vehicle:
             self.yaw_rad = (self.yaw_rad + rate * dt) % (2 * math.pi)
         elif math.hypot(vx, vy) > 0.5:
             self.yaw_rad = math.atan2(vx, vy)  # heading from north, clockwise
+
+    def _rtl(self, px: float, py: float, pz: float, vx: float, vy: float
+             ) -> tuple[float, float] | None:
+        """RTL: climb where it is to target_alt_m, fly home, then land there."""
+        target = self.home_m[:2] if pz >= self.target_alt_m - 0.5 else self.hold_m
+        if math.hypot(px - self.home_m[0], py - self.home_m[1]) < 1.0 \
+                and abs(vx) + abs(vy) < 0.5 and pz >= self.target_alt_m - 0.5:
+            self._move(Event.LAND)
+            self.hold_m = self.home_m[:2]
+            self.messages.append("RTL: landing")
+        return target
+
+    def _fly_leg(self, leg: Leg, px: float, py: float, pz: float, vx: float, vy: float
+                 ) -> tuple[tuple[float, float] | None, tuple[float, float] | None]:
+        """AUTO: one mission leg -> (position to hold, velocity to follow)."""
+        e, n, u = leg.point_m
+        if leg.kind is LegKind.GOTO:  # at the leg's speed, slowing down near the point
+            self.target_alt_m = max(0.0, u)
+            dist = math.hypot(e - px, n - py)
+            if dist < 1e-6:
+                return (e, n), (0.0, 0.0)
+            speed = min(leg.speed_mps, self.limits.max_speed_mps, 1.0 * dist)
+            return None, ((e - px) / dist * speed, (n - py) / dist * speed)
+        if leg.kind is LegKind.LAND:
+            self.hold_m = (e, n)
+            if self.phase is Phase.FLYING:
+                self._move(Event.LAND)
+            return (e, n), (0.0, 0.0)
+        if leg.kind is LegKind.RTL:
+            self.target_alt_m = u
+            if self.hold_m is None:
+                self.hold_m = (e, n)
+            return self._rtl(px, py, pz, vx, vy), (0.0, 0.0)
+        if leg.kind is LegKind.TAKEOFF:
+            self.target_alt_m = u
+            return self.hold_m, (0.0, 0.0)
+        self.target_alt_m = max(0.0, u)  # HOLD
+        return (e, n), (0.0, 0.0)
