@@ -245,7 +245,11 @@ class Ground:
                 self._send(c, srv.build(name, t), addr, tr)
             self.links.autopilot_streams(i, t, addr, tr)
             self._out.flush_one(tr, addr)  # off at once: follower i starts its step
-        self.links.ground_tick(t, k, truth, max(1, round(1.0 / (self.cfg.gcs_rate_hz * self.dt))))
+        news = self.links.ground_tick(t, k, truth,
+                                      max(1, round(1.0 / (self.cfg.gcs_rate_hz * self.dt))))
+        for i, msgs in news.items():
+            if msgs:
+                self.links.autopilot_news(i, msgs, self._addr[i], self._ap[i])
         if self.telemetry is not None:
             self.telemetry.truth(t, truth, self.live)
 

@@ -129,6 +129,15 @@ class PeerLinks:
             for msg in srv.due(peer, t_s, self.clock() if self.clock else None):
                 self._to_peer(uav, peer, msg, tr)
 
+    def autopilot_news(self, uav: int, news: list[Any], skip: Addr,
+                       tr: asyncio.DatagramTransport) -> None:
+        """The vehicle's news (STATUSTEXT, MISSION_ITEM_REACHED, ...) to the other peers of
+        its autopilot port, as SITL sends them on every link."""
+        srv = self.services[uav]
+        for peer in [p for p in srv.links if p != skip and p not in self.ground]:
+            for msg in news:
+                self._to_peer(uav, peer, msg, tr)
+
     def _to_peer(self, uav: int, peer: Addr, msg: Any, tr: asyncio.DatagramTransport) -> None:
         self.peers[f"sent_{msg.get_type()}"] += 1
         self.out.queue(tr, peer, self.codec(uav, peer).encode(msg))
@@ -152,8 +161,10 @@ class PeerLinks:
                 for msg in srv.due(gcs, t_s, clock_s):
                     self.send(self.codec(i, gcs), msg, gcs, self.transport, record=False)
 
-    def ground_tick(self, t_s: float, k: int, truth: Any, target_every: int) -> None:
-        """The vehicles' streams (as each link asked) and the target's position."""
+    def ground_tick(self, t_s: float, k: int, truth: Any, target_every: int
+                    ) -> dict[int, list[Any]]:
+        """The vehicles' streams (as each link asked) and the target's position; each
+        vehicle's news, sent to the ground links, returned."""
         news = {i: srv.statustexts() for i, srv in self.services.items()}
         self.ground_streams(t_s)
         for gcs in self.ground:
@@ -168,6 +179,7 @@ class PeerLinks:
                 self.send(self.target, mc.global_position_int_msg(t_s, lat, lon, a,
                                                                   vel_ned_mps=vel),
                           gcs, self.transport)
+        return news
 
 
 def make_services(scenario: Any, truth0: Any, home: Home, plain: bool,

@@ -314,3 +314,56 @@ def test_mavsdk_offboard_velocity_and_position_goto_location_and_hold(plain_sim:
     assert fig["offboard_pos_err_m"] <= 1.0
     assert fig["goto_err_m"] <= 1.0 and abs(fig["goto_rel_alt_m"] - 15.0) <= 1.0
     assert fig["hold_speed_mps"] <= 0.2  # 4 s after hold(), from 3 m/s (the goal: 0.2)
+
+
+async def _mavsdk_mission(url: str, grpc_port: int) -> dict[str, float]:
+    sdk = pytest.importorskip("mavsdk_grpc", reason="mavsdk-grpc is a dev dependency")
+    from mavsdk_grpc.mission import MissionItem, MissionPlan
+
+    drone = sdk.System(port=grpc_port)
+    await drone.connect(system_address=url)
+    fig: dict[str, float] = {}
+    try:
+        tel = drone.telemetry
+        await _first(drone.core.connection_state(), lambda s: s.is_connected, 30.0)
+        await _first(tel.health(), lambda h: h.is_global_position_ok and h.is_home_position_ok,
+                     30.0)
+        here = await _first(tel.position(), lambda p: True, 10.0)
+        lat0, lon0 = here.latitude_deg, here.longitude_deg
+        m_lat, m_lon = 1.0 / 111_195.0, 1.0 / (111_195.0 * math.cos(math.radians(lat0)))
+        legs = [(40.0, 0.0, 12.0), (40.0, 40.0, 16.0), (0.0, 40.0, 12.0)]  # north, east, up
+        items = [MissionItem(lat0 + n * m_lat, lon0 + e * m_lon, u, 6.0, True, math.nan,
+                             math.nan, MissionItem.CameraAction.NONE, math.nan, math.nan,
+                             math.nan, math.nan, math.nan, MissionItem.VehicleAction.NONE)
+                 for n, e, u in legs]
+        await drone.mission.upload_mission(MissionPlan(items))
+        await drone.action.set_takeoff_altitude(10.0)
+        await drone.action.arm()
+        await drone.action.takeoff()
+        await _first(tel.position(), lambda p: p.relative_altitude_m > 9.7, 20.0)
+        await drone.mission.start_mission()
+        await _first(drone.mission.mission_progress(),
+                     lambda p: p.total == 3 and p.current == 3, 90.0)
+        assert await drone.mission.is_mission_finished()
+        await _first(tel.velocity_ned(),
+                     lambda v: math.hypot(v.north_m_s, v.east_m_s, v.down_m_s) < 0.05, 30.0)
+        p = await _first(tel.position(), lambda p: True, 5.0)
+        v = await _first(tel.velocity_ned(), lambda v: True, 5.0)
+        n, e, u = legs[-1]
+        fig["last_wp_err_m"] = math.hypot(*_north_east_m(lat0 + n * m_lat, lon0 + e * m_lon,
+                                                         p.latitude_deg, p.longitude_deg),
+                                          p.relative_altitude_m - u)
+        fig["last_wp_speed_mps"] = math.hypot(v.north_m_s, v.east_m_s, v.down_m_s)
+        mode = await _first(tel.flight_mode(), lambda m: True, 5.0)
+        fig["in_mission_mode"] = float(mode.name == "MISSION")
+    finally:
+        drone._stop_mavsdk_server()
+    return fig
+
+
+def test_mavsdk_three_waypoint_mission_in_auto(plain_sim: PortPlan):
+    fig = asyncio.run(_mavsdk_mission(f"udpout://127.0.0.1:{plain_sim.autopilot(UAV)}",
+                                      _free_udp_port()))
+    print("mavsdk mission", {k: round(v, 3) for k, v in fig.items()})
+    assert fig["last_wp_err_m"] <= 1.0 and fig["last_wp_speed_mps"] <= 0.2
+    assert fig["in_mission_mode"] == 1.0  # holds there in AUTO once the mission is done
