@@ -459,3 +459,16 @@ def test_auto_from_the_ground_needs_a_takeoff_and_lands_with_nav_land():
     assert abs(reached[0][1][2] - 8.0) < 0.2  # the takeoff altitude
     assert srv.vehicle.phase is Phase.DISARMED
     assert math.dist(srv.vehicle.position_m, (30.0, 20.0, 0.0)) < 1.0  # landed there
+
+
+def test_the_protocol_version_request_is_acked_unsupported_as_arducopter_does():
+    # ArduPilot's dialect (the message definitions pymavlink ships) has no PROTOCOL_VERSION
+    # message, so ArduCopter cannot send one: it acks the request UNSUPPORTED, and a
+    # station falls back to the MAVLink 2 capability bit of AUTOPILOT_VERSION
+    srv = CopterService(1, Vehicle((0.0, 0.0, 0.0)), HOME)
+    assert not hasattr(d, "MAVLink_protocol_version_message")
+    out = _cmd(srv, d.MAV_CMD_REQUEST_PROTOCOL_VERSION, 1)
+    assert [m.get_type() for m in out] == ["COMMAND_ACK"]
+    assert out[0].result == d.MAV_RESULT_UNSUPPORTED
+    out = _cmd(srv, d.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1)
+    assert out[1].capabilities & d.MAV_PROTOCOL_CAPABILITY_MAVLINK2
