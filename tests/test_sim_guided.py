@@ -433,7 +433,8 @@ def test_auto_keeps_the_mission_speed_and_holds_at_the_last_waypoint():
     _upload(srv, [_item(0, 16, (0.0, 0.0)),
                   _item(1, d.MAV_CMD_DO_CHANGE_SPEED, p2=4.0, frame=d.MAV_FRAME_MISSION),
                   _item(2, 16, (0.0, 80.0), 12.0)])
-    _cmd(srv, d.MAV_CMD_DO_SET_MODE, 1, 3, t=t)
+    assert _cmd(srv, d.MAV_CMD_MISSION_START, t=t)[0].result == d.MAV_RESULT_ACCEPTED
+    assert srv.vehicle.mode is CopterMode.AUTO  # as QGroundControl starts a mission
     t = _fly(srv, 10.0, t)
     assert abs(_speed(srv.vehicle) - 4.0) < 0.2  # DO_CHANGE_SPEED 4 m/s, mid-leg
     t = _fly(srv, 30.0, t)

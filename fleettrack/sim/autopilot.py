@@ -142,6 +142,7 @@ class CopterService:
             dialect.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
             dialect.MAV_CMD_NAV_LAND: lambda *a: self._to_mode(CopterMode.LAND),
             dialect.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda *a: self._to_mode(CopterMode.RTL),
+            dialect.MAV_CMD_MISSION_START: lambda *a: self._to_mode(CopterMode.AUTO),
             dialect.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_interval,
             dialect.MAV_CMD_GET_MESSAGE_INTERVAL: self._cmd_get_interval,
             dialect.MAV_CMD_REQUEST_MESSAGE: self._cmd_request,
