@@ -220,6 +220,18 @@ def test_do_reposition_relative_and_terrain_altitudes_are_above_home(frame):
     assert abs(srv.vehicle.position_m[2] - 6.0) < 0.2
 
 
+def test_do_reposition_as_command_long_is_read_in_frame_global():
+    srv, t = _flying_service(10.0)
+    lat, lon, _ = HOME.from_enu(-25.0, 15.0, 0.0)
+    out = _cmd(srv, d.MAV_CMD_DO_REPOSITION, -1, 1, 0, math.nan, lat, lon, HOME.alt_m + 8.0, t=t)
+    assert out[0].result == d.MAV_RESULT_ACCEPTED
+    _fly(srv, 30.0, t)
+    e, n, u = srv.vehicle.position_m
+    assert abs(u - 8.0) < 0.2 and abs(e + 25.0) < 1.0 and abs(n - 15.0) < 1.0  # float32: ~1 m
+    bad = _cmd(srv, d.MAV_CMD_DO_REPOSITION, -1, 1, 0, 0, math.nan, lon, 500.0, t=t)
+    assert bad[0].result == d.MAV_RESULT_DENIED
+
+
 def test_do_reposition_refusals_and_the_mode_change_flag():
     srv, t = _flying_service(10.0)
     _cmd(srv, d.MAV_CMD_DO_SET_MODE, 1, CopterMode.LOITER)

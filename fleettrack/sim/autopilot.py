@@ -337,6 +337,11 @@ class CopterService:
     def _on_command_long(self, msg: Message, now_s: float) -> list[Message]:
         if self._for_another_component(msg):
             return []
+        if msg.command == dialect.MAV_CMD_DO_REPOSITION:
+            # ArduPilot's convert_COMMAND_LONG_to_COMMAND_INT: lat/lon x 1e7, frame GLOBAL
+            ok = math.isfinite(msg.param5) and math.isfinite(msg.param6)
+            x, y = (round(msg.param5 * 1e7), round(msg.param6 * 1e7)) if ok else (2**31, 0)
+            return self._reposition(msg, now_s, dialect.MAV_FRAME_GLOBAL, x, y, msg.param7)
         return self._command(msg, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4,
                                                 msg.param5, msg.param6, msg.param7), now_s)
 
@@ -344,7 +349,7 @@ class CopterService:
         if self._for_another_component(msg):
             return []
         if msg.command == dialect.MAV_CMD_DO_REPOSITION:
-            return self._reposition(msg, now_s)
+            return self._reposition(msg, now_s, msg.frame, msg.x, msg.y, msg.z)
         return self._command(msg, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4,
                                                 float(msg.x), float(msg.y), msg.z), now_s)
 
@@ -365,10 +370,12 @@ class CopterService:
                                                   msg.get_srcSystem(), msg.get_srcComponent())
         return [ack, *extra, *self.statustexts()]
 
-    def _reposition(self, msg: Message, now_s: float) -> list[Message]:
+    def _reposition(self, msg: Message, now_s: float, frame: int, x: int, y: int,
+                    z: float) -> list[Message]:
         """DO_REPOSITION in its frame (MAVSDK's goto_location: GLOBAL, AMSL altitude)."""
         v = self.vehicle
-        read = guided.reposition(msg, v, self.home, v.mode is CopterMode.GUIDED, now_s)
+        read = guided.reposition(frame, msg.param2, int(x), int(y), float(z), v, self.home,
+                                 v.mode is CopterMode.GUIDED, now_s)
         result = read.result
         if read.target is not None:
             try:

@@ -189,16 +189,16 @@ class Reposition:
     change_mode: bool = False
 
 
-def reposition(msg: Any, vehicle: Vehicle, home: Home, in_guided: bool,
-               now_s: float) -> Reposition:
-    """COMMAND_INT DO_REPOSITION (frame, param2 flags, x/y degE7, z m) as ArduCopter."""
-    change = int(msg.param2) & d.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE != 0
+def reposition(frame: int, flags: float, x: int, y: int, z: float, vehicle: Vehicle,
+               home: Home, in_guided: bool, now_s: float) -> Reposition:
+    """DO_REPOSITION (frame, param2 flags, x/y degE7, z m) as ArduCopter's
+    `handle_command_int_do_reposition`."""
+    change = math.isfinite(flags) and int(flags) & d.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE != 0
     if not in_guided and not change:
         return Reposition(Result.DENIED)
-    x, y, z = int(msg.x), int(msg.y), float(msg.z)
     if not _lat_lon_ok(x, y) or not math.isfinite(z) or abs(z) > LOCATION_ALT_MAX_M:
         return Reposition(Result.DENIED)
-    alt_frame = ALT_FRAMES.get(int(msg.frame))
+    alt_frame = ALT_FRAMES.get(int(frame))
     if alt_frame is None:
         return Reposition(Result.DENIED)
     # Location::sanitize: lat/lon 0 or a relative altitude 0 mean "here"; ArduCopter
