@@ -440,6 +440,22 @@ def test_auto_flies_the_stored_mission_and_reports_its_progress_as_sitl():
     assert srv.build("MISSION_CURRENT", t).mission_state == 5  # complete
 
 
+def test_auto_rtl_climbs_where_it_is_before_flying_home():
+    srv, t = _flying_service(10.0)
+    _upload(srv, [_item(0, 16, (0.0, 0.0)), _item(1, 16, (50.0, 0.0), 6.0), _item(2, 20)])
+    _cmd(srv, d.MAV_CMD_DO_SET_MODE, 1, 3, t=t)
+    log: list = []
+    track: list = []
+    for _ in range(120):
+        t = _fly_auto(srv, 0.5, t, log)
+        track.append((t, srv.vehicle.position_m))
+    t1, e1 = next((tt, p[0]) for tt, m, p in log if m.get_type() == "MISSION_ITEM_REACHED")
+    assert e1 > 45.0
+    homeward = [p for tt, p in track if tt > t1 and p[0] > 2.0]  # not yet over home
+    assert homeward and all(p[2] >= 14.4 or p[0] > e1 - 3.0 for p in homeward)  # climbs first
+    assert srv.vehicle.phase is Phase.DISARMED and abs(srv.vehicle.position_m[0]) < 1.5
+
+
 def test_auto_keeps_the_mission_speed_and_holds_at_the_last_waypoint():
     srv, t = _flying_service(10.0)
     _upload(srv, [_item(0, 16, (0.0, 0.0)),

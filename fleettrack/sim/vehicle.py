@@ -512,10 +512,8 @@ class Vehicle:
             if self.phase is Phase.FLYING:
                 self._move(Event.LAND)
             return (e, n), (0.0, 0.0)
-        if leg.kind is LegKind.RTL:
-            self.target_alt_m = u
-            if self.hold_m is None:
-                self.hold_m = (e, n)
+        if leg.kind is LegKind.RTL:  # climbs where the item started (e, n), then home
+            self.target_alt_m, self.hold_m = u, (e, n)
             return self._rtl(px, py, pz, vx, vy), (0.0, 0.0)
         if leg.kind is LegKind.TAKEOFF:
             self.target_alt_m = u
