@@ -133,7 +133,9 @@ class AutoMission:
              here: tuple[float, float, float], landed: bool, rtl_alt_m: float) -> Leg | None:
         """The current NAV item's leg, None once it is complete."""
         if it.command == MAV_CMD_NAV_TAKEOFF:
-            alt = it.position_m[2] if it.position_m is not None else 0.0
+            alt = it.position_m[2] if it.position_m is not None else math.nan
+            if math.isnan(alt):  # no altitude (0): a metre above where it starts
+                alt = start[2] + 1.0
             if here[2] >= alt - 0.1:
                 return None
             return Leg(LegKind.TAKEOFF, (start[0], start[1], alt))
