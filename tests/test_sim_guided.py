@@ -501,3 +501,20 @@ def test_the_protocol_version_request_is_acked_unsupported_as_arducopter_does():
     assert out[0].result == d.MAV_RESULT_UNSUPPORTED
     out = _cmd(srv, d.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1)
     assert out[1].capabilities & d.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+
+
+def test_mission_set_current_jumps_and_is_answered_with_mission_current():
+    srv, t = _flying_service(10.0)
+    _upload(srv, [_item(0, 16, (0.0, 0.0)), _item(1, 16, (80.0, 0.0), 10.0),
+                  _item(2, 16, (0.0, -30.0), 10.0)])
+    srv.statustexts()  # the takeoff's news, already sent
+    out = srv.handle(d.MAVLink_mission_set_current_message(1, 1, 2), t, "gcs")
+    assert [(m.get_type(), m.seq) for m in out] == [("MISSION_CURRENT", 2)]
+    _cmd(srv, d.MAV_CMD_DO_SET_MODE, 1, 3, t=t)
+    log: list = []
+    _fly_auto(srv, 20.0, t, log)
+    reached = [m.seq for _, m, _ in log if m.get_type() == "MISSION_ITEM_REACHED"]
+    assert reached == [2] and srv.vehicle.position_m[0] < 1.0  # item 1 skipped
+    assert _cmd(srv, d.MAV_CMD_DO_SET_MISSION_CURRENT, 7)[0].result == d.MAV_RESULT_DENIED
+    bad = srv.handle(d.MAVLink_mission_set_current_message(1, 1, 9), t, "gcs")
+    assert [m.get_type() for m in bad] == ["STATUSTEXT"]

@@ -143,6 +143,7 @@ class CopterService:
             dialect.MAV_CMD_NAV_LAND: lambda *a: self._to_mode(CopterMode.LAND),
             dialect.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda *a: self._to_mode(CopterMode.RTL),
             dialect.MAV_CMD_MISSION_START: lambda *a: self._to_mode(CopterMode.AUTO),
+            dialect.MAV_CMD_DO_SET_MISSION_CURRENT: self._cmd_mission_current,
             dialect.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_interval,
             dialect.MAV_CMD_GET_MESSAGE_INTERVAL: self._cmd_get_interval,
             dialect.MAV_CMD_REQUEST_MESSAGE: self._cmd_request,
@@ -635,6 +636,20 @@ class CopterService:
         return auto.Item(int(it.seq), int(it.command), position, float(it.param1),
                          float(it.param2))
 
+    def _cmd_mission_current(self, p1: float, *rest: float) -> tuple[Result, list[Message]]:
+        a = self.vehicle.auto
+        if a is None or not math.isfinite(p1) or not a.jump(int(p1), self.vehicle.position_m):
+            return Result.DENIED, []
+        return Result.ACCEPTED, []
+
+    def _on_mission_set_current(self, msg: Message, now_s: float) -> list[Message]:
+        """The mission protocol's jump: answered with MISSION_CURRENT (a bad seq: nothing,
+        as ArduPilot, which only sends a STATUSTEXT)."""
+        a = self.vehicle.auto
+        if a is None or not a.jump(int(msg.seq), self.vehicle.position_m):
+            self.vehicle.messages.append(f"Mission seq {msg.seq} invalid")
+        return self.statustexts()
+
     def _on_mission_clear(self, msg: Message, now_s: float) -> list[Message]:
         if msg.mission_type == dialect.MAV_MISSION_TYPE_MISSION:
             self._set_mission([])
@@ -671,6 +686,7 @@ class CopterService:
         "MISSION_COUNT": _on_mission_count,
         "MISSION_ITEM_INT": _on_mission_item_int,
         "MISSION_CLEAR_ALL": _on_mission_clear,
+        "MISSION_SET_CURRENT": _on_mission_set_current,
         "FILE_TRANSFER_PROTOCOL": _on_ftp,
     }
 

@@ -86,6 +86,14 @@ class AutoMission:
         """AUTO entered: resume at the current item, the first after home if none yet."""
         self._set_current(max(1, self.current), position_m)
 
+    def jump(self, seq: int, position_m: tuple[float, float, float]) -> bool:
+        """MISSION_SET_CURRENT / DO_SET_MISSION_CURRENT: fly item `seq` next (False: no
+        such item; 0, home, means the first)."""
+        if not 0 <= seq < len(self.items):
+            return False
+        self._set_current(max(1, seq), position_m)
+        return True
+
     def _set_current(self, seq: int, position_m: tuple[float, float, float]) -> None:
         self.current, self._start_m, self._arrived_s, self._landing = seq, position_m, None, False
         if seq < len(self.items) and self.items[seq].command in NAV_COMMANDS:
