@@ -10,14 +10,15 @@ DO_REPOSITION as `handle_command_int_do_reposition`:
   without an acceleration) and acceleration alone; anything else (position and
   acceleration, nothing at all) makes ArduCopter stop and hold (`init(true)`):
   `Stop`. A force setpoint (bit 10 with an acceleration) is ignored: `None`.
-- LOCAL_NED is the local frame's origin (here: the run's home); LOCAL_OFFSET_NED,
+- LOCAL_NED positions are from the local frame's origin (here: the run's home); LOCAL_OFFSET_NED,
   BODY_NED and BODY_OFFSET_NED add the vehicle's position to a position; the BODY
   frames turn a position, velocity and acceleration from the vehicle's heading
   to north-east and make a yaw relative. Other frames: `Stop`.
 - Global frames: GLOBAL(_INT) altitudes are above mean sea level, GLOBAL_RELATIVE_ALT
   (_INT) above home, GLOBAL_TERRAIN_ALT(_INT) above the terrain, which here is flat at
   home's height. ArduCopter's position-and-velocity controller takes no terrain
-  altitude: `Stop`. Global velocities are north-east-down, never turned.
+  altitude (`Stop`) and no acceleration (`set_destination_posvel`). Global velocities
+  are north-east-down, never turned.
 
 Everything comes out in the vehicle's local ENU frame (`fleettrack.sim.vehicle`).
 """
@@ -175,6 +176,8 @@ def global_target(msg: Any, vehicle: Vehicle, home: Home, now_s: float) -> Decod
                                 float(msg.alt), alt_frame)
     vel = _ned_to_enu((float(msg.vx), float(msg.vy), float(msg.vz)))
     acc = _ned_to_enu((float(msg.afx), float(msg.afy), float(msg.afz)))
+    if position is not None and not mask & VEL_IGNORE:
+        mask |= ACC_IGNORE  # set_destination_posvel: a global target's accel is not used
     return _combine(now_s, mask, position, vel, acc, float(msg.yaw) % (2 * math.pi),
                     float(msg.yaw_rate))
 
