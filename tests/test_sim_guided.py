@@ -518,3 +518,37 @@ def test_mission_set_current_jumps_and_is_answered_with_mission_current():
     assert _cmd(srv, d.MAV_CMD_DO_SET_MISSION_CURRENT, 7)[0].result == d.MAV_RESULT_DENIED
     bad = srv.handle(d.MAVLink_mission_set_current_message(1, 1, 9), t, "gcs")
     assert [m.get_type() for m in bad] == ["STATUSTEXT"]
+
+
+def _submode(read: object) -> str:
+    if read is None:
+        return "ignored"
+    if isinstance(read, guided.Stop):
+        return "stop"
+    assert isinstance(read, GuidedTarget)
+    return "+".join(name for name, v in (("pos", read.position_m), ("vel", read.velocity_mps),
+                                         ("acc", read.accel_mps2)) if v is not None)
+
+
+@pytest.mark.parametrize(("mask", "expected"), [
+    (0b110111111000, "pos"),
+    (0b110111000111, "vel"),
+    (0b110111000000, "pos+vel"),
+    (0b110000000000, "pos+vel+acc"),
+    (0b110000000111, "vel+acc"),
+    (0b110000111111, "acc"),
+    (0b110000111000, "stop"),  # position and acceleration
+    (0b110111111111, "stop"),  # nothing
+    (0b110111111110, "stop"),  # one position bit ignored: the whole position is
+    (0b111000111111, "ignored"),  # a force setpoint
+    (0b111111111000, "pos"),  # the force bit without an acceleration: a position
+])
+def test_the_type_mask_combinations_as_arducopters_if_chain(mask, expected):
+    v = Vehicle.flying((0.0, 0.0, 10.0))
+    msg = _local(mask, pos=(1.0, 2.0, -3.0), vel=(0.5, 0.0, 0.0), acc=(0.1, 0.0, 0.0))
+    assert _submode(guided.local_target(msg, v, 0.0)) == expected
+    gmsg = d.MAVLink_set_position_target_global_int_message(
+        0, 1, 1, d.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mask, 473977420, 85455940, 5.0,
+        0.5, 0, 0, 0.1, 0, 0, 0, 0)
+    g_expected = "pos+vel" if expected == "pos+vel+acc" else expected  # posvel: no accel
+    assert _submode(guided.global_target(gmsg, v, HOME, 0.0)) == g_expected
