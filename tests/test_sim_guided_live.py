@@ -367,3 +367,44 @@ def test_mavsdk_three_waypoint_mission_in_auto(plain_sim: PortPlan):
     print("mavsdk mission", {k: round(v, 3) for k, v in fig.items()})
     assert fig["last_wp_err_m"] <= 1.0 and fig["last_wp_speed_mps"] <= 0.2
     assert fig["in_mission_mode"] == 1.0  # holds there in AUTO once the mission is done
+
+
+# -- MAVProxy: a mission in AUTO, on the ground link through the router -------------------
+
+def test_mavproxy_loads_a_mission_and_flies_it_in_auto(tmp_path: Path) -> None:
+    from test_interop import MavProxy, PlainFleet  # the interop tests' fleet and console
+
+    from fleettrack.mavlink.geo import Home
+
+    home = Home(47.397742, 8.545594, 488.0)  # paper.toml's
+    rows = ["QGC WPL 110"]
+    points = [(0.0, 0.0), (0.0, 40.0), (40.0, 40.0), (40.0, 0.0)]  # home, then 3 (east, north)
+    for seq, (e, n) in enumerate(points):
+        lat, lon, _ = home.from_enu(e, n, 0.0)
+        frame, alt = (0, 0.0) if seq == 0 else (3, 12.0)
+        rows.append(f"{seq}\t{int(seq == 0)}\t{frame}\t16\t0\t0\t0\t0\t{lat:.7f}\t{lon:.7f}"
+                    f"\t{alt}\t1")
+    mission = tmp_path / "square.txt"
+    mission.write_text("\n".join(rows) + "\n")
+    (tmp_path / "fleet").mkdir()
+    fleet = PlainFleet(tmp_path / "fleet")
+    mp = MavProxy(fleet.mavproxy_port, tmp_path, target=2)
+    try:
+        mp.expect(r"Detected vehicle 2:1")
+        mp.expect(r"Received \d+ parameters")
+        mp.send(f"wp load {mission}")
+        mp.expect(r"Sent all 4 waypoints|Loaded 4 waypoints")
+        for command, ack in (("mode GUIDED", "DO_SET_MODE"), ("arm throttle",
+                                                              "COMPONENT_ARM_DISARM"),
+                             ("takeoff 10", "NAV_TAKEOFF")):
+            mp.send(command)
+            mp.expect(rf"COMMAND_ACK: {ack}: ACCEPTED")
+        mp.expect(r"Takeoff complete")
+        mp.send("mode AUTO")
+        mp.expect(r"COMMAND_ACK: DO_SET_MODE: ACCEPTED")
+        for seq in (1, 2, 3):
+            mp.expect(rf"Reached command #{seq}", timeout_s=60.0)
+        mp.expect(r"Mission complete")
+    finally:
+        mp.close()
+        fleet.close()
