@@ -185,9 +185,10 @@ class CopterService:
         if v.auto is not None:
             msgs += v.auto.texts
             events, v.auto.texts, v.auto.events = v.auto.events, [], []
-        out: list[Message] = [dialect.MAVLink_statustext_message(dialect.MAV_SEVERITY_INFO,
-                                                  text.encode("ascii", "replace")[:50])
-               for text in msgs]
+        out: list[Message] = [
+            dialect.MAVLink_statustext_message(dialect.MAV_SEVERITY_INFO,
+                                               text.encode("ascii", "replace")[:50])
+            for text in msgs]
         for kind, seq in events:
             out.append(self._mission_current(0.0) if kind == "current"
                        else dialect.MAVLink_mission_item_reached_message(seq))
@@ -266,10 +267,14 @@ class CopterService:
         """ArduPilot's: the current item, the items but home, and AUTO's state."""
         a = self.vehicle.auto
         if a is None:
-            return dialect.MAVLink_mission_current_message(0, 65535, 1, 0)
+            return dialect.MAVLink_mission_current_message(
+                0, 65535, dialect.MISSION_STATE_NO_MISSION, 0)
         flying = self.vehicle.mode is CopterMode.AUTO
-        state = 5 if a.finished else (3 if flying else (2 if a.current == 0 else 4))
-        return dialect.MAVLink_mission_current_message(
+        state = (dialect.MISSION_STATE_COMPLETE if a.finished
+                 else dialect.MISSION_STATE_ACTIVE if flying
+                 else dialect.MISSION_STATE_NOT_STARTED if a.current == 0
+                 else dialect.MISSION_STATE_PAUSED)
+        return dialect.MAVLink_mission_current_message(  # mission_mode 1: in AUTO, 2: not
             min(a.current, len(a.items) - 1), len(a.items) - 1, state, 1 if flying else 2)
 
     def _extended_sys_state(self, now_s: float) -> Message:
