@@ -552,3 +552,13 @@ def test_the_type_mask_combinations_as_arducopters_if_chain(mask, expected):
         0.5, 0, 0, 0.1, 0, 0, 0, 0)
     g_expected = "pos+vel" if expected == "pos+vel+acc" else expected  # posvel: no accel
     assert _submode(guided.global_target(gmsg, v, HOME, 0.0)) == g_expected
+
+
+def test_every_simulated_mode_is_in_the_companions_arducopter_table():
+    # the companion reads a HEARTBEAT's custom_mode by the autopilot type's table: each
+    # mode the simulated ArduCopter flies has its name and number there
+    from companion.autopilots import ARDUCOPTER
+
+    for mode in CopterMode:
+        assert ARDUCOPTER.custom_mode(mode.name.lower()) == int(mode), mode
+        assert ARDUCOPTER.mode_name(int(mode)) == mode.name.lower()
