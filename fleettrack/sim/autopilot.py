@@ -2,12 +2,14 @@
 
 `CopterService` wraps one `Vehicle` and answers what ground stations and
 companions ask of ArduCopter SITL: HEARTBEAT and the telemetry streams, the
-parameter protocol, the mission protocol, COMMAND_LONG / COMMAND_INT (every
-one acknowledged, UNSUPPORTED for what it does not do), SET_MODE, position
-setpoints. Each link (peer) has its own stream schedule (`LinkStreams`,
-changed by SET_MESSAGE_INTERVAL); the shell gives each link its own codec, so
-each has its own sequence counter. Commands are dispatched through one table
-(`CopterService._commands`), so a new command is one entry.
+parameter protocol, the mission protocol (flown in AUTO: `fleettrack.sim.mission`),
+COMMAND_LONG / COMMAND_INT for component 0 or 1 (every one acknowledged,
+UNSUPPORTED for what it does not do), SET_MODE, TIMESYNC, position setpoints
+(read as ArduCopter reads them: `fleettrack.sim.guided`). Each link (peer) has
+its own stream schedule (`LinkStreams`, changed by SET_MESSAGE_INTERVAL, up to
+50 Hz); the shell gives each link its own codec, so each has its own sequence
+counter. Commands are dispatched through one table (`CopterService._commands`),
+so a new command is one entry.
 """
 
 from __future__ import annotations
