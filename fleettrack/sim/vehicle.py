@@ -2,9 +2,11 @@
 
 Pure: no clock, no socket; time is an argument. The state machine is the
 table `TRANSITIONS` of (phase, event) -> phase moves, plus which modes allow
-which events (`MODE_RULES`); a move not in the table raises `VehicleRefused`
-with the MAV_RESULT a real ArduCopter gives, so the MAVLink service turns it
-into a COMMAND_ACK. Mode numbers are ArduCopter's (`Mode::Number`).
+which events and how each flies (`MODE_RULES`, with its `Flight` law); a move
+not in the table raises `VehicleRefused` with the MAV_RESULT a real ArduCopter
+gives, so the MAVLink service turns it into a COMMAND_ACK. Mode numbers are
+ArduCopter's (`Mode::Number`). GUIDED flies a `GuidedTarget` (its sub-mode),
+AUTO the legs of an `AutoMission`.
 
 Frames: local ENU metres around home (x east, y north, z up).
 """
