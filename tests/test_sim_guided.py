@@ -198,6 +198,16 @@ def test_a_yaw_target_turns_the_vehicle():
     assert abs(math.degrees(srv.vehicle.yaw_rad) - 135.0) < 1.0
 
 
+def test_a_yaw_rate_turns_the_vehicle_until_it_expires():
+    srv, t = _flying_service(10.0)
+    rate_only = POS_ONLY & ~guided.YAW_RATE_IGNORE
+    srv.handle(_local(rate_only, pos=(0.0, 0.0, -10.0), yaw_rate=math.radians(20.0)), t, "gcs")
+    t = _fly(srv, 2.0, t)
+    assert abs(math.degrees(srv.vehicle.yaw_rad) - 40.0) < 1.5
+    _fly(srv, 4.0, t)
+    assert abs(math.degrees(srv.vehicle.yaw_rad) - 60.0) < 1.5  # held after GUID_TIMEOUT
+
+
 def test_do_reposition_in_frame_global_reads_the_altitude_above_mean_sea_level():
     # MAVSDK's goto_location: COMMAND_INT, frame GLOBAL, z above mean sea level
     srv, t = _flying_service(10.0)

@@ -435,7 +435,7 @@ class Vehicle:
         pz = max(0.0, pz + vz * dt)
         self.position_m = (px + vx * dt, py + vy * dt, pz)
         self.velocity_mps = (vx, vy, vz)
-        self._turn(dt, vx, vy)
+        self._turn(dt, vx, vy, now_s)
         if self.phase is Phase.TAKEOFF and pz >= self.target_alt_m - 0.1:
             self._move(Event.CLIMBED)
             self.messages.append(f"Takeoff complete at {pz:.1f} m")
@@ -472,8 +472,9 @@ class Vehicle:
             return None, (v[0], v[1]), (acc[0], acc[1]), v[2]
         return None, None, (acc[0], acc[1]), 0.0  # acceleration alone, height held
 
-    def _turn(self, dt: float, vx: float, vy: float) -> None:
-        """The heading: a GUIDED target's yaw or yaw rate, else the direction of travel."""
+    def _turn(self, dt: float, vx: float, vy: float, now_s: float) -> None:
+        """The heading: a GUIDED target's yaw or yaw rate (held once it expires, as
+        ArduCopter's auto_yaw falls back to HOLD), else the direction of travel."""
         g = self.setpoint if MODE_RULES[self.mode].flight is Flight.GUIDED else None
         if g is not None and g.yaw_rad is not None:
             err = math.atan2(math.sin(g.yaw_rad - self.yaw_rad),
@@ -481,6 +482,8 @@ class Vehicle:
             step = self.limits.yaw_rate_max_rps * dt
             self.yaw_rad = (self.yaw_rad + max(-step, min(step, err))) % (2 * math.pi)
         elif g is not None and g.yaw_rate_rps is not None:
+            if now_s > g.t_s + self.limits.guided_timeout_s:
+                return
             rate = max(-self.limits.yaw_rate_max_rps,
                        min(self.limits.yaw_rate_max_rps, g.yaw_rate_rps))
             self.yaw_rad = (self.yaw_rad + rate * dt) % (2 * math.pi)
