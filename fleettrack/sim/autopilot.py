@@ -2,12 +2,14 @@
 
 `CopterService` wraps one `Vehicle` and answers what ground stations and
 companions ask of ArduCopter SITL: HEARTBEAT and the telemetry streams, the
-parameter protocol, the mission protocol, COMMAND_LONG / COMMAND_INT (every
-one acknowledged, UNSUPPORTED for what it does not do), SET_MODE, position
-setpoints. Each link (peer) has its own stream schedule (`LinkStreams`,
-changed by SET_MESSAGE_INTERVAL); the shell gives each link its own codec, so
-each has its own sequence counter. Commands are dispatched through one table
-(`CopterService._commands`), so a new command is one entry.
+parameter protocol, the mission protocol (flown in AUTO: `fleettrack.sim.mission`),
+COMMAND_LONG / COMMAND_INT for component 0 or 1 (every one acknowledged,
+UNSUPPORTED for what it does not do), SET_MODE, TIMESYNC, position setpoints
+(read as ArduCopter reads them: `fleettrack.sim.guided`). Each link (peer) has
+its own stream schedule (`LinkStreams`, changed by SET_MESSAGE_INTERVAL, up to
+50 Hz); the shell gives each link its own codec, so each has its own sequence
+counter. Commands are dispatched through one table (`CopterService._commands`),
+so a new command is one entry.
 """
 
 from __future__ import annotations
@@ -19,8 +21,10 @@ from typing import Any
 
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink.geo import Home
+from fleettrack.sim import guided
+from fleettrack.sim import mission as auto
 from fleettrack.sim.params import ParamError, ParamTable, copter_params
-from fleettrack.sim.vehicle import CopterMode, Result, Vehicle, VehicleRefused
+from fleettrack.sim.vehicle import MODE_RULES, CopterMode, Result, Vehicle, VehicleRefused
 
 dialect = mc.dialect
 Message = Any
@@ -41,6 +45,7 @@ DEFAULT_INTERVALS_S: dict[str, float] = {
     "EXTENDED_SYS_STATE": 1.0,
     "BATTERY_STATUS": 1.0,
     "HOME_POSITION": 5.0,
+    "MISSION_CURRENT": 0.5,
 }
 """What a SITL streams to a new link (its SRn_ defaults, roughly), seconds between messages."""
 
@@ -62,16 +67,29 @@ _SENSORS = (dialect.MAV_SYS_STATUS_SENSOR_3D_GYRO | dialect.MAV_SYS_STATUS_SENSO
             | dialect.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | dialect.MAV_SYS_STATUS_AHRS
             | dialect.MAV_SYS_STATUS_SENSOR_BATTERY | dialect.MAV_SYS_STATUS_PREARM_CHECK)
 
-_POSITION_MODES = {CopterMode.GUIDED, CopterMode.LOITER, CopterMode.RTL}
+_POSITION_MODES = {mode for mode, rule in MODE_RULES.items() if rule.needs_position}
+"""HEARTBEAT's GUIDED_ENABLED flag: ArduCopter sets it in the modes that navigate."""
+
+OWN_COMPONENTS = (0, dialect.MAV_COMP_ID_AUTOPILOT1)
+"""A command's target_component this autopilot acts on: broadcast, or itself."""
+
+SETPOINT_LEAD_MAX_S = 0.5
+"""A setpoint stamped (time_boot_ms) at most this long before now is taken as meant
+then (a lockstep companion's, a step late); any other stamp (a station's own boot
+clock) as now, which is when ArduCopter starts flying a target."""
 
 DATA_STREAMS: dict[int, tuple[str, ...]] = {
     dialect.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
-                                              "BATTERY_STATUS"),
+                                              "BATTERY_STATUS", "MISSION_CURRENT"),
     dialect.MAV_DATA_STREAM_POSITION: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),
     dialect.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
     dialect.MAV_DATA_STREAM_EXTRA2: ("VFR_HUD",),
 }
 """REQUEST_DATA_STREAM's legacy groups (ArduPilot's SRn_ groups) -> the messages they hold."""
+
+
+MIN_INTERVAL_S = 0.02
+"""The fastest stream: 50 Hz."""
 
 
 @dataclass
@@ -82,12 +100,12 @@ class LinkStreams:
     due_s: dict[str, float] = field(default_factory=dict)
 
     def set_interval(self, name: str, interval_s: float | None, now_s: float) -> None:
-        """None or <= 0: stop the stream."""
+        """None or <= 0: stop the stream. At most 50 Hz (ArduPilot's SRn_ range)."""
         if interval_s is None or interval_s <= 0:
             self.intervals_s.pop(name, None)
             self.due_s.pop(name, None)
         else:
-            self.intervals_s[name] = interval_s
+            self.intervals_s[name] = max(MIN_INTERVAL_S, interval_s)
             self.due_s[name] = now_s
 
     def due(self, now_s: float) -> list[str]:
@@ -126,7 +144,10 @@ class CopterService:
             dialect.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
             dialect.MAV_CMD_NAV_LAND: lambda *a: self._to_mode(CopterMode.LAND),
             dialect.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda *a: self._to_mode(CopterMode.RTL),
+            dialect.MAV_CMD_MISSION_START: lambda *a: self._to_mode(CopterMode.AUTO),
+            dialect.MAV_CMD_DO_SET_MISSION_CURRENT: self._cmd_mission_current,
             dialect.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_interval,
+            dialect.MAV_CMD_GET_MESSAGE_INTERVAL: self._cmd_get_interval,
             dialect.MAV_CMD_REQUEST_MESSAGE: self._cmd_request,
             dialect.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
                 lambda *a: (Result.ACCEPTED, [self.build("AUTOPILOT_VERSION", a[-1])]),
@@ -158,11 +179,22 @@ class CopterService:
         return [self.build(name, now_s) for name in names]
 
     def statustexts(self) -> list[Message]:
-        """The vehicle's news since last asked, as STATUSTEXT (sent on every link)."""
-        msgs, self.vehicle.messages = self.vehicle.messages, []
-        return [dialect.MAVLink_statustext_message(dialect.MAV_SEVERITY_INFO,
-                                                   text.encode("ascii", "replace")[:50])
-                for text in msgs]
+        """The vehicle's news since last asked, as STATUSTEXT (sent on every link), and
+        AUTO's progress: MISSION_CURRENT when the item changes, MISSION_ITEM_REACHED."""
+        v = self.vehicle
+        msgs, v.messages = v.messages, []
+        events: list[tuple[str, int]] = []
+        if v.auto is not None:
+            msgs += v.auto.texts
+            events, v.auto.texts, v.auto.events = v.auto.events, [], []
+        out: list[Message] = [
+            dialect.MAVLink_statustext_message(dialect.MAV_SEVERITY_INFO,
+                                               text.encode("ascii", "replace")[:50])
+            for text in msgs]
+        for kind, seq in events:
+            out.append(self._mission_current(0.0) if kind == "current"
+                       else dialect.MAVLink_mission_item_reached_message(seq))
+        return out
 
     def base_mode(self) -> int:
         v = self.vehicle
@@ -233,6 +265,20 @@ class CopterService:
             int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)), n, e, -u,
             [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(now_s * 1e6))
 
+    def _mission_current(self, now_s: float) -> Message:
+        """ArduPilot's: the current item, the items but home, and AUTO's state."""
+        a = self.vehicle.auto
+        if a is None:
+            return dialect.MAVLink_mission_current_message(
+                0, 65535, dialect.MISSION_STATE_NO_MISSION, 0)
+        flying = self.vehicle.mode is CopterMode.AUTO
+        state = (dialect.MISSION_STATE_COMPLETE if a.finished
+                 else dialect.MISSION_STATE_ACTIVE if flying
+                 else dialect.MISSION_STATE_NOT_STARTED if a.current == 0
+                 else dialect.MISSION_STATE_PAUSED)
+        return dialect.MAVLink_mission_current_message(  # mission_mode 1: in AUTO, 2: not
+            min(a.current, len(a.items) - 1), len(a.items) - 1, state, 1 if flying else 2)
+
     def _extended_sys_state(self, now_s: float) -> Message:
         return dialect.MAVLink_extended_sys_state_message(0, self.vehicle.landed_state)
 
@@ -272,6 +318,7 @@ class CopterService:
         "VFR_HUD": _vfr_hud,
         "HOME_POSITION": _home_position,
         "EXTENDED_SYS_STATE": _extended_sys_state,
+        "MISSION_CURRENT": _mission_current,
         "BATTERY_STATUS": _battery_status,
         "AUTOPILOT_VERSION": _autopilot_version,
     }
@@ -289,13 +336,28 @@ class CopterService:
         self._link_now = key
         return handler(self, msg, now_s)
 
+    def _for_another_component(self, msg: Message) -> bool:
+        if msg.target_component in OWN_COMPONENTS:
+            return False
+        self._count("command_other_component")
+        return True
+
     def _on_command_long(self, msg: Message, now_s: float) -> list[Message]:
+        if self._for_another_component(msg):
+            return []
+        if msg.command == dialect.MAV_CMD_DO_REPOSITION:
+            # ArduPilot's convert_COMMAND_LONG_to_COMMAND_INT: lat/lon x 1e7, frame GLOBAL
+            ok = math.isfinite(msg.param5) and math.isfinite(msg.param6)
+            x, y = (round(msg.param5 * 1e7), round(msg.param6 * 1e7)) if ok else (2**31, 0)
+            return self._reposition(msg, now_s, dialect.MAV_FRAME_GLOBAL, x, y, msg.param7)
         return self._command(msg, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4,
                                                 msg.param5, msg.param6, msg.param7), now_s)
 
     def _on_command_int(self, msg: Message, now_s: float) -> list[Message]:
+        if self._for_another_component(msg):
+            return []
         if msg.command == dialect.MAV_CMD_DO_REPOSITION:
-            return self._reposition(msg, now_s)
+            return self._reposition(msg, now_s, msg.frame, msg.x, msg.y, msg.z)
         return self._command(msg, msg.command, (msg.param1, msg.param2, msg.param3, msg.param4,
                                                 float(msg.x), float(msg.y), msg.z), now_s)
 
@@ -316,15 +378,25 @@ class CopterService:
                                                   msg.get_srcSystem(), msg.get_srcComponent())
         return [ack, *extra, *self.statustexts()]
 
-    def _reposition(self, msg: Message, now_s: float) -> list[Message]:
+    def _reposition(self, msg: Message, now_s: float, frame: int, x: int, y: int,
+                    z: float) -> list[Message]:
+        """DO_REPOSITION in its frame (MAVSDK's goto_location: GLOBAL, AMSL altitude)."""
         v = self.vehicle
-        from fleettrack.core.types import Setpoint
-        e, n, _ = self.home.to_enu(msg.x / 1e7, msg.y / 1e7, self.home.alt_m)
-        ok = v.command_setpoint(Setpoint(now_s, (e, n), (0.0, 0.0)),
-                                msg.z if math.isfinite(msg.z) else None)
-        result = Result.ACCEPTED if ok else Result.DENIED
+        read = guided.reposition(frame, msg.param2, int(x), int(y), float(z), v, self.home,
+                                 v.mode is CopterMode.GUIDED, now_s)
+        result = read.result
+        if read.target is not None:
+            try:
+                if read.change_mode and v.mode is not CopterMode.GUIDED:
+                    v.set_mode(CopterMode.GUIDED)
+                result = Result.ACCEPTED if v.command_target(read.target) else Result.DENIED
+            except VehicleRefused as exc:
+                result = Result.FAILED
+                v.messages.append(exc.reason)
+        self._count(f"command_{result.name.lower()}")
         return [dialect.MAVLink_command_ack_message(msg.command, int(result), 0, 0,
-                                                    msg.get_srcSystem(), msg.get_srcComponent())]
+                                                    msg.get_srcSystem(), msg.get_srcComponent()),
+                *self.statustexts()]
 
     def _cmd_arm(self, p1: float, p2: float, *rest: float) -> tuple[Result, list[Message]]:
         if p1 >= 0.5:
@@ -355,6 +427,8 @@ class CopterService:
         if not p2 > 0:
             return Result.DENIED, []
         self.params.set("WPNAV_SPEED", min(2000.0, p2 * 100))
+        if self.vehicle.auto is not None:
+            self.vehicle.auto.speed_mps = self.params.get("WPNAV_SPEED") / 100
         return Result.ACCEPTED, []
 
     def _name_of(self, msgid: int) -> str | None:
@@ -371,6 +445,16 @@ class CopterService:
         else:
             self.link(self._link_now).set_interval(name, p2 / 1e6 if p2 > 0 else None, now_s)
         return Result.ACCEPTED, []
+
+    def _cmd_get_interval(self, p1: float, *rest: float) -> tuple[Result, list[Message]]:
+        """MESSAGE_INTERVAL for this link, as ArduPilot: -1 when not streamed, 0 and
+        FAILED for a message it does not know."""
+        name = self._name_of(int(p1))
+        if name is None or name not in self._builders:
+            return Result.FAILED, [dialect.MAVLink_message_interval_message(int(p1), 0)]
+        every = self.link(self._link_now).intervals_s.get(name)
+        us = -1 if every is None else int(round(every * 1e6))
+        return Result.ACCEPTED, [dialect.MAVLink_message_interval_message(int(p1), us)]
 
     def _cmd_request(self, p1: float, *rest: float) -> tuple[Result, list[Message]]:
         name = self._name_of(int(p1))
@@ -389,6 +473,14 @@ class CopterService:
                 link.set_interval(name, every, now_s)
         return []
 
+    def _on_timesync(self, msg: Message, now_s: float) -> list[Message]:
+        """As ArduPilot: a request (tc1 0) is answered with tc1 = own time (ns since boot:
+        here simulation time) and ts1 echoed; a reply to someone else's is not ours."""
+        if msg.tc1 != 0:
+            return []
+        self._count("timesync")
+        return [dialect.MAVLink_timesync_message(int(now_s * 1e9), msg.ts1)]
+
     def _on_set_mode(self, msg: Message, now_s: float) -> list[Message]:
         try:
             result, _ = self._cmd_set_mode(float(msg.base_mode), float(msg.custom_mode))
@@ -400,18 +492,29 @@ class CopterService:
                 *self.statustexts()]
 
     def _on_setpoint_local(self, msg: Message, now_s: float) -> list[Message]:
-        from fleettrack.core.types import Setpoint
-        sp = Setpoint(msg.time_boot_ms / 1000.0, (msg.y, msg.x), (msg.vy, msg.vx))
-        alt = -msg.z if msg.z < 0 else None
-        if not self.vehicle.command_setpoint(sp, alt):
-            self._count("setpoint_ignored")
-        return []
+        return self._setpoint(guided.local_target(msg, self.vehicle, self._meant(msg, now_s)),
+                              now_s)
 
     def _on_setpoint_global(self, msg: Message, now_s: float) -> list[Message]:
-        from fleettrack.core.types import Setpoint
-        e, n, _ = self.home.to_enu(msg.lat_int / 1e7, msg.lon_int / 1e7, msg.alt)
-        sp = Setpoint(msg.time_boot_ms / 1000.0, (e, n), (msg.vy, msg.vx))
-        if not self.vehicle.command_setpoint(sp, msg.alt if msg.alt > 0 else None):
+        return self._setpoint(guided.global_target(msg, self.vehicle, self.home,
+                                                   self._meant(msg, now_s)), now_s)
+
+    @staticmethod
+    def _meant(msg: Message, now_s: float) -> float:
+        stamp_s = msg.time_boot_ms / 1000.0
+        return stamp_s if 0.0 <= now_s - stamp_s <= SETPOINT_LEAD_MAX_S else now_s
+
+    def _setpoint(self, read: guided.Decoded, now_s: float) -> list[Message]:
+        """SET_POSITION_TARGET_*: flown in GUIDED; one it cannot fly stops it there."""
+        v = self.vehicle
+        if not MODE_RULES[v.mode].setpoints:  # ArduCopter: not in a guided mode, ignored
+            self._count("setpoint_ignored")
+        elif read is None:
+            self._count("setpoint_force_ignored")
+        elif isinstance(read, guided.Stop):
+            self._count("setpoint_refused")
+            v.guided_stop(now_s)
+        elif not v.command_target(read):
             self._count("setpoint_ignored")
         return []
 
@@ -455,7 +558,7 @@ class CopterService:
         self.vehicle.limits = replace(
             self.vehicle.limits, rtl_alt_m=p.get("RTL_ALT") / 100,
             land_mps=p.get("LAND_SPEED") / 100, climb_mps=p.get("WPNAV_SPEED_UP") / 100,
-            land_high_mps=p.get("WPNAV_SPEED_DN") / 100)
+            land_high_mps=p.get("WPNAV_SPEED_DN") / 100, guided_timeout_s=p.get("GUID_TIMEOUT"))
 
     # missions
 
@@ -489,7 +592,7 @@ class CopterService:
         if msg.count > MAX_MISSION_ITEMS:
             return [self._mission_ack(msg, dialect.MAV_MISSION_NO_SPACE, mt)]
         if msg.count == 0:
-            self.mission = []
+            self._set_mission([])
             return [self._mission_ack(msg, dialect.MAV_MISSION_ACCEPTED, mt)]
         self._upload[self._link_now] = _Upload(msg.count, mt, [])
         return [dialect.MAVLink_mission_request_int_message(
@@ -511,13 +614,52 @@ class CopterService:
         if len(up.items) < up.count:
             return [dialect.MAVLink_mission_request_int_message(
                 msg.get_srcSystem(), msg.get_srcComponent(), len(up.items), up.mission_type)]
-        self.mission = up.items
+        self._set_mission(up.items)
         del self._upload[self._link_now]
         return [self._mission_ack(msg, dialect.MAV_MISSION_ACCEPTED, up.mission_type)]
 
+    def _set_mission(self, items: list[Any]) -> None:
+        """Store a mission, and what AUTO flies of it (in the vehicle's frame)."""
+        self.mission = items
+        v = self.vehicle
+        v.auto = auto.AutoMission(
+            [self._mission_item(it) for it in items],
+            speed_mps=self.params.get("WPNAV_SPEED") / 100,
+            radius_m=self.params.get("WPNAV_RADIUS") / 100) if items else None
+
+    def _mission_item(self, it: Any) -> auto.Item:
+        alt_frame = guided.ALT_FRAMES.get(int(it.frame))
+        position = None
+        if alt_frame is not None and it.command in auto.NAV_COMMANDS:
+            # ArduCopter's loc_from_cmd: latitude/longitude 0 or altitude 0: the current one
+            here = it.x == 0 and it.y == 0
+            e, n, up = guided.global_point(self.home, self.vehicle, it.x, it.y, float(it.z),
+                                           alt_frame) if not here else (0.0, 0.0, 0.0)
+            if here:
+                e = n = math.nan
+                up = float(it.z) - self.home.alt_m if alt_frame == guided.Alt.AMSL else (
+                    self.vehicle.home_m[2] + float(it.z))
+            position = (e, n, math.nan if it.z == 0 else up)
+        return auto.Item(int(it.seq), int(it.command), position, float(it.param1),
+                         float(it.param2))
+
+    def _cmd_mission_current(self, p1: float, *rest: float) -> tuple[Result, list[Message]]:
+        a = self.vehicle.auto
+        if a is None or not math.isfinite(p1) or not a.jump(int(p1), self.vehicle.position_m):
+            return Result.DENIED, []
+        return Result.ACCEPTED, []
+
+    def _on_mission_set_current(self, msg: Message, now_s: float) -> list[Message]:
+        """The mission protocol's jump: answered with MISSION_CURRENT (a bad seq: nothing,
+        as ArduPilot, which only sends a STATUSTEXT)."""
+        a = self.vehicle.auto
+        if a is None or not a.jump(int(msg.seq), self.vehicle.position_m):
+            self.vehicle.messages.append(f"Mission seq {msg.seq} invalid")
+        return self.statustexts()
+
     def _on_mission_clear(self, msg: Message, now_s: float) -> list[Message]:
         if msg.mission_type == dialect.MAV_MISSION_TYPE_MISSION:
-            self.mission = []
+            self._set_mission([])
             return [self._mission_ack(msg, dialect.MAV_MISSION_ACCEPTED, msg.mission_type)]
         return [self._mission_ack(msg, dialect.MAV_MISSION_UNSUPPORTED, msg.mission_type)]
 
@@ -538,6 +680,7 @@ class CopterService:
         "COMMAND_LONG": _on_command_long,
         "COMMAND_INT": _on_command_int,
         "SET_MODE": _on_set_mode,
+        "TIMESYNC": _on_timesync,
         "REQUEST_DATA_STREAM": _on_data_stream,
         "SET_POSITION_TARGET_LOCAL_NED": _on_setpoint_local,
         "SET_POSITION_TARGET_GLOBAL_INT": _on_setpoint_global,
@@ -550,6 +693,7 @@ class CopterService:
         "MISSION_COUNT": _on_mission_count,
         "MISSION_ITEM_INT": _on_mission_item_int,
         "MISSION_CLEAR_ALL": _on_mission_clear,
+        "MISSION_SET_CURRENT": _on_mission_set_current,
         "FILE_TRANSFER_PROTOCOL": _on_ftp,
     }
 

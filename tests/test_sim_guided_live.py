@@ -1,0 +1,426 @@
+"""A plain simulated autopilot flown over UDP as an app written for ArduCopter SITL flies
+it: pymavlink's codec on a socket to one autopilot port of `python -m sim --plain`.
+
+Velocity-only offboard setpoints, BRAKE, DO_REPOSITION above mean sea level, TIMESYNC,
+the message-interval query, a 50 Hz stream, and a command for another component; then
+MAVSDK's offboard velocity and position, goto_location and hold().
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fleettrack.launcher import free_base_port
+from fleettrack.mavlink import codec as mc
+from fleettrack.ports import PortPlan
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "scenarios" / "paper.toml"
+N = 8
+UAV = 3
+d = mc.dialect
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(150)]
+
+VEL_ONLY = 0b110111000111  # 3527, as MAVSDK offboard and MAVROS send a velocity
+
+
+class Station:
+    """A ground station on one autopilot port: pymavlink's codec over a UDP socket."""
+
+    def __init__(self, port: int):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.addr = ("127.0.0.1", port)
+        self.codec = mc.Codec(245, 190)
+        self.last: dict[str, Any] = {}
+        self.t0 = time.monotonic()
+
+    def boot_ms(self) -> int:
+        """The station's own time since it started, which MAVSDK puts in time_boot_ms."""
+        return int((time.monotonic() - self.t0) * 1000)
+
+    def send(self, msg: Any) -> None:
+        self.sock.sendto(self.codec.encode(msg), self.addr)
+
+    def poll(self) -> list[Any]:
+        try:
+            data = self.sock.recv(65536)
+        except TimeoutError:
+            return []
+        msgs = [m for m in self.codec.decode(data) if m.get_srcSystem() == UAV]
+        for m in msgs:
+            self.last[m.get_type()] = m
+        return msgs
+
+    def wait(self, what: Callable[[Any], bool], timeout_s: float,
+             every: Callable[[], Any] | None = None) -> Any:
+        """The first message `what` accepts; `every()` (a message or None) is sent each
+        0.1 s meanwhile (a setpoint stream)."""
+        deadline = time.monotonic() + timeout_s
+        next_send = 0.0
+        while time.monotonic() < deadline:
+            if every is not None and time.monotonic() >= next_send:
+                next_send = time.monotonic() + 0.1
+                msg = every()
+                if msg is not None:
+                    self.send(msg)
+            for m in self.poll():
+                if what(m):
+                    return m
+        raise AssertionError(f"not seen within {timeout_s} s (last: {sorted(self.last)})")
+
+    def command(self, command: int, *p: float, component: int = 1) -> Any:
+        p = tuple(p) + (0.0,) * (7 - len(p))
+        self.send(d.MAVLink_command_long_message(UAV, component, command, 0, *p))
+        return self.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == command, 5.0)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _relative_alt(m: Any) -> float:
+    return m.relative_alt / 1000.0
+
+
+@pytest.fixture
+def plain_sim(tmp_path: Path) -> Iterator[PortPlan]:
+    """`python -m sim --plain`: 8 SITL-like autopilots on the ground, no companion."""
+    plan = PortPlan(free_base_port(N))
+    log = open(tmp_path / "sim.log", "wb")  # noqa: SIM115 - closed below
+    sim = subprocess.Popen(
+        [sys.executable, "-m", "sim", "--plain", "--scenario", str(PAPER), "--duration", "300",
+         "--base-port", str(plan.base), "--wait-followers", "0", "--gcs", "none",
+         "--out", str(tmp_path / "run")], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        yield plan
+    finally:
+        sim.send_signal(signal.SIGTERM)
+        try:
+            sim.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+            sim.wait()
+        log.close()
+
+
+@pytest.fixture
+def station(plain_sim: PortPlan) -> Iterator[Station]:
+    st = Station(plain_sim.autopilot(UAV))
+    try:
+        hb = d.MAVLink_heartbeat_message(d.MAV_TYPE_GCS, d.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3)
+        st.wait(lambda m: m.get_type() == "HEARTBEAT", 30.0, every=lambda: hb)
+        yield st
+    finally:
+        st.close()
+
+
+def test_services_timesync_interval_query_50_hz_and_the_component_check(station: Station):
+    st = station
+    st.send(d.MAVLink_timesync_message(0, 987_654_321))
+    ts = st.wait(lambda m: m.get_type() == "TIMESYNC", 5.0)
+    assert ts.ts1 == 987_654_321 and ts.tc1 > 0
+
+    ack = st.command(d.MAV_CMD_SET_MESSAGE_INTERVAL, d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 20_000)
+    assert ack.result == d.MAV_RESULT_ACCEPTED
+    st.send(d.MAVLink_command_long_message(UAV, 1, d.MAV_CMD_GET_MESSAGE_INTERVAL, 0,
+                                           d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 0, 0, 0, 0, 0, 0))
+    interval = st.wait(lambda m: m.get_type() == "MESSAGE_INTERVAL", 5.0)
+    assert interval.interval_us == 20_000
+    st.wait(lambda m: m.get_type() == "GLOBAL_POSITION_INT", 2.0)
+    t0, stamps = time.monotonic(), []
+    while time.monotonic() < t0 + 2.0:
+        stamps += [m.time_boot_ms for m in st.poll() if m.get_type() == "GLOBAL_POSITION_INT"]
+    rate_hz = len(stamps) / 2.0
+    print(f"GLOBAL_POSITION_INT at {rate_hz:.1f} Hz asked 50")
+    assert 40.0 <= rate_hz <= 55.0  # 10 Hz before (once per step); a busy machine loses a few
+    assert all(b > a for a, b in zip(stamps, stamps[1:], strict=False))  # fresh each time
+
+    # a command for the companion (191) is not the autopilot's: no ack, not executed
+    st.send(d.MAVLink_command_long_message(UAV, 191, d.MAV_CMD_DO_SET_MODE, 0,
+                                           1, 4, 0, 0, 0, 0, 0))
+    with pytest.raises(AssertionError, match="not seen"):
+        st.wait(lambda m: m.get_type() == "COMMAND_ACK", 1.0)
+    hb = st.wait(lambda m: m.get_type() == "HEARTBEAT", 3.0)
+    assert hb.custom_mode == 0  # still STABILIZE
+
+
+def test_velocity_only_offboard_brake_and_goto_above_mean_sea_level(station: Station):
+    st = station
+    st.command(d.MAV_CMD_SET_MESSAGE_INTERVAL, d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 50_000)
+    for command, p in ((d.MAV_CMD_DO_SET_MODE, (1, 4)), (d.MAV_CMD_COMPONENT_ARM_DISARM, (1,)),
+                       (d.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, 10.0))):
+        assert st.command(command, *p).result == d.MAV_RESULT_ACCEPTED, command
+    st.wait(lambda m: m.get_type() == "GLOBAL_POSITION_INT" and _relative_alt(m) > 9.8, 15.0)
+    st.command(d.MAV_CMD_REQUEST_MESSAGE, d.MAVLINK_MSG_ID_HOME_POSITION)
+    home = st.wait(lambda m: m.get_type() == "HOME_POSITION", 5.0)
+
+    # velocity only, 2 m/s north, as MAVSDK's offboard velocity example streams it
+    def vel() -> Any:
+        return d.MAVLink_set_position_target_local_ned_message(
+            st.boot_ms(), UAV, 1, d.MAV_FRAME_LOCAL_NED, VEL_ONLY, 0, 0, 0, 2.0, 0, 0,
+            0, 0, 0, 0, 0)
+    start = st.last["GLOBAL_POSITION_INT"]
+    alts: list[float] = []
+
+    def fast_enough(m: Any) -> bool:
+        if m.get_type() != "GLOBAL_POSITION_INT":
+            return False
+        alts.append(_relative_alt(m))
+        return len(alts) > 100  # 5 s at 20 Hz
+
+    end = st.wait(fast_enough, 15.0, every=vel)
+    print(f"velocity-only: vx {end.vx / 100:.2f} m/s, vy {end.vy / 100:.2f}, "
+          f"altitude {min(alts):.2f}..{max(alts):.2f} m")
+    assert abs(end.vx / 100.0 - 2.0) <= 0.2 and abs(end.vy) <= 20
+    assert max(abs(a - 10.0) for a in alts) <= 1.0
+    north_m, east_m = (end.lat - start.lat) * 0.0111, (end.lon - start.lon) * 0.0075
+    print(f"velocity-only: {north_m:.1f} m north, {east_m:.1f} m east in 5 s")
+    assert north_m > 6.0 and abs(east_m) < 1.0  # north all along, never to the origin
+
+    ack = st.command(d.MAV_CMD_DO_SET_MODE, 1, 17)
+    assert ack.result == d.MAV_RESULT_ACCEPTED  # BRAKE, which MAVSDK's hold() uses
+    stopped = st.wait(lambda m: m.get_type() == "GLOBAL_POSITION_INT"
+                      and math.hypot(m.vx, m.vy) < 10, 6.0)
+    assert st.wait(lambda m: m.get_type() == "HEARTBEAT", 3.0).custom_mode == 17
+
+    # DO_REPOSITION as MAVSDK's goto_location: COMMAND_INT, frame GLOBAL, AMSL altitude
+    target_lat = stopped.lat + 180  # about 20 m north
+    goto = d.MAVLink_command_int_message(UAV, 1, d.MAV_FRAME_GLOBAL, d.MAV_CMD_DO_REPOSITION,
+                                         0, 0, -1, 1, 0, math.nan, target_lat, stopped.lon,
+                                         home.altitude / 1000.0 + 15.0)
+    st.send(goto)
+    ack = st.wait(lambda m: m.get_type() == "COMMAND_ACK"
+                  and m.command == d.MAV_CMD_DO_REPOSITION, 5.0)
+    assert ack.result == d.MAV_RESULT_ACCEPTED
+    there = st.wait(lambda m: m.get_type() == "GLOBAL_POSITION_INT"
+                    and abs(m.lat - target_lat) < 10 and math.hypot(m.vx, m.vy) < 10
+                    and abs(m.vz) < 10, 30.0)
+    print(f"goto: relative altitude {_relative_alt(there):.2f} m, asked 15 above home")
+    assert abs(_relative_alt(there) - 15.0) <= 1.0
+    assert st.wait(lambda m: m.get_type() == "HEARTBEAT", 3.0).custom_mode == 4  # GUIDED
+
+
+# -- MAVSDK (mavsdk_server from the mavsdk-grpc wheel) ---------------------------------
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+async def _first(stream: Any, ok: Callable[[Any], bool], timeout_s: float) -> Any:
+    async with asyncio.timeout(timeout_s):
+        async for item in stream:
+            if ok(item):
+                return item
+    raise AssertionError("stream ended")
+
+
+def _north_east_m(lat0: float, lon0: float, lat: float, lon: float) -> tuple[float, float]:
+    r = 6_371_000.0
+    return (math.radians(lat - lat0) * r,
+            math.radians(lon - lon0) * r * math.cos(math.radians(lat0)))
+
+
+async def _mavsdk_offboard_goto_hold(url: str, grpc_port: int) -> dict[str, float]:
+    sdk = pytest.importorskip("mavsdk_grpc", reason="mavsdk-grpc is a dev dependency")
+    from mavsdk_grpc.offboard import PositionNedYaw, VelocityNedYaw
+
+    drone = sdk.System(port=grpc_port)
+    await drone.connect(system_address=url)
+    fig: dict[str, float] = {}
+    try:
+        tel = drone.telemetry
+        await _first(drone.core.connection_state(), lambda s: s.is_connected, 30.0)
+        await _first(tel.health(), lambda h: h.is_global_position_ok and h.is_home_position_ok,
+                     30.0)
+        home = await _first(tel.home(), lambda h: True, 10.0)
+        await drone.action.set_takeoff_altitude(10.0)
+        await drone.action.arm()
+        await drone.action.takeoff()
+        await _first(tel.position(), lambda p: p.relative_altitude_m > 9.7, 20.0)
+
+        # the offboard velocity example: 2 m/s north (velocity and yaw in the mask)
+        await drone.offboard.set_velocity_ned(VelocityNedYaw(2.0, 0.0, 0.0, 0.0))
+        await drone.offboard.start()
+        t_end = asyncio.get_running_loop().time() + 6.0
+        downs: list[float] = []
+        pv = await _first(tel.position_velocity_ned(),
+                          lambda p: downs.append(p.position.down_m) is None
+                          and asyncio.get_running_loop().time() > t_end, 15.0)
+        fig["offboard_vn_mps"] = pv.velocity.north_m_s
+        fig["offboard_ve_mps"] = pv.velocity.east_m_s
+        fig["offboard_alt_err_m"] = max(abs(-dn - 10.0) for dn in downs[len(downs) // 3:])
+
+        # offboard position: 10 m east of here, 12 m up (the local NED frame's origin)
+        n0, e0 = pv.position.north_m, pv.position.east_m
+        await drone.offboard.set_position_ned(PositionNedYaw(n0, e0 + 10.0, -12.0, 0.0))
+        pv = await _first(tel.position_velocity_ned(),
+                          lambda p: math.hypot(p.velocity.north_m_s, p.velocity.east_m_s) < 0.1
+                          and abs(p.position.east_m - e0 - 10.0) < 2.0, 30.0)
+        fig["offboard_pos_err_m"] = math.dist(
+            (pv.position.north_m, pv.position.east_m, pv.position.down_m), (n0, e0 + 10.0, -12.0))
+        await drone.offboard.stop()
+
+        # goto_location: DO_REPOSITION in frame GLOBAL, the altitude above mean sea level
+        here = await _first(tel.position(), lambda p: True, 5.0)
+        lat, lon = here.latitude_deg + 20.0 / 111_195.0, here.longitude_deg
+        await drone.action.goto_location(lat, lon, home.absolute_altitude_m + 15.0, math.nan)
+        p = await _first(tel.position(),
+                         lambda p: math.hypot(*_north_east_m(lat, lon, p.latitude_deg,
+                                                             p.longitude_deg)) < 1.0
+                         and abs(p.relative_altitude_m - 15.0) < 1.0, 40.0)
+        await _first(tel.velocity_ned(),
+                     lambda v: math.hypot(v.north_m_s, v.east_m_s, v.down_m_s) < 0.2, 20.0)
+        p = await _first(tel.position(), lambda p: True, 5.0)
+        fig["goto_err_m"] = math.hypot(*_north_east_m(lat, lon, p.latitude_deg, p.longitude_deg))
+        fig["goto_rel_alt_m"] = p.relative_altitude_m
+
+        # hold() (LOITER in mavsdk_server 4.0, BRAKE in MAVSDK 4.1): stops and stays
+        await drone.offboard.set_velocity_ned(VelocityNedYaw(0.0, 3.0, 0.0, 90.0))
+        await drone.offboard.start()
+        await _first(tel.velocity_ned(), lambda v: v.east_m_s > 2.5, 10.0)
+        await drone.action.hold()
+        mode = await _first(tel.flight_mode(), lambda m: m.name == "HOLD", 5.0)
+        t_end = asyncio.get_running_loop().time() + 4.0
+        v = await _first(tel.velocity_ned(), lambda v: asyncio.get_running_loop().time() > t_end,
+                         10.0)
+        fig["hold_speed_mps"] = math.hypot(v.north_m_s, v.east_m_s)
+        fig["hold_mode_is_hold"] = float(mode.name == "HOLD")
+    finally:
+        drone._stop_mavsdk_server()  # the wrapper has no public close
+    return fig
+
+
+def test_mavsdk_offboard_velocity_and_position_goto_location_and_hold(plain_sim: PortPlan):
+    fig = asyncio.run(_mavsdk_offboard_goto_hold(f"udpout://127.0.0.1:{plain_sim.autopilot(UAV)}",
+                                                 _free_udp_port()))
+    print("mavsdk", {k: round(v, 3) for k, v in fig.items()})
+    assert abs(fig["offboard_vn_mps"] - 2.0) <= 0.2 and abs(fig["offboard_ve_mps"]) <= 0.2
+    assert fig["offboard_alt_err_m"] <= 1.0
+    assert fig["offboard_pos_err_m"] <= 1.0
+    assert fig["goto_err_m"] <= 1.0 and abs(fig["goto_rel_alt_m"] - 15.0) <= 1.0
+    assert fig["hold_speed_mps"] <= 0.2  # 4 s after hold(), from 3 m/s (the goal: 0.2)
+
+
+async def _mavsdk_mission(url: str, grpc_port: int) -> dict[str, float]:
+    sdk = pytest.importorskip("mavsdk_grpc", reason="mavsdk-grpc is a dev dependency")
+    from mavsdk_grpc.mission import MissionItem, MissionPlan
+
+    drone = sdk.System(port=grpc_port)
+    await drone.connect(system_address=url)
+    fig: dict[str, float] = {}
+    try:
+        tel = drone.telemetry
+        await _first(drone.core.connection_state(), lambda s: s.is_connected, 30.0)
+        await _first(tel.health(), lambda h: h.is_global_position_ok and h.is_home_position_ok,
+                     30.0)
+        here = await _first(tel.position(), lambda p: True, 10.0)
+        lat0, lon0 = here.latitude_deg, here.longitude_deg
+        m_lat, m_lon = 1.0 / 111_195.0, 1.0 / (111_195.0 * math.cos(math.radians(lat0)))
+        legs = [(40.0, 0.0, 12.0), (40.0, 40.0, 16.0), (0.0, 40.0, 12.0)]  # north, east, up
+        items = [MissionItem(lat0 + n * m_lat, lon0 + e * m_lon, u, 6.0, True, math.nan,
+                             math.nan, MissionItem.CameraAction.NONE, math.nan, math.nan,
+                             math.nan, math.nan, math.nan, MissionItem.VehicleAction.NONE)
+                 for n, e, u in legs]
+        await drone.mission.upload_mission(MissionPlan(items))
+        await drone.action.set_takeoff_altitude(10.0)
+        await drone.action.arm()
+        await drone.action.takeoff()
+        await _first(tel.position(), lambda p: p.relative_altitude_m > 9.7, 20.0)
+        await drone.mission.start_mission()
+        await _first(drone.mission.mission_progress(),
+                     lambda p: p.total == 3 and p.current == 3, 90.0)
+        assert await drone.mission.is_mission_finished()
+        await _first(tel.velocity_ned(),
+                     lambda v: math.hypot(v.north_m_s, v.east_m_s, v.down_m_s) < 0.05, 30.0)
+        p = await _first(tel.position(), lambda p: True, 5.0)
+        v = await _first(tel.velocity_ned(), lambda v: True, 5.0)
+        n, e, u = legs[-1]
+        fig["last_wp_err_m"] = math.hypot(*_north_east_m(lat0 + n * m_lat, lon0 + e * m_lon,
+                                                         p.latitude_deg, p.longitude_deg),
+                                          p.relative_altitude_m - u)
+        fig["last_wp_speed_mps"] = math.hypot(v.north_m_s, v.east_m_s, v.down_m_s)
+        mode = await _first(tel.flight_mode(), lambda m: True, 5.0)
+        fig["in_mission_mode"] = float(mode.name == "MISSION")
+    finally:
+        drone._stop_mavsdk_server()
+    return fig
+
+
+def test_mavsdk_three_waypoint_mission_in_auto(plain_sim: PortPlan):
+    fig = asyncio.run(_mavsdk_mission(f"udpout://127.0.0.1:{plain_sim.autopilot(UAV)}",
+                                      _free_udp_port()))
+    print("mavsdk mission", {k: round(v, 3) for k, v in fig.items()})
+    assert fig["last_wp_err_m"] <= 1.0 and fig["last_wp_speed_mps"] <= 0.2
+    assert fig["in_mission_mode"] == 1.0  # holds there in AUTO once the mission is done
+
+
+# -- MAVProxy: a mission in AUTO, on the ground link through the router -------------------
+
+def test_mavproxy_loads_a_mission_and_flies_it_in_auto(tmp_path: Path) -> None:
+    from test_interop import MavProxy, PlainFleet  # the interop tests' fleet and console
+
+    from fleettrack.mavlink.geo import Home
+
+    home = Home(47.397742, 8.545594, 488.0)  # paper.toml's
+    rows = ["QGC WPL 110"]
+    points = [(0.0, 0.0), (0.0, 40.0), (40.0, 40.0), (40.0, 0.0)]  # home, then 3 (east, north)
+    for seq, (e, n) in enumerate(points):
+        lat, lon, _ = home.from_enu(e, n, 0.0)
+        frame, alt = (0, 0.0) if seq == 0 else (3, 12.0)
+        rows.append(f"{seq}\t{int(seq == 0)}\t{frame}\t16\t0\t0\t0\t0\t{lat:.7f}\t{lon:.7f}"
+                    f"\t{alt}\t1")
+    mission = tmp_path / "square.txt"
+    mission.write_text("\n".join(rows) + "\n")
+    (tmp_path / "fleet").mkdir()
+    fleet = PlainFleet(tmp_path / "fleet")
+    mp = MavProxy(fleet.mavproxy_port, tmp_path, target=2)
+    try:
+        mp.expect(r"Detected vehicle 2:1")
+        mp.expect(r"Received \d+ parameters")
+        mp.send(f"wp load {mission}")
+        mp.expect(r"Sent all 4 waypoints|Loaded 4 waypoints")
+        for command, ack in (("mode GUIDED", "DO_SET_MODE"), ("arm throttle",
+                                                              "COMPONENT_ARM_DISARM"),
+                             ("takeoff 10", "NAV_TAKEOFF")):
+            mp.send(command)
+            mp.expect(rf"COMMAND_ACK: {ack}: ACCEPTED")
+        mp.expect(r"Takeoff complete")
+        mp.send("mode AUTO")
+        mp.expect(r"COMMAND_ACK: DO_SET_MODE: ACCEPTED")
+        for seq in (1, 2, 3):
+            mp.expect(rf"Reached command #{seq}", timeout_s=60.0)
+        mp.expect(r"Mission complete")
+    finally:
+        mp.close()
+        fleet.close()
+
+
+def test_mavsdk_offboard_goto_and_hold_through_the_ground_router(tmp_path: Path) -> None:
+    from test_interop import PlainFleet  # the simulator's ground link behind the router
+
+    fleet = PlainFleet(tmp_path)
+    try:
+        fig = asyncio.run(_mavsdk_offboard_goto_hold(f"udpout://127.0.0.1:{fleet.listen_port}",
+                                                     _free_udp_port()))
+    finally:
+        fleet.close()
+    print("mavsdk via the router", {k: round(v, 3) for k, v in fig.items()})
+    assert abs(fig["offboard_vn_mps"] - 2.0) <= 0.2 and fig["offboard_alt_err_m"] <= 1.0
+    assert fig["offboard_pos_err_m"] <= 1.0
+    assert fig["goto_err_m"] <= 1.0 and abs(fig["goto_rel_alt_m"] - 15.0) <= 1.0
+    assert fig["hold_speed_mps"] <= 0.2
