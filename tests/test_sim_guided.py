@@ -389,6 +389,19 @@ def test_a_command_for_another_component_is_not_executed_nor_acked():
     assert srv.counters["command_other_component"] == 2
 
 
+@pytest.mark.parametrize("command, p", [
+    (d.MAV_CMD_DO_SET_MODE, (math.nan, 4.0)), (d.MAV_CMD_DO_SET_MODE, (1.0, math.inf)),
+    (d.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, math.nan)),
+    (d.MAV_CMD_SET_MESSAGE_INTERVAL, (math.nan, 1e5)), (d.MAV_CMD_REQUEST_MESSAGE, (math.inf,)),
+    (d.MAV_CMD_GET_MESSAGE_INTERVAL, (-math.inf,))])
+def test_a_non_finite_whole_number_parameter_is_denied_not_raised(command, p):
+    srv = CopterService(1, Vehicle((0.0, 0.0, 0.0)), HOME)
+    out = _cmd(srv, command, *p)
+    assert out[0].command == command and out[0].result == d.MAV_RESULT_DENIED
+    assert srv.counters["command_non_integer"] == 1
+    assert srv.vehicle.mode is CopterMode.STABILIZE and not srv.vehicle.armed
+
+
 # -- AUTO --------------------------------------------------------------------------------
 
 REL = d.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT

@@ -43,7 +43,11 @@ class Limit:
 
 POSITION_MAX_M = 1e6
 """Local ENU coordinates stay within 1000 km of home (far beyond any flat-earth use)."""
+ALTITUDE_MAX_M = 1e5
+"""100 km, either sign: a setpoint's local z or global altitude, an observed height."""
 SPEED_MAX_MPS = 1e3
+ACCEL_MAX_MPS2 = 1e3
+"""A setpoint's acceleration, per axis (about 100 g)."""
 VARIANCE_MAX_M2 = 1e12
 """A variance of (1000 km)^2: beyond it the estimate says nothing."""
 INFORMATION_MAX = 1e18
@@ -78,7 +82,7 @@ LIMITS: dict[str, Limit] = {
     "init_sigma_m": Limit(1e-3, 1e5, "m"),
     "init_sigma_mps": Limit(1e-3, 1e3, "m/s"),
     "home_alt_m": Limit(-500.0, 1e5, "m"),
-    "altitude_m": Limit(-1e4, 1e5, "m"),  # an observed target's (ellipsoid height)
+    "altitude_m": Limit(-1e4, ALTITUDE_MAX_M, "m"),  # an observed target's (ellipsoid height)
     "alpha": Limit(1e-12, 0.5),
     "timeout_s": Limit(0.0, 1e4, "s", lo_open=True),
     "latency_ms": Limit(0.0, 6e4, "ms"),

@@ -58,7 +58,13 @@ from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
-from fleettrack.core.limits import LIMITS
+from fleettrack.core.limits import (
+    ACCEL_MAX_MPS2,
+    ALTITUDE_MAX_M,
+    LIMITS,
+    POSITION_MAX_M,
+    SPEED_MAX_MPS,
+)
 from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.rules.relay import step_index as relay_step_index
 from fleettrack.core.types import (
@@ -350,10 +356,10 @@ class SetpointLimits:
     inside what the vehicle model computes with: a setpoint outside is refused
     (`bad_value`), never flown. NaN or infinity is outside every range."""
 
-    local_xy_m: float = 1e6  # SET_POSITION_TARGET_LOCAL_NED x, y (1000 km)
-    alt_m: float = 1e5  # local z and global alt, either sign (100 km)
-    speed_mps: float = 1e3  # each of vx, vy, vz
-    accel_mps2: float = 1e3  # each of afx, afy, afz
+    local_xy_m: float = POSITION_MAX_M  # SET_POSITION_TARGET_LOCAL_NED x, y
+    alt_m: float = ALTITUDE_MAX_M  # local z and global alt, either sign
+    speed_mps: float = SPEED_MAX_MPS  # each of vx, vy, vz
+    accel_mps2: float = ACCEL_MAX_MPS2  # each of afx, afy, afz
     yaw_rad: float = 1e3  # yaw and yaw_rate (rad/s), when the type mask uses them
 
 

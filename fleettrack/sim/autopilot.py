@@ -373,6 +373,12 @@ class CopterService:
             except VehicleRefused as exc:
                 result = exc.result
                 self.vehicle.messages.append(exc.reason)
+            except (ValueError, OverflowError):
+                # NaN or infinity where the command reads a whole number (a mode, a
+                # message id, the force-disarm magic): refused, as ArduPilot's
+                # is_equal/int conversions refuse it
+                result = Result.DENIED
+                self._count("command_non_integer")
         self._count(f"command_{result.name.lower()}")
         ack = dialect.MAVLink_command_ack_message(command, int(result), 0, 0,
                                                   msg.get_srcSystem(), msg.get_srcComponent())
