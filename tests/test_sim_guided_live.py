@@ -145,8 +145,13 @@ def test_services_timesync_interval_query_50_hz_and_the_component_check(station:
         stamps += [m.time_boot_ms for m in st.poll() if m.get_type() == "GLOBAL_POSITION_INT"]
     rate_hz = len(stamps) / 2.0
     print(f"GLOBAL_POSITION_INT at {rate_hz:.1f} Hz asked 50")
-    assert 40.0 <= rate_hz <= 55.0  # 10 Hz before (once per step); a busy machine loses a few
+    assert rate_hz <= 55.0
     assert all(b > a for a, b in zip(stamps, stamps[1:], strict=False))  # fresh each time
+    # Streamed on the 20 ms grid: before, at most once per 100 ms step. The wall rate is
+    # not asserted (a loaded machine skips slots: 27 Hz seen beside a full test run);
+    # the stamps of the slots sent are.
+    gaps_ms = [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
+    assert sum(g <= 25 for g in gaps_ms) >= 10, gaps_ms
 
     # a command for the companion (191) is not the autopilot's: no ack, not executed
     st.send(d.MAVLink_command_long_message(UAV, 191, d.MAV_CMD_DO_SET_MODE, 0,
