@@ -35,7 +35,8 @@ def main(argv: list[str] | None = None) -> int:
     if cfg.mqtt_url:
         from fleettrack.telemetry.bridge import CompanionTelemetry
 
-        telemetry = CompanionTelemetry(cfg.mqtt_url, cfg.fleet_name, cfg.uav, cfg.mqtt_rate_hz)
+        telemetry = CompanionTelemetry(cfg.mqtt_url, cfg.fleet_name, cfg.uav, cfg.mqtt_rate_hz,
+                                       credentials=cfg.mqtt_credentials)
     try:
         node = CompanionNode(cfg, scenario, key, telemetry)
     except ValueError as exc:

@@ -10,6 +10,7 @@ from companion.autopilots import AUTOPILOT_TYPES
 from fleettrack.mavlink import ids
 from fleettrack.ports import DEFAULT_BASE_PORT, PortPlan, parse_udp
 from fleettrack.runtime import add_mqtt_arguments, add_realtime_argument, mqtt_url_of
+from fleettrack.telemetry.credentials import MqttCredentials, mqtt_credentials_of
 
 
 @dataclass(frozen=True)
@@ -24,6 +25,7 @@ class CompanionConfig:
     signing_key_file: str | None = None
     stats_path: Path | None = None
     mqtt_url: str | None = None
+    mqtt_credentials: MqttCredentials | None = None
     fleet_name: str = "default"
     mqtt_rate_hz: float = 10.0
     realtime: int = 0  # SCHED_FIFO priority, 0: normal scheduling
@@ -111,10 +113,15 @@ def config_from_args(argv: list[str] | None = None) -> CompanionConfig:
     if not a.land_timeout >= 0:
         parser.error(f"--land-timeout must be >= 0 s, got {a.land_timeout}")
     mqtt_url = mqtt_url_of(a.mqtt)
+    try:  # a password in the URL, a bad credentials file: one line, before anything starts
+        credentials = mqtt_credentials_of(mqtt_url, a.mqtt_credentials)
+    except ValueError as exc:
+        parser.error(str(exc))
     return CompanionConfig(
         uav=a.id, scenario_path=a.scenario, ports=ports, bind=a.bind, sim_host=a.sim_host,
         autopilot=autopilot, target_sysid=a.target_sysid, signing_key_file=a.signing_key,
-        stats_path=Path(a.stats) if a.stats else None, mqtt_url=mqtt_url, fleet_name=a.fleet,
+        stats_path=Path(a.stats) if a.stats else None, mqtt_url=mqtt_url,
+        mqtt_credentials=credentials, fleet_name=a.fleet,
         mqtt_rate_hz=a.mqtt_rate, realtime=a.realtime, clock=a.clock,
         autopilot_type=a.autopilot_type, altitude_m=a.altitude, land_on_exit=a.land_on_exit,
         land_timeout_s=a.land_timeout,

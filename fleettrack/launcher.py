@@ -157,10 +157,11 @@ def check_spec(spec: FleetSpec, scenario: object) -> list[str]:
         raise ValueError(f"--run must be >= 0, got {spec.run}")
     check_ports(spec)
     check_sysid("--target-sysid", spec.target_sysid)
-    if spec.mqtt_url:
-        from fleettrack.telemetry.mqtt import parse_broker_url
+    if spec.mqtt_url:  # no password in the URL; a credentials file only its owner reads
+        from fleettrack.telemetry.credentials import mqtt_credentials_of
 
-        parse_broker_url(spec.mqtt_url)
+        mqtt_credentials_of(spec.mqtt_url,
+                            None if spec.mqtt_credentials is None else str(spec.mqtt_credentials))
     if not spec.fleet_name or any(c in spec.fleet_name for c in "/+#"):
         raise ValueError(f"--fleet must be a non-empty name without '/', '+' or '#', "
                          f"got {spec.fleet_name!r}")
@@ -212,6 +213,10 @@ class FleetSpec:
     base_port: int = 15000
     gcs: tuple[str, int] | None = ("127.0.0.1", 14550)
     mqtt_url: str | None = None
+    mqtt_credentials: Path | None = None
+    """The broker's ``user:password`` file, handed to every process by its path (a password
+    is never in a command line); None: the processes read the environment
+    (`fleettrack.telemetry.credentials.resolve_credentials`), which they inherit."""
     fleet_name: str = "default"
     signing_key: Path | None = None
     lockstep: bool = True
@@ -233,13 +238,20 @@ class FleetSpec:
         a = [sys.executable, "-m", "companion", "--id", str(uav), "--scenario", str(self.scenario),
              "--base-port", str(self.base_port),
              "--stats", str(self.out_dir / f"uav{uav}-stats.json")]
-        if self.mqtt_url:
-            a += ["--mqtt", self.mqtt_url, "--fleet", self.fleet_name]
+        a += self._mqtt_args()
         if self.signing_key:
             a += ["--signing-key", str(self.signing_key)]
         if self.realtime:
             a += ["--realtime", str(self.realtime)]
         return a + list(self.extra_companion_args)
+
+    def _mqtt_args(self) -> list[str]:
+        if not self.mqtt_url:
+            return []
+        a = ["--mqtt", self.mqtt_url, "--fleet", self.fleet_name]
+        if self.mqtt_credentials is not None:
+            a += ["--mqtt-credentials", str(self.mqtt_credentials)]
+        return a
 
     def sim_args(self, gcs_port: int) -> list[str]:
         a = [sys.executable, "-m", "sim", "--scenario", str(self.scenario), "--speed",
@@ -250,8 +262,7 @@ class FleetSpec:
             a += ["--duration", str(self.duration_s)]
         if self.seed is not None:
             a += ["--seed", str(self.seed)]
-        if self.mqtt_url:
-            a += ["--mqtt", self.mqtt_url, "--fleet", self.fleet_name]
+        a += self._mqtt_args()
         if self.signing_key:
             a += ["--signing-key", str(self.signing_key)]
         if not self.lockstep:

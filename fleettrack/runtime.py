@@ -174,11 +174,20 @@ def add_realtime_argument(parser: Any) -> None:
 
 
 def add_mqtt_arguments(parser: Any, what: str = "telemetry") -> None:
-    """``--mqtt URL`` and ``--fleet NAME``, as every process shell takes them."""
+    """``--mqtt URL``, ``--mqtt-credentials FILE`` and ``--fleet NAME``, as every process
+    shell takes them (`fleettrack.telemetry.credentials.resolve_credentials` reads them)."""
     parser.add_argument("--mqtt", default=None, metavar="URL",
                         help=f"MQTT broker for {what} ('none': no MQTT)")
+    add_mqtt_credentials_argument(parser)
     parser.add_argument("--fleet", default="default",
                         help="fleet name on MQTT (default 'default')")
+
+
+def add_mqtt_credentials_argument(parser: Any) -> None:
+    parser.add_argument("--mqtt-credentials", default=None, metavar="FILE",
+                        help="MQTT user:password file, mode 0600 (default: the file in "
+                        "$FLEETTRACK_MQTT_CREDENTIALS, else $FLEETTRACK_MQTT_USERNAME and "
+                        "$FLEETTRACK_MQTT_PASSWORD, else anonymous); never a password in --mqtt")
 
 
 def mqtt_url_of(value: str | None) -> str | None:

@@ -63,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     if cfg.mqtt_url:
         from fleettrack.telemetry.bridge import SimTelemetry
 
-        telemetry = SimTelemetry(cfg.mqtt_url, cfg.fleet_name, scenario)
+        telemetry = SimTelemetry(cfg.mqtt_url, cfg.fleet_name, scenario,
+                                 credentials=cfg.mqtt_credentials)
     writer = TlogWriter(tlog_path, flush_interval_s=0.5)
     ground = Ground(cfg, scenario, world, writer, key, telemetry)
     if telemetry is not None:

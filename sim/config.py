@@ -8,6 +8,7 @@ from pathlib import Path
 
 from fleettrack.ports import DEFAULT_BASE_PORT, PortPlan, parse_udp
 from fleettrack.runtime import add_mqtt_arguments, add_realtime_argument, mqtt_url_of
+from fleettrack.telemetry.credentials import MqttCredentials, mqtt_credentials_of
 
 
 @dataclass(frozen=True)
@@ -26,6 +27,7 @@ class SimConfig:
     wait_followers_s: float = 10.0
     signing_key_file: str | None = None
     mqtt_url: str | None = None
+    mqtt_credentials: MqttCredentials | None = None
     fleet_name: str = "default"
     target_from: str | None = None
     target_sysid: int | None = None
@@ -111,10 +113,15 @@ def config_from_args(argv: list[str] | None = None) -> SimConfig:
     if not 0 <= a.ground_port <= 65535:
         parser.error(f"--ground-port must be 0..65535, got {a.ground_port}")
     mqtt_url = mqtt_url_of(a.mqtt)
+    try:  # a password in the URL, a bad credentials file: one line, before anything starts
+        credentials = mqtt_credentials_of(mqtt_url, a.mqtt_credentials)
+    except ValueError as exc:
+        parser.error(str(exc))
     return SimConfig(
         scenario_path=a.scenario, speed=a.speed, duration_s=a.duration, seed=a.seed, run=a.run,
         ports=ports, bind=a.bind, uav_host=a.uav_host, gcs=gcs, out_dir=Path(a.out),
         wait_followers_s=a.wait_followers, signing_key_file=a.signing_key, mqtt_url=mqtt_url,
+        mqtt_credentials=credentials,
         fleet_name=a.fleet, target_from=a.target_from, target_sysid=a.target_sysid,
         lockstep=not (a.no_lockstep or a.plain), lockstep_timeout_s=a.lockstep_timeout,
         realtime=a.realtime, plain=a.plain, ground_port=a.ground_port,

@@ -263,10 +263,11 @@ def test_cli_words_errors() -> None:
 
 
 def test_broker_url_and_backoff() -> None:
-    u = parse_broker_url("mqtt://bob:s%40cret@10.0.0.2:1999")
-    assert (u.host, u.port, u.username, u.password, u.tls) == ("10.0.0.2", 1999, "bob", "s@cret",
-                                                                False)
-    assert "s@cret" not in str(u)
+    u = parse_broker_url("mqtt://bob@10.0.0.2:1999")
+    assert (u.host, u.port, u.username, u.tls) == ("10.0.0.2", 1999, "bob", False)
+    with pytest.raises(ValueError, match="--mqtt-credentials") as refused:  # ps would show it
+        parse_broker_url("mqtt://bob:s%40cret@10.0.0.2:1999")
+    assert "cret" not in str(refused.value)
     assert parse_broker_url("mqtts://example.org").port == 8883
     assert parse_broker_url("mqtt://127.0.0.1").port == 1883
     for bad in ("http://x", "mqtt://", "mqtt://h:99999", "mqtt://h/path"):

@@ -50,8 +50,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="ground-station output, udp:HOST:PORT or 'none' "
                         "(default udp:127.0.0.1:14550: QGroundControl, MAVProxy)")
     parser.add_argument("--mqtt", default=None, metavar="URL",
-                        help="external MQTT broker, mqtt://[user:pass@]host:port; 'none' for no "
-                        "MQTT (default: an embedded broker on loopback)")
+                        help="external MQTT broker, mqtt://host:port; 'none' for no MQTT "
+                        "(default: an embedded broker on loopback, which takes only the run's "
+                        "users: their passwords are in RUN/mqtt/fleet.cred and viewer.cred)")
+    parser.add_argument("--mqtt-credentials", default=None, metavar="FILE",
+                        help="the external broker's user:password, a file of mode 0600 (or "
+                        "$FLEETTRACK_MQTT_USERNAME and $FLEETTRACK_MQTT_PASSWORD); handed to "
+                        "every process by path, never on a command line")
     parser.add_argument("--fleet", default="default", help="fleet name on MQTT")
     parser.add_argument("--signing-key", default=None, metavar="FILE",
                         help="MAVLink 2 signing key for every link")
@@ -153,6 +158,10 @@ def run(args: argparse.Namespace) -> int:
         console.error("--web needs MQTT (not --mqtt none) and a port 0..65535, "
                       f"got port {args.web}")
         return 2
+    if args.mqtt_credentials is not None and args.mqtt is None:
+        console.error("--mqtt-credentials is for an external --mqtt broker: the embedded one "
+                      "makes the run's own (RUN/mqtt/fleet.cred)")
+        return 2
     out = Path(args.out or f"runs/{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}")
     duration = args.duration if args.duration is not None else scenario.duration_s
     mqtt_url = args.mqtt
@@ -164,6 +173,7 @@ def run(args: argparse.Namespace) -> int:
         duration_s=args.duration, seed=args.seed, run=args.run,
         base_port=args.base_port or 15000, gcs=gcs,
         mqtt_url=mqtt_url, fleet_name=args.fleet,
+        mqtt_credentials=Path(args.mqtt_credentials) if args.mqtt_credentials else None,
         signing_key=Path(args.signing_key) if args.signing_key else None,
         lockstep=not args.no_lockstep, target_from=args.target_from,
         target_sysid=args.target_sysid, realtime=realtime,
@@ -195,10 +205,13 @@ def run(args: argparse.Namespace) -> int:
     broker = None
     if embedded:
         try:
-            from fleettrack.telemetry.broker import start_embedded_broker
+            from fleettrack.telemetry.broker import create_broker_access, start_embedded_broker
 
-            broker = start_embedded_broker()
+            # the run's users, passwords per run in 0600 files: the processes get the path
+            access = create_broker_access(out / "mqtt", args.fleet)
+            broker = start_embedded_broker(access=access)
             mqtt_url = broker.url
+            spec = replace(spec, mqtt_credentials=access.fleet_credentials_file)
         except Exception as exc:  # noqa: BLE001 - MQTT is the ground's view, never required
             console.warn(f"no embedded MQTT broker ({exc}); running without MQTT")
             mqtt_url = None
@@ -207,6 +220,8 @@ def run(args: argparse.Namespace) -> int:
     console.note(f"fleet of {scenario.n_uavs} + simulator, {scenario.name}, x{args.speed:g}, "
                  f"{duration:g} s simulated; run directory {out}"
                  + (f"; MQTT {mqtt_url}" if mqtt_url else "")
+                 + (f" (users: {out}/mqtt/fleet.cred, read-only {out}/mqtt/viewer.cred)"
+                    if broker is not None else "")
                  + (f"; real-time SCHED_FIFO {realtime}" if realtime else "; normal scheduling"))
     stop = _Stop()
     stop.install()
@@ -218,7 +233,8 @@ def run(args: argparse.Namespace) -> int:
             from .web import spawn, wait_serving
 
             out.mkdir(parents=True, exist_ok=True)
-            web = spawn(mqtt_url, args.fleet, args.web, out / "web.log")
+            web = spawn(mqtt_url, args.fleet, args.web, out / "web.log",
+                        credentials_file=spec.mqtt_credentials)
             url = None
             try:  # serving before anything flies (the port may have been taken since)
                 url = wait_serving(web, out / "web.log", should_stop=stop)

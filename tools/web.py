@@ -18,12 +18,15 @@ import re
 import sys
 import time
 
+from fleettrack.runtime import add_mqtt_credentials_argument
+
 DEFAULT_URL = "mqtt://127.0.0.1:1883"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mqtt", default=DEFAULT_URL, metavar="URL",
-                        help=f"broker URL, mqtt://[user:pass@]host:port (default {DEFAULT_URL})")
+                        help=f"broker URL, mqtt://host:port (default {DEFAULT_URL})")
+    add_mqtt_credentials_argument(parser)
     parser.add_argument("--fleet", default="default", help="fleet name (default 'default')")
     parser.add_argument("--port", type=int, default=8080,
                         help="HTTP port (default 8080; 0: any free port, printed)")
@@ -53,6 +56,7 @@ def config_from_args(args: argparse.Namespace):  # -> WebConfig
     OriginPolicy(args.host, args.port, allowed=allowed)  # --allow-host checked
     Topics(args.fleet)
     timeline = None
+    credentials = None
     if args.tlog is not None:
         from pathlib import Path
 
@@ -69,10 +73,11 @@ def config_from_args(args: argparse.Namespace):  # -> WebConfig
         except RunLogError as exc:
             raise ValueError(f"--tlog: {exc}") from None
     else:
-        from fleettrack.telemetry.mqtt import parse_broker_url
+        from fleettrack.telemetry.credentials import mqtt_credentials_of
 
-        parse_broker_url(args.mqtt)
+        credentials = mqtt_credentials_of(args.mqtt, getattr(args, "mqtt_credentials", None))
     return WebConfig(host=args.host, port=args.port, mqtt_url=None if timeline else args.mqtt,
+                     mqtt_credentials=None if timeline else credentials,
                      fleet=args.fleet, timeline=timeline, replay_speed=args.speed,
                      replay_autoplay=not args.paused, allowed_hosts=allowed)
 
@@ -123,7 +128,8 @@ if __name__ == "__main__":
 SERVING = re.compile(r"fleettrack web: serving (http://\S+)")
 
 
-def spawn(mqtt_url: str, fleet: str, port: int, log_path: str | os.PathLike[str]):
+def spawn(mqtt_url: str, fleet: str, port: int, log_path: str | os.PathLike[str],
+          credentials_file: str | os.PathLike[str] | None = None):
     """`fleettrack web` beside a fleet (for `fleettrack up --web`): a child process logging
     to `log_path`; stop it with ``terminate()``.
 
@@ -141,7 +147,9 @@ def spawn(mqtt_url: str, fleet: str, port: int, log_path: str | os.PathLike[str]
     with open(log_path, "wb") as log:
         return subprocess.Popen(
             [sys.executable, "-m", "fleettrack", "web", "--mqtt", mqtt_url, "--fleet", fleet,
-             "--port", str(port)], stdout=log, stderr=subprocess.STDOUT, env=env,
+             "--port", str(port),
+             *(["--mqtt-credentials", str(credentials_file)] if credentials_file else [])],
+            stdout=log, stderr=subprocess.STDOUT, env=env,
             start_new_session=True)
 
 

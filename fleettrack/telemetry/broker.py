@@ -2,7 +2,12 @@
 
 - `start_embedded_broker()` runs amqtt (pure Python, a project dependency) in
   a child process (default; ``python -m fleettrack.telemetry.broker``) or in a
-  thread of this process, and returns once a real MQTT CONNECT succeeds.
+  thread of this process, and returns once a real MQTT CONNECT succeeds. With a
+  `BrokerAccess` (`create_broker_access`: what `fleettrack up` starts) it takes only
+  the fleet's two users, each with a per-run random password in a 0600 file: ``fleet``
+  may publish and subscribe under ``fleettrack/<fleet>/``, ``viewer`` may only
+  subscribe there; anonymous clients and wrong passwords are refused at CONNECT
+  (`broker_acl`). The child is handed the files' directory, never a password.
 - `MosquittoProcess` runs the system's mosquitto with a generated config
   (loopback listener, anonymous, no persistence) on a free port, with
   stop/kill/restart on the same port.
@@ -32,6 +37,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fleettrack.telemetry.credentials import (
+    MqttCredentials,
+    new_credentials,
+    read_credentials_file,
+    write_credentials_file,
+)
+
 log = logging.getLogger(__name__)
 
 
@@ -47,16 +59,35 @@ def free_port(host: str = "127.0.0.1") -> int:
         return port
 
 
-def _connect_packet(client_id: str) -> bytes:
-    cid = client_id.encode()
-    # MQTT 3.1.1 CONNECT: protocol name, level 4, clean session, keepalive 10 s.
-    variable = b"\x00\x04MQTT\x04\x02\x00\x0a" + len(cid).to_bytes(2, "big") + cid
-    assert len(variable) < 128
-    return bytes([0x10, len(variable)]) + variable
+def _mqtt_string(text: str) -> bytes:
+    data = text.encode()
+    return len(data).to_bytes(2, "big") + data
 
 
-def mqtt_ping(host: str, port: int, timeout_s: float = 1.0, tls: bool = False) -> bool:
+def _connect_packet(client_id: str, credentials: MqttCredentials | None = None) -> bytes:
+    # MQTT 3.1.1 CONNECT: protocol name, level 4, clean session (+ user, password), 10 s.
+    flags = 0x02 | (0xC0 if credentials is not None else 0)
+    body = b"\x00\x04MQTT\x04" + bytes([flags]) + b"\x00\x0a" + _mqtt_string(client_id)
+    if credentials is not None:
+        body += _mqtt_string(credentials.username) + _mqtt_string(credentials.password)
+    length, n = b"", len(body)
+    while True:  # the remaining length, 7 bits a byte
+        n, digit = divmod(n, 128)
+        length += bytes([digit | (0x80 if n else 0)])
+        if not n:
+            return b"\x10" + length + body
+
+
+def mqtt_ping(host: str, port: int, timeout_s: float = 1.0, tls: bool = False,
+              credentials: MqttCredentials | None = None) -> bool:
     """One MQTT CONNECT/CONNACK round trip; True if the broker accepted it."""
+    return mqtt_connack(host, port, timeout_s, tls, credentials) == 0
+
+
+def mqtt_connack(host: str, port: int, timeout_s: float = 1.0, tls: bool = False,
+                 credentials: MqttCredentials | None = None) -> int | None:
+    """One MQTT CONNECT/CONNACK round trip: the CONNACK's return code (0 accepted, 4 bad
+    user name or password, 5 not authorized), None without an answer."""
     try:
         with socket.create_connection((host, port), timeout=timeout_s) as raw:
             sock: socket.socket = raw
@@ -68,30 +99,33 @@ def mqtt_ping(host: str, port: int, timeout_s: float = 1.0, tls: bool = False) -
                 ctx.verify_mode = ssl.CERT_NONE
                 sock = ctx.wrap_socket(raw, server_hostname=host)
             sock.settimeout(timeout_s)
-            sock.sendall(_connect_packet(f"ping-{os.getpid()}-{time.monotonic_ns() % 10**9}"))
+            sock.sendall(_connect_packet(f"ping-{os.getpid()}-{time.monotonic_ns() % 10**9}",
+                                         credentials))
             ack = b""
             while len(ack) < 4:
                 chunk = sock.recv(4 - len(ack))
                 if not chunk:
-                    return False
+                    return None
                 ack += chunk
-            ok = ack[0] == 0x20 and ack[3] == 0x00
+            if ack[0] != 0x20:
+                return None
             with contextlib.suppress(OSError):
                 sock.sendall(b"\xe0\x00")  # DISCONNECT: no last will
-            return ok
+            return ack[3]
     except OSError:
-        return False
+        return None
 
 
 def wait_ready(host: str, port: int, timeout_s: float, *, tls: bool = False,
-               alive: Callable[[], bool] = lambda: True) -> bool:
+               alive: Callable[[], bool] = lambda: True,
+               credentials: MqttCredentials | None = None) -> bool:
     """Poll `mqtt_ping` until it succeeds, `alive()` turns false, or `timeout_s` passes."""
     deadline = time.monotonic() + timeout_s
     delay = 0.01
     while time.monotonic() < deadline:
         if not alive():
             return False
-        if mqtt_ping(host, port, timeout_s=min(1.0, timeout_s), tls=tls):
+        if mqtt_ping(host, port, timeout_s=min(1.0, timeout_s), tls=tls, credentials=credentials):
             return True
         time.sleep(delay)
         delay = min(delay * 2, 0.2)
@@ -144,18 +178,107 @@ class EmbeddedBroker:
         self.stop()
 
 
-def amqtt_config(host: str, port: int) -> dict[str, Any]:
+FLEET_USER = "fleet"
+VIEWER_USER = "viewer"
+
+
+@dataclass(frozen=True)
+class BrokerAccess:
+    """The embedded broker's users, their password files and the ACL of one fleet.
+
+    Everything lives in `directory` (mode 0700): ``fleet.cred`` and ``viewer.cred``
+    (``user:password``, 0600, for ``--mqtt-credentials``) and ``passwd`` (amqtt's
+    ``user:argon2-hash`` lines). ``fleet`` may publish and subscribe anywhere under
+    the fleet's prefix; ``viewer`` may subscribe there and publish nothing, so neither
+    a command nor a (retained) status; anyone else may not connect."""
+
+    directory: Path
+    fleet: str = "default"
+
+    @property
+    def fleet_credentials_file(self) -> Path:
+        return self.directory / "fleet.cred"
+
+    @property
+    def viewer_credentials_file(self) -> Path:
+        return self.directory / "viewer.cred"
+
+    @property
+    def password_file(self) -> Path:
+        return self.directory / "passwd"
+
+    @property
+    def fleet_credentials(self) -> MqttCredentials:
+        return read_credentials_file(self.fleet_credentials_file)
+
+    @property
+    def viewer_credentials(self) -> MqttCredentials:
+        return read_credentials_file(self.viewer_credentials_file)
+
+    def publish_acl(self) -> dict[str, list[str]]:
+        from fleettrack.telemetry.topics import Topics
+
+        return {FLEET_USER: [f"{Topics(self.fleet).base}/#"], VIEWER_USER: []}
+
+    def subscribe_acl(self) -> dict[str, list[str]]:
+        from fleettrack.telemetry.topics import Topics
+
+        mine = [f"{Topics(self.fleet).base}/#"]
+        return {FLEET_USER: mine, VIEWER_USER: mine}
+
+
+def create_broker_access(directory: Path, fleet: str = "default") -> BrokerAccess:
+    """Fresh random passwords for the fleet's two users, written under `directory`
+    (replacing those of an earlier run there)."""
+    from pwdlib.hashers.argon2 import Argon2Hasher
+
+    directory.mkdir(mode=0o700, parents=True, exist_ok=True)
+    directory.chmod(0o700)
+    access = BrokerAccess(directory, fleet)
+    # The passwords are 256 random bits, not words a person chose: a slow hash buys
+    # nothing, and amqtt checks it on every connect of ten processes sharing two cores.
+    hasher = Argon2Hasher(time_cost=1, memory_cost=8192, parallelism=1)
+    lines = []
+    for user, path in ((FLEET_USER, access.fleet_credentials_file),
+                       (VIEWER_USER, access.viewer_credentials_file)):
+        path.unlink(missing_ok=True)
+        credentials = new_credentials(user)
+        write_credentials_file(path, credentials)
+        lines.append(f"{user}:{hasher.hash(credentials.password)}\n")
+    access.password_file.unlink(missing_ok=True)
+    fd = os.open(access.password_file, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as out:
+        out.writelines(lines)
+    return access
+
+
+def amqtt_config(host: str, port: int, access: BrokerAccess | None = None) -> dict[str, Any]:
+    """amqtt's configuration: anonymous, or the users and ACL of `access`."""
+    listener = {"type": "tcp", "bind": f"{host}:{port}"}
+    if access is None:
+        return {"listeners": {"default": listener},
+                "plugins": {"amqtt.plugins.authentication.AnonymousAuthPlugin":
+                            {"allow_anonymous": True}}}
+    publish = access.publish_acl()
     return {
-        "listeners": {"default": {"type": "tcp", "bind": f"{host}:{port}"}},
-        "plugins": {"amqtt.plugins.authentication.AnonymousAuthPlugin": {"allow_anonymous": True}},
+        "listeners": {"default": listener},
+        "plugins": {
+            "fleettrack.telemetry.broker_acl.FleetAuthPlugin":
+                {"password_file": str(access.password_file), "publish_acl": publish},
+            "fleettrack.telemetry.broker_acl.FleetTopicPlugin":
+                {"publish_acl": publish, "subscribe_acl": access.subscribe_acl()},
+        },
     }
 
 
 def start_embedded_broker(host: str = "127.0.0.1", port: int = 0, *, in_process: bool = False,
-                          timeout_s: float = 10.0) -> EmbeddedBroker:
-    """Start amqtt on `host:port` (0 = a free port) and return once it answers CONNECT."""
+                          timeout_s: float = 10.0,
+                          access: BrokerAccess | None = None) -> EmbeddedBroker:
+    """Start amqtt on `host:port` (0 = a free port) and return once it answers CONNECT
+    (with the fleet user's credentials when `access` is given)."""
+    ready_as = access.fleet_credentials if access is not None else None
     if in_process:
-        return _start_in_thread(host, port or free_port(host), timeout_s)
+        return _start_in_thread(host, port or free_port(host), timeout_s, access, ready_as)
     attempts = 3 if port == 0 else 1
     last = ""
     for _ in range(attempts):
@@ -164,10 +287,13 @@ def start_embedded_broker(host: str = "127.0.0.1", port: int = 0, *, in_process:
         with logfile.open("wb") as out:
             proc = subprocess.Popen(
                 [sys.executable, "-m", "fleettrack.telemetry.broker",
-                 "--host", host, "--port", str(chosen)],
+                 "--host", host, "--port", str(chosen),
+                 *(["--access", str(access.directory), "--fleet", access.fleet]
+                   if access is not None else [])],
                 stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, env=child_env(),
             )
-        if wait_ready(host, chosen, timeout_s, alive=functools.partial(_alive, proc)):
+        if wait_ready(host, chosen, timeout_s, alive=functools.partial(_alive, proc),
+                      credentials=ready_as):
             return EmbeddedBroker(host, chosen, functools.partial(_stop_process, proc, logfile))
         _stop_process(proc, None)
         last = _tail(logfile)
@@ -192,7 +318,8 @@ def _stop_process(proc: subprocess.Popen[bytes], logfile: Path | None,
         logfile.unlink(missing_ok=True)
 
 
-def _start_in_thread(host: str, port: int, timeout_s: float) -> EmbeddedBroker:
+def _start_in_thread(host: str, port: int, timeout_s: float, access: BrokerAccess | None,
+                     ready_as: MqttCredentials | None) -> EmbeddedBroker:
     from amqtt.broker import Broker
 
     loop = asyncio.new_event_loop()
@@ -201,7 +328,7 @@ def _start_in_thread(host: str, port: int, timeout_s: float) -> EmbeddedBroker:
     holder: dict[str, Broker] = {}
 
     async def _start() -> None:
-        broker = Broker(amqtt_config(host, port), loop=loop)
+        broker = Broker(amqtt_config(host, port, access), loop=loop)
         await broker.start()
         holder["broker"] = broker
 
@@ -219,7 +346,8 @@ def _start_in_thread(host: str, port: int, timeout_s: float) -> EmbeddedBroker:
 
     thread = threading.Thread(target=_main, name=f"amqtt-{port}", daemon=True)
     thread.start()
-    if not started.wait(timeout_s) or failure or not wait_ready(host, port, timeout_s):
+    if not started.wait(timeout_s) or failure or not wait_ready(host, port, timeout_s,
+                                                                credentials=ready_as):
         raise BrokerStartError(f"amqtt did not start on {host}:{port}: {failure[:1]}")
 
     def _stop() -> None:
@@ -232,10 +360,10 @@ def _start_in_thread(host: str, port: int, timeout_s: float) -> EmbeddedBroker:
     return EmbeddedBroker(host, port, _stop)
 
 
-async def _serve(host: str, port: int) -> None:
+async def _serve(host: str, port: int, access: BrokerAccess | None) -> None:
     from amqtt.broker import Broker
 
-    broker = Broker(amqtt_config(host, port))
+    broker = Broker(amqtt_config(host, port, access))
     await broker.start()
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -355,16 +483,21 @@ class MosquittoProcess:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m fleettrack.telemetry.broker [--host H] [--port N]``: run amqtt until SIGTERM."""
+    """``python -m fleettrack.telemetry.broker [--host H] [--port N] [--access DIR --fleet F]``:
+    run amqtt until SIGTERM (with `access`: the users and ACL of `BrokerAccess(DIR, F)`)."""
     parser = argparse.ArgumentParser(description="embedded amqtt broker for fleettrack")
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=1883)
+    parser.add_argument("--access", default=None, metavar="DIR",
+                        help="directory of create_broker_access (passwd, the fleet's users)")
+    parser.add_argument("--fleet", default="default")
     args = parser.parse_args(argv)
+    access = BrokerAccess(Path(args.access), args.fleet) if args.access else None
     from fleettrack.runtime import die_with_parent
 
     die_with_parent()  # started by `fleettrack up`: not to outlive it
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(message)s")
-    asyncio.run(_serve(args.host, args.port))
+    asyncio.run(_serve(args.host, args.port, access))
     return 0
 
 

@@ -44,6 +44,7 @@ from urllib.parse import unquote, urlsplit
 import aiomqtt
 
 from fleettrack.ratelog import RateLimitedLog
+from fleettrack.telemetry.credentials import PASSWORD_ENV, USERNAME_ENV, MqttCredentials
 from fleettrack.telemetry.topics import PayloadError, encode, status_payload
 
 log = logging.getLogger(__name__)
@@ -54,26 +55,33 @@ MessageCallback = Callable[["Received"], None]
 
 @dataclass(frozen=True, slots=True)
 class BrokerUrl:
-    """``mqtt://[user:pass@]host[:port]`` or ``mqtts://...`` (TLS), parsed."""
+    """``mqtt://[user@]host[:port]`` or ``mqtts://...`` (TLS), parsed. A password is
+    never in a URL (`parse_broker_url` refuses one): see `credentials`."""
 
     scheme: str
     host: str
     port: int
     username: str | None = None
-    password: str | None = None
 
     @property
     def tls(self) -> bool:
         return self.scheme == "mqtts"
 
-    def __str__(self) -> str:  # never prints the password
+    def __str__(self) -> str:
         user = f"{self.username}@" if self.username else ""
         return f"{self.scheme}://{user}{self.host}:{self.port}"
 
 
 def parse_broker_url(url: str) -> BrokerUrl:
-    """Parse a broker URL; raise ValueError naming what is wrong."""
+    """Parse a broker URL; raise ValueError naming what is wrong. A URL with a password
+    is refused (without echoing it): the command line of every fleet process would show
+    it; credentials come from a file or the environment (`credentials`)."""
     parts = urlsplit(url)
+    if parts.password is not None:
+        raise ValueError(
+            "the broker URL holds a password, which `ps` would show for every process; "
+            "drop it from the URL and give it with --mqtt-credentials FILE (user:password, "
+            f"mode 0600) or {PASSWORD_ENV} and {USERNAME_ENV} in the environment")
     if parts.scheme not in ("mqtt", "mqtts"):
         raise ValueError(f"broker URL must start with mqtt:// or mqtts://, got {url!r}")
     if not parts.hostname:
@@ -89,7 +97,6 @@ def parse_broker_url(url: str) -> BrokerUrl:
         host=parts.hostname,
         port=port or (8883 if parts.scheme == "mqtts" else 1883),
         username=unquote(parts.username) if parts.username else None,
-        password=unquote(parts.password) if parts.password else None,
     )
 
 
@@ -205,7 +212,9 @@ class TelemetryClient:
     """A resilient MQTT connection for one process; see the module docstring.
 
     Args:
-        url: ``mqtt://[user:pass@]host[:port]`` or ``mqtts://...``.
+        url: ``mqtt://[user@]host[:port]`` or ``mqtts://...`` (no password in it).
+        credentials: username and password for the broker (`credentials.resolve_credentials`
+            reads them from a file or the environment); None: anonymous.
         client_id: MQTT client identifier (unique per broker), e.g. ``"uav-3"``.
         status_topic: if set, retained ``online`` is published there on every
             connect, ``offline`` is the last will, and a clean stop publishes
@@ -228,6 +237,7 @@ class TelemetryClient:
         *,
         status_topic: str | None = None,
         tls: TlsOptions | None = None,
+        credentials: MqttCredentials | None = None,
         queue_size: int = 1000,
         rx_queue_size: int = 1000,
         on_message: MessageCallback | None = None,
@@ -246,6 +256,7 @@ class TelemetryClient:
             raise ValueError("TLS options given for a plain mqtt:// URL; use mqtts://")
         self.client_id = client_id
         self.status_topic = status_topic
+        self._credentials = credentials
         self._tls_context = (tls or TlsOptions()).context() if self.url.tls else None
         self._on_message = on_message
         self._timeout_s = timeout_s
@@ -398,8 +409,8 @@ class TelemetryClient:
         return aiomqtt.Client(
             self.url.host,
             self.url.port,
-            username=self.url.username,
-            password=self.url.password,
+            username=(self._credentials.username if self._credentials else self.url.username),
+            password=self._credentials.password if self._credentials else None,
             identifier=self.client_id,
             will=will,
             clean_session=True,

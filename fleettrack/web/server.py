@@ -67,6 +67,8 @@ class WebConfig:
     host: str = "127.0.0.1"
     port: int = 8080
     mqtt_url: str | None = "mqtt://127.0.0.1:1883"
+    mqtt_credentials: Any = None
+    """`MqttCredentials` for the broker, or None (anonymous)."""
     fleet: str = "default"
     timeline: Timeline | None = None  # replay mode when set
     replay_speed: float = 1.0
@@ -104,6 +106,7 @@ class WebServer:
 
             self.client = TelemetryClient(
                 config.mqtt_url, f"web-{time.monotonic_ns() % 10**9}", on_message=self._on_mqtt,
+                credentials=config.mqtt_credentials,
                 rx_queue_size=10000, timeout_s=3.0, backoff_initial_s=0.1, backoff_max_s=2.0)
             self.client.subscribe(self.topics.everything, qos=0)
         self.frames_sent = 0
