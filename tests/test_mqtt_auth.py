@@ -1,0 +1,326 @@
+"""MQTT credentials and the embedded broker's users and ACL, against the real brokers.
+
+- Credentials come from a 0600 file or the environment; a URL with a password in it,
+  and a credentials file other users may read, are one-line errors before anything
+  starts.
+- The embedded broker (amqtt, in its own process, as `fleettrack up` runs it) refuses
+  anonymous clients and wrong passwords; the fleet's user publishes commands; the
+  read-only viewer can neither publish a command nor leave a spoofed retained
+  "simulator offline" status, not even as its last will.
+- `fleettrack up` hands the password to none of its ten processes' command lines, and
+  the fleet it flies is seen over MQTT with the run's credentials.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fleettrack.telemetry.broker import (
+    BrokerAccess,
+    create_broker_access,
+    mqtt_connack,
+    start_embedded_broker,
+)
+from fleettrack.telemetry.credentials import (
+    CREDENTIALS_ENV,
+    PASSWORD_ENV,
+    USERNAME_ENV,
+    MqttCredentials,
+    read_credentials_file,
+    resolve_credentials,
+    write_credentials_file,
+)
+from fleettrack.telemetry.mqtt import Received, TelemetryClient, parse_broker_url
+from fleettrack.telemetry.topics import FaultCommand, Topics, decode_message, status_payload
+
+REPO = Path(__file__).resolve().parents[1]
+T = Topics("default")
+FAST = {"backoff_initial_s": 0.05, "backoff_max_s": 0.3, "timeout_s": 3.0}
+NOT_AUTHORIZED = 5
+
+
+# --------------------------------------------------------------------------- credentials
+
+
+def test_credentials_file_only_its_owner_reads(tmp_path: Path) -> None:
+    path = write_credentials_file(tmp_path / "c", MqttCredentials("ops", "pa:ss word"))
+    assert path.stat().st_mode & 0o777 == 0o600
+    got = read_credentials_file(path)
+    assert (got.username, got.password) == ("ops", "pa:ss word")  # first ':' splits
+    assert "pa:ss" not in repr(got)
+    path.chmod(0o644)
+    with pytest.raises(ValueError, match="chmod 600") as refused:
+        read_credentials_file(path)
+    assert "\n" not in str(refused.value) and "pa:ss" not in str(refused.value)
+    for text, why in (("ops\n", "user:password"), ("a:b\nc:d\n", "one line"),
+                      (":pw\n", "username")):
+        bad = tmp_path / f"bad{len(text)}"
+        bad.write_text(text)
+        bad.chmod(0o600)
+        with pytest.raises(ValueError, match=why):
+            read_credentials_file(bad)
+    with pytest.raises(ValueError, match="cannot read"):
+        read_credentials_file(tmp_path / "missing")
+
+
+def test_credentials_from_the_environment(tmp_path: Path) -> None:
+    assert resolve_credentials(None, {}) is None
+    env = {USERNAME_ENV: "ops", PASSWORD_ENV: "s3cret"}
+    got = resolve_credentials(None, env)
+    assert got is not None and (got.username, got.password) == ("ops", "s3cret")
+    with pytest.raises(ValueError, match=f"{PASSWORD_ENV} is not"):
+        resolve_credentials(None, {USERNAME_ENV: "ops"})
+    path = write_credentials_file(tmp_path / "c", MqttCredentials("file-user", "f"))
+    by_env_file = resolve_credentials(None, {**env, CREDENTIALS_ENV: str(path)})
+    assert by_env_file is not None and by_env_file.username == "file-user"
+    explicit = resolve_credentials(path, env)  # --mqtt-credentials wins over everything
+    assert explicit is not None and explicit.username == "file-user"
+
+
+def test_a_password_in_the_url_is_refused_before_anything_starts(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="--mqtt-credentials") as refused:
+        parse_broker_url("mqtt://ops:hunter2@127.0.0.1:1883")
+    assert "hunter2" not in str(refused.value)
+    assert parse_broker_url("mqtt://ops@127.0.0.1:1883").username == "ops"
+    # the process shells and `up` say so in one line, exit 2, without echoing it
+    for argv in (["-m", "companion", "--id", "1", "--scenario", "scenarios/paper.toml",
+                  "--mqtt", "mqtt://ops:hunter2@127.0.0.1:1"],
+                 ["-m", "fleettrack", "up", "scenarios/paper.toml", "--gcs", "none",
+                  "--out", str(tmp_path / "run"), "--mqtt", "mqtt://ops:hunter2@127.0.0.1:1"]):
+        done = subprocess.run([sys.executable, *argv], cwd=REPO, capture_output=True,
+                              text=True, timeout=60)
+        assert done.returncode == 2, done.stderr
+        lines = [line for line in done.stderr.splitlines() if line.strip()]
+        assert "--mqtt-credentials" in lines[-1] and "hunter2" not in done.stderr
+    assert not (tmp_path / "run").exists()
+
+
+# --------------------------------------------------------------------------- embedded broker
+
+
+@pytest.fixture(scope="module")
+def secured(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, BrokerAccess]]:
+    """The embedded broker as `fleettrack up` starts it: its own process, the run's users."""
+    access = create_broker_access(tmp_path_factory.mktemp("run") / "mqtt", "default")
+    broker = start_embedded_broker(access=access)
+    try:
+        yield broker.url, access
+    finally:
+        broker.stop()
+
+
+async def wait_until(pred: Callable[[], bool], timeout_s: float = 5.0, what: str = "") -> None:
+    try:
+        async with asyncio.timeout(timeout_s):
+            while not pred():
+                await asyncio.sleep(0.01)
+    except TimeoutError:
+        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}") from None
+
+
+def test_access_files_are_private(secured: tuple[str, BrokerAccess]) -> None:
+    _, access = secured
+    assert access.directory.stat().st_mode & 0o777 == 0o700
+    for path in (access.fleet_credentials_file, access.viewer_credentials_file,
+                 access.password_file):
+        assert path.stat().st_mode & 0o777 == 0o600, path
+    fleet, viewer = access.fleet_credentials, access.viewer_credentials
+    assert fleet.password != viewer.password and len(fleet.password) >= 40
+    assert fleet.password not in access.password_file.read_text()  # only its hash
+
+
+def test_anonymous_and_wrong_passwords_are_refused(secured: tuple[str, BrokerAccess]) -> None:
+    url, access = secured
+    u = parse_broker_url(url)
+    fleet = access.fleet_credentials
+    assert mqtt_connack(u.host, u.port) == NOT_AUTHORIZED
+    assert mqtt_connack(u.host, u.port,
+                        credentials=MqttCredentials(fleet.username, "x" + fleet.password)) \
+        == NOT_AUTHORIZED
+    assert mqtt_connack(u.host, u.port,
+                        credentials=MqttCredentials("intruder", fleet.password)) \
+        == NOT_AUTHORIZED
+    assert mqtt_connack(u.host, u.port, credentials=fleet) == 0
+    assert mqtt_connack(u.host, u.port, credentials=access.viewer_credentials) == 0
+
+    async def main() -> None:  # the project's client: refused, over and over, never connected
+        client = TelemetryClient(url, "anonymous-probe", **FAST)
+        runner = asyncio.create_task(client.run())
+        try:
+            await wait_until(lambda: client.stats.connect_failures >= 2, what="two refusals")
+            assert client.stats.connects == 0
+        finally:
+            runner.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await runner
+
+    asyncio.run(main())
+
+
+def test_only_the_fleet_publishes_commands_and_statuses(
+        secured: tuple[str, BrokerAccess]) -> None:
+    """The issue's attack: a spoofed retained "simulator offline" and a fault command,
+    from a client that may read the fleet's topics. Neither gets through; the same
+    messages from the fleet's user do."""
+    url, access = secured
+    fleet, viewer = access.fleet_credentials, access.viewer_credentials
+    spoof = status_payload(False, "default-sim", "will")
+    command = FaultCommand(action="inject", kind="loc", uav=2, id="c0ffee").to_payload()
+
+    async def main() -> None:
+        got: list[Received] = []
+        sim = TelemetryClient(url, "default-sim", status_topic=T.sim_status, credentials=fleet,
+                              on_message=got.append, **FAST)
+        sim.subscribe(T.everything, qos=1)
+        attacker = TelemetryClient(url, "viewer-1", credentials=viewer, **FAST)
+        attacker.subscribe(T.everything, qos=1)  # reading is allowed
+        operator = TelemetryClient(url, "inject-1", credentials=fleet, **FAST)
+        async with asyncio.TaskGroup() as tg:
+            tasks = [tg.create_task(c.run()) for c in (sim, attacker, operator)]
+            for c in (sim, attacker, operator):
+                async with asyncio.timeout(5):
+                    await c.wait_connected()
+            await wait_until(lambda: any(m.topic == T.sim_status for m in got),
+                             what="the simulator's own online status")
+            attacker.publish(T.cmd_fault, command, qos=1)
+            attacker.publish(T.sim_status, spoof, qos=1, retain=True)
+            await wait_until(lambda: attacker.stats.sent == 2, what="the broker's PUBACKs")
+            # the marker goes after the spoofs were acknowledged: once it is here, they
+            # would be too, had the broker passed them on
+            operator.publish(T.cmd_fault, {**command, "id": "marker"}, qos=1)
+            await wait_until(lambda: any(b'"marker"' in m.payload for m in got),
+                             what="the fleet user's command")
+            seen = [(m.topic, json.loads(m.payload)) for m in got]
+            assert not any(t == T.cmd_fault and p["id"] == "c0ffee" for t, p in seen), seen
+            assert not any(t == T.sim_status and p["status"] == "offline" for t, p in seen)
+            assert attacker.stats.received >= 1  # it saw the marker: it reads, only
+            # a client connecting now gets the retained status: the simulator's own
+            late: list[Received] = []
+            viewer_late = TelemetryClient(url, "viewer-2", credentials=viewer,
+                                          on_message=late.append, **FAST)
+            viewer_late.subscribe(T.sim_status, qos=1)
+            tasks.append(tg.create_task(viewer_late.run()))
+            await wait_until(lambda: bool(late), what="the retained status")
+            assert decode_message("status", late[-1].payload)["status"] == "online"
+            for task in tasks:
+                task.cancel()
+
+    asyncio.run(main())
+
+
+def test_a_last_will_outside_the_acl_is_refused(secured: tuple[str, BrokerAccess]) -> None:
+    """amqtt publishes a will without asking the topic ACL: a viewer whose will is the
+    simulator's status would leave "offline" retained by dropping its connection."""
+    url, access = secured
+
+    async def main() -> None:
+        clients = {who: TelemetryClient(url, f"will-{who}", status_topic=T.sim_status,
+                                        credentials=creds, **FAST)
+                   for who, creds in (("viewer", access.viewer_credentials),
+                                      ("fleet", access.fleet_credentials))}
+        async with asyncio.TaskGroup() as tg:
+            tasks = [tg.create_task(c.run()) for c in clients.values()]
+            await wait_until(lambda: clients["fleet"].connected, what="the fleet's connect")
+            await wait_until(lambda: clients["viewer"].stats.connect_failures >= 2,
+                             what="the viewer's refusals")
+            assert clients["viewer"].stats.connects == 0
+            for task in tasks:
+                task.cancel()
+
+    asyncio.run(main())
+
+
+# --------------------------------------------------------------------------- fleettrack up
+
+
+def _cmdlines() -> dict[int, bytes]:
+    found = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                found[int(entry.name)] = (entry / "cmdline").read_bytes()
+            except OSError:
+                continue
+    return found
+
+
+@pytest.mark.slow
+@pytest.mark.fleet
+@pytest.mark.timeout(150)
+def test_up_keeps_the_password_out_of_every_command_line(tmp_path: Path) -> None:
+    from tests.test_up_signals import fleet_pids
+
+    out = tmp_path / "run"
+    env = {k: v for k, v in os.environ.items()
+           if k not in (CREDENTIALS_ENV, USERNAME_ENV, PASSWORD_ENV)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fleettrack", "up", "scenarios/nominal.toml", "--duration", "60",
+         "--speed", "5", "--out", str(out), "--gcs", "none", "--realtime", "off", "--quiet"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    try:
+        deadline = time.monotonic() + 60
+        while len(fleet_pids(proc.pid)) < 10 or not (out / "run.tlog").exists():
+            assert proc.poll() is None, proc.communicate()[1].decode()[-2000:]
+            assert time.monotonic() < deadline, "the fleet did not come up"
+            time.sleep(0.1)
+        access = BrokerAccess(out / "mqtt", "default")
+        secrets_ = [access.fleet_credentials.password.encode(),
+                    access.viewer_credentials.password.encode()]
+        pids = fleet_pids(proc.pid) | {proc.pid}
+        cmdlines = _cmdlines()
+        assert pids <= set(cmdlines)
+        leaks = [pid for pid, line in cmdlines.items() if any(s in line for s in secrets_)]
+        assert leaks == [], [cmdlines[p] for p in leaks]
+        fleet_lines = [cmdlines[p] for p in pids]
+        assert sum(b"--mqtt-credentials" in line for line in fleet_lines) == 9  # sim + 8
+
+        async def watch() -> dict[str, Any]:  # the fleet flies on the bus, seen read-only
+            states: dict[int, int] = {}
+            status: dict[str, str] = {}
+
+            def on(m: Received) -> None:
+                parts = m.topic.split("/")
+                if parts[-1] == "state":
+                    states[int(parts[3])] = states.get(int(parts[3]), 0) + 1
+                elif m.topic == T.sim_status:
+                    status["sim"] = json.loads(m.payload)["status"]
+
+            client = TelemetryClient(f"mqtt://{_broker_address(pids, cmdlines)}", "ground",
+                                     credentials=access.viewer_credentials, on_message=on,
+                                     **FAST)
+            client.subscribe(T.everything, qos=0)
+            runner = asyncio.create_task(client.run())
+            try:
+                await wait_until(lambda: len(states) == 8 and status.get("sim") == "online",
+                                 timeout_s=20, what="every follower's state")
+            finally:
+                runner.cancel()
+                with pytest.raises(asyncio.CancelledError):
+                    await runner
+            return {"states": states, "status": status}
+
+        seen = asyncio.run(watch())
+        assert sorted(seen["states"]) == list(range(1, 9))
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=60)
+
+
+def _broker_address(pids: set[int], cmdlines: dict[int, bytes]) -> str:
+    """host:port of the embedded broker, from its own command line."""
+    for pid in pids:
+        args = cmdlines[pid].split(b"\0")
+        if b"fleettrack.telemetry.broker" in args:
+            host = args[args.index(b"--host") + 1].decode()
+            return f"{host}:{args[args.index(b'--port') + 1].decode()}"
+    raise AssertionError("no embedded broker among the fleet's processes")
