@@ -27,7 +27,9 @@ import pytest
 
 from fleettrack.telemetry.broker import (
     BrokerAccess,
+    MosquittoProcess,
     create_broker_access,
+    find_mosquitto,
     mqtt_connack,
     start_embedded_broker,
 )
@@ -46,7 +48,7 @@ from fleettrack.telemetry.topics import FaultCommand, Topics, decode_message, st
 REPO = Path(__file__).resolve().parents[1]
 T = Topics("default")
 FAST = {"backoff_initial_s": 0.05, "backoff_max_s": 0.3, "timeout_s": 3.0}
-NOT_AUTHORIZED = 5
+REFUSED = (4, 5)  # CONNACK: bad user name or password, not authorized
 
 
 # --------------------------------------------------------------------------- credentials
@@ -108,10 +110,20 @@ def test_a_password_in_the_url_is_refused_before_anything_starts(tmp_path: Path)
 # --------------------------------------------------------------------------- embedded broker
 
 
-@pytest.fixture(scope="module")
-def secured(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, BrokerAccess]]:
-    """The embedded broker as `fleettrack up` starts it: its own process, the run's users."""
+@pytest.fixture(scope="module", params=["amqtt", "mosquitto"])
+def secured(request: pytest.FixtureRequest,
+            tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, BrokerAccess]]:
+    """The embedded broker as `fleettrack up` starts it (its own process, the run's users),
+    and mosquitto with the same users and ACL (an external broker set up alike)."""
     access = create_broker_access(tmp_path_factory.mktemp("run") / "mqtt", "default")
+    if request.param == "mosquitto":
+        if find_mosquitto() is None:
+            if os.environ.get("CI"):
+                pytest.fail("mosquitto binary missing but CI is set (apt-get install mosquitto)")
+            pytest.skip("mosquitto binary not installed")
+        with MosquittoProcess(access=access) as m:
+            yield m.url, access
+        return
     broker = start_embedded_broker(access=access)
     try:
         yield broker.url, access
@@ -143,13 +155,12 @@ def test_anonymous_and_wrong_passwords_are_refused(secured: tuple[str, BrokerAcc
     url, access = secured
     u = parse_broker_url(url)
     fleet = access.fleet_credentials
-    assert mqtt_connack(u.host, u.port) == NOT_AUTHORIZED
+    assert mqtt_connack(u.host, u.port) in REFUSED
     assert mqtt_connack(u.host, u.port,
                         credentials=MqttCredentials(fleet.username, "x" + fleet.password)) \
-        == NOT_AUTHORIZED
+        in REFUSED
     assert mqtt_connack(u.host, u.port,
-                        credentials=MqttCredentials("intruder", fleet.password)) \
-        == NOT_AUTHORIZED
+                        credentials=MqttCredentials("intruder", fleet.password)) in REFUSED
     assert mqtt_connack(u.host, u.port, credentials=fleet) == 0
     assert mqtt_connack(u.host, u.port, credentials=access.viewer_credentials) == 0
 
@@ -218,24 +229,60 @@ def test_only_the_fleet_publishes_commands_and_statuses(
     asyncio.run(main())
 
 
-def test_a_last_will_outside_the_acl_is_refused(secured: tuple[str, BrokerAccess]) -> None:
-    """amqtt publishes a will without asking the topic ACL: a viewer whose will is the
-    simulator's status would leave "offline" retained by dropping its connection."""
+def _connect_with_will(client_id: str, creds: MqttCredentials, topic: str,
+                       will: bytes) -> bytes:
+    """An MQTT 3.1.1 CONNECT with a retained QoS 1 last will (flags: user, password,
+    will retain, will QoS 1, will, clean session)."""
+    def string(data: bytes) -> bytes:
+        return len(data).to_bytes(2, "big") + data
+
+    body = (b"\x00\x04MQTT\x04" + bytes([0x80 | 0x40 | 0x20 | 0x08 | 0x04 | 0x02])
+            + b"\x00\x0a" + string(client_id.encode()) + string(topic.encode()) + string(will)
+            + string(creds.username.encode()) + string(creds.password.encode()))
+    assert len(body) < 128 * 128
+    return b"\x10" + bytes([len(body) % 128 | 0x80, len(body) // 128]) + body
+
+
+def test_a_last_will_outside_the_acl_never_lands(secured: tuple[str, BrokerAccess]) -> None:
+    """A viewer whose last will is a retained "simulator offline" drops its connection.
+    amqtt publishes a will without asking the topic ACL, so the embedded broker refuses
+    such a CONNECT; mosquitto takes it and drops the will. Either way the retained
+    status stays the simulator's own."""
     url, access = secured
+    u = parse_broker_url(url)
+    spoof = json.dumps(status_payload(False, "default-sim", "will")).encode()
 
     async def main() -> None:
-        clients = {who: TelemetryClient(url, f"will-{who}", status_topic=T.sim_status,
-                                        credentials=creds, **FAST)
-                   for who, creds in (("viewer", access.viewer_credentials),
-                                      ("fleet", access.fleet_credentials))}
+        sim = TelemetryClient(url, "default-sim", status_topic=T.sim_status,
+                              credentials=access.fleet_credentials, **FAST)
         async with asyncio.TaskGroup() as tg:
-            tasks = [tg.create_task(c.run()) for c in clients.values()]
-            await wait_until(lambda: clients["fleet"].connected, what="the fleet's connect")
-            await wait_until(lambda: clients["viewer"].stats.connect_failures >= 2,
-                             what="the viewer's refusals")
-            assert clients["viewer"].stats.connects == 0
-            for task in tasks:
-                task.cancel()
+            runner = tg.create_task(sim.run())
+            async with asyncio.timeout(5):
+                await sim.wait_connected()
+            reader, writer = await asyncio.open_connection(u.host, u.port)
+            writer.write(_connect_with_will("viewer-will", access.viewer_credentials,
+                                            T.sim_status, spoof))
+            await writer.drain()
+            async with asyncio.timeout(5):
+                connack = await reader.read(4)
+            writer.transport.abort()  # no DISCONNECT: the broker's cue for the will
+            late: list[Received] = []
+            probe = TelemetryClient(url, "probe", credentials=access.viewer_credentials,
+                                    on_message=late.append, **FAST)
+            # a marker from the fleet after the drop: the will, if sent, came before it
+            probe.subscribe(T.everything, qos=1)
+            prober = tg.create_task(probe.run())
+            async with asyncio.timeout(5):
+                await probe.wait_connected()
+            await asyncio.sleep(0)  # let the broker see the dropped socket first
+            sim.publish(T.cmd_fault, {"marker": True}, qos=1)
+            await wait_until(lambda: any(m.topic == T.cmd_fault for m in late),
+                             what="the fleet's marker")
+            statuses = [json.loads(m.payload)["status"] for m in late
+                        if m.topic == T.sim_status]
+            assert statuses and set(statuses) == {"online"}, (connack, statuses)
+            runner.cancel()
+            prober.cancel()
 
     asyncio.run(main())
 

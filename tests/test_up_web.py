@@ -117,7 +117,8 @@ def test_up_when_the_view_cannot_serve_after_all(tmp_path: Path,
     assert line.startswith(f"error: --web {port}: the live view did not start: fleettrack "
                            f"web: cannot serve on 127.0.0.1:{port}") and "in use" in line, err
     assert "live view: http" not in err
-    assert sorted(p.name for p in out.iterdir()) == ["web.log"]  # no process but the view's
+    # no process but the view's (and the broker, with its users' files, which starts first)
+    assert sorted(p.name for p in out.iterdir()) == ["mqtt", "web.log"]
 
 
 @pytest.mark.slow

@@ -10,7 +10,9 @@
   (`broker_acl`). The child is handed the files' directory, never a password.
 - `MosquittoProcess` runs the system's mosquitto with a generated config
   (loopback listener, anonymous, no persistence) on a free port, with
-  stop/kill/restart on the same port.
+  stop/kill/restart on the same port; with a `BrokerAccess`, the same users and ACL
+  as the embedded broker (mosquitto's password_file, hashed by mosquitto_passwd, and
+  acl_file).
 
 Readiness is always checked by connecting (CONNECT → CONNACK over a plain
 socket, stdlib only), never by sleeping. This module does not import aiomqtt.
@@ -393,12 +395,13 @@ class MosquittoProcess:
 
     ``with MosquittoProcess() as m: ... m.url ...``; `stop()`, `kill()` (SIGKILL)
     and `start()` again reuse the same port, so clients see a broker restart.
-    Pass `tls_cert`/`tls_key` (PEM) to make the listener TLS (then `url` is mqtts://).
+    Pass `tls_cert`/`tls_key` (PEM) to make the listener TLS (then `url` is mqtts://),
+    and `access` to take only its users, with its ACL (no anonymous client).
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, *, binary: str | None = None,
                  tls_cert: str | None = None, tls_key: str | None = None,
-                 extra_config: str = "") -> None:
+                 extra_config: str = "", access: BrokerAccess | None = None) -> None:
         found = binary or find_mosquitto()
         if found is None:
             raise BrokerStartError("mosquitto binary not found (apt-get install mosquitto)")
@@ -409,9 +412,10 @@ class MosquittoProcess:
         self._dir = Path(tempfile.mkdtemp(prefix="mosquitto-"))
         self.config_path = self._dir / "mosquitto.conf"
         self.log_path = self._dir / "mosquitto.log"
+        self.access = access
         lines = [
             f"listener {self.port} {host}",
-            "allow_anonymous true",
+            "allow_anonymous true" if access is None else "allow_anonymous false",
             "persistence false",
             "log_dest stderr",
             "log_type error",
@@ -426,8 +430,35 @@ class MosquittoProcess:
             if tls_key is None:
                 raise ValueError("tls_cert needs tls_key")
             lines += [f"certfile {tls_cert}", f"keyfile {tls_key}"]
+        if access is not None:
+            lines += self._access_files(access)
         self.config_path.write_text("\n".join(lines) + "\n" + extra_config)
         self._proc: subprocess.Popen[bytes] | None = None
+
+    def _access_files(self, access: BrokerAccess) -> list[str]:
+        """mosquitto's password file (hashed in place by mosquitto_passwd -U: no password
+        on its command line) and ACL file for `access`; their config lines."""
+        passwd = self._dir / "passwd"
+        fd = os.open(passwd, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as out:
+            for creds in (access.fleet_credentials, access.viewer_credentials):
+                out.write(f"{creds.username}:{creds.password}\n")
+        tool = shutil.which("mosquitto_passwd") or str(Path(self.binary).with_name(
+            "mosquitto_passwd"))
+        done = subprocess.run([tool, "-U", str(passwd)], capture_output=True, text=True,
+                              timeout=30, check=False)
+        if done.returncode != 0:
+            raise BrokerStartError(f"mosquitto_passwd -U failed: {done.stderr.strip()}")
+        acl = self._dir / "acl"
+        rules = []
+        for user in (FLEET_USER, VIEWER_USER):
+            rules.append(f"user {user}")
+            writes = access.publish_acl()[user]
+            for pattern in access.subscribe_acl()[user]:
+                rules.append(f"topic {'readwrite' if pattern in writes else 'read'} {pattern}")
+        acl.write_text("\n".join(rules) + "\n")
+        acl.chmod(0o600)
+        return [f"password_file {passwd}", f"acl_file {acl}"]
 
     @property
     def url(self) -> str:
@@ -446,8 +477,9 @@ class MosquittoProcess:
                 stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
             )
         proc = self._proc
+        ready_as = self.access.fleet_credentials if self.access is not None else None
         if not wait_ready(self.host, self.port, timeout_s, tls=self.tls,
-                          alive=lambda: proc.poll() is None):
+                          alive=lambda: proc.poll() is None, credentials=ready_as):
             self.stop()
             raise BrokerStartError(
                 f"mosquitto did not start on {self.host}:{self.port}: {_tail(self.log_path)}"
