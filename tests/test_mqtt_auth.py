@@ -21,7 +21,6 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
 
@@ -104,6 +103,14 @@ def test_a_password_in_the_url_is_refused_before_anything_starts(tmp_path: Path)
         assert done.returncode == 2, done.stderr
         lines = [line for line in done.stderr.splitlines() if line.strip()]
         assert "--mqtt-credentials" in lines[-1] and "hunter2" not in done.stderr
+    readable = write_credentials_file(tmp_path / "c", MqttCredentials("ops", "hunter2"))
+    readable.chmod(0o640)
+    done = subprocess.run(
+        [sys.executable, "-m", "fleettrack", "up", "scenarios/paper.toml", "--gcs", "none",
+         "--out", str(tmp_path / "run"), "--mqtt", "mqtt://127.0.0.1:1",
+         "--mqtt-credentials", str(readable)], cwd=REPO, capture_output=True, text=True,
+        timeout=60)
+    assert done.returncode == 2 and "chmod 600" in done.stderr.splitlines()[-1], done.stderr
     assert not (tmp_path / "run").exists()
 
 
@@ -301,26 +308,53 @@ def _cmdlines() -> dict[int, bytes]:
     return found
 
 
+def _small_scenario(tmp_path: Path) -> Path:
+    """The nominal scenario with three followers: a light fleet for a test about the bus."""
+    text = (REPO / "scenarios" / "nominal.toml").read_text().replace("uavs = 8", "uavs = 3")
+    path = tmp_path / "three.toml"
+    path.write_text(text.replace('name = "nominal"', 'name = "three"'))
+    return path
+
+
 @pytest.mark.slow
 @pytest.mark.fleet
 @pytest.mark.timeout(150)
-def test_up_keeps_the_password_out_of_every_command_line(tmp_path: Path) -> None:
+@pytest.mark.parametrize("how", ["embedded", "file", "environment"])
+def test_up_keeps_the_password_out_of_every_command_line(how: str, tmp_path: Path) -> None:
+    """`up` with its embedded broker, and with an external one (mosquitto with the same
+    users) given `--mqtt-credentials FILE` or the environment: the fleet is on the bus
+    with the credentials, and no command line on the machine holds a password."""
     from tests.test_up_signals import fleet_pids
 
     out = tmp_path / "run"
     env = {k: v for k, v in os.environ.items()
            if k not in (CREDENTIALS_ENV, USERNAME_ENV, PASSWORD_ENV)}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "fleettrack", "up", "scenarios/nominal.toml", "--duration", "60",
-         "--speed", "5", "--out", str(out), "--gcs", "none", "--realtime", "off", "--quiet"],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    cmd = [sys.executable, "-m", "fleettrack", "up", str(_small_scenario(tmp_path)),
+           "--duration", "60", "--speed", "5", "--out", str(out), "--gcs", "none",
+           "--realtime", "off", "--quiet"]
+    external = None
+    if how == "embedded":
+        access = BrokerAccess(out / "mqtt", "default")  # up writes it
+    else:
+        if find_mosquitto() is None:
+            pytest.skip("mosquitto binary not installed")
+        access = create_broker_access(tmp_path / "users", "default")
+        external = MosquittoProcess(access=access).start()
+        cmd += ["--mqtt", external.url]
+        if how == "file":
+            cmd += ["--mqtt-credentials", str(access.fleet_credentials_file)]
+        else:
+            env[USERNAME_ENV] = access.fleet_credentials.username
+            env[PASSWORD_ENV] = access.fleet_credentials.password
+    processes = 3 + 1 + (how == "embedded")  # companions, the simulator, the broker
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env=env)
     try:
         deadline = time.monotonic() + 60
-        while len(fleet_pids(proc.pid)) < 10 or not (out / "run.tlog").exists():
+        while len(fleet_pids(proc.pid)) < processes or not (out / "run.tlog").exists():
             assert proc.poll() is None, proc.communicate()[1].decode()[-2000:]
             assert time.monotonic() < deadline, "the fleet did not come up"
             time.sleep(0.1)
-        access = BrokerAccess(out / "mqtt", "default")
         secrets_ = [access.fleet_credentials.password.encode(),
                     access.viewer_credentials.password.encode()]
         pids = fleet_pids(proc.pid) | {proc.pid}
@@ -328,10 +362,12 @@ def test_up_keeps_the_password_out_of_every_command_line(tmp_path: Path) -> None
         assert pids <= set(cmdlines)
         leaks = [pid for pid, line in cmdlines.items() if any(s in line for s in secrets_)]
         assert leaks == [], [cmdlines[p] for p in leaks]
-        fleet_lines = [cmdlines[p] for p in pids]
-        assert sum(b"--mqtt-credentials" in line for line in fleet_lines) == 9  # sim + 8
+        handed = sum(b"--mqtt-credentials" in cmdlines[p] for p in pids - {proc.pid})
+        assert handed == (0 if how == "environment" else 4)  # sim + 3 companions, by path
+        url = external.url if external is not None else (
+            f"mqtt://{_broker_address(pids, cmdlines)}")
 
-        async def watch() -> dict[str, Any]:  # the fleet flies on the bus, seen read-only
+        async def watch() -> dict[int, int]:  # the fleet flies on the bus, seen read-only
             states: dict[int, int] = {}
             status: dict[str, str] = {}
 
@@ -342,25 +378,25 @@ def test_up_keeps_the_password_out_of_every_command_line(tmp_path: Path) -> None
                 elif m.topic == T.sim_status:
                     status["sim"] = json.loads(m.payload)["status"]
 
-            client = TelemetryClient(f"mqtt://{_broker_address(pids, cmdlines)}", "ground",
-                                     credentials=access.viewer_credentials, on_message=on,
-                                     **FAST)
+            client = TelemetryClient(url, "ground", credentials=access.viewer_credentials,
+                                     on_message=on, **FAST)
             client.subscribe(T.everything, qos=0)
             runner = asyncio.create_task(client.run())
             try:
-                await wait_until(lambda: len(states) == 8 and status.get("sim") == "online",
+                await wait_until(lambda: len(states) == 3 and status.get("sim") == "online",
                                  timeout_s=20, what="every follower's state")
             finally:
                 runner.cancel()
                 with pytest.raises(asyncio.CancelledError):
                     await runner
-            return {"states": states, "status": status}
+            return states
 
-        seen = asyncio.run(watch())
-        assert sorted(seen["states"]) == list(range(1, 9))
+        assert sorted(asyncio.run(watch())) == [1, 2, 3]
     finally:
         proc.terminate()
         proc.communicate(timeout=60)
+        if external is not None:
+            external.close()
 
 
 def _broker_address(pids: set[int], cmdlines: dict[int, bytes]) -> str:
