@@ -34,9 +34,11 @@ def main(argv: list[str] | None = None) -> int:
     telemetry = None
     if cfg.mqtt_url:
         from fleettrack.telemetry.bridge import CompanionTelemetry
+        from fleettrack.telemetry.mqtt import tls_options_of
 
         telemetry = CompanionTelemetry(cfg.mqtt_url, cfg.fleet_name, cfg.uav, cfg.mqtt_rate_hz,
-                                       credentials=cfg.mqtt_credentials)
+                                       credentials=cfg.mqtt_credentials,
+                                       tls=tls_options_of(cfg.mqtt_url, cfg.mqtt_ca))
     try:
         node = CompanionNode(cfg, scenario, key, telemetry)
     except ValueError as exc:

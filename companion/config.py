@@ -26,6 +26,8 @@ class CompanionConfig:
     stats_path: Path | None = None
     mqtt_url: str | None = None
     mqtt_credentials: MqttCredentials | None = None
+    mqtt_ca: str | None = None
+    """--mqtt-ca: the certificate an mqtts:// broker is checked against (None: the system's)."""
     fleet_name: str = "default"
     mqtt_rate_hz: float = 10.0
     realtime: int = 0  # SCHED_FIFO priority, 0: normal scheduling
@@ -115,13 +117,17 @@ def config_from_args(argv: list[str] | None = None) -> CompanionConfig:
     mqtt_url = mqtt_url_of(a.mqtt)
     try:  # a password in the URL, a bad credentials file: one line, before anything starts
         credentials = mqtt_credentials_of(mqtt_url, a.mqtt_credentials)
+        if mqtt_url is not None:
+            from fleettrack.telemetry.mqtt import tls_options_of
+
+            tls_options_of(mqtt_url, a.mqtt_ca)
     except ValueError as exc:
         parser.error(str(exc))
     return CompanionConfig(
         uav=a.id, scenario_path=a.scenario, ports=ports, bind=a.bind, sim_host=a.sim_host,
         autopilot=autopilot, target_sysid=a.target_sysid, signing_key_file=a.signing_key,
         stats_path=Path(a.stats) if a.stats else None, mqtt_url=mqtt_url,
-        mqtt_credentials=credentials, fleet_name=a.fleet,
+        mqtt_credentials=credentials, mqtt_ca=a.mqtt_ca, fleet_name=a.fleet,
         mqtt_rate_hz=a.mqtt_rate, realtime=a.realtime, clock=a.clock,
         autopilot_type=a.autopilot_type, altitude_m=a.altitude, land_on_exit=a.land_on_exit,
         land_timeout_s=a.land_timeout,

@@ -159,9 +159,11 @@ def check_spec(spec: FleetSpec, scenario: object) -> list[str]:
     check_sysid("--target-sysid", spec.target_sysid)
     if spec.mqtt_url:  # no password in the URL; a credentials file only its owner reads
         from fleettrack.telemetry.credentials import mqtt_credentials_of
+        from fleettrack.telemetry.mqtt import tls_options_of
 
         mqtt_credentials_of(spec.mqtt_url,
                             None if spec.mqtt_credentials is None else str(spec.mqtt_credentials))
+        tls_options_of(spec.mqtt_url, None if spec.mqtt_ca is None else str(spec.mqtt_ca))
     if not spec.fleet_name or any(c in spec.fleet_name for c in "/+#"):
         raise ValueError(f"--fleet must be a non-empty name without '/', '+' or '#', "
                          f"got {spec.fleet_name!r}")
@@ -217,6 +219,8 @@ class FleetSpec:
     """The broker's ``user:password`` file, handed to every process by its path (a password
     is never in a command line); None: the processes read the environment
     (`fleettrack.telemetry.credentials.resolve_credentials`), which they inherit."""
+    mqtt_ca: Path | None = None
+    """For an mqtts:// broker: the certificate the processes trust (None: the system's)."""
     fleet_name: str = "default"
     signing_key: Path | None = None
     lockstep: bool = True
@@ -251,6 +255,8 @@ class FleetSpec:
         a = ["--mqtt", self.mqtt_url, "--fleet", self.fleet_name]
         if self.mqtt_credentials is not None:
             a += ["--mqtt-credentials", str(self.mqtt_credentials)]
+        if self.mqtt_ca is not None:
+            a += ["--mqtt-ca", str(self.mqtt_ca)]
         return a
 
     def sim_args(self, gcs_port: int) -> list[str]:

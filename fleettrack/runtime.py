@@ -178,16 +178,20 @@ def add_mqtt_arguments(parser: Any, what: str = "telemetry") -> None:
     shell takes them (`fleettrack.telemetry.credentials.resolve_credentials` reads them)."""
     parser.add_argument("--mqtt", default=None, metavar="URL",
                         help=f"MQTT broker for {what} ('none': no MQTT)")
-    add_mqtt_credentials_argument(parser)
+    add_mqtt_access_arguments(parser)
     parser.add_argument("--fleet", default="default",
                         help="fleet name on MQTT (default 'default')")
 
 
-def add_mqtt_credentials_argument(parser: Any) -> None:
+def add_mqtt_access_arguments(parser: Any) -> None:
+    """``--mqtt-credentials FILE`` and ``--mqtt-ca FILE``: how a client gets into the broker."""
     parser.add_argument("--mqtt-credentials", default=None, metavar="FILE",
                         help="MQTT user:password file, mode 0600 (default: the file in "
                         "$FLEETTRACK_MQTT_CREDENTIALS, else $FLEETTRACK_MQTT_USERNAME and "
                         "$FLEETTRACK_MQTT_PASSWORD, else anonymous); never a password in --mqtt")
+    parser.add_argument("--mqtt-ca", default=None, metavar="PEM",
+                        help="for an mqtts:// broker: the certificate (authority) to trust "
+                        "(default: the system's)")
 
 
 def mqtt_url_of(value: str | None) -> str | None:

@@ -62,9 +62,11 @@ def main(argv: list[str] | None = None) -> int:
     telemetry = None
     if cfg.mqtt_url:
         from fleettrack.telemetry.bridge import SimTelemetry
+        from fleettrack.telemetry.mqtt import tls_options_of
 
         telemetry = SimTelemetry(cfg.mqtt_url, cfg.fleet_name, scenario,
-                                 credentials=cfg.mqtt_credentials)
+                                 credentials=cfg.mqtt_credentials,
+                                 tls=tls_options_of(cfg.mqtt_url, cfg.mqtt_ca))
     writer = TlogWriter(tlog_path, flush_interval_s=0.5)
     ground = Ground(cfg, scenario, world, writer, key, telemetry)
     if telemetry is not None:

@@ -28,6 +28,8 @@ class SimConfig:
     signing_key_file: str | None = None
     mqtt_url: str | None = None
     mqtt_credentials: MqttCredentials | None = None
+    mqtt_ca: str | None = None
+    """--mqtt-ca: the certificate an mqtts:// broker is checked against (None: the system's)."""
     fleet_name: str = "default"
     target_from: str | None = None
     target_sysid: int | None = None
@@ -115,13 +117,17 @@ def config_from_args(argv: list[str] | None = None) -> SimConfig:
     mqtt_url = mqtt_url_of(a.mqtt)
     try:  # a password in the URL, a bad credentials file: one line, before anything starts
         credentials = mqtt_credentials_of(mqtt_url, a.mqtt_credentials)
+        if mqtt_url is not None:
+            from fleettrack.telemetry.mqtt import tls_options_of
+
+            tls_options_of(mqtt_url, a.mqtt_ca)
     except ValueError as exc:
         parser.error(str(exc))
     return SimConfig(
         scenario_path=a.scenario, speed=a.speed, duration_s=a.duration, seed=a.seed, run=a.run,
         ports=ports, bind=a.bind, uav_host=a.uav_host, gcs=gcs, out_dir=Path(a.out),
         wait_followers_s=a.wait_followers, signing_key_file=a.signing_key, mqtt_url=mqtt_url,
-        mqtt_credentials=credentials,
+        mqtt_credentials=credentials, mqtt_ca=a.mqtt_ca,
         fleet_name=a.fleet, target_from=a.target_from, target_sysid=a.target_sysid,
         lockstep=not (a.no_lockstep or a.plain), lockstep_timeout_s=a.lockstep_timeout,
         realtime=a.realtime, plain=a.plain, ground_port=a.ground_port,

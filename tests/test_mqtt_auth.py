@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import os
 import subprocess
@@ -294,6 +295,68 @@ def test_a_last_will_outside_the_acl_never_lands(secured: tuple[str, BrokerAcces
     asyncio.run(main())
 
 
+@pytest.fixture(scope="module")
+def certificate(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, str]:
+    """A self-signed certificate naming 127.0.0.1, and its key (PEM files)."""
+    import shutil
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl not installed (needed to make a test certificate)")
+    where = tmp_path_factory.mktemp("tls")
+    cert, key = where / "cert.pem", where / "key.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout",
+                    str(key), "-out", str(cert), "-subj", "/CN=127.0.0.1", "-addext",
+                    "subjectAltName=IP:127.0.0.1", "-days", "1"],
+                   check=True, capture_output=True, timeout=20)
+    return str(cert), str(key)
+
+
+# paho-mqtt 2.2 does not close its socket when the TLS handshake fails (as in
+# tests/test_telemetry.py::test_mqtts_with_ca_file): collected here, with its warning.
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_the_embedded_broker_over_tls(certificate: tuple[str, str], tmp_path: Path) -> None:
+    """The fleet's user over TLS, the certificate trusted; refused without the password,
+    and a client that does not trust the certificate never connects."""
+    from fleettrack.telemetry.mqtt import TlsOptions, tls_options_of
+
+    access = create_broker_access(tmp_path / "mqtt", "default")
+    with start_embedded_broker(access=access, tls=certificate) as broker:
+        assert broker.url.startswith("mqtts://")
+        assert mqtt_connack(broker.host, broker.port) is None  # no TLS: no answer
+        assert mqtt_connack(broker.host, broker.port, tls=True) in REFUSED
+        assert mqtt_connack(broker.host, broker.port, tls=True,
+                            credentials=access.fleet_credentials) == 0
+        trusted = tls_options_of(broker.url, certificate[0])
+        assert isinstance(trusted, TlsOptions)
+
+        async def main() -> None:
+            got: list[Received] = []
+            fleet = TelemetryClient(broker.url, "tls-fleet", tls=trusted, on_message=got.append,
+                                    credentials=access.fleet_credentials, **FAST)
+            fleet.subscribe(T.cmd_fault, qos=1)
+            untrusted = TelemetryClient(broker.url, "tls-untrusted",
+                                        credentials=access.fleet_credentials, **FAST)
+            async with asyncio.TaskGroup() as tg:
+                tasks = [tg.create_task(c.run()) for c in (fleet, untrusted)]
+                async with asyncio.timeout(5):
+                    await fleet.wait_connected()
+                fleet.publish(T.cmd_fault, {"over": "tls"}, qos=1)
+                await wait_until(lambda: bool(got), what="the command over TLS")
+                await wait_until(lambda: untrusted.stats.connect_failures >= 1,
+                                 what="the untrusting client's failure")
+                assert untrusted.stats.connects == 0
+                assert "CERTIFICATE_VERIFY_FAILED" in untrusted.stats.last_error
+                for task in tasks:
+                    task.cancel()
+            gc.collect()  # the leaked socket's warning lands here, under this test's filter
+
+        asyncio.run(main())
+    with pytest.raises(ValueError, match="not a PEM certificate"):
+        start_embedded_broker(access=access, tls=(certificate[1], certificate[1]))
+    with pytest.raises(ValueError, match="mqtts://"):
+        tls_options_of("mqtt://127.0.0.1:1883", certificate[0])
+
+
 # --------------------------------------------------------------------------- fleettrack up
 
 
@@ -319,11 +382,13 @@ def _small_scenario(tmp_path: Path) -> Path:
 @pytest.mark.slow
 @pytest.mark.fleet
 @pytest.mark.timeout(150)
-@pytest.mark.parametrize("how", ["embedded", "file", "environment"])
-def test_up_keeps_the_password_out_of_every_command_line(how: str, tmp_path: Path) -> None:
-    """`up` with its embedded broker, and with an external one (mosquitto with the same
-    users) given `--mqtt-credentials FILE` or the environment: the fleet is on the bus
-    with the credentials, and no command line on the machine holds a password."""
+@pytest.mark.parametrize("how", ["embedded", "embedded-tls", "file", "environment"])
+def test_up_keeps_the_password_out_of_every_command_line(
+        how: str, tmp_path: Path, request: pytest.FixtureRequest) -> None:
+    """`up` with its embedded broker (plain or TLS), and with an external one (mosquitto
+    with the same users) given `--mqtt-credentials FILE` or the environment: the fleet is
+    on the bus with the credentials, and no command line on the machine holds a password."""
+    from fleettrack.telemetry.mqtt import TlsOptions
     from tests.test_up_signals import fleet_pids
 
     out = tmp_path / "run"
@@ -333,8 +398,13 @@ def test_up_keeps_the_password_out_of_every_command_line(how: str, tmp_path: Pat
            "--duration", "60", "--speed", "5", "--out", str(out), "--gcs", "none",
            "--realtime", "off", "--quiet"]
     external = None
-    if how == "embedded":
+    tls = None
+    if how.startswith("embedded"):
         access = BrokerAccess(out / "mqtt", "default")  # up writes it
+        if how == "embedded-tls":
+            cert, key = request.getfixturevalue("certificate")
+            cmd += ["--mqtt-tls-cert", cert, "--mqtt-tls-key", key]
+            tls = TlsOptions(ca_file=cert)
     else:
         if find_mosquitto() is None:
             pytest.skip("mosquitto binary not installed")
@@ -346,7 +416,7 @@ def test_up_keeps_the_password_out_of_every_command_line(how: str, tmp_path: Pat
         else:
             env[USERNAME_ENV] = access.fleet_credentials.username
             env[PASSWORD_ENV] = access.fleet_credentials.password
-    processes = 3 + 1 + (how == "embedded")  # companions, the simulator, the broker
+    processes = 3 + 1 + how.startswith("embedded")  # companions, the simulator, the broker
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             env=env)
     try:
@@ -365,7 +435,7 @@ def test_up_keeps_the_password_out_of_every_command_line(how: str, tmp_path: Pat
         handed = sum(b"--mqtt-credentials" in cmdlines[p] for p in pids - {proc.pid})
         assert handed == (0 if how == "environment" else 4)  # sim + 3 companions, by path
         url = external.url if external is not None else (
-            f"mqtt://{_broker_address(pids, cmdlines)}")
+            f"{'mqtts' if tls else 'mqtt'}://{_broker_address(pids, cmdlines)}")
 
         async def watch() -> dict[int, int]:  # the fleet flies on the bus, seen read-only
             states: dict[int, int] = {}
@@ -379,7 +449,7 @@ def test_up_keeps_the_password_out_of_every_command_line(how: str, tmp_path: Pat
                     status["sim"] = json.loads(m.payload)["status"]
 
             client = TelemetryClient(url, "ground", credentials=access.viewer_credentials,
-                                     on_message=on, **FAST)
+                                     tls=tls, on_message=on, **FAST)
             client.subscribe(T.everything, qos=0)
             runner = asyncio.create_task(client.run())
             try:

@@ -22,7 +22,7 @@ import os
 from collections.abc import Sequence
 from typing import Any
 
-from fleettrack.runtime import add_mqtt_credentials_argument
+from fleettrack.runtime import add_mqtt_access_arguments
 from fleettrack.telemetry.topics import (
     FAULT_KINDS,
     FaultCommand,
@@ -54,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="end the fault by itself after S seconds of simulation time")
     parser.add_argument("--mqtt", default=DEFAULT_URL, metavar="URL",
                         help=f"broker URL (default {DEFAULT_URL})")
-    add_mqtt_credentials_argument(parser)
+    add_mqtt_access_arguments(parser)
     parser.add_argument("--fleet", default="default", help="fleet name (default 'default')")
     parser.add_argument("--timeout", type=float, default=5.0, metavar="S",
                         help="how long to wait for the broker and for the ack (default 5)")
@@ -110,13 +110,13 @@ def command_from_words(
 
 async def send_fault_command(url: str, fleet: str, command: FaultCommand,
                              timeout_s: float = 5.0,
-                             credentials: Any = None) -> dict[str, Any]:
+                             credentials: Any = None, tls: Any = None) -> dict[str, Any]:
     """Publish `command` and return the simulator's ack object; raise `InjectError`."""
     from fleettrack.telemetry.mqtt import TelemetryClient
 
     topics = Topics(fleet)
     client = TelemetryClient(url, f"inject-{os.getpid()}-{command.id[:8]}",
-                             credentials=credentials,
+                             credentials=credentials, tls=tls,
                              timeout_s=min(timeout_s, 5.0), queue_size=16)
     client.subscribe(topics.sim_ack, qos=1)
     outcome: dict[str, Any] = {}
@@ -182,10 +182,12 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         from fleettrack.telemetry.credentials import mqtt_credentials_of
+        from fleettrack.telemetry.mqtt import tls_options_of
 
         credentials = mqtt_credentials_of(args.mqtt, args.mqtt_credentials)
+        tls = tls_options_of(args.mqtt, args.mqtt_ca)
         asyncio.run(send_fault_command(args.mqtt, args.fleet, command, args.timeout,
-                                       credentials))
+                                       credentials, tls))
     except ValueError as exc:  # bad URL
         err.print(f"[red]fleettrack inject: {exc}[/red]")
         return 2

@@ -57,6 +57,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the external broker's user:password, a file of mode 0600 (or "
                         "$FLEETTRACK_MQTT_USERNAME and $FLEETTRACK_MQTT_PASSWORD); handed to "
                         "every process by path, never on a command line")
+    parser.add_argument("--mqtt-ca", default=None, metavar="PEM",
+                        help="the certificate (authority) every process trusts for an mqtts:// "
+                        "broker (default: the system's; with --mqtt-tls-cert: that certificate)")
+    parser.add_argument("--mqtt-tls-cert", default=None, metavar="PEM",
+                        help="serve the embedded broker over TLS (mqtts://) with this "
+                        "certificate, which must name 127.0.0.1 (subjectAltName IP:127.0.0.1)")
+    parser.add_argument("--mqtt-tls-key", default=None, metavar="PEM",
+                        help="the private key of --mqtt-tls-cert")
     parser.add_argument("--fleet", default="default", help="fleet name on MQTT")
     parser.add_argument("--signing-key", default=None, metavar="FILE",
                         help="MAVLink 2 signing key for every link")
@@ -162,6 +170,21 @@ def run(args: argparse.Namespace) -> int:
         console.error("--mqtt-credentials is for an external --mqtt broker: the embedded one "
                       "makes the run's own (RUN/mqtt/fleet.cred)")
         return 2
+    tls = None
+    if args.mqtt_tls_cert is not None or args.mqtt_tls_key is not None:
+        from fleettrack.telemetry.broker import check_tls_pair
+
+        try:
+            if args.mqtt is not None:
+                raise ValueError("--mqtt-tls-cert/--mqtt-tls-key are for the embedded broker; "
+                                 "an external one has its own certificate (--mqtt mqtts://...)")
+            if args.mqtt_tls_cert is None or args.mqtt_tls_key is None:
+                raise ValueError("--mqtt-tls-cert and --mqtt-tls-key go together")
+            check_tls_pair(args.mqtt_tls_cert, args.mqtt_tls_key)
+        except ValueError as exc:
+            console.error(str(exc))
+            return 2
+        tls = (args.mqtt_tls_cert, args.mqtt_tls_key)
     out = Path(args.out or f"runs/{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}")
     duration = args.duration if args.duration is not None else scenario.duration_s
     mqtt_url = args.mqtt
@@ -174,6 +197,7 @@ def run(args: argparse.Namespace) -> int:
         base_port=args.base_port or 15000, gcs=gcs,
         mqtt_url=mqtt_url, fleet_name=args.fleet,
         mqtt_credentials=Path(args.mqtt_credentials) if args.mqtt_credentials else None,
+        mqtt_ca=Path(args.mqtt_ca) if args.mqtt_ca else None,
         signing_key=Path(args.signing_key) if args.signing_key else None,
         lockstep=not args.no_lockstep, target_from=args.target_from,
         target_sysid=args.target_sysid, realtime=realtime,
@@ -209,9 +233,11 @@ def run(args: argparse.Namespace) -> int:
 
             # the run's users, passwords per run in 0600 files: the processes get the path
             access = create_broker_access(out / "mqtt", args.fleet)
-            broker = start_embedded_broker(access=access)
+            broker = start_embedded_broker(access=access, tls=tls)
             mqtt_url = broker.url
             spec = replace(spec, mqtt_credentials=access.fleet_credentials_file)
+            if tls is not None and spec.mqtt_ca is None:  # a self-signed one, say
+                spec = replace(spec, mqtt_ca=Path(tls[0]))
         except Exception as exc:  # noqa: BLE001 - MQTT is the ground's view, never required
             console.warn(f"no embedded MQTT broker ({exc}); running without MQTT")
             mqtt_url = None
@@ -234,7 +260,7 @@ def run(args: argparse.Namespace) -> int:
 
             out.mkdir(parents=True, exist_ok=True)
             web = spawn(mqtt_url, args.fleet, args.web, out / "web.log",
-                        credentials_file=spec.mqtt_credentials)
+                        credentials_file=spec.mqtt_credentials, ca_file=spec.mqtt_ca)
             url = None
             try:  # serving before anything flies (the port may have been taken since)
                 url = wait_serving(web, out / "web.log", should_stop=stop)

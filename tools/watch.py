@@ -20,7 +20,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from fleettrack.runtime import add_mqtt_credentials_argument
+from fleettrack.runtime import add_mqtt_access_arguments
 from fleettrack.telemetry.topics import PayloadError, Topics, decode_message, parse_topic
 
 DEFAULT_URL = "mqtt://127.0.0.1:1883"
@@ -205,7 +205,7 @@ def render(model: DashboardModel, now_unix_s: float) -> Any:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mqtt", default=DEFAULT_URL, metavar="URL",
                         help=f"broker URL (default {DEFAULT_URL})")
-    add_mqtt_credentials_argument(parser)
+    add_mqtt_access_arguments(parser)
     parser.add_argument("--fleet", default="default", help="fleet name (default 'default')")
     parser.add_argument("--once", action="store_true",
                         help="wait for one snapshot, print it and exit")
@@ -225,13 +225,14 @@ async def _watch(args: argparse.Namespace, console: Any) -> None:
     from rich.live import Live
 
     from fleettrack.telemetry.credentials import mqtt_credentials_of
-    from fleettrack.telemetry.mqtt import TelemetryClient
+    from fleettrack.telemetry.mqtt import TelemetryClient, tls_options_of
 
     topics = Topics(args.fleet)
     model = DashboardModel(topics)
     credentials = mqtt_credentials_of(args.mqtt, getattr(args, "mqtt_credentials", None))
     client = TelemetryClient(args.mqtt, f"watch-{time.monotonic_ns() % 10**9}",
                              credentials=credentials,
+                             tls=tls_options_of(args.mqtt, getattr(args, "mqtt_ca", None)),
                              rx_queue_size=10000, timeout_s=5.0)
     client.subscribe(topics.everything, qos=0)
     failure: list[str] = []

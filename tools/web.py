@@ -18,7 +18,7 @@ import re
 import sys
 import time
 
-from fleettrack.runtime import add_mqtt_credentials_argument
+from fleettrack.runtime import add_mqtt_access_arguments
 
 DEFAULT_URL = "mqtt://127.0.0.1:1883"
 
@@ -26,7 +26,7 @@ DEFAULT_URL = "mqtt://127.0.0.1:1883"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mqtt", default=DEFAULT_URL, metavar="URL",
                         help=f"broker URL, mqtt://host:port (default {DEFAULT_URL})")
-    add_mqtt_credentials_argument(parser)
+    add_mqtt_access_arguments(parser)
     parser.add_argument("--fleet", default="default", help="fleet name (default 'default')")
     parser.add_argument("--port", type=int, default=8080,
                         help="HTTP port (default 8080; 0: any free port, printed)")
@@ -56,7 +56,7 @@ def config_from_args(args: argparse.Namespace):  # -> WebConfig
     OriginPolicy(args.host, args.port, allowed=allowed)  # --allow-host checked
     Topics(args.fleet)
     timeline = None
-    credentials = None
+    credentials = tls = None
     if args.tlog is not None:
         from pathlib import Path
 
@@ -74,10 +74,12 @@ def config_from_args(args: argparse.Namespace):  # -> WebConfig
             raise ValueError(f"--tlog: {exc}") from None
     else:
         from fleettrack.telemetry.credentials import mqtt_credentials_of
+        from fleettrack.telemetry.mqtt import tls_options_of
 
         credentials = mqtt_credentials_of(args.mqtt, getattr(args, "mqtt_credentials", None))
+        tls = tls_options_of(args.mqtt, getattr(args, "mqtt_ca", None))
     return WebConfig(host=args.host, port=args.port, mqtt_url=None if timeline else args.mqtt,
-                     mqtt_credentials=None if timeline else credentials,
+                     mqtt_credentials=credentials, mqtt_tls=tls,
                      fleet=args.fleet, timeline=timeline, replay_speed=args.speed,
                      replay_autoplay=not args.paused, allowed_hosts=allowed)
 
@@ -129,7 +131,8 @@ SERVING = re.compile(r"fleettrack web: serving (http://\S+)")
 
 
 def spawn(mqtt_url: str, fleet: str, port: int, log_path: str | os.PathLike[str],
-          credentials_file: str | os.PathLike[str] | None = None):
+          credentials_file: str | os.PathLike[str] | None = None,
+          ca_file: str | os.PathLike[str] | None = None):
     """`fleettrack web` beside a fleet (for `fleettrack up --web`): a child process logging
     to `log_path`; stop it with ``terminate()``.
 
@@ -148,7 +151,8 @@ def spawn(mqtt_url: str, fleet: str, port: int, log_path: str | os.PathLike[str]
         return subprocess.Popen(
             [sys.executable, "-m", "fleettrack", "web", "--mqtt", mqtt_url, "--fleet", fleet,
              "--port", str(port),
-             *(["--mqtt-credentials", str(credentials_file)] if credentials_file else [])],
+             *(["--mqtt-credentials", str(credentials_file)] if credentials_file else []),
+             *(["--mqtt-ca", str(ca_file)] if ca_file else [])],
             stdout=log, stderr=subprocess.STDOUT, env=env,
             start_new_session=True)
 

@@ -91,7 +91,8 @@ def mqtt_connack(host: str, port: int, timeout_s: float = 1.0, tls: bool = False
     """One MQTT CONNECT/CONNACK round trip: the CONNACK's return code (0 accepted, 4 bad
     user name or password, 5 not authorized), None without an answer."""
     try:
-        with socket.create_connection((host, port), timeout=timeout_s) as raw:
+        with contextlib.ExitStack() as stack:
+            raw = stack.enter_context(socket.create_connection((host, port), timeout=timeout_s))
             sock: socket.socket = raw
             if tls:
                 import ssl
@@ -99,7 +100,7 @@ def mqtt_connack(host: str, port: int, timeout_s: float = 1.0, tls: bool = False
                 ctx = ssl.create_default_context()
                 ctx.check_hostname = False
                 ctx.verify_mode = ssl.CERT_NONE
-                sock = ctx.wrap_socket(raw, server_hostname=host)
+                sock = stack.enter_context(ctx.wrap_socket(raw, server_hostname=host))
             sock.settimeout(timeout_s)
             sock.sendall(_connect_packet(f"ping-{os.getpid()}-{time.monotonic_ns() % 10**9}",
                                          credentials))
@@ -163,10 +164,11 @@ class EmbeddedBroker:
     port: int
     _stop: Callable[[], None] = field(repr=False)
     _stopped: bool = field(default=False, repr=False)
+    tls: bool = False
 
     @property
     def url(self) -> str:
-        return f"mqtt://{self.host}:{self.port}"
+        return f"{'mqtts' if self.tls else 'mqtt'}://{self.host}:{self.port}"
 
     def stop(self) -> None:
         if not self._stopped:
@@ -254,9 +256,25 @@ def create_broker_access(directory: Path, fleet: str = "default") -> BrokerAcces
     return access
 
 
-def amqtt_config(host: str, port: int, access: BrokerAccess | None = None) -> dict[str, Any]:
-    """amqtt's configuration: anonymous, or the users and ACL of `access`."""
-    listener = {"type": "tcp", "bind": f"{host}:{port}"}
+def check_tls_pair(cert: str, key: str) -> None:
+    """ValueError (one line) unless `cert` and `key` are a PEM certificate and its key."""
+    import ssl
+
+    try:
+        ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER).load_cert_chain(cert, key)
+    except (OSError, ssl.SSLError) as exc:
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise ValueError(f"--mqtt-tls-cert {cert} --mqtt-tls-key {key}: not a PEM certificate "
+                         f"and its private key ({why})") from None
+
+
+def amqtt_config(host: str, port: int, access: BrokerAccess | None = None,
+                 tls: tuple[str, str] | None = None) -> dict[str, Any]:
+    """amqtt's configuration: anonymous, or the users and ACL of `access`; a TLS listener
+    with `tls` (certificate and key files, PEM)."""
+    listener: dict[str, Any] = {"type": "tcp", "bind": f"{host}:{port}"}
+    if tls is not None:
+        listener.update(ssl=True, certfile=tls[0], keyfile=tls[1])
     if access is None:
         return {"listeners": {"default": listener},
                 "plugins": {"amqtt.plugins.authentication.AnonymousAuthPlugin":
@@ -274,13 +292,16 @@ def amqtt_config(host: str, port: int, access: BrokerAccess | None = None) -> di
 
 
 def start_embedded_broker(host: str = "127.0.0.1", port: int = 0, *, in_process: bool = False,
-                          timeout_s: float = 10.0,
-                          access: BrokerAccess | None = None) -> EmbeddedBroker:
+                          timeout_s: float = 10.0, access: BrokerAccess | None = None,
+                          tls: tuple[str, str] | None = None) -> EmbeddedBroker:
     """Start amqtt on `host:port` (0 = a free port) and return once it answers CONNECT
-    (with the fleet user's credentials when `access` is given)."""
+    (with the fleet user's credentials when `access` is given; over TLS with `tls`, the
+    listener's certificate and key files)."""
     ready_as = access.fleet_credentials if access is not None else None
+    if tls is not None:
+        check_tls_pair(*tls)
     if in_process:
-        return _start_in_thread(host, port or free_port(host), timeout_s, access, ready_as)
+        return _start_in_thread(host, port or free_port(host), timeout_s, access, ready_as, tls)
     attempts = 3 if port == 0 else 1
     last = ""
     for _ in range(attempts):
@@ -291,12 +312,14 @@ def start_embedded_broker(host: str = "127.0.0.1", port: int = 0, *, in_process:
                 [sys.executable, "-m", "fleettrack.telemetry.broker",
                  "--host", host, "--port", str(chosen),
                  *(["--access", str(access.directory), "--fleet", access.fleet]
-                   if access is not None else [])],
+                   if access is not None else []),
+                 *(["--tls-cert", tls[0], "--tls-key", tls[1]] if tls is not None else [])],
                 stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, env=child_env(),
             )
         if wait_ready(host, chosen, timeout_s, alive=functools.partial(_alive, proc),
-                      credentials=ready_as):
-            return EmbeddedBroker(host, chosen, functools.partial(_stop_process, proc, logfile))
+                      credentials=ready_as, tls=tls is not None):
+            return EmbeddedBroker(host, chosen, functools.partial(_stop_process, proc, logfile),
+                                  tls=tls is not None)
         _stop_process(proc, None)
         last = _tail(logfile)
         logfile.unlink(missing_ok=True)
@@ -321,7 +344,8 @@ def _stop_process(proc: subprocess.Popen[bytes], logfile: Path | None,
 
 
 def _start_in_thread(host: str, port: int, timeout_s: float, access: BrokerAccess | None,
-                     ready_as: MqttCredentials | None) -> EmbeddedBroker:
+                     ready_as: MqttCredentials | None,
+                     tls: tuple[str, str] | None) -> EmbeddedBroker:
     from amqtt.broker import Broker
 
     loop = asyncio.new_event_loop()
@@ -330,7 +354,7 @@ def _start_in_thread(host: str, port: int, timeout_s: float, access: BrokerAcces
     holder: dict[str, Broker] = {}
 
     async def _start() -> None:
-        broker = Broker(amqtt_config(host, port, access), loop=loop)
+        broker = Broker(amqtt_config(host, port, access, tls), loop=loop)
         await broker.start()
         holder["broker"] = broker
 
@@ -348,8 +372,8 @@ def _start_in_thread(host: str, port: int, timeout_s: float, access: BrokerAcces
 
     thread = threading.Thread(target=_main, name=f"amqtt-{port}", daemon=True)
     thread.start()
-    if not started.wait(timeout_s) or failure or not wait_ready(host, port, timeout_s,
-                                                                credentials=ready_as):
+    if not started.wait(timeout_s) or failure or not wait_ready(
+            host, port, timeout_s, credentials=ready_as, tls=tls is not None):
         raise BrokerStartError(f"amqtt did not start on {host}:{port}: {failure[:1]}")
 
     def _stop() -> None:
@@ -359,13 +383,14 @@ def _start_in_thread(host: str, port: int, timeout_s: float, access: BrokerAcces
         loop.call_soon_threadsafe(loop.stop)
         thread.join(timeout_s)
 
-    return EmbeddedBroker(host, port, _stop)
+    return EmbeddedBroker(host, port, _stop, tls=tls is not None)
 
 
-async def _serve(host: str, port: int, access: BrokerAccess | None) -> None:
+async def _serve(host: str, port: int, access: BrokerAccess | None,
+                 tls: tuple[str, str] | None) -> None:
     from amqtt.broker import Broker
 
-    broker = Broker(amqtt_config(host, port, access))
+    broker = Broker(amqtt_config(host, port, access, tls))
     await broker.start()
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
@@ -523,13 +548,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--access", default=None, metavar="DIR",
                         help="directory of create_broker_access (passwd, the fleet's users)")
     parser.add_argument("--fleet", default="default")
+    parser.add_argument("--tls-cert", default=None, metavar="PEM")
+    parser.add_argument("--tls-key", default=None, metavar="PEM")
     args = parser.parse_args(argv)
+    tls = (args.tls_cert, args.tls_key) if args.tls_cert else None
     access = BrokerAccess(Path(args.access), args.fleet) if args.access else None
     from fleettrack.runtime import die_with_parent
 
     die_with_parent()  # started by `fleettrack up`: not to outlive it
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(message)s")
-    asyncio.run(_serve(args.host, args.port, access))
+    asyncio.run(_serve(args.host, args.port, access, tls))
     return 0
 
 

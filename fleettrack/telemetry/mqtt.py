@@ -120,6 +120,22 @@ class TlsOptions:
         return ctx
 
 
+def tls_options_of(url: str, ca_file: str | None) -> TlsOptions | None:
+    """``--mqtt-ca``, checked at a process's entry point: TLS options trusting `ca_file`
+    for an mqtts:// `url`; None without one. ValueError (one line) for a plain mqtt://
+    URL or a file that is no PEM certificate."""
+    if ca_file is None:
+        return None
+    if not parse_broker_url(url).tls:
+        raise ValueError(f"--mqtt-ca is for an mqtts:// broker, not {url}")
+    try:
+        ssl.create_default_context(cafile=ca_file)
+    except (OSError, ssl.SSLError) as exc:
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise ValueError(f"--mqtt-ca {ca_file}: not a readable PEM certificate ({why})") from None
+    return TlsOptions(ca_file=ca_file)
+
+
 @dataclass(frozen=True, slots=True)
 class Received:
     """A message from the broker."""

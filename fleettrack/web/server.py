@@ -69,6 +69,8 @@ class WebConfig:
     mqtt_url: str | None = "mqtt://127.0.0.1:1883"
     mqtt_credentials: Any = None
     """`MqttCredentials` for the broker, or None (anonymous)."""
+    mqtt_tls: Any = None
+    """`TlsOptions` for an mqtts:// broker, or None (the system's certificates)."""
     fleet: str = "default"
     timeline: Timeline | None = None  # replay mode when set
     replay_speed: float = 1.0
@@ -106,7 +108,7 @@ class WebServer:
 
             self.client = TelemetryClient(
                 config.mqtt_url, f"web-{time.monotonic_ns() % 10**9}", on_message=self._on_mqtt,
-                credentials=config.mqtt_credentials,
+                credentials=config.mqtt_credentials, tls=config.mqtt_tls,
                 rx_queue_size=10000, timeout_s=3.0, backoff_initial_s=0.1, backoff_max_s=2.0)
             self.client.subscribe(self.topics.everything, qos=0)
         self.frames_sent = 0
