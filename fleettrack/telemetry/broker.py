@@ -241,7 +241,7 @@ def create_broker_access(directory: Path, fleet: str = "default") -> BrokerAcces
     access = BrokerAccess(directory, fleet)
     # The passwords are 256 random bits, not words a person chose: a slow hash buys
     # nothing, and amqtt checks it on every connect of ten processes sharing two cores.
-    hasher = Argon2Hasher(time_cost=1, memory_cost=8192, parallelism=1)
+    hasher = Argon2Hasher(time_cost=1, memory_cost=1024, parallelism=1)  # ~2 ms a check
     lines = []
     for user, path in ((FLEET_USER, access.fleet_credentials_file),
                        (VIEWER_USER, access.viewer_credentials_file)):
