@@ -11,6 +11,12 @@ the score of what was flown is printed, and the exit code is 128 + the signal's 
 A second signal while stopping kills what is left at once. With `--web` the live view
 serves before anything flies (else exit 2 with its error) and dies with the launcher,
 even with its kill -9.
+
+MQTT: the embedded broker takes only the run's users (`fleet`, `viewer`), with random
+passwords made for the run in RUN/mqtt/*.cred (0600), and optionally TLS
+(`--mqtt-tls-cert/--mqtt-tls-key`); an external broker's credentials come from
+`--mqtt-credentials FILE` or the environment. The processes get the file's path or
+inherit the environment: no password is ever in a command line.
 """
 
 from __future__ import annotations
