@@ -11,6 +11,12 @@ the score of what was flown is printed, and the exit code is 128 + the signal's 
 A second signal while stopping kills what is left at once. With `--web` the live view
 serves before anything flies (else exit 2 with its error) and dies with the launcher,
 even with its kill -9.
+
+MQTT: the embedded broker takes only the run's users (`fleet`, `viewer`), with random
+passwords made for the run in RUN/mqtt/*.cred (0600), and optionally TLS
+(`--mqtt-tls-cert/--mqtt-tls-key`); an external broker's credentials come from
+`--mqtt-credentials FILE` or the environment. The processes get the file's path or
+inherit the environment: no password is ever in a command line.
 """
 
 from __future__ import annotations
@@ -50,8 +56,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="ground-station output, udp:HOST:PORT or 'none' "
                         "(default udp:127.0.0.1:14550: QGroundControl, MAVProxy)")
     parser.add_argument("--mqtt", default=None, metavar="URL",
-                        help="external MQTT broker, mqtt://[user:pass@]host:port; 'none' for no "
-                        "MQTT (default: an embedded broker on loopback)")
+                        help="external MQTT broker, mqtt://host:port; 'none' for no MQTT "
+                        "(default: an embedded broker on loopback, which takes only the run's "
+                        "users: their passwords are in RUN/mqtt/fleet.cred and viewer.cred)")
+    parser.add_argument("--mqtt-credentials", default=None, metavar="FILE",
+                        help="the external broker's user:password, a file of mode 0600 (or "
+                        "$FLEETTRACK_MQTT_USERNAME and $FLEETTRACK_MQTT_PASSWORD); handed to "
+                        "every process by path, never on a command line")
+    parser.add_argument("--mqtt-ca", default=None, metavar="PEM",
+                        help="the certificate (authority) every process trusts for an mqtts:// "
+                        "broker (default: the system's; with --mqtt-tls-cert: that certificate)")
+    parser.add_argument("--mqtt-tls-cert", default=None, metavar="PEM",
+                        help="serve the embedded broker over TLS (mqtts://) with this "
+                        "certificate, which must name 127.0.0.1 (subjectAltName IP:127.0.0.1)")
+    parser.add_argument("--mqtt-tls-key", default=None, metavar="PEM",
+                        help="the private key of --mqtt-tls-cert")
     parser.add_argument("--fleet", default="default", help="fleet name on MQTT")
     parser.add_argument("--signing-key", default=None, metavar="FILE",
                         help="MAVLink 2 signing key for every link")
@@ -153,6 +172,25 @@ def run(args: argparse.Namespace) -> int:
         console.error("--web needs MQTT (not --mqtt none) and a port 0..65535, "
                       f"got port {args.web}")
         return 2
+    if args.mqtt_credentials is not None and args.mqtt is None:
+        console.error("--mqtt-credentials is for an external --mqtt broker: the embedded one "
+                      "makes the run's own (RUN/mqtt/fleet.cred)")
+        return 2
+    tls = None
+    if args.mqtt_tls_cert is not None or args.mqtt_tls_key is not None:
+        from fleettrack.telemetry.broker import check_tls_pair
+
+        try:
+            if args.mqtt is not None:
+                raise ValueError("--mqtt-tls-cert/--mqtt-tls-key are for the embedded broker; "
+                                 "an external one has its own certificate (--mqtt mqtts://...)")
+            if args.mqtt_tls_cert is None or args.mqtt_tls_key is None:
+                raise ValueError("--mqtt-tls-cert and --mqtt-tls-key go together")
+            check_tls_pair(args.mqtt_tls_cert, args.mqtt_tls_key)
+        except ValueError as exc:
+            console.error(str(exc))
+            return 2
+        tls = (args.mqtt_tls_cert, args.mqtt_tls_key)
     out = Path(args.out or f"runs/{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}")
     duration = args.duration if args.duration is not None else scenario.duration_s
     mqtt_url = args.mqtt
@@ -164,6 +202,8 @@ def run(args: argparse.Namespace) -> int:
         duration_s=args.duration, seed=args.seed, run=args.run,
         base_port=args.base_port or 15000, gcs=gcs,
         mqtt_url=mqtt_url, fleet_name=args.fleet,
+        mqtt_credentials=Path(args.mqtt_credentials) if args.mqtt_credentials else None,
+        mqtt_ca=Path(args.mqtt_ca) if args.mqtt_ca else None,
         signing_key=Path(args.signing_key) if args.signing_key else None,
         lockstep=not args.no_lockstep, target_from=args.target_from,
         target_sysid=args.target_sysid, realtime=realtime,
@@ -195,10 +235,15 @@ def run(args: argparse.Namespace) -> int:
     broker = None
     if embedded:
         try:
-            from fleettrack.telemetry.broker import start_embedded_broker
+            from fleettrack.telemetry.broker import create_broker_access, start_embedded_broker
 
-            broker = start_embedded_broker()
+            # the run's users, passwords per run in 0600 files: the processes get the path
+            access = create_broker_access(out / "mqtt", args.fleet)
+            broker = start_embedded_broker(access=access, tls=tls)
             mqtt_url = broker.url
+            spec = replace(spec, mqtt_credentials=access.fleet_credentials_file)
+            if tls is not None and spec.mqtt_ca is None:  # a self-signed one, say
+                spec = replace(spec, mqtt_ca=Path(tls[0]))
         except Exception as exc:  # noqa: BLE001 - MQTT is the ground's view, never required
             console.warn(f"no embedded MQTT broker ({exc}); running without MQTT")
             mqtt_url = None
@@ -207,6 +252,8 @@ def run(args: argparse.Namespace) -> int:
     console.note(f"fleet of {scenario.n_uavs} + simulator, {scenario.name}, x{args.speed:g}, "
                  f"{duration:g} s simulated; run directory {out}"
                  + (f"; MQTT {mqtt_url}" if mqtt_url else "")
+                 + (f" (users: {out}/mqtt/fleet.cred, read-only {out}/mqtt/viewer.cred)"
+                    if broker is not None else "")
                  + (f"; real-time SCHED_FIFO {realtime}" if realtime else "; normal scheduling"))
     stop = _Stop()
     stop.install()
@@ -218,7 +265,8 @@ def run(args: argparse.Namespace) -> int:
             from .web import spawn, wait_serving
 
             out.mkdir(parents=True, exist_ok=True)
-            web = spawn(mqtt_url, args.fleet, args.web, out / "web.log")
+            web = spawn(mqtt_url, args.fleet, args.web, out / "web.log",
+                        credentials_file=spec.mqtt_credentials, ca_file=spec.mqtt_ca)
             url = None
             try:  # serving before anything flies (the port may have been taken since)
                 url = wait_serving(web, out / "web.log", should_stop=stop)
