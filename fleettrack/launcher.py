@@ -415,6 +415,20 @@ class Fleet:
         self.poll_tap()
         return int(self.sim.returncode)
 
+    def sim_error(self) -> str | None:
+        """The simulator's own one-line error (the last `error: ...` line of sim.log, without
+        the prefix) when it exited with a failure, else None: what to show instead of what
+        its missing or empty tlog would say."""
+        if self.sim is None or self.sim.poll() in (None, 0):
+            return None
+        try:
+            text = (self.spec.out_dir / "sim.log").read_text(errors="replace")
+        except OSError:
+            return None
+        lines = [ln[len("error:"):].strip() for ln in text.splitlines()
+                 if ln.startswith("error:")]
+        return lines[-1] if lines else None
+
     def kill_companion(self, uav: int, sig: int = signal.SIGKILL) -> None:
         p = self.companions[uav]
         p.send_signal(sig)

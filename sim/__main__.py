@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from fleettrack.scenario.world import generate
     from fleettrack.tlog.writer import TlogWriter
-    from sim.ground import Ground
+    from sim.ground import BindError, Ground
 
     truth = None
     target_from = cfg.target_from or scenario.target.from_tlog
@@ -69,7 +69,12 @@ def main(argv: list[str] | None = None) -> int:
     if telemetry is not None:
         telemetry.attach(ground)
     apply_realtime(cfg.realtime)
-    run_async(ground.run())
+    try:
+        run_async(ground.run())
+    except BindError as exc:  # the port was free when `up` checked it, taken since
+        writer.close()
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     logging.getLogger("sim").info("run over: %d steps, tlog %s", ground.step + 1, tlog_path)
     return 0
 

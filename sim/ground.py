@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import functools
 import logging
+import socket
 import time
 from collections import Counter
 from typing import TYPE_CHECKING, Any
@@ -39,6 +40,13 @@ if TYPE_CHECKING:
     from fleettrack.telemetry.topics import FaultCommand
 
 log = logging.getLogger(__name__)
+
+
+class BindError(OSError):
+    """A port of the simulator's plan is held by someone else (another fleet on the same
+    --base-port, say); the message names the port and what binds it."""
+
+
 Addr = tuple[str, int]
 
 
@@ -111,16 +119,34 @@ class Ground:
                 self.links.ground[await resolve_udp(*self.cfg.gcs, attempts=1)] = None
             except OSError as exc:
                 log.warning("ground output %s:%d off: cannot resolve (%s)", *self.cfg.gcs, exc)
-        bind = self.cfg.bind
+        socks = self._bind_all()
         self._hub, _ = await loop.create_datagram_endpoint(
-            lambda: _Endpoint(self._on_hub), sock=udp_socket(bind, self.cfg.ports.hub))
+            lambda: _Endpoint(self._on_hub), sock=socks.pop(0))
         self.links.transport, _ = await loop.create_datagram_endpoint(
             lambda: _Endpoint(lambda d, a: self.links.on_ground(d, a, self.t_s)),
-            sock=udp_socket(bind, self.cfg.ground_port))
+            sock=socks.pop(0))
         for i in range(1, self.n + 1):
             self._ap[i], _ = await loop.create_datagram_endpoint(
                 functools.partial(_Endpoint, functools.partial(self._on_autopilot, i)),
-                sock=udp_socket(bind, self.cfg.ports.autopilot(i)))
+                sock=socks.pop(0))
+
+    def _bind_all(self) -> list[socket.socket]:
+        """The hub's, the ground link's and every autopilot's socket, bound, in that order;
+        `BindError` (one line naming the port) when one cannot be, with none left open."""
+        bind = self.cfg.bind
+        plan = [(self.cfg.ports.hub, "hub"), (self.cfg.ground_port, "ground link")]
+        plan += [(self.cfg.ports.autopilot(i), f"autopilot {i}") for i in range(1, self.n + 1)]
+        socks: list[socket.socket] = []
+        for port, role in plan:
+            try:
+                socks.append(udp_socket(bind, port))
+            except OSError as exc:
+                for s in socks:
+                    s.close()
+                raise BindError(
+                    f"cannot bind UDP {bind}:{port} ({role}): {exc.strerror or exc}; another "
+                    "fleet or program holds it: pass another --base-port") from None
+        return socks
 
     def close(self) -> None:
         for tr in filter(None, [self._hub, self.links.transport, *self._ap.values()]):

@@ -185,3 +185,48 @@ def test_the_simulator_waits_longer_for_a_larger_fleet(tmp_path: Path) -> None:
     assert config_from_args(spec.sim_args(40000)[3:]).wait_followers_s == 90.0
     spec = FleetSpec(scenario=NOMINAL, n=8, out_dir=tmp_path, gcs=None, wait_followers_s=3.0)
     assert config_from_args(spec.sim_args(40000)[3:]).wait_followers_s == 3.0
+
+
+def test_the_simulator_names_a_port_taken_before_it_binds(tmp_path: Path) -> None:
+    """`python -m sim` on a plan whose autopilot port another socket holds: exit 2 and one
+    line naming the port, before it waits for any companion (no traceback)."""
+    import subprocess
+    import sys
+
+    base = free_base_port(3)
+    plan = PortPlan(base)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", plan.autopilot(2)))
+        proc = subprocess.run(
+            [sys.executable, "-m", "sim", "--scenario", str(_scenario(tmp_path, 3)),
+             "--base-port", str(base), "--out", str(tmp_path / "run"), "--gcs", "none",
+             "--wait-followers", "30"],
+            cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1, proc.stderr
+    assert f"UDP 127.0.0.1:{plan.autopilot(2)} (autopilot 2)" in errors[0]
+    assert "another --base-port" in errors[0]
+    assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.fleet
+def test_up_shows_the_simulators_bind_error_when_a_port_is_taken_after_the_check(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two fleets on one --base-port, the second's check passed before the first bound (a
+    race, made here by skipping the check): `up` says which port, not "no run header"."""
+    monkeypatch.setattr(launcher, "check_ports_free", lambda plan, n, host="127.0.0.1": None)
+    base = free_base_port(3)
+    plan = PortPlan(base)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", plan.hub))
+        code = main(["up", "--scenario", str(_scenario(tmp_path, 3)), "--out",
+                     str(tmp_path / "run"), "--base-port", str(base), "--gcs", "none",
+                     "--mqtt", "none", "--duration", "5", "--quiet"])
+    assert code == 1
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    errors = [ln for ln in err if ln.startswith("error:")]
+    assert len(errors) == 1, err
+    assert f"UDP 127.0.0.1:{plan.hub} (hub)" in errors[0] and "--base-port" in errors[0]
+    assert "run header" not in "\n".join(err)

@@ -266,8 +266,12 @@ def run(args: argparse.Namespace) -> int:
     from fleettrack.evaluation.runlog import RunLogError, load_run, score_run
 
     tlog = out / "run.tlog"
+    # a simulator that failed before its run (a port taken since the check): its own words,
+    # not what its missing or empty tlog would say
+    sim_error = fleet.sim_error()
     if not tlog.exists():
-        console.error(f"no tlog was written; see {out}/sim.log")
+        console.error(f"simulator: {sim_error} (log {out}/sim.log)" if sim_error
+                      else f"no tlog was written; see {out}/sim.log")
         return failed
     import warnings
 
@@ -276,8 +280,11 @@ def run(args: argparse.Namespace) -> int:
             warnings.simplefilter("ignore", RuntimeWarning)
             summary = score_run(load_run(tlog))
     except RunLogError as exc:
-        console.error(f"{exc} (the run was stopped before its first step)" if stop.signum
-                      else str(exc))
+        if sim_error is not None:
+            console.error(f"simulator: {sim_error} (log {out}/sim.log)")
+        else:
+            console.error(f"{exc} (the run was stopped before its first step)" if stop.signum
+                          else str(exc))
         return failed
     summary["wall_s"] = wall
     if stop.signum is not None:
