@@ -7,7 +7,8 @@ Two captures: the real ArduSub capture (`../shared/data`) repeated to `--mb` MB 
 `tlog info`, the tool for any capture), and a fleettrack run's tlog (`--run-tlog`, or a
 60 s flight of scenarios/paper.toml made here) for `score`, `report` and `rerun`, which
 read runs only. Each tool runs in a process of its own, through its command module's
-`run(args)`, with its imports done before `tracemalloc` starts: the figure is the
+`run(args)`, once on the capture's first tenth (imports and caches: paid once), then
+traced on the whole capture: the figure is the
 tool's peak of traced allocations (Python objects and numpy buffers; a memory map of
 the file is not an allocation) divided by the capture's records, beside the record's
 mean size in the file. The goal (issue 29) is at most 10 x the record's size.
@@ -33,7 +34,7 @@ GOAL = 10.0
 
 _CHILD = r"""
 import argparse, contextlib, importlib, io, json, os, sys, tracemalloc
-root, tool, path, out = sys.argv[1:5]
+root, tool, path, warm, out = sys.argv[1:6]
 sys.path.insert(0, root)
 os.chdir(root)
 import numpy  # noqa
@@ -50,13 +51,13 @@ if tool == "rerun":
     import fleettrack.core.follower  # noqa
 parser = argparse.ArgumentParser()
 module.add_arguments(parser)
-argv = {"info": ["info", path, "--json"], "score": [path], "report": [path, "--out", out],
-        "rerun": [path]}[tool]
-args = parser.parse_args(argv)
-sink = io.StringIO()
-tracemalloc.start()
-with contextlib.redirect_stdout(sink), contextlib.redirect_stderr(io.StringIO()):
-    code = module.run(args)
+def args_of(p):
+    return parser.parse_args({"info": ["info", p, "--json"], "score": [p],
+                              "report": [p, "--out", out], "rerun": [p]}[tool])
+with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+    module.run(args_of(warm))  # what is paid once (lazy imports, caches), not per record
+    tracemalloc.start()
+    code = module.run(args_of(path))
 peak = tracemalloc.get_traced_memory()[1]
 print(json.dumps({"code": code, "peak": peak}))
 """
@@ -102,9 +103,22 @@ def fly(out: Path) -> Path:
     return out / "run.tlog"
 
 
-def measure(root: Path, tool: str, path: Path, scratch: Path) -> dict:
+def prefix(path: Path, share: float, out: Path) -> Path:
+    """The first `share` of a capture's records (a run cut short is still a run): the warm-up
+    that pays the tools' one-off costs before the measured read."""
+    sys.path.insert(0, str(REPO))
+    from fleettrack.mavlink import framing
+
+    data = path.read_bytes()
+    recs = framing.scan_tlog(data).records
+    end = recs[max(1, int(len(recs) * share)) - 1][1]
+    out.write_bytes(data[:end])
+    return out
+
+
+def measure(root: Path, tool: str, path: Path, warm: Path, scratch: Path) -> dict:
     proc = subprocess.run([sys.executable, "-c", _CHILD, str(root), tool, str(path),
-                           str(scratch / f"report-{tool}")],
+                           str(warm), str(scratch / f"report-{tool}")],
                           capture_output=True, text=True, check=False)
     if proc.returncode != 0:
         raise RuntimeError(f"{tool} at {root}: {proc.stderr.strip().splitlines()[-1:]}")
@@ -132,6 +146,8 @@ def main() -> int:
             for t in set(tools) - {"info"}:
                 captures[t] = run_tlog
         sizes = {p: (p.stat().st_size, count_records(p)) for p in set(captures.values())}
+        warms = {p: prefix(p, 0.1, scratch / f"warm-{k}.tlog")
+                 for k, p in enumerate(set(captures.values()))}
         roots = {"now": REPO}
         if args.baseline:
             base = scratch / "baseline"
@@ -147,7 +163,7 @@ def main() -> int:
                 rec_b = size / records
                 cols = []
                 for _label, root in roots.items():
-                    m = measure(root, tool, path, scratch)
+                    m = measure(root, tool, path, warms[path], scratch)
                     per = m["peak"] / records
                     cols.append(f"{per:>16,.0f} {per / rec_b:>6.1f}x")
                 print(f"{tool:<8} {size / 2**20:>8.1f}MB {records:>9,} {rec_b:>9.1f}  "

@@ -245,8 +245,9 @@ def test_runlog_fast_walk_agrees_with_the_robust_reader(tmp_path) -> None:
     data, _ = _capture(random.Random(9), 400)
     path = tmp_path / "run.tlog"
     path.write_bytes(data)
-    fast, fc = runlog._fast_messages(path)
-    slow, sc = runlog._robust_messages(path)
+    fc, sc = runlog.TlogCounters(), runlog.TlogCounters()
+    fast = list(runlog._fast_messages(path, fc))
+    slow = list(runlog._robust_messages(path, sc))
     assert (fc.records, fc.decoded, fc.bad_crc) == (sc.records, len(slow), sc.bad_crc)
     assert len(fast) > 250
     assert [(m, s, c) for m, s, c, _ in fast] == [(m, s, c) for m, s, c, _ in slow]

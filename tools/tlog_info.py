@@ -20,7 +20,7 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -201,20 +201,174 @@ def summarize(
     )
 
 
+def summarize_stream(
+    records: Iterable[TlogRecord], counters: TlogCounters, *, file: str = "",
+    size_bytes: int = 0, dialect: str | None = None, max_gap_s: float | None = None,
+) -> TlogInfo:
+    """`summarize` of a stream of records that keeps none of them: one pass folds each record
+    into compact columns (`_Columns`: its stamp, source, kind and time fields, some 40 bytes,
+    where a decoded record costs over a kilobyte), the rest is done from those. `counters`
+    must be the stream's, complete once it is exhausted. Held equal to `summarize` by a test."""
+    from fleettrack.tlog.reader import (
+        GLOBAL_POSITION_FIELDS,
+        check_time_columns,
+        tlog_verdict,
+    )
+
+    cols = _Columns()
+    for rec in records:
+        cols.add(rec)
+    times = check_time_columns(cols.times)
+    plausible = times.plausible_t_us
+    per_comp: dict[tuple[int, int], _Span] = {}
+    comp_types: dict[tuple[int, int], set[str]] = {}
+    per_type: dict[str, _Span] = {}
+    type_ids: dict[str, int] = {}
+    type_sources: dict[str, set[tuple[int, int]]] = {}
+    per_pos: dict[tuple[str, int, int], _Span] = {}
+    zero: dict[tuple[str, int, int], int] = {}
+    bad: dict[str, int] = {}
+    kinds, sources = cols.kinds, cols.sources
+    for i, t in enumerate(plausible):
+        kind = kinds[cols.kind[i]]
+        if isinstance(kind, str):
+            bad[kind] = bad.get(kind, 0) + 1
+            continue
+        name, msgid, position = kind
+        src = sources[cols.source[i]]
+        per_comp.setdefault(src, _Span()).add(t)
+        comp_types.setdefault(src, set()).add(name)
+        per_type.setdefault(name, _Span()).add(t)
+        type_ids[name] = msgid
+        type_sources.setdefault(name, set()).add(src)
+        if position:
+            pkey = (name, *src)
+            per_pos.setdefault(pkey, _Span()).add(t)
+            if cols.zero[i]:
+                zero[pkey] = zero.get(pkey, 0) + 1
+    streams: dict[tuple[int, int], list[tuple[float, float, int, int, int]]] = {}
+    zeros: dict[tuple[int, int], int] = {}
+    for j, i in enumerate(cols.fix_at):
+        src = sources[cols.source[i]]
+        if cols.zero[i]:
+            zeros[src] = zeros.get(src, 0) + 1
+            continue
+        streams.setdefault(src, []).append((plausible[i] / 1e6, cols.fix_boot_ms[j] / 1000.0,
+                                            cols.fix_lat[j], cols.fix_lon[j], cols.fix_alt[j]))
+    return TlogInfo(
+        file=file, size_bytes=size_bytes, start_us=times.start_us, end_us=times.end_us,
+        duration_s=times.duration_s, counters=counters.as_dict(), time=times.as_dict(),
+        not_a_tlog=tlog_verdict(counters, size_bytes, dialect=dialect) if file else None,
+        components=_components(per_comp, comp_types),
+        message_types=_message_types(per_type, type_ids, type_sources),
+        position_streams=[
+            PositionStreamInfo(
+                name=name, sysid=s, compid=c, count=span.count, rate_hz=span.rate_hz,
+                zero_fixes=zero.get((name, s, c), 0) if name in GLOBAL_POSITION_FIELDS
+                else None, frame="global" if name in GLOBAL_POSITION_FIELDS else "local",
+            )
+            for (name, s, c), span in sorted(per_pos.items())
+        ],
+        bad_by_msgid=dict(sorted(bad.items(), key=lambda kv: -kv[1])),
+        fix_gaps=_fix_gaps(streams, zeros, max_gap_s),
+    )
+
+
+class _Columns:
+    """Per record, what `summarize_stream` needs, in arrays: the time columns, an index into
+    `kinds` ((name, msgid, is a position) for a record that decoded, the "msgid from
+    sys/comp (why)" key for one that did not), a zero-fix flag, and for each
+    GLOBAL_POSITION_INT its record index and fields (`fix_*`)."""
+
+    def __init__(self) -> None:
+        import array
+
+        from fleettrack.tlog.reader import TimeColumns
+
+        self.times = TimeColumns()
+        self.kind = array.array("I")
+        self.zero = array.array("B")
+        self.source = self.times.source
+        self.sources = self.times.sources
+        self.kinds: list[tuple[str, int, bool] | str] = []
+        self._kind_index: dict[Any, int] = {}
+        self.fix_at = array.array("q")
+        self.fix_boot_ms = array.array("q")
+        self.fix_lat = array.array("q")
+        self.fix_lon = array.array("q")
+        self.fix_alt = array.array("q")
+
+    def add(self, rec: TlogRecord) -> None:
+        from fleettrack.mavlink import framing
+        from fleettrack.tlog.reader import POSITION_TYPES, is_zero_fix
+
+        index = len(self.times)
+        self.times.add(rec)
+        if rec.ok:
+            name = rec.msg_type or "?"
+            key: Any = (name, rec.msgid, name in POSITION_TYPES)
+        else:  # a source index is kept for decoded records only: the key names it
+            key = f"{rec.msgid} from {rec.sysid}/{rec.compid} ({rec.error})"
+        k = self._kind_index.get(key)
+        if k is None:
+            k = self._kind_index[key] = len(self.kinds)
+            self.kinds.append(key)
+        self.kind.append(k)
+        zero = rec.ok and key[2] and is_zero_fix(rec.msg)
+        self.zero.append(bool(zero))
+        if rec.ok and rec.msgid == framing.MSG_GLOBAL_POSITION_INT:
+            m: Any = rec.msg
+            self.fix_at.append(index)
+            self.fix_boot_ms.append(int(m.time_boot_ms))
+            self.fix_lat.append(int(m.lat))
+            self.fix_lon.append(int(m.lon))
+            self.fix_alt.append(int(m.alt))
+
+
+def _components(per_comp: dict[tuple[int, int], _Span],
+                comp_types: dict[tuple[int, int], set[str]]) -> list[ComponentInfo]:
+    return [
+        ComponentInfo(
+            sysid=s, compid=c, records=span.count, first_s=span.first_us / 1e6,
+            last_s=span.last_us / 1e6, message_types=len(comp_types[(s, c)]),
+        )
+        for (s, c), span in sorted(per_comp.items())
+    ]
+
+
+def _message_types(per_type: dict[str, _Span], type_ids: dict[str, int],
+                   type_sources: dict[str, set[tuple[int, int]]]) -> list[MessageTypeInfo]:
+    return [
+        MessageTypeInfo(
+            name=name, msgid=type_ids[name], count=span.count, rate_hz=span.rate_hz,
+            sources=[f"{s}/{c}" for s, c in sorted(type_sources[name])],
+        )
+        for name, span in sorted(per_type.items(), key=lambda kv: (-kv[1].count, kv[0]))
+    ]
+
+
 def fix_gaps_of(records: Sequence[TlogRecord], times_s: Sequence[float],
                 max_gap_s: float | None = None) -> list[FixGapsInfo]:
     """The fix gaps of every GLOBAL_POSITION_INT stream with two valid fixes or more, read and
     cleaned as a capture flown as the target is (`fleettrack.targets`). Pure."""
     from fleettrack import targets
 
-    gap = targets.DEFAULT_MAX_GAP_S if max_gap_s is None else max_gap_s
     streams, zeros = targets.position_streams(records, times_s=times_s)
+    return _fix_gaps(streams, zeros, max_gap_s)
+
+
+def _fix_gaps(streams: dict[tuple[int, int], list[tuple[float, float, int, int, int]]],
+              zeros: Mapping[tuple[int, int], int], max_gap_s: float | None
+              ) -> list[FixGapsInfo]:
+    from fleettrack import targets
+
+    gap = targets.DEFAULT_MAX_GAP_S if max_gap_s is None else max_gap_s
     if not streams:
         return []
     target = targets.busiest(streams)
     out = []
     for key in sorted(streams):
-        fx = targets.clean_fixes(key, streams[key], zeros[key])
+        fx = targets.clean_fixes(key, streams[key], zeros.get(key, 0))
         if fx.t_s.size < 2:
             continue
         gaps = list(targets.fix_gaps(fx, gap))
@@ -402,7 +556,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from fleettrack.tlog.reader import read_tlog
+    from fleettrack.tlog.reader import TlogCounters, iter_tlog
 
     err = Console(stderr=True, soft_wrap=True)
     path: Path = args.file
@@ -420,10 +574,10 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         err.print(f"[red]error:[/] {exc}", highlight=False)
         return 2
-    capture = read_tlog(path, dialect=dialect)
-    info = summarize(capture.records, capture.counters, file=str(path),
-                     size_bytes=path.stat().st_size, dialect=dialect.__name__,
-                     max_gap_s=args.max_gap)
+    counters = TlogCounters()
+    info = summarize_stream(iter_tlog(path, dialect=dialect, counters=counters), counters,
+                            file=str(path), size_bytes=path.stat().st_size,
+                            dialect=dialect.__name__, max_gap_s=args.max_gap)
     if args.json:
         sys.stdout.write(json.dumps(info.as_dict(), indent=2) + "\n")
     else:

@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import json
 import math
+import mmap
+import os
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -107,47 +109,59 @@ WANTED = frozenset({
 """The message ids scoring reads; the rest (heartbeats, GPS, counters) is not decoded."""
 
 
-def _fast_messages(path: str | Path) -> tuple[list[tuple[int, int, int, Any]], TlogCounters]:
-    """Walk a fleettrack recorder's tlog and decode only the wanted messages.
+Message = tuple[int, int, int, Any]
+"""(message id, system id, component id, the message's fields), one record of a run."""
+
+
+def _fast_messages(path: str | Path, counters: TlogCounters) -> Iterator[Message]:
+    """Walk a fleettrack recorder's tlog and decode only the wanted messages, one record at
+    a time (the file memory-mapped, nothing kept): per record, memory a few times its size.
 
     Checks every wanted packet's CRC; raises RunLogError on anything but clean
     framing (a cut last record excepted), so that the caller can fall back on the
     robust reader, which resynchronises over garbage.
     """
-    data = Path(path).read_bytes()
-    counters = TlogCounters()
+    with open(path, "rb") as fh:
+        if os.fstat(fh.fileno()).st_size == 0:
+            return
+        with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            readers = {mid: framing.field_reader(mid) for mid in WANTED}
+            tail = [0]
+            try:
+                for start, end, mid, system, component in framing.iter_tlog_frames(data, tail):
+                    counters.records += 1
+                    reader = readers.get(mid)
+                    if reader is None:
+                        continue
+                    try:
+                        fields = reader.read(data[start:end])
+                    except framing.FrameError as exc:
+                        if "CRC" not in str(exc):
+                            raise RunLogError("undecodable payload") from None
+                        counters.bad_crc += 1
+                        continue
+                    counters.decoded += 1
+                    yield mid, system, component, fields
+            except framing.FrameError:
+                raise RunLogError("framing is not clean") from None
+            if tail[0]:
+                counters.truncated_tail = True
+                counters.tail_bytes = tail[0]
+
+
+def _robust_messages(path: str | Path, counters: TlogCounters) -> Iterator[Message]:
+    for rec in iter_tlog(path, dialect=DIALECT, counters=counters):
+        if rec.msg is not None and rec.msgid in WANTED:
+            yield rec.msgid, rec.sysid, rec.compid, rec.msg
+
+
+def _clean(stream: Iterator[Message]) -> Iterator[Message]:
+    """`stream`, with the fast reader's RunLogError (framing not clean) as `_NotClean`, so
+    that a RunLogError of the fold itself (no header, say) is not taken for one."""
     try:
-        scan = framing.scan_tlog(data)
-    except framing.FrameError:
-        raise RunLogError("framing is not clean") from None
-    if scan.tail_bytes:
-        counters.truncated_tail = True
-        counters.tail_bytes = scan.tail_bytes
-    readers = {mid: framing.field_reader(mid) for mid in WANTED}
-    out = []
-    for start, end, mid, system, component in scan.records:
-        counters.records += 1
-        reader = readers.get(mid)
-        if reader is None:
-            continue
-        try:
-            fields = reader.read(data[start:end])
-        except framing.FrameError as exc:
-            if "CRC" not in str(exc):
-                raise RunLogError("undecodable payload") from None
-            counters.bad_crc += 1
-            continue
-        counters.decoded += 1
-        out.append((mid, system, component, fields))
-    return out, counters
-
-
-def _robust_messages(path: str | Path) -> tuple[list[tuple[int, int, int, Any]], TlogCounters]:
-    counters = TlogCounters()
-    out = [(rec.msgid, rec.sysid, rec.compid, rec.msg)
-           for rec in iter_tlog(path, dialect=DIALECT, counters=counters)
-           if rec.msg is not None and rec.msgid in WANTED]
-    return out, counters
+        yield from stream
+    except RunLogError:
+        raise _NotClean from None
 
 
 def _recorded_steps(truth: Mapping[int, Any], est_steps: list[int], sc: Scenario) -> int:
@@ -161,6 +175,22 @@ def _recorded_steps(truth: Mapping[int, Any], est_steps: list[int], sc: Scenario
 
 
 def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
+    """A run's arrays from its tlog, read as a stream: the fast reader's, or, when the
+    framing is not clean, the robust reader's from the start again."""
+    counters = TlogCounters()
+    try:
+        return _load(path, scenario, _fast_messages(path, counters), counters)
+    except _NotClean:
+        counters = TlogCounters()
+        return _load(path, scenario, _robust_messages(path, counters), counters)
+
+
+class _NotClean(Exception):
+    """The fast reader met what only the robust one reads."""
+
+
+def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message],
+          counters: TlogCounters) -> RunRecord:
     chunks: dict[int, bytes] = {}
     truth: dict[int, list[float]] = {}
     obs: list[tuple[int, int, int, int]] = []  # (k, uav, lat_e7, lon_e7)
@@ -173,12 +203,8 @@ def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
     label_events: list[tuple[float, Any]] = []
     first_est: dict[int, float] = {}
     dt = None
-    try:
-        records, counters = _fast_messages(path)
-    except RunLogError:
-        records, counters = _robust_messages(path)
     triu = {n: np.triu_indices(n) for n in (2, 4)}
-    for mid, src, comp, m in records:
+    for mid, src, comp, m in _clean(stream):
         if mid == framing.MSG_STATUSTEXT:
             if getattr(m, "id", 0) == ids.RUN_INFO_STATUSTEXT_ID and src == ids.GROUND_SYSTEM:
                 text = m.text if isinstance(m.text, bytes) else str(m.text).encode()

@@ -30,7 +30,7 @@ import itertools
 import operator
 import re
 import struct
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 from fleettrack.mavlink.generated import fleettrack as dialect
@@ -179,8 +179,21 @@ class TlogScan:
 
 def scan_tlog(data: bytes) -> TlogScan:
     """Every record of a tlog written record by record (the recorder's); FrameError at
-    the first byte where a frame should start and none does. CRCs are not checked here."""
+    the first byte where a frame should start and none does. CRCs are not checked here.
+    A list of every record: `iter_tlog_frames` gives them one at a time."""
     scan = TlogScan()
+    tail = [0]
+    scan.records = list(iter_tlog_frames(data, tail))
+    scan.tail_bytes = tail[0]
+    return scan
+
+
+def iter_tlog_frames(data: Any, tail: list[int] | None = None
+                     ) -> Iterator[tuple[int, int, int, int, int]]:
+    """`scan_tlog`'s records one at a time, (frame start, frame end, message id, system id,
+    component id), holding none of them: FrameError where a frame should start and none
+    does (after the records before it). Once exhausted, `tail[0]` is the bytes of a last
+    record cut short. `data` is anything indexable that slices to bytes (bytes, mmap)."""
     n = len(data)
     pos = 0
     while pos + TLOG_TIMESTAMP_LEN < n:
@@ -188,20 +201,21 @@ def scan_tlog(data: bytes) -> TlogScan:
         magic = data[i]
         if magic == MAGIC_V2:
             if i + HEADER_LEN_V2 > n:
-                scan.tail_bytes = n - pos
-                break
+                if tail is not None:
+                    tail[0] = n - pos
+                return
             end = i + frame_length(magic, data[i + 1], data[i + 2])
         elif magic == MAGIC_V1:
             end = i + frame_length(magic, data[i + 1]) if i + 1 < n else n + 1
         else:
             raise FrameError(f"no frame start at byte {i}: framing is not clean")
         if end > n:
-            scan.tail_bytes = n - pos
-            break
+            if tail is not None:
+                tail[0] = n - pos
+            return
         system, component = frame_source(data, i)
-        scan.records.append((i, end, frame_msgid(data, i), system, component))
+        yield i, end, frame_msgid(data, i), system, component
         pos = end
-    return scan
 
 
 class Fields:

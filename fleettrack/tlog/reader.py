@@ -32,12 +32,13 @@ are records like any other at this layer: see `is_zero_fix`.
 
 from __future__ import annotations
 
+import array
 import importlib
 import logging
 import math
 import mmap
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from types import ModuleType
@@ -639,15 +640,68 @@ class TimeCheck:
 def check_times(records: Sequence[TlogRecord], *, max_skew_s: float = DEFAULT_MAX_SKEW_S
                 ) -> TimeCheck:
     """Check every record's timestamp against its neighbours' and against the time fields
-    inside its message; pure (see `TimeCheck`)."""
+    inside its message; pure (see `TimeCheck`). `check_time_columns` does it from compact
+    columns, for a capture read as a stream."""
+    cols = TimeColumns()
+    for rec in records:
+        cols.add(rec)
+    return check_time_columns(cols, max_skew_s=max_skew_s)
+
+
+class TimeColumns:
+    """What `check_times` needs of each record, in compact arrays (about 26 bytes a record
+    instead of the record): its stamp, its message's time fields (-1: none) and its
+    source's index in `sources`."""
+
+    __slots__ = ("t_us", "unix_us", "boot_ms", "source", "sources", "_index")
+
+    def __init__(self) -> None:
+        self.t_us: array.array[int] | list[int] = array.array("q")
+        self.unix_us = array.array("q")
+        self.boot_ms = array.array("q")
+        self.source = array.array("H")
+        self.sources: list[tuple[int, int]] = []
+        self._index: dict[tuple[int, int], int] = {}
+
+    def __len__(self) -> int:
+        return len(self.t_us)
+
+    def add(self, rec: TlogRecord) -> None:
+        try:
+            self.t_us.append(rec.t_us)
+        except OverflowError:  # a stamp past 2**63 (garbage, mostly): plain ints from here
+            self.t_us = [*self.t_us, rec.t_us]
+        msg = rec.msg
+        unix = boot = -1
+        src = 0
+        if msg is not None:
+            value = getattr(msg, _UNIX_FIELD, None)
+            if isinstance(value, int) and value > _UNIX_2001_US:
+                unix = value
+            value = getattr(msg, _BOOT_FIELD, None)
+            if isinstance(value, int) and value >= 0:
+                boot = value
+            key = (rec.sysid, rec.compid)
+            src = self._index.get(key, -1)
+            if src < 0:
+                src = self._index[key] = len(self.sources)
+                self.sources.append(key)
+        self.unix_us.append(unix)
+        self.boot_ms.append(boot)
+        self.source.append(src)
+
+
+def check_time_columns(cols: TimeColumns, *, max_skew_s: float = DEFAULT_MAX_SKEW_S
+                       ) -> TimeCheck:
+    """`check_times` of the records `cols` holds."""
     import numpy as np
 
     if not max_skew_s > 0 or not math.isfinite(max_skew_s):
         raise ValueError(f"max_skew_s must be a positive number, got {max_skew_s!r}")
-    n = len(records)
+    n = len(cols)
     skew_us = max_skew_s * 1e6
-    t_int = [r.t_us for r in records]
-    t = np.array(t_int, dtype=np.float64)
+    t = (np.frombuffer(cols.t_us, dtype=np.int64).astype(np.float64)
+         if isinstance(cols.t_us, array.array) and n else np.array(cols.t_us, dtype=np.float64))
     bad = np.zeros(n, dtype=bool)
     ref = t
     if n >= 3:
@@ -656,58 +710,59 @@ def check_times(records: Sequence[TlogRecord], *, max_skew_s: float = DEFAULT_MA
         windows = np.lib.stride_tricks.sliding_window_view(padded, TIME_WINDOW)
         ref = np.nanmedian(windows, axis=1)
         bad = np.abs(t - ref) > skew_us
-    plausible = list(t_int)
-    for j in np.flatnonzero(bad):
-        plausible[int(j)] = int(ref[j])
+    plausible_list = list(cols.t_us)
+    where = np.flatnonzero(bad)
+    for j in where:
+        plausible_list[int(j)] = int(ref[j])
     # time fields inside the messages: the source's boot clock, or a Unix time
     checked = disagree = 0
-    last_boot: dict[tuple[int, int], tuple[int, int]] = {}
-    unix_like = n > 0 and float(np.median(np.array(plausible, dtype=np.float64))) > _UNIX_2001_US
-    for i, rec in enumerate(records):
-        msg = rec.msg
-        if msg is None:
-            continue
-        unix = getattr(msg, _UNIX_FIELD, None)
-        if unix_like and isinstance(unix, int) and unix > _UNIX_2001_US:
+    last_boot: dict[int, tuple[int, int]] = {}
+    unix_like = n > 0 and float(np.median(np.array(plausible_list, dtype=np.float64))
+                                ) > _UNIX_2001_US
+    t_list = cols.t_us
+    unix_col, boot_col, src_col = cols.unix_us, cols.boot_ms, cols.source
+    for i in range(n):
+        unix = unix_col[i]
+        if unix_like and unix >= 0:
             checked += 1
-            if abs(rec.t_us - unix) > skew_us:
+            if abs(t_list[i] - unix) > skew_us:
                 disagree += 1
             continue
-        boot = getattr(msg, _BOOT_FIELD, None)
-        if not isinstance(boot, int):
+        boot = boot_col[i]
+        if boot < 0:
             continue
-        key = (rec.sysid, rec.compid)
+        key = src_col[i]
         prev = last_boot.get(key)
-        last_boot[key] = (plausible[i], boot)
+        last_boot[key] = (plausible_list[i], boot)
         if prev is None or boot < prev[1]:
             continue  # first of its source, or the autopilot rebooted
         checked += 1
         expected = prev[0] + (boot - prev[1]) * 1000
-        if abs(rec.t_us - expected) > skew_us:
+        if abs(t_list[i] - expected) > skew_us:
             disagree += 1
     steps_back = 0
     back_s = 0.0
     fwd: list[TimeJump] = []
     back: list[TimeJump] = []
     spans: list[tuple[int, int]] = []
-    lo = hi = plausible[0] if n else 0
+    lo = hi = plausible_list[0] if n else 0
     for i in range(1, n):
-        step = plausible[i] - plausible[i - 1]
+        step = plausible_list[i] - plausible_list[i - 1]
         if step < 0:
             steps_back += 1
             back_s -= step / 1e6
         if abs(step) > skew_us:
             (fwd if step > 0 else back).append(TimeJump(i, step / 1e6))
             spans.append((lo, hi))
-            lo = hi = plausible[i]
+            lo = hi = plausible_list[i]
         else:
-            lo = min(lo, plausible[i])
-            hi = max(hi, plausible[i])
+            lo = min(lo, plausible_list[i])
+            hi = max(hi, plausible_list[i])
     if n:
         spans.append((lo, hi))
     return TimeCheck(
-        max_skew_s=max_skew_s, records=n, implausible=tuple(int(i) for i in np.flatnonzero(bad)),
-        plausible_t_us=tuple(plausible), steps_back=steps_back, steps_back_s=back_s,
+        max_skew_s=max_skew_s, records=n, implausible=tuple(int(i) for i in where),
+        plausible_t_us=tuple(plausible_list), steps_back=steps_back, steps_back_s=back_s,
         jumps_forward=tuple(fwd), jumps_back=tuple(back), spans_us=tuple(spans),
         duration_s=sum(b - a for a, b in spans) / 1e6, field_checked=checked,
         field_disagreements=disagree,
@@ -734,6 +789,17 @@ def run_parts(records: Sequence[TlogRecord]) -> list[RunPart]:
     """The fleettrack runs in a capture: a new run starts at each first chunk of a run
     header (the simulator's STATUSTEXT, `ids.RUN_INFO_STATUSTEXT_ID`, chunk 0). Records
     before the first header belong to the first part. Empty for a capture with no header."""
+
+    starts = run_starts(records)
+    if not starts:
+        return []
+    ends = [*starts[1:], len(records)]
+    return [RunPart(a, b, records[a].t_us) for a, b in zip(starts, ends, strict=True)]
+
+
+def run_starts(records: Iterable[TlogRecord]) -> list[int]:
+    """Where `run_parts`' runs start (record indices, the first 0), read from a stream of
+    records that keeps none of them. Empty for a capture with no run header."""
     from fleettrack.mavlink import ids
 
     starts = []
@@ -743,17 +809,15 @@ def run_parts(records: Sequence[TlogRecord]) -> list[RunPart]:
                 and getattr(m, "id", None) == ids.RUN_INFO_STATUSTEXT_ID
                 and getattr(m, "chunk_seq", None) == 0):
             starts.append(i)
-    if not starts:
-        return []
-    starts[0] = 0
-    ends = [*starts[1:], len(records)]
-    return [RunPart(a, b, records[a].t_us) for a, b in zip(starts, ends, strict=True)]
+    if starts:
+        starts[0] = 0
+    return starts
 
 
 RUN_DIALECT = "fleettrack.mavlink.generated.fleettrack"
 
 
-def _quick_parts(data: bytes, dialect: ModuleType) -> tuple[list[int], float] | None:
+def _quick_parts(data: bytes | mmap.mmap, dialect: ModuleType) -> tuple[list[int], float] | None:
     """A fast look at a cleanly framed capture: (record indices of the run headers, share
     of sampled records whose CRC checks), hopping from record to record by the header
     lengths and decoding only the STATUSTEXTs of the ground system. None when the framing
@@ -763,7 +827,7 @@ def _quick_parts(data: bytes, dialect: ModuleType) -> tuple[list[int], float] | 
 
     n = len(data)
     pos = 0
-    offsets: list[int] = []
+    offsets = array.array("q")  # 8 bytes a record, not an int object and a pointer
     headers: list[int] = []
     mav = dialect.MAVLink(None)
     status_id = getattr(dialect, "MAVLINK_MSG_ID_STATUSTEXT", 253)
@@ -846,17 +910,19 @@ def check_one_run(path: str | os.PathLike[str], *, command: str = "this command"
     run headers); anything else by the full reader. What is no regular file, or does not
     start like one, is refused before it is read (`check_capture_file`)."""
     p = Path(path)
-    check_capture_file(p)
-    data = p.read_bytes()
-    quick = _quick_parts(data, load_dialect(RUN_DIALECT))
+    size = check_capture_file(p)
+    quick = None
+    if size:
+        with p.open("rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            quick = _quick_parts(data, load_dialect(RUN_DIALECT))
     if quick is not None and quick[1] >= MIN_TLOG_SHARE:
         firsts_at = quick[0]
-    else:
-        capture = read_tlog(data, dialect=RUN_DIALECT)
-        verdict = tlog_verdict(capture.counters, len(data), dialect=RUN_DIALECT)
+    else:  # the full reader, as a stream: no record kept
+        counters = TlogCounters()
+        firsts_at = run_starts(iter_tlog(p, dialect=RUN_DIALECT, counters=counters))
+        verdict = tlog_verdict(counters, size, dialect=RUN_DIALECT)
         if verdict is not None:
             raise ValueError(f"{p}: {verdict}")
-        firsts_at = [x.first for x in run_parts(capture.records)]
     count = len(firsts_at)
     firsts = "run headers at records " + ", ".join(map(str, firsts_at[:6])) + (
         " ..." if count > 6 else "")
@@ -892,8 +958,11 @@ __all__ = [
     "TimeJump",
     "check_capture_file",
     "check_one_run",
+    "check_time_columns",
     "check_times",
+    "TimeColumns",
     "run_parts",
+    "run_starts",
     "split_runs",
     "tlog_verdict",
     "DEFAULT_DIALECT",
