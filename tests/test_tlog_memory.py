@@ -1,0 +1,152 @@
+"""Memory per record of the tools that read captures: within 10 x the record's size.
+
+A 44 MB capture took 1.25 GB (issue 29): the tools kept every record as objects. They
+now stream (bench: benchmarks/bench_tlog_memory.py); these tests bound each path's
+tracemalloc peak per record generously, where the old code was 14-30 x, and hold the
+streaming `tlog info` equal to the old fold over records (its oracle).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fleettrack.core.types import FINAL_STAGE, Estimate
+from fleettrack.mavlink import codec as mc
+from fleettrack.mavlink import framing, ids
+from fleettrack.mavlink.generated import fleettrack as dialect
+from fleettrack.mavlink.geo import Home
+from fleettrack.scenario import load_scenario
+from fleettrack.tlog.reader import TlogCounters, iter_tlog, read_tlog
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO.parent / "shared" / "data"
+SMALL = DATA / "ardusub_small.tlog"
+BUG = DATA / "ardusub_pymavlink_bug_2023-04-18_11-03-34.tlog"
+needs_data = pytest.mark.skipif(not SMALL.is_file(), reason=f"{SMALL} not found")
+GOAL = 10.0  # x the record's size, per record
+
+
+def _peak(fn) -> int:
+    tracemalloc.start()
+    try:
+        fn()
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+def _mutated(path: Path, out: Path) -> Path:
+    """The capture with garbage between records, wild stamps and a cut last record."""
+    data = bytearray(path.read_bytes())
+    scan = framing.scan_tlog(bytes(data))
+    for k, (start, *_rest) in enumerate(scan.records[100:3000:97]):
+        data[start - 8] ^= 0x40 if k % 2 else 0x01  # a flipped bit in the stamp
+    at = scan.records[5000][0] - 8
+    data[at:at] = b"\x00garbage\xfd\x09"
+    out.write_bytes(bytes(data[:-7]))
+    return out
+
+
+@needs_data
+@pytest.mark.parametrize("which", ["small", "bug", "mutated"])
+def test_streamed_tlog_info_equals_the_fold_over_records(which: str, tmp_path: Path) -> None:
+    from tools.tlog_info import summarize, summarize_stream
+
+    path = {"small": SMALL, "bug": BUG}.get(which) or _mutated(SMALL, tmp_path / "m.tlog")
+    capture = read_tlog(path)
+    size = path.stat().st_size
+    want = summarize(capture.records, capture.counters, file=str(path), size_bytes=size)
+    counters = TlogCounters()
+    got = summarize_stream(iter_tlog(path, counters=counters), counters, file=str(path),
+                           size_bytes=size)
+    assert got == want
+    assert want.message_types and want.position_streams
+    if which == "mutated":
+        assert want.time["implausible"] > 0 and want.counters["skipped_bytes"] > 0
+
+
+@needs_data
+def test_tlog_info_keeps_under_ten_times_the_record_size(tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]
+                                                         ) -> None:
+    """The old `tlog info` kept 1.26 KB a 42-byte record (30 x); now a few columns."""
+    from tools import tlog_info
+
+    path = SMALL
+    warm = tmp_path / "warm.tlog"
+    warm.write_bytes(SMALL.read_bytes()[:100_000])
+    parser = argparse.ArgumentParser()
+    tlog_info.add_arguments(parser)
+    assert tlog_info.run(parser.parse_args(["info", str(warm), "--json"])) == 0  # warm-up
+    capsys.readouterr()
+    codes = []
+    peak = _peak(lambda: codes.append(
+        tlog_info.run(parser.parse_args(["info", str(path), "--json"]))))
+    info = json.loads(capsys.readouterr().out)
+    records = info["counters"]["records"]
+    assert codes == [0] and records == 35_916
+    per_record, record_size = peak / records, path.stat().st_size / records
+    print(f"tlog info: {per_record:.0f} B a {record_size:.0f}-byte record")
+    assert per_record <= GOAL * record_size, (per_record, record_size)
+
+
+def _run_tlog(tmp_path: Path, steps: int) -> Path:
+    """A recorder's run tlog: header, then per step the truth and, per follower, its four
+    FLEET_ESTIMATEs (consensus stages and final), observation and autopilot position."""
+    from sim.records import header_msgs
+
+    text = (REPO / "scenarios" / "nominal.toml").read_text().replace("uavs = 8", "uavs = 4")
+    scenario_path = tmp_path / "four.toml"
+    scenario_path.write_text(text)
+    sc = load_scenario(scenario_path)
+    home = Home(sc.home.lat_deg, sc.home.lon_deg, sc.home.alt_m)
+    ground = mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT)
+    companions = {u: mc.Codec(u, ids.COMPANION_COMPONENT) for u in range(1, 5)}
+    autopilots = {u: mc.Codec(u, ids.AUTOPILOT_COMPONENT) for u in range(1, 5)}
+    out = bytearray()
+    t_us = 1_700_000_000_000_000
+
+    def put(codec: mc.Codec, msg) -> None:
+        nonlocal t_us
+        t_us += 1000
+        out.extend(t_us.to_bytes(8, "big") + codec.encode(msg))
+
+    for m in header_msgs({"scenario": "four", "scenario_toml": text, "seed": 1}):
+        put(ground, m)
+    P = np.eye(4)
+    for k in range(steps):
+        t = (k + 1) * sc.dt_s
+        x = np.array([8.0 * t, 6.0 * t, 8.0, 6.0])
+        put(ground, mc.truth_msg(t, x, home))
+        for uav in range(1, 5):
+            for stage in (0, 1, 2, FINAL_STAGE):
+                put(companions[uav], mc.estimate_to_msg(Estimate(uav, t, stage, x + 0.1, P)))
+            put(autopilots[uav], dialect.MAVLink_local_position_ned_message(
+                int(round(t * 1000)), 6.0 * t + uav, 8.0 * t, -20.0, 8.0, 6.0, 0.0))
+    path = tmp_path / "run.tlog"
+    path.write_bytes(bytes(out))
+    return path
+
+
+def test_scoring_keeps_under_ten_times_the_record_size(tmp_path: Path) -> None:
+    """`load_run` held every frame's offsets and every wanted message's fields before it
+    folded them (1.5 KB a 100-byte record); now it folds them as they are read."""
+    from fleettrack.evaluation.runlog import load_run
+    from fleettrack.tlog.reader import check_one_run
+
+    warm = tmp_path / "warm"
+    warm.mkdir()
+    load_run(_run_tlog(warm, 5))  # what is paid once: lazy imports, readers
+    path = _run_tlog(tmp_path, 600)
+    records = len(framing.scan_tlog(path.read_bytes()).records)
+    record_size = path.stat().st_size / records
+    runs = []
+    peak = _peak(lambda: (check_one_run(path), runs.append(load_run(path))))
+    assert runs[0].est_x.shape[:2] == (600, 4) and not np.isnan(runs[0].est_x[:, :, 0]).any()
+    assert peak / records <= GOAL * record_size, (peak / records, record_size)
