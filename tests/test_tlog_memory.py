@@ -150,3 +150,19 @@ def test_scoring_keeps_under_ten_times_the_record_size(tmp_path: Path) -> None:
     peak = _peak(lambda: (check_one_run(path), runs.append(load_run(path))))
     assert runs[0].est_x.shape[:2] == (600, 4) and not np.isnan(runs[0].est_x[:, :, 0]).any()
     assert peak / records <= GOAL * record_size, (peak / records, record_size)
+
+
+def test_tlog_split_keeps_under_ten_times_the_record_size(tmp_path: Path) -> None:
+    """`tlog split` read the whole capture into records (decoded messages and all) before
+    writing its parts; now it streams it twice: where the runs start, then the copy."""
+    from fleettrack.tlog.reader import split_runs
+
+    one = _run_tlog(tmp_path, 300).read_bytes()
+    both = tmp_path / "both.tlog"
+    both.write_bytes(one + one)
+    split_runs(both, tmp_path / "warm")
+    records = 2 * len(framing.scan_tlog(one).records)
+    files: list[Path] = []
+    peak = _peak(lambda: files.extend(split_runs(both, tmp_path / "parts")))
+    assert [f.read_bytes() for f in files] == [one, one]
+    assert peak / records <= GOAL * len(both.read_bytes()) / records, peak / records

@@ -936,17 +936,27 @@ def split_runs(path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) ->
     """Write each run of a multi-run tlog to `out_dir`/<stem>-<k>.tlog, byte for byte (the
     records as stored; garbage between records is dropped). Returns the files written."""
     p = Path(path)
-    capture = read_tlog(p, dialect=RUN_DIALECT)
-    parts = run_parts(capture.records) or [RunPart(0, len(capture.records), 0)]
+    # two streaming reads, none of the records kept: where the runs start, then the copy
+    starts = run_starts(iter_tlog(p, dialect=RUN_DIALECT)) or [0]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for k, part in enumerate(parts, start=1):
-        target = out / f"{p.stem}-{k}.tlog"
-        with target.open("wb") as fh:
-            for rec in capture.records[part.first:part.end]:
-                fh.write(rec.t_us.to_bytes(TIMESTAMP_LEN, "big") + rec.raw)
-        written.append(target)
+    written = [out / f"{p.stem}-{k}.tlog" for k in range(1, len(starts) + 1)]
+    part = -1
+    fh = None
+    try:
+        for i, rec in enumerate(iter_tlog(p, dialect=RUN_DIALECT)):
+            while part + 1 < len(starts) and i >= starts[part + 1]:
+                part += 1
+                if fh is not None:
+                    fh.close()
+                fh = written[part].open("wb")
+            assert fh is not None
+            fh.write(rec.t_us.to_bytes(TIMESTAMP_LEN, "big") + rec.raw)
+    finally:
+        if fh is not None:
+            fh.close()
+    for target in written[part + 1:]:  # a run with no record (an empty capture)
+        target.write_bytes(b"")
     return written
 
 __all__ = [
