@@ -7,6 +7,7 @@ import sys
 
 from companion.config import config_from_args
 from fleettrack.runtime import (
+    BindError,
     apply_realtime,
     die_with_parent,
     exit_process,
@@ -42,7 +43,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     apply_realtime(cfg.realtime)
-    run_async(node.run())
+    try:
+        run_async(node.run())
+    except BindError as exc:  # its port was free when `up` checked it, taken since
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -103,7 +103,8 @@ class CompanionNode:
             self.counters["sent"] += 1
 
     async def open(self) -> None:
-        sock = udp_socket(self.cfg.bind, self.cfg.ports.companion(self.uav))
+        sock = udp_socket(self.cfg.bind, self.cfg.ports.companion(self.uav),
+                          role=f"companion {self.uav}")
         self._transport, _ = await asyncio.get_running_loop().create_datagram_endpoint(
             lambda: _Socket(self), sock=sock)
         self._hub = await resolve_udp(*self.cfg.hub_address())

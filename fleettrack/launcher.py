@@ -419,10 +419,22 @@ class Fleet:
         """The simulator's own one-line error (the last `error: ...` line of sim.log, without
         the prefix) when it exited with a failure, else None: what to show instead of what
         its missing or empty tlog would say."""
-        if self.sim is None or self.sim.poll() in (None, 0):
+        return self._error_line(self.sim, "sim.log")
+
+    def companion_errors(self) -> dict[int, str]:
+        """Each companion that exited with a failure and said why (its `error: ...` line)."""
+        out = {}
+        for uav, proc in sorted(self.companions.items()):
+            line = self._error_line(proc, f"uav{uav}.log")
+            if line is not None:
+                out[uav] = line
+        return out
+
+    def _error_line(self, proc: subprocess.Popen | None, log_name: str) -> str | None:
+        if proc is None or proc.poll() in (None, 0):
             return None
         try:
-            text = (self.spec.out_dir / "sim.log").read_text(errors="replace")
+            text = (self.spec.out_dir / log_name).read_text(errors="replace")
         except OSError:
             return None
         lines = [ln[len("error:"):].strip() for ln in text.splitlines()

@@ -234,8 +234,16 @@ RECEIVE_BUFFER_BYTES = 8 << 20
 """Socket receive buffer: a burst of a few thousand datagrams must not overflow it."""
 
 
-def udp_socket(host: str, port: int, rcvbuf: int = RECEIVE_BUFFER_BYTES) -> socket.socket:
-    """A bound, non-blocking UDP socket with a large receive buffer.
+class BindError(OSError):
+    """A port a process must bind is held by someone else (another fleet on the same
+    --base-port, say): one line naming the port, what binds it and the way out. A process
+    shell prints it as its error and exits 2, before anything runs."""
+
+
+def udp_socket(host: str, port: int, rcvbuf: int = RECEIVE_BUFFER_BYTES, *,
+               role: str | None = None) -> socket.socket:
+    """A bound, non-blocking UDP socket with a large receive buffer; `BindError` when the
+    port cannot be bound (`role`, e.g. "autopilot 3", names what it is for).
 
     The kernel caps SO_RCVBUF at net.core.rmem_max; as root SO_RCVBUFFORCE lifts
     the cap. Either way, what the kernel granted is logged at debug level.
@@ -254,8 +262,9 @@ def udp_socket(host: str, port: int, rcvbuf: int = RECEIVE_BUFFER_BYTES) -> sock
         sock.bind((host, port))
     except OSError as exc:
         sock.close()
-        raise OSError(exc.errno, f"cannot bind UDP {host}:{port}: {exc.strerror} "
-                      "(is another fleet running? try another --base-port)") from None
+        what = f" ({role})" if role else ""
+        raise BindError(f"cannot bind UDP {host}:{port}{what}: {exc.strerror or exc}; another "
+                        "fleet or program holds it: pass another --base-port") from None
     sock.setblocking(False)
     log.debug("udp %s:%d rcvbuf %d", host, port,
               sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))

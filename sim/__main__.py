@@ -6,6 +6,7 @@ import logging
 import sys
 
 from fleettrack.runtime import (
+    BindError,
     apply_realtime,
     die_with_parent,
     exit_process,
@@ -30,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from fleettrack.scenario.world import generate
     from fleettrack.tlog.writer import TlogWriter
-    from sim.ground import BindError, Ground
+    from sim.ground import Ground
 
     truth = None
     target_from = cfg.target_from or scenario.target.from_tlog

@@ -22,7 +22,13 @@ from typing import TYPE_CHECKING, Any
 from fleettrack.core.link import LiveFaults, decide_observation
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink.geo import Home
-from fleettrack.runtime import context_switches, resolve_udp, run_until_stopped, udp_socket
+from fleettrack.runtime import (
+    BindError,
+    context_switches,
+    resolve_udp,
+    run_until_stopped,
+    udp_socket,
+)
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.world import World
 from fleettrack.sim.clock import CATCH_UP_S, Pacer
@@ -40,11 +46,6 @@ if TYPE_CHECKING:
     from fleettrack.telemetry.topics import FaultCommand
 
 log = logging.getLogger(__name__)
-
-
-class BindError(OSError):
-    """A port of the simulator's plan is held by someone else (another fleet on the same
-    --base-port, say); the message names the port and what binds it."""
 
 
 Addr = tuple[str, int]
@@ -137,15 +138,13 @@ class Ground:
         plan = [(self.cfg.ports.hub, "hub"), (self.cfg.ground_port, "ground link")]
         plan += [(self.cfg.ports.autopilot(i), f"autopilot {i}") for i in range(1, self.n + 1)]
         socks: list[socket.socket] = []
-        for port, role in plan:
-            try:
-                socks.append(udp_socket(bind, port))
-            except OSError as exc:
-                for s in socks:
-                    s.close()
-                raise BindError(
-                    f"cannot bind UDP {bind}:{port} ({role}): {exc.strerror or exc}; another "
-                    "fleet or program holds it: pass another --base-port") from None
+        try:
+            for port, role in plan:
+                socks.append(udp_socket(bind, port, role=role))
+        except BindError:
+            for s in socks:
+                s.close()
+            raise
         return socks
 
     def close(self) -> None:

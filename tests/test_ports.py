@@ -187,25 +187,30 @@ def test_the_simulator_waits_longer_for_a_larger_fleet(tmp_path: Path) -> None:
     assert config_from_args(spec.sim_args(40000)[3:]).wait_followers_s == 3.0
 
 
-def test_the_simulator_names_a_port_taken_before_it_binds(tmp_path: Path) -> None:
-    """`python -m sim` on a plan whose autopilot port another socket holds: exit 2 and one
-    line naming the port, before it waits for any companion (no traceback)."""
+@pytest.mark.parametrize("process", ["sim", "companion"])
+def test_a_process_names_a_port_taken_before_it_binds(tmp_path: Path, process: str) -> None:
+    """`python -m sim` (`-m companion`) on a plan whose autopilot 2 (companion 2) port
+    another socket holds: exit 2 and one line naming the port, before it waits for anyone
+    (no traceback)."""
     import subprocess
     import sys
 
     base = free_base_port(3)
     plan = PortPlan(base)
+    held, role = ((plan.autopilot(2), "autopilot 2") if process == "sim"
+                  else (plan.companion(2), "companion 2"))
+    args = {"sim": ["--out", str(tmp_path / "run"), "--gcs", "none", "--wait-followers", "30"],
+            "companion": ["--id", "2", "--stats", str(tmp_path / "uav2-stats.json")]}[process]
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", plan.autopilot(2)))
+        s.bind(("127.0.0.1", held))
         proc = subprocess.run(
-            [sys.executable, "-m", "sim", "--scenario", str(_scenario(tmp_path, 3)),
-             "--base-port", str(base), "--out", str(tmp_path / "run"), "--gcs", "none",
-             "--wait-followers", "30"],
+            [sys.executable, "-m", process, "--scenario", str(_scenario(tmp_path, 3)),
+             "--base-port", str(base), *args],
             cwd=REPO, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2, proc.stderr
     errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("error:")]
     assert len(errors) == 1, proc.stderr
-    assert f"UDP 127.0.0.1:{plan.autopilot(2)} (autopilot 2)" in errors[0]
+    assert f"UDP 127.0.0.1:{held} ({role})" in errors[0]
     assert "another --base-port" in errors[0]
     assert "Traceback" not in proc.stderr
 

@@ -269,6 +269,8 @@ def run(args: argparse.Namespace) -> int:
     # a simulator that failed before its run (a port taken since the check): its own words,
     # not what its missing or empty tlog would say
     sim_error = fleet.sim_error()
+    for uav, line in fleet.companion_errors().items():  # flown without it: say why
+        console.warn(f"UAV-{uav}: {line} (log {out}/uav{uav}.log)")
     if not tlog.exists():
         console.error(f"simulator: {sim_error} (log {out}/sim.log)" if sim_error
                       else f"no tlog was written; see {out}/sim.log")
