@@ -166,3 +166,29 @@ def test_tlog_split_keeps_under_ten_times_the_record_size(tmp_path: Path) -> Non
     peak = _peak(lambda: files.extend(split_runs(both, tmp_path / "parts")))
     assert [f.read_bytes() for f in files] == [one, one]
     assert peak / records <= GOAL * len(both.read_bytes()) / records, peak / records
+
+
+@needs_data
+def test_replays_streamed_selection_equals_the_old_read(tmp_path: Path) -> None:
+    """The replay's two-pass read picks the records, at the times, of the old whole read
+    (check_times, repair_times, select_records), and keeps within 10 x a record."""
+    from fleettrack.tlog.reader import check_times, load_dialect
+    from tools import replay
+
+    path = _mutated(SMALL, tmp_path / "m.tlog")
+    dialect = load_dialect(None)
+    filters = {"sysids": frozenset({1}), "types": None, "start_s": 2.0, "duration_s": 200.0}
+    capture = read_tlog(path)
+    times = check_times(capture.records)
+    want = replay.select_records(replay.repair_times(capture.records, times.plausible_t_us),
+                                 **filters)
+    replay.read_selection(path, dialect, **filters)  # warm-up
+    got: list[replay.Selection] = []
+    peak = _peak(lambda: got.append(replay.read_selection(path, dialect, **filters)))
+    sel = got[0]
+    assert sel.times == times and sel.counters == capture.counters
+    assert [(r.t_us, r.raw) for r in sel.records] == [(r.t_us, r.raw) for r in want]
+    assert sel.names == [r.msg_type for r in want] and len(want) > 10_000
+    assert replay.plan_schedule(sel.records, 3.0) == replay.plan_schedule(want, 3.0)
+    records = capture.counters.records
+    assert peak / records <= GOAL * path.stat().st_size / records, peak / records

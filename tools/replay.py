@@ -32,7 +32,7 @@ import signal
 import socket
 import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from types import FrameType
@@ -41,7 +41,7 @@ from typing import TYPE_CHECKING, Any
 from fleettrack.ratelog import RateLimitedLog
 
 if TYPE_CHECKING:
-    from fleettrack.tlog.reader import TlogRecord
+    from fleettrack.tlog.reader import TimeCheck, TlogCounters, TlogRecord
 
 logger = logging.getLogger(__name__)
 
@@ -100,7 +100,19 @@ def select_records(
     """The records to replay: valid ones only (a bad-CRC packet is never sent), from the given
     source systems and message types, within [start_s, start_s + duration_s) of the capture's
     first record. Pure."""
-    out: list[TlogRecord] = []
+    return list(iter_selected(records, sysids=sysids, types=types, start_s=start_s,
+                              duration_s=duration_s))
+
+
+def iter_selected(
+    records: Iterable[TlogRecord],
+    *,
+    sysids: frozenset[int] | None = None,
+    types: frozenset[str] | None = None,
+    start_s: float = 0.0,
+    duration_s: float | None = None,
+) -> Iterator[TlogRecord]:
+    """`select_records` one record at a time."""
     t0: int | None = None
     for rec in records:
         if t0 is None:
@@ -114,8 +126,44 @@ def select_records(
             continue
         if types is not None and rec.msg_type not in types:
             continue
-        out.append(rec)
-    return out
+        yield rec
+
+
+@dataclass(frozen=True, slots=True)
+class Selection:
+    """A capture read for a replay as two streams, none of its decoded messages kept: what
+    the read counted, the time check, the selected records (stamps repaired, `msg=None`)
+    and each one's message name."""
+
+    counters: TlogCounters
+    times: TimeCheck
+    records: list[TlogRecord]
+    names: list[str]
+
+
+def read_selection(path: Path, dialect: Any, **filters: Any) -> Selection:
+    """The records `select_records(**filters)` picks of the capture at `path`, each at its
+    plausible time (`repair_times`), read in two passes (the time check needs every
+    stamp first): per record, a few columns and, for a selected one, its bytes."""
+    import dataclasses
+
+    from fleettrack.tlog.reader import TimeColumns, TlogCounters, check_time_columns, iter_tlog
+
+    counters = TlogCounters()
+    cols = TimeColumns()
+    for rec in iter_tlog(path, dialect=dialect, counters=counters):
+        cols.add(rec)
+    times = check_time_columns(cols)
+    del cols
+    plausible = times.plausible_t_us
+    repaired = (rec if rec.t_us == t else dataclasses.replace(rec, t_us=t)
+                for rec, t in zip(iter_tlog(path, dialect=dialect), plausible, strict=True))
+    records: list[TlogRecord] = []
+    names: list[str] = []
+    for rec in iter_selected(repaired, **filters):
+        names.append(rec.msg_type or "?")
+        records.append(dataclasses.replace(rec, msg=None))
+    return Selection(counters, times, records, names)
 
 
 DEFAULT_MAX_GAP_S = 5.0
@@ -634,7 +682,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from fleettrack.tlog.reader import check_times, read_tlog, tlog_verdict
+    from fleettrack.tlog.reader import tlog_verdict
 
     from .tlog_info import capture_file_error, dialect_of
 
@@ -666,27 +714,25 @@ def run(args: argparse.Namespace) -> int:
                   highlight=False)
         return 2
 
-    capture = read_tlog(path, dialect=dialect)
-    verdict = tlog_verdict(capture.counters, path.stat().st_size, dialect=dialect.__name__)
-    if verdict is not None:
-        err.print(f"[red]error:[/] {path}: {verdict}", highlight=False)
-        return 2
-    times = check_times(capture.records)
-    if times.implausible:
-        err.print(f"[yellow]warning:[/] {len(times.implausible)} record(s) of {path} carry an "
-                  f"implausible timestamp (> {times.max_skew_s:g} s from their neighbours): "
-                  "sent at their neighbours' time", highlight=False)
-    records = repair_times(capture.records, times.plausible_t_us)
-    selected = select_records(
-        records,
+    selection = read_selection(
+        path, dialect,
         sysids=frozenset(args.sysids) if args.sysids else None,
         types=args.types,
         start_s=args.start_s,
         duration_s=args.duration_s,
     )
+    counters, times, selected = selection.counters, selection.times, selection.records
+    verdict = tlog_verdict(counters, path.stat().st_size, dialect=dialect.__name__)
+    if verdict is not None:
+        err.print(f"[red]error:[/] {path}: {verdict}", highlight=False)
+        return 2
+    if times.implausible:
+        err.print(f"[yellow]warning:[/] {len(times.implausible)} record(s) of {path} carry an "
+                  f"implausible timestamp (> {times.max_skew_s:g} s from their neighbours): "
+                  "sent at their neighbours' time", highlight=False)
     if not selected:
         err.print(f"[yellow]nothing to replay:[/] no valid record of {path} matches the filters "
-                  f"({capture.counters.records} records, {capture.counters.decoded} valid)",
+                  f"({counters.records} records, {counters.decoded} valid)",
                   highlight=False)
         return 1
     plan = plan_schedule(selected, args.speed, max_gap_s=args.max_gap_s,
@@ -714,7 +760,7 @@ def run(args: argparse.Namespace) -> int:
         assert key is not None
         resigner = Resigner(key, dialect)
     logger.info("replaying %d of %d records over %.1f s", len(schedule),
-                capture.counters.records, schedule[-1][0])
+                counters.records, schedule[-1][0])
 
     try:
         fanout = _UdpFanout(args.destinations)
@@ -739,7 +785,7 @@ def run(args: argparse.Namespace) -> int:
     stop = _StopFlag()
     stop.install()
     by_type: dict[str, int] = {}
-    names = [selected[i].msg_type or "?" for i in plan.order]
+    names = [selection.names[i] for i in plan.order]
     try:
         with _Ui(args.quiet, len(schedule), args.loop) as ui:
 

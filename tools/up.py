@@ -5,7 +5,9 @@ Every input is checked before any process starts (`launcher.check_spec`): a bad
 number, a fleet beyond 99 followers, a port plan outside 1024..65535 or holding the
 ground station's port or a port in use, a busy `--web` port, a key, broker URL or target
 capture is a one-line error, exit 2, and the capture's warnings are shown here, not
-only in sim.log. SIGTERM, SIGINT and SIGHUP stop the fleet cleanly: every process is
+only in sim.log. A port taken after the check (a race with another fleet) is the
+simulator's own one-line error, shown here, and a companion's is a warning naming it.
+SIGTERM, SIGINT and SIGHUP stop the fleet cleanly: every process is
 asked to stop (the simulator closes its tlog and writes its stats, companions theirs),
 the score of what was flown is printed, and the exit code is 128 + the signal's number.
 A second signal while stopping kills what is left at once. With `--web` the live view
