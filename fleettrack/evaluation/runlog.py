@@ -40,7 +40,7 @@ class RunLogError(ValueError):
     """The tlog is not a fleettrack run (or is missing what scoring needs)."""
 
 
-@dataclass
+@dataclass(slots=True)
 class NeighbourMessage:
     """One FLEET_ESTIMATE as the hub received it, with the destinations it was dropped for."""
 
