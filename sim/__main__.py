@@ -6,6 +6,7 @@ import logging
 import sys
 
 from fleettrack.runtime import (
+    BindError,
     apply_realtime,
     die_with_parent,
     exit_process,
@@ -72,7 +73,12 @@ def main(argv: list[str] | None = None) -> int:
     if telemetry is not None:
         telemetry.attach(ground)
     apply_realtime(cfg.realtime)
-    run_async(ground.run())
+    try:
+        run_async(ground.run())
+    except BindError as exc:  # the port was free when `up` checked it, taken since
+        writer.close()
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     logging.getLogger("sim").info("run over: %d steps, tlog %s", ground.step + 1, tlog_path)
     return 0
 

@@ -5,7 +5,9 @@ Every input is checked before any process starts (`launcher.check_spec`): a bad
 number, a fleet beyond 99 followers, a port plan outside 1024..65535 or holding the
 ground station's port or a port in use, a busy `--web` port, a key, broker URL or target
 capture is a one-line error, exit 2, and the capture's warnings are shown here, not
-only in sim.log. SIGTERM, SIGINT and SIGHUP stop the fleet cleanly: every process is
+only in sim.log. A port taken after the check (a race with another fleet) is the
+simulator's own one-line error, shown here, and a companion's is a warning naming it.
+SIGTERM, SIGINT and SIGHUP stop the fleet cleanly: every process is
 asked to stop (the simulator closes its tlog and writes its stats, companions theirs),
 the score of what was flown is printed, and the exit code is 128 + the signal's number.
 A second signal while stopping kills what is left at once. With `--web` the live view
@@ -314,8 +316,14 @@ def run(args: argparse.Namespace) -> int:
     from fleettrack.evaluation.runlog import RunLogError, load_run, score_run
 
     tlog = out / "run.tlog"
+    # a simulator that failed before its run (a port taken since the check): its own words,
+    # not what its missing or empty tlog would say
+    sim_error = fleet.sim_error()
+    for uav, line in fleet.companion_errors().items():  # flown without it: say why
+        console.warn(f"UAV-{uav}: {line} (log {out}/uav{uav}.log)")
     if not tlog.exists():
-        console.error(f"no tlog was written; see {out}/sim.log")
+        console.error(f"simulator: {sim_error} (log {out}/sim.log)" if sim_error
+                      else f"no tlog was written; see {out}/sim.log")
         return failed
     import warnings
 
@@ -324,8 +332,11 @@ def run(args: argparse.Namespace) -> int:
             warnings.simplefilter("ignore", RuntimeWarning)
             summary = score_run(load_run(tlog))
     except RunLogError as exc:
-        console.error(f"{exc} (the run was stopped before its first step)" if stop.signum
-                      else str(exc))
+        if sim_error is not None:
+            console.error(f"simulator: {sim_error} (log {out}/sim.log)")
+        else:
+            console.error(f"{exc} (the run was stopped before its first step)" if stop.signum
+                          else str(exc))
         return failed
     summary["wall_s"] = wall
     if stop.signum is not None:
