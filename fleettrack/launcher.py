@@ -104,9 +104,9 @@ def check_ports(spec: FleetSpec) -> PortPlan:
     not on one of the plan's ports. ValueError, one line, naming what to change."""
     check_fleet_size(spec.n, "fleet.uavs")
     try:
-        plan = PortPlan(spec.base_port)
+        plan = PortPlan(spec.base_port, spec.stations)
     except ValueError as exc:
-        raise ValueError(f"--base-port: {exc}") from None
+        raise ValueError(f"--base-port/--gcs-stations: {exc}") from None
     ports = plan.ports(spec.n)
     if spec.gcs is not None and spec.gcs[0] in _LOOPBACK and spec.gcs[1] in ports:
         raise ValueError(
@@ -212,6 +212,9 @@ class FleetSpec:
     run: int = 0
     base_port: int = 15000
     gcs: tuple[str, int] | None = ("127.0.0.1", 14550)
+    stations: int = 0
+    """Ground-station ports the router binds (the plan's base + 1..stations): each station
+    on one has its own streams and replies."""
     mqtt_url: str | None = None
     fleet_name: str = "default"
     signing_key: Path | None = None
@@ -224,6 +227,10 @@ class FleetSpec:
     late ones; None: `follower_wait_s(n)`, which grows with the fleet."""
     extra_sim_args: tuple[str, ...] = ()
     extra_companion_args: tuple[str, ...] = ()
+
+    @property
+    def plan(self) -> PortPlan:
+        return PortPlan(self.base_port, self.stations)
 
     @property
     def join_wait_s(self) -> float:
@@ -290,7 +297,7 @@ def ephemeral_ports() -> range:
 
 
 def free_base_port(n: int, start: int = 20000, stop: int | None = None,
-                   avoid: Collection[int] = ()) -> int:
+                   avoid: Collection[int] = (), stations: int = 0) -> int:
     """A base port whose whole plan (hub, autopilots, companions) is free on 127.0.0.1 and
     holds none of the ports in `avoid` (the ground-station output's, say).
 
@@ -310,7 +317,7 @@ def free_base_port(n: int, start: int = 20000, stop: int | None = None,
     first = os.getpid() % slots  # launchers in other processes start elsewhere
     for slot in range(slots):
         base = start + (first + slot) % slots * step
-        plan = PortPlan(base)
+        plan = PortPlan(base, stations)
         ports = list(plan.ports(n))
         if not set(ports).isdisjoint(avoid):
             continue
@@ -367,7 +374,7 @@ class Fleet:
         key = load_signing_key(str(self.spec.signing_key) if self.spec.signing_key else None)
         # two-way ground link (fleettrack/router.py), signed as the fleet is
         self.router = UdpRouter(self.tap, [self.spec.gcs] if self.spec.gcs is not None else [],
-                                signing_key=key)
+                                signing_key=key, station_ports=self.spec.plan.station_ports)
         self.router.start()
         for i in uavs if uavs is not None else range(1, self.spec.n + 1):
             self.start_companion(i)

@@ -5,11 +5,24 @@ on two sockets in a thread of its own, forwarding each datagram as it arrives
 (no polling). The rules, as MAVLink routing has them:
 
 - a packet never goes back to the link it came from;
-- from the fleet side, a packet goes to every ground link (the project's own
-  FLEET_* messages only with `own_messages`);
 - from a ground link, a packet that names a `target_system` goes to the fleet
   links where that system was seen (all of them while it is unknown); one that
-  names none goes to every fleet link; ground stations do not hear each other.
+  names none goes to every fleet link; ground stations do not hear each other;
+- the project's own FLEET_* messages stay off the ground links (but with
+  `own_messages`).
+
+One link per station, as mavlink-router and MAVProxy keep per-link state and SITL
+serves each link on its own: every station that talks to the router (on a station
+port of the port plan, `fleettrack.ports.PortPlan.station`, or the listening port)
+gets an upstream socket of its own towards the fleet. The simulator (as SITL) keeps
+each link's stream rates, replies and sequence counters, so what reaches a station's
+upstream goes to that station alone: SET_MESSAGE_INTERVAL or REQUEST_DATA_STREAM
+from station A sets A's streams only, A's COMMAND_ACK, PARAM_VALUE, MISSION_* and
+TIMESYNC replies reach A only, and telemetry and STATUSTEXT, which the simulator
+sends on every link, reach each station once. The configured outputs (`--gcs`, which
+may only listen, as QGroundControl does) share the fleet socket's link. At most
+`MAX_STATION_LINKS` stations get their own link; more share the outputs' (counted,
+`stations_over_limit`).
 
 The bytes are passed on unchanged, so each vehicle's sequence counter on the
 ground link reaches every station intact (MAVProxy `link` shows the real loss).
@@ -31,6 +44,7 @@ import socket
 import threading
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -41,54 +55,113 @@ log = logging.getLogger(__name__)
 Addr = tuple[str, int]
 
 
+MAX_STATION_LINKS = 32
+"""Stations with an upstream link of their own (each one socket); more share the outputs'."""
+
+
 @dataclass(frozen=True, slots=True)
 class Link:
     side: str  # "fleet" or "ground"
     addr: Addr
+    port: int = 0  # the router's own port this link is reached on (its socket)
 
 
 @dataclass
 class Routes:
+    """Who gets a packet, and which upstream link (a local port) serves which station.
+
+    `shared` is the fleet socket's port: the link of the outputs and of stations beyond
+    `max_links`; a station paired with `pair` has an upstream port of its own."""
+
     own_messages: bool = False
-    systems: dict[int, set[Link]] = field(default_factory=dict)
-    fleet: dict[Link, None] = field(default_factory=dict)
+    shared: int = 0
+    max_links: int = MAX_STATION_LINKS
+    systems: dict[int, set[Addr]] = field(default_factory=dict)
+    fleet: dict[Addr, None] = field(default_factory=dict)
     ground: dict[Link, None] = field(default_factory=dict)
+    outputs: set[Link] = field(default_factory=set)
+    upstream: dict[Link, int] = field(default_factory=dict)  # station -> its upstream port
+    station_at: dict[int, Link] = field(default_factory=dict)  # upstream port -> station
     counters: Counter[str] = field(default_factory=Counter)
 
     def add(self, link: Link) -> None:
-        (self.fleet if link.side == "fleet" else self.ground).setdefault(link, None)
+        if link.side == "fleet":
+            self.fleet.setdefault(link.addr, None)
+        else:
+            self.ground.setdefault(link, None)
+
+    def add_output(self, link: Link) -> None:
+        """A configured output: a station that may only listen; it shares the fleet link."""
+        self.add(link)
+        self.outputs.add(link)
+
+    def needs_upstream(self, link: Link) -> bool:
+        """Whether station `link` should now get an upstream link of its own."""
+        if link.side != "ground" or link in self.upstream or link in self.outputs:
+            return False
+        if len(self.upstream) >= self.max_links:
+            self.counters["stations_over_limit"] += 1
+            return False
+        return True
+
+    def pair(self, station: Link, port: int) -> None:
+        """Station `station` talks to the fleet from local port `port` from now on."""
+        self.add(station)
+        self.upstream[station] = port
+        self.station_at[port] = station
 
     def route(self, src: Link, sysid: int, name: str, target_system: int) -> list[Link]:
         """The links one packet goes to."""
         self.add(src)
-        self.systems.setdefault(sysid, set()).add(src)
         if src.side == "fleet":
+            self.systems.setdefault(sysid, set()).add(src.addr)
             if name.startswith("FLEET_") and not self.own_messages:
                 self.counters["own_held_back"] += 1
                 return []
-            return [g for g in self.ground if g != src]
-        if target_system:
-            known = [lk for lk in self.systems.get(target_system, ()) if lk.side == "fleet"]
-            if known:
-                return known
-        return [f for f in self.fleet if f != src]
+            station = self.station_at.get(src.port)
+            if station is not None:  # that station's own link: its streams and replies
+                return [station]
+            return [g for g in self.ground if g not in self.upstream]
+        port = self.upstream.get(src, self.shared)
+        addrs = list(self.fleet)
+        if target_system and (known := self.systems.get(target_system)):
+            addrs = [a for a in addrs if a in known]
+        return [Link("fleet", a, port) for a in addrs]
 
 
 class UdpRouter:
     """The fleet side on `fleet_sock` (the simulator sends there; replies go to the sender),
-    the ground on `ground_sock`, to `outputs` and to whoever sends to it."""
+    the ground on `ground_sock`, to `outputs` and to whoever sends to it, and on each of
+    `station_ports` (bound here, on `host`); each station's own upstream socket is opened
+    here when its first packet is taken."""
 
     def __init__(self, fleet_sock: socket.socket, outputs: list[Addr],
                  ground_sock: socket.socket | None = None, own_messages: bool = False,
-                 listen_port: int = 0, signing_key: bytes | None = None):
+                 listen_port: int = 0, signing_key: bytes | None = None,
+                 station_ports: Sequence[int] = (), host: str = "127.0.0.1"):
         self.fleet_sock = fleet_sock
         self._own_ground = ground_sock is None
         self.ground_sock = ground_sock or socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         if self._own_ground:
-            self.ground_sock.bind(("127.0.0.1", listen_port))
-        self.routes = Routes(own_messages)
+            self.ground_sock.bind((host, listen_port))
+        self._socks: dict[int, tuple[str, socket.socket]] = {}  # local port -> side, socket
+        self._owned: list[socket.socket] = []  # station ports and upstreams: closed in stop()
+        self._new: list[int] = []  # sockets opened since the selector last looked
+        self._add_sock("fleet", fleet_sock)
+        self._add_sock("ground", self.ground_sock)
+        try:
+            for port in station_ports:
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                self._owned.append(s)
+                s.bind((host, port))
+                self._add_sock("ground", s)
+        except OSError:
+            self._close_owned()
+            raise
+        self.station_ports = [s.getsockname()[1] for s in self._owned]
+        self.routes = Routes(own_messages, shared=self._port(fleet_sock))
         for addr in outputs:
-            self.routes.add(Link("ground", addr))
+            self.routes.add_output(Link("ground", addr, self._port(self.ground_sock)))
         self.signing = signing_key is not None
         self._codec = {side: mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT,
                                       signing_key=signing_key)
@@ -96,6 +169,21 @@ class UdpRouter:
         self.sim_time_s = 0.0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+
+    @staticmethod
+    def _port(sock: socket.socket) -> int:
+        return int(sock.getsockname()[1])
+
+    def _add_sock(self, side: str, sock: socket.socket) -> int:
+        port = self._port(sock)
+        self._socks[port] = (side, sock)
+        self._new.append(port)
+        return port
+
+    def _close_owned(self) -> None:
+        for s in self._owned:
+            s.close()
+        self._owned.clear()
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="mavlink-router", daemon=True)
@@ -107,44 +195,73 @@ class UdpRouter:
             self._thread.join(timeout=2.0)
         if self._own_ground:
             self.ground_sock.close()
+        self._close_owned()
 
     def _run(self) -> None:
         sel = selectors.DefaultSelector()
-        sel.register(self.fleet_sock, selectors.EVENT_READ, "fleet")
-        sel.register(self.ground_sock, selectors.EVENT_READ, "ground")
         while not self._stop.is_set():
+            while self._new:  # the sockets opened meanwhile (a new station's upstream)
+                port = self._new.pop()
+                side, sock = self._socks[port]
+                sel.register(sock, selectors.EVENT_READ, (side, port))
             for key, _ in sel.select(timeout=0.2):
-                sock: Any = key.fileobj
+                rx: Any = key.fileobj
                 with contextlib.suppress(BlockingIOError, InterruptedError):
                     try:
-                        data, addr = sock.recvfrom(65536)
+                        data, addr = rx.recvfrom(65536)
                     except OSError:
                         continue
-                    self.on_datagram(key.data, data, addr)
+                    self.on_datagram(key.data[0], data, addr, key.data[1])
         sel.close()
 
     def stats(self) -> dict[str, Any]:
-        """Routing counters and, per side, what the codec took and refused."""
+        """Routing counters, the stations with a link of their own and, per side, what the
+        codec took and refused."""
         return {"signing": self.signing, "routes": dict(self.routes.counters),
+                "station_links": len(self.routes.upstream),
                 "codec": {side: c.counters.as_dict() for side, c in self._codec.items()}}
 
-    def on_datagram(self, side: str, data: bytes, addr: Addr) -> None:
-        src = Link(side, addr)
+    def _open_upstream(self, station: Link) -> None:
+        """A socket of the station's own towards the fleet (the simulator serves it as a link
+        of its own); on the fleet socket's host."""
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            s.bind((self.fleet_sock.getsockname()[0], 0))
+        except OSError as exc:
+            s.close()
+            self.routes.counters["upstream_failed"] += 1
+            log.warning("no own link for station %s:%d: %s", *station.addr, exc)
+            return
+        self._owned.append(s)
+        self.routes.pair(station, self._add_sock("fleet", s))
+        log.info("station %s:%d on port %d has its own link", *station.addr, station.port)
+
+    def on_datagram(self, side: str, data: bytes, addr: Addr, port: int | None = None) -> None:
+        """One datagram from `addr` on the router's port `port` (default: the side's first
+        socket)."""
+        if port is None:
+            port = self._port(self.fleet_sock if side == "fleet" else self.ground_sock)
+        src = Link(side, addr, port)
         out: dict[Link, list[bytes]] = {}
         msg: Any
         now_s = time.time() if self.signing else None  # signing: refuse stale new streams
-        for msg in self._codec[side].decode(data, now_s=now_s):
+        msgs = self._codec[side].decode(data, now_s=now_s)
+        if msgs and self.routes.needs_upstream(src):  # refused packets open no link
+            self._open_upstream(src)
+        for msg in msgs:
             name = msg.get_type()
             if side == "fleet" and name == "GLOBAL_POSITION_INT" \
-                    and msg.get_srcSystem() == ids.TARGET_SYSTEM:
+                    and msg.get_srcSystem() == ids.TARGET_SYSTEM and port == self.routes.shared:
                 self.sim_time_s = max(self.sim_time_s, msg.time_boot_ms / 1000.0)
             for dst in self.routes.route(src, msg.get_srcSystem(), name,
                                          getattr(msg, "target_system", 0)):
                 out.setdefault(dst, []).append(bytes(msg.get_msgbuf()))
         for dst, packets in out.items():
-            sock = self.fleet_sock if dst.side == "fleet" else self.ground_sock
+            entry = self._socks.get(dst.port)
+            if entry is None:
+                continue
             with contextlib.suppress(OSError):
-                sock.sendto(b"".join(packets), dst.addr)
+                entry[1].sendto(b"".join(packets), dst.addr)
             self.routes.counters[f"to_{dst.side}"] += len(packets)
 
 
@@ -166,6 +283,9 @@ def main(argv: list[str] | None = None) -> int:
                    "repeatable")
     p.add_argument("--listen", type=int, default=0, metavar="PORT",
                    help="also take ground stations that connect here (MAVSDK udpout://)")
+    p.add_argument("--station", type=int, action="append", default=[], metavar="PORT",
+                   help="a station port: each station that sends here gets its own link "
+                   "(streams, replies) to the fleet; repeatable")
     p.add_argument("--own-messages", action="store_true",
                    help="pass the project's FLEET_* messages to the ground too")
     p.add_argument("--signing-key", default=None, metavar="FILE",
@@ -183,11 +303,15 @@ def main(argv: list[str] | None = None) -> int:
         fleet.bind(("127.0.0.1", a.fleet_port))
     except OSError as exc:
         p.error(f"--fleet-port {a.fleet_port}: {exc.strerror}")
-    router = UdpRouter(fleet, outs, own_messages=a.own_messages, listen_port=a.listen,
-                       signing_key=key)
+    try:
+        router = UdpRouter(fleet, outs, own_messages=a.own_messages, listen_port=a.listen,
+                           signing_key=key, station_ports=a.station)
+    except OSError as exc:
+        fleet.close()
+        p.error(f"--listen/--station: {exc.strerror}")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s router %(message)s")
-    log.info("fleet on :%d, ground on :%d, outputs %s", a.fleet_port,
-             router.ground_sock.getsockname()[1], outs)
+    log.info("fleet on :%d, ground on :%d, stations on %s, outputs %s", a.fleet_port,
+             router.ground_sock.getsockname()[1], router.station_ports, outs)
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     router.start()

@@ -114,6 +114,7 @@ class Ground:
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
         self._addr = await resolve_companions(self.cfg, self.n)
+        self.links.companions = self._addr
         if self.cfg.gcs is not None:
             try:  # resolved once: a hostname in sendto would be a lookup per datagram
                 self.links.ground[await resolve_udp(*self.cfg.gcs, attempts=1)] = None
@@ -129,6 +130,7 @@ class Ground:
             self._ap[i], _ = await loop.create_datagram_endpoint(
                 functools.partial(_Endpoint, functools.partial(self._on_autopilot, i)),
                 sock=udp_socket(bind, self.cfg.ports.autopilot(i)))
+            self.links.ports[i] = self._ap[i]
 
     def close(self) -> None:
         for tr in filter(None, [self._hub, self.links.transport, *self._ap.values()]):
@@ -332,8 +334,10 @@ class Ground:
             if msg.get_srcSystem() != i:
                 self.hub.drops["foreign"] += 1
                 continue
-            for reply in srv.handle(msg, self.now_s(), addr):
+            replies = srv.handle(msg, self.now_s(), addr)
+            for reply in replies:
                 self._send(c, reply, addr, tr)
+            self.links.news(i, replies, addr)  # its texts to the ground stations too
 
     def _finish(self) -> None:
         self._record_only(records.end_msg(self.finished, self.step + 1))

@@ -14,6 +14,12 @@ the companion or a ground station on the vehicle's own autopilot port; signed, i
 signed fleet. The hub port acts on no command, and no port on a message with another
 follower's system id (`peers["refused_follower_ids"]`): a neighbour, even signed,
 commands no vehicle.
+
+Each link has its own state, as on SITL: stream rates (`CopterService.link`), replies
+(to the link that asked) and sequence. STATUSTEXT is the vehicle's news and goes to every
+link, as SITL's `send_text` does, even the text of a reply ("Arming motors" after the
+ack): the asker gets it after its reply, every other ground link and every other peer of
+the vehicle's autopilot port (not its companion, whose own replies it gets) at once.
 """
 
 from __future__ import annotations
@@ -42,6 +48,9 @@ STREAM_EVERY_S = 0.02
 MAX_STEP_S = 0.05
 """Plain autopilots: the airframe's longest integration step (between simulation steps
 it is flown to the time the streams report)."""
+
+NEWS = frozenset({"STATUSTEXT"})
+"""Replies that go to every link (SITL's send_text), not only to the link that asked."""
 
 TARGET_COMPONENT = dialect.MAV_COMP_ID_USER1
 """The target's component: not 1 (MAV_COMP_ID_AUTOPILOT1), so no tool takes it for a vehicle."""
@@ -84,6 +93,9 @@ class PeerLinks:
         self.ground: dict[Addr, None] = {}  # ground port peers: --gcs and whoever talks to it
         self.peers: Counter[str] = Counter()
         self.transport: asyncio.DatagramTransport | None = None
+        # each vehicle's autopilot port and its companion (set by the simulator's shell)
+        self.ports: dict[int, asyncio.DatagramTransport] = {}
+        self.companions: dict[int, Addr] = {}
         self._codecs: dict[tuple[int, Any], mc.Codec] = {}
         # what ground stations send to the ground port (sim-stats.json codec.ground)
         self.ground_rx = mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT, signing_key=key)
@@ -135,8 +147,10 @@ class PeerLinks:
             srv.link(addr)
         for msg in msgs:
             if self._station(msg, uav):
-                for reply in srv.handle(msg, t_s, addr):
+                replies = srv.handle(msg, t_s, addr)
+                for reply in replies:
                     self._to_peer(uav, addr, reply, tr)
+                self.news(uav, replies, addr)
         return msgs
 
     def _station(self, msg: Any, uav: int | None = None) -> bool:
@@ -160,9 +174,25 @@ class PeerLinks:
         """The vehicle's news (STATUSTEXT, MISSION_ITEM_REACHED, ...) to the other peers of
         its autopilot port, as SITL sends them on every link."""
         srv = self.services[uav]
-        for peer in [p for p in srv.links if p != skip and p not in self.ground]:
+        companion = self.companions.get(uav)
+        for peer in [p for p in srv.links
+                     if p != skip and p != companion and p not in self.ground]:
             for msg in news:
                 self._to_peer(uav, peer, msg, tr)
+
+    def news(self, uav: int, replies: list[Any], asker: Addr) -> None:
+        """The STATUSTEXT among `replies` to the link `asker`, to every other link: each
+        ground link and each peer of the vehicle's autopilot port but its companion."""
+        news = [m for m in replies if m.get_type() in NEWS]
+        if not news:
+            return
+        for gcs in self.ground:
+            if gcs != asker:
+                for msg in news:
+                    self.send(self.codec(uav, gcs), msg, gcs, self.transport, record=False)
+        tr = self.ports.get(uav)
+        if tr is not None:
+            self.autopilot_news(uav, news, asker, tr)
 
     def _to_peer(self, uav: int, peer: Addr, msg: Any, tr: asyncio.DatagramTransport) -> None:
         self.peers[f"sent_{msg.get_type()}"] += 1
@@ -181,8 +211,10 @@ class PeerLinks:
             if not self._station(msg):
                 continue
             for i, srv in self.services.items():
-                for reply in srv.handle(msg, t_s, addr):
+                replies = srv.handle(msg, t_s, addr)
+                for reply in replies:
                     self.send(self.codec(i, addr), reply, addr, self.transport, record=False)
+                self.news(i, replies, addr)
 
     def ground_streams(self, t_s: float) -> None:
         """The vehicles' streams due on each ground link (as each link asked)."""

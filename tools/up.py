@@ -49,6 +49,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gcs", default="udp:127.0.0.1:14550",
                         help="ground-station output, udp:HOST:PORT or 'none' "
                         "(default udp:127.0.0.1:14550: QGroundControl, MAVProxy)")
+    parser.add_argument("--gcs-stations", type=int, default=2, metavar="N",
+                        help="ground-station ports of the router, base+1..base+N (0..9, "
+                        "default 2), printed at start: each station that sends to one has its "
+                        "own stream rates and replies, as on SITL's links")
     parser.add_argument("--mqtt", default=None, metavar="URL",
                         help="external MQTT broker, mqtt://[user:pass@]host:port; 'none' for no "
                         "MQTT (default: an embedded broker on loopback)")
@@ -162,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
     spec = FleetSpec(
         scenario=Path(args.scenario), n=scenario.n_uavs, out_dir=out, speed=args.speed,
         duration_s=args.duration, seed=args.seed, run=args.run,
-        base_port=args.base_port or 15000, gcs=gcs,
+        base_port=args.base_port or 15000, gcs=gcs, stations=args.gcs_stations,
         mqtt_url=mqtt_url, fleet_name=args.fleet,
         signing_key=Path(args.signing_key) if args.signing_key else None,
         lockstep=not args.no_lockstep, target_from=args.target_from,
@@ -173,10 +177,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.base_port is None:  # a free range (without the ground station's port)
             spec = replace(spec, base_port=free_base_port(
-                scenario.n_uavs, avoid=() if gcs is None else (gcs[1],)))
+                scenario.n_uavs, avoid=() if gcs is None else (gcs[1],),
+                stations=args.gcs_stations))
         capture_warnings = check_spec(spec, scenario)
         if args.base_port is not None:
-            check_ports_free(PortPlan(args.base_port), scenario.n_uavs)
+            check_ports_free(PortPlan(args.base_port, args.gcs_stations), scenario.n_uavs)
         if args.web is not None:  # another fleet's view would answer on our URL
             check_tcp_port_free("--web", args.web)
     except OSError as exc:
@@ -208,6 +213,10 @@ def run(args: argparse.Namespace) -> int:
                  f"{duration:g} s simulated; run directory {out}"
                  + (f"; MQTT {mqtt_url}" if mqtt_url else "")
                  + (f"; real-time SCHED_FIFO {realtime}" if realtime else "; normal scheduling"))
+    if gcs is not None:
+        console.note(f"ground output udp:{gcs[0]}:{gcs[1]} (a station listening there)")
+    for k, port in enumerate(spec.plan.station_ports, 1):
+        console.note(f"ground station {k}: udp:127.0.0.1:{port} (its own streams and replies)")
     stop = _Stop()
     stop.install()
     code = 1
