@@ -104,9 +104,13 @@ def check_ports(spec: FleetSpec) -> PortPlan:
     not on one of the plan's ports. ValueError, one line, naming what to change."""
     check_fleet_size(spec.n, "fleet.uavs")
     try:
+        plan = PortPlan(spec.base_port)
+    except ValueError as exc:
+        raise ValueError(f"--base-port: {exc}") from None
+    try:
         plan = PortPlan(spec.base_port, spec.stations)
     except ValueError as exc:
-        raise ValueError(f"--base-port/--gcs-stations: {exc}") from None
+        raise ValueError(f"--gcs-stations: {exc}") from None
     ports = plan.ports(spec.n)
     if spec.gcs is not None and spec.gcs[0] in _LOOPBACK and spec.gcs[1] in ports:
         raise ValueError(

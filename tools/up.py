@@ -134,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
         free_base_port,
         stop_grace_s,
     )
-    from fleettrack.ports import PortPlan, parse_udp
+    from fleettrack.ports import MAX_STATIONS, PortPlan, parse_udp
     from fleettrack.runtime import PARENT_PID_ENV
     from fleettrack.scenario import ScenarioError, load_scenario
     from fleettrack.scenario.spec import check_flight
@@ -149,6 +149,9 @@ def run(args: argparse.Namespace) -> int:
         check_flight(scenario, args.duration)  # as python -m sim and -m companion check it
         gcs = None if args.gcs.lower() == "none" else parse_udp(args.gcs, "--gcs")
         check_positive("--speed", args.speed, allow_none=False)
+        if not 0 <= args.gcs_stations <= MAX_STATIONS:
+            raise ValueError(f"--gcs-stations must be 0..{MAX_STATIONS} (ports base+1.."
+                             f"base+{MAX_STATIONS}), got {args.gcs_stations}")
         realtime = realtime_priority(args.realtime)
     except (ScenarioError, ValueError) as exc:
         console.error(str(exc))
