@@ -224,3 +224,62 @@ def test_two_stations_each_get_their_own_rates_replies_and_all_texts(ground: Gro
     assert all(m.target_system == A_SYS for m in a.msgs if m.get_type() == "COMMAND_ACK")
     print("GLOBAL_POSITION_INT: A off, then", a2, "Hz; B", b10, "Hz; texts",
           [[m.text for m in s.of("STATUSTEXT", 4)] for s in every])
+
+
+# -- up: the station ports, printed and served ---------------------------------------
+
+def test_up_refuses_more_stations_than_the_plan_holds(tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]
+                                                      ) -> None:
+    from fleettrack.cli import main
+
+    code = main(["up", str(ROOT / "scenarios" / "nominal.toml"), "--gcs-stations", "10",
+                 "--quiet", "--out", str(tmp_path / "run")])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert code == 2 and len(err) == 1 and "--gcs-stations must be 0..9" in err[0], err
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.fleet
+@pytest.mark.timeout(180)
+def test_up_prints_each_station_port_and_serves_a_station_on_it(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import threading
+
+    from fleettrack.cli import main
+
+    text = (ROOT / "scenarios" / "nominal.toml").read_text().replace("uavs = 8", "uavs = 3")
+    scenario = tmp_path / "three.toml"
+    scenario.write_text(text.replace('name = "nominal"', 'name = "three"'))
+    base = free_base_port(3, stations=2)
+    station = Station(A_SYS, ("127.0.0.1", base + 2))
+    heard: set[int] = set()
+    stop = threading.Event()
+
+    def talk() -> None:  # a station on port 2: heartbeats until the vehicles answer
+        while not stop.is_set() and not {1, 2, 3} <= heard:
+            station.heartbeat()
+            station.pump()
+            heard.update(m.get_srcSystem() for m in station.msgs
+                         if m.get_type() == "HEARTBEAT")
+            stop.wait(0.1)
+
+    t = threading.Thread(target=talk, daemon=True)
+    t.start()
+    try:
+        code = main(["up", str(scenario), "--duration", "20", "--speed", "5", "--mqtt", "none",
+                     "--gcs", "none", "--quiet", "--base-port", str(base),
+                     "--gcs-stations", "2", "--out", str(tmp_path / "run")])
+    finally:
+        stop.set()
+        t.join(timeout=5)
+        station.close()
+    err = capsys.readouterr().err
+    assert code == 0, err
+    for k in (1, 2):
+        assert f"ground station {k}: udp:127.0.0.1:{base + k}" in err, err
+    assert {1, 2, 3} <= heard  # the vehicles, on station 2's own link
+    import json
+    assert json.loads((tmp_path / "run" / "router-stats.json").read_text())[
+        "station_links"] == 1
