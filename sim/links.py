@@ -87,8 +87,6 @@ class PeerLinks:
         self.out = outbox
         self.send = send  # Ground._send(codec, msg, addr, transport, record=...)
         self.clock = clock  # paces the streams (None: simulation time)
-        # the target's GLOBAL_POSITION_INT is recorded: signed as the run's other records
-        self.target = mc.Codec(ids.TARGET_SYSTEM, TARGET_COMPONENT, signing_key=key)
         self.key = key
         self.ground: dict[Addr, None] = {}  # ground port peers: --gcs and whoever talks to it
         self.peers: Counter[str] = Counter()
@@ -109,6 +107,15 @@ class PeerLinks:
         if c is None:  # a ground station's link: its own sequence, signed in a signed fleet
             c = self._codecs[(uav, peer)] = mc.Codec(uav, ids.AUTOPILOT_COMPONENT,
                                                      signing_key=self.key)
+        return c
+
+    def target_codec(self, peer: Any) -> mc.Codec:
+        """The target's codec on a ground link: its own sequence there too (one codec for
+        all links would leave gaps on each); signed as the run's other records."""
+        c = self._codecs.get((ids.TARGET_SYSTEM, peer))
+        if c is None:
+            c = self._codecs[(ids.TARGET_SYSTEM, peer)] = mc.Codec(
+                ids.TARGET_SYSTEM, TARGET_COMPONENT, signing_key=self.key)
         return c
 
     def fly(self, dt: float, t: float) -> list[tuple[float, float]]:
@@ -230,18 +237,20 @@ class PeerLinks:
         vehicle's news, sent to the ground links, returned."""
         news = {i: srv.statustexts() for i, srv in self.services.items()}
         self.ground_streams(t_s)
-        for gcs in self.ground:
+        position = None
+        if k % target_every == 0:
+            lat, lon, a = self.home.from_enu(float(truth[0]), float(truth[1]), 0.0)
+            vel = (float(truth[3]), float(truth[2]), 0.0) if len(truth) > 2 else (0.0,) * 3
+            position = mc.global_position_int_msg(t_s, lat, lon, a, vel_ned_mps=vel)
+        for j, gcs in enumerate(self.ground):
             for i in self.services:
                 for msg in news[i]:
                     self.send(self.codec(i, gcs), msg, gcs, self.transport, record=False)
+            target = self.target_codec(gcs)
             if k % 10 == 0:
-                self.send(self.target, target_heartbeat(), gcs, self.transport, record=False)
-            if k % target_every == 0:
-                lat, lon, a = self.home.from_enu(float(truth[0]), float(truth[1]), 0.0)
-                vel = (float(truth[3]), float(truth[2]), 0.0) if len(truth) > 2 else (0.0,) * 3
-                self.send(self.target, mc.global_position_int_msg(t_s, lat, lon, a,
-                                                                  vel_ned_mps=vel),
-                          gcs, self.transport)
+                self.send(target, target_heartbeat(), gcs, self.transport, record=False)
+            if position is not None:  # recorded once, the first link's copy
+                self.send(target, position, gcs, self.transport, record=j == 0)
         return news
 
 
