@@ -225,8 +225,8 @@ def test_two_stations_each_get_their_own_rates_replies_and_all_texts(ground: Gro
     for s in every:  # each link its own sequence: the target's and a vehicle's, no gap
         for sysid in (100, 4):
             seq = [m.get_seq() for m in s.msgs if m.get_srcSystem() == sysid]
-            assert len(seq) > 10 and all((y - x) % 256 == 1 for x, y in zip(seq, seq[1:])), (
-                sysid, seq[:40])
+            gaps = [(y - x) % 256 for x, y in zip(seq[:-1], seq[1:], strict=True)]
+            assert len(seq) > 10 and set(gaps) == {1}, (sysid, seq[:40])
     print("GLOBAL_POSITION_INT: A off, then", a2, "Hz; B", b10, "Hz; texts",
           [[m.text for m in s.of("STATUSTEXT", 4)] for s in every])
 
