@@ -43,7 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=None, help="seed (default: the scenario's)")
     parser.add_argument("--run", type=int, default=0, help="Monte Carlo run index to fly")
     parser.add_argument("--base-port", type=int, default=None,
-                        help="base UDP port of the fleet's plan: base, base+11..19 and "
+                        help="base UDP port of the fleet's plan: base, the station ports "
+                        "base+1..N (--gcs-stations), base+11..19 and "
                         "base+21..29 for followers 1..9, base+210..299 and base+410..499 for "
                         "10..99 (default: a free range)")
     parser.add_argument("--gcs", default="udp:127.0.0.1:14550",
