@@ -4,8 +4,9 @@ A plain simulated fleet (`python -m sim --plain`) sends its ground output to a
 `fleettrack.router.UdpRouter` with three station ports from the port plan, as
 `fleettrack up` runs it. Station A and C are pymavlink sockets; station B is MAVProxy
 (its own heartbeats open B's link, its `--out` brings what it hears to a socket the
-test reads, and what that socket sends reaches the fleet through MAVProxy). Each
-station's stream rates, replies and acks stay its own; STATUSTEXT reaches all.
+test reads, and what that socket sends reaches the fleet through MAVProxy); station D
+is on vehicle 4's autopilot port, as at SITL. Each station's stream rates, replies and
+acks stay its own; STATUSTEXT reaches all, D too.
 Rates are counted over the messages' own stamps (time_boot_ms, simulation time).
 """
 
@@ -32,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "scenarios" / "paper.toml"
 N = 8
 d = mc.dialect
-A_SYS, B_SYS, C_SYS = 245, 246, 247  # the stations' system ids (B's test socket)
+A_SYS, B_SYS, C_SYS, D_SYS = 245, 246, 247, 248  # the stations' ids (B's test socket)
 GPI = d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
 
 
@@ -144,6 +145,8 @@ class Ground:
             cwd=ROOT, stdout=self.logs[0], stderr=subprocess.STDOUT)
         self.a = Station(A_SYS, ("127.0.0.1", self.plan.station(1)))
         self.c = Station(C_SYS, ("127.0.0.1", self.plan.station(3)))
+        # and D straight on vehicle 4's autopilot port, as at SITL
+        self.d = Station(D_SYS, ("127.0.0.1", self.plan.autopilot(4)))
         self.b = Station(B_SYS, None)  # MAVProxy's --out
         exe = shutil.which("mavproxy.py", path=str(Path(sys.executable).parent))
         assert exe is not None, "MAVProxy is a dev dependency"
@@ -163,7 +166,7 @@ class Ground:
                 p.wait()
         self.router.stop()
         self.fleet_sock.close()
-        for s in (self.a, self.b, self.c):
+        for s in (self.a, self.b, self.c, self.d):
             s.close()
         for f in self.logs:
             f.close()
@@ -177,20 +180,21 @@ def ground(tmp_path: Path) -> Iterator[Ground]:
 
 
 def test_two_stations_each_get_their_own_rates_replies_and_all_texts(ground: Ground) -> None:
-    a, b, c = ground.a, ground.b, ground.c
+    a, b, c, d4 = ground.a, ground.b, ground.c, ground.d
     every = [a, b, c]
+    talkers = [*every, d4]  # all keep their links with heartbeats
     # every station hears the fleet on its own link (B through MAVProxy)
-    pump_until(every, lambda: all(s.of("GLOBAL_POSITION_INT", 1) and s.of("HEARTBEAT", 2)
+    pump_until(talkers, lambda: all(s.of("GLOBAL_POSITION_INT", 1) and s.of("HEARTBEAT", 2)
                                   for s in every), 60, "every station's streams")
     assert ground.router.stats()["station_links"] == 3
 
     # A: vehicle 1's position off; B: 10 Hz. Each gets its ack, the other none of it.
     a.send(interval(1, -1))
     b.send(interval(1, 100_000))
-    pump_until(every, lambda: a.of("COMMAND_ACK", 1) and b.of("COMMAND_ACK", 1), 20, "acks")
+    pump_until(talkers, lambda: a.of("COMMAND_ACK", 1) and b.of("COMMAND_ACK", 1), 20, "acks")
     t_off = max(m.time_boot_ms / 1000.0 for m in a.of("GLOBAL_POSITION_INT", 2))
     t_b = max(m.time_boot_ms / 1000.0 for m in b.of("GLOBAL_POSITION_INT", 2))
-    pump_until(every, lambda: max(stamps(b, 1, 0.0) + [0.0]) > t_b + 5.0
+    pump_until(talkers, lambda: max(stamps(b, 1, 0.0) + [0.0]) > t_b + 5.0
                and max(stamps(a, 2, 0.0) + [0.0]) > t_off + 5.0, 40, "5 s of streams")
     assert stamps(a, 1, t_off + 0.5) == []  # off for A ...
     b10 = rate_hz(stamps(b, 1, 0.0), t_b + 0.5, t_b + 4.5)
@@ -198,9 +202,9 @@ def test_two_stations_each_get_their_own_rates_replies_and_all_texts(ground: Gro
 
     # A: 2 Hz now; B keeps its 10 Hz
     a.send(interval(1, 500_000))
-    pump_until(every, lambda: len(a.of("COMMAND_ACK", 1)) >= 2, 20, "A's second ack")
+    pump_until(talkers, lambda: len(a.of("COMMAND_ACK", 1)) >= 2, 20, "A's second ack")
     t2 = max(m.time_boot_ms / 1000.0 for m in a.of("GLOBAL_POSITION_INT", 2))
-    pump_until(every, lambda: max(stamps(a, 2, 0.0)) > t2 + 6.0
+    pump_until(talkers, lambda: max(stamps(a, 2, 0.0)) > t2 + 6.0
                and max(stamps(b, 1, 0.0)) > t2 + 6.0, 40, "6 s more of streams")
     a2 = rate_hz(stamps(a, 1, 0.0), t2 + 1.0, t2 + 6.0)
     b10 = rate_hz(stamps(b, 1, 0.0), t2 + 1.0, t2 + 6.0)
@@ -209,17 +213,18 @@ def test_two_stations_each_get_their_own_rates_replies_and_all_texts(ground: Gro
 
     # A's parameter read: the reply reaches A alone (C asked nothing)
     a.send(d.MAVLink_param_request_read_message(3, 1, b"SYSID_THISMAV", -1))
-    pump_until(every, lambda: a.of("PARAM_VALUE", 3), 20, "A's PARAM_VALUE")
+    pump_until(talkers, lambda: a.of("PARAM_VALUE", 3), 20, "A's PARAM_VALUE")
     # A arms vehicle 4: its ack to A, its STATUSTEXT to every station
     a.send(d.MAVLink_command_long_message(4, 1, d.MAV_CMD_COMPONENT_ARM_DISARM, 0,
                                           1, 0, 0, 0, 0, 0, 0))
-    pump_until(every, lambda: all(s.of("STATUSTEXT", 4) for s in every), 20,
-               "vehicle 4's STATUSTEXT on every station")
+    pump_until(talkers, lambda: all(s.of("STATUSTEXT", 4) for s in [*every, d4]), 20,
+               "vehicle 4's STATUSTEXT on every station and on its autopilot port")
     assert [m.command for m in a.of("COMMAND_ACK", 4)] == [d.MAV_CMD_COMPONENT_ARM_DISARM]
     for s in every:
         s.pump()
     assert c.of("PARAM_VALUE", 3) == [] and c.of("COMMAND_ACK", 4) == []
     assert b.of("COMMAND_ACK", 4) == [] and c.of("COMMAND_ACK", 1) == []
+    assert d4.of("COMMAND_ACK", 4) == []
     assert all(m.target_system != A_SYS for m in b.msgs if m.get_type() == "COMMAND_ACK")
     assert all(m.target_system == A_SYS for m in a.msgs if m.get_type() == "COMMAND_ACK")
     for s in every:  # each link its own sequence: the target's and a vehicle's, no gap
