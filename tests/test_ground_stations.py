@@ -211,6 +211,20 @@ def test_two_stations_each_get_their_own_rates_replies_and_all_texts(ground: Gro
     assert 1.2 <= a2 <= 3.0, a2
     assert 6.0 <= b10 <= 12.0, b10
 
+    # each link's interval, asked by each: A's 2 Hz, B's 10 Hz; a TIMESYNC reply to A alone
+    ask = d.MAVLink_command_long_message(1, 1, d.MAV_CMD_GET_MESSAGE_INTERVAL, 0,
+                                         GPI, 0, 0, 0, 0, 0, 0)
+    a.send(ask)
+    b.send(ask)
+    a.send(d.MAVLink_timesync_message(0, 123456789))
+    pump_until(talkers, lambda: a.of("MESSAGE_INTERVAL", 1) and b.of("MESSAGE_INTERVAL", 1)
+               and a.of("TIMESYNC", 1), 20, "MESSAGE_INTERVAL and TIMESYNC replies")
+    assert [m.interval_us for m in a.of("MESSAGE_INTERVAL", 1)] == [500_000]
+    assert [m.interval_us for m in b.of("MESSAGE_INTERVAL", 1)] == [100_000]
+    assert c.of("MESSAGE_INTERVAL", 1) == []
+    for s in (b, c):
+        assert [m for m in s.msgs if m.get_type() == "TIMESYNC" and m.ts1 == 123456789] == []
+
     # A's parameter read: the reply reaches A alone (C asked nothing)
     a.send(d.MAVLink_param_request_read_message(3, 1, b"SYSID_THISMAV", -1))
     pump_until(talkers, lambda: a.of("PARAM_VALUE", 3), 20, "A's PARAM_VALUE")
