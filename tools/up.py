@@ -51,12 +51,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=None, help="seed (default: the scenario's)")
     parser.add_argument("--run", type=int, default=0, help="Monte Carlo run index to fly")
     parser.add_argument("--base-port", type=int, default=None,
-                        help="base UDP port of the fleet's plan: base, base+11..19 and "
+                        help="base UDP port of the fleet's plan: base, the station ports "
+                        "base+1..N (--gcs-stations), base+11..19 and "
                         "base+21..29 for followers 1..9, base+210..299 and base+410..499 for "
                         "10..99 (default: a free range)")
     parser.add_argument("--gcs", default="udp:127.0.0.1:14550",
                         help="ground-station output, udp:HOST:PORT or 'none' "
                         "(default udp:127.0.0.1:14550: QGroundControl, MAVProxy)")
+    parser.add_argument("--gcs-stations", type=int, default=2, metavar="N",
+                        help="ground-station ports of the router, base+1..base+N (0..9, "
+                        "default 2), printed at start: each station that sends to one has its "
+                        "own stream rates and replies, as on SITL's links")
     parser.add_argument("--mqtt", default=None, metavar="URL",
                         help="external MQTT broker, mqtt://host:port; 'none' for no MQTT "
                         "(default: an embedded broker on loopback, which takes only the run's "
@@ -151,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
         free_base_port,
         stop_grace_s,
     )
-    from fleettrack.ports import PortPlan, parse_udp
+    from fleettrack.ports import MAX_STATIONS, PortPlan, parse_udp
     from fleettrack.runtime import PARENT_PID_ENV
     from fleettrack.scenario import ScenarioError, load_scenario
     from fleettrack.scenario.spec import check_flight
@@ -166,6 +171,9 @@ def run(args: argparse.Namespace) -> int:
         check_flight(scenario, args.duration)  # as python -m sim and -m companion check it
         gcs = None if args.gcs.lower() == "none" else parse_udp(args.gcs, "--gcs")
         check_positive("--speed", args.speed, allow_none=False)
+        if not 0 <= args.gcs_stations <= MAX_STATIONS:
+            raise ValueError(f"--gcs-stations must be 0..{MAX_STATIONS} (ports base+1.."
+                             f"base+{MAX_STATIONS}), got {args.gcs_stations}")
         realtime = realtime_priority(args.realtime)
     except (ScenarioError, ValueError) as exc:
         console.error(str(exc))
@@ -202,7 +210,7 @@ def run(args: argparse.Namespace) -> int:
     spec = FleetSpec(
         scenario=Path(args.scenario), n=scenario.n_uavs, out_dir=out, speed=args.speed,
         duration_s=args.duration, seed=args.seed, run=args.run,
-        base_port=args.base_port or 15000, gcs=gcs,
+        base_port=args.base_port or 15000, gcs=gcs, stations=args.gcs_stations,
         mqtt_url=mqtt_url, fleet_name=args.fleet,
         mqtt_credentials=Path(args.mqtt_credentials) if args.mqtt_credentials else None,
         mqtt_ca=Path(args.mqtt_ca) if args.mqtt_ca else None,
@@ -215,10 +223,11 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.base_port is None:  # a free range (without the ground station's port)
             spec = replace(spec, base_port=free_base_port(
-                scenario.n_uavs, avoid=() if gcs is None else (gcs[1],)))
+                scenario.n_uavs, avoid=() if gcs is None else (gcs[1],),
+                stations=args.gcs_stations))
         capture_warnings = check_spec(spec, scenario)
         if args.base_port is not None:
-            check_ports_free(PortPlan(args.base_port), scenario.n_uavs)
+            check_ports_free(PortPlan(args.base_port, args.gcs_stations), scenario.n_uavs)
         if args.web is not None:  # another fleet's view would answer on our URL
             check_tcp_port_free("--web", args.web)
     except OSError as exc:
@@ -257,6 +266,10 @@ def run(args: argparse.Namespace) -> int:
                  + (f" (users: {out}/mqtt/fleet.cred, read-only {out}/mqtt/viewer.cred)"
                     if broker is not None else "")
                  + (f"; real-time SCHED_FIFO {realtime}" if realtime else "; normal scheduling"))
+    if gcs is not None:
+        console.note(f"ground output udp:{gcs[0]}:{gcs[1]} (a station listening there)")
+    for k, port in enumerate(spec.plan.station_ports, 1):
+        console.note(f"ground station {k}: udp:127.0.0.1:{port} (its own streams and replies)")
     stop = _Stop()
     stop.install()
     code = 1
