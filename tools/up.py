@@ -42,7 +42,9 @@ from .options import add_scenario_argument, scenario_path
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_scenario_argument(parser)
     parser.add_argument("--speed", type=float, default=10.0,
-                        help="simulation speed factor (default 10)")
+                        help="simulation speed factor (default 10); a ground station's "
+                        "actions are stretched by it too: 3 s of LOITER at --speed 10 is 30 "
+                        "simulated seconds. Fly at --speed 1 to command vehicles by hand")
     parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="simulated seconds (default: the scenario's)")
     parser.add_argument("--out", default=None, metavar="DIR",
