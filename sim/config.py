@@ -38,6 +38,7 @@ class SimConfig:
     realtime: int = 0  # SCHED_FIFO priority, 0: normal scheduling
     plain: bool = False  # SITL-like autopilots that know nothing of the lockstep
     ground_port: int = 0  # the ground link's own port (0: any free one)
+    peer_timeout_s: float = 30.0  # a station silent this long (wall s) gets no more streams
     # the target capture's fix gaps (s on the run clock): set from the capture, not an option
     truth_gaps_s: tuple[tuple[float, float], ...] = ()
 
@@ -91,6 +92,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ground-port", type=int, default=0, metavar="PORT",
                    help="UDP port the ground link sends from and takes commands on "
                    "(default: any free port; ground stations may also just reply to it)")
+    p.add_argument("--peer-timeout", type=float, default=30.0, metavar="S",
+                   help="wall seconds after which a ground station or autopilot-port peer "
+                   "that has sent nothing gets no more streams, until it talks again "
+                   "(default 30; stations send HEARTBEAT at 1 Hz; --gcs never expires)")
     add_realtime_argument(p)
     return p
 
@@ -105,6 +110,7 @@ def config_from_args(argv: list[str] | None = None) -> SimConfig:
         check_positive("--duration", a.duration)
         check_positive("--wait-followers", a.wait_followers, allow_none=False, allow_zero=True)
         check_positive("--lockstep-timeout", a.lockstep_timeout, allow_none=False)
+        check_positive("--peer-timeout", a.peer_timeout, allow_none=False)
         check_sysid("--target-sysid", a.target_sysid)
         if a.run < 0:
             raise ValueError(f"--run must be >= 0, got {a.run}")
@@ -131,4 +137,5 @@ def config_from_args(argv: list[str] | None = None) -> SimConfig:
         fleet_name=a.fleet, target_from=a.target_from, target_sysid=a.target_sysid,
         lockstep=not (a.no_lockstep or a.plain), lockstep_timeout_s=a.lockstep_timeout,
         realtime=a.realtime, plain=a.plain, ground_port=a.ground_port,
+        peer_timeout_s=a.peer_timeout,
     )

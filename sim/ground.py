@@ -80,7 +80,8 @@ class Ground:
         self._ap, self._addr = dict[int, asyncio.DatagramTransport](), dict[int, Addr]()
         # lockstep runs at any speed: ground stations get their streams at wall rates
         self.links = PeerLinks(self.services, self.home, self._out, self._send,
-                               None if cfg.plain else time.monotonic, signing_key)
+                               None if cfg.plain else time.monotonic, signing_key,
+                               peer_timeout_s=cfg.peer_timeout_s)
         self.schedule = ScheduledLabels(scenario.faults)
         self.stop, self._barrier = asyncio.Event(), asyncio.Event()
         self.finished, self.timed_out, self.wall_s = False, list[int](), 0.0  # steps

@@ -81,7 +81,7 @@ def target_heartbeat() -> Any:
 class PeerLinks:
     def __init__(self, services: dict[int, CopterService], home: Home, outbox: Outbox,
                  send: Callable[..., None], clock: Callable[[], float] | None = None,
-                 key: bytes | None = None):
+                 key: bytes | None = None, peer_timeout_s: float = 30.0):
         self.services = services
         self.home = home
         self.out = outbox
@@ -89,6 +89,11 @@ class PeerLinks:
         self.clock = clock  # paces the streams (None: simulation time)
         self.key = key
         self.ground: dict[Addr, None] = {}  # ground port peers: --gcs and whoever talks to it
+        # when each peer that talked (a station on the ground port or an autopilot port)
+        # was last heard, wall monotonic s; the fixed outputs (--gcs) are not here: they
+        # never expire
+        self.heard: dict[Addr, float] = {}
+        self.peer_timeout_s = peer_timeout_s
         self.peers: Counter[str] = Counter()
         self.transport: asyncio.DatagramTransport | None = None
         # each vehicle's autopilot port and its companion (set by the simulator's shell)
@@ -152,6 +157,7 @@ class PeerLinks:
         msgs = self.port_rx[uav].decode(data, now_s=time.time() if self.key else None)
         if msgs:  # SITL streams to whoever talks to it (a refused packet opens no link)
             srv.link(addr)
+            self.heard[addr] = time.monotonic()
         for msg in msgs:
             if self._station(msg, uav):
                 replies = srv.handle(msg, t_s, addr)
@@ -213,6 +219,7 @@ class PeerLinks:
         msgs = self.ground_rx.decode(data, now_s=time.time() if self.key else None)
         if msgs:  # a refused packet (unsigned, in a signed fleet) opens no link
             self.ground.setdefault(addr, None)
+            self.heard[addr] = time.monotonic()
         for msg in msgs:
             self.peers[f"ground_{msg.get_type()}"] += 1
             if not self._station(msg):
@@ -222,6 +229,19 @@ class PeerLinks:
                 for reply in replies:
                     self.send(self.codec(i, addr), reply, addr, self.transport, record=False)
                 self.news(i, replies, addr)
+
+    def expire(self, now: float) -> None:
+        """Forget the peers silent for `peer_timeout_s` (wall s): no more streams to an
+        address that sent one packet long ago; one that talks again starts a new link."""
+        gone = [a for a, t in self.heard.items() if now - t > self.peer_timeout_s]
+        for addr in gone:
+            del self.heard[addr]
+            self.ground.pop(addr, None)
+            for srv in self.services.values():
+                srv.links.pop(addr, None)
+            self.peers["expired"] += 1
+            log.info("peer %s:%d silent for %.0f s: no more streams to it", *addr,
+                     self.peer_timeout_s)
 
     def ground_streams(self, t_s: float) -> None:
         """The vehicles' streams due on each ground link (as each link asked)."""
@@ -236,6 +256,8 @@ class PeerLinks:
         """The vehicles' streams (as each link asked) and the target's position; each
         vehicle's news, sent to the ground links, returned."""
         news = {i: srv.statustexts() for i, srv in self.services.items()}
+        if self.heard:
+            self.expire(time.monotonic())
         self.ground_streams(t_s)
         position = None
         if k % target_every == 0:
