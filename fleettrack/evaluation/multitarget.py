@@ -115,10 +115,11 @@ def gospa(truths: ArrayLike, estimates: ArrayLike, c: float, p: float = 2.0) -> 
     D, cost = _pair_costs(X, Y, c, p)
     rows, cols = linear_sum_assignment(cost)
     # A pair at c or beyond is one missed truth and one false estimate (same cost, c^p).
-    close = D[rows, cols] < c
+    d = D[rows, cols]
+    close = d < c
     rows, cols = rows[close].astype(np.int64), cols[close].astype(np.int64)
     k = int(rows.shape[0])
-    localisation = float(np.sum(D[rows, cols] ** p))
+    localisation = float(np.sum(d[close] ** p))
     missed, false = half * (m - k), half * (n - k)
     total = localisation + missed + false
     return GOSPA(total ** (1.0 / p), localisation, missed, false, m - k, n - k, rows, cols)
