@@ -19,6 +19,9 @@ from __future__ import annotations
 import datetime
 import itertools
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -28,6 +31,7 @@ from stonesoup.types.state import State
 
 from fleettrack.evaluation.multitarget import gospa, ospa
 
+ROOT = Path(__file__).resolve().parents[1]
 T0 = datetime.datetime(2026, 1, 1)
 TOL = 1e-9
 
@@ -252,3 +256,13 @@ def test_known_values() -> None:
 def test_bad_input_is_refused(call) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(ValueError):
         call()
+
+
+def test_the_benchmark_runs_and_its_equality_check_holds() -> None:
+    """benchmarks/bench_gospa.py asserts ours equal to Stone Soup's on its own sets before
+    it times them; a few sets keep it from rotting."""
+    done = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_gospa.py"),
+                           "--k", "3", "--sets", "5", "--repeat", "1"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "GOSPA ours" in done.stdout

@@ -44,20 +44,21 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linear_sum_assignment
 
 from fleettrack.core.types import FloatArray
 
-IntArray = np.ndarray
-"""1-D integer indices (numpy's int64)."""
+IntArray = NDArray[np.int64]
+"""1-D row indices into a set."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class GOSPA:
     """One GOSPA evaluation (alpha = 2). The parts are in distance^p and add up to
     `distance ** p`; `truth_index[k]` and `estimate_index[k]` are the k-th assigned pair
-    (closer than c), rows of the sets as given."""
+    (closer than c), rows of the sets as given. (No `==`: it holds arrays; compare
+    the fields.)"""
 
     distance: float
     localisation: float
