@@ -29,7 +29,7 @@ from stonesoup.metricgenerator.ospametric import GOSPAMetric, OSPAMetric
 from stonesoup.types.array import StateVector
 from stonesoup.types.state import State
 
-from fleettrack.evaluation.multitarget import gospa, ospa
+from fleettrack.evaluation.multitarget import gospa, gospa_series, ospa
 
 ROOT = Path(__file__).resolve().parents[1]
 T0 = datetime.datetime(2026, 1, 1)
@@ -240,6 +240,22 @@ def test_known_values() -> None:
     assert ospa([], [], c=10.0) == 0.0
     # m = 1, n = 2, one exact: (1/2 (0 + 10^2))^(1/2)
     assert ospa(origin, [[0.0, 0.0], [1.0, 1.0]], c=10.0) == pytest.approx(math.sqrt(50.0))
+
+
+def test_the_series_is_the_steps_one_by_one() -> None:
+    sets = _random_sets(seed=6, count=40)
+    series = gospa_series([X for X, _ in sets], [Y for _, Y in sets], c=10.0)
+    for t, (X, Y) in enumerate(sets):
+        g = gospa(X, Y, c=10.0)
+        assert (series.distance[t], series.localisation[t], series.missed[t], series.false[t],
+                series.n_missed[t], series.n_false[t]) == (g.distance, g.localisation,
+                                                           g.missed, g.false, g.n_missed,
+                                                           g.n_false)
+    want = math.sqrt(sum(gospa(X, Y, c=10.0).distance ** 2 for X, Y in sets) / len(sets))
+    assert series.rms() == pytest.approx(want, rel=1e-12)
+    assert gospa_series([], [], c=10.0).rms() == 0.0
+    with pytest.raises(ValueError, match="steps differ"):
+        gospa_series([np.zeros((1, 2))], [], c=10.0)
 
 
 @pytest.mark.parametrize("call", [

@@ -41,7 +41,9 @@ it does not split into missed and false parts.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -142,3 +144,36 @@ def ospa(truths: ArrayLike, estimates: ArrayLike, c: float, p: float = 2.0) -> f
     # (1/n) (sum of the m assigned d_c^p + c^p for each of the n - m left over), m <= n
     total = (float(np.sum(cost[rows, cols])) + c**p * (big - min(m, n))) / big
     return float(total ** (1.0 / p))
+
+
+@dataclass(frozen=True, eq=False)
+class GOSPASeries:
+    """GOSPA at each of T steps: parallel (T,) arrays, the parts in distance^p as in
+    `GOSPA`."""
+
+    distance: FloatArray
+    localisation: FloatArray
+    missed: FloatArray
+    false: FloatArray
+    n_missed: IntArray
+    n_false: IntArray
+
+    def rms(self) -> float:
+        """sqrt(mean_t GOSPA_t^2), the figure of García-Fernández's papers (and of the
+        issue's goals) over the steps given."""
+        return float(np.sqrt(np.mean(self.distance**2))) if self.distance.size else 0.0
+
+
+def gospa_series(truths: Sequence[ArrayLike], estimates: Sequence[ArrayLike], c: float,
+                 p: float = 2.0) -> GOSPASeries:
+    """`gospa` at each step: truths[t] against estimates[t], as many steps on each side."""
+    if len(truths) != len(estimates):
+        raise ValueError(f"steps differ: {len(truths)} of truths, {len(estimates)} of estimates")
+    steps = [gospa(X, Y, c, p) for X, Y in zip(truths, estimates, strict=True)]
+
+    def column(name: str, dtype: type) -> NDArray[Any]:
+        return np.array([getattr(g, name) for g in steps], dtype=dtype)
+
+    return GOSPASeries(column("distance", np.float64), column("localisation", np.float64),
+                       column("missed", np.float64), column("false", np.float64),
+                       column("n_missed", np.int64), column("n_false", np.int64))
