@@ -8,8 +8,6 @@ from 20 s. No process, no socket: a scenario in, a score out.
     .venv/bin/python examples/fly_in_process.py [--duration S] [--runs N]
 """
 
-from __future__ import annotations
-
 import argparse
 from pathlib import Path
 
@@ -40,8 +38,9 @@ def main() -> None:
     mean = score["mean"]
     print(f"fleet: RMSE {figure(mean['rmse_estimate_m'], ' m')}, NEES {figure(mean['nees'])}, "
           f"centralized filter {figure(score['centralized']['rmse_m'], ' m')}")
-    for fault in score["fdi"]["faults"]:
-        print(f"fault {fault['type']} on UAV {fault['uav']} from {fault['onset_s']:g} s: "
+    for fault in score["fdi"]["faults"]:  # a CN fault names its link's two ends
+        uavs = "-".join(map(str, fault["uav"])) if isinstance(fault["uav"], list) else fault["uav"]
+        print(f"fault {fault['type']} on UAV {uavs} from {fault['onset_s']:g} s: "
               f"detected in {fault['detected_fraction']:.0%} of runs, "
               f"median delay {figure(fault['median_delay_s'], ' s')}")
     print(f"false alarms: {score['fdi']['false_alarms_per_10k_steps']:.2f} per 10k steps")
