@@ -50,9 +50,9 @@ def main() -> None:
         sc = replace(paper, duration_s=30.0, fusion=FusionConfig(rule, 3))
         world = generate(sc, 1, sc.seed)
         ref = run_reference(world, 0)  # estimates x, P: (steps, followers, ...)
-        e = ref.x[:, :, :2] - world.truth[0][:, None, :2]
-        e, P = e[world.t_s >= sc.score_from_s], ref.P[world.t_s >= sc.score_from_s]
-        nees = (e[..., 0] ** 2 / P[..., 0, 0] + e[..., 1] ** 2 / P[..., 1, 1]) / 2  # scored
+        k = world.t_s >= sc.score_from_s  # the scored steps; position errors, covariances:
+        e, P = ref.x[k, :, :2] - world.truth[0][k, None, :2], ref.P[k]
+        nees = (e[..., 0] ** 2 / P[..., 0, 0] + e[..., 1] ** 2 / P[..., 1, 1]) / 2  # per axis
         print(f"rule {rule}: RMSE {np.sqrt((e**2).sum(-1).mean()):.2f} m, NEES {nees.mean():.2f}")
 
 
