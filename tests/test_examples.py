@@ -8,9 +8,12 @@ of the library (nothing imported or reached that starts with an underscore).
 from __future__ import annotations
 
 import ast
+import os
 import re
 import subprocess
 import sys
+import time
+import uuid
 from pathlib import Path
 
 import pytest
@@ -21,12 +24,34 @@ SCRIPTS = ("fly_in_process.py", "new_fusion_rule.py", "drive_with_mavsdk.py")
 NUMBER = r"([0-9.]+)"
 
 
+def left_behind(mark: str) -> list[int]:
+    """The processes still running with `mark` in their environment (inherited from the
+    script: its simulator, its mavsdk_server)."""
+    pids = []
+    for environ in Path("/proc").glob("[0-9]*/environ"):
+        try:
+            if mark.encode() in environ.read_bytes():
+                pids.append(int(environ.parent.name))
+        except OSError:  # gone meanwhile, or not ours to read
+            continue
+    return pids
+
+
 def run(script: str, *args: str, cwd: Path, timeout_s: float) -> str:
-    """The script's standard output; it must end by itself, with status 0. Run from another
-    directory than the repository's: its paths are its own, not the caller's."""
+    """The script's standard output; it must end by itself, with status 0, and leave no
+    process behind. Run from another directory than the repository's: its paths are its
+    own, not the caller's."""
+    mark = f"FLEETTRACK_EXAMPLE_RUN={uuid.uuid4().hex}"
+    name, _, value = mark.partition("=")
     done = subprocess.run([sys.executable, str(EXAMPLES / script), *args], cwd=cwd,
-                          capture_output=True, text=True, timeout=timeout_s)
+                          capture_output=True, text=True, timeout=timeout_s,
+                          env={**os.environ, name: value})
     assert done.returncode == 0, done.stderr[-3000:]
+    if Path("/proc/self/environ").exists():  # a child killed at exit may take a moment
+        deadline = time.monotonic() + 5.0
+        while left_behind(mark) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert left_behind(mark) == []
     return done.stdout
 
 
