@@ -18,6 +18,8 @@ from pathlib import Path
 
 import pytest
 
+from fleettrack.core.rules import FUSION_RULES
+
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"
 SCRIPTS = ("fly_in_process.py", "new_fusion_rule.py", "drive_with_mavsdk.py")
@@ -68,6 +70,7 @@ def test_an_example_is_short_says_how_to_run_it_and_uses_public_names(script: st
     assert doc is not None and f".venv/bin/python examples/{script}" in doc
     assert any(isinstance(n, ast.FunctionDef) and n.name == "main" for n in tree.body)
     assert text.rstrip().endswith('if __name__ == "__main__":\n    main()')
+
     def hidden(name: str) -> bool:
         return any(p.startswith("_") and not p.startswith("__") for p in name.split("."))
 
@@ -107,8 +110,6 @@ def test_new_fusion_rule_runs_beside_icf_and_leaves_the_registry_as_it_was(
     assert set(scores) == {"icf", "best-of"}
     # keeping one follower's estimate throws the others' information away: icf does better
     assert 0.0 < scores["icf"] < scores["best-of"] < 3.0
-    from fleettrack.core.rules import FUSION_RULES
-
     assert "best-of" not in FUSION_RULES  # registered in the script's process only
 
 
