@@ -64,23 +64,24 @@ def print_summary(summary: dict) -> None:
              f"seed {summary.get('seed', '-')}, scored {summary['score_window_s'][0]:g}-"
              f"{summary['score_window_s'][1]:g} s")
     table = Table(title=title)
-    for col in ("UAV", "meas RMSE m", "est RMSE m", "x centralized", "NEES"):
+    for col in ("UAV", "meas RMSE m", "est RMSE m", "x centralized", "NEES", "NEES 99 %"):
         table.add_column(col, justify="right")
     extra = "formation_median_m" in (summary["uavs"][0] if summary["uavs"] else {})
     if extra:
         table.add_column("slot err m (median)", justify="right")
     for u in summary["uavs"]:
         row = [str(u["id"]), _f(u["rmse_measurement_m"]), _f(u["rmse_estimate_m"]),
-               _f(u.get("ratio_to_centralized"), 2), _f(u["nees"], 2)]
+               _f(u.get("ratio_to_centralized"), 2), _nees_cell(u), _interval_cell(u)]
         if extra:
             row.append(_f(u.get("formation_median_m"), 2))
         table.add_row(*row)
     m = summary["mean"]
     table.add_row("mean", _f(m["rmse_measurement_m"]), _f(m["rmse_estimate_m"]),
-                  _f(m.get("ratio_to_centralized"), 2), _f(m["nees"], 2), style="bold")
+                  _f(m.get("ratio_to_centralized"), 2), _f(m["nees"], 2), "", style="bold")
     central = _f(summary["centralized"]["rmse_m"])
     table.caption = f"centralized KF (all delivered observations): {central} m"
     out.print(table)
+    _warn_nees(summary["uavs"])
     fdi = summary.get("fdi")
     if fdi:
         ft = Table(title="fault detection and isolation")
@@ -103,6 +104,27 @@ def print_summary(summary: dict) -> None:
     _print_target(summary.get("tracking"))
     if "seconds" in summary:
         out.print(f"[dim]{summary['seconds']:.2f} s[/]")
+
+
+def _nees_cell(u: dict) -> str:
+    """A follower's NEES, red when outside its 99 % interval."""
+    text = _f(u["nees"], 2)
+    return f"[bold red]{text}[/]" if u.get("nees_consistent") is False else text
+
+
+def _interval_cell(u: dict) -> str:
+    iv = u.get("nees_interval")
+    return "-" if not iv else f"{iv[0]:.2f}-{iv[1]:.2f}"
+
+
+def _warn_nees(uavs: list[dict]) -> None:
+    """One warning line per follower whose NEES lies outside its 99 % interval."""
+    from fleettrack.evaluation.consistency import warning_text
+
+    for u in uavs:
+        if u.get("nees_consistent") is False and u.get("nees") is not None:
+            lo, hi = u["nees_interval"]
+            warn(warning_text(u["id"], u["nees"], (lo, hi)))
 
 
 def _print_target(tr: dict | None) -> None:

@@ -15,6 +15,7 @@ import numpy as np
 
 from fleettrack.core.topology import Graph, TopologySpec, build
 from fleettrack.core.types import FaultKind
+from fleettrack.evaluation.consistency import NeesCheck, check_nees
 from fleettrack.scenario.world import FaultLabel
 
 ISOLATION_HORIZON_S = 1.0
@@ -182,14 +183,17 @@ def score_tracking(err2: np.ndarray, nees: np.ndarray, meas_err2: np.ndarray,
     n_uav = e.shape[-1]
     per_est = rmse(e, axis=(0, 1))
     per_meas = rmse(meas_err2[window], axis=(0, 1))
-    per_nees = nanmean(nees[window], axis=(0, 1))
+    w_nees = nees[window]
+    per_nees = nanmean(w_nees, axis=(0, 1))
     central = float(rmse(central_err2[window]))
+    checks = [check_nees(w_nees[:, :, i]) for i in range(n_uav)]
     uavs = [
         {
             "id": i + 1,
             "rmse_measurement_m": _finite_or_none(per_meas[i]),
             "rmse_estimate_m": _finite_or_none(per_est[i]),
             "nees": _finite_or_none(per_nees[i]),
+            **_nees_fields(checks[i]),
             "ratio_to_centralized": (float(per_est[i] / central)
                                      if central > 0 and np.isfinite(per_est[i]) else None),
         }
@@ -204,12 +208,22 @@ def score_tracking(err2: np.ndarray, nees: np.ndarray, meas_err2: np.ndarray,
             "nees": _finite_or_none(float(np.nanmean(per_nees)) if np.isfinite(per_nees).any()
                                     else math.nan),
             "ratio_to_centralized": mean_rmse / central if central > 0 else None,
+            "nees_inconsistent_uavs": [u["id"] for u in uavs if u["nees_consistent"] is False],
             "worst_ratio_to_centralized": (float(np.nanmax(per_est) / central)
                                            if central > 0 and np.isfinite(per_est).any()
                                            else None),
         },
         "centralized": {"rmse_m": central},
     }
+
+
+def _nees_fields(check: NeesCheck | None) -> dict:
+    """A follower's NEES against its 99 % interval (fleettrack.evaluation.consistency);
+    nulls when it has no NEES sample in the window."""
+    if check is None:
+        return {"nees_interval": None, "nees_consistent": None, "nees_effective_samples": None}
+    return {"nees_interval": [check.lo, check.hi], "nees_consistent": check.consistent,
+            "nees_effective_samples": check.effective_samples}
 
 
 def _finite_or_none(v: float) -> float | None:
