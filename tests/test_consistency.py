@@ -200,3 +200,25 @@ def test_score_json_carries_the_verdict(tmp_path_factory, tmp_path, capsys) -> N
     assert data["mean"]["nees_inconsistent_uavs"] == flagged
     warned = {int(m.group(1)) for m in WARNING.finditer(" ".join(captured.err.split()))}
     assert warned == set(flagged)
+
+
+@pytest.mark.slow
+@pytest.mark.fleet
+@pytest.mark.timeout(240)
+def test_up_warns_at_the_end_of_an_overconfident_run(tmp_path, capsys) -> None:
+    """`fleettrack up` prints the warning from its own score (and writes it to score.json)."""
+    from fleettrack.launcher import free_base_port
+
+    sc = short_copy(tmp_path, "manoeuvre", ("q_a = 1.0", "q_a = 0.01"))
+    out = tmp_path / "run"
+    code = cli.main(["up", "--scenario", str(sc), "--duration", "40", "--speed", "10",
+                     "--out", str(out), "--gcs", "none", "--mqtt", "none", "--realtime", "off",
+                     "--quiet", "--base-port", str(free_base_port(8))])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert "Traceback" not in err
+    summary = json.loads((out / "score.json").read_text())
+    flagged = [u["id"] for u in summary["uavs"] if u["nees_consistent"] is False]
+    assert flagged == list(range(1, 9))
+    warned = [int(m.group(1)) for m in WARNING.finditer(" ".join(err.split()))]
+    assert warned == flagged
