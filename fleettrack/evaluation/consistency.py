@@ -6,7 +6,7 @@ whose central 99 % interval is [chi2_ppf(0.005, M d), chi2_ppf(0.995, M d)] / (M
 Samples of one follower over consecutive steps are not independent: its error moves
 slowly. So M is an effective count, n / tau, where n is the number of samples present
 and tau the integrated autocorrelation time of the follower's NEES series, estimated
-from the data (Sokal's automatic window). Monte Carlo runs are independent, so they are
+from the data (Geyer's initial monotone sequence). Monte Carlo runs are independent, so they are
 pooled: one autocorrelation over all runs, n counting every run's samples. A single run
 (`score`, `up`) is the same call with one run. Argued in docs/consistency.md.
 """
@@ -23,8 +23,6 @@ CONFIDENCE = 0.99
 """The interval's probability mass: a consistent filter falls outside it 1 % of the time."""
 POSITION_DIMS = 2
 """Degrees of freedom of one NEES sample before it is divided by them (x, y)."""
-SOKAL_C = 5.0
-"""The autocorrelation is summed up to the first lag W with W >= SOKAL_C * tau(W)."""
 
 
 @dataclass(frozen=True)
@@ -65,9 +63,14 @@ def autocorrelation_time(x: np.ndarray) -> float:
     """Integrated autocorrelation time tau = 1 + 2 sum_l rho(l) of the series x (K, R):
     K steps of R independent runs of one process, NaN where a sample is missing.
 
-    rho(l) is pooled over runs, each lag's covariance averaged over the pairs present;
-    the sum stops at Sokal's window (the first W with W >= `SOKAL_C` tau(W)), which keeps
-    the noise of the far lags out. At least 1: correlation never adds samples.
+    rho(l) is pooled over runs, each lag's covariance averaged over the pairs present.
+    The sum is Geyer's initial monotone sequence estimator (Statistical Science 7, 1992):
+    the sums of adjacent pairs G_m = rho(2m) + rho(2m+1) of a stationary series are
+    positive and decreasing, so the sum stops at the first G_m <= 0 and each G_m is
+    capped by its predecessor; that keeps the noise of the far lags out without a tuned
+    window (Sokal's window with c = 5 ran low on one run: 3-4 % false alarms at 99 %,
+    against 1.4-1.8 % with this; docs/consistency.md). At least 1: correlation never
+    adds samples.
     """
     K = x.shape[0]
     present = ~np.isnan(x)
@@ -85,11 +88,12 @@ def autocorrelation_time(x: np.ndarray) -> float:
         return 1.0
     c = np.where(usable, acov / np.maximum(pairs, 1.0), 0.0)
     rho = c / c[0]
-    tau = 1.0 + 2.0 * np.cumsum(rho[1:])  # tau(W) for W = 1..K-1
-    lags = np.arange(1, K)
-    stop = np.nonzero(lags >= SOKAL_C * tau)[0]
-    chosen = float(tau[stop[0]] if stop.size else tau[-1])
-    return max(1.0, chosen)
+    m = (K - 1) // 2
+    G = rho[0:2 * m:2] + rho[1:2 * m + 1:2]  # G_j = rho(2j) + rho(2j+1), j = 0..m-1
+    nonpositive = np.nonzero(G <= 0.0)[0]
+    G = np.minimum.accumulate(G[:nonpositive[0] if nonpositive.size else m])
+    # tau = 1 + 2 sum_{l>=1} rho(l) = -1 + 2 sum_j G_j (rho(0) = 1 counted in G_0)
+    return max(1.0, float(-1.0 + 2.0 * G.sum()))
 
 
 def check_nees(nees: np.ndarray, dims: int = POSITION_DIMS,
