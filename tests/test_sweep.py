@@ -243,6 +243,7 @@ def test_a_row_holds_the_figures_of_montecarlo(tiny_summary: dict) -> None:
     assert row["centralized_rmse_m"] == tiny_summary["centralized"]["rmse_m"]
     assert row["ratio_to_centralized"] == m["ratio_to_centralized"]
     assert row["nees"] == m["nees"]
+    assert row["nees_inconsistent_followers"] == len(m["nees_inconsistent_uavs"])
     assert row["false_alarms_per_10k_steps"] == fdi["false_alarms_per_10k_steps"]
     assert row["false_alarms_sensor_per_10k_steps"] == \
         fdi["false_alarms_by_kind_per_10k_steps"]["SENSOR"]

@@ -21,6 +21,7 @@ TRACKING_COLUMNS = (
     "ratio_to_centralized",
     "worst_ratio_to_centralized",
     "nees",
+    "nees_inconsistent_followers",
     "false_alarms_per_10k_steps",
     "false_alarms_loc_per_10k_steps",
     "false_alarms_cn_per_10k_steps",
@@ -53,6 +54,9 @@ def flatten(summary: dict[str, Any]) -> dict[str, Any]:
         "ratio_to_centralized": m["ratio_to_centralized"],
         "worst_ratio_to_centralized": m["worst_ratio_to_centralized"],
         "nees": m["nees"],
+        # followers whose NEES lies outside its 99 % interval (docs/consistency.md)
+        "nees_inconsistent_followers": (len(m["nees_inconsistent_uavs"])
+                                        if "nees_inconsistent_uavs" in m else None),
         "false_alarms_per_10k_steps": fdi["false_alarms_per_10k_steps"],
         "false_alarms_loc_per_10k_steps": by_kind.get("LOC"),
         "false_alarms_cn_per_10k_steps": by_kind.get("CN"),
