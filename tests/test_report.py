@@ -53,7 +53,8 @@ def test_no_header_of_the_summary_table_is_clipped():
     from fleettrack.report.figures import summary_figure
 
     uav = {"id": 1, "rmse_measurement_m": 3.14159, "rmse_estimate_m": 1.23456,
-           "ratio_to_centralized": 1.05, "nees": 0.98, "formation_median_m": 12.3,
+           "ratio_to_centralized": 1.05, "nees": 1.38, "formation_median_m": 12.3,
+           "nees_interval": [0.79, 1.24], "nees_consistent": False,
            "estimates_published": 1234}
     summary = {"uavs": [dict(uav, id=i) for i in range(1, 9)],
                "mean": {k: v for k, v in uav.items() if k != "id"},
@@ -63,7 +64,7 @@ def test_no_header_of_the_summary_table_is_clipped():
     fig.canvas.draw()
     renderer = fig.canvas.get_renderer()
     headers = [cell for (row, _), cell in table.get_celld().items() if row == 0]
-    assert len(headers) == 7
+    assert len(headers) == 8
     for cell in headers:
         text = cell.get_text().get_window_extent(renderer)
         box = cell.get_window_extent(renderer)

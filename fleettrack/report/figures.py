@@ -297,16 +297,22 @@ def summary_rows(summary: dict) -> tuple[list[str], list[list[str]]]:
     def f(v: Any, d: int = 3) -> str:
         return "-" if v is None else f"{v:.{d}f}"
 
-    head = ["UAV", "meas RMSE m", "est RMSE m", "x centralized", "NEES", "slot err m (median)",
-            "estimates"]
+    def interval(u: dict) -> str:  # the NEES's 99 % interval; "!" marks a NEES outside it
+        iv = u.get("nees_interval")
+        if not iv:
+            return "-"
+        return f"{iv[0]:.2f}-{iv[1]:.2f}" + (" !" if u.get("nees_consistent") is False else "")
+
+    head = ["UAV", "meas RMSE m", "est RMSE m", "x centralized", "NEES", "NEES 99 %",
+            "slot err m (median)", "estimates"]
     rows = []
     for u in summary["uavs"]:
         rows.append([str(u["id"]), f(u["rmse_measurement_m"]), f(u["rmse_estimate_m"]),
-                     f(u.get("ratio_to_centralized"), 2), f(u["nees"], 2),
+                     f(u.get("ratio_to_centralized"), 2), f(u["nees"], 2), interval(u),
                      f(u.get("formation_median_m"), 2), str(u.get("estimates_published", "-"))])
     m = summary["mean"]
     rows.append(["mean", f(m["rmse_measurement_m"]), f(m["rmse_estimate_m"]),
-                 f(m.get("ratio_to_centralized"), 2), f(m["nees"], 2), "", ""])
+                 f(m.get("ratio_to_centralized"), 2), f(m["nees"], 2), "", "", ""])
     return head, rows
 
 
