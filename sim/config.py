@@ -122,11 +122,7 @@ def config_from_args(argv: list[str] | None = None) -> SimConfig:
         parser.error(f"--ground-port must be 0..65535, got {a.ground_port}")
     mqtt_url = mqtt_url_of(a.mqtt)
     try:  # a password in the URL, a bad credentials file: one line, before anything starts
-        credentials = mqtt_credentials_of(mqtt_url, a.mqtt_credentials)
-        if mqtt_url is not None:
-            from fleettrack.telemetry.mqtt import tls_options_of
-
-            tls_options_of(mqtt_url, a.mqtt_ca)
+        credentials = mqtt_credentials_of(mqtt_url, a.mqtt_credentials, ca_file=a.mqtt_ca)
     except ValueError as exc:
         parser.error(str(exc))
     return SimConfig(

@@ -4,20 +4,16 @@ fixed ground output (--gcs) never expires and a peer that talks again is served 
 
 from __future__ import annotations
 
-import signal
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
-from fleettrack.launcher import free_base_port
 from fleettrack.mavlink.geo import Home
 from fleettrack.ports import PortPlan
 from sim.links import PeerLinks
-from tests.test_sim_guided_live import PAPER, ROOT, UAV, N, Station, d
+from tests.test_sim_guided_live import UAV, Station, d, plain_sim_running
 
 
 def test_expire_forgets_silent_peers_but_never_the_fixed_output() -> None:
@@ -34,23 +30,8 @@ def test_expire_forgets_silent_peers_but_never_the_fixed_output() -> None:
 
 @pytest.fixture
 def short_timeout_sim(tmp_path: Path) -> Iterator[PortPlan]:
-    plan = PortPlan(free_base_port(N))
-    log = open(tmp_path / "sim.log", "wb")  # noqa: SIM115 - closed below
-    sim = subprocess.Popen(
-        [sys.executable, "-m", "sim", "--plain", "--scenario", str(PAPER), "--duration", "120",
-         "--base-port", str(plan.base), "--wait-followers", "0", "--gcs", "none",
-         "--peer-timeout", "1", "--out", str(tmp_path / "run")],
-        cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
-    try:
+    with plain_sim_running(tmp_path, "--peer-timeout", "1") as plan:
         yield plan
-    finally:
-        sim.send_signal(signal.SIGTERM)
-        try:
-            sim.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            sim.kill()
-            sim.wait()
-        log.close()
 
 
 def _quiet_for(st: Station, quiet_s: float, within_s: float) -> bool:

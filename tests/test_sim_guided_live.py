@@ -9,6 +9,7 @@ MAVSDK's offboard velocity and position, goto_location and hold().
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import signal
 import socket
@@ -95,15 +96,17 @@ def _relative_alt(m: Any) -> float:
     return m.relative_alt / 1000.0
 
 
-@pytest.fixture
-def plain_sim(tmp_path: Path) -> Iterator[PortPlan]:
-    """`python -m sim --plain`: 8 SITL-like autopilots on the ground, no companion."""
+@contextlib.contextmanager
+def plain_sim_running(tmp_path: Path, *extra: str) -> Iterator[PortPlan]:
+    """`python -m sim --plain` (with `extra` arguments): 8 SITL-like autopilots on the
+    ground, no companion; stopped by SIGTERM on leaving."""
     plan = PortPlan(free_base_port(N))
     log = open(tmp_path / "sim.log", "wb")  # noqa: SIM115 - closed below
     sim = subprocess.Popen(
         [sys.executable, "-m", "sim", "--plain", "--scenario", str(PAPER), "--duration", "300",
          "--base-port", str(plan.base), "--wait-followers", "0", "--gcs", "none",
-         "--out", str(tmp_path / "run")], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+         "--out", str(tmp_path / "run"), *extra], cwd=ROOT, stdout=log,
+        stderr=subprocess.STDOUT)
     try:
         yield plan
     finally:
@@ -114,6 +117,12 @@ def plain_sim(tmp_path: Path) -> Iterator[PortPlan]:
             sim.kill()
             sim.wait()
         log.close()
+
+
+@pytest.fixture
+def plain_sim(tmp_path: Path) -> Iterator[PortPlan]:
+    with plain_sim_running(tmp_path) as plan:
+        yield plan
 
 
 @pytest.fixture

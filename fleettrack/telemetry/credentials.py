@@ -121,12 +121,16 @@ def resolve_credentials(path: str | os.PathLike[str] | None,
 
 
 def mqtt_credentials_of(url: str | None, path: str | None,
-                        environ: Mapping[str, str] | None = None) -> MqttCredentials | None:
+                        environ: Mapping[str, str] | None = None,
+                        ca_file: str | None = None) -> MqttCredentials | None:
     """A process shell's MQTT settings checked at its entry point: the URL (no password in
-    it) and the credentials `resolve_credentials` finds; None without a broker."""
+    it), the certificate `ca_file` to trust (``--mqtt-ca``: an mqtts:// URL and a PEM
+    file) and the credentials `resolve_credentials` finds; None without a broker.
+    ValueError, one line, for any of them."""
     if url is None:
         return None
-    from fleettrack.telemetry.mqtt import parse_broker_url
+    from fleettrack.telemetry.mqtt import parse_broker_url, tls_options_of
 
     parse_broker_url(url)
+    tls_options_of(url, ca_file)
     return resolve_credentials(path, os.environ if environ is None else environ)
