@@ -13,7 +13,7 @@ from fleettrack.runtime import (
     load_signing_key,
     run_async,
 )
-from fleettrack.scenario import ScenarioError, load_scenario
+from fleettrack.scenario import ScenarioError, load_scenario, scenario_digest
 from fleettrack.scenario.spec import check_flight
 
 
@@ -25,6 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         scenario = load_scenario(cfg.scenario_path)
         scenario = check_flight(scenario)
+        digest = scenario_digest(cfg.scenario_path)
         key = load_signing_key(cfg.signing_key_file)
     except (ScenarioError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -37,12 +38,15 @@ def main(argv: list[str] | None = None) -> int:
 
         telemetry = CompanionTelemetry(cfg.mqtt_url, cfg.fleet_name, cfg.uav, cfg.mqtt_rate_hz)
     try:
-        node = CompanionNode(cfg, scenario, key, telemetry)
+        node = CompanionNode(cfg, scenario, key, telemetry, scenario_digest=digest)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     apply_realtime(cfg.realtime)
     run_async(node.run())
+    if node.refused is not None:
+        print(f"error: {node.refused}", file=sys.stderr)
+        return 1
     return 0
 
 

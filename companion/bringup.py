@@ -19,6 +19,17 @@ airborne (a companion restarted in flight) passes through the phases at once. A 
 waiting on a command re-sends it every `RETRY_S` with the COMMAND_LONG confirmation
 counter incremented. Nothing here reads a clock or a socket: time is an argument,
 commands come out as values.
+
+Leaving the vehicle safe: whether it may be flying is judged from what the autopilot said
+last (armed, not on the ground), not from the phase alone, so a land request during a
+restart of the bring-up (the link lost: back to WAIT_HEARTBEAT, the view kept) lands a
+vehicle left flying; LAND keeps asking for the land mode while the link is silent. A
+pilot who switches the vehicle out of the guided mode while it flies its slot (a
+HEARTBEAT's custom_mode) gets it: PILOT sends nothing, and FLY resumes once the vehicle
+is back in the guided mode; a companion that exits then leaves the vehicle to the pilot.
+Each such change comes out as a `PilotChange` for the shell to report. Arming from the
+ground waits for the fleet's agreement (`on_fleet_agreed`: the simulator's scenario is
+ours) when the configuration asks for it.
 """
 
 from __future__ import annotations
@@ -74,6 +85,7 @@ class Phase(enum.Enum):
     FLY = "fly"
     LAND = "land"
     DISARM = "disarm"
+    PILOT = "pilot"  # a pilot's mode: the vehicle is theirs until it is guided again
     DONE = "done"
 
 
@@ -86,7 +98,10 @@ class Event(enum.Enum):
     TAKEOFF_ACCEPTED = "takeoff_accepted"
     LIFTED_OFF = "lifted_off"  # off the ground, NAV_ALT_M up
     AT_ALTITUDE = "at_altitude"
-    LAND = "land"
+    LAND = "land"  # a land request, the vehicle may be flying
+    STAND_DOWN = "stand_down"  # a land request, the vehicle on the ground
+    HAND_OVER = "hand_over"  # the companion leaves: a pilot's vehicle stays theirs
+    PILOT_MODE = "pilot_mode"  # the HEARTBEAT says a mode other than guided
     LANDED = "landed"
     DISARMED = "disarmed"
     LINK_LOST = "link_lost"
@@ -100,6 +115,10 @@ _COMMON = {
     (P.LAND, E.LANDED): P.DISARM,
     (P.LAND, E.DISARMED): P.DONE,
     (P.DISARM, E.DISARMED): P.DONE,
+    (P.FLY, E.PILOT_MODE): P.PILOT,  # the pilot took it: hands off
+    (P.SET_GUIDED, E.PILOT_MODE): P.PILOT,  # still the pilot's after a restart
+    (P.PILOT, E.GUIDED): P.FLY,  # guided again: the slot is flown again
+    (P.PILOT, E.HAND_OVER): P.DONE,
 }
 _ARDUPILOT_ORDER = {  # GUIDED first: ArduCopter takes off only in GUIDED, once armed
     (P.WAIT_HEALTH, E.HEALTHY): P.SET_GUIDED,
@@ -121,11 +140,11 @@ def transitions(guided_after_takeoff: bool) -> dict[tuple[Phase, Event], Phase]:
     table = dict(_COMMON)
     table.update(_GUIDED_LAST_ORDER if guided_after_takeoff else _ARDUPILOT_ORDER)
     for phase in Phase:  # a land request: land what may fly, finish what cannot
-        if phase in _ON_THE_GROUND:
-            table[(phase, E.LAND)] = P.DONE
-        elif phase not in (P.LAND, P.DISARM, P.DONE):
+        if phase not in (P.LAND, P.DISARM, P.DONE):
             table[(phase, E.LAND)] = P.LAND
-        if phase not in (P.WAIT_HEARTBEAT, P.DONE):  # a lost link: start over
+            table[(phase, E.STAND_DOWN)] = P.DONE if phase in _ON_THE_GROUND else P.LAND
+        # a lost link: start over; but a landing goes on asking (the vehicle may hear)
+        if phase not in (P.WAIT_HEARTBEAT, P.LAND, P.DISARM, P.DONE):
             table[(phase, E.LINK_LOST)] = P.WAIT_HEARTBEAT
     return table
 
@@ -147,6 +166,10 @@ class VehicleView:
     heartbeats: int = 0
     armed: bool = False
     mode: str | None = None
+    heartbeat_mode: str | None = None
+    """The mode the last HEARTBEAT said (None: not in the autopilot type's table)."""
+    custom_mode: int | None = None
+    guided_heartbeats: int = 0
     gps_fix: int | None = None
     sensors_ok: bool | None = None
     relative_alt_m: float | None = None
@@ -158,11 +181,22 @@ class VehicleView:
 
 
 @dataclass(frozen=True, slots=True)
+class PilotChange:
+    """The vehicle left the guided mode while flying its slot (`away`), or came back."""
+
+    t_s: float
+    mode: str
+    away: bool
+
+
+@dataclass(frozen=True, slots=True)
 class BringupConfig:
     autopilot: AutopilotType = ARDUCOPTER
     altitude_m: float = 20.0
     streams_hz: tuple[tuple[int, float], ...] = ()
     """(message id, rate Hz) to ask for with SET_MESSAGE_INTERVAL."""
+    await_fleet: bool = False
+    """Arm a vehicle on the ground only once `on_fleet_agreed` has been called."""
 
     def __post_init__(self) -> None:
         if not self.altitude_m > 0:
@@ -190,6 +224,10 @@ class Bringup:
         self._sent_s = -math.inf
         self._attempts = 0
         self._heartbeats_at_entry = 0
+        self._guided_at_entry = 0
+        self.fleet_agreed = False
+        self.pilot_has_it = False
+        self.changes: list[PilotChange] = []
 
     # -- inputs: what the autopilot said ---------------------------------------
 
@@ -198,7 +236,13 @@ class Bringup:
         v.heartbeat_s = now_s
         v.heartbeats += 1
         v.armed = bool(base_mode & ARMED_FLAG)
-        v.mode = self.config.autopilot.mode_name(custom_mode)
+        v.mode = v.heartbeat_mode = self.config.autopilot.mode_name(custom_mode)
+        v.custom_mode = custom_mode
+        v.guided_heartbeats += v.mode == "guided"
+
+    def on_fleet_agreed(self) -> None:
+        """The fleet this companion joins flies its scenario: it may arm its vehicle."""
+        self.fleet_agreed = True
 
     def on_sys_status(self, present: int, enabled: int, health: int) -> None:
         wanted = present & enabled & HEALTH_BITS
@@ -253,11 +297,21 @@ class Bringup:
         return True
 
     def request_land(self, now_s: float) -> None:
-        self._fire(now_s, E.LAND)
+        self._fire(now_s, E.LAND if self.may_be_flying else E.STAND_DOWN)
+
+    def request_exit(self, now_s: float) -> None:
+        """The companion is leaving: land what it flies; a pilot's vehicle stays theirs."""
+        if not self._fire(now_s, E.HAND_OVER):
+            self.request_land(now_s)
+
+    def drain_changes(self) -> list[PilotChange]:
+        out, self.changes = self.changes, []
+        return out
 
     def restart(self, now_s: float) -> None:
         """The autopilot restarted (its clock went back): bring it up again from scratch."""
         self.view = VehicleView()
+        self.pilot_has_it = False
         self._enter(now_s, P.WAIT_HEARTBEAT)
 
     # -- outputs ---------------------------------------------------------------
@@ -274,8 +328,21 @@ class Bringup:
 
     @property
     def airborne(self) -> bool:
-        return self.phase in (P.TAKEOFF, P.CLIMB, P.FLY, P.LAND) or (
+        return self.phase in (P.TAKEOFF, P.CLIMB, P.FLY, P.LAND, P.PILOT) or (
             self.phase is P.SET_GUIDED and self.config.autopilot.guided_after_takeoff)
+
+    @property
+    def may_be_flying(self) -> bool:
+        """Airborne by the phase, or armed and not known to be down by the last word
+        heard (a restart of the bring-up keeps it: the vehicle did not land by itself)."""
+        v = self.view
+        if self.airborne:
+            return True
+        if not v.armed:
+            return False
+        if v.on_ground is not None:
+            return not v.on_ground
+        return v.relative_alt_m is None or v.relative_alt_m >= LANDED_ALT_M
 
     def poll(self, now_s: float) -> list[Command]:
         """Move on as far as the vehicle view allows; the commands to send now."""
@@ -296,6 +363,16 @@ class Bringup:
 
     def _enter(self, now_s: float, phase: Phase) -> None:
         log.info("bring-up: %s -> %s at %.1f s", self.phase.value, phase.value, now_s)
+        v = self.view
+        if phase is P.PILOT:
+            self.pilot_has_it = True
+            self.changes.append(PilotChange(now_s, v.heartbeat_mode or f"mode {v.custom_mode}",
+                                            True))
+        elif phase is P.FLY:
+            if self.pilot_has_it:
+                self.changes.append(PilotChange(now_s, "guided", False))
+            self.pilot_has_it = False
+        self._guided_at_entry = v.guided_heartbeats
         self.phase = phase
         self.entered_s = now_s
         self.history.append((now_s, phase))
@@ -322,9 +399,20 @@ class Bringup:
                     or (self._attempts >= STREAM_ATTEMPTS and now_s - self._sent_s >= RETRY_S))
             return E.STREAMS_SET if done else None
         if ph is P.WAIT_HEALTH:
-            return E.HEALTHY if self._healthy(now_s) else None
+            agreed = self.fleet_agreed or v.armed or not self.config.await_fleet
+            return E.HEALTHY if agreed and self._healthy(now_s) else None
         if ph is P.SET_GUIDED:
+            if self.pilot_has_it and v.armed and v.heartbeat_mode != "guided":
+                return E.PILOT_MODE
             return E.GUIDED if v.mode == "guided" else None
+        if ph is P.FLY:
+            # away from guided, by a HEARTBEAT that is no stale one from before the switch:
+            # guided heard since, or two heartbeats heard since
+            fresh = (v.guided_heartbeats > self._guided_at_entry
+                     or v.heartbeats - self._heartbeats_at_entry >= 2)
+            return E.PILOT_MODE if fresh and v.heartbeat_mode != "guided" else None
+        if ph is P.PILOT:
+            return E.GUIDED if v.heartbeat_mode == "guided" else None
         if ph is P.ARM:
             return E.ARMED if v.armed else None
         if ph is P.TAKEOFF:

@@ -25,7 +25,7 @@ from typing import Any
 
 from companion import clock as clk
 from companion.autopilots import autopilot_type
-from companion.bringup import Bringup, BringupConfig, Phase, standard_streams
+from companion.bringup import Bringup, BringupConfig, Phase, PilotChange, standard_streams
 from companion.config import CompanionConfig
 from companion.messages import HEARTBEAT, command_msg, counters_msg, setpoint_msg
 from companion.stats import write_stats
@@ -61,7 +61,7 @@ class _Socket(asyncio.DatagramProtocol):
 
 class CompanionNode:
     def __init__(self, cfg: CompanionConfig, scenario: Scenario, signing_key: bytes | None = None,
-                 telemetry: Any = None):
+                 telemetry: Any = None, scenario_digest: bytes | None = None):
         if cfg.uav > scenario.n_uavs:
             raise ValueError(f"--id {cfg.uav} is outside the scenario's fleet of {scenario.n_uavs}")
         self.cfg, self.sc, self.uav, self.key, self.telemetry = (
@@ -73,7 +73,12 @@ class CompanionNode:
                               light_ids=mc.TICK_MESSAGES)
         self.var = (scenario.sensor.sigma_m**2, scenario.sensor.sigma_m**2)
         self.bringup = Bringup(BringupConfig(autopilot_type(cfg.autopilot_type), cfg.altitude_m,
-                                             standard_streams(1.0 / scenario.dt_s)))
+                                             standard_streams(1.0 / scenario.dt_s),
+                                             await_fleet=scenario_digest is not None))
+        self.scenario_digest = scenario_digest
+        """The digest of our scenario (None: no check); the simulator's must be the same."""
+        self.refused: str | None = None
+        """Why the fleet was refused (its scenario is not ours): the process exits non-zero."""
         self.tracking = Tracking(scenario, cfg.uav, cfg.free)
         self.counters = self.tracking.counters
         self.internal_errors = 0
@@ -119,9 +124,11 @@ class CompanionNode:
         if self.telemetry is not None:
             tasks["telemetry"] = self.telemetry.run
         try:
-            await run_until_stopped(self.stop, tasks)
-            if self.cfg.lands_on_exit and self.bringup.airborne:
-                await self._land(self.cfg.land_timeout_s)
+            try:
+                await run_until_stopped(self.stop, tasks)
+            finally:  # every way out (a signal, a refusal, an error) leaves the vehicle safe
+                if self.cfg.lands_on_exit and self.bringup.may_be_flying:
+                    await self._land(self.cfg.land_timeout_s)
         finally:
             if self._transport is not None:
                 self._transport.close()
@@ -142,14 +149,35 @@ class CompanionNode:
     def _poll_bringup(self) -> None:
         for c in self.bringup.poll(time.monotonic()):
             self._send(command_msg(self.uav, c), self._autopilot)
+        for change in self.bringup.drain_changes():
+            self._on_pilot(change)
+
+    def _on_pilot(self, change: PilotChange) -> None:
+        """A pilot took the vehicle out of the guided mode (or gave it back): said to the
+        ground, counted; the bring-up has already stopped (or resumed) the setpoints."""
+        if change.away:
+            self.counters["pilot_overrides"] += 1
+            text = f"UAV{self.uav}: pilot has it in {change.mode}; slot left"
+            log.warning("the pilot switched the vehicle to %s: no setpoints until guided",
+                        change.mode)
+        else:
+            self.counters["pilot_returns"] += 1
+            text = f"UAV{self.uav}: guided again; flying the slot"
+            log.info("the vehicle is guided again: flying the slot")
+        self._send(d.MAVLink_statustext_message(
+            d.MAV_SEVERITY_WARNING if change.away else d.MAV_SEVERITY_INFO,
+            text.encode("ascii", "replace")[:50], 0, 0), self._hub)
 
     async def _land(self, timeout_s: float) -> None:
         """Land and disarm before exiting: the bring-up's LAND and DISARM, bounded."""
         log.info("landing before exit (at most %.0f s)", timeout_s)
-        self.bringup.request_land(time.monotonic())
+        self.bringup.request_exit(time.monotonic())
+        if self.bringup.phase is Phase.DONE:
+            log.warning("the pilot has the vehicle in %s: left to the pilot",
+                        self.bringup.view.heartbeat_mode)
         try:
             async with asyncio.timeout(timeout_s):
-                while self.bringup.phase not in (Phase.DONE, Phase.WAIT_HEARTBEAT):
+                while self.bringup.phase is not Phase.DONE:
                     self._poll_bringup()
                     await asyncio.sleep(VEHICLE_PERIOD_S)
         except TimeoutError:
@@ -196,6 +224,8 @@ class CompanionNode:
                     m, h, self.var), msg, now)
             elif name == "FLEET_SYNC" and src == ids.GROUND_SYSTEM:
                 tr.sync(msg.time_usec / 1e6, msg.stage)
+            elif name == "TUNNEL" and src == ids.GROUND_SYSTEM:
+                self._on_fleet_digest(msg)
             elif name == "FLEET_LINKS" and src == ids.GROUND_SYSTEM:
                 tr.links(msg)  # a range topology: the step's links in force, before its tick
             elif name == "COMMAND_LONG" and msg.target_system == self.uav and (
@@ -229,6 +259,23 @@ class CompanionNode:
                 self.tracking.tick(msg.time_boot_ms / 1000.0, now)
         elif self.bringup.on_message(time.monotonic(), name, msg):
             self._poll_bringup()
+
+    def _on_fleet_digest(self, msg: Any) -> None:
+        """The simulator's answer to our heartbeat: the digest of the scenario it flies."""
+        theirs = mc.scenario_digest_of(msg)
+        ours = self.scenario_digest
+        if theirs is None:
+            self.counters["foreign"] += 1
+        elif ours is None or theirs == ours:
+            if not self.bringup.fleet_agreed:
+                log.info("the simulator flies our scenario (digest %s)", theirs.hex()[:12])
+                self.bringup.on_fleet_agreed()
+                self._poll_bringup()
+        elif self.refused is None:
+            self.refused = (f"the simulator flies another scenario than {self.cfg.scenario_path}"
+                            f" (its digest {theirs.hex()[:12]}, ours {ours.hex()[:12]}):"
+                            " refusing to fly")
+            self.stop.set()  # the entry point says why, in one line
 
     def _on_command(self, msg: Any, addr: Any) -> None:
         """A ground command to this companion: `land` (NAV_LAND) is the one it knows."""

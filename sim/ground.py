@@ -22,7 +22,7 @@ from fleettrack.core.link import LiveFaults, decide_observation
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink.geo import Home
 from fleettrack.runtime import context_switches, resolve_udp, run_until_stopped, udp_socket
-from fleettrack.scenario import Scenario
+from fleettrack.scenario import Scenario, scenario_digest
 from fleettrack.scenario.world import World
 from fleettrack.sim.clock import CATCH_UP_S, Pacer
 from fleettrack.sim.faultbook import FaultBook, ScheduledLabels
@@ -73,6 +73,9 @@ class Ground:
         self.links = PeerLinks(self.services, self.home, self._out, self._send,
                                None if cfg.plain else time.monotonic, signing_key)
         self.schedule = ScheduledLabels(scenario.faults)
+        # each companion's heartbeat is answered with it: a companion of another scenario
+        # refuses to fly (companion/node.py)
+        self.scenario_digest = scenario_digest(cfg.scenario_path)
         self.stop, self._barrier = asyncio.Event(), asyncio.Event()
         self.finished, self.timed_out, self.wall_s = False, list[int](), 0.0  # steps
         self.pacer: Pacer | None = None
@@ -282,8 +285,13 @@ class Ground:
                                          self.t_s))
             elif name == "FLEET_RELAY":
                 self._act(self.hub.route_part(src, msg, raw, self.t_s))
-            elif name == "HEARTBEAT" and self.hub.join(src, self.t_s):
-                log.info("UAV %d joined at t=%.1f s", src, self.t_s)
+            elif name == "HEARTBEAT" and 1 <= src <= self.n:
+                if self.hub.join(src, self.t_s):
+                    log.info("UAV %d joined at t=%.1f s", src, self.t_s)
+                self._send(self.ground, mc.scenario_digest_msg(src, self.scenario_digest),
+                           self._addr.get(src), record=False)
+            elif name == "STATUSTEXT" and 1 <= src <= self.n and src in self._ap:
+                self.links.companion_news(src, raw, self._addr.get(src), self._ap[src])
             elif self.telemetry is not None and name == "FLEET_VERDICT":
                 self.telemetry.verdict(msg)
 

@@ -164,6 +164,18 @@ class PeerLinks:
             for msg in news:
                 self._to_peer(uav, peer, msg, tr)
 
+    def companion_news(self, uav: int, raw: bytes, skip: Addr | None,
+                       tr: asyncio.DatagramTransport) -> None:
+        """A companion's STATUSTEXT (a pilot's override, a lost simulator), as it came, to
+        every ground link and the other peers of its vehicle's autopilot port: a router
+        forwards a component's texts to every station."""
+        self.peers["companion_texts"] += 1
+        if self.transport is not None:
+            for gcs in self.ground:
+                self.out.queue(self.transport, gcs, raw)
+        for peer in [p for p in self.services[uav].links if p != skip and p not in self.ground]:
+            self.out.queue(tr, peer, raw)
+
     def _to_peer(self, uav: int, peer: Addr, msg: Any, tr: asyncio.DatagramTransport) -> None:
         self.peers[f"sent_{msg.get_type()}"] += 1
         self.out.queue(tr, peer, self.codec(uav, peer).encode(

@@ -277,7 +277,120 @@ def test_the_table_has_a_land_move_from_every_phase_that_can_fly() -> None:
         for phase in (Phase.ARM, Phase.TAKEOFF, Phase.CLIMB, Phase.FLY, Phase.SET_GUIDED):
             assert table[(phase, Event.LAND)] is Phase.LAND
         for phase in (Phase.WAIT_HEARTBEAT, Phase.REQUEST_STREAMS, Phase.WAIT_HEALTH):
-            assert table[(phase, Event.LAND)] is Phase.DONE
+            assert table[(phase, Event.STAND_DOWN)] is Phase.DONE  # known down
+            assert table[(phase, Event.LAND)] is Phase.LAND  # may still be flying
+        assert table[(Phase.PILOT, Event.LAND)] is Phase.LAND
+        assert table[(Phase.PILOT, Event.HAND_OVER)] is Phase.DONE
+        for phase in (Phase.LAND, Phase.DISARM):  # a landing outlives a silent link
+            assert (phase, Event.LINK_LOST) not in table
+
+
+def test_a_land_request_in_a_restart_of_the_bring_up_lands_a_flying_vehicle() -> None:
+    """Issue 31: heartbeats withheld for over 3 s (a starved machine) restart the bring-up;
+    a SIGTERM then used to end it as if the vehicle were on the ground."""
+    v = Vehicle()
+    v.run(3.0)
+    assert v.b.phase is Phase.FLY
+    v.t += 3.5  # no heartbeat for 3.5 s
+    v.b.poll(v.t)
+    assert v.b.phase is Phase.WAIT_HEARTBEAT and v.b.may_be_flying
+    v.b.request_exit(v.t)
+    assert v.b.phase is Phase.LAND
+    cmds = v.b.poll(v.t) + v.b.poll(v.t + 1.0)  # still silent: asked for again
+    assert _names(cmds) == [d.MAV_CMD_DO_SET_MODE] * 2 and cmds[0].params[:2] == (1, 9)
+    assert v.b.phase is Phase.LAND
+    for c in cmds:
+        v.answer(c)
+    v.t += 1.0
+    v.alt = 0.0
+    v.run(3.0)
+    assert v.b.phase is Phase.DONE and not v.armed and v.mode == 9
+
+
+def test_exit_in_a_restart_with_the_vehicle_down_and_disarmed_just_finishes() -> None:
+    v = Vehicle()
+    v.run(3.0)
+    v.b.view.armed, v.b.view.on_ground = False, True
+    v.t += 3.5
+    v.b.poll(v.t)
+    v.b.request_exit(v.t)
+    assert v.b.phase is Phase.DONE and v.b.poll(v.t + 1.0) == []
+
+
+def _flying() -> Vehicle:
+    v = Vehicle()
+    v.run(3.0)
+    assert v.b.phase is Phase.FLY
+    v.run(2.0)  # guided heartbeats heard in FLY
+    return v
+
+
+def test_a_pilot_taking_the_vehicle_is_reported_and_left_alone() -> None:
+    v = _flying()
+    assert v.b.drain_changes() == []
+    v.mode = ARDUCOPTER.custom_mode("rtl")  # the ground station's RTL
+    cmds = v.run(3.0)
+    assert v.b.phase is Phase.PILOT and cmds == [] and not v.b.wants_setpoints
+    changes = v.b.drain_changes()
+    assert [(c.mode, c.away) for c in changes] == [("rtl", True)]
+    assert v.b.drain_changes() == []  # once
+    v.mode = ARDUCOPTER.custom_mode("guided")
+    v.run(1.0)
+    assert v.b.phase is Phase.FLY and v.b.wants_setpoints
+    assert [(c.mode, c.away) for c in v.b.drain_changes()] == [("guided", False)]
+
+
+def test_a_mode_unknown_to_the_table_is_a_pilot_too_and_exit_leaves_it_to_them() -> None:
+    v = _flying()
+    v.mode = 99
+    v.run(2.0)
+    assert v.b.phase is Phase.PILOT
+    assert [c.mode for c in v.b.drain_changes()] == ["mode 99"]
+    v.b.request_exit(v.t)  # the pilot has it: not landed from under them
+    assert v.b.phase is Phase.DONE and v.run(2.0) == []
+
+
+def test_the_pilot_keeps_the_vehicle_through_a_restart_of_the_bring_up() -> None:
+    v = _flying()
+    v.mode = ARDUCOPTER.custom_mode("loiter")
+    v.run(2.0)
+    assert v.b.phase is Phase.PILOT
+    v.t += 3.5
+    v.b.poll(v.t)
+    assert v.b.phase is Phase.WAIT_HEARTBEAT
+    cmds = v.run(3.0)  # heartbeats again: not switched back to guided behind the pilot
+    assert d.MAV_CMD_DO_SET_MODE not in _names(cmds) and v.b.phase is Phase.PILOT
+    assert v.mode == ARDUCOPTER.custom_mode("loiter")
+
+
+def test_a_stale_heartbeat_from_before_the_switch_is_no_pilot() -> None:
+    b = Bringup(BringupConfig())
+    b.on_heartbeat(0.0, ARMED_FLAG, 4)
+    b.on_global_position(120.0, 20.0)
+    b.on_sys_status(HEALTH_BITS, HEALTH_BITS, HEALTH_BITS)
+    b.on_gps_raw(3)
+    b.poll(0.0)
+    assert b.phase is Phase.FLY
+    b.on_heartbeat(0.1, ARMED_FLAG, 0)  # one late heartbeat of STABILIZE
+    b.poll(0.1)
+    assert b.phase is Phase.FLY
+    b.on_heartbeat(1.1, ARMED_FLAG, 0)  # and another: it is the pilot's
+    b.poll(1.1)
+    assert b.phase is Phase.PILOT
+
+
+def test_arming_waits_for_the_fleet_to_agree_when_asked() -> None:
+    b = Bringup(BringupConfig(await_fleet=True))
+    for t in range(4):
+        b.on_heartbeat(float(t), 0, 0)
+        b.on_global_position(100.0, 0.0)
+        b.on_sys_status(HEALTH_BITS, HEALTH_BITS, HEALTH_BITS)
+        b.on_gps_raw(3)
+        b.poll(float(t))
+    assert b.phase is Phase.WAIT_HEALTH
+    b.on_fleet_agreed()
+    b.poll(4.0)
+    assert b.phase is Phase.SET_GUIDED
 
 
 # -- step clocks --------------------------------------------------------------------------

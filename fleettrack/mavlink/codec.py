@@ -79,7 +79,7 @@ from fleettrack.core.types import (
     symmetric_index,
     upper_triangle,
 )
-from fleettrack.mavlink import framing
+from fleettrack.mavlink import framing, ids
 from fleettrack.mavlink.framing import (
     CRC_LEN,
     HEADER_LEN_V2,
@@ -1486,6 +1486,22 @@ def drop_msg(t_s: float, src: int, dst: int, msgid: int, reason: DropReason,
 def sync_msg(t_s: float, stage: int) -> Message:
     """FLEET_SYNC: (lockstep simulation) every message of `stage` at step `t_s` is routed."""
     return dialect.MAVLink_fleet_sync_message(s_to_usec(t_s), _uint("stage", stage, 8))
+
+
+def scenario_digest_msg(uav: int, digest: bytes) -> Message:
+    """TUNNEL to follower `uav`'s companion: the digest of the scenario the fleet flies."""
+    if len(digest) != 32:
+        raise ValueError(f"a scenario digest is 32 bytes, got {len(digest)}")
+    return dialect.MAVLink_tunnel_message(
+        _uint("uav", uav, 8), ids.COMPANION_COMPONENT, ids.SCENARIO_DIGEST_TUNNEL_TYPE, 32,
+        list(digest) + [0] * 96)
+
+
+def scenario_digest_of(msg: Any) -> bytes | None:
+    """The digest a TUNNEL carries, None if it is no scenario digest."""
+    if msg.payload_type != ids.SCENARIO_DIGEST_TUNNEL_TYPE or msg.payload_length != 32:
+        return None
+    return bytes(msg.payload[:32])
 
 
 class LinksFlags(enum.IntFlag):

@@ -28,6 +28,9 @@ RUN_INFO_STATUSTEXT_ID = 4242
 """STATUSTEXT id of the simulator's chunked JSON run header (scenario text, seed, run)."""
 RUN_END_STATUSTEXT_ID = 4243
 """STATUSTEXT id of the simulator's closing record."""
+SCENARIO_DIGEST_TUNNEL_TYPE = 42110
+"""TUNNEL payload type (private range, >= 32768) of the simulator's answer to a
+companion's HEARTBEAT: the SHA-256 of the scenario it flies (`codec.scenario_digest_msg`)."""
 
 MAX_UAV = TARGET_SYSTEM - 1
 """Followers are systems 1..99, below the target's system id."""

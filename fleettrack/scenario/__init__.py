@@ -10,6 +10,7 @@ from fleettrack.scenario.spec import (
     TargetSpec,
     load_scenario,
     parse_scenario,
+    scenario_digest,
 )
 
 __all__ = [
@@ -22,4 +23,5 @@ __all__ = [
     "TargetSpec",
     "load_scenario",
     "parse_scenario",
+    "scenario_digest",
 ]

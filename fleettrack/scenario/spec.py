@@ -691,3 +691,16 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ScenarioError(f"{p}: {exc}") from None
     except ValueError as exc:  # a core config refused a value the checks above let through
         raise ScenarioError(f"{p}: {exc}") from None
+
+
+def scenario_digest(path: str | Path) -> bytes:
+    """SHA-256 of a scenario file's canonical form: its table as JSON with sorted keys
+    (comments, layout and key order do not count; any value does). The simulator and each
+    companion compare theirs before a vehicle is armed."""
+    import hashlib
+    import json
+
+    data = read_toml(Path(path), "scenario file", ScenarioError)
+    canonical = json.dumps(data, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
+                           default=str)
+    return hashlib.sha256(canonical.encode("ascii")).digest()
