@@ -309,10 +309,11 @@ class Bringup:
         return out
 
     def restart(self, now_s: float) -> None:
-        """The autopilot restarted (its clock went back): bring it up again from scratch."""
+        """The autopilot restarted (its clock went back): bring it up again from scratch;
+        but a landing goes on (a vehicle that did reboot is down, and DISARMED ends it)."""
         self.view = VehicleView()
         self.pilot_has_it = False
-        self._enter(now_s, P.WAIT_HEARTBEAT)
+        self._enter(now_s, P.LAND if self.phase in (P.LAND, P.DISARM) else P.WAIT_HEARTBEAT)
 
     # -- outputs ---------------------------------------------------------------
 

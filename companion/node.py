@@ -171,13 +171,16 @@ class CompanionNode:
     async def _land(self, timeout_s: float) -> None:
         """Land and disarm before exiting: the bring-up's LAND and DISARM, bounded."""
         log.info("landing before exit (at most %.0f s)", timeout_s)
+        pilot = self.bringup.phase is Phase.PILOT
         self.bringup.request_exit(time.monotonic())
-        if self.bringup.phase is Phase.DONE:
+        if pilot:
             log.warning("the pilot has the vehicle in %s: left to the pilot",
                         self.bringup.view.heartbeat_mode)
         try:
             async with asyncio.timeout(timeout_s):
                 while self.bringup.phase is not Phase.DONE:
+                    if self.bringup.phase not in (Phase.LAND, Phase.DISARM):
+                        self.bringup.request_exit(time.monotonic())  # started over: again
                     self._poll_bringup()
                     await asyncio.sleep(VEHICLE_PERIOD_S)
         except TimeoutError:

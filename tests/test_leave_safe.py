@@ -1,0 +1,308 @@
+"""A companion that always leaves its vehicle safe (issue 31), against the real simulator.
+
+`python -m sim --plain` (SITL-like autopilots on wall time) and one free-running
+`python -m companion` for vehicle 1 of a three-vehicle scenario; the test is the ground:
+a station on vehicle 1's autopilot port (as a GCS on SITL's: fast landing parameters,
+the vehicle's heartbeats and altitude recorded, the pilot's mode changes sent) and a
+listener on the simulator's ground output (`--gcs`), where the companion's STATUSTEXTs
+arrive. The companion gets SIGTERM during its bring-up, in flight, and during a restart
+of its bring-up (the simulator stopped with SIGSTOP for longer than HEARTBEAT_LOST_S: a
+starved machine); each time the vehicle ends landing or landed, never hovering in GUIDED
+with no companion. A pilot's LOITER is reported and respected, GUIDED gives the slot
+back; a companion of another scenario exits non-zero in one line before it arms.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from companion.bringup import HEARTBEAT_LOST_S
+from fleettrack.launcher import free_base_port
+from fleettrack.mavlink import codec as mc
+from fleettrack.mavlink import ids
+from fleettrack.ports import PortPlan
+from fleettrack.scenario import scenario_digest
+from fleettrack.tlog import read_tlog
+from tests.fleet_helpers import ROOT
+
+pytestmark = [pytest.mark.fleet, pytest.mark.timeout(240)]
+d = mc.dialect
+N = 3
+GUIDED, LOITER, LAND = 4, 5, 9
+FAST_LANDING = {"LAND_SPEED": 200.0, "WPNAV_SPEED_DN": 500.0}
+"""ArduCopter's upper bounds (cm/s): 20 m down in seconds."""
+SCENARIO = (ROOT / "scenarios" / "nominal.toml").read_text().replace("uavs = 8", f"uavs = {N}")
+
+
+def wait_until(cond: Callable[[], object], timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+class Station:
+    """A ground station on one UDP socket: heartbeats (unix time, custom mode, armed) and
+    relative altitudes of vehicle 1, and every STATUSTEXT with its sender."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.2)
+        self.port = self.sock.getsockname()[1]
+        self.mav = d.MAVLink(None, srcSystem=ids.GROUND_SYSTEM, srcComponent=190)
+        self.mav.robust_parsing = True
+        self.heartbeats: list[tuple[float, int, bool]] = []
+        self.alt_m: float | None = None
+        self.texts: list[tuple[float, int, int, str]] = []
+        self.params: dict[str, float] = {}
+        self.acks = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._receive, daemon=True)
+        self._thread.start()
+
+    def _receive(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(65536)
+            except (TimeoutError, ConnectionRefusedError):
+                continue
+            except OSError:
+                return
+            now = time.time()
+            for m in self.mav.parse_buffer(data) or []:
+                src, comp, name = m.get_srcSystem(), m.get_srcComponent(), m.get_type()
+                if name == "STATUSTEXT":
+                    text = m.text if isinstance(m.text, str) else m.text.decode()
+                    self.texts.append((now, src, comp, text.rstrip("\0")))
+                if src != 1 or comp != ids.AUTOPILOT_COMPONENT:
+                    continue
+                if name == "HEARTBEAT":
+                    armed = bool(m.base_mode & d.MAV_MODE_FLAG_SAFETY_ARMED)
+                    self.heartbeats.append((now, m.custom_mode, armed))
+                elif name == "GLOBAL_POSITION_INT":
+                    self.alt_m = m.relative_alt / 1000.0
+                elif name == "PARAM_VALUE":
+                    pid = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
+                    self.params[pid.rstrip("\0")] = m.param_value
+                elif name == "COMMAND_ACK" and m.command == d.MAV_CMD_SET_MESSAGE_INTERVAL:
+                    self.acks += 1
+
+    def send(self, msg, port: int) -> None:  # noqa: ANN001 - a pymavlink message
+        with contextlib.suppress(ConnectionRefusedError):
+            self.sock.sendto(msg.pack(self.mav), ("127.0.0.1", port))
+
+    def mode(self) -> tuple[int, bool] | None:
+        return self.heartbeats[-1][1:] if self.heartbeats else None
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        self.sock.close()
+
+
+@dataclass
+class Rig:
+    out: Path
+    plan: PortPlan
+    sim: subprocess.Popen
+    station: Station  # on vehicle 1's autopilot port
+    gcs: Station  # the simulator's ground output
+    companion: subprocess.Popen | None = None
+
+    @property
+    def log(self) -> Path:
+        return self.out / "uav1.log"
+
+    def start_companion(self, scenario: Path | None = None) -> subprocess.Popen:
+        with self.log.open("w") as log:
+            self.companion = subprocess.Popen(
+                [sys.executable, "-m", "companion", "--id", "1", "--scenario",
+                 str(scenario or self.out / "scenario.toml"), "--base-port",
+                 str(self.plan.base), "--clock", "free", "--land-timeout", "40", "--stats",
+                 str(self.out / "uav1-stats.json")],
+                cwd=ROOT, stdout=subprocess.DEVNULL, stderr=log)
+        return self.companion
+
+    def logged(self, text: str) -> bool:
+        return self.log.exists() and text in self.log.read_text()
+
+    def command(self, command: int, *params: float) -> None:
+        p = list(params) + [0.0] * (7 - len(params))
+        self.station.send(d.MAVLink_command_long_message(1, ids.AUTOPILOT_COMPONENT, command,
+                                                         0, *p), self.plan.autopilot(1))
+
+    def set_mode(self, custom_mode: int) -> None:
+        """The pilot's mode change, as a ground station sends it (until it shows)."""
+        def shown() -> bool:
+            m = self.station.mode()
+            if m is not None and m[0] == custom_mode:
+                return True
+            self.command(d.MAV_CMD_DO_SET_MODE, 1, custom_mode)
+            return False
+
+        wait_until(shown, 10.0, f"mode {custom_mode} in the heartbeat")
+
+    def safe_after_exit(self, timeout_s: float = 60.0) -> tuple[int, bool, float | None]:
+        """Once the companion has exited: the vehicle disarmed on the ground, or landing."""
+        assert self.companion is not None
+        code = self.companion.wait(timeout=timeout_s)
+        assert code == 0, self.log.read_text()[-3000:]
+        since = time.time()
+        wait_until(lambda: any(t > since for t, _, _ in self.station.heartbeats), 10.0,
+                   "a heartbeat after the companion's exit")
+        mode, armed = self.station.heartbeats[-1][1:]
+        return mode, armed, self.station.alt_m
+
+
+@pytest.fixture
+def rig(tmp_path: Path) -> Iterator[Rig]:
+    (tmp_path / "scenario.toml").write_text(SCENARIO)
+    gcs = Station()
+    base = free_base_port(N, avoid=(gcs.port,))
+    plan = PortPlan(base)
+    with (tmp_path / "sim.log").open("w") as log:
+        sim = subprocess.Popen(
+            [sys.executable, "-m", "sim", "--scenario", str(tmp_path / "scenario.toml"),
+             "--plain", "--base-port", str(base), "--gcs", f"udp:127.0.0.1:{gcs.port}",
+             "--out", str(tmp_path), "--wait-followers", "0", "--duration", "600"],
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=log)
+    station = Station()
+    r = Rig(tmp_path, plan, sim, station, gcs)
+    try:
+        def set_up() -> bool:  # fast landing; heartbeats and the altitude on this link
+            if all(station.params.get(k) == v for k, v in FAST_LANDING.items()) and (
+                    station.acks >= 1):
+                return True
+            for name, value in FAST_LANDING.items():
+                station.send(d.MAVLink_param_set_message(
+                    1, ids.AUTOPILOT_COMPONENT, name.encode(), value,
+                    d.MAV_PARAM_TYPE_REAL32), plan.autopilot(1))
+            r.command(d.MAV_CMD_SET_MESSAGE_INTERVAL, d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                      200_000)
+            return False
+
+        wait_until(set_up, 30.0, "the simulator's parameter and stream replies")
+        yield r
+    finally:
+        for p in (r.companion, sim):
+            if p is not None and p.poll() is None:
+                os.kill(p.pid, signal.SIGCONT)
+                p.terminate()
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    p.wait(timeout=20)
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+        station.close()
+        gcs.close()
+
+
+def _flying(rig: Rig) -> None:
+    rig.start_companion()
+    wait_until(lambda: rig.logged("-> fly"), 60.0, "the companion flying its slot")
+    wait_until(lambda: (rig.station.alt_m or 0.0) > 15.0, 30.0, "the vehicle at altitude")
+
+
+def _landing_or_landed(mode: int, armed: bool, alt_m: float | None) -> bool:
+    return mode == LAND or (not armed and alt_m is not None and alt_m < 0.5)
+
+
+@pytest.mark.parametrize("when", ["-> takeoff", "-> climb", "-> fly"])
+def test_sigterm_in_bring_up_or_flight_leaves_the_vehicle_landing(rig: Rig, when: str) -> None:
+    rig.start_companion()
+    wait_until(lambda: rig.logged(when), 60.0, f"the bring-up at {when!r}")
+    assert rig.companion is not None
+    rig.companion.send_signal(signal.SIGTERM)
+    mode, armed, alt = rig.safe_after_exit()
+    assert _landing_or_landed(mode, armed, alt), (mode, armed, alt)
+    assert rig.logged("landing before exit")
+
+
+def test_sigterm_during_a_restart_of_the_bring_up_lands(rig: Rig) -> None:
+    """Issue 31: heartbeats withheld past HEARTBEAT_LOST_S restart the bring-up; a SIGTERM
+    then let the companion exit at once, its vehicle hovering in GUIDED at 20 m."""
+    _flying(rig)
+    assert rig.station.mode() == (GUIDED, True)
+    rig.sim.send_signal(signal.SIGSTOP)  # a starved machine: not a heartbeat for seconds
+    try:
+        wait_until(lambda: rig.logged("fly -> wait_heartbeat"), 4 * HEARTBEAT_LOST_S,
+                   "the bring-up's restart")
+        assert rig.companion is not None
+        rig.companion.send_signal(signal.SIGTERM)
+        wait_until(lambda: rig.logged("landing before exit"), 10.0, "the landing on exit")
+    finally:
+        rig.sim.send_signal(signal.SIGCONT)
+    mode, armed, alt = rig.safe_after_exit()
+    assert _landing_or_landed(mode, armed, alt), (mode, armed, alt, rig.log.read_text()[-2000:])
+
+
+def _setpoints(tlog: Path) -> list[float]:
+    """Unix times of the companion's setpoints to its autopilot, as the simulator got them."""
+    return [r.t_us / 1e6 for r in read_tlog(tlog, dialect=d).records
+            if r.ok and r.msg.get_type().startswith("SET_POSITION_TARGET")
+            and r.msg.get_srcSystem() == 1 and r.msg.get_srcComponent() == ids.COMPANION_COMPONENT]
+
+
+def test_a_pilots_loiter_is_reported_respected_and_guided_gives_the_slot_back(rig: Rig) -> None:
+    _flying(rig)
+    rig.set_mode(LOITER)
+    away = min(t for t, m, _ in rig.station.heartbeats if m == LOITER)
+    wait_until(lambda: any("pilot has it in loiter" in text for *_, text in rig.gcs.texts),
+               10.0, "the companion's STATUSTEXT at the ground port")
+    assert any(src == 1 and comp == ids.COMPANION_COMPONENT for _, src, comp, text
+               in rig.gcs.texts if "pilot" in text)
+    n_hb = len(rig.station.heartbeats)  # the window in which no setpoint may go out:
+    wait_until(lambda: len(rig.station.heartbeats) >= n_hb + 3, 10.0, "3 s of LOITER")
+    rig.set_mode(GUIDED)
+    back = min(t for t, m, _ in rig.station.heartbeats if m == GUIDED and t > away)
+    wait_until(lambda: any("guided again" in text for *_, text in rig.gcs.texts), 10.0,
+               "the companion's resume STATUSTEXT")
+    wait_until(lambda: rig.logged("flying the slot"), 10.0, "the slot taken back")
+    n_hb = len(rig.station.heartbeats)  # setpoints flow again, to be seen in the tlog
+    wait_until(lambda: len(rig.station.heartbeats) >= n_hb + 2, 10.0, "2 s of GUIDED")
+    assert rig.companion is not None
+    rig.companion.send_signal(signal.SIGTERM)
+    mode, armed, alt = rig.safe_after_exit()
+    assert _landing_or_landed(mode, armed, alt)
+    rig.sim.send_signal(signal.SIGTERM)
+    assert rig.sim.wait(timeout=20) == 0
+    sent = _setpoints(rig.out / "run.tlog")
+    # one heartbeat's latency after the LOITER the companion stops; none until GUIDED
+    during = [t for t in sent if away + 0.5 < t < back]
+    assert during == [], (len(during), away, back)
+    assert any(t < away for t in sent) and any(t > back + 0.5 for t in sent)
+    stats = json.loads((rig.out / "uav1-stats.json").read_text())
+    assert stats["counters"]["pilot_overrides"] == 1
+    assert stats["counters"]["pilot_returns"] == 1
+    assert [p for _, p in stats["bringup"]].count("pilot") == 1
+
+
+def test_a_companion_of_another_scenario_exits_in_one_line_before_arming(rig: Rig) -> None:
+    other = rig.out / "other.toml"
+    other.write_text(SCENARIO.replace("uavs = 3", "uavs = 3\n# another world\n").replace(
+        "[sensor]", "[sensor]\n# the same but one value\n", 1) + "\n")
+    assert scenario_digest(other) == scenario_digest(rig.out / "scenario.toml")  # comments
+    text = SCENARIO.replace("duration_s = 120.0", "duration_s = 121.0")
+    assert text != SCENARIO
+    other.write_text(text)
+    proc = rig.start_companion(other)
+    code = proc.wait(timeout=60)
+    errors = [line for line in rig.log.read_text().splitlines() if "error" in line.lower()]
+    assert code != 0 and len(errors) == 1, (code, errors)
+    assert errors[0].startswith("error: the simulator flies another scenario than")
+    assert not any(armed for _, _, armed in rig.station.heartbeats)
+    assert "-> arm" not in rig.log.read_text()
