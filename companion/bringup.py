@@ -431,7 +431,9 @@ class Bringup:
                 return E.DISARMED
             down = v.on_ground if v.on_ground is not None else (
                 alt is not None and alt < LANDED_ALT_M)
-            return E.LANDED if down else None
+            # down in the land mode: a vehicle that seems down but was lifting off (its
+            # last ON_GROUND stale) refuses the disarm and would climb on in GUIDED
+            return E.LANDED if down and v.mode == "land" else None
         if ph is P.DISARM:
             return E.DISARMED if not v.armed else None
         return None

@@ -624,3 +624,18 @@ def test_free_clock_takes_autopilot_telemetry_only_from_the_autopilot_link() -> 
     assert node.bringup.view.heartbeat_s is None
     node.on_datagram(ap.encode(hb), ("127.0.0.1", 9))
     assert node.bringup.view.heartbeat_s is not None
+
+
+def test_a_vehicle_that_seems_down_is_put_in_land_before_the_disarm() -> None:
+    """A SIGTERM as the take-off starts: the last EXTENDED_SYS_STATE still says ON_GROUND;
+    a disarm at once would be refused in the air and leave it climbing in GUIDED."""
+    v = Vehicle()
+    v.run(3.0)
+    v.b.on_extended_sys_state(d.MAV_LANDED_STATE_ON_GROUND)  # stale: lifting off
+    v.b.request_exit(v.t)
+    assert v.b.phase is Phase.LAND
+    cmds = v.b.poll(v.t)
+    assert _names(cmds) == [d.MAV_CMD_DO_SET_MODE] and cmds[0].params[:2] == (1, 9)
+    v.answer(cmds[0])
+    v.b.poll(v.t)
+    assert v.b.phase is Phase.DISARM  # in LAND, down: now the disarm

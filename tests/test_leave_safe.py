@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -156,11 +157,13 @@ class Rig:
 
         wait_until(shown, 10.0, f"mode {custom_mode} in the heartbeat")
 
-    def safe_after_exit(self, timeout_s: float = 60.0) -> tuple[int, bool, float | None]:
-        """Once the companion has exited: the vehicle disarmed on the ground, or landing."""
+    def safe_after_exit(self, timeout_s: float = 60.0, early: bool = False
+                        ) -> tuple[int, bool, float | None]:
+        """Once the companion has exited: the vehicle's mode, arming and altitude. `early`:
+        a SIGTERM before its signal handlers (in the imports) ends it as SIGTERM does."""
         assert self.companion is not None
         code = self.companion.wait(timeout=timeout_s)
-        assert code == 0, self.log.read_text()[-3000:]
+        assert code == 0 or (early and code == -signal.SIGTERM), self.log.read_text()[-3000:]
         since = time.time()
         wait_until(lambda: any(t > since for t, _, _ in self.station.heartbeats), 10.0,
                    "a heartbeat after the companion's exit")
@@ -243,7 +246,9 @@ def test_sigterm_during_a_restart_of_the_bring_up_lands(rig: Rig) -> None:
                    "the bring-up's restart")
         assert rig.companion is not None
         rig.companion.send_signal(signal.SIGTERM)
-        wait_until(lambda: rig.logged("landing before exit"), 10.0, "the landing on exit")
+        companion = rig.companion
+        wait_until(lambda: rig.logged("landing before exit") or companion.poll() is not None,
+                   10.0, "the SIGTERM handled")
     finally:
         rig.sim.send_signal(signal.SIGCONT)
     mode, armed, alt = rig.safe_after_exit()
@@ -306,3 +311,46 @@ def test_a_companion_of_another_scenario_exits_in_one_line_before_arming(rig: Ri
     assert errors[0].startswith("error: the simulator flies another scenario than")
     assert not any(armed for _, _, armed in rig.station.heartbeats)
     assert "-> arm" not in rig.log.read_text()
+
+
+TRIALS = int(os.environ.get("LEAVE_SAFE_TRIALS", "4"))
+"""SIGTERMs at random moments (LEAVE_SAFE_TRIALS=20 for the issue's figure)."""
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120 + 60 * TRIALS)
+def test_sigterm_at_random_moments_leaves_no_vehicle_flying_unattended(rig: Rig) -> None:
+    """One simulator, one companion after another: each gets SIGTERM at a random moment of
+    its first 14 s (bring-up, take-off, flight), a third of those in flight first starved
+    past HEARTBEAT_LOST_S (the simulator stopped). Left flying unattended: armed, above
+    0.5 m and not in LAND once the companion has gone."""
+    rng = random.Random(31)
+    unattended: list[tuple[int, float, bool, tuple[int, bool, float | None]]] = []
+    for k in range(TRIALS):
+        wait_until(lambda: rig.station.mode() is not None and not rig.station.mode()[1],
+                   60.0, "the vehicle down and disarmed before the next trial")
+        delay, starve = rng.uniform(0.0, 14.0), rng.random() < 1 / 3
+        companion = rig.start_companion()
+        time.sleep(delay)  # the random moment is the point: nothing to wait for
+        starved = starve and rig.logged("-> fly")
+        if starved:
+            rig.sim.send_signal(signal.SIGSTOP)
+        try:
+            if starved:
+                wait_until(lambda: rig.logged("fly -> wait_heartbeat"), 4 * HEARTBEAT_LOST_S,
+                           "the bring-up's restart")
+            companion.send_signal(signal.SIGTERM)
+            wait_until(lambda c=companion: rig.logged("landing before exit") or (
+                c.poll() is not None), 10.0, "the SIGTERM handled")
+        finally:
+            if starved:
+                rig.sim.send_signal(signal.SIGCONT)
+        state = rig.safe_after_exit(early=True)
+        mode, armed, alt = state
+        if armed and mode != LAND and alt is not None and alt > 0.5:
+            unattended.append((k, delay, starved, state))
+        elif armed and mode != LAND:  # armed on the ground: the station disarms it
+            rig.command(d.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+    print(f"{TRIALS} SIGTERMs at random moments: {len(unattended)} vehicles left flying "
+          "without a companion")
+    assert unattended == []
