@@ -326,6 +326,7 @@ def test_sigterm_at_random_moments_leaves_no_vehicle_flying_unattended(rig: Rig)
     0.5 m and not in LAND once the companion has gone."""
     rng = random.Random(31)
     unattended: list[tuple[int, float, bool, tuple[int, bool, float | None]]] = []
+    hit: list[str] = []  # the phase each SIGTERM found
     for k in range(TRIALS):
         wait_until(lambda: rig.station.mode() is not None and not rig.station.mode()[1],
                    60.0, "the vehicle down and disarmed before the next trial")
@@ -339,6 +340,9 @@ def test_sigterm_at_random_moments_leaves_no_vehicle_flying_unattended(rig: Rig)
             if starved:
                 wait_until(lambda: rig.logged("fly -> wait_heartbeat"), 4 * HEARTBEAT_LOST_S,
                            "the bring-up's restart")
+            moves = [line.rsplit("-> ", 1)[1].split()[0] for line in
+                     rig.log.read_text().splitlines() if "bring-up:" in line]
+            hit.append(("starved " if starved else "") + (moves[-1] if moves else "start"))
             companion.send_signal(signal.SIGTERM)
             wait_until(lambda c=companion: rig.logged("landing before exit") or (
                 c.poll() is not None), 10.0, "the SIGTERM handled")
@@ -351,6 +355,6 @@ def test_sigterm_at_random_moments_leaves_no_vehicle_flying_unattended(rig: Rig)
             unattended.append((k, delay, starved, state))
         elif armed and mode != LAND:  # armed on the ground: the station disarms it
             rig.command(d.MAV_CMD_COMPONENT_ARM_DISARM, 0)
-    print(f"{TRIALS} SIGTERMs at random moments: {len(unattended)} vehicles left flying "
-          "without a companion")
+    print(f"{TRIALS} SIGTERMs at random moments ({', '.join(sorted(hit))}): "
+          f"{len(unattended)} vehicles left flying without a companion {unattended}")
     assert unattended == []
