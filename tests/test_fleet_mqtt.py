@@ -145,7 +145,8 @@ def test_companion_state_and_events_match_the_builders() -> None:
     sc = load_scenario(PAPER)
     x0, P0 = sc.prior()
     node = SimpleNamespace(follower=Follower(sc.follower_config(3), x0, P0, 0.0),
-                           counters=collections.Counter(observations=4), internal_errors=0,
+                           counters=collections.Counter(observations=4, pilot_overrides=1),
+                           internal_errors=0,
                            codec=SimpleNamespace(counters=CodecCounters()))
     node.follower.cn[4].active = True
     tele = CompanionTelemetry("mqtt://127.0.0.1:1", "default", 3, rate_hz=5.0)
@@ -164,6 +165,7 @@ def test_companion_state_and_events_match_the_builders() -> None:
         counters=got["counters"], sent_unix_s=got["sent_unix_s"])
     assert json.loads(encode(want)) == got
     assert got["counters"]["obs_rx"] == 4
+    assert got["counters"]["pilot_overrides"] == 1  # a pilot's mode change, on the bus too
     assert got["link"]["2"] == pytest.approx({"age_s": 0.3, "loss": 1 - 0.9**3})  # none heard
 
 
