@@ -353,6 +353,7 @@ def test_sigterm_at_random_moments_leaves_no_vehicle_flying_unattended(rig: Rig)
         mode, armed, alt = state
         if armed and mode != LAND and alt is not None and alt > 0.5:
             unattended.append((k, delay, starved, state))
+            rig.set_mode(LAND)  # the station lands it, for the next trial
         elif armed and mode != LAND:  # armed on the ground: the station disarms it
             rig.command(d.MAV_CMD_COMPONENT_ARM_DISARM, 0)
     print(f"{TRIALS} SIGTERMs at random moments ({', '.join(sorted(hit))}): "
