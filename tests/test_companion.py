@@ -639,3 +639,31 @@ def test_a_vehicle_that_seems_down_is_put_in_land_before_the_disarm() -> None:
     v.answer(cmds[0])
     v.b.poll(v.t)
     assert v.b.phase is Phase.DISARM  # in LAND, down: now the disarm
+
+
+def test_the_companion_lands_on_its_own_error_too(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A task's error ends the TaskGroup: the landing still comes before the exit."""
+    import asyncio
+
+    import companion.node as node_module
+
+    node = _node(clock="free")
+    node.bringup.on_heartbeat(0.0, ARMED_FLAG, 4)  # armed, 20 m up, in a restart
+    node.bringup.on_global_position(120.0, 20.0)
+    landed: list[float] = []
+
+    async def nothing() -> None:
+        return None
+
+    async def land(timeout_s: float) -> None:
+        landed.append(timeout_s)
+
+    async def broken(stop, tasks) -> None:  # noqa: ANN001 - run_until_stopped's
+        raise RuntimeError("a bug in a task")
+
+    monkeypatch.setattr(node, "open", nothing)
+    monkeypatch.setattr(node, "_land", land)
+    monkeypatch.setattr(node_module, "run_until_stopped", broken)
+    with pytest.raises(RuntimeError, match="a bug"):
+        asyncio.run(node.run())
+    assert landed == [node.cfg.land_timeout_s]
