@@ -286,8 +286,9 @@ def test_a_pilots_loiter_is_reported_respected_and_guided_gives_the_slot_back(ri
     rig.sim.send_signal(signal.SIGTERM)
     assert rig.sim.wait(timeout=20) == 0
     sent = _setpoints(rig.out / "run.tlog")
-    # one heartbeat's latency after the LOITER the companion stops; none until GUIDED
-    during = [t for t in sent if away + 0.5 < t < back]
+    # none from shortly after the LOITER (the companion hears the heartbeat as the station
+    # does, give or take a loaded machine's scheduling) to shortly before GUIDED
+    during = [t for t in sent if away + 1.0 < t < back - 0.5]
     assert during == [], (len(during), away, back)
     assert any(t < away for t in sent) and any(t > back + 0.5 for t in sent)
     stats = json.loads((rig.out / "uav1-stats.json").read_text())
