@@ -14,7 +14,7 @@ from fleettrack.runtime import (
     load_signing_key,
     run_async,
 )
-from fleettrack.scenario import ScenarioError, load_scenario
+from fleettrack.scenario import ScenarioError, load_scenario, scenario_digest
 from fleettrack.scenario.spec import check_flight
 
 
@@ -26,6 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         scenario = load_scenario(cfg.scenario_path)
         scenario = check_flight(scenario)
+        digest = scenario_digest(cfg.scenario_path)
         key = load_signing_key(cfg.signing_key_file)
     except (ScenarioError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -41,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
                                        credentials=cfg.mqtt_credentials,
                                        tls=tls_options_of(cfg.mqtt_url, cfg.mqtt_ca))
     try:
-        node = CompanionNode(cfg, scenario, key, telemetry)
+        node = CompanionNode(cfg, scenario, key, telemetry, scenario_digest=digest)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -51,6 +52,9 @@ def main(argv: list[str] | None = None) -> int:
     except BindError as exc:  # its port was free when `up` checked it, taken since
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if node.refused is not None:
+        print(f"error: {node.refused}", file=sys.stderr)
+        return 1
     return 0
 
 
