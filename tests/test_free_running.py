@@ -77,7 +77,14 @@ class GroundWatch:
             self.sock.sendto(msg.pack(self.mav), ("127.0.0.1", self.plan.autopilot(uav)))
 
     def _receive(self) -> None:
+        heartbeat = self.mav.heartbeat_encode(d.MAV_TYPE_GCS, d.MAV_AUTOPILOT_INVALID, 0, 0,
+                                              d.MAV_STATE_ACTIVE)
+        next_heartbeat = 0.0
         while not self._stop.is_set():
+            if time.monotonic() >= next_heartbeat:  # 1 Hz, as a ground station keeps its link
+                next_heartbeat = time.monotonic() + 1.0
+                for uav in range(1, self.n + 1):
+                    self._send(uav, heartbeat)
             try:
                 data = self.sock.recv(65536)
             except (TimeoutError, ConnectionRefusedError):  # refused: not up yet, or gone
