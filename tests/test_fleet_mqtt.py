@@ -286,7 +286,8 @@ def test_broker_restart_changes_no_tracking_figure(tmp_path: Path) -> None:
         await bus.until(lambda: bus.truth_t() >= 8.0, 60, "the run to reach t = 8 s")
         await asyncio.to_thread(broker.stop)
         outage["down_s"] = bus.truth_t()
-        await bus.until(lambda: not bus.client.connected, 5, "the subscriber to notice")
+        # a bound, not a speed claim: a loaded machine (CI: load 6) took over 5 s once
+        await bus.until(lambda: not bus.client.connected, 20, "the subscriber to notice")
         await bus.until(lambda: fleet.sim_time_s >= outage["down_s"] + 4.0, 30,
                         "the fleet to fly on without a broker")
         outage["up_s"] = fleet.sim_time_s
