@@ -56,10 +56,12 @@ def test_sigterm_tlog_reconciles_exactly_with_sim_stats(restart_fleet: RestartSt
                               if r.compid == ids.COMPANION_COMPONENT and 1 <= r.sysid <= N)
     assert from_companions == received
     assert received["FLEET_ESTIMATE"] > 1000 and received["SET_POSITION_TARGET_LOCAL_NED"] > 200
-    # the ground link's vehicle streams and the hub's stage announcements are the only
+    # the ground link's vehicle streams, the hub's stage announcements and its answers
+    # to the companions' heartbeats (the scenario digest, a TUNNEL) are the only
     # unrecorded output; the target's GPS stream is recorded
-    assert {"HEARTBEAT", "GLOBAL_POSITION_INT"} <= set(unrec) <= {
-        "HEARTBEAT", "GLOBAL_POSITION_INT", "FLEET_SYNC", *DEFAULT_INTERVALS_S, "STATUSTEXT"}
+    assert {"HEARTBEAT", "GLOBAL_POSITION_INT", "TUNNEL"} <= set(unrec) <= {
+        "HEARTBEAT", "GLOBAL_POSITION_INT", "FLEET_SYNC", "TUNNEL", *DEFAULT_INTERVALS_S,
+        "STATUSTEXT"}
     target_gpi = sum(1 for r in cap.records if r.ok and r.sysid == ids.TARGET_SYSTEM
                      and r.msg.get_type() == "GLOBAL_POSITION_INT")
     assert target_gpi > 0
