@@ -422,10 +422,10 @@ def test_mavsdk_through_mavproxy_with_the_key_commands_a_signed_fleet(
                 async for health in drone.telemetry.health():
                     if health.is_global_position_ok and health.is_home_position_ok:
                         break
+                # raises unless the signed fleet acknowledged it ACCEPTED; the flight itself
+                # is read from the simulator below (MAVSDK's own flight-mode stream missed
+                # the switch once in CI, with the vehicle in RTL on every heartbeat)
                 await drone.action.return_to_launch()
-                async for mode in drone.telemetry.flight_mode():
-                    if mode.name == "RETURN_TO_LAUNCH":
-                        break
         finally:
             drone._stop_mavsdk_server()
 
