@@ -81,7 +81,11 @@ def own_packets(key: bytes | None = None) -> list[bytes]:
         (2, ids.COMPANION_COMPONENT, mc.dialect.MAVLink_command_long_message(
             2, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)),
     ]
-    return [mc.Codec(s, c, signing_key=key).encode(m, now_s=time.time()) for s, c, m in msgs]
+    # One codec per (system, component) stream, as each sender has: its signing timestamps
+    # rise packet by packet. Codecs of their own could stamp two packets of one stream
+    # within the same 10 us tick, and the second would rightly be refused as a replay.
+    codecs = {(s, c): mc.Codec(s, c, signing_key=key) for s, c, _ in msgs}
+    return [codecs[s, c].encode(m, now_s=time.time()) for s, c, m in msgs]
 
 
 REAL = _real_packets()
