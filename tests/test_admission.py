@@ -217,6 +217,75 @@ def test_a_flag_clears_once_the_neighbour_is_plausible_again(world):
     assert 12.0 + CLEAR_AFTER_S - 0.2 <= mine[1][1] <= 12.0 + CLEAR_AFTER_S + 0.2
 
 
+OFFSET_M = 10.0
+
+
+def _believable(m: Message) -> Message:
+    """A forgery within every physical limit: the real state moved OFFSET_M east, claimed
+    ten times surer than the real one."""
+    if isinstance(m, Contribution):
+        Y = m.P * 10.0
+        x = np.linalg.solve(m.P, np.array(m.values[:m.dim]))
+        x[0] += OFFSET_M
+        iu = np.triu_indices(m.dim)
+        return dataclasses.replace(m, values=tuple((Y @ x).tolist()) + tuple(Y[iu].tolist()))
+    assert isinstance(m, Estimate) and not m.information
+    x = m.x.copy()
+    x[0] += OFFSET_M
+    return dataclasses.replace(m, x=x, P=m.P / 10.0)
+
+
+@pytest.fixture(scope="module")
+def gated_world(world: World) -> World:
+    sc = world.scenario
+    return dataclasses.replace(world, scenario=dataclasses.replace(
+        sc, fdi=dataclasses.replace(sc.fdi, neighbour_gate_alpha=1e-6)))
+
+
+def test_a_believable_forgery_poisons_an_ungated_fleet(world, clean):
+    """The attack the gate is for: the forgeries pass every limit, and once fused they
+    mislead the whole fleet (only when its estimates are already far gone do the limits
+    catch anything)."""
+    flight = _fly(world, _believable)
+    victim = flight.followers[VICTIM - 1]
+    assert victim.counters.messages_inconsistent == 0
+    assert victim.counters.messages_implausible < flight.forged / 2
+    assert np.all(flight.rmse > 1.5 * clean.rmse), (flight.rmse, clean.rmse)
+
+
+def test_the_consistency_gate_refuses_a_believable_forgery_and_flags_its_sender(gated_world,
+                                                                                clean):
+    gated_clean = _fly(gated_world, None)
+    # the gate costs an honest fleet nothing: nothing refused, the same track
+    assert sum(f.counters.messages_inconsistent for f in gated_clean.followers) == 0
+    np.testing.assert_allclose(gated_clean.rmse, clean.rmse, rtol=1e-12)
+    flight = _fly(gated_world, _believable)
+    victim = flight.followers[VICTIM - 1]
+    assert flight.forged > 0
+    assert victim.counters.messages_inconsistent == flight.forged
+    assert victim.admission.rejected[SPOOFED] == flight.forged
+    assert np.all(np.abs(flight.rmse / clean.rmse - 1.0) <= 0.05), (flight.rmse, clean.rmse)
+    flags = [v for v in flight.verdicts if v.kind is FaultKind.SENSOR and v.subject == SPOOFED
+             and v.reporter == VICTIM and v.state is VerdictState.DETECTED]
+    assert flags and flags[0].t_s - FORGE_FROM_S <= 1.0, flight.verdicts
+    assert "m from ours" in str(victim.admission.last_reason)
+
+
+def test_the_gate_is_named_where_it_cannot_run(tmp_path):
+    from fleettrack.evaluation.montecarlo import unsupported
+    from fleettrack.scenario import ScenarioError
+
+    text = (ROOT / "scenarios" / "nominal.toml").read_text()
+    gated = tmp_path / "gated.toml"
+    gated.write_text(text.replace("[fdi]", "[fdi]\nneighbour_gate_alpha = 1e-6", 1))
+    assert "Monte Carlo" in str(unsupported(load_scenario(gated)))
+    relay = tmp_path / "relay.toml"
+    relay.write_text((ROOT / "scenarios" / "relay-16.toml").read_text().replace(
+        "[fdi]", "[fdi]\nneighbour_gate_alpha = 1e-6", 1))
+    with pytest.raises(ScenarioError, match="neighbour_gate_alpha.*relay"):
+        load_scenario(relay)
+
+
 def test_plausible_messages_pass_and_each_bad_number_has_its_reason():
     x = np.array([100.0, -50.0, 8.0, 6.0])
     P = np.diag([4.0, 4.0, 1.0, 1.0])

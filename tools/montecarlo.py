@@ -25,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fleettrack.evaluation.montecarlo import evaluate
+    from fleettrack.evaluation.montecarlo import evaluate, unsupported
     from fleettrack.scenario import ScenarioError, load_scenario
     from fleettrack.scenario.spec import with_duration
 
@@ -43,6 +43,10 @@ def run(args: argparse.Namespace) -> int:
         scenario = with_duration(scenario, args.duration, args.runs)
     except ScenarioError as exc:
         console.error(str(exc))
+        return 2
+    why = unsupported(scenario)
+    if why is not None:
+        console.error(why)
         return 2
     truth = None
     gaps: tuple[tuple[float, float], ...] = ()

@@ -10,22 +10,36 @@ it refused, as a faulty sensor is flagged: a SENSOR verdict whose subject (and p
 that neighbour, raised at the follower's next step and cleared once its messages have
 been plausible for `CLEAR_AFTER_S`. The neighbour's plausible messages are still fused:
 a forger who speaks in a neighbour's name does not silence it.
+
+Numbers that can be may still be false: an estimate forged a few metres off with a small
+covariance passes every physical limit. With the FDI's `neighbour_gate_alpha` set, the
+follower also asks whether a neighbour's estimate can be the same target as its own
+(`inconsistent`): the position difference against the sum of the two covariances (an
+upper bound of the difference's covariance whatever the two estimates share), tested at
+chi-square level 1 - alpha. A message beyond it is refused and its sender flagged as
+above. The follower asks only while its own estimate is trusted: its sensor not isolated,
+its track not lost.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable
 
+import numpy as np
+
+from fleettrack.core.kalman import predict_state
 from fleettrack.core.limits import (
     ahead_max_s,
     implausible_observations,
     implausible_state,
 )
+from fleettrack.core.models import MotionModel, position_H
 from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.types import (
     Contribution,
     Estimate,
     FaultKind,
+    FloatArray,
     Verdict,
     VerdictState,
     upper_triangle,
@@ -60,6 +74,52 @@ def implausible(msg: Message) -> str | None:
                              msg.information)
 
 
+GATE_SPAN_STEPS = 2.0
+"""The consistency test compares estimates at most this many steps apart (older or newer
+ones are the time check's business)."""
+
+
+def claimed_state(msg: Message) -> tuple[FloatArray, FloatArray] | None:
+    """The state and covariance a neighbour's message claims, in covariance form; None for
+    a relay message (it carries observations, not an estimate) or a singular information."""
+    if isinstance(msg, RelayMessage):
+        return None
+    if not msg.information:
+        return msg.x, msg.P
+    try:  # in information form `P` holds Y, `x` holds Y x
+        P: FloatArray = np.linalg.inv(msg.P).astype(np.float64)
+    except np.linalg.LinAlgError:
+        return None
+    x: FloatArray = P @ msg.x
+    return x, P
+
+
+def inconsistent(msg: Message, own_t_s: float, own_x: FloatArray, own_P: FloatArray,
+                 model: MotionModel, dt_s: float, threshold: float) -> str | None:
+    """Why `msg`'s estimate cannot be of the target the own estimate (at `own_t_s`) tracks:
+    the position difference's chi-square statistic over `threshold`; else None. The older
+    of the two estimates is predicted to the other's time first."""
+    claimed = claimed_state(msg)
+    tau = msg.t_s - own_t_s
+    if claimed is None or abs(tau) > GATE_SPAN_STEPS * dt_s:
+        return None
+    x_j, P_j = claimed
+    if tau > 0.0:
+        own_x, own_P = predict_state(model, own_x, own_P, tau)
+    elif tau < 0.0:
+        x_j, P_j = predict_state(model, x_j, P_j, -tau)
+    H = position_H(model.order)
+    d = H @ (x_j - own_x)
+    S = H @ (own_P + P_j) @ H.T
+    try:
+        stat = float(d @ np.linalg.solve(S, d))
+    except np.linalg.LinAlgError:
+        return "a covariance with no inverse"
+    if stat > threshold:
+        return f"an estimate {float(np.hypot(d[0], d[1])):.1f} m from ours (chi2 {stat:.0f})"
+    return None
+
+
 class NeighbourAdmission:
     """One follower's gate for its neighbours' messages, and the flags it raised."""
 
@@ -84,12 +144,15 @@ class NeighbourAdmission:
             reason = implausible(msg)
         if reason is None:
             return True
-        j = msg.uav
+        self.refuse(msg.uav, t_step_s, reason)
+        return False
+
+    def refuse(self, j: int, t_step_s: float, reason: str) -> None:
+        """Count a refused message against its sender `j`, who is flagged at the next step."""
         self.rejected[j] = self.rejected.get(j, 0) + 1
         self._last_rejected_s[j] = t_step_s
         self._new.setdefault(j, reason)
         self.last_reason = reason
-        return False
 
     def verdicts(self, t_s: float) -> list[Verdict]:
         """At a step's begin: DETECTED for each neighbour newly caught sending what cannot

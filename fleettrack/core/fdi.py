@@ -46,6 +46,9 @@ class FdiConfig:
     at this level (the neighbour sensor test only: it knows the sensor is not at fault)."""
     """Neighbour test: the sensor is taken back once every own window is below its
     1 - clear_alpha quantile (hysteresis: a fault that stays keeps it out)."""
+    neighbour_gate_alpha: float = 0.0
+    """A neighbour's estimate that cannot be of the target the own estimate tracks, at
+    this chi-square level, is refused and its sender flagged (`core.admission`); 0: off."""
 
     def __post_init__(self) -> None:
         if self.sensor_test not in SENSOR_TESTS:
@@ -57,6 +60,16 @@ class FdiConfig:
             raise ValueError(f"alpha must be in (0, 1), got {self.alpha}")
         if self.window < 1 or not 1 <= self.min_samples <= self.window:
             raise ValueError("need window >= 1 and 1 <= min_samples <= window")
+        if not 0.0 <= self.neighbour_gate_alpha < 1.0:
+            raise ValueError(f"neighbour_gate_alpha must be in [0, 1), got "
+                             f"{self.neighbour_gate_alpha}")
+
+    @property
+    def neighbour_gate(self) -> float | None:
+        """The consistency test's threshold on the 2-dof position statistic; None: off."""
+        if self.neighbour_gate_alpha == 0.0:
+            return None
+        return float(chi2.ppf(1.0 - self.neighbour_gate_alpha, 2))
 
     def thresholds(self, alpha: float | None = None) -> np.ndarray:
         """Chi-square threshold for a window holding c samples, c = 0..window."""

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from fleettrack.core import fusion, models, rules
-from fleettrack.core.admission import NeighbourAdmission
+from fleettrack.core.admission import NeighbourAdmission, inconsistent
 from fleettrack.core.fdi import (
     SENSOR_TESTS,
     TIME_EPS_S,
@@ -131,6 +131,7 @@ class FollowerCounters:
     messages_stale: int = 0
     messages_foreign: int = 0
     messages_implausible: int = 0  # refused by `admission` (state, covariance or time)
+    messages_inconsistent: int = 0  # refused by the consistency gate (`admission`)
     reinitialised: int = 0
 
 
@@ -192,6 +193,7 @@ class Follower:
         self._in_force = frozenset(config.neighbours)  # the links of the graph in force
         self.sensor_test = SENSOR_TESTS[fdi.sensor_test](fdi, config.neighbours)
         self.admission = NeighbourAdmission(config.uav, config.neighbours, config.dt_s)
+        self._gate = fdi.neighbour_gate  # the consistency test's threshold (None: off)
         self._pending_isolation: bool | None = None  # decided in a round, applied next step
         self.lost_test = WindowedChiSquare(fdi.window, fdi.thresholds(fdi.lost_alpha),
                                            fdi.min_samples)
@@ -339,6 +341,15 @@ class Follower:
         if not self.admission.admit(estimate, self.filter.t_s, self.counters.steps > 0):
             self.counters.messages_implausible += 1
             return
+        if self._gate is not None and self.counters.steps > 0 and not (
+                self.isolated or self.lost_track):
+            f = self.filter
+            reason = inconsistent(estimate, f.t_s, f.x, f.P, self.config.model,
+                                  self.config.dt_s, self._gate)
+            if reason is not None:
+                self.admission.refuse(j, f.t_s, reason)
+                self.counters.messages_inconsistent += 1
+                return
         self.counters.messages_in += 1
         self.cn[j].heard(estimate.t_s)
         if isinstance(estimate, Estimate) and estimate.is_final:  # (a Contribution never is)

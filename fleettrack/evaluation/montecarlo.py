@@ -114,12 +114,25 @@ def score_world(world: World | Runs, result: BatchResult,
 
 
 @small_pages()
+def unsupported(scenario: Scenario) -> str | None:
+    """Why the batch engine cannot evaluate `scenario` (a setting it does not model), or
+    None."""
+    if scenario.fdi.neighbour_gate_alpha:
+        return ("fdi.neighbour_gate_alpha: the Monte Carlo engine does not model the "
+                "neighbour consistency gate; fly the scenario live (`fleettrack up`), "
+                "or leave the gate off")
+    return None
+
+
 def evaluate(scenario: Scenario, runs: int, seed: int,
              progress: Callable[[str, int, int], None] | None = None,
              truth: np.ndarray | None = None,
              truth_gaps_s: tuple[tuple[float, float], ...] = ()) -> dict:
     """Simulate `runs` runs and score them; returns the JSON-ready summary. `truth` replaces
     the target path (a capture's), `truth_gaps_s` are its fix gaps (left out of the score)."""
+    why = unsupported(scenario)
+    if why is not None:
+        raise ValueError(why)
     started = time.perf_counter()
     steps = scenario.steps
     sensor_faults = [f for f in scenario.faults if f.kind is FaultKind.SENSOR]

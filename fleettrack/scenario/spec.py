@@ -513,6 +513,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
             # nothing to compare with (fusion "local" sends no first-round messages)
             sensor_test=fdi.choice("sensor_test", "prediction" if rule in ("local", "relay")
                                    else "neighbours", tuple(SENSOR_TESTS)),
+            neighbour_gate_alpha=fdi.number("neighbour_gate_alpha", 0.0, lo=0.0, hi=0.5),
         ),
         home=Home(
             lat_deg=home.number("lat_deg", 47.397742, lo=-90.0, hi=90.0),
@@ -529,6 +530,10 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         raise ScenarioError("fdi.sensor_test: \"neighbours\" compares each follower with what "
                             "its neighbours observed, which fusion.rule \"local\" never sends; "
                             "use sensor_test = \"prediction\" or fusion icf / ci")
+    if scenario.fdi.neighbour_gate_alpha and scenario.fusion.rule == "relay":
+        raise ScenarioError("fdi.neighbour_gate_alpha: fusion.rule \"relay\" sends "
+                            "observations, not estimates, and the gate tests estimates; "
+                            "use icf, ci or local, or leave the gate off")
     if sens.rate_hz is not None:
         period = 1.0 / sens.rate_hz
         if scenario.fdi.loc_timeout_s <= period:
