@@ -330,7 +330,11 @@ def test_mavsdk_offboard_velocity_and_position_goto_location_and_hold(plain_sim:
     assert fig["hold_speed_mps"] <= 0.2  # 4 s after hold(), from 3 m/s (the goal: 0.2)
 
 
-async def _mavsdk_mission(url: str, grpc_port: int) -> dict[str, float]:
+async def _mavsdk_mission(url: str, grpc_port: int, airborne: bool = False
+                          ) -> dict[str, float]:
+    """A three-waypoint mission from where the vehicle is, then hold(). `airborne`: a
+    companion has brought the vehicle up; the app waits for it at altitude instead of
+    arming and taking off itself."""
     sdk = pytest.importorskip("mavsdk_grpc", reason="mavsdk-grpc is a dev dependency")
     from mavsdk_grpc.mission import MissionItem, MissionPlan
 
@@ -351,10 +355,11 @@ async def _mavsdk_mission(url: str, grpc_port: int) -> dict[str, float]:
                              math.nan, math.nan, math.nan, MissionItem.VehicleAction.NONE)
                  for n, e, u in legs]
         await drone.mission.upload_mission(MissionPlan(items))
-        await drone.action.set_takeoff_altitude(10.0)
-        await drone.action.arm()
-        await drone.action.takeoff()
-        await _first(tel.position(), lambda p: p.relative_altitude_m > 9.7, 20.0)
+        if not airborne:
+            await drone.action.set_takeoff_altitude(10.0)
+            await drone.action.arm()
+            await drone.action.takeoff()
+        await _first(tel.position(), lambda p: p.relative_altitude_m > 9.7, 40.0)
         await drone.mission.start_mission()
         await _first(drone.mission.mission_progress(),
                      lambda p: p.total == 3 and p.current == 3, 90.0)
@@ -370,6 +375,11 @@ async def _mavsdk_mission(url: str, grpc_port: int) -> dict[str, float]:
         fig["last_wp_speed_mps"] = math.hypot(v.north_m_s, v.east_m_s, v.down_m_s)
         mode = await _first(tel.flight_mode(), lambda m: True, 5.0)
         fig["in_mission_mode"] = float(mode.name == "MISSION")
+        await drone.action.hold()
+        await _first(tel.flight_mode(), lambda m: m.name == "HOLD", 10.0)
+        await asyncio.sleep(2.0)  # let the hold settle: its speed is the figure
+        v = await _first(tel.velocity_ned(), lambda v: True, 5.0)
+        fig["hold_speed_mps"] = math.hypot(v.north_m_s, v.east_m_s, v.down_m_s)
     finally:
         drone._stop_mavsdk_server()
     return fig
@@ -381,6 +391,37 @@ def test_mavsdk_three_waypoint_mission_in_auto(plain_sim: PortPlan):
     print("mavsdk mission", {k: round(v, 3) for k, v in fig.items()})
     assert fig["last_wp_err_m"] <= 1.0 and fig["last_wp_speed_mps"] <= 0.2
     assert fig["in_mission_mode"] == 1.0  # holds there in AUTO once the mission is done
+
+
+@pytest.mark.fleet
+def test_mavsdk_flies_a_mission_and_holds_under_fleettrack_up(tmp_path: Path) -> None:
+    """A fleet flying (companions in charge); MAVSDK on ground-station port 1 of `up`
+    takes one vehicle, flies a mission in AUTO and holds. Its companion leaves the slot
+    to the pilot (counted), the other followers fly on, and `up` ends cleanly."""
+    import json
+
+    base = free_base_port(N, stations=1)
+    with open(tmp_path / "up.log", "wb") as log:
+        up = subprocess.Popen(
+            [sys.executable, "-m", "fleettrack", "up", str(ROOT / "scenarios" / "nominal.toml"),
+             "--duration", "120", "--speed", "4", "--mqtt", "none", "--gcs", "none",
+             "--quiet", "--base-port", str(base), "--gcs-stations", "1",
+             "--out", str(tmp_path / "run")], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=log)
+    try:
+        fig = asyncio.run(_mavsdk_mission(f"udpout://127.0.0.1:{base + 1}", _free_udp_port(),
+                                          airborne=True))
+        code = up.wait(timeout=90)  # the whole flight, then the score
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait()
+    print("mavsdk under up", {k: round(v, 3) for k, v in fig.items()})
+    assert fig["last_wp_err_m"] <= 1.0 and fig["last_wp_speed_mps"] <= 0.2
+    assert fig["in_mission_mode"] == 1.0 and fig["hold_speed_mps"] <= 0.2
+    assert code == 0, (tmp_path / "up.log").read_text()[-2000:]
+    overrides = [json.loads(p.read_text())["counters"].get("pilot_overrides", 0)
+                 for p in sorted((tmp_path / "run").glob("uav*-stats.json"))]
+    assert len(overrides) == N and sorted(overrides) == [0] * (N - 1) + [1], overrides
 
 
 # -- MAVProxy: a mission in AUTO, on the ground link through the router -------------------
