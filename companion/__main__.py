@@ -6,6 +6,7 @@ import logging
 import sys
 
 from companion.config import config_from_args
+from fleettrack.fleetfile import load_fleet_file
 from fleettrack.runtime import (
     BindError,
     apply_realtime,
@@ -28,6 +29,10 @@ def main(argv: list[str] | None = None) -> int:
         scenario = check_flight(scenario)
         digest = scenario_digest(cfg.scenario_path)
         key = load_signing_key(cfg.signing_key_file)
+        fleet = (None if cfg.fleet_file is None
+                 else load_fleet_file(cfg.fleet_file, scenario.n_uavs))
+        if fleet is not None:
+            fleet.address(cfg.uav)  # our own entry: what we bind
     except (ScenarioError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -42,7 +47,8 @@ def main(argv: list[str] | None = None) -> int:
                                        credentials=cfg.mqtt_credentials,
                                        tls=tls_options_of(cfg.mqtt_url, cfg.mqtt_ca))
     try:
-        node = CompanionNode(cfg, scenario, key, telemetry, scenario_digest=digest)
+        node = CompanionNode(cfg, scenario, key, telemetry, scenario_digest=digest,
+                             fleet=fleet)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

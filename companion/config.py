@@ -36,6 +36,8 @@ class CompanionConfig:
     altitude_m: float = 20.0
     land_on_exit: bool | None = None  # None: land on exit with the free clock only
     land_timeout_s: float = 30.0
+    links: str = "hub"  # "hub": through the simulator's link hub; "direct": the fleet file's
+    fleet_file: str | None = None  # --fleet-file, read and checked against the scenario
 
     @property
     def free(self) -> bool:
@@ -92,6 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default: yes with --clock free, no with lockstep)")
     p.add_argument("--land-timeout", type=float, default=30.0, metavar="S",
                    help="longest wait for the landing on exit (default 30 s)")
+    p.add_argument("--links", choices=("hub", "direct"), default="hub",
+                   help="how neighbour messages travel: hub (default, through the "
+                   "simulator's link hub, which emulates the links) or direct (straight to "
+                   "each neighbour's address in --fleet-file; docs/direct-links.md)")
+    p.add_argument("--fleet-file", default=None, metavar="TOML",
+                   help="with --links direct: every member's host and port and the "
+                   "recorder's; this companion binds its own entry")
     add_realtime_argument(p)
     return p
 
@@ -114,6 +123,9 @@ def config_from_args(argv: list[str] | None = None) -> CompanionConfig:
         parser.error(f"--altitude must be in (0, 1000] m, got {a.altitude}")
     if not a.land_timeout >= 0:
         parser.error(f"--land-timeout must be >= 0 s, got {a.land_timeout}")
+    if (a.links == "direct") != (a.fleet_file is not None):
+        parser.error("--links direct needs --fleet-file TOML" if a.links == "direct"
+                     else "--fleet-file is for --links direct")
     mqtt_url = mqtt_url_of(a.mqtt)
     try:  # a password in the URL, a bad credentials file: one line, before anything starts
         credentials = mqtt_credentials_of(mqtt_url, a.mqtt_credentials, ca_file=a.mqtt_ca)
@@ -126,5 +138,5 @@ def config_from_args(argv: list[str] | None = None) -> CompanionConfig:
         mqtt_credentials=credentials, mqtt_ca=a.mqtt_ca, fleet_name=a.fleet,
         mqtt_rate_hz=a.mqtt_rate, realtime=a.realtime, clock=a.clock,
         autopilot_type=a.autopilot_type, altitude_m=a.altitude, land_on_exit=a.land_on_exit,
-        land_timeout_s=a.land_timeout,
+        land_timeout_s=a.land_timeout, links=a.links, fleet_file=a.fleet_file,
     )

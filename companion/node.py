@@ -10,9 +10,10 @@ or the target's GLOBAL_POSITION_INT; the autopilot's telemetry (with the free
 clock only from the autopilot's address); neighbours' FLEET_ESTIMATE (or FLEET_RELAY
 parts), FLEET_SYNC and (range) FLEET_LINKS via the hub; COMMAND_LONG NAV_LAND to this
 companion from the ground (system 250; a neighbour's is refused). Out: FLEET_ESTIMATE
-(or FLEET_RELAY), FLEET_VERDICT, STATUSTEXT to the hub;
-commands and setpoints (once flying) to the autopilot; HEARTBEAT
-(MAV_TYPE_ONBOARD_CONTROLLER, component 191) to both.
+(or FLEET_RELAY) to the neighbours, FLEET_VERDICT, STATUSTEXT to the ground, both
+through `self.links` (companion/transport.py: the hub, or direct links from a fleet
+file); commands and setpoints (once flying) to the autopilot; HEARTBEAT
+(MAV_TYPE_ONBOARD_CONTROLLER, component 191) to the ground and the autopilot.
 """
 
 from __future__ import annotations
@@ -30,8 +31,10 @@ from companion.config import CompanionConfig
 from companion.messages import HEARTBEAT, command_msg, counters_msg, setpoint_msg
 from companion.stats import write_stats
 from companion.tracking import Alarm, Emit, Notice, Restarted, Timer, Tracking
+from companion.transport import DirectLinks, HubLinks, Links
 from fleettrack.core.follower import Follower
 from fleettrack.core.types import Estimate, Verdict
+from fleettrack.fleetfile import FleetFile
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.mavlink.geo import Home
@@ -61,7 +64,8 @@ class _Socket(asyncio.DatagramProtocol):
 
 class CompanionNode:
     def __init__(self, cfg: CompanionConfig, scenario: Scenario, signing_key: bytes | None = None,
-                 telemetry: Any = None, scenario_digest: bytes | None = None):
+                 telemetry: Any = None, scenario_digest: bytes | None = None,
+                 fleet: FleetFile | None = None):
         if cfg.uav > scenario.n_uavs:
             raise ValueError(f"--id {cfg.uav} is outside the scenario's fleet of {scenario.n_uavs}")
         self.cfg, self.sc, self.uav, self.key, self.telemetry = (
@@ -79,8 +83,13 @@ class CompanionNode:
         """The digest of our scenario (None: no check); the simulator's must be the same."""
         self.refused: str | None = None
         """Why the fleet was refused (its scenario is not ours): the process exits non-zero."""
-        self.tracking = Tracking(scenario, cfg.uav, cfg.free)
-        self.counters = self.tracking.counters
+        self.counters: collections.Counter[str] = collections.Counter()
+        self.links: Links = (
+            HubLinks((cfg.bind, cfg.ports.companion(cfg.uav)), cfg.hub_address(), self.counters)
+            if fleet is None else
+            DirectLinks(fleet, cfg.uav, scenario.graph, scenario.dt_s, self.counters))
+        self.tracking = Tracking(scenario, cfg.uav, cfg.free, self.counters,
+                                 self.links.neighbours_in_force)
         self.internal_errors = 0
         # observation in -> published estimate out; -> own first message out
         self.vehicle_m: tuple[float, float] | None = None  # own autopilot's position, E/N m
@@ -88,7 +97,6 @@ class CompanionNode:
         self.local_latency_s: collections.deque[float] = collections.deque(maxlen=200_000)
         self.verdicts: list[Verdict] = []
         self._transport: asyncio.DatagramTransport | None = None
-        self._hub: tuple[str, int] | None = None
         self._autopilot: tuple[str, int] | None = None
         self._timer: asyncio.TimerHandle | None = None
         self.started_s = time.monotonic()
@@ -108,12 +116,19 @@ class CompanionNode:
                                    addr)
             self.counters["sent"] += 1
 
+    def _to_ground(self, msg: Any) -> None:
+        self.links.send_to_ground(self.codec.encode(msg, now_s=time.time() if self.key else None))
+        self.counters["sent"] += 1
+
+    def _sendto(self, raw: bytes, addr: tuple[str, int]) -> None:
+        if self._transport is not None:
+            self._transport.sendto(raw, addr)
+
     async def open(self) -> None:
-        sock = udp_socket(self.cfg.bind, self.cfg.ports.companion(self.uav),
-                          role=f"companion {self.uav}")
+        sock = udp_socket(*self.links.local, role=f"companion {self.uav}")
         self._transport, _ = await asyncio.get_running_loop().create_datagram_endpoint(
             lambda: _Socket(self), sock=sock)
-        self._hub = await resolve_udp(*self.cfg.hub_address())
+        await self.links.open(self._sendto)
         self._autopilot = await resolve_udp(*self.cfg.autopilot_address())
 
     # -- the process ------------------------------------------------------------
@@ -137,9 +152,9 @@ class CompanionNode:
 
     async def _heartbeat(self) -> None:
         while True:
-            for msg, addr in ((HEARTBEAT, self._hub), (HEARTBEAT, self._autopilot),
-                              (counters_msg(self), self._hub)):
-                self._send(msg, addr)
+            self._to_ground(HEARTBEAT)
+            self._send(HEARTBEAT, self._autopilot)
+            self._to_ground(counters_msg(self))
             await asyncio.sleep(1.0)
 
     async def _vehicle(self) -> None:
@@ -165,9 +180,9 @@ class CompanionNode:
             self.counters["pilot_returns"] += 1
             text = f"UAV{self.uav}: guided again; flying the slot"
             log.info("the vehicle is guided again: flying the slot")
-        self._send(d.MAVLink_statustext_message(
+        self._to_ground(d.MAVLink_statustext_message(
             d.MAV_SEVERITY_WARNING if change.away else d.MAV_SEVERITY_INFO,
-            text.encode("ascii", "replace")[:50], 0, 0), self._hub)
+            text.encode("ascii", "replace")[:50], 0, 0))
 
     async def _land(self, timeout_s: float) -> None:
         """Land and disarm before exiting: the bring-up's LAND and DISARM, bounded."""
@@ -217,6 +232,7 @@ class CompanionNode:
                 if comp != ids.COMPANION_COMPONENT or msg.uav_id != src:
                     self.counters["foreign"] += 1
                     continue
+                self.links.heard(src, msg.time_usec / 1e6)
                 estimates |= tr.neighbour(msg, now)
             elif name == "FOLLOW_TARGET":
                 if src == self.uav and comp == ids.SENSOR_COMPONENT:
@@ -306,8 +322,8 @@ class CompanionNode:
                         self._timer.cancel()
                     self._timer = asyncio.get_running_loop().call_later(delay, self._grace, key)
                 case Notice(text=text):
-                    self._send(d.MAVLink_statustext_message(
-                        d.MAV_SEVERITY_WARNING, text.encode("ascii")[:50], 0, 0), self._hub)
+                    self._to_ground(d.MAVLink_statustext_message(
+                        d.MAV_SEVERITY_WARNING, text.encode("ascii")[:50], 0, 0))
                 case Restarted():
                     self.bringup.restart(time.monotonic())
 
@@ -318,11 +334,10 @@ class CompanionNode:
 
     def _emit(self, e: Emit) -> None:
         est = e.message
-        if self._hub is not None and self._transport is not None:
-            for raw in self.codec.encode_round(est, e.flags, self.sc.dt_s,
-                                               now_s=time.time() if self.key else None):
-                self._transport.sendto(raw, self._hub)
-                self.counters["sent"] += 1
+        raws = list(self.codec.encode_round(est, e.flags, self.sc.dt_s,
+                                            now_s=time.time() if self.key else None))
+        self.links.send_round(raws, est.is_final)
+        self.counters["sent"] += len(raws)
         if self.cpu_at_first_tick_s is None:
             self.cpu_at_first_tick_s = time.process_time()
             self.switches_at_first_tick = context_switches()
@@ -348,6 +363,6 @@ class CompanionNode:
         self.verdicts.append(v)
         log.info("verdict t=%.2f %s %s subject=%d peer=%d", v.t_s, v.kind.name, v.state.name,
                  v.subject, v.peer)
-        self._send(mc.verdict_to_msg(v), self._hub)
+        self._to_ground(mc.verdict_to_msg(v))
         if self.telemetry is not None:
             self.telemetry.event(self, v)

@@ -20,12 +20,14 @@ from __future__ import annotations
 
 import collections
 import logging
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 from companion import clock as clk
 from fleettrack.core.follower import Follower
 from fleettrack.core.kalman import predict_state
+from fleettrack.core.limits import ahead_max_s
 from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.timestamps import combine, observation_at
 from fleettrack.core.types import (
@@ -54,6 +56,9 @@ FREE_LAG_FRACTION = 0.3
 """The free clock runs a step this fraction of dt after its time: its observation is in."""
 MAX_OBSERVATION_AGE_S = 1.0
 """An observation older than this at its step is no longer fused (counted `late`)."""
+MAX_EARLY = 256
+"""Round messages of a step not yet begun held at most (direct links: a neighbour's tick
+can come first); more are passed on, and counted stale by the follower."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -88,15 +93,25 @@ class Restarted:
 Output = Emit | Alarm | Timer | Notice | Restarted
 
 
+InForce = Callable[[float], Mapping[int, int] | None]
+"""The step's neighbours in force and their degrees, told by the links (None: not by them)."""
+
+
 class Tracking:
-    def __init__(self, scenario: Scenario, uav: int, free: bool):
+    def __init__(self, scenario: Scenario, uav: int, free: bool,
+                 counters: collections.Counter[str] | None = None,
+                 links_in_force: InForce | None = None):
         self.sc, self.uav, self.free = scenario, uav, free
         self.clock: clk.TickClock | clk.FreeClock = (
             clk.FreeClock(scenario.dt_s, FREE_LAG_FRACTION * scenario.dt_s) if free
             else clk.TickClock())
         self.follower = self._new_follower(0.0)
         self.pending: list[tuple[Observation, float]] = []  # (observation, wall time in)
-        self.counters: collections.Counter[str] = collections.Counter()
+        self.counters: collections.Counter[str] = (
+            collections.Counter() if counters is None else counters)
+        self.links_in_force = links_in_force
+        # round messages stamped after our step (a neighbour that began it first): its begin
+        self._early: list[Estimate | Contribution | RelayMessage] = []
         self.lockstep = False  # a lockstep hub's FLEET_SYNC (or LOCKSTEP FLEET_LINKS) was seen
         self.parts = mc.RelayAssembler(self.counters)  # FLEET_RELAY parts, until whole
         self._obs_wall: float | None = None
@@ -164,7 +179,13 @@ class Tracking:
         if isinstance(c, clk.FreeClock) and est.is_final and not c.synced:
             c.saw(est.t_s, now)  # no observation yet (LOC from the start): the neighbours' time
         self.counters["neighbour_messages"] += 1
-        self.follower.receive(est)
+        f = self.follower
+        if (not est.is_final and f.t_s + 1e-6 < est.t_s <= f.t_s + ahead_max_s(self.sc.dt_s)
+                and len(self._early) < MAX_EARLY):
+            self.counters["held_early"] += 1  # its round is not ours yet: at our step's begin
+            self._early.append(est)
+            return
+        f.receive(est)
 
     def links(self, msg: Any) -> None:
         """A range topology: the hub's FLEET_LINKS, this follower's links in force at the
@@ -215,6 +236,7 @@ class Tracking:
         self._timer_key = None
         self.follower = self._new_follower(t_s)
         self.pending.clear()
+        self._early.clear()
         self.parts = mc.RelayAssembler(self.counters)  # the old run's newest steps are gone
         self._out.append(Restarted(t_s))
         self._out.append(Notice(f"uav{self.uav}: clock reset to {t_s:.1f} s, filter restarted"))
@@ -260,6 +282,13 @@ class Tracking:
             self._out.append(Emit(msg, obs_wall=self._obs_wall, first=True))
         for v in start.verdicts:
             self._out.append(Alarm(v))
+        if self._early:
+            early, self._early = self._early, []
+            for est in early:  # this step's now; a later step's still held; older: stale
+                if est.t_s > t_s + 1e-6:
+                    self._early.append(est)
+                else:
+                    f.receive(est)
         self.pump()
 
     def _take_observation(self, t_s: float, f: Follower) -> Observation | None:
@@ -294,6 +323,9 @@ class Tracking:
         step, if this step's did not come, counted `links_stale`): the Metropolis-Hastings
         weights from the degrees, and the neighbours to wait for."""
         if self._links is None:
+            told = None if self.links_in_force is None else self.links_in_force(t_s)
+            if told is not None:  # direct links: the neighbours heard lately
+                f.set_neighbours(t_s, told)
             return
         t_links, degrees = self._links
         if abs(t_links - t_s) > 1e-6:

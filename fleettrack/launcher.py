@@ -161,6 +161,8 @@ def check_spec(spec: FleetSpec, scenario: object) -> list[str]:
     if spec.run < 0:
         raise ValueError(f"--run must be >= 0, got {spec.run}")
     check_ports(spec)
+    if spec.links not in ("hub", "direct"):
+        raise ValueError(f"--links must be hub or direct, got {spec.links!r}")
     check_sysid("--target-sysid", spec.target_sysid)
     if spec.mqtt_url:  # no password in the URL; a credentials file only its owner reads
         from fleettrack.telemetry.credentials import mqtt_credentials_of
@@ -240,6 +242,13 @@ class FleetSpec:
     late ones; None: `follower_wait_s(n)`, which grows with the fleet."""
     extra_sim_args: tuple[str, ...] = ()
     extra_companion_args: tuple[str, ...] = ()
+    links: str = "hub"
+    """How neighbour messages travel: "hub" (through the simulator) or "direct" (each
+    companion to its neighbours, from the run's loopback fleet file, `fleet_file`)."""
+
+    @property
+    def fleet_file(self) -> Path:
+        return self.out_dir / "fleet.toml"
 
     @property
     def plan(self) -> PortPlan:
@@ -259,6 +268,8 @@ class FleetSpec:
             a += ["--signing-key", str(self.signing_key)]
         if self.realtime:
             a += ["--realtime", str(self.realtime)]
+        if self.links == "direct":
+            a += ["--links", "direct", "--fleet-file", str(self.fleet_file)]
         return a + list(self.extra_companion_args)
 
     def _mqtt_args(self) -> list[str]:
@@ -285,6 +296,8 @@ class FleetSpec:
             a += ["--signing-key", str(self.signing_key)]
         if not self.lockstep:
             a.append("--no-lockstep")
+        if self.links == "direct":
+            a += ["--links", "direct"]
         if self.realtime:
             a += ["--realtime", str(self.realtime)]
         if self.target_from:
@@ -387,6 +400,11 @@ class Fleet:
 
     def start(self, uavs: Sequence[int] | None = None, start_sim: bool = True) -> None:
         self.spec.out_dir.mkdir(parents=True, exist_ok=True)
+        if self.spec.links == "direct":  # the companions' addresses: the plan's, on loopback
+            from fleettrack.fleetfile import fleet_text, loopback_fleet
+
+            self.spec.fleet_file.write_text(fleet_text(loopback_fleet(self.spec.plan,
+                                                                      self.spec.n)))
         precompile()
         self.tap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.tap.bind(("127.0.0.1", 0))

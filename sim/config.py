@@ -38,6 +38,7 @@ class SimConfig:
     realtime: int = 0  # SCHED_FIFO priority, 0: normal scheduling
     plain: bool = False  # SITL-like autopilots that know nothing of the lockstep
     ground_port: int = 0  # the ground link's own port (0: any free one)
+    links: str = "hub"  # "hub": the hub forwards neighbour messages; "direct": it records
     peer_timeout_s: float = 30.0  # a station silent this long (wall s) gets no more streams
     # the target capture's fix gaps (s on the run clock): set from the capture, not an option
     truth_gaps_s: tuple[tuple[float, float], ...] = ()
@@ -96,6 +97,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wall seconds after which a ground station or autopilot-port peer "
                    "that has sent nothing gets no more streams, until it talks again "
                    "(default 30; stations send HEARTBEAT at 1 Hz; --gcs never expires)")
+    p.add_argument("--links", choices=("hub", "direct"), default="hub",
+                   help="hub (default): neighbour messages pass the hub port, which emulates "
+                   "the links (loss, latency, CN faults) and forwards them; direct: the "
+                   "companions send them to each other (python -m companion --links direct), "
+                   "the hub port records their final estimates and forwards nothing")
     add_realtime_argument(p)
     return p
 
@@ -133,5 +139,5 @@ def config_from_args(argv: list[str] | None = None) -> SimConfig:
         fleet_name=a.fleet, target_from=a.target_from, target_sysid=a.target_sysid,
         lockstep=not (a.no_lockstep or a.plain), lockstep_timeout_s=a.lockstep_timeout,
         realtime=a.realtime, plain=a.plain, ground_port=a.ground_port,
-        peer_timeout_s=a.peer_timeout,
+        peer_timeout_s=a.peer_timeout, links=a.links,
     )

@@ -33,7 +33,7 @@ from fleettrack.scenario import Scenario, scenario_digest
 from fleettrack.scenario.world import World
 from fleettrack.sim.clock import CATCH_UP_S, Pacer
 from fleettrack.sim.faultbook import FaultBook, ScheduledLabels
-from fleettrack.sim.hub import Dropped, Forward, Hub, Sync
+from fleettrack.sim.hub import HUBS, Dropped, Forward, Sync
 from fleettrack.tlog.writer import TlogWriter
 from sim import records
 from sim.config import SimConfig
@@ -67,7 +67,8 @@ class Ground:
         self.home = Home(scenario.home.lat_deg, scenario.home.lon_deg, scenario.home.alt_m)
         self.live = LiveFaults()
         seed = (cfg.seed or scenario.seed) + 7919 * cfg.run
-        self.hub = Hub.for_run(scenario, world.link_ok[0], seed, self.live, cfg.lockstep)
+        self.hub = HUBS[cfg.links].for_run(scenario, world.link_ok[0], seed, self.live,
+                                           cfg.lockstep)
         self.book = FaultBook(self.n, len(scenario.faults), self.live, scenario.graph)
         self.ground, self.sensors, self.autopilot_codecs = fleet_codecs(self.n, signing_key)
         self.services = make_services(scenario, world.truth[0, 0], self.home, cfg.plain)

@@ -59,6 +59,7 @@ def stats_of(g: Any) -> dict[str, Any]:
         "sent_unrecorded": dict(g.sent_unrecorded),
         "received": dict(g.received),
         "peers": dict(g.links.peers),
+        "links_kind": g.cfg.links,
         "forwarded": g.hub.forwarded,
         "drops": dict(g.hub.drops),
         # a range topology: slot links that went out of range or came back (summed), steps

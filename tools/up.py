@@ -85,6 +85,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="MAVLink 2 signing key for every link")
     parser.add_argument("--no-lockstep", action="store_true",
                         help="free-running simulator clock (default: lockstep)")
+    parser.add_argument("--links", choices=("hub", "direct"), default="hub",
+                        help="neighbour links: hub (default: through the simulator, which "
+                        "emulates loss, latency and CN faults) or direct (each companion "
+                        "sends to its neighbours itself, from the run's fleet.toml; "
+                        "docs/direct-links.md)")
     parser.add_argument("--target-from", default=None, metavar="TLOG",
                         help="fly a real capture's position stream as the target")
     parser.add_argument("--target-sysid", type=int, default=None,
@@ -218,7 +223,7 @@ def run(args: argparse.Namespace) -> int:
         mqtt_ca=Path(args.mqtt_ca) if args.mqtt_ca else None,
         signing_key=Path(args.signing_key) if args.signing_key else None,
         lockstep=not args.no_lockstep, target_from=args.target_from,
-        target_sysid=args.target_sysid, realtime=realtime,
+        target_sysid=args.target_sysid, realtime=realtime, links=args.links,
     )
     from dataclasses import replace
 

@@ -301,3 +301,41 @@ class Hub:
         if waiting:
             out.append(Sync(stage, tuple(sorted(waiting)),
                             self.link.latency_s + self.link.jitter_s))
+
+
+class DirectHub(Hub):
+    """The hub of a fleet on direct links (`--links direct`): the companions reach each
+    other themselves, so it forwards nothing (`forwarded` stays 0) and tells no links in
+    force and no lockstep (no FLEET_LINKS, no FLEET_SYNC). What reaches it is each
+    follower's final estimate, a copy for the record, which keeps the lockstep barrier:
+    the clock waits, each step, for every member's final as before. A round message
+    that reaches it anyway is counted (`drops["not_forwarded"]`) and goes nowhere."""
+
+    def begin_step(self, k: int, positions: Any = None) -> None:
+        super().begin_step(k)  # no positions: the links in force are the companions' own
+
+    def links(self, uav: int) -> dict[int, int] | None:
+        return None
+
+    def tells_lockstep(self, uav: int) -> bool:
+        return False
+
+    def route(self, src: int, uav_id: int, stage: int, time_usec: int, raw: bytes,
+              t_s: float, msgid: int = MSG_FLEET_ESTIMATE) -> list[Action] | None:
+        if uav_id != src or src not in self.ring:
+            self.drops["foreign"] += 1
+            return None
+        if stage != FINAL_STAGE:
+            self.drops["not_forwarded"] += 1
+        elif step_index(time_usec / 1e6, self.dt_s) == self.step:
+            self.finals.add(src)
+            self.missed[src] = 0
+        return []
+
+    def route_part(self, src: int, part: Any, raw: bytes, t_s: float) -> list[Action] | None:
+        self.drops["not_forwarded"] += 1
+        return []
+
+
+HUBS: dict[str, type[Hub]] = {"hub": Hub, "direct": DirectHub}
+"""The simulator's hub for each kind of neighbour links (`--links`)."""
