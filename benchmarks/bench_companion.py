@@ -94,7 +94,11 @@ def replay(path: Path, repeat: int) -> dict:
                                              ports=ports), sc)
         tr = _Transport()
         node._transport = tr  # type: ignore[assignment]
-        node._hub, node._autopilot = addr, ("127.0.0.1", ports.autopilot(rec["uav"]))
+        if hasattr(node, "links"):  # to the hub at `addr`, through the companion's links
+            run_async(node.links.open(node._sendto))
+        else:  # a baseline from before the links were a collaborator
+            node._hub = addr  # type: ignore[attr-defined]
+        node._autopilot = ("127.0.0.1", ports.autopilot(rec["uav"]))
         node.bringup.phase = Phase.FLY  # setpoints from the first estimate on
         times.append(run_async(run(node)))
         digest = hashlib.sha256(b"".join(tr.sent)).hexdigest()[:16]

@@ -101,7 +101,7 @@ class MemoryCompanion(CompanionNode):
     async def open(self) -> None:
         self._transport = self.net.bind(self.cfg.ports.companion(self.uav), _Socket(self),
                                         "companion")
-        self._hub = self.cfg.hub_address()
+        await self.links.open(self._sendto)  # the hub's address, on the in-memory network
         self._autopilot = self.cfg.autopilot_address()
 
 

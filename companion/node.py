@@ -78,7 +78,9 @@ class CompanionNode:
         self.var = (scenario.sensor.sigma_m**2, scenario.sensor.sigma_m**2)
         self.bringup = Bringup(BringupConfig(autopilot_type(cfg.autopilot_type), cfg.altitude_m,
                                              standard_streams(1.0 / scenario.dt_s),
-                                             await_fleet=scenario_digest is not None))
+                                             # direct links: maybe no simulator to agree
+                                             await_fleet=scenario_digest is not None
+                                             and fleet is None))
         self.scenario_digest = scenario_digest
         """The digest of our scenario (None: no check); the simulator's must be the same."""
         self.refused: str | None = None

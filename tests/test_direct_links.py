@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.tracking import Emit, Timer, Tracking
+from companion.tracking import Emit, Tracking
 from fleettrack.core.arrivals import ArrivalLinks
 from fleettrack.core.link import LiveFaults
 from fleettrack.core.topology import TopologySpec, build
