@@ -179,6 +179,8 @@ def check_spec(spec: FleetSpec, scenario: object) -> list[str]:
     if spec.out_dir.exists() and not spec.out_dir.is_dir():
         raise ValueError(f"--out {spec.out_dir} is a file; pass a directory for the run")
     warnings: list[str] = []
+    if spec.links == "direct" and (text := direct_link_warning(scenario)):
+        warnings.append(text)
     target = getattr(scenario, "target", None)
     target_from = spec.target_from or getattr(target, "from_tlog", None)
     if target_from:
@@ -192,6 +194,23 @@ def check_spec(spec: FleetSpec, scenario: object) -> list[str]:
         what = "--target-from" if spec.target_from else "the scenario's target.from_tlog"
         warnings += check_target_capture(str(target_from), scenario, sysid, what=what)
     return warnings
+
+
+def direct_link_warning(scenario: object) -> str | None:
+    """Direct links: the hub forwards nothing, so it cuts and loses nothing either; what
+    the scenario asks of it that is then not done, in one line (None: nothing)."""
+    from fleettrack.core.types import FaultKind
+    from fleettrack.faults import SCHEDULED_TYPES
+
+    cuts = sorted({f.type for f in getattr(scenario, "faults", ())
+                   if SCHEDULED_TYPES.get(f.type) is FaultKind.CN})
+    loss = getattr(getattr(scenario, "links", None), "loss_p", 0.0) > 0
+    if not cuts and not loss:
+        return None
+    what = ", ".join([f"its {c} faults" for c in cuts] + ["links.loss_p"] * loss)
+    return (f"--links direct: the scenario's link faults are not applied ({what}): the "
+            "simulator forwards nothing; cut or load the network's links instead "
+            "(docs/direct-links.md)")
 
 
 def follower_wait_s(n: int) -> float:

@@ -27,8 +27,10 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if cfg.links == "direct":
-        _warn_link_faults(scenario)
+    from fleettrack.launcher import direct_link_warning
+
+    if cfg.links == "direct" and (text := direct_link_warning(scenario)):
+        logging.getLogger("sim").warning("%s", text)
     from dataclasses import replace
 
     from fleettrack.scenario.world import generate
@@ -83,20 +85,6 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     logging.getLogger("sim").info("run over: %d steps, tlog %s", ground.step + 1, tlog_path)
     return 0
-
-
-def _warn_link_faults(scenario: object) -> None:
-    """Direct links: the hub forwards nothing, so it cuts and loses nothing either."""
-    from fleettrack.core.types import FaultKind
-    from fleettrack.faults import SCHEDULED_TYPES
-
-    links = [f.type for f in getattr(scenario, "faults", ())
-             if SCHEDULED_TYPES.get(f.type) is FaultKind.CN]
-    if links or getattr(getattr(scenario, "links", None), "loss_p", 0.0) > 0:
-        logging.getLogger("sim").warning(
-            "--links direct: the scenario's link faults (%s) and link loss are not applied "
-            "(no hub forwards); cut the network's links instead (docs/direct-links.md)",
-            ", ".join(sorted(set(links))) or "none")
 
 
 if __name__ == "__main__":

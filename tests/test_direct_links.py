@@ -298,3 +298,19 @@ def test_a_direct_relay_fleet_equals_its_monte_carlo_run(tmp_path: Path) -> None
                                                                sc.seed)["uavs"]}
     rel = 1e-3 if _cut(tmp_path / "relay", sim) == 0 else 0.05  # the wire's rounding
     assert _rmse(score) == pytest.approx(offline, rel=rel)
+
+
+def test_a_direct_fleet_is_told_its_scenarios_link_faults_are_not_applied(tmp_path: Path
+                                                                          ) -> None:
+    from fleettrack.launcher import FleetSpec, check_spec, direct_link_warning
+
+    paper = load_scenario(PAPER)
+    text = direct_link_warning(paper)
+    assert text is not None and "its cn faults" in text and "\n" not in text
+    assert direct_link_warning(load_scenario(_scenario(tmp_path, "icf", 10.0))) is None
+    spec = FleetSpec(scenario=PAPER, n=8, out_dir=tmp_path / "run", gcs=None, links="direct")
+    assert text in check_spec(spec, paper)
+    assert text not in check_spec(FleetSpec(scenario=PAPER, n=8, out_dir=tmp_path / "run",
+                                            gcs=None), paper)
+    with pytest.raises(ValueError, match="--links must be hub or direct, got 'mesh'"):
+        check_spec(FleetSpec(scenario=PAPER, n=8, out_dir=tmp_path, links="mesh"), paper)
