@@ -314,3 +314,28 @@ def test_a_direct_fleet_is_told_its_scenarios_link_faults_are_not_applied(tmp_pa
                                             gcs=None), paper)
     with pytest.raises(ValueError, match="--links must be hub or direct, got 'mesh'"):
         check_spec(FleetSpec(scenario=PAPER, n=8, out_dir=tmp_path, links="mesh"), paper)
+
+
+def test_direct_links_send_each_round_to_the_slot_neighbours_and_finals_to_the_recorder(
+        ) -> None:
+    import collections
+
+    from companion.transport import DirectLinks
+    from fleettrack.runtime import run_async
+
+    sc = load_scenario(PAPER)
+    fleet = loopback_fleet(PortPlan(21000), 8)
+    counters: collections.Counter[str] = collections.Counter()
+    links = DirectLinks(fleet, 1, sc.graph, sc.dt_s, counters)
+    assert links.local == ("127.0.0.1", 21021) and links.neighbours == (8, 2)
+    sent: list[tuple[bytes, tuple[str, int]]] = []
+    run_async(links.open(lambda raw, addr: sent.append((raw, addr))))
+    links.send_round([b"r0"], final=False)
+    assert sent == [(b"r0", ("127.0.0.1", 21028)), (b"r0", ("127.0.0.1", 21022))]
+    sent.clear()
+    links.send_round([b"fin"], final=True)
+    links.send_to_ground(b"hb")
+    assert sent == [(b"fin", ("127.0.0.1", 21028)), (b"fin", ("127.0.0.1", 21022)),
+                    (b"fin", ("127.0.0.1", 21000)), (b"hb", ("127.0.0.1", 21000))]
+    assert counters == {"neighbour_bytes": 10, "ground_bytes": 5}
+    assert links.neighbours_in_force(1.0) is None  # a ring: the slot graph, always
