@@ -316,7 +316,7 @@ class FleetSpec:
         if not self.lockstep:
             a.append("--no-lockstep")
         if self.links == "direct":
-            a += ["--links", "direct"]
+            a += ["--links", "direct", "--fleet-file", str(self.fleet_file)]
         if self.realtime:
             a += ["--realtime", str(self.realtime)]
         if self.target_from:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import sys
 
+from fleettrack.fleetfile import FleetFileError, load_fleet_file
 from fleettrack.runtime import (
     BindError,
     apply_realtime,
@@ -24,7 +25,13 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s sim %(levelname)s %(message)s")
     try:  # the checks `up` makes (a live form, the --duration, the size)
         scenario = check_flight(load_scenario(cfg.scenario_path), cfg.duration_s)
-    except ScenarioError as exc:
+        fleet = None if cfg.fleet_file is None else load_fleet_file(cfg.fleet_file,
+                                                                    scenario.n_uavs)
+        if fleet is not None and fleet.recorder is not None and (
+                fleet.recorder[1] != cfg.ports.hub):
+            raise FleetFileError(f"{cfg.fleet_file}: [recorder] port {fleet.recorder[1]} is not "
+                                f"this simulator's hub port {cfg.ports.hub} (--base-port)")
+    except (ScenarioError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     from fleettrack.launcher import direct_link_warning
@@ -73,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
                                  credentials=cfg.mqtt_credentials,
                                  tls=tls_options_of(cfg.mqtt_url, cfg.mqtt_ca))
     writer = TlogWriter(tlog_path, flush_interval_s=0.5)
-    ground = Ground(cfg, scenario, world, writer, key, telemetry)
+    ground = Ground(cfg, scenario, world, writer, key, telemetry, fleet)
     if telemetry is not None:
         telemetry.attach(ground)
     apply_realtime(cfg.realtime)

@@ -39,6 +39,7 @@ class SimConfig:
     plain: bool = False  # SITL-like autopilots that know nothing of the lockstep
     ground_port: int = 0  # the ground link's own port (0: any free one)
     links: str = "hub"  # "hub": the hub forwards neighbour messages; "direct": it records
+    fleet_file: str | None = None  # direct links: the companions' addresses, if not the plan's
     peer_timeout_s: float = 30.0  # a station silent this long (wall s) gets no more streams
     # the target capture's fix gaps (s on the run clock): set from the capture, not an option
     truth_gaps_s: tuple[tuple[float, float], ...] = ()
@@ -102,6 +103,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "the links (loss, latency, CN faults) and forwards them; direct: the "
                    "companions send them to each other (python -m companion --links direct), "
                    "the hub port records their final estimates and forwards nothing")
+    p.add_argument("--fleet-file", default=None, metavar="TOML",
+                   help="with --links direct: the companions' addresses (the fleet file they "
+                   "fly with), instead of --uav-host on the port plan; its [recorder] must be "
+                   "this simulator's hub port")
     add_realtime_argument(p)
     return p
 
@@ -124,6 +129,8 @@ def config_from_args(argv: list[str] | None = None) -> SimConfig:
         gcs = None if a.gcs.lower() == "none" else parse_udp(a.gcs, "--gcs")
     except ValueError as exc:
         parser.error(str(exc))
+    if a.fleet_file is not None and a.links != "direct":
+        parser.error("--fleet-file is for --links direct")
     if not 0 <= a.ground_port <= 65535:
         parser.error(f"--ground-port must be 0..65535, got {a.ground_port}")
     mqtt_url = mqtt_url_of(a.mqtt)
@@ -139,5 +146,5 @@ def config_from_args(argv: list[str] | None = None) -> SimConfig:
         fleet_name=a.fleet, target_from=a.target_from, target_sysid=a.target_sysid,
         lockstep=not (a.no_lockstep or a.plain), lockstep_timeout_s=a.lockstep_timeout,
         realtime=a.realtime, plain=a.plain, ground_port=a.ground_port,
-        peer_timeout_s=a.peer_timeout, links=a.links,
+        peer_timeout_s=a.peer_timeout, links=a.links, fleet_file=a.fleet_file,
     )

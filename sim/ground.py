@@ -20,6 +20,7 @@ from collections import Counter
 from typing import TYPE_CHECKING, Any
 
 from fleettrack.core.link import LiveFaults, decide_observation
+from fleettrack.fleetfile import FleetFile
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink.geo import Home
 from fleettrack.runtime import (
@@ -60,8 +61,10 @@ Addr = tuple[str, int]
 
 class Ground:
     def __init__(self, cfg: SimConfig, scenario: Scenario, world: World, writer: TlogWriter,
-                 signing_key: bytes | None = None, telemetry: Any = None):
+                 signing_key: bytes | None = None, telemetry: Any = None,
+                 fleet: FleetFile | None = None):
         self.cfg, self.sc, self.world, self.writer = cfg, scenario, world, writer
+        self.fleet = fleet  # direct links: the companions' addresses (None: --uav-host)
         self.key, self.telemetry = signing_key, telemetry
         self.n, self.dt, self.steps = scenario.n_uavs, scenario.dt_s, world.steps
         self.home = Home(scenario.home.lat_deg, scenario.home.lon_deg, scenario.home.alt_m)
@@ -127,7 +130,7 @@ class Ground:
 
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
-        self._addr = await resolve_companions(self.cfg, self.n)
+        self._addr = await resolve_companions(self.cfg, self.n, self.fleet)
         self.links.companions = self._addr
         if self.cfg.gcs is not None:
             try:  # resolved once: a hostname in sendto would be a lookup per datagram

@@ -331,14 +331,15 @@ def fleet_codecs(n: int, key: bytes | None) -> tuple[mc.Codec, dict[int, mc.Code
             {i: codec(i, ids.AUTOPILOT_COMPONENT) for i in range(1, n + 1)})
 
 
-async def resolve_companions(cfg: Any, n: int) -> dict[int, Addr]:
-    """Each companion's address, resolved once (a hostname in sendto: a lookup per datagram)."""
+async def resolve_companions(cfg: Any, n: int, fleet: Any = None) -> dict[int, Addr]:
+    """Each companion's address, resolved once (a hostname in sendto: a lookup per datagram):
+    the fleet file's (`fleet`, direct links), else --uav-host on the port plan."""
     from fleettrack.runtime import resolve_udp
     out = {}
     for i in range(1, n + 1):
-        host = cfg.uav_address(i)
+        host, port = fleet.address(i) if fleet else (cfg.uav_address(i), cfg.ports.companion(i))
         try:
-            out[i] = await resolve_udp(host, cfg.ports.companion(i), attempts=50)
+            out[i] = await resolve_udp(host, port, attempts=50)
         except OSError:
             raise OSError(f"cannot resolve companion host {host!r} for UAV {i}") from None
     return out

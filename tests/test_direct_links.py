@@ -143,6 +143,22 @@ def test_companion_refuses_a_bad_fleet_file_in_one_line_before_binding(tmp_path:
     assert p.returncode == 2 and "--links direct needs --fleet-file TOML" in p.stderr
 
 
+def test_simulator_refuses_a_fleet_file_whose_recorder_is_not_its_hub(tmp_path: Path
+                                                                      ) -> None:
+    path = tmp_path / "fleet.toml"
+    path.write_text(fleet_text(loopback_fleet(PortPlan(21000), 8)))
+    cmd = [sys.executable, "-m", "sim", "--scenario", str(PAPER), "--out", str(tmp_path),
+           "--gcs", "none", "--fleet-file", str(path)]
+    p = subprocess.run(cmd + ["--links", "direct", "--base-port", "22000"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.strip().splitlines() == [
+        f"error: {path}: [recorder] port 21000 is not this simulator's hub port 22000 "
+        "(--base-port)"]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "--fleet-file is for --links direct" in p.stderr
+
+
 # -- who is in force, from arrivals -----------------------------------------------------
 
 
