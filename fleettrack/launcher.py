@@ -161,6 +161,8 @@ def check_spec(spec: FleetSpec, scenario: object) -> list[str]:
     if spec.run < 0:
         raise ValueError(f"--run must be >= 0, got {spec.run}")
     check_ports(spec)
+    if spec.links not in ("hub", "direct"):
+        raise ValueError(f"--links must be hub or direct, got {spec.links!r}")
     check_sysid("--target-sysid", spec.target_sysid)
     if spec.mqtt_url:  # no password in the URL; a credentials file only its owner reads
         from fleettrack.telemetry.credentials import mqtt_credentials_of
@@ -177,6 +179,8 @@ def check_spec(spec: FleetSpec, scenario: object) -> list[str]:
     if spec.out_dir.exists() and not spec.out_dir.is_dir():
         raise ValueError(f"--out {spec.out_dir} is a file; pass a directory for the run")
     warnings: list[str] = []
+    if spec.links == "direct" and (text := direct_link_warning(scenario)):
+        warnings.append(text)
     target = getattr(scenario, "target", None)
     target_from = spec.target_from or getattr(target, "from_tlog", None)
     if target_from:
@@ -190,6 +194,23 @@ def check_spec(spec: FleetSpec, scenario: object) -> list[str]:
         what = "--target-from" if spec.target_from else "the scenario's target.from_tlog"
         warnings += check_target_capture(str(target_from), scenario, sysid, what=what)
     return warnings
+
+
+def direct_link_warning(scenario: object) -> str | None:
+    """Direct links: the hub forwards nothing, so it cuts and loses nothing either; what
+    the scenario asks of it that is then not done, in one line (None: nothing)."""
+    from fleettrack.core.types import FaultKind
+    from fleettrack.faults import SCHEDULED_TYPES
+
+    cuts = sorted({f.type for f in getattr(scenario, "faults", ())
+                   if SCHEDULED_TYPES.get(f.type) is FaultKind.CN})
+    loss = getattr(getattr(scenario, "links", None), "loss_p", 0.0) > 0
+    if not cuts and not loss:
+        return None
+    what = ", ".join([f"its {c} faults" for c in cuts] + ["links.loss_p"] * loss)
+    return (f"--links direct: the scenario's link faults are not applied ({what}): the "
+            "simulator forwards nothing; cut or load the network's links instead "
+            "(docs/direct-links.md)")
 
 
 def follower_wait_s(n: int) -> float:
@@ -240,6 +261,13 @@ class FleetSpec:
     late ones; None: `follower_wait_s(n)`, which grows with the fleet."""
     extra_sim_args: tuple[str, ...] = ()
     extra_companion_args: tuple[str, ...] = ()
+    links: str = "hub"
+    """How neighbour messages travel: "hub" (through the simulator) or "direct" (each
+    companion to its neighbours, from the run's loopback fleet file, `fleet_file`)."""
+
+    @property
+    def fleet_file(self) -> Path:
+        return self.out_dir / "fleet.toml"
 
     @property
     def plan(self) -> PortPlan:
@@ -259,6 +287,8 @@ class FleetSpec:
             a += ["--signing-key", str(self.signing_key)]
         if self.realtime:
             a += ["--realtime", str(self.realtime)]
+        if self.links == "direct":
+            a += ["--links", "direct", "--fleet-file", str(self.fleet_file)]
         return a + list(self.extra_companion_args)
 
     def _mqtt_args(self) -> list[str]:
@@ -285,6 +315,8 @@ class FleetSpec:
             a += ["--signing-key", str(self.signing_key)]
         if not self.lockstep:
             a.append("--no-lockstep")
+        if self.links == "direct":
+            a += ["--links", "direct", "--fleet-file", str(self.fleet_file)]
         if self.realtime:
             a += ["--realtime", str(self.realtime)]
         if self.target_from:
@@ -387,6 +419,11 @@ class Fleet:
 
     def start(self, uavs: Sequence[int] | None = None, start_sim: bool = True) -> None:
         self.spec.out_dir.mkdir(parents=True, exist_ok=True)
+        if self.spec.links == "direct":  # the companions' addresses: the plan's, on loopback
+            from fleettrack.fleetfile import fleet_text, loopback_fleet
+
+            self.spec.fleet_file.write_text(fleet_text(loopback_fleet(self.spec.plan,
+                                                                      self.spec.n)))
         precompile()
         self.tap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.tap.bind(("127.0.0.1", 0))
