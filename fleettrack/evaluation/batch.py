@@ -19,8 +19,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from fleettrack.core.fdi import TIME_EPS_S, chain_pairs, quorum
+from fleettrack.core.radio import LATE, OK, QUEUE, RadioQueues
 from fleettrack.evaluation import algebra as al
 from fleettrack.evaluation.batch_rules import BATCH_RULES, BatchContext, own_posterior
+from fleettrack.mavlink.wiresize import estimate_frame_bytes
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.world import World
 
@@ -38,15 +40,24 @@ class BatchResult:
     reinit: np.ndarray | None = None  # (K, R, N) final estimate re-initialised this step
     x: np.ndarray | None = None  # (K, R, N, n) published estimates, when recorded
     P: np.ndarray | None = None  # (K, R, N, n, n)
+    # a scenario with a radio: per run and follower, `RADIO_COUNTS` (5, R, N)
+    radio: np.ndarray | None = None
 
 
-def empty_result(K: int, R: int, N: int, D: int) -> BatchResult:
+RADIO_COUNTS = ("messages", "bytes", "queue", "late", "lost")
+"""What `BatchResult.radio` counts per follower: messages and bytes it offered its radio,
+those of its messages dropped by its queue and late, and the messages sent to it that a
+link lost (loss, bursts, CN faults)."""
+
+
+def empty_result(K: int, R: int, N: int, D: int, radio: bool = False) -> BatchResult:
     """Uninitialised score arrays for K steps, R runs, N followers of degree D (lost and
-    reinit zeroed: the prediction test never writes them)."""
+    reinit zeroed: the prediction test never writes them; `radio`: its counts, zeroed)."""
     return BatchResult(np.empty((K, R, N)), np.empty((K, R, N)), np.empty((K, R, N)),
                        np.empty((K, R)), np.empty((K, R, N), dtype=bool),
                        np.empty((K, R, N, D), dtype=bool), np.empty((K, R, N), dtype=bool),
-                       np.zeros((K, R, N), dtype=bool), np.zeros((K, R, N), dtype=bool))
+                       np.zeros((K, R, N), dtype=bool), np.zeros((K, R, N), dtype=bool),
+                       radio=np.zeros((len(RADIO_COUNTS), R, N)) if radio else None)
 
 
 def run_batch(world: World, record: bool = False,
@@ -135,7 +146,7 @@ def run_batch(world: World, record: bool = False,
 
     # the scores, per step on the step's small arrays (no (K, A, R, N) temporaries)
     if out is None:
-        out = empty_result(K, R, N, D)
+        out = empty_result(K, R, N, D, radio=sc.radio is not None)
     out_err2, out_nees, out_meas = out.err2, out.nees, out.meas_err2
     out_loc, out_sensor = out.loc, out.sensor
     out_cn = out.cn.transpose(0, 3, 1, 2)  # written per step as (D, R, N)
@@ -144,6 +155,7 @@ def run_batch(world: World, record: bool = False,
     rec: list[tuple[al.Vec, al.Sym]] = []
 
     force = _InForce(sides, slot_ok) if in_range is not None else None
+    radio = _Radio(sc, nbl, sides, R) if sc.radio is not None else None
     t_prev = 0.0
     for k in range(K):
         t = float(world.t_s[k])
@@ -162,6 +174,13 @@ def run_batch(world: World, record: bool = False,
         if not full_degree:
             link &= slot_ok[None, :, None, :]
         linkf = link.astype(np.float64)
+        if radio is not None:
+            radio.begin(k, link, linkf, slot_ok if force is None else force.mask)
+            if fuser.gates_rounds:
+                fuser.gate = radio.gate
+            else:
+                for stage in range(rounds):
+                    radio.gate(stage, fuser.round_bytes(stage))
 
         # -- timeouts (LOC: own observations; CN: anything from a neighbour) --
         last_obs = np.where(delivered, t, last_obs)
@@ -285,6 +304,9 @@ def run_batch(world: World, record: bool = False,
             else:
                 P = (np.where(reinit, 1.0 / info, P[0]),)
 
+        if radio is not None:
+            radio.gate(rounds, radio.final_bytes)
+
         # -- who heard whom this step (any stage), and the finals received --
         heard = link.any(axis=0)  # (D, R, N)
         last_heard = np.where(heard, t, last_heard)
@@ -318,6 +340,9 @@ def run_batch(world: World, record: bool = False,
         if progress is not None and (k + 1) % 100 == 0:
             progress(k + 1)
 
+    if radio is not None:
+        assert out.radio is not None
+        radio.counts(out.radio)
     out.central_err2[...] = centralized_err2(sc, world.t_s, zs, dels, truths, var)
     rec_x = rec_P = None
     if record:
@@ -325,6 +350,46 @@ def run_batch(world: World, record: bool = False,
         rec_x = np.stack([f[0] for f in full])
         rec_P = np.stack([f[1] for f in full])
     return replace(out, x=rec_x, P=rec_P) if record else out
+
+
+class _Radio:
+    """The scenario's radio (`core.radio`) in the engine: each stage's messages offered
+    to every follower's queue, and a message its queue drops or delivers late taken off
+    every link it goes out on (as the live hub does)."""
+
+    def __init__(self, sc: Scenario, nbl: list[tuple[int, ...]], sides: tuple[np.ndarray, ...],
+                 R: int):
+        assert sc.radio is not None
+        degrees = np.array([len(nb) for nb in nbl])
+        self.queues = RadioQueues(sc.radio, degrees, sc.dt_s, sc.fusion.rounds, R)
+        self.sides = sides
+        self.final_bytes = estimate_frame_bytes()
+        self.lost = np.zeros((R, len(nbl)))
+        self._k = 0
+        self._link = np.empty(0, dtype=bool)
+        self._linkf = np.empty(0)
+
+    def begin(self, k: int, link: np.ndarray, linkf: np.ndarray, slots: np.ndarray) -> None:
+        """Step k's link decisions (S, D, R, N), gated in place stage by stage; `slots`
+        (D, N): the links in force, whose losses are counted."""
+        self._k, self._link, self._linkf = k, link, linkf
+        self.lost += (~link & slots[None, :, None, :]).sum(axis=(0, 1))
+
+    def gate(self, stage: int, nbytes: np.ndarray | int) -> None:
+        """Stage `stage` (0..rounds; rounds: the final) of every follower, `nbytes` each."""
+        decided, _ = self.queues.offer(self._k, stage, nbytes)
+        ok = decided == OK  # (R, N) per sender
+        if ok.all():
+            return
+        for side, src in enumerate(self.sides):
+            self._link[stage, side] &= ok[:, src]
+        self._linkf[stage] = self._link[stage]
+
+    def counts(self, out: np.ndarray) -> None:
+        q = self.queues
+        out[0], out[1] = q.sent, q.bytes
+        out[2], out[3] = q.dropped[QUEUE], q.dropped[LATE]
+        out[4] = self.lost
 
 
 class _InForce:

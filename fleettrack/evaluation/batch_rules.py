@@ -10,12 +10,14 @@ across steps keeps it on its object (one object per `run_batch`).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from fleettrack.core.rules.relay import max_delay
 from fleettrack.evaluation import algebra as al
+from fleettrack.mavlink.wiresize import estimate_frame_bytes, relay_frames_bytes
 
 
 @dataclass(frozen=True)
@@ -68,8 +70,18 @@ class BatchRule:
     for this rule: a rule whose step is many passes over small arrays runs faster on more
     runs at once (less per-operation overhead), at the memory of a larger chunk."""
 
+    gates_rounds = False
+    """With a radio: the rule's round messages are offered to it inside `fuse` (through
+    `gate`), their sizes depending on what the rounds before brought; else the engine
+    offers them before `fuse`, each `round_bytes(stage)`."""
+
     def __init__(self, ctx: BatchContext) -> None:
         self.ctx = ctx
+        self.gate: Callable[[int, np.ndarray | int], None] | None = None
+
+    def round_bytes(self, stage: int) -> np.ndarray | int:
+        """Bytes on the wire of each follower's round message: one FLEET_ESTIMATE."""
+        return estimate_frame_bytes()
 
     def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
              linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
@@ -203,6 +215,15 @@ class RelayBatch(BatchRule):
         self._prefixes: dict[int, np.ndarray] = {}
         self._layout()
 
+    gates_rounds = True
+
+    def round_bytes(self, stage: int, k: int = 0) -> np.ndarray:
+        """(R or 1, N) bytes of each follower's FLEET_RELAY frames in round `stage` of
+        step k: the N known lags and the observations it knows of the window k - D .. k."""
+        lo = max(k - self.D, 0)
+        per_source = np.clip(np.minimum(self.kt, k) - lo + 1, 0, None)  # (R or 1, N_i, N_j)
+        return relay_frames_bytes(self.ctx.N, per_source.sum(axis=2))
+
     def _layout(self) -> None:
         """What follows from `alike` (the axes' covariances kept once): the anchor, the
         information rows and the working arrays."""
@@ -333,6 +354,8 @@ class RelayBatch(BatchRule):
         self.rows[k] = (rows, r)
         # the rounds: every follower merges its neighbours' `known` as they were sent
         for stage in range(c.rounds):
+            if self.gate is not None:  # a radio: the messages as big as what they carry
+                self.gate(stage, self.round_bytes(stage, k))
             ok = linkf[stage] > 0  # (D, R, N)
             alike = bool((ok == ok[:, :1]).all())  # every run's links the same this round
             if self.kt.shape[0] == 1 and not alike:

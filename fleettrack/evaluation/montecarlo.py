@@ -11,7 +11,7 @@ import numpy as np
 
 from fleettrack.core.types import FaultKind
 from fleettrack.evaluation import metrics
-from fleettrack.evaluation.batch import BatchResult, empty_result, run_batch
+from fleettrack.evaluation.batch import RADIO_COUNTS, BatchResult, empty_result, run_batch
 from fleettrack.evaluation.batch_rules import BATCH_RULES
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.world import World, generate
@@ -62,7 +62,8 @@ def chunked(scenario: Scenario, runs: int, seed: int, truth: np.ndarray | None,
     budget = CHUNK_NODE_STEPS * BATCH_RULES[scenario.fusion.rule].chunk_scale
     size = max(1, min(runs, budget // per_run))
     # every chunk writes its scores straight into its runs' slice of the whole
-    full = empty_result(scenario.steps, runs, scenario.n_uavs, scenario.graph.degree())
+    full = empty_result(scenario.steps, runs, scenario.n_uavs, scenario.graph.degree(),
+                        radio=scenario.radio is not None)
     world: World | None = None
     for first in range(0, runs, size):
         n = min(size, runs - first)
@@ -113,6 +114,40 @@ def score_world(world: World | Runs, result: BatchResult,
     return out
 
 
+def radio_summary(scenario: Scenario, counts: np.ndarray) -> dict:
+    """The radio's figures over all runs (`batch.RADIO_COUNTS`): bytes/s each follower
+    sent (mean over runs, then its mean and largest over the fleet), per link, and every
+    message dropped or late."""
+    assert scenario.radio is not None
+    c = dict(zip(RADIO_COUNTS, counts, strict=True))
+    runs = counts.shape[1]
+    duration = scenario.steps * scenario.dt_s
+    per_follower = c["bytes"].mean(axis=0) / duration  # (N,) bytes/s
+    degrees = np.array([len(scenario.graph.neighbours(i))
+                        for i in range(1, scenario.n_uavs + 1)])
+    # every link carries each message of its sender (link: a copy each; shared: one
+    # broadcast, heard on each); on the air, a copy per link or one broadcast
+    on_air = per_follower * (degrees if scenario.radio.channel == "link" else 1)
+    steps = scenario.steps
+    total = {k: int(v.sum()) for k, v in c.items() if k != "bytes"}
+    return {
+        "spec": asdict(scenario.radio),
+        "bytes_per_follower_per_step": float(c["bytes"].sum() / (runs * steps
+                                                                  * scenario.n_uavs)),
+        "bytes_per_s_per_follower": {"mean": float(per_follower.mean()),
+                                     "max": float(per_follower.max())},
+        "bytes_per_s_per_link": {"mean": float(per_follower.mean()),
+                                 "max": float(per_follower.max())},
+        "bytes_per_s_on_air": float(on_air.sum()),
+        "messages": total["messages"],
+        "queue_drops": total["queue"],
+        "late": total["late"],
+        "link_lost": total["lost"],
+        "dropped_or_late_fraction": float((total["queue"] + total["late"])
+                                          / max(1, total["messages"])),
+    }
+
+
 @small_pages()
 def evaluate(scenario: Scenario, runs: int, seed: int,
              progress: Callable[[str, int, int], None] | None = None,
@@ -144,6 +179,8 @@ def evaluate(scenario: Scenario, runs: int, seed: int,
         "fdi_config": asdict(scenario.fdi),
         **score_world(world, result, truth_gaps_s),
     }
+    if result.radio is not None:
+        summary["radio"] = radio_summary(scenario, result.radio)
     if sensor_faults:
         # Same seeds without the faults: the yardstick for "RMSE after isolation".
         _, clean = chunked(scenario.without_faults(), runs, seed, truth, step_cb(steps))

@@ -15,6 +15,7 @@ from typing import Any, cast
 
 from fleettrack.core import limits, models
 from fleettrack.core.fdi import SENSOR_TESTS, FdiConfig
+from fleettrack.core.radio import CHANNELS, SHARES, RadioSpec
 from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRule
 from fleettrack.core.rules import FUSION_RULES
 from fleettrack.core.topology import TOPOLOGIES, Graph, TopologySpec, build, topology_of
@@ -124,6 +125,7 @@ class Scenario:
     target: TargetSpec = TargetSpec()
     sensor: SensorSpec = SensorSpec()
     links: LinkSpec = LinkSpec()
+    radio: RadioSpec | None = None  # no [radio]: links without capacity
     fusion: FusionConfig = FusionConfig()
     fdi: FdiConfig = FdiConfig()
     home: Home = DEFAULT_HOME
@@ -422,6 +424,36 @@ def _sensor(sensor: _Table, dt: float, duration: float) -> SensorSpec:
     return SensorSpec(sigma_m=sigma, rate_hz=rate, gaps_s=tuple(gaps))
 
 
+def _radio(radio: _Table, dt: float) -> RadioSpec:
+    """`[radio]`: the air rate, the channel, the MTU, the queue, latency and bursty loss."""
+    capacity = radio.number("capacity_bps", 250_000.0, lo=0.0, lo_open=True, hi=1e10)
+    spec = RadioSpec(
+        capacity_bps=capacity,
+        channel=radio.choice("channel", "shared", CHANNELS),
+        share=radio.choice("share", "fleet", SHARES),
+        mtu_bytes=radio.integer("mtu_bytes", 252, lo=16, hi=65535),
+        overhead_bytes=radio.integer("overhead_bytes", 0, lo=0, hi=1024),
+        queue_bytes=radio.integer("queue_bytes", 0, lo=0, hi=1 << 30),
+        queue_ms=radio.number("queue_ms", dt * 1e3, lo=0.0, limit="latency_ms"),
+        latency_ms=radio.number("latency_ms", 0.0, lo=0.0, limit="latency_ms"),
+        p_good_to_bad=radio.number("p_good_to_bad", 0.0, lo=0.0, hi=1.0),
+        p_bad_to_good=radio.number("p_bad_to_good", 1.0, lo=0.0, hi=1.0),
+        loss_good=radio.number("loss_good", 0.0, lo=0.0, hi=1.0),
+        loss_bad=radio.number("loss_bad", 0.0, lo=0.0, hi=1.0),
+    )
+    if spec.channel == "link" and "share" in radio.data:
+        raise ScenarioError("radio.share: only channel \"shared\" is shared "
+                            "(channel is \"link\": every link has capacity_bps of its own)")
+    if spec.p_good_to_bad > 0 and spec.p_bad_to_good == 0:
+        raise ScenarioError("radio.p_bad_to_good: must be > 0 when p_good_to_bad is set "
+                            "(else a link that turns bad stays bad for good)")
+    if spec.latency_ms / 1e3 >= dt:
+        raise ScenarioError(f"radio.latency_ms: {spec.latency_ms:g} ms is not shorter than "
+                            f"the step ({dt * 1e3:g} ms): every message would be late")
+    radio.check_unknown()
+    return spec
+
+
 def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | None = None
                    ) -> Scenario:
     top = _Table(data, "")
@@ -536,6 +568,8 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
                 f"fdi.loc_timeout_s: {scenario.fdi.loc_timeout_s:g} s is not longer than the "
                 f"observation period {period:g} s (sensor.rate_hz {sens.rate_hz:g}): every "
                 f"follower would report LOC between observations; set it above {period:g}")
+    if "radio" in data:
+        scenario = replace(scenario, radio=_radio(top.table("radio"), dt))
     raw_faults = top._raw("faults")
     if raw_faults is None:
         raw_faults = []
@@ -546,7 +580,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     for table in (run, fleet, target, sensor, links, fus, fdi, home):
         table.check_unknown()
     top.check_unknown({"name", "description", "run", "fleet", "target", "sensor", "links",
-                       "fusion", "fdi", "home", "faults"})
+                       "radio", "fusion", "fdi", "home", "faults"})
     scenario = replace(scenario, faults=faults)
     check_size(scenario)
     check_extent(scenario)

@@ -16,11 +16,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fleettrack.core.radio import gilbert_elliott
 from fleettrack.core.topology import formation_layout, in_force
 from fleettrack.core.types import FaultKind, FloatArray
 from fleettrack.scenario.spec import FaultSpec, Scenario
 
 BoolArray = np.ndarray
+
+RADIO_STREAM = 0x7AD10
+"""The spawn key that sets a run's radio loss apart from its other draws."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -172,6 +176,15 @@ def generate(scenario: Scenario, runs: int, seed: int, first_run: int = 0,
     if scenario.links.loss_p > 0:
         draws = np.stack([r.random((K, stages, N, D)) for r in rngs])
         link_ok &= draws >= scenario.links.loss_p
+
+    radio = scenario.radio
+    if radio is not None and radio.bursty:
+        # each run's own stream, apart from its other draws (which stay as without a radio)
+        for i, c in enumerate(children):
+            ge = np.random.default_rng(np.random.SeedSequence(
+                c.entropy, spawn_key=(*c.spawn_key, RADIO_STREAM)))
+            lost = gilbert_elliott(radio, ge, K * stages, (N, D))
+            link_ok[i] &= ~lost.reshape(K, stages, N, D)
 
     for fault in scenario.faults:
         _apply_fault(fault, scenario, t, rngs, z, delivered, link_ok, sigma)
