@@ -153,7 +153,8 @@ def check_tcp_port_free(what: str, port: int, host: str = "127.0.0.1") -> None:
 
 def check_spec(spec: FleetSpec, scenario: object) -> list[str]:
     """Every input of a fleet, checked before any process starts: ValueError with a one-line
-    message saying what to fix, else the warnings to show (the target capture's)."""
+    message saying what to fix, else the warnings to show (the target capture's, and a
+fusion rule flown beyond the fleet size it is known to be consistent at)."""
     from fleettrack.runtime import load_signing_key
 
     check_positive("--speed", spec.speed, allow_none=False)
@@ -177,6 +178,13 @@ def check_spec(spec: FleetSpec, scenario: object) -> list[str]:
     if spec.out_dir.exists() and not spec.out_dir.is_dir():
         raise ValueError(f"--out {spec.out_dir} is a file; pass a directory for the run")
     warnings: list[str] = []
+    fusion = getattr(scenario, "fusion", None)
+    if fusion is not None:
+        from fleettrack.evaluation.consistency import scale_warning
+
+        scale = scale_warning(fusion.rule, scenario.n_uavs)  # type: ignore[attr-defined]
+        if scale is not None:
+            warnings.append(scale)
     target = getattr(scenario, "target", None)
     target_from = spec.target_from or getattr(target, "from_tlog", None)
     if target_from:

@@ -65,7 +65,9 @@ def live_record_msg(r: CommandRecord | LabelRecord) -> Any:
 
 def drop_msg(t_s: float, src: int, dst: int, stage: int, reason: str,
              msgid: int = dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE) -> Any:
-    why = mc.DropReason.CN if reason == "cn" else mc.DropReason.LOSS
+    why = (mc.DropReason.CN if reason == "cn"
+           else mc.DropReason.QUEUE if reason in ("queue", "late")  # the radio's
+           else mc.DropReason.LOSS)
     return mc.drop_msg(t_s, src, dst, msgid, why, stage=stage)
 
 

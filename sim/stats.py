@@ -66,6 +66,9 @@ def stats_of(g: Any) -> dict[str, Any]:
         "links": ({"changed": g.hub.links_changed, "graph_changes": g.hub.graph_changes,
                    "extra_pairs": g.hub.extra_pairs} if g.hub.dynamic else None),
         "relay_parts": dict(g.hub.parts.counters),  # incomplete, malformed, duplicate, stale
+        # a scenario's [radio]: bytes/s each follower and each link sent (over the steps
+        # run), the messages its queue dropped and those that came late (also in drops)
+        "radio": g.hub.radio.stats(steps * g.dt) if g.hub.radio is not None else None,
         "records": g.records,
         "unrecordable": g.unrecordable,
         "autopilots": {str(i): {"mode": s.vehicle.mode.name, "phase": s.vehicle.phase.value,

@@ -44,6 +44,11 @@ def run(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         console.error(str(exc))
         return 2
+    from fleettrack.evaluation.consistency import scale_warning
+
+    scale = scale_warning(scenario.fusion.rule, scenario.n_uavs)
+    if scale is not None:
+        console.warn(scale)
     truth = None
     gaps: tuple[tuple[float, float], ...] = ()
     source = args.target_from or scenario.target.from_tlog

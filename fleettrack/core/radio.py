@@ -84,7 +84,8 @@ class RadioSpec:
         """Bytes on the air for messages of `nbytes`: the packets' overheads on top."""
         b = np.asarray(nbytes, dtype=np.float64)
         packets = np.ceil(b / self.mtu_bytes)
-        return b + packets * self.overhead_bytes
+        out: np.ndarray = b + packets * self.overhead_bytes
+        return out
 
 
 class RadioQueues:
@@ -158,3 +159,39 @@ def gilbert_elliott(spec: RadioSpec, rng: np.random.Generator, transmissions: in
         out[n] = u[n, 0] < np.where(bad, spec.loss_bad, spec.loss_good)
         bad = np.where(bad, u[n, 1] >= spec.p_bad_to_good, u[n, 1] < spec.p_good_to_bad)
     return out
+
+
+class RadioLink:
+    """The radio as the live hub asks it, one message at a time (the same `RadioQueues`
+    as the Monte Carlo engine's, one run): what becomes of a sender's message, and the
+    bytes each follower and each link carried."""
+
+    def __init__(self, spec: RadioSpec, degrees: np.ndarray, dt_s: float, rounds: int):
+        self.queues = RadioQueues(spec, degrees, dt_s, rounds, runs=1)
+        self.rounds = rounds
+        self.link_bytes: dict[tuple[int, int], int] = {}  # (src, dst): bytes sent on it
+
+    def offer(self, src: int, step: int, stage: int, nbytes: int) -> str | None:
+        """Follower `src`'s message of `stage` (FINAL_STAGE for the final) of step `step`:
+        None if its radio delivers it in time, else why not ("queue", "late")."""
+        if step < 0:
+            return None
+        index = self.rounds if stage >= self.rounds else stage  # the final: the last slot
+        decided, _ = self.queues.offer(step, index, nbytes, cols=np.array([src - 1]))
+        return REASONS.get(int(decided[0, 0]))
+
+    def carried(self, src: int, dst: int, nbytes: int) -> None:
+        """A message of `src` went on the air to `dst` (received or not)."""
+        key = (src, dst)
+        self.link_bytes[key] = self.link_bytes.get(key, 0) + nbytes
+
+    def stats(self, duration_s: float) -> dict[str, object]:
+        """What sim-stats.json says of the radio (bytes/s over `duration_s`)."""
+        q = self.queues
+        span = max(duration_s, 1e-9)
+        per = {str(i + 1): float(q.bytes[0, i]) / span for i in range(q.bytes.shape[1])}
+        links = {f"{s}-{d}": b / span for (s, d), b in sorted(self.link_bytes.items())}
+        return {"messages": int(q.sent.sum()), "bytes": int(q.bytes.sum()),
+                "bytes_per_s_per_follower": per, "bytes_per_s_per_link": links,
+                "queue_drops": int(q.dropped[QUEUE].sum()),
+                "late": int(q.dropped[LATE].sum())}

@@ -118,3 +118,23 @@ def warning_text(uav: int, nees: float, interval: tuple[float, float]) -> str:
             "rule overstates the uncertainty)")
     return (f"UAV-{uav}'s NEES {nees:.2f} lies outside its {100 * CONFIDENCE:g} % interval "
             f"[{lo:.2f}, {hi:.2f}]: {what}")
+
+
+ICF_CONSISTENT_UP_TO = 8
+"""The largest fleet at which `icf` is known to be consistent (NEES within 0.7-1.3 on the
+ring; docs/consistency.md). Beyond it its consensus double counts: measured on the ring
+(200 Monte Carlo runs) its NEES is 1.43 at N = 16, 2.68 at N = 32 and 5.47 at N = 64."""
+
+ICF_NEES_MEASURED = {16: 1.43, 32: 2.68, 64: 5.47}
+
+
+def scale_warning(rule: str, n: int) -> str | None:
+    """A one-line warning when `rule` flies a fleet larger than it is known to be
+    consistent at (its covariance then claims less error than the estimate has)."""
+    if rule != "icf" or n <= ICF_CONSISTENT_UP_TO:
+        return None
+    known = ", ".join(f"{v:g} at N = {k}" for k, v in ICF_NEES_MEASURED.items())
+    return (f"fusion.rule \"icf\" with {n} followers: icf is consistent up to N = "
+            f"{ICF_CONSISTENT_UP_TO}; beyond it its NEES grows ({known} on the ring): the "
+            f"track claims less error than it has; use rule \"relay\" for an honest "
+            f"covariance at this size")

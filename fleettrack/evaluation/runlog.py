@@ -26,7 +26,7 @@ from fleettrack.core.types import FINAL_STAGE, FaultKind, VerdictState
 from fleettrack.evaluation import metrics
 from fleettrack.evaluation.batch import centralized_err2
 from fleettrack.mavlink import codec as mc
-from fleettrack.mavlink import framing, ids
+from fleettrack.mavlink import framing, ids, wiresize
 from fleettrack.mavlink.geo import Home
 from fleettrack.scenario import Scenario, parse_scenario
 from fleettrack.scenario.world import FaultLabel
@@ -70,6 +70,10 @@ class RunRecord:
     messages: list[NeighbourMessage]
     first_estimate_s: dict[int, float]
     counters: TlogCounters
+    # what each follower sent its neighbours (FLEET_ESTIMATE and FLEET_RELAY frames, as the
+    # hub received them, unsigned lengths), and the drops by reason (FLEET_DROP)
+    sent_bytes: dict[int, int] = field(default_factory=dict)
+    drop_reasons: dict[str, int] = field(default_factory=dict)
 
     @property
     def n(self) -> int:
@@ -104,7 +108,7 @@ WANTED = frozenset({
     framing.MSG_STATUSTEXT, framing.MSG_FOLLOW_TARGET, framing.MSG_LOCAL_POSITION_NED,
     framing.MSG_SET_POSITION_TARGET_LOCAL_NED, framing.MSG_FLEET_ESTIMATE,
     framing.MSG_FLEET_VERDICT, framing.MSG_FLEET_TRUTH, framing.MSG_FLEET_FAULT_LABEL,
-    framing.MSG_FLEET_DROP,
+    framing.MSG_FLEET_DROP, framing.MSG_FLEET_RELAY,
 })
 """The message ids scoring reads; the rest (heartbeats, GPS, counters) is not decoded."""
 
@@ -202,6 +206,9 @@ def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message]
     verdicts = []
     label_events: list[tuple[float, Any]] = []
     first_est: dict[int, float] = {}
+    sent_bytes: dict[int, int] = {}
+    reasons: dict[str, int] = {}
+    estimate_bytes = wiresize.estimate_frame_bytes()
     dt = None
     triu = {n: np.triu_indices(n) for n in (2, 4)}
     for mid, src, comp, m in _clean(stream):
@@ -230,13 +237,19 @@ def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message]
             cov = m.cov[: len(iu[0])]
             P[iu] = cov
             P[iu[1], iu[0]] = cov
+            sent_bytes[src] = sent_bytes.get(src, 0) + estimate_bytes
             if m.stage == FINAL_STAGE:
                 est[(k, m.uav_id)] = (x, P)
                 first_est.setdefault(m.uav_id, m.time_usec / 1e6)
             messages[(k, m.uav_id, m.stage)] = NeighbourMessage(
                 k, m.uav_id, m.stage, x, P,
                 information=bool(m.flags & mc.EstimateFlags.INFORMATION_FORM))
+        elif mid == framing.MSG_FLEET_RELAY and comp == ids.COMPANION_COMPONENT:
+            sent_bytes[src] = sent_bytes.get(src, 0) + wiresize.relay_part_bytes(
+                int(m.n_known), int(m.n_obs))
         elif mid == framing.MSG_FLEET_DROP:
+            why = _REASONS.get(int(m.reason), "other")
+            reasons[why] = reasons.get(why, 0) + 1
             drops.append((round(m.time_usec / 1e6 / dt) - 1, m.src, m.dst,
                           getattr(m, "stage", 0)))
         elif (mid == framing.MSG_LOCAL_POSITION_NED and comp == ids.AUTOPILOT_COMPONENT
@@ -290,7 +303,23 @@ def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message]
     return RunRecord(info, sc, home, t_s, T, Z, EX, EP, UP, SP, verdicts,
                      _labels(label_events, sc, float(t_s[-1])),
                      sorted(messages.values(), key=lambda m: (m.k, m.stage, m.src)),
-                     first_est, counters)
+                     first_est, counters, sent_bytes, reasons)
+
+
+_REASONS = {int(r): r.name.lower() for r in mc.DropReason}
+
+
+def _bytes(run: RunRecord, K: int) -> dict:
+    """What the followers sent each other, from the tlog: bytes/s per follower and the
+    fleet's (over the steps recorded; every link of a follower carries its messages), and
+    the drops by reason (with a radio: "queue" counts its queue's drops and late ones)."""
+    span = K * run.scenario.dt_s
+    per = {str(i): run.sent_bytes.get(i, 0) / span for i in range(1, run.n + 1)}
+    values = list(per.values())
+    return {"bytes_per_s_per_follower": per,
+            "bytes_per_s_mean": float(np.mean(values)), "bytes_per_s_max": max(values),
+            "bytes_per_follower_per_step": sum(run.sent_bytes.values()) / (K * run.n),
+            "drops": dict(sorted(run.drop_reasons.items()))}
 
 
 def _labels(events: list[tuple[float, Any]], sc: Scenario, t_end: float) -> list[FaultLabel]:
@@ -406,4 +435,5 @@ def score_run(run: RunRecord) -> dict:
     })
     neighbours = {i: sc.graph.neighbours(i) for i in range(1, N + 1)}
     out["links"] = {"neighbours": {str(k): list(v) for k, v in neighbours.items()}}
+    out["bytes"] = _bytes(run, K)
     return out

@@ -44,3 +44,9 @@ def relay_frames_bytes(n_known: int, records: np.ndarray | int, signed: bool = F
     data = n_known + _RECORD * r  # the lags and every record, in the parts' data fields
     extra = SIGNATURE_BYTES if signed else 0
     return parts * (_FRAME + _RELAY_HEAD + extra) + data
+
+
+def relay_part_bytes(n_known: int, n_obs: int, signed: bool = False) -> int:
+    """Length of one FLEET_RELAY part's frame from its header's counts."""
+    return (_FRAME + _RELAY_HEAD + n_known + _RECORD * n_obs
+            + (SIGNATURE_BYTES if signed else 0))

@@ -15,8 +15,8 @@ from typing import Any, cast
 
 from fleettrack.core import limits, models
 from fleettrack.core.fdi import SENSOR_TESTS, FdiConfig
-from fleettrack.core.radio import CHANNELS, SHARES, RadioSpec
 from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRule
+from fleettrack.core.radio import CHANNELS, SHARES, RadioSpec
 from fleettrack.core.rules import FUSION_RULES
 from fleettrack.core.topology import TOPOLOGIES, Graph, TopologySpec, build, topology_of
 from fleettrack.core.types import FaultKind

@@ -24,7 +24,9 @@ degrees.
 A relay round message comes in parts (FLEET_RELAY): `route_part` holds them until the
 message is whole and routes it as one. The shell feeds `begin_step`, `route` (or
 `route_part`) and `end_step`, and carries out the
-actions: `Forward` (now, or after `delay_s`), `Dropped` (record it), `Sync`
+actions (with a scenario's `[radio]`, `core.radio` decides each sender's message once, in
+model time: a message its queue drops or that would arrive after its round is a `Drop`,
+"queue" or "late"): `Forward` (now, or after `delay_s`), `Dropped` (record it), `Sync`
 (send FLEET_SYNC to `dsts`); finals of this step ride with the next tick
 (`take_held`).
 """
@@ -38,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from fleettrack.core.link import Deliver, Drop, LinkEmulator, LiveFaults, step_index
+from fleettrack.core.radio import RadioLink
 from fleettrack.core.topology import split_in_range
 from fleettrack.core.types import FINAL_STAGE
 from fleettrack.mavlink.codec import RelayAssembler
@@ -82,9 +85,11 @@ _RELEASED: list[bytes | None] = []
 
 
 class Hub:
-    def __init__(self, n: int, link: LinkEmulator, dt_s: float, lockstep: bool = True):
+    def __init__(self, n: int, link: LinkEmulator, dt_s: float, lockstep: bool = True,
+                 radio: RadioLink | None = None):
         self.n = n
         self.link = link
+        self.radio = radio  # a scenario's [radio]: capacity, queue, lateness (core.radio)
         self.dt_s = dt_s
         self.lockstep = lockstep
         self.slots = link.graph
@@ -119,7 +124,12 @@ class Hub:
         link = LinkEmulator(link_ok, scenario.n_uavs, scenario.fusion.rounds,
                             scenario.links.latency_ms / 1e3, scenario.links.jitter_ms / 1e3,
                             seed=seed, live=live, graph=scenario.graph)
-        return cls(scenario.n_uavs, link, scenario.dt_s, lockstep)
+        radio = None
+        if scenario.radio is not None:
+            g = scenario.graph
+            degrees = np.array([len(g.neighbours(i)) for i in range(1, scenario.n_uavs + 1)])
+            radio = RadioLink(scenario.radio, degrees, scenario.dt_s, scenario.fusion.rounds)
+        return cls(scenario.n_uavs, link, scenario.dt_s, lockstep, radio)
 
     def join(self, uav: int, t_s: float) -> bool:
         """A follower's first heartbeat; True if it is new."""
@@ -214,11 +224,21 @@ class Hub:
         this_step = self.lockstep and step == self.step
         this_round = this_step and stage != FINAL_STAGE
         reach = self.in_force[src]
+        radio = self.radio
+        # the radio: the sender's queue decides the message once, for every link it goes on
+        aired = None if radio is None else radio.offer(src, step, stage, len(raw))
         for dst in self.ring[src]:
             if dst not in reach:  # out of range: nothing reaches it, nobody waits for it
                 self.drops["range"] += 1
                 continue
-            match self.link.decide(src, dst, stage, step):
+            decision = self.link.decide(src, dst, stage, step)
+            if aired == "queue":  # never on the air: not lost on it either
+                decision = Drop(aired)
+            elif radio is not None:
+                radio.carried(src, dst, len(raw))
+                if aired is not None and isinstance(decision, Deliver):
+                    decision = Drop(aired)  # late (one the link lost is lost)
+            match decision:
                 case Deliver(delay_s=delay):
                     self.forwarded += 1
                     if delay > 0:
