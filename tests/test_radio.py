@@ -4,6 +4,7 @@ deciding every message as the Monte Carlo engine does."""
 
 from __future__ import annotations
 
+import dataclasses
 import random
 import tomllib
 
@@ -269,3 +270,26 @@ def test_icf_beyond_its_consistent_size_is_warned_of():
     text = scale_warning("icf", 16)
     assert text is not None and "1.43 at N = 16" in text and "\n" not in text
 
+
+
+# -- the engine's radio against the per-follower core's ----------------------------------------
+
+
+@pytest.mark.parametrize("rule, radio", ids=("icf", "relay"), argvalues=[
+    ("icf", "capacity_bps = 100000\nshare = \"neighbours\"\nqueue_bytes = 300\n"
+            "p_good_to_bad = 0.1\np_bad_to_good = 0.5\nloss_bad = 0.6"),
+    # relay messages grow with what they carry: the larger ones come late
+    ("relay", "capacity_bps = 200000\nshare = \"neighbours\"\nqueue_ms = 30"),
+])
+def test_the_engine_equals_the_core_behind_a_radio(rule, radio):
+    from tests.test_batch import check_against_reference
+
+    sc = scenario("[radio]\n" + radio, rule=rule, duration=4.0)
+    if rule == "relay":
+        sc = dataclasses.replace(sc, fdi=dataclasses.replace(sc.fdi, sensor_test="prediction"))
+    batch = check_against_reference(sc, runs=2)
+    counts = dict(zip(RADIO_COUNTS, batch.radio, strict=True))
+    if rule == "icf":  # 33 ms a message, in slots of 25 ms: late, and the queue overflows
+        assert counts["queue"].sum() > 0 and counts["late"].sum() > 0
+    else:  # the first steps' small messages in time, the full window's late
+        assert 0 < counts["late"].sum() < counts["messages"].sum()

@@ -3,7 +3,9 @@
 This is the oracle the vectorized engine is checked against, and the
 plainest statement of how a step runs: every follower begins the step, then
 each fusion round delivers the stage's messages the link decisions let
-through, then the final estimates go to the neighbours. On a range topology each
+through, then the final estimates go to the neighbours. With a radio (`[radio]`), a
+message goes out only if its sender's queue passes it in time, its size the codec's
+frames. On a range topology each
 follower is told the step's graph, computed here from the positions
 (`topology.in_force`), independently of the World's slot mask.
 """
@@ -15,8 +17,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from fleettrack.core.follower import Follower
+from fleettrack.core.radio import OK, RadioQueues
 from fleettrack.core.topology import in_force
 from fleettrack.core.types import Estimate, FloatArray, Observation, Verdict
+from fleettrack.mavlink import codec as mc
+from fleettrack.mavlink import ids
+from fleettrack.scenario import Scenario
 from fleettrack.scenario.world import World
 
 
@@ -26,6 +32,26 @@ class RunResult:
     P: FloatArray  # (K, N, n_state, n_state)
     verdicts: tuple[Verdict, ...]
     used: np.ndarray  # (K, N) observation fused
+
+
+class _Radio:
+    """The scenario's radio (`core.radio`), offered each stage's messages as the codec
+    puts them on the wire (their frames' bytes)."""
+
+    def __init__(self, sc: Scenario):
+        assert sc.radio is not None
+        g = sc.graph
+        degrees = np.array([len(g.neighbours(i)) for i in range(1, sc.n_uavs + 1)])
+        self.queues = RadioQueues(sc.radio, degrees, sc.dt_s, sc.fusion.rounds)
+        self.codecs = [mc.Codec(i, ids.COMPANION_COMPONENT) for i in range(1, sc.n_uavs + 1)]
+        self.dt_s = sc.dt_s
+
+    def offer(self, k: int, stage: int, messages: list) -> list[bool]:
+        """Whether each follower's message of this stage leaves its queue in time."""
+        sizes = np.array([[sum(map(len, c.encode_round(m, 1, self.dt_s)))
+                           for c, m in zip(self.codecs, messages, strict=True)]])
+        decided, _ = self.queues.offer(k, stage, sizes)
+        return [bool(v) for v in decided[0] == OK]
 
 
 def run_reference(world: World, run: int) -> RunResult:
@@ -41,10 +67,13 @@ def run_reference(world: World, run: int) -> RunResult:
     rounds = sc.fusion.rounds
     sides = [sc.graph.neighbours(i + 1) for i in range(N)]
 
+    radio = _Radio(sc) if sc.radio is not None else None
+
     def deliver(k: int, stage: int, messages: list) -> None:
+        aired = radio.offer(k, stage, messages) if radio is not None else None
         for i, f in enumerate(followers):
             for side, j in enumerate(sides[i]):
-                if world.link_ok[run, k, stage, i, side]:
+                if world.link_ok[run, k, stage, i, side] and (aired is None or aired[j - 1]):
                     f.receive(messages[j - 1])
 
     slots = sc.graph
