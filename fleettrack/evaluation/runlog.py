@@ -237,7 +237,8 @@ def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message]
             cov = m.cov[: len(iu[0])]
             P[iu] = cov
             P[iu[1], iu[0]] = cov
-            sent_bytes[src] = sent_bytes.get(src, 0) + estimate_bytes
+            # (MAVLink 2 trims a zero last byte: the flags of a final with none set)
+            sent_bytes[src] = sent_bytes.get(src, 0) + estimate_bytes - (int(m.flags) == 0)
             if m.stage == FINAL_STAGE:
                 est[(k, m.uav_id)] = (x, P)
                 first_est.setdefault(m.uav_id, m.time_usec / 1e6)

@@ -2,9 +2,10 @@
 
 What the Monte Carlo engine's radio needs to know of a message: its MAVLink frames'
 length. A FLEET_ESTIMATE (every round message of icf and ci, every final) is one frame
-of the full payload (its last field, the flags, is never zero on a follower's message:
-a round's carries the information-form bit, a final's at least one state bit; a zero one
-would be trimmed, one byte less). A relay round message is `relay_frames_bytes`: its
+of the full payload: its last field, the flags, is set on a round message (the
+information-form bit) and on nearly every final (a state bit); a final with no flag set
+is a byte shorter (MAVLink 2 trims the zero; a few in a thousand), which the model does
+not know of: its bytes are at most that much above the wire's. A relay round message is `relay_frames_bytes`: its
 parts (`framing.relay_payloads`), each a frame with its payload's zero tail trimmed.
 tests/test_radio.py holds both to the codec's frames.
 """
