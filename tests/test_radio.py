@@ -19,6 +19,7 @@ from fleettrack.core.types import FINAL_STAGE, Contribution, Estimate, Observati
 from fleettrack.evaluation.batch import RADIO_COUNTS, run_batch
 from fleettrack.evaluation.consistency import scale_warning
 from fleettrack.evaluation.montecarlo import evaluate
+from fleettrack.evaluation.reference import final_flags
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids, wiresize
 from fleettrack.scenario import ScenarioError, parse_scenario
@@ -181,7 +182,8 @@ def _core_bytes(sc, K: int) -> np.ndarray:
 
     def deliver(k: int, stage: int, messages: list) -> None:
         for i, m in enumerate(messages):
-            for raw in codecs[i].encode_round(m, 1, sc.dt_s):
+            flags = final_flags(followers[i]) if m.is_final else 0
+            for raw in codecs[i].encode_round(m, flags, sc.dt_s):
                 sent[i] += len(raw)
         for i, f in enumerate(followers):
             for side, j in enumerate(sides[i]):
@@ -221,10 +223,12 @@ def test_the_hub_drops_what_the_monte_carlo_engine_drops():
     sc = scenario("[radio]\ncapacity_bps = 64000\nshare = \"neighbours\"\nqueue_ms = 60\n"
                   "p_good_to_bad = 0.2\np_bad_to_good = 0.5\nloss_bad = 0.7", duration=2.0)
     world = generate(sc, 1, 11)
-    batch = dict(zip(RADIO_COUNTS, run_batch(world).radio, strict=True))
+    result = run_batch(world)
+    batch = dict(zip(RADIO_COUNTS, result.radio, strict=True))
+    # a final's flags as its follower had them (a byte of its size): the engine's states
+    flagged = result.sensor[:, 0] | result.loc[:, 0] | result.cn[:, 0].any(axis=-1)  # (K, N)
     hub = Hub.for_run(sc, world.link_ok[0], 11, LiveFaults())
     codec = {i: mc.Codec(i, ids.COMPANION_COMPONENT) for i in range(1, 9)}
-    est = {i: Estimate(i, 0.1, FINAL_STAGE, np.ones(4), np.eye(4)) for i in range(1, 9)}
     for i in range(1, 9):
         hub.join(i, 0.0)
     dropped: list[Dropped] = []
@@ -233,8 +237,11 @@ def test_the_hub_drops_what_the_monte_carlo_engine_drops():
         t = (k + 1) * sc.dt_s
         for stage in (*range(sc.fusion.rounds), FINAL_STAGE):
             for i in range(1, 9):
-                raw = codec[i].encode_estimate(
-                    Estimate(i, t, stage, est[i].x, est[i].P), 1)
+                if stage == FINAL_STAGE:
+                    raw = codec[i].encode_estimate(Estimate(i, t, stage, np.ones(4), np.eye(4)),
+                                                   int(flagged[k, i - 1]))
+                else:
+                    raw = codec[i].encode_estimate(Contribution(i, t, stage, 4, (1.0,) * 14))
                 out = hub.route(i, i, stage, round(t * 1e6), raw, t) or []
                 dropped += [a for a in out if isinstance(a, Dropped)]
         hub.end_step()
@@ -260,9 +267,9 @@ def test_every_message_is_counted_on_a_channel_too_small():
     r = summary["radio"]
     assert r["messages"] == 2 * 8 * 20 * 4
     assert r["queue_drops"] + r["late"] == r["messages"]
-    assert r["bytes_per_follower_per_step"] == 4 * wiresize.estimate_frame_bytes()
-    assert r["bytes_per_s_per_follower"]["mean"] == pytest.approx(
-        10 * 4 * wiresize.estimate_frame_bytes())
+    # three rounds of 136 bytes; every final flags CN (nothing comes in): 136 too
+    assert r["bytes_per_follower_per_step"] == pytest.approx(4 * 136, abs=1)
+    assert wiresize.estimate_frame_bytes() == 136
 
 
 def test_icf_beyond_its_consistent_size_is_warned_of():

@@ -304,8 +304,9 @@ def run_batch(world: World, record: bool = False,
             else:
                 P = (np.where(reinit, 1.0 / info, P[0]),)
 
-        if radio is not None:
-            radio.gate(rounds, radio.final_bytes)
+        if radio is not None:  # the finals: a byte more where a fault flag is up
+            flagged = isolated | out_loc[k] | out_cn[k].any(axis=0)
+            radio.gate(rounds, np.where(flagged, radio.final_bytes, radio.final_bytes - 1))
 
         # -- who heard whom this step (any stage), and the finals received --
         heard = link.any(axis=0)  # (D, R, N)

@@ -80,8 +80,9 @@ class BatchRule:
         self.gate: Callable[[int, np.ndarray | int], None] | None = None
 
     def round_bytes(self, stage: int) -> np.ndarray | int:
-        """Bytes on the wire of each follower's round message: one FLEET_ESTIMATE."""
-        return estimate_frame_bytes()
+        """Bytes on the wire of each follower's round message: one FLEET_ESTIMATE (its
+        flags clear: a round message carries no fault flag)."""
+        return estimate_frame_bytes(flagged=False)
 
     def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
              linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
@@ -90,6 +91,10 @@ class BatchRule:
 
 class ICFBatch(BatchRule):
     alone_is_local = True
+
+    def round_bytes(self, stage: int) -> np.ndarray | int:
+        """One FLEET_ESTIMATE in information form (its flag set)."""
+        return estimate_frame_bytes()
 
     def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
              linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:

@@ -34,6 +34,18 @@ class RunResult:
     used: np.ndarray  # (K, N) observation fused
 
 
+def final_flags(f: Follower) -> int:
+    """A final's FLEET_ESTIMATE flags as a companion sets them (its fault flags)."""
+    flags = mc.EstimateFlags.NONE
+    if f.isolated:
+        flags |= mc.EstimateFlags.OBSERVATION_ISOLATED
+    if f.loc.active:
+        flags |= mc.EstimateFlags.LOC_ACTIVE
+    if any(det.active for det in f.cn.values()):
+        flags |= mc.EstimateFlags.CN_ACTIVE
+    return int(flags)
+
+
 class _Radio:
     """The scenario's radio (`core.radio`), offered each stage's messages as the codec
     puts them on the wire (their frames' bytes)."""
@@ -46,10 +58,13 @@ class _Radio:
         self.codecs = [mc.Codec(i, ids.COMPANION_COMPONENT) for i in range(1, sc.n_uavs + 1)]
         self.dt_s = sc.dt_s
 
-    def offer(self, k: int, stage: int, messages: list) -> list[bool]:
-        """Whether each follower's message of this stage leaves its queue in time."""
-        sizes = np.array([[sum(map(len, c.encode_round(m, 1, self.dt_s)))
-                           for c, m in zip(self.codecs, messages, strict=True)]])
+    def offer(self, k: int, stage: int, messages: list, followers: list[Follower]
+              ) -> list[bool]:
+        """Whether each follower's message of this stage leaves its queue in time (a
+        final with the follower's fault flags, as a companion sends it)."""
+        sizes = np.array([[sum(map(len, c.encode_round(m, final_flags(f) if m.is_final else 0,
+                                                       self.dt_s)))
+                           for c, m, f in zip(self.codecs, messages, followers, strict=True)]])
         decided, _ = self.queues.offer(k, stage, sizes)
         return [bool(v) for v in decided[0] == OK]
 
@@ -70,7 +85,7 @@ def run_reference(world: World, run: int) -> RunResult:
     radio = _Radio(sc) if sc.radio is not None else None
 
     def deliver(k: int, stage: int, messages: list) -> None:
-        aired = radio.offer(k, stage, messages) if radio is not None else None
+        aired = radio.offer(k, stage, messages, followers) if radio is not None else None
         for i, f in enumerate(followers):
             for side, j in enumerate(sides[i]):
                 if world.link_ok[run, k, stage, i, side] and (aired is None or aired[j - 1]):

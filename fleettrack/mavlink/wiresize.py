@@ -2,12 +2,12 @@
 
 What the Monte Carlo engine's radio needs to know of a message: its MAVLink frames'
 length. A FLEET_ESTIMATE (every round message of icf and ci, every final) is one frame
-of the full payload: its last field, the flags, is set on a round message (the
-information-form bit) and on nearly every final (a state bit); a final with no flag set
-is a byte shorter (MAVLink 2 trims the zero; a few in a thousand), which the model does
-not know of: its bytes are at most that much above the wire's. A relay round message is `relay_frames_bytes`: its
-parts (`framing.relay_payloads`), each a frame with its payload's zero tail trimmed.
-tests/test_radio.py holds both to the codec's frames.
+of the full payload, but for its last field, the flags, which MAVLink 2 trims when it is
+zero: an icf round's carries the information-form bit (136 bytes), a ci round's none and
+a final's only the follower's fault flags (isolated, LOC, CN), mostly none (135 bytes).
+A relay round message is `relay_frames_bytes`: its parts (`framing.relay_payloads`),
+each a frame with its payload's zero tail trimmed. tests/test_radio.py holds both to the
+codec's frames, tests/test_radio_live.py to a live fleet's.
 """
 
 from __future__ import annotations
@@ -27,11 +27,13 @@ _RECORD = framing.RELAY_RECORD.size
 
 
 @functools.cache
-def estimate_frame_bytes(signed: bool = False) -> int:
+def estimate_frame_bytes(signed: bool = False, flagged: bool = True) -> int:
     """Length of one FLEET_ESTIMATE frame as a follower sends it (any state dimension:
-    the wire pads x and P to the largest)."""
+    the wire pads x and P to the largest). `flagged`: a flag set (its last byte); a message
+    without (a consensus round of ci, a final of a follower with no fault flag up) is a
+    byte shorter, as MAVLink 2 trims the zero."""
     layout = framing.LAYOUTS[framing.MSG_FLEET_ESTIMATE]
-    return _FRAME + layout.size + (SIGNATURE_BYTES if signed else 0)
+    return _FRAME + layout.size - (0 if flagged else 1) + (SIGNATURE_BYTES if signed else 0)
 
 
 def relay_frames_bytes(n_known: int, records: np.ndarray | int, signed: bool = False
