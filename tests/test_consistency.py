@@ -173,9 +173,11 @@ def test_the_tuned_manoeuvre_is_not_warned_about(tmp_path, capsys) -> None:
 
 def test_icf_at_32_followers_is_warned_about(tmp_path, capsys) -> None:
     """Issue 27: icf is overconfident at scale (NEES about 2.7 at N = 32)."""
-    data, warned, _ = montecarlo(capsys, SCENARIO_DIR / "nominal-32.toml", tmp_path, runs=4,
-                                 duration_s=40.0)
+    data, warned, err = montecarlo(capsys, SCENARIO_DIR / "nominal-32.toml", tmp_path, runs=4,
+                                   duration_s=40.0)
     assert warned == list(range(1, 33))
+    # and before it flies: the size beyond which icf is known to be overconfident
+    assert "icf is consistent up to N = 8" in " ".join(err.split())
     assert all(u["nees"] > 2.0 and u["nees_consistent"] is False for u in data["uavs"])
 
 

@@ -300,3 +300,17 @@ def test_the_engine_equals_the_core_behind_a_radio(rule, radio):
         assert counts["queue"].sum() > 0 and counts["late"].sum() > 0
     else:  # the first steps' small messages in time, the full window's late
         assert 0 < counts["late"].sum() < counts["messages"].sum()
+
+
+def test_up_warns_of_icf_beyond_its_consistent_size_before_it_starts(tmp_path):
+    from fleettrack.launcher import FleetSpec, check_spec, free_base_port
+    from fleettrack.scenario import load_scenario
+    from tests.conftest import SCENARIO_DIR
+
+    for stem, warned in (("nominal-16", True), ("nominal", False), ("relay-16", False)):
+        sc = load_scenario(SCENARIO_DIR / f"{stem}.toml")
+        spec = FleetSpec(scenario=SCENARIO_DIR / f"{stem}.toml", n=sc.n_uavs,
+                         out_dir=tmp_path / stem, base_port=free_base_port(sc.n_uavs),
+                         gcs=None, mqtt_url=None)
+        lines = [w for w in check_spec(spec, sc) if "icf is consistent up to" in w]
+        assert len(lines) == warned, (stem, lines)
