@@ -82,6 +82,17 @@ def print_summary(summary: dict) -> None:
     table.caption = f"centralized KF (all delivered observations): {central} m"
     out.print(table)
     _warn_nees(summary["uavs"])
+    radio = summary.get("radio")
+    if radio:  # montecarlo with a [radio]
+        per = radio["bytes_per_s_per_follower"]
+        out.print(f"radio: {radio['bytes_per_follower_per_step']:.0f} bytes per follower per "
+                  f"step ({8 * per['mean'] / 1e3:.1f} kbit/s), {radio['queue_drops']} of "
+                  f"{radio['messages']} messages dropped by a queue, {radio['late']} late, "
+                  f"{radio['link_lost']} lost on a link")
+    elif "bytes" in summary:  # score: what the tlog says was sent
+        b = summary["bytes"]
+        out.print(f"sent: {b['bytes_per_follower_per_step']:.0f} bytes per follower per step "
+                  f"({8 * b['bytes_per_s_mean'] / 1e3:.1f} kbit/s)")
     fdi = summary.get("fdi")
     if fdi:
         ft = Table(title="fault detection and isolation")
