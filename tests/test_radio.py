@@ -23,6 +23,7 @@ from fleettrack.evaluation.reference import final_flags
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids, wiresize
 from fleettrack.scenario import ScenarioError, parse_scenario
+from fleettrack.scenario.spec import FaultSpec
 from fleettrack.scenario.world import generate
 from fleettrack.sim.hub import Dropped, Hub
 
@@ -195,7 +196,8 @@ def _core_bytes(sc, K: int) -> np.ndarray:
         messages = []
         for i, f in enumerate(followers):
             z = world.z[0, k, i]
-            obs = Observation(t, (float(z[0]), float(z[1])), tuple(world.var_m2[i]))
+            obs = (Observation(t, (float(z[0]), float(z[1])), tuple(world.var_m2[i]))
+                   if world.delivered[0, k, i] else None)
             messages.append(f.begin_step(t, obs).message)
         for stage in range(rounds):
             deliver(k, stage, messages)
@@ -204,9 +206,12 @@ def _core_bytes(sc, K: int) -> np.ndarray:
     return sent
 
 
-@pytest.mark.parametrize("rule, n", [("icf", 8), ("relay", 8), ("relay", 12)])
-def test_the_monte_carlo_bytes_are_the_wires(rule, n):
+@pytest.mark.parametrize("rule, n, loc", [("icf", 8, False), ("relay", 8, False),
+                                          ("relay", 12, False), ("relay", 8, True)])
+def test_the_monte_carlo_bytes_are_the_wires(rule, n, loc):
     sc = scenario("[radio]\ncapacity_bps = 1e9", n=n, rule=rule, duration=1.5)
+    if loc:  # follower 3 sees nothing for a while: its observations are in no message
+        sc = dataclasses.replace(sc, faults=(FaultSpec("loc", (3,), 0.3, 0.9),))
     result = run_batch(generate(sc, 1, 4))
     assert result.radio is not None
     counts = dict(zip(RADIO_COUNTS, result.radio, strict=True))

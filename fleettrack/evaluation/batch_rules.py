@@ -224,10 +224,15 @@ class RelayBatch(BatchRule):
 
     def round_bytes(self, stage: int, k: int = 0) -> np.ndarray:
         """(R or 1, N) bytes of each follower's FLEET_RELAY frames in round `stage` of
-        step k: the N known lags and the observations it knows of the window k - D .. k."""
-        lo = max(k - self.D, 0)
-        per_source = np.clip(np.minimum(self.kt, k) - lo + 1, 0, None)  # (R or 1, N_i, N_j)
-        return relay_frames_bytes(self.ctx.N, per_source.sum(axis=2))
+        step k: the N known lags and the observations it knows of the window k - D .. k
+        (of each source, the steps through the one it knows, where the source used one)."""
+        records: np.ndarray | int = 0
+        for s in range(max(k - self.D, 0), k + 1):
+            rows, r = self.rows[s]
+            used = rows[:r] > 0  # (r, N_j): the source fused an observation of step s
+            known = (self.kt >= s) & used[:, None, :]
+            records = records + known.sum(axis=2)
+        return relay_frames_bytes(self.ctx.N, records)
 
     def _layout(self) -> None:
         """What follows from `alike` (the axes' covariances kept once): the anchor, the
