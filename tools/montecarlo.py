@@ -44,11 +44,6 @@ def run(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         console.error(str(exc))
         return 2
-    from fleettrack.evaluation.consistency import scale_warning
-
-    scale = scale_warning(scenario.fusion.rule, scenario.n_uavs)
-    if scale is not None:
-        console.warn(scale)
     truth = None
     gaps: tuple[tuple[float, float], ...] = ()
     source = args.target_from or scenario.target.from_tlog
@@ -63,6 +58,11 @@ def run(args: argparse.Namespace) -> int:
             return 2
         truth, gaps = capture.truth, capture.gaps_s
         console.note(f"target path from {capture.describe(source)}")
+    from fleettrack.evaluation.consistency import scale_warning
+
+    scale = scale_warning(scenario.fusion.rule, scenario.n_uavs)
+    if scale is not None:
+        console.warn(scale)
     with console.progress(f"montecarlo {scenario.name}", quiet=args.quiet) as bar:
         summary = evaluate(scenario, args.runs, args.seed, progress=bar.update, truth=truth,
                            truth_gaps_s=gaps)
