@@ -83,7 +83,7 @@ def _message_ids(xml: Path) -> dict[int, str]:
 
 def test_generated_module_is_up_to_date(tmp_path: Path) -> None:
     regenerate(tmp_path)
-    for name in ("fleettrack.py", "__init__.py"):
+    for name in ("fleettrack.py", "light.py", "__init__.py"):
         fresh = (tmp_path / name).read_text(encoding="utf-8")
         committed = (GENERATED_DIR / name).read_text(encoding="utf-8")
         assert fresh == committed, f"generated/{name} is stale: run `make dialect`"
@@ -858,3 +858,13 @@ def _same_light_frame(m, f) -> None:
     if m.get_type() == "FOLLOW_TARGET":
         home = Home(47.0, 8.0, 400.0)
         assert observation_from_follow_target(f, home) == observation_from_follow_target(m, home)
+
+
+def test_a_light_frame_is_asked_only_of_a_message_that_has_one() -> None:
+    """`light_ids` names messages with a generated light class: any other id is refused in
+    one line that says where to add it, before the codec exists."""
+    from fleettrack.mavlink.codec import TICK_MESSAGES, light_decoder
+
+    assert all(light_decoder(i) is not None for i in TICK_MESSAGES)
+    with pytest.raises(ValueError, match="LIGHT_MESSAGES"):
+        Codec(2, 191, light_ids=frozenset({dialect.MAVLINK_MSG_ID_HEARTBEAT}))

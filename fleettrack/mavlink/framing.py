@@ -43,6 +43,8 @@ MAGIC_V1 = 0xFE
 MARKERS = (MAGIC_V1, MAGIC_V2)
 IFLAG_SIGNED = 0x01
 SIGNATURE_LEN = 13
+"""A MAVLink 2 signature: link id (1 byte), timestamp (6), truncated SHA-256 (6)."""
+SIGNATURE_HASH_LEN = 6
 CRC_LEN = 2
 MAX_FRAME_LEN = HEADER_LEN_V2 + 255 + CRC_LEN + SIGNATURE_LEN
 TLOG_TIMESTAMP_LEN = 8
@@ -156,6 +158,31 @@ def frame_source(data: bytes, i: int = 0) -> tuple[int, int]:
     if data[i] == MAGIC_V2:
         return data[i + 5], data[i + 6]
     return data[i + 3], data[i + 4]
+
+
+def signature_fields(frame: bytes) -> tuple[int, int, bytes]:
+    """(link id, 48-bit timestamp, 6-byte signature) of a whole signed MAVLink 2 frame."""
+    tail = len(frame) - SIGNATURE_LEN
+    return (frame[tail], int.from_bytes(frame[tail + 1:len(frame) - SIGNATURE_HASH_LEN],
+                                        "little"), bytes(frame[len(frame) - SIGNATURE_HASH_LEN:]))
+
+
+def signed_body(frame: bytes) -> bytes:
+    """What a signed frame's signature covers: the frame up to its signature bytes (the
+    header, payload, CRC, link id and timestamp)."""
+    return bytes(frame[:len(frame) - SIGNATURE_HASH_LEN])
+
+
+def crc_ok(raw: bytes, crc_extra: int) -> bool:
+    """Whether a whole MAVLink 1 or 2 frame's checksum fits its bytes and `crc_extra`."""
+    end = len(raw) - CRC_LEN - (SIGNATURE_LEN if is_signed(raw) else 0)
+    return crc16(bytes(raw[1:end]) + bytes([crc_extra])) == int.from_bytes(
+        raw[end:end + CRC_LEN], "little")
+
+
+def wire_version(raw: bytes) -> int:
+    """2 for a MAVLink 2 frame, else 1."""
+    return 2 if raw[0] == MAGIC_V2 else 1
 
 
 def next_marker(data: bytes, start: int) -> int:

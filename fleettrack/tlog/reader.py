@@ -45,15 +45,14 @@ from types import ModuleType
 from typing import Any
 
 from fleettrack.mavlink.framing import (
-    CRC_LEN,
-    MAGIC_V2,
     MARKERS,
     MIN_PROBE,
-    SIGNATURE_LEN,
+    crc_ok,
     is_signed,
     next_magic,
     packet_ids,
     packet_length,
+    wire_version,
 )
 
 logger = logging.getLogger(__name__)
@@ -102,7 +101,7 @@ class TlogRecord:
 
     @property
     def mavlink_version(self) -> int:
-        return 2 if self.raw[0] == MAGIC_V2 else 1
+        return wire_version(self.raw)
 
     @property
     def sysid(self) -> int:
@@ -456,16 +455,12 @@ class TlogParser:
         return msg, None
 
     def _crc_ok(self, raw: bytes, msgid: int) -> bool:
-        signature = SIGNATURE_LEN if is_signed(raw) else 0
-        body_end = len(raw) - CRC_LEN - signature
-        crc = self._dialect.x25crc(raw[1:body_end])
-        crc.accumulate(bytes([self._dialect.mavlink_map[msgid].crc_extra]))
-        return crc.crc == int.from_bytes(raw[body_end : body_end + CRC_LEN], "little")
+        return crc_ok(raw, self._dialect.mavlink_map[msgid].crc_extra)
 
     def _count(self, rec: TlogRecord) -> None:
         c = self.counters
         c.records += 1
-        if rec.raw[0] == MAGIC_V2:
+        if wire_version(rec.raw) == 2:
             c.mavlink2 += 1
         else:
             c.mavlink1 += 1
@@ -823,7 +818,6 @@ def _quick_parts(data: bytes | mmap.mmap, dialect: ModuleType) -> tuple[list[int
     lengths and decoding only the STATUSTEXTs of the ground system. None when the framing
     is not clean (garbage, a cut record): then only the full reader can tell."""
     from fleettrack.mavlink import ids
-    from fleettrack.mavlink.framing import crc16
 
     n = len(data)
     pos = 0
@@ -861,9 +855,7 @@ def _quick_parts(data: bytes | mmap.mmap, dialect: ModuleType) -> tuple[list[int
         if cls is None:
             continue
         tried += 1
-        body_end = len(raw) - CRC_LEN - (SIGNATURE_LEN if is_signed(raw) else 0)
-        crc = crc16(bytes(raw[1:body_end]) + bytes([cls.crc_extra]))
-        good += crc == int.from_bytes(raw[body_end:body_end + CRC_LEN], "little")
+        good += crc_ok(raw, cls.crc_extra)
     return headers, (good / tried if tried else 0.0)
 
 

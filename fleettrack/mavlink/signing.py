@@ -1,0 +1,54 @@
+"""MAVLink 2 message signing (as pymavlink's `MAVLinkSigning`): the constants, the clock,
+and the check of one signed frame.
+
+A 32-byte secret key; a 48-bit timestamp in units of 10 µs since 2015-01-01T00:00:00Z;
+a 6-byte truncated SHA-256 of key + frame. Replay protection (per system id,
+component id, link id stream: a timestamp strictly greater than the stream's last, a new
+stream at most one minute behind the local clock) is `Codec`'s, which keeps the streams.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import math
+
+from fleettrack.mavlink import framing
+from fleettrack.mavlink.generated import fleettrack as dialect
+
+KEY_LEN = 32
+
+UNSIGNED_ACCEPTED: frozenset[int] = frozenset({dialect.MAVLINK_MSG_ID_RADIO_STATUS})
+"""What a signing codec takes unsigned, as ArduPilot once signing is on: RADIO_STATUS only
+(a SiK radio inserts it into the stream; it commands nothing)."""
+
+SIGNING_EPOCH_UNIX_S = 1_420_070_400
+"""2015-01-01T00:00:00Z, the origin of MAVLink signing timestamps, in Unix seconds."""
+SIGNING_TICKS_PER_S = 100_000
+"""Signing timestamps count 10 µs ticks."""
+SIGNING_NEW_STREAM_WINDOW = 60 * SIGNING_TICKS_PER_S
+"""A new signed stream may be at most one minute behind the local clock (as pymavlink)."""
+_SIGNING_TS_MAX = (1 << 48) - 1
+
+
+def signing_timestamp(now_s: float) -> int:
+    """Unix time in seconds -> MAVLink signing timestamp (10 µs ticks since 2015-01-01 UTC)."""
+    if not math.isfinite(now_s):
+        raise ValueError(f"now_s must be finite, got {now_s!r}")
+    ticks = math.floor((now_s - SIGNING_EPOCH_UNIX_S) * SIGNING_TICKS_PER_S)
+    return min(max(ticks, 0), _SIGNING_TS_MAX)
+
+
+
+def signature(key: bytes, body: bytes) -> bytes:
+    """The 6-byte signature of a frame's `framing.signed_body` under `key`."""
+    return hashlib.sha256(key + body).digest()[:framing.SIGNATURE_HASH_LEN]
+
+
+def verify(key: bytes, frame: bytes) -> tuple[int, int] | None:
+    """(link id, timestamp) of a whole signed frame whose signature `key` verifies, else
+    None (wrong key, tampering)."""
+    link_id, timestamp, sig = framing.signature_fields(frame)
+    if not hmac.compare_digest(signature(key, framing.signed_body(frame)), sig):
+        return None
+    return link_id, timestamp

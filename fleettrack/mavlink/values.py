@@ -1,0 +1,208 @@
+"""The values a message may carry: time and number conversions to wire types, and the
+table of checks `Codec.decode` applies to what it admits (`VALUE_CHECKS`, by message id).
+
+A check takes the decoded message (pymavlink's object or a light frame) and says whether
+the fields the project consumes are finite and in range; a message that fails is counted
+`bad_value` and dropped, never raised on.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from fleettrack.core.limits import (
+    ACCEL_MAX_MPS2,
+    ALTITUDE_MAX_M,
+    LIMITS,
+    POSITION_MAX_M,
+    SPEED_MAX_MPS,
+)
+from fleettrack.core.types import FINAL_STAGE, FaultKind, VerdictState
+from fleettrack.mavlink import framing
+from fleettrack.mavlink.enums import FaultAction
+from fleettrack.mavlink.generated import fleettrack as dialect
+
+FLT_MAX = float(np.finfo(np.float32).max)
+
+
+# --- time ---
+
+
+def s_to_usec(t_s: float) -> int:
+    """Simulation seconds -> integer microseconds (rounded)."""
+    if not math.isfinite(t_s) or t_s < 0:
+        raise ValueError(f"time must be finite and >= 0, got {t_s!r}")
+    return round(t_s * 1_000_000)
+
+
+def usec_to_s(t_usec: int) -> float:
+    return t_usec / 1_000_000
+
+
+def s_to_ms(t_s: float) -> int:
+    if not math.isfinite(t_s) or t_s < 0:
+        raise ValueError(f"time must be finite and >= 0, got {t_s!r}")
+    return round(t_s * 1000)
+
+
+
+# --- numbers into wire types (ValueError naming the field) ---
+
+
+def uint(name: str, value: int, bits: int) -> int:
+    if not isinstance(value, int | np.integer) or not 0 <= value < (1 << bits):
+        raise ValueError(f"{name} must be an integer 0..{(1 << bits) - 1}, got {value!r}")
+    return int(value)
+
+
+def f32(name: str, value: float) -> float:
+    value = float(value)
+    if not math.isfinite(value) or abs(value) > FLT_MAX:
+        raise ValueError(f"{name} must be finite and fit a float32, got {value!r}")
+    return value
+
+
+def deg_e7(name: str, deg: float, limit: float) -> int:
+    if not math.isfinite(deg) or abs(deg) > limit:
+        raise ValueError(f"{name} must be within ±{limit} degrees, got {deg!r}")
+    return round(deg * 1e7)
+
+
+
+# --- value checks applied by decode ---
+
+
+def finite(*values: float) -> bool:
+    try:
+        # any NaN or infinity makes the sum non-finite; fsum raises on inf - inf
+        if math.isfinite(math.fsum(values)):
+            return True
+    except (OverflowError, ValueError):
+        pass
+    return all(math.isfinite(v) for v in values)
+
+
+def _lat_lon_ok(lat_e7: int, lon_e7: int) -> bool:
+    return abs(lat_e7) <= 900_000_000 and abs(lon_e7) <= 1_800_000_000
+
+
+_ALTITUDE = LIMITS["altitude_m"]
+_VARIANCE_MAX = LIMITS["variance_m2"].hi
+
+
+def _check_follow_target(m: Any) -> bool:
+    """Position on the globe, a physical altitude, variances (<= 0: unknown) in range."""
+    return (_lat_lon_ok(m.lat, m.lon) and finite(m.alt, *m.position_cov)
+            and _ALTITUDE.contains(m.alt) and max(m.position_cov) <= _VARIANCE_MAX)
+
+
+def _check_global_position_int(m: Any) -> bool:
+    return _lat_lon_ok(m.lat, m.lon)
+
+
+def _check_estimate(m: Any) -> bool:
+    return m.dim in (2, 4) and finite(*m.x, *m.cov)
+
+
+_FAULT_KINDS = frozenset(k.value for k in FaultKind)
+_VERDICT_STATES = frozenset(s.value for s in VerdictState)
+_FAULT_ACTIONS = frozenset(a.value for a in FaultAction)
+
+
+def _check_verdict(m: Any) -> bool:
+    return (
+        m.kind in _FAULT_KINDS
+        and m.state in _VERDICT_STATES
+        and finite(m.statistic)
+    )
+
+
+def _check_truth(m: Any) -> bool:
+    return finite(*m.x, m.home_alt) and _lat_lon_ok(m.home_lat, m.home_lon)
+
+
+def _check_fault_command(m: Any) -> bool:
+    return (
+        m.action in _FAULT_ACTIONS
+        and m.kind in _FAULT_KINDS
+        and finite(m.value_x, m.value_y)
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class SetpointLimits:
+    """What a position target may ask of a simulated or real multicopter, per axis.
+
+    Far beyond any flight (a fleet flies within a few km of home at tens of m/s), well
+    inside what the vehicle model computes with: a setpoint outside is refused
+    (`bad_value`), never flown. NaN or infinity is outside every range."""
+
+    local_xy_m: float = POSITION_MAX_M  # SET_POSITION_TARGET_LOCAL_NED x, y
+    alt_m: float = ALTITUDE_MAX_M  # local z and global alt, either sign
+    speed_mps: float = SPEED_MAX_MPS  # each of vx, vy, vz
+    accel_mps2: float = ACCEL_MAX_MPS2  # each of afx, afy, afz
+    yaw_rad: float = 1e3  # yaw and yaw_rate (rad/s), when the type mask uses them
+
+
+SETPOINT_LIMITS = SetpointLimits()
+
+_IGNORE_YAW = 0x400  # POSITION_TARGET_TYPEMASK_YAW_IGNORE
+_IGNORE_YAW_RATE = 0x800  # POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+
+
+def _within(limit: float, *values: float) -> bool:
+    # `not abs(v) <= limit` is true for NaN too
+    return all(abs(v) <= limit for v in values)
+
+
+def _setpoint_motion_ok(m: Any) -> bool:
+    """Velocity, acceleration and (if used) yaw of a SET_POSITION_TARGET_*: within limits.
+
+    Position, velocity and acceleration are checked whatever the type mask says (ground
+    stations send 0 in the fields they ignore; a model that read a NaN there would die);
+    yaw and yaw rate, which stations do leave NaN, only when the mask uses them."""
+    lim = SETPOINT_LIMITS
+    mask = m.type_mask
+    return (_within(lim.speed_mps, m.vx, m.vy, m.vz)
+            and _within(lim.accel_mps2, m.afx, m.afy, m.afz)
+            and (mask & _IGNORE_YAW or _within(lim.yaw_rad, m.yaw))
+            and (mask & _IGNORE_YAW_RATE or _within(lim.yaw_rad, m.yaw_rate)))
+
+
+def _check_setpoint_local(m: Any) -> bool:
+    lim = SETPOINT_LIMITS
+    return (_within(lim.local_xy_m, m.x, m.y) and _within(lim.alt_m, m.z)
+            and _setpoint_motion_ok(m))
+
+
+def _check_setpoint_global(m: Any) -> bool:
+    return (_lat_lon_ok(m.lat_int, m.lon_int) and _within(SETPOINT_LIMITS.alt_m, m.alt)
+            and _setpoint_motion_ok(m))
+
+
+def _check_relay(m: Any) -> bool:
+    """A part whose counts are coherent (they fit its data, known lags in part 0 only).
+    Its numbers are checked when its message is whole (`relay_from_parts`), by the
+    follower that fuses it: the hub, which only forwards parts, does not read them."""
+    return (m.part < m.parts and m.stage != FINAL_STAGE and (m.part == 0 or m.n_known == 0)
+            and m.n_known + m.n_obs * framing.RELAY_RECORD.size <= framing.RELAY_DATA_LEN)
+
+
+
+VALUE_CHECKS: dict[int, Callable[[Any], bool]] = {
+    dialect.MAVLINK_MSG_ID_FOLLOW_TARGET: _check_follow_target,
+    dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _check_global_position_int,
+    dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE: _check_estimate,
+    dialect.MAVLINK_MSG_ID_FLEET_VERDICT: _check_verdict,
+    dialect.MAVLINK_MSG_ID_FLEET_TRUTH: _check_truth,
+    dialect.MAVLINK_MSG_ID_FLEET_FAULT_COMMAND: _check_fault_command,
+    dialect.MAVLINK_MSG_ID_FLEET_RELAY: _check_relay,
+    dialect.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: _check_setpoint_local,
+    dialect.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: _check_setpoint_global,
+}
+
