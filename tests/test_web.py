@@ -22,9 +22,12 @@ import numpy as np
 import pytest
 
 from fleettrack.telemetry.topics import (
+    VERDICT_KINDS,
     Topics,
     ack_payload,
     encode,
+    load_schema,
+    state_dict,
     state_payload,
     status_payload,
     truth_payload,
@@ -85,7 +88,7 @@ def _mutations(obj: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
 
     out = copy.deepcopy(obj)
     junk = [None, True, -1, 0, 1, 256, 1.5, float("nan"), "x", "3", [], [1.0], [1, 2, 3],
-            {}, {"a": 1}, [[1.0]], list(range(17)), -0.5, 2.0]
+            {}, {"a": 1}, [[1.0]], list(range(17)), -0.5, 2.0, *VERDICT_KINDS, "bias"]
     paths = [("v",), ("uav",), ("seq",), ("t_s",), ("sent_unix_s",), ("x",), ("P",),
              ("P", 0), ("P", 0, 1), ("x", 2), ("fdi",), ("fdi", 0), ("fdi", 0, "kind"),
              ("fdi", 0, "subject"), ("fdi", 0, "peer"), ("fdi", 0, "since_t_s"),
@@ -127,6 +130,25 @@ def test_the_quick_state_check_is_the_schema() -> None:
         assert state_ok(obj) is want, obj
         accepted, rejected = accepted + want, rejected + (not want)
     assert accepted > 300 and rejected > 1000  # both sides were exercised
+    for kind in VERDICT_KINDS:  # every verdict kind a follower can publish, "track" included
+        obj = {**base, "fdi": [verdict_entry(kind, 3, 0, 0.5)]}
+        validate("state", obj)
+        assert state_ok(obj), kind
+
+
+def test_the_state_builder_names_the_schemas_fields() -> None:
+    """`state_dict` (what `state_payload` and the bridge send) has the schema's fields, and
+    leaves out only the ones the schema does not require."""
+    import inspect
+
+    state = load_schema()["$defs"]["state"]
+    params = inspect.signature(state_dict).parameters
+    optional = {n for n, p in params.items() if p.default is None}
+    assert {"v", *params} == set(state["properties"])
+    assert {"v", *params} - optional == set(state["required"])
+    fields = {n: [1.0] if n.endswith("_m") else 1 for n in optional}
+    assert set(state_dict(**{n: None for n in params if n not in optional}, **fields)) == \
+        set(state["properties"])
 
 
 def test_view_scores_estimates_against_the_truth_and_marks_faults() -> None:

@@ -39,7 +39,6 @@ from fleettrack.core.types import FaultKind, Verdict, VerdictState
 from fleettrack.ratelog import RateLimitedLog
 from fleettrack.telemetry.mqtt import Received, TelemetryClient
 from fleettrack.telemetry.topics import (
-    VERSION,
     FaultCommand,
     FaultCommandError,
     PayloadError,
@@ -49,6 +48,7 @@ from fleettrack.telemetry.topics import (
     event_payload,
     faults_payload,
     parse_fault_command,
+    state_dict,
     truth_payload,
     verdict_entry,
 )
@@ -421,21 +421,17 @@ class CompanionTelemetry:
             slot = None
 
         def build() -> dict[str, Any]:
-            # The dict `topics.state_payload` builds, without its schema check: this runs for
-            # every step of every follower (the tests check it against the builder and the schema).
-            out: dict[str, Any] = {
-                "v": VERSION, "uav": uav, "seq": seq, "t_s": t, "x": x, "P": P,
-                "fdi": [verdict_entry(k, s, p, since.get((k, p), t)) for k, s, p in fdi],
-                "heard": heard,
-                "link": {str(j): {"age_s": age, "loss": min(1.0, max(0.0, loss))}
-                         for j, (age, loss) in links.items()},
-                "counters": counters, "sent_unix_s": sent,
-            }
-            if pos is not None:
-                out["pos_m"] = [float(pos[0]), float(pos[1])]
-            if slot is not None:
-                out["slot_m"] = [float(slot[0]), float(slot[1])]
-            return out
+            # `topics.state_dict`, without `state_payload`'s conversions and schema check: this
+            # runs for every step of every follower (the tests check it against the schema).
+            return state_dict(
+                uav=uav, seq=seq, t_s=t, x=x, P=P,
+                fdi=[verdict_entry(k, s, p, since.get((k, p), t)) for k, s, p in fdi],
+                heard=heard,
+                link={str(j): {"age_s": age, "loss": min(1.0, max(0.0, loss))}
+                      for j, (age, loss) in links.items()},
+                counters=counters, sent_unix_s=sent,
+                pos_m=None if pos is None else [float(pos[0]), float(pos[1])],
+                slot_m=None if slot is None else [float(slot[0]), float(slot[1])])
 
         self.outbox.put(self.state_topic, build, qos=STATE_QOS)
 

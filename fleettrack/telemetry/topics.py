@@ -251,28 +251,55 @@ def state_payload(
     Ps = [_vec("P", row) for row in P]
     if len(Ps) != len(xs) or any(len(row) != len(xs) for row in Ps):
         raise PayloadError(f"P must be {len(xs)}x{len(xs)} to fit x")
-    payload: dict[str, Any] = {
-        "v": VERSION,
-        "uav": _uav_id(uav),
-        "seq": int(seq),
-        "t_s": _f("t_s", t_s),
-        "x": xs,
-        "P": Ps,
-        "fdi": [dict(entry) for entry in fdi],
-        "heard": sorted(int(n) for n in heard),
-        "link": {
+    payload = state_dict(
+        uav=_uav_id(uav),
+        seq=int(seq),
+        t_s=_f("t_s", t_s),
+        x=xs,
+        P=Ps,
+        fdi=[dict(entry) for entry in fdi],
+        heard=sorted(int(n) for n in heard),
+        link={
             str(int(k)): {name: _f(f"link.{k}.{name}", val) for name, val in v.items()}
             for k, v in (link or {}).items()
         },
-        "counters": {str(k): int(v) for k, v in (counters or {}).items()},
-    }
-    if sent_unix_s is not None:
-        payload["sent_unix_s"] = _f("sent_unix_s", sent_unix_s)
-    if pos_m is not None:
-        payload["pos_m"] = _vec("pos_m", pos_m)
-    if slot_m is not None:
-        payload["slot_m"] = _vec("slot_m", slot_m)
+        counters={str(k): int(v) for k, v in (counters or {}).items()},
+        sent_unix_s=None if sent_unix_s is None else _f("sent_unix_s", sent_unix_s),
+        pos_m=None if pos_m is None else _vec("pos_m", pos_m),
+        slot_m=None if slot_m is None else _vec("slot_m", slot_m),
+    )
     validate("state", payload)
+    return payload
+
+
+def state_dict(
+    *,
+    uav: int,
+    seq: int,
+    t_s: float,
+    x: list[float],
+    P: list[list[float]],
+    fdi: list[dict[str, Any]],
+    heard: list[int],
+    link: dict[str, dict[str, float]],
+    counters: dict[str, int],
+    sent_unix_s: float | None = None,
+    pos_m: list[float] | None = None,
+    slot_m: list[float] | None = None,
+) -> dict[str, Any]:
+    """The one place a state message's fields are named: its dict, of values already in
+    their JSON form, neither converted nor checked (`state_payload` converts and checks;
+    the bridge, which sends one every step of every follower, gives JSON values).
+    The optional fields are left out when None, as the schema's `required` says."""
+    payload: dict[str, Any] = {"v": VERSION, "uav": uav, "seq": seq, "t_s": t_s, "x": x,
+                               "P": P, "fdi": fdi, "heard": heard, "link": link,
+                               "counters": counters}
+    if sent_unix_s is not None:
+        payload["sent_unix_s"] = sent_unix_s
+    if pos_m is not None:
+        payload["pos_m"] = pos_m
+    if slot_m is not None:
+        payload["slot_m"] = slot_m
     return payload
 
 

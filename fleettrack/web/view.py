@@ -33,6 +33,7 @@ from fleettrack.telemetry.topics import (
     PayloadError,
     Topics,
     decode_message,
+    load_schema,
     parse_topic,
     validate,
 )
@@ -66,12 +67,19 @@ NUMBER_LIMIT = 2.0 ** 53
 largest integer a page's JavaScript holds exactly."""
 
 
-_STATE_KEYS = frozenset({"v", "uav", "seq", "t_s", "sent_unix_s", "x", "P", "fdi", "heard", "link",
-                         "counters", "pos_m", "slot_m"})
-_STATE_REQUIRED = ("v", "uav", "seq", "t_s", "x", "P", "fdi", "heard", "link", "counters")
-_VERDICT_KEYS = frozenset({"kind", "subject", "peer", "since_t_s"})
-_VERDICTS = frozenset({"loc", "cn", "sensor", "intermittent", "process"})
-_LINK_KEY = re.compile(r"^[0-9]{1,3}$")  # the schema's propertyNames pattern, searched as it is
+# What `state_ok` checks, read from the schema's `state` entry (the one definition):
+_DEFS = load_schema()["$defs"]
+_STATE = _DEFS["state"]["properties"]
+_STATE_KEYS = frozenset(_STATE)
+_STATE_REQUIRED = tuple(_DEFS["state"]["required"])
+_VERDICT_KEYS = frozenset(_DEFS["verdict"]["properties"])
+_VERDICTS = frozenset(_DEFS["verdict"]["properties"]["kind"]["enum"])
+_UAV = (_DEFS["uav_id"]["minimum"], _DEFS["uav_id"]["maximum"])
+_PEER = (_DEFS["peer_id"]["minimum"], _DEFS["peer_id"]["maximum"])
+_VECTOR = (_DEFS["vector"]["minItems"], _DEFS["vector"]["maxItems"])
+_P_ROWS = (_STATE["P"]["minItems"], _STATE["P"]["maxItems"])
+_POINT = (_STATE["pos_m"]["minItems"], _STATE["pos_m"]["maxItems"])
+_LINK_KEY = re.compile(_STATE["link"]["propertyNames"]["pattern"])  # searched, as the schema
 
 
 def _num(v: Any) -> bool:
@@ -82,7 +90,7 @@ def _int_in(v: Any, lo: int, hi: int) -> bool:
     return type(v) is int and lo <= v <= hi
 
 
-def _vector(v: Any, lo: int = 1, hi: int = 16) -> bool:
+def _vector(v: Any, lo: int = _VECTOR[0], hi: int = _VECTOR[1]) -> bool:
     return type(v) is list and lo <= len(v) <= hi and all(_num(e) for e in v)
 
 
@@ -94,18 +102,18 @@ def state_ok(obj: Any) -> bool:
         return False
     if any(k not in obj for k in _STATE_REQUIRED):
         return False
-    if obj["v"] != 1 or not _int_in(obj["uav"], 1, 255):  # const as the validator reads it
+    if obj["v"] != 1 or not _int_in(obj["uav"], *_UAV):  # const as the validator reads it
         return False
     if type(obj["seq"]) is not int or obj["seq"] < 0 or not _num(obj["t_s"]):
         return False
     if "sent_unix_s" in obj and not _num(obj["sent_unix_s"]):
         return False
     P = obj["P"]
-    if not _vector(obj["x"]) or type(P) is not list or not 1 <= len(P) <= 16 or \
+    if not _vector(obj["x"]) or type(P) is not list or not _P_ROWS[0] <= len(P) <= _P_ROWS[1] or \
             not all(_vector(row) for row in P):
         return False
     for key in ("pos_m", "slot_m"):
-        if key in obj and not _vector(obj[key], 2, 3):
+        if key in obj and not _vector(obj[key], *_POINT):
             return False
     fdi = obj["fdi"]
     if type(fdi) is not list:
@@ -115,13 +123,13 @@ def state_ok(obj: Any) -> bool:
                 "subject" not in v:
             return False
         if type(v["kind"]) is not str or v["kind"] not in _VERDICTS or \
-                not _int_in(v["subject"], 1, 255):
+                not _int_in(v["subject"], *_UAV):
             return False
-        if ("peer" in v and not _int_in(v["peer"], 0, 255)) or \
+        if ("peer" in v and not _int_in(v["peer"], *_PEER)) or \
                 ("since_t_s" in v and not _num(v["since_t_s"])):
             return False
     heard = obj["heard"]
-    if type(heard) is not list or not all(_int_in(h, 1, 255) for h in heard):
+    if type(heard) is not list or not all(_int_in(h, *_UAV) for h in heard):
         return False
     link = obj["link"]
     if type(link) is not dict:
