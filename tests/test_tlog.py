@@ -241,6 +241,45 @@ def test_incremental_parser_agrees_with_whole_file_walk(captures: dict) -> None:
     assert same_records(tiny, whole)
 
 
+def fast_walk(data: bytes) -> tuple[list[bytes], int]:
+    """The fast walk's records (frame bytes) and cut tail, or FrameError."""
+    from fleettrack.mavlink import framing
+
+    tail = [0]
+    raws = [data[s:e] for s, e, *_ in framing.iter_tlog_frames(data, tail)]
+    return raws, tail[0]
+
+
+@needs_data
+def test_the_fast_walk_is_the_parsers_walk_on_real_captures(captures: dict) -> None:
+    """Oracle for the fast path (`framing.iter_tlog_frames`, which `runlog.load_run` and
+    `check_one_run` hop with): on clean framing it gives the parser's records, bad CRCs
+    included, byte for byte."""
+    for path in (SMALL, BUG):
+        raws, tail = fast_walk(path.read_bytes())
+        assert raws == [bytes(r.raw) for r in captures[path.name].records] and tail == 0
+
+
+def test_the_fast_walk_is_the_parsers_walk_or_refuses(tmp_path: Path) -> None:
+    """On MAVLink 1 + 2, signed packets and a cut last record, the fast walk gives the
+    parser's records and tail; on garbage between records it refuses (FrameError), so its
+    callers fall back on the parser, never read other records than it."""
+    from fleettrack.mavlink.framing import FrameError
+
+    key = bytes(range(32))
+    raws = [pack(m, make_mav(3, 1, key=key if i % 3 == 0 else None), v1=(i % 4 == 1))
+            for i, m in enumerate(sample_messages()[:5] * 4)]
+    path = tmp_path / "mixed.tlog"
+    write_file(path, [(1000 * (i + 1), raw) for i, raw in enumerate(raws)])
+    data = path.read_bytes()
+    for cut in (0, 1, 9, 15):
+        whole = data[:len(data) - cut]
+        records, counters = read_bytes(whole)
+        assert fast_walk(whole) == ([bytes(r.raw) for r in records], counters.tail_bytes)
+    with pytest.raises(FrameError):
+        fast_walk(data[:40] + b"junk" + data[40:])
+
+
 # -- synthetic files -------------------------------------------------------------------
 
 

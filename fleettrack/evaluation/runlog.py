@@ -203,7 +203,6 @@ def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message]
     label_events: list[tuple[float, Any]] = []
     first_est: dict[int, float] = {}
     dt = None
-    triu = {n: np.triu_indices(n) for n in (2, 4)}
     for mid, src, comp, m in _clean(stream):
         if mid == framing.MSG_STATUSTEXT:
             if getattr(m, "id", 0) == ids.RUN_INFO_STATUSTEXT_ID and src == ids.GROUND_SYSTEM:
@@ -223,13 +222,9 @@ def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message]
             obs.append((round(m.timestamp / 1e3 / dt) - 1, src, m.lat, m.lon))
         elif mid == framing.MSG_FLEET_ESTIMATE and comp == ids.COMPANION_COMPONENT:
             k = round(m.time_usec / 1e6 / dt) - 1
-            n = int(m.dim)
-            x = np.array(m.x[:n])
-            P = np.zeros((n, n))
-            iu = triu[n]
-            cov = m.cov[: len(iu[0])]
-            P[iu] = cov
-            P[iu[1], iu[0]] = cov
+            # as recorded (CRC checked, values not checked again: NaN reads as no estimate)
+            recorded = mc.estimate_from_msg(m, decoded=True)
+            x, P = recorded.x, recorded.P
             if m.stage == FINAL_STAGE:
                 est[(k, m.uav_id)] = (x, P)
                 first_est.setdefault(m.uav_id, m.time_usec / 1e6)

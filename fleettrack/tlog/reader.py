@@ -21,10 +21,13 @@ message. It therefore
   skipped bytes;
 - reports a cut last record (`truncated_tail`) instead of decoding it.
 
-Two ways in, one framing code: `iter_tlog` / `read_tlog` walk a whole file in
-memory (mmap for paths; the fast path for large captures), and `TlogParser` is
-the sans-IO incremental form (`feed(bytes)` -> records, `close()` at EOF), for
-following a file that is still being written.
+Two ways in, one walker: `iter_tlog` / `read_tlog` walk a whole file in
+memory (mmap for paths), and `TlogParser` is the sans-IO incremental form
+(`feed(bytes)` -> records, `close()` at EOF), for following a file that is still
+being written; both are `TlogParser.walk`. A capture whose framing is clean is
+also hopped through by `framing.iter_tlog_frames` (`check_one_run` here, and
+`evaluation.runlog.load_run`), which gives the walker's records or refuses: the
+tests hold it to the walker, on the real captures and on synthetic ones.
 
 Nothing here reads the clock or touches a socket; zero fixes (lat = lon = 0)
 are records like any other at this layer: see `is_zero_fix`.
@@ -47,8 +50,11 @@ from typing import Any
 from fleettrack.mavlink.framing import (
     MARKERS,
     MIN_PROBE,
+    MSG_STATUSTEXT,
+    FrameError,
     crc_ok,
     is_signed,
+    iter_tlog_frames,
     next_magic,
     packet_ids,
     packet_length,
@@ -814,43 +820,36 @@ RUN_DIALECT = "fleettrack.mavlink.generated.fleettrack"
 
 def _quick_parts(data: bytes | mmap.mmap, dialect: ModuleType) -> tuple[list[int], float] | None:
     """A fast look at a cleanly framed capture: (record indices of the run headers, share
-    of sampled records whose CRC checks), hopping from record to record by the header
-    lengths and decoding only the STATUSTEXTs of the ground system. None when the framing
-    is not clean (garbage, a cut record): then only the full reader can tell."""
+    of sampled records whose CRC checks), hopping from record to record with
+    `framing.iter_tlog_frames` (the fast walk `TlogParser` is pinned to by the tests) and
+    decoding only the STATUSTEXTs of the ground system. None when the framing is not
+    clean (garbage, a cut record): then only the full reader can tell."""
     from fleettrack.mavlink import ids
 
-    n = len(data)
-    pos = 0
-    offsets = array.array("q")  # 8 bytes a record, not an int object and a pointer
+    starts = array.array("q")  # 8 bytes a record, not an int object and a pointer
     headers: list[int] = []
     mav = dialect.MAVLink(None)
-    status_id = getattr(dialect, "MAVLINK_MSG_ID_STATUSTEXT", 253)
-    while pos < n:
-        if n - pos < _MIN_PROBE:
-            return None
-        plen = packet_length(data, pos + TIMESTAMP_LEN)
-        end = pos + TIMESTAMP_LEN + (plen or 0)
-        if plen is None or end > n:
-            return None
-        raw = data[pos + TIMESTAMP_LEN:end]
-        _, sysid, _, msgid = packet_ids(raw)
-        if msgid == status_id and sysid == ids.GROUND_SYSTEM:
-            try:
-                m = mav.decode(bytearray(raw))
-            except Exception:  # noqa: BLE001 - a bad record: not a header
-                m = None
-            if (m is not None and getattr(m, "id", None) == ids.RUN_INFO_STATUSTEXT_ID
-                    and getattr(m, "chunk_seq", None) == 0):
-                headers.append(len(offsets))
-        offsets.append(pos)
-        pos = end
-    if not offsets:
+    tail = [0]
+    end = 0
+    try:
+        for start, end, msgid, sysid, _ in iter_tlog_frames(data, tail):
+            if msgid == MSG_STATUSTEXT and sysid == ids.GROUND_SYSTEM:
+                try:
+                    m = mav.decode(bytearray(data[start:end]))
+                except Exception:  # noqa: BLE001 - a bad record: not a header
+                    m = None
+                if (m is not None and getattr(m, "id", None) == ids.RUN_INFO_STATUSTEXT_ID
+                        and getattr(m, "chunk_seq", None) == 0):
+                    headers.append(len(starts))
+            starts.append(start)
+    except FrameError:
         return None
-    step = max(1, len(offsets) // 256)
+    if not starts or tail[0] or end != len(data):
+        return None
+    step = max(1, len(starts) // 256)
     good = tried = 0
-    for at in offsets[::step]:
-        raw = data[at + TIMESTAMP_LEN:at + TIMESTAMP_LEN + (packet_length(data, at +
-                                                                          TIMESTAMP_LEN) or 0)]
+    for at in starts[::step]:
+        raw = data[at:at + (packet_length(data, at) or 0)]
         cls = dialect.mavlink_map.get(packet_ids(raw)[3])
         if cls is None:
             continue
