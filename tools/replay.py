@@ -4,20 +4,17 @@ Only packets that checked and decoded are sent, byte for byte as recorded, at th
 recorded timing scaled by `--speed`, optionally filtered by source system and
 message type, to one or several destinations, once or in a loop.
 
-Split the way the project likes it: `select_records` and `build_schedule` are pure
-(records and speed in, `(offset_s, raw)` out); `send_schedule` is the thin loop that
-waits for each deadline (sleep most of the wait, spin the last ~1 ms on
-`time.perf_counter`), sends, and measures how late each send was. `run` is the
-shell: sockets, signals (Ctrl-C / SIGTERM stop within a poll interval, 50 ms), progress
-and the summary (rich, one place), `--json` for machines.
+Split the way the project likes it: the schedule and the lateness statistics are the
+library's, pure (`fleettrack.tlog.schedule`); `select_records` is pure too (records in,
+records out); `send_schedule` is the thin loop that waits for each deadline (sleep most
+of the wait, spin the last ~1 ms on `time.perf_counter`), sends, and measures how late
+each send was. `run` is the shell: sockets, signals (Ctrl-C / SIGTERM stop within a poll
+interval, 50 ms), progress and the summary (rich, one place), `--json` for machines.
 
 Signed fleets. A fleet run with a signing key refuses unsigned packets, and captured
 signed packets are replays to it. `--signing-key FILE` therefore re-frames every packet
-as it is sent (`Resigner`): decoded with the dialect, packed again as MAVLink 2 with
-its own system id, component id and sequence number, and signed with the key at the
-wall clock (one signing stream per system/component, timestamps strictly increasing,
-also across `--loop` passes). The payload is unchanged; the bytes are not the captured
-ones (new header flag, CRC and signature).
+as it is sent (`fleettrack.mavlink.signing.Resigner`), signed with the key at the wall
+clock, also across `--loop` passes.
 """
 
 from __future__ import annotations
@@ -27,7 +24,6 @@ import contextlib
 import json
 import logging
 import math
-import random
 import signal
 import socket
 import sys
@@ -38,12 +34,34 @@ from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any
 
+from fleettrack.mavlink.signing import Resigner
 from fleettrack.ratelog import RateLimitedLog
+from fleettrack.tlog.schedule import (
+    BACKWARD_POLICIES,
+    CLAMP,
+    DEFAULT_MAX_GAP_S,
+    PER_SOURCE,
+    LatenessSample,
+    Schedule,
+    TimingStats,
+    build_schedule,
+    loop_period_s,
+    plan_schedule,
+    repair_times,
+)
 
 if TYPE_CHECKING:
     from fleettrack.tlog.reader import TimeCheck, TlogCounters, TlogRecord
 
 logger = logging.getLogger(__name__)
+
+__all__ = [  # this command's own, and the library's pure parts it plays with
+    "Destination", "ReplayResult", "Selection", "add_arguments", "iter_selected",
+    "parse_destination", "read_selection", "run", "select_records", "send_schedule",
+    "BACKWARD_POLICIES", "CLAMP", "DEFAULT_MAX_GAP_S", "PER_SOURCE", "LatenessSample",
+    "Resigner", "Schedule", "TimingStats", "build_schedule", "loop_period_s", "plan_schedule",
+    "repair_times",
+]
 
 DEFAULT_SPIN_S = 0.001
 """Busy-wait this last part of each wait: sleep() overshoots by up to a scheduler tick."""
@@ -164,201 +182,6 @@ def read_selection(path: Path, dialect: Any, **filters: Any) -> Selection:
         names.append(rec.msg_type or "?")
         records.append(dataclasses.replace(rec, msg=None))
     return Selection(counters, times, records, names)
-
-
-DEFAULT_MAX_GAP_S = 5.0
-"""Silences longer than this (capture seconds) are shortened to it, with a warning: a
-capture with a clock jump (or a stamp the neighbour check could not place) must not
-leave a replay waiting for years. `--max-gap` changes it (`inf` keeps every silence)."""
-
-PER_SOURCE = "per-source"
-CLAMP = "clamp"
-BACKWARD_POLICIES = (PER_SOURCE, CLAMP)
-"""What a replay does where the capture's time steps back (interleaved vehicles, a
-recorder that writes late): `per-source` sends each source's (system/component's)
-records at their own times, in time order across sources (a source's own step back is
-clamped); `clamp` keeps file order and sends a record stamped before the latest time
-seen at once, at that latest time."""
-
-
-@dataclass(frozen=True, slots=True)
-class Schedule:
-    """The forward schedule a replay keeps, and what it changed to make it forward."""
-
-    entries: list[tuple[float, bytes]]  # (offset_s, raw), offsets never decrease
-    order: list[int]  # index into the selected records of each entry
-    backward: str
-    steps_back: int  # backward steps between consecutive records, in file order
-    reordered: int  # per-source: records sent before a record that precedes them in the file
-    clamped: int  # records sent later than their stamp (clamped forward)
-    clamped_s: float  # capture seconds they were moved, in all
-    gaps_shortened: int
-    gaps_removed_s: float  # capture seconds of silence cut by the max gap
-    max_gap_s: float | None
-
-    @property
-    def duration_s(self) -> float:
-        return self.entries[-1][0] if self.entries else 0.0
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"backward": self.backward, "steps_back": self.steps_back,
-                "reordered": self.reordered, "clamped": self.clamped,
-                "clamped_s": round(self.clamped_s, 6), "gaps_shortened": self.gaps_shortened,
-                "gaps_removed_s": round(self.gaps_removed_s, 6), "max_gap_s": self.max_gap_s,
-                "duration_s": self.duration_s}
-
-
-def plan_schedule(
-    records: Sequence[TlogRecord], speed: float, *, max_gap_s: float | None = None,
-    backward: str = CLAMP,
-) -> Schedule:
-    """The forward schedule for `records` at `speed` (pure): offsets in wall seconds from the
-    first send, never decreasing, with silences longer than `max_gap_s` capture seconds cut
-    to it and backward steps handled by `backward` (`BACKWARD_POLICIES`)."""
-    if not speed > 0 or not math.isfinite(speed):
-        raise ValueError(f"speed must be a positive number, got {speed!r}")
-    if max_gap_s is not None and not max_gap_s >= 0:
-        raise ValueError(f"max_gap_s must be >= 0, got {max_gap_s!r}")
-    if backward not in BACKWARD_POLICIES:
-        raise ValueError(f"backward must be one of {', '.join(BACKWARD_POLICIES)}, "
-                         f"got {backward!r}")
-    n = len(records)
-    steps_back = sum(1 for a, b in zip(records, records[1:], strict=False) if b.t_us < a.t_us)
-    clamped = 0
-    clamped_us = 0
-    if backward == PER_SOURCE:
-        last: dict[tuple[int, int], int] = {}
-        times = []
-        for rec in records:
-            key = (rec.sysid, rec.compid)
-            t = rec.t_us
-            prev = last.get(key)
-            if prev is not None and t < prev:
-                clamped += 1
-                clamped_us += prev - t
-                t = prev
-            last[key] = t
-            times.append(t)
-        order = sorted(range(n), key=lambda i: (times[i], i))
-        reordered = 0
-        high = -1
-        for i in range(n):  # sent ahead of an earlier record of the file
-            if times[i] < high:
-                reordered += 1
-            high = max(high, times[i])
-        sorted_t = [times[i] for i in order]
-    else:
-        order = list(range(n))
-        reordered = 0
-        sorted_t = []
-        high = None
-        for rec in records:
-            t = rec.t_us
-            if high is not None and t < high:
-                clamped += 1
-                clamped_us += high - t
-                t = high
-            high = t
-            sorted_t.append(t)
-    entries: list[tuple[float, bytes]] = []
-    shortened = 0
-    removed_s = 0.0
-    capture_s = 0.0
-    for k, i in enumerate(order):
-        if k:
-            gap_s = (sorted_t[k] - sorted_t[k - 1]) / 1e6
-            if max_gap_s is not None and gap_s > max_gap_s:
-                shortened += 1
-                removed_s += gap_s - max_gap_s
-                gap_s = max_gap_s
-            capture_s += gap_s
-        entries.append((capture_s / speed, records[i].raw))
-    return Schedule(entries, order, backward, steps_back, reordered, clamped, clamped_us / 1e6,
-                    shortened, removed_s, max_gap_s)
-
-
-def build_schedule(
-    records: Sequence[TlogRecord], speed: float, *, max_gap_s: float | None = None,
-    backward: str = CLAMP,
-) -> list[tuple[float, bytes]]:
-    """(offset_s, raw) per record: `plan_schedule`'s entries. Pure."""
-    return plan_schedule(records, speed, max_gap_s=max_gap_s, backward=backward).entries
-
-
-def repair_times(records: Sequence[TlogRecord], plausible_t_us: Sequence[int]
-                 ) -> list[TlogRecord]:
-    """The records with each implausible stamp replaced by its plausible time
-    (`fleettrack.tlog.reader.check_times`)."""
-    import dataclasses
-
-    return [rec if rec.t_us == t else dataclasses.replace(rec, t_us=t)
-            for rec, t in zip(records, plausible_t_us, strict=True)]
-
-
-def loop_period_s(schedule: Sequence[tuple[float, bytes]]) -> float:
-    """Length of one pass when looping: the schedule plus one mean interval, so the first
-    packet of the next pass does not land on top of the last one."""
-    if not schedule:
-        return 0.0
-    last = schedule[-1][0]
-    if len(schedule) < 2 or last <= 0:
-        return max(last, 0.1)
-    return last + last / (len(schedule) - 1)
-
-
-class LatenessSample:
-    """Send lateness (send time - scheduled time) in seconds: exact count/mean/max and a
-    bounded reservoir for quantiles, so `--loop` can run for days in constant memory."""
-
-    def __init__(self, capacity: int = 200_000, seed: int = 0) -> None:
-        self._capacity = capacity
-        self._rng = random.Random(seed)
-        self._values: list[float] = []
-        self.count = 0
-        self.total = 0.0
-        self.max = float("-inf")
-
-    def add(self, value: float) -> None:
-        self.count += 1
-        self.total += value
-        self.max = max(self.max, value)
-        if len(self._values) < self._capacity:
-            self._values.append(value)
-        else:
-            j = self._rng.randrange(self.count)
-            if j < self._capacity:
-                self._values[j] = value
-
-    def quantile(self, q: float) -> float | None:
-        if not self._values:
-            return None
-        values = sorted(self._values)
-        return values[min(len(values) - 1, int(q * len(values)))]
-
-    def stats(self) -> TimingStats:
-        empty = self.count == 0
-        return TimingStats(
-            count=self.count,
-            median_ms=None if empty else _ms(self.quantile(0.5)),
-            p99_ms=None if empty else _ms(self.quantile(0.99)),
-            max_ms=None if empty else _ms(self.max),
-            mean_ms=None if empty else _ms(self.total / self.count),
-        )
-
-
-def _ms(value: float | None) -> float | None:
-    return None if value is None else round(value * 1e3, 4)
-
-
-@dataclass(frozen=True, slots=True)
-class TimingStats:
-    """How late sends were against the schedule, in milliseconds."""
-
-    count: int
-    median_ms: float | None
-    p99_ms: float | None
-    max_ms: float | None
-    mean_ms: float | None
 
 
 @dataclass(slots=True)
@@ -593,52 +416,6 @@ def _speed(text: str) -> float:
     return value
 
 
-class _NullFile:
-    def write(self, data: bytes) -> None:  # pragma: no cover - pymavlink never writes here
-        pass
-
-
-class Resigner:
-    """Re-frame captured packets as MAVLink 2, signed with `key` (see the module docstring).
-
-    `resign(raw, now_s)` gives the signed packet, or None for a packet the dialect cannot
-    decode (counted in `failed`; `select_records` already keeps only valid records).
-    `now_s` is Unix time, the signing clock.
-    """
-
-    def __init__(self, key: bytes, dialect: Any, link_id: int = 0) -> None:
-        if len(key) != 32:
-            raise ValueError(f"signing key must be 32 bytes, got {len(key)}")
-        self._key = key
-        self._dialect = dialect
-        self._link_id = link_id
-        self._rx = dialect.MAVLink(_NullFile(), 255, 0)
-        self._tx: dict[tuple[int, int], Any] = {}
-        self.resigned = 0
-        self.failed = 0
-
-    def resign(self, raw: bytes, now_s: float) -> bytes | None:
-        from fleettrack.mavlink.codec import signing_timestamp
-
-        try:
-            msg = self._rx.decode(bytearray(raw))
-        except Exception:  # a capture's bytes: never raise into the send loop
-            self.failed += 1
-            return None
-        ids = (msg.get_srcSystem(), msg.get_srcComponent())
-        mav = self._tx.get(ids)
-        if mav is None:
-            mav = self._dialect.MAVLink(_NullFile(), *ids)
-            mav.signing.secret_key = self._key
-            mav.signing.link_id = self._link_id
-            mav.signing.sign_outgoing = True
-            self._tx[ids] = mav
-        mav.signing.timestamp = max(mav.signing.timestamp, signing_timestamp(now_s))
-        mav.seq = msg.get_seq()
-        self.resigned += 1
-        return bytes(msg.pack(mav))
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from fleettrack.runtime import argument_type
 
@@ -679,6 +456,84 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "bytes or 64 hex characters), to feed a signed fleet")
 
 
+def _filters_error(args: argparse.Namespace, dialect: Any) -> str | None:
+    """What is wrong with the filters (one line), None if nothing."""
+    if args.types is not None:
+        known = {cls.msgname for cls in dialect.mavlink_map.values()}
+        unknown = sorted(args.types - known)
+        if unknown:
+            return (f"--types: unknown message type(s) {', '.join(unknown)} in dialect "
+                    f"{dialect.__name__}; names look like GLOBAL_POSITION_INT")
+    if args.duration_s is not None and not (args.duration_s > 0
+                                            and math.isfinite(args.duration_s)):
+        return f"--duration must be a positive number of seconds, got {args.duration_s}"
+    if not math.isfinite(args.start_s) or args.start_s < 0:
+        return f"--start must be >= 0 seconds, got {args.start_s}"
+    return None
+
+
+def _warnings(path: Path, times: TimeCheck, plan: Schedule) -> list[str]:
+    """What the replay changed of the capture's timing, one line each."""
+    out = []
+    if times.implausible:
+        out.append(f"{len(times.implausible)} record(s) of {path} carry an implausible "
+                   f"timestamp (> {times.max_skew_s:g} s from their neighbours): sent at "
+                   "their neighbours' time")
+    if plan.steps_back:
+        how = (f"each source sent at its own times ({plan.reordered} records ahead of file "
+               "order)" if plan.backward == PER_SOURCE else
+               f"clamped: {plan.clamped} records sent at once, {plan.clamped_s:.3f} s late")
+        out.append(f"time steps back {plan.steps_back} times in the selected records: {how} "
+                   f"(--backward {plan.backward})")
+    if plan.gaps_shortened:
+        out.append(f"{plan.gaps_shortened} silence(s) longer than {plan.max_gap_s:g} s "
+                   f"shortened to it ({plan.gaps_removed_s:.1f} capture s cut; --max-gap S "
+                   "to change, 'inf' to keep)")
+    return out
+
+
+def _report(args: argparse.Namespace, plan: Schedule, implausible: int, result: ReplayResult,
+            resigned: int | None) -> dict[str, Any]:
+    """The `--json` report."""
+    timing = result.timing
+    return {
+        "file": str(args.file),
+        "destinations": [str(d) for d in args.destinations],
+        "speed": args.speed,
+        "loop": args.loop,
+        "filters": {"sysids": sorted(args.sysids or []),
+                    "types": sorted(args.types or []),
+                    "start_s": args.start_s, "duration_s": args.duration_s},
+        "selected": len(plan.entries),
+        "schedule_duration_s": plan.entries[-1][0],
+        "schedule": plan.as_dict(),
+        "implausible_timestamps": implausible,
+        "keeps_up": bool(timing and timing.p99_ms is not None and timing.p99_ms <= 5.0),
+        "resigned": resigned,
+        **asdict(result),
+    }
+
+
+def _resigner(args: argparse.Namespace, dialect: Any) -> Resigner | None:
+    """The `--signing-key` signer, None without one (ValueError: a bad key file)."""
+    if not getattr(args, "signing_key", None):
+        return None
+    from fleettrack.runtime import load_signing_key
+
+    key = load_signing_key(args.signing_key)
+    assert key is not None
+    return Resigner(key, dialect)
+
+
+def _realtime(args: argparse.Namespace) -> str | None:
+    """`--realtime` applied: why it could not be, None when it was (or was not asked)."""
+    if not getattr(args, "realtime", 0):
+        return None
+    from fleettrack.runtime import apply_realtime
+
+    return apply_realtime(args.realtime)
+
+
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
@@ -696,22 +551,8 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         err.print(f"[red]error:[/] {exc}", highlight=False)
         return 2
-    if args.types is not None:
-        known = {cls.msgname for cls in dialect.mavlink_map.values()}
-        unknown = sorted(args.types - known)
-        if unknown:
-            err.print(f"[red]error:[/] --types: unknown message type(s) {', '.join(unknown)} "
-                      f"in dialect {dialect.__name__}; names look like GLOBAL_POSITION_INT",
-                      highlight=False)
-            return 2
-    if args.duration_s is not None and not (args.duration_s > 0
-                                            and math.isfinite(args.duration_s)):
-        err.print(f"[red]error:[/] --duration must be a positive number of seconds, got "
-                  f"{args.duration_s}", highlight=False)
-        return 2
-    if not math.isfinite(args.start_s) or args.start_s < 0:
-        err.print(f"[red]error:[/] --start must be >= 0 seconds, got {args.start_s}",
-                  highlight=False)
+    if (problem := _filters_error(args, dialect)) is not None:
+        err.print(f"[red]error:[/] {problem}", highlight=False)
         return 2
 
     selection = read_selection(
@@ -726,10 +567,6 @@ def run(args: argparse.Namespace) -> int:
     if verdict is not None:
         err.print(f"[red]error:[/] {path}: {verdict}", highlight=False)
         return 2
-    if times.implausible:
-        err.print(f"[yellow]warning:[/] {len(times.implausible)} record(s) of {path} carry an "
-                  f"implausible timestamp (> {times.max_skew_s:g} s from their neighbours): "
-                  "sent at their neighbours' time", highlight=False)
     if not selected:
         err.print(f"[yellow]nothing to replay:[/] no valid record of {path} matches the filters "
                   f"({counters.records} records, {counters.decoded} valid)",
@@ -738,27 +575,13 @@ def run(args: argparse.Namespace) -> int:
     plan = plan_schedule(selected, args.speed, max_gap_s=args.max_gap_s,
                          backward=args.backward)
     schedule = plan.entries
-    if plan.steps_back:
-        how = (f"each source sent at its own times ({plan.reordered} records ahead of file "
-               "order)" if plan.backward == PER_SOURCE else
-               f"clamped: {plan.clamped} records sent at once, {plan.clamped_s:.3f} s late")
-        err.print(f"[yellow]warning:[/] time steps back {plan.steps_back} times in the selected "
-                  f"records: {how} (--backward {plan.backward})", highlight=False)
-    if plan.gaps_shortened:
-        err.print(f"[yellow]warning:[/] {plan.gaps_shortened} silence(s) longer than "
-                  f"{plan.max_gap_s:g} s shortened to it ({plan.gaps_removed_s:.1f} capture s "
-                  "cut; --max-gap S to change, 'inf' to keep)", highlight=False)
-    resigner: Resigner | None = None
-    if getattr(args, "signing_key", None):
-        from fleettrack.runtime import load_signing_key
-
-        try:
-            key = load_signing_key(args.signing_key)
-        except ValueError as exc:
-            err.print(f"[red]error:[/] {exc}")
-            return 2
-        assert key is not None
-        resigner = Resigner(key, dialect)
+    for warning in _warnings(path, times, plan):
+        err.print(f"[yellow]warning:[/] {warning}", highlight=False)
+    try:
+        resigner = _resigner(args, dialect)
+    except ValueError as exc:
+        err.print(f"[red]error:[/] {exc}")
+        return 2
     logger.info("replaying %d of %d records over %.1f s", len(schedule),
                 counters.records, schedule[-1][0])
 
@@ -776,12 +599,8 @@ def run(args: argparse.Namespace) -> int:
             if signed is not None:
                 fanout.send(signed)
 
-    if getattr(args, "realtime", 0):
-        from fleettrack.runtime import apply_realtime
-
-        why = apply_realtime(args.realtime)
-        if why is not None:
-            err.print(f"[yellow]warning:[/] --realtime: {why}", highlight=False)
+    if (why := _realtime(args)) is not None:
+        err.print(f"[yellow]warning:[/] --realtime: {why}", highlight=False)
     stop = _StopFlag()
     stop.install()
     by_type: dict[str, int] = {}
@@ -802,25 +621,9 @@ def run(args: argparse.Namespace) -> int:
         stop.restore()
         fanout.close()
 
-    timing = result.timing
-    keeps_up = bool(timing and timing.p99_ms is not None and timing.p99_ms <= 5.0)
     if args.json_path is not None:
-        report = {
-            "file": str(path),
-            "destinations": [str(d) for d in args.destinations],
-            "speed": args.speed,
-            "loop": args.loop,
-            "filters": {"sysids": sorted(args.sysids or []),
-                        "types": sorted(args.types or []),
-                        "start_s": args.start_s, "duration_s": args.duration_s},
-            "selected": len(schedule),
-            "schedule_duration_s": schedule[-1][0],
-            "schedule": plan.as_dict(),
-            "implausible_timestamps": len(times.implausible),
-            "keeps_up": keeps_up,
-            "resigned": resigner.resigned if resigner is not None else None,
-            **asdict(result),
-        }
+        report = _report(args, plan, len(times.implausible), result,
+                         resigner.resigned if resigner is not None else None)
         args.json_path.write_text(json.dumps(report, indent=2) + "\n")
     if result.stopped:
         logger.info("replay stopped after %d packets", result.sent)

@@ -176,11 +176,7 @@ _TESTS_REACH = (_CONTRIBUTION_SETTERS, _trusted)
 """Private helpers tests reach through this module (the codec's own trusted builders)."""
 
 
-class _NullFile:
-    """The generated MAVLink class wants a file; the codec never writes to it."""
-
-    def write(self, data: bytes) -> None:  # pragma: no cover - never called by the codec
-        pass
+_NullFile = signing.NullFile
 
 
 # --- the codec ---

@@ -5,6 +5,9 @@ A 32-byte secret key; a 48-bit timestamp in units of 10 µs since 2015-01-01T00:
 a 6-byte truncated SHA-256 of key + frame. Replay protection (per system id,
 component id, link id stream: a timestamp strictly greater than the stream's last, a new
 stream at most one minute behind the local clock) is `Codec`'s, which keeps the streams.
+
+`Resigner` signs again, with a key of its own, packets captured from another link (a
+replay into a signed fleet).
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import math
+from typing import Any
 
 from fleettrack.mavlink import framing
 from fleettrack.mavlink.generated import fleettrack as dialect
@@ -52,3 +56,54 @@ def verify(key: bytes, frame: bytes) -> tuple[int, int] | None:
     if not hmac.compare_digest(signature(key, framing.signed_body(frame)), sig):
         return None
     return link_id, timestamp
+
+
+class NullFile:
+    """The generated MAVLink class wants a file; neither the codec nor `Resigner` writes."""
+
+    def write(self, data: bytes) -> None:  # pragma: no cover - never called
+        pass
+
+
+class Resigner:
+    """Re-frame captured packets as MAVLink 2, signed with `key`.
+
+    Each packet is decoded with `dialect` (any generated pymavlink dialect: a capture's),
+    packed again as MAVLink 2 with its own system id, component id and sequence number,
+    and signed at the caller's clock: one signing stream per system/component, timestamps
+    strictly increasing, also when the same capture is sent again. The payload is
+    unchanged; the bytes are not the captured ones (header flag, CRC and signature).
+
+    `resign(raw, now_s)` gives the signed packet, or None for a packet the dialect cannot
+    decode (counted in `failed`). `now_s` is Unix time, the signing clock.
+    """
+
+    def __init__(self, key: bytes, dialect: Any, link_id: int = 0) -> None:
+        if len(key) != KEY_LEN:
+            raise ValueError(f"signing key must be {KEY_LEN} bytes, got {len(key)}")
+        self._key = key
+        self._dialect = dialect
+        self._link_id = link_id
+        self._rx = dialect.MAVLink(NullFile(), 255, 0)
+        self._tx: dict[tuple[int, int], Any] = {}
+        self.resigned = 0
+        self.failed = 0
+
+    def resign(self, raw: bytes, now_s: float) -> bytes | None:
+        try:
+            msg = self._rx.decode(bytearray(raw))
+        except Exception:  # a capture's bytes: never raise into the send loop
+            self.failed += 1
+            return None
+        ids = (msg.get_srcSystem(), msg.get_srcComponent())
+        mav = self._tx.get(ids)
+        if mav is None:
+            mav = self._dialect.MAVLink(NullFile(), *ids)
+            mav.signing.secret_key = self._key
+            mav.signing.link_id = self._link_id
+            mav.signing.sign_outgoing = True
+            self._tx[ids] = mav
+        mav.signing.timestamp = max(mav.signing.timestamp, signing_timestamp(now_s))
+        mav.seq = msg.get_seq()
+        self.resigned += 1
+        return bytes(msg.pack(mav))
