@@ -28,9 +28,9 @@ sys.path.insert(0, str(ROOT))
 
 from companion.config import CompanionConfig  # noqa: E402
 from companion.node import CompanionNode, _Socket  # noqa: E402
-from fleettrack.evaluation.world import generate  # noqa: E402
 from fleettrack.ports import PortPlan  # noqa: E402
 from fleettrack.scenario import load_scenario  # noqa: E402
+from fleettrack.scenario.world import generate  # noqa: E402
 from fleettrack.tlog.writer import TlogWriter  # noqa: E402
 from sim.config import SimConfig  # noqa: E402
 from sim.ground import Ground, _Endpoint  # noqa: E402

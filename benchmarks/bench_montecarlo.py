@@ -36,8 +36,8 @@ from fleettrack.core.follower import Follower  # noqa: E402
 from fleettrack.core.types import Observation  # noqa: E402
 from fleettrack.evaluation.montecarlo import evaluate  # noqa: E402
 from fleettrack.evaluation.reference import run_reference  # noqa: E402
-from fleettrack.evaluation.world import World, generate  # noqa: E402
 from fleettrack.scenario import Scenario, load_scenario  # noqa: E402
+from fleettrack.scenario.world import World, generate  # noqa: E402
 
 console = Console()
 if not console.is_terminal:
@@ -108,11 +108,16 @@ import sys, time
 sys.path.insert(0, '.')
 from fleettrack.evaluation.montecarlo import evaluate
 from fleettrack.scenario import load_scenario
+try:  # where the command sets it (in a tree that set it inside evaluate: nothing to do)
+    from fleettrack.runtime import small_pages
+except ImportError:
+    from contextlib import nullcontext as small_pages
 sc = load_scenario(sys.argv[1])
-evaluate(sc, 5, int(sys.argv[3]))
-t0 = time.perf_counter()
-evaluate(sc, int(sys.argv[2]), int(sys.argv[3]))
-print(time.perf_counter() - t0)
+with small_pages():
+    evaluate(sc, 5, int(sys.argv[3]))
+    t0 = time.perf_counter()
+    evaluate(sc, int(sys.argv[2]), int(sys.argv[3]))
+    print(time.perf_counter() - t0)
 """
 
 
@@ -201,4 +206,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from fleettrack.runtime import small_pages
+
+    with small_pages():  # a study's tuning, as `fleettrack montecarlo` runs it
+        sys.exit(main())

@@ -35,9 +35,9 @@ def main() -> int:
     from fleettrack.evaluation.batch import run_batch
     from fleettrack.evaluation.montecarlo import evaluate
     from fleettrack.evaluation.runlog import load_run, score_run
-    from fleettrack.evaluation.world import generate
     from fleettrack.launcher import Fleet, FleetSpec, free_base_port
     from fleettrack.scenario import load_scenario
+    from fleettrack.scenario.world import generate
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenario", type=Path, default=ROOT / "scenarios" / "range-16.toml")

@@ -223,4 +223,7 @@ def study_of(rows: list[dict[str, Any]], scenario: str, runs: int, seed: int) ->
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from fleettrack.runtime import small_pages
+
+    with small_pages():  # a study's tuning, as `fleettrack montecarlo` runs it
+        sys.exit(main())

@@ -1,4 +1,4 @@
-"""Issue 13's live goals: `fleettrack up` flies N = 16 at 10x and N = 32 at 2x (17 and 33
+"""The live scale goals: `fleettrack up` flies N = 16 at 10x and N = 32 at 2x (17 and 33
 processes), and every follower's RMSE is within 20 % of its Monte Carlo figure.
 
     .venv/bin/python benchmarks/bench_scale_live.py                  # both cases, 200 runs
@@ -103,4 +103,7 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from fleettrack.runtime import small_pages
+
+    with small_pages():  # a study's tuning, as `fleettrack montecarlo` runs it
+        sys.exit(main())

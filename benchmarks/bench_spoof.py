@@ -7,7 +7,7 @@ An attacker on loopback sends every companion, ten times per simulation step, fo
 FOLLOW_TARGET packets with the companion's own sensor ids (system i, component 100) and
 forged FLEET_ESTIMATE packets with each neighbour's ids (system j, component 191, uav_id
 j; stage 0 and the final stage 255). The values are plausible: the attacker generates
-the run's World with the same seed (`fleettrack.evaluation.world.generate`), so it knows
+the run's World with the same seed (`fleettrack.scenario.world.generate`), so it knows
 the truth, and offsets it by 10 m; the forged estimates claim a small covariance.
 With signing on it also sends the forgeries signed with a wrong key and replays signed
 packets captured in an earlier run of the same fleet.
@@ -40,15 +40,15 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from fleettrack.core.follower import ring_neighbours  # noqa: E402
+from fleettrack.core.topology import ring_neighbours  # noqa: E402
 from fleettrack.core.types import FINAL_STAGE, Estimate  # noqa: E402
-from fleettrack.evaluation.world import generate  # noqa: E402
 from fleettrack.launcher import Fleet, FleetSpec, free_base_port  # noqa: E402
 from fleettrack.mavlink import codec as mc  # noqa: E402
 from fleettrack.mavlink import ids  # noqa: E402
 from fleettrack.mavlink.geo import Home  # noqa: E402
 from fleettrack.ports import PortPlan  # noqa: E402
 from fleettrack.scenario import Scenario, load_scenario  # noqa: E402
+from fleettrack.scenario.world import generate  # noqa: E402
 
 CONSUMED = frozenset({"FOLLOW_TARGET", "FLEET_ESTIMATE", "LOCAL_POSITION_NED"})
 """What a companion acts on: the replays are these (anything else it ignores anyway)."""

@@ -11,7 +11,7 @@ read runs only. Each tool runs in a process of its own, through its command modu
 traced on the whole capture: the figure is the
 tool's peak of traced allocations (Python objects and numpy buffers; a memory map of
 the file is not an allocation) divided by the capture's records, beside the record's
-mean size in the file. The goal (issue 29) is at most 10 x the record's size.
+mean size in the file. The goal is at most 10 x the record's size.
 
 `--baseline REV` measures the same tools at another revision (a temporary git worktree)
 in the same run, for a before/after table.

@@ -343,7 +343,7 @@ def check_restart_run(run_dir: Path, stopped: int, seen: dict[str, float], repor
                       n: int) -> None:
     import numpy as np
 
-    from fleettrack.core.follower import ring_neighbours
+    from fleettrack.core.topology import ring_neighbours
     from fleettrack.core.types import FaultKind, VerdictState
     from fleettrack.evaluation.runlog import load_run
 

@@ -4,7 +4,7 @@ A scenario's `[[faults]] type`, a live fault command's `kind` (MQTT
 `cmd/fault`, `fleettrack inject`), the simulator's live fault book and the
 scorer's fault labels all read this table. A new fault type is one `FaultType`
 entry here plus its behaviour: scheduled behaviour in the world generator
-(`fleettrack.evaluation.world`), live behaviour as a `LiveEffect` registered
+(`fleettrack.scenario.world`), live behaviour as a `LiveEffect` registered
 with the simulator's fault book (`fleettrack.sim.faultbook`).
 
 Columns:

@@ -9,7 +9,7 @@ import os
 import signal
 import socket
 import sys
-from collections.abc import Callable, Coroutine
+from collections.abc import Callable, Coroutine, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -363,3 +363,26 @@ async def resolve_udp(host: str, port: int, attempts: int | None = None) -> tupl
             log.info("waiting for %s to resolve", host)
             await asyncio.sleep(delay)
             delay = min(delay * 2, 1.0)
+
+
+@contextlib.contextmanager
+def small_pages() -> Iterator[None]:
+    """numpy's arrays on ordinary pages while a Monte Carlo study runs. numpy asks the
+    kernel for huge pages (madvise) for every array of 4 MB or more; a chunk makes and
+    frees thousands of
+    such temporaries a step, and a kernel that compacts memory to find each huge page
+    spends more in the system than the engine does in numpy (N = 64 x 200 relay runs:
+    16.8 s, 7.8 of them system time, against 9.0 s on small pages; docs/performance.md).
+    The setting is numpy's process-wide one (NUMPY_MADVISE_HUGEPAGE), put back after: a
+    command's tuning, so the commands that run studies set it (`fleettrack montecarlo`,
+    the sweep's workers, the benchmarks), never `evaluate` itself."""
+    import numpy as np
+
+    setter = getattr(np._core.multiarray,  # type: ignore[attr-defined]
+                     "_set_madvise_hugepage", None)
+    before = setter(False) if setter is not None else None
+    try:
+        yield
+    finally:
+        if setter is not None:
+            setter(before)

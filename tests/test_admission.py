@@ -1,6 +1,6 @@
 """Forged or buggy neighbour estimates: refused before fusion, counted, the sender flagged.
 
-The attack of issue 29: estimates "from UAV 4" with a state of 1e30, negative variances,
+The attack: estimates "from UAV 4" with a state of 1e30, negative variances,
 a covariance that is not positive definite, or a final estimate stamped t = 1e6 s, sent to
 UAV 3 alongside UAV 4's real ones. The fleet here is the per-follower core run over a
 sampled world, as `evaluation.reference` runs it, with the forgeries slipped into UAV 3's
@@ -357,7 +357,7 @@ def _live_forgeries(attacker, k: int) -> list:
 @pytest.mark.fleet
 @pytest.mark.timeout(240)
 def test_a_live_fleet_refuses_forged_estimates_and_flags_the_sender(tmp_path) -> None:
-    """The attack of issue 29 on a real unsigned fleet (4 followers, lockstep): forged
+    """The attack on a real unsigned fleet (4 followers, lockstep): forged
     estimates on companion 3's port at ten times the step rate. Every one is refused and
     counted by companion 3, which flags UAV 4 within 1 s; no estimate changes (the rerun
     of the recorded run, which never saw the forgeries, is identical) and every RMSE stays

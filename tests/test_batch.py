@@ -13,9 +13,9 @@ from fleettrack.core.topology import TopologySpec
 from fleettrack.core.types import FaultKind, VerdictState
 from fleettrack.evaluation.batch import BatchResult, run_batch
 from fleettrack.evaluation.reference import RunResult, run_reference
-from fleettrack.evaluation.world import World, generate
 from fleettrack.scenario import Scenario, load_scenario
 from fleettrack.scenario.spec import FaultSpec
+from fleettrack.scenario.world import World, generate
 from tests.conftest import SCENARIO_DIR, SHIPPED_SCENARIOS, filterpy_filter, inner_loop, shortened
 
 TOL = 1e-9

@@ -1,4 +1,4 @@
-"""A capture's fix gaps everywhere a capture is read or flown (issue 12): `tlog info`
+"""A capture's fix gaps everywhere a capture is read or flown: `tlog info`
 lists them, `up` warns of them, the simulator reads the capture as montecarlo does
 (`targets.capture_truth`), carries the gaps in the run header and the live score
 leaves them out. The capture is the real ArduSub one with two fix dropouts cut in."""

@@ -286,8 +286,8 @@ def test_the_table_has_a_land_move_from_every_phase_that_can_fly() -> None:
 
 
 def test_a_land_request_in_a_restart_of_the_bring_up_lands_a_flying_vehicle() -> None:
-    """Issue 31: heartbeats withheld for over 3 s (a starved machine) restart the bring-up;
-    a SIGTERM then used to end it as if the vehicle were on the ground."""
+    """Heartbeats withheld for over 3 s (a starved machine) restart the bring-up; a
+    land request then must land the vehicle, not end as if it were on the ground."""
     v = Vehicle()
     v.run(3.0)
     assert v.b.phase is Phase.FLY

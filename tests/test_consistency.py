@@ -172,7 +172,7 @@ def test_the_tuned_manoeuvre_is_not_warned_about(tmp_path, capsys) -> None:
 
 
 def test_icf_at_32_followers_is_warned_about(tmp_path, capsys) -> None:
-    """Issue 27: icf is overconfident at scale (NEES about 2.7 at N = 32)."""
+    """Known: icf is overconfident at scale (NEES about 2.7 at N = 32)."""
     data, warned, _ = montecarlo(capsys, SCENARIO_DIR / "nominal-32.toml", tmp_path, runs=4,
                                  duration_s=40.0)
     assert warned == list(range(1, 33))

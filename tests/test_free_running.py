@@ -12,7 +12,7 @@ shutdown takes seconds rather than half a minute, and records each vehicle's pos
 mode and arming. The run is scored over its first DURATION_S; the same run flown in
 lockstep is the reference for the tracking accuracy.
 
-Goals (issue 14): take off and reach the slots within 20 s; accuracy within 15 % of the
+Goals: take off and reach the slots within 20 s; accuracy within 15 % of the
 lockstep run; LOC and CN detected within 1 s.
 """
 

@@ -11,8 +11,8 @@ from hypothesis import strategies as st
 from scipy.linalg import sqrtm
 
 from fleettrack.core import fusion, models
-from fleettrack.core.follower import ring_neighbours
 from fleettrack.core.kalman import TrackFilter
+from fleettrack.core.topology import ring_neighbours
 from fleettrack.core.types import FINAL_STAGE, Contribution, Estimate
 from fleettrack.mavlink.codec import _CONTRIBUTION_SETTERS, _trusted  # the codec's own
 from tests.conftest import make_scene, observe

@@ -391,7 +391,7 @@ def test_every_process_port_takes_fuzz(tmp_path: Path) -> None:
     assert sum(sim_stats["received"].values()) == sum(cc["decoded"] for cc in codecs.values())
 
 
-# -- numbers that enter: commands, scenarios, captures (issue 29) ------------------------
+# -- numbers that enter: commands, scenarios, captures ------------------------------------
 
 EXTREME = (1e39, -1e39, 1e300, -1e300, 1e-300, -1e-300, 3.5e38, 1e30, 1e12, 1e6, 1e-9,
            0.0, -0.0, -1.0, 2**63 - 1, -(2**63), float("nan"), float("inf"), float("-inf"))

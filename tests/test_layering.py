@@ -39,7 +39,7 @@ PYMAVLINK_INTERNALS = {"fleettrack/mavlink/framing.py": {
     "_instance_offset"}}
 """framing builds and packs pymavlink's message objects as pymavlink itself does: the one
 place that knows their attributes (a pymavlink upgrade is checked by tests/test_framing.py)."""
-NUMPY_INTERNALS = {"fleettrack/evaluation/montecarlo.py": {"_core"}}
+NUMPY_INTERNALS = {"fleettrack/runtime.py": {"_core"}}
 """`small_pages` turns numpy's huge-page advice off at run time, which only numpy's own
 `_core.multiarray._set_madvise_hugepage` does (looked up, so a numpy without it still
 runs; tests/test_montecarlo.py checks it takes effect)."""

@@ -1,4 +1,4 @@
-"""A companion that always leaves its vehicle safe (issue 31), against the real simulator.
+"""A companion that always leaves its vehicle safe, against the real simulator.
 
 `python -m sim --plain` (SITL-like autopilots on wall time) and one free-running
 `python -m companion` for vehicle 1 of a three-vehicle scenario; the test is the ground:
@@ -236,8 +236,8 @@ def test_sigterm_in_bring_up_or_flight_leaves_the_vehicle_landing(rig: Rig, when
 
 
 def test_sigterm_during_a_restart_of_the_bring_up_lands(rig: Rig) -> None:
-    """Issue 31: heartbeats withheld past HEARTBEAT_LOST_S restart the bring-up; a SIGTERM
-    then let the companion exit at once, its vehicle hovering in GUIDED at 20 m."""
+    """Heartbeats withheld past HEARTBEAT_LOST_S restart the bring-up; a SIGTERM then
+    lands the vehicle, rather than leave it hovering in GUIDED at 20 m."""
     _flying(rig)
     assert rig.station.mode() == (GUIDED, True)
     rig.sim.send_signal(signal.SIGSTOP)  # a starved machine: not a heartbeat for seconds

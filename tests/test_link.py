@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from fleettrack.core.follower import ring_neighbours
 from fleettrack.core.link import Deliver, Drop, LinkEmulator, LiveFaults
+from fleettrack.core.topology import ring_neighbours
 from fleettrack.core.types import FINAL_STAGE
 
 

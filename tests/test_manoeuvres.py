@@ -1,4 +1,4 @@
-"""Manoeuvring targets (issue 12): paths, observation schedules, the neighbour-observation
+"""Manoeuvring targets: paths, observation schedules, the neighbour-observation
 sensor test that tells a manoeuvre from a sensor fault, and scoring against the target."""
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ from fleettrack.core.models import ConstantVelocity
 from fleettrack.core.types import FaultKind, Observation, VerdictState
 from fleettrack.evaluation import metrics
 from fleettrack.evaluation.montecarlo import evaluate
-from fleettrack.evaluation.world import generate
 from fleettrack.paths import Leg, ManoeuvrePath
 from fleettrack.scenario import ScenarioError, load_scenario, parse_scenario
+from fleettrack.scenario.world import generate
 from fleettrack.targets import capture_truth, fix_gaps, read_fixes
 from tests.conftest import SCENARIO_DIR, Scene, inner_loop, shortened
 from tests.test_targets import SMALL, write_capture

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -231,12 +232,15 @@ def test_relay_figures_do_not_depend_on_the_chunks(monkeypatch) -> None:
     assert_same_figures(parts, whole, rel=1e-12)
 
 
-def test_a_study_runs_on_small_pages_and_puts_numpy_back(monkeypatch) -> None:
-    """Inside `evaluate` numpy no longer asks for huge pages (the kernel's compaction cost
-    more than the engine; docs/performance.md), and afterwards numpy is as it was."""
+def test_the_study_commands_run_on_small_pages_and_put_numpy_back(monkeypatch, tmp_path
+                                                                  ) -> None:
+    """`fleettrack montecarlo` and the sweep's workers run `evaluate` with numpy's huge-page
+    advice off (the kernel's compaction cost more than the engine; docs/performance.md)
+    and put it back after; `evaluate` itself leaves numpy's process-wide setting alone."""
     import numpy as np
 
     from fleettrack.evaluation import montecarlo
+    from fleettrack.sweep import work
 
     state = np._core.multiarray
     seen: list[bool] = []  # numpy's huge-page advice as each chunk ran
@@ -250,7 +254,16 @@ def test_a_study_runs_on_small_pages_and_puts_numpy_back(monkeypatch) -> None:
     before = state._set_madvise_hugepage(True)
     try:
         evaluate(load("nominal", duration_s=25.0), 2, 1)
-        assert seen and not any(seen)
-        assert state._get_madvise_hugepage() is True
+        assert seen and all(seen)  # the library: as the process has it
+        seen.clear()
+        scenario = SCENARIO_DIR / "nominal.toml"
+        assert cli.main(["montecarlo", str(scenario), "--runs", "2", "--duration", "25",
+                         "--quiet", "--json", str(tmp_path / "mc.json")]) == 0
+        assert seen and not any(seen) and state._get_madvise_hugepage() is True
+        seen.clear()
+        data = tomllib.loads(scenario.read_text())
+        data.setdefault("run", {})["duration_s"] = 25.0
+        work.run_cells([(0, data, "nominal")], 2, 1)
+        assert seen and not any(seen) and state._get_madvise_hugepage() is True
     finally:
         state._set_madvise_hugepage(before)

@@ -20,9 +20,9 @@ from fleettrack.core.topology import (
 )
 from fleettrack.evaluation.batch import run_batch
 from fleettrack.evaluation.montecarlo import evaluate
-from fleettrack.evaluation.world import generate
 from fleettrack.scenario import Scenario, load_scenario
 from fleettrack.scenario.spec import ScenarioError, check_live, parse_scenario
+from fleettrack.scenario.world import generate
 from tests.conftest import SCENARIO_DIR, filterpy_filter, inner_loop
 from tests.test_batch import check_against_reference, fault, scenario
 

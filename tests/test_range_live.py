@@ -264,7 +264,7 @@ def test_range_16_flies_as_monte_carlo_run_0(tmp_path: Path) -> None:
     from fleettrack.evaluation.batch import run_batch
     from fleettrack.evaluation.montecarlo import evaluate
     from fleettrack.evaluation.runlog import load_run
-    from fleettrack.evaluation.world import generate
+    from fleettrack.scenario.world import generate
     from tests.fleet_helpers import record_and_score
     out, sc = fly_range_16(tmp_path, 55.0, 40.0)
     sim = json.loads((out / "sim-stats.json").read_text())
@@ -327,7 +327,7 @@ def test_range_links_drop_and_come_back_as_the_autopilots_move(tmp_path: Path, r
     # just after the step's barrier, so the positions (and which links flicker) differ.
     from fleettrack.evaluation.batch import run_batch
     from fleettrack.evaluation.runlog import load_run
-    from fleettrack.evaluation.world import generate
+    from fleettrack.scenario.world import generate
     run = load_run(out / "run.tlog")
     K = run.est_x.shape[0]
     upto = min([K, *(k - 2 for k in sim["barrier_timeout_steps"])])  # as above

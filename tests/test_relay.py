@@ -15,9 +15,9 @@ from fleettrack.core.rules.relay import max_delay
 from fleettrack.core.topology import TopologySpec
 from fleettrack.evaluation.batch import run_batch
 from fleettrack.evaluation.reference import run_reference
-from fleettrack.evaluation.world import World, generate
 from fleettrack.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
 from fleettrack.scenario.spec import FaultSpec
+from fleettrack.scenario.world import World, generate
 from tests.conftest import SCENARIO_DIR, filterpy_filter
 
 TOL = 1e-9

@@ -1,4 +1,4 @@
-"""A signed fleet signs its ground and autopilot links too (issue 29), and no value sent
+"""A signed fleet signs its ground and autopilot links too, and no value sent
 to an autopilot kills the simulator.
 
 A real simulator (`python -m sim`, the fleet's vehicles flying GUIDED, no companions:

@@ -1,9 +1,9 @@
 """Memory per record of the tools that read captures: within 10 x the record's size.
 
-A 44 MB capture took 1.25 GB (issue 29): the tools kept every record as objects. They
-now stream (bench: benchmarks/bench_tlog_memory.py); these tests bound each path's
-tracemalloc peak per record generously, where the old code was 14-30 x, and hold the
-streaming `tlog info` equal to the old fold over records (its oracle).
+The tools stream a capture rather than keep every record as an object (bench:
+benchmarks/bench_tlog_memory.py); these tests bound each path's tracemalloc peak per
+record generously, and hold the streaming `tlog info` equal to a fold over records
+(its oracle).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""`fleettrack up --web` (issue 29): a busy web port is an error before anything starts,
+"""`fleettrack up --web`: a busy web port is an error before anything starts,
 and the web process dies with the launcher, even with its kill -9, freeing its port.
 
 The launcher runs as a real process (`python -m fleettrack up`); the fleet's processes are

@@ -1,4 +1,4 @@
-"""The web view against a hostile page and bad numbers (issue 29).
+"""The web view against a hostile page and bad numbers.
 
 The origin policy is driven with Host and Origin headers as browsers send them; the
 view with states and truth beyond physical range; the server over raw sockets (a

@@ -128,7 +128,7 @@ def _warn_nees(uavs: list[dict]) -> None:
 
 
 def _print_target(tr: dict | None) -> None:
-    """Error against the target itself; red when a follower lost it (issue 12's figures)."""
+    """Error against the target itself; red when a follower lost it."""
     if not tr:
         return
     style = "" if tr["good"] else "[bold red]"

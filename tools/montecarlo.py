@@ -26,6 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from fleettrack.evaluation.montecarlo import evaluate
+    from fleettrack.runtime import small_pages
     from fleettrack.scenario import ScenarioError, load_scenario
     from fleettrack.scenario.spec import with_duration
 
@@ -58,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
             return 2
         truth, gaps = capture.truth, capture.gaps_s
         console.note(f"target path from {capture.describe(source)}")
-    with console.progress(f"montecarlo {scenario.name}", quiet=args.quiet) as bar:
+    with small_pages(), console.progress(f"montecarlo {scenario.name}",
+                                         quiet=args.quiet) as bar:
         summary = evaluate(scenario, args.runs, args.seed, progress=bar.update, truth=truth,
                            truth_gaps_s=gaps)
     summary["target_from"] = source

@@ -44,7 +44,6 @@ from fleettrack.core.kalman import TrackFilter, predict_state, predicted_positio
 from fleettrack.core.rules import FUSION_RULES, RoundMessage
 from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.topology import Graph, TopologySpec, mh_weight, topology_of
-from fleettrack.core.topology import ring_neighbours as ring_neighbours  # kept importable here
 from fleettrack.core.types import (
     FINAL_STAGE,
     Estimate,
@@ -58,7 +57,6 @@ from fleettrack.core.types import (
 
 FusionRuleName = str
 """A key of `rules.FUSION_RULES` ("icf", "ci", "local", ...)."""
-FusionRule = FusionRuleName  # the name scenarios have always imported
 
 
 @dataclass(frozen=True, slots=True)

@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
@@ -23,24 +22,6 @@ engine's working arrays for one chunk) whatever the number of runs (a rule's mir
 ask for larger chunks: `BatchRule.chunk_scale`). Each run is drawn
 from its own seed (`generate(first_run=...)`), so chunking changes no figure (the relay
 rule's only by rounding, about 1e-15, where its runs' links differ: `RelayBatch._known`)."""
-
-
-@contextmanager
-def small_pages() -> Iterator[None]:
-    """numpy's arrays on ordinary pages while a study runs. numpy asks the kernel for huge
-    pages (madvise) for every array of 4 MB or more; a chunk makes and frees thousands of
-    such temporaries a step, and a kernel that compacts memory to find each huge page
-    spends more in the system than the engine does in numpy (N = 64 x 200 relay runs:
-    16.8 s, 7.8 of them system time, against 9.0 s on small pages; docs/performance.md).
-    The setting is numpy's process-wide one (NUMPY_MADVISE_HUGEPAGE), put back after."""
-    setter = getattr(np._core.multiarray,  # type: ignore[attr-defined]
-                     "_set_madvise_hugepage", None)
-    before = setter(False) if setter is not None else None
-    try:
-        yield
-    finally:
-        if setter is not None:
-            setter(before)
 
 
 @dataclass(frozen=True)
@@ -113,7 +94,6 @@ def score_world(world: World | Runs, result: BatchResult,
     return out
 
 
-@small_pages()
 def evaluate(scenario: Scenario, runs: int, seed: int,
              progress: Callable[[str, int, int], None] | None = None,
              truth: np.ndarray | None = None,

@@ -15,7 +15,7 @@ from typing import Any, cast
 
 from fleettrack.core import limits, models
 from fleettrack.core.fdi import SENSOR_TESTS, FdiConfig
-from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRule
+from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRuleName
 from fleettrack.core.rules import FUSION_RULES
 from fleettrack.core.topology import TOPOLOGIES, Graph, TopologySpec, build, topology_of
 from fleettrack.core.types import FaultKind
@@ -476,7 +476,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         raise ScenarioError("target.path: \"manoeuvre\" and target.from_tlog both give the "
                             "target's path: keep one")
     sens = _sensor(sensor, dt, duration)
-    rule = cast(FusionRule, fus.choice("rule", "icf", tuple(FUSION_RULES)))
+    rule = cast(FusionRuleName, fus.choice("rule", "icf", tuple(FUSION_RULES)))
     window = fdi.integer("window", 10, lo=1, hi=1000)
     min_samples = fdi.integer("min_samples", min(5, window), lo=1, hi=1000)
     if min_samples > window:

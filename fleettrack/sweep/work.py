@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from fleettrack.evaluation.montecarlo import evaluate
+from fleettrack.runtime import small_pages
 from fleettrack.sweep.spec import scenario_of
 
 CellPayload = tuple[int, dict[str, Any], str]  # (cell index, scenario TOML data, name)
@@ -20,9 +21,10 @@ def run_cells(cells: Sequence[CellPayload], runs: int, seed: int
               ) -> list[tuple[int, dict[str, Any], int]]:
     """[(cell index, montecarlo summary, worker pid)] for each cell, in order."""
     out = []
-    for index, data, name in cells:
-        summary = evaluate(scenario_of(data, name), runs, seed)
-        out.append((index, summary, os.getpid()))
+    with small_pages():
+        for index, data, name in cells:
+            summary = evaluate(scenario_of(data, name), runs, seed)
+            out.append((index, summary, os.getpid()))
     return out
 
 

@@ -406,7 +406,7 @@ class CompanionTelemetry:
             "bad_rx": cc.malformed + cc.rejected + c.get("rejected", 0) + c.get("foreign", 0),
             "internal_errors": node.internal_errors,
             "mqtt_dropped": self.client.dropped + self.outbox.dropped,
-            # a pilot's mode change away from guided while the slot was flown (issue 31)
+            # a pilot's mode changes away from guided while the slot was flown
             "pilot_overrides": c.get("pilot_overrides", 0),
         }
         seq = self._state_seq
