@@ -48,7 +48,7 @@ docker-test: $(STAMP)
 
 lint: $(STAMP)
 	$(PY) -m ruff check .
-	$(PY) -m mypy fleettrack companion sim tools examples
+	$(PY) -m mypy fleettrack companion sim tools examples benchmarks docker
 
 # Renews both locks from pyproject.toml (pip-tools; needs the package index, and
 # takes minutes): the venv's (every extra) and the image's (runtime only, held

@@ -26,6 +26,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -55,7 +56,7 @@ BAD_UP_INPUTS = {
 def refusals(tmp: Path) -> dict:
     fe = tmp / "fe.tlog"
     fe.write_bytes(b"\xfe" * 200_000)
-    out = {}
+    out: dict[str, Any] = {}
     for name, extra in BAD_UP_INPUTS.items():
         run_dir = tmp / f"up-{len(out)}"
         argv = [sys.executable, "-m", "fleettrack", "up", "--scenario",

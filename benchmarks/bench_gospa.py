@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import functools
 import platform
 import sys
 import time
@@ -93,13 +94,13 @@ def main() -> None:
             for part in ("distance", "localisation", "missed", "false"):
                 assert abs(getattr(ours, part) - float(theirs[part])) <= 1e-9 * max(
                     1.0, abs(float(theirs[part]))), (k, part)
-        g_ours = best_us([lambda X=X, Y=Y: gospa(X, Y, c=C_M, p=P) for X, Y in sets],
+        g_ours = best_us([functools.partial(gospa, X, Y, c=C_M, p=P) for X, Y in sets],
                          args.repeat)
-        g_ss = best_us([lambda m=m, t=t: g_ref.compute_gospa_metric(m, t) for m, t in ss],
+        g_ss = best_us([functools.partial(g_ref.compute_gospa_metric, m, t) for m, t in ss],
                        args.repeat)
-        o_ours = best_us([lambda X=X, Y=Y: ospa(X, Y, c=C_M, p=P) for X, Y in sets],
+        o_ours = best_us([functools.partial(ospa, X, Y, c=C_M, p=P) for X, Y in sets],
                          args.repeat)
-        o_ss = best_us([lambda m=m, t=t: o_ref.compute_OSPA_distance(m, t) for m, t in ss],
+        o_ss = best_us([functools.partial(o_ref.compute_OSPA_distance, m, t) for m, t in ss],
                        args.repeat)
         table.add_row(str(k), str(len(sets)), f"{g_ours:.1f}", f"{g_ss:.1f}",
                       f"{g_ss / g_ours:.0f} x", f"{o_ours:.1f}", f"{o_ss:.1f}",

@@ -47,10 +47,10 @@ def main() -> int:
     arrived: dict[bytes, float] = {}
     on_datagram = router.on_datagram
 
-    def timed(side: str, data: bytes, addr: tuple[str, int]) -> None:
+    def timed(side: str, data: bytes, addr: tuple[str, int], port: int | None = None) -> None:
         if side == "fleet":
             arrived[data] = time.perf_counter()
-        on_datagram(side, data, addr)
+        on_datagram(side, data, addr, port)
 
     router.on_datagram = timed  # type: ignore[method-assign]
     router.start()

@@ -15,13 +15,14 @@ from __future__ import annotations
 import argparse
 import asyncio
 import cProfile
+import functools
 import json
 import sys
 import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -84,10 +85,12 @@ class MemoryGround(Ground):
         for i in range(1, self.n + 1):
             self._addr[i] = (HOST, self.cfg.ports.companion(i))
         self._gcs_addr = None
-        self._hub = self.net.bind(self.cfg.ports.hub, _Endpoint(self._on_hub))
+        self._hub = cast(asyncio.DatagramTransport,
+                         self.net.bind(self.cfg.ports.hub, _Endpoint(self._on_hub)))
         for i in range(1, self.n + 1):
-            endpoint = _Endpoint(lambda d, a, i=i: self._on_autopilot(i, d, a))
-            self._ap[i] = self.net.bind(self.cfg.ports.autopilot(i), endpoint)
+            endpoint = _Endpoint(functools.partial(self._on_autopilot, i))
+            self._ap[i] = cast(asyncio.DatagramTransport,
+                               self.net.bind(self.cfg.ports.autopilot(i), endpoint))
 
     def _tick(self, k: int) -> None:
         c0 = time.process_time()
@@ -99,8 +102,8 @@ class MemoryCompanion(CompanionNode):
     net: MemoryNet
 
     async def open(self) -> None:
-        self._transport = self.net.bind(self.cfg.ports.companion(self.uav), _Socket(self),
-                                        "companion")
+        self._transport = cast(asyncio.DatagramTransport, self.net.bind(
+            self.cfg.ports.companion(self.uav), _Socket(self), "companion"))
         self._hub = self.cfg.hub_address()
         self._autopilot = self.cfg.autopilot_address()
 

@@ -27,6 +27,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 
@@ -105,6 +106,12 @@ def sender(port: int, rate: float, seconds: float, seed: int) -> None:
     print(json.dumps({"sent": sent, "errors": errors, "seconds": time.perf_counter() - t0}))
 
 
+def _pipe(proc: subprocess.Popen[str]) -> IO[str]:
+    """A sender's stdout (made with stdout=PIPE)."""
+    assert proc.stdout is not None
+    return proc.stdout
+
+
 def _rss_kb(pid: int) -> int | None:
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -162,11 +169,12 @@ def main(argv: list[str] | None = None) -> int:
                 time.sleep(0.25)
             flood_wall = (t_flood, time.time())
             flood_sim = (flood_sim[0], fleet.sim_time_s)
-            reports = [json.loads(s.stdout.read() or "{}") for s in senders]
+            reports = [json.loads(_pipe(s).read() or "{}") for s in senders]
             for s in senders:
-                s.stdout.close()
+                _pipe(s).close()
             sent_total = sum(r.get("sent", 0) for r in reports)
             send_s = max(r.get("seconds", a.flood_s) for r in reports)
+            assert fleet.sim is not None
             while fleet.sim.poll() is None:
                 fleet.poll_tap()
                 r = _rss_kb(uav1.pid)
@@ -192,7 +200,7 @@ def _report(out: Path, sc, codes, rss, flood_wall, flood_sim, sent_total, send_s
     run = load_run(out / "run.tlog")
     cap = read_tlog(out / "run.tlog", dialect=mc.dialect)
     hb = np.array([r.t_us / 1e6 for r in cap.records if r.ok and r.sysid == 1
-                   and r.compid == ids.COMPANION_COMPONENT and r.msg.get_type() == "HEARTBEAT"])
+                   and r.compid == ids.COMPANION_COMPONENT and r.msg_type == "HEARTBEAT"])
     # the companion sends HEARTBEAT to the hub and to its autopilot: the hub's copies
     bursts = hb[np.concatenate([[True], np.diff(hb) > 0.1])]  # to the hub and the autopilot
     gaps = np.diff(bursts)

@@ -195,10 +195,11 @@ def main() -> int:
     out.print(table)
     for topology in args.topologies:  # the bound's absolute gain with the fleet's size
         for rounds in sorted({r for (_, _, r) in bounds}):
-            b = {n: bounds[(t, n, r)][0] for (t, n, r) in bounds if (t, r) == (topology, rounds)}
-            if 8 in b and 64 in b:
+            by_n = {n: bounds[(t, n, r)][0] for (t, n, r) in bounds
+                    if (t, r) == (topology, rounds)}
+            if 8 in by_n and 64 in by_n:
                 out.print(f"{describe(topology)}, {rounds} round(s): the bound's mean RMSE at "
-                          f"N = 8 over N = 64: {b[8].mean_m / b[64].mean_m:.2f} x")
+                          f"N = 8 over N = 64: {by_n[8].mean_m / by_n[64].mean_m:.2f} x")
     if any("note" in r for r in rows):
         out.print("topologies other than the ring: bound only (this tree's scenarios have no "
                   "[fleet] topology)", markup=False)

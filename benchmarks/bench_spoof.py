@@ -91,7 +91,7 @@ class Attacker:
             k: mc.Codec(k[0], k[1], signing_key=self.wrong_key) for k in self.plain}
         self._thread: threading.Thread | None = None
 
-    def forgeries(self, k: int) -> list[tuple[int, tuple[int, int], object]]:
+    def forgeries(self, k: int) -> list[tuple[int, tuple[int, int], mc.Message]]:
         """(destination uav, sender ids, message) aimed at step k."""
         sc = self.scenario
         n = sc.n_uavs
@@ -105,7 +105,7 @@ class Attacker:
         var = sc.sensor.sigma_m**2
         dim = x.shape[0]
         P = np.eye(dim) * 0.1
-        out: list[tuple[int, tuple[int, int], object]] = []
+        out: list[tuple[int, tuple[int, int], mc.Message]] = []
         for i in range(1, n + 1):
             ft = mc.follow_target_msg(t, lat, lon, alt, (var, var))
             out.append((i, (i, ids.SENSOR_COMPONENT), ft))
@@ -164,7 +164,7 @@ def captured_signed_packets(tlog: Path, limit: int = 5000) -> list[bytes]:
     from fleettrack.tlog import read_tlog
 
     cap = read_tlog(tlog, dialect=mc.dialect)
-    out = [r.raw for r in cap.records if r.ok and r.signed and r.msg.get_type() in CONSUMED
+    out = [r.raw for r in cap.records if r.ok and r.signed and r.msg_type in CONSUMED
            and 1 <= r.sysid <= ids.MAX_UAV]
     return out[:limit]
 

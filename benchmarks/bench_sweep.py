@@ -32,6 +32,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -52,13 +53,13 @@ console = Console()
 if not console.is_terminal:
     console = Console(width=120)
 
-SMALL_AXES = {  # 80 cells
+SMALL_AXES: dict[str, list[Any]] = {  # 80 cells
     "sensor.sigma_m": [1.0, 2.0, 3.0, 4.0, 5.0],
     "fdi.alpha": [1e-5, 1e-4, 1e-3, 1e-2],
     "links.loss_p": [0.0, 0.1],
     "fusion.iterations": [2, 3],
 }
-BIG_AXES = {  # 500 cells
+BIG_AXES: dict[str, list[Any]] = {  # 500 cells
     "sensor.sigma_m": [1.0, 2.0, 3.0, 4.0, 5.0],
     "fdi.alpha": [1e-5, 1e-4, 1e-3, 1e-2, 5e-2],
     "links.loss_p": [0.0, 0.05, 0.1, 0.2],
@@ -66,7 +67,8 @@ BIG_AXES = {  # 500 cells
 }
 
 
-def spec_of(axes: dict[str, list[Any]], runs: int, seed: int, limit: int | None = None) -> Any:
+def spec_of(axes: Mapping[str, Sequence[Any]], runs: int, seed: int,
+            limit: int | None = None) -> Any:
     spec = parse_sweep({"base": str(PAPER), "runs": runs, "seed": seed, "axes": axes})
     cells = expand(spec)
     return spec, cells[:limit] if limit else cells

@@ -42,7 +42,10 @@ def bench_replay(path: Path, speed: float, capture_s: float) -> None:
     sink.bind(("127.0.0.1", 0))  # never read: the kernel drops what overflows
     out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     addr = sink.getsockname()
-    result = send_schedule(schedule, lambda raw: out.sendto(raw, addr))
+    def send(raw: bytes) -> None:
+        out.sendto(raw, addr)
+
+    result = send_schedule(schedule, send)
     t = result.timing
     assert t is not None
     keeps_up = t.p99_ms is not None and t.p99_ms <= 5.0

@@ -142,7 +142,8 @@ def fly(out: Path, url: str, speed: float, duration: float, page: bool) -> dict[
                 fleet.start()
                 done = threading.Thread(target=fleet.wait, kwargs={"timeout_s": 600}, daemon=True)
                 done.start()
-                with chromium() as driver:
+                with chromium() as opened:
+                    driver: Any = opened
                     driver.execute_cdp_cmd("Performance.enable", {})
                     driver.get(web_url)
                     t0 = time.monotonic()
@@ -223,7 +224,8 @@ def synthetic(url: str, n: int, out: Path) -> dict[str, Any]:
         web_url = web.wait_ready()
         pub.start()
         try:
-            with chromium() as driver:
+            with chromium() as opened:
+                driver: Any = opened
                 driver.execute_cdp_cmd("Performance.enable", {})
                 driver.get(web_url)
                 t0 = time.monotonic()
