@@ -44,6 +44,9 @@ def signing_timestamp(now_s: float) -> int:
 
 
 
+_HASH = framing.SIGNATURE_HASH_LEN
+
+
 def signature(key: bytes, body: bytes) -> bytes:
     """The 6-byte signature of a frame's `framing.signed_body` under `key`."""
     return hashlib.sha256(key + body).digest()[:framing.SIGNATURE_HASH_LEN]
@@ -52,10 +55,14 @@ def signature(key: bytes, body: bytes) -> bytes:
 def verify(key: bytes, frame: bytes) -> tuple[int, int] | None:
     """(link id, timestamp) of a whole signed frame whose signature `key` verifies, else
     None (wrong key, tampering)."""
-    link_id, timestamp, sig = framing.signature_fields(frame)
-    if not hmac.compare_digest(signature(key, framing.signed_body(frame)), sig):
+    # `framing.signature_fields` and `signed_body` written out: once per signed frame in
+    n = len(frame)
+    body = n - framing.SIGNATURE_HASH_LEN
+    if not hmac.compare_digest(hashlib.sha256(key + bytes(frame[:body])).digest()[:_HASH],
+                               bytes(frame[body:])):
         return None
-    return link_id, timestamp
+    tail = n - framing.SIGNATURE_LEN
+    return frame[tail], int.from_bytes(frame[tail + 1:body], "little")
 
 
 class NullFile:
