@@ -7,7 +7,7 @@ An attacker on loopback sends every companion, ten times per simulation step, fo
 FOLLOW_TARGET packets with the companion's own sensor ids (system i, component 100) and
 forged FLEET_ESTIMATE packets with each neighbour's ids (system j, component 191, uav_id
 j; stage 0 and the final stage 255). The values are plausible: the attacker generates
-the run's World with the same seed (`fleettrack.evaluation.world.generate`), so it knows
+the run's World with the same seed (`fleettrack.scenario.world.generate`), so it knows
 the truth, and offsets it by 10 m; the forged estimates claim a small covariance.
 With signing on it also sends the forgeries signed with a wrong key and replays signed
 packets captured in an earlier run of the same fleet.
@@ -40,15 +40,15 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from fleettrack.core.follower import ring_neighbours  # noqa: E402
+from fleettrack.core.topology import ring_neighbours  # noqa: E402
 from fleettrack.core.types import FINAL_STAGE, Estimate  # noqa: E402
-from fleettrack.evaluation.world import generate  # noqa: E402
 from fleettrack.launcher import Fleet, FleetSpec, free_base_port  # noqa: E402
 from fleettrack.mavlink import codec as mc  # noqa: E402
 from fleettrack.mavlink import ids  # noqa: E402
 from fleettrack.mavlink.geo import Home  # noqa: E402
 from fleettrack.ports import PortPlan  # noqa: E402
 from fleettrack.scenario import Scenario, load_scenario  # noqa: E402
+from fleettrack.scenario.world import generate  # noqa: E402
 
 CONSUMED = frozenset({"FOLLOW_TARGET", "FLEET_ESTIMATE", "LOCAL_POSITION_NED"})
 """What a companion acts on: the replays are these (anything else it ignores anyway)."""
@@ -91,7 +91,7 @@ class Attacker:
             k: mc.Codec(k[0], k[1], signing_key=self.wrong_key) for k in self.plain}
         self._thread: threading.Thread | None = None
 
-    def forgeries(self, k: int) -> list[tuple[int, tuple[int, int], object]]:
+    def forgeries(self, k: int) -> list[tuple[int, tuple[int, int], mc.Message]]:
         """(destination uav, sender ids, message) aimed at step k."""
         sc = self.scenario
         n = sc.n_uavs
@@ -105,7 +105,7 @@ class Attacker:
         var = sc.sensor.sigma_m**2
         dim = x.shape[0]
         P = np.eye(dim) * 0.1
-        out: list[tuple[int, tuple[int, int], object]] = []
+        out: list[tuple[int, tuple[int, int], mc.Message]] = []
         for i in range(1, n + 1):
             ft = mc.follow_target_msg(t, lat, lon, alt, (var, var))
             out.append((i, (i, ids.SENSOR_COMPONENT), ft))
@@ -164,7 +164,7 @@ def captured_signed_packets(tlog: Path, limit: int = 5000) -> list[bytes]:
     from fleettrack.tlog import read_tlog
 
     cap = read_tlog(tlog, dialect=mc.dialect)
-    out = [r.raw for r in cap.records if r.ok and r.signed and r.msg.get_type() in CONSUMED
+    out = [r.raw for r in cap.records if r.ok and r.signed and r.msg_type in CONSUMED
            and 1 <= r.sysid <= ids.MAX_UAV]
     return out[:limit]
 
