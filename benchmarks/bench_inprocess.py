@@ -102,7 +102,7 @@ class MemoryCompanion(CompanionNode):
         self._transport = self.net.bind(self.cfg.ports.companion(self.uav), _Socket(self),
                                         "companion")
         self._hub = self.cfg.hub_address()
-        self._autopilot = self.cfg.autopilot_address()
+        await self.link.open()
 
 
 def fly(scenario_path: Path, duration_s: float, out: Path) -> dict:

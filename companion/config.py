@@ -7,8 +7,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from companion.autopilots import AUTOPILOT_TYPES
+from companion.links import LinkUrl, parse_link
 from fleettrack.mavlink import ids
-from fleettrack.ports import DEFAULT_BASE_PORT, PortPlan, parse_udp
+from fleettrack.ports import DEFAULT_BASE_PORT, PortPlan
 from fleettrack.runtime import add_mqtt_arguments, add_realtime_argument, mqtt_url_of
 from fleettrack.telemetry.credentials import MqttCredentials, mqtt_credentials_of
 
@@ -20,7 +21,7 @@ class CompanionConfig:
     ports: PortPlan = PortPlan()
     bind: str = "127.0.0.1"
     sim_host: str = "127.0.0.1"
-    autopilot: tuple[str, int] | None = None  # default: the simulator's autopilot port for uav
+    autopilot: LinkUrl | None = None  # default: udpout to the simulator's autopilot port of uav
     target_sysid: int = ids.TARGET_SYSTEM
     signing_key_file: str | None = None
     stats_path: Path | None = None
@@ -45,8 +46,8 @@ class CompanionConfig:
     def lands_on_exit(self) -> bool:
         return self.free if self.land_on_exit is None else self.land_on_exit
 
-    def autopilot_address(self) -> tuple[str, int]:
-        return self.autopilot or (self.sim_host, self.ports.autopilot(self.uav))
+    def autopilot_link(self) -> LinkUrl:
+        return self.autopilot or LinkUrl("udpout", self.sim_host, self.ports.autopilot(self.uav))
 
     def hub_address(self) -> tuple[str, int]:
         return self.sim_host, self.ports.hub
@@ -66,8 +67,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bind", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--sim-host", default="127.0.0.1",
                    help="host of the simulator / link hub (default 127.0.0.1; under compose: sim)")
-    p.add_argument("--autopilot", default=None, metavar="udp:HOST:PORT",
-                   help="autopilot endpoint (default: the simulator's port for this UAV)")
+    p.add_argument("--autopilot", default=None, metavar="URL",
+                   help="the link to the autopilot: serial:DEVICE[:BAUD] (baud default "
+                   "57600; e.g. serial:/dev/ttyAMA0:921600), tcp:HOST:PORT (a client; SITL: "
+                   "tcp:127.0.0.1:5762), udpin:HOST:PORT (listen, answer the sender), "
+                   "udpout:HOST:PORT or udp:HOST:PORT (send from this companion's port). "
+                   "Default: udpout to the simulator's autopilot port for this UAV")
     p.add_argument("--target-sysid", type=int, default=ids.TARGET_SYSTEM,
                    help=f"system whose GLOBAL_POSITION_INT is also taken as an observation "
                    f"(default {ids.TARGET_SYSTEM})")
@@ -107,7 +112,7 @@ def config_from_args(argv: list[str] | None = None) -> CompanionConfig:
         check_positive("--mqtt-rate", a.mqtt_rate, allow_none=False)
         check_sysid("--target-sysid", a.target_sysid)
         ports = PortPlan(a.base_port)
-        autopilot = parse_udp(a.autopilot, "--autopilot") if a.autopilot else None
+        autopilot = parse_link(a.autopilot) if a.autopilot else None
     except ValueError as exc:
         parser.error(str(exc))
     if not 0 < a.altitude <= 1000:

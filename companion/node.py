@@ -5,9 +5,10 @@
 monotonic clock with `--clock free`); `Bringup` (companion/bringup.py) brings
 the vehicle up and lands it. This shell moves bytes and time between them.
 
-One UDP socket. In: the sensor's FOLLOW_TARGET (system = our id, component 100)
-or the target's GLOBAL_POSITION_INT; the autopilot's telemetry (with the free
-clock only from the autopilot's address); neighbours' FLEET_ESTIMATE (or FLEET_RELAY
+One UDP socket, and the autopilot's link (companion/links.py: serial, TCP, udpin, or
+udpout from that same socket, the default). In: the sensor's FOLLOW_TARGET (system = our
+id, component 100) or the target's GLOBAL_POSITION_INT; the autopilot's telemetry (with
+the free clock only from the autopilot's link); neighbours' FLEET_ESTIMATE (or FLEET_RELAY
 parts), FLEET_SYNC and (range) FLEET_LINKS via the hub; COMMAND_LONG NAV_LAND to this
 companion from the ground (system 250; a neighbour's is refused). Out: FLEET_ESTIMATE
 (or FLEET_RELAY), FLEET_VERDICT, STATUSTEXT to the hub;
@@ -27,6 +28,7 @@ from companion import clock as clk
 from companion.autopilots import autopilot_type
 from companion.bringup import Bringup, BringupConfig, Phase, PilotChange, standard_streams
 from companion.config import CompanionConfig
+from companion.links import AutopilotLink, make_link
 from companion.messages import HEARTBEAT, command_msg, counters_msg, setpoint_msg
 from companion.stats import write_stats
 from companion.tracking import Alarm, Emit, Notice, Restarted, Timer, Tracking
@@ -89,7 +91,7 @@ class CompanionNode:
         self.verdicts: list[Verdict] = []
         self._transport: asyncio.DatagramTransport | None = None
         self._hub: tuple[str, int] | None = None
-        self._autopilot: tuple[str, int] | None = None
+        self.link: AutopilotLink = make_link(cfg.autopilot_link(), self)
         self._timer: asyncio.TimerHandle | None = None
         self.started_s = time.monotonic()
         self.cpu_at_first_tick_s: float | None = None
@@ -108,19 +110,29 @@ class CompanionNode:
                                    addr)
             self.counters["sent"] += 1
 
+    def _send_autopilot(self, msg: Any) -> None:
+        self.link.send(self.codec.encode(msg, now_s=time.time() if self.key else None))
+        self.counters["sent"] += 1
+
+    def sendto(self, data: bytes, addr: tuple[str, int]) -> None:
+        """Out of the node's own socket (the udpout link's way to the autopilot)."""
+        if self._transport is not None:
+            self._transport.sendto(data, addr)
+
     async def open(self) -> None:
         sock = udp_socket(self.cfg.bind, self.cfg.ports.companion(self.uav),
                           role=f"companion {self.uav}")
         self._transport, _ = await asyncio.get_running_loop().create_datagram_endpoint(
             lambda: _Socket(self), sock=sock)
         self._hub = await resolve_udp(*self.cfg.hub_address())
-        self._autopilot = await resolve_udp(*self.cfg.autopilot_address())
+        await self.link.open()
 
     # -- the process ------------------------------------------------------------
 
     async def run(self) -> None:
         await self.open()
         tasks = {"heartbeat": self._heartbeat, "vehicle": self._vehicle,
+                 "autopilot link": self.link.run,
                  "clock": self._free_steps if self.cfg.free else self._watchdog}
         if self.telemetry is not None:
             tasks["telemetry"] = self.telemetry.run
@@ -131,15 +143,16 @@ class CompanionNode:
                 if self.cfg.lands_on_exit and self.bringup.may_be_flying:
                     await self._land(self.cfg.land_timeout_s)
         finally:
+            self.link.close()
             if self._transport is not None:
                 self._transport.close()
             write_stats(self)
 
     async def _heartbeat(self) -> None:
         while True:
-            for msg, addr in ((HEARTBEAT, self._hub), (HEARTBEAT, self._autopilot),
-                              (counters_msg(self), self._hub)):
-                self._send(msg, addr)
+            self._send(HEARTBEAT, self._hub)
+            self._send_autopilot(HEARTBEAT)
+            self._send(counters_msg(self), self._hub)
             await asyncio.sleep(1.0)
 
     async def _vehicle(self) -> None:
@@ -149,7 +162,7 @@ class CompanionNode:
 
     def _poll_bringup(self) -> None:
         for c in self.bringup.poll(time.monotonic()):
-            self._send(command_msg(self.uav, c), self._autopilot)
+            self._send_autopilot(command_msg(self.uav, c))
         for change in self.bringup.drain_changes():
             self._on_pilot(change)
 
@@ -207,10 +220,23 @@ class CompanionNode:
     # -- receiving --------------------------------------------------------------
 
     def on_datagram(self, data: bytes, addr: Any) -> None:
+        """A datagram on the node's own socket (from the autopilot too, over udpout)."""
+        msgs = self.codec.decode(data, now_s=time.time() if self.key else None)
+        self._receive(msgs, addr, self.link.is_peer(addr))
+
+    def on_link_data(self, data: bytes, stream: bool) -> None:
+        """Bytes from the autopilot's own link: a stream's chunk (frames joined across
+        chunks, noise counted) or a datagram."""
+        now_s = time.time() if self.key else None
+        msgs = self.codec.feed(data, now_s=now_s) if stream else self.codec.decode(
+            data, now_s=now_s)
+        self._receive(msgs, None, True)
+
+    def _receive(self, msgs: list[Any], addr: Any, from_autopilot: bool) -> None:
+        """`addr`: the sender on the node's socket; None: the autopilot's link."""
         now = time.perf_counter()
         tr = self.tracking
         estimates = False
-        msgs: list[Any] = self.codec.decode(data, now_s=time.time() if self.key else None)
         for msg in msgs:
             name, src, comp = msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent()
             if name == "FLEET_ESTIMATE" or name == "FLEET_RELAY":
@@ -240,7 +266,7 @@ class CompanionNode:
                     self.counters["foreign"] += 1
             elif name in _AUTOPILOT_MESSAGES:
                 if src == self.uav and comp == ids.AUTOPILOT_COMPONENT and (
-                        not self.cfg.free or addr == self._autopilot):  # free: its link only
+                        not self.cfg.free or from_autopilot):  # free: its link only
                     self._on_autopilot(name, msg, now)
                 elif name in ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"):
                     self.counters["foreign"] += 1  # someone else's, or not on the link
@@ -288,9 +314,13 @@ class CompanionNode:
             log.info("land command from system %d", msg.get_srcSystem())
             self.bringup.request_land(time.monotonic())
             self._poll_bringup()
-        self._send(d.MAVLink_command_ack_message(
+        ack = d.MAVLink_command_ack_message(
             msg.command, d.MAV_RESULT_ACCEPTED if ok else d.MAV_RESULT_UNSUPPORTED, 0, 0,
-            msg.get_srcSystem(), msg.get_srcComponent()), addr)
+            msg.get_srcSystem(), msg.get_srcComponent())
+        if addr is None:  # routed to us by the autopilot: answered on its link
+            self._send_autopilot(ack)
+        else:
+            self._send(ack, addr)
 
     # -- sending what the tracking protocol decided ---------------------------------
 
@@ -341,8 +371,8 @@ class CompanionNode:
             self.telemetry.state(self, est)
 
     def _setpoint(self) -> None:
-        self._send(setpoint_msg(self.follower.setpoint(), self.uav, self.cfg.altitude_m,
-                                self.home if self.cfg.free else None), self._autopilot)
+        self._send_autopilot(setpoint_msg(self.follower.setpoint(), self.uav, self.cfg.altitude_m,
+                                self.home if self.cfg.free else None))
 
     def _on_verdict(self, v: Verdict) -> None:
         self.verdicts.append(v)

@@ -52,6 +52,8 @@ def node_stats(node: CompanionNode) -> dict[str, Any]:
         "counters": dict(node.counters),
         "core": {k: getattr(f.counters, k) for k in f.counters.__dataclass_fields__},
         "codec": node.codec.counters.as_dict(),
+        # the autopilot's link: its URL, bytes each way, frames unsent, (re)connections
+        "autopilot_link": {"url": str(node.link.url), **node.link.counters},
         "internal_errors": node.internal_errors,
         "scheduling": scheduling(),
         # observation in -> published (fused) estimate out: includes the consensus rounds

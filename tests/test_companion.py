@@ -599,7 +599,7 @@ def test_a_land_command_to_the_companion_is_acknowledged_and_lands() -> None:
                                      1 | ARMED_FLAG, 4, d.MAV_STATE_ACTIVE, 3)
     gpi = d.MAVLink_global_position_int_message(0, 0, 0, 120_000, 20_000, 0, 0, 0, 65535)
     ack = d.MAVLink_command_ack_message(d.MAV_CMD_SET_MESSAGE_INTERVAL, ACCEPTED, 0, 0, 1, 191)
-    node._autopilot = ("127.0.0.1", 9)
+    node.link.peer = ("127.0.0.1", 9)
     node.on_datagram(ap.encode(hb) + ap.encode(gpi), ("127.0.0.1", 9))
     node.on_datagram(b"".join(ap.encode(ack) for _ in range(4)), ("127.0.0.1", 9))
     for _ in range(3):
@@ -616,7 +616,7 @@ def test_free_clock_takes_autopilot_telemetry_only_from_the_autopilot_link() -> 
     from fleettrack.mavlink import ids
 
     node = _node(clock="free")
-    node._autopilot = ("127.0.0.1", 9)
+    node.link.peer = ("127.0.0.1", 9)
     ap = mc.Codec(1, ids.AUTOPILOT_COMPONENT)
     hb = d.MAVLink_heartbeat_message(d.MAV_TYPE_QUADROTOR, d.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                      1, 0, d.MAV_STATE_ACTIVE, 3)

@@ -454,7 +454,7 @@ def test_a_companion_lands_on_the_ground_s_command_never_a_neighbour_s() -> None
     gpi = d.MAVLink_global_position_int_message(0, 0, 0, 120_000, 20_000, 0, 0, 0, 65535)
     ack = d.MAVLink_command_ack_message(d.MAV_CMD_SET_MESSAGE_INTERVAL,
                                         d.MAV_RESULT_ACCEPTED, 0, 0, 1, 191)
-    node._autopilot = ("127.0.0.1", 9)
+    node.link.peer = ("127.0.0.1", 9)
     node.on_datagram(ap.encode(hb) + ap.encode(gpi), ("127.0.0.1", 9))
     node.on_datagram(b"".join(ap.encode(ack) for _ in range(4)), ("127.0.0.1", 9))
     for _ in range(3):
