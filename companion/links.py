@@ -26,7 +26,7 @@ import socket
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 from fleettrack.ratelog import RateLimitedLog
 from fleettrack.runtime import BindError, resolve_udp, udp_socket
@@ -79,7 +79,8 @@ class AutopilotLink(Protocol):
         """Before the process's tasks run: resolve or bind (BindError, OSError)."""
 
     async def run(self) -> None:
-        """The link's task: keep it up (reconnect) until cancelled."""
+        """The link's task: keep it up (reconnect) until cancelled; a cancelled link stays
+        open (the node lands on exit over it) until `close`."""
 
     def send(self, frame: bytes) -> None:
         """One whole encoded frame to the autopilot, or dropped and counted."""
@@ -167,6 +168,7 @@ class UdpOutLink:
             self.counters["unsent"] += 1
             return
         self.host.sendto(frame, self.peer)
+        self.counters["sent_frames"] += 1
         self.counters["sent_bytes"] += len(frame)
 
     def is_peer(self, addr: Any) -> bool:
@@ -219,6 +221,7 @@ class UdpInLink:
             self.counters["unsent"] += 1  # nobody has talked to us yet
             return
         self._transport.sendto(frame, self.peer)
+        self.counters["sent_frames"] += 1
         self.counters["sent_bytes"] += len(frame)
 
     def is_peer(self, addr: Any) -> bool:
@@ -245,32 +248,40 @@ class _StreamLink:
         self._warn = RateLimitedLog(log)
 
     async def open(self) -> None:
-        pass  # the device or server may come later: `run` keeps trying
+        """A first attempt, so that the first frames find the link up; `run` retries."""
+        await self._attempt()
 
     async def run(self) -> None:
         delay = RETRY_FIRST_S
         while True:
-            try:
-                self._lost = asyncio.get_running_loop().create_future()
-                async with asyncio.timeout(CONNECT_TIMEOUT_S):
-                    await self._connect()
-            except (OSError, TimeoutError, ValueError) as exc:
-                self._warn.warning("autopilot link %s: cannot open (%s); retrying", self.url,
-                                   exc or type(exc).__name__)
-            else:
-                self.connected = True
-                self.counters["connects"] += 1
-                log.info("autopilot link %s: open", self.url)
-                delay = RETRY_FIRST_S
-                try:
-                    await self._lost
-                    self.counters["disconnects"] += 1
-                    log.warning("autopilot link %s: lost; reconnecting", self.url)
-                finally:
-                    self.connected = False
-                    self._drop()
-            await asyncio.sleep(delay * random.uniform(0.5, 1.0))
-            delay = min(2 * delay, RETRY_MAX_S)
+            if not self.connected and not await self._attempt():
+                await asyncio.sleep(delay * random.uniform(0.5, 1.0))
+                delay = min(2 * delay, RETRY_MAX_S)
+                continue
+            delay = RETRY_FIRST_S
+            assert self._lost is not None
+            # cancelled (the process ends): the connection stays for the landing on
+            # exit, and `close` sends what is queued, then closes
+            await self._lost
+            self.counters["disconnects"] += 1
+            log.warning("autopilot link %s: lost; reconnecting", self.url)
+            self.connected = False
+            self._drop()
+
+    async def _attempt(self) -> bool:
+        self._lost = asyncio.get_running_loop().create_future()
+        try:
+            async with asyncio.timeout(CONNECT_TIMEOUT_S):
+                await self._connect()
+        except (OSError, TimeoutError, ValueError) as exc:
+            self._warn.warning("autopilot link %s: cannot open (%s); retrying", self.url,
+                               exc or type(exc).__name__)
+            self._drop()
+            return False
+        self.connected = True
+        self.counters["connects"] += 1
+        log.info("autopilot link %s: open", self.url)
+        return True
 
     def lost(self, exc: BaseException | None = None) -> None:
         if exc is not None:
@@ -287,14 +298,15 @@ class _StreamLink:
             self.counters["unsent"] += 1
             return
         self._write(frame)
+        self.counters["sent_frames"] += 1
         self.counters["sent_bytes"] += len(frame)
 
     def is_peer(self, addr: Any) -> bool:
         return False
 
     def close(self) -> None:
-        self.connected = False
         self._drop()
+        self.connected = False
 
     async def _connect(self) -> None:
         raise NotImplementedError
@@ -326,16 +338,15 @@ class TcpLink(_StreamLink):
 
     def __init__(self, url: LinkUrl, host: LinkHost):
         super().__init__(url, host, int(TCP_BYTES_S * BACKLOG_S))
-        self._transport: asyncio.Transport | None = None
+        self._transport: asyncio.WriteTransport | None = None
 
     async def _connect(self) -> None:
         transport, _ = await asyncio.get_running_loop().create_connection(
             lambda: _TcpStream(self), self.url.host, self.url.port)
-        assert isinstance(transport, asyncio.Transport)
         sock = transport.get_extra_info("socket")
         if sock is not None:  # frames go out as they are written
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self._transport = transport
+        self._transport = cast(asyncio.WriteTransport, transport)  # uvloop's: no subclass
 
     def _write(self, frame: bytes) -> None:
         assert self._transport is not None
@@ -414,6 +425,12 @@ class SerialLink(_StreamLink):
     def _drop(self) -> None:
         if self._port is not None:
             self._unwatch()
+            if self._out and self.connected:  # closing: what is queued still goes, bounded
+                try:
+                    self._port.write_timeout = 0.2
+                    self._port.write(bytes(self._out))
+                except Exception:  # noqa: BLE001 - a closing port's trouble is no news
+                    self.counters["unsent_bytes"] += len(self._out)
             self._port.close()
             self._port = None
         self._out.clear()

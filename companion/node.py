@@ -230,6 +230,7 @@ class CompanionNode:
         now_s = time.time() if self.key else None
         msgs = self.codec.feed(data, now_s=now_s) if stream else self.codec.decode(
             data, now_s=now_s)
+        self.counters["autopilot_messages"] += len(msgs)
         self._receive(msgs, None, True)
 
     def _receive(self, msgs: list[Any], addr: Any, from_autopilot: bool) -> None:
