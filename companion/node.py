@@ -228,10 +228,14 @@ class CompanionNode:
         """Bytes from the autopilot's own link: a stream's chunk (frames joined across
         chunks, noise counted) or a datagram."""
         now_s = time.time() if self.key else None
-        msgs = self.codec.feed(data, now_s=now_s) if stream else self.codec.decode(
-            data, now_s=now_s)
-        self.counters["autopilot_messages"] += len(msgs)
-        self._receive(msgs, None, True)
+        try:
+            msgs = self.codec.feed(data, now_s=now_s) if stream else self.codec.decode(
+                data, now_s=now_s)
+            self.counters["autopilot_messages"] += len(msgs)
+            self._receive(msgs, None, True)
+        except Exception:  # a bug must not close the link or kill the flight loop
+            self.internal_errors += 1
+            log.exception("error handling the autopilot link's bytes")
 
     def _receive(self, msgs: list[Any], addr: Any, from_autopilot: bool) -> None:
         """`addr`: the sender on the node's socket; None: the autopilot's link."""
