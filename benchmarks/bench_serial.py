@@ -96,7 +96,7 @@ def fly(duration_s: float, signed: bool, out: Path) -> dict[str, Any]:
                 p.wait(timeout=20)
         bridge.close()
     stats = json.loads((out / "uav1-stats.json").read_text())
-    link, codec = stats["autopilot_link"], stats["codec"]
+    link, codec = stats["autopilot_link"], stats["autopilot_link_codec"]
     up, down = bytes_per_s(bridge.up, t0, t1), bytes_per_s(bridge.down, t0, t1)
     up_100, down_100 = _busiest(bridge.up, t0, t1), _busiest(bridge.down, t0, t1)
     return {
@@ -112,7 +112,8 @@ def fly(duration_s: float, signed: bool, out: Path) -> dict[str, Any]:
         "unsent": link.get("unsent", 0),
         "malformed": sum(codec[k] for k in ("bad_frame", "truncated", "bad_crc",
                                             "unknown_msgid")),
-        "refused": sum(codec[k] for k in ("bad_signature", "unsigned", "replayed")),
+        "refused": sum(codec[k] for k in ("bad_signature", "unsigned", "replayed",
+                                          "foreign_system", "bad_value")),
         "phases": [p for _, p in stats["bringup"]],
     }
 

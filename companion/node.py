@@ -73,6 +73,11 @@ class CompanionNode:
         self.codec = mc.Codec(cfg.uav, ids.COMPANION_COMPONENT, signing_key=signing_key,
                               allowed_systems=frozenset(allowed), light_estimates=True,
                               light_ids=mc.TICK_MESSAGES)
+        # the autopilot link's own decoder (not udpout's: that is the node's socket): its
+        # stream buffer and its signing streams are the link's, as a channel's are
+        self.link_codec = mc.Codec(cfg.uav, ids.COMPANION_COMPONENT, signing_key=signing_key,
+                                   allowed_systems=frozenset(allowed),
+                                   light_ids=mc.TICK_MESSAGES)
         self.var = (scenario.sensor.sigma_m**2, scenario.sensor.sigma_m**2)
         self.bringup = Bringup(BringupConfig(autopilot_type(cfg.autopilot_type), cfg.altitude_m,
                                              standard_streams(1.0 / scenario.dt_s),
@@ -229,8 +234,8 @@ class CompanionNode:
         chunks, noise counted) or a datagram."""
         now_s = time.time() if self.key else None
         try:
-            msgs = self.codec.feed(data, now_s=now_s) if stream else self.codec.decode(
-                data, now_s=now_s)
+            c = self.link_codec
+            msgs = c.feed(data, now_s=now_s) if stream else c.decode(data, now_s=now_s)
             self.counters["autopilot_messages"] += len(msgs)
             self._receive(msgs, None, True)
         except Exception:  # a bug must not close the link or kill the flight loop

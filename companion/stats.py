@@ -54,6 +54,7 @@ def node_stats(node: CompanionNode) -> dict[str, Any]:
         "codec": node.codec.counters.as_dict(),
         # the autopilot's link: its URL, bytes each way, frames unsent, (re)connections
         "autopilot_link": {"url": str(node.link.url), **node.link.counters},
+        "autopilot_link_codec": node.link_codec.counters.as_dict(),
         "internal_errors": node.internal_errors,
         "scheduling": scheduling(),
         # observation in -> published (fused) estimate out: includes the consensus rounds

@@ -100,6 +100,9 @@ class Bridge:
             data = self.udp.recv(65536)
         except OSError:
             return
+        self.down_datagram(data)
+
+    def down_datagram(self, data: bytes) -> None:
         now = time.monotonic()
         if self._write_stream(data):
             for frame in framing.split_frames(data):
@@ -245,6 +248,51 @@ class TcpBridge(Bridge):
         if self.client is not None:
             self.client.close()
         self.server.close()
+
+
+class UdpBridge(Bridge):
+    """What a router does for a companion on `udpin:`: the autopilot's datagrams to the
+    companion's port, the companion's back, from one socket. A first HEARTBEAT of its own
+    (signed with `key`, if any) opens the autopilot's streams to it, as a station's does."""
+
+    def __init__(self, autopilot: tuple[str, int], companion_port: int,
+                 key: bytes | None = None):
+        super().__init__(autopilot)
+        self.companion = ("127.0.0.1", companion_port)
+        self.key = key
+        self._sel.modify(self.udp, selectors.EVENT_READ, self._datagram)
+
+    def start(self) -> Bridge:
+        gcs = mc.Codec(255, 190, signing_key=self.key)
+        hb = d.MAVLink_heartbeat_message(d.MAV_TYPE_GCS, d.MAV_AUTOPILOT_INVALID, 0, 0,
+                                         d.MAV_STATE_ACTIVE, 3)
+        self._kick = gcs.encode(hb, now_s=time.time())
+        return super().start()
+
+    def _loop(self) -> None:
+        while not self.down and not self._stop.is_set():  # until the autopilot streams
+            with contextlib.suppress(OSError):
+                self.udp.sendto(self._kick, self.autopilot)
+            for key, _ in self._sel.select(timeout=0.2):
+                key.data()
+        super()._loop()
+
+    def _datagram(self) -> None:
+        try:
+            data, addr = self.udp.recvfrom(65536)
+        except OSError:
+            return
+        if addr == self.autopilot:
+            self.down_datagram(data)
+        elif addr == self.companion:
+            self.from_stream(data)
+
+    def _write_stream(self, data: bytes) -> bool:
+        try:
+            self.udp.sendto(data, self.companion)
+        except OSError:  # the companion not there (yet, or any more)
+            return False
+        return True
 
 
 def bytes_per_s(frames: list[tuple[float, int]], t0: float, t1: float) -> float:

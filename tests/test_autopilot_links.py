@@ -14,6 +14,7 @@ import contextlib
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -21,7 +22,7 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
-from link_helpers import PtyBridge, TcpBridge
+from link_helpers import PtyBridge, TcpBridge, UdpBridge
 
 from companion.config import config_from_args
 from companion.links import (
@@ -235,12 +236,14 @@ def test_tcp_reconnects_when_the_server_restarts() -> None:
     asyncio.run(main())
 
 
-def test_udpin_answers_whoever_sent_last() -> None:
-    import socket
-
+def _free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
+        return int(probe.getsockname()[1])
+
+
+def test_udpin_answers_whoever_sent_last() -> None:
+    port = _free_udp_port()
     peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     peer.bind(("127.0.0.1", 0))
     peer.settimeout(5)
@@ -286,7 +289,7 @@ def test_the_free_clock_takes_telemetry_from_a_stream_link_only() -> None:
     assert node.bringup.view.heartbeat_s is None
     node.on_link_data(hb[5:], True)  # the rest of the frame: now whole
     assert node.bringup.view.heartbeat_s is not None
-    assert node.counters["autopilot_messages"] == 1 and node.codec.counters.bad_frame == 1
+    assert node.counters["autopilot_messages"] == 1 and node.link_codec.counters.bad_frame == 1
 
 
 # -- a companion flies over each stream link -----------------------------------------------
@@ -314,16 +317,19 @@ def test_companions_fly_over_a_921600_baud_pty_and_over_tcp_signed(tmp_path: Pat
     plan = PortPlan(base)
     serial = PtyBridge(("127.0.0.1", plan.autopilot(1))).start()
     tcp = TcpBridge(("127.0.0.1", plan.autopilot(2))).start()
+    udpin_port = _free_udp_port()
+    udp = UdpBridge(("127.0.0.1", plan.autopilot(3)), udpin_port, bytes.fromhex("5a" * 32))
     common = ["--scenario", str(PAPER), "--base-port", str(base), "--signing-key", str(key)]
     sim = _start(["-m", "sim", *common, "--plain", "--gcs", "none", "--wait-followers", "0",
                   "--duration", "90", "--out", str(tmp_path)], tmp_path / "sim.log")
-    urls = {1: f"serial:{serial.device}:921600", 2: f"tcp:127.0.0.1:{tcp.port}"}
+    urls = {1: f"serial:{serial.device}:921600", 2: f"tcp:127.0.0.1:{tcp.port}",
+            3: f"udpin:127.0.0.1:{udpin_port}"}
     companions = {i: _start(["-m", "companion", "--id", str(i), *common, "--clock", "free",
                              "--autopilot", url, "--altitude", str(ALTITUDE_M),
                              "--land-timeout", "30", "--stats",
                              str(tmp_path / f"uav{i}-stats.json")], tmp_path / f"uav{i}.log")
                   for i, url in urls.items()}
-    bridges = {1: serial, 2: tcp}
+    bridges: dict[int, PtyBridge | TcpBridge | UdpBridge] = {1: serial, 2: tcp, 3: udp.start()}
     try:
         deadline = time.monotonic() + 60
         while not all(b.vehicle.altitude_m >= 0.9 * ALTITUDE_M for b in bridges.values()):
@@ -347,7 +353,7 @@ def test_companions_fly_over_a_921600_baud_pty_and_over_tcp_signed(tmp_path: Pat
         for b in bridges.values():
             b.close()
     logs = {i: (tmp_path / f"uav{i}.log").read_text()[-2000:] for i in companions}
-    assert codes == {1: 0, 2: 0}, logs
+    assert codes == {1: 0, 2: 0, 3: 0}, logs
     for i, b in bridges.items():
         stats = json.loads((tmp_path / f"uav{i}-stats.json").read_text())
         phases = [p for _, p in stats["bringup"]]
@@ -355,18 +361,22 @@ def test_companions_fly_over_a_921600_baud_pty_and_over_tcp_signed(tmp_path: Pat
                               "takeoff", "climb", "fly"], (i, phases)
         assert phases[-1] == "done" and phases[phases.index("fly") + 1] == "land", (i, phases)
         link = stats["autopilot_link"]
-        assert link["url"] == urls[i] and link["connects"] == 1 and link.get("unsent", 0) == 0
+        assert link["url"] == urls[i] and link.get("connects", 1) == 1
+        # udpin: its first heartbeats find nobody to answer yet (the autopilot talks first)
+        assert link.get("unsent", 0) <= (5 if b is udp else 0), link
         # every frame the companion wrote reached the bridge whole, and every frame the
         # autopilot sent was decoded: nothing lost, nothing refused
         assert len(b.up) == link["sent_frames"] and b.splitter.skipped == 0, (i, link)
         decoded = stats["counters"]["autopilot_messages"]
         if b is serial:
             assert decoded == len(b.down) - unread, (len(b.down), unread)
-        else:  # a closed TCP socket's unread bytes go with it: the frames of the companion's
-            # last moments (exact counts: the pty, and the benchmark)
-            assert 0 <= len(b.down) - decoded <= 0.05 * len(b.down), (len(b.down), decoded)
-        codec = stats["codec"]
-        assert codec["bad_signature"] == codec["unsigned"] == codec["bad_crc"] == 0, codec
+        else:  # a socket has no "unread" to look at: every frame sent down before the
+            # companion's last frame up (50 ms of margin) was decoded
+            last_up = b.up[-1][0]
+            assert decoded >= sum(t < last_up - 0.05 for t, _ in b.down), (i, decoded)
+        codec = stats["autopilot_link_codec"]  # every frame that came decoded and admitted
+        assert codec["decoded"] == decoded and sum(codec.values()) == codec["received"] + (
+            decoded), codec
         setpoints = Counter(b.up_ids)[d.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT]
         assert setpoints >= 10 * FLY_S * 0.8, (i, Counter(b.up_ids))
         armed_modes = {mode for _, armed, mode in b.vehicle.heartbeats if armed}
