@@ -2,9 +2,9 @@
 
 The URL forms and their one-line errors; each link kind on real descriptors (a pty pair,
 TCP on loopback, UDP), a byte stream with noise and frames split across reads decoded
-and the noise counted, a TCP server that goes away reconnected to; and two companions
-that bring their simulated vehicles up, fly and land over a 921600-baud pty and over a
-TCP server, each bridged to the plain simulator's UDP autopilot port, signed.
+and the noise counted, a TCP server that goes away reconnected to; and three companions
+that bring their simulated vehicles up, fly and land over a 921600-baud pty, over a TCP
+server and on udpin, each bridged to the plain simulator's UDP autopilot port, signed.
 """
 
 from __future__ import annotations
@@ -306,11 +306,12 @@ def _start(args: list[str], log: Path) -> subprocess.Popen:
 
 
 @pytest.mark.timeout(120)
-def test_companions_fly_over_a_921600_baud_pty_and_over_tcp_signed(tmp_path: Path) -> None:
+def test_companions_fly_over_a_921600_baud_pty_tcp_and_udpin_signed(tmp_path: Path) -> None:
     """Streams, GUIDED, arm, take-off, setpoints, and the landing on SIGTERM, over each link:
-    the plain simulator (SITL-like, signed) behind a pty bridge (uav 1) and a TCP bridge
-    (uav 2). The free clock takes the vehicle's telemetry from that link only, and an
-    unsigned or wrongly signed packet would be refused by either end."""
+    the plain simulator (SITL-like, signed) behind a pty bridge (uav 1), a TCP bridge
+    (uav 2) and a UDP router to a udpin port (uav 3). The free clock takes the vehicle's
+    telemetry from that link only, and an unsigned or wrongly signed packet would be
+    refused by either end."""
     key = tmp_path / "key"
     key.write_text("5a" * 32)
     base = free_base_port(8)
