@@ -286,6 +286,7 @@ class _StreamLink:
     def lost(self, exc: BaseException | None = None) -> None:
         if exc is not None:
             log.info("autopilot link %s: %s", self.url, exc)
+        self.connected = False  # from now on frames are unsent, not written to nowhere
         if self._lost is not None and not self._lost.done():
             self._lost.set_result(None)
 

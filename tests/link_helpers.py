@@ -260,6 +260,7 @@ class UdpBridge(Bridge):
         super().__init__(autopilot)
         self.companion = ("127.0.0.1", companion_port)
         self.key = key
+        self.heard = False  # from the companion: until then its port may not be bound yet
         self._sel.modify(self.udp, selectors.EVENT_READ, self._datagram)
 
     def start(self) -> Bridge:
@@ -285,14 +286,16 @@ class UdpBridge(Bridge):
         if addr == self.autopilot:
             self.down_datagram(data)
         elif addr == self.companion:
+            self.heard = True
             self.from_stream(data)
 
     def _write_stream(self, data: bytes) -> bool:
+        """Sent always (udpin waits to be spoken to); counted once the companion spoke."""
         try:
             self.udp.sendto(data, self.companion)
         except OSError:  # the companion not there (yet, or any more)
             return False
-        return True
+        return self.heard
 
 
 def bytes_per_s(frames: list[tuple[float, int]], t0: float, t1: float) -> float:
