@@ -178,6 +178,26 @@ def test_serial_over_a_pty_joins_split_frames_and_counts_the_noise() -> None:
     assert link.counters["connects"] == 1 and link.counters["sent_frames"] == 2
 
 
+def test_a_serial_device_that_goes_away_is_lost_and_its_frames_counted() -> None:
+    master, slave = os.openpty()
+    host = Host()
+    link = make_link(LinkUrl("serial", os.ttyname(slave), 921600), host)
+    assert isinstance(link, SerialLink)
+    os.close(slave)  # the link's own descriptor keeps the device
+
+    async def body() -> None:
+        await _until(lambda: link.connected)
+        os.write(master, _frames(1)[0])
+        await host.until(1)
+        os.close(master)  # the adapter is pulled: the device reads EIO
+        await _until(lambda: link.counters["disconnects"] == 1)
+        link.send(_frames(1)[0])
+
+    asyncio.run(_run(link, body))
+    assert link.counters["connects"] == 1 and link.counters["unsent"] == 1
+    assert not link.connected
+
+
 def test_a_serial_device_that_is_not_there_yet_is_retried() -> None:
     host = Host()
     link = make_link(LinkUrl("serial", "/nonexistent/ttyUSB9", 921600), host)
@@ -290,6 +310,14 @@ def test_the_free_clock_takes_telemetry_from_a_stream_link_only() -> None:
     node.on_link_data(hb[5:], True)  # the rest of the frame: now whole
     assert node.bringup.view.heartbeat_s is not None
     assert node.counters["autopilot_messages"] == 1 and node.link_codec.counters.bad_frame == 1
+    # a ground station's command, routed to the companion by the autopilot (as ArduPilot
+    # routes component 191's messages to its serial port): answered on that link
+    land = d.MAVLink_command_long_message(1, ids.COMPANION_COMPONENT, d.MAV_CMD_NAV_LAND, 0,
+                                          0, 0, 0, 0, 0, 0, 0)
+    unsent, sent = node.link.counters["unsent"], node.counters["sent"]
+    node.on_link_data(mc.Codec(ids.GROUND_SYSTEM, ids.GROUND_COMPONENT).encode(land), True)
+    assert node.link.counters["unsent"] == unsent + 1  # the ack, on the (not opened) link
+    assert node.counters["sent"] == sent + 1
 
 
 # -- a companion flies over each stream link -----------------------------------------------
