@@ -445,4 +445,4 @@ LINK_KINDS: dict[str, LinkKind] = {k.name: k for k in (
 )}
 """Every autopilot link kind, by its URL scheme."""
 ALIASES = {"udp": "udpout"}
-"""Other schemes for a kind: `udp:` keeps the companion's earlier meaning, udpout."""
+"""Other schemes for a kind: `udp:` is udpout here (mavutil's `udp:` master listens)."""
