@@ -104,8 +104,8 @@ class MemoryCompanion(CompanionNode):
     async def open(self) -> None:
         self._transport = cast(asyncio.DatagramTransport, self.net.bind(
             self.cfg.ports.companion(self.uav), _Socket(self), "companion"))
-        await self.links.open(self._sendto)  # the hub's address, on the in-memory network
-        self._autopilot = self.cfg.autopilot_address()
+        await self.links.open(self.sendto)  # the hub's address, on the in-memory network
+        await self.link.open()
 
 
 def fly(scenario_path: Path, duration_s: float, out: Path) -> dict:
