@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fleettrack.core import models
 from fleettrack.core.follower import FusionConfig
 from fleettrack.core.topology import TopologySpec
 from fleettrack.core.types import FaultKind, VerdictState
@@ -84,15 +85,26 @@ def flag_states_all(ref: RunResult, world: World
 
 
 def centralized_err2(world: World, run: int) -> np.ndarray:
-    """A plain filterpy KF over every delivered observation (sequential updates)."""
+    """A plain filterpy KF over every delivered observation (sequential updates); for a
+    model that adapts, its process-noise levels weighed by the step's observations
+    combined, and the final's inflation added (`TrackFilter.adapt`, `inflation`)."""
     sc = world.scenario
     kf, u = filterpy_filter(sc)
+    modes = sc.model().adaptation()
     out = np.empty(world.steps)
     for k in range(world.steps):
         kf.predict(u=u)
-        for i in range(sc.n_uavs):
-            if world.delivered[run, k, i]:
-                kf.update(world.z[run, k, i], R=np.diag(world.var_m2[i]))
+        got = np.flatnonzero(world.delivered[run, k])
+        if modes is not None:
+            if got.size:
+                info = sum(1.0 / world.var_m2[i] for i in got)
+                zbar = sum(world.z[run, k, i] / world.var_m2[i] for i in got) / info
+                modes.weigh(zbar - kf.x[:2], np.diag(kf.P)[:2] + 1.0 / info, sc.dt_s)
+            modes.advance(sc.dt_s)
+        for i in got:
+            kf.update(world.z[run, k, i], R=np.diag(world.var_m2[i]))
+        if modes is not None:
+            kf.P = kf.P + models.full_matrix(modes.inflation())
         e = kf.x[:2] - world.truth[run, k, :2]
         out[k] = e @ e
     return out

@@ -100,6 +100,7 @@ class FollowerConfig:
         if not 1 <= self.uav <= self.n:
             raise ValueError(f"uav must be 1..{self.n}, got {self.uav}")
         topology_of(self)  # an impossible graph (ring-k with 2k >= n) fails here
+        rules.check_model(self.fusion.kind, self.model)
         if not SENSOR_TESTS[self.fdi.sensor_test].needs_predictions:
             try:
                 self.fusion.kind.check(self.fusion.iterations, True)
@@ -298,6 +299,7 @@ class Follower:
             self.counters.observations_isolated += 1
         if use:
             self.counters.observations_used += 1
+        self.filter.adapt(z if use else None, R)
 
         rnd = _Round(t_s=t_s, stage=0)
         self._round = rnd
@@ -423,6 +425,9 @@ class Follower:
         assert self._round is not None
         if self._reinit:
             x, P = self._reinitialised(x)
+        extra = self.filter.inflation()
+        if extra is not None:
+            P = P + extra
         self.filter.set_state(x, P)
         self._carry = self._round.state
         final = Estimate(self.config.uav, self._round.t_s, FINAL_STAGE, x.copy(), P.copy())

@@ -40,6 +40,9 @@ class TrackFilter:
         self._B = np.eye(n)
         self.t_s = float(t0_s)
         self._step: tuple[float, tuple[FloatArray, FloatArray, FloatArray]] | None = None
+        self.modes = model.adaptation()
+        """The model's own process-noise estimate, when it has one (`models.AdaptiveCV`)."""
+        self._dt = 0.0
 
     @property
     def x(self) -> FloatArray:
@@ -72,6 +75,29 @@ class TrackFilter:
             F, Q, Bu = self.matrices(dt)
             self.kf.predict(u=Bu, B=self._B, F=F, Q=Q)
             self.t_s = t_s
+            self._dt = dt
+
+    def adapt(self, z: FloatArray | None, R: FloatArray | None) -> None:
+        """The step's turn of the process-noise estimate (a model without one: nothing):
+        its levels weighed by the observation the step uses (`z`, None for none) against
+        the prediction, then moved on to the next step (`inflation`). Once per step,
+        after `predict_to` and before the update. The models are axis-separable and the
+        observation's covariance diagonal: each axis is weighed on its own."""
+        if self.modes is None:
+            return
+        if z is not None and R is not None:
+            x, P = self.kf.x, self.kf.P
+            y = np.array([z[0] - x[0], z[1] - x[1]])
+            s = np.array([P[0, 0] + R[0, 0], P[1, 1] + R[1, 1]])
+            self.modes.weigh(y, s, self._dt)
+        self.modes.advance(self._dt)
+
+    def inflation(self) -> FloatArray | None:
+        """What the step's final covariance gains (`models.ModeProbabilities.inflation`),
+        None for a model without a process-noise estimate."""
+        if self.modes is None:
+            return None
+        return models.full_matrix(self.modes.inflation())
 
     def update(self, z: FloatArray, R: FloatArray) -> None:
         """Measurement update (filterpy's Joseph form, kept for numerical symmetry)."""

@@ -25,6 +25,7 @@ form in `evaluation.algebra` for the batch engine), chosen in `Scenario.model`.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Hashable
 from dataclasses import dataclass
 from typing import Protocol, cast
@@ -38,6 +39,11 @@ AXES = 2
 
 class MotionModel(Hashable, Protocol):
     """What a filter needs from a motion model."""
+
+    def adaptation(self) -> ModeProbabilities | None:
+        """A fresh estimate of the model's own process noise, for a filter that runs it
+        (None: the model is fixed)."""
+        ...
 
     @property
     def order(self) -> int:
@@ -95,6 +101,9 @@ class ConstantVelocity:
     def u1(self, dt: float) -> FloatArray:
         return np.zeros((AXES, 2))
 
+    def adaptation(self) -> ModeProbabilities | None:
+        return None
+
 
 @dataclass(frozen=True, slots=True)
 class PaperLTI:
@@ -135,6 +144,9 @@ class PaperLTI:
     def u1(self, dt: float) -> FloatArray:
         return np.array([[self.b_mps[0] * dt], [self.b_mps[1] * dt]])
 
+    def adaptation(self) -> ModeProbabilities | None:
+        return None
+
 
 def F(model: MotionModel, dt: float) -> FloatArray:
     return full_matrix(model.F1(dt))
@@ -154,3 +166,138 @@ def velocity_of(model: MotionModel, x: FloatArray, dt: float) -> tuple[float, fl
         return float(x[2]), float(x[3])
     x_next = F(model, dt) @ x + u(model, dt)
     return float((x_next[0] - x[0]) / dt), float((x_next[1] - x[1]) / dt)
+
+
+ADAPTIVE_Q_MODES: tuple[float, ...] = tuple(10.0 ** (e / 2.0) for e in range(-6, 3))
+"""The adaptive model's white-acceleration PSDs (m^2/s^3): half decades 0.001 .. 10, from a
+ship's drift to a multicopter's stops and reversals."""
+ADAPTIVE_SOJOURN_S = 5.0
+"""Mean time the adaptive model's noise level stays put before it moves to a neighbouring
+one: a manoeuvre of a few seconds is followed within it, a straight leg settles in it."""
+
+
+def cv_unit(dt: float) -> FloatArray:
+    """The per-axis CV process noise of a unit PSD over dt."""
+    return np.array([[dt**3 / 3.0, dt**2 / 2.0], [dt**2 / 2.0, dt]], dtype=np.float64)
+
+
+@dataclass(frozen=True, slots=True)
+class AdaptiveCV:
+    """Nearly-constant velocity whose white-acceleration PSD the filter estimates online.
+
+    A bank of CV modes that differ only in their PSD (`q_modes`); the filter keeps one
+    Gaussian and a probability per mode (`ModeProbabilities`). All modes share F, so the
+    mixture's prediction from one Gaussian is that Gaussian predicted with the
+    probability-weighted PSD: the filter stays one Gaussian, which every fusion rule fuses
+    as it is. The split that keeps a fleet's messages exact: F and Q here are the
+    lowest mode's (what everyone predicts anything with, a neighbour's estimate too), and
+    a follower adds the rest, (q - q_modes[0]) times the unit CV noise of the step, to its
+    published covariance at the end of the step (`ModeProbabilities.inflation`), so its
+    neighbours see it in its estimate and no one needs another's PSD. `q_a` is the PSD a
+    truth drawn from the model moves with (the filter does not use it).
+    """
+
+    q_modes: tuple[float, ...] = ADAPTIVE_Q_MODES
+    sojourn_s: float = ADAPTIVE_SOJOURN_S
+    q_a: float = 0.01
+
+    def __post_init__(self) -> None:
+        if len(self.q_modes) < 2 or not all(q > 0 for q in self.q_modes):
+            raise ValueError(f"q_modes must be two or more PSDs > 0, got {self.q_modes}")
+        if list(self.q_modes) != sorted(self.q_modes):
+            raise ValueError(f"q_modes must be increasing, got {self.q_modes}")
+        if not self.sojourn_s > 0:
+            raise ValueError(f"sojourn_s must be > 0, got {self.sojourn_s}")
+        if not self.q_a >= 0:
+            raise ValueError(f"q_a must be >= 0, got {self.q_a}")
+
+    @property
+    def order(self) -> int:
+        return 2
+
+    def F1(self, dt: float) -> FloatArray:
+        return np.array([[1.0, dt], [0.0, 1.0]])
+
+    def Q1(self, dt: float) -> FloatArray:
+        return self.q_modes[0] * cv_unit(dt)
+
+    def u1(self, dt: float) -> FloatArray:
+        return np.zeros((AXES, 2))
+
+    def adaptation(self) -> ModeProbabilities:
+        return ModeProbabilities(self)
+
+    def truth(self) -> ConstantVelocity:
+        """The model a truth drawn from this one moves with."""
+        return ConstantVelocity(self.q_a)
+
+    def leave_probability(self, dt: float) -> float:
+        """Probability of moving to a neighbouring level within a step of dt."""
+        return -math.expm1(-dt / self.sojourn_s)
+
+
+def mode_transition(mu: FloatArray, leave: float) -> FloatArray:
+    """One step of the levels' Markov chain on axis 0 of `mu` (any trailing shape): a level
+    is left with probability `leave`, half to each neighbour (the end levels keep the half
+    that has nowhere to go)."""
+    half = 0.5 * leave
+    out = (1.0 - leave) * mu
+    out[1:] += half * mu[:-1]
+    out[:-1] += half * mu[1:]
+    out[0] += half * mu[0]
+    out[-1] += half * mu[-1]
+    return out
+
+
+def spread(dt_last: float, dt: float) -> float:
+    """Position variance that a unit PSD of inflation at the end of a step of `dt_last`
+    contributes after the next prediction by `dt`: (F U F')[0, 0], U = `cv_unit(dt_last)`."""
+    a, b = dt_last, dt
+    return a**3 / 3.0 + b * a * a + b * b * a
+
+
+def mode_update(mu: FloatArray, q_modes: FloatArray, q_last: FloatArray | float, c: float,
+                y: FloatArray, s: FloatArray) -> FloatArray:
+    """The levels' probabilities after a position observation, each axis on its own.
+
+    `mu` (M, ...) before it; `y` (AXES, ...) the innovation against the prediction and `s`
+    (AXES, ...) its variance, which holds the last inflation at level `q_last` (`spread` c
+    per unit PSD): under level m the variance is s + (q_m - q_last) c.
+    """
+    qm = q_modes.reshape((-1,) + (1,) * (y.ndim - 1))
+    dq = (qm - q_last) * c  # (M, ...): each level's position variance beyond the one used
+    sm = s[None] + dq[:, None]
+    ll = -0.5 * (np.log(sm) + y[None] * y[None] / sm).sum(axis=1)
+    ll -= ll.max(axis=0)
+    w = mu * np.exp(ll)
+    return cast(FloatArray, w / w.sum(axis=0))
+
+
+class ModeProbabilities:
+    """One filter's belief over an `AdaptiveCV`'s levels; time is an argument.
+
+    Each step: `weigh` by the observation used (if any), then `advance` by the step's dt,
+    which fixes the PSD of the step's `inflation` (the probability-weighted level). At
+    the start every level is equally likely, and the last inflation counts as none.
+    """
+
+    def __init__(self, model: AdaptiveCV) -> None:
+        self.model = model
+        self.q_modes = np.array(model.q_modes)
+        self.mu = np.full(len(model.q_modes), 1.0 / len(model.q_modes))
+        self.q_last = float(model.q_modes[0])
+        self.dt_last: float | None = None
+
+    def weigh(self, y: FloatArray, s: FloatArray, dt: float) -> None:
+        c = spread(dt if self.dt_last is None else self.dt_last, dt)
+        self.mu = mode_update(self.mu, self.q_modes, self.q_last, c, y, s)
+
+    def advance(self, dt: float) -> None:
+        self.mu = mode_transition(self.mu, self.model.leave_probability(dt))
+        self.q_last = float(self.mu @ self.q_modes)
+        self.dt_last = dt
+
+    def inflation(self) -> FloatArray:
+        """The per-axis covariance the step's final gains: (q - q_modes[0]) `cv_unit(dt)`."""
+        dt = 0.0 if self.dt_last is None else self.dt_last
+        return (self.q_last - float(self.q_modes[0])) * cv_unit(dt)

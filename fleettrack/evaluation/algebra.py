@@ -99,8 +99,8 @@ class CVOps:
 
     order = 2
 
-    def __init__(self, model: models.ConstantVelocity):
-        self.q = model.q_a
+    def __init__(self, q_a: float):
+        self.q = q_a
 
     def predict(self, x: Vec, P: Sym, dt: float) -> tuple[Vec, Sym]:
         return self.predict_age(x, P, dt)  # type: ignore[arg-type]
@@ -315,10 +315,51 @@ class LTIOps:
 
 def axis_ops(model: models.MotionModel) -> AxisOps:
     if isinstance(model, models.ConstantVelocity):
-        return CVOps(model)
+        return CVOps(model.q_a)
+    if isinstance(model, models.AdaptiveCV):
+        return CVOps(model.q_modes[0])  # the fixed part; `BatchModes` adds the rest
     if isinstance(model, models.PaperLTI):
         return LTIOps(model)
     raise TypeError(f"no vectorized kernel for {type(model).__name__}")
+
+
+class BatchModes:
+    """`models.ModeProbabilities` on arrays: one belief per (run, follower), levels first
+    ((M, *shape)); the same forms (`models.mode_update`, `mode_transition`)."""
+
+    def __init__(self, model: models.AdaptiveCV, shape: tuple[int, ...]) -> None:
+        self.model = model
+        self.q_modes = np.array(model.q_modes)
+        M = len(model.q_modes)
+        self.mu = np.full((M, *shape), 1.0 / M)
+        self.q_last = np.full(shape, float(model.q_modes[0]))
+        self.dt_last: float | None = None
+
+    def step(self, y: np.ndarray, s: np.ndarray, use: np.ndarray, dt: float) -> None:
+        """`weigh` where `use` ((*shape) bool) with innovations `y` and their variances `s`
+        (AXES, *shape), then `advance` by dt."""
+        if use.any():
+            c = models.spread(dt if self.dt_last is None else self.dt_last, dt)
+            w = models.mode_update(self.mu, self.q_modes, self.q_last, c,
+                                   np.where(use, y, 0.0), s)
+            self.mu = np.where(use, w, self.mu)
+        self.mu = models.mode_transition(self.mu, self.model.leave_probability(dt))
+        self.q_last = np.tensordot(self.q_modes, self.mu, axes=1)
+        self.dt_last = dt
+
+    def inflate(self, P: Sym) -> Sym:
+        """P plus the step's inflation, (q - q_modes[0]) times the unit CV noise of dt."""
+        a = 0.0 if self.dt_last is None else self.dt_last
+        dq = self.q_last - self.q_modes[0]
+        p00, p01, p11 = P
+        return p00 + dq * (a**3 / 3.0), p01 + dq * (a**2 / 2.0), p11 + dq * a
+
+
+def batch_modes(model: models.MotionModel, shape: tuple[int, ...]) -> BatchModes | None:
+    """The vectorized process-noise estimate of a model that has one (None: fixed)."""
+    if isinstance(model, models.AdaptiveCV):
+        return BatchModes(model, shape)
+    return None
 
 
 def trace_pos(P: Sym) -> np.ndarray:

@@ -59,6 +59,7 @@ def run_batch(world: World, record: bool = False,
     ops = al.axis_ops(sc.model())
     o = ops.order
     R, K, N = world.runs, world.steps, sc.n_uavs
+    modes = al.batch_modes(sc.model(), (R, N))
     A = 2
     rule = sc.fusion.rule
     rounds = sc.fusion.rounds
@@ -262,6 +263,9 @@ def run_batch(world: World, record: bool = False,
             isolated = np.where(isolated, any_alarm, all_alarm)
             use = delivered & ~isolated
 
+        if modes is not None:  # the process-noise estimate's turn (`TrackFilter.adapt`)
+            modes.step(z - x[0], P[0] + var, use, dt)
+
         # -- local update, fusion: the rule's mirror (`batch_rules`) --
         if force is not None and force.alone.any() and fuser.alone_is_local:
             x, P = force.alone_local(ops, fuser.fuse(k, x, P, z, use, linkf), x, P, z, use,
@@ -284,6 +288,9 @@ def run_batch(world: World, record: bool = False,
                      np.where(reinit, vel_var0, P[2]))
             else:
                 P = (np.where(reinit, 1.0 / info, P[0]),)
+
+        if modes is not None:
+            P = modes.inflate(P)
 
         # -- who heard whom this step (any stage), and the finals received --
         heard = link.any(axis=0)  # (D, R, N)
@@ -375,10 +382,12 @@ def centralized_err2(sc: Scenario, t_s: np.ndarray, zs: np.ndarray, dels: np.nda
     P: al.Sym = ((np.full((A, R), diag[0]),) if o == 1 else
                  (np.full((A, R), diag[0]), np.zeros((A, R)), np.full((A, R), diag[1])))
     out = np.empty((K, R))
+    modes = al.batch_modes(sc.model(), (R,))
     t_prev = 0.0
     for k in range(K):
         t = float(t_s[k])
         x, P = ops.predict(x, P, t - t_prev)
+        dt = t - t_prev
         t_prev = t
         # the N scalar updates of one step collapse into one with the summed information
         dinfo = dels[k] / var
@@ -386,8 +395,12 @@ def centralized_err2(sc: Scenario, t_s: np.ndarray, zs: np.ndarray, dels: np.nda
         zbar = (dinfo * np.ascontiguousarray(zs[k])).sum(axis=-1)
         has = info > 0
         safe = np.where(has, info, 1.0)
+        if modes is not None:
+            modes.step(zbar / safe - x[0], P[0] + 1.0 / safe, has.all(axis=0), dt)
         ux, uP = ops.update(x, P, zbar / safe, 1.0 / safe)
         x, P = al.where_vec(has, ux, x), al.where_vec(has, uP, P)
+        if modes is not None:
+            P = modes.inflate(P)
         e = x[0] - truths[k]
         out[k] = e[0] * e[0] + e[1] * e[1]
     return out

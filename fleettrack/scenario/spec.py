@@ -16,7 +16,7 @@ from typing import Any, cast
 from fleettrack.core import limits, models
 from fleettrack.core.fdi import SENSOR_TESTS, FdiConfig
 from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRule
-from fleettrack.core.rules import FUSION_RULES
+from fleettrack.core.rules import FUSION_RULES, check_model
 from fleettrack.core.topology import TOPOLOGIES, Graph, TopologySpec, build, topology_of
 from fleettrack.core.types import FaultKind
 from fleettrack.faults import BY_NAME, SCHEDULED_TYPES
@@ -35,7 +35,7 @@ class ScenarioError(ValueError):
 
 @dataclass(frozen=True, slots=True)
 class TargetSpec:
-    model: str = "cv"
+    model: str = "adaptive"
     position_m: tuple[float, float] = (0.0, 0.0)
     velocity_mps: tuple[float, float] = (8.0, 6.0)
     q_a: float = 0.01
@@ -140,10 +140,7 @@ class Scenario:
         return topology_of(self)
 
     def model(self) -> models.MotionModel:
-        t = self.target
-        if t.model == "lti":
-            return models.PaperLTI(t.gamma, t.b_mps, t.q_m2, self.dt_s)
-        return models.ConstantVelocity(t.q_a)
+        return target_model(self.target, self.dt_s)
 
     def follower_config(self, uav: int) -> FollowerConfig:
         return FollowerConfig(
@@ -172,6 +169,16 @@ class Scenario:
 
     def without_faults(self) -> Scenario:
         return replace(self, faults=(), name=f"{self.name} (fault-free)")
+
+
+def target_model(t: TargetSpec, dt_s: float) -> models.MotionModel:
+    """The filter's motion model: `target.model`, "adaptive" unless the scenario names one
+    (its `q_a` is then only the nominal PSD a truth drawn from the model moves with)."""
+    if t.model == "lti":
+        return models.PaperLTI(t.gamma, t.b_mps, t.q_m2, dt_s)
+    if t.model == "adaptive":
+        return models.AdaptiveCV(q_a=t.q_a)
+    return models.ConstantVelocity(t.q_a)
 
 
 # -- parsing ---------------------------------------------------------------------
@@ -455,7 +462,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     except ValueError as exc:
         raise ScenarioError(f"fleet.topology: {exc}") from None
     tgt = TargetSpec(
-        model=target.choice("model", "cv", ("cv", "lti")),
+        model=target.choice("model", "adaptive", ("adaptive", "cv", "lti")),
         position_m=target.pair("position_m", (0.0, 0.0), "position_m"),
         velocity_mps=target.pair("velocity_mps", (8.0, 6.0), "velocity_mps"),
         q_a=target.number("q_a", 0.01, lo=0.0, limit="q_a"),
@@ -477,6 +484,10 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
                             "target's path: keep one")
     sens = _sensor(sensor, dt, duration)
     rule = cast(FusionRule, fus.choice("rule", "icf", tuple(FUSION_RULES)))
+    try:
+        check_model(FUSION_RULES[rule], target_model(tgt, dt))
+    except ValueError as exc:
+        raise ScenarioError(f"target.model: {exc}") from None
     window = fdi.integer("window", 10, lo=1, hi=1000)
     min_samples = fdi.integer("min_samples", min(5, window), lo=1, hi=1000)
     if min_samples > window:

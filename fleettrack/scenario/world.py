@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fleettrack.core import models
 from fleettrack.core.topology import formation_layout, in_force
 from fleettrack.core.types import FaultKind, FloatArray
 from fleettrack.scenario.spec import FaultSpec, Scenario
@@ -115,6 +116,8 @@ def generate(scenario: Scenario, runs: int, seed: int, first_run: int = 0,
     """Draw `runs` runs (indices first_run.. of seed `seed`). `truth` overrides the target path;
     `positions` ((K, N, 2), a range topology only) the followers' formation slots."""
     model = scenario.model()
+    if isinstance(model, models.AdaptiveCV):
+        model = model.truth()  # the filter's model has no one PSD: the truth's is q_a
     K, N, dt = scenario.steps, scenario.n_uavs, scenario.dt_s
     stages = scenario.fusion.rounds + 1
     t: FloatArray = dt * np.arange(1, K + 1, dtype=np.float64)

@@ -101,6 +101,14 @@ def own_estimate(host: RuleHost, t_s: float, use: bool, z: FloatArray | None,
     return Estimate(host.uav, t_s, 0, f.x.copy(), f.P.copy())
 
 
+def check_model(rule: FusionRule, model: Any) -> None:
+    """ValueError (one line) when `rule` cannot run `model`: a rule that supports only some
+    models says so with a `check_model(model)` of its own; every other rule runs any."""
+    own = getattr(rule, "check_model", None)
+    if own is not None:
+        own(model)
+
+
 def _registry() -> dict[str, FusionRule]:
     from fleettrack.core.rules.ci import CovarianceIntersection
     from fleettrack.core.rules.icf import InformationConsensus

@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -123,6 +124,13 @@ class ObservationRelay:
         if sensor_test_needs_rounds:
             raise ValueError("fusion rule 'relay' sends observations, not consensus "
                              "contributions: use sensor_test = \"prediction\"")
+
+    def check_model(self, model: Any) -> None:
+        """The relay replays observations over fixed steps (`_predict`, and its batch
+        mirror's closed forms): a model that adapts its process noise is not one."""
+        if model.adaptation() is not None:
+            raise ValueError("fusion rule 'relay' replays observations over a fixed model: "
+                             "set target.model = \"cv\" or \"lti\"")
 
     def prior_weight(self, n: int) -> float:
         return 1.0
