@@ -90,17 +90,18 @@ def centralized_err2(world: World, run: int) -> np.ndarray:
     combined, and the final's inflation added (`TrackFilter.adapt`, `inflation`)."""
     sc = world.scenario
     kf, u = filterpy_filter(sc)
-    modes = sc.model().adaptation()
+    modes = sc.model().adaptation(*sc.prior())
     out = np.empty(world.steps)
     for k in range(world.steps):
         kf.predict(u=u)
         got = np.flatnonzero(world.delivered[run, k])
         if modes is not None:
+            zbar = Rbar = None
             if got.size:
                 info = sum(1.0 / world.var_m2[i] for i in got)
                 zbar = sum(world.z[run, k, i] / world.var_m2[i] for i in got) / info
-                modes.weigh(zbar - kf.x[:2], np.diag(kf.P)[:2] + 1.0 / info, sc.dt_s)
-            modes.advance(sc.dt_s)
+                Rbar = np.diag(1.0 / info)
+            modes.advance(zbar, Rbar, sc.dt_s)
         for i in got:
             kf.update(world.z[run, k, i], R=np.diag(world.var_m2[i]))
         if modes is not None:

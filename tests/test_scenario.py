@@ -53,8 +53,22 @@ def test_defaults_are_the_reference_setting(tmp_path: Path) -> None:
     sc = load_scenario(p)
     assert (sc.dt_s, sc.duration_s, sc.n_uavs, sc.sensor.sigma_m) == (0.1, 120.0, 8, 3.0)
     assert sc.fusion.rule == "icf" and sc.fusion.iterations == 3
-    assert sc.model() == models.ConstantVelocity(0.01)
+    # a scenario that names no model runs the adaptive one (q_a: the truth drawn from it)
+    assert sc.model() == models.AdaptiveCV(q_a=0.01)
     assert sc.faults == ()
+
+
+def test_relay_refuses_the_adaptive_model_in_one_line(tmp_path: Path) -> None:
+    p = tmp_path / "relay.toml"
+    p.write_text('[fusion]\nrule = "relay"\n[fdi]\nsensor_test = "prediction"\n')
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(p)
+    msg = str(exc.value)
+    assert "target.model: fusion rule 'relay'" in msg and "\n" not in msg
+    assert 'target.model = "cv"' in msg
+    p.write_text('[fusion]\nrule = "relay"\n[fdi]\nsensor_test = "prediction"\n'
+                 '[target]\nmodel = "cv"\n')
+    assert load_scenario(p).model() == models.ConstantVelocity(0.01)
 
 
 def test_fault_fields_are_parsed(tmp_path: Path) -> None:

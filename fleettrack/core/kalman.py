@@ -40,7 +40,7 @@ class TrackFilter:
         self._B = np.eye(n)
         self.t_s = float(t0_s)
         self._step: tuple[float, tuple[FloatArray, FloatArray, FloatArray]] | None = None
-        self.modes = model.adaptation()
+        self.modes = model.adaptation(self.kf.x, self.kf.P)
         """The model's own process-noise estimate, when it has one (`models.AdaptiveCV`)."""
         self._dt = 0.0
 
@@ -78,19 +78,11 @@ class TrackFilter:
             self._dt = dt
 
     def adapt(self, z: FloatArray | None, R: FloatArray | None) -> None:
-        """The step's turn of the process-noise estimate (a model without one: nothing):
-        its levels weighed by the observation the step uses (`z`, None for none) against
-        the prediction, then moved on to the next step (`inflation`). Once per step,
-        after `predict_to` and before the update. The models are axis-separable and the
-        observation's covariance diagonal: each axis is weighed on its own."""
-        if self.modes is None:
-            return
-        if z is not None and R is not None:
-            x, P = self.kf.x, self.kf.P
-            y = np.array([z[0] - x[0], z[1] - x[1]])
-            s = np.array([P[0, 0] + R[0, 0], P[1, 1] + R[1, 1]])
-            self.modes.weigh(y, s, self._dt)
-        self.modes.advance(self._dt)
+        """The step's turn of the process-noise estimate (a model without one: nothing),
+        with the observation the step uses (`z`, None for none): once per step, after
+        `predict_to` (`models.ModeProbabilities.advance`)."""
+        if self.modes is not None:
+            self.modes.advance(z, R, self._dt)
 
     def inflation(self) -> FloatArray | None:
         """What the step's final covariance gains (`models.ModeProbabilities.inflation`),

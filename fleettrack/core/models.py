@@ -40,9 +40,9 @@ AXES = 2
 class MotionModel(Hashable, Protocol):
     """What a filter needs from a motion model."""
 
-    def adaptation(self) -> ModeProbabilities | None:
-        """A fresh estimate of the model's own process noise, for a filter that runs it
-        (None: the model is fixed)."""
+    def adaptation(self, x0: FloatArray, P0: FloatArray) -> ModeProbabilities | None:
+        """A fresh estimate of the model's own process noise for a filter that starts at
+        (x0, P0) (None: the model is fixed)."""
         ...
 
     @property
@@ -101,7 +101,7 @@ class ConstantVelocity:
     def u1(self, dt: float) -> FloatArray:
         return np.zeros((AXES, 2))
 
-    def adaptation(self) -> ModeProbabilities | None:
+    def adaptation(self, x0: FloatArray, P0: FloatArray) -> ModeProbabilities | None:
         return None
 
 
@@ -144,7 +144,7 @@ class PaperLTI:
     def u1(self, dt: float) -> FloatArray:
         return np.array([[self.b_mps[0] * dt], [self.b_mps[1] * dt]])
 
-    def adaptation(self) -> ModeProbabilities | None:
+    def adaptation(self, x0: FloatArray, P0: FloatArray) -> ModeProbabilities | None:
         return None
 
 
@@ -168,9 +168,10 @@ def velocity_of(model: MotionModel, x: FloatArray, dt: float) -> tuple[float, fl
     return float((x_next[0] - x[0]) / dt), float((x_next[1] - x[1]) / dt)
 
 
-ADAPTIVE_Q_MODES: tuple[float, ...] = tuple(10.0 ** (e / 2.0) for e in range(-6, 3))
-"""The adaptive model's white-acceleration PSDs (m^2/s^3): half decades 0.001 .. 10, from a
-ship's drift to a multicopter's stops and reversals."""
+ADAPTIVE_Q_MODES: tuple[float, ...] = (0.001, 0.01, 0.1, 1.0, 10.0)
+"""The adaptive model's white-acceleration PSDs (m^2/s^3): decades from a ship's drift to a
+multicopter's stops and reversals (the filter uses their probability-weighted mean, so
+it moves between them smoothly)."""
 ADAPTIVE_SOJOURN_S = 5.0
 """Mean time the adaptive model's noise level stays put before it moves to a neighbouring
 one: a manoeuvre of a few seconds is followed within it, a straight leg settles in it."""
@@ -185,13 +186,14 @@ def cv_unit(dt: float) -> FloatArray:
 class AdaptiveCV:
     """Nearly-constant velocity whose white-acceleration PSD the filter estimates online.
 
-    A bank of CV modes that differ only in their PSD (`q_modes`); the filter keeps one
-    Gaussian and a probability per mode (`ModeProbabilities`). All modes share F, so the
-    mixture's prediction from one Gaussian is that Gaussian predicted with the
-    probability-weighted PSD: the filter stays one Gaussian, which every fusion rule fuses
-    as it is. The split that keeps a fleet's messages exact: F and Q here are the
-    lowest mode's (what everyone predicts anything with, a neighbour's estimate too), and
-    a follower adds the rest, (q - q_modes[0]) times the unit CV noise of the step, to its
+    Each follower runs a bank of CV filters on its own observations, one per level of
+    `q_modes`, and weighs the levels by how well each predicts the next observation (the
+    multiple-model likelihood), the probabilities moving between neighbouring levels
+    with mean sojourn `sojourn_s` (`ModeProbabilities`). Its fused filter stays one
+    Gaussian, which every fusion rule fuses as it is, with the probability-weighted
+    PSD. The split that keeps a fleet's messages exact: F and Q here are the lowest
+    level's (what everyone predicts anything with, a neighbour's estimate too), and a
+    follower adds the rest, (q - q_modes[0]) times the unit CV noise of the step, to its
     published covariance at the end of the step (`ModeProbabilities.inflation`), so its
     neighbours see it in its estimate and no one needs another's PSD. `q_a` is the PSD a
     truth drawn from the model moves with (the filter does not use it).
@@ -224,8 +226,8 @@ class AdaptiveCV:
     def u1(self, dt: float) -> FloatArray:
         return np.zeros((AXES, 2))
 
-    def adaptation(self) -> ModeProbabilities:
-        return ModeProbabilities(self)
+    def adaptation(self, x0: FloatArray, P0: FloatArray) -> ModeProbabilities:
+        return ModeProbabilities(self, x0, P0)
 
     def truth(self) -> ConstantVelocity:
         """The model a truth drawn from this one moves with."""
@@ -249,55 +251,57 @@ def mode_transition(mu: FloatArray, leave: float) -> FloatArray:
     return out
 
 
-def spread(dt_last: float, dt: float) -> float:
-    """Position variance that a unit PSD of inflation at the end of a step of `dt_last`
-    contributes after the next prediction by `dt`: (F U F')[0, 0], U = `cv_unit(dt_last)`."""
-    a, b = dt_last, dt
-    return a**3 / 3.0 + b * a * a + b * b * a
-
-
-def mode_update(mu: FloatArray, q_modes: FloatArray, q_last: FloatArray | float, c: float,
-                y: FloatArray, s: FloatArray) -> FloatArray:
-    """The levels' probabilities after a position observation, each axis on its own.
-
-    `mu` (M, ...) before it; `y` (AXES, ...) the innovation against the prediction and `s`
-    (AXES, ...) its variance, which holds the last inflation at level `q_last` (`spread` c
-    per unit PSD): under level m the variance is s + (q_m - q_last) c.
-    """
-    qm = q_modes.reshape((-1,) + (1,) * (y.ndim - 1))
-    dq = (qm - q_last) * c  # (M, ...): each level's position variance beyond the one used
-    sm = s[None] + dq[:, None]
-    ll = -0.5 * (np.log(sm) + y[None] * y[None] / sm).sum(axis=1)
-    ll -= ll.max(axis=0)
-    w = mu * np.exp(ll)
+def mode_weights(mu: FloatArray, ll: FloatArray) -> FloatArray:
+    """Probabilities `mu` (M, ...) weighed by log-likelihoods `ll` (M, ...), normalised."""
+    w = mu * np.exp(ll - ll.max(axis=0))
     return cast(FloatArray, w / w.sum(axis=0))
 
 
 class ModeProbabilities:
-    """One filter's belief over an `AdaptiveCV`'s levels; time is an argument.
+    """One filter's belief over an `AdaptiveCV`'s levels, from a bank of filterpy Kalman
+    filters (one per level) on the follower's own observations; time is an argument.
 
-    Each step: `weigh` by the observation used (if any), then `advance` by the step's dt,
-    which fixes the PSD of the step's `inflation` (the probability-weighted level). At
-    the start every level is equally likely, and the last inflation counts as none.
+    Each step, `advance(z, R, dt)`: the bank predicts by dt; with an observation, each
+    level is weighed by its filter's likelihood of it (innovation y, covariance S: the
+    Gaussian's log density up to a constant) and the filters are updated; then the
+    belief moves on by the Markov chain, which fixes the PSD of the step's `inflation`
+    (the probability-weighted level). At the start every level is equally likely.
     """
 
-    def __init__(self, model: AdaptiveCV) -> None:
+    def __init__(self, model: AdaptiveCV, x0: FloatArray, P0: FloatArray) -> None:
+        from filterpy.kalman import KalmanFilter  # (see `kalman.TrackFilter`)
+
         self.model = model
         self.q_modes = np.array(model.q_modes)
         self.mu = np.full(len(model.q_modes), 1.0 / len(model.q_modes))
         self.q_last = float(model.q_modes[0])
-        self.dt_last: float | None = None
+        self.dt_last = 0.0
+        n = x0.shape[0]
+        self.bank = []
+        for _ in model.q_modes:
+            kf = KalmanFilter(dim_x=n, dim_z=AXES)
+            kf.x, kf.P, kf.H = np.array(x0, dtype=float), np.array(P0, dtype=float), position_H(2)
+            self.bank.append(kf)
 
-    def weigh(self, y: FloatArray, s: FloatArray, dt: float) -> None:
-        c = spread(dt if self.dt_last is None else self.dt_last, dt)
-        self.mu = mode_update(self.mu, self.q_modes, self.q_last, c, y, s)
-
-    def advance(self, dt: float) -> None:
+    def advance(self, z: FloatArray | None, R: FloatArray | None, dt: float) -> None:
+        F = full_matrix(self.model.F1(dt))
+        unit = full_matrix(cv_unit(dt))
+        for q, kf in zip(self.model.q_modes, self.bank, strict=True):
+            kf.predict(F=F, Q=q * unit)
+        if z is not None and R is not None:
+            ll = np.empty(len(self.bank))
+            for m, kf in enumerate(self.bank):
+                kf.update(z, R=R)
+                (a, b), (c, d) = kf.S.tolist()
+                y0, y1 = kf.y.tolist()
+                det = a * d - b * c
+                ll[m] = -0.5 * (math.log(det) + (d * y0 * y0 - (b + c) * y0 * y1
+                                                 + a * y1 * y1) / det)
+            self.mu = mode_weights(self.mu, ll)
         self.mu = mode_transition(self.mu, self.model.leave_probability(dt))
         self.q_last = float(self.mu @ self.q_modes)
         self.dt_last = dt
 
     def inflation(self) -> FloatArray:
         """The per-axis covariance the step's final gains: (q - q_modes[0]) `cv_unit(dt)`."""
-        dt = 0.0 if self.dt_last is None else self.dt_last
-        return (self.q_last - float(self.q_modes[0])) * cv_unit(dt)
+        return (self.q_last - float(self.q_modes[0])) * cv_unit(self.dt_last)

@@ -324,41 +324,51 @@ def axis_ops(model: models.MotionModel) -> AxisOps:
 
 
 class BatchModes:
-    """`models.ModeProbabilities` on arrays: one belief per (run, follower), levels first
-    ((M, *shape)); the same forms (`models.mode_update`, `mode_transition`)."""
+    """`models.ModeProbabilities` on arrays: one belief and one bank of per-level CV
+    filters per (run, follower), levels first ((M, AXES, *shape) for the bank), in the
+    closed forms of `CVOps`."""
 
-    def __init__(self, model: models.AdaptiveCV, shape: tuple[int, ...]) -> None:
+    def __init__(self, model: models.AdaptiveCV, prior: tuple[Vec, Sym]) -> None:
         self.model = model
         self.q_modes = np.array(model.q_modes)
+        x, P = prior  # per axis, (AXES, *shape)
         M = len(model.q_modes)
+        shape = x[0].shape[1:]
+        self.ops = CVOps(self.q_modes.reshape((M,) + (1,) * x[0].ndim))  # type: ignore[arg-type]
+        self.x: Vec = tuple(np.broadcast_to(a, (M, *a.shape)).copy() for a in x)
+        self.P: Sym = tuple(np.broadcast_to(a, (M, *a.shape)).copy() for a in P)
         self.mu = np.full((M, *shape), 1.0 / M)
         self.q_last = np.full(shape, float(model.q_modes[0]))
-        self.dt_last: float | None = None
+        self.dt_last = 0.0
 
-    def step(self, y: np.ndarray, s: np.ndarray, use: np.ndarray, dt: float) -> None:
-        """`weigh` where `use` ((*shape) bool) with innovations `y` and their variances `s`
-        (AXES, *shape), then `advance` by dt."""
+    def step(self, z: np.ndarray, var: np.ndarray, use: np.ndarray, dt: float) -> None:
+        """`advance` with observations z of variances var ((AXES, *shape)) where `use`."""
+        x, P = self.ops.predict(self.x, self.P, dt)
         if use.any():
-            c = models.spread(dt if self.dt_last is None else self.dt_last, dt)
-            w = models.mode_update(self.mu, self.q_modes, self.q_last, c,
-                                   np.where(use, y, 0.0), s)
-            self.mu = np.where(use, w, self.mu)
+            y = z - x[0]
+            s = P[0] + var
+            ll = -0.5 * (np.log(s) + y * y / s).sum(axis=1)
+            self.mu = np.where(use, models.mode_weights(self.mu, ll), self.mu)
+            ux, uP = self.ops.update(x, P, z, var)
+            x, P = where_vec(use, ux, x), where_vec(use, uP, P)
+        self.x, self.P = x, P
         self.mu = models.mode_transition(self.mu, self.model.leave_probability(dt))
         self.q_last = np.tensordot(self.q_modes, self.mu, axes=1)
         self.dt_last = dt
 
     def inflate(self, P: Sym) -> Sym:
         """P plus the step's inflation, (q - q_modes[0]) times the unit CV noise of dt."""
-        a = 0.0 if self.dt_last is None else self.dt_last
+        a = self.dt_last
         dq = self.q_last - self.q_modes[0]
         p00, p01, p11 = P
         return p00 + dq * (a**3 / 3.0), p01 + dq * (a**2 / 2.0), p11 + dq * a
 
 
-def batch_modes(model: models.MotionModel, shape: tuple[int, ...]) -> BatchModes | None:
-    """The vectorized process-noise estimate of a model that has one (None: fixed)."""
+def batch_modes(model: models.MotionModel, prior: tuple[Vec, Sym]) -> BatchModes | None:
+    """The vectorized process-noise estimate of a model that has one (None: fixed), its
+    bank starting at `prior` (per axis, (AXES, *shape))."""
     if isinstance(model, models.AdaptiveCV):
-        return BatchModes(model, shape)
+        return BatchModes(model, prior)
     return None
 
 

@@ -59,7 +59,6 @@ def run_batch(world: World, record: bool = False,
     ops = al.axis_ops(sc.model())
     o = ops.order
     R, K, N = world.runs, world.steps, sc.n_uavs
-    modes = al.batch_modes(sc.model(), (R, N))
     A = 2
     rule = sc.fusion.rule
     rounds = sc.fusion.rounds
@@ -107,6 +106,7 @@ def run_batch(world: World, record: bool = False,
         else (np.full(shape, diag[0]), np.zeros(shape), np.full(shape, diag[1]))
     )
     nbr = al.Gather(sides)
+    modes = al.batch_modes(sc.model(), (x, P))
     fuser = BATCH_RULES[rule](BatchContext(ops, o, N, R, D, rounds, sides, w_slot, uniform,
                                            eps, var, var_n, (x, P), sc.dt_s, graph.hops(),
                                            nbr))
@@ -264,7 +264,7 @@ def run_batch(world: World, record: bool = False,
             use = delivered & ~isolated
 
         if modes is not None:  # the process-noise estimate's turn (`TrackFilter.adapt`)
-            modes.step(z - x[0], P[0] + var, use, dt)
+            modes.step(z, var, use, dt)
 
         # -- local update, fusion: the rule's mirror (`batch_rules`) --
         if force is not None and force.alone.any() and fuser.alone_is_local:
@@ -382,7 +382,7 @@ def centralized_err2(sc: Scenario, t_s: np.ndarray, zs: np.ndarray, dels: np.nda
     P: al.Sym = ((np.full((A, R), diag[0]),) if o == 1 else
                  (np.full((A, R), diag[0]), np.zeros((A, R)), np.full((A, R), diag[1])))
     out = np.empty((K, R))
-    modes = al.batch_modes(sc.model(), (R,))
+    modes = al.batch_modes(sc.model(), (x, P))
     t_prev = 0.0
     for k in range(K):
         t = float(t_s[k])
@@ -396,7 +396,7 @@ def centralized_err2(sc: Scenario, t_s: np.ndarray, zs: np.ndarray, dels: np.nda
         has = info > 0
         safe = np.where(has, info, 1.0)
         if modes is not None:
-            modes.step(zbar / safe - x[0], P[0] + 1.0 / safe, has.all(axis=0), dt)
+            modes.step(zbar / safe, 1.0 / safe, has.all(axis=0), dt)
         ux, uP = ops.update(x, P, zbar / safe, 1.0 / safe)
         x, P = al.where_vec(has, ux, x), al.where_vec(has, uP, P)
         if modes is not None:
