@@ -172,9 +172,11 @@ ADAPTIVE_Q_MODES: tuple[float, ...] = (0.001, 0.01, 0.1, 1.0, 10.0)
 """The adaptive model's white-acceleration PSDs (m^2/s^3): decades from a ship's drift to a
 multicopter's stops and reversals (the filter uses their probability-weighted mean, so
 it moves between them smoothly)."""
-ADAPTIVE_SOJOURN_S = 5.0
+ADAPTIVE_SOJOURN_S = 20.0
 """Mean time the adaptive model's noise level stays put before it moves to a neighbouring
-one: a manoeuvre of a few seconds is followed within it, a straight leg settles in it."""
+one. Shorter keeps every level's probability up (a quiet target's estimate then carries
+the high levels' noise); longer lets it settle. Chosen once on all targets of
+docs/adaptive-model.md, not per target."""
 
 
 def cv_unit(dt: float) -> FloatArray:
