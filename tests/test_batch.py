@@ -190,6 +190,22 @@ VARIANTS = {
 }
 
 
+def adaptive(stem: str, duration_s: float, **changes) -> Scenario:
+    """A shipped scenario with the adaptive model (what a scenario naming no model runs)."""
+    sc = scenario(stem, duration_s, **changes)
+    return dataclasses.replace(sc, target=dataclasses.replace(sc.target, model="adaptive"))
+
+
+VARIANTS.update({
+    "adaptive-icf": lambda: adaptive("manoeuvre-bias", 20.0),
+    "adaptive-ci": lambda: adaptive("manoeuvre", 20.0, fusion=FusionConfig(rule="ci")),
+    "adaptive-local": lambda: adaptive("paper", 15.0, fusion=FusionConfig(rule="local")),
+    "adaptive-prediction-test-loss": lambda: adaptive(
+        "paper", 15.0, links=dataclasses.replace(
+            load_scenario(SCENARIO_DIR / "paper.toml").links, loss_p=0.2)),
+})
+
+
 def on_graph(stem: str, duration_s: float, n: int, kind: str, k: int = 1,
              sensor_test: str = "neighbours", **changes) -> Scenario:
     """A shipped scenario on another graph and fleet size, with faults of every kind on
@@ -313,7 +329,7 @@ def test_relay_batch_takes_every_path_to_the_known_sums(monkeypatch) -> None:
 
 
 @pytest.mark.parametrize("name", inner_loop(VARIANTS, {
-    "paper-ci", "link-loss-icf", "sensor-zoo", "bias-lti-with-end"}))
+    "paper-ci", "link-loss-icf", "sensor-zoo", "bias-lti-with-end", "adaptive-icf"}))
 def test_batch_equals_reference_on_variants(name: str) -> None:
     batch = check_against_reference(VARIANTS[name]())
     if name.startswith("lost-track"):  # not vacuous: the track was lost and re-initialised

@@ -158,3 +158,37 @@ def test_filter_steady_state_is_the_dare_solution(model, steps, rng) -> None:
     prior, post = steady_state(model, dt, r, steps, rng)
     np.testing.assert_allclose(prior, P_prior, rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(post, P_post, rtol=1e-6, atol=1e-9)
+
+
+def test_adaptive_levels_follow_the_target_and_inflate_the_covariance() -> None:
+    """A still target's observations settle the levels low; a manoeuvring one's (a reversal
+    every 4 s at 3 m/s^2) raise them, and the step's inflation is the level's excess."""
+    model = models.AdaptiveCV()
+    rng = np.random.default_rng(7)
+    dt, R = 0.1, np.eye(2) * 9.0
+    x0, P0 = np.zeros(4), np.diag([100.0, 100.0, 9.0, 9.0])
+
+    def fly(accel: float) -> models.ModeProbabilities:
+        modes = model.adaptation(x0, P0)
+        p, v = np.zeros(2), np.zeros(2)
+        for k in range(600):
+            a = accel * (1.0 if (k // 40) % 2 == 0 else -1.0)
+            v = v + a * dt
+            p = p + v * dt
+            modes.advance(p + rng.normal(0.0, 3.0, 2), R, dt)
+        return modes
+
+    still, moving = fly(0.0), fly(3.0)
+    assert still.q_last < 0.05 < 1.0 < moving.q_last
+    assert still.mu[:2].sum() > 0.8 and moving.mu[-2:].sum() > 0.8
+    infl = moving.inflation()
+    np.testing.assert_allclose(infl, (moving.q_last - 0.001) * models.cv_unit(dt))
+    assert model.adaptation(x0, P0).mu.tolist() == [0.2] * 5  # nothing known at first
+    assert models.ConstantVelocity(1.0).adaptation(x0, P0) is None
+
+
+def test_adaptive_model_refuses_bad_levels() -> None:
+    with pytest.raises(ValueError, match="increasing"):
+        models.AdaptiveCV(q_modes=(1.0, 0.1))
+    with pytest.raises(ValueError, match="sojourn_s"):
+        models.AdaptiveCV(sojourn_s=0.0)
