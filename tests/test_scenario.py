@@ -61,6 +61,9 @@ def test_defaults_are_the_reference_setting(tmp_path: Path) -> None:
 def test_relay_refuses_the_adaptive_model_in_one_line(tmp_path: Path) -> None:
     p = tmp_path / "relay.toml"
     p.write_text('[fusion]\nrule = "relay"\n[fdi]\nsensor_test = "prediction"\n')
+    assert load_scenario(p).model() == models.ConstantVelocity(0.01)  # named none: CV
+    p.write_text('[fusion]\nrule = "relay"\n[fdi]\nsensor_test = "prediction"\n'
+                 '[target]\nmodel = "adaptive"\n')
     with pytest.raises(ScenarioError) as exc:
         load_scenario(p)
     msg = str(exc.value)

@@ -487,7 +487,9 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     try:
         check_model(FUSION_RULES[rule], target_model(tgt, dt))
     except ValueError as exc:
-        raise ScenarioError(f"target.model: {exc}") from None
+        if "model" in target.data:
+            raise ScenarioError(f"target.model: {exc}") from None
+        tgt = replace(tgt, model="cv")  # no model named: the rule's, CV with target.q_a
     window = fdi.integer("window", 10, lo=1, hi=1000)
     min_samples = fdi.integer("min_samples", min(5, window), lo=1, hi=1000)
     if min_samples > window:

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from fleettrack.core.kalman import step_matrices
+from fleettrack.core.models import AdaptiveCV
 from fleettrack.core.rules import RuleHost
 from fleettrack.core.types import FloatArray
 
@@ -128,7 +129,7 @@ class ObservationRelay:
     def check_model(self, model: Any) -> None:
         """The relay replays observations over fixed steps (`_predict`, and its batch
         mirror's closed forms): a model that adapts its process noise is not one."""
-        if model.adaptation() is not None:
+        if isinstance(model, AdaptiveCV):
             raise ValueError("fusion rule 'relay' replays observations over a fixed model: "
                              "set target.model = \"cv\" or \"lti\"")
 
