@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 from collections.abc import Hashable
 from dataclasses import dataclass
-from typing import Protocol, cast
+from typing import Any, Protocol, cast
 
 import numpy as np
 
@@ -172,7 +172,7 @@ ADAPTIVE_Q_MODES: tuple[float, ...] = (0.001, 0.01, 0.1, 1.0, 10.0)
 """The adaptive model's white-acceleration PSDs (m^2/s^3): decades from a ship's drift to a
 multicopter's stops and reversals (the filter uses their probability-weighted mean, so
 it moves between them smoothly)."""
-ADAPTIVE_SOJOURN_S = 20.0
+ADAPTIVE_SOJOURN_S = 40.0
 """Mean time the adaptive model's noise level stays put before it moves to a neighbouring
 one. Shorter keeps every level's probability up (a quiet target's estimate then carries
 the high levels' noise); longer lets it settle. Chosen once on all targets of
@@ -259,6 +259,14 @@ def mode_weights(mu: FloatArray, ll: FloatArray) -> FloatArray:
     return cast(FloatArray, w / w.sum(axis=0))
 
 
+def level_of(mu: FloatArray, q_modes: FloatArray) -> Any:
+    """The PSD the filter uses for levels of probabilities `mu` (M, ...): their mean,
+    sum_m mu_m q_m, which is what the levels' mixture predicts the next state's spread
+    with (a mean in log PSD, which weighs the high levels less, let manoeuvring targets'
+    NEES rise to 1.6-2.2: docs/adaptive-model.md)."""
+    return np.tensordot(q_modes, mu, axes=1)
+
+
 class ModeProbabilities:
     """One filter's belief over an `AdaptiveCV`'s levels, from a bank of filterpy Kalman
     filters (one per level) on the follower's own observations; time is an argument.
@@ -301,7 +309,7 @@ class ModeProbabilities:
                                                  + a * y1 * y1) / det)
             self.mu = mode_weights(self.mu, ll)
         self.mu = mode_transition(self.mu, self.model.leave_probability(dt))
-        self.q_last = float(self.mu @ self.q_modes)
+        self.q_last = float(level_of(self.mu, self.q_modes))
         self.dt_last = dt
 
     def inflation(self) -> FloatArray:

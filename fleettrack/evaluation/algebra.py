@@ -353,7 +353,7 @@ class BatchModes:
             x, P = where_vec(use, ux, x), where_vec(use, uP, P)
         self.x, self.P = x, P
         self.mu = models.mode_transition(self.mu, self.model.leave_probability(dt))
-        self.q_last = np.tensordot(self.q_modes, self.mu, axes=1)
+        self.q_last = models.level_of(self.mu, self.q_modes)
         self.dt_last = dt
 
     def inflate(self, P: Sym) -> Sym:
