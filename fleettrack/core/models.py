@@ -1,26 +1,21 @@
 """Target motion models, 2-D, axis-separable.
 
-Both models move east and north independently with the same per-axis
-dynamics, so each is defined by a per-axis block (`F1`, `Q1`, `u1`) and the
-full matrices are built from it. The full state is ordered by derivative:
-CV `[x, y, vx, vy]`, LTI `[x, y]`; position is always the first two entries.
+Every model moves east and north independently with the same per-axis dynamics, so each
+is defined by a per-axis block (`F1`, `Q1`, `u1`) and the full matrices are built from
+it. The full state is ordered by derivative: CV `[x, y, vx, vy]`, LTI `[x, y]`; position
+is always the first two entries.
 
 Time is an argument: every matrix is a function of the step `dt`.
 
-Manoeuvring targets (stops, reversals, turns at up to 3 m/s^2) use the CV model
-with a manoeuvre-sized white-acceleration PSD (`q_a` about 1 m^2/s^3, set in the
-scenario) rather than an IMM. Measured on scenarios/manoeuvre.toml with one
-centralized filter over all eight followers' observations (100 runs): CV with
-q_a = 1 gives 0.707 m at 10 Hz and 1.99 m at 1 Hz; a full two-mode IMM (CV
-q_a 0.001 and 3.0, mean sojourn 10 s) 0.640 m and 1.90 m (best of five
-settings), i.e. 10 % and 5 % better. The fleet's gap to its own centralized
-reference is about as large (ICF, 1.07x), and an IMM would have to fuse mode
-probabilities too (one more exchanged quantity per round). So the fused estimate
-stays one Gaussian per follower, ICF fuses it as for the paper's target, and the
-centralized reference (`evaluation.batch.centralized_err2`) runs the same CV
+`ConstantVelocity` needs its white-acceleration PSD `q_a` set for the target;
+`AdaptiveCV`, the default where a scenario names no model, estimates it: a bank of CV
+filters of fixed PSDs on each follower's own observations weighs the levels, and the
+fused filter (one Gaussian, so every fusion rule fuses it unchanged) runs with their
+probability-weighted PSD. Why not a full IMM, and its figures: docs/adaptive-model.md.
+The centralized reference (`evaluation.batch.centralized_err2`) runs the scenario's
 model over every delivered observation: "x centralized" compares like with like.
-A new model is one more class with this interface (and its per-axis closed
-form in `evaluation.algebra` for the batch engine), chosen in `Scenario.model`.
+A new model is one more class with this interface (and its per-axis closed form in
+`evaluation.algebra` for the batch engine), chosen in `Scenario.model`.
 """
 
 from __future__ import annotations

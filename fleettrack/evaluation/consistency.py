@@ -112,8 +112,8 @@ def check_nees(nees: np.ndarray, dims: int = POSITION_DIMS,
 def warning_text(uav: int, nees: float, interval: tuple[float, float]) -> str:
     """The one-line warning for a follower whose NEES lies outside its interval."""
     lo, hi = interval
-    what = ("the filter claims less error than it has (tune q_a, or use a rule that is "
-            "consistent at this N)" if nees > hi else
+    what = ("the filter claims less error than it has (target.model = \"adaptive\" or "
+            "a larger q_a, or a rule that is consistent at this N)" if nees > hi else
             "the filter claims more error than it has (conservative: q_a or the fusion "
             "rule overstates the uncertainty)")
     return (f"UAV-{uav}'s NEES {nees:.2f} lies outside its {100 * CONFIDENCE:g} % interval "
