@@ -8,7 +8,8 @@ capture by the same file, and the manoeuvre, turns and gaps paths by their own f
 scenario is flown by `evaluate()` (what `fleettrack montecarlo` runs) with only its
 `target.model` (and `q_a`) changed, same seed, same runs:
 (a) CV at each `q_a` of the scan (0.001 .. 10, half decades): the fleet's mean follower
-    RMSE; the best of them is the hand-tuned yardstick;
+    RMSE; the best of them is the hand-tuned yardstick (and CV at 1e-4 .. 1e-6, below
+    the scan, where the adaptive model's lowest levels are);
 (b) the adaptive model: its mean RMSE and the ratio to (a)'s best (goal <= 1.05), every
     follower's NEES (goal 0.7 .. 1.5), lost-track runs (goal 0), the centralized RMSE;
 (c) the Monte Carlo time of the adaptive model against CV at the scenario's own `q_a`
@@ -34,6 +35,7 @@ from fleettrack.targets import capture_truth  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
 SCAN = tuple(10.0 ** (e / 2.0) for e in range(-6, 3))
+LOW = (1e-4, 1e-5, 1e-6)  # below the goal's scan: what CV gains where the adaptive model goes
 TARGETS = {
     "ardusub (real-flight.toml)": ("real-flight", DATA / "ardusub_small.tlog"),
     "manoeuvre": ("manoeuvre", None),
@@ -80,6 +82,8 @@ def main() -> int:
             s, _ = fly(with_model(base, "cv", q), args.runs, args.seed, truth, gaps)
             scan[q] = s["mean"]["rmse_estimate_m"]
         best_q = min(scan, key=lambda q: scan[q])
+        low = {q: fly(with_model(base, "cv", q), args.runs, args.seed, truth, gaps)[0]["mean"]
+               ["rmse_estimate_m"] for q in LOW}
         ad, _ = fly(with_model(base, "adaptive"), args.runs, args.seed, truth, gaps)
         nees = [u["nees"] for u in ad["uavs"]]
         t_cv = min(fly(with_model(base, "cv"), args.runs, args.seed, truth, gaps)[1]
@@ -89,6 +93,7 @@ def main() -> int:
         row = {
             "target": name, "scenario": stem, "duration_s": base.duration_s,
             "cv_scan_rmse_m": {f"{q:.4g}": r for q, r in scan.items()},
+            "cv_below_scan_rmse_m": {f"{q:.4g}": r for q, r in low.items()},
             "best_q_a": best_q, "best_cv_rmse_m": scan[best_q],
             "adaptive_rmse_m": ad["mean"]["rmse_estimate_m"],
             "ratio_to_best_cv": ad["mean"]["rmse_estimate_m"] / scan[best_q],
@@ -104,7 +109,8 @@ def main() -> int:
               f"{min(nees):.2f}..{max(nees):.2f} lost runs {row['lost_track_runs']} | "
               f"central {row['adaptive_centralized_rmse_m']:.3f} m | MC {t_cv:.2f} s CV, "
               f"{t_ad:.2f} s adaptive (x{row['time_ratio']:.2f})", flush=True)
-        print("    CV scan: " + "  ".join(f"{q:.4g}: {r:.3f}" for q, r in scan.items()),
+        print("    CV scan: " + "  ".join(f"{q:.4g}: {r:.3f}" for q, r in scan.items())
+              + " | below it: " + "  ".join(f"{q:.0e}: {r:.3f}" for q, r in low.items()),
               flush=True)
     paper = load_scenario(ROOT / "scenarios" / "paper.toml")
     t_paper = min(fly(paper, args.paper_runs, args.seed, None, ())[1]
