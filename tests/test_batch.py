@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fleettrack.core import models
 from fleettrack.core.follower import FusionConfig
 from fleettrack.core.topology import TopologySpec
 from fleettrack.core.types import FaultKind, VerdictState
@@ -84,15 +85,27 @@ def flag_states_all(ref: RunResult, world: World
 
 
 def centralized_err2(world: World, run: int) -> np.ndarray:
-    """A plain filterpy KF over every delivered observation (sequential updates)."""
+    """A plain filterpy KF over every delivered observation (sequential updates); for a
+    model that adapts, its process-noise levels weighed by the step's observations
+    combined, and the final's inflation added (`TrackFilter.adapt`, `inflation`)."""
     sc = world.scenario
     kf, u = filterpy_filter(sc)
+    modes = sc.model().adaptation(*sc.prior())
     out = np.empty(world.steps)
     for k in range(world.steps):
         kf.predict(u=u)
-        for i in range(sc.n_uavs):
-            if world.delivered[run, k, i]:
-                kf.update(world.z[run, k, i], R=np.diag(world.var_m2[i]))
+        got = np.flatnonzero(world.delivered[run, k])
+        if modes is not None:
+            zbar = Rbar = None
+            if got.size:
+                info = sum(1.0 / world.var_m2[i] for i in got)
+                zbar = sum(world.z[run, k, i] / world.var_m2[i] for i in got) / info
+                Rbar = np.diag(1.0 / info)
+            modes.advance(zbar, Rbar, sc.dt_s)
+        for i in got:
+            kf.update(world.z[run, k, i], R=np.diag(world.var_m2[i]))
+        if modes is not None:
+            kf.P = kf.P + models.full_matrix(modes.inflation())
         e = kf.x[:2] - world.truth[run, k, :2]
         out[k] = e @ e
     return out
@@ -175,6 +188,22 @@ VARIANTS = {
             fault("link_loss", (5,), 6.0, p=0.5),
         )),
 }
+
+
+def adaptive(stem: str, duration_s: float, **changes) -> Scenario:
+    """A shipped scenario with the adaptive model (what a scenario naming no model runs)."""
+    sc = scenario(stem, duration_s, **changes)
+    return dataclasses.replace(sc, target=dataclasses.replace(sc.target, model="adaptive"))
+
+
+VARIANTS.update({
+    "adaptive-icf": lambda: adaptive("manoeuvre-bias", 20.0),
+    "adaptive-ci": lambda: adaptive("manoeuvre", 20.0, fusion=FusionConfig(rule="ci")),
+    "adaptive-local": lambda: adaptive("paper", 15.0, fusion=FusionConfig(rule="local")),
+    "adaptive-prediction-test-loss": lambda: adaptive(
+        "paper", 15.0, links=dataclasses.replace(
+            load_scenario(SCENARIO_DIR / "paper.toml").links, loss_p=0.2)),
+})
 
 
 def on_graph(stem: str, duration_s: float, n: int, kind: str, k: int = 1,
@@ -300,7 +329,7 @@ def test_relay_batch_takes_every_path_to_the_known_sums(monkeypatch) -> None:
 
 
 @pytest.mark.parametrize("name", inner_loop(VARIANTS, {
-    "paper-ci", "link-loss-icf", "sensor-zoo", "bias-lti-with-end"}))
+    "paper-ci", "link-loss-icf", "sensor-zoo", "bias-lti-with-end", "adaptive-icf"}))
 def test_batch_equals_reference_on_variants(name: str) -> None:
     batch = check_against_reference(VARIANTS[name]())
     if name.startswith("lost-track"):  # not vacuous: the track was lost and re-initialised

@@ -1,33 +1,29 @@
 """Target motion models, 2-D, axis-separable.
 
-Both models move east and north independently with the same per-axis
-dynamics, so each is defined by a per-axis block (`F1`, `Q1`, `u1`) and the
-full matrices are built from it. The full state is ordered by derivative:
-CV `[x, y, vx, vy]`, LTI `[x, y]`; position is always the first two entries.
+Every model moves east and north independently with the same per-axis dynamics, so each
+is defined by a per-axis block (`F1`, `Q1`, `u1`) and the full matrices are built from
+it. The full state is ordered by derivative: CV `[x, y, vx, vy]`, LTI `[x, y]`; position
+is always the first two entries.
 
 Time is an argument: every matrix is a function of the step `dt`.
 
-Manoeuvring targets (stops, reversals, turns at up to 3 m/s^2) use the CV model
-with a manoeuvre-sized white-acceleration PSD (`q_a` about 1 m^2/s^3, set in the
-scenario) rather than an IMM. Measured on scenarios/manoeuvre.toml with one
-centralized filter over all eight followers' observations (100 runs): CV with
-q_a = 1 gives 0.707 m at 10 Hz and 1.99 m at 1 Hz; a full two-mode IMM (CV
-q_a 0.001 and 3.0, mean sojourn 10 s) 0.640 m and 1.90 m (best of five
-settings), i.e. 10 % and 5 % better. The fleet's gap to its own centralized
-reference is about as large (ICF, 1.07x), and an IMM would have to fuse mode
-probabilities too (one more exchanged quantity per round). So the fused estimate
-stays one Gaussian per follower, ICF fuses it as for the paper's target, and the
-centralized reference (`evaluation.batch.centralized_err2`) runs the same CV
+`ConstantVelocity` needs its white-acceleration PSD `q_a` set for the target;
+`AdaptiveCV`, the default where a scenario names no model, estimates it: a bank of CV
+filters of fixed PSDs on each follower's own observations weighs the levels, and the
+fused filter (one Gaussian, so every fusion rule fuses it unchanged) runs with their
+probability-weighted PSD. Why not a full IMM, and its figures: docs/adaptive-model.md.
+The centralized reference (`evaluation.batch.centralized_err2`) runs the scenario's
 model over every delivered observation: "x centralized" compares like with like.
-A new model is one more class with this interface (and its per-axis closed
-form in `evaluation.algebra` for the batch engine), chosen in `Scenario.model`.
+A new model is one more class with this interface (and its per-axis closed form in
+`evaluation.algebra` for the batch engine), chosen in `Scenario.model`.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Hashable
 from dataclasses import dataclass
-from typing import Protocol, cast
+from typing import Any, Protocol, cast
 
 import numpy as np
 
@@ -38,6 +34,11 @@ AXES = 2
 
 class MotionModel(Hashable, Protocol):
     """What a filter needs from a motion model."""
+
+    def adaptation(self, x0: FloatArray, P0: FloatArray) -> ModeProbabilities | None:
+        """A fresh estimate of the model's own process noise for a filter that starts at
+        (x0, P0) (None: the model is fixed)."""
+        ...
 
     @property
     def order(self) -> int:
@@ -95,6 +96,9 @@ class ConstantVelocity:
     def u1(self, dt: float) -> FloatArray:
         return np.zeros((AXES, 2))
 
+    def adaptation(self, x0: FloatArray, P0: FloatArray) -> ModeProbabilities | None:
+        return None
+
 
 @dataclass(frozen=True, slots=True)
 class PaperLTI:
@@ -135,6 +139,9 @@ class PaperLTI:
     def u1(self, dt: float) -> FloatArray:
         return np.array([[self.b_mps[0] * dt], [self.b_mps[1] * dt]])
 
+    def adaptation(self, x0: FloatArray, P0: FloatArray) -> ModeProbabilities | None:
+        return None
+
 
 def F(model: MotionModel, dt: float) -> FloatArray:
     return full_matrix(model.F1(dt))
@@ -154,3 +161,152 @@ def velocity_of(model: MotionModel, x: FloatArray, dt: float) -> tuple[float, fl
         return float(x[2]), float(x[3])
     x_next = F(model, dt) @ x + u(model, dt)
     return float((x_next[0] - x[0]) / dt), float((x_next[1] - x[1]) / dt)
+
+
+ADAPTIVE_Q_MODES: tuple[float, ...] = tuple(10.0**e for e in range(-6, 2))
+"""The adaptive model's white-acceleration PSDs (m^2/s^3): decades 1e-6 .. 10, from a
+vehicle holding station to a multicopter's stops and reversals (the filter uses their
+probability-weighted mean, so it moves between them smoothly)."""
+ADAPTIVE_SOJOURN_S = 40.0
+"""Mean time the adaptive model's noise level stays put before it moves to a neighbouring
+one. Shorter keeps every level's probability up (a quiet target's estimate then carries
+the high levels' noise); longer lets it settle. Chosen once on all targets of
+docs/adaptive-model.md, not per target."""
+
+
+def cv_unit(dt: float) -> FloatArray:
+    """The per-axis CV process noise of a unit PSD over dt."""
+    return np.array([[dt**3 / 3.0, dt**2 / 2.0], [dt**2 / 2.0, dt]], dtype=np.float64)
+
+
+@dataclass(frozen=True, slots=True)
+class AdaptiveCV:
+    """Nearly-constant velocity whose white-acceleration PSD the filter estimates online.
+
+    Each follower runs a bank of CV filters on its own observations, one per level of
+    `q_modes`, and weighs the levels by how well each predicts the next observation (the
+    multiple-model likelihood), the probabilities moving between neighbouring levels
+    with mean sojourn `sojourn_s` (`ModeProbabilities`). Its fused filter stays one
+    Gaussian, which every fusion rule fuses as it is, with the probability-weighted
+    PSD. The split that keeps a fleet's messages exact: F and Q here are the lowest
+    level's (what everyone predicts anything with, a neighbour's estimate too), and a
+    follower adds the rest, (q - q_modes[0]) times the unit CV noise of the step, to its
+    published covariance at the end of the step (`ModeProbabilities.inflation`), so its
+    neighbours see it in its estimate and no one needs another's PSD. `q_a` is the PSD a
+    truth drawn from the model moves with (the filter does not use it).
+    """
+
+    q_modes: tuple[float, ...] = ADAPTIVE_Q_MODES
+    sojourn_s: float = ADAPTIVE_SOJOURN_S
+    q_a: float = 0.01
+
+    def __post_init__(self) -> None:
+        if len(self.q_modes) < 2 or not all(q > 0 for q in self.q_modes):
+            raise ValueError(f"q_modes must be two or more PSDs > 0, got {self.q_modes}")
+        if list(self.q_modes) != sorted(self.q_modes):
+            raise ValueError(f"q_modes must be increasing, got {self.q_modes}")
+        if not self.sojourn_s > 0:
+            raise ValueError(f"sojourn_s must be > 0, got {self.sojourn_s}")
+        if not self.q_a >= 0:
+            raise ValueError(f"q_a must be >= 0, got {self.q_a}")
+
+    @property
+    def order(self) -> int:
+        return 2
+
+    def F1(self, dt: float) -> FloatArray:
+        return np.array([[1.0, dt], [0.0, 1.0]])
+
+    def Q1(self, dt: float) -> FloatArray:
+        return self.q_modes[0] * cv_unit(dt)
+
+    def u1(self, dt: float) -> FloatArray:
+        return np.zeros((AXES, 2))
+
+    def adaptation(self, x0: FloatArray, P0: FloatArray) -> ModeProbabilities:
+        return ModeProbabilities(self, x0, P0)
+
+    def truth(self) -> ConstantVelocity:
+        """The model a truth drawn from this one moves with."""
+        return ConstantVelocity(self.q_a)
+
+    def leave_probability(self, dt: float) -> float:
+        """Probability of moving to a neighbouring level within a step of dt."""
+        return -math.expm1(-dt / self.sojourn_s)
+
+
+def mode_transition(mu: FloatArray, leave: float) -> FloatArray:
+    """One step of the levels' Markov chain on axis 0 of `mu` (any trailing shape): a level
+    is left with probability `leave`, half to each neighbour (the end levels keep the half
+    that has nowhere to go)."""
+    half = 0.5 * leave
+    out = (1.0 - leave) * mu
+    out[1:] += half * mu[:-1]
+    out[:-1] += half * mu[1:]
+    out[0] += half * mu[0]
+    out[-1] += half * mu[-1]
+    return out
+
+
+def mode_weights(mu: FloatArray, ll: FloatArray) -> FloatArray:
+    """Probabilities `mu` (M, ...) weighed by log-likelihoods `ll` (M, ...), normalised."""
+    w = mu * np.exp(ll - ll.max(axis=0))
+    return cast(FloatArray, w / w.sum(axis=0))
+
+
+def level_of(mu: FloatArray, q_modes: FloatArray) -> Any:
+    """The PSD the filter uses for levels of probabilities `mu` (M, ...): their mean,
+    sum_m mu_m q_m, which is what the levels' mixture predicts the next state's spread
+    with (a mean in log PSD, which weighs the high levels less, let manoeuvring targets'
+    NEES rise to 1.6-2.2: docs/adaptive-model.md)."""
+    return np.tensordot(q_modes, mu, axes=1)
+
+
+class ModeProbabilities:
+    """One filter's belief over an `AdaptiveCV`'s levels, from a bank of filterpy Kalman
+    filters (one per level) on the follower's own observations; time is an argument.
+
+    Each step, `advance(z, R, dt)`: the bank predicts by dt; with an observation, each
+    level is weighed by its filter's likelihood of it (innovation y, covariance S: the
+    Gaussian's log density up to a constant) and the filters are updated; then the
+    belief moves on by the Markov chain, which fixes the PSD of the step's `inflation`
+    (the probability-weighted level). At the start every level is equally likely.
+    """
+
+    def __init__(self, model: AdaptiveCV, x0: FloatArray, P0: FloatArray) -> None:
+        from filterpy.kalman import KalmanFilter  # (see `kalman.TrackFilter`)
+
+        self.model = model
+        self.q_modes = np.array(model.q_modes)
+        self.mu = np.full(len(model.q_modes), 1.0 / len(model.q_modes))
+        self.q_last = float(model.q_modes[0])
+        self.dt_last = 0.0
+        n = x0.shape[0]
+        self.bank = []
+        for _ in model.q_modes:
+            kf = KalmanFilter(dim_x=n, dim_z=AXES)
+            kf.x, kf.P, kf.H = np.array(x0, dtype=float), np.array(P0, dtype=float), position_H(2)
+            self.bank.append(kf)
+
+    def advance(self, z: FloatArray | None, R: FloatArray | None, dt: float) -> None:
+        F = full_matrix(self.model.F1(dt))
+        unit = full_matrix(cv_unit(dt))
+        for q, kf in zip(self.model.q_modes, self.bank, strict=True):
+            kf.predict(F=F, Q=q * unit)
+        if z is not None and R is not None:
+            ll = np.empty(len(self.bank))
+            for m, kf in enumerate(self.bank):
+                kf.update(z, R=R)
+                (a, b), (c, d) = kf.S.tolist()
+                y0, y1 = kf.y.tolist()
+                det = a * d - b * c
+                ll[m] = -0.5 * (math.log(det) + (d * y0 * y0 - (b + c) * y0 * y1
+                                                 + a * y1 * y1) / det)
+            self.mu = mode_weights(self.mu, ll)
+        self.mu = mode_transition(self.mu, self.model.leave_probability(dt))
+        self.q_last = float(level_of(self.mu, self.q_modes))
+        self.dt_last = dt
+
+    def inflation(self) -> FloatArray:
+        """The per-axis covariance the step's final gains: (q - q_modes[0]) `cv_unit(dt)`."""
+        return (self.q_last - float(self.q_modes[0])) * cv_unit(self.dt_last)

@@ -99,8 +99,8 @@ class CVOps:
 
     order = 2
 
-    def __init__(self, model: models.ConstantVelocity):
-        self.q = model.q_a
+    def __init__(self, q_a: float):
+        self.q = q_a
 
     def predict(self, x: Vec, P: Sym, dt: float) -> tuple[Vec, Sym]:
         return self.predict_age(x, P, dt)  # type: ignore[arg-type]
@@ -315,10 +315,61 @@ class LTIOps:
 
 def axis_ops(model: models.MotionModel) -> AxisOps:
     if isinstance(model, models.ConstantVelocity):
-        return CVOps(model)
+        return CVOps(model.q_a)
+    if isinstance(model, models.AdaptiveCV):
+        return CVOps(model.q_modes[0])  # the fixed part; `BatchModes` adds the rest
     if isinstance(model, models.PaperLTI):
         return LTIOps(model)
     raise TypeError(f"no vectorized kernel for {type(model).__name__}")
+
+
+class BatchModes:
+    """`models.ModeProbabilities` on arrays: one belief and one bank of per-level CV
+    filters per (run, follower), levels first ((M, AXES, *shape) for the bank), in the
+    closed forms of `CVOps`."""
+
+    def __init__(self, model: models.AdaptiveCV, prior: tuple[Vec, Sym]) -> None:
+        self.model = model
+        self.q_modes = np.array(model.q_modes)
+        x, P = prior  # per axis, (AXES, *shape)
+        M = len(model.q_modes)
+        shape = x[0].shape[1:]
+        self.ops = CVOps(self.q_modes.reshape((M,) + (1,) * x[0].ndim))  # type: ignore[arg-type]
+        self.x: Vec = tuple(np.broadcast_to(a, (M, *a.shape)).copy() for a in x)
+        self.P: Sym = tuple(np.broadcast_to(a, (M, *a.shape)).copy() for a in P)
+        self.mu = np.full((M, *shape), 1.0 / M)
+        self.q_last = np.full(shape, float(model.q_modes[0]))
+        self.dt_last = 0.0
+
+    def step(self, z: np.ndarray, var: np.ndarray, use: np.ndarray, dt: float) -> None:
+        """`advance` with observations z of variances var ((AXES, *shape)) where `use`."""
+        x, P = self.ops.predict(self.x, self.P, dt)
+        if use.any():
+            y = z - x[0]
+            s = P[0] + var
+            ll = -0.5 * (np.log(s) + y * y / s).sum(axis=1)
+            self.mu = np.where(use, models.mode_weights(self.mu, ll), self.mu)
+            ux, uP = self.ops.update(x, P, z, var)
+            x, P = where_vec(use, ux, x), where_vec(use, uP, P)
+        self.x, self.P = x, P
+        self.mu = models.mode_transition(self.mu, self.model.leave_probability(dt))
+        self.q_last = models.level_of(self.mu, self.q_modes)
+        self.dt_last = dt
+
+    def inflate(self, P: Sym) -> Sym:
+        """P plus the step's inflation, (q - q_modes[0]) times the unit CV noise of dt."""
+        a = self.dt_last
+        dq = self.q_last - self.q_modes[0]
+        p00, p01, p11 = P
+        return p00 + dq * (a**3 / 3.0), p01 + dq * (a**2 / 2.0), p11 + dq * a
+
+
+def batch_modes(model: models.MotionModel, prior: tuple[Vec, Sym]) -> BatchModes | None:
+    """The vectorized process-noise estimate of a model that has one (None: fixed), its
+    bank starting at `prior` (per axis, (AXES, *shape))."""
+    if isinstance(model, models.AdaptiveCV):
+        return BatchModes(model, prior)
+    return None
 
 
 def trace_pos(P: Sym) -> np.ndarray:
