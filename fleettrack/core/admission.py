@@ -19,8 +19,10 @@ from collections.abc import Iterable
 from fleettrack.core.limits import (
     ahead_max_s,
     implausible_observations,
+    implausible_sums,
     implausible_state,
 )
+from fleettrack.core.rules.lagsum import LagSumMessage
 from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.types import (
     Contribution,
@@ -34,7 +36,7 @@ from fleettrack.core.types import (
 CLEAR_AFTER_S = 2.0
 """A flagged neighbour is cleared after this long without an implausible message."""
 
-Message = Estimate | Contribution | RelayMessage
+Message = Estimate | Contribution | RelayMessage | LagSumMessage
 
 
 def untimely(msg: Message, t_step_s: float, dt_s: float) -> str | None:
@@ -52,6 +54,8 @@ def implausible(msg: Message) -> str | None:
     `core.limits`, a covariance not positive definite), or None."""
     if isinstance(msg, RelayMessage):
         return implausible_observations([v for _, v in msg.obs])
+    if isinstance(msg, LagSumMessage):
+        return implausible_sums(msg.numbers())
     if isinstance(msg, Contribution):
         n = msg.dim
         return implausible_state(msg.values[:n], msg.values[n:], True)

@@ -42,6 +42,7 @@ from fleettrack.core.fdi import (
 from fleettrack.core.formation import Formation
 from fleettrack.core.kalman import TrackFilter, predict_state, predicted_position
 from fleettrack.core.rules import FUSION_RULES, RoundMessage
+from fleettrack.core.rules.lagsum import LagSumMessage
 from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.topology import Graph, TopologySpec, mh_weight, topology_of
 from fleettrack.core.topology import ring_neighbours as ring_neighbours  # kept importable here
@@ -134,7 +135,7 @@ class FollowerCounters:
     reinitialised: int = 0
 
 
-Message = RoundMessage | RelayMessage
+Message = RoundMessage | RelayMessage | LagSumMessage
 """What followers exchange: the rule's round messages (ICF's contributions, CI's estimates,
 relay's observations) and every step's final estimate."""
 
@@ -477,7 +478,7 @@ class Follower:
             m = got.get(j)
             prev = self.neighbour_finals.get(j)
             obs = None
-            if (m is not None and prev is not None and not isinstance(m, RelayMessage)
+            if (m is not None and prev is not None and not isinstance(m, RelayMessage | LagSumMessage)
                     and abs(prev.t_s - self._prev_t_s) <= TIME_EPS_S):
                 xp, Pp = predict_state(cfg.model, prev.x, prev.P, rnd.t_s - prev.t_s)
                 obs = fusion.observation_of(m, xp, Pp, cfg.prior_weight)

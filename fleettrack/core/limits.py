@@ -230,6 +230,17 @@ def implausible_observations(values: Sequence[Sequence[float]]) -> str | None:
     return None
 
 
+def implausible_sums(values: Sequence[float]) -> str | None:
+    """Why information sums, in fours (sum z e/v e, sum z n/v n, sum 1/v e, sum 1/v n),
+    cannot be real: a number not finite, or a negative information."""
+    for i, v in enumerate(values):
+        if not math.isfinite(v):
+            return "an information sum is not finite"
+        if i % 4 >= 2 and v < 0.0:
+            return "a negative information sum"
+    return None
+
+
 def ahead_max_s(dt_s: float) -> float:
     """How far ahead of a follower's step a neighbour's message may be stamped."""
     return max(AHEAD_MAX_S, 2.0 * dt_s)

@@ -511,7 +511,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
             min_samples=min_samples,
             # the neighbour-observation test, which no manoeuvre fools, unless there is
             # nothing to compare with (fusion "local" sends no first-round messages)
-            sensor_test=fdi.choice("sensor_test", "prediction" if rule in ("local", "relay")
+            sensor_test=fdi.choice("sensor_test", "prediction" if rule in ("local", "relay", "lagsum")
                                    else "neighbours", tuple(SENSOR_TESTS)),
         ),
         home=Home(
@@ -521,10 +521,15 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         ),
         path=path,
     )
-    if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule == "relay":
+    if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule in ("relay", "lagsum"):
         raise ScenarioError("fdi.sensor_test: \"neighbours\" reads the first-round messages "
-                            "as consensus contributions, and fusion.rule \"relay\" sends "
+                            f"as consensus contributions, and fusion.rule \"{scenario.fusion.rule}\" sends "
                             "observations; use sensor_test = \"prediction\"")
+    if scenario.fusion.rule == "lagsum" and scenario.topology.kind not in ("ring", "ring-k",
+                                                                          "complete"):
+        raise ScenarioError(f"fusion.rule \"lagsum\" sums runs of followers round a ring: "
+                            f"fleet.topology must be ring, ring-k or complete, got "
+                            f"{scenario.topology.kind!r} (use fusion.rule \"relay\")")
     if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule == "local":
         raise ScenarioError("fdi.sensor_test: \"neighbours\" compares each follower with what "
                             "its neighbours observed, which fusion.rule \"local\" never sends; "

@@ -104,11 +104,12 @@ def own_estimate(host: RuleHost, t_s: float, use: bool, z: FloatArray | None,
 def _registry() -> dict[str, FusionRule]:
     from fleettrack.core.rules.ci import CovarianceIntersection
     from fleettrack.core.rules.icf import InformationConsensus
+    from fleettrack.core.rules.lagsum import LagSum
     from fleettrack.core.rules.local import LocalOnly
     from fleettrack.core.rules.relay import ObservationRelay
 
     rules: list[FusionRule] = [InformationConsensus(), CovarianceIntersection(), LocalOnly(),
-                               ObservationRelay()]
+                               ObservationRelay(), LagSum()]
     return {r.name: r for r in rules}
 
 
