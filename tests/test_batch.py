@@ -238,6 +238,26 @@ GRAPHS = {
                                        sensor_test="prediction", fusion=FusionConfig("relay", 1)),
     "relay-lti": lambda: on_graph("paper-lti", 12.0, 7, "ring", sensor_test="prediction",
                                   fusion=FusionConfig("relay", 2)),
+    "lagsum-ring": lambda: on_graph("nominal", 15.0, 8, "ring", sensor_test="prediction",
+                                    fusion=FusionConfig("lagsum", 3)),
+    "lagsum-ring-1-round-loss": lambda: on_graph(
+        "nominal", 12.0, 7, "ring", sensor_test="prediction", fusion=FusionConfig("lagsum", 1),
+        links=dataclasses.replace(load_scenario(SCENARIO_DIR / "nominal.toml").links,
+                                  loss_p=0.3)),
+    "lagsum-loss-that-ends": lambda: dataclasses.replace(
+        on_graph("nominal", 12.0, 8, "ring", sensor_test="prediction",
+                 fusion=FusionConfig("lagsum", 2)),
+        faults=(fault("link_loss", (3, 6), 2.0, end_s=5.0, p=0.5), fault("loc", (8,), 1.0),
+                fault("cn", (1, 2), 3.0, end_s=7.0))),
+    "lagsum-ring-k2": lambda: on_graph("nominal", 15.0, 9, "ring-k", 2,
+                                       sensor_test="prediction",
+                                       fusion=FusionConfig("lagsum", 2)),
+    "lagsum-ring-k2-no-loss": lambda: without_loss(on_graph(
+        "nominal", 15.0, 10, "ring-k", 2, sensor_test="prediction",
+        fusion=FusionConfig("lagsum", 1))),
+    "lagsum-complete": lambda: on_graph("nominal", 15.0, 6, "complete",
+                                        sensor_test="prediction",
+                                        fusion=FusionConfig("lagsum", 1)),
     "complete-prediction-test": lambda: on_graph(
         "paper", 20.0, 5, "complete",
         fdi=dataclasses.replace(load_scenario(SCENARIO_DIR / "paper.toml").fdi,
@@ -245,7 +265,7 @@ GRAPHS = {
 }
 
 
-@pytest.mark.parametrize("name", inner_loop(GRAPHS, {"ring-k2-icf", "relay-ring"}))
+@pytest.mark.parametrize("name", inner_loop(GRAPHS, {"ring-k2-icf", "relay-ring", "lagsum-ring-k2"}))
 def test_batch_equals_reference_on_other_graphs(name: str) -> None:
     sc = GRAPHS[name]()
     batch = check_against_reference(sc)

@@ -372,10 +372,121 @@ def circular_spans(m: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     return lo, lo + n
 
 
+class LagSumBatch(BatchRule):
+    """`core.rules.lagsum`: per window step, which run lengths each follower holds on each
+    side (`levels`, (R or 1, N, 2, N), level 0 always) and whose own observations it has
+    heard (`heard`, (R or 1, N, 2, k + 1), offset 0 unused); a run's sum is a difference
+    of the step's prefix sums round the ring, the step's known sum the circular run of the
+    best pair (`core.rules.lagsum.best_pair`). While every run's links are alike, one copy
+    of the knowledge serves them all (a leading run axis of 1)."""
+
+    def __init__(self, ctx: BatchContext) -> None:
+        super().__init__(ctx)
+        from fleettrack.core.rules.lagsum import LEFT, RIGHT
+
+        N = ctx.N
+        self.Dw = max_delay(ctx.hops, ctx.rounds)
+        # each slot as (side, offset) round the ring (a ring-k graph is circulant)
+        self.slots: list[tuple[int, int]] = []
+        for idx in ctx.sides:
+            a = int((idx[0] - 0) % N)
+            self.slots.append((RIGHT, a) if a <= N - a else (LEFT, N - a))
+        self.k = max([off for _, off in self.slots], default=0)
+        self.anchor = ctx.prior
+        self.anchor_step = -1
+        self.levels: dict[int, np.ndarray] = {}
+        self.heard: dict[int, np.ndarray] = {}
+        self.rows: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # step: (info, b), (A, R, N)
+        self.idx = np.arange(N)
+
+    def _known(self, s: int) -> tuple[np.ndarray, np.ndarray]:
+        """The known sums of step s, (A, R, N) each: the circular run [i - b, i + a]."""
+        c = self.ctx
+        N = c.N
+        lv = self.levels[s]  # (r, N, 2, N)
+        held_l = np.where(lv[:, :, 1], self.idx, 0)
+        lbest = np.maximum.accumulate(held_l, axis=-1)  # largest left level <= t
+        a = self.idx  # candidate right levels
+        b = lbest[..., N - 1 - a]  # (r, N, N): the left level that fits with a
+        total = np.where(lv[:, :, 0], a + b, -1)
+        # the largest a + b, then the largest a (the last maximum)
+        pick = N - 1 - np.argmax(total[..., ::-1], axis=-1)  # (r, N)
+        bb = np.take_along_axis(b, pick[..., None], axis=-1)[..., 0]
+        info, bvec = self.rows[s]
+        out = []
+        for vals in (info, bvec):
+            S = np.zeros((*vals.shape[:-1], 3 * N + 1))
+            np.cumsum(np.concatenate([vals, vals, vals], axis=-1), axis=-1, out=S[..., 1:])
+            hi = N + self.idx + pick + 1  # (r, N)
+            lo = N + self.idx - bb
+            hi_b = np.broadcast_to(hi, vals.shape)
+            lo_b = np.broadcast_to(lo, vals.shape)
+            out.append(np.take_along_axis(S, hi_b, axis=-1)
+                       - np.take_along_axis(S, lo_b, axis=-1))
+        return out[0], out[1]
+
+    def _step(self, x: al.Vec, P: al.Sym, s: int) -> tuple[al.Vec, al.Sym]:
+        info, b = self._known(s)
+        return self.ctx.ops.predict_update_info(x, P, self.ctx.dt_s, info, b)
+
+    def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
+             linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
+        c = self.ctx
+        N = c.N
+        ax, aP = self.anchor
+        while self.anchor_step < k - self.Dw - 1:
+            self.anchor_step += 1
+            s = self.anchor_step
+            if s in self.rows:
+                ax, aP = self._step(ax, aP, s)
+                del self.rows[s], self.levels[s], self.heard[s]
+            else:
+                ax, aP = c.ops.predict(ax, aP, c.dt_s)
+        self.anchor = (ax, aP)
+        u = use.astype(np.float64)[None]  # (1, R, N)
+        w = u / c.var
+        self.rows[k] = (np.ascontiguousarray(np.broadcast_to(w, c.var.shape)), w * z)
+        r = next(iter(self.levels.values())).shape[0] if self.levels else 1
+        lv = np.zeros((r, N, 2, N), dtype=bool)
+        lv[..., 0] = True
+        self.levels[k] = lv
+        self.heard[k] = np.zeros((r, N, 2, self.k + 1), dtype=bool)
+        window = sorted(self.levels)
+        for stage in range(c.rounds):
+            ok = linkf[stage] > 0  # (D, R, N)
+            if self.levels[k].shape[0] == 1 and not bool((ok == ok[:, :1]).all()):
+                for s in window:
+                    self.levels[s] = np.repeat(self.levels[s], c.R, axis=0)
+                    self.heard[s] = np.repeat(self.heard[s], c.R, axis=0)
+            if self.levels[k].shape[0] == 1:
+                ok = ok[:, :1]
+            for s in window:
+                lv, hd = self.levels[s], self.heard[s]
+                # what each follower sent: its longest run on each side, (r, N, 2)
+                longest = N - 1 - np.argmax(lv[..., ::-1], axis=-1)
+                for slot, (side, off) in enumerate(self.slots):
+                    hd[:, :, side, off] |= ok[slot]
+                new = lv.copy()
+                for slot, (side, off) in enumerate(self.slots):
+                    theirs = c.nbr.gather(longest[:, :, side], slot)  # (r, N)
+                    level = np.where(theirs >= N - 1, N - 1, off + theirs)
+                    can = ok[slot] & (level <= N - 1)
+                    if off > 1:
+                        can &= hd[:, :, side, 1:off].all(axis=-1)
+                    rr, ii = np.nonzero(can)
+                    new[rr, ii, side, level[rr, ii]] = True
+                self.levels[s] = new
+        # the window refiltered from the anchor with what each follower knows
+        for s in window:
+            ax, aP = self._step(ax, aP, s)
+        return ax, tuple(np.broadcast_to(p, ax[0].shape) for p in aP)
+
+
 BATCH_RULES: dict[str, type[BatchRule]] = {
     "icf": ICFBatch,
     "ci": CIBatch,
     "local": LocalBatch,
     "relay": RelayBatch,
+    "lagsum": LagSumBatch,
 }
 """Each fusion rule's batch mirror, by the rule's name (`core.rules.FUSION_RULES`)."""
