@@ -233,32 +233,58 @@ class RelayBatch(BatchRule):
     def _known(self, s: int) -> tuple[np.ndarray, np.ndarray]:
         """The summed information (a, 1 or R, N) and information-weighted sums of the
         observations (A, R, N) of step s each follower knows."""
+        if self.shared is not None:  # one (N_i, N_j) mask for every run
+            m = self.shared >= s
+            spans = self._spans_of(m)
+            if spans is not None:  # every follower knows a run of followers
+                return self._span_sums(s, spans)
+            return self._matmul_sums(s, m)
+        return self._mask_sums(s, (self.kt >= s).astype(np.float64))
+
+    def _outs(self, rows: np.ndarray) -> np.ndarray:
+        out = self._out.get(rows.shape[0])
+        if out is None:
+            out = self._out[rows.shape[0]] = np.empty_like(rows)
+            self._out[-rows.shape[0]] = np.empty_like(rows)
+        return out
+
+    def _split(self, s: int, out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c = self.ctx
+        r = self.rows[s][1]
+        n_info = self.a * r
+        return out[:n_info].reshape(self.a, r, c.N), out[n_info:].reshape(2, c.R, c.N)
+
+    def _span_sums(self, s: int, spans: tuple[int, int] | np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """Step s's sums over each follower's run: (d, n), follower i's [i + d, i + d + n), or
+        (2, N), the runs [lo, hi), by differences of the prefix sums."""
+        c = self.ctx
+        rows, _ = self.rows[s]
+        out = self._outs(rows)
+        S = self._prefix(s)
+        if isinstance(spans, tuple):  # runs of one length, shifted with the follower
+            d, n = spans
+            np.subtract(S[:, d + n:d + n + c.N], S[:, d:d + c.N], out=out)
+        else:  # (2, N): the runs [lo, hi)
+            np.take(S, spans[1], axis=1, out=out, mode="clip")
+            out -= np.take(S, spans[0], axis=1, out=self._out[-rows.shape[0]], mode="clip")
+        return self._split(s, out)
+
+    def _matmul_sums(self, s: int, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Step s's sums over one (N_i, N_j) mask for every run."""
+        rows, _ = self.rows[s]
+        out = self._outs(rows)
+        mt = m.astype(np.float64).T  # (N_j, N_i)
+        b = self.block
+        for i in range(0, rows.shape[0], b):
+            np.matmul(rows[i:i + b], mt, out=out[i:i + b])
+        return self._split(s, out)
+
+    def _mask_sums(self, s: int, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Step s's sums over a mask per run, (R, N_i, N_j) as floats."""
         c = self.ctx
         rows, r = self.rows[s]
         n_info = self.a * r
-        if self.shared is not None:  # one (N_i, N_j) mask for every run
-            m = self.shared >= s
-            out = self._out.get(rows.shape[0])
-            if out is None:
-                out = self._out[rows.shape[0]] = np.empty_like(rows)
-                self._out[-rows.shape[0]] = np.empty_like(rows)
-            spans = self._spans_of(m)
-            if spans is not None:  # every follower knows a run of followers
-                S = self._prefix(s)
-                if isinstance(spans, tuple):  # runs of one length, shifted with the follower
-                    d, n = spans
-                    np.subtract(S[:, d + n:d + n + c.N], S[:, d:d + c.N], out=out)
-                else:  # (2, N): the runs [lo, hi)
-                    np.take(S, spans[1], axis=1, out=out, mode="clip")
-                    out -= np.take(S, spans[0], axis=1, out=self._out[-rows.shape[0]],
-                                   mode="clip")
-            else:
-                mt = m.astype(np.float64).T  # (N_j, N_i)
-                b = self.block
-                for i in range(0, rows.shape[0], b):
-                    np.matmul(rows[i:i + b], mt, out=out[i:i + b])
-            return out[:n_info].reshape(self.a, r, c.N), out[n_info:].reshape(2, c.R, c.N)
-        mask = (self.kt >= s).astype(np.float64)  # (R, N_i, N_j)
         info = np.broadcast_to(rows[:n_info].reshape(self.a, r, c.N), (self.a, c.R, c.N))
         per_run = np.concatenate([info, rows[n_info:].reshape(2, c.R, c.N)])
         known = np.matmul(mask, per_run.transpose(1, 2, 0))  # (R, N_i, a + 2)
@@ -303,35 +329,16 @@ class RelayBatch(BatchRule):
         info, b = self._known(s)
         return self.ctx.ops.predict_update_info(x, P, self.ctx.dt_s, info, b, out, self._tmp)
 
-    def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
-             linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
+    def _forget(self, s: int) -> None:
+        """Step s is the anchor now: what was kept of it goes."""
+        del self.rows[s]
+        self._prefixes.pop(s, None)
+
+    def _rounds(self, k: int, linkf: np.ndarray) -> None:
+        """The step's rounds: the own observation of step k known, then every follower
+        merges its neighbours' `known` as they were sent."""
         c = self.ctx
-        # the anchor moves up to step k - D - 1 with what was known at the end of k - 1
-        ax, aP = self.anchor
-        while self.anchor_step < k - self.D - 1:
-            self.anchor_step += 1
-            if self.first is not None and self.first[0] == self.anchor_step:
-                _, ax, aP = self.first
-            else:
-                ax, aP = self._step(ax, aP, self.anchor_step)
-            del self.rows[self.anchor_step]
-            self._prefixes.pop(self.anchor_step, None)
-        self.anchor = (ax, aP)
-        # the own observation of step k
         self.kt[:, self.diag, self.diag] = k
-        u = use.astype(np.float64)  # (R, N)
-        if self.var1 is not None and bool((use == use[:1]).all()):
-            info = u[None, :1] / self.var1  # (a, 1, N): every run alike
-        else:
-            info = u[None] / c.var[: self.a]  # (a, R, N)
-        w = u[None] / c.var  # (A, R, N)
-        wz = w * z
-        r = info.shape[1]
-        rows = np.empty((self.a * r + 2 * c.R, c.N))
-        rows[: self.a * r] = info.reshape(-1, c.N)
-        rows[self.a * r:] = wz.reshape(-1, c.N)
-        self.rows[k] = (rows, r)
-        # the rounds: every follower merges its neighbours' `known` as they were sent
         for stage in range(c.rounds):
             ok = linkf[stage] > 0  # (D, R, N)
             alike = bool((ok == ok[:, :1]).all())  # every run's links the same this round
@@ -348,6 +355,33 @@ class RelayBatch(BatchRule):
                 np.maximum(merged, theirs, out=merged)
             self.kt = merged
         self._share()
+
+    def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
+             linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
+        c = self.ctx
+        # the anchor moves up to step k - D - 1 with what was known at the end of k - 1
+        ax, aP = self.anchor
+        while self.anchor_step < k - self.D - 1:
+            self.anchor_step += 1
+            if self.first is not None and self.first[0] == self.anchor_step:
+                _, ax, aP = self.first
+            else:
+                ax, aP = self._step(ax, aP, self.anchor_step)
+            self._forget(self.anchor_step)
+        self.anchor = (ax, aP)
+        u = use.astype(np.float64)  # (R, N)
+        if self.var1 is not None and bool((use == use[:1]).all()):
+            info = u[None, :1] / self.var1  # (a, 1, N): every run alike
+        else:
+            info = u[None] / c.var[: self.a]  # (a, R, N)
+        w = u[None] / c.var  # (A, R, N)
+        wz = w * z
+        r = info.shape[1]
+        rows = np.empty((self.a * r + 2 * c.R, c.N))
+        rows[: self.a * r] = info.reshape(-1, c.N)
+        rows[self.a * r:] = wz.reshape(-1, c.N)
+        self.rows[k] = (rows, r)
+        self._rounds(k, linkf)
         # the final: the anchor refiltered through the window; the first pass (the next
         # anchor) and the last (published) into new arrays, the passes between them into the
         # working sets (none of which is the anchor or what a pass reads)
@@ -372,114 +406,106 @@ def circular_spans(m: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
     return lo, lo + n
 
 
-class LagSumBatch(BatchRule):
-    """`core.rules.lagsum`: per window step, which run lengths each follower holds on each
-    side (`levels`, (R or 1, N, 2, N), level 0 always) and whose own observations it has
-    heard (`heard`, (R or 1, N, 2, k + 1), offset 0 unused); a run's sum is a difference
-    of the step's prefix sums round the ring, the step's known sum the circular run of the
+class LagSumBatch(RelayBatch):
+    """`core.rules.lagsum`: relay's refilter (`RelayBatch`: the anchor, the rows of a step's
+    information, the sums of a run of followers from prefix sums) over what lagsum knows.
+    Per window step: which run lengths each follower holds on each side (`levels`,
+    (R or 1, N, 2, N) booleans, level 0 always held) and whose own observations it has heard
+    (`heard`, (R or 1, N, 2, k + 1), offset 0 unused), both for the whole window at once (a
+    leading axis of steps). A step's known sum is the circular run [i - b, i + a] of the
     best pair (`core.rules.lagsum.best_pair`). While every run's links are alike, one copy
-    of the knowledge serves them all (a leading run axis of 1)."""
+    serves them all."""
+
+    # the knowledge's rounds cost the same for any number of runs while the runs know alike
+    # (no link loss), so fewer, larger chunks
+    chunk_scale = 4
 
     def __init__(self, ctx: BatchContext) -> None:
         super().__init__(ctx)
         from fleettrack.core.rules.lagsum import LEFT, RIGHT
 
         N = ctx.N
-        self.Dw = max_delay(ctx.hops, ctx.rounds)
-        # each slot as (side, offset) round the ring (a ring-k graph is circulant)
-        self.slots: list[tuple[int, int]] = []
+        self.slots: list[tuple[int, int]] = []  # each slot as (side, offset) round the ring
         for idx in ctx.sides:
-            a = int((idx[0] - 0) % N)
+            a = int(idx[0]) % N  # (a ring-k graph is circulant: follower 0's tells all)
             self.slots.append((RIGHT, a) if a <= N - a else (LEFT, N - a))
         self.k = max([off for _, off in self.slots], default=0)
-        self.anchor = ctx.prior
-        self.anchor_step = -1
-        self.levels: dict[int, np.ndarray] = {}
-        self.heard: dict[int, np.ndarray] = {}
-        self.rows: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # step: (info, b), (A, R, N)
         self.idx = np.arange(N)
+        # the window's steps first_step.. along the leading axis of each
+        self.first_step = 0
+        self.levels = np.zeros((0, 1, N, 2, N), dtype=bool)
+        self.heard = np.zeros((0, 1, N, 2, self.k + 1), dtype=bool)
+        self.pair_a = np.zeros((0, 1, N), dtype=np.int64)
+        self.pair_b = np.zeros((0, 1, N), dtype=np.int64)
+
+    def _forget(self, s: int) -> None:
+        super()._forget(s)
+        assert s == self.first_step
+        self.first_step += 1
+        self.levels, self.heard = self.levels[1:], self.heard[1:]
+        self.pair_a, self.pair_b = self.pair_a[1:], self.pair_b[1:]
+
+    def _pairs(self, lv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The best pair (a, b) of run lengths (`core.rules.lagsum.best_pair`) of levels
+        (..., N, 2, N): each (..., N)."""
+        N = self.ctx.N
+        lbest = np.maximum.accumulate(np.where(lv[..., 1, :], self.idx, 0), axis=-1)
+        b = lbest[..., N - 1 - self.idx]  # (..., N, N): the left level that fits with a
+        total = np.where(lv[..., 0, :], self.idx + b, -1)
+        a = N - 1 - np.argmax(total[..., ::-1], axis=-1)  # the most, then the longest a
+        bb = np.take_along_axis(b, a[..., None], axis=-1)[..., 0]
+        return a, bb
 
     def _known(self, s: int) -> tuple[np.ndarray, np.ndarray]:
-        """The known sums of step s, (A, R, N) each: the circular run [i - b, i + a]."""
+        N = self.ctx.N
+        w = s - self.first_step
+        a, b = self.pair_a[w], self.pair_b[w]
+        n = a + b + 1  # the circular run [i - b, i + a]
+        if a.shape[0] == 1:
+            a0, b0, n0 = a[0], b[0], n[0]
+            if bool((a0 == a0[0]).all() and (b0 == b0[0]).all()):
+                d = 0 if n0[0] >= N else int(-b0[0]) % N
+                return self._span_sums(s, (d, min(int(n0[0]), N)))
+            lo = np.where(n0 >= N, 0, (self.idx - b0) % N)
+            return self._span_sums(s, np.stack([lo, lo + np.minimum(n0, N)]))
+        off = (self.idx[None, None, :] - self.idx[None, :, None] + b[:, :, None]) % N
+        return self._mask_sums(s, (off < n[:, :, None]).astype(np.float64))
+
+    def _rounds(self, k: int, linkf: np.ndarray) -> None:
         c = self.ctx
         N = c.N
-        lv = self.levels[s]  # (r, N, 2, N)
-        held_l = np.where(lv[:, :, 1], self.idx, 0)
-        lbest = np.maximum.accumulate(held_l, axis=-1)  # largest left level <= t
-        a = self.idx  # candidate right levels
-        b = lbest[..., N - 1 - a]  # (r, N, N): the left level that fits with a
-        total = np.where(lv[:, :, 0], a + b, -1)
-        # the largest a + b, then the largest a (the last maximum)
-        pick = N - 1 - np.argmax(total[..., ::-1], axis=-1)  # (r, N)
-        bb = np.take_along_axis(b, pick[..., None], axis=-1)[..., 0]
-        info, bvec = self.rows[s]
-        out = []
-        for vals in (info, bvec):
-            S = np.zeros((*vals.shape[:-1], 3 * N + 1))
-            np.cumsum(np.concatenate([vals, vals, vals], axis=-1), axis=-1, out=S[..., 1:])
-            hi = N + self.idx + pick + 1  # (r, N)
-            lo = N + self.idx - bb
-            hi_b = np.broadcast_to(hi, vals.shape)
-            lo_b = np.broadcast_to(lo, vals.shape)
-            out.append(np.take_along_axis(S, hi_b, axis=-1)
-                       - np.take_along_axis(S, lo_b, axis=-1))
-        return out[0], out[1]
-
-    def _step(self, x: al.Vec, P: al.Sym, s: int) -> tuple[al.Vec, al.Sym]:
-        info, b = self._known(s)
-        return self.ctx.ops.predict_update_info(x, P, self.ctx.dt_s, info, b)
-
-    def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
-             linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
-        c = self.ctx
-        N = c.N
-        ax, aP = self.anchor
-        while self.anchor_step < k - self.Dw - 1:
-            self.anchor_step += 1
-            s = self.anchor_step
-            if s in self.rows:
-                ax, aP = self._step(ax, aP, s)
-                del self.rows[s], self.levels[s], self.heard[s]
-            else:
-                ax, aP = c.ops.predict(ax, aP, c.dt_s)
-        self.anchor = (ax, aP)
-        u = use.astype(np.float64)[None]  # (1, R, N)
-        w = u / c.var
-        self.rows[k] = (np.ascontiguousarray(np.broadcast_to(w, c.var.shape)), w * z)
-        r = next(iter(self.levels.values())).shape[0] if self.levels else 1
-        lv = np.zeros((r, N, 2, N), dtype=bool)
-        lv[..., 0] = True
-        self.levels[k] = lv
-        self.heard[k] = np.zeros((r, N, 2, self.k + 1), dtype=bool)
-        window = sorted(self.levels)
+        if not len(self.levels):
+            self.first_step = k
+        assert k == self.first_step + len(self.levels)
+        r = self.levels.shape[1]
+        lv0 = np.zeros((1, r, N, 2, N), dtype=bool)
+        lv0[..., 0] = True
+        lv = np.concatenate([self.levels, lv0])  # (W, r, N, 2, N)
+        hd = np.concatenate([self.heard, np.zeros((1, r, N, 2, self.k + 1), dtype=bool)])
         for stage in range(c.rounds):
             ok = linkf[stage] > 0  # (D, R, N)
-            if self.levels[k].shape[0] == 1 and not bool((ok == ok[:, :1]).all()):
-                for s in window:
-                    self.levels[s] = np.repeat(self.levels[s], c.R, axis=0)
-                    self.heard[s] = np.repeat(self.heard[s], c.R, axis=0)
-            if self.levels[k].shape[0] == 1:
+            if lv.shape[1] == 1 and not bool((ok == ok[:, :1]).all()):
+                # the runs' links differ: each run knows apart from now
+                lv = np.repeat(lv, c.R, axis=1)
+                hd = np.repeat(hd, c.R, axis=1)
+            if lv.shape[1] == 1:
                 ok = ok[:, :1]
-            for s in window:
-                lv, hd = self.levels[s], self.heard[s]
-                # what each follower sent: its longest run on each side, (r, N, 2)
-                longest = N - 1 - np.argmax(lv[..., ::-1], axis=-1)
-                for slot, (side, off) in enumerate(self.slots):
-                    hd[:, :, side, off] |= ok[slot]
-                new = lv.copy()
-                for slot, (side, off) in enumerate(self.slots):
-                    theirs = c.nbr.gather(longest[:, :, side], slot)  # (r, N)
-                    level = np.where(theirs >= N - 1, N - 1, off + theirs)
-                    can = ok[slot] & (level <= N - 1)
-                    if off > 1:
-                        can &= hd[:, :, side, 1:off].all(axis=-1)
-                    rr, ii = np.nonzero(can)
-                    new[rr, ii, side, level[rr, ii]] = True
-                self.levels[s] = new
-        # the window refiltered from the anchor with what each follower knows
-        for s in window:
-            ax, aP = self._step(ax, aP, s)
-        return ax, tuple(np.broadcast_to(p, ax[0].shape) for p in aP)
+            # what each follower sent: its longest run on each side, (W, r, N, 2)
+            longest = N - 1 - np.argmax(lv[..., ::-1], axis=-1)
+            for slot, (side, off) in enumerate(self.slots):
+                hd[..., side, off] |= ok[slot]
+            new = lv.copy()
+            for slot, (side, off) in enumerate(self.slots):
+                theirs = c.nbr.gather(longest[..., side], slot)  # (W, r, N)
+                level = np.where(theirs >= N - 1, N - 1, off + theirs)
+                can = ok[slot] & (level <= N - 1)
+                if off > 1:
+                    can &= hd[..., side, 1:off].all(axis=-1)
+                ww, rr, ii = np.nonzero(can)
+                new[ww, rr, ii, side, level[ww, rr, ii]] = True
+            lv = new
+        self.levels, self.heard = lv, hd
+        self.pair_a, self.pair_b = self._pairs(lv)
 
 
 BATCH_RULES: dict[str, type[BatchRule]] = {
