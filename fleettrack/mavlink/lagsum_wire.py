@@ -1,0 +1,115 @@
+"""FLEET_LAGSUM: the wire form of a lagsum round message (`core.rules.lagsum`).
+
+A round message's entries (one per window step, newest first) go four to a part; each
+part is one FLEET_LAGSUM frame whose header says its first entry's lag from the message's
+step. The numbers are float32 on the wire. `wire_bytes` is the model's count of the bytes
+a message takes on the wire (MAVLink 2 frames, trailing zeros dropped), which the Monte
+Carlo figures use and `tests/test_lagsum_wire.py` holds to the frames pymavlink parses.
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Sequence
+
+from fleettrack.core.rules.lagsum import Info, LagSumMessage
+from fleettrack.core.rules.relay import step_index
+from fleettrack.mavlink import framing
+from fleettrack.mavlink.codec import s_to_usec, usec_to_s
+
+MSG_FLEET_LAGSUM = framing.dialect.MAVLINK_MSG_ID_FLEET_LAGSUM
+HEADER = struct.Struct("<QHHBBBB")
+"""A part's fields before its data: time_usec, part, parts, uav_id, stage, first_lag,
+n_entries."""
+ENTRY = struct.Struct("<BB12f")
+"""One window step: right and left run lengths, then the own, right and left sums."""
+PER_PART = 4
+DATA_LEN = PER_PART * ENTRY.size
+LAYOUT = framing.LAYOUTS[MSG_FLEET_LAGSUM]
+assert LAYOUT.size == HEADER.size + DATA_LEN  # the dialect's FLEET_LAGSUM is this layout
+FRAME_OVERHEAD = 12
+"""MAVLink 2 bytes around a payload: 10 of header, 2 of checksum (unsigned)."""
+SIGNATURE_LEN = 13
+
+
+def payloads(msg: LagSumMessage, dt_s: float) -> list[bytes]:
+    """The payloads of one round message's parts, in order (entries newest first).
+    ValueError for a message the layout cannot carry (a lag or run length over 255)."""
+    k = step_index(msg.t_s, dt_s)
+    entries = list(zip(msg.own, msg.runs, strict=True))[::-1]  # newest (lag 0) first
+    last = msg.first + len(entries) - 1
+    if last != k:
+        raise ValueError(f"lagsum: the message's last entry is step {last}, not its step {k}")
+    parts = max(1, -(-len(entries) // PER_PART))
+    if len(entries) > 255 or parts > 65535:
+        raise ValueError(f"lagsum: {len(entries)} entries do not fit the layout")
+    out = []
+    for part in range(parts):
+        chunk = entries[part * PER_PART:(part + 1) * PER_PART]
+        data = bytearray()
+        for own, (right, left) in chunk:
+            if not (0 <= right[0] <= 255 and 0 <= left[0] <= 255):
+                raise ValueError(f"lagsum: a run of {max(right[0], left[0])} followers "
+                                 "does not fit its field (at most 255)")
+            data += ENTRY.pack(right[0], left[0], *own, *right[1], *left[1])
+        head = HEADER.pack(s_to_usec(msg.t_s), part, parts, msg.uav, msg.stage,
+                           part * PER_PART, len(chunk))
+        out.append(head + bytes(data) + bytes(DATA_LEN - len(data)))
+    return out
+
+
+def frames(msg: LagSumMessage, dt_s: float, seq: int, system: int, component: int
+           ) -> list[bytes]:
+    """The MAVLink 2 frames of one round message (unsigned), sequence numbers from `seq`."""
+    return [framing.frame_payload(LAYOUT, p, (seq + i) % 256, system, component)
+            for i, p in enumerate(payloads(msg, dt_s))]
+
+
+def wire_bytes(msg: LagSumMessage, dt_s: float, signed: bool = False) -> int:
+    """Bytes the round message takes on the wire: its frames, trailing zeros dropped."""
+    tail = SIGNATURE_LEN if signed else 0
+    return sum(FRAME_OVERHEAD + tail + len(p.rstrip(b"\x00") or p[:1])
+               for p in payloads(msg, dt_s))
+
+
+def entries_bytes(entries: int, zero_tail: int = 0) -> int:
+    """Wire bytes of a round message of `entries` entries whose last `zero_tail` bytes are
+    zero (the model's count without the message: a run-free newest entry ends in zeros)."""
+    parts = max(1, -(-entries // PER_PART))
+    data = entries * ENTRY.size - zero_tail
+    return parts * (FRAME_OVERHEAD + HEADER.size) + data
+
+
+def from_parts(parts: Sequence[tuple[tuple[int, ...], bytes]], dt_s: float) -> LagSumMessage:
+    """A round message from its parts' (header fields as `HEADER`, data bytes), in any
+    order. ValueError when parts are missing, disagree or hold numbers that cannot be."""
+    if not parts:
+        raise ValueError("lagsum: no parts")
+    heads = sorted(parts, key=lambda p: p[0][1])
+    t_usec, _, n_parts, uav, stage = heads[0][0][:5]
+    if [h[1] for h, _ in heads] != list(range(n_parts)):
+        raise ValueError(f"lagsum: parts {[h[1] for h, _ in heads]} of {n_parts}")
+    newest_first: list[tuple[Info, tuple[int, Info], tuple[int, Info]]] = []
+    for (t, part, n, u, st, first_lag, count), data in heads:
+        if (t, n, u, st) != (t_usec, n_parts, uav, stage) or first_lag != part * PER_PART:
+            raise ValueError("lagsum: parts of different messages")
+        if count > PER_PART or (part < n - 1 and count != PER_PART):
+            raise ValueError(f"lagsum: part {part} holds {count} entries")
+        data = data + bytes(DATA_LEN - len(data))
+        for e in range(count):
+            v = ENTRY.unpack_from(data, e * ENTRY.size)
+            own, right, left = v[2:6], v[6:10], v[10:14]
+            newest_first.append((own, (v[0], right), (v[1], left)))  # type: ignore[arg-type]
+    entries = newest_first[::-1]
+    t_s = usec_to_s(t_usec)
+    first = step_index(t_s, dt_s) - len(entries) + 1
+    return LagSumMessage(uav, t_s, stage, first, tuple(e[0] for e in entries),
+                         tuple((e[1], e[2]) for e in entries))
+
+
+def unpack(frame: bytes) -> tuple[tuple[int, ...], bytes]:
+    """(header fields as `HEADER`, the data bytes) of one whole unsigned FLEET_LAGSUM frame
+    (its payload's trailing zeros restored)."""
+    n = frame[1]
+    payload = frame[10:10 + n] + bytes(LAYOUT.size - n)
+    return HEADER.unpack_from(payload), payload[HEADER.size:]
