@@ -26,6 +26,7 @@ from typing import Any
 from companion import clock as clk
 from fleettrack.core.follower import Follower
 from fleettrack.core.kalman import predict_state
+from fleettrack.core.rules.lagsum import LagSumMessage
 from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.timestamps import combine, observation_at
 from fleettrack.core.types import (
@@ -54,6 +55,15 @@ FREE_LAG_FRACTION = 0.3
 """The free clock runs a step this fraction of dt after its time: its observation is in."""
 MAX_OBSERVATION_AGE_S = 1.0
 """An observation older than this at its step is no longer fused (counted `late`)."""
+
+
+def on_wire(message: Estimate | Contribution | RelayMessage | LagSumMessage
+            ) -> Estimate | Contribution | RelayMessage:
+    """A follower's message as the codec carries it; a rule whose messages the codec has no
+    form for never flies (`scenario.spec.check_live` refuses it before anything starts)."""
+    if isinstance(message, LagSumMessage):
+        raise TypeError("fusion rule 'lagsum' has no wire form in the codec: it does not fly")
+    return message
 
 
 @dataclass(frozen=True, slots=True)
@@ -252,7 +262,7 @@ class Tracking:
         obs = self._take_observation(t_s, f)
         self._take_links(t_s, f)
         start = f.begin_step(t_s, obs)
-        msg = start.message  # the neighbours wait for this one: it goes first
+        msg = on_wire(start.message)  # the neighbours wait for this one: it goes first
         if msg.is_final:  # no rounds (local fusion): the step is done
             self._out.append(Emit(msg, self.flags(), self._obs_wall, first=True))
             self._obs_wall = None
@@ -318,7 +328,8 @@ class Tracking:
                          else max(GRACE_FRACTION * self.clock.period_wall_s, GRACE_MIN_S))
                 self._out.append(Timer(key, delay))
 
-    def _emit(self, est: Estimate | Contribution | RelayMessage) -> None:
+    def _emit(self, message: Estimate | Contribution | RelayMessage | LagSumMessage) -> None:
+        est = on_wire(message)
         if est.is_final:
             self._out.append(Emit(est, self.flags(), self._obs_wall))
             self._obs_wall = None

@@ -265,7 +265,8 @@ GRAPHS = {
 }
 
 
-@pytest.mark.parametrize("name", inner_loop(GRAPHS, {"ring-k2-icf", "relay-ring", "lagsum-ring-k2"}))
+@pytest.mark.parametrize("name", inner_loop(GRAPHS, {"ring-k2-icf", "relay-ring",
+                                                     "lagsum-ring-k2"}))
 def test_batch_equals_reference_on_other_graphs(name: str) -> None:
     sc = GRAPHS[name]()
     batch = check_against_reference(sc)

@@ -91,3 +91,11 @@ def test_lagsum_refuses_other_graphs_and_the_neighbour_sensor_test() -> None:
     with pytest.raises(ScenarioError, match="lagsum.*ring, ring-k or complete.*'range'"):
         parse_scenario({"fusion": {"rule": "lagsum"},
                         "fleet": {"topology": "range", "range_m": 80.0}})
+
+
+def test_lagsum_does_not_fly_yet() -> None:
+    """FLEET_LAGSUM is in the dialect (tests/test_lagsum_wire.py); the codec does not route
+    it yet, so a live fleet refuses the rule before anything starts."""
+    from fleettrack.scenario.spec import check_live
+    with pytest.raises(ScenarioError, match="'lagsum' runs in montecarlo only"):
+        check_live(parse_scenario({"fusion": {"rule": "lagsum"}}))

@@ -19,8 +19,8 @@ from collections.abc import Iterable
 from fleettrack.core.limits import (
     ahead_max_s,
     implausible_observations,
-    implausible_sums,
     implausible_state,
+    implausible_sums,
 )
 from fleettrack.core.rules.lagsum import LagSumMessage
 from fleettrack.core.rules.relay import RelayMessage

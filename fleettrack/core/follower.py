@@ -478,7 +478,8 @@ class Follower:
             m = got.get(j)
             prev = self.neighbour_finals.get(j)
             obs = None
-            if (m is not None and prev is not None and not isinstance(m, RelayMessage | LagSumMessage)
+            if (m is not None and prev is not None
+                    and not isinstance(m, RelayMessage | LagSumMessage)
                     and abs(prev.t_s - self._prev_t_s) <= TIME_EPS_S):
                 xp, Pp = predict_state(cfg.model, prev.x, prev.P, rnd.t_s - prev.t_s)
                 obs = fusion.observation_of(m, xp, Pp, cfg.prior_weight)

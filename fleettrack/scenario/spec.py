@@ -511,8 +511,9 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
             min_samples=min_samples,
             # the neighbour-observation test, which no manoeuvre fools, unless there is
             # nothing to compare with (fusion "local" sends no first-round messages)
-            sensor_test=fdi.choice("sensor_test", "prediction" if rule in ("local", "relay", "lagsum")
-                                   else "neighbours", tuple(SENSOR_TESTS)),
+            sensor_test=fdi.choice("sensor_test", "prediction"
+                                   if rule in ("local", "relay", "lagsum") else "neighbours",
+                                   tuple(SENSOR_TESTS)),
         ),
         home=Home(
             lat_deg=home.number("lat_deg", 47.397742, lo=-90.0, hi=90.0),
@@ -523,8 +524,9 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     )
     if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule in ("relay", "lagsum"):
         raise ScenarioError("fdi.sensor_test: \"neighbours\" reads the first-round messages "
-                            f"as consensus contributions, and fusion.rule \"{scenario.fusion.rule}\" sends "
-                            "observations; use sensor_test = \"prediction\"")
+                            "as consensus contributions, and fusion.rule "
+                            f"\"{scenario.fusion.rule}\" sends observations; use "
+                            "sensor_test = \"prediction\"")
     if scenario.fusion.rule == "lagsum" and scenario.topology.kind not in ("ring", "ring-k",
                                                                           "complete"):
         raise ScenarioError(f"fusion.rule \"lagsum\" sums runs of followers round a ring: "
