@@ -4,13 +4,16 @@ ring and ring-k (k = 2), and how long the Monte Carlo took.
 
     .venv/bin/python benchmarks/bench_lagsum.py                     # 200 runs, three rules
     .venv/bin/python benchmarks/bench_lagsum.py --runs 50 --sizes 64 --rules lagsum
+    .venv/bin/python benchmarks/bench_lagsum.py --rules lagsum --lags 4    # capped window
 
 The fleet flies `--scenario` (default nominal.toml) with fleet.uavs = N, radius 4N m, and
-the scenario's rounds. Columns: bound x (the bound over the centralized filter), MC x (the
-Monte Carlo's fleet-mean ratio), MC/bound, NEES (goal 0.7-1.3), B/step (wire bytes a
-follower sends per step in steady state, from the layouts: its round messages and its
-FLEET_ESTIMATE final), x icf (those bytes over icf's), cpu s and wall s (the Monte Carlo's
-process CPU time and wall time: the machine may be shared, CPU time is the steadier).
+the scenario's rounds (`--lags L`: lagsum's window capped at L steps, `fusion.lags`;
+the bound column is then still the uncapped bound). Columns: bound x (the bound over the
+centralized filter), MC x (the Monte Carlo's fleet-mean ratio), MC/bound, NEES (goal
+0.7-1.3), B/step (wire bytes a follower sends per step in steady state, from the layouts:
+its round messages and its FLEET_ESTIMATE final), x icf (those bytes over icf's), cpu s
+and wall s (the Monte Carlo's process CPU time and wall time: the machine may be shared,
+CPU time is the steadier).
 
 Bytes per step from the wire layouts (MAVLink 2, unsigned, trailing zeros dropped):
   - icf: rounds + 1 FLEET_ESTIMATE frames;
@@ -36,6 +39,7 @@ from bench_scale import scenario_for  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
+from fleettrack.core.rules.lagsum import window  # noqa: E402
 from fleettrack.core.rules.relay import max_delay  # noqa: E402
 from fleettrack.evaluation.bound import delayed_information_bound, delays  # noqa: E402
 from fleettrack.evaluation.montecarlo import evaluate  # noqa: E402
@@ -59,7 +63,8 @@ def bytes_per_step(rule: str, sc: Any) -> int:
     if rule == "icf":
         return (rounds + 1) * ESTIMATE_BYTES
     if rule == "lagsum":
-        return rounds * lagsum_wire.entries_bytes(D + 1) + ESTIMATE_BYTES
+        W = window(hops, rounds, sc.fusion.lags)
+        return rounds * lagsum_wire.entries_bytes(W + 1) + ESTIMATE_BYTES
     if rule == "relay":
         lag = delays(hops, rounds)[0]
         records = [(d, j + 1, 1.0, 1.0, 9.0, 9.0) for j in range(sc.n_uavs)
@@ -77,8 +82,15 @@ def main() -> int:
     ap.add_argument("--rules", nargs="+", default=["lagsum", "relay", "icf"])
     ap.add_argument("--runs", type=int, default=200)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--lags", type=int, default=0,
+                    help="lagsum's window cap (fusion.lags; default 0: none)")
     args = ap.parse_args()
     base = read_toml(Path(args.scenario), "scenario file", ScenarioError)
+    bases = {rule: base for rule in args.rules}
+    if args.lags and "lagsum" in bases:
+        capped = dict(base)
+        capped["fusion"] = {**base.get("fusion", {}), "lags": args.lags}
+        bases["lagsum"] = capped
     table = Table(title=f"{Path(args.scenario).stem}: lagsum against the delayed-information "
                   f"bound ({args.runs} runs, seed {args.seed})")
     for col in ("topology", "N", "rule", "D", "bound x", "MC x", "MC/bound", "NEES",
@@ -89,7 +101,7 @@ def main() -> int:
         for n in args.sizes:
             icf_bytes = bytes_per_step("icf", scenario_for(base, n, "icf", topology))
             for rule in args.rules:
-                sc = scenario_for(base, n, rule, topology)
+                sc = scenario_for(bases[rule], n, rule, topology)
                 b = delayed_information_bound(sc.graph, sc.fusion.rounds,
                                               sc.model(), sc.dt_s, sc.sensor.sigma_m**2)
                 cpu0, wall0 = time.process_time(), time.perf_counter()
@@ -97,8 +109,10 @@ def main() -> int:
                 cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
                 ratio = mc["mean"]["ratio_to_centralized"]
                 nbytes = bytes_per_step(rule, sc)
-                table.add_row(name, str(n), rule, str(max_delay(sc.graph.hops(),
-                                                                 sc.fusion.rounds)),
+                D = max_delay(sc.graph.hops(), sc.fusion.rounds)
+                if rule == "lagsum" and sc.fusion.lags:
+                    rule = f"lagsum L={sc.fusion.lags}"
+                table.add_row(name, str(n), rule, str(D),
                               f"{b.mean_ratio:.3f}", f"{ratio:.3f}",
                               f"{ratio / b.mean_ratio:.4f}", f"{mc['mean']['nees']:.3f}",
                               str(nbytes), f"{nbytes / icf_bytes:.2f}", f"{cpu:.1f}",

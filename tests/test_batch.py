@@ -255,6 +255,11 @@ GRAPHS = {
     "lagsum-ring-k2-no-loss": lambda: without_loss(on_graph(
         "nominal", 15.0, 10, "ring-k", 2, sensor_test="prediction",
         fusion=FusionConfig("lagsum", 1))),
+    "lagsum-ring-lags": lambda: on_graph(
+        "nominal", 12.0, 12, "ring", sensor_test="prediction",
+        fusion=FusionConfig("lagsum", 1, lags=2),
+        links=dataclasses.replace(load_scenario(SCENARIO_DIR / "nominal.toml").links,
+                                  loss_p=0.2)),
     "lagsum-complete": lambda: on_graph("nominal", 15.0, 6, "complete",
                                         sensor_test="prediction",
                                         fusion=FusionConfig("lagsum", 1)),

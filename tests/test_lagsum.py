@@ -83,6 +83,36 @@ def test_where_the_runs_meet_a_loss_can_cost_lagsum_what_relay_has() -> None:
     assert 0.2 < same.mean() < 1.0  # often relay's, not always
 
 
+@pytest.mark.parametrize(("spec", "n", "rounds", "lags"), [
+    (TopologySpec("ring"), 12, 1, 2), (TopologySpec("ring-k", 2), 14, 1, 1)])
+def test_a_capped_window_is_the_optimum_over_the_nearer_observations(
+        spec: TopologySpec, n: int, rounds: int, lags: int) -> None:
+    """fusion.lags = L below the graph's largest delay: a step leaves the window L steps
+    later, known from the followers whose delay is at most L. The estimate is the filter
+    over exactly those observations, and every message holds L + 1 entries."""
+    sc = lagsum(n, spec, rounds, duration_s=2.0)
+    sc = dataclasses.replace(sc, fusion=FusionConfig("lagsum", rounds, lags))
+    hops = sc.graph.hops()
+    lag = np.maximum(0, np.ceil(hops / rounds).astype(int) - 1)
+    assert lags < lag.max()
+    world = generate(sc, 1, 5)
+    ref = run_reference(world, 0)
+    K = world.steps
+    steps = np.arange(K)
+    for k in sorted({0, lags, lags + 1, int(lag.max()) + 2, K - 1}):
+        for i in range(n):
+            known = (steps[:, None] + lag[i][None, :] <= k) & (lag[i][None, :] <= lags)
+            x, P = filter_over(world, 0, known, k)
+            np.testing.assert_allclose(ref.x[k, i], x, rtol=TOL, atol=TOL)
+            np.testing.assert_allclose(ref.P[k, i], P, rtol=TOL, atol=TOL)
+
+
+def test_only_lagsum_takes_lags() -> None:
+    with pytest.raises(ScenarioError, match="only fusion.rule \"lagsum\" takes lags"):
+        parse_scenario({"fusion": {"rule": "relay", "lags": 2}})
+    assert parse_scenario({"fusion": {"rule": "lagsum", "lags": 2}}).fusion.lags == 2
+
+
 def test_lagsum_refuses_other_graphs_and_the_neighbour_sensor_test() -> None:
     with pytest.raises(ScenarioError, match="lagsum.*prediction"):
         parse_scenario({"fusion": {"rule": "lagsum"}, "fdi": {"sensor_test": "neighbours"}})

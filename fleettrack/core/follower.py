@@ -66,11 +66,20 @@ FusionRule = FusionRuleName  # the name scenarios have always imported
 class FusionConfig:
     rule: FusionRuleName = "icf"
     iterations: int = 3
+    lags: int = 0
+    """lagsum only: the window's steps before the current one, at most (0: the graph's
+    largest delay, the bound; fewer: a message of a size that does not grow with N)."""
 
     def __post_init__(self) -> None:
         if self.rule not in FUSION_RULES:
             raise ValueError(f"fusion rule must be one of {', '.join(FUSION_RULES)}, "
                              f"got {self.rule!r}")
+        if self.lags and self.rule != "lagsum":
+            raise ValueError(f"fusion.lags: only fusion.rule \"lagsum\" takes lags "
+                             f"(rule is {self.rule!r})")
+        if not 0 <= self.lags <= 254:
+            raise ValueError(f"fusion.lags must be 0..254 (0: the graph's largest delay), "
+                             f"got {self.lags}")
         FUSION_RULES[self.rule].check(self.iterations, False)
 
     @property

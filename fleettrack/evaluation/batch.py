@@ -108,7 +108,7 @@ def run_batch(world: World, record: bool = False,
     nbr = al.Gather(sides)
     fuser = BATCH_RULES[rule](BatchContext(ops, o, N, R, D, rounds, sides, w_slot, uniform,
                                            eps, var, var_n, (x, P), sc.dt_s, graph.hops(),
-                                           nbr))
+                                           nbr, sc.fusion.lags))
 
     last_obs = np.zeros((R, N))
     last_heard = np.zeros((D, R, N))

@@ -38,6 +38,7 @@ class BatchContext:
     dt_s: float
     hops: np.ndarray  # (N, N) the graph's hop counts
     nbr: al.Gather  # `take` along the follower axis by neighbour slot, fast on shifts
+    lags: int = 0  # lagsum's window cap (`FusionConfig.lags`; 0: none)
 
 
 def use_where(use: np.ndarray, ux: al.Vec, uP: al.Sym, x: al.Vec, P: al.Sym
@@ -422,8 +423,9 @@ class LagSumBatch(RelayBatch):
 
     def __init__(self, ctx: BatchContext) -> None:
         super().__init__(ctx)
-        from fleettrack.core.rules.lagsum import LEFT, RIGHT
+        from fleettrack.core.rules.lagsum import LEFT, RIGHT, window
 
+        self.D = window(ctx.hops, ctx.rounds, ctx.lags)
         N = ctx.N
         self.slots: list[tuple[int, int]] = []  # each slot as (side, offset) round the ring
         for idx in ctx.sides:

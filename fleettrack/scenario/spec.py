@@ -422,6 +422,15 @@ def _sensor(sensor: _Table, dt: float, duration: float) -> SensorSpec:
     return SensorSpec(sigma_m=sigma, rate_hz=rate, gaps_s=tuple(gaps))
 
 
+def fusion_config(rule: str, iterations: int, lags: int) -> FusionConfig:
+    """`[fusion]` as a FusionConfig; its ValueError (a key the rule does not take) as a
+    ScenarioError."""
+    try:
+        return FusionConfig(rule=rule, iterations=iterations, lags=lags)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from exc
+
+
 def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | None = None
                    ) -> Scenario:
     top = _Table(data, "")
@@ -500,7 +509,8 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
             latency_ms=links.number("latency_ms", 0.0, lo=0.0, limit="latency_ms"),
             jitter_ms=links.number("jitter_ms", 0.0, lo=0.0, limit="latency_ms"),
         ),
-        fusion=FusionConfig(rule=rule, iterations=fus.integer("iterations", 3, lo=1, hi=20)),
+        fusion=fusion_config(rule, fus.integer("iterations", 3, lo=1, hi=20),
+                             fus.integer("lags", 0, lo=0, hi=254)),
         fdi=FdiConfig(
             loc_timeout_s=fdi.number("loc_timeout_s", 0.35, lo=0.0, lo_open=True,
                                      limit="timeout_s"),

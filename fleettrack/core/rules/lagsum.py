@@ -24,8 +24,10 @@ does not lose it, within the window.
 The message holds 12 numbers and two lengths per window step: (D + 1) entries, where
 `relay` sends up to N (D + 1) observations. D grows with the ring's diameter (N / 2k hops),
 so the message is not of a constant size: docs/lagsum.md says why no message of a size
-independent of D can give the bound when the target has process noise, and what a window
-capped at L steps reaches instead.
+independent of D can give the bound when the target has process noise. `fusion.lags = L`
+caps the window at L steps (a message of at most L + 1 entries at any N): a step then
+leaves the window known from the followers whose delay is at most L, and the estimate is
+the optimum over those observations.
 """
 
 from __future__ import annotations
@@ -175,7 +177,7 @@ class LagSum:
     flies_live = False  # its wire form is not in the dialect yet
 
     def __init__(self) -> None:
-        self._layout: dict[tuple[int, int, int], tuple[RingLayout, int]] = {}
+        self._layout: dict[tuple[int, int, int, int], tuple[RingLayout, int]] = {}
 
     def rounds(self, iterations: int) -> int:
         return iterations
@@ -193,10 +195,11 @@ class LagSum:
     def layout(self, host: RuleHost) -> tuple[RingLayout, int]:
         """The ring view and the window D of the host's graph and rounds."""
         cfg = host.config
-        key = (id(cfg.graph), cfg.n, cfg.fusion.iterations)
+        key = (id(cfg.graph), cfg.n, cfg.fusion.iterations, cfg.fusion.lags)
         if key not in self._layout:
             ring = ring_layout(cfg.graph, cfg.n)
-            self._layout[key] = (ring, max_delay(cfg.graph.hops(), cfg.fusion.iterations))
+            self._layout[key] = (ring, window(cfg.graph.hops(), cfg.fusion.iterations,
+                                              cfg.fusion.lags))
         return self._layout[key]
 
     def begin(self, host: RuleHost, t_s: float, use: bool, z: FloatArray | None,
@@ -308,6 +311,8 @@ class LagSum:
         return F @ x + Bu, F @ P @ F.T + Q
 
 
-def window_numbers(n: int, graph_hops: np.ndarray, rounds: int) -> int:
-    """Numbers in one round message on a fault-free ring-k (steady state)."""
-    return 1 + 14 * (max_delay(graph_hops, rounds) + 1)
+def window(hops: np.ndarray, rounds: int, lags: int = 0) -> int:
+    """D, the window's steps before the current one: the graph's largest delay, or `lags`
+    when that is fewer (0: no cap)."""
+    D = max_delay(hops, rounds)
+    return min(D, lags) if lags else D
