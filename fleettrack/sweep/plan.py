@@ -27,8 +27,8 @@ from fleettrack.scenario import Scenario
 def fusion_stages(scenario: Scenario) -> int:
     """Filter-sized stages of the fusion rule per follower and step: ICF its rounds and the
     local update; relay the D + 1 passes of its window refilter (D from the graph and the
-    rounds, `core.rules.relay.max_delay`) and the merge of what its neighbours know; CI and
-    local an update and a fusion."""
+    rounds, `core.rules.relay.max_delay`) and the merge of what its neighbours know; lagsum
+    the same over its window; CI and local an update and a fusion."""
     rule = scenario.fusion.rule
     if rule == "icf":
         return scenario.fusion.rounds + 1
@@ -36,6 +36,10 @@ def fusion_stages(scenario: Scenario) -> int:
         from fleettrack.core.rules.relay import max_delay
 
         return max_delay(scenario.graph.hops(), scenario.fusion.rounds) + 2
+    if rule == "lagsum":  # relay's refilter over its window
+        from fleettrack.core.rules.lagsum import window
+
+        return window(scenario.graph.hops(), scenario.fusion.rounds, scenario.fusion.lags) + 2
     return 2
 
 
