@@ -474,13 +474,48 @@ class LagSumBatch(RelayBatch):
         self.pair_b = np.zeros((0, 1, N), dtype=np.int64)
 
     def round_bytes(self, stage: int, k: int = 0) -> np.ndarray:
-        """(1, N) bytes of each follower's FLEET_LAGSUM frames in a round of step k: one
-        entry per window step (`lagsum_wire.entries_bytes`; a run-free oldest entry's zero
-        tail, which MAVLink 2 trims, is counted: the first step's first round only)."""
-        from fleettrack.mavlink.lagsum_wire import entries_bytes
+        """(r, N) bytes of each follower's FLEET_LAGSUM frames in a round of step k, as it
+        sends them from what it knows before the round: one entry per window step, four
+        to a frame, newest first, each frame's zero tail trimmed (`lagsum_wire`). A sum is
+        zero where no follower it covers used an observation, so an entry's tail is zero
+        from its left run's on where no one in that run did, and so on back."""
+        from fleettrack.mavlink import lagsum_wire as lw
 
-        entries = k - max(k - self.D, 0) + 1
-        return np.full((1, self.ctx.N), entries_bytes(entries), dtype=np.int64)
+        c = self.ctx
+        N = c.N
+        lv = self.levels  # (W, r, N, 2, N): W = k - first_step + 1
+        W = lv.shape[0]
+        longest = N - 1 - np.argmax(lv[..., ::-1], axis=-1)  # (W, r, N, 2)
+        steps = [self.rows[s][0][: self.rows[s][1]] > 0 for s in range(self.first_step, k + 1)]
+        r = max([lv.shape[1], *(u.shape[0] for u in steps)])  # (the source used one)
+        used = np.stack([np.broadcast_to(u, (r, N)) for u in steps])  # (W, r, N)
+        # how many used followers each run covers, from integer prefix sums round the ring
+        C = np.zeros((*used.shape[:2], 3 * N + 1), dtype=np.int64)
+        np.cumsum(np.concatenate([used, used, used], axis=-1), axis=-1, out=C[..., 1:])
+        i = N + self.idx
+        r_len, l_len = longest[..., 0], longest[..., 1]
+        r_len, l_len = np.broadcast_to(r_len, used.shape), np.broadcast_to(l_len, used.shape)
+        right = np.take_along_axis(C, i + 1 + r_len, -1) - np.take_along_axis(
+            C, np.broadcast_to(i + 1, used.shape), -1)
+        left = np.take_along_axis(C, np.broadcast_to(i, used.shape), -1) - \
+            np.take_along_axis(C, i - l_len, -1)
+        own_zero = ~used
+        # zero bytes at the end of each entry (50 of them: the whole entry is zero)
+        s4 = 4 * 4
+        tail = np.where(left > 0, 0, s4 + np.where(right > 0, 0, s4 + np.where(
+            ~own_zero, 0, s4 + np.where(l_len > 0, 0, 1 + np.where(r_len > 0, 0, 1)))))
+        total = np.zeros(used.shape[1:], dtype=np.int64)
+        # newest first: entry e is step k - e, window index W - 1 - e
+        for p in range(-(-W // lw.PER_PART)):
+            es = range(p * lw.PER_PART, min((p + 1) * lw.PER_PART, W))
+            trim = np.zeros_like(total)
+            going = np.ones(total.shape, dtype=bool)
+            for e in reversed(es):
+                t = tail[W - 1 - e]
+                trim += np.where(going, t, 0)
+                going &= t == lw.ENTRY.size
+            total += lw.FRAME_OVERHEAD + lw.HEADER.size + len(es) * lw.ENTRY.size - trim
+        return total
 
     def _forget(self, s: int) -> None:
         super()._forget(s)
@@ -527,7 +562,8 @@ class LagSumBatch(RelayBatch):
         lv = np.concatenate([self.levels, lv0])  # (W, r, N, 2, N)
         hd = np.concatenate([self.heard, np.zeros((1, r, N, 2, self.k + 1), dtype=bool)])
         for stage in range(c.rounds):
-            if self.gate is not None:  # a radio: every message holds the window's entries
+            if self.gate is not None:  # a radio: the messages as the followers send them
+                self.levels, self.heard = lv, hd
                 self.gate(stage, self.round_bytes(stage, k))
             ok = linkf[stage] > 0  # (D, R, N)
             if lv.shape[1] == 1 and not bool((ok == ok[:, :1]).all()):

@@ -13,15 +13,17 @@ follower is told the step's graph, computed here from the positions
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from fleettrack.core.follower import Follower
 from fleettrack.core.radio import OK, RadioQueues
+from fleettrack.core.rules.lagsum import LagSumMessage
 from fleettrack.core.topology import in_force
 from fleettrack.core.types import Estimate, FloatArray, Observation, Verdict
 from fleettrack.mavlink import codec as mc
-from fleettrack.mavlink import ids
+from fleettrack.mavlink import ids, lagsum_wire
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.world import World
 
@@ -58,12 +60,16 @@ class _Radio:
         self.codecs = [mc.Codec(i, ids.COMPANION_COMPONENT) for i in range(1, sc.n_uavs + 1)]
         self.dt_s = sc.dt_s
 
+    def _bytes(self, c: mc.Codec, m: Any, f: Follower) -> int:
+        if isinstance(m, LagSumMessage):  # its own wire module (the codec does not route it)
+            return lagsum_wire.wire_bytes(m, self.dt_s)
+        return sum(map(len, c.encode_round(m, final_flags(f) if m.is_final else 0, self.dt_s)))
+
     def offer(self, k: int, stage: int, messages: list, followers: list[Follower]
               ) -> list[bool]:
         """Whether each follower's message of this stage leaves its queue in time (a
         final with the follower's fault flags, as a companion sends it)."""
-        sizes = np.array([[sum(map(len, c.encode_round(m, final_flags(f) if m.is_final else 0,
-                                                       self.dt_s)))
+        sizes = np.array([[self._bytes(c, m, f)
                            for c, m, f in zip(self.codecs, messages, followers, strict=True)]])
         decided, _ = self.queues.offer(k, stage, sizes)
         return [bool(v) for v in decided[0] == OK]
