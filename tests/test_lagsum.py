@@ -14,8 +14,8 @@ from fleettrack.core.follower import FusionConfig
 from fleettrack.core.rules.relay import max_delay
 from fleettrack.core.topology import TopologySpec
 from fleettrack.evaluation.reference import run_reference
-from fleettrack.evaluation.world import generate
 from fleettrack.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
+from fleettrack.scenario.world import generate
 from tests.conftest import SCENARIO_DIR
 from tests.test_relay import filter_over
 

@@ -14,9 +14,9 @@ from fleettrack.core.rules.lagsum import LagSumMessage
 from fleettrack.core.rules.relay import max_delay
 from fleettrack.core.topology import TopologySpec
 from fleettrack.core.types import Observation
-from fleettrack.evaluation.world import generate
 from fleettrack.mavlink import framing, lagsum_wire
 from fleettrack.scenario import load_scenario
+from fleettrack.scenario.world import generate
 from tests.conftest import SCENARIO_DIR
 
 
