@@ -28,6 +28,7 @@ from companion import clock as clk
 from fleettrack.core.follower import Follower
 from fleettrack.core.kalman import predict_state
 from fleettrack.core.limits import ahead_max_s
+from fleettrack.core.rules.lagsum import LagSumMessage
 from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.timestamps import combine, observation_at
 from fleettrack.core.types import (
@@ -59,6 +60,15 @@ MAX_OBSERVATION_AGE_S = 1.0
 MAX_EARLY = 256
 """Round messages of a step not yet begun held at most (direct links: a neighbour's tick
 can come first); more are passed on, and counted stale by the follower."""
+
+
+def on_wire(message: Estimate | Contribution | RelayMessage | LagSumMessage
+            ) -> Estimate | Contribution | RelayMessage:
+    """A follower's message as the codec carries it; a rule whose messages the codec has no
+    form for never flies (`scenario.spec.check_live` refuses it before anything starts)."""
+    if isinstance(message, LagSumMessage):
+        raise TypeError("fusion rule 'lagsum' has no wire form in the codec: it does not fly")
+    return message
 
 
 @dataclass(frozen=True, slots=True)
@@ -274,7 +284,7 @@ class Tracking:
         obs = self._take_observation(t_s, f)
         self._take_links(t_s, f)
         start = f.begin_step(t_s, obs)
-        msg = start.message  # the neighbours wait for this one: it goes first
+        msg = on_wire(start.message)  # the neighbours wait for this one: it goes first
         if msg.is_final:  # no rounds (local fusion): the step is done
             self._out.append(Emit(msg, self.flags(), self._obs_wall, first=True))
             self._obs_wall = None
@@ -350,7 +360,8 @@ class Tracking:
                          else max(GRACE_FRACTION * self.clock.period_wall_s, GRACE_MIN_S))
                 self._out.append(Timer(key, delay))
 
-    def _emit(self, est: Estimate | Contribution | RelayMessage) -> None:
+    def _emit(self, message: Estimate | Contribution | RelayMessage | LagSumMessage) -> None:
+        est = on_wire(message)
         if est.is_final:
             self._out.append(Emit(est, self.flags(), self._obs_wall))
             self._obs_wall = None

@@ -42,6 +42,7 @@ from fleettrack.core.fdi import (
 from fleettrack.core.formation import Formation
 from fleettrack.core.kalman import TrackFilter, predict_state, predicted_position
 from fleettrack.core.rules import FUSION_RULES, RoundMessage
+from fleettrack.core.rules.lagsum import LagSumMessage
 from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.topology import Graph, TopologySpec, mh_weight, topology_of
 from fleettrack.core.types import (
@@ -63,11 +64,20 @@ FusionRuleName = str
 class FusionConfig:
     rule: FusionRuleName = "icf"
     iterations: int = 3
+    lags: int = 0
+    """lagsum only: the window's steps before the current one, at most (0: the graph's
+    largest delay, the bound; fewer: a message of a size that does not grow with N)."""
 
     def __post_init__(self) -> None:
         if self.rule not in FUSION_RULES:
             raise ValueError(f"fusion rule must be one of {', '.join(FUSION_RULES)}, "
                              f"got {self.rule!r}")
+        if self.lags and self.rule != "lagsum":
+            raise ValueError(f"fusion.lags: only fusion.rule \"lagsum\" takes lags "
+                             f"(rule is {self.rule!r})")
+        if not 0 <= self.lags <= 254:
+            raise ValueError(f"fusion.lags must be 0..254 (0: the graph's largest delay), "
+                             f"got {self.lags}")
         FUSION_RULES[self.rule].check(self.iterations, False)
 
     @property
@@ -134,7 +144,7 @@ class FollowerCounters:
     reinitialised: int = 0
 
 
-Message = RoundMessage | RelayMessage
+Message = RoundMessage | RelayMessage | LagSumMessage
 """What followers exchange: the rule's round messages (ICF's contributions, CI's estimates,
 relay's observations) and every step's final estimate."""
 
@@ -491,7 +501,8 @@ class Follower:
             m = got.get(j)
             prev = self.neighbour_finals.get(j)
             obs = None
-            if (m is not None and prev is not None and not isinstance(m, RelayMessage)
+            if (m is not None and prev is not None
+                    and not isinstance(m, RelayMessage | LagSumMessage)
                     and abs(prev.t_s - self._prev_t_s) <= TIME_EPS_S):
                 xp, Pp = predict_state(cfg.model, prev.x, prev.P, rnd.t_s - prev.t_s)
                 obs = fusion.observation_of(m, xp, Pp, cfg.prior_weight)

@@ -461,6 +461,15 @@ def _radio(radio: _Table, dt: float) -> RadioSpec:
     return spec
 
 
+def fusion_config(rule: str, iterations: int, lags: int) -> FusionConfig:
+    """`[fusion]` as a FusionConfig; its ValueError (a key the rule does not take) as a
+    ScenarioError."""
+    try:
+        return FusionConfig(rule=rule, iterations=iterations, lags=lags)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from exc
+
+
 def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | None = None
                    ) -> Scenario:
     top = _Table(data, "")
@@ -545,7 +554,8 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
             latency_ms=links.number("latency_ms", 0.0, lo=0.0, limit="latency_ms"),
             jitter_ms=links.number("jitter_ms", 0.0, lo=0.0, limit="latency_ms"),
         ),
-        fusion=FusionConfig(rule=rule, iterations=fus.integer("iterations", 3, lo=1, hi=20)),
+        fusion=fusion_config(rule, fus.integer("iterations", 3, lo=1, hi=20),
+                             fus.integer("lags", 0, lo=0, hi=254)),
         fdi=FdiConfig(
             loc_timeout_s=fdi.number("loc_timeout_s", 0.35, lo=0.0, lo_open=True,
                                      limit="timeout_s"),
@@ -556,8 +566,9 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
             min_samples=min_samples,
             # the neighbour-observation test, which no manoeuvre fools, unless there is
             # nothing to compare with (fusion "local" sends no first-round messages)
-            sensor_test=fdi.choice("sensor_test", "prediction" if rule in ("local", "relay")
-                                   else "neighbours", tuple(SENSOR_TESTS)),
+            sensor_test=fdi.choice("sensor_test", "prediction"
+                                   if rule in ("local", "relay", "lagsum") else "neighbours",
+                                   tuple(SENSOR_TESTS)),
             neighbour_gate_alpha=fdi.number("neighbour_gate_alpha", 0.0, lo=0.0, hi=0.5),
         ),
         home=Home(
@@ -567,10 +578,16 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         ),
         path=path,
     )
-    if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule == "relay":
+    if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule in ("relay", "lagsum"):
         raise ScenarioError("fdi.sensor_test: \"neighbours\" reads the first-round messages "
-                            "as consensus contributions, and fusion.rule \"relay\" sends "
-                            "observations; use sensor_test = \"prediction\"")
+                            "as consensus contributions, and fusion.rule "
+                            f"\"{scenario.fusion.rule}\" sends observations; use "
+                            "sensor_test = \"prediction\"")
+    if scenario.fusion.rule == "lagsum" and scenario.topology.kind not in ("ring", "ring-k",
+                                                                          "complete"):
+        raise ScenarioError(f"fusion.rule \"lagsum\" sums runs of followers round a ring: "
+                            f"fleet.topology must be ring, ring-k or complete, got "
+                            f"{scenario.topology.kind!r} (use fusion.rule \"relay\")")
     if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule == "local":
         raise ScenarioError("fdi.sensor_test: \"neighbours\" compares each follower with what "
                             "its neighbours observed, which fusion.rule \"local\" never sends; "
