@@ -129,3 +129,16 @@ def test_lagsum_does_not_fly_yet() -> None:
     from fleettrack.scenario.spec import check_live
     with pytest.raises(ScenarioError, match="'lagsum' runs in montecarlo only"):
         check_live(parse_scenario({"fusion": {"rule": "lagsum"}}))
+
+
+def test_lagsum_refuses_a_model_that_adapts_and_takes_cv_where_none_is_named(tmp_path):
+    text = (SCENARIO_DIR / "nominal.toml").read_text().replace('rule = "icf"',
+                                                                       'rule = "lagsum"')
+    assert 'rule = "lagsum"' in text and 'model = "cv"' in text
+    unnamed = tmp_path / "unnamed.toml"
+    unnamed.write_text(text.replace('model = "cv"\n', ""))
+    assert load_scenario(unnamed).target.model == "cv"
+    adaptive = tmp_path / "adaptive.toml"
+    adaptive.write_text(text.replace('model = "cv"', 'model = "adaptive"'))
+    with pytest.raises(ScenarioError, match="lagsum.*fixed model"):
+        load_scenario(adaptive)

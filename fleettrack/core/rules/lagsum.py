@@ -34,10 +34,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from fleettrack.core.kalman import step_matrices
+from fleettrack.core.models import AdaptiveCV
 from fleettrack.core.rules import RuleHost
 from fleettrack.core.rules.relay import max_delay, step_index, update_with
 from fleettrack.core.types import FloatArray
@@ -181,6 +183,13 @@ class LagSum:
 
     def rounds(self, iterations: int) -> int:
         return iterations
+
+    def check_model(self, model: Any) -> None:
+        """Its run sums are weighed over fixed steps, as relay's replay is: a model that
+        adapts its process noise is not one."""
+        if isinstance(model, AdaptiveCV):
+            raise ValueError("fusion rule 'lagsum' weighs its run sums over a fixed model: "
+                             "set target.model = \"cv\" or \"lti\"")
 
     def check(self, iterations: int, sensor_test_needs_rounds: bool) -> None:
         if not 1 <= iterations <= 20:
