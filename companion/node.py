@@ -262,7 +262,7 @@ class CompanionNode:
         estimates = False
         for msg in msgs:
             name, src, comp = msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent()
-            if name == "FLEET_ESTIMATE" or name == "FLEET_RELAY":
+            if name in ("FLEET_ESTIMATE", "FLEET_RELAY", "FLEET_LAGSUM"):
                 if comp != ids.COMPANION_COMPONENT or msg.uav_id != src:
                     self.counters["foreign"] += 1
                     continue

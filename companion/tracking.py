@@ -40,7 +40,7 @@ from fleettrack.core.types import (
     VerdictState,
 )
 from fleettrack.mavlink import codec as mc
-from fleettrack.mavlink import ids
+from fleettrack.mavlink import ids, lagsum_wire
 from fleettrack.mavlink.codec import EstimateFlags, LinksFlags, links_from_msg
 from fleettrack.scenario import Scenario
 
@@ -62,18 +62,19 @@ MAX_EARLY = 256
 can come first); more are passed on, and counted stale by the follower."""
 
 
-def on_wire(message: Estimate | Contribution | RelayMessage | LagSumMessage
-            ) -> Estimate | Contribution | RelayMessage:
-    """A follower's message as the codec carries it; a rule whose messages the codec has no
-    form for never flies (`scenario.spec.check_live` refuses it before anything starts)."""
-    if isinstance(message, LagSumMessage):
-        raise TypeError("fusion rule 'lagsum' has no wire form in the codec: it does not fly")
-    return message
+RoundMessage = Estimate | Contribution | RelayMessage | LagSumMessage
+"""What a follower sends its neighbours (the codec has a wire form for each)."""
+
+WHOLE: dict[str, tuple[str, Callable[[Any, int, float], RelayMessage | LagSumMessage]]] = {
+    "FLEET_RELAY": ("relay", mc.relay_from_parts),
+    "FLEET_LAGSUM": ("lagsum", lagsum_wire.message_from_parts),
+}
+"""The messages that come in parts: their counters' prefix, and their whole message."""
 
 
 @dataclass(frozen=True, slots=True)
 class Emit:
-    message: Estimate | Contribution | RelayMessage
+    message: RoundMessage
     flags: int = 0
     obs_wall: float | None = None
     first: bool = False  # the step's first message (the local latency ends here)
@@ -121,9 +122,9 @@ class Tracking:
             collections.Counter() if counters is None else counters)
         self.links_in_force = links_in_force
         # round messages stamped after our step (a neighbour that began it first): its begin
-        self._early: list[Estimate | Contribution | RelayMessage] = []
+        self._early: list[RoundMessage] = []
         self.lockstep = False  # a lockstep hub's FLEET_SYNC (or LOCKSTEP FLEET_LINKS) was seen
-        self.parts = mc.RelayAssembler(self.counters)  # FLEET_RELAY parts, until whole
+        self.parts = self._assemblers()  # FLEET_RELAY and FLEET_LAGSUM parts, until whole
         self._obs_wall: float | None = None
         self._timer_key: tuple[float, int] | None = None
         self._links: tuple[float, dict[int, int]] | None = None  # the hub's last FLEET_LINKS
@@ -162,29 +163,36 @@ class Tracking:
             self.pending.clear()  # lockstep: the step takes the latest, at its own time
         self.pending.append((obs, now))
 
+    def _assemblers(self) -> dict[str, mc.RelayAssembler]:
+        return {name: mc.RelayAssembler(self.counters, prefix)
+                for name, (prefix, _) in WHOLE.items()}
+
     def neighbour(self, msg: Any, now: float) -> bool:
-        """A neighbour's decoded FLEET_ESTIMATE or FLEET_RELAY part; True when it completed
-        a message the follower took (bad values are counted `rejected`, bad parts
-        `relay_malformed`, and dropped)."""
-        if msg.get_type() == "FLEET_ESTIMATE":
+        """A neighbour's decoded FLEET_ESTIMATE, or FLEET_RELAY or FLEET_LAGSUM part; True
+        when it completed a message the follower took (bad values are counted `rejected`,
+        bad parts `relay_malformed` or `lagsum_malformed`, and dropped)."""
+        name = msg.get_type()
+        if name == "FLEET_ESTIMATE":
             try:
                 self.estimate(mc.message_from_msg(msg, decoded=True), now)
             except ValueError:
                 self.counters["rejected"] += 1
                 return False
             return True
-        whole = self.parts.add(msg.uav_id, msg.time_usec, msg.stage, msg.part, msg.parts, msg)
+        prefix, of_parts = WHOLE[name]
+        whole = self.parts[name].add(msg.uav_id, msg.time_usec, msg.stage, msg.part,
+                                     msg.parts, msg)
         if whole is None:
             return False
         try:
-            relay = mc.relay_from_parts(whole, self.sc.n_uavs, self.sc.dt_s)
+            message = of_parts(whole, self.sc.n_uavs, self.sc.dt_s)
         except ValueError:
-            self.counters["relay_malformed"] += 1
+            self.counters[f"{prefix}_malformed"] += 1
             return False
-        self.estimate(relay, now)
+        self.estimate(message, now)
         return True
 
-    def estimate(self, est: Estimate | Contribution | RelayMessage, now: float) -> None:
+    def estimate(self, est: RoundMessage, now: float) -> None:
         c = self.clock
         if isinstance(c, clk.FreeClock) and est.is_final and not c.synced:
             c.saw(est.t_s, now)  # no observation yet (LOC from the start): the neighbours' time
@@ -247,7 +255,7 @@ class Tracking:
         self.follower = self._new_follower(t_s)
         self.pending.clear()
         self._early.clear()
-        self.parts = mc.RelayAssembler(self.counters)  # the old run's newest steps are gone
+        self.parts = self._assemblers()  # the old run's newest steps are gone
         self._out.append(Restarted(t_s))
         self._out.append(Notice(f"uav{self.uav}: clock reset to {t_s:.1f} s, filter restarted"))
 
@@ -284,7 +292,7 @@ class Tracking:
         obs = self._take_observation(t_s, f)
         self._take_links(t_s, f)
         start = f.begin_step(t_s, obs)
-        msg = on_wire(start.message)  # the neighbours wait for this one: it goes first
+        msg = start.message  # the neighbours wait for this one: it goes first
         if msg.is_final:  # no rounds (local fusion): the step is done
             self._out.append(Emit(msg, self.flags(), self._obs_wall, first=True))
             self._obs_wall = None
@@ -360,8 +368,7 @@ class Tracking:
                          else max(GRACE_FRACTION * self.clock.period_wall_s, GRACE_MIN_S))
                 self._out.append(Timer(key, delay))
 
-    def _emit(self, message: Estimate | Contribution | RelayMessage | LagSumMessage) -> None:
-        est = on_wire(message)
+    def _emit(self, est: RoundMessage) -> None:
         if est.is_final:
             self._out.append(Emit(est, self.flags(), self._obs_wall))
             self._obs_wall = None

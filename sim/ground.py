@@ -315,7 +315,7 @@ class Ground:
             if name == "FLEET_ESTIMATE":
                 self._act(self.hub.route(src, msg.uav_id, msg.stage, msg.time_usec, raw,
                                          self.t_s))
-            elif name == "FLEET_RELAY":
+            elif name in ("FLEET_RELAY", "FLEET_LAGSUM"):
                 self._act(self.hub.route_part(src, msg, raw, self.t_s))
             elif name == "HEARTBEAT" and 1 <= src <= self.n:
                 if self.hub.join(src, self.t_s):

@@ -26,7 +26,7 @@ from fleettrack.core.types import FINAL_STAGE, FaultKind, VerdictState
 from fleettrack.evaluation import metrics
 from fleettrack.evaluation.batch import centralized_err2
 from fleettrack.mavlink import codec as mc
-from fleettrack.mavlink import framing, ids, wiresize
+from fleettrack.mavlink import framing, ids, lagsum_wire, wiresize
 from fleettrack.mavlink.geo import Home
 from fleettrack.scenario import Scenario, parse_scenario
 from fleettrack.scenario.world import FaultLabel
@@ -70,8 +70,9 @@ class RunRecord:
     messages: list[NeighbourMessage]
     first_estimate_s: dict[int, float]
     counters: TlogCounters
-    # what each follower sent its neighbours (FLEET_ESTIMATE and FLEET_RELAY frames, as the
-    # hub received them, unsigned lengths), and the drops by reason (FLEET_DROP)
+    # what each follower sent its neighbours (FLEET_ESTIMATE, FLEET_RELAY and FLEET_LAGSUM
+    # frames, as the hub received them, unsigned lengths), and the drops by reason
+    # (FLEET_DROP)
     sent_bytes: dict[int, int] = field(default_factory=dict)
     drop_reasons: dict[str, int] = field(default_factory=dict)
 
@@ -108,7 +109,7 @@ WANTED = frozenset({
     framing.MSG_STATUSTEXT, framing.MSG_FOLLOW_TARGET, framing.MSG_LOCAL_POSITION_NED,
     framing.MSG_SET_POSITION_TARGET_LOCAL_NED, framing.MSG_FLEET_ESTIMATE,
     framing.MSG_FLEET_VERDICT, framing.MSG_FLEET_TRUTH, framing.MSG_FLEET_FAULT_LABEL,
-    framing.MSG_FLEET_DROP, framing.MSG_FLEET_RELAY,
+    framing.MSG_FLEET_DROP, framing.MSG_FLEET_RELAY, lagsum_wire.MSG_FLEET_LAGSUM,
 })
 """The message ids scoring reads; the rest (heartbeats, GPS, counters) is not decoded."""
 
@@ -243,6 +244,8 @@ def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message]
         elif mid == framing.MSG_FLEET_RELAY and comp == ids.COMPANION_COMPONENT:
             sent_bytes[src] = sent_bytes.get(src, 0) + wiresize.relay_part_bytes(
                 int(m.n_known), int(m.n_obs))
+        elif mid == lagsum_wire.MSG_FLEET_LAGSUM and comp == ids.COMPANION_COMPONENT:
+            sent_bytes[src] = sent_bytes.get(src, 0) + lagsum_wire.part_bytes(m)
         elif mid == framing.MSG_FLEET_DROP:
             why = _REASONS.get(int(m.reason), "other")
             reasons[why] = reasons.get(why, 0) + 1

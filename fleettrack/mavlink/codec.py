@@ -13,6 +13,7 @@ The package by job (none imports this module):
   and `Packed`, a message given by its arguments;
 - `records`: the simulator's records and commands (labels, drops, links, counters, ...);
 - `relay_wire`: the relay rule's parts, datagram batches and their assembly;
+- `lagsum_wire`: the lagsum rule's parts (FLEET_LAGSUM), their light frame and checks;
 - `enums`: the dialect's enums as Python enums.
 
 Every public name of those modules stays importable from here (`__all__` below lists
@@ -59,9 +60,10 @@ import struct
 from collections.abc import Callable
 from typing import Any
 
+from fleettrack.core.rules.lagsum import LagSumMessage
 from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.types import Contribution, Estimate
-from fleettrack.mavlink import framing, signing
+from fleettrack.mavlink import framing, lagsum_wire, signing
 from fleettrack.mavlink.counters import COUNTER_NAMES, CodecCounters
 from fleettrack.mavlink.enums import (
     FOLLOW_TARGET_CAP_POS,
@@ -235,6 +237,7 @@ class Codec:
         if light_estimates:
             self._decoders[_ESTIMATE_ID] = light_estimate
             self._decoders[_RELAY_ID] = light_relay
+            self._decoders[_LAGSUM_ID] = lagsum_wire.light_lagsum
         for msgid in light_ids:  # ValueError: no light frame
             self._decoders[msgid] = light_decoder(msgid)
         self._stream_buf = b""
@@ -338,13 +341,28 @@ class Codec:
             tx.seq = (tx.seq + 1) % 256
         return out
 
-    def encode_round(self, msg: Estimate | Contribution | RelayMessage, flags: int, dt_s: float,
-                     *, now_s: float | None = None, budget: int = framing.DATAGRAM_BUDGET
-                     ) -> list[bytes]:
-        """A follower's message as datagrams: one FLEET_ESTIMATE, or a relay message's
-        parts batched into datagrams of at most `budget` bytes (one, but for a large fleet)."""
+    def encode_lagsum(self, msg: LagSumMessage, dt_s: float, *, now_s: float | None = None
+                      ) -> list[bytes]:
+        """The FLEET_LAGSUM frames of one lagsum round message, one per part, in order
+        (`lagsum_wire.payloads`; dt_s: the run's step, to write steps as lags)."""
+        tx = self._tx
+        out = []
+        for payload in lagsum_wire.payloads(msg, dt_s):
+            out.append(lagsum_wire.frame(payload, tx.seq, self.system_id, self.component_id,
+                                         self._signature(now_s)))
+            tx.seq = (tx.seq + 1) % 256
+        return out
+
+    def encode_round(self, msg: Estimate | Contribution | RelayMessage | LagSumMessage,
+                     flags: int, dt_s: float, *, now_s: float | None = None,
+                     budget: int = framing.DATAGRAM_BUDGET) -> list[bytes]:
+        """A follower's message as datagrams: one FLEET_ESTIMATE, or a relay or lagsum
+        message's parts batched into datagrams of at most `budget` bytes (one, but for a
+        large fleet)."""
         if isinstance(msg, RelayMessage):
             return batch(self.encode_relay(msg, dt_s, now_s=now_s), budget)
+        if isinstance(msg, LagSumMessage):
+            return batch(self.encode_lagsum(msg, dt_s, now_s=now_s), budget)
         return [self.encode_estimate(msg, flags, now_s=now_s)]
 
     def decode(self, datagram: bytes, *, now_s: float | None = None) -> list[Decoded]:
@@ -529,7 +547,7 @@ class Codec:
                 mark_signed(msg, frame)
         if self.allowed_systems is not None and src_system not in self.allowed_systems:
             return "foreign_system"
-        check = VALUE_CHECKS.get(msgid)
+        check = _VALUE_CHECKS.get(msgid)
         if check is not None and not check(msg):
             return "bad_value"
         return None
@@ -585,4 +603,7 @@ def light_decoder(msgid: int) -> Callable[[bytes, bool], LightFrame]:
 
 _ESTIMATE_ID = dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE
 _RELAY_ID = dialect.MAVLINK_MSG_ID_FLEET_RELAY
+_LAGSUM_ID = lagsum_wire.MSG_FLEET_LAGSUM
+_VALUE_CHECKS = {**VALUE_CHECKS, _LAGSUM_ID: lagsum_wire.part_ok}
+"""`values.VALUE_CHECKS` and FLEET_LAGSUM's header check (`lagsum_wire.part_ok`)."""
 _DECODERS = {msgid: layout.message for msgid, layout in framing.LAYOUTS.items()}

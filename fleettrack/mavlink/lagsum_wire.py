@@ -5,17 +5,26 @@ part is one FLEET_LAGSUM frame whose header says its first entry's lag from the 
 step. The numbers are float32 on the wire. `wire_bytes` is the model's count of the bytes
 a message takes on the wire (MAVLink 2 frames, trailing zeros dropped), which the Monte
 Carlo figures use and `tests/test_lagsum_wire.py` holds to the frames pymavlink parses.
+
+Live, the codec sends a message's parts (`encode_frames`, signed when the fleet is), a
+receiver decodes each part as a `LagSumFrame` (`light_lagsum`) or pymavlink's message,
+and, once `RelayAssembler` has them all, `message_from_parts` checks them against the
+fleet and gives the core's message back.
 """
 
 from __future__ import annotations
 
+import math
 import struct
 from collections.abc import Sequence
+from typing import Any
 
 from fleettrack.core.rules.lagsum import Info, LagSumMessage
 from fleettrack.core.rules.relay import step_index
+from fleettrack.core.types import FINAL_STAGE
 from fleettrack.mavlink import framing
-from fleettrack.mavlink.codec import s_to_usec, usec_to_s
+from fleettrack.mavlink.frames import LightFrame
+from fleettrack.mavlink.values import s_to_usec, usec_to_s
 
 MSG_FLEET_LAGSUM = framing.dialect.MAVLINK_MSG_ID_FLEET_LAGSUM
 HEADER = struct.Struct("<QHHBBBB")
@@ -63,6 +72,21 @@ def frames(msg: LagSumMessage, dt_s: float, seq: int, system: int, component: in
     """The MAVLink 2 frames of one round message (unsigned), sequence numbers from `seq`."""
     return [framing.frame_payload(LAYOUT, p, (seq + i) % 256, system, component)
             for i, p in enumerate(payloads(msg, dt_s))]
+
+
+def frame(payload: bytes, seq: int, system: int, component: int,
+          signing: tuple[bytes, int, int] | None = None) -> bytes:
+    """One MAVLink 2 frame of a FLEET_LAGSUM part's payload (`payloads`), signed with
+    `signing` (key, link id, timestamp) when given."""
+    return framing.frame_payload(LAYOUT, payload, seq, system, component, signing)
+
+
+def part_bytes(m: Any) -> int:
+    """Length of one received FLEET_LAGSUM part's frame (unsigned), from its fields: what
+    the model counts (`wire_bytes`), as a recorder reads it back."""
+    payload = HEADER.pack(int(m.time_usec), int(m.part), int(m.parts), int(m.uav_id),
+                          int(m.stage), int(m.first_lag), int(m.n_entries)) + bytes(m.data)
+    return FRAME_OVERHEAD + len(payload.rstrip(b"\x00") or payload[:1])
 
 
 def wire_bytes(msg: LagSumMessage, dt_s: float, signed: bool = False) -> int:
@@ -113,3 +137,68 @@ def unpack(frame: bytes) -> tuple[tuple[int, ...], bytes]:
     n = frame[1]
     payload = frame[10:10 + n] + bytes(LAYOUT.size - n)
     return HEADER.unpack_from(payload), payload[HEADER.size:]
+
+
+class LagSumFrame(LightFrame):
+    """A received FLEET_LAGSUM part without pymavlink's object (the codec's light form):
+    its header fields under their MAVLink names, its data bytes and the frame (to record
+    and forward)."""
+
+    __slots__ = ("time_usec", "part", "parts", "uav_id", "stage", "first_lag", "n_entries",
+                 "data")
+    msgname, msgid = "FLEET_LAGSUM", MSG_FLEET_LAGSUM
+
+    def __init__(self, head: tuple[int, ...], data: bytes, raw: bytes):
+        (self.time_usec, self.part, self.parts, self.uav_id, self.stage, self.first_lag,
+         self.n_entries) = head
+        self.data = data
+        self._frame = raw
+        self._signed = False
+        self._link_id = None
+
+    def __repr__(self) -> str:
+        return (f"LagSumFrame(uav_id={self.uav_id}, time_usec={self.time_usec}, "
+                f"stage={self.stage}, part={self.part}/{self.parts})")
+
+
+def light_lagsum(raw: bytes, signed: bool) -> LagSumFrame:
+    """The `LagSumFrame` of one whole FLEET_LAGSUM frame (signed: its 13-byte signature
+    follows the checksum); FrameError if its length or checksum is wrong."""
+    mlen = raw[1]
+    end = framing.HEADER_LEN_V2 + mlen
+    if len(raw) != end + framing.CRC_LEN + (framing.SIGNATURE_LEN if signed else 0):
+        raise framing.FrameError(f"frame of {len(raw)} bytes does not fit payload length "
+                                 f"{mlen}")
+    if framing.crc16(raw[1:end] + LAYOUT.crc_extra) != raw[end] | (raw[end + 1] << 8):
+        raise framing.FrameError(f"invalid MAVLink CRC in msgID {MSG_FLEET_LAGSUM}")
+    payload = raw[framing.HEADER_LEN_V2:end] + bytes(LAYOUT.size - mlen)
+    return LagSumFrame(HEADER.unpack_from(payload), payload[HEADER.size:LAYOUT.size], raw)
+
+
+def part_ok(m: Any) -> bool:
+    """A part whose header is coherent (its numbers are checked once its message is whole,
+    by the follower that fuses it: the hub only forwards parts)."""
+    return (m.part < m.parts and m.stage != FINAL_STAGE and m.n_entries <= PER_PART
+            and m.first_lag == m.part * PER_PART)
+
+
+def message_from_parts(parts: Sequence[Any], n: int, dt_s: float) -> LagSumMessage:
+    """The lagsum round message of its whole set of parts (`RelayAssembler`; each a
+    `LagSumFrame` or pymavlink's message), in a fleet of `n`: ValueError if they disagree,
+    name a follower the fleet has not, reach before the run's first step, or hold a run
+    longer than the fleet or a number that is not finite or an information below zero."""
+    msg = from_parts([((int(p.time_usec), int(p.part), int(p.parts), int(p.uav_id),
+                        int(p.stage), int(p.first_lag), int(p.n_entries)), bytes(p.data))
+                      for p in parts], dt_s)
+    if not 1 <= msg.uav <= n:
+        raise ValueError(f"lagsum: follower {msg.uav} in a fleet of {n}")
+    if msg.first < 0:
+        raise ValueError(f"lagsum: an entry of step {msg.first}, before the run's first")
+    for own, (right, left) in zip(msg.own, msg.runs, strict=True):
+        if right[0] > n - 1 or left[0] > n - 1:
+            raise ValueError(f"lagsum: a run of {max(right[0], left[0])} followers in a "
+                             f"fleet of {n}")
+        for info in (own, right[1], left[1]):
+            if not all(map(math.isfinite, info)) or info[2] < 0 or info[3] < 0:
+                raise ValueError(f"lagsum: the sum {info} cannot be an observation's")
+    return msg

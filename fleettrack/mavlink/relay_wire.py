@@ -71,10 +71,14 @@ class RelayAssembler:
     sender's newest step is kept open: a part of an older step, a duplicate or a part
     count that disagrees with the message's is counted in `counters` and dropped, and a
     message still missing parts when its sender moves on to a newer step is counted
-    `relay_incomplete` (it is lost, as the link emulator loses a whole message)."""
+    `relay_incomplete` (it is lost, as the link emulator loses a whole message). The
+    counters' names begin with `prefix` ("relay"; a lagsum receiver's: "lagsum")."""
 
-    def __init__(self, counters: Counter[str] | None = None):
+    def __init__(self, counters: Counter[str] | None = None, prefix: str = "relay"):
         self.counters: Counter[str] = counters if counters is not None else Counter()
+        self._stale, self._incomplete, self._malformed, self._duplicate = (
+            f"{prefix}_{what}" for what in ("stale_part", "incomplete", "malformed",
+                                            "duplicate_part"))
         self._newest: dict[int, int] = {}
         self._open: dict[tuple[int, int, int], tuple[int, dict[int, Any]]] = {}
 
@@ -82,17 +86,17 @@ class RelayAssembler:
             ) -> list[Any] | None:
         newest = self._newest.get(src)
         if newest is not None and time_usec < newest:
-            self.counters["relay_stale_part"] += 1
+            self.counters[self._stale] += 1
             return None
         if newest is None or time_usec > newest:
             self._newest[src] = time_usec
             for key in [k for k in self._open if k[0] == src]:
                 del self._open[key]
-                self.counters["relay_incomplete"] += 1
+                self.counters[self._incomplete] += 1
         if parts == 1:
             if part == 0:
                 return [item]
-            self.counters["relay_malformed"] += 1
+            self.counters[self._malformed] += 1
             return None
         key = (src, time_usec, stage)
         entry = self._open.get(key)
@@ -100,11 +104,11 @@ class RelayAssembler:
             entry = self._open[key] = (parts, {})
         if entry[0] != parts or part >= parts:
             del self._open[key]
-            self.counters["relay_malformed"] += 1
+            self.counters[self._malformed] += 1
             return None
         got = entry[1]
         if part in got:
-            self.counters["relay_duplicate_part"] += 1
+            self.counters[self._duplicate] += 1
             return None
         got[part] = item
         if len(got) < parts:

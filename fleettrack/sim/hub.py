@@ -21,8 +21,8 @@ bounds the link arrays of the Monte Carlo engine. `links(uav)` is what follower
 `uav` is told before its tick (FLEET_LINKS): its neighbours in force and their
 degrees.
 
-A relay round message comes in parts (FLEET_RELAY): `route_part` holds them until the
-message is whole and routes it as one. The shell feeds `begin_step`, `route` (or
+A relay or lagsum round message comes in parts (FLEET_RELAY, FLEET_LAGSUM): `route_part`
+holds them until the message is whole and routes it as one. The shell feeds `begin_step`, `route` (or
 `route_part`) and `end_step`, and carries out the
 actions (with a scenario's `[radio]`, `core.radio` decides each sender's message once, in
 model time: a message its queue drops or that would arrive after its round is a `Drop`,
@@ -44,7 +44,7 @@ from fleettrack.core.radio import RadioLink
 from fleettrack.core.topology import split_in_range
 from fleettrack.core.types import FINAL_STAGE
 from fleettrack.mavlink.codec import RelayAssembler
-from fleettrack.mavlink.framing import MSG_FLEET_ESTIMATE, MSG_FLEET_RELAY
+from fleettrack.mavlink.framing import MSG_FLEET_ESTIMATE
 
 MISSES_TO_DROP = 3
 """A follower that misses this many step barriers in a row is no longer waited for."""
@@ -68,7 +68,7 @@ class Dropped:
     dst: int
     stage: int
     reason: str
-    msgid: int = MSG_FLEET_ESTIMATE  # the dropped message's (FLEET_RELAY: a whole one)
+    msgid: int = MSG_FLEET_ESTIMATE  # the dropped message's (FLEET_RELAY, _LAGSUM: whole)
 
 
 @dataclass(frozen=True, slots=True)
@@ -115,7 +115,7 @@ class Hub:
         self._stage_dropped: dict[int, set[int]] = {}
         self._expected: dict[int, int] = {}
         self._inputs: dict[tuple[int, int], list[bytes | None]] = {}
-        self.parts = RelayAssembler()  # FLEET_RELAY parts, until a message is whole
+        self.parts = RelayAssembler()  # FLEET_RELAY or FLEET_LAGSUM parts, until whole
 
     @classmethod
     def for_run(cls, scenario: Any, link_ok: Any, seed: int, live: LiveFaults,
@@ -262,9 +262,10 @@ class Hub:
         return out
 
     def route_part(self, src: int, part: Any, raw: bytes, t_s: float) -> list[Action] | None:
-        """One FLEET_RELAY part from system `src`: held until its message is whole, which is
-        then routed as one message (`route`: one link decision per neighbour, so a message
-        is delivered or lost whole, as in the core); its parts travel back to back."""
+        """One FLEET_RELAY or FLEET_LAGSUM part from system `src`: held until its message is
+        whole, which is then routed as one message (`route`: one link decision per
+        neighbour, so a message is delivered or lost whole, as in the core); its parts
+        travel back to back."""
         if part.uav_id != src or src not in self.ring:
             self.drops["foreign"] += 1
             return None
@@ -272,7 +273,7 @@ class Hub:
         if whole is None:
             return []
         return self.route(src, src, part.stage, part.time_usec, b"".join(whole), t_s,
-                          MSG_FLEET_RELAY)
+                          part.get_msgId())
 
     def _input(self, stage: int, dst: int, raw: bytes | None, out: list[Action]) -> None:
         """One of `dst`'s inputs of this round is decided (`raw` None: dropped).

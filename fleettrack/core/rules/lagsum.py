@@ -176,7 +176,7 @@ def update_info(x: FloatArray, P: FloatArray, info: Info) -> tuple[FloatArray, F
 
 class LagSum:
     name = "lagsum"
-    flies_live = False  # its wire form is not in the dialect yet
+    flies_live = True  # FLEET_LAGSUM carries a LagSumMessage, in parts (`mavlink.lagsum_wire`)
 
     def __init__(self) -> None:
         self._layout: dict[tuple[int, int, int, int], tuple[RingLayout, int]] = {}
