@@ -123,12 +123,11 @@ def test_lagsum_refuses_other_graphs_and_the_neighbour_sensor_test() -> None:
                         "fleet": {"topology": "range", "range_m": 80.0}})
 
 
-def test_lagsum_does_not_fly_yet() -> None:
-    """FLEET_LAGSUM is in the dialect (tests/test_lagsum_wire.py); the codec does not route
-    it yet, so a live fleet refuses the rule before anything starts."""
+def test_lagsum_flies() -> None:
+    """The codec routes FLEET_LAGSUM (tests/test_lagsum_wire.py, tests/test_lagsum_live.py):
+    a live fleet takes the rule."""
     from fleettrack.scenario.spec import check_live
-    with pytest.raises(ScenarioError, match="'lagsum' runs in montecarlo only"):
-        check_live(parse_scenario({"fusion": {"rule": "lagsum"}}))
+    check_live(parse_scenario({"fusion": {"rule": "lagsum"}}))
 
 
 def test_lagsum_refuses_a_model_that_adapts_and_takes_cv_where_none_is_named(tmp_path):

@@ -146,3 +146,86 @@ def core_bytes(sc) -> np.ndarray:
             messages = [f.advance() for f in fleet]
         deliver(k, rounds, messages)
     return sent
+
+
+def _float32(msg: LagSumMessage) -> LagSumMessage:
+    """`msg` as the wire carries it: its time in µs, its sums in float32."""
+    from fleettrack.mavlink.values import s_to_usec, usec_to_s
+
+    def f(info):
+        return tuple(float(v) for v in np.float32(info))
+    return dataclasses.replace(
+        msg, t_s=usec_to_s(s_to_usec(msg.t_s)), own=tuple(f(o) for o in msg.own),
+        runs=tuple(((r[0], f(r[1])), (left[0], f(left[1]))) for r, left in msg.runs))
+
+
+@pytest.mark.parametrize("signed", [False, True])
+@pytest.mark.parametrize("light", [False, True])
+def test_the_codec_sends_and_takes_back_lagsum_messages(signed: bool, light: bool) -> None:
+    """`encode_round` cuts a message into FLEET_LAGSUM parts (signed when the fleet is) in
+    datagrams; a receiving codec, light or pymavlink's, gives parts that reassemble into
+    the message as float32 has it, and its bytes are the model's count."""
+    from fleettrack.mavlink import codec as mc
+    from fleettrack.mavlink import ids
+
+    n, rounds = 21, 1
+    key = bytes(range(32)) if signed else None
+    msgs = round_messages(n, TopologySpec("ring-k", 2), rounds, 12)
+    tx = {u: mc.Codec(u, ids.COMPANION_COMPONENT, signing_key=key) for u in range(1, n + 1)}
+    rx = mc.Codec(1, ids.COMPANION_COMPONENT, signing_key=key, light_estimates=light)
+    asm = mc.RelayAssembler(prefix="lagsum")
+    whole = 0
+    for msg in msgs:
+        datagrams = tx[msg.uav].encode_round(msg, 0, 0.1, now_s=1.8e9)
+        assert sum(map(len, datagrams)) == lagsum_wire.wire_bytes(msg, 0.1, signed)
+        parts = [p for d in datagrams for p in rx.decode(d, now_s=1.8e9)]
+        assert {type(p) is lagsum_wire.LagSumFrame for p in parts} == {light}
+        assert all(p.get_signed() == signed for p in parts)
+        assert sum(lagsum_wire.part_bytes(p) for p in parts) == lagsum_wire.wire_bytes(msg, 0.1)
+        got = None
+        for p in parts:
+            got = asm.add(p.uav_id, p.time_usec, p.stage, p.part, p.parts, p)
+        assert got is not None
+        assert lagsum_wire.message_from_parts(got, n, 0.1) == _float32(msg)
+        whole += 1
+    assert whole == len(msgs) and rx.counters.decoded == sum(
+        len(lagsum_wire.payloads(m, 0.1)) for m in msgs)
+    assert asm.counters == {}
+
+
+def test_a_bad_lagsum_part_is_counted_and_dropped_and_a_good_message_is_taken() -> None:
+    """A companion takes a whole, coherent message; a part whose checksum fails, whose
+    header is not coherent, or a message naming a run longer than the fleet or a number
+    that cannot be, is counted (codec or `lagsum_malformed`) and dropped, never fused."""
+    from companion.tracking import Tracking
+    from fleettrack.mavlink import codec as mc
+    from fleettrack.mavlink import ids
+
+    sc = dataclasses.replace(load_scenario(SCENARIO_DIR / "nominal.toml"),
+                             fusion=FusionConfig("lagsum", 3))
+    tr = Tracking(sc, 2, free=False)
+    tr.step(0.1, 0.0)
+    rx = mc.Codec(2, ids.COMPANION_COMPONENT, light_estimates=True)
+    tx = mc.Codec(1, ids.COMPANION_COMPONENT)
+    info = (1.0, 2.0, 0.5, 0.25)
+
+    def message(run: int, value: float = 1.0, stage: int = 0) -> LagSumMessage:
+        return LagSumMessage(1, 0.1, stage, 0, (info,),
+                             (((run, (value, value, 1.0, 1.0)), (0, (0.0,) * 4)),))
+
+    def feed(raw: bytes) -> bool:
+        return any([tr.neighbour(p, 0.0) for p in rx.decode(raw)])
+
+    bad_crc = bytearray(tx.encode_round(message(1), 0, 0.1)[0])
+    bad_crc[-1] ^= 0xFF
+    assert not feed(bytes(bad_crc)) and rx.counters.bad_crc == 1
+    payload = bytearray(lagsum_wire.payloads(message(1), 0.1)[0])
+    payload[14] = 3  # first_lag of part 0: not where part 0 begins
+    assert not feed(lagsum_wire.frame(bytes(payload), 0, 1, ids.COMPANION_COMPONENT))
+    assert rx.counters.bad_value == 1
+    assert not feed(tx.encode_round(message(sc.n_uavs), 0, 0.1)[0])  # longer than the fleet
+    assert not feed(tx.encode_round(message(1, float("nan"), stage=1), 0, 0.1)[0])
+    assert tr.counters["lagsum_malformed"] == 2
+    assert tr.counters["neighbour_messages"] == 0
+    assert feed(tx.encode_round(message(1, stage=2), 0, 0.1)[0])
+    assert tr.counters["neighbour_messages"] == 1
