@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import signal
 from pathlib import Path
 
 import pytest
 
 from fleettrack.core.types import FaultKind, VerdictState
 from fleettrack.evaluation.montecarlo import evaluate
-from fleettrack.launcher import FleetSpec, free_base_port
+from fleettrack.launcher import Fleet, FleetSpec, free_base_port
 from fleettrack.mavlink import lagsum_wire
 from fleettrack.mavlink.framing import DIALECT_MODULE
 from fleettrack.scenario import load_scenario
@@ -145,8 +146,19 @@ def test_a_free_running_lagsum_fleet_tracks(tmp_path: Path) -> None:
                          faults_from_s=100.0)
     sc = load_scenario(scenario)
     out = tmp_path / "run"
-    sim = fly_to_the_end(_spec(scenario, out, speed=1.0, lockstep=False,
-                               extra_companion_args=("--clock", "free")), timeout_s=120.0)
+    fleet = Fleet(_spec(scenario, out, speed=1.0, lockstep=False,
+                        extra_companion_args=("--clock", "free", "--land-timeout", "1")))
+    try:
+        fleet.start()
+        assert fleet.wait(timeout_s=120.0) == 0, (out / "sim.log").read_text()[-3000:]
+        for p in fleet.companions.values():  # free companions fly on until told to stop
+            p.send_signal(signal.SIGTERM)
+        codes = {i: p.wait(timeout=30) for i, p in fleet.companions.items()}
+    finally:
+        fleet.stop()
+    assert codes == {i: 0 for i in range(1, 9)}, (out / "uav1.log").read_text()[-3000:]
+    sim = json.loads((out / "sim-stats.json").read_text())
+    assert sim["finished"] and sim["missing"] == [], sim
     _, score = record_and_score(out)
     assert sim["received"]["FLEET_LAGSUM"] > 0
     offline = {u["id"]: u["rmse_estimate_m"]
