@@ -1,8 +1,14 @@
 """The live scale goals: `fleettrack up` flies N = 16 at 10x and N = 32 at 2x (17 and 33
-processes), and every follower's RMSE is within 20 % of its Monte Carlo figure.
+processes), and N = 64 at 1x with lagsum (65), and every follower's RMSE is within 20 % of
+its Monte Carlo figure.
 
     .venv/bin/python benchmarks/bench_scale_live.py                  # both cases, 200 runs
     .venv/bin/python benchmarks/bench_scale_live.py --case 16:10 --mqtt none --repeat 3
+    .venv/bin/python benchmarks/bench_scale_live.py --case 64:1 --rule lagsum --mqtt none
+
+A fleet size without a shipped nominal-N.toml is nominal-32.toml with N followers on a ring
+of radius 4N; `--rule` flies another fusion rule than the scenario's (its `sensor_test`
+then the rule's default), written to a scenario file beside the run.
 
 Each case runs `fleettrack up` as a user would (embedded broker unless --mqtt none,
 real-time scheduling where permitted), then prints the speed the simulator reached
@@ -30,13 +36,30 @@ sys.path.insert(0, str(ROOT))
 from fleettrack.evaluation.montecarlo import evaluate  # noqa: E402
 from fleettrack.scenario import load_scenario  # noqa: E402
 
-GOALS = {16: 10.0, 32: 2.0}
+GOALS = {16: 10.0, 32: 2.0, 64: 1.0}
 TOLERANCE = 0.20
 
 
 def parse_case(text: str) -> tuple[int, float]:
     n, _, speed = text.partition(":")
     return int(n), float(speed)
+
+
+def scenario_file(n: int, rule: str | None, tmp: Path) -> Path:
+    """nominal-N.toml (nominal-32's fleet scaled to N when none is shipped), with `rule`."""
+    path = ROOT / "scenarios" / f"nominal-{n}.toml"
+    if path.exists() and rule is None:
+        return path
+    text = (path if path.exists() else ROOT / "scenarios" / "nominal-32.toml").read_text()
+    text = (text.replace("uavs = 32", f"uavs = {n}")
+            .replace("radius_m = 128.0", f"radius_m = {4.0 * n}")
+            .replace('name = "nominal-32"', f'name = "nominal-{n}"'))
+    if rule is not None:
+        text = text.replace('rule = "icf"', f'rule = "{rule}"')
+    out = tmp / f"nominal-{n}-{rule or 'icf'}.toml"
+    out.write_text(text)
+    assert load_scenario(out).n_uavs == n
+    return out
 
 
 def fly(scenario: Path, speed: float, duration: float | None, mqtt: str | None,
@@ -63,9 +86,11 @@ def main() -> int:
                     help="simulated seconds (default: the scenario's, 120)")
     ap.add_argument("--mqtt", default=None, help="'none', or a broker URL (default: embedded)")
     ap.add_argument("--repeat", type=int, default=1, help="flights per case")
+    ap.add_argument("--rule", default=None, help="fusion rule to fly (default: the scenario's)")
     args = ap.parse_args()
+    files = tempfile.TemporaryDirectory()
     for n, speed in args.case:
-        path = ROOT / "scenarios" / f"nominal-{n}.toml"
+        path = scenario_file(n, args.rule, Path(files.name))
         sc = load_scenario(path)
         if args.duration is not None:
             sc = dataclasses.replace(sc, duration_s=args.duration,
@@ -74,8 +99,8 @@ def main() -> int:
         mc = {u["id"]: u["rmse_estimate_m"] for u in evaluate(sc, args.runs, sc.seed)["uavs"]}
         run0 = {u["id"]: u["rmse_estimate_m"] for u in evaluate(sc, 1, sc.seed)["uavs"]}
         mc_s = time.perf_counter() - t0
-        print(f"N = {n} ({n + 1} processes) at {speed:g}x asked; Monte Carlo {args.runs} runs "
-              f"in {mc_s:.1f} s")
+        print(f"N = {n} ({n + 1} processes), {sc.fusion.rule}, at {speed:g}x asked; Monte "
+              f"Carlo {args.runs} runs in {mc_s:.1f} s")
         for r in range(args.repeat):
             load = os.getloadavg()[0]
             with tempfile.TemporaryDirectory() as tmp:
@@ -99,6 +124,10 @@ def main() -> int:
                   f"live / its Monte Carlo run 0: {min(to_run0.values()):.4f} .. "
                   f"{max(to_run0.values()):.4f}; joined by {max(score['joined'].values()):g} s, "
                   f"missing {score['missing']}")
+            sent = score.get("bytes", {}).get("bytes_per_follower_per_step")
+            if sent is not None:
+                print(f"    bytes per follower per step sent (tlog): {sent:.1f}")
+    files.cleanup()
     return 0
 
 

@@ -22,13 +22,12 @@ bounds the link arrays of the Monte Carlo engine. `links(uav)` is what follower
 degrees.
 
 A relay or lagsum round message comes in parts (FLEET_RELAY, FLEET_LAGSUM): `route_part`
-holds them until the message is whole and routes it as one. The shell feeds `begin_step`, `route` (or
-`route_part`) and `end_step`, and carries out the
-actions (with a scenario's `[radio]`, `core.radio` decides each sender's message once, in
-model time: a message its queue drops or that would arrive after its round is a `Drop`,
-"queue" or "late"): `Forward` (now, or after `delay_s`), `Dropped` (record it), `Sync`
-(send FLEET_SYNC to `dsts`); finals of this step ride with the next tick
-(`take_held`).
+holds them until the message is whole and routes it as one. The shell feeds `begin_step`,
+`route` (or `route_part`) and `end_step`, and carries out the actions (with a scenario's
+`[radio]`, `core.radio` decides each sender's message once, in model time: a message its
+queue drops or that would arrive after its round is a `Drop`, "queue" or "late"):
+`Forward` (now, or after `delay_s`), `Dropped` (record it), `Sync` (send FLEET_SYNC to
+`dsts`); finals of this step ride with the next tick (`take_held`).
 """
 
 from __future__ import annotations
