@@ -87,6 +87,12 @@ def test_lagsum_flies_the_papers_faults_with_link_loss_as_in_the_core(tmp_path: 
     assert sim["relay_parts"] == {}, sim["relay_parts"]  # every message came whole
     for c in _counters(out, 8):
         assert c.get("lagsum_incomplete", 0) == 0 and c["neighbour_messages"] > 0, c
+    # fed back through fresh cores (lagsum messages reassembled from the tlog's parts), the
+    # run is reproduced exactly: what was delivered, fused as the core fuses it
+    from tools.rerun import rerun
+    again = rerun(out / "run.tlog")
+    assert again.identical, [(f.uav, f.verdict, f.why) for f in again.followers]
+    assert all(f.messages_compared > 0 for f in again.followers)
 
 
 RADIO = """
@@ -165,6 +171,8 @@ def test_a_free_running_lagsum_fleet_tracks(tmp_path: Path) -> None:
                for u in evaluate(dataclasses.replace(sc), 1, sc.seed)["uavs"]}
     rmse = {u["id"]: u["rmse_estimate_m"] for u in score["uavs"]}
     assert sorted(rmse) == sorted(offline)
+    ratios = [rmse[i] / offline[i] for i in offline]
+    print(f"free-running lagsum / Monte Carlo run 0: {min(ratios):.3f} .. {max(ratios):.3f}")
     for i, want in offline.items():
         assert rmse[i] <= 1.25 * want, (i, rmse, offline)
     for c in _counters(out, 8):

@@ -1,8 +1,8 @@
 """`fleettrack rerun RUN.tlog`: feed a recorded run back through fresh cores and diff.
 
 The run's tlog holds every observation delivered to each follower, every
-FLEET_ESTIMATE (or relay message, FLEET_RELAY parts) each follower sent (all fusion
-stages) and, for each, the
+FLEET_ESTIMATE (or relay or lagsum message, FLEET_RELAY or FLEET_LAGSUM parts) each
+follower sent (all fusion stages) and, for each, the
 destinations the link emulator dropped it for. A fresh `Follower` per UAV,
 configured from the recorded scenario, is driven exactly as the live companion
 drove its core: on each autopilot tick `begin_step` with that tick's
@@ -29,12 +29,14 @@ import dataclasses
 import itertools
 import json
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from fleettrack.core.rules.lagsum import LagSumMessage
 from fleettrack.evaluation.runlog import RunLogError, run_header, scenario_from_header
 
 
@@ -70,7 +72,7 @@ class Recording:
 
 def read_recording(path: str | Path, scenario: Any = None) -> Recording:
     from fleettrack.mavlink import codec as mc
-    from fleettrack.mavlink import framing, ids
+    from fleettrack.mavlink import framing, ids, lagsum_wire
     from fleettrack.tlog.reader import iter_tlog
 
     chunks: dict[int, bytes] = {}
@@ -78,8 +80,11 @@ def read_recording(path: str | Path, scenario: Any = None) -> Recording:
     observations: dict[tuple[int, int], Any] = {}
     estimates: dict[tuple[int, int, int], Any] = {}
     dropped: set[tuple[int, int, int, int]] = set()
-    relays: list[list[Any]] = []  # FLEET_RELAY messages, whole (read once the scenario is)
-    parts = mc.RelayAssembler()
+    # FLEET_RELAY and FLEET_LAGSUM messages, whole (read once the scenario is)
+    relays: list[tuple[Callable[[Any, int, float], Any], list[Any]]] = []
+    parts = {framing.MSG_FLEET_RELAY: (mc.RelayAssembler(), mc.relay_from_parts),
+             lagsum_wire.MSG_FLEET_LAGSUM: (mc.RelayAssembler(prefix="lagsum"),
+                                            lagsum_wire.message_from_parts)}
     for rec in iter_tlog(path, dialect=framing.DIALECT_MODULE):
         m = rec.msg
         if m is None:
@@ -92,11 +97,12 @@ def read_recording(path: str | Path, scenario: Any = None) -> Recording:
                 except ValueError:
                     continue
                 estimates[(src, int(m.time_usec), int(m.stage))] = est
-        elif mid == framing.MSG_FLEET_RELAY:
+        elif mid in parts:
             if comp == ids.COMPANION_COMPONENT and m.uav_id == src:
-                whole = parts.add(src, m.time_usec, m.stage, m.part, m.parts, m)
+                assembler, of_parts = parts[mid]
+                whole = assembler.add(src, m.time_usec, m.stage, m.part, m.parts, m)
                 if whole is not None:
-                    relays.append(whole)
+                    relays.append((of_parts, whole))
         elif mid == framing.MSG_FLEET_DROP:
             dropped.add((int(m.src), int(m.dst), int(m.time_usec), int(getattr(m, "stage", 0))))
         elif mid == framing.MSG_LOCAL_POSITION_NED:
@@ -118,9 +124,9 @@ def read_recording(path: str | Path, scenario: Any = None) -> Recording:
             scenario = scenario_from_header(info)
     except RunLogError as exc:
         raise RerunError(f"{path}: {exc}") from None
-    for whole in relays:
+    for of_parts, whole in relays:
         try:
-            relay = mc.relay_from_parts(whole, scenario.n_uavs, scenario.dt_s)
+            relay = of_parts(whole, scenario.n_uavs, scenario.dt_s)
         except ValueError:
             continue
         estimates[(relay.uav, whole[0].time_usec, relay.stage)] = relay
@@ -177,7 +183,11 @@ def _max_diff(a: Any, b: Any) -> tuple[float, float]:
     """Largest differences of x and P; a consensus message recorded in the other form
     (a tlog of an older release sent covariances) is compared after conversion. A relay
     message: its observations' largest difference once `a` is rounded as the wire
-    rounds it (`codec.relay_payloads`), infinite if they are not the same observations."""
+    rounds it (`codec.relay_payloads`), infinite if they are not the same observations. A
+    lagsum message: its sums' largest difference once `a` is rounded to float32 as the
+    wire has them, infinite if its window or run lengths differ."""
+    if isinstance(a, LagSumMessage):
+        return _lagsum_diff(a, b)
     if not hasattr(a, "x"):
         return _relay_diff(a, b)
     if a.x.shape != b.x.shape:
@@ -201,6 +211,16 @@ def _relay_diff(a: Any, b: Any) -> tuple[float, float]:
         return 0.0, 0.0
     wire = np.array([v for _, v in a.obs], dtype=np.float32).astype(np.float64)
     return float(np.max(np.abs(wire - np.array([v for _, v in b.obs])))), 0.0
+
+
+def _lagsum_diff(a: LagSumMessage, b: Any) -> tuple[float, float]:
+    if (not isinstance(b, LagSumMessage) or a.first != b.first
+            or [(r[0], left[0]) for r, left in a.runs] != [(r[0], left[0]) for r, left in b.runs]):
+        return math.inf, math.inf
+    if not a.own:
+        return 0.0, 0.0
+    wire = np.array(a.numbers(), dtype=np.float32).astype(np.float64)
+    return float(np.max(np.abs(wire - np.array(b.numbers())))), 0.0
 
 
 def _variants(senders: tuple[int, ...]) -> list[tuple[int, ...]]:
