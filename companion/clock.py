@@ -9,12 +9,14 @@ Two clocks decide when the follower steps and at what time:
   last one are a restarted simulator.
 - `FreeClock` (against a real autopilot): the companion steps on its own
   monotonic clock at the scenario's dt. Steps stay on the run's grid
-  (t_k = k dt, in the data's time base, so neighbours' steps line up and rounds
-  match): the offset from the monotonic clock to the data's time is the
-  largest (data time - arrival time) of the recent observations, i.e. the
-  least-delayed one's. Step k runs `lag_s` after t_k on that clock, so the
-  observation of its time has usually arrived; one that comes later is carried
-  to the next step (`fleettrack.core.timestamps`).
+  (t_k = k dt, so neighbours' steps line up and rounds match) on a time base:
+  `GpsClockBase` (what the companion uses): GPS time from its own autopilot,
+  SYSTEM_TIME and TIMESYNC round trips fitted to the monotonic clock
+  (`fleettrack.core.timebase`); or `DataTimeBase`: the largest (data time -
+  arrival time) of the recent timestamps, i.e. the least-delayed one's. Step k
+  runs `lag_s` after t_k on that clock, so the observation of its time has
+  usually arrived; one that comes later is carried to the next step
+  (`fleettrack.core.timestamps`).
 
 Both report a lost clock: no data for `LOST_S` wall seconds.
 """
@@ -24,6 +26,9 @@ from __future__ import annotations
 import collections
 import enum
 import math
+from typing import Protocol
+
+from fleettrack.core.timebase import GpsTimeBase
 
 CLOCK_RESET_S = 1.0
 """A time this far (run seconds) below the last one may be a restarted simulator ..."""
@@ -32,7 +37,13 @@ CLOCK_RESET_TICKS = 3
 LOST_S = 1.5
 """Wall seconds without a clock tick (free clock: an observation) before the clock is lost."""
 OFFSET_WINDOW_S = 5.0
-"""The free clock's offset is the best of the samples of this many wall seconds."""
+"""The data time base's offset is the best of the samples of this many wall seconds."""
+TIMESYNC_PERIOD_S = 0.5
+"""The GPS time base asks its autopilot for a TIMESYNC round trip this often."""
+TIMESYNC_PENDING = 8
+"""Requests remembered for their answers (older ones are given up)."""
+SYSTEM_TIME_HZ = 2.0
+"""The rate the companion asks SYSTEM_TIME at (ArduPilot streams it in EXTRA3)."""
 
 
 class Tick(enum.Enum):
@@ -114,28 +125,128 @@ class TickClock:
         self._last_step_wall = None
 
 
-class FreeClock:
-    """Free-running: steps of dt on the companion's own monotonic clock."""
+class TimeBase(Protocol):
+    """What the free clock steps on: the run's time as a function of the monotonic clock."""
 
-    def __init__(self, dt_s: float, lag_s: float):
-        if not dt_s > 0 or not 0 <= lag_s < dt_s:
-            raise ValueError(f"need dt > 0 and 0 <= lag < dt, got dt={dt_s}, lag={lag_s}")
-        self.dt_us = round(dt_s * 1e6)
-        self.lag_s = lag_s
-        self.live = _Liveness()
-        self.period_wall_s = dt_s
-        self.last_k: int | None = None
-        self.newest_s = -math.inf
+    @property
+    def synced(self) -> bool: ...
+
+    def run_s(self, now: float) -> float: ...
+
+    def saw(self, t_data_s: float, now: float) -> None: ...
+
+    def restart(self) -> None: ...
+
+
+class DataTimeBase:
+    """The run's time from the data's own timestamps (a sensor stream on the run's clock)."""
+
+    def __init__(self) -> None:
         self._samples: collections.deque[tuple[float, float]] = collections.deque()
-        self._reset = _ResetDetector()
 
     @property
     def synced(self) -> bool:
         return bool(self._samples)
 
-    def offset_s(self) -> float:
-        """Data time minus monotonic time, from the least-delayed recent sample."""
-        return self._samples[0][1]
+    def run_s(self, now: float) -> float:
+        return now + self._samples[0][1]
+
+    def saw(self, t_data_s: float, now: float) -> None:
+        value = t_data_s - now
+        # monotonic deque of the window's maximum: drop smaller and expired samples
+        samples = self._samples
+        while samples and samples[-1][1] <= value:
+            samples.pop()
+        samples.append((now, value))
+        while samples[0][0] < now - OFFSET_WINDOW_S and len(samples) > 1:
+            samples.popleft()
+
+    def restart(self) -> None:
+        self._samples.clear()
+
+
+class GpsClockBase:
+    """The run's time from the own autopilot's GPS time: its SYSTEM_TIME, and TIMESYNC
+    round trips this object asks for (`request`) and takes the answers of (`timesync`)."""
+
+    def __init__(self, estimator: GpsTimeBase | None = None) -> None:
+        self.estimator = estimator if estimator is not None else GpsTimeBase()
+        self._pending: collections.OrderedDict[int, float] = collections.OrderedDict()
+        self._next_s = -math.inf
+        self.foreign_answers = 0  # TIMESYNC answers to requests not ours (or given up)
+
+    @property
+    def synced(self) -> bool:
+        return self.estimator.synced
+
+    def run_s(self, now: float) -> float:
+        return self.estimator.run_s(now)
+
+    def saw(self, t_data_s: float, now: float) -> None:
+        """The data's timestamps say nothing about GPS time."""
+
+    def restart(self) -> None:
+        """A restarted run: GPS time goes on (a jump of it restarts the fit by itself)."""
+
+    def request(self, now: float) -> int | None:
+        """The `ts1` (ns) of a TIMESYNC request to send now, if one is due."""
+        if now < self._next_s:
+            return None
+        self._next_s = now + TIMESYNC_PERIOD_S
+        ts1 = max(1, int(now * 1e9))
+        self._pending[ts1] = now
+        while len(self._pending) > TIMESYNC_PENDING:
+            self._pending.popitem(last=False)
+        return ts1
+
+    def timesync(self, tc1_ns: int, ts1_ns: int, now: float) -> bool:
+        """The autopilot's answer to one of our requests; True if the round trip was used."""
+        sent = self._pending.pop(ts1_ns, None)
+        if sent is None:
+            self.foreign_answers += 1
+            return False
+        return self.estimator.timesync(sent, tc1_ns, now)
+
+    def system_time(self, unix_us: int, boot_ms: int, now: float) -> bool:
+        return self.estimator.system_time(unix_us, boot_ms, now)
+
+    def stats(self, now: float) -> dict[str, object]:
+        e = self.estimator
+        c = e.counters
+        out: dict[str, object] = {k: getattr(c, k) for k in c.__dataclass_fields__}
+        out["foreign_answers"] = self.foreign_answers
+        out["round_trips"] = e.round_trips
+        out["median_rtt_ms"] = e.median_rtt_ms()
+        if e.synced:
+            out["drift_ppm"] = e.drift_ppm()
+            out["boot_drift_ppm"] = e.boot_drift_ppm()
+            out["boot_offset_s"] = e.boot_offset_s(now)
+            out["monotonic_s"], out["run_s"] = now, e.run_s(now)
+        return out
+
+
+class FreeClock:
+    """Free-running: steps of dt on the companion's own monotonic clock, on a time base."""
+
+    def __init__(self, dt_s: float, lag_s: float, base: TimeBase | None = None):
+        if not dt_s > 0 or not 0 <= lag_s < dt_s:
+            raise ValueError(f"need dt > 0 and 0 <= lag < dt, got dt={dt_s}, lag={lag_s}")
+        self.dt_us = round(dt_s * 1e6)
+        self.lag_s = lag_s
+        self.base: TimeBase = base if base is not None else DataTimeBase()
+        self.live = _Liveness()
+        self.period_wall_s = dt_s
+        self.last_k: int | None = None
+        self.newest_s = -math.inf
+        self._reset = _ResetDetector()
+
+    @property
+    def synced(self) -> bool:
+        return self.base.synced
+
+    def offset_s(self, now: float = 0.0) -> float:
+        """The run's time minus the monotonic time."""
+        return self.base.run_s(now) - now
 
     def saw(self, t_data_s: float, now: float) -> bool:
         """A timestamp of fresh data (an observation, a neighbour's estimate) arrived at `now`.
@@ -147,19 +258,12 @@ class FreeClock:
             self.restart()
         if t_data_s > self.newest_s:
             self.newest_s = t_data_s
-        value = t_data_s - now
-        # monotonic deque of the window's maximum: drop smaller and expired samples
-        samples = self._samples
-        while samples and samples[-1][1] <= value:
-            samples.pop()
-        samples.append((now, value))
-        while samples[0][0] < now - OFFSET_WINDOW_S and len(samples) > 1:
-            samples.popleft()
+        self.base.saw(t_data_s, now)
         return restarted
 
     def now_s(self, now: float) -> float:
         """The run's time now, as this clock sees it."""
-        return now + self.offset_s()
+        return self.base.run_s(now)
 
     def step_time(self, k: int) -> float:
         return k * self.dt_us / 1e6
@@ -169,6 +273,8 @@ class FreeClock:
         if not self.synced:
             return None
         k = math.floor((self.now_s(now) - self.lag_s) * 1e6 / self.dt_us + 1e-9)
+        if self.last_k is not None and (self.last_k - k) * self.dt_us / 1e6 > CLOCK_RESET_S:
+            self.last_k = None  # the time base itself went back (GPS time was set again)
         if k < 0 or (self.last_k is not None and k <= self.last_k):
             return None
         self.last_k = k
@@ -182,6 +288,6 @@ class FreeClock:
         return max(0.0, self.step_time(k) + self.lag_s - self.now_s(now))
 
     def restart(self) -> None:
-        self._samples.clear()
+        self.base.restart()
         self.last_k = None
         self.newest_s = -math.inf

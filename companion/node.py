@@ -44,7 +44,7 @@ d = mc.dialect
 VEHICLE_PERIOD_S = 0.1
 _AUTOPILOT_MESSAGES = frozenset({"LOCAL_POSITION_NED", "HEARTBEAT", "GLOBAL_POSITION_INT",
                                  "SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
-                                 "COMMAND_ACK"})
+                                 "COMMAND_ACK", "SYSTEM_TIME", "TIMESYNC"})
 
 
 class _Socket(asyncio.DatagramProtocol):
@@ -72,14 +72,18 @@ class CompanionNode:
                               allowed_systems=frozenset(allowed), light_estimates=True,
                               light_ids=mc.TICK_MESSAGES)
         self.var = (scenario.sensor.sigma_m**2, scenario.sensor.sigma_m**2)
+        streams = standard_streams(1.0 / scenario.dt_s)
+        # free: the step grid is on GPS time, from the own autopilot (companion/clock.py)
+        self.gps = clk.GpsClockBase() if cfg.free else None
+        if self.gps is not None:
+            streams += ((d.MAVLINK_MSG_ID_SYSTEM_TIME, clk.SYSTEM_TIME_HZ),)
         self.bringup = Bringup(BringupConfig(autopilot_type(cfg.autopilot_type), cfg.altitude_m,
-                                             standard_streams(1.0 / scenario.dt_s),
-                                             await_fleet=scenario_digest is not None))
+                                             streams, await_fleet=scenario_digest is not None))
         self.scenario_digest = scenario_digest
         """The digest of our scenario (None: no check); the simulator's must be the same."""
         self.refused: str | None = None
         """Why the fleet was refused (its scenario is not ours): the process exits non-zero."""
-        self.tracking = Tracking(scenario, cfg.uav, cfg.free)
+        self.tracking = Tracking(scenario, cfg.uav, cfg.free, self.gps)
         self.counters = self.tracking.counters
         self.internal_errors = 0
         # observation in -> published estimate out; -> own first message out
@@ -145,7 +149,14 @@ class CompanionNode:
     async def _vehicle(self) -> None:
         while True:
             self._poll_bringup()
+            self._timesync()
             await asyncio.sleep(VEHICLE_PERIOD_S)
+
+    def _timesync(self) -> None:
+        """Free clock: a TIMESYNC request to the own autopilot when one is due."""
+        ts1 = self.gps.request(time.perf_counter()) if self.gps is not None else None
+        if ts1 is not None:
+            self._send(d.MAVLink_timesync_message(0, ts1), self._autopilot)
 
     def _poll_bringup(self) -> None:
         for c in self.bringup.poll(time.monotonic()):
@@ -257,12 +268,26 @@ class CompanionNode:
         self.tracking.observation(obs, now)
 
     def _on_autopilot(self, name: str, msg: Any, now: float) -> None:
-        if name == "LOCAL_POSITION_NED":
+        if name == "SYSTEM_TIME" or name == "TIMESYNC":
+            self._on_autopilot_time(name, msg, now)
+        elif name == "LOCAL_POSITION_NED":
             self.vehicle_m = (msg.y, msg.x)  # east, north (for the ground's view)
             if not self.cfg.free:
                 self.tracking.tick(msg.time_boot_ms / 1000.0, now)
         elif self.bringup.on_message(time.monotonic(), name, msg):
             self._poll_bringup()
+
+    def _on_autopilot_time(self, name: str, msg: Any, now: float) -> None:
+        """The own autopilot's time: GPS time for the free clock's time base; its TIMESYNC
+        requests are answered with our monotonic clock, as any MAVLink component does."""
+        if name == "TIMESYNC" and msg.tc1 == 0:
+            self._send(d.MAVLink_timesync_message(int(now * 1e9), msg.ts1), self._autopilot)
+        elif self.gps is None:
+            return
+        elif name == "TIMESYNC":
+            self.gps.timesync(msg.tc1, msg.ts1, now)
+        else:
+            self.gps.system_time(msg.time_unix_usec, msg.time_boot_ms, now)
 
     def _on_fleet_digest(self, msg: Any) -> None:
         """The simulator's answer to our heartbeat: the digest of the scenario it flies."""

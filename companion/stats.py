@@ -53,6 +53,8 @@ def node_stats(node: CompanionNode) -> dict[str, Any]:
         "core": {k: getattr(f.counters, k) for k in f.counters.__dataclass_fields__},
         "codec": node.codec.counters.as_dict(),
         "internal_errors": node.internal_errors,
+        # the free clock's GPS time base: its samples, drift and offsets (companion/clock.py)
+        "timebase": node.gps.stats(time.perf_counter()) if node.gps is not None else None,
         "scheduling": scheduling(),
         # observation in -> published (fused) estimate out: includes the consensus rounds
         "latency_ms": percentiles(np.array(node.latency_s) * 1e3),

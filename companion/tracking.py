@@ -14,6 +14,13 @@ observation of its own time. Free (`FreeClock`): the shell calls `step(t)` when
 the clock says; every observation taken by t is carried to t along the
 filter's prediction and combined (`fleettrack.core.timestamps`), so one that
 came late is fused in the next step, not dropped.
+
+A neighbour's round message is fused in the round of its own time or not at all:
+one for a step this follower has not begun yet (its clock is behind the
+neighbour's) is held until that step begins (`early_neighbour`); one whose round
+is over is counted `late_neighbour` and only heard (the communication-fault
+detector), not fused. The core counts any message fused in a round of another
+time (`messages_wrong_step`, which stays 0).
 """
 
 from __future__ import annotations
@@ -54,6 +61,9 @@ FREE_LAG_FRACTION = 0.3
 """The free clock runs a step this fraction of dt after its time: its observation is in."""
 MAX_OBSERVATION_AGE_S = 1.0
 """An observation older than this at its step is no longer fused (counted `late`)."""
+EARLY_HELD_MAX = 256
+"""Neighbours' messages held for steps not begun yet, at most (more go on as they are)."""
+TIME_EPS_S = 1e-6
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,10 +99,12 @@ Output = Emit | Alarm | Timer | Notice | Restarted
 
 
 class Tracking:
-    def __init__(self, scenario: Scenario, uav: int, free: bool):
+    def __init__(self, scenario: Scenario, uav: int, free: bool,
+                 timebase: clk.TimeBase | None = None):
+        """`timebase`: what a free clock steps on (default: the data's timestamps)."""
         self.sc, self.uav, self.free = scenario, uav, free
         self.clock: clk.TickClock | clk.FreeClock = (
-            clk.FreeClock(scenario.dt_s, FREE_LAG_FRACTION * scenario.dt_s) if free
+            clk.FreeClock(scenario.dt_s, FREE_LAG_FRACTION * scenario.dt_s, timebase) if free
             else clk.TickClock())
         self.follower = self._new_follower(0.0)
         self.pending: list[tuple[Observation, float]] = []  # (observation, wall time in)
@@ -102,6 +114,7 @@ class Tracking:
         self._obs_wall: float | None = None
         self._timer_key: tuple[float, int] | None = None
         self._links: tuple[float, dict[int, int]] | None = None  # the hub's last FLEET_LINKS
+        self._early: list[Estimate | Contribution | RelayMessage] = []  # for steps not begun
         self._out: list[Output] = []
 
     def drain(self) -> list[Output]:
@@ -164,7 +177,30 @@ class Tracking:
         if isinstance(c, clk.FreeClock) and est.is_final and not c.synced:
             c.saw(est.t_s, now)  # no observation yet (LOC from the start): the neighbours' time
         self.counters["neighbour_messages"] += 1
-        self.follower.receive(est)
+        f = self.follower
+        if not est.is_final:
+            if est.t_s > f.t_s + TIME_EPS_S and len(self._early) < EARLY_HELD_MAX:
+                self.counters["early_neighbour"] += 1  # its step has not begun here yet
+                self._early.append(est)
+                return
+            self._count_late(est, f)
+        f.receive(est)
+
+    def _count_late(self, est: Estimate | Contribution | RelayMessage, f: Follower) -> None:
+        """A round message whose round here is over: too late, heard but not fused."""
+        if not f.in_step or abs(est.t_s - f.t_s) > TIME_EPS_S or est.stage < f.stage:
+            self.counters["late_neighbour"] += 1
+
+    def _take_early(self, t_s: float, f: Follower) -> None:
+        """The step at t_s began: the held messages of its time to the follower (those of
+        steps skipped here are late); those of later steps wait on."""
+        held, self._early = self._early, []
+        for est in held:
+            if est.t_s > t_s + TIME_EPS_S:
+                self._early.append(est)
+            else:
+                self._count_late(est, f)
+                f.receive(est)
 
     def links(self, msg: Any) -> None:
         """A range topology: the hub's FLEET_LINKS, this follower's links in force at the
@@ -215,6 +251,7 @@ class Tracking:
         self._timer_key = None
         self.follower = self._new_follower(t_s)
         self.pending.clear()
+        self._early.clear()
         self.parts = mc.RelayAssembler(self.counters)  # the old run's newest steps are gone
         self._out.append(Restarted(t_s))
         self._out.append(Notice(f"uav{self.uav}: clock reset to {t_s:.1f} s, filter restarted"))
@@ -260,6 +297,8 @@ class Tracking:
             self._out.append(Emit(msg, obs_wall=self._obs_wall, first=True))
         for v in start.verdicts:
             self._out.append(Alarm(v))
+        if self._early:
+            self._take_early(t_s, f)
         self.pump()
 
     def _take_observation(self, t_s: float, f: Follower) -> Observation | None:

@@ -39,6 +39,8 @@ class SimConfig:
     plain: bool = False  # SITL-like autopilots that know nothing of the lockstep
     ground_port: int = 0  # the ground link's own port (0: any free one)
     peer_timeout_s: float = 30.0  # a station silent this long (wall s) gets no more streams
+    clock_faults: tuple[tuple[float, float], ...] = ()
+    """--clock-faults: each autopilot's boot clock (offset s, drift ppm), follower 1 first."""
     # the target capture's fix gaps (s on the run clock): set from the capture, not an option
     truth_gaps_s: tuple[tuple[float, float], ...] = ()
 
@@ -96,8 +98,48 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wall seconds after which a ground station or autopilot-port peer "
                    "that has sent nothing gets no more streams, until it talks again "
                    "(default 30; stations send HEARTBEAT at 1 Hz; --gcs never expires)")
+    p.add_argument("--clock-faults", default=None, metavar="SPEC",
+                   help="give each plain autopilot's boot clock an offset and a drift (its "
+                   "GPS time stays right): 'seed=N' draws offsets within +-200 ms and "
+                   "drifts within +-100 ppm; or one OFFSET_MS/DRIFT_PPM per UAV, "
+                   "comma-separated, e.g. '200/100,-200/-100,...' (needs --plain)")
     add_realtime_argument(p)
     return p
+
+
+CLOCK_OFFSET_MAX_MS, CLOCK_DRIFT_MAX_PPM = 200.0, 100.0
+"""--clock-faults seed=N: offsets and drifts drawn uniformly within these."""
+
+
+def parse_clock_faults(spec: str, n: int) -> tuple[tuple[float, float], ...]:
+    """--clock-faults: (offset s, drift ppm) for each of the n autopilots; ValueError says
+    what to fix."""
+    import random
+
+    spec = spec.strip()
+    if spec.startswith("seed="):
+        try:
+            rng = random.Random(int(spec[5:]))
+        except ValueError:
+            raise ValueError(f"--clock-faults seed=N needs an integer N, got {spec!r}") from None
+        return tuple((rng.uniform(-CLOCK_OFFSET_MAX_MS, CLOCK_OFFSET_MAX_MS) / 1e3,
+                      rng.uniform(-CLOCK_DRIFT_MAX_PPM, CLOCK_DRIFT_MAX_PPM)) for _ in range(n))
+    items = [x.strip() for x in spec.split(",")]
+    if len(items) != n:
+        raise ValueError(f"--clock-faults needs one OFFSET_MS/DRIFT_PPM per UAV ({n}), "
+                         f"got {len(items)}")
+    out = []
+    for item in items:
+        offset, sep, drift = item.partition("/")
+        try:
+            value = (float(offset) / 1e3, float(drift))
+        except ValueError:
+            value = None
+        if not sep or value is None or abs(value[0]) > 10.0 or abs(value[1]) > 1000.0:
+            raise ValueError(f"--clock-faults: {item!r} is not OFFSET_MS/DRIFT_PPM with "
+                             "|offset| <= 10000 ms and |drift| <= 1000 ppm")
+        out.append(value)
+    return tuple(out)
 
 
 def config_from_args(argv: list[str] | None = None) -> SimConfig:
@@ -120,6 +162,18 @@ def config_from_args(argv: list[str] | None = None) -> SimConfig:
         parser.error(str(exc))
     if not 0 <= a.ground_port <= 65535:
         parser.error(f"--ground-port must be 0..65535, got {a.ground_port}")
+    clock_faults: tuple[tuple[float, float], ...] = ()
+    if a.clock_faults is not None:
+        if not a.plain:
+            parser.error("--clock-faults needs --plain (a lockstep companion steps on its "
+                         "autopilot's boot clock)")
+        from fleettrack.scenario import load_scenario
+
+        try:
+            n = load_scenario(a.scenario).n_uavs
+            clock_faults = parse_clock_faults(a.clock_faults, n)
+        except (OSError, ValueError) as exc:
+            parser.error(str(exc))
     mqtt_url = mqtt_url_of(a.mqtt)
     try:  # a password in the URL, a bad credentials file: one line, before anything starts
         credentials = mqtt_credentials_of(mqtt_url, a.mqtt_credentials, ca_file=a.mqtt_ca)
@@ -133,5 +187,5 @@ def config_from_args(argv: list[str] | None = None) -> SimConfig:
         fleet_name=a.fleet, target_from=a.target_from, target_sysid=a.target_sysid,
         lockstep=not (a.no_lockstep or a.plain), lockstep_timeout_s=a.lockstep_timeout,
         realtime=a.realtime, plain=a.plain, ground_port=a.ground_port,
-        peer_timeout_s=a.peer_timeout,
+        peer_timeout_s=a.peer_timeout, clock_faults=clock_faults,
     )

@@ -70,7 +70,8 @@ class Ground:
         self.hub = Hub.for_run(scenario, world.link_ok[0], seed, self.live, cfg.lockstep)
         self.book = FaultBook(self.n, len(scenario.faults), self.live, scenario.graph)
         self.ground, self.sensors, self.autopilot_codecs = fleet_codecs(self.n, signing_key)
-        self.services = make_services(scenario, world.truth[0, 0], self.home, cfg.plain)
+        self.services = make_services(scenario, world.truth[0, 0], self.home, cfg.plain,
+                                      clock_faults=cfg.clock_faults)
         self.t_s, self.step = 0.0, -1
         self._tick_wall_s = 0.0  # loop time of the last step
         self.sent, self.received, self.sent_unrecorded = (Counter[str]() for _ in range(3))
@@ -88,6 +89,7 @@ class Ground:
         self.scenario_digest = scenario_digest(cfg.scenario_path)
         self.stop, self._barrier = asyncio.Event(), asyncio.Event()
         self.finished, self.timed_out, self.wall_s = False, list[int](), 0.0  # steps
+        self.start_monotonic_s: float | None = None  # the monotonic clock at the run's time 0
         self.pacer: Pacer | None = None
         self.cpu_at_start_s, self.switches_at_start = time.process_time(), context_switches()
         self._var = [(float(v[0]), float(v[1])) for v in world.var_m2]  # each sensor's, m^2
@@ -187,7 +189,7 @@ class Ground:
             await asyncio.sleep(0.05)
         if missing := [i for i in range(1, self.n + 1) if i not in self.joined]:
             log.warning("starting without UAV %s (no heartbeat yet)", missing)
-        start = loop.time()
+        start = self.start_monotonic_s = loop.time()
         self.cpu_at_start_s = time.process_time()
         self.switches_at_start = context_switches()
         period = self.dt / self.cfg.speed

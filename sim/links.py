@@ -289,11 +289,14 @@ class PeerLinks:
 
 
 def make_services(scenario: Any, truth0: Any, home: Home, plain: bool,
-                  alt_m: float = 20.0) -> dict[int, CopterService]:
+                  alt_m: float = 20.0, clock_faults: tuple[tuple[float, float], ...] = ()
+                  ) -> dict[int, CopterService]:
     """One simulated ArduCopter per follower, at its ring slot around the target's start:
-    plain ones on the ground, disarmed (as SITL boots); lockstep ones in the air, GUIDED."""
+    plain ones on the ground, disarmed (as SITL boots); lockstep ones in the air, GUIDED.
+    `clock_faults`: each one's boot clock (offset s, drift ppm), follower 1 first."""
     import math
 
+    from fleettrack.sim.autopilot import FAULTY_CLOCK_BOOTED_S, AutopilotClock
     from fleettrack.sim.vehicle import Vehicle
     out = {}
     n = scenario.n_uavs
@@ -303,7 +306,11 @@ def make_services(scenario: Any, truth0: Any, home: Home, plain: bool,
         y = truth0[1] + scenario.radius_m * math.sin(angle)
         v = (Vehicle((e, y, 0.0), home_m=(e, y, 0.0)) if plain
              else Vehicle.flying((e, y, alt_m), home_m=(e, y, 0.0)))
-        out[i] = CopterService(i, v, home)
+        clock = None
+        if clock_faults:
+            offset_s, drift_ppm = clock_faults[i - 1]
+            clock = AutopilotClock(offset_s, drift_ppm, FAULTY_CLOCK_BOOTED_S)
+        out[i] = CopterService(i, v, home, clock=clock)
     return out
 
 

@@ -44,6 +44,9 @@ def stats_of(g: Any) -> dict[str, Any]:
         "steps_run": steps,
         "lockstep": g.cfg.lockstep,
         "plain": g.cfg.plain,
+        # the monotonic clock's time at the run's time 0, and each autopilot's boot clock
+        "start_monotonic_s": g.start_monotonic_s,
+        "clock_faults": [{"offset_ms": o * 1e3, "drift_ppm": p} for o, p in g.cfg.clock_faults],
         "speed_requested": g.cfg.speed,
         "wall_s": g.wall_s,
         "speed_achieved": steps * g.dt / g.wall_s if g.wall_s else None,

@@ -601,7 +601,8 @@ def test_a_land_command_to_the_companion_is_acknowledged_and_lands() -> None:
     ack = d.MAVLink_command_ack_message(d.MAV_CMD_SET_MESSAGE_INTERVAL, ACCEPTED, 0, 0, 1, 191)
     node._autopilot = ("127.0.0.1", 9)
     node.on_datagram(ap.encode(hb) + ap.encode(gpi), ("127.0.0.1", 9))
-    node.on_datagram(b"".join(ap.encode(ack) for _ in range(4)), ("127.0.0.1", 9))
+    streams = len(node.bringup.config.streams_hz)  # free: SYSTEM_TIME too, for its time base
+    node.on_datagram(b"".join(ap.encode(ack) for _ in range(streams)), ("127.0.0.1", 9))
     for _ in range(3):
         node.on_datagram(ap.encode(hb) + ap.encode(gpi), ("127.0.0.1", 9))
     assert node.bringup.phase is Phase.FLY  # armed in GUIDED at 20 m: taken over as it is

@@ -456,7 +456,8 @@ def test_a_companion_lands_on_the_ground_s_command_never_a_neighbour_s() -> None
                                         d.MAV_RESULT_ACCEPTED, 0, 0, 1, 191)
     node._autopilot = ("127.0.0.1", 9)
     node.on_datagram(ap.encode(hb) + ap.encode(gpi), ("127.0.0.1", 9))
-    node.on_datagram(b"".join(ap.encode(ack) for _ in range(4)), ("127.0.0.1", 9))
+    streams = len(node.bringup.config.streams_hz)  # free: SYSTEM_TIME too
+    node.on_datagram(b"".join(ap.encode(ack) for _ in range(streams)), ("127.0.0.1", 9))
     for _ in range(3):
         node.on_datagram(ap.encode(hb) + ap.encode(gpi), ("127.0.0.1", 9))
     assert node.bringup.phase is Phase.FLY

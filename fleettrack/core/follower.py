@@ -131,6 +131,7 @@ class FollowerCounters:
     messages_stale: int = 0
     messages_foreign: int = 0
     messages_implausible: int = 0  # refused by `admission` (state, covariance or time)
+    messages_wrong_step: int = 0  # fused in a round of another time: must stay 0
     reinitialised: int = 0
 
 
@@ -373,6 +374,8 @@ class Follower:
             raise RuntimeError("advance outside a step")
         got = rnd.inbox.pop(rnd.stage, {})
         neighbours = [got[j] for j in self._neighbours if j in got and j in self._in_force]
+        self.counters.messages_wrong_step += sum(
+            abs(m.t_s - rnd.t_s) > TIME_EPS_S for m in neighbours)
         if rnd.stage == 0 and not self.sensor_test.needs_predictions:
             self._round_sensor_test(got)
         rnd.state = self.rule.combine(self, rnd.state, rnd.stage, neighbours)

@@ -5,11 +5,17 @@ companions ask of ArduCopter SITL: HEARTBEAT and the telemetry streams, the
 parameter protocol, the mission protocol (flown in AUTO: `fleettrack.sim.mission`),
 COMMAND_LONG / COMMAND_INT for component 0 or 1 (every one acknowledged,
 UNSUPPORTED for what it does not do), SET_MODE, TIMESYNC, position setpoints
-(read as ArduCopter reads them: `fleettrack.sim.guided`). Each link (peer) has
+(read as ArduCopter reads them: `fleettrack.sim.guided`), SYSTEM_TIME. Each link (peer) has
 its own stream schedule (`LinkStreams`, changed by SET_MESSAGE_INTERVAL, up to
 50 Hz); the shell gives each link its own codec, so each has its own sequence
 counter. Commands are dispatched through one table (`CopterService._commands`),
 so a new command is one entry.
+
+Time: `now_s` is the run's time. The vehicle's GPS time (SYSTEM_TIME's
+`time_unix_usec`) is `RUN_EPOCH_UNIX_S` + the run's time, as a GPS receiver gives
+it; its boot clock (every `time_boot_ms`, TIMESYNC's `tc1`) is `AutopilotClock`'s:
+the run's time itself unless the simulator gives it an offset and a drift (a
+crystal of its own).
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from fleettrack.core.timebase import RUN_EPOCH_UNIX_S
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink.geo import Home
 from fleettrack.sim import guided
@@ -119,6 +126,31 @@ class LinkStreams:
         return out
 
 
+@dataclass(frozen=True)
+class AutopilotClock:
+    """The autopilot's boot clock against the run's time t: offset + (1 + drift) t, after
+    booting `booted_s` before the run. The default is the run's time itself (a lockstep
+    companion steps on its `time_boot_ms`)."""
+
+    offset_s: float = 0.0
+    drift_ppm: float = 0.0
+    booted_s: float = 0.0
+
+    def boot_s(self, t_s: float) -> float:
+        return max(0.0, self.booted_s + self.offset_s + (1.0 + self.drift_ppm * 1e-6) * t_s)
+
+    def boot_ms(self, t_s: float) -> int:
+        return int(round(self.boot_s(t_s) * 1000)) & 0xFFFFFFFF
+
+    @property
+    def faulty(self) -> bool:
+        return self.offset_s != 0.0 or self.drift_ppm != 0.0
+
+
+FAULTY_CLOCK_BOOTED_S = 1.0
+"""An autopilot given a clock fault booted this long before the run (then its offset)."""
+
+
 @dataclass
 class _Upload:
     count: int
@@ -128,8 +160,9 @@ class _Upload:
 
 class CopterService:
     def __init__(self, sysid: int, vehicle: Vehicle, home: Home,
-                 params: ParamTable | None = None):
+                 params: ParamTable | None = None, clock: AutopilotClock | None = None):
         self.sysid = sysid
+        self.clock = clock if clock is not None else AutopilotClock()
         self.vehicle = vehicle
         self.home = home
         self.params = params if params is not None else ParamTable(copter_params(sysid))
@@ -224,13 +257,14 @@ class CopterService:
     def _global_position(self, now_s: float) -> Message:
         (e, n, u), (ve, vn, vu) = self.vehicle.position_m, self.vehicle.velocity_mps
         lat, lon, alt = self.home.from_enu(e, n, u)
-        return mc.global_position_int_msg(now_s, lat, lon, alt, relative_alt_m=u,
+        return mc.global_position_int_msg(self.clock.boot_s(now_s), lat, lon, alt,
+                                          relative_alt_m=u,
                                           vel_ned_mps=(vn, ve, -vu),
                                           hdg_deg=math.degrees(self.vehicle.yaw_rad) % 360)
 
     def _local_position(self, now_s: float) -> Message:
         (e, n, u), (ve, vn, vu) = self.vehicle.position_m, self.vehicle.velocity_mps
-        return dialect.MAVLink_local_position_ned_message(int(round(now_s * 1000)), n, e, -u,
+        return dialect.MAVLink_local_position_ned_message(self.clock.boot_ms(now_s), n, e, -u,
                                                           vn, ve, -vu)
 
     def _gps_raw(self, now_s: float) -> Message:
@@ -239,12 +273,13 @@ class CopterService:
         ok = self.vehicle.gps_ok
         cog = int(math.degrees(math.atan2(ve, vn)) % 360 * 100)
         return dialect.MAVLink_gps_raw_int_message(
-            int(now_s * 1e6), 3 if ok else 1, int(round(lat * 1e7)), int(round(lon * 1e7)),
+            int(self.clock.boot_s(now_s) * 1e6), 3 if ok else 1, int(round(lat * 1e7)),
+            int(round(lon * 1e7)),
             int(round(alt * 1000)), 121, 200, int(math.hypot(ve, vn) * 100), cog,
             10 if ok else 0)
 
     def _attitude(self, now_s: float) -> Message:
-        return dialect.MAVLink_attitude_message(int(round(now_s * 1000)), 0.0, 0.0,
+        return dialect.MAVLink_attitude_message(self.clock.boot_ms(now_s), 0.0, 0.0,
                                                 self._yaw_pm_pi(), 0.0, 0.0, 0.0)
 
     def _yaw_pm_pi(self) -> float:
@@ -263,7 +298,7 @@ class CopterService:
         lat, lon, alt = self.home.from_enu(e, n, u)
         return dialect.MAVLink_home_position_message(
             int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)), n, e, -u,
-            [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(now_s * 1e6))
+            [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(self.clock.boot_s(now_s) * 1e6))
 
     def _mission_current(self, now_s: float) -> Message:
         """ArduPilot's: the current item, the items but home, and AUTO's state."""
@@ -302,6 +337,12 @@ class CopterService:
             1500 if self.vehicle.armed else 50, int(round(self.vehicle.battery * 100)),
             0, 0, 0, 0, 0, 0)
 
+    def _system_time(self, now_s: float) -> Message:
+        """As ArduPilot's send_system_time: its UTC (GPS) time and its boot clock, read at
+        the same instant."""
+        return dialect.MAVLink_system_time_message(
+            int(round((RUN_EPOCH_UNIX_S + now_s) * 1e6)), self.clock.boot_ms(now_s))
+
     def _autopilot_version(self, now_s: float) -> Message:
         version = (4 << 24) | (5 << 16) | (7 << 8) | 255  # 4.5.7, official
         return dialect.MAVLink_autopilot_version_message(
@@ -321,6 +362,7 @@ class CopterService:
         "MISSION_CURRENT": _mission_current,
         "BATTERY_STATUS": _battery_status,
         "AUTOPILOT_VERSION": _autopilot_version,
+        "SYSTEM_TIME": _system_time,
     }
 
     # -- receiving ---------------------------------------------------------------
@@ -481,11 +523,12 @@ class CopterService:
 
     def _on_timesync(self, msg: Message, now_s: float) -> list[Message]:
         """As ArduPilot: a request (tc1 0) is answered with tc1 = own time (ns since boot:
-        here simulation time) and ts1 echoed; a reply to someone else's is not ours."""
+        its boot clock) and ts1 echoed; a reply to someone else's is not ours."""
         if msg.tc1 != 0:
             return []
         self._count("timesync")
-        return [dialect.MAVLink_timesync_message(int(now_s * 1e9), msg.ts1)]
+        return [dialect.MAVLink_timesync_message(int(round(self.clock.boot_s(now_s) * 1e9)),
+                                                 msg.ts1)]
 
     def _on_set_mode(self, msg: Message, now_s: float) -> list[Message]:
         try:
