@@ -13,8 +13,9 @@ A companion has two clocks it can read or ask about: its own monotonic clock m
 
 - b(m) from TIMESYNC round trips: a request sent at m1, answered with the autopilot's
   b, back at m2 gives b at the midpoint (m1 + m2) / 2 (symmetric link delays). A
-  round trip much longer than the window's shortest (`RTT_FACTOR` x + `RTT_SLACK_S`)
-  was queued somewhere on one leg: rejected. Without any answered round trip the
+  round trip much longer than the recent shortest (`RTT_FACTOR` x + `RTT_SLACK_S`)
+  was queued somewhere on one leg: rejected (and one taken before shorter ones came
+  is dropped from the fit). Without any answered round trip the
   SYSTEM_TIME arrivals stand in (b at arrival time: biased by the one-way delay);
 - g(b) from SYSTEM_TIME pairs: exact up to the milliseconds of `time_boot_ms`.
 
@@ -37,7 +38,7 @@ from dataclasses import dataclass, field
 
 RUN_EPOCH_UNIX_S = 1_767_225_600
 """The GPS time (UNIX seconds, 2026-01-01T00:00:00Z) of the run's time 0."""
-WINDOW_S = 30.0
+WINDOW_S = 60.0
 """Samples of this many seconds (on the line's own x clock) make each fit."""
 DRIFT_SPAN_S = 5.0
 """A drift is fitted once the window's samples span this long; before, it is taken as 0."""
@@ -60,7 +61,8 @@ class _Line:
     """y as a function of x: y = x + a + c (x - x_mean), least squares over a window."""
 
     window_s: float = WINDOW_S
-    points: collections.deque[tuple[float, float]] = field(default_factory=collections.deque)
+    points: collections.deque[tuple[float, float, float]] = field(
+        default_factory=collections.deque)  # (x, y, the sample's uncertainty)
     outliers_in_row: int = 0
     a: float = 0.0
     c: float = 0.0
@@ -73,10 +75,7 @@ class _Line:
     def at(self, x: float) -> float:
         return x + self.a + self.c * (x - self.x_mean)
 
-    def inverse(self, y: float) -> float:
-        return self.x_mean + (y - self.x_mean - self.a) / (1.0 + self.c)
-
-    def add(self, x: float, y: float) -> bool:
+    def add(self, x: float, y: float, spread: float = 0.0) -> bool:
         """Take a sample; False if it is an outlier (a run of them starts the line over)."""
         if len(self.points) >= 2 and abs(y - self.at(x)) > OUTLIER_S:
             self.outliers_in_row += 1
@@ -86,11 +85,19 @@ class _Line:
         self.outliers_in_row = 0
         if self.points and x < self.points[-1][0]:
             self.points.clear()  # its x clock went back: a new run of it
-        self.points.append((x, y))
+        self.points.append((x, y, spread))
         while self.points[0][0] < x - self.window_s:
             self.points.popleft()
         self._fit()
         return True
+
+    def prune(self, spread: float) -> None:
+        """Drop the samples more uncertain than `spread` (once better ones are known)."""
+        keep = [p for p in self.points if p[2] <= spread]
+        if len(keep) < len(self.points):
+            self.points = collections.deque(keep)
+            if keep:
+                self._fit()
 
     def _fit(self) -> None:
         xs = [p[0] for p in self.points]
@@ -137,10 +144,13 @@ class GpsTimeBase:
             self.counters.timesync_rejected += 1
             return False
         self.rtts.append(rtt)
-        if rtt > min(RTT_MAX_S, RTT_FACTOR * min(self.rtts) + RTT_SLACK_S):
+        limit = min(RTT_MAX_S, RTT_FACTOR * min(self.rtts) + RTT_SLACK_S)
+        self.boot.prune(limit)  # a first round trip held up, before shorter ones were seen
+        if rtt > limit:
             self.counters.timesync_rejected += 1
             return False
-        return self._take(self.boot, 0.5 * (sent_m + received_m), tc1_ns / 1e9, "timesync")
+        return self._take(self.boot, 0.5 * (sent_m + received_m), tc1_ns / 1e9, "timesync",
+                          rtt)
 
     def system_time(self, unix_us: int, boot_ms: int, received_m: float) -> bool:
         """The autopilot's SYSTEM_TIME, received at `received_m`; False if not taken."""
@@ -151,12 +161,13 @@ class GpsTimeBase:
             return False
         return self._take(self.gps, b, unix_us / 1e6 - self.epoch_unix_s, "system_time")
 
-    def _take(self, line: _Line, x: float, y: float, what: str | None) -> bool:
+    def _take(self, line: _Line, x: float, y: float, what: str | None,
+              spread: float = 0.0) -> bool:
         before = len(line.points)
-        ok = line.add(x, y)
-        if ok and before >= 2 and len(line.points) == 1:
-            self.counters.resets += 1
+        ok = line.add(x, y, spread)
         if what is not None:
+            if ok and before >= 2 and len(line.points) == 1:
+                self.counters.resets += 1
             name = f"{what}_{'used' if ok else 'rejected'}"
             setattr(self.counters, name, getattr(self.counters, name) + 1)
         return ok
