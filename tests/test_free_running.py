@@ -12,6 +12,11 @@ shutdown takes seconds rather than half a minute, and records each vehicle's pos
 mode and arming. The run is scored over its first DURATION_S; the same run flown in
 lockstep is the reference for the tracking accuracy.
 
+No clock is shared: every autopilot's boot clock has its own offset (+-200 ms) and drift
+(+-100 ppm) (`--clock-faults`), and each companion steps on GPS time from its own
+autopilot (SYSTEM_TIME + TIMESYNC, docs/clocks.md). The same flight with right clocks,
+for the RMSE comparison, is benchmarks/bench_clocks.py.
+
 Goals (issue 14): take off and reach the slots within 20 s; accuracy within 15 % of the
 lockstep run; LOC and CN detected within 1 s.
 """
@@ -42,6 +47,8 @@ from fleettrack.tlog import TlogWriter, read_tlog
 pytestmark = [pytest.mark.slow, pytest.mark.fleet, pytest.mark.timeout(300)]
 d = mc.dialect
 DURATION_S = 40.0
+CLOCK_FAULTS = "200/100,-200/-100,150/-100,-150/100,100/50,-100/-50,200/-100,-200/100"
+"""Each autopilot's boot clock: offset ms / drift ppm, UAV 1 first."""
 LANDING_MARGIN_S = 30.0
 """The simulator runs this much longer than the scored flight: the companions land in it."""
 SLOT_TOLERANCE_M = 3.0
@@ -205,7 +212,8 @@ def free_run(tmp_path_factory) -> FreeRun:
     base = free_base_port(8)
     spec = FleetSpec(scenario=PAPER, n=8, out_dir=out, speed=1.0,
                      duration_s=DURATION_S + LANDING_MARGIN_S, base_port=base, gcs=None,
-                     mqtt_url=None, lockstep=False, extra_sim_args=("--plain",),
+                     mqtt_url=None, lockstep=False,
+                     extra_sim_args=("--plain", "--clock-faults", CLOCK_FAULTS),
                      extra_companion_args=("--clock", "free", "--land-timeout", "20"))
     fleet = Fleet(spec)
     watch = GroundWatch(PortPlan(base), 8)
@@ -331,3 +339,20 @@ def test_they_land_and_disarm_on_shutdown(free_run) -> None:
         assert alt <= 0.0 and not armed and mode == 9, (i, alt, mode, armed)  # LAND, down
         phases = [p for _, p in free_run.stats[i]["bringup"]]
         assert phases[-1] == "done" and phases[phases.index("fly") + 1] == "land", (i, phases)
+
+
+def test_each_steps_on_gps_time_and_fuses_no_message_at_a_wrong_step(free_run) -> None:
+    """Boot clocks 400 ms and 200 ppm apart: each companion's run time, from GPS time,
+    is the simulator's within milliseconds (both read CLOCK_MONOTONIC), from round
+    trips; no neighbour message is fused in a round of another time."""
+    sim = json.loads((free_run.out / "sim-stats.json").read_text())
+    assert len(sim["clock_faults"]) == 8
+    errors = {}
+    for i in range(1, 9):
+        tb, core = free_run.stats[i]["timebase"], free_run.stats[i]["core"]
+        assert tb["round_trips"] and tb["timesync_used"] >= 20 and tb["resets"] == 0, (i, tb)
+        errors[i] = round((tb["run_s"] - (tb["monotonic_s"] - sim["start_monotonic_s"])) * 1e3,
+                          2)
+        assert core["messages_wrong_step"] == 0, (i, core)
+    print("run time error (ms):", errors)
+    assert all(abs(e) < 10.0 for e in errors.values()), errors

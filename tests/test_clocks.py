@@ -1,20 +1,32 @@
-"""GPS time on a companion's monotonic clock (fleettrack.core.timebase), without sockets.
+"""A fleet with no shared clock, without sockets: the GPS time base, rounds, the sim's clocks.
+
+GPS time on a companion's monotonic clock (fleettrack.core.timebase):
 
 A seeded world of three clocks: true time t (the run's, GPS time minus the epoch), the
 companion's monotonic clock m = M0 + (1 + eps) t and the autopilot's boot clock
 b = B0 + (1 + delta) t. The autopilot answers TIMESYNC with b (ns) and sends SYSTEM_TIME
 (GPS time, b in whole ms); each leg of the link has its own random delay, and some
 round trips are held up on one leg (queued behind other traffic).
+
+Then: a neighbour's round message fused at its own step or counted late
+(companion/tracking.py), and the simulated autopilot's GPS time and boot clock.
 """
 
 from __future__ import annotations
 
 import random
+import re
+from pathlib import Path
 
 import pytest
 
 from companion import clock as clk
+from companion.tracking import Emit, Tracking
 from fleettrack.core.timebase import RUN_EPOCH_UNIX_S, GpsTimeBase
+from fleettrack.mavlink import codec as mc
+from fleettrack.scenario import load_scenario
+
+PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
 
 M0, B0 = 84_000.0, 1.0
 
@@ -134,3 +146,75 @@ def test_the_free_clock_steps_on_gps_time() -> None:
     assert c.due(w.m(5.0 + 0.029)) == pytest.approx(4.9)
     assert c.due(w.m(5.0 + 0.031)) == pytest.approx(5.0)
     assert gps.stats(w.m(5.0))["foreign_answers"] == 1
+
+
+# -- a neighbour's message at its own step, or none ---------------------------------------
+
+
+def _round_messages(tr) -> list:  # noqa: ANN001 - a Tracking
+    return [o.message for o in tr.drain() if isinstance(o, Emit) and not o.message.is_final]
+
+
+def test_a_neighbour_ahead_is_fused_at_its_step_one_behind_is_counted_late() -> None:
+    """Followers 1 and 2 (neighbours in paper.toml) on clocks that disagree: 2's step
+    0.1 message reaches 1 before 1 began that step (held, fused in it); 2's step 0.0
+    message reaches 1 once 1 is at 0.1 (too late: heard, not fused)."""
+    sc = load_scenario(PAPER)
+    one, two = Tracking(sc, 1, True), Tracking(sc, 2, True)
+    one.step(0.0, 0.0)
+    one.grace((0.0, 0))
+    one.drain()
+    two.step(0.0, 0.0)
+    old = _round_messages(two)
+    two.step(0.1, 0.1)
+    ahead = _round_messages(two)
+    assert [m.t_s for m in old + ahead] == [0.0, 0.1]
+    one.estimate(ahead[0], 0.05)  # 1 has not begun step 0.1
+    assert one.counters["early_neighbour"] == 1
+    assert one.follower.counters.messages_in == 0
+    one.step(0.1, 0.1)
+    f = one.follower
+    assert f.counters.messages_in == 1 and f.counters.messages_stale == 0
+    assert not f.round_complete()  # 8 still missing: the round waits, 2's is in it
+    one.estimate(old[0], 0.12)  # step 0.0's, at step 0.1
+    assert one.counters["late_neighbour"] == 1 and f.counters.messages_stale == 1
+    one.grace((0.1, f.stage))
+    assert f.counters.messages_wrong_step == 0
+
+
+# -- the simulated autopilot's clocks -------------------------------------------------------
+
+
+def test_the_simulated_autopilot_sends_gps_time_and_its_own_boot_clock() -> None:
+    from fleettrack.mavlink.geo import Home
+    from fleettrack.sim.autopilot import AutopilotClock, CopterService
+    from fleettrack.sim.vehicle import Vehicle
+
+    srv = CopterService(1, Vehicle((0.0, 0.0, 0.0)), Home(47.0, 8.0, 400.0),
+                        clock=AutopilotClock(-0.2, 100.0, booted_s=1.0))
+    st = srv.build("SYSTEM_TIME", 10.0)
+    assert st.time_unix_usec == (RUN_EPOCH_UNIX_S + 10) * 1_000_000  # GPS time is right
+    assert st.time_boot_ms == round((1.0 - 0.2 + 10.0 * (1 + 100e-6)) * 1000)  # 10801
+    assert srv.build("LOCAL_POSITION_NED", 10.0).time_boot_ms == st.time_boot_ms
+    (ts,) = srv.handle(mc.dialect.MAVLink_timesync_message(0, 42), 10.0, "companion")
+    assert ts.tc1 == 10_801_000_000 and ts.ts1 == 42
+    # no fault: the boot clock is the run's time (a lockstep companion's tick)
+    plain = CopterService(1, Vehicle((0.0, 0.0, 0.0)), Home(47.0, 8.0, 400.0))
+    assert plain.build("SYSTEM_TIME", 10.0).time_boot_ms == 10_000
+
+
+def test_clock_faults_are_drawn_or_listed_and_bad_ones_named() -> None:
+    from sim.config import config_from_args, parse_clock_faults
+
+    drawn = parse_clock_faults("seed=3", 8)
+    assert drawn == parse_clock_faults("seed=3", 8) and len(drawn) == 8
+    assert all(abs(o) <= 0.2 and abs(p) <= 100 for o, p in drawn)
+    assert parse_clock_faults("200/100, -200/-100", 2) == ((0.2, 100.0), (-0.2, -100.0))
+    for bad, says in (("1/2", "one OFFSET_MS/DRIFT_PPM per UAV (2)"), ("1/2,x/3", "'x/3'"),
+                      ("seed=x", "integer")):
+        with pytest.raises(ValueError, match=re.escape(says)):
+            parse_clock_faults(bad, 2)
+    with pytest.raises(SystemExit):
+        config_from_args(["--scenario", str(PAPER), "--clock-faults", "seed=1"])  # no --plain
+    cfg = config_from_args(["--scenario", str(PAPER), "--plain", "--clock-faults", "seed=1"])
+    assert len(cfg.clock_faults) == 8
