@@ -251,7 +251,11 @@ class Ground:
     def _tick(self, k: int) -> None:
         t = float(self.world.t_s[k])
         dt, self.t_s, self.step = t - self.t_s, t, k
-        self._tick_wall_s = asyncio.get_running_loop().time()
+        now = asyncio.get_running_loop().time()
+        # plain: the time of the step on the wall clock's schedule, even when it runs late,
+        # so that the autopilots' clocks read true time between the steps
+        self._tick_wall_s = (min(now, self.pacer.due_s) if self.cfg.plain and self.pacer
+                             else now)
         for idx, f, start in self.schedule.due(t):
             self._record_only(records.scheduled_label_msg(t, idx, f, start))
         truth = records.truth4(self.world.truth[0, k])

@@ -22,7 +22,7 @@ import pytest
 
 from companion import clock as clk
 from companion.tracking import Emit, Tracking
-from fleettrack.core.timebase import RUN_EPOCH_UNIX_S, GpsTimeBase
+from fleettrack.core.timebase import RESET_AFTER, RUN_EPOCH_UNIX_S, GpsTimeBase
 from fleettrack.mavlink import codec as mc
 from fleettrack.scenario import load_scenario
 
@@ -82,7 +82,8 @@ def test_run_time_offset_and_drift_are_estimated(seed: int, eps_ppm: float, delt
     assert base.boot_offset_s(w.m(40.0)) == pytest.approx(w.b(40.0) - w.m(40.0), abs=0.5e-3)
     c = base.counters
     assert c.timesync_rejected >= 0.5 * w.held * 0.5  # most held-up round trips are refused
-    assert c.timesync_used >= 60 and c.system_time_used == 80 and c.resets == 0
+    assert c.timesync_used >= 60 and c.system_time_used == 80
+    assert c.boot_resets == 0 and c.gps_resets == 0
 
 
 def test_held_up_round_trips_are_rejected_not_fitted() -> None:
@@ -121,13 +122,14 @@ def test_a_jump_of_gps_time_restarts_the_fit() -> None:
     w = World(9, 0.0, 0.0, held_fraction=0.0)
     base = GpsTimeBase()
     w.fly(base, 10.0)
-    for k in range(4):  # GPS time 100 s back from here on
+    for k in range(6):  # GPS time 100 s back from here on
         ts = 10.0 + 0.5 * k
         base.system_time(round((RUN_EPOCH_UNIX_S + ts - 100.0) * 1e6), round(w.b(ts) * 1e3),
                          w.m(ts))
     c = base.counters
-    assert c.system_time_rejected == 2 and c.resets == 1
-    assert abs(base.run_s(w.m(12.0)) - (12.0 - 100.0)) < 1e-3
+    assert c.system_time_rejected == RESET_AFTER - 1 and c.gps_resets == 1
+    assert c.boot_resets == 0
+    assert abs(base.run_s(w.m(13.0)) - (13.0 - 100.0)) < 1e-3
 
 
 def test_the_free_clock_steps_on_gps_time() -> None:

@@ -350,7 +350,7 @@ def test_each_steps_on_gps_time_and_fuses_no_message_at_a_wrong_step(free_run) -
     errors = {}
     for i in range(1, 9):
         tb, core = free_run.stats[i]["timebase"], free_run.stats[i]["core"]
-        assert tb["round_trips"] and tb["timesync_used"] >= 20 and tb["resets"] == 0, (i, tb)
+        assert tb["round_trips"] and tb["timesync_used"] >= 20 and tb["gps_resets"] == 0, (i, tb)
         errors[i] = round((tb["run_s"] - (tb["monotonic_s"] - sim["start_monotonic_s"])) * 1e3,
                           2)
         assert core["messages_wrong_step"] == 0, (i, core)

@@ -52,7 +52,7 @@ RTT_HISTORY = 16
 """The recent round trips (accepted or not) whose shortest sets the limit."""
 OUTLIER_S = 0.005
 """A sample this far off its line is rejected ..."""
-RESET_AFTER = 3
+RESET_AFTER = 5
 """... and this many in a row start the line again (the clock jumped)."""
 
 
@@ -120,7 +120,8 @@ class TimebaseCounters:
     system_time_used: int = 0
     system_time_rejected: int = 0  # off the line
     no_gps_time: int = 0  # SYSTEM_TIME with time_unix_usec 0: the autopilot has no GPS time
-    resets: int = 0  # a line started again: its clock jumped
+    boot_resets: int = 0  # the boot clock's line started again: it jumped
+    gps_resets: int = 0  # GPS time's line started again: it jumped
 
 
 class GpsTimeBase:
@@ -167,7 +168,8 @@ class GpsTimeBase:
         ok = line.add(x, y, spread)
         if what is not None:
             if ok and before >= 2 and len(line.points) == 1:
-                self.counters.resets += 1
+                name = "boot_resets" if line is self.boot else "gps_resets"
+                setattr(self.counters, name, getattr(self.counters, name) + 1)
             name = f"{what}_{'used' if ok else 'rejected'}"
             setattr(self.counters, name, getattr(self.counters, name) + 1)
         return ok
