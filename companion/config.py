@@ -81,8 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock", choices=("lockstep", "free"), default="lockstep",
                    help="lockstep (default, the simulated fleet): step on the autopilot's "
                    "LOCAL_POSITION_NED ticks; free (a real autopilot, e.g. ArduPilot SITL): "
-                   "step on this process's own clock at the scenario's rate, fusing "
-                   "observations at their timestamps")
+                   "step on this process's own clock at the scenario's rate, on GPS time "
+                   "from the autopilot (SYSTEM_TIME + TIMESYNC), fusing observations at "
+                   "their timestamps")
     p.add_argument("--autopilot-type", choices=sorted(AUTOPILOT_TYPES), default="ardupilot",
                    help="the flight stack's mode encoding (default ardupilot: ArduCopter)")
     p.add_argument("--altitude", type=float, default=20.0, metavar="M",

@@ -7,11 +7,13 @@ the vehicle up and lands it. This shell moves bytes and time between them.
 
 One UDP socket. In: the sensor's FOLLOW_TARGET (system = our id, component 100)
 or the target's GLOBAL_POSITION_INT; the autopilot's telemetry (with the free
-clock only from the autopilot's address); neighbours' FLEET_ESTIMATE (or FLEET_RELAY
+clock only from the autopilot's address, and its SYSTEM_TIME and TIMESYNC answers: the
+free clock's GPS time base); neighbours' FLEET_ESTIMATE (or FLEET_RELAY
 parts), FLEET_SYNC and (range) FLEET_LINKS via the hub; COMMAND_LONG NAV_LAND to this
 companion from the ground (system 250; a neighbour's is refused). Out: FLEET_ESTIMATE
 (or FLEET_RELAY), FLEET_VERDICT, STATUSTEXT to the hub;
-commands and setpoints (once flying) to the autopilot; HEARTBEAT
+commands, setpoints (once flying) and (free clock) TIMESYNC requests to the autopilot;
+HEARTBEAT
 (MAV_TYPE_ONBOARD_CONTROLLER, component 191) to both.
 """
 

@@ -116,6 +116,20 @@ def test_one_way_arrivals_stand_in_when_timesync_is_not_answered() -> None:
     assert abs(base.run_s(w.m(20.0)) - 20.0) < 2e-3  # biased by the one-way delay only
 
 
+def test_a_boot_clock_that_does_not_move_is_no_time_base_until_it_does() -> None:
+    """A simulator before its run answers TIMESYNC with a clock that stands still: those
+    answers leave no sample behind to pull the line once the clock runs."""
+    base = GpsTimeBase()
+    for k in range(6):  # 3 s of a stopped clock
+        m = M0 + 0.5 * k
+        base.timesync(m, round(B0 * 1e9), m + 0.0004)
+    assert base.counters.timesync_rejected == 5 and len(base.boot.points) == 0
+    w = World(13, 0.0, 0.0, held_fraction=0.0)
+    w.fly(base, 10.0, t0=3.0)  # then it runs (from B0 at t = 0: 3 s on)
+    assert base.counters.boot_resets == 0
+    assert abs(base.run_s(w.m(13.0)) - 13.0) < 0.5e-3
+
+
 def test_a_jump_of_gps_time_restarts_the_fit() -> None:
     """GPS time set again (or a restarted simulator): a few samples off the line are
     rejected, then the line starts over on the new time."""

@@ -15,7 +15,9 @@ A companion has two clocks it can read or ask about: its own monotonic clock m
   b, back at m2 gives b at the midpoint (m1 + m2) / 2 (symmetric link delays). A
   round trip much longer than the recent shortest (`RTT_FACTOR` x + `RTT_SLACK_S`)
   was queued somewhere on one leg: rejected (and one taken before shorter ones came
-  is dropped from the fit). Without any answered round trip the
+  is dropped from the fit). A boot clock that did not move between two answers is
+  not running (an autopilot still booting, a simulator before its run): the line is
+  emptied until it moves. Without any answered round trip the
   SYSTEM_TIME arrivals stand in (b at arrival time: biased by the one-way delay);
 - g(b) from SYSTEM_TIME pairs: exact up to the milliseconds of `time_boot_ms`.
 
@@ -133,6 +135,7 @@ class GpsTimeBase:
         self.arrivals = _Line(window_s)  # b(m) from SYSTEM_TIME arrivals: no round trip yet
         self.gps = _Line(window_s)  # g(b): GPS time on the boot clock, g - epoch stored
         self.rtts: collections.deque[float] = collections.deque(maxlen=RTT_HISTORY)
+        self._last_boot_s: float | None = None
         self.counters = TimebaseCounters()
 
     # -- inputs ---------------------------------------------------------------------
@@ -145,13 +148,19 @@ class GpsTimeBase:
             self.counters.timesync_rejected += 1
             return False
         self.rtts.append(rtt)
+        b = tc1_ns / 1e9
+        stopped = self._last_boot_s is not None and b <= self._last_boot_s
+        self._last_boot_s = b
+        if stopped:  # the boot clock did not move between two answers: not running (yet)
+            self.boot.points.clear()
+            self.counters.timesync_rejected += 1
+            return False
         limit = min(RTT_MAX_S, RTT_FACTOR * min(self.rtts) + RTT_SLACK_S)
         self.boot.prune(limit)  # a first round trip held up, before shorter ones were seen
         if rtt > limit:
             self.counters.timesync_rejected += 1
             return False
-        return self._take(self.boot, 0.5 * (sent_m + received_m), tc1_ns / 1e9, "timesync",
-                          rtt)
+        return self._take(self.boot, 0.5 * (sent_m + received_m), b, "timesync", rtt)
 
     def system_time(self, unix_us: int, boot_ms: int, received_m: float) -> bool:
         """The autopilot's SYSTEM_TIME, received at `received_m`; False if not taken."""
