@@ -25,10 +25,13 @@ from __future__ import annotations
 
 import collections
 import enum
+import logging
 import math
 from typing import Protocol
 
 from fleettrack.core.timebase import GpsTimeBase
+
+log = logging.getLogger(__name__)
 
 CLOCK_RESET_S = 1.0
 """A time this far (run seconds) below the last one may be a restarted simulator ..."""
@@ -205,7 +208,14 @@ class GpsClockBase:
         if sent is None:
             self.foreign_answers += 1
             return False
-        return self.estimator.timesync(sent, tc1_ns, now)
+        e = self.estimator
+        resets = e.counters.boot_resets
+        used = e.timesync(sent, tc1_ns, now)
+        if e.counters.boot_resets != resets:
+            log.warning("the autopilot's boot clock jumped by %.1f ms: its fit starts over"
+                        " (round trip %.1f ms, shortest of late %.1f ms)",
+                        e.boot.last_outlier_s * 1e3, (now - sent) * 1e3, min(e.rtts) * 1e3)
+        return used
 
     def system_time(self, unix_us: int, boot_ms: int, now: float) -> bool:
         return self.estimator.system_time(unix_us, boot_ms, now)

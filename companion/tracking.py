@@ -33,6 +33,7 @@ from typing import Any
 from companion import clock as clk
 from fleettrack.core.follower import Follower
 from fleettrack.core.kalman import predict_state
+from fleettrack.core.limits import ahead_max_s
 from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.timestamps import combine, observation_at
 from fleettrack.core.types import (
@@ -62,8 +63,10 @@ FREE_LAG_FRACTION = 0.3
 MAX_OBSERVATION_AGE_S = 1.0
 """An observation older than this at its step is no longer fused (counted `late`)."""
 EARLY_HELD_MAX = 256
-"""Neighbours' messages held for steps not begun yet, at most (more go on as they are)."""
+"""Neighbours' messages held for steps not begun yet, at most (more go on as they are; so
+do those further ahead than `limits.ahead_max_s`, which the follower refuses)."""
 TIME_EPS_S = 1e-6
+"""Two step times closer than this are the same step."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -179,7 +182,9 @@ class Tracking:
         self.counters["neighbour_messages"] += 1
         f = self.follower
         if not est.is_final:
-            if est.t_s > f.t_s + TIME_EPS_S and len(self._early) < EARLY_HELD_MAX:
+            ahead = est.t_s - f.t_s
+            if (TIME_EPS_S < ahead <= ahead_max_s(self.sc.dt_s)
+                    and len(self._early) < EARLY_HELD_MAX):
                 self.counters["early_neighbour"] += 1  # its step has not begun here yet
                 self._early.append(est)
                 return

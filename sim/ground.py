@@ -223,11 +223,13 @@ class Ground:
     def now_s(self) -> float:
         """Simulation time now. Plain autopilots keep wall time between the steps too (the
         world is free-running), so what arrives between two steps is handled, and the
-        streams are stamped, at its own time; otherwise the step's time."""
+        streams are stamped, at its own time: the last step's time plus the wall time since
+        that step was due, so that the autopilots' clocks (TIMESYNC) read true time even
+        while a step runs late; otherwise the step's time."""
         if not self.cfg.plain or self.step < 0:
             return self.t_s
         since = (asyncio.get_running_loop().time() - self._tick_wall_s) * self.cfg.speed
-        return self.t_s + max(0.0, min(since, 0.999 * self.dt))
+        return self.t_s + max(0.0, since)
 
     async def _streams(self) -> None:
         """The streams between steps, so that a link asking for up to 50 Hz gets it."""

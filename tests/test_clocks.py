@@ -130,6 +130,18 @@ def test_a_boot_clock_that_does_not_move_is_no_time_base_until_it_does() -> None
     assert abs(base.run_s(w.m(13.0)) - 13.0) < 0.5e-3
 
 
+def test_a_clock_answered_just_before_it_started_to_run_is_not_fitted() -> None:
+    """One answer of the stopped clock, 50 ms before it runs: the first samples disagree,
+    the newer is kept; no line is pulled, none restarted."""
+    base = GpsTimeBase()
+    base.timesync(M0 - 0.0504, round(B0 * 1e9), M0 - 0.05)  # b(0), taken at t = -0.05
+    w = World(17, 100.0, -100.0, held_fraction=0.0)
+    w.fly(base, 10.0)
+    c = base.counters
+    assert c.boot_resets == 0 and c.timesync_rejected == 0
+    assert abs(base.run_s(w.m(10.0)) - 10.0) < 0.5e-3
+
+
 def test_a_jump_of_gps_time_restarts_the_fit() -> None:
     """GPS time set again (or a restarted simulator): a few samples off the line are
     rejected, then the line starts over on the new time."""

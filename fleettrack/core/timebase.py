@@ -24,7 +24,9 @@ A companion has two clocks it can read or ask about: its own monotonic clock m
 Each line is b = m + a + c (m - m_mean): an offset and a drift c (ppm-sized), fitted
 by least squares once the window spans `DRIFT_SPAN_S` (before that, c = 0). A sample
 further than `OUTLIER_S` from its line is rejected; `RESET_AFTER` in a row mean the
-clock jumped (the autopilot rebooted, its GPS time was set): the line starts again.
+clock jumped (the autopilot rebooted, its GPS time was set): the line starts again. Of
+a line's first two samples, if they disagree, the newer one is kept (the first may be
+of a clock that just started to run).
 `gps_s(m)` is g(b(m)); the drift of GPS time against the monotonic clock is the two
 drifts composed.
 
@@ -48,8 +50,9 @@ MAX_DRIFT = 500e-6
 """A fitted drift is held within this (a crystal beyond it is broken, not drifting)."""
 RTT_FACTOR, RTT_SLACK_S = 3.0, 0.001
 """A round trip longer than RTT_FACTOR x the recent shortest + RTT_SLACK_S is rejected."""
-RTT_MAX_S = 0.5
-"""... and so is one longer than this: the answer to a request long given up."""
+RTT_MAX_S = 0.05
+"""... and so is one longer than this: on a companion's own autopilot link (a UART at
+57600 baud carries a TIMESYNC each way in 5 ms) it was queued, whatever came before."""
 RTT_HISTORY = 16
 """The recent round trips (accepted or not) whose shortest sets the limit."""
 OUTLIER_S = 0.005
@@ -66,6 +69,7 @@ class _Line:
     points: collections.deque[tuple[float, float, float]] = field(
         default_factory=collections.deque)  # (x, y, the sample's uncertainty)
     outliers_in_row: int = 0
+    last_outlier_s: float = 0.0  # how far off its line the last rejected sample was
     a: float = 0.0
     c: float = 0.0
     x_mean: float = 0.0
@@ -79,7 +83,11 @@ class _Line:
 
     def add(self, x: float, y: float, spread: float = 0.0) -> bool:
         """Take a sample; False if it is an outlier (a run of them starts the line over)."""
-        if len(self.points) >= 2 and abs(y - self.at(x)) > OUTLIER_S:
+        off = bool(self.points) and abs(y - self.at(x)) > OUTLIER_S
+        if off and len(self.points) == 1:
+            self.points.clear()  # two samples that disagree, no line yet: the newer one
+        elif off:
+            self.last_outlier_s = y - self.at(x)
             self.outliers_in_row += 1
             if self.outliers_in_row < RESET_AFTER:
                 return False
