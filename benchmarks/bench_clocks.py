@@ -83,7 +83,7 @@ def timebase_rows(f: dict) -> list[str]:
             f"(err {drift_err:+.1f}) | rtt {tb['median_rtt_ms'] or float('nan'):.2f} ms, "
             f"timesync used/rejected {tb['timesync_used']}/{tb['timesync_rejected']} | "
             f"wrong_step {core['messages_wrong_step']} late {c.get('late_neighbour', 0)} "
-            f"early {c.get('early_neighbour', 0)} rounds_timed_out "
+            f"early {c.get('held_early', 0)} rounds_timed_out "
             f"{c.get('rounds_timed_out', 0)}")
     return rows
 

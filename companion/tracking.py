@@ -17,7 +17,7 @@ came late is fused in the next step, not dropped.
 
 A neighbour's round message is fused in the round of its own time or not at all:
 one for a step this follower has not begun yet (its clock is behind the
-neighbour's) is held until that step begins (`early_neighbour`); one whose round
+neighbour's) is held until that step begins (`held_early`); one whose round
 is over is counted `late_neighbour` and only heard (the communication-fault
 detector), not fused. The core counts any message fused in a round of another
 time (`messages_wrong_step`, which stays 0).
@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import collections
 import logging
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -62,9 +63,9 @@ FREE_LAG_FRACTION = 0.3
 """The free clock runs a step this fraction of dt after its time: its observation is in."""
 MAX_OBSERVATION_AGE_S = 1.0
 """An observation older than this at its step is no longer fused (counted `late`)."""
-EARLY_HELD_MAX = 256
-"""Neighbours' messages held for steps not begun yet, at most (more go on as they are; so
-do those further ahead than `limits.ahead_max_s`, which the follower refuses)."""
+MAX_EARLY = 256
+"""Round messages of a step not yet begun held at most (direct links: a neighbour's tick
+can come first); more are passed on, and counted stale by the follower."""
 TIME_EPS_S = 1e-6
 """Two step times closer than this are the same step."""
 
@@ -101,8 +102,14 @@ class Restarted:
 Output = Emit | Alarm | Timer | Notice | Restarted
 
 
+InForce = Callable[[float], Mapping[int, int] | None]
+"""The step's neighbours in force and their degrees, told by the links (None: not by them)."""
+
+
 class Tracking:
     def __init__(self, scenario: Scenario, uav: int, free: bool,
+                 counters: collections.Counter[str] | None = None,
+                 links_in_force: InForce | None = None,
                  timebase: clk.TimeBase | None = None):
         """`timebase`: what a free clock steps on (default: the data's timestamps)."""
         self.sc, self.uav, self.free = scenario, uav, free
@@ -111,13 +118,16 @@ class Tracking:
             else clk.TickClock())
         self.follower = self._new_follower(0.0)
         self.pending: list[tuple[Observation, float]] = []  # (observation, wall time in)
-        self.counters: collections.Counter[str] = collections.Counter()
+        self.counters: collections.Counter[str] = (
+            collections.Counter() if counters is None else counters)
+        self.links_in_force = links_in_force
+        # round messages stamped after our step (a neighbour that began it first): its begin
+        self._early: list[Estimate | Contribution | RelayMessage] = []
         self.lockstep = False  # a lockstep hub's FLEET_SYNC (or LOCKSTEP FLEET_LINKS) was seen
         self.parts = mc.RelayAssembler(self.counters)  # FLEET_RELAY parts, until whole
         self._obs_wall: float | None = None
         self._timer_key: tuple[float, int] | None = None
         self._links: tuple[float, dict[int, int]] | None = None  # the hub's last FLEET_LINKS
-        self._early: list[Estimate | Contribution | RelayMessage] = []  # for steps not begun
         self._out: list[Output] = []
 
     def drain(self) -> list[Output]:
@@ -181,13 +191,12 @@ class Tracking:
             c.saw(est.t_s, now)  # no observation yet (LOC from the start): the neighbours' time
         self.counters["neighbour_messages"] += 1
         f = self.follower
+        if (not est.is_final and f.t_s + TIME_EPS_S < est.t_s <= f.t_s + ahead_max_s(self.sc.dt_s)
+                and len(self._early) < MAX_EARLY):
+            self.counters["held_early"] += 1  # its round is not ours yet: at our step's begin
+            self._early.append(est)
+            return
         if not est.is_final:
-            ahead = est.t_s - f.t_s
-            if (TIME_EPS_S < ahead <= ahead_max_s(self.sc.dt_s)
-                    and len(self._early) < EARLY_HELD_MAX):
-                self.counters["early_neighbour"] += 1  # its step has not begun here yet
-                self._early.append(est)
-                return
             self._count_late(est, f)
         f.receive(est)
 
@@ -195,17 +204,6 @@ class Tracking:
         """A round message whose round here is over: too late, heard but not fused."""
         if not f.in_step or abs(est.t_s - f.t_s) > TIME_EPS_S or est.stage < f.stage:
             self.counters["late_neighbour"] += 1
-
-    def _take_early(self, t_s: float, f: Follower) -> None:
-        """The step at t_s began: the held messages of its time to the follower (those of
-        steps skipped here are late); those of later steps wait on."""
-        held, self._early = self._early, []
-        for est in held:
-            if est.t_s > t_s + TIME_EPS_S:
-                self._early.append(est)
-            else:
-                self._count_late(est, f)
-                f.receive(est)
 
     def links(self, msg: Any) -> None:
         """A range topology: the hub's FLEET_LINKS, this follower's links in force at the
@@ -303,7 +301,13 @@ class Tracking:
         for v in start.verdicts:
             self._out.append(Alarm(v))
         if self._early:
-            self._take_early(t_s, f)
+            early, self._early = self._early, []
+            for est in early:  # this step's now; a later step's still held; older: late
+                if est.t_s > t_s + TIME_EPS_S:
+                    self._early.append(est)
+                else:
+                    self._count_late(est, f)
+                    f.receive(est)
         self.pump()
 
     def _take_observation(self, t_s: float, f: Follower) -> Observation | None:
@@ -338,6 +342,9 @@ class Tracking:
         step, if this step's did not come, counted `links_stale`): the Metropolis-Hastings
         weights from the degrees, and the neighbours to wait for."""
         if self._links is None:
+            told = None if self.links_in_force is None else self.links_in_force(t_s)
+            if told is not None:  # direct links: the neighbours heard lately
+                f.set_neighbours(t_s, told)
             return
         t_links, degrees = self._links
         if abs(t_links - t_s) > 1e-6:

@@ -20,6 +20,7 @@ from collections import Counter
 from typing import TYPE_CHECKING, Any
 
 from fleettrack.core.link import LiveFaults, decide_observation
+from fleettrack.fleetfile import FleetFile
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink.geo import Home
 from fleettrack.runtime import (
@@ -33,7 +34,7 @@ from fleettrack.scenario import Scenario, scenario_digest
 from fleettrack.scenario.world import World
 from fleettrack.sim.clock import CATCH_UP_S, Pacer
 from fleettrack.sim.faultbook import FaultBook, ScheduledLabels
-from fleettrack.sim.hub import Dropped, Forward, Hub, Sync
+from fleettrack.sim.hub import HUBS, Dropped, Forward, Sync
 from fleettrack.tlog.writer import TlogWriter
 from sim import records
 from sim.config import SimConfig
@@ -60,14 +61,17 @@ Addr = tuple[str, int]
 
 class Ground:
     def __init__(self, cfg: SimConfig, scenario: Scenario, world: World, writer: TlogWriter,
-                 signing_key: bytes | None = None, telemetry: Any = None):
+                 signing_key: bytes | None = None, telemetry: Any = None,
+                 fleet: FleetFile | None = None):
         self.cfg, self.sc, self.world, self.writer = cfg, scenario, world, writer
+        self.fleet = fleet  # direct links: the companions' addresses (None: --uav-host)
         self.key, self.telemetry = signing_key, telemetry
         self.n, self.dt, self.steps = scenario.n_uavs, scenario.dt_s, world.steps
         self.home = Home(scenario.home.lat_deg, scenario.home.lon_deg, scenario.home.alt_m)
         self.live = LiveFaults()
         seed = (cfg.seed or scenario.seed) + 7919 * cfg.run
-        self.hub = Hub.for_run(scenario, world.link_ok[0], seed, self.live, cfg.lockstep)
+        self.hub = HUBS[cfg.links].for_run(scenario, world.link_ok[0], seed, self.live,
+                                           cfg.lockstep)
         self.book = FaultBook(self.n, len(scenario.faults), self.live, scenario.graph)
         self.ground, self.sensors, self.autopilot_codecs = fleet_codecs(self.n, signing_key)
         self.services = make_services(scenario, world.truth[0, 0], self.home, cfg.plain,
@@ -128,7 +132,7 @@ class Ground:
 
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
-        self._addr = await resolve_companions(self.cfg, self.n)
+        self._addr = await resolve_companions(self.cfg, self.n, self.fleet)
         self.links.companions = self._addr
         if self.cfg.gcs is not None:
             try:  # resolved once: a hostname in sendto would be a lookup per datagram

@@ -198,7 +198,7 @@ def test_a_neighbour_ahead_is_fused_at_its_step_one_behind_is_counted_late() -> 
     ahead = _round_messages(two)
     assert [m.t_s for m in old + ahead] == [0.0, 0.1]
     one.estimate(ahead[0], 0.05)  # 1 has not begun step 0.1
-    assert one.counters["early_neighbour"] == 1
+    assert one.counters["held_early"] == 1
     assert one.follower.counters.messages_in == 0
     one.step(0.1, 0.1)
     f = one.follower

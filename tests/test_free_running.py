@@ -17,7 +17,7 @@ No clock is shared: every autopilot's boot clock has its own offset (+-200 ms) a
 autopilot (SYSTEM_TIME + TIMESYNC, docs/clocks.md). The same flight with right clocks,
 for the RMSE comparison, is benchmarks/bench_clocks.py.
 
-Goals (issue 14): take off and reach the slots within 20 s; accuracy within 15 % of the
+Goals: take off and reach the slots within 20 s; accuracy within 15 % of the
 lockstep run; LOC and CN detected within 1 s.
 """
 

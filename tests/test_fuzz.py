@@ -81,7 +81,11 @@ def own_packets(key: bytes | None = None) -> list[bytes]:
         (2, ids.COMPANION_COMPONENT, mc.dialect.MAVLink_command_long_message(
             2, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)),
     ]
-    return [mc.Codec(s, c, signing_key=key).encode(m, now_s=time.time()) for s, c, m in msgs]
+    # One codec per (system, component) stream, as each sender has: its signing timestamps
+    # rise packet by packet. Codecs of their own could stamp two packets of one stream
+    # within the same 10 us tick, and the second would rightly be refused as a replay.
+    codecs = {(s, c): mc.Codec(s, c, signing_key=key) for s, c, _ in msgs}
+    return [codecs[s, c].encode(m, now_s=time.time()) for s, c, m in msgs]
 
 
 REAL = _real_packets()
@@ -391,7 +395,7 @@ def test_every_process_port_takes_fuzz(tmp_path: Path) -> None:
     assert sum(sim_stats["received"].values()) == sum(cc["decoded"] for cc in codecs.values())
 
 
-# -- numbers that enter: commands, scenarios, captures (issue 29) ------------------------
+# -- numbers that enter: commands, scenarios, captures ------------------------------------
 
 EXTREME = (1e39, -1e39, 1e300, -1e300, 1e-300, -1e-300, 3.5e38, 1e30, 1e12, 1e6, 1e-9,
            0.0, -0.0, -1.0, 2**63 - 1, -(2**63), float("nan"), float("inf"), float("-inf"))

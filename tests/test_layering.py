@@ -23,7 +23,7 @@ APPLICATION = {"tools", "sim", "companion", "tests", "benchmarks"}
 RANK = {
     "core": 0,
     "ports": 1, "ratelog": 1, "runtime": 1, "mavlink": 1, "faults": 1, "paths": 1,
-    "tlog": 2, "router": 2,
+    "tlog": 2, "router": 2, "fleetfile": 2,
     "scenario": 3, "sim": 3,
     "evaluation": 4, "telemetry": 4, "targets": 4, "launcher": 4,
     "report": 5, "sweep": 5, "web": 5,
@@ -39,7 +39,7 @@ PYMAVLINK_INTERNALS = {"fleettrack/mavlink/framing.py": {
     "_instance_offset"}}
 """framing builds and packs pymavlink's message objects as pymavlink itself does: the one
 place that knows their attributes (a pymavlink upgrade is checked by tests/test_framing.py)."""
-NUMPY_INTERNALS = {"fleettrack/evaluation/montecarlo.py": {"_core"}}
+NUMPY_INTERNALS = {"fleettrack/runtime.py": {"_core"}}
 """`small_pages` turns numpy's huge-page advice off at run time, which only numpy's own
 `_core.multiarray._set_madvise_hugepage` does (looked up, so a numpy without it still
 runs; tests/test_montecarlo.py checks it takes effect)."""

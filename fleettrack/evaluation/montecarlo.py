@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
 from fleettrack.core.types import FaultKind
 from fleettrack.evaluation import metrics
-from fleettrack.evaluation.batch import BatchResult, empty_result, run_batch
+from fleettrack.evaluation.batch import RADIO_COUNTS, BatchResult, empty_result, run_batch
 from fleettrack.evaluation.batch_rules import BATCH_RULES
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.world import World, generate
@@ -23,24 +22,6 @@ engine's working arrays for one chunk) whatever the number of runs (a rule's mir
 ask for larger chunks: `BatchRule.chunk_scale`). Each run is drawn
 from its own seed (`generate(first_run=...)`), so chunking changes no figure (the relay
 rule's only by rounding, about 1e-15, where its runs' links differ: `RelayBatch._known`)."""
-
-
-@contextmanager
-def small_pages() -> Iterator[None]:
-    """numpy's arrays on ordinary pages while a study runs. numpy asks the kernel for huge
-    pages (madvise) for every array of 4 MB or more; a chunk makes and frees thousands of
-    such temporaries a step, and a kernel that compacts memory to find each huge page
-    spends more in the system than the engine does in numpy (N = 64 x 200 relay runs:
-    16.8 s, 7.8 of them system time, against 9.0 s on small pages; docs/performance.md).
-    The setting is numpy's process-wide one (NUMPY_MADVISE_HUGEPAGE), put back after."""
-    setter = getattr(np._core.multiarray,  # type: ignore[attr-defined]
-                     "_set_madvise_hugepage", None)
-    before = setter(False) if setter is not None else None
-    try:
-        yield
-    finally:
-        if setter is not None:
-            setter(before)
 
 
 @dataclass(frozen=True)
@@ -62,7 +43,8 @@ def chunked(scenario: Scenario, runs: int, seed: int, truth: np.ndarray | None,
     budget = CHUNK_NODE_STEPS * BATCH_RULES[scenario.fusion.rule].chunk_scale
     size = max(1, min(runs, budget // per_run))
     # every chunk writes its scores straight into its runs' slice of the whole
-    full = empty_result(scenario.steps, runs, scenario.n_uavs, scenario.graph.degree())
+    full = empty_result(scenario.steps, runs, scenario.n_uavs, scenario.graph.degree(),
+                        radio=scenario.radio is not None)
     world: World | None = None
     for first in range(0, runs, size):
         n = min(size, runs - first)
@@ -113,13 +95,59 @@ def score_world(world: World | Runs, result: BatchResult,
     return out
 
 
-@small_pages()
+def radio_summary(scenario: Scenario, counts: np.ndarray) -> dict:
+    """The radio's figures over all runs (`batch.RADIO_COUNTS`): bytes/s each follower
+    sent (mean over runs, then its mean and largest over the fleet), per link, and every
+    message dropped or late."""
+    assert scenario.radio is not None
+    c = dict(zip(RADIO_COUNTS, counts, strict=True))
+    runs = counts.shape[1]
+    duration = scenario.steps * scenario.dt_s
+    per_follower = c["bytes"].mean(axis=0) / duration  # (N,) bytes/s
+    degrees = np.array([len(scenario.graph.neighbours(i))
+                        for i in range(1, scenario.n_uavs + 1)])
+    # every link carries each message of its sender (link: a copy each; shared: one
+    # broadcast, heard on each); on the air, a copy per link or one broadcast
+    on_air = per_follower * (degrees if scenario.radio.channel == "link" else 1)
+    steps = scenario.steps
+    total = {k: int(v.sum()) for k, v in c.items() if k != "bytes"}
+    return {
+        "spec": asdict(scenario.radio),
+        "bytes_per_follower_per_step": float(c["bytes"].sum() / (runs * steps
+                                                                  * scenario.n_uavs)),
+        "bytes_per_s_per_follower": {"mean": float(per_follower.mean()),
+                                     "max": float(per_follower.max())},
+        "bytes_per_s_per_link": {"mean": float(per_follower.mean()),
+                                 "max": float(per_follower.max())},
+        "bytes_per_s_on_air": float(on_air.sum()),
+        "messages": total["messages"],
+        "queue_drops": total["queue"],
+        "late": total["late"],
+        "link_lost": total["lost"],
+        "dropped_or_late_fraction": float((total["queue"] + total["late"])
+                                          / max(1, total["messages"])),
+    }
+
+
+def unsupported(scenario: Scenario) -> str | None:
+    """Why the batch engine cannot evaluate `scenario` (a setting it does not model), or
+    None."""
+    if scenario.fdi.neighbour_gate_alpha:
+        return ("fdi.neighbour_gate_alpha: the Monte Carlo engine does not model the "
+                "neighbour consistency gate; fly the scenario live (`fleettrack up`), "
+                "or leave the gate off")
+    return None
+
+
 def evaluate(scenario: Scenario, runs: int, seed: int,
              progress: Callable[[str, int, int], None] | None = None,
              truth: np.ndarray | None = None,
              truth_gaps_s: tuple[tuple[float, float], ...] = ()) -> dict:
     """Simulate `runs` runs and score them; returns the JSON-ready summary. `truth` replaces
     the target path (a capture's), `truth_gaps_s` are its fix gaps (left out of the score)."""
+    why = unsupported(scenario)
+    if why is not None:
+        raise ValueError(why)
     started = time.perf_counter()
     steps = scenario.steps
     sensor_faults = [f for f in scenario.faults if f.kind is FaultKind.SENSOR]
@@ -144,6 +172,8 @@ def evaluate(scenario: Scenario, runs: int, seed: int,
         "fdi_config": asdict(scenario.fdi),
         **score_world(world, result, truth_gaps_s),
     }
+    if result.radio is not None:
+        summary["radio"] = radio_summary(scenario, result.radio)
     if sensor_faults:
         # Same seeds without the faults: the yardstick for "RMSE after isolation".
         _, clean = chunked(scenario.without_faults(), runs, seed, truth, step_cb(steps))
