@@ -41,9 +41,10 @@ def first(tlog: Path, until_s: float, path: Path) -> Path:
     """The run's tlog up to its step at `until_s` (the flight before the shutdown)."""
     with TlogWriter(path) as out:
         for r in read_tlog(tlog, dialect=mc.dialect).records:
-            if not r.ok:
+            msg = r.msg
+            if not r.ok or msg is None:
                 continue
-            if r.msg.get_type() == "FLEET_TRUTH" and mc.truth_from_msg(r.msg).t_s > until_s + 1e-6:
+            if msg.get_type() == "FLEET_TRUTH" and mc.truth_from_msg(msg).t_s > until_s + 1e-6:
                 break
             out.write(r.t_us, r.raw, framed=True)
     return path
