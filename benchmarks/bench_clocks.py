@@ -29,6 +29,7 @@ sys.path.insert(0, str(ROOT))
 from fleettrack.evaluation.runlog import load_run, score_run  # noqa: E402
 from fleettrack.launcher import Fleet, FleetSpec, free_base_port  # noqa: E402
 from fleettrack.mavlink import codec as mc  # noqa: E402
+from fleettrack.scenario import load_scenario  # noqa: E402
 from fleettrack.tlog import TlogWriter, read_tlog  # noqa: E402
 
 PAPER = ROOT / "scenarios" / "paper.toml"
@@ -94,6 +95,10 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=60.0, help="scored seconds (default 60)")
     p.add_argument("--seed", type=int, default=None, help="scenario seed (default its own)")
     a = p.parse_args()
+    score_from = load_scenario(PAPER).score_from_s
+    if a.duration <= score_from + 5.0:
+        p.error(f"--duration must exceed {score_from + 5.0:g} s: the scenario is scored "
+                f"from {score_from:g} s")
     with tempfile.TemporaryDirectory(prefix="bench-clocks-") as tmp:
         runs = {}
         for name, faults in (("right clocks", None), ("clock faults", FAULTS)):
