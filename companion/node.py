@@ -8,12 +8,14 @@ the vehicle up and lands it. This shell moves bytes and time between them.
 One UDP socket, and the autopilot's link (companion/links.py: serial, TCP, udpin, or
 udpout from that same socket, the default). In: the sensor's FOLLOW_TARGET (system = our
 id, component 100) or the target's GLOBAL_POSITION_INT; the autopilot's telemetry (with
-the free clock only from the autopilot's link); neighbours' FLEET_ESTIMATE (or FLEET_RELAY
+the free clock only from the autopilot's link, and its SYSTEM_TIME and TIMESYNC answers:
+the free clock's GPS time base); neighbours' FLEET_ESTIMATE (or FLEET_RELAY
 parts), FLEET_SYNC and (range) FLEET_LINKS via the hub; COMMAND_LONG NAV_LAND to this
 companion from the ground (system 250; a neighbour's is refused). Out: FLEET_ESTIMATE
 (or FLEET_RELAY) to the neighbours, FLEET_VERDICT, STATUSTEXT to the ground, both
 through `self.links` (companion/transport.py: the hub, or direct links from a fleet
-file); commands and setpoints (once flying) to the autopilot; HEARTBEAT
+file); commands, setpoints (once flying) and (free clock) TIMESYNC requests to
+the autopilot; HEARTBEAT
 (MAV_TYPE_ONBOARD_CONTROLLER, component 191) to the ground and the autopilot.
 """
 
@@ -49,7 +51,7 @@ d = mc.dialect
 VEHICLE_PERIOD_S = 0.1
 _AUTOPILOT_MESSAGES = frozenset({"LOCAL_POSITION_NED", "HEARTBEAT", "GLOBAL_POSITION_INT",
                                  "SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
-                                 "COMMAND_ACK"})
+                                 "COMMAND_ACK", "SYSTEM_TIME", "TIMESYNC"})
 
 
 class _Socket(asyncio.DatagramProtocol):
@@ -83,8 +85,13 @@ class CompanionNode:
                                    allowed_systems=frozenset(allowed),
                                    light_ids=mc.TICK_MESSAGES)
         self.var = (scenario.sensor.sigma_m**2, scenario.sensor.sigma_m**2)
+        streams = standard_streams(1.0 / scenario.dt_s)
+        # free: the step grid is on GPS time, from the own autopilot (companion/clock.py)
+        self.gps = clk.GpsClockBase() if cfg.free else None
+        if self.gps is not None:
+            streams += ((d.MAVLINK_MSG_ID_SYSTEM_TIME, clk.SYSTEM_TIME_HZ),)
         self.bringup = Bringup(BringupConfig(autopilot_type(cfg.autopilot_type), cfg.altitude_m,
-                                             standard_streams(1.0 / scenario.dt_s),
+                                             streams,
                                              # direct links: maybe no simulator to agree
                                              await_fleet=scenario_digest is not None
                                              and fleet is None))
@@ -98,7 +105,7 @@ class CompanionNode:
             if fleet is None else
             DirectLinks(fleet, cfg.uav, scenario.graph, scenario.dt_s, self.counters))
         self.tracking = Tracking(scenario, cfg.uav, cfg.free, self.counters,
-                                 self.links.neighbours_in_force)
+                                 self.links.neighbours_in_force, self.gps)
         self.internal_errors = 0
         # observation in -> published estimate out; -> own first message out
         self.vehicle_m: tuple[float, float] | None = None  # own autopilot's position, E/N m
@@ -176,7 +183,14 @@ class CompanionNode:
     async def _vehicle(self) -> None:
         while True:
             self._poll_bringup()
+            self._timesync()
             await asyncio.sleep(VEHICLE_PERIOD_S)
+
+    def _timesync(self) -> None:
+        """Free clock: a TIMESYNC request to the own autopilot when one is due."""
+        ts1 = self.gps.request(time.perf_counter()) if self.gps is not None else None
+        if ts1 is not None:
+            self._send_autopilot(d.MAVLink_timesync_message(0, ts1))
 
     def _poll_bringup(self) -> None:
         for c in self.bringup.poll(time.monotonic()):
@@ -307,12 +321,26 @@ class CompanionNode:
         self.tracking.observation(obs, now)
 
     def _on_autopilot(self, name: str, msg: Any, now: float) -> None:
-        if name == "LOCAL_POSITION_NED":
+        if name == "SYSTEM_TIME" or name == "TIMESYNC":
+            self._on_autopilot_time(name, msg, now)
+        elif name == "LOCAL_POSITION_NED":
             self.vehicle_m = (msg.y, msg.x)  # east, north (for the ground's view)
             if not self.cfg.free:
                 self.tracking.tick(msg.time_boot_ms / 1000.0, now)
         elif self.bringup.on_message(time.monotonic(), name, msg):
             self._poll_bringup()
+
+    def _on_autopilot_time(self, name: str, msg: Any, now: float) -> None:
+        """The own autopilot's time: GPS time for the free clock's time base; its TIMESYNC
+        requests are answered with our monotonic clock, as any MAVLink component does."""
+        if name == "TIMESYNC" and msg.tc1 == 0:
+            self._send_autopilot(d.MAVLink_timesync_message(int(now * 1e9), msg.ts1))
+        elif self.gps is None:
+            return
+        elif name == "TIMESYNC":
+            self.gps.timesync(msg.tc1, msg.ts1, now)
+        else:
+            self.gps.system_time(msg.time_unix_usec, msg.time_boot_ms, now)
 
     def _on_fleet_digest(self, msg: Any) -> None:
         """The simulator's answer to our heartbeat: the digest of the scenario it flies."""
