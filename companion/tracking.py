@@ -218,7 +218,7 @@ class Tracking:
             self._count_late(est, f)
         f.receive(est)
 
-    def _count_late(self, est: Estimate | Contribution | RelayMessage, f: Follower) -> None:
+    def _count_late(self, est: RoundMessage, f: Follower) -> None:
         """A round message whose round here is over: too late, heard but not fused."""
         if not f.in_step or abs(est.t_s - f.t_s) > TIME_EPS_S or est.stage < f.stage:
             self.counters["late_neighbour"] += 1

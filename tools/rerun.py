@@ -82,9 +82,10 @@ def read_recording(path: str | Path, scenario: Any = None) -> Recording:
     dropped: set[tuple[int, int, int, int]] = set()
     # FLEET_RELAY and FLEET_LAGSUM messages, whole (read once the scenario is)
     relays: list[tuple[Callable[[Any, int, float], Any], list[Any]]] = []
-    parts = {framing.MSG_FLEET_RELAY: (mc.RelayAssembler(), mc.relay_from_parts),
-             lagsum_wire.MSG_FLEET_LAGSUM: (mc.RelayAssembler(prefix="lagsum"),
-                                            lagsum_wire.message_from_parts)}
+    parts: dict[int, tuple[Any, Callable[[Any, int, float], Any]]] = {
+        framing.MSG_FLEET_RELAY: (mc.RelayAssembler(), mc.relay_from_parts),
+        lagsum_wire.MSG_FLEET_LAGSUM: (mc.RelayAssembler(prefix="lagsum"),
+                                       lagsum_wire.message_from_parts)}
     for rec in iter_tlog(path, dialect=framing.DIALECT_MODULE):
         m = rec.msg
         if m is None:
@@ -124,9 +125,9 @@ def read_recording(path: str | Path, scenario: Any = None) -> Recording:
             scenario = scenario_from_header(info)
     except RunLogError as exc:
         raise RerunError(f"{path}: {exc}") from None
-    for of_parts, whole in relays:
+    for whole_of, whole in relays:
         try:
-            relay = of_parts(whole, scenario.n_uavs, scenario.dt_s)
+            relay = whole_of(whole, scenario.n_uavs, scenario.dt_s)
         except ValueError:
             continue
         estimates[(relay.uav, whole[0].time_usec, relay.stage)] = relay
