@@ -145,14 +145,15 @@ def test_a_direct_lagsum_fleet_equals_its_monte_carlo_run(tmp_path: Path) -> Non
 
 
 def test_a_free_running_lagsum_fleet_tracks(tmp_path: Path) -> None:
-    """Free-running companions (their own clocks, no barrier): lagsum messages arrive
-    when they do and are fused in their round or delay what a follower knows; every
-    follower tracks within 25 % of its lockstep Monte Carlo figure."""
+    """Free-running companions on plain autopilots (each steps on GPS time from its own,
+    docs/clocks.md; no barrier): lagsum messages arrive when they do and are fused in
+    their round or delay what a follower knows; every follower tracks within 25 % of its
+    lockstep Monte Carlo figure."""
     scenario = _scenario(tmp_path, "paper.toml", "paper-lagsum-free", 10.0, 4.0,
                          faults_from_s=100.0)
     sc = load_scenario(scenario)
     out = tmp_path / "run"
-    fleet = Fleet(_spec(scenario, out, speed=1.0, lockstep=False,
+    fleet = Fleet(_spec(scenario, out, speed=1.0, lockstep=False, extra_sim_args=("--plain",),
                         extra_companion_args=("--clock", "free", "--land-timeout", "1")))
     try:
         fleet.start()
