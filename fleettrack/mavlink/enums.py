@@ -7,6 +7,7 @@ import enum
 
 FOLLOW_TARGET_CAP_POS = 1 << 0
 FOLLOW_TARGET_CAP_VEL = 1 << 1
+FOLLOW_TARGET_CAP_ACCEL = 1 << 2
 
 
 class EstimateFlags(enum.IntFlag):

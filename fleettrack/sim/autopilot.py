@@ -23,6 +23,7 @@ from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink.geo import Home
 from fleettrack.sim import guided
 from fleettrack.sim import mission as auto
+from fleettrack.sim.follow import FollowEstimate, FollowParams, read_fix
 from fleettrack.sim.params import ParamError, ParamTable, copter_params
 from fleettrack.sim.vehicle import MODE_RULES, CopterMode, Result, Vehicle, VehicleRefused
 
@@ -156,6 +157,9 @@ class CopterService:
             dialect.MAV_CMD_DO_CHANGE_SPEED: self._cmd_speed,
         }
         self._link_now: Any = None
+        if vehicle.follow is None:
+            vehicle.follow = FollowEstimate(sysid)
+        vehicle.follow.set_params(FollowParams.from_table(self.params.get))
 
     def _count(self, what: str) -> None:
         self.counters[what] = self.counters.get(what, 0) + 1
@@ -565,6 +569,23 @@ class CopterService:
             self.vehicle.limits, rtl_alt_m=p.get("RTL_ALT") / 100,
             land_mps=p.get("LAND_SPEED") / 100, climb_mps=p.get("WPNAV_SPEED_UP") / 100,
             land_high_mps=p.get("WPNAV_SPEED_DN") / 100, guided_timeout_s=p.get("GUID_TIMEOUT"))
+        if self.vehicle.follow is not None:
+            self.vehicle.follow.set_params(FollowParams.from_table(p.get))
+
+    def _on_follow_target(self, msg: Message, now_s: float) -> list[Message]:
+        """FOLLOW_TARGET: a lead's fix for FOLLOW (AP_Follow's reading, `fleettrack.sim.follow`)."""
+        f = self.vehicle.follow
+        assert f is not None
+        lat, lon = int(msg.lat), int(msg.lon)
+        fix = None
+        if (lat, lon) != (0, 0) and abs(lat) <= 900_000_000 and abs(lon) <= 1_800_000_000 \
+                and math.isfinite(msg.alt):
+            pos = self.home.to_enu(lat / 1e7, lon / 1e7, float(msg.alt))
+            fix = read_fix(int(msg.est_capabilities), int(msg.timestamp), pos,
+                           tuple(msg.vel), tuple(msg.acc), now_s)  # type: ignore[arg-type]
+        self._count("follow_target" if f.on_fix(msg.get_srcSystem(), fix, now_s)
+                    else "follow_target_ignored")
+        return []
 
     # missions
 
@@ -693,6 +714,7 @@ class CopterService:
         "PARAM_REQUEST_LIST": _on_param_list,
         "PARAM_REQUEST_READ": _on_param_read,
         "PARAM_SET": _on_param_set,
+        "FOLLOW_TARGET": _on_follow_target,
         "MISSION_REQUEST_LIST": _on_mission_request_list,
         "MISSION_REQUEST_INT": _on_mission_request_int,
         "MISSION_REQUEST": _on_mission_request_int,

@@ -18,6 +18,7 @@ import math
 from dataclasses import dataclass, field
 
 from fleettrack.core.types import Setpoint
+from fleettrack.sim.follow import FollowEstimate
 from fleettrack.sim.mission import AutoMission, Leg, LegKind
 
 
@@ -33,6 +34,7 @@ class CopterMode(enum.IntEnum):
     LAND = 9
     POSHOLD = 16
     BRAKE = 17
+    FOLLOW = 23
 
 
 class Flight(enum.Enum):
@@ -45,6 +47,7 @@ class Flight(enum.Enum):
     BRAKE = "brake"  # decelerate at once, hold where stopped (ArduCopter's ModeBrake)
     DRIFT = "drift"  # no position control: level attitude, air drag slows it (ALT_HOLD)
     AUTO = "auto"  # the stored mission (`fleettrack.sim.mission.AutoMission`)
+    FOLLOW = "follow"  # the lead's estimate plus FOLL_OFS_* (`fleettrack.sim.follow`), else hold
 
 
 class Phase(enum.Enum):
@@ -160,6 +163,8 @@ MODE_RULES: dict[CopterMode, ModeRule] = {
                                  ends_landing=True),
     CopterMode.BRAKE: ModeRule(arm=False, takeoff=False, setpoints=False, needs_position=True,
                                flight=Flight.BRAKE, ends_landing=True),
+    CopterMode.FOLLOW: ModeRule(arm=False, takeoff=False, setpoints=False, needs_position=True,
+                                flight=Flight.FOLLOW, ends_landing=True),
 }
 """Each mode's rules; a new mode is one row here (and its number in `CopterMode`)."""
 
@@ -234,6 +239,8 @@ class Vehicle:
     """STATUSTEXTs to send (the shell drains it)."""
     auto: AutoMission | None = None
     """The mission AUTO flies (the service sets it from the stored mission)."""
+    follow: FollowEstimate | None = None
+    """The lead's estimate FOLLOW flies (the service feeds it FOLLOW_TARGET)."""
 
     @classmethod
     def flying(cls, position_m: tuple[float, float, float], mode: CopterMode = CopterMode.GUIDED,
@@ -302,6 +309,9 @@ class Vehicle:
             raise VehicleRefused(Result.FAILED, f"Mode change to {mode.name} failed: need position")
         if self.mode is mode:
             return
+        if rule.flight is Flight.FOLLOW and (self.follow is None
+                                             or not self.follow.params.enable):
+            raise VehicleRefused(Result.FAILED, "Mode change to FOLLOW failed: FOLL_ENABLE = 0")
         if rule.flight is Flight.AUTO and self.armed and not self.lifted_off and not (
                 self.auto is not None and self.auto.starts_with_takeoff()):
             raise VehicleRefused(Result.FAILED, "Auto: Missing Takeoff Cmd")
@@ -405,6 +415,8 @@ class Vehicle:
             accel = (-lim.drag_per_s * vx, -lim.drag_per_s * vy)
         elif law is Flight.RTL and self.phase is Phase.FLYING:
             target = self._rtl(px, py, pz, vx, vy)
+        elif law is Flight.FOLLOW and self.follow is not None and self.phase is Phase.FLYING:
+            target, tvel, accel, climb_ff = self._follow(dt, now_s)
         elif law is Flight.AUTO and self.auto is not None and self.phase is not Phase.LANDING:
             leg = self.auto.leg(now_s, self.position_m, False, lim.rtl_alt_m)
             target, tvel = self._fly_leg(leg, px, py, pz, vx, vy)
@@ -471,6 +483,22 @@ class Vehicle:
             self.target_alt_m = max(0.0, self.target_alt_m + v[2] * dt)
             return None, (v[0], v[1]), (acc[0], acc[1]), v[2]
         return None, None, (acc[0], acc[1]), 0.0  # acceleration alone, height held
+
+    def _follow(self, dt: float, now_s: float) -> tuple[
+            tuple[float, float] | None, tuple[float, float] | None, tuple[float, float], float]:
+        """FOLLOW: the lead's shaped estimate plus the offset (position, velocity and
+        acceleration fed forward); without one (lost, too far) it holds where it is, as
+        ModeFollow stops when AP_Follow has no target."""
+        assert self.follow is not None
+        goal = self.follow.goal(dt, now_s, self.position_m)
+        if goal is None:
+            if self.hold_m is None:
+                self.hold_m = self.position_m[:2]
+            return self.hold_m, (0.0, 0.0), (0.0, 0.0), 0.0
+        self.hold_m = None
+        (e, n, up), vel, acc = goal
+        self.target_alt_m = max(0.0, up)
+        return (e, n), (vel[0], vel[1]), (acc[0], acc[1]), vel[2]
 
     def _turn(self, dt: float, vx: float, vy: float, now_s: float) -> None:
         """The heading: a GUIDED target's yaw or yaw rate (held once it expires, as
