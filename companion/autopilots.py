@@ -79,7 +79,8 @@ def _px4(main: int, sub: int = 0) -> int:
 ARDUCOPTER = AutopilotType(
     "ardupilot", MAV_AUTOPILOT_ARDUPILOTMEGA,
     {"stabilize": 0, "acro": 1, "alt_hold": 2, "auto": 3, "guided": 4, "loiter": 5,
-     "rtl": 6, "circle": 7, "land": 9, "poshold": 16, "brake": 17, "smart_rtl": 21})
+     "rtl": 6, "circle": 7, "land": 9, "poshold": 16, "brake": 17, "smart_rtl": 21,
+     "follow": 23})
 
 PX4 = AutopilotType(
     "px4", MAV_AUTOPILOT_PX4,

@@ -37,7 +37,7 @@ from __future__ import annotations
 import enum
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from companion.autopilots import ARDUCOPTER, AutopilotType
@@ -78,6 +78,7 @@ class Phase(enum.Enum):
     WAIT_HEARTBEAT = "wait_heartbeat"
     REQUEST_STREAMS = "request_streams"
     WAIT_HEALTH = "wait_health"
+    SET_PARAMS = "set_params"  # PARAM_SET what the guidance needs, until PARAM_VALUE says so
     SET_GUIDED = "set_guided"
     ARM = "arm"
     TAKEOFF = "takeoff"
@@ -93,6 +94,7 @@ class Event(enum.Enum):
     HEARTBEAT = "heartbeat"
     STREAMS_SET = "streams_set"
     HEALTHY = "healthy"
+    PARAMS_SET = "params_set"  # every parameter echoed with its value
     GUIDED = "guided"
     ARMED = "armed"
     TAKEOFF_ACCEPTED = "takeoff_accepted"
@@ -132,13 +134,18 @@ _GUIDED_LAST_ORDER = {  # PX4: arm, take off (AUTO.TAKEOFF), then offboard at al
     (P.CLIMB, E.AT_ALTITUDE): P.SET_GUIDED,
     (P.SET_GUIDED, E.GUIDED): P.FLY,
 }
-_ON_THE_GROUND = (P.WAIT_HEARTBEAT, P.REQUEST_STREAMS, P.WAIT_HEALTH)
+_ON_THE_GROUND = (P.WAIT_HEARTBEAT, P.REQUEST_STREAMS, P.WAIT_HEALTH, P.SET_PARAMS)
 
 
-def transitions(guided_after_takeoff: bool) -> dict[tuple[Phase, Event], Phase]:
-    """The whole table for one order of the guided switch."""
+def transitions(guided_after_takeoff: bool, set_params: bool = False
+                ) -> dict[tuple[Phase, Event], Phase]:
+    """The whole table for one order of the guided switch (with the parameters set
+    once healthy, before anything else, when the guidance has some)."""
     table = dict(_COMMON)
     table.update(_GUIDED_LAST_ORDER if guided_after_takeoff else _ARDUPILOT_ORDER)
+    if set_params:
+        table[(P.SET_PARAMS, E.PARAMS_SET)] = table[(P.WAIT_HEALTH, E.HEALTHY)]
+        table[(P.WAIT_HEALTH, E.HEALTHY)] = P.SET_PARAMS
     for phase in Phase:  # a land request: land what may fly, finish what cannot
         if phase not in (P.LAND, P.DISARM, P.DONE):
             table[(phase, E.LAND)] = P.LAND
@@ -156,6 +163,18 @@ class Command:
     command: int
     params: tuple[float, float, float, float, float, float, float]
     confirmation: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class ParamSet:
+    """A PARAM_SET for the autopilot: name and value (REAL32 on the wire, as ArduPilot)."""
+
+    name: str
+    value: float
+
+
+PARAM_TOLERANCE = 1e-4
+"""An echoed PARAM_VALUE matches what was set within this (relative; float32 on the wire)."""
 
 
 @dataclass(slots=True)
@@ -178,6 +197,8 @@ class VehicleView:
     takeoff_accepted: bool = False
     interval_acks: int = 0
     interval_accepted: int = 0
+    params: dict[str, float] = field(default_factory=dict)
+    """PARAM_VALUE echoes heard: name -> value."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -197,6 +218,11 @@ class BringupConfig:
     """(message id, rate Hz) to ask for with SET_MESSAGE_INTERVAL."""
     await_fleet: bool = False
     """Arm a vehicle on the ground only once `on_fleet_agreed` has been called."""
+    params: tuple[tuple[str, float], ...] = ()
+    """Parameters to set once healthy (PARAM_SET, each checked by its PARAM_VALUE)."""
+    fly_mode: str = "guided"
+    """The mode the slot is flown in once off the ground (the guidance's: `follow` for
+    the autopilot's own follow mode); the take-off is always in the guided mode."""
 
     def __post_init__(self) -> None:
         if not self.altitude_m > 0:
@@ -216,7 +242,8 @@ def standard_streams(position_hz: float) -> tuple[tuple[int, float], ...]:
 class Bringup:
     def __init__(self, config: BringupConfig):
         self.config = config
-        self.table = transitions(config.autopilot.guided_after_takeoff)
+        self.table = transitions(config.autopilot.guided_after_takeoff, bool(config.params))
+        self._fly_mode_seen = False
         self.phase = Phase.WAIT_HEARTBEAT
         self.view = VehicleView()
         self.entered_s = 0.0
@@ -292,6 +319,10 @@ class Bringup:
             self.on_extended_sys_state(msg.landed_state)
         elif name == "COMMAND_ACK":
             self.on_command_ack(now_s, msg.command, msg.result)
+        elif name == "PARAM_VALUE":
+            pid = msg.param_id
+            pid = pid.decode("ascii", "replace") if isinstance(pid, bytes) else str(pid)
+            self.view.params[pid.rstrip("\x00")] = float(msg.param_value)
         else:
             return False
         return True
@@ -345,7 +376,7 @@ class Bringup:
             return not v.on_ground
         return v.relative_alt_m is None or v.relative_alt_m >= LANDED_ALT_M
 
-    def poll(self, now_s: float) -> list[Command]:
+    def poll(self, now_s: float) -> list[Command | ParamSet]:
         """Move on as far as the vehicle view allows; the commands to send now."""
         for _ in range(len(Phase)):
             event = self._completed(now_s)
@@ -374,6 +405,7 @@ class Bringup:
                 self.changes.append(PilotChange(now_s, "guided", False))
             self.pilot_has_it = False
         self._guided_at_entry = v.guided_heartbeats
+        self._fly_mode_seen = False
         self.phase = phase
         self.entered_s = now_s
         self.history.append((now_s, phase))
@@ -402,6 +434,8 @@ class Bringup:
         if ph is P.WAIT_HEALTH:
             agreed = self.fleet_agreed or v.armed or not self.config.await_fleet
             return E.HEALTHY if agreed and self._healthy(now_s) else None
+        if ph is P.SET_PARAMS:
+            return E.PARAMS_SET if not self._unset_params() else None
         if ph is P.SET_GUIDED:
             if self.pilot_has_it and v.armed and v.heartbeat_mode != "guided":
                 return E.PILOT_MODE
@@ -411,9 +445,13 @@ class Bringup:
             # guided heard since, or two heartbeats heard since
             fresh = (v.guided_heartbeats > self._guided_at_entry
                      or v.heartbeats - self._heartbeats_at_entry >= 2)
-            return E.PILOT_MODE if fresh and v.heartbeat_mode != "guided" else None
+            fly = self.config.fly_mode
+            self._fly_mode_seen |= v.heartbeat_mode == fly
+            # guided is ours too until the fly mode is heard (the switch to it under way)
+            ours = {fly} if self._fly_mode_seen else {"guided", fly}
+            return E.PILOT_MODE if fresh and v.heartbeat_mode not in ours else None
         if ph is P.PILOT:
-            return E.GUIDED if v.heartbeat_mode == "guided" else None
+            return E.GUIDED if v.heartbeat_mode in ("guided", self.config.fly_mode) else None
         if ph is P.ARM:
             return E.ARMED if v.armed else None
         if ph is P.TAKEOFF:
@@ -449,11 +487,20 @@ class Bringup:
         sensors_ok = v.sensors_ok if v.sensors_ok is not None else waited
         return gps_ok and sensors_ok
 
-    def _commands(self, now_s: float) -> list[Command]:
+    def _unset_params(self) -> list[ParamSet]:
+        """The parameters not yet echoed with the value asked for."""
+        heard = self.view.params
+        return [ParamSet(name, value) for name, value in self.config.params
+                if name not in heard
+                or abs(heard[name] - value) > PARAM_TOLERANCE * max(1.0, abs(value))]
+
+    def _commands(self, now_s: float) -> list[Command | ParamSet]:
         ph = self.phase
         if now_s - self._sent_s < RETRY_S:
             return []
-        cmds = self._phase_commands(ph)
+        cmds: list[Command | ParamSet] = [*self._phase_commands(ph)]
+        if ph is P.SET_PARAMS:
+            cmds = [*self._unset_params()]
         if not cmds:
             return []
         if ph is P.REQUEST_STREAMS and self._attempts >= STREAM_ATTEMPTS:
@@ -461,7 +508,8 @@ class Bringup:
         self._sent_s = now_s
         conf = min(self._attempts, 255)
         self._attempts += 1
-        return [Command(c.command, c.params, conf) for c in cmds]
+        return [Command(c.command, c.params, conf) if isinstance(c, Command) else c
+                for c in cmds]
 
     def _phase_commands(self, ph: Phase) -> list[Command]:
         cfg = self.config
@@ -472,6 +520,12 @@ class Bringup:
                     for msg_id, hz in cfg.streams_hz]
         if ph is P.LAND and self.view.mode == "land":
             return []  # landing: nothing to repeat
+        if ph is P.FLY:
+            if cfg.fly_mode == "guided" or self._fly_mode_seen:
+                return []
+            m = ap.mode_request(cfg.fly_mode)  # off the ground: into the fly mode
+            return [Command(dialect.MAV_CMD_DO_SET_MODE,
+                            (m.base_mode, m.custom_mode, m.custom_submode, 0, 0, 0, 0))]
         if ph is P.SET_GUIDED or ph is P.LAND:
             m = ap.mode_request("guided" if ph is P.SET_GUIDED else "land")
             return [Command(dialect.MAV_CMD_DO_SET_MODE,

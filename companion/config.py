@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from companion.autopilots import AUTOPILOT_TYPES
+from companion.guidance import GUIDANCE_KINDS
 from companion.links import LinkUrl, parse_link
 from fleettrack.mavlink import ids
 from fleettrack.ports import DEFAULT_BASE_PORT, PortPlan
@@ -39,6 +40,7 @@ class CompanionConfig:
     land_timeout_s: float = 30.0
     links: str = "hub"  # "hub": through the simulator's link hub; "direct": the fleet file's
     fleet_file: str | None = None  # --fleet-file, read and checked against the scenario
+    guidance: str = "setpoints"  # how the slot is flown: companion/guidance.py
 
     @property
     def free(self) -> bool:
@@ -106,6 +108,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fleet-file", default=None, metavar="TOML",
                    help="with --links direct: every member's host and port and the "
                    "recorder's; this companion binds its own entry")
+    p.add_argument("--guidance", choices=GUIDANCE_KINDS, default="setpoints",
+                   help="how the slot is flown: setpoints (default: SET_POSITION_TARGET "
+                   "every step in GUIDED) or follow (the estimate as FOLLOW_TARGET at the "
+                   "step rate, the slot as FOLL_OFS_*, in ArduCopter's FOLLOW mode; "
+                   "docs/follow-mode.md)")
     add_realtime_argument(p)
     return p
 
@@ -144,4 +151,5 @@ def config_from_args(argv: list[str] | None = None) -> CompanionConfig:
         mqtt_rate_hz=a.mqtt_rate, realtime=a.realtime, clock=a.clock,
         autopilot_type=a.autopilot_type, altitude_m=a.altitude, land_on_exit=a.land_on_exit,
         land_timeout_s=a.land_timeout, links=a.links, fleet_file=a.fleet_file,
+        guidance=a.guidance,
     )

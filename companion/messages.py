@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from companion.bringup import Command
+from companion.bringup import Command, ParamSet
 from fleettrack.core.types import Setpoint
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
@@ -22,6 +22,15 @@ HEARTBEAT = d.MAVLink_heartbeat_message(d.MAV_TYPE_ONBOARD_CONTROLLER, d.MAV_AUT
 def command_msg(uav: int, c: Command) -> Any:
     return d.MAVLink_command_long_message(uav, ids.AUTOPILOT_COMPONENT, c.command,
                                           c.confirmation, *c.params)
+
+
+def bringup_msg(uav: int, c: Command | ParamSet) -> Any:
+    """A bring-up output as its message: COMMAND_LONG, or PARAM_SET (REAL32, as ArduPilot
+    takes every parameter)."""
+    if isinstance(c, Command):
+        return command_msg(uav, c)
+    return d.MAVLink_param_set_message(uav, ids.AUTOPILOT_COMPONENT, c.name.encode("ascii"),
+                                       c.value, d.MAV_PARAM_TYPE_REAL32)
 
 
 def counters_msg(node: CompanionNode) -> Any:

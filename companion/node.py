@@ -29,12 +29,14 @@ from companion import clock as clk
 from companion.autopilots import autopilot_type
 from companion.bringup import Bringup, BringupConfig, Phase, PilotChange, standard_streams
 from companion.config import CompanionConfig
+from companion.guidance import guidance_of
 from companion.links import AutopilotLink, make_link
-from companion.messages import HEARTBEAT, command_msg, counters_msg, setpoint_msg
+from companion.messages import HEARTBEAT, bringup_msg, counters_msg
 from companion.stats import write_stats
 from companion.tracking import Alarm, Emit, Notice, Restarted, Timer, Tracking
 from companion.transport import DirectLinks, HubLinks, Links
 from fleettrack.core.follower import Follower
+from fleettrack.core.formation import Formation
 from fleettrack.core.types import Estimate, Verdict
 from fleettrack.fleetfile import FleetFile
 from fleettrack.mavlink import codec as mc
@@ -49,7 +51,7 @@ d = mc.dialect
 VEHICLE_PERIOD_S = 0.1
 _AUTOPILOT_MESSAGES = frozenset({"LOCAL_POSITION_NED", "HEARTBEAT", "GLOBAL_POSITION_INT",
                                  "SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
-                                 "COMMAND_ACK"})
+                                 "COMMAND_ACK", "PARAM_VALUE"})
 
 
 class _Socket(asyncio.DatagramProtocol):
@@ -83,11 +85,21 @@ class CompanionNode:
                                    allowed_systems=frozenset(allowed),
                                    light_ids=mc.TICK_MESSAGES)
         self.var = (scenario.sensor.sigma_m**2, scenario.sensor.sigma_m**2)
+        self.guidance = guidance_of(
+            cfg.guidance, cfg.uav, cfg.altitude_m, self.home, cfg.free,
+            Formation(scenario.n_uavs, scenario.radius_m).slot_offset(cfg.uav),
+            cfg.target_sysid, cfg.autopilot_type, scenario.dt_s)
+        # the guidance's messages go out as its system (the lead's, for FOLLOW_TARGET)
+        self.guidance_codec = self.codec if self.guidance.source_system == cfg.uav else \
+            mc.Codec(self.guidance.source_system, ids.COMPANION_COMPONENT,
+                     signing_key=signing_key)
         self.bringup = Bringup(BringupConfig(autopilot_type(cfg.autopilot_type), cfg.altitude_m,
                                              standard_streams(1.0 / scenario.dt_s),
                                              # direct links: maybe no simulator to agree
                                              await_fleet=scenario_digest is not None
-                                             and fleet is None))
+                                             and fleet is None,
+                                             params=self.guidance.params(),
+                                             fly_mode=self.guidance.fly_mode))
         self.scenario_digest = scenario_digest
         """The digest of our scenario (None: no check); the simulator's must be the same."""
         self.refused: str | None = None
@@ -180,7 +192,7 @@ class CompanionNode:
 
     def _poll_bringup(self) -> None:
         for c in self.bringup.poll(time.monotonic()):
-            self._send_autopilot(command_msg(self.uav, c))
+            self._send_autopilot(bringup_msg(self.uav, c))
         for change in self.bringup.drain_changes():
             self._on_pilot(change)
 
@@ -388,14 +400,16 @@ class CompanionNode:
             return
         assert isinstance(est, Estimate)
         self.counters["published"] += 1
-        if self.bringup.wants_setpoints:
-            self._setpoint()
+        self._guide()
         if self.telemetry is not None:
             self.telemetry.state(self, est)
 
-    def _setpoint(self) -> None:
-        self._send_autopilot(setpoint_msg(self.follower.setpoint(), self.uav, self.cfg.altitude_m,
-                                self.home if self.cfg.free else None))
+    def _guide(self) -> None:
+        """The guidance's messages for this estimate (the slot's setpoints, FOLLOW_TARGET)."""
+        for msg in self.guidance.messages(self.follower, self.bringup.wants_setpoints):
+            self.link.send(self.guidance_codec.encode(
+                msg, now_s=time.time() if self.key else None))
+            self.counters["sent"] += 1
 
     def _on_verdict(self, v: Verdict) -> None:
         self.verdicts.append(v)

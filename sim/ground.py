@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 from fleettrack.core.link import LiveFaults, decide_observation
 from fleettrack.fleetfile import FleetFile
 from fleettrack.mavlink import codec as mc
+from fleettrack.mavlink import ids
 from fleettrack.mavlink.geo import Home
 from fleettrack.runtime import (
     BindError,
@@ -54,6 +55,12 @@ if TYPE_CHECKING:
     from fleettrack.telemetry.topics import FaultCommand
 
 log = logging.getLogger(__name__)
+
+
+def _lead(msg: Any) -> bool:
+    """A companion's FOLLOW_TARGET for its autopilot's FOLLOW mode, sent as the lead's
+    system (the target's; companion/guidance.py): acted on, not a foreign message."""
+    return msg.get_type() == "FOLLOW_TARGET" and msg.get_srcSystem() == ids.TARGET_SYSTEM
 
 
 Addr = tuple[str, int]
@@ -369,7 +376,7 @@ class Ground:
             self._record(bytes(msg.get_msgbuf()), now_us)
             if not companion:
                 continue
-            if msg.get_srcSystem() != i:
+            if msg.get_srcSystem() != i and not _lead(msg):
                 self.hub.drops["foreign"] += 1
                 continue
             replies = srv.handle(msg, self.now_s(), addr)

@@ -64,6 +64,7 @@ from fleettrack.core.types import Contribution, Estimate
 from fleettrack.mavlink import framing, signing
 from fleettrack.mavlink.counters import COUNTER_NAMES, CodecCounters
 from fleettrack.mavlink.enums import (
+    FOLLOW_TARGET_CAP_ACCEL,
     FOLLOW_TARGET_CAP_POS,
     FOLLOW_TARGET_CAP_VEL,
     DropReason,
@@ -161,7 +162,8 @@ __all__ = [
     "Codec", "CodecCounters", "Packed", "TICK_MESSAGES", "light_decoder",
     # re-exported: the dialect and the modules the codec is made of
     "dialect", "DropReason", "EstimateFlags", "FaultAction", "FaultLabelState", "FaultSource",
-    "FOLLOW_TARGET_CAP_POS", "FOLLOW_TARGET_CAP_VEL", "LinksFlags", "Decoded", "EstimateFrame",
+    "FOLLOW_TARGET_CAP_ACCEL", "FOLLOW_TARGET_CAP_POS", "FOLLOW_TARGET_CAP_VEL", "LinksFlags",
+    "Decoded", "EstimateFrame",
     "LightFrame", "RelayFrame", "Message", "TargetTruth", "estimate_flags", "estimate_from_msg",
     "estimate_to_msg", "follow_target_msg", "global_position_int_msg", "message_from_msg",
     "observation_from_follow_target", "observation_from_global_position_int", "truth_from_msg",

@@ -32,7 +32,12 @@ from fleettrack.core.types import (
     upper_triangle,
 )
 from fleettrack.mavlink import framing
-from fleettrack.mavlink.enums import FOLLOW_TARGET_CAP_POS, FOLLOW_TARGET_CAP_VEL, EstimateFlags
+from fleettrack.mavlink.enums import (
+    FOLLOW_TARGET_CAP_ACCEL,
+    FOLLOW_TARGET_CAP_POS,
+    FOLLOW_TARGET_CAP_VEL,
+    EstimateFlags,
+)
 from fleettrack.mavlink.frames import ESTIMATE_LAYOUT
 from fleettrack.mavlink.generated import fleettrack as dialect
 from fleettrack.mavlink.geo import Home
@@ -209,17 +214,20 @@ def follow_target_msg(
     *,
     var_up_m2: float | None = None,
     vel_ned_mps: tuple[float, float, float] | None = None,
+    acc_ned_mps2: tuple[float, float, float] | None = None,
 ) -> Message:
     """A standard FOLLOW_TARGET carrying one target-position observation.
 
     - `timestamp` = t_s in milliseconds (simulation clock).
-    - `est_capabilities`: bit 0 (POS) set; bit 1 (VEL) when `vel_ned_mps` is given.
+    - `est_capabilities`: bit 0 (POS) set; bit 1 (VEL) when `vel_ned_mps` is given,
+      bit 2 (ACCEL) when `acc_ned_mps2` is.
     - `position_cov`: common.xml only says "eph epv". We fill it with the per-axis
       position variances in m², in NED order like the message's `vel` (as ArduPilot
       and PX4 read `vel`): [var_north, var_east, var_down]. `var_m2` is
       (east, north), as in Observation; `var_up_m2` defaults to the larger
       horizontal variance.
-    - attitude_q (1, 0, 0, 0), rates and acc 0: unknown, as the spec asks.
+    - attitude_q (1, 0, 0, 0), rates (and acc without `acc_ned_mps2`) 0: unknown, as
+      the spec asks.
     """
     var_e, var_n = (f32("var_m2", v) for v in var_m2)
     if var_e <= 0 or var_n <= 0:
@@ -230,6 +238,10 @@ def follow_target_msg(
     if vel_ned_mps is not None:
         caps |= FOLLOW_TARGET_CAP_VEL
         vel = [f32("vel_ned_mps", v) for v in vel_ned_mps]
+    acc = [0.0, 0.0, 0.0]
+    if acc_ned_mps2 is not None:
+        caps |= FOLLOW_TARGET_CAP_ACCEL
+        acc = [f32("acc_ned_mps2", a) for a in acc_ned_mps2]
     return dialect.MAVLink_follow_target_message(
         s_to_ms(t_s),
         caps,
@@ -237,7 +249,7 @@ def follow_target_msg(
         deg_e7("lon_deg", lon_deg, 180.0),
         f32("alt_m", alt_m),
         vel,
-        [0.0, 0.0, 0.0],
+        acc,
         [1.0, 0.0, 0.0, 0.0],
         [0.0, 0.0, 0.0],
         [var_n, var_e, var_d],

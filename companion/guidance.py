@@ -1,0 +1,161 @@
+"""How a companion flies its formation slot: a guidance kind, one per `--guidance`.
+
+A guidance kind says what the bring-up sets before take-off (parameters), which mode the
+slot is flown in once off the ground, and what goes to the autopilot with every
+published estimate. Pure: messages out, no socket, no clock.
+
+- `setpoints` (the default): the slot itself, position and velocity, as
+  SET_POSITION_TARGET_* every step, in GUIDED (ArduCopter) or offboard (PX4).
+- `follow`: the autopilot's own follow mode (ArduCopter's FOLLOW, AP_Follow). The
+  estimate goes out every step (10 Hz at the scenario's 0.1 s) as FOLLOW_TARGET:
+  position, velocity (and acceleration when the motion model has one) with their
+  `est_capabilities` bits, the position variances in `position_cov` (north, east,
+  down), and the time the estimate is for in `timestamp`. The slot is the autopilot's
+  FOLL_OFS_X/Y/Z, set at bring-up with FOLL_ENABLE, FOLL_SYSID, FOLL_OFS_TYPE 0 (north-
+  east-down: the formation's slots are fixed around the target, not turned with it),
+  FOLL_ALT_TYPE 0 and FOLL_DIST_MAX. The slot is frozen for the flight: the formation
+  does not move its slots, so FOLL_OFS_* never needs changing in the air.
+
+  FOLLOW_TARGET goes out as the lead's system (`source_system`, the target's system
+  id by default): AP_Follow ignores a lead with its own vehicle's system id, which the
+  companion shares.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from companion.messages import setpoint_msg
+from fleettrack.core import models
+from fleettrack.core.follower import Follower
+from fleettrack.mavlink import codec as mc
+from fleettrack.mavlink.geo import Home
+
+FOLL_OFS_MAX_M = 100.0
+"""ArduCopter's FOLL_OFS_X/Y/Z range (m)."""
+FOLLOW_PERIOD_MAX_S = 0.1
+"""FOLLOW_TARGET goes out at least at 10 Hz (once per step)."""
+FOLL_DIST_MAX_M = 1000.0
+"""FOLL_DIST_MAX's largest value (m)."""
+
+
+class Guidance(Protocol):
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def fly_mode(self) -> str:
+        """The mode the slot is flown in (the autopilot type's name for it)."""
+        ...
+
+    @property
+    def source_system(self) -> int:
+        """The MAVLink system id the messages go out as."""
+        ...
+
+    def params(self) -> tuple[tuple[str, float], ...]:
+        """Parameters the bring-up sets (and checks) before take-off."""
+        ...
+
+    def messages(self, follower: Follower, flying: bool) -> list[Any]:
+        """What goes to the autopilot with a published estimate (`flying`: the slot is
+        being flown, FLY)."""
+        ...
+
+
+@dataclass(frozen=True, slots=True)
+class SetpointGuidance:
+    """The slot as position and velocity setpoints, every step, in the guided mode."""
+
+    uav: int
+    altitude_m: float
+    home: Home | None
+    """Global setpoints around this home (a real autopilot's); None: local ones."""
+    name: str = "setpoints"
+    fly_mode: str = "guided"
+
+    @property
+    def source_system(self) -> int:
+        return self.uav
+
+    def params(self) -> tuple[tuple[str, float], ...]:
+        return ()
+
+    def messages(self, follower: Follower, flying: bool) -> list[Any]:
+        if not flying:
+            return []
+        return [setpoint_msg(follower.setpoint(), self.uav, self.altitude_m, self.home)]
+
+
+@dataclass(frozen=True, slots=True)
+class FollowGuidance:
+    """The estimate as FOLLOW_TARGET for the autopilot's follow mode; the slot as FOLL_OFS."""
+
+    uav: int
+    altitude_m: float
+    home: Home
+    offset_en_m: tuple[float, float]
+    """The formation slot's east/north offset from the target."""
+    source_system: int
+    name: str = "follow"
+    fly_mode: str = "follow"
+
+    def __post_init__(self) -> None:
+        e, n = self.offset_en_m
+        for axis, value in (("east", e), ("north", n), ("up", self.altitude_m)):
+            if abs(value) > FOLL_OFS_MAX_M:
+                raise ValueError(
+                    f"--guidance follow: the slot's {axis} offset {value:.1f} m is beyond "
+                    f"FOLL_OFS_* (+-{FOLL_OFS_MAX_M:.0f} m); use a smaller formation radius "
+                    "or altitude")
+
+    def params(self) -> tuple[tuple[str, float], ...]:
+        e, n = self.offset_en_m
+        reach = min(FOLL_DIST_MAX_M, max(100.0, 3.0 * (abs(e) + abs(n) + self.altitude_m)))
+        return (("FOLL_ENABLE", 1.0), ("FOLL_SYSID", float(self.source_system)),
+                ("FOLL_OFS_TYPE", 0.0), ("FOLL_ALT_TYPE", 0.0),
+                ("FOLL_OFS_X", n), ("FOLL_OFS_Y", e), ("FOLL_OFS_Z", -self.altitude_m),
+                ("FOLL_DIST_MAX", reach))
+
+    def messages(self, follower: Follower, flying: bool) -> list[Any]:
+        """FOLLOW_TARGET of the published estimate (sent whenever there is one: the follow
+        mode needs a fresh lead as soon as it is entered; other modes ignore it)."""
+        est = follower.final
+        if est is None:
+            return []
+        return [follow_target_of(follower, self.home)]
+
+
+def follow_target_of(follower: Follower, home: Home) -> Any:
+    """The follower's published estimate as FOLLOW_TARGET (ground level: home's height)."""
+    est = follower.final
+    assert est is not None
+    x, P = est.x, est.P
+    model = follower.config.model
+    ve, vn = models.velocity_of(model, x, follower.config.dt_s)
+    acc = (float(x[5]), float(x[4]), 0.0) if model.order >= 3 else None
+    lat, lon, alt = home.from_enu(float(x[0]), float(x[1]), 0.0)
+    return mc.follow_target_msg(est.t_s, lat, lon, alt, (float(P[0, 0]), float(P[1, 1])),
+                                vel_ned_mps=(vn, ve, 0.0), acc_ned_mps2=acc)
+
+
+def guidance_of(name: str, uav: int, altitude_m: float, home: Home, global_setpoints: bool,
+                offset_en_m: tuple[float, float], source_system: int,
+                autopilot: str, step_s: float) -> Guidance:
+    """The guidance kind `name` for this companion; ValueError in one line if it cannot fly."""
+    if name == "setpoints":
+        return SetpointGuidance(uav, altitude_m, home if global_setpoints else None)
+    if name == "follow":
+        if autopilot != "ardupilot":
+            raise ValueError(f"--guidance follow: flies ArduCopter's FOLLOW mode; "
+                             f"--autopilot-type {autopilot} is not supported (use setpoints)")
+        if step_s > FOLLOW_PERIOD_MAX_S + 1e-9:
+            raise ValueError(f"--guidance follow: FOLLOW_TARGET goes out every step, and the "
+                             f"scenario's dt_s {step_s} s is slower than 10 Hz; use dt_s <= "
+                             f"{FOLLOW_PERIOD_MAX_S}")
+        return FollowGuidance(uav, altitude_m, home, offset_en_m, source_system)
+    raise ValueError(f"--guidance must be one of {', '.join(GUIDANCE_KINDS)}, got {name!r}")
+
+
+GUIDANCE_KINDS = ("setpoints", "follow")
