@@ -29,6 +29,7 @@ from typing import Any, Protocol
 from companion.messages import setpoint_msg
 from fleettrack.core import models
 from fleettrack.core.follower import Follower
+from fleettrack.core.types import Estimate
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink.geo import Home
 
@@ -124,16 +125,13 @@ class FollowGuidance:
         est = follower.final
         if est is None:
             return []
-        return [follow_target_of(follower, self.home)]
+        return [follow_target_of(est, follower.config.model, follower.config.dt_s, self.home)]
 
 
-def follow_target_of(follower: Follower, home: Home) -> Any:
-    """The follower's published estimate as FOLLOW_TARGET (ground level: home's height)."""
-    est = follower.final
-    assert est is not None
+def follow_target_of(est: Estimate, model: models.MotionModel, dt_s: float, home: Home) -> Any:
+    """A published estimate as FOLLOW_TARGET (at ground level: home's height)."""
     x, P = est.x, est.P
-    model = follower.config.model
-    ve, vn = models.velocity_of(model, x, follower.config.dt_s)
+    ve, vn = models.velocity_of(model, x, dt_s)
     acc = (float(x[5]), float(x[4]), 0.0) if model.order >= 3 else None
     lat, lon, alt = home.from_enu(float(x[0]), float(x[1]), 0.0)
     return mc.follow_target_msg(est.t_s, lat, lon, alt, (float(P[0, 0]), float(P[1, 1])),
