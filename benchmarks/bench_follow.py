@@ -27,6 +27,7 @@ slot error RMS <= 1.5 m and no reset.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -59,6 +60,8 @@ class Result:
     rms_m: float
     p95_m: float
     resets: int
+    estimate_rms_m: float
+    """The FOLLOW_TARGET positions' own error RMS (what the vehicle cannot do better than)."""
 
 
 def truth(t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -93,6 +96,7 @@ def run(duration_s: float = 300.0, seed: int = 1, n: int = 8, sigma_m: float = 3
                      np.diag([sigma_m**2, sigma_m**2, 25.0, 25.0]), 0.0)
     R = np.eye(2) * sigma_m**2
     errors: dict[str, list[float]] = {"fused": [], "raw": []}
+    sent: dict[str, list[float]] = {"fused": [], "raw": []}
     steps = int(round(duration_s / DT_S))
     per_obs = int(round(1.0 / DT_S))
     gaps = gaps_in(duration_s)
@@ -121,6 +125,11 @@ def run(duration_s: float = 300.0, seed: int = 1, n: int = 8, sigma_m: float = 3
                 z = kept[0]
                 raw_f.on_fix(LEAD_SYSID, Fix(t, (float(z[0]), float(z[1]), 0.0)), t)
         x = kf.x
+        if t >= settle_s:
+            sent["fused"].append(float(np.hypot(x[0] - p[0], x[1] - p[1])))
+            if raw_f.fix is not None and raw_f.fix.t_s == t:
+                sent["raw"].append(float(np.hypot(raw_f.fix.position_m[0] - p[0],
+                                                  raw_f.fix.position_m[1] - p[1])))
         fused_f.on_fix(LEAD_SYSID, Fix(t, (float(x[0]), float(x[1]), 0.0),
                                       (float(x[2]), float(x[3]), 0.0)), t)
     out = {}
@@ -128,7 +137,8 @@ def run(duration_s: float = 300.0, seed: int = 1, n: int = 8, sigma_m: float = 3
         e = np.array(errors[name])
         assert vehicle.follow is not None
         out[name] = Result(float(np.sqrt(np.mean(e**2))), float(np.percentile(e, 95)),
-                           vehicle.follow.resets)
+                           vehicle.follow.resets,
+                           float(np.sqrt(np.mean(np.square(sent[name])))))
     return out
 
 
@@ -149,12 +159,11 @@ def main() -> None:
     rows = []
     for seed in range(1, a.seeds + 1):
         r = run(a.duration, seed, a.followers, a.sigma)
-        rows.append({k: vars(v) if hasattr(v, "__dict__") else
-                     {"rms_m": v.rms_m, "p95_m": v.p95_m, "resets": v.resets}
-                     for k, v in r.items()})
-        print(f"seed {seed}: fused RMS {r['fused'].rms_m:.2f} m (p95 {r['fused'].p95_m:.2f},"
-              f" resets {r['fused'].resets}) | raw RMS {r['raw'].rms_m:.2f} m"
-              f" (p95 {r['raw'].p95_m:.2f}, resets {r['raw'].resets})")
+        rows.append({k: dataclasses.asdict(v) for k, v in r.items()})
+        f, w = r["fused"], r["raw"]
+        print(f"seed {seed}: fused RMS {f.rms_m:.2f} m (p95 {f.p95_m:.2f}, resets {f.resets},"
+              f" estimate sent {f.estimate_rms_m:.2f}) | raw RMS {w.rms_m:.2f} m"
+              f" (p95 {w.p95_m:.2f}, resets {w.resets}, beacon {w.estimate_rms_m:.2f})")
     for name in ("fused", "raw"):
         rms = [row[name]["rms_m"] for row in rows]
         resets = sum(row[name]["resets"] for row in rows)

@@ -3,7 +3,10 @@
 A companion computer brings its vehicle up the way MAVSDK apps and DroneKit
 scripts do: wait for the autopilot's HEARTBEAT, ask for the streams it needs
 (SET_MESSAGE_INTERVAL), wait until GPS and the estimator are healthy, switch to
-the guided mode, arm, take off, and fly the formation slot. It lands on a
+the guided mode, arm, take off, and fly the formation slot (in the guidance's fly mode:
+GUIDED, or FOLLOW for `--guidance follow`, asked for once off the ground; parameters the
+guidance needs are set first, each PARAM_SET checked by its PARAM_VALUE echo, in
+SET_PARAMS before the guided switch). It lands on a
 `land` request (a ground command, or shutdown) and disarms once down.
 
 The health messages are among the requested streams, so the streams are asked

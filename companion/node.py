@@ -13,7 +13,8 @@ parts), FLEET_SYNC and (range) FLEET_LINKS via the hub; COMMAND_LONG NAV_LAND to
 companion from the ground (system 250; a neighbour's is refused). Out: FLEET_ESTIMATE
 (or FLEET_RELAY) to the neighbours, FLEET_VERDICT, STATUSTEXT to the ground, both
 through `self.links` (companion/transport.py: the hub, or direct links from a fleet
-file); commands and setpoints (once flying) to the autopilot; HEARTBEAT
+file); commands, parameters and the guidance's messages (companion/guidance.py:
+setpoints once flying, or FOLLOW_TARGET as the lead) to the autopilot; HEARTBEAT
 (MAV_TYPE_ONBOARD_CONTROLLER, component 191) to the ground and the autopilot.
 """
 

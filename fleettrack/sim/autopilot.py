@@ -5,7 +5,8 @@ companions ask of ArduCopter SITL: HEARTBEAT and the telemetry streams, the
 parameter protocol, the mission protocol (flown in AUTO: `fleettrack.sim.mission`),
 COMMAND_LONG / COMMAND_INT for component 0 or 1 (every one acknowledged,
 UNSUPPORTED for what it does not do), SET_MODE, TIMESYNC, position setpoints
-(read as ArduCopter reads them: `fleettrack.sim.guided`). Each link (peer) has
+(read as ArduCopter reads them: `fleettrack.sim.guided`), FOLLOW_TARGET for FOLLOW
+(AP_Follow's reading: `fleettrack.sim.follow`). Each link (peer) has
 its own stream schedule (`LinkStreams`, changed by SET_MESSAGE_INTERVAL, up to
 50 Hz); the shell gives each link its own codec, so each has its own sequence
 counter. Commands are dispatched through one table (`CopterService._commands`),

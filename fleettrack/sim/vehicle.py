@@ -6,7 +6,7 @@ which events and how each flies (`MODE_RULES`, with its `Flight` law); a move
 not in the table raises `VehicleRefused` with the MAV_RESULT a real ArduCopter
 gives, so the MAVLink service turns it into a COMMAND_ACK. Mode numbers are
 ArduCopter's (`Mode::Number`). GUIDED flies a `GuidedTarget` (its sub-mode),
-AUTO the legs of an `AutoMission`.
+AUTO the legs of an `AutoMission`, FOLLOW AP_Follow's lead estimate (`FollowEstimate`).
 
 Frames: local ENU metres around home (x east, y north, z up).
 """
