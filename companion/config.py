@@ -135,6 +135,9 @@ def config_from_args(argv: list[str] | None = None) -> CompanionConfig:
         parser.error(f"--altitude must be in (0, 1000] m, got {a.altitude}")
     if not a.land_timeout >= 0:
         parser.error(f"--land-timeout must be >= 0 s, got {a.land_timeout}")
+    if a.guidance == "follow" and a.autopilot_type != "ardupilot":
+        parser.error(f"--guidance follow flies ArduCopter's FOLLOW mode; --autopilot-type "
+                     f"{a.autopilot_type} is not supported (use --guidance setpoints)")
     if (a.links == "direct") != (a.fleet_file is not None):
         parser.error("--links direct needs --fleet-file TOML" if a.links == "direct"
                      else "--fleet-file is for --links direct")

@@ -23,6 +23,7 @@ import pytest
 
 from companion.autopilots import ARDUCOPTER
 from companion.bringup import Bringup, BringupConfig, ParamSet, Phase, standard_streams
+from companion.config import config_from_args
 from companion.guidance import FollowGuidance, follow_target_of, guidance_of
 from companion.messages import bringup_msg
 from fleettrack.core.models import ConstantVelocity
@@ -230,6 +231,15 @@ def test_follow_guidance_refuses_what_it_cannot_fly_in_one_line() -> None:
         name = "nonesuch" if not change else "follow"
         with pytest.raises(ValueError, match=match):
             guidance_of(name, **{**args, **change})
+
+
+def test_the_companion_refuses_follow_on_px4_before_it_starts(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        config_from_args(["--id", "1", "--scenario", str(PAPER), "--guidance", "follow",
+                          "--autopilot-type", "px4"])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "--guidance follow" in err and "px4" in err
 
 
 # -- the goal, on a short run ---------------------------------------------------------------
