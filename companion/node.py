@@ -9,12 +9,12 @@ One UDP socket, and the autopilot's link (companion/links.py: serial, TCP, udpin
 udpout from that same socket, the default). In: the sensor's FOLLOW_TARGET (system = our
 id, component 100) or the target's GLOBAL_POSITION_INT; the autopilot's telemetry (with
 the free clock only from the autopilot's link, and its SYSTEM_TIME and TIMESYNC answers:
-the free clock's GPS time base); neighbours' FLEET_ESTIMATE (or FLEET_RELAY
-parts), FLEET_SYNC and (range) FLEET_LINKS via the hub; COMMAND_LONG NAV_LAND to this
-companion from the ground (system 250; a neighbour's is refused). Out: FLEET_ESTIMATE
-(or FLEET_RELAY) to the neighbours, FLEET_VERDICT, STATUSTEXT to the ground, both
-through `self.links` (companion/transport.py: the hub, or direct links from a fleet
-file); commands, parameters, the guidance's messages (companion/guidance.py:
+the free clock's GPS time base); neighbours' FLEET_ESTIMATE (or FLEET_RELAY or
+FLEET_LAGSUM parts), FLEET_SYNC and (range) FLEET_LINKS via the hub; COMMAND_LONG
+NAV_LAND to this companion from the ground (system 250; a neighbour's is refused). Out:
+FLEET_ESTIMATE (or FLEET_RELAY or FLEET_LAGSUM parts) to the neighbours, FLEET_VERDICT,
+STATUSTEXT to the ground, both through `self.links` (companion/transport.py: the hub,
+or direct links from a fleet file); commands, parameters, the guidance's messages (companion/guidance.py:
 setpoints once flying, or FOLLOW_TARGET as the lead) and (free clock) TIMESYNC requests
 to the autopilot; HEARTBEAT
 (MAV_TYPE_ONBOARD_CONTROLLER, component 191) to the ground and the autopilot.
