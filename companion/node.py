@@ -14,10 +14,10 @@ FLEET_LAGSUM parts), FLEET_SYNC and (range) FLEET_LINKS via the hub; COMMAND_LON
 NAV_LAND to this companion from the ground (system 250; a neighbour's is refused). Out:
 FLEET_ESTIMATE (or FLEET_RELAY or FLEET_LAGSUM parts) to the neighbours, FLEET_VERDICT,
 STATUSTEXT to the ground, both through `self.links` (companion/transport.py: the hub,
-or direct links from a fleet file); commands, parameters, the guidance's messages (companion/guidance.py:
-setpoints once flying, or FOLLOW_TARGET as the lead) and (free clock) TIMESYNC requests
-to the autopilot; HEARTBEAT
-(MAV_TYPE_ONBOARD_CONTROLLER, component 191) to the ground and the autopilot.
+or direct links from a fleet file); commands, parameters, the guidance's messages
+(companion/guidance.py: setpoints once flying, or FOLLOW_TARGET as the lead) and (free
+clock) TIMESYNC requests to the autopilot; HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER,
+component 191) to the ground and the autopilot.
 """
 
 from __future__ import annotations
