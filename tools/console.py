@@ -152,3 +152,11 @@ def _print_target(tr: dict | None) -> None:
     if tr["unscored_s"]:
         out.print(f"[yellow]not scored: {tr['unscored_s']:.1f} s "
                   f"({100 * tr['unscored_fraction']:.1f} %) in observation or fix gaps[/]")
+
+
+def budget_line(scenario: Any) -> None:
+    """What `fusion.budget` picked (a warning when not even one round fits the radio)."""
+    choice = scenario.budget
+    if choice is None:
+        return
+    (note if choice.fits else warn)(choice.describe())

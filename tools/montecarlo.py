@@ -68,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
     scale = scale_warning(scenario.fusion.rule, scenario.n_uavs)
     if scale is not None:
         console.warn(scale)
+    console.budget_line(scenario)
     with small_pages(), console.progress(f"montecarlo {scenario.name}",
                                          quiet=args.quiet) as bar:
         summary = evaluate(scenario, args.runs, args.seed, progress=bar.update, truth=truth,

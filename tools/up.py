@@ -273,6 +273,7 @@ def run(args: argparse.Namespace) -> int:
                  + (f" (users: {out}/mqtt/fleet.cred, read-only {out}/mqtt/viewer.cred)"
                     if broker is not None else "")
                  + (f"; real-time SCHED_FIFO {realtime}" if realtime else "; normal scheduling"))
+    console.budget_line(scenario)
     if gcs is not None:
         console.note(f"ground output udp:{gcs[0]}:{gcs[1]} (a station listening there)")
     for k, port in enumerate(spec.plan.station_ports, 1):

@@ -16,7 +16,9 @@ from typing import Any, cast
 from fleettrack.core import limits, models
 from fleettrack.core.fdi import SENSOR_TESTS, FdiConfig
 from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRuleName
+from fleettrack.core.budget import BUDGETS, BudgetChoice
 from fleettrack.core.radio import CHANNELS, SHARES, RadioSpec
+from fleettrack.scenario.budget import fit as fit_budget
 from fleettrack.core.rules import FUSION_RULES, check_model
 from fleettrack.core.topology import TOPOLOGIES, Graph, TopologySpec, build, topology_of
 from fleettrack.core.types import FaultKind
@@ -126,6 +128,7 @@ class Scenario:
     sensor: SensorSpec = SensorSpec()
     links: LinkSpec = LinkSpec()
     radio: RadioSpec | None = None  # no [radio]: links without capacity
+    budget: BudgetChoice | None = None  # fusion.budget "radio": the rounds it chose
     fusion: FusionConfig = FusionConfig()
     fdi: FdiConfig = FdiConfig()
     home: Home = DEFAULT_HOME
@@ -516,6 +519,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
                             "target's path: keep one")
     sens = _sensor(sensor, dt, duration)
     rule = cast(FusionRuleName, fus.choice("rule", "icf", tuple(FUSION_RULES)))
+    budget = fus.choice("budget", "none", BUDGETS)
     try:
         check_model(FUSION_RULES[rule], target_model(tgt, dt))
     except ValueError as exc:
@@ -601,8 +605,21 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
                        "radio", "fusion", "fdi", "home", "faults"})
     scenario = replace(scenario, faults=faults)
     check_size(scenario)
+    if budget == "radio":
+        scenario = _fit_budget(scenario)
     check_extent(scenario)
     return scenario
+
+
+def _fit_budget(scenario: Scenario) -> Scenario:
+    """`fusion.budget = "radio"`: the most rounds up to fusion.iterations that fit the
+    radio (`scenario.budget.fit`), kept with the choice for `up` and `montecarlo`."""
+    try:
+        choice = fit_budget(scenario)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
+    fusion = replace(scenario.fusion, iterations=choice.rounds)
+    return replace(scenario, fusion=fusion, budget=choice)
 
 
 def check_extent(scenario: Scenario) -> None:

@@ -1,0 +1,71 @@
+"""Rounds per step against a radio's budget: the largest number of rounds whose every
+message fits its slot. Pure: sizes and the radio are arguments.
+
+A step of dt holds S = rounds + 1 stages (`core.radio`); each stage's message is offered
+at the start of its slot of dt / S and is late if it has not arrived by the slot's end.
+A follower's message of B bytes takes air_bytes(B) / rate of air time, its share of the
+channel's rate (`RadioSpec.shares`), and the radio's latency on top. Every message fits
+when the largest, plus the latency, is no longer than a slot: then a queue empties
+within each slot and no message of a fault-free step is late. More rounds bring the
+consensus closer to the centralized estimate, so the rule takes the most that fit, up
+to the scenario's `fusion.iterations`; when not even one round fits it keeps one (every
+round rule needs it) and says so (`BudgetChoice.fits`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from fleettrack.core.radio import RadioSpec
+
+BUDGETS = ("none", "radio")
+"""`fusion.budget`: "none" keeps `fusion.iterations`; "radio" takes the most rounds, up to
+it, whose messages fit the `[radio]`'s slots (`fit_rounds`)."""
+
+
+@dataclass(frozen=True, slots=True)
+class BudgetChoice:
+    rounds: int  # rounds per step chosen
+    asked: int  # the scenario's fusion.iterations: the most rounds it allows
+    fits: bool  # every message of `rounds` fits its slot
+    slot_s: float  # one stage's slot at `rounds`
+    air_s: float  # the longest message's air time plus the latency, at `rounds`
+    rate_bps: float  # the slowest follower's share of the air rate, bit/s
+
+    def describe(self) -> str:
+        """One line for `up` and `montecarlo`."""
+        head = (f"fusion.budget \"radio\": {self.rounds} round{'s' * (self.rounds != 1)} per "
+                f"step (of up to {self.asked}); the longest message takes "
+                f"{self.air_s * 1e3:.1f} ms of a {self.slot_s * 1e3:.1f} ms slot at "
+                f"{self.rate_bps / 1e3:.1f} kbit/s a follower")
+        if self.fits:
+            return head
+        return (head + "; it does not fit even at one round: messages will be late "
+                "(lower the fleet's size or run.dt_s's rate, or give the radio more capacity)")
+
+
+def stage_air_s(spec: RadioSpec, rate_Bps: float, nbytes: int) -> float:
+    """A message's air time at `rate_Bps` (bytes/s) plus the radio's latency, s."""
+    return float(spec.air_bytes(nbytes)) / rate_Bps + spec.latency_ms / 1e3
+
+
+def fit_rounds(spec: RadioSpec, degrees: np.ndarray, dt_s: float, most: int,
+               round_bytes: Callable[[int], int], final_bytes: int) -> BudgetChoice:
+    """The most rounds (1..`most`) whose messages fit their slots on `spec` for followers
+    of `degrees`: `round_bytes(rounds)` is the largest round message at that many rounds,
+    `final_bytes` the largest final."""
+    rate_Bps = float(np.min(spec.capacity_bps / 8.0 / spec.shares(degrees)))
+    choice = None
+    for rounds in range(most, 0, -1):
+        slot = dt_s / (rounds + 1)
+        air = max(stage_air_s(spec, rate_Bps, round_bytes(rounds)),
+                  stage_air_s(spec, rate_Bps, final_bytes))
+        choice = BudgetChoice(rounds, most, air <= slot + 1e-12, slot, air, rate_Bps * 8.0)
+        if choice.fits:
+            return choice
+    if choice is None:
+        raise ValueError(f"fusion.iterations: the budget needs at least one round, got {most}")
+    return choice

@@ -1,0 +1,47 @@
+"""`fusion.budget`: a scenario's rounds per step fitted to its `[radio]` when it loads.
+
+The pure rule is `core.budget.fit_rounds`; this module gives it the scenario's fleet,
+graph and message sizes (from the wire layout, `mavlink.wiresize`), so the simulator,
+every companion and the Monte Carlo engine, which each load the scenario file, fly the
+same number of rounds.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from fleettrack.core.budget import BudgetChoice, fit_rounds
+from fleettrack.core.rules.relay import max_delay
+from fleettrack.mavlink.wiresize import estimate_frame_bytes, relay_frames_bytes
+
+if TYPE_CHECKING:
+    from fleettrack.scenario.spec import Scenario
+
+
+def round_bytes(sc: Scenario, rounds: int) -> int:
+    """The largest round message of the scenario's rule at `rounds` rounds per step: one
+    FLEET_ESTIMATE (icf: its information-form flag set; ci: none), or a relay message
+    holding every observation of its window (N (D + 1), D the delay at `rounds`)."""
+    rule = sc.fusion.rule
+    if rule == "relay":
+        n = sc.n_uavs
+        d = max_delay(sc.graph.hops(), rounds)
+        return int(relay_frames_bytes(n, n * (d + 1)))
+    return estimate_frame_bytes(flagged=rule == "icf")
+
+
+def fit(sc: Scenario) -> BudgetChoice:
+    """The most rounds, up to the scenario's `fusion.iterations`, that fit its radio."""
+    if sc.radio is None:
+        raise ValueError("fusion.budget: \"radio\" fits the rounds to the [radio] section, "
+                         "and the scenario has none; add [radio] or set budget = \"none\"")
+    if sc.fusion.kind.rounds(sc.fusion.iterations) != sc.fusion.iterations:
+        raise ValueError(f"fusion.budget: rule \"{sc.fusion.rule}\" has a fixed number of "
+                         f"rounds, there is nothing to fit; use icf or relay, or set "
+                         f"budget = \"none\"")
+    g = sc.graph
+    degrees = np.array([len(g.neighbours(i)) for i in range(1, sc.n_uavs + 1)])
+    return fit_rounds(sc.radio, degrees, sc.dt_s, sc.fusion.iterations,
+                      lambda r: round_bytes(sc, r), estimate_frame_bytes())
