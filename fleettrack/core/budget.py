@@ -9,7 +9,8 @@ when the largest, plus the latency, is no longer than a slot: then a queue empti
 within each slot and no message of a fault-free step is late. More rounds bring the
 consensus closer to the centralized estimate, so the rule takes the most that fit, up
 to the scenario's `fusion.iterations`; when not even one round fits it keeps one (every
-round rule needs it) and says so (`BudgetChoice.fits`).
+round rule needs it) and says so (`BudgetChoice.fits`). A rule whose rounds are fixed
+(ci: one; local: none) keeps them, and the choice says whether they fit.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ class BudgetChoice:
     def describe(self) -> str:
         """One line for `up` and `montecarlo`."""
         head = (f"fusion.budget \"radio\": {self.rounds} round{'s' * (self.rounds != 1)} per "
-                f"step (of up to {self.asked}); the longest message takes "
+                f"step (asked: up to {self.asked}); the longest message takes "
                 f"{self.air_s * 1e3:.1f} ms of a {self.slot_s * 1e3:.1f} ms slot at "
                 f"{self.rate_bps / 1e3:.1f} kbit/s a follower")
         if self.fits:
@@ -53,19 +54,21 @@ def stage_air_s(spec: RadioSpec, rate_Bps: float, nbytes: int) -> float:
 
 
 def fit_rounds(spec: RadioSpec, degrees: np.ndarray, dt_s: float, most: int,
-               round_bytes: Callable[[int], int], final_bytes: int) -> BudgetChoice:
-    """The most rounds (1..`most`) whose messages fit their slots on `spec` for followers
-    of `degrees`: `round_bytes(rounds)` is the largest round message at that many rounds,
-    `final_bytes` the largest final."""
+               round_bytes: Callable[[int], int], final_bytes: int, least: int = 1
+               ) -> BudgetChoice:
+    """The most rounds (`least`..`most`) whose messages fit their slots on `spec` for
+    followers of `degrees`: `round_bytes(rounds)` is the largest round message at that
+    many rounds, `final_bytes` the largest final. None fits: `least`, `fits` False. (A
+    rule of a fixed number of rounds: `least` = `most`, whether it fits.)"""
+    if not 0 <= least <= most:
+        raise ValueError(f"fusion.iterations: rounds {least}..{most} is not a range")
     rate_Bps = float(np.min(spec.capacity_bps / 8.0 / spec.shares(degrees)))
-    choice = None
-    for rounds in range(most, 0, -1):
+    for rounds in range(most, least - 1, -1):
         slot = dt_s / (rounds + 1)
-        air = max(stage_air_s(spec, rate_Bps, round_bytes(rounds)),
-                  stage_air_s(spec, rate_Bps, final_bytes))
+        air = stage_air_s(spec, rate_Bps, final_bytes)
+        if rounds:
+            air = max(air, stage_air_s(spec, rate_Bps, round_bytes(rounds)))
         choice = BudgetChoice(rounds, most, air <= slot + 1e-12, slot, air, rate_Bps * 8.0)
-        if choice.fits:
+        if choice.fits or rounds == least:
             return choice
-    if choice is None:
-        raise ValueError(f"fusion.iterations: the budget needs at least one round, got {most}")
-    return choice
+    raise AssertionError("unreachable")

@@ -33,15 +33,20 @@ def round_bytes(sc: Scenario, rounds: int) -> int:
 
 
 def fit(sc: Scenario) -> BudgetChoice:
-    """The most rounds, up to the scenario's `fusion.iterations`, that fit its radio."""
+    """The most rounds, up to the scenario's `fusion.iterations`, that fit its radio (a
+    rule of fixed rounds: those, and whether they fit)."""
     if sc.radio is None:
         raise ValueError("fusion.budget: \"radio\" fits the rounds to the [radio] section, "
                          "and the scenario has none; add [radio] or set budget = \"none\"")
-    if sc.fusion.kind.rounds(sc.fusion.iterations) != sc.fusion.iterations:
-        raise ValueError(f"fusion.budget: rule \"{sc.fusion.rule}\" has a fixed number of "
-                         f"rounds, there is nothing to fit; use icf or relay, or set "
-                         f"budget = \"none\"")
     g = sc.graph
     degrees = np.array([len(g.neighbours(i)) for i in range(1, sc.n_uavs + 1)])
-    return fit_rounds(sc.radio, degrees, sc.dt_s, sc.fusion.iterations,
-                      lambda r: round_bytes(sc, r), estimate_frame_bytes())
+    most = sc.fusion.rounds
+    least = 1 if adapts(sc) else most
+    return fit_rounds(sc.radio, degrees, sc.dt_s, most, lambda r: round_bytes(sc, r),
+                      estimate_frame_bytes(), least=least)
+
+
+def adapts(sc: Scenario) -> bool:
+    """The rule's rounds are its fusion.iterations (icf, relay), which the budget sets;
+    else they are fixed (ci: one, local: none) and the budget only says if they fit."""
+    return sc.fusion.rounds == sc.fusion.iterations

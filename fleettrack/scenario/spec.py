@@ -18,6 +18,7 @@ from fleettrack.core.fdi import SENSOR_TESTS, FdiConfig
 from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRuleName
 from fleettrack.core.budget import BUDGETS, BudgetChoice
 from fleettrack.core.radio import CHANNELS, SHARES, RadioSpec
+from fleettrack.scenario.budget import adapts
 from fleettrack.scenario.budget import fit as fit_budget
 from fleettrack.core.rules import FUSION_RULES, check_model
 from fleettrack.core.topology import TOPOLOGIES, Graph, TopologySpec, build, topology_of
@@ -618,6 +619,8 @@ def _fit_budget(scenario: Scenario) -> Scenario:
         choice = fit_budget(scenario)
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None
+    if not adapts(scenario):
+        return replace(scenario, budget=choice)
     fusion = replace(scenario.fusion, iterations=choice.rounds)
     return replace(scenario, fusion=fusion, budget=choice)
 

@@ -62,6 +62,14 @@ def flatten(summary: dict[str, Any]) -> dict[str, Any]:
         "false_alarms_cn_per_10k_steps": by_kind.get("CN"),
         "false_alarms_sensor_per_10k_steps": by_kind.get("SENSOR"),
     }
+    fusion = summary.get("fusion")
+    if fusion is not None:  # the rounds flown (fusion.budget may have chosen fewer)
+        row["rounds"] = fusion["iterations"]
+    radio = summary.get("radio")
+    if radio is not None:  # a scenario with a [radio]: what each follower sent, and drops
+        row["bytes_per_s_per_follower"] = radio["bytes_per_s_per_follower"]["mean"]
+        row["bytes_per_follower_per_step"] = radio["bytes_per_follower_per_step"]
+        row["dropped_or_late_fraction"] = radio["dropped_or_late_fraction"]
     for i, f in enumerate(fdi["faults"]):
         p = f"fault{i}_"
         row[p + "type"] = f["type"]

@@ -1,0 +1,137 @@
+"""Rounds per step fitted to a radio's budget (`core.budget`, `fusion.budget`): the rule's
+arithmetic, held to the radio model it predicts, the scenario field, and what the Monte
+Carlo engine and the sweep table report of it."""
+
+from __future__ import annotations
+
+import tomllib
+
+import numpy as np
+import pytest
+
+from fleettrack.core.budget import fit_rounds
+from fleettrack.core.radio import OK, RadioQueues, RadioSpec
+from fleettrack.evaluation.montecarlo import evaluate
+from fleettrack.mavlink.wiresize import estimate_frame_bytes, relay_frames_bytes
+from fleettrack.scenario import ScenarioError, parse_scenario
+from fleettrack.sweep.table import flatten
+
+ICF = estimate_frame_bytes()  # 136: a round in information form, or a flagged final
+RING8 = np.full(8, 2)
+
+BASE = """
+name = "budget"
+[run]
+duration_s = {duration}
+score_from_s = 0.0
+[fleet]
+uavs = {n}
+[fusion]
+rule = "{rule}"
+iterations = {iterations}
+{budget}
+{radio}
+"""
+
+
+def scenario(radio: str = "[radio]", rule: str = "icf", n: int = 8, iterations: int = 3,
+             budget: str = 'budget = "radio"', duration: float = 2.0):
+    return parse_scenario(tomllib.loads(BASE.format(radio=radio, n=n, rule=rule,
+                                                    iterations=iterations, budget=budget,
+                                                    duration=duration)))
+
+
+def icf_fit(spec: RadioSpec, degrees: np.ndarray = RING8, most: int = 3, dt_s: float = 0.1):
+    return fit_rounds(spec, degrees, dt_s, most, lambda r: ICF, ICF)
+
+
+def test_the_most_rounds_whose_messages_fit_their_slots():
+    # the whole fleet of 8 on one 250 kbit/s channel: 31.25 kbit/s each, 136 bytes take
+    # 34.8 ms; slots of 25 ms (3 rounds) and 33.3 ms (2) are too short, 50 ms (1) is not
+    fleet = icf_fit(RadioSpec(capacity_bps=250_000, share="fleet"))
+    assert (fleet.rounds, fleet.fits) == (1, True)
+    assert fleet.air_s == pytest.approx(136 * 8 / 31_250)
+    assert fleet.slot_s == pytest.approx(0.05) and fleet.rate_bps == pytest.approx(31_250)
+    # shared by neighbourhoods of 3: 13 ms, three rounds fit; the asked-for cap holds
+    hood = icf_fit(RadioSpec(capacity_bps=250_000, share="neighbours"))
+    assert (hood.rounds, hood.fits) == (3, True)
+    assert icf_fit(RadioSpec(capacity_bps=250_000, share="neighbours"), most=2).rounds == 2
+    # latency counts against the slot: 13 ms + 15 ms no longer fits 25 ms
+    assert icf_fit(RadioSpec(share="neighbours", latency_ms=15.0)).rounds == 2
+    # the slowest follower decides (a degree-4 follower shares with 5)
+    assert icf_fit(RadioSpec(share="neighbours", capacity_bps=180_000),
+                   degrees=np.array([2, 2, 4, 2])).rounds == 2
+
+
+def test_when_nothing_fits_one_round_is_kept_and_said():
+    tiny = icf_fit(RadioSpec(capacity_bps=20_000))
+    assert (tiny.rounds, tiny.fits) == (1, False)
+    text = tiny.describe()
+    assert "does not fit" in text and "\n" not in text
+    assert "does not fit" not in icf_fit(RadioSpec(share="neighbours")).describe()
+    with pytest.raises(ValueError, match="not a range"):
+        fit_rounds(RadioSpec(), RING8, 0.1, 0, lambda r: ICF, ICF)
+
+
+@pytest.mark.parametrize("capacity, share", [(250_000, "fleet"), (250_000, "neighbours"),
+                                             (120_000, "neighbours"), (90_000, "neighbours")])
+def test_the_choice_is_what_the_radio_delivers_in_time(capacity, share):
+    """The rule predicts the radio model: at the rounds it picks no message of 50 steps
+    is late or dropped; one round more and some are (unless it is at its cap)."""
+    spec = RadioSpec(capacity_bps=capacity, share=share)
+    choice = icf_fit(spec, most=6)
+
+    def late(rounds: int) -> int:
+        q = RadioQueues(spec, RING8, 0.1, rounds)
+        bad = 0
+        for k in range(50):
+            for stage in range(rounds + 1):
+                decided, _ = q.offer(k, stage, ICF)
+                bad += int((decided != OK).sum())
+        return bad
+
+    assert choice.fits and late(choice.rounds) == 0
+    if choice.rounds < 6:
+        assert late(choice.rounds + 1) > 0
+
+
+def test_relay_is_sized_by_the_full_window_it_may_carry():
+    sc = scenario(rule="relay", radio='[radio]\nshare = "neighbours"',
+                  budget='budget = "radio"\n[fdi]\nsensor_test = "prediction"')
+    from fleettrack.scenario.budget import round_bytes
+
+    # ring of 8, diameter 4: 3 rounds -> D = 1, so 8 followers x 2 steps of observations
+    assert round_bytes(sc, 3) == int(relay_frames_bytes(8, 16))
+    assert sc.budget is not None and sc.budget.rounds == sc.fusion.iterations
+
+
+def test_the_scenario_field():
+    sc = scenario("[radio]\ncapacity_bps = 250000")
+    assert sc.fusion.iterations == 1 and sc.budget is not None and sc.budget.asked == 3
+    kept = scenario("[radio]\ncapacity_bps = 250000", budget="")
+    assert kept.fusion.iterations == 3 and kept.budget is None
+    # ci's one round is fixed: kept, and the choice says whether it fits
+    ci = scenario("[radio]\ncapacity_bps = 250000", rule="ci")
+    assert ci.fusion.iterations == 3 and ci.budget is not None and ci.budget.rounds == 1
+    with pytest.raises(ScenarioError, match=r"fusion.budget: .*\[radio\]") as e:
+        scenario("")
+    assert "\n" not in str(e.value)
+    with pytest.raises(ScenarioError, match="fusion.budget: 'fit' is not one of none, radio"):
+        scenario(budget='budget = "fit"')
+
+
+def test_a_fitted_fleet_on_one_channel_loses_no_message_and_the_summary_says_why():
+    """The issue's case, short: eight followers on one 250 kbit/s channel. Three rounds:
+    every message late or dropped; fitted (one round): none, and the table shows it."""
+    radio = "[radio]\ncapacity_bps = 250000"
+    asked = evaluate(scenario(radio, budget=""), 2, 1)
+    fitted = evaluate(scenario(radio), 2, 1)
+    assert asked["radio"]["dropped_or_late_fraction"] == 1.0
+    r = fitted["radio"]
+    assert r["queue_drops"] == r["late"] == 0 and r["messages"] == 2 * 8 * 20 * 2
+    assert fitted["fusion"]["budget"]["rounds"] == 1 and fitted["fusion"]["iterations"] == 1
+    assert fitted["mean"]["ratio_to_centralized"] < asked["mean"]["ratio_to_centralized"]
+    row = flatten(fitted)
+    assert row["rounds"] == 1 and row["dropped_or_late_fraction"] == 0.0
+    assert row["bytes_per_follower_per_step"] == pytest.approx(2 * 136, abs=1)
+    assert row["bytes_per_s_per_follower"] == pytest.approx(10 * 2 * 136, rel=0.01)
