@@ -1,5 +1,6 @@
 """`fleettrack report RUN.tlog|RUN_DIR|STUDY.json|STUDY.csv`: the paper's figures and an HTML
-page for one run, or the ratio-against-N figure of a scale study."""
+page for one run, the ratio-against-N figure of a scale study, or the accuracy-against-bytes
+figure and table of a radio-budget sweep (its results.csv)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run", metavar="RUN",
                         help="the run's tlog or its run directory; or a scale study (.json or "
                              ".csv from benchmarks/bench_scale.py --out): the figure of the "
-                             "decentralized/centralized ratio against N, with the bound")
+                             "decentralized/centralized ratio against N, with the bound; or a "
+                             "sweep's results.csv of a scenario with [radio]: accuracy "
+                             "against bytes/s per follower, one panel per N")
     parser.add_argument("--out", metavar="DIR",
                         help="where to write the PNGs and report.html (default RUN_DIR/report; "
                              "for a study, STUDY-report/ beside it)")
@@ -50,6 +53,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def study(path: Path, out: str | None) -> int:
+    from fleettrack.report.budget import BudgetStudyError, budget_report, is_budget_table
     from fleettrack.report.study import StudyError, study_report
 
     from . import console
@@ -58,8 +62,11 @@ def study(path: Path, out: str | None) -> int:
         console.error(f"{path}: no such file")
         return 2
     try:
-        figures = study_report(path, out)
-    except StudyError as exc:
+        if path.suffix.lower() == ".csv" and is_budget_table(path):
+            figures = budget_report(path, out)
+        else:
+            figures = study_report(path, out)
+    except (StudyError, BudgetStudyError) as exc:
         console.error(str(exc))
         return 2
     for written in figures.values():
