@@ -14,12 +14,10 @@ from pathlib import Path
 from typing import Any, cast
 
 from fleettrack.core import limits, models
+from fleettrack.core.budget import BUDGETS, BudgetChoice
 from fleettrack.core.fdi import SENSOR_TESTS, FdiConfig
 from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRuleName
-from fleettrack.core.budget import BUDGETS, BudgetChoice
 from fleettrack.core.radio import CHANNELS, SHARES, RadioSpec
-from fleettrack.scenario.budget import adapts
-from fleettrack.scenario.budget import fit as fit_budget
 from fleettrack.core.rules import FUSION_RULES, check_model
 from fleettrack.core.topology import TOPOLOGIES, Graph, TopologySpec, build, topology_of
 from fleettrack.core.types import FaultKind
@@ -27,6 +25,8 @@ from fleettrack.faults import BY_NAME, SCHEDULED_TYPES
 from fleettrack.mavlink.geo import Home
 from fleettrack.mavlink.ids import MAX_UAV
 from fleettrack.paths import MAX_ACCEL_MPS2, MAX_SPEED_MPS, Leg, ManoeuvrePath
+from fleettrack.scenario.budget import adapts
+from fleettrack.scenario.budget import fit as fit_budget
 
 FAULT_TYPES: dict[str, FaultKind] = SCHEDULED_TYPES
 """Scenario fault types (from the one registry, `fleettrack.faults`)."""
