@@ -135,3 +135,36 @@ def test_a_fitted_fleet_on_one_channel_loses_no_message_and_the_summary_says_why
     assert row["rounds"] == 1 and row["dropped_or_late_fraction"] == 0.0
     assert row["bytes_per_follower_per_step"] == pytest.approx(2 * 136, abs=1)
     assert row["bytes_per_s_per_follower"] == pytest.approx(10 * 2 * 136, rel=0.01)
+
+
+def test_report_draws_a_budget_sweeps_table(tmp_path):
+    from fleettrack.report.budget import (
+        FIGURE,
+        TABLE,
+        BudgetStudyError,
+        budget_report,
+        is_budget_table,
+    )
+    from fleettrack.sweep.table import write
+
+    rows = [{"cell": i, "fleet.uavs": n, "fusion.rule": rule, "fusion.iterations": it,
+             "runs": 2, "seed": 1, "bytes_per_s_per_follower": b, "ratio_to_centralized": q,
+             "nees": 1.0, "rounds": r, "dropped_or_late_fraction": lost}
+            for i, (n, rule, it, r, b, q, lost) in enumerate([
+                (8, "icf", 1, 1, 2710.0, 1.14, 0.0), (8, "icf", 2, 2, 4070.0, 1.06, 0.0),
+                (8, "ci", 1, 1, 2700.0, 1.33, 0.0), (8, "ci", 2, 1, 2700.0, 1.33, 0.0),
+                (16, "relay", 1, 1, 6230.0, 1.94, 0.17)])]
+    _, csv_path = write(rows, tmp_path)
+    assert is_budget_table(csv_path)
+    out = budget_report(csv_path, tmp_path / "rep")
+    assert out[FIGURE].stat().st_size > 10_000
+    text = out[TABLE].read_text()
+    assert text.count("| 8 | ci | 1 |") == 1  # ci asked for 2 flew 1: one point
+    assert "| 16 | relay | 1 | 6,230 | 1.940 | 1.00 | 17.0% |" in text
+    bad = tmp_path / "bad.csv"
+    bad.write_text("cell,bytes_per_s_per_follower\n0,1\n")
+    with pytest.raises(BudgetStudyError, match="needs the columns fleet.uavs"):
+        budget_report(bad)
+    scale = tmp_path / "scale.csv"
+    scale.write_text("topology,n,rule,rounds,bound\nring,8,icf,3,1.0\n")
+    assert not is_budget_table(scale)

@@ -92,7 +92,6 @@ def figure(rows: list[dict[str, Any]]) -> Any:
                             textcoords="offset points", xytext=(4, 4), fontsize=7)
         ax.axhline(1.0, color="grey", lw=0.8)
         ax.set_xscale("log")
-        ax.set_yscale("log")
         ax.set_title(f"N = {n}", fontsize=10)
         ax.set_xlabel("bytes/s per follower")
         ax.grid(True, which="both", alpha=0.3)
