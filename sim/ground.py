@@ -74,7 +74,8 @@ class Ground:
                                            cfg.lockstep)
         self.book = FaultBook(self.n, len(scenario.faults), self.live, scenario.graph)
         self.ground, self.sensors, self.autopilot_codecs = fleet_codecs(self.n, signing_key)
-        self.services = make_services(scenario, world.truth[0, 0], self.home, cfg.plain)
+        self.services = make_services(scenario, world.truth[0, 0], self.home, cfg.plain,
+                                      clock_faults=cfg.clock_faults)
         self.t_s, self.step = 0.0, -1
         self._tick_wall_s = 0.0  # loop time of the last step
         self.sent, self.received, self.sent_unrecorded = (Counter[str]() for _ in range(3))
@@ -92,6 +93,7 @@ class Ground:
         self.scenario_digest = scenario_digest(cfg.scenario_path)
         self.stop, self._barrier = asyncio.Event(), asyncio.Event()
         self.finished, self.timed_out, self.wall_s = False, list[int](), 0.0  # steps
+        self.start_monotonic_s: float | None = None  # the monotonic clock at the run's time 0
         self.pacer: Pacer | None = None
         self.cpu_at_start_s, self.switches_at_start = time.process_time(), context_switches()
         self._var = [(float(v[0]), float(v[1])) for v in world.var_m2]  # each sensor's, m^2
@@ -191,7 +193,7 @@ class Ground:
             await asyncio.sleep(0.05)
         if missing := [i for i in range(1, self.n + 1) if i not in self.joined]:
             log.warning("starting without UAV %s (no heartbeat yet)", missing)
-        start = loop.time()
+        start = self.start_monotonic_s = loop.time()
         self.cpu_at_start_s = time.process_time()
         self.switches_at_start = context_switches()
         period = self.dt / self.cfg.speed
@@ -225,11 +227,13 @@ class Ground:
     def now_s(self) -> float:
         """Simulation time now. Plain autopilots keep wall time between the steps too (the
         world is free-running), so what arrives between two steps is handled, and the
-        streams are stamped, at its own time; otherwise the step's time."""
+        streams are stamped, at its own time: the last step's time plus the wall time since
+        that step was due, so that the autopilots' clocks (TIMESYNC) read true time even
+        while a step runs late; otherwise the step's time."""
         if not self.cfg.plain or self.step < 0:
             return self.t_s
         since = (asyncio.get_running_loop().time() - self._tick_wall_s) * self.cfg.speed
-        return self.t_s + max(0.0, min(since, 0.999 * self.dt))
+        return self.t_s + max(0.0, since)
 
     async def _streams(self) -> None:
         """The streams between steps, so that a link asking for up to 50 Hz gets it."""
@@ -253,7 +257,11 @@ class Ground:
     def _tick(self, k: int) -> None:
         t = float(self.world.t_s[k])
         dt, self.t_s, self.step = t - self.t_s, t, k
-        self._tick_wall_s = asyncio.get_running_loop().time()
+        now = asyncio.get_running_loop().time()
+        # plain: the time of the step on the wall clock's schedule, even when it runs late,
+        # so that the autopilots' clocks read true time between the steps
+        self._tick_wall_s = (min(now, self.pacer.due_s) if self.cfg.plain and self.pacer
+                             else now)
         for idx, f, start in self.schedule.due(t):
             self._record_only(records.scheduled_label_msg(t, idx, f, start))
         truth = records.truth4(self.world.truth[0, k])

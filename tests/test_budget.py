@@ -168,3 +168,23 @@ def test_report_draws_a_budget_sweeps_table(tmp_path):
     scale = tmp_path / "scale.csv"
     scale.write_text("topology,n,rule,rounds,bound\nring,8,icf,3,1.0\n")
     assert not is_budget_table(scale)
+
+
+@pytest.mark.parametrize("rule, capacity", [("icf", 110_000), ("relay", 300_000),
+                                            ("lagsum", 110_000)])
+def test_every_round_rule_fitted_to_a_tight_radio_is_in_time(rule, capacity):
+    """A channel shared by neighbourhoods of 3 on which three rounds' slots are too short
+    for the largest message (icf, lagsum: a 136-byte final; relay: a 352-byte round of
+    two steps of every follower's observations) and two rounds' are not: the fitted
+    fleet's messages all arrive in time, the asked-for three's do not (sizes from each
+    rule's wire layout)."""
+    radio = f'[radio]\ncapacity_bps = {capacity}\nshare = "neighbours"'
+    fdi = '' if rule == "icf" else '\n[fdi]\nsensor_test = "prediction"'
+    fitted = scenario(radio, rule=rule, budget='budget = "radio"' + fdi)
+    asked = scenario(radio, rule=rule, budget=fdi)
+    assert fitted.budget is not None and fitted.budget.fits
+    assert fitted.fusion.rounds == 2 and asked.fusion.rounds == 3
+    good, bad = evaluate(fitted, 2, 1)["radio"], evaluate(asked, 2, 1)["radio"]
+    assert good["late"] == good["queue_drops"] == 0 and good["messages"] == 2 * 8 * 20 * 3
+    if rule != "relay":  # relay is sized by its full window, which its messages rarely
+        assert bad["late"] + bad["queue_drops"] > 0  # fill: its three rounds may fit

@@ -13,7 +13,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from fleettrack.core.budget import BudgetChoice, fit_rounds
+from fleettrack.core.rules.lagsum import window
 from fleettrack.core.rules.relay import max_delay
+from fleettrack.mavlink import lagsum_wire
 from fleettrack.mavlink.wiresize import estimate_frame_bytes, relay_frames_bytes
 
 if TYPE_CHECKING:
@@ -22,13 +24,16 @@ if TYPE_CHECKING:
 
 def round_bytes(sc: Scenario, rounds: int) -> int:
     """The largest round message of the scenario's rule at `rounds` rounds per step: one
-    FLEET_ESTIMATE (icf: its information-form flag set; ci: none), or a relay message
-    holding every observation of its window (N (D + 1), D the delay at `rounds`)."""
+    FLEET_ESTIMATE (icf: its information-form flag set; ci: none), a relay message
+    holding every observation of its window (N (D + 1), D the delay at `rounds`), or a
+    lagsum message of an entry per window step (D + 1), none of them zero."""
     rule = sc.fusion.rule
     if rule == "relay":
         n = sc.n_uavs
         d = max_delay(sc.graph.hops(), rounds)
         return int(relay_frames_bytes(n, n * (d + 1)))
+    if rule == "lagsum":
+        return lagsum_wire.entries_bytes(window(sc.graph.hops(), rounds, sc.fusion.lags) + 1)
     return estimate_frame_bytes(flagged=rule == "icf")
 
 
