@@ -45,7 +45,7 @@ class BudgetChoice:
         if self.fits:
             return head
         return (head + "; it does not fit even at one round: messages will be late "
-                "(lower the fleet's size or run.dt_s's rate, or give the radio more capacity)")
+                "(fewer followers on the channel, a longer run.dt_s or more capacity)")
 
 
 def stage_air_s(spec: RadioSpec, rate_Bps: float, nbytes: int) -> float:
