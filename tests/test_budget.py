@@ -67,8 +67,12 @@ def test_when_nothing_fits_one_round_is_kept_and_said():
     tiny = icf_fit(RadioSpec(capacity_bps=20_000))
     assert (tiny.rounds, tiny.fits) == (1, False)
     text = tiny.describe()
-    assert "does not fit" in text and "\n" not in text
-    assert "does not fit" not in icf_fit(RadioSpec(share="neighbours")).describe()
+    assert "no count of rounds fits" in text and "\n" not in text
+    assert "fits:" not in icf_fit(RadioSpec(share="neighbours")).describe()
+    # messages that shrink with more rounds (a shorter window): the least overrun is taken
+    shrinking = fit_rounds(RadioSpec(capacity_bps=60_000, share="neighbours"), RING8, 0.1, 3,
+                           lambda r: {1: 900, 2: 450, 3: 360}[r], ICF)
+    assert (shrinking.rounds, shrinking.fits) == (2, False)
     with pytest.raises(ValueError, match="not a range"):
         fit_rounds(RadioSpec(), RING8, 0.1, 0, lambda r: ICF, ICF)
 

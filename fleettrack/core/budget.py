@@ -8,8 +8,9 @@ channel's rate (`RadioSpec.shares`), and the radio's latency on top. Every messa
 when the largest, plus the latency, is no longer than a slot: then a queue empties
 within each slot and no message of a fault-free step is late. More rounds bring the
 consensus closer to the centralized estimate, so the rule takes the most that fit, up
-to the scenario's `fusion.iterations`; when not even one round fits it keeps one (every
-round rule needs it) and says so (`BudgetChoice.fits`). A rule whose rounds are fixed
+to the scenario's `fusion.iterations`. When none fits it takes the count whose longest
+message overruns its slot least (one, for messages of a fixed size; relay's and lagsum's
+shrink with more rounds, their window being shorter) and says so (`BudgetChoice.fits`). A rule whose rounds are fixed
 (ci: one; local: none) keeps them, and the choice says whether they fit.
 """
 
@@ -44,7 +45,7 @@ class BudgetChoice:
                 f"{self.rate_bps / 1e3:.1f} kbit/s a follower")
         if self.fits:
             return head
-        return (head + "; it does not fit even at one round: messages will be late "
+        return (head + "; no count of rounds fits: messages will be late "
                 "(fewer followers on the channel, a longer run.dt_s or more capacity)")
 
 
@@ -58,17 +59,23 @@ def fit_rounds(spec: RadioSpec, degrees: np.ndarray, dt_s: float, most: int,
                ) -> BudgetChoice:
     """The most rounds (`least`..`most`) whose messages fit their slots on `spec` for
     followers of `degrees`: `round_bytes(rounds)` is the largest round message at that
-    many rounds, `final_bytes` the largest final. None fits: `least`, `fits` False. (A
-    rule of a fixed number of rounds: `least` = `most`, whether it fits.)"""
+    many rounds, `final_bytes` the largest final. None fits: the count whose longest
+    message overruns its slot least, `fits` False. (A rule of a fixed number of rounds:
+    `least` = `most`, whether it fits.)"""
     if not 0 <= least <= most:
         raise ValueError(f"fusion.iterations: rounds {least}..{most} is not a range")
     rate_Bps = float(np.min(spec.capacity_bps / 8.0 / spec.shares(degrees)))
+    tried = []
     for rounds in range(most, least - 1, -1):
         slot = dt_s / (rounds + 1)
         air = stage_air_s(spec, rate_Bps, final_bytes)
         if rounds:
             air = max(air, stage_air_s(spec, rate_Bps, round_bytes(rounds)))
         choice = BudgetChoice(rounds, most, air <= slot + 1e-12, slot, air, rate_Bps * 8.0)
-        if choice.fits or rounds == least:
+        if choice.fits:
             return choice
-    raise AssertionError("unreachable")
+        tried.append(choice)
+    # none fits: the one whose longest message overruns its slot least (the fewest rounds
+    # of a rule of fixed-size messages; a rule whose window shrinks with more rounds may
+    # take more)
+    return min(tried, key=lambda c: (c.air_s / c.slot_s, c.rounds))
