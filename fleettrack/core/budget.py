@@ -10,8 +10,9 @@ within each slot and no message of a fault-free step is late. More rounds bring 
 consensus closer to the centralized estimate, so the rule takes the most that fit, up
 to the scenario's `fusion.iterations`. When none fits it takes the count whose longest
 message overruns its slot least (one, for messages of a fixed size; relay's and lagsum's
-shrink with more rounds, their window being shorter) and says so (`BudgetChoice.fits`). A rule whose rounds are fixed
-(ci: one; local: none) keeps them, and the choice says whether they fit.
+shrink with more rounds, their window being shorter) and says so (`BudgetChoice.fits`).
+A rule whose rounds are fixed (ci: one; local: none) keeps them, and the choice says
+whether they fit.
 """
 
 from __future__ import annotations
