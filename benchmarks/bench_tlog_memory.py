@@ -38,9 +38,9 @@ root, tool, path, warm, out = sys.argv[1:6]
 sys.path.insert(0, root)
 os.chdir(root)
 import numpy  # noqa
-from fleettrack.tlog import reader
+from fleettrack.tlog import reader, runs
 importlib.import_module(reader.DEFAULT_DIALECT)
-importlib.import_module(reader.RUN_DIALECT)
+importlib.import_module(runs.RUN_DIALECT)
 import fleettrack.evaluation.runlog  # noqa
 module = importlib.import_module({"info": "tools.tlog_info", "score": "tools.score",
                                   "report": "tools.report", "rerun": "tools.rerun"}[tool])

@@ -66,7 +66,8 @@ def check_target_capture(path: str, scenario: object, sysid: int | None, *,
     from pathlib import Path as _Path
 
     from fleettrack.targets import capture_truth
-    from fleettrack.tlog.reader import read_tlog, tlog_verdict
+    from fleettrack.tlog.reader import read_tlog
+    from fleettrack.tlog.runs import tlog_verdict
 
     p = _Path(path)
     if not p.is_file():

@@ -586,7 +586,7 @@ def test_dev_zero_is_refused_within_a_second(command: str) -> None:
     assert len(lines) == 1 and "/dev/zero" in lines[0] and "not a capture" in lines[0], lines
     # and the refusal itself takes well under a second (timed in this process: the
     # subprocess's time is mostly its imports)
-    from fleettrack.tlog.reader import check_one_run
+    from fleettrack.tlog.runs import check_one_run
 
     started = time.perf_counter()
     with pytest.raises(ValueError, match="is a device, not a capture"):
@@ -595,7 +595,7 @@ def test_dev_zero_is_refused_within_a_second(command: str) -> None:
 
 
 def test_a_file_of_zeros_is_refused_without_reading_it_whole(tmp_path: Path) -> None:
-    from fleettrack.tlog.reader import check_capture_file, check_one_run
+    from fleettrack.tlog.runs import check_capture_file, check_one_run
 
     path = tmp_path / "zeros.tlog"
     with path.open("wb") as fh:

@@ -97,7 +97,7 @@ def test_schedule_per_source_keeps_each_vehicles_time() -> None:
 
 
 def test_implausible_stamp_is_retimed_and_gaps_are_capped() -> None:
-    from fleettrack.tlog.reader import check_times
+    from fleettrack.tlog.times import check_times
 
     recs = [_rec(1_000_000 + k * 100_000, _v2(1, k)) for k in range(20)]
     recs[7] = _rec(recs[7].t_us ^ (1 << 60), recs[7].raw)  # a flipped bit: 36,000 years on

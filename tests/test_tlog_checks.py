@@ -13,14 +13,8 @@ import pytest
 
 from fleettrack.cli import main
 from fleettrack.tlog import TlogRecord, read_tlog
-from fleettrack.tlog.reader import (
-    MultiRunError,
-    check_one_run,
-    check_times,
-    run_parts,
-    split_runs,
-    tlog_verdict,
-)
+from fleettrack.tlog.runs import MultiRunError, check_one_run, run_parts, split_runs, tlog_verdict
+from fleettrack.tlog.times import check_times
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = REPO.parent / "shared" / "data" / "ardusub_small.tlog"

@@ -138,7 +138,7 @@ def test_scoring_keeps_under_ten_times_the_record_size(tmp_path: Path) -> None:
     """`load_run` held every frame's offsets and every wanted message's fields before it
     folded them (1.5 KB a 100-byte record); now it folds them as they are read."""
     from fleettrack.evaluation.runlog import load_run
-    from fleettrack.tlog.reader import check_one_run
+    from fleettrack.tlog.runs import check_one_run
 
     warm = tmp_path / "warm"
     warm.mkdir()
@@ -155,7 +155,7 @@ def test_scoring_keeps_under_ten_times_the_record_size(tmp_path: Path) -> None:
 def test_tlog_split_keeps_under_ten_times_the_record_size(tmp_path: Path) -> None:
     """`tlog split` read the whole capture into records (decoded messages and all) before
     writing its parts; now it streams it twice: where the runs start, then the copy."""
-    from fleettrack.tlog.reader import split_runs
+    from fleettrack.tlog.runs import split_runs
 
     one = _run_tlog(tmp_path, 300).read_bytes()
     both = tmp_path / "both.tlog"
@@ -172,7 +172,8 @@ def test_tlog_split_keeps_under_ten_times_the_record_size(tmp_path: Path) -> Non
 def test_replays_streamed_selection_equals_the_old_read(tmp_path: Path) -> None:
     """The replay's two-pass read picks the records, at the times, of the old whole read
     (check_times, repair_times, select_records), and keeps within 10 x a record."""
-    from fleettrack.tlog.reader import check_times, load_dialect
+    from fleettrack.tlog.reader import load_dialect
+    from fleettrack.tlog.times import check_times
     from tools import replay
 
     path = _mutated(SMALL, tmp_path / "m.tlog")

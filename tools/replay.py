@@ -51,7 +51,8 @@ from fleettrack.tlog.schedule import (
 )
 
 if TYPE_CHECKING:
-    from fleettrack.tlog.reader import TimeCheck, TlogCounters, TlogRecord
+    from fleettrack.tlog.reader import TlogCounters, TlogRecord
+    from fleettrack.tlog.times import TimeCheck
 
 logger = logging.getLogger(__name__)
 
@@ -165,7 +166,8 @@ def read_selection(path: Path, dialect: Any, **filters: Any) -> Selection:
     stamp first): per record, a few columns and, for a selected one, its bytes."""
     import dataclasses
 
-    from fleettrack.tlog.reader import TimeColumns, TlogCounters, check_time_columns, iter_tlog
+    from fleettrack.tlog.reader import TlogCounters, iter_tlog
+    from fleettrack.tlog.times import TimeColumns, check_time_columns
 
     counters = TlogCounters()
     cols = TimeColumns()
@@ -537,7 +539,7 @@ def _realtime(args: argparse.Namespace) -> str | None:
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from fleettrack.tlog.reader import tlog_verdict
+    from fleettrack.tlog.runs import tlog_verdict
 
     from .tlog_info import capture_file_error, dialect_of
 

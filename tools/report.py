@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
         console.error(f"{tlog}: no such file")
         return 2
     started = time.perf_counter()
-    from fleettrack.tlog.reader import check_one_run
+    from fleettrack.tlog.runs import check_one_run
 
     try:
         check_one_run(tlog, command="report")  # not a tlog, or several runs: say so

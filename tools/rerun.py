@@ -403,7 +403,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.tolerance >= 0:
         console.error(f"--tolerance must be >= 0, got {args.tolerance}")
         return 2
-    from fleettrack.tlog.reader import check_one_run
+    from fleettrack.tlog.runs import check_one_run
 
     try:
         check_one_run(path, command="rerun")  # not a tlog, or several runs: say so

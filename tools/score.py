@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
     if not path.exists():
         console.error(f"{path}: no such file")
         return 2
-    from fleettrack.tlog.reader import check_one_run
+    from fleettrack.tlog.runs import check_one_run
 
     try:
         check_one_run(path, command="score")  # not a tlog, or several runs: say so

@@ -132,13 +132,9 @@ def summarize(
     Times are the plausible ones (`check_times`): an implausible stamp is replaced by its
     neighbours' for the spans, rates and first/last times. Fix gaps are those longer than
     `max_gap_s` (default `fleettrack.targets.DEFAULT_MAX_GAP_S`)."""
-    from fleettrack.tlog.reader import (
-        GLOBAL_POSITION_FIELDS,
-        POSITION_TYPES,
-        check_times,
-        is_zero_fix,
-        tlog_verdict,
-    )
+    from fleettrack.tlog.reader import GLOBAL_POSITION_FIELDS, POSITION_TYPES, is_zero_fix
+    from fleettrack.tlog.runs import tlog_verdict
+    from fleettrack.tlog.times import check_times
 
     times = check_times(records)
     per_comp: dict[tuple[int, int], _Span] = {}
@@ -209,11 +205,9 @@ def summarize_stream(
     into compact columns (`_Columns`: its stamp, source, kind and time fields, some 40 bytes,
     where a decoded record costs over a kilobyte), the rest is done from those. `counters`
     must be the stream's, complete once it is exhausted. Held equal to `summarize` by a test."""
-    from fleettrack.tlog.reader import (
-        GLOBAL_POSITION_FIELDS,
-        check_time_columns,
-        tlog_verdict,
-    )
+    from fleettrack.tlog.reader import GLOBAL_POSITION_FIELDS
+    from fleettrack.tlog.runs import tlog_verdict
+    from fleettrack.tlog.times import check_time_columns
 
     cols = _Columns()
     for rec in records:
@@ -283,7 +277,7 @@ class _Columns:
     def __init__(self) -> None:
         import array
 
-        from fleettrack.tlog.reader import TimeColumns
+        from fleettrack.tlog.times import TimeColumns
 
         self.times = TimeColumns()
         self.kind = array.array("I")
@@ -589,7 +583,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _split(path: Path, out: Path, err: Any) -> int:
-    from fleettrack.tlog.reader import split_runs
+    from fleettrack.tlog.runs import split_runs
 
     try:
         files = split_runs(path, out)

@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import math
 import mmap
-import os
 import tomllib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
@@ -30,7 +29,7 @@ from fleettrack.mavlink import framing, ids, wiresize
 from fleettrack.mavlink.geo import Home
 from fleettrack.scenario import Scenario, parse_scenario
 from fleettrack.scenario.world import FaultLabel
-from fleettrack.tlog.reader import TlogCounters, iter_tlog
+from fleettrack.tlog.reader import NotClean, TlogCounters, fast_else_robust, iter_tlog
 
 DIALECT = framing.DIALECT_MODULE
 FORMATION_FROM_S = 30.0
@@ -117,55 +116,42 @@ Message = tuple[int, int, int, Any]
 """(message id, system id, component id, the message's fields), one record of a run."""
 
 
-def _fast_messages(path: str | Path, counters: TlogCounters) -> Iterator[Message]:
-    """Walk a fleettrack recorder's tlog and decode only the wanted messages, one record at
-    a time (the file memory-mapped, nothing kept): per record, memory a few times its size.
+def _fast_messages(data: bytes | mmap.mmap, counters: TlogCounters) -> Iterator[Message]:
+    """Walk a fleettrack recorder's tlog (memory-mapped: nothing kept) and decode only the
+    wanted messages, one record at a time: per record, memory a few times its size.
 
-    Checks every wanted packet's CRC; raises RunLogError on anything but clean
-    framing (a cut last record excepted), so that the caller can fall back on the
-    robust reader, which resynchronises over garbage.
+    Checks every wanted packet's CRC; raises `NotClean` on anything but clean framing
+    (a cut last record excepted), so that `fast_else_robust` falls back on the robust
+    reader, which resynchronises over garbage.
     """
-    with open(path, "rb") as fh:
-        if os.fstat(fh.fileno()).st_size == 0:
-            return
-        with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
-            readers = {mid: framing.field_reader(mid) for mid in WANTED}
-            tail = [0]
+    readers = {mid: framing.field_reader(mid) for mid in WANTED}
+    tail = [0]
+    try:
+        for start, end, mid, system, component in framing.iter_tlog_frames(data, tail):
+            counters.records += 1
+            reader = readers.get(mid)
+            if reader is None:
+                continue
             try:
-                for start, end, mid, system, component in framing.iter_tlog_frames(data, tail):
-                    counters.records += 1
-                    reader = readers.get(mid)
-                    if reader is None:
-                        continue
-                    try:
-                        fields = reader.read(data[start:end])
-                    except framing.FrameError as exc:
-                        if "CRC" not in str(exc):
-                            raise RunLogError("undecodable payload") from None
-                        counters.bad_crc += 1
-                        continue
-                    counters.decoded += 1
-                    yield mid, system, component, fields
-            except framing.FrameError:
-                raise RunLogError("framing is not clean") from None
-            if tail[0]:
-                counters.truncated_tail = True
-                counters.tail_bytes = tail[0]
+                fields = reader.read(data[start:end])
+            except framing.FrameError as exc:
+                if "CRC" not in str(exc):
+                    raise NotClean("undecodable payload") from None
+                counters.bad_crc += 1
+                continue
+            counters.decoded += 1
+            yield mid, system, component, fields
+    except framing.FrameError:
+        raise NotClean("framing is not clean") from None
+    if tail[0]:
+        counters.truncated_tail = True
+        counters.tail_bytes = tail[0]
 
 
 def _robust_messages(path: str | Path, counters: TlogCounters) -> Iterator[Message]:
     for rec in iter_tlog(path, dialect=DIALECT, counters=counters):
         if rec.msg is not None and rec.msgid in WANTED:
             yield rec.msgid, rec.sysid, rec.compid, rec.msg
-
-
-def _clean(stream: Iterator[Message]) -> Iterator[Message]:
-    """`stream`, with the fast reader's RunLogError (framing not clean) as `_NotClean`, so
-    that a RunLogError of the fold itself (no header, say) is not taken for one."""
-    try:
-        yield from stream
-    except RunLogError:
-        raise _NotClean from None
 
 
 def _recorded_steps(truth: Mapping[int, Any], est_steps: list[int], sc: Scenario) -> int:
@@ -181,16 +167,11 @@ def _recorded_steps(truth: Mapping[int, Any], est_steps: list[int], sc: Scenario
 def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
     """A run's arrays from its tlog, read as a stream: the fast reader's, or, when the
     framing is not clean, the robust reader's from the start again."""
-    counters = TlogCounters()
-    try:
-        return _load(path, scenario, _fast_messages(path, counters), counters)
-    except _NotClean:
-        counters = TlogCounters()
-        return _load(path, scenario, _robust_messages(path, counters), counters)
-
-
-class _NotClean(Exception):
-    """The fast reader met what only the robust one reads."""
+    fast_counters, robust_counters = TlogCounters(), TlogCounters()
+    return fast_else_robust(
+        path,
+        lambda data: _load(path, scenario, _fast_messages(data, fast_counters), fast_counters),
+        lambda: _load(path, scenario, _robust_messages(path, robust_counters), robust_counters))
 
 
 def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message],
@@ -210,7 +191,7 @@ def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message]
     reasons: dict[str, int] = {}
     estimate_bytes = wiresize.estimate_frame_bytes()
     dt = None
-    for mid, src, comp, m in _clean(stream):
+    for mid, src, comp, m in stream:
         if mid == framing.MSG_STATUSTEXT:
             if getattr(m, "id", 0) == ids.RUN_INFO_STATUSTEXT_ID and src == ids.GROUND_SYSTEM:
                 text = m.text if isinstance(m.text, bytes) else str(m.text).encode()

@@ -2,7 +2,7 @@
 
 Every other module asks this one where a frame starts and ends, which id it
 carries and how its payload is laid out (`codec` for datagrams and streams,
-`tlog.reader` and `evaluation.runlog` for captures); nobody else writes a byte
+`tlog.reader`, `tlog.runs` and `evaluation.runlog` for captures); nobody else writes a byte
 offset or a message id number.
 
 MAVLink 2 frames to and from the generated dialect's message objects, without the detours:

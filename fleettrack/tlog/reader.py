@@ -25,9 +25,13 @@ Two ways in, one walker: `iter_tlog` / `read_tlog` walk a whole file in
 memory (mmap for paths), and `TlogParser` is the sans-IO incremental form
 (`feed(bytes)` -> records, `close()` at EOF), for following a file that is still
 being written; both are `TlogParser.walk`. A capture whose framing is clean is
-also hopped through by `framing.iter_tlog_frames` (`check_one_run` here, and
-`evaluation.runlog.load_run`), which gives the walker's records or refuses: the
-tests hold it to the walker, on the real captures and on synthetic ones.
+also hopped through by `framing.iter_tlog_frames`, which gives the walker's
+records or refuses: `fast_else_robust` is the one pairing of such a fast pass
+with the walker (`runs.check_one_run`, `evaluation.runlog.load_run`), and the
+tests hold the fast pass to the walker, on the real captures and on synthetic ones.
+
+The checks of a capture live beside this module: `times` (are its timestamps
+plausible) and `runs` (is it a tlog at all, one run or several, splitting).
 
 Nothing here reads the clock or touches a socket; zero fixes (lat = lon = 0)
 are records like any other at this layer: see `is_zero_fix`.
@@ -35,26 +39,21 @@ are records like any other at this layer: see `is_zero_fix`.
 
 from __future__ import annotations
 
-import array
 import importlib
 import logging
-import math
 import mmap
 import os
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from types import ModuleType
-from typing import Any
+from typing import Any, TypeVar
 
 from fleettrack.mavlink.framing import (
     MARKERS,
     MIN_PROBE,
-    MSG_STATUSTEXT,
-    FrameError,
     crc_ok,
     is_signed,
-    iter_tlog_frames,
     next_magic,
     packet_ids,
     packet_length,
@@ -531,451 +530,49 @@ def read_tlog(
     return TlogCapture(records=records, counters=counters)
 
 
+# -- a fast pass, else the walker --------------------------------------------------
 
-# -- is it a tlog at all ------------------------------------------------------------
-
-MIN_TLOG_SHARE = 0.5
-"""A file is called a tlog when at least this share of its bytes are records that
-decoded or, for ids the dialect does not know, sit where records would: the 0xFE-filled
-file, random bytes or a text file frame as bad-CRC records or garbage, and fall short."""
+_T = TypeVar("_T")
 
 
-def tlog_verdict(counters: TlogCounters, size_bytes: int, *, dialect: str | None = None
-                 ) -> str | None:
-    """None when a read looks like a tlog (or the file is empty), else one line saying why not,
-    with the figure the heuristic judged (`MIN_TLOG_SHARE`)."""
-    if size_bytes <= 0:
-        return None
-    good = counters.decoded_bytes + counters.unknown_bytes
-    share = good / size_bytes
-    if share >= MIN_TLOG_SHARE and counters.decoded > 0:
-        return None
-    text = (f"not a tlog: only {100 * share:.1f} % of its {size_bytes:,} bytes are MAVLink "
-            f"records that check (a tlog has >= {100 * MIN_TLOG_SHARE:.0f} %); "
-            f"{counters.records:,} framed records, {counters.decoded:,} decoded, "
-            f"{counters.bad_crc:,} with a bad CRC, {counters.skipped_bytes:,} bytes of garbage")
-    if counters.unknown_msgid > counters.decoded:
-        text += (f"; most frames have ids dialect {dialect or DEFAULT_DIALECT} does not know: "
-                 "try --dialect")
-    return text
+class NotClean(Exception):
+    """A fast pass over a capture met what only the walker reads: garbage between
+    records, a frame that does not check, a cut record."""
 
 
-# -- are its timestamps plausible ---------------------------------------------------
-
-DEFAULT_MAX_SKEW_S = 5.0
-"""A record whose timestamp is further than this from its neighbours' (the median of the
-`TIME_WINDOW` records around it) is implausible: a flipped bit in the 8-byte timestamp,
-which no CRC covers. The same bound splits a capture into spans at jumps."""
-
-TIME_WINDOW = 9
-"""Records in the neighbourhood median (odd): up to 4 neighbouring bad stamps are found."""
-
-_BOOT_FIELD = "time_boot_ms"
-_UNIX_FIELD = "time_unix_usec"
-_UNIX_2001_US = 978_307_200_000_000
-
-
-@dataclass(frozen=True, slots=True)
-class TimeJump:
-    """A step between consecutive (plausible) record times larger than the skew bound."""
-
-    index: int  # the record after the step, in file order
-    step_s: float
-
-
-@dataclass(frozen=True, slots=True)
-class TimeCheck:
-    """What the record timestamps of a capture say, and what to believe.
-
-    `implausible` lists the records whose stamp disagrees with its neighbours';
-    `plausible_t_us` is every record's time with those replaced by the neighbours'
-    median. `steps_back` counts every backward step between consecutive plausible times
-    (interleaved sources do that), `jumps_forward`/`jumps_back` the steps beyond the skew
-    bound, which split the capture into `spans_us`; `duration_s` is the spans' total.
-    `field_checked` records carry a time of their own (time_boot_ms per source, or
-    time_unix_usec); `field_disagreements` of them disagree with their stamp by more than
-    the bound."""
-
-    max_skew_s: float
-    records: int
-    implausible: tuple[int, ...]
-    plausible_t_us: tuple[int, ...]
-    steps_back: int
-    steps_back_s: float
-    jumps_forward: tuple[TimeJump, ...]
-    jumps_back: tuple[TimeJump, ...]
-    spans_us: tuple[tuple[int, int], ...]
-    duration_s: float
-    field_checked: int
-    field_disagreements: int
-
-    @property
-    def start_us(self) -> int | None:
-        return min((a for a, _ in self.spans_us), default=None)
-
-    @property
-    def end_us(self) -> int | None:
-        return max((b for _, b in self.spans_us), default=None)
-
-    def as_dict(self, *, limit: int = 50) -> dict[str, Any]:
-        """JSON-ready figures (record lists cut to `limit` entries; counts stay whole)."""
-        return {
-            "max_skew_s": self.max_skew_s,
-            "implausible": len(self.implausible),
-            "implausible_records": list(self.implausible[:limit]),
-            "steps_back": self.steps_back,
-            "steps_back_s": round(self.steps_back_s, 6),
-            "jumps_forward": len(self.jumps_forward),
-            "jumps_back": len(self.jumps_back),
-            "jumps": [{"record": j.index, "step_s": j.step_s}
-                      for j in sorted(self.jumps_forward + self.jumps_back,
-                                      key=lambda j: j.index)[:limit]],
-            "spans": [{"start_us": a, "end_us": b, "duration_s": (b - a) / 1e6}
-                      for a, b in self.spans_us[:limit]],
-            "duration_s": self.duration_s,
-            "field_checked": self.field_checked,
-            "field_disagreements": self.field_disagreements,
-        }
-
-
-def check_times(records: Sequence[TlogRecord], *, max_skew_s: float = DEFAULT_MAX_SKEW_S
-                ) -> TimeCheck:
-    """Check every record's timestamp against its neighbours' and against the time fields
-    inside its message; pure (see `TimeCheck`). `check_time_columns` does it from compact
-    columns, for a capture read as a stream."""
-    cols = TimeColumns()
-    for rec in records:
-        cols.add(rec)
-    return check_time_columns(cols, max_skew_s=max_skew_s)
-
-
-class TimeColumns:
-    """What `check_times` needs of each record, in compact arrays (about 26 bytes a record
-    instead of the record): its stamp, its message's time fields (-1: none) and its
-    source's index in `sources`."""
-
-    __slots__ = ("t_us", "unix_us", "boot_ms", "source", "sources", "_index")
-
-    def __init__(self) -> None:
-        self.t_us: array.array[int] | list[int] = array.array("q")
-        self.unix_us = array.array("q")
-        self.boot_ms = array.array("q")
-        self.source = array.array("H")
-        self.sources: list[tuple[int, int]] = []
-        self._index: dict[tuple[int, int], int] = {}
-
-    def __len__(self) -> int:
-        return len(self.t_us)
-
-    def add(self, rec: TlogRecord) -> None:
+def fast_else_robust(path: str | os.PathLike[str], fast: Callable[[bytes | mmap.mmap], _T],
+                     robust: Callable[[], _T]) -> _T:
+    """`fast(data)` over the capture at `path`, memory-mapped (``b""`` when it is empty);
+    when that raises `NotClean`, `robust()`, which reads the file again from its start
+    with the walker (`iter_tlog`). The one place a fast hop (`framing.iter_tlog_frames`)
+    is paired with the robust reader; whatever `fast` returns must not hold a view of
+    `data`, which is unmapped on return."""
+    with Path(path).open("rb") as fh:
         try:
-            self.t_us.append(rec.t_us)
-        except OverflowError:  # a stamp past 2**63 (garbage, mostly): plain ints from here
-            self.t_us = [*self.t_us, rec.t_us]
-        msg = rec.msg
-        unix = boot = -1
-        src = 0
-        if msg is not None:
-            value = getattr(msg, _UNIX_FIELD, None)
-            if isinstance(value, int) and value > _UNIX_2001_US:
-                unix = value
-            value = getattr(msg, _BOOT_FIELD, None)
-            if isinstance(value, int) and value >= 0:
-                boot = value
-            key = (rec.sysid, rec.compid)
-            src = self._index.get(key, -1)
-            if src < 0:
-                src = self._index[key] = len(self.sources)
-                self.sources.append(key)
-        self.unix_us.append(unix)
-        self.boot_ms.append(boot)
-        self.source.append(src)
+            if os.fstat(fh.fileno()).st_size == 0:
+                return fast(b"")
+            with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
+                return fast(data)
+        except NotClean:
+            pass
+    return robust()
 
-
-def check_time_columns(cols: TimeColumns, *, max_skew_s: float = DEFAULT_MAX_SKEW_S
-                       ) -> TimeCheck:
-    """`check_times` of the records `cols` holds."""
-    import numpy as np
-
-    if not max_skew_s > 0 or not math.isfinite(max_skew_s):
-        raise ValueError(f"max_skew_s must be a positive number, got {max_skew_s!r}")
-    n = len(cols)
-    skew_us = max_skew_s * 1e6
-    t = (np.frombuffer(cols.t_us, dtype=np.int64).astype(np.float64)
-         if isinstance(cols.t_us, array.array) and n else np.array(cols.t_us, dtype=np.float64))
-    bad = np.zeros(n, dtype=bool)
-    ref = t
-    if n >= 3:
-        half = TIME_WINDOW // 2
-        padded = np.concatenate([np.full(half, np.nan), t, np.full(half, np.nan)])
-        windows = np.lib.stride_tricks.sliding_window_view(padded, TIME_WINDOW)
-        ref = np.nanmedian(windows, axis=1)
-        bad = np.abs(t - ref) > skew_us
-    plausible_list = list(cols.t_us)
-    where = np.flatnonzero(bad)
-    for j in where:
-        plausible_list[int(j)] = int(ref[j])
-    # time fields inside the messages: the source's boot clock, or a Unix time
-    checked = disagree = 0
-    last_boot: dict[int, tuple[int, int]] = {}
-    unix_like = n > 0 and float(np.median(np.array(plausible_list, dtype=np.float64))
-                                ) > _UNIX_2001_US
-    t_list = cols.t_us
-    unix_col, boot_col, src_col = cols.unix_us, cols.boot_ms, cols.source
-    for i in range(n):
-        unix = unix_col[i]
-        if unix_like and unix >= 0:
-            checked += 1
-            if abs(t_list[i] - unix) > skew_us:
-                disagree += 1
-            continue
-        boot = boot_col[i]
-        if boot < 0:
-            continue
-        key = src_col[i]
-        prev = last_boot.get(key)
-        last_boot[key] = (plausible_list[i], boot)
-        if prev is None or boot < prev[1]:
-            continue  # first of its source, or the autopilot rebooted
-        checked += 1
-        expected = prev[0] + (boot - prev[1]) * 1000
-        if abs(t_list[i] - expected) > skew_us:
-            disagree += 1
-    steps_back = 0
-    back_s = 0.0
-    fwd: list[TimeJump] = []
-    back: list[TimeJump] = []
-    spans: list[tuple[int, int]] = []
-    lo = hi = plausible_list[0] if n else 0
-    for i in range(1, n):
-        step = plausible_list[i] - plausible_list[i - 1]
-        if step < 0:
-            steps_back += 1
-            back_s -= step / 1e6
-        if abs(step) > skew_us:
-            (fwd if step > 0 else back).append(TimeJump(i, step / 1e6))
-            spans.append((lo, hi))
-            lo = hi = plausible_list[i]
-        else:
-            lo = min(lo, plausible_list[i])
-            hi = max(hi, plausible_list[i])
-    if n:
-        spans.append((lo, hi))
-    return TimeCheck(
-        max_skew_s=max_skew_s, records=n, implausible=tuple(int(i) for i in where),
-        plausible_t_us=tuple(plausible_list), steps_back=steps_back, steps_back_s=back_s,
-        jumps_forward=tuple(fwd), jumps_back=tuple(back), spans_us=tuple(spans),
-        duration_s=sum(b - a for a, b in spans) / 1e6, field_checked=checked,
-        field_disagreements=disagree,
-    )
-
-
-# -- one run or several -------------------------------------------------------------
-
-
-@dataclass(frozen=True, slots=True)
-class RunPart:
-    """One fleettrack run inside a tlog: its records [first, end) in file order."""
-
-    first: int
-    end: int
-    start_us: int
-
-
-class MultiRunError(ValueError):
-    """A tlog holds several runs (concatenated captures); the message says how to split it."""
-
-
-def run_parts(records: Sequence[TlogRecord]) -> list[RunPart]:
-    """The fleettrack runs in a capture: a new run starts at each first chunk of a run
-    header (the simulator's STATUSTEXT, `ids.RUN_INFO_STATUSTEXT_ID`, chunk 0). Records
-    before the first header belong to the first part. Empty for a capture with no header."""
-
-    starts = run_starts(records)
-    if not starts:
-        return []
-    ends = [*starts[1:], len(records)]
-    return [RunPart(a, b, records[a].t_us) for a, b in zip(starts, ends, strict=True)]
-
-
-def run_starts(records: Iterable[TlogRecord]) -> list[int]:
-    """Where `run_parts`' runs start (record indices, the first 0), read from a stream of
-    records that keeps none of them. Empty for a capture with no run header."""
-    from fleettrack.mavlink import ids
-
-    starts = []
-    for i, rec in enumerate(records):
-        m = rec.msg
-        if (m is not None and rec.sysid == ids.GROUND_SYSTEM and rec.msg_type == "STATUSTEXT"
-                and getattr(m, "id", None) == ids.RUN_INFO_STATUSTEXT_ID
-                and getattr(m, "chunk_seq", None) == 0):
-            starts.append(i)
-    if starts:
-        starts[0] = 0
-    return starts
-
-
-RUN_DIALECT = "fleettrack.mavlink.generated.fleettrack"
-
-
-def _quick_parts(data: bytes | mmap.mmap, dialect: ModuleType) -> tuple[list[int], float] | None:
-    """A fast look at a cleanly framed capture: (record indices of the run headers, share
-    of sampled records whose CRC checks), hopping from record to record with
-    `framing.iter_tlog_frames` (the fast walk `TlogParser` is pinned to by the tests) and
-    decoding only the STATUSTEXTs of the ground system. None when the framing is not
-    clean (garbage, a cut record): then only the full reader can tell."""
-    from fleettrack.mavlink import ids
-
-    starts = array.array("q")  # 8 bytes a record, not an int object and a pointer
-    headers: list[int] = []
-    mav = dialect.MAVLink(None)
-    tail = [0]
-    end = 0
-    try:
-        for start, end, msgid, sysid, _ in iter_tlog_frames(data, tail):
-            if msgid == MSG_STATUSTEXT and sysid == ids.GROUND_SYSTEM:
-                try:
-                    m = mav.decode(bytearray(data[start:end]))
-                except Exception:  # noqa: BLE001 - a bad record: not a header
-                    m = None
-                if (m is not None and getattr(m, "id", None) == ids.RUN_INFO_STATUSTEXT_ID
-                        and getattr(m, "chunk_seq", None) == 0):
-                    headers.append(len(starts))
-            starts.append(start)
-    except FrameError:
-        return None
-    if not starts or tail[0] or end != len(data):
-        return None
-    step = max(1, len(starts) // 256)
-    good = tried = 0
-    for at in starts[::step]:
-        raw = data[at:at + (packet_length(data, at) or 0)]
-        cls = dialect.mavlink_map.get(packet_ids(raw)[3])
-        if cls is None:
-            continue
-        tried += 1
-        good += crc_ok(raw, cls.crc_extra)
-    return headers, (good / tried if tried else 0.0)
-
-
-CAPTURE_MAX_BYTES = 4 * 2**30
-"""The largest capture a command reads whole (4 GiB)."""
-HEAD_BYTES = 64 * 1024
-"""How much of a file's start must hold a MAVLink start marker past a record's timestamp
-for the file to be taken for a capture."""
-
-
-def check_capture_file(path: str | os.PathLike[str]) -> int:
-    """The size of `path` if it can be a capture, else ValueError in one line, decided
-    without reading it whole: a regular file (not a device such as /dev/zero, a FIFO or
-    a directory), at most `CAPTURE_MAX_BYTES`, whose first `HEAD_BYTES` hold a MAVLink
-    start marker where a packet can begin (after an 8-byte timestamp)."""
-    import stat
-
-    p = Path(path)
-    try:
-        st = p.stat()
-    except OSError as exc:
-        raise ValueError(f"{p}: cannot read it ({exc.strerror or exc})") from None
-    if not stat.S_ISREG(st.st_mode):
-        kind = ("a directory" if stat.S_ISDIR(st.st_mode) else
-                "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else
-                "a pipe" if stat.S_ISFIFO(st.st_mode) else "not a regular file")
-        raise ValueError(f"{p}: is {kind}, not a capture (a .tlog file)")
-    if st.st_size > CAPTURE_MAX_BYTES:
-        raise ValueError(f"{p}: {st.st_size / 2**30:.1f} GiB is more than the "
-                         f"{CAPTURE_MAX_BYTES / 2**30:g} GiB a capture may be; split it first")
-    with p.open("rb") as fh:
-        head = fh.read(HEAD_BYTES)
-    if not any(bytes([m]) in head[TIMESTAMP_LEN:] for m in MARKERS):
-        raise ValueError(f"{p}: does not start like a capture (no MAVLink packet in its "
-                         f"first {len(head)} bytes): not a tlog")
-    return st.st_size
-
-
-def check_one_run(path: str | os.PathLike[str], *, command: str = "this command") -> None:
-    """Raise ValueError (one line) when `path` is not a tlog, or `MultiRunError` when it holds
-    several fleettrack runs, naming the way out (`fleettrack tlog split`).
-
-    A cleanly framed file is judged by a fast hop through its records (sampled CRCs, the
-    run headers); anything else by the full reader. What is no regular file, or does not
-    start like one, is refused before it is read (`check_capture_file`)."""
-    p = Path(path)
-    size = check_capture_file(p)
-    quick = None
-    if size:
-        with p.open("rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
-            quick = _quick_parts(data, load_dialect(RUN_DIALECT))
-    if quick is not None and quick[1] >= MIN_TLOG_SHARE:
-        firsts_at = quick[0]
-    else:  # the full reader, as a stream: no record kept
-        counters = TlogCounters()
-        firsts_at = run_starts(iter_tlog(p, dialect=RUN_DIALECT, counters=counters))
-        verdict = tlog_verdict(counters, size, dialect=RUN_DIALECT)
-        if verdict is not None:
-            raise ValueError(f"{p}: {verdict}")
-    count = len(firsts_at)
-    firsts = "run headers at records " + ", ".join(map(str, firsts_at[:6])) + (
-        " ..." if count > 6 else "")
-    if count > 1:
-        raise MultiRunError(
-            f"{p} holds {count} runs (concatenated captures; {firsts}): {command} reads one "
-            f"run; split it with `fleettrack tlog split {p}`")
-
-
-def split_runs(path: str | os.PathLike[str], out_dir: str | os.PathLike[str]) -> list[Path]:
-    """Write each run of a multi-run tlog to `out_dir`/<stem>-<k>.tlog, byte for byte (the
-    records as stored; garbage between records is dropped). Returns the files written."""
-    p = Path(path)
-    # two streaming reads, none of the records kept: where the runs start, then the copy
-    starts = run_starts(iter_tlog(p, dialect=RUN_DIALECT)) or [0]
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    written = [out / f"{p.stem}-{k}.tlog" for k in range(1, len(starts) + 1)]
-    part = -1
-    fh = None
-    try:
-        for i, rec in enumerate(iter_tlog(p, dialect=RUN_DIALECT)):
-            while part + 1 < len(starts) and i >= starts[part + 1]:
-                part += 1
-                if fh is not None:
-                    fh.close()
-                fh = written[part].open("wb")
-            assert fh is not None
-            fh.write(rec.t_us.to_bytes(TIMESTAMP_LEN, "big") + rec.raw)
-    finally:
-        if fh is not None:
-            fh.close()
-    for target in written[part + 1:]:  # a run with no record (an empty capture)
-        target.write_bytes(b"")
-    return written
 
 __all__ = [
     "BAD_CRC",
-    "DEFAULT_MAX_SKEW_S",
-    "MultiRunError",
-    "RunPart",
-    "TimeCheck",
-    "TimeJump",
-    "check_capture_file",
-    "check_one_run",
-    "check_time_columns",
-    "check_times",
-    "TimeColumns",
-    "run_parts",
-    "run_starts",
-    "split_runs",
-    "tlog_verdict",
     "DEFAULT_DIALECT",
     "GLOBAL_POSITION_FIELDS",
     "LOCAL_POSITION_TYPES",
     "POSITION_TYPES",
+    "TIMESTAMP_LEN",
     "UNDECODABLE",
     "UNKNOWN_MSGID",
+    "NotClean",
     "TlogCapture",
     "TlogCounters",
     "TlogParser",
     "TlogRecord",
+    "fast_else_robust",
     "is_zero_fix",
     "iter_tlog",
     "load_dialect",

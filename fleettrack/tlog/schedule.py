@@ -143,7 +143,7 @@ def build_schedule(
 def repair_times(records: Sequence[TlogRecord], plausible_t_us: Sequence[int]
                  ) -> list[TlogRecord]:
     """The records with each implausible stamp replaced by its plausible time
-    (`fleettrack.tlog.reader.check_times`)."""
+    (`fleettrack.tlog.times.check_times`)."""
     return [rec if rec.t_us == t else dataclasses.replace(rec, t_us=t)
             for rec, t in zip(records, plausible_t_us, strict=True)]
 
