@@ -238,3 +238,64 @@ def test_no_byte_offset_or_message_id_outside_the_mavlink_package() -> None:
             and str(p.relative_to(ROOT)) not in NOT_YET_ON_FRAMING
             for hit in _wire_literals(p)]
     assert hits == []
+
+
+MAX_MODULE_LINES = 600
+MAX_FUNCTION_LINES = 100
+SIZED = ("fleettrack", "tools", "sim", "companion")
+"""The hand-written code held to the sizes (`generated/` is written by the dialect's
+generator and checked against it elsewhere)."""
+
+LONG_MODULES = {
+    # the scenario file's parser: new sections are being added to it; split it by
+    # section (fleet, sensor, links, faults) once they have landed
+    "fleettrack/scenario/spec.py",
+    # the autopilot model: a FOLLOW mode is being added to it; split the mode
+    # machine from the guidance once it has landed
+    "fleettrack/sim/autopilot.py",
+    # the replay subcommand: its UI and its send loop still share one module
+    "tools/replay.py",
+}
+"""Modules still over `MAX_MODULE_LINES`. This list may only shrink: an entry that is
+no longer over the limit fails the test until it is removed."""
+
+LONG_FUNCTIONS = {
+    # the batch engine's loop, with the two sensor tests written into it: it shrinks
+    # when the tests become a registry the engine iterates
+    "fleettrack/evaluation/batch.py::run_batch",
+    # one branch per scenario section; being extended with new sections
+    "fleettrack/scenario/spec.py::parse_scenario",
+    # `fleettrack up`: flag checks, launch and the wait in one function
+    "tools/up.py::run",
+}
+"""Functions still over `MAX_FUNCTION_LINES` (file::name). May only shrink, as above."""
+
+
+def _sizes() -> tuple[dict[str, int], dict[str, int]]:
+    modules: dict[str, int] = {}
+    functions: dict[str, int] = {}
+    for path in _modules(*SIZED):
+        rel = path.relative_to(ROOT).as_posix()
+        text, tree = _source(path)
+        modules[rel] = len(text.splitlines())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                key = f"{rel}::{node.name}"
+                span = (node.end_lineno or node.lineno) - node.lineno + 1
+                functions[key] = max(span, functions.get(key, 0))
+    return modules, functions
+
+
+def test_no_module_over_600_lines_and_no_function_over_100() -> None:
+    modules, functions = _sizes()
+    long_modules = {m for m, n in modules.items() if n > MAX_MODULE_LINES}
+    long_functions = {f for f, n in functions.items() if n > MAX_FUNCTION_LINES}
+    assert long_modules - LONG_MODULES == set(), (
+        f"over {MAX_MODULE_LINES} lines, split by job: "
+        f"{sorted((m, modules[m]) for m in long_modules - LONG_MODULES)}")
+    assert long_functions - LONG_FUNCTIONS == set(), (
+        f"over {MAX_FUNCTION_LINES} lines, split: "
+        f"{sorted((f, functions[f]) for f in long_functions - LONG_FUNCTIONS)}")
+    assert LONG_MODULES - long_modules == set(), "within the limit now: remove from LONG_MODULES"
+    assert LONG_FUNCTIONS - long_functions == set(), (
+        "within the limit now: remove from LONG_FUNCTIONS")

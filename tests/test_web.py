@@ -111,7 +111,7 @@ def _mutations(obj: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
 def test_the_quick_state_check_is_the_schema() -> None:
     """Oracle: `state_ok` accepts exactly what `validate("state", ...)` accepts."""
     from fleettrack.telemetry.topics import PayloadError
-    from fleettrack.web.view import state_ok
+    from fleettrack.web.checks import state_ok
 
     base = json.loads(_state(3, 1.0, [1, 2, 3, 4], fdi=[verdict_entry("cn", 3, 2, 0.5)],
                              heard=[4], pos_m=[1.0, 2.0], slot_m=[3.0, 4.0],

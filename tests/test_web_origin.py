@@ -24,8 +24,9 @@ from typing import Any
 import pytest
 
 from fleettrack.telemetry.topics import Topics, encode, state_payload, truth_payload
+from fleettrack.web.checks import POSITION_LIMIT_M
 from fleettrack.web.origin import OriginPolicy, split_host
-from fleettrack.web.view import POSITION_LIMIT_M, FleetView, nees2
+from fleettrack.web.view import FleetView, nees2
 from tests.web_helpers import need_browser_and_broker
 
 T = Topics("default")

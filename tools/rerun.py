@@ -278,14 +278,10 @@ def rerun_follower(rec: Recording, uav: int, tolerance: float, strict: bool = Fa
                 continue
             dx, dP = _max_diff(out, ref)
             if max(dx, dP) > tolerance and got and not strict:
-                for keep in _variants(tuple(e.uav for e in got)):
-                    f.restore(ckpt, keep)
-                    trial = f.advance()
-                    tx, tP = _max_diff(trial, ref)
-                    if max(tx, tP) <= tolerance:
-                        out, dx, dP = trial, tx, tP
-                        d.rounds_cut_live += 1
-                        break
+                cut = _cut_live(f, ckpt, tuple(e.uav for e in got), ref, tolerance)
+                if cut is not None:
+                    out, dx, dP = cut
+                    d.rounds_cut_live += 1
                 else:  # no variant reproduces it: keep the one with every delivered message
                     f.restore(ckpt, tuple(e.uav for e in got))
                     out = f.advance()
@@ -308,6 +304,26 @@ def rerun_follower(rec: Recording, uav: int, tolerance: float, strict: bool = Fa
             note_diff(k, t_s)
         for e in delivered(t_us, FINAL_STAGE):
             f.receive(e)
+    _settle(d, tolerance)
+    return d
+
+
+def _cut_live(f: Any, ckpt: Any, senders: tuple[int, ...], ref: Any, tolerance: float
+              ) -> tuple[Any, float, float] | None:
+    """The round redone from `ckpt` with each choice of the delivered messages (as if some
+    arrived after the round closed) until one reproduces `ref`: (its message, its largest
+    differences in x and P), or None when none does (`f` is then left at the last one)."""
+    for keep in _variants(senders):
+        f.restore(ckpt, keep)
+        trial = f.advance()
+        tx, tP = _max_diff(trial, ref)
+        if max(tx, tP) <= tolerance:
+            return trial, tx, tP
+    return None
+
+
+def _settle(d: FollowerDiff, tolerance: float) -> None:
+    """`d`'s verdict and why, from its counts."""
     if d.finals_compared == 0:
         d.verdict, d.why = "differs", "no recorded final estimate to compare"
     elif d.steps_differing:
@@ -320,7 +336,6 @@ def rerun_follower(rec: Recording, uav: int, tolerance: float, strict: bool = Fa
         if d.rounds_cut_live:
             d.why = (f"{d.rounds_cut_live} round(s) reproduced as cut live (a delivered "
                      "neighbour message arrived after the round closed)")
-    return d
 
 
 def _live_counters(tlog: Path, diff: FollowerDiff) -> None:

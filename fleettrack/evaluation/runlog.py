@@ -14,7 +14,7 @@ import json
 import math
 import mmap
 import tomllib
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,7 +29,13 @@ from fleettrack.mavlink import framing, ids, wiresize
 from fleettrack.mavlink.geo import Home
 from fleettrack.scenario import Scenario, parse_scenario
 from fleettrack.scenario.world import FaultLabel
-from fleettrack.tlog.reader import NotClean, TlogCounters, fast_else_robust, iter_tlog
+from fleettrack.tlog.reader import (
+    NotClean,
+    TlogCounters,
+    fast_else_robust,
+    iter_tlog,
+    mapped,
+)
 
 DIALECT = framing.DIALECT_MODULE
 FORMATION_FROM_S = 30.0
@@ -116,14 +122,21 @@ Message = tuple[int, int, int, Any]
 """(message id, system id, component id, the message's fields), one record of a run."""
 
 
-def _fast_messages(data: bytes | mmap.mmap, counters: TlogCounters) -> Iterator[Message]:
-    """Walk a fleettrack recorder's tlog (memory-mapped: nothing kept) and decode only the
-    wanted messages, one record at a time: per record, memory a few times its size.
+def _fast_messages(source: str | Path | bytes | mmap.mmap, counters: TlogCounters
+                   ) -> Iterator[Message]:
+    """Walk a fleettrack recorder's tlog (its bytes, or a path: memory-mapped, nothing kept)
+    and decode only the wanted messages, one record at a time: per record, memory a few
+    times its size.
 
     Checks every wanted packet's CRC; raises `NotClean` on anything but clean framing
     (a cut last record excepted), so that `fast_else_robust` falls back on the robust
     reader, which resynchronises over garbage.
     """
+    if isinstance(source, str | Path):
+        with mapped(source) as data:
+            yield from _fast_messages(data, counters)
+        return
+    data = source
     readers = {mid: framing.field_reader(mid) for mid in WANTED}
     tail = [0]
     try:
@@ -259,20 +272,11 @@ def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message]
         if 0 <= k < K and 1 <= u <= N:
             e, nn, _ = home.to_enu(lat / 1e7, lon / 1e7, sc.home.alt_m)
             Z[k, u - 1] = (e, nn)
-    EX = np.full((K, N, n_state), np.nan)
-    EP = np.full((K, N, n_state, n_state), np.nan)
-    for (k, u), (x, P) in est.items():
-        if 0 <= k < K and 1 <= u <= N and x.shape[0] == n_state:
-            EX[k, u - 1] = x
-            EP[k, u - 1] = P
-    UP = np.full((K, N, 2), np.nan)
-    for k, u, e, nn in pos:
-        if 0 <= k < K and 1 <= u <= N:
-            UP[k, u - 1] = (e, nn)
-    SP = np.full((K, N, 2), np.nan)
-    for k, u, e, nn in sps:
-        if 0 <= k < K and 1 <= u <= N:
-            SP[k, u - 1] = (e, nn)
+    kept = [(k, u, x, P) for (k, u), (x, P) in est.items() if x.shape[0] == n_state]
+    EX = _on_grid((K, N, n_state), ((k, u, x) for k, u, x, _ in kept))
+    EP = _on_grid((K, N, n_state, n_state), ((k, u, P) for k, u, _, P in kept))
+    UP = _on_grid((K, N, 2), ((k, u, (e, nn)) for k, u, e, nn in pos))
+    SP = _on_grid((K, N, 2), ((k, u, (e, nn)) for k, u, e, nn in sps))
     for k, src, dst, stage in drops:
         m = messages.get((k, src, stage))
         if m is not None:
@@ -281,6 +285,16 @@ def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message]
                      _labels(label_events, sc, float(t_s[-1])),
                      sorted(messages.values(), key=lambda m: (m.k, m.stage, m.src)),
                      first_est, counters, sent_bytes, reasons)
+
+
+def _on_grid(shape: tuple[int, ...], items: Iterable[tuple[int, int, Any]]) -> np.ndarray:
+    """An array of `shape` (steps, followers, ...), NaN but for each (step k, follower u,
+    value) of `items` whose k and u are in range, at [k, u - 1]."""
+    out = np.full(shape, np.nan)
+    for k, u, value in items:
+        if 0 <= k < shape[0] and 1 <= u <= shape[1]:
+            out[k, u - 1] = value
+    return out
 
 
 _REASONS = {int(r): r.name.lower() for r in mc.DropReason}

@@ -39,6 +39,7 @@ are records like any other at this layer: see `is_zero_fix`.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import logging
 import mmap
@@ -540,21 +541,30 @@ class NotClean(Exception):
     records, a frame that does not check, a cut record."""
 
 
+@contextlib.contextmanager
+def mapped(path: str | os.PathLike[str]) -> Iterator[bytes | mmap.mmap]:
+    """The file at `path` memory-mapped for reading, while the block runs (``b""`` when it
+    is empty: an empty file cannot be mapped)."""
+    with Path(path).open("rb") as fh:
+        if os.fstat(fh.fileno()).st_size == 0:
+            yield b""
+            return
+        with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            yield data
+
+
 def fast_else_robust(path: str | os.PathLike[str], fast: Callable[[bytes | mmap.mmap], _T],
                      robust: Callable[[], _T]) -> _T:
-    """`fast(data)` over the capture at `path`, memory-mapped (``b""`` when it is empty);
-    when that raises `NotClean`, `robust()`, which reads the file again from its start
-    with the walker (`iter_tlog`). The one place a fast hop (`framing.iter_tlog_frames`)
-    is paired with the robust reader; whatever `fast` returns must not hold a view of
-    `data`, which is unmapped on return."""
-    with Path(path).open("rb") as fh:
-        try:
-            if os.fstat(fh.fileno()).st_size == 0:
-                return fast(b"")
-            with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
-                return fast(data)
-        except NotClean:
-            pass
+    """`fast(data)` over the capture at `path`, memory-mapped (`mapped`); when that raises
+    `NotClean`, `robust()`, which reads the file again from its start with the walker
+    (`iter_tlog`). The one place a fast hop (`framing.iter_tlog_frames`) is paired with
+    the robust reader; whatever `fast` returns must not hold a view of `data`, which is
+    unmapped on return."""
+    try:
+        with mapped(path) as data:
+            return fast(data)
+    except NotClean:
+        pass
     return robust()
 
 
@@ -576,6 +586,7 @@ __all__ = [
     "is_zero_fix",
     "iter_tlog",
     "load_dialect",
+    "mapped",
     "packet_length",
     "read_tlog",
 ]
