@@ -160,7 +160,11 @@ def test_tlog_split_keeps_under_ten_times_the_record_size(tmp_path: Path) -> Non
     one = _run_tlog(tmp_path, 300).read_bytes()
     both = tmp_path / "both.tlog"
     both.write_bytes(one + one)
-    split_runs(both, tmp_path / "warm")
+    warm = tmp_path / "warm"
+    warm.mkdir()
+    small = _run_tlog(warm, 5).read_bytes()
+    (warm / "both.tlog").write_bytes(small + small)
+    split_runs(warm / "both.tlog", warm)  # what is paid once: lazy imports, readers
     records = 2 * len(framing.scan_tlog(one).records)
     files: list[Path] = []
     peak = _peak(lambda: files.extend(split_runs(both, tmp_path / "parts")))
@@ -183,7 +187,9 @@ def test_replays_streamed_selection_equals_the_old_read(tmp_path: Path) -> None:
     times = check_times(capture.records)
     want = replay.select_records(replay.repair_times(capture.records, times.plausible_t_us),
                                  **filters)
-    replay.read_selection(path, dialect, **filters)  # warm-up
+    head = tmp_path / "head.tlog"  # the same damage, in its first 400 kB, and cut short
+    head.write_bytes(path.read_bytes()[:400_000])
+    replay.read_selection(head, dialect, **filters)  # warm-up: lazy imports, readers
     got: list[replay.Selection] = []
     peak = _peak(lambda: got.append(replay.read_selection(path, dialect, **filters)))
     sel = got[0]
