@@ -253,8 +253,6 @@ LONG_MODULES = {
     # the autopilot model: a FOLLOW mode is being added to it; split the mode
     # machine from the guidance once it has landed
     "fleettrack/sim/autopilot.py",
-    # the replay subcommand: its UI and its send loop still share one module
-    "tools/replay.py",
 }
 """Modules still over `MAX_MODULE_LINES`. This list may only shrink: an entry that is
 no longer over the limit fails the test until it is removed."""
