@@ -46,6 +46,7 @@ from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.topology import Graph, TopologySpec, mh_weight, topology_of
 from fleettrack.core.types import (
     FINAL_STAGE,
+    Detection,
     Estimate,
     FaultKind,
     FloatArray,
@@ -210,6 +211,7 @@ class Follower:
         self._round: _Round | None = None
         self._last_obs_s = -np.inf
         self._own_obs: NeighbourObservation | None = None
+        self._detection: Detection | None = None
 
     # -- the graph in force (a range topology: it follows the positions) -----------
 
@@ -266,7 +268,7 @@ class Follower:
     def stage(self) -> int:
         return self._round.stage if self._round else FINAL_STAGE
 
-    def begin_step(self, t_s: float, observation: Observation | None) -> StepStart:
+    def begin_step(self, t_s: float, observation: Observation | Detection | None) -> StepStart:
         if self._round is not None:
             raise RuntimeError("begin_step before the previous step was finished")
         if t_s <= self.filter.t_s and self.counters.steps > 0:
@@ -286,7 +288,13 @@ class Follower:
         self._prev_t_s = self.filter.t_s
         self.filter.predict_to(t_s)
         z = R = None
-        if observation is not None:
+        self._detection = None
+        if isinstance(observation, Detection):
+            # a relative detection goes to the rule's EKF update; the sensor and lost-track
+            # tests, and a model's process-noise estimate, take positions: not this one
+            rules.check_observation(self.rule, "relative")
+            self._detection = observation
+        elif observation is not None:
             z = np.array(observation.z_m)
             v0, v1 = observation.var_m2
             R = np.array([[v0, 0.0], [0.0, v1]])  # np.diag(var_m2), at a third of its cost
@@ -294,8 +302,9 @@ class Follower:
         self._round_obs = []
         self._sensor_test(t_s, z, R, verdicts)
         self._lost_track_test(t_s, verdicts)
-        use = z is not None and not self.isolated
-        if z is not None and not use:
+        seen = z is not None or self._detection is not None
+        use = seen and not self.isolated
+        if seen and not use:
             self.counters.observations_isolated += 1
         if use:
             self.counters.observations_used += 1
@@ -322,6 +331,10 @@ class Follower:
     @property
     def initial(self) -> tuple[FloatArray, FloatArray]:
         return self._x0, self._P0
+
+    @property
+    def detection(self) -> Detection | None:
+        return self._detection
 
     def consensus(self, own: Sequence[float], neighbours: Sequence[RoundMessage],
                   values: Sequence[Sequence[float]]) -> tuple[float, ...]:
@@ -444,7 +457,7 @@ class Follower:
         self._round = None
         return final
 
-    def _fresh(self, obs: Observation, t_s: float) -> bool:
+    def _fresh(self, obs: Observation | Detection, t_s: float) -> bool:
         """An observation belongs to this step and is newer than the last one used."""
         return abs(obs.t_s - t_s) <= TIME_EPS_S and obs.t_s > self._last_obs_s + TIME_EPS_S
 

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import cast
+from typing import Any, cast
 
 import numpy as np
 
-from fleettrack.core import models
-from fleettrack.core.types import FloatArray
+from fleettrack.core import bearing, models
+from fleettrack.core.types import Detection, FloatArray
 
 
 class LateObservationError(ValueError):
@@ -43,6 +43,7 @@ class TrackFilter:
         self.modes = model.adaptation(self.kf.x, self.kf.P)
         """The model's own process-noise estimate, when it has one (`models.AdaptiveCV`)."""
         self._dt = 0.0
+        self._ekf: Any = None
 
     @property
     def x(self) -> FloatArray:
@@ -94,6 +95,23 @@ class TrackFilter:
     def update(self, z: FloatArray, R: FloatArray) -> None:
         """Measurement update (filterpy's Joseph form, kept for numerical symmetry)."""
         self.kf.update(z, R=R)
+
+    def update_detection(self, det: Detection, scale: float = 1.0) -> None:
+        """Measurement update with a relative detection (`core.bearing`), its noise divided
+        by `scale`: filterpy's ExtendedKalmanFilter, linearized at the prediction."""
+        if self._ekf is None:
+            from filterpy.kalman import ExtendedKalmanFilter
+
+            self._ekf = ExtendedKalmanFilter(dim_x=self.kf.x.shape[0], dim_z=1)
+        ekf = self._ekf
+        z, R = bearing.measured(det)
+        ekf.dim_z = z.shape[0]
+        ekf.x = self.kf.x
+        ekf.P = self.kf.P
+        ekf.update(z, bearing.jacobian, bearing.h, R=R / scale, args=(det,), hx_args=(det,),
+                   residual=bearing.residual)
+        self.kf.x = ekf.x
+        self.kf.P = 0.5 * (ekf.P + ekf.P.T)
 
 
 def inv_2x2(S: FloatArray) -> FloatArray:

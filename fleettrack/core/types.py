@@ -187,3 +187,60 @@ class Setpoint:
     t_s: float
     position_m: tuple[float, float]
     velocity_mps: tuple[float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class Detection:
+    """A detection of the target relative to the vehicle, in the local frame at `t_s`.
+
+    `bearing_rad` is the azimuth of the line of sight, clockwise from north (as NED
+    yaw); `elevation_rad` its angle above the horizontal (None: not measured);
+    `range_m` the slant range (None: not measured), each with its noise variance.
+    `vehicle_m` is the vehicle's own position (east, north, up) at the detection's time,
+    from its autopilot. The track's state is horizontal, so an elevation says something
+    only when the target's height `target_up_m` is known (a ground target); without it
+    the elevation is not fused, and a range is taken at the vehicle's own height.
+    A body-frame detection becomes one of these with the vehicle's attitude
+    (`core.bearing.from_body`).
+    """
+
+    t_s: float
+    vehicle_m: tuple[float, float, float]
+    bearing_rad: float
+    bearing_var_rad2: float
+    elevation_rad: float | None = None
+    elevation_var_rad2: float = 0.0
+    range_m: float | None = None
+    range_var_m2: float = 0.0
+    target_up_m: float | None = None
+
+    def __post_init__(self) -> None:
+        _finite("t_s", self.t_s)
+        for v in self.vehicle_m:
+            _finite("vehicle_m", v)
+        _finite("bearing_rad", self.bearing_rad)
+        if not self.bearing_var_rad2 > 0 or not math.isfinite(self.bearing_var_rad2):
+            raise ValueError(f"bearing_var_rad2 must be positive, got {self.bearing_var_rad2}")
+        if self.elevation_rad is not None:
+            _finite("elevation_rad", self.elevation_rad)
+            if not self.elevation_var_rad2 > 0 or not math.isfinite(self.elevation_var_rad2):
+                raise ValueError("elevation_var_rad2 must be positive with an elevation, "
+                                 f"got {self.elevation_var_rad2}")
+        if self.range_m is not None:
+            _finite("range_m", self.range_m)
+            if self.range_m < 0:
+                raise ValueError(f"range_m must be >= 0, got {self.range_m}")
+            if not self.range_var_m2 > 0 or not math.isfinite(self.range_var_m2):
+                raise ValueError("range_var_m2 must be positive with a range, "
+                                 f"got {self.range_var_m2}")
+        if self.target_up_m is not None:
+            _finite("target_up_m", self.target_up_m)
+
+
+ObservationKind = str
+"""What a fusion rule may say it takes: "position" (`Observation`) or "relative"
+(`Detection`)."""
+
+
+def kind_of(observation: Observation | Detection) -> ObservationKind:
+    return "relative" if isinstance(observation, Detection) else "position"

@@ -22,7 +22,13 @@ from collections.abc import Sequence
 from typing import Any, Protocol
 
 from fleettrack.core.kalman import TrackFilter
-from fleettrack.core.types import Contribution, Estimate, FloatArray
+from fleettrack.core.types import (
+    Contribution,
+    Detection,
+    Estimate,
+    FloatArray,
+    ObservationKind,
+)
 
 RoundMessage = Estimate | Contribution
 """The round messages the wire (FLEET_ESTIMATE) carries: ICF's Contribution, CI's Estimate.
@@ -53,6 +59,12 @@ class RuleHost(Protocol):
     @property
     def filter(self) -> TrackFilter: ...
 
+    @property
+    def detection(self) -> Detection | None:
+        """The step's relative detection (`types.Detection`), when its observation is one:
+        then `begin`'s z and R are None and `use` says whether to fuse the detection."""
+        ...
+
     def consensus(self, own: Sequence[float], neighbours: Sequence[Any],
                   values: Sequence[Sequence[float]]) -> tuple[float, ...]:
         """One consensus step over the graph's weights (Metropolis-Hastings)."""
@@ -63,6 +75,9 @@ class FusionRule(Protocol):
     name: str
     flies_live: bool
     """Its round messages have a wire form, which companions put on the wire."""
+    observation_kinds: tuple[ObservationKind, ...]
+    """The observations it fuses: "position" (`types.Observation`), "relative"
+    (`types.Detection`, through the filter's EKF update)."""
 
     def rounds(self, iterations: int) -> int:
         """Message rounds per step before the final estimate."""
@@ -96,9 +111,29 @@ def own_estimate(host: RuleHost, t_s: float, use: bool, z: FloatArray | None,
     estimate a rule that fuses estimates starts from (CI, local)."""
     f = host.filter
     if use:
-        assert z is not None and R is not None
-        f.update(z, R)
+        update(host, z, R, 1.0)
     return Estimate(host.uav, t_s, 0, f.x.copy(), f.P.copy())
+
+
+def update(host: RuleHost, z: FloatArray | None, R: FloatArray | None, scale: float) -> None:
+    """The host's filter updated with the step's observation, its noise divided by
+    `scale`: a position (z, R) or the host's relative detection."""
+    det = host.detection
+    if det is not None:
+        host.filter.update_detection(det, scale)
+    else:
+        assert z is not None and R is not None  # `use`: there is an observation
+        host.filter.update(z, R if scale == 1.0 else R / scale)
+
+
+def check_observation(rule: FusionRule, kind: ObservationKind) -> None:
+    """ValueError (one line) when `rule` does not fuse observations of `kind`."""
+    if kind not in rule.observation_kinds:
+        able = " or ".join(repr(r.name) for r in FUSION_RULES.values()
+                           if kind in r.observation_kinds)
+        raise ValueError(f"fusion rule {rule.name!r} fuses "
+                         f"{' and '.join(rule.observation_kinds)} observations only, not "
+                         f"{kind} detections: use fusion.rule = {able}")
 
 
 def check_model(rule: FusionRule, model: Any) -> None:

@@ -14,6 +14,7 @@ from fleettrack.core.types import Estimate, FloatArray
 class CovarianceIntersection:
     flies_live = True  # its messages are FLEET_ESTIMATEs
     name = "ci"
+    observation_kinds: tuple[str, ...] = ("position", "relative")
 
     def rounds(self, iterations: int) -> int:
         return 1

@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from fleettrack.core import fusion
-from fleettrack.core.rules import RoundMessage, RuleHost
+from fleettrack.core.rules import RoundMessage, RuleHost, update
 from fleettrack.core.types import Contribution, FloatArray
 
 MAX_ITERATIONS = 20
@@ -21,6 +21,7 @@ MAX_ITERATIONS = 20
 class InformationConsensus:
     flies_live = True  # its messages are FLEET_ESTIMATEs
     name = "icf"
+    observation_kinds: tuple[str, ...] = ("position", "relative")
 
     def rounds(self, iterations: int) -> int:
         return iterations
@@ -36,10 +37,11 @@ class InformationConsensus:
               R: FloatArray | None, carry: object) -> tuple[RoundMessage, tuple[float, ...]]:
         # Local contribution: v = J_prior/N x_prior + H'R^-1 z, V = J_prior/N + H'R^-1 H,
         # i.e. 1/N times the information of an update with R/N: use filterpy's update.
+        # A relative detection: the EKF update, whose information is the linearized
+        # H'R^-1 (z - h(x) + H x) at the prediction x.
         f = host.filter
         if use:
-            assert z is not None and R is not None  # `use`: there is an observation
-            f.update(z, R / host.n)
+            update(host, z, R, host.n)
         packed = fusion.pack_information(*fusion.to_information(f.x, host.n * f.P))
         return Contribution(host.uav, t_s, 0, f.x.shape[0], packed), packed
 

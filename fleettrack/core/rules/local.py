@@ -11,6 +11,7 @@ from fleettrack.core.types import Estimate, FloatArray
 class LocalOnly:
     flies_live = True  # its messages are FLEET_ESTIMATEs
     name = "local"
+    observation_kinds: tuple[str, ...] = ("position", "relative")
 
     def rounds(self, iterations: int) -> int:
         return 0

@@ -1,0 +1,102 @@
+"""Relative detections: the measurement model, its EKF update, the rules that take it."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from fleettrack.core import bearing, models
+from fleettrack.core.follower import Follower, FollowerConfig, FusionConfig
+from fleettrack.core.kalman import TrackFilter
+from fleettrack.core.types import Detection
+
+
+def detection(x: np.ndarray, vehicle: tuple[float, float, float], *, elevation: bool = False,
+              rng: bool = False, target_up: float | None = None) -> Detection:
+    az, el, r = bearing.line_of_sight(vehicle, (float(x[0]), float(x[1]), target_up or 0.0))
+    return Detection(1.0, vehicle, az, math.radians(1.0) ** 2,
+                     el if elevation else None, math.radians(1.0) ** 2,
+                     r if rng else None, 4.0, target_up)
+
+
+@pytest.mark.parametrize("elevation,rng,up", [(False, False, None), (True, True, 0.0),
+                                              (False, True, None), (True, False, 2.0)])
+def test_jacobian_is_the_derivative_of_h(elevation, rng, up):
+    x = np.array([12.0, -7.0, 1.0, 2.0])
+    det = detection(np.array([0.0, 0.0]), (3.0, 4.0, 25.0), elevation=elevation, rng=rng,
+                    target_up=up)
+    H = bearing.jacobian(x, det)
+    num = np.empty_like(H)
+    for j in range(4):
+        d = np.zeros(4)
+        d[j] = 1e-6
+        num[:, j] = (bearing.h(x + d, det) - bearing.h(x - d, det)) / 2e-6
+    np.testing.assert_allclose(H, num, atol=1e-8)
+    assert H.shape[0] == 1 + (elevation and up is not None) + rng
+
+
+def test_residual_wraps_the_bearing():
+    a, b = np.array([math.radians(179.0)]), np.array([math.radians(-179.0)])
+    assert bearing.residual(a, b)[0] == pytest.approx(math.radians(-2.0))
+
+
+def test_body_frame_angles_turn_with_the_attitude():
+    # level, yawed east: straight ahead is azimuth 90 deg; 10 deg right of it, 100 deg
+    az, el = bearing.from_body(math.radians(10.0), 0.0, (0.0, 0.0, math.pi / 2))
+    assert math.degrees(az) == pytest.approx(100.0)
+    assert el == pytest.approx(0.0, abs=1e-12)
+    # pitched down 30 deg, the image centre is 30 deg below the horizon
+    az, el = bearing.from_body(0.0, 0.0, (0.0, math.radians(-30.0), 0.0))
+    assert (math.degrees(az), math.degrees(el)) == pytest.approx((0.0, -30.0))
+    g = np.random.default_rng(3)
+    for _ in range(50):
+        att = tuple(g.uniform(-0.5, 0.5, 2)) + (g.uniform(-math.pi, math.pi),)
+        ax, ay = g.uniform(-0.6, 0.6, 2)
+        back = bearing.to_body(*bearing.from_body(ax, ay, att), att)
+        assert back == pytest.approx((ax, ay), abs=1e-9)
+
+
+def test_ekf_update_is_filterpy_ekf_and_the_linearized_information():
+    model = models.ConstantVelocity(0.1)
+    x0 = np.array([10.0, 5.0, 1.0, 0.0])
+    P0 = np.diag([25.0, 25.0, 4.0, 4.0])
+    det = Detection(1.0, (-20.0, 0.0, 10.0), math.radians(80.0), math.radians(1.0) ** 2,
+                    range_m=28.0, range_var_m2=1.0)
+    f = TrackFilter(model, x0, P0, 1.0)
+    f.update_detection(det, scale=2.0)
+    # information form, linearized at the prior: Y+ = Y + H'(R/2)^-1 H,
+    # y+ = Y x0 + H'(R/2)^-1 (z - h(x0) + H x0)
+    z, R = bearing.measured(det)
+    H = bearing.jacobian(x0, det)
+    Ri = np.linalg.inv(R / 2.0)
+    Y = np.linalg.inv(P0) + H.T @ Ri @ H
+    y = np.linalg.inv(P0) @ x0 + H.T @ Ri @ (bearing.residual(z, bearing.h(x0, det)) + H @ x0)
+    np.testing.assert_allclose(f.P, np.linalg.inv(Y), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(f.x, np.linalg.solve(Y, y), rtol=1e-9)
+
+
+def follower(rule: str, uav: int = 1) -> Follower:
+    cfg = FollowerConfig(uav, 4, models.ConstantVelocity(0.1), 0.1, FusionConfig(rule))
+    return Follower(cfg, np.zeros(4), np.diag([100.0, 100.0, 4.0, 4.0]), 0.0)
+
+
+def test_relay_refuses_a_detection_with_one_line():
+    det = Detection(0.1, (30.0, 0.0, 10.0), -math.pi / 2, 1e-4)
+    with pytest.raises(ValueError, match=r"^fusion rule 'relay' fuses position observations "
+                                         r"only.*use fusion.rule = 'icf' or 'ci' or 'local'$"):
+        follower("relay").begin_step(0.1, det)
+
+
+@pytest.mark.parametrize("rule", ["local", "icf", "ci"])
+def test_a_rule_takes_a_detection(rule):
+    f = follower(rule)
+    det = Detection(0.1, (30.0, 0.0, 10.0), math.radians(-80.0), 1e-4)
+    start = f.begin_step(0.1, det)
+    assert f.counters.observations_used == 1
+    est = f.advance() if f.in_step else start.message
+    while f.in_step:
+        est = f.advance()
+    # the bearing moved the estimate off the line of sight it contradicted (north of 0)
+    assert est.x[1] > 0.5
