@@ -136,6 +136,9 @@ def unsupported(scenario: Scenario) -> str | None:
         return ("fdi.neighbour_gate_alpha: the Monte Carlo engine does not model the "
                 "neighbour consistency gate; fly the scenario live (`fleettrack up`), "
                 "or leave the gate off")
+    if scenario.sensor.relative:
+        return ("sensor.kind \"bearing\": the Monte Carlo engine models position sensors "
+                "only; run the per-follower reference (benchmarks/bench_bearing.py)")
     return None
 
 

@@ -18,11 +18,12 @@ import numpy as np
 
 from fleettrack.core.follower import Follower
 from fleettrack.core.radio import OK, RadioQueues
-from fleettrack.core.topology import in_force
-from fleettrack.core.types import Estimate, FloatArray, Observation, Verdict
+from fleettrack.core.topology import formation_layout, in_force
+from fleettrack.core.types import Detection, Estimate, FloatArray, Observation, Verdict
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.scenario import Scenario
+from fleettrack.scenario.detector import detect, heading_to
 from fleettrack.scenario.world import World
 
 
@@ -69,6 +70,32 @@ class _Radio:
         return [bool(v) for v in decided[0] == OK]
 
 
+class _Detector:
+    """A bearing sensor's detections (`scenario.detector`), with the loop closed: each
+    follower holds its formation slot around its own last estimate, its detector
+    pointed at that estimate, and detects the true target from there."""
+
+    def __init__(self, world: World, run: int, x0: FloatArray):
+        sc = world.scenario
+        self.world, self.run = world, run
+        self.layout = formation_layout(sc.n_uavs, sc.radius_m)
+        self.aim = np.broadcast_to(x0[:2], self.layout.shape).copy()
+
+    def fly(self, estimates: FloatArray) -> None:
+        """The step's final estimates (N, n): where each follower aims next."""
+        self.aim = estimates[:, :2].copy()
+
+    def detection(self, k: int, i: int) -> Detection | None:
+        w = self.world
+        aim = (float(self.aim[i, 0]), float(self.aim[i, 1]))
+        at = (aim[0] + float(self.layout[i, 0]), aim[1] + float(self.layout[i, 1]))
+        truth = w.truth[self.run, k]
+        assert w.detector_noise is not None
+        e, b = w.detector_noise[self.run, k, i].tolist()
+        return detect(w.scenario.sensor, float(w.t_s[k]), (*at, 0.0), heading_to(at, aim),
+                      (float(truth[0]), float(truth[1]), 0.0), (e, b))
+
+
 def run_reference(world: World, run: int) -> RunResult:
     sc = world.scenario
     N, K = sc.n_uavs, world.steps
@@ -91,6 +118,7 @@ def run_reference(world: World, run: int) -> RunResult:
                 if world.link_ok[run, k, stage, i, side] and (aired is None or aired[j - 1]):
                     f.receive(messages[j - 1])
 
+    detector = _Detector(world, run, x0) if world.detector_noise is not None else None
     slots = sc.graph
     dynamic = world.positions is not None
     for k in range(K):
@@ -102,8 +130,10 @@ def run_reference(world: World, run: int) -> RunResult:
                 f.set_links(t, now)
         messages = []
         for i, f in enumerate(followers):
-            obs = None
-            if world.delivered[run, k, i]:
+            obs: Observation | Detection | None = None
+            if detector is not None:
+                obs = detector.detection(k, i) if world.delivered[run, k, i] else None
+            elif world.delivered[run, k, i]:
                 z = world.z[run, k, i]
                 obs = Observation(t, (float(z[0]), float(z[1])), tuple(world.var_m2[i]))
             before = f.counters.observations_used
@@ -119,4 +149,6 @@ def run_reference(world: World, run: int) -> RunResult:
             assert isinstance(m, Estimate)  # the step's final
             xs[k, i] = m.x
             Ps[k, i] = m.P
+        if detector is not None:
+            detector.fly(xs[k])
     return RunResult(xs, Ps, tuple(verdicts), used)

@@ -17,7 +17,7 @@ from fleettrack.core import limits, models
 from fleettrack.core.fdi import SENSOR_TESTS, FdiConfig
 from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRuleName
 from fleettrack.core.radio import CHANNELS, SHARES, RadioSpec
-from fleettrack.core.rules import FUSION_RULES, check_model
+from fleettrack.core.rules import FUSION_RULES, check_model, check_observation
 from fleettrack.core.topology import TOPOLOGIES, Graph, TopologySpec, build, topology_of
 from fleettrack.core.types import FaultKind
 from fleettrack.faults import BY_NAME, SCHEDULED_TYPES
@@ -61,6 +61,19 @@ class SensorSpec:
     """Observations per second (None: one every step)."""
     gaps_s: tuple[tuple[float, float], ...] = ()
     """[start, end) intervals in which no follower gets an observation."""
+    kind: str = "position"
+    """"position" (the target's position, sigma_m per axis) or "bearing" (a detector on
+    each follower: the line of sight to the target, `core.types.Detection`)."""
+    bearing_sigma_deg: float = 1.0
+    fov_deg: float = 90.0
+    """The detector's horizontal field of view, centred on the vehicle's heading."""
+    max_range_m: float = 200.0
+    range_sigma_m: float | None = None
+    """With a number, the detector also measures the range with this sigma."""
+
+    @property
+    def relative(self) -> bool:
+        return self.kind == "bearing"
 
     def schedule(self, t_s: Any, dt_s: float) -> Any:
         """(K,) bool: an observation is due at step times `t_s`."""
@@ -428,7 +441,21 @@ def _sensor(sensor: _Table, dt: float, duration: float) -> SensorSpec:
                                     f"0 <= start_s < end_s <= "
                                     f"{limits.LIMITS['time_s'].hi:g}, got {limits.shown(g)}")
             gaps.append((float(g[0]), float(g[1])))
-    return SensorSpec(sigma_m=sigma, rate_hz=rate, gaps_s=tuple(gaps))
+    kind = sensor.choice("kind", "position", SENSOR_KINDS)
+    if kind == "position":
+        return SensorSpec(sigma_m=sigma, rate_hz=rate, gaps_s=tuple(gaps))
+    rng = sensor._raw("range_sigma_m")
+    return SensorSpec(
+        sigma_m=sigma, rate_hz=rate, gaps_s=tuple(gaps), kind=kind,
+        bearing_sigma_deg=sensor.number("bearing_sigma_deg", 1.0, lo=0.0, lo_open=True,
+                                        hi=45.0),
+        fov_deg=sensor.number("fov_deg", 90.0, lo=0.0, lo_open=True, hi=360.0),
+        max_range_m=sensor.number("max_range_m", 200.0, lo=0.0, lo_open=True, hi=1e5),
+        range_sigma_m=None if rng is None else sensor.number("range_sigma_m", 1.0, lo=0.0,
+                                                             lo_open=True, hi=1e4))
+
+
+SENSOR_KINDS = ("position", "bearing")
 
 
 def _radio(radio: _Table, dt: float) -> RadioSpec:
@@ -556,7 +583,8 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
             min_samples=min_samples,
             # the neighbour-observation test, which no manoeuvre fools, unless there is
             # nothing to compare with (fusion "local" sends no first-round messages)
-            sensor_test=fdi.choice("sensor_test", "prediction" if rule in ("local", "relay")
+            sensor_test=fdi.choice("sensor_test", "prediction"
+                                   if rule in ("local", "relay") or sens.relative
                                    else "neighbours", tuple(SENSOR_TESTS)),
             neighbour_gate_alpha=fdi.number("neighbour_gate_alpha", 0.0, lo=0.0, hi=0.5),
         ),
@@ -575,6 +603,8 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         raise ScenarioError("fdi.sensor_test: \"neighbours\" compares each follower with what "
                             "its neighbours observed, which fusion.rule \"local\" never sends; "
                             "use sensor_test = \"prediction\" or fusion icf / ci")
+    if sens.relative:
+        check_relative(scenario)
     if scenario.fdi.neighbour_gate_alpha and scenario.fusion.rule == "relay":
         raise ScenarioError("fdi.neighbour_gate_alpha: fusion.rule \"relay\" sends "
                             "observations, not estimates, and the gate tests estimates; "
@@ -603,6 +633,22 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     check_size(scenario)
     check_extent(scenario)
     return scenario
+
+
+def check_relative(scenario: Scenario) -> None:
+    """ScenarioError (one line) for what a detector's observations cannot run with."""
+    try:
+        check_observation(scenario.fusion.kind, "relative")
+    except ValueError as exc:
+        raise ScenarioError(f"sensor.kind \"bearing\": {exc}") from None
+    if scenario.target.model == "adaptive":
+        raise ScenarioError("sensor.kind \"bearing\": the adaptive model estimates its "
+                            "process noise from position observations; set "
+                            "target.model = \"cv\" (or \"lti\")")
+    if scenario.fdi.sensor_test == "neighbours":
+        raise ScenarioError("fdi.sensor_test: \"neighbours\" reads a neighbour's position "
+                            "observation out of its message, and a detection is a bearing; "
+                            "use sensor_test = \"prediction\"")
 
 
 def check_extent(scenario: Scenario) -> None:

@@ -26,6 +26,8 @@ BoolArray = np.ndarray
 
 RADIO_STREAM = 0x7AD10
 """The spawn key that sets a run's radio loss apart from its other draws."""
+DETECTOR_STREAM = 0xBEA21
+"""The spawn key of a bearing sensor's noise draws, apart from the run's other draws."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,6 +69,11 @@ class World:
     # (K, D, N) (`topology.in_force`; link_ok is already masked with it). None otherwise.
     positions: FloatArray | None = None
     in_range: BoolArray | None = None
+    # a bearing sensor (`[sensor] kind = "bearing"`): the standard normal draws of each
+    # detection's noise (R, K, N, 2: bearing, range). Where the vehicle is, hence what it
+    # detects, depends on its own estimate: the per-follower reference closes that loop
+    # (`scenario.detector`); `z` is then unused. None for a position sensor.
+    detector_noise: FloatArray | None = None
 
     @property
     def runs(self) -> int:
@@ -192,9 +199,14 @@ def generate(scenario: Scenario, runs: int, seed: int, first_run: int = 0,
     for fault in scenario.faults:
         _apply_fault(fault, scenario, t, rngs, z, delivered, link_ok, sigma)
 
+    noise = None
+    if scenario.sensor.relative:
+        noise = np.stack([np.random.default_rng(np.random.SeedSequence(
+            c.entropy, spawn_key=(*c.spawn_key, DETECTOR_STREAM))).standard_normal((K, N, 2))
+            for c in children])
     var = np.full((N, 2), sigma**2)
     return World(scenario, t, truth_arr, z, var, delivered, link_ok, fault_labels(scenario),
-                 positions, in_range)
+                 positions, in_range, noise)
 
 
 def _apply_fault(fault: FaultSpec, scenario: Scenario, t: FloatArray, rngs: list,
