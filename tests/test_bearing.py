@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import re
+import tomllib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,6 +15,10 @@ from fleettrack.core import bearing, models
 from fleettrack.core.follower import Follower, FollowerConfig, FusionConfig
 from fleettrack.core.kalman import TrackFilter
 from fleettrack.core.types import Detection
+from fleettrack.evaluation.montecarlo import evaluate
+from fleettrack.evaluation.relative import score_relative
+from fleettrack.scenario import ScenarioError, load_scenario, parse_scenario
+from fleettrack.scenario.detector import detect
 
 
 def detection(x: np.ndarray, vehicle: tuple[float, float, float], *, elevation: bool = False,
@@ -100,3 +108,70 @@ def test_a_rule_takes_a_detection(rule):
         est = f.advance()
     # the bearing moved the estimate off the line of sight it contradicted (north of 0)
     assert est.x[1] > 0.5
+
+
+# -- the scenario's detector and the per-follower reference ------------------------------
+
+BEARING = Path(__file__).resolve().parents[1] / "scenarios" / "bearing.toml"
+
+
+def bearing_scenario(**changes: object) -> str:
+    """scenarios/bearing.toml with `table__key=value` set (replaced, or added)."""
+    text = BEARING.read_text()
+    for key, value in changes.items():
+        table, name = key.split("__")
+        line = re.compile(rf"^{name} = .*$", re.M)
+        section = text.index(f"[{table}]\n")
+        found = line.search(text, section)
+        if found is not None and "\n[" not in text[section + 1:found.start()]:
+            text = text[:found.start()] + f"{name} = {value}" + text[found.end():]
+        else:
+            text = text.replace(f"[{table}]\n", f"[{table}]\n{name} = {value}\n", 1)
+    return text
+
+
+@pytest.mark.parametrize("changes,message", [
+    ({"fusion__rule": '"relay"'}, r"^sensor.kind \"bearing\": fusion rule 'relay' fuses "
+                                  r"position observations only"),
+    ({"fdi__sensor_test": '"neighbours"'}, r"^fdi.sensor_test: \"neighbours\" reads"),
+    ({"sensor__fov_deg": "0"}, r"^sensor.fov_deg: must be > 0"),
+    ({"sensor__kind": '"sonar"'}, r"^sensor.kind: 'sonar' is not one of position, bearing"),
+])
+def test_a_bearing_scenario_refuses_what_cannot_run(changes, message):
+    with pytest.raises(ScenarioError, match=message):
+        parse_scenario(tomllib.loads(bearing_scenario(**changes)))
+
+
+def test_the_adaptive_model_and_the_batch_engine_say_no():
+    text = BEARING.read_text().replace('model = "cv"', 'model = "adaptive"')
+    with pytest.raises(ScenarioError, match=r"^sensor.kind \"bearing\": the adaptive model"):
+        parse_scenario(tomllib.loads(text))
+    sc = load_scenario(BEARING)
+    with pytest.raises(ValueError, match=r"^sensor.kind \"bearing\": the Monte Carlo engine "
+                                         r"models position sensors only"):
+        evaluate(sc, 1, 1)
+
+
+def test_the_detector_sees_only_inside_its_field_of_view_and_range():
+    sensor = load_scenario(BEARING).sensor  # 90 deg, 200 m
+    noise = (0.0, 0.0)
+    ahead = detect(sensor, 1.0, (0.0, 0.0, 0.0), 0.0, (10.0, 50.0, 0.0), noise)
+    assert ahead is not None and ahead.bearing_rad == pytest.approx(math.atan2(10.0, 50.0))
+    assert ahead.range_m is None
+    assert detect(sensor, 1.0, (0.0, 0.0, 0.0), 0.0, (60.0, 50.0, 0.0), noise) is None  # 50 deg
+    assert detect(sensor, 1.0, (0.0, 0.0, 0.0), 0.0, (0.0, 201.0, 0.0), noise) is None
+    assert detect(sensor, 1.0, (0.0, 0.0, 0.0), math.pi, (0.0, -150.0, 0.0), noise) is not None
+    noisy = detect(sensor, 1.0, (0.0, 0.0, 0.0), 0.0, (0.0, 50.0, 0.0), (2.0, 0.0))
+    assert noisy is not None and math.degrees(noisy.bearing_rad) == pytest.approx(2.0)
+
+
+def test_fused_bearings_hold_the_track_that_one_follower_loses():
+    sc = load_scenario(BEARING)
+    sc = dataclasses.replace(sc, duration_s=30.0, score_from_s=10.0)
+    fused = score_relative(sc, 1, 7)
+    assert fused.fleet_rmse_m < 1.5
+    assert fused.nees.min() > 0.7 and fused.nees.max() < 1.5
+    assert fused.lost_runs.sum() == 0 and fused.detected.min() == 1.0
+    alone = score_relative(dataclasses.replace(sc, fusion=FusionConfig("local", 3)), 1, 7)
+    assert alone.lost_runs.sum() >= sc.n_uavs // 2
+    assert alone.fleet_rmse_m > 10.0
