@@ -17,6 +17,7 @@ from fleettrack.core.kalman import TrackFilter
 from fleettrack.core.types import Detection
 from fleettrack.evaluation.montecarlo import evaluate
 from fleettrack.evaluation.relative import score_relative
+from fleettrack.mavlink import messages
 from fleettrack.scenario import ScenarioError, load_scenario, parse_scenario
 from fleettrack.scenario.detector import detect
 
@@ -175,3 +176,56 @@ def test_fused_bearings_hold_the_track_that_one_follower_loses():
     alone = score_relative(dataclasses.replace(sc, fusion=FusionConfig("local", 3)), 1, 7)
     assert alone.lost_runs.sum() >= sc.n_uavs // 2
     assert alone.fleet_rmse_m > 10.0
+
+
+# -- LANDING_TARGET on the wire ----------------------------------------------------------
+
+
+def test_a_landing_target_decodes_to_the_line_of_sight_it_was_made_from():
+    from fleettrack.mavlink.codec import Codec
+    from fleettrack.mavlink.generated import fleettrack as dialect
+
+    tx, rx = Codec(1, 191), Codec(2, 191)
+    g = np.random.default_rng(11)
+    for _ in range(20):
+        vehicle = (float(g.uniform(-50, 50)), float(g.uniform(-50, 50)), 20.0)
+        target = (vehicle[0] + float(g.uniform(-40, 40)), vehicle[1] + float(g.uniform(-40, 40)),
+                  0.0)
+        az, el, rng = bearing.line_of_sight(vehicle, target)
+        att = (float(g.uniform(-0.2, 0.2)), float(g.uniform(-0.2, 0.2)), az + g.uniform(-0.5, 0.5))
+        ax, ay = bearing.to_body(az, el, att)
+        sent = messages.landing_target_msg(2.5, ax, ay, distance_m=rng)
+        local = dialect.MAVLink_local_position_ned_message(2500, vehicle[1], vehicle[0],
+                                                           -vehicle[2], 0.0, 0.0, 0.0)
+        attitude = dialect.MAVLink_attitude_message(2500, *att, 0.0, 0.0, 0.0)
+        [got, lp, at] = rx.decode(b"".join(tx.encode(m) for m in (sent, local, attitude)))
+        pose = messages.pose_from_msgs(lp, at)
+        det = messages.detection_from_landing_target(got, pose, 1e-4, range_var_m2=1.0,
+                                                     elevation_var_rad2=1e-4, target_up_m=0.0)
+        assert det.t_s == 2.5 and det.vehicle_m == pytest.approx(vehicle, abs=1e-5)
+        assert bearing.wrap(det.bearing_rad - az) == pytest.approx(0.0, abs=1e-5)  # float32
+        assert det.elevation_rad == pytest.approx(el, abs=1e-5)
+        assert det.range_m == pytest.approx(rng, rel=1e-6)
+        # the model at the true target predicts what was measured
+        z, _ = bearing.measured(det)
+        r = bearing.residual(z, bearing.h(np.array([target[0], target[1], 0.0, 0.0]), det))
+        np.testing.assert_allclose(r, 0.0, atol=1e-4)
+    # no range configured (or distance 0): a bearing and nothing more
+    bare = rx.decode(tx.encode(messages.landing_target_msg(1.0, 0.1, 0.0)))[0]
+    det = messages.detection_from_landing_target(bare, pose, 1e-4, range_var_m2=1.0)
+    assert det.range_m is None and det.elevation_rad is None
+
+
+def test_a_landing_target_in_another_frame_is_refused():
+    with pytest.raises(ValueError, match=r"^LANDING_TARGET frame must be MAV_FRAME_BODY_FRD"):
+        messages.landing_target_msg(1.0, 0.0, 0.0, frame=8)
+    msg = messages.landing_target_msg(1.0, 0.0, 0.0)
+    msg.frame = 8
+    pose = messages.VehiclePose((0.0, 0.0, 10.0), (0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match=r"^LANDING_TARGET frame 8 is neither"):
+        messages.detection_from_landing_target(msg, pose, 1e-4)
+    # a local-frame detection is not turned by the attitude: angle_x is the azimuth
+    local = messages.landing_target_msg(1.0, 0.3, 0.0, frame=1)
+    turned = messages.VehiclePose((0.0, 0.0, 10.0), (0.1, 0.2, 2.0))
+    assert messages.detection_from_landing_target(local, turned, 1e-4).bearing_rad == \
+        pytest.approx(0.3, abs=1e-6)

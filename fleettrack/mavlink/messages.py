@@ -1,5 +1,6 @@
 """Core values to MAVLink messages and back: estimates, verdicts, observations
-(FOLLOW_TARGET, GLOBAL_POSITION_INT) and the target's truth.
+(FOLLOW_TARGET, GLOBAL_POSITION_INT), relative detections (LANDING_TARGET, with the
+vehicle's pose from LOCAL_POSITION_NED and ATTITUDE) and the target's truth.
 
 Precision. Times travel as integer microseconds (`time_usec`: the core's
 `t_s` is quantised to 1 µs) or milliseconds (FOLLOW_TARGET.timestamp,
@@ -22,6 +23,7 @@ from fleettrack.core.limits import LIMITS
 from fleettrack.core.types import (
     FINAL_STAGE,
     Contribution,
+    Detection,
     Estimate,
     FaultKind,
     FloatArray,
@@ -314,6 +316,87 @@ def _near_home(east: float, north: float) -> None:
     if not (_POSITION.contains(east) and _POSITION.contains(north)):
         raise ValueError(f"observation ({east:.0f}, {north:.0f}) m from home is outside "
                          f"{_POSITION.describe()}")
+
+
+# --- LANDING_TARGET: a detector's relative detection (standard message) ---
+
+LANDING_TARGET_FRAMES = (dialect.MAV_FRAME_BODY_FRD, dialect.MAV_FRAME_LOCAL_NED)
+"""The frames a LANDING_TARGET's angles may be in here: the sensor's (body FRD: the
+vehicle's attitude turns them), or the local NED frame (angles from north and level)."""
+
+
+def landing_target_msg(t_s: float, angle_x_rad: float, angle_y_rad: float, *,
+                       distance_m: float | None = None,
+                       frame: int = dialect.MAV_FRAME_BODY_FRD, target_num: int = 0
+                       ) -> Message:
+    """A standard LANDING_TARGET carrying one detection: the target's angular offsets
+    from the centre of a forward-looking sensor's image (`core.bearing.from_body`: image
+    x right, image y down; the ray is (1, tan angle_x, tan angle_y) in `frame`), and
+    its distance when the sensor measures one (0 when not: MAVLink gives no "unknown").
+    `time_usec` = t_s in microseconds, type VISION_OTHER, position_valid 0."""
+    if frame not in LANDING_TARGET_FRAMES:
+        raise ValueError(f"LANDING_TARGET frame must be MAV_FRAME_BODY_FRD (12) or "
+                         f"MAV_FRAME_LOCAL_NED (1), got {frame}")
+    return dialect.MAVLink_landing_target_message(
+        s_to_usec(t_s), uint("target_num", target_num, 8), frame,
+        f32("angle_x_rad", angle_x_rad), f32("angle_y_rad", angle_y_rad),
+        0.0 if distance_m is None else f32("distance_m", distance_m), 0.0, 0.0,
+        type=dialect.LANDING_TARGET_TYPE_VISION_OTHER)
+
+
+@dataclass(frozen=True, slots=True)
+class VehiclePose:
+    """Where the vehicle is and how it is turned, from its own autopilot's
+    LOCAL_POSITION_NED (as local ENU: the autopilot's origin is the run's home) and
+    ATTITUDE (roll, pitch, yaw, radians)."""
+
+    position_m: tuple[float, float, float]
+    attitude_rad: tuple[float, float, float]
+
+
+def pose_from_msgs(local_position_ned: Any, attitude: Any) -> VehiclePose:
+    """The pose of LOCAL_POSITION_NED (x north, y east, z down) and ATTITUDE."""
+    p, a = local_position_ned, attitude
+    values = (p.x, p.y, p.z, a.roll, a.pitch, a.yaw)
+    if not all(map(math.isfinite, values)):
+        raise ValueError(f"vehicle pose holds a non-finite value: {values}")
+    return VehiclePose((float(p.y), float(p.x), -float(p.z)),
+                       (float(a.roll), float(a.pitch), float(a.yaw)))
+
+
+def detection_from_landing_target(msg: Any, pose: VehiclePose, bearing_var_rad2: float, *,
+                                  range_var_m2: float | None = None,
+                                  elevation_var_rad2: float | None = None,
+                                  target_up_m: float | None = None) -> Detection:
+    """The Detection (local frame, `core.types`) of a LANDING_TARGET seen from `pose`.
+
+    LANDING_TARGET carries no noise: the detector's variances are given (the bearing's;
+    the range's to use a distance > 0; the elevation's, with the target's height, to use
+    the elevation). A body-frame detection is turned by the pose's attitude
+    (`core.bearing.from_body`); a local one is not. ValueError on another frame, or
+    non-finite angles.
+    """
+    from fleettrack.core.bearing import from_body
+
+    if msg.frame not in LANDING_TARGET_FRAMES:
+        raise ValueError(f"LANDING_TARGET frame {msg.frame} is neither MAV_FRAME_BODY_FRD "
+                         f"(12) nor MAV_FRAME_LOCAL_NED (1)")
+    ax, ay = float(msg.angle_x), float(msg.angle_y)
+    if not (math.isfinite(ax) and math.isfinite(ay)) or max(abs(ax), abs(ay)) >= math.pi / 2:
+        raise ValueError(f"LANDING_TARGET angles ({ax}, {ay}) rad are not in (-pi/2, pi/2)")
+    attitude = pose.attitude_rad if msg.frame == dialect.MAV_FRAME_BODY_FRD else (0.0, 0.0, 0.0)
+    az, el = from_body(ax, ay, attitude)
+    distance = float(msg.distance)
+    use_range = range_var_m2 is not None and math.isfinite(distance) and distance > 0
+    use_el = elevation_var_rad2 is not None and target_up_m is not None
+    return Detection(
+        t_s=usec_to_s(msg.time_usec), vehicle_m=pose.position_m, bearing_rad=az,
+        bearing_var_rad2=bearing_var_rad2,
+        elevation_rad=el if use_el else None,
+        elevation_var_rad2=elevation_var_rad2 if use_el and elevation_var_rad2 else 0.0,
+        range_m=distance if use_range else None,
+        range_var_m2=range_var_m2 if use_range and range_var_m2 else 0.0,
+        target_up_m=target_up_m if use_el else None)
 
 
 # --- FLEET_TRUTH ---
