@@ -75,9 +75,9 @@ class FusionRule(Protocol):
     name: str
     flies_live: bool
     """Its round messages have a wire form, which companions put on the wire."""
-    observation_kinds: tuple[ObservationKind, ...]
-    """The observations it fuses: "position" (`types.Observation`), "relative"
-    (`types.Detection`, through the filter's EKF update)."""
+    # A rule may say which observations it fuses with `observation_kinds`: "position"
+    # (`types.Observation`), "relative" (`types.Detection`, through the filter's EKF
+    # update); a rule that does not say fuses positions (`check_observation`).
 
     def rounds(self, iterations: int) -> int:
         """Message rounds per step before the final estimate."""
@@ -127,13 +127,19 @@ def update(host: RuleHost, z: FloatArray | None, R: FloatArray | None, scale: fl
 
 
 def check_observation(rule: FusionRule, kind: ObservationKind) -> None:
-    """ValueError (one line) when `rule` does not fuse observations of `kind`."""
-    if kind not in rule.observation_kinds:
+    """ValueError (one line) when `rule` does not fuse observations of `kind` (its
+    `observation_kinds`; a rule without one fuses positions only)."""
+    kinds = observation_kinds(rule)
+    if kind not in kinds:
         able = " or ".join(repr(r.name) for r in FUSION_RULES.values()
-                           if kind in r.observation_kinds)
-        raise ValueError(f"fusion rule {rule.name!r} fuses "
-                         f"{' and '.join(rule.observation_kinds)} observations only, not "
-                         f"{kind} detections: use fusion.rule = {able}")
+                           if kind in observation_kinds(r))
+        raise ValueError(f"fusion rule {rule.name!r} fuses {' and '.join(kinds)} "
+                         f"observations only, not {kind} detections: use fusion.rule = {able}")
+
+
+def observation_kinds(rule: FusionRule) -> tuple[ObservationKind, ...]:
+    kinds: tuple[ObservationKind, ...] = getattr(rule, "observation_kinds", ("position",))
+    return kinds
 
 
 def check_model(rule: FusionRule, model: Any) -> None:
