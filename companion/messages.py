@@ -15,6 +15,7 @@ if TYPE_CHECKING:
 
 d = mc.dialect
 TYPE_MASK_POS_VEL = 64 | 128 | 256 | 1024 | 2048  # ignore accel, yaw, yaw rate
+TYPE_MASK_POS_VEL_YAW = TYPE_MASK_POS_VEL & ~1024  # the same, with a yaw
 HEARTBEAT = d.MAVLink_heartbeat_message(d.MAV_TYPE_ONBOARD_CONTROLLER, d.MAV_AUTOPILOT_INVALID,
                                         0, 0, d.MAV_STATE_ACTIVE, 3)
 
@@ -32,23 +33,28 @@ def counters_msg(node: CompanionNode) -> Any:
                            bad_crc=c.bad_crc, unknown=c.unknown_msgid, published=n["published"])
 
 
-def setpoint_msg(sp: Setpoint, uav: int, altitude_m: float, home: Home | None) -> mc.Packed:
+def setpoint_msg(sp: Setpoint, uav: int, altitude_m: float, home: Home | None,
+                 yaw_rad: float | None = None) -> mc.Packed:
     """The formation slot as a position + velocity setpoint (sent every step: `mc.Packed`,
     its arguments, which the codec packs to the frame the message object would give).
 
     With `home`: SET_POSITION_TARGET_GLOBAL_INT (relative altitude), what a real
     autopilot needs, since its local frame's origin is its own EKF origin. Without:
     SET_POSITION_TARGET_LOCAL_NED in the run's frame (the simulated autopilots').
+    With `yaw_rad` (from north, clockwise), the vehicle turns to it: a detector along
+    the body axis then looks where the follower believes the target is.
     """
     (e, n), (ve, vn) = sp.position_m, sp.velocity_mps
+    mask = TYPE_MASK_POS_VEL if yaw_rad is None else TYPE_MASK_POS_VEL_YAW
+    yaw = 0.0 if yaw_rad is None else yaw_rad
     ms = int(round(sp.t_s * 1000))
     if home is not None:
         lat, lon, _ = home.from_enu(e, n, 0.0)
         return mc.Packed(
             d.MAVLink_set_position_target_global_int_message, ms, uav, ids.AUTOPILOT_COMPONENT,
-            d.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, TYPE_MASK_POS_VEL, round(lat * 1e7),
-            round(lon * 1e7), altitude_m, vn, ve, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            d.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mask, round(lat * 1e7),
+            round(lon * 1e7), altitude_m, vn, ve, 0.0, 0.0, 0.0, 0.0, yaw, 0.0)
     return mc.Packed(
         d.MAVLink_set_position_target_local_ned_message, ms, uav, ids.AUTOPILOT_COMPONENT,
-        d.MAV_FRAME_LOCAL_NED, TYPE_MASK_POS_VEL, n, e, -altitude_m, vn, ve, 0.0, 0.0, 0.0,
-        0.0, 0.0, 0.0)
+        d.MAV_FRAME_LOCAL_NED, mask, n, e, -altitude_m, vn, ve, 0.0, 0.0, 0.0,
+        0.0, yaw, 0.0)

@@ -29,6 +29,7 @@ from companion import clock as clk
 from companion.autopilots import autopilot_type
 from companion.bringup import Bringup, BringupConfig, Phase, PilotChange, standard_streams
 from companion.config import CompanionConfig
+from companion.detector import RelativeSensor
 from companion.links import AutopilotLink, make_link
 from companion.messages import HEARTBEAT, command_msg, counters_msg, setpoint_msg
 from companion.stats import write_stats
@@ -49,7 +50,7 @@ d = mc.dialect
 VEHICLE_PERIOD_S = 0.1
 _AUTOPILOT_MESSAGES = frozenset({"LOCAL_POSITION_NED", "HEARTBEAT", "GLOBAL_POSITION_INT",
                                  "SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
-                                 "COMMAND_ACK"})
+                                 "COMMAND_ACK", "ATTITUDE"})
 
 
 class _Socket(asyncio.DatagramProtocol):
@@ -83,6 +84,11 @@ class CompanionNode:
                                    allowed_systems=frozenset(allowed),
                                    light_ids=mc.TICK_MESSAGES)
         self.var = (scenario.sensor.sigma_m**2, scenario.sensor.sigma_m**2)
+        if scenario.sensor.relative and cfg.free:
+            raise ValueError("sensor.kind \"bearing\": a free-running companion combines "
+                             "positions between ticks; fly a bearing sensor in lockstep")
+        self.detector = RelativeSensor(scenario, cfg.uav) if scenario.sensor.relative else None
+        """A bearing sensor: its LANDING_TARGETs, turned by the autopilot's pose."""
         self.bringup = Bringup(BringupConfig(autopilot_type(cfg.autopilot_type), cfg.altitude_m,
                                              standard_streams(1.0 / scenario.dt_s),
                                              # direct links: maybe no simulator to agree
@@ -273,6 +279,11 @@ class CompanionNode:
                     self._observation(mc.observation_from_follow_target, msg, now)
                 else:
                     self.counters["foreign"] += 1
+            elif name == "LANDING_TARGET" and self.detector is not None:
+                if src == self.uav and comp == ids.SENSOR_COMPONENT:
+                    self.detector.heard(msg)
+                else:
+                    self.counters["foreign"] += 1
             elif name == "GLOBAL_POSITION_INT" and src == self.cfg.target_sysid:
                 self._observation(lambda m, h: mc.observation_from_global_position_int(
                     m, h, self.var), msg, now)
@@ -304,11 +315,16 @@ class CompanionNode:
         except ValueError:
             self.counters["rejected"] += 1
             return
-        self.tracking.observation(obs, now)
+        if obs is not None:  # None: a detection still waiting for its pose
+            self.tracking.observation(obs, now)
 
     def _on_autopilot(self, name: str, msg: Any, now: float) -> None:
-        if name == "LOCAL_POSITION_NED":
+        if name == "ATTITUDE" and self.detector is not None:
+            self.detector.attitude = msg
+        elif name == "LOCAL_POSITION_NED":
             self.vehicle_m = (msg.y, msg.x)  # east, north (for the ground's view)
+            if self.detector is not None:  # the detection of this pose, ahead of its tick
+                self._observation(self.detector.detection, msg, now)
             if not self.cfg.free:
                 self.tracking.tick(msg.time_boot_ms / 1000.0, now)
         elif self.bringup.on_message(time.monotonic(), name, msg):
@@ -395,7 +411,8 @@ class CompanionNode:
 
     def _setpoint(self) -> None:
         self._send_autopilot(setpoint_msg(self.follower.setpoint(), self.uav, self.cfg.altitude_m,
-                                self.home if self.cfg.free else None))
+                                          self.home if self.cfg.free else None,
+                                          None if self.detector is None else self.detector.yaw))
 
     def _on_verdict(self, v: Verdict) -> None:
         self.verdicts.append(v)

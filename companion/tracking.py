@@ -32,6 +32,7 @@ from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.timestamps import combine, observation_at
 from fleettrack.core.types import (
     Contribution,
+    Detection,
     Estimate,
     FaultKind,
     Observation,
@@ -106,7 +107,8 @@ class Tracking:
             clk.FreeClock(scenario.dt_s, FREE_LAG_FRACTION * scenario.dt_s) if free
             else clk.TickClock())
         self.follower = self._new_follower(0.0)
-        self.pending: list[tuple[Observation, float]] = []  # (observation, wall time in)
+        # (observation, wall time in)
+        self.pending: list[tuple[Observation | Detection, float]] = []
         self.counters: collections.Counter[str] = (
             collections.Counter() if counters is None else counters)
         self.links_in_force = links_in_force
@@ -139,7 +141,7 @@ class Tracking:
 
     # -- inputs -----------------------------------------------------------------
 
-    def observation(self, obs: Observation, now: float) -> None:
+    def observation(self, obs: Observation | Detection, now: float) -> None:
         c = self.clock
         if isinstance(c, clk.FreeClock):
             if c.saw(obs.t_s, now):
@@ -291,7 +293,7 @@ class Tracking:
                     f.receive(est)
         self.pump()
 
-    def _take_observation(self, t_s: float, f: Follower) -> Observation | None:
+    def _take_observation(self, t_s: float, f: Follower) -> Observation | Detection | None:
         """Lockstep: the observation of this tick. Free: every one taken by t_s, carried
         to t_s along the filter's prediction and combined."""
         self._obs_wall = None
@@ -316,7 +318,9 @@ class Tracking:
             return None
         self._obs_wall = min(w for _, w in fresh)
         x, t_x, model = f.filter.x, f.filter.t_s, f.config.model
-        return combine([observation_at(model, x, t_x, o, t_s) for o, _ in fresh])
+        # positions only: the node refuses a free-running bearing sensor
+        return combine([observation_at(model, x, t_x, o, t_s) for o, _ in fresh
+                        if isinstance(o, Observation)])
 
     def _take_links(self, t_s: float, f: Follower) -> None:
         """The step's graph in force, from the hub's last FLEET_LINKS (one of an earlier

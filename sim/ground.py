@@ -19,6 +19,7 @@ import time
 from collections import Counter
 from typing import TYPE_CHECKING, Any
 
+from fleettrack.core.bearing import line_of_sight, to_body
 from fleettrack.core.link import LiveFaults, decide_observation
 from fleettrack.fleetfile import FleetFile
 from fleettrack.mavlink import codec as mc
@@ -31,6 +32,7 @@ from fleettrack.runtime import (
     udp_socket,
 )
 from fleettrack.scenario import Scenario, scenario_digest
+from fleettrack.scenario.detector import detect
 from fleettrack.scenario.world import World
 from fleettrack.sim.clock import CATCH_UP_S, Pacer
 from fleettrack.sim.faultbook import FaultBook, ScheduledLabels
@@ -269,11 +271,17 @@ class Ground:
             for msg in records.ahead_of_tick(self.hub, i, t, t - dt, self._lockstep):
                 self._send(self.ground, msg, addr, tr)  # range links, lockstep: before the tick
             z = decide_observation(delivered[i - 1], tuple(zs[i - 1]), i, self.live)
-            if z is not None:
+            c = self.autopilot_codecs[i]
+            if z is not None and self.sc.sensor.relative:
+                seen = self._detection(i, k, t)
+                if seen is not None:
+                    self._send(self.sensors[i], seen, addr, tr)
+            elif z is not None:
                 lat, lon, alt = self.home.from_enu(z[0], z[1], 0.0)
                 self._send(self.sensors[i], mc.follow_target_msg(t, lat, lon, alt,
                                                                  self._var[i - 1]), addr, tr)
-            c = self.autopilot_codecs[i]
+            if self.sc.sensor.relative:  # the pose the detection was made from, with it
+                self._send(c, srv.build("ATTITUDE", t), addr, tr)
             # lockstep: the companion's clock, a tick every step; plain: as the link asked
             names = srv.link(addr).due(t) if self.cfg.plain else lockstep_stream(k)
             for name in names:
@@ -287,6 +295,24 @@ class Ground:
                 self.links.autopilot_news(i, msgs, self._addr[i], self._ap[i])
         if self.telemetry is not None:
             self.telemetry.truth(t, truth, self.live)
+
+    def _detection(self, i: int, k: int, t: float) -> Any:
+        """Follower i's detector (`scenario.detector`) on its simulated vehicle: the
+        LANDING_TARGET it reports this step (body FRD, the vehicle level), or None."""
+        v = self.services[i].vehicle
+        assert self.world.detector_noise is not None
+        e, n = self.world.truth[0, k, :2].tolist()
+        nb, nr = self.world.detector_noise[0, k, i - 1].tolist()
+        target = (e, n, 0.0)
+        det = detect(self.sc.sensor, t, v.position_m, v.yaw_rad, target, (nb, nr))
+        if det is None:
+            return None
+        _, elevation, _ = line_of_sight(v.position_m, target)
+        try:
+            ax, ay = to_body(det.bearing_rad, elevation, (0.0, 0.0, v.yaw_rad))
+        except ValueError:  # behind the image plane: outside any field of view
+            return None
+        return mc.landing_target_msg(t, ax, ay, distance_m=det.range_m)
 
     # -- live fault commands ----------------------------------------------------
 
