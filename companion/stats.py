@@ -56,6 +56,8 @@ def node_stats(node: CompanionNode) -> dict[str, Any]:
         "autopilot_link": {"url": str(node.link.url), **node.link.counters},
         "autopilot_link_codec": node.link_codec.counters.as_dict(),
         "internal_errors": node.internal_errors,
+        # the free clock's GPS time base: its samples, drift and offsets (companion/clock.py)
+        "timebase": node.gps.stats(time.perf_counter()) if node.gps is not None else None,
         "scheduling": scheduling(),
         # observation in -> published (fused) estimate out: includes the consensus rounds
         "latency_ms": percentiles(np.array(node.latency_s) * 1e3),

@@ -14,6 +14,13 @@ observation of its own time. Free (`FreeClock`): the shell calls `step(t)` when
 the clock says; every observation taken by t is carried to t along the
 filter's prediction and combined (`fleettrack.core.timestamps`), so one that
 came late is fused in the next step, not dropped.
+
+A neighbour's round message is fused in the round of its own time or not at all:
+one for a step this follower has not begun yet (its clock is behind the
+neighbour's) is held until that step begins (`held_early`); one whose round
+is over is counted `late_neighbour` and only heard (the communication-fault
+detector), not fused. The core counts any message fused in a round of another
+time (`messages_wrong_step`, which stays 0).
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ from companion import clock as clk
 from fleettrack.core.follower import Follower
 from fleettrack.core.kalman import predict_state
 from fleettrack.core.limits import ahead_max_s
+from fleettrack.core.rules.lagsum import LagSumMessage
 from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.timestamps import combine, observation_at
 from fleettrack.core.types import (
@@ -60,6 +68,17 @@ MAX_OBSERVATION_AGE_S = 1.0
 MAX_EARLY = 256
 """Round messages of a step not yet begun held at most (direct links: a neighbour's tick
 can come first); more are passed on, and counted stale by the follower."""
+TIME_EPS_S = 1e-6
+"""Two step times closer than this are the same step."""
+
+
+def on_wire(message: Estimate | Contribution | RelayMessage | LagSumMessage
+            ) -> Estimate | Contribution | RelayMessage:
+    """A follower's message as the codec carries it; a rule whose messages the codec has no
+    form for never flies (`scenario.spec.check_live` refuses it before anything starts)."""
+    if isinstance(message, LagSumMessage):
+        raise TypeError("fusion rule 'lagsum' has no wire form in the codec: it does not fly")
+    return message
 
 
 @dataclass(frozen=True, slots=True)
@@ -101,10 +120,12 @@ InForce = Callable[[float], Mapping[int, int] | None]
 class Tracking:
     def __init__(self, scenario: Scenario, uav: int, free: bool,
                  counters: collections.Counter[str] | None = None,
-                 links_in_force: InForce | None = None):
+                 links_in_force: InForce | None = None,
+                 timebase: clk.TimeBase | None = None):
+        """`timebase`: what a free clock steps on (default: the data's timestamps)."""
         self.sc, self.uav, self.free = scenario, uav, free
         self.clock: clk.TickClock | clk.FreeClock = (
-            clk.FreeClock(scenario.dt_s, FREE_LAG_FRACTION * scenario.dt_s) if free
+            clk.FreeClock(scenario.dt_s, FREE_LAG_FRACTION * scenario.dt_s, timebase) if free
             else clk.TickClock())
         self.follower = self._new_follower(0.0)
         # (observation, wall time in)
@@ -182,12 +203,19 @@ class Tracking:
             c.saw(est.t_s, now)  # no observation yet (LOC from the start): the neighbours' time
         self.counters["neighbour_messages"] += 1
         f = self.follower
-        if (not est.is_final and f.t_s + 1e-6 < est.t_s <= f.t_s + ahead_max_s(self.sc.dt_s)
+        if (not est.is_final and f.t_s + TIME_EPS_S < est.t_s <= f.t_s + ahead_max_s(self.sc.dt_s)
                 and len(self._early) < MAX_EARLY):
             self.counters["held_early"] += 1  # its round is not ours yet: at our step's begin
             self._early.append(est)
             return
+        if not est.is_final:
+            self._count_late(est, f)
         f.receive(est)
+
+    def _count_late(self, est: Estimate | Contribution | RelayMessage, f: Follower) -> None:
+        """A round message whose round here is over: too late, heard but not fused."""
+        if not f.in_step or abs(est.t_s - f.t_s) > TIME_EPS_S or est.stage < f.stage:
+            self.counters["late_neighbour"] += 1
 
     def links(self, msg: Any) -> None:
         """A range topology: the hub's FLEET_LINKS, this follower's links in force at the
@@ -276,7 +304,7 @@ class Tracking:
         obs = self._take_observation(t_s, f)
         self._take_links(t_s, f)
         start = f.begin_step(t_s, obs)
-        msg = start.message  # the neighbours wait for this one: it goes first
+        msg = on_wire(start.message)  # the neighbours wait for this one: it goes first
         if msg.is_final:  # no rounds (local fusion): the step is done
             self._out.append(Emit(msg, self.flags(), self._obs_wall, first=True))
             self._obs_wall = None
@@ -286,10 +314,11 @@ class Tracking:
             self._out.append(Alarm(v))
         if self._early:
             early, self._early = self._early, []
-            for est in early:  # this step's now; a later step's still held; older: stale
-                if est.t_s > t_s + 1e-6:
+            for est in early:  # this step's now; a later step's still held; older: late
+                if est.t_s > t_s + TIME_EPS_S:
                     self._early.append(est)
                 else:
+                    self._count_late(est, f)
                     f.receive(est)
         self.pump()
 
@@ -354,7 +383,8 @@ class Tracking:
                          else max(GRACE_FRACTION * self.clock.period_wall_s, GRACE_MIN_S))
                 self._out.append(Timer(key, delay))
 
-    def _emit(self, est: Estimate | Contribution | RelayMessage) -> None:
+    def _emit(self, message: Estimate | Contribution | RelayMessage | LagSumMessage) -> None:
+        est = on_wire(message)
         if est.is_final:
             self._out.append(Emit(est, self.flags(), self._obs_wall))
             self._obs_wall = None
