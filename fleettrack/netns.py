@@ -319,6 +319,9 @@ class Netns:
                 p.kill()
             with contextlib.suppress(subprocess.TimeoutExpired):
                 p.wait(timeout=5)
+            for stream in (p.stdin, p.stdout, p.stderr):
+                if stream is not None:
+                    stream.close()
         cleanup(self.plan.prefix)
 
     def popen(self, ns: str, argv: Sequence[str], *, stdout: IO[Any] | int | None = None,

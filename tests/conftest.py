@@ -129,6 +129,20 @@ def inner_loop(values: Iterable[Any], fast: set[str], key: Callable[[Any], str] 
             for v in values]
 
 
+@pytest.fixture
+def netns() -> Iterator[Any]:
+    """A network-namespace harness of three companions (tests/netns_fixture.py), removed
+    after the test; the test is skipped, with the reason, where none can be made."""
+    from fleettrack.netns import unavailable
+    from tests.netns_fixture import make_netns
+
+    why = unavailable()
+    if why is not None:
+        pytest.skip(f"no network namespaces here: {why}")
+    with make_netns(3) as net:
+        yield net
+
+
 # --------------------------------------------------------------------------- the `fleet` marker
 # Every test that flies a real fleet carries `@pytest.mark.fleet`, so `make test-fast`
 # (`-m "not fleet and not slow"`) stays a quick inner loop. The guard below fails an

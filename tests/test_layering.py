@@ -23,7 +23,7 @@ APPLICATION = {"tools", "sim", "companion", "tests", "benchmarks"}
 RANK = {
     "core": 0,
     "ports": 1, "ratelog": 1, "runtime": 1, "mavlink": 1, "faults": 1, "paths": 1,
-    "tlog": 2, "router": 2,
+    "tlog": 2, "router": 2, "ptybridge": 2,
     "scenario": 3, "sim": 3,
     "evaluation": 4, "telemetry": 4, "targets": 4, "launcher": 4, "netns": 4,
     "report": 5, "sweep": 5, "web": 5,
