@@ -29,6 +29,7 @@ import time
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
@@ -208,6 +209,52 @@ def stop_grace_s(n: int) -> float:
     return 2.5 + 0.1 * n
 
 
+class Placement(Protocol):
+    """Where a fleet's processes run and the addresses they use: one machine's loopback
+    (`LOOPBACK`), or a namespace each (`fleettrack.netns.NetnsPlacement`)."""
+
+    def companion_argv(self, uav: int, argv: list[str]) -> list[str]:
+        """Companion `uav`'s command line, wrapped to run where it belongs."""
+        ...
+
+    def sim_argv(self, argv: list[str]) -> list[str]:
+        ...
+
+    def companion_address_args(self, uav: int) -> list[str]:
+        """The addresses companion `uav` binds and reaches the simulator on."""
+        ...
+
+    def sim_address_args(self) -> list[str]:
+        ...
+
+    def ground_socket(self) -> socket.socket:
+        """An unbound UDP socket the simulator's ground output can reach on 127.0.0.1."""
+        ...
+
+
+@dataclass(frozen=True)
+class Loopback:
+    """Every process on this machine's loopback, as they are by default."""
+
+    def companion_argv(self, uav: int, argv: list[str]) -> list[str]:
+        return argv
+
+    def sim_argv(self, argv: list[str]) -> list[str]:
+        return argv
+
+    def companion_address_args(self, uav: int) -> list[str]:
+        return []
+
+    def sim_address_args(self) -> list[str]:
+        return []
+
+    def ground_socket(self) -> socket.socket:
+        return socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+
+LOOPBACK = Loopback()
+
+
 @dataclass(frozen=True)
 class FleetSpec:
     scenario: Path
@@ -240,6 +287,8 @@ class FleetSpec:
     late ones; None: `follower_wait_s(n)`, which grows with the fleet."""
     extra_sim_args: tuple[str, ...] = ()
     extra_companion_args: tuple[str, ...] = ()
+    placement: Placement = LOOPBACK
+    """Where the processes run: loopback, or a network namespace each (`fleettrack.netns`)."""
 
     @property
     def plan(self) -> PortPlan:
@@ -254,6 +303,7 @@ class FleetSpec:
         a = [sys.executable, "-m", "companion", "--id", str(uav), "--scenario", str(self.scenario),
              "--base-port", str(self.base_port),
              "--stats", str(self.out_dir / f"uav{uav}-stats.json")]
+        a += self.placement.companion_address_args(uav)
         a += self._mqtt_args()
         if self.signing_key:
             a += ["--signing-key", str(self.signing_key)]
@@ -276,6 +326,7 @@ class FleetSpec:
              str(self.speed), "--base-port", str(self.base_port), "--out", str(self.out_dir),
              "--run", str(self.run), "--gcs", f"udp:127.0.0.1:{gcs_port}",
              "--wait-followers", f"{self.join_wait_s:g}"]
+        a += self.placement.sim_address_args()
         if self.duration_s is not None:
             a += ["--duration", str(self.duration_s)]
         if self.seed is not None:
@@ -381,14 +432,15 @@ class Fleet:
                                 start_new_session=True)
 
     def start_companion(self, uav: int) -> subprocess.Popen:
-        p = self._popen(self.spec.companion_args(uav), f"uav{uav}.log")
+        p = self._popen(self.spec.placement.companion_argv(uav, self.spec.companion_args(uav)),
+                        f"uav{uav}.log")
         self.companions[uav] = p
         return p
 
     def start(self, uavs: Sequence[int] | None = None, start_sim: bool = True) -> None:
         self.spec.out_dir.mkdir(parents=True, exist_ok=True)
         precompile()
-        self.tap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.tap = self.spec.placement.ground_socket()
         self.tap.bind(("127.0.0.1", 0))
         self.tap.setblocking(False)
         from fleettrack.runtime import load_signing_key
@@ -406,7 +458,9 @@ class Fleet:
         assert self.tap is not None
         if self.router is not None:
             self.router.sim_time_s = 0.0  # a new simulator's clock starts at 0
-        self.sim = self._popen(self.spec.sim_args(self.tap.getsockname()[1]), "sim.log")
+        self.sim = self._popen(
+            self.spec.placement.sim_argv(self.spec.sim_args(self.tap.getsockname()[1])),
+            "sim.log")
 
     def poll_tap(self) -> None:
         """Read the simulator's ground-station output: progress, and pass it on."""

@@ -192,6 +192,34 @@ class NetnsPlan:
                  "rate", f"{bit_s}bit", "burst", str(burst), "latency", "100ms"]]
 
 
+@dataclass(frozen=True, slots=True)
+class NetnsPlacement:
+    """A fleet's processes in the namespaces of `plan` (`fleettrack.launcher.Placement`):
+    the simulator in its own, bound to its address and sending to each companion's; each
+    companion in its own, bound to its address. The ground output reaches the launcher
+    on a socket it opens inside the simulator's namespace: the one thing that joins the
+    run to this machine's own network, by copying MAVLink, not by routing."""
+
+    plan: NetnsPlan
+
+    def companion_argv(self, uav: int, argv: list[str]) -> list[str]:
+        return self.plan.exec_in(self.plan.companion(uav), argv)
+
+    def sim_argv(self, argv: list[str]) -> list[str]:
+        return self.plan.exec_in(self.plan.sim, argv)
+
+    def companion_address_args(self, uav: int) -> list[str]:
+        return ["--bind", self.plan.address(uav), "--sim-host", self.plan.sim_address]
+
+    def sim_address_args(self) -> list[str]:
+        return ["--bind", self.plan.sim_address, "--uav-host", f"{AIR_NET}.{{id}}"]
+
+    def ground_socket(self) -> Any:
+        import socket
+
+        return socket_in(self.plan.sim, socket.AF_INET, socket.SOCK_DGRAM)
+
+
 def stale_prefixes(names: Sequence[str]) -> list[str]:
     """The prefixes among namespace `names` whose creating process is gone."""
     out = set()
