@@ -61,6 +61,11 @@ def new_prefix(pid: int | None = None) -> str:
     return f"ft{os.getpid() if pid is None else pid}x{secrets.token_hex(2)}"
 
 
+def is_prefix(text: str) -> bool:
+    """Whether `text` is a run's prefix as `new_prefix` makes them."""
+    return bool(_PREFIX.match(text))
+
+
 def unavailable() -> str | None:
     """Why this machine cannot make namespaces (one line), or None when it can."""
     if os.geteuid() != 0:

@@ -99,6 +99,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--web", nargs="?", type=int, const=8080, default=None, metavar="PORT",
                         help="serve the live view in a browser beside the fleet, on "
                         "http://127.0.0.1:PORT/ (default port 8080; see `fleettrack web`)")
+    parser.add_argument("--netns", action="store_true",
+                        help="fly each companion in a network namespace of its own, on a "
+                        "bridge, the simulator in another (root only; docs/netns.md): no MQTT, "
+                        "no extra station ports; the ground output still reaches --gcs")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -180,6 +184,17 @@ def run(args: argparse.Namespace) -> int:
     except (ScenarioError, ValueError) as exc:
         console.error(str(exc))
         return 2
+    if args.netns:
+        from fleettrack.netns import unavailable
+
+        why = unavailable() or (
+            "--netns flies without MQTT: pass no --mqtt, --web or --mqtt-tls-cert"
+            if args.web is not None or args.mqtt_tls_cert is not None
+            or (args.mqtt is not None and args.mqtt.lower() != "none") else None)
+        if why is not None:
+            console.error(f"--netns: {why}")
+            return 2
+        args.mqtt, args.gcs_stations = "none", 0
     if args.web is not None and not (0 <= args.web <= 65535 and args.mqtt != "none"):
         console.error("--web needs MQTT (not --mqtt none) and a port 0..65535, "
                       f"got port {args.web}")
@@ -261,6 +276,20 @@ def run(args: argparse.Namespace) -> int:
             console.warn(f"no embedded MQTT broker ({exc}); running without MQTT")
             mqtt_url = None
     spec = replace(spec, mqtt_url=mqtt_url)
+    net = None
+    if args.netns:
+        from fleettrack.netns import Netns, NetnsError, NetnsPlacement, NetnsPlan, new_prefix
+
+        net = Netns(NetnsPlan(new_prefix(), scenario.n_uavs))
+        try:
+            net.__enter__()
+        except NetnsError as exc:
+            console.error(f"--netns: {exc}")
+            return 2
+        spec = replace(spec, placement=NetnsPlacement(net.plan))
+        console.note(f"network namespaces {net.plan.prefix}-*: companion i at "
+                     f"{net.plan.address(1)[:-1]}i, the simulator at {net.plan.sim_address} "
+                     f"(after a crash: fleettrack netns cleanup {net.plan.prefix})")
     fleet = Fleet(spec)
     console.note(f"fleet of {scenario.n_uavs} + simulator, {scenario.name}, x{args.speed:g}, "
                  f"{duration:g} s simulated; run directory {out}"
@@ -314,6 +343,8 @@ def run(args: argparse.Namespace) -> int:
                 web.wait()
         if broker is not None:
             broker.stop()
+        if net is not None:
+            net.close()
         stop.restore()
         if saved_parent is None:
             os.environ.pop(PARENT_PID_ENV, None)
