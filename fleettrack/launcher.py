@@ -231,6 +231,16 @@ class Placement(Protocol):
         """An unbound UDP socket the simulator's ground output can reach on 127.0.0.1."""
         ...
 
+    def autopilot_bridge(self, uav: int, autopilot_port: int, companion_port: int,
+                         stats: Path) -> list[str] | None:
+        """The command of a process that serves companion `uav`'s autopilot link as a pty
+        (it prints ``pty PATH`` when serving), or None: the companion's own UDP link."""
+        ...
+
+    def autopilot_url(self, pty: str) -> str:
+        """The companion's --autopilot for the bridge's pty."""
+        ...
+
 
 @dataclass(frozen=True)
 class Loopback:
@@ -250,6 +260,13 @@ class Loopback:
 
     def ground_socket(self) -> socket.socket:
         return socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+    def autopilot_bridge(self, uav: int, autopilot_port: int, companion_port: int,
+                         stats: Path) -> list[str] | None:
+        return None
+
+    def autopilot_url(self, pty: str) -> str:
+        return f"serial:{pty}"
 
 
 LOOPBACK = Loopback()
@@ -414,6 +431,9 @@ class Fleet:
 
     spec: FleetSpec
     companions: dict[int, subprocess.Popen] = field(default_factory=dict)
+    bridges: dict[int, tuple[subprocess.Popen, str]] = field(default_factory=dict)
+    """Companion -> its autopilot link's bridge process and pty, where the placement has
+    one; it outlives a companion killed and restarted, as a cable does."""
     sim: subprocess.Popen | None = None
     tap: socket.socket | None = None
     router: UdpRouter | None = None
@@ -431,9 +451,39 @@ class Fleet:
         return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env,
                                 start_new_session=True)
 
+    def _bridge(self, uav: int) -> str | None:
+        """Companion `uav`'s autopilot pty, its bridge started first if needed (None: the
+        placement has none)."""
+        if uav in self.bridges and self.bridges[uav][0].poll() is None:
+            return self.bridges[uav][1]
+        plan = self.spec.plan
+        argv = self.spec.placement.autopilot_bridge(
+            uav, plan.autopilot(uav), plan.companion(uav),
+            self.spec.out_dir / f"uav{uav}-serial-stats.json")
+        if argv is None:
+            return None
+        env = dict(os.environ)
+        env[PARENT_PID_ENV] = str(os.getpid())
+        env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1]) + os.pathsep + env.get(
+            "PYTHONPATH", "")
+        p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                             env=env, start_new_session=True, text=True)
+        assert p.stdout is not None
+        line = p.stdout.readline().split()  # "pty /dev/pts/N" once it serves
+        p.stdout.close()
+        if len(line) != 2 or line[0] != "pty":
+            p.kill()
+            p.wait()
+            raise OSError(f"UAV-{uav}'s autopilot pty bridge did not start")
+        self.bridges[uav] = (p, line[1])
+        return line[1]
+
     def start_companion(self, uav: int) -> subprocess.Popen:
-        p = self._popen(self.spec.placement.companion_argv(uav, self.spec.companion_args(uav)),
-                        f"uav{uav}.log")
+        args = self.spec.companion_args(uav)
+        pty = self._bridge(uav)
+        if pty is not None:
+            args += ["--autopilot", self.spec.placement.autopilot_url(pty)]
+        p = self._popen(self.spec.placement.companion_argv(uav, args), f"uav{uav}.log")
         self.companions[uav] = p
         return p
 
@@ -555,6 +605,14 @@ class Fleet:
             if p.poll() is None:
                 p.kill()
             codes[name] = p.wait()
+        for bridge, _ in self.bridges.values():  # the serial lines, once no one is on them
+            if bridge.poll() is None:
+                bridge.terminate()
+            try:
+                bridge.wait(timeout=2)
+            except subprocess.TimeoutExpired:
+                bridge.kill()
+                bridge.wait()
         for log in self._logs:
             log.close()
         if self.router is not None:

@@ -12,7 +12,8 @@ the root namespace:
     P-sim     the simulator: address 10.78.0.1 (on its loopback); port ``w<i>`` is the
               wire to follower i (its sensor and autopilot, as a serial cable would be)
     P-c<i>    companion i: address 10.77.0.<i> (on its loopback), ``air0`` to the bridge
-              (routes 10.77.0.0/24), ``wire0`` to the simulator (route 10.78.0.1/32)
+              (routes 10.77.0.0/24), ``wire0`` to the simulator (route 10.78.0.1/32);
+              10.79.0.<i> is its pty bridge's, the serial line's far end on the wire
 
 The addresses sit on each namespace's loopback and the veths carry routes only, so a
 companion keeps one address whichever link a packet takes: taking its air veth down
@@ -45,6 +46,9 @@ from typing import IO, Any
 
 AIR_NET = "10.77.0"
 SIM_ADDRESS = "10.78.0.1"
+SERIAL_NET = "10.79.0"
+SERIAL_BAUD = 921600
+"""The companion UART's rate the pty links are named with (ArduPilot's SERIALn_BAUD 921)."""
 MAX_MEMBERS = 250
 """Followers one plan can hold (10.77.0.1 .. 10.77.0.250)."""
 NETNS_DIR = Path("/run/netns")
@@ -111,6 +115,12 @@ class NetnsPlan:
         self._check(i)
         return f"{AIR_NET}.{i}"
 
+    def serial_address(self, i: int) -> str:
+        """The address of companion i's pty bridge: the simulator's end of its serial line
+        sends there, over the wire."""
+        self._check(i)
+        return f"{SERIAL_NET}.{i}"
+
     @property
     def sim_address(self) -> str:
         return SIM_ADDRESS
@@ -146,8 +156,10 @@ class NetnsPlan:
                        "netns", c),
                     ip(sim, "link", "set", f"w{i}", "up"),
                     ip(sim, "route", "add", f"{a}/32", "dev", f"w{i}"),
+                    ip(sim, "route", "add", f"{self.serial_address(i)}/32", "dev", f"w{i}"),
                     ip(c, "link", "set", "lo", "up"),
                     ip(c, "addr", "add", f"{a}/32", "dev", "lo"),
+                    ip(c, "addr", "add", f"{self.serial_address(i)}/32", "dev", "lo"),
                     ip(c, "link", "set", "air0", "up"),
                     ip(c, "link", "set", "wire0", "up"),
                     ip(c, "route", "add", f"{AIR_NET}.0/24", "dev", "air0"),
@@ -200,12 +212,16 @@ class NetnsPlan:
 @dataclass(frozen=True, slots=True)
 class NetnsPlacement:
     """A fleet's processes in the namespaces of `plan` (`fleettrack.launcher.Placement`):
-    the simulator in its own, bound to its address and sending to each companion's; each
-    companion in its own, bound to its address. The ground output reaches the launcher
-    on a socket it opens inside the simulator's namespace: the one thing that joins the
-    run to this machine's own network, by copying MAVLink, not by routing."""
+    the simulator in its own, bound to its address; each companion in its own, bound to
+    its address. With `serial`, each companion reaches its autopilot over a pty pair
+    (`fleettrack.ptybridge` in its namespace, ``--autopilot serial:/dev/pts/N:921600``)
+    and the simulator sends what is the companion's to the bridge; without, over UDP as
+    on loopback. The ground output reaches the launcher on a socket it opens inside the
+    simulator's namespace: the one thing that joins the run to this machine's own
+    network, by copying MAVLink, not by routing."""
 
     plan: NetnsPlan
+    serial: bool = True
 
     def companion_argv(self, uav: int, argv: list[str]) -> list[str]:
         return self.plan.exec_in(self.plan.companion(uav), argv)
@@ -217,12 +233,30 @@ class NetnsPlacement:
         return ["--bind", self.plan.address(uav), "--sim-host", self.plan.sim_address]
 
     def sim_address_args(self) -> list[str]:
-        return ["--bind", self.plan.sim_address, "--uav-host", f"{AIR_NET}.{{id}}"]
+        net = SERIAL_NET if self.serial else AIR_NET
+        return ["--bind", self.plan.sim_address, "--uav-host", f"{net}.{{id}}"]
 
     def ground_socket(self) -> Any:
         import socket
 
         return socket_in(self.plan.sim, socket.AF_INET, socket.SOCK_DGRAM)
+
+    def autopilot_bridge(self, uav: int, autopilot_port: int, companion_port: int,
+                         stats: Path) -> list[str] | None:
+        """The command of companion `uav`'s pty bridge (None without `serial`): bound
+        where the simulator sends the companion's traffic, sending to its autopilot."""
+        if not self.serial:
+            return None
+        import sys
+
+        return self.plan.exec_in(self.plan.companion(uav), [
+            sys.executable, "-m", "fleettrack.ptybridge",
+            "--to", f"udp:{self.plan.sim_address}:{autopilot_port}",
+            "--bind", f"{self.plan.serial_address(uav)}:{companion_port}",
+            "--stats", str(stats)])
+
+    def autopilot_url(self, pty: str) -> str:
+        return f"serial:{pty}:{SERIAL_BAUD}"
 
 
 def stale_prefixes(names: Sequence[str]) -> list[str]:
