@@ -65,9 +65,12 @@ def new_prefix(pid: int | None = None) -> str:
     return f"ft{os.getpid() if pid is None else pid}x{secrets.token_hex(2)}"
 
 
-def is_prefix(text: str) -> bool:
-    """Whether `text` is a run's prefix as `new_prefix` makes them."""
-    return bool(_PREFIX.match(text))
+def check_prefix(text: str) -> str:
+    """`text` if it is a run's prefix as `new_prefix` makes them, else ValueError."""
+    if not _PREFIX.match(text):
+        raise ValueError(f"netns prefix must look like ft<pid>x<hex> (see `fleettrack netns "
+                         f"list`), got {text!r}")
+    return text
 
 
 def unavailable() -> str | None:
@@ -88,8 +91,7 @@ class NetnsPlan:
     n: int
 
     def __post_init__(self) -> None:
-        if not _PREFIX.match(self.prefix):
-            raise ValueError(f"netns prefix must look like ft<pid>x<hex>, got {self.prefix!r}")
+        check_prefix(self.prefix)
         if not 1 <= self.n <= MAX_MEMBERS:
             raise ValueError(f"a netns fleet holds 1..{MAX_MEMBERS} companions, got {self.n}")
 
@@ -298,11 +300,48 @@ def namespace_pids(ns: str) -> list[int]:
             if p.isdigit()]
 
 
+def runs() -> dict[str, int]:
+    """Every run's prefix on the machine -> how many companions its namespaces hold."""
+    out: dict[str, int] = {}
+    for name in namespaces():
+        prefix, _, role = name.rpartition("-")
+        if _PREFIX.match(prefix):
+            out[prefix] = out.get(prefix, 0) + (1 if re.fullmatch(r"c\d+", role) else 0)
+    return out
+
+
+def running_plan(prefix: str) -> NetnsPlan:
+    """The plan of a run on the machine (ValueError, one line, when there is none)."""
+    n = runs().get(check_prefix(prefix))
+    if not n:
+        raise ValueError(f"no netns run {prefix} here (see `fleettrack netns list`)")
+    return NetnsPlan(prefix, n)
+
+
+def apply(commands: Sequence[Sequence[str]], undo: bool = False) -> None:
+    """Run a fault's commands; undoing one that is not in force is no error."""
+    for argv in commands:
+        _run(argv, check=not undo)
+
+
+def lift_loss(plan: NetnsPlan, i: int) -> None:
+    """Remove every random-loss rule of the run from companion i's namespace."""
+    ns = plan.companion(i)
+    for line in _run(plan.exec_in(ns, ["iptables", "-w", "-S", "INPUT"])).splitlines():
+        if "statistic" in line and plan.prefix in line and line.startswith("-A "):
+            _run(plan.exec_in(ns, ["iptables", "-w", "-D", *_split(line[3:])]), check=False)
+
+
+def _split(rule: str) -> list[str]:
+    import shlex
+
+    return shlex.split(rule)
+
+
 def cleanup(prefix: str) -> list[str]:
     """Kill every process in the namespaces of `prefix` and delete them (their veths,
     bridge, iptables rules and qdiscs go with them). Idempotent; returns what it deleted."""
-    if not _PREFIX.match(prefix):
-        raise ValueError(f"netns prefix must look like ft<pid>x<hex>, got {prefix!r}")
+    check_prefix(prefix)
     mine = [ns for ns in namespaces() if ns.rpartition("-")[0] == prefix]
     for ns in mine:
         for pid in namespace_pids(ns):

@@ -251,3 +251,38 @@ def test_the_pty_bridge_carries_packets_both_ways_whole(tmp_path: Path) -> None:
     stats = json.loads((tmp_path / "bridge.json").read_text())
     assert stats["pty_to_udp_packets"] == 3 and stats["udp_to_pty_datagrams"] == 2
     assert stats["dropped_strangers"] == 1
+
+
+@needs_netns
+def test_the_netns_command_lists_faults_and_removes_a_run(netns: Netns,
+                                                          capsys: pytest.CaptureFixture[str]
+                                                          ) -> None:
+    from fleettrack.cli import main
+
+    plan, prefix = netns.plan, netns.plan.prefix
+    start_echo(netns, plan.companion(2), plan.address(2))
+    c1, a1 = plan.companion(1), plan.address(1)
+    assert main(["netns", "list"]) == 0
+    assert f"{prefix}  3 companions  running" in capsys.readouterr().err
+    assert main(["netns", "cut", prefix, "2"]) == 0
+    assert echoes(netns, c1, a1, plan.address(2)) == 0
+    assert main(["netns", "restore", prefix, "2"]) == 0
+    assert main(["netns", "cut", prefix, "1", "2"]) == 0
+    assert echoes(netns, c1, a1, plan.address(2)) == 0
+    assert main(["netns", "restore", prefix, "1", "2"]) == 0
+    assert echoes(netns, c1, a1, plan.address(2)) == 1
+    assert main(["netns", "loss", prefix, "1", "0.3"]) == 0
+    assert main(["netns", "loss", prefix, "1", "0.6"]) == 0  # replaces, never adds up
+    rules = netns.run(c1, ["iptables-save"]).stdout
+    assert rules.count("statistic") == 1 and "0.6" in rules
+    assert main(["netns", "loss", prefix, "1", "0"]) == 0
+    assert "statistic" not in netns.run(c1, ["iptables-save"]).stdout
+    assert main(["netns", "rate", prefix, "2", "128000"]) == 0
+    assert main(["netns", "rate", prefix, "2", "none"]) == 0
+    capsys.readouterr()
+    assert main(["netns", "cut", prefix, "4"]) == 2
+    assert "companion must be 1..3, got 4" in capsys.readouterr().err
+    assert main(["netns", "cut", "ft1x0", "1"]) == 2
+    assert "no netns run ft1x0" in capsys.readouterr().err
+    assert main(["netns", "cleanup", prefix]) == 0
+    _nothing_left(prefix)
