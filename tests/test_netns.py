@@ -286,3 +286,15 @@ def test_the_netns_command_lists_faults_and_removes_a_run(netns: Netns,
     assert "no netns run ft1x0" in capsys.readouterr().err
     assert main(["netns", "cleanup", prefix]) == 0
     _nothing_left(prefix)
+
+
+@pytest.mark.parametrize("extra", [["--mqtt", "mqtt://127.0.0.1:1883"], ["--web", "0"]])
+def test_up_netns_refuses_what_needs_a_route_out_in_one_line(
+        extra: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    from fleettrack.cli import main
+    from fleettrack.netns import unavailable
+
+    assert main(["up", str(REPO / "scenarios" / "paper.toml"), "--netns", *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--netns" in err
+    assert ("without MQTT" in err) if unavailable() is None else (unavailable() in err)

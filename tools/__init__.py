@@ -10,7 +10,7 @@ _COMMANDS = {
     "montecarlo": ("montecarlo", "evaluate a scenario offline over N seeded runs"),
     "sweep": ("sweep", "parameter grid of Monte Carlo cells on Dask (or `sweep plot`)"),
     "up": ("up", "start the fleet (N companions + simulator) on loopback and score the run"),
-    "netns": ("netns", "list or remove the network namespaces of `up --netns` runs (root)"),
+    "netns": ("netns", "the namespaces of `up --netns` runs: list, cut, loss, rate, cleanup"),
     "compose": ("compose", "write the docker compose file for a fleet of N followers"),
     "score": ("score", "score a run from its tlog alone"),
     "tlog": ("tlog_info", "inspect a tlog capture (fleettrack tlog info FILE)"),
