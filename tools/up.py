@@ -278,8 +278,17 @@ def run(args: argparse.Namespace) -> int:
     spec = replace(spec, mqtt_url=mqtt_url)
     net = None
     if args.netns:
-        from fleettrack.netns import Netns, NetnsError, NetnsPlacement, NetnsPlan, new_prefix
+        from fleettrack.netns import (
+            Netns,
+            NetnsError,
+            NetnsPlacement,
+            NetnsPlan,
+            cleanup_stale,
+            new_prefix,
+        )
 
+        for ns in cleanup_stale():  # what crashed runs left (their launcher is gone)
+            console.warn(f"removed {ns}, left by a run whose launcher is gone")
         net = Netns(NetnsPlan(new_prefix(), scenario.n_uavs))
         try:
             net.__enter__()
