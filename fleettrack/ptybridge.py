@@ -4,9 +4,10 @@ The far end of a companion's "serial cable" to a simulated autopilot. It opens a
 pair, prints ``pty <slave path>`` on stdout once it serves (the companion opens that
 path as ``serial:/dev/pts/N:921600``), and moves MAVLink between the pty and a UDP
 peer: bytes from the pty are cut into whole packets (`StreamFramer`), one datagram each,
-sent to `--to`; each datagram from `--to` is written to the pty as it came. Datagrams
-from anyone else are counted and dropped (a serial line has one other end), and so are
-bytes the companion does not read in time (the line's buffer full). A pty has no baud
+sent to `--to`; each datagram from `--to`'s host (any of its ports: the simulator sends
+from its hub port too) is written to the pty as it came. Datagrams from other hosts are
+counted and dropped (a serial line has one other end), and so are bytes the companion
+does not read in time (the line's buffer full). A pty has no baud
 rate: the counters (`--stats`, on exit) say how many bytes each way went, to hold
 against the line's capacity (921600 baud, 8N1: 92160 bytes/s).
 
@@ -106,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
                     data, addr = sock.recvfrom(65536)
                 except (BlockingIOError, ConnectionRefusedError):
                     continue
-                if (addr[0], addr[1]) != to:
+                if addr[0] != to[0]:
                     counts["dropped_strangers"] += 1
                     continue
                 try:

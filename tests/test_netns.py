@@ -237,7 +237,8 @@ def test_the_pty_bridge_carries_packets_both_ways_whole(tmp_path: Path) -> None:
         autopilot.sendto(reply, got[0][1])
         assert _read_exactly(fd, len(reply)) == reply
         stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        stranger.sendto(reply, got[0][1])  # not the autopilot: dropped
+        stranger.bind(("127.0.0.2", 0))
+        stranger.sendto(reply, got[0][1])  # not the autopilot's host: dropped
         autopilot.sendto(packets[0], got[0][1])
         assert _read_exactly(fd, len(packets[0])) == packets[0]
         stranger.close()
