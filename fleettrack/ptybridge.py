@@ -84,7 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     sock.setblocking(False)
     framer = StreamFramer()
     counts = {"pty_to_udp_bytes": 0, "pty_to_udp_packets": 0, "udp_to_pty_bytes": 0,
-              "udp_to_pty_datagrams": 0, "dropped_full_line": 0, "dropped_strangers": 0}
+              "udp_to_pty_datagrams": 0, "dropped_full_line": 0, "cut_full_line": 0,
+              "dropped_strangers": 0}
     sel = selectors.DefaultSelector()
     sel.register(master, selectors.EVENT_READ, "pty")
     sel.register(sock, selectors.EVENT_READ, "udp")
@@ -119,6 +120,8 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 counts["udp_to_pty_bytes"] += written
                 counts["udp_to_pty_datagrams"] += 1
+                if written < len(data):  # the line's buffer filled mid-packet
+                    counts["cut_full_line"] += 1
     if a.stats:
         wall = time.monotonic() - started
         Path(a.stats).write_text(json.dumps(
