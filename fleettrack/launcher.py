@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
+from fleettrack.fleetfile import FleetFile, loopback_fleet
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.ports import MAX_BASE_PORT, PortPlan, check_fleet_size
@@ -154,7 +155,8 @@ def check_tcp_port_free(what: str, port: int, host: str = "127.0.0.1") -> None:
 
 def check_spec(spec: FleetSpec, scenario: object) -> list[str]:
     """Every input of a fleet, checked before any process starts: ValueError with a one-line
-    message saying what to fix, else the warnings to show (the target capture's)."""
+    message saying what to fix, else the warnings to show (the target capture's, and a
+fusion rule flown beyond the fleet size it is known to be consistent at)."""
     from fleettrack.runtime import load_signing_key
 
     check_positive("--speed", spec.speed, allow_none=False)
@@ -162,6 +164,8 @@ def check_spec(spec: FleetSpec, scenario: object) -> list[str]:
     if spec.run < 0:
         raise ValueError(f"--run must be >= 0, got {spec.run}")
     check_ports(spec)
+    if spec.links not in ("hub", "direct"):
+        raise ValueError(f"--links must be hub or direct, got {spec.links!r}")
     check_sysid("--target-sysid", spec.target_sysid)
     if spec.mqtt_url:  # no password in the URL; a credentials file only its owner reads
         from fleettrack.telemetry.credentials import mqtt_credentials_of
@@ -178,6 +182,15 @@ def check_spec(spec: FleetSpec, scenario: object) -> list[str]:
     if spec.out_dir.exists() and not spec.out_dir.is_dir():
         raise ValueError(f"--out {spec.out_dir} is a file; pass a directory for the run")
     warnings: list[str] = []
+    if spec.links == "direct" and (text := direct_link_warning(scenario)):
+        warnings.append(text)
+    fusion = getattr(scenario, "fusion", None)
+    if fusion is not None:
+        from fleettrack.evaluation.consistency import scale_warning
+
+        scale = scale_warning(fusion.rule, scenario.n_uavs)  # type: ignore[attr-defined]
+        if scale is not None:
+            warnings.append(scale)
     target = getattr(scenario, "target", None)
     target_from = spec.target_from or getattr(target, "from_tlog", None)
     if target_from:
@@ -191,6 +204,23 @@ def check_spec(spec: FleetSpec, scenario: object) -> list[str]:
         what = "--target-from" if spec.target_from else "the scenario's target.from_tlog"
         warnings += check_target_capture(str(target_from), scenario, sysid, what=what)
     return warnings
+
+
+def direct_link_warning(scenario: object) -> str | None:
+    """Direct links: the hub forwards nothing, so it cuts and loses nothing either; what
+    the scenario asks of it that is then not done, in one line (None: nothing)."""
+    from fleettrack.core.types import FaultKind
+    from fleettrack.faults import SCHEDULED_TYPES
+
+    cuts = sorted({f.type for f in getattr(scenario, "faults", ())
+                   if SCHEDULED_TYPES.get(f.type) is FaultKind.CN})
+    loss = getattr(getattr(scenario, "links", None), "loss_p", 0.0) > 0
+    if not cuts and not loss:
+        return None
+    what = ", ".join([f"its {c} faults" for c in cuts] + ["links.loss_p"] * loss)
+    return (f"--links direct: the scenario's link faults are not applied ({what}): the "
+            "simulator forwards nothing; cut or load the network's links instead "
+            "(docs/direct-links.md)")
 
 
 def follower_wait_s(n: int) -> float:
@@ -241,6 +271,11 @@ class Placement(Protocol):
         """The companion's --autopilot for the bridge's pty."""
         ...
 
+    def fleet(self, plan: PortPlan, n: int) -> FleetFile:
+        """The fleet file of a direct-links fleet: each companion's and the recorder's
+        address."""
+        ...
+
 
 @dataclass(frozen=True)
 class Loopback:
@@ -267,6 +302,9 @@ class Loopback:
 
     def autopilot_url(self, pty: str) -> str:
         return f"serial:{pty}"
+
+    def fleet(self, plan: PortPlan, n: int) -> FleetFile:
+        return loopback_fleet(plan, n)
 
 
 LOOPBACK = Loopback()
@@ -306,6 +344,13 @@ class FleetSpec:
     extra_companion_args: tuple[str, ...] = ()
     placement: Placement = LOOPBACK
     """Where the processes run: loopback, or a network namespace each (`fleettrack.netns`)."""
+    links: str = "hub"
+    """How neighbour messages travel: "hub" (through the simulator) or "direct" (each
+    companion to its neighbours, from the run's loopback fleet file, `fleet_file`)."""
+
+    @property
+    def fleet_file(self) -> Path:
+        return self.out_dir / "fleet.toml"
 
     @property
     def plan(self) -> PortPlan:
@@ -326,6 +371,8 @@ class FleetSpec:
             a += ["--signing-key", str(self.signing_key)]
         if self.realtime:
             a += ["--realtime", str(self.realtime)]
+        if self.links == "direct":
+            a += ["--links", "direct", "--fleet-file", str(self.fleet_file)]
         return a + list(self.extra_companion_args)
 
     def _mqtt_args(self) -> list[str]:
@@ -353,6 +400,8 @@ class FleetSpec:
             a += ["--signing-key", str(self.signing_key)]
         if not self.lockstep:
             a.append("--no-lockstep")
+        if self.links == "direct":
+            a += ["--links", "direct", "--fleet-file", str(self.fleet_file)]
         if self.realtime:
             a += ["--realtime", str(self.realtime)]
         if self.target_from:
@@ -489,6 +538,11 @@ class Fleet:
 
     def start(self, uavs: Sequence[int] | None = None, start_sim: bool = True) -> None:
         self.spec.out_dir.mkdir(parents=True, exist_ok=True)
+        if self.spec.links == "direct":  # the companions' addresses: where they are placed
+            from fleettrack.fleetfile import fleet_text
+
+            self.spec.fleet_file.write_text(fleet_text(self.spec.placement.fleet(
+                self.spec.plan, self.spec.n)))
         precompile()
         self.tap = self.spec.placement.ground_socket()
         self.tap.bind(("127.0.0.1", 0))

@@ -44,6 +44,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from fleettrack.fleetfile import FleetFile
+from fleettrack.ports import PortPlan
+
 AIR_NET = "10.77.0"
 SIM_ADDRESS = "10.78.0.1"
 SERIAL_NET = "10.79.0"
@@ -259,6 +262,12 @@ class NetnsPlacement:
 
     def autopilot_url(self, pty: str) -> str:
         return f"serial:{pty}:{SERIAL_BAUD}"
+
+    def fleet(self, ports: PortPlan, n: int) -> FleetFile:
+        """Each companion on its address and its port of `ports`, the recorder on the
+        simulator's hub port."""
+        return FleetFile({i: (self.plan.address(i), ports.companion(i)) for i in range(1, n + 1)},
+                         (self.plan.sim_address, ports.hub))
 
 
 def stale_prefixes(names: Sequence[str]) -> list[str]:

@@ -59,6 +59,7 @@ def stats_of(g: Any) -> dict[str, Any]:
         "sent_unrecorded": dict(g.sent_unrecorded),
         "received": dict(g.received),
         "peers": dict(g.links.peers),
+        "links_kind": g.cfg.links,
         "forwarded": g.hub.forwarded,
         "drops": dict(g.hub.drops),
         # a range topology: slot links that went out of range or came back (summed), steps
@@ -66,6 +67,9 @@ def stats_of(g: Any) -> dict[str, Any]:
         "links": ({"changed": g.hub.links_changed, "graph_changes": g.hub.graph_changes,
                    "extra_pairs": g.hub.extra_pairs} if g.hub.dynamic else None),
         "relay_parts": dict(g.hub.parts.counters),  # incomplete, malformed, duplicate, stale
+        # a scenario's [radio]: bytes/s each follower and each link sent (over the steps
+        # run), the messages its queue dropped and those that came late (also in drops)
+        "radio": g.hub.radio.stats(steps * g.dt) if g.hub.radio is not None else None,
         "records": g.records,
         "unrecordable": g.unrecordable,
         "autopilots": {str(i): {"mode": s.vehicle.mode.name, "phase": s.vehicle.phase.value,

@@ -85,6 +85,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="MAVLink 2 signing key for every link")
     parser.add_argument("--no-lockstep", action="store_true",
                         help="free-running simulator clock (default: lockstep)")
+    parser.add_argument("--links", choices=("hub", "direct"), default="hub",
+                        help="neighbour links: hub (default: through the simulator, which "
+                        "emulates loss, latency and CN faults) or direct (each companion "
+                        "sends to its neighbours itself, from the run's fleet.toml; "
+                        "docs/direct-links.md)")
     parser.add_argument("--target-from", default=None, metavar="TLOG",
                         help="fly a real capture's position stream as the target")
     parser.add_argument("--target-sysid", type=int, default=None,
@@ -101,8 +106,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "http://127.0.0.1:PORT/ (default port 8080; see `fleettrack web`)")
     parser.add_argument("--netns", action="store_true",
                         help="fly each companion in a network namespace of its own, on a "
-                        "bridge, the simulator in another (root only; docs/netns.md): no MQTT, "
-                        "no extra station ports; the ground output still reaches --gcs")
+                        "bridge, with direct links, the simulator in another (root only; "
+                        "docs/netns.md): no MQTT, no extra station ports; the ground output "
+                        "still reaches --gcs")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -233,7 +239,7 @@ def run(args: argparse.Namespace) -> int:
         mqtt_ca=Path(args.mqtt_ca) if args.mqtt_ca else None,
         signing_key=Path(args.signing_key) if args.signing_key else None,
         lockstep=not args.no_lockstep, target_from=args.target_from,
-        target_sysid=args.target_sysid, realtime=realtime,
+        target_sysid=args.target_sysid, realtime=realtime, links=args.links,
     )
     from dataclasses import replace
 
@@ -295,7 +301,7 @@ def run(args: argparse.Namespace) -> int:
         except NetnsError as exc:
             console.error(f"--netns: {exc}")
             return 2
-        spec = replace(spec, placement=NetnsPlacement(net.plan, serial=False))
+        spec = replace(spec, placement=NetnsPlacement(net.plan, serial=False), links="direct")
         console.note(f"network namespaces {net.plan.prefix}-*: companion i at "
                      f"{net.plan.address(1)[:-1]}i, the simulator at {net.plan.sim_address} "
                      f"(after a crash: fleettrack netns cleanup {net.plan.prefix})")
