@@ -185,15 +185,16 @@ class NetnsPlan:
             "iptables", "-w", verb, chain, *match,
             "-m", "comment", "--comment", self.prefix, "-j", "DROP"])
 
-    def pair(self, i: int, j: int, cut: bool) -> list[list[str]]:
+    def pair(self, i: int, j: int, cut: bool, both: bool = True) -> list[list[str]]:
         """The link between i and j cut (each drops what comes from the other, so the
-        datagrams vanish as over a radio, no send fails) or restored."""
+        datagrams vanish as over a radio, no send fails) or restored; with `both` False,
+        only i -> j (j drops what comes from i)."""
         if i == j:
             raise ValueError(f"a link joins two companions, got {i} and {j}")
         self._check(j)
         verb = "-A" if cut else "-D"
-        return [self._rule(i, verb, "INPUT", "-s", self.address(j)),
-                self._rule(j, verb, "INPUT", "-s", self.address(i))]
+        rules = [self._rule(j, verb, "INPUT", "-s", self.address(i))]
+        return rules + [self._rule(i, verb, "INPUT", "-s", self.address(j))] if both else rules
 
     def loss(self, i: int, p: float, on: bool) -> list[list[str]]:
         """Each datagram i receives over the air dropped with probability p (or not)."""
@@ -268,6 +269,44 @@ class NetnsPlacement:
         simulator's hub port."""
         return FleetFile({i: (self.plan.address(i), ports.companion(i)) for i in range(1, n + 1)},
                          (self.plan.sim_address, ports.hub))
+
+
+@dataclass(frozen=True, slots=True)
+class LinkCut:
+    """One scheduled cut of the link i-j (or i -> j only), in simulated seconds."""
+
+    i: int
+    j: int
+    start_s: float
+    end_s: float
+    both: bool = True
+
+
+@dataclass
+class CutSchedule:
+    """A scenario's CN faults as link cuts, due by simulated time. Pure: `due(t_s)` says
+    which cuts to make and which to lift now, each once."""
+
+    cuts: tuple[LinkCut, ...]
+    _in_force: set[LinkCut] = field(default_factory=set)
+
+    @classmethod
+    def of(cls, faults: Sequence[Any]) -> CutSchedule:
+        """The CN faults (`type` "cn", two `uavs`, `direction` both or forward) of a
+        scenario's fault list; the others are the simulator's to make."""
+        return cls(tuple(LinkCut(f.uavs[0], f.uavs[1], f.start_s, f.end_s,
+                                 f.direction == "both")
+                         for f in faults if f.type == "cn" and len(f.uavs) == 2))
+
+    def due(self, t_s: float) -> list[tuple[bool, LinkCut]]:
+        """(True: cut it now / False: restore it now, the cut) for every change at `t_s`."""
+        out = []
+        for c in self.cuts:
+            on = c.start_s <= t_s < c.end_s
+            if on != (c in self._in_force):
+                (self._in_force.add if on else self._in_force.discard)(c)
+                out.append((on, c))
+        return out
 
 
 def stale_prefixes(names: Sequence[str]) -> list[str]:
@@ -465,16 +504,17 @@ class Netns:
         for argv in self._faults.pop(key, []):
             _run(argv, check=False)
 
-    def cut(self, i: int, j: int | None = None) -> None:
-        """Follower i cut off the air (j None), or the link i-j cut both ways."""
+    def cut(self, i: int, j: int | None = None, both: bool = True) -> None:
+        """Follower i cut off the air (j None), or the link i-j cut both ways (or, with
+        `both` False, i -> j only)."""
         if j is None:
             self._apply(("cut", i), self.plan.link(i, up=False), self.plan.link(i, up=True))
         else:
-            self._apply(("cut", i, j), self.plan.pair(i, j, cut=True),
-                        self.plan.pair(i, j, cut=False))
+            self._apply(("cut", i, j, both), self.plan.pair(i, j, cut=True, both=both),
+                        self.plan.pair(i, j, cut=False, both=both))
 
-    def restore(self, i: int, j: int | None = None) -> None:
-        self._lift(("cut", i) if j is None else ("cut", i, j))
+    def restore(self, i: int, j: int | None = None, both: bool = True) -> None:
+        self._lift(("cut", i) if j is None else ("cut", i, j, both))
 
     def loss(self, i: int, p: float | None) -> None:
         """Random loss p on what i receives over the air; None or 0 lifts it."""

@@ -19,6 +19,8 @@ import pytest
 from fleettrack.mavlink.codec import Codec
 from fleettrack.mavlink.stream import StreamFramer
 from fleettrack.netns import (
+    CutSchedule,
+    LinkCut,
     Netns,
     NetnsPlan,
     cleanup,
@@ -48,8 +50,22 @@ def test_the_plan_names_every_namespace_once_and_keeps_addresses_inside() -> Non
         assert argv[:3] == ["ip", "-n", argv[2]] and argv[2].startswith("ft42x00ab-")
     # a pair cut drops at both ends, each only what comes from the other
     rules = plan.pair(3, 4, cut=True)
-    assert [r[3] for r in rules] == ["ft42x00ab-c3", "ft42x00ab-c4"]
-    assert rules[0][8:10] == ["-s", "10.77.0.4"] and rules[1][8:10] == ["-s", "10.77.0.3"]
+    assert [r[3] for r in rules] == ["ft42x00ab-c4", "ft42x00ab-c3"]
+    assert rules[0][8:10] == ["-s", "10.77.0.3"] and rules[1][8:10] == ["-s", "10.77.0.4"]
+    assert plan.pair(3, 4, cut=True, both=False) == rules[:1]  # 3 -> 4 only: 4 drops
+
+
+def test_the_scenarios_cn_faults_become_cuts_each_made_and_lifted_once() -> None:
+    from fleettrack.scenario import load_scenario
+
+    paper = load_scenario(REPO / "scenarios" / "paper.toml")  # CN 3-4 and LOC 5 from 20 s
+    schedule = CutSchedule.of(paper.faults)
+    assert schedule.due(0.0) == [] and schedule.due(19.9) == []
+    ((on, cut),) = schedule.due(20.0)
+    assert on and (cut.i, cut.j, cut.both) == (3, 4, True)
+    assert schedule.due(20.1) == [] and schedule.due(120.0) == []
+    timed = CutSchedule((LinkCut(1, 2, 1.0, 2.0, both=False),))
+    assert [on for on, _ in timed.due(1.5) + timed.due(1.6) + timed.due(2.0)] == [True, False]
 
 
 @pytest.mark.parametrize(("make", "words"), [

@@ -285,6 +285,7 @@ def run(args: argparse.Namespace) -> int:
     net = None
     if args.netns:
         from fleettrack.netns import (
+            CutSchedule,
             Netns,
             NetnsError,
             NetnsPlacement,
@@ -296,6 +297,7 @@ def run(args: argparse.Namespace) -> int:
         for ns in cleanup_stale():  # what crashed runs left (their launcher is gone)
             console.warn(f"removed {ns}, left by a run whose launcher is gone")
         net = Netns(NetnsPlan(new_prefix(), scenario.n_uavs))
+        cuts = CutSchedule.of(scenario.faults)
         try:
             net.__enter__()
         except NetnsError as exc:
@@ -339,9 +341,13 @@ def run(args: argparse.Namespace) -> int:
             fleet.start()
         if web_error is None and not stop():
             with console.progress("fleet", quiet=args.quiet) as bar:
-                code = fleet.wait(lambda t: bar.update("flying", int(t * 10),
-                                                       int(duration * 10)),
-                                  should_stop=stop)
+                def progress(t: float) -> None:
+                    bar.update("flying", int(t * 10), int(duration * 10))
+                    if net is not None:  # the scenario's CN faults, as iptables cuts
+                        for on, c in cuts.due(t):
+                            (net.cut if on else net.restore)(c.i, c.j, c.both)
+
+                code = fleet.wait(progress, should_stop=stop)
     except KeyboardInterrupt:  # a Ctrl-C before the handler was in place
         stop.signum = stop.signum or signal.SIGINT
     finally:
