@@ -39,6 +39,7 @@ import shutil
 import signal
 import subprocess
 import threading
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -399,7 +400,7 @@ def cleanup(prefix: str) -> list[str]:
         for _ in range(50):  # a process just killed may hold it a moment
             if not namespace_pids(ns):
                 break
-            threading.Event().wait(0.02)
+            time.sleep(0.02)
         _run(["ip", "netns", "del", ns], check=False)
     return mine
 
