@@ -94,11 +94,16 @@ def replay(path: Path, repeat: int) -> dict:
                                              ports=ports), sc)
         tr = _Transport()
         node._transport = tr  # type: ignore[assignment]
-        if hasattr(node, "links"):  # to the hub at `addr`, through the companion's links
-            run_async(node.links.open(node._sendto))
+        sendto = getattr(node, "sendto", None) or getattr(node, "_sendto", None)
+        if hasattr(node, "links") and sendto is not None:  # to the hub at `addr`, through
+            run_async(node.links.open(sendto))             # the companion's links
         else:  # a baseline from before the links were a collaborator
             node._hub = addr  # type: ignore[attr-defined]
-        node._autopilot = ("127.0.0.1", ports.autopilot(rec["uav"]))
+        autopilot = ("127.0.0.1", ports.autopilot(rec["uav"]))
+        if hasattr(node, "link"):  # the autopilot's link a collaborator: udpout to it
+            node.link.peer = autopilot  # type: ignore[attr-defined]
+        else:  # a baseline from before
+            node._autopilot = autopilot  # type: ignore[attr-defined]
         node.bringup.phase = Phase.FLY  # setpoints from the first estimate on
         times.append(run_async(run(node)))
         digest = hashlib.sha256(b"".join(tr.sent)).hexdigest()[:16]

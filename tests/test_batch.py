@@ -8,14 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fleettrack.core import models
 from fleettrack.core.follower import FusionConfig
 from fleettrack.core.topology import TopologySpec
 from fleettrack.core.types import FaultKind, VerdictState
 from fleettrack.evaluation.batch import BatchResult, run_batch
 from fleettrack.evaluation.reference import RunResult, run_reference
-from fleettrack.evaluation.world import World, generate
 from fleettrack.scenario import Scenario, load_scenario
 from fleettrack.scenario.spec import FaultSpec
+from fleettrack.scenario.world import World, generate
 from tests.conftest import SCENARIO_DIR, SHIPPED_SCENARIOS, filterpy_filter, inner_loop, shortened
 
 TOL = 1e-9
@@ -84,15 +85,27 @@ def flag_states_all(ref: RunResult, world: World
 
 
 def centralized_err2(world: World, run: int) -> np.ndarray:
-    """A plain filterpy KF over every delivered observation (sequential updates)."""
+    """A plain filterpy KF over every delivered observation (sequential updates); for a
+    model that adapts, its process-noise levels weighed by the step's observations
+    combined, and the final's inflation added (`TrackFilter.adapt`, `inflation`)."""
     sc = world.scenario
     kf, u = filterpy_filter(sc)
+    modes = sc.model().adaptation(*sc.prior())
     out = np.empty(world.steps)
     for k in range(world.steps):
         kf.predict(u=u)
-        for i in range(sc.n_uavs):
-            if world.delivered[run, k, i]:
-                kf.update(world.z[run, k, i], R=np.diag(world.var_m2[i]))
+        got = np.flatnonzero(world.delivered[run, k])
+        if modes is not None:
+            zbar = Rbar = None
+            if got.size:
+                info = sum(1.0 / world.var_m2[i] for i in got)
+                zbar = sum(world.z[run, k, i] / world.var_m2[i] for i in got) / info
+                Rbar = np.diag(1.0 / info)
+            modes.advance(zbar, Rbar, sc.dt_s)
+        for i in got:
+            kf.update(world.z[run, k, i], R=np.diag(world.var_m2[i]))
+        if modes is not None:
+            kf.P = kf.P + models.full_matrix(modes.inflation())
         e = kf.x[:2] - world.truth[run, k, :2]
         out[k] = e @ e
     return out
@@ -177,6 +190,22 @@ VARIANTS = {
 }
 
 
+def adaptive(stem: str, duration_s: float, **changes) -> Scenario:
+    """A shipped scenario with the adaptive model (what a scenario naming no model runs)."""
+    sc = scenario(stem, duration_s, **changes)
+    return dataclasses.replace(sc, target=dataclasses.replace(sc.target, model="adaptive"))
+
+
+VARIANTS.update({
+    "adaptive-icf": lambda: adaptive("manoeuvre-bias", 20.0),
+    "adaptive-ci": lambda: adaptive("manoeuvre", 20.0, fusion=FusionConfig(rule="ci")),
+    "adaptive-local": lambda: adaptive("paper", 15.0, fusion=FusionConfig(rule="local")),
+    "adaptive-prediction-test-loss": lambda: adaptive(
+        "paper", 15.0, links=dataclasses.replace(
+            load_scenario(SCENARIO_DIR / "paper.toml").links, loss_p=0.2)),
+})
+
+
 def on_graph(stem: str, duration_s: float, n: int, kind: str, k: int = 1,
              sensor_test: str = "neighbours", **changes) -> Scenario:
     """A shipped scenario on another graph and fleet size, with faults of every kind on
@@ -238,6 +267,31 @@ GRAPHS = {
                                        sensor_test="prediction", fusion=FusionConfig("relay", 1)),
     "relay-lti": lambda: on_graph("paper-lti", 12.0, 7, "ring", sensor_test="prediction",
                                   fusion=FusionConfig("relay", 2)),
+    "lagsum-ring": lambda: on_graph("nominal", 15.0, 8, "ring", sensor_test="prediction",
+                                    fusion=FusionConfig("lagsum", 3)),
+    "lagsum-ring-1-round-loss": lambda: on_graph(
+        "nominal", 12.0, 7, "ring", sensor_test="prediction", fusion=FusionConfig("lagsum", 1),
+        links=dataclasses.replace(load_scenario(SCENARIO_DIR / "nominal.toml").links,
+                                  loss_p=0.3)),
+    "lagsum-loss-that-ends": lambda: dataclasses.replace(
+        on_graph("nominal", 12.0, 8, "ring", sensor_test="prediction",
+                 fusion=FusionConfig("lagsum", 2)),
+        faults=(fault("link_loss", (3, 6), 2.0, end_s=5.0, p=0.5), fault("loc", (8,), 1.0),
+                fault("cn", (1, 2), 3.0, end_s=7.0))),
+    "lagsum-ring-k2": lambda: on_graph("nominal", 15.0, 9, "ring-k", 2,
+                                       sensor_test="prediction",
+                                       fusion=FusionConfig("lagsum", 2)),
+    "lagsum-ring-k2-no-loss": lambda: without_loss(on_graph(
+        "nominal", 15.0, 10, "ring-k", 2, sensor_test="prediction",
+        fusion=FusionConfig("lagsum", 1))),
+    "lagsum-ring-lags": lambda: on_graph(
+        "nominal", 12.0, 12, "ring", sensor_test="prediction",
+        fusion=FusionConfig("lagsum", 1, lags=2),
+        links=dataclasses.replace(load_scenario(SCENARIO_DIR / "nominal.toml").links,
+                                  loss_p=0.2)),
+    "lagsum-complete": lambda: on_graph("nominal", 15.0, 6, "complete",
+                                        sensor_test="prediction",
+                                        fusion=FusionConfig("lagsum", 1)),
     "complete-prediction-test": lambda: on_graph(
         "paper", 20.0, 5, "complete",
         fdi=dataclasses.replace(load_scenario(SCENARIO_DIR / "paper.toml").fdi,
@@ -245,7 +299,8 @@ GRAPHS = {
 }
 
 
-@pytest.mark.parametrize("name", inner_loop(GRAPHS, {"ring-k2-icf", "relay-ring"}))
+@pytest.mark.parametrize("name", inner_loop(GRAPHS, {"ring-k2-icf", "relay-ring",
+                                                     "lagsum-ring-k2"}))
 def test_batch_equals_reference_on_other_graphs(name: str) -> None:
     sc = GRAPHS[name]()
     batch = check_against_reference(sc)
@@ -300,7 +355,7 @@ def test_relay_batch_takes_every_path_to_the_known_sums(monkeypatch) -> None:
 
 
 @pytest.mark.parametrize("name", inner_loop(VARIANTS, {
-    "paper-ci", "link-loss-icf", "sensor-zoo", "bias-lti-with-end"}))
+    "paper-ci", "link-loss-icf", "sensor-zoo", "bias-lti-with-end", "adaptive-icf"}))
 def test_batch_equals_reference_on_variants(name: str) -> None:
     batch = check_against_reference(VARIANTS[name]())
     if name.startswith("lost-track"):  # not vacuous: the track was lost and re-initialised

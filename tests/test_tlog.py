@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as apm
 from pymavlink.dialects.v20 import common
@@ -239,6 +239,45 @@ def test_incremental_parser_agrees_with_whole_file_walk(captures: dict) -> None:
     tiny, _ = parse_in_chunks(prefix, [1, 2, 3, 5, 7])
     whole, _ = read_bytes(prefix)
     assert same_records(tiny, whole)
+
+
+def fast_walk(data: bytes) -> tuple[list[bytes], int]:
+    """The fast walk's records (frame bytes) and cut tail, or FrameError."""
+    from fleettrack.mavlink import framing
+
+    tail = [0]
+    raws = [data[s:e] for s, e, *_ in framing.iter_tlog_frames(data, tail)]
+    return raws, tail[0]
+
+
+@needs_data
+def test_the_fast_walk_is_the_parsers_walk_on_real_captures(captures: dict) -> None:
+    """Oracle for the fast path (`framing.iter_tlog_frames`, which `runlog.load_run` and
+    `check_one_run` hop with): on clean framing it gives the parser's records, bad CRCs
+    included, byte for byte."""
+    for path in (SMALL, BUG):
+        raws, tail = fast_walk(path.read_bytes())
+        assert raws == [bytes(r.raw) for r in captures[path.name].records] and tail == 0
+
+
+def test_the_fast_walk_is_the_parsers_walk_or_refuses(tmp_path: Path) -> None:
+    """On MAVLink 1 + 2, signed packets and a cut last record, the fast walk gives the
+    parser's records and tail; on garbage between records it refuses (FrameError), so its
+    callers fall back on the parser, never read other records than it."""
+    from fleettrack.mavlink.framing import FrameError
+
+    key = bytes(range(32))
+    raws = [pack(m, make_mav(3, 1, key=key if i % 3 == 0 else None), v1=(i % 4 == 1))
+            for i, m in enumerate(sample_messages()[:5] * 4)]
+    path = tmp_path / "mixed.tlog"
+    write_file(path, [(1000 * (i + 1), raw) for i, raw in enumerate(raws)])
+    data = path.read_bytes()
+    for cut in (0, 1, 9, 15):
+        whole = data[:len(data) - cut]
+        records, counters = read_bytes(whole)
+        assert fast_walk(whole) == ([bytes(r.raw) for r in records], counters.tail_bytes)
+    with pytest.raises(FrameError):
+        fast_walk(data[:40] + b"junk" + data[40:])
 
 
 # -- synthetic files -------------------------------------------------------------------
@@ -501,6 +540,24 @@ mutation_st = st.lists(
 )
 
 
+def _crc_ok(raw: bytes) -> bool:
+    """The frame's X.25 checksum, computed here, independently of the reader."""
+    from pymavlink.generator.mavcrc import x25crc
+
+    end = len(raw) - 13 if raw[0] == 0xFD and raw[2] & 1 else len(raw)
+    crc = x25crc(raw[1:end - 2])
+    crc.accumulate(bytes([apm.mavlink_map[_msgid(raw)].crc_extra]))
+    return crc.crc == int.from_bytes(raw[end - 2:end], "little")
+
+
+def _msgid(raw: bytes) -> int:
+    return raw[5] if raw[0] == 0xFE else int.from_bytes(raw[7:10], "little")
+
+
+# A payload changed, and its CRC happens to fit (1 in 65,536): what no reader can tell
+# from what was written. Hypothesis found it once; it stays as a case.
+@example([("delete", 0, b"\x00" * 4), ("delete", 0, b"\x00" * 4),
+          ("insert", 131, b"\xd9\x032\xf3\x00")], 1)
 @settings(max_examples=150, deadline=None)
 @given(mutation_st, st.integers(1, 64))
 def test_property_mutations_never_crash_lose_bytes_or_invent(mutations: list, chunk: int) -> None:
@@ -519,7 +576,7 @@ def test_property_mutations_never_crash_lose_bytes_or_invent(mutations: list, ch
     assert accounted_bytes(records, counters) == len(data)
     assert counters.records == len(records) == (counters.decoded + counters.bad_crc
                                                  + counters.unknown_msgid + counters.undecodable)
-    # never a message that was not written
-    assert all(_crc_covered(r.raw) in _BASE_RAWS for r in records if r.ok)
+    # never a message that was not written, but where a damaged frame's CRC still fits
+    assert all(_crc_covered(r.raw) in _BASE_RAWS or _crc_ok(r.raw) for r in records if r.ok)
     streamed, scounters = parse_in_chunks(bytes(data), [chunk])
     assert same_records(streamed, records) and scounters == counters

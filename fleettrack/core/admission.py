@@ -32,8 +32,10 @@ from fleettrack.core.limits import (
     ahead_max_s,
     implausible_observations,
     implausible_state,
+    implausible_sums,
 )
 from fleettrack.core.models import MotionModel, position_H
+from fleettrack.core.rules.lagsum import LagSumMessage
 from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.types import (
     Contribution,
@@ -48,7 +50,7 @@ from fleettrack.core.types import (
 CLEAR_AFTER_S = 2.0
 """A flagged neighbour is cleared after this long without an implausible message."""
 
-Message = Estimate | Contribution | RelayMessage
+Message = Estimate | Contribution | RelayMessage | LagSumMessage
 
 
 def untimely(msg: Message, t_step_s: float, dt_s: float) -> str | None:
@@ -66,6 +68,8 @@ def implausible(msg: Message) -> str | None:
     `core.limits`, a covariance not positive definite), or None."""
     if isinstance(msg, RelayMessage):
         return implausible_observations([v for _, v in msg.obs])
+    if isinstance(msg, LagSumMessage):
+        return implausible_sums(msg.numbers())
     if isinstance(msg, Contribution):
         n = msg.dim
         return implausible_state(msg.values[:n], msg.values[n:], True)
@@ -81,8 +85,9 @@ ones are the time check's business)."""
 
 def claimed_state(msg: Message) -> tuple[FloatArray, FloatArray] | None:
     """The state and covariance a neighbour's message claims, in covariance form; None for
-    a relay message (it carries observations, not an estimate) or a singular information."""
-    if isinstance(msg, RelayMessage):
+    a relay or lagsum message (it carries observations, not an estimate) or a singular
+    information."""
+    if isinstance(msg, RelayMessage | LagSumMessage):
         return None
     if not msg.information:
         return msg.x, msg.P

@@ -42,9 +42,9 @@ from fleettrack.core.fdi import (
 from fleettrack.core.formation import Formation
 from fleettrack.core.kalman import TrackFilter, predict_state, predicted_position
 from fleettrack.core.rules import FUSION_RULES, RoundMessage
+from fleettrack.core.rules.lagsum import LagSumMessage
 from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.topology import Graph, TopologySpec, mh_weight, topology_of
-from fleettrack.core.topology import ring_neighbours as ring_neighbours  # kept importable here
 from fleettrack.core.types import (
     FINAL_STAGE,
     Estimate,
@@ -58,18 +58,26 @@ from fleettrack.core.types import (
 
 FusionRuleName = str
 """A key of `rules.FUSION_RULES` ("icf", "ci", "local", ...)."""
-FusionRule = FusionRuleName  # the name scenarios have always imported
 
 
 @dataclass(frozen=True, slots=True)
 class FusionConfig:
     rule: FusionRuleName = "icf"
     iterations: int = 3
+    lags: int = 0
+    """lagsum only: the window's steps before the current one, at most (0: the graph's
+    largest delay, the bound; fewer: a message of a size that does not grow with N)."""
 
     def __post_init__(self) -> None:
         if self.rule not in FUSION_RULES:
             raise ValueError(f"fusion rule must be one of {', '.join(FUSION_RULES)}, "
                              f"got {self.rule!r}")
+        if self.lags and self.rule != "lagsum":
+            raise ValueError(f"fusion.lags: only fusion.rule \"lagsum\" takes lags "
+                             f"(rule is {self.rule!r})")
+        if not 0 <= self.lags <= 254:
+            raise ValueError(f"fusion.lags must be 0..254 (0: the graph's largest delay), "
+                             f"got {self.lags}")
         FUSION_RULES[self.rule].check(self.iterations, False)
 
     @property
@@ -100,6 +108,7 @@ class FollowerConfig:
         if not 1 <= self.uav <= self.n:
             raise ValueError(f"uav must be 1..{self.n}, got {self.uav}")
         topology_of(self)  # an impossible graph (ring-k with 2k >= n) fails here
+        rules.check_model(self.fusion.kind, self.model)
         if not SENSOR_TESTS[self.fdi.sensor_test].needs_predictions:
             try:
                 self.fusion.kind.check(self.fusion.iterations, True)
@@ -135,7 +144,7 @@ class FollowerCounters:
     reinitialised: int = 0
 
 
-Message = RoundMessage | RelayMessage
+Message = RoundMessage | RelayMessage | LagSumMessage
 """What followers exchange: the rule's round messages (ICF's contributions, CI's estimates,
 relay's observations) and every step's final estimate."""
 
@@ -300,6 +309,7 @@ class Follower:
             self.counters.observations_isolated += 1
         if use:
             self.counters.observations_used += 1
+        self.filter.adapt(z if use else None, R)
 
         rnd = _Round(t_s=t_s, stage=0)
         self._round = rnd
@@ -434,6 +444,9 @@ class Follower:
         assert self._round is not None
         if self._reinit:
             x, P = self._reinitialised(x)
+        extra = self.filter.inflation()
+        if extra is not None:
+            P = P + extra
         self.filter.set_state(x, P)
         self._carry = self._round.state
         final = Estimate(self.config.uav, self._round.t_s, FINAL_STAGE, x.copy(), P.copy())
@@ -488,7 +501,8 @@ class Follower:
             m = got.get(j)
             prev = self.neighbour_finals.get(j)
             obs = None
-            if (m is not None and prev is not None and not isinstance(m, RelayMessage)
+            if (m is not None and prev is not None
+                    and not isinstance(m, RelayMessage | LagSumMessage)
                     and abs(prev.t_s - self._prev_t_s) <= TIME_EPS_S):
                 xp, Pp = predict_state(cfg.model, prev.x, prev.P, rnd.t_s - prev.t_s)
                 obs = fusion.observation_of(m, xp, Pp, cfg.prior_weight)

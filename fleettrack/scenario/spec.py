@@ -15,9 +15,9 @@ from typing import Any, cast
 
 from fleettrack.core import limits, models
 from fleettrack.core.fdi import SENSOR_TESTS, FdiConfig
-from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRule
+from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRuleName
 from fleettrack.core.radio import CHANNELS, SHARES, RadioSpec
-from fleettrack.core.rules import FUSION_RULES
+from fleettrack.core.rules import FUSION_RULES, check_model
 from fleettrack.core.topology import TOPOLOGIES, Graph, TopologySpec, build, topology_of
 from fleettrack.core.types import FaultKind
 from fleettrack.faults import BY_NAME, SCHEDULED_TYPES
@@ -36,7 +36,7 @@ class ScenarioError(ValueError):
 
 @dataclass(frozen=True, slots=True)
 class TargetSpec:
-    model: str = "cv"
+    model: str = "adaptive"
     position_m: tuple[float, float] = (0.0, 0.0)
     velocity_mps: tuple[float, float] = (8.0, 6.0)
     q_a: float = 0.01
@@ -142,10 +142,7 @@ class Scenario:
         return topology_of(self)
 
     def model(self) -> models.MotionModel:
-        t = self.target
-        if t.model == "lti":
-            return models.PaperLTI(t.gamma, t.b_mps, t.q_m2, self.dt_s)
-        return models.ConstantVelocity(t.q_a)
+        return target_model(self.target, self.dt_s)
 
     def follower_config(self, uav: int) -> FollowerConfig:
         return FollowerConfig(
@@ -174,6 +171,16 @@ class Scenario:
 
     def without_faults(self) -> Scenario:
         return replace(self, faults=(), name=f"{self.name} (fault-free)")
+
+
+def target_model(t: TargetSpec, dt_s: float) -> models.MotionModel:
+    """The filter's motion model: `target.model`, "adaptive" unless the scenario names one
+    (its `q_a` is then only the nominal PSD a truth drawn from the model moves with)."""
+    if t.model == "lti":
+        return models.PaperLTI(t.gamma, t.b_mps, t.q_m2, dt_s)
+    if t.model == "adaptive":
+        return models.AdaptiveCV(q_a=t.q_a)
+    return models.ConstantVelocity(t.q_a)
 
 
 # -- parsing ---------------------------------------------------------------------
@@ -454,6 +461,15 @@ def _radio(radio: _Table, dt: float) -> RadioSpec:
     return spec
 
 
+def fusion_config(rule: str, iterations: int, lags: int) -> FusionConfig:
+    """`[fusion]` as a FusionConfig; its ValueError (a key the rule does not take) as a
+    ScenarioError."""
+    try:
+        return FusionConfig(rule=rule, iterations=iterations, lags=lags)
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from exc
+
+
 def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | None = None
                    ) -> Scenario:
     top = _Table(data, "")
@@ -487,7 +503,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     except ValueError as exc:
         raise ScenarioError(f"fleet.topology: {exc}") from None
     tgt = TargetSpec(
-        model=target.choice("model", "cv", ("cv", "lti")),
+        model=target.choice("model", "adaptive", ("adaptive", "cv", "lti")),
         position_m=target.pair("position_m", (0.0, 0.0), "position_m"),
         velocity_mps=target.pair("velocity_mps", (8.0, 6.0), "velocity_mps"),
         q_a=target.number("q_a", 0.01, lo=0.0, limit="q_a"),
@@ -508,7 +524,13 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         raise ScenarioError("target.path: \"manoeuvre\" and target.from_tlog both give the "
                             "target's path: keep one")
     sens = _sensor(sensor, dt, duration)
-    rule = cast(FusionRule, fus.choice("rule", "icf", tuple(FUSION_RULES)))
+    rule = cast(FusionRuleName, fus.choice("rule", "icf", tuple(FUSION_RULES)))
+    try:
+        check_model(FUSION_RULES[rule], target_model(tgt, dt))
+    except ValueError as exc:
+        if "model" in target.data:
+            raise ScenarioError(f"target.model: {exc}") from None
+        tgt = replace(tgt, model="cv")  # no model named: the rule's, CV with target.q_a
     window = fdi.integer("window", 10, lo=1, hi=1000)
     min_samples = fdi.integer("min_samples", min(5, window), lo=1, hi=1000)
     if min_samples > window:
@@ -532,7 +554,8 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
             latency_ms=links.number("latency_ms", 0.0, lo=0.0, limit="latency_ms"),
             jitter_ms=links.number("jitter_ms", 0.0, lo=0.0, limit="latency_ms"),
         ),
-        fusion=FusionConfig(rule=rule, iterations=fus.integer("iterations", 3, lo=1, hi=20)),
+        fusion=fusion_config(rule, fus.integer("iterations", 3, lo=1, hi=20),
+                             fus.integer("lags", 0, lo=0, hi=254)),
         fdi=FdiConfig(
             loc_timeout_s=fdi.number("loc_timeout_s", 0.35, lo=0.0, lo_open=True,
                                      limit="timeout_s"),
@@ -543,8 +566,9 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
             min_samples=min_samples,
             # the neighbour-observation test, which no manoeuvre fools, unless there is
             # nothing to compare with (fusion "local" sends no first-round messages)
-            sensor_test=fdi.choice("sensor_test", "prediction" if rule in ("local", "relay")
-                                   else "neighbours", tuple(SENSOR_TESTS)),
+            sensor_test=fdi.choice("sensor_test", "prediction"
+                                   if rule in ("local", "relay", "lagsum") else "neighbours",
+                                   tuple(SENSOR_TESTS)),
             neighbour_gate_alpha=fdi.number("neighbour_gate_alpha", 0.0, lo=0.0, hi=0.5),
         ),
         home=Home(
@@ -554,10 +578,16 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         ),
         path=path,
     )
-    if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule == "relay":
+    if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule in ("relay", "lagsum"):
         raise ScenarioError("fdi.sensor_test: \"neighbours\" reads the first-round messages "
-                            "as consensus contributions, and fusion.rule \"relay\" sends "
-                            "observations; use sensor_test = \"prediction\"")
+                            "as consensus contributions, and fusion.rule "
+                            f"\"{scenario.fusion.rule}\" sends observations; use "
+                            "sensor_test = \"prediction\"")
+    if scenario.fusion.rule == "lagsum" and scenario.topology.kind not in ("ring", "ring-k",
+                                                                          "complete"):
+        raise ScenarioError(f"fusion.rule \"lagsum\" sums runs of followers round a ring: "
+                            f"fleet.topology must be ring, ring-k or complete, got "
+                            f"{scenario.topology.kind!r} (use fusion.rule \"relay\")")
     if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule == "local":
         raise ScenarioError("fdi.sensor_test: \"neighbours\" compares each follower with what "
                             "its neighbours observed, which fusion.rule \"local\" never sends; "
