@@ -28,8 +28,6 @@ from tests.fleet_helpers import ROOT, fleet_spec
 from tests.netns_fixture import make_netns, needs_netns
 
 pytestmark = [needs_netns, pytest.mark.fleet, pytest.mark.timeout(180)]
-pytest.importorskip("fleettrack.fleetfile", reason="needs direct links (--links direct)")
-pytest.importorskip("companion.links", reason="needs serial autopilot links")
 
 CUT, KILLED, LOC = 3, 8, 5
 SCENARIO = (ROOT / "scenarios" / "nominal.toml").read_text().replace(

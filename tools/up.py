@@ -303,7 +303,7 @@ def run(args: argparse.Namespace) -> int:
         except NetnsError as exc:
             console.error(f"--netns: {exc}")
             return 2
-        spec = replace(spec, placement=NetnsPlacement(net.plan, serial=False), links="direct")
+        spec = replace(spec, placement=NetnsPlacement(net.plan), links="direct")
         console.note(f"network namespaces {net.plan.prefix}-*: companion i at "
                      f"{net.plan.address(1)[:-1]}i, the simulator at {net.plan.sim_address} "
                      f"(after a crash: fleettrack netns cleanup {net.plan.prefix})")
