@@ -254,7 +254,9 @@ class Placement(Protocol):
         """The addresses companion `uav` binds and reaches the simulator on."""
         ...
 
-    def sim_address_args(self) -> list[str]:
+    def sim_address_args(self, fleet_file: Path | None) -> list[str]:
+        """The addresses the simulator binds and reaches each companion on (with direct
+        links, `fleet_file` is the companions' fleet file)."""
         ...
 
     def ground_socket(self) -> socket.socket:
@@ -290,8 +292,8 @@ class Loopback:
     def companion_address_args(self, uav: int) -> list[str]:
         return []
 
-    def sim_address_args(self) -> list[str]:
-        return []
+    def sim_address_args(self, fleet_file: Path | None) -> list[str]:
+        return [] if fleet_file is None else ["--fleet-file", str(fleet_file)]
 
     def ground_socket(self) -> socket.socket:
         return socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -390,7 +392,7 @@ class FleetSpec:
              str(self.speed), "--base-port", str(self.base_port), "--out", str(self.out_dir),
              "--run", str(self.run), "--gcs", f"udp:127.0.0.1:{gcs_port}",
              "--wait-followers", f"{self.join_wait_s:g}"]
-        a += self.placement.sim_address_args()
+        a += self.placement.sim_address_args(self.fleet_file if self.links == "direct" else None)
         if self.duration_s is not None:
             a += ["--duration", str(self.duration_s)]
         if self.seed is not None:
@@ -401,7 +403,7 @@ class FleetSpec:
         if not self.lockstep:
             a.append("--no-lockstep")
         if self.links == "direct":
-            a += ["--links", "direct", "--fleet-file", str(self.fleet_file)]
+            a += ["--links", "direct"]
         if self.realtime:
             a += ["--realtime", str(self.realtime)]
         if self.target_from:

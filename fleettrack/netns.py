@@ -239,9 +239,15 @@ class NetnsPlacement:
     def companion_address_args(self, uav: int) -> list[str]:
         return ["--bind", self.plan.address(uav), "--sim-host", self.plan.sim_address]
 
-    def sim_address_args(self) -> list[str]:
-        net = SERIAL_NET if self.serial else AIR_NET
-        return ["--bind", self.plan.sim_address, "--uav-host", f"{net}.{{id}}"]
+    def sim_address_args(self, fleet_file: Path | None) -> list[str]:
+        """With `serial`, the simulator reaches each companion at its pty bridge (the port
+        plan's port on 10.79.0.i), never at its fleet-file address: everything it sends a
+        companion goes down the serial line."""
+        a = ["--bind", self.plan.sim_address]
+        if self.serial:
+            return a + ["--uav-host", f"{SERIAL_NET}.{{id}}"]
+        a += ["--uav-host", f"{AIR_NET}.{{id}}"]
+        return a if fleet_file is None else a + ["--fleet-file", str(fleet_file)]
 
     def ground_socket(self) -> Any:
         import socket

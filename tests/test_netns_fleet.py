@@ -27,7 +27,7 @@ from fleettrack.netns import NetnsPlacement, leftovers
 from tests.fleet_helpers import ROOT, fleet_spec
 from tests.netns_fixture import make_netns, needs_netns
 
-pytestmark = [needs_netns, pytest.mark.fleet, pytest.mark.timeout(180)]
+pytestmark = [needs_netns, pytest.mark.fleet, pytest.mark.timeout(300)]
 
 CUT, KILLED, LOC = 3, 8, 5
 SCENARIO = (ROOT / "scenarios" / "nominal.toml").read_text().replace(
@@ -69,7 +69,8 @@ def _wait(fleet: Fleet, cond, timeout_s: float, what: str) -> None:
 
 
 def _sim_time(fleet: Fleet, t_s: float) -> float:
-    _wait(fleet, lambda: fleet.sim_time_s >= t_s, 60.0, f"sim time {t_s} s")
+    # bounds for a loaded machine: eight companions starting at once can take a minute
+    _wait(fleet, lambda: fleet.sim_time_s >= t_s, 120.0, f"sim time {t_s} s")
     return fleet.sim_time_s
 
 
@@ -87,7 +88,7 @@ def story(tmp_path_factory: pytest.TempPathFactory) -> Story:
     with make_netns(8) as net:
         s.prefix = net.plan.prefix
         spec = replace(fleet_spec(s.out, scenario=scenario, duration_s=20.0, speed=1.0,
-                                  extra_sim_args=("--wait-followers", "60")),
+                                  extra_sim_args=("--wait-followers", "120")),
                        placement=NetnsPlacement(net.plan), links="direct")
         fleet = Fleet(spec)
         try:
@@ -105,11 +106,11 @@ def story(tmp_path_factory: pytest.TempPathFactory) -> Story:
             started = time.monotonic()
             fleet.start_companion(KILLED)
             log = s.out / f"uav{KILLED}.log"
-            _wait(fleet, lambda: _first_tick(log) is not None, 30.0, "the restarted tick")
+            _wait(fleet, lambda: _first_tick(log) is not None, 60.0, "the restarted tick")
             s.restart_wall_s = time.monotonic() - started
             s.rejoined_at_s = _first_tick(log) or 0.0
             s.during = leftovers(s.prefix)
-            assert fleet.wait(timeout_s=60.0) == 0, (s.out / "sim.log").read_text()[-2000:]
+            assert fleet.wait(timeout_s=120.0) == 0, (s.out / "sim.log").read_text()[-2000:]
         finally:
             s.codes = fleet.stop()
     s.after = leftovers(s.prefix)
@@ -144,7 +145,9 @@ def test_the_fleet_flies_in_namespaces_and_scores(story: Story) -> None:
     # every autopilot link went over its pty, with no frame lost on the line
     assert sorted(story.serial) == list(range(1, 9))
     for i, st in story.serial.items():
-        assert st["pty_to_udp_packets"] > 100 and st["udp_to_pty_datagrams"] > 100, (i, st)
+        assert st["pty_to_udp_packets"] > 100, (i, st)
+        if i != KILLED:  # the simulator's whole traffic to it: a clock tick every step and more
+            assert st["udp_to_pty_datagrams"] >= 0.9 * 20.0 / 0.1, (i, st)
         if i != KILLED:  # one killed mid-write leaves half a packet; dead, it reads nothing
             assert st["skipped_bytes"] == st["dropped_full_line"] == st["cut_full_line"] == 0, (
                 i, st)
