@@ -50,6 +50,7 @@ from typing import Any
 
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
+from fleettrack.runtime import enlarge_receive_buffer
 
 log = logging.getLogger(__name__)
 Addr = tuple[str, int]
@@ -175,6 +176,9 @@ class UdpRouter:
         return int(sock.getsockname()[1])
 
     def _add_sock(self, side: str, sock: socket.socket) -> int:
+        # every socket the router reads: one stall of its thread must not overflow it
+        # (the fleet's streams arrive in bursts of a step's datagrams)
+        enlarge_receive_buffer(sock)
         port = self._port(sock)
         self._socks[port] = (side, sock)
         self._new.append(port)

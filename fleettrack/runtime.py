@@ -253,6 +253,20 @@ class BindError(OSError):
     shell prints it as its error and exits 2, before anything runs."""
 
 
+def enlarge_receive_buffer(sock: socket.socket, rcvbuf: int = RECEIVE_BUFFER_BYTES) -> int:
+    """Ask for `rcvbuf` bytes of receive buffer (SO_RCVBUFFORCE as root, past
+    net.core.rmem_max; else SO_RCVBUF, capped there); returns what the kernel granted."""
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, rcvbuf)
+            break
+        except OSError:
+            continue
+    return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+
+
 def udp_socket(host: str, port: int, rcvbuf: int = RECEIVE_BUFFER_BYTES, *,
                role: str | None = None) -> socket.socket:
     """A bound, non-blocking UDP socket with a large receive buffer; `BindError` when the
@@ -263,14 +277,7 @@ def udp_socket(host: str, port: int, rcvbuf: int = RECEIVE_BUFFER_BYTES, *,
     """
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_DGRAM)
-    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
-        if opt is None:
-            continue
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, opt, rcvbuf)
-            break
-        except OSError:
-            continue
+    enlarge_receive_buffer(sock, rcvbuf)
     try:
         sock.bind((host, port))
     except OSError as exc:

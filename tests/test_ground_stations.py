@@ -28,6 +28,7 @@ from fleettrack.launcher import free_base_port
 from fleettrack.mavlink import codec as mc
 from fleettrack.ports import PortPlan
 from fleettrack.router import Link, Routes, UdpRouter
+from fleettrack.runtime import enlarge_receive_buffer
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "scenarios" / "paper.toml"
@@ -69,6 +70,7 @@ class Station:
     def __init__(self, sysid: int, to: tuple[str, int] | None, bind_port: int = 0):
         self.codec = mc.Codec(sysid, 190)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        enlarge_receive_buffer(self.sock)  # the test's pumping can stall: keep every datagram
         self.sock.bind(("127.0.0.1", bind_port))
         self.sock.settimeout(0.05)
         self.to = to
