@@ -192,3 +192,20 @@ def test_up_refuses_a_capture_without_the_named_stream(tmp_path: Path,
         err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
         assert code == 2 and len(err) == 1 and message in err[0], err
         assert not (tmp_path / "run").exists()
+
+
+def test_a_frame_with_flags_mavlink_2_drops_does_not_break_the_one_run_check(
+        tmp_path: Path) -> None:
+    """A corpus capture (a payload flip) held a v2 frame with an unknown incompat flag: the
+    walk steps over it by its length, and the quick look that samples the frames' CRCs
+    must skip it, not fail on it."""
+    from fleettrack.mavlink import codec as mc
+
+    c = mc.Codec(250, 190)
+    raws = [bytearray(c.encode(mc.dialect.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3)))
+            for _ in range(5)]
+    raws[2][2] = 0x02  # an incompat flag MAVLink 2 says to drop
+    path = tmp_path / "flags.tlog"
+    path.write_bytes(b"".join((1_700_000_000_000_000 + i).to_bytes(8, "big") + bytes(r)
+                              for i, r in enumerate(raws)))
+    check_one_run(path, command="score")  # one run, no traceback

@@ -849,7 +849,10 @@ def _quick_parts(data: bytes | mmap.mmap, dialect: ModuleType) -> tuple[list[int
     step = max(1, len(starts) // 256)
     good = tried = 0
     for at in starts[::step]:
-        raw = data[at:at + (packet_length(data, at) or 0)]
+        n = packet_length(data, at)
+        if n is None:  # a start the walk took, with header flags MAVLink 2 says to drop
+            continue
+        raw = data[at:at + n]
         cls = dialect.mavlink_map.get(packet_ids(raw)[3])
         if cls is None:
             continue
