@@ -130,9 +130,11 @@ async def _fly_watched(spec: FleetSpec, url: str,
                 await during(bus, fleet)
             assert await flying == 0, "the simulator failed; see sim.log"
             codes = await asyncio.to_thread(fleet.stop)
-            # everyone still alive said goodbye: retained offline, reason shutdown
+            # everyone still alive said goodbye: retained offline, reason shutdown (a wait
+            # that ends when they are in: nine processes' exits and, after a broker restart,
+            # this client's reconnect, on a machine that may be loaded)
             await bus.until(lambda: all((bus.status(u) or {}).get("status") == "offline"
-                                        for u in [*UAVS, None]), 10, "offline statuses")
+                                        for u in [*UAVS, None]), 30, "offline statuses")
             sub.cancel()
     finally:
         fleet.stop()
