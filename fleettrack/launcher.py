@@ -29,7 +29,9 @@ import time
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
+from fleettrack.fleetfile import FleetFile, loopback_fleet
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.ports import MAX_BASE_PORT, PortPlan, check_fleet_size
@@ -238,6 +240,79 @@ def stop_grace_s(n: int) -> float:
     return 2.5 + 0.1 * n
 
 
+class Placement(Protocol):
+    """Where a fleet's processes run and the addresses they use: one machine's loopback
+    (`LOOPBACK`), or a namespace each (`fleettrack.netns.NetnsPlacement`)."""
+
+    def companion_argv(self, uav: int, argv: list[str]) -> list[str]:
+        """Companion `uav`'s command line, wrapped to run where it belongs."""
+        ...
+
+    def sim_argv(self, argv: list[str]) -> list[str]:
+        ...
+
+    def companion_address_args(self, uav: int) -> list[str]:
+        """The addresses companion `uav` binds and reaches the simulator on."""
+        ...
+
+    def sim_address_args(self, fleet_file: Path | None) -> list[str]:
+        """The addresses the simulator binds and reaches each companion on (with direct
+        links, `fleet_file` is the companions' fleet file)."""
+        ...
+
+    def ground_socket(self) -> socket.socket:
+        """An unbound UDP socket the simulator's ground output can reach on 127.0.0.1."""
+        ...
+
+    def autopilot_bridge(self, uav: int, autopilot_port: int, companion_port: int,
+                         stats: Path) -> list[str] | None:
+        """The command of a process that serves companion `uav`'s autopilot link as a pty
+        (it prints ``pty PATH`` when serving), or None: the companion's own UDP link."""
+        ...
+
+    def autopilot_url(self, pty: str) -> str:
+        """The companion's --autopilot for the bridge's pty."""
+        ...
+
+    def fleet(self, plan: PortPlan, n: int) -> FleetFile:
+        """The fleet file of a direct-links fleet: each companion's and the recorder's
+        address."""
+        ...
+
+
+@dataclass(frozen=True)
+class Loopback:
+    """Every process on this machine's loopback, as they are by default."""
+
+    def companion_argv(self, uav: int, argv: list[str]) -> list[str]:
+        return argv
+
+    def sim_argv(self, argv: list[str]) -> list[str]:
+        return argv
+
+    def companion_address_args(self, uav: int) -> list[str]:
+        return []
+
+    def sim_address_args(self, fleet_file: Path | None) -> list[str]:
+        return [] if fleet_file is None else ["--fleet-file", str(fleet_file)]
+
+    def ground_socket(self) -> socket.socket:
+        return socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+    def autopilot_bridge(self, uav: int, autopilot_port: int, companion_port: int,
+                         stats: Path) -> list[str] | None:
+        return None
+
+    def autopilot_url(self, pty: str) -> str:
+        return f"serial:{pty}"
+
+    def fleet(self, plan: PortPlan, n: int) -> FleetFile:
+        return loopback_fleet(plan, n)
+
+
+LOOPBACK = Loopback()
+
+
 @dataclass(frozen=True)
 class FleetSpec:
     scenario: Path
@@ -270,6 +345,8 @@ class FleetSpec:
     late ones; None: `follower_wait_s(n)`, which grows with the fleet."""
     extra_sim_args: tuple[str, ...] = ()
     extra_companion_args: tuple[str, ...] = ()
+    placement: Placement = LOOPBACK
+    """Where the processes run: loopback, or a network namespace each (`fleettrack.netns`)."""
     links: str = "hub"
     """How neighbour messages travel: "hub" (through the simulator) or "direct" (each
     companion to its neighbours, from the run's loopback fleet file, `fleet_file`)."""
@@ -291,6 +368,7 @@ class FleetSpec:
         a = [sys.executable, "-m", "companion", "--id", str(uav), "--scenario", str(self.scenario),
              "--base-port", str(self.base_port),
              "--stats", str(self.out_dir / f"uav{uav}-stats.json")]
+        a += self.placement.companion_address_args(uav)
         a += self._mqtt_args()
         if self.signing_key:
             a += ["--signing-key", str(self.signing_key)]
@@ -315,6 +393,7 @@ class FleetSpec:
              str(self.speed), "--base-port", str(self.base_port), "--out", str(self.out_dir),
              "--run", str(self.run), "--gcs", f"udp:127.0.0.1:{gcs_port}",
              "--wait-followers", f"{self.join_wait_s:g}"]
+        a += self.placement.sim_address_args(self.fleet_file if self.links == "direct" else None)
         if self.duration_s is not None:
             a += ["--duration", str(self.duration_s)]
         if self.seed is not None:
@@ -325,7 +404,7 @@ class FleetSpec:
         if not self.lockstep:
             a.append("--no-lockstep")
         if self.links == "direct":
-            a += ["--links", "direct", "--fleet-file", str(self.fleet_file)]
+            a += ["--links", "direct"]
         if self.realtime:
             a += ["--realtime", str(self.realtime)]
         if self.target_from:
@@ -404,6 +483,9 @@ class Fleet:
 
     spec: FleetSpec
     companions: dict[int, subprocess.Popen] = field(default_factory=dict)
+    bridges: dict[int, tuple[subprocess.Popen, str]] = field(default_factory=dict)
+    """Companion -> its autopilot link's bridge process and pty, where the placement has
+    one; it outlives a companion killed and restarted, as a cable does."""
     sim: subprocess.Popen | None = None
     tap: socket.socket | None = None
     router: UdpRouter | None = None
@@ -421,20 +503,51 @@ class Fleet:
         return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env,
                                 start_new_session=True)
 
+    def _bridge(self, uav: int) -> str | None:
+        """Companion `uav`'s autopilot pty, its bridge started first if needed (None: the
+        placement has none)."""
+        if uav in self.bridges and self.bridges[uav][0].poll() is None:
+            return self.bridges[uav][1]
+        plan = self.spec.plan
+        argv = self.spec.placement.autopilot_bridge(
+            uav, plan.autopilot(uav), plan.companion(uav),
+            self.spec.out_dir / f"uav{uav}-serial-stats.json")
+        if argv is None:
+            return None
+        env = dict(os.environ)
+        env[PARENT_PID_ENV] = str(os.getpid())
+        env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1]) + os.pathsep + env.get(
+            "PYTHONPATH", "")
+        p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                             env=env, start_new_session=True, text=True)
+        assert p.stdout is not None
+        line = p.stdout.readline().split()  # "pty /dev/pts/N" once it serves
+        p.stdout.close()
+        if len(line) != 2 or line[0] != "pty":
+            p.kill()
+            p.wait()
+            raise OSError(f"UAV-{uav}'s autopilot pty bridge did not start")
+        self.bridges[uav] = (p, line[1])
+        return line[1]
+
     def start_companion(self, uav: int) -> subprocess.Popen:
-        p = self._popen(self.spec.companion_args(uav), f"uav{uav}.log")
+        args = self.spec.companion_args(uav)
+        pty = self._bridge(uav)
+        if pty is not None:
+            args += ["--autopilot", self.spec.placement.autopilot_url(pty)]
+        p = self._popen(self.spec.placement.companion_argv(uav, args), f"uav{uav}.log")
         self.companions[uav] = p
         return p
 
     def start(self, uavs: Sequence[int] | None = None, start_sim: bool = True) -> None:
         self.spec.out_dir.mkdir(parents=True, exist_ok=True)
-        if self.spec.links == "direct":  # the companions' addresses: the plan's, on loopback
-            from fleettrack.fleetfile import fleet_text, loopback_fleet
+        if self.spec.links == "direct":  # the companions' addresses: where they are placed
+            from fleettrack.fleetfile import fleet_text
 
-            self.spec.fleet_file.write_text(fleet_text(loopback_fleet(self.spec.plan,
-                                                                      self.spec.n)))
+            self.spec.fleet_file.write_text(fleet_text(self.spec.placement.fleet(
+                self.spec.plan, self.spec.n)))
         precompile()
-        self.tap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.tap = self.spec.placement.ground_socket()
         self.tap.bind(("127.0.0.1", 0))
         self.tap.setblocking(False)
         from fleettrack.runtime import load_signing_key
@@ -452,7 +565,9 @@ class Fleet:
         assert self.tap is not None
         if self.router is not None:
             self.router.sim_time_s = 0.0  # a new simulator's clock starts at 0
-        self.sim = self._popen(self.spec.sim_args(self.tap.getsockname()[1]), "sim.log")
+        self.sim = self._popen(
+            self.spec.placement.sim_argv(self.spec.sim_args(self.tap.getsockname()[1])),
+            "sim.log")
 
     def poll_tap(self) -> None:
         """Read the simulator's ground-station output: progress, and pass it on."""
@@ -547,6 +662,14 @@ class Fleet:
             if p.poll() is None:
                 p.kill()
             codes[name] = p.wait()
+        for bridge, _ in self.bridges.values():  # the serial lines, once no one is on them
+            if bridge.poll() is None:
+                bridge.terminate()
+            try:
+                bridge.wait(timeout=2)
+            except subprocess.TimeoutExpired:
+                bridge.kill()
+                bridge.wait()
         for log in self._logs:
             log.close()
         if self.router is not None:

@@ -64,6 +64,7 @@ from fleettrack.core.types import Contribution, Estimate
 from fleettrack.mavlink import framing, signing
 from fleettrack.mavlink.counters import COUNTER_NAMES, CodecCounters
 from fleettrack.mavlink.enums import (
+    FOLLOW_TARGET_CAP_ACCEL,
     FOLLOW_TARGET_CAP_POS,
     FOLLOW_TARGET_CAP_VEL,
     DropReason,
@@ -104,15 +105,19 @@ from fleettrack.mavlink.messages import (
     Message,
     Packed,
     TargetTruth,
+    VehiclePose,
     _trusted,
+    detection_from_landing_target,
     estimate_flags,
     estimate_from_msg,
     estimate_to_msg,
     follow_target_msg,
     global_position_int_msg,
+    landing_target_msg,
     message_from_msg,
     observation_from_follow_target,
     observation_from_global_position_int,
+    pose_from_msgs,
     truth_from_msg,
     truth_msg,
     verdict_from_msg,
@@ -161,7 +166,8 @@ __all__ = [
     "Codec", "CodecCounters", "Packed", "TICK_MESSAGES", "light_decoder",
     # re-exported: the dialect and the modules the codec is made of
     "dialect", "DropReason", "EstimateFlags", "FaultAction", "FaultLabelState", "FaultSource",
-    "FOLLOW_TARGET_CAP_POS", "FOLLOW_TARGET_CAP_VEL", "LinksFlags", "Decoded", "EstimateFrame",
+    "FOLLOW_TARGET_CAP_ACCEL", "FOLLOW_TARGET_CAP_POS", "FOLLOW_TARGET_CAP_VEL", "LinksFlags",
+    "Decoded", "EstimateFrame",
     "LightFrame", "RelayFrame", "Message", "TargetTruth", "estimate_flags", "estimate_from_msg",
     "estimate_to_msg", "follow_target_msg", "global_position_int_msg", "message_from_msg",
     "observation_from_follow_target", "observation_from_global_position_int", "truth_from_msg",
@@ -170,7 +176,8 @@ __all__ = [
     "scenario_digest_of", "sync_msg", "RelayAssembler", "batch", "relay_from_parts",
     "relay_payloads", "KEY_LEN", "SIGNING_EPOCH_UNIX_S", "SIGNING_NEW_STREAM_WINDOW",
     "SIGNING_TICKS_PER_S", "UNSIGNED_ACCEPTED", "signing_timestamp", "FLT_MAX", "SETPOINT_LIMITS",
-    "SetpointLimits", "s_to_usec", "usec_to_s",
+    "SetpointLimits", "s_to_usec", "usec_to_s", "landing_target_msg",
+    "detection_from_landing_target", "pose_from_msgs", "VehiclePose",
 ]
 _TESTS_REACH = (_CONTRIBUTION_SETTERS, _trusted)
 """Private helpers tests reach through this module (the codec's own trusted builders)."""
