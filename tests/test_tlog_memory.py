@@ -138,7 +138,7 @@ def test_scoring_keeps_under_ten_times_the_record_size(tmp_path: Path) -> None:
     """`load_run` held every frame's offsets and every wanted message's fields before it
     folded them (1.5 KB a 100-byte record); now it folds them as they are read."""
     from fleettrack.evaluation.runlog import load_run
-    from fleettrack.tlog.reader import check_one_run
+    from fleettrack.tlog.runs import check_one_run
 
     warm = tmp_path / "warm"
     warm.mkdir()
@@ -155,12 +155,16 @@ def test_scoring_keeps_under_ten_times_the_record_size(tmp_path: Path) -> None:
 def test_tlog_split_keeps_under_ten_times_the_record_size(tmp_path: Path) -> None:
     """`tlog split` read the whole capture into records (decoded messages and all) before
     writing its parts; now it streams it twice: where the runs start, then the copy."""
-    from fleettrack.tlog.reader import split_runs
+    from fleettrack.tlog.runs import split_runs
 
     one = _run_tlog(tmp_path, 300).read_bytes()
     both = tmp_path / "both.tlog"
     both.write_bytes(one + one)
-    split_runs(both, tmp_path / "warm")
+    warm = tmp_path / "warm"
+    warm.mkdir()
+    small = _run_tlog(warm, 5).read_bytes()
+    (warm / "both.tlog").write_bytes(small + small)
+    split_runs(warm / "both.tlog", warm)  # what is paid once: lazy imports, readers
     records = 2 * len(framing.scan_tlog(one).records)
     files: list[Path] = []
     peak = _peak(lambda: files.extend(split_runs(both, tmp_path / "parts")))
@@ -172,7 +176,8 @@ def test_tlog_split_keeps_under_ten_times_the_record_size(tmp_path: Path) -> Non
 def test_replays_streamed_selection_equals_the_old_read(tmp_path: Path) -> None:
     """The replay's two-pass read picks the records, at the times, of the old whole read
     (check_times, repair_times, select_records), and keeps within 10 x a record."""
-    from fleettrack.tlog.reader import check_times, load_dialect
+    from fleettrack.tlog.reader import load_dialect
+    from fleettrack.tlog.times import check_times
     from tools import replay
 
     path = _mutated(SMALL, tmp_path / "m.tlog")
@@ -182,7 +187,9 @@ def test_replays_streamed_selection_equals_the_old_read(tmp_path: Path) -> None:
     times = check_times(capture.records)
     want = replay.select_records(replay.repair_times(capture.records, times.plausible_t_us),
                                  **filters)
-    replay.read_selection(path, dialect, **filters)  # warm-up
+    head = tmp_path / "head.tlog"  # the same damage, in its first 400 kB, and cut short
+    head.write_bytes(path.read_bytes()[:400_000])
+    replay.read_selection(head, dialect, **filters)  # warm-up: lazy imports, readers
     got: list[replay.Selection] = []
     peak = _peak(lambda: got.append(replay.read_selection(path, dialect, **filters)))
     sel = got[0]
