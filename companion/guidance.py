@@ -59,9 +59,10 @@ class Guidance(Protocol):
         """Parameters the bring-up sets (and checks) before take-off."""
         ...
 
-    def messages(self, follower: Follower, flying: bool) -> list[Any]:
+    def messages(self, follower: Follower, flying: bool,
+                 yaw_rad: float | None = None) -> list[Any]:
         """What goes to the autopilot with a published estimate (`flying`: the slot is
-        being flown, FLY)."""
+        being flown, FLY); `yaw_rad`: the heading a bearing sensor wants (None: any)."""
         ...
 
 
@@ -83,10 +84,12 @@ class SetpointGuidance:
     def params(self) -> tuple[tuple[str, float], ...]:
         return ()
 
-    def messages(self, follower: Follower, flying: bool) -> list[Any]:
+    def messages(self, follower: Follower, flying: bool,
+                 yaw_rad: float | None = None) -> list[Any]:
         if not flying:
             return []
-        return [setpoint_msg(follower.setpoint(), self.uav, self.altitude_m, self.home)]
+        return [setpoint_msg(follower.setpoint(), self.uav, self.altitude_m, self.home,
+                             yaw_rad)]
 
 
 @dataclass(frozen=True, slots=True)
@@ -119,7 +122,8 @@ class FollowGuidance:
                 ("FOLL_OFS_X", n), ("FOLL_OFS_Y", e), ("FOLL_OFS_Z", -self.altitude_m),
                 ("FOLL_DIST_MAX", reach))
 
-    def messages(self, follower: Follower, flying: bool) -> list[Any]:
+    def messages(self, follower: Follower, flying: bool,
+                 yaw_rad: float | None = None) -> list[Any]:
         """FOLLOW_TARGET of the published estimate (sent whenever there is one: the follow
         mode needs a fresh lead as soon as it is entered; other modes ignore it)."""
         est = follower.final

@@ -32,6 +32,7 @@ from companion import clock as clk
 from companion.autopilots import autopilot_type
 from companion.bringup import Bringup, BringupConfig, Phase, PilotChange, standard_streams
 from companion.config import CompanionConfig
+from companion.detector import RelativeSensor
 from companion.guidance import guidance_of
 from companion.links import AutopilotLink, make_link
 from companion.messages import HEARTBEAT, bringup_msg, counters_msg
@@ -55,7 +56,7 @@ VEHICLE_PERIOD_S = 0.1
 _AUTOPILOT_MESSAGES = frozenset({"LOCAL_POSITION_NED", "HEARTBEAT", "GLOBAL_POSITION_INT",
                                  "SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
                                  "COMMAND_ACK", "PARAM_VALUE", "SYSTEM_TIME",
-                                 "TIMESYNC"})
+                                 "TIMESYNC", "ATTITUDE"})
 
 
 class _Socket(asyncio.DatagramProtocol):
@@ -89,6 +90,11 @@ class CompanionNode:
                                    allowed_systems=frozenset(allowed),
                                    light_ids=mc.TICK_MESSAGES)
         self.var = (scenario.sensor.sigma_m**2, scenario.sensor.sigma_m**2)
+        if scenario.sensor.relative and cfg.free:
+            raise ValueError("sensor.kind \"bearing\": a free-running companion combines "
+                             "positions between ticks; fly a bearing sensor in lockstep")
+        self.detector = RelativeSensor(scenario, cfg.uav) if scenario.sensor.relative else None
+        """A bearing sensor: its LANDING_TARGETs, turned by the autopilot's pose."""
         self.guidance = guidance_of(
             cfg.guidance, cfg.uav, cfg.altitude_m, self.home, cfg.free,
             Formation(scenario.n_uavs, scenario.radius_m).slot_offset(cfg.uav),
@@ -301,6 +307,11 @@ class CompanionNode:
                     self._observation(mc.observation_from_follow_target, msg, now)
                 else:
                     self.counters["foreign"] += 1
+            elif name == "LANDING_TARGET" and self.detector is not None:
+                if src == self.uav and comp == ids.SENSOR_COMPONENT:
+                    self.detector.heard(msg)
+                else:
+                    self.counters["foreign"] += 1
             elif name == "GLOBAL_POSITION_INT" and src == self.cfg.target_sysid:
                 self._observation(lambda m, h: mc.observation_from_global_position_int(
                     m, h, self.var), msg, now)
@@ -332,13 +343,18 @@ class CompanionNode:
         except ValueError:
             self.counters["rejected"] += 1
             return
-        self.tracking.observation(obs, now)
+        if obs is not None:  # None: a detection still waiting for its pose
+            self.tracking.observation(obs, now)
 
     def _on_autopilot(self, name: str, msg: Any, now: float) -> None:
-        if name == "SYSTEM_TIME" or name == "TIMESYNC":
+        if name == "ATTITUDE" and self.detector is not None:
+            self.detector.attitude = msg
+        elif name == "SYSTEM_TIME" or name == "TIMESYNC":
             self._on_autopilot_time(name, msg, now)
         elif name == "LOCAL_POSITION_NED":
             self.vehicle_m = (msg.y, msg.x)  # east, north (for the ground's view)
+            if self.detector is not None:  # the detection of this pose, ahead of its tick
+                self._observation(self.detector.detection, msg, now)
             if not self.cfg.free:
                 self.tracking.tick(msg.time_boot_ms / 1000.0, now)
         elif self.bringup.on_message(time.monotonic(), name, msg):
@@ -435,8 +451,10 @@ class CompanionNode:
             self.telemetry.state(self, est)
 
     def _guide(self) -> None:
-        """The guidance's messages for this estimate (the slot's setpoints, FOLLOW_TARGET)."""
-        for msg in self.guidance.messages(self.follower, self.bringup.wants_setpoints):
+        """The guidance's messages for this estimate (the slot's setpoints, FOLLOW_TARGET);
+        with a bearing sensor the setpoints turn the vehicle to look at the target."""
+        yaw = None if self.detector is None else self.detector.yaw
+        for msg in self.guidance.messages(self.follower, self.bringup.wants_setpoints, yaw):
             self.link.send(self.guidance_codec.encode(
                 msg, now_s=time.time() if self.key else None))
             self.counters["sent"] += 1

@@ -136,6 +136,9 @@ def unsupported(scenario: Scenario) -> str | None:
         return ("fdi.neighbour_gate_alpha: the Monte Carlo engine does not model the "
                 "neighbour consistency gate; fly the scenario live (`fleettrack up`), "
                 "or leave the gate off")
+    if scenario.sensor.relative:
+        return ("sensor.kind \"bearing\": the Monte Carlo engine models position sensors "
+                "only; run the per-follower reference (benchmarks/bench_bearing.py)")
     return None
 
 
@@ -169,6 +172,8 @@ def evaluate(scenario: Scenario, runs: int, seed: int,
         "dt_s": scenario.dt_s,
         "score_window_s": [scenario.score_from_s, scenario.duration_s],
         "fusion": {"rule": scenario.fusion.rule, "iterations": scenario.fusion.iterations,
+                   "rounds": scenario.fusion.rounds,
+                   "budget": None if scenario.budget is None else asdict(scenario.budget),
                    **({"lags": scenario.fusion.lags} if scenario.fusion.lags else {})},
         "fdi_config": asdict(scenario.fdi),
         **score_world(world, result, truth_gaps_s),

@@ -13,9 +13,8 @@ from __future__ import annotations
 import json
 import math
 import mmap
-import os
 import tomllib
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,7 +29,13 @@ from fleettrack.mavlink import framing, ids, lagsum_wire, wiresize
 from fleettrack.mavlink.geo import Home
 from fleettrack.scenario import Scenario, parse_scenario
 from fleettrack.scenario.world import FaultLabel
-from fleettrack.tlog.reader import TlogCounters, iter_tlog
+from fleettrack.tlog.reader import (
+    NotClean,
+    TlogCounters,
+    fast_else_robust,
+    iter_tlog,
+    mapped,
+)
 
 DIALECT = framing.DIALECT_MODULE
 FORMATION_FROM_S = 30.0
@@ -118,55 +123,49 @@ Message = tuple[int, int, int, Any]
 """(message id, system id, component id, the message's fields), one record of a run."""
 
 
-def _fast_messages(path: str | Path, counters: TlogCounters) -> Iterator[Message]:
-    """Walk a fleettrack recorder's tlog and decode only the wanted messages, one record at
-    a time (the file memory-mapped, nothing kept): per record, memory a few times its size.
+def _fast_messages(source: str | Path | bytes | mmap.mmap, counters: TlogCounters
+                   ) -> Iterator[Message]:
+    """Walk a fleettrack recorder's tlog (its bytes, or a path: memory-mapped, nothing kept)
+    and decode only the wanted messages, one record at a time: per record, memory a few
+    times its size.
 
-    Checks every wanted packet's CRC; raises RunLogError on anything but clean
-    framing (a cut last record excepted), so that the caller can fall back on the
-    robust reader, which resynchronises over garbage.
+    Checks every wanted packet's CRC; raises `NotClean` on anything but clean framing
+    (a cut last record excepted), so that `fast_else_robust` falls back on the robust
+    reader, which resynchronises over garbage.
     """
-    with open(path, "rb") as fh:
-        if os.fstat(fh.fileno()).st_size == 0:
-            return
-        with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
-            readers = {mid: framing.field_reader(mid) for mid in WANTED}
-            tail = [0]
+    if isinstance(source, str | Path):
+        with mapped(source) as data:
+            yield from _fast_messages(data, counters)
+        return
+    data = source
+    readers = {mid: framing.field_reader(mid) for mid in WANTED}
+    tail = [0]
+    try:
+        for start, end, mid, system, component in framing.iter_tlog_frames(data, tail):
+            counters.records += 1
+            reader = readers.get(mid)
+            if reader is None:
+                continue
             try:
-                for start, end, mid, system, component in framing.iter_tlog_frames(data, tail):
-                    counters.records += 1
-                    reader = readers.get(mid)
-                    if reader is None:
-                        continue
-                    try:
-                        fields = reader.read(data[start:end])
-                    except framing.FrameError as exc:
-                        if "CRC" not in str(exc):
-                            raise RunLogError("undecodable payload") from None
-                        counters.bad_crc += 1
-                        continue
-                    counters.decoded += 1
-                    yield mid, system, component, fields
-            except framing.FrameError:
-                raise RunLogError("framing is not clean") from None
-            if tail[0]:
-                counters.truncated_tail = True
-                counters.tail_bytes = tail[0]
+                fields = reader.read(data[start:end])
+            except framing.FrameError as exc:
+                if "CRC" not in str(exc):
+                    raise NotClean("undecodable payload") from None
+                counters.bad_crc += 1
+                continue
+            counters.decoded += 1
+            yield mid, system, component, fields
+    except framing.FrameError:
+        raise NotClean("framing is not clean") from None
+    if tail[0]:
+        counters.truncated_tail = True
+        counters.tail_bytes = tail[0]
 
 
 def _robust_messages(path: str | Path, counters: TlogCounters) -> Iterator[Message]:
     for rec in iter_tlog(path, dialect=DIALECT, counters=counters):
         if rec.msg is not None and rec.msgid in WANTED:
             yield rec.msgid, rec.sysid, rec.compid, rec.msg
-
-
-def _clean(stream: Iterator[Message]) -> Iterator[Message]:
-    """`stream`, with the fast reader's RunLogError (framing not clean) as `_NotClean`, so
-    that a RunLogError of the fold itself (no header, say) is not taken for one."""
-    try:
-        yield from stream
-    except RunLogError:
-        raise _NotClean from None
 
 
 def _recorded_steps(truth: Mapping[int, Any], est_steps: list[int], sc: Scenario) -> int:
@@ -182,16 +181,11 @@ def _recorded_steps(truth: Mapping[int, Any], est_steps: list[int], sc: Scenario
 def load_run(path: str | Path, scenario: Scenario | None = None) -> RunRecord:
     """A run's arrays from its tlog, read as a stream: the fast reader's, or, when the
     framing is not clean, the robust reader's from the start again."""
-    counters = TlogCounters()
-    try:
-        return _load(path, scenario, _fast_messages(path, counters), counters)
-    except _NotClean:
-        counters = TlogCounters()
-        return _load(path, scenario, _robust_messages(path, counters), counters)
-
-
-class _NotClean(Exception):
-    """The fast reader met what only the robust one reads."""
+    fast_counters, robust_counters = TlogCounters(), TlogCounters()
+    return fast_else_robust(
+        path,
+        lambda data: _load(path, scenario, _fast_messages(data, fast_counters), fast_counters),
+        lambda: _load(path, scenario, _robust_messages(path, robust_counters), robust_counters))
 
 
 def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message],
@@ -211,7 +205,7 @@ def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message]
     reasons: dict[str, int] = {}
     estimate_bytes = wiresize.estimate_frame_bytes()
     dt = None
-    for mid, src, comp, m in _clean(stream):
+    for mid, src, comp, m in stream:
         if mid == framing.MSG_STATUSTEXT:
             if getattr(m, "id", 0) == ids.RUN_INFO_STATUSTEXT_ID and src == ids.GROUND_SYSTEM:
                 text = m.text if isinstance(m.text, bytes) else str(m.text).encode()
@@ -281,20 +275,11 @@ def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message]
         if 0 <= k < K and 1 <= u <= N:
             e, nn, _ = home.to_enu(lat / 1e7, lon / 1e7, sc.home.alt_m)
             Z[k, u - 1] = (e, nn)
-    EX = np.full((K, N, n_state), np.nan)
-    EP = np.full((K, N, n_state, n_state), np.nan)
-    for (k, u), (x, P) in est.items():
-        if 0 <= k < K and 1 <= u <= N and x.shape[0] == n_state:
-            EX[k, u - 1] = x
-            EP[k, u - 1] = P
-    UP = np.full((K, N, 2), np.nan)
-    for k, u, e, nn in pos:
-        if 0 <= k < K and 1 <= u <= N:
-            UP[k, u - 1] = (e, nn)
-    SP = np.full((K, N, 2), np.nan)
-    for k, u, e, nn in sps:
-        if 0 <= k < K and 1 <= u <= N:
-            SP[k, u - 1] = (e, nn)
+    kept = [(k, u, x, P) for (k, u), (x, P) in est.items() if x.shape[0] == n_state]
+    EX = _on_grid((K, N, n_state), ((k, u, x) for k, u, x, _ in kept))
+    EP = _on_grid((K, N, n_state, n_state), ((k, u, P) for k, u, _, P in kept))
+    UP = _on_grid((K, N, 2), ((k, u, (e, nn)) for k, u, e, nn in pos))
+    SP = _on_grid((K, N, 2), ((k, u, (e, nn)) for k, u, e, nn in sps))
     for k, src, dst, stage in drops:
         m = messages.get((k, src, stage))
         if m is not None:
@@ -303,6 +288,16 @@ def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message]
                      _labels(label_events, sc, float(t_s[-1])),
                      sorted(messages.values(), key=lambda m: (m.k, m.stage, m.src)),
                      first_est, counters, sent_bytes, reasons)
+
+
+def _on_grid(shape: tuple[int, ...], items: Iterable[tuple[int, int, Any]]) -> np.ndarray:
+    """An array of `shape` (steps, followers, ...), NaN but for each (step k, follower u,
+    value) of `items` whose k and u are in range, at [k, u - 1]."""
+    out = np.full(shape, np.nan)
+    for k, u, value in items:
+        if 0 <= k < shape[0] and 1 <= u <= shape[1]:
+            out[k, u - 1] = value
+    return out
 
 
 _REASONS = {int(r): r.name.lower() for r in mc.DropReason}

@@ -1,0 +1,57 @@
+"""`fusion.budget`: a scenario's rounds per step fitted to its `[radio]` when it loads.
+
+The pure rule is `core.budget.fit_rounds`; this module gives it the scenario's fleet,
+graph and message sizes (from the wire layout, `mavlink.wiresize`), so the simulator,
+every companion and the Monte Carlo engine, which each load the scenario file, fly the
+same number of rounds.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from fleettrack.core.budget import BudgetChoice, fit_rounds
+from fleettrack.core.rules.lagsum import window
+from fleettrack.core.rules.relay import max_delay
+from fleettrack.mavlink import lagsum_wire
+from fleettrack.mavlink.wiresize import estimate_frame_bytes, relay_frames_bytes
+
+if TYPE_CHECKING:
+    from fleettrack.scenario.spec import Scenario
+
+
+def round_bytes(sc: Scenario, rounds: int) -> int:
+    """The largest round message of the scenario's rule at `rounds` rounds per step: one
+    FLEET_ESTIMATE (icf: its information-form flag set; ci: none), a relay message
+    holding every observation of its window (N (D + 1), D the delay at `rounds`), or a
+    lagsum message of an entry per window step (D + 1), none of them zero."""
+    rule = sc.fusion.rule
+    if rule == "relay":
+        n = sc.n_uavs
+        d = max_delay(sc.graph.hops(), rounds)
+        return int(relay_frames_bytes(n, n * (d + 1)))
+    if rule == "lagsum":
+        return lagsum_wire.entries_bytes(window(sc.graph.hops(), rounds, sc.fusion.lags) + 1)
+    return estimate_frame_bytes(flagged=rule == "icf")
+
+
+def fit(sc: Scenario) -> BudgetChoice:
+    """The most rounds, up to the scenario's `fusion.iterations`, that fit its radio (a
+    rule of fixed rounds: those, and whether they fit)."""
+    if sc.radio is None:
+        raise ValueError("fusion.budget: \"radio\" fits the rounds to the [radio] section, "
+                         "and the scenario has none; add [radio] or set budget = \"none\"")
+    g = sc.graph
+    degrees = np.array([len(g.neighbours(i)) for i in range(1, sc.n_uavs + 1)])
+    most = sc.fusion.rounds
+    least = 1 if adapts(sc) else most
+    return fit_rounds(sc.radio, degrees, sc.dt_s, most, lambda r: round_bytes(sc, r),
+                      estimate_frame_bytes(), least=least)
+
+
+def adapts(sc: Scenario) -> bool:
+    """The rule's rounds are its fusion.iterations (icf, relay), which the budget sets;
+    else they are fixed (ci: one, local: none) and the budget only says if they fit."""
+    return sc.fusion.rounds == sc.fusion.iterations
