@@ -12,8 +12,7 @@ The package by job (none imports this module):
 - `messages`: core values to messages and back (estimates, verdicts, observations, truth),
   and `Packed`, a message given by its arguments;
 - `records`: the simulator's records and commands (labels, drops, links, counters, ...);
-- `relay_wire`: the relay rule's parts, datagram batches and their assembly;
-- `lagsum_wire`: the lagsum rule's parts (FLEET_LAGSUM), their light frame and checks;
+- `relay_wire`, `lagsum_wire`: the relay and lagsum rules' parts, batches and assembly;
 - `enums`: the dialect's enums as Python enums.
 
 Every public name of those modules stays importable from here (`__all__` below lists
@@ -34,8 +33,6 @@ scan resumes one byte after its start marker, so a valid packet that follows a
 damaged one in the same datagram is still found. A run of bad bytes counts
 once, under the first failure found in it (`bad_frame`, `truncated`,
 `bad_crc` or `unknown_msgid`); a well-formed frame whose id is unknown to the
-dialect counts in `unknown_msgid`.
-
 dialect counts in `unknown_msgid`.
 
 Signing (MAVLink 2 message signing, as in pymavlink's `MAVLinkSigning`): a
@@ -60,7 +57,6 @@ import struct
 from collections.abc import Callable
 from typing import Any
 
-from fleettrack.core.rules.lagsum import LagSumMessage
 from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.types import Contribution, Estimate
 from fleettrack.mavlink import framing, lagsum_wire, signing
@@ -244,7 +240,7 @@ class Codec:
         if light_estimates:
             self._decoders[_ESTIMATE_ID] = light_estimate
             self._decoders[_RELAY_ID] = light_relay
-            self._decoders[_LAGSUM_ID] = lagsum_wire.light_lagsum
+            self._decoders[lagsum_wire.MSG_FLEET_LAGSUM] = lagsum_wire.light_lagsum
         for msgid in light_ids:  # ValueError: no light frame
             self._decoders[msgid] = light_decoder(msgid)
         self._stream_buf = b""
@@ -336,40 +332,30 @@ class Codec:
         tx.seq = (tx.seq + 1) % 256
         return buf
 
+    def frames(self, layout: framing.Layout, payloads: list[bytes], *,
+               now_s: float | None = None) -> list[bytes]:
+        """The MAVLink 2 frames of a message's parts, in order (signed when keyed)."""
+        seq = self._tx.seq
+        out = [framing.frame_payload(layout, payload, (seq + i) % 256, self.system_id,
+                                     self.component_id, self._signature(now_s))
+               for i, payload in enumerate(payloads)]
+        self._tx.seq = (seq + len(out)) % 256
+        return out
+
     def encode_relay(self, msg: RelayMessage, dt_s: float, *, now_s: float | None = None
                      ) -> list[bytes]:
-        """The FLEET_RELAY frames of one relay round message, one per part, in order
-        (`relay_payloads`; dt_s: the run's step, to write steps as lags)."""
-        tx = self._tx
-        out = []
-        for payload in relay_payloads(msg, dt_s):
-            out.append(framing.relay_frame(payload, tx.seq, self.system_id, self.component_id,
-                                           self._signature(now_s)))
-            tx.seq = (tx.seq + 1) % 256
-        return out
+        """A relay round message's FLEET_RELAY frames, in order (dt_s: the run's step)."""
+        return self.frames(framing.LAYOUTS[_RELAY_ID], relay_payloads(msg, dt_s), now_s=now_s)
 
-    def encode_lagsum(self, msg: LagSumMessage, dt_s: float, *, now_s: float | None = None
-                      ) -> list[bytes]:
-        """The FLEET_LAGSUM frames of one lagsum round message, one per part, in order
-        (`lagsum_wire.payloads`; dt_s: the run's step, to write steps as lags)."""
-        tx = self._tx
-        out = []
-        for payload in lagsum_wire.payloads(msg, dt_s):
-            out.append(lagsum_wire.frame(payload, tx.seq, self.system_id, self.component_id,
-                                         self._signature(now_s)))
-            tx.seq = (tx.seq + 1) % 256
-        return out
-
-    def encode_round(self, msg: Estimate | Contribution | RelayMessage | LagSumMessage,
+    def encode_round(self, msg: Estimate | Contribution | RelayMessage | lagsum_wire.LagSumMessage,
                      flags: int, dt_s: float, *, now_s: float | None = None,
                      budget: int = framing.DATAGRAM_BUDGET) -> list[bytes]:
-        """A follower's message as datagrams: one FLEET_ESTIMATE, or a relay or lagsum
-        message's parts batched into datagrams of at most `budget` bytes (one, but for a
-        large fleet)."""
+        """A follower's message as datagrams (a message's parts: up to `budget` bytes each)."""
         if isinstance(msg, RelayMessage):
             return batch(self.encode_relay(msg, dt_s, now_s=now_s), budget)
-        if isinstance(msg, LagSumMessage):
-            return batch(self.encode_lagsum(msg, dt_s, now_s=now_s), budget)
+        if isinstance(msg, lagsum_wire.LagSumMessage):
+            return batch(self.frames(lagsum_wire.LAYOUT, lagsum_wire.payloads(msg, dt_s),
+                                     now_s=now_s), budget)
         return [self.encode_estimate(msg, flags, now_s=now_s)]
 
     def decode(self, datagram: bytes, *, now_s: float | None = None) -> list[Decoded]:
@@ -554,7 +540,7 @@ class Codec:
                 mark_signed(msg, frame)
         if self.allowed_systems is not None and src_system not in self.allowed_systems:
             return "foreign_system"
-        check = _VALUE_CHECKS.get(msgid)
+        check = VALUE_CHECKS.get(msgid)
         if check is not None and not check(msg):
             return "bad_value"
         return None
@@ -610,7 +596,4 @@ def light_decoder(msgid: int) -> Callable[[bytes, bool], LightFrame]:
 
 _ESTIMATE_ID = dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE
 _RELAY_ID = dialect.MAVLINK_MSG_ID_FLEET_RELAY
-_LAGSUM_ID = lagsum_wire.MSG_FLEET_LAGSUM
-_VALUE_CHECKS = {**VALUE_CHECKS, _LAGSUM_ID: lagsum_wire.part_ok}
-"""`values.VALUE_CHECKS` and FLEET_LAGSUM's header check (`lagsum_wire.part_ok`)."""
 _DECODERS = {msgid: layout.message for msgid, layout in framing.LAYOUTS.items()}

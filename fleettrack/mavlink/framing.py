@@ -481,6 +481,8 @@ RELAY_RECORD = struct.Struct("<BBffff")
 """One observation: step lag (from the message's step), source, z east, z north [m],
 var east, var north [m^2] (float32)."""
 RELAY_NO_STEP = 255
+LAGSUM_PER_PART = 4
+"""Window entries in one FLEET_LAGSUM part (`lagsum_wire`: 50 bytes each)."""
 """A known lag meaning "nothing known" (or more than 254 steps ago)."""
 RELAY_MAX_PARTS = 65535
 _RELAY_LAYOUT = LAYOUTS[MSG_FLEET_RELAY]

@@ -21,7 +21,6 @@ from typing import Any
 
 from fleettrack.core.rules.lagsum import Info, LagSumMessage
 from fleettrack.core.rules.relay import step_index
-from fleettrack.core.types import FINAL_STAGE
 from fleettrack.mavlink import framing
 from fleettrack.mavlink.frames import LightFrame
 from fleettrack.mavlink.values import s_to_usec, usec_to_s
@@ -32,7 +31,7 @@ HEADER = struct.Struct("<QHHBBBB")
 n_entries."""
 ENTRY = struct.Struct("<BB12f")
 """One window step: right and left run lengths, then the own, right and left sums."""
-PER_PART = 4
+PER_PART = framing.LAGSUM_PER_PART
 DATA_LEN = PER_PART * ENTRY.size
 LAYOUT = framing.LAYOUTS[MSG_FLEET_LAGSUM]
 assert LAYOUT.size == HEADER.size + DATA_LEN  # the dialect's FLEET_LAGSUM is this layout
@@ -173,13 +172,6 @@ def light_lagsum(raw: bytes, signed: bool) -> LagSumFrame:
         raise framing.FrameError(f"invalid MAVLink CRC in msgID {MSG_FLEET_LAGSUM}")
     payload = raw[framing.HEADER_LEN_V2:end] + bytes(LAYOUT.size - mlen)
     return LagSumFrame(HEADER.unpack_from(payload), payload[HEADER.size:LAYOUT.size], raw)
-
-
-def part_ok(m: Any) -> bool:
-    """A part whose header is coherent (its numbers are checked once its message is whole,
-    by the follower that fuses it: the hub only forwards parts)."""
-    return (m.part < m.parts and m.stage != FINAL_STAGE and m.n_entries <= PER_PART
-            and m.first_lag == m.part * PER_PART)
 
 
 def message_from_parts(parts: Sequence[Any], n: int, dt_s: float) -> LagSumMessage:

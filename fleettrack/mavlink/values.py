@@ -194,6 +194,15 @@ def _check_relay(m: Any) -> bool:
 
 
 
+def _check_lagsum(m: Any) -> bool:
+    """A FLEET_LAGSUM part whose header is coherent (within its count, not a final, its
+    first lag where its part begins). Its numbers are checked when its message is whole
+    (`lagsum_wire.message_from_parts`), by the follower that fuses it."""
+    per = framing.LAGSUM_PER_PART
+    return (m.part < m.parts and m.stage != FINAL_STAGE and m.n_entries <= per
+            and m.first_lag == m.part * per)
+
+
 VALUE_CHECKS: dict[int, Callable[[Any], bool]] = {
     dialect.MAVLINK_MSG_ID_FOLLOW_TARGET: _check_follow_target,
     dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _check_global_position_int,
@@ -202,6 +211,7 @@ VALUE_CHECKS: dict[int, Callable[[Any], bool]] = {
     dialect.MAVLINK_MSG_ID_FLEET_TRUTH: _check_truth,
     dialect.MAVLINK_MSG_ID_FLEET_FAULT_COMMAND: _check_fault_command,
     dialect.MAVLINK_MSG_ID_FLEET_RELAY: _check_relay,
+    dialect.MAVLINK_MSG_ID_FLEET_LAGSUM: _check_lagsum,
     dialect.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: _check_setpoint_local,
     dialect.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: _check_setpoint_global,
 }
