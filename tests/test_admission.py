@@ -272,7 +272,7 @@ def test_the_consistency_gate_refuses_a_believable_forgery_and_flags_its_sender(
 
 
 def test_the_gate_is_named_where_it_cannot_run(tmp_path):
-    from fleettrack.evaluation.montecarlo import unsupported
+    from fleettrack.evaluation.batch import unsupported
     from fleettrack.scenario import ScenarioError
 
     text = (ROOT / "scenarios" / "nominal.toml").read_text()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ from fleettrack.core import models
 from fleettrack.core.follower import FusionConfig
 from fleettrack.core.topology import TopologySpec
 from fleettrack.core.types import FaultKind, VerdictState
-from fleettrack.evaluation.batch import BatchResult, run_batch
+from fleettrack.evaluation.batch import BatchResult, run_batch, unsupported
 from fleettrack.evaluation.reference import RunResult, run_reference
 from fleettrack.scenario import Scenario, load_scenario
 from fleettrack.scenario.spec import FaultSpec
@@ -143,6 +144,11 @@ def check_against_reference(sc: Scenario, runs: int = RUNS, seed: int = SEED,
                                              key=lambda p: p.stem))
 def test_batch_equals_reference_on_shipped_scenarios(path: Path) -> None:
     sc = shortened(load_scenario(path), 30.0)
+    why = unsupported(sc)
+    if why is not None:  # a scenario the engine does not model: refused, never run wrong
+        with pytest.raises(ValueError, match=re.escape(why)):
+            run_batch(generate(sc, 1, SEED))
+        return
     batch = check_against_reference(sc)
     if sc.faults:  # the comparison covered flags that actually came up
         assert batch.loc.any() or batch.cn.any() or batch.sensor.any()

@@ -25,7 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fleettrack.evaluation.montecarlo import evaluate, unsupported
+    from fleettrack.evaluation.batch import unsupported
+    from fleettrack.evaluation.montecarlo import evaluate
     from fleettrack.runtime import small_pages
     from fleettrack.scenario import ScenarioError, load_scenario
     from fleettrack.scenario.spec import with_duration

@@ -60,6 +60,18 @@ def empty_result(K: int, R: int, N: int, D: int, radio: bool = False) -> BatchRe
                        radio=np.zeros((len(RADIO_COUNTS), R, N)) if radio else None)
 
 
+def unsupported(scenario: Scenario) -> str | None:
+    """Why the batch engine cannot run `scenario` (a setting it does not model), or None."""
+    if scenario.fdi.neighbour_gate_alpha:
+        return ("fdi.neighbour_gate_alpha: the Monte Carlo engine does not model the "
+                "neighbour consistency gate; fly the scenario live (`fleettrack up`), "
+                "or leave the gate off")
+    if scenario.sensor.relative:
+        return ("sensor.kind \"bearing\": the Monte Carlo engine models position sensors "
+                "only; run the per-follower reference (benchmarks/bench_bearing.py)")
+    return None
+
+
 def run_batch(world: World, record: bool = False,
               progress: Callable[[int], None] | None = None,
               out: BatchResult | None = None) -> BatchResult:
@@ -67,6 +79,9 @@ def run_batch(world: World, record: bool = False,
     (from `empty_result`, or views of a larger one along the run axis) receives the
     scores in place of new arrays."""
     sc = world.scenario
+    why = unsupported(sc)
+    if why is not None:
+        raise ValueError(why)
     ops = al.axis_ops(sc.model())
     o = ops.order
     R, K, N = world.runs, world.steps, sc.n_uavs

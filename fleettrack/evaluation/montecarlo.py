@@ -10,7 +10,13 @@ import numpy as np
 
 from fleettrack.core.types import FaultKind
 from fleettrack.evaluation import metrics
-from fleettrack.evaluation.batch import RADIO_COUNTS, BatchResult, empty_result, run_batch
+from fleettrack.evaluation.batch import (
+    RADIO_COUNTS,
+    BatchResult,
+    empty_result,
+    run_batch,
+    unsupported,
+)
 from fleettrack.evaluation.batch_rules import BATCH_RULES
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.world import World, generate
@@ -127,19 +133,6 @@ def radio_summary(scenario: Scenario, counts: np.ndarray) -> dict:
         "dropped_or_late_fraction": float((total["queue"] + total["late"])
                                           / max(1, total["messages"])),
     }
-
-
-def unsupported(scenario: Scenario) -> str | None:
-    """Why the batch engine cannot evaluate `scenario` (a setting it does not model), or
-    None."""
-    if scenario.fdi.neighbour_gate_alpha:
-        return ("fdi.neighbour_gate_alpha: the Monte Carlo engine does not model the "
-                "neighbour consistency gate; fly the scenario live (`fleettrack up`), "
-                "or leave the gate off")
-    if scenario.sensor.relative:
-        return ("sensor.kind \"bearing\": the Monte Carlo engine models position sensors "
-                "only; run the per-follower reference (benchmarks/bench_bearing.py)")
-    return None
 
 
 def evaluate(scenario: Scenario, runs: int, seed: int,

@@ -1,6 +1,6 @@
 """A bearing-sensor scenario scored over the per-follower reference (`reference.run_reference`).
 
-The batch engine models position sensors only (`montecarlo.unsupported`); this runs the
+The batch engine models position sensors only (`batch.unsupported`); this runs the
 followers' own core, one run after another, and gives what `score` reports for a fleet:
 per follower the estimate RMSE, the position NEES per dimension (1 when the filter is
 consistent), the share of scored steps it detected the target, and the runs it lost.
