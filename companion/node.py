@@ -53,6 +53,8 @@ log = logging.getLogger(__name__)
 d = mc.dialect
 
 VEHICLE_PERIOD_S = 0.1
+GPS_WAIT_S = 10.0
+"""Free clock: how long without GPS time from the autopilot before the warning."""
 _AUTOPILOT_MESSAGES = frozenset({"LOCAL_POSITION_NED", "HEARTBEAT", "GLOBAL_POSITION_INT",
                                  "SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
                                  "COMMAND_ACK", "PARAM_VALUE", "SYSTEM_TIME",
@@ -136,6 +138,7 @@ class CompanionNode:
         self.link: AutopilotLink = make_link(cfg.autopilot_link(), self)
         self._timer: asyncio.TimerHandle | None = None
         self.started_s = time.monotonic()
+        self._gps_warned = False
         self.cpu_at_first_tick_s: float | None = None
         self.switches_at_first_tick = 0
         self.stop = asyncio.Event()
@@ -207,10 +210,20 @@ class CompanionNode:
             await asyncio.sleep(VEHICLE_PERIOD_S)
 
     def _timesync(self) -> None:
-        """Free clock: a TIMESYNC request to the own autopilot when one is due."""
+        """Free clock: a TIMESYNC request to the own autopilot when one is due; a warning,
+        once, when no GPS time has come in `GPS_WAIT_S` (nothing steps without it)."""
         ts1 = self.gps.request(time.perf_counter()) if self.gps is not None else None
         if ts1 is not None:
             self._send_autopilot(d.MAVLink_timesync_message(0, ts1))
+        if (self.gps is not None and not self.gps.synced and not self._gps_warned
+                and time.monotonic() - self.started_s > GPS_WAIT_S):
+            self._gps_warned = True
+            self.counters["no_gps_time"] += 1
+            log.warning("--clock free: no GPS time (SYSTEM_TIME) from the autopilot at %s "
+                        "after %.0f s, so no step runs; a free clock needs an autopilot that "
+                        "streams it (ArduPilot, PX4, `python -m sim --plain`); the lockstep "
+                        "simulator's autopilots are flown with --clock lockstep",
+                        self.cfg.autopilot_link(), GPS_WAIT_S)
 
     def _poll_bringup(self) -> None:
         for c in self.bringup.poll(time.monotonic()):

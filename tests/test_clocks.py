@@ -246,3 +246,25 @@ def test_clock_faults_are_drawn_or_listed_and_bad_ones_named() -> None:
         config_from_args(["--scenario", str(PAPER), "--clock-faults", "seed=1"])  # no --plain
     cfg = config_from_args(["--scenario", str(PAPER), "--plain", "--clock-faults", "seed=1"])
     assert len(cfg.clock_faults) == 8
+
+
+def test_a_free_companion_without_gps_time_says_so_once(caplog: pytest.LogCaptureFixture
+                                                        ) -> None:
+    """Against autopilots that stream no SYSTEM_TIME (the lockstep simulator's) a free
+    clock never steps: the companion says why, once, after GPS_WAIT_S, and not before."""
+    from companion import node as nd
+    from companion.config import CompanionConfig
+    from fleettrack.scenario import load_scenario
+
+    path = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
+    node = nd.CompanionNode(CompanionConfig(uav=1, scenario_path=str(path), clock="free"),
+                            load_scenario(path))
+    node._timesync()
+    assert node.counters["no_gps_time"] == 0
+    node.started_s -= nd.GPS_WAIT_S + 1.0
+    with caplog.at_level("WARNING", logger="companion.node"):
+        node._timesync()
+        node._timesync()
+    assert node.counters["no_gps_time"] == 1
+    assert [r.getMessage() for r in caplog.records if "no GPS time" in r.getMessage()][0] \
+        .startswith("--clock free: no GPS time (SYSTEM_TIME) from the autopilot at udpout:")
