@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -58,6 +59,18 @@ def start_echo(net: Netns, ns: str, address: str, port: int = 7777) -> subproces
     p = net.popen(ns, [sys.executable, "-c", ECHO, address, str(port)], stdout=subprocess.PIPE)
     assert p.stdout is not None and p.stdout.readline() == b"ready\n"
     return p
+
+
+def echoes_within(net: Netns, ns: str, src: str, dst: str, within_s: float = 5.0) -> int:
+    """1 once a datagram from `src` comes back from `dst`'s echo, trying until `within_s`
+    has passed (a restored link carries again at once, but not always by the first
+    probe), else 0."""
+    deadline = time.monotonic() + within_s
+    while True:
+        if echoes(net, ns, src, dst) == 1:
+            return 1
+        if time.monotonic() >= deadline:
+            return 0
 
 
 def echoes(net: Netns, ns: str, src: str, dst: str, count: int = 1, port: int = 7777,

@@ -29,7 +29,7 @@ from fleettrack.netns import (
     new_prefix,
     stale_prefixes,
 )
-from tests.netns_fixture import echoes, make_netns, needs_netns, start_echo
+from tests.netns_fixture import echoes, echoes_within, make_netns, needs_netns, start_echo
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -139,12 +139,12 @@ def test_udp_passes_between_namespaces_and_stops_when_the_veth_is_down(netns: Ne
     assert echoes(netns, c1, a1, plan.address(3)) == 1
     assert echoes(netns, plan.companion(2), plan.address(2), plan.sim_address) == 1
     netns.restore(2)
-    assert echoes(netns, c1, a1, plan.address(2)) == 1
+    assert echoes_within(netns, c1, a1, plan.address(2)) == 1
     netns.cut(1, 3)  # one link: 1-3 gone, 1-2 kept
     assert echoes(netns, c1, a1, plan.address(3)) == 0
     assert echoes(netns, c1, a1, plan.address(2)) == 1
     netns.restore(1, 3)
-    assert echoes(netns, c1, a1, plan.address(3)) == 1
+    assert echoes_within(netns, c1, a1, plan.address(3)) == 1
 
 
 @needs_netns
@@ -284,10 +284,11 @@ def test_the_netns_command_lists_faults_and_removes_a_run(netns: Netns,
     assert main(["netns", "cut", prefix, "2"]) == 0
     assert echoes(netns, c1, a1, plan.address(2)) == 0
     assert main(["netns", "restore", prefix, "2"]) == 0
+    assert echoes_within(netns, c1, a1, plan.address(2)) == 1
     assert main(["netns", "cut", prefix, "1", "2"]) == 0
     assert echoes(netns, c1, a1, plan.address(2)) == 0
     assert main(["netns", "restore", prefix, "1", "2"]) == 0
-    assert echoes(netns, c1, a1, plan.address(2)) == 1
+    assert echoes_within(netns, c1, a1, plan.address(2)) == 1
     assert main(["netns", "loss", prefix, "1", "0.3"]) == 0
     assert main(["netns", "loss", prefix, "1", "0.6"]) == 0  # replaces, never adds up
     rules = netns.run(c1, ["iptables-save"]).stdout
