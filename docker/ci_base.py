@@ -104,7 +104,8 @@ def os_release() -> dict[str, str]:
 
 
 def debian_mirror() -> str:
-    """The first Debian archive apt is configured with (deb822 or one-line sources)."""
+    """The first Debian archive apt is configured with (deb822 or one-line sources);
+    RuntimeError, naming what to configure, when there is none."""
     sources = [Path("/etc/apt/sources.list"), *sorted(Path("/etc/apt/sources.list.d").glob("*"))]
     for path in sources:
         try:
@@ -122,7 +123,8 @@ def debian_mirror() -> str:
             for m in re.finditer(r"^deb\s+(?:\[[^]]*\]\s+)?(\S+)", text, re.M):
                 if "security" not in m.group(1):
                     return m.group(1)
-    return "http://deb.debian.org/debian"
+    raise RuntimeError("no Debian archive in /etc/apt/sources.list or sources.list.d: "
+                       "configure apt with one (the base image is built from it)")
 
 
 @dataclass
