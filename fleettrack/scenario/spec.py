@@ -27,6 +27,7 @@ from fleettrack.mavlink.ids import MAX_UAV
 from fleettrack.paths import MAX_ACCEL_MPS2, MAX_SPEED_MPS, Leg, ManoeuvrePath
 from fleettrack.scenario.budget import adapts
 from fleettrack.scenario.budget import fit as fit_budget
+from fleettrack.scenario.multitarget import TargetsSpec, parse_targets
 
 FAULT_TYPES: dict[str, FaultKind] = SCHEDULED_TYPES
 """Scenario fault types (from the one registry, `fleettrack.faults`)."""
@@ -148,6 +149,7 @@ class Scenario:
     home: Home = DEFAULT_HOME
     faults: tuple[FaultSpec, ...] = field(default_factory=tuple)
     path: str | None = None
+    targets: TargetsSpec | None = None  # [targets]: many targets (scenario.multitarget)
 
     @property
     def steps(self) -> int:
@@ -639,6 +641,8 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
                 f"follower would report LOC between observations; set it above {period:g}")
     if "radio" in data:
         scenario = replace(scenario, radio=_radio(top.table("radio"), dt))
+    if "targets" in data:
+        scenario = replace(scenario, targets=parse_targets(top.table("targets"), duration))
     raw_faults = top._raw("faults")
     if raw_faults is None:
         raw_faults = []
@@ -649,7 +653,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     for table in (run, fleet, target, sensor, links, fus, fdi, home):
         table.check_unknown()
     top.check_unknown({"name", "description", "run", "fleet", "target", "sensor", "links",
-                       "radio", "fusion", "fdi", "home", "faults"})
+                       "radio", "fusion", "fdi", "home", "faults", "targets"})
     scenario = replace(scenario, faults=faults)
     check_size(scenario)
     if budget == "radio":

@@ -14,16 +14,18 @@ sum_j beta_ij (`associate`),
 with P_c = (I - K H) P (I - K H)' + K R K' the covariance after one detection. One-hot
 weights (GNN) make it exactly the Kalman update with that detection.
 
-Track management works per step (a step may hold several scans of one instant, as the
-centralized tracker's all-followers step does), with M-of-N initiation and deletion:
+Track management works per scan (a step may hold several scans of one instant, as the
+centralized tracker's all-followers step does: each is one more look), with M-of-N
+initiation and deletion:
 
 - every detection no track claims starts a tentative track there (single-point
   initiation): position z with covariance R, velocity 0 with a wide prior
   (`init_sigma_mps` per axis);
-- a step hits a track when its weights sum to at least one half in some scan of it;
+- a scan hits a track when its weights sum to at least one half;
 - a tentative track is confirmed at `confirm_hits` hits within its first
-  `confirm_window` steps, and dropped once it can no longer reach them;
-- a confirmed track is dropped after `delete_misses` steps in a row without a hit, or
+  `confirm_window` scans (its first detection one of them), and dropped once it can no
+  longer reach them;
+- a confirmed track is dropped after `delete_misses` scans in a row without a hit, or
   once its position standard deviation (the root of half the trace) passes
   `max_sigma_m`.
 """
@@ -103,12 +105,10 @@ class Tracker:
     # -- one step -------------------------------------------------------------------
 
     def step(self, scans: Sequence[Scan]) -> tuple[Track, ...]:
-        """Fuse a step's scans (in time order), then confirm and drop tracks; the
-        confirmed tracks after it."""
-        self._hit = np.zeros(len(self), dtype=bool)
+        """Fuse a step's scans in time order (`update` each); the confirmed tracks after
+        it."""
         for scan in scans:
             self.update(scan)
-        self._manage()
         return self.tracks()
 
     def predict_to(self, t_s: float) -> None:
@@ -124,14 +124,13 @@ class Tracker:
 
     def update(self, scan: Scan) -> None:
         """One scan: predict to its time, gate, associate, update, start tracks on the
-        detections no track claims."""
+        detections no track claims, then confirm and drop tracks."""
         self.predict_to(scan.t_s)
         z, R = scan.z, scan.R
         m = z.shape[0]
-        if m == 0:
-            return
+        self._hit = np.zeros(len(self), dtype=bool)
         claimed = np.zeros(m, dtype=bool)
-        if len(self):
+        if len(self) and m:
             g = gate(self.x, self.P, z, R, self._threshold)
             a = self.config.associator.associate(g, scan.p_detect, self.config.p_gate,
                                                  scan.clutter_density)
@@ -144,6 +143,7 @@ class Tracker:
         fresh = z[~claimed]
         if fresh.shape[0]:
             self._start(fresh, R)
+        self._manage()
 
     def _weighted_update(self, rows: IntArray, beta: FloatArray, r: FloatArray,
                          S_inv: FloatArray, R: FloatArray) -> None:
@@ -187,7 +187,7 @@ class Tracker:
         self._hit = np.concatenate([self._hit, np.ones(k, dtype=bool)])
 
     def _manage(self) -> None:
-        """The step's end: count hits and misses, confirm, drop."""
+        """The scan's end: count hits and misses, confirm, drop."""
         c = self.config
         hit = self._hit
         self.age += 1

@@ -1,0 +1,151 @@
+"""Monte Carlo of a `[targets]` scenario: local, centralized and fleet trackers, GOSPA.
+
+For each run of the world (`mtworld`), every follower runs its own tracker on its own
+scans (local), one tracker runs on all N followers' scans of each step (centralized: the
+same tracker, its step holding N scans of one instant), and, given a `rule`, the fleet's
+fusion of tracks runs on the followers' trackers after each step. After each step the
+confirmed tracks' positions are scored against the present targets with GOSPA (c, p,
+alpha = 2; `evaluation.multitarget.gospa`), its localisation, missed and false parts
+kept. The figures: RMS GOSPA, sqrt(mean over runs and steps of GOSPA^2), per follower
+and for the centralized tracker, and each part's mean per step.
+
+`rule` is the hook of the fleet fusion: a callable that, given the scenario and the
+run's N trackers (follower 1 first), returns a `TrackFusion`, whose `step(t_s)` runs
+after the trackers' step and returns each follower's fused tracks (a sequence of
+`Track`s per follower: their positions are scored, as "fleet").
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, Protocol
+
+import numpy as np
+
+from fleettrack.core.multitarget.tracker import Tracker
+from fleettrack.core.multitarget.types import Track, TrackStatus
+from fleettrack.evaluation.mtworld import Truth, generate, truth
+from fleettrack.evaluation.multitarget import gospa
+from fleettrack.scenario import Scenario
+
+PARTS = ("distance2", "localisation", "missed", "false")
+"""What is kept of each GOSPA: its square and its three parts (distance^p)."""
+CHUNK_RUNS = 20
+"""Runs drawn at a time (a world holds every scan of its runs)."""
+FOLLOWER_ID_SPAN = 1_000_000
+"""Follower i's tracker gives ids from i * FOLLOWER_ID_SPAN (the centralized one from 0)."""
+
+
+class TrackFusion(Protocol):
+    """The fleet's fusion of tracks over one run (the `rule` hook's product)."""
+
+    def step(self, t_s: float) -> Sequence[Sequence[Track]]:
+        """After every follower's tracker took its scans of `t_s`: each follower's tracks
+        (follower 1 first)."""
+        ...
+
+
+FleetRule = Callable[[Scenario, Sequence[Tracker]], TrackFusion]
+
+
+def _score(X: np.ndarray, Y: np.ndarray, c: float, p: float) -> tuple[float, ...]:
+    g = gospa(X, Y, c, p)
+    return g.distance**2, g.localisation, g.missed, g.false
+
+
+def _positions(tracks: Sequence[Track]) -> np.ndarray:
+    kept = [t.position for t in tracks if t.status is TrackStatus.CONFIRMED]
+    return np.array(kept) if kept else np.zeros((0, 2))
+
+
+def simulate(scenario: Scenario, runs: int, seed: int, rule: FleetRule | None = None,
+             central: bool = True, progress: Callable[[int, int], None] | None = None
+             ) -> dict[str, np.ndarray]:
+    """Per run, step and follower, GOSPA^2 and its parts: "local" (runs, K, N, 4),
+    "central" (runs, K, 4), "fleet" (runs, K, N, 4) with a rule; `progress(runs done,
+    runs)`."""
+    spec = scenario.targets
+    if spec is None:
+        raise ValueError(f"{scenario.name}: no [targets] section")
+    paths: Truth = truth(scenario)
+    K, N = scenario.steps, scenario.n_uavs
+    c, p = spec.gospa_c, spec.gospa_p
+    out = {"local": np.zeros((runs, K, N, 4))}
+    if central:
+        out["central"] = np.zeros((runs, K, 4))
+    if rule is not None:
+        out["fleet"] = np.zeros((runs, K, N, 4))
+    truths = [paths.at(k)[1] for k in range(K)]
+    for first in range(0, runs, CHUNK_RUNS):
+        n_runs = min(CHUNK_RUNS, runs - first)
+        world = generate(scenario, n_runs, seed, first_run=first, paths=paths)
+        for r in range(n_runs):
+            trackers = [Tracker(spec.tracker_config(first_id=(i + 1) * FOLLOWER_ID_SPAN))
+                        for i in range(N)]
+            centre = Tracker(spec.tracker_config(first_id=0)) if central else None
+            fusion = rule(scenario, trackers) if rule is not None else None
+            for k in range(K):
+                scans = world.scans(r, k)
+                X = truths[k]
+                for i, tr in enumerate(trackers):
+                    tr.step([scans[i]])
+                    out["local"][first + r, k, i] = _score(X, tr.confirmed_positions(), c, p)
+                if centre is not None:
+                    centre.step(scans)
+                    out["central"][first + r, k] = _score(X, centre.confirmed_positions(),
+                                                          c, p)
+                if fusion is not None:
+                    fused = fusion.step(float(paths.t_s[k]))
+                    for i in range(N):
+                        out["fleet"][first + r, k, i] = _score(X, _positions(fused[i]), c, p)
+            if progress is not None:
+                progress(first + r + 1, runs)
+    return out
+
+
+def summarize(parts: np.ndarray) -> dict[str, Any]:
+    """RMS GOSPA and the parts' means per step of (runs, K, [N,] 4) scores: overall, and
+    per follower where there are followers."""
+    d2 = parts[..., 0]
+    out: dict[str, Any] = {"rms_gospa": float(np.sqrt(d2.mean()))}
+    for j, name in enumerate(PARTS[1:], start=1):
+        out[f"mean_{name}"] = float(parts[..., j].mean())
+    if parts.ndim == 4:
+        per = np.sqrt(d2.mean(axis=(0, 1)))
+        out["rms_gospa_per_follower"] = [float(v) for v in per]
+        out["rms_gospa_worst_follower"] = float(per.max())
+    return out
+
+
+def evaluate(scenario: Scenario, runs: int, seed: int, rule: FleetRule | None = None,
+             progress: Callable[[str, int, int], None] | None = None) -> dict[str, Any]:
+    """Simulate and score `runs` runs; the JSON-ready summary."""
+    started = time.perf_counter()
+    spec = scenario.targets
+    if spec is None:
+        raise ValueError(f"{scenario.name}: no [targets] section")
+
+    def cb(done: int, total: int) -> None:
+        if progress is not None:
+            progress("tracking", done, total)
+
+    scores = simulate(scenario, runs, seed, rule=rule, progress=cb)
+    summary: dict[str, Any] = {
+        "scenario": scenario.name, "scenario_file": scenario.path, "runs": runs,
+        "seed": seed, "steps": scenario.steps, "dt_s": scenario.dt_s,
+        "followers": scenario.n_uavs, "targets": spec.count, "layout": spec.layout,
+        "tracker": spec.tracker, "p_detect": spec.p_detect,
+        "clutter_rate": spec.clutter_rate,
+        "gospa": {"c": spec.gospa_c, "p": spec.gospa_p, "alpha": 2.0},
+        "local": summarize(scores["local"]),
+        "central": summarize(scores["central"]),
+    }
+    local, centre = summary["local"]["rms_gospa"], summary["central"]["rms_gospa"]
+    summary["local_over_central"] = local / centre if centre > 0 else float("inf")
+    if "fleet" in scores:
+        summary["fleet"] = summarize(scores["fleet"])
+        fleet = summary["fleet"]["rms_gospa_worst_follower"]
+        summary["fleet_worst_over_central"] = fleet / centre if centre > 0 else float("inf")
+    summary["seconds"] = time.perf_counter() - started
+    return summary
