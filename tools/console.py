@@ -160,3 +160,27 @@ def budget_line(scenario: Any) -> None:
     if choice is None:
         return
     (note if choice.fits else warn)(choice.describe())
+
+
+def print_mtt_summary(summary: dict) -> None:
+    """A `[targets]` scenario's table: RMS GOSPA and its parts, per follower (local, and
+    fleet when a fusion ran) and centralized."""
+    g = summary["gospa"]
+    table = Table(title=f"{summary['scenario']}: {summary['runs']} run(s), seed "
+                        f"{summary['seed']}, {summary['targets']} targets, "
+                        f"{summary['tracker']}, GOSPA c {g['c']:g} p {g['p']:g} alpha 2")
+    for col in ("tracker", "RMS GOSPA", "localisation", "missed", "false"):
+        table.add_column(col, justify="right")
+    rows = [("centralized", summary["central"])]
+    for name in ("local", "fleet"):
+        if name in summary:
+            per = summary[name]["rms_gospa_per_follower"]
+            rows += [(f"{name} UAV-{i}", {"rms_gospa": v}) for i, v in enumerate(per, 1)]
+            rows.append((f"{name} all", summary[name]))
+    for name, s in rows:
+        table.add_row(name, _f(s["rms_gospa"]), _f(s.get("mean_localisation"), 2),
+                      _f(s.get("mean_missed"), 2), _f(s.get("mean_false"), 2))
+    table.caption = ("parts: mean per step, in distance^p; local / centralized "
+                     f"{summary['local_over_central']:.2f}")
+    out.print(table)
+    out.print(f"[dim]{summary['seconds']:.2f} s[/]")

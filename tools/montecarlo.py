@@ -5,8 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .options import add_scenario_argument, scenario_path
+
+if TYPE_CHECKING:
+    from fleettrack.scenario import Scenario
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -46,6 +50,8 @@ def run(args: argparse.Namespace) -> int:
     except ScenarioError as exc:
         console.error(str(exc))
         return 2
+    if scenario.targets is not None:
+        return _many_targets(scenario, args)
     why = unsupported(scenario)
     if why is not None:
         console.error(why)
@@ -76,6 +82,25 @@ def run(args: argparse.Namespace) -> int:
                            truth_gaps_s=gaps)
     summary["target_from"] = source
     console.print_summary(summary)
+    if args.json:
+        Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")
+        console.note(f"wrote {args.json}")
+    return 0
+
+
+def _many_targets(scenario: Scenario, args: argparse.Namespace) -> int:
+    """A `[targets]` scenario: every follower's tracker and the centralized one, GOSPA."""
+    from fleettrack.evaluation.mtt import evaluate
+
+    from . import console
+
+    if args.target_from:
+        console.error("--target-from: a [targets] scenario draws its own paths "
+                      "(leave --target-from out)")
+        return 2
+    with console.progress(f"montecarlo {scenario.name}", quiet=args.quiet) as bar:
+        summary = evaluate(scenario, args.runs, args.seed, progress=bar.update)
+    console.print_mtt_summary(summary)
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")
         console.note(f"wrote {args.json}")

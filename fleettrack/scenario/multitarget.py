@@ -75,8 +75,8 @@ class TargetsSpec:
     targets: tuple[TargetPath, ...] = ()
     tracker: str = "gnn"
     p_gate: float = 0.99
-    confirm_hits: int = 3
-    confirm_window: int = 4
+    confirm_hits: int = 4
+    confirm_window: int = 5
     delete_misses: int = 3
     init_sigma_mps: float = 2.0
     max_sigma_m: float = 50.0
@@ -150,8 +150,8 @@ def parse_targets(t: _Table, duration_s: float) -> TargetsSpec:
         targets=paths,
         tracker=t.choice("tracker", "gnn", tuple(ASSOCIATORS)),
         p_gate=t.number("p_gate", 0.99, lo=0.0, lo_open=True, hi=0.999999),
-        confirm_hits=t.integer("confirm_hits", 3, lo=1, hi=100),
-        confirm_window=t.integer("confirm_window", 4, lo=1, hi=100),
+        confirm_hits=t.integer("confirm_hits", 4, lo=1, hi=100),
+        confirm_window=t.integer("confirm_window", 5, lo=1, hi=100),
         delete_misses=t.integer("delete_misses", 3, lo=1, hi=100),
         init_sigma_mps=t.number("init_sigma_mps", 2.0, lo=0.0, lo_open=True, hi=100.0),
         max_sigma_m=t.number("max_sigma_m", 50.0, lo=0.0, lo_open=True, hi=1e5),

@@ -57,8 +57,8 @@ class TrackerConfig:
     model: models.MotionModel = models.ConstantVelocity(0.01)
     associator: Associator = field(default_factory=GNN)
     p_gate: float = 0.99
-    confirm_hits: int = 3
-    confirm_window: int = 4
+    confirm_hits: int = 4
+    confirm_window: int = 5
     delete_misses: int = 3
     max_sigma_m: float = 50.0
     init_sigma_mps: float = 2.0
