@@ -1,0 +1,168 @@
+"""Per-follower multi-target tracking per step: fleettrack's tracker against Stone Soup's.
+
+    .venv/bin/python benchmarks/bench_mtt.py                  # K = 4 and 10, lambda = 10
+    .venv/bin/python benchmarks/bench_mtt.py --k 10 --runs 5 --stonesoup-runs 1
+
+The scene is scenarios/spread10.toml's (300 x 300 m, T = 1 s, q = 0.01, R = 4 I, p_D
+0.9, Poisson clutter of rate --clutter per scan over the region, 81 steps) with K
+targets; follower 1's scans of each run are fed, in the same process and run, to
+
+- fleettrack's `Tracker` (GNN and JPDA associators, 4-of-5 initiation), the call
+  `Tracker.step([scan])` timed per step, the confirmed `Track`s it returns included;
+- Stone Soup's `MultiTargetTracker` with `GNNWith2DAssignment` over a
+  `DistanceHypothesiser` (Mahalanobis, missed distance 3), a `KalmanPredictor` and
+  `KalmanUpdater` on the same CV model, `MultiMeasurementInitiator` (min_points 2) and
+  `UpdateTimeStepsDeleter` (3 steps), each step's `next()` timed: its detections are
+  built before the clock starts.
+
+Figures: per step mean and 99th percentile in milliseconds, over every step of every
+run, one thread (the machine's other load shows in them: say what ran beside).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+from fleettrack.core.multitarget.associate import ASSOCIATORS  # noqa: E402
+from fleettrack.core.multitarget.tracker import Tracker  # noqa: E402
+from fleettrack.evaluation import mtworld  # noqa: E402
+from fleettrack.scenario import Scenario, load_scenario  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+T0 = datetime.datetime(2026, 1, 1)
+console = Console()
+if not console.is_terminal:
+    console = Console(width=120)
+
+
+def scene(k: int, clutter: float) -> Scenario:
+    sc = load_scenario(ROOT / "scenarios" / "spread10.toml")
+    assert sc.targets is not None
+    return replace(sc, targets=replace(sc.targets, count=k, clutter_rate=clutter))
+
+
+def ours(world: mtworld.TargetWorld, tracker: str) -> list[float]:
+    assert world.scenario.targets is not None
+    config = replace(world.scenario.targets, tracker=tracker).tracker_config()
+    times = []
+    for r in range(world.runs):
+        tr = Tracker(config)
+        scans = [world.scan(r, k, 0) for k in range(world.steps)]
+        for scan in scans:
+            t0 = time.perf_counter()
+            tr.step([scan])
+            times.append(time.perf_counter() - t0)
+    return times
+
+
+def stonesoup_gnn(world: mtworld.TargetWorld, runs: int) -> list[float]:
+    from stonesoup.dataassociator.neighbour import GNNWith2DAssignment
+    from stonesoup.deleter.time import UpdateTimeStepsDeleter
+    from stonesoup.hypothesiser.distance import DistanceHypothesiser
+    from stonesoup.initiator.simple import MultiMeasurementInitiator
+    from stonesoup.measures import Mahalanobis
+    from stonesoup.models.measurement.linear import LinearGaussian
+    from stonesoup.models.transition.linear import (
+        CombinedLinearGaussianTransitionModel,
+        ConstantVelocity,
+    )
+    from stonesoup.predictor.kalman import KalmanPredictor
+    from stonesoup.tracker.simple import MultiTargetTracker
+    from stonesoup.types.detection import Detection
+    from stonesoup.types.state import GaussianState
+    from stonesoup.updater.kalman import KalmanUpdater
+
+    spec = world.scenario.targets
+    assert spec is not None
+    q = spec.q_a
+    # Stone Soup's state is [x, vx, y, vy]
+    transition = CombinedLinearGaussianTransitionModel([ConstantVelocity(q), ConstantVelocity(q)])
+    measurement = LinearGaussian(ndim_state=4, mapping=(0, 2), noise_covar=world.R)
+    predictor = KalmanPredictor(transition)
+    updater = KalmanUpdater(measurement)
+    hypothesiser = DistanceHypothesiser(predictor, updater, measure=Mahalanobis(),
+                                        missed_distance=3)
+    associator = GNNWith2DAssignment(hypothesiser)
+    times: list[float] = []
+    for r in range(runs):
+        steps = []
+        for k in range(world.steps):
+            t = T0 + datetime.timedelta(seconds=float(world.truth.t_s[k]))
+            steps.append((t, {Detection(z.reshape(2, 1), timestamp=t,
+                                        measurement_model=measurement)
+                              for z in world.z[r][k][0]}))
+        deleter = UpdateTimeStepsDeleter(time_steps_since_update=3)
+        prior = GaussianState(np.array([[150.0], [0.0], [150.0], [0.0]]),
+                              np.diag([150.0**2, spec.init_sigma_mps**2, 150.0**2,
+                                       spec.init_sigma_mps**2]))
+        initiator = MultiMeasurementInitiator(prior_state=prior, measurement_model=measurement,
+                                              deleter=deleter, data_associator=associator,
+                                              updater=updater, min_points=2)
+        tracker = MultiTargetTracker(initiator=initiator, deleter=deleter,
+                                     detector=steps, data_associator=associator,
+                                     updater=updater)
+        it = iter(tracker)
+        while True:
+            t0 = time.perf_counter()
+            try:
+                next(it)
+            except StopIteration:
+                break
+            times.append(time.perf_counter() - t0)
+    return times
+
+
+def figures(times: list[float]) -> tuple[float, float]:
+    a = np.array(times) * 1e3
+    return float(a.mean()), float(np.percentile(a, 99))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--k", type=int, nargs="+", default=[4, 10], help="targets (default 4 10)")
+    ap.add_argument("--clutter", type=float, default=10.0, help="clutter per scan (default 10)")
+    ap.add_argument("--runs", type=int, default=10, help="runs of 81 steps for ours (10)")
+    ap.add_argument("--stonesoup-runs", type=int, default=1,
+                    help="of those, runs given to Stone Soup (default 1)")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args()
+    import stonesoup
+
+    console.print(f"python {platform.python_version()}, stonesoup {stonesoup.__version__}, "
+                  f"{platform.processor() or platform.machine()}, load "
+                  f"{os.getloadavg()[0]:.2f}")
+    table = Table(title=f"per follower per step, clutter {args.clutter:g} per scan")
+    for col in ("K", "tracker", "steps", "mean ms", "p99 ms", "x Stone Soup GNN (mean)"):
+        table.add_column(col, justify="right")
+    for k in args.k:
+        world = mtworld.generate(scene(k, args.clutter), args.runs, args.seed)
+        ours(world, "gnn")  # warm up: imports, caches
+        ss = figures(stonesoup_gnn(world, min(args.stonesoup_runs, args.runs)))
+        for name in ASSOCIATORS:
+            t = ours(world, name)
+            mean, p99 = figures(t)
+            table.add_row(str(k), f"fleettrack {name}", str(len(t)), f"{mean:.3f}",
+                          f"{p99:.3f}", f"{ss[0] / mean:.0f}")
+        steps = min(args.stonesoup_runs, args.runs) * world.steps
+        table.add_row(str(k), "Stone Soup GNN + Kalman", str(steps), f"{ss[0]:.3f}",
+                      f"{ss[1]:.3f}", "1")
+    console.print(table)
+
+
+if __name__ == "__main__":
+    main()
