@@ -219,6 +219,7 @@ def test_monte_carlo_scores_local_central_and_a_rule() -> None:
 
     out = mtt.simulate(sc, 2, 1, rule=Own)
     assert out["local"].shape == (2, 30, 4, 4) and len(calls) == 60
+    assert np.array_equal(out["fleet_switches"], out["local_switches"])
     assert np.array_equal(out["fleet"], out["local"])
     d2 = out["local"][..., 0]
     assert np.allclose(d2, out["local"][..., 1] + out["local"][..., 2] + out["local"][..., 3])
@@ -235,3 +236,13 @@ def test_montecarlo_command_runs_a_targets_scenario(tmp_path: Path) -> None:
     summary = json.loads(out.read_text())
     assert summary["runs"] == 1 and summary["local"]["rms_gospa"] > 0
     assert "GOSPA" in run.stdout
+
+
+def test_an_id_switch_is_counted_once_per_change() -> None:
+    score = mtt._Scorer(2, 10.0, 2.0)
+    X = np.array([[0.0, 0.0], [50.0, 0.0]])
+    ids = np.array([0, 1])
+    for track_ids in ([5, 6], [5, 6], [6, 5], [6, 5]):  # the pair swaps once
+        score(ids, X, np.array(track_ids), X + 0.5)
+    score(ids[:1], X[:1], np.array([9]), np.zeros((1, 2)) + 20.0)  # none assigned: no switch
+    assert score.switches == 2

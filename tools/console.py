@@ -181,6 +181,8 @@ def print_mtt_summary(summary: dict) -> None:
         table.add_row(name, _f(s["rms_gospa"]), _f(s.get("mean_localisation"), 2),
                       _f(s.get("mean_missed"), 2), _f(s.get("mean_false"), 2))
     table.caption = ("parts: mean per step, in distance^p; local / centralized "
-                     f"{summary['local_over_central']:.2f}")
+                     f"{summary['local_over_central']:.2f}; id switches per run: "
+                     f"centralized {summary['central']['id_switches_per_run']:.2f}, "
+                     f"local {summary['local']['id_switches_per_run']:.2f} per follower")
     out.print(table)
     out.print(f"[dim]{summary['seconds']:.2f} s[/]")
