@@ -74,8 +74,8 @@ class GNN:
         cols = np.flatnonzero(g.gated.any(axis=0))
         if rows.size == 0:
             return Association(beta, claimed)
-        sub = g.gated[np.ix_(rows, cols)]
-        cost = np.where(sub, -g.log_likelihood[np.ix_(rows, cols)], FORBIDDEN_COST)
+        sub = g.gated[rows][:, cols]
+        cost = np.where(sub, -g.log_likelihood[rows][:, cols], FORBIDDEN_COST)
         a, b = linear_sum_assignment(cost)
         ok = sub[a, b]
         beta[rows[a[ok]], cols[b[ok]]] = 1.0
