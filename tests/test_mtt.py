@@ -195,6 +195,7 @@ def test_williams_paths_meet_at_step_41_and_one_dies_there() -> None:
     ("tracker", "mht", "targets.tracker"),
     ("confirm_hits", 7, "targets.confirm_hits"),
     ("colour", 1, "targets.colour: unknown field"),
+    ("p_detect", [0.9, 0.8], "targets.p_detect: a list gives each of the 8"),
 ])
 def test_a_wrong_targets_section_is_refused_in_one_line(key, value, words) -> None:  # type: ignore[no-untyped-def]
     extra = {"layout": "spread"} if key == "dying" else {}
@@ -246,3 +247,16 @@ def test_an_id_switch_is_counted_once_per_change() -> None:
         score(ids, X, np.array(track_ids), X + 0.5)
     score(ids[:1], X[:1], np.array([9]), np.zeros((1, 2)) + 20.0)  # none assigned: no switch
     assert score.switches == 2
+
+
+def test_each_follower_may_have_its_own_p_d_and_none_flies_live() -> None:
+    from fleettrack.scenario.spec import check_live
+
+    p = [1.0, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2]
+    sc = _scenario(p_detect=p, clutter_rate=0.0)
+    world = mtworld.generate(sc, 4, 1)
+    seen = np.array([[sum(row[i].shape[0] for row in run) for i in range(8)]
+                     for run in world.z]).sum(axis=0) / (4 * int(world.truth.present.sum()))
+    assert np.allclose(seen, p, atol=0.04) and world.scan(0, 0, 7).p_detect == 0.2
+    with pytest.raises(ScenarioError, match="montecarlo only"):
+        check_live(sc)

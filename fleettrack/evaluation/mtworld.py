@@ -5,7 +5,7 @@ runs of a Monte Carlo share them, as a manoeuvre path is shared): states (steps,
 in the CV layout [x, y, vx, vy] and a presence mask (steps, K). `generate(scenario,
 runs, seed)` then draws, per run from its own generator (run r is the same alone or
 among 200), every follower's scans: each present target within the follower's field of
-view detected with probability p_D, with noise `sensor.sigma_m` per axis, and a
+view detected with probability p_D (the follower's), with noise `sensor.sigma_m` per axis, and a
 Poisson number (rate lambda) of clutter detections uniform over what the follower sees
 (a disk of `fov_radius_m` around it, or the whole region). A scan's rows are sorted by
 east: nothing in them says which target, or clutter, made a detection.
@@ -152,7 +152,7 @@ class TargetWorld:
 
     def scan(self, r: int, k: int, i: int) -> Scan:
         spec = _spec(self.scenario)
-        return Scan(float(self.truth.t_s[k]), self.z[r][k][i], self.R, spec.p_detect,
+        return Scan(float(self.truth.t_s[k]), self.z[r][k][i], self.R, spec.p_detect_of(i),
                     self.clutter_density)
 
     def scans(self, r: int, k: int) -> list[Scan]:
@@ -176,11 +176,12 @@ def generate(scenario: Scenario, runs: int, seed: int, first_run: int = 0,
         d = np.linalg.norm(pos[:, None, :, :] - where[None, :, None, :], axis=-1)
         visible = visible & (d <= spec.fov_radius_m)
     density = spec.clutter_rate / region_area_m2(spec)
+    p_d = np.array([spec.p_detect_of(i) for i in range(N)])
     children = np.random.SeedSequence(seed).spawn(first_run + runs)[first_run:]
     out: list[list[list[FloatArray]]] = []
     for child in children:
         rng = np.random.default_rng(child)
-        detected = visible & (rng.random((K, N, n)) < spec.p_detect)
+        detected = visible & (rng.random((K, N, n)) < p_d[None, :, None])
         z_true = pos[:, None, :, :] + sigma * rng.standard_normal((K, N, n, 2))
         counts = rng.poisson(spec.clutter_rate, (K, N))
         u = rng.random((int(counts.sum()), 2))

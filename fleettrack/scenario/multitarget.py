@@ -18,9 +18,10 @@ followers' scans, and scores them with GOSPA (`evaluation.mtt`). Its keys:
   death_s (default: the whole run, and the layout's deaths).
 - `area_m = [east, north]`: the surveillance region [0, east] x [0, north] m; the
   followers fly their formation (`fleet.radius_m`) around its centre.
-- `p_detect`, `clutter_rate` (false detections per scan, Poisson) and `fov_radius_m`:
-  each follower sees the targets within that radius of itself (0: the whole region);
-  its clutter falls uniformly over what it sees (the disk, or the region).
+- `p_detect` (one number, or one per follower), `clutter_rate` (false detections per
+  scan, Poisson) and `fov_radius_m`: each follower sees the targets within that radius
+  of itself (0: the whole region); its clutter falls uniformly over what it sees (the
+  disk, or the region).
 - The detections' noise is `sensor.sigma_m` per axis. The truth is drawn once from
   `run.seed`: the runs of a Monte Carlo differ in detections and clutter, not in paths.
 - The tracker: `tracker` ("gnn" or "jpda"), `p_gate`, `confirm_hits` of
@@ -65,6 +66,8 @@ class TargetsSpec:
     count: int = 4
     area_m: tuple[float, float] = (300.0, 300.0)
     p_detect: float = 0.9
+    """Every follower's detection probability, unless `p_detect_per_uav` gives each its
+    own (then this is their mean)."""
     clutter_rate: float = 10.0
     fov_radius_m: float = 0.0
     q_a: float = 0.01
@@ -82,6 +85,11 @@ class TargetsSpec:
     max_sigma_m: float = 50.0
     gospa_c: float = 10.0
     gospa_p: float = 2.0
+    p_detect_per_uav: tuple[float, ...] | None = None
+
+    def p_detect_of(self, i: int) -> float:
+        """Follower i's (0-based) detection probability."""
+        return self.p_detect if self.p_detect_per_uav is None else self.p_detect_per_uav[i]
 
     @property
     def centre_m(self) -> tuple[float, float]:
@@ -107,7 +115,7 @@ _TARGET_FIELDS = {"path", "position_m", "velocity_mps", "legs", "accel_mps2", "c
 _LEG_FIELDS = {"duration_s", "speed_mps", "turn_deg_s", "course_deg"}
 
 
-def parse_targets(t: _Table, duration_s: float) -> TargetsSpec:
+def parse_targets(t: _Table, duration_s: float, n_uavs: int) -> TargetsSpec:
     """`[targets]` as a TargetsSpec; ScenarioError (one line, naming the key) when wrong."""
     from fleettrack.scenario.spec import ScenarioError, _Table
 
@@ -137,9 +145,13 @@ def parse_targets(t: _Table, duration_s: float) -> TargetsSpec:
     if dying and layout != "converging":
         raise ScenarioError(f"targets.dying: only layout \"converging\" has targets die at "
                             f"the meeting (layout is {layout!r}; use death_s)")
+    per_uav = _per_uav(t, n_uavs)
+    p_detect = (t.number("p_detect", 0.9, lo=0.0, lo_open=True, hi=1.0) if per_uav is None
+                else sum(per_uav) / n_uavs)
     spec = TargetsSpec(
         layout=layout, count=count, area_m=area,
-        p_detect=t.number("p_detect", 0.9, lo=0.0, lo_open=True, hi=1.0),
+        p_detect=p_detect,
+        p_detect_per_uav=per_uav,
         clutter_rate=t.number("clutter_rate", 10.0, lo=0.0, hi=1000.0),
         fov_radius_m=t.number("fov_radius_m", 0.0, lo=0.0, limit="position_m"),
         q_a=t.number("q_a", 0.01, lo=0.0, limit="q_a"),
@@ -167,6 +179,21 @@ def parse_targets(t: _Table, duration_s: float) -> TargetsSpec:
                 raise ScenarioError(f"targets.death_s[{i}]: must be after birth_s[{i}] "
                                     f"({b:g}), got {d:g}")
     return spec
+
+
+def _per_uav(t: _Table, n_uavs: int) -> tuple[float, ...] | None:
+    """`p_detect` as a list: each follower's own detection probability (None: a number)."""
+    from fleettrack.scenario.spec import ScenarioError
+
+    raw = t.data.get("p_detect")
+    if not isinstance(raw, list):
+        return None
+    t.used.add("p_detect")
+    if len(raw) != n_uavs or not all(isinstance(v, int | float) and not isinstance(v, bool)
+                                     and 0.0 < v <= 1.0 for v in raw):
+        raise ScenarioError(f"targets.p_detect: a list gives each of the {n_uavs} followers "
+                            f"its own, each in (0, 1]; got {raw!r}")
+    return tuple(float(v) for v in raw)
 
 
 def _times(t: _Table, key: str, count: int, duration_s: float) -> tuple[float, ...] | None:

@@ -642,7 +642,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     if "radio" in data:
         scenario = replace(scenario, radio=_radio(top.table("radio"), dt))
     if "targets" in data:
-        scenario = replace(scenario, targets=parse_targets(top.table("targets"), duration))
+        scenario = replace(scenario, targets=parse_targets(top.table("targets"), duration, n))
     raw_faults = top._raw("faults")
     if raw_faults is None:
         raw_faults = []
@@ -776,6 +776,9 @@ def check_live(scenario: Scenario) -> None:
     """ScenarioError unless the fleet processes can fly `scenario` (its fusion rule's
     messages have a MAVLink form; a range topology's links fit FLEET_LINKS)."""
     from fleettrack.mavlink.framing import LINKS_MAX  # the dialect: only when flying
+    if scenario.targets is not None:
+        raise ScenarioError("targets: a [targets] scenario runs in montecarlo only (the "
+                            "fleet processes track one target); leave [targets] out to fly")
     degree = scenario.graph.degree()
     if scenario.topology.dynamic and degree > LINKS_MAX:
         raise ScenarioError(f"fleet.range_m: {scenario.topology.range_m:g} m links a follower "
