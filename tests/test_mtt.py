@@ -260,3 +260,18 @@ def test_each_follower_may_have_its_own_p_d_and_none_flies_live() -> None:
     assert np.allclose(seen, p, atol=0.04) and world.scan(0, 0, 7).p_detect == 0.2
     with pytest.raises(ScenarioError, match="montecarlo only"):
         check_live(sc)
+
+
+def test_a_step_of_many_scans_misses_a_track_that_few_of_them_hit() -> None:
+    """The centralized step: a track hit by 1 of 8 scans a step is dropped after
+    delete_misses steps; one hit by 7 of 8 (p_D about 0.9) is kept."""
+    here = np.array([[100.0, 100.0]])
+    none = np.zeros((0, 2))
+    for hits, kept in ((1, False), (7, True)):
+        tr = Tracker(TrackerConfig())
+        for k in range(1, 6):
+            tr.step([Scan(float(k), here, R4)])
+        assert len(tr.tracks()) == 1
+        for k in range(6, 6 + tr.config.delete_misses):
+            tr.step([Scan(float(k), here if i < hits else none, R4) for i in range(8)])
+        assert (len(tr.tracks()) == 1) is kept

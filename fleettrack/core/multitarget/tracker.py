@@ -14,18 +14,20 @@ sum_j beta_ij (`associate`),
 with P_c = (I - K H) P (I - K H)' + K R K' the covariance after one detection. One-hot
 weights (GNN) make it exactly the Kalman update with that detection.
 
-Track management works per scan (a step may hold several scans of one instant, as the
-centralized tracker's all-followers step does: each is one more look), with M-of-N
-initiation and deletion:
+A step may hold several scans of one instant, as the centralized tracker's
+all-followers step does: initiation counts scans (each one more look), deletion counts
+steps (time without a detection), a step hitting a track when at least
+`step_hit_fraction` of its scans (since the track's birth) do (one scan: when it does):
 
-- every detection no track claims starts a tentative track there (single-point
+- the confirmed tracks are associated first, the tentative ones with the detections
+  left; every detection no track claims starts a tentative track there (single-point
   initiation): position z with covariance R, velocity 0 with a wide prior
   (`init_sigma_mps` per axis);
 - a scan hits a track when its weights sum to at least one half;
 - a tentative track is confirmed at `confirm_hits` hits within its first
   `confirm_window` scans (its first detection one of them), and dropped once it can no
   longer reach them;
-- a confirmed track is dropped after `delete_misses` scans in a row without a hit, or
+- a confirmed track is dropped after `delete_misses` steps in a row that missed it, or
   once its position standard deviation (the root of half the trace) passes
   `max_sigma_m`.
 """
@@ -62,6 +64,10 @@ class TrackerConfig:
     delete_misses: int = 3
     max_sigma_m: float = 50.0
     init_sigma_mps: float = 2.0
+    step_hit_fraction: float = 0.75
+    """A step of several scans hits a track when at least this share of them do: a
+    track that holds on only by the detections of targets beside it (a target that ended
+    where others pass) is missed, a target seen at p_D 0.9 is not."""
     first_id: int = 1
     """The first track id this tracker gives out (ids then count up: a fleet gives each
     follower its own range)."""
@@ -78,6 +84,9 @@ class TrackerConfig:
             raise ValueError(f"delete_misses must be >= 1, got {self.delete_misses}")
         if not self.max_sigma_m > 0 or not self.init_sigma_mps > 0:
             raise ValueError("max_sigma_m and init_sigma_mps must be > 0")
+        if not 0.0 < self.step_hit_fraction <= 1.0:
+            raise ValueError(f"step_hit_fraction must lie in (0, 1], got "
+                             f"{self.step_hit_fraction}")
         if self.first_id < 0:
             raise ValueError(f"first_id must be >= 0, got {self.first_id}")
 
@@ -96,7 +105,9 @@ class Tracker:
         self.age: IntArray = np.zeros(0, dtype=np.int64)
         self.hits: IntArray = np.zeros(0, dtype=np.int64)
         self.misses: IntArray = np.zeros(0, dtype=np.int64)
-        self._hit: NDArray[np.bool_] = np.zeros(0, dtype=bool)
+        self._hit: NDArray[np.bool_] = np.zeros(0, dtype=bool)  # this scan
+        self._step_hits: IntArray = np.zeros(0, dtype=np.int64)  # this step's scans: hits
+        self._step_looks: IntArray = np.zeros(0, dtype=np.int64)  # and scans since birth
         self._next_id = config.first_id
 
     def __len__(self) -> int:
@@ -105,11 +116,18 @@ class Tracker:
     # -- one step -------------------------------------------------------------------
 
     def step(self, scans: Sequence[Scan]) -> tuple[Track, ...]:
-        """Fuse a step's scans in time order (`update` each); the confirmed tracks after
-        it."""
+        """Fuse a step's scans in time order, then drop the confirmed tracks no scan of
+        `delete_misses` steps hit; the confirmed tracks after it."""
+        self._step_hits = np.zeros(len(self), dtype=np.int64)
+        self._step_looks = np.zeros(len(self), dtype=np.int64)
         for scan in scans:
-            self.update(scan)
+            self._scan(scan)
+        self._end_step()
         return self.tracks()
+
+    def update(self, scan: Scan) -> None:
+        """A step of one scan."""
+        self.step([scan])
 
     def predict_to(self, t_s: float) -> None:
         """Every track to `t_s`: x = F x + B u, P = F P F' + Q."""
@@ -122,28 +140,37 @@ class Tracker:
             self.P = F @ self.P @ F.T + Q
             self.t_s = float(t_s)
 
-    def update(self, scan: Scan) -> None:
+    def _scan(self, scan: Scan) -> None:
         """One scan: predict to its time, gate, associate, update, start tracks on the
-        detections no track claims, then confirm and drop tracks."""
+        detections no track claims, then confirm or drop tentative ones. The confirmed tracks
+        take their detections first, the tentative ones what is left: a tentative track
+        on a target never takes a detection from the target's confirmed track."""
         self.predict_to(scan.t_s)
         z, R = scan.z, scan.R
         m = z.shape[0]
         self._hit = np.zeros(len(self), dtype=bool)
-        claimed = np.zeros(m, dtype=bool)
-        if len(self) and m:
-            g = gate(self.x, self.P, z, R, self._threshold)
-            a = self.config.associator.associate(g, scan.p_detect, self.config.p_gate,
-                                                 scan.clutter_density)
-            claimed = a.claimed
-            weight = a.beta.sum(axis=1)
-            self._hit |= weight >= HIT_WEIGHT
-            rows = np.flatnonzero(weight > 0.0)
-            if rows.size:
-                self._weighted_update(rows, a.beta[rows], g.r[rows], g.S_inv[rows], R)
-        fresh = z[~claimed]
+        free = np.ones(m, dtype=bool)
+        for group in (np.flatnonzero(self.confirmed), np.flatnonzero(~self.confirmed)):
+            if group.size and free.any():
+                self._associate(group, scan, free)
+        fresh = z[free]
         if fresh.shape[0]:
             self._start(fresh, R)
         self._manage()
+
+    def _associate(self, group: IntArray, scan: Scan, free: NDArray[np.bool_]) -> None:
+        """Tracks `group` against the scan's detections still `free` (cleared where a
+        track claims one)."""
+        cols = np.flatnonzero(free)
+        g = gate(self.x[group], self.P[group], scan.z[cols], scan.R, self._threshold)
+        a = self.config.associator.associate(g, scan.p_detect, self.config.p_gate,
+                                             scan.clutter_density)
+        free[cols[a.claimed]] = False
+        weight = a.beta.sum(axis=1)
+        self._hit[group] |= weight >= HIT_WEIGHT
+        sub = np.flatnonzero(weight > 0.0)
+        if sub.size:
+            self._weighted_update(group[sub], a.beta[sub], g.r[sub], g.S_inv[sub], scan.R)
 
     def _weighted_update(self, rows: IntArray, beta: FloatArray, r: FloatArray,
                          S_inv: FloatArray, R: FloatArray) -> None:
@@ -185,25 +212,39 @@ class Tracker:
         self.hits = np.concatenate([self.hits, zeros])
         self.misses = np.concatenate([self.misses, zeros])
         self._hit = np.concatenate([self._hit, np.ones(k, dtype=bool)])
+        self._step_hits = np.concatenate([self._step_hits, zeros])
+        self._step_looks = np.concatenate([self._step_looks, zeros])
 
     def _manage(self) -> None:
-        """The scan's end: count hits and misses, confirm, drop."""
+        """The scan's end: count the tentative tracks' looks and hits, confirm, drop the
+        hopeless."""
         c = self.config
         hit = self._hit
+        self._step_hits += hit
+        self._step_looks += 1
         self.age += 1
         self.hits += hit
-        self.misses = np.where(hit, 0, self.misses + 1)
         self.confirmed |= self.hits >= c.confirm_hits
-        hopeless = ~self.confirmed & (self.age - self.hits > c.confirm_window - c.confirm_hits)
+        self._keep(self.confirmed
+                   | (self.age - self.hits <= c.confirm_window - c.confirm_hits))
+        self._hit = np.zeros(len(self), dtype=bool)
+
+    def _end_step(self) -> None:
+        """The step's end: count the misses, drop the lost confirmed tracks."""
+        c = self.config
+        seen = self._step_hits >= c.step_hit_fraction * self._step_looks
+        self.misses = np.where(seen, 0, self.misses + 1)
         var = self.P[:, 0, 0] + self.P[:, 1, 1]
-        lost = self.confirmed & ((self.misses >= c.delete_misses)
-                                 | (var > 2.0 * c.max_sigma_m**2))
-        keep = ~(hopeless | lost)
+        self._keep(~(self.confirmed & ((self.misses >= c.delete_misses)
+                                       | (var > 2.0 * c.max_sigma_m**2))))
+
+    def _keep(self, keep: NDArray[np.bool_]) -> None:
         if not keep.all():
             self.x, self.P, self.ids = self.x[keep], self.P[keep], self.ids[keep]
             self.confirmed, self.age = self.confirmed[keep], self.age[keep]
             self.hits, self.misses = self.hits[keep], self.misses[keep]
-        self._hit = np.zeros(len(self), dtype=bool)
+            self._hit = self._hit[keep]
+            self._step_hits, self._step_looks = self._step_hits[keep], self._step_looks[keep]
 
     # -- what it reports --------------------------------------------------------------
 
