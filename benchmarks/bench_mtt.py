@@ -16,7 +16,9 @@ targets; follower 1's scans of each run are fed, in the same process and run, to
   built before the clock starts.
 
 Figures: per step mean and 99th percentile in milliseconds, over every step of every
-run, one thread (the machine's other load shows in them: say what ran beside).
+run, one thread, both as wall time (`perf_counter`, which the machine's other load
+stretches: say what ran beside) and as this process's CPU time (`process_time`, which
+a busy machine's preemption does not count).
 """
 
 from __future__ import annotations
@@ -56,7 +58,11 @@ def scene(k: int, clutter: float) -> Scenario:
     return replace(sc, targets=replace(sc.targets, count=k, clutter_rate=clutter))
 
 
-def ours(world: mtworld.TargetWorld, tracker: str) -> list[float]:
+Times = list[tuple[float, float]]
+"""Per step: (wall s, CPU s)."""
+
+
+def ours(world: mtworld.TargetWorld, tracker: str) -> Times:
     assert world.scenario.targets is not None
     config = replace(world.scenario.targets, tracker=tracker).tracker_config()
     times = []
@@ -64,13 +70,13 @@ def ours(world: mtworld.TargetWorld, tracker: str) -> list[float]:
         tr = Tracker(config)
         scans = [world.scan(r, k, 0) for k in range(world.steps)]
         for scan in scans:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             tr.step([scan])
-            times.append(time.perf_counter() - t0)
+            times.append((time.perf_counter() - t0, time.process_time() - c0))
     return times
 
 
-def stonesoup_gnn(world: mtworld.TargetWorld, runs: int) -> list[float]:
+def stonesoup_gnn(world: mtworld.TargetWorld, runs: int) -> Times:
     from stonesoup.dataassociator.neighbour import GNNWith2DAssignment
     from stonesoup.deleter.time import UpdateTimeStepsDeleter
     from stonesoup.hypothesiser.distance import DistanceHypothesiser
@@ -98,7 +104,7 @@ def stonesoup_gnn(world: mtworld.TargetWorld, runs: int) -> list[float]:
     hypothesiser = DistanceHypothesiser(predictor, updater, measure=Mahalanobis(),
                                         missed_distance=3)
     associator = GNNWith2DAssignment(hypothesiser)
-    times: list[float] = []
+    times: Times = []
     for r in range(runs):
         steps = []
         for k in range(world.steps):
@@ -118,18 +124,20 @@ def stonesoup_gnn(world: mtworld.TargetWorld, runs: int) -> list[float]:
                                      updater=updater)
         it = iter(tracker)
         while True:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             try:
                 next(it)
             except StopIteration:
                 break
-            times.append(time.perf_counter() - t0)
+            times.append((time.perf_counter() - t0, time.process_time() - c0))
     return times
 
 
-def figures(times: list[float]) -> tuple[float, float]:
+def figures(times: Times) -> tuple[float, float, float, float]:
+    """(wall mean, wall p99, CPU mean, CPU p99) in ms."""
     a = np.array(times) * 1e3
-    return float(a.mean()), float(np.percentile(a, 99))
+    return (float(a[:, 0].mean()), float(np.percentile(a[:, 0], 99)),
+            float(a[:, 1].mean()), float(np.percentile(a[:, 1], 99)))
 
 
 def main() -> None:
@@ -147,7 +155,8 @@ def main() -> None:
                   f"{platform.processor() or platform.machine()}, load "
                   f"{os.getloadavg()[0]:.2f}")
     table = Table(title=f"per follower per step, clutter {args.clutter:g} per scan")
-    for col in ("K", "tracker", "steps", "mean ms", "p99 ms", "x Stone Soup GNN (mean)"):
+    for col in ("K", "tracker", "steps", "wall mean ms", "wall p99 ms", "CPU mean ms",
+                "CPU p99 ms", "x Stone Soup GNN (CPU mean)"):
         table.add_column(col, justify="right")
     for k in args.k:
         world = mtworld.generate(scene(k, args.clutter), args.runs, args.seed)
@@ -155,12 +164,12 @@ def main() -> None:
         ss = figures(stonesoup_gnn(world, min(args.stonesoup_runs, args.runs)))
         for name in ASSOCIATORS:
             t = ours(world, name)
-            mean, p99 = figures(t)
-            table.add_row(str(k), f"fleettrack {name}", str(len(t)), f"{mean:.3f}",
-                          f"{p99:.3f}", f"{ss[0] / mean:.0f}")
+            f = figures(t)
+            table.add_row(str(k), f"fleettrack {name}", str(len(t)),
+                          *(f"{v:.3f}" for v in f), f"{ss[2] / f[2]:.0f}")
         steps = min(args.stonesoup_runs, args.runs) * world.steps
-        table.add_row(str(k), "Stone Soup GNN + Kalman", str(steps), f"{ss[0]:.3f}",
-                      f"{ss[1]:.3f}", "1")
+        table.add_row(str(k), "Stone Soup GNN + Kalman", str(steps),
+                      *(f"{v:.3f}" for v in ss), "1")
     console.print(table)
 
 
