@@ -95,8 +95,8 @@ def _many_targets(scenario: Scenario, args: argparse.Namespace) -> int:
     from . import console
 
     if args.target_from:
-        console.error("--target-from: a [targets] scenario draws its own paths "
-                      "(leave --target-from out)")
+        console.error("--target-from: a scenario with a targets section draws its own "
+                      "paths (leave --target-from out)")
         return 2
     with console.progress(f"montecarlo {scenario.name}", quiet=args.quiet) as bar:
         summary = evaluate(scenario, args.runs, args.seed, progress=bar.update)
