@@ -47,6 +47,9 @@ class AutopilotType:
     guided_after_takeoff: bool = False
     """True: arm, take off, then switch to the guided mode (PX4's offboard)."""
     px4_encoding: bool = False
+    reports_guided_target: bool = False
+    """True: in the guided mode it streams the target it flies (POSITION_TARGET_LOCAL_NED,
+    the type mask its sub-mode), as ArduCopter does: whose target it is can be told."""
 
     def custom_mode(self, name: str) -> int:
         try:
@@ -80,7 +83,7 @@ ARDUCOPTER = AutopilotType(
     "ardupilot", MAV_AUTOPILOT_ARDUPILOTMEGA,
     {"stabilize": 0, "acro": 1, "alt_hold": 2, "auto": 3, "guided": 4, "loiter": 5,
      "rtl": 6, "circle": 7, "land": 9, "poshold": 16, "brake": 17, "smart_rtl": 21,
-     "follow": 23})
+     "follow": 23}, reports_guided_target=True)
 
 PX4 = AutopilotType(
     "px4", MAV_AUTOPILOT_PX4,

@@ -30,6 +30,13 @@ vehicle left flying; LAND keeps asking for the land mode while the link is silen
 pilot who switches the vehicle out of the guided mode while it flies its slot (a
 HEARTBEAT's custom_mode) gets it: PILOT sends nothing, and FLY resumes once the vehicle
 is back in the guided mode; a companion that exits then leaves the vehicle to the pilot.
+A station that flies the vehicle in the guided mode itself (MAVSDK's offboard,
+`goto_location`) is told apart by the target the autopilot reports
+(POSITION_TARGET_LOCAL_NED, `companion.targets`), once the autopilot has reported one of
+ours since FLY began: a target of another kind makes it the pilot's too. The slot is
+taken back when the vehicle comes back into the guided mode from another mode with no
+one's target in it (the guided mode's own zero velocity); a station's target that comes
+with the mode (DO_REPOSITION switching to GUIDED) keeps it the pilot's.
 Each such change comes out as a `PilotChange` for the shell to report. Arming from the
 ground waits for the fleet's agreement (`on_fleet_agreed`: the simulator's scenario is
 ours) when the configuration asks for it.
@@ -44,6 +51,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from companion.autopilots import ARDUCOPTER, AutopilotType
+from companion.targets import TargetKind, target_kind
 from fleettrack.mavlink import codec as mc
 
 log = logging.getLogger(__name__)
@@ -71,6 +79,9 @@ longer says ON_GROUND. A position target ends ArduCopter's GUIDED takeoff
 slot (the setpoints carry the flight altitude), instead of climbing in place while the
 slot moves away with the target. Not before lift-off: while ArduCopter's `land_complete`
 is set, a position target ends the takeoff with the vehicle still on the ground."""
+
+TARGET_REPORT_HZ = 4.0
+"""How often the autopilot is asked to report its guided target (whose it is)."""
 
 GPS_FIX_3D = 3
 HEALTH_BITS = dialect.MAV_SYS_STATUS_SENSOR_GPS | dialect.MAV_SYS_STATUS_AHRS
@@ -107,6 +118,7 @@ class Event(enum.Enum):
     STAND_DOWN = "stand_down"  # a land request, the vehicle on the ground
     HAND_OVER = "hand_over"  # the companion leaves: a pilot's vehicle stays theirs
     PILOT_MODE = "pilot_mode"  # the HEARTBEAT says a mode other than guided
+    PILOT_TARGET = "pilot_target"  # the autopilot reports a target that is not ours
     LANDED = "landed"
     DISARMED = "disarmed"
     LINK_LOST = "link_lost"
@@ -121,6 +133,7 @@ _COMMON = {
     (P.LAND, E.DISARMED): P.DONE,
     (P.DISARM, E.DISARMED): P.DONE,
     (P.FLY, E.PILOT_MODE): P.PILOT,  # the pilot took it: hands off
+    (P.FLY, E.PILOT_TARGET): P.PILOT,  # a station flies it in guided: hands off
     (P.SET_GUIDED, E.PILOT_MODE): P.PILOT,  # still the pilot's after a restart
     (P.PILOT, E.GUIDED): P.FLY,  # guided again: the slot is flown again
     (P.PILOT, E.HAND_OVER): P.DONE,
@@ -202,6 +215,9 @@ class VehicleView:
     interval_accepted: int = 0
     params: dict[str, float] = field(default_factory=dict)
     """PARAM_VALUE echoes heard: name -> value."""
+    target: TargetKind | None = None
+    """The kind of the guided target the autopilot reported last."""
+    target_reports: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -236,10 +252,12 @@ class BringupConfig:
 
 
 def standard_streams(position_hz: float) -> tuple[tuple[int, float], ...]:
-    """What the bring-up reads (health at 2 Hz) and the position at the step rate."""
+    """What the bring-up reads (health at 2 Hz, the guided target at 4 Hz) and the
+    position at the step rate."""
     return ((dialect.MAVLINK_MSG_ID_SYS_STATUS, 2.0), (dialect.MAVLINK_MSG_ID_GPS_RAW_INT, 2.0),
             (dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, position_hz),
-            (dialect.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0))
+            (dialect.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0),
+            (dialect.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, TARGET_REPORT_HZ))
 
 
 class Bringup:
@@ -258,6 +276,15 @@ class Bringup:
         self.fleet_agreed = False
         self.pilot_has_it = False
         self.changes: list[PilotChange] = []
+        self.watch_targets = config.autopilot.reports_guided_target and (
+            config.fly_mode == "guided")
+        """Whose target is flown is judged (the slot flown in the guided mode, by an
+        autopilot that reports its target)."""
+        self._ours_reported = False
+        self._reports_judged = 0
+        self._left_guided = False
+        self._reports_at_return: int | None = None
+        self._heartbeats_at_return = 0
 
     # -- inputs: what the autopilot said ---------------------------------------
 
@@ -284,6 +311,10 @@ class Bringup:
     def on_global_position(self, alt_amsl_m: float, relative_alt_m: float) -> None:
         self.view.relative_alt_m = relative_alt_m
         self.view.home_amsl_m = alt_amsl_m - relative_alt_m
+
+    def on_position_target(self, type_mask: int, vn: float, ve: float, vd: float) -> None:
+        self.view.target = target_kind(type_mask, (vn, ve, vd))
+        self.view.target_reports += 1
 
     def on_extended_sys_state(self, landed_state: int) -> None:
         self.view.on_ground = landed_state == dialect.MAV_LANDED_STATE_ON_GROUND
@@ -320,6 +351,8 @@ class Bringup:
             self.on_gps_raw(msg.fix_type)
         elif name == "EXTENDED_SYS_STATE":
             self.on_extended_sys_state(msg.landed_state)
+        elif name == "POSITION_TARGET_LOCAL_NED":
+            self.on_position_target(msg.type_mask, msg.vx, msg.vy, msg.vz)
         elif name == "COMMAND_ACK":
             self.on_command_ack(now_s, msg.command, msg.result)
         elif name == "PARAM_VALUE":
@@ -401,7 +434,11 @@ class Bringup:
         v = self.view
         if phase is P.PILOT:
             self.pilot_has_it = True
-            self.changes.append(PilotChange(now_s, v.heartbeat_mode or f"mode {v.custom_mode}",
+            in_guided = v.heartbeat_mode in ("guided", self.config.fly_mode)
+            self._left_guided = not in_guided
+            self._reports_at_return = None
+            mode = v.heartbeat_mode or f"mode {v.custom_mode}"
+            self.changes.append(PilotChange(now_s, f"{mode} (station)" if in_guided else mode,
                                             True))
         elif phase is P.FLY:
             if self.pilot_has_it:
@@ -409,6 +446,8 @@ class Bringup:
             self.pilot_has_it = False
         self._guided_at_entry = v.guided_heartbeats
         self._fly_mode_seen = False
+        self._ours_reported = False
+        self._reports_judged = v.target_reports
         self.phase = phase
         self.entered_s = now_s
         self.history.append((now_s, phase))
@@ -440,7 +479,8 @@ class Bringup:
         if ph is P.SET_PARAMS:
             return E.PARAMS_SET if not self._unset_params() else None
         if ph is P.SET_GUIDED:
-            if self.pilot_has_it and v.armed and v.heartbeat_mode != "guided":
+            theirs = self.watch_targets and v.target is TargetKind.OTHER
+            if self.pilot_has_it and v.armed and (v.heartbeat_mode != "guided" or theirs):
                 return E.PILOT_MODE
             return E.GUIDED if v.mode == "guided" else None
         if ph is P.FLY:
@@ -452,9 +492,11 @@ class Bringup:
             self._fly_mode_seen |= v.heartbeat_mode == fly
             # guided is ours too until the fly mode is heard (the switch to it under way)
             ours = {fly} if self._fly_mode_seen else {"guided", fly}
-            return E.PILOT_MODE if fresh and v.heartbeat_mode not in ours else None
+            if fresh and v.heartbeat_mode not in ours:
+                return E.PILOT_MODE
+            return E.PILOT_TARGET if self._foreign_target() else None
         if ph is P.PILOT:
-            return E.GUIDED if v.heartbeat_mode in ("guided", self.config.fly_mode) else None
+            return E.GUIDED if self._handed_back() else None
         if ph is P.ARM:
             return E.ARMED if v.armed else None
         if ph is P.TAKEOFF:
@@ -478,6 +520,40 @@ class Bringup:
         if ph is P.DISARM:
             return E.DISARMED if not v.armed else None
         return None
+
+    def _foreign_target(self) -> bool:
+        """FLY: the autopilot reports a target not of our kind, after one of ours (those
+        before it may be the takeoff's or the guided mode's own)."""
+        v = self.view
+        if not self.watch_targets or v.target_reports == self._reports_judged:
+            return False
+        self._reports_judged = v.target_reports
+        if v.target is TargetKind.OURS:
+            self._ours_reported = True
+            return False
+        return self._ours_reported
+
+    def _handed_back(self) -> bool:
+        """PILOT: back in the guided mode from another one, with no one's target in it
+        (no target reported in two heartbeats: an autopilot that reports none)."""
+        v = self.view
+        if v.heartbeat_mode not in ("guided", self.config.fly_mode):
+            self._left_guided, self._reports_at_return = True, None
+            return False
+        if not self._left_guided:
+            return False
+        if not self.watch_targets:
+            return True
+        if self._reports_at_return is None:  # judge the first report after the return
+            self._reports_at_return = v.target_reports
+            self._heartbeats_at_return = v.heartbeats
+            return False
+        if v.target_reports == self._reports_at_return:  # none: an autopilot that does not
+            return v.heartbeats - self._heartbeats_at_return >= HEALTH_GRACE_HEARTBEATS
+        if v.target is TargetKind.OTHER:  # a station's target came with the mode
+            self._left_guided = False
+            return False
+        return True
 
     def _healthy(self, now_s: float) -> bool:
         v = self.view

@@ -58,7 +58,7 @@ GPS_WAIT_S = 10.0
 _AUTOPILOT_MESSAGES = frozenset({"LOCAL_POSITION_NED", "HEARTBEAT", "GLOBAL_POSITION_INT",
                                  "SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
                                  "COMMAND_ACK", "PARAM_VALUE", "SYSTEM_TIME",
-                                 "TIMESYNC", "ATTITUDE"})
+                                 "TIMESYNC", "ATTITUDE", "POSITION_TARGET_LOCAL_NED"})
 
 
 class _Socket(asyncio.DatagramProtocol):

@@ -125,6 +125,8 @@ class Ground:
 
     def _send(self, codec: mc.Codec, msg: Any, addr: Addr | None,
               tr: asyncio.DatagramTransport | None = None, record: bool = True) -> None:
+        if msg is None:  # a message the autopilot does not send in its mode
+            return
         raw = codec.encode(msg, now_s=time.time() if codec.signing else None)
         name = msg.get_type()
         if record:

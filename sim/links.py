@@ -320,8 +320,9 @@ GLOBAL_POSITION_EVERY = 5
 
 def lockstep_stream(k: int) -> list[str]:
     """What the lockstep companion gets from its autopilot at step k, in order."""
-    return ["HEARTBEAT"] * (k % 10 == 0) + ["GLOBAL_POSITION_INT"] * (
-        k % GLOBAL_POSITION_EVERY == 0) + ["LOCAL_POSITION_NED"]
+    every = k % GLOBAL_POSITION_EVERY == 0
+    return ["HEARTBEAT"] * (k % 10 == 0) + ["GLOBAL_POSITION_INT"] * every + [
+        "POSITION_TARGET_LOCAL_NED"] * every + ["LOCAL_POSITION_NED"]
 
 
 def fleet_codecs(n: int, key: bytes | None) -> tuple[mc.Codec, dict[int, mc.Codec],

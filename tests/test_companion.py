@@ -114,13 +114,14 @@ def test_ardupilot_bring_up_in_order_then_lands_and_disarms() -> None:
     v = Vehicle()
     assert v.b.phase is Phase.WAIT_HEARTBEAT and v.run(0.5) == []  # no heartbeat: nothing
     cmds = v.run(3.0)
-    assert _names(cmds) == [d.MAV_CMD_SET_MESSAGE_INTERVAL] * 4 + [
+    assert _names(cmds) == [d.MAV_CMD_SET_MESSAGE_INTERVAL] * 5 + [
         d.MAV_CMD_DO_SET_MODE, d.MAV_CMD_COMPONENT_ARM_DISARM, d.MAV_CMD_NAV_TAKEOFF]
     assert cmds[0].params[:2] == (float(d.MAVLINK_MSG_ID_SYS_STATUS), 500_000.0)
     assert cmds[2].params[:2] == (float(d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT), 100_000.0)
-    assert cmds[4].params[:2] == (1, 4)  # GUIDED by its ArduCopter number
-    assert cmds[5].params[0] == 1.0
-    assert cmds[6].params[6] == 20.0  # ArduCopter: altitude above home
+    assert cmds[4].params[:2] == (float(d.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED), 250_000.0)
+    assert cmds[5].params[:2] == (1, 4)  # GUIDED by its ArduCopter number
+    assert cmds[6].params[0] == 1.0
+    assert cmds[7].params[6] == 20.0  # ArduCopter: altitude above home
     assert v.b.phase is Phase.FLY and v.b.flying and v.b.wants_setpoints
     order = [p for _, p in v.b.history]
     assert order == [Phase.REQUEST_STREAMS, Phase.WAIT_HEALTH, Phase.SET_GUIDED, Phase.ARM,
@@ -138,11 +139,11 @@ def test_ardupilot_bring_up_in_order_then_lands_and_disarms() -> None:
 def test_px4_arms_and_takes_off_before_offboard() -> None:
     v = Vehicle(PX4)
     cmds = v.run(4.0)
-    names = _names(cmds)[4:]
+    names = _names(cmds)[5:]
     assert names == [d.MAV_CMD_COMPONENT_ARM_DISARM, d.MAV_CMD_NAV_TAKEOFF, d.MAV_CMD_DO_SET_MODE]
-    takeoff = cmds[5]
+    takeoff = cmds[6]
     assert takeoff.params[6] == pytest.approx(120.0)  # PX4: AMSL, home 100 m + 20 m
-    assert cmds[6].params[:3] == (1, 6, 0)  # OFFBOARD
+    assert cmds[7].params[:3] == (1, 6, 0)  # OFFBOARD
     assert v.b.phase is Phase.FLY
 
 
@@ -237,8 +238,8 @@ def test_health_messages_never_sent_are_not_waited_for_past_two_heartbeats() -> 
 def test_an_autopilot_that_refuses_every_stream_is_not_waited_for() -> None:
     b = Bringup(BringupConfig(ARDUCOPTER, 20.0, standard_streams(10.0)))
     b.on_heartbeat(0.0, 0, 0)
-    assert len(b.poll(0.0)) == 4
-    for _ in range(4):
+    assert len(b.poll(0.0)) == 5
+    for _ in range(5):
         b.on_command_ack(0.01, d.MAV_CMD_SET_MESSAGE_INTERVAL, d.MAV_RESULT_UNSUPPORTED)
     b.on_global_position(100.0, 0.0)
     cmds = b.poll(0.02)
@@ -335,9 +336,53 @@ def test_a_pilot_taking_the_vehicle_is_reported_and_left_alone() -> None:
     assert [(c.mode, c.away) for c in changes] == [("rtl", True)]
     assert v.b.drain_changes() == []  # once
     v.mode = ARDUCOPTER.custom_mode("guided")
-    v.run(1.0)
+    v.run(3.0)  # no target reported in two heartbeats: an autopilot that reports none
     assert v.b.phase is Phase.FLY and v.b.wants_setpoints
     assert [(c.mode, c.away) for c in v.b.drain_changes()] == [("guided", False)]
+
+
+VEL_ONLY = 0b110111000111  # MAVSDK's offboard velocity
+POS_ONLY = 0b110111111000  # its offboard position, goto_location's reposition
+POS_VEL = 0b110111000000  # the companion's setpoints
+IDLE = 0b110000000111  # GUIDED entered without a target: a zero velocity (and accel)
+
+
+def test_a_station_flying_the_vehicle_in_guided_is_a_pilot_too() -> None:
+    v = _flying()
+    v.b.on_position_target(VEL_ONLY, 0.0, 0.0, 0.0)  # before one of ours: the takeoff's
+    assert v.b.poll(v.t) == [] and v.b.phase is Phase.FLY
+    v.b.on_position_target(POS_VEL, 1.0, 0.0, 0.0)  # ours
+    v.run(0.5)
+    assert v.b.phase is Phase.FLY and v.b.drain_changes() == []
+    v.b.on_position_target(VEL_ONLY, 2.0, 0.0, 0.0)  # MAVSDK's offboard velocity
+    v.b.poll(v.t)
+    assert v.b.phase is Phase.PILOT and not v.b.wants_setpoints
+    assert [(c.mode, c.away) for c in v.b.drain_changes()] == [("guided (station)", True)]
+    v.b.on_position_target(POS_ONLY, 0.0, 0.0, 0.0)
+    v.run(2.0)  # guided all along: still theirs
+    assert v.b.phase is Phase.PILOT
+    v.mode = ARDUCOPTER.custom_mode("brake")  # offboard stopped: hold()
+    v.run(1.0)
+    v.mode = ARDUCOPTER.custom_mode("guided")  # goto_location: guided with its target
+    v.run(1.0)
+    v.b.on_position_target(POS_ONLY, 0.0, 0.0, 0.0)
+    v.run(3.0)
+    assert v.b.phase is Phase.PILOT and v.b.drain_changes() == []
+    v.mode = ARDUCOPTER.custom_mode("loiter")  # the station hands back: out and into
+    v.run(1.0)
+    v.mode = ARDUCOPTER.custom_mode("guided")
+    v.run(1.0)
+    assert v.b.phase is Phase.PILOT  # waits for the target report
+    v.b.on_position_target(IDLE, 0.0, 0.0, 0.0)
+    v.b.poll(v.t)
+    assert v.b.phase is Phase.FLY and v.b.wants_setpoints
+    assert [(c.mode, c.away) for c in v.b.drain_changes()] == [("guided", False)]
+
+
+def test_targets_are_not_judged_in_follow_nor_on_px4() -> None:
+    for b in (Bringup(BringupConfig(ARDUCOPTER, fly_mode="follow")),
+              Bringup(BringupConfig(PX4))):
+        assert not b.watch_targets
 
 
 def test_a_mode_unknown_to_the_table_is_a_pilot_too_and_exit_leaves_it_to_them() -> None:

@@ -585,3 +585,32 @@ def test_every_simulated_mode_is_in_the_companions_arducopter_table():
     for mode in CopterMode:
         assert ARDUCOPTER.custom_mode(mode.name.lower()) == int(mode), mode
         assert ARDUCOPTER.mode_name(int(mode)) == mode.name.lower()
+
+
+def test_the_guided_target_is_reported_with_its_sub_mode_and_only_in_guided():
+    srv, t = _flying_service(10.0)
+
+    def report() -> tuple[int, tuple[float, ...]]:
+        m = srv.build("POSITION_TARGET_LOCAL_NED", t)
+        return m.type_mask, (m.x, m.y, m.z, m.vx, m.vy, m.vz)
+
+    srv.vehicle.setpoint = None
+    mask, _ = report()  # GUIDED without a target: a zero velocity, as ModeGuided::init
+    assert mask & guided.POS_IGNORE and not mask & guided.VEL_IGNORE
+    t = _fly(srv, 0.5, t, every=lambda t: _local(VEL_ONLY, vel=(2.0, 0.0, 0.0)))
+    mask, f = report()
+    assert mask & guided.POS_IGNORE and not mask & guided.VEL_IGNORE and f[3] == 2.0
+    t = _fly(srv, 0.5, t, every=lambda t: _local(POS_VEL, pos=(5.0, 3.0, -12.0),
+                                                 vel=(1.0, 0.0, 0.0)))
+    mask, f = report()
+    assert not mask & (guided.POS_IGNORE | guided.VEL_IGNORE)
+    assert f[:4] == pytest.approx((5.0, 3.0, -12.0, 1.0))
+    t = _fly(srv, 0.5, t, every=lambda t: _local(POS_ONLY, pos=(5.0, 3.0, -12.0)))
+    assert report()[0] & guided.VEL_IGNORE and not report()[0] & guided.POS_IGNORE
+    _cmd(srv, d.MAV_CMD_DO_SET_MODE, 1, 5, t=t)  # LOITER: no target reported, none streamed
+    assert srv.build("POSITION_TARGET_LOCAL_NED", t) is None
+    link = srv.link("gcs")
+    link.set_interval("POSITION_TARGET_LOCAL_NED", 0.25, t)
+    assert "POSITION_TARGET_LOCAL_NED" not in [m.get_type() for m in srv.due("gcs", t)]
+    out = _cmd(srv, d.MAV_CMD_REQUEST_MESSAGE, d.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, t=t)
+    assert [m.get_type() for m in out] == ["COMMAND_ACK"] and out[0].result == d.MAV_RESULT_FAILED

@@ -249,59 +249,92 @@ def _north_east_m(lat0: float, lon0: float, lat: float, lon: float) -> tuple[flo
             math.radians(lon - lon0) * r * math.cos(math.radians(lat0)))
 
 
-async def _mavsdk_offboard_goto_hold(url: str, grpc_port: int) -> dict[str, float]:
+async def _connected(url: str, grpc_port: int) -> Any:
+    """MAVSDK (its own mavsdk_server) on `url`, connected, the position and home healthy."""
     sdk = pytest.importorskip("mavsdk_grpc", reason="mavsdk-grpc is a dev dependency")
-    from mavsdk_grpc.offboard import PositionNedYaw, VelocityNedYaw
-
     drone = sdk.System(port=grpc_port)
     await drone.connect(system_address=url)
+    try:
+        await _first(drone.core.connection_state(), lambda s: s.is_connected, 30.0)
+        await _first(drone.telemetry.health(),
+                     lambda h: h.is_global_position_ok and h.is_home_position_ok, 30.0)
+    except BaseException:
+        drone._stop_mavsdk_server()
+        raise
+    return drone
+
+
+async def _offboard_and_goto(drone: Any, fig: dict[str, float]) -> None:
+    """From where the vehicle flies: MAVSDK's offboard velocity example (2 m/s north for
+    6 s), offboard position (10 m east, 2 m up) and goto_location (20 m north, home + 15 m
+    above mean sea level), each flown to rest; offboard stopped between (hold())."""
+    from mavsdk_grpc.offboard import PositionNedYaw, VelocityNedYaw
+
+    tel = drone.telemetry
+    home = await _first(tel.home(), lambda h: True, 10.0)
+    start = await _first(tel.position_velocity_ned(), lambda p: True, 10.0)
+    alt0 = -start.position.down_m
+    # the offboard velocity example: 2 m/s north (velocity and yaw in the mask)
+    await drone.offboard.set_velocity_ned(VelocityNedYaw(2.0, 0.0, 0.0, 0.0))
+    await drone.offboard.start()
+    t_end = asyncio.get_running_loop().time() + 6.0
+    downs: list[float] = []
+    pv = await _first(tel.position_velocity_ned(),
+                      lambda p: downs.append(p.position.down_m) is None
+                      and asyncio.get_running_loop().time() > t_end, 15.0)
+    fig["offboard_vn_mps"] = pv.velocity.north_m_s
+    fig["offboard_ve_mps"] = pv.velocity.east_m_s
+    fig["offboard_alt_err_m"] = max(abs(-dn - alt0) for dn in downs[len(downs) // 3:])
+
+    # offboard position: 10 m east of here, 2 m up (the local NED frame's origin)
+    n0, e0 = pv.position.north_m, pv.position.east_m
+    goal = (n0, e0 + 10.0, -(alt0 + 2.0))
+    await drone.offboard.set_position_ned(PositionNedYaw(*goal, 0.0))
+    pv = await _first(tel.position_velocity_ned(),
+                      lambda p: math.hypot(p.velocity.north_m_s, p.velocity.east_m_s) < 0.1
+                      and abs(p.position.east_m - e0 - 10.0) < 2.0, 30.0)
+    fig["offboard_pos_err_m"] = math.dist(
+        (pv.position.north_m, pv.position.east_m, pv.position.down_m), goal)
+    fig["offboard_pos_speed_mps"] = math.hypot(pv.velocity.north_m_s, pv.velocity.east_m_s,
+                                               pv.velocity.down_m_s)
+    await drone.offboard.stop()
+
+    # goto_location: DO_REPOSITION in frame GLOBAL, the altitude above mean sea level
+    here = await _first(tel.position(), lambda p: True, 5.0)
+    lat, lon = here.latitude_deg + 20.0 / 111_195.0, here.longitude_deg
+    await drone.action.goto_location(lat, lon, home.absolute_altitude_m + 15.0, math.nan)
+    p = await _first(tel.position(),
+                     lambda p: math.hypot(*_north_east_m(lat, lon, p.latitude_deg,
+                                                         p.longitude_deg)) < 1.0
+                     and abs(p.relative_altitude_m - 15.0) < 1.0, 40.0)
+    v = await _first(tel.velocity_ned(),
+                     lambda v: math.hypot(v.north_m_s, v.east_m_s, v.down_m_s) < 0.2, 20.0)
+    p = await _first(tel.position(), lambda p: True, 5.0)
+    fig["goto_err_m"] = math.hypot(*_north_east_m(lat, lon, p.latitude_deg, p.longitude_deg))
+    fig["goto_rel_alt_m"] = p.relative_altitude_m
+    fig["goto_speed_mps"] = math.hypot(v.north_m_s, v.east_m_s, v.down_m_s)
+
+
+def _assert_offboard_and_goto(fig: dict[str, float]) -> None:
+    assert abs(fig["offboard_vn_mps"] - 2.0) <= 0.2 and abs(fig["offboard_ve_mps"]) <= 0.2
+    assert fig["offboard_alt_err_m"] <= 1.0
+    assert fig["offboard_pos_err_m"] <= 1.0 and fig["offboard_pos_speed_mps"] <= 0.2
+    assert fig["goto_err_m"] <= 1.0 and abs(fig["goto_rel_alt_m"] - 15.0) <= 1.0
+    assert fig["goto_speed_mps"] <= 0.2
+
+
+async def _mavsdk_offboard_goto_hold(url: str, grpc_port: int) -> dict[str, float]:
+    from mavsdk_grpc.offboard import VelocityNedYaw
+
+    drone = await _connected(url, grpc_port)
     fig: dict[str, float] = {}
     try:
         tel = drone.telemetry
-        await _first(drone.core.connection_state(), lambda s: s.is_connected, 30.0)
-        await _first(tel.health(), lambda h: h.is_global_position_ok and h.is_home_position_ok,
-                     30.0)
-        home = await _first(tel.home(), lambda h: True, 10.0)
         await drone.action.set_takeoff_altitude(10.0)
         await drone.action.arm()
         await drone.action.takeoff()
         await _first(tel.position(), lambda p: p.relative_altitude_m > 9.7, 20.0)
-
-        # the offboard velocity example: 2 m/s north (velocity and yaw in the mask)
-        await drone.offboard.set_velocity_ned(VelocityNedYaw(2.0, 0.0, 0.0, 0.0))
-        await drone.offboard.start()
-        t_end = asyncio.get_running_loop().time() + 6.0
-        downs: list[float] = []
-        pv = await _first(tel.position_velocity_ned(),
-                          lambda p: downs.append(p.position.down_m) is None
-                          and asyncio.get_running_loop().time() > t_end, 15.0)
-        fig["offboard_vn_mps"] = pv.velocity.north_m_s
-        fig["offboard_ve_mps"] = pv.velocity.east_m_s
-        fig["offboard_alt_err_m"] = max(abs(-dn - 10.0) for dn in downs[len(downs) // 3:])
-
-        # offboard position: 10 m east of here, 12 m up (the local NED frame's origin)
-        n0, e0 = pv.position.north_m, pv.position.east_m
-        await drone.offboard.set_position_ned(PositionNedYaw(n0, e0 + 10.0, -12.0, 0.0))
-        pv = await _first(tel.position_velocity_ned(),
-                          lambda p: math.hypot(p.velocity.north_m_s, p.velocity.east_m_s) < 0.1
-                          and abs(p.position.east_m - e0 - 10.0) < 2.0, 30.0)
-        fig["offboard_pos_err_m"] = math.dist(
-            (pv.position.north_m, pv.position.east_m, pv.position.down_m), (n0, e0 + 10.0, -12.0))
-        await drone.offboard.stop()
-
-        # goto_location: DO_REPOSITION in frame GLOBAL, the altitude above mean sea level
-        here = await _first(tel.position(), lambda p: True, 5.0)
-        lat, lon = here.latitude_deg + 20.0 / 111_195.0, here.longitude_deg
-        await drone.action.goto_location(lat, lon, home.absolute_altitude_m + 15.0, math.nan)
-        p = await _first(tel.position(),
-                         lambda p: math.hypot(*_north_east_m(lat, lon, p.latitude_deg,
-                                                             p.longitude_deg)) < 1.0
-                         and abs(p.relative_altitude_m - 15.0) < 1.0, 40.0)
-        await _first(tel.velocity_ned(),
-                     lambda v: math.hypot(v.north_m_s, v.east_m_s, v.down_m_s) < 0.2, 20.0)
-        p = await _first(tel.position(), lambda p: True, 5.0)
-        fig["goto_err_m"] = math.hypot(*_north_east_m(lat, lon, p.latitude_deg, p.longitude_deg))
-        fig["goto_rel_alt_m"] = p.relative_altitude_m
+        await _offboard_and_goto(drone, fig)
 
         # hold() (LOITER in mavsdk_server 4.0, BRAKE in MAVSDK 4.1): stops and stays
         await drone.offboard.set_velocity_ned(VelocityNedYaw(0.0, 3.0, 0.0, 90.0))
@@ -323,29 +356,26 @@ def test_mavsdk_offboard_velocity_and_position_goto_location_and_hold(plain_sim:
     fig = asyncio.run(_mavsdk_offboard_goto_hold(f"udpout://127.0.0.1:{plain_sim.autopilot(UAV)}",
                                                  _free_udp_port()))
     print("mavsdk", {k: round(v, 3) for k, v in fig.items()})
-    assert abs(fig["offboard_vn_mps"] - 2.0) <= 0.2 and abs(fig["offboard_ve_mps"]) <= 0.2
-    assert fig["offboard_alt_err_m"] <= 1.0
-    assert fig["offboard_pos_err_m"] <= 1.0
-    assert fig["goto_err_m"] <= 1.0 and abs(fig["goto_rel_alt_m"] - 15.0) <= 1.0
+    _assert_offboard_and_goto(fig)
     assert fig["hold_speed_mps"] <= 0.2  # 4 s after hold(), from 3 m/s (the goal: 0.2)
 
 
 async def _mavsdk_mission(url: str, grpc_port: int, airborne: bool = False
                           ) -> dict[str, float]:
     """A three-waypoint mission from where the vehicle is, then hold(). `airborne`: a
-    companion has brought the vehicle up; the app waits for it at altitude instead of
-    arming and taking off itself."""
-    sdk = pytest.importorskip("mavsdk_grpc", reason="mavsdk-grpc is a dev dependency")
+    companion has brought the vehicle up and flies it; the app waits for it at altitude
+    instead of arming and taking off itself, and flies offboard and goto_location first
+    (`_offboard_and_goto`), taking it from the companion in GUIDED."""
+    pytest.importorskip("mavsdk_grpc", reason="mavsdk-grpc is a dev dependency")
     from mavsdk_grpc.mission import MissionItem, MissionPlan
 
-    drone = sdk.System(port=grpc_port)
-    await drone.connect(system_address=url)
+    drone = await _connected(url, grpc_port)
     fig: dict[str, float] = {}
     try:
         tel = drone.telemetry
-        await _first(drone.core.connection_state(), lambda s: s.is_connected, 30.0)
-        await _first(tel.health(), lambda h: h.is_global_position_ok and h.is_home_position_ok,
-                     30.0)
+        if airborne:
+            await _first(tel.position(), lambda p: p.relative_altitude_m > 9.7, 40.0)
+            await _offboard_and_goto(drone, fig)
         here = await _first(tel.position(), lambda p: True, 10.0)
         lat0, lon0 = here.latitude_deg, here.longitude_deg
         m_lat, m_lon = 1.0 / 111_195.0, 1.0 / (111_195.0 * math.cos(math.radians(lat0)))
@@ -394,28 +424,32 @@ def test_mavsdk_three_waypoint_mission_in_auto(plain_sim: PortPlan):
 
 
 @pytest.mark.fleet
-def test_mavsdk_flies_a_mission_and_holds_under_fleettrack_up(tmp_path: Path) -> None:
+@pytest.mark.timeout(240)
+def test_mavsdk_offboard_goto_and_a_mission_under_fleettrack_up(tmp_path: Path) -> None:
     """A fleet flying (companions in charge); MAVSDK on ground-station port 1 of `up`
-    takes one vehicle, flies a mission in AUTO and holds. Its companion leaves the slot
-    to the pilot (counted), the other followers fly on, and `up` ends cleanly."""
+    takes one vehicle in GUIDED (offboard velocity, offboard position, goto_location),
+    then flies a mission in AUTO and holds. Its companion sees a target it did not send
+    and leaves the slot to the pilot (counted once), the other followers fly on, and
+    `up` ends cleanly."""
     import json
 
     base = free_base_port(N, stations=1)
     with open(tmp_path / "up.log", "wb") as log:
         up = subprocess.Popen(
             [sys.executable, "-m", "fleettrack", "up", str(ROOT / "scenarios" / "nominal.toml"),
-             "--duration", "120", "--speed", "4", "--mqtt", "none", "--gcs", "none",
+             "--duration", "240", "--speed", "4", "--mqtt", "none", "--gcs", "none",
              "--quiet", "--base-port", str(base), "--gcs-stations", "1",
              "--out", str(tmp_path / "run")], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=log)
     try:
         fig = asyncio.run(_mavsdk_mission(f"udpout://127.0.0.1:{base + 1}", _free_udp_port(),
                                           airborne=True))
-        code = up.wait(timeout=90)  # the whole flight, then the score
+        code = up.wait(timeout=120)  # the whole flight, then the score
     finally:
         if up.poll() is None:
             up.kill()
             up.wait()
     print("mavsdk under up", {k: round(v, 3) for k, v in fig.items()})
+    _assert_offboard_and_goto(fig)
     assert fig["last_wp_err_m"] <= 1.0 and fig["last_wp_speed_mps"] <= 0.2
     assert fig["in_mission_mode"] == 1.0 and fig["hold_speed_mps"] <= 0.2
     assert code == 0, (tmp_path / "up.log").read_text()[-2000:]

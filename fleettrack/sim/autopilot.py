@@ -214,7 +214,8 @@ class CopterService:
         50x still streams to a ground station at wall rates); default `now_s`.
         """
         names = self.link(key).due(now_s if clock_s is None else clock_s)
-        return [self.build(name, now_s) for name in names]
+        msgs = [self.build(name, now_s) for name in names]
+        return [m for m in msgs if m is not None]  # None: not sent in this mode
 
     def statustexts(self) -> list[Message]:
         """The vehicle's news since last asked, as STATUSTEXT (sent on every link), and
@@ -245,7 +246,8 @@ class CopterService:
         return base
 
     def build(self, name: str, now_s: float) -> Message:
-        """Message `name` as this autopilot would send it now; KeyError if not one it sends."""
+        """Message `name` as this autopilot would send it now (None: not in this mode, as
+        POSITION_TARGET_LOCAL_NED outside GUIDED); KeyError if not one it sends."""
         return self._builders[name](self, now_s)
 
     def _heartbeat(self, now_s: float) -> Message:
@@ -354,6 +356,9 @@ class CopterService:
             CAPABILITIES, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x1209, 0x5741,
             self.sysid)
 
+    def _position_target(self, now_s: float) -> Message:
+        return guided.target_report(self.vehicle, self.clock.boot_ms(now_s))
+
     _builders: dict[str, Callable[[CopterService, float], Message]] = {
         "HEARTBEAT": _heartbeat,
         "SYS_STATUS": _sys_status,
@@ -368,6 +373,7 @@ class CopterService:
         "BATTERY_STATUS": _battery_status,
         "AUTOPILOT_VERSION": _autopilot_version,
         "SYSTEM_TIME": _system_time,
+        "POSITION_TARGET_LOCAL_NED": _position_target,  # None outside GUIDED
     }
 
     # -- receiving ---------------------------------------------------------------
@@ -513,7 +519,8 @@ class CopterService:
         name = self._name_of(int(p1))
         if name is None or name not in self._builders:
             return Result.DENIED, []
-        return Result.ACCEPTED, [self.build(name, rest[-1])]
+        msg = self.build(name, rest[-1])
+        return (Result.ACCEPTED, [msg]) if msg is not None else (Result.FAILED, [])
 
     def _on_data_stream(self, msg: Message, now_s: float) -> list[Message]:
         """The legacy REQUEST_DATA_STREAM (MAVProxy sends it): a group's rate, or stop."""

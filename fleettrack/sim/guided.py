@@ -21,6 +21,13 @@ DO_REPOSITION as `handle_command_int_do_reposition`:
   are north-east-down, never turned.
 
 Everything comes out in the vehicle's local ENU frame (`fleettrack.sim.vehicle`).
+
+The target flown is reported back as ArduCopter's `send_position_target_local_ned`
+does, in GUIDED only (`target_report`): POSITION_TARGET_LOCAL_NED in the local frame,
+the type mask saying the sub-mode (position, position and velocity (and acceleration),
+velocity (and acceleration), acceleration); GUIDED entered without a target flies a
+zero velocity (`ModeGuided::init` starts the velocity controller), a GUIDED takeoff
+reports its position. Yaw is never reported (both yaw bits set).
 """
 
 from __future__ import annotations
@@ -31,7 +38,7 @@ from typing import Any
 
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink.geo import Home
-from fleettrack.sim.vehicle import GuidedTarget, Result, Vehicle
+from fleettrack.sim.vehicle import MODE_RULES, Flight, GuidedTarget, Phase, Result, Vehicle
 
 d = mc.dialect
 
@@ -210,3 +217,28 @@ def reposition(frame: int, flags: float, x: int, y: int, z: float, vehicle: Vehi
         return Reposition(Result.DENIED)
     point = global_point(home, vehicle, x, y, z, alt_frame)
     return Reposition(Result.ACCEPTED, GuidedTarget(now_s, point), change)
+
+
+def target_report(vehicle: Vehicle, boot_ms: int) -> Any:
+    """POSITION_TARGET_LOCAL_NED of the GUIDED target flown now; None outside GUIDED
+    (ArduCopter sends none there)."""
+    if MODE_RULES[vehicle.mode].flight is not Flight.GUIDED:
+        return None
+    g = vehicle.setpoint
+    zero = (0.0, 0.0, 0.0)
+    pos: tuple[float, float, float] | None
+    vel: tuple[float, float, float] | None
+    acc: tuple[float, float, float] | None
+    if g is not None:
+        pos, vel, acc = g.position_m, g.velocity_mps, g.accel_mps2
+    elif vehicle.phase is Phase.TAKEOFF and vehicle.hold_m is not None:
+        pos, vel, acc = (*vehicle.hold_m, vehicle.target_alt_m), None, None
+    else:  # entered without a target: a zero velocity
+        pos, vel, acc = None, zero, zero
+    mask = YAW_IGNORE | YAW_RATE_IGNORE
+    mask |= POS_IGNORE if pos is None else 0
+    mask |= VEL_IGNORE if vel is None else 0
+    mask |= ACC_IGNORE if acc is None else 0
+    (pe, pn, pu), (ve, vn, vu), (ae, an, au) = pos or zero, vel or zero, acc or zero
+    return d.MAVLink_position_target_local_ned_message(
+        boot_ms, d.MAV_FRAME_LOCAL_NED, mask, pn, pe, -pu, vn, ve, -vu, an, ae, -au, 0.0, 0.0)
