@@ -36,7 +36,7 @@ class CompanionConfig:
     clock: str = "lockstep"  # "lockstep": the autopilot's ticks; "free": own monotonic clock
     autopilot_type: str = "ardupilot"
     altitude_m: float = 20.0
-    land_on_exit: bool | None = None  # None: land on exit with the free clock only
+    land_on_exit: bool = True  # land (or hand over to a pilot) before exiting
     land_timeout_s: float = 30.0
     links: str = "hub"  # "hub": through the simulator's link hub; "direct": the fleet file's
     fleet_file: str | None = None  # --fleet-file, read and checked against the scenario
@@ -48,7 +48,7 @@ class CompanionConfig:
 
     @property
     def lands_on_exit(self) -> bool:
-        return self.free if self.land_on_exit is None else self.land_on_exit
+        return self.land_on_exit
 
     def autopilot_link(self) -> LinkUrl:
         return self.autopilot or LinkUrl("udpout", self.sim_host, self.ports.autopilot(self.uav))
@@ -97,9 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the flight stack's mode encoding (default ardupilot: ArduCopter)")
     p.add_argument("--altitude", type=float, default=20.0, metavar="M",
                    help="take-off and flight altitude above home (default 20 m)")
-    p.add_argument("--land-on-exit", action=argparse.BooleanOptionalAction, default=None,
-                   help="land and disarm before exiting on SIGTERM/SIGINT "
-                   "(default: yes with --clock free, no with lockstep)")
+    p.add_argument("--land-on-exit", action=argparse.BooleanOptionalAction, default=True,
+                   help="on SIGTERM/SIGINT, land and disarm the vehicle before exiting, or "
+                   "leave it to the pilot who has it (default: yes; lockstep: not when the "
+                   "simulator has ended its run, its vehicles stop with it)")
     p.add_argument("--land-timeout", type=float, default=30.0, metavar="S",
                    help="longest wait for the landing on exit (default 30 s)")
     p.add_argument("--links", choices=("hub", "direct"), default="hub",

@@ -53,6 +53,9 @@ log = logging.getLogger(__name__)
 d = mc.dialect
 
 VEHICLE_PERIOD_S = 0.1
+SIM_SILENT_S = 5.0
+"""Lockstep, landing on exit: a simulator silent this long (no tick) has gone without a
+word; its vehicles stopped with it, the landing is not waited for."""
 GPS_WAIT_S = 10.0
 """Free clock: how long without GPS time from the autopilot before the warning."""
 _AUTOPILOT_MESSAGES = frozenset({"LOCAL_POSITION_NED", "HEARTBEAT", "GLOBAL_POSITION_INT",
@@ -142,6 +145,8 @@ class CompanionNode:
         self.cpu_at_first_tick_s: float | None = None
         self.switches_at_first_tick = 0
         self.stop = asyncio.Event()
+        self.sim_ended = False
+        """Lockstep: the simulator said its run is over (its vehicles stop with it)."""
 
     @property
     def follower(self) -> Follower:
@@ -188,7 +193,8 @@ class CompanionNode:
             try:
                 await run_until_stopped(self.stop, tasks)
             finally:  # every way out (a signal, a refusal, an error) leaves the vehicle safe
-                if self.cfg.lands_on_exit and self.bringup.may_be_flying:
+                if self.cfg.lands_on_exit and self.bringup.may_be_flying and (
+                        not self._simulator_gone()):
                     await self._land(self.cfg.land_timeout_s)
         finally:
             self.link.close()
@@ -257,7 +263,7 @@ class CompanionNode:
                         self.bringup.view.heartbeat_mode)
         try:
             async with asyncio.timeout(timeout_s):
-                while self.bringup.phase is not Phase.DONE:
+                while self.bringup.phase is not Phase.DONE and not self._simulator_gone():
                     if self.bringup.phase not in (Phase.LAND, Phase.DISARM):
                         self.bringup.request_exit(time.monotonic())  # started over: again
                     self._poll_bringup()
@@ -265,6 +271,17 @@ class CompanionNode:
         except TimeoutError:
             log.warning("not landed after %.0f s: exiting in %s", timeout_s,
                         self.bringup.phase.value)
+
+    def _simulator_gone(self) -> bool:
+        """Lockstep: the simulator ended its run, or has sent no tick for `SIM_SILENT_S`;
+        a simulated vehicle stops with its simulator, there is nothing left to land.
+        (Free: the autopilot may be a real one, always landed.)"""
+        if self.cfg.free:
+            return False
+        if self.sim_ended:
+            return True
+        last = self.tracking.clock.live.last_wall
+        return last is not None and time.perf_counter() - last > SIM_SILENT_S
 
     async def _watchdog(self) -> None:
         while True:
@@ -330,6 +347,10 @@ class CompanionNode:
                     m, h, self.var), msg, now)
             elif name == "FLEET_SYNC" and src == ids.GROUND_SYSTEM:
                 tr.sync(msg.time_usec / 1e6, msg.stage)
+            elif name == "STATUSTEXT" and src == ids.GROUND_SYSTEM and (
+                    msg.id == ids.RUN_END_STATUSTEXT_ID):
+                self.sim_ended = True
+                log.info("the simulator ended its run")
             elif name == "TUNNEL" and src == ids.GROUND_SYSTEM:
                 self._on_fleet_digest(msg)
             elif name == "FLEET_LINKS" and src == ids.GROUND_SYSTEM:

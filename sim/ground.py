@@ -12,6 +12,7 @@ and how sim-stats.json reconciles with it: `sim.stats`."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import functools
 import logging
 import socket
@@ -396,6 +397,16 @@ class Ground:
         if self.hub.complete:
             self._barrier.set()  # the clock wakes once the step is complete
 
+    def _tell_companions(self, msg: Any) -> None:
+        """The run's end to every companion, at once: a lockstep companion stopped now
+        need not land a vehicle that stops with the simulator."""
+        if self._hub is None:
+            return
+        raw = self.ground.encode(msg, now_s=time.time() if self.key else None)
+        for addr in self._addr.values():
+            with contextlib.suppress(OSError):
+                self._hub.sendto(raw, addr)
+
     def _forward(self, raw: bytes, addr: Addr) -> None:
         if self._hub is not None:
             self._out.queue(self._hub, addr, raw)
@@ -421,7 +432,9 @@ class Ground:
             self.links.news(i, replies, addr)  # its texts to the ground stations too
 
     def _finish(self) -> None:
-        self._record_only(records.end_msg(self.finished, self.step + 1))
+        end = records.end_msg(self.finished, self.step + 1)
+        self._record_only(end)
+        self._tell_companions(end)
         self.writer.close()
         write_stats(self)
 
