@@ -2,12 +2,27 @@
 
 from __future__ import annotations
 
-import logging
-import sys
+import signal
+import types
 
-from companion.config import config_from_args
-from fleettrack.fleetfile import load_fleet_file
-from fleettrack.runtime import (
+EARLY_SIGNALS: list[int] = []
+"""SIGTERM/SIGINT that came while the process was still starting (its imports): the
+companion stops as soon as it runs, and leaves its vehicle safe first."""
+
+
+def _early_stop(signum: int, frame: types.FrameType | None) -> None:
+    EARLY_SIGNALS.append(signum)
+
+
+for _sig in (signal.SIGTERM, signal.SIGINT):  # before the slow imports below
+    signal.signal(_sig, _early_stop)
+
+import logging  # noqa: E402 - after the early signal handlers, on purpose
+import sys  # noqa: E402
+
+from companion.config import config_from_args  # noqa: E402
+from fleettrack.fleetfile import load_fleet_file  # noqa: E402
+from fleettrack.runtime import (  # noqa: E402
     BindError,
     apply_realtime,
     die_with_parent,
@@ -15,8 +30,8 @@ from fleettrack.runtime import (
     load_signing_key,
     run_async,
 )
-from fleettrack.scenario import ScenarioError, load_scenario, scenario_digest
-from fleettrack.scenario.spec import check_flight
+from fleettrack.scenario import ScenarioError, load_scenario, scenario_digest  # noqa: E402
+from fleettrack.scenario.spec import check_flight  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -48,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
                                        tls=tls_options_of(cfg.mqtt_url, cfg.mqtt_ca))
     try:
         node = CompanionNode(cfg, scenario, key, telemetry, scenario_digest=digest,
-                             fleet=fleet)
+                             fleet=fleet, early_signals=EARLY_SIGNALS)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

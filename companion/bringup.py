@@ -242,6 +242,9 @@ class BringupConfig:
     fly_mode: str = "guided"
     """The mode the slot is flown in once off the ground (the guidance's: `follow` for
     the autopilot's own follow mode); the take-off is always in the guided mode."""
+    starts_airborne: bool = False
+    """The vehicle is flying before anything is heard from it (the lockstep simulator's
+    fleet starts in the air): a land request before its first HEARTBEAT lands it."""
 
     def __post_init__(self) -> None:
         if not self.altitude_m > 0:
@@ -266,7 +269,7 @@ class Bringup:
         self.table = transitions(config.autopilot.guided_after_takeoff, bool(config.params))
         self._fly_mode_seen = False
         self.phase = Phase.WAIT_HEARTBEAT
-        self.view = VehicleView()
+        self.view = self._unheard_view()
         self.entered_s = 0.0
         self.history: list[tuple[float, Phase]] = []
         self._sent_s = -math.inf
@@ -374,6 +377,12 @@ class Bringup:
     def drain_changes(self) -> list[PilotChange]:
         out, self.changes = self.changes, []
         return out
+
+    def _unheard_view(self) -> VehicleView:
+        """What is known before the autopilot has said anything."""
+        if self.config.starts_airborne:
+            return VehicleView(armed=True)
+        return VehicleView()
 
     def restart(self, now_s: float) -> None:
         """The autopilot restarted (its clock went back): bring it up again from scratch;

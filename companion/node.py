@@ -79,7 +79,7 @@ class _Socket(asyncio.DatagramProtocol):
 class CompanionNode:
     def __init__(self, cfg: CompanionConfig, scenario: Scenario, signing_key: bytes | None = None,
                  telemetry: Any = None, scenario_digest: bytes | None = None,
-                 fleet: FleetFile | None = None):
+                 fleet: FleetFile | None = None, early_signals: list[int] | None = None):
         if cfg.uav > scenario.n_uavs:
             raise ValueError(f"--id {cfg.uav} is outside the scenario's fleet of {scenario.n_uavs}")
         self.cfg, self.sc, self.uav, self.key, self.telemetry = (
@@ -119,7 +119,9 @@ class CompanionNode:
                                              await_fleet=scenario_digest is not None
                                              and fleet is None,
                                              params=self.guidance.params(),
-                                             fly_mode=self.guidance.fly_mode))
+                                             fly_mode=self.guidance.fly_mode,
+                                             # lockstep: the fleet starts in the air
+                                             starts_airborne=not cfg.free))
         self.scenario_digest = scenario_digest
         """The digest of our scenario (None: no check); the simulator's must be the same."""
         self.refused: str | None = None
@@ -145,6 +147,8 @@ class CompanionNode:
         self.cpu_at_first_tick_s: float | None = None
         self.switches_at_first_tick = 0
         self.stop = asyncio.Event()
+        self.early_signals = early_signals if early_signals is not None else []
+        """Signals that came before the loop's own handlers: stop as soon as it runs."""
         self.sim_ended = False
         """Lockstep: the simulator said its run is over (its vehicles stop with it)."""
 
@@ -210,6 +214,9 @@ class CompanionNode:
             await asyncio.sleep(1.0)
 
     async def _vehicle(self) -> None:
+        if self.early_signals:  # stopped while starting: the exit path at once
+            log.info("stopped while starting (signal %d)", self.early_signals[0])
+            self.stop.set()
         while True:
             self._poll_bringup()
             self._timesync()

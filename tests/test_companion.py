@@ -713,3 +713,17 @@ def test_the_companion_lands_on_its_own_error_too(monkeypatch: pytest.MonkeyPatc
     with pytest.raises(RuntimeError, match="a bug"):
         asyncio.run(node.run())
     assert landed == [node.cfg.land_timeout_s]
+
+
+def test_a_fleet_that_starts_in_the_air_is_landed_on_exit_before_anything_is_heard() -> None:
+    b = Bringup(BringupConfig(ARDUCOPTER, starts_airborne=True))
+    assert b.may_be_flying
+    b.request_exit(0.0)  # SIGTERM before the autopilot's first word
+    cmds = b.poll(0.0)
+    assert b.phase is Phase.LAND and _names(cmds) == [d.MAV_CMD_DO_SET_MODE]
+    assert cmds[0].params[:2] == (1, ARDUCOPTER.custom_mode("land"))
+    assert _names(b.poll(1.1)) == [d.MAV_CMD_DO_SET_MODE]  # again, until it is heard
+    b.on_heartbeat(1.2, 0, ARDUCOPTER.custom_mode("land"))  # down and disarmed
+    b.poll(1.2)
+    assert b.phase is Phase.DONE
+    assert not Bringup(BringupConfig(ARDUCOPTER)).may_be_flying  # a plain one: on the ground
