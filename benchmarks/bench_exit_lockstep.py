@@ -166,6 +166,8 @@ def main() -> None:
                     help="the random moment is within this many wall s of the start")
     ap.add_argument("--speed", type=float, default=4.0)
     ap.add_argument("--seed", type=int, default=31)
+    ap.add_argument("--keep", type=Path, default=None, metavar="DIR",
+                    help="keep each fleet's logs here (default: a temporary directory)")
     a = ap.parse_args()
     rng = random.Random(a.seed)
     burners = [subprocess.Popen([sys.executable, "-c", "while 1: pass"])
@@ -176,7 +178,8 @@ def main() -> None:
             k = 0
             while len(rows) < a.trials:
                 batch = min(N, a.trials - len(rows))
-                rows += fly_trials(Path(tmp) / f"fleet{k}", rng, batch, a.window, a.speed)
+                rows += fly_trials((a.keep or Path(tmp)) / f"fleet{k}", rng, batch, a.window,
+                                   a.speed)
                 k += 1
     finally:
         for b in burners:

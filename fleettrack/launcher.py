@@ -235,6 +235,10 @@ def follower_wait_s(n: int) -> float:
     return 10.0 + 1.5 * n
 
 
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+"""What stops a process of the fleet (it leaves its vehicle safe first)."""
+
+
 def stop_grace_s(n: int) -> float:
     """Wall seconds a fleet of `n` companions gets to exit on SIGTERM (stats written)."""
     return 2.5 + 0.1 * n
@@ -535,7 +539,13 @@ class Fleet:
         pty = self._bridge(uav)
         if pty is not None:
             args += ["--autopilot", self.spec.placement.autopilot_url(pty)]
-        p = self._popen(self.spec.placement.companion_argv(uav, args), f"uav{uav}.log")
+        # started with SIGTERM/SIGINT blocked (the mask is inherited): a stop that comes
+        # while Python starts stays pending until the companion can land its vehicle
+        held = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+        try:
+            p = self._popen(self.spec.placement.companion_argv(uav, args), f"uav{uav}.log")
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, held)
         self.companions[uav] = p
         return p
 
