@@ -89,8 +89,13 @@ def test_generated_module_is_up_to_date(tmp_path: Path) -> None:
         assert fresh == committed, f"generated/{name} is stale: run `make dialect`"
 
 
+STANDARD_ADDED = {300: "PROTOCOL_VERSION"}
+"""MAVLink's own messages the shipped definitions lack, defined in our XML as upstream."""
+
+
 def test_dialect_ids_in_range_and_not_in_common() -> None:
     ours = _message_ids(DIALECT_XML)
+    assert {i: ours.pop(i) for i in STANDARD_ADDED} == STANDARD_ADDED
     assert ours and all(42100 <= i <= 42119 for i in ours)
     defs = message_definitions_dir()
     for base in ("common.xml", "standard.xml", "minimal.xml"):
@@ -306,12 +311,31 @@ def test_fault_command_roundtrip(t, action, kind, uav, peer, vx, vy) -> None:
     )
 
 
+def test_protocol_version_is_the_standard_frame() -> None:
+    """Field for field as upstream MAVLink: the frame's CRC is the one any MAVLink 2
+    library computes with the standard CRC extra (217), over the standard 22 bytes."""
+    from pymavlink.generator.mavcrc import x25crc
+
+    msg = dialect.MAVLink_protocol_version_message(200, 100, 200, list(range(8)), [0] * 8)
+    raw = Codec(1, 1).encode(msg)
+    assert raw[0] == 0xFD and int.from_bytes(raw[7:10], "little") == 300
+    payload_len = raw[1]
+    assert payload_len <= 22  # the trailing zeros truncated, as MAVLink 2 does
+    crc = x25crc(raw[1:10 + payload_len])
+    crc.accumulate(bytes([217]))
+    assert int.from_bytes(raw[10 + payload_len:12 + payload_len], "little") == crc.crc
+    back = roundtrip(msg)
+    assert (back.version, back.min_version, back.max_version) == (200, 100, 200)
+    assert list(back.spec_version_hash) == list(range(8))
+
+
 def test_every_dialect_message_has_a_roundtrip_test() -> None:
     tested = {"FLEET_ESTIMATE", "FLEET_VERDICT", "FLEET_TRUTH", "FLEET_FAULT_LABEL"}
     tested |= {"FLEET_DROP", "FLEET_COUNTERS", "FLEET_FAULT_COMMAND", "FLEET_SYNC"}
     tested |= {"FLEET_LINKS"}  # tests/test_range_live.py
     tested |= {"FLEET_RELAY"}  # tests/test_relay_wire.py
     tested |= {"FLEET_LAGSUM"}  # tests/test_lagsum_wire.py
+    tested |= {"PROTOCOL_VERSION"}  # below
     assert set(_message_ids(DIALECT_XML).values()) == tested
 
 

@@ -513,15 +513,19 @@ def test_auto_from_the_ground_needs_a_takeoff_and_lands_with_nav_land():
     assert math.dist(srv.vehicle.position_m, (30.0, 20.0, 0.0)) < 1.0  # landed there
 
 
-def test_the_protocol_version_request_is_acked_unsupported_as_arducopter_does():
-    # ArduPilot's dialect (the message definitions pymavlink ships) has no PROTOCOL_VERSION
-    # message, so ArduCopter cannot send one: it acks the request UNSUPPORTED, and a
-    # station falls back to the MAVLink 2 capability bit of AUTOPILOT_VERSION
+def test_the_protocol_version_request_is_answered_with_protocol_version():
+    # PROTOCOL_VERSION (300) is MAVLink's own; pymavlink's message definitions lack it, so
+    # the dialect defines it as upstream does: the CRC extra is the standard one
+    assert d.MAVLink_protocol_version_message.crc_extra == 217
     srv = CopterService(1, Vehicle((0.0, 0.0, 0.0)), HOME)
-    assert not hasattr(d, "MAVLink_protocol_version_message")
     out = _cmd(srv, d.MAV_CMD_REQUEST_PROTOCOL_VERSION, 1)
-    assert [m.get_type() for m in out] == ["COMMAND_ACK"]
-    assert out[0].result == d.MAV_RESULT_UNSUPPORTED
+    assert [m.get_type() for m in out] == ["COMMAND_ACK", "PROTOCOL_VERSION"]
+    assert out[0].result == d.MAV_RESULT_ACCEPTED
+    pv = out[1]
+    assert (pv.version, pv.min_version, pv.max_version) == (200, 100, 200)
+    assert list(pv.spec_version_hash) == [0] * 8 and list(pv.library_version_hash) == [0] * 8
+    out = _cmd(srv, d.MAV_CMD_REQUEST_MESSAGE, d.MAVLINK_MSG_ID_PROTOCOL_VERSION)
+    assert [m.get_type() for m in out] == ["COMMAND_ACK", "PROTOCOL_VERSION"]
     out = _cmd(srv, d.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1)
     assert out[1].capabilities & d.MAV_PROTOCOL_CAPABILITY_MAVLINK2
 

@@ -2,7 +2,7 @@
 it: pymavlink's codec on a socket to one autopilot port of `python -m sim --plain`.
 
 Velocity-only offboard setpoints, BRAKE, DO_REPOSITION above mean sea level, TIMESYNC,
-the message-interval query, a 50 Hz stream, and a command for another component; then
+the protocol version, the message-interval query, a 50 Hz stream, and a command for another component; then
 MAVSDK's offboard velocity and position, goto_location and hold().
 """
 
@@ -141,6 +141,15 @@ def test_services_timesync_interval_query_50_hz_and_the_component_check(station:
     st.send(d.MAVLink_timesync_message(0, 987_654_321))
     ts = st.wait(lambda m: m.get_type() == "TIMESYNC", 5.0)
     assert ts.ts1 == 987_654_321 and ts.tc1 > 0
+
+    # the protocol version handshake, as MAVSDK and QGroundControl start it
+    st.send(d.MAVLink_command_long_message(UAV, 1, d.MAV_CMD_REQUEST_PROTOCOL_VERSION, 0,
+                                           1, 0, 0, 0, 0, 0, 0))
+    pv = st.wait(lambda m: m.get_type() == "PROTOCOL_VERSION", 5.0)  # after its ack
+    assert (pv.version, pv.min_version, pv.max_version) == (200, 100, 200)
+    ack = st.last["COMMAND_ACK"]
+    assert ack.command == d.MAV_CMD_REQUEST_PROTOCOL_VERSION
+    assert ack.result == d.MAV_RESULT_ACCEPTED
 
     ack = st.command(d.MAV_CMD_SET_MESSAGE_INTERVAL, d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 20_000)
     assert ack.result == d.MAV_RESULT_ACCEPTED

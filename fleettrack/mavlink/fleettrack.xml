@@ -6,7 +6,9 @@
 
   Message ids 42100..42119 are reserved for this dialect (42100..42108 and 42110 used);
   they collide with no message of common.xml nor of any dialect shipped with
-  pymavlink 2.4.50. Regenerate the Python module with
+  pymavlink 2.4.50. PROTOCOL_VERSION (300) is MAVLink's own (minimal.xml upstream),
+  missing from the message definitions pymavlink ships: defined here as upstream
+  defines it, field for field, so its CRC extra is the standard one (217). Regenerate the Python module with
   `python -m fleettrack.mavlink.regenerate` (or `make dialect`).
 
   Positions are in the run's local ENU frame around the home point carried by
@@ -122,6 +124,14 @@
     </enum>
   </enums>
   <messages>
+    <message id="300" name="PROTOCOL_VERSION">
+      <description>Version and capability of protocol version. This message can be requested with MAV_CMD_REQUEST_MESSAGE and is used as part of the handshaking to establish which MAVLink version should be used on the network. Every node should respond to a request for PROTOCOL_VERSION to enable the handshaking. Library implementers should consider adding this into the default decoding state machine to allow the protocol core to respond directly.</description>
+      <field type="uint16_t" name="version">Currently active MAVLink version number * 100: v1.0 is 100, v2.0 is 200, etc.</field>
+      <field type="uint16_t" name="min_version">Minimum MAVLink version supported</field>
+      <field type="uint16_t" name="max_version">Maximum MAVLink version supported (set to the same value as version by default)</field>
+      <field type="uint8_t[8]" name="spec_version_hash">The first 8 bytes (not characters printed in hex!) of the git hash.</field>
+      <field type="uint8_t[8]" name="library_version_hash">The first 8 bytes (not characters printed in hex!) of the git hash.</field>
+    </message>
     <message id="42100" name="FLEET_ESTIMATE">
       <description>A follower's target-state estimate with its full covariance: a consensus-round message to its neighbours, or the step's published final estimate. Doubles so that a re-run reproduces estimates exactly.</description>
       <field type="uint64_t" name="time_usec" units="us">Simulation time of the filter step.</field>

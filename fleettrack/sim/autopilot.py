@@ -189,6 +189,8 @@ class CopterService:
             dialect.MAV_CMD_GET_HOME_POSITION:
                 lambda *a: (Result.ACCEPTED, [self.build("HOME_POSITION", a[-1])]),
             dialect.MAV_CMD_DO_CHANGE_SPEED: self._cmd_speed,
+            dialect.MAV_CMD_REQUEST_PROTOCOL_VERSION:
+                lambda *a: (Result.ACCEPTED, [self.build("PROTOCOL_VERSION", a[-1])]),
         }
         self._link_now: Any = None
         if vehicle.follow is None:
@@ -356,6 +358,10 @@ class CopterService:
             CAPABILITIES, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x1209, 0x5741,
             self.sysid)
 
+    def _protocol_version(self, now_s: float) -> Message:
+        """MAVLink 2 spoken, 1 and 2 understood; no git hashes to give (zeros)."""
+        return dialect.MAVLink_protocol_version_message(200, 100, 200, [0] * 8, [0] * 8)
+
     def _position_target(self, now_s: float) -> Message:
         return guided.target_report(self.vehicle, self.clock.boot_ms(now_s))
 
@@ -374,6 +380,7 @@ class CopterService:
         "AUTOPILOT_VERSION": _autopilot_version,
         "SYSTEM_TIME": _system_time,
         "POSITION_TARGET_LOCAL_NED": _position_target,  # None outside GUIDED
+        "PROTOCOL_VERSION": _protocol_version,
     }
 
     # -- receiving ---------------------------------------------------------------
