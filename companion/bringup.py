@@ -51,7 +51,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from companion.autopilots import ARDUCOPTER, AutopilotType
-from companion.targets import TargetKind, target_kind
+from companion.targets import TargetWatch
 from fleettrack.mavlink import codec as mc
 
 log = logging.getLogger(__name__)
@@ -215,9 +215,6 @@ class VehicleView:
     interval_accepted: int = 0
     params: dict[str, float] = field(default_factory=dict)
     """PARAM_VALUE echoes heard: name -> value."""
-    target: TargetKind | None = None
-    """The kind of the guided target the autopilot reported last."""
-    target_reports: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -279,15 +276,7 @@ class Bringup:
         self.fleet_agreed = False
         self.pilot_has_it = False
         self.changes: list[PilotChange] = []
-        self.watch_targets = config.autopilot.reports_guided_target and (
-            config.fly_mode == "guided")
-        """Whose target is flown is judged (the slot flown in the guided mode, by an
-        autopilot that reports its target)."""
-        self._ours_reported = False
-        self._reports_judged = 0
-        self._left_guided = False
-        self._reports_at_return: int | None = None
-        self._heartbeats_at_return = 0
+        self.targets = self._new_watch()
 
     # -- inputs: what the autopilot said ---------------------------------------
 
@@ -316,8 +305,14 @@ class Bringup:
         self.view.home_amsl_m = alt_amsl_m - relative_alt_m
 
     def on_position_target(self, type_mask: int, vn: float, ve: float, vd: float) -> None:
-        self.view.target = target_kind(type_mask, (vn, ve, vd))
-        self.view.target_reports += 1
+        self.targets.report(type_mask, (vn, ve, vd))
+
+    def _new_watch(self) -> TargetWatch:
+        """Whose target is flown, judged when the slot is flown in the guided mode by an
+        autopilot that reports its target."""
+        cfg = self.config
+        return TargetWatch(cfg.autopilot.reports_guided_target and cfg.fly_mode == "guided",
+                           HEALTH_GRACE_HEARTBEATS)
 
     def on_extended_sys_state(self, landed_state: int) -> None:
         self.view.on_ground = landed_state == dialect.MAV_LANDED_STATE_ON_GROUND
@@ -388,6 +383,7 @@ class Bringup:
         """The autopilot restarted (its clock went back): bring it up again from scratch;
         but a landing goes on (a vehicle that did reboot is down, and DISARMED ends it)."""
         self.view = VehicleView()
+        self.targets = self._new_watch()
         self.pilot_has_it = False
         self._enter(now_s, P.LAND if self.phase in (P.LAND, P.DISARM) else P.WAIT_HEARTBEAT)
 
@@ -444,8 +440,7 @@ class Bringup:
         if phase is P.PILOT:
             self.pilot_has_it = True
             in_guided = v.heartbeat_mode in ("guided", self.config.fly_mode)
-            self._left_guided = not in_guided
-            self._reports_at_return = None
+            self.targets.pilot(in_guided)
             mode = v.heartbeat_mode or f"mode {v.custom_mode}"
             self.changes.append(PilotChange(now_s, f"{mode} (station)" if in_guided else mode,
                                             True))
@@ -455,8 +450,8 @@ class Bringup:
             self.pilot_has_it = False
         self._guided_at_entry = v.guided_heartbeats
         self._fly_mode_seen = False
-        self._ours_reported = False
-        self._reports_judged = v.target_reports
+        if phase is P.FLY:
+            self.targets.flying()
         self.phase = phase
         self.entered_s = now_s
         self.history.append((now_s, phase))
@@ -488,7 +483,7 @@ class Bringup:
         if ph is P.SET_PARAMS:
             return E.PARAMS_SET if not self._unset_params() else None
         if ph is P.SET_GUIDED:
-            theirs = self.watch_targets and v.target is TargetKind.OTHER
+            theirs = self.targets.theirs
             if self.pilot_has_it and v.armed and (v.heartbeat_mode != "guided" or theirs):
                 return E.PILOT_MODE
             return E.GUIDED if v.mode == "guided" else None
@@ -503,9 +498,10 @@ class Bringup:
             ours = {fly} if self._fly_mode_seen else {"guided", fly}
             if fresh and v.heartbeat_mode not in ours:
                 return E.PILOT_MODE
-            return E.PILOT_TARGET if self._foreign_target() else None
+            return E.PILOT_TARGET if self.targets.foreign() else None
         if ph is P.PILOT:
-            return E.GUIDED if self._handed_back() else None
+            in_guided = v.heartbeat_mode in ("guided", self.config.fly_mode)
+            return E.GUIDED if self.targets.handed_back(in_guided, v.heartbeats) else None
         if ph is P.ARM:
             return E.ARMED if v.armed else None
         if ph is P.TAKEOFF:
@@ -529,40 +525,6 @@ class Bringup:
         if ph is P.DISARM:
             return E.DISARMED if not v.armed else None
         return None
-
-    def _foreign_target(self) -> bool:
-        """FLY: the autopilot reports a target not of our kind, after one of ours (those
-        before it may be the takeoff's or the guided mode's own)."""
-        v = self.view
-        if not self.watch_targets or v.target_reports == self._reports_judged:
-            return False
-        self._reports_judged = v.target_reports
-        if v.target is TargetKind.OURS:
-            self._ours_reported = True
-            return False
-        return self._ours_reported
-
-    def _handed_back(self) -> bool:
-        """PILOT: back in the guided mode from another one, with no one's target in it
-        (no target reported in two heartbeats: an autopilot that reports none)."""
-        v = self.view
-        if v.heartbeat_mode not in ("guided", self.config.fly_mode):
-            self._left_guided, self._reports_at_return = True, None
-            return False
-        if not self._left_guided:
-            return False
-        if not self.watch_targets:
-            return True
-        if self._reports_at_return is None:  # judge the first report after the return
-            self._reports_at_return = v.target_reports
-            self._heartbeats_at_return = v.heartbeats
-            return False
-        if v.target_reports == self._reports_at_return:  # none: an autopilot that does not
-            return v.heartbeats - self._heartbeats_at_return >= HEALTH_GRACE_HEARTBEATS
-        if v.target is TargetKind.OTHER:  # a station's target came with the mode
-            self._left_guided = False
-            return False
-        return True
 
     def _healthy(self, now_s: float) -> bool:
         v = self.view

@@ -296,7 +296,7 @@ def make_services(scenario: Any, truth0: Any, home: Home, plain: bool,
     `clock_faults`: each one's boot clock (offset s, drift ppm), follower 1 first."""
     import math
 
-    from fleettrack.sim.autopilot import FAULTY_CLOCK_BOOTED_S, AutopilotClock
+    from fleettrack.sim.streams import FAULTY_CLOCK_BOOTED_S, AutopilotClock
     from fleettrack.sim.vehicle import Vehicle
     out = {}
     n = scenario.n_uavs

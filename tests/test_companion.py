@@ -382,7 +382,7 @@ def test_a_station_flying_the_vehicle_in_guided_is_a_pilot_too() -> None:
 def test_targets_are_not_judged_in_follow_nor_on_px4() -> None:
     for b in (Bringup(BringupConfig(ARDUCOPTER, fly_mode="follow")),
               Bringup(BringupConfig(PX4))):
-        assert not b.watch_targets
+        assert not b.targets.enabled
 
 
 def test_a_mode_unknown_to_the_table_is_a_pilot_too_and_exit_leaves_it_to_them() -> None:

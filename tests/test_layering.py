@@ -250,9 +250,6 @@ LONG_MODULES = {
     # the scenario file's parser: new sections are being added to it; split it by
     # section (fleet, sensor, links, faults) once they have landed
     "fleettrack/scenario/spec.py",
-    # the autopilot model: a FOLLOW mode is being added to it; split the mode
-    # machine from the guidance once it has landed
-    "fleettrack/sim/autopilot.py",
     # the fleet launcher, grown past the limit by the network-namespace placement; its
     # checks before anything starts (check_spec and the check_* it calls) are a module
     # of their own once the placement work has settled

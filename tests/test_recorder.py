@@ -20,7 +20,7 @@ from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.mavlink.ids import RUN_END_STATUSTEXT_ID
 from fleettrack.scenario.spec import parse_scenario
-from fleettrack.sim.autopilot import DEFAULT_INTERVALS_S
+from fleettrack.sim.streams import DEFAULT_INTERVALS_S
 from fleettrack.tlog import read_tlog
 from fleettrack.tlog.reader import TIMESTAMP_LEN
 

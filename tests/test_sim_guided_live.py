@@ -2,8 +2,9 @@
 it: pymavlink's codec on a socket to one autopilot port of `python -m sim --plain`.
 
 Velocity-only offboard setpoints, BRAKE, DO_REPOSITION above mean sea level, TIMESYNC,
-the protocol version, the message-interval query, a 50 Hz stream, and a command for another component; then
-MAVSDK's offboard velocity and position, goto_location and hold().
+the protocol version, the message-interval query, a 50 Hz stream, and a command for
+another component; then MAVSDK's offboard velocity and position, goto_location and
+hold(), on a plain autopilot and under `fleettrack up` (taken from its companion).
 """
 
 from __future__ import annotations

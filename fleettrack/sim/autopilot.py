@@ -7,9 +7,10 @@ COMMAND_LONG / COMMAND_INT for component 0 or 1 (every one acknowledged,
 UNSUPPORTED for what it does not do), SET_MODE, TIMESYNC, position setpoints
 (read as ArduCopter reads them: `fleettrack.sim.guided`), FOLLOW_TARGET for FOLLOW
 (AP_Follow's reading: `fleettrack.sim.follow`), SYSTEM_TIME. Each link (peer) has
-its own stream schedule (`LinkStreams`, changed by SET_MESSAGE_INTERVAL, up to
-50 Hz); the shell gives each link its own codec, so each has its own sequence
-counter. Commands are dispatched through one table (`CopterService._commands`),
+its own stream schedule (`fleettrack.sim.streams.LinkStreams`, changed by
+SET_MESSAGE_INTERVAL, up to 50 Hz), and every message sent is built there
+(`streams.BUILDERS`); the shell gives each link its own codec, so each has its own
+sequence counter. Commands are dispatched through one table (`CopterService._commands`),
 so a new command is one entry.
 
 Time: `now_s` is the run's time. The vehicle's GPS time (SYSTEM_TIME's
@@ -23,16 +24,23 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
-from fleettrack.core.timebase import RUN_EPOCH_UNIX_S
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink.geo import Home
 from fleettrack.sim import guided
 from fleettrack.sim import mission as auto
 from fleettrack.sim.follow import FollowEstimate, FollowParams, read_fix
 from fleettrack.sim.params import ParamError, ParamTable, copter_params
+from fleettrack.sim.streams import (
+    BUILDERS,
+    DATA_STREAMS,
+    DEFAULT_INTERVALS_S,
+    AutopilotClock,
+    LinkStreams,
+    mission_current,
+)
 from fleettrack.sim.vehicle import MODE_RULES, CopterMode, Result, Vehicle, VehicleRefused
 
 dialect = mc.dialect
@@ -43,42 +51,6 @@ FORCE_DISARM_MAGIC = 21196
 
 MAX_MISSION_ITEMS = 700
 
-DEFAULT_INTERVALS_S: dict[str, float] = {
-    "HEARTBEAT": 1.0,
-    "SYS_STATUS": 0.5,
-    "GPS_RAW_INT": 0.5,
-    "GLOBAL_POSITION_INT": 0.25,
-    "LOCAL_POSITION_NED": 0.25,
-    "ATTITUDE": 0.25,
-    "VFR_HUD": 0.25,
-    "EXTENDED_SYS_STATE": 1.0,
-    "BATTERY_STATUS": 1.0,
-    "HOME_POSITION": 5.0,
-    "MISSION_CURRENT": 0.5,
-}
-"""What a SITL streams to a new link (its SRn_ defaults, roughly), seconds between messages."""
-
-CAPABILITIES = (dialect.MAV_PROTOCOL_CAPABILITY_MAVLINK2
-                | dialect.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                | dialect.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-                | dialect.MAV_PROTOCOL_CAPABILITY_MISSION_INT
-                | dialect.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
-                | dialect.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                | dialect.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT)
-
-_SENSORS = (dialect.MAV_SYS_STATUS_SENSOR_3D_GYRO | dialect.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-            | dialect.MAV_SYS_STATUS_SENSOR_3D_MAG | dialect.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-            | dialect.MAV_SYS_STATUS_SENSOR_GPS | dialect.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
-            | dialect.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
-            | dialect.MAV_SYS_STATUS_SENSOR_YAW_POSITION
-            | dialect.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
-            | dialect.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
-            | dialect.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | dialect.MAV_SYS_STATUS_AHRS
-            | dialect.MAV_SYS_STATUS_SENSOR_BATTERY | dialect.MAV_SYS_STATUS_PREARM_CHECK)
-
-_POSITION_MODES = {mode for mode, rule in MODE_RULES.items() if rule.needs_position}
-"""HEARTBEAT's GUIDED_ENABLED flag: ArduCopter sets it in the modes that navigate."""
-
 OWN_COMPONENTS = (0, dialect.MAV_COMP_ID_AUTOPILOT1)
 """A command's target_component this autopilot acts on: broadcast, or itself."""
 
@@ -87,70 +59,6 @@ SETPOINT_LEAD_MAX_S = 0.5
 then (a lockstep companion's, a step late); any other stamp (a station's own boot
 clock) as now, which is when ArduCopter starts flying a target."""
 
-DATA_STREAMS: dict[int, tuple[str, ...]] = {
-    dialect.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
-                                              "BATTERY_STATUS", "MISSION_CURRENT"),
-    dialect.MAV_DATA_STREAM_POSITION: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),
-    dialect.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
-    dialect.MAV_DATA_STREAM_EXTRA2: ("VFR_HUD",),
-}
-"""REQUEST_DATA_STREAM's legacy groups (ArduPilot's SRn_ groups) -> the messages they hold."""
-
-
-MIN_INTERVAL_S = 0.02
-"""The fastest stream: 50 Hz."""
-
-
-@dataclass
-class LinkStreams:
-    """One link's stream schedule: message name -> (interval s, next due s)."""
-
-    intervals_s: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_INTERVALS_S))
-    due_s: dict[str, float] = field(default_factory=dict)
-
-    def set_interval(self, name: str, interval_s: float | None, now_s: float) -> None:
-        """None or <= 0: stop the stream. At most 50 Hz (ArduPilot's SRn_ range)."""
-        if interval_s is None or interval_s <= 0:
-            self.intervals_s.pop(name, None)
-            self.due_s.pop(name, None)
-        else:
-            self.intervals_s[name] = max(MIN_INTERVAL_S, interval_s)
-            self.due_s[name] = now_s
-
-    def due(self, now_s: float) -> list[str]:
-        out = []
-        for name, every in self.intervals_s.items():
-            t = self.due_s.get(name, now_s)
-            if now_s + 1e-9 >= t:
-                out.append(name)
-                # keep the phase; after a long gap, start again from now
-                self.due_s[name] = t + every if t + every > now_s else now_s + every
-        return out
-
-
-@dataclass(frozen=True)
-class AutopilotClock:
-    """The autopilot's boot clock against the run's time t: offset + (1 + drift) t, after
-    booting `booted_s` before the run. The default is the run's time itself (a lockstep
-    companion steps on its `time_boot_ms`)."""
-
-    offset_s: float = 0.0
-    drift_ppm: float = 0.0
-    booted_s: float = 0.0
-
-    def boot_s(self, t_s: float) -> float:
-        return max(0.0, self.booted_s + self.offset_s + (1.0 + self.drift_ppm * 1e-6) * t_s)
-
-    def boot_ms(self, t_s: float) -> int:
-        return int(round(self.boot_s(t_s) * 1000)) & 0xFFFFFFFF
-
-    @property
-    def faulty(self) -> bool:
-        return self.offset_s != 0.0 or self.drift_ppm != 0.0
-
-
-FAULTY_CLOCK_BOOTED_S = 1.0
-"""An autopilot given a clock fault booted this long before the run (then its offset)."""
 
 
 @dataclass
@@ -233,155 +141,14 @@ class CopterService:
                                                text.encode("ascii", "replace")[:50])
             for text in msgs]
         for kind, seq in events:
-            out.append(self._mission_current(0.0) if kind == "current"
+            out.append(mission_current(self, 0.0) if kind == "current"
                        else dialect.MAVLink_mission_item_reached_message(seq))
         return out
-
-    def base_mode(self) -> int:
-        v = self.vehicle
-        base = (dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | dialect.MAV_MODE_FLAG_STABILIZE_ENABLED
-                | dialect.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED)
-        if v.mode in _POSITION_MODES:
-            base |= dialect.MAV_MODE_FLAG_GUIDED_ENABLED
-        if v.armed:
-            base |= dialect.MAV_MODE_FLAG_SAFETY_ARMED
-        return base
 
     def build(self, name: str, now_s: float) -> Message:
         """Message `name` as this autopilot would send it now (None: not in this mode, as
         POSITION_TARGET_LOCAL_NED outside GUIDED); KeyError if not one it sends."""
-        return self._builders[name](self, now_s)
-
-    def _heartbeat(self, now_s: float) -> Message:
-        v = self.vehicle
-        state = dialect.MAV_STATE_ACTIVE if v.armed else dialect.MAV_STATE_STANDBY
-        return dialect.MAVLink_heartbeat_message(
-            dialect.MAV_TYPE_QUADROTOR, dialect.MAV_AUTOPILOT_ARDUPILOTMEGA, self.base_mode(),
-            int(v.mode), state, 3)
-
-    def _lla(self) -> tuple[float, float, float]:
-        e, n, u = self.vehicle.position_m
-        return self.home.from_enu(e, n, u)
-
-    def _global_position(self, now_s: float) -> Message:
-        (e, n, u), (ve, vn, vu) = self.vehicle.position_m, self.vehicle.velocity_mps
-        lat, lon, alt = self.home.from_enu(e, n, u)
-        return mc.global_position_int_msg(self.clock.boot_s(now_s), lat, lon, alt,
-                                          relative_alt_m=u,
-                                          vel_ned_mps=(vn, ve, -vu),
-                                          hdg_deg=math.degrees(self.vehicle.yaw_rad) % 360)
-
-    def _local_position(self, now_s: float) -> Message:
-        (e, n, u), (ve, vn, vu) = self.vehicle.position_m, self.vehicle.velocity_mps
-        return dialect.MAVLink_local_position_ned_message(self.clock.boot_ms(now_s), n, e, -u,
-                                                          vn, ve, -vu)
-
-    def _gps_raw(self, now_s: float) -> Message:
-        lat, lon, alt = self._lla()
-        ve, vn, _ = self.vehicle.velocity_mps
-        ok = self.vehicle.gps_ok
-        cog = int(math.degrees(math.atan2(ve, vn)) % 360 * 100)
-        return dialect.MAVLink_gps_raw_int_message(
-            int(self.clock.boot_s(now_s) * 1e6), 3 if ok else 1, int(round(lat * 1e7)),
-            int(round(lon * 1e7)),
-            int(round(alt * 1000)), 121, 200, int(math.hypot(ve, vn) * 100), cog,
-            10 if ok else 0)
-
-    def _attitude(self, now_s: float) -> Message:
-        return dialect.MAVLink_attitude_message(self.clock.boot_ms(now_s), 0.0, 0.0,
-                                                self._yaw_pm_pi(), 0.0, 0.0, 0.0)
-
-    def _yaw_pm_pi(self) -> float:
-        return math.atan2(math.sin(self.vehicle.yaw_rad), math.cos(self.vehicle.yaw_rad))
-
-    def _vfr_hud(self, now_s: float) -> Message:
-        ve, vn, vu = self.vehicle.velocity_mps
-        _, _, alt = self._lla()
-        gs = math.hypot(ve, vn)
-        throttle = 0 if not self.vehicle.armed else (15 if self.vehicle.position_m[2] <= 0 else 50)
-        heading = int(math.degrees(self.vehicle.yaw_rad)) % 360
-        return dialect.MAVLink_vfr_hud_message(gs, gs, heading, throttle, alt, vu)
-
-    def _home_position(self, now_s: float) -> Message:
-        e, n, u = self.vehicle.home_m
-        lat, lon, alt = self.home.from_enu(e, n, u)
-        return dialect.MAVLink_home_position_message(
-            int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)), n, e, -u,
-            [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(self.clock.boot_s(now_s) * 1e6))
-
-    def _mission_current(self, now_s: float) -> Message:
-        """ArduPilot's: the current item, the items but home, and AUTO's state."""
-        a = self.vehicle.auto
-        if a is None:
-            return dialect.MAVLink_mission_current_message(
-                0, 65535, dialect.MISSION_STATE_NO_MISSION, 0)
-        flying = self.vehicle.mode is CopterMode.AUTO
-        state = (dialect.MISSION_STATE_COMPLETE if a.finished
-                 else dialect.MISSION_STATE_ACTIVE if flying
-                 else dialect.MISSION_STATE_NOT_STARTED if a.current == 0
-                 else dialect.MISSION_STATE_PAUSED)
-        return dialect.MAVLink_mission_current_message(  # mission_mode 1: in AUTO, 2: not
-            min(a.current, len(a.items) - 1), len(a.items) - 1, state, 1 if flying else 2)
-
-    def _extended_sys_state(self, now_s: float) -> Message:
-        return dialect.MAVLink_extended_sys_state_message(0, self.vehicle.landed_state)
-
-    def _battery_volts(self) -> float:
-        return 4 * (3.5 + 0.7 * self.vehicle.battery)  # a 4-cell pack, 14.0..16.8 V
-
-    def _battery_status(self, now_s: float) -> Message:
-        cell_mv = int(self._battery_volts() * 250)
-        current_ca = 1500 if self.vehicle.armed else 50
-        used_mah = int((1.0 - self.vehicle.battery) * self.params.get("BATT_CAPACITY"))
-        return dialect.MAVLink_battery_status_message(
-            0, dialect.MAV_BATTERY_FUNCTION_ALL, dialect.MAV_BATTERY_TYPE_LIPO, 32767,
-            [cell_mv] * 4 + [65535] * 6, current_ca, used_mah, -1,
-            int(round(self.vehicle.battery * 100)))
-
-    def _sys_status(self, now_s: float) -> Message:
-        health = _SENSORS if self.vehicle.gps_ok else _SENSORS & ~dialect.MAV_SYS_STATUS_SENSOR_GPS
-        health |= dialect.MAV_SYS_STATUS_GEOFENCE  # healthy: not breached (as ArduPilot)
-        return dialect.MAVLink_sys_status_message(
-            _SENSORS, _SENSORS, health, 120, int(self._battery_volts() * 1000),
-            1500 if self.vehicle.armed else 50, int(round(self.vehicle.battery * 100)),
-            0, 0, 0, 0, 0, 0)
-
-    def _system_time(self, now_s: float) -> Message:
-        """As ArduPilot's send_system_time: its UTC (GPS) time and its boot clock, read at
-        the same instant."""
-        return dialect.MAVLink_system_time_message(
-            int(round((RUN_EPOCH_UNIX_S + now_s) * 1e6)), self.clock.boot_ms(now_s))
-
-    def _autopilot_version(self, now_s: float) -> Message:
-        version = (4 << 24) | (5 << 16) | (7 << 8) | 255  # 4.5.7, official
-        return dialect.MAVLink_autopilot_version_message(
-            CAPABILITIES, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0x1209, 0x5741,
-            self.sysid)
-
-    def _protocol_version(self, now_s: float) -> Message:
-        """MAVLink 2 spoken, 1 and 2 understood; no git hashes to give (zeros)."""
-        return dialect.MAVLink_protocol_version_message(200, 100, 200, [0] * 8, [0] * 8)
-
-    def _position_target(self, now_s: float) -> Message:
-        return guided.target_report(self.vehicle, self.clock.boot_ms(now_s))
-
-    _builders: dict[str, Callable[[CopterService, float], Message]] = {
-        "HEARTBEAT": _heartbeat,
-        "SYS_STATUS": _sys_status,
-        "GPS_RAW_INT": _gps_raw,
-        "GLOBAL_POSITION_INT": _global_position,
-        "LOCAL_POSITION_NED": _local_position,
-        "ATTITUDE": _attitude,
-        "VFR_HUD": _vfr_hud,
-        "HOME_POSITION": _home_position,
-        "EXTENDED_SYS_STATE": _extended_sys_state,
-        "MISSION_CURRENT": _mission_current,
-        "BATTERY_STATUS": _battery_status,
-        "AUTOPILOT_VERSION": _autopilot_version,
-        "SYSTEM_TIME": _system_time,
-        "POSITION_TARGET_LOCAL_NED": _position_target,  # None outside GUIDED
-        "PROTOCOL_VERSION": _protocol_version,
-    }
+        return BUILDERS[name](self, now_s)
 
     # -- receiving ---------------------------------------------------------------
 
@@ -503,7 +270,7 @@ class CopterService:
 
     def _cmd_interval(self, p1: float, p2: float, *rest: float) -> tuple[Result, list[Message]]:
         name = self._name_of(int(p1))
-        if name is None or name not in self._builders or name == "AUTOPILOT_VERSION":
+        if name is None or name not in BUILDERS or name == "AUTOPILOT_VERSION":
             return Result.DENIED, []
         now_s = rest[-1]
         if p2 == 0:  # the default
@@ -516,7 +283,7 @@ class CopterService:
         """MESSAGE_INTERVAL for this link, as ArduPilot: -1 when not streamed, 0 and
         FAILED for a message it does not know."""
         name = self._name_of(int(p1))
-        if name is None or name not in self._builders:
+        if name is None or name not in BUILDERS:
             return Result.FAILED, [dialect.MAVLink_message_interval_message(int(p1), 0)]
         every = self.link(self._link_now).intervals_s.get(name)
         us = -1 if every is None else int(round(every * 1e6))
@@ -524,7 +291,7 @@ class CopterService:
 
     def _cmd_request(self, p1: float, *rest: float) -> tuple[Result, list[Message]]:
         name = self._name_of(int(p1))
-        if name is None or name not in self._builders:
+        if name is None or name not in BUILDERS:
             return Result.DENIED, []
         msg = self.build(name, rest[-1])
         return (Result.ACCEPTED, [msg]) if msg is not None else (Result.FAILED, [])
