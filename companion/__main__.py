@@ -14,11 +14,12 @@ def _early_stop(signum: int, frame: types.FrameType | None) -> None:
     EARLY_SIGNALS.append(signum)
 
 
-for _sig in (signal.SIGTERM, signal.SIGINT):  # before the slow imports below
-    signal.signal(_sig, _early_stop)
-# the launcher starts companions with both blocked (a stop that came while Python
-# started is pending): now they are caught
-signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGTERM, signal.SIGINT))
+if __name__ == "__main__":  # the process itself, not an import of this module
+    for _sig in (signal.SIGTERM, signal.SIGINT):  # before the slow imports below
+        signal.signal(_sig, _early_stop)
+    # the launcher starts companions with both blocked (a stop that came while Python
+    # started is pending): now they are caught
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGTERM, signal.SIGINT))
 
 import logging  # noqa: E402 - after the early signal handlers, on purpose
 import sys  # noqa: E402
