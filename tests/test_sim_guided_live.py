@@ -433,26 +433,74 @@ def test_mavsdk_three_waypoint_mission_in_auto(plain_sim: PortPlan):
     assert fig["in_mission_mode"] == 1.0  # holds there in AUTO once the mission is done
 
 
+def _hand_back(port: int, timeout_s: float = 30.0) -> tuple[int, list[str]]:
+    """A second station (pymavlink) gives the vehicle a station left in a hold back to
+    its companion, by a mode change to GUIDED; its system id, and its companion's texts,
+    once the companion says it flies the slot again."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(0.05)
+    codec = mc.Codec(246, 190)
+    hb = d.MAVLink_heartbeat_message(d.MAV_TYPE_GCS, d.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3)
+    modes: dict[int, int] = {}
+    texts: dict[int, list[str]] = {}
+    deadline, sent = time.monotonic() + timeout_s, 0.0
+
+    def pump(every: Any = None) -> None:
+        nonlocal sent
+        assert time.monotonic() < deadline, (modes, texts)
+        if time.monotonic() - sent > 0.5:
+            sent = time.monotonic()
+            for msg in (hb, *([every] if every is not None else [])):
+                sock.sendto(codec.encode(msg), ("127.0.0.1", port))
+        with contextlib.suppress(TimeoutError):
+            for m in codec.decode(sock.recv(65536)):
+                src, comp = m.get_srcSystem(), m.get_srcComponent()
+                if m.get_type() == "HEARTBEAT" and comp == 1 and 1 <= src <= N:
+                    modes[src] = m.custom_mode
+                elif m.get_type() == "STATUSTEXT" and comp == 191:
+                    text = m.text if isinstance(m.text, str) else m.text.decode()
+                    texts.setdefault(src, []).append(text.rstrip("\0"))
+
+    try:
+        held: list[int] = []
+        while len(modes) < N or not held:  # the one vehicle not in GUIDED: the station's
+            pump()
+            held = [u for u, mode in modes.items() if mode != 4]
+        [uav] = held
+        guided = d.MAVLink_command_long_message(uav, 1, d.MAV_CMD_DO_SET_MODE, 0, 1, 4,
+                                                0, 0, 0, 0, 0)
+        while modes[uav] != 4:
+            pump(guided)
+        while not any("flying the slot" in t for t in texts.get(uav, [])):
+            pump()
+        return uav, texts[uav]
+    finally:
+        sock.close()
+
+
 @pytest.mark.fleet
 @pytest.mark.timeout(240)
 def test_mavsdk_offboard_goto_and_a_mission_under_fleettrack_up(tmp_path: Path) -> None:
     """A fleet flying (companions in charge); MAVSDK on ground-station port 1 of `up`
     takes one vehicle in GUIDED (offboard velocity, offboard position, goto_location),
     then flies a mission in AUTO and holds. Its companion sees a target it did not send
-    and leaves the slot to the pilot (counted once), the other followers fly on, and
-    `up` ends cleanly."""
+    and leaves the slot to the pilot (counted once), the other followers fly on; station
+    2 then hands the vehicle back (GUIDED again), its companion flies the slot again,
+    and `up` ends cleanly."""
     import json
 
-    base = free_base_port(N, stations=1)
+    base = free_base_port(N, stations=2)
     with open(tmp_path / "up.log", "wb") as log:
         up = subprocess.Popen(
             [sys.executable, "-m", "fleettrack", "up", str(ROOT / "scenarios" / "nominal.toml"),
-             "--duration", "240", "--speed", "4", "--mqtt", "none", "--gcs", "none",
-             "--quiet", "--base-port", str(base), "--gcs-stations", "1",
+             "--duration", "280", "--speed", "4", "--mqtt", "none", "--gcs", "none",
+             "--quiet", "--base-port", str(base), "--gcs-stations", "2",
              "--out", str(tmp_path / "run")], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=log)
     try:
         fig = asyncio.run(_mavsdk_mission(f"udpout://127.0.0.1:{base + 1}", _free_udp_port(),
                                           airborne=True))
+        uav, texts = _hand_back(base + 2)
         code = up.wait(timeout=120)  # the whole flight, then the score
     finally:
         if up.poll() is None:
@@ -466,6 +514,11 @@ def test_mavsdk_offboard_goto_and_a_mission_under_fleettrack_up(tmp_path: Path) 
     overrides = [json.loads(p.read_text())["counters"].get("pilot_overrides", 0)
                  for p in sorted((tmp_path / "run").glob("uav*-stats.json"))]
     assert len(overrides) == N and sorted(overrides) == [0] * (N - 1) + [1], overrides
+    counters = json.loads((tmp_path / "run" / f"uav{uav}-stats.json").read_text())["counters"]
+    assert counters.get("pilot_overrides") == 1 and counters.get("pilot_returns") == 1
+    assert f"UAV{uav}: guided again; flying the slot" in texts, texts
+    log = (tmp_path / "run" / f"uav{uav}.log").read_text()
+    assert "the pilot switched the vehicle to guided (station)" in log  # offboard's start
 
 
 # -- MAVProxy: a mission in AUTO, on the ground link through the router -------------------
