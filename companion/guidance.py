@@ -29,6 +29,7 @@ from typing import Any, Protocol
 from companion.messages import setpoint_msg
 from fleettrack.core import models
 from fleettrack.core.follower import Follower
+from fleettrack.core.formation import Formation
 from fleettrack.core.types import Estimate
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink.geo import Home
@@ -161,3 +162,14 @@ def guidance_of(name: str, uav: int, altitude_m: float, home: Home, global_setpo
 
 
 GUIDANCE_KINDS = ("setpoints", "follow")
+
+
+def check_fleet(name: str, n_uavs: int, radius_m: float, dt_s: float,
+                altitude_m: float = 20.0) -> None:
+    """What `guidance_of` refuses, for every member of a fleet `fleettrack up` starts (its
+    companions fly ArduCopter at `--altitude`'s default): ValueError in one line, before
+    any process starts."""
+    formation = Formation(n_uavs, radius_m)
+    for uav in range(1, n_uavs + 1):
+        guidance_of(name, uav, altitude_m, Home(0.0, 0.0), False, formation.slot_offset(uav),
+                    0, "ardupilot", dt_s)

@@ -350,6 +350,8 @@ class FleetSpec:
     links: str = "hub"
     """How neighbour messages travel: "hub" (through the simulator) or "direct" (each
     companion to its neighbours, from the run's loopback fleet file, `fleet_file`)."""
+    guidance: str = "setpoints"
+    """How every companion flies its slot (`python -m companion --guidance`)."""
 
     @property
     def fleet_file(self) -> Path:
@@ -376,6 +378,8 @@ class FleetSpec:
             a += ["--realtime", str(self.realtime)]
         if self.links == "direct":
             a += ["--links", "direct", "--fleet-file", str(self.fleet_file)]
+        if self.guidance != "setpoints":
+            a += ["--guidance", self.guidance]
         return a + list(self.extra_companion_args)
 
     def _mqtt_args(self) -> list[str]:

@@ -299,3 +299,57 @@ def test_a_companion_flies_its_slot_in_follow_mode(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr
     score = json.loads((tmp_path / "score.json").read_text())
     assert score["uavs"][0]["formation_median_m"] < 3.0, score["uavs"][0]
+
+
+# -- fleettrack up --guidance follow ------------------------------------------------------
+
+
+def _three(tmp_path: Path, radius_m: float | None = None) -> Path:
+    """The nominal scenario with three followers (and another formation radius)."""
+    text = (ROOT / "scenarios" / "nominal.toml").read_text().replace("uavs = 8", "uavs = 3")
+    if radius_m is not None:
+        text = text.replace("radius_m = 30.0", f"radius_m = {radius_m}")
+    path = tmp_path / "three.toml"
+    path.write_text(text)
+    return path
+
+
+def test_up_refuses_a_follow_fleet_it_cannot_fly_in_one_line(tmp_path: Path) -> None:
+    """A slot beyond FOLL_OFS_*: one line naming what to fix, and nothing started."""
+    out = tmp_path / "run"
+    done = subprocess.run(
+        [sys.executable, "-m", "fleettrack", "up", str(_three(tmp_path, radius_m=150.0)),
+         "--guidance", "follow", "--out", str(out), "--gcs", "none", "--mqtt", "none",
+         "--quiet"], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--guidance follow" in lines[0] and "FOLL_OFS" in lines[0], lines
+    assert not out.exists()
+    helped = subprocess.run([sys.executable, "-m", "fleettrack", "up", "--help"],
+                            capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert "--guidance {setpoints,follow}" in helped.stdout
+
+
+@pytest.mark.fleet
+@pytest.mark.timeout(120)
+def test_up_flies_every_companion_in_follow_mode(tmp_path: Path) -> None:
+    """`fleettrack up --guidance follow`: every companion gets the guidance, and each
+    simulated ArduCopter flies FOLLOW on FOLLOW_TARGET near its slot."""
+    out = tmp_path / "run"
+    done = subprocess.run(
+        [sys.executable, "-m", "fleettrack", "up", str(_three(tmp_path)), "--guidance",
+         "follow", "--duration", "40", "--speed", "8", "--out", str(out), "--gcs", "none",
+         "--mqtt", "none", "--realtime", "off", "--quiet"],
+        capture_output=True, text=True, cwd=ROOT, timeout=110)
+    assert done.returncode == 0, done.stderr[-2000:]
+    autopilots = json.loads((out / "sim-stats.json").read_text())["autopilots"]
+    assert sorted(autopilots) == ["1", "2", "3"], autopilots
+    for uav, ap in autopilots.items():
+        assert ap["mode"] == "FOLLOW", (uav, ap)
+        assert ap["counters"]["follow_target"] >= 300, (uav, ap)
+    scored = subprocess.run([sys.executable, "-m", "fleettrack", "score", str(out), "--json",
+                             str(tmp_path / "score.json")], capture_output=True, text=True,
+                            cwd=ROOT, timeout=60)
+    assert scored.returncode == 0, scored.stderr
+    uavs = json.loads((tmp_path / "score.json").read_text())["uavs"]
+    assert len(uavs) == 3 and all(u["formation_median_m"] < 3.0 for u in uavs), uavs

@@ -90,6 +90,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "emulates loss, latency and CN faults) or direct (each companion "
                         "sends to its neighbours itself, from the run's fleet.toml; "
                         "docs/direct-links.md)")
+    parser.add_argument("--guidance", choices=("setpoints", "follow"), default="setpoints",
+                        help="how every companion flies its slot: setpoints (default: "
+                        "SET_POSITION_TARGET every step in GUIDED) or follow (the fused "
+                        "estimate as FOLLOW_TARGET at the step rate, the slot as FOLL_OFS_*, "
+                        "in ArduCopter's FOLLOW mode; docs/follow-mode.md)")
     parser.add_argument("--target-from", default=None, metavar="TLOG",
                         help="fly a real capture's position stream as the target")
     parser.add_argument("--target-sysid", type=int, default=None,
@@ -181,6 +186,9 @@ def run(args: argparse.Namespace) -> int:
         scenario = load_scenario(args.scenario)
         check_positive("--duration", args.duration)
         check_flight(scenario, args.duration)  # as python -m sim and -m companion check it
+        from companion.guidance import check_fleet
+
+        check_fleet(args.guidance, scenario.n_uavs, scenario.radius_m, scenario.dt_s)
         gcs = None if args.gcs.lower() == "none" else parse_udp(args.gcs, "--gcs")
         check_positive("--speed", args.speed, allow_none=False)
         if not 0 <= args.gcs_stations <= MAX_STATIONS:
@@ -240,6 +248,7 @@ def run(args: argparse.Namespace) -> int:
         signing_key=Path(args.signing_key) if args.signing_key else None,
         lockstep=not args.no_lockstep, target_from=args.target_from,
         target_sysid=args.target_sysid, realtime=realtime, links=args.links,
+        guidance=args.guidance,
     )
     from dataclasses import replace
 
