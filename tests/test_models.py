@@ -183,7 +183,7 @@ def test_adaptive_levels_follow_the_target_and_inflate_the_covariance() -> None:
     q = np.array(model.q_modes)
     assert still.mu[q <= 0.011].sum() > 0.8 and moving.mu[q >= 0.99].sum() > 0.8
     infl = moving.inflation()
-    np.testing.assert_allclose(infl, (moving.q_last - 1e-6) * models.cv_unit(dt))
+    np.testing.assert_allclose(infl, (moving.q_last - model.q_modes[0]) * models.cv_unit(dt))
     M = len(model.q_modes)
     assert model.adaptation(x0, P0).mu.tolist() == [1.0 / M] * M  # nothing known at first
     assert models.ConstantVelocity(1.0).adaptation(x0, P0) is None

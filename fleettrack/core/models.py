@@ -163,12 +163,13 @@ def velocity_of(model: MotionModel, x: FloatArray, dt: float) -> tuple[float, fl
     return float((x_next[0] - x[0]) / dt), float((x_next[1] - x[1]) / dt)
 
 
-ADAPTIVE_Q_MODES: tuple[float, ...] = tuple(10.0 ** (e / 4.0) for e in range(-24, 5))
-"""The adaptive model's white-acceleration PSDs (m^2/s^3): four a decade from 1e-6 to 10,
+ADAPTIVE_Q_MODES: tuple[float, ...] = tuple(10.0 ** (e / 4.0) for e in range(-16, 5))
+"""The adaptive model's white-acceleration PSDs (m^2/s^3): four a decade from 1e-4 to 10,
 from a vehicle holding station to a multicopter's stops and reversals (the filter uses
 their probability-weighted mean). Neighbouring levels a quarter decade apart predict
 alike, so the belief moves between them on a few observations and follows a manoeuvre's
-onset; a decade apart, it lagged there (docs/adaptive-model.md)."""
+onset; a decade apart, it lagged there. Levels below 1e-4 let a hovering multicopter's
+fleet estimate grow overconfident before it moves off (docs/adaptive-model.md)."""
 ADAPTIVE_SOJOURN_S = 40.0
 """Mean time the adaptive model's noise level stays put before it moves to a neighbouring
 one. Shorter keeps every level's probability up (a quiet target's estimate then carries

@@ -326,7 +326,12 @@ def axis_ops(model: models.MotionModel) -> AxisOps:
 class BatchModes:
     """`models.ModeProbabilities` on arrays: one belief and one bank of per-level CV
     filters per (run, follower), levels first ((M, AXES, *shape) for the bank), in the
-    closed forms of `CVOps`."""
+    closed forms of `CVOps`.
+
+    A bank's covariance does not depend on the observations, only on which were used
+    and their variances. While both axes start alike and see equal variances, their
+    covariances stay equal, so the bank keeps one axis of them ((M, 1, *shape)) and the
+    means broadcast against it; the first step whose axes differ makes it two."""
 
     def __init__(self, model: models.AdaptiveCV, prior: tuple[Vec, Sym]) -> None:
         self.model = model
@@ -336,20 +341,30 @@ class BatchModes:
         shape = x[0].shape[1:]
         self.ops = CVOps(self.q_modes.reshape((M,) + (1,) * x[0].ndim))  # type: ignore[arg-type]
         self.x: Vec = tuple(np.broadcast_to(a, (M, *a.shape)).copy() for a in x)
-        self.P: Sym = tuple(np.broadcast_to(a, (M, *a.shape)).copy() for a in P)
+        alike = all(np.array_equal(a[0], a[1]) for a in P)
+        kept = tuple(a[:1] if alike else a for a in P)
+        self.P: Sym = tuple(np.broadcast_to(a, (M, *a.shape)).copy() for a in kept)
         self.mu = np.full((M, *shape), 1.0 / M)
         self.q_last = np.full(shape, float(model.q_modes[0]))
         self.dt_last = 0.0
 
     def step(self, z: np.ndarray, var: np.ndarray, use: np.ndarray, dt: float) -> None:
         """`advance` with observations z of variances var ((AXES, *shape)) where `use`."""
+        shared = self.P[0].shape[1] == 1
+        if shared and not np.array_equal(var[0], var[1]):
+            self.P = tuple(np.repeat(p, models.AXES, axis=1) for p in self.P)
+            shared = False
+        r = var[:1] if shared else var
         x, P = self.ops.predict(self.x, self.P, dt)
         if use.any():
             y = z - x[0]
-            s = P[0] + var
-            ll = -0.5 * (np.log(s) + y * y / s).sum(axis=1)
+            s = P[0] + r
+            if shared:
+                ll = -0.5 * (models.AXES * np.log(s[:, 0]) + (y * y).sum(axis=1) / s[:, 0])
+            else:
+                ll = -0.5 * (np.log(s) + y * y / s).sum(axis=1)
             self.mu = np.where(use, models.mode_weights(self.mu, ll), self.mu)
-            ux, uP = self.ops.update(x, P, z, var)
+            ux, uP = self.ops.update(x, P, z, r)
             x, P = where_vec(use, ux, x), where_vec(use, uP, P)
         self.x, self.P = x, P
         self.mu = models.mode_transition(self.mu, self.model.leave_probability(dt))
