@@ -3,8 +3,9 @@
     .venv/bin/python benchmarks/bench_adaptive.py                 # 50 runs per setting
     .venv/bin/python benchmarks/bench_adaptive.py --runs 20 --json A.json
 
-For each target (the ArduSub capture flown by scenarios/real-flight.toml, the other shared
-capture by the same file, and the manoeuvre, turns and gaps paths by their own files), the
+For each target (the ArduSub capture flown by scenarios/real-flight.toml, the public copter
+capture tests/data/dronekit_copter_flight.tlog and any --capture by the same file over
+their whole length, and the manoeuvre, turns and gaps paths by their own files), the
 scenario is flown by `evaluate()` (what `fleettrack montecarlo` runs) with only its
 `target.model` (and `q_a`) changed, same seed, same runs:
 (a) CV at each `q_a` of the scan (0.001 .. 10, half decades): the fleet's mean follower
@@ -38,6 +39,8 @@ SCAN = tuple(10.0 ** (e / 2.0) for e in range(-6, 3))
 LOW = (1e-4, 1e-5, 1e-6)  # below the goal's scan: what CV gains where the adaptive model goes
 TARGETS = {
     "ardusub (real-flight.toml)": ("real-flight", DATA / "ardusub_small.tlog"),
+    "copter (real-flight.toml)": ("real-flight",
+                                  ROOT / "tests" / "data" / "dronekit_copter_flight.tlog"),
     "manoeuvre": ("manoeuvre", None),
     "turns": ("turns", None),
     "gaps": ("gaps", None),
@@ -65,9 +68,14 @@ def main() -> int:
     ap.add_argument("--paper-runs", type=int, default=200)
     ap.add_argument("--only", default=None, help="one target name of the table")
     ap.add_argument("--json", default=None, metavar="PATH")
+    ap.add_argument("--capture", action="append", default=[], metavar="TLOG",
+                    help="another capture to fly with real-flight.toml (repeatable)")
     args = ap.parse_args()
     rows = []
-    for name, (stem, capture) in TARGETS.items():
+    targets = dict(TARGETS)
+    targets.update({f"{Path(c).stem} (real-flight.toml)": ("real-flight", Path(c))
+                    for c in args.capture})
+    for name, (stem, capture) in targets.items():
         if args.only and args.only != name:
             continue
         base = load_scenario(ROOT / "scenarios" / f"{stem}.toml")
@@ -78,6 +86,9 @@ def main() -> int:
                 print(f"{name}: {capture} not found, skipped")
                 continue
             cap = capture_truth(str(capture), base, None)
+            if abs(cap.capture_s - base.duration_s) > 1.0:  # the whole capture, as the file's
+                base = dataclasses.replace(base, duration_s=float(int(cap.capture_s)))
+                cap = capture_truth(str(capture), base, None)
             truth, gaps = cap.truth, cap.gaps_s
         scan = {}
         for q in SCAN:
