@@ -363,9 +363,13 @@ class BatchModes:
                 ll = -0.5 * (models.AXES * np.log(s[:, 0]) + (y * y).sum(axis=1) / s[:, 0])
             else:
                 ll = -0.5 * (np.log(s) + y * y / s).sum(axis=1)
-            self.mu = np.where(use, models.mode_weights(self.mu, ll), self.mu)
             ux, uP = self.ops.update(x, P, z, r)
-            x, P = where_vec(use, ux, x), where_vec(use, uP, P)
+            if use.all():  # every follower observed: nothing to keep of the prediction
+                self.mu = models.mode_weights(self.mu, ll)
+                x, P = ux, uP
+            else:
+                self.mu = np.where(use, models.mode_weights(self.mu, ll), self.mu)
+                x, P = where_vec(use, ux, x), where_vec(use, uP, P)
         self.x, self.P = x, P
         self.mu = models.mode_transition(self.mu, self.model.leave_probability(dt))
         self.q_last = models.level_of(self.mu, self.q_modes)
