@@ -22,7 +22,11 @@ TIMESYNC replies reach A only, and telemetry and STATUSTEXT, which the simulator
 sends on every link, reach each station once. The configured outputs (`--gcs`, which
 may only listen, as QGroundControl does) share the fleet socket's link. At most
 `MAX_STATION_LINKS` stations get their own link; more share the outputs' (counted,
-`stations_over_limit`).
+`stations_over_limit`). A station silent for `peer_timeout_s` (wall s, 30 by default,
+as the simulator's `--peer-timeout`; stations send HEARTBEAT at 1 Hz) is forgotten:
+its upstream socket is closed and its per-link state freed (counted,
+`stations_expired`), so the simulator's link to it expires in turn; a station that
+talks again gets a fresh link. The configured outputs never expire.
 
 The bytes are passed on unchanged, so each vehicle's sequence counter on the
 ground link reaches every station intact (MAVProxy `link` shows the real loss).
@@ -39,6 +43,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import selectors
 import socket
 import threading
@@ -59,6 +64,9 @@ Addr = tuple[str, int]
 MAX_STATION_LINKS = 32
 """Stations with an upstream link of their own (each one socket); more share the outputs'."""
 
+PEER_TIMEOUT_S = 30.0
+"""A station silent this long (wall s) loses its link, as at the simulator's ground port."""
+
 
 @dataclass(frozen=True, slots=True)
 class Link:
@@ -72,17 +80,20 @@ class Routes:
     """Who gets a packet, and which upstream link (a local port) serves which station.
 
     `shared` is the fleet socket's port: the link of the outputs and of stations beyond
-    `max_links`; a station paired with `pair` has an upstream port of its own."""
+    `max_links`; a station paired with `pair` has an upstream port of its own. Time is an
+    argument (`heard_from`, `expire`): a station silent for `peer_timeout_s` is forgotten."""
 
     own_messages: bool = False
     shared: int = 0
     max_links: int = MAX_STATION_LINKS
+    peer_timeout_s: float = PEER_TIMEOUT_S
     systems: dict[int, set[Addr]] = field(default_factory=dict)
     fleet: dict[Addr, None] = field(default_factory=dict)
     ground: dict[Link, None] = field(default_factory=dict)
     outputs: set[Link] = field(default_factory=set)
     upstream: dict[Link, int] = field(default_factory=dict)  # station -> its upstream port
     station_at: dict[int, Link] = field(default_factory=dict)  # upstream port -> station
+    heard: dict[Link, float] = field(default_factory=dict)  # station -> last heard (s)
     counters: Counter[str] = field(default_factory=Counter)
 
     def add(self, link: Link) -> None:
@@ -111,6 +122,27 @@ class Routes:
         self.upstream[station] = port
         self.station_at[port] = station
 
+    def heard_from(self, station: Link, now_s: float) -> None:
+        """Station `station` sent a packet that was taken at `now_s`; outputs never expire."""
+        if station.side == "ground" and station not in self.outputs:
+            self.heard[station] = now_s
+
+    def expire(self, now_s: float) -> list[int]:
+        """Forget the stations silent for more than `peer_timeout_s` at `now_s`: no more
+        packets to them, their per-link state dropped; the upstream ports they held are
+        returned (their sockets to close). One that talks again is a new station."""
+        gone = [s for s, t in self.heard.items() if now_s - t > self.peer_timeout_s]
+        freed: list[int] = []
+        for station in gone:
+            del self.heard[station]
+            self.ground.pop(station, None)
+            port = self.upstream.pop(station, None)
+            if port is not None:
+                self.station_at.pop(port, None)
+                freed.append(port)
+            self.counters["stations_expired"] += 1
+        return freed
+
     def route(self, src: Link, sysid: int, name: str, target_system: int) -> list[Link]:
         """The links one packet goes to."""
         self.add(src)
@@ -134,12 +166,13 @@ class UdpRouter:
     """The fleet side on `fleet_sock` (the simulator sends there; replies go to the sender),
     the ground on `ground_sock`, to `outputs` and to whoever sends to it, and on each of
     `station_ports` (bound here, on `host`); each station's own upstream socket is opened
-    here when its first packet is taken."""
+    here when its first packet is taken, and closed once it is silent for `peer_timeout_s`."""
 
     def __init__(self, fleet_sock: socket.socket, outputs: list[Addr],
                  ground_sock: socket.socket | None = None, own_messages: bool = False,
                  listen_port: int = 0, signing_key: bytes | None = None,
-                 station_ports: Sequence[int] = (), host: str = "127.0.0.1"):
+                 station_ports: Sequence[int] = (), host: str = "127.0.0.1",
+                 peer_timeout_s: float = PEER_TIMEOUT_S):
         self.fleet_sock = fleet_sock
         self._own_ground = ground_sock is None
         self.ground_sock = ground_sock or socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -160,7 +193,8 @@ class UdpRouter:
             self._close_owned()
             raise
         self.station_ports = [s.getsockname()[1] for s in self._owned]
-        self.routes = Routes(own_messages, shared=self._port(fleet_sock))
+        self.routes = Routes(own_messages, shared=self._port(fleet_sock),
+                             peer_timeout_s=peer_timeout_s)
         for addr in outputs:
             self.routes.add_output(Link("ground", addr, self._port(self.ground_sock)))
         self.signing = signing_key is not None
@@ -216,7 +250,22 @@ class UdpRouter:
                     except OSError:
                         continue
                     self.on_datagram(key.data[0], data, addr, key.data[1])
+            self._expire(sel, time.monotonic())
         sel.close()
+
+    def _expire(self, sel: selectors.BaseSelector, now_s: float) -> None:
+        """Close the upstream sockets of the stations silent for the peer timeout."""
+        for port in self.routes.expire(now_s):
+            side, sock = self._socks.pop(port)
+            if port in self._new:
+                self._new.remove(port)
+            else:
+                with contextlib.suppress(KeyError, ValueError):
+                    sel.unregister(sock)
+            self._owned.remove(sock)
+            sock.close()
+            log.info("station on port %d silent for %.0f s: its link is closed", port,
+                     self.routes.peer_timeout_s)
 
     def stats(self) -> dict[str, Any]:
         """Routing counters, the stations with a link of their own and, per side, what the
@@ -250,7 +299,9 @@ class UdpRouter:
         msg: Any
         now_s = time.time() if self.signing else None  # signing: refuse stale new streams
         msgs = self._codec[side].decode(data, now_s=now_s)
-        if msgs and self.routes.needs_upstream(src):  # refused packets open no link
+        if msgs and side == "ground":  # refused packets open no link and keep none
+            self.routes.heard_from(src, time.monotonic())
+        if msgs and self.routes.needs_upstream(src):
             self._open_upstream(src)
         for msg in msgs:
             name = msg.get_type()
@@ -290,6 +341,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--station", type=int, action="append", default=[], metavar="PORT",
                    help="a station port: each station that sends here gets its own link "
                    "(streams, replies) to the fleet; repeatable")
+    p.add_argument("--peer-timeout", type=float, default=PEER_TIMEOUT_S, metavar="S",
+                   help="a station silent this long (wall s) loses its link; one that talks "
+                   "again gets a new one (default %(default)g; --out never expires)")
     p.add_argument("--own-messages", action="store_true",
                    help="pass the project's FLEET_* messages to the ground too")
     p.add_argument("--signing-key", default=None, metavar="FILE",
@@ -297,6 +351,8 @@ def main(argv: list[str] | None = None) -> int:
                    "not signed with it, on both sides")
     a = p.parse_args(argv)
     from fleettrack.runtime import load_signing_key
+    if not (math.isfinite(a.peer_timeout) and a.peer_timeout > 0):
+        p.error(f"--peer-timeout must be a finite number > 0, got {a.peer_timeout:g}")
     try:
         outs = [parse_udp(o, "--out") for o in a.out]
         key = load_signing_key(a.signing_key)
@@ -309,7 +365,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--fleet-port {a.fleet_port}: {exc.strerror}")
     try:
         router = UdpRouter(fleet, outs, own_messages=a.own_messages, listen_port=a.listen,
-                           signing_key=key, station_ports=a.station)
+                           signing_key=key, station_ports=a.station,
+                           peer_timeout_s=a.peer_timeout)
     except OSError as exc:
         fleet.close()
         p.error(f"--listen/--station: {exc.strerror}")
