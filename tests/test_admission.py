@@ -278,7 +278,7 @@ def test_the_gate_is_named_where_it_cannot_run(tmp_path):
     text = (ROOT / "scenarios" / "nominal.toml").read_text()
     gated = tmp_path / "gated.toml"
     gated.write_text(text.replace("[fdi]", "[fdi]\nneighbour_gate_alpha = 1e-6", 1))
-    assert "Monte Carlo" in str(unsupported(load_scenario(gated)))
+    assert unsupported(load_scenario(gated)) is None  # the Monte Carlo engine runs it
     relay = tmp_path / "relay.toml"
     relay.write_text((ROOT / "scenarios" / "relay-16.toml").read_text().replace(
         "[fdi]", "[fdi]\nneighbour_gate_alpha = 1e-6", 1))

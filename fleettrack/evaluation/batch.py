@@ -21,6 +21,7 @@ import numpy as np
 from fleettrack.core.fdi import TIME_EPS_S, chain_pairs, quorum
 from fleettrack.core.radio import LATE, OK, QUEUE, RadioQueues
 from fleettrack.evaluation import algebra as al
+from fleettrack.evaluation.batch_gate import ROUND_CLAIMS, BatchGate
 from fleettrack.evaluation.batch_rules import BATCH_RULES, BatchContext, own_posterior
 from fleettrack.mavlink.wiresize import estimate_frame_bytes
 from fleettrack.scenario import Scenario
@@ -42,6 +43,9 @@ class BatchResult:
     P: np.ndarray | None = None  # (K, R, N, n, n)
     # a scenario with a radio: per run and follower, `RADIO_COUNTS` (5, R, N)
     radio: np.ndarray | None = None
+    # with the consistency gate (`fdi.neighbour_gate_alpha`): (K, R, N, D) the neighbour
+    # slots each follower has flagged for estimates it refused (`batch_gate`)
+    gated: np.ndarray | None = None
 
 
 RADIO_COUNTS = ("messages", "bytes", "queue", "late", "lost")
@@ -62,10 +66,6 @@ def empty_result(K: int, R: int, N: int, D: int, radio: bool = False) -> BatchRe
 
 def unsupported(scenario: Scenario) -> str | None:
     """Why the batch engine cannot run `scenario` (a setting it does not model), or None."""
-    if scenario.fdi.neighbour_gate_alpha:
-        return ("fdi.neighbour_gate_alpha: the Monte Carlo engine does not model the "
-                "neighbour consistency gate; fly the scenario live (`fleettrack up`), "
-                "or leave the gate off")
     if scenario.sensor.relative:
         return ("sensor.kind \"bearing\": the Monte Carlo engine models position sensors "
                 "only; run the per-follower reference (benchmarks/bench_bearing.py)")
@@ -169,6 +169,26 @@ def run_batch(world: World, record: bool = False,
     assert out.lost is not None and out.reinit is not None
     out_lost, out_reinit = out.lost, out.reinit
     rec: list[tuple[al.Vec, al.Sym]] = []
+    gate_th = fdi.neighbour_gate
+    gate = BatchGate(gate_th, sides, R, N) if gate_th is not None else None
+    claim = ROUND_CLAIMS.get(rule) if rounds > 0 else None
+    if gate is not None:
+        if out.gated is None:
+            out = replace(out, gated=np.zeros((K, R, N, D), dtype=bool))
+        assert out.gated is not None
+        out_gated = out.gated.transpose(0, 3, 1, 2)  # written per step as (D, R, N)
+        if rule == "icf":
+            fuser.consistency = gate.check
+
+    def gate_first_round() -> None:
+        # the step's first-round messages through the gate, before anyone reads them
+        if gate is None:
+            return
+        gate.trust(isolated, lost)
+        if claim is not None:
+            lx, lP = own_posterior(ops, x, P, z, use, var_n if claim == "var_n" else var)
+            gate.own(lx, lP)
+            gate.check(0, lx[0], lP[0] * N if claim == "var_n" else lP[0])
 
     force = _InForce(sides, slot_ok) if in_range is not None else None
     radio = _Radio(sc, nbl, sides, R) if sc.radio is not None else None
@@ -197,6 +217,8 @@ def run_batch(world: World, record: bool = False,
             else:
                 for stage in range(rounds):
                     radio.gate(stage, fuser.round_bytes(stage))
+        if gate is not None:
+            out_gated[k] = gate.begin(t, link, linkf)
 
         # -- timeouts (LOC: own observations; CN: anything from a neighbour) --
         last_obs = np.where(delivered, t, last_obs)
@@ -211,6 +233,22 @@ def run_batch(world: World, record: bool = False,
         slot = k % W
         if neighbour_test:
             use = delivered & ~isolated
+            # -- lost track: the own observation against the own prediction, windowed;
+            # the sensor vouched for by the last round's neighbour windows --
+            lit = delivered & ~isolated
+            rl = z - x[0]
+            dl2 = rl * rl / (P[0] + var)
+            lwin_vals[slot] = np.where(lit, dl2[0] + dl2[1], 0.0)
+            lwin_present[slot] = lit
+            lcount = lwin_present.sum(axis=0)
+            lready = lcount >= min_samples
+            lalarm = lready & (lwin_vals.sum(axis=0) > lost_th[lcount])
+            reinit = lit & lalarm & ~own_suspect
+            if reinit.any():
+                lwin_vals[:, reinit] = 0.0
+                lwin_present[:, reinit] = 0
+            lost = np.where(reinit, True, np.where(lost & lready & ~lalarm, False, lost))
+            gate_first_round()
             # -- own observation against the neighbours' of this step (NeighbourObservationTest):
             # a neighbour's is known when its first-round message came in, its last final was
             # of the previous step (its prior) and it fused an observation --
@@ -256,21 +294,6 @@ def run_batch(world: World, record: bool = False,
                     & ~any_pair_alarm)
             next_isolated = np.where(isolated, keep,
                                      counts & (n_alarm >= q) & inside_ok & inside_any)
-            # -- lost track: the own observation against the own prediction, windowed;
-            # the sensor vouched for by the last round's neighbour windows --
-            lit = delivered & ~isolated
-            rl = z - x[0]
-            dl2 = rl * rl / (P[0] + var)
-            lwin_vals[slot] = np.where(lit, dl2[0] + dl2[1], 0.0)
-            lwin_present[slot] = lit
-            lcount = lwin_present.sum(axis=0)
-            lready = lcount >= min_samples
-            lalarm = lready & (lwin_vals.sum(axis=0) > lost_th[lcount])
-            reinit = lit & lalarm & ~own_suspect
-            if reinit.any():
-                lwin_vals[:, reinit] = 0.0
-                lwin_present[:, reinit] = 0
-            lost = np.where(reinit, True, np.where(lost & lready & ~lalarm, False, lost))
             # vouched for: a majority of own windows ready and calm (NeighbourObservationTest)
             vouch = (ready[:D] & (stat[:D] <= clear_th[count[:D]])).sum(axis=0)
             own_suspect = vouch < q
@@ -296,6 +319,7 @@ def run_batch(world: World, record: bool = False,
             any_alarm = alarm.any(axis=0)
             isolated = np.where(isolated, any_alarm, all_alarm)
             use = delivered & ~isolated
+            gate_first_round()
 
         if modes is not None:  # the process-noise estimate's turn (`TrackFilter.adapt`)
             modes.step(z, var, use, dt)
@@ -328,6 +352,10 @@ def run_batch(world: World, record: bool = False,
         if radio is not None:  # the finals: a byte more where a fault flag is up
             flagged = isolated | out_loc[k] | out_cn[k].any(axis=0)
             radio.gate(rounds, np.where(flagged, radio.final_bytes, radio.final_bytes - 1))
+
+        if gate is not None:  # the finals through the gate
+            gate.own(x, P)
+            gate.check(rounds, x[0], P[0])
 
         # -- who heard whom this step (any stage), and the finals received --
         heard = link.any(axis=0)  # (D, R, N)

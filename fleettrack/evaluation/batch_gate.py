@@ -1,0 +1,91 @@
+"""The neighbour consistency gate (`core.admission`) in the batch engine.
+
+It computes what a follower's `receive` does with `fdi.neighbour_gate_alpha` set, on the
+engine's arrays: a neighbour's message whose estimate cannot be of the target the own
+estimate tracks (`admission.inconsistent`: the position difference's chi-square statistic
+against the sum of the two covariances, over the gate's threshold) is refused as a lost
+link is (not fused, not heard for the CN timeout, not kept as the neighbour's final) and
+its sender is flagged at the follower's next step, cleared once `CLEAR_AFTER_S` passed
+without a refusal (`NeighbourAdmission.verdicts`). The follower asks only while its own
+estimate is trusted: its sensor not isolated, its track not lost.
+
+The engine steps in lockstep, as the per-follower reference does: every message a
+follower takes is of its own step's time, so no estimate is predicted. The axes are
+independent (per-axis covariances), so the statistic is the sum of the two axes'.
+
+What each rule's round messages claim (`admission.claimed_state`): under ICF, stage 0
+the local posterior (an update with var / N) with N times its covariance, a later stage
+the consensus state (x, C) so far, the own filter the local posterior meanwhile; under
+CI, the local posterior; lagsum's (and relay's) carry no estimate; every rule's final is
+the published estimate.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fleettrack.core.admission import CLEAR_AFTER_S
+from fleettrack.evaluation import algebra as al
+
+ROUND_CLAIMS: dict[str, str] = {"icf": "var_n", "ci": "var"}
+"""Rules whose round messages are estimates: the sensor variance of the local posterior
+the own filter holds during the rounds (`BatchContext.var_n` or `var`)."""
+
+
+class BatchGate:
+    """Every follower's consistency gate for each neighbour slot, and the flags it raised.
+
+    Per step: `begin` (the flags, as the step's verdicts leave them), `trust` (who asks),
+    then for each stage whose messages are estimates `own` (the receivers' estimate) and
+    `check` (the senders' claims), which takes the refused messages off the step's links
+    in place."""
+
+    def __init__(self, threshold: float, sides: tuple[np.ndarray, ...], R: int, N: int):
+        D = len(sides)
+        self.threshold = threshold
+        self.sides = sides
+        self.flagged = np.zeros((D, R, N), dtype=bool)
+        self.new = np.zeros((D, R, N), dtype=bool)  # refused since the last step's begin
+        self.last = np.full((D, R, N), -np.inf)  # the step time of the last refusal
+        self.refused = np.zeros((R, N), dtype=np.int64)  # messages refused per receiver
+        self.trusted = np.ones((R, N), dtype=bool)
+        self._own: tuple[np.ndarray, np.ndarray] | None = None
+        self._link = np.empty(0, dtype=bool)
+        self._linkf = np.empty(0)
+        self._t = 0.0
+
+    def begin(self, t: float, link: np.ndarray, linkf: np.ndarray) -> np.ndarray:
+        """Step t's flags (D, R, N): the neighbours refused in the last step flagged, those
+        without a refusal for `CLEAR_AFTER_S` cleared; `link` (S, D, R, N) and its floats
+        are the step's link decisions, which `check` gates in place."""
+        self.flagged |= self.new
+        self.new[...] = False
+        self.flagged &= t - self.last < CLEAR_AFTER_S
+        self._t, self._link, self._linkf = t, link, linkf
+        return self.flagged
+
+    def trust(self, isolated: np.ndarray, lost: np.ndarray) -> None:
+        """Who asks from now on in this step: a follower whose own estimate is trusted."""
+        self.trusted = ~isolated & ~lost
+
+    def own(self, x: al.Vec, P: al.Sym) -> None:
+        """The receivers' own estimate (their filter's state while the messages arrive)."""
+        self._own = (x[0], P[0])
+
+    def check(self, stage: int, cx: np.ndarray, cP: np.ndarray) -> None:
+        """Stage `stage`'s messages claim position `cx` with variance `cP` (A, R, N, by
+        sender): refuse, on each link that delivered, those beyond the threshold."""
+        assert self._own is not None
+        ox, oP = self._own
+        link = self._link[stage]
+        for side, src in enumerate(self.sides):
+            d = np.take(cx, src, axis=-1) - ox
+            stat = d * d / (oP + np.take(cP, src, axis=-1))
+            bad = link[side] & self.trusted & (stat[0] + stat[1] > self.threshold)
+            if not bad.any():
+                continue
+            link[side] &= ~bad
+            self._linkf[stage, side] = link[side]
+            self.new[side] |= bad
+            self.last[side] = np.where(bad, self._t, self.last[side])
+            self.refused += bad
