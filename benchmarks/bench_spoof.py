@@ -1,7 +1,7 @@
 """Spoofing: forged observations and neighbour estimates at 10x the real rate, signing on and off.
 
     PYTHONPATH=. .venv/bin/python benchmarks/bench_spoof.py [--scenario scenarios/nominal.toml]
-        [--duration 30] [--speed 2]
+        [--duration 30] [--speed 2] [--gate-alpha 1e-6]
 
 An attacker on loopback sends every companion, ten times per simulation step, forged
 FOLLOW_TARGET packets with the companion's own sensor ids (system i, component 100) and
@@ -12,9 +12,12 @@ the truth, and offsets it by 10 m; the forged estimates claim a small covariance
 With signing on it also sends the forgeries signed with a wrong key and replays signed
 packets captured in an earlier run of the same fleet.
 
-Four runs, same seed: clean and attacked, signing off and on. Printed: per-follower RMSE
-(t >= score_from) and its change, the FDI verdicts raised under attack, and the
-companions' codec counters (what was received, what was rejected and why).
+Six runs, same seed: clean and attacked, signing on, signing off, and signing off with
+the neighbour consistency gate (`[fdi] neighbour_gate_alpha`, `--gate-alpha`; 0 leaves
+those two out). Printed: per-follower RMSE (t >= score_from) and its change, the FDI
+verdicts raised under attack (the first flag of a forged neighbour, SENSOR with a peer,
+and when), and the companions' codec and core counters (what was received, what was
+rejected and why).
 `Attacker` is reused by tests/test_security.py.
 """
 
@@ -214,13 +217,35 @@ def verdicts(out: Path) -> Counter[str]:
     return Counter(f"{k.name}:{st.name}" for _t, _r, k, st, _s, _p in run.verdicts)
 
 
+def first_neighbour_flag_s(out: Path) -> float | None:
+    """When a follower first flagged a neighbour (a SENSOR verdict on another uav), or None."""
+    from fleettrack.evaluation.runlog import load_run
+
+    run = load_run(out / "run.tlog")
+    times = [float(t) for t, r, k, st, subj, _p in run.verdicts
+             if k.name == "SENSOR" and st.name == "DETECTED" and subj != r]
+    return min(times) if times else None
+
+
+def gated_copy(scenario: Path, alpha: float, into: Path) -> Path:
+    """`scenario` with `[fdi] neighbour_gate_alpha = alpha`, written into `into`."""
+    text = scenario.read_text()
+    line = f"neighbour_gate_alpha = {alpha!r}"
+    text = text.replace("[fdi]\n", f"[fdi]\n{line}\n", 1) if "[fdi]\n" in text \
+        else f"{text}\n[fdi]\n{line}\n"
+    path = into / scenario.name
+    path.write_text(text)
+    return path
+
+
 def codec_totals(out: Path, n: int) -> Counter[str]:
     total: Counter[str] = Counter()
     for i in range(1, n + 1):
         st = json.loads((out / f"uav{i}-stats.json").read_text())
         total.update({k: v for k, v in st["codec"].items() if v})
         total.update({f"core.{k}": v for k, v in st["core"].items()
-                      if k == "messages_foreign" and v})
+                      if k in ("messages_foreign", "messages_implausible",
+                               "messages_inconsistent") and v})
         total.update({f"node.{k}": v for k, v in st["counters"].items()
                       if k in ("foreign", "late", "rejected") and v})
     return total
@@ -231,20 +256,29 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenario", type=Path, default=REPO / "scenarios" / "nominal.toml")
     p.add_argument("--duration", type=float, default=30.0)
     p.add_argument("--speed", type=float, default=2.0)
+    p.add_argument("--gate-alpha", type=float, default=1e-6, metavar="ALPHA",
+                   help="the consistency gate's alpha for the gated pair of runs "
+                   "(default %(default)g; 0: no gated runs)")
     a = p.parse_args(argv)
+    if not 0.0 <= a.gate_alpha <= 0.5:
+        p.error(f"--gate-alpha must be in [0, 0.5], got {a.gate_alpha:g}")
     sc = load_scenario(a.scenario)
     score_from = min(sc.score_from_s, a.duration / 3)
     results: dict[str, dict] = {}
+    runs = [("clean, signing on", True, False), ("attacked, signing on", True, True),
+            ("clean, signing off", False, False), ("attacked, signing off", False, True)]
+    if a.gate_alpha:
+        runs += [("clean, signing off, gate", False, False),
+                 ("attacked, signing off, gate", False, True)]
     with tempfile.TemporaryDirectory() as tmp:
         key_file = Path(tmp) / "fleet.key"
         key_file.write_text(os.urandom(32).hex())
+        gated = gated_copy(a.scenario, a.gate_alpha, Path(tmp)) if a.gate_alpha else None
         replays: list[bytes] = []
-        for name, signed, attack in (("clean, signing on", True, False),
-                                     ("attacked, signing on", True, True),
-                                     ("clean, signing off", False, False),
-                                     ("attacked, signing off", False, True)):
+        for name, signed, attack in runs:
             out = Path(tmp) / name.replace(", ", "-").replace(" ", "_")
-            spec = FleetSpec(scenario=a.scenario, n=sc.n_uavs, out_dir=out, speed=a.speed,
+            scenario = gated if name.endswith("gate") and gated is not None else a.scenario
+            spec = FleetSpec(scenario=scenario, n=sc.n_uavs, out_dir=out, speed=a.speed,
                              duration_s=a.duration, base_port=free_base_port(sc.n_uavs),
                              gcs=None, signing_key=key_file if signed else None)
             kw = None
@@ -253,6 +287,7 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.monotonic()
             codes, sent = fly_attacked(spec, kw)
             results[name] = {"rmse": rmse_per_uav(out, score_from), "verdicts": verdicts(out),
+                             "flagged_s": first_neighbour_flag_s(out),
                              "codec": codec_totals(out, sc.n_uavs), "sent": sent,
                              "codes": codes, "wall_s": time.monotonic() - t0}
             if name == "clean, signing on":
@@ -276,15 +311,19 @@ def _report(results: dict[str, dict], score_from: float) -> None:
         t.add_row(str(u + 1), *(f"{results[k]['rmse'][u]:.3f}" for k in names))
     t.add_row("mean", *(f"{np.nanmean(results[k]['rmse']):.3f}" for k in names))
     con.print(t)
-    for signed in ("on", "off"):
-        clean = np.array(results[f"clean, signing {signed}"]["rmse"])
-        hit = np.array(results[f"attacked, signing {signed}"]["rmse"])
+    for case in ("signing on", "signing off", "signing off, gate"):
+        if f"clean, {case}" not in results:
+            continue
+        clean = np.array(results[f"clean, {case}"]["rmse"])
+        hit = np.array(results[f"attacked, {case}"]["rmse"])
         change = (hit / clean - 1.0) * 100
-        con.print(f"signing {signed}: RMSE change under attack: mean {np.nanmean(change):+.1f} %,"
+        con.print(f"{case}: RMSE change under attack: mean {np.nanmean(change):+.1f} %,"
                   f" worst {np.nanmax(change):+.1f} %")
     for name in names:
         r = results[name]
-        con.print(f"[bold]{name}[/]: exit {r['codes']}, wall {r['wall_s']:.0f} s")
+        flag = r["flagged_s"]
+        con.print(f"[bold]{name}[/]: exit {r['codes']}, wall {r['wall_s']:.0f} s, first "
+                  f"neighbour flagged at {'-' if flag is None else f'{flag:.1f} s'}")
         con.print(f"  attacker sent: {dict(r['sent'])}")
         con.print(f"  FDI verdicts: {dict(r['verdicts'])}")
         con.print(f"  companions' codec and node counters: {dict(r['codec'])}")
