@@ -108,7 +108,7 @@ def test_tight_gate_in_the_engine_equals_the_core_and_leaves_honest_runs_alone()
     assert not flags.any()
     world = generate(sc, 2, SEED)
     on, off = run_batch(gated_world(world, 1e-6), record=True), run_batch(world, record=True)
-    np.testing.assert_array_equal(on.x, off.x)
+    np.testing.assert_allclose(on.x, off.x, rtol=1e-12, atol=1e-12)  # (rounding only)
     assert on.sensor[:, :, 2].any()
 
 

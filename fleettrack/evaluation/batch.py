@@ -21,7 +21,7 @@ import numpy as np
 from fleettrack.core.fdi import TIME_EPS_S, chain_pairs, quorum
 from fleettrack.core.radio import LATE, OK, QUEUE, RadioQueues
 from fleettrack.evaluation import algebra as al
-from fleettrack.evaluation.batch_gate import ROUND_CLAIMS, BatchGate
+from fleettrack.evaluation.batch_gate import ROUND_CLAIMS, BatchGate, LaterRoundsGated
 from fleettrack.evaluation.batch_rules import BATCH_RULES, BatchContext, own_posterior
 from fleettrack.mavlink.wiresize import estimate_frame_bytes
 from fleettrack.scenario import Scenario
@@ -133,9 +133,16 @@ def run_batch(world: World, record: bool = False,
     )
     nbr = al.Gather(sides)
     modes = al.batch_modes(sc.model(), (x, P))
+    gate_th = fdi.neighbour_gate
+    gate = BatchGate(gate_th, sides, R, N) if gate_th is not None else None
+    claim = ROUND_CLAIMS.get(rule) if rounds > 0 else None
+    rule_nbr = nbr
+    if gate is not None and rule == "icf":  # its later rounds gated as it gathers them
+        rule_nbr = LaterRoundsGated(sides, gate, ops, o)
+        uniform = False  # (each stage's links read after the gate, never skipped)
     fuser = BATCH_RULES[rule](BatchContext(ops, o, N, R, D, rounds, sides, w_slot, uniform,
                                            eps, var, var_n, (x, P), sc.dt_s, graph.hops(),
-                                           nbr, sc.fusion.lags))
+                                           rule_nbr, sc.fusion.lags))
 
     last_obs = np.zeros((R, N))
     last_heard = np.zeros((D, R, N))
@@ -169,16 +176,11 @@ def run_batch(world: World, record: bool = False,
     assert out.lost is not None and out.reinit is not None
     out_lost, out_reinit = out.lost, out.reinit
     rec: list[tuple[al.Vec, al.Sym]] = []
-    gate_th = fdi.neighbour_gate
-    gate = BatchGate(gate_th, sides, R, N) if gate_th is not None else None
-    claim = ROUND_CLAIMS.get(rule) if rounds > 0 else None
     if gate is not None:
         if out.gated is None:
             out = replace(out, gated=np.zeros((K, R, N, D), dtype=bool))
         assert out.gated is not None
         out_gated = out.gated.transpose(0, 3, 1, 2)  # written per step as (D, R, N)
-        if rule == "icf":
-            fuser.consistency = gate.check
 
     def gate_first_round() -> None:
         # the step's first-round messages through the gate, before anyone reads them
@@ -219,6 +221,8 @@ def run_batch(world: World, record: bool = False,
                     radio.gate(stage, fuser.round_bytes(stage))
         if gate is not None:
             out_gated[k] = gate.begin(t, link, linkf)
+            if isinstance(rule_nbr, LaterRoundsGated):
+                rule_nbr.calls = 0
 
         # -- timeouts (LOC: own observations; CN: anything from a neighbour) --
         last_obs = np.where(delivered, t, last_obs)

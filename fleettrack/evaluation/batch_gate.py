@@ -15,7 +15,9 @@ independent (per-axis covariances), so the statistic is the sum of the two axes'
 
 What each rule's round messages claim (`admission.claimed_state`): under ICF, stage 0
 the local posterior (an update with var / N) with N times its covariance, a later stage
-the consensus state (x, C) so far, the own filter the local posterior meanwhile; under
+the consensus state (x, C) so far (`LaterRoundsGated`: ICF's mirror gathers each later
+stage's messages through it, which hands them to the gate before the rule reads the
+stage's links), the own filter the local posterior meanwhile; under
 CI, the local posterior; lagsum's (and relay's) carry no estimate; every rule's final is
 the published estimate.
 """
@@ -89,3 +91,26 @@ class BatchGate:
             self.new[side] |= bad
             self.last[side] = np.where(bad, self._t, self.last[side])
             self.refused += bad
+
+
+class LaterRoundsGated(al.Gather):
+    """The neighbour gather ICF's mirror (`batch_rules.ICFBatch`) is given when the gate is
+    on: it gathers a step's stages in order, each slot in turn (`calls`, reset at each
+    step's begin, counts them), and the first gather of a stage after the first hands that
+    stage's messages (in information form: v, then V) to the gate, which takes the refused
+    ones off the stage's links before the rule reads them. (The engine gates stage 0
+    itself, before the sensor test reads its links.)"""
+
+    def __init__(self, sides: tuple[np.ndarray, ...], gate: BatchGate, ops: al.AxisOps,
+                 o: int) -> None:
+        super().__init__(sides)
+        self.gate, self.ops, self.o = gate, ops, o
+        self.calls = 0
+
+    def gather(self, a: np.ndarray, side: int, out: np.ndarray | None = None) -> np.ndarray:
+        stage = self.calls // len(self.sides)
+        self.calls += 1
+        if side == 0 and stage > 0:
+            C = self.ops.inv(tuple(a[self.o:]))
+            self.gate.check(stage, self.ops.matvec(C, tuple(a[:self.o]))[0], C[0])
+        return super().gather(a, side, out)

@@ -79,9 +79,6 @@ class BatchRule:
     def __init__(self, ctx: BatchContext) -> None:
         self.ctx = ctx
         self.gate: Callable[[int, np.ndarray | int], None] | None = None
-        # the consistency gate (`batch_gate.BatchGate.check`): a later round's messages,
-        # as their claimed positions and variances, before they are read
-        self.consistency: Callable[[int, np.ndarray, np.ndarray], None] | None = None
 
     def round_bytes(self, stage: int) -> np.ndarray | int:
         """Bytes on the wire of each follower's round message: one FLEET_ESTIMATE (its
@@ -137,12 +134,8 @@ class ICFBatch(BatchRule):
                 break  # the last round's result is published, not sent on
             # what a neighbour reconstructs from the next (x, C) message
             mC = ops.inv(V)
-            mx = ops.matvec(mC, v)
             mV = ops.inv(mC, out=tuple(sent[o:]))
-            ops.matvec(mV, mx, out=tuple(sent[:o]))
-            if self.consistency is not None:  # (it may take messages off the links)
-                self.consistency(stage + 1, mx[0], mC[0])
-                whole = np.asarray(linkf.all(axis=(2, 3))) if c.uniform else None
+            ops.matvec(mV, ops.matvec(mC, v), out=tuple(sent[:o]))
             msg = sent  # read by the next stage's gathers before it is written again
         Cf = ops.inv(V)
         return ops.matvec(Cf, v), al.scale(1.0 / N, Cf)
