@@ -327,7 +327,7 @@ class CompanionNode:
                     self.counters["foreign"] += 1
             elif name == "GLOBAL_POSITION_INT" and src == self.cfg.target_sysid:
                 self._observation(lambda m, h: mc.observation_from_global_position_int(
-                    m, h, self.var), msg, now)
+                    m, h, self.var), msg, now, source="target")
             elif name == "FLEET_SYNC" and src == ids.GROUND_SYSTEM:
                 tr.sync(msg.time_usec / 1e6, msg.stage)
             elif name == "TUNNEL" and src == ids.GROUND_SYSTEM:
@@ -350,14 +350,15 @@ class CompanionNode:
             tr.pump()
         self._flush()
 
-    def _observation(self, convert: Any, msg: Any, now: float) -> None:
+    def _observation(self, convert: Any, msg: Any, now: float, source: str = "sensor"
+                     ) -> None:
         try:
             obs = convert(msg, self.home)
         except ValueError:
             self.counters["rejected"] += 1
             return
         if obs is not None:  # None: a detection still waiting for its pose
-            self.tracking.observation(obs, now)
+            self.tracking.observation(obs, now, source)
 
     def _on_autopilot(self, name: str, msg: Any, now: float) -> None:
         if name == "ATTITUDE" and self.detector is not None:

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from companion import clock as clk
+from fleettrack.core.admission import OneObservationPerInstant
 from fleettrack.core.follower import Follower
 from fleettrack.core.kalman import predict_state
 from fleettrack.core.limits import ahead_max_s
@@ -131,6 +132,7 @@ class Tracking:
         self.follower = self._new_follower(0.0)
         # (observation, wall time in)
         self.pending: list[tuple[Observation | Detection, float]] = []
+        self.instants = OneObservationPerInstant()  # one observation per instant
         self.counters: collections.Counter[str] = (
             collections.Counter() if counters is None else counters)
         self.links_in_force = links_in_force
@@ -163,7 +165,10 @@ class Tracking:
 
     # -- inputs -----------------------------------------------------------------
 
-    def observation(self, obs: Observation | Detection, now: float) -> None:
+    def observation(self, obs: Observation | Detection, now: float,
+                    source: str = "sensor") -> None:
+        """An observation from `source` (the sensor, or a target's own position stream);
+        two different ones of one instant refuse it whole (`observations_conflicting`)."""
         c = self.clock
         if isinstance(c, clk.FreeClock):
             if c.saw(obs.t_s, now):
@@ -172,6 +177,13 @@ class Tracking:
             self.counters["late"] += 1  # its step is already under way: not fused as new
             return
         self.counters["observations"] += 1
+        if isinstance(obs, Observation) and not self.instants.take(obs.t_s, obs.z_m,
+                                                                   obs.var_m2, source):
+            kept = [(o, w) for o, w in self.pending if not (
+                isinstance(o, Observation) and self.instants.contested(o.t_s, source))]
+            self.counters["observations_conflicting"] += 1 + len(self.pending) - len(kept)
+            self.pending = kept
+            return
         if not self.free:
             self.pending.clear()  # lockstep: the step takes the latest, at its own time
         self.pending.append((obs, now))
@@ -274,6 +286,7 @@ class Tracking:
         self._timer_key = None
         self.follower = self._new_follower(t_s)
         self.pending.clear()
+        self.instants = OneObservationPerInstant()
         self._early.clear()
         self.parts = self._assemblers()  # the old run's newest steps are gone
         self._out.append(Restarted(t_s))
@@ -334,6 +347,7 @@ class Tracking:
         """Lockstep: the observation of this tick. Free: every one taken by t_s, carried
         to t_s along the filter's prediction and combined."""
         self._obs_wall = None
+        self.instants.forget(t_s - MAX_OBSERVATION_AGE_S - 1.0)
         if not self.free:
             pending = self.pending[0] if self.pending else None
             self.pending.clear()

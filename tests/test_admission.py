@@ -526,3 +526,18 @@ def load_scenario_text(tmp_path, text: str):
     p = tmp_path / "four.toml"
     p.write_text(text)
     return load_scenario(p)
+
+
+def test_one_observation_per_instant_refuses_a_contested_instant_whole():
+    from fleettrack.core.admission import OneObservationPerInstant
+
+    g = OneObservationPerInstant()
+    var = (9.0, 9.0)
+    assert g.take(0.1, (1.0, 2.0), var) and g.take(0.1, (1.0, 2.0), var)  # a repeat
+    assert not g.take(0.1, (11.0, 2.0), var) and g.contested(0.1)
+    assert not g.take(0.1, (1.0, 2.0), var)  # the real one too, from now on
+    assert g.take(0.1, (11.0, 2.0), var, source="target")  # another source's instant
+    assert g.take(0.2, (1.0, 2.0), var) and not g.contested(0.2)
+    assert not g.take(0.2, (1.0, 2.0), (1.0, 1.0))  # a different variance differs too
+    g.forget(0.15)
+    assert not g.contested(0.1) and g.take(0.1, (5.0, 5.0), var) and g.contested(0.2)

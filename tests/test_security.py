@@ -198,6 +198,50 @@ def test_companion_takes_observations_only_from_its_sensor_and_the_target(tmp_pa
     assert node.follower.counters.steps == 1
 
 
+def test_a_forged_beacon_of_the_own_sensor_refuses_its_instant(tmp_path) -> None:
+    """An unsigned forger on the sensor's ids (system i, component 100) sends believable
+    FOLLOW_TARGET, 10 m off and stamped for the step as the real one is: two observations
+    of one instant, which cannot both be true; neither is used (whichever came first),
+    each is counted, and a sensor that stays contested is flagged LOC. A repeat of the
+    same observation, or the target's own position of that instant, is no conflict."""
+    node = _node(tmp_path, uav=1)
+    home = Home(node.sc.home.lat_deg, node.sc.home.lon_deg, node.sc.home.alt_m)
+    sensor = mc.Codec(1, ids.SENSOR_COMPONENT)
+    forger = mc.Codec(1, ids.SENSOR_COMPONENT)
+
+    def ft(t_s: float, east: float) -> object:
+        lat, lon, alt = home.from_enu(east, 2.0, 0.0)
+        return mc.follow_target_msg(t_s, lat, lon, alt, (9.0, 9.0))
+
+    def tick(t_s: float) -> bytes:
+        return mc.Codec(1, ids.AUTOPILOT_COMPONENT).encode(
+            mc.dialect.MAVLink_local_position_ned_message(round(t_s * 1000), 0, 0, 0, 0, 0, 0))
+
+    dt = node.sc.dt_s
+    t = dt
+    real = sensor.encode(ft(t, 1.0))
+    _feed(node, [real, real, tick(t)])  # a repeat: the same observation, used
+    assert node.follower.counters.observations_used == 1
+    assert node.counters["observations_conflicting"] == 0
+    steps = int(node.sc.fdi.loc_timeout_s / dt) + 2
+    for k in range(2, 2 + steps):  # the forgery first or last: the instant is refused
+        t = k * dt
+        first, second = (forger.encode(ft(t, 11.0)), sensor.encode(ft(t, 1.0)))
+        if k % 2:
+            first, second = second, first
+        _feed(node, [first, second, forger.encode(ft(t, 11.0)), tick(t)])
+    assert node.follower.counters.observations_used == 1
+    assert node.counters["observations_conflicting"] == 3 * steps
+    assert node.follower.loc.active  # flagged: no usable observation for loc_timeout_s
+    t = (2 + steps) * dt
+    lat, lon, alt = home.from_enu(5.0, 2.0, 0.0)
+    target = mc.Codec(ids.TARGET_SYSTEM, ids.TARGET_COMPONENT).encode(
+        mc.global_position_int_msg(t, lat, lon, alt))
+    _feed(node, [sensor.encode(ft(t, 1.0)), target, tick(t)])  # two sources: no conflict
+    assert node.counters["observations_conflicting"] == 3 * steps
+    assert node.follower.counters.observations_used == 2
+
+
 def test_companion_takes_estimates_only_from_its_fleet_neighbours(tmp_path) -> None:
     node = _node(tmp_path, uav=1)  # ring of 4: neighbours 4 and 2
     x = np.array([1.0, 2.0, 8.0, 6.0])

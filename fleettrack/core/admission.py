@@ -175,3 +175,47 @@ class NeighbourAdmission:
                 out.append(Verdict(t_s, self.reporter, FaultKind.SENSOR,
                                    VerdictState.CLEARED, j, j))
         return out
+
+
+class OneObservationPerInstant:
+    """A sensor says one thing about one instant: two different observations stamped with
+    the same time cannot both be true, and the one that came first need not be the real
+    one (a forger on the sensor's ids, in an unsigned fleet, sends many per step). Such an
+    instant is refused whole: every observation of it, before and after, is dropped, so the
+    follower goes without one (its LOC detector flags a sensor that keeps being contested).
+    A repeat of the same observation is no conflict. Instants are kept per `source` (the
+    sensor, a target's own position stream) and by the wire's millisecond; `forget` drops
+    those long past."""
+
+    def __init__(self) -> None:
+        self._seen: dict[tuple[str, int], tuple[tuple[float, float], tuple[float, float]]] = {}
+        self._contested: set[tuple[str, int]] = set()
+
+    @staticmethod
+    def _key(t_s: float, source: str) -> tuple[str, int]:
+        return source, round(t_s * 1000.0)
+
+    def take(self, t_s: float, z_m: tuple[float, float], var_m2: tuple[float, float],
+             source: str = "sensor") -> bool:
+        """True if this observation may be used: the first of its instant, or a repeat."""
+        key = self._key(t_s, source)
+        if key in self._contested:
+            return False
+        seen = self._seen.get(key)
+        if seen is None:
+            self._seen[key] = (z_m, var_m2)
+            return True
+        if seen == (z_m, var_m2):
+            return True
+        self._contested.add(key)
+        return False
+
+    def contested(self, t_s: float, source: str = "sensor") -> bool:
+        """Whether the instant `t_s` of `source` has had two different observations."""
+        return self._key(t_s, source) in self._contested
+
+    def forget(self, before_s: float) -> None:
+        """Drop the instants before `before_s` (their steps are over)."""
+        edge = round(before_s * 1000.0)
+        self._seen = {k: v for k, v in self._seen.items() if k[1] >= edge}
+        self._contested = {k for k in self._contested if k[1] >= edge}
