@@ -247,7 +247,8 @@ def codec_totals(out: Path, n: int) -> Counter[str]:
                       if k in ("messages_foreign", "messages_implausible",
                                "messages_inconsistent") and v})
         total.update({f"node.{k}": v for k, v in st["counters"].items()
-                      if k in ("foreign", "late", "rejected") and v})
+                      if k in ("foreign", "late", "rejected", "observations_conflicting")
+                      and v})
     return total
 
 
