@@ -19,6 +19,10 @@ upper bound of the difference's covariance whatever the two estimates share), te
 chi-square level 1 - alpha. A message beyond it is refused and its sender flagged as
 above. The follower asks only while its own estimate is trusted: its sensor not isolated,
 its track not lost.
+
+A sensor's own observations are held to one rule (`OneObservationPerInstant`, which the
+companion applies): one instant, one observation; an instant with two different ones
+from one source is refused whole.
 """
 
 from __future__ import annotations
