@@ -77,6 +77,7 @@ class Attacker:
     replays: Sequence[bytes] = ()
     rate_factor: int = RATE_FACTOR
     offset_m: float = OFFSET_M
+    estimates: bool = True  # False: forge the sensors' FOLLOW_TARGET only
     sent: Counter[str] = field(default_factory=Counter)
     stop: threading.Event = field(default_factory=threading.Event)
 
@@ -112,7 +113,7 @@ class Attacker:
         for i in range(1, n + 1):
             ft = mc.follow_target_msg(t, lat, lon, alt, (var, var))
             out.append((i, (i, ids.SENSOR_COMPONENT), ft))
-            for j in ring_neighbours(i, n):
+            for j in ring_neighbours(i, n) if self.estimates else ():
                 for stage in (0, FINAL_STAGE):
                     C = P * (n if stage == 0 else 1)
                     est = mc.estimate_to_msg(Estimate(j, t, stage, x.copy(), C))

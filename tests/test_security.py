@@ -74,6 +74,25 @@ def attacked_signed(setup, clean_signed, tmp_path_factory: pytest.TempPathFactor
     return out, codes, sent, len(replays)
 
 
+@pytest.mark.fleet
+def test_forged_beacons_in_an_unsigned_fleet_are_refused_not_tracked(setup, tmp_path) -> None:
+    """Believable FOLLOW_TARGET on every follower's sensor ids, 10 m off the truth, ten
+    per step, in an unsigned fleet: each contested instant is refused whole and counted
+    (no forged observation is fused; the step goes without one), and the followers do
+    not follow the forged target."""
+    _, scenario = setup
+    spec = fleet_spec(tmp_path, scenario=scenario, duration_s=DURATION_S, speed=SPEED,
+                      extra_sim_args=WAIT_FOR_ALL)
+    codes, sent = fly_attacked(spec, {"estimates": False})
+    assert all(c == 0 for c in codes.values()), codes
+    assert sent["forged"] > 0
+    conflicting = sum(_stats(tmp_path, f"uav{i}-stats.json")["counters"].get(
+        "observations_conflicting", 0) for i in range(1, N + 1))
+    assert conflicting > 0
+    for r in rmse_per_uav(tmp_path, SCORE_FROM_S):
+        assert r < 2.0, r  # the forged target is 10 m away
+
+
 def _stats(out: Path, name: str) -> dict:
     return json.loads((out / name).read_text())
 
