@@ -23,7 +23,9 @@ On a bare Debian machine with no standard input, as root:
    follower within 20 % of the Monte Carlo figure (computed from the start,
    beside the daemon and the images), both faults detected;
 6. run 2, a compose project of its own that comes up as soon as run 1 is taken
-   down: nominal.toml; uav5's container is stopped mid-flight and started
+   down, on direct links (docker/compose.direct.yaml over the hub file: fixed
+   container addresses, the fleet file; the simulator must forward 0):
+   nominal.toml; uav5's container is stopped mid-flight and started
    again: both its ring neighbours must flag it (CN) within 1 s of its last
    estimate, the score shows its gap, and it rejoins (estimates again, the
    neighbours clear it);
@@ -64,6 +66,7 @@ from typing import Any
 
 from ci_base import (
     ABORT,
+    DIRECT_FILE,
     FLEET_PROCESSES,
     IMAGE,
     PROJECT,
@@ -173,7 +176,8 @@ def flights(tools: Tools, args: argparse.Namespace, work: Path, report: Report,
                   pool.submit(_in_background, report, "the image's versions",
                               check_image_versions, tools, report)]
     paper = Compose(tools, base, broker, work, PROJECT, RUNS_VOLUME)
-    restart = Compose(tools, base, broker, work, PROJECT_RESTART, RUNS_VOLUME_RESTART)
+    restart = Compose(tools, base, broker, work, PROJECT_RESTART, RUNS_VOLUME_RESTART,
+                      overlays=(DIRECT_FILE,))
 
     created: list[concurrent.futures.Future[Any]] = []
 

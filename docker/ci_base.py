@@ -19,6 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 COMPOSE_FILE = ROOT / "docker" / "compose.yaml"
+DIRECT_FILE = ROOT / "docker" / "compose.direct.yaml"  # run 2's overlay: direct links
 DOCKERFILE = ROOT / "docker" / "Dockerfile"
 BROKER_DOCKERFILE = ROOT / "docker" / "broker.Dockerfile"
 

@@ -59,6 +59,8 @@ class Compose:
     project: str
     runs_volume: str
     mqtt_port: int = field(default_factory=free_loopback_port)
+    overlays: tuple[Path, ...] = ()
+    """Compose files laid over docker/compose.yaml (run 2: the direct-links one)."""
 
     def env(self, **settings: str) -> dict[str, str]:
         env = {k: v for k, v in self.tools.env.items() if k not in compose_variables()}
@@ -69,8 +71,8 @@ class Compose:
         return env
 
     def cmd(self, *args: str) -> list[str]:
-        return list(self.tools.wrap([*self.tools.compose, "-p", self.project, "-f",
-                                     str(COMPOSE_FILE), *args]))
+        files = [a for f in (COMPOSE_FILE, *self.overlays) for a in ("-f", str(f))]
+        return list(self.tools.wrap([*self.tools.compose, "-p", self.project, *files, *args]))
 
     def run(self, *args: str, env: dict[str, str], timeout: float = 120,
             check: bool = True, out: IO[str] | None = None) -> subprocess.CompletedProcess[str]:
@@ -394,6 +396,14 @@ def check_restart_run(run_dir: Path, stopped: int, seen: dict[str, float], repor
                  f"estimates again from t={t_back:.1f} s; cleared by "
                  + ", ".join(f"UAV-{r} after {cleared[r]:.2f} s" if r in cleared else
                              f"UAV-{r} never" for r in neighbours))
+    with contextlib.suppress(OSError, ValueError):
+        sim = json.loads((run_dir / "sim-stats.json").read_text())
+        report.figures["run2_sim_links"] = {k: sim.get(k) for k in ("links_kind", "forwarded")}
+    links = report.figures.get("run2_sim_links", {})
+    report.check("run 2 direct links: the simulator forwarded nothing",
+                 links.get("links_kind") == "direct" and links.get("forwarded") == 0,
+                 f"sim-stats.json: links_kind {links.get('links_kind')!r}, forwarded "
+                 f"{links.get('forwarded')!r}")
     sel = t >= 3.0  # past the filters' start-up
     err = np.linalg.norm(run.est_x[sel, :, :2] - run.truth[sel, None, :2], axis=-1)
     others = {i + 1: float(np.sqrt(np.nanmean(err[:, i] ** 2))) for i in range(n)

@@ -300,6 +300,74 @@ def test_the_generated_file_describes_a_fleet_of_n(n: int) -> None:
         assert exit_.value.code == healthy, (n, bound)
 
 
+DIRECT = DOCKER / "compose.direct.yaml"
+DIRECT_FLEET = DOCKER / "fleet-direct.toml"
+
+
+def test_the_direct_overlay_is_the_generators_output(tmp_path: Path) -> None:
+    from tools.compose import render_direct
+
+    overlay, fleet = render_direct(N)
+    assert overlay.encode() == DIRECT.read_bytes()
+    assert fleet.encode() == DIRECT_FLEET.read_bytes()
+    out = tmp_path / "compose.direct.yaml"
+    assert main(["compose", "--direct", "--uavs", str(N), "--out", str(out)]) == 0
+    assert out.read_bytes() == DIRECT.read_bytes()
+    assert (tmp_path / "fleet-direct.toml").read_bytes() == DIRECT_FLEET.read_bytes()
+
+
+@needs_yaml
+@pytest.mark.parametrize("n", [N, 99])
+def test_the_direct_overlay_puts_each_member_at_its_fleet_file_address(n: int) -> None:
+    import ipaddress
+
+    from fleettrack.fleetfile import parse_fleet
+    from tools.compose import render, render_direct
+
+    text, fleet_toml = render_direct(n)
+    import tomllib
+
+    fleet = parse_fleet(tomllib.loads(fleet_toml), n)
+    overlay = interpolate(yaml.safe_load(text), {})
+    base = interpolate(yaml.safe_load(render(n)), {})
+    ipam = overlay["networks"]["fleet"]["ipam"]["config"][0]
+    subnet, dynamic = (ipaddress.ip_network(ipam[k]) for k in ("subnet", "ip_range"))
+    plan = PortPlan(int(DEFAULTS["BASE_PORT"]))
+    assert fleet.recorder == (str(subnet[200]), plan.hub)
+    seen = set()
+    for name in ["sim", *(f"uav{i}" for i in range(1, n + 1))]:
+        svc = overlay["services"][name]
+        addr = svc["networks"]["fleet"]["ipv4_address"]
+        ip = ipaddress.ip_address(addr)
+        # fixed, one each, in the subnet, never where the engine hands out addresses
+        assert ip in subnet and ip not in dynamic and ip != subnet[1] and addr not in seen
+        seen.add(addr)
+        expect = fleet.recorder if name == "sim" else fleet.members[int(name[3:])]
+        assert addr == expect[0], name
+        if name != "sim":
+            assert expect[1] == plan.companion(int(name[3:]))
+        cmd = [str(a) for a in svc["command"]]
+        opts = options(cmd)
+        assert opts["--links"] == "direct" and opts["--fleet-file"] in mount_targets(svc)
+        # the hub file's command, with the two options added: the overlay cannot drift
+        k = cmd.index("--links")
+        assert cmd[:k] + cmd[k + 4:] == [str(a) for a in base["services"][name]["command"]]
+    assert set(overlay["services"]) == {"sim", *(f"uav{i}" for i in range(1, n + 1))}
+
+
+def test_compose_direct_refuses_what_it_cannot_write(capsys: pytest.CaptureFixture[str],
+                                                    tmp_path: Path) -> None:
+    out = str(tmp_path / "o.yaml")
+    for argv, what in ((["--direct"], "--direct writes two files"),
+                       (["--direct", "--direct-subnet", "10.1.2.0/25", "--out", out],
+                        "smaller than a /24"),
+                       (["--direct", "--direct-subnet", "nonsense", "--out", out],
+                        "is not an IPv4 network")):
+        assert main(["compose", *argv]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and what in err[0], err
+
+
 def test_compose_refuses_a_fleet_without_ids(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["compose", "--uavs", "100"]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 DEFAULT_UAVS = 8
 """The committed file's fleet: the paper's eight followers."""
@@ -95,15 +96,7 @@ services:
 
   sim:
     <<: *fleettrack
-    command: [python, -m, sim, --scenario, "${SCENARIO:-scenarios/paper.toml}",
-              --speed, "${SPEED:-10}", --duration, "${DURATION:-120}",
-              --base-port, "${BASE_PORT:-15000}", --bind, 0.0.0.0, --uav-host, "uav{id}",
-              --gcs, "${GCS:-udp:host.docker.internal:14550}",
-              --wait-followers, "${WAIT_FOLLOWERS:-@WAIT@}",
-              --mqtt, "${MQTT_URL:-mqtt://mosquitto:1883}", --fleet, "${FLEET:-default}",
-              --realtime, "${REALTIME:-0}",
-              --out, "/runs/${RUN:-latest}"]
-    environment:
+@SIM_COMMAND@    environment:
       # the entry point scores the run once the simulator has finished
       SCORE_RUN: /runs/${RUN:-latest}
     extra_hosts:
@@ -145,16 +138,25 @@ _HUB_BOUND = "import sys; b = ${BASE_PORT:-15000}; " + _BOUND + "; sys.exit(0 if
 _MOSQUITTO_CONF = (r"printf 'listener 1883\\nallow_anonymous true\\npersistence false\\n' "
                    "> /tmp/fleettrack-mosquitto.conf "
                    "&& exec mosquitto -c /tmp/fleettrack-mosquitto.conf")
+_SIM_COMMAND = """\
+    command: [python, -m, sim, --scenario, "${SCENARIO:-scenarios/paper.toml}",
+              --speed, "${SPEED:-10}", --duration, "${DURATION:-120}",
+              --base-port, "${BASE_PORT:-15000}", --bind, 0.0.0.0, --uav-host, "uav{id}",
+              --gcs, "${GCS:-udp:host.docker.internal:14550}",
+              --wait-followers, "${WAIT_FOLLOWERS:-@WAIT@}",
+              --mqtt, "${MQTT_URL:-mqtt://mosquitto:1883}", --fleet, "${FLEET:-default}",
+              --realtime, "${REALTIME:-0}",@EXTRA@
+              --out, "/runs/${RUN:-latest}"]
+"""
 _DEPENDS = "      uav{i}: {{condition: service_started}}\n"
-_COMPANION = """\
-  uav{i}:
-    <<: *companion
+_COMPANION_COMMAND = """\
     command: [python, -m, companion, --id, "{i}", --scenario, "${{SCENARIO:-scenarios/paper.toml}}",
               --base-port, "${{BASE_PORT:-15000}}", --bind, 0.0.0.0, --sim-host, sim,
               --mqtt, "${{MQTT_URL:-mqtt://mosquitto:1883}}", --fleet, "${{FLEET:-default}}",
-              --realtime, "${{REALTIME:-0}}",
+              --realtime, "${{REALTIME:-0}}",{extra}
               --stats, "/runs/${{RUN:-latest}}/uav{i}-stats.json"]
 """
+_COMPANION = "  uav{i}:\n    <<: *companion\n" + _COMPANION_COMMAND
 
 
 def render(n: int) -> str:
@@ -167,6 +169,7 @@ def render(n: int) -> str:
     from fleettrack.launcher import follower_wait_s
 
     parts = {
+        "@SIM_COMMAND@": _SIM_COMMAND.replace("@EXTRA@", ""),
         "@N@": str(n),
         "@WAIT@": f"{max(30.0, follower_wait_s(n)):g}",  # the companions' start, in parallel
         "@COMPANION_BOUND@": _COMPANION_BOUND,
@@ -174,7 +177,7 @@ def render(n: int) -> str:
         "@BOUND@": _BOUND,
         "@MOSQUITTO_CONF@": _MOSQUITTO_CONF,
         "@DEPENDS@": "".join(_DEPENDS.format(i=i) for i in uavs),
-        "@COMPANIONS@": "".join(_COMPANION.format(i=i) for i in uavs),
+        "@COMPANIONS@": "".join(_COMPANION.format(i=i, extra="") for i in uavs),
     }
     text = _TEMPLATE
     for marker, part in parts.items():
@@ -182,10 +185,125 @@ def render(n: int) -> str:
     return text
 
 
+DIRECT_SUBNET = "172.31.250.0/24"
+"""The overlay's network: fixed container addresses, the fleet file's."""
+DIRECT_FLEET_FILE = "fleet-direct.toml"
+"""The overlay's fleet file, beside it; mounted in each container at `_FLEET_IN`."""
+_FLEET_IN = "/etc/fleettrack/fleet.toml"
+_SIM_HOST_INDEX = 200
+"""The simulator (the recorder) on the subnet's .200; companion i on .(10 + i)."""
+
+_DIRECT_TEMPLATE = r"""# Direct neighbour links for docker/compose.yaml (docs/direct-links.md): each
+# companion sends its neighbour messages straight to its neighbours' addresses,
+# read from the fleet file @FLEET@ (mounted at @FLEET_IN@), and the simulator
+# provides sensors, autopilots and the recorder only (its stats: "forwarded": 0).
+# Every container has a fixed address on @SUBNET@, the fleet file's, so a
+# restarted companion comes back where its neighbours send. Laid over the hub file:
+#
+#   docker compose -f docker/compose.yaml -f docker/compose.direct.yaml up --exit-code-from sim
+#
+# The fleet file is the port plan of BASE_PORT=15000. The scenario's CN and link-loss
+# faults are the hub's, so they are not applied here: cut a link on the network instead.
+# Written by `fleettrack compose --direct --uavs @N@` (tools/compose.py), with the
+# fleet file; tests/test_compose.py checks they agree.
+
+services:
+  sim:
+@SIM_COMMAND@    networks:
+      fleet: {ipv4_address: @SIM_ADDR@}
+    volumes:
+      - ./@FLEET@:@FLEET_IN@:ro
+
+@COMPANIONS@
+networks:
+  fleet:
+    ipam:
+      config:
+        - subnet: @SUBNET@
+          ip_range: @DYNAMIC@
+"""
+
+_DIRECT_COMPANION_EXTRA = f"""
+              --links, direct, --fleet-file, {_FLEET_IN},"""
+_DIRECT_COMPANION_NET = """\
+    networks:
+      fleet: {{ipv4_address: {addr}}}
+    volumes:
+      - ./{fleet}:{inside}:ro
+"""
+
+
+def direct_fleet(n: int, subnet: str = DIRECT_SUBNET) -> Any:
+    """The overlay's fleet file: companion i at the subnet's .(10 + i) on the port plan's
+    companion port, the recorder at the simulator's .200 on the hub port."""
+    from fleettrack.fleetfile import FleetFile
+    from fleettrack.ports import PortPlan
+
+    net = _direct_subnet(subnet)
+    plan = PortPlan()
+    return FleetFile({i: (str(net[10 + i]), plan.companion(i)) for i in range(1, n + 1)},
+                     (str(net[_SIM_HOST_INDEX]), plan.hub))
+
+
+def _direct_subnet(subnet: str) -> Any:
+    import ipaddress
+
+    try:
+        net = ipaddress.IPv4Network(subnet)
+    except ValueError as exc:
+        raise ValueError(f"--direct-subnet {subnet!r} is not an IPv4 network: {exc}") from None
+    if net.num_addresses < 256:
+        raise ValueError(f"--direct-subnet {subnet} is smaller than a /24 (the companions "
+                         "take .11-.109, the simulator .200)")
+    return net
+
+
+def render_direct(n: int, subnet: str = DIRECT_SUBNET) -> tuple[str, str]:
+    """The direct-links overlay's text for `n` followers, and its fleet file's text."""
+    from fleettrack.fleetfile import fleet_text
+
+    render(n)  # the same checks of n
+    fleet = direct_fleet(n, subnet)
+    assert fleet.recorder is not None
+    parts = {
+        "@SIM_COMMAND@": _SIM_COMMAND.replace("@EXTRA@", _DIRECT_COMPANION_EXTRA).replace(
+            "@WAIT@", f"{max(30.0, _wait_s(n)):g}"),
+        "@N@": str(n),
+        "@FLEET@": DIRECT_FLEET_FILE,
+        "@FLEET_IN@": _FLEET_IN,
+        "@SUBNET@": str(_direct_subnet(subnet)),
+        "@SIM_ADDR@": fleet.recorder[0],
+        # the broker's and the tools' addresses (.128-.191): none of the fleet file's
+        "@DYNAMIC@": f"{_direct_subnet(subnet)[128]}/26",
+        "@COMPANIONS@": "".join(
+            f"  uav{i}:\n" + _COMPANION_COMMAND.format(i=i, extra=_DIRECT_COMPANION_EXTRA)
+            + _DIRECT_COMPANION_NET.format(addr=fleet.members[i][0], fleet=DIRECT_FLEET_FILE,
+                                           inside=_FLEET_IN)
+            for i in range(1, n + 1)),
+    }
+    text = _DIRECT_TEMPLATE
+    for marker, part in parts.items():
+        text = text.replace(marker, part)
+    return text, fleet_text(fleet)
+
+
+def _wait_s(n: int) -> float:
+    from fleettrack.launcher import follower_wait_s
+
+    return follower_wait_s(n)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--uavs", type=int, default=DEFAULT_UAVS, metavar="N",
                         help=f"followers: services uav1..uavN (3..99, default {DEFAULT_UAVS}; "
                         "the scenario's fleet.uavs)")
+    parser.add_argument("--direct", action="store_true",
+                        help="write the direct-links overlay instead (laid over the hub file "
+                        f"with a second -f; the committed one is docker/compose.direct.yaml), "
+                        f"and its fleet file {DIRECT_FLEET_FILE} beside --out")
+    parser.add_argument("--direct-subnet", default=DIRECT_SUBNET, metavar="CIDR",
+                        help="--direct: the compose network's subnet, /24 or larger, whose "
+                        f"fixed addresses the fleet file names (default {DIRECT_SUBNET})")
     parser.add_argument("--out", default="-", metavar="FILE",
                         help="where to write it (default '-': standard output); the committed "
                         "file is docker/compose.yaml")
@@ -197,11 +315,18 @@ def run(args: argparse.Namespace) -> int:
     from . import console
 
     try:
-        text = render(args.uavs)
+        if args.direct:
+            text, fleet = render_direct(args.uavs, args.direct_subnet)
+        else:
+            text, fleet = render(args.uavs), None
     except ValueError as exc:
         console.error(str(exc))
         return 2
     if args.out == "-":
+        if fleet is not None:
+            console.error(f"--direct writes two files: name the overlay with --out FILE "
+                          f"(its fleet file {DIRECT_FLEET_FILE} goes beside it)")
+            return 2
         sys.stdout.write(text)
         return 0
     out = Path(args.out)
@@ -209,6 +334,12 @@ def run(args: argparse.Namespace) -> int:
         console.error(f"--out {out} is a directory; name the file, e.g. {out}/compose.yaml")
         return 2
     out.write_text(text)
+    if fleet is not None:
+        (out.parent / DIRECT_FLEET_FILE).write_text(fleet)
+        console.note(f"wrote {out} and {out.parent / DIRECT_FLEET_FILE}: direct links for "
+                     f"{args.uavs} companions (docker compose -f {out.parent}/compose.yaml "
+                     f"-f {out} up --exit-code-from sim)")
+        return 0
     console.note(f"wrote {out}: the simulator, {args.uavs} companions and the broker "
                  f"(docker compose -f {out} up --exit-code-from sim)")
     return 0
