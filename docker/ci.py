@@ -67,6 +67,7 @@ from typing import Any
 from ci_base import (
     ABORT,
     DIRECT_FILE,
+    FLEET,
     FLEET_PROCESSES,
     IMAGE,
     PROJECT,
@@ -107,6 +108,7 @@ from ci_runs import (
     ClockWatch,
     Compose,
     PaperRun,
+    check_broker_access,
     check_paper_run,
     check_restart_run,
     leftovers,
@@ -283,6 +285,10 @@ def flight_restart(tools: Tools, compose: Compose, args: argparse.Namespace, wor
             w = watch
             w.wait("the clock to start", lambda: w.t_s > 0, 600, sim_alive)
             mark("run 2: clock running")
+            access = threading.Thread(target=_in_background, args=(
+                report, "the broker's access check", check_broker_access, tools,
+                ids["mosquitto"], report, f"fleettrack/{FLEET}"))
+            access.start()
             seen["stop_at_s"] = w.wait(f"t={args.stop_at} s", lambda: w.t_s >= args.stop_at,
                                        600, sim_alive)
             tools.d("stop", "-t", "5", uav)  # SIGTERM, as `docker compose stop uav5`
@@ -315,6 +321,7 @@ def flight_restart(tools: Tools, compose: Compose, args: argparse.Namespace, wor
                          f"sim stopped at t={seen['end_at_s']:.1f} s, exited {code}")
             run_dir = compose.read_run(sim, "ci-restart")
             mark("run 2: run read from the volume")
+            access.join()
         # the logs and the teardown beside the checks
         teardown = threading.Thread(target=_logs_and_down, args=(compose, env2, watch, report))
         teardown.start()

@@ -64,7 +64,13 @@ class Compose:
 
     def env(self, **settings: str) -> dict[str, str]:
         env = {k: v for k, v in self.tools.env.items() if k not in compose_variables()}
+        mqtt_env = self.work / f"{self.project}-mqtt.env"
+        if not mqtt_env.exists():  # the bring-up's fresh MQTT passwords, as a user's
+            from tools.compose import write_mqtt_env
+
+            write_mqtt_env(mqtt_env)
         env.update(IMAGE=IMAGE, PYTHON_IMAGE=self.base_image, MQTT_IMAGE=self.broker_image,
+                   MQTT_ENV=str(mqtt_env),
                    RUNS_VOLUME=self.runs_volume, MQTT_HOST_PORT=str(self.mqtt_port), GCS="none",
                    FLEET=FLEET, WAIT_FOLLOWERS="90")
         env.update(settings)
@@ -222,6 +228,32 @@ class PaperRun:
             self.proc.wait()
 
 
+BROKER_OPTIONS = "/tmp/fleettrack-mqtt"  # noqa: S108 - inside the broker's container
+"""Where docker/broker-start.sh leaves the viewer's mosquitto_sub/_pub option files."""
+
+
+def check_broker_access(tools: Tools, broker: str, report: Report, prefix: str) -> None:
+    """The compose broker's users and ACL, from inside its container: an anonymous client
+    is refused at CONNECT, and the viewer's retained publish under the fleet's prefix is
+    dropped (a subscriber finds nothing retained), while the fleet itself publishes (the
+    run's clock is read as the viewer)."""
+    probe = f"{prefix}/acl-probe"
+    anon = tools.d("exec", broker, "mosquitto_sub", "-h", "127.0.0.1", "-p", "1883", "-t",
+                   probe, "-E", "-W", "3", check=False, timeout=30)
+    report.check("run 2 broker refuses an anonymous client", anon.returncode != 0,
+                 f"mosquitto_sub without a user: exit {anon.returncode}, "
+                 f"{(anon.stdout or '').strip()[:80]!r}")
+    viewer = ["exec", "-e", f"XDG_CONFIG_HOME={BROKER_OPTIONS}", broker]
+    pub = tools.d(*viewer, "mosquitto_pub", "-h", "127.0.0.1", "-p", "1883", "-t", probe,
+                  "-r", "-m", "forged", check=False, timeout=30)
+    got = tools.d(*viewer, "mosquitto_sub", "-h", "127.0.0.1", "-p", "1883", "-t", probe,
+                  "-C", "1", "-W", "2", check=False, timeout=30)
+    report.check("run 2 broker drops the viewer's publish (fleet user only)",
+                 pub.returncode == 0 and "forged" not in (got.stdout or ""),
+                 f"viewer published retained (exit {pub.returncode}); a subscriber then got "
+                 f"{(got.stdout or '').strip()[:40]!r}")
+
+
 class ClockWatch:
     """The run's clock and one companion's estimates, from the fleet's broker (read inside
     the broker's container with mosquitto_sub: nothing leaves the compose network). The
@@ -233,7 +265,9 @@ class ClockWatch:
         self.uav_t_s = -1.0  # the companion's latest state message
         self._truth = f"fleettrack/{FLEET}/sim/truth"
         self._state = f"fleettrack/{FLEET}/uav/{uav}/state"
-        self._cmd = [tools.docker, "exec", broker_container, "mosquitto_sub", "-h", "127.0.0.1",
+        # as the broker's viewer, from its option file (docker/broker-start.sh)
+        self._cmd = [tools.docker, "exec", "-e", f"XDG_CONFIG_HOME={BROKER_OPTIONS}",
+                     broker_container, "mosquitto_sub", "-h", "127.0.0.1",
                      "-p", "1883", "-v", "-t", self._truth, "-t", f"fleettrack/{FLEET}/uav/+/state"]
         self._env = tools.env
         self._log_path = log_path  # every message seen, with its time of arrival

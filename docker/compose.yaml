@@ -37,6 +37,9 @@ x-fleettrack: &fleettrack
   networks: [fleet]
   volumes:
     - ${RUNS:-runs}:/runs
+  # the fleet user's MQTT password (FLEETTRACK_MQTT_USERNAME/PASSWORD), written at
+  # bring-up by `fleettrack compose --mqtt-env docker/mqtt.env`: never in a command
+  env_file: ["${MQTT_ENV:-mqtt.env}"]
   restart: "no"
 
 # One companion; each uavN service adds its own command (the id is an argument).
@@ -57,14 +60,22 @@ x-companion: &companion
 services:
   mosquitto:
     image: ${MQTT_IMAGE:-eclipse-mosquitto:2}
-    # anonymous clients on 1883, nothing stored: the ground's view, never the flight path
-    command: [sh, -c, "printf 'listener 1883\\nallow_anonymous true\\npersistence false\\n' > /tmp/fleettrack-mosquitto.conf && exec mosquitto -c /tmp/fleettrack-mosquitto.conf"]
+    # users fleet and viewer with the env file's passwords and the fleet's ACL, no
+    # anonymous client, nothing stored: the ground's view, never the flight path
+    command: [sh, /fleettrack/broker-start.sh]
+    env_file: ["${MQTT_ENV:-mqtt.env}"]
+    environment:
+      FLEET: ${FLEET:-default}
+    volumes:
+      - ./broker-start.sh:/fleettrack/broker-start.sh:ro
     networks: [fleet]
     ports:
       - "127.0.0.1:${MQTT_HOST_PORT:-11883}:1883"
+    # healthy once it takes the viewer's subscription (its option file: the password
+    # in no argument)
     healthcheck:
-      test: [CMD, mosquitto_sub, -h, 127.0.0.1, -p, "1883", -t, "$$SYS/broker/uptime",
-             -C, "1", -W, "3"]
+      test: [CMD, env, XDG_CONFIG_HOME=/tmp/fleettrack-mqtt, mosquitto_sub, -h, 127.0.0.1,
+             -p, "1883", -t, "fleettrack/${FLEET:-default}/sim/status", -E, -W, "3"]
       interval: 5s
       timeout: 5s
       retries: 3

@@ -163,11 +163,21 @@ def check_fleet(cfg: dict, expect: dict[str, str], uavs: list[str] = UAVS) -> No
         for opt in ("--scenario", "--base-port", "--mqtt", "--fleet", "--realtime"):
             assert co[opt] == so[opt], (name, opt, co[opt], so[opt])
         assert co["--stats"] == f"{out}/uav{i}-stats.json"
-    # the broker the fleet is pointed at, anonymous on 1883, when it is the compose one
+    # the broker the fleet is pointed at: its users and ACL from the env file every fleet
+    # process gets too (docker/broker-start.sh), no password in any command
     mosquitto = services["mosquitto"]
     assert str(mosquitto["image"]).startswith("eclipse-mosquitto")
-    conf = " ".join(str(a) for a in mosquitto.get("command", []))
-    assert "listener 1883" in conf and "allow_anonymous true" in conf, conf
+    assert [str(a) for a in mosquitto["command"]] == ["sh", "/fleettrack/broker-start.sh"]
+    assert any(str(v).endswith("broker-start.sh:/fleettrack/broker-start.sh:ro")
+               or (isinstance(v, dict) and v.get("target") == "/fleettrack/broker-start.sh")
+               for v in mosquitto["volumes"]), mosquitto["volumes"]
+    # (the file's env_file; `docker-compose config` shows what it read from it instead)
+    env_files = {name: services[name].get("env_file") or
+                 sorted(k for k in services[name].get("environment", {}) if "MQTT" in k)
+                 for name in ["mosquitto", "sim", *uavs]}
+    assert len({str(v) for v in env_files.values()}) == 1 and all(env_files.values()), env_files
+    for name in fleet_services:
+        assert "PASSWORD" not in " ".join(str(a) for a in services[name]["command"]).upper()
     # one network for all; outputs on the runs volume; every process has a healthcheck
     nets = {name: networks_of(services[name]) for name in fleet_services}
     assert len(set().union(*nets.values())) == 1, nets
@@ -205,6 +215,15 @@ def compose_config(env_over: dict[str, str], *args: str) -> subprocess.Completed
         pytest.skip("docker-compose is not installed")
     env = {k: v for k, v in os.environ.items() if k not in compose_variables()}
     env.update(env_over)
+    if "MQTT_ENV" not in env:  # the env file a bring-up writes (compose reads it in)
+        import atexit
+        import tempfile
+
+        from tools.compose import write_mqtt_env
+
+        where = tempfile.mkdtemp(prefix="compose-env-")
+        atexit.register(shutil.rmtree, where, True)
+        env["MQTT_ENV"] = str(write_mqtt_env(Path(where) / "mqtt.env"))
     return subprocess.run([*cmd, "-f", str(COMPOSE), "config", *args], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=60)
 
@@ -366,6 +385,26 @@ def test_compose_direct_refuses_what_it_cannot_write(capsys: pytest.CaptureFixtu
         assert main(["compose", *argv]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and what in err[0], err
+
+
+def test_compose_mqtt_env_writes_fresh_private_passwords(tmp_path: Path) -> None:
+    from fleettrack.telemetry.credentials import resolve_credentials
+    from tools.compose import VIEWER_PASSWORD_ENV
+
+    env_file = tmp_path / "mqtt.env"
+    seen = []
+    for _ in range(2):  # each bring-up: new passwords, the file replaced, 0600
+        assert main(["compose", "--mqtt-env", str(env_file)]) == 0
+        assert env_file.stat().st_mode & 0o777 == 0o600
+        env = dict(line.split("=", 1) for line in env_file.read_text().splitlines()
+                   if line and not line.startswith("#"))
+        fleet = resolve_credentials(None, env)  # as every fleet process reads it
+        assert fleet is not None and fleet.username == "fleet"
+        assert len(fleet.password) >= 40 and len(env[VIEWER_PASSWORD_ENV]) >= 40
+        assert fleet.password != env[VIEWER_PASSWORD_ENV]
+        seen.append(fleet.password)
+    assert seen[0] != seen[1]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mqtt.env"]  # no temporary left
 
 
 def test_compose_refuses_a_fleet_without_ids(capsys: pytest.CaptureFixture[str]) -> None:

@@ -118,25 +118,70 @@ def test_a_password_in_the_url_is_refused_before_anything_starts(tmp_path: Path)
 # --------------------------------------------------------------------------- embedded broker
 
 
-@pytest.fixture(scope="module", params=["amqtt", "mosquitto"])
+@pytest.fixture(scope="module", params=["amqtt", "mosquitto", "compose"])
 def secured(request: pytest.FixtureRequest,
             tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, BrokerAccess]]:
     """The embedded broker as `fleettrack up` starts it (its own process, the run's users),
-    and mosquitto with the same users and ACL (an external broker set up alike)."""
+    mosquitto with the same users and ACL (an external broker set up alike), and the
+    compose fleet's broker (docker/broker-start.sh, run natively on loopback)."""
     access = create_broker_access(tmp_path_factory.mktemp("run") / "mqtt", "default")
+    if request.param in ("mosquitto", "compose") and find_mosquitto() is None:
+        if os.environ.get("CI"):
+            pytest.fail("mosquitto binary missing but CI is set (apt-get install mosquitto)")
+        pytest.skip("mosquitto binary not installed")
     if request.param == "mosquitto":
-        if find_mosquitto() is None:
-            if os.environ.get("CI"):
-                pytest.fail("mosquitto binary missing but CI is set (apt-get install mosquitto)")
-            pytest.skip("mosquitto binary not installed")
         with MosquittoProcess(access=access) as m:
             yield m.url, access
+        return
+    if request.param == "compose":
+        yield from _compose_broker(access)
         return
     broker = start_embedded_broker(access=access)
     try:
         yield broker.url, access
     finally:
         broker.stop()
+
+
+def _compose_broker(access: BrokerAccess) -> Iterator[tuple[str, BrokerAccess]]:
+    """docker/broker-start.sh as the compose file starts it, with the passwords of
+    `access` in its environment (as the env file gives them), on a free loopback port."""
+    import shutil
+    import tempfile
+
+    from fleettrack.telemetry.broker import free_port, wait_ready
+    from tools.compose import VIEWER_PASSWORD_ENV
+
+    port = free_port()
+    files = Path(tempfile.mkdtemp(prefix="compose-broker-"))  # its own: made private
+    fleet, viewer = access.fleet_credentials, access.viewer_credentials
+    env = {"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "FLEET": access.fleet,
+           USERNAME_ENV: fleet.username, PASSWORD_ENV: fleet.password,
+           VIEWER_PASSWORD_ENV: viewer.password, "FLEETTRACK_MQTT_DIR": str(files),
+           "MQTT_LISTEN_PORT": str(port), "MQTT_LISTEN_HOST": "127.0.0.1"}
+    binary = find_mosquitto()
+    assert binary is not None
+    env["PATH"] = f"{Path(binary).parent}:{env['PATH']}"
+    log = files.parent / f"{files.name}.log"
+    with open(log, "wb") as out:
+        proc = subprocess.Popen(["sh", str(REPO / "docker" / "broker-start.sh")], env=env,
+                                stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT)
+    try:
+        assert wait_ready("127.0.0.1", port, 10.0, alive=lambda: proc.poll() is None,
+                          credentials=fleet), log.read_text()
+        # the passwords are hashed for the broker, and in none of its arguments
+        assert fleet.password not in (files / "passwd").read_text()
+        assert viewer.password.encode() not in Path(f"/proc/{proc.pid}/cmdline").read_bytes()
+        yield f"mqtt://127.0.0.1:{port}", access
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        shutil.rmtree(files, ignore_errors=True)
+        log.unlink(missing_ok=True)
 
 
 async def wait_until(pred: Callable[[], bool], timeout_s: float = 5.0, what: str = "") -> None:

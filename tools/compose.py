@@ -61,6 +61,9 @@ x-fleettrack: &fleettrack
   networks: [fleet]
   volumes:
     - ${RUNS:-runs}:/runs
+  # the fleet user's MQTT password (FLEETTRACK_MQTT_USERNAME/PASSWORD), written at
+  # bring-up by `fleettrack compose --mqtt-env docker/mqtt.env`: never in a command
+  env_file: ["${MQTT_ENV:-mqtt.env}"]
   restart: "no"
 
 # One companion; each uavN service adds its own command (the id is an argument).
@@ -81,14 +84,22 @@ x-companion: &companion
 services:
   mosquitto:
     image: ${MQTT_IMAGE:-eclipse-mosquitto:2}
-    # anonymous clients on 1883, nothing stored: the ground's view, never the flight path
-    command: [sh, -c, "@MOSQUITTO_CONF@"]
+    # users fleet and viewer with the env file's passwords and the fleet's ACL, no
+    # anonymous client, nothing stored: the ground's view, never the flight path
+    command: [sh, /fleettrack/broker-start.sh]
+    env_file: ["${MQTT_ENV:-mqtt.env}"]
+    environment:
+      FLEET: ${FLEET:-default}
+    volumes:
+      - ./broker-start.sh:/fleettrack/broker-start.sh:ro
     networks: [fleet]
     ports:
       - "127.0.0.1:${MQTT_HOST_PORT:-11883}:1883"
+    # healthy once it takes the viewer's subscription (its option file: the password
+    # in no argument)
     healthcheck:
-      test: [CMD, mosquitto_sub, -h, 127.0.0.1, -p, "1883", -t, "$$SYS/broker/uptime",
-             -C, "1", -W, "3"]
+      test: [CMD, env, XDG_CONFIG_HOME=/tmp/fleettrack-mqtt, mosquitto_sub, -h, 127.0.0.1,
+             -p, "1883", -t, "fleettrack/${FLEET:-default}/sim/status", -E, -W, "3"]
       interval: 5s
       timeout: 5s
       retries: 3
@@ -135,9 +146,6 @@ _COMPANION_BOUND = ("sys.exit(0 if p & (set(range(b + 21, b + 30)) | set(range(b
 """Healthy once a companion port of the plan is bound (companions 1..9, then 10..99)."""
 _HUB_BOUND = "import sys; b = ${BASE_PORT:-15000}; " + _BOUND + "; sys.exit(0 if b in p else 1)"
 """Healthy once the simulator's link hub (the base port) is bound."""
-_MOSQUITTO_CONF = (r"printf 'listener 1883\\nallow_anonymous true\\npersistence false\\n' "
-                   "> /tmp/fleettrack-mosquitto.conf "
-                   "&& exec mosquitto -c /tmp/fleettrack-mosquitto.conf")
 _SIM_COMMAND = """\
     command: [python, -m, sim, --scenario, "${SCENARIO:-scenarios/paper.toml}",
               --speed, "${SPEED:-10}", --duration, "${DURATION:-120}",
@@ -175,7 +183,6 @@ def render(n: int) -> str:
         "@COMPANION_BOUND@": _COMPANION_BOUND,
         "@HUB_BOUND@": _HUB_BOUND,
         "@BOUND@": _BOUND,
-        "@MOSQUITTO_CONF@": _MOSQUITTO_CONF,
         "@DEPENDS@": "".join(_DEPENDS.format(i=i) for i in uavs),
         "@COMPANIONS@": "".join(_COMPANION.format(i=i, extra="") for i in uavs),
     }
@@ -293,6 +300,38 @@ def _wait_s(n: int) -> float:
     return follower_wait_s(n)
 
 
+VIEWER_PASSWORD_ENV = "FLEETTRACK_MQTT_VIEWER_PASSWORD"
+"""The env file's viewer password: the broker's (docker/broker-start.sh), and `watch`'s."""
+
+
+def mqtt_env_text() -> str:
+    """An env file with fresh random passwords (256 bits each) for the compose broker's
+    two users: the fleet's processes connect as `fleet` (FLEETTRACK_MQTT_USERNAME and
+    FLEETTRACK_MQTT_PASSWORD, as every MQTT command reads them), the broker also gets the
+    viewer's."""
+    from fleettrack.telemetry.broker import FLEET_USER, VIEWER_USER
+    from fleettrack.telemetry.credentials import PASSWORD_ENV, USERNAME_ENV, new_credentials
+
+    fleet, viewer = new_credentials(FLEET_USER), new_credentials(VIEWER_USER)
+    return ("# MQTT passwords of one compose fleet (fleettrack compose --mqtt-env); keep "
+            "it private\n"
+            f"{USERNAME_ENV}={fleet.username}\n{PASSWORD_ENV}={fleet.password}\n"
+            f"{VIEWER_PASSWORD_ENV}={viewer.password}\n")
+
+
+def write_mqtt_env(path: Path) -> Path:
+    """`path` replaced by a fresh env file, mode 0600 from its creation."""
+    import os
+
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.unlink(missing_ok=True)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as out:
+        out.write(mqtt_env_text())
+    os.replace(tmp, path)
+    return path
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--uavs", type=int, default=DEFAULT_UAVS, metavar="N",
                         help=f"followers: services uav1..uavN (3..99, default {DEFAULT_UAVS}; "
@@ -304,6 +343,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--direct-subnet", default=DIRECT_SUBNET, metavar="CIDR",
                         help="--direct: the compose network's subnet, /24 or larger, whose "
                         f"fixed addresses the fleet file names (default {DIRECT_SUBNET})")
+    parser.add_argument("--mqtt-env", default=None, metavar="FILE",
+                        help="write FILE instead (mode 0600, replacing it): fresh MQTT "
+                        "passwords for the compose broker's users fleet and viewer, the env "
+                        "file compose gives the fleet and the broker (default name beside "
+                        "the compose file: docker/mqtt.env, or MQTT_ENV=FILE); run it at "
+                        "each bring-up")
     parser.add_argument("--out", default="-", metavar="FILE",
                         help="where to write it (default '-': standard output); the committed "
                         "file is docker/compose.yaml")
@@ -314,6 +359,19 @@ def run(args: argparse.Namespace) -> int:
 
     from . import console
 
+    if args.mqtt_env is not None:
+        env = Path(args.mqtt_env)
+        if env.is_dir():
+            console.error(f"--mqtt-env {env} is a directory; name the file, e.g. "
+                          f"{env}/mqtt.env")
+            return 2
+        try:
+            write_mqtt_env(env)
+        except OSError as exc:
+            console.error(f"--mqtt-env {env}: cannot write: {exc.strerror or exc}")
+            return 2
+        console.note(f"wrote {env}: MQTT passwords of users fleet and viewer (mode 0600)")
+        return 0
     try:
         if args.direct:
             text, fleet = render_direct(args.uavs, args.direct_subnet)
