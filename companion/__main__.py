@@ -14,6 +14,7 @@ from fleettrack.runtime import (
     exit_process,
     load_signing_key,
     run_async,
+    startup_priority,
 )
 from fleettrack.scenario import ScenarioError, load_scenario, scenario_digest
 from fleettrack.scenario.spec import check_flight
@@ -24,6 +25,11 @@ def main(argv: list[str] | None = None) -> int:
     cfg = config_from_args(argv)
     logging.basicConfig(level=logging.INFO,
                         format=f"%(asctime)s uav{cfg.uav} %(levelname)s %(message)s")
+    # The start-up (the scenario, numpy's and the filter's imports: nearly all of a
+    # restart's time) runs real-time too, one priority below the fleet's steps, so a
+    # companion restarted on a loaded machine is back in about the time it takes alone
+    # without delaying the running fleet's steps.
+    apply_realtime(startup_priority(cfg.realtime))
     try:
         scenario = load_scenario(cfg.scenario_path)
         scenario = check_flight(scenario)

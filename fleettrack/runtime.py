@@ -199,6 +199,13 @@ def mqtt_url_of(value: str | None) -> str | None:
     return None if (value or "none").lower() == "none" else value
 
 
+def startup_priority(priority: int) -> int:
+    """The SCHED_FIFO priority of a process's start-up when its steps run at `priority`:
+    one below (ahead of every normally scheduled process, behind the running fleet's
+    steps); 0 (normal scheduling) stays 0."""
+    return max(1, priority - 1) if priority > 0 else 0
+
+
 def apply_realtime(priority: int) -> str | None:
     """Run this process under SCHED_FIFO at `priority` (1..99); 0 leaves it as it is.
 

@@ -76,3 +76,50 @@ def test_fleet_flies_real_time_and_tracks(tmp_path):
         assert stats["scheduling"] == want
     score = score_run(load_run(tmp_path / "run.tlog"))
     assert score["mean"]["rmse_estimate_m"] < 1.0
+
+
+def test_startup_runs_one_priority_below_the_steps():
+    from fleettrack.runtime import startup_priority
+
+    assert [startup_priority(p) for p in (0, 1, 2, 10, 99)] == [0, 1, 1, 9, 98]
+
+
+@pytest.mark.skipif(not PERMITTED, reason="SCHED_FIFO not permitted for this user")
+def test_a_companion_starts_up_real_time_below_its_steps():
+    """Its start-up (scenario, filter imports) at the priority below, then its steps at
+    the fleet's: a restart under load is not held up by normally scheduled work."""
+    import signal
+    import threading
+    import time
+
+    from fleettrack.launcher import free_base_port
+
+    argv = [sys.executable, "-m", "companion", "--id", "1", "--scenario",
+            str(ROOT / "scenarios" / "nominal.toml"), "--base-port", str(free_base_port(8)),
+            "--realtime", "10"]
+    p = subprocess.Popen(argv, cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, text=True)
+    seen: list[str] = []
+
+    def read() -> None:  # its log, as it comes
+        assert p.stderr is not None
+        with p.stderr:
+            for line in p.stderr:
+                if "real-time scheduling" in line:
+                    seen.append(line.rsplit(" ", 1)[-1].strip())
+
+    reader = threading.Thread(target=read)
+    reader.start()
+    deadline = time.monotonic() + 60
+    try:
+        while len(seen) < 2 and p.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+    finally:
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+        reader.join(timeout=10)
+    assert seen == ["9", "10"], seen
