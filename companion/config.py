@@ -74,7 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--autopilot", default=None, metavar="URL",
                    help="the link to the autopilot: serial:DEVICE[:BAUD] (baud default "
                    "57600; e.g. serial:/dev/ttyAMA0:921600), tcp:HOST:PORT (a client; SITL: "
-                   "tcp:127.0.0.1:5762), udpin:HOST:PORT (listen, answer the sender), "
+                   "tcp:127.0.0.1:5762), tcpin:HOST:PORT (listen for the autopilot's "
+                   "connection, as MAVProxy's tcpin), udpin:HOST:PORT (listen, answer the "
+                   "sender), "
                    "udpout:HOST:PORT or udp:HOST:PORT (send from this companion's port). "
                    "Default: udpout to the simulator's autopilot port for this UAV")
     p.add_argument("--target-sysid", type=int, default=ids.TARGET_SYSTEM,

@@ -3,6 +3,8 @@ name one (`--autopilot URL`):
 
     serial:DEVICE[:BAUD]   a UART (/dev/ttyAMA0, /dev/ttyUSB0), BAUD default 57600
     tcp:HOST:PORT          a TCP client (SITL serves 5760, 5762, 5763); reconnects for ever
+    tcpin:HOST:PORT        a TCP server on HOST:PORT (as MAVProxy's tcpin): the autopilot,
+                           or a router, connects; a new connection replaces the last
     udpin:HOST:PORT        listen on HOST:PORT; send to whoever sent the last datagram
     udpout:HOST:PORT       send to HOST:PORT from the companion's own UDP socket (its port
                            of the port plan) and take what comes back from that address
@@ -362,6 +364,89 @@ class TcpLink(_StreamLink):
             self._transport = None
 
 
+class _TcpInStream(asyncio.Protocol):
+    def __init__(self, link: TcpInLink):
+        self.link = link
+        self.transport: asyncio.WriteTransport | None = None
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = cast(asyncio.WriteTransport, transport)
+        self.link.accepted(self)
+
+    def data_received(self, data: bytes) -> None:
+        if self.link.current is self:  # a replaced connection's late bytes are not news
+            self.link.received(data)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if self.link.current is self:
+            self.link.lost(exc)
+
+
+class TcpInLink(_StreamLink):
+    """tcpin: listen on HOST:PORT and take the autopilot's connection (as MAVProxy's
+    tcpin): one at a time, a new one replacing the last (an autopilot that reconnected
+    after losing its side); while none is up, frames are unsent and counted."""
+
+    def __init__(self, url: LinkUrl, host: LinkHost):
+        super().__init__(url, host, int(TCP_BYTES_S * BACKLOG_S))
+        self.current: _TcpInStream | None = None
+        self._server: asyncio.AbstractServer | None = None
+
+    async def open(self) -> None:
+        try:
+            self._server = await asyncio.get_running_loop().create_server(
+                lambda: _TcpInStream(self), self.url.host, self.url.port,
+                reuse_address=True)
+        except OSError as exc:
+            raise BindError(f"cannot listen on --autopilot tcpin:{self.url.host}:"
+                            f"{self.url.port}: {exc.strerror or exc} (the port is held, or "
+                            "the address is not this machine's)") from None
+        log.info("autopilot link %s: listening", self.url)
+
+    async def run(self) -> None:
+        await _forever()  # the server accepts on its own
+
+    def accepted(self, stream: _TcpInStream) -> None:
+        assert stream.transport is not None
+        if self.current is not None:  # replaced: the old one is closed, not waited for
+            self.counters["replaced"] += 1
+            self._drop()
+        sock = stream.transport.get_extra_info("socket")
+        if sock is not None:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.current = stream
+        self.connected = True
+        self.counters["connects"] += 1
+        log.info("autopilot link %s: connection from %s", self.url,
+                 stream.transport.get_extra_info("peername"))
+
+    def lost(self, exc: BaseException | None = None) -> None:
+        super().lost(exc)
+        self.counters["disconnects"] += 1
+        log.warning("autopilot link %s: connection lost; listening", self.url)
+        self.current = None
+
+    def _write(self, frame: bytes) -> None:
+        assert self.current is not None and self.current.transport is not None
+        self.current.transport.write(frame)
+
+    def _backlog(self) -> int:
+        if self.current is None or self.current.transport is None:
+            return 0
+        return self.current.transport.get_write_buffer_size()
+
+    def _drop(self) -> None:
+        stream, self.current = self.current, None
+        if stream is not None and stream.transport is not None:
+            stream.transport.close()
+
+    def close(self) -> None:
+        super().close()
+        if self._server is not None:
+            self._server.close()
+            self._server = None
+
+
 class SerialLink(_StreamLink):
     """serial: a UART through pyserial, opened non-blocking, its descriptor on the event
     loop; a device that goes away (a USB adapter pulled) is opened again when it is back.
@@ -440,6 +525,7 @@ class SerialLink(_StreamLink):
 LINK_KINDS: dict[str, LinkKind] = {k.name: k for k in (
     LinkKind("serial", "serial:DEVICE[:BAUD]", _device_baud, SerialLink),
     LinkKind("tcp", "tcp:HOST:PORT", _host_port, TcpLink),
+    LinkKind("tcpin", "tcpin:HOST:PORT", _host_port, TcpInLink),
     LinkKind("udpin", "udpin:HOST:PORT", _host_port, UdpInLink),
     LinkKind("udpout", "udpout:HOST:PORT", _host_port, UdpOutLink),
 )}

@@ -29,6 +29,7 @@ from companion.links import (
     DEFAULT_BAUD,
     LinkUrl,
     SerialLink,
+    TcpInLink,
     TcpLink,
     UdpInLink,
     make_link,
@@ -53,6 +54,7 @@ d = mc.dialect
     ("serial:/dev/serial/by-path/pci-0000:00:14.0-usb-0:2:1.0-port0",
      LinkUrl("serial", "/dev/serial/by-path/pci-0000:00:14.0-usb-0:2:1.0-port0", 57600)),
     ("tcp:127.0.0.1:5762", LinkUrl("tcp", "127.0.0.1", 5762)),
+    ("tcpin:0.0.0.0:5760", LinkUrl("tcpin", "0.0.0.0", 5760)),
     ("udpin:0.0.0.0:14550", LinkUrl("udpin", "0.0.0.0", 14550)),
     ("udpout:10.0.0.2:14555", LinkUrl("udpout", "10.0.0.2", 14555)),
     ("udp:127.0.0.1:15011", LinkUrl("udpout", "127.0.0.1", 15011)),
@@ -63,7 +65,7 @@ def test_the_forms_users_write(text: str, url: LinkUrl) -> None:
     assert parse_link(str(url)) == url  # printed as it parses
 
 
-@pytest.mark.parametrize("text", ["tcpin:127.0.0.1:5760", "/dev/ttyUSB0", "tcp:sitl",
+@pytest.mark.parametrize("text", ["tcpout:127.0.0.1:5760", "/dev/ttyUSB0", "tcp:sitl",
                                   "tcp:127.0.0.1:0", "udp:h:70000", "serial:",
                                   "serial:/dev/ttyUSB0:0", "udpin::14550", "x:y:z"])
 def test_a_bad_url_is_one_line_naming_every_form(text: str) -> None:
@@ -71,19 +73,19 @@ def test_a_bad_url_is_one_line_naming_every_form(text: str) -> None:
         parse_link(text)
     msg = str(err.value)
     assert "\n" not in msg and repr(text) in msg
-    for form in ("serial:DEVICE[:BAUD]", "tcp:HOST:PORT", "udpin:HOST:PORT",
-                 "udpout:HOST:PORT"):
+    for form in ("serial:DEVICE[:BAUD]", "tcp:HOST:PORT", "tcpin:HOST:PORT",
+                 "udpin:HOST:PORT", "udpout:HOST:PORT"):
         assert form in msg
 
 
 def test_the_companion_refuses_a_bad_url_before_it_starts() -> None:
     p = subprocess.run([sys.executable, "-m", "companion", "--id", "1", "--scenario",
-                        str(PAPER), "--autopilot", "tcpin:127.0.0.1:5760"],
+                        str(PAPER), "--autopilot", "tcpout:127.0.0.1:5760"],
                        capture_output=True, text=True, timeout=30)
     assert p.returncode == 2
     last = p.stderr.strip().splitlines()[-1]
     assert last.startswith("python -m companion: error: --autopilot must be one of serial:")
-    assert "tcpin:127.0.0.1:5760" in last
+    assert "tcpout:127.0.0.1:5760" in last
     cfg = config_from_args(["--id", "3", "--scenario", str(PAPER), "--base-port", "20000"])
     assert cfg.autopilot_link() == LinkUrl("udpout", "127.0.0.1", PortPlan(20000).autopilot(3))
 
@@ -252,6 +254,64 @@ def test_tcp_reconnects_when_the_server_restarts() -> None:
         assert host.codec.counters.bad_frame == 2  # each connection's leading noise
         assert link.counters["connects"] == 2 and link.counters["disconnects"] == 1
         assert link.counters["unsent"] == 1
+
+    asyncio.run(main())
+
+
+def test_tcpin_takes_the_autopilots_connection_and_a_new_one_replaces_it() -> None:
+    frames = _frames(6)
+
+    async def main() -> None:
+        with socket.socket() as probe:  # a free port for the link to listen on
+            probe.bind(("127.0.0.1", 0))
+            port = probe.getsockname()[1]
+        host = Host()
+        link = make_link(parse_link(f"tcpin:127.0.0.1:{port}"), host)
+        assert isinstance(link, TcpInLink)
+
+        async def body() -> None:
+            link.send(frames[0])  # nobody connected yet: unsent, counted
+            r1, w1 = await asyncio.open_connection("127.0.0.1", port)
+            w1.write(b"noise" + frames[1][:7])  # a frame split across writes
+            await w1.drain()
+            await asyncio.sleep(0.05)
+            w1.write(frames[1][7:])
+            await host.until(1)
+            link.send(frames[2])
+            assert await r1.readexactly(len(frames[2])) == frames[2]
+            # the autopilot reconnects (its side lost the first): the new one replaces it
+            r2, w2 = await asyncio.open_connection("127.0.0.1", port)
+            w2.write(frames[3])
+            await host.until(2)
+            assert await r1.read() == b""  # the old connection was closed by the link
+            link.send(frames[4])
+            assert await r2.readexactly(len(frames[4])) == frames[4]
+            w2.close()  # gone: frames are unsent until the next connection
+            await _until(lambda: not link.connected)
+            link.send(frames[5])
+            w1.close()
+
+        await _run(link, body)
+        assert [m.time_boot_ms for m in host.msgs] == [100, 300]
+        assert host.codec.counters.bad_frame == 1  # the noise
+        assert link.counters["connects"] == 2 and link.counters["replaced"] == 1
+        assert link.counters["disconnects"] == 1 and link.counters["unsent"] == 2
+        assert link.counters["sent_frames"] == 2
+
+    asyncio.run(main())
+
+
+def test_tcpin_on_a_held_port_is_one_line_before_it_runs() -> None:
+    from fleettrack.runtime import BindError
+
+    async def main() -> None:
+        with socket.create_server(("127.0.0.1", 0)) as held:
+            port = held.getsockname()[1]
+            link = make_link(parse_link(f"tcpin:127.0.0.1:{port}"), Host())
+            with pytest.raises(BindError) as err:
+                await link.open()
+            msg = str(err.value)
+            assert "\n" not in msg and f"tcpin:127.0.0.1:{port}" in msg
 
     asyncio.run(main())
 
