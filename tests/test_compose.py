@@ -224,7 +224,8 @@ def compose_config(env_over: dict[str, str], *args: str) -> subprocess.Completed
         where = tempfile.mkdtemp(prefix="compose-env-")
         atexit.register(shutil.rmtree, where, True)
         env["MQTT_ENV"] = str(write_mqtt_env(Path(where) / "mqtt.env"))
-    return subprocess.run([*cmd, "-f", str(COMPOSE), "config", *args], cwd=ROOT, env=env,
+    files = ["-f", str(COMPOSE), *(["-f", str(DIRECT)] if env.pop("_OVERLAY", None) else [])]
+    return subprocess.run([*cmd, *files, "config", *args], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=60)
 
 
@@ -287,6 +288,15 @@ def test_docker_compose_config_accepts_it() -> None:
     sources = [v["source"] if isinstance(v, dict) else str(v).split(":")[0] for v in vols]
     assert str(ROOT / "runs") in sources, vols
     assert options(cfg["services"]["sim"]["command"])["--gcs"] == "none"
+    # the direct-links overlay, laid over it as a user does: fixed addresses, the fleet file
+    done = compose_config({"_OVERLAY": "1"})
+    assert done.returncode == 0, done.stderr
+    cfg = yaml.safe_load(done.stdout)
+    uav5 = cfg["services"]["uav5"]
+    assert uav5["networks"]["fleet"]["ipv4_address"] == "172.31.250.15"
+    assert options([str(a) for a in uav5["command"]])["--links"] == "direct"
+    assert any(str(DIRECT_FLEET) in str(v) for v in uav5["volumes"]), uav5["volumes"]
+    assert "/runs" in mount_targets(uav5)  # the hub file's mounts kept
 
 
 def test_the_committed_file_is_the_generators_output(tmp_path: Path) -> None:
