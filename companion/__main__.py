@@ -25,11 +25,11 @@ def main(argv: list[str] | None = None) -> int:
     cfg = config_from_args(argv)
     logging.basicConfig(level=logging.INFO,
                         format=f"%(asctime)s uav{cfg.uav} %(levelname)s %(message)s")
-    # The start-up (the scenario, numpy's and the filter's imports: nearly all of a
-    # restart's time) runs real-time too, one priority below the fleet's steps, so a
-    # companion restarted on a loaded machine is back in about the time it takes alone
-    # without delaying the running fleet's steps.
-    apply_realtime(startup_priority(cfg.realtime))
+    # The start-up (the scenario, the node, the filter's imports of filterpy and scipy:
+    # nearly all of a restart's time) runs real-time too, one priority below the fleet's
+    # steps, so a companion restarted on a loaded machine is back in about the time it
+    # takes alone, without delaying the running fleet's steps.
+    refused = apply_realtime(startup_priority(cfg.realtime))
     try:
         scenario = load_scenario(cfg.scenario_path)
         scenario = check_flight(scenario)
@@ -58,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    apply_realtime(cfg.realtime)
+    if refused is None:  # else it said why once
+        apply_realtime(cfg.realtime)
     try:
         run_async(node.run())
     except BindError as exc:  # its port was free when `up` checked it, taken since
