@@ -296,7 +296,7 @@ def make_services(scenario: Any, truth0: Any, home: Home, plain: bool,
     `clock_faults`: each one's boot clock (offset s, drift ppm), follower 1 first."""
     import math
 
-    from fleettrack.sim.autopilot import FAULTY_CLOCK_BOOTED_S, AutopilotClock
+    from fleettrack.sim.streams import FAULTY_CLOCK_BOOTED_S, AutopilotClock
     from fleettrack.sim.vehicle import Vehicle
     out = {}
     n = scenario.n_uavs
@@ -320,8 +320,9 @@ GLOBAL_POSITION_EVERY = 5
 
 def lockstep_stream(k: int) -> list[str]:
     """What the lockstep companion gets from its autopilot at step k, in order."""
-    return ["HEARTBEAT"] * (k % 10 == 0) + ["GLOBAL_POSITION_INT"] * (
-        k % GLOBAL_POSITION_EVERY == 0) + ["LOCAL_POSITION_NED"]
+    every = k % GLOBAL_POSITION_EVERY == 0
+    return ["HEARTBEAT"] * (k % 10 == 0) + ["GLOBAL_POSITION_INT"] * every + [
+        "POSITION_TARGET_LOCAL_NED"] * every + ["LOCAL_POSITION_NED"]
 
 
 def fleet_codecs(n: int, key: bytes | None) -> tuple[mc.Codec, dict[int, mc.Codec],
