@@ -58,5 +58,27 @@ def test_real_flight_tracks_the_copter_without_tuning() -> None:
     nees_cv = [u["nees"] for u in cv["uavs"]]
     assert adaptive["tracking"]["lost_track_runs"] == 0
     assert min(nees_cv) > 5.0
-    assert max(nees_ad) < 2.0
+    assert max(nees_ad) < 1.5
     assert adaptive["mean"]["rmse_estimate_m"] < 0.5 * cv["mean"]["rmse_estimate_m"]
+
+
+def test_real_flights_rounds_keep_the_cut_ring_consistent() -> None:
+    """The CN fault cuts the ring between UAV-3 and UAV-4 into a line of eight followers:
+    icf's three rounds do not settle along it, and the cut pair claims too little error
+    whatever the model (here CV at the PSD that tracks this copter best).
+    `real-flight.toml`'s rounds do."""
+    base = dataclasses.replace(load_scenario(ROOT / "scenarios" / "real-flight.toml"),
+                               duration_s=700.0)
+    base = dataclasses.replace(base, target=dataclasses.replace(base.target, model="cv",
+                                                                q_a=1.0))
+    cap = capture_truth(str(COPTER), base)
+
+    def nees(iterations: int) -> list[float]:
+        sc = dataclasses.replace(base, fusion=dataclasses.replace(base.fusion,
+                                                                  iterations=iterations))
+        s = evaluate(sc, 2, 1, truth=cap.truth, truth_gaps_s=cap.gaps_s)
+        return [u["nees"] for u in s["uavs"]]
+
+    few, shipped = nees(3), nees(base.fusion.iterations)
+    assert max(few[2:4]) > 1.7  # UAV-3 and UAV-4
+    assert max(shipped) < 1.4
