@@ -1,0 +1,497 @@
+"""Decentralized fusion of track sets: each follower's tracks, its neighbours', one picture.
+
+Pure: data and time in, tracks out. A `TrackFusion` is one follower's side of one step:
+
+  1. `begin(t_s, tracks)`: the follower's tracker has updated its tracks with its own
+     scan (`LocalTrack`: the posterior, the prediction it came from, the detection it
+     used). Each track becomes an entry of the first message (`TrackSetMessage`): its
+     information contribution (the rule's), a weight 1 (this follower holds it), its
+     fleet id, and the estimate the neighbours associate it by.
+  2. `combine(stage, messages)`, once per round: the neighbours' entries are matched to
+     the own ones by track-to-track association (`t2t`: a Mahalanobis gate and one
+     optimal assignment) the first time an entry's label is seen, and by label after
+     (a label names one entry across the fleet for the step). A confirmed entry that
+     matches none of the own is adopted: the follower joins its consensus from zero
+     information and weight 0, as a follower that does not see the target holds
+     nothing of it. Then, per entry, one consensus step over the graph's weights
+     (Metropolis-Hastings) on (information, weight), and min-consensus on the id.
+  3. `final()`: the step's tracks, from the consensus state by the rule.
+
+The rules (`TRACK_RULES`), the single-target rules carried over track by track:
+  - `icf`: the contribution of a track held with a prior is the posterior's information
+    less (1 - 1/N) of the prior's, i.e. the prior / N plus what the own detection added
+    (the information of an update: exact for a Kalman update, approximate for JPDA's
+    mixture); a track born this step contributes its whole posterior. The final
+    information is N times the consensus average: the prior once (all followers predict
+    the same fused track, as they feed the result back to their trackers) plus every
+    follower's detection. A follower that does not hold a track adds zero, so a track
+    held by h < N followers gets h / N of its prior: conservative, not overconfident.
+  - `ci`: consensus on the posteriors' information, divided by the consensus weight:
+    the average of the holders' information, the equal-weight covariance intersection
+    as the rounds converge (Battistelli & Chisci's consensus on information); consistent
+    whatever the cross-correlation, more conservative.
+  What does not carry over: the relay (and lagsum, built on it) sends observations
+  with a sender's identity of the target; detections without identity would need the
+  receivers to associate every relayed scan to their tracks, a different design, left
+  out. Lost messages keep the single-target meaning: the weight of a link not heard
+  stays with the receiver.
+
+Fleet ids: a track's id is the smallest id among the entries it was associated with,
+spread by min-consensus over the rounds, and remembered for the follower's own track
+ids from step to step; with a connected graph and enough rounds every follower reports
+the same id for the same target. Track ids must be unique across the fleet when a
+tracker makes them (e.g. uav * 1_000_000 + a counter).
+
+FDI (`MultiTargetFdi`): LOC (no scan for longer than a timeout) and CN (no message from a
+neighbour for longer than a timeout) are the `fdi.TimeoutDetector`s of the single-target
+follower; a SENSOR fault is a neighbour whose detections stop falling inside the gate of
+the follower's confirmed tracks (`ClutterTest`): a sensor that reports only clutter.
+A neighbour so flagged is heard no more: its entries are ignored until it clears.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from fleettrack.core import fusion
+from fleettrack.core.fdi import TimeoutDetector
+from fleettrack.core.multitarget import t2t
+from fleettrack.core.multitarget.types import Track, TrackStatus
+from fleettrack.core.types import FloatArray
+
+Label = tuple[int, int]
+"""(uav, index): the follower that first sent an entry this step, and its index there."""
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class LocalTrack:
+    """One of a follower's tracks after its own scan, as its tracker hands it over.
+
+    `prior` is the prediction the tracker updated (None: born this step);
+    `detection` the own detection it used, (z, R), None when it used none (a miss,
+    or no scan)."""
+
+    track: Track
+    prior: tuple[FloatArray, FloatArray] | None = None
+    detection: tuple[FloatArray, FloatArray] | None = None
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class TrackEntry:
+    """One track in a round message.
+
+    `x`, `P`: the estimate it is associated by (its holder's posterior, the same in every
+    round of the step); `values`: the packed information (`fusion.pack_information`)
+    the rounds average; `weight`: 1 at a holder, 0 at a follower that adopted it,
+    averaged the same way; `detection`: (z_e, z_n, R_ee, R_en, R_nn) of the sender's
+    own detection on this track, in the first round only."""
+
+    label: Label
+    fleet_id: int
+    confirmed: bool
+    x: FloatArray
+    P: FloatArray
+    values: tuple[float, ...]
+    weight: float
+    detection: tuple[float, float, float, float, float] | None = None
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class TrackSetMessage:
+    """A follower's round message: every track it fuses this step."""
+
+    uav: int
+    t_s: float
+    stage: int
+    entries: tuple[TrackEntry, ...]
+
+
+class TrackRule(Protocol):
+    name: str
+
+    def contribution(self, post: tuple[FloatArray, FloatArray],
+                     prior: tuple[FloatArray, FloatArray] | None,
+                     n: int) -> tuple[FloatArray, FloatArray]:
+        """(v, V): the information the follower puts into the consensus for a track."""
+        ...
+
+    def final(self, v: FloatArray, V: FloatArray, weight: float,
+              n: int) -> tuple[FloatArray, FloatArray] | None:
+        """(x, P) from the consensus state; None when it holds no usable information."""
+        ...
+
+
+def _estimate(v: FloatArray, V: FloatArray) -> tuple[FloatArray, FloatArray] | None:
+    if not np.all(np.isfinite(V)) or np.any(np.linalg.eigvalsh(fusion.symmetrize(V)) <= 0):
+        return None
+    return fusion.from_information(v, V)
+
+
+class TrackICF:
+    """Information-weighted consensus, track by track (see the module)."""
+
+    name = "icf"
+
+    def contribution(self, post: tuple[FloatArray, FloatArray],
+                     prior: tuple[FloatArray, FloatArray] | None,
+                     n: int) -> tuple[FloatArray, FloatArray]:
+        v, V = fusion.to_information(*post)
+        if prior is None:
+            return v, V
+        vp, Vp = fusion.to_information(*prior)
+        keep = 1.0 - 1.0 / n
+        return v - keep * vp, V - keep * Vp
+
+    def final(self, v: FloatArray, V: FloatArray, weight: float,
+              n: int) -> tuple[FloatArray, FloatArray] | None:
+        return _estimate(n * v, n * V)
+
+
+class TrackCI:
+    """Consensus on information: the holders' average information (see the module)."""
+
+    name = "ci"
+
+    def contribution(self, post: tuple[FloatArray, FloatArray],
+                     prior: tuple[FloatArray, FloatArray] | None,
+                     n: int) -> tuple[FloatArray, FloatArray]:
+        return fusion.to_information(*post)
+
+    def final(self, v: FloatArray, V: FloatArray, weight: float,
+              n: int) -> tuple[FloatArray, FloatArray] | None:
+        if not weight > 0.0:
+            return None
+        return _estimate(v / weight, V / weight)
+
+
+TRACK_RULES: dict[str, TrackRule] = {r.name: r for r in (TrackICF(), TrackCI())}
+"""Every track fusion rule by name; the names are the single-target rules' (`[fusion] rule`)."""
+
+
+# -- FDI ---------------------------------------------------------------------------
+
+
+def binomial_cdf(k: int, n: int, p: float) -> float:
+    """P(Bin(n, p) <= k)."""
+    return sum(math.comb(n, i) * p**i * (1.0 - p) ** (n - i) for i in range(k + 1))
+
+
+@dataclass(frozen=True, slots=True)
+class MultiTargetFdiConfig:
+    """`loc_timeout_s`, `cn_timeout_s`: as the single-target `FdiConfig`'s. The clutter
+    test: over the last `window` steps with evidence, a neighbour whose detections fell
+    inside the gate of a confirmed track in at most `max_hits` of them is a SENSOR fault;
+    `max_hits` is the largest count a healthy sensor (one detection chance per step at
+    `p_detect`, with at least one confirmed track in view) stays at or below with
+    probability at most `alpha`, -1 (never flags) when no count is that rare."""
+
+    loc_timeout_s: float = 0.35
+    cn_timeout_s: float = 0.35
+    window: int = 6
+    p_detect: float = 0.9
+    alpha: float = 1e-4
+    gate_alpha: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if not self.loc_timeout_s > 0 or not self.cn_timeout_s > 0:
+            raise ValueError("fdi timeouts must be > 0")
+        if self.window < 1:
+            raise ValueError(f"the clutter test's window must be >= 1 step, got {self.window}")
+        if not 0.0 < self.p_detect <= 1.0:
+            raise ValueError(f"p_detect must lie in (0, 1], got {self.p_detect}")
+        if not 0.0 < self.alpha < 1.0:
+            raise ValueError(f"the clutter test's alpha must be in (0, 1), got {self.alpha}")
+
+    @property
+    def max_hits(self) -> int:
+        k = -1
+        while k + 1 < self.window and binomial_cdf(k + 1, self.window, self.p_detect) <= self.alpha:
+            k += 1
+        return k
+
+
+@dataclass(slots=True)
+class ClutterTest:
+    """One neighbour's windowed count of steps its detections matched a confirmed track."""
+
+    window: int
+    max_hits: int
+    _hits: list[bool] = field(default_factory=list)
+    active: bool = False
+
+    def push(self, hit: bool | None) -> bool | None:
+        """A step's evidence (None: none, e.g. no confirmed track or no message); returns
+        True on onset, False on clearance, None when nothing changed."""
+        if hit is not None:
+            self._hits.append(hit)
+            if len(self._hits) > self.window:
+                del self._hits[0]
+        faulty = len(self._hits) == self.window and sum(self._hits) <= self.max_hits
+        if faulty != self.active:
+            self.active = faulty
+            return faulty
+        return None
+
+
+@dataclass(frozen=True, slots=True)
+class FdiEvent:
+    """A fault's onset (`active`) or clearance at `t_s`: `kind` "LOC", "CN" or "SENSOR";
+    `about` the follower it concerns (the own uav for LOC)."""
+
+    t_s: float
+    kind: str
+    about: int
+    active: bool
+
+
+class MultiTargetFdi:
+    """LOC, CN and the clutter test of one follower (see the module)."""
+
+    def __init__(self, uav: int, neighbours: tuple[int, ...], config: MultiTargetFdiConfig,
+                 t0_s: float = 0.0):
+        self.uav = uav
+        self.config = config
+        self.loc = TimeoutDetector(config.loc_timeout_s, t0_s)
+        self.cn = {j: TimeoutDetector(config.cn_timeout_s, t0_s) for j in neighbours}
+        self.clutter = {j: ClutterTest(config.window, config.max_hits) for j in neighbours}
+        self.gate = t2t.gate_threshold(config.gate_alpha)
+        self.events: list[FdiEvent] = []
+
+    def isolated(self, j: int) -> bool:
+        return self.clutter[j].active
+
+    def at_begin(self, t_s: float, scanned: bool) -> None:
+        if scanned:
+            self.loc.heard(t_s)
+        self._note(t_s, "LOC", self.uav, self.loc.check(t_s))
+        for j, det in self.cn.items():
+            self._note(t_s, "CN", j, det.check(t_s))
+
+    def heard(self, j: int, t_s: float) -> None:
+        self.cn[j].heard(t_s)
+
+    def at_first_round(self, t_s: float, own: Sequence[TrackEntry],
+                       messages: Sequence[TrackSetMessage]) -> None:
+        confirmed = [(e.x, e.P) for e in own if e.confirmed]
+        for m in messages:
+            if m.uav not in self.clutter:
+                continue
+            hit: bool | None = None
+            if confirmed:
+                hit = any(self._inside(e.detection, confirmed) for e in m.entries
+                          if e.detection is not None)
+            self._note(t_s, "SENSOR", m.uav, self.clutter[m.uav].push(hit))
+
+    def _inside(self, det: tuple[float, float, float, float, float],
+                confirmed: Sequence[tuple[FloatArray, FloatArray]]) -> bool:
+        z = np.array(det[:2])
+        R = np.array([[det[2], det[3]], [det[3], det[4]]])
+        return bool(np.any(t2t.distances([(z, R)], confirmed)[0] <= self.gate))
+
+    def _note(self, t_s: float, kind: str, about: int, change: bool | None) -> None:
+        if change is not None:
+            self.events.append(FdiEvent(t_s, kind, about, change))
+
+
+# -- one follower's side of a step ---------------------------------------------------
+
+
+@dataclass(slots=True)
+class _Slot:
+    """An own entry during a step: mutable round state."""
+
+    label: Label
+    fleet_id: int
+    confirmed: bool
+    x: FloatArray
+    P: FloatArray
+    values: FloatArray
+    weight: float
+    local_id: int | None  # the own tracker's id; None: adopted from a neighbour
+
+
+class TrackFusion:
+    """One follower's fusion of track sets, step after step (see the module).
+
+    `weights[k]` is the consensus weight of the link to `neighbours[k]`
+    (`Graph.neighbour_weights`)."""
+
+    def __init__(self, uav: int, n: int, neighbours: tuple[int, ...],
+                 weights: tuple[float, ...], rule: TrackRule,
+                 fdi: MultiTargetFdiConfig | None = None,
+                 gate_alpha: float = t2t.DEFAULT_GATE_ALPHA, t0_s: float = 0.0):
+        if len(weights) != len(neighbours):
+            raise ValueError("one consensus weight per neighbour")
+        self.uav, self.n, self.rule = uav, n, rule
+        self.weight_of = dict(zip(neighbours, weights, strict=True))
+        self.gate = t2t.gate_threshold(gate_alpha)
+        self.fdi = MultiTargetFdi(uav, neighbours, fdi or MultiTargetFdiConfig(), t0_s)
+        self._fleet_of: dict[int, int] = {}  # own track id -> the fleet id agreed for it
+        self._slots: list[_Slot] = []
+        self._index: dict[Label, int] = {}
+        self._bound: dict[int, set[int]] = {}  # neighbour -> own slots it has an entry for
+        self._t_s = 0.0
+        self._dim = 0
+
+    # the step
+
+    def begin(self, t_s: float, tracks: Sequence[LocalTrack], scanned: bool = True
+              ) -> TrackSetMessage:
+        """The first message, from the tracker's tracks after the own scan (`scanned`:
+        the follower had a scan this step, for LOC)."""
+        self._t_s = t_s
+        self.fdi.at_begin(t_s, scanned)
+        self._slots, self._index, self._bound = [], {}, {j: set() for j in self.weight_of}
+        detections: list[tuple[float, float, float, float, float] | None] = []
+        for k, lt in enumerate(tracks):
+            tr = lt.track
+            v, V = self.rule.contribution((tr.x, tr.P), lt.prior, self.n)
+            fid = min(tr.track_id, self._fleet_of.get(tr.track_id, tr.track_id))
+            label = (self.uav, k)
+            self._index[label] = k
+            self._slots.append(_Slot(label, fid, tr.status == TrackStatus.CONFIRMED, tr.x,
+                                     tr.P, np.array(fusion.pack_information(v, V)), 1.0,
+                                     tr.track_id))
+            if lt.detection is None:
+                detections.append(None)
+            else:
+                z, R = lt.detection
+                detections.append((float(z[0]), float(z[1]), float(R[0, 0]),
+                                   float(R[0, 1]), float(R[1, 1])))
+            self._dim = tr.x.shape[0]
+        return self._message(0, detections)
+
+    def combine(self, stage: int, messages: Sequence[TrackSetMessage]) -> TrackSetMessage:
+        """One round: the neighbours' messages of round `stage - 1` that arrived; returns
+        the message of round `stage`."""
+        heard = [m for m in messages if m.uav in self.weight_of]
+        for m in heard:
+            self.fdi.heard(m.uav, m.t_s)
+        if stage == 1:
+            self.fdi.at_first_round(self._t_s, self._own_entries(), heard)
+        heard = [m for m in heard if not self.fdi.isolated(m.uav)]
+        sent_confirmed = [s.confirmed for s in self._slots]
+        mapped = {m.uav: self._map(m) for m in heard}
+        n_slots = len(self._slots)
+        size = self._packed_size()
+        new_values = [s.values.copy() for s in self._slots]
+        new_weight = [s.weight for s in self._slots]
+        zero = np.zeros(size)
+        for m in heard:
+            w = self.weight_of[m.uav]
+            by_slot = mapped[m.uav]
+            for i in range(n_slots):
+                s = self._slots[i]
+                e = by_slot.get(i)
+                if e is not None:
+                    vals, wt = np.array(e.values), e.weight
+                    s.fleet_id = min(s.fleet_id, e.fleet_id)
+                    s.confirmed = s.confirmed or e.confirmed
+                elif i < len(sent_confirmed) and sent_confirmed[i]:
+                    vals, wt = zero, 0.0  # it holds nothing of it yet (it adopts it now)
+                else:
+                    continue  # a tentative track it does not know: its weight stays here
+                new_values[i] += w * (vals - s.values)
+                new_weight[i] += w * (wt - s.weight)
+        for s, vals, wt in zip(self._slots, new_values, new_weight, strict=True):
+            s.values, s.weight = vals, wt
+        return self._message(stage, None)
+
+    def final(self) -> list[Track]:
+        """The step's fused tracks (the own and the adopted), under their fleet ids."""
+        out: list[Track] = []
+        n = self._dim
+        for s in self._slots:
+            v, V = fusion.unpack_information(tuple(s.values.tolist()), n)
+            est = self.rule.final(v, V, s.weight, self.n)
+            if s.local_id is not None:
+                self._fleet_of[s.local_id] = s.fleet_id
+            if est is None:
+                continue
+            status = TrackStatus.CONFIRMED if s.confirmed else TrackStatus.TENTATIVE
+            out.append(Track(s.fleet_id, self._t_s, est[0], est[1], status))
+        return out
+
+    @property
+    def events(self) -> list[FdiEvent]:
+        return self.fdi.events
+
+    # helpers
+
+    def _packed_size(self) -> int:
+        return self._dim + self._dim * (self._dim + 1) // 2
+
+    def _own_entries(self) -> list[TrackEntry]:
+        return [TrackEntry(s.label, s.fleet_id, s.confirmed, s.x, s.P, (), s.weight)
+                for s in self._slots]
+
+    def _message(self, stage: int,
+                 detections: Sequence[tuple[float, float, float, float, float] | None] | None
+                 ) -> TrackSetMessage:
+        entries = tuple(
+            TrackEntry(s.label, s.fleet_id, s.confirmed, s.x, s.P, tuple(s.values.tolist()),
+                       s.weight, None if detections is None else detections[k])
+            for k, s in enumerate(self._slots))
+        return TrackSetMessage(self.uav, self._t_s, stage, entries)
+
+    def _map(self, m: TrackSetMessage) -> dict[int, TrackEntry]:
+        """The neighbour's entries by the own slot each is: known labels first, the rest
+        by track-to-track association against the slots it has no entry for yet;
+        confirmed entries that match none are adopted."""
+        bound = self._bound[m.uav]
+        out: dict[int, TrackEntry] = {}
+        unknown: list[TrackEntry] = []
+        for e in m.entries:
+            i = self._index.get(e.label)
+            if i is None:
+                unknown.append(e)
+            elif i not in out:
+                out[i] = e
+                bound.add(i)
+        if unknown:
+            free = [i for i in range(len(self._slots)) if i not in bound and i not in out]
+            assoc = t2t.associate([(e.x, e.P) for e in unknown],
+                                  [(self._slots[i].x, self._slots[i].P) for i in free],
+                                  self.gate)
+            for a, b in assoc.pairs:
+                i = free[b]
+                self._index[unknown[a].label] = i
+                out[i] = unknown[a]
+                bound.add(i)
+            for a in assoc.unmatched_a:
+                e = unknown[a]
+                if not e.confirmed:
+                    continue  # a tentative track stays its holder's until it confirms
+                self._dim = e.x.shape[0]
+                i = len(self._slots)
+                self._slots.append(_Slot(e.label, e.fleet_id, True, e.x, e.P,
+                                         np.zeros(self._packed_size()), 0.0, None))
+                self._index[e.label] = i
+                out[i] = e
+                bound.add(i)
+        return out
+
+
+def fleet_step(nodes: dict[int, TrackFusion], t_s: float,
+               tracks: dict[int, Sequence[LocalTrack]], rounds: int,
+               scanned: dict[int, bool] | None = None,
+               delivered: object = None) -> dict[int, list[Track]]:
+    """Every follower's step, rounds run in lockstep (the Monte Carlo's and the tests'
+    driver). `delivered(sender, receiver, stage) -> bool` says whether a message arrives
+    (None: all do); `scanned[uav]` whether the follower had a scan (LOC)."""
+    if rounds < 1:
+        raise ValueError(f"track fusion needs >= 1 round, got {rounds}")
+    ok = delivered if callable(delivered) else (lambda s, r, k: True)
+    msgs = {u: node.begin(t_s, tracks.get(u, ()), True if scanned is None else scanned[u])
+            for u, node in nodes.items()}
+    for stage in range(1, rounds + 1):
+        msgs = {u: node.combine(stage, [msgs[j] for j in node.weight_of
+                                        if j in msgs and ok(j, u, stage)])
+                for u, node in nodes.items()}
+    return {u: node.final() for u, node in nodes.items()}
+

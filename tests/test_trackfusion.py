@@ -1,0 +1,289 @@
+"""Track-to-track association, the fusion of track sets, fleet ids and their FDI.
+
+The tracks are seeded truth plus Gaussian noise of a known covariance, or Kalman updates
+of a common prior with seeded detections: inputs whose right answer is known in closed
+form (the centralized update with every follower's detection).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fleettrack.core.multitarget import t2t
+from fleettrack.core.multitarget.fleetfusion import (
+    TRACK_RULES,
+    ClutterTest,
+    LocalTrack,
+    MultiTargetFdiConfig,
+    TrackFusion,
+    fleet_step,
+)
+from fleettrack.core.multitarget.types import Track, TrackStatus
+from fleettrack.core.topology import TopologySpec, build
+
+H = np.hstack([np.eye(2), np.zeros((2, 2))])
+R = 4.0 * np.eye(2)
+
+
+def _noisy(rng: np.random.Generator, truth: np.ndarray, P: np.ndarray) -> np.ndarray:
+    return truth + rng.multivariate_normal(np.zeros(truth.shape[0]), P)
+
+
+def _kalman(x: np.ndarray, P: np.ndarray, zs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """x, P updated with each z of zs (noise R): the centralized oracle."""
+    for z in zs:
+        S = H @ P @ H.T + R
+        K = P @ H.T @ np.linalg.inv(S)
+        x = x + K @ (z - H @ x)
+        P = (np.eye(4) - K @ H) @ P
+    return x, P
+
+
+def _nodes(n: int, kind: str, rule: str, **fdi: float) -> dict[int, TrackFusion]:
+    g = build(TopologySpec(kind), n)
+    config = MultiTargetFdiConfig(**fdi)  # type: ignore[arg-type]
+    return {u: TrackFusion(u, n, g.neighbours(u), g.neighbour_weights(u), TRACK_RULES[rule],
+                           config)
+            for u in range(1, n + 1)}
+
+
+# -- track-to-track association ------------------------------------------------------
+
+
+def test_permuted_partly_disjoint_lists_are_matched_right() -> None:
+    rng = np.random.default_rng(7)
+    truths = [np.array([40.0 * k, 25.0 * (k % 3), 1.0, -1.0]) for k in range(8)]
+    P = np.diag([4.0, 4.0, 1.0, 1.0])
+    a_targets = [0, 1, 2, 3, 4, 5]            # a sees 0..5
+    b_targets = [7, 4, 2, 6, 0, 5]            # b sees some of them, in another order
+    a = [(_noisy(rng, truths[k], P), P) for k in a_targets]
+    b = [(_noisy(rng, truths[k], P), P) for k in b_targets]
+    assoc = t2t.associate(a, b, t2t.gate_threshold())
+    got = {(a_targets[i], b_targets[j]) for i, j in assoc.pairs}
+    assert got == {(0, 0), (2, 2), (4, 4), (5, 5)}
+    assert sorted(a_targets[i] for i in assoc.unmatched_a) == [1, 3]
+    assert sorted(b_targets[j] for j in assoc.unmatched_b) == [6, 7]
+
+
+def test_far_tracks_are_not_matched() -> None:
+    P = np.diag([4.0, 4.0, 1.0, 1.0])
+    a = [(np.array([0.0, 0.0, 0.0, 0.0]), P)]
+    b = [(np.array([30.0, 0.0, 0.0, 0.0]), P)]  # d2 = 900 / 8 = 112.5, far past the gate
+    assoc = t2t.associate(a, b, t2t.gate_threshold())
+    assert assoc.pairs == () and assoc.unmatched_a == (0,) and assoc.unmatched_b == (0,)
+    near = [(np.array([3.0, 0.0, 0.0, 0.0]), P)]  # d2 = 9 / 8, well inside
+    assert t2t.associate(a, near, t2t.gate_threshold()).pairs == ((0, 0),)
+
+
+def test_the_assignment_is_optimal_not_greedy() -> None:
+    # a0 is nearest to b0, but a1 fits only b0: greedy would leave a1 unmatched.
+    P = np.eye(2)
+    a = [(np.array([0.0, 0.0]), P), (np.array([-3.0, 0.0]), P)]
+    b = [(np.array([-1.0, 0.0]), P), (np.array([3.0, 0.0]), P)]
+    assoc = t2t.associate(a, b, 10.0)
+    assert set(assoc.pairs) == {(0, 1), (1, 0)}
+
+
+def test_gate_refuses_a_bad_alpha() -> None:
+    with pytest.raises(ValueError, match="alpha"):
+        t2t.gate_threshold(0.0)
+
+
+# -- the fusion of track sets --------------------------------------------------------
+
+
+def _step_inputs(rng: np.random.Generator, n: int, truths: list[np.ndarray],
+                 prior: list[tuple[np.ndarray, np.ndarray]], sees: dict[int, list[int]],
+                 t_s: float = 1.0) -> tuple[dict[int, list[LocalTrack]],
+                                            dict[int, list[np.ndarray]]]:
+    """Each follower's tracks: the common prior of every target it holds, updated with
+    its own detection of those it sees (`sees`), in a shuffled order, under its own ids."""
+    tracks: dict[int, list[LocalTrack]] = {}
+    zs: dict[int, list[np.ndarray]] = {k: [] for k in range(len(truths))}
+    for u in range(1, n + 1):
+        out = []
+        for k in rng.permutation(len(truths)):
+            x0, P0 = prior[k]
+            if k in sees[u]:
+                z = truths[k][:2] + rng.multivariate_normal(np.zeros(2), R)
+                zs[k].append(z)
+                x, P = _kalman(x0, P0, [z])
+                det = (z, R)
+            else:
+                x, P, det = x0, P0, None
+            tr = Track(u * 1000 + int(k), t_s, x, P, TrackStatus.CONFIRMED)
+            out.append(LocalTrack(tr, (x0, P0), det))
+        tracks[u] = out
+    return tracks, zs
+
+
+def _targets(k: int) -> tuple[list[np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
+    truths = [np.array([60.0 * i, 30.0 * (i % 2), 1.0, 0.5]) for i in range(k)]
+    P0 = np.diag([9.0, 9.0, 1.0, 1.0])
+    rng = np.random.default_rng(3)
+    prior = [(_noisy(rng, t, P0), P0) for t in truths]
+    return truths, prior
+
+
+def test_icf_on_the_complete_graph_is_the_centralized_update() -> None:
+    # Weights 1/N: one round is the exact average, so N times it is the prior once plus
+    # every detection: the centralized Kalman update with all of them.
+    n = 6
+    truths, prior = _targets(3)
+    rng = np.random.default_rng(11)
+    sees = {u: [k for k in range(3) if (u + k) % 3 != 0] for u in range(1, n + 1)}
+    tracks, zs = _step_inputs(rng, n, truths, prior, sees)
+    out = fleet_step(_nodes(n, "complete", "icf"), 1.0, tracks, rounds=1)
+    for k in range(3):
+        x_c, P_c = _kalman(*prior[k], zs[k])
+        for u in range(1, n + 1):
+            (tr,) = [t for t in out[u] if t.track_id == min(v * 1000 + k for v in range(1, n + 1))]
+            np.testing.assert_allclose(tr.x, x_c, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(tr.P, P_c, rtol=0, atol=1e-9)
+
+
+def test_ci_is_the_average_information_of_the_holders() -> None:
+    n = 4
+    truths, prior = _targets(2)
+    rng = np.random.default_rng(5)
+    sees = {u: [0, 1] for u in range(1, n + 1)}
+    tracks, _ = _step_inputs(rng, n, truths, prior, sees)
+    out = fleet_step(_nodes(n, "complete", "ci"), 1.0, tracks, rounds=1)
+    for k, fid in ((0, 1000), (1, 1001)):
+        posts = [next(lt.track for lt in tracks[u] if lt.track.track_id % 1000 == k)
+                 for u in range(1, n + 1)]
+        V = np.mean([np.linalg.inv(t.P) for t in posts], axis=0)
+        v = np.mean([np.linalg.inv(t.P) @ t.x for t in posts], axis=0)
+        for u in range(1, n + 1):
+            (tr,) = [t for t in out[u] if t.track_id == fid]
+            np.testing.assert_allclose(tr.P, np.linalg.inv(V), atol=1e-9)
+            np.testing.assert_allclose(tr.x, np.linalg.solve(V, v), atol=1e-9)
+
+
+def test_ring_picture_every_follower_every_target_one_id() -> None:
+    # Eight on the ring; each holds only the targets it sees (the rest it must adopt);
+    # after enough rounds every follower reports all four, under one fleet id each.
+    n, K = 8, 4
+    truths, prior = _targets(K)
+    rng = np.random.default_rng(21)
+    sees = {u: [k for k in range(K) if (u + k) % 4 != 0] for u in range(1, n + 1)}
+    tracks, zs = _step_inputs(rng, n, truths, prior, sees)
+    for u in (3, 6):  # two that hold only what they see
+        tracks[u] = [lt for lt in tracks[u] if lt.detection is not None]
+    out = fleet_step(_nodes(n, "ring", "icf"), 1.0, tracks, rounds=6)
+    ids = {}
+    for u in range(1, n + 1):
+        assert len(out[u]) == K, (u, [t.track_id for t in out[u]])
+        for tr in out[u]:
+            k = int(np.argmin([np.linalg.norm(tr.x[:2] - t[:2]) for t in truths]))
+            ids.setdefault(k, set()).add(tr.track_id)
+    # one id per target, the smallest of those associated with it
+    assert {k: min(v) for k, v in ids.items()} == {k: min(s) for k, s in ids.items()}
+    assert all(len(v) == 1 for v in ids.values()), ids
+    # and the fused estimate beats a single follower's: nearer the centralized one
+    for u in range(1, n + 1):
+        for tr in out[u]:
+            k = int(np.argmin([np.linalg.norm(tr.x[:2] - t[:2]) for t in truths]))
+            x_c, P_c = _kalman(*prior[k], zs[k])
+            local = _kalman(*prior[k], zs[k][:1])[1]
+            assert np.trace(tr.P[:2, :2]) < np.trace(local[:2, :2])
+            d2 = (tr.x - x_c)[:2] @ np.linalg.solve(tr.P[:2, :2], (tr.x - x_c)[:2])
+            assert d2 < 1.0
+
+
+def test_fleet_ids_persist_from_step_to_step() -> None:
+    n, K = 5, 3
+    truths, prior = _targets(K)
+    rng = np.random.default_rng(2)
+    nodes = _nodes(n, "ring", "icf")
+    sees = {u: list(range(K)) for u in range(1, n + 1)}
+    first = {}
+    for step in range(3):
+        tracks, _ = _step_inputs(rng, n, truths, prior, sees, t_s=float(step))
+        out = fleet_step(nodes, float(step), tracks, rounds=3)
+        got = {u: sorted(t.track_id for t in out[u]) for u in out}
+        if step == 0:
+            first = got
+        assert got == first
+    assert all(v == [1000, 1001, 1002] for v in first.values())
+
+
+def test_a_tentative_track_is_not_adopted() -> None:
+    n = 4
+    truths, prior = _targets(1)
+    x0, P0 = prior[0]
+    tracks = {u: [] for u in range(1, n + 1)}
+    tracks[1] = [LocalTrack(Track(1000, 1.0, x0, P0, TrackStatus.TENTATIVE), None, None)]
+    out = fleet_step(_nodes(n, "ring", "icf"), 1.0, tracks, rounds=3)  # type: ignore[arg-type]
+    assert [len(out[u]) for u in range(1, n + 1)] == [1, 0, 0, 0]
+
+
+# -- FDI ------------------------------------------------------------------------------
+
+
+def test_clutter_test_threshold_and_window() -> None:
+    c = MultiTargetFdiConfig(window=6, p_detect=0.9, alpha=1e-4)
+    assert c.max_hits == 1  # P(Bin(6, .9) <= 1) = 5.5e-5, <= 2 is 1.3e-3
+    t = ClutterTest(c.window, c.max_hits)
+    assert [t.push(h) for h in (True,) * 6] == [None] * 6
+    assert [t.push(h) for h in (False,) * 5] == [None, None, None, None, True]
+    assert t.push(None) is None and t.active
+    assert [t.push(True) for _ in range(2)] == [None, False]
+
+
+def _scan_tracks(rng: np.random.Generator, n: int, truths: list[np.ndarray],
+                 prior: list[tuple[np.ndarray, np.ndarray]], clutter_only: int | None,
+                 t_s: float) -> dict[int, list[LocalTrack]]:
+    tracks: dict[int, list[LocalTrack]] = {}
+    for u in range(1, n + 1):
+        out = []
+        for k, (x0, P0) in enumerate(prior):
+            det = None
+            if u == clutter_only:
+                if rng.random() < 0.05:  # a clutter point that happened to fall in a gate
+                    det = (x0[:2] + rng.normal(0, 2.5, 2), R)
+            elif rng.random() < 0.9:
+                det = (truths[k][:2] + rng.multivariate_normal(np.zeros(2), R), R)
+            x, P = _kalman(x0, P0, [det[0]] if det else [])
+            out.append(LocalTrack(Track(u * 1000 + k, t_s, x, P, TrackStatus.CONFIRMED),
+                                  (x0, P0), det))
+        tracks[u] = out
+    return tracks
+
+
+def test_a_clutter_only_follower_is_flagged_by_its_neighbours_and_only_it() -> None:
+    n, K, dt = 8, 2, 0.1
+    truths, prior = _targets(K)
+    rng = np.random.default_rng(9)
+    nodes = _nodes(n, "ring", "icf")
+    onset = None
+    for step in range(60):
+        t = step * dt
+        faulty = 5 if step >= 20 else None
+        fleet_step(nodes, t, _scan_tracks(rng, n, truths, prior, faulty, t), rounds=2)
+        sensor = [(u, e) for u in nodes for e in nodes[u].events if e.kind == "SENSOR"]
+        if faulty and onset is None and {u for u, _ in sensor} == {4, 6}:
+            onset = t
+    assert {(u, e.about, e.active) for u, e in sensor} == {(4, 5, True), (6, 5, True)}
+    assert onset is not None and onset - 2.0 <= 1.0
+
+
+def test_loc_and_cn_are_the_timeouts_of_today() -> None:
+    n, dt = 4, 0.1
+    truths, prior = _targets(1)
+    rng = np.random.default_rng(1)
+    nodes = _nodes(n, "ring", "icf", loc_timeout_s=0.35, cn_timeout_s=0.35)
+
+    def cut(sender: int, receiver: int, stage: int) -> bool:
+        return {sender, receiver} != {1, 2}
+
+    for step in range(1, 11):
+        t = step * dt
+        scanned = {u: not (u == 3 and step > 2) for u in range(1, n + 1)}
+        fleet_step(nodes, t, _scan_tracks(rng, n, truths, prior, None, t), rounds=2,
+                   scanned=scanned, delivered=cut if step > 2 else None)
+    loc = [(u, e.t_s) for u in nodes for e in nodes[u].events if e.kind == "LOC"]
+    cn = sorted((u, e.about) for u in nodes for e in nodes[u].events if e.kind == "CN")
+    assert [u for u, _ in loc] == [3] and loc[0][1] == pytest.approx(0.6)
+    assert cn == [(1, 2), (2, 1)]
