@@ -222,14 +222,15 @@ def test_a_tentative_track_is_not_adopted() -> None:
 # -- FDI ------------------------------------------------------------------------------
 
 
-def test_clutter_test_threshold_and_window() -> None:
-    c = MultiTargetFdiConfig(window=6, p_detect=0.9, alpha=1e-4)
-    assert c.max_hits == 1  # P(Bin(6, .9) <= 1) = 5.5e-5, <= 2 is 1.3e-3
-    t = ClutterTest(c.window, c.max_hits)
-    assert [t.push(h) for h in (True,) * 6] == [None] * 6
-    assert [t.push(h) for h in (False,) * 5] == [None, None, None, None, True]
-    assert t.push(None) is None and t.active
-    assert [t.push(True) for _ in range(2)] == [None, False]
+def test_clutter_test_is_a_binomial_tail_over_its_window() -> None:
+    t = ClutterTest(window=2, p_detect=0.9, alpha=1e-4, clear_alpha=0.05)
+    assert [t.push(4, 4), t.push(3, 4)] == [None, None]  # healthy: 7 of 8
+    assert t.push(0, 0) is None  # no evidence: nothing moves
+    assert t.push(0, 4) is None  # 3 of 8: P(<= 3) = 4.3e-4, above alpha
+    assert t.push(0, 4) is True and t.active  # 0 of 8: 1e-8
+    assert t.push(1, 4) is None  # 1 of 8: 7.4e-7, still faulty
+    assert t.push(4, 4) is None  # 5 of 8: P(<= 5) = 0.038, below clear_alpha: stays
+    assert t.push(4, 4) is False  # 8 of 8: clears
 
 
 def _scan_tracks(rng: np.random.Generator, n: int, truths: list[np.ndarray],
@@ -241,7 +242,7 @@ def _scan_tracks(rng: np.random.Generator, n: int, truths: list[np.ndarray],
         for k, (x0, P0) in enumerate(prior):
             det = None
             if u == clutter_only:
-                if rng.random() < 0.05:  # a clutter point that happened to fall in a gate
+                if rng.random() < 0.05:  # clutter in a gate (twice lambda 10's rate here)
                     det = (x0[:2] + rng.normal(0, 2.5, 2), R)
             elif rng.random() < 0.9:
                 det = (truths[k][:2] + rng.multivariate_normal(np.zeros(2), R), R)
@@ -253,12 +254,12 @@ def _scan_tracks(rng: np.random.Generator, n: int, truths: list[np.ndarray],
 
 
 def test_a_clutter_only_follower_is_flagged_by_its_neighbours_and_only_it() -> None:
-    n, K, dt = 8, 2, 0.1
+    n, K, dt = 8, 4, 0.1
     truths, prior = _targets(K)
     rng = np.random.default_rng(9)
     nodes = _nodes(n, "ring", "icf")
     onset = None
-    for step in range(60):
+    for step in range(200):
         t = step * dt
         faulty = 5 if step >= 20 else None
         fleet_step(nodes, t, _scan_tracks(rng, n, truths, prior, faulty, t), rounds=2)
@@ -266,7 +267,7 @@ def test_a_clutter_only_follower_is_flagged_by_its_neighbours_and_only_it() -> N
         if faulty and onset is None and {u for u, _ in sensor} == {4, 6}:
             onset = t
     assert {(u, e.about, e.active) for u, e in sensor} == {(4, 5, True), (6, 5, True)}
-    assert onset is not None and onset - 2.0 <= 1.0
+    assert onset is not None and onset - 2.0 <= 0.1 + 1e-9  # its second faulty step
 
 
 def test_loc_and_cn_are_the_timeouts_of_today() -> None:

@@ -98,7 +98,19 @@ class TrackEntry:
     P: FloatArray
     values: tuple[float, ...]
     weight: float
+    detected: bool = False
+    """Some follower this entry was fused with used a detection on it this step."""
     detection: tuple[float, float, float, float, float] | None = None
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class FusedTrack:
+    """A fused track; `local_id`: the own tracker's id for it (None: adopted);
+    `detected`: some follower it was fused with used a detection on it this step."""
+
+    track: Track
+    local_id: int | None
+    detected: bool
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -184,17 +196,19 @@ def binomial_cdf(k: int, n: int, p: float) -> float:
 @dataclass(frozen=True, slots=True)
 class MultiTargetFdiConfig:
     """`loc_timeout_s`, `cn_timeout_s`: as the single-target `FdiConfig`'s. The clutter
-    test: over the last `window` steps with evidence, a neighbour whose detections fell
-    inside the gate of a confirmed track in at most `max_hits` of them is a SENSOR fault;
-    `max_hits` is the largest count a healthy sensor (one detection chance per step at
-    `p_detect`, with at least one confirmed track in view) stays at or below with
-    probability at most `alpha`, -1 (never flags) when no count is that rare."""
+    test (`ClutterTest`): over the last `window` steps with evidence, the confirmed
+    tracks of this follower a neighbour's detections fell in the gate of (`gate_alpha`)
+    against the chances it had (one per confirmed track and step); a neighbour whose
+    count is one a sensor detecting at `p_detect` reaches at most with probability
+    `alpha` is a SENSOR fault, until its count's probability is above `clear_alpha`
+    again (hysteresis: a sensor that still misses most stays out)."""
 
     loc_timeout_s: float = 0.35
     cn_timeout_s: float = 0.35
-    window: int = 6
+    window: int = 2
     p_detect: float = 0.9
     alpha: float = 1e-4
+    clear_alpha: float = 0.05
     gate_alpha: float = 1e-3
 
     def __post_init__(self) -> None:
@@ -206,32 +220,37 @@ class MultiTargetFdiConfig:
             raise ValueError(f"p_detect must lie in (0, 1], got {self.p_detect}")
         if not 0.0 < self.alpha < 1.0:
             raise ValueError(f"the clutter test's alpha must be in (0, 1), got {self.alpha}")
-
-    @property
-    def max_hits(self) -> int:
-        k = -1
-        while k + 1 < self.window and binomial_cdf(k + 1, self.window, self.p_detect) <= self.alpha:
-            k += 1
-        return k
+        if not self.alpha <= self.clear_alpha < 1.0:
+            raise ValueError(f"clear_alpha must lie in [alpha, 1), got {self.clear_alpha}")
 
 
 @dataclass(slots=True)
 class ClutterTest:
-    """One neighbour's windowed count of steps its detections matched a confirmed track."""
+    """One neighbour's hits on the own confirmed tracks over the last `window` steps
+    with evidence, tested against Bin(chances, p_detect): faulty when P(<= hits) <=
+    alpha, healthy again when it is above clear_alpha. Every track is taken to lie in the neighbour's view (the fleet's sensors
+    cover one region)."""
 
     window: int
-    max_hits: int
-    _hits: list[bool] = field(default_factory=list)
+    p_detect: float
+    alpha: float
+    clear_alpha: float
+    _steps: list[tuple[int, int]] = field(default_factory=list)
     active: bool = False
 
-    def push(self, hit: bool | None) -> bool | None:
-        """A step's evidence (None: none, e.g. no confirmed track or no message); returns
-        True on onset, False on clearance, None when nothing changed."""
-        if hit is not None:
-            self._hits.append(hit)
-            if len(self._hits) > self.window:
-                del self._hits[0]
-        faulty = len(self._hits) == self.window and sum(self._hits) <= self.max_hits
+    def push(self, hits: int, chances: int) -> bool | None:
+        """A step's evidence (chances 0: none, e.g. no confirmed track or no message);
+        returns True on onset, False on clearance, None when nothing changed."""
+        if chances > 0:
+            self._steps.append((hits, chances))
+            if len(self._steps) > self.window:
+                del self._steps[0]
+        faulty = False
+        if len(self._steps) == self.window:
+            h = sum(s[0] for s in self._steps)
+            c = sum(s[1] for s in self._steps)
+            tail = binomial_cdf(h, c, self.p_detect)
+            faulty = tail <= (self.clear_alpha if self.active else self.alpha)
         if faulty != self.active:
             self.active = faulty
             return faulty
@@ -258,7 +277,9 @@ class MultiTargetFdi:
         self.config = config
         self.loc = TimeoutDetector(config.loc_timeout_s, t0_s)
         self.cn = {j: TimeoutDetector(config.cn_timeout_s, t0_s) for j in neighbours}
-        self.clutter = {j: ClutterTest(config.window, config.max_hits) for j in neighbours}
+        self.clutter = {j: ClutterTest(config.window, config.p_detect, config.alpha,
+                                        config.clear_alpha)
+                        for j in neighbours}
         self.gate = t2t.gate_threshold(config.gate_alpha)
         self.events: list[FdiEvent] = []
 
@@ -281,17 +302,15 @@ class MultiTargetFdi:
         for m in messages:
             if m.uav not in self.clutter:
                 continue
-            hit: bool | None = None
-            if confirmed:
-                hit = any(self._inside(e.detection, confirmed) for e in m.entries
-                          if e.detection is not None)
-            self._note(t_s, "SENSOR", m.uav, self.clutter[m.uav].push(hit))
+            dets = [e.detection for e in m.entries if e.detection is not None]
+            hits = sum(self._inside(dets, x, P) for x, P in confirmed) if dets else 0
+            self._note(t_s, "SENSOR", m.uav, self.clutter[m.uav].push(hits, len(confirmed)))
 
-    def _inside(self, det: tuple[float, float, float, float, float],
-                confirmed: Sequence[tuple[FloatArray, FloatArray]]) -> bool:
-        z = np.array(det[:2])
-        R = np.array([[det[2], det[3]], [det[3], det[4]]])
-        return bool(np.any(t2t.distances([(z, R)], confirmed)[0] <= self.gate))
+    def _inside(self, dets: Sequence[tuple[float, float, float, float, float]],
+                x: FloatArray, P: FloatArray) -> bool:
+        """Some detection (z, R) of `dets` lies in the gate of the track (x, P)."""
+        z = [(np.array(d[:2]), np.array([[d[2], d[3]], [d[3], d[4]]])) for d in dets]
+        return bool(np.any(t2t.distances(z, [(x, P)])[:, 0] <= self.gate))
 
     def _note(self, t_s: float, kind: str, about: int, change: bool | None) -> None:
         if change is not None:
@@ -313,6 +332,7 @@ class _Slot:
     values: FloatArray
     weight: float
     local_id: int | None  # the own tracker's id; None: adopted from a neighbour
+    detected: bool
 
 
 class TrackFusion:
@@ -356,7 +376,7 @@ class TrackFusion:
             self._index[label] = k
             self._slots.append(_Slot(label, fid, tr.status == TrackStatus.CONFIRMED, tr.x,
                                      tr.P, np.array(fusion.pack_information(v, V)), 1.0,
-                                     tr.track_id))
+                                     tr.track_id, lt.detection is not None))
             if lt.detection is None:
                 detections.append(None)
             else:
@@ -392,6 +412,7 @@ class TrackFusion:
                     vals, wt = np.array(e.values), e.weight
                     s.fleet_id = min(s.fleet_id, e.fleet_id)
                     s.confirmed = s.confirmed or e.confirmed
+                    s.detected = s.detected or e.detected
                 elif i < len(sent_confirmed) and sent_confirmed[i]:
                     vals, wt = zero, 0.0  # it holds nothing of it yet (it adopts it now)
                 else:
@@ -404,7 +425,12 @@ class TrackFusion:
 
     def final(self) -> list[Track]:
         """The step's fused tracks (the own and the adopted), under their fleet ids."""
-        out: list[Track] = []
+        return [f.track for f in self.final_tracks()]
+
+    def final_tracks(self) -> list[FusedTrack]:
+        """`final`, each track with the own tracker's id for it and whether the fleet
+        detected it this step (for a tracker that takes the result back)."""
+        out: list[FusedTrack] = []
         n = self._dim
         for s in self._slots:
             v, V = fusion.unpack_information(tuple(s.values.tolist()), n)
@@ -414,7 +440,8 @@ class TrackFusion:
             if est is None:
                 continue
             status = TrackStatus.CONFIRMED if s.confirmed else TrackStatus.TENTATIVE
-            out.append(Track(s.fleet_id, self._t_s, est[0], est[1], status))
+            out.append(FusedTrack(Track(s.fleet_id, self._t_s, est[0], est[1], status),
+                                  s.local_id, s.detected))
         return out
 
     @property
@@ -427,15 +454,15 @@ class TrackFusion:
         return self._dim + self._dim * (self._dim + 1) // 2
 
     def _own_entries(self) -> list[TrackEntry]:
-        return [TrackEntry(s.label, s.fleet_id, s.confirmed, s.x, s.P, (), s.weight)
-                for s in self._slots]
+        return [TrackEntry(s.label, s.fleet_id, s.confirmed, s.x, s.P, (), s.weight,
+                           s.detected) for s in self._slots]
 
     def _message(self, stage: int,
                  detections: Sequence[tuple[float, float, float, float, float] | None] | None
                  ) -> TrackSetMessage:
         entries = tuple(
             TrackEntry(s.label, s.fleet_id, s.confirmed, s.x, s.P, tuple(s.values.tolist()),
-                       s.weight, None if detections is None else detections[k])
+                       s.weight, s.detected, None if detections is None else detections[k])
             for k, s in enumerate(self._slots))
         return TrackSetMessage(self.uav, self._t_s, stage, entries)
 
@@ -470,7 +497,7 @@ class TrackFusion:
                 self._dim = e.x.shape[0]
                 i = len(self._slots)
                 self._slots.append(_Slot(e.label, e.fleet_id, True, e.x, e.P,
-                                         np.zeros(self._packed_size()), 0.0, None))
+                                         np.zeros(self._packed_size()), 0.0, None, False))
                 self._index[e.label] = i
                 out[i] = e
                 bound.add(i)

@@ -230,3 +230,16 @@ class Tracker:
             raise ValueError(f"x {x.shape} / P {P.shape} do not fit a track")
         self.x[where[0]] = x
         self.P[where[0]] = P
+
+    def adopt(self, track_id: int, x: FloatArray, P: FloatArray) -> None:
+        """A track the fleet detected this step (the fusion of tracks): its fused estimate
+        replaces this one's, confirmed and hit; a new track under `track_id` when there
+        is none."""
+        if not any(self.ids == track_id):
+            self._start(x[None, :2], P[:2, :2])
+            self.ids[-1] = track_id
+            self._hit[-1] = False
+        self.set_state(track_id, x, P)
+        i = int(np.flatnonzero(self.ids == track_id)[0])
+        self.confirmed[i] = True
+        self.misses[i] = 0
