@@ -14,7 +14,7 @@ Pure: data and time in, tracks out. A `TrackFusion` is one follower's side of on
      matches none of the own is adopted: the follower joins its consensus from zero
      information and weight 0, as a follower that does not see the target holds
      nothing of it. Then, per entry, one consensus step over the graph's weights
-     (Metropolis-Hastings) on (information, weight), and min-consensus on the id.
+     (Metropolis-Hastings) on (information, weight, support), min-consensus on the id.
   3. `final()`: the step's tracks, from the consensus state by the rule.
 
 The rules (`TRACK_RULES`), the single-target rules carried over track by track:
@@ -98,19 +98,21 @@ class TrackEntry:
     P: FloatArray
     values: tuple[float, ...]
     weight: float
-    detected: bool = False
-    """Some follower this entry was fused with used a detection on it this step."""
+    support: float = 0.0
+    """The consensus average of 1 at a follower that used a detection on it this step,
+    0 elsewhere: the fraction of the fleet that sees it (p_D for a target every sensor
+    covers, about 1/N at the holder of a track that only one follower's clutter made)."""
     detection: tuple[float, float, float, float, float] | None = None
 
 
 @dataclass(frozen=True, slots=True, eq=False)
 class FusedTrack:
     """A fused track; `local_id`: the own tracker's id for it (None: adopted);
-    `detected`: some follower it was fused with used a detection on it this step."""
+    `support`: the fraction of the fleet that detected it this step (`TrackEntry`)."""
 
     track: Track
     local_id: int | None
-    detected: bool
+    support: float
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -228,8 +230,8 @@ class MultiTargetFdiConfig:
 class ClutterTest:
     """One neighbour's hits on the own confirmed tracks over the last `window` steps
     with evidence, tested against Bin(chances, p_detect): faulty when P(<= hits) <=
-    alpha, healthy again when it is above clear_alpha. Every track is taken to lie in the neighbour's view (the fleet's sensors
-    cover one region)."""
+    alpha, healthy again when it is above clear_alpha. Every track is taken to lie in
+    the neighbour's view (the fleet's sensors cover one region)."""
 
     window: int
     p_detect: float
@@ -332,7 +334,7 @@ class _Slot:
     values: FloatArray
     weight: float
     local_id: int | None  # the own tracker's id; None: adopted from a neighbour
-    detected: bool
+    support: float
 
 
 class TrackFusion:
@@ -376,7 +378,7 @@ class TrackFusion:
             self._index[label] = k
             self._slots.append(_Slot(label, fid, tr.status == TrackStatus.CONFIRMED, tr.x,
                                      tr.P, np.array(fusion.pack_information(v, V)), 1.0,
-                                     tr.track_id, lt.detection is not None))
+                                     tr.track_id, float(lt.detection is not None)))
             if lt.detection is None:
                 detections.append(None)
             else:
@@ -401,6 +403,7 @@ class TrackFusion:
         size = self._packed_size()
         new_values = [s.values.copy() for s in self._slots]
         new_weight = [s.weight for s in self._slots]
+        new_support = [s.support for s in self._slots]
         zero = np.zeros(size)
         for m in heard:
             w = self.weight_of[m.uav]
@@ -409,18 +412,19 @@ class TrackFusion:
                 s = self._slots[i]
                 e = by_slot.get(i)
                 if e is not None:
-                    vals, wt = np.array(e.values), e.weight
+                    vals, wt, sup = np.array(e.values), e.weight, e.support
                     s.fleet_id = min(s.fleet_id, e.fleet_id)
                     s.confirmed = s.confirmed or e.confirmed
-                    s.detected = s.detected or e.detected
                 elif i < len(sent_confirmed) and sent_confirmed[i]:
-                    vals, wt = zero, 0.0  # it holds nothing of it yet (it adopts it now)
+                    vals, wt, sup = zero, 0.0, 0.0  # it holds nothing of it (it adopts it now)
                 else:
                     continue  # a tentative track it does not know: its weight stays here
                 new_values[i] += w * (vals - s.values)
                 new_weight[i] += w * (wt - s.weight)
-        for s, vals, wt in zip(self._slots, new_values, new_weight, strict=True):
-            s.values, s.weight = vals, wt
+                new_support[i] += w * (sup - s.support)
+        for s, vals, wt, sup in zip(self._slots, new_values, new_weight, new_support,
+                                    strict=True):
+            s.values, s.weight, s.support = vals, wt, sup
         return self._message(stage, None)
 
     def final(self) -> list[Track]:
@@ -429,7 +433,7 @@ class TrackFusion:
 
     def final_tracks(self) -> list[FusedTrack]:
         """`final`, each track with the own tracker's id for it and whether the fleet
-        detected it this step (for a tracker that takes the result back)."""
+        supports it this step (for a tracker that takes the result back)."""
         out: list[FusedTrack] = []
         n = self._dim
         for s in self._slots:
@@ -441,7 +445,7 @@ class TrackFusion:
                 continue
             status = TrackStatus.CONFIRMED if s.confirmed else TrackStatus.TENTATIVE
             out.append(FusedTrack(Track(s.fleet_id, self._t_s, est[0], est[1], status),
-                                  s.local_id, s.detected))
+                                  s.local_id, s.support))
         return out
 
     @property
@@ -455,14 +459,14 @@ class TrackFusion:
 
     def _own_entries(self) -> list[TrackEntry]:
         return [TrackEntry(s.label, s.fleet_id, s.confirmed, s.x, s.P, (), s.weight,
-                           s.detected) for s in self._slots]
+                           s.support) for s in self._slots]
 
     def _message(self, stage: int,
                  detections: Sequence[tuple[float, float, float, float, float] | None] | None
                  ) -> TrackSetMessage:
         entries = tuple(
             TrackEntry(s.label, s.fleet_id, s.confirmed, s.x, s.P, tuple(s.values.tolist()),
-                       s.weight, s.detected, None if detections is None else detections[k])
+                       s.weight, s.support, None if detections is None else detections[k])
             for k, s in enumerate(self._slots))
         return TrackSetMessage(self.uav, self._t_s, stage, entries)
 
@@ -497,7 +501,7 @@ class TrackFusion:
                 self._dim = e.x.shape[0]
                 i = len(self._slots)
                 self._slots.append(_Slot(e.label, e.fleet_id, True, e.x, e.P,
-                                         np.zeros(self._packed_size()), 0.0, None, False))
+                                         np.zeros(self._packed_size()), 0.0, None, 0.0))
                 self._index[e.label] = i
                 out[i] = e
                 bound.add(i)

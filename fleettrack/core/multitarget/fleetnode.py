@@ -1,15 +1,16 @@
 """One follower of a multi-target fleet: its tracker and its fusion of tracks, fed back. Pure.
 
-A step (`begin`, `combine` per round, `final`):
-  1. the tracker predicts its tracks to the step's time (the priors), then takes the own
-     scan (gating, association, initiation, deletion: `tracker.Tracker`);
-  2. each track goes to the fusion (`fleetfusion.TrackFusion`) with its prior and the
+A step, after the follower's tracker took its scan (gating, association, initiation,
+deletion: `tracker.Tracker`):
+  1. each track goes to the fusion (`fleetfusion.TrackFusion`) with its prior, the
+     tracker's state of the last step (as the fusion left it) predicted to now, and the
      detection it used, recovered from the update's information (posterior less prior:
      H'R^-1 H and H'R^-1 z, exact for a Kalman update, the weighted mean for JPDA's);
-  3. after the rounds, every confirmed track the fleet detected this step goes back into
-     the tracker (`Tracker.adopt`): its fused estimate, confirmed, its miss count reset,
-     so that a follower that does not see a target (a miss, LOC, a faulty sensor) keeps
-     the fleet's track of it and every follower predicts the same prior next step (what
+  2. the rounds (`combine`);
+  3. every confirmed track the fleet detected this step goes back into the tracker
+     (`Tracker.adopt`): its fused estimate, confirmed, its miss count reset, so that a
+     follower that does not see a target (a miss, LOC, a faulty sensor) keeps the
+     fleet's track of it and every follower predicts the same prior next step (what
      ICF needs). A confirmed track the fleet did not detect only takes the fused
      estimate; the tracker's own deletion rule drops it, as it drops a dead target's.
 The follower reports the fused confirmed tracks under their fleet ids.
@@ -17,16 +18,20 @@ The follower reports the fused confirmed tracks under their fleet ids.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from fleettrack.core import fusion
+from fleettrack.core import fusion, kalman
 from fleettrack.core.multitarget.fleetfusion import LocalTrack, TrackFusion, TrackSetMessage
 from fleettrack.core.multitarget.tracker import Tracker
-from fleettrack.core.multitarget.types import Scan, Track, TrackStatus
+from fleettrack.core.multitarget.types import Track, TrackStatus
 from fleettrack.core.types import FloatArray
 
+MIN_SUPPORT = 0.4
+"""A fused track is reported and taken back when at least this fraction of the fleet
+detected it this step (the consensus `support`): a target every sensor covers scores
+p_D, a track of one follower's clutter about 1/N at its holder and less elsewhere."""
 DETECTION_INFO_RTOL = 1e-9
 """An update's position information below this fraction of the prior's counts as none."""
 
@@ -48,20 +53,30 @@ def used_detection(prior: tuple[FloatArray, FloatArray], post: tuple[FloatArray,
 class FusedTracker:
     """A follower's tracker and its side of the fusion of tracks (see the module)."""
 
-    def __init__(self, tracker: Tracker, fusion_node: TrackFusion):
+    def __init__(self, tracker: Tracker, fusion_node: TrackFusion,
+                 min_support: float = MIN_SUPPORT):
+        if not 0.0 < min_support <= 1.0:
+            raise ValueError(f"min_support must lie in (0, 1], got {min_support}")
         self.tracker = tracker
         self.fusion = fusion_node
+        self.min_support = min_support
+        self._last: dict[int, tuple[FloatArray, FloatArray]] = {}
+        self._last_t_s: float | None = None
 
     @property
     def uav(self) -> int:
         return self.fusion.uav
 
-    def begin(self, t_s: float, scan: Scan | None) -> TrackSetMessage:
-        """The step's first message; `scan` None: no scan this step (LOC)."""
+    def begin(self, t_s: float, scanned: bool = True) -> TrackSetMessage:
+        """The step's first message, once the tracker took the step's scan (`scanned`
+        False: it had none, LOC)."""
         tr = self.tracker
         tr.predict_to(t_s)
-        priors = {int(i): (tr.x[k].copy(), tr.P[k].copy()) for k, i in enumerate(tr.ids)}
-        tr.step([] if scan is None else [scan])
+        priors: dict[int, tuple[FloatArray, FloatArray]] = {}
+        if self._last_t_s is not None:
+            dt = t_s - self._last_t_s
+            F, Q, Bu = kalman.step_matrices(tr.config.model, dt)
+            priors = {i: (F @ x + Bu, F @ P @ F.T + Q) for i, (x, P) in self._last.items()}
         local = []
         for track in tr.tracks(tentative=True):
             prior = priors.get(track.track_id)
@@ -70,7 +85,7 @@ class FusedTracker:
             else:
                 det = used_detection(prior, (track.x, track.P))
             local.append(LocalTrack(track, prior, det))
-        return self.fusion.begin(t_s, local, scanned=scan is not None)
+        return self.fusion.begin(t_s, local, scanned=scanned)
 
     def combine(self, stage: int, messages: Sequence[TrackSetMessage]) -> TrackSetMessage:
         return self.fusion.combine(stage, messages)
@@ -78,31 +93,51 @@ class FusedTracker:
     def final(self) -> tuple[Track, ...]:
         """The fused confirmed tracks, fed back into the tracker."""
         out = []
+        tr = self.tracker
         for f in self.fusion.final_tracks():
             t = f.track
             if t.status != TrackStatus.CONFIRMED:
                 continue
-            if f.detected:
-                self.tracker.adopt(t.track_id if f.local_id is None else f.local_id, t.x, t.P)
-            elif f.local_id is not None and any(self.tracker.ids == f.local_id):
-                self.tracker.set_state(f.local_id, t.x, t.P)
+            if f.support < self.min_support:
+                continue  # too few of the fleet see it: the tracker keeps its own
+            if f.support > 0.0:
+                tr.adopt(t.track_id if f.local_id is None else f.local_id, t.x, t.P)
+            elif f.local_id is not None and bool(np.any(tr.ids == f.local_id)):
+                tr.set_state(f.local_id, t.x, t.P)
             else:
-                continue  # a neighbour's track no one detected this step: not taken on
+                continue
             out.append(t)
+        self._last = {int(i): (tr.x[k].copy(), tr.P[k].copy()) for k, i in enumerate(tr.ids)}
+        self._last_t_s = tr.t_s
         return tuple(out)
 
 
-def fleet_tracking_step(nodes: dict[int, FusedTracker], t_s: float,
-                        scans: dict[int, Scan | None], rounds: int,
-                        delivered: object = None) -> dict[int, tuple[Track, ...]]:
-    """Every follower's step, rounds in lockstep (the Monte Carlo's driver).
-    `delivered(sender, receiver, stage) -> bool`: whether a message arrives (None: all)."""
-    if rounds < 1:
-        raise ValueError(f"track fusion needs >= 1 round, got {rounds}")
-    ok = delivered if callable(delivered) else (lambda s, r, k: True)
-    msgs = {u: node.begin(t_s, scans.get(u)) for u, node in nodes.items()}
-    for stage in range(1, rounds + 1):
-        msgs = {u: node.combine(stage, [msgs[j] for j in node.fusion.weight_of
-                                        if j in msgs and ok(j, u, stage)])
-                for u, node in nodes.items()}
-    return {u: node.final() for u, node in nodes.items()}
+class FleetTracks:
+    """The fleet's fusion of tracks over one run: every follower's `FusedTracker`, rounds
+    in lockstep (the Monte Carlo's `rule` hook product, `evaluation.mtt.TrackFusion`).
+
+    `delivered(sender, receiver, t_s) -> bool` says whether a message arrives (None: all
+    do: a CN fault cuts links); `scanned(uav, t_s) -> bool` whether the follower had a
+    scan (None: all had: a LOC fault has none)."""
+
+    def __init__(self, nodes: Sequence[FusedTracker], rounds: int,
+                 delivered: Callable[[int, int, float], bool] | None = None,
+                 scanned: Callable[[int, float], bool] | None = None):
+        if rounds < 1:
+            raise ValueError(f"track fusion needs >= 1 round, got {rounds}")
+        self.nodes = {node.uav: node for node in nodes}
+        self.rounds = rounds
+        self.delivered = delivered
+        self.scanned = scanned
+
+    def step(self, t_s: float) -> list[tuple[Track, ...]]:
+        """After every follower's tracker took its scan of `t_s`: each follower's fused
+        confirmed tracks, in the order the nodes were given."""
+        ok = self.delivered or (lambda s, r, t: True)
+        seen = self.scanned or (lambda u, t: True)
+        msgs = {u: node.begin(t_s, seen(u, t_s)) for u, node in self.nodes.items()}
+        for stage in range(1, self.rounds + 1):
+            msgs = {u: node.combine(stage, [msgs[j] for j in node.fusion.weight_of
+                                            if j in msgs and ok(j, u, t_s)])
+                    for u, node in self.nodes.items()}
+        return [node.final() for node in self.nodes.values()]
