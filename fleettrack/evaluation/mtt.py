@@ -84,7 +84,11 @@ def simulate(scenario: Scenario, runs: int, seed: int, rule: FleetRule | None = 
             trackers = [Tracker(spec.tracker_config(first_id=(i + 1) * FOLLOWER_ID_SPAN))
                         for i in range(N)]
             centre = Tracker(spec.tracker_config(first_id=0)) if central else None
-            fusion = rule(scenario, trackers) if rule is not None else None
+            # The fleet's own trackers: a fusion that feeds its result back must not
+            # change the local figures.
+            fleet = [Tracker(spec.tracker_config(first_id=(i + 1) * FOLLOWER_ID_SPAN))
+                     for i in range(N)] if rule is not None else []
+            fusion = rule(scenario, fleet) if rule is not None else None
             for k in range(K):
                 scans = world.scans(r, k)
                 X = truths[k]
@@ -96,6 +100,8 @@ def simulate(scenario: Scenario, runs: int, seed: int, rule: FleetRule | None = 
                     out["central"][first + r, k] = _score(X, centre.confirmed_positions(),
                                                           c, p)
                 if fusion is not None:
+                    for i, tr in enumerate(fleet):
+                        tr.step([scans[i]])
                     fused = fusion.step(float(paths.t_s[k]))
                     for i in range(N):
                         out["fleet"][first + r, k, i] = _score(X, _positions(fused[i]), c, p)

@@ -21,7 +21,8 @@ The rules (`TRACK_RULES`), the single-target rules carried over track by track:
   - `icf`: the contribution of a track held with a prior is the posterior's information
     less (1 - 1/N) of the prior's, i.e. the prior / N plus what the own detection added
     (the information of an update: exact for a Kalman update, approximate for JPDA's
-    mixture); a track born this step contributes its whole posterior. The final
+    mixture); a track born this step, its detection plus 1/N of the initiation's prior
+    (its velocity's). The final
     information is N times the consensus average: the prior once (all followers predict
     the same fused track, as they feed the result back to their trackers) plus every
     follower's detection. A follower that does not hold a track adds zero, so a track
@@ -72,13 +73,16 @@ Label = tuple[int, int]
 class LocalTrack:
     """One of a follower's tracks after its own scan, as its tracker hands it over.
 
-    `prior` is the prediction the tracker updated (None: born this step);
+    `prior` is the prediction the tracker updated (None: born this step; then
+    `birth_information`, (v, V), is what the initiation assumed beyond the detection,
+    e.g. its velocity prior, which the fleet counts once, not once per follower);
     `detection` the own detection it used, (z, R), None when it used none (a miss,
     or no scan)."""
 
     track: Track
     prior: tuple[FloatArray, FloatArray] | None = None
     detection: tuple[FloatArray, FloatArray] | None = None
+    birth_information: tuple[FloatArray, FloatArray] | None = None
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -131,7 +135,8 @@ class TrackRule(Protocol):
     def contribution(self, post: tuple[FloatArray, FloatArray],
                      prior: tuple[FloatArray, FloatArray] | None,
                      n: int) -> tuple[FloatArray, FloatArray]:
-        """(v, V): the information the follower puts into the consensus for a track."""
+        """(v, V): the information the follower puts into the consensus for a track,
+        from its posterior (x, P) and its prior's information (v, V), None: none."""
         ...
 
     def final(self, v: FloatArray, V: FloatArray, weight: float,
@@ -157,7 +162,7 @@ class TrackICF:
         v, V = fusion.to_information(*post)
         if prior is None:
             return v, V
-        vp, Vp = fusion.to_information(*prior)
+        vp, Vp = prior
         keep = 1.0 - 1.0 / n
         return v - keep * vp, V - keep * Vp
 
@@ -341,15 +346,19 @@ class TrackFusion:
     """One follower's fusion of track sets, step after step (see the module).
 
     `weights[k]` is the consensus weight of the link to `neighbours[k]`
-    (`Graph.neighbour_weights`)."""
+    (`Graph.neighbour_weights`). A tentative track the fleet's support (see
+    `TrackEntry.support`) reaches `confirm_support` for is confirmed: the fleet's many
+    looks of one step confirm a target as one tracker's looks over M steps do."""
 
     def __init__(self, uav: int, n: int, neighbours: tuple[int, ...],
                  weights: tuple[float, ...], rule: TrackRule,
                  fdi: MultiTargetFdiConfig | None = None,
-                 gate_alpha: float = t2t.DEFAULT_GATE_ALPHA, t0_s: float = 0.0):
+                 gate_alpha: float = t2t.DEFAULT_GATE_ALPHA, t0_s: float = 0.0,
+                 confirm_support: float = 0.5):
         if len(weights) != len(neighbours):
             raise ValueError("one consensus weight per neighbour")
         self.uav, self.n, self.rule = uav, n, rule
+        self.confirm_support = confirm_support
         self.weight_of = dict(zip(neighbours, weights, strict=True))
         self.gate = t2t.gate_threshold(gate_alpha)
         self.fdi = MultiTargetFdi(uav, neighbours, fdi or MultiTargetFdiConfig(), t0_s)
@@ -372,7 +381,9 @@ class TrackFusion:
         detections: list[tuple[float, float, float, float, float] | None] = []
         for k, lt in enumerate(tracks):
             tr = lt.track
-            v, V = self.rule.contribution((tr.x, tr.P), lt.prior, self.n)
+            prior = (fusion.to_information(*lt.prior) if lt.prior is not None
+                     else lt.birth_information)
+            v, V = self.rule.contribution((tr.x, tr.P), prior, self.n)
             fid = min(tr.track_id, self._fleet_of.get(tr.track_id, tr.track_id))
             label = (self.uav, k)
             self._index[label] = k
@@ -417,8 +428,9 @@ class TrackFusion:
                     s.confirmed = s.confirmed or e.confirmed
                 elif i < len(sent_confirmed) and sent_confirmed[i]:
                     vals, wt, sup = zero, 0.0, 0.0  # it holds nothing of it (it adopts it now)
-                else:
-                    continue  # a tentative track it does not know: its weight stays here
+                else:  # a tentative track it does not know: it did not detect it, but its
+                    new_support[i] += w * (0.0 - s.support)  # information weight stays here
+                    continue
                 new_values[i] += w * (vals - s.values)
                 new_weight[i] += w * (wt - s.weight)
                 new_support[i] += w * (sup - s.support)
@@ -443,7 +455,8 @@ class TrackFusion:
                 self._fleet_of[s.local_id] = s.fleet_id
             if est is None:
                 continue
-            status = TrackStatus.CONFIRMED if s.confirmed else TrackStatus.TENTATIVE
+            confirmed = s.confirmed or s.support >= self.confirm_support
+            status = TrackStatus.CONFIRMED if confirmed else TrackStatus.TENTATIVE
             out.append(FusedTrack(Track(s.fleet_id, self._t_s, est[0], est[1], status),
                                   s.local_id, s.support))
         return out

@@ -23,7 +23,13 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from fleettrack.core import fusion, kalman
-from fleettrack.core.multitarget.fleetfusion import LocalTrack, TrackFusion, TrackSetMessage
+from fleettrack.core.multitarget import t2t
+from fleettrack.core.multitarget.fleetfusion import (
+    FusedTrack,
+    LocalTrack,
+    TrackFusion,
+    TrackSetMessage,
+)
 from fleettrack.core.multitarget.tracker import Tracker
 from fleettrack.core.multitarget.types import Track, TrackStatus
 from fleettrack.core.types import FloatArray
@@ -32,6 +38,8 @@ MIN_SUPPORT = 0.4
 """A fused track is reported and taken back when at least this fraction of the fleet
 detected it this step (the consensus `support`): a target every sensor covers scores
 p_D, a track of one follower's clutter about 1/N at its holder and less elsewhere."""
+MERGE_ALPHA = 0.01
+"""Two fused tracks closer than this chi-square level on the full state are one target."""
 DETECTION_INFO_RTOL = 1e-9
 """An update's position information below this fraction of the prior's counts as none."""
 
@@ -50,6 +58,26 @@ def used_detection(prior: tuple[FloatArray, FloatArray], post: tuple[FloatArray,
     return R @ (v - vp)[:2], R
 
 
+def duplicates(fused: Sequence[FusedTrack], gate: float) -> list[FusedTrack]:
+    """The tracks of `fused` that duplicate another one: two whose full states pass
+    the track-to-track gate (`gate`, on d2 of every state entry: crossing targets differ
+    in velocity, two tracks of one target do not); of each such pair the one of less
+    support (at equal support the higher id) goes."""
+    if len(fused) < 2:
+        return []
+    order = sorted(fused, key=lambda f: (-f.support, f.track.track_id))
+    states = [(f.track.x, f.track.P) for f in order]
+    d2 = t2t.distances(states, states, dims=states[0][0].shape[0])
+    gone: list[FusedTrack] = []
+    kept: list[int] = []
+    for i, f in enumerate(order):
+        if any(d2[i, j] <= gate for j in kept):
+            gone.append(f)
+        else:
+            kept.append(i)
+    return gone
+
+
 class FusedTracker:
     """A follower's tracker and its side of the fusion of tracks (see the module)."""
 
@@ -60,6 +88,11 @@ class FusedTracker:
         self.tracker = tracker
         self.fusion = fusion_node
         self.min_support = min_support
+        self._merge_gate = t2t.gate_threshold(MERGE_ALPHA, dims=4)
+        # What a birth assumed beyond its detection: velocity 0 at init_sigma_mps per axis.
+        Vb = np.zeros((4, 4))
+        Vb[2, 2] = Vb[3, 3] = 1.0 / tracker.config.init_sigma_mps**2
+        self._birth = (np.zeros(4), Vb)
         self._last: dict[int, tuple[FloatArray, FloatArray]] = {}
         self._last_t_s: float | None = None
 
@@ -80,11 +113,13 @@ class FusedTracker:
         local = []
         for track in tr.tracks(tentative=True):
             prior = priors.get(track.track_id)
+            birth = None
             if prior is None:  # born on a detection this step: the detection itself
                 det: tuple[FloatArray, FloatArray] | None = (track.x[:2], track.P[:2, :2])
+                birth = self._birth
             else:
                 det = used_detection(prior, (track.x, track.P))
-            local.append(LocalTrack(track, prior, det))
+            local.append(LocalTrack(track, prior, det, birth))
         return self.fusion.begin(t_s, local, scanned=scanned)
 
     def combine(self, stage: int, messages: Sequence[TrackSetMessage]) -> TrackSetMessage:
@@ -94,12 +129,14 @@ class FusedTracker:
         """The fused confirmed tracks, fed back into the tracker."""
         out = []
         tr = self.tracker
-        for f in self.fusion.final_tracks():
+        fused = [f for f in self.fusion.final_tracks()
+                 if f.track.status == TrackStatus.CONFIRMED and f.support >= self.min_support]
+        for f in duplicates(fused, self._merge_gate):
+            if f.local_id is not None and bool(np.any(tr.ids == f.local_id)):
+                tr.drop(f.local_id)
+            fused.remove(f)
+        for f in fused:
             t = f.track
-            if t.status != TrackStatus.CONFIRMED:
-                continue
-            if f.support < self.min_support:
-                continue  # too few of the fleet see it: the tracker keeps its own
             if f.support > 0.0:
                 tr.adopt(t.track_id if f.local_id is None else f.local_id, t.x, t.P)
             elif f.local_id is not None and bool(np.any(tr.ids == f.local_id)):

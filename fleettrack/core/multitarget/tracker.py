@@ -243,3 +243,11 @@ class Tracker:
         i = int(np.flatnonzero(self.ids == track_id)[0])
         self.confirmed[i] = True
         self.misses[i] = 0
+
+    def drop(self, track_id: int) -> None:
+        """Delete one track (a fusion of tracks found it a duplicate of another)."""
+        keep = self.ids != track_id
+        self.x, self.P, self.ids = self.x[keep], self.P[keep], self.ids[keep]
+        self.confirmed, self.age = self.confirmed[keep], self.age[keep]
+        self.hits, self.misses = self.hits[keep], self.misses[keep]
+        self._hit = self._hit[keep]
