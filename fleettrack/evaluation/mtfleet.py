@@ -6,12 +6,23 @@ scenario's graph (`[fleet] topology`, Metropolis-Hastings weights), with the sce
 fusion rule (`[fusion] rule`: "icf" or "ci", track by track) and rounds (`[fusion]
 iterations`) unless given. Faults (`TrackFaults`) cut what a LOC follower scans and what
 a CN link carries.
+
+`fault_study(...)` runs the fleet with and without a fault on the same runs (the fault
+from `from_s` on: LOC, a follower without scans; CN, a link that carries nothing; a
+clutter-only follower, whose scans hold only Poisson clutter over the region) and gives
+the fleet's RMS GOSPA of both and, per run, how long after the onset the fault's
+watchers (the follower itself for LOC, both ends for CN, the faulty follower's
+neighbours for a clutter-only sensor) flagged it.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
 
 from fleettrack.core.multitarget.fleetfusion import (
     TRACK_RULES,
@@ -20,7 +31,10 @@ from fleettrack.core.multitarget.fleetfusion import (
 )
 from fleettrack.core.multitarget.fleetnode import FleetTracks, FusedTracker
 from fleettrack.core.multitarget.tracker import Tracker
-from fleettrack.evaluation.mtt import FleetRule
+from fleettrack.core.multitarget.types import Scan
+from fleettrack.evaluation.mtt import FOLLOWER_ID_SPAN, FleetRule
+from fleettrack.evaluation.mtworld import generate, truth
+from fleettrack.evaluation.multitarget import gospa
 from fleettrack.scenario import Scenario
 
 
@@ -32,6 +46,7 @@ class TrackFaults:
     from_s: float = 0.0
     loc: tuple[int, ...] = ()
     cn: tuple[tuple[int, int], ...] = ()
+    clutter_only: tuple[int, ...] = ()
 
     def scanned(self, uav: int, t_s: float) -> bool:
         return not (t_s >= self.from_s and uav in self.loc)
@@ -79,3 +94,90 @@ def fleet_rule(rule: str | None = None, rounds: int | None = None,
         return fleet
 
     return make
+
+
+def _clutter_scan(scan: Scan, rng: np.random.Generator, rate: float,
+                  area_m: tuple[float, float]) -> Scan:
+    """The scan of a sensor that sees only clutter: Poisson(rate) points over the region."""
+    z = rng.random((int(rng.poisson(rate)), 2)) * np.array(area_m)
+    return Scan(scan.t_s, z[np.argsort(z[:, 0], kind="stable")], scan.R, scan.p_detect,
+                scan.clutter_density)
+
+
+def _watchers(scenario: Scenario, faults: TrackFaults) -> list[tuple[int, str, int]]:
+    """(watcher, kind, about): who must flag what."""
+    graph = scenario.graph
+    out = [(u, "LOC", u) for u in faults.loc]
+    for a, b in faults.cn:
+        out += [(a, "CN", b), (b, "CN", a)]
+    for u in faults.clutter_only:
+        out += [(j, "SENSOR", u) for j in graph.neighbours(u)]
+    return out
+
+
+def fault_study(scenario: Scenario, runs: int, seed: int, faults: TrackFaults,
+                rule: str | None = None, rounds: int | None = None) -> dict[str, Any]:
+    """The fleet with and without `faults` on the same runs (see the module)."""
+    spec = scenario.targets
+    if spec is None:
+        raise ValueError(f"{scenario.name}: no [targets] section")
+    paths = truth(scenario)
+    K, N = scenario.steps, scenario.n_uavs
+    c, p = spec.gospa_c, spec.gospa_p
+    d2 = {"fault_free": np.zeros((runs, K, N)), "faulty": np.zeros((runs, K, N))}
+    watch = _watchers(scenario, faults)
+    delays = np.full((runs, len(watch)), math.inf)
+    false_alarms = 0
+    world = generate(scenario, runs, seed, paths=paths)
+    for r in range(runs):
+        clutter_rng = np.random.default_rng([seed, r, 0xC1])
+        for case in ("fault_free", "faulty"):
+            f = faults if case == "faulty" else TrackFaults()
+            made: list[FleetTracks] = []
+            trackers = [Tracker(spec.tracker_config(first_id=(i + 1) * FOLLOWER_ID_SPAN))
+                        for i in range(N)]
+            fleet_rule(rule, rounds, f, made)(scenario, trackers)
+            fleet = made[0]
+            for k in range(K):
+                t_s = float(paths.t_s[k])
+                for i, (tr, scan) in enumerate(zip(trackers, world.scans(r, k),
+                                                   strict=True)):
+                    u = i + 1
+                    if not f.scanned(u, t_s):
+                        tr.predict_to(t_s)
+                        continue
+                    if t_s >= f.from_s and u in f.clutter_only:
+                        scan = _clutter_scan(scan, clutter_rng, spec.clutter_rate,
+                                             spec.area_m)
+                    tr.step([scan])
+                fused = fleet.step(t_s)
+                X = paths.at(k)[1]
+                for i in range(N):
+                    Y = np.array([t.position for t in fused[i]]).reshape(-1, 2)
+                    d2[case][r, k, i] = gospa(X, Y, c, p).distance ** 2
+            events = {(u, e.kind, e.about): e.t_s for u, node in fleet.nodes.items()
+                      for e in reversed(node.fusion.events) if e.active}
+            if case == "fault_free":
+                false_alarms += len(events)
+                continue
+            for w, key in enumerate(watch):
+                first = [e.t_s for e in fleet.nodes[key[0]].fusion.events
+                         if e.active and (e.kind, e.about) == key[1:] and
+                         e.t_s >= faults.from_s - 1e-9]
+                if first:
+                    delays[r, w] = first[0] - faults.from_s
+    rms = {case: float(np.sqrt(v.mean())) for case, v in d2.items()}
+    detected = delays <= 1.0 + 1e-9
+    return {
+        "runs": runs, "seed": seed, "from_s": faults.from_s,
+        "faults": {"loc": list(faults.loc), "cn": [list(e) for e in faults.cn],
+                   "clutter_only": list(faults.clutter_only)},
+        "watchers": [list(w) for w in watch],
+        "rms_gospa": rms,
+        "rms_gospa_per_follower": {case: [float(x) for x in np.sqrt(v.mean(axis=(0, 1)))]
+                                   for case, v in d2.items()},
+        "faulty_over_fault_free": rms["faulty"] / rms["fault_free"],
+        "detected_within_1s": float(detected.all(axis=1).mean()) if watch else 1.0,
+        "max_delay_s": float(delays.max()) if watch else 0.0,
+        "fault_free_alarms": false_alarms,
+    }

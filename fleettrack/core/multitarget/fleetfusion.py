@@ -297,6 +297,9 @@ class MultiTargetFdi:
         if scanned:
             self.loc.heard(t_s)
         self._note(t_s, "LOC", self.uav, self.loc.check(t_s))
+
+    def at_end(self, t_s: float) -> None:
+        """After the step's rounds: CN, on what came in during them."""
         for j, det in self.cn.items():
             self._note(t_s, "CN", j, det.check(t_s))
 
@@ -446,6 +449,7 @@ class TrackFusion:
     def final_tracks(self) -> list[FusedTrack]:
         """`final`, each track with the own tracker's id for it and whether the fleet
         supports it this step (for a tracker that takes the result back)."""
+        self.fdi.at_end(self._t_s)
         out: list[FusedTrack] = []
         n = self._dim
         for s in self._slots:
