@@ -37,6 +37,9 @@ from fleettrack.evaluation.mtworld import generate, truth
 from fleettrack.evaluation.multitarget import gospa
 from fleettrack.scenario import Scenario
 
+GATE_FLOOR = 0.0
+"""The track-to-track gate's floor, in units of the sensor's noise variance."""
+
 
 @dataclass(frozen=True, slots=True)
 class TrackFaults:
@@ -78,12 +81,13 @@ def fleet_rule(rule: str | None = None, rounds: int | None = None,
         check_rule(name)
         graph = scenario.graph
         n = scenario.n_uavs
+        floor = GATE_FLOOR * scenario.sensor.sigma_m**2
         fdi = MultiTargetFdiConfig(loc_timeout_s=scenario.fdi.loc_timeout_s,
                                    cn_timeout_s=scenario.fdi.cn_timeout_s,
                                    p_detect=spec.p_detect)
         nodes = [FusedTracker(tr, TrackFusion(u, n, graph.neighbours(u),
                                               graph.neighbour_weights(u), TRACK_RULES[name],
-                                              fdi))
+                                              fdi, gate_floor_m2=floor))
                  for u, tr in enumerate(trackers, start=1)]
         f = faults or TrackFaults()
         fleet = FleetTracks(nodes, rounds or scenario.fusion.iterations,

@@ -351,17 +351,19 @@ class TrackFusion:
     `weights[k]` is the consensus weight of the link to `neighbours[k]`
     (`Graph.neighbour_weights`). A tentative track the fleet's support (see
     `TrackEntry.support`) reaches `confirm_support` for is confirmed: the fleet's many
-    looks of one step confirm a target as one tracker's looks over M steps do."""
+    looks of one step confirm a target as one tracker's looks over M steps do.
+    `gate_floor_m2` widens the track-to-track gate (`t2t.associate`)."""
 
     def __init__(self, uav: int, n: int, neighbours: tuple[int, ...],
                  weights: tuple[float, ...], rule: TrackRule,
                  fdi: MultiTargetFdiConfig | None = None,
                  gate_alpha: float = t2t.DEFAULT_GATE_ALPHA, t0_s: float = 0.0,
-                 confirm_support: float = 0.5):
+                 confirm_support: float = 0.75, gate_floor_m2: float = 0.0):
         if len(weights) != len(neighbours):
             raise ValueError("one consensus weight per neighbour")
         self.uav, self.n, self.rule = uav, n, rule
         self.confirm_support = confirm_support
+        self.gate_floor_m2 = gate_floor_m2
         self.weight_of = dict(zip(neighbours, weights, strict=True))
         self.gate = t2t.gate_threshold(gate_alpha)
         self.fdi = MultiTargetFdi(uav, neighbours, fdi or MultiTargetFdiConfig(), t0_s)
@@ -505,7 +507,7 @@ class TrackFusion:
             free = [i for i in range(len(self._slots)) if i not in bound and i not in out]
             assoc = t2t.associate([(e.x, e.P) for e in unknown],
                                   [(self._slots[i].x, self._slots[i].P) for i in free],
-                                  self.gate)
+                                  self.gate, floor_m2=self.gate_floor_m2)
             for a, b in assoc.pairs:
                 i = free[b]
                 self._index[unknown[a].label] = i

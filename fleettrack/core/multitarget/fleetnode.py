@@ -34,7 +34,7 @@ from fleettrack.core.multitarget.tracker import Tracker
 from fleettrack.core.multitarget.types import Track, TrackStatus
 from fleettrack.core.types import FloatArray
 
-MIN_SUPPORT = 0.4
+MIN_SUPPORT = 0.5
 """A fused track is reported and taken back when at least this fraction of the fleet
 detected it this step (the consensus `support`): a target every sensor covers scores
 p_D, a track of one follower's clutter about 1/N at its holder and less elsewhere."""
@@ -58,7 +58,8 @@ def used_detection(prior: tuple[FloatArray, FloatArray], post: tuple[FloatArray,
     return R @ (v - vp)[:2], R
 
 
-def duplicates(fused: Sequence[FusedTrack], gate: float) -> list[FusedTrack]:
+def duplicates(fused: Sequence[FusedTrack], gate: float, floor_m2: float = 0.0
+               ) -> list[FusedTrack]:
     """The tracks of `fused` that duplicate another one: two whose full states pass
     the track-to-track gate (`gate`, on d2 of every state entry: crossing targets differ
     in velocity, two tracks of one target do not); of each such pair the one of less
@@ -67,7 +68,7 @@ def duplicates(fused: Sequence[FusedTrack], gate: float) -> list[FusedTrack]:
         return []
     order = sorted(fused, key=lambda f: (-f.support, f.track.track_id))
     states = [(f.track.x, f.track.P) for f in order]
-    d2 = t2t.distances(states, states, dims=states[0][0].shape[0])
+    d2 = t2t.distances(states, states, dims=states[0][0].shape[0], floor_m2=floor_m2)
     gone: list[FusedTrack] = []
     kept: list[int] = []
     for i, f in enumerate(order):

@@ -42,8 +42,9 @@ def gate_threshold(alpha: float = DEFAULT_GATE_ALPHA, dims: int = POSITION_DIMS)
 
 
 def distances(a: Sequence[StateCov], b: Sequence[StateCov],
-              dims: int = POSITION_DIMS) -> FloatArray:
-    """The (len(a), len(b)) matrix of d2 on the first `dims` state entries."""
+              dims: int = POSITION_DIMS, floor_m2: float = 0.0) -> FloatArray:
+    """The (len(a), len(b)) matrix of d2 on the first `dims` state entries; `floor_m2`
+    is added to the two position variances of every pair's S (see `associate`)."""
     if not a or not b:
         return np.zeros((len(a), len(b)))
     pa = np.array([x[:dims] for x, _ in a])
@@ -52,6 +53,8 @@ def distances(a: Sequence[StateCov], b: Sequence[StateCov],
     Cb = np.array([P[:dims, :dims] for _, P in b])
     r = pa[:, None, :] - pb[None, :, :]                  # (m, n, dims)
     S = Ca[:, None, :, :] + Cb[None, :, :, :]            # (m, n, dims, dims)
+    if floor_m2 > 0.0:
+        S[..., [0, 1], [0, 1]] += floor_m2
     y = np.linalg.solve(S, r[..., None])[..., 0]         # S^-1 r
     d2: FloatArray = np.einsum("mnd,mnd->mn", r, y)
     return d2
@@ -67,10 +70,12 @@ class Association:
 
 
 def associate(a: Sequence[StateCov], b: Sequence[StateCov], gate: float,
-              dims: int = POSITION_DIMS) -> Association:
+              dims: int = POSITION_DIMS, floor_m2: float = 0.0) -> Association:
     """The optimal one-to-one matching of a's tracks to b's within the gate (`gate`:
-    `gate_threshold`'s value)."""
-    d2 = distances(a, b, dims)
+    `gate_threshold`'s value). `floor_m2` (m^2) widens the difference's position
+    variance: fused estimates that claim more than they hold (consensus stopped short
+    of its average) still meet the other estimates of their target."""
+    d2 = distances(a, b, dims, floor_m2)
     inside = d2 <= gate
     pairs: list[tuple[int, int]] = []
     if inside.any():

@@ -1,0 +1,83 @@
+"""The fleet's fusion of tracks in the multi-target Monte Carlo: accuracy and faults.
+
+    .venv/bin/python benchmarks/bench_mttfuse.py                       # both scenarios
+    .venv/bin/python benchmarks/bench_mttfuse.py --runs 20 --faults-runs 10 --rounds 6
+
+Accuracy: `evaluation.mtt.evaluate` on scenarios/williams15.toml (K = 4, converging) and
+scenarios/spread10.toml (K = 10 spread), p_D 0.9, lambda 10, N = 8 on the ring, with the
+fleet rule `evaluation.mtfleet.fleet_rule` (ICF track by track, --rounds rounds): every
+follower's RMS GOSPA (c 10, p 2, alpha 2) for local, centralized and fleet, on the same
+runs, and the goals' ratios (worst follower / centralized; fleet / the same follower's
+local). Faults: `evaluation.mtfleet.fault_study` from t = 20 s on, LOC of follower 3, CN
+of the link 1-2, follower 5's sensor reporting only clutter: the share of runs in which
+every watcher flagged the fault within 1 s, and the fleet's RMS GOSPA over fault-free.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from fleettrack.evaluation.mtfleet import TrackFaults, fault_study, fleet_rule  # noqa: E402
+from fleettrack.evaluation.mtt import evaluate  # noqa: E402
+from fleettrack.scenario import load_scenario  # noqa: E402
+
+FAULTS = {
+    "LOC": TrackFaults(20.0, loc=(3,)),
+    "CN": TrackFaults(20.0, cn=((1, 2),)),
+    "clutter-only": TrackFaults(20.0, clutter_only=(5,)),
+}
+
+
+def accuracy(path: Path, runs: int, rounds: int, seed: int) -> dict[str, object]:
+    scenario = load_scenario(str(path))
+    s = evaluate(scenario, runs, seed, rule=fleet_rule(rounds=rounds))
+    local = s["local"]["rms_gospa_per_follower"]
+    fleet = s["fleet"]["rms_gospa_per_follower"]
+    centre = s["central"]["rms_gospa"]
+    return {
+        "scenario": scenario.name, "runs": runs, "rounds": rounds, "seed": seed,
+        "central": centre, "local": local, "fleet": fleet,
+        "worst_fleet_over_central": max(fleet) / centre,
+        "worst_fleet_over_own_local": max(f / lo for f, lo in zip(fleet, local, strict=True)),
+        "seconds": s["seconds"],
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=50, help="accuracy runs per scenario")
+    ap.add_argument("--faults-runs", type=int, default=20, help="runs per fault")
+    ap.add_argument("--rounds", type=int, default=6, help="consensus rounds per step")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--only", choices=("accuracy", "faults"), default=None)
+    args = ap.parse_args()
+    scenarios = [ROOT / "scenarios" / "williams15.toml", ROOT / "scenarios" / "spread10.toml"]
+    if args.only != "faults":
+        for path in scenarios:
+            print(json.dumps({"accuracy": accuracy(path, args.runs, args.rounds, args.seed)}),
+                  flush=True)
+    if args.only != "accuracy":
+        for path in scenarios:
+            scenario = load_scenario(str(path))
+            for name, faults in FAULTS.items():
+                started = time.perf_counter()
+                out = fault_study(scenario, args.faults_runs, args.seed, faults,
+                                  rounds=args.rounds)
+                out.pop("rms_gospa_per_follower")
+                out.update(scenario=scenario.name, fault=name,
+                           seconds=time.perf_counter() - started)
+                print(json.dumps({"fault": out}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
