@@ -7,6 +7,10 @@ form (the centralized update with every follower's detection).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -14,13 +18,23 @@ from fleettrack.core.multitarget import t2t
 from fleettrack.core.multitarget.fleetfusion import (
     TRACK_RULES,
     ClutterTest,
+    FusedTrack,
     LocalTrack,
     MultiTargetFdiConfig,
     TrackFusion,
     fleet_step,
 )
+from fleettrack.core.multitarget.fleetnode import FleetTracks, duplicates, used_detection
+from fleettrack.core.multitarget.tracker import Tracker
 from fleettrack.core.multitarget.types import Track, TrackStatus
 from fleettrack.core.topology import TopologySpec, build
+from fleettrack.evaluation.mtfleet import TrackFaults, fault_study, fleet_rule
+from fleettrack.evaluation.mtt import simulate
+from fleettrack.evaluation.mtworld import truth
+from fleettrack.evaluation.trackids import Labelled, id_agreement, id_switches
+from fleettrack.scenario import Scenario, load_scenario
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
 H = np.hstack([np.eye(2), np.zeros((2, 2))])
 R = 4.0 * np.eye(2)
@@ -288,3 +302,92 @@ def test_loc_and_cn_are_the_timeouts_of_today() -> None:
     cn = sorted((u, e.about) for u in nodes for e in nodes[u].events if e.kind == "CN")
     assert [u for u, _ in loc] == [3] and loc[0][1] == pytest.approx(0.6)
     assert cn == [(1, 2), (2, 1)]
+
+
+# -- with the real tracker, in the Monte Carlo -----------------------------------------
+
+
+def test_used_detection_is_the_kalman_updates_own() -> None:
+    x0, P0 = np.array([10.0, 20.0, 1.0, -1.0]), np.diag([9.0, 9.0, 1.0, 1.0])
+    z, Rz = np.array([13.0, 18.0]), np.array([[4.0, 1.0], [1.0, 3.0]])
+    S = H @ P0 @ H.T + Rz
+    K = P0 @ H.T @ np.linalg.inv(S)
+    post = (x0 + K @ (z - H @ x0), (np.eye(4) - K @ H) @ P0)
+    got = used_detection((x0, P0), post)
+    assert got is not None
+    np.testing.assert_allclose(got[0], z, atol=1e-9)
+    np.testing.assert_allclose(got[1], Rz, atol=1e-9)
+    assert used_detection((x0, P0), (x0, P0)) is None
+
+
+def test_duplicates_go_crossing_targets_stay() -> None:
+    P = np.diag([1.0, 1.0, 0.05, 0.05])
+    a = FusedTrack(Track(7, 0.0, np.array([0.0, 0.0, 1.0, 0.0]), P, TrackStatus.CONFIRMED),
+                   7, 0.9)
+    same = FusedTrack(Track(3, 0.0, np.array([0.5, 0.3, 1.0, 0.0]), P,
+                            TrackStatus.CONFIRMED), 3, 0.6)
+    crossing = FusedTrack(Track(5, 0.0, np.array([0.5, 0.3, 0.0, 1.0]), P,
+                                TrackStatus.CONFIRMED), 5, 0.9)
+    gate = t2t.gate_threshold(0.01, dims=4)
+    assert duplicates([a, same, crossing], gate) == [same]  # less support goes
+
+
+def test_id_switches_and_agreement() -> None:
+    truths = [Labelled([[0.0, 0.0], [50.0, 0.0]], [0, 1]) for _ in range(3)]
+    steady = [Labelled([[0.5, 0.0], [50.5, 0.0]], [7, 9]) for _ in range(3)]
+    swapped = steady[:2] + [Labelled([[0.5, 0.0], [50.5, 0.0]], [9, 7])]
+    assert id_switches(truths, steady, 10.0) == 0
+    assert id_switches(truths, swapped, 10.0) == 2
+    assert id_agreement(truths, [steady, steady], 10.0) == 1.0
+    assert id_agreement(truths, [steady, swapped], 10.0) == pytest.approx(4 / 6)
+
+
+def _short(name: str, duration_s: float) -> Scenario:
+    return replace(load_scenario(str(SCENARIOS / name)), duration_s=duration_s)
+
+
+def test_fleet_beats_local_and_agrees_on_ids_with_the_real_tracker() -> None:
+    scenario = _short("spread10.toml", 25.0)
+    made: list[FleetTracks] = []
+    fused_log: list[list[tuple[Track, ...]]] = []
+
+    def rule(sc: Scenario, trackers: Sequence[Tracker]) -> FleetTracks:
+        fleet = fleet_rule(rounds=6, created=made)(sc, trackers)
+        assert isinstance(fleet, FleetTracks)
+        step = fleet.step
+
+        def logged(t_s: float) -> list[tuple[Track, ...]]:
+            out = step(t_s)
+            fused_log.append(out)
+            return out
+
+        fleet.step = logged  # type: ignore[method-assign]
+        return fleet
+
+    out = simulate(scenario, 1, 3, rule=rule, central=False)
+    local = np.sqrt(out["local"][0, 5:, :, 0].mean(axis=0))
+    fleet = np.sqrt(out["fleet"][0, 5:, :, 0].mean(axis=0))
+    assert np.all(fleet < 0.7 * local), (fleet, local)
+    paths = truth(scenario)
+    truths = [Labelled(paths.at(k)[1], paths.at(k)[0].tolist()) for k in range(5, 25)]
+    per = [[Labelled(np.array([t.position for t in fused_log[k][i]]).reshape(-1, 2),
+                     [t.track_id for t in fused_log[k][i]]) for k in range(5, 25)]
+           for i in range(scenario.n_uavs)]
+    assert id_agreement(truths, per, 10.0) >= 0.95
+    assert sum(id_switches(truths, p, 10.0) for p in per) <= 2
+
+
+def test_fault_study_flags_a_clutter_only_sensor_and_loc_within_a_second() -> None:
+    scenario = _short("williams15.toml", 30.0)
+    both = TrackFaults(20.0, loc=(3,), clutter_only=(6,))
+    out = fault_study(scenario, 1, 2, both, rounds=4)
+    assert out["detected_within_1s"] == 1.0 and out["max_delay_s"] <= 1.0
+    assert out["fault_free_alarms"] == 0
+    assert sorted(map(tuple, out["watchers"])) == [(3, "LOC", 3), (5, "SENSOR", 6),
+                                                    (7, "SENSOR", 6)]
+
+
+def test_the_relay_rules_are_refused_with_what_to_use() -> None:
+    scenario = _short("williams15.toml", 3.0)
+    with pytest.raises(ValueError, match="'icf' or 'ci', not 'relay'"):
+        simulate(scenario, 1, 1, rule=fleet_rule(rule="relay"), central=False)
