@@ -195,6 +195,7 @@ def test_williams_paths_meet_at_step_41_and_one_dies_there() -> None:
     ("tracker", "mht", "targets.tracker"),
     ("confirm_hits", 7, "targets.confirm_hits"),
     ("colour", 1, "targets.colour: unknown field"),
+    ("p_detect", [0.9, 0.8], "targets.p_detect: a list gives each of the 8"),
 ])
 def test_a_wrong_targets_section_is_refused_in_one_line(key, value, words) -> None:  # type: ignore[no-untyped-def]
     extra = {"layout": "spread"} if key == "dying" else {}
@@ -219,6 +220,7 @@ def test_monte_carlo_scores_local_central_and_a_rule() -> None:
 
     out = mtt.simulate(sc, 2, 1, rule=Own)
     assert out["local"].shape == (2, 30, 4, 4) and len(calls) == 60
+    assert np.array_equal(out["fleet_switches"], out["local_switches"])
     assert np.array_equal(out["fleet"], out["local"])
     d2 = out["local"][..., 0]
     assert np.allclose(d2, out["local"][..., 1] + out["local"][..., 2] + out["local"][..., 3])
@@ -235,3 +237,41 @@ def test_montecarlo_command_runs_a_targets_scenario(tmp_path: Path) -> None:
     summary = json.loads(out.read_text())
     assert summary["runs"] == 1 and summary["local"]["rms_gospa"] > 0
     assert "GOSPA" in run.stdout
+
+
+def test_an_id_switch_is_counted_once_per_change() -> None:
+    score = mtt._Scorer(2, 10.0, 2.0)
+    X = np.array([[0.0, 0.0], [50.0, 0.0]])
+    ids = np.array([0, 1])
+    for track_ids in ([5, 6], [5, 6], [6, 5], [6, 5]):  # the pair swaps once
+        score(ids, X, np.array(track_ids), X + 0.5)
+    score(ids[:1], X[:1], np.array([9]), np.zeros((1, 2)) + 20.0)  # none assigned: no switch
+    assert score.switches == 2
+
+
+def test_each_follower_may_have_its_own_p_d_and_none_flies_live() -> None:
+    from fleettrack.scenario.spec import check_live
+
+    p = [1.0, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2]
+    sc = _scenario(p_detect=p, clutter_rate=0.0)
+    world = mtworld.generate(sc, 4, 1)
+    seen = np.array([[sum(row[i].shape[0] for row in run) for i in range(8)]
+                     for run in world.z]).sum(axis=0) / (4 * int(world.truth.present.sum()))
+    assert np.allclose(seen, p, atol=0.04) and world.scan(0, 0, 7).p_detect == 0.2
+    with pytest.raises(ScenarioError, match="montecarlo only"):
+        check_live(sc)
+
+
+def test_a_step_of_many_scans_misses_a_track_that_few_of_them_hit() -> None:
+    """The centralized step: a track hit by 1 of 8 scans a step is dropped after
+    delete_misses steps; one hit by 7 of 8 (p_D about 0.9) is kept."""
+    here = np.array([[100.0, 100.0]])
+    none = np.zeros((0, 2))
+    for hits, kept in ((1, False), (7, True)):
+        tr = Tracker(TrackerConfig())
+        for k in range(1, 6):
+            tr.step([Scan(float(k), here, R4)])
+        assert len(tr.tracks()) == 1
+        for k in range(6, 6 + tr.config.delete_misses):
+            tr.step([Scan(float(k), here if i < hits else none, R4) for i in range(8)])
+        assert (len(tr.tracks()) == 1) is kept

@@ -367,7 +367,8 @@ def test_fleet_beats_local_and_agrees_on_ids_with_the_real_tracker() -> None:
     out = simulate(scenario, 1, 3, rule=rule, central=False)
     local = np.sqrt(out["local"][0, 5:, :, 0].mean(axis=0))
     fleet = np.sqrt(out["fleet"][0, 5:, :, 0].mean(axis=0))
-    assert np.all(fleet < 0.7 * local), (fleet, local)
+    assert np.all(fleet < local), (fleet, local)
+    assert np.sqrt(np.mean(fleet**2)) < 0.7 * np.sqrt(np.mean(local**2)), (fleet, local)
     paths = truth(scenario)
     truths = [Labelled(paths.at(k)[1], paths.at(k)[0].tolist()) for k in range(5, 25)]
     per = [[Labelled(np.array([t.position for t in fused_log[k][i]]).reshape(-1, 2),

@@ -37,11 +37,12 @@ The rules (`TRACK_RULES`), the single-target rules carried over track by track:
   out. Lost messages keep the single-target meaning: the weight of a link not heard
   stays with the receiver.
 
-Fleet ids: a track's id is the smallest id among the entries it was associated with,
-spread by min-consensus over the rounds, and remembered for the follower's own track
-ids from step to step; with a connected graph and enough rounds every follower reports
-the same id for the same target. Track ids must be unique across the fleet when a
-tracker makes them (e.g. uav * 1_000_000 + a counter).
+Fleet ids: a track's id is the oldest id among the entries it was associated with (the
+one first confirmed; at equal age the smallest), spread by min-consensus over the
+rounds, so that a follower confirming a target late does not rename it, and remembered
+for the follower's own track ids from step to step; with a connected graph and enough
+rounds every follower reports the same id for the same target. Track ids must be unique
+across the fleet when a tracker makes them (e.g. uav * 1_000_000 + a counter).
 
 FDI (`MultiTargetFdi`): LOC (no scan for longer than a timeout) and CN (no message from a
 neighbour for longer than a timeout) are the `fdi.TimeoutDetector`s of the single-target
@@ -107,6 +108,8 @@ class TrackEntry:
     0 elsewhere: the fraction of the fleet that sees it (p_D for a target every sensor
     covers, about 1/N at the holder of a track that only one follower's clutter made)."""
     detection: tuple[float, float, float, float, float] | None = None
+    since_s: float = math.inf
+    """When the fleet id was first confirmed (inf: not yet): the older id wins."""
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -117,6 +120,8 @@ class FusedTrack:
     track: Track
     local_id: int | None
     support: float
+    since_s: float = math.inf
+    """When its fleet id was first confirmed."""
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -343,6 +348,7 @@ class _Slot:
     weight: float
     local_id: int | None  # the own tracker's id; None: adopted from a neighbour
     support: float
+    since_s: float
 
 
 class TrackFusion:
@@ -367,7 +373,8 @@ class TrackFusion:
         self.weight_of = dict(zip(neighbours, weights, strict=True))
         self.gate = t2t.gate_threshold(gate_alpha)
         self.fdi = MultiTargetFdi(uav, neighbours, fdi or MultiTargetFdiConfig(), t0_s)
-        self._fleet_of: dict[int, int] = {}  # own track id -> the fleet id agreed for it
+        # own track id -> (since_s, fleet id) agreed for it
+        self._fleet_of: dict[int, tuple[float, int]] = {}
         self._slots: list[_Slot] = []
         self._index: dict[Label, int] = {}
         self._bound: dict[int, set[int]] = {}  # neighbour -> own slots it has an entry for
@@ -389,12 +396,14 @@ class TrackFusion:
             prior = (fusion.to_information(*lt.prior) if lt.prior is not None
                      else lt.birth_information)
             v, V = self.rule.contribution((tr.x, tr.P), prior, self.n)
-            fid = min(tr.track_id, self._fleet_of.get(tr.track_id, tr.track_id))
+            since, fid = self._fleet_of.get(tr.track_id, (math.inf, tr.track_id))
+            if since == math.inf and tr.status == TrackStatus.CONFIRMED:
+                since = t_s
             label = (self.uav, k)
             self._index[label] = k
             self._slots.append(_Slot(label, fid, tr.status == TrackStatus.CONFIRMED, tr.x,
                                      tr.P, np.array(fusion.pack_information(v, V)), 1.0,
-                                     tr.track_id, float(lt.detection is not None)))
+                                     tr.track_id, float(lt.detection is not None), since))
             if lt.detection is None:
                 detections.append(None)
             else:
@@ -421,6 +430,7 @@ class TrackFusion:
         new_weight = [s.weight for s in self._slots]
         new_support = [s.support for s in self._slots]
         zero = np.zeros(size)
+        held = {s.fleet_id for s in self._slots}
         for m in heard:
             w = self.weight_of[m.uav]
             by_slot = mapped[m.uav]
@@ -429,7 +439,11 @@ class TrackFusion:
                 e = by_slot.get(i)
                 if e is not None:
                     vals, wt, sup = np.array(e.values), e.weight, e.support
-                    s.fleet_id = min(s.fleet_id, e.fleet_id)
+                    if ((e.since_s, e.fleet_id) < (s.since_s, s.fleet_id)
+                            and e.fleet_id not in held):  # one id, one own track
+                        held.discard(s.fleet_id)
+                        s.since_s, s.fleet_id = e.since_s, e.fleet_id
+                        held.add(s.fleet_id)
                     s.confirmed = s.confirmed or e.confirmed
                 elif i < len(sent_confirmed) and sent_confirmed[i]:
                     vals, wt, sup = zero, 0.0, 0.0  # it holds nothing of it (it adopts it now)
@@ -457,14 +471,17 @@ class TrackFusion:
         for s in self._slots:
             v, V = fusion.unpack_information(tuple(s.values.tolist()), n)
             est = self.rule.final(v, V, s.weight, self.n)
-            if s.local_id is not None:
-                self._fleet_of[s.local_id] = s.fleet_id
+            confirmed = s.confirmed or s.support >= self.confirm_support
+            if confirmed and s.since_s == math.inf:
+                s.since_s = self._t_s
+            # an adopted track lives on in the tracker under its fleet id
+            self._fleet_of[s.fleet_id if s.local_id is None else s.local_id] = (s.since_s,
+                                                                                 s.fleet_id)
             if est is None:
                 continue
-            confirmed = s.confirmed or s.support >= self.confirm_support
             status = TrackStatus.CONFIRMED if confirmed else TrackStatus.TENTATIVE
             out.append(FusedTrack(Track(s.fleet_id, self._t_s, est[0], est[1], status),
-                                  s.local_id, s.support))
+                                  s.local_id, s.support, s.since_s))
         return out
 
     @property
@@ -478,14 +495,15 @@ class TrackFusion:
 
     def _own_entries(self) -> list[TrackEntry]:
         return [TrackEntry(s.label, s.fleet_id, s.confirmed, s.x, s.P, (), s.weight,
-                           s.support) for s in self._slots]
+                           s.support, since_s=s.since_s) for s in self._slots]
 
     def _message(self, stage: int,
                  detections: Sequence[tuple[float, float, float, float, float] | None] | None
                  ) -> TrackSetMessage:
         entries = tuple(
             TrackEntry(s.label, s.fleet_id, s.confirmed, s.x, s.P, tuple(s.values.tolist()),
-                       s.weight, s.support, None if detections is None else detections[k])
+                       s.weight, s.support, None if detections is None else detections[k],
+                       s.since_s)
             for k, s in enumerate(self._slots))
         return TrackSetMessage(self.uav, self._t_s, stage, entries)
 
@@ -520,7 +538,8 @@ class TrackFusion:
                 self._dim = e.x.shape[0]
                 i = len(self._slots)
                 self._slots.append(_Slot(e.label, e.fleet_id, True, e.x, e.P,
-                                         np.zeros(self._packed_size()), 0.0, None, 0.0))
+                                         np.zeros(self._packed_size()), 0.0, None, 0.0,
+                                         e.since_s))
                 self._index[e.label] = i
                 out[i] = e
                 bound.add(i)

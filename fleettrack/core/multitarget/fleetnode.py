@@ -62,11 +62,12 @@ def duplicates(fused: Sequence[FusedTrack], gate: float, floor_m2: float = 0.0
                ) -> list[FusedTrack]:
     """The tracks of `fused` that duplicate another one: two whose full states pass
     the track-to-track gate (`gate`, on d2 of every state entry: crossing targets differ
-    in velocity, two tracks of one target do not); of each such pair the one of less
-    support (at equal support the higher id) goes."""
+    in velocity, two tracks of one target do not); of each such pair the younger goes
+    (its id confirmed later; at equal age the one of less support, then the higher id),
+    so that the fleet's id of a target does not change."""
     if len(fused) < 2:
         return []
-    order = sorted(fused, key=lambda f: (-f.support, f.track.track_id))
+    order = sorted(fused, key=lambda f: (f.since_s, -f.support, f.track.track_id))
     states = [(f.track.x, f.track.P) for f in order]
     d2 = t2t.distances(states, states, dims=states[0][0].shape[0], floor_m2=floor_m2)
     gone: list[FusedTrack] = []
