@@ -147,9 +147,9 @@ def fault_study(scenario: Scenario, runs: int, seed: int, faults: TrackFaults,
                 for i, (tr, scan) in enumerate(zip(trackers, world.scans(r, k),
                                                    strict=True)):
                     u = i + 1
-                    if not f.scanned(u, t_s):
-                        tr.predict_to(t_s)
-                        continue
+                    if not f.scanned(u, t_s):  # LOC: its tracker looks and sees nothing
+                        scan = Scan(scan.t_s, np.zeros((0, 2)), scan.R, scan.p_detect,
+                                    scan.clutter_density)
                     if t_s >= f.from_s and u in f.clutter_only:
                         scan = _clutter_scan(scan, clutter_rng, spec.clutter_rate,
                                              spec.area_m)
