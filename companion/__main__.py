@@ -2,21 +2,41 @@
 
 from __future__ import annotations
 
-import logging
-import sys
+import signal
+import types
 
-from companion.config import config_from_args
-from fleettrack.fleetfile import load_fleet_file
-from fleettrack.runtime import (
+EARLY_SIGNALS: list[int] = []
+"""SIGTERM/SIGINT that came while the process was still starting (its imports): the
+companion stops as soon as it runs, and leaves its vehicle safe first."""
+
+
+def _early_stop(signum: int, frame: types.FrameType | None) -> None:
+    EARLY_SIGNALS.append(signum)
+
+
+if __name__ == "__main__":  # the process itself, not an import of this module
+    for _sig in (signal.SIGTERM, signal.SIGINT):  # before the slow imports below
+        signal.signal(_sig, _early_stop)
+    # the launcher starts companions with both blocked (a stop that came while Python
+    # started is pending): now they are caught
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGTERM, signal.SIGINT))
+
+import logging  # noqa: E402 - after the early signal handlers, on purpose
+import sys  # noqa: E402
+
+from companion.config import config_from_args  # noqa: E402
+from fleettrack.fleetfile import load_fleet_file  # noqa: E402
+from fleettrack.runtime import (  # noqa: E402
     BindError,
     apply_realtime,
     die_with_parent,
     exit_process,
     load_signing_key,
     run_async,
+    startup_priority,
 )
-from fleettrack.scenario import ScenarioError, load_scenario, scenario_digest
-from fleettrack.scenario.spec import check_flight
+from fleettrack.scenario import ScenarioError, load_scenario, scenario_digest  # noqa: E402
+from fleettrack.scenario.spec import check_flight  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -24,6 +44,11 @@ def main(argv: list[str] | None = None) -> int:
     cfg = config_from_args(argv)
     logging.basicConfig(level=logging.INFO,
                         format=f"%(asctime)s uav{cfg.uav} %(levelname)s %(message)s")
+    # The start-up (the scenario, the node, the filter's imports of filterpy and scipy:
+    # nearly all of a restart's time) runs real-time too, one priority below the fleet's
+    # steps, so a companion restarted on a loaded machine is back in about the time it
+    # takes alone, without delaying the running fleet's steps.
+    refused = apply_realtime(startup_priority(cfg.realtime))
     try:
         scenario = load_scenario(cfg.scenario_path)
         scenario = check_flight(scenario)
@@ -48,11 +73,12 @@ def main(argv: list[str] | None = None) -> int:
                                        tls=tls_options_of(cfg.mqtt_url, cfg.mqtt_ca))
     try:
         node = CompanionNode(cfg, scenario, key, telemetry, scenario_digest=digest,
-                             fleet=fleet)
+                             fleet=fleet, early_signals=EARLY_SIGNALS)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    apply_realtime(cfg.realtime)
+    if refused is None:  # else it said why once
+        apply_realtime(cfg.realtime)
     try:
         run_async(node.run())
     except BindError as exc:  # its port was free when `up` checked it, taken since

@@ -23,7 +23,9 @@ On a bare Debian machine with no standard input, as root:
    follower within 20 % of the Monte Carlo figure (computed from the start,
    beside the daemon and the images), both faults detected;
 6. run 2, a compose project of its own that comes up as soon as run 1 is taken
-   down: nominal.toml; uav5's container is stopped mid-flight and started
+   down, on direct links (docker/compose.direct.yaml over the hub file: fixed
+   container addresses, the fleet file; the simulator must forward 0):
+   nominal.toml; uav5's container is stopped mid-flight and started
    again: both its ring neighbours must flag it (CN) within 1 s of its last
    estimate, the score shows its gap, and it rejoins (estimates again, the
    neighbours clear it);
@@ -64,6 +66,8 @@ from typing import Any
 
 from ci_base import (
     ABORT,
+    DIRECT_FILE,
+    FLEET,
     FLEET_PROCESSES,
     IMAGE,
     PROJECT,
@@ -104,6 +108,7 @@ from ci_runs import (
     ClockWatch,
     Compose,
     PaperRun,
+    check_broker_access,
     check_paper_run,
     check_restart_run,
     leftovers,
@@ -173,7 +178,8 @@ def flights(tools: Tools, args: argparse.Namespace, work: Path, report: Report,
                   pool.submit(_in_background, report, "the image's versions",
                               check_image_versions, tools, report)]
     paper = Compose(tools, base, broker, work, PROJECT, RUNS_VOLUME)
-    restart = Compose(tools, base, broker, work, PROJECT_RESTART, RUNS_VOLUME_RESTART)
+    restart = Compose(tools, base, broker, work, PROJECT_RESTART, RUNS_VOLUME_RESTART,
+                      overlays=(DIRECT_FILE,))
 
     created: list[concurrent.futures.Future[Any]] = []
 
@@ -279,6 +285,10 @@ def flight_restart(tools: Tools, compose: Compose, args: argparse.Namespace, wor
             w = watch
             w.wait("the clock to start", lambda: w.t_s > 0, 600, sim_alive)
             mark("run 2: clock running")
+            access = threading.Thread(target=_in_background, args=(
+                report, "the broker's access check", check_broker_access, tools,
+                ids["mosquitto"], report, f"fleettrack/{FLEET}"))
+            access.start()
             seen["stop_at_s"] = w.wait(f"t={args.stop_at} s", lambda: w.t_s >= args.stop_at,
                                        600, sim_alive)
             tools.d("stop", "-t", "5", uav)  # SIGTERM, as `docker compose stop uav5`
@@ -311,6 +321,7 @@ def flight_restart(tools: Tools, compose: Compose, args: argparse.Namespace, wor
                          f"sim stopped at t={seen['end_at_s']:.1f} s, exited {code}")
             run_dir = compose.read_run(sim, "ci-restart")
             mark("run 2: run read from the volume")
+            access.join()
         # the logs and the teardown beside the checks
         teardown = threading.Thread(target=_logs_and_down, args=(compose, env2, watch, report))
         teardown.start()
