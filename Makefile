@@ -35,10 +35,12 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest --durations=15
 
-# The inner loop: everything but the fleet flights and the slow integration tests,
-# on every core.
+# The inner loop: the pure and in-process tests, on two workers. Not the fleet flights,
+# the slow integration tests, the tests that start processes or open sockets (`io`;
+# tests/conftest.py fails one that does so unmarked) or the in-process ones that take
+# seconds (`heavy`); `make test` runs everything.
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not fleet and not slow" -n auto
+	$(PY) -m pytest -q -m "not fleet and not slow and not io and not heavy" -n 2
 
 # The fleet under a real Docker engine (docker/ci.py): installs the engine if it
 # is missing, starts and stops its own daemon, builds the images, flies two

@@ -144,15 +144,34 @@ def netns() -> Iterator[Any]:
 
 
 # --------------------------------------------------------------------------- the `fleet` marker
-# Every test that flies a real fleet carries `@pytest.mark.fleet`, so `make test-fast`
-# (`-m "not fleet and not slow"`) stays a quick inner loop. The guard below fails an
-# unmarked test during whose set-up or call a fleet was started in this process.
+# Every test that flies a real fleet carries `@pytest.mark.fleet`; every other test that
+# starts a process, opens a socket or runs an event loop (which opens one) carries
+# `@pytest.mark.io` (or its module's `pytestmark`); one that stays in the process but
+# takes seconds carries `@pytest.mark.heavy`. `make test-fast` runs none of them (`-m
+# "not fleet and not slow and not io and not heavy"`): the pure and in-process tier.
+# The guard below fails an unmarked test during whose set-up or call this process
+# started a fleet, a process or a socket, so nothing of that kind slips into the tier.
 
 _fleets_started = 0
+_io_opened: list[str] = []
+
+
+def _count_io(cls: type, method: str, what: str) -> None:
+    original = getattr(cls, method)
+
+    def counted(self: object, *args: object, **kwargs: object) -> object:
+        _io_opened.append(what)
+        return original(self, *args, **kwargs)
+
+    setattr(cls, method, counted)
 
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_configure(config: pytest.Config) -> None:
+    import multiprocessing.process
+    import socket
+    import subprocess
+
     from fleettrack.launcher import Fleet
 
     start = Fleet.start
@@ -163,18 +182,27 @@ def pytest_configure(config: pytest.Config) -> None:
         return start(self, *args, **kwargs)
 
     Fleet.start = counted_start  # type: ignore[method-assign]
+    _count_io(subprocess.Popen, "__init__", "a process")
+    _count_io(socket.socket, "__init__", "a socket")
+    _count_io(multiprocessing.process.BaseProcess, "start", "a process")
 
 
 @pytest.hookimpl(wrapper=True)
 def _fleet_guard(item: pytest.Item) -> Iterator[None]:
-    """Around a test's set-up and call: did it start a fleet without the marker?"""
-    before = _fleets_started
+    """Around a test's set-up and call: did it start a fleet, a process or a socket
+    without the marker that keeps it out of the fast tier?"""
+    before, opened_before = _fleets_started, len(_io_opened)
     try:
         return (yield)
     finally:
-        if _fleets_started > before and item.get_closest_marker("fleet") is None:
+        marked = {m for m in ("fleet", "io", "slow") if item.get_closest_marker(m)}
+        opened = sorted(set(_io_opened[opened_before:]))
+        if _fleets_started > before and "fleet" not in marked:
             pytest.fail(f"{item.nodeid} flies a fleet but is not marked @pytest.mark.fleet",
                         pytrace=False)
+        if opened and not marked:
+            pytest.fail(f"{item.nodeid} opens {' and '.join(opened)} but is not marked "
+                        "@pytest.mark.io (the fast tier opens none)", pytrace=False)
 
 
 pytest_runtest_setup = pytest_runtest_call = _fleet_guard

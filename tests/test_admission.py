@@ -158,6 +158,7 @@ def clean(world: World) -> Flight:
     return _fly(world, None)
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("kind", list(FORGERIES))
 def test_a_forged_estimate_is_refused_counted_and_its_sender_flagged(world, clean, kind):
     flight = _fly(world, FORGERIES[kind])
@@ -253,6 +254,7 @@ def test_a_believable_forgery_poisons_an_ungated_fleet(world, clean):
     assert np.all(flight.rmse > 1.5 * clean.rmse), (flight.rmse, clean.rmse)
 
 
+@pytest.mark.heavy
 def test_the_consistency_gate_refuses_a_believable_forgery_and_flags_its_sender(gated_world,
                                                                                 clean):
     gated_clean = _fly(gated_world, None)
@@ -338,6 +340,7 @@ def test_limits_name_the_field_and_the_range():
 # -- the companion: real MAVLink framing, the codec's decode, the same admission ----------
 
 
+@pytest.mark.io
 def test_a_companion_refuses_forged_estimates_off_the_wire_and_flags_the_sender(tmp_path):
     """Forged FLEET_ESTIMATE datagrams "from UAV 4" (its ids, unsigned, as in the attack)
     into companion 3's port handler: finite, so the codec passes them; the core's admission

@@ -76,6 +76,7 @@ def test_a_bad_url_is_one_line_naming_every_form(text: str) -> None:
         assert form in msg
 
 
+@pytest.mark.io
 def test_the_companion_refuses_a_bad_url_before_it_starts() -> None:
     p = subprocess.run([sys.executable, "-m", "companion", "--id", "1", "--scenario",
                         str(PAPER), "--autopilot", "tcpin:127.0.0.1:5760"],
@@ -138,6 +139,7 @@ async def _until(cond, timeout_s: float = 5.0) -> None:  # noqa: ANN001
             await asyncio.sleep(0.01)
 
 
+@pytest.mark.io
 def test_serial_over_a_pty_joins_split_frames_and_counts_the_noise() -> None:
     master, slave = os.openpty()
     host = Host()
@@ -178,6 +180,7 @@ def test_serial_over_a_pty_joins_split_frames_and_counts_the_noise() -> None:
     assert link.counters["connects"] == 1 and link.counters["sent_frames"] == 2
 
 
+@pytest.mark.io
 def test_a_serial_device_that_goes_away_is_lost_and_its_frames_counted() -> None:
     master, slave = os.openpty()
     host = Host()
@@ -198,6 +201,7 @@ def test_a_serial_device_that_goes_away_is_lost_and_its_frames_counted() -> None
     assert not link.connected
 
 
+@pytest.mark.io
 def test_a_serial_device_that_is_not_there_yet_is_retried() -> None:
     host = Host()
     link = make_link(LinkUrl("serial", "/nonexistent/ttyUSB9", 921600), host)
@@ -211,6 +215,7 @@ def test_a_serial_device_that_is_not_there_yet_is_retried() -> None:
     assert link.counters["connects"] == 0 and link.counters["unsent"] == 1
 
 
+@pytest.mark.io
 def test_tcp_reconnects_when_the_server_restarts() -> None:
     frames = _frames(6)
     received: list[bytes] = []
@@ -262,6 +267,7 @@ def _free_udp_port() -> int:
         return int(probe.getsockname()[1])
 
 
+@pytest.mark.io
 def test_udpin_answers_whoever_sent_last() -> None:
     port = _free_udp_port()
     peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -333,6 +339,7 @@ def _start(args: list[str], log: Path) -> subprocess.Popen:
                                 start_new_session=True)
 
 
+@pytest.mark.io
 @pytest.mark.timeout(120)
 def test_companions_fly_over_a_921600_baud_pty_tcp_and_udpin_signed(tmp_path: Path) -> None:
     """Streams, GUIDED, arm, take-off, setpoints, and the landing on SIGTERM, over each link:

@@ -140,6 +140,7 @@ def check_against_reference(sc: Scenario, runs: int = RUNS, seed: int = SEED,
     return batch
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("path", inner_loop(SHIPPED_SCENARIOS, {"paper"},
                                              key=lambda p: p.stem))
 def test_batch_equals_reference_on_shipped_scenarios(path: Path) -> None:
@@ -305,6 +306,7 @@ GRAPHS = {
 }
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("name", inner_loop(GRAPHS, {"ring-k2-icf", "relay-ring",
                                                      "lagsum-ring-k2"}))
 def test_batch_equals_reference_on_other_graphs(name: str) -> None:
@@ -331,6 +333,7 @@ def test_relay_batch_keeps_both_axes_apart_where_they_differ(monkeypatch) -> Non
     check_against_reference(GRAPHS["relay-loss-that-ends"]())
 
 
+@pytest.mark.heavy
 def test_relay_batch_takes_every_path_to_the_known_sums(monkeypatch) -> None:
     """The relay mirror sums what each follower knows of a step as differences of prefix
     sums where each knows one run of followers (the same shifted run for every follower, or
@@ -360,6 +363,7 @@ def test_relay_batch_takes_every_path_to_the_known_sums(monkeypatch) -> None:
     assert "per run" in taken
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("name", inner_loop(VARIANTS, {
     "paper-ci", "link-loss-icf", "sensor-zoo", "bias-lti-with-end", "adaptive-icf"}))
 def test_batch_equals_reference_on_variants(name: str) -> None:

@@ -166,6 +166,7 @@ def test_the_detector_sees_only_inside_its_field_of_view_and_range():
     assert noisy is not None and math.degrees(noisy.bearing_rad) == pytest.approx(2.0)
 
 
+@pytest.mark.heavy
 def test_fused_bearings_hold_the_track_that_one_follower_loses():
     sc = load_scenario(BEARING)
     sc = dataclasses.replace(sc, duration_s=30.0, score_from_s=10.0)

@@ -85,6 +85,7 @@ GRAPHS = {
 }
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("name", inner_loop(GRAPHS, {"path-5"}))
 @pytest.mark.parametrize("rounds", [1, 2])
 def test_the_lag_augmented_filter_is_the_direct_conditional_variance(name: str,
@@ -98,6 +99,7 @@ def test_the_lag_augmented_filter_is_the_direct_conditional_variance(name: str,
             assert got == pytest.approx(want, rel=1e-9), (name, rounds, uav, steps)
 
 
+@pytest.mark.heavy
 def test_the_steady_state_is_where_the_horizon_converges() -> None:
     graph = path(5)
     b = delayed_information_bound(graph, 1, MODEL, DT, VAR)

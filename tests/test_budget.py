@@ -141,6 +141,7 @@ def test_a_fitted_fleet_on_one_channel_loses_no_message_and_the_summary_says_why
     assert row["bytes_per_s_per_follower"] == pytest.approx(10 * 2 * 136, rel=0.01)
 
 
+@pytest.mark.heavy
 def test_report_draws_a_budget_sweeps_table(tmp_path):
     from fleettrack.report.budget import (
         FIGURE,

@@ -92,6 +92,7 @@ def test_tlog_info_lists_the_fix_gaps_in_json_and_text(
     assert json.loads(capsys.readouterr().out)["fix_gaps"][0]["count"] == 1
 
 
+@pytest.mark.heavy
 def test_tlog_info_refuses_a_bad_max_gap(cut: Path, capsys: pytest.CaptureFixture[str]) -> None:
     for bad in ("0", "-1", "nan"):
         assert main(["tlog", "info", "--max-gap", bad, str(cut)]) == 2

@@ -46,6 +46,7 @@ def test_bad_arguments_are_refused() -> None:
             chi2_quantile(p, dof)
 
 
+@pytest.mark.io
 def test_the_core_and_the_offline_path_import_no_scipy() -> None:
     """Start-up: scipy.stats took over half a second for one quantile."""
     code = ("import sys; import fleettrack.core.follower, fleettrack.evaluation.montecarlo, "

@@ -81,6 +81,7 @@ def _message_ids(xml: Path) -> dict[int, str]:
     return {int(m.get("id")): m.get("name") for m in ET.parse(xml).getroot().iter("message")}
 
 
+@pytest.mark.heavy
 def test_generated_module_is_up_to_date(tmp_path: Path) -> None:
     regenerate(tmp_path)
     for name in ("fleettrack.py", "light.py", "__init__.py"):

@@ -642,6 +642,7 @@ def test_a_vehicle_that_seems_down_is_put_in_land_before_the_disarm() -> None:
     assert v.b.phase is Phase.DISARM  # in LAND, down: now the disarm
 
 
+@pytest.mark.io
 def test_the_companion_lands_on_its_own_error_too(monkeypatch: pytest.MonkeyPatch) -> None:
     """A task's error ends the TaskGroup: the landing still comes before the exit."""
     import asyncio

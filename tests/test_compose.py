@@ -306,6 +306,7 @@ def test_compose_refuses_a_fleet_without_ids(capsys: pytest.CaptureFixture[str])
     assert len(err) == 1 and "--uavs must be 3..99" in err[0], err
 
 
+@pytest.mark.io
 def test_image_build_files() -> None:
     text = DOCKERFILE.read_text()
     # the engine's built-in Dockerfile syntax: a `# syntax=` line would pull a frontend

@@ -128,6 +128,7 @@ def test_fleet_file_that_is_not_toml_or_not_there(tmp_path: Path) -> None:
         load_fleet_file(tmp_path / "absent.toml", 1)
 
 
+@pytest.mark.io
 def test_companion_refuses_a_bad_fleet_file_in_one_line_before_binding(tmp_path: Path
                                                                        ) -> None:
     bad = tmp_path / "fleet.toml"
@@ -143,6 +144,7 @@ def test_companion_refuses_a_bad_fleet_file_in_one_line_before_binding(tmp_path:
     assert p.returncode == 2 and "--links direct needs --fleet-file TOML" in p.stderr
 
 
+@pytest.mark.io
 def test_simulator_refuses_a_fleet_file_whose_recorder_is_not_its_hub(tmp_path: Path
                                                                       ) -> None:
     path = tmp_path / "fleet.toml"
@@ -332,6 +334,7 @@ def test_a_direct_fleet_is_told_its_scenarios_link_faults_are_not_applied(tmp_pa
         check_spec(FleetSpec(scenario=PAPER, n=8, out_dir=tmp_path, links="mesh"), paper)
 
 
+@pytest.mark.io
 def test_direct_links_send_each_round_to_the_slot_neighbours_and_finals_to_the_recorder(
         ) -> None:
     import collections

@@ -86,6 +86,7 @@ def test_an_example_is_short_says_how_to_run_it_and_uses_public_names(script: st
     assert not private, f"{script} reaches private names: {sorted(private)}"
 
 
+@pytest.mark.io
 def test_fly_in_process_prints_each_followers_score_and_the_fault_delays(tmp_path: Path) -> None:
     out = run("fly_in_process.py", "--duration", "30", "--runs", "10", cwd=tmp_path,
               timeout_s=60)
@@ -101,6 +102,7 @@ def test_fly_in_process_prints_each_followers_score_and_the_fault_delays(tmp_pat
     assert re.search(r"^fleet: RMSE [0-9.]+ m, NEES [0-9.]+, centralized filter", out, re.M)
 
 
+@pytest.mark.io
 def test_new_fusion_rule_runs_beside_icf_and_leaves_the_registry_as_it_was(
         tmp_path: Path) -> None:
     out = run("new_fusion_rule.py", cwd=tmp_path, timeout_s=120)

@@ -266,6 +266,7 @@ def _start(args: list[str], log: Path) -> subprocess.Popen:
                                 start_new_session=True, cwd=ROOT)
 
 
+@pytest.mark.io
 @pytest.mark.timeout(90)
 def test_a_companion_flies_its_slot_in_follow_mode(tmp_path: Path) -> None:
     """The simulator and one companion with --guidance follow, on loopback UDP: the

@@ -427,6 +427,7 @@ def test_bias_beyond_float32_is_refused_naming_the_field_and_range(path: str) ->
     assert "x" in message and "[-10000, 10000] m" in message and "1e+39" in message
 
 
+@pytest.mark.io
 def test_inject_command_line_refuses_bias_beyond_float32() -> None:
     """The real command: exit 2 and one line, before any broker is asked."""
     proc = subprocess.run([sys.executable, "-m", "fleettrack", "inject", "bias", "2", "--x",
@@ -512,6 +513,7 @@ def _set(data: dict, path: tuple, value: object) -> None:
     node[path[-1]] = value
 
 
+@pytest.mark.heavy
 @settings(max_examples=1000, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow])
 @given(changes=st.lists(st.tuples(st.sampled_from(SCENARIO_NUMBERS),
@@ -568,6 +570,7 @@ def test_mutated_scenarios_are_refused_in_one_line_or_build_their_world(
         assert np.all(np.isfinite(result.err2))
 
 
+@pytest.mark.io
 @pytest.mark.parametrize("command", ["score", "rerun"])
 def test_dev_zero_is_refused_within_a_second(command: str) -> None:
     """`score /dev/zero` and `rerun /dev/zero` read until the OOM killer came (13.8 and
@@ -727,6 +730,7 @@ def test_bad_scenario_files_are_refused_in_one_line(tmp_path: Path, case: str) -
         assert "the target may reach" in str(exc.value), exc.value
 
 
+@pytest.mark.io
 @pytest.mark.parametrize(("argv", "expected"), [
     (["-m", "sim", "--scenario", "{short}", "--duration", "2"], "shorter than one step"),
     (["-m", "sim", "--scenario", "{name}"], "name: must be printable"),

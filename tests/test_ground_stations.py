@@ -181,6 +181,7 @@ def ground(tmp_path: Path) -> Iterator[Ground]:
     g.close()
 
 
+@pytest.mark.io
 def test_two_stations_each_get_their_own_rates_replies_and_all_texts(ground: Ground) -> None:
     a, b, c, d4 = ground.a, ground.b, ground.c, ground.d
     every = [a, b, c]

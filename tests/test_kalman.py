@@ -38,6 +38,7 @@ def sequence(rng: np.random.Generator, steps: int):
             yield t, rng.normal(0.0, 50.0, 2), random_spd(rng, 2, 0.1, 30.0)
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("model", MODELS, ids=MODEL_IDS)
 def test_equals_filterpy_used_directly(model, rng) -> None:
     n = 2 * model.order

@@ -29,6 +29,7 @@ def lagsum(n: int, spec: TopologySpec, rounds: int = 3, duration_s: float = 2.5,
                                radius_m=4.0 * n, fusion=FusionConfig(rule, rounds), **changes)
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize(("spec", "n", "rounds"), [
     (TopologySpec("ring"), 8, 3), (TopologySpec("ring"), 9, 1), (TopologySpec("ring"), 10, 2),
     (TopologySpec("ring-k", 2), 11, 1), (TopologySpec("ring-k", 2), 12, 2),

@@ -86,6 +86,7 @@ def test_frames_carry_the_message_and_its_bytes_are_the_models() -> None:
     assert steady >= n
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("loc", [False, True])
 def test_the_monte_carlo_radio_counts_the_wires_bytes(loc: bool) -> None:
     """Behind a radio the batch engine counts each follower's FLEET_LAGSUM frames as the

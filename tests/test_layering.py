@@ -101,6 +101,7 @@ def test_the_tools_import_each_other_by_their_installed_name() -> None:
     assert bad == []
 
 
+@pytest.mark.io
 def test_every_command_builds_its_parser_outside_the_checkout(tmp_path: Path) -> None:
     """What a user's machine sees: the installed package, from any directory."""
     import subprocess

@@ -143,6 +143,7 @@ def test_this_environment_holds_the_locked_versions(lock: dict[str, Pin]) -> Non
     assert not wrong, f"installed vs locked (installed, locked): {wrong}; run `make venv`"
 
 
+@pytest.mark.io
 def test_no_tracked_file_is_one_the_tree_ignores() -> None:
     """Leftovers (merge .orig files, profiles, run directories) stay out of the tree."""
     if not (ROOT / ".git").exists():

@@ -153,6 +153,7 @@ def sensor_verdicts(s: Scene) -> list[tuple[int, VerdictState, float]]:
     return [(v.reporter, v.state, v.t_s) for v in s.verdicts if v.kind is FaultKind.SENSOR]
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("rule", inner_loop(["icf", "ci"], {"icf"}))
 def test_a_manoeuvre_isolates_nobody(rule: str) -> None:
     rng = np.random.default_rng(1)
@@ -163,6 +164,7 @@ def test_a_manoeuvre_isolates_nobody(rule: str) -> None:
     assert sensor_verdicts(s) == []
 
 
+@pytest.mark.heavy
 def test_a_biased_follower_is_isolated_during_manoeuvres_and_taken_back_after() -> None:
     rng = np.random.default_rng(2)
     s = scene(6)
@@ -193,6 +195,7 @@ def test_common_mode_evidence_and_suspect_neighbours_isolate_nobody() -> None:
     assert len(isolated_ever) <= 2
 
 
+@pytest.mark.heavy
 def test_no_two_neighbours_isolated_together() -> None:
     """Every follower's sensor off in its own direction: the fleet must keep most sensors."""
     rng = np.random.default_rng(4)
@@ -242,6 +245,7 @@ def test_lost_track_is_scored_against_the_target() -> None:
     assert out["lost_track_runs"] == 0 and out["unscored_s"] == pytest.approx(3.5)
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("stem", ["manoeuvre", "turns", "gaps", "manoeuvre-1hz"])
 def test_manoeuvring_scenarios_never_lose_the_target(stem: str) -> None:
     sc = load_scenario(SCENARIO_DIR / f"{stem}.toml")
@@ -255,6 +259,7 @@ def test_manoeuvring_scenarios_never_lose_the_target(stem: str) -> None:
         assert tr["unscored_s"] == pytest.approx(65.0)
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("stem", inner_loop(["manoeuvre-bias", "turns-bias"], {"turns-bias"}))
 def test_bias_during_manoeuvres_is_found_on_the_right_follower(stem: str) -> None:
     s = evaluate(load_scenario(SCENARIO_DIR / f"{stem}.toml"), 8, 6)
@@ -325,6 +330,7 @@ def test_real_ardusub_path_as_target_with_the_neighbour_test() -> None:
     assert s["fdi"]["false_alarms_by_kind_per_10k_steps"]["SENSOR"] < 3.0
 
 
+@pytest.mark.heavy
 def test_a_lost_track_is_noticed_reinitialised_and_said() -> None:
     """The target jumps 60 m (as if it had flown unseen through a long gap): observations
     that agree with each other no longer fit any follower's estimate; each re-initialises

@@ -137,6 +137,7 @@ def steady_state(model: models.MotionModel, dt: float, r: float, steps: int,
     return prior, f.P.copy()
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize(
     ("model", "steps"),
     [
@@ -160,6 +161,7 @@ def test_filter_steady_state_is_the_dare_solution(model, steps, rng) -> None:
     np.testing.assert_allclose(post, P_post, rtol=1e-6, atol=1e-9)
 
 
+@pytest.mark.heavy
 def test_adaptive_levels_follow_the_target_and_inflate_the_covariance() -> None:
     """A still target's observations settle the levels low; a manoeuvring one's (a reversal
     every 4 s at 3 m/s^2) raise them, and the step's inflation is the level's excess."""

@@ -43,6 +43,7 @@ def fault_entry(s: dict, type_: str) -> dict:
     return entry
 
 
+@pytest.mark.heavy
 def test_nominal_is_near_centralized_and_consistent() -> None:
     s = summary("nominal")
     assert s["runs"] == RUNS and len(s["uavs"]) == 8
@@ -58,6 +59,7 @@ def test_nominal_is_near_centralized_and_consistent() -> None:
     assert s["fdi"]["faults"] == []
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("stem", ["paper", "paper-lti"])
 def test_paper_case_keeps_uav5_near_centralized(stem: str) -> None:
     s = summary(stem)
@@ -77,6 +79,7 @@ def test_paper_case_keeps_uav5_near_centralized(stem: str) -> None:
     assert by_kind["LOC"] == 0.0 and by_kind["CN"] == 0.0
 
 
+@pytest.mark.heavy
 def test_local_only_fails_the_paper_case() -> None:
     """The bar above discriminates: without fusion UAV-5 predicts open loop."""
     local = ratios(summary("paper", rule="local"))
@@ -93,6 +96,7 @@ def test_ci_is_consistent_and_keeps_uav5_tracking() -> None:
     assert all(u["nees"] < 1.3 for u in s["uavs"])  # conservative, never overconfident
 
 
+@pytest.mark.heavy
 def test_bias_is_detected_and_isolated_to_uav2() -> None:
     s = summary("bias")
     f = fault_entry(s, "bias")
@@ -232,6 +236,7 @@ def test_relay_figures_do_not_depend_on_the_chunks(monkeypatch) -> None:
     assert_same_figures(parts, whole, rel=1e-12)
 
 
+@pytest.mark.heavy
 def test_the_study_commands_run_on_small_pages_and_put_numpy_back(monkeypatch, tmp_path
                                                                   ) -> None:
     """`fleettrack montecarlo` and the sweep's workers run `evaluate` with numpy's huge-page

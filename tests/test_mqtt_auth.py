@@ -89,6 +89,7 @@ def test_credentials_from_the_environment(tmp_path: Path) -> None:
     assert explicit is not None and explicit.username == "file-user"
 
 
+@pytest.mark.io
 def test_a_password_in_the_url_is_refused_before_anything_starts(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="--mqtt-credentials") as refused:
         parse_broker_url("mqtt://ops:hunter2@127.0.0.1:1883")
@@ -148,6 +149,7 @@ async def wait_until(pred: Callable[[], bool], timeout_s: float = 5.0, what: str
         raise AssertionError(f"timed out after {timeout_s} s waiting for {what}") from None
 
 
+@pytest.mark.io
 def test_access_files_are_private(secured: tuple[str, BrokerAccess]) -> None:
     _, access = secured
     assert access.directory.stat().st_mode & 0o777 == 0o700
@@ -159,6 +161,7 @@ def test_access_files_are_private(secured: tuple[str, BrokerAccess]) -> None:
     assert fleet.password not in access.password_file.read_text()  # only its hash
 
 
+@pytest.mark.io
 def test_anonymous_and_wrong_passwords_are_refused(secured: tuple[str, BrokerAccess]) -> None:
     url, access = secured
     u = parse_broker_url(url)
@@ -186,6 +189,7 @@ def test_anonymous_and_wrong_passwords_are_refused(secured: tuple[str, BrokerAcc
     asyncio.run(main())
 
 
+@pytest.mark.io
 def test_only_the_fleet_publishes_commands_and_statuses(
         secured: tuple[str, BrokerAccess]) -> None:
     """The issue's attack: a spoofed retained "simulator offline" and a fault command,
@@ -251,6 +255,7 @@ def _connect_with_will(client_id: str, creds: MqttCredentials, topic: str,
     return b"\x10" + bytes([len(body) % 128 | 0x80, len(body) // 128]) + body
 
 
+@pytest.mark.io
 def test_a_last_will_outside_the_acl_never_lands(secured: tuple[str, BrokerAccess]) -> None:
     """A viewer whose last will is a retained "simulator offline" drops its connection.
     amqtt publishes a will without asking the topic ACL, so the embedded broker refuses
@@ -313,6 +318,7 @@ def certificate(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, str]:
 
 # paho-mqtt 2.2 does not close its socket when the TLS handshake fails (as in
 # tests/test_telemetry.py::test_mqtts_with_ca_file): collected here, with its warning.
+@pytest.mark.io
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_the_embedded_broker_over_tls(certificate: tuple[str, str], tmp_path: Path) -> None:
     """The fleet's user over TLS, the certificate trusted; refused without the password,

@@ -274,6 +274,7 @@ def test_bad_input_is_refused(call) -> None:  # type: ignore[no-untyped-def]
         call()
 
 
+@pytest.mark.io
 def test_the_benchmark_runs_and_its_equality_check_holds() -> None:
     """benchmarks/bench_gospa.py asserts ours equal to Stone Soup's on its own sets before
     it times them; a few sets keep it from rotting."""

@@ -82,6 +82,7 @@ def test_bad_plans_and_faults_say_what_to_pass(make, words: str) -> None:
         make()
 
 
+@pytest.mark.io
 def test_a_prefix_is_stale_only_when_its_process_is_gone() -> None:
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
                           capture_output=True, text=True, check=True)
@@ -106,6 +107,7 @@ def test_the_framer_cuts_whole_packets_from_odd_chunks_and_skips_noise() -> None
 
 # -- the harness, as root
 
+@pytest.mark.io
 @needs_netns
 def test_the_harness_exists_while_open_and_nothing_is_left_after() -> None:
     with make_netns(3) as net:
@@ -125,6 +127,7 @@ def test_the_harness_exists_while_open_and_nothing_is_left_after() -> None:
     cleanup(prefix)  # idempotent
 
 
+@pytest.mark.io
 @needs_netns
 def test_udp_passes_between_namespaces_and_stops_when_the_veth_is_down(netns: Netns) -> None:
     plan = netns.plan
@@ -147,6 +150,7 @@ def test_udp_passes_between_namespaces_and_stops_when_the_veth_is_down(netns: Ne
     assert echoes_within(netns, c1, a1, plan.address(3)) == 1
 
 
+@pytest.mark.io
 @needs_netns
 def test_no_neighbour_message_goes_round_the_air_through_the_simulator(netns: Netns) -> None:
     plan = netns.plan
@@ -159,6 +163,7 @@ def test_no_neighbour_message_goes_round_the_air_through_the_simulator(netns: Ne
     assert echoes(netns, plan.companion(1), plan.address(1), plan.address(2)) == 0
 
 
+@pytest.mark.io
 @needs_netns
 def test_loss_drops_about_its_share_and_rate_bounds_the_bytes(netns: Netns) -> None:
     plan = netns.plan
@@ -188,6 +193,7 @@ time.sleep(300)
 """
 
 
+@pytest.mark.io
 @needs_netns
 def test_a_harness_killed_with_minus_9_is_removed_by_its_prefix() -> None:
     p = subprocess.Popen([sys.executable, "-c", KEEP_OPEN], stdout=subprocess.PIPE,
@@ -232,6 +238,7 @@ def _read_exactly(fd: int, n: int, timeout_s: float = 5.0) -> bytes:
     return out
 
 
+@pytest.mark.io
 def test_the_pty_bridge_carries_packets_both_ways_whole(tmp_path: Path) -> None:
     autopilot = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     autopilot.bind(("127.0.0.1", 0))
@@ -270,6 +277,7 @@ def test_the_pty_bridge_carries_packets_both_ways_whole(tmp_path: Path) -> None:
     assert stats["dropped_strangers"] == 1
 
 
+@pytest.mark.io
 @needs_netns
 def test_the_netns_command_lists_faults_and_removes_a_run(netns: Netns,
                                                           capsys: pytest.CaptureFixture[str]

@@ -80,6 +80,7 @@ def test_ground_station_port_inside_the_plan_is_refused(tmp_path: Path) -> None:
         check_ports(FleetSpec(scenario=NOMINAL, n=8, out_dir=tmp_path, base_port=65400))
 
 
+@pytest.mark.io
 def test_a_held_port_is_named() -> None:
     base = free_base_port(16)
     plan = PortPlan(base)
@@ -91,6 +92,7 @@ def test_a_held_port_is_named() -> None:
             check_ports_free(plan, 16)
 
 
+@pytest.mark.io
 def test_free_base_port_avoids_the_given_ports() -> None:
     base = free_base_port(32)
     taken = PortPlan(base).companion(32)
@@ -98,6 +100,7 @@ def test_free_base_port_avoids_the_given_ports() -> None:
     assert taken not in PortPlan(other).ports(32)
 
 
+@pytest.mark.io
 @pytest.mark.parametrize("n", [8, 16, 99])
 def test_free_base_ports_of_one_size_never_overlap(n: int, monkeypatch: pytest.MonkeyPatch) -> None:
     """Two launchers (other pids) looking at the same moment pick disjoint plans."""
@@ -110,6 +113,7 @@ def test_free_base_ports_of_one_size_never_overlap(n: int, monkeypatch: pytest.M
     assert all(a.isdisjoint(b) for i, a in enumerate(plans) for b in plans[i + 1:])
 
 
+@pytest.mark.io
 @pytest.mark.parametrize("n", [4, 16, 99])
 def test_free_plans_lie_below_the_ephemeral_ports(n: int, monkeypatch: pytest.MonkeyPatch) -> None:
     """No socket bound to port 0 can take a port of the plan before the fleet binds it;
@@ -125,6 +129,7 @@ def test_free_plans_lie_below_the_ephemeral_ports(n: int, monkeypatch: pytest.Mo
     assert 20000 <= free_base_port(n) < 60000
 
 
+@pytest.mark.io
 def test_free_base_port_wraps_past_a_busy_last_range(monkeypatch: pytest.MonkeyPatch) -> None:
     start, stop = 40000, 41000  # two 500-port slots for 16 followers
     monkeypatch.setattr(os, "getpid", lambda: 1)  # begins at the second slot
@@ -152,6 +157,7 @@ def test_up_refuses_a_fleet_beyond_99(tmp_path: Path,
     assert "fleet.uavs" in err and "3..99" in err and "120" in err
 
 
+@pytest.mark.io
 def test_up_refuses_bad_base_ports(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     n16 = _scenario(tmp_path, 16)
     err = _refused(tmp_path, capsys, n16, "--base-port", "65300")
@@ -187,6 +193,7 @@ def test_the_simulator_waits_longer_for_a_larger_fleet(tmp_path: Path) -> None:
     assert config_from_args(spec.sim_args(40000)[3:]).wait_followers_s == 3.0
 
 
+@pytest.mark.io
 @pytest.mark.parametrize("process", ["sim", "companion"])
 def test_a_process_names_a_port_taken_before_it_binds(tmp_path: Path, process: str) -> None:
     """`python -m sim` (`-m companion`) on a plan whose autopilot 2 (companion 2) port

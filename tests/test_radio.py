@@ -287,6 +287,7 @@ def test_icf_beyond_its_consistent_size_is_warned_of():
 # -- the engine's radio against the per-follower core's ----------------------------------------
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("rule, radio", ids=("icf", "relay"), argvalues=[
     ("icf", "capacity_bps = 100000\nshare = \"neighbours\"\nqueue_bytes = 300\n"
             "p_good_to_bad = 0.1\np_bad_to_good = 0.5\nloss_bad = 0.6"),
@@ -307,6 +308,7 @@ def test_the_engine_equals_the_core_behind_a_radio(rule, radio):
         assert 0 < counts["late"].sum() < counts["messages"].sum()
 
 
+@pytest.mark.io
 def test_up_warns_of_icf_beyond_its_consistent_size_before_it_starts(tmp_path):
     from fleettrack.launcher import FleetSpec, check_spec, free_base_port
     from fleettrack.scenario import load_scenario

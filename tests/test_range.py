@@ -235,6 +235,7 @@ CASES = {
 }
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("name", inner_loop(CASES, {"icf-neighbour-test", "relay"}))
 def test_batch_equals_reference_on_a_moving_range_graph(name: str) -> None:
     sc = CASES[name]()

@@ -43,6 +43,7 @@ def _in_child(code: str) -> str:
                           cwd=ROOT, timeout=60, check=True).stdout.strip()
 
 
+@pytest.mark.io
 def test_apply_realtime_sets_fifo_or_says_why_not():
     out = _in_child("from fleettrack.runtime import apply_realtime, scheduling\n"
                     "why = apply_realtime(7)\nprint(repr(why), '|', scheduling())")
@@ -57,6 +58,7 @@ def test_apply_realtime_sets_fifo_or_says_why_not():
     assert out == "True normal"
 
 
+@pytest.mark.io
 def test_apply_realtime_zero_changes_nothing():
     out = _in_child("from fleettrack.runtime import apply_realtime, scheduling\n"
                     "print(apply_realtime(0), scheduling())")

@@ -44,6 +44,7 @@ def filter_over(world: World, run: int, known: np.ndarray, k: int) -> tuple[np.n
     return kf.x.copy(), kf.P.copy()
 
 
+@pytest.mark.heavy
 def test_relay_on_a_complete_graph_is_the_centralized_filter() -> None:
     sc = relay(5, TopologySpec("complete"), rounds=1, faults=(
         FaultSpec("loc", (2,), 1.0, end_s=2.5), FaultSpec("intermittent", (4,), 0.5, p=0.5)))

@@ -105,6 +105,7 @@ def test_a_missing_study_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     assert "no such file" in capsys.readouterr().err
 
 
+@pytest.mark.io
 def test_bench_scale_writes_a_study_that_report_draws(tmp_path: Path) -> None:
     nominal = (ROOT / "scenarios" / "nominal.toml").read_text()
     short = nominal.replace("duration_s = 120.0", "duration_s = 6.0").replace(

@@ -170,6 +170,7 @@ def _feed(node: CompanionNode, packets: list[bytes]) -> None:
     asyncio.run(go())
 
 
+@pytest.mark.io
 def test_companion_takes_observations_only_from_its_sensor_and_the_target(tmp_path) -> None:
     node = _node(tmp_path, uav=1)
     home = Home(node.sc.home.lat_deg, node.sc.home.lon_deg, node.sc.home.alt_m)
@@ -198,6 +199,7 @@ def test_companion_takes_observations_only_from_its_sensor_and_the_target(tmp_pa
     assert node.follower.counters.steps == 1
 
 
+@pytest.mark.io
 def test_companion_takes_estimates_only_from_its_fleet_neighbours(tmp_path) -> None:
     node = _node(tmp_path, uav=1)  # ring of 4: neighbours 4 and 2
     x = np.array([1.0, 2.0, 8.0, 6.0])
@@ -220,6 +222,7 @@ def test_companion_takes_estimates_only_from_its_fleet_neighbours(tmp_path) -> N
 # -- fleettrack replay --signing-key ------------------------------------------------
 
 
+@pytest.mark.heavy
 def test_replay_resigns_a_capture_for_a_signed_fleet() -> None:
     import time
 

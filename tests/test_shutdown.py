@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import asyncio
 
+import pytest
+
 from fleettrack.runtime import run_until_stopped
+
+pytestmark = pytest.mark.io
 
 
 def test_a_task_that_swallows_one_cancel_still_ends() -> None:

@@ -138,6 +138,7 @@ def test_clear_errors(tmp_path):
         truth_from_tlog(empty, sc)
 
 
+@pytest.mark.heavy
 @pytest.mark.skipif(not ZERO_FIXES.exists(), reason="real capture not available")
 def test_capture_with_only_zero_fixes_is_refused():
     with pytest.raises(ValueError, match="only zero fixes"):

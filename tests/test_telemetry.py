@@ -285,12 +285,14 @@ def test_broker_url_and_backoff() -> None:
 # --------------------------------------------------------------------------- brokers
 
 
+@pytest.mark.io
 def test_brokers_answer_connect(amqtt_url: str) -> None:
     u = parse_broker_url(amqtt_url)
     assert mqtt_ping(u.host, u.port)
     assert not mqtt_ping("127.0.0.1", free_port(), timeout_s=0.2)
 
 
+@pytest.mark.io
 def test_in_process_embedded_broker() -> None:
     broker = start_embedded_broker(in_process=True)
     try:
@@ -301,6 +303,7 @@ def test_in_process_embedded_broker() -> None:
     assert not mqtt_ping(u.host, u.port, timeout_s=0.2)
 
 
+@pytest.mark.io
 def test_eight_publishers_qos1_no_loss(broker_url: str) -> None:
     n_msgs = 60
 
@@ -350,6 +353,7 @@ asyncio.run(main())
 """
 
 
+@pytest.mark.io
 def test_retained_status_and_last_will(broker_url: str) -> None:
     async def main() -> None:
         proc = await asyncio.create_subprocess_exec(
@@ -382,6 +386,7 @@ def test_retained_status_and_last_will(broker_url: str) -> None:
     asyncio.run(main())
 
 
+@pytest.mark.io
 def test_clean_stop_publishes_offline(amqtt_url: str) -> None:
     async def main() -> None:
         got: list[dict[str, Any]] = []
@@ -405,6 +410,7 @@ def test_clean_stop_publishes_offline(amqtt_url: str) -> None:
     asyncio.run(main())
 
 
+@pytest.mark.io
 def test_a_cancel_lost_inside_a_publish_still_ends_the_client(
         amqtt_url: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """Python 3.11's wait_for loses a cancel that lands as the PUBACK arrives: the
@@ -447,6 +453,7 @@ def test_a_cancel_lost_inside_a_publish_still_ends_the_client(
     asyncio.run(main())
 
 
+@pytest.mark.io
 def test_publish_never_blocks_with_broker_down_and_drains_newest() -> None:
     _need_mosquitto()
     port = free_port()
@@ -489,6 +496,7 @@ def test_publish_never_blocks_with_broker_down_and_drains_newest() -> None:
         broker.close()
 
 
+@pytest.mark.io
 def test_broker_restart_same_port_reconnects(mosquitto: MosquittoProcess) -> None:
     async def main() -> None:
         got: set[int] = set()
@@ -566,6 +574,7 @@ def _inject_args(url: str, *words: str, **kw: Any) -> argparse.Namespace:
     return parser.parse_args([*words, "--mqtt", url, "--timeout", "3", *extra])
 
 
+@pytest.mark.io
 def test_inject_round_trip(broker_url: str, capsys: pytest.CaptureFixture[str]) -> None:
     # Its own fleet name: the module-scoped broker still holds other tests' retained messages.
     topics = Topics("inject-round-trip")
@@ -619,6 +628,7 @@ def test_topic_matches_follows_mqtt_wildcards() -> None:
     assert not topic_matches("$SYS/x", "+/x") and topic_matches("$SYS/x", "$SYS/#")
 
 
+@pytest.mark.io
 def test_client_drops_and_counts_messages_outside_its_filters(amqtt_url: str) -> None:
     """amqtt pushes a retained message to a new session when ANY session's filter
     matches it (until its session sweep): the client drops and counts it instead
@@ -653,6 +663,7 @@ def test_client_drops_and_counts_messages_outside_its_filters(amqtt_url: str) ->
     asyncio.run(main())
 
 
+@pytest.mark.io
 def test_inject_without_broker_or_simulator_fails_clearly(
         amqtt_url: str, capsys: pytest.CaptureFixture[str]) -> None:
     dead = f"mqtt://127.0.0.1:{free_port()}"
@@ -736,6 +747,7 @@ def test_watch_link_matrix_marks_who_hears_whom() -> None:
     assert cells == {"1": ["-", "●", "·"], "2": ["●", "-", "●"], "3": ["·", "·", "-"]}
 
 
+@pytest.mark.io
 def test_watch_once_prints_a_snapshot(mosquitto: MosquittoProcess) -> None:
     driver = ("import sys, argparse; from tools import watch; p = argparse.ArgumentParser(); "
               "watch.add_arguments(p); sys.exit(watch.run(p.parse_args(sys.argv[1:])))")
@@ -772,6 +784,7 @@ def test_watch_once_prints_a_snapshot(mosquitto: MosquittoProcess) -> None:
     asyncio.run(main())
 
 
+@pytest.mark.io
 def test_watch_once_without_broker_exits_nonzero(capsys: pytest.CaptureFixture[str]) -> None:
     parser = argparse.ArgumentParser()
     watch.add_arguments(parser)
@@ -829,6 +842,7 @@ def test_mqtts_with_ca_file(tmp_path: Any) -> None:
         TelemetryClient("mqtt://127.0.0.1:1", "x", tls=TlsOptions(insecure=True))
 
 
+@pytest.mark.io
 def test_lazy_payloads_are_built_once_as_they_go_out_and_never_when_dropped(
         amqtt_url: str) -> None:
     """A callable payload is built by the sender (once), never for a message the full queue

@@ -167,6 +167,7 @@ def mavlogdump_output() -> dict[str, list[dict[str, Any]]]:
     return out
 
 
+@pytest.mark.heavy
 @needs_data
 @pytest.mark.parametrize("path", [SMALL, BUG], ids=lambda p: p.stem[:16])
 def test_real_capture_frames_like_an_independent_walk(path: Path, captures: dict) -> None:
@@ -440,6 +441,7 @@ def test_writer_rejects_what_is_not_one_packet(tmp_path: Path) -> None:
     assert [r.msg_type for r in read_tlog(tmp_path / "bad.tlog").records] == ["ATTITUDE"]
 
 
+@pytest.mark.io
 def test_writer_killed_mid_stream_leaves_whole_records(tmp_path: Path) -> None:
     """SIGKILL a process writing as fast as it can: the file holds whole records only."""
     path = tmp_path / "killed.tlog"

@@ -69,6 +69,7 @@ def test_0xfe_bytes_and_random_bytes_are_not_a_tlog(tmp_path: Path) -> None:
     assert tlog_verdict(read_tlog(b"").counters, 0) is None  # empty: a tlog of nothing
 
 
+@pytest.mark.heavy
 @needs_data
 def test_a_real_capture_is_a_tlog_and_its_stamps_check() -> None:
     cap = read_tlog(SMALL)
@@ -156,6 +157,7 @@ BAD = [
 ]
 
 
+@pytest.mark.io
 @pytest.mark.parametrize("extra,message", BAD, ids=[" ".join(b[0]) for b in BAD])
 def test_up_refuses_bad_input_before_any_process_starts(
         extra: list[str], message: str, tmp_path: Path,

@@ -24,6 +24,8 @@ from fleettrack.mavlink.geo import Home
 from fleettrack.scenario import load_scenario
 from fleettrack.tlog.reader import TlogCounters, iter_tlog, read_tlog
 
+pytestmark = pytest.mark.heavy  # each test reads a whole capture, traced by tracemalloc
+
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
 SMALL = DATA / "ardusub_small.tlog"

@@ -25,6 +25,8 @@ from fleettrack.telemetry.broker import free_port
 from tests.fleet_helpers import process_alive
 from tests.test_up_signals import fleet_pids
 
+pytestmark = pytest.mark.io
+
 REPO = Path(__file__).resolve().parents[1]
 
 

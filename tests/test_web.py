@@ -520,6 +520,7 @@ def test_the_page_in_a_real_browser_against_a_live_fleet(tmp_path: Path) -> None
             fleet.stop()
 
 
+@pytest.mark.io
 def test_the_server_tells_the_page_when_the_broker_goes_and_comes_back() -> None:
     """A real mosquitto stopped and started on the same port: the view says so, and a
     state published after the restart reaches it (the MQTT client reconnected by itself)."""

@@ -195,6 +195,7 @@ async def _served(mqtt_url: str | None = None) -> AsyncIterator[Any]:
             await task
 
 
+@pytest.mark.io
 def test_a_foreign_host_gets_no_page_and_a_foreign_socket_no_upgrade() -> None:
     from tests.web_helpers import page_token
 
@@ -230,6 +231,7 @@ def test_a_foreign_host_gets_no_page_and_a_foreign_socket_no_upgrade() -> None:
     asyncio.run(main())
 
 
+@pytest.mark.io
 def test_a_frame_that_is_not_strict_json_is_dropped_and_counted() -> None:
     """The second line: were a non-finite number to get into the view, the frame holding
     it is not sent (and a new page still gets its hello), and the server serves on."""
@@ -343,6 +345,7 @@ def _publish_fleet(pub: Any, uavs: range) -> None:
                     qos=1)
 
 
+@pytest.mark.io
 @pytest.mark.timeout(180)
 def test_a_page_of_another_origin_gets_no_socket_in_chromium() -> None:
     """A page from http://127.0.0.2 and one under a rebound name: no WebSocket, 0 faults
@@ -410,6 +413,7 @@ def test_a_page_of_another_origin_gets_no_socket_in_chromium() -> None:
         asyncio.run(main(broker.url))
 
 
+@pytest.mark.io
 @pytest.mark.timeout(180)
 def test_a_state_of_1e300_is_dropped_and_a_new_page_draws_its_first_frame() -> None:
     need_browser_and_broker()
