@@ -39,11 +39,12 @@ from bench_scale import scenario_for  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from fleettrack.core.rules.lagsum import window  # noqa: E402
-from fleettrack.core.rules.relay import max_delay  # noqa: E402
 from fleettrack.evaluation.bound import delayed_information_bound, delays  # noqa: E402
 from fleettrack.evaluation.montecarlo import evaluate  # noqa: E402
-from fleettrack.mavlink import framing, lagsum_wire  # noqa: E402
+from fleettrack.mavlink import framing  # noqa: E402
+from fleettrack.rules.lagsum import wire as lagsum_wire  # noqa: E402
+from fleettrack.rules.lagsum.core import window  # noqa: E402
+from fleettrack.rules.relay.core import max_delay  # noqa: E402
 from fleettrack.scenario import ScenarioError  # noqa: E402
 from fleettrack.scenario.spec import read_toml  # noqa: E402
 

@@ -35,8 +35,6 @@ from companion import clock as clk
 from fleettrack.core.follower import Follower
 from fleettrack.core.kalman import predict_state
 from fleettrack.core.limits import ahead_max_s
-from fleettrack.core.rules.lagsum import LagSumMessage
-from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.timestamps import combine, observation_at
 from fleettrack.core.types import (
     Contribution,
@@ -48,8 +46,11 @@ from fleettrack.core.types import (
     VerdictState,
 )
 from fleettrack.mavlink import codec as mc
-from fleettrack.mavlink import ids, lagsum_wire
+from fleettrack.mavlink import ids
 from fleettrack.mavlink.codec import EstimateFlags, LinksFlags, links_from_msg
+from fleettrack.rules.lagsum import wire as lagsum_wire
+from fleettrack.rules.lagsum.core import LagSumMessage
+from fleettrack.rules.relay.core import RelayMessage
 from fleettrack.scenario import Scenario
 
 log = logging.getLogger(__name__)

@@ -1,8 +1,8 @@
 """A new fusion rule, registered at run time and scored next to `icf`.
 
 `BestOf` is a whole rule: one round, then each follower keeps the most certain estimate
-it heard. `FUSION_RULES[name] = rule` registers it, no library file edited. The batch
-engine would want a vectorized twin (`BATCH_RULES`): this flies the per-follower core.
+it heard. `FUSION_RULES[name] = rule` registers it in this process, no file edited; in
+the library it is a folder `fleettrack/rules/NAME/` plus its line in `rules.RULES`.
 
     .venv/bin/python examples/new_fusion_rule.py
 """

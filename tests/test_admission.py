@@ -19,7 +19,6 @@ import pytest
 from fleettrack.core.admission import CLEAR_AFTER_S, implausible, untimely
 from fleettrack.core.follower import Follower
 from fleettrack.core.limits import LIMITS, check, cholesky
-from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.types import (
     FINAL_STAGE,
     Contribution,
@@ -29,6 +28,7 @@ from fleettrack.core.types import (
     Verdict,
     VerdictState,
 )
+from fleettrack.rules.relay.core import RelayMessage
 from fleettrack.scenario import load_scenario
 from fleettrack.scenario.world import World, generate
 from tests.conftest import shortened

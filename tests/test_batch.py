@@ -320,7 +320,7 @@ def test_batch_equals_reference_on_other_graphs(name: str) -> None:
 def test_relay_batch_keeps_both_axes_apart_where_they_differ(monkeypatch) -> None:
     """The relay mirror keeps one axis's covariance when both axes are alike (always, with
     one sensor sigma); its two-axis path, forced here, is held to the core too."""
-    from fleettrack.evaluation import batch_rules
+    from fleettrack.rules.relay import batch as batch_rules
 
     init = batch_rules.RelayBatch.__init__
 
@@ -339,7 +339,7 @@ def test_relay_batch_takes_every_path_to_the_known_sums(monkeypatch) -> None:
     sums where each knows one run of followers (the same shifted run for every follower, or
     not), as a product with the mask where not, and per run where the runs' links differ:
     each path is taken in these cases, which are held to the core."""
-    from fleettrack.evaluation import batch_rules
+    from fleettrack.rules.relay import batch as batch_rules
 
     taken: set[str] = set()
     spans_of, known = batch_rules.RelayBatch._spans_of, batch_rules.RelayBatch._known

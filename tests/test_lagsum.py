@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from fleettrack.core.follower import FusionConfig
-from fleettrack.core.rules.relay import max_delay
 from fleettrack.core.topology import TopologySpec
 from fleettrack.evaluation.reference import run_reference
+from fleettrack.rules.relay.core import max_delay
 from fleettrack.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
 from fleettrack.scenario.world import generate
 from tests.conftest import SCENARIO_DIR

@@ -20,8 +20,8 @@ import pytest
 from fleettrack.core.types import FaultKind, VerdictState
 from fleettrack.evaluation.montecarlo import evaluate
 from fleettrack.launcher import Fleet, FleetSpec, free_base_port
-from fleettrack.mavlink import lagsum_wire
 from fleettrack.mavlink.framing import DIALECT_MODULE
+from fleettrack.rules.lagsum import wire as lagsum_wire
 from fleettrack.scenario import load_scenario
 from fleettrack.tlog.reader import iter_tlog
 from tests.fleet_helpers import fly_to_the_end, record_and_score

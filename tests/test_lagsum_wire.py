@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 
 from fleettrack.core.follower import Follower, FusionConfig
-from fleettrack.core.rules.lagsum import LagSumMessage
-from fleettrack.core.rules.relay import max_delay
 from fleettrack.core.topology import TopologySpec
 from fleettrack.core.types import Observation
-from fleettrack.mavlink import framing, lagsum_wire
+from fleettrack.mavlink import framing
+from fleettrack.rules.lagsum import wire as lagsum_wire
+from fleettrack.rules.lagsum.core import LagSumMessage
+from fleettrack.rules.relay.core import max_delay
 from fleettrack.scenario import load_scenario
 from fleettrack.scenario.world import generate
 from tests.conftest import SCENARIO_DIR

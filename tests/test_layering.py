@@ -31,6 +31,11 @@ RANK = {
 }
 """fleettrack.<name> may import fleettrack.<other> only when RANK[other] <= RANK[name]."""
 
+RULE_PARTS = {"__init__": "core", "core": "core", "wire": "mavlink", "batch": "evaluation"}
+"""A fusion rule's folder (`fleettrack/rules/NAME/`) spans layers: its `core` is the
+core's (pure), its `wire` the MAVLink package's, its `batch` the evaluation package's; the
+registry (`fleettrack/rules/__init__.py`) and each folder's `__init__` are the core's."""
+
 CORE_FORBIDDEN = {"asyncio", "socket", "time", "selectors", "subprocess", "threading",
                   "multiprocessing", "signal", "datetime"}
 PUBLIC_UNDERSCORE = {"_replace", "_asdict", "_fields", "_make", "_exit", "_field_defaults"}
@@ -79,9 +84,28 @@ def _where(path: Path, line: int) -> str:
 
 
 def _unit(path: Path) -> str:
-    """The layer a library file belongs to: its package, or its module's name."""
+    """The layer a library file belongs to: its package, or its module's name (a rule
+    folder's file: its part's layer, `RULE_PARTS`)."""
     rel = path.relative_to(ROOT / "fleettrack")
+    if rel.parts[0] == "rules":
+        return RULE_PARTS[rel.stem]
     return rel.parts[0] if len(rel.parts) > 1 else rel.stem
+
+
+def _imported_unit(name: str) -> str | None:
+    """The layer of an imported `fleettrack.` module (None: not a library layer)."""
+    parts = name.split(".")
+    if parts[0] != "fleettrack" or len(parts) < 2:
+        return None
+    if parts[1] == "rules":
+        return RULE_PARTS.get(parts[3], "core") if len(parts) > 3 else "core"
+    return parts[1] if parts[1] in RANK else None
+
+
+def _core_modules() -> Iterator[Path]:
+    """The pure core: `fleettrack/core/` and the rules' registry, folders and cores."""
+    yield from _modules("fleettrack/core")
+    yield from (p for p in _modules("fleettrack/rules") if _unit(p) == "core")
 
 
 def test_the_library_never_imports_the_application() -> None:
@@ -123,23 +147,23 @@ def test_library_layers_import_only_downwards() -> None:
         unit = _unit(p)
         assert unit in RANK, f"{p.relative_to(ROOT)}: give `{unit}` a rank in RANK"
         for line, name in _imports(_tree(p)):
-            parts = name.split(".")
-            if parts[0] != "fleettrack" or len(parts) < 2 or parts[1] not in RANK:
+            other = _imported_unit(name)
+            if other is None:
                 continue
-            if RANK[parts[1]] > RANK[unit]:
+            if RANK[other] > RANK[unit]:
                 bad.append(f"{_where(p, line)}: {unit} (rank {RANK[unit]}) imports {name} "
-                           f"(rank {RANK[parts[1]]})")
+                           f"(rank {RANK[other]})")
     assert bad == []
 
 
 def test_the_core_has_no_clock_socket_or_event_loop() -> None:
     bad = []
-    for p in _modules("fleettrack/core"):
+    for p in _core_modules():
         for line, name in _imports(_tree(p)):
             top = name.split(".")[0]
             if top in CORE_FORBIDDEN:
                 bad.append(f"{_where(p, line)} imports {name}")
-            if top == "fleettrack" and not name.startswith("fleettrack.core"):
+            if top == "fleettrack" and _imported_unit(name) != "core":
                 bad.append(f"{_where(p, line)} imports {name} (outside the core)")
     assert bad == []
 
@@ -204,7 +228,12 @@ def test_the_package_installs_every_library_package_and_no_tools_package() -> No
     assert cfg["package-dir"] == {"fleettrack_tools": "tools"}
 
 
-FRAMING_OWNERS = ("fleettrack/mavlink/",)
+def _owns_framing(rel: str) -> bool:
+    """The MAVLink package and the rules' wire forms (`fleettrack/rules/NAME/wire.py`)."""
+    return rel.startswith("fleettrack/mavlink/") or (
+        rel.startswith("fleettrack/rules/") and rel.endswith("/wire.py"))
+
+
 NOT_YET_ON_FRAMING: set[str] = set()
 """Files still to move onto fleettrack.mavlink.framing (the tlog reader: under way)."""
 
@@ -235,7 +264,7 @@ def _wire_literals(path: Path) -> Iterator[str]:
 
 def test_no_byte_offset_or_message_id_outside_the_mavlink_package() -> None:
     hits = [hit for p in _modules("fleettrack", "tools", "sim", "companion")
-            if not str(p.relative_to(ROOT)).startswith(FRAMING_OWNERS)
+            if not _owns_framing(p.relative_to(ROOT).as_posix())
             and str(p.relative_to(ROOT)) not in NOT_YET_ON_FRAMING
             for hit in _wire_literals(p)]
     assert hits == []

@@ -14,7 +14,6 @@ import pytest
 from fleettrack.core.follower import Follower
 from fleettrack.core.link import LiveFaults
 from fleettrack.core.radio import LATE, OK, QUEUE, RadioQueues, RadioSpec, gilbert_elliott
-from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.types import FINAL_STAGE, Contribution, Estimate, Observation
 from fleettrack.evaluation.batch import RADIO_COUNTS, run_batch
 from fleettrack.evaluation.consistency import scale_warning
@@ -22,6 +21,7 @@ from fleettrack.evaluation.montecarlo import evaluate
 from fleettrack.evaluation.reference import final_flags
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids, wiresize
+from fleettrack.rules.relay.core import RelayMessage
 from fleettrack.scenario import ScenarioError, parse_scenario
 from fleettrack.scenario.spec import FaultSpec
 from fleettrack.scenario.world import generate

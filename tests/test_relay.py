@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from fleettrack.core.follower import FusionConfig
-from fleettrack.core.rules.relay import max_delay
 from fleettrack.core.topology import TopologySpec
 from fleettrack.evaluation.batch import run_batch
 from fleettrack.evaluation.reference import run_reference
+from fleettrack.rules.relay.core import max_delay
 from fleettrack.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
 from fleettrack.scenario.spec import FaultSpec
 from fleettrack.scenario.world import World, generate

@@ -15,10 +15,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleettrack.core.link import LinkEmulator
-from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.types import FINAL_STAGE
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import framing, ids
+from fleettrack.rules.relay.core import RelayMessage
 from fleettrack.scenario import parse_scenario
 from fleettrack.sim.hub import Dropped, Forward, Hub
 from tests.conftest import SCENARIO_DIR

@@ -36,8 +36,8 @@ from typing import Any
 
 import numpy as np
 
-from fleettrack.core.rules.lagsum import LagSumMessage
 from fleettrack.evaluation.runlog import RunLogError, run_header, scenario_from_header
+from fleettrack.rules.lagsum.core import LagSumMessage
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -72,7 +72,8 @@ class Recording:
 
 def read_recording(path: str | Path, scenario: Any = None) -> Recording:
     from fleettrack.mavlink import codec as mc
-    from fleettrack.mavlink import framing, ids, lagsum_wire
+    from fleettrack.mavlink import framing, ids
+    from fleettrack.rules.lagsum import wire as lagsum_wire
     from fleettrack.tlog.reader import iter_tlog
 
     chunks: dict[int, bytes] = {}

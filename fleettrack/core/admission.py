@@ -35,8 +35,6 @@ from fleettrack.core.limits import (
     implausible_sums,
 )
 from fleettrack.core.models import MotionModel, position_H
-from fleettrack.core.rules.lagsum import LagSumMessage
-from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.types import (
     Contribution,
     Estimate,
@@ -46,6 +44,8 @@ from fleettrack.core.types import (
     VerdictState,
     upper_triangle,
 )
+from fleettrack.rules.lagsum.core import LagSumMessage
+from fleettrack.rules.relay.core import RelayMessage
 
 CLEAR_AFTER_S = 2.0
 """A flagged neighbour is cleared after this long without an implausible message."""

@@ -42,8 +42,6 @@ from fleettrack.core.fdi import (
 from fleettrack.core.formation import Formation
 from fleettrack.core.kalman import TrackFilter, predict_state, predicted_position
 from fleettrack.core.rules import FUSION_RULES, RoundMessage
-from fleettrack.core.rules.lagsum import LagSumMessage
-from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.topology import Graph, TopologySpec, mh_weight, topology_of
 from fleettrack.core.types import (
     FINAL_STAGE,
@@ -56,6 +54,8 @@ from fleettrack.core.types import (
     Verdict,
     VerdictState,
 )
+from fleettrack.rules.lagsum.core import LagSumMessage
+from fleettrack.rules.relay.core import RelayMessage
 
 FusionRuleName = str
 """A key of `rules.FUSION_RULES` ("icf", "ci", "local", ...)."""

@@ -19,11 +19,12 @@ import numpy as np
 
 from fleettrack.core.follower import Follower
 from fleettrack.core.radio import OK, RadioQueues
-from fleettrack.core.rules.lagsum import LagSumMessage
 from fleettrack.core.topology import formation_layout, in_force
 from fleettrack.core.types import Detection, Estimate, FloatArray, Observation, Verdict
 from fleettrack.mavlink import codec as mc
-from fleettrack.mavlink import ids, lagsum_wire
+from fleettrack.mavlink import ids
+from fleettrack.rules.lagsum import wire as lagsum_wire
+from fleettrack.rules.lagsum.core import LagSumMessage
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.detector import detect, heading_to
 from fleettrack.scenario.world import World

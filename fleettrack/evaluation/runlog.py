@@ -25,8 +25,9 @@ from fleettrack.core.types import FINAL_STAGE, FaultKind, VerdictState
 from fleettrack.evaluation import metrics
 from fleettrack.evaluation.batch import centralized_err2
 from fleettrack.mavlink import codec as mc
-from fleettrack.mavlink import framing, ids, lagsum_wire, wiresize
+from fleettrack.mavlink import framing, ids, wiresize
 from fleettrack.mavlink.geo import Home
+from fleettrack.rules.lagsum import wire as lagsum_wire
 from fleettrack.scenario import Scenario, parse_scenario
 from fleettrack.scenario.world import FaultLabel
 from fleettrack.tlog.reader import (

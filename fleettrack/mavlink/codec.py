@@ -57,9 +57,8 @@ import struct
 from collections.abc import Callable
 from typing import Any
 
-from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.types import Contribution, Estimate
-from fleettrack.mavlink import framing, lagsum_wire, signing
+from fleettrack.mavlink import framing, signing
 from fleettrack.mavlink.counters import COUNTER_NAMES, CodecCounters
 from fleettrack.mavlink.enums import (
     FOLLOW_TARGET_CAP_ACCEL,
@@ -133,12 +132,6 @@ from fleettrack.mavlink.records import (
     scenario_digest_of,
     sync_msg,
 )
-from fleettrack.mavlink.relay_wire import (
-    RelayAssembler,
-    batch,
-    relay_from_parts,
-    relay_payloads,
-)
 from fleettrack.mavlink.signing import (
     KEY_LEN,
     SIGNING_EPOCH_UNIX_S,
@@ -154,6 +147,14 @@ from fleettrack.mavlink.values import (
     SetpointLimits,
     s_to_usec,
     usec_to_s,
+)
+from fleettrack.rules.lagsum import wire as lagsum_wire
+from fleettrack.rules.relay.core import RelayMessage
+from fleettrack.rules.relay.wire import (
+    RelayAssembler,
+    batch,
+    relay_from_parts,
+    relay_payloads,
 )
 
 logger = logging.getLogger(__name__)

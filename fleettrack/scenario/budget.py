@@ -13,10 +13,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from fleettrack.core.budget import BudgetChoice, fit_rounds
-from fleettrack.core.rules.lagsum import window
-from fleettrack.core.rules.relay import max_delay
-from fleettrack.mavlink import lagsum_wire
 from fleettrack.mavlink.wiresize import estimate_frame_bytes, relay_frames_bytes
+from fleettrack.rules.lagsum import wire as lagsum_wire
+from fleettrack.rules.lagsum.core import window
+from fleettrack.rules.relay.core import max_delay
 
 if TYPE_CHECKING:
     from fleettrack.scenario.spec import Scenario

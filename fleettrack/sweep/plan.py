@@ -27,17 +27,17 @@ from fleettrack.scenario import Scenario
 def fusion_stages(scenario: Scenario) -> int:
     """Filter-sized stages of the fusion rule per follower and step: ICF its rounds and the
     local update; relay the D + 1 passes of its window refilter (D from the graph and the
-    rounds, `core.rules.relay.max_delay`) and the merge of what its neighbours know; lagsum
+    rounds, `rules.relay.core.max_delay`) and the merge of what its neighbours know; lagsum
     the same over its window; CI and local an update and a fusion."""
     rule = scenario.fusion.rule
     if rule == "icf":
         return scenario.fusion.rounds + 1
     if rule == "relay":
-        from fleettrack.core.rules.relay import max_delay
+        from fleettrack.rules.relay.core import max_delay
 
         return max_delay(scenario.graph.hops(), scenario.fusion.rounds) + 2
     if rule == "lagsum":  # relay's refilter over its window
-        from fleettrack.core.rules.lagsum import window
+        from fleettrack.rules.lagsum.core import window
 
         return window(scenario.graph.hops(), scenario.fusion.rounds, scenario.fusion.lags) + 2
     return 2

@@ -12,8 +12,9 @@ A rule's round state is an immutable value (a tuple, an Estimate, a frozen datac
 `Follower.checkpoint` keeps it as it is, to try a round again.
 
 The scenario names the rule (`[fusion] rule`); `FUSION_RULES` maps the name to the rule
-object. A new rule is one module here plus its line in `FUSION_RULES` (and, for the
-Monte Carlo engine, its batch mirror in `fleettrack.evaluation.batch_rules`).
+object. The rules themselves live one folder each in `fleettrack.rules` (its core, its
+batch twin, its wire form): a new rule is its folder plus its line in
+`fleettrack.rules.RULES`.
 """
 
 from __future__ import annotations
@@ -131,7 +132,7 @@ def check_observation(rule: FusionRule, kind: ObservationKind) -> None:
     `observation_kinds`; a rule without one fuses positions only)."""
     kinds = observation_kinds(rule)
     if kind not in kinds:
-        able = " or ".join(repr(r.name) for r in FUSION_RULES.values()
+        able = " or ".join(repr(r.name) for r in registry().values()
                            if kind in observation_kinds(r))
         raise ValueError(f"fusion rule {rule.name!r} fuses {' and '.join(kinds)} "
                          f"observations only, not {kind} detections: use fusion.rule = {able}")
@@ -151,16 +152,34 @@ def check_model(rule: FusionRule, model: Any) -> None:
 
 
 def _registry() -> dict[str, FusionRule]:
-    from fleettrack.core.rules.ci import CovarianceIntersection
-    from fleettrack.core.rules.icf import InformationConsensus
-    from fleettrack.core.rules.lagsum import LagSum
-    from fleettrack.core.rules.local import LocalOnly
-    from fleettrack.core.rules.relay import ObservationRelay
+    """Each rule of `fleettrack.rules.RULES`, from its folder's `core.RULE`."""
+    from importlib import import_module
 
-    rules: list[FusionRule] = [InformationConsensus(), CovarianceIntersection(), LocalOnly(),
-                               ObservationRelay(), LagSum()]
+    from fleettrack.rules import RULES
+
+    rules: list[FusionRule] = [import_module(f"fleettrack.rules.{name}.core").RULE
+                               for name in RULES]
+    for name, rule in zip(RULES, rules, strict=True):
+        if rule.name != name:
+            raise ValueError(f"fleettrack/rules/{name}/core.py: RULE.name is {rule.name!r}, "
+                             f"not its folder's name {name!r}")
     return {r.name: r for r in rules}
 
 
-FUSION_RULES: dict[str, FusionRule] = _registry()
-"""Every fusion rule by its scenario name (`[fusion] rule`)."""
+FUSION_RULES: dict[str, FusionRule]
+"""Every fusion rule by its scenario name (`[fusion] rule`): `fleettrack.rules.RULES`.
+Made on its first use (`__getattr__`), as a rule's core imports this module first."""
+
+
+def registry() -> dict[str, FusionRule]:
+    """`FUSION_RULES`, made the first time it is asked for."""
+    made: dict[str, FusionRule] | None = globals().get("FUSION_RULES")
+    if made is None:
+        made = globals()["FUSION_RULES"] = _registry()
+    return made
+
+
+def __getattr__(name: str) -> Any:
+    if name == "FUSION_RULES":
+        return registry()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -12,11 +12,11 @@ from collections import Counter
 from collections.abc import Sequence
 from typing import Any
 
-from fleettrack.core.rules.relay import RelayMessage
-from fleettrack.core.rules.relay import step_index as relay_step_index
 from fleettrack.mavlink import framing
 from fleettrack.mavlink.frames import RelayFrame
 from fleettrack.mavlink.values import finite, s_to_usec, uint, usec_to_s
+from fleettrack.rules.relay.core import RelayMessage
+from fleettrack.rules.relay.core import step_index as relay_step_index
 
 
 def batch(frames: Sequence[bytes], budget: int = framing.DATAGRAM_BUDGET) -> list[bytes]:

@@ -1,4 +1,11 @@
-"""No fusion: each follower filters its own observations (the baseline; no rounds)."""
+"""No fusion: each follower filters its own observations (the baseline; no rounds).
+
+The template rule. A new rule NAME: copy this folder to `fleettrack/rules/NAME/`, set
+`name = "NAME"`, write `begin`, `combine`, `message` and `final` (the `FusionRule`
+interface, `fleettrack.core.rules`) here and the twin's `fuse` in `batch.py`, and add
+"NAME" to `fleettrack.rules.RULES` (and the folder to pyproject's packages). A rule whose
+round messages are Estimates or Contributions flies live as FLEET_ESTIMATEs with no more.
+"""
 
 from __future__ import annotations
 
@@ -38,3 +45,7 @@ class LocalOnly:
 
     def final(self, host: RuleHost, state: Estimate) -> tuple[FloatArray, FloatArray]:
         return state.x, state.P
+
+
+RULE = LocalOnly()
+"""The rule object `fleettrack.rules` registers under its name."""

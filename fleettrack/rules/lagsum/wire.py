@@ -1,4 +1,4 @@
-"""FLEET_LAGSUM: the wire form of a lagsum round message (`core.rules.lagsum`).
+"""FLEET_LAGSUM: the wire form of a lagsum round message (`rules.lagsum.core`).
 
 A round message's entries (one per window step, newest first) go four to a part; each
 part is one FLEET_LAGSUM frame whose header says its first entry's lag from the message's
@@ -19,11 +19,11 @@ import struct
 from collections.abc import Sequence
 from typing import Any
 
-from fleettrack.core.rules.lagsum import Info, LagSumMessage
-from fleettrack.core.rules.relay import step_index
 from fleettrack.mavlink import framing
 from fleettrack.mavlink.frames import LightFrame
 from fleettrack.mavlink.values import s_to_usec, usec_to_s
+from fleettrack.rules.lagsum.core import Info, LagSumMessage
+from fleettrack.rules.relay.core import step_index
 
 MSG_FLEET_LAGSUM = framing.dialect.MAVLINK_MSG_ID_FLEET_LAGSUM
 HEADER = struct.Struct("<QHHBBBB")

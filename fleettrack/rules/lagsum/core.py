@@ -41,8 +41,8 @@ import numpy as np
 from fleettrack.core.kalman import step_matrices
 from fleettrack.core.models import AdaptiveCV
 from fleettrack.core.rules import RuleHost
-from fleettrack.core.rules.relay import max_delay, step_index, update_with
 from fleettrack.core.types import FloatArray
+from fleettrack.rules.relay.core import max_delay, step_index, update_with
 
 Info = tuple[float, float, float, float]  # sum z_e/v_e, sum z_n/v_n, sum 1/v_e, sum 1/v_n
 ZERO: Info = (0.0, 0.0, 0.0, 0.0)
@@ -176,7 +176,7 @@ def update_info(x: FloatArray, P: FloatArray, info: Info) -> tuple[FloatArray, F
 
 class LagSum:
     name = "lagsum"
-    flies_live = True  # FLEET_LAGSUM carries a LagSumMessage, in parts (`mavlink.lagsum_wire`)
+    flies_live = True  # FLEET_LAGSUM carries a LagSumMessage, in parts (`rules.lagsum.wire`)
 
     def __init__(self) -> None:
         self._layout: dict[tuple[int, int, int, int], tuple[RingLayout, int]] = {}
@@ -325,3 +325,7 @@ def window(hops: np.ndarray, rounds: int, lags: int = 0) -> int:
     when that is fewer (0: no cap)."""
     D = max_delay(hops, rounds)
     return min(D, lags) if lags else D
+
+
+RULE = LagSum()
+"""The rule object `fleettrack.rules` registers under its name."""

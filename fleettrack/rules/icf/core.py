@@ -58,3 +58,7 @@ class InformationConsensus:
         # J = N V: the consensus average times the fleet size.
         x, C = fusion.from_information(*fusion.unpack_information(state, host.filter.x.shape[0]))
         return x, C / host.n
+
+
+RULE = InformationConsensus()
+"""The rule object `fleettrack.rules` registers under its name."""

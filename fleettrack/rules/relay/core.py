@@ -205,3 +205,7 @@ class ObservationRelay:
     def _predict(host: RuleHost, x: FloatArray, P: FloatArray) -> tuple[FloatArray, FloatArray]:
         F, Q, Bu = step_matrices(host.config.model, host.config.dt_s)
         return F @ x + Bu, F @ P @ F.T + Q
+
+
+RULE = ObservationRelay()
+"""The rule object `fleettrack.rules` registers under its name."""

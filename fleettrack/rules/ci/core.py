@@ -43,3 +43,7 @@ class CovarianceIntersection:
     def final(self, host: RuleHost, state: tuple[FloatArray, FloatArray]
               ) -> tuple[FloatArray, FloatArray]:
         return state
+
+
+RULE = CovarianceIntersection()
+"""The rule object `fleettrack.rules` registers under its name."""

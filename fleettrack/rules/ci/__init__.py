@@ -1,0 +1,1 @@
+"""The ci fusion rule: its core, its batch twin (`fleettrack.rules`)."""

@@ -1,0 +1,1 @@
+"""The icf fusion rule: its core, its batch twin (`fleettrack.rules`)."""

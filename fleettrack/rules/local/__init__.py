@@ -1,0 +1,1 @@
+"""The local fusion rule: its core, its batch twin (`fleettrack.rules`)."""

@@ -1,0 +1,1 @@
+"""The relay fusion rule: its core, its batch twin and its wire form (`fleettrack.rules`)."""
