@@ -292,9 +292,6 @@ LONG_MODULES = {
 no longer over the limit fails the test until it is removed."""
 
 LONG_FUNCTIONS = {
-    # the batch engine's loop, with the two sensor tests written into it: it shrinks
-    # when the tests become a registry the engine iterates
-    "fleettrack/evaluation/batch.py::run_batch",
     # one branch per scenario section; being extended with new sections
     "fleettrack/scenario/spec.py::parse_scenario",
     # `fleettrack up`: flag checks, launch and the wait in one function

@@ -21,7 +21,8 @@ import numpy as np
 from fleettrack.core.fdi import TIME_EPS_S, chain_pairs, quorum
 from fleettrack.core.radio import LATE, OK, QUEUE, RadioQueues
 from fleettrack.evaluation import algebra as al
-from fleettrack.evaluation.batch_rules import BATCH_RULES, BatchContext, own_posterior
+from fleettrack.evaluation.batch_rules import BATCH_RULES, BatchContext, BatchRule, own_posterior
+from fleettrack.evaluation.batch_tests import BATCH_SENSOR_TESTS, BatchSensorTest, SensorContext
 from fleettrack.mavlink.wiresize import estimate_frame_bytes
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.world import World
@@ -85,89 +86,23 @@ def run_batch(world: World, record: bool = False,
     ops = al.axis_ops(sc.model())
     o = ops.order
     R, K, N = world.runs, world.steps, sc.n_uavs
-    A = 2
-    rule = sc.fusion.rule
     rounds = sc.fusion.rounds
-    fdi = sc.fdi
-    thresholds = fdi.thresholds()
-    W = fdi.window
-    loc_limit = fdi.loc_timeout_s + TIME_EPS_S
-    cn_limit = fdi.cn_timeout_s + TIME_EPS_S
-    # the graph: neighbour slot s of follower i is sides[s][i] (0-based); a follower of a
-    # smaller degree than D has its spare slots masked off (`slot_ok`)
-    graph = sc.graph
-    D = graph.degree()
-    nbl = [graph.neighbours(i + 1) for i in range(N)]
-    sides = tuple(np.array([nb[s] - 1 if s < len(nb) else i for i, nb in enumerate(nbl)])
-                  for s in range(D))
-    slot_ok = np.array([[s < len(nb) for nb in nbl] for s in range(D)])  # (D, N)
-    Wm = graph.weights()
-    w_slot = np.array([[Wm[i, sides[s][i]] if slot_ok[s, i] else 0.0 for i in range(N)]
-                       for s in range(D)])  # (D, N) Metropolis-Hastings weight per link
+    nbl, sides, slot_ok, w_slot = graph_slots(sc)
+    D = len(sides)
     in_range = world.in_range  # (K, D, N) the graph in force per step (range), or None
-    uniform = (in_range is None and bool(slot_ok.all())
-               and bool(np.all(w_slot == w_slot[0, 0])))
-    eps = float(w_slot[0, 0])  # the one weight of a regular graph (1/3 on the ring)
-    pairs = chain_pairs(D)
-    q = quorum(D)
-
-    # step-major, contiguous copies of the world
-    zs = world.z.transpose(1, 3, 0, 2)  # (K, A, R, N), a view: each step copied in turn
-    dels = np.ascontiguousarray(world.delivered.transpose(1, 0, 2))  # (K, R, N)
-    # the links step by step (a whole-world transposed copy costs more than the loop's use)
-    links = world.link_ok.transpose(1, 2, 4, 0, 3)  # (K, S, D, R, N), a view
+    zs, dels, links, truths, var = step_major(world)
     full_degree = bool(slot_ok.all())
-    truths = np.ascontiguousarray(world.truth[:, :, :2].transpose(1, 2, 0))  # (K, A, R)
-    shape = (A, R, N)
-    var = np.ascontiguousarray(np.broadcast_to(world.var_m2.T[:, None, :], shape))
-    var_n = var / N
-
-    x0, P0 = sc.prior()
-    x0_axes = x0.reshape(o, A)
-    x: al.Vec = tuple(np.broadcast_to(x0_axes[i][:, None, None], shape).copy() for i in range(o))
-    diag = [P0[2 * i, 2 * i] for i in range(o)]
-    P: al.Sym = (
-        (np.full(shape, diag[0]),)
-        if o == 1
-        else (np.full(shape, diag[0]), np.zeros(shape), np.full(shape, diag[1]))
-    )
+    x, P = prior_state(sc, o, (2, R, N))
     nbr = al.Gather(sides)
     modes = al.batch_modes(sc.model(), (x, P))
-    fuser = BATCH_RULES[rule](BatchContext(ops, o, N, R, D, rounds, sides, w_slot, uniform,
-                                           eps, var, var_n, (x, P), sc.dt_s, graph.hops(),
-                                           nbr, sc.fusion.lags))
-
-    last_obs = np.zeros((R, N))
-    last_heard = np.zeros((D, R, N))
-    isolated = np.zeros((R, N), dtype=bool)
-    win_vals = np.zeros((W, D, R, N))
-    win_present = np.zeros((W, D, R, N), dtype=np.int64)
-    win_count = np.zeros((D, R, N), dtype=np.int64)  # win_present summed over the window
-    neighbour_test = fdi.sensor_test == "neighbours"
-    min_samples = fdi.min_samples
-    if neighbour_test:  # own vs each neighbour slot, then the chain pairs (ring: left-right)
-        win_vals = np.zeros((W, D + len(pairs), R, N))
-        win_present = np.zeros((W, D + len(pairs), R, N), dtype=np.int64)
-        clear_th = fdi.thresholds(fdi.clear_alpha)
-    lost_th = fdi.thresholds(fdi.lost_alpha)
-    lwin_vals = np.zeros((W, R, N))
-    lwin_present = np.zeros((W, R, N), dtype=np.int64)
-    lost = np.zeros((R, N), dtype=bool)
-    own_suspect = np.ones((R, N), dtype=bool)
-    vel_var0 = P0[2, 2] if o == 2 else 0.0
-    nb_has = np.zeros((D, R, N), dtype=bool)
-    nb_t = np.zeros((D, R, N))
-    # neighbours' last final estimates as received, per slot: (o + len(P), A, R, N)
-    nb = [np.zeros((o + len(P), *shape)) for _ in range(D)]
-
     # the scores, per step on the step's small arrays (no (K, A, R, N) temporaries)
     if out is None:
         out = empty_result(K, R, N, D, radio=sc.radio is not None)
-    out_err2, out_nees, out_meas = out.err2, out.nees, out.meas_err2
     out_loc, out_sensor = out.loc, out.sensor
     out_cn = out.cn.transpose(0, 3, 1, 2)  # written per step as (D, R, N)
-    assert out.lost is not None and out.reinit is not None
-    out_lost, out_reinit = out.lost, out.reinit
+    fuser, sensor = twins(world, ops, (x, P), var, sides, w_slot, slot_ok, nbr, out)
+    heard = _Heard(sc, o + len(P), D, R, N)
+    isolated = np.zeros((R, N), dtype=bool)
     rec: list[tuple[al.Vec, al.Sym]] = []
 
     force = _InForce(sides, slot_ok) if in_range is not None else None
@@ -184,7 +119,7 @@ def run_batch(world: World, record: bool = False,
             # the step's graph: its Metropolis-Hastings weights (in place, read by the
             # rule), and a link out of range is not silent (its CN timeout held off)
             force.at(in_range[k], w_slot)
-            last_heard = np.where(force.mask[:, None, :], last_heard, t)
+            heard.last = np.where(force.mask[:, None, :], heard.last, t)
         z = np.ascontiguousarray(zs[k])
         link = links[k].copy()  # C order; its own, so the mask below never reaches the world
         if not full_degree:
@@ -192,136 +127,27 @@ def run_batch(world: World, record: bool = False,
         linkf = link.astype(np.float64)
         if radio is not None:
             radio.begin(k, link, linkf, slot_ok if force is None else force.mask)
-            if fuser.gates_rounds:
-                fuser.gate = radio.gate
-            else:
-                for stage in range(rounds):
-                    radio.gate(stage, fuser.round_bytes(stage))
+            radio.offer_rounds(fuser, rounds)
 
-        # -- timeouts (LOC: own observations; CN: anything from a neighbour) --
-        last_obs = np.where(delivered, t, last_obs)
-        out_loc[k] = t - last_obs > loc_limit
-        out_cn[k] = t - last_heard > cn_limit
-        if not slot_ok.all():
-            out_cn[k] &= slot_ok[:, None, :]
+        heard.timeouts(t, delivered, slot_ok, out_loc[k], out_cn[k])
 
         # -- predict --
         x, P = ops.predict(x, P, dt)
 
-        slot = k % W
-        if neighbour_test:
-            use = delivered & ~isolated
-            # -- own observation against the neighbours' of this step (NeighbourObservationTest):
-            # a neighbour's is known when its first-round message came in, its last final was
-            # of the previous step (its prior) and it fused an observation --
-            avail = [
-                link[0, side] & nb_has[side] & (np.abs(nb_t[side] - t_before) <= TIME_EPS_S)
-                & np.take(use, sides[side], axis=-1)
-                for side in range(D)
-            ]
-            known = avail[0].astype(np.int64)
-            for side in range(1, D):
-                known = known + avail[side]
-            counts = known >= q  # a majority of the neighbours' observations (ring: both)
-            zs_nb = [np.take(z, sides[side], axis=-1) for side in range(D)]
-            vs_nb = [np.take(var, sides[side], axis=-1) for side in range(D)]
-            own_ok = counts & delivered
-            for side in range(D):
-                rl = z - zs_nb[side]
-                dl = rl * rl / (var + vs_nb[side])
-                fed = own_ok & avail[side]
-                win_vals[slot, side] = np.where(fed, dl[0] + dl[1], 0.0)
-                win_present[slot, side] = fed
-            for p, (a, b) in enumerate(pairs):
-                rp = zs_nb[a] - zs_nb[b]
-                dp = rp * rp / (vs_nb[a] + vs_nb[b])
-                fed = counts & avail[a] & avail[b]
-                win_vals[slot, D + p] = np.where(fed, dp[0] + dp[1], 0.0)
-                win_present[slot, D + p] = fed
-            count = win_present.sum(axis=0)
-            stat = win_vals.sum(axis=0)
-            ready = count >= min_samples
-            alarm = ready & (stat > thresholds[count])
-            calm = ~ready | (stat <= clear_th[count])
-            own_alarm = alarm[:D]
-            n_alarm = own_alarm.sum(axis=0)
-            inside_ok = np.ones((R, N), dtype=bool)  # no pair inside the alarmed set alarms
-            inside_any = np.zeros((R, N), dtype=bool)  # and one of them is ready
-            for p, (a, b) in enumerate(pairs):
-                inside = own_alarm[a] & own_alarm[b]
-                inside_ok &= ~(inside & alarm[D + p])
-                inside_any |= inside & ready[D + p]
-            any_pair_alarm = alarm[D:].any(axis=0)
-            keep = ((ready[:D].sum(axis=0) >= q) & ~(calm[:D].sum(axis=0) >= q)
-                    & ~any_pair_alarm)
-            next_isolated = np.where(isolated, keep,
-                                     counts & (n_alarm >= q) & inside_ok & inside_any)
-            # -- lost track: the own observation against the own prediction, windowed;
-            # the sensor vouched for by the last round's neighbour windows --
-            lit = delivered & ~isolated
-            rl = z - x[0]
-            dl2 = rl * rl / (P[0] + var)
-            lwin_vals[slot] = np.where(lit, dl2[0] + dl2[1], 0.0)
-            lwin_present[slot] = lit
-            lcount = lwin_present.sum(axis=0)
-            lready = lcount >= min_samples
-            lalarm = lready & (lwin_vals.sum(axis=0) > lost_th[lcount])
-            reinit = lit & lalarm & ~own_suspect
-            if reinit.any():
-                lwin_vals[:, reinit] = 0.0
-                lwin_present[:, reinit] = 0
-            lost = np.where(reinit, True, np.where(lost & lready & ~lalarm, False, lost))
-            # vouched for: a majority of own windows ready and calm (NeighbourObservationTest)
-            vouch = (ready[:D] & (stat[:D] <= clear_th[count[:D]])).sum(axis=0)
-            own_suspect = vouch < q
-            out_lost[k] = lost
-            out_reinit[k] = reinit
-        else:
-            # -- pairwise sensor tests against each neighbour's last final, predicted --
-            win_count -= win_present[slot]  # the window's sample count kept running (exact)
-            for side in range(D):
-                age = t - nb_t[side]
-                ok = delivered & nb_has[side] & (age > TIME_EPS_S) & (age <= cn_limit)
-                px, pP = ops.predict_pos(tuple(nb[side][:o]), tuple(nb[side][o:]), age)
-                r = z - px
-                d2 = r * r / (pP + var)
-                win_vals[slot, side] = np.where(ok, d2[0] + d2[1], 0.0)
-                win_present[slot, side] = ok
-            win_count += win_present[slot]
-            count = win_count
-            stat = win_vals.sum(axis=0)
-            tested = count >= min_samples
-            alarm = tested & (stat > thresholds[count])
-            all_alarm = tested.any(axis=0) & (alarm | ~tested).all(axis=0)
-            any_alarm = alarm.any(axis=0)
-            isolated = np.where(isolated, any_alarm, all_alarm)
-            use = delivered & ~isolated
+        # -- the sensor test (`batch_tests`): who is isolated, who fuses its observation --
+        isolated, use = sensor.test(k, t, t_before, z, x, P, delivered, link, heard.nb_has,
+                                    heard.nb_t, heard.nb, isolated)
 
         if modes is not None:  # the process-noise estimate's turn (`TrackFilter.adapt`)
             modes.step(z, var, use, dt)
 
         # -- local update, fusion: the rule's mirror (`batch_rules`) --
+        fused = fuser.fuse(k, x, P, z, use, linkf)
         if force is not None and force.alone.any() and fuser.alone_is_local:
-            x, P = force.alone_local(ops, fuser.fuse(k, x, P, z, use, linkf), x, P, z, use,
-                                     var)
-        else:
-            x, P = fuser.fuse(k, x, P, z, use, linkf)
+            fused = force.alone_local(ops, fused, x, P, z, use, var)
+        x, P = fused
 
-        if neighbour_test and reinit.any():
-            # re-initialised finals: the information-weighted mean of this step's
-            # observations (own and the neighbours' known ones), the prior's velocity spread
-            info = 1.0 / var
-            zsum = z / var
-            for side in range(D):
-                info = info + avail[side] / vs_nb[side]
-                zsum = zsum + avail[side] * zs_nb[side] / vs_nb[side]
-            zmean = zsum / info
-            x = (np.where(reinit, zmean, x[0]), *x[1:])
-            if o == 2:
-                P = (np.where(reinit, 1.0 / info, P[0]), np.where(reinit, 0.0, P[1]),
-                     np.where(reinit, vel_var0, P[2]))
-            else:
-                P = (np.where(reinit, 1.0 / info, P[0]),)
+        x, P = sensor.after_fusion(x, P, z)
 
         if modes is not None:
             P = modes.inflate(P)
@@ -329,34 +155,11 @@ def run_batch(world: World, record: bool = False,
             flagged = isolated | out_loc[k] | out_cn[k].any(axis=0)
             radio.gate(rounds, np.where(flagged, radio.final_bytes, radio.final_bytes - 1))
 
-        # -- who heard whom this step (any stage), and the finals received --
-        heard = link.any(axis=0)  # (D, R, N)
-        last_heard = np.where(heard, t, last_heard)
-        fin = link[rounds]
-        final = np.stack(x + P)  # what each follower publishes, one array for the gathers
-        for side in range(D):
-            if fin[side].all():  # (no loss: straight into the slot's copy)
-                nbr.gather(final, side, nb[side])
-            else:
-                np.copyto(nb[side], nbr.gather(final, side), where=fin[side])
-        nb_t = np.where(fin, t, nb_t)
-        nb_has |= fin
+        heard.receive(t, link, rounds, nbr, np.stack(x + P))
 
-        # -- kept for the scores, computed for all steps at once after the loop --
-        tk = truths[k][:, :, None]
-        e2 = x[0] - tk
-        e2 *= e2
-        np.add(e2[0], e2[1], out=out_err2[k])
-        e2 /= P[0]
-        np.add(e2[0], e2[1], out=out_nees[k])
-        out_nees[k] /= A
-        m2 = z - tk
-        m2 *= m2
-        np.add(m2[0], m2[1], out=out_meas[k])
-        out_meas[k][~delivered] = np.nan
+        score_step(out, k, x, P, z, truths[k][:, :, None], delivered)
         out_sensor[k] = isolated
-        if neighbour_test:
-            isolated = next_isolated  # decided in this step's first round, used from the next
+        isolated = sensor.carry(isolated)
         if record:
             rec.append((x, P))
         if progress is not None and (k + 1) % 100 == 0:
@@ -366,12 +169,142 @@ def run_batch(world: World, record: bool = False,
         assert out.radio is not None
         radio.counts(out.radio)
     out.central_err2[...] = centralized_err2(sc, world.t_s, zs, dels, truths, var)
-    rec_x = rec_P = None
-    if record:
-        full = [al.to_full(xk, Pk, o) for xk, Pk in rec]
-        rec_x = np.stack([f[0] for f in full])
-        rec_P = np.stack([f[1] for f in full])
-    return replace(out, x=rec_x, P=rec_P) if record else out
+    return with_record(out, rec, o) if record else out
+
+
+def twins(world: World, ops: al.AxisOps, prior: tuple[al.Vec, al.Sym], var: np.ndarray,
+          sides: tuple[np.ndarray, ...], w_slot: np.ndarray, slot_ok: np.ndarray,
+          nbr: al.Gather, out: BatchResult) -> tuple[BatchRule, BatchSensorTest]:
+    """The scenario's fusion rule and sensor test, as their batch twins (`BATCH_RULES`,
+    `BATCH_SENSOR_TESTS`)."""
+    sc = world.scenario
+    o, R, N, D = ops.order, world.runs, sc.n_uavs, len(sides)
+    uniform = (world.in_range is None and bool(slot_ok.all())
+               and bool(np.all(w_slot == w_slot[0, 0])))
+    eps = float(w_slot[0, 0])  # the one weight of a regular graph (1/3 on the ring)
+    fuser = BATCH_RULES[sc.fusion.rule](
+        BatchContext(ops, o, N, R, D, sc.fusion.rounds, sides, w_slot, uniform, eps, var,
+                     var / N, prior, sc.dt_s, sc.graph.hops(), nbr, sc.fusion.lags))
+    assert out.lost is not None and out.reinit is not None
+    cn_limit = sc.fdi.cn_timeout_s + TIME_EPS_S
+    sensor = BATCH_SENSOR_TESTS[sc.fdi.sensor_test](
+        sc, SensorContext(ops, o, D, R, N, sides, tuple(chain_pairs(D)), quorum(D), var,
+                          cn_limit), out.lost, out.reinit)
+    return fuser, sensor
+
+
+class _Heard:
+    """What each follower last heard: its own observation, anything from each neighbour
+    slot, and each neighbour's last final estimate as received, with its time."""
+
+    def __init__(self, sc: Scenario, rows: int, D: int, R: int, N: int) -> None:
+        self.loc_limit = sc.fdi.loc_timeout_s + TIME_EPS_S
+        self.cn_limit = sc.fdi.cn_timeout_s + TIME_EPS_S
+        self.last_obs = np.zeros((R, N))
+        self.last = np.zeros((D, R, N))
+        self.nb_has = np.zeros((D, R, N), dtype=bool)
+        self.nb_t = np.zeros((D, R, N))
+        # neighbours' last final estimates as received, per slot: (o + len(P), A, R, N)
+        self.nb = [np.zeros((rows, 2, R, N)) for _ in range(D)]
+
+    def timeouts(self, t: float, delivered: np.ndarray, slot_ok: np.ndarray,
+                 out_loc: np.ndarray, out_cn: np.ndarray) -> None:
+        """The step's timeouts (LOC: own observations; CN: anything from a neighbour)."""
+        self.last_obs = np.where(delivered, t, self.last_obs)
+        out_loc[...] = t - self.last_obs > self.loc_limit
+        out_cn[...] = t - self.last > self.cn_limit
+        if not slot_ok.all():
+            out_cn &= slot_ok[:, None, :]
+
+    def receive(self, t: float, link: np.ndarray, rounds: int, nbr: al.Gather,
+                final: np.ndarray) -> None:
+        """Who heard whom this step (any stage), and the finals received."""
+        self.last = np.where(link.any(axis=0), t, self.last)  # (D, R, N)
+        fin = link[rounds]
+        receive_finals(nbr, final, fin, self.nb)
+        self.nb_t = np.where(fin, t, self.nb_t)
+        self.nb_has |= fin
+
+
+def graph_slots(sc: Scenario) -> tuple[list[tuple[int, ...]], tuple[np.ndarray, ...],
+                                       np.ndarray, np.ndarray]:
+    """The graph as neighbour slots: (each follower's neighbours, sides, slot_ok, w_slot).
+    Neighbour slot s of follower i is sides[s][i] (0-based); a follower of a smaller
+    degree than D has its spare slots masked off (`slot_ok`, (D, N)); `w_slot` (D, N) is
+    the Metropolis-Hastings weight per link."""
+    graph, N = sc.graph, sc.n_uavs
+    D = graph.degree()
+    nbl = [graph.neighbours(i + 1) for i in range(N)]
+    sides = tuple(np.array([nb[s] - 1 if s < len(nb) else i for i, nb in enumerate(nbl)])
+                  for s in range(D))
+    slot_ok = np.array([[s < len(nb) for nb in nbl] for s in range(D)])  # (D, N)
+    Wm = graph.weights()
+    w_slot = np.array([[Wm[i, sides[s][i]] if slot_ok[s, i] else 0.0 for i in range(N)]
+                       for s in range(D)])  # (D, N) Metropolis-Hastings weight per link
+    return nbl, sides, slot_ok, w_slot
+
+
+def step_major(world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                      np.ndarray]:
+    """Step-major views and contiguous copies of the world: (zs, dels, links, truths,
+    var)."""
+    A, R, N = 2, world.runs, world.scenario.n_uavs
+    zs = world.z.transpose(1, 3, 0, 2)  # (K, A, R, N), a view: each step copied in turn
+    dels = np.ascontiguousarray(world.delivered.transpose(1, 0, 2))  # (K, R, N)
+    # the links step by step (a whole-world transposed copy costs more than the loop's use)
+    links = world.link_ok.transpose(1, 2, 4, 0, 3)  # (K, S, D, R, N), a view
+    truths = np.ascontiguousarray(world.truth[:, :, :2].transpose(1, 2, 0))  # (K, A, R)
+    var = np.ascontiguousarray(np.broadcast_to(world.var_m2.T[:, None, :], (A, R, N)))
+    return zs, dels, links, truths, var
+
+
+def prior_state(sc: Scenario, o: int, shape: tuple[int, int, int]) -> tuple[al.Vec, al.Sym]:
+    """Every follower's (x0, P0) at t = 0, per axis, as arrays of `shape` (A, R, N)."""
+    A = shape[0]
+    x0, P0 = sc.prior()
+    x0_axes = x0.reshape(o, A)
+    x: al.Vec = tuple(np.broadcast_to(x0_axes[i][:, None, None], shape).copy() for i in range(o))
+    diag = [P0[2 * i, 2 * i] for i in range(o)]
+    P: al.Sym = (
+        (np.full(shape, diag[0]),)
+        if o == 1
+        else (np.full(shape, diag[0]), np.zeros(shape), np.full(shape, diag[1]))
+    )
+    return x, P
+
+
+def receive_finals(nbr: al.Gather, final: np.ndarray, fin: np.ndarray,
+                   nb: list[np.ndarray]) -> None:
+    """Each slot's copy of its neighbour's final (`final`, what each follower publishes,
+    one array for the gathers) where the final came in (`fin`, (D, R, N))."""
+    for side in range(len(nb)):
+        if fin[side].all():  # (no loss: straight into the slot's copy)
+            nbr.gather(final, side, nb[side])
+        else:
+            np.copyto(nb[side], nbr.gather(final, side), where=fin[side])
+
+
+def score_step(out: BatchResult, k: int, x: al.Vec, P: al.Sym, z: np.ndarray,
+               tk: np.ndarray, delivered: np.ndarray) -> None:
+    """Step k's squared errors, NEES and measurement errors into `out` (on the step's
+    small arrays: no (K, A, R, N) temporaries); the scores over all steps come after."""
+    A = 2
+    e2 = x[0] - tk
+    e2 *= e2
+    np.add(e2[0], e2[1], out=out.err2[k])
+    e2 /= P[0]
+    np.add(e2[0], e2[1], out=out.nees[k])
+    out.nees[k] /= A
+    m2 = z - tk
+    m2 *= m2
+    np.add(m2[0], m2[1], out=out.meas_err2[k])
+    out.meas_err2[k][~delivered] = np.nan
+
+
+def with_record(out: BatchResult, rec: list[tuple[al.Vec, al.Sym]], o: int) -> BatchResult:
+    """`out` with the recorded estimates of every step, as full vectors and matrices."""
+    full = [al.to_full(xk, Pk, o) for xk, Pk in rec]
+    return replace(out, x=np.stack([f[0] for f in full]), P=np.stack([f[1] for f in full]))
 
 
 class _Radio:
@@ -390,6 +323,15 @@ class _Radio:
         self._k = 0
         self._link = np.empty(0, dtype=bool)
         self._linkf = np.empty(0)
+
+    def offer_rounds(self, fuser: BatchRule, rounds: int) -> None:
+        """The step's round messages: offered by the rule inside its `fuse` (`gate`), or
+        here, each `round_bytes(stage)`."""
+        if fuser.gates_rounds:
+            fuser.gate = self.gate
+        else:
+            for stage in range(rounds):
+                self.gate(stage, fuser.round_bytes(stage))
 
     def begin(self, k: int, link: np.ndarray, linkf: np.ndarray, slots: np.ndarray) -> None:
         """Step k's link decisions (S, D, R, N), gated in place stage by stage; `slots`
