@@ -123,7 +123,7 @@ def config_from_args(argv: list[str] | None = None) -> CompanionConfig:
     a = parser.parse_args(argv)
     if not 1 <= a.id <= ids.MAX_UAV:
         parser.error(f"--id must be 1..{ids.MAX_UAV}, got {a.id}")
-    from fleettrack.launcher import check_positive, check_sysid
+    from fleettrack.launch_checks import check_positive, check_sysid
 
     try:
         check_positive("--mqtt-rate", a.mqtt_rate, allow_none=False)

@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ScenarioError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    from fleettrack.launcher import direct_link_warning
+    from fleettrack.launch_checks import direct_link_warning
 
     if cfg.links == "direct" and (text := direct_link_warning(scenario)):
         logging.getLogger("sim").warning("%s", text)

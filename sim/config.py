@@ -156,7 +156,7 @@ def parse_clock_faults(spec: str, n: int) -> tuple[tuple[float, float], ...]:
 def config_from_args(argv: list[str] | None = None) -> SimConfig:
     parser = build_parser()
     a = parser.parse_args(argv)
-    from fleettrack.launcher import check_positive, check_sysid
+    from fleettrack.launch_checks import check_positive, check_sysid
 
     try:
         check_positive("--speed", a.speed, allow_none=False)

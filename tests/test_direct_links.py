@@ -320,7 +320,8 @@ def test_a_direct_relay_fleet_equals_its_monte_carlo_run(tmp_path: Path) -> None
 
 def test_a_direct_fleet_is_told_its_scenarios_link_faults_are_not_applied(tmp_path: Path
                                                                           ) -> None:
-    from fleettrack.launcher import FleetSpec, check_spec, direct_link_warning
+    from fleettrack.launch_checks import check_spec, direct_link_warning
+    from fleettrack.launcher import FleetSpec
 
     paper = load_scenario(PAPER)
     text = direct_link_warning(paper)

@@ -25,7 +25,8 @@ RANK = {
     "ports": 1, "ratelog": 1, "runtime": 1, "mavlink": 1, "faults": 1, "paths": 1,
     "tlog": 2, "router": 2, "ptybridge": 2, "fleetfile": 2,
     "scenario": 3, "sim": 3,
-    "evaluation": 4, "telemetry": 4, "targets": 4, "launcher": 4, "netns": 4,
+    "evaluation": 4, "telemetry": 4, "targets": 4, "launcher": 4, "launch_checks": 4,
+    "netns": 4,
     "report": 5, "sweep": 5, "web": 5,
     "cli": 6, "__main__": 6, "__init__": 6,
 }
@@ -283,10 +284,6 @@ LONG_MODULES = {
     # the autopilot model: a FOLLOW mode is being added to it; split the mode
     # machine from the guidance once it has landed
     "fleettrack/sim/autopilot.py",
-    # the fleet launcher, grown past the limit by the network-namespace placement; its
-    # checks before anything starts (check_spec and the check_* it calls) are a module
-    # of their own once the placement work has settled
-    "fleettrack/launcher.py",
 }
 """Modules still over `MAX_MODULE_LINES`. This list may only shrink: an entry that is
 no longer over the limit fails the test until it is removed."""
@@ -294,8 +291,6 @@ no longer over the limit fails the test until it is removed."""
 LONG_FUNCTIONS = {
     # one branch per scenario section; being extended with new sections
     "fleettrack/scenario/spec.py::parse_scenario",
-    # `fleettrack up`: flag checks, launch and the wait in one function
-    "tools/up.py::run",
 }
 """Functions still over `MAX_FUNCTION_LINES` (file::name). May only shrink, as above."""
 

@@ -9,9 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from fleettrack import launcher
+from fleettrack import launch_checks, launcher
 from fleettrack.cli import main
-from fleettrack.launcher import FleetSpec, check_ports, check_ports_free, free_base_port
+from fleettrack.launch_checks import check_ports, check_ports_free
+from fleettrack.launcher import FleetSpec, free_base_port
 from fleettrack.mavlink import ids
 from fleettrack.ports import MAX_BASE_PORT, MAX_FLEET, SPAN, PortPlan
 from fleettrack.scenario import ScenarioError, load_scenario
@@ -228,7 +229,7 @@ def test_up_shows_the_simulators_bind_error_when_a_port_is_taken_after_the_check
         monkeypatch: pytest.MonkeyPatch) -> None:
     """Two fleets on one --base-port, the second's check passed before the first bound (a
     race, made here by skipping the check): `up` says which port, not "no run header"."""
-    monkeypatch.setattr(launcher, "check_ports_free", lambda plan, n, host="127.0.0.1": None)
+    monkeypatch.setattr(launch_checks, "check_ports_free", lambda plan, n, host="127.0.0.1": None)
     base = free_base_port(3)
     plan = PortPlan(base)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

@@ -310,7 +310,8 @@ def test_the_engine_equals_the_core_behind_a_radio(rule, radio):
 
 @pytest.mark.io
 def test_up_warns_of_icf_beyond_its_consistent_size_before_it_starts(tmp_path):
-    from fleettrack.launcher import FleetSpec, check_spec, free_base_port
+    from fleettrack.launch_checks import check_spec
+    from fleettrack.launcher import FleetSpec, free_base_port
     from fleettrack.scenario import load_scenario
     from tests.conftest import SCENARIO_DIR
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from fleettrack.launcher import check_tcp_port_free
+from fleettrack.launch_checks import check_tcp_port_free
 from fleettrack.telemetry.broker import free_port
 from tests.fleet_helpers import process_alive
 from tests.test_up_signals import fleet_pids
@@ -106,7 +106,7 @@ def test_up_when_the_view_cannot_serve_after_all(tmp_path: Path,
     the view's own error, exit 2, and nothing flies."""
     from fleettrack.cli import main
 
-    monkeypatch.setattr("fleettrack.launcher.check_tcp_port_free", lambda *a, **k: None)
+    monkeypatch.setattr("fleettrack.launch_checks.check_tcp_port_free", lambda *a, **k: None)
     out = tmp_path / "run"
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

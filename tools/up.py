@@ -1,7 +1,7 @@
 """`fleettrack up`: the fleet on loopback (N companions and the simulator: nine processes
 for the paper's eight followers, up to 100), with progress and a score at the end.
 
-Every input is checked before any process starts (`launcher.check_spec`): a bad
+Every input is checked before any process starts (`launch_checks.check_spec`): a bad
 number, a fleet beyond 99 followers, a port plan outside 1024..65535 or holding the
 ground station's port or a port in use, a busy `--web` port, a key, broker URL or target
 capture is a one-line error, exit 2, and the capture's warnings are shown here, not
@@ -158,107 +158,22 @@ class _Stop:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fleettrack.launcher import (
-        Fleet,
-        FleetSpec,
-        check_ports_free,
-        check_positive,
-        check_spec,
-        check_tcp_port_free,
-        free_base_port,
-        stop_grace_s,
-    )
-    from fleettrack.ports import MAX_STATIONS, PortPlan, parse_udp
+    from fleettrack.launcher import Fleet, stop_grace_s
     from fleettrack.runtime import PARENT_PID_ENV
-    from fleettrack.scenario import ScenarioError, load_scenario
-    from fleettrack.scenario.spec import check_flight
+    from fleettrack.scenario import ScenarioError
 
     from . import console
 
     started = time.monotonic()
     try:
-        args.scenario = scenario_path(args, "up")
-        scenario = load_scenario(args.scenario)
-        check_positive("--duration", args.duration)
-        check_flight(scenario, args.duration)  # as python -m sim and -m companion check it
-        gcs = None if args.gcs.lower() == "none" else parse_udp(args.gcs, "--gcs")
-        check_positive("--speed", args.speed, allow_none=False)
-        if not 0 <= args.gcs_stations <= MAX_STATIONS:
-            raise ValueError(f"--gcs-stations must be 0..{MAX_STATIONS} (ports base+1.."
-                             f"base+{MAX_STATIONS}), got {args.gcs_stations}")
-        realtime = realtime_priority(args.realtime)
+        scenario, gcs, realtime, tls = _checked_flags(args)
+        out = Path(args.out or f"runs/{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+        spec, capture_warnings = _checked_spec(args, scenario, gcs, realtime, out)
     except (ScenarioError, ValueError) as exc:
         console.error(str(exc))
         return 2
-    if args.netns:
-        from fleettrack.netns import unavailable
-
-        why = unavailable() or (
-            "--netns flies without MQTT: pass no --mqtt, --web or --mqtt-tls-cert"
-            if args.web is not None or args.mqtt_tls_cert is not None
-            or (args.mqtt is not None and args.mqtt.lower() != "none") else None)
-        if why is not None:
-            console.error(f"--netns: {why}")
-            return 2
-        args.mqtt, args.gcs_stations = "none", 0
-    if args.web is not None and not (0 <= args.web <= 65535 and args.mqtt != "none"):
-        console.error("--web needs MQTT (not --mqtt none) and a port 0..65535, "
-                      f"got port {args.web}")
-        return 2
-    if args.mqtt_credentials is not None and args.mqtt is None:
-        console.error("--mqtt-credentials is for an external --mqtt broker: the embedded one "
-                      "makes the run's own (RUN/mqtt/fleet.cred)")
-        return 2
-    tls = None
-    if args.mqtt_tls_cert is not None or args.mqtt_tls_key is not None:
-        from fleettrack.telemetry.broker import check_tls_pair
-
-        try:
-            if args.mqtt is not None:
-                raise ValueError("--mqtt-tls-cert/--mqtt-tls-key are for the embedded broker; "
-                                 "an external one has its own certificate (--mqtt mqtts://...)")
-            if args.mqtt_tls_cert is None or args.mqtt_tls_key is None:
-                raise ValueError("--mqtt-tls-cert and --mqtt-tls-key go together")
-            check_tls_pair(args.mqtt_tls_cert, args.mqtt_tls_key)
-        except ValueError as exc:
-            console.error(str(exc))
-            return 2
-        tls = (args.mqtt_tls_cert, args.mqtt_tls_key)
-    out = Path(args.out or f"runs/{scenario.name}-{time.strftime('%Y%m%d-%H%M%S')}")
     duration = args.duration if args.duration is not None else scenario.duration_s
-    mqtt_url = args.mqtt
-    embedded = mqtt_url is None
-    if mqtt_url is not None and mqtt_url.lower() == "none":
-        mqtt_url = None
-    spec = FleetSpec(
-        scenario=Path(args.scenario), n=scenario.n_uavs, out_dir=out, speed=args.speed,
-        duration_s=args.duration, seed=args.seed, run=args.run,
-        base_port=args.base_port or 15000, gcs=gcs, stations=args.gcs_stations,
-        mqtt_url=mqtt_url, fleet_name=args.fleet,
-        mqtt_credentials=Path(args.mqtt_credentials) if args.mqtt_credentials else None,
-        mqtt_ca=Path(args.mqtt_ca) if args.mqtt_ca else None,
-        signing_key=Path(args.signing_key) if args.signing_key else None,
-        lockstep=not args.no_lockstep, target_from=args.target_from,
-        target_sysid=args.target_sysid, realtime=realtime, links=args.links,
-    )
-    from dataclasses import replace
-
-    try:
-        if args.base_port is None:  # a free range (without the ground station's port)
-            spec = replace(spec, base_port=free_base_port(
-                scenario.n_uavs, avoid=() if gcs is None else (gcs[1],),
-                stations=args.gcs_stations))
-        capture_warnings = check_spec(spec, scenario)
-        if args.base_port is not None:
-            check_ports_free(PortPlan(args.base_port, args.gcs_stations), scenario.n_uavs)
-        if args.web is not None:  # another fleet's view would answer on our URL
-            check_tcp_port_free("--web", args.web)
-    except OSError as exc:
-        console.error(f"{exc}; pass a --base-port")
-        return 2
-    except ValueError as exc:
-        console.error(str(exc))
-        return 2
+    embedded = args.mqtt is None  # not "none" either: the run brings its own broker
     for text in capture_warnings:
         console.warn(text)
     checked_s = time.monotonic() - started
@@ -268,57 +183,17 @@ def run(args: argparse.Namespace) -> int:
     os.environ[PARENT_PID_ENV] = str(os.getpid())
     broker = None
     if embedded:
-        try:
-            from fleettrack.telemetry.broker import create_broker_access, start_embedded_broker
-
-            # the run's users, passwords per run in 0600 files: the processes get the path
-            access = create_broker_access(out / "mqtt", args.fleet)
-            broker = start_embedded_broker(access=access, tls=tls)
-            mqtt_url = broker.url
-            spec = replace(spec, mqtt_credentials=access.fleet_credentials_file)
-            if tls is not None and spec.mqtt_ca is None:  # a self-signed one, say
-                spec = replace(spec, mqtt_ca=Path(tls[0]))
-        except Exception as exc:  # noqa: BLE001 - MQTT is the ground's view, never required
-            console.warn(f"no embedded MQTT broker ({exc}); running without MQTT")
-            mqtt_url = None
-    spec = replace(spec, mqtt_url=mqtt_url)
-    net = None
+        broker, spec = _embedded_broker(args, spec, out, tls)
+    mqtt_url = spec.mqtt_url
+    net = cuts = None
     if args.netns:
-        from fleettrack.netns import (
-            CutSchedule,
-            Netns,
-            NetnsError,
-            NetnsPlacement,
-            NetnsPlan,
-            cleanup_stale,
-            new_prefix,
-        )
-
-        for ns in cleanup_stale():  # what crashed runs left (their launcher is gone)
-            console.warn(f"removed {ns}, left by a run whose launcher is gone")
-        net = Netns(NetnsPlan(new_prefix(), scenario.n_uavs))
-        cuts = CutSchedule.of(scenario.faults)
         try:
-            net.__enter__()
-        except NetnsError as exc:
-            console.error(f"--netns: {exc}")
+            net, cuts, spec = _enter_netns(scenario, spec)
+        except ValueError as exc:
+            console.error(str(exc))
             return 2
-        spec = replace(spec, placement=NetnsPlacement(net.plan), links="direct")
-        console.note(f"network namespaces {net.plan.prefix}-*: companion i at "
-                     f"{net.plan.address(1)[:-1]}i, the simulator at {net.plan.sim_address} "
-                     f"(after a crash: fleettrack netns cleanup {net.plan.prefix})")
     fleet = Fleet(spec)
-    console.note(f"fleet of {scenario.n_uavs} + simulator, {scenario.name}, x{args.speed:g}, "
-                 f"{duration:g} s simulated; run directory {out}"
-                 + (f"; MQTT {mqtt_url}" if mqtt_url else "")
-                 + (f" (users: {out}/mqtt/fleet.cred, read-only {out}/mqtt/viewer.cred)"
-                    if broker is not None else "")
-                 + (f"; real-time SCHED_FIFO {realtime}" if realtime else "; normal scheduling"))
-    console.budget_line(scenario)
-    if gcs is not None:
-        console.note(f"ground output udp:{gcs[0]}:{gcs[1]} (a station listening there)")
-    for k, port in enumerate(spec.plan.station_ports, 1):
-        console.note(f"ground station {k}: udp:127.0.0.1:{port} (its own streams and replies)")
+    _announce(args, scenario, spec, out, duration, broker is not None, realtime, gcs)
     stop = _Stop()
     stop.install()
     code = 1
@@ -326,25 +201,14 @@ def run(args: argparse.Namespace) -> int:
     web_error = None
     try:
         if args.web is not None and mqtt_url:
-            from .web import spawn, wait_serving
-
-            out.mkdir(parents=True, exist_ok=True)
-            web = spawn(mqtt_url, args.fleet, args.web, out / "web.log",
-                        credentials_file=spec.mqtt_credentials, ca_file=spec.mqtt_ca)
-            url = None
-            try:  # serving before anything flies (the port may have been taken since)
-                url = wait_serving(web, out / "web.log", should_stop=stop)
-            except ValueError as exc:
-                web_error = f"--web {args.web}: the live view did not start: {exc}"
-            if url is not None:
-                console.note(f"live view: {url} (log {out}/web.log)")
+            web, web_error = _start_web(args, spec, mqtt_url, out, stop)
         if web_error is None:
             fleet.start()
         if web_error is None and not stop():
             with console.progress("fleet", quiet=args.quiet) as bar:
                 def progress(t: float) -> None:
                     bar.update("flying", int(t * 10), int(duration * 10))
-                    if net is not None:  # the scenario's CN faults, as iptables cuts
+                    if net is not None and cuts is not None:  # CN faults, as iptables cuts
                         for on, c in cuts.due(t):
                             (net.cut if on else net.restore)(c.i, c.j, c.both)
 
@@ -380,9 +244,202 @@ def run(args: argparse.Namespace) -> int:
         {"exit_codes": codes, "wall_s": wall, "checked_s": checked_s,
          "signal": signal.Signals(stop.signum).name if stop.signum else None},
         indent=2) + "\n")
-    failed = 128 + stop.signum if stop.signum is not None else 1
+    return _score(out, fleet, stop.signum, code, wall, duration)
+
+
+def _checked_flags(args: argparse.Namespace) -> tuple[Any, Any, int, tuple[str, str] | None]:
+    """The flags checked before anything starts: (scenario, ground output, real-time
+    priority, the embedded broker's TLS pair); ValueError, one line, for a bad one."""
+    from fleettrack.launch_checks import check_positive
+    from fleettrack.ports import MAX_STATIONS, parse_udp
+    from fleettrack.scenario import load_scenario
+    from fleettrack.scenario.spec import check_flight
+
+    args.scenario = scenario_path(args, "up")
+    scenario = load_scenario(args.scenario)
+    check_positive("--duration", args.duration)
+    check_flight(scenario, args.duration)  # as python -m sim and -m companion check it
+    gcs = None if args.gcs.lower() == "none" else parse_udp(args.gcs, "--gcs")
+    check_positive("--speed", args.speed, allow_none=False)
+    if not 0 <= args.gcs_stations <= MAX_STATIONS:
+        raise ValueError(f"--gcs-stations must be 0..{MAX_STATIONS} (ports base+1.."
+                         f"base+{MAX_STATIONS}), got {args.gcs_stations}")
+    realtime = realtime_priority(args.realtime)
+    if args.netns:
+        from fleettrack.netns import unavailable
+
+        why = unavailable() or (
+            "--netns flies without MQTT: pass no --mqtt, --web or --mqtt-tls-cert"
+            if args.web is not None or args.mqtt_tls_cert is not None
+            or (args.mqtt is not None and args.mqtt.lower() != "none") else None)
+        if why is not None:
+            raise ValueError(f"--netns: {why}")
+        args.mqtt, args.gcs_stations = "none", 0
+    if args.web is not None and not (0 <= args.web <= 65535 and args.mqtt != "none"):
+        raise ValueError("--web needs MQTT (not --mqtt none) and a port 0..65535, "
+                         f"got port {args.web}")
+    if args.mqtt_credentials is not None and args.mqtt is None:
+        raise ValueError("--mqtt-credentials is for an external --mqtt broker: the embedded "
+                         "one makes the run's own (RUN/mqtt/fleet.cred)")
+    tls = None
+    if args.mqtt_tls_cert is not None or args.mqtt_tls_key is not None:
+        from fleettrack.telemetry.broker import check_tls_pair
+
+        if args.mqtt is not None:
+            raise ValueError("--mqtt-tls-cert/--mqtt-tls-key are for the embedded broker; "
+                             "an external one has its own certificate (--mqtt mqtts://...)")
+        if args.mqtt_tls_cert is None or args.mqtt_tls_key is None:
+            raise ValueError("--mqtt-tls-cert and --mqtt-tls-key go together")
+        check_tls_pair(args.mqtt_tls_cert, args.mqtt_tls_key)
+        tls = (args.mqtt_tls_cert, args.mqtt_tls_key)
+    return scenario, gcs, realtime, tls
+
+
+def _checked_spec(args: argparse.Namespace, scenario: Any, gcs: Any, realtime: int,
+                  out: Path) -> tuple[Any, list[str]]:
+    """The fleet's `FleetSpec`, its ports chosen (a free range without --base-port) and
+    every input checked (`check_spec`): (spec, the target capture's warnings)."""
+    from dataclasses import replace
+
+    from fleettrack.launch_checks import check_ports_free, check_spec, check_tcp_port_free
+    from fleettrack.launcher import FleetSpec, free_base_port
+    from fleettrack.ports import PortPlan
+
+    mqtt_url = args.mqtt
+    if mqtt_url is not None and mqtt_url.lower() == "none":
+        mqtt_url = None
+    spec = FleetSpec(
+        scenario=Path(args.scenario), n=scenario.n_uavs, out_dir=out, speed=args.speed,
+        duration_s=args.duration, seed=args.seed, run=args.run,
+        base_port=args.base_port or 15000, gcs=gcs, stations=args.gcs_stations,
+        mqtt_url=mqtt_url, fleet_name=args.fleet,
+        mqtt_credentials=Path(args.mqtt_credentials) if args.mqtt_credentials else None,
+        mqtt_ca=Path(args.mqtt_ca) if args.mqtt_ca else None,
+        signing_key=Path(args.signing_key) if args.signing_key else None,
+        lockstep=not args.no_lockstep, target_from=args.target_from,
+        target_sysid=args.target_sysid, realtime=realtime, links=args.links,
+    )
+    try:
+        if args.base_port is None:  # a free range (without the ground station's port)
+            spec = replace(spec, base_port=free_base_port(
+                scenario.n_uavs, avoid=() if gcs is None else (gcs[1],),
+                stations=args.gcs_stations))
+        capture_warnings = check_spec(spec, scenario)
+        if args.base_port is not None:
+            check_ports_free(PortPlan(args.base_port, args.gcs_stations), scenario.n_uavs)
+        if args.web is not None:  # another fleet's view would answer on our URL
+            check_tcp_port_free("--web", args.web)
+    except OSError as exc:
+        raise ValueError(f"{exc}; pass a --base-port") from None
+    return spec, capture_warnings
+
+
+def _embedded_broker(args: argparse.Namespace, spec: Any, out: Path,
+                     tls: tuple[str, str] | None) -> tuple[Any, Any]:
+    """(the run's own MQTT broker, the spec pointed at it), or (None, the spec without
+    MQTT) when it cannot start: MQTT is the ground's view, never required."""
+    from dataclasses import replace
+
+    from . import console
+
+    try:
+        from fleettrack.telemetry.broker import create_broker_access, start_embedded_broker
+
+        # the run's users, passwords per run in 0600 files: the processes get the path
+        access = create_broker_access(out / "mqtt", args.fleet)
+        broker = start_embedded_broker(access=access, tls=tls)
+        spec = replace(spec, mqtt_url=broker.url,
+                       mqtt_credentials=access.fleet_credentials_file)
+        if tls is not None and spec.mqtt_ca is None:  # a self-signed one, say
+            spec = replace(spec, mqtt_ca=Path(tls[0]))
+        return broker, spec
+    except Exception as exc:  # noqa: BLE001 - MQTT is the ground's view, never required
+        console.warn(f"no embedded MQTT broker ({exc}); running without MQTT")
+        return None, replace(spec, mqtt_url=None)
+
+
+def _enter_netns(scenario: Any, spec: Any) -> tuple[Any, Any, Any]:
+    """The run's network namespaces, made: (the harness, the scenario's cuts as a
+    schedule, the spec placed in them); ValueError, one line, when they cannot be."""
+    from dataclasses import replace
+
+    from fleettrack.netns import (
+        CutSchedule,
+        Netns,
+        NetnsError,
+        NetnsPlacement,
+        NetnsPlan,
+        cleanup_stale,
+        new_prefix,
+    )
+
+    from . import console
+
+    for ns in cleanup_stale():  # what crashed runs left (their launcher is gone)
+        console.warn(f"removed {ns}, left by a run whose launcher is gone")
+    net = Netns(NetnsPlan(new_prefix(), scenario.n_uavs))
+    cuts = CutSchedule.of(scenario.faults)
+    try:
+        net.__enter__()
+    except NetnsError as exc:
+        raise ValueError(f"--netns: {exc}") from None
+    spec = replace(spec, placement=NetnsPlacement(net.plan), links="direct")
+    console.note(f"network namespaces {net.plan.prefix}-*: companion i at "
+                 f"{net.plan.address(1)[:-1]}i, the simulator at {net.plan.sim_address} "
+                 f"(after a crash: fleettrack netns cleanup {net.plan.prefix})")
+    return net, cuts, spec
+
+
+def _announce(args: argparse.Namespace, scenario: Any, spec: Any, out: Path, duration: float,
+              embedded: bool, realtime: int, gcs: Any) -> None:
+    """What is about to fly, and where its outputs and ground stations are."""
+    from . import console
+
+    mqtt_url = spec.mqtt_url
+    console.note(f"fleet of {scenario.n_uavs} + simulator, {scenario.name}, x{args.speed:g}, "
+                 f"{duration:g} s simulated; run directory {out}"
+                 + (f"; MQTT {mqtt_url}" if mqtt_url else "")
+                 + (f" (users: {out}/mqtt/fleet.cred, read-only {out}/mqtt/viewer.cred)"
+                    if embedded else "")
+                 + (f"; real-time SCHED_FIFO {realtime}" if realtime else "; normal scheduling"))
+    console.budget_line(scenario)
+    if gcs is not None:
+        console.note(f"ground output udp:{gcs[0]}:{gcs[1]} (a station listening there)")
+    for k, port in enumerate(spec.plan.station_ports, 1):
+        console.note(f"ground station {k}: udp:127.0.0.1:{port} (its own streams and replies)")
+
+
+def _start_web(args: argparse.Namespace, spec: Any, mqtt_url: str, out: Path,
+               stop: _Stop) -> tuple[Any, str | None]:
+    """The live view, serving before anything flies: (its process, None), or (its
+    process, why it did not start: the port may have been taken since the check)."""
+    from . import console
+    from .web import spawn, wait_serving
+
+    out.mkdir(parents=True, exist_ok=True)
+    web = spawn(mqtt_url, args.fleet, args.web, out / "web.log",
+                credentials_file=spec.mqtt_credentials, ca_file=spec.mqtt_ca)
+    url = None
+    try:
+        url = wait_serving(web, out / "web.log", should_stop=stop)
+    except ValueError as exc:
+        return web, f"--web {args.web}: the live view did not start: {exc}"
+    if url is not None:
+        console.note(f"live view: {url} (log {out}/web.log)")
+    return web, None
+
+
+def _score(out: Path, fleet: Any, signum: int | None, code: int, wall: float,
+           duration: float) -> int:
+    """The run scored from its tlog and printed (score.json), what went wrong said; the
+    exit code: 0, 1 (the simulator failed), or 128 + the stop signal's number."""
+    import warnings
+
     from fleettrack.evaluation.runlog import RunLogError, load_run, score_run
 
+    from . import console
+
+    failed = 128 + signum if signum is not None else 1
     tlog = out / "run.tlog"
     # a simulator that failed before its run (a port taken since the check): its own words,
     # not what its missing or empty tlog would say
@@ -393,8 +450,6 @@ def run(args: argparse.Namespace) -> int:
         console.error(f"simulator: {sim_error} (log {out}/sim.log)" if sim_error
                       else f"no tlog was written; see {out}/sim.log")
         return failed
-    import warnings
-
     try:
         with warnings.catch_warnings():  # a run stopped early has an empty scoring window
             warnings.simplefilter("ignore", RuntimeWarning)
@@ -403,17 +458,17 @@ def run(args: argparse.Namespace) -> int:
         if sim_error is not None:
             console.error(f"simulator: {sim_error} (log {out}/sim.log)")
         else:
-            console.error(f"{exc} (the run was stopped before its first step)" if stop.signum
+            console.error(f"{exc} (the run was stopped before its first step)" if signum
                           else str(exc))
         return failed
     summary["wall_s"] = wall
-    if stop.signum is not None:
-        summary["stopped_by"] = signal.Signals(stop.signum).name
+    if signum is not None:
+        summary["stopped_by"] = signal.Signals(signum).name
     (out / "score.json").write_text(json.dumps(summary, indent=2) + "\n")
     console.print_summary(summary)
-    if stop.signum is not None:
+    if signum is not None:
         lo, flown = summary["score_window_s"]
-        console.warn(f"stopped by {signal.Signals(stop.signum).name} after {flown:g} s of "
+        console.warn(f"stopped by {signal.Signals(signum).name} after {flown:g} s of "
                      f"{duration:g} s: the score above is of what was flown"
                      + (f" (scoring starts at {lo:g} s: nothing scored yet)" if flown < lo
                         else ""))

@@ -12,7 +12,7 @@ The package by job (none imports this module):
 - `messages`: core values to messages and back (estimates, verdicts, observations, truth),
   and `Packed`, a message given by its arguments;
 - `records`: the simulator's records and commands (labels, drops, links, counters, ...);
-- `relay_wire`, `lagsum_wire`: the relay and lagsum rules' parts, batches and assembly;
+- the relay and lagsum rules' parts, batches and assembly: their folders' `wire`;
 - `enums`: the dialect's enums as Python enums.
 
 Every public name of those modules stays importable from here (`__all__` below lists
