@@ -65,3 +65,32 @@ def test_each_part_of_each_rule_imports_first_in_a_fresh_process() -> None:
         done = subprocess.run([sys.executable, "-c", script, module], capture_output=True,
                               text=True, timeout=60, cwd=ROOT)
         assert done.returncode == 0, f"{module}: {done.stderr[-1500:]}"
+
+
+def test_the_sweep_cost_and_the_radio_budget_read_the_rules_hooks() -> None:
+    """A rule says its filter stages (`filter_stages`) and, with a wire form of its own,
+    its largest round message (`wire.largest_round_bytes`); the others are an update
+    and a fusion, and one FLEET_ESTIMATE."""
+    from dataclasses import replace
+
+    from fleettrack.core.follower import FusionConfig
+    from fleettrack.mavlink.wiresize import estimate_frame_bytes, relay_frames_bytes
+    from fleettrack.rules.lagsum.core import window
+    from fleettrack.rules.lagsum.wire import entries_bytes
+    from fleettrack.rules.relay.core import max_delay
+    from fleettrack.scenario import load_scenario
+    from fleettrack.scenario.budget import round_bytes
+    from fleettrack.sweep.plan import fusion_stages
+
+    paper = load_scenario(ROOT / "scenarios" / "paper.toml")
+    hops, n = paper.graph.hops(), paper.n_uavs
+    stages, sizes = {}, {}
+    for name in RULES:
+        sc = replace(paper, fusion=FusionConfig(name, 3))
+        stages[name], sizes[name] = fusion_stages(sc), round_bytes(sc, 3)
+    assert stages == {"icf": 4, "ci": 2, "local": 2, "relay": max_delay(hops, 3) + 2,
+                      "lagsum": window(hops, 3) + 2}
+    assert sizes == {"icf": estimate_frame_bytes(), "ci": estimate_frame_bytes(flagged=False),
+                     "local": estimate_frame_bytes(flagged=False),
+                     "relay": int(relay_frames_bytes(n, n * (max_delay(hops, 3) + 1))),
+                     "lagsum": entries_bytes(window(hops, 3) + 1)}

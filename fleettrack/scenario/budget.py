@@ -8,33 +8,31 @@ same number of rounds.
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from fleettrack.core.budget import BudgetChoice, fit_rounds
-from fleettrack.mavlink.wiresize import estimate_frame_bytes, relay_frames_bytes
-from fleettrack.rules.lagsum import wire as lagsum_wire
-from fleettrack.rules.lagsum.core import window
-from fleettrack.rules.relay.core import max_delay
+from fleettrack.core.rules import FUSION_RULES
+from fleettrack.mavlink.wiresize import estimate_frame_bytes
 
 if TYPE_CHECKING:
     from fleettrack.scenario.spec import Scenario
 
 
 def round_bytes(sc: Scenario, rounds: int) -> int:
-    """The largest round message of the scenario's rule at `rounds` rounds per step: one
-    FLEET_ESTIMATE (icf: its information-form flag set; ci: none), a relay message
-    holding every observation of its window (N (D + 1), D the delay at `rounds`), or a
-    lagsum message of an entry per window step (D + 1), none of them zero."""
+    """The largest round message of the scenario's rule at `rounds` rounds per step, none
+    of them zero: its wire form's (`fleettrack/rules/NAME/wire.py::largest_round_bytes`:
+    relay, lagsum), else one FLEET_ESTIMATE (the information-form flag set for a rule
+    whose rounds carry Contributions, `information_form`: icf)."""
     rule = sc.fusion.rule
-    if rule == "relay":
-        n = sc.n_uavs
-        d = max_delay(sc.graph.hops(), rounds)
-        return int(relay_frames_bytes(n, n * (d + 1)))
-    if rule == "lagsum":
-        return lagsum_wire.entries_bytes(window(sc.graph.hops(), rounds, sc.fusion.lags) + 1)
-    return estimate_frame_bytes(flagged=rule == "icf")
+    if importlib.util.find_spec(f"fleettrack.rules.{rule}.wire") is not None:
+        wire = importlib.import_module(f"fleettrack.rules.{rule}.wire")
+        return int(wire.largest_round_bytes(sc.n_uavs, sc.graph.hops(), rounds,
+                                            sc.fusion.lags))
+    return estimate_frame_bytes(flagged=getattr(FUSION_RULES[rule], "information_form", False))
 
 
 def fit(sc: Scenario) -> BudgetChoice:

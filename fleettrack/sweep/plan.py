@@ -25,22 +25,12 @@ from fleettrack.scenario import Scenario
 
 
 def fusion_stages(scenario: Scenario) -> int:
-    """Filter-sized stages of the fusion rule per follower and step: ICF its rounds and the
-    local update; relay the D + 1 passes of its window refilter (D from the graph and the
-    rounds, `rules.relay.core.max_delay`) and the merge of what its neighbours know; lagsum
-    the same over its window; CI and local an update and a fusion."""
-    rule = scenario.fusion.rule
-    if rule == "icf":
-        return scenario.fusion.rounds + 1
-    if rule == "relay":
-        from fleettrack.rules.relay.core import max_delay
-
-        return max_delay(scenario.graph.hops(), scenario.fusion.rounds) + 2
-    if rule == "lagsum":  # relay's refilter over its window
-        from fleettrack.rules.lagsum.core import window
-
-        return window(scenario.graph.hops(), scenario.fusion.rounds, scenario.fusion.lags) + 2
-    return 2
+    """Filter-sized stages of the fusion rule per follower and step: the rule's
+    `filter_stages` (icf, relay, lagsum), else an update and a fusion (ci, local)."""
+    stages = getattr(scenario.fusion.kind, "filter_stages", None)
+    if stages is None:
+        return 2
+    return int(stages(scenario.graph.hops(), scenario.fusion.rounds, scenario.fusion.lags))
 
 
 def cell_cost(scenario: Scenario, runs: int) -> float:

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
+
 from fleettrack.core import fusion
 from fleettrack.core.rules import RoundMessage, RuleHost, update
 from fleettrack.core.types import Contribution, FloatArray
@@ -22,6 +24,11 @@ class InformationConsensus:
     flies_live = True  # its messages are FLEET_ESTIMATEs
     name = "icf"
     observation_kinds: tuple[str, ...] = ("position", "relative")
+    information_form = True  # its FLEET_ESTIMATEs carry Contributions (the flag set)
+
+    def filter_stages(self, hops: np.ndarray, rounds: int, lags: int) -> int:
+        """Filter-sized stages per follower and step: its rounds and the local update."""
+        return rounds + 1
 
     def rounds(self, iterations: int) -> int:
         return iterations

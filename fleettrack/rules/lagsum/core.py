@@ -184,6 +184,10 @@ class LagSum:
     def rounds(self, iterations: int) -> int:
         return iterations
 
+    def filter_stages(self, hops: np.ndarray, rounds: int, lags: int) -> int:
+        """Filter-sized stages per follower and step: relay's refilter over its window."""
+        return window(hops, rounds, lags) + 2
+
     def check_model(self, model: Any) -> None:
         """Its run sums are weighed over fixed steps, as relay's replay is: a model that
         adapts its process noise is not one."""

@@ -19,10 +19,12 @@ import struct
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
+
 from fleettrack.mavlink import framing
 from fleettrack.mavlink.frames import LightFrame
 from fleettrack.mavlink.values import s_to_usec, usec_to_s
-from fleettrack.rules.lagsum.core import Info, LagSumMessage
+from fleettrack.rules.lagsum.core import Info, LagSumMessage, window
 from fleettrack.rules.relay.core import step_index
 
 MSG_FLEET_LAGSUM = framing.dialect.MAVLINK_MSG_ID_FLEET_LAGSUM
@@ -194,3 +196,9 @@ def message_from_parts(parts: Sequence[Any], n: int, dt_s: float) -> LagSumMessa
             if not all(map(math.isfinite, info)) or info[2] < 0 or info[3] < 0:
                 raise ValueError(f"lagsum: the sum {info} cannot be an observation's")
     return msg
+
+
+def largest_round_bytes(n: int, hops: np.ndarray, rounds: int, lags: int) -> int:
+    """The largest lagsum round message at `rounds` rounds per step: an entry per window
+    step (`fusion.budget` fits to it)."""
+    return entries_bytes(window(hops, rounds, lags) + 1)

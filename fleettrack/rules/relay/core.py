@@ -120,6 +120,12 @@ class ObservationRelay:
     def rounds(self, iterations: int) -> int:
         return iterations
 
+    def filter_stages(self, hops: np.ndarray, rounds: int, lags: int) -> int:
+        """Filter-sized stages per follower and step: the D + 1 passes of its window
+        refilter (D from the graph and the rounds, `max_delay`) and the merge of what its
+        neighbours know."""
+        return max_delay(hops, rounds) + 2
+
     def check(self, iterations: int, sensor_test_needs_rounds: bool) -> None:
         if not 1 <= iterations <= 20:
             raise ValueError(f"relay rounds (fusion.iterations) must be 1..20, got {iterations}")

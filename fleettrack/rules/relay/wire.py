@@ -12,10 +12,13 @@ from collections import Counter
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
+
 from fleettrack.mavlink import framing
 from fleettrack.mavlink.frames import RelayFrame
 from fleettrack.mavlink.values import finite, s_to_usec, uint, usec_to_s
-from fleettrack.rules.relay.core import RelayMessage
+from fleettrack.mavlink.wiresize import relay_frames_bytes
+from fleettrack.rules.relay.core import RelayMessage, max_delay
 from fleettrack.rules.relay.core import step_index as relay_step_index
 
 
@@ -150,3 +153,8 @@ def _records_of(p: Any) -> tuple[bytes, list[tuple[int, int, float, float, float
         return p.records()
     return framing.relay_records(bytes(p.data), p.n_known, p.n_obs)
 
+
+def largest_round_bytes(n: int, hops: np.ndarray, rounds: int, lags: int) -> int:
+    """The largest relay round message at `rounds` rounds per step: every observation of
+    its window, N (D + 1), D the delay at `rounds` (`fusion.budget` fits to it)."""
+    return int(relay_frames_bytes(n, n * (max_delay(hops, rounds) + 1)))
