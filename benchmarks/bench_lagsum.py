@@ -46,7 +46,7 @@ from fleettrack.rules.lagsum import wire as lagsum_wire  # noqa: E402
 from fleettrack.rules.lagsum.core import window  # noqa: E402
 from fleettrack.rules.relay.core import max_delay  # noqa: E402
 from fleettrack.scenario import ScenarioError  # noqa: E402
-from fleettrack.scenario.spec import read_toml  # noqa: E402
+from fleettrack.scenario.files import read_toml  # noqa: E402
 
 out = Console(width=150)
 ESTIMATE_BYTES = framing.LAYOUTS[framing.MSG_FLEET_ESTIMATE].size + lagsum_wire.FRAME_OVERHEAD

@@ -34,7 +34,8 @@ from rich.table import Table  # noqa: E402
 
 from fleettrack.core.rules import FUSION_RULES  # noqa: E402
 from fleettrack.evaluation.montecarlo import evaluate  # noqa: E402
-from fleettrack.scenario.spec import parse_scenario, read_toml  # noqa: E402
+from fleettrack.scenario.files import read_toml  # noqa: E402
+from fleettrack.scenario.spec import parse_scenario  # noqa: E402
 
 out = Console(width=150)
 

@@ -55,7 +55,8 @@ from fleettrack.evaluation.bound import (  # noqa: E402
 from fleettrack.evaluation.montecarlo import evaluate  # noqa: E402
 from fleettrack.report.study import Study, StudyRow, write_study  # noqa: E402
 from fleettrack.scenario import ScenarioError  # noqa: E402
-from fleettrack.scenario.spec import parse_scenario, read_toml  # noqa: E402
+from fleettrack.scenario.files import read_toml  # noqa: E402
+from fleettrack.scenario.spec import parse_scenario  # noqa: E402
 
 out = Console(width=170)
 

@@ -16,7 +16,7 @@ from fleettrack.runtime import (
     run_async,
 )
 from fleettrack.scenario import ScenarioError, load_scenario, scenario_digest
-from fleettrack.scenario.spec import check_flight
+from fleettrack.scenario.checks import check_flight
 
 
 def main(argv: list[str] | None = None) -> int:

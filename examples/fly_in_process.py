@@ -13,7 +13,7 @@ from pathlib import Path
 
 from fleettrack.evaluation.montecarlo import evaluate
 from fleettrack.scenario import load_scenario
-from fleettrack.scenario.spec import with_duration
+from fleettrack.scenario.checks import with_duration
 
 PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
 

@@ -15,7 +15,7 @@ from fleettrack.runtime import (
     run_async,
 )
 from fleettrack.scenario import ScenarioError, load_scenario
-from fleettrack.scenario.spec import check_flight
+from fleettrack.scenario.checks import check_flight
 from sim.config import config_from_args
 
 

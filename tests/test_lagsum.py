@@ -127,7 +127,7 @@ def test_lagsum_refuses_other_graphs_and_the_neighbour_sensor_test() -> None:
 def test_lagsum_flies() -> None:
     """The codec routes FLEET_LAGSUM (tests/test_lagsum_wire.py, tests/test_lagsum_live.py):
     a live fleet takes the rule."""
-    from fleettrack.scenario.spec import check_live
+    from fleettrack.scenario.checks import check_live
     check_live(parse_scenario({"fusion": {"rule": "lagsum"}}))
 
 

@@ -278,9 +278,6 @@ SIZED = ("fleettrack", "tools", "sim", "companion")
 generator and checked against it elsewhere)."""
 
 LONG_MODULES = {
-    # the scenario file's parser: new sections are being added to it; split it by
-    # section (fleet, sensor, links, faults) once they have landed
-    "fleettrack/scenario/spec.py",
     # the autopilot model: a FOLLOW mode is being added to it; split the mode
     # machine from the guidance once it has landed
     "fleettrack/sim/autopilot.py",

@@ -20,8 +20,8 @@ from fleettrack.core.topology import (
 )
 from fleettrack.evaluation.batch import run_batch
 from fleettrack.evaluation.montecarlo import evaluate
-from fleettrack.scenario import Scenario, load_scenario
-from fleettrack.scenario.spec import ScenarioError, check_live, parse_scenario
+from fleettrack.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
+from fleettrack.scenario.checks import check_live
 from fleettrack.scenario.world import generate
 from tests.conftest import SCENARIO_DIR, filterpy_filter, inner_loop
 from tests.test_batch import check_against_reference, fault, scenario
@@ -289,7 +289,7 @@ def test_up_takes_range_with_relay_and_refuses_more_links_than_fleet_links_carri
         tmp_path, capsys) -> None:
     import argparse
 
-    from fleettrack.scenario.spec import check_live
+    from fleettrack.scenario.checks import check_live
     from tools import up
     p = tmp_path / "range.toml"
     p.write_text('[fleet]\ntopology = "range"\nrange_m = 40\n[fusion]\nrule = "relay"\n'

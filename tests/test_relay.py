@@ -99,6 +99,6 @@ def test_relay_refuses_the_neighbour_sensor_test() -> None:
 
 def test_fleet_processes_take_relay() -> None:
     """relay flies live (FLEET_RELAY, tests/test_relay_wire.py and test_relay_live.py)."""
-    from fleettrack.scenario.spec import check_live
+    from fleettrack.scenario.checks import check_live
     check_live(parse_scenario({"fusion": {"rule": "relay"}}))
     check_live(parse_scenario({}))

@@ -309,7 +309,7 @@ def test_a_relay_part_naming_a_follower_outside_the_fleet_is_counted():
 
 def test_relay_flies_live_and_the_shipped_scenario_is_nominal_16_with_relay():
     from fleettrack.scenario import load_scenario
-    from fleettrack.scenario.spec import check_live
+    from fleettrack.scenario.checks import check_live
 
     sc = load_scenario(SCENARIO_DIR / "relay-16.toml")
     nominal = load_scenario(SCENARIO_DIR / "nominal-16.toml")

@@ -29,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
     from fleettrack.evaluation.montecarlo import evaluate
     from fleettrack.runtime import small_pages
     from fleettrack.scenario import ScenarioError, load_scenario
-    from fleettrack.scenario.spec import with_duration
+    from fleettrack.scenario.checks import with_duration
 
     from . import console
 

@@ -253,7 +253,7 @@ def _checked_flags(args: argparse.Namespace) -> tuple[Any, Any, int, tuple[str, 
     from fleettrack.launch_checks import check_positive
     from fleettrack.ports import MAX_STATIONS, parse_udp
     from fleettrack.scenario import load_scenario
-    from fleettrack.scenario.spec import check_flight
+    from fleettrack.scenario.checks import check_flight
 
     args.scenario = scenario_path(args, "up")
     scenario = load_scenario(args.scenario)

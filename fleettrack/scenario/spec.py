@@ -8,9 +8,7 @@ reference setting.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import Any, cast
 
 from fleettrack.core import limits, models
@@ -27,14 +25,12 @@ from fleettrack.mavlink.ids import MAX_UAV
 from fleettrack.paths import MAX_ACCEL_MPS2, MAX_SPEED_MPS, Leg, ManoeuvrePath
 from fleettrack.scenario.budget import adapts
 from fleettrack.scenario.budget import fit as fit_budget
+from fleettrack.scenario.checks import check_extent, check_size
+from fleettrack.scenario.table import ScenarioError, Table
 
 FAULT_TYPES: dict[str, FaultKind] = SCHEDULED_TYPES
 """Scenario fault types (from the one registry, `fleettrack.faults`)."""
 SENSOR_FAULTS = frozenset(k for k, v in FAULT_TYPES.items() if v is FaultKind.SENSOR)
-
-
-class ScenarioError(ValueError):
-    """A scenario file is wrong; the message names the field and the problem."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -203,130 +199,16 @@ def target_model(t: TargetSpec, dt_s: float) -> models.MotionModel:
 # -- parsing ---------------------------------------------------------------------
 
 
-class _Table:
-    """A TOML table with its path, handing out typed, checked values."""
-
-    def __init__(self, data: dict[str, Any], path: str):
-        if not isinstance(data, dict):
-            raise ScenarioError(f"{path}: must be a table, got {type(data).__name__}")
-        self.data = data
-        self.path = path
-        self.used: set[str] = set()
-
-    def _name(self, key: str) -> str:
-        return f"{self.path}.{key}" if self.path else key
-
-    def _raw(self, key: str) -> Any:
-        self.used.add(key)
-        return self.data.get(key)
-
-    def number(self, key: str, default: float, *, lo: float | None = None,
-               hi: float | None = None, lo_open: bool = False, limit: str | None = None
-               ) -> float:
-        """A number within [lo, hi] and, with `limit`, within that row of
-        `core.limits.LIMITS` (its physical range)."""
-        v = self._raw(key)
-        if v is None:
-            return default
-        if not limits.finite_number(v):
-            raise ScenarioError(f"{self._name(key)}: must be a finite number, "
-                                f"got {limits.shown(v)}")
-        v = float(v)
-        if lo is not None and (v < lo or (lo_open and v == lo)):
-            op = ">" if lo_open else ">="
-            raise ScenarioError(f"{self._name(key)}: must be {op} {lo}, got {v}")
-        if hi is not None and v > hi:
-            raise ScenarioError(f"{self._name(key)}: must be <= {hi}, got {v}")
-        if limit is not None:
-            _limited(self._name(key), v, limit)
-        return v
-
-    def integer(self, key: str, default: int, *, lo: int | None = None,
-                hi: int | None = None) -> int:
-        v = self._raw(key)
-        if v is None:
-            return default
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise ScenarioError(f"{self._name(key)}: must be an integer, got {v!r}")
-        if (lo is not None and v < lo) or (hi is not None and v > hi):
-            raise ScenarioError(f"{self._name(key)}: must be in {lo}..{hi}, "
-                                f"got {limits.shown(v)}")
-        return v
-
-    def choice(self, key: str, default: str, allowed: tuple[str, ...]) -> str:
-        v = self._raw(key)
-        if v is None:
-            return default
-        if v not in allowed:
-            raise ScenarioError(
-                f"{self._name(key)}: {v!r} is not one of {', '.join(allowed)}"
-            )
-        return str(v)
-
-    def string(self, key: str, default: str | None) -> str | None:
-        v = self._raw(key)
-        if v is None:
-            return default
-        if not isinstance(v, str):
-            raise ScenarioError(f"{self._name(key)}: must be a string, got {v!r}")
-        if "\0" in v:
-            raise ScenarioError(f"{self._name(key)}: must not hold a NUL character")
-        return v
-
-    def boolean(self, key: str, default: bool) -> bool:
-        v = self._raw(key)
-        if v is None:
-            return default
-        if not isinstance(v, bool):
-            raise ScenarioError(f"{self._name(key)}: must be true or false, got {v!r}")
-        return v
-
-    def pair(self, key: str, default: tuple[float, float], limit: str) -> tuple[float, float]:
-        """[east, north], each within the row `limit` of `core.limits.LIMITS`."""
-        v = self._raw(key)
-        if v is None:
-            return default
-        if (
-            not isinstance(v, list)
-            or len(v) != 2
-            or not all(limits.finite_number(e) for e in v)
-        ):
-            raise ScenarioError(f"{self._name(key)}: must be [east, north] numbers, "
-                                f"got {limits.shown(v)}")
-        for e in v:
-            _limited(self._name(key), float(e), limit)
-        return float(v[0]), float(v[1])
-
-    def table(self, key: str) -> _Table:
-        v = self._raw(key)
-        return _Table({} if v is None else v, self._name(key))
-
-    def check_unknown(self, allowed: set[str] | None = None) -> None:
-        extra = set(self.data) - (allowed if allowed is not None else self.used)
-        if extra:
-            known = ", ".join(sorted(allowed if allowed is not None else self.used))
-            raise ScenarioError(
-                f"{self._name(sorted(extra)[0])}: unknown field (known here: {known})"
-            )
-
-
-def _limited(name: str, value: float, limit: str) -> float:
-    try:
-        return limits.check(name, value, limit)
-    except ValueError as exc:
-        raise ScenarioError(str(exc)) from None
-
-
 _FAULT_FIELDS = {
     "type", "uav", "uavs", "start_s", "end_s", "direction", "p", "burst", "p_enter",
     "p_exit", "x_m", "y_m", "factor",
 }
 
 
-def _uav_list(t: _Table, n: int) -> tuple[int, ...]:
-    name = t._name("uav")
-    raw = t._raw("uav")
-    many = t._raw("uavs")
+def _uav_list(t: Table, n: int) -> tuple[int, ...]:
+    name = t.name_of("uav")
+    raw = t.raw("uav")
+    many = t.raw("uavs")
     if raw is not None and many is not None:
         raise ScenarioError(f"{t.path}: give either uav or uavs, not both")
     value = raw if raw is not None else many
@@ -345,11 +227,11 @@ def _uav_list(t: _Table, n: int) -> tuple[int, ...]:
     return tuple(out)
 
 
-def _fault(t: _Table, n: int, graph: Graph) -> FaultSpec:
+def _fault(t: Table, n: int, graph: Graph) -> FaultSpec:
     t.check_unknown(_FAULT_FIELDS)
     kind = t.choice("type", "", tuple(FAULT_TYPES))
     if not kind:
-        raise ScenarioError(f"{t._name('type')}: missing (one of {', '.join(FAULT_TYPES)})")
+        raise ScenarioError(f"{t.name_of('type')}: missing (one of {', '.join(FAULT_TYPES)})")
     if kind == "link_loss" and t.data.get("uav") is None and t.data.get("uavs") is None:
         uavs: tuple[int, ...] = tuple(range(1, n + 1))
     else:
@@ -357,13 +239,13 @@ def _fault(t: _Table, n: int, graph: Graph) -> FaultSpec:
     start = t.number("start_s", 0.0, lo=0.0, limit="time_s")
     end = t.number("end_s", math.inf, lo=0.0, limit="time_s")
     if end <= start:
-        raise ScenarioError(f"{t._name('end_s')}: must be after start_s ({start}), got {end}")
+        raise ScenarioError(f"{t.name_of('end_s')}: must be after start_s ({start}), got {end}")
     if kind == "cn":
         if len(uavs) != 2:
-            raise ScenarioError(f"{t._name('uavs')}: cn needs two followers [a, b], got {uavs}")
+            raise ScenarioError(f"{t.name_of('uavs')}: cn needs two followers [a, b], got {uavs}")
         if uavs[1] not in graph.neighbours(uavs[0]):
             raise ScenarioError(
-                f"{t._name('uavs')}: a cn fault cuts a link, and {uavs[0]} and {uavs[1]} are "
+                f"{t.name_of('uavs')}: a cn fault cuts a link, and {uavs[0]} and {uavs[1]} are "
                 f"not linked in the {graph.spec.describe()} topology of {n} followers "
                 f"(neighbours of {uavs[0]}: {', '.join(map(str, graph.neighbours(uavs[0])))})"
             )
@@ -391,8 +273,8 @@ def _fault(t: _Table, n: int, graph: Graph) -> FaultSpec:
 _LEG_FIELDS = {"duration_s", "speed_mps", "turn_deg_s", "course_deg"}
 
 
-def _manoeuvre(target: _Table, wanted: bool) -> ManoeuvrePath | None:
-    raw = target._raw("legs")
+def _manoeuvre(target: Table, wanted: bool) -> ManoeuvrePath | None:
+    raw = target.raw("legs")
     accel = target.number("accel_mps2", 2.0, lo=0.0, lo_open=True, hi=MAX_ACCEL_MPS2)
     course = target.number("course_deg", 0.0)
     repeat = target.boolean("repeat", True)
@@ -405,11 +287,11 @@ def _manoeuvre(target: _Table, wanted: bool) -> ManoeuvrePath | None:
                             "(duration_s, speed_mps, turn_deg_s, course_deg)")
     legs = []
     for i, item in enumerate(raw):
-        t = _Table(item, f"target.legs[{i}]")
+        t = Table(item, f"target.legs[{i}]")
         t.check_unknown(_LEG_FIELDS)
-        if t._raw("duration_s") is None:
-            raise ScenarioError(f"{t._name('duration_s')}: missing (seconds the leg lasts)")
-        c = t._raw("course_deg")
+        if t.raw("duration_s") is None:
+            raise ScenarioError(f"{t.name_of('duration_s')}: missing (seconds the leg lasts)")
+        c = t.raw("course_deg")
         legs.append(Leg(
             duration_s=t.number("duration_s", 0.0, lo=0.0, lo_open=True, limit="duration_s"),
             speed_mps=t.number("speed_mps", 0.0, lo=0.0, hi=MAX_SPEED_MPS),
@@ -422,9 +304,9 @@ def _manoeuvre(target: _Table, wanted: bool) -> ManoeuvrePath | None:
         raise ScenarioError(f"target.{exc}") from None
 
 
-def _sensor(sensor: _Table, dt: float, duration: float) -> SensorSpec:
+def _sensor(sensor: Table, dt: float, duration: float) -> SensorSpec:
     sigma = sensor.number("sigma_m", 3.0, lo=0.0, lo_open=True, limit="sigma_m")
-    rate = sensor._raw("rate_hz")
+    rate = sensor.raw("rate_hz")
     if rate is not None:
         rate = sensor.number("rate_hz", 0.0, lo=0.0, lo_open=True, hi=1.0 / dt + 1e-9)
         every = 1.0 / (rate * dt)
@@ -432,7 +314,7 @@ def _sensor(sensor: _Table, dt: float, duration: float) -> SensorSpec:
             raise ScenarioError(
                 f"sensor.rate_hz: {rate:g} Hz is not a whole number of steps of {dt:g} s "
                 f"(use {1.0 / (dt * max(1, round(every))):g} Hz or change run.dt_s)")
-    raw = sensor._raw("gaps_s")
+    raw = sensor.raw("gaps_s")
     gaps: list[tuple[float, float]] = []
     if raw is not None:
         if not isinstance(raw, list):
@@ -448,7 +330,7 @@ def _sensor(sensor: _Table, dt: float, duration: float) -> SensorSpec:
     kind = sensor.choice("kind", "position", SENSOR_KINDS)
     if kind == "position":
         return SensorSpec(sigma_m=sigma, rate_hz=rate, gaps_s=tuple(gaps))
-    rng = sensor._raw("range_sigma_m")
+    rng = sensor.raw("range_sigma_m")
     return SensorSpec(
         sigma_m=sigma, rate_hz=rate, gaps_s=tuple(gaps), kind=kind,
         bearing_sigma_deg=sensor.number("bearing_sigma_deg", 1.0, lo=0.0, lo_open=True,
@@ -462,7 +344,7 @@ def _sensor(sensor: _Table, dt: float, duration: float) -> SensorSpec:
 SENSOR_KINDS = ("position", "bearing")
 
 
-def _radio(radio: _Table, dt: float) -> RadioSpec:
+def _radio(radio: Table, dt: float) -> RadioSpec:
     """`[radio]`: the air rate, the channel, the MTU, the queue, latency and bursty loss."""
     capacity = radio.number("capacity_bps", 250_000.0, lo=0.0, lo_open=True, hi=1e10)
     spec = RadioSpec(
@@ -503,7 +385,7 @@ def fusion_config(rule: str, iterations: int, lags: int) -> FusionConfig:
 
 def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | None = None
                    ) -> Scenario:
-    top = _Table(data, "")
+    top = Table(data, "")
     run = top.table("run")
     fleet = top.table("fleet")
     target = top.table("target")
@@ -639,12 +521,12 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
                 f"follower would report LOC between observations; set it above {period:g}")
     if "radio" in data:
         scenario = replace(scenario, radio=_radio(top.table("radio"), dt))
-    raw_faults = top._raw("faults")
+    raw_faults = top.raw("faults")
     if raw_faults is None:
         raw_faults = []
     if not isinstance(raw_faults, list):
         raise ScenarioError("faults: must be an array of tables ([[faults]])")
-    faults = tuple(_fault(_Table(f, f"faults[{i}]"), n, graph)
+    faults = tuple(_fault(Table(f, f"faults[{i}]"), n, graph)
                    for i, f in enumerate(raw_faults))
     for table in (run, fleet, target, sensor, links, fus, fdi, home):
         table.check_unknown()
@@ -687,33 +569,6 @@ def check_relative(scenario: Scenario) -> None:
                             "use sensor_test = \"prediction\"")
 
 
-def check_extent(scenario: Scenario) -> None:
-    """ScenarioError unless the target, as the scenario draws it, stays within the
-    position and speed rows of `core.limits` for the whole run (start, drift and three
-    standard deviations of its process noise): beyond them a follower would take its own
-    neighbours' true estimates for forgeries. A capture's path is not judged here."""
-    t = scenario.target
-    if t.from_tlog is not None:
-        return
-    T = scenario.duration_s
-    p0 = math.hypot(*t.position_m)
-    pos_max, speed_max = limits.LIMITS["position_m"].hi, limits.LIMITS["velocity_mps"].hi
-    if t.path == "manoeuvre":
-        reach, speed = p0 + MAX_SPEED_MPS * T, MAX_SPEED_MPS
-    elif t.model == "lti":
-        reach = p0 + math.hypot(*t.b_mps) * T + 3.0 * math.sqrt(t.q_m2 * scenario.steps)
-        speed = 0.0
-    else:
-        v0 = math.hypot(*t.velocity_mps)
-        speed = v0 + 3.0 * math.sqrt(t.q_a * T)
-        reach = p0 + v0 * T + 3.0 * math.sqrt(t.q_a * T**3 / 3.0)
-    if reach > pos_max or speed > speed_max:
-        raise ScenarioError(
-            f"run.duration_s: over {T:g} s the target may reach {reach:.3g} m from home at "
-            f"{speed:.3g} m/s, beyond the {pos_max:g} m and {speed_max:g} m/s a follower "
-            f"believes (target position_m, velocity_mps, q_a): shorten the run")
-
-
 def _run_name(name: str) -> str:
     """The name names the run directory (`runs/NAME-...`): it must stay a file name."""
     try:
@@ -727,114 +582,3 @@ def _description(text: str) -> str:
         raise ScenarioError(f"description: must be at most {limits.DESCRIPTION_MAX_CHARS} "
                             f"characters, got {len(text)}")
     return text
-
-
-def check_size(scenario: Scenario, runs: int = 1) -> None:
-    """ScenarioError, with the number, unless `runs` runs of `scenario` fit in
-    `limits.MEMORY_MAX_BYTES`: steps x followers x (the working floats of one run, and
-    what a study keeps of each run), float64s (`limits.FLOATS_PER_FOLLOWER_STEP`,
-    `limits.FLOATS_KEPT_PER_RUN`)."""
-    runs = max(1, runs)
-    cells = scenario.steps * scenario.n_uavs
-    need = cells * (limits.FLOATS_PER_FOLLOWER_STEP + limits.FLOATS_KEPT_PER_RUN * runs) * 8
-    if need > limits.MEMORY_MAX_BYTES:
-        raise ScenarioError(
-            f"run: {scenario.steps} steps x {scenario.n_uavs} followers x {runs} run(s) need "
-            f"about {need / 2**30:.3g} GiB, more than the {limits.MEMORY_MAX_BYTES / 2**30:g} "
-            f"GiB allowed: shorten run.duration_s, lengthen run.dt_s or run fewer runs")
-
-
-def with_duration(scenario: Scenario, duration_s: float | None, runs: int = 1) -> Scenario:
-    """`scenario` flown for `duration_s` (a --duration; None: its own), checked as the
-    file's run.duration_s is (at least one step, within its limit) and for size."""
-    if duration_s is not None:
-        try:
-            limits.check("--duration", duration_s, "duration_s")
-        except ValueError as exc:
-            raise ScenarioError(str(exc)) from None
-        if duration_s < scenario.dt_s:
-            raise ScenarioError(f"--duration: {duration_s:g} s is shorter than one step "
-                                f"(run.dt_s = {scenario.dt_s:g} s)")
-        scenario = replace(scenario, duration_s=duration_s,
-                           score_from_s=min(scenario.score_from_s, duration_s))
-    check_size(scenario, runs)
-    return scenario
-
-
-def check_flight(scenario: Scenario, duration_s: float | None = None) -> Scenario:
-    """Every scenario check a live flight makes (`up`, `python -m sim`, `python -m
-    companion` alike): the scenario as flown for `duration_s`, or ScenarioError."""
-    check_live(scenario)
-    return with_duration(scenario, duration_s)
-
-
-def check_live(scenario: Scenario) -> None:
-    """ScenarioError unless the fleet processes can fly `scenario` (its fusion rule's
-    messages have a MAVLink form; a range topology's links fit FLEET_LINKS)."""
-    from fleettrack.mavlink.framing import LINKS_MAX  # the dialect: only when flying
-    degree = scenario.graph.degree()
-    if scenario.topology.dynamic and degree > LINKS_MAX:
-        raise ScenarioError(f"fleet.range_m: {scenario.topology.range_m:g} m links a follower "
-                            f"to {degree} others on the formation; a live flight tells each "
-                            f"at most {LINKS_MAX} (FLEET_LINKS): lower range_m")
-    if not scenario.fusion.kind.flies_live:
-        live = ", ".join(k for k, r in FUSION_RULES.items() if r.flies_live)
-        raise ScenarioError(f"fusion.rule: {scenario.fusion.rule!r} runs in montecarlo only "
-                            f"(its messages have no MAVLink form yet); to fly, use one of "
-                            f"{live}")
-
-
-TOML_MAX_BYTES = 1 << 20
-"""A scenario or sweep file larger than this (1 MiB) is refused unread."""
-
-
-def read_toml(path: Path, what: str, error: type[Exception]) -> dict[str, Any]:
-    """A TOML file's table, or `error` in one line naming the file ("no such `what`",
-    "not a regular file", too large, "not valid TOML: ...", nested too deep)."""
-    import stat
-
-    try:
-        st = path.stat()
-    except FileNotFoundError:
-        raise error(f"{path}: no such {what}") from None
-    except OSError as exc:
-        raise error(f"{path}: cannot read it ({exc.strerror or exc})") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise error(f"{path}: not a regular file (a {what} is a TOML file)")
-    if st.st_size > TOML_MAX_BYTES:
-        raise error(f"{path}: {st.st_size} bytes, more than the {TOML_MAX_BYTES} a {what} "
-                    f"may have")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise error(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise error(f"{path}: not valid TOML: {exc}") from None
-    except RecursionError:
-        raise error(f"{path}: not a TOML file this program reads: nested too deep") from None
-
-
-def load_scenario(path: str | Path) -> Scenario:
-    p = Path(path)
-    data = read_toml(p, "scenario file", ScenarioError)
-    try:
-        return parse_scenario(data, name=p.stem, path=str(p))
-    except ScenarioError as exc:
-        raise ScenarioError(f"{p}: {exc}") from None
-    except ValueError as exc:  # a core config refused a value the checks above let through
-        raise ScenarioError(f"{p}: {exc}") from None
-
-
-def scenario_digest(path: str | Path) -> bytes:
-    """SHA-256 of a scenario file's canonical form: its table as JSON with sorted keys
-    (comments, layout and key order do not count; any value does). The simulator and each
-    companion compare theirs before a vehicle is armed."""
-    import hashlib
-    import json
-
-    data = read_toml(Path(path), "scenario file", ScenarioError)
-    canonical = json.dumps(data, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
-                           default=str)
-    return hashlib.sha256(canonical.encode("ascii")).digest()

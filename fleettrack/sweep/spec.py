@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from fleettrack.scenario import Scenario, ScenarioError, parse_scenario
-from fleettrack.scenario.spec import read_toml
+from fleettrack.scenario.files import read_toml
 
 MAX_CELLS = 100_000
 """A grid larger than this is refused: almost surely a typo in an axis."""
