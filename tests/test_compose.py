@@ -163,11 +163,21 @@ def check_fleet(cfg: dict, expect: dict[str, str], uavs: list[str] = UAVS) -> No
         for opt in ("--scenario", "--base-port", "--mqtt", "--fleet", "--realtime"):
             assert co[opt] == so[opt], (name, opt, co[opt], so[opt])
         assert co["--stats"] == f"{out}/uav{i}-stats.json"
-    # the broker the fleet is pointed at, anonymous on 1883, when it is the compose one
+    # the broker the fleet is pointed at: its users and ACL from the env file every fleet
+    # process gets too (docker/broker-start.sh), no password in any command
     mosquitto = services["mosquitto"]
     assert str(mosquitto["image"]).startswith("eclipse-mosquitto")
-    conf = " ".join(str(a) for a in mosquitto.get("command", []))
-    assert "listener 1883" in conf and "allow_anonymous true" in conf, conf
+    assert [str(a) for a in mosquitto["command"]] == ["sh", "/fleettrack/broker-start.sh"]
+    assert any(str(v).endswith("broker-start.sh:/fleettrack/broker-start.sh:ro")
+               or (isinstance(v, dict) and v.get("target") == "/fleettrack/broker-start.sh")
+               for v in mosquitto["volumes"]), mosquitto["volumes"]
+    # (the file's env_file; `docker-compose config` shows what it read from it instead)
+    env_files = {name: services[name].get("env_file") or
+                 sorted(k for k in services[name].get("environment", {}) if "MQTT" in k)
+                 for name in ["mosquitto", "sim", *uavs]}
+    assert len({str(v) for v in env_files.values()}) == 1 and all(env_files.values()), env_files
+    for name in fleet_services:
+        assert "PASSWORD" not in " ".join(str(a) for a in services[name]["command"]).upper()
     # one network for all; outputs on the runs volume; every process has a healthcheck
     nets = {name: networks_of(services[name]) for name in fleet_services}
     assert len(set().union(*nets.values())) == 1, nets
@@ -205,7 +215,17 @@ def compose_config(env_over: dict[str, str], *args: str) -> subprocess.Completed
         pytest.skip("docker-compose is not installed")
     env = {k: v for k, v in os.environ.items() if k not in compose_variables()}
     env.update(env_over)
-    return subprocess.run([*cmd, "-f", str(COMPOSE), "config", *args], cwd=ROOT, env=env,
+    if "MQTT_ENV" not in env:  # the env file a bring-up writes (compose reads it in)
+        import atexit
+        import tempfile
+
+        from tools.compose import write_mqtt_env
+
+        where = tempfile.mkdtemp(prefix="compose-env-")
+        atexit.register(shutil.rmtree, where, True)
+        env["MQTT_ENV"] = str(write_mqtt_env(Path(where) / "mqtt.env"))
+    files = ["-f", str(COMPOSE), *(["-f", str(DIRECT)] if env.pop("_OVERLAY", None) else [])]
+    return subprocess.run([*cmd, *files, "config", *args], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=60)
 
 
@@ -268,6 +288,15 @@ def test_docker_compose_config_accepts_it() -> None:
     sources = [v["source"] if isinstance(v, dict) else str(v).split(":")[0] for v in vols]
     assert str(ROOT / "runs") in sources, vols
     assert options(cfg["services"]["sim"]["command"])["--gcs"] == "none"
+    # the direct-links overlay, laid over it as a user does: fixed addresses, the fleet file
+    done = compose_config({"_OVERLAY": "1"})
+    assert done.returncode == 0, done.stderr
+    cfg = yaml.safe_load(done.stdout)
+    uav5 = cfg["services"]["uav5"]
+    assert uav5["networks"]["fleet"]["ipv4_address"] == "172.31.250.15"
+    assert options([str(a) for a in uav5["command"]])["--links"] == "direct"
+    assert any(str(DIRECT_FLEET) in str(v) for v in uav5["volumes"]), uav5["volumes"]
+    assert "/runs" in mount_targets(uav5)  # the hub file's mounts kept
 
 
 def test_the_committed_file_is_the_generators_output(tmp_path: Path) -> None:
@@ -298,6 +327,94 @@ def test_the_generated_file_describes_a_fleet_of_n(n: int) -> None:
         with pytest.raises(SystemExit) as exit_:
             exec(code, {"LINES": lines})  # noqa: S102 - the file's own check, on given lines
         assert exit_.value.code == healthy, (n, bound)
+
+
+DIRECT = DOCKER / "compose.direct.yaml"
+DIRECT_FLEET = DOCKER / "fleet-direct.toml"
+
+
+def test_the_direct_overlay_is_the_generators_output(tmp_path: Path) -> None:
+    from tools.compose import render_direct
+
+    overlay, fleet = render_direct(N)
+    assert overlay.encode() == DIRECT.read_bytes()
+    assert fleet.encode() == DIRECT_FLEET.read_bytes()
+    out = tmp_path / "compose.direct.yaml"
+    assert main(["compose", "--direct", "--uavs", str(N), "--out", str(out)]) == 0
+    assert out.read_bytes() == DIRECT.read_bytes()
+    assert (tmp_path / "fleet-direct.toml").read_bytes() == DIRECT_FLEET.read_bytes()
+
+
+@needs_yaml
+@pytest.mark.parametrize("n", [N, 99])
+def test_the_direct_overlay_puts_each_member_at_its_fleet_file_address(n: int) -> None:
+    import ipaddress
+
+    from fleettrack.fleetfile import parse_fleet
+    from tools.compose import render, render_direct
+
+    text, fleet_toml = render_direct(n)
+    import tomllib
+
+    fleet = parse_fleet(tomllib.loads(fleet_toml), n)
+    overlay = interpolate(yaml.safe_load(text), {})
+    base = interpolate(yaml.safe_load(render(n)), {})
+    ipam = overlay["networks"]["fleet"]["ipam"]["config"][0]
+    subnet, dynamic = (ipaddress.ip_network(ipam[k]) for k in ("subnet", "ip_range"))
+    plan = PortPlan(int(DEFAULTS["BASE_PORT"]))
+    assert fleet.recorder == (str(subnet[200]), plan.hub)
+    seen = set()
+    for name in ["sim", *(f"uav{i}" for i in range(1, n + 1))]:
+        svc = overlay["services"][name]
+        addr = svc["networks"]["fleet"]["ipv4_address"]
+        ip = ipaddress.ip_address(addr)
+        # fixed, one each, in the subnet, never where the engine hands out addresses
+        assert ip in subnet and ip not in dynamic and ip != subnet[1] and addr not in seen
+        seen.add(addr)
+        expect = fleet.recorder if name == "sim" else fleet.members[int(name[3:])]
+        assert addr == expect[0], name
+        if name != "sim":
+            assert expect[1] == plan.companion(int(name[3:]))
+        cmd = [str(a) for a in svc["command"]]
+        opts = options(cmd)
+        assert opts["--links"] == "direct" and opts["--fleet-file"] in mount_targets(svc)
+        # the hub file's command, with the two options added: the overlay cannot drift
+        k = cmd.index("--links")
+        assert cmd[:k] + cmd[k + 4:] == [str(a) for a in base["services"][name]["command"]]
+    assert set(overlay["services"]) == {"sim", *(f"uav{i}" for i in range(1, n + 1))}
+
+
+def test_compose_direct_refuses_what_it_cannot_write(capsys: pytest.CaptureFixture[str],
+                                                    tmp_path: Path) -> None:
+    out = str(tmp_path / "o.yaml")
+    for argv, what in ((["--direct"], "--direct writes two files"),
+                       (["--direct", "--direct-subnet", "10.1.2.0/25", "--out", out],
+                        "smaller than a /24"),
+                       (["--direct", "--direct-subnet", "nonsense", "--out", out],
+                        "is not an IPv4 network")):
+        assert main(["compose", *argv]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and what in err[0], err
+
+
+def test_compose_mqtt_env_writes_fresh_private_passwords(tmp_path: Path) -> None:
+    from fleettrack.telemetry.credentials import resolve_credentials
+    from tools.compose import VIEWER_PASSWORD_ENV
+
+    env_file = tmp_path / "mqtt.env"
+    seen = []
+    for _ in range(2):  # each bring-up: new passwords, the file replaced, 0600
+        assert main(["compose", "--mqtt-env", str(env_file)]) == 0
+        assert env_file.stat().st_mode & 0o777 == 0o600
+        env = dict(line.split("=", 1) for line in env_file.read_text().splitlines()
+                   if line and not line.startswith("#"))
+        fleet = resolve_credentials(None, env)  # as every fleet process reads it
+        assert fleet is not None and fleet.username == "fleet"
+        assert len(fleet.password) >= 40 and len(env[VIEWER_PASSWORD_ENV]) >= 40
+        assert fleet.password != env[VIEWER_PASSWORD_ENV]
+        seen.append(fleet.password)
+    assert seen[0] != seen[1]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mqtt.env"]  # no temporary left
 
 
 def test_compose_refuses_a_fleet_without_ids(capsys: pytest.CaptureFixture[str]) -> None:

@@ -21,6 +21,7 @@ import numpy as np
 from fleettrack.core.fdi import TIME_EPS_S, chain_pairs, quorum
 from fleettrack.core.radio import LATE, OK, QUEUE, RadioQueues
 from fleettrack.evaluation import algebra as al
+from fleettrack.evaluation.batch_gate import ROUND_CLAIMS, BatchGate, LaterRoundsGated
 from fleettrack.evaluation.batch_rules import BATCH_RULES, BatchContext, BatchRule, own_posterior
 from fleettrack.evaluation.batch_tests import BATCH_SENSOR_TESTS, BatchSensorTest, SensorContext
 from fleettrack.mavlink.wiresize import estimate_frame_bytes
@@ -43,6 +44,9 @@ class BatchResult:
     P: np.ndarray | None = None  # (K, R, N, n, n)
     # a scenario with a radio: per run and follower, `RADIO_COUNTS` (5, R, N)
     radio: np.ndarray | None = None
+    # with the consistency gate (`fdi.neighbour_gate_alpha`): (K, R, N, D) the neighbour
+    # slots each follower has flagged for estimates it refused (`batch_gate`)
+    gated: np.ndarray | None = None
 
 
 RADIO_COUNTS = ("messages", "bytes", "queue", "late", "lost")
@@ -63,10 +67,6 @@ def empty_result(K: int, R: int, N: int, D: int, radio: bool = False) -> BatchRe
 
 def unsupported(scenario: Scenario) -> str | None:
     """Why the batch engine cannot run `scenario` (a setting it does not model), or None."""
-    if scenario.fdi.neighbour_gate_alpha:
-        return ("fdi.neighbour_gate_alpha: the Monte Carlo engine does not model the "
-                "neighbour consistency gate; fly the scenario live (`fleettrack up`), "
-                "or leave the gate off")
     if scenario.sensor.relative:
         return ("sensor.kind \"bearing\": the Monte Carlo engine models position sensors "
                 "only; run the per-follower reference (benchmarks/bench_bearing.py)")
@@ -91,7 +91,6 @@ def run_batch(world: World, record: bool = False,
     D = len(sides)
     in_range = world.in_range  # (K, D, N) the graph in force per step (range), or None
     zs, dels, links, truths, var = step_major(world)
-    full_degree = bool(slot_ok.all())
     x, P = prior_state(sc, o, (2, R, N))
     nbr = al.Gather(sides)
     modes = al.batch_modes(sc.model(), (x, P))
@@ -100,7 +99,9 @@ def run_batch(world: World, record: bool = False,
         out = empty_result(K, R, N, D, radio=sc.radio is not None)
     out_loc, out_sensor = out.loc, out.sensor
     out_cn = out.cn.transpose(0, 3, 1, 2)  # written per step as (D, R, N)
-    fuser, sensor = twins(world, ops, (x, P), var, sides, w_slot, slot_ok, nbr, out)
+    gate, out = _Gate.of(sc, sides, ops, nbr, var, out)
+    fuser, sensor = twins(world, ops, (x, P), var, sides, w_slot, slot_ok,
+                          nbr if gate is None else gate.nbr, out)
     heard = _Heard(sc, o + len(P), D, R, N)
     isolated = np.zeros((R, N), dtype=bool)
     rec: list[tuple[al.Vec, al.Sym]] = []
@@ -121,13 +122,12 @@ def run_batch(world: World, record: bool = False,
             force.at(in_range[k], w_slot)
             heard.last = np.where(force.mask[:, None, :], heard.last, t)
         z = np.ascontiguousarray(zs[k])
-        link = links[k].copy()  # C order; its own, so the mask below never reaches the world
-        if not full_degree:
-            link &= slot_ok[None, :, None, :]
-        linkf = link.astype(np.float64)
+        link, linkf = step_links(links[k], slot_ok)
         if radio is not None:
             radio.begin(k, link, linkf, slot_ok if force is None else force.mask)
             radio.offer_rounds(fuser, rounds)
+        if gate is not None:
+            gate.begin(out, k, t, link, linkf)
 
         heard.timeouts(t, delivered, slot_ok, out_loc[k], out_cn[k])
 
@@ -136,7 +136,8 @@ def run_batch(world: World, record: bool = False,
 
         # -- the sensor test (`batch_tests`): who is isolated, who fuses its observation --
         isolated, use = sensor.test(k, t, t_before, z, x, P, delivered, link, heard.nb_has,
-                                    heard.nb_t, heard.nb, isolated)
+                                    heard.nb_t, heard.nb, isolated,
+                                    None if gate is None else gate.first_round)
 
         if modes is not None:  # the process-noise estimate's turn (`TrackFilter.adapt`)
             modes.step(z, var, use, dt)
@@ -154,6 +155,8 @@ def run_batch(world: World, record: bool = False,
         if radio is not None:  # the finals: a byte more where a fault flag is up
             flagged = isolated | out_loc[k] | out_cn[k].any(axis=0)
             radio.gate(rounds, np.where(flagged, radio.final_bytes, radio.final_bytes - 1))
+        if gate is not None:  # the finals through the gate
+            gate.finals(x, P)
 
         heard.receive(t, link, rounds, nbr, np.stack(x + P))
 
@@ -179,8 +182,9 @@ def twins(world: World, ops: al.AxisOps, prior: tuple[al.Vec, al.Sym], var: np.n
     `BATCH_SENSOR_TESTS`)."""
     sc = world.scenario
     o, R, N, D = ops.order, world.runs, sc.n_uavs, len(sides)
+    # (a gated gather reads each stage's links after the gate: none is skipped)
     uniform = (world.in_range is None and bool(slot_ok.all())
-               and bool(np.all(w_slot == w_slot[0, 0])))
+               and bool(np.all(w_slot == w_slot[0, 0])) and not isinstance(nbr, LaterRoundsGated))
     eps = float(w_slot[0, 0])  # the one weight of a regular graph (1/3 on the ring)
     fuser = BATCH_RULES[sc.fusion.rule](
         BatchContext(ops, o, N, R, D, sc.fusion.rounds, sides, w_slot, uniform, eps, var,
@@ -191,6 +195,65 @@ def twins(world: World, ops: al.AxisOps, prior: tuple[al.Vec, al.Sym], var: np.n
         sc, SensorContext(ops, o, D, R, N, sides, tuple(chain_pairs(D)), quorum(D), var,
                           cn_limit), out.lost, out.reinit)
     return fuser, sensor
+
+
+def step_links(link_k: np.ndarray, slot_ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The step's link decisions (S, D, R, N), a C-order copy of the world's (so the masks
+    after never reach it) with a follower's spare slots off, and as floats."""
+    link = link_k.copy()
+    if not slot_ok.all():
+        link &= slot_ok[None, :, None, :]
+    return link, link.astype(np.float64)
+
+
+class _Gate:
+    """The neighbour consistency gate in the engine (`batch_gate`): each step's flags, the
+    first-round messages gated before the sensor test reads their links, and the finals
+    (icf's later rounds are gated as its mirror gathers them, `LaterRoundsGated`)."""
+
+    def __init__(self, sc: Scenario, sides: tuple[np.ndarray, ...], ops: al.AxisOps,
+                 nbr: al.Gather, var: np.ndarray, R: int) -> None:
+        threshold = sc.fdi.neighbour_gate
+        assert threshold is not None
+        self.gate = BatchGate(threshold, sides, R, sc.n_uavs)
+        rule = sc.fusion.rule
+        self.claim = ROUND_CLAIMS.get(rule) if sc.fusion.rounds > 0 else None
+        self.nbr = LaterRoundsGated(sides, self.gate, ops, ops.order) if rule == "icf" else nbr
+        self.ops, self.var, self.N, self.rounds = ops, var, sc.n_uavs, sc.fusion.rounds
+        self.var_n = var / sc.n_uavs
+
+    @classmethod
+    def of(cls, sc: Scenario, sides: tuple[np.ndarray, ...], ops: al.AxisOps, nbr: al.Gather,
+           var: np.ndarray, out: BatchResult) -> tuple[_Gate | None, BatchResult]:
+        """The scenario's gate (None: it has none), and `out` with room for its flags."""
+        if sc.fdi.neighbour_gate is None:
+            return None, out
+        K, R, N = out.err2.shape
+        if out.gated is None:
+            out = replace(out, gated=np.zeros((K, R, N, len(sides)), dtype=bool))
+        return cls(sc, sides, ops, nbr, var, R), out
+
+    def begin(self, out: BatchResult, k: int, t: float, link: np.ndarray,
+              linkf: np.ndarray) -> None:
+        assert out.gated is not None
+        out.gated.transpose(0, 3, 1, 2)[k] = self.gate.begin(t, link, linkf)
+        if isinstance(self.nbr, LaterRoundsGated):
+            self.nbr.calls = 0
+
+    def first_round(self, isolated: np.ndarray, lost: np.ndarray, use: np.ndarray,
+                    x: al.Vec, P: al.Sym, z: np.ndarray) -> None:
+        """The step's first-round messages through the gate, before anyone reads them."""
+        self.gate.trust(isolated, lost)
+        if self.claim is not None:
+            var_n = self.claim == "var_n"
+            lx, lP = own_posterior(self.ops, x, P, z, use, self.var_n if var_n else self.var)
+            self.gate.own(lx, lP)
+            self.gate.check(0, lx[0], lP[0] * self.N if var_n else lP[0])
+
+    def finals(self, x: al.Vec, P: al.Sym) -> None:
+        """The step's finals (stage `rounds`) through the gate."""
+        self.gate.own(x, P)
+        self.gate.check(self.rounds, x[0], P[0])
 
 
 class _Heard:

@@ -11,6 +11,7 @@ step starts from.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +19,8 @@ import numpy as np
 from fleettrack.core.fdi import TIME_EPS_S
 from fleettrack.evaluation import algebra as al
 from fleettrack.scenario import Scenario
+
+FirstRound = Callable[[np.ndarray, np.ndarray, np.ndarray, al.Vec, al.Sym, np.ndarray], None]
 
 
 @dataclass(frozen=True)
@@ -49,8 +52,12 @@ class BatchSensorTest:
 
     def test(self, k: int, t: float, t_before: float, z: np.ndarray, x: al.Vec, P: al.Sym,
              delivered: np.ndarray, link: np.ndarray, nb_has: np.ndarray, nb_t: np.ndarray,
-             nb: list[np.ndarray], isolated: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(isolated for this step's scores, which followers fuse their observation)."""
+             nb: list[np.ndarray], isolated: np.ndarray,
+             first_round: FirstRound | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(isolated for this step's scores, which followers fuse their observation);
+        `first_round(isolated, lost, use, x, P, z)`, when given, is called once who is
+        isolated and lost is known and before the first-round links are read (the
+        consistency gate takes its refusals off them)."""
         raise NotImplementedError
 
     def after_fusion(self, x: al.Vec, P: al.Sym, z: np.ndarray) -> tuple[al.Vec, al.Sym]:
@@ -69,10 +76,12 @@ class PredictionTestBatch(BatchSensorTest):
                  out_reinit: np.ndarray) -> None:
         super().__init__(sc, ctx, out_lost, out_reinit)
         self.win_count = np.zeros((ctx.D, ctx.R, ctx.N), dtype=np.int64)  # win_present summed
+        self.no_lost = np.zeros((ctx.R, ctx.N), dtype=bool)  # this test finds no lost track
 
     def test(self, k: int, t: float, t_before: float, z: np.ndarray, x: al.Vec, P: al.Sym,
              delivered: np.ndarray, link: np.ndarray, nb_has: np.ndarray, nb_t: np.ndarray,
-             nb: list[np.ndarray], isolated: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+             nb: list[np.ndarray], isolated: np.ndarray,
+             first_round: FirstRound | None = None) -> tuple[np.ndarray, np.ndarray]:
         c = self.ctx
         ops, o, D, var, cn_limit = c.ops, c.o, c.D, c.var, c.cn_limit
         win_vals, win_present, win_count = self.win_vals, self.win_present, self.win_count
@@ -97,6 +106,8 @@ class PredictionTestBatch(BatchSensorTest):
         any_alarm = alarm.any(axis=0)
         isolated = np.where(isolated, any_alarm, all_alarm)
         use = delivered & ~isolated
+        if first_round is not None:
+            first_round(isolated, self.no_lost, use, x, P, z)
         return isolated, use
 
 
@@ -130,7 +141,8 @@ class NeighbourTestBatch(BatchSensorTest):
 
     def test(self, k: int, t: float, t_before: float, z: np.ndarray, x: al.Vec, P: al.Sym,
              delivered: np.ndarray, link: np.ndarray, nb_has: np.ndarray, nb_t: np.ndarray,
-             nb: list[np.ndarray], isolated: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+             nb: list[np.ndarray], isolated: np.ndarray,
+             first_round: FirstRound | None = None) -> tuple[np.ndarray, np.ndarray]:
         c = self.ctx
         D, R, N, sides, pairs, q, var = c.D, c.R, c.N, c.sides, c.pairs, c.q, c.var
         win_vals, win_present = self.win_vals, self.win_present
@@ -141,6 +153,23 @@ class NeighbourTestBatch(BatchSensorTest):
         out_lost, out_reinit = self.out_lost, self.out_reinit
         slot = k % self.W
         use = delivered & ~isolated
+        # -- lost track: the own observation against the own prediction, windowed;
+        # the sensor vouched for by the last round's neighbour windows --
+        lit = delivered & ~isolated
+        rl = z - x[0]
+        dl2 = rl * rl / (P[0] + var)
+        lwin_vals[slot] = np.where(lit, dl2[0] + dl2[1], 0.0)
+        lwin_present[slot] = lit
+        lcount = lwin_present.sum(axis=0)
+        lready = lcount >= min_samples
+        lalarm = lready & (lwin_vals.sum(axis=0) > lost_th[lcount])
+        reinit = lit & lalarm & ~own_suspect
+        if reinit.any():
+            lwin_vals[:, reinit] = 0.0
+            lwin_present[:, reinit] = 0
+        lost = np.where(reinit, True, np.where(lost & lready & ~lalarm, False, lost))
+        if first_round is not None:
+            first_round(isolated, lost, use, x, P, z)
         # -- own observation against the neighbours' of this step (NeighbourObservationTest):
         # a neighbour's is known when its first-round message came in, its last final was
         # of the previous step (its prior) and it fused an observation --
@@ -186,21 +215,6 @@ class NeighbourTestBatch(BatchSensorTest):
                 & ~any_pair_alarm)
         next_isolated = np.where(isolated, keep,
                                  counts & (n_alarm >= q) & inside_ok & inside_any)
-        # -- lost track: the own observation against the own prediction, windowed;
-        # the sensor vouched for by the last round's neighbour windows --
-        lit = delivered & ~isolated
-        rl = z - x[0]
-        dl2 = rl * rl / (P[0] + var)
-        lwin_vals[slot] = np.where(lit, dl2[0] + dl2[1], 0.0)
-        lwin_present[slot] = lit
-        lcount = lwin_present.sum(axis=0)
-        lready = lcount >= min_samples
-        lalarm = lready & (lwin_vals.sum(axis=0) > lost_th[lcount])
-        reinit = lit & lalarm & ~own_suspect
-        if reinit.any():
-            lwin_vals[:, reinit] = 0.0
-            lwin_present[:, reinit] = 0
-        lost = np.where(reinit, True, np.where(lost & lready & ~lalarm, False, lost))
         # vouched for: a majority of own windows ready and calm (NeighbourObservationTest)
         vouch = (ready[:D] & (stat[:D] <= clear_th[count[:D]])).sum(axis=0)
         own_suspect = vouch < q
