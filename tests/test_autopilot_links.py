@@ -263,6 +263,7 @@ def test_tcp_reconnects_when_the_server_restarts() -> None:
     asyncio.run(main())
 
 
+@pytest.mark.io
 def test_tcpin_takes_the_autopilots_connection_and_a_new_one_replaces_it() -> None:
     frames = _frames(6)
 
@@ -306,6 +307,7 @@ def test_tcpin_takes_the_autopilots_connection_and_a_new_one_replaces_it() -> No
     asyncio.run(main())
 
 
+@pytest.mark.io
 def test_tcpin_on_a_held_port_is_one_line_before_it_runs() -> None:
     from fleettrack.runtime import BindError
 

@@ -86,6 +86,7 @@ def test_startup_runs_one_priority_below_the_steps():
     assert [startup_priority(p) for p in (0, 1, 2, 10, 99)] == [0, 1, 1, 9, 98]
 
 
+@pytest.mark.io
 @pytest.mark.skipif(not PERMITTED, reason="SCHED_FIFO not permitted for this user")
 def test_a_companion_starts_up_real_time_below_its_steps():
     """Its start-up (scenario, filter imports) at the priority below, then its steps at

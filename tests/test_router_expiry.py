@@ -131,6 +131,7 @@ def bench() -> Iterator[Bench]:
     b.close()
 
 
+@pytest.mark.io
 def test_a_silent_station_loses_its_link_and_gets_a_fresh_one_when_it_returns(
         bench: Bench) -> None:
     sim, st, out = bench.sim, bench.station, bench.output
@@ -170,6 +171,7 @@ def test_a_silent_station_loses_its_link_and_gets_a_fresh_one_when_it_returns(
     bench.until(lambda: bool(st.heard), 5.0, "the reply on the fresh link")
 
 
+@pytest.mark.io
 def test_a_station_that_keeps_talking_keeps_its_link(bench: Bench) -> None:
     st = bench.station
     bench.sim.send(heartbeat(d.MAV_TYPE_QUADROTOR), bench.fleet_sock.getsockname())
