@@ -53,12 +53,15 @@ log = logging.getLogger(__name__)
 d = mc.dialect
 
 VEHICLE_PERIOD_S = 0.1
+SIM_SILENT_S = 5.0
+"""Lockstep, landing on exit: a simulator silent this long (no tick) has gone without a
+word; its vehicles stopped with it, the landing is not waited for."""
 GPS_WAIT_S = 10.0
 """Free clock: how long without GPS time from the autopilot before the warning."""
 _AUTOPILOT_MESSAGES = frozenset({"LOCAL_POSITION_NED", "HEARTBEAT", "GLOBAL_POSITION_INT",
                                  "SYS_STATUS", "GPS_RAW_INT", "EXTENDED_SYS_STATE",
                                  "COMMAND_ACK", "PARAM_VALUE", "SYSTEM_TIME",
-                                 "TIMESYNC", "ATTITUDE"})
+                                 "TIMESYNC", "ATTITUDE", "POSITION_TARGET_LOCAL_NED"})
 
 
 class _Socket(asyncio.DatagramProtocol):
@@ -76,7 +79,7 @@ class _Socket(asyncio.DatagramProtocol):
 class CompanionNode:
     def __init__(self, cfg: CompanionConfig, scenario: Scenario, signing_key: bytes | None = None,
                  telemetry: Any = None, scenario_digest: bytes | None = None,
-                 fleet: FleetFile | None = None):
+                 fleet: FleetFile | None = None, early_signals: list[int] | None = None):
         if cfg.uav > scenario.n_uavs:
             raise ValueError(f"--id {cfg.uav} is outside the scenario's fleet of {scenario.n_uavs}")
         self.cfg, self.sc, self.uav, self.key, self.telemetry = (
@@ -116,7 +119,9 @@ class CompanionNode:
                                              await_fleet=scenario_digest is not None
                                              and fleet is None,
                                              params=self.guidance.params(),
-                                             fly_mode=self.guidance.fly_mode))
+                                             fly_mode=self.guidance.fly_mode,
+                                             # lockstep: the fleet starts in the air
+                                             starts_airborne=not cfg.free))
         self.scenario_digest = scenario_digest
         """The digest of our scenario (None: no check); the simulator's must be the same."""
         self.refused: str | None = None
@@ -142,6 +147,10 @@ class CompanionNode:
         self.cpu_at_first_tick_s: float | None = None
         self.switches_at_first_tick = 0
         self.stop = asyncio.Event()
+        self.early_signals = early_signals if early_signals is not None else []
+        """Signals that came before the loop's own handlers: stop as soon as it runs."""
+        self.sim_ended = False
+        """Lockstep: the simulator said its run is over (its vehicles stop with it)."""
 
     @property
     def follower(self) -> Follower:
@@ -188,7 +197,8 @@ class CompanionNode:
             try:
                 await run_until_stopped(self.stop, tasks)
             finally:  # every way out (a signal, a refusal, an error) leaves the vehicle safe
-                if self.cfg.lands_on_exit and self.bringup.may_be_flying:
+                if self.cfg.lands_on_exit and self.bringup.may_be_flying and (
+                        not self._simulator_gone()):
                     await self._land(self.cfg.land_timeout_s)
         finally:
             self.link.close()
@@ -204,6 +214,9 @@ class CompanionNode:
             await asyncio.sleep(1.0)
 
     async def _vehicle(self) -> None:
+        if self.early_signals:  # stopped while starting: the exit path at once
+            log.info("stopped while starting (signal %d)", self.early_signals[0])
+            self.stop.set()
         while True:
             self._poll_bringup()
             self._timesync()
@@ -257,7 +270,7 @@ class CompanionNode:
                         self.bringup.view.heartbeat_mode)
         try:
             async with asyncio.timeout(timeout_s):
-                while self.bringup.phase is not Phase.DONE:
+                while self.bringup.phase is not Phase.DONE and not self._simulator_gone():
                     if self.bringup.phase not in (Phase.LAND, Phase.DISARM):
                         self.bringup.request_exit(time.monotonic())  # started over: again
                     self._poll_bringup()
@@ -265,6 +278,17 @@ class CompanionNode:
         except TimeoutError:
             log.warning("not landed after %.0f s: exiting in %s", timeout_s,
                         self.bringup.phase.value)
+
+    def _simulator_gone(self) -> bool:
+        """Lockstep: the simulator ended its run, or has sent no tick for `SIM_SILENT_S`;
+        a simulated vehicle stops with its simulator, there is nothing left to land.
+        (Free: the autopilot may be a real one, always landed.)"""
+        if self.cfg.free:
+            return False
+        if self.sim_ended:
+            return True
+        last = self.tracking.clock.live.last_wall
+        return last is not None and time.perf_counter() - last > SIM_SILENT_S
 
     async def _watchdog(self) -> None:
         while True:
@@ -330,6 +354,10 @@ class CompanionNode:
                     m, h, self.var), msg, now, source="target")
             elif name == "FLEET_SYNC" and src == ids.GROUND_SYSTEM:
                 tr.sync(msg.time_usec / 1e6, msg.stage)
+            elif name == "STATUSTEXT" and src == ids.GROUND_SYSTEM and (
+                    msg.id == ids.RUN_END_STATUSTEXT_ID):
+                self.sim_ended = True
+                log.info("the simulator ended its run")
             elif name == "TUNNEL" and src == ids.GROUND_SYSTEM:
                 self._on_fleet_digest(msg)
             elif name == "FLEET_LINKS" and src == ids.GROUND_SYSTEM:

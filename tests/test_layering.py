@@ -277,11 +277,7 @@ SIZED = ("fleettrack", "tools", "sim", "companion")
 """The hand-written code held to the sizes (`generated/` is written by the dialect's
 generator and checked against it elsewhere)."""
 
-LONG_MODULES = {
-    # the autopilot model: a FOLLOW mode is being added to it; split the mode
-    # machine from the guidance once it has landed
-    "fleettrack/sim/autopilot.py",
-}
+LONG_MODULES: set[str] = set()
 """Modules still over `MAX_MODULE_LINES`. This list may only shrink: an entry that is
 no longer over the limit fails the test until it is removed."""
 

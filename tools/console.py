@@ -8,6 +8,7 @@ from collections.abc import Iterator
 from typing import Any
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -16,15 +17,15 @@ err = Console(stderr=True, soft_wrap=True)  # an error is one line, however long
 
 
 def error(message: str) -> None:
-    err.print(f"[bold red]error:[/] {message}", highlight=False)
+    err.print(f"[bold red]error:[/] {escape(message)}", highlight=False)
 
 
 def warn(message: str) -> None:
-    err.print(f"[yellow]warning:[/] {message}", highlight=False)
+    err.print(f"[yellow]warning:[/] {escape(message)}", highlight=False)
 
 
 def note(message: str) -> None:
-    err.print(message, highlight=False)
+    err.print(escape(message), highlight=False)
 
 
 class _Bar:
@@ -160,3 +161,29 @@ def budget_line(scenario: Any) -> None:
     if choice is None:
         return
     (note if choice.fits else warn)(choice.describe())
+
+
+def print_mtt_summary(summary: dict) -> None:
+    """A `[targets]` scenario's table: RMS GOSPA and its parts, per follower (local, and
+    fleet when a fusion ran) and centralized."""
+    g = summary["gospa"]
+    table = Table(title=f"{summary['scenario']}: {summary['runs']} run(s), seed "
+                        f"{summary['seed']}, {summary['targets']} targets, "
+                        f"{summary['tracker']}, GOSPA c {g['c']:g} p {g['p']:g} alpha 2")
+    for col in ("tracker", "RMS GOSPA", "localisation", "missed", "false"):
+        table.add_column(col, justify="right")
+    rows = [("centralized", summary["central"])]
+    for name in ("local", "fleet"):
+        if name in summary:
+            per = summary[name]["rms_gospa_per_follower"]
+            rows += [(f"{name} UAV-{i}", {"rms_gospa": v}) for i, v in enumerate(per, 1)]
+            rows.append((f"{name} all", summary[name]))
+    for name, s in rows:
+        table.add_row(name, _f(s["rms_gospa"]), _f(s.get("mean_localisation"), 2),
+                      _f(s.get("mean_missed"), 2), _f(s.get("mean_false"), 2))
+    table.caption = ("parts: mean per step, in distance^p; local / centralized "
+                     f"{summary['local_over_central']:.2f}; id switches per run: "
+                     f"centralized {summary['central']['id_switches_per_run']:.2f}, "
+                     f"local {summary['local']['id_switches_per_run']:.2f} per follower")
+    out.print(table)
+    out.print(f"[dim]{summary['seconds']:.2f} s[/]")

@@ -26,6 +26,7 @@ from fleettrack.paths import MAX_ACCEL_MPS2, MAX_SPEED_MPS, Leg, ManoeuvrePath
 from fleettrack.scenario.budget import adapts
 from fleettrack.scenario.budget import fit as fit_budget
 from fleettrack.scenario.checks import check_extent, check_size
+from fleettrack.scenario.multitarget import TargetsSpec, parse_targets
 from fleettrack.scenario.table import ScenarioError, Table
 
 FAULT_TYPES: dict[str, FaultKind] = SCHEDULED_TYPES
@@ -144,6 +145,7 @@ class Scenario:
     home: Home = DEFAULT_HOME
     faults: tuple[FaultSpec, ...] = field(default_factory=tuple)
     path: str | None = None
+    targets: TargetsSpec | None = None  # [targets]: many targets (scenario.multitarget)
 
     @property
     def steps(self) -> int:
@@ -521,6 +523,8 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
                 f"follower would report LOC between observations; set it above {period:g}")
     if "radio" in data:
         scenario = replace(scenario, radio=_radio(top.table("radio"), dt))
+    if "targets" in data:
+        scenario = replace(scenario, targets=parse_targets(top.table("targets"), duration, n))
     raw_faults = top.raw("faults")
     if raw_faults is None:
         raw_faults = []
@@ -531,7 +535,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     for table in (run, fleet, target, sensor, links, fus, fdi, home):
         table.check_unknown()
     top.check_unknown({"name", "description", "run", "fleet", "target", "sensor", "links",
-                       "radio", "fusion", "fdi", "home", "faults"})
+                       "radio", "fusion", "fdi", "home", "faults", "targets"})
     scenario = replace(scenario, faults=faults)
     check_size(scenario)
     if budget == "radio":
