@@ -315,6 +315,7 @@ def _three(tmp_path: Path, radius_m: float | None = None) -> Path:
     return path
 
 
+@pytest.mark.io
 def test_up_refuses_a_follow_fleet_it_cannot_fly_in_one_line(tmp_path: Path) -> None:
     """A slot beyond FOLL_OFS_*: one line naming what to fix, and nothing started."""
     out = tmp_path / "run"

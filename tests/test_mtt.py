@@ -228,6 +228,7 @@ def test_monte_carlo_scores_local_central_and_a_rule() -> None:
     assert summary["central"]["rms_gospa"] < summary["local"]["rms_gospa"]
 
 
+@pytest.mark.io
 def test_montecarlo_command_runs_a_targets_scenario(tmp_path: Path) -> None:
     out = tmp_path / "s.json"
     run = subprocess.run([sys.executable, "-m", "fleettrack", "montecarlo", str(WILLIAMS),
@@ -250,7 +251,7 @@ def test_an_id_switch_is_counted_once_per_change() -> None:
 
 
 def test_each_follower_may_have_its_own_p_d_and_none_flies_live() -> None:
-    from fleettrack.scenario.spec import check_live
+    from fleettrack.scenario.checks import check_live
 
     p = [1.0, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2]
     sc = _scenario(p_detect=p, clutter_rate=0.0)
