@@ -14,7 +14,6 @@ import pytest
 from fleettrack.core.follower import Follower
 from fleettrack.core.link import LiveFaults
 from fleettrack.core.radio import LATE, OK, QUEUE, RadioQueues, RadioSpec, gilbert_elliott
-from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.types import FINAL_STAGE, Contribution, Estimate, Observation
 from fleettrack.evaluation.batch import RADIO_COUNTS, run_batch
 from fleettrack.evaluation.consistency import scale_warning
@@ -22,6 +21,7 @@ from fleettrack.evaluation.montecarlo import evaluate
 from fleettrack.evaluation.reference import final_flags
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids, wiresize
+from fleettrack.rules.relay.core import RelayMessage
 from fleettrack.scenario import ScenarioError, parse_scenario
 from fleettrack.scenario.spec import FaultSpec
 from fleettrack.scenario.world import generate
@@ -287,6 +287,7 @@ def test_icf_beyond_its_consistent_size_is_warned_of():
 # -- the engine's radio against the per-follower core's ----------------------------------------
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("rule, radio", ids=("icf", "relay"), argvalues=[
     ("icf", "capacity_bps = 100000\nshare = \"neighbours\"\nqueue_bytes = 300\n"
             "p_good_to_bad = 0.1\np_bad_to_good = 0.5\nloss_bad = 0.6"),
@@ -307,8 +308,10 @@ def test_the_engine_equals_the_core_behind_a_radio(rule, radio):
         assert 0 < counts["late"].sum() < counts["messages"].sum()
 
 
+@pytest.mark.io
 def test_up_warns_of_icf_beyond_its_consistent_size_before_it_starts(tmp_path):
-    from fleettrack.launcher import FleetSpec, check_spec, free_base_port
+    from fleettrack.launch_checks import check_spec
+    from fleettrack.launcher import FleetSpec, free_base_port
     from fleettrack.scenario import load_scenario
     from tests.conftest import SCENARIO_DIR
 

@@ -43,6 +43,7 @@ def _in_child(code: str) -> str:
                           cwd=ROOT, timeout=60, check=True).stdout.strip()
 
 
+@pytest.mark.io
 def test_apply_realtime_sets_fifo_or_says_why_not():
     out = _in_child("from fleettrack.runtime import apply_realtime, scheduling\n"
                     "why = apply_realtime(7)\nprint(repr(why), '|', scheduling())")
@@ -57,6 +58,7 @@ def test_apply_realtime_sets_fifo_or_says_why_not():
     assert out == "True normal"
 
 
+@pytest.mark.io
 def test_apply_realtime_zero_changes_nothing():
     out = _in_child("from fleettrack.runtime import apply_realtime, scheduling\n"
                     "print(apply_realtime(0), scheduling())")
@@ -84,6 +86,7 @@ def test_startup_runs_one_priority_below_the_steps():
     assert [startup_priority(p) for p in (0, 1, 2, 10, 99)] == [0, 1, 1, 9, 98]
 
 
+@pytest.mark.io
 @pytest.mark.skipif(not PERMITTED, reason="SCHED_FIFO not permitted for this user")
 def test_a_companion_starts_up_real_time_below_its_steps():
     """Its start-up (scenario, filter imports) at the priority below, then its steps at

@@ -41,7 +41,7 @@ from fleettrack.core.multitarget.tracker import TrackerConfig
 from fleettrack.paths import MAX_SPEED_MPS, Leg, ManoeuvrePath
 
 if TYPE_CHECKING:
-    from fleettrack.scenario.spec import _Table
+    from fleettrack.scenario.table import Table
 
 LAYOUTS = ("converging", "crossing", "spread", "list")
 PATHS = ("cv", "manoeuvre")
@@ -115,9 +115,9 @@ _TARGET_FIELDS = {"path", "position_m", "velocity_mps", "legs", "accel_mps2", "c
 _LEG_FIELDS = {"duration_s", "speed_mps", "turn_deg_s", "course_deg"}
 
 
-def parse_targets(t: _Table, duration_s: float, n_uavs: int) -> TargetsSpec:
+def parse_targets(t: Table, duration_s: float, n_uavs: int) -> TargetsSpec:
     """`[targets]` as a TargetsSpec; ScenarioError (one line, naming the key) when wrong."""
-    from fleettrack.scenario.spec import ScenarioError, _Table
+    from fleettrack.scenario.table import ScenarioError, Table
 
     t.check_unknown(_FIELDS)
     layout = t.choice("layout", "converging", LAYOUTS)
@@ -126,7 +126,7 @@ def parse_targets(t: _Table, duration_s: float, n_uavs: int) -> TargetsSpec:
         if not isinstance(raw_list, list) or not raw_list:
             raise ScenarioError("targets.target: layout \"list\" needs [[targets.target]] "
                                 "tables (path, position_m, velocity_mps or legs)")
-        paths = tuple(_target(_Table(item, f"targets.target[{i}]"))
+        paths = tuple(_target(Table(item, f"targets.target[{i}]"))
                       for i, item in enumerate(raw_list))
         count = len(paths)
         if "count" in t.data and t.data["count"] != count:
@@ -181,7 +181,7 @@ def parse_targets(t: _Table, duration_s: float, n_uavs: int) -> TargetsSpec:
     return spec
 
 
-def _per_uav(t: _Table, n_uavs: int) -> tuple[float, ...] | None:
+def _per_uav(t: Table, n_uavs: int) -> tuple[float, ...] | None:
     """`p_detect` as a list: each follower's own detection probability (None: a number)."""
     from fleettrack.scenario.spec import ScenarioError
 
@@ -196,7 +196,7 @@ def _per_uav(t: _Table, n_uavs: int) -> tuple[float, ...] | None:
     return tuple(float(v) for v in raw)
 
 
-def _times(t: _Table, key: str, count: int, duration_s: float) -> tuple[float, ...] | None:
+def _times(t: Table, key: str, count: int, duration_s: float) -> tuple[float, ...] | None:
     from fleettrack.scenario.spec import ScenarioError
 
     raw = t.data.get(key)
@@ -212,8 +212,8 @@ def _times(t: _Table, key: str, count: int, duration_s: float) -> tuple[float, .
     return tuple(float(v) for v in raw)
 
 
-def _target(t: _Table) -> TargetPath:
-    from fleettrack.scenario.spec import ScenarioError, _Table
+def _target(t: Table) -> TargetPath:
+    from fleettrack.scenario.table import ScenarioError, Table
 
     t.check_unknown(_TARGET_FIELDS)
     path = t.choice("path", "cv", PATHS)
@@ -228,7 +228,7 @@ def _target(t: _Table) -> TargetPath:
                             "(duration_s, speed_mps, turn_deg_s, course_deg)")
     legs = []
     for i, item in enumerate(raw):
-        leg = _Table(item, f"{t.path}.legs[{i}]")
+        leg = Table(item, f"{t.path}.legs[{i}]")
         leg.check_unknown(_LEG_FIELDS)
         if "duration_s" not in leg.data:
             raise ScenarioError(f"{leg.path}.duration_s: missing (seconds the leg lasts)")
