@@ -281,10 +281,7 @@ LONG_MODULES: set[str] = set()
 """Modules still over `MAX_MODULE_LINES`. This list may only shrink: an entry that is
 no longer over the limit fails the test until it is removed."""
 
-LONG_FUNCTIONS = {
-    # one branch per scenario section; being extended with new sections
-    "fleettrack/scenario/spec.py::parse_scenario",
-}
+LONG_FUNCTIONS: set[str] = set()
 """Functions still over `MAX_FUNCTION_LINES` (file::name). May only shrink, as above."""
 
 

@@ -9,7 +9,7 @@ from dataclasses import replace
 from typing import TYPE_CHECKING
 
 from fleettrack.core import limits
-from fleettrack.core.rules import FUSION_RULES
+from fleettrack.core.rules import FUSION_RULES, check_observation
 from fleettrack.paths import MAX_SPEED_MPS
 from fleettrack.scenario.table import ScenarioError
 
@@ -100,3 +100,52 @@ def check_live(scenario: Scenario) -> None:
         raise ScenarioError(f"fusion.rule: {scenario.fusion.rule!r} runs in montecarlo only "
                             f"(its messages have no MAVLink form yet); to fly, use one of "
                             f"{live}")
+
+
+def check_combinations(scenario: Scenario) -> None:
+    """ScenarioError for settings that are each valid but do not go together."""
+    sens = scenario.sensor
+    if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule in ("relay", "lagsum"):
+        raise ScenarioError("fdi.sensor_test: \"neighbours\" reads the first-round messages "
+                            "as consensus contributions, and fusion.rule "
+                            f"\"{scenario.fusion.rule}\" sends observations; use "
+                            "sensor_test = \"prediction\"")
+    if scenario.fusion.rule == "lagsum" and scenario.topology.kind not in ("ring", "ring-k",
+                                                                          "complete"):
+        raise ScenarioError(f"fusion.rule \"lagsum\" sums runs of followers round a ring: "
+                            f"fleet.topology must be ring, ring-k or complete, got "
+                            f"{scenario.topology.kind!r} (use fusion.rule \"relay\")")
+    if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule == "local":
+        raise ScenarioError("fdi.sensor_test: \"neighbours\" compares each follower with what "
+                            "its neighbours observed, which fusion.rule \"local\" never sends; "
+                            "use sensor_test = \"prediction\" or fusion icf / ci")
+    if sens.relative:
+        check_relative(scenario)
+    if scenario.fdi.neighbour_gate_alpha and scenario.fusion.rule == "relay":
+        raise ScenarioError("fdi.neighbour_gate_alpha: fusion.rule \"relay\" sends "
+                            "observations, not estimates, and the gate tests estimates; "
+                            "use icf, ci or local, or leave the gate off")
+    if sens.rate_hz is not None:
+        period = 1.0 / sens.rate_hz
+        if scenario.fdi.loc_timeout_s <= period:
+            raise ScenarioError(
+                f"fdi.loc_timeout_s: {scenario.fdi.loc_timeout_s:g} s is not longer than the "
+                f"observation period {period:g} s (sensor.rate_hz {sens.rate_hz:g}): every "
+                f"follower would report LOC between observations; set it above {period:g}")
+
+
+def check_relative(scenario: Scenario) -> None:
+    """ScenarioError (one line) for what a detector's observations cannot run with."""
+    try:
+        check_observation(scenario.fusion.kind, "relative")
+    except ValueError as exc:
+        raise ScenarioError(f"sensor.kind \"bearing\": {exc}") from None
+    if scenario.target.model == "adaptive":
+        raise ScenarioError("sensor.kind \"bearing\": the adaptive model estimates its "
+                            "process noise from position observations; set "
+                            "target.model = \"cv\" (or \"lti\")")
+    if scenario.fdi.sensor_test == "neighbours":
+        raise ScenarioError("fdi.sensor_test: \"neighbours\" reads a neighbour's position "
+                            "observation out of its message, and a detection is a bearing; "
+                            "use sensor_test = \"prediction\"")
+

@@ -16,7 +16,7 @@ from fleettrack.core.budget import BUDGETS, BudgetChoice
 from fleettrack.core.fdi import SENSOR_TESTS, FdiConfig
 from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRuleName
 from fleettrack.core.radio import CHANNELS, SHARES, RadioSpec
-from fleettrack.core.rules import FUSION_RULES, check_model, check_observation
+from fleettrack.core.rules import FUSION_RULES, check_model
 from fleettrack.core.topology import TOPOLOGIES, Graph, TopologySpec, build, topology_of
 from fleettrack.core.types import FaultKind
 from fleettrack.faults import BY_NAME, SCHEDULED_TYPES
@@ -25,7 +25,7 @@ from fleettrack.mavlink.ids import MAX_UAV
 from fleettrack.paths import MAX_ACCEL_MPS2, MAX_SPEED_MPS, Leg, ManoeuvrePath
 from fleettrack.scenario.budget import adapts
 from fleettrack.scenario.budget import fit as fit_budget
-from fleettrack.scenario.checks import check_extent, check_size
+from fleettrack.scenario.checks import check_combinations, check_extent, check_size
 from fleettrack.scenario.multitarget import TargetsSpec, parse_targets
 from fleettrack.scenario.table import ScenarioError, Table
 
@@ -398,6 +398,64 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     home = top.table("home")
     dt = run.number("dt_s", 0.1, lo=0.0, lo_open=True, limit="dt_s")
     duration = run.number("duration_s", 120.0, lo=dt, limit="duration_s")
+    n, radius, topo, graph = _fleet(fleet)
+    tgt = _target(target)
+    sens = _sensor(sensor, dt, duration)
+    rule = cast(FusionRuleName, fus.choice("rule", "icf", tuple(FUSION_RULES)))
+    budget = fus.choice("budget", "none", BUDGETS)
+    try:
+        check_model(FUSION_RULES[rule], target_model(tgt, dt))
+    except ValueError as exc:
+        if "model" in target.data:
+            raise ScenarioError(f"target.model: {exc}") from None
+        tgt = replace(tgt, model="cv")  # no model named: the rule's, CV with target.q_a
+    scenario = Scenario(
+        name=_run_name(str(top.string("name", name))),
+        description=_description(str(top.string("description", ""))),
+        dt_s=dt,
+        duration_s=duration,
+        score_from_s=run.number("score_from_s", 20.0, lo=0.0, hi=duration),
+        n_uavs=n,
+        radius_m=radius,
+        topology=topo,
+        seed=run.integer("seed", 1, lo=0, hi=2**63 - 1),
+        target=tgt,
+        sensor=sens,
+        links=LinkSpec(
+            loss_p=links.number("loss_p", 0.0, lo=0.0, hi=1.0),
+            latency_ms=links.number("latency_ms", 0.0, lo=0.0, limit="latency_ms"),
+            jitter_ms=links.number("jitter_ms", 0.0, lo=0.0, limit="latency_ms"),
+        ),
+        fusion=fusion_config(rule, fus.integer("iterations", 3, lo=1, hi=20),
+                             fus.integer("lags", 0, lo=0, hi=254)),
+        fdi=_fdi(fdi, rule, sens),
+        home=Home(
+            lat_deg=home.number("lat_deg", 47.397742, lo=-90.0, hi=90.0),
+            lon_deg=home.number("lon_deg", 8.545594, lo=-180.0, hi=180.0),
+            alt_m=home.number("alt_m", 488.0, limit="home_alt_m"),
+        ),
+        path=path,
+    )
+    check_combinations(scenario)
+    if "radio" in data:
+        scenario = replace(scenario, radio=_radio(top.table("radio"), dt))
+    if "targets" in data:
+        scenario = replace(scenario, targets=parse_targets(top.table("targets"), duration, n))
+    faults = _faults(top.raw("faults"), n, graph)
+    for table in (run, fleet, target, sensor, links, fus, fdi, home):
+        table.check_unknown()
+    top.check_unknown({"name", "description", "run", "fleet", "target", "sensor", "links",
+                       "radio", "fusion", "fdi", "home", "faults", "targets"})
+    scenario = replace(scenario, faults=faults)
+    check_size(scenario)
+    if budget == "radio":
+        scenario = _fit_budget(scenario)
+    check_extent(scenario)
+    return scenario
+
+
+def _fleet(fleet: Table) -> tuple[int, float, TopologySpec, Graph]:
+    """[fleet]: the number of followers, the formation radius, the topology and its graph."""
     n = fleet.integer("uavs", 8, lo=3, hi=MAX_UAV)  # followers are MAVLink systems 1..99
     kind = fleet.choice("topology", "ring", tuple(TOPOLOGIES))
     k_default = 2 if kind == "ring-k" else 1
@@ -417,6 +475,11 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         graph = build(topo, n, radius)
     except ValueError as exc:
         raise ScenarioError(f"fleet.topology: {exc}") from None
+    return n, radius, topo, graph
+
+
+def _target(target: Table) -> TargetSpec:
+    """[target]: the motion model, its start and noise, and where its path comes from."""
     tgt = TargetSpec(
         model=target.choice("model", "adaptive", ("adaptive", "cv", "lti")),
         position_m=target.pair("position_m", (0.0, 0.0), "position_m"),
@@ -438,110 +501,41 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     if tgt.manoeuvre is not None and tgt.from_tlog is not None:
         raise ScenarioError("target.path: \"manoeuvre\" and target.from_tlog both give the "
                             "target's path: keep one")
-    sens = _sensor(sensor, dt, duration)
-    rule = cast(FusionRuleName, fus.choice("rule", "icf", tuple(FUSION_RULES)))
-    budget = fus.choice("budget", "none", BUDGETS)
-    try:
-        check_model(FUSION_RULES[rule], target_model(tgt, dt))
-    except ValueError as exc:
-        if "model" in target.data:
-            raise ScenarioError(f"target.model: {exc}") from None
-        tgt = replace(tgt, model="cv")  # no model named: the rule's, CV with target.q_a
+    return tgt
+
+
+def _fdi(fdi: Table, rule: str, sens: SensorSpec) -> FdiConfig:
+    """[fdi]: timeouts, the sensor test and its window, the neighbour gate."""
     window = fdi.integer("window", 10, lo=1, hi=1000)
     min_samples = fdi.integer("min_samples", min(5, window), lo=1, hi=1000)
     if min_samples > window:
         raise ScenarioError(
             f"fdi.min_samples: must be <= fdi.window ({window}), got {min_samples}"
         )
-    scenario = Scenario(
-        name=_run_name(str(top.string("name", name))),
-        description=_description(str(top.string("description", ""))),
-        dt_s=dt,
-        duration_s=duration,
-        score_from_s=run.number("score_from_s", 20.0, lo=0.0, hi=duration),
-        n_uavs=n,
-        radius_m=radius,
-        topology=topo,
-        seed=run.integer("seed", 1, lo=0, hi=2**63 - 1),
-        target=tgt,
-        sensor=sens,
-        links=LinkSpec(
-            loss_p=links.number("loss_p", 0.0, lo=0.0, hi=1.0),
-            latency_ms=links.number("latency_ms", 0.0, lo=0.0, limit="latency_ms"),
-            jitter_ms=links.number("jitter_ms", 0.0, lo=0.0, limit="latency_ms"),
-        ),
-        fusion=fusion_config(rule, fus.integer("iterations", 3, lo=1, hi=20),
-                             fus.integer("lags", 0, lo=0, hi=254)),
-        fdi=FdiConfig(
-            loc_timeout_s=fdi.number("loc_timeout_s", 0.35, lo=0.0, lo_open=True,
-                                     limit="timeout_s"),
-            cn_timeout_s=fdi.number("cn_timeout_s", 0.35, lo=0.0, lo_open=True,
-                                    limit="timeout_s"),
-            alpha=fdi.number("alpha", 0.0001, lo=0.0, lo_open=True, hi=0.5, limit="alpha"),
-            window=window,
-            min_samples=min_samples,
-            # the neighbour-observation test, which no manoeuvre fools, unless there is
-            # nothing to compare with (fusion "local" sends no first-round messages)
-            sensor_test=fdi.choice("sensor_test", "prediction"
-                                   if rule in ("local", "relay", "lagsum") or sens.relative
-                                   else "neighbours", tuple(SENSOR_TESTS)),
-            neighbour_gate_alpha=fdi.number("neighbour_gate_alpha", 0.0, lo=0.0, hi=0.5),
-        ),
-        home=Home(
-            lat_deg=home.number("lat_deg", 47.397742, lo=-90.0, hi=90.0),
-            lon_deg=home.number("lon_deg", 8.545594, lo=-180.0, hi=180.0),
-            alt_m=home.number("alt_m", 488.0, limit="home_alt_m"),
-        ),
-        path=path,
+    return FdiConfig(
+        loc_timeout_s=fdi.number("loc_timeout_s", 0.35, lo=0.0, lo_open=True,
+                                 limit="timeout_s"),
+        cn_timeout_s=fdi.number("cn_timeout_s", 0.35, lo=0.0, lo_open=True,
+                                limit="timeout_s"),
+        alpha=fdi.number("alpha", 0.0001, lo=0.0, lo_open=True, hi=0.5, limit="alpha"),
+        window=window,
+        min_samples=min_samples,
+        # the neighbour-observation test, which no manoeuvre fools, unless there is
+        # nothing to compare with (fusion "local" sends no first-round messages)
+        sensor_test=fdi.choice("sensor_test", "prediction"
+                               if rule in ("local", "relay", "lagsum") or sens.relative
+                               else "neighbours", tuple(SENSOR_TESTS)),
+        neighbour_gate_alpha=fdi.number("neighbour_gate_alpha", 0.0, lo=0.0, hi=0.5),
     )
-    if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule in ("relay", "lagsum"):
-        raise ScenarioError("fdi.sensor_test: \"neighbours\" reads the first-round messages "
-                            "as consensus contributions, and fusion.rule "
-                            f"\"{scenario.fusion.rule}\" sends observations; use "
-                            "sensor_test = \"prediction\"")
-    if scenario.fusion.rule == "lagsum" and scenario.topology.kind not in ("ring", "ring-k",
-                                                                          "complete"):
-        raise ScenarioError(f"fusion.rule \"lagsum\" sums runs of followers round a ring: "
-                            f"fleet.topology must be ring, ring-k or complete, got "
-                            f"{scenario.topology.kind!r} (use fusion.rule \"relay\")")
-    if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule == "local":
-        raise ScenarioError("fdi.sensor_test: \"neighbours\" compares each follower with what "
-                            "its neighbours observed, which fusion.rule \"local\" never sends; "
-                            "use sensor_test = \"prediction\" or fusion icf / ci")
-    if sens.relative:
-        check_relative(scenario)
-    if scenario.fdi.neighbour_gate_alpha and scenario.fusion.rule == "relay":
-        raise ScenarioError("fdi.neighbour_gate_alpha: fusion.rule \"relay\" sends "
-                            "observations, not estimates, and the gate tests estimates; "
-                            "use icf, ci or local, or leave the gate off")
-    if sens.rate_hz is not None:
-        period = 1.0 / sens.rate_hz
-        if scenario.fdi.loc_timeout_s <= period:
-            raise ScenarioError(
-                f"fdi.loc_timeout_s: {scenario.fdi.loc_timeout_s:g} s is not longer than the "
-                f"observation period {period:g} s (sensor.rate_hz {sens.rate_hz:g}): every "
-                f"follower would report LOC between observations; set it above {period:g}")
-    if "radio" in data:
-        scenario = replace(scenario, radio=_radio(top.table("radio"), dt))
-    if "targets" in data:
-        scenario = replace(scenario, targets=parse_targets(top.table("targets"), duration, n))
-    raw_faults = top.raw("faults")
-    if raw_faults is None:
-        raw_faults = []
-    if not isinstance(raw_faults, list):
+
+
+def _faults(raw: Any, n: int, graph: Graph) -> tuple[FaultSpec, ...]:
+    """[[faults]]: each one checked against the fleet it happens in."""
+    if raw is None:
+        return ()
+    if not isinstance(raw, list):
         raise ScenarioError("faults: must be an array of tables ([[faults]])")
-    faults = tuple(_fault(Table(f, f"faults[{i}]"), n, graph)
-                   for i, f in enumerate(raw_faults))
-    for table in (run, fleet, target, sensor, links, fus, fdi, home):
-        table.check_unknown()
-    top.check_unknown({"name", "description", "run", "fleet", "target", "sensor", "links",
-                       "radio", "fusion", "fdi", "home", "faults", "targets"})
-    scenario = replace(scenario, faults=faults)
-    check_size(scenario)
-    if budget == "radio":
-        scenario = _fit_budget(scenario)
-    check_extent(scenario)
-    return scenario
+    return tuple(_fault(Table(f, f"faults[{i}]"), n, graph) for i, f in enumerate(raw))
 
 
 def _fit_budget(scenario: Scenario) -> Scenario:
@@ -555,22 +549,6 @@ def _fit_budget(scenario: Scenario) -> Scenario:
         return replace(scenario, budget=choice)
     fusion = replace(scenario.fusion, iterations=choice.rounds)
     return replace(scenario, fusion=fusion, budget=choice)
-
-
-def check_relative(scenario: Scenario) -> None:
-    """ScenarioError (one line) for what a detector's observations cannot run with."""
-    try:
-        check_observation(scenario.fusion.kind, "relative")
-    except ValueError as exc:
-        raise ScenarioError(f"sensor.kind \"bearing\": {exc}") from None
-    if scenario.target.model == "adaptive":
-        raise ScenarioError("sensor.kind \"bearing\": the adaptive model estimates its "
-                            "process noise from position observations; set "
-                            "target.model = \"cv\" (or \"lti\")")
-    if scenario.fdi.sensor_test == "neighbours":
-        raise ScenarioError("fdi.sensor_test: \"neighbours\" reads a neighbour's position "
-                            "observation out of its message, and a detection is a bearing; "
-                            "use sensor_test = \"prediction\"")
 
 
 def _run_name(name: str) -> str:
