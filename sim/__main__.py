@@ -15,7 +15,7 @@ from fleettrack.runtime import (
     run_async,
 )
 from fleettrack.scenario import ScenarioError, load_scenario
-from fleettrack.scenario.spec import check_flight
+from fleettrack.scenario.checks import check_flight
 from sim.config import config_from_args
 
 
@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ScenarioError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    from fleettrack.launcher import direct_link_warning
+    from fleettrack.launch_checks import direct_link_warning
 
     if cfg.links == "direct" and (text := direct_link_warning(scenario)):
         logging.getLogger("sim").warning("%s", text)

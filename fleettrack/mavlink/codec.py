@@ -12,7 +12,7 @@ The package by job (none imports this module):
 - `messages`: core values to messages and back (estimates, verdicts, observations, truth),
   and `Packed`, a message given by its arguments;
 - `records`: the simulator's records and commands (labels, drops, links, counters, ...);
-- `relay_wire`, `lagsum_wire`: the relay and lagsum rules' parts, batches and assembly;
+- the relay and lagsum rules' parts, batches and assembly: their folders' `wire`;
 - `enums`: the dialect's enums as Python enums.
 
 Every public name of those modules stays importable from here (`__all__` below lists
@@ -57,9 +57,8 @@ import struct
 from collections.abc import Callable
 from typing import Any
 
-from fleettrack.core.rules.relay import RelayMessage
 from fleettrack.core.types import Contribution, Estimate
-from fleettrack.mavlink import framing, lagsum_wire, signing
+from fleettrack.mavlink import framing, signing
 from fleettrack.mavlink.counters import COUNTER_NAMES, CodecCounters
 from fleettrack.mavlink.enums import (
     FOLLOW_TARGET_CAP_ACCEL,
@@ -133,12 +132,6 @@ from fleettrack.mavlink.records import (
     scenario_digest_of,
     sync_msg,
 )
-from fleettrack.mavlink.relay_wire import (
-    RelayAssembler,
-    batch,
-    relay_from_parts,
-    relay_payloads,
-)
 from fleettrack.mavlink.signing import (
     KEY_LEN,
     SIGNING_EPOCH_UNIX_S,
@@ -154,6 +147,14 @@ from fleettrack.mavlink.values import (
     SetpointLimits,
     s_to_usec,
     usec_to_s,
+)
+from fleettrack.rules.lagsum import wire as lagsum_wire
+from fleettrack.rules.relay.core import RelayMessage
+from fleettrack.rules.relay.wire import (
+    RelayAssembler,
+    batch,
+    relay_from_parts,
+    relay_payloads,
 )
 
 logger = logging.getLogger(__name__)
