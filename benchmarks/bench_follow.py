@@ -55,6 +55,12 @@ LEAD_SYSID = 100
 OWN_SYSID = 1
 
 
+Q_J = 1e-3
+"""The constant-acceleration feed's white-jerk PSD (m^2/s^5), one value for every run."""
+FEEDS = ("fused", "fused_ca", "raw")
+"""The vehicles of a run: the CV estimate, the constant-acceleration one, the raw beacon."""
+
+
 @dataclass(frozen=True, slots=True)
 class Result:
     rms_m: float
@@ -62,6 +68,12 @@ class Result:
     resets: int
     estimate_rms_m: float
     """The FOLLOW_TARGET positions' own error RMS (what the vehicle cannot do better than)."""
+    velocity_rms_m: float = 0.0
+    """The FOLLOW_TARGET velocities' error RMS (m/s; the raw beacon sends none: 0)."""
+    shaped_rms_m: float = 0.0
+    """AP_Follow's shaped estimate against the true target (the estimate + the shaping)."""
+    loop_rms_m: float = 0.0
+    """The vehicle against the shaped estimate plus the slot (its position loop)."""
 
 
 def truth(t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -83,63 +95,92 @@ def _follower(offset_en: tuple[float, float], start: np.ndarray) -> Vehicle:
     return v
 
 
+def _filter(model: models.MotionModel, p0: np.ndarray, sigma_m: float) -> TrackFilter:
+    """The fleet's estimate as its centralized twin, started at the first position."""
+    extra = [1.0, 1.0] if model.order >= 3 else []
+    x0 = np.zeros(2 * model.order)
+    x0[:2] = p0
+    return TrackFilter(model, x0, np.diag([sigma_m**2, sigma_m**2, 25.0, 25.0, *extra]), 0.0)
+
+
+def _fix_of(kf: TrackFilter, t: float) -> Fix:
+    """What `--guidance follow` sends (`companion.guidance.follow_target_of`), as read."""
+    x = kf.x
+    acc = (float(x[4]), float(x[5]), 0.0) if kf.model.order >= 3 else (0.0, 0.0, 0.0)
+    return Fix(t, (float(x[0]), float(x[1]), 0.0), (float(x[2]), float(x[3]), 0.0), acc)
+
+
 def run(duration_s: float = 300.0, seed: int = 1, n: int = 8, sigma_m: float = 3.0,
         dropout: float = 0.3, q_a: float = 0.05, radius_m: float = 30.0,
-        settle_s: float = 30.0) -> dict[str, Result]:
-    """One run: the fused feed's and the raw beacon's slot errors, same observations."""
+        settle_s: float = 30.0, q_j: float = Q_J) -> dict[str, Result]:
+    """One run: each feed's slot error and where it comes from, same observations."""
     rng = np.random.default_rng(seed)
-    offset = Formation(n, radius_m).slot_offset(1)
+    offset = np.array(Formation(n, radius_m).slot_offset(1))
     p0, v0 = truth(0.0)
-    fused, raw = _follower(offset, p0), _follower(offset, p0)
-    model = models.ConstantVelocity(q_a)
-    kf = TrackFilter(model, np.array([p0[0], p0[1], 0.0, 0.0]),
-                     np.diag([sigma_m**2, sigma_m**2, 25.0, 25.0]), 0.0)
+    vehicles = {name: _follower((float(offset[0]), float(offset[1])), p0) for name in FEEDS}
+    filters = {"fused": _filter(models.ConstantVelocity(q_a), p0, sigma_m),
+               "fused_ca": _filter(models.ConstantAcceleration(q_j), p0, sigma_m)}
     R = np.eye(2) * sigma_m**2
-    errors: dict[str, list[float]] = {"fused": [], "raw": []}
-    sent: dict[str, list[float]] = {"fused": [], "raw": []}
+    keys = ("slot", "sent", "vel", "shaped", "loop")
+    err: dict[str, dict[str, list[float]]] = {name: {k: [] for k in keys} for name in FEEDS}
     steps = int(round(duration_s / DT_S))
     per_obs = int(round(1.0 / DT_S))
     gaps = gaps_in(duration_s)
-    assert fused.follow is not None and raw.follow is not None
-    fused_f, raw_f = fused.follow, raw.follow
+    follow = {name: vehicle.follow for name, vehicle in vehicles.items()}
+    raw_f = follow["raw"]
+    assert raw_f is not None
     for k in range(1, steps + 1):
         t = k * DT_S
-        p, _ = truth(t)
+        p, v = truth(t)
         # the vehicles fly to t on what they were sent at t - DT_S (the lockstep's step)
-        for vehicle, name in ((fused, "fused"), (raw, "raw")):
+        for name, vehicle in vehicles.items():
             h = DT_S / SUBSTEPS
             for j in range(1, SUBSTEPS + 1):
                 vehicle.step(h, t - DT_S + j * h)
-            if t >= settle_s:
-                slot = p + np.array(offset)
-                errors[name].append(float(np.hypot(*(np.array(vehicle.position_m[:2]) - slot))))
-        kf.predict_to(t)
+            f = follow[name]
+            if t >= settle_s and f is not None and f.shaped is not None:
+                at = np.array(vehicle.position_m[:2])
+                shaped = np.array(f.shaped[0][:2])
+                err[name]["slot"].append(float(np.hypot(*(at - p - offset))))
+                err[name]["shaped"].append(float(np.hypot(*(shaped - p))))
+                err[name]["loop"].append(float(np.hypot(*(at - shaped - offset))))
+        for kf in filters.values():
+            kf.predict_to(t)
         if k % per_obs == 0:
             in_gap = any(g <= t < g + GAP_LEN_S for g in gaps)
             zs = [p + rng.normal(0.0, sigma_m, 2) for _ in range(n)]
             kept = [z for z, drop in zip(zs, rng.random(n) < dropout, strict=True)
                     if not drop and not in_gap]
             for z in kept:
-                kf.update(z, R)
+                for kf in filters.values():
+                    kf.update(z, R)
             if kept:  # follower 1's beacon: the first observation that came through
                 z = kept[0]
                 raw_f.on_fix(LEAD_SYSID, Fix(t, (float(z[0]), float(z[1]), 0.0)), t)
-        x = kf.x
-        if t >= settle_s:
-            sent["fused"].append(float(np.hypot(x[0] - p[0], x[1] - p[1])))
-            if raw_f.fix is not None and raw_f.fix.t_s == t:
-                sent["raw"].append(float(np.hypot(raw_f.fix.position_m[0] - p[0],
-                                                  raw_f.fix.position_m[1] - p[1])))
-        fused_f.on_fix(LEAD_SYSID, Fix(t, (float(x[0]), float(x[1]), 0.0),
-                                      (float(x[2]), float(x[3]), 0.0)), t)
+        if t >= settle_s and raw_f.fix is not None and raw_f.fix.t_s == t:
+            err["raw"]["sent"].append(float(np.hypot(raw_f.fix.position_m[0] - p[0],
+                                                     raw_f.fix.position_m[1] - p[1])))
+        for name, kf in filters.items():
+            x = kf.x
+            if t >= settle_s:
+                err[name]["sent"].append(float(np.hypot(x[0] - p[0], x[1] - p[1])))
+                err[name]["vel"].append(float(np.hypot(x[2] - v[0], x[3] - v[1])))
+            f = follow[name]
+            assert f is not None
+            f.on_fix(LEAD_SYSID, _fix_of(kf, t), t)
     out = {}
-    for name, vehicle in (("fused", fused), ("raw", raw)):
-        e = np.array(errors[name])
-        assert vehicle.follow is not None
-        out[name] = Result(float(np.sqrt(np.mean(e**2))), float(np.percentile(e, 95)),
-                           vehicle.follow.resets,
-                           float(np.sqrt(np.mean(np.square(sent[name])))))
+    for name in FEEDS:
+        e = err[name]
+        f = follow[name]
+        assert f is not None
+        out[name] = Result(_rms(e["slot"]), float(np.percentile(e["slot"], 95)), f.resets,
+                           _rms(e["sent"]), _rms(e["vel"]), _rms(e["shaped"]),
+                           _rms(e["loop"]))
     return out
+
+
+def _rms(values: list[float]) -> float:
+    return float(np.sqrt(np.mean(np.square(values)))) if values else 0.0
 
 
 def gaps_in(duration_s: float) -> tuple[float, ...]:
@@ -155,24 +196,31 @@ def main() -> None:
     ap.add_argument("--followers", type=int, default=8)
     ap.add_argument("--sigma", type=float, default=3.0, metavar="M")
     ap.add_argument("--json", default=None, metavar="PATH")
+    ap.add_argument("--q-j", type=float, default=Q_J, metavar="PSD",
+                    help=f"the constant-acceleration feed's jerk PSD (default {Q_J})")
     a = ap.parse_args()
     rows = []
     for seed in range(1, a.seeds + 1):
-        r = run(a.duration, seed, a.followers, a.sigma)
+        r = run(a.duration, seed, a.followers, a.sigma, q_j=a.q_j)
         rows.append({k: dataclasses.asdict(v) for k, v in r.items()})
-        f, w = r["fused"], r["raw"]
-        print(f"seed {seed}: fused RMS {f.rms_m:.2f} m (p95 {f.p95_m:.2f}, resets {f.resets},"
-              f" estimate sent {f.estimate_rms_m:.2f}) | raw RMS {w.rms_m:.2f} m"
-              f" (p95 {w.p95_m:.2f}, resets {w.resets}, beacon {w.estimate_rms_m:.2f})")
-    for name in ("fused", "raw"):
+        print(f"seed {seed}: " + " | ".join(
+            f"{name} RMS {x.rms_m:.2f} m (p95 {x.p95_m:.2f}, resets {x.resets}, sent"
+            f" {x.estimate_rms_m:.2f} m {x.velocity_rms_m:.2f} m/s, shaped"
+            f" {x.shaped_rms_m:.2f}, loop {x.loop_rms_m:.2f})" for name, x in r.items()))
+    for name in FEEDS:
         rms = [row[name]["rms_m"] for row in rows]
         resets = sum(row[name]["resets"] for row in rows)
+        parts = {k: np.mean([row[name][k] for row in rows])
+                 for k in ("estimate_rms_m", "velocity_rms_m", "shaped_rms_m", "loop_rms_m")}
         print(f"{name}: slot error RMS mean {np.mean(rms):.2f} m, worst {max(rms):.2f} m;"
-              f" resets {resets} in {len(rows)} runs")
-    fused_worst = max(row["fused"]["rms_m"] for row in rows)
-    fused_resets = sum(row["fused"]["resets"] for row in rows)
-    print(f"goal slot error RMS <= 1.5 m: {'met' if fused_worst <= 1.5 else 'NOT met'};"
-          f" no reset across 3 s gaps: {'met' if fused_resets == 0 else 'NOT met'}")
+              f" resets {resets} in {len(rows)} runs; sent position"
+              f" {parts['estimate_rms_m']:.2f} m, velocity {parts['velocity_rms_m']:.2f} m/s;"
+              f" shaped {parts['shaped_rms_m']:.2f} m; position loop {parts['loop_rms_m']:.2f} m")
+    for name in ("fused", "fused_ca"):
+        worst = max(row[name]["rms_m"] for row in rows)
+        resets = sum(row[name]["resets"] for row in rows)
+        print(f"{name}: goal slot error RMS <= 1.5 m: {'met' if worst <= 1.5 else 'NOT met'};"
+              f" no reset across 3 s gaps: {'met' if resets == 0 else 'NOT met'}")
     if a.json:
         Path(a.json).write_text(json.dumps({"args": vars(a), "runs": rows}, indent=2))
 

@@ -101,6 +101,45 @@ class ConstantVelocity:
 
 
 @dataclass(frozen=True, slots=True)
+class ConstantAcceleration:
+    """Nearly-constant-acceleration model with white jerk of PSD `q_j` (m^2/s^5).
+
+    The state per axis is position, velocity and acceleration, so the full state is
+    `[x, y, vx, vy, ax, ay]`. A turning target (a constant centripetal acceleration)
+    is followed without the lag a CV model has there, and the estimate carries an
+    acceleration that FOLLOW_TARGET can send (`companion.guidance`). Scenarios do not
+    name it yet and the batch engine has no closed form for it: it is the follow
+    bench's estimator (benchmarks/bench_follow.py, docs/follow-mode.md).
+    """
+
+    q_j: float
+
+    def __post_init__(self) -> None:
+        if not self.q_j >= 0:
+            raise ValueError(f"q_j must be >= 0, got {self.q_j}")
+
+    @property
+    def order(self) -> int:
+        return 3
+
+    def F1(self, dt: float) -> FloatArray:
+        return np.array([[1.0, dt, dt * dt / 2.0], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+
+    def Q1(self, dt: float) -> FloatArray:
+        # Discretised continuous white-noise jerk (van Loan, exact).
+        unit = np.array([[dt**5 / 20.0, dt**4 / 8.0, dt**3 / 6.0],
+                         [dt**4 / 8.0, dt**3 / 3.0, dt**2 / 2.0],
+                         [dt**3 / 6.0, dt**2 / 2.0, dt]], dtype=np.float64)
+        return self.q_j * unit
+
+    def u1(self, dt: float) -> FloatArray:
+        return np.zeros((AXES, 3))
+
+    def adaptation(self, x0: FloatArray, P0: FloatArray) -> ModeProbabilities | None:
+        return None
+
+
+@dataclass(frozen=True, slots=True)
 class PaperLTI:
     """The seed paper's model: x(k+1) = (1 - gamma) x(k) + b dt + w(k), w ~ N(0, q I).
 
