@@ -55,7 +55,7 @@ LEAD_SYSID = 100
 OWN_SYSID = 1
 
 
-Q_J = 1e-3
+Q_J = 5e-4
 """The constant-acceleration feed's white-jerk PSD (m^2/s^5), one value for every run."""
 FEEDS = ("fused", "fused_ca", "raw")
 """The vehicles of a run: the CV estimate, the constant-acceleration one, the raw beacon."""

@@ -26,7 +26,7 @@ from companion.bringup import Bringup, BringupConfig, ParamSet, Phase, standard_
 from companion.config import config_from_args
 from companion.guidance import FollowGuidance, follow_target_of, guidance_of
 from companion.messages import bringup_msg
-from fleettrack.core.models import ConstantVelocity
+from fleettrack.core.models import ConstantAcceleration, ConstantVelocity
 from fleettrack.core.types import FINAL_STAGE, Estimate
 from fleettrack.launcher import free_base_port
 from fleettrack.mavlink import codec as mc
@@ -219,6 +219,16 @@ def test_the_estimate_goes_out_as_follow_target_with_its_bits_covariance_and_tim
     assert (e, n, up) == pytest.approx((10.0, 20.0, 0.0), abs=0.02)
 
 
+def test_an_estimate_with_an_acceleration_sends_it_with_its_bit() -> None:
+    x = np.array([10.0, 20.0, 1.5, -2.0, 0.25, -0.5])  # ENU, derivative-major
+    msg = follow_target_of(Estimate(1, 12.3, FINAL_STAGE, x, np.eye(6)),
+                           ConstantAcceleration(1e-3), 0.1, HOME)
+    got = mc.Codec(1, 1).decode(mc.Codec(ids.TARGET_SYSTEM, ids.COMPANION_COMPONENT)
+                                .encode(msg))[0]
+    assert got.est_capabilities == POS | VEL | ACC
+    assert list(got.acc) == pytest.approx([-0.5, 0.25, 0.0])  # north, east, down
+
+
 def test_follow_guidance_refuses_what_it_cannot_fly_in_one_line() -> None:
     args: dict[str, Any] = dict(uav=1, altitude_m=20.0, home=HOME, global_setpoints=False,
                                 offset_en_m=(30.0, 0.0), source_system=100,
@@ -255,6 +265,20 @@ def test_following_the_fused_estimate_holds_the_slot_and_never_resets() -> None:
     r = run(duration_s=120.0, seed=1, sigma_m=1.5)
     assert r["fused"].rms_m <= 1.5 and r["fused"].resets == 0, r
     assert r["raw"].resets >= 1 and r["raw"].rms_m > 3 * r["fused"].rms_m, r
+
+
+def test_the_shaping_passes_the_cv_estimates_velocity_error_and_ca_cuts_it() -> None:
+    """At the paper's sensor noise (3 m) the CV feed's slot error grows in AP_Follow's
+    shaping, not in the vehicle's position loop, and the constant-acceleration feed of the
+    same observations, same run, flies the slot closer."""
+    sys.path.insert(0, str(ROOT))
+    from benchmarks.bench_follow import run
+
+    r = run(duration_s=120.0, seed=1, sigma_m=3.0)
+    cv, ca = r["fused"], r["fused_ca"]
+    assert cv.loop_rms_m < 0.3 and cv.shaped_rms_m > 1.3 * cv.estimate_rms_m, r
+    assert ca.velocity_rms_m < 0.7 * cv.velocity_rms_m, r
+    assert ca.rms_m < 0.8 * cv.rms_m and ca.resets == 0, r
 
 
 # -- live -------------------------------------------------------------------------------------

@@ -107,11 +107,25 @@ def test_velocity_of() -> None:
     assert vx == pytest.approx(8.0 - 0.001 * 1000.0 / 0.1)
 
 
+@pytest.mark.parametrize("dt", [0.1, 0.37, 1.0, 4.0])
+def test_ca_F_Q_equal_van_loan(dt: float) -> None:
+    """White jerk: position, velocity and acceleration per axis, derivative-major."""
+    q_j = 0.3
+    A = np.zeros((6, 6))
+    A[0, 2] = A[1, 3] = A[2, 4] = A[3, 5] = 1.0
+    F_ref, Q_ref = van_loan(A, np.diag([0.0, 0.0, 0.0, 0.0, q_j, q_j]), dt)
+    model = models.ConstantAcceleration(q_j)
+    np.testing.assert_allclose(models.F(model, dt), F_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(models.Q(model, dt), Q_ref, rtol=1e-9, atol=1e-15)
+    assert model.order == 3 and models.velocity_of(model, np.arange(6.0), dt) == (2.0, 3.0)
+
+
 @pytest.mark.parametrize(
     "build",
     [
         lambda: models.ConstantVelocity(-1.0),
         lambda: models.ConstantVelocity(float("nan")),
+        lambda: models.ConstantAcceleration(-1.0),
         lambda: models.PaperLTI(0.0, (1.0, 1.0), 0.1, 0.1),
         lambda: models.PaperLTI(1.0, (1.0, 1.0), 0.1, 0.1),
         lambda: models.PaperLTI(0.1, (1.0, 1.0), -0.1, 0.1),
