@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_follow.py                 # 300 s, seeds 1..5
     .venv/bin/python benchmarks/bench_follow.py --duration 120 --seeds 3 --json F.json
 
-One run, two simulated ArduCopters in FOLLOW (`fleettrack.sim.vehicle`, AP_Follow's
+One run, three simulated ArduCopters in FOLLOW (`fleettrack.sim.vehicle`, AP_Follow's
 estimate in `fleettrack.sim.follow`), each given its formation slot as FOLL_OFS_* and
 the same observations of the same target:
 
@@ -12,6 +12,9 @@ the same observations of the same target:
   fleet's, taken here as its centralized twin (every follower's observations in one
   filter, the reference the fused estimates match: docs/performance.md), with the
   scenario's constant-velocity model.
+- **fused_ca**: the same from a constant-acceleration estimate (`q_j` = `Q_J`) of the
+  same observations, its acceleration sent too (`companion.guidance` sends one for a
+  model that has it).
 - **raw**: FOLLOW_TARGET built straight from each 1 Hz observation, position bit only,
   as a beacon app (MAVSDK's FollowMe) sends it.
 
@@ -20,8 +23,10 @@ the N followers observes it once a second with `sigma` m noise, each observation
 with probability 30 % (seeded), and every follower's observations are cut for 3 s at
 fixed times (`GAPS_S`), so the raw beacon has gaps of 3 s and more. Figures: the slot
 error RMS (vehicle against true target + slot, horizontal, after `settle` s), its 95th
-percentile, and how many times AP_Follow's estimate was lost and reset. Goal: the fused
-slot error RMS <= 1.5 m and no reset.
+percentile, and how many times AP_Follow's estimate was lost and reset; and where the
+error comes from: the FOLLOW_TARGET's own position and velocity errors, AP_Follow's
+shaped estimate against the target, and the vehicle against the shaped estimate plus the
+slot (its position loop). Goal: the fused slot error RMS <= 1.5 m and no reset.
 """
 
 from __future__ import annotations

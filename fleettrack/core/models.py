@@ -2,8 +2,8 @@
 
 Every model moves east and north independently with the same per-axis dynamics, so each
 is defined by a per-axis block (`F1`, `Q1`, `u1`) and the full matrices are built from
-it. The full state is ordered by derivative: CV `[x, y, vx, vy]`, LTI `[x, y]`; position
-is always the first two entries.
+it. The full state is ordered by derivative: CV `[x, y, vx, vy]`, CA `[x, y, vx, vy, ax,
+ay]`, LTI `[x, y]`; position is always the first two entries.
 
 Time is an argument: every matrix is a function of the step `dt`.
 
