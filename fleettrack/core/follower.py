@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from fleettrack.core import fusion, models, rules
-from fleettrack.core.admission import NeighbourAdmission, inconsistent
+from fleettrack.core.admission import NeighbourAdmission, inconsistent, outvoted
 from fleettrack.core.fdi import (
     SENSOR_TESTS,
     TIME_EPS_S,
@@ -165,6 +165,9 @@ class _Round:
     stage: int
     inbox: dict[int, dict[int, Message]] = field(default_factory=dict)
     state: Any = None  # the fusion rule's round state (immutable: see `rules`)
+    # the consistency gate's doubts: stage -> neighbour -> (its message, why), judged
+    # when the stage is advanced (`Follower._judge`)
+    doubted: dict[int, dict[int, tuple[Message, str]]] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)
@@ -179,6 +182,7 @@ class RoundCheckpoint:
     x: FloatArray
     P: FloatArray
     final: Estimate | None
+    doubted: dict[int, dict[int, tuple[Message, str]]] = field(default_factory=dict)
 
 
 _NOTHING: dict[int, Message] = {}
@@ -205,6 +209,7 @@ class Follower:
         self.sensor_test = SENSOR_TESTS[fdi.sensor_test](fdi, config.neighbours)
         self.admission = NeighbourAdmission(config.uav, config.neighbours, config.dt_s)
         self._gate = fdi.neighbour_gate  # the consistency test's threshold (None: off)
+        self._outvoted = False  # the gate's vote of this step's first round went against us
         self._pending_isolation: bool | None = None  # decided in a round, applied next step
         self.lost_test = WindowedChiSquare(fdi.window, fdi.thresholds(fdi.lost_alpha),
                                            fdi.min_samples)
@@ -370,7 +375,13 @@ class Follower:
             f = self.filter
             reason = inconsistent(estimate, f.t_s, f.x, f.P, self.config.model,
                                   self.config.dt_s, self._gate)
-            if reason is not None:
+            rnd = self._round
+            if reason is not None and rnd is not None and not (
+                    isinstance(estimate, Estimate) and estimate.is_final) and abs(
+                    estimate.t_s - rnd.t_s) <= TIME_EPS_S and estimate.stage >= rnd.stage:
+                rnd.doubted.setdefault(estimate.stage, {})[j] = (estimate, reason)
+                return  # judged with the stage's other messages (`_judge`)
+            if reason is not None and not self._outvoted:
                 self.admission.refuse(j, f.t_s, reason)
                 self.counters.messages_inconsistent += 1
                 return
@@ -396,8 +407,9 @@ class Follower:
         if rnd is None:
             return True
         got = rnd.inbox.get(rnd.stage, _NOTHING)
+        doubted = rnd.doubted.get(rnd.stage, _NOTHING)
         for j, det in self.cn.items():  # noqa: SIM110 - expected(), without building it
-            if j not in got and not det.active and j in self._in_force:
+            if j not in got and j not in doubted and not det.active and j in self._in_force:
                 return False
         return True
 
@@ -407,6 +419,11 @@ class Follower:
         if rnd is None:
             raise RuntimeError("advance outside a step")
         got = rnd.inbox.pop(rnd.stage, {})
+        doubted = rnd.doubted.pop(rnd.stage, None)
+        if doubted is not None:
+            self._judge(rnd.stage, got, doubted)
+        elif rnd.stage == 0:
+            self._outvoted = False
         neighbours = [got[j] for j in self._neighbours if j in got and j in self._in_force]
         self.counters.messages_wrong_step += sum(
             abs(m.t_s - rnd.t_s) > TIME_EPS_S for m in neighbours)
@@ -442,7 +459,8 @@ class Follower:
             raise RuntimeError("checkpoint outside a step")
         return RoundCheckpoint(rnd, rnd.stage, rnd.state, self._carry,
                                {s: dict(d) for s, d in rnd.inbox.items()},
-                               self.filter.kf.x, self.filter.kf.P, self.final)
+                               self.filter.kf.x, self.filter.kf.P, self.final,
+                               {s: dict(d) for s, d in rnd.doubted.items()})
 
     def restore(self, ckpt: RoundCheckpoint, keep: Collection[int]) -> None:
         """Back to `ckpt`, with only the messages from `keep` in that round's inbox."""
@@ -451,10 +469,32 @@ class Follower:
         rnd.inbox = {s: dict(d) for s, d in ckpt.inbox.items()}
         got = rnd.inbox.get(ckpt.stage, {})
         rnd.inbox[ckpt.stage] = {j: e for j, e in got.items() if j in keep}
+        rnd.doubted = {s: dict(d) for s, d in ckpt.doubted.items()}
+        doubted = rnd.doubted.get(ckpt.stage, {})
+        rnd.doubted[ckpt.stage] = {j: e for j, e in doubted.items() if j in keep}
         self.filter.kf.x, self.filter.kf.P, self.final = ckpt.x, ckpt.P, ckpt.final
         self._round = rnd
 
     # -- internals --------------------------------------------------------------
+
+    def _judge(self, stage: int, got: dict[int, Message],
+               doubted: dict[int, tuple[Message, str]]) -> None:
+        """The gate's doubts on a stage's messages, judged with the stage's others: the
+        first round's vote (`admission.outvoted`) decides for the whole step. A doubt
+        refused is counted against its sender; one let through joins `got`."""
+        if stage == 0:
+            against = sum(1 for j in doubted if j in self._in_force and j not in got)
+            agree = sum(1 for j in got if j in self._in_force)
+            self._outvoted = outvoted(against, agree)
+        t_s = self.filter.t_s
+        for j, (msg, reason) in doubted.items():
+            if self._outvoted:
+                self.counters.messages_in += 1
+                self.cn[j].heard(msg.t_s)
+                got.setdefault(j, msg)
+            else:
+                self.admission.refuse(j, t_s, reason)
+                self.counters.messages_inconsistent += 1
 
     def _finish(self, x: FloatArray, P: FloatArray) -> Estimate:
         assert self._round is not None

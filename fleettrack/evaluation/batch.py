@@ -190,7 +190,7 @@ def run_batch(world: World, record: bool = False,
         if claim is not None:
             lx, lP = own_posterior(ops, x, P, z, use, var_n if claim == "var_n" else var)
             gate.own(lx, lP)
-            gate.check(0, lx[0], lP[0] * N if claim == "var_n" else lP[0])
+            gate.check(0, lx[0], lP[0] * N if claim == "var_n" else lP[0], vote=True)
 
     force = _InForce(sides, slot_ok) if in_range is not None else None
     radio = _Radio(sc, nbl, sides, R) if sc.radio is not None else None

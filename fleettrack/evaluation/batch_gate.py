@@ -3,7 +3,9 @@
 It computes what a follower's `receive` does with `fdi.neighbour_gate_alpha` set, on the
 engine's arrays: a neighbour's message whose estimate cannot be of the target the own
 estimate tracks (`admission.inconsistent`: the position difference's chi-square statistic
-against the sum of the two covariances, over the gate's threshold) is refused as a lost
+against the sum of the two covariances, over the gate's threshold) is doubted; unless the
+step's first-round vote went against the follower (`admission.outvoted`: it doubted more
+of the neighbours it heard than not), a doubted message is refused as a lost
 link is (not fused, not heard for the CN timeout, not kept as the neighbour's final) and
 its sender is flagged at the follower's next step, cleared once `CLEAR_AFTER_S` passed
 without a refusal (`NeighbourAdmission.verdicts`). The follower asks only while its own
@@ -51,6 +53,7 @@ class BatchGate:
         self.last = np.full((D, R, N), -np.inf)  # the step time of the last refusal
         self.refused = np.zeros((R, N), dtype=np.int64)  # messages refused per receiver
         self.trusted = np.ones((R, N), dtype=bool)
+        self.outvoted = np.zeros((R, N), dtype=bool)  # this step's vote (`admission.outvoted`)
         self._own: tuple[np.ndarray, np.ndarray] | None = None
         self._link = np.empty(0, dtype=bool)
         self._linkf = np.empty(0)
@@ -74,16 +77,25 @@ class BatchGate:
         """The receivers' own estimate (their filter's state while the messages arrive)."""
         self._own = (x[0], P[0])
 
-    def check(self, stage: int, cx: np.ndarray, cP: np.ndarray) -> None:
+    def check(self, stage: int, cx: np.ndarray, cP: np.ndarray, vote: bool = False) -> None:
         """Stage `stage`'s messages claim position `cx` with variance `cP` (A, R, N, by
-        sender): refuse, on each link that delivered, those beyond the threshold."""
+        sender): refuse, on each link that delivered, those beyond the threshold, unless
+        the step's vote went against the receiver; `vote` for the first round's messages,
+        whose doubts are that vote."""
         assert self._own is not None
         ox, oP = self._own
         link = self._link[stage]
+        doubts = []
         for side, src in enumerate(self.sides):
             d = np.take(cx, src, axis=-1) - ox
             stat = d * d / (oP + np.take(cP, src, axis=-1))
-            bad = link[side] & self.trusted & (stat[0] + stat[1] > self.threshold)
+            doubts.append(link[side] & self.trusted & (stat[0] + stat[1] > self.threshold))
+        if vote:  # more doubted than not, among those heard
+            against = np.sum(doubts, axis=0)
+            agree = np.sum([link[side] & ~doubt for side, doubt in enumerate(doubts)], axis=0)
+            self.outvoted = against > agree
+        for side, doubt in enumerate(doubts):
+            bad = doubt & ~self.outvoted
             if not bad.any():
                 continue
             link[side] &= ~bad
