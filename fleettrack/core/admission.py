@@ -18,9 +18,9 @@ follower also asks whether a neighbour's estimate can be the same target as its 
 upper bound of the difference's covariance whatever the two estimates share), tested at
 chi-square level 1 - alpha. The follower asks only while its own estimate is trusted:
 its sensor not isolated, its track not lost. Its doubts are put to a vote (`outvoted`):
-when it disagrees with more of the neighbours it heard in a step's first round than agree
-with it, the suspect is its own estimate (a bias not yet isolated) and it refuses
-no one that step; otherwise the messages it doubts are refused and their senders flagged
+when it disagrees with more of the neighbours it heard in a round than agree with it,
+the suspect is its own estimate (a bias not yet isolated) and it refuses no one for the
+rest of the step, its neighbours' finals included; otherwise the messages it doubts are refused and their senders flagged
 as above.
 
 A sensor's own observations are held to one rule (`OneObservationPerInstant`, which the
@@ -134,11 +134,11 @@ def inconsistent(msg: Message, own_t_s: float, own_x: FloatArray, own_P: FloatAr
 
 def outvoted(against: int, agree: int) -> bool:
     """Whether a follower whose estimate is inconsistent with `against` of the neighbours
-    heard in a step's first round, and consistent with `agree`, is the suspect itself: it
-    disagrees with more of them than agree with it. Then it refuses no one that step (the
-    neighbours it doubts are more likely right than its own, biased, estimate); else it
-    refuses those it doubts, in that round, the later ones and the finals. On a ring, one
-    neighbour doubted while the other agrees is refused; both doubted, neither is."""
+    heard in a round, and consistent with `agree`, is the suspect itself: it disagrees
+    with more of them than agree with it. Then it refuses no one for the rest of the step
+    (the neighbours it doubts are more likely right than its own, biased, estimate); else
+    it refuses those it doubts. On a ring, one neighbour doubted while the other agrees is
+    refused; both doubted, neither is."""
     return against > agree
 
 

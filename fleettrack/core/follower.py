@@ -479,13 +479,13 @@ class Follower:
 
     def _judge(self, stage: int, got: dict[int, Message],
                doubted: dict[int, tuple[Message, str]]) -> None:
-        """The gate's doubts on a stage's messages, judged with the stage's others: the
-        first round's vote (`admission.outvoted`) decides for the whole step. A doubt
-        refused is counted against its sender; one let through joins `got`."""
-        if stage == 0:
-            against = sum(1 for j in doubted if j in self._in_force and j not in got)
-            agree = sum(1 for j in got if j in self._in_force)
-            self._outvoted = outvoted(against, agree)
+        """The gate's doubts on a round's messages, judged with the round's others: a
+        round's vote against us (`admission.outvoted`) holds for the rest of the step, its
+        finals included. A doubt refused is counted against its sender; one let through
+        joins `got`."""
+        against = sum(1 for j in doubted if j in self._in_force and j not in got)
+        agree = sum(1 for j in got if j in self._in_force)
+        self._outvoted = outvoted(against, agree) or (self._outvoted and stage > 0)
         t_s = self.filter.t_s
         for j, (msg, reason) in doubted.items():
             if self._outvoted:

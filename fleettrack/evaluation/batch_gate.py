@@ -4,8 +4,8 @@ It computes what a follower's `receive` does with `fdi.neighbour_gate_alpha` set
 engine's arrays: a neighbour's message whose estimate cannot be of the target the own
 estimate tracks (`admission.inconsistent`: the position difference's chi-square statistic
 against the sum of the two covariances, over the gate's threshold) is doubted; unless the
-step's first-round vote went against the follower (`admission.outvoted`: it doubted more
-of the neighbours it heard than not), a doubted message is refused as a lost
+vote of a round of the step went against the follower (`admission.outvoted`: it doubted
+more of the neighbours it heard than not), a doubted message is refused as a lost
 link is (not fused, not heard for the CN timeout, not kept as the neighbour's final) and
 its sender is flagged at the follower's next step, cleared once `CLEAR_AFTER_S` passed
 without a refusal (`NeighbourAdmission.verdicts`). The follower asks only while its own
@@ -80,8 +80,8 @@ class BatchGate:
     def check(self, stage: int, cx: np.ndarray, cP: np.ndarray, vote: bool = False) -> None:
         """Stage `stage`'s messages claim position `cx` with variance `cP` (A, R, N, by
         sender): refuse, on each link that delivered, those beyond the threshold, unless
-        the step's vote went against the receiver; `vote` for the first round's messages,
-        whose doubts are that vote."""
+        a vote of the step went against the receiver; `vote` for a round's messages (not
+        the finals), whose doubts are a vote."""
         assert self._own is not None
         ox, oP = self._own
         link = self._link[stage]
@@ -90,10 +90,10 @@ class BatchGate:
             d = np.take(cx, src, axis=-1) - ox
             stat = d * d / (oP + np.take(cP, src, axis=-1))
             doubts.append(link[side] & self.trusted & (stat[0] + stat[1] > self.threshold))
-        if vote:  # more doubted than not, among those heard
+        if vote:  # more doubted than not, among those heard: for the rest of the step
             against = np.sum(doubts, axis=0)
             agree = np.sum([link[side] & ~doubt for side, doubt in enumerate(doubts)], axis=0)
-            self.outvoted = against > agree
+            self.outvoted = (against > agree) | (self.outvoted & (stage > 0))
         for side, doubt in enumerate(doubts):
             bad = doubt & ~self.outvoted
             if not bad.any():
@@ -124,5 +124,5 @@ class LaterRoundsGated(al.Gather):
         self.calls += 1
         if side == 0 and stage > 0:
             C = self.ops.inv(tuple(a[self.o:]))
-            self.gate.check(stage, self.ops.matvec(C, tuple(a[:self.o]))[0], C[0])
+            self.gate.check(stage, self.ops.matvec(C, tuple(a[:self.o]))[0], C[0], vote=True)
         return super().gather(a, side, out)
