@@ -14,9 +14,11 @@ import dataclasses
 import numpy as np
 import pytest
 
+from fleettrack.core.admission import outvoted
 from fleettrack.core.follower import FusionConfig
 from fleettrack.core.types import FaultKind, Verdict, VerdictState
 from fleettrack.evaluation.batch import run_batch
+from fleettrack.evaluation.batch_gate import BatchGate
 from fleettrack.evaluation.reference import run_reference
 from fleettrack.scenario import Scenario, load_scenario
 from fleettrack.scenario.world import World, generate
@@ -115,3 +117,33 @@ def test_tight_gate_in_the_engine_equals_the_core_and_leaves_honest_runs_alone()
 def test_the_gate_off_flags_nothing() -> None:
     world = generate(scenario("paper", 10.0), 1, SEED)
     assert run_batch(world).gated is None
+
+
+@pytest.mark.parametrize(("against", "agree", "out"), [
+    (0, 0, False), (0, 2, False), (1, 1, False), (1, 2, False), (2, 1, True), (2, 0, True),
+    (1, 0, True), (3, 1, True), (2, 2, False)])
+def test_a_follower_outvoted_by_its_neighbours_suspects_itself(against, agree, out) -> None:
+    assert outvoted(against, agree) is out
+
+
+def test_the_gate_in_the_engine_equals_the_core_where_a_bias_goes_unisolated() -> None:
+    # gaps-bias: fixes at 1 Hz, UAV-2's bias takes seconds to isolate; the engine and the
+    # core agree on every refusal and flag, the vote included
+    sc = gated(scenario("gaps-bias", 70.0), 1e-6)
+    check_gate_against_reference(sc, runs=2)
+    # over more runs, the vote goes against the biased follower alone
+    world = generate(gated(load_scenario(SCENARIO_DIR / "gaps-bias.toml"), 1e-6), 40, 1)
+    calls: list[np.ndarray] = []
+    orig = BatchGate.check
+
+    def check(self: BatchGate, stage: int, cx: np.ndarray, cP: np.ndarray,
+              vote: bool = False) -> None:
+        orig(self, stage, cx, cP, vote)
+        calls.append(self.outvoted.copy())
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(BatchGate, "check", check)
+        run_batch(world)
+    votes = np.array(calls)
+    assert votes[:, :, 1].any()  # UAV-2, outvoted by both neighbours, refused no one
+    assert not votes[:, :, [0, 2, 3, 4, 5, 6, 7]].any()  # the others never were
