@@ -407,9 +407,10 @@ class Follower:
         if rnd is None:
             return True
         got = rnd.inbox.get(rnd.stage, _NOTHING)
-        doubted = rnd.doubted.get(rnd.stage, _NOTHING)
+        # (a doubted message does not complete a round: a forger in a neighbour's name
+        # would otherwise outvote the follower before the neighbour's own message is in)
         for j, det in self.cn.items():  # noqa: SIM110 - expected(), without building it
-            if j not in got and j not in doubted and not det.active and j in self._in_force:
+            if j not in got and not det.active and j in self._in_force:
                 return False
         return True
 
