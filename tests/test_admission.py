@@ -541,3 +541,57 @@ def test_one_observation_per_instant_refuses_a_contested_instant_whole():
     assert not g.take(0.2, (1.0, 2.0), (1.0, 1.0))  # a different variance differs too
     g.forget(0.15)
     assert not g.contested(0.1) and g.take(0.1, (5.0, 5.0), var) and g.contested(0.2)
+
+
+def _gated_ring(rng: np.random.Generator) -> list:
+    """Three followers on a ring with the gate on (CI, one round), ten honest steps in:
+    each follower's next step begun, its neighbours' first-round messages returned."""
+    from fleettrack.core.fdi import FdiConfig
+    from fleettrack.core.follower import Follower, FollowerConfig, FusionConfig
+    from fleettrack.core.models import ConstantVelocity
+    from tests.conftest import Scene, observe
+
+    fusion = FusionConfig(rule="ci", iterations=1)
+    fdi = FdiConfig(neighbour_gate_alpha=1e-6)
+    x0, P0 = np.array([0.0, 0.0, 8.0, 6.0]), np.diag([100.0, 100.0, 9.0, 9.0])
+    scene = Scene([Follower(FollowerConfig(uav=i, n=3, model=ConstantVelocity(0.01), dt_s=0.1,
+                                           fusion=fusion, fdi=fdi), x0, P0, 0.0)
+                   for i in (1, 2, 3)])
+    for k in range(1, 11):
+        scene.step(k * 0.1, {i: observe(rng, k * 0.1) for i in (1, 2, 3)})
+    t = 1.1
+    return [f.begin_step(t, observe(rng, t)).message for f in scene.followers] + [scene]
+
+
+def _far(m: Estimate) -> Estimate:
+    x = m.x.copy()
+    x[0] += 50.0
+    return dataclasses.replace(m, x=x, P=m.P / 10.0)
+
+
+def test_the_gate_refuses_a_neighbour_the_others_outvote():
+    _, m2, m3, scene = _gated_ring(np.random.default_rng(29))
+    f1 = scene.followers[0]
+    assert not m2.information and f1.counters.messages_inconsistent == 0
+    heard = f1.counters.messages_in
+    f1.receive(_far(m2))  # doubted: it does not complete the round
+    assert not f1.round_complete()
+    f1.receive(m3)
+    assert not f1.round_complete()  # 2's own message is still awaited
+    f1.advance()  # (its round timed out): 3 agrees, 2 does not: 2 is refused
+    assert f1.counters.messages_inconsistent == 1 and f1.counters.messages_in == heard + 1
+    assert f1.admission.rejected[2] == 1 and f1.admission.rejected[3] == 0
+
+
+def test_a_follower_that_disagrees_with_most_of_its_neighbours_refuses_no_one():
+    _, m2, m3, scene = _gated_ring(np.random.default_rng(29))
+    f1 = scene.followers[0]
+    heard = f1.counters.messages_in
+    f1.receive(_far(m2))
+    f1.receive(_far(m3))
+    assert f1.round_complete() is False
+    f1.advance()  # both doubted: the suspect is its own estimate
+    assert f1.counters.messages_inconsistent == 0 and f1.counters.messages_in == heard + 2
+    assert not any(f1.admission.rejected.values())
+    f1.receive(dataclasses.replace(_far(m2), stage=FINAL_STAGE))
+    assert f1.counters.messages_inconsistent == 0  # nor its neighbours' finals that step
