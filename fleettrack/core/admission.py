@@ -20,8 +20,9 @@ chi-square level 1 - alpha. The follower asks only while its own estimate is tru
 its sensor not isolated, its track not lost. Its doubts are put to a vote (`outvoted`):
 when it disagrees with more of the neighbours it heard in a round than agree with it,
 the suspect is its own estimate (a bias not yet isolated) and it refuses no one for the
-rest of the step, its neighbours' finals included; otherwise the messages it doubts are refused and their senders flagged
-as above.
+rest of the step, its neighbours' finals included; otherwise the messages it doubts are
+refused and their senders flagged as above. A doubted message does not complete a round
+(a forger in every neighbour's name would outvote the follower before their own came).
 
 A sensor's own observations are held to one rule (`OneObservationPerInstant`, which the
 companion applies): one instant, one observation; an instant with two different ones
