@@ -31,10 +31,12 @@ from one source is refused whole.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Collection, Iterable, Mapping
+from typing import Protocol
 
 import numpy as np
 
+from fleettrack.core.fdi import TIME_EPS_S
 from fleettrack.core.kalman import predict_state
 from fleettrack.core.limits import (
     ahead_max_s,
@@ -54,6 +56,17 @@ from fleettrack.core.types import (
     VerdictState,
     upper_triangle,
 )
+
+
+class RoundLike(Protocol):
+    """The round in progress, as the gate's vote sees it: its step time and stage."""
+
+    @property
+    def t_s(self) -> float: ...
+
+    @property
+    def stage(self) -> int: ...
+
 
 CLEAR_AFTER_S = 2.0
 """A flagged neighbour is cleared after this long without an implausible message."""
@@ -154,6 +167,11 @@ class NeighbourAdmission:
         self._last_rejected_s: dict[int, float] = {}
         self._new: dict[int, str] = {}  # rejected since the last step: neighbour -> reason
         self.last_reason: str | None = None
+        # the consistency gate's doubts on this step's rounds: stage -> sender -> (message,
+        # why), and whether a vote of the step went against the follower (`outvoted`)
+        self._doubted: dict[int, dict[int, tuple[Message, str]]] = {}
+        self._doubt_t_s = -1.0
+        self.outvoted = False
 
     def admit(self, msg: Message, t_step_s: float, started: bool = True) -> bool:
         """True if `msg` may be fused; else it is counted against its sender. Before the
@@ -169,6 +187,35 @@ class NeighbourAdmission:
             return True
         self.refuse(msg.uav, t_step_s, reason)
         return False
+
+    def doubt(self, msg: Message, reason: str, rnd: RoundLike | None) -> bool:
+        """Hold `msg`, which the consistency gate doubts (`reason`), for its round's vote
+        (`judge`): True if it is a message of the round `rnd` in progress, or of a later
+        stage of it; a final, or a message of another step, is judged on its own."""
+        if rnd is None or (isinstance(msg, Estimate) and msg.is_final) or (
+                abs(msg.t_s - rnd.t_s) > TIME_EPS_S or msg.stage < rnd.stage):
+            return False
+        if rnd.t_s != self._doubt_t_s:  # a new step: its rounds vote afresh
+            self._doubted.clear()
+            self._doubt_t_s = rnd.t_s
+        self._doubted.setdefault(msg.stage, {})[msg.uav] = (msg, reason)
+        return True
+
+    def judge(self, rnd: RoundLike, got: Mapping[int, Message],
+              in_force: Collection[int]) -> tuple[list[Message], int]:
+        """The vote of the round `rnd` on its doubted messages, against those it took
+        (`got`): the messages let through (the follower outvoted, `outvoted`, now or
+        earlier in the step) and how many were refused (each counted against its sender)."""
+        stage = rnd.stage
+        doubted = self._doubted.pop(stage, {}) if rnd.t_s == self._doubt_t_s else {}
+        against = sum(1 for j in doubted if j in in_force and j not in got)
+        agree = sum(1 for j in got if j in in_force)
+        self.outvoted = outvoted(against, agree) or (self.outvoted and stage > 0)
+        if self.outvoted:
+            return [m for m, _ in doubted.values()], 0
+        for j, (_, reason) in doubted.items():
+            self.refuse(j, self._doubt_t_s, reason)
+        return [], len(doubted)
 
     def refuse(self, j: int, t_step_s: float, reason: str) -> None:
         """Count a refused message against its sender `j`, who is flagged at the next step."""

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from fleettrack.core import fusion, models, rules
-from fleettrack.core.admission import NeighbourAdmission, inconsistent, outvoted
+from fleettrack.core.admission import NeighbourAdmission, inconsistent
 from fleettrack.core.fdi import (
     SENSOR_TESTS,
     TIME_EPS_S,
@@ -165,9 +165,6 @@ class _Round:
     stage: int
     inbox: dict[int, dict[int, Message]] = field(default_factory=dict)
     state: Any = None  # the fusion rule's round state (immutable: see `rules`)
-    # the consistency gate's doubts: stage -> neighbour -> (its message, why), judged
-    # when the stage is advanced (`Follower._judge`)
-    doubted: dict[int, dict[int, tuple[Message, str]]] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)
@@ -182,7 +179,6 @@ class RoundCheckpoint:
     x: FloatArray
     P: FloatArray
     final: Estimate | None
-    doubted: dict[int, dict[int, tuple[Message, str]]] = field(default_factory=dict)
 
 
 _NOTHING: dict[int, Message] = {}
@@ -209,7 +205,6 @@ class Follower:
         self.sensor_test = SENSOR_TESTS[fdi.sensor_test](fdi, config.neighbours)
         self.admission = NeighbourAdmission(config.uav, config.neighbours, config.dt_s)
         self._gate = fdi.neighbour_gate  # the consistency test's threshold (None: off)
-        self._outvoted = False  # the gate's vote of this step's first round went against us
         self._pending_isolation: bool | None = None  # decided in a round, applied next step
         self.lost_test = WindowedChiSquare(fdi.window, fdi.thresholds(fdi.lost_alpha),
                                            fdi.min_samples)
@@ -375,13 +370,9 @@ class Follower:
             f = self.filter
             reason = inconsistent(estimate, f.t_s, f.x, f.P, self.config.model,
                                   self.config.dt_s, self._gate)
-            rnd = self._round
-            if reason is not None and rnd is not None and not (
-                    isinstance(estimate, Estimate) and estimate.is_final) and abs(
-                    estimate.t_s - rnd.t_s) <= TIME_EPS_S and estimate.stage >= rnd.stage:
-                rnd.doubted.setdefault(estimate.stage, {})[j] = (estimate, reason)
-                return  # judged with the stage's other messages (`_judge`)
-            if reason is not None and not self._outvoted:
+            if reason is not None and self.admission.doubt(estimate, reason, self._round):
+                return  # put to the round's vote when it is advanced
+            if reason is not None and not self.admission.outvoted:
                 self.admission.refuse(j, f.t_s, reason)
                 self.counters.messages_inconsistent += 1
                 return
@@ -407,8 +398,6 @@ class Follower:
         if rnd is None:
             return True
         got = rnd.inbox.get(rnd.stage, _NOTHING)
-        # (a doubted message does not complete a round: a forger in a neighbour's name
-        # would otherwise outvote the follower before the neighbour's own message is in)
         for j, det in self.cn.items():  # noqa: SIM110 - expected(), without building it
             if j not in got and not det.active and j in self._in_force:
                 return False
@@ -420,11 +409,13 @@ class Follower:
         if rnd is None:
             raise RuntimeError("advance outside a step")
         got = rnd.inbox.pop(rnd.stage, {})
-        doubted = rnd.doubted.pop(rnd.stage, None)
-        if doubted is not None:
-            self._judge(rnd.stage, got, doubted)
-        elif rnd.stage == 0:
-            self._outvoted = False
+        if self._gate is not None:  # the gate's doubts on this round, put to its vote
+            through, refused = self.admission.judge(rnd, got, self._in_force)
+            self.counters.messages_inconsistent += refused
+            self.counters.messages_in += len(through)
+            for m in through:
+                self.cn[m.uav].heard(m.t_s)
+                got.setdefault(m.uav, m)
         neighbours = [got[j] for j in self._neighbours if j in got and j in self._in_force]
         self.counters.messages_wrong_step += sum(
             abs(m.t_s - rnd.t_s) > TIME_EPS_S for m in neighbours)
@@ -460,8 +451,7 @@ class Follower:
             raise RuntimeError("checkpoint outside a step")
         return RoundCheckpoint(rnd, rnd.stage, rnd.state, self._carry,
                                {s: dict(d) for s, d in rnd.inbox.items()},
-                               self.filter.kf.x, self.filter.kf.P, self.final,
-                               {s: dict(d) for s, d in rnd.doubted.items()})
+                               self.filter.kf.x, self.filter.kf.P, self.final)
 
     def restore(self, ckpt: RoundCheckpoint, keep: Collection[int]) -> None:
         """Back to `ckpt`, with only the messages from `keep` in that round's inbox."""
@@ -470,32 +460,10 @@ class Follower:
         rnd.inbox = {s: dict(d) for s, d in ckpt.inbox.items()}
         got = rnd.inbox.get(ckpt.stage, {})
         rnd.inbox[ckpt.stage] = {j: e for j, e in got.items() if j in keep}
-        rnd.doubted = {s: dict(d) for s, d in ckpt.doubted.items()}
-        doubted = rnd.doubted.get(ckpt.stage, {})
-        rnd.doubted[ckpt.stage] = {j: e for j, e in doubted.items() if j in keep}
         self.filter.kf.x, self.filter.kf.P, self.final = ckpt.x, ckpt.P, ckpt.final
         self._round = rnd
 
     # -- internals --------------------------------------------------------------
-
-    def _judge(self, stage: int, got: dict[int, Message],
-               doubted: dict[int, tuple[Message, str]]) -> None:
-        """The gate's doubts on a round's messages, judged with the round's others: a
-        round's vote against us (`admission.outvoted`) holds for the rest of the step, its
-        finals included. A doubt refused is counted against its sender; one let through
-        joins `got`."""
-        against = sum(1 for j in doubted if j in self._in_force and j not in got)
-        agree = sum(1 for j in got if j in self._in_force)
-        self._outvoted = outvoted(against, agree) or (self._outvoted and stage > 0)
-        t_s = self.filter.t_s
-        for j, (msg, reason) in doubted.items():
-            if self._outvoted:
-                self.counters.messages_in += 1
-                self.cn[j].heard(msg.t_s)
-                got.setdefault(j, msg)
-            else:
-                self.admission.refuse(j, t_s, reason)
-                self.counters.messages_inconsistent += 1
 
     def _finish(self, x: FloatArray, P: FloatArray) -> Estimate:
         assert self._round is not None
