@@ -36,7 +36,7 @@ from fleettrack.runtime import (  # noqa: E402
     startup_priority,
 )
 from fleettrack.scenario import ScenarioError, load_scenario, scenario_digest  # noqa: E402
-from fleettrack.scenario.spec import check_flight  # noqa: E402
+from fleettrack.scenario.checks import check_flight  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -140,6 +140,7 @@ def check_against_reference(sc: Scenario, runs: int = RUNS, seed: int = SEED,
     return batch
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("path", inner_loop(SHIPPED_SCENARIOS, {"paper"},
                                              key=lambda p: p.stem))
 def test_batch_equals_reference_on_shipped_scenarios(path: Path) -> None:
@@ -305,6 +306,7 @@ GRAPHS = {
 }
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("name", inner_loop(GRAPHS, {"ring-k2-icf", "relay-ring",
                                                      "lagsum-ring-k2"}))
 def test_batch_equals_reference_on_other_graphs(name: str) -> None:
@@ -318,7 +320,7 @@ def test_batch_equals_reference_on_other_graphs(name: str) -> None:
 def test_relay_batch_keeps_both_axes_apart_where_they_differ(monkeypatch) -> None:
     """The relay mirror keeps one axis's covariance when both axes are alike (always, with
     one sensor sigma); its two-axis path, forced here, is held to the core too."""
-    from fleettrack.evaluation import batch_rules
+    from fleettrack.rules.relay import batch as batch_rules
 
     init = batch_rules.RelayBatch.__init__
 
@@ -331,12 +333,13 @@ def test_relay_batch_keeps_both_axes_apart_where_they_differ(monkeypatch) -> Non
     check_against_reference(GRAPHS["relay-loss-that-ends"]())
 
 
+@pytest.mark.heavy
 def test_relay_batch_takes_every_path_to_the_known_sums(monkeypatch) -> None:
     """The relay mirror sums what each follower knows of a step as differences of prefix
     sums where each knows one run of followers (the same shifted run for every follower, or
     not), as a product with the mask where not, and per run where the runs' links differ:
     each path is taken in these cases, which are held to the core."""
-    from fleettrack.evaluation import batch_rules
+    from fleettrack.rules.relay import batch as batch_rules
 
     taken: set[str] = set()
     spans_of, known = batch_rules.RelayBatch._spans_of, batch_rules.RelayBatch._known
@@ -360,6 +363,7 @@ def test_relay_batch_takes_every_path_to_the_known_sums(monkeypatch) -> None:
     assert "per run" in taken
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("name", inner_loop(VARIANTS, {
     "paper-ci", "link-loss-icf", "sensor-zoo", "bias-lti-with-end", "adaptive-icf"}))
 def test_batch_equals_reference_on_variants(name: str) -> None:

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from fleettrack.core.follower import FusionConfig
-from fleettrack.core.rules.relay import max_delay
 from fleettrack.core.topology import TopologySpec
 from fleettrack.evaluation.reference import run_reference
+from fleettrack.rules.relay.core import max_delay
 from fleettrack.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
 from fleettrack.scenario.world import generate
 from tests.conftest import SCENARIO_DIR
@@ -29,6 +29,7 @@ def lagsum(n: int, spec: TopologySpec, rounds: int = 3, duration_s: float = 2.5,
                                radius_m=4.0 * n, fusion=FusionConfig(rule, rounds), **changes)
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize(("spec", "n", "rounds"), [
     (TopologySpec("ring"), 8, 3), (TopologySpec("ring"), 9, 1), (TopologySpec("ring"), 10, 2),
     (TopologySpec("ring-k", 2), 11, 1), (TopologySpec("ring-k", 2), 12, 2),
@@ -126,7 +127,7 @@ def test_lagsum_refuses_other_graphs_and_the_neighbour_sensor_test() -> None:
 def test_lagsum_flies() -> None:
     """The codec routes FLEET_LAGSUM (tests/test_lagsum_wire.py, tests/test_lagsum_live.py):
     a live fleet takes the rule."""
-    from fleettrack.scenario.spec import check_live
+    from fleettrack.scenario.checks import check_live
     check_live(parse_scenario({"fusion": {"rule": "lagsum"}}))
 
 

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from fleettrack.core.follower import FusionConfig
-from fleettrack.core.rules.relay import max_delay
 from fleettrack.core.topology import TopologySpec
 from fleettrack.evaluation.batch import run_batch
 from fleettrack.evaluation.reference import run_reference
+from fleettrack.rules.relay.core import max_delay
 from fleettrack.scenario import Scenario, ScenarioError, load_scenario, parse_scenario
 from fleettrack.scenario.spec import FaultSpec
 from fleettrack.scenario.world import World, generate
@@ -44,6 +44,7 @@ def filter_over(world: World, run: int, known: np.ndarray, k: int) -> tuple[np.n
     return kf.x.copy(), kf.P.copy()
 
 
+@pytest.mark.heavy
 def test_relay_on_a_complete_graph_is_the_centralized_filter() -> None:
     sc = relay(5, TopologySpec("complete"), rounds=1, faults=(
         FaultSpec("loc", (2,), 1.0, end_s=2.5), FaultSpec("intermittent", (4,), 0.5, p=0.5)))
@@ -98,6 +99,6 @@ def test_relay_refuses_the_neighbour_sensor_test() -> None:
 
 def test_fleet_processes_take_relay() -> None:
     """relay flies live (FLEET_RELAY, tests/test_relay_wire.py and test_relay_live.py)."""
-    from fleettrack.scenario.spec import check_live
+    from fleettrack.scenario.checks import check_live
     check_live(parse_scenario({"fusion": {"rule": "relay"}}))
     check_live(parse_scenario({}))

@@ -105,7 +105,11 @@ def simulate(scenario: Scenario, runs: int, seed: int, rule: FleetRule | None = 
             trackers = [Tracker(spec.tracker_config(first_id=(i + 1) * FOLLOWER_ID_SPAN))
                         for i in range(N)]
             centre = Tracker(spec.tracker_config(first_id=0)) if central else None
-            fusion = rule(scenario, trackers) if rule is not None else None
+            # The fleet's own trackers: a fusion that feeds its result back must not
+            # change the local figures.
+            fleet_trackers = [Tracker(spec.tracker_config(first_id=(i + 1) * FOLLOWER_ID_SPAN))
+                              for i in range(N)] if rule is not None else []
+            fusion = rule(scenario, fleet_trackers) if rule is not None else None
             local = [_Scorer(n_targets, c, p) for _ in range(N)]
             central_score = _Scorer(n_targets, c, p)
             fleet = [_Scorer(n_targets, c, p) for _ in range(N)]
@@ -121,6 +125,8 @@ def simulate(scenario: Scenario, runs: int, seed: int, rule: FleetRule | None = 
                     out["central"][first + r, k] = central_score(
                         ids, X, centre.ids[centre.confirmed], centre.confirmed_positions())
                 if fusion is not None:
+                    for i, tr in enumerate(fleet_trackers):
+                        tr.step([scans[i]])
                     fused = fusion.step(float(paths.t_s[k]))
                     for i in range(N):
                         out["fleet"][first + r, k, i] = fleet[i](ids, X, *_confirmed(fused[i]))
