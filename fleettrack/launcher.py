@@ -32,7 +32,7 @@ from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.ports import MAX_BASE_PORT, PortPlan, check_fleet_size
 from fleettrack.router import UdpRouter
-from fleettrack.runtime import PARENT_PID_ENV
+from fleettrack.runtime import PARENT_PID_ENV, end_processes
 
 
 def follower_wait_s(n: int) -> float:
@@ -487,14 +487,8 @@ class Fleet:
             if p.poll() is None:
                 p.kill()
             codes[name] = p.wait()
-        for bridge, _ in self.bridges.values():  # the serial lines, once no one is on them
-            if bridge.poll() is None:
-                bridge.terminate()
-            try:
-                bridge.wait(timeout=2)
-            except subprocess.TimeoutExpired:
-                bridge.kill()
-                bridge.wait()
+        # the serial lines, once no one is on them
+        end_processes([bridge for bridge, _ in self.bridges.values()], grace_s=2.0)
         for log in self._logs:
             log.close()
         if self.router is not None:

@@ -8,8 +8,9 @@ import logging
 import os
 import signal
 import socket
+import subprocess
 import sys
-from collections.abc import Callable, Coroutine, Iterator
+from collections.abc import Callable, Coroutine, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -90,6 +91,20 @@ def exit_process(code: int) -> None:
         with contextlib.suppress(OSError, ValueError):  # closed or gone: nothing to lose
             stream.flush()
     os._exit(code)
+
+
+def end_processes(procs: Sequence[subprocess.Popen[Any]], grace_s: float) -> None:
+    """SIGTERM every process of `procs` still running, then SIGKILL each one that has
+    not exited within `grace_s` of that; returns once all of them are reaped."""
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:  # stuck: killed
+            p.kill()
+            p.wait()
 
 
 def die_with_parent(sig: int = signal.SIGTERM) -> None:

@@ -28,13 +28,12 @@ import contextlib
 import json
 import os
 import signal
-import subprocess
 import time
 from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from fleettrack.runtime import REALTIME_PRIORITY, parse_priority, realtime_permitted
+from fleettrack.runtime import REALTIME_PRIORITY, end_processes, parse_priority, realtime_permitted
 
 from .options import add_scenario_argument, scenario_path
 
@@ -226,12 +225,7 @@ def run(args: argparse.Namespace) -> int:
                          "(a second signal kills it at once)")
         codes = fleet.stop(grace_s=stop_grace_s(scenario.n_uavs), abort=lambda: stop.again)
         if web is not None:
-            web.terminate()
-            try:
-                web.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                web.kill()
-                web.wait()
+            end_processes([web], grace_s=5.0)
         if broker is not None:
             broker.stop()
         if net is not None:

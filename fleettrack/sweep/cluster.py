@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from fleettrack.runtime import end_processes
 from fleettrack.sweep.plan import cell_cost, chunk
 from fleettrack.sweep.spec import Cell, SweepError, SweepSpec
 from fleettrack.sweep.store import SweepDir
@@ -263,15 +264,7 @@ class LoopbackCluster:
         # Workers first, the scheduler once they are gone: a worker stopped after its
         # scheduler spends its connect timeout (about 20 s) trying to say goodbye.
         for group in (list(self.workers.values()), [self.scheduler] if self.scheduler else []):
-            for p in group:
-                if p.poll() is None:
-                    p.terminate()
-            for p in group:
-                try:
-                    p.wait(timeout=CLOSE_GRACE_S)
-                except subprocess.TimeoutExpired:  # stuck: killed, nothing to report
-                    p.kill()
-                    p.wait()
+            end_processes(group, grace_s=CLOSE_GRACE_S)  # stuck ones: killed, nothing to report
         self.workers.clear()
         self.scheduler = None
         for f in self._logs:
