@@ -183,6 +183,7 @@ def test_a_forged_estimate_is_refused_counted_and_its_sender_flagged(world, clea
         (v.reporter, v.kind, v.state) for v in clean.verdicts]
 
 
+@pytest.mark.heavy
 def test_a_final_estimate_from_the_far_future_does_not_disable_cn_detection(world):
     """One forged final stamped t = 1e6 s at t = 10 s, then the link 4 -> 3 cut at 20 s:
     UAV 3 still detects the CN of UAV 4 within its timeout."""
@@ -205,6 +206,7 @@ def test_a_final_estimate_from_the_far_future_does_not_disable_cn_detection(worl
     assert flight.followers[VICTIM - 1].neighbour_finals[SPOOFED].t_s < 1e6
 
 
+@pytest.mark.heavy
 def test_a_flag_clears_once_the_neighbour_is_plausible_again(world):
     """Forgeries only between 10 s and 12 s: the flag is raised, then cleared
     CLEAR_AFTER_S after the last one."""
@@ -243,6 +245,7 @@ def gated_world(world: World) -> World:
         sc, fdi=dataclasses.replace(sc.fdi, neighbour_gate_alpha=1e-6)))
 
 
+@pytest.mark.heavy
 def test_a_believable_forgery_poisons_an_ungated_fleet(world, clean):
     """The attack the gate is for: the forgeries pass every limit, and once fused they
     mislead the whole fleet (only when its estimates are already far gone do the limits

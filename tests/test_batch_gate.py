@@ -28,6 +28,9 @@ from tests.test_batch import TOL, fault, flag_states_all, on_graph, scenario
 SEED = 2929
 
 
+pytestmark = pytest.mark.heavy  # oracle runs of the engine: seconds each
+
+
 def gated(sc: Scenario, alpha: float) -> Scenario:
     return dataclasses.replace(sc, fdi=dataclasses.replace(sc.fdi, neighbour_gate_alpha=alpha))
 

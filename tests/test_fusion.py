@@ -208,6 +208,7 @@ def test_ci_weights_favour_the_better_estimate() -> None:
     np.testing.assert_allclose(xf, [(0.1 / 9.0 * 10.0) / V, 0.0], rtol=1e-12)
 
 
+@pytest.mark.heavy
 @settings(max_examples=40, deadline=None, derandomize=True, database=None)
 @given(
     rule=st.sampled_from(["icf", "ci", "local"]),

@@ -23,7 +23,8 @@ from fleettrack.tlog.reader import iter_tlog
 ROOT = Path(__file__).resolve().parents[1]
 COPTER = ROOT / "tests" / "data" / "dronekit_copter_flight.tlog"
 
-pytestmark = pytest.mark.skipif(not COPTER.exists(), reason=f"{COPTER} not present")
+pytestmark = [pytest.mark.skipif(not COPTER.exists(), reason=f"{COPTER} not present"),
+              pytest.mark.heavy]
 
 
 def test_the_copter_capture_is_what_its_note_says() -> None:

@@ -267,6 +267,7 @@ def _scan_tracks(rng: np.random.Generator, n: int, truths: list[np.ndarray],
     return tracks
 
 
+@pytest.mark.heavy
 def test_a_clutter_only_follower_is_flagged_by_its_neighbours_and_only_it() -> None:
     n, K, dt = 8, 4, 0.1
     truths, prior = _targets(K)
@@ -346,6 +347,7 @@ def _short(name: str, duration_s: float) -> Scenario:
     return replace(load_scenario(str(SCENARIOS / name)), duration_s=duration_s)
 
 
+@pytest.mark.heavy
 def test_fleet_beats_local_and_agrees_on_ids_with_the_real_tracker() -> None:
     scenario = _short("spread10.toml", 25.0)
     made: list[FleetTracks] = []
@@ -378,6 +380,7 @@ def test_fleet_beats_local_and_agrees_on_ids_with_the_real_tracker() -> None:
     assert sum(id_switches(truths, p, 10.0) for p in per) <= 2
 
 
+@pytest.mark.heavy
 def test_fault_study_flags_a_clutter_only_sensor_and_loc_within_a_second() -> None:
     scenario = _short("williams15.toml", 30.0)
     both = TrackFaults(20.0, loc=(3,), clutter_only=(6,))
