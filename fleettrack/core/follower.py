@@ -370,7 +370,9 @@ class Follower:
             f = self.filter
             reason = inconsistent(estimate, f.t_s, f.x, f.P, self.config.model,
                                   self.config.dt_s, self._gate)
-            if reason is not None:
+            if reason is not None and self.admission.doubt(estimate, reason, self._round):
+                return  # put to the round's vote when it is advanced
+            if reason is not None and not self.admission.outvoted:
                 self.admission.refuse(j, f.t_s, reason)
                 self.counters.messages_inconsistent += 1
                 return
@@ -407,6 +409,13 @@ class Follower:
         if rnd is None:
             raise RuntimeError("advance outside a step")
         got = rnd.inbox.pop(rnd.stage, {})
+        if self._gate is not None:  # the gate's doubts on this round, put to its vote
+            through, refused = self.admission.judge(rnd, got, self._in_force)
+            self.counters.messages_inconsistent += refused
+            self.counters.messages_in += len(through)
+            for m in through:
+                self.cn[m.uav].heard(m.t_s)
+                got.setdefault(m.uav, m)
         neighbours = [got[j] for j in self._neighbours if j in got and j in self._in_force]
         self.counters.messages_wrong_step += sum(
             abs(m.t_s - rnd.t_s) > TIME_EPS_S for m in neighbours)

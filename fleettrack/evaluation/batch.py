@@ -248,7 +248,7 @@ class _Gate:
             var_n = self.claim == "var_n"
             lx, lP = own_posterior(self.ops, x, P, z, use, self.var_n if var_n else self.var)
             self.gate.own(lx, lP)
-            self.gate.check(0, lx[0], lP[0] * self.N if var_n else lP[0])
+            self.gate.check(0, lx[0], lP[0] * self.N if var_n else lP[0], vote=True)
 
     def finals(self, x: al.Vec, P: al.Sym) -> None:
         """The step's finals (stage `rounds`) through the gate."""
