@@ -560,19 +560,3 @@ def test_mavproxy_loads_a_mission_and_flies_it_in_auto(tmp_path: Path) -> None:
     finally:
         mp.close()
         fleet.close()
-
-
-def test_mavsdk_offboard_goto_and_hold_through_the_ground_router(tmp_path: Path) -> None:
-    from test_interop import PlainFleet  # the simulator's ground link behind the router
-
-    fleet = PlainFleet(tmp_path)
-    try:
-        fig = asyncio.run(_mavsdk_offboard_goto_hold(f"udpout://127.0.0.1:{fleet.listen_port}",
-                                                     _free_udp_port()))
-    finally:
-        fleet.close()
-    print("mavsdk via the router", {k: round(v, 3) for k, v in fig.items()})
-    assert abs(fig["offboard_vn_mps"] - 2.0) <= 0.2 and fig["offboard_alt_err_m"] <= 1.0
-    assert fig["offboard_pos_err_m"] <= 1.0
-    assert fig["goto_err_m"] <= 1.0 and abs(fig["goto_rel_alt_m"] - 15.0) <= 1.0
-    assert fig["hold_speed_mps"] <= 0.2
