@@ -151,6 +151,7 @@ class CompanionNode:
         """Signals that came before the loop's own handlers: stop as soon as it runs."""
         self.sim_ended = False
         """Lockstep: the simulator said its run is over (its vehicles stop with it)."""
+        self._landing_since: float | None = None  # perf_counter time the exit landing began
 
     @property
     def follower(self) -> Follower:
@@ -264,6 +265,7 @@ class CompanionNode:
         """Land and disarm before exiting: the bring-up's LAND and DISARM, bounded."""
         log.info("landing before exit (at most %.0f s)", timeout_s)
         pilot = self.bringup.phase is Phase.PILOT
+        self._landing_since = time.perf_counter()
         self.bringup.request_exit(time.monotonic())
         if pilot:
             log.warning("the pilot has the vehicle in %s: left to the pilot",
@@ -280,14 +282,18 @@ class CompanionNode:
                         self.bringup.phase.value)
 
     def _simulator_gone(self) -> bool:
-        """Lockstep: the simulator ended its run, or has sent no tick for `SIM_SILENT_S`;
-        a simulated vehicle stops with its simulator, there is nothing left to land.
-        (Free: the autopilot may be a real one, always landed.)"""
+        """Lockstep: the simulator ended its run, or has sent no tick for `SIM_SILENT_S`
+        (counted from the landing's start when none ever came: a companion stopped while
+        it started, its simulator gone with the launcher); a simulated vehicle stops with
+        its simulator, there is nothing left to land. (Free: the autopilot may be a real
+        one, always landed.)"""
         if self.cfg.free:
             return False
         if self.sim_ended:
             return True
         last = self.tracking.clock.live.last_wall
+        if last is None:
+            last = self._landing_since
         return last is not None and time.perf_counter() - last > SIM_SILENT_S
 
     async def _watchdog(self) -> None:
