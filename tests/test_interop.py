@@ -44,7 +44,7 @@ def _free_udp_port() -> int:
 
 
 class PlainFleet:
-    def __init__(self, tmp: Path):
+    def __init__(self, tmp: Path, *extra: str):
         self.tmp = tmp
         self.plan = PortPlan(free_base_port(N))
         self.fleet_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -58,7 +58,7 @@ class PlainFleet:
             [sys.executable, "-m", "sim", "--plain", "--scenario", str(PAPER),
              "--duration", "300", "--base-port", str(self.plan.base), "--wait-followers", "0",
              "--gcs", f"udp:127.0.0.1:{self.fleet_sock.getsockname()[1]}",
-             "--out", str(tmp / "run")],
+             "--out", str(tmp / "run"), *extra],
             cwd=ROOT, stdout=self.log, stderr=subprocess.STDOUT)
 
     def close(self) -> None:

@@ -36,6 +36,10 @@ d = mc.dialect
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(150)]
 
 VEL_ONLY = 0b110111000111  # 3527, as MAVSDK offboard and MAVROS send a velocity
+SPEED = 4.0
+"""The plain simulator's speed for the flights that measure nothing on the wall clock (as
+SITL's --speedup): the MAVSDK flights and the velocity-only one. The services test keeps
+real time: it measures a stream's wall rate."""
 
 
 class Station:
@@ -127,14 +131,34 @@ def plain_sim(tmp_path: Path) -> Iterator[PortPlan]:
 
 
 @pytest.fixture
-def station(plain_sim: PortPlan) -> Iterator[Station]:
-    st = Station(plain_sim.autopilot(UAV))
+def fast_sim(tmp_path: Path) -> Iterator[PortPlan]:
+    """The plain simulator at SPEED times real time."""
+    with plain_sim_running(tmp_path, "--speed", str(SPEED)) as plan:
+        yield plan
+
+
+@contextlib.contextmanager
+def station_on(plan: PortPlan) -> Iterator[Station]:
+    """A station on UAV's autopilot port, once the autopilot's heartbeat answers its own."""
+    st = Station(plan.autopilot(UAV))
     try:
         hb = d.MAVLink_heartbeat_message(d.MAV_TYPE_GCS, d.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3)
         st.wait(lambda m: m.get_type() == "HEARTBEAT", 30.0, every=lambda: hb)
         yield st
     finally:
         st.close()
+
+
+@pytest.fixture
+def station(plain_sim: PortPlan) -> Iterator[Station]:
+    with station_on(plain_sim) as st:
+        yield st
+
+
+@pytest.fixture
+def fast_station(fast_sim: PortPlan) -> Iterator[Station]:
+    with station_on(fast_sim) as st:
+        yield st
 
 
 def test_services_timesync_interval_query_50_hz_and_the_component_check(station: Station):
@@ -181,8 +205,8 @@ def test_services_timesync_interval_query_50_hz_and_the_component_check(station:
     assert hb.custom_mode == 0  # still STABILIZE
 
 
-def test_velocity_only_offboard_brake_and_goto_above_mean_sea_level(station: Station):
-    st = station
+def test_velocity_only_offboard_brake_and_goto_above_mean_sea_level(fast_station: Station):
+    st = fast_station
     st.command(d.MAV_CMD_SET_MESSAGE_INTERVAL, d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 50_000)
     for command, p in ((d.MAV_CMD_DO_SET_MODE, (1, 4)), (d.MAV_CMD_COMPONENT_ARM_DISARM, (1,)),
                        (d.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, 10.0))):
@@ -274,10 +298,11 @@ async def _connected(url: str, grpc_port: int) -> Any:
     return drone
 
 
-async def _offboard_and_goto(drone: Any, fig: dict[str, float]) -> None:
+async def _offboard_and_goto(drone: Any, fig: dict[str, float], speed: float) -> None:
     """From where the vehicle flies: MAVSDK's offboard velocity example (2 m/s north for
     6 s), offboard position (10 m east, 2 m up) and goto_location (20 m north, home + 15 m
-    above mean sea level), each flown to rest; offboard stopped between (hold())."""
+    above mean sea level), each flown to rest; offboard stopped between (hold()). `speed`:
+    the simulator's, so that the 6 s are the vehicle's."""
     from mavsdk_grpc.offboard import PositionNedYaw, VelocityNedYaw
 
     tel = drone.telemetry
@@ -287,7 +312,7 @@ async def _offboard_and_goto(drone: Any, fig: dict[str, float]) -> None:
     # the offboard velocity example: 2 m/s north (velocity and yaw in the mask)
     await drone.offboard.set_velocity_ned(VelocityNedYaw(2.0, 0.0, 0.0, 0.0))
     await drone.offboard.start()
-    t_end = asyncio.get_running_loop().time() + 6.0
+    t_end = asyncio.get_running_loop().time() + 6.0 / speed
     downs: list[float] = []
     pv = await _first(tel.position_velocity_ned(),
                       lambda p: downs.append(p.position.down_m) is None
@@ -333,7 +358,8 @@ def _assert_offboard_and_goto(fig: dict[str, float]) -> None:
     assert fig["goto_speed_mps"] <= 0.2
 
 
-async def _mavsdk_offboard_goto_hold(url: str, grpc_port: int) -> dict[str, float]:
+async def _mavsdk_offboard_goto_hold(url: str, grpc_port: int, speed: float
+                                     ) -> dict[str, float]:
     from mavsdk_grpc.offboard import VelocityNedYaw
 
     drone = await _connected(url, grpc_port)
@@ -344,7 +370,7 @@ async def _mavsdk_offboard_goto_hold(url: str, grpc_port: int) -> dict[str, floa
         await drone.action.arm()
         await drone.action.takeoff()
         await _first(tel.position(), lambda p: p.relative_altitude_m > 9.7, 20.0)
-        await _offboard_and_goto(drone, fig)
+        await _offboard_and_goto(drone, fig, speed)
 
         # hold() (LOITER in mavsdk_server 4.0, BRAKE in MAVSDK 4.1): stops and stays
         await drone.offboard.set_velocity_ned(VelocityNedYaw(0.0, 3.0, 0.0, 90.0))
@@ -352,7 +378,7 @@ async def _mavsdk_offboard_goto_hold(url: str, grpc_port: int) -> dict[str, floa
         await _first(tel.velocity_ned(), lambda v: v.east_m_s > 2.5, 10.0)
         await drone.action.hold()
         mode = await _first(tel.flight_mode(), lambda m: m.name == "HOLD", 5.0)
-        t_end = asyncio.get_running_loop().time() + 4.0
+        t_end = asyncio.get_running_loop().time() + 4.0 / speed
         v = await _first(tel.velocity_ned(), lambda v: asyncio.get_running_loop().time() > t_end,
                          10.0)
         fig["hold_speed_mps"] = math.hypot(v.north_m_s, v.east_m_s)
@@ -362,17 +388,18 @@ async def _mavsdk_offboard_goto_hold(url: str, grpc_port: int) -> dict[str, floa
     return fig
 
 
-def test_mavsdk_offboard_velocity_and_position_goto_location_and_hold(plain_sim: PortPlan):
-    fig = asyncio.run(_mavsdk_offboard_goto_hold(f"udpout://127.0.0.1:{plain_sim.autopilot(UAV)}",
-                                                 _free_udp_port()))
+def test_mavsdk_offboard_velocity_and_position_goto_location_and_hold(fast_sim: PortPlan):
+    fig = asyncio.run(_mavsdk_offboard_goto_hold(f"udpout://127.0.0.1:{fast_sim.autopilot(UAV)}",
+                                                 _free_udp_port(), SPEED))
     print("mavsdk", {k: round(v, 3) for k, v in fig.items()})
     _assert_offboard_and_goto(fig)
     assert fig["hold_speed_mps"] <= 0.2  # 4 s after hold(), from 3 m/s (the goal: 0.2)
 
 
-async def _mavsdk_mission(url: str, grpc_port: int, airborne: bool = False
+async def _mavsdk_mission(url: str, grpc_port: int, speed: float, airborne: bool = False
                           ) -> dict[str, float]:
-    """A three-waypoint mission from where the vehicle is, then hold(). `airborne`: a
+    """A three-waypoint mission from where the vehicle is, then hold(), the simulator at
+    `speed`. `airborne`: a
     companion has brought the vehicle up and flies it; the app waits for it at altitude
     instead of arming and taking off itself, and flies offboard and goto_location first
     (`_offboard_and_goto`), taking it from the companion in GUIDED."""
@@ -385,7 +412,7 @@ async def _mavsdk_mission(url: str, grpc_port: int, airborne: bool = False
         tel = drone.telemetry
         if airborne:
             await _first(tel.position(), lambda p: p.relative_altitude_m > 9.7, 40.0)
-            await _offboard_and_goto(drone, fig)
+            await _offboard_and_goto(drone, fig, speed)
         here = await _first(tel.position(), lambda p: True, 10.0)
         lat0, lon0 = here.latitude_deg, here.longitude_deg
         m_lat, m_lon = 1.0 / 111_195.0, 1.0 / (111_195.0 * math.cos(math.radians(lat0)))
@@ -417,7 +444,7 @@ async def _mavsdk_mission(url: str, grpc_port: int, airborne: bool = False
         fig["in_mission_mode"] = float(mode.name == "MISSION")
         await drone.action.hold()
         await _first(tel.flight_mode(), lambda m: m.name == "HOLD", 10.0)
-        await asyncio.sleep(2.0)  # let the hold settle: its speed is the figure
+        await asyncio.sleep(2.0 / speed)  # let the hold settle: its speed is the figure
         v = await _first(tel.velocity_ned(), lambda v: True, 5.0)
         fig["hold_speed_mps"] = math.hypot(v.north_m_s, v.east_m_s, v.down_m_s)
     finally:
@@ -425,9 +452,9 @@ async def _mavsdk_mission(url: str, grpc_port: int, airborne: bool = False
     return fig
 
 
-def test_mavsdk_three_waypoint_mission_in_auto(plain_sim: PortPlan):
-    fig = asyncio.run(_mavsdk_mission(f"udpout://127.0.0.1:{plain_sim.autopilot(UAV)}",
-                                      _free_udp_port()))
+def test_mavsdk_three_waypoint_mission_in_auto(fast_sim: PortPlan):
+    fig = asyncio.run(_mavsdk_mission(f"udpout://127.0.0.1:{fast_sim.autopilot(UAV)}",
+                                      _free_udp_port(), SPEED))
     print("mavsdk mission", {k: round(v, 3) for k, v in fig.items()})
     assert fig["last_wp_err_m"] <= 1.0 and fig["last_wp_speed_mps"] <= 0.2
     assert fig["in_mission_mode"] == 1.0  # holds there in AUTO once the mission is done
@@ -486,22 +513,24 @@ def test_mavsdk_offboard_goto_and_a_mission_under_fleettrack_up(tmp_path: Path) 
     takes one vehicle in GUIDED (offboard velocity, offboard position, goto_location),
     then flies a mission in AUTO and holds. Its companion sees a target it did not send
     and leaves the slot to the pilot (counted once), the other followers fly on; station
-    2 then hands the vehicle back (GUIDED again), its companion flies the slot again,
-    and `up` ends cleanly."""
+    2 then hands the vehicle back (GUIDED again), its companion flies the slot again;
+    then `up` is stopped (SIGINT: the rest of the flight checks nothing) and every
+    process ends cleanly, its stats written."""
     import json
 
     base = free_base_port(N, stations=2)
     with open(tmp_path / "up.log", "wb") as log:
         up = subprocess.Popen(
             [sys.executable, "-m", "fleettrack", "up", str(ROOT / "scenarios" / "nominal.toml"),
-             "--duration", "280", "--speed", "4", "--mqtt", "none", "--gcs", "none",
+             "--duration", "280", "--speed", str(SPEED), "--mqtt", "none", "--gcs", "none",
              "--quiet", "--base-port", str(base), "--gcs-stations", "2",
              "--out", str(tmp_path / "run")], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=log)
     try:
         fig = asyncio.run(_mavsdk_mission(f"udpout://127.0.0.1:{base + 1}", _free_udp_port(),
-                                          airborne=True))
+                                          SPEED, airborne=True))
         uav, texts = _hand_back(base + 2)
-        code = up.wait(timeout=120)  # the whole flight, then the score
+        up.send_signal(signal.SIGINT)
+        code = up.wait(timeout=60)
     finally:
         if up.poll() is None:
             up.kill()
@@ -510,7 +539,9 @@ def test_mavsdk_offboard_goto_and_a_mission_under_fleettrack_up(tmp_path: Path) 
     _assert_offboard_and_goto(fig)
     assert fig["last_wp_err_m"] <= 1.0 and fig["last_wp_speed_mps"] <= 0.2
     assert fig["in_mission_mode"] == 1.0 and fig["hold_speed_mps"] <= 0.2
-    assert code == 0, (tmp_path / "up.log").read_text()[-2000:]
+    assert code == 128 + signal.SIGINT, (tmp_path / "up.log").read_text()[-2000:]
+    ended = json.loads((tmp_path / "run" / "processes.json").read_text())["exit_codes"]
+    assert ended == {**{f"uav{i}": 0 for i in range(1, N + 1)}, "sim": 0}, ended
     overrides = [json.loads(p.read_text())["counters"].get("pilot_overrides", 0)
                  for p in sorted((tmp_path / "run").glob("uav*-stats.json"))]
     assert len(overrides) == N and sorted(overrides) == [0] * (N - 1) + [1], overrides
@@ -539,7 +570,7 @@ def test_mavproxy_loads_a_mission_and_flies_it_in_auto(tmp_path: Path) -> None:
     mission = tmp_path / "square.txt"
     mission.write_text("\n".join(rows) + "\n")
     (tmp_path / "fleet").mkdir()
-    fleet = PlainFleet(tmp_path / "fleet")
+    fleet = PlainFleet(tmp_path / "fleet", "--speed", str(SPEED))
     mp = MavProxy(fleet.mavproxy_port, tmp_path, target=2)
     try:
         mp.expect(r"Detected vehicle 2:1")
