@@ -32,8 +32,13 @@ $(STAMP): $(LOCK) pyproject.toml
 demo: $(STAMP)
 	$(PY) -m fleettrack demo
 
+# Everything, in two passes: the in-process tiers (no fleet, process or socket; the guard
+# in tests/conftest.py holds them to it) on two workers, then the rest serially, as their
+# flights keep real time. The second pass runs even when the first fails.
+IN_PROCESS := not fleet and not io and not slow
 test: $(STAMP)
-	$(PY) -m pytest --durations=15
+	$(PY) -m pytest --durations=15 -n 2 -m "$(IN_PROCESS)"; first=$$?; \
+	$(PY) -m pytest --durations=15 -m "not ($(IN_PROCESS))" && exit $$first
 
 # The inner loop: the pure and in-process tests, on two workers. Not the fleet flights,
 # the slow integration tests, the tests that start processes or open sockets (`io`;

@@ -86,8 +86,15 @@ def test_make_test_fast_deselects_every_tier_marker() -> None:
     fast = re.search(r"^test-fast:.*\n\t(.*)$", make, re.M)
     assert fast is not None
     assert '-m "not fleet and not slow and not io and not heavy"' in fast.group(1)
-    test = re.search(r"^test:.*\n\t(.*)$", make, re.M)
-    assert test is not None and ' -m "' not in test.group(1), "make test runs everything"
+    # make test: the in-process tiers on workers, then every other test: nothing left out
+    test = re.search(r"^test:.*\n\t(.*)\\\n\t(.*)$", make, re.M)
+    assert test is not None, "make test: two pytest passes"
+    first, second = (re.search(r' -m "([^"]*)"', line) for line in test.groups())
+    assert first is not None and second is not None
+    tiers = re.search(r"^IN_PROCESS := (.*)$", make, re.M)
+    assert tiers is not None and tiers.group(1) == "not fleet and not io and not slow"
+    assert (first.group(1), second.group(1)) == ("$(IN_PROCESS)", "not ($(IN_PROCESS))")
+    assert " -n " in test.group(1) and " -n " not in test.group(2), "the second pass: serial"
     cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["pytest"]
     declared = {m.split(":")[0] for m in cfg["ini_options"]["markers"]}
     assert {"fleet", "slow", "io", "heavy"} <= declared
