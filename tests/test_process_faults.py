@@ -247,8 +247,14 @@ def test_neighbours_flag_the_killed_companion_within_1s(restart_fleet: RestartSt
     cn = [(r, t) for t, r, k, st, _s, p in run.verdicts
           if k is FaultKind.CN and st is VerdictState.DETECTED and p == KILLED]
     assert sorted(r for r, _ in cn) == [1, 3], run.verdicts
-    for _, t in cn:  # sim_time_s lags the sim by up to one GCS period (0.25 s): never early
-        assert s.killed_at_s <= t <= s.killed_at_s + 1.0, (cn, s.killed_at_s)
+    # The kill's simulation time is the companion's last estimate in the record: the
+    # launcher's reading before the kill lags the simulator by a GCS period (0.25 s) and
+    # by however long a loaded machine takes from that reading to the kill, ten times
+    # over at speed 10.
+    spoke = run.t_s[~np.isnan(run.est_x[:, KILLED - 1, 0]) & (run.t_s < s.restarted_at_s)]
+    silent_from = float(spoke[-1])
+    for _, t in cn:
+        assert silent_from < t <= silent_from + 1.0, (cn, silent_from, s.killed_at_s)
     cleared = [(r, t) for t, r, k, st, _s, p in run.verdicts
                if k is FaultKind.CN and st is VerdictState.CLEARED and p == KILLED]
     assert sorted(r for r, _ in cleared) == [1, 3]  # taken back once it talks again
