@@ -716,6 +716,32 @@ def test_the_companion_lands_on_its_own_error_too(monkeypatch: pytest.MonkeyPatc
     assert landed == [node.cfg.land_timeout_s]
 
 
+@pytest.mark.io
+def test_a_lockstep_landing_whose_simulator_never_ticked_ends_after_the_silence(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A lockstep companion stopped while it starts (its simulator gone with the launcher)
+    lands first and has never had a tick: its simulator counts as gone SIM_SILENT_S after
+    the landing began, not after the whole landing timeout."""
+    import asyncio
+    import time
+
+    import companion.node as node_module
+
+    monkeypatch.setattr(node_module, "SIM_SILENT_S", 0.3)
+    node = _node()
+    assert not node.cfg.free and node.tracking.clock.live.last_wall is None
+
+    async def land() -> float:
+        t0 = time.perf_counter()
+        async with asyncio.timeout(5.0):  # far less than the landing's own 30 s
+            await node._land(30.0)
+        return time.perf_counter() - t0
+
+    took = asyncio.run(land())
+    assert node.bringup.phase is not Phase.DONE  # nothing landed: it gave up on the sim
+    assert 0.3 <= took < 2.0, took
+
+
 def test_a_fleet_that_starts_in_the_air_is_landed_on_exit_before_anything_is_heard() -> None:
     b = Bringup(BringupConfig(ARDUCOPTER, starts_airborne=True))
     assert b.may_be_flying
