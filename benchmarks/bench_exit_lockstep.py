@@ -19,88 +19,26 @@ companion's exit code and how long it took, the vehicle's state) and the count
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import random
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
-from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from fleettrack.launcher import Fleet, FleetSpec, free_base_port  # noqa: E402
 from fleettrack.mavlink import codec as mc  # noqa: E402
-from fleettrack.mavlink import ids  # noqa: E402
 from fleettrack.ports import PortPlan  # noqa: E402
+from tests.ground_station import GroundStation  # noqa: E402
 
 d = mc.dialect
 N = 8
 LAND = 9
-
-
-class Station:
-    """A ground station on every autopilot port: each vehicle's last heartbeat and altitude."""
-
-    def __init__(self, plan: PortPlan) -> None:
-        self.plan = plan
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.2)
-        self.mav = d.MAVLink(None, srcSystem=ids.GROUND_SYSTEM, srcComponent=190)
-        self.mav.robust_parsing = True
-        self.last: dict[int, tuple[float, int, bool]] = {}
-        self.alt_m: dict[int, float] = {}
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._receive, daemon=True)
-        self._thread.start()
-
-    def _receive(self) -> None:
-        while not self._stop.is_set():
-            try:
-                data = self.sock.recv(65536)
-            except (TimeoutError, ConnectionRefusedError):
-                continue
-            except OSError:
-                return
-            msgs: list[Any] = self.mav.parse_buffer(data) or []
-            for m in msgs:
-                if m.get_srcComponent() != ids.AUTOPILOT_COMPONENT:
-                    continue
-                if m.get_type() == "HEARTBEAT":
-                    armed = bool(m.base_mode & d.MAV_MODE_FLAG_SAFETY_ARMED)
-                    self.last[m.get_srcSystem()] = (time.monotonic(), m.custom_mode, armed)
-                elif m.get_type() == "GLOBAL_POSITION_INT":
-                    self.alt_m[m.get_srcSystem()] = m.relative_alt / 1000.0
-
-    def hello(self) -> None:
-        """A heartbeat to every autopilot port: a station the autopilots stream to."""
-        hb = d.MAVLink_heartbeat_message(d.MAV_TYPE_GCS, d.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3)
-        for uav in range(1, N + 1):
-            with contextlib.suppress(OSError):
-                self.sock.sendto(hb.pack(self.mav), ("127.0.0.1", self.plan.autopilot(uav)))
-
-    def state_after(self, uav: int, since: float, timeout_s: float = 20.0
-                    ) -> tuple[int, bool, float] | None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            self.hello()
-            hb = self.last.get(uav)
-            if hb is not None and hb[0] > since:
-                return hb[1], hb[2], self.alt_m.get(uav, float("nan"))
-            time.sleep(0.2)
-        return None
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2)
-        self.sock.close()
 
 
 def _phase(log: Path) -> str:
@@ -121,7 +59,7 @@ def fly_trials(out: Path, rng: random.Random, count: int, window_s: float, speed
     plan = [(rng.uniform(0.0, window_s), uav, rng.choice((signal.SIGTERM, signal.SIGINT)))
             for uav in uavs]
     fleet = Fleet(spec)
-    station = Station(PortPlan(spec.base_port))
+    station = GroundStation(PortPlan(spec.base_port), N)
     rows: list[dict[str, object]] = []
     try:
         t0 = time.monotonic()
@@ -133,7 +71,7 @@ def fly_trials(out: Path, rng: random.Random, count: int, window_s: float, speed
             if time.monotonic() - t0 >= at:
                 pending.pop(0)
                 fleet.companions[uav].send_signal(sig)
-                sent.append((at, uav, signal.Signals(sig), time.monotonic(),
+                sent.append((at, uav, signal.Signals(sig), time.time(),
                              _phase(out / f"uav{uav}.log")))
             else:
                 station.hello()
@@ -143,12 +81,12 @@ def fly_trials(out: Path, rng: random.Random, count: int, window_s: float, speed
         while len(exited) < len(sent) and time.monotonic() < deadline:
             for _, uav, _, _, _ in sent:
                 if uav not in exited and fleet.companions[uav].poll() is not None:
-                    exited[uav] = time.monotonic()
+                    exited[uav] = time.time()
             time.sleep(0.05)
         for at, uav, sig, t_sig, phase in sent:
             code = fleet.companions[uav].poll()
             took = exited.get(uav, float("nan")) - t_sig
-            state = station.state_after(uav, exited.get(uav, time.monotonic()))
+            state = station.state_after(uav, exited.get(uav, time.time()))
             flying = state is None or (state[1] and state[0] != LAND and not state[2] < 0.5)
             rows.append({"at_s": at, "uav": uav, "signal": sig.name, "code": code, "phase": phase,
                          "exit_s": took, "state": state, "left_flying": flying})

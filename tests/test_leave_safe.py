@@ -19,10 +19,8 @@ import json
 import os
 import random
 import signal
-import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -38,13 +36,12 @@ from fleettrack.ports import PortPlan
 from fleettrack.scenario import scenario_digest
 from fleettrack.tlog import read_tlog
 from tests.fleet_helpers import ROOT
+from tests.ground_station import GroundStation
 
 pytestmark = [pytest.mark.fleet, pytest.mark.timeout(240)]
 d = mc.dialect
 N = 3
 GUIDED, LOITER, LAND = 4, 5, 9
-FAST_LANDING = {"LAND_SPEED": 200.0, "WPNAV_SPEED_DN": 500.0}
-"""ArduCopter's upper bounds (cm/s): 20 m down in seconds."""
 SCENARIO = (ROOT / "scenarios" / "nominal.toml").read_text().replace("uavs = 8", f"uavs = {N}")
 
 
@@ -55,73 +52,13 @@ def wait_until(cond: Callable[[], object], timeout_s: float, what: str) -> None:
         time.sleep(0.05)
 
 
-class Station:
-    """A ground station on one UDP socket: heartbeats (unix time, custom mode, armed) and
-    relative altitudes of vehicle 1, and every STATUSTEXT with its sender."""
-
-    def __init__(self) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.2)
-        self.port = self.sock.getsockname()[1]
-        self.mav = d.MAVLink(None, srcSystem=ids.GROUND_SYSTEM, srcComponent=190)
-        self.mav.robust_parsing = True
-        self.heartbeats: list[tuple[float, int, bool]] = []
-        self.alt_m: float | None = None
-        self.texts: list[tuple[float, int, int, str]] = []
-        self.params: dict[str, float] = {}
-        self.acks = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._receive, daemon=True)
-        self._thread.start()
-
-    def _receive(self) -> None:
-        while not self._stop.is_set():
-            try:
-                data = self.sock.recv(65536)
-            except (TimeoutError, ConnectionRefusedError):
-                continue
-            except OSError:
-                return
-            now = time.time()
-            for m in self.mav.parse_buffer(data) or []:
-                src, comp, name = m.get_srcSystem(), m.get_srcComponent(), m.get_type()
-                if name == "STATUSTEXT":
-                    text = m.text if isinstance(m.text, str) else m.text.decode()
-                    self.texts.append((now, src, comp, text.rstrip("\0")))
-                if src != 1 or comp != ids.AUTOPILOT_COMPONENT:
-                    continue
-                if name == "HEARTBEAT":
-                    armed = bool(m.base_mode & d.MAV_MODE_FLAG_SAFETY_ARMED)
-                    self.heartbeats.append((now, m.custom_mode, armed))
-                elif name == "GLOBAL_POSITION_INT":
-                    self.alt_m = m.relative_alt / 1000.0
-                elif name == "PARAM_VALUE":
-                    pid = m.param_id if isinstance(m.param_id, str) else m.param_id.decode()
-                    self.params[pid.rstrip("\0")] = m.param_value
-                elif name == "COMMAND_ACK" and m.command == d.MAV_CMD_SET_MESSAGE_INTERVAL:
-                    self.acks += 1
-
-    def send(self, msg, port: int) -> None:  # noqa: ANN001 - a pymavlink message
-        with contextlib.suppress(ConnectionRefusedError):
-            self.sock.sendto(msg.pack(self.mav), ("127.0.0.1", port))
-
-    def mode(self) -> tuple[int, bool] | None:
-        return self.heartbeats[-1][1:] if self.heartbeats else None
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2)
-        self.sock.close()
-
-
 @dataclass
 class Rig:
     out: Path
     plan: PortPlan
     sim: subprocess.Popen
-    station: Station  # on vehicle 1's autopilot port
-    gcs: Station  # the simulator's ground output
+    station: GroundStation  # on vehicle 1's autopilot port
+    gcs: GroundStation  # the simulator's ground output
     companion: subprocess.Popen | None = None
 
     @property
@@ -142,14 +79,12 @@ class Rig:
         return self.log.exists() and text in self.log.read_text()
 
     def command(self, command: int, *params: float) -> None:
-        p = list(params) + [0.0] * (7 - len(params))
-        self.station.send(d.MAVLink_command_long_message(1, ids.AUTOPILOT_COMPONENT, command,
-                                                         0, *p), self.plan.autopilot(1))
+        self.station.command(1, command, *params)
 
     def set_mode(self, custom_mode: int) -> None:
         """The pilot's mode change, as a ground station sends it (until it shows)."""
         def shown() -> bool:
-            m = self.station.mode()
+            m = self.station.mode(1)
             if m is not None and m[0] == custom_mode:
                 return True
             self.command(d.MAV_CMD_DO_SET_MODE, 1, custom_mode)
@@ -165,16 +100,16 @@ class Rig:
         code = self.companion.wait(timeout=timeout_s)
         assert code == 0 or (early and code == -signal.SIGTERM), self.log.read_text()[-3000:]
         since = time.time()
-        wait_until(lambda: any(t > since for t, _, _ in self.station.heartbeats), 10.0,
+        wait_until(lambda: self.station.heard_since(1, since), 10.0,
                    "a heartbeat after the companion's exit")
-        mode, armed = self.station.heartbeats[-1][1:]
-        return mode, armed, self.station.alt_m
+        mode, armed = self.station.heartbeats[1][-1][1:]
+        return mode, armed, self.station.alt_m.get(1)
 
 
 @pytest.fixture
 def rig(tmp_path: Path) -> Iterator[Rig]:
     (tmp_path / "scenario.toml").write_text(SCENARIO)
-    gcs = Station()
+    gcs = GroundStation()
     base = free_base_port(N, avoid=(gcs.port,))
     plan = PortPlan(base)
     with (tmp_path / "sim.log").open("w") as log:
@@ -183,17 +118,12 @@ def rig(tmp_path: Path) -> Iterator[Rig]:
              "--plain", "--base-port", str(base), "--gcs", f"udp:127.0.0.1:{gcs.port}",
              "--out", str(tmp_path), "--wait-followers", "0", "--duration", "600"],
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=log)
-    station = Station()
+    station = GroundStation(plan, 1)
     r = Rig(tmp_path, plan, sim, station, gcs)
     try:
         def set_up() -> bool:  # fast landing; heartbeats and the altitude on this link
-            if all(station.params.get(k) == v for k, v in FAST_LANDING.items()) and (
-                    station.acks >= 1):
+            if station.fast_landing(1) and station.interval_acks[1] >= 1:
                 return True
-            for name, value in FAST_LANDING.items():
-                station.send(d.MAVLink_param_set_message(
-                    1, ids.AUTOPILOT_COMPONENT, name.encode(), value,
-                    d.MAV_PARAM_TYPE_REAL32), plan.autopilot(1))
             r.command(d.MAV_CMD_SET_MESSAGE_INTERVAL, d.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
                       200_000)
             return False
@@ -217,7 +147,7 @@ def rig(tmp_path: Path) -> Iterator[Rig]:
 def _flying(rig: Rig) -> None:
     rig.start_companion()
     wait_until(lambda: rig.logged("-> fly"), 60.0, "the companion flying its slot")
-    wait_until(lambda: (rig.station.alt_m or 0.0) > 15.0, 30.0, "the vehicle at altitude")
+    wait_until(lambda: rig.station.alt_m.get(1, 0.0) > 15.0, 30.0, "the vehicle at altitude")
 
 
 def _landing_or_landed(mode: int, armed: bool, alt_m: float | None) -> bool:
@@ -239,7 +169,7 @@ def test_sigterm_during_a_restart_of_the_bring_up_lands(rig: Rig) -> None:
     """Heartbeats withheld past HEARTBEAT_LOST_S restart the bring-up; a SIGTERM then
     lands the vehicle, rather than leave it hovering in GUIDED at 20 m."""
     _flying(rig)
-    assert rig.station.mode() == (GUIDED, True)
+    assert rig.station.mode(1) == (GUIDED, True)
     rig.sim.send_signal(signal.SIGSTOP)  # a starved machine: not a heartbeat for seconds
     try:
         wait_until(lambda: rig.logged("fly -> wait_heartbeat"), 4 * HEARTBEAT_LOST_S,
@@ -265,20 +195,20 @@ def _setpoints(tlog: Path) -> list[float]:
 def test_a_pilots_loiter_is_reported_respected_and_guided_gives_the_slot_back(rig: Rig) -> None:
     _flying(rig)
     rig.set_mode(LOITER)
-    away = min(t for t, m, _ in rig.station.heartbeats if m == LOITER)
+    away = min(t for t, m, _ in rig.station.heartbeats[1] if m == LOITER)
     wait_until(lambda: any("pilot has it in loiter" in text for *_, text in rig.gcs.texts),
                10.0, "the companion's STATUSTEXT at the ground port")
     assert any(src == 1 and comp == ids.COMPANION_COMPONENT for _, src, comp, text
                in rig.gcs.texts if "pilot" in text)
-    n_hb = len(rig.station.heartbeats)  # the window in which no setpoint may go out:
-    wait_until(lambda: len(rig.station.heartbeats) >= n_hb + 3, 10.0, "3 s of LOITER")
+    n_hb = len(rig.station.heartbeats[1])  # the window in which no setpoint may go out:
+    wait_until(lambda: len(rig.station.heartbeats[1]) >= n_hb + 3, 10.0, "3 s of LOITER")
     rig.set_mode(GUIDED)
-    back = min(t for t, m, _ in rig.station.heartbeats if m == GUIDED and t > away)
+    back = min(t for t, m, _ in rig.station.heartbeats[1] if m == GUIDED and t > away)
     wait_until(lambda: any("guided again" in text for *_, text in rig.gcs.texts), 10.0,
                "the companion's resume STATUSTEXT")
     wait_until(lambda: rig.logged("flying the slot"), 10.0, "the slot taken back")
-    n_hb = len(rig.station.heartbeats)  # setpoints flow again, to be seen in the tlog
-    wait_until(lambda: len(rig.station.heartbeats) >= n_hb + 2, 10.0, "2 s of GUIDED")
+    n_hb = len(rig.station.heartbeats[1])  # setpoints flow again, to be seen in the tlog
+    wait_until(lambda: len(rig.station.heartbeats[1]) >= n_hb + 2, 10.0, "2 s of GUIDED")
     assert rig.companion is not None
     rig.companion.send_signal(signal.SIGTERM)
     mode, armed, alt = rig.safe_after_exit()
@@ -310,7 +240,7 @@ def test_a_companion_of_another_scenario_exits_in_one_line_before_arming(rig: Ri
     errors = [line for line in rig.log.read_text().splitlines() if "error" in line.lower()]
     assert code != 0 and len(errors) == 1, (code, errors)
     assert errors[0].startswith("error: the simulator flies another scenario than")
-    assert not any(armed for _, _, armed in rig.station.heartbeats)
+    assert not any(armed for _, _, armed in rig.station.heartbeats[1])
     assert "-> arm" not in rig.log.read_text()
 
 
@@ -329,7 +259,7 @@ def test_sigterm_at_random_moments_leaves_no_vehicle_flying_unattended(rig: Rig)
     unattended: list[tuple[int, float, bool, tuple[int, bool, float | None]]] = []
     hit: list[str] = []  # the phase each SIGTERM found
     for k in range(TRIALS):
-        wait_until(lambda: rig.station.mode() is not None and not rig.station.mode()[1],
+        wait_until(lambda: rig.station.mode(1) is not None and not rig.station.mode(1)[1],
                    60.0, "the vehicle down and disarmed before the next trial")
         delay, starve = rng.uniform(0.0, 14.0), rng.random() < 1 / 3
         companion = rig.start_companion()
