@@ -154,8 +154,10 @@ def _landing_or_landed(mode: int, armed: bool, alt_m: float | None) -> bool:
     return mode == LAND or (not armed and alt_m is not None and alt_m < 0.5)
 
 
-@pytest.mark.parametrize("when", ["-> takeoff", "-> climb", "-> fly"])
-def test_sigterm_in_bring_up_or_flight_leaves_the_vehicle_landing(rig: Rig, when: str) -> None:
+@pytest.mark.parametrize("when", ["-> takeoff", "-> climb"])
+def test_sigterm_in_bring_up_leaves_the_vehicle_landing(rig: Rig, when: str) -> None:
+    """SIGTERM as the take-off starts or during the climb (in flight: the pilot's loiter
+    test ends with one)."""
     rig.start_companion()
     wait_until(lambda: rig.logged(when), 60.0, f"the bring-up at {when!r}")
     assert rig.companion is not None
@@ -210,9 +212,10 @@ def test_a_pilots_loiter_is_reported_respected_and_guided_gives_the_slot_back(ri
     n_hb = len(rig.station.heartbeats[1])  # setpoints flow again, to be seen in the tlog
     wait_until(lambda: len(rig.station.heartbeats[1]) >= n_hb + 2, 10.0, "2 s of GUIDED")
     assert rig.companion is not None
-    rig.companion.send_signal(signal.SIGTERM)
+    rig.companion.send_signal(signal.SIGTERM)  # in flight, flying its slot
     mode, armed, alt = rig.safe_after_exit()
-    assert _landing_or_landed(mode, armed, alt)
+    assert _landing_or_landed(mode, armed, alt), (mode, armed, alt)
+    assert rig.logged("landing before exit")
     rig.sim.send_signal(signal.SIGTERM)
     assert rig.sim.wait(timeout=20) == 0
     sent = _setpoints(rig.out / "run.tlog")
