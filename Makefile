@@ -32,10 +32,10 @@ $(STAMP): $(LOCK) pyproject.toml
 demo: $(STAMP)
 	$(PY) -m fleettrack demo
 
-# Everything, in two passes: the in-process tiers (no fleet, process or socket; the guard
-# in tests/conftest.py holds them to it) on two workers, then the rest serially, as their
-# flights keep real time. The second pass runs even when the first fails.
-IN_PROCESS := not fleet and not io and not slow
+# Everything, in two passes: the in-process tests, slow ones too (no fleet, process or
+# socket; the guard in tests/conftest.py holds them to it) on two workers, then the rest
+# serially, as their flights keep real time. The second pass runs even when the first fails.
+IN_PROCESS := not fleet and not io
 test: $(STAMP)
 	$(PY) -m pytest --durations=15 -n 2 -m "$(IN_PROCESS)"; first=$$?; \
 	$(PY) -m pytest --durations=15 -m "not ($(IN_PROCESS))" && exit $$first

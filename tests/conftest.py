@@ -149,7 +149,8 @@ def netns() -> Iterator[Any]:
 # `@pytest.mark.io` (or its module's `pytestmark`); one that stays in the process but
 # takes seconds carries `@pytest.mark.heavy`. `make test-fast` runs none of them (`-m
 # "not fleet and not slow and not io and not heavy"`): the pure and in-process tier.
-# The guard below fails an unmarked test during whose set-up or call this process
+# The guard below fails a test without `fleet` or `io` (`slow` is no excuse: `make test`
+# runs the slow in-process tests on workers) during whose set-up or call this process
 # started a fleet, a process or a socket, so nothing of that kind slips into the tier.
 
 _fleets_started = 0
@@ -190,12 +191,12 @@ def pytest_configure(config: pytest.Config) -> None:
 @pytest.hookimpl(wrapper=True)
 def _fleet_guard(item: pytest.Item) -> Iterator[None]:
     """Around a test's set-up and call: did it start a fleet, a process or a socket
-    without the marker that keeps it out of the fast tier?"""
+    without the marker that keeps it out of the fast tier and off make test's workers?"""
     before, opened_before = _fleets_started, len(_io_opened)
     try:
         return (yield)
     finally:
-        marked = {m for m in ("fleet", "io", "slow") if item.get_closest_marker(m)}
+        marked = {m for m in ("fleet", "io") if item.get_closest_marker(m)}
         opened = sorted(set(_io_opened[opened_before:]))
         if _fleets_started > before and "fleet" not in marked:
             pytest.fail(f"{item.nodeid} flies a fleet but is not marked @pytest.mark.fleet",

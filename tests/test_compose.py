@@ -265,6 +265,7 @@ def test_compose_file_follows_the_environment() -> None:
 
 
 @pytest.mark.slow  # runs docker-compose, a Python program (~1.5 s)
+@pytest.mark.io
 def test_docker_compose_config_accepts_it() -> None:
     done = compose_config({}, "-q")
     assert done.returncode == 0, done.stderr

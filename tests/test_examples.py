@@ -116,6 +116,7 @@ def test_new_fusion_rule_runs_beside_icf_and_leaves_the_registry_as_it_was(
 
 
 @pytest.mark.slow
+@pytest.mark.io
 @pytest.mark.timeout(180)
 def test_drive_with_mavsdk_takes_off_goes_and_lands(tmp_path: Path) -> None:
     pytest.importorskip("mavsdk_grpc", reason="mavsdk-grpc is a dev dependency")

@@ -333,6 +333,7 @@ def _wait_drained(ports: Iterable[int], timeout_s: float = 30.0) -> None:
 
 
 @pytest.mark.slow  # a companion and a simulator as processes
+@pytest.mark.io
 def test_every_process_port_takes_fuzz(tmp_path: Path) -> None:
     scenario = tmp_path / "small.toml"
     scenario.write_text((ROOT / "scenarios" / "nominal.toml").read_text().replace(

@@ -47,6 +47,7 @@ def _quiet_for(st: Station, quiet_s: float, within_s: float) -> bool:
 
 
 @pytest.mark.slow
+@pytest.mark.io
 def test_a_silent_station_gets_no_more_streams_and_is_served_when_it_talks_again(
         short_timeout_sim: PortPlan) -> None:
     st = Station(short_timeout_sim.autopilot(UAV))

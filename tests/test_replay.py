@@ -219,6 +219,7 @@ def _args(*argv: str) -> argparse.Namespace:
 
 @needs_data
 @pytest.mark.slow  # real time: the capture's own pace at x1
+@pytest.mark.io
 @pytest.mark.parametrize("speed", [1.0, 20.0])
 def test_replay_over_loopback_sends_the_filtered_records_on_time(
     speed: float, receiver: Receiver, small_capture: Any, tmp_path: Path
@@ -258,6 +259,7 @@ def test_replay_over_loopback_sends_the_filtered_records_on_time(
 
 @needs_data
 @pytest.mark.slow  # replays the real capture in full (~1.5 s)
+@pytest.mark.io
 def test_replay_to_two_destinations(small_capture: Any) -> None:
     a, b = Receiver(), Receiver()
     try:
@@ -288,6 +290,7 @@ def test_bad_arguments_say_what_to_fix(capsys: pytest.CaptureFixture[str]) -> No
 
 @needs_data
 @pytest.mark.slow  # a replay process in a loop (~1 s)
+@pytest.mark.io
 def test_sigterm_stops_a_looping_replay_quickly(receiver: Receiver, tmp_path: Path) -> None:
     report_path = tmp_path / "stopped.json"
     proc = subprocess.Popen(

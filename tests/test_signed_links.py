@@ -474,6 +474,7 @@ def test_a_companion_lands_on_the_ground_s_command_never_a_neighbour_s() -> None
 
 
 @pytest.mark.slow
+@pytest.mark.io
 @pytest.mark.timeout(120)
 def test_up_names_a_dead_simulator_in_an_error_line(tmp_path: Path) -> None:
     """The simulator dies mid-run (here SIGKILL): `up` ends with exit 1 and an error line

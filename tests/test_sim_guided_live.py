@@ -33,7 +33,7 @@ N = 8
 UAV = 3
 d = mc.dialect
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(150)]
+pytestmark = [pytest.mark.slow, pytest.mark.io, pytest.mark.timeout(150)]
 
 VEL_ONLY = 0b110111000111  # 3527, as MAVSDK offboard and MAVROS send a velocity
 SPEED = 4.0

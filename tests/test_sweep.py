@@ -322,6 +322,7 @@ def grid(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[dict[str,
 
 
 @pytest.mark.slow  # real Dask processes
+@pytest.mark.io
 def test_a_real_cluster_gives_the_single_process_table(tmp_path: Path, cluster, grid,
                                                        capsys) -> None:
     spec, oracle = grid
@@ -344,6 +345,7 @@ def test_a_real_cluster_gives_the_single_process_table(tmp_path: Path, cluster, 
 
 
 @pytest.mark.slow  # real Dask processes
+@pytest.mark.io
 def test_resuming_runs_only_the_missing_cells(tmp_path: Path, cluster, grid) -> None:
     from fleettrack.sweep.cluster import run_sweep
 
@@ -365,6 +367,7 @@ def test_resuming_runs_only_the_missing_cells(tmp_path: Path, cluster, grid) -> 
 
 
 @pytest.mark.slow  # real Dask processes
+@pytest.mark.io
 def test_the_default_local_cluster_gives_the_same_table(tmp_path: Path, grid) -> None:
     spec, oracle = grid
     out = tmp_path / "out"
@@ -373,6 +376,7 @@ def test_the_default_local_cluster_gives_the_same_table(tmp_path: Path, grid) ->
 
 
 @pytest.mark.slow  # real Dask processes
+@pytest.mark.io
 def test_a_worker_killed_mid_sweep_changes_nothing(tmp_path: Path, cluster, grid) -> None:
     """Last in the file: it leaves the module's cluster with one worker."""
     from fleettrack.sweep.cluster import run_sweep

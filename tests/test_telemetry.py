@@ -798,6 +798,7 @@ def test_watch_once_without_broker_exits_nonzero(capsys: pytest.CaptureFixture[s
 # CPython closes it on collection, with a ResourceWarning that pytest reports as unraisable.
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 @pytest.mark.slow  # makes a CA and starts a TLS broker (~1.4 s)
+@pytest.mark.io
 def test_mqtts_with_ca_file(tmp_path: Any) -> None:
     import gc
     import shutil

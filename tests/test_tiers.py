@@ -67,9 +67,16 @@ def test_an_unmarked_test_that_opens_a_socket_is_failed(request: pytest.FixtureR
         _open_and_forget(request, _Item())
 
 
-@pytest.mark.parametrize("marker", ["io", "fleet", "slow"])
+@pytest.mark.parametrize("marker", ["io", "fleet"])
 def test_a_marked_test_may_open_one(request: pytest.FixtureRequest, marker: str) -> None:
     _open_and_forget(request, _Item(marker))
+
+
+def test_a_slow_test_that_opens_a_socket_is_failed_too(request: pytest.FixtureRequest
+                                                       ) -> None:
+    """`make test` runs the slow tests that are neither `io` nor `fleet` on workers."""
+    with pytest.raises(pytest.fail.Exception, match=r"@pytest\.mark\.io"):
+        _open_and_forget(request, _Item("slow"))
 
 
 def test_processes_and_sockets_are_counted(request: pytest.FixtureRequest) -> None:
@@ -92,7 +99,7 @@ def test_make_test_fast_deselects_every_tier_marker() -> None:
     first, second = (re.search(r' -m "([^"]*)"', line) for line in test.groups())
     assert first is not None and second is not None
     tiers = re.search(r"^IN_PROCESS := (.*)$", make, re.M)
-    assert tiers is not None and tiers.group(1) == "not fleet and not io and not slow"
+    assert tiers is not None and tiers.group(1) == "not fleet and not io"
     assert (first.group(1), second.group(1)) == ("$(IN_PROCESS)", "not ($(IN_PROCESS))")
     assert " -n " in test.group(1) and " -n " not in test.group(2), "the second pass: serial"
     cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["pytest"]

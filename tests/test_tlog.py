@@ -195,6 +195,7 @@ def test_real_bad_crcs_are_the_known_ones(captures: dict) -> None:
 
 @needs_data
 @pytest.mark.slow  # runs mavlogdump.py on both captures (~8 s)
+@pytest.mark.io
 @pytest.mark.parametrize("path", [SMALL, BUG], ids=lambda p: p.stem[:16])
 def test_valid_messages_match_mavlogdump(path: Path, captures: dict,
                                          mavlogdump_output: dict) -> None:

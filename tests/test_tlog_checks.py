@@ -175,6 +175,7 @@ def test_up_refuses_bad_input_before_any_process_starts(
 
 
 @pytest.mark.slow  # reads the real capture in full (~0.9 s)
+@pytest.mark.io
 @needs_data
 def test_up_refuses_a_capture_without_the_named_stream(tmp_path: Path,
                                                        capsys: pytest.CaptureFixture[str]) -> None:

@@ -25,7 +25,7 @@ from fleettrack.runtime import PARENT_PID_ENV
 from fleettrack.tlog import read_tlog
 from tests.fleet_helpers import process_alive
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(120)]
+pytestmark = [pytest.mark.slow, pytest.mark.io, pytest.mark.timeout(120)]
 
 REPO = Path(__file__).resolve().parents[1]
 SCENARIO = REPO / "scenarios" / "nominal.toml"
