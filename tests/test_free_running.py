@@ -9,8 +9,9 @@ GUIDED, arm, take-off), fly their slots, and land on SIGTERM. A ground station o
 test's own (`GroundWatch`: a MAVLink peer on each autopilot port, as a GCS on SITL's)
 sets LAND_SPEED and WPNAV_SPEED_DN to ArduCopter's upper bounds, so that the landing on
 shutdown takes seconds rather than half a minute, and records each vehicle's position,
-mode and arming. The run is scored over its first DURATION_S; the same run flown in
-lockstep is the reference for the tracking accuracy.
+mode and arming. The run is scored over its first DURATION_S; the same run in lockstep
+(its Monte Carlo run 0, which a lockstep flight equals) is the reference for the tracking
+accuracy.
 
 No clock is shared: every autopilot's boot clock has its own offset (+-200 ms) and drift
 (+-100 ppm) (`--clock-faults`), and each companion steps on GPS time from its own
@@ -24,6 +25,7 @@ lockstep run; LOC and CN detected within 1 s.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import signal
@@ -35,13 +37,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fleet_helpers import PAPER, fleet_spec, fly, record_and_score
+from fleet_helpers import PAPER
 
+from fleettrack.evaluation.montecarlo import evaluate
 from fleettrack.evaluation.runlog import load_run, score_run
 from fleettrack.launcher import Fleet, FleetSpec, free_base_port
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.ports import PortPlan
+from fleettrack.scenario import load_scenario
 from fleettrack.tlog import TlogWriter, read_tlog
 
 pytestmark = [pytest.mark.slow, pytest.mark.fleet, pytest.mark.timeout(300)]
@@ -247,11 +251,12 @@ def free_run(tmp_path_factory) -> FreeRun:
 
 
 @pytest.fixture(scope="module")
-def lockstep_score(tmp_path_factory) -> dict:
-    out = tmp_path_factory.mktemp("lockstep-ref")
-    _, codes = fly(fleet_spec(out, duration_s=DURATION_S, speed=10.0))
-    assert all(c == 0 for c in codes.values()), codes
-    return record_and_score(out)[1]
+def lockstep_score() -> dict:
+    """The same run in lockstep, as its Monte Carlo run 0: a lockstep flight is that run to
+    the wire's rounding (tests/test_relay_live.py, test_lagsum_live.py, ...; paper.toml's
+    40 s: 0.42418 m flown, 0.42411 m in-process)."""
+    sc = dataclasses.replace(load_scenario(PAPER), duration_s=DURATION_S)
+    return evaluate(sc, 1, sc.seed)
 
 
 def _slot_errors(run: FreeRun, uav: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
