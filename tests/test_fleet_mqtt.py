@@ -29,10 +29,11 @@ import pytest
 from fleettrack import cli
 from fleettrack.core.follower import Follower
 from fleettrack.core.types import FINAL_STAGE, Estimate, FaultKind, Verdict, VerdictState
+from fleettrack.evaluation.montecarlo import evaluate
 from fleettrack.evaluation.runlog import load_run, score_run
 from fleettrack.launcher import Fleet, FleetSpec
 from fleettrack.mavlink.codec import CodecCounters
-from fleettrack.scenario import load_scenario
+from fleettrack.scenario import Scenario, load_scenario
 from fleettrack.telemetry.bridge import CompanionTelemetry
 from fleettrack.telemetry.broker import MosquittoProcess, find_mosquitto
 from fleettrack.telemetry.mqtt import Received, TelemetryClient
@@ -46,7 +47,7 @@ from fleettrack.telemetry.topics import (
     verdict_entry,
 )
 from fleettrack.tlog.reader import iter_tlog
-from tests.fleet_helpers import PAPER, fleet_spec, fly
+from tests.fleet_helpers import PAPER, fleet_spec
 
 pytestmark = pytest.mark.timeout(150)
 
@@ -263,10 +264,21 @@ SCORE_FROM_S = 5.0
 """Tracking figures over 5-25 s (the paper scores from 20 s: 50 steps, too few to compare)."""
 
 
+def _scored() -> Scenario:
+    return dataclasses.replace(load_scenario(PAPER), duration_s=25.0,
+                               score_from_s=SCORE_FROM_S)
+
+
 def _rmse(out: Path) -> np.ndarray:
-    sc = dataclasses.replace(load_scenario(PAPER), duration_s=25.0, score_from_s=SCORE_FROM_S)
-    score = score_run(load_run(out / "run.tlog", scenario=sc))
+    score = score_run(load_run(out / "run.tlog", scenario=_scored()))
     return np.array([u["rmse_estimate_m"] for u in score["uavs"]])
+
+
+def _rmse_without_mqtt() -> np.ndarray:
+    """The same run with no broker, as its Monte Carlo run 0: a lockstep flight equals it
+    to the wire's rounding (tests/test_relay_live.py, test_lagsum_live.py, ...)."""
+    sc = _scored()
+    return np.array([u["rmse_estimate_m"] for u in evaluate(sc, 1, sc.seed)["uavs"]])
 
 
 def _rounds_timed_out(out: Path) -> list[int]:
@@ -279,9 +291,7 @@ def _rounds_timed_out(out: Path) -> list[int]:
 @pytest.mark.fleet
 def test_broker_restart_changes_no_tracking_figure(tmp_path: Path) -> None:
     _need_mosquitto()
-    base = tmp_path / "none"
-    fly(fleet_spec(base))
-    figures = {"none": _rmse(base)}
+    figures = {"none": _rmse_without_mqtt()}
     outage: dict[str, float] = {}
 
     async def restart(bus: Bus, fleet: Fleet) -> None:
@@ -312,7 +322,7 @@ def test_broker_restart_changes_no_tracking_figure(tmp_path: Path) -> None:
                     assert len(online) >= 2, f"UAV-{u} did not come back online"
             figures[name] = _rmse(out)
     assert outage["up_s"] - outage["down_s"] >= 4.0
-    timed_out = {name: _rounds_timed_out(tmp_path / name) for name in figures}
+    timed_out = {name: _rounds_timed_out(tmp_path / name) for name in ("mqtt", "restart")}
     for name in ("mqtt", "restart"):
         change = np.abs(figures[name] / figures["none"] - 1.0)
         assert change.max() <= 0.02, (name, figures[name], figures["none"], timed_out)
