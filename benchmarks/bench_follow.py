@@ -44,8 +44,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fleettrack.core import models  # noqa: E402
+from fleettrack.core.follow_feed import FollowFeed  # noqa: E402
 from fleettrack.core.formation import Formation  # noqa: E402
 from fleettrack.core.kalman import TrackFilter  # noqa: E402
+from fleettrack.core.types import FINAL_STAGE, Estimate  # noqa: E402
 from fleettrack.sim.follow import Fix, FollowEstimate, FollowParams  # noqa: E402
 from fleettrack.sim.vehicle import CopterMode, Vehicle  # noqa: E402
 
@@ -62,8 +64,9 @@ OWN_SYSID = 1
 
 Q_J = 5e-4
 """The constant-acceleration feed's white-jerk PSD (m^2/s^5), one value for every run."""
-FEEDS = ("fused", "fused_ca", "raw")
-"""The vehicles of a run: the CV estimate, the constant-acceleration one, the raw beacon."""
+FEEDS = ("fused", "fused_ca", "feed", "raw")
+"""The vehicles of a run: the CV estimate, the constant-acceleration one (a fixed `q_j`),
+the follow feed on the CV estimate (`core.follow_feed`, adaptive CA), the raw beacon."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,10 +93,14 @@ def truth(t: float) -> tuple[np.ndarray, np.ndarray]:
     return p, v
 
 
-def _follower(offset_en: tuple[float, float], start: np.ndarray) -> Vehicle:
+def _follower(offset_en: tuple[float, float], start: np.ndarray,
+              shaping: tuple[float, float] | None = None) -> Vehicle:
     e, n = offset_en
     params = FollowParams(enable=True, sysid=LEAD_SYSID, offset_ned_m=(n, e, -ALT_M),
                           alt_type=0, dist_max_m=1000.0)
+    if shaping is not None:
+        params = dataclasses.replace(params, accel_ne_mps2=shaping[0],
+                                     jerk_ne_mps3=shaping[1])
     v = Vehicle.flying((float(start[0] + e), float(start[1] + n), ALT_M))
     v.follow = FollowEstimate(OWN_SYSID, params)
     v.set_mode(CopterMode.FOLLOW)
@@ -108,23 +115,27 @@ def _filter(model: models.MotionModel, p0: np.ndarray, sigma_m: float) -> TrackF
     return TrackFilter(model, x0, np.diag([sigma_m**2, sigma_m**2, 25.0, 25.0, *extra]), 0.0)
 
 
-def _fix_of(kf: TrackFilter, t: float) -> Fix:
+def _fix_of(x: np.ndarray, t: float) -> Fix:
     """What `--guidance follow` sends (`companion.guidance.follow_target_of`), as read."""
-    x = kf.x
-    acc = (float(x[4]), float(x[5]), 0.0) if kf.model.order >= 3 else (0.0, 0.0, 0.0)
+    acc = (float(x[4]), float(x[5]), 0.0) if x.shape[0] >= 6 else (0.0, 0.0, 0.0)
     return Fix(t, (float(x[0]), float(x[1]), 0.0), (float(x[2]), float(x[3]), 0.0), acc)
 
 
 def run(duration_s: float = 300.0, seed: int = 1, n: int = 8, sigma_m: float = 3.0,
         dropout: float = 0.3, q_a: float = 0.05, radius_m: float = 30.0,
-        settle_s: float = 30.0, q_j: float = Q_J) -> dict[str, Result]:
-    """One run: each feed's slot error and where it comes from, same observations."""
+        settle_s: float = 30.0, q_j: float = Q_J,
+        shaping: tuple[float, float] | None = None) -> dict[str, Result]:
+    """One run: each feed's slot error and where it comes from, same observations.
+    `shaping`: (FOLL_ACCEL_NE, FOLL_JERK_NE) for every vehicle (None: the defaults)."""
     rng = np.random.default_rng(seed)
     offset = np.array(Formation(n, radius_m).slot_offset(1))
     p0, v0 = truth(0.0)
-    vehicles = {name: _follower((float(offset[0]), float(offset[1])), p0) for name in FEEDS}
-    filters = {"fused": _filter(models.ConstantVelocity(q_a), p0, sigma_m),
+    vehicles = {name: _follower((float(offset[0]), float(offset[1])), p0, shaping)
+                for name in FEEDS}
+    fleet_model = models.ConstantVelocity(q_a)
+    filters = {"fused": _filter(fleet_model, p0, sigma_m),
                "fused_ca": _filter(models.ConstantAcceleration(q_j), p0, sigma_m)}
+    feed = FollowFeed(fleet_model)
     R = np.eye(2) * sigma_m**2
     keys = ("slot", "sent", "vel", "shaped", "loop")
     err: dict[str, dict[str, list[float]]] = {name: {k: [] for k in keys} for name in FEEDS}
@@ -165,14 +176,16 @@ def run(duration_s: float = 300.0, seed: int = 1, n: int = 8, sigma_m: float = 3
         if t >= settle_s and raw_f.fix is not None and raw_f.fix.t_s == t:
             err["raw"]["sent"].append(float(np.hypot(raw_f.fix.position_m[0] - p[0],
                                                      raw_f.fix.position_m[1] - p[1])))
-        for name, kf in filters.items():
-            x = kf.x
+        fused = filters["fused"]
+        sent = {name: kf.x for name, kf in filters.items()}
+        sent["feed"] = feed.step(Estimate(1, t, FINAL_STAGE, fused.x.copy(), fused.P.copy()))[0]
+        for name, x in sent.items():
             if t >= settle_s:
                 err[name]["sent"].append(float(np.hypot(x[0] - p[0], x[1] - p[1])))
                 err[name]["vel"].append(float(np.hypot(x[2] - v[0], x[3] - v[1])))
             f = follow[name]
             assert f is not None
-            f.on_fix(LEAD_SYSID, _fix_of(kf, t), t)
+            f.on_fix(LEAD_SYSID, _fix_of(x, t), t)
     out = {}
     for name in FEEDS:
         e = err[name]
@@ -203,10 +216,14 @@ def main() -> None:
     ap.add_argument("--json", default=None, metavar="PATH")
     ap.add_argument("--q-j", type=float, default=Q_J, metavar="PSD",
                     help=f"the constant-acceleration feed's jerk PSD (default {Q_J})")
+    ap.add_argument("--shaping", type=float, nargs=2, default=None,
+                    metavar=("ACCEL", "JERK"),
+                    help="FOLL_ACCEL_NE and FOLL_JERK_NE for every vehicle (default: 2.5 5)")
     a = ap.parse_args()
     rows = []
+    shaping = tuple(a.shaping) if a.shaping else None
     for seed in range(1, a.seeds + 1):
-        r = run(a.duration, seed, a.followers, a.sigma, q_j=a.q_j)
+        r = run(a.duration, seed, a.followers, a.sigma, q_j=a.q_j, shaping=shaping)
         rows.append({k: dataclasses.asdict(v) for k, v in r.items()})
         print(f"seed {seed}: " + " | ".join(
             f"{name} RMS {x.rms_m:.2f} m (p95 {x.p95_m:.2f}, resets {x.resets}, sent"
@@ -221,7 +238,7 @@ def main() -> None:
               f" resets {resets} in {len(rows)} runs; sent position"
               f" {parts['estimate_rms_m']:.2f} m, velocity {parts['velocity_rms_m']:.2f} m/s;"
               f" shaped {parts['shaped_rms_m']:.2f} m; position loop {parts['loop_rms_m']:.2f} m")
-    for name in ("fused", "fused_ca"):
+    for name in ("fused", "fused_ca", "feed"):
         worst = max(row[name]["rms_m"] for row in rows)
         resets = sum(row[name]["resets"] for row in rows)
         print(f"{name}: goal slot error RMS <= 1.5 m: {'met' if worst <= 1.5 else 'NOT met'};"

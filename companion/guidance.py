@@ -7,8 +7,11 @@ published estimate. Pure: messages out, no socket, no clock.
 - `setpoints` (the default): the slot itself, position and velocity, as
   SET_POSITION_TARGET_* every step, in GUIDED (ArduCopter) or offboard (PX4).
 - `follow`: the autopilot's own follow mode (ArduCopter's FOLLOW, AP_Follow). The
-  estimate goes out every step (10 Hz at the scenario's 0.1 s) as FOLLOW_TARGET:
-  position, velocity (and acceleration when the motion model has one) with their
+  follow feed's estimate (`core.follow_feed`: an adaptive constant-acceleration filter
+  on what the fleet's estimate learns each step; the scenario's `[follow] model =
+  "fleet"` sends the fused estimate as it is) goes out every step (10 Hz at the
+  scenario's 0.1 s) as FOLLOW_TARGET: position, velocity (and acceleration when the
+  feed's model has one) with their
   `est_capabilities` bits, the position variances in `position_cov` (north, east,
   down), and the time the estimate is for in `timestamp`. The slot is the autopilot's
   FOLL_OFS_X/Y/Z, set at bring-up with FOLL_ENABLE, FOLL_SYSID, FOLL_OFS_TYPE 0 (north-
@@ -23,14 +26,16 @@ published estimate. Pure: messages out, no socket, no clock.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from companion.messages import setpoint_msg
 from fleettrack.core import models
+from fleettrack.core.follow_feed import FollowFeed
 from fleettrack.core.follower import Follower
 from fleettrack.core.formation import Formation
 from fleettrack.core.types import Estimate
+from fleettrack.scenario.follow import FOLLOW_MODELS
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink.geo import Home
 
@@ -103,8 +108,12 @@ class FollowGuidance:
     offset_en_m: tuple[float, float]
     """The formation slot's east/north offset from the target."""
     source_system: int
+    feed_model: str = FOLLOW_MODELS[0]
+    """What goes out: the follow feed ("adaptive-ca") or the fleet's estimate ("fleet")."""
     name: str = "follow"
     fly_mode: str = "follow"
+    _feed: list[FollowFeed] = field(default_factory=list, compare=False, repr=False)
+    """The follow feed, made at the first estimate (it predicts with the fleet's model)."""
 
     def __post_init__(self) -> None:
         e, n = self.offset_en_m
@@ -130,7 +139,15 @@ class FollowGuidance:
         est = follower.final
         if est is None:
             return []
-        return [follow_target_of(est, follower.config.model, follower.config.dt_s, self.home)]
+        cfg = follower.config
+        if self.feed_model == "fleet":
+            return [follow_target_of(est, cfg.model, cfg.dt_s, self.home)]
+        if not self._feed:
+            self._feed.append(FollowFeed(cfg.model))
+        feed = self._feed[0]
+        x, P = feed.step(est)
+        return [follow_target_of(Estimate(est.uav, est.t_s, est.stage, x, P), feed.model,
+                                 cfg.dt_s, self.home)]
 
 
 def follow_target_of(est: Estimate, model: models.MotionModel, dt_s: float, home: Home) -> Any:
@@ -145,7 +162,7 @@ def follow_target_of(est: Estimate, model: models.MotionModel, dt_s: float, home
 
 def guidance_of(name: str, uav: int, altitude_m: float, home: Home, global_setpoints: bool,
                 offset_en_m: tuple[float, float], source_system: int,
-                autopilot: str, step_s: float) -> Guidance:
+                autopilot: str, step_s: float, feed_model: str = FOLLOW_MODELS[0]) -> Guidance:
     """The guidance kind `name` for this companion; ValueError in one line if it cannot fly."""
     if name == "setpoints":
         return SetpointGuidance(uav, altitude_m, home if global_setpoints else None)
@@ -157,7 +174,7 @@ def guidance_of(name: str, uav: int, altitude_m: float, home: Home, global_setpo
             raise ValueError(f"--guidance follow: FOLLOW_TARGET goes out every step, and the "
                              f"scenario's dt_s {step_s} s is slower than 10 Hz; use dt_s <= "
                              f"{FOLLOW_PERIOD_MAX_S}")
-        return FollowGuidance(uav, altitude_m, home, offset_en_m, source_system)
+        return FollowGuidance(uav, altitude_m, home, offset_en_m, source_system, feed_model)
     raise ValueError(f"--guidance must be one of {', '.join(GUIDANCE_KINDS)}, got {name!r}")
 
 

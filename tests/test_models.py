@@ -210,3 +210,41 @@ def test_adaptive_model_refuses_bad_levels() -> None:
         models.AdaptiveCV(q_modes=(1.0, 0.1))
     with pytest.raises(ValueError, match="sojourn_s"):
         models.AdaptiveCV(sojourn_s=0.0)
+
+
+@pytest.mark.heavy
+def test_adaptive_ca_levels_settle_on_a_turn_and_rise_on_jerks() -> None:
+    """The jerk bank: a steady turn (a constant-magnitude acceleration turning slowly, as a
+    car on a bend) keeps the levels low; an acceleration that flips sign every 4 s (a
+    multicopter's reversals) raises them; the inflation is the level's excess
+    over the lowest, times the step's unit CA noise."""
+    model = models.AdaptiveCA()
+    rng = np.random.default_rng(11)
+    dt, R = 0.1, np.eye(2) * 9.0
+    x0, P0 = np.zeros(6), np.diag([100.0, 100.0, 25.0, 25.0, 1.0, 1.0])
+
+    def fly(turn: bool) -> models.ModeProbabilities:
+        modes = model.adaptation(x0, P0)
+        w = 5.0 / 150.0
+        p, v = np.zeros(2), np.array([-8.0, 0.0])
+        for k in range(1, 301):
+            if turn:  # 5 m/s on a 150 m circle
+                t = k * dt
+                p = 150.0 * np.array([np.sin(w * t), 1.0 - np.cos(w * t)])
+            else:  # +-4 m/s^2 along east, flipped every 4 s
+                v = v + np.array([4.0 if (k // 40) % 2 == 0 else -4.0, 0.0]) * dt
+                p = p + v * dt
+            seen = k % 2 == 0  # 5 Hz observations
+            modes.advance(p + rng.normal(0.0, 3.0, 2) if seen else None, R, dt)
+        return modes
+
+    turn, jerky = fly(True), fly(False)
+    assert turn.q_last < 0.01 < 1.0 < jerky.q_last
+    np.testing.assert_allclose(jerky.inflation(),
+                               (jerky.q_last - model.q_modes[0]) * models.ca_unit(dt))
+    f = TrackFilter(model, x0, P0, 0.0)
+    assert f.modes is not None and f.P.shape == (6, 6)
+    np.testing.assert_allclose(models.Q(model, dt),
+                               model.q_modes[0] * models.full_matrix(models.ca_unit(dt)))
+    with pytest.raises(ValueError, match="increasing"):
+        models.AdaptiveCA(q_modes=(1.0, 0.1))

@@ -259,6 +259,10 @@ class AdaptiveCV:
     def F1(self, dt: float) -> FloatArray:
         return np.array([[1.0, dt], [0.0, 1.0]])
 
+    def unit1(self, dt: float) -> FloatArray:
+        """The per-axis process noise of a unit level over dt."""
+        return cv_unit(dt)
+
     def Q1(self, dt: float) -> FloatArray:
         return self.q_modes[0] * cv_unit(dt)
 
@@ -275,6 +279,80 @@ class AdaptiveCV:
     def leave_probability(self, dt: float) -> float:
         """Probability of moving to a neighbouring level within a step of dt."""
         return -math.expm1(-dt / self.sojourn_s)
+
+
+def ca_unit(dt: float) -> FloatArray:
+    """The per-axis CA process noise of a unit white-jerk PSD over dt (van Loan, exact)."""
+    return np.array([[dt**5 / 20.0, dt**4 / 8.0, dt**3 / 6.0],
+                     [dt**4 / 8.0, dt**3 / 3.0, dt**2 / 2.0],
+                     [dt**3 / 6.0, dt**2 / 2.0, dt]], dtype=np.float64)
+
+
+ADAPTIVE_J_MODES: tuple[float, ...] = tuple(10.0 ** (e / 4.0) for e in range(-24, 5))
+"""The adaptive constant-acceleration model's white-jerk PSDs (m^2/s^5): four a decade
+from 1e-6 to 10, from a vehicle holding a course or a steady turn (a car or a boat on a
+bend needs about 1e-4) to a multicopter's stops and reversals. A quarter decade apart
+for the reason `ADAPTIVE_Q_MODES` is (docs/follow-mode.md)."""
+
+
+@dataclass(frozen=True, slots=True)
+class AdaptiveCA:
+    """Nearly-constant acceleration whose white-jerk PSD the filter estimates online: the
+    constant-acceleration counterpart of `AdaptiveCV`, a bank of CA filters, one per
+    level of `q_modes`, weighed by the multiple-model likelihood, with the same Markov
+    chain over neighbouring levels (`ModeProbabilities`) and the same split: F and Q
+    here are the lowest level's, and the rest, (q - q_modes[0]) `ca_unit(dt)`, is the
+    step's `inflation`. One Gaussian `[x, y, vx, vy, ax, ay]` out, whose acceleration
+    FOLLOW_TARGET carries. FLEET_ESTIMATE carries states of 2 or 4 entries, so a fleet
+    does not fuse it: the follow feed runs it on what the fleet's estimate learns each
+    step (`core.follow_feed`). `q_j` is the PSD a truth drawn from the model moves with.
+    """
+
+    q_modes: tuple[float, ...] = ADAPTIVE_J_MODES
+    sojourn_s: float = ADAPTIVE_SOJOURN_S
+    q_j: float = 1e-3
+
+    def __post_init__(self) -> None:
+        if len(self.q_modes) < 2 or not all(q > 0 for q in self.q_modes):
+            raise ValueError(f"q_modes must be two or more PSDs > 0, got {self.q_modes}")
+        if list(self.q_modes) != sorted(self.q_modes):
+            raise ValueError(f"q_modes must be increasing, got {self.q_modes}")
+        if not self.sojourn_s > 0:
+            raise ValueError(f"sojourn_s must be > 0, got {self.sojourn_s}")
+        if not self.q_j >= 0:
+            raise ValueError(f"q_j must be >= 0, got {self.q_j}")
+
+    @property
+    def order(self) -> int:
+        return 3
+
+    def F1(self, dt: float) -> FloatArray:
+        return np.array([[1.0, dt, dt * dt / 2.0], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+
+    def unit1(self, dt: float) -> FloatArray:
+        """The per-axis process noise of a unit level over dt."""
+        return ca_unit(dt)
+
+    def Q1(self, dt: float) -> FloatArray:
+        return self.q_modes[0] * ca_unit(dt)
+
+    def u1(self, dt: float) -> FloatArray:
+        return np.zeros((AXES, 3))
+
+    def adaptation(self, x0: FloatArray, P0: FloatArray) -> ModeProbabilities:
+        return ModeProbabilities(self, x0, P0)
+
+    def truth(self) -> ConstantAcceleration:
+        """The model a truth drawn from this one moves with."""
+        return ConstantAcceleration(self.q_j)
+
+    def leave_probability(self, dt: float) -> float:
+        """Probability of moving to a neighbouring level within a step of dt."""
+        return -math.expm1(-dt / self.sojourn_s)
+
+
+AdaptiveModel = AdaptiveCV | AdaptiveCA
+"""A model whose filters carry a bank over its noise levels (`ModeProbabilities`)."""
 
 
 def mode_transition(mu: FloatArray, leave: float) -> FloatArray:
@@ -305,7 +383,7 @@ def level_of(mu: FloatArray, q_modes: FloatArray) -> Any:
 
 
 class ModeProbabilities:
-    """One filter's belief over an `AdaptiveCV`'s levels, from a bank of filterpy Kalman
+    """One filter's belief over an adaptive model's levels (`AdaptiveCV`, `AdaptiveCA`), from a bank of filterpy Kalman
     filters (one per level) on the follower's own observations; time is an argument.
 
     Each step, `advance(z, R, dt)`: the bank predicts by dt; with an observation, each
@@ -315,7 +393,7 @@ class ModeProbabilities:
     (the probability-weighted level). At the start every level is equally likely.
     """
 
-    def __init__(self, model: AdaptiveCV, x0: FloatArray, P0: FloatArray) -> None:
+    def __init__(self, model: AdaptiveModel, x0: FloatArray, P0: FloatArray) -> None:
         from filterpy.kalman import KalmanFilter  # (see `kalman.TrackFilter`)
 
         self.model = model
@@ -327,12 +405,13 @@ class ModeProbabilities:
         self.bank = []
         for _ in model.q_modes:
             kf = KalmanFilter(dim_x=n, dim_z=AXES)
-            kf.x, kf.P, kf.H = np.array(x0, dtype=float), np.array(P0, dtype=float), position_H(2)
+            kf.x, kf.P = np.array(x0, dtype=float), np.array(P0, dtype=float)
+            kf.H = position_H(model.order)
             self.bank.append(kf)
 
     def advance(self, z: FloatArray | None, R: FloatArray | None, dt: float) -> None:
         F = full_matrix(self.model.F1(dt))
-        unit = full_matrix(cv_unit(dt))
+        unit = full_matrix(self.model.unit1(dt))
         for q, kf in zip(self.model.q_modes, self.bank, strict=True):
             kf.predict(F=F, Q=q * unit)
         if z is not None and R is not None:
@@ -350,5 +429,6 @@ class ModeProbabilities:
         self.dt_last = dt
 
     def inflation(self) -> FloatArray:
-        """The per-axis covariance the step's final gains: (q - q_modes[0]) `cv_unit(dt)`."""
-        return (self.q_last - float(self.q_modes[0])) * cv_unit(self.dt_last)
+        """The per-axis covariance the step's final gains: (q - q_modes[0]) times the
+        model's unit noise over the step (`cv_unit`, `ca_unit`)."""
+        return (self.q_last - float(self.q_modes[0])) * self.model.unit1(self.dt_last)

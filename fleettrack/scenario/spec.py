@@ -26,6 +26,7 @@ from fleettrack.paths import MAX_ACCEL_MPS2, MAX_SPEED_MPS, Leg, ManoeuvrePath
 from fleettrack.scenario.budget import adapts
 from fleettrack.scenario.budget import fit as fit_budget
 from fleettrack.scenario.checks import check_combinations, check_extent, check_size
+from fleettrack.scenario.follow import parse_follow
 from fleettrack.scenario.multitarget import TargetsSpec, parse_targets
 from fleettrack.scenario.table import ScenarioError, Table
 
@@ -146,6 +147,7 @@ class Scenario:
     faults: tuple[FaultSpec, ...] = field(default_factory=tuple)
     path: str | None = None
     targets: TargetsSpec | None = None  # [targets]: many targets (scenario.multitarget)
+    follow_model: str = "adaptive-ca"  # [follow] model: the follow feed (scenario.follow)
 
     @property
     def steps(self) -> int:
@@ -441,11 +443,13 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         scenario = replace(scenario, radio=_radio(top.table("radio"), dt))
     if "targets" in data:
         scenario = replace(scenario, targets=parse_targets(top.table("targets"), duration, n))
+    if "follow" in data:
+        scenario = replace(scenario, follow_model=parse_follow(top.table("follow")))
     faults = _faults(top.raw("faults"), n, graph)
     for table in (run, fleet, target, sensor, links, fus, fdi, home):
         table.check_unknown()
     top.check_unknown({"name", "description", "run", "fleet", "target", "sensor", "links",
-                       "radio", "fusion", "fdi", "home", "faults", "targets"})
+                       "radio", "fusion", "fdi", "home", "faults", "targets", "follow"})
     scenario = replace(scenario, faults=faults)
     check_size(scenario)
     if budget == "radio":

@@ -17,6 +17,8 @@ ArduCopter's FOLLOW mode (mode 23) flies:
   position and velocity loop whose acceleration is held to FOLL_ACCEL_NE and whose
   change of acceleration to FOLL_JERK_NE, so a jump in the fix (a 1 Hz beacon)
   becomes a smooth path instead of a step. Vertically the fix's height is used as is.
+  With FOLL_ACCEL_NE or FOLL_JERK_NE at 0 there is no shaping: the estimate is the
+  projected fix itself (AP_Follow's `update_estimates` without valid kinematic limits).
 - FOLL_OFS_X/Y/Z (north, east, down, m) are added to it, turned by the lead's heading
   when FOLL_OFS_TYPE is 1 (the heading of its velocity: FOLLOW_TARGET has no heading
   field the estimate reads); a target further than FOLL_DIST_MAX is not followed.
@@ -149,12 +151,14 @@ class FollowEstimate:
         if self.fix is None or self.shaped is None or not self.valid(now_s):
             return None
         tp, tv, ta = self.fix.at(now_s)
-        (px, py, _), (vx, vy, _), (ax, ay, _) = self.shaped
         p = self.params
+        if not (p.accel_ne_mps2 > 0 and p.jerk_ne_mps3 > 0):  # AP_Follow: no shaping then
+            self.shaped = (tp, tv, ta)
+            return self.shaped
+        (px, py, _), (vx, vy, _), (ax, ay, _) = self.shaped
         # a critically damped chase of the projected fix, fed forward with its accel, as
-        # fast as the limits let it turn (2 rad/s at the defaults; 1 without a jerk limit)
-        wn = p.jerk_ne_mps3 / p.accel_ne_mps2 if p.jerk_ne_mps3 > 0 and p.accel_ne_mps2 > 0 \
-            else 1.0
+        # fast as the limits let it turn (2 rad/s at the defaults)
+        wn = p.jerk_ne_mps3 / p.accel_ne_mps2
         ux = ta[0] + 2.0 * wn * (tv[0] - vx) + wn * wn * (tp[0] - px)
         uy = ta[1] + 2.0 * wn * (tv[1] - vy) + wn * wn * (tp[1] - py)
         u = math.hypot(ux, uy)
@@ -162,7 +166,7 @@ class FollowEstimate:
             ux, uy = ux * p.accel_ne_mps2 / u, uy * p.accel_ne_mps2 / u
         jx, jy = ux - ax, uy - ay
         j, jmax = math.hypot(jx, jy), p.jerk_ne_mps3 * dt
-        if j > jmax > 0:
+        if j > jmax:
             ux, uy = ax + jx * jmax / j, ay + jy * jmax / j
         vx, vy = vx + ux * dt, vy + uy * dt
         px, py = px + vx * dt, py + vy * dt
