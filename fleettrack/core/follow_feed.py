@@ -19,6 +19,10 @@ levels: no per-target PSD), on what the fleet's estimate learned in each step:
   covariance Y_pp^-1, which the feed's filter takes (its bank weighs its levels on it:
   the whole fleet's information, not one follower's). A step whose Y_pp is not
   positive definite, relative to the prediction's own information, brought nothing.
+- A fleet on an adaptive model (`models.AdaptiveCV`) publishes its posterior plus the
+  step's inflation (its level above the lowest, times the unit noise). A step without
+  observations shows that level exactly (its covariance grew by nothing else), and the
+  feed takes it off the following steps' covariance before it reads their information.
 - The feed stays with the fleet: when the fleet's position is outside the feed's
   `GATE_D2` gate (a fusion rule's reset, a fleet far from one filter), the feed starts
   again from the fleet's estimate (`restarts`).
@@ -57,6 +61,10 @@ class FollowFeed:
         """Times the feed started again from the fleet's estimate (after the first)."""
         self.observations = 0
         """Steps whose information the feed's filter took."""
+        self.inflation = 0.0
+        """An adaptive fleet model's level above its lowest (m^2/s^3), from the last step
+        without observations, whose published covariance grew by exactly that times the
+        unit noise: taken off the next steps' covariance before their information is."""
 
     def step(self, est: Estimate) -> tuple[FloatArray, FloatArray]:
         """The feed's (x, P) at `est.t_s` from the fleet's published estimate `est`."""
@@ -84,21 +92,24 @@ class FollowFeed:
     def _observation(self, last: Estimate, est: Estimate
                      ) -> tuple[FloatArray, FloatArray] | None:
         """The step's observations as one position observation (z, R); None for none."""
-        x_pred, P_pred = predict_state(self.fleet_model, last.x, last.P, est.t_s - last.t_s)
+        dt = est.t_s - last.t_s
+        x_pred, P_pred = predict_state(self.fleet_model, last.x, last.P, dt)
+        unit = _unit(self.fleet_model, dt)
         try:
             Y_pred = np.linalg.inv(P_pred)
-            Y_now = np.linalg.inv(est.P)
+            if _information(np.linalg.inv(est.P), Y_pred) is None:
+                if unit is not None:  # no observation: the covariance grew by the level
+                    D = est.P - P_pred
+                    self.inflation = max(0.0, float(np.vdot(D, unit) / np.vdot(unit, unit)))
+                return None
+            Y_now = np.linalg.inv(est.P if unit is None else est.P - self.inflation * unit)
         except np.linalg.LinAlgError:
             return None
-        Ypp = (Y_now - Y_pred)[:2, :2]
-        Ypp = 0.5 * (Ypp + Ypp.T)
-        yp = (Y_now @ est.x - Y_pred @ x_pred)[:2]
-        scale = float(np.trace(Y_pred[:2, :2]))
-        (a, b), (_, d) = Ypp.tolist()
-        tol = INFO_RTOL * scale
-        if not (a > tol and d > tol and a * d - b * b > tol * tol):
+        Ypp = _information(Y_now, Y_pred)
+        if Ypp is None:
             return None
         R = np.linalg.inv(Ypp)
+        yp = (Y_now @ est.x - Y_pred @ x_pred)[:2]
         return R @ yp, 0.5 * (R + R.T)
 
     @staticmethod
@@ -120,3 +131,22 @@ class FollowFeed:
             x0[2:4] = models.velocity_of(self.fleet_model, est.x, 1.0)
         self.filter = TrackFilter(self.model, x0, P0, est.t_s)
         return x0.copy(), P0.copy()
+
+
+def _unit(model: models.MotionModel, dt: float) -> FloatArray | None:
+    """An adaptive model's full unit noise over dt (what its followers' published
+    covariance gains per unit of level, `ModeProbabilities.inflation`); None otherwise."""
+    unit1 = getattr(model, "unit1", None)
+    return None if unit1 is None else models.full_matrix(unit1(dt))
+
+
+def _information(Y_now: FloatArray, Y_pred: FloatArray) -> FloatArray | None:
+    """The position block of what a step added, Y_now - Y_pred, if it is positive
+    definite beyond `INFO_RTOL` of the prediction's own; None otherwise."""
+    Ypp = (Y_now - Y_pred)[:2, :2]
+    Ypp = 0.5 * (Ypp + Ypp.T)
+    (a, b), (_, d) = Ypp.tolist()
+    tol = INFO_RTOL * float(np.trace(Y_pred[:2, :2]))
+    if a > tol and d > tol and a * d - b * b > tol * tol:
+        return Ypp
+    return None
