@@ -104,6 +104,16 @@ def test_a_jump_in_the_fix_is_shaped_within_the_acceleration_and_jerk_limits() -
     assert all(b >= a - 1e-9 for a, b in zip(path, path[1:], strict=False))
 
 
+def test_without_a_kinematic_limit_the_estimate_is_the_projected_fix() -> None:
+    """AP_Follow shapes only with every kinematic limit above 0; FOLL_JERK_NE = 0 flies the
+    fix as projected, its 30 m step included."""
+    f = FollowEstimate(1, dataclasses.replace(ON, jerk_ne_mps3=0.0))
+    f.on_fix(100, Fix(0.0, (0.0, 0.0, 0.0)), 0.0)
+    f.on_fix(100, Fix(0.1, (30.0, 0.0, 0.0), (2.0, 0.0, 0.0)), 0.1)
+    (x, _, _), (vx, _, _), _ = f.update(0.02, 0.2)  # type: ignore[misc]
+    assert x == pytest.approx(30.2) and vx == 2.0
+
+
 def test_offsets_are_north_east_down_or_turned_by_the_leads_course() -> None:
     ned = FollowEstimate(1, dataclasses.replace(ON, offset_ned_m=(10.0, -5.0, -20.0)))
     assert ned.offset_enu() == (-5.0, 10.0, 20.0)
@@ -270,15 +280,18 @@ def test_following_the_fused_estimate_holds_the_slot_and_never_resets() -> None:
 def test_the_shaping_passes_the_cv_estimates_velocity_error_and_ca_cuts_it() -> None:
     """At the paper's sensor noise (3 m) the CV feed's slot error grows in AP_Follow's
     shaping, not in the vehicle's position loop, and the constant-acceleration feed of the
-    same observations, same run, flies the slot closer."""
+    same observations, same run, flies the slot closer; so does the follow feed."""
     sys.path.insert(0, str(ROOT))
     from benchmarks.bench_follow import run
 
     r = run(duration_s=120.0, seed=1, sigma_m=3.0)
-    cv, ca = r["fused"], r["fused_ca"]
+    cv, ca, feed = r["fused"], r["fused_ca"], r["feed"]
     assert cv.loop_rms_m < 0.3 and cv.shaped_rms_m > 1.3 * cv.estimate_rms_m, r
     assert ca.velocity_rms_m < 0.7 * cv.velocity_rms_m, r
     assert ca.rms_m < 0.8 * cv.rms_m and ca.resets == 0, r
+    # the follow feed, on the CV estimate, without a PSD chosen for this target: as close
+    assert feed.velocity_rms_m < 0.7 * cv.velocity_rms_m, r
+    assert feed.rms_m < 0.8 * cv.rms_m and feed.rms_m < 1.05 * ca.rms_m and feed.resets == 0, r
 
 
 # -- live -------------------------------------------------------------------------------------

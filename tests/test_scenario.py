@@ -234,3 +234,18 @@ def test_missing_file(tmp_path: Path) -> None:
 
 def test_scenario_error_is_a_value_error() -> None:
     assert issubclass(ScenarioError, ValueError)
+
+
+def test_follow_names_the_follow_feeds_model_and_refuses_others_in_one_line(
+        tmp_path: Path) -> None:
+    p = tmp_path / "follow.toml"
+    p.write_text("")
+    assert load_scenario(p).follow_model == "adaptive-ca"  # the default: the follow feed
+    p.write_text('[follow]\nmodel = "fleet"\n')
+    assert load_scenario(p).follow_model == "fleet"
+    for text, match in (('[follow]\nmodel = "ca"\n', "follow.model"),
+                        ('[follow]\nrate_hz = 10\n', "rate_hz")):
+        p.write_text(text)
+        with pytest.raises(ScenarioError, match=match) as exc:
+            load_scenario(p)
+        assert "\n" not in str(exc.value)
