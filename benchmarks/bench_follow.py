@@ -208,6 +208,7 @@ def gaps_in(duration_s: float) -> tuple[float, ...]:
 
 
 def main() -> None:
+    global TURN_RADIUS_M
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=300.0, metavar="S")
     ap.add_argument("--seeds", type=int, default=5, help="runs, seeds 1..N (default 5)")
@@ -216,10 +217,13 @@ def main() -> None:
     ap.add_argument("--json", default=None, metavar="PATH")
     ap.add_argument("--q-j", type=float, default=Q_J, metavar="PSD",
                     help=f"the constant-acceleration feed's jerk PSD (default {Q_J})")
+    ap.add_argument("--turn-radius", type=float, default=TURN_RADIUS_M, metavar="M",
+                    help=f"the target's circle (default {TURN_RADIUS_M:.0f} m; 1e6: a line)")
     ap.add_argument("--shaping", type=float, nargs=2, default=None,
                     metavar=("ACCEL", "JERK"),
                     help="FOLL_ACCEL_NE and FOLL_JERK_NE for every vehicle (default: 2.5 5)")
     a = ap.parse_args()
+    TURN_RADIUS_M = a.turn_radius
     rows = []
     shaping = tuple(a.shaping) if a.shaping else None
     for seed in range(1, a.seeds + 1):

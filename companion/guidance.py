@@ -35,9 +35,9 @@ from fleettrack.core.follow_feed import FollowFeed
 from fleettrack.core.follower import Follower
 from fleettrack.core.formation import Formation
 from fleettrack.core.types import Estimate
-from fleettrack.scenario.follow import FOLLOW_MODELS
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink.geo import Home
+from fleettrack.scenario.follow import FOLLOW_MODELS
 
 FOLL_OFS_MAX_M = 100.0
 """ArduCopter's FOLL_OFS_X/Y/Z range (m)."""

@@ -32,6 +32,8 @@ Pure: time is the estimates' `t_s`; no clock, no socket.
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 
 from fleettrack.core import models
@@ -96,19 +98,19 @@ class FollowFeed:
         x_pred, P_pred = predict_state(self.fleet_model, last.x, last.P, dt)
         unit = _unit(self.fleet_model, dt)
         try:
-            Y_pred = np.linalg.inv(P_pred)
-            if _information(np.linalg.inv(est.P), Y_pred) is None:
+            Y_pred = _inv(P_pred)
+            if _information(_inv(est.P), Y_pred) is None:
                 if unit is not None:  # no observation: the covariance grew by the level
                     D = est.P - P_pred
                     self.inflation = max(0.0, float(np.vdot(D, unit) / np.vdot(unit, unit)))
                 return None
-            Y_now = np.linalg.inv(est.P if unit is None else est.P - self.inflation * unit)
+            Y_now = _inv(est.P if unit is None else est.P - self.inflation * unit)
         except np.linalg.LinAlgError:
             return None
         Ypp = _information(Y_now, Y_pred)
         if Ypp is None:
             return None
-        R = np.linalg.inv(Ypp)
+        R = _inv(Ypp)
         yp = (Y_now @ est.x - Y_pred @ x_pred)[:2]
         return R @ yp, 0.5 * (R + R.T)
 
@@ -150,3 +152,7 @@ def _information(Y_now: FloatArray, Y_pred: FloatArray) -> FloatArray | None:
     if a > tol and d > tol and a * d - b * b > tol * tol:
         return Ypp
     return None
+
+
+def _inv(A: FloatArray) -> FloatArray:
+    return cast(FloatArray, np.linalg.inv(A))

@@ -12,6 +12,8 @@ Time is an argument: every matrix is a function of the step `dt`.
 filters of fixed PSDs on each follower's own observations weighs the levels, and the
 fused filter (one Gaussian, so every fusion rule fuses it unchanged) runs with their
 probability-weighted PSD. Why not a full IMM, and its figures: docs/adaptive-model.md.
+`AdaptiveCA` is the same over white-jerk levels, for the follow feed (`core.follow_feed`,
+docs/follow-mode.md); the fleet does not fuse it (FLEET_ESTIMATE: 2 or 4 entries).
 The centralized reference (`evaluation.batch.centralized_err2`) runs the scenario's
 model over every delivered observation: "x centralized" compares like with like.
 A new model is one more class with this interface (and its per-axis closed form in
@@ -107,9 +109,9 @@ class ConstantAcceleration:
     The state per axis is position, velocity and acceleration, so the full state is
     `[x, y, vx, vy, ax, ay]`. A turning target (a constant centripetal acceleration)
     is followed without the lag a CV model has there, and the estimate carries an
-    acceleration that FOLLOW_TARGET can send (`companion.guidance`). Scenarios do not
-    name it yet and the batch engine has no closed form for it: it is the follow
-    bench's estimator (benchmarks/bench_follow.py, docs/follow-mode.md).
+    acceleration that FOLLOW_TARGET can send (`companion.guidance`). Its PSD must suit
+    the target: the follow feed runs `AdaptiveCA`, which estimates it; this one is the
+    follow bench's fixed-PSD yardstick (benchmarks/bench_follow.py).
     """
 
     q_j: float
@@ -383,8 +385,9 @@ def level_of(mu: FloatArray, q_modes: FloatArray) -> Any:
 
 
 class ModeProbabilities:
-    """One filter's belief over an adaptive model's levels (`AdaptiveCV`, `AdaptiveCA`), from a bank of filterpy Kalman
-    filters (one per level) on the follower's own observations; time is an argument.
+    """One filter's belief over an adaptive model's levels (`AdaptiveCV`, `AdaptiveCA`),
+    from a bank of filterpy Kalman filters (one per level) on the follower's own
+    observations; time is an argument.
 
     Each step, `advance(z, R, dt)`: the bank predicts by dt; with an observation, each
     level is weighed by its filter's likelihood of it (innovation y, covariance S: the
