@@ -110,6 +110,8 @@ class FollowGuidance:
     source_system: int
     feed_model: str = FOLLOW_MODELS[0]
     """What goes out: the follow feed ("adaptive-ca") or the fleet's estimate ("fleet")."""
+    shaping: tuple[float, float] | None = None
+    """(FOLL_ACCEL_NE, FOLL_JERK_NE) to set at bring-up; None: leave the autopilot's."""
     name: str = "follow"
     fly_mode: str = "follow"
     _feed: list[FollowFeed] = field(default_factory=list, compare=False, repr=False)
@@ -130,7 +132,9 @@ class FollowGuidance:
         return (("FOLL_ENABLE", 1.0), ("FOLL_SYSID", float(self.source_system)),
                 ("FOLL_OFS_TYPE", 0.0), ("FOLL_ALT_TYPE", 0.0),
                 ("FOLL_OFS_X", n), ("FOLL_OFS_Y", e), ("FOLL_OFS_Z", -self.altitude_m),
-                ("FOLL_DIST_MAX", reach))
+                ("FOLL_DIST_MAX", reach),
+                *(() if self.shaping is None else (("FOLL_ACCEL_NE", self.shaping[0]),
+                                                   ("FOLL_JERK_NE", self.shaping[1]))))
 
     def messages(self, follower: Follower, flying: bool,
                  yaw_rad: float | None = None) -> list[Any]:
@@ -162,7 +166,8 @@ def follow_target_of(est: Estimate, model: models.MotionModel, dt_s: float, home
 
 def guidance_of(name: str, uav: int, altitude_m: float, home: Home, global_setpoints: bool,
                 offset_en_m: tuple[float, float], source_system: int,
-                autopilot: str, step_s: float, feed_model: str = FOLLOW_MODELS[0]) -> Guidance:
+                autopilot: str, step_s: float, feed_model: str = FOLLOW_MODELS[0],
+                shaping: tuple[float, float] | None = None) -> Guidance:
     """The guidance kind `name` for this companion; ValueError in one line if it cannot fly."""
     if name == "setpoints":
         return SetpointGuidance(uav, altitude_m, home if global_setpoints else None)
@@ -174,7 +179,8 @@ def guidance_of(name: str, uav: int, altitude_m: float, home: Home, global_setpo
             raise ValueError(f"--guidance follow: FOLLOW_TARGET goes out every step, and the "
                              f"scenario's dt_s {step_s} s is slower than 10 Hz; use dt_s <= "
                              f"{FOLLOW_PERIOD_MAX_S}")
-        return FollowGuidance(uav, altitude_m, home, offset_en_m, source_system, feed_model)
+        return FollowGuidance(uav, altitude_m, home, offset_en_m, source_system, feed_model,
+                              shaping)
     raise ValueError(f"--guidance must be one of {', '.join(GUIDANCE_KINDS)}, got {name!r}")
 
 

@@ -103,7 +103,8 @@ class CompanionNode:
         self.guidance = guidance_of(
             cfg.guidance, cfg.uav, cfg.altitude_m, self.home, cfg.free,
             Formation(scenario.n_uavs, scenario.radius_m).slot_offset(cfg.uav),
-            cfg.target_sysid, cfg.autopilot_type, scenario.dt_s, scenario.follow_model)
+            cfg.target_sysid, cfg.autopilot_type, scenario.dt_s, scenario.follow.model,
+            scenario.follow.shaping)
         # the guidance's messages go out as its system (the lead's, for FOLLOW_TARGET)
         self.guidance_codec = self.codec if self.guidance.source_system == cfg.uav else \
             mc.Codec(self.guidance.source_system, ids.COMPANION_COMPONENT,

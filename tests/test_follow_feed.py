@@ -141,3 +141,16 @@ def test_follow_guidance_sends_the_feeds_acceleration_from_a_cv_fleet() -> None:
     north, east = ACCEL[1], ACCEL[0]
     assert list(feed.acc[:2]) == pytest.approx([north, east], abs=0.2)
     assert kinds["adaptive-ca"]._feed[0].restarts == 0
+
+
+def test_the_shaping_limits_are_set_at_bring_up_only_when_named() -> None:
+    """FOLL_ACCEL_NE and FOLL_JERK_NE join the bring-up's parameters when the scenario's
+    [follow] names them; otherwise the autopilot keeps its own (older ArduPilot versions
+    have neither, and the bring-up waits for every echo)."""
+    home = Home(47.0, 8.0, 400.0)
+    plain = dict(FollowGuidance(1, 20.0, home, (30.0, 0.0), 100).params())
+    shaped = dict(FollowGuidance(1, 20.0, home, (30.0, 0.0), 100,
+                                 shaping=(5.0, 20.0)).params())
+    assert "FOLL_ACCEL_NE" not in plain and "FOLL_JERK_NE" not in plain
+    assert shaped["FOLL_ACCEL_NE"] == 5.0 and shaped["FOLL_JERK_NE"] == 20.0
+    assert {k: v for k, v in shaped.items() if not k.endswith("_NE")} == plain

@@ -240,11 +240,15 @@ def test_follow_names_the_follow_feeds_model_and_refuses_others_in_one_line(
         tmp_path: Path) -> None:
     p = tmp_path / "follow.toml"
     p.write_text("")
-    assert load_scenario(p).follow_model == "adaptive-ca"  # the default: the follow feed
-    p.write_text('[follow]\nmodel = "fleet"\n')
-    assert load_scenario(p).follow_model == "fleet"
+    assert load_scenario(p).follow.model == "adaptive-ca"  # the default: the follow feed
+    assert load_scenario(p).follow.shaping is None  # the autopilot's own limits
+    p.write_text('[follow]\nmodel = "fleet"\naccel_ne_mps2 = 5.0\njerk_ne_mps3 = 20\n')
+    assert load_scenario(p).follow.model == "fleet"
+    assert load_scenario(p).follow.shaping == (5.0, 20.0)
     for text, match in (('[follow]\nmodel = "ca"\n', "follow.model"),
-                        ('[follow]\nrate_hz = 10\n', "rate_hz")):
+                        ('[follow]\nrate_hz = 10\n', "rate_hz"),
+                        ('[follow]\njerk_ne_mps3 = 20\n', "name both"),
+                        ('[follow]\naccel_ne_mps2 = 6\njerk_ne_mps3 = 20\n', "accel_ne")):
         p.write_text(text)
         with pytest.raises(ScenarioError, match=match) as exc:
             load_scenario(p)

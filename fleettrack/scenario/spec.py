@@ -26,7 +26,7 @@ from fleettrack.paths import MAX_ACCEL_MPS2, MAX_SPEED_MPS, Leg, ManoeuvrePath
 from fleettrack.scenario.budget import adapts
 from fleettrack.scenario.budget import fit as fit_budget
 from fleettrack.scenario.checks import check_combinations, check_extent, check_size
-from fleettrack.scenario.follow import parse_follow
+from fleettrack.scenario.follow import FollowSpec, parse_follow
 from fleettrack.scenario.multitarget import TargetsSpec, parse_targets
 from fleettrack.scenario.table import ScenarioError, Table
 
@@ -147,7 +147,7 @@ class Scenario:
     faults: tuple[FaultSpec, ...] = field(default_factory=tuple)
     path: str | None = None
     targets: TargetsSpec | None = None  # [targets]: many targets (scenario.multitarget)
-    follow_model: str = "adaptive-ca"  # [follow] model: the follow feed (scenario.follow)
+    follow: FollowSpec = FollowSpec()  # [follow]: the follow feed (scenario.follow)
 
     @property
     def steps(self) -> int:
@@ -444,7 +444,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
     if "targets" in data:
         scenario = replace(scenario, targets=parse_targets(top.table("targets"), duration, n))
     if "follow" in data:
-        scenario = replace(scenario, follow_model=parse_follow(top.table("follow")))
+        scenario = replace(scenario, follow=parse_follow(top.table("follow")))
     faults = _faults(top.raw("faults"), n, graph)
     for table in (run, fleet, target, sensor, links, fus, fdi, home):
         table.check_unknown()
