@@ -73,8 +73,10 @@ class FusionConfig:
         if self.rule not in FUSION_RULES:
             raise ValueError(f"fusion rule must be one of {', '.join(FUSION_RULES)}, "
                              f"got {self.rule!r}")
-        if self.lags and self.rule != "lagsum":
-            raise ValueError(f"fusion.lags: only fusion.rule \"lagsum\" takes lags "
+        if self.lags and not rules.takes_lags(FUSION_RULES[self.rule]):
+            takers = " or ".join(f"\"{k}\"" for k, r in FUSION_RULES.items()
+                                 if rules.takes_lags(r))
+            raise ValueError(f"fusion.lags: only fusion.rule {takers} takes lags "
                              f"(rule is {self.rule!r})")
         if not 0 <= self.lags <= 254:
             raise ValueError(f"fusion.lags must be 0..254 (0: the graph's largest delay), "
@@ -114,7 +116,7 @@ class FollowerConfig:
             try:
                 self.fusion.kind.check(self.fusion.iterations, True)
             except ValueError as exc:
-                raise ValueError(f"the {self.fdi.sensor_test!r} sensor test: {exc}") from None
+                raise ValueError(f"sensor test {self.fdi.sensor_test!r} {exc}") from None
 
     @property
     def prior_weight(self) -> float:

@@ -9,7 +9,8 @@ from dataclasses import replace
 from typing import TYPE_CHECKING
 
 from fleettrack.core import limits
-from fleettrack.core.rules import FUSION_RULES, check_observation
+from fleettrack.core.fdi import SENSOR_TESTS
+from fleettrack.core.rules import FUSION_RULES, Pairing, check_observation, check_pairing
 from fleettrack.paths import MAX_SPEED_MPS
 from fleettrack.scenario.table import ScenarioError
 
@@ -103,28 +104,22 @@ def check_live(scenario: Scenario) -> None:
 
 
 def check_combinations(scenario: Scenario) -> None:
-    """ScenarioError for settings that are each valid but do not go together."""
-    sens = scenario.sensor
-    if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule in ("relay", "lagsum"):
-        raise ScenarioError("fdi.sensor_test: \"neighbours\" reads the first-round messages "
-                            "as consensus contributions, and fusion.rule "
-                            f"\"{scenario.fusion.rule}\" sends observations; use "
-                            "sensor_test = \"prediction\"")
-    if scenario.fusion.rule == "lagsum" and scenario.topology.kind not in ("ring", "ring-k",
-                                                                          "complete"):
-        raise ScenarioError(f"fusion.rule \"lagsum\" sums runs of followers round a ring: "
-                            f"fleet.topology must be ring, ring-k or complete, got "
-                            f"{scenario.topology.kind!r} (use fusion.rule \"relay\")")
-    if scenario.fdi.sensor_test == "neighbours" and scenario.fusion.rule == "local":
-        raise ScenarioError("fdi.sensor_test: \"neighbours\" compares each follower with what "
-                            "its neighbours observed, which fusion.rule \"local\" never sends; "
-                            "use sensor_test = \"prediction\" or fusion icf / ci")
+    """ScenarioError for settings that are each valid but do not go together: what the
+    rule refuses beside it (its `check` for a sensor test that reads the first round,
+    its `check_pairing`), what a detector's observations cannot run with."""
+    sens, fdi, rule = scenario.sensor, scenario.fdi, scenario.fusion.kind
+    if not SENSOR_TESTS[fdi.sensor_test].needs_predictions:
+        try:
+            rule.check(scenario.fusion.iterations, True)
+        except ValueError as exc:
+            raise ScenarioError(f"fdi.sensor_test: \"{fdi.sensor_test}\" {exc}") from None
+    try:
+        check_pairing(rule, Pairing(topology=scenario.topology.kind,
+                                    neighbour_gate=bool(fdi.neighbour_gate_alpha)))
+    except ValueError as exc:
+        raise ScenarioError(str(exc)) from None
     if sens.relative:
         check_relative(scenario)
-    if scenario.fdi.neighbour_gate_alpha and scenario.fusion.rule == "relay":
-        raise ScenarioError("fdi.neighbour_gate_alpha: fusion.rule \"relay\" sends "
-                            "observations, not estimates, and the gate tests estimates; "
-                            "use icf, ci or local, or leave the gate off")
     if sens.rate_hz is not None:
         period = 1.0 / sens.rate_hz
         if scenario.fdi.loc_timeout_s <= period:

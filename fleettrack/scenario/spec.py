@@ -16,7 +16,7 @@ from fleettrack.core.budget import BUDGETS, BudgetChoice
 from fleettrack.core.fdi import SENSOR_TESTS, FdiConfig
 from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRuleName
 from fleettrack.core.radio import CHANNELS, SHARES, RadioSpec
-from fleettrack.core.rules import FUSION_RULES, check_model
+from fleettrack.core.rules import FUSION_RULES, FusionRule, check_model, takes_round_test
 from fleettrack.core.topology import TOPOLOGIES, Graph, TopologySpec, build, topology_of
 from fleettrack.core.types import FaultKind
 from fleettrack.faults import BY_NAME, SCHEDULED_TYPES
@@ -428,7 +428,7 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
         ),
         fusion=fusion_config(rule, fus.integer("iterations", 3, lo=1, hi=20),
                              fus.integer("lags", 0, lo=0, hi=254)),
-        fdi=_fdi(fdi, rule, sens),
+        fdi=_fdi(fdi, FUSION_RULES[rule], fus.integer("iterations", 3, lo=1, hi=20), sens),
         home=Home(
             lat_deg=home.number("lat_deg", 47.397742, lo=-90.0, hi=90.0),
             lon_deg=home.number("lon_deg", 8.545594, lo=-180.0, hi=180.0),
@@ -504,7 +504,7 @@ def _target(target: Table) -> TargetSpec:
     return tgt
 
 
-def _fdi(fdi: Table, rule: str, sens: SensorSpec) -> FdiConfig:
+def _fdi(fdi: Table, rule: FusionRule, iterations: int, sens: SensorSpec) -> FdiConfig:
     """[fdi]: timeouts, the sensor test and its window, the neighbour gate."""
     window = fdi.integer("window", 10, lo=1, hi=1000)
     min_samples = fdi.integer("min_samples", min(5, window), lo=1, hi=1000)
@@ -521,10 +521,10 @@ def _fdi(fdi: Table, rule: str, sens: SensorSpec) -> FdiConfig:
         window=window,
         min_samples=min_samples,
         # the neighbour-observation test, which no manoeuvre fools, unless there is
-        # nothing to compare with (fusion "local" sends no first-round messages)
-        sensor_test=fdi.choice("sensor_test", "prediction"
-                               if rule in ("local", "relay", "lagsum") or sens.relative
-                               else "neighbours", tuple(SENSOR_TESTS)),
+        # nothing to compare with (a rule whose first round it cannot read, a detector)
+        sensor_test=fdi.choice("sensor_test", "neighbours"
+                               if takes_round_test(rule, iterations) and not sens.relative
+                               else "prediction", tuple(SENSOR_TESTS)),
         neighbour_gate_alpha=fdi.number("neighbour_gate_alpha", 0.0, lo=0.0, hi=0.5),
     )
 

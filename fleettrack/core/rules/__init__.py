@@ -20,6 +20,7 @@ batch twin, its wire form): a new rule is its folder plus its line in
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 from fleettrack.core.kalman import TrackFilter
@@ -78,14 +79,18 @@ class FusionRule(Protocol):
     """Its round messages have a wire form, which companions put on the wire."""
     # A rule may say which observations it fuses with `observation_kinds`: "position"
     # (`types.Observation`), "relative" (`types.Detection`, through the filter's EKF
-    # update); a rule that does not say fuses positions (`check_observation`).
+    # update); a rule that does not say fuses positions (`check_observation`). It may
+    # refuse the settings beside its own with `check_pairing(Pairing)` (`check_pairing`),
+    # and take `fusion.lags` with `takes_lags = True`.
 
     def rounds(self, iterations: int) -> int:
         """Message rounds per step before the final estimate."""
         ...
 
     def check(self, iterations: int, sensor_test_needs_rounds: bool) -> None:
-        """ValueError when the rule cannot run with these settings (a clear message)."""
+        """ValueError when the rule cannot run with these settings (a clear message). With
+        `sensor_test_needs_rounds` (the sensor test reads the first round's messages), a
+        refusal's message follows the test's name: `"neighbours" <message>`."""
         ...
 
     def prior_weight(self, n: int) -> float:
@@ -149,6 +154,41 @@ def check_model(rule: FusionRule, model: Any) -> None:
     own = getattr(rule, "check_model", None)
     if own is not None:
         own(model)
+
+
+def takes_round_test(rule: FusionRule, iterations: int) -> bool:
+    """Whether `rule` goes with a sensor test that reads the first round's messages (its
+    `check`): the scenario's default sensor test is then the neighbour test."""
+    try:
+        rule.check(iterations, True)
+    except ValueError:
+        return False
+    return True
+
+
+@dataclass(frozen=True, slots=True)
+class Pairing:
+    """The settings beside a rule's own that a rule may not go with, as a scenario sets
+    them (each field after its key), for a rule's optional `check_pairing`."""
+
+    topology: str = "ring"
+    """`fleet.topology`: a name of `core.topology.TOPOLOGIES`."""
+    neighbour_gate: bool = False
+    """`fdi.neighbour_gate_alpha` is set: the consistency gate tests round messages."""
+
+
+def check_pairing(rule: FusionRule, pairing: Pairing) -> None:
+    """ValueError (one line, naming the key to change) when `rule` does not go with
+    `pairing`: a rule with constraints says so with a `check_pairing(pairing)` of its own;
+    every other rule goes with any."""
+    own = getattr(rule, "check_pairing", None)
+    if own is not None:
+        own(pairing)
+
+
+def takes_lags(rule: FusionRule) -> bool:
+    """Whether `rule` takes `fusion.lags` (its `takes_lags`; False when it does not say)."""
+    return bool(getattr(rule, "takes_lags", False))
 
 
 def _registry() -> dict[str, FusionRule]:

@@ -40,7 +40,7 @@ import numpy as np
 
 from fleettrack.core.kalman import step_matrices
 from fleettrack.core.models import AdaptiveCV
-from fleettrack.core.rules import RuleHost
+from fleettrack.core.rules import Pairing, RuleHost
 from fleettrack.core.types import FloatArray
 from fleettrack.rules.relay.core import max_delay, step_index, update_with
 
@@ -177,6 +177,7 @@ def update_info(x: FloatArray, P: FloatArray, info: Info) -> tuple[FloatArray, F
 class LagSum:
     name = "lagsum"
     flies_live = True  # FLEET_LAGSUM carries a LagSumMessage, in parts (`rules.lagsum.wire`)
+    takes_lags = True  # `fusion.lags` caps its window
 
     def __init__(self) -> None:
         self._layout: dict[tuple[int, int, int, int], tuple[RingLayout, int]] = {}
@@ -199,8 +200,16 @@ class LagSum:
         if not 1 <= iterations <= 20:
             raise ValueError(f"lagsum rounds (fusion.iterations) must be 1..20, got {iterations}")
         if sensor_test_needs_rounds:
-            raise ValueError("fusion rule 'lagsum' sends observation sums, not consensus "
-                             "contributions: use sensor_test = \"prediction\"")
+            raise ValueError("reads the first-round messages as consensus contributions, and "
+                             "fusion.rule \"lagsum\" sends observations; use sensor_test = "
+                             "\"prediction\"")
+
+    def check_pairing(self, pairing: Pairing) -> None:
+        """Its runs are runs of followers round a ring."""
+        if pairing.topology not in ("ring", "ring-k", "complete"):
+            raise ValueError(f"fusion.rule \"lagsum\" sums runs of followers round a ring: "
+                             f"fleet.topology must be ring, ring-k or complete, got "
+                             f"{pairing.topology!r} (use fusion.rule \"relay\")")
 
     def prior_weight(self, n: int) -> float:
         return 1.0

@@ -25,8 +25,9 @@ class LocalOnly:
 
     def check(self, iterations: int, sensor_test_needs_rounds: bool) -> None:
         if sensor_test_needs_rounds:
-            raise ValueError("the sensor test needs the neighbours' first-round messages: "
-                             "fusion rule 'local' has none")
+            raise ValueError("compares each follower with what its neighbours observed, "
+                             "which fusion.rule \"local\" never sends; use sensor_test = "
+                             "\"prediction\" or fusion icf / ci")
 
     def prior_weight(self, n: int) -> float:
         return 1.0

@@ -33,7 +33,7 @@ import numpy as np
 
 from fleettrack.core.kalman import step_matrices
 from fleettrack.core.models import AdaptiveCV
-from fleettrack.core.rules import RuleHost
+from fleettrack.core.rules import Pairing, RuleHost
 from fleettrack.core.types import FloatArray
 
 ObsKey = tuple[int, int]  # (source uav, step index)
@@ -130,8 +130,16 @@ class ObservationRelay:
         if not 1 <= iterations <= 20:
             raise ValueError(f"relay rounds (fusion.iterations) must be 1..20, got {iterations}")
         if sensor_test_needs_rounds:
-            raise ValueError("fusion rule 'relay' sends observations, not consensus "
-                             "contributions: use sensor_test = \"prediction\"")
+            raise ValueError("reads the first-round messages as consensus contributions, and "
+                             "fusion.rule \"relay\" sends observations; use sensor_test = "
+                             "\"prediction\"")
+
+    def check_pairing(self, pairing: Pairing) -> None:
+        """The consistency gate tests estimates, and the round messages are observations."""
+        if pairing.neighbour_gate:
+            raise ValueError("fdi.neighbour_gate_alpha: fusion.rule \"relay\" sends "
+                             "observations, not estimates, and the gate tests estimates; "
+                             "use icf, ci or local, or leave the gate off")
 
     def check_model(self, model: Any) -> None:
         """The relay replays observations over fixed steps (`_predict`, and its batch
