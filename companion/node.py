@@ -37,7 +37,7 @@ from companion.guidance import guidance_of
 from companion.links import AutopilotLink, make_link
 from companion.messages import HEARTBEAT, bringup_msg, counters_msg
 from companion.stats import write_stats
-from companion.tracking import Alarm, Emit, Notice, Restarted, Timer, Tracking
+from companion.tracking import WHOLE, Alarm, Emit, Notice, Restarted, Timer, Tracking
 from companion.transport import DirectLinks, HubLinks, Links
 from fleettrack.core.follower import Follower
 from fleettrack.core.formation import Formation
@@ -339,7 +339,7 @@ class CompanionNode:
         estimates = False
         for msg in msgs:
             name, src, comp = msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent()
-            if name in ("FLEET_ESTIMATE", "FLEET_RELAY", "FLEET_LAGSUM"):
+            if name == "FLEET_ESTIMATE" or name in WHOLE:  # a round message or its part
                 if comp != ids.COMPANION_COMPONENT or msg.uav_id != src:
                     self.counters["foreign"] += 1
                     continue

@@ -47,9 +47,8 @@ from fleettrack.core.types import (
     VerdictState,
 )
 from fleettrack.mavlink import codec as mc
-from fleettrack.mavlink import ids
+from fleettrack.mavlink import ids, round_wire
 from fleettrack.mavlink.codec import EstimateFlags, LinksFlags, links_from_msg
-from fleettrack.rules.lagsum import wire as lagsum_wire
 from fleettrack.rules.lagsum.core import LagSumMessage
 from fleettrack.rules.relay.core import RelayMessage
 from fleettrack.scenario import Scenario
@@ -77,11 +76,10 @@ TIME_EPS_S = 1e-6
 RoundMessage = Estimate | Contribution | RelayMessage | LagSumMessage
 """What a follower sends its neighbours (the codec has a wire form for each)."""
 
-WHOLE: dict[str, tuple[str, Callable[[Any, int, float], RelayMessage | LagSumMessage]]] = {
-    "FLEET_RELAY": ("relay", mc.relay_from_parts),
-    "FLEET_LAGSUM": ("lagsum", lagsum_wire.message_from_parts),
-}
-"""The messages that come in parts: their counters' prefix, and their whole message."""
+WHOLE: dict[str, tuple[str, Callable[[Any, int, float], Any]]] = {
+    w.name: (w.rule, w.from_parts) for w in round_wire.forms()}
+"""The messages that come in parts (`round_wire`: FLEET_RELAY, FLEET_LAGSUM): their
+counters' prefix, and their whole message."""
 
 
 @dataclass(frozen=True, slots=True)

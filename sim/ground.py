@@ -24,7 +24,7 @@ from fleettrack.core.bearing import line_of_sight, to_body
 from fleettrack.core.link import LiveFaults, decide_observation
 from fleettrack.fleetfile import FleetFile
 from fleettrack.mavlink import codec as mc
-from fleettrack.mavlink import ids
+from fleettrack.mavlink import ids, round_wire
 from fleettrack.mavlink.geo import Home
 from fleettrack.runtime import (
     BindError,
@@ -58,6 +58,8 @@ if TYPE_CHECKING:
     from fleettrack.telemetry.topics import FaultCommand
 
 log = logging.getLogger(__name__)
+_PART_NAMES = frozenset(w.name for w in round_wire.forms())
+"""The messages that come in parts (FLEET_RELAY, FLEET_LAGSUM): the hub holds them whole."""
 
 
 def _lead(msg: Any) -> bool:
@@ -359,7 +361,7 @@ class Ground:
             if name == "FLEET_ESTIMATE":
                 self._act(self.hub.route(src, msg.uav_id, msg.stage, msg.time_usec, raw,
                                          self.t_s))
-            elif name in ("FLEET_RELAY", "FLEET_LAGSUM"):
+            elif name in _PART_NAMES:
                 self._act(self.hub.route_part(src, msg, raw, self.t_s))
             elif name == "HEARTBEAT" and 1 <= src <= self.n:
                 if self.hub.join(src, self.t_s):

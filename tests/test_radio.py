@@ -162,7 +162,7 @@ def test_relay_frames_are_the_codecs(n, records):
                          (rng.uniform(-500, 500), rng.uniform(-500, 500), 25.0, 25.0))
                         for _ in range(records)}))
     m = RelayMessage(1, 5.1, 0, tuple(rng.randrange(40, 51) for _ in range(n)), obs)
-    frames = mc.Codec(1, ids.COMPANION_COMPONENT).encode_relay(m, 0.1)
+    frames = mc.Codec(1, ids.COMPANION_COMPONENT).encode_parts(m, 0.1)
     assert sum(map(len, frames)) == wiresize.relay_frames_bytes(n, len(obs))
     rx = mc.Codec(ids.GROUND_SYSTEM, 0, light_estimates=True)
     for raw in frames:

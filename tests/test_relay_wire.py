@@ -92,7 +92,7 @@ def test_ninety_nine_followers_full_window_in_parts_and_datagrams():
     rng = random.Random(3)
     m = relay_message(99, 17, 400, rng)
     assert len(m.obs) == 99 * 17
-    frames = mc.Codec(1, ids.COMPANION_COMPONENT).encode_relay(m, DT)
+    frames = mc.Codec(1, ids.COMPANION_COMPONENT).encode_parts(m, DT)
     first = (framing.RELAY_DATA_LEN - 99) // framing.RELAY_RECORD.size
     assert len(frames) == 1 + -(-(len(m.obs) - first) // framing.RELAY_PER_PART) == 130
     assert max(len(f) for f in frames) <= framing.MAX_FRAME_LEN
@@ -107,7 +107,7 @@ def test_ninety_nine_followers_full_window_in_parts_and_datagrams():
 
 def test_an_empty_message_is_one_short_part_and_pymavlink_reads_it():
     m = RelayMessage(2, 0.1, 1, (-1, 0, -1), ())
-    (frame,) = mc.Codec(2, ids.COMPANION_COMPONENT).encode_relay(m, DT)
+    (frame,) = mc.Codec(2, ids.COMPANION_COMPONENT).encode_parts(m, DT)
     assert len(frame) < 40  # MAVLink 2 drops the unused data
     # pymavlink's own decoder (a codec without light messages) gives its message object,
     # which relay_from_parts reads as well
@@ -121,22 +121,22 @@ def test_an_empty_message_is_one_short_part_and_pymavlink_reads_it():
 def test_what_does_not_fit_the_wire_is_refused_at_the_sender():
     tx = mc.Codec(1, ids.COMPANION_COMPONENT)
     with pytest.raises(ValueError, match="not within 254 steps"):
-        tx.encode_relay(RelayMessage(1, 100.0, 0, (5,), (((1, 300), (1.0, 1.0, 1.0, 1.0)),)), DT)
+        tx.encode_parts(RelayMessage(1, 100.0, 0, (5,), (((1, 300), (1.0, 1.0, 1.0, 1.0)),)), DT)
     with pytest.raises(ValueError, match="after the message's step"):
-        tx.encode_relay(RelayMessage(1, 0.1, 0, (3,), ()), DT)
+        tx.encode_parts(RelayMessage(1, 0.1, 0, (3,), ()), DT)
     with pytest.raises(ValueError, match="too large"):
-        tx.encode_relay(RelayMessage(1, 0.1, 0, (0,), (((1, 0), (1e39, 1.0, 1.0, 1.0)),)), DT)
+        tx.encode_parts(RelayMessage(1, 0.1, 0, (0,), (((1, 0), (1e39, 1.0, 1.0, 1.0)),)), DT)
     with pytest.raises(ValueError, match="not finite"):
-        tx.encode_relay(RelayMessage(1, 0.1, 0, (0,), (((1, 0), (np.nan, 1.0, 1.0, 1.0)),)), DT)
+        tx.encode_parts(RelayMessage(1, 0.1, 0, (0,), (((1, 0), (np.nan, 1.0, 1.0, 1.0)),)), DT)
     with pytest.raises(ValueError, match="cannot encode FLEET_RELAY"):
-        tx.encode_relay(RelayMessage(1, 0.1, 0, (0,), (((256, 0), (1.0, 1.0, 1.0, 1.0)),)), DT)
+        tx.encode_parts(RelayMessage(1, 0.1, 0, (0,), (((256, 0), (1.0, 1.0, 1.0, 1.0)),)), DT)
 
 
 # -- malformed and lost parts: counted and dropped, never raised -----------------------
 
 
 def _parts(m: RelayMessage, system: int | None = None) -> list[bytes]:
-    return mc.Codec(system or m.uav, ids.COMPANION_COMPONENT).encode_relay(m, DT)
+    return mc.Codec(system or m.uav, ids.COMPANION_COMPONENT).encode_parts(m, DT)
 
 
 def _forged(time_usec: int, part: int, parts: int, uav: int, n_known: int, n_obs: int,

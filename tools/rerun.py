@@ -72,8 +72,7 @@ class Recording:
 
 def read_recording(path: str | Path, scenario: Any = None) -> Recording:
     from fleettrack.mavlink import codec as mc
-    from fleettrack.mavlink import framing, ids
-    from fleettrack.rules.lagsum import wire as lagsum_wire
+    from fleettrack.mavlink import framing, ids, round_wire
     from fleettrack.tlog.reader import iter_tlog
 
     chunks: dict[int, bytes] = {}
@@ -84,9 +83,7 @@ def read_recording(path: str | Path, scenario: Any = None) -> Recording:
     # FLEET_RELAY and FLEET_LAGSUM messages, whole (read once the scenario is)
     relays: list[tuple[Callable[[Any, int, float], Any], list[Any]]] = []
     parts: dict[int, tuple[Any, Callable[[Any, int, float], Any]]] = {
-        framing.MSG_FLEET_RELAY: (mc.RelayAssembler(), mc.relay_from_parts),
-        lagsum_wire.MSG_FLEET_LAGSUM: (mc.RelayAssembler(prefix="lagsum"),
-                                       lagsum_wire.message_from_parts)}
+        w.msgid: (mc.RelayAssembler(prefix=w.rule), w.from_parts) for w in round_wire.forms()}
     for rec in iter_tlog(path, dialect=framing.DIALECT_MODULE):
         m = rec.msg
         if m is None:

@@ -23,8 +23,6 @@ from fleettrack.core.topology import formation_layout, in_force
 from fleettrack.core.types import Detection, Estimate, FloatArray, Observation, Verdict
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
-from fleettrack.rules.lagsum import wire as lagsum_wire
-from fleettrack.rules.lagsum.core import LagSumMessage
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.detector import detect, heading_to
 from fleettrack.scenario.world import World
@@ -63,8 +61,6 @@ class _Radio:
         self.dt_s = sc.dt_s
 
     def _bytes(self, c: mc.Codec, m: Any, f: Follower) -> int:
-        if isinstance(m, LagSumMessage):  # its own wire module (the codec does not route it)
-            return lagsum_wire.wire_bytes(m, self.dt_s)
         return sum(map(len, c.encode_round(m, final_flags(f) if m.is_final else 0, self.dt_s)))
 
     def offer(self, k: int, stage: int, messages: list, followers: list[Follower]

@@ -25,9 +25,8 @@ from fleettrack.core.types import FINAL_STAGE, FaultKind, VerdictState
 from fleettrack.evaluation import metrics
 from fleettrack.evaluation.batch import centralized_err2
 from fleettrack.mavlink import codec as mc
-from fleettrack.mavlink import framing, ids, wiresize
+from fleettrack.mavlink import framing, ids, round_wire, wiresize
 from fleettrack.mavlink.geo import Home
-from fleettrack.rules.lagsum import wire as lagsum_wire
 from fleettrack.scenario import Scenario, parse_scenario
 from fleettrack.scenario.world import FaultLabel
 from fleettrack.tlog.reader import (
@@ -115,7 +114,7 @@ WANTED = frozenset({
     framing.MSG_STATUSTEXT, framing.MSG_FOLLOW_TARGET, framing.MSG_LOCAL_POSITION_NED,
     framing.MSG_SET_POSITION_TARGET_LOCAL_NED, framing.MSG_FLEET_ESTIMATE,
     framing.MSG_FLEET_VERDICT, framing.MSG_FLEET_TRUTH, framing.MSG_FLEET_FAULT_LABEL,
-    framing.MSG_FLEET_DROP, framing.MSG_FLEET_RELAY, lagsum_wire.MSG_FLEET_LAGSUM,
+    framing.MSG_FLEET_DROP, *round_wire.by_id(),
 })
 """The message ids scoring reads; the rest (heartbeats, GPS, counters) is not decoded."""
 
@@ -205,6 +204,7 @@ def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message]
     sent_bytes: dict[int, int] = {}
     reasons: dict[str, int] = {}
     estimate_bytes = wiresize.estimate_frame_bytes()
+    parts = round_wire.by_id()  # the rules' own round messages' parts (FLEET_RELAY, ...)
     dt = None
     for mid, src, comp, m in stream:
         if mid == framing.MSG_STATUSTEXT:
@@ -236,11 +236,8 @@ def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message]
             messages[(k, m.uav_id, m.stage)] = NeighbourMessage(
                 k, m.uav_id, m.stage, x, P,
                 information=bool(m.flags & mc.EstimateFlags.INFORMATION_FORM))
-        elif mid == framing.MSG_FLEET_RELAY and comp == ids.COMPANION_COMPONENT:
-            sent_bytes[src] = sent_bytes.get(src, 0) + wiresize.relay_part_bytes(
-                int(m.n_known), int(m.n_obs))
-        elif mid == lagsum_wire.MSG_FLEET_LAGSUM and comp == ids.COMPANION_COMPONENT:
-            sent_bytes[src] = sent_bytes.get(src, 0) + lagsum_wire.part_bytes(m)
+        elif mid in parts and comp == ids.COMPANION_COMPONENT:  # a rule's own message
+            sent_bytes[src] = sent_bytes.get(src, 0) + parts[mid].part_bytes(m)
         elif mid == framing.MSG_FLEET_DROP:
             why = _REASONS.get(int(m.reason), "other")
             reasons[why] = reasons.get(why, 0) + 1

@@ -12,7 +12,8 @@ The package by job (none imports this module):
 - `messages`: core values to messages and back (estimates, verdicts, observations, truth),
   and `Packed`, a message given by its arguments;
 - `records`: the simulator's records and commands (labels, drops, links, counters, ...);
-- the relay and lagsum rules' parts, batches and assembly: their folders' `wire`;
+- `round_wire`: the rules' own round messages' forms (each in its folder's `wire`),
+  which `encode_round` and the light decoders read; relay's parts are re-exported;
 - `enums`: the dialect's enums as Python enums.
 
 Every public name of those modules stays importable from here (`__all__` below lists
@@ -58,7 +59,7 @@ from collections.abc import Callable
 from typing import Any
 
 from fleettrack.core.types import Contribution, Estimate
-from fleettrack.mavlink import framing, signing
+from fleettrack.mavlink import framing, round_wire, signing
 from fleettrack.mavlink.counters import COUNTER_NAMES, CodecCounters
 from fleettrack.mavlink.enums import (
     FOLLOW_TARGET_CAP_ACCEL,
@@ -78,7 +79,6 @@ from fleettrack.mavlink.frames import (
     LightFrame,
     RelayFrame,
     light_estimate,
-    light_relay,
     mark_signed,
 )
 from fleettrack.mavlink.framing import (
@@ -148,8 +148,6 @@ from fleettrack.mavlink.values import (
     s_to_usec,
     usec_to_s,
 )
-from fleettrack.rules.lagsum import wire as lagsum_wire
-from fleettrack.rules.relay.core import RelayMessage
 from fleettrack.rules.relay.wire import (
     RelayAssembler,
     batch,
@@ -240,8 +238,8 @@ class Codec:
         self._decoders: dict[int, Callable[[bytes, bool], Any]] = dict(_DECODERS)
         if light_estimates:
             self._decoders[_ESTIMATE_ID] = light_estimate
-            self._decoders[_RELAY_ID] = light_relay
-            self._decoders[lagsum_wire.MSG_FLEET_LAGSUM] = lagsum_wire.light_lagsum
+            for wire in round_wire.forms():  # the rules' own round messages' parts
+                self._decoders[wire.msgid] = wire.light
         for msgid in light_ids:  # ValueError: no light frame
             self._decoders[msgid] = light_decoder(msgid)
         self._stream_buf = b""
@@ -343,20 +341,22 @@ class Codec:
         self._tx.seq = (seq + len(out)) % 256
         return out
 
-    def encode_relay(self, msg: RelayMessage, dt_s: float, *, now_s: float | None = None
+    def encode_parts(self, msg: Any, dt_s: float, *, now_s: float | None = None
                      ) -> list[bytes]:
-        """A relay round message's FLEET_RELAY frames, in order (dt_s: the run's step)."""
-        return self.frames(framing.LAYOUTS[_RELAY_ID], relay_payloads(msg, dt_s), now_s=now_s)
+        """A rule's own round message as its parts' frames (`round_wire`), in order."""
+        wire = round_wire.of_message(msg)
+        if wire is None:
+            raise ValueError(f"no wire form of parts for {type(msg).__name__}")
+        return self.frames(wire.layout, wire.payloads(msg, dt_s), now_s=now_s)
 
-    def encode_round(self, msg: Estimate | Contribution | RelayMessage | lagsum_wire.LagSumMessage,
-                     flags: int, dt_s: float, *, now_s: float | None = None,
+    def encode_round(self, msg: Any, flags: int, dt_s: float, *, now_s: float | None = None,
                      budget: int = framing.DATAGRAM_BUDGET) -> list[bytes]:
-        """A follower's message as datagrams (a message's parts: up to `budget` bytes each)."""
-        if isinstance(msg, RelayMessage):
-            return batch(self.encode_relay(msg, dt_s, now_s=now_s), budget)
-        if isinstance(msg, lagsum_wire.LagSumMessage):
-            return batch(self.frames(lagsum_wire.LAYOUT, lagsum_wire.payloads(msg, dt_s),
-                                     now_s=now_s), budget)
+        """A follower's message as datagrams: an Estimate or Contribution as one
+        FLEET_ESTIMATE, a rule's own message as its parts (up to `budget` bytes each)."""
+        wire = round_wire.of_message(msg)
+        if wire is not None:
+            return batch(self.frames(wire.layout, wire.payloads(msg, dt_s), now_s=now_s),
+                         budget)
         return [self.encode_estimate(msg, flags, now_s=now_s)]
 
     def decode(self, datagram: bytes, *, now_s: float | None = None) -> list[Decoded]:
@@ -596,5 +596,4 @@ def light_decoder(msgid: int) -> Callable[[bytes, bool], LightFrame]:
 
 
 _ESTIMATE_ID = dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE
-_RELAY_ID = dialect.MAVLINK_MSG_ID_FLEET_RELAY
 _DECODERS = {msgid: layout.message for msgid, layout in framing.LAYOUTS.items()}

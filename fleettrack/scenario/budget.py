@@ -8,14 +8,13 @@ same number of rounds.
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from fleettrack.core.budget import BudgetChoice, fit_rounds
 from fleettrack.core.rules import FUSION_RULES
+from fleettrack.mavlink import round_wire
 from fleettrack.mavlink.wiresize import estimate_frame_bytes
 
 if TYPE_CHECKING:
@@ -24,12 +23,12 @@ if TYPE_CHECKING:
 
 def round_bytes(sc: Scenario, rounds: int) -> int:
     """The largest round message of the scenario's rule at `rounds` rounds per step, none
-    of them zero: its wire form's (`fleettrack/rules/NAME/wire.py::largest_round_bytes`:
+    of them zero: its wire form's (`round_wire.of_rule`, its `largest_round_bytes`:
     relay, lagsum), else one FLEET_ESTIMATE (the information-form flag set for a rule
     whose rounds carry Contributions, `information_form`: icf)."""
     rule = sc.fusion.rule
-    if importlib.util.find_spec(f"fleettrack.rules.{rule}.wire") is not None:
-        wire = importlib.import_module(f"fleettrack.rules.{rule}.wire")
+    wire = round_wire.of_rule(rule)
+    if wire is not None:
         return int(wire.largest_round_bytes(sc.n_uavs, sc.graph.hops(), rounds,
                                             sc.fusion.lags))
     return estimate_frame_bytes(flagged=getattr(FUSION_RULES[rule], "information_form", False))

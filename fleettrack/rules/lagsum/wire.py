@@ -23,6 +23,7 @@ import numpy as np
 
 from fleettrack.mavlink import framing
 from fleettrack.mavlink.frames import LightFrame
+from fleettrack.mavlink.round_wire import RoundWire
 from fleettrack.mavlink.values import s_to_usec, usec_to_s
 from fleettrack.rules.lagsum.core import Info, LagSumMessage, window
 from fleettrack.rules.relay.core import step_index
@@ -202,3 +203,10 @@ def largest_round_bytes(n: int, hops: np.ndarray, rounds: int, lags: int) -> int
     """The largest lagsum round message at `rounds` rounds per step: an entry per window
     step (`fusion.budget` fits to it)."""
     return entries_bytes(window(hops, rounds, lags) + 1)
+
+
+WIRE = RoundWire(
+    rule="lagsum", msgid=MSG_FLEET_LAGSUM, message=LagSumMessage, payloads=payloads,
+    from_parts=message_from_parts, light=light_lagsum, part_bytes=part_bytes,
+    largest_round_bytes=largest_round_bytes)
+"""The lagsum rule's wire form, as `mavlink.round_wire` registers it."""

@@ -15,9 +15,10 @@ from typing import Any
 import numpy as np
 
 from fleettrack.mavlink import framing
-from fleettrack.mavlink.frames import RelayFrame
+from fleettrack.mavlink.frames import RelayFrame, light_relay
+from fleettrack.mavlink.round_wire import RoundWire
 from fleettrack.mavlink.values import finite, s_to_usec, uint, usec_to_s
-from fleettrack.mavlink.wiresize import relay_frames_bytes
+from fleettrack.mavlink.wiresize import relay_frames_bytes, relay_part_bytes
 from fleettrack.rules.relay.core import RelayMessage, max_delay
 from fleettrack.rules.relay.core import step_index as relay_step_index
 
@@ -158,3 +159,11 @@ def largest_round_bytes(n: int, hops: np.ndarray, rounds: int, lags: int) -> int
     """The largest relay round message at `rounds` rounds per step: every observation of
     its window, N (D + 1), D the delay at `rounds` (`fusion.budget` fits to it)."""
     return int(relay_frames_bytes(n, n * (max_delay(hops, rounds) + 1)))
+
+
+WIRE = RoundWire(
+    rule="relay", msgid=framing.MSG_FLEET_RELAY, message=RelayMessage,
+    payloads=relay_payloads, from_parts=relay_from_parts, light=light_relay,
+    part_bytes=lambda m: relay_part_bytes(int(m.n_known), int(m.n_obs)),
+    largest_round_bytes=largest_round_bytes)
+"""The relay rule's wire form, as `mavlink.round_wire` registers it."""
