@@ -61,7 +61,7 @@ RUN --mount=type=secret,id=pip-cert \
 # `pip wheel` would.
 FROM deps AS project
 WORKDIR /src
-COPY pyproject.toml README.md LICENSE ./
+COPY pyproject.toml setup.py README.md LICENSE ./
 COPY fleettrack ./fleettrack
 COPY companion ./companion
 COPY sim ./sim

@@ -11,11 +11,14 @@ from __future__ import annotations
 
 import ast
 import functools
+import importlib.util
 import tomllib
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+from fleettrack.rules import RULES
 
 ROOT = Path(__file__).resolve().parents[1]
 APPLICATION = {"tools", "sim", "companion", "tests", "benchmarks"}
@@ -219,13 +222,20 @@ def test_no_private_attribute_is_reached_from_outside(top: str) -> None:
 
 
 def test_the_package_installs_every_library_package_and_no_tools_package() -> None:
-    cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
-    packages = set(cfg["packages"])
+    spec = importlib.util.spec_from_file_location("fleettrack_setup", ROOT / "setup.py")
+    assert spec is not None and spec.loader is not None
+    setup = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(setup)  # defines `packages`; setup() runs only in a build
+    packages = set(setup.packages())
     library = {".".join(p.parent.relative_to(ROOT).parts)
                for p in (ROOT / "fleettrack").rglob("__init__.py")}
-    assert library <= packages, f"add to [tool.setuptools] packages: {library - packages}"
+    assert library <= packages, f"setup.py does not find: {library - packages}"
+    assert {f"fleettrack.rules.{name}" for name in RULES} <= packages
     # sim and companion keep their names: `python -m sim` / `python -m companion` run them.
+    assert {"sim", "companion", "fleettrack_tools"} <= packages
     assert not packages & {"tools", "tests", "benchmarks"}
+    cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert "packages" not in cfg  # one list: setup.py's
     assert cfg["package-dir"] == {"fleettrack_tools": "tools"}
 
 
