@@ -7,10 +7,12 @@ A rule `NAME` is the folder `fleettrack/rules/NAME/` and its line in `RULES` bel
     engine (a `fleettrack.evaluation.batch_rules.BatchRule`), held to the core by
     tests/test_batch.py;
   - `wire.py` (the MAVLink layer), only for a rule whose round messages are not
-    FLEET_ESTIMATEs: their parts, frames and assembly (relay, lagsum).
+    FLEET_ESTIMATEs: their parts, frames and assembly, declared as `WIRE` (a
+    `fleettrack.mavlink.round_wire.RoundWire`: relay, lagsum).
 The core reads `RULE` (`core.rules.FUSION_RULES`: the follower, the scenario check, the
-CLI's choices), the batch engine `BATCH` (`evaluation.batch_rules.BATCH_RULES`).
-`local` is the template: copy its folder, rename, add its line.
+CLI's choices), the batch engine `BATCH` (`evaluation.batch_rules.BATCH_RULES`), the
+codec, companion and recorders `WIRE` (`mavlink.round_wire`). setup.py finds the folder
+as a package. `local` is the template: copy its folder, rename, add its line.
 """
 
 from __future__ import annotations

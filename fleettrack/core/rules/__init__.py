@@ -36,7 +36,7 @@ RoundMessage = Estimate | Contribution
 """The round messages the wire (FLEET_ESTIMATE) carries: ICF's Contribution, CI's Estimate.
 A rule may send its own message type (relay's `RelayMessage`, which FLEET_RELAY carries);
 the rule methods take and give `Any` for that reason. A rule flies live when its messages
-have a wire form in `fleettrack.mavlink.codec`."""
+have a wire form: FLEET_ESTIMATE, or its own (`fleettrack.mavlink.round_wire`)."""
 
 
 class RuleHost(Protocol):

@@ -3,8 +3,10 @@
 The template rule. A new rule NAME: copy this folder to `fleettrack/rules/NAME/`, set
 `name = "NAME"`, write `begin`, `combine`, `message` and `final` (the `FusionRule`
 interface, `fleettrack.core.rules`) here and the twin's `fuse` in `batch.py`, and add
-"NAME" to `fleettrack.rules.RULES` (and the folder to pyproject's packages). A rule whose
-round messages are Estimates or Contributions flies live as FLEET_ESTIMATEs with no more.
+"NAME" to `fleettrack.rules.RULES`. What the rule does not go with it says here too:
+`check` (iterations; a sensor test that reads the first round), `check_pairing` (the
+topology, the gate), `check_model`, `observation_kinds`, `takes_lags`. A rule whose round
+messages are Estimates or Contributions flies live as FLEET_ESTIMATEs with no more.
 """
 
 from __future__ import annotations

@@ -112,7 +112,7 @@ def update_with(model_x: FloatArray, P: FloatArray, obs: Sequence[ObsValue]
 class ObservationRelay:
     name = "relay"
     observation_kinds: tuple[str, ...] = ("position",)  # it relays (z, var) pairs: positions
-    flies_live = True  # FLEET_RELAY carries a RelayMessage, in parts (`mavlink.codec`)
+    flies_live = True  # FLEET_RELAY carries a RelayMessage, in parts (`rules.relay.wire`)
 
     def __init__(self) -> None:
         self._delay: dict[tuple[int, int, int], int] = {}
