@@ -73,11 +73,7 @@ class FusionConfig:
         if self.rule not in FUSION_RULES:
             raise ValueError(f"fusion rule must be one of {', '.join(FUSION_RULES)}, "
                              f"got {self.rule!r}")
-        if self.lags and not rules.takes_lags(FUSION_RULES[self.rule]):
-            takers = " or ".join(f"\"{k}\"" for k, r in FUSION_RULES.items()
-                                 if rules.takes_lags(r))
-            raise ValueError(f"fusion.lags: only fusion.rule {takers} takes lags "
-                             f"(rule is {self.rule!r})")
+        rules.check_lags(FUSION_RULES[self.rule], self.lags)
         if not 0 <= self.lags <= 254:
             raise ValueError(f"fusion.lags must be 0..254 (0: the graph's largest delay), "
                              f"got {self.lags}")

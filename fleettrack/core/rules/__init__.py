@@ -191,6 +191,14 @@ def takes_lags(rule: FusionRule) -> bool:
     return bool(getattr(rule, "takes_lags", False))
 
 
+def check_lags(rule: FusionRule, lags: int) -> None:
+    """ValueError (one line) when `lags` is set and `rule` does not take it."""
+    if lags and not takes_lags(rule):
+        takers = " or ".join(f"\"{r.name}\"" for r in registry().values() if takes_lags(r))
+        raise ValueError(f"fusion.lags: only fusion.rule {takers} takes lags "
+                         f"(rule is {rule.name!r})")
+
+
 def _registry() -> dict[str, FusionRule]:
     """Each rule of `fleettrack.rules.RULES`, from its folder's `core.RULE`."""
     from importlib import import_module
