@@ -39,6 +39,7 @@ from fleettrack.scenario.world import World
 from fleettrack.sim.clock import CATCH_UP_S, Pacer
 from fleettrack.sim.faultbook import FaultBook, ScheduledLabels
 from fleettrack.sim.hub import HUBS, Dropped, Forward, Sync
+from fleettrack.sim.scans import for_scenario as target_scans
 from fleettrack.tlog.writer import TlogWriter
 from sim import records
 from sim.config import SimConfig
@@ -108,6 +109,9 @@ class Ground:
         self.cpu_at_start_s, self.switches_at_start = time.process_time(), context_switches()
         self._var = [(float(v[0]), float(v[1])) for v in world.var_m2]  # each sensor's, m^2
         self._lockstep = mc.LinksFlags.LOCKSTEP if cfg.lockstep else mc.LinksFlags.NONE
+        # a [targets] scenario: scans of many targets instead of one observation
+        self.targets = target_scans(scenario, scenario.seed if cfg.seed is None else cfg.seed,
+                                    cfg.run)
 
     @property
     def joined(self) -> dict[int, float]:
@@ -278,6 +282,8 @@ class Ground:
             self._record_only(records.scheduled_label_msg(t, idx, f, start))
         truth = records.truth4(self.world.truth[0, k])
         self._record_only(mc.truth_msg(t, truth, self.home))
+        for msg in self.targets.truth_msgs(k) if self.targets is not None else ():
+            self._record_only(msg)
         # this step's rows as Python values at once (not a numpy scalar per follower)
         delivered, zs = self.world.delivered[0, k].tolist(), self.world.z[0, k].tolist()
         # range: links from these
@@ -290,7 +296,10 @@ class Ground:
                 self._send(self.ground, msg, addr, tr)  # range links, lockstep: before the tick
             z = decide_observation(delivered[i - 1], tuple(zs[i - 1]), i, self.live)
             c = self.autopilot_codecs[i]
-            if z is not None and self.sc.sensor.relative:
+            if self.targets is not None:
+                for msg in self.targets.scan_msgs(k, i) if z is not None else ():  # LOC: none
+                    self._send(self.sensors[i], msg, addr, tr)
+            elif z is not None and self.sc.sensor.relative:
                 seen = self._detection(i, k, t)
                 if seen is not None:
                     self._send(self.sensors[i], seen, addr, tr)
@@ -359,7 +368,7 @@ class Ground:
             if name == "FLEET_ESTIMATE":
                 self._act(self.hub.route(src, msg.uav_id, msg.stage, msg.time_usec, raw,
                                          self.t_s))
-            elif name in ("FLEET_RELAY", "FLEET_LAGSUM"):
+            elif name in ("FLEET_RELAY", "FLEET_LAGSUM", "FLEET_TRACK"):
                 self._act(self.hub.route_part(src, msg, raw, self.t_s))
             elif name == "HEARTBEAT" and 1 <= src <= self.n:
                 if self.hub.join(src, self.t_s):

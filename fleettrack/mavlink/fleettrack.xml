@@ -122,6 +122,15 @@
         <description>End the fault.</description>
       </entry>
     </enum>
+    <enum name="FLEETTRACK_TRACK_FLAGS" bitmask="true">
+      <description>About a track of a FLEET_TRACK.</description>
+      <entry value="1" name="FLEETTRACK_TRACK_FLAGS_CONFIRMED">
+        <description>The track is confirmed.</description>
+      </entry>
+      <entry value="2" name="FLEETTRACK_TRACK_FLAGS_DETECTION">
+        <description>The detection field holds the sender's own detection on it.</description>
+      </entry>
+    </enum>
   </enums>
   <messages>
     <message id="300" name="PROTOCOL_VERSION">
@@ -237,6 +246,42 @@
       <field type="uint8_t" name="count">Neighbours in force (its degree this step), 0..32: the first count entries of the arrays are used, the rest are 0.</field>
       <field type="uint8_t[32]" name="neighbours">System ids of the neighbours in force.</field>
       <field type="uint8_t[32]" name="degrees">Each of those neighbours' own degree this step (same order).</field>
+    </message>
+    <message id="42117" name="FLEET_DETECTIONS">
+      <description>Simulation: one part of a follower's scan of a multi-target scenario, the detections of one instant without identity (which target, or clutter, made each one is for the tracker to decide). A scan of more than 28 detections is cut into parts; a receiver uses a scan once all its parts of time_usec are in. An empty scan is one part of count 0. Sent by the simulator as the follower's sensor (system id the follower's, component the sensor's).</description>
+      <field type="uint64_t" name="time_usec" units="us">Simulation time of the scan.</field>
+      <field type="uint8_t" name="part">0-based index of this part.</field>
+      <field type="uint8_t" name="parts">Number of parts of the scan (1..255).</field>
+      <field type="uint8_t" name="count">Detections in this part (0..28): the first count entries of the arrays are used, the rest are 0.</field>
+      <field type="float" name="variance" units="m^2">Position noise variance of every detection, per axis.</field>
+      <field type="float[28]" name="east" units="m">East of each detection in the local ENU frame.</field>
+      <field type="float[28]" name="north" units="m">North of each detection in the local ENU frame.</field>
+    </message>
+    <message id="42118" name="FLEET_TARGET_TRUTH">
+      <description>Simulation, the record only: one target of a multi-target scenario at one step, with its id, as the simulator moves it. One message per target present at the step; a target absent (not born, or dead) has none.</description>
+      <field type="uint64_t" name="time_usec" units="us">Simulation time.</field>
+      <field type="double[4]" name="x">Target state in the local ENU frame: east [m], north [m], v_east [m/s], v_north [m/s].</field>
+      <field type="uint16_t" name="target_id">The target's id (0-based, its place in the scenario).</field>
+    </message>
+    <message id="42119" name="FLEET_TRACK">
+      <description>One part of a follower's track-set message of a multi-target scenario: one track per part. Stages 0..254 are the consensus rounds of the fusion of tracks (info, weight, support: the consensus state; x, cov: the estimate the track is associated by); stage 255 is the step's published picture, the fused confirmed tracks under their fleet ids (x, cov: the fused estimate; the consensus fields are 0). A receiver (and the simulator's link hub) uses a message once all its parts of (uav_id, time_usec, stage) are in. An empty set is one part with n_entries 0.</description>
+      <field type="uint64_t" name="time_usec" units="us">Simulation time of the sender's step.</field>
+      <field type="uint16_t" name="part">0-based index of this part.</field>
+      <field type="uint16_t" name="parts">Number of parts of the message (1..65535).</field>
+      <field type="uint8_t" name="uav_id">Follower that sent the message (its MAVLink system id).</field>
+      <field type="uint8_t" name="stage">Consensus round of this step (0..254), or 255: the published fused tracks.</field>
+      <field type="uint8_t" name="n_entries">Tracks in this part: 0 (an empty set) or 1.</field>
+      <field type="uint8_t" name="label_uav">The follower that first sent this entry this step (rounds only).</field>
+      <field type="uint16_t" name="label_index">Its index at that follower (rounds only).</field>
+      <field type="uint32_t" name="fleet_id">The track's fleet id.</field>
+      <field type="uint8_t" name="flags" enum="FLEETTRACK_TRACK_FLAGS" display="bitmask">About the track.</field>
+      <field type="double" name="since_s" units="s">When the fleet id was first confirmed; -1: not yet.</field>
+      <field type="double" name="weight">Consensus weight (rounds only).</field>
+      <field type="double" name="support">Consensus share of the fleet that detected the track this step.</field>
+      <field type="double[14]" name="info">Packed information contribution: the information vector (4), then the upper triangle of the information matrix, row-major (10) (rounds only).</field>
+      <field type="double[4]" name="x">State in the local ENU frame: east [m], north [m], v_east [m/s], v_north [m/s].</field>
+      <field type="float[10]" name="cov">Upper triangle of the state covariance, row-major, as FLEET_ESTIMATE's.</field>
+      <field type="float[5]" name="detection">The sender's own detection on this track in round 0 (flag DETECTION): east, north [m], R_ee, R_en, R_nn [m^2]; 0 otherwise.</field>
     </message>
   </messages>
 </mavlink>

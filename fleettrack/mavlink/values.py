@@ -203,6 +203,27 @@ def _check_lagsum(m: Any) -> bool:
             and m.first_lag == m.part * per)
 
 
+DETECTIONS_PER_PART = 28
+"""Detections in one FLEET_DETECTIONS (its arrays' length)."""
+
+
+def check_detections(m: Any) -> bool:
+    """A FLEET_DETECTIONS part that is coherent on its own: within its count, its used
+    detections finite and in range, its variance positive."""
+    if not (m.part < m.parts and m.count <= DETECTIONS_PER_PART
+            and (m.count > 0 or m.parts == 1)):
+        return False
+    vals = [*m.east[:m.count], *m.north[:m.count]]
+    return (finite(m.variance, *vals) and m.variance > 0.0
+            and all(abs(v) <= POSITION_MAX_M for v in vals))
+
+
+def check_track(m: Any) -> bool:
+    """A FLEET_TRACK part whose header is coherent (its numbers are checked when its
+    message is whole, by the follower that reads it: the hub only forwards parts)."""
+    return m.part < m.parts and m.n_entries <= 1 and (m.n_entries == 1 or m.parts == 1)
+
+
 VALUE_CHECKS: dict[int, Callable[[Any], bool]] = {
     dialect.MAVLINK_MSG_ID_FOLLOW_TARGET: _check_follow_target,
     dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _check_global_position_int,
@@ -212,6 +233,8 @@ VALUE_CHECKS: dict[int, Callable[[Any], bool]] = {
     dialect.MAVLINK_MSG_ID_FLEET_FAULT_COMMAND: _check_fault_command,
     dialect.MAVLINK_MSG_ID_FLEET_RELAY: _check_relay,
     dialect.MAVLINK_MSG_ID_FLEET_LAGSUM: _check_lagsum,
+    dialect.MAVLINK_MSG_ID_FLEET_DETECTIONS: check_detections,
+    dialect.MAVLINK_MSG_ID_FLEET_TRACK: check_track,
     dialect.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: _check_setpoint_local,
     dialect.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: _check_setpoint_global,
 }

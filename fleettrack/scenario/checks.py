@@ -88,8 +88,9 @@ def check_live(scenario: Scenario) -> None:
     messages have a MAVLink form; a range topology's links fit FLEET_LINKS)."""
     from fleettrack.mavlink.framing import LINKS_MAX  # the dialect: only when flying
     if scenario.targets is not None:
-        raise ScenarioError("targets: a scenario with a targets section runs in montecarlo "
-                            "only (the fleet processes track one target); leave it out to fly")
+        from fleettrack.scenario.mtlive import check_targets_live
+        check_targets_live(scenario)
+        return
     degree = scenario.graph.degree()
     if scenario.topology.dynamic and degree > LINKS_MAX:
         raise ScenarioError(f"fleet.range_m: {scenario.topology.range_m:g} m links a follower "

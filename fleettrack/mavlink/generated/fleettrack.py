@@ -460,6 +460,16 @@ enums["FLEETTRACK_FAULT_ACTION"][2] = EnumEntry("FLEETTRACK_FAULT_ACTION_CLEAR",
 FLEETTRACK_FAULT_ACTION_ENUM_END = 3
 enums["FLEETTRACK_FAULT_ACTION"][3] = EnumEntry("FLEETTRACK_FAULT_ACTION_ENUM_END", """""")
 
+# FLEETTRACK_TRACK_FLAGS
+enums["FLEETTRACK_TRACK_FLAGS"] = Enum()
+enums["FLEETTRACK_TRACK_FLAGS"].bitmask = True
+FLEETTRACK_TRACK_FLAGS_CONFIRMED = 1
+enums["FLEETTRACK_TRACK_FLAGS"][1] = EnumEntry("FLEETTRACK_TRACK_FLAGS_CONFIRMED", """The track is confirmed.""")
+FLEETTRACK_TRACK_FLAGS_DETECTION = 2
+enums["FLEETTRACK_TRACK_FLAGS"][2] = EnumEntry("FLEETTRACK_TRACK_FLAGS_DETECTION", """The detection field holds the sender's own detection on it.""")
+FLEETTRACK_TRACK_FLAGS_ENUM_END = 3
+enums["FLEETTRACK_TRACK_FLAGS"][3] = EnumEntry("FLEETTRACK_TRACK_FLAGS_ENUM_END", """""")
+
 # HL_FAILURE_FLAG
 enums["HL_FAILURE_FLAG"] = Enum()
 enums["HL_FAILURE_FLAG"].bitmask = True
@@ -6430,6 +6440,9 @@ MAVLINK_MSG_ID_FLEET_SYNC = 42107
 MAVLINK_MSG_ID_FLEET_RELAY = 42108
 MAVLINK_MSG_ID_FLEET_LAGSUM = 42111
 MAVLINK_MSG_ID_FLEET_LINKS = 42110
+MAVLINK_MSG_ID_FLEET_DETECTIONS = 42117
+MAVLINK_MSG_ID_FLEET_TARGET_TRUTH = 42118
+MAVLINK_MSG_ID_FLEET_TRACK = 42119
 MAVLINK_MSG_ID_SYS_STATUS = 1
 MAVLINK_MSG_ID_SYSTEM_TIME = 2
 MAVLINK_MSG_ID_PING = 4
@@ -7207,6 +7220,161 @@ class MAVLink_fleet_links_message(MAVLink_message):
 # Define name on the class for backwards compatibility (it is now msgname).
 # Done with setattr to hide the class variable from mypy.
 setattr(MAVLink_fleet_links_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_fleet_detections_message(MAVLink_message):
+    """
+    Simulation: one part of a follower's scan of a multi-target
+    scenario, the detections of one instant without identity (which
+    target, or clutter, made each one is for the tracker to decide). A
+    scan of more than 28 detections is cut into parts; a receiver uses
+    a scan once all its parts of time_usec are in. An empty scan is
+    one part of count 0. Sent by the simulator as the follower's
+    sensor (system id the follower's, component the sensor's).
+    """
+
+    id = MAVLINK_MSG_ID_FLEET_DETECTIONS
+    msgname = "FLEET_DETECTIONS"
+    fieldnames = ["time_usec", "part", "parts", "count", "variance", "east", "north"]
+    ordered_fieldnames = ["time_usec", "variance", "east", "north", "part", "parts", "count"]
+    fieldtypes = ["uint64_t", "uint8_t", "uint8_t", "uint8_t", "float", "float", "float"]
+    fielddisplays_by_name: Dict[str, str] = {}
+    fieldenums_by_name: Dict[str, str] = {}
+    fieldunits_by_name: Dict[str, str] = {"time_usec": "us", "variance": "m^2", "east": "m", "north": "m"}
+    native_format = bytearray(b"<QfffBBB")
+    orders = [0, 4, 5, 6, 1, 2, 3]
+    lengths = [1, 1, 28, 28, 1, 1, 1]
+    array_lengths = [0, 0, 28, 28, 0, 0, 0]
+    crc_extra = 189
+    unpacker = struct.Struct("<Qf28f28fBBB")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, time_usec: int, part: int, parts: int, count: int, variance: float, east: Sequence[float], north: Sequence[float]):
+        MAVLink_message.__init__(self, MAVLink_fleet_detections_message.id, MAVLink_fleet_detections_message.msgname)
+        self._fieldnames = MAVLink_fleet_detections_message.fieldnames
+        self._instance_field = MAVLink_fleet_detections_message.instance_field
+        self._instance_offset = MAVLink_fleet_detections_message.instance_offset
+        self.time_usec = time_usec
+        self.part = part
+        self.parts = parts
+        self.count = count
+        self.variance = variance
+        self.east = east
+        self.north = north
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.variance, self.east[0], self.east[1], self.east[2], self.east[3], self.east[4], self.east[5], self.east[6], self.east[7], self.east[8], self.east[9], self.east[10], self.east[11], self.east[12], self.east[13], self.east[14], self.east[15], self.east[16], self.east[17], self.east[18], self.east[19], self.east[20], self.east[21], self.east[22], self.east[23], self.east[24], self.east[25], self.east[26], self.east[27], self.north[0], self.north[1], self.north[2], self.north[3], self.north[4], self.north[5], self.north[6], self.north[7], self.north[8], self.north[9], self.north[10], self.north[11], self.north[12], self.north[13], self.north[14], self.north[15], self.north[16], self.north[17], self.north[18], self.north[19], self.north[20], self.north[21], self.north[22], self.north[23], self.north[24], self.north[25], self.north[26], self.north[27], self.part, self.parts, self.count), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_fleet_detections_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_fleet_target_truth_message(MAVLink_message):
+    """
+    Simulation, the record only: one target of a multi-target scenario
+    at one step, with its id, as the simulator moves it. One message
+    per target present at the step; a target absent (not born, or
+    dead) has none.
+    """
+
+    id = MAVLINK_MSG_ID_FLEET_TARGET_TRUTH
+    msgname = "FLEET_TARGET_TRUTH"
+    fieldnames = ["time_usec", "x", "target_id"]
+    ordered_fieldnames = ["time_usec", "x", "target_id"]
+    fieldtypes = ["uint64_t", "double", "uint16_t"]
+    fielddisplays_by_name: Dict[str, str] = {}
+    fieldenums_by_name: Dict[str, str] = {}
+    fieldunits_by_name: Dict[str, str] = {"time_usec": "us"}
+    native_format = bytearray(b"<QdH")
+    orders = [0, 1, 2]
+    lengths = [1, 4, 1]
+    array_lengths = [0, 4, 0]
+    crc_extra = 148
+    unpacker = struct.Struct("<Q4dH")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, time_usec: int, x: Sequence[float], target_id: int):
+        MAVLink_message.__init__(self, MAVLink_fleet_target_truth_message.id, MAVLink_fleet_target_truth_message.msgname)
+        self._fieldnames = MAVLink_fleet_target_truth_message.fieldnames
+        self._instance_field = MAVLink_fleet_target_truth_message.instance_field
+        self._instance_offset = MAVLink_fleet_target_truth_message.instance_offset
+        self.time_usec = time_usec
+        self.x = x
+        self.target_id = target_id
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.x[0], self.x[1], self.x[2], self.x[3], self.target_id), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_fleet_target_truth_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_fleet_track_message(MAVLink_message):
+    """
+    One part of a follower's track-set message of a multi-target
+    scenario: one track per part. Stages 0..254 are the consensus
+    rounds of the fusion of tracks (info, weight, support: the
+    consensus state; x, cov: the estimate the track is associated by);
+    stage 255 is the step's published picture, the fused confirmed
+    tracks under their fleet ids (x, cov: the fused estimate; the
+    consensus fields are 0). A receiver (and the simulator's link hub)
+    uses a message once all its parts of (uav_id, time_usec, stage)
+    are in. An empty set is one part with n_entries 0.
+    """
+
+    id = MAVLINK_MSG_ID_FLEET_TRACK
+    msgname = "FLEET_TRACK"
+    fieldnames = ["time_usec", "part", "parts", "uav_id", "stage", "n_entries", "label_uav", "label_index", "fleet_id", "flags", "since_s", "weight", "support", "info", "x", "cov", "detection"]
+    ordered_fieldnames = ["time_usec", "since_s", "weight", "support", "info", "x", "fleet_id", "cov", "detection", "part", "parts", "label_index", "uav_id", "stage", "n_entries", "label_uav", "flags"]
+    fieldtypes = ["uint64_t", "uint16_t", "uint16_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t", "uint16_t", "uint32_t", "uint8_t", "double", "double", "double", "double", "double", "float", "float"]
+    fielddisplays_by_name: Dict[str, str] = {"flags": "bitmask"}
+    fieldenums_by_name: Dict[str, str] = {"flags": "FLEETTRACK_TRACK_FLAGS"}
+    fieldunits_by_name: Dict[str, str] = {"time_usec": "us", "since_s": "s"}
+    native_format = bytearray(b"<QdddddIffHHHBBBBB")
+    orders = [0, 9, 10, 12, 13, 14, 15, 11, 6, 16, 1, 2, 3, 4, 5, 7, 8]
+    lengths = [1, 1, 1, 1, 14, 4, 1, 10, 5, 1, 1, 1, 1, 1, 1, 1, 1]
+    array_lengths = [0, 0, 0, 0, 14, 4, 0, 10, 5, 0, 0, 0, 0, 0, 0, 0, 0]
+    crc_extra = 114
+    unpacker = struct.Struct("<Qddd14d4dI10f5fHHHBBBBB")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, time_usec: int, part: int, parts: int, uav_id: int, stage: int, n_entries: int, label_uav: int, label_index: int, fleet_id: int, flags: int, since_s: float, weight: float, support: float, info: Sequence[float], x: Sequence[float], cov: Sequence[float], detection: Sequence[float]):
+        MAVLink_message.__init__(self, MAVLink_fleet_track_message.id, MAVLink_fleet_track_message.msgname)
+        self._fieldnames = MAVLink_fleet_track_message.fieldnames
+        self._instance_field = MAVLink_fleet_track_message.instance_field
+        self._instance_offset = MAVLink_fleet_track_message.instance_offset
+        self.time_usec = time_usec
+        self.part = part
+        self.parts = parts
+        self.uav_id = uav_id
+        self.stage = stage
+        self.n_entries = n_entries
+        self.label_uav = label_uav
+        self.label_index = label_index
+        self.fleet_id = fleet_id
+        self.flags = flags
+        self.since_s = since_s
+        self.weight = weight
+        self.support = support
+        self.info = info
+        self.x = x
+        self.cov = cov
+        self.detection = detection
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.since_s, self.weight, self.support, self.info[0], self.info[1], self.info[2], self.info[3], self.info[4], self.info[5], self.info[6], self.info[7], self.info[8], self.info[9], self.info[10], self.info[11], self.info[12], self.info[13], self.x[0], self.x[1], self.x[2], self.x[3], self.fleet_id, self.cov[0], self.cov[1], self.cov[2], self.cov[3], self.cov[4], self.cov[5], self.cov[6], self.cov[7], self.cov[8], self.cov[9], self.detection[0], self.detection[1], self.detection[2], self.detection[3], self.detection[4], self.part, self.parts, self.label_index, self.uav_id, self.stage, self.n_entries, self.label_uav, self.flags), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_fleet_track_message, "name", mavlink_msg_deprecated_name_property())
 
 
 class MAVLink_sys_status_message(MAVLink_message):
@@ -17294,6 +17462,9 @@ mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_FLEET_RELAY: MAVLink_fleet_relay_message,
     MAVLINK_MSG_ID_FLEET_LAGSUM: MAVLink_fleet_lagsum_message,
     MAVLINK_MSG_ID_FLEET_LINKS: MAVLink_fleet_links_message,
+    MAVLINK_MSG_ID_FLEET_DETECTIONS: MAVLink_fleet_detections_message,
+    MAVLINK_MSG_ID_FLEET_TARGET_TRUTH: MAVLink_fleet_target_truth_message,
+    MAVLINK_MSG_ID_FLEET_TRACK: MAVLink_fleet_track_message,
     MAVLINK_MSG_ID_SYS_STATUS: MAVLink_sys_status_message,
     MAVLINK_MSG_ID_SYSTEM_TIME: MAVLink_system_time_message,
     MAVLINK_MSG_ID_PING: MAVLink_ping_message,
@@ -18341,6 +18512,144 @@ class MAVLink(object):
 
         """
         self.send(self.fleet_links_encode(time_usec, uav_id, flags, count, neighbours, degrees), force_mavlink1=force_mavlink1)
+
+    def fleet_detections_encode(self, time_usec: int, part: int, parts: int, count: int, variance: float, east: Sequence[float], north: Sequence[float]) -> MAVLink_fleet_detections_message:
+        """
+        Simulation: one part of a follower's scan of a multi-target scenario,
+        the detections of one instant without identity (which target,
+        or clutter, made each one is for the tracker to decide). A
+        scan of more than 28 detections is cut into parts; a receiver
+        uses a scan once all its parts of time_usec are in. An empty
+        scan is one part of count 0. Sent by the simulator as the
+        follower's sensor (system id the follower's, component the
+        sensor's).
+
+        time_usec                 : Simulation time of the scan. [us] (type:uint64_t)
+        part                      : 0-based index of this part. (type:uint8_t)
+        parts                     : Number of parts of the scan (1..255). (type:uint8_t)
+        count                     : Detections in this part (0..28): the first count entries of the arrays are used, the rest are 0. (type:uint8_t)
+        variance                  : Position noise variance of every detection, per axis. [m^2] (type:float)
+        east                      : East of each detection in the local ENU frame. [m] (type:float)
+        north                     : North of each detection in the local ENU frame. [m] (type:float)
+
+        """
+        return MAVLink_fleet_detections_message(time_usec, part, parts, count, variance, east, north)
+
+    def fleet_detections_send(self, time_usec: int, part: int, parts: int, count: int, variance: float, east: Sequence[float], north: Sequence[float], force_mavlink1: bool = False) -> None:
+        """
+        Simulation: one part of a follower's scan of a multi-target scenario,
+        the detections of one instant without identity (which target,
+        or clutter, made each one is for the tracker to decide). A
+        scan of more than 28 detections is cut into parts; a receiver
+        uses a scan once all its parts of time_usec are in. An empty
+        scan is one part of count 0. Sent by the simulator as the
+        follower's sensor (system id the follower's, component the
+        sensor's).
+
+        time_usec                 : Simulation time of the scan. [us] (type:uint64_t)
+        part                      : 0-based index of this part. (type:uint8_t)
+        parts                     : Number of parts of the scan (1..255). (type:uint8_t)
+        count                     : Detections in this part (0..28): the first count entries of the arrays are used, the rest are 0. (type:uint8_t)
+        variance                  : Position noise variance of every detection, per axis. [m^2] (type:float)
+        east                      : East of each detection in the local ENU frame. [m] (type:float)
+        north                     : North of each detection in the local ENU frame. [m] (type:float)
+
+        """
+        self.send(self.fleet_detections_encode(time_usec, part, parts, count, variance, east, north), force_mavlink1=force_mavlink1)
+
+    def fleet_target_truth_encode(self, time_usec: int, x: Sequence[float], target_id: int) -> MAVLink_fleet_target_truth_message:
+        """
+        Simulation, the record only: one target of a multi-target scenario at
+        one step, with its id, as the simulator moves it. One message
+        per target present at the step; a target absent (not born, or
+        dead) has none.
+
+        time_usec                 : Simulation time. [us] (type:uint64_t)
+        x                         : Target state in the local ENU frame: east [m], north [m], v_east [m/s], v_north [m/s]. (type:double)
+        target_id                 : The target's id (0-based, its place in the scenario). (type:uint16_t)
+
+        """
+        return MAVLink_fleet_target_truth_message(time_usec, x, target_id)
+
+    def fleet_target_truth_send(self, time_usec: int, x: Sequence[float], target_id: int, force_mavlink1: bool = False) -> None:
+        """
+        Simulation, the record only: one target of a multi-target scenario at
+        one step, with its id, as the simulator moves it. One message
+        per target present at the step; a target absent (not born, or
+        dead) has none.
+
+        time_usec                 : Simulation time. [us] (type:uint64_t)
+        x                         : Target state in the local ENU frame: east [m], north [m], v_east [m/s], v_north [m/s]. (type:double)
+        target_id                 : The target's id (0-based, its place in the scenario). (type:uint16_t)
+
+        """
+        self.send(self.fleet_target_truth_encode(time_usec, x, target_id), force_mavlink1=force_mavlink1)
+
+    def fleet_track_encode(self, time_usec: int, part: int, parts: int, uav_id: int, stage: int, n_entries: int, label_uav: int, label_index: int, fleet_id: int, flags: int, since_s: float, weight: float, support: float, info: Sequence[float], x: Sequence[float], cov: Sequence[float], detection: Sequence[float]) -> MAVLink_fleet_track_message:
+        """
+        One part of a follower's track-set message of a multi-target scenario:
+        one track per part. Stages 0..254 are the consensus rounds of
+        the fusion of tracks (info, weight, support: the consensus
+        state; x, cov: the estimate the track is associated by); stage
+        255 is the step's published picture, the fused confirmed
+        tracks under their fleet ids (x, cov: the fused estimate; the
+        consensus fields are 0). A receiver (and the simulator's link
+        hub) uses a message once all its parts of (uav_id, time_usec,
+        stage) are in. An empty set is one part with n_entries 0.
+
+        time_usec                 : Simulation time of the sender's step. [us] (type:uint64_t)
+        part                      : 0-based index of this part. (type:uint16_t)
+        parts                     : Number of parts of the message (1..65535). (type:uint16_t)
+        uav_id                    : Follower that sent the message (its MAVLink system id). (type:uint8_t)
+        stage                     : Consensus round of this step (0..254), or 255: the published fused tracks. (type:uint8_t)
+        n_entries                 : Tracks in this part: 0 (an empty set) or 1. (type:uint8_t)
+        label_uav                 : The follower that first sent this entry this step (rounds only). (type:uint8_t)
+        label_index               : Its index at that follower (rounds only). (type:uint16_t)
+        fleet_id                  : The track's fleet id. (type:uint32_t)
+        flags                     : About the track. (type:uint8_t, values:FLEETTRACK_TRACK_FLAGS)
+        since_s                   : When the fleet id was first confirmed; -1: not yet. [s] (type:double)
+        weight                    : Consensus weight (rounds only). (type:double)
+        support                   : Consensus share of the fleet that detected the track this step. (type:double)
+        info                      : Packed information contribution: the information vector (4), then the upper triangle of the information matrix, row-major (10) (rounds only). (type:double)
+        x                         : State in the local ENU frame: east [m], north [m], v_east [m/s], v_north [m/s]. (type:double)
+        cov                       : Upper triangle of the state covariance, row-major, as FLEET_ESTIMATE's. (type:float)
+        detection                 : The sender's own detection on this track in round 0 (flag DETECTION): east, north [m], R_ee, R_en, R_nn [m^2]; 0 otherwise. (type:float)
+
+        """
+        return MAVLink_fleet_track_message(time_usec, part, parts, uav_id, stage, n_entries, label_uav, label_index, fleet_id, flags, since_s, weight, support, info, x, cov, detection)
+
+    def fleet_track_send(self, time_usec: int, part: int, parts: int, uav_id: int, stage: int, n_entries: int, label_uav: int, label_index: int, fleet_id: int, flags: int, since_s: float, weight: float, support: float, info: Sequence[float], x: Sequence[float], cov: Sequence[float], detection: Sequence[float], force_mavlink1: bool = False) -> None:
+        """
+        One part of a follower's track-set message of a multi-target scenario:
+        one track per part. Stages 0..254 are the consensus rounds of
+        the fusion of tracks (info, weight, support: the consensus
+        state; x, cov: the estimate the track is associated by); stage
+        255 is the step's published picture, the fused confirmed
+        tracks under their fleet ids (x, cov: the fused estimate; the
+        consensus fields are 0). A receiver (and the simulator's link
+        hub) uses a message once all its parts of (uav_id, time_usec,
+        stage) are in. An empty set is one part with n_entries 0.
+
+        time_usec                 : Simulation time of the sender's step. [us] (type:uint64_t)
+        part                      : 0-based index of this part. (type:uint16_t)
+        parts                     : Number of parts of the message (1..65535). (type:uint16_t)
+        uav_id                    : Follower that sent the message (its MAVLink system id). (type:uint8_t)
+        stage                     : Consensus round of this step (0..254), or 255: the published fused tracks. (type:uint8_t)
+        n_entries                 : Tracks in this part: 0 (an empty set) or 1. (type:uint8_t)
+        label_uav                 : The follower that first sent this entry this step (rounds only). (type:uint8_t)
+        label_index               : Its index at that follower (rounds only). (type:uint16_t)
+        fleet_id                  : The track's fleet id. (type:uint32_t)
+        flags                     : About the track. (type:uint8_t, values:FLEETTRACK_TRACK_FLAGS)
+        since_s                   : When the fleet id was first confirmed; -1: not yet. [s] (type:double)
+        weight                    : Consensus weight (rounds only). (type:double)
+        support                   : Consensus share of the fleet that detected the track this step. (type:double)
+        info                      : Packed information contribution: the information vector (4), then the upper triangle of the information matrix, row-major (10) (rounds only). (type:double)
+        x                         : State in the local ENU frame: east [m], north [m], v_east [m/s], v_north [m/s]. (type:double)
+        cov                       : Upper triangle of the state covariance, row-major, as FLEET_ESTIMATE's. (type:float)
+        detection                 : The sender's own detection on this track in round 0 (flag DETECTION): east, north [m], R_ee, R_en, R_nn [m^2]; 0 otherwise. (type:float)
+
+        """
+        self.send(self.fleet_track_encode(time_usec, part, parts, uav_id, stage, n_entries, label_uav, label_index, fleet_id, flags, since_s, weight, support, info, x, cov, detection), force_mavlink1=force_mavlink1)
 
     def sys_status_encode(self, onboard_control_sensors_present: int, onboard_control_sensors_enabled: int, onboard_control_sensors_health: int, load: int, voltage_battery: int, current_battery: int, battery_remaining: int, drop_rate_comm: int, errors_comm: int, errors_count1: int, errors_count2: int, errors_count3: int, errors_count4: int, onboard_control_sensors_present_extended: int = 0, onboard_control_sensors_enabled_extended: int = 0, onboard_control_sensors_health_extended: int = 0) -> MAVLink_sys_status_message:
         """

@@ -1,0 +1,55 @@
+"""A multi-target scenario flown by the fleet processes: what it needs, and one follower's
+tracker and fusion of tracks, built as the Monte Carlo's fleet builds them.
+
+`check_targets_live` refuses, in one line, what the live fleet cannot fly with a
+`[targets]` section; `fused_tracker(scenario, uav)` is follower `uav`'s
+`core.multitarget.fleetnode.FusedTracker`: its tracker (ids from uav x
+`FOLLOWER_ID_SPAN`), its side of the fusion of tracks over the scenario's graph
+(Metropolis-Hastings weights, the scenario's rule, its FDI timeouts).
+"""
+
+from __future__ import annotations
+
+from fleettrack.core.multitarget.fleetfusion import (
+    TRACK_RULES,
+    MultiTargetFdiConfig,
+    TrackFusion,
+)
+from fleettrack.core.multitarget.fleetnode import FusedTracker
+from fleettrack.core.multitarget.tracker import Tracker
+from fleettrack.scenario.spec import Scenario
+from fleettrack.scenario.table import ScenarioError
+
+FOLLOWER_ID_SPAN = 1_000_000
+"""Follower i's tracker gives ids from i * FOLLOWER_ID_SPAN (the centralized one from 0)."""
+
+
+def check_targets_live(scenario: Scenario) -> None:
+    """ScenarioError unless the fleet processes can fly this `[targets]` scenario."""
+    rule = scenario.fusion.rule
+    if rule not in TRACK_RULES:
+        raise ScenarioError(f"fusion.rule: {rule!r} does not fuse tracks; a scenario with a "
+                            f"targets section flies {' or '.join(map(repr, TRACK_RULES))}")
+    if scenario.sensor.relative:
+        raise ScenarioError("sensor: a scenario with a targets section reports positions "
+                            "(FLEET_DETECTIONS); leave the bearing sensor out")
+    if scenario.topology.dynamic:
+        raise ScenarioError("fleet.range_m: a scenario with a targets section flies a fixed "
+                            "graph; leave range_m out")
+    if scenario.n_uavs >= FOLLOWER_ID_SPAN:
+        raise ScenarioError(f"fleet.uavs: at most {FOLLOWER_ID_SPAN - 1} followers")
+
+
+def fused_tracker(scenario: Scenario, uav: int) -> FusedTracker:
+    """Follower `uav`'s tracker and fusion of tracks (see the module)."""
+    spec = scenario.targets
+    if spec is None:
+        raise ValueError(f"{scenario.name}: no [targets] section")
+    graph = scenario.graph
+    fdi = MultiTargetFdiConfig(loc_timeout_s=scenario.fdi.loc_timeout_s,
+                               cn_timeout_s=scenario.fdi.cn_timeout_s,
+                               p_detect=spec.p_detect)
+    tracker = Tracker(spec.tracker_config(first_id=uav * FOLLOWER_ID_SPAN))
+    fusion = TrackFusion(uav, scenario.n_uavs, graph.neighbours(uav),
+                         graph.neighbour_weights(uav), TRACK_RULES[scenario.fusion.rule], fdi)
+    return FusedTracker(tracker, fusion)
