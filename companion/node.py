@@ -37,7 +37,8 @@ from companion.guidance import guidance_of
 from companion.links import AutopilotLink, make_link
 from companion.messages import HEARTBEAT, bringup_msg, counters_msg
 from companion.stats import write_stats
-from companion.tracking import Alarm, Emit, Notice, Restarted, Timer, Tracking
+from companion.mttracking import Parts, tracking_of
+from companion.tracking import Alarm, Emit, Notice, Restarted, Timer
 from companion.transport import DirectLinks, HubLinks, Links
 from fleettrack.core.follower import Follower
 from fleettrack.core.formation import Formation
@@ -131,8 +132,8 @@ class CompanionNode:
             HubLinks((cfg.bind, cfg.ports.companion(cfg.uav)), cfg.hub_address(), self.counters)
             if fleet is None else
             DirectLinks(fleet, cfg.uav, scenario.graph, scenario.dt_s, self.counters))
-        self.tracking = Tracking(scenario, cfg.uav, cfg.free, self.counters,
-                                 self.links.neighbours_in_force, self.gps)
+        self.tracking = tracking_of(scenario)(scenario, cfg.uav, cfg.free, self.counters,
+                                              self.links.neighbours_in_force, self.gps)
         self.internal_errors = 0
         # observation in -> published estimate out; -> own first message out
         self.vehicle_m: tuple[float, float] | None = None  # own autopilot's position, E/N m
@@ -339,7 +340,7 @@ class CompanionNode:
         estimates = False
         for msg in msgs:
             name, src, comp = msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent()
-            if name in ("FLEET_ESTIMATE", "FLEET_RELAY", "FLEET_LAGSUM"):
+            if name in ("FLEET_ESTIMATE", "FLEET_RELAY", "FLEET_LAGSUM", "FLEET_TRACK"):
                 if comp != ids.COMPANION_COMPONENT or msg.uav_id != src:
                     self.counters["foreign"] += 1
                     continue
@@ -348,6 +349,11 @@ class CompanionNode:
             elif name == "FOLLOW_TARGET":
                 if src == self.uav and comp == ids.SENSOR_COMPONENT:
                     self._observation(mc.observation_from_follow_target, msg, now)
+                else:
+                    self.counters["foreign"] += 1
+            elif name == "FLEET_DETECTIONS":  # a scan of many targets
+                if src == self.uav and comp == ids.SENSOR_COMPONENT:
+                    tr.detections(msg)
                 else:
                     self.counters["foreign"] += 1
             elif name == "LANDING_TARGET" and self.detector is not None:
@@ -459,6 +465,8 @@ class CompanionNode:
             match out:
                 case Emit():
                     self._emit(out)
+                case Parts():
+                    self._emit_parts(out)
                 case Alarm(verdict=v):
                     self._on_verdict(v)
                 case Timer(key=key, delay_s=delay):
@@ -497,6 +505,19 @@ class CompanionNode:
         self._guide()
         if self.telemetry is not None:
             self.telemetry.state(self, est)
+
+    def _emit_parts(self, p: Parts) -> None:
+        """A track set's parts (a round, or the step's published tracks), batched."""
+        now_s = time.time() if self.key else None
+        raws = mc.batch([self.codec.encode(m, now_s=now_s) for m in p.msgs])
+        self.links.send_round(raws, p.final)
+        self.counters["sent"] += len(raws)
+        if self.cpu_at_first_tick_s is None:
+            self.cpu_at_first_tick_s = time.process_time()
+            self.switches_at_first_tick = context_switches()
+        if p.final:
+            self.counters["published"] += 1
+            self._guide()
 
     def _guide(self) -> None:
         """The guidance's messages for this estimate (the slot's setpoints, FOLLOW_TARGET);

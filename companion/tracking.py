@@ -205,6 +205,9 @@ class Tracking:
                 self.counters["rejected"] += 1
                 return False
             return True
+        if name not in WHOLE:  # another kind of fleet's message (a track set)
+            self.counters["foreign"] += 1
+            return False
         prefix, of_parts = WHOLE[name]
         whole = self.parts[name].add(msg.uav_id, msg.time_usec, msg.stage, msg.part,
                                      msg.parts, msg)
@@ -217,6 +220,10 @@ class Tracking:
             return False
         self.estimate(message, now)
         return True
+
+    def detections(self, msg: Any) -> None:
+        """A scan of many targets (FLEET_DETECTIONS): not this one-target follower's."""
+        self.counters["foreign"] += 1
 
     def estimate(self, est: RoundMessage, now: float) -> None:
         c = self.clock
