@@ -163,6 +163,25 @@ def budget_line(scenario: Any) -> None:
     (note if choice.fits else warn)(choice.describe())
 
 
+def print_targets_run(summary: dict) -> None:
+    """A flown `[targets]` run's table (`evaluation.mtrun`): per follower, its published
+    tracks against the recorded truth."""
+    table = Table(title=f"{summary['scenario']}: {summary['steps']} steps, "
+                        f"{summary['targets']} targets, GOSPA c {summary['gospa_c']:g} "
+                        f"p {summary['gospa_p']:g} alpha 2")
+    for col in ("follower", "RMS GOSPA", "localisation", "missed", "false", "id switches",
+                "steps published", "bytes sent"):
+        table.add_column(col, justify="right")
+    for f in summary["per_follower"]:
+        table.add_row(f"UAV-{f['uav']}", _f(f["rms_gospa"]), _f(f["localisation"], 2),
+                      _f(f["missed"], 2), _f(f["false"], 2), str(f["id_switches"]),
+                      str(f["steps_published"]), str(f["bytes_sent"]))
+    table.caption = (f"fleet RMS GOSPA {summary['rms_gospa']:.3f}, worst "
+                     f"{summary['worst_rms_gospa']:.3f}; ids agreed on "
+                     f"{100 * summary['id_agreement']:.1f} % of the tracked (step, target)")
+    out.print(table)
+
+
 def print_mtt_summary(summary: dict) -> None:
     """A `[targets]` scenario's table: RMS GOSPA and its parts, per follower (local, and
     fleet when a fusion ran) and centralized."""

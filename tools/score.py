@@ -20,6 +20,7 @@ def resolve_tlog(path: str) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
+    from fleettrack.evaluation.mtrun import recorded_scenario
     from fleettrack.evaluation.runlog import RunLogError, load_run, score_run
     from fleettrack.scenario import ScenarioError, load_scenario
 
@@ -34,12 +35,28 @@ def run(args: argparse.Namespace) -> int:
     try:
         check_one_run(path, command="score")  # not a tlog, or several runs: say so
         scenario = load_scenario(args.scenario) if args.scenario else None
+        if (scenario or recorded_scenario(path)).targets is not None:
+            return _many_targets(path, scenario, args)
         run = load_run(path, scenario)
         summary = score_run(run)  # `tracking` included: error against the target itself
     except (RunLogError, ValueError, ScenarioError) as exc:
         console.error(str(exc))
         return 2
     console.print_summary(summary)
+    if args.json:
+        Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")
+        console.note(f"wrote {args.json}")
+    return 0
+
+
+def _many_targets(path: Path, scenario: object, args: argparse.Namespace) -> int:
+    """A `[targets]` run: GOSPA and its parts, id switches and agreement per follower."""
+    from fleettrack.evaluation.mtrun import load_targets_run, score_targets_run
+
+    from . import console
+
+    summary = score_targets_run(load_targets_run(path, scenario))  # type: ignore[arg-type]
+    console.print_targets_run(summary)
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")
         console.note(f"wrote {args.json}")
