@@ -245,7 +245,8 @@ class MultiTracking:
 
     def _advance(self) -> None:
         """Fuse the round with what is in; the next message, or the step's end."""
-        msgs = list(self._inbox.values())
+        # in the graph's order, as the in-process fleet fuses them (adoption order, sums)
+        msgs = [self._inbox[j] for j in self.neighbours if j in self._inbox]
         m = self.node.combine(self.stage, msgs)
         self._inbox = {}
         if self.stage < self.rounds:

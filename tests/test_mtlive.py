@@ -1,0 +1,196 @@
+"""Many targets live: the wire of scans, truth and track sets; the companion's protocol; a
+lockstep flight over real UDP that equals the in-process fleet of the same seed."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.mttracking import MultiTracking, Parts, tracking_of
+from companion.tracking import Tracking
+from fleettrack.core.multitarget.types import Track, TrackStatus
+from fleettrack.evaluation import mtt
+from fleettrack.evaluation.mtfleet import fleet_rule
+from fleettrack.evaluation.mtrun import load_targets_run, score_targets_run
+from fleettrack.mavlink import codec as mc
+from fleettrack.mavlink import ids, tracks_wire
+from fleettrack.scenario import ScenarioError, load_scenario
+from fleettrack.scenario.checks import check_live
+from fleettrack.scenario.mtlive import fused_tracker
+from fleettrack.sim.scans import TargetScans
+from tests.fleet_helpers import fleet_spec, fly_to_the_end
+
+ROOT = Path(__file__).resolve().parents[1]
+MTU = 280  # a MAVLink 2 frame: 10 header + 255 payload + 2 CRC + 13 signature
+
+
+def _scenario(tmp_path: Path, uavs: int = 4, duration_s: float = 12.0, extra: str = "") -> Path:
+    text = (ROOT / "scenarios" / "williams15.toml").read_text()
+    text = text.replace("uavs = 8", f"uavs = {uavs}").replace(
+        "duration_s = 81.0", f"duration_s = {duration_s}").replace(
+        'name = "williams15"', 'name = "mtlive"') + extra
+    path = tmp_path / "mtlive.toml"
+    path.write_text(text)
+    return path
+
+
+def _through_the_wire(msgs: list, system: int, component: int) -> list:
+    tx = mc.Codec(system, component)
+    rx = mc.Codec(ids.GROUND_SYSTEM, ids.COMPANION_COMPONENT)
+    raws = [tx.encode(m) for m in msgs]
+    assert all(len(r) <= MTU for r in raws)
+    return rx.decode(b"".join(raws))
+
+
+def test_a_scan_round_trips_in_parts_within_the_mtu() -> None:
+    rng = np.random.default_rng(3)
+    for m in (0, 1, tracks_wire.DETECTIONS_PER_PART, 61):
+        z = rng.uniform(0.0, 300.0, (m, 2))
+        msgs = tracks_wire.detection_msgs(4.0, z, 4.0)
+        assert len(msgs) == max(1, math.ceil(m / tracks_wire.DETECTIONS_PER_PART))
+        out = _through_the_wire(msgs, 2, ids.SENSOR_COMPONENT)
+        t_s, back, var = tracks_wire.scan_from_parts(out)
+        assert (t_s, var, back.shape) == (4.0, 4.0, (m, 2))
+        np.testing.assert_allclose(back, z, atol=1e-4)  # float32 on the wire
+
+
+def test_a_bad_detection_is_counted_and_dropped_by_the_codec() -> None:
+    msg = tracks_wire.detection_msgs(1.0, np.array([[1.0, 2.0]]), 4.0)[0]
+    msg.east[0] = float("nan")
+    tx, rx = mc.Codec(2, ids.SENSOR_COMPONENT), mc.Codec(ids.GROUND_SYSTEM, 1)
+    assert rx.decode(tx.encode(msg)) == []
+    assert rx.counters.bad_value == 1
+    with pytest.raises(ValueError, match="finite"):
+        tracks_wire.detection_msgs(1.0, np.array([[math.inf, 2.0]]), 4.0)
+
+
+def test_the_targets_truth_is_recorded_one_message_per_present_target() -> None:
+    sc = load_scenario(ROOT / "scenarios" / "williams15.toml")
+    scans = TargetScans(sc, sc.seed)
+    tr = scans.world.truth
+    last = tr.t_s.shape[0] - 1  # one target died at the meeting
+    out = _through_the_wire(scans.truth_msgs(last), ids.GROUND_SYSTEM, 1)
+    assert len(out) == int(tr.present[last].sum()) == 3
+    for m in out:
+        t_s, tid, x = tracks_wire.target_truth_of(m)
+        assert t_s == tr.t_s[last]
+        np.testing.assert_array_equal(x, tr.x[last, tid])
+
+
+def _round_message(sc_path: Path):
+    sc = load_scenario(sc_path)
+    scans = TargetScans(sc, sc.seed)
+    node = fused_tracker(sc, 1)
+    for k in range(6):
+        node.tracker.step([scans.world.scan(0, k, 0)])
+        node.begin(float(scans.world.truth.t_s[k]))
+        node.combine(1, [])
+        node.final()
+    node.tracker.step([scans.world.scan(0, 6, 0)])
+    return sc, node.begin(float(scans.world.truth.t_s[6]))
+
+
+def test_a_track_set_round_trips_one_track_per_part(tmp_path: Path) -> None:
+    sc, msg = _round_message(_scenario(tmp_path))
+    assert len(msg.entries) > 3
+    out = _through_the_wire(tracks_wire.track_set_msgs(msg), 1, ids.COMPANION_COMPONENT)
+    back = tracks_wire.track_set_from_parts(out, sc.n_uavs)
+    assert (back.uav, back.t_s, back.stage, len(back.entries)) == (1, msg.t_s, 0,
+                                                                   len(msg.entries))
+    for a, b in zip(msg.entries, back.entries, strict=True):
+        assert (a.label, a.fleet_id, a.confirmed, a.since_s) == (b.label, b.fleet_id,
+                                                                 b.confirmed, b.since_s)
+        assert a.values == b.values and (a.weight, a.support) == (b.weight, b.support)
+        np.testing.assert_array_equal(a.x, b.x)
+        np.testing.assert_allclose(a.P, b.P, rtol=1e-6)
+        assert (a.detection is None) == (b.detection is None)
+    empty = tracks_wire.track_set_msgs(type(msg)(2, 3.0, 1, ()))
+    assert len(empty) == 1
+    assert tracks_wire.track_set_from_parts(
+        _through_the_wire(empty, 2, ids.COMPANION_COMPONENT), sc.n_uavs).entries == ()
+    tracks = (Track(1_000_004, 3.0, np.arange(4.0), np.eye(4), TrackStatus.CONFIRMED),)
+    uav, t_s, got = tracks_wire.published_from_parts(_through_the_wire(
+        tracks_wire.published_msgs(3, 3.0, tracks), 3, ids.COMPANION_COMPONENT))
+    assert (uav, t_s, [t.track_id for t in got]) == (3, 3.0, [1_000_004])
+
+
+def test_a_malformed_track_set_is_counted_and_dropped(tmp_path: Path) -> None:
+    sc, msg = _round_message(_scenario(tmp_path))
+    parts = tracks_wire.track_set_msgs(msg)
+    parts[0].info[0] = float("nan")  # the hub forwards parts: the follower reads them
+    out = _through_the_wire(parts, 1, ids.COMPANION_COMPONENT)
+    me = MultiTracking(sc, 2, False)
+    assert [me.neighbour(m, 0.0) for m in out] == [False] * len(out)
+    assert me.counters["tracks_malformed"] == 1 and me.counters["neighbour_messages"] == 0
+
+
+def test_the_scenario_picks_the_companions_protocol(tmp_path: Path) -> None:
+    one = load_scenario(ROOT / "scenarios" / "paper.toml")
+    many = load_scenario(_scenario(tmp_path))
+    assert tracking_of(one) is Tracking and tracking_of(many) is MultiTracking
+    check_live(many)
+    with pytest.raises(ValueError, match="lockstep"):
+        MultiTracking(many, 1, True)
+    relay_path = tmp_path / "relay.toml"
+    relay_path.write_text(_scenario(tmp_path).read_text().replace('rule = "icf"',
+                                                                   'rule = "relay"'))
+    with pytest.raises(ScenarioError, match="fusion.rule: 'relay' does not fuse tracks"):
+        check_live(load_scenario(relay_path))
+
+
+def test_a_lockstep_round_in_process_publishes_every_step(tmp_path: Path) -> None:
+    """Three followers' protocols, wired to each other directly (the hub's job)."""
+    sc = load_scenario(_scenario(tmp_path, uavs=3, duration_s=5.0))
+    scans = TargetScans(sc, sc.seed)
+    fleet = {u: MultiTracking(sc, u, False) for u in (1, 2, 3)}
+    published: dict[int, int] = {}
+    for k in range(scans.steps):
+        t_s = float(scans.world.truth.t_s[k])
+        for u, f in fleet.items():
+            for m in _through_the_wire(scans.scan_msgs(k, u), u, ids.SENSOR_COMPONENT):
+                f.detections(m)
+        for u, f in fleet.items():
+            f.tick(t_s, float(k))
+        for _ in range(sc.fusion.iterations + 1):
+            outs = {u: [o for o in f.drain() if isinstance(o, Parts)] for u, f in fleet.items()}
+            for u, parts in outs.items():
+                for p in parts:
+                    if p.final:
+                        published[u] = published.get(u, 0) + 1
+                        continue
+                    wired = _through_the_wire(p.msgs, u, ids.COMPANION_COMPONENT)
+                    for j, g in fleet.items():
+                        if j != u:
+                            for m in wired:
+                                g.neighbour(m, 0.0)
+            for f in fleet.values():
+                f.pump()
+    assert published == {1: scans.steps, 2: scans.steps, 3: scans.steps}
+    assert all(f.counters["tracks_malformed"] == 0 for f in fleet.values())
+
+
+@pytest.mark.io
+@pytest.mark.fleet
+@pytest.mark.timeout(180)
+def test_a_targets_fleet_flies_as_its_in_process_fleet(tmp_path: Path) -> None:
+    """Four companions and the simulator over loopback UDP, lockstep at x10: every follower
+    publishes every step, the tlog holds each target's truth, and the live GOSPA equals the
+    in-process fleet's on the same draws (float32 on the wire: 1e-6)."""
+    path = _scenario(tmp_path)
+    out = tmp_path / "run"
+    sim = fly_to_the_end(fleet_spec(out, path, duration_s=12.0, speed=10.0), timeout_s=150.0)
+    sc = load_scenario(path)
+    run = load_targets_run(out / "run.tlog")
+    live = score_targets_run(run)
+    assert live["steps"] == sc.steps and live["malformed_sets"] == 0
+    assert all(f["steps_published"] == sc.steps for f in live["per_follower"])
+    mc_fleet = mtt.evaluate(sc, 1, sc.seed, rule=fleet_rule())["fleet"]
+    np.testing.assert_allclose([f["rms_gospa"] for f in live["per_follower"]],
+                               mc_fleet["rms_gospa_per_follower"], rtol=1e-6)
+    stats = json.loads((out / "uav1-stats.json").read_text())
+    assert stats["counters"]["published"] == sc.steps
+    assert stats["counters"].get("tracks_malformed", 0) == 0
