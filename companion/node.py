@@ -36,8 +36,8 @@ from companion.detector import RelativeSensor
 from companion.guidance import guidance_of
 from companion.links import AutopilotLink, make_link
 from companion.messages import HEARTBEAT, bringup_msg, counters_msg
-from companion.stats import write_stats
 from companion.mttracking import Parts, tracking_of
+from companion.stats import write_stats
 from companion.tracking import Alarm, Emit, Notice, Restarted, Timer
 from companion.transport import DirectLinks, HubLinks, Links
 from fleettrack.core.follower import Follower

@@ -153,7 +153,7 @@ def test_a_lockstep_round_in_process_publishes_every_step(tmp_path: Path) -> Non
         for u, f in fleet.items():
             for m in _through_the_wire(scans.scan_msgs(k, u), u, ids.SENSOR_COMPONENT):
                 f.detections(m)
-        for u, f in fleet.items():
+        for f in fleet.values():
             f.tick(t_s, float(k))
         for _ in range(sc.fusion.iterations + 1):
             outs = {u: [o for o in f.drain() if isinstance(o, Parts)] for u, f in fleet.items()}
@@ -182,7 +182,7 @@ def test_a_targets_fleet_flies_as_its_in_process_fleet(tmp_path: Path) -> None:
     in-process fleet's on the same draws (float32 on the wire: 1e-6)."""
     path = _scenario(tmp_path)
     out = tmp_path / "run"
-    sim = fly_to_the_end(fleet_spec(out, path, duration_s=12.0, speed=10.0), timeout_s=150.0)
+    fly_to_the_end(fleet_spec(out, path, duration_s=12.0, speed=10.0), timeout_s=150.0)
     sc = load_scenario(path)
     run = load_targets_run(out / "run.tlog")
     live = score_targets_run(run)

@@ -89,7 +89,7 @@ def load_targets_run(path: str | Path, scenario: Scenario | None = None) -> Targ
     truth = {round(t_us / 1e6 / dt) - 1: v for t_us, v in truth_at.items()}
     tracks: dict[tuple[int, int], list[Track]] = {}
     malformed = 0
-    for (t_us, uav), got in parts.items():
+    for (_, uav), got in parts.items():
         whole = [got[i] for i in sorted(got)]
         try:
             if len(whole) != whole[0].parts:
