@@ -250,7 +250,7 @@ def test_an_id_switch_is_counted_once_per_change() -> None:
     assert score.switches == 2
 
 
-def test_each_follower_may_have_its_own_p_d_and_none_flies_live() -> None:
+def test_each_follower_may_have_its_own_p_d_and_it_flies_live() -> None:
     from fleettrack.scenario.checks import check_live
 
     p = [1.0, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2]
@@ -259,8 +259,7 @@ def test_each_follower_may_have_its_own_p_d_and_none_flies_live() -> None:
     seen = np.array([[sum(row[i].shape[0] for row in run) for i in range(8)]
                      for run in world.z]).sum(axis=0) / (4 * int(world.truth.present.sum()))
     assert np.allclose(seen, p, atol=0.04) and world.scan(0, 0, 7).p_detect == 0.2
-    with pytest.raises(ScenarioError, match="montecarlo only"):
-        check_live(sc)
+    check_live(sc)  # the live side: tests/test_mtlive.py
 
 
 def test_a_step_of_many_scans_misses_a_track_that_few_of_them_hit() -> None:

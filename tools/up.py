@@ -438,6 +438,7 @@ def _score(out: Path, fleet: Any, signum: int | None, code: int, wall: float,
     exit code: 0, 1 (the simulator failed), or 128 + the stop signal's number."""
     import warnings
 
+    from fleettrack.evaluation.mtrun import load_targets_run, recorded_scenario, score_targets_run
     from fleettrack.evaluation.runlog import RunLogError, load_run, score_run
 
     from . import console
@@ -454,6 +455,11 @@ def _score(out: Path, fleet: Any, signum: int | None, code: int, wall: float,
                       else f"no tlog was written; see {out}/sim.log")
         return failed
     try:
+        if recorded_scenario(tlog).targets is not None:  # many targets: GOSPA, track ids
+            summary = score_targets_run(load_targets_run(tlog))
+            (out / "score.json").write_text(json.dumps(summary, indent=2) + "\n")
+            console.print_targets_run(summary)
+            return 0 if signum is None and sim_error is None else failed
         with warnings.catch_warnings():  # a run stopped early has an empty scoring window
             warnings.simplefilter("ignore", RuntimeWarning)
             summary = score_run(load_run(tlog))
