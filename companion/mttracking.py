@@ -30,7 +30,7 @@ import numpy as np
 from companion import clock as clk
 from companion.tracking import Alarm, InForce, Notice, Output, Timer, Tracking
 from fleettrack.core.follower import Follower
-from fleettrack.core.multitarget.fleetfusion import TrackSetMessage
+from fleettrack.core.multitarget.fleetfusion import MultiTargetFdi, TrackSetMessage
 from fleettrack.core.multitarget.types import Scan, Track
 from fleettrack.core.types import FaultKind, Verdict, VerdictState
 from fleettrack.mavlink import tracks_wire
@@ -55,6 +55,7 @@ class Parts:
     final: bool
     t_s: float
     tracks: tuple[Track, ...] = ()
+    health: MultiTargetFdi | None = None  # final: the FDI's LOC and CN (for the telemetry)
 
 
 class MultiTracking:
@@ -257,7 +258,7 @@ class MultiTracking:
         tracks = self.node.final()
         self.published = tracks
         self._out.append(Parts(tracks_wire.published_msgs(self.uav, self.t_s, tracks), True,
-                               self.t_s, tracks))
+                               self.t_s, tracks, self.node.fusion.fdi))
         events = self.node.fusion.events
         for e in events[self._events:]:
             kind = KINDS[e.kind]

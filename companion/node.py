@@ -518,6 +518,8 @@ class CompanionNode:
         if p.final:
             self.counters["published"] += 1
             self._guide()
+            if self.telemetry is not None and self.follower.final is not None:
+                self.telemetry.state(self, self.follower.final, p.tracks, p.health)
 
     def _guide(self) -> None:
         """The guidance's messages for this estimate (the slot's setpoints, FOLLOW_TARGET);

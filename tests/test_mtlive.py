@@ -194,3 +194,24 @@ def test_a_targets_fleet_flies_as_its_in_process_fleet(tmp_path: Path) -> None:
     stats = json.loads((out / "uav1-stats.json").read_text())
     assert stats["counters"]["published"] == sc.steps
     assert stats["counters"].get("tracks_malformed", 0) == 0
+
+
+def test_a_state_carries_the_tracks_to_the_web_view() -> None:
+    from fleettrack.telemetry.topics import Topics, encode, state_payload
+    from fleettrack.web.view import FleetView
+
+    topics = Topics("default")
+    P = np.diag([4.0, 1.0, 0.1, 0.1])
+    tracks = [(1_000_002, [10.0, 20.0, 1.0, 0.0], P), (2_000_001, [50.0, 60.0, 0.0, 1.0], P)]
+    payload = state_payload(uav=2, seq=0, t_s=3.0, x=[150.0, 150.0, 0.0, 0.0], P=np.eye(4),
+                            link={1: {"age_s": 0.0, "loss": 0.0}}, tracks=tracks)
+    assert [t["id"] for t in payload["tracks"]] == [1_000_002, 2_000_001]
+    with pytest.raises(ValueError):
+        state_payload(uav=2, seq=0, t_s=3.0, x=[0.0] * 4, P=np.eye(4),
+                      tracks=[(-1, [0.0] * 4, P)])  # the schema: an id is >= 0
+    view = FleetView(topics)
+    view.apply(topics.uav_state(2), encode(payload), 0.0)
+    drawn = view.followers[2].as_dict()["tracks"]
+    assert [(t[0], t[1], t[2]) for t in drawn] == [(1_000_002, 10.0, 20.0),
+                                                   (2_000_001, 50.0, 60.0)]
+    assert drawn[0][3] == pytest.approx(2.0 * math.sqrt(5.991), rel=1e-3)  # 95 % semi-axis

@@ -31,7 +31,7 @@ import functools
 import logging
 import math
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -54,7 +54,9 @@ from fleettrack.telemetry.topics import (
 )
 
 if TYPE_CHECKING:
+    from fleettrack.core.fdi import TimeoutDetector
     from fleettrack.core.follower import Follower
+    from fleettrack.core.multitarget.types import Track
     from fleettrack.core.types import Estimate
     from fleettrack.mavlink.codec import CodecCounters
     from fleettrack.scenario import Scenario
@@ -88,6 +90,17 @@ class FaultHost(Protocol):
 class CodecView(Protocol):
     @property
     def counters(self) -> CodecCounters: ...
+
+
+class HealthView(Protocol):
+    """A follower's LOC and CN detectors (`core.fdi.TimeoutDetector`s), as the state reads
+    them: the single-target follower's, or a multi-target follower's FDI."""
+
+    @property
+    def loc(self) -> TimeoutDetector: ...
+
+    @property
+    def cn(self) -> Mapping[int, TimeoutDetector]: ...
 
 
 class CompanionView(Protocol):
@@ -368,14 +381,18 @@ class CompanionTelemetry:
 
     # -- hooks the node calls (no I/O: read a few values, queue a closure) ------------
 
-    def state(self, node: CompanionView, est: Estimate) -> None:
+    def state(self, node: CompanionView, est: Estimate, tracks: Sequence[Track] | None = None,
+              health: HealthView | None = None) -> None:
+        """`tracks`, `health`: a multi-target follower's fused tracks and its FDI (LOC and
+        CN detectors); `est` is then its formation's centre."""
         f = node.follower
+        h: HealthView = f if health is None else health
         t = est.t_s
         if t < self._last_state_s - _TIME_EPS_S:  # the simulator restarted its run
             self._last_state_s = -math.inf
             self._links.clear()
             self._since.clear()
-        for j, det in f.cn.items():  # link health is updated every step, published at the rate
+        for j, det in h.cn.items():  # link health is updated every step, published at the rate
             link = self._links.get(j)
             if link is None:
                 link = self._links[j] = _LinkHealth()
@@ -388,14 +405,16 @@ class CompanionTelemetry:
         self._last_state_s = t
         uav = self.uav
         fdi: list[tuple[str, int, int]] = []
-        if f.loc.active:
+        if h.loc.active:
             fdi.append(("loc", uav, 0))
-        fdi += [("cn", uav, j) for j, det in f.cn.items() if det.active]
-        if f.isolated:
+        fdi += [("cn", uav, j) for j, det in h.cn.items() if det.active]
+        if health is None and f.isolated:
             fdi.append(("sensor", uav, 0))
-        heard = sorted(j for j, det in f.cn.items() if not det.active)
+        heard = sorted(j for j, det in h.cn.items() if not det.active)
         links = {j: (max(0.0, t - det.last_heard_s), self._links[j].loss)
-                 for j, det in f.cn.items()}
+                 for j, det in h.cn.items()}
+        picture = None if tracks is None else [
+            {"id": int(tr.track_id), "x": tr.x.tolist(), "P": tr.P.tolist()} for tr in tracks]
         c, cc = node.counters, node.codec.counters
         counters = {
             "obs_rx": c.get("observations", 0),
@@ -431,7 +450,8 @@ class CompanionTelemetry:
                       for j, (age, loss) in links.items()},
                 counters=counters, sent_unix_s=sent,
                 pos_m=None if pos is None else [float(pos[0]), float(pos[1])],
-                slot_m=None if slot is None else [float(slot[0]), float(slot[1])])
+                slot_m=None if slot is None else [float(slot[0]), float(slot[1])],
+                tracks=picture)
 
         self.outbox.put(self.state_topic, build, qos=STATE_QOS)
 

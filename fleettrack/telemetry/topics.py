@@ -239,9 +239,11 @@ def state_payload(
     sent_unix_s: float | None = None,
     pos_m: Sequence[float] | None = None,
     slot_m: Sequence[float] | None = None,
+    tracks: Iterable[tuple[int, Sequence[float], Sequence[Sequence[float]]]] | None = None,
 ) -> dict[str, Any]:
     """A follower's state message. `x`/`P` may be numpy arrays; `fdi` entries are
-    ``{"kind", "subject", "peer", "since_t_s"}`` (see `verdict_entry`)."""
+    ``{"kind", "subject", "peer", "since_t_s"}`` (see `verdict_entry`); `tracks`, of a
+    multi-target scenario, (fleet id, x, P) each."""
     xs = _vec("x", x)
     Ps = [_vec("P", row) for row in P]
     if len(Ps) != len(xs) or any(len(row) != len(xs) for row in Ps):
@@ -262,6 +264,9 @@ def state_payload(
         sent_unix_s=None if sent_unix_s is None else _f("sent_unix_s", sent_unix_s),
         pos_m=None if pos_m is None else _vec("pos_m", pos_m),
         slot_m=None if slot_m is None else _vec("slot_m", slot_m),
+        tracks=None if tracks is None else [
+            {"id": int(i), "x": _vec("tracks.x", tx), "P": [_vec("tracks.P", r) for r in tP]}
+            for i, tx, tP in tracks],
     )
     validate("state", payload)
     return payload
@@ -281,6 +286,7 @@ def state_dict(
     sent_unix_s: float | None = None,
     pos_m: list[float] | None = None,
     slot_m: list[float] | None = None,
+    tracks: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """The one place a state message's fields are named: its dict, of values already in
     their JSON form, neither converted nor checked (`state_payload` converts and checks;
@@ -295,6 +301,8 @@ def state_dict(
         payload["pos_m"] = pos_m
     if slot_m is not None:
         payload["slot_m"] = slot_m
+    if tracks is not None:
+        payload["tracks"] = tracks
     return payload
 
 

@@ -108,6 +108,7 @@ class Follower:
     neighbours: list[int] = field(default_factory=list)
     pos_m: list[float] | None = None
     slot_m: list[float] | None = None
+    tracks: list[dict[str, Any]] | None = None  # a multi-target scenario's fused tracks
     counters: dict[str, int] = field(default_factory=dict)
     last_unix_s: float | None = None
     sent_unix_s: float | None = None
@@ -148,6 +149,9 @@ class Follower:
             "nees_mean": self.mean_nees, "event": self.last_event,
             "series": list(self.history) if full else self.series, "counters": self.counters,
         }
+        if self.tracks is not None:  # (fleet id, east, north, the 95 % ellipse) each
+            out["tracks"] = [[t["id"], t["x"][0], t["x"][1], *ellipse95(t["P"])]
+                             for t in self.tracks if len(t["x"]) >= 2 and len(t["P"]) >= 2]
         if len(self.P) >= 2:
             out["ell"] = ellipse95(self.P)
             out["sigma"] = math.sqrt(max(0.0, self.P[0][0] + self.P[1][1]))
@@ -277,6 +281,7 @@ class FleetView:
         f.fdi, f.heard, f.counters = obj["fdi"], obj["heard"], obj["counters"]
         f.neighbours = sorted(int(k) for k in obj["link"])
         f.pos_m, f.slot_m = obj.get("pos_m"), obj.get("slot_m")
+        f.tracks = obj.get("tracks")
         f.sent_unix_s = obj.get("sent_unix_s")
         f.states += 1
         truth = self.truth_at(obj["t_s"])

@@ -185,6 +185,7 @@ function drawMap() {
     if (u.pos) pts.push(u.pos);
     if (u.slot) pts.push(u.slot);
     if (u.x && u.x.length >= 2) pts.push(u.x);
+    for (const t of u.tracks || []) pts.push([t[1], t[2]]);
   }
   const T = frameOf(svg, pts, 40);
   const out = [];
@@ -207,7 +208,13 @@ function drawMap() {
       if (u.pos) out.push(`<line class="toslot" x1="${T.px(u.pos[0])}" y1="${T.py(u.pos[1])}" x2="${sx}" y2="${sy}"/>`);
       out.push(`<rect class="slot" data-uav="${u.uav}" x="${sx - 5}" y="${sy - 5}" width="10" height="10"/>`);
     }
-    if (u.x && u.x.length >= 2) {
+    if (u.tracks) {  // many targets: each fused track, its fleet id beside it
+      for (const [id, e, n] of u.tracks) {
+        const tx = T.px(e), ty = T.py(n);
+        out.push(`<g class="track" data-uav="${u.uav}" data-id="${id}"><path d="M${tx - 3},${ty - 3}l6,6M${tx - 3},${ty + 3}l6,-6" stroke="${c}" stroke-width="1.5"/>` +
+          (u.uav === 1 ? `<text class="label" x="${tx + 5}" y="${ty - 5}">${id % 1000000}</text>` : "") + `</g>`);
+      }
+    } else if (u.x && u.x.length >= 2) {
       const ex = T.px(u.x[0]), ey = T.py(u.x[1]);
       out.push(`<path class="est" d="M${ex - 4},${ey}h8M${ex},${ey - 4}v8" stroke="${c}" stroke-width="2"/>`);
     }
