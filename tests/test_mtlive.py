@@ -215,3 +215,34 @@ def test_a_state_carries_the_tracks_to_the_web_view() -> None:
     assert [(t[0], t[1], t[2]) for t in drawn] == [(1_000_002, 10.0, 20.0),
                                                    (2_000_001, 50.0, 60.0)]
     assert drawn[0][3] == pytest.approx(2.0 * math.sqrt(5.991), rel=1e-3)  # 95 % semi-axis
+
+
+def test_a_multi_target_followers_state_holds_its_tracks_and_its_fusions_health(
+        tmp_path: Path) -> None:
+    import collections
+    from types import SimpleNamespace
+
+    from fleettrack.mavlink.codec import CodecCounters
+    from fleettrack.telemetry.bridge import CompanionTelemetry
+    from fleettrack.telemetry.schema import validate
+
+    sc = load_scenario(_scenario(tmp_path))
+    me = MultiTracking(sc, 3, False)
+    node = SimpleNamespace(follower=me.follower, counters=collections.Counter(),
+                           internal_errors=0, codec=SimpleNamespace(counters=CodecCounters()))
+    me.tick(1.0, 0.0)  # no scan, no neighbour for 1 s: the fusion's LOC and CN flag it
+    me.grace((1.0, -1))
+    final = [o for o in me.drain() if isinstance(o, Parts) and o.final][0]
+    fdi = final.health
+    assert fdi is not None
+    tele = CompanionTelemetry("mqtt://127.0.0.1:1", "default", 3, rate_hz=5.0)
+    tracks = (Track(3_000_001, 1.0, np.array([10.0, 20.0, 0.0, 0.0]), np.eye(4),
+                    TrackStatus.CONFIRMED),)
+    tele.state(node, me.follower.final, tracks, fdi)
+    got = json.loads(tele.client._out[-1].payload)
+    validate("state", got)
+    assert got["tracks"] == [{"id": 3_000_001, "x": [10.0, 20.0, 0.0, 0.0],
+                              "P": np.eye(4).tolist()}]
+    assert got["x"][:2] == list(sc.targets.centre_m)  # the formation's centre
+    assert [(f["kind"], f["peer"]) for f in got["fdi"]] == [("loc", 0), ("cn", 2), ("cn", 4)]
+    assert got["heard"] == [] and set(got["link"]) == {"2", "4"}
