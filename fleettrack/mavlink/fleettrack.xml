@@ -247,7 +247,7 @@
       <field type="uint8_t[32]" name="neighbours">System ids of the neighbours in force.</field>
       <field type="uint8_t[32]" name="degrees">Each of those neighbours' own degree this step (same order).</field>
     </message>
-    <message id="42117" name="FLEET_DETECTIONS">
+    <message id="42114" name="FLEET_DETECTIONS">
       <description>Simulation: one part of a follower's scan of a multi-target scenario, the detections of one instant without identity (which target, or clutter, made each one is for the tracker to decide). A scan of more than 28 detections is cut into parts; a receiver uses a scan once all its parts of time_usec are in. An empty scan is one part of count 0. Sent by the simulator as the follower's sensor (system id the follower's, component the sensor's).</description>
       <field type="uint64_t" name="time_usec" units="us">Simulation time of the scan.</field>
       <field type="uint8_t" name="part">0-based index of this part.</field>
@@ -257,13 +257,13 @@
       <field type="float[28]" name="east" units="m">East of each detection in the local ENU frame.</field>
       <field type="float[28]" name="north" units="m">North of each detection in the local ENU frame.</field>
     </message>
-    <message id="42118" name="FLEET_TARGET_TRUTH">
+    <message id="42115" name="FLEET_TARGET_TRUTH">
       <description>Simulation, the record only: one target of a multi-target scenario at one step, with its id, as the simulator moves it. One message per target present at the step; a target absent (not born, or dead) has none.</description>
       <field type="uint64_t" name="time_usec" units="us">Simulation time.</field>
       <field type="double[4]" name="x">Target state in the local ENU frame: east [m], north [m], v_east [m/s], v_north [m/s].</field>
       <field type="uint16_t" name="target_id">The target's id (0-based, its place in the scenario).</field>
     </message>
-    <message id="42119" name="FLEET_TRACK">
+    <message id="42116" name="FLEET_TRACK">
       <description>One part of a follower's track-set message of a multi-target scenario: one track per part. Stages 0..254 are the consensus rounds of the fusion of tracks (info, weight, support: the consensus state; x, cov: the estimate the track is associated by); stage 255 is the step's published picture, the fused confirmed tracks under their fleet ids (x, cov: the fused estimate; the consensus fields are 0). A receiver (and the simulator's link hub) uses a message once all its parts of (uav_id, time_usec, stage) are in. An empty set is one part with n_entries 0.</description>
       <field type="uint64_t" name="time_usec" units="us">Simulation time of the sender's step.</field>
       <field type="uint16_t" name="part">0-based index of this part.</field>
