@@ -30,13 +30,12 @@ from fleettrack.core.multitarget.types import Track, TrackStatus
 from fleettrack.evaluation.mtworld import Truth, generate, truth
 from fleettrack.evaluation.multitarget import gospa
 from fleettrack.scenario import Scenario
+from fleettrack.scenario.mtlive import FOLLOWER_ID_SPAN
 
 PARTS = ("distance2", "localisation", "missed", "false")
 """What is kept of each GOSPA: its square and its three parts (distance^p)."""
 CHUNK_RUNS = 20
 """Runs drawn at a time (a world holds every scan of its runs)."""
-FOLLOWER_ID_SPAN = 1_000_000
-"""Follower i's tracker gives ids from i * FOLLOWER_ID_SPAN (the centralized one from 0)."""
 
 
 class TrackFusion(Protocol):
