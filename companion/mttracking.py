@@ -76,13 +76,12 @@ class MultiTracking:
         self.node = fused_tracker(scenario, uav)
         self.rounds = scenario.fusion.iterations
         self.neighbours = tuple(self.node.fusion.weight_of)
-        self.R = scenario.sensor.sigma_m**2 * np.eye(2)
         self.density = spec.clutter_rate / region_area_m2(spec)
         self.anchor = self._new_anchor()
         self.lockstep = True
         self.scans = RelayAssembler(self.counters, "detections")
         self.parts = RelayAssembler(self.counters, "tracks")
-        self.pending: dict[int, tuple[float, Any]] = {}  # time_usec -> (t_s, z)
+        self.pending: dict[int, tuple[float, Any, float]] = {}  # time_usec -> (t_s, z, var)
         self.t_s = -1.0
         self.stage = 0  # the round whose inputs are awaited (messages of stage - 1)
         self.in_step = False
@@ -118,7 +117,7 @@ class MultiTracking:
         if whole is None:
             return
         try:
-            t_s, z, _ = tracks_wire.scan_from_parts(whole)
+            t_s, z, var = tracks_wire.scan_from_parts(whole)
         except ValueError:
             self.counters["detections_malformed"] += 1
             return
@@ -127,7 +126,7 @@ class MultiTracking:
             return
         self.counters["observations"] += 1
         self.pending = {k: v for k, v in self.pending.items() if v[0] > self.t_s}
-        self.pending[msg.time_usec] = (t_s, z)
+        self.pending[msg.time_usec] = (t_s, z, var)
 
     def observation(self, obs: Any, now: float, source: str = "sensor") -> None:
         self.counters["foreign"] += 1  # a single target's observation: not ours
@@ -215,12 +214,13 @@ class MultiTracking:
             return
         self.t_s, self.stage, self._inbox = t_s, 1, {}
         self.anchor.begin_step(t_s, None)  # the formation's centre, predicted
-        scan = next((z for ts, z in self.pending.values() if abs(ts - t_s) < 1e-6), None)
+        scan = next(((z, var) for ts, z, var in self.pending.values()
+                     if abs(ts - t_s) < 1e-6), None)
         self.pending = {k: v for k, v in self.pending.items() if v[0] > t_s + 1e-6}
-        scanned = scan is not None
-        z = scan if scan is not None else np.zeros((0, 2))
-        self.node.tracker.step([Scan(t_s, z, self.R, self.spec.p_detect_of(self.uav - 1),
-                                     self.density)])
+        scanned = scan is not None  # each detection's noise as the sensor says (R = var I)
+        z, var = scan if scan is not None else (np.zeros((0, 2)), self.sc.sensor.sigma_m**2)
+        self.node.tracker.step([Scan(t_s, z, var * np.eye(2),
+                                     self.spec.p_detect_of(self.uav - 1), self.density)])
         first = self.node.begin(t_s, scanned)
         self.in_step = True
         self._out.append(Parts(tracks_wire.track_set_msgs(first), False, t_s))
