@@ -13,15 +13,17 @@ import pytest
 from companion.mttracking import MultiTracking, Parts, tracking_of
 from companion.tracking import Tracking
 from fleettrack.core.multitarget.types import Track, TrackStatus
-from fleettrack.evaluation import mtt
-from fleettrack.evaluation.mtfleet import fleet_rule
+from fleettrack.core.types import FaultKind, VerdictState
+from fleettrack.evaluation.mtfleet import TrackFaults, fault_study
 from fleettrack.evaluation.mtrun import load_targets_run, score_targets_run
+from fleettrack.evaluation.runlog import DIALECT
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids, tracks_wire
 from fleettrack.scenario import ScenarioError, load_scenario
 from fleettrack.scenario.checks import check_live
 from fleettrack.scenario.mtlive import fused_tracker
 from fleettrack.sim.scans import TargetScans
+from fleettrack.tlog.reader import iter_tlog
 from tests.fleet_helpers import fleet_spec, fly_to_the_end
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -177,20 +179,34 @@ def test_a_lockstep_round_in_process_publishes_every_step(tmp_path: Path) -> Non
 @pytest.mark.fleet
 @pytest.mark.timeout(180)
 def test_a_targets_fleet_flies_as_its_in_process_fleet(tmp_path: Path) -> None:
-    """Four companions and the simulator over loopback UDP, lockstep at x10: every follower
-    publishes every step, the tlog holds each target's truth, and the live GOSPA equals the
-    in-process fleet's on the same draws (float32 on the wire: 1e-6)."""
-    path = _scenario(tmp_path)
+    """Four companions and the simulator over loopback UDP, lockstep at x10, follower 3
+    without scans (LOC) from 6 s: every follower publishes every step, the tlog holds each
+    target's truth and follower 3's LOC verdict at its onset, and the live GOSPA equals the
+    in-process fleet's with the same fault on the same draws (float32 on the wire: 1e-6)."""
+    path = _scenario(tmp_path, extra='\n[[faults]]\ntype = "loc"\nuav = 3\nstart_s = 6.0\n')
     out = tmp_path / "run"
-    fly_to_the_end(fleet_spec(out, path, duration_s=12.0, speed=10.0), timeout_s=150.0)
+    sim = fly_to_the_end(fleet_spec(out, path, duration_s=12.0, speed=10.0), timeout_s=150.0)
     sc = load_scenario(path)
     run = load_targets_run(out / "run.tlog")
     live = score_targets_run(run)
     assert live["steps"] == sc.steps and live["malformed_sets"] == 0
     assert all(f["steps_published"] == sc.steps for f in live["per_follower"])
-    mc_fleet = mtt.evaluate(sc, 1, sc.seed, rule=fleet_rule())["fleet"]
+    present = TargetScans(sc, sc.seed).world.truth.present  # one dies at the meeting
+    assert [sorted(run.truth[k]) for k in sorted(run.truth)] == [
+        np.flatnonzero(row).tolist() for row in present]
+    in_process = fault_study(sc, 1, sc.seed, TrackFaults(6.0, loc=(3,)))
+    # a machine starved long enough for the simulator's barrier to time out cuts that
+    # step's rounds (the lockstep's guard): then only close, else the same to float32
+    cut = sim["barrier_timeouts"] + sum(
+        json.loads((out / f"uav{i}-stats.json").read_text())["counters"].get(k, 0)
+        for i in range(1, 5) for k in ("rounds_cut", "rounds_timed_out"))
     np.testing.assert_allclose([f["rms_gospa"] for f in live["per_follower"]],
-                               mc_fleet["rms_gospa_per_follower"], rtol=1e-6)
+                               in_process["rms_gospa_per_follower"]["faulty"],
+                               rtol=0.05 if cut else 1e-6)
+    verdicts = [(m.time_usec / 1e6, m.reporter, m.kind, m.state)
+                for m in (r.msg for r in iter_tlog(out / "run.tlog", dialect=DIALECT))
+                if m is not None and m.get_type() == "FLEET_VERDICT"]
+    assert (6.0, 3, FaultKind.LOC, VerdictState.DETECTED) in verdicts
     stats = json.loads((out / "uav1-stats.json").read_text())
     assert stats["counters"]["published"] == sc.steps
     assert stats["counters"].get("tracks_malformed", 0) == 0
