@@ -55,17 +55,24 @@ def parse(frames: list[bytes]) -> list:
     return got
 
 
-def test_frames_carry_the_message_and_its_bytes_are_the_models() -> None:
-    n, rounds = 21, 1
-    spec = TopologySpec("ring-k", 2)
+@pytest.mark.parametrize(("n", "spec", "layout"), [
+    (25, TopologySpec("ring-k", 2), lagsum_wire.SHARED),
+    (17, TopologySpec("ring"), lagsum_wire.SHARED | lagsum_wire.FOLDED)])
+def test_frames_carry_the_message_and_its_bytes_are_the_models(
+        n: int, spec: TopologySpec, layout: int) -> None:
+    """Both of a scenario's layouts: ring-k's entries of own and run sums, the ring's of
+    the two runs' with the own folded in (seven to a part)."""
+    rounds = 1
     sc = dataclasses.replace(load_scenario(SCENARIO_DIR / "nominal.toml"), n_uavs=n,
                              topology=spec)
     D = max_delay(sc.graph.hops(), rounds)
-    assert D + 1 > lagsum_wire.PER_PART  # more than one part
+    assert D + 1 > lagsum_wire.PER_PART[layout]  # more than one part
+    assert lagsum_wire.graph_layout(sc.graph.hops()) == layout
     dt = sc.dt_s
     msgs = round_messages(n, spec, rounds, 3 * (D + 1))
     steady = 0
     for msg in msgs:
+        assert lagsum_wire.layout_of(msg) == layout
         frames = lagsum_wire.frames(msg, dt, 7, msg.uav, 1)
         parsed = parse(frames)
         assert [m.get_type() for m in parsed] == ["FLEET_LAGSUM"] * len(frames)
@@ -83,7 +90,8 @@ def test_frames_carry_the_message_and_its_bytes_are_the_models() -> None:
                                 for p in lagsum_wire.payloads(msg, dt))]
         if len(msg.own) == D + 1 and msg.stage == 0:  # a full window
             steady += 1
-            assert lagsum_wire.wire_bytes(msg, dt) == lagsum_wire.entries_bytes(D + 1)
+            assert lagsum_wire.wire_bytes(msg, dt) == lagsum_wire.entries_bytes(
+                D + 1, layout=layout)
     assert steady >= n
 
 
@@ -231,3 +239,30 @@ def test_a_bad_lagsum_part_is_counted_and_dropped_and_a_good_message_is_taken() 
     assert tr.counters["neighbour_messages"] == 0
     assert feed(tx.encode_round(message(1, stage=2), 0, 0.1)[0])
     assert tr.counters["neighbour_messages"] == 1
+
+
+@pytest.mark.parametrize("folded", [False, True])
+def test_sums_of_two_variances_go_whole_and_come_back(folded: bool) -> None:
+    """A message whose sums differ between the axes (a sensor with two variances) goes in
+    the four-number layout, three entries (five folded) to a part, and comes back whole;
+    one whose sums agree takes three numbers a sum."""
+    two, one = (1.0, 2.0, 0.5, 0.25), (1.0, 2.0, 0.5, 0.5)
+    entries = 11
+
+    def message(info: tuple[float, ...]) -> LagSumMessage:
+        own = (0.0,) * 4 if folded else info
+        return LagSumMessage(3, 1.2, 1, 1, (own,) * entries,
+                             (((2, info), (1, info)),) * entries, folded)
+
+    fold = lagsum_wire.FOLDED if folded else 0
+    for info, layout in ((two, fold), (one, fold | lagsum_wire.SHARED)):
+        msg = message(info)
+        assert lagsum_wire.layout_of(msg) == layout
+        payloads = lagsum_wire.payloads(msg, 0.1)
+        assert len(payloads) == -(-entries // lagsum_wire.PER_PART[layout])
+        assert {p[lagsum_wire.HEADER.size] for p in payloads} == {layout}
+        back = lagsum_wire.from_parts([(lagsum_wire.HEADER.unpack_from(p),
+                                        p[lagsum_wire.HEADER.size:]) for p in payloads], 0.1)
+        assert back == _float32(msg)
+        assert lagsum_wire.wire_bytes(msg, 0.1) == lagsum_wire.entries_bytes(
+            entries, layout=layout)

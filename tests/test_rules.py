@@ -76,7 +76,7 @@ def test_the_sweep_cost_and_the_radio_budget_read_the_rules_hooks() -> None:
     from fleettrack.core.follower import FusionConfig
     from fleettrack.mavlink.wiresize import estimate_frame_bytes, relay_frames_bytes
     from fleettrack.rules.lagsum.core import window
-    from fleettrack.rules.lagsum.wire import entries_bytes
+    from fleettrack.rules.lagsum.wire import entries_bytes, graph_layout
     from fleettrack.rules.relay.core import max_delay
     from fleettrack.scenario import load_scenario
     from fleettrack.scenario.budget import round_bytes
@@ -93,4 +93,4 @@ def test_the_sweep_cost_and_the_radio_budget_read_the_rules_hooks() -> None:
     assert sizes == {"icf": estimate_frame_bytes(), "ci": estimate_frame_bytes(flagged=False),
                      "local": estimate_frame_bytes(flagged=False),
                      "relay": int(relay_frames_bytes(n, n * (max_delay(hops, 3) + 1))),
-                     "lagsum": entries_bytes(window(hops, 3) + 1)}
+                     "lagsum": entries_bytes(window(hops, 3) + 1, layout=graph_layout(hops))}

@@ -219,15 +219,15 @@
       <field type="uint8_t[239]" name="data">n_known known lags, then n_obs observation records; the rest is zero (MAVLink 2 drops trailing zeros on the wire).</field>
     </message>
     <message id="42111" name="FLEET_LAGSUM">
-      <description>One part of a lagsum round message (fusion rule "lagsum"): per step of the last D + 1, the sender's own observation and its longest run of followers round the ring on each side, as information sums. A round message is cut into parts of at most 4 entries; a receiver uses a message only once all its parts of (uav_id, time_usec, stage) are in. Data layout (little-endian): n_entries records of 50 bytes, the first for the step first_lag steps before the message's step, each next one step older: right run length uint8, left run length uint8 (followers; 0: none), then three sums of 4 float32 each, the own observation's, the right run's and the left run's: sum z_east/var_east [1/m], sum z_north/var_north [1/m], sum 1/var_east, sum 1/var_north [1/m^2].</description>
+      <description>One part of a lagsum round message (fusion rule "lagsum"): per step of the last D + 1, the sender's own observation and its longest run of followers round the ring on each side, as information sums. A round message is cut into parts; a receiver uses a message only once all its parts of (uav_id, time_usec, stage) are in. Data (little-endian): a layout byte (bit 0: one variance for both axes; bit 1: the own observation folded into the runs' sums), then n_entries records, the first for the step first_lag steps before the message's step, each next one step older: right run length uint8, left run length uint8 (followers; 0: none), then the sums, the own observation's (not with bit 1), the right run's and the left run's: sum z_east/var_east [1/m], sum z_north/var_north [1/m], sum 1/var_east [1/m^2], sum 1/var_north [1/m^2] (not with bit 0: equal to the east one), float32 each. A record is 50, 38, 34 or 26 bytes (layouts 0..3); a part holds 3, 5, 5 or 7.</description>
       <field type="uint64_t" name="time_usec" units="us">Simulation time of the sender's step.</field>
       <field type="uint16_t" name="part">0-based index of this part.</field>
       <field type="uint16_t" name="parts">Number of parts of the round message.</field>
       <field type="uint8_t" name="uav_id">Follower that sent the message (its MAVLink system id).</field>
       <field type="uint8_t" name="stage">Consensus round of this step (0..254).</field>
       <field type="uint8_t" name="first_lag">Steps before the message's step of this part's first entry.</field>
-      <field type="uint8_t" name="n_entries">Entries in this part's data (0..4).</field>
-      <field type="uint8_t[200]" name="data">n_entries entries of 50 bytes; the rest is zero (MAVLink 2 drops trailing zeros on the wire).</field>
+      <field type="uint8_t" name="n_entries">Entries in this part's data (at most what its layout holds).</field>
+      <field type="uint8_t[200]" name="data">The layout byte, then n_entries entries; the rest is zero (MAVLink 2 drops trailing zeros on the wire).</field>
     </message>
     <message id="42110" name="FLEET_LINKS">
       <description>Range topology, simulation only: the links of one follower in force at this step, as its radio would report them. The simulator's link hub decides them from the autopilots' positions (followers within range whose link the scenario's slot graph holds) and sends each follower its own, just before the step's clock tick; the follower weighs its consensus (Metropolis-Hastings, from the degrees) and waits for these neighbours only.</description>

@@ -481,9 +481,23 @@ RELAY_RECORD = struct.Struct("<BBffff")
 """One observation: step lag (from the message's step), source, z east, z north [m],
 var east, var north [m^2] (float32)."""
 RELAY_NO_STEP = 255
-LAGSUM_PER_PART = 4
-"""Window entries in one FLEET_LAGSUM part (`lagsum_wire`: 50 bytes each)."""
 """A known lag meaning "nothing known" (or more than 254 steps ago)."""
+LAGSUM_DATA_LEN = 200
+"""Data bytes of one FLEET_LAGSUM part: a layout byte, then its entries."""
+
+
+def lagsum_entry_size(layout: int) -> int:
+    """Bytes of one FLEET_LAGSUM entry in data layout `layout` (`rules.lagsum.wire`): two
+    run lengths, then three sums (two with bit 1: the own observation folded into the
+    runs') of four float32 (three with bit 0: one variance for both axes)."""
+    return 2 + (2 if layout & 2 else 3) * (3 if layout & 1 else 4) * 4
+
+
+def lagsum_per_part(layout: int) -> int:
+    """Entries one FLEET_LAGSUM part holds in data layout `layout`."""
+    return (LAGSUM_DATA_LEN - 1) // lagsum_entry_size(layout)
+
+
 RELAY_MAX_PARTS = 65535
 _RELAY_LAYOUT = LAYOUTS[MSG_FLEET_RELAY]
 _RELAY_PAYLOAD_LEN = RELAY_HEADER.size + RELAY_DATA_LEN

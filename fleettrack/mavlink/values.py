@@ -195,10 +195,13 @@ def _check_relay(m: Any) -> bool:
 
 
 def _check_lagsum(m: Any) -> bool:
-    """A FLEET_LAGSUM part whose header is coherent (within its count, not a final, its
-    first lag where its part begins). Its numbers are checked when its message is whole
+    """A FLEET_LAGSUM part whose header is coherent (a known data layout, within its count,
+    not a final, its first lag where its part begins). Its numbers are checked when its message is whole
     (`lagsum_wire.message_from_parts`), by the follower that fuses it."""
-    per = framing.LAGSUM_PER_PART
+    layout = int(m.data[0])
+    if layout > 3:
+        return False
+    per = framing.lagsum_per_part(layout)
     return (m.part < m.parts and m.stage != FINAL_STAGE and m.n_entries <= per
             and m.first_lag == m.part * per)
 

@@ -7109,15 +7109,19 @@ class MAVLink_fleet_lagsum_message(MAVLink_message):
     One part of a lagsum round message (fusion rule "lagsum"): per
     step of the last D + 1, the sender's own observation and its
     longest run of followers round the ring on each side, as
-    information sums. A round message is cut into parts of at most 4
-    entries; a receiver uses a message only once all its parts of
-    (uav_id, time_usec, stage) are in. Data layout (little-endian):
-    n_entries records of 50 bytes, the first for the step first_lag
-    steps before the message's step, each next one step older: right
-    run length uint8, left run length uint8 (followers; 0: none), then
-    three sums of 4 float32 each, the own observation's, the right
-    run's and the left run's: sum z_east/var_east [1/m], sum
-    z_north/var_north [1/m], sum 1/var_east, sum 1/var_north [1/m^2].
+    information sums. A round message is cut into parts; a receiver
+    uses a message only once all its parts of (uav_id, time_usec,
+    stage) are in. Data (little-endian): a layout byte (bit 0: one
+    variance for both axes; bit 1: the own observation folded into the
+    runs' sums), then n_entries records, the first for the step
+    first_lag steps before the message's step, each next one step
+    older: right run length uint8, left run length uint8 (followers;
+    0: none), then the sums, the own observation's (not with bit 1),
+    the right run's and the left run's: sum z_east/var_east [1/m], sum
+    z_north/var_north [1/m], sum 1/var_east [1/m^2], sum 1/var_north
+    [1/m^2] (not with bit 0: equal to the east one), float32 each. A
+    record is 50, 38, 34 or 26 bytes (layouts 0..3); a part holds 3,
+    5, 5 or 7.
     """
 
     id = MAVLINK_MSG_ID_FLEET_LAGSUM
@@ -18249,16 +18253,19 @@ class MAVLink(object):
         One part of a lagsum round message (fusion rule "lagsum"): per step of
         the last D + 1, the sender's own observation and its longest
         run of followers round the ring on each side, as information
-        sums. A round message is cut into parts of at most 4 entries;
-        a receiver uses a message only once all its parts of (uav_id,
-        time_usec, stage) are in. Data layout (little-endian):
-        n_entries records of 50 bytes, the first for the step
-        first_lag steps before the message's step, each next one step
-        older: right run length uint8, left run length uint8
-        (followers; 0: none), then three sums of 4 float32 each, the
-        own observation's, the right run's and the left run's: sum
+        sums. A round message is cut into parts; a receiver uses a
+        message only once all its parts of (uav_id, time_usec, stage)
+        are in. Data (little-endian): a layout byte (bit 0: one
+        variance for both axes; bit 1: the own observation folded into
+        the runs' sums), then n_entries records, the first for the
+        step first_lag steps before the message's step, each next one
+        step older: right run length uint8, left run length uint8
+        (followers; 0: none), then the sums, the own observation's
+        (not with bit 1), the right run's and the left run's: sum
         z_east/var_east [1/m], sum z_north/var_north [1/m], sum
-        1/var_east, sum 1/var_north [1/m^2].
+        1/var_east [1/m^2], sum 1/var_north [1/m^2] (not with bit 0:
+        equal to the east one), float32 each. A record is 50, 38, 34
+        or 26 bytes (layouts 0..3); a part holds 3, 5, 5 or 7.
 
         time_usec                 : Simulation time of the sender's step. [us] (type:uint64_t)
         part                      : 0-based index of this part. (type:uint16_t)
@@ -18266,8 +18273,8 @@ class MAVLink(object):
         uav_id                    : Follower that sent the message (its MAVLink system id). (type:uint8_t)
         stage                     : Consensus round of this step (0..254). (type:uint8_t)
         first_lag                 : Steps before the message's step of this part's first entry. (type:uint8_t)
-        n_entries                 : Entries in this part's data (0..4). (type:uint8_t)
-        data                      : n_entries entries of 50 bytes; the rest is zero (MAVLink 2 drops trailing zeros on the wire). (type:uint8_t)
+        n_entries                 : Entries in this part's data (at most what its layout holds). (type:uint8_t)
+        data                      : The layout byte, then n_entries entries; the rest is zero (MAVLink 2 drops trailing zeros on the wire). (type:uint8_t)
 
         """
         return MAVLink_fleet_lagsum_message(time_usec, part, parts, uav_id, stage, first_lag, n_entries, data)
@@ -18277,16 +18284,19 @@ class MAVLink(object):
         One part of a lagsum round message (fusion rule "lagsum"): per step of
         the last D + 1, the sender's own observation and its longest
         run of followers round the ring on each side, as information
-        sums. A round message is cut into parts of at most 4 entries;
-        a receiver uses a message only once all its parts of (uav_id,
-        time_usec, stage) are in. Data layout (little-endian):
-        n_entries records of 50 bytes, the first for the step
-        first_lag steps before the message's step, each next one step
-        older: right run length uint8, left run length uint8
-        (followers; 0: none), then three sums of 4 float32 each, the
-        own observation's, the right run's and the left run's: sum
+        sums. A round message is cut into parts; a receiver uses a
+        message only once all its parts of (uav_id, time_usec, stage)
+        are in. Data (little-endian): a layout byte (bit 0: one
+        variance for both axes; bit 1: the own observation folded into
+        the runs' sums), then n_entries records, the first for the
+        step first_lag steps before the message's step, each next one
+        step older: right run length uint8, left run length uint8
+        (followers; 0: none), then the sums, the own observation's
+        (not with bit 1), the right run's and the left run's: sum
         z_east/var_east [1/m], sum z_north/var_north [1/m], sum
-        1/var_east, sum 1/var_north [1/m^2].
+        1/var_east [1/m^2], sum 1/var_north [1/m^2] (not with bit 0:
+        equal to the east one), float32 each. A record is 50, 38, 34
+        or 26 bytes (layouts 0..3); a part holds 3, 5, 5 or 7.
 
         time_usec                 : Simulation time of the sender's step. [us] (type:uint64_t)
         part                      : 0-based index of this part. (type:uint16_t)
@@ -18294,8 +18304,8 @@ class MAVLink(object):
         uav_id                    : Follower that sent the message (its MAVLink system id). (type:uint8_t)
         stage                     : Consensus round of this step (0..254). (type:uint8_t)
         first_lag                 : Steps before the message's step of this part's first entry. (type:uint8_t)
-        n_entries                 : Entries in this part's data (0..4). (type:uint8_t)
-        data                      : n_entries entries of 50 bytes; the rest is zero (MAVLink 2 drops trailing zeros on the wire). (type:uint8_t)
+        n_entries                 : Entries in this part's data (at most what its layout holds). (type:uint8_t)
+        data                      : The layout byte, then n_entries entries; the rest is zero (MAVLink 2 drops trailing zeros on the wire). (type:uint8_t)
 
         """
         self.send(self.fleet_lagsum_encode(time_usec, part, parts, uav_id, stage, first_lag, n_entries, data), force_mavlink1=force_mavlink1)

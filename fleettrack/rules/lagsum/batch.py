@@ -33,6 +33,12 @@ class LagSumBatch(RelayBatch):
             a = int(idx[0]) % N  # (a ring-k graph is circulant: follower 0's tells all)
             self.slots.append((RIGHT, a) if a <= N - a else (LEFT, N - a))
         self.k = max([off for _, off in self.slots], default=0)
+        from fleettrack.rules.lagsum import wire as lw
+
+        # the wire's data layout: the ring folds the own observation into the runs, and a
+        # World's sensors have one variance for both axes
+        self.layout = (lw.FOLDED if self.k == 1 else 0) | (
+            lw.SHARED if bool(np.array_equal(ctx.var[0], ctx.var[1])) else 0)
         self.idx = np.arange(N)
         # the window's steps first_step.. along the leading axis of each
         self.first_step = 0
@@ -43,10 +49,11 @@ class LagSumBatch(RelayBatch):
 
     def round_bytes(self, stage: int, k: int = 0) -> np.ndarray:
         """(r, N) bytes of each follower's FLEET_LAGSUM frames in a round of step k, as it
-        sends them from what it knows before the round: one entry per window step, four
-        to a frame, newest first, each frame's zero tail trimmed (`lagsum_wire`). A sum is
-        zero where no follower it covers used an observation, so an entry's tail is zero
-        from its left run's on where no one in that run did, and so on back."""
+        sends them from what it knows before the round: one entry per window step, as many
+        to a frame as its data layout holds (`lagsum_wire.PER_PART`), newest first, each
+        frame's zero tail trimmed (`lagsum_wire`). A sum is zero where no follower it covers
+        used an observation (on the ring, folded: nor the sender), so an entry's tail is
+        zero from its left sum's on where no one in it did, and so on back."""
         from fleettrack.rules.lagsum import wire as lw
 
         c = self.ctx
@@ -67,22 +74,32 @@ class LagSumBatch(RelayBatch):
             C, np.broadcast_to(i + 1, used.shape), -1)
         left = np.take_along_axis(C, np.broadcast_to(i, used.shape), -1) - \
             np.take_along_axis(C, i - l_len, -1)
-        own_zero = ~used
-        # zero bytes at the end of each entry (50 of them: the whole entry is zero)
-        s4 = 4 * 4
-        tail = np.where(left > 0, 0, s4 + np.where(right > 0, 0, s4 + np.where(
-            ~own_zero, 0, s4 + np.where(l_len > 0, 0, 1 + np.where(r_len > 0, 0, 1)))))
+        own = used
+        # zero bytes at the end of each entry (all of them: the whole entry is zero)
+        layout = self.layout
+        ss = 4 * (3 if layout & lw.SHARED else 4)  # one sum's bytes
+        size = lw.ENTRIES[layout].size
+        lengths = np.where(l_len > 0, 0, 1 + np.where(r_len > 0, 0, 1))
+        if layout & lw.FOLDED:  # the runs' sums, each with the own observation
+            s_r, s_l = own | (right > 0), own | (left > 0)
+            tail = np.where(s_l, 0, ss + np.where(s_r, 0, ss + lengths))
+        else:
+            tail = np.where(left > 0, 0, ss + np.where(right > 0, 0, ss + np.where(
+                own, 0, ss + lengths)))
         total = np.zeros(used.shape[1:], dtype=np.int64)
+        per = lw.PER_PART[layout]
         # newest first: entry e is step k - e, window index W - 1 - e
-        for p in range(-(-W // lw.PER_PART)):
-            es = range(p * lw.PER_PART, min((p + 1) * lw.PER_PART, W))
+        for p in range(-(-W // per)):
+            es = range(p * per, min((p + 1) * per, W))
             trim = np.zeros_like(total)
             going = np.ones(total.shape, dtype=bool)
             for e in reversed(es):
                 t = tail[W - 1 - e]
                 trim += np.where(going, t, 0)
-                going &= t == lw.ENTRY.size
-            total += lw.FRAME_OVERHEAD + lw.HEADER.size + len(es) * lw.ENTRY.size - trim
+                going &= t == size
+            if not layout:  # layout byte 0: trimmed too behind a part of zero entries
+                trim += going
+            total += lw.FRAME_OVERHEAD + lw.HEADER.size + 1 + len(es) * size - trim
         return total
 
     def _forget(self, s: int) -> None:

@@ -58,7 +58,9 @@ def add(*parts: Info) -> Info:
 class LagSumMessage:
     """A round message: per window step `first + e`, the sender's own observation
     (`own[e]`, ZERO: none) and its longest run on each side (`runs[e][side]`: length,
-    sum)."""
+    sum). `folded`: each run's sum holds the sender's own observation too, and `own` is
+    ZERO (the ring, k = 1, where a receiver only ever adds the two: a sum fewer on the
+    wire)."""
 
     uav: int
     t_s: float
@@ -66,6 +68,7 @@ class LagSumMessage:
     first: int
     own: tuple[Info, ...]
     runs: tuple[tuple[tuple[int, Info], tuple[int, Info]], ...]
+    folded: bool = False
 
     @property
     def is_final(self) -> bool:
@@ -74,9 +77,9 @@ class LagSumMessage:
 
     @property
     def floats(self) -> int:
-        """Numbers on the wire: the first step, and per step the own sum, two lengths and
-        two run sums."""
-        return 1 + 14 * len(self.own)
+        """Numbers on the wire: the first step, and per step two lengths, the own sum
+        (unless folded) and two run sums."""
+        return 1 + (10 if self.folded else 14) * len(self.own)
 
     def numbers(self) -> list[float]:
         """Every sum's numbers (for the admission check)."""
@@ -290,6 +293,7 @@ class LagSum:
 
     def message(self, host: RuleHost, state: LagSumState, t_s: float, stage: int
                 ) -> LagSumMessage:
+        fold = self.layout(host)[0].k == 1  # a ring neighbour extends by own + run only
         first = state.anchor_step + 1
         own: list[Info] = []
         runs: list[tuple[tuple[int, Info], tuple[int, Info]]] = []
@@ -299,14 +303,16 @@ class LagSum:
                 own.append(ZERO)
                 runs.append(((0, ZERO), (0, ZERO)))
                 continue
-            own.append(sk.own)
+            own.append(ZERO if fold else sk.own)
             longest = []
             for side in (RIGHT, LEFT):
                 r = sk.runs[side]
                 c = max(r) if r else 0
-                longest.append((c, r[c] if c else ZERO))
+                total = r[c] if c else ZERO
+                longest.append((c, add(sk.own, total) if fold else total))
             runs.append((longest[0], longest[1]))
-        return LagSumMessage(host.config.uav, t_s, stage, first, tuple(own), tuple(runs))
+        return LagSumMessage(host.config.uav, t_s, stage, first, tuple(own), tuple(runs),
+                             fold)
 
     def final(self, host: RuleHost, state: LagSumState) -> tuple[FloatArray, FloatArray]:
         ring, _ = self.layout(host)

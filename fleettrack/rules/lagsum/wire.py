@@ -1,8 +1,10 @@
 """FLEET_LAGSUM: the wire form of a lagsum round message (`rules.lagsum.core`).
 
-A round message's entries (one per window step, newest first) go four to a part; each
-part is one FLEET_LAGSUM frame whose header says its first entry's lag from the message's
-step. The numbers are float32 on the wire. `wire_bytes` is the model's count of the bytes
+A round message's entries (one per window step, newest first) go into parts; each part is
+one FLEET_LAGSUM frame whose header says its first entry's lag from the message's step,
+and whose data begins with its layout byte (`SHARED`, `FOLDED`): 50-byte entries, three
+to a part, in general; 26-byte entries, seven to a part, on the ring with one sensor
+variance for both axes (every scenario's). The numbers are float32 on the wire. `wire_bytes` is the model's count of the bytes
 a message takes on the wire (MAVLink 2 frames, trailing zeros dropped), which the Monte
 Carlo figures use and `tests/test_lagsum_wire.py` holds to the frames pymavlink parses.
 
@@ -24,22 +26,52 @@ import numpy as np
 from fleettrack.mavlink import framing
 from fleettrack.mavlink.frames import LightFrame
 from fleettrack.mavlink.values import s_to_usec, usec_to_s
-from fleettrack.rules.lagsum.core import Info, LagSumMessage, window
+from fleettrack.rules.lagsum.core import ZERO, Info, LagSumMessage, window
 from fleettrack.rules.relay.core import step_index
 
 MSG_FLEET_LAGSUM = framing.dialect.MAVLINK_MSG_ID_FLEET_LAGSUM
 HEADER = struct.Struct("<QHHBBBB")
 """A part's fields before its data: time_usec, part, parts, uav_id, stage, first_lag,
 n_entries."""
-ENTRY = struct.Struct("<BB12f")
-"""One window step: right and left run lengths, then the own, right and left sums."""
-PER_PART = framing.LAGSUM_PER_PART
-DATA_LEN = PER_PART * ENTRY.size
+SHARED, FOLDED = 1, 2
+"""Data layout bits (a part's first data byte). SHARED: every sum's two informations are
+equal (one variance for both axes), so a sum is three float32 (sum z_e/v, sum z_n/v,
+sum 1/v), not four. FOLDED: the message's runs hold the sender's own observation
+(`LagSumMessage.folded`, the ring), so an entry has no own sum."""
+DATA_LEN = framing.LAGSUM_DATA_LEN
 LAYOUT = framing.LAYOUTS[MSG_FLEET_LAGSUM]
 assert LAYOUT.size == HEADER.size + DATA_LEN  # the dialect's FLEET_LAGSUM is this layout
 FRAME_OVERHEAD = 12
 """MAVLink 2 bytes around a payload: 10 of header, 2 of checksum (unsigned)."""
 SIGNATURE_LEN = 13
+
+
+def entry_struct(layout: int) -> struct.Struct:
+    """One window step in data layout `layout`: right and left run lengths, then the own
+    (unless FOLDED), right and left sums."""
+    sums = 2 if layout & FOLDED else 3
+    return struct.Struct(f"<BB{sums * (3 if layout & SHARED else 4)}f")
+
+
+ENTRIES = {layout: entry_struct(layout) for layout in range(4)}
+PER_PART = {layout: framing.lagsum_per_part(layout) for layout in range(4)}
+for _layout, _entry in ENTRIES.items():
+    assert _entry.size == framing.lagsum_entry_size(_layout)
+
+
+def layout_of(msg: LagSumMessage) -> int:
+    """The data layout a message goes in: FOLDED as the message is, SHARED when every sum
+    has one information for both axes."""
+    shared = all(o[2] == o[3] and r[1][2] == r[1][3] and left[1][2] == left[1][3]
+                 for o, (r, left) in zip(msg.own, msg.runs, strict=True))
+    return (SHARED if shared else 0) | (FOLDED if msg.folded else 0)
+
+
+def graph_layout(hops: np.ndarray) -> int:
+    """The layout of a fleet's messages whose sensors have one variance for both axes (a
+    scenario's): FOLDED on the ring (every follower two neighbours), where lagsum folds."""
+    degree = (np.asarray(hops) == 1).sum(axis=1)
+    return SHARED | (FOLDED if int(degree.max()) <= 2 else 0)
 
 
 def payloads(msg: LagSumMessage, dt_s: float) -> list[bytes]:
@@ -50,20 +82,24 @@ def payloads(msg: LagSumMessage, dt_s: float) -> list[bytes]:
     last = msg.first + len(entries) - 1
     if last != k:
         raise ValueError(f"lagsum: the message's last entry is step {last}, not its step {k}")
-    parts = max(1, -(-len(entries) // PER_PART))
+    layout = layout_of(msg)
+    entry, per = ENTRIES[layout], PER_PART[layout]
+    width = 3 if layout & SHARED else 4
+    parts = max(1, -(-len(entries) // per))
     if len(entries) > 255 or parts > 65535:
         raise ValueError(f"lagsum: {len(entries)} entries do not fit the layout")
     out = []
     for part in range(parts):
-        chunk = entries[part * PER_PART:(part + 1) * PER_PART]
-        data = bytearray()
+        chunk = entries[part * per:(part + 1) * per]
+        data = bytearray([layout])
         for own, (right, left) in chunk:
             if not (0 <= right[0] <= 255 and 0 <= left[0] <= 255):
                 raise ValueError(f"lagsum: a run of {max(right[0], left[0])} followers "
                                  "does not fit its field (at most 255)")
-            data += ENTRY.pack(right[0], left[0], *own, *right[1], *left[1])
+            sums = (right[1], left[1]) if layout & FOLDED else (own, right[1], left[1])
+            data += entry.pack(right[0], left[0], *(v for s in sums for v in s[:width]))
         head = HEADER.pack(s_to_usec(msg.t_s), part, parts, msg.uav, msg.stage,
-                           part * PER_PART, len(chunk))
+                           part * per, len(chunk))
         out.append(head + bytes(data) + bytes(DATA_LEN - len(data)))
     return out
 
@@ -97,12 +133,14 @@ def wire_bytes(msg: LagSumMessage, dt_s: float, signed: bool = False) -> int:
                for p in payloads(msg, dt_s))
 
 
-def entries_bytes(entries: int, zero_tail: int = 0) -> int:
-    """Wire bytes of a round message of `entries` entries whose last `zero_tail` bytes are
-    zero (the model's count without the message: a run-free newest entry ends in zeros)."""
-    parts = max(1, -(-entries // PER_PART))
-    data = entries * ENTRY.size - zero_tail
-    return parts * (FRAME_OVERHEAD + HEADER.size) + data
+def entries_bytes(entries: int, zero_tail: int = 0, layout: int = 0) -> int:
+    """Wire bytes of a round message of `entries` entries in data layout `layout` whose last
+    `zero_tail` bytes are zero (the model's count without the message: a run-free newest
+    entry ends in zeros)."""
+    per = PER_PART[layout]
+    parts = max(1, -(-entries // per))
+    data = entries * ENTRIES[layout].size - zero_tail
+    return parts * (FRAME_OVERHEAD + HEADER.size + 1) + data
 
 
 def from_parts(parts: Sequence[tuple[tuple[int, ...], bytes]], dt_s: float) -> LagSumMessage:
@@ -114,22 +152,38 @@ def from_parts(parts: Sequence[tuple[tuple[int, ...], bytes]], dt_s: float) -> L
     t_usec, _, n_parts, uav, stage = heads[0][0][:5]
     if [h[1] for h, _ in heads] != list(range(n_parts)):
         raise ValueError(f"lagsum: parts {[h[1] for h, _ in heads]} of {n_parts}")
+    layout = heads[0][1][0] if heads[0][1] else -1
+    if layout not in ENTRIES:
+        raise ValueError(f"lagsum: data layout {layout} is none of 0..3")
+    entry, per = ENTRIES[layout], PER_PART[layout]
+    width = 3 if layout & SHARED else 4
     newest_first: list[tuple[Info, tuple[int, Info], tuple[int, Info]]] = []
     for (t, part, n, u, st, first_lag, count), data in heads:
-        if (t, n, u, st) != (t_usec, n_parts, uav, stage) or first_lag != part * PER_PART:
+        if (t, n, u, st) != (t_usec, n_parts, uav, stage) or first_lag != part * per:
             raise ValueError("lagsum: parts of different messages")
-        if count > PER_PART or (part < n - 1 and count != PER_PART):
+        if not data or data[0] != layout:
+            raise ValueError("lagsum: parts in different data layouts")
+        if count > per or (part < n - 1 and count != per):
             raise ValueError(f"lagsum: part {part} holds {count} entries")
         data = data + bytes(DATA_LEN - len(data))
         for e in range(count):
-            v = ENTRY.unpack_from(data, e * ENTRY.size)
-            own, right, left = v[2:6], v[6:10], v[10:14]
-            newest_first.append((own, (v[0], right), (v[1], left)))  # type: ignore[arg-type]
+            v = entry.unpack_from(data, 1 + e * entry.size)
+            sums = [_info(v[2 + i * width:2 + (i + 1) * width], layout)
+                    for i in range(2 if layout & FOLDED else 3)]
+            own = ZERO if layout & FOLDED else sums[0]
+            newest_first.append((own, (v[0], sums[-2]), (v[1], sums[-1])))
     entries = newest_first[::-1]
     t_s = usec_to_s(t_usec)
     first = step_index(t_s, dt_s) - len(entries) + 1
     return LagSumMessage(uav, t_s, stage, first, tuple(e[0] for e in entries),
-                         tuple((e[1], e[2]) for e in entries))
+                         tuple((e[1], e[2]) for e in entries), bool(layout & FOLDED))
+
+
+def _info(v: Sequence[float], layout: int) -> Info:
+    """A sum's four numbers from its packed ones (SHARED: the information twice)."""
+    if layout & SHARED:
+        return (v[0], v[1], v[2], v[2])
+    return (v[0], v[1], v[2], v[3])
 
 
 def unpack(frame: bytes) -> tuple[tuple[int, ...], bytes]:
@@ -200,5 +254,5 @@ def message_from_parts(parts: Sequence[Any], n: int, dt_s: float) -> LagSumMessa
 
 def largest_round_bytes(n: int, hops: np.ndarray, rounds: int, lags: int) -> int:
     """The largest lagsum round message at `rounds` rounds per step: an entry per window
-    step (`fusion.budget` fits to it)."""
-    return entries_bytes(window(hops, rounds, lags) + 1)
+    step, in the layout of a scenario's sensors (`fusion.budget` fits to it)."""
+    return entries_bytes(window(hops, rounds, lags) + 1, layout=graph_layout(hops))
