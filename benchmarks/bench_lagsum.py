@@ -19,8 +19,8 @@ Bytes per step from the wire layouts (MAVLink 2, unsigned, trailing zeros droppe
   - icf: rounds + 1 FLEET_ESTIMATE frames;
   - relay: rounds FLEET_RELAY messages of the steady-state window (follower i knows j's
     observations of the D - delay_ij + 1 newest steps) and the final;
-  - lagsum: rounds FLEET_LAGSUM messages of D + 1 entries (`lagsum_wire.entries_bytes`)
-    and the final.
+  - lagsum: rounds FLEET_LAGSUM messages of D + 1 entries (L + 1 when capped) in the
+    graph's data layout (`lagsum_wire.entries_bytes`, `graph_layout`) and the final.
 """
 
 from __future__ import annotations
@@ -65,7 +65,8 @@ def bytes_per_step(rule: str, sc: Any) -> int:
         return (rounds + 1) * ESTIMATE_BYTES
     if rule == "lagsum":
         W = window(hops, rounds, sc.fusion.lags)
-        return rounds * lagsum_wire.entries_bytes(W + 1) + ESTIMATE_BYTES
+        return rounds * lagsum_wire.entries_bytes(
+            W + 1, layout=lagsum_wire.graph_layout(hops)) + ESTIMATE_BYTES
     if rule == "relay":
         lag = delays(hops, rounds)[0]
         records = [(d, j + 1, 1.0, 1.0, 9.0, 9.0) for j in range(sc.n_uavs)
