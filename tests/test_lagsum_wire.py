@@ -260,7 +260,7 @@ def test_sums_of_two_variances_go_whole_and_come_back(folded: bool) -> None:
         assert lagsum_wire.layout_of(msg) == layout
         payloads = lagsum_wire.payloads(msg, 0.1)
         assert len(payloads) == -(-entries // lagsum_wire.PER_PART[layout])
-        assert {p[lagsum_wire.HEADER.size] for p in payloads} == {layout}
+        assert payloads[0][lagsum_wire.HEADER.size] == layout  # part 0 names it
         back = lagsum_wire.from_parts([(lagsum_wire.HEADER.unpack_from(p),
                                         p[lagsum_wire.HEADER.size:]) for p in payloads], 0.1)
         assert back == _float32(msg)

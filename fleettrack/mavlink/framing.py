@@ -483,7 +483,7 @@ var east, var north [m^2] (float32)."""
 RELAY_NO_STEP = 255
 """A known lag meaning "nothing known" (or more than 254 steps ago)."""
 LAGSUM_DATA_LEN = 200
-"""Data bytes of one FLEET_LAGSUM part: a layout byte, then its entries."""
+"""Data bytes of one FLEET_LAGSUM part: its entries (part 0: after the layout byte)."""
 
 
 def lagsum_entry_size(layout: int) -> int:
@@ -494,7 +494,8 @@ def lagsum_entry_size(layout: int) -> int:
 
 
 def lagsum_per_part(layout: int) -> int:
-    """Entries one FLEET_LAGSUM part holds in data layout `layout`."""
+    """Entries one FLEET_LAGSUM part holds in data layout `layout` (every part as many as
+    part 0, after its layout byte)."""
     return (LAGSUM_DATA_LEN - 1) // lagsum_entry_size(layout)
 
 

@@ -195,15 +195,18 @@ def _check_relay(m: Any) -> bool:
 
 
 def _check_lagsum(m: Any) -> bool:
-    """A FLEET_LAGSUM part whose header is coherent (a known data layout, within its count,
-    not a final, its first lag where its part begins). Its numbers are checked when its message is whole
+    """A FLEET_LAGSUM part whose header is coherent (within its count, not a final, its
+    entries and first lag those of a part of its layout: part 0 names it, a known one). Its numbers are checked when its message is whole
     (`lagsum_wire.message_from_parts`), by the follower that fuses it."""
-    layout = int(m.data[0])
-    if layout > 3:
+    if m.part == 0 and int(m.data[0]) > 3:  # part 0's layout byte
         return False
-    per = framing.lagsum_per_part(layout)
-    return (m.part < m.parts and m.stage != FINAL_STAGE and m.n_entries <= per
-            and m.first_lag == m.part * per)
+    per = [framing.lagsum_per_part(int(m.data[0]))] if m.part == 0 else _LAGSUM_PER
+    return (m.part < m.parts and m.stage != FINAL_STAGE
+            and any(m.n_entries <= p and m.first_lag == m.part * p for p in per))
+
+
+_LAGSUM_PER = sorted({framing.lagsum_per_part(layout) for layout in range(4)})
+"""Entries a FLEET_LAGSUM part holds in some layout (only part 0 says which)."""
 
 
 VALUE_CHECKS: dict[int, Callable[[Any], bool]] = {

@@ -7111,17 +7111,17 @@ class MAVLink_fleet_lagsum_message(MAVLink_message):
     longest run of followers round the ring on each side, as
     information sums. A round message is cut into parts; a receiver
     uses a message only once all its parts of (uav_id, time_usec,
-    stage) are in. Data (little-endian): a layout byte (bit 0: one
-    variance for both axes; bit 1: the own observation folded into the
-    runs' sums), then n_entries records, the first for the step
-    first_lag steps before the message's step, each next one step
-    older: right run length uint8, left run length uint8 (followers;
-    0: none), then the sums, the own observation's (not with bit 1),
-    the right run's and the left run's: sum z_east/var_east [1/m], sum
-    z_north/var_north [1/m], sum 1/var_east [1/m^2], sum 1/var_north
-    [1/m^2] (not with bit 0: equal to the east one), float32 each. A
-    record is 50, 38, 34 or 26 bytes (layouts 0..3); a part holds 3,
-    5, 5 or 7.
+    stage) are in. Data (little-endian): in part 0, a layout byte for
+    the whole message (bit 0: one variance for both axes; bit 1: the
+    own observation folded into the runs' sums), then n_entries
+    records, the first for the step first_lag steps before the
+    message's step, each next one step older: right run length uint8,
+    left run length uint8 (followers; 0: none), then the sums, the own
+    observation's (not with bit 1), the right run's and the left
+    run's: sum z_east/var_east [1/m], sum z_north/var_north [1/m], sum
+    1/var_east [1/m^2], sum 1/var_north [1/m^2] (not with bit 0: equal
+    to the east one), float32 each. A record is 50, 38, 34 or 26 bytes
+    (layouts 0..3); every part holds 3, 5, 5 or 7.
     """
 
     id = MAVLINK_MSG_ID_FLEET_LAGSUM
@@ -18255,17 +18255,18 @@ class MAVLink(object):
         run of followers round the ring on each side, as information
         sums. A round message is cut into parts; a receiver uses a
         message only once all its parts of (uav_id, time_usec, stage)
-        are in. Data (little-endian): a layout byte (bit 0: one
-        variance for both axes; bit 1: the own observation folded into
-        the runs' sums), then n_entries records, the first for the
-        step first_lag steps before the message's step, each next one
-        step older: right run length uint8, left run length uint8
-        (followers; 0: none), then the sums, the own observation's
-        (not with bit 1), the right run's and the left run's: sum
-        z_east/var_east [1/m], sum z_north/var_north [1/m], sum
-        1/var_east [1/m^2], sum 1/var_north [1/m^2] (not with bit 0:
-        equal to the east one), float32 each. A record is 50, 38, 34
-        or 26 bytes (layouts 0..3); a part holds 3, 5, 5 or 7.
+        are in. Data (little-endian): in part 0, a layout byte for the
+        whole message (bit 0: one variance for both axes; bit 1: the
+        own observation folded into the runs' sums), then n_entries
+        records, the first for the step first_lag steps before the
+        message's step, each next one step older: right run length
+        uint8, left run length uint8 (followers; 0: none), then the
+        sums, the own observation's (not with bit 1), the right run's
+        and the left run's: sum z_east/var_east [1/m], sum
+        z_north/var_north [1/m], sum 1/var_east [1/m^2], sum
+        1/var_north [1/m^2] (not with bit 0: equal to the east one),
+        float32 each. A record is 50, 38, 34 or 26 bytes (layouts
+        0..3); every part holds 3, 5, 5 or 7.
 
         time_usec                 : Simulation time of the sender's step. [us] (type:uint64_t)
         part                      : 0-based index of this part. (type:uint16_t)
@@ -18274,7 +18275,7 @@ class MAVLink(object):
         stage                     : Consensus round of this step (0..254). (type:uint8_t)
         first_lag                 : Steps before the message's step of this part's first entry. (type:uint8_t)
         n_entries                 : Entries in this part's data (at most what its layout holds). (type:uint8_t)
-        data                      : The layout byte, then n_entries entries; the rest is zero (MAVLink 2 drops trailing zeros on the wire). (type:uint8_t)
+        data                      : Part 0: the layout byte, then n_entries entries; other parts: n_entries entries; the rest is zero (MAVLink 2 drops trailing zeros on the wire). (type:uint8_t)
 
         """
         return MAVLink_fleet_lagsum_message(time_usec, part, parts, uav_id, stage, first_lag, n_entries, data)
@@ -18286,17 +18287,18 @@ class MAVLink(object):
         run of followers round the ring on each side, as information
         sums. A round message is cut into parts; a receiver uses a
         message only once all its parts of (uav_id, time_usec, stage)
-        are in. Data (little-endian): a layout byte (bit 0: one
-        variance for both axes; bit 1: the own observation folded into
-        the runs' sums), then n_entries records, the first for the
-        step first_lag steps before the message's step, each next one
-        step older: right run length uint8, left run length uint8
-        (followers; 0: none), then the sums, the own observation's
-        (not with bit 1), the right run's and the left run's: sum
-        z_east/var_east [1/m], sum z_north/var_north [1/m], sum
-        1/var_east [1/m^2], sum 1/var_north [1/m^2] (not with bit 0:
-        equal to the east one), float32 each. A record is 50, 38, 34
-        or 26 bytes (layouts 0..3); a part holds 3, 5, 5 or 7.
+        are in. Data (little-endian): in part 0, a layout byte for the
+        whole message (bit 0: one variance for both axes; bit 1: the
+        own observation folded into the runs' sums), then n_entries
+        records, the first for the step first_lag steps before the
+        message's step, each next one step older: right run length
+        uint8, left run length uint8 (followers; 0: none), then the
+        sums, the own observation's (not with bit 1), the right run's
+        and the left run's: sum z_east/var_east [1/m], sum
+        z_north/var_north [1/m], sum 1/var_east [1/m^2], sum
+        1/var_north [1/m^2] (not with bit 0: equal to the east one),
+        float32 each. A record is 50, 38, 34 or 26 bytes (layouts
+        0..3); every part holds 3, 5, 5 or 7.
 
         time_usec                 : Simulation time of the sender's step. [us] (type:uint64_t)
         part                      : 0-based index of this part. (type:uint16_t)
@@ -18305,7 +18307,7 @@ class MAVLink(object):
         stage                     : Consensus round of this step (0..254). (type:uint8_t)
         first_lag                 : Steps before the message's step of this part's first entry. (type:uint8_t)
         n_entries                 : Entries in this part's data (at most what its layout holds). (type:uint8_t)
-        data                      : The layout byte, then n_entries entries; the rest is zero (MAVLink 2 drops trailing zeros on the wire). (type:uint8_t)
+        data                      : Part 0: the layout byte, then n_entries entries; other parts: n_entries entries; the rest is zero (MAVLink 2 drops trailing zeros on the wire). (type:uint8_t)
 
         """
         self.send(self.fleet_lagsum_encode(time_usec, part, parts, uav_id, stage, first_lag, n_entries, data), force_mavlink1=force_mavlink1)

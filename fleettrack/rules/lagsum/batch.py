@@ -97,9 +97,9 @@ class LagSumBatch(RelayBatch):
                 t = tail[W - 1 - e]
                 trim += np.where(going, t, 0)
                 going &= t == size
-            if not layout:  # layout byte 0: trimmed too behind a part of zero entries
+            if p == 0 and not layout:  # layout byte 0: trimmed too behind zero entries
                 trim += going
-            total += lw.FRAME_OVERHEAD + lw.HEADER.size + 1 + len(es) * size - trim
+            total += lw.FRAME_OVERHEAD + lw.HEADER.size + (p == 0) + len(es) * size - trim
         return total
 
     def _forget(self, s: int) -> None:

@@ -1,9 +1,9 @@
 """FLEET_LAGSUM: the wire form of a lagsum round message (`rules.lagsum.core`).
 
 A round message's entries (one per window step, newest first) go into parts; each part is
-one FLEET_LAGSUM frame whose header says its first entry's lag from the message's step,
-and whose data begins with its layout byte (`SHARED`, `FOLDED`): 50-byte entries, three
-to a part, in general; 26-byte entries, seven to a part, on the ring with one sensor
+one FLEET_LAGSUM frame whose header says its first entry's lag from the message's step.
+Part 0's data begins with the message's layout byte (`SHARED`, `FOLDED`): 50-byte entries,
+three to a part, in general; 26-byte entries, seven to a part, on the ring with one sensor
 variance for both axes (every scenario's). The numbers are float32 on the wire. `wire_bytes` is the model's count of the bytes
 a message takes on the wire (MAVLink 2 frames, trailing zeros dropped), which the Monte
 Carlo figures use and `tests/test_lagsum_wire.py` holds to the frames pymavlink parses.
@@ -91,7 +91,7 @@ def payloads(msg: LagSumMessage, dt_s: float) -> list[bytes]:
     out = []
     for part in range(parts):
         chunk = entries[part * per:(part + 1) * per]
-        data = bytearray([layout])
+        data = bytearray([layout] if part == 0 else [])
         for own, (right, left) in chunk:
             if not (0 <= right[0] <= 255 and 0 <= left[0] <= 255):
                 raise ValueError(f"lagsum: a run of {max(right[0], left[0])} followers "
@@ -140,7 +140,7 @@ def entries_bytes(entries: int, zero_tail: int = 0, layout: int = 0) -> int:
     per = PER_PART[layout]
     parts = max(1, -(-entries // per))
     data = entries * ENTRIES[layout].size - zero_tail
-    return parts * (FRAME_OVERHEAD + HEADER.size + 1) + data
+    return parts * (FRAME_OVERHEAD + HEADER.size) + 1 + data
 
 
 def from_parts(parts: Sequence[tuple[tuple[int, ...], bytes]], dt_s: float) -> LagSumMessage:
@@ -152,7 +152,7 @@ def from_parts(parts: Sequence[tuple[tuple[int, ...], bytes]], dt_s: float) -> L
     t_usec, _, n_parts, uav, stage = heads[0][0][:5]
     if [h[1] for h, _ in heads] != list(range(n_parts)):
         raise ValueError(f"lagsum: parts {[h[1] for h, _ in heads]} of {n_parts}")
-    layout = heads[0][1][0] if heads[0][1] else -1
+    layout = heads[0][1][0] if heads[0][1] else -1  # part 0's first data byte
     if layout not in ENTRIES:
         raise ValueError(f"lagsum: data layout {layout} is none of 0..3")
     entry, per = ENTRIES[layout], PER_PART[layout]
@@ -161,13 +161,14 @@ def from_parts(parts: Sequence[tuple[tuple[int, ...], bytes]], dt_s: float) -> L
     for (t, part, n, u, st, first_lag, count), data in heads:
         if (t, n, u, st) != (t_usec, n_parts, uav, stage) or first_lag != part * per:
             raise ValueError("lagsum: parts of different messages")
-        if not data or data[0] != layout:
-            raise ValueError("lagsum: parts in different data layouts")
         if count > per or (part < n - 1 and count != per):
             raise ValueError(f"lagsum: part {part} holds {count} entries")
         data = data + bytes(DATA_LEN - len(data))
+        start = 1 if part == 0 else 0
+        if any(data[start + count * entry.size:]):
+            raise ValueError(f"lagsum: part {part} holds bytes after its {count} entries")
         for e in range(count):
-            v = entry.unpack_from(data, 1 + e * entry.size)
+            v = entry.unpack_from(data, start + e * entry.size)
             sums = [_info(v[2 + i * width:2 + (i + 1) * width], layout)
                     for i in range(2 if layout & FOLDED else 3)]
             own = ZERO if layout & FOLDED else sums[0]
