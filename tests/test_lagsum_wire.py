@@ -66,7 +66,7 @@ def test_frames_carry_the_message_and_its_bytes_are_the_models(
     sc = dataclasses.replace(load_scenario(SCENARIO_DIR / "nominal.toml"), n_uavs=n,
                              topology=spec)
     D = max_delay(sc.graph.hops(), rounds)
-    assert D + 1 > lagsum_wire.PER_PART[layout]  # more than one part
+    assert lagsum_wire.PER_PART[layout] < D + 1  # more than one part
     assert lagsum_wire.graph_layout(sc.graph.hops()) == layout
     dt = sc.dt_s
     msgs = round_messages(n, spec, rounds, 3 * (D + 1))

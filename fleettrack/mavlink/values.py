@@ -196,8 +196,9 @@ def _check_relay(m: Any) -> bool:
 
 def _check_lagsum(m: Any) -> bool:
     """A FLEET_LAGSUM part whose header is coherent (within its count, not a final, its
-    entries and first lag those of a part of its layout: part 0 names it, a known one). Its numbers are checked when its message is whole
-    (`lagsum_wire.message_from_parts`), by the follower that fuses it."""
+    entries and first lag those of a part of its layout: part 0 names it, a known one).
+    Its numbers are checked when its message is whole (`lagsum_wire.message_from_parts`),
+    by the follower that fuses it."""
     if m.part == 0 and int(m.data[0]) > 3:  # part 0's layout byte
         return False
     per = [framing.lagsum_per_part(int(m.data[0]))] if m.part == 0 else _LAGSUM_PER

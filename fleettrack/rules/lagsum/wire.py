@@ -4,9 +4,10 @@ A round message's entries (one per window step, newest first) go into parts; eac
 one FLEET_LAGSUM frame whose header says its first entry's lag from the message's step.
 Part 0's data begins with the message's layout byte (`SHARED`, `FOLDED`): 50-byte entries,
 three to a part, in general; 26-byte entries, seven to a part, on the ring with one sensor
-variance for both axes (every scenario's). The numbers are float32 on the wire. `wire_bytes` is the model's count of the bytes
-a message takes on the wire (MAVLink 2 frames, trailing zeros dropped), which the Monte
-Carlo figures use and `tests/test_lagsum_wire.py` holds to the frames pymavlink parses.
+variance for both axes (every scenario's). The numbers are float32 on the wire.
+`wire_bytes` is the model's count of the bytes a message takes on the wire (MAVLink 2
+frames, trailing zeros dropped), which the Monte Carlo figures use and
+`tests/test_lagsum_wire.py` holds to the frames pymavlink parses.
 
 Live, the codec sends a message's parts (`encode_frames`, signed when the fleet is), a
 receiver decodes each part as a `LagSumFrame` (`light_lagsum`) or pymavlink's message,
