@@ -88,29 +88,9 @@ class RelayBatch(BatchRule):
         self._out: dict[int, np.ndarray] = {}  # the products' results, by their row count
         # the refilter's working arrays: two sets of results (the passes between the first
         # and the last alternate between them) and the scratch of a pass
-        # by the covariances' shape: (a, 1, N) while every run's are the same, else (a, R, N)
-        self._work: dict[tuple[int, ...], tuple[list[tuple[np.ndarray, ...]],
-                                                tuple[np.ndarray, ...]]] = {}
-
-    def _working(self, ps: tuple[int, ...]) -> tuple[list[tuple[np.ndarray, ...]],
-                                                      tuple[np.ndarray, ...]]:
-        """The refilter's two result sets and its scratch for covariances of shape `ps`."""
-        if ps not in self._work:
-            xs = (2, self.ctx.R, self.ctx.N)
-            self._work[ps] = ([tuple(np.empty(sh) for sh in (xs, xs, ps, ps, ps))
-                               for _ in range(2)],
-                              tuple(np.empty(sh) for sh in (ps, ps, xs, xs)))
-        return self._work[ps]
-
-    @staticmethod
-    def _one_for_all(P: al.Sym) -> al.Sym:
-        """P with one copy for every run (a run axis of 1) where every run's is the same:
-        then the refilter's covariance passes cost one run's, not R (fault free, every run
-        weighs its observations alike, so the runs' covariances never differ)."""
-        if P[0].ndim == 3 and P[0].shape[1] > 1 and all(
-                bool((p == p[:, :1]).all()) for p in P):
-            return tuple(np.ascontiguousarray(p[:, :1]) for p in P)
-        return P
+        xs, ps = (2, ctx.R, ctx.N), (self.a, ctx.R, ctx.N)
+        self._sets = [tuple(np.empty(sh) for sh in (xs, xs, ps, ps, ps)) for _ in range(2)]
+        self._tmp = tuple(np.empty(sh) for sh in (ps, ps, xs, xs))
 
     def _share(self) -> None:
         """Runs whose links never differ (no loss; faults alike in every run) know alike:
@@ -214,14 +194,11 @@ class RelayBatch(BatchRule):
             self._prefixes[s] = S
         return self._prefixes[s]
 
-    def _step(self, x: al.Vec, P: al.Sym, s: int, out: int | None = None
+    def _step(self, x: al.Vec, P: al.Sym, s: int, out: tuple[np.ndarray, ...] | None = None
               ) -> tuple[al.Vec, al.Sym]:
-        """x, P predicted to step s and updated with what is known of it (into working set
-        `out`, 0 or 1, when given; else into new arrays)."""
+        """x, P predicted to step s and updated with what is known of it (into `out`)."""
         info, b = self._known(s)
-        sets, tmp = self._working(np.broadcast_shapes(P[0].shape, info.shape))
-        return self.ctx.ops.predict_update_info(x, P, self.ctx.dt_s, info, b,
-                                                None if out is None else sets[out], tmp)
+        return self.ctx.ops.predict_update_info(x, P, self.ctx.dt_s, info, b, out, self._tmp)
 
     def _forget(self, s: int) -> None:
         """Step s is the anchor now: what was kept of it goes."""
@@ -264,7 +241,6 @@ class RelayBatch(BatchRule):
             else:
                 ax, aP = self._step(ax, aP, self.anchor_step)
             self._forget(self.anchor_step)
-        aP = self._one_for_all(aP)
         self.anchor = (ax, aP)
         u = use.astype(np.float64)  # (R, N)
         if self.var1 is not None and bool((use == use[:1]).all()):
@@ -284,7 +260,8 @@ class RelayBatch(BatchRule):
         # working sets (none of which is the anchor or what a pass reads)
         first = self.anchor_step + 1
         for s in range(first, k + 1):
-            ax, aP = self._step(ax, aP, s, None if s in (first, k) else s % 2)
+            out = None if s in (first, k) else self._sets[s % 2]
+            ax, aP = self._step(ax, aP, s, out)
             if s == first:
                 self.first = (s, ax, aP)
         return ax, tuple(np.broadcast_to(p, ax[0].shape) for p in aP)
