@@ -233,6 +233,10 @@ def test_a_bad_lagsum_part_is_counted_and_dropped_and_a_good_message_is_taken() 
     payload[14] = 3  # first_lag of part 0: not where part 0 begins
     assert not feed(lagsum_wire.frame(bytes(payload), 0, 1, ids.COMPANION_COMPONENT))
     assert rx.counters.bad_value == 1
+    payload = bytearray(lagsum_wire.payloads(message(1), 0.1)[0])
+    payload[lagsum_wire.HEADER.size] = 4  # part 0's layout byte: no such layout
+    assert not feed(lagsum_wire.frame(bytes(payload), 0, 1, ids.COMPANION_COMPONENT))
+    assert rx.counters.bad_value == 2
     assert not feed(tx.encode_round(message(sc.n_uavs), 0, 0.1)[0])  # longer than the fleet
     assert not feed(tx.encode_round(message(1, float("nan"), stage=1), 0, 0.1)[0])
     assert tr.counters["lagsum_malformed"] == 2
