@@ -21,13 +21,15 @@ allows (`evaluation.bound`), and a step it knows wholly is wholly known by the t
 leaves the window. A lost message delays a run (the next message's run is longer), it
 does not lose it, within the window.
 
-The message holds 12 numbers and two lengths per window step: (D + 1) entries, where
-`relay` sends up to N (D + 1) observations. D grows with the ring's diameter (N / 2k hops),
-so the message is not of a constant size: docs/lagsum.md says why no message of a size
-independent of D can give the bound when the target has process noise. `fusion.lags = L`
-caps the window at L steps (a message of at most L + 1 entries at any N): a step then
-leaves the window known from the followers whose delay is at most L, and the estimate is
-the optimum over those observations.
+The message holds two lengths and three sums per window step (two on the ring, where the
+sender's own observation is folded into its runs' sums: `LagSumMessage.folded`): (D + 1)
+entries, where `relay` sends up to N (D + 1) observations. D grows with the ring's
+diameter (N / 2k hops), so the message is not of a constant size: docs/lagsum.md says
+why no message of a size independent of D can give the bound when the target has process
+noise. `fusion.lags = L` caps the window at L steps (a message of at most L + 1 entries at
+any N): a step then leaves the window known from the followers whose delay is at most L,
+and the estimate is the optimum over those observations (L = 9 keeps a ring of 64 within
+half a percent of the bound).
 """
 
 from __future__ import annotations
