@@ -33,7 +33,8 @@ pytestmark = [pytest.mark.fleet, pytest.mark.timeout(300)]
 
 
 def _scenario(tmp_path: Path, src: str, name: str, duration_s: float, score_from_s: float,
-              extra: str = "", faults_from_s: float = 20.0, drop_cn: bool = False) -> Path:
+              extra: str = "", faults_from_s: float = 20.0, drop_cn: bool = False,
+              fusion: str = "", rounds: int = 0) -> Path:
     text = (ROOT / "scenarios" / src).read_text()
     if drop_cn:  # a direct fleet's network would cut that link, not the hub
         cn = '[[faults]]\ntype = "cn"\nuavs = [3, 4]\nstart_s = 20.0\n'
@@ -42,7 +43,10 @@ def _scenario(tmp_path: Path, src: str, name: str, duration_s: float, score_from
     text = text.replace("duration_s = 120.0", f"duration_s = {duration_s}")
     text = text.replace("score_from_s = 20.0", f"score_from_s = {score_from_s}")
     text = text.replace("start_s = 20.0", f"start_s = {faults_from_s}")
-    text = text.replace('rule = "icf"', 'rule = "lagsum"')
+    text = text.replace('rule = "icf"', 'rule = "lagsum"' + fusion)
+    if rounds:
+        assert "iterations = 3" in text
+        text = text.replace("iterations = 3", f"iterations = {rounds}")
     path = tmp_path / f"{name}.toml"
     path.write_text(text.replace(f'name = "{src[:-5]}"', f'name = "{name}"') + extra)
     sc = load_scenario(path)
@@ -101,15 +105,22 @@ capacity_bps = 200000
 share = "neighbours"
 """
 """A third of 200 kbit/s each: a lagsum round message of the ring's two-step window
-(about 130 bytes) and a final take about 16 ms of a round's 25 ms slot."""
+(81 bytes) takes about 10 ms, and a final (136 bytes) about 16 ms, of a round's 25 ms
+slot."""
 
 
-def test_a_lagsum_fleet_sends_the_bytes_its_monte_carlo_run_counts(tmp_path: Path) -> None:
+@pytest.mark.parametrize("capped", [False, True])
+def test_a_lagsum_fleet_sends_the_bytes_its_monte_carlo_run_counts(tmp_path: Path,
+                                                                   capped: bool) -> None:
     """Behind a radio: the bytes each follower sent, as the hub carried them and as the
     recorder's tlog counts them, are the Monte Carlo engine's count from the wire layout,
-    and so are its late and dropped messages and every follower's RMSE."""
-    scenario = _scenario(tmp_path, "nominal.toml", "radio-lagsum", 8.0, 4.0, extra=RADIO)
+    and so are its late and dropped messages and every follower's RMSE. Capped: one round
+    a step (a window of 3) capped at 2 steps (`fusion.lags`)."""
+    scenario = _scenario(tmp_path, "nominal.toml", "radio-lagsum", 8.0, 4.0, extra=RADIO,
+                         fusion="\nlags = 2" if capped else "", rounds=1 if capped else 0)
     sc = load_scenario(scenario)
+    if capped:
+        assert (sc.fusion.rounds, sc.fusion.lags) == (1, 2)
     out = tmp_path / "run"
     sim = fly_to_the_end(_spec(scenario, out, speed=10.0), timeout_s=240.0)
     _, score = record_and_score(out)
