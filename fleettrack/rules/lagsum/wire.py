@@ -35,7 +35,7 @@ HEADER = struct.Struct("<QHHBBBB")
 """A part's fields before its data: time_usec, part, parts, uav_id, stage, first_lag,
 n_entries."""
 SHARED, FOLDED = 1, 2
-"""Data layout bits (a part's first data byte). SHARED: every sum's two informations are
+"""Data layout bits (part 0's first data byte). SHARED: every sum's two informations are
 equal (one variance for both axes), so a sum is three float32 (sum z_e/v, sum z_n/v,
 sum 1/v), not four. FOLDED: the message's runs hold the sender's own observation
 (`LagSumMessage.folded`, the ring), so an entry has no own sum."""
@@ -84,6 +84,8 @@ def payloads(msg: LagSumMessage, dt_s: float) -> list[bytes]:
     if last != k:
         raise ValueError(f"lagsum: the message's last entry is step {last}, not its step {k}")
     layout = layout_of(msg)
+    if msg.folded and any(o != ZERO for o in msg.own):
+        raise ValueError("lagsum: a folded message holds its own observation in its runs")
     entry, per = ENTRIES[layout], PER_PART[layout]
     width = 3 if layout & SHARED else 4
     parts = max(1, -(-len(entries) // per))
