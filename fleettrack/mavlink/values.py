@@ -196,11 +196,39 @@ def _check_relay(m: Any) -> bool:
 
 def _check_lagsum(m: Any) -> bool:
     """A FLEET_LAGSUM part whose header is coherent (within its count, not a final, its
-    first lag where its part begins). Its numbers are checked when its message is whole
-    (`lagsum_wire.message_from_parts`), by the follower that fuses it."""
-    per = framing.LAGSUM_PER_PART
-    return (m.part < m.parts and m.stage != FINAL_STAGE and m.n_entries <= per
-            and m.first_lag == m.part * per)
+    entries and first lag those of a part of its layout: part 0 names it, a known one).
+    Its numbers are checked when its message is whole (`lagsum_wire.message_from_parts`),
+    by the follower that fuses it."""
+    if m.part == 0 and int(m.data[0]) > 3:  # part 0's layout byte
+        return False
+    per = [framing.lagsum_per_part(int(m.data[0]))] if m.part == 0 else _LAGSUM_PER
+    return (m.part < m.parts and m.stage != FINAL_STAGE
+            and any(m.n_entries <= p and m.first_lag == m.part * p for p in per))
+
+
+_LAGSUM_PER = sorted({framing.lagsum_per_part(layout) for layout in range(4)})
+"""Entries a FLEET_LAGSUM part holds in some layout (only part 0 says which)."""
+
+
+DETECTIONS_PER_PART = 28
+"""Detections in one FLEET_DETECTIONS (its arrays' length)."""
+
+
+def check_detections(m: Any) -> bool:
+    """A FLEET_DETECTIONS part that is coherent on its own: within its count, its used
+    detections finite and in range, its variance positive."""
+    if not (m.part < m.parts and m.count <= DETECTIONS_PER_PART
+            and (m.count > 0 or m.parts == 1)):
+        return False
+    vals = [*m.east[:m.count], *m.north[:m.count]]
+    return (finite(m.variance, *vals) and m.variance > 0.0
+            and all(abs(v) <= POSITION_MAX_M for v in vals))
+
+
+def check_track(m: Any) -> bool:
+    """A FLEET_TRACK part whose header is coherent (its numbers are checked when its
+    message is whole, by the follower that reads it: the hub only forwards parts)."""
+    return m.part < m.parts and m.n_entries <= 1 and (m.n_entries == 1 or m.parts == 1)
 
 
 VALUE_CHECKS: dict[int, Callable[[Any], bool]] = {
@@ -212,6 +240,8 @@ VALUE_CHECKS: dict[int, Callable[[Any], bool]] = {
     dialect.MAVLINK_MSG_ID_FLEET_FAULT_COMMAND: _check_fault_command,
     dialect.MAVLINK_MSG_ID_FLEET_RELAY: _check_relay,
     dialect.MAVLINK_MSG_ID_FLEET_LAGSUM: _check_lagsum,
+    dialect.MAVLINK_MSG_ID_FLEET_DETECTIONS: check_detections,
+    dialect.MAVLINK_MSG_ID_FLEET_TRACK: check_track,
     dialect.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: _check_setpoint_local,
     dialect.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: _check_setpoint_global,
 }
