@@ -54,20 +54,20 @@ def record_and_score(out: Path) -> tuple[RunRecord, dict]:
 
 
 def fly_short_run(tmp_path_factory) -> Path:
-    """A 25 s paper.toml run of the real fleet (8 companions + simulator, lockstep, x10),
-    flown once per test session and shared by the modules that need one."""
+    """A 25 s paper.toml run of the real fleet (8 companions + simulator, lockstep, x10:
+    `fleet_spec`'s defaults), flown once per test session and shared by the modules that
+    need one; every process's exit code is in `exit_codes.json` beside its tlog."""
     out = tmp_path_factory.getbasetemp() / "short-fleet-run"
     tlog = out / "run.tlog"
     if tlog.exists():
         return tlog
-    spec = FleetSpec(scenario=PAPER, n=8, out_dir=out, speed=10.0, duration_s=25.0,
-                     base_port=free_base_port(8), gcs=None, mqtt_url=None)
-    fleet = Fleet(spec)
+    fleet = Fleet(fleet_spec(out))
     try:
         fleet.start()
         code = fleet.wait(timeout_s=120.0)
     finally:
-        fleet.stop()
+        codes = fleet.stop()
+    (out / "exit_codes.json").write_text(json.dumps(codes))
     assert code == 0, (out / "sim.log").read_text()
     assert tlog.exists()
     return tlog

@@ -19,16 +19,17 @@ from fleettrack.launcher import Fleet
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.ports import PortPlan
-from tests.fleet_helpers import fleet_spec, fly, record_and_score
+from tests.fleet_helpers import fleet_spec, fly_short_run, record_and_score
 
 pytestmark = [pytest.mark.timeout(240), pytest.mark.fleet]
 
 
 @pytest.fixture(scope="module")
 def clean_run(tmp_path_factory: pytest.TempPathFactory):
-    out = tmp_path_factory.mktemp("clean")
-    spec = fleet_spec(out)
-    _, codes = fly(spec)
+    """paper.toml's 25 s at x10: the session's short run, which the report, rerun, web and
+    corpus tests read too."""
+    out = fly_short_run(tmp_path_factory).parent
+    codes = json.loads((out / "exit_codes.json").read_text())
     run, score = record_and_score(out)
     return out, codes, run, score
 
