@@ -26,7 +26,7 @@ from fleettrack.core.multitarget.fleetfusion import (
 )
 from fleettrack.core.multitarget.fleetnode import FleetTracks, duplicates, used_detection
 from fleettrack.core.multitarget.tracker import Tracker
-from fleettrack.core.multitarget.types import Track, TrackStatus
+from fleettrack.core.multitarget.types import Scan, Track, TrackStatus
 from fleettrack.core.topology import TopologySpec, build
 from fleettrack.evaluation.mtfleet import TrackFaults, fault_study, fleet_rule
 from fleettrack.evaluation.mtt import simulate
@@ -358,12 +358,13 @@ def test_fleet_beats_local_and_agrees_on_ids_with_the_real_tracker() -> None:
         assert isinstance(fleet, FleetTracks)
         step = fleet.step
 
-        def logged(t_s: float) -> list[tuple[Track, ...]]:
-            out = step(t_s)
+        def logged(t_s: float, scans: Sequence[Scan] | None = None
+                   ) -> list[tuple[Track, ...]]:
+            out = step(t_s, scans)
             fused_log.append(out)
             return out
 
-        fleet.step = logged  # type: ignore[method-assign]
+        fleet.step = logged  # type: ignore[method-assign,assignment]
         return fleet
 
     out = simulate(scenario, 1, 3, rule=rule, central=False)
@@ -391,7 +392,7 @@ def test_fault_study_flags_a_clutter_only_sensor_and_loc_within_a_second() -> No
                                                     (7, "SENSOR", 6)]
 
 
-def test_the_relay_rules_are_refused_with_what_to_use() -> None:
+def test_a_rule_without_a_multi_target_form_is_refused_with_what_to_use() -> None:
     scenario = _short("williams15.toml", 3.0)
-    with pytest.raises(ValueError, match="'icf' or 'ci', not 'relay'"):
-        simulate(scenario, 1, 1, rule=fleet_rule(rule="relay"), central=False)
+    with pytest.raises(ValueError, match="'icf' or 'ci' or 'relay', not 'lagsum'"):
+        simulate(scenario, 1, 1, rule=fleet_rule(rule="lagsum"), central=False)

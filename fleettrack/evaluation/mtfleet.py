@@ -4,8 +4,9 @@
 wraps the run's N trackers in `FusedTracker`s (`core.multitarget.fleetnode`) over the
 scenario's graph (`[fleet] topology`, Metropolis-Hastings weights), with the scenario's
 fusion rule (`[fusion] rule`: "icf" or "ci", track by track) and rounds (`[fusion]
-iterations`) unless given. Faults (`TrackFaults`) cut what a LOC follower scans and what
-a CN link carries.
+iterations`) unless given; with fusion.rule "relay", the followers relay their scans
+instead and each tracks on all it knows (`core.multitarget.scanrelay`). Faults
+(`TrackFaults`) cut what a LOC follower scans and what a CN link carries.
 
 `fault_study(...)` runs the fleet with and without a fault on the same runs (the fault
 from `from_s` on: LOC, a follower without scans; CN, a link that carries nothing; a
@@ -30,6 +31,12 @@ from fleettrack.core.multitarget.fleetfusion import (
     TrackFusion,
 )
 from fleettrack.core.multitarget.fleetnode import FleetTracks, FusedTracker
+from fleettrack.core.multitarget.scanrelay import (
+    DEFAULT_LAGS,
+    ScanRelayFleet,
+    ScanRelayNode,
+    StepCache,
+)
 from fleettrack.core.multitarget.tracker import Tracker
 from fleettrack.core.multitarget.types import Scan
 from fleettrack.evaluation.mtt import FOLLOWER_ID_SPAN, FleetRule
@@ -60,20 +67,27 @@ class TrackFaults:
         return not any({sender, receiver} == {a, b} for a, b in self.cn)
 
 
+RELAY = "relay"
+"""The rule that relays scans (`core.multitarget.scanrelay`) instead of fusing tracks."""
+
+
 def check_rule(name: str) -> None:
-    if name not in TRACK_RULES:
-        raise ValueError(f"the fusion of tracks runs fusion.rule = "
-                         f"{' or '.join(repr(r) for r in TRACK_RULES)}, not {name!r} "
-                         "(the relay's observations carry a target's identity)")
+    if name not in TRACK_RULES and name != RELAY:
+        raise ValueError(f"the multi-target fleet runs fusion.rule = "
+                         f"{' or '.join(repr(r) for r in (*TRACK_RULES, RELAY))}, "
+                         f"not {name!r}")
 
 
 def fleet_rule(rule: str | None = None, rounds: int | None = None,
                faults: TrackFaults | None = None,
-               created: list[FleetTracks] | None = None) -> FleetRule:
-    """The Monte Carlo's `rule` hook (see the module); each run's `FleetTracks` is
-    appended to `created` when given (for its FDI events)."""
+               created: list[FleetTracks | ScanRelayFleet] | None = None,
+               lags: int = DEFAULT_LAGS, share: bool = True) -> FleetRule:
+    """The Monte Carlo's `rule` hook (see the module); each run's fleet is appended to
+    `created` when given (for its FDI events). With fusion.rule "relay", the followers
+    relay scans over `lags` steps; `share`: they share one `StepCache` (the same
+    figures, computed once where their scans agree)."""
 
-    def make(scenario: Scenario, trackers: Sequence[Tracker]) -> FleetTracks:
+    def make(scenario: Scenario, trackers: Sequence[Tracker]) -> FleetTracks | ScanRelayFleet:
         spec = scenario.targets
         if spec is None:
             raise ValueError(f"{scenario.name}: no [targets] section")
@@ -81,6 +95,23 @@ def fleet_rule(rule: str | None = None, rounds: int | None = None,
         check_rule(name)
         graph = scenario.graph
         n = scenario.n_uavs
+        f = faults or TrackFaults()
+        fleet: FleetTracks | ScanRelayFleet
+        if name == RELAY:
+            fdi_config = MultiTargetFdiConfig(loc_timeout_s=scenario.fdi.loc_timeout_s,
+                                              cn_timeout_s=scenario.fdi.cn_timeout_s,
+                                              p_detect=spec.p_detect)
+            config = spec.tracker_config(first_id=1)
+            cache = StepCache(config, 0.0, fdi_config.gate_alpha) if share else None
+            relay_nodes = [ScanRelayNode(u, graph.neighbours(u), config, fdi_config, lags,
+                                         cache=cache)
+                           for u in range(1, n + 1)]
+            fleet = ScanRelayFleet(relay_nodes, rounds or scenario.fusion.iterations,
+                                   delivered=f.delivered if f.cn else None,
+                                   scanned=f.scanned if f.loc else None)
+            if created is not None:
+                created.append(fleet)
+            return fleet
         floor = GATE_FLOOR * scenario.sensor.sigma_m**2
         fdi = MultiTargetFdiConfig(loc_timeout_s=scenario.fdi.loc_timeout_s,
                                    cn_timeout_s=scenario.fdi.cn_timeout_s,
@@ -89,7 +120,6 @@ def fleet_rule(rule: str | None = None, rounds: int | None = None,
                                               graph.neighbour_weights(u), TRACK_RULES[name],
                                               fdi, gate_floor_m2=floor))
                  for u, tr in enumerate(trackers, start=1)]
-        f = faults or TrackFaults()
         fleet = FleetTracks(nodes, rounds or scenario.fusion.iterations,
                             delivered=f.delivered if f.cn else None,
                             scanned=f.scanned if f.loc else None)
@@ -137,15 +167,15 @@ def fault_study(scenario: Scenario, runs: int, seed: int, faults: TrackFaults,
         clutter_rng = np.random.default_rng([seed, r, 0xC1])
         for case in ("fault_free", "faulty"):
             f = faults if case == "faulty" else TrackFaults()
-            made: list[FleetTracks] = []
+            made: list[FleetTracks | ScanRelayFleet] = []
             trackers = [Tracker(spec.tracker_config(first_id=(i + 1) * FOLLOWER_ID_SPAN))
                         for i in range(N)]
             fleet_rule(rule, rounds, f, made)(scenario, trackers)
             fleet = made[0]
             for k in range(K):
                 t_s = float(paths.t_s[k])
-                for i, (tr, scan) in enumerate(zip(trackers, world.scans(r, k),
-                                                   strict=True)):
+                scans = []
+                for i, scan in enumerate(world.scans(r, k)):
                     u = i + 1
                     if not f.scanned(u, t_s):  # LOC: its tracker looks and sees nothing
                         scan = Scan(scan.t_s, np.zeros((0, 2)), scan.R, scan.p_detect,
@@ -153,19 +183,19 @@ def fault_study(scenario: Scenario, runs: int, seed: int, faults: TrackFaults,
                     if t_s >= f.from_s and u in f.clutter_only:
                         scan = _clutter_scan(scan, clutter_rng, spec.clutter_rate,
                                              spec.area_m)
-                    tr.step([scan])
-                fused = fleet.step(t_s)
+                    scans.append(scan)
+                fused = fleet.step(t_s, scans)
                 X = paths.at(k)[1]
                 for i in range(N):
                     Y = np.array([t.position for t in fused[i]]).reshape(-1, 2)
                     d2[case][r, k, i] = gospa(X, Y, c, p).distance ** 2
-            events = {(u, e.kind, e.about): e.t_s for u, node in fleet.nodes.items()
-                      for e in reversed(node.fusion.events) if e.active}
+            events = {(u, e.kind, e.about): e.t_s for u in range(1, N + 1)
+                      for e in reversed(fleet.events(u)) if e.active}
             if case == "fault_free":
                 false_alarms += len(events)
                 continue
             for w, key in enumerate(watch):
-                first = [e.t_s for e in fleet.nodes[key[0]].fusion.events
+                first = [e.t_s for e in fleet.events(key[0])
                          if e.active and (e.kind, e.about) == key[1:] and
                          e.t_s >= faults.from_s - 1e-9]
                 if first:

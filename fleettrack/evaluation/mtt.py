@@ -26,9 +26,9 @@ from typing import Any, Protocol
 import numpy as np
 
 from fleettrack.core.multitarget.tracker import Tracker
-from fleettrack.core.multitarget.types import Track, TrackStatus
+from fleettrack.core.multitarget.types import Scan, Track, TrackStatus
 from fleettrack.evaluation.mtworld import Truth, generate, truth
-from fleettrack.evaluation.multitarget import gospa
+from fleettrack.evaluation.multitarget import GOSPA, gospa
 from fleettrack.scenario import Scenario
 
 PARTS = ("distance2", "localisation", "missed", "false")
@@ -42,9 +42,9 @@ FOLLOWER_ID_SPAN = 1_000_000
 class TrackFusion(Protocol):
     """The fleet's fusion of tracks over one run (the `rule` hook's product)."""
 
-    def step(self, t_s: float) -> Sequence[Sequence[Track]]:
-        """After every follower's tracker took its scans of `t_s`: each follower's tracks
-        (follower 1 first)."""
+    def step(self, t_s: float, scans: Sequence[Scan]) -> Sequence[Sequence[Track]]:
+        """The step of `t_s`, `scans` each follower's scan (follower 1 first; the fusion
+        steps its trackers on them): each follower's tracks, in that order."""
         ...
 
 
@@ -61,8 +61,11 @@ class _Scorer:
         self.c, self.p = c, p
 
     def __call__(self, target_ids: np.ndarray, X: np.ndarray, track_ids: np.ndarray,
-                 Y: np.ndarray) -> tuple[float, ...]:
-        g = gospa(X, Y, self.c, self.p)
+                 Y: np.ndarray | None, g: GOSPA | None = None) -> tuple[float, ...]:
+        """Score estimates Y (or their GOSPA `g` against X, computed already)."""
+        if g is None:
+            assert Y is not None
+            g = gospa(X, Y, self.c, self.p)
         t, j = target_ids[g.truth_index], track_ids[g.estimate_index]
         was = self.last[t]
         self.switches += int(np.count_nonzero((was >= 0) & (was != j)))
@@ -125,11 +128,16 @@ def simulate(scenario: Scenario, runs: int, seed: int, rule: FleetRule | None = 
                     out["central"][first + r, k] = central_score(
                         ids, X, centre.ids[centre.confirmed], centre.confirmed_positions())
                 if fusion is not None:
-                    for i, tr in enumerate(fleet_trackers):
-                        tr.step([scans[i]])
-                    fused = fusion.step(float(paths.t_s[k]))
+                    fused = fusion.step(float(paths.t_s[k]), scans)
+                    # followers that share a picture (one tuple) share its GOSPA
+                    scored: dict[int, tuple[np.ndarray, GOSPA]] = {}
                     for i in range(N):
-                        out["fleet"][first + r, k, i] = fleet[i](ids, X, *_confirmed(fused[i]))
+                        key = id(fused[i])
+                        if key not in scored:
+                            track_ids, Y = _confirmed(fused[i])
+                            scored[key] = (track_ids, gospa(X, Y, c, p))
+                        track_ids, g = scored[key]
+                        out["fleet"][first + r, k, i] = fleet[i](ids, X, track_ids, None, g)
             out["local_switches"][first + r] = [s.switches for s in local]
             if centre is not None:
                 out["central_switches"][first + r] = central_score.switches

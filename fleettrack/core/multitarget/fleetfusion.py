@@ -321,6 +321,11 @@ class MultiTargetFdi:
             hits = sum(self._inside(dets, x, P) for x, P in confirmed) if dets else 0
             self._note(t_s, "SENSOR", m.uav, self.clutter[m.uav].push(hits, len(confirmed)))
 
+    def sensor_evidence(self, t_s: float, j: int, hits: int, chances: int) -> None:
+        """Neighbour j's scan of `t_s` hit `hits` of `chances` confirmed tracks (the
+        clutter test's step, for a fusion that tests the scans themselves)."""
+        self._note(t_s, "SENSOR", j, self.clutter[j].push(hits, chances))
+
     def _inside(self, dets: Sequence[tuple[float, float, float, float, float]],
                 x: FloatArray, P: FloatArray) -> bool:
         """Some detection (z, R) of `dets` lies in the gate of the track (x, P)."""

@@ -25,13 +25,14 @@ import numpy as np
 from fleettrack.core import fusion, kalman
 from fleettrack.core.multitarget import t2t
 from fleettrack.core.multitarget.fleetfusion import (
+    FdiEvent,
     FusedTrack,
     LocalTrack,
     TrackFusion,
     TrackSetMessage,
 )
 from fleettrack.core.multitarget.tracker import Tracker
-from fleettrack.core.multitarget.types import Track, TrackStatus
+from fleettrack.core.multitarget.types import Scan, Track, TrackStatus
 from fleettrack.core.types import FloatArray
 
 MIN_SUPPORT = 0.5
@@ -169,9 +170,14 @@ class FleetTracks:
         self.delivered = delivered
         self.scanned = scanned
 
-    def step(self, t_s: float) -> list[tuple[Track, ...]]:
-        """After every follower's tracker took its scan of `t_s`: each follower's fused
-        confirmed tracks, in the order the nodes were given."""
+    def step(self, t_s: float, scans: Sequence[Scan] | None = None
+             ) -> list[tuple[Track, ...]]:
+        """After every follower's tracker took its scan of `t_s` (`scans`: each
+        follower's, in the order the nodes were given, for the trackers to take first):
+        each follower's fused confirmed tracks, in that order."""
+        if scans is not None:
+            for node, scan in zip(self.nodes.values(), scans, strict=True):
+                node.tracker.step([scan])
         ok = self.delivered or (lambda s, r, t: True)
         seen = self.scanned or (lambda u, t: True)
         msgs = {u: node.begin(t_s, seen(u, t_s)) for u, node in self.nodes.items()}
@@ -180,3 +186,6 @@ class FleetTracks:
                                             if j in msgs and ok(j, u, t_s)])
                     for u, node in self.nodes.items()}
         return [node.final() for node in self.nodes.values()]
+
+    def events(self, uav: int) -> list[FdiEvent]:
+        return self.nodes[uav].fusion.events

@@ -285,6 +285,16 @@ class Tracker:
         self.confirmed[i] = True
         self.misses[i] = 0
 
+    def copy(self) -> Tracker:
+        """An independent tracker in this one's state (a fleet keeps snapshots to step a
+        past instant again when a late scan of it arrives)."""
+        other = Tracker.__new__(Tracker)
+        other.__dict__.update(self.__dict__)
+        for name in ("x", "P", "ids", "confirmed", "age", "hits", "misses", "_hit",
+                     "_step_hits", "_step_looks"):
+            setattr(other, name, getattr(self, name).copy())
+        return other
+
     def drop(self, track_id: int) -> None:
         """Delete one track (a fusion of tracks found it a duplicate of another)."""
         self._keep(self.ids != track_id)
