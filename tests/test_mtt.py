@@ -214,8 +214,10 @@ def test_monte_carlo_scores_local_central_and_a_rule() -> None:
         def __init__(self, scenario, trackers) -> None:  # type: ignore[no-untyped-def]
             self.trackers = trackers
 
-        def step(self, t_s: float):  # type: ignore[no-untyped-def]
+        def step(self, t_s: float, scans):  # type: ignore[no-untyped-def]
             calls.append(t_s)
+            for tr, scan in zip(self.trackers, scans, strict=True):
+                tr.step([scan])
             return [t.tracks() for t in self.trackers]
 
     out = mtt.simulate(sc, 2, 1, rule=Own)
