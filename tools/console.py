@@ -184,6 +184,9 @@ def print_mtt_summary(summary: dict) -> None:
     table.caption = ("parts: mean per step, in distance^p; local / centralized "
                      f"{summary['local_over_central']:.2f}; id switches per run: "
                      f"centralized {summary['central']['id_switches_per_run']:.2f}, "
-                     f"local {summary['local']['id_switches_per_run']:.2f} per follower")
+                     f"local {summary['local']['id_switches_per_run']:.2f} per follower"
+                     + (f", fleet {summary['fleet']['id_switches_per_run']:.2f} per follower; "
+                        f"worst fleet / centralized {summary['fleet_worst_over_central']:.3f}"
+                        if "fleet" in summary else ""))
     out.print(table)
     out.print(f"[dim]{summary['seconds']:.2f} s[/]")

@@ -89,7 +89,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _many_targets(scenario: Scenario, args: argparse.Namespace) -> int:
-    """A `[targets]` scenario: every follower's tracker and the centralized one, GOSPA."""
+    """A `[targets]` scenario: every follower's tracker, the centralized one and the
+    fleet's (fusion.rule: "relay" relays scans, "icf" / "ci" fuse tracks), GOSPA."""
+    from fleettrack.evaluation.mtfleet import check_rule, fleet_rule
     from fleettrack.evaluation.mtt import evaluate
 
     from . import console
@@ -98,8 +100,14 @@ def _many_targets(scenario: Scenario, args: argparse.Namespace) -> int:
         console.error("--target-from: a scenario with a targets section draws its own "
                       "paths (leave --target-from out)")
         return 2
+    try:
+        check_rule(scenario.fusion.rule)
+    except ValueError as exc:
+        console.error(f"fusion.rule: {exc}")
+        return 2
     with console.progress(f"montecarlo {scenario.name}", quiet=args.quiet) as bar:
-        summary = evaluate(scenario, args.runs, args.seed, progress=bar.update)
+        summary = evaluate(scenario, args.runs, args.seed, rule=fleet_rule(),
+                           progress=bar.update)
     console.print_mtt_summary(summary)
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")
