@@ -26,7 +26,7 @@ from fleettrack.core.multitarget.scanrelay import (
 from fleettrack.core.multitarget.tracker import Tracker
 from fleettrack.core.multitarget.types import Scan, Track
 from fleettrack.evaluation.mtfleet import TrackFaults, _clutter_scan, fleet_rule
-from fleettrack.evaluation.mtworld import generate, truth
+from fleettrack.evaluation.mtworld import generate
 from fleettrack.scenario import Scenario, load_scenario
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
