@@ -17,7 +17,8 @@ weights (GNN) make it exactly the Kalman update with that detection.
 A step may hold several scans of one instant, as the centralized tracker's
 all-followers step does: initiation counts scans (each one more look), deletion counts
 steps (time without a detection), a step hitting a track when at least
-`step_hit_fraction` of its scans (since the track's birth) do (one scan: when it does):
+`step_hit_fraction` of its scans (since the track's birth) do, that share of them
+rounded to the nearest whole scan, half down (one scan: when it does; 8 scans: 6; 7: 5):
 
 - the confirmed tracks are associated first, the tentative ones with the detections
   left; every detection no track claims starts a tentative track there (single-point
@@ -65,9 +66,11 @@ class TrackerConfig:
     max_sigma_m: float = 50.0
     init_sigma_mps: float = 2.0
     step_hit_fraction: float = 0.75
-    """A step of several scans hits a track when at least this share of them do: a
-    track that holds on only by the detections of targets beside it (a target that ended
-    where others pass) is missed, a target seen at p_D 0.9 is not."""
+    """A step of several scans hits a track when at least this share of them do
+    (rounded to the nearest whole scan, half down): a track that holds on only by the
+    detections of targets beside it (a target that ended where others pass) is missed,
+    a target seen at p_D 0.9 is not, by 8 sensors as by 7 (rounded up, 7 would need 6
+    hits: a fleet that lost one sensor would drop its targets' tracks)."""
     first_id: int = 1
     """The first track id this tracker gives out (ids then count up: a fleet gives each
     follower its own range)."""
@@ -232,7 +235,7 @@ class Tracker:
     def _end_step(self) -> None:
         """The step's end: count the misses, drop the lost confirmed tracks."""
         c = self.config
-        seen = self._step_hits >= c.step_hit_fraction * self._step_looks
+        seen = self._step_hits >= np.ceil(c.step_hit_fraction * self._step_looks - 0.5)
         self.misses = np.where(seen, 0, self.misses + 1)
         var = self.P[:, 0, 0] + self.P[:, 1, 1]
         self._keep(~(self.confirmed & ((self.misses >= c.delete_misses)
