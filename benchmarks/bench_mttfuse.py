@@ -1,16 +1,18 @@
 """The fleet's fusion of tracks in the multi-target Monte Carlo: accuracy and faults.
 
     .venv/bin/python benchmarks/bench_mttfuse.py                       # both scenarios
-    .venv/bin/python benchmarks/bench_mttfuse.py --runs 20 --faults-runs 10 --rounds 6
+    .venv/bin/python benchmarks/bench_mttfuse.py --runs 20 --faults-runs 10 --rule icf --rounds 6
 
 Accuracy: `evaluation.mtt.evaluate` on scenarios/williams15.toml (K = 4, converging) and
 scenarios/spread10.toml (K = 10 spread), p_D 0.9, lambda 10, N = 8 on the ring, with the
-fleet rule `evaluation.mtfleet.fleet_rule` (ICF track by track, --rounds rounds): every
+fleet rule `evaluation.mtfleet.fleet_rule` (--rule, default the scenario's: "relay" relays
+scans, "icf" / "ci" fuse tracks; --rounds rounds, default the scenario's): every
 follower's RMS GOSPA (c 10, p 2, alpha 2) for local, centralized and fleet, on the same
 runs, and the goals' ratios (worst follower / centralized; fleet / the same follower's
 local). Faults: `evaluation.mtfleet.fault_study` from t = 20 s on, LOC of follower 3, CN
 of the link 1-2, follower 5's sensor reporting only clutter: the share of runs in which
 every watcher flagged the fault within 1 s, and the fleet's RMS GOSPA over fault-free.
+Each line prints the wall and the process's CPU seconds it took.
 """
 
 from __future__ import annotations
@@ -38,18 +40,23 @@ FAULTS = {
 }
 
 
-def accuracy(path: Path, runs: int, rounds: int, seed: int) -> dict[str, object]:
+def accuracy(path: Path, runs: int, rule: str | None, rounds: int | None,
+             seed: int) -> dict[str, object]:
     scenario = load_scenario(str(path))
-    s = evaluate(scenario, runs, seed, rule=fleet_rule(rounds=rounds))
+    cpu = time.process_time()
+    s = evaluate(scenario, runs, seed, rule=fleet_rule(rule, rounds))
     local = s["local"]["rms_gospa_per_follower"]
     fleet = s["fleet"]["rms_gospa_per_follower"]
     centre = s["central"]["rms_gospa"]
     return {
-        "scenario": scenario.name, "runs": runs, "rounds": rounds, "seed": seed,
+        "scenario": scenario.name, "runs": runs, "seed": seed,
+        "rule": rule or scenario.fusion.rule, "rounds": rounds or scenario.fusion.iterations,
         "central": centre, "local": local, "fleet": fleet,
         "worst_fleet_over_central": max(fleet) / centre,
         "worst_fleet_over_own_local": max(f / lo for f, lo in zip(fleet, local, strict=True)),
-        "seconds": s["seconds"],
+        "fleet_id_switches_per_run": s["fleet"]["id_switches_per_run"],
+        "central_id_switches_per_run": s["central"]["id_switches_per_run"],
+        "seconds": s["seconds"], "cpu_seconds": time.process_time() - cpu,
     }
 
 
@@ -57,25 +64,29 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=50, help="accuracy runs per scenario")
     ap.add_argument("--faults-runs", type=int, default=20, help="runs per fault")
-    ap.add_argument("--rounds", type=int, default=6, help="consensus rounds per step")
+    ap.add_argument("--rule", choices=("relay", "icf", "ci"), default=None,
+                    help="the fleet's rule (default: the scenario's fusion.rule)")
+    ap.add_argument("--rounds", type=int, default=None,
+                    help="rounds per step (default: the scenario's fusion.iterations)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--only", choices=("accuracy", "faults"), default=None)
     args = ap.parse_args()
     scenarios = [ROOT / "scenarios" / "williams15.toml", ROOT / "scenarios" / "spread10.toml"]
     if args.only != "faults":
         for path in scenarios:
-            print(json.dumps({"accuracy": accuracy(path, args.runs, args.rounds, args.seed)}),
-                  flush=True)
+            print(json.dumps({"accuracy": accuracy(path, args.runs, args.rule, args.rounds,
+                                                   args.seed)}), flush=True)
     if args.only != "accuracy":
         for path in scenarios:
             scenario = load_scenario(str(path))
             for name, faults in FAULTS.items():
-                started = time.perf_counter()
+                started, cpu = time.perf_counter(), time.process_time()
                 out = fault_study(scenario, args.faults_runs, args.seed, faults,
-                                  rounds=args.rounds)
+                                  rule=args.rule, rounds=args.rounds)
                 out.pop("rms_gospa_per_follower")
                 out.update(scenario=scenario.name, fault=name,
-                           seconds=time.perf_counter() - started)
+                           seconds=time.perf_counter() - started,
+                           cpu_seconds=time.process_time() - cpu)
                 print(json.dumps({"fault": out}), flush=True)
 
 
