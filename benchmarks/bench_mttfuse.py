@@ -29,7 +29,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from fleettrack.evaluation.mtfleet import TrackFaults, fault_study, fleet_rule  # noqa: E402
+from fleettrack.evaluation.mtfleet import TrackFaults, fault_studies, fleet_rule  # noqa: E402
 from fleettrack.evaluation.mtt import evaluate  # noqa: E402
 from fleettrack.scenario import load_scenario  # noqa: E402
 
@@ -79,16 +79,16 @@ def main() -> None:
     if args.only != "accuracy":
         for path in scenarios:
             scenario = load_scenario(str(path))
-            for name, faults in FAULTS.items():
-                started, cpu = time.perf_counter(), time.process_time()
-                out = fault_study(scenario, args.faults_runs, args.seed, faults,
-                                  rule=args.rule, rounds=args.rounds)
+            started, cpu = time.perf_counter(), time.process_time()
+            studies = fault_studies(scenario, args.faults_runs, args.seed, FAULTS,
+                                    rule=args.rule, rounds=args.rounds)
+            for name, out in studies.items():
                 out.pop("rms_gospa_per_follower")
-                out.update(scenario=scenario.name, fault=name,
-                           seconds=time.perf_counter() - started,
-                           cpu_seconds=time.process_time() - cpu)
+                out.update(scenario=scenario.name, fault=name)
                 print(json.dumps({"fault": out}), flush=True)
-
+            print(json.dumps({"faults_seconds": {
+                "scenario": scenario.name, "seconds": time.perf_counter() - started,
+                "cpu_seconds": time.process_time() - cpu}}), flush=True)
 
 if __name__ == "__main__":
     main()

@@ -152,21 +152,30 @@ def _watchers(scenario: Scenario, faults: TrackFaults) -> list[tuple[int, str, i
 def fault_study(scenario: Scenario, runs: int, seed: int, faults: TrackFaults,
                 rule: str | None = None, rounds: int | None = None) -> dict[str, Any]:
     """The fleet with and without `faults` on the same runs (see the module)."""
+    return fault_studies(scenario, runs, seed, {"faulty": faults}, rule, rounds)["faulty"]
+
+
+def fault_studies(scenario: Scenario, runs: int, seed: int,
+                  studies: dict[str, TrackFaults], rule: str | None = None,
+                  rounds: int | None = None) -> dict[str, dict[str, Any]]:
+    """`fault_study` of each of `studies` on the same runs, the fault-free fleet run once
+    for all of them (each study's figures are those `fault_study` gives alone)."""
     spec = scenario.targets
     if spec is None:
         raise ValueError(f"{scenario.name}: no [targets] section")
     paths = truth(scenario)
     K, N = scenario.steps, scenario.n_uavs
     c, p = spec.gospa_c, spec.gospa_p
-    d2 = {"fault_free": np.zeros((runs, K, N)), "faulty": np.zeros((runs, K, N))}
-    watch = _watchers(scenario, faults)
-    delays = np.full((runs, len(watch)), math.inf)
+    cases: dict[str | None, TrackFaults] = {None: TrackFaults()}
+    cases.update(studies)
+    d2 = {case: np.zeros((runs, K, N)) for case in cases}
+    watch = {name: _watchers(scenario, f) for name, f in studies.items()}
+    delays = {name: np.full((runs, len(w)), math.inf) for name, w in watch.items()}
     false_alarms = 0
     world = generate(scenario, runs, seed, paths=paths)
     for r in range(runs):
-        clutter_rng = np.random.default_rng([seed, r, 0xC1])
-        for case in ("fault_free", "faulty"):
-            f = faults if case == "faulty" else TrackFaults()
+        for case, f in cases.items():
+            clutter_rng = np.random.default_rng([seed, r, 0xC1])
             made: list[FleetTracks | ScanRelayFleet] = []
             trackers = [Tracker(spec.tracker_config(first_id=(i + 1) * FOLLOWER_ID_SPAN))
                         for i in range(N)]
@@ -189,29 +198,32 @@ def fault_study(scenario: Scenario, runs: int, seed: int, faults: TrackFaults,
                 for i in range(N):
                     Y = np.array([t.position for t in fused[i]]).reshape(-1, 2)
                     d2[case][r, k, i] = gospa(X, Y, c, p).distance ** 2
-            events = {(u, e.kind, e.about): e.t_s for u in range(1, N + 1)
-                      for e in reversed(fleet.events(u)) if e.active}
-            if case == "fault_free":
-                false_alarms += len(events)
+            if case is None:
+                false_alarms += len({(u, e.kind, e.about) for u in range(1, N + 1)
+                                     for e in fleet.events(u) if e.active})
                 continue
-            for w, key in enumerate(watch):
+            for w, key in enumerate(watch[case]):
                 first = [e.t_s for e in fleet.events(key[0])
                          if e.active and (e.kind, e.about) == key[1:] and
-                         e.t_s >= faults.from_s - 1e-9]
+                         e.t_s >= f.from_s - 1e-9]
                 if first:
-                    delays[r, w] = first[0] - faults.from_s
+                    delays[case][r, w] = first[0] - f.from_s
     rms = {case: float(np.sqrt(v.mean())) for case, v in d2.items()}
-    detected = delays <= 1.0 + 1e-9
-    return {
-        "runs": runs, "seed": seed, "from_s": faults.from_s,
-        "faults": {"loc": list(faults.loc), "cn": [list(e) for e in faults.cn],
-                   "clutter_only": list(faults.clutter_only)},
-        "watchers": [list(w) for w in watch],
-        "rms_gospa": rms,
-        "rms_gospa_per_follower": {case: [float(x) for x in np.sqrt(v.mean(axis=(0, 1)))]
-                                   for case, v in d2.items()},
-        "faulty_over_fault_free": rms["faulty"] / rms["fault_free"],
-        "detected_within_1s": float(detected.all(axis=1).mean()) if watch else 1.0,
-        "max_delay_s": float(delays.max()) if watch else 0.0,
-        "fault_free_alarms": false_alarms,
-    }
+    per = {case: [float(x) for x in np.sqrt(v.mean(axis=(0, 1)))] for case, v in d2.items()}
+    out: dict[str, dict[str, Any]] = {}
+    for name, f in studies.items():
+        detected = delays[name] <= 1.0 + 1e-9
+        out[name] = {
+            "runs": runs, "seed": seed, "from_s": f.from_s,
+            "faults": {"loc": list(f.loc), "cn": [list(e) for e in f.cn],
+                       "clutter_only": list(f.clutter_only)},
+            "watchers": [list(w) for w in watch[name]],
+            "rms_gospa": {"fault_free": rms[None], "faulty": rms[name]},
+            "rms_gospa_per_follower": {"fault_free": per[None], "faulty": per[name]},
+            "faulty_over_fault_free": rms[name] / rms[None],
+            "detected_within_1s": (float(detected.all(axis=1).mean()) if watch[name]
+                                   else 1.0),
+            "max_delay_s": float(delays[name].max()) if watch[name] else 0.0,
+            "fault_free_alarms": false_alarms,
+        }
+    return out

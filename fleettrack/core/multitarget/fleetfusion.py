@@ -53,6 +53,7 @@ A neighbour so flagged is heard no more: its entries are ignored until it clears
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -200,6 +201,7 @@ TRACK_RULES: dict[str, TrackRule] = {r.name: r for r in (TrackICF(), TrackCI())}
 # -- FDI ---------------------------------------------------------------------------
 
 
+@functools.lru_cache(maxsize=4096)
 def binomial_cdf(k: int, n: int, p: float) -> float:
     """P(Bin(n, p) <= k)."""
     return sum(math.comb(n, i) * p**i * (1.0 - p) ** (n - i) for i in range(k + 1))

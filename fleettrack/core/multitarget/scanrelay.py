@@ -172,9 +172,13 @@ class ScanRelayNode:
         self.late_dropped = 0
         self._t_s = t0_s
         self._past: list[_Past] = []
+        self._past_t: set[float] = set()  # their instants
         self._known: dict[float, dict[int, RelayedScan]] = {}
         self._unsent: list[RelayedScan] = []
         self._heard_isolated: set[int] = set()
+        self._own_isolated: frozenset[int] = frozenset()
+        self._dirty = False  # a past step learned a scan, to be stepped again
+        self._left_out: set[int] = set()  # the sensors the last step left out
 
     @property
     def tracker(self) -> Tracker:
@@ -187,8 +191,9 @@ class ScanRelayNode:
 
     def isolated(self) -> tuple[int, ...]:
         """The sensors this follower leaves out: its own verdicts and those it heard."""
-        own = {j for j in self.neighbours if self.fdi.isolated(j)}
-        return tuple(sorted(own | self._heard_isolated))
+        if not self._own_isolated and not self._heard_isolated:
+            return ()
+        return tuple(sorted(self._own_isolated | self._heard_isolated))
 
     def begin(self, t_s: float, scan: Scan | None) -> ScanMessage:
         """The step's first message: the own scan (None: it had none, LOC) and the scans
@@ -216,10 +221,13 @@ class ScanRelayNode:
             self.fdi.heard(m.uav, m.t_s)
             self._heard_isolated.update(m.isolated)
             for r in m.scans:
-                if r.origin == m.uav and r.t_s == self._t_s and not self._has(r):
-                    self.fdi.sensor_evidence(self._t_s, m.uav, *self.cache.hits(self.state, r))
                 if self._learn(r):
                     fresh.append(r)
+                    if r.origin == m.uav and r.t_s == self._t_s:  # a neighbour's own scan
+                        self.fdi.sensor_evidence(self._t_s, m.uav,
+                                                 *self.cache.hits(self.state, r))
+                        self._own_isolated = frozenset(j for j in self.neighbours
+                                                       if self.fdi.isolated(j))
         self._unsent = fresh
         return ScanMessage(self.uav, self._t_s, stage, tuple(fresh), self.isolated())
 
@@ -230,8 +238,12 @@ class ScanRelayNode:
         self.fdi.at_end(t_s)
         leave_out = set(self.isolated())
         self._past.append(_Past(t_s, self.state, None))
-        start = next(i for i, p in enumerate(self._past)
-                     if p.used != self._usable(p.t_s, leave_out))
+        self._past_t.add(t_s)
+        start = len(self._past) - 1
+        if self._dirty or leave_out != self._left_out:
+            start = next(i for i, p in enumerate(self._past)
+                         if p.used != self._usable(p.t_s, leave_out))
+        self._dirty, self._left_out = False, leave_out
         state = self._past[start].before
         for p in self._past[start:]:
             p.before = state
@@ -242,6 +254,7 @@ class ScanRelayNode:
         if len(self._past) > self.lags:
             for p in self._past[:len(self._past) - self.lags]:
                 self._known.pop(p.t_s, None)
+                self._past_t.discard(p.t_s)
             del self._past[:len(self._past) - self.lags]
         return self.cache.tracks(state)
 
@@ -250,17 +263,19 @@ class ScanRelayNode:
     def _usable(self, t_s: float, leave_out: set[int]) -> tuple[int, ...]:
         return tuple(sorted(o for o in self._known.get(t_s, {}) if o not in leave_out))
 
-    def _has(self, r: RelayedScan) -> bool:
-        return r.origin in self._known.get(r.t_s, {})
-
     def _learn(self, r: RelayedScan) -> bool:
         """Keep a scan; False when known already, or too old to fuse (then counted)."""
-        if self._has(r):
+        known = self._known.get(r.t_s)
+        if known is not None and r.origin in known:
             return False
-        if r.t_s != self._t_s and all(p.t_s != r.t_s for p in self._past):
+        if r.t_s != self._t_s and r.t_s not in self._past_t:
             self.late_dropped += 1
             return False
-        self._known.setdefault(r.t_s, {})[r.origin] = r
+        if known is None:
+            known = self._known[r.t_s] = {}
+        known[r.origin] = r
+        if r.t_s != self._t_s:
+            self._dirty = True
         return True
 
 

@@ -178,20 +178,27 @@ class Tracker:
     def _weighted_update(self, rows: IntArray, beta: FloatArray, r: FloatArray,
                          S_inv: FloatArray, R: FloatArray) -> None:
         x, P = self.x[rows], self.P[rows]
-        b0 = 1.0 - beta.sum(axis=1)
         # K = P H' S^-1 (H selects the position)
         K = P[:, :, :2] @ S_inv
-        # y = sum_j beta_ij r_ij
-        y = np.einsum("nm,nmk->nk", beta, r)
-        x = x + np.einsum("nij,nj->ni", K, y)
+        Kt = K.transpose(0, 2, 1)
         # P_c = (I - K H) P (I - K H)' + K R K' (Joseph form)
-        I_KH = np.broadcast_to(np.eye(4), P.shape).copy()
+        I_KH = np.tile(np.eye(4), (P.shape[0], 1, 1))
         I_KH[:, :, :2] -= K
-        Pc = I_KH @ P @ I_KH.transpose(0, 2, 1) + K @ R @ K.transpose(0, 2, 1)
-        # the spread of the weighted innovations: sum_j beta_ij r r' - y y'
-        spread = np.einsum("nm,nmk,nml->nkl", beta, r, r) - y[:, :, None] * y[:, None, :]
-        P = (b0[:, None, None] * P + (1.0 - b0)[:, None, None] * Pc
-             + K @ spread @ K.transpose(0, 2, 1))
+        Pc = I_KH @ P @ I_KH.transpose(0, 2, 1) + K @ R @ Kt
+        best = beta.argmax(axis=1)
+        if np.all(beta[np.arange(beta.shape[0]), best] == 1.0):
+            # one-hot weights (GNN): the Kalman update with that detection; the general
+            # form below gives the same numbers, its extra terms being exact zeros
+            x = x + np.einsum("nij,nj->ni", K, r[np.arange(beta.shape[0]), best])
+            P = Pc
+        else:
+            b0 = 1.0 - beta.sum(axis=1)
+            # y = sum_j beta_ij r_ij
+            y = np.einsum("nm,nmk->nk", beta, r)
+            x = x + np.einsum("nij,nj->ni", K, y)
+            # the spread of the weighted innovations: sum_j beta_ij r r' - y y'
+            spread = np.einsum("nm,nmk,nml->nkl", beta, r, r) - y[:, :, None] * y[:, None, :]
+            P = (b0[:, None, None] * P + (1.0 - b0)[:, None, None] * Pc + K @ spread @ Kt)
         self.x[rows] = x
         self.P[rows] = P
 
