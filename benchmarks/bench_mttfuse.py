@@ -12,6 +12,10 @@ runs, and the goals' ratios (worst follower / centralized; fleet / the same foll
 local). Faults: `evaluation.mtfleet.fault_study` from t = 20 s on, LOC of follower 3, CN
 of the link 1-2, follower 5's sensor reporting only clutter: the share of runs in which
 every watcher flagged the fault within 1 s, and the fleet's RMS GOSPA over fault-free.
+Speed (--only speed): the fleet alone on spread10 (its world drawn beforehand, 20 runs
+at a time, outside the clock), --runs runs x 8 followers: wall and CPU seconds, and the
+tracker steps the fleet's shared `StepCache` computed per run against the 8 x 81 its
+followers asked for.
 Each line prints the wall and the process's CPU seconds it took.
 """
 
@@ -29,8 +33,11 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from fleettrack.core.multitarget.scanrelay import ScanRelayFleet  # noqa: E402
+from fleettrack.core.multitarget.tracker import Tracker  # noqa: E402
 from fleettrack.evaluation.mtfleet import TrackFaults, fault_studies, fleet_rule  # noqa: E402
-from fleettrack.evaluation.mtt import evaluate  # noqa: E402
+from fleettrack.evaluation.mtt import CHUNK_RUNS, FOLLOWER_ID_SPAN, evaluate  # noqa: E402
+from fleettrack.evaluation.mtworld import generate, truth  # noqa: E402
 from fleettrack.scenario import load_scenario  # noqa: E402
 
 FAULTS = {
@@ -60,6 +67,34 @@ def accuracy(path: Path, runs: int, rule: str | None, rounds: int | None,
     }
 
 
+def speed(path: Path, runs: int, rule: str | None, rounds: int | None,
+          seed: int) -> dict[str, object]:
+    scenario = load_scenario(str(path))
+    paths = truth(scenario)
+    wall = cpu = 0.0
+    computed = asked = 0
+    for first in range(0, runs, CHUNK_RUNS):
+        n = min(CHUNK_RUNS, runs - first)
+        world = generate(scenario, n, seed, first_run=first, paths=paths)
+        scans = [[world.scans(r, k) for k in range(scenario.steps)] for r in range(n)]
+        started, cpu0 = time.perf_counter(), time.process_time()
+        for r in range(n):
+            trackers = [Tracker(scenario.targets.tracker_config(  # type: ignore[union-attr]
+                first_id=(i + 1) * FOLLOWER_ID_SPAN)) for i in range(scenario.n_uavs)]
+            fleet = fleet_rule(rule, rounds)(scenario, trackers)
+            for k in range(scenario.steps):
+                fleet.step(float(paths.t_s[k]), scans[r][k])
+            if isinstance(fleet, ScanRelayFleet):
+                computed += next(iter(fleet.nodes.values())).cache.steps_computed
+                asked += scenario.n_uavs * scenario.steps
+        wall += time.perf_counter() - started
+        cpu += time.process_time() - cpu0
+    return {"scenario": scenario.name, "runs": runs, "followers": scenario.n_uavs,
+            "rule": rule or scenario.fusion.rule, "seconds": wall, "cpu_seconds": cpu,
+            "tracker_steps_computed_per_run": computed / runs if asked else None,
+            "tracker_steps_asked_per_run": asked / runs if asked else None}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=50, help="accuracy runs per scenario")
@@ -69,9 +104,13 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=None,
                     help="rounds per step (default: the scenario's fusion.iterations)")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--only", choices=("accuracy", "faults"), default=None)
+    ap.add_argument("--only", choices=("accuracy", "faults", "speed"), default=None)
     args = ap.parse_args()
     scenarios = [ROOT / "scenarios" / "williams15.toml", ROOT / "scenarios" / "spread10.toml"]
+    if args.only == "speed":
+        print(json.dumps({"speed": speed(scenarios[1], args.runs, args.rule, args.rounds,
+                                         args.seed)}), flush=True)
+        return
     if args.only != "faults":
         for path in scenarios:
             print(json.dumps({"accuracy": accuracy(path, args.runs, args.rule, args.rounds,
