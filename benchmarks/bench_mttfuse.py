@@ -15,7 +15,7 @@ every watcher flagged the fault within 1 s, and the fleet's RMS GOSPA over fault
 Speed (--only speed): the fleet alone on spread10 (its world drawn beforehand, 20 runs
 at a time, outside the clock), --runs runs x 8 followers: wall and CPU seconds, and the
 tracker steps the fleet's shared `StepCache` computed per run against the 8 x 81 its
-followers asked for.
+followers asked for; --no-share: each follower computes its own (a follower's cost).
 Each line prints the wall and the process's CPU seconds it took.
 """
 
@@ -68,7 +68,7 @@ def accuracy(path: Path, runs: int, rule: str | None, rounds: int | None,
 
 
 def speed(path: Path, runs: int, rule: str | None, rounds: int | None,
-          seed: int) -> dict[str, object]:
+          seed: int, share: bool = True) -> dict[str, object]:
     scenario = load_scenario(str(path))
     paths = truth(scenario)
     wall = cpu = 0.0
@@ -81,16 +81,19 @@ def speed(path: Path, runs: int, rule: str | None, rounds: int | None,
         for r in range(n):
             trackers = [Tracker(scenario.targets.tracker_config(  # type: ignore[union-attr]
                 first_id=(i + 1) * FOLLOWER_ID_SPAN)) for i in range(scenario.n_uavs)]
-            fleet = fleet_rule(rule, rounds)(scenario, trackers)
+            fleet = fleet_rule(rule, rounds, share=share)(scenario, trackers)
             for k in range(scenario.steps):
                 fleet.step(float(paths.t_s[k]), scans[r][k])
             if isinstance(fleet, ScanRelayFleet):
-                computed += next(iter(fleet.nodes.values())).cache.steps_computed
+                computed += sum({id(n.cache): n.cache.steps_computed
+                                 for n in fleet.nodes.values()}.values())
                 asked += scenario.n_uavs * scenario.steps
         wall += time.perf_counter() - started
         cpu += time.process_time() - cpu0
     return {"scenario": scenario.name, "runs": runs, "followers": scenario.n_uavs,
-            "rule": rule or scenario.fusion.rule, "seconds": wall, "cpu_seconds": cpu,
+            "rule": rule or scenario.fusion.rule, "shared_cache": share,
+            "seconds": wall, "cpu_seconds": cpu,
+            "cpu_ms_per_follower_step": 1e3 * cpu / (runs * scenario.n_uavs * scenario.steps),
             "tracker_steps_computed_per_run": computed / runs if asked else None,
             "tracker_steps_asked_per_run": asked / runs if asked else None}
 
@@ -104,12 +107,14 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=None,
                     help="rounds per step (default: the scenario's fusion.iterations)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--no-share", action="store_true",
+                    help="speed: every follower computes its own tracker steps")
     ap.add_argument("--only", choices=("accuracy", "faults", "speed"), default=None)
     args = ap.parse_args()
     scenarios = [ROOT / "scenarios" / "williams15.toml", ROOT / "scenarios" / "spread10.toml"]
     if args.only == "speed":
         print(json.dumps({"speed": speed(scenarios[1], args.runs, args.rule, args.rounds,
-                                         args.seed)}), flush=True)
+                                         args.seed, not args.no_share)}), flush=True)
         return
     if args.only != "faults":
         for path in scenarios:

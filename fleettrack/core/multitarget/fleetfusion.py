@@ -31,10 +31,10 @@ The rules (`TRACK_RULES`), the single-target rules carried over track by track:
     the average of the holders' information, the equal-weight covariance intersection
     as the rounds converge (Battistelli & Chisci's consensus on information); consistent
     whatever the cross-correlation, more conservative.
-  What does not carry over: the relay (and lagsum, built on it) sends observations
-  with a sender's identity of the target; detections without identity would need the
-  receivers to associate every relayed scan to their tracks, a different design, left
-  out. Lost messages keep the single-target meaning: the weight of a link not heard
+  The relay does not carry over track by track: its observations carry the target's
+  identity. Relaying the scans themselves, each receiver associating them in its own
+  tracker, is `scanrelay`, the fleet's other design (docs/multitarget.md compares the
+  two). Lost messages keep the single-target meaning: the weight of a link not heard
   stays with the receiver.
 
 Fleet ids: a track's id is the oldest id among the entries it was associated with (the
