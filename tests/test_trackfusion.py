@@ -354,7 +354,7 @@ def test_fleet_beats_local_and_agrees_on_ids_with_the_real_tracker() -> None:
     fused_log: list[list[tuple[Track, ...]]] = []
 
     def rule(sc: Scenario, trackers: Sequence[Tracker]) -> FleetTracks:
-        fleet = fleet_rule(rounds=6, created=made)(sc, trackers)
+        fleet = fleet_rule("icf", rounds=6, created=made)(sc, trackers)
         assert isinstance(fleet, FleetTracks)
         step = fleet.step
 
