@@ -21,8 +21,11 @@ its sensor not isolated, its track not lost. Its doubts are put to a vote (`outv
 when it disagrees with more of the neighbours it heard in a round than agree with it,
 the suspect is its own estimate (a bias not yet isolated) and it refuses no one for the
 rest of the step, its neighbours' finals included; otherwise the messages it doubts are
-refused and their senders flagged as above. A doubted message does not complete a round
-(a forger in every neighbour's name would outvote the follower before their own came).
+refused and their senders flagged as above. On a tie (`tied`: as many doubted as agree)
+they are refused from fusion only: the sensor test still reads them, so a bias of the
+follower's own is not hidden from the test that would isolate it. A doubted message
+does not complete a round (a forger in every neighbour's name would outvote the follower
+before their own came).
 
 A sensor's own observations are held to one rule (`OneObservationPerInstant`, which the
 companion applies): one instant, one observation; an instant with two different ones
@@ -146,6 +149,15 @@ def inconsistent(msg: Message, own_t_s: float, own_x: FloatArray, own_P: FloatAr
     return None
 
 
+def tied(against: int, agree: int) -> bool:
+    """Whether a round's vote (`outvoted`) is a tie: as many neighbours doubted as agree,
+    at least one of each. The follower cannot tell whose estimate is wrong: it refuses the
+    doubted messages' contribution to its estimate, but keeps them as its sensor test's
+    evidence (a first-round message's observation, a final as the neighbour's prior), so
+    a bias of its own not yet isolated is not hidden from the test that would isolate it."""
+    return against > 0 and against == agree
+
+
 def outvoted(against: int, agree: int) -> bool:
     """Whether a follower whose estimate is inconsistent with `against` of the neighbours
     heard in a round, and consistent with `agree`, is the suspect itself: it disagrees
@@ -172,6 +184,7 @@ class NeighbourAdmission:
         self._doubted: dict[int, dict[int, tuple[Message, str]]] = {}
         self._doubt_t_s = -1.0
         self.outvoted = False
+        self.tied = False  # a vote of the step was a tie (`tied`), and none went against it
 
     def admit(self, msg: Message, t_step_s: float, started: bool = True) -> bool:
         """True if `msg` may be fused; else it is counted against its sender. Before the
@@ -202,20 +215,24 @@ class NeighbourAdmission:
         return True
 
     def judge(self, rnd: RoundLike, got: Mapping[int, Message],
-              in_force: Collection[int]) -> tuple[list[Message], int]:
+              in_force: Collection[int]) -> tuple[list[Message], list[Message], int]:
         """The vote of the round `rnd` on its doubted messages, against those it took
         (`got`): the messages let through (the follower outvoted, `outvoted`, now or
-        earlier in the step) and how many were refused (each counted against its sender)."""
+        earlier in the step), those refused but kept as the sensor test's evidence (a tie,
+        `tied`, now or earlier in the step) and how many were refused (each counted
+        against its sender)."""
         stage = rnd.stage
         doubted = self._doubted.pop(stage, {}) if rnd.t_s == self._doubt_t_s else {}
         against = sum(1 for j in doubted if j in in_force and j not in got)
         agree = sum(1 for j in got if j in in_force)
         self.outvoted = outvoted(against, agree) or (self.outvoted and stage > 0)
+        self.tied = not self.outvoted and (tied(against, agree) or (self.tied and stage > 0))
         if self.outvoted:
-            return [m for m, _ in doubted.values()], 0
+            return [m for m, _ in doubted.values()], [], 0
         for j, (_, reason) in doubted.items():
             self.refuse(j, self._doubt_t_s, reason)
-        return [], len(doubted)
+        kept = [m for m, _ in doubted.values()] if self.tied else []
+        return [], kept, len(doubted)
 
     def refuse(self, j: int, t_step_s: float, reason: str) -> None:
         """Count a refused message against its sender `j`, who is flagged at the next step."""

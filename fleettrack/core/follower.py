@@ -375,19 +375,28 @@ class Follower:
             if reason is not None and not self.admission.outvoted:
                 self.admission.refuse(j, f.t_s, reason)
                 self.counters.messages_inconsistent += 1
+                if self.admission.tied:  # a tie: still the sensor test's evidence
+                    self._keep_final(estimate)
                 return
         self.counters.messages_in += 1
         self.cn[j].heard(estimate.t_s)
-        if isinstance(estimate, Estimate) and estimate.is_final:  # (a Contribution never is)
-            prev = self.neighbour_finals.get(j)
-            if prev is None or estimate.t_s > prev.t_s:
-                self.neighbour_finals[j] = estimate
+        if self._keep_final(estimate):
             return
         rnd = self._round
         if rnd is None or abs(estimate.t_s - rnd.t_s) > TIME_EPS_S or estimate.stage < rnd.stage:
             self.counters.messages_stale += 1
             return
         rnd.inbox.setdefault(estimate.stage, {})[j] = estimate
+
+    def _keep_final(self, estimate: Message) -> bool:
+        """Keep a neighbour's final estimate as its latest (the sensor tests' prior); False
+        if `estimate` is no final."""
+        if not (isinstance(estimate, Estimate) and estimate.is_final):  # (nor a Contribution)
+            return False
+        prev = self.neighbour_finals.get(estimate.uav)
+        if prev is None or estimate.t_s > prev.t_s:
+            self.neighbour_finals[estimate.uav] = estimate
+        return True
 
     def expected(self) -> tuple[int, ...]:
         """Neighbours whose message for the current round is worth waiting for."""
@@ -409,18 +418,23 @@ class Follower:
         if rnd is None:
             raise RuntimeError("advance outside a step")
         got = rnd.inbox.pop(rnd.stage, {})
+        seen = got  # what the sensor test reads: a tie's refusals too (`admission.tied`)
         if self._gate is not None:  # the gate's doubts on this round, put to its vote
-            through, refused = self.admission.judge(rnd, got, self._in_force)
+            through, kept, refused = self.admission.judge(rnd, got, self._in_force)
             self.counters.messages_inconsistent += refused
             self.counters.messages_in += len(through)
             for m in through:
                 self.cn[m.uav].heard(m.t_s)
                 got.setdefault(m.uav, m)
+            if kept:
+                seen = dict(got)
+                for m in kept:
+                    seen.setdefault(m.uav, m)
         neighbours = [got[j] for j in self._neighbours if j in got and j in self._in_force]
         self.counters.messages_wrong_step += sum(
             abs(m.t_s - rnd.t_s) > TIME_EPS_S for m in neighbours)
         if rnd.stage == 0 and not self.sensor_test.needs_predictions:
-            self._round_sensor_test(got)
+            self._round_sensor_test(seen)
         rnd.state = self.rule.combine(self, rnd.state, rnd.stage, neighbours)
         rnd.stage += 1
         if rnd.stage < self._rounds:

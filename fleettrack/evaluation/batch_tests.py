@@ -20,7 +20,8 @@ from fleettrack.core.fdi import TIME_EPS_S
 from fleettrack.evaluation import algebra as al
 from fleettrack.scenario import Scenario
 
-FirstRound = Callable[[np.ndarray, np.ndarray, np.ndarray, al.Vec, al.Sym, np.ndarray], None]
+FirstRound = Callable[[np.ndarray, np.ndarray, np.ndarray, al.Vec, al.Sym, np.ndarray],
+                      np.ndarray | None]
 
 
 @dataclass(frozen=True)
@@ -57,7 +58,8 @@ class BatchSensorTest:
         """(isolated for this step's scores, which followers fuse their observation);
         `first_round(isolated, lost, use, x, P, z)`, when given, is called once who is
         isolated and lost is known and before the first-round links are read (the
-        consistency gate takes its refusals off them)."""
+        consistency gate takes its refusals off them, and returns those the sensor test
+        reads still, or None)."""
         raise NotImplementedError
 
     def after_fusion(self, x: al.Vec, P: al.Sym, z: np.ndarray) -> tuple[al.Vec, al.Sym]:
@@ -168,13 +170,15 @@ class NeighbourTestBatch(BatchSensorTest):
             lwin_vals[:, reinit] = 0.0
             lwin_present[:, reinit] = 0
         lost = np.where(reinit, True, np.where(lost & lready & ~lalarm, False, lost))
+        seen = link[0]  # the first-round messages the test reads
         if first_round is not None:
-            first_round(isolated, lost, use, x, P, z)
+            kept = first_round(isolated, lost, use, x, P, z)
+            seen = link[0] if kept is None else link[0] | kept
         # -- own observation against the neighbours' of this step (NeighbourObservationTest):
         # a neighbour's is known when its first-round message came in, its last final was
         # of the previous step (its prior) and it fused an observation --
         avail = [
-            link[0, side] & nb_has[side] & (np.abs(nb_t[side] - t_before) <= TIME_EPS_S)
+            seen[side] & nb_has[side] & (np.abs(nb_t[side] - t_before) <= TIME_EPS_S)
             & np.take(use, sides[side], axis=-1)
             for side in range(D)
         ]
