@@ -14,10 +14,11 @@ packets captured in an earlier run of the same fleet.
 
 Six runs, same seed: clean and attacked, signing on, signing off, and signing off with
 the neighbour consistency gate (`[fdi] neighbour_gate_alpha`, `--gate-alpha`; 0 leaves
-those two out). Printed: per-follower RMSE (t >= score_from) and its change, the FDI
-verdicts raised under attack (the first flag of a forged neighbour, SENSOR with a peer,
-and when), and the companions' codec and core counters (what was received, what was
-rejected and why).
+those two out; `--only unsigned` or `--only gate` flies fewer; `--attack beacons` or
+`--attack estimates` forges one kind only). Printed: per-follower RMSE (t >= score_from)
+and its change, the FDI verdicts raised under attack (the first flag of a forged
+neighbour, SENSOR with a peer, and when), and the companions' codec and core counters
+(what was received, what was rejected and why, how contested instants were settled).
 `Attacker` is reused by tests/test_security.py.
 """
 
@@ -78,6 +79,7 @@ class Attacker:
     rate_factor: int = RATE_FACTOR
     offset_m: float = OFFSET_M
     estimates: bool = True  # False: forge the sensors' FOLLOW_TARGET only
+    beacons: bool = True  # False: forge the neighbours' estimates only
     sent: Counter[str] = field(default_factory=Counter)
     stop: threading.Event = field(default_factory=threading.Event)
 
@@ -111,8 +113,9 @@ class Attacker:
         P = np.eye(dim) * 0.1
         out: list[tuple[int, tuple[int, int], mc.Message]] = []
         for i in range(1, n + 1):
-            ft = mc.follow_target_msg(t, lat, lon, alt, (var, var))
-            out.append((i, (i, ids.SENSOR_COMPONENT), ft))
+            if self.beacons:
+                ft = mc.follow_target_msg(t, lat, lon, alt, (var, var))
+                out.append((i, (i, ids.SENSOR_COMPONENT), ft))
             for j in ring_neighbours(i, n) if self.estimates else ():
                 for stage in (0, FINAL_STAGE):
                     C = P * (n if stage == 0 else 1)
@@ -248,8 +251,8 @@ def codec_totals(out: Path, n: int) -> Counter[str]:
                       if k in ("messages_foreign", "messages_implausible",
                                "messages_inconsistent") and v})
         total.update({f"node.{k}": v for k, v in st["counters"].items()
-                      if k in ("foreign", "late", "rejected", "observations_conflicting")
-                      and v})
+                      if (k in ("foreign", "late", "rejected", "observations_conflicting")
+                          or k.startswith("observation_contests_")) and v})
     return total
 
 
@@ -261,9 +264,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--gate-alpha", type=float, default=1e-6, metavar="ALPHA",
                    help="the consistency gate's alpha for the gated pair of runs "
                    "(default %(default)g; 0: no gated runs)")
+    p.add_argument("--attack", choices=("both", "beacons", "estimates"), default="both",
+                   help="what the attacker forges: FOLLOW_TARGET and FLEET_ESTIMATE (default),"
+                   " or only one of them")
+    p.add_argument("--only", choices=("all", "unsigned", "gate"), default="all",
+                   help="the pairs of runs flown: all (default), those without signing, or "
+                   "the gated pair only")
     a = p.parse_args(argv)
     if not 0.0 <= a.gate_alpha <= 0.5:
         p.error(f"--gate-alpha must be in [0, 0.5], got {a.gate_alpha:g}")
+    if a.only == "gate" and not a.gate_alpha:
+        p.error("--only gate needs a --gate-alpha above 0")
+    forge: dict[str, bool] = {"both": {}, "beacons": {"estimates": False},
+             "estimates": {"beacons": False}}[a.attack]
     sc = load_scenario(a.scenario)
     score_from = min(sc.score_from_s, a.duration / 3)
     results: dict[str, dict] = {}
@@ -272,6 +285,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.gate_alpha:
         runs += [("clean, signing off, gate", False, False),
                  ("attacked, signing off, gate", False, True)]
+    if a.only != "all":
+        runs = [r for r in runs if not r[1] and (a.only == "unsigned" or r[0].endswith("gate"))]
     with tempfile.TemporaryDirectory() as tmp:
         key_file = Path(tmp) / "fleet.key"
         key_file.write_text(os.urandom(32).hex())
@@ -283,9 +298,10 @@ def main(argv: list[str] | None = None) -> int:
             spec = FleetSpec(scenario=scenario, n=sc.n_uavs, out_dir=out, speed=a.speed,
                              duration_s=a.duration, base_port=free_base_port(sc.n_uavs),
                              gcs=None, signing_key=key_file if signed else None)
-            kw = None
+            kw: dict[str, object] | None = None
             if attack:
                 kw = {"wrong_key": os.urandom(32), "replays": replays} if signed else {}
+                kw.update(forge)
             t0 = time.monotonic()
             codes, sent = fly_attacked(spec, kw)
             results[name] = {"rmse": rmse_per_uav(out, score_from), "verdicts": verdicts(out),

@@ -26,13 +26,14 @@ time (`messages_wrong_step`, which stays 0).
 from __future__ import annotations
 
 import collections
+import functools
 import logging
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 from companion import clock as clk
-from fleettrack.core.admission import OneObservationPerInstant
+from fleettrack.core.admission import OneObservationPerInstant, consistent_with
 from fleettrack.core.follower import Follower
 from fleettrack.core.kalman import predict_state
 from fleettrack.core.limits import ahead_max_s
@@ -169,7 +170,8 @@ class Tracking:
     def observation(self, obs: Observation | Detection, now: float,
                     source: str = "sensor") -> None:
         """An observation from `source` (the sensor, or a target's own position stream);
-        two different ones of one instant refuse it whole (`observations_conflicting`)."""
+        two different ones of one instant contest it (`observations_conflicting`): it is
+        settled at its step (`_settle`)."""
         c = self.clock
         if isinstance(c, clk.FreeClock):
             if c.saw(obs.t_s, now):
@@ -349,9 +351,13 @@ class Tracking:
         to t_s along the filter's prediction and combined."""
         self._obs_wall = None
         self.instants.forget(t_s - MAX_OBSERVATION_AGE_S - 1.0)
+        settled = self._settle(t_s, f)
         if not self.free:
-            pending = self.pending[0] if self.pending else None
+            pending: tuple[Observation | Detection, float | None] | None = (
+                self.pending[0] if self.pending else None)
             self.pending.clear()
+            if pending is None:
+                pending = next(((o, w) for o, w in settled if abs(o.t_s - t_s) <= 1e-6), None)
             if pending is not None and abs(pending[0].t_s - t_s) > 1e-6:
                 self.counters["late"] += 1
                 return None
@@ -359,7 +365,7 @@ class Tracking:
                 return None
             self._obs_wall = pending[1]
             return pending[0]
-        due = [(o, w) for o, w in self.pending if o.t_s <= t_s + 1e-6]
+        due = [(o, w) for o, w in self.pending if o.t_s <= t_s + 1e-6] + settled
         if not due:
             return None
         self.pending = [(o, w) for o, w in self.pending if o.t_s > t_s + 1e-6]
@@ -368,11 +374,26 @@ class Tracking:
         self.counters["carried_late"] += sum(o.t_s < f.t_s for o, _ in fresh)
         if not fresh:
             return None
-        self._obs_wall = min(w for _, w in fresh)
+        walls = [w for _, w in fresh if w is not None]
+        self._obs_wall = min(walls) if walls else None
         x, t_x, model = f.filter.x, f.filter.t_s, f.config.model
         # positions only: the node refuses a free-running bearing sensor
         return combine([observation_at(model, x, t_x, o, t_s) for o, _ in fresh
                         if isinstance(o, Observation)])
+
+    def _settle(self, t_s: float, f: Follower) -> list[tuple[Observation, float | None]]:
+        """The contested instants due by `t_s`, settled against the follower's prediction:
+        the copy consistent with it when exactly one is (`observation_contests_kept`), else
+        none (`observation_contests_none`, `observation_contests_several`)."""
+        out: list[tuple[Observation, float | None]] = []
+        x, P, t_x, model = f.filter.x, f.filter.P, f.filter.t_s, f.config.model
+        for source, t in self.instants.unsettled(t_s):
+            copy, case = self.instants.settle(
+                t, functools.partial(consistent_with, model, x, P, t_x, t), source)
+            self.counters[f"observation_contests_{case}"] += 1
+            if copy is not None:
+                out.append((Observation(t, copy[0], copy[1]), None))
+        return out
 
     def _take_links(self, t_s: float, f: Follower) -> None:
         """The step's graph in force, from the hub's last FLEET_LINKS (one of an earlier

@@ -601,3 +601,70 @@ def test_a_follower_that_disagrees_with_most_of_its_neighbours_refuses_no_one():
     assert not any(f1.admission.rejected.values())
     f1.receive(dataclasses.replace(_far(m2), stage=FINAL_STAGE))
     assert f1.counters.messages_inconsistent == 0  # nor its neighbours' finals that step
+
+
+def test_a_tie_refuses_from_fusion_but_keeps_the_sensor_tests_evidence():
+    """One neighbour doubted, one agreeing: the doubted message is refused (counted, its
+    sender flagged, not fused) but the sensor test still reads it: its final is kept as
+    the neighbour's last, the prediction test's prior."""
+    _, m2, m3, scene = _gated_ring(np.random.default_rng(29))
+    f1 = scene.followers[0]
+    f1.receive(_far(m2))
+    f1.receive(m3)
+    f1.advance()
+    assert f1.admission.tied and not f1.admission.outvoted
+    assert f1.counters.messages_inconsistent == 1 and f1.admission.rejected[2] == 1
+    final = dataclasses.replace(_far(m2), stage=FINAL_STAGE)
+    f1.receive(final)
+    assert f1.counters.messages_inconsistent == 2 and f1.admission.rejected[2] == 2
+    assert f1.neighbour_finals[2] is final  # the sensor test's evidence still
+
+
+def test_a_forgery_beside_the_real_message_is_refused_and_kept_from_the_sensor_test():
+    """A second message in a neighbour's name, inconsistent, beside the real ones of both
+    neighbours: no tie (none doubted of those heard, two agree), so the forgery is refused
+    and its final is not kept either."""
+    _, m2, m3, scene = _gated_ring(np.random.default_rng(29))
+    f1 = scene.followers[0]
+    before = f1.neighbour_finals[2]
+    f1.receive(_far(m2))
+    f1.receive(m2)
+    f1.receive(m3)
+    assert f1.round_complete()
+    f1.advance()
+    assert not f1.admission.tied and not f1.admission.outvoted
+    assert f1.counters.messages_inconsistent == 1
+    f1.receive(dataclasses.replace(_far(m2), stage=FINAL_STAGE))
+    assert f1.counters.messages_inconsistent == 2
+    assert f1.neighbour_finals[2] is before
+
+
+def test_a_contested_instant_is_settled_by_the_prediction():
+    from fleettrack.core.admission import OneObservationPerInstant, consistent_with
+    from fleettrack.core.models import ConstantVelocity
+
+    model = ConstantVelocity(0.01)
+    x, P = np.array([0.0, 0.0, 1.0, 0.0]), np.diag([0.5, 0.5, 0.1, 0.1])
+    var = (9.0, 9.0)
+
+    def fits(t_s: float):
+        return lambda c: consistent_with(model, x, P, 1.0, t_s, c)
+
+    assert fits(1.1)(((0.1, 0.0), var))  # where the prediction puts it
+    assert not fits(1.1)(((10.1, 0.0), var))  # 10 m off, 3.3 sigma: inconsistent
+    g = OneObservationPerInstant()
+    contests = [(1.1, [(10.1, 0.0), (0.1, 0.0), (10.1, 0.0)], "kept", (0.1, 0.0)),  # real last
+                (1.2, [(0.2, 0.0), (10.2, 0.0), (10.2, 5.0)], "kept", (0.2, 0.0)),  # real first
+                (1.3, [(10.3, 0.0), (-10.0, 0.0)], "none", None),
+                (1.4, [(0.4, 0.0), (1.4, 0.0)], "several", None)]
+    for t_s, copies, _, _ in contests:
+        taken = [g.take(t_s, z, var) for z in copies]
+        assert taken[0] and not any(taken[1:])  # the first, until contested
+        assert g.contested(t_s)
+    assert [t for _, t in g.unsettled(1.3)] == [1.1, 1.2, 1.3]
+    for t_s, _, case, kept in contests:
+        copy, how = g.settle(t_s, fits(t_s))
+        assert how == case and copy == (None if kept is None else (kept, var))
+    assert not g.unsettled(2.0)
+    assert not g.take(1.1, (0.1, 0.0), var)  # settled: a later copy is refused
+    assert g.take(1.5, (0.5, 0.0), var) and not g.unsettled(2.0)  # no contest: no settling

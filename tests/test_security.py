@@ -253,6 +253,9 @@ def test_a_forged_beacon_of_the_own_sensor_refuses_its_instant(tmp_path) -> None
         _feed(node, [first, second, forger.encode(ft(t, 11.0)), tick(t)])
     assert node.follower.counters.observations_used == 1
     assert node.counters["observations_conflicting"] == 3 * steps
+    # the filter has had one observation: its prediction cannot tell the two apart
+    assert node.counters["observation_contests_several"] == steps
+    assert node.counters["observation_contests_kept"] == 0
     assert node.follower.loc.active  # flagged: no usable observation for loc_timeout_s
     t = (2 + steps) * dt
     lat, lon, alt = home.from_enu(5.0, 2.0, 0.0)
@@ -261,6 +264,45 @@ def test_a_forged_beacon_of_the_own_sensor_refuses_its_instant(tmp_path) -> None
     _feed(node, [sensor.encode(ft(t, 1.0)), target, tick(t)])  # two sources: no conflict
     assert node.counters["observations_conflicting"] == 3 * steps
     assert node.follower.counters.observations_used == 2
+
+
+@pytest.mark.io
+def test_a_contested_instant_keeps_the_one_copy_its_prediction_explains(tmp_path) -> None:
+    """A follower whose estimate has converged settles a contest of its sensor's instant
+    against its prediction: a forgery 10 m off (3.3 sigma) is inconsistent with it and the
+    real copy is used, whichever came first; a forgery 1 m off is consistent too, and the
+    instant is refused whole. Each settlement is counted."""
+    node = _node(tmp_path, uav=1)
+    home = Home(node.sc.home.lat_deg, node.sc.home.lon_deg, node.sc.home.alt_m)
+    sensor = mc.Codec(1, ids.SENSOR_COMPONENT)
+
+    def ft(t_s: float, east: float) -> bytes:
+        lat, lon, alt = home.from_enu(east, 2.0, 0.0)
+        return sensor.encode(mc.follow_target_msg(t_s, lat, lon, alt, (9.0, 9.0)))
+
+    def tick(t_s: float) -> bytes:
+        return mc.Codec(1, ids.AUTOPILOT_COMPONENT).encode(
+            mc.dialect.MAVLink_local_position_ned_message(round(t_s * 1000), 0, 0, 0, 0, 0, 0))
+
+    dt = node.sc.dt_s
+    for k in range(1, 41):  # a still target, seen 40 times: the estimate converges
+        _feed(node, [ft(k * dt, 1.0), tick(k * dt)])
+    used = node.follower.counters.observations_used
+    assert used == 40
+    for k in range(41, 47):
+        t = k * dt
+        pair = [ft(t, 11.0), ft(t, 1.0)]
+        _feed(node, [*(pair if k % 2 else pair[::-1]), ft(t, 11.0), tick(t)])
+    assert node.counters["observation_contests_kept"] == 6
+    assert node.follower.counters.observations_used == used + 6
+    assert abs(node.follower.final.x[0] - 1.0) < 0.5  # the real copy, not the forged one
+    t = 47 * dt
+    _feed(node, [ft(t, 1.0), ft(t, 2.0), tick(t)])  # both consistent: refused whole
+    assert node.counters["observation_contests_several"] == 1
+    assert node.follower.counters.observations_used == used + 6
+    _feed(node, [ft(t + dt, 1.0), tick(t + dt)])
+    assert node.follower.counters.observations_used == used + 7
+    assert node.counters["observations_conflicting"] == 6 * 3 + 2
 
 
 @pytest.mark.io

@@ -28,14 +28,16 @@ does not complete a round (a forger in every neighbour's name would outvote the 
 before their own came).
 
 A sensor's own observations are held to one rule (`OneObservationPerInstant`, which the
-companion applies): one instant, one observation; an instant with two different ones
-from one source is refused whole.
+companion applies): one instant, one observation. An instant with two different ones
+from one source is contested: the copy consistent with the follower's prediction is kept
+when exactly one is (`settle`, `consistent_with`); when none or several are, the instant
+is refused whole.
 """
 
 from __future__ import annotations
 
-from collections.abc import Collection, Iterable, Mapping
-from typing import Protocol
+from collections.abc import Callable, Collection, Iterable, Mapping
+from typing import Literal, Protocol
 
 import numpy as np
 
@@ -259,19 +261,58 @@ class NeighbourAdmission:
         return out
 
 
+CONTEST_ALPHA = 0.01
+"""A contested instant's copies are each held to the follower's prediction at the
+chi-square 1 - CONTEST_ALPHA quantile (2 degrees of freedom). Only a contest asks, and a
+sensor never contests itself: the real copy fails it once in 1/CONTEST_ALPHA contests."""
+
+CONTEST_THRESHOLD = -2.0 * float(np.log(CONTEST_ALPHA))
+"""That quantile (for 2 degrees of freedom it is -2 ln alpha)."""
+
+Copy = tuple[tuple[float, float], tuple[float, float]]
+"""An observation's (position, variance per axis)."""
+
+Settlement = Literal["kept", "none", "several"]
+"""How a contest was settled: one copy consistent with the prediction and kept, or none or
+several (the instant refused whole)."""
+
+
+def consistent_with(model: MotionModel, x: FloatArray, P: FloatArray, t_x_s: float,
+                    t_s: float, copy: Copy, threshold: float = CONTEST_THRESHOLD) -> bool:
+    """Whether the observation `copy` of instant `t_s` can be of the target the estimate
+    (x, P) at `t_x_s` predicts: its innovation's chi-square statistic (against the predicted
+    position's covariance plus the observation's variance) is within `threshold`."""
+    if t_s > t_x_s:
+        x, P = predict_state(model, x, P, t_s - t_x_s)
+    (z0, z1), (v0, v1) = copy
+    H = position_H(model.order)
+    d = np.array([z0, z1]) - H @ x
+    S = H @ P @ H.T + np.diag([v0, v1])
+    try:
+        return float(d @ np.linalg.solve(S, d)) <= threshold
+    except np.linalg.LinAlgError:
+        return False
+
+
 class OneObservationPerInstant:
     """A sensor says one thing about one instant: two different observations stamped with
     the same time cannot both be true, and the one that came first need not be the real
     one (a forger on the sensor's ids, in an unsigned fleet, sends many per step). Such an
-    instant is refused whole: every observation of it, before and after, is dropped, so the
-    follower goes without one (its LOC detector flags a sensor that keeps being contested).
-    A repeat of the same observation is no conflict. Instants are kept per `source` (the
-    sensor, a target's own position stream) and by the wire's millisecond; `forget` drops
-    those long past."""
+    instant is contested: no copy of it is used as it comes (`take` is False), and at the
+    step the follower settles it (`settle`) against its prediction: the one copy consistent
+    with it is kept; when none or several are, the instant is refused whole and the
+    follower goes without (its LOC detector flags a sensor that keeps being contested).
+    A repeat of the same observation is no
+    conflict. Instants are kept per `source` (the sensor, a target's own position stream)
+    and by the wire's millisecond, at most `MAX_COPIES` distinct copies each (a contest
+    beyond them is settled on those); `forget` drops those long past."""
+
+    MAX_COPIES = 8
 
     def __init__(self) -> None:
-        self._seen: dict[tuple[str, int], tuple[tuple[float, float], tuple[float, float]]] = {}
-        self._contested: set[tuple[str, int]] = set()
+        self._seen: dict[tuple[str, int], Copy] = {}
+        self._contested: dict[tuple[str, int], list[Copy]] = {}
+        self._settled: dict[tuple[str, int], Copy | None] = {}
 
     @staticmethod
     def _key(t_s: float, source: str) -> tuple[str, int]:
@@ -281,16 +322,40 @@ class OneObservationPerInstant:
              source: str = "sensor") -> bool:
         """True if this observation may be used: the first of its instant, or a repeat."""
         key = self._key(t_s, source)
-        if key in self._contested:
+        copy = (z_m, var_m2)
+        copies = self._contested.get(key)
+        if copies is not None:
+            if (key not in self._settled and copy not in copies
+                    and len(copies) < self.MAX_COPIES):
+                copies.append(copy)
             return False
         seen = self._seen.get(key)
         if seen is None:
-            self._seen[key] = (z_m, var_m2)
+            self._seen[key] = copy
             return True
-        if seen == (z_m, var_m2):
+        if seen == copy:
             return True
-        self._contested.add(key)
+        self._contested[key] = [seen, copy]
         return False
+
+    def settle(self, t_s: float, consistent: Callable[[Copy], bool],
+               source: str = "sensor") -> tuple[Copy | None, Settlement]:
+        """Settle the contested instant `t_s` of `source` (`unsettled`): the copy to use,
+        the one `consistent` with the follower's prediction when exactly one is, else None
+        (the instant refused); and which case it was. Once settled, an instant stays so:
+        a copy that comes later is refused (`take`)."""
+        key = self._key(t_s, source)
+        fit = [c for c in self._contested.get(key, ()) if consistent(c)]
+        case: Settlement = "kept" if len(fit) == 1 else "none" if not fit else "several"
+        chosen = fit[0] if case == "kept" else None
+        self._settled[key] = chosen
+        return chosen, case
+
+    def unsettled(self, t_s: float) -> list[tuple[str, float]]:
+        """The contested instants up to `t_s` not yet settled: (source, time), by time."""
+        edge = round(t_s * 1000.0)
+        return sorted(((src, ms / 1000.0) for src, ms in self._contested
+                       if ms <= edge and (src, ms) not in self._settled), key=lambda s: s[1])
 
     def contested(self, t_s: float, source: str = "sensor") -> bool:
         """Whether the instant `t_s` of `source` has had two different observations."""
@@ -300,4 +365,5 @@ class OneObservationPerInstant:
         """Drop the instants before `before_s` (their steps are over)."""
         edge = round(before_s * 1000.0)
         self._seen = {k: v for k, v in self._seen.items() if k[1] >= edge}
-        self._contested = {k for k in self._contested if k[1] >= edge}
+        self._contested = {k: v for k, v in self._contested.items() if k[1] >= edge}
+        self._settled = {k: v for k, v in self._settled.items() if k[1] >= edge}
