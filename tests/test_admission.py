@@ -549,7 +549,7 @@ def test_one_observation_per_instant_refuses_a_contested_instant_whole():
     assert not g.contested(0.1) and g.take(0.1, (5.0, 5.0), var) and g.contested(0.2)
 
 
-def _gated_ring(rng: np.random.Generator) -> list:
+def _gated_ring(rng: np.random.Generator, sensor_test: str = "prediction") -> list:
     """Three followers on a ring with the gate on (CI, one round), ten honest steps in:
     each follower's next step begun, its neighbours' first-round messages returned."""
     from fleettrack.core.fdi import FdiConfig
@@ -558,7 +558,7 @@ def _gated_ring(rng: np.random.Generator) -> list:
     from tests.conftest import Scene, observe
 
     fusion = FusionConfig(rule="ci", iterations=1)
-    fdi = FdiConfig(neighbour_gate_alpha=1e-6)
+    fdi = FdiConfig(neighbour_gate_alpha=1e-6, sensor_test=sensor_test)
     x0, P0 = np.array([0.0, 0.0, 8.0, 6.0]), np.diag([100.0, 100.0, 9.0, 9.0])
     scene = Scene([Follower(FollowerConfig(uav=i, n=3, model=ConstantVelocity(0.01), dt_s=0.1,
                                            fusion=fusion, fdi=fdi), x0, P0, 0.0)
@@ -604,20 +604,25 @@ def test_a_follower_that_disagrees_with_most_of_its_neighbours_refuses_no_one():
 
 
 def test_a_tie_refuses_from_fusion_but_keeps_the_sensor_tests_evidence():
-    """One neighbour doubted, one agreeing: the doubted message is refused (counted, its
-    sender flagged, not fused) but the sensor test still reads it: its final is kept as
-    the neighbour's last, the prediction test's prior."""
-    _, m2, m3, scene = _gated_ring(np.random.default_rng(29))
+    """One neighbour doubted, one agreeing: the doubted first-round message is refused
+    (counted, its sender flagged, not fused) but the neighbour observation test still
+    reads the observation it carries; the doubted final is refused and not kept."""
+    _, m2, m3, scene = _gated_ring(np.random.default_rng(29), "neighbours")
     f1 = scene.followers[0]
+    before = f1.neighbour_finals[2]
     f1.receive(_far(m2))
     f1.receive(m3)
     f1.advance()
     assert f1.admission.tied and not f1.admission.outvoted
     assert f1.counters.messages_inconsistent == 1 and f1.admission.rejected[2] == 1
+    seen = f1._round_obs  # the neighbours' observations the sensor test read
+    assert [o is not None for o in seen] == [True, True]
+    # refused from fusion: the estimate did not move 50 m towards the doubted one
+    assert f1.final is not None and abs(f1.final.x[0] - m3.x[0]) < 5.0
     final = dataclasses.replace(_far(m2), stage=FINAL_STAGE)
     f1.receive(final)
     assert f1.counters.messages_inconsistent == 2 and f1.admission.rejected[2] == 2
-    assert f1.neighbour_finals[2] is final  # the sensor test's evidence still
+    assert f1.neighbour_finals[2] is before  # a forger's final never becomes the last
 
 
 def test_a_forgery_beside_the_real_message_is_refused_and_kept_from_the_sensor_test():

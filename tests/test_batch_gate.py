@@ -14,7 +14,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fleettrack.core.admission import outvoted
+from fleettrack.core.admission import outvoted, tied
 from fleettrack.core.follower import FusionConfig
 from fleettrack.core.types import FaultKind, Verdict, VerdictState
 from fleettrack.evaluation.batch import run_batch
@@ -135,18 +135,34 @@ def test_the_gate_in_the_engine_equals_the_core_where_a_bias_goes_unisolated() -
     sc = gated(scenario("gaps-bias", 70.0), 1e-6)
     check_gate_against_reference(sc, runs=2)
     # over more runs, the vote goes against the biased follower alone
-    world = generate(gated(load_scenario(SCENARIO_DIR / "gaps-bias.toml"), 1e-6), 40, 1)
+    ungated = generate(load_scenario(SCENARIO_DIR / "gaps-bias.toml"), 40, 1)
+    world = gated_world(ungated, 1e-6)
     calls: list[np.ndarray] = []
+    gates: list[BatchGate] = []
     orig = BatchGate.check
 
     def check(self: BatchGate, stage: int, cx: np.ndarray, cP: np.ndarray,
               vote: bool = False) -> None:
         orig(self, stage, cx, cP, vote)
         calls.append(self.outvoted.copy())
+        gates[:] = [self]
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(BatchGate, "check", check)
-        run_batch(world)
+        on = run_batch(world)
     votes = np.array(calls)
     assert votes[:, :, 1].any()  # UAV-2, outvoted by both neighbours, refused no one
     assert not votes[:, :, [0, 2, 3, 4, 5, 6, 7]].any()  # the others never were
+    # the ties (UAV-2 and its ring neighbours, one doubted and one agreeing) refused
+    # from fusion only: the sensor test read every message, and isolated the bias in
+    # every run exactly when the ungated fleet did
+    gate = gates[0]
+    assert gate.refused[:, 1].sum() > 0 and gate.kept[:, 1].sum() > 0
+    np.testing.assert_array_equal(on.sensor, run_batch(ungated).sensor)
+
+
+@pytest.mark.parametrize(("against", "agree", "out"), [
+    (0, 0, False), (0, 2, False), (1, 1, True), (1, 2, False), (2, 1, False), (2, 2, True),
+    (3, 3, True), (1, 0, False)])
+def test_a_tie_is_as_many_doubted_as_agree(against, agree, out) -> None:
+    assert tied(against, agree) is out

@@ -154,9 +154,10 @@ def inconsistent(msg: Message, own_t_s: float, own_x: FloatArray, own_P: FloatAr
 def tied(against: int, agree: int) -> bool:
     """Whether a round's vote (`outvoted`) is a tie: as many neighbours doubted as agree,
     at least one of each. The follower cannot tell whose estimate is wrong: it refuses the
-    doubted messages' contribution to its estimate, but keeps them as its sensor test's
-    evidence (a first-round message's observation, a final as the neighbour's prior), so
-    a bias of its own not yet isolated is not hidden from the test that would isolate it."""
+    doubted messages' contribution to its estimate, but its sensor test still reads them
+    (a first-round message's observation), so a bias of its own not yet isolated is not
+    hidden from the test that would isolate it. (A final stays refused: the forger's
+    finals, aimed at the next step, would otherwise become the neighbour's last.)"""
     return against > 0 and against == agree
 
 
@@ -186,7 +187,7 @@ class NeighbourAdmission:
         self._doubted: dict[int, dict[int, tuple[Message, str]]] = {}
         self._doubt_t_s = -1.0
         self.outvoted = False
-        self.tied = False  # a vote of the step was a tie (`tied`), and none went against it
+        self.tied = False  # the last round's vote was a tie (`tied`), the follower not outvoted
 
     def admit(self, msg: Message, t_step_s: float, started: bool = True) -> bool:
         """True if `msg` may be fused; else it is counted against its sender. Before the
@@ -220,15 +221,15 @@ class NeighbourAdmission:
               in_force: Collection[int]) -> tuple[list[Message], list[Message], int]:
         """The vote of the round `rnd` on its doubted messages, against those it took
         (`got`): the messages let through (the follower outvoted, `outvoted`, now or
-        earlier in the step), those refused but kept as the sensor test's evidence (a tie,
-        `tied`, now or earlier in the step) and how many were refused (each counted
-        against its sender)."""
+        earlier in the step), those refused but still the sensor test's evidence (this
+        round's vote a tie, `tied`) and how many were refused (each counted against its
+        sender)."""
         stage = rnd.stage
         doubted = self._doubted.pop(stage, {}) if rnd.t_s == self._doubt_t_s else {}
         against = sum(1 for j in doubted if j in in_force and j not in got)
         agree = sum(1 for j in got if j in in_force)
         self.outvoted = outvoted(against, agree) or (self.outvoted and stage > 0)
-        self.tied = not self.outvoted and (tied(against, agree) or (self.tied and stage > 0))
+        self.tied = not self.outvoted and tied(against, agree)
         if self.outvoted:
             return [m for m, _ in doubted.values()], [], 0
         for j, (_, reason) in doubted.items():

@@ -375,28 +375,19 @@ class Follower:
             if reason is not None and not self.admission.outvoted:
                 self.admission.refuse(j, f.t_s, reason)
                 self.counters.messages_inconsistent += 1
-                if self.admission.tied:  # a tie: still the sensor test's evidence
-                    self._keep_final(estimate)
                 return
         self.counters.messages_in += 1
         self.cn[j].heard(estimate.t_s)
-        if self._keep_final(estimate):
+        if isinstance(estimate, Estimate) and estimate.is_final:  # (a Contribution never is)
+            prev = self.neighbour_finals.get(j)
+            if prev is None or estimate.t_s > prev.t_s:
+                self.neighbour_finals[j] = estimate
             return
         rnd = self._round
         if rnd is None or abs(estimate.t_s - rnd.t_s) > TIME_EPS_S or estimate.stage < rnd.stage:
             self.counters.messages_stale += 1
             return
         rnd.inbox.setdefault(estimate.stage, {})[j] = estimate
-
-    def _keep_final(self, estimate: Message) -> bool:
-        """Keep a neighbour's final estimate as its latest (the sensor tests' prior); False
-        if `estimate` is no final."""
-        if not (isinstance(estimate, Estimate) and estimate.is_final):  # (nor a Contribution)
-            return False
-        prev = self.neighbour_finals.get(estimate.uav)
-        if prev is None or estimate.t_s > prev.t_s:
-            self.neighbour_finals[estimate.uav] = estimate
-        return True
 
     def expected(self) -> tuple[int, ...]:
         """Neighbours whose message for the current round is worth waiting for."""

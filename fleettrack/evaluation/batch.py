@@ -155,11 +155,10 @@ def run_batch(world: World, record: bool = False,
         if radio is not None:  # the finals: a byte more where a fault flag is up
             flagged = isolated | out_loc[k] | out_cn[k].any(axis=0)
             radio.gate(rounds, np.where(flagged, radio.final_bytes, radio.final_bytes - 1))
-        kept = None
         if gate is not None:  # the finals through the gate
-            kept = gate.finals(x, P)
+            gate.finals(x, P)
 
-        heard.receive(t, link, rounds, nbr, np.stack(x + P), kept)
+        heard.receive(t, link, rounds, nbr, np.stack(x + P))
 
         score_step(out, k, x, P, z, truths[k][:, :, None], delivered)
         out_sensor[k] = isolated
@@ -254,12 +253,10 @@ class _Gate:
         self.gate.check(0, lx[0], lP[0] * self.N if var_n else lP[0], vote=True)
         return self.gate.evidence
 
-    def finals(self, x: al.Vec, P: al.Sym) -> np.ndarray:
-        """The step's finals (stage `rounds`) through the gate; the refused ones still kept
-        as the neighbours' last (`BatchGate.evidence`)."""
+    def finals(self, x: al.Vec, P: al.Sym) -> None:
+        """The step's finals (stage `rounds`) through the gate."""
         self.gate.own(x, P)
         self.gate.check(self.rounds, x[0], P[0])
-        return self.gate.evidence
 
 
 class _Heard:
@@ -286,11 +283,10 @@ class _Heard:
             out_cn &= slot_ok[:, None, :]
 
     def receive(self, t: float, link: np.ndarray, rounds: int, nbr: al.Gather,
-                final: np.ndarray, kept: np.ndarray | None = None) -> None:
-        """Who heard whom this step (any stage), and the finals received (and `kept`, the
-        finals the gate refused but keeps as the sensor tests' evidence)."""
+                final: np.ndarray) -> None:
+        """Who heard whom this step (any stage), and the finals received."""
         self.last = np.where(link.any(axis=0), t, self.last)  # (D, R, N)
-        fin = link[rounds] if kept is None else link[rounds] | kept
+        fin = link[rounds]
         receive_finals(nbr, final, fin, self.nb)
         self.nb_t = np.where(fin, t, self.nb_t)
         self.nb_has |= fin

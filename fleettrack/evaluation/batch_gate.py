@@ -7,9 +7,9 @@ against the sum of the two covariances, over the gate's threshold) is doubted; u
 vote of a round of the step went against the follower (`admission.outvoted`: it doubted
 more of the neighbours it heard than not), a doubted message is refused as a lost
 link is (not fused, not heard for the CN timeout, not kept as the neighbour's final) and
-its sender is flagged at the follower's next step; after a tie (`admission.tied`) it is
-still the sensor test's evidence (`evidence`: a first-round message's link as the test
-reads it, a final kept as the neighbour's last), cleared once `CLEAR_AFTER_S` passed
+its sender is flagged at the follower's next step; refused by a tie (`admission.tied`), a
+round's message is still the sensor test's evidence (`evidence`: the first round's links
+as the test reads them), cleared once `CLEAR_AFTER_S` passed
 without a refusal (`NeighbourAdmission.verdicts`). The follower asks only while its own
 estimate is trusted: its sensor not isolated, its track not lost.
 
@@ -56,10 +56,10 @@ class BatchGate:
         self.refused = np.zeros((R, N), dtype=np.int64)  # messages refused per receiver
         self.trusted = np.ones((R, N), dtype=bool)
         self.outvoted = np.zeros((R, N), dtype=bool)  # this step's vote (`admission.outvoted`)
-        self.tied = np.zeros((R, N), dtype=bool)  # and its ties (`admission.tied`)
-        # refused after a tie, the sensor test's evidence still: (D, R, N) of the last check
+        self.tied = np.zeros((R, N), dtype=bool)  # the last round's tie (`admission.tied`)
+        # refused by a tie, the sensor test's evidence still: (D, R, N) of the last check
         self.evidence = np.zeros((D, R, N), dtype=bool)
-        self.kept = np.zeros((R, N), dtype=np.int64)  # such messages per receiver
+        self.kept = np.zeros((R, N), dtype=np.int64)  # messages refused by a tie per receiver
         self._own: tuple[np.ndarray, np.ndarray] | None = None
         self._link = np.empty(0, dtype=bool)
         self._linkf = np.empty(0)
@@ -100,8 +100,9 @@ class BatchGate:
             against = np.sum(doubts, axis=0)
             agree = np.sum([link[side] & ~doubt for side, doubt in enumerate(doubts)], axis=0)
             self.outvoted = (against > agree) | (self.outvoted & (stage > 0))
-            tie = (against > 0) & (against == agree)
-            self.tied = ~self.outvoted & (tie | (self.tied & (stage > 0)))
+            self.tied = ~self.outvoted & (against > 0) & (against == agree)
+        else:
+            self.tied[...] = False
         self.evidence[...] = False
         for side, doubt in enumerate(doubts):
             bad = doubt & ~self.outvoted
