@@ -270,7 +270,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", choices=("all", "unsigned", "gate"), default="all",
                    help="the pairs of runs flown: all (default), those without signing, or "
                    "the gated pair only")
+    p.add_argument("--offset", type=float, default=OFFSET_M, metavar="M",
+                   help="how far from the truth the forgeries are (default %(default)g m)")
     a = p.parse_args(argv)
+    if not 0.0 < a.offset <= 1000.0:
+        p.error(f"--offset must be in (0, 1000] m, got {a.offset:g}")
     if not 0.0 <= a.gate_alpha <= 0.5:
         p.error(f"--gate-alpha must be in [0, 0.5], got {a.gate_alpha:g}")
     if a.only == "gate" and not a.gate_alpha:
@@ -302,6 +306,7 @@ def main(argv: list[str] | None = None) -> int:
             if attack:
                 kw = {"wrong_key": os.urandom(32), "replays": replays} if signed else {}
                 kw.update(forge)
+                kw["offset_m"] = a.offset
             t0 = time.monotonic()
             codes, sent = fly_attacked(spec, kw)
             results[name] = {"rmse": rmse_per_uav(out, score_from), "verdicts": verdicts(out),

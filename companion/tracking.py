@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from companion import clock as clk
-from fleettrack.core.admission import OneObservationPerInstant, consistent_with
+from fleettrack.core.admission import OneObservationPerInstant, innovation2
 from fleettrack.core.follower import Follower
 from fleettrack.core.kalman import predict_state
 from fleettrack.core.limits import ahead_max_s
@@ -382,14 +382,15 @@ class Tracking:
                         if isinstance(o, Observation)])
 
     def _settle(self, t_s: float, f: Follower) -> list[tuple[Observation, float | None]]:
-        """The contested instants due by `t_s`, settled against the follower's prediction:
-        the copy consistent with it when exactly one is (`observation_contests_kept`), else
-        none (`observation_contests_none`, `observation_contests_several`)."""
+        """The contested instants due by `t_s`, settled against the follower's prediction
+        (`OneObservationPerInstant.settle`): the one copy it explains, when it rules out the
+        others (`observation_contests_kept`), else none (`observation_contests_none`, no
+        copy fits; `observation_contests_several`, it cannot tell them apart)."""
         out: list[tuple[Observation, float | None]] = []
         x, P, t_x, model = f.filter.x, f.filter.P, f.filter.t_s, f.config.model
         for source, t in self.instants.unsettled(t_s):
             copy, case = self.instants.settle(
-                t, functools.partial(consistent_with, model, x, P, t_x, t), source)
+                t, functools.partial(innovation2, model, x, P, t_x, t), source)
             self.counters[f"observation_contests_{case}"] += 1
             if copy is not None:
                 out.append((Observation(t, copy[0], copy[1]), None))

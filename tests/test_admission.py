@@ -645,7 +645,7 @@ def test_a_forgery_beside_the_real_message_is_refused_and_kept_from_the_sensor_t
 
 
 def test_a_contested_instant_is_settled_by_the_prediction():
-    from fleettrack.core.admission import OneObservationPerInstant, consistent_with
+    from fleettrack.core.admission import OneObservationPerInstant, innovation2
     from fleettrack.core.models import ConstantVelocity
 
     model = ConstantVelocity(0.01)
@@ -653,15 +653,18 @@ def test_a_contested_instant_is_settled_by_the_prediction():
     var = (9.0, 9.0)
 
     def fits(t_s: float):
-        return lambda c: consistent_with(model, x, P, 1.0, t_s, c)
+        return lambda c: innovation2(model, x, P, 1.0, t_s, c)
 
-    assert fits(1.1)(((0.1, 0.0), var))  # where the prediction puts it
-    assert not fits(1.1)(((10.1, 0.0), var))  # 10 m off, 3.3 sigma: inconsistent
+    assert fits(1.1)(((0.1, 0.0), var)) < 1e-6  # where the prediction puts it
+    assert 10.0 < fits(1.1)(((10.1, 0.0), var)) < 11.0  # 10 m off, 3.3 sigma
     g = OneObservationPerInstant()
-    contests = [(1.1, [(10.1, 0.0), (0.1, 0.0), (10.1, 0.0)], "kept", (0.1, 0.0)),  # real last
-                (1.2, [(0.2, 0.0), (10.2, 0.0), (10.2, 5.0)], "kept", (0.2, 0.0)),  # real first
+    contests = [(1.1, [(20.1, 0.0), (0.1, 0.0), (20.1, 0.0)], "kept", (0.1, 0.0)),  # real last
+                (1.2, [(0.2, 0.0), (20.2, 0.0), (20.2, 5.0)], "kept", (0.2, 0.0)),  # real first
                 (1.3, [(10.3, 0.0), (-10.0, 0.0)], "none", None),
-                (1.4, [(0.4, 0.0), (1.4, 0.0)], "several", None)]
+                (1.4, [(0.4, 0.0), (1.4, 0.0)], "several", None),
+                # 10 m off is beyond the keep quantile but not beyond the refute one: the
+                # prediction cannot rule the forgery out, the instant is refused
+                (1.5, [(0.5, 0.0), (10.5, 0.0)], "several", None)]
     for t_s, copies, _, _ in contests:
         taken = [g.take(t_s, z, var) for z in copies]
         assert taken[0] and not any(taken[1:])  # the first, until contested
@@ -672,4 +675,4 @@ def test_a_contested_instant_is_settled_by_the_prediction():
         assert how == case and copy == (None if kept is None else (kept, var))
     assert not g.unsettled(2.0)
     assert not g.take(1.1, (0.1, 0.0), var)  # settled: a later copy is refused
-    assert g.take(1.5, (0.5, 0.0), var) and not g.unsettled(2.0)  # no contest: no settling
+    assert g.take(1.6, (0.6, 0.0), var) and not g.unsettled(2.0)  # no contest: no settling

@@ -269,9 +269,9 @@ def test_a_forged_beacon_of_the_own_sensor_refuses_its_instant(tmp_path) -> None
 @pytest.mark.io
 def test_a_contested_instant_keeps_the_one_copy_its_prediction_explains(tmp_path) -> None:
     """A follower whose estimate has converged settles a contest of its sensor's instant
-    against its prediction: a forgery 10 m off (3.3 sigma) is inconsistent with it and the
-    real copy is used, whichever came first; a forgery 1 m off is consistent too, and the
-    instant is refused whole. Each settlement is counted."""
+    against its prediction: a forgery 20 m off (6.7 sigma) is ruled out and the real copy
+    is used, whichever came first; a forgery 10 m off (3.3 sigma) or 1 m off is not, and
+    the instant is refused whole. Each settlement is counted."""
     node = _node(tmp_path, uav=1)
     home = Home(node.sc.home.lat_deg, node.sc.home.lon_deg, node.sc.home.alt_m)
     sensor = mc.Codec(1, ids.SENSOR_COMPONENT)
@@ -291,18 +291,18 @@ def test_a_contested_instant_keeps_the_one_copy_its_prediction_explains(tmp_path
     assert used == 40
     for k in range(41, 47):
         t = k * dt
-        pair = [ft(t, 11.0), ft(t, 1.0)]
-        _feed(node, [*(pair if k % 2 else pair[::-1]), ft(t, 11.0), tick(t)])
+        pair = [ft(t, 21.0), ft(t, 1.0)]
+        _feed(node, [*(pair if k % 2 else pair[::-1]), ft(t, 21.0), tick(t)])
     assert node.counters["observation_contests_kept"] == 6
     assert node.follower.counters.observations_used == used + 6
     assert abs(node.follower.final.x[0] - 1.0) < 0.5  # the real copy, not the forged one
-    t = 47 * dt
-    _feed(node, [ft(t, 1.0), ft(t, 2.0), tick(t)])  # both consistent: refused whole
-    assert node.counters["observation_contests_several"] == 1
+    for k, east in ((47, 2.0), (48, 11.0)):  # not ruled out: refused whole
+        _feed(node, [ft(k * dt, 1.0), ft(k * dt, east), tick(k * dt)])
+    assert node.counters["observation_contests_several"] == 2
     assert node.follower.counters.observations_used == used + 6
-    _feed(node, [ft(t + dt, 1.0), tick(t + dt)])
+    _feed(node, [ft(49 * dt, 1.0), tick(49 * dt)])
     assert node.follower.counters.observations_used == used + 7
-    assert node.counters["observations_conflicting"] == 6 * 3 + 2
+    assert node.counters["observations_conflicting"] == 6 * 3 + 2 * 2
 
 
 @pytest.mark.io

@@ -30,8 +30,8 @@ before their own came).
 A sensor's own observations are held to one rule (`OneObservationPerInstant`, which the
 companion applies): one instant, one observation. An instant with two different ones
 from one source is contested: the copy consistent with the follower's prediction is kept
-when exactly one is (`settle`, `consistent_with`); when none or several are, the instant
-is refused whole.
+when it alone is and every other is far from it (`settle`, `innovation2`); otherwise the
+instant is refused whole.
 """
 
 from __future__ import annotations
@@ -262,13 +262,21 @@ class NeighbourAdmission:
         return out
 
 
-CONTEST_ALPHA = 0.01
-"""A contested instant's copies are each held to the follower's prediction at the
-chi-square 1 - CONTEST_ALPHA quantile (2 degrees of freedom). Only a contest asks, and a
-sensor never contests itself: the real copy fails it once in 1/CONTEST_ALPHA contests."""
+CONTEST_KEEP_ALPHA = 0.01
+"""A contested instant's copy is kept only if its innovation against the follower's
+prediction is within the chi-square 1 - CONTEST_KEEP_ALPHA quantile (2 degrees of
+freedom: the real copy fails it once in 100 contests)..."""
 
-CONTEST_THRESHOLD = -2.0 * float(np.log(CONTEST_ALPHA))
-"""That quantile (for 2 degrees of freedom it is -2 ln alpha)."""
+CONTEST_REFUTE_ALPHA = 1e-6
+"""... and every other copy's is beyond the 1 - CONTEST_REFUTE_ALPHA quantile. Between the
+two the prediction cannot tell the copies apart: a forgery a few sigma off would be kept
+whenever the estimate had drifted a little towards it, and each forgery kept drifts it
+further (a forger who also sends estimates then carries the fleet off)."""
+
+
+def chi2_2dof(alpha: float) -> float:
+    """The chi-square 1 - alpha quantile for 2 degrees of freedom: -2 ln alpha."""
+    return -2.0 * float(np.log(alpha))
 
 Copy = tuple[tuple[float, float], tuple[float, float]]
 """An observation's (position, variance per axis)."""
@@ -278,11 +286,11 @@ Settlement = Literal["kept", "none", "several"]
 several (the instant refused whole)."""
 
 
-def consistent_with(model: MotionModel, x: FloatArray, P: FloatArray, t_x_s: float,
-                    t_s: float, copy: Copy, threshold: float = CONTEST_THRESHOLD) -> bool:
-    """Whether the observation `copy` of instant `t_s` can be of the target the estimate
-    (x, P) at `t_x_s` predicts: its innovation's chi-square statistic (against the predicted
-    position's covariance plus the observation's variance) is within `threshold`."""
+def innovation2(model: MotionModel, x: FloatArray, P: FloatArray, t_x_s: float,
+                t_s: float, copy: Copy) -> float:
+    """The chi-square statistic of the observation `copy` of instant `t_s` against the
+    position the estimate (x, P) at `t_x_s` predicts (the predicted position's covariance
+    plus the observation's variance); inf if that has no inverse."""
     if t_s > t_x_s:
         x, P = predict_state(model, x, P, t_s - t_x_s)
     (z0, z1), (v0, v1) = copy
@@ -290,9 +298,9 @@ def consistent_with(model: MotionModel, x: FloatArray, P: FloatArray, t_x_s: flo
     d = np.array([z0, z1]) - H @ x
     S = H @ P @ H.T + np.diag([v0, v1])
     try:
-        return float(d @ np.linalg.solve(S, d)) <= threshold
+        return float(d @ np.linalg.solve(S, d))
     except np.linalg.LinAlgError:
-        return False
+        return float("inf")
 
 
 class OneObservationPerInstant:
@@ -300,9 +308,10 @@ class OneObservationPerInstant:
     the same time cannot both be true, and the one that came first need not be the real
     one (a forger on the sensor's ids, in an unsigned fleet, sends many per step). Such an
     instant is contested: no copy of it is used as it comes (`take` is False), and at the
-    step the follower settles it (`settle`) against its prediction: the one copy consistent
-    with it is kept; when none or several are, the instant is refused whole and the
-    follower goes without (its LOC detector flags a sensor that keeps being contested).
+    step the follower settles it (`settle`) against its prediction: a copy is kept when it
+    alone is consistent with it and every other is far from it (`CONTEST_KEEP_ALPHA`,
+    `CONTEST_REFUTE_ALPHA`); otherwise the instant is refused whole and the follower goes
+    without (its LOC detector flags a sensor that keeps being contested).
     A repeat of the same observation is no
     conflict. Instants are kept per `source` (the sensor, a target's own position stream)
     and by the wire's millisecond, at most `MAX_COPIES` distinct copies each (a contest
@@ -339,15 +348,20 @@ class OneObservationPerInstant:
         self._contested[key] = [seen, copy]
         return False
 
-    def settle(self, t_s: float, consistent: Callable[[Copy], bool],
+    def settle(self, t_s: float, statistic: Callable[[Copy], float],
                source: str = "sensor") -> tuple[Copy | None, Settlement]:
-        """Settle the contested instant `t_s` of `source` (`unsettled`): the copy to use,
-        the one `consistent` with the follower's prediction when exactly one is, else None
-        (the instant refused); and which case it was. Once settled, an instant stays so:
-        a copy that comes later is refused (`take`)."""
+        """Settle the contested instant `t_s` of `source` (`unsettled`) by each copy's
+        `statistic` against the follower's prediction (`innovation2`): the copy to use, if
+        one is within the keep quantile and every other beyond the refute quantile, else
+        None (the instant refused); and which case it was ("none": no copy within the keep
+        quantile; "several": another within the refute one). Once settled, an instant stays
+        so: a copy that comes later is refused (`take`)."""
         key = self._key(t_s, source)
-        fit = [c for c in self._contested.get(key, ()) if consistent(c)]
-        case: Settlement = "kept" if len(fit) == 1 else "none" if not fit else "several"
+        stats = [(statistic(c), c) for c in self._contested.get(key, ())]
+        fit = [c for s, c in stats if s <= chi2_2dof(CONTEST_KEEP_ALPHA)]
+        near = [c for s, c in stats if s <= chi2_2dof(CONTEST_REFUTE_ALPHA)]
+        case: Settlement = ("kept" if len(fit) == 1 and len(near) == 1
+                            else "none" if not fit else "several")
         chosen = fit[0] if case == "kept" else None
         self._settled[key] = chosen
         return chosen, case
