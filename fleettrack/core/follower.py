@@ -417,10 +417,7 @@ class Follower:
             for m in through:
                 self.cn[m.uav].heard(m.t_s)
                 got.setdefault(m.uav, m)
-            if kept:
-                seen = dict(got)
-                for m in kept:
-                    seen.setdefault(m.uav, m)
+            seen = {**{m.uav: m for m in kept}, **got} if kept else got
         neighbours = [got[j] for j in self._neighbours if j in got and j in self._in_force]
         self.counters.messages_wrong_step += sum(
             abs(m.t_s - rnd.t_s) > TIME_EPS_S for m in neighbours)
