@@ -676,3 +676,13 @@ def test_a_contested_instant_is_settled_by_the_prediction():
     assert not g.unsettled(2.0)
     assert not g.take(1.1, (0.1, 0.0), var)  # settled: a later copy is refused
     assert g.take(1.6, (0.6, 0.0), var) and not g.unsettled(2.0)  # no contest: no settling
+
+
+def test_an_instant_with_too_many_copies_is_refused_whole():
+    from fleettrack.core.admission import OneObservationPerInstant
+
+    g = OneObservationPerInstant()
+    var = (9.0, 9.0)
+    for i in range(OneObservationPerInstant.MAX_COPIES + 3):
+        g.take(1.0, (float(i), 0.0), var)
+    assert g.settle(1.0, lambda c: 0.0 if c[0] == (0.0, 0.0) else 100.0) == (None, "several")

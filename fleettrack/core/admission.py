@@ -311,11 +311,11 @@ class OneObservationPerInstant:
     step the follower settles it (`settle`) against its prediction: a copy is kept when it
     alone is consistent with it and every other is far from it (`CONTEST_KEEP_ALPHA`,
     `CONTEST_REFUTE_ALPHA`); otherwise the instant is refused whole and the follower goes
-    without (its LOC detector flags a sensor that keeps being contested).
-    A repeat of the same observation is no
-    conflict. Instants are kept per `source` (the sensor, a target's own position stream)
-    and by the wire's millisecond, at most `MAX_COPIES` distinct copies each (a contest
-    beyond them is settled on those); `forget` drops those long past."""
+    without (its LOC detector flags a sensor that keeps being contested). A repeat of the
+    same observation is no conflict. Instants are kept per `source` (the sensor, a
+    target's own position stream) and by the wire's millisecond, at most `MAX_COPIES`
+    distinct copies each (an instant with more is refused whole: the real copy may be
+    among those not kept); `forget` drops those long past."""
 
     MAX_COPIES = 8
 
@@ -335,9 +335,9 @@ class OneObservationPerInstant:
         copy = (z_m, var_m2)
         copies = self._contested.get(key)
         if copies is not None:
-            if (key not in self._settled and copy not in copies
-                    and len(copies) < self.MAX_COPIES):
+            if key not in self._settled and copy not in copies:
                 copies.append(copy)
+                del copies[self.MAX_COPIES + 1:]  # one more than kept: too many
             return False
         seen = self._seen.get(key)
         if seen is None:
@@ -357,7 +357,11 @@ class OneObservationPerInstant:
         quantile; "several": another within the refute one). Once settled, an instant stays
         so: a copy that comes later is refused (`take`)."""
         key = self._key(t_s, source)
-        stats = [(statistic(c), c) for c in self._contested.get(key, ())]
+        copies = self._contested.get(key, [])
+        if len(copies) > self.MAX_COPIES:
+            self._settled[key] = None
+            return None, "several"
+        stats = [(statistic(c), c) for c in copies]
         fit = [c for s, c in stats if s <= chi2_2dof(CONTEST_KEEP_ALPHA)]
         near = [c for s, c in stats if s <= chi2_2dof(CONTEST_REFUTE_ALPHA)]
         case: Settlement = ("kept" if len(fit) == 1 and len(near) == 1
