@@ -148,8 +148,10 @@ def _fly(world: World, forge: Forge | None, cut_from_s: float | None = None) -> 
 
 @pytest.fixture(scope="module")
 def world() -> World:
+    """nominal.toml's fleet, without the consistency gate (`gated_world` has it)."""
     sc = shortened(load_scenario(ROOT / "scenarios" / "nominal.toml"), 30.0)
-    sc = dataclasses.replace(sc, score_from_s=FORGE_FROM_S)
+    sc = dataclasses.replace(sc, score_from_s=FORGE_FROM_S, fdi=dataclasses.replace(
+        sc.fdi, neighbour_gate_alpha=0.0))
     return generate(sc, runs=1, seed=7)
 
 

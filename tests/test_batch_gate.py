@@ -118,7 +118,7 @@ def test_tight_gate_in_the_engine_equals_the_core_and_leaves_honest_runs_alone()
 
 
 def test_the_gate_off_flags_nothing() -> None:
-    world = generate(scenario("paper", 10.0), 1, SEED)
+    world = generate(gated(scenario("paper", 10.0), 0.0), 1, SEED)
     assert run_batch(world).gated is None
 
 
