@@ -73,9 +73,7 @@ class FusionConfig:
         if self.rule not in FUSION_RULES:
             raise ValueError(f"fusion rule must be one of {', '.join(FUSION_RULES)}, "
                              f"got {self.rule!r}")
-        if self.lags and self.rule != "lagsum":
-            raise ValueError(f"fusion.lags: only fusion.rule \"lagsum\" takes lags "
-                             f"(rule is {self.rule!r})")
+        rules.check_lags(FUSION_RULES[self.rule], self.lags)
         if not 0 <= self.lags <= 254:
             raise ValueError(f"fusion.lags must be 0..254 (0: the graph's largest delay), "
                              f"got {self.lags}")
@@ -114,7 +112,7 @@ class FollowerConfig:
             try:
                 self.fusion.kind.check(self.fusion.iterations, True)
             except ValueError as exc:
-                raise ValueError(f"the {self.fdi.sensor_test!r} sensor test: {exc}") from None
+                raise ValueError(f"sensor test {self.fdi.sensor_test!r} {exc}") from None
 
     @property
     def prior_weight(self) -> float:
@@ -409,18 +407,20 @@ class Follower:
         if rnd is None:
             raise RuntimeError("advance outside a step")
         got = rnd.inbox.pop(rnd.stage, {})
+        seen = got  # what the sensor test reads: a tie's refusals too (`admission.tied`)
         if self._gate is not None:  # the gate's doubts on this round, put to its vote
-            through, refused = self.admission.judge(rnd, got, self._in_force)
+            through, kept, refused = self.admission.judge(rnd, got, self._in_force)
             self.counters.messages_inconsistent += refused
             self.counters.messages_in += len(through)
             for m in through:
                 self.cn[m.uav].heard(m.t_s)
                 got.setdefault(m.uav, m)
+            seen = {**{m.uav: m for m in kept}, **got} if kept else got
         neighbours = [got[j] for j in self._neighbours if j in got and j in self._in_force]
         self.counters.messages_wrong_step += sum(
             abs(m.t_s - rnd.t_s) > TIME_EPS_S for m in neighbours)
         if rnd.stage == 0 and not self.sensor_test.needs_predictions:
-            self._round_sensor_test(got)
+            self._round_sensor_test(seen)
         rnd.state = self.rule.combine(self, rnd.state, rnd.stage, neighbours)
         rnd.stage += 1
         if rnd.stage < self._rounds:

@@ -21,13 +21,15 @@ allows (`evaluation.bound`), and a step it knows wholly is wholly known by the t
 leaves the window. A lost message delays a run (the next message's run is longer), it
 does not lose it, within the window.
 
-The message holds 12 numbers and two lengths per window step: (D + 1) entries, where
-`relay` sends up to N (D + 1) observations. D grows with the ring's diameter (N / 2k hops),
-so the message is not of a constant size: docs/lagsum.md says why no message of a size
-independent of D can give the bound when the target has process noise. `fusion.lags = L`
-caps the window at L steps (a message of at most L + 1 entries at any N): a step then
-leaves the window known from the followers whose delay is at most L, and the estimate is
-the optimum over those observations.
+The message holds two lengths and three sums per window step (two on the ring, where the
+sender's own observation is folded into its runs' sums: `LagSumMessage.folded`): (D + 1)
+entries, where `relay` sends up to N (D + 1) observations. D grows with the ring's
+diameter (N / 2k hops), so the message is not of a constant size: docs/lagsum.md says
+why no message of a size independent of D can give the bound when the target has process
+noise. `fusion.lags = L` caps the window at L steps (a message of at most L + 1 entries at
+any N): a step then leaves the window known from the followers whose delay is at most L,
+and the estimate is the optimum over those observations (L = 9 keeps a ring of 64 within
+half a percent of the bound).
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ import numpy as np
 
 from fleettrack.core.kalman import step_matrices
 from fleettrack.core.models import AdaptiveCV
-from fleettrack.core.rules import RuleHost
+from fleettrack.core.rules import Pairing, RuleHost
 from fleettrack.core.types import FloatArray
 from fleettrack.rules.relay.core import max_delay, step_index, update_with
 
@@ -58,7 +60,9 @@ def add(*parts: Info) -> Info:
 class LagSumMessage:
     """A round message: per window step `first + e`, the sender's own observation
     (`own[e]`, ZERO: none) and its longest run on each side (`runs[e][side]`: length,
-    sum)."""
+    sum). `folded`: each run's sum holds the sender's own observation too, and `own` is
+    ZERO (the ring, k = 1, where a receiver only ever adds the two: a sum fewer on the
+    wire)."""
 
     uav: int
     t_s: float
@@ -66,6 +70,7 @@ class LagSumMessage:
     first: int
     own: tuple[Info, ...]
     runs: tuple[tuple[tuple[int, Info], tuple[int, Info]], ...]
+    folded: bool = False
 
     @property
     def is_final(self) -> bool:
@@ -74,9 +79,9 @@ class LagSumMessage:
 
     @property
     def floats(self) -> int:
-        """Numbers on the wire: the first step, and per step the own sum, two lengths and
-        two run sums."""
-        return 1 + 14 * len(self.own)
+        """Numbers on the wire: the first step, and per step two lengths, the own sum
+        (unless folded) and two run sums."""
+        return 1 + (10 if self.folded else 14) * len(self.own)
 
     def numbers(self) -> list[float]:
         """Every sum's numbers (for the admission check)."""
@@ -177,6 +182,7 @@ def update_info(x: FloatArray, P: FloatArray, info: Info) -> tuple[FloatArray, F
 class LagSum:
     name = "lagsum"
     flies_live = True  # FLEET_LAGSUM carries a LagSumMessage, in parts (`rules.lagsum.wire`)
+    takes_lags = True  # `fusion.lags` caps its window
 
     def __init__(self) -> None:
         self._layout: dict[tuple[int, int, int, int], tuple[RingLayout, int]] = {}
@@ -199,8 +205,16 @@ class LagSum:
         if not 1 <= iterations <= 20:
             raise ValueError(f"lagsum rounds (fusion.iterations) must be 1..20, got {iterations}")
         if sensor_test_needs_rounds:
-            raise ValueError("fusion rule 'lagsum' sends observation sums, not consensus "
-                             "contributions: use sensor_test = \"prediction\"")
+            raise ValueError("reads the first-round messages as consensus contributions, and "
+                             "fusion.rule \"lagsum\" sends observations; use sensor_test = "
+                             "\"prediction\"")
+
+    def check_pairing(self, pairing: Pairing) -> None:
+        """Its runs are runs of followers round a ring."""
+        if pairing.topology not in ("ring", "ring-k", "complete"):
+            raise ValueError(f"fusion.rule \"lagsum\" sums runs of followers round a ring: "
+                             f"fleet.topology must be ring, ring-k or complete, got "
+                             f"{pairing.topology!r} (use fusion.rule \"relay\")")
 
     def prior_weight(self, n: int) -> float:
         return 1.0
@@ -290,6 +304,7 @@ class LagSum:
 
     def message(self, host: RuleHost, state: LagSumState, t_s: float, stage: int
                 ) -> LagSumMessage:
+        fold = self.layout(host)[0].k == 1  # a ring neighbour extends by own + run only
         first = state.anchor_step + 1
         own: list[Info] = []
         runs: list[tuple[tuple[int, Info], tuple[int, Info]]] = []
@@ -299,14 +314,16 @@ class LagSum:
                 own.append(ZERO)
                 runs.append(((0, ZERO), (0, ZERO)))
                 continue
-            own.append(sk.own)
+            own.append(ZERO if fold else sk.own)
             longest = []
             for side in (RIGHT, LEFT):
                 r = sk.runs[side]
                 c = max(r) if r else 0
-                longest.append((c, r[c] if c else ZERO))
+                total = r[c] if c else ZERO
+                longest.append((c, add(sk.own, total) if fold else total))
             runs.append((longest[0], longest[1]))
-        return LagSumMessage(host.config.uav, t_s, stage, first, tuple(own), tuple(runs))
+        return LagSumMessage(host.config.uav, t_s, stage, first, tuple(own), tuple(runs),
+                             fold)
 
     def final(self, host: RuleHost, state: LagSumState) -> tuple[FloatArray, FloatArray]:
         ring, _ = self.layout(host)
