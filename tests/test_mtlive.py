@@ -34,7 +34,8 @@ def _scenario(tmp_path: Path, uavs: int = 4, duration_s: float = 12.0, extra: st
     text = (ROOT / "scenarios" / "williams15.toml").read_text()
     text = text.replace("uavs = 8", f"uavs = {uavs}").replace(
         "duration_s = 81.0", f"duration_s = {duration_s}").replace(
-        'name = "williams15"', 'name = "mtlive"') + extra
+        'name = "williams15"', 'name = "mtlive"').replace(
+        'rule = "relay"', 'rule = "icf"') + extra  # the live fleet fuses tracks
     path = tmp_path / "mtlive.toml"
     path.write_text(text)
     return path

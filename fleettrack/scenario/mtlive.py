@@ -28,8 +28,9 @@ def check_targets_live(scenario: Scenario) -> None:
     """ScenarioError unless the fleet processes can fly this `[targets]` scenario."""
     rule = scenario.fusion.rule
     if rule not in TRACK_RULES:
-        raise ScenarioError(f"fusion.rule: {rule!r} does not fuse tracks; a scenario with a "
-                            f"targets section flies {' or '.join(map(repr, TRACK_RULES))}")
+        raise ScenarioError(f"fusion.rule: {rule!r} does not fuse tracks, and the live fleet "
+                            f"does (montecarlo runs {rule!r}); to fly a targets section live "
+                            f"set rule to {' or '.join(map(repr, TRACK_RULES))}")
     if scenario.sensor.relative:
         raise ScenarioError("sensor: a scenario with a targets section reports positions "
                             "(FLEET_DETECTIONS); leave the bearing sensor out")
