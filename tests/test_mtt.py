@@ -261,7 +261,7 @@ def test_each_follower_may_have_its_own_p_d_and_it_flies_live() -> None:
     seen = np.array([[sum(row[i].shape[0] for row in run) for i in range(8)]
                      for run in world.z]).sum(axis=0) / (4 * int(world.truth.present.sum()))
     assert np.allclose(seen, p, atol=0.04) and world.scan(0, 0, 7).p_detect == 0.2
-    check_live(sc)  # the live side: tests/test_mtlive.py
+    check_live(replace(sc, fusion=replace(sc.fusion, rule="icf")))  # tests/test_mtlive.py
 
 
 def test_a_step_of_many_scans_misses_a_track_that_few_of_them_hit() -> None:
