@@ -148,8 +148,10 @@ def _fly(world: World, forge: Forge | None, cut_from_s: float | None = None) -> 
 
 @pytest.fixture(scope="module")
 def world() -> World:
+    """nominal.toml's fleet, without the consistency gate (`gated_world` has it)."""
     sc = shortened(load_scenario(ROOT / "scenarios" / "nominal.toml"), 30.0)
-    sc = dataclasses.replace(sc, score_from_s=FORGE_FROM_S)
+    sc = dataclasses.replace(sc, score_from_s=FORGE_FROM_S, fdi=dataclasses.replace(
+        sc.fdi, neighbour_gate_alpha=0.0))
     return generate(sc, runs=1, seed=7)
 
 
@@ -549,7 +551,7 @@ def test_one_observation_per_instant_refuses_a_contested_instant_whole():
     assert not g.contested(0.1) and g.take(0.1, (5.0, 5.0), var) and g.contested(0.2)
 
 
-def _gated_ring(rng: np.random.Generator) -> list:
+def _gated_ring(rng: np.random.Generator, sensor_test: str = "prediction") -> list:
     """Three followers on a ring with the gate on (CI, one round), ten honest steps in:
     each follower's next step begun, its neighbours' first-round messages returned."""
     from fleettrack.core.fdi import FdiConfig
@@ -558,7 +560,7 @@ def _gated_ring(rng: np.random.Generator) -> list:
     from tests.conftest import Scene, observe
 
     fusion = FusionConfig(rule="ci", iterations=1)
-    fdi = FdiConfig(neighbour_gate_alpha=1e-6)
+    fdi = FdiConfig(neighbour_gate_alpha=1e-6, sensor_test=sensor_test)
     x0, P0 = np.array([0.0, 0.0, 8.0, 6.0]), np.diag([100.0, 100.0, 9.0, 9.0])
     scene = Scene([Follower(FollowerConfig(uav=i, n=3, model=ConstantVelocity(0.01), dt_s=0.1,
                                            fusion=fusion, fdi=fdi), x0, P0, 0.0)
@@ -601,3 +603,88 @@ def test_a_follower_that_disagrees_with_most_of_its_neighbours_refuses_no_one():
     assert not any(f1.admission.rejected.values())
     f1.receive(dataclasses.replace(_far(m2), stage=FINAL_STAGE))
     assert f1.counters.messages_inconsistent == 0  # nor its neighbours' finals that step
+
+
+def test_a_tie_refuses_from_fusion_but_keeps_the_sensor_tests_evidence():
+    """One neighbour doubted, one agreeing: the doubted first-round message is refused
+    (counted, its sender flagged, not fused) but the neighbour observation test still
+    reads the observation it carries; the doubted final is refused and not kept."""
+    _, m2, m3, scene = _gated_ring(np.random.default_rng(29), "neighbours")
+    f1 = scene.followers[0]
+    before = f1.neighbour_finals[2]
+    f1.receive(_far(m2))
+    f1.receive(m3)
+    f1.advance()
+    assert f1.admission.tied and not f1.admission.outvoted
+    assert f1.counters.messages_inconsistent == 1 and f1.admission.rejected[2] == 1
+    seen = f1._round_obs  # the neighbours' observations the sensor test read
+    assert [o is not None for o in seen] == [True, True]
+    # refused from fusion: the estimate did not move 50 m towards the doubted one
+    assert f1.final is not None and abs(f1.final.x[0] - m3.x[0]) < 5.0
+    final = dataclasses.replace(_far(m2), stage=FINAL_STAGE)
+    f1.receive(final)
+    assert f1.counters.messages_inconsistent == 2 and f1.admission.rejected[2] == 2
+    assert f1.neighbour_finals[2] is before  # a forger's final never becomes the last
+
+
+def test_a_forgery_beside_the_real_message_is_refused_and_kept_from_the_sensor_test():
+    """A second message in a neighbour's name, inconsistent, beside the real ones of both
+    neighbours: no tie (none doubted of those heard, two agree), so the forgery is refused
+    and its final is not kept either."""
+    _, m2, m3, scene = _gated_ring(np.random.default_rng(29))
+    f1 = scene.followers[0]
+    before = f1.neighbour_finals[2]
+    f1.receive(_far(m2))
+    f1.receive(m2)
+    f1.receive(m3)
+    assert f1.round_complete()
+    f1.advance()
+    assert not f1.admission.tied and not f1.admission.outvoted
+    assert f1.counters.messages_inconsistent == 1
+    f1.receive(dataclasses.replace(_far(m2), stage=FINAL_STAGE))
+    assert f1.counters.messages_inconsistent == 2
+    assert f1.neighbour_finals[2] is before
+
+
+def test_a_contested_instant_is_settled_by_the_prediction():
+    from fleettrack.core.admission import OneObservationPerInstant, innovation2
+    from fleettrack.core.models import ConstantVelocity
+
+    model = ConstantVelocity(0.01)
+    x, P = np.array([0.0, 0.0, 1.0, 0.0]), np.diag([0.5, 0.5, 0.1, 0.1])
+    var = (9.0, 9.0)
+
+    def fits(t_s: float):
+        return lambda c: innovation2(model, x, P, 1.0, t_s, c)
+
+    assert fits(1.1)(((0.1, 0.0), var)) < 1e-6  # where the prediction puts it
+    assert 10.0 < fits(1.1)(((10.1, 0.0), var)) < 11.0  # 10 m off, 3.3 sigma
+    g = OneObservationPerInstant()
+    contests = [(1.1, [(20.1, 0.0), (0.1, 0.0), (20.1, 0.0)], "kept", (0.1, 0.0)),  # real last
+                (1.2, [(0.2, 0.0), (20.2, 0.0), (20.2, 5.0)], "kept", (0.2, 0.0)),  # real first
+                (1.3, [(10.3, 0.0), (-10.0, 0.0)], "none", None),
+                (1.4, [(0.4, 0.0), (1.4, 0.0)], "several", None),
+                # 10 m off is beyond the keep quantile but not beyond the refute one: the
+                # prediction cannot rule the forgery out, the instant is refused
+                (1.5, [(0.5, 0.0), (10.5, 0.0)], "several", None)]
+    for t_s, copies, _, _ in contests:
+        taken = [g.take(t_s, z, var) for z in copies]
+        assert taken[0] and not any(taken[1:])  # the first, until contested
+        assert g.contested(t_s)
+    assert [t for _, t in g.unsettled(1.3)] == [1.1, 1.2, 1.3]
+    for t_s, _, case, kept in contests:
+        copy, how = g.settle(t_s, fits(t_s))
+        assert how == case and copy == (None if kept is None else (kept, var))
+    assert not g.unsettled(2.0)
+    assert not g.take(1.1, (0.1, 0.0), var)  # settled: a later copy is refused
+    assert g.take(1.6, (0.6, 0.0), var) and not g.unsettled(2.0)  # no contest: no settling
+
+
+def test_an_instant_with_too_many_copies_is_refused_whole():
+    from fleettrack.core.admission import OneObservationPerInstant
+
+    g = OneObservationPerInstant()
+    var = (9.0, 9.0)
+    for i in range(OneObservationPerInstant.MAX_COPIES + 3):
+        g.take(1.0, (float(i), 0.0), var)
+    assert g.settle(1.0, lambda c: 0.0 if c[0] == (0.0, 0.0) else 100.0) == (None, "several")

@@ -214,8 +214,10 @@ def test_monte_carlo_scores_local_central_and_a_rule() -> None:
         def __init__(self, scenario, trackers) -> None:  # type: ignore[no-untyped-def]
             self.trackers = trackers
 
-        def step(self, t_s: float):  # type: ignore[no-untyped-def]
+        def step(self, t_s: float, scans):  # type: ignore[no-untyped-def]
             calls.append(t_s)
+            for tr, scan in zip(self.trackers, scans, strict=True):
+                tr.step([scan])
             return [t.tracks() for t in self.trackers]
 
     out = mtt.simulate(sc, 2, 1, rule=Own)
@@ -259,7 +261,7 @@ def test_each_follower_may_have_its_own_p_d_and_it_flies_live() -> None:
     seen = np.array([[sum(row[i].shape[0] for row in run) for i in range(8)]
                      for run in world.z]).sum(axis=0) / (4 * int(world.truth.present.sum()))
     assert np.allclose(seen, p, atol=0.04) and world.scan(0, 0, 7).p_detect == 0.2
-    check_live(sc)  # the live side: tests/test_mtlive.py
+    check_live(replace(sc, fusion=replace(sc.fusion, rule="icf")))  # tests/test_mtlive.py
 
 
 def test_a_step_of_many_scans_misses_a_track_that_few_of_them_hit() -> None:

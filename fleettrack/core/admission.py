@@ -21,18 +21,23 @@ its sensor not isolated, its track not lost. Its doubts are put to a vote (`outv
 when it disagrees with more of the neighbours it heard in a round than agree with it,
 the suspect is its own estimate (a bias not yet isolated) and it refuses no one for the
 rest of the step, its neighbours' finals included; otherwise the messages it doubts are
-refused and their senders flagged as above. A doubted message does not complete a round
-(a forger in every neighbour's name would outvote the follower before their own came).
+refused and their senders flagged as above. On a tie (`tied`: as many doubted as agree)
+they are refused from fusion only: the sensor test still reads them, so a bias of the
+follower's own is not hidden from the test that would isolate it. A doubted message
+does not complete a round (a forger in every neighbour's name would outvote the follower
+before their own came).
 
 A sensor's own observations are held to one rule (`OneObservationPerInstant`, which the
-companion applies): one instant, one observation; an instant with two different ones
-from one source is refused whole.
+companion applies): one instant, one observation. An instant with two different ones
+from one source is contested: the copy consistent with the follower's prediction is kept
+when it alone is and every other is far from it (`settle`, `innovation2`); otherwise the
+instant is refused whole.
 """
 
 from __future__ import annotations
 
-from collections.abc import Collection, Iterable, Mapping
-from typing import Protocol
+from collections.abc import Callable, Collection, Iterable, Mapping
+from typing import Literal, Protocol
 
 import numpy as np
 
@@ -146,6 +151,16 @@ def inconsistent(msg: Message, own_t_s: float, own_x: FloatArray, own_P: FloatAr
     return None
 
 
+def tied(against: int, agree: int) -> bool:
+    """Whether a round's vote (`outvoted`) is a tie: as many neighbours doubted as agree,
+    at least one of each. The follower cannot tell whose estimate is wrong: it refuses the
+    doubted messages' contribution to its estimate, but its sensor test still reads them
+    (a first-round message's observation), so a bias of its own not yet isolated is not
+    hidden from the test that would isolate it. (A final stays refused: the forger's
+    finals, aimed at the next step, would otherwise become the neighbour's last.)"""
+    return against > 0 and against == agree
+
+
 def outvoted(against: int, agree: int) -> bool:
     """Whether a follower whose estimate is inconsistent with `against` of the neighbours
     heard in a round, and consistent with `agree`, is the suspect itself: it disagrees
@@ -172,6 +187,7 @@ class NeighbourAdmission:
         self._doubted: dict[int, dict[int, tuple[Message, str]]] = {}
         self._doubt_t_s = -1.0
         self.outvoted = False
+        self.tied = False  # the last round's vote was a tie (`tied`), the follower not outvoted
 
     def admit(self, msg: Message, t_step_s: float, started: bool = True) -> bool:
         """True if `msg` may be fused; else it is counted against its sender. Before the
@@ -202,20 +218,24 @@ class NeighbourAdmission:
         return True
 
     def judge(self, rnd: RoundLike, got: Mapping[int, Message],
-              in_force: Collection[int]) -> tuple[list[Message], int]:
+              in_force: Collection[int]) -> tuple[list[Message], list[Message], int]:
         """The vote of the round `rnd` on its doubted messages, against those it took
         (`got`): the messages let through (the follower outvoted, `outvoted`, now or
-        earlier in the step) and how many were refused (each counted against its sender)."""
+        earlier in the step), those refused but still the sensor test's evidence (this
+        round's vote a tie, `tied`) and how many were refused (each counted against its
+        sender)."""
         stage = rnd.stage
         doubted = self._doubted.pop(stage, {}) if rnd.t_s == self._doubt_t_s else {}
         against = sum(1 for j in doubted if j in in_force and j not in got)
         agree = sum(1 for j in got if j in in_force)
         self.outvoted = outvoted(against, agree) or (self.outvoted and stage > 0)
+        self.tied = not self.outvoted and tied(against, agree)
         if self.outvoted:
-            return [m for m, _ in doubted.values()], 0
+            return [m for m, _ in doubted.values()], [], 0
         for j, (_, reason) in doubted.items():
             self.refuse(j, self._doubt_t_s, reason)
-        return [], len(doubted)
+        kept = [m for m, _ in doubted.values()] if self.tied else []
+        return [], kept, len(doubted)
 
     def refuse(self, j: int, t_step_s: float, reason: str) -> None:
         """Count a refused message against its sender `j`, who is flagged at the next step."""
@@ -242,19 +262,67 @@ class NeighbourAdmission:
         return out
 
 
+CONTEST_KEEP_ALPHA = 0.01
+"""A contested instant's copy is kept only if its innovation against the follower's
+prediction is within the chi-square 1 - CONTEST_KEEP_ALPHA quantile (2 degrees of
+freedom: the real copy fails it once in 100 contests)..."""
+
+CONTEST_REFUTE_ALPHA = 1e-6
+"""... and every other copy's is beyond the 1 - CONTEST_REFUTE_ALPHA quantile. Between the
+two the prediction cannot tell the copies apart: a forgery a few sigma off would be kept
+whenever the estimate had drifted a little towards it, and each forgery kept drifts it
+further (a forger who also sends estimates then carries the fleet off)."""
+
+
+def chi2_2dof(alpha: float) -> float:
+    """The chi-square 1 - alpha quantile for 2 degrees of freedom: -2 ln alpha."""
+    return -2.0 * float(np.log(alpha))
+
+Copy = tuple[tuple[float, float], tuple[float, float]]
+"""An observation's (position, variance per axis)."""
+
+Settlement = Literal["kept", "none", "several"]
+"""How a contest was settled: one copy consistent with the prediction and kept, or none or
+several (the instant refused whole)."""
+
+
+def innovation2(model: MotionModel, x: FloatArray, P: FloatArray, t_x_s: float,
+                t_s: float, copy: Copy) -> float:
+    """The chi-square statistic of the observation `copy` of instant `t_s` against the
+    position the estimate (x, P) at `t_x_s` predicts (the predicted position's covariance
+    plus the observation's variance); inf if that has no inverse."""
+    if t_s > t_x_s:
+        x, P = predict_state(model, x, P, t_s - t_x_s)
+    (z0, z1), (v0, v1) = copy
+    H = position_H(model.order)
+    d = np.array([z0, z1]) - H @ x
+    S = H @ P @ H.T + np.diag([v0, v1])
+    try:
+        return float(d @ np.linalg.solve(S, d))
+    except np.linalg.LinAlgError:
+        return float("inf")
+
+
 class OneObservationPerInstant:
     """A sensor says one thing about one instant: two different observations stamped with
     the same time cannot both be true, and the one that came first need not be the real
     one (a forger on the sensor's ids, in an unsigned fleet, sends many per step). Such an
-    instant is refused whole: every observation of it, before and after, is dropped, so the
-    follower goes without one (its LOC detector flags a sensor that keeps being contested).
-    A repeat of the same observation is no conflict. Instants are kept per `source` (the
-    sensor, a target's own position stream) and by the wire's millisecond; `forget` drops
-    those long past."""
+    instant is contested: no copy of it is used as it comes (`take` is False), and at the
+    step the follower settles it (`settle`) against its prediction: a copy is kept when it
+    alone is consistent with it and every other is far from it (`CONTEST_KEEP_ALPHA`,
+    `CONTEST_REFUTE_ALPHA`); otherwise the instant is refused whole and the follower goes
+    without (its LOC detector flags a sensor that keeps being contested). A repeat of the
+    same observation is no conflict. Instants are kept per `source` (the sensor, a
+    target's own position stream) and by the wire's millisecond, at most `MAX_COPIES`
+    distinct copies each (an instant with more is refused whole: the real copy may be
+    among those not kept); `forget` drops those long past."""
+
+    MAX_COPIES = 8
 
     def __init__(self) -> None:
-        self._seen: dict[tuple[str, int], tuple[tuple[float, float], tuple[float, float]]] = {}
-        self._contested: set[tuple[str, int]] = set()
+        self._seen: dict[tuple[str, int], Copy] = {}
+        self._contested: dict[tuple[str, int], list[Copy]] = {}
+        self._settled: dict[tuple[str, int], Copy | None] = {}
 
     @staticmethod
     def _key(t_s: float, source: str) -> tuple[str, int]:
@@ -264,16 +332,49 @@ class OneObservationPerInstant:
              source: str = "sensor") -> bool:
         """True if this observation may be used: the first of its instant, or a repeat."""
         key = self._key(t_s, source)
-        if key in self._contested:
+        copy = (z_m, var_m2)
+        copies = self._contested.get(key)
+        if copies is not None:
+            if key not in self._settled and copy not in copies:
+                copies.append(copy)
+                del copies[self.MAX_COPIES + 1:]  # one more than kept: too many
             return False
         seen = self._seen.get(key)
         if seen is None:
-            self._seen[key] = (z_m, var_m2)
+            self._seen[key] = copy
             return True
-        if seen == (z_m, var_m2):
+        if seen == copy:
             return True
-        self._contested.add(key)
+        self._contested[key] = [seen, copy]
         return False
+
+    def settle(self, t_s: float, statistic: Callable[[Copy], float],
+               source: str = "sensor") -> tuple[Copy | None, Settlement]:
+        """Settle the contested instant `t_s` of `source` (`unsettled`) by each copy's
+        `statistic` against the follower's prediction (`innovation2`): the copy to use, if
+        one is within the keep quantile and every other beyond the refute quantile, else
+        None (the instant refused); and which case it was ("none": no copy within the keep
+        quantile; "several": another within the refute one). Once settled, an instant stays
+        so: a copy that comes later is refused (`take`)."""
+        key = self._key(t_s, source)
+        copies = self._contested.get(key, [])
+        if len(copies) > self.MAX_COPIES:
+            self._settled[key] = None
+            return None, "several"
+        stats = [(statistic(c), c) for c in copies]
+        fit = [c for s, c in stats if s <= chi2_2dof(CONTEST_KEEP_ALPHA)]
+        near = [c for s, c in stats if s <= chi2_2dof(CONTEST_REFUTE_ALPHA)]
+        case: Settlement = ("kept" if len(fit) == 1 and len(near) == 1
+                            else "none" if not fit else "several")
+        chosen = fit[0] if case == "kept" else None
+        self._settled[key] = chosen
+        return chosen, case
+
+    def unsettled(self, t_s: float) -> list[tuple[str, float]]:
+        """The contested instants up to `t_s` not yet settled: (source, time), by time."""
+        edge = round(t_s * 1000.0)
+        return sorted(((src, ms / 1000.0) for src, ms in self._contested
+                       if ms <= edge and (src, ms) not in self._settled), key=lambda s: s[1])
 
     def contested(self, t_s: float, source: str = "sensor") -> bool:
         """Whether the instant `t_s` of `source` has had two different observations."""
@@ -283,4 +384,5 @@ class OneObservationPerInstant:
         """Drop the instants before `before_s` (their steps are over)."""
         edge = round(before_s * 1000.0)
         self._seen = {k: v for k, v in self._seen.items() if k[1] >= edge}
-        self._contested = {k for k in self._contested if k[1] >= edge}
+        self._contested = {k: v for k, v in self._contested.items() if k[1] >= edge}
+        self._settled = {k: v for k, v in self._settled.items() if k[1] >= edge}

@@ -407,18 +407,20 @@ class Follower:
         if rnd is None:
             raise RuntimeError("advance outside a step")
         got = rnd.inbox.pop(rnd.stage, {})
+        seen = got  # what the sensor test reads: a tie's refusals too (`admission.tied`)
         if self._gate is not None:  # the gate's doubts on this round, put to its vote
-            through, refused = self.admission.judge(rnd, got, self._in_force)
+            through, kept, refused = self.admission.judge(rnd, got, self._in_force)
             self.counters.messages_inconsistent += refused
             self.counters.messages_in += len(through)
             for m in through:
                 self.cn[m.uav].heard(m.t_s)
                 got.setdefault(m.uav, m)
+            seen = {**{m.uav: m for m in kept}, **got} if kept else got
         neighbours = [got[j] for j in self._neighbours if j in got and j in self._in_force]
         self.counters.messages_wrong_step += sum(
             abs(m.t_s - rnd.t_s) > TIME_EPS_S for m in neighbours)
         if rnd.stage == 0 and not self.sensor_test.needs_predictions:
-            self._round_sensor_test(got)
+            self._round_sensor_test(seen)
         rnd.state = self.rule.combine(self, rnd.state, rnd.stage, neighbours)
         rnd.stage += 1
         if rnd.stage < self._rounds:

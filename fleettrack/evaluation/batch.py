@@ -241,14 +241,17 @@ class _Gate:
             self.nbr.calls = 0
 
     def first_round(self, isolated: np.ndarray, lost: np.ndarray, use: np.ndarray,
-                    x: al.Vec, P: al.Sym, z: np.ndarray) -> None:
-        """The step's first-round messages through the gate, before anyone reads them."""
+                    x: al.Vec, P: al.Sym, z: np.ndarray) -> np.ndarray | None:
+        """The step's first-round messages through the gate, before anyone reads them; the
+        refused ones the sensor test still reads (`BatchGate.evidence`), if any."""
         self.gate.trust(isolated, lost)
-        if self.claim is not None:
-            var_n = self.claim == "var_n"
-            lx, lP = own_posterior(self.ops, x, P, z, use, self.var_n if var_n else self.var)
-            self.gate.own(lx, lP)
-            self.gate.check(0, lx[0], lP[0] * self.N if var_n else lP[0], vote=True)
+        if self.claim is None:
+            return None
+        var_n = self.claim == "var_n"
+        lx, lP = own_posterior(self.ops, x, P, z, use, self.var_n if var_n else self.var)
+        self.gate.own(lx, lP)
+        self.gate.check(0, lx[0], lP[0] * self.N if var_n else lP[0], vote=True)
+        return self.gate.evidence
 
     def finals(self, x: al.Vec, P: al.Sym) -> None:
         """The step's finals (stage `rounds`) through the gate."""
