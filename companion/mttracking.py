@@ -36,7 +36,7 @@ from fleettrack.core.types import FaultKind, Verdict, VerdictState
 from fleettrack.mavlink import tracks_wire
 from fleettrack.mavlink.codec import RelayAssembler
 from fleettrack.scenario import Scenario
-from fleettrack.scenario.mtlive import fused_tracker
+from fleettrack.scenario.mtlive import RELAY_RULE, fused_tracker
 from fleettrack.scenario.mtworld import region_area_m2
 
 log = logging.getLogger(__name__)
@@ -73,9 +73,8 @@ class MultiTracking:
         self.clock = clk.TickClock()
         self.counters: collections.Counter[str] = (
             collections.Counter() if counters is None else counters)
-        self.node = fused_tracker(scenario, uav)
+        self._build_fusion()
         self.rounds = scenario.fusion.iterations
-        self.neighbours = tuple(self.node.fusion.weight_of)
         self.density = spec.clutter_rate / region_area_m2(spec)
         self.anchor = self._new_anchor()
         self.lockstep = True
@@ -91,6 +90,11 @@ class MultiTracking:
         self._timer_key: tuple[float, int] | None = None
         self.published: tuple[Track, ...] = ()
         self._out: list[Output | Parts] = []
+
+    def _build_fusion(self) -> None:
+        """The pure protocol this follower runs, and its neighbours in the graph's order."""
+        self.node = fused_tracker(self.sc, self.uav)
+        self.neighbours = tuple(self.node.fusion.weight_of)
 
     def _new_anchor(self) -> Follower:
         cfg = self.sc.follower_config(self.uav)
@@ -276,5 +280,11 @@ class MultiTracking:
 
 
 def tracking_of(scenario: Scenario) -> type[Tracking] | type[MultiTracking]:
-    """The companion's protocol for `scenario`: many targets, or the one target."""
-    return Tracking if scenario.targets is None else MultiTracking
+    """The companion's protocol for `scenario`: many targets (their tracks fused, or
+    their scans relayed: fusion.rule "relay"), or the one target."""
+    if scenario.targets is None:
+        return Tracking
+    if scenario.fusion.rule == RELAY_RULE:
+        from companion.mtrelay import RelayTracking  # it builds on this module
+        return RelayTracking
+    return MultiTracking

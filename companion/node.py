@@ -341,7 +341,7 @@ class CompanionNode:
         estimates = False
         for msg in msgs:
             name, src, comp = msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent()
-            if name in ("FLEET_ESTIMATE", "FLEET_TRACK") or name in WHOLE:
+            if name in ("FLEET_ESTIMATE", "FLEET_TRACK", "FLEET_SCAN_RELAY") or name in WHOLE:
                 if comp != ids.COMPANION_COMPONENT or msg.uav_id != src:
                     self.counters["foreign"] += 1
                     continue

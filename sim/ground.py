@@ -370,7 +370,7 @@ class Ground:
             if name == "FLEET_ESTIMATE":
                 self._act(self.hub.route(src, msg.uav_id, msg.stage, msg.time_usec, raw,
                                          self.t_s))
-            elif name in _PART_NAMES or name == "FLEET_TRACK":
+            elif name in _PART_NAMES or name in ("FLEET_TRACK", "FLEET_SCAN_RELAY"):
                 self._act(self.hub.route_part(src, msg, raw, self.t_s))
             elif name == "HEARTBEAT" and 1 <= src <= self.n:
                 if self.hub.join(src, self.t_s):

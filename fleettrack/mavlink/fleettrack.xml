@@ -283,5 +283,20 @@
       <field type="float[10]" name="cov">Upper triangle of the state covariance, row-major, as FLEET_ESTIMATE's.</field>
       <field type="float[5]" name="detection">The sender's own detection on this track in round 0 (flag DETECTION): east, north [m], R_ee, R_en, R_nn [m^2]; 0 otherwise.</field>
     </message>
+    <message id="42118" name="FLEET_SCAN_RELAY">
+      <description>One part of a follower's round message of a multi-target scenario flown by relaying scans (fusion rule "relay"): the scans the sender learned in the round before, each named by the follower whose sensor took it (origin) and its instant (scan_usec), cut into parts of 26 detections and sent back to back. A receiver (and the simulator's link hub) uses a message once all its parts of (uav_id, time_usec, stage) are in; a scan is the run of consecutive parts of one (origin, scan_usec). A message of no scan is one part with origin 0 and count 0.</description>
+      <field type="uint64_t" name="time_usec" units="us">Simulation time of the sender's step.</field>
+      <field type="uint64_t" name="scan_usec" units="us">Simulation time of this part's scan.</field>
+      <field type="uint64_t" name="isolated" display="bitmask">Followers the sender holds faulty (bit i-1: follower i), left out of every tracker.</field>
+      <field type="uint16_t" name="part">0-based index of this part in the message.</field>
+      <field type="uint16_t" name="parts">Number of parts of the message (1..65535).</field>
+      <field type="uint8_t" name="uav_id">Follower that sent the message (its MAVLink system id).</field>
+      <field type="uint8_t" name="stage">Round of this step (0..254).</field>
+      <field type="uint8_t" name="origin">Follower whose sensor took this part's scan; 0: the message holds no scan.</field>
+      <field type="uint8_t" name="count">Detections in this part (0..26): the first count entries of the arrays are used, the rest are 0.</field>
+      <field type="float" name="variance" units="m^2">Position noise variance of every detection of the scan, per axis.</field>
+      <field type="float[26]" name="east" units="m">East of each detection in the local ENU frame.</field>
+      <field type="float[26]" name="north" units="m">North of each detection in the local ENU frame.</field>
+    </message>
   </messages>
 </mavlink>

@@ -231,6 +231,22 @@ def check_track(m: Any) -> bool:
     return m.part < m.parts and m.n_entries <= 1 and (m.n_entries == 1 or m.parts == 1)
 
 
+SCANS_PER_PART = 26
+"""Detections in one FLEET_SCAN_RELAY part (its arrays' length)."""
+
+
+def check_scan_relay(m: Any) -> bool:
+    """A FLEET_SCAN_RELAY part that is coherent on its own: within its count, its used
+    detections finite and in range, its variance positive (or a part of no scan)."""
+    if not (m.part < m.parts and m.count <= SCANS_PER_PART and m.stage != FINAL_STAGE):
+        return False
+    if m.origin == 0:
+        return m.count == 0 and m.parts == 1
+    vals = [*m.east[:m.count], *m.north[:m.count]]
+    return (finite(m.variance, *vals) and m.variance > 0.0
+            and all(abs(v) <= POSITION_MAX_M for v in vals))
+
+
 VALUE_CHECKS: dict[int, Callable[[Any], bool]] = {
     dialect.MAVLINK_MSG_ID_FOLLOW_TARGET: _check_follow_target,
     dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _check_global_position_int,
@@ -242,6 +258,7 @@ VALUE_CHECKS: dict[int, Callable[[Any], bool]] = {
     dialect.MAVLINK_MSG_ID_FLEET_LAGSUM: _check_lagsum,
     dialect.MAVLINK_MSG_ID_FLEET_DETECTIONS: check_detections,
     dialect.MAVLINK_MSG_ID_FLEET_TRACK: check_track,
+    dialect.MAVLINK_MSG_ID_FLEET_SCAN_RELAY: check_scan_relay,
     dialect.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: _check_setpoint_local,
     dialect.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: _check_setpoint_global,
 }

@@ -2,7 +2,7 @@
 tracker and fusion of tracks, built as the Monte Carlo's fleet builds them.
 
 `check_targets_live` refuses, in one line, what the live fleet cannot fly with a
-`[targets]` section; `fused_tracker(scenario, uav)` is follower `uav`'s
+`[targets]` section (it fuses tracks, icf or ci, or relays scans, relay); `fused_tracker(scenario, uav)` is follower `uav`'s
 `core.multitarget.fleetnode.FusedTracker`: its tracker (ids from uav x
 `FOLLOWER_ID_SPAN`), its side of the fusion of tracks over the scenario's graph
 (Metropolis-Hastings weights, the scenario's rule, its FDI timeouts).
@@ -20,6 +20,10 @@ from fleettrack.core.multitarget.tracker import Tracker
 from fleettrack.scenario.spec import Scenario
 from fleettrack.scenario.table import ScenarioError
 
+RELAY_RULE = "relay"
+"""The rule whose followers relay their scans (`companion.mtrelay`)."""
+RELAY_MAX_UAVS = 64
+"""The followers FLEET_SCAN_RELAY's bitmask of faulty ones can name."""
 FOLLOWER_ID_SPAN = 1_000_000
 """Follower i's tracker gives ids from i * FOLLOWER_ID_SPAN (the centralized one from 0)."""
 
@@ -27,10 +31,14 @@ FOLLOWER_ID_SPAN = 1_000_000
 def check_targets_live(scenario: Scenario) -> None:
     """ScenarioError unless the fleet processes can fly this `[targets]` scenario."""
     rule = scenario.fusion.rule
-    if rule not in TRACK_RULES:
-        raise ScenarioError(f"fusion.rule: {rule!r} does not fuse tracks, and the live fleet "
-                            f"does (montecarlo runs {rule!r}); to fly a targets section live "
-                            f"set rule to {' or '.join(map(repr, TRACK_RULES))}")
+    if rule not in TRACK_RULES and rule != RELAY_RULE:
+        rules = " or ".join(map(repr, (*TRACK_RULES, RELAY_RULE)))
+        raise ScenarioError(f"fusion.rule: the live fleet flies a targets section with "
+                            f"rule {rules}, not {rule!r}")
+    if rule == RELAY_RULE and scenario.n_uavs > RELAY_MAX_UAVS:
+        raise ScenarioError(f"fleet.uavs: the relay of scans flies at most {RELAY_MAX_UAVS} "
+                            f"followers live (FLEET_SCAN_RELAY names the faulty ones in a "
+                            f"bitmask); set rule to {' or '.join(map(repr, TRACK_RULES))}")
     if scenario.sensor.relative:
         raise ScenarioError("sensor: a scenario with a targets section reports positions "
                             "(FLEET_DETECTIONS); leave the bearing sensor out")

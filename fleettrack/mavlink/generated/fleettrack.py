@@ -6443,6 +6443,7 @@ MAVLINK_MSG_ID_FLEET_LINKS = 42110
 MAVLINK_MSG_ID_FLEET_DETECTIONS = 42114
 MAVLINK_MSG_ID_FLEET_TARGET_TRUTH = 42115
 MAVLINK_MSG_ID_FLEET_TRACK = 42116
+MAVLINK_MSG_ID_FLEET_SCAN_RELAY = 42118
 MAVLINK_MSG_ID_SYS_STATUS = 1
 MAVLINK_MSG_ID_SYSTEM_TIME = 2
 MAVLINK_MSG_ID_PING = 4
@@ -7379,6 +7380,63 @@ class MAVLink_fleet_track_message(MAVLink_message):
 # Define name on the class for backwards compatibility (it is now msgname).
 # Done with setattr to hide the class variable from mypy.
 setattr(MAVLink_fleet_track_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_fleet_scan_relay_message(MAVLink_message):
+    """
+    One part of a follower's round message of a multi-target scenario
+    flown by relaying scans (fusion rule "relay"): the scans the
+    sender learned in the round before, each named by the follower
+    whose sensor took it (origin) and its instant (scan_usec), cut
+    into parts of 26 detections and sent back to back. A receiver (and
+    the simulator's link hub) uses a message once all its parts of
+    (uav_id, time_usec, stage) are in; a scan is the run of
+    consecutive parts of one (origin, scan_usec). A message of no scan
+    is one part with origin 0 and count 0.
+    """
+
+    id = MAVLINK_MSG_ID_FLEET_SCAN_RELAY
+    msgname = "FLEET_SCAN_RELAY"
+    fieldnames = ["time_usec", "scan_usec", "isolated", "part", "parts", "uav_id", "stage", "origin", "count", "variance", "east", "north"]
+    ordered_fieldnames = ["time_usec", "scan_usec", "isolated", "variance", "east", "north", "part", "parts", "uav_id", "stage", "origin", "count"]
+    fieldtypes = ["uint64_t", "uint64_t", "uint64_t", "uint16_t", "uint16_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t", "float", "float", "float"]
+    fielddisplays_by_name: Dict[str, str] = {"isolated": "bitmask"}
+    fieldenums_by_name: Dict[str, str] = {}
+    fieldunits_by_name: Dict[str, str] = {"time_usec": "us", "scan_usec": "us", "variance": "m^2", "east": "m", "north": "m"}
+    native_format = bytearray(b"<QQQfffHHBBBB")
+    orders = [0, 1, 2, 6, 7, 8, 9, 10, 11, 3, 4, 5]
+    lengths = [1, 1, 1, 1, 26, 26, 1, 1, 1, 1, 1, 1]
+    array_lengths = [0, 0, 0, 0, 26, 26, 0, 0, 0, 0, 0, 0]
+    crc_extra = 11
+    unpacker = struct.Struct("<QQQf26f26fHHBBBB")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, time_usec: int, scan_usec: int, isolated: int, part: int, parts: int, uav_id: int, stage: int, origin: int, count: int, variance: float, east: Sequence[float], north: Sequence[float]):
+        MAVLink_message.__init__(self, MAVLink_fleet_scan_relay_message.id, MAVLink_fleet_scan_relay_message.msgname)
+        self._fieldnames = MAVLink_fleet_scan_relay_message.fieldnames
+        self._instance_field = MAVLink_fleet_scan_relay_message.instance_field
+        self._instance_offset = MAVLink_fleet_scan_relay_message.instance_offset
+        self.time_usec = time_usec
+        self.scan_usec = scan_usec
+        self.isolated = isolated
+        self.part = part
+        self.parts = parts
+        self.uav_id = uav_id
+        self.stage = stage
+        self.origin = origin
+        self.count = count
+        self.variance = variance
+        self.east = east
+        self.north = north
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.scan_usec, self.isolated, self.variance, self.east[0], self.east[1], self.east[2], self.east[3], self.east[4], self.east[5], self.east[6], self.east[7], self.east[8], self.east[9], self.east[10], self.east[11], self.east[12], self.east[13], self.east[14], self.east[15], self.east[16], self.east[17], self.east[18], self.east[19], self.east[20], self.east[21], self.east[22], self.east[23], self.east[24], self.east[25], self.north[0], self.north[1], self.north[2], self.north[3], self.north[4], self.north[5], self.north[6], self.north[7], self.north[8], self.north[9], self.north[10], self.north[11], self.north[12], self.north[13], self.north[14], self.north[15], self.north[16], self.north[17], self.north[18], self.north[19], self.north[20], self.north[21], self.north[22], self.north[23], self.north[24], self.north[25], self.part, self.parts, self.uav_id, self.stage, self.origin, self.count), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_fleet_scan_relay_message, "name", mavlink_msg_deprecated_name_property())
 
 
 class MAVLink_sys_status_message(MAVLink_message):
@@ -17469,6 +17527,7 @@ mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_FLEET_DETECTIONS: MAVLink_fleet_detections_message,
     MAVLINK_MSG_ID_FLEET_TARGET_TRUTH: MAVLink_fleet_target_truth_message,
     MAVLINK_MSG_ID_FLEET_TRACK: MAVLink_fleet_track_message,
+    MAVLINK_MSG_ID_FLEET_SCAN_RELAY: MAVLink_fleet_scan_relay_message,
     MAVLINK_MSG_ID_SYS_STATUS: MAVLink_sys_status_message,
     MAVLINK_MSG_ID_SYSTEM_TIME: MAVLink_system_time_message,
     MAVLINK_MSG_ID_PING: MAVLink_ping_message,
@@ -18662,6 +18721,62 @@ class MAVLink(object):
 
         """
         self.send(self.fleet_track_encode(time_usec, part, parts, uav_id, stage, n_entries, label_uav, label_index, fleet_id, flags, since_s, weight, support, info, x, cov, detection), force_mavlink1=force_mavlink1)
+
+    def fleet_scan_relay_encode(self, time_usec: int, scan_usec: int, isolated: int, part: int, parts: int, uav_id: int, stage: int, origin: int, count: int, variance: float, east: Sequence[float], north: Sequence[float]) -> MAVLink_fleet_scan_relay_message:
+        """
+        One part of a follower's round message of a multi-target scenario
+        flown by relaying scans (fusion rule "relay"): the scans the
+        sender learned in the round before, each named by the follower
+        whose sensor took it (origin) and its instant (scan_usec), cut
+        into parts of 26 detections and sent back to back. A receiver
+        (and the simulator's link hub) uses a message once all its
+        parts of (uav_id, time_usec, stage) are in; a scan is the run
+        of consecutive parts of one (origin, scan_usec). A message of
+        no scan is one part with origin 0 and count 0.
+
+        time_usec                 : Simulation time of the sender's step. [us] (type:uint64_t)
+        scan_usec                 : Simulation time of this part's scan. [us] (type:uint64_t)
+        isolated                  : Followers the sender holds faulty (bit i-1: follower i), left out of every tracker. (type:uint64_t)
+        part                      : 0-based index of this part in the message. (type:uint16_t)
+        parts                     : Number of parts of the message (1..65535). (type:uint16_t)
+        uav_id                    : Follower that sent the message (its MAVLink system id). (type:uint8_t)
+        stage                     : Round of this step (0..254). (type:uint8_t)
+        origin                    : Follower whose sensor took this part's scan; 0: the message holds no scan. (type:uint8_t)
+        count                     : Detections in this part (0..26): the first count entries of the arrays are used, the rest are 0. (type:uint8_t)
+        variance                  : Position noise variance of every detection of the scan, per axis. [m^2] (type:float)
+        east                      : East of each detection in the local ENU frame. [m] (type:float)
+        north                     : North of each detection in the local ENU frame. [m] (type:float)
+
+        """
+        return MAVLink_fleet_scan_relay_message(time_usec, scan_usec, isolated, part, parts, uav_id, stage, origin, count, variance, east, north)
+
+    def fleet_scan_relay_send(self, time_usec: int, scan_usec: int, isolated: int, part: int, parts: int, uav_id: int, stage: int, origin: int, count: int, variance: float, east: Sequence[float], north: Sequence[float], force_mavlink1: bool = False) -> None:
+        """
+        One part of a follower's round message of a multi-target scenario
+        flown by relaying scans (fusion rule "relay"): the scans the
+        sender learned in the round before, each named by the follower
+        whose sensor took it (origin) and its instant (scan_usec), cut
+        into parts of 26 detections and sent back to back. A receiver
+        (and the simulator's link hub) uses a message once all its
+        parts of (uav_id, time_usec, stage) are in; a scan is the run
+        of consecutive parts of one (origin, scan_usec). A message of
+        no scan is one part with origin 0 and count 0.
+
+        time_usec                 : Simulation time of the sender's step. [us] (type:uint64_t)
+        scan_usec                 : Simulation time of this part's scan. [us] (type:uint64_t)
+        isolated                  : Followers the sender holds faulty (bit i-1: follower i), left out of every tracker. (type:uint64_t)
+        part                      : 0-based index of this part in the message. (type:uint16_t)
+        parts                     : Number of parts of the message (1..65535). (type:uint16_t)
+        uav_id                    : Follower that sent the message (its MAVLink system id). (type:uint8_t)
+        stage                     : Round of this step (0..254). (type:uint8_t)
+        origin                    : Follower whose sensor took this part's scan; 0: the message holds no scan. (type:uint8_t)
+        count                     : Detections in this part (0..26): the first count entries of the arrays are used, the rest are 0. (type:uint8_t)
+        variance                  : Position noise variance of every detection of the scan, per axis. [m^2] (type:float)
+        east                      : East of each detection in the local ENU frame. [m] (type:float)
+        north                     : North of each detection in the local ENU frame. [m] (type:float)
+
+        """
+        self.send(self.fleet_scan_relay_encode(time_usec, scan_usec, isolated, part, parts, uav_id, stage, origin, count, variance, east, north), force_mavlink1=force_mavlink1)
 
     def sys_status_encode(self, onboard_control_sensors_present: int, onboard_control_sensors_enabled: int, onboard_control_sensors_health: int, load: int, voltage_battery: int, current_battery: int, battery_remaining: int, drop_rate_comm: int, errors_comm: int, errors_count1: int, errors_count2: int, errors_count3: int, errors_count4: int, onboard_control_sensors_present_extended: int = 0, onboard_control_sensors_enabled_extended: int = 0, onboard_control_sensors_health_extended: int = 0) -> MAVLink_sys_status_message:
         """
