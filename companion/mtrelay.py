@@ -25,7 +25,7 @@ from companion.tracking import Alarm
 from fleettrack.core.multitarget.fleetfusion import MultiTargetFdiConfig
 from fleettrack.core.multitarget.scanrelay import ScanMessage, ScanRelayNode
 from fleettrack.core.multitarget.types import Scan
-from fleettrack.core.types import FaultKind, FloatArray, Verdict, VerdictState
+from fleettrack.core.types import FINAL_STAGE, FaultKind, FloatArray, Verdict, VerdictState
 from fleettrack.mavlink import scanrelay_wire, tracks_wire
 
 MESSAGE = "FLEET_SCAN_RELAY"
@@ -43,6 +43,7 @@ class RelayTracking(MultiTracking):
                                    spec.tracker_config(first_id=1), fdi)
         self._relay_inbox: dict[int, ScanMessage] = {}
         self._relay_early: list[ScanMessage] = []
+        self._relay_ahead: list[ScanMessage] = []
 
     def scan_of(self, origin: int, t_s: float, z: FloatArray, var: float) -> Scan:
         """A scan as the tracker takes it: its origin's detection probability."""
@@ -53,7 +54,9 @@ class RelayTracking(MultiTracking):
     def neighbour(self, msg: Any, now: float) -> bool:
         """A neighbour's FLEET_SCAN_RELAY part; True when it completed a round message."""
         if msg.get_type() != MESSAGE:
-            self.counters["foreign"] += 1
+            published = msg.get_type() == "FLEET_TRACK" and msg.stage == FINAL_STAGE
+            # a neighbour's picture (a part of it): the ground's, not ours
+            self.counters["neighbour_published_parts" if published else "foreign"] += 1
             return False
         whole = self.parts.add(msg.uav_id, msg.time_usec, msg.stage, msg.part, msg.parts, msg)
         if whole is None:
@@ -78,6 +81,11 @@ class RelayTracking(MultiTracking):
         return True
 
     def _take_scans(self, m: ScanMessage) -> None:
+        if abs(m.t_s - self.t_s) <= TIME_EPS_S and m.stage >= self.stage:
+            # a round ahead (its sender's inputs came first): held for its round
+            self.counters["held_ahead"] += 1
+            self._relay_ahead.append(m)
+            return
         if abs(m.t_s - self.t_s) > TIME_EPS_S or m.stage != self.stage - 1:
             self.counters["late_neighbour"] += 1
             self.relay.fdi.heard(m.uav, m.t_s)  # heard: the link is alive
@@ -93,7 +101,7 @@ class RelayTracking(MultiTracking):
                 self._advance()
         if t_s <= self.t_s + 1e-9:
             return
-        self.t_s, self.stage, self._relay_inbox = t_s, 1, {}
+        self.t_s, self.stage, self._relay_inbox, self._relay_ahead = t_s, 1, {}, []
         self.anchor.begin_step(t_s, None)  # the formation's centre, predicted
         own = next(((z, var) for ts, z, var in self.pending.values()
                     if abs(ts - t_s) < 1e-6), None)
@@ -121,6 +129,9 @@ class RelayTracking(MultiTracking):
         if self.stage < self.rounds:
             self.stage += 1
             self._out.append(Parts(scanrelay_wire.scan_message_msgs(m), False, self.t_s))
+            ahead, self._relay_ahead = self._relay_ahead, []
+            for a in ahead:
+                self._take_scans(a)
             return
         self.in_step = False
         tracks = self.relay.final()

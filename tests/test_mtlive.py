@@ -138,11 +138,11 @@ def test_the_scenario_picks_the_companions_protocol(tmp_path: Path) -> None:
     check_live(many)
     with pytest.raises(ValueError, match="lockstep"):
         MultiTracking(many, 1, True)
-    relay_path = tmp_path / "relay.toml"
-    relay_path.write_text(_scenario(tmp_path).read_text().replace('rule = "icf"',
-                                                                   'rule = "relay"'))
-    with pytest.raises(ScenarioError, match="fusion.rule: 'relay' does not fuse tracks"):
-        check_live(load_scenario(relay_path))
+    other_path = tmp_path / "other.toml"
+    other_path.write_text(_scenario(tmp_path).read_text().replace('rule = "icf"',
+                                                                   'rule = "lagsum"'))
+    with pytest.raises(ScenarioError, match="fusion.rule: the live fleet flies"):
+        check_live(load_scenario(other_path))
 
 
 def test_a_lockstep_round_in_process_publishes_every_step(tmp_path: Path) -> None:

@@ -4,6 +4,7 @@ the in-process `ScanRelayFleet` on the same draws."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,7 @@ from fleettrack.core.multitarget.types import Scan
 from fleettrack.evaluation.mtfleet import TrackFaults, fault_study, fleet_rule
 from fleettrack.evaluation.mtrun import load_targets_run, score_targets_run
 from fleettrack.mavlink import codec as mc
-from fleettrack.mavlink import ids, scanrelay_wire, tracks_wire
+from fleettrack.mavlink import ids, scanrelay_wire
 from fleettrack.scenario import ScenarioError, load_scenario
 from fleettrack.scenario.checks import check_live
 from fleettrack.sim.scans import TargetScans
@@ -163,7 +164,13 @@ def test_a_relay_fleet_flies_as_its_in_process_fleet(tmp_path: Path) -> None:
     live = score_targets_run(load_targets_run(out / "run.tlog"))
     assert live["steps"] == sc.steps and live["malformed_sets"] == 0
     assert all(f["steps_published"] == sc.steps for f in live["per_follower"])
-    assert sim["barrier_timeouts"] == 0 or pytest.skip("a starved machine cut a step")
     rms = fault_study(sc, 1, sc.seed, TrackFaults())["rms_gospa_per_follower"]["faulty"]
+    # a machine starved long enough for the simulator's barrier to time out cuts that
+    # step's rounds (the lockstep's guard): then only close, else the same to float32
+    cut = sim["barrier_timeouts"] + sum(
+        json.loads((out / f"uav{i}-stats.json").read_text())["counters"].get(k, 0)
+        for i in range(1, 5) for k in ("rounds_cut", "rounds_timed_out"))
     np.testing.assert_allclose([f["rms_gospa"] for f in live["per_follower"]], rms,
-                               rtol=1e-6)
+                               rtol=0.05 if cut else 1e-6)
+    stats = json.loads((out / "uav1-stats.json").read_text())["counters"]
+    assert stats["published"] == sc.steps and stats.get("scans_malformed", 0) == 0

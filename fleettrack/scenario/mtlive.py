@@ -2,7 +2,8 @@
 tracker and fusion of tracks, built as the Monte Carlo's fleet builds them.
 
 `check_targets_live` refuses, in one line, what the live fleet cannot fly with a
-`[targets]` section (it fuses tracks, icf or ci, or relays scans, relay); `fused_tracker(scenario, uav)` is follower `uav`'s
+`[targets]` section (it fuses tracks, icf or ci, or relays scans, relay);
+`fused_tracker(scenario, uav)` is follower `uav`'s
 `core.multitarget.fleetnode.FusedTracker`: its tracker (ids from uav x
 `FOLLOWER_ID_SPAN`), its side of the fusion of tracks over the scenario's graph
 (Metropolis-Hastings weights, the scenario's rule, its FDI timeouts).
