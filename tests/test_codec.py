@@ -337,6 +337,7 @@ def test_every_dialect_message_has_a_roundtrip_test() -> None:
     tested |= {"FLEET_RELAY"}  # tests/test_relay_wire.py
     tested |= {"FLEET_LAGSUM"}  # tests/test_lagsum_wire.py
     tested |= {"FLEET_DETECTIONS", "FLEET_TARGET_TRUTH", "FLEET_TRACK"}  # tests/test_mtlive.py
+    tested |= {"FLEET_SCAN_RELAY"}  # tests/test_mtrelay_live.py
     tested |= {"PROTOCOL_VERSION"}  # below
     assert set(_message_ids(DIALECT_XML).values()) == tested
 
@@ -556,7 +557,7 @@ def test_bad_input_counted_and_next_packet_decodes(case: str) -> None:
 
 def test_unknown_msgid_between_valid_packets_skipped_whole() -> None:
     rx = Codec(2, 191)
-    data = _good() + _frame_v2(42119, b"\xfd" * 20) + _frame_v2(42118, b"\x01") + _good()
+    data = _good() + _frame_v2(42999, b"\xfd" * 20) + _frame_v2(42998, b"\x01") + _good()
     assert len(rx.decode(data)) == 2
     assert rx.counters.unknown_msgid == 2 and rx.counters.dropped == 2
 
