@@ -95,9 +95,15 @@ class Flight:
     forged: int
 
 
-def _fly(world: World, forge: Forge | None, cut_from_s: float | None = None) -> Flight:
+Ahead = Callable[[int], list[tuple[int, Message]]]
+"""The forgeries (receiver, message) delivered after step k's finals, before step k + 1."""
+
+
+def _fly(world: World, forge: Forge | None, cut_from_s: float | None = None,
+         ahead: Ahead | None = None) -> Flight:
     """`run_reference`'s loop, with forged copies of UAV 4's messages (made from its real
-    ones) delivered to UAV 3 after each real one; from `cut_from_s`, the link 4 -> 3 cut."""
+    ones) delivered to UAV 3 after each real one; from `cut_from_s`, the link 4 -> 3 cut;
+    `ahead`'s forgeries delivered between steps."""
     sc = world.scenario
     N, K, run = sc.n_uavs, world.steps, 0
     x0, P0 = sc.prior()
@@ -137,6 +143,9 @@ def _fly(world: World, forge: Forge | None, cut_from_s: float | None = None) -> 
             deliver(k, stage, messages)
             messages = [f.advance() for f in followers]
         deliver(k, sc.fusion.rounds, messages)
+        for i, fake in ahead(k) if ahead is not None else ():
+            followers[i - 1].receive(fake)
+            forged += 1
         for i, m in enumerate(messages):
             assert isinstance(m, Estimate)
             xs[k, i] = m.x[:2]
@@ -688,3 +697,45 @@ def test_an_instant_with_too_many_copies_is_refused_whole():
     for i in range(OneObservationPerInstant.MAX_COPIES + 3):
         g.take(1.0, (float(i), 0.0), var)
     assert g.settle(1.0, lambda c: 0.0 if c[0] == (0.0, 0.0) else 100.0) == (None, "several")
+
+
+def _finals_ahead(world: World, ahead: int = 3, every: int = 6) -> Ahead:
+    """What the live forger (`benchmarks/bench_spoof.py`) sends between steps: finals in
+    every follower's both neighbours' names, of the truth OFFSET_M off with a small
+    covariance, stamped `ahead` steps ahead of the follower's step (aimed at the next
+    step by a clock ahead of it), only after every `every`-th step (the forger's clock
+    stalls now and then, so a forged final is still the newest one steps later, and the
+    sensor test predicts it to the follower's step)."""
+    sc = world.scenario
+    sides = [sc.graph.neighbours(i) for i in range(1, sc.n_uavs + 1)]
+
+    def forgeries(k: int) -> list[tuple[int, Message]]:
+        if world.t_s[k] < FORGE_FROM_S or k % every or k + ahead >= world.steps:
+            return []
+        x = np.array(world.truth[0, k + ahead], dtype=float)
+        x[:2] += OFFSET_M / np.sqrt(2.0)
+        P = np.eye(x.shape[0]) * 0.1
+        return [(i, Estimate(j, float(world.t_s[k + ahead]), FINAL_STAGE, x.copy(), P))
+                for i, nb in enumerate(sides, 1) for j in nb]
+
+    return forgeries
+
+
+@pytest.mark.heavy
+def test_the_gate_refuses_forged_finals_stamped_steps_ahead(gated_world, clean):
+    """The live attack on every follower: believable finals in both neighbours' names,
+    stamped a few steps ahead. The gate tests them as it tests every estimate (the own
+    estimate predicted to their time): all refused, their senders flagged, and no
+    follower's RMSE moves by more than 5 % (unrefused, they become the neighbours' last
+    finals, mislead the sensor test into isolating the follower's own sensor, and with
+    it isolated the gate no longer asks: the fleet is carried off)."""
+    flight = _fly(gated_world, None, ahead=_finals_ahead(gated_world))
+    assert flight.forged > 0
+    assert sum(f.counters.messages_inconsistent for f in flight.followers) == flight.forged
+    assert np.all(np.abs(flight.rmse / clean.rmse - 1.0) <= 0.05), (flight.rmse, clean.rmse)
+    for f in flight.followers:
+        assert all(e.t_s <= f.t_s for e in f.neighbour_finals.values())
+    flags = {v.reporter for v in flight.verdicts if v.kind is FaultKind.SENSOR
+             and v.subject != v.reporter and v.state is VerdictState.DETECTED
+             and v.t_s - FORGE_FROM_S <= 1.0}
+    assert flags == set(range(1, gated_world.scenario.n_uavs + 1))

@@ -104,11 +104,6 @@ def implausible(msg: Message) -> str | None:
                              msg.information)
 
 
-GATE_SPAN_STEPS = 2.0
-"""The consistency test compares estimates at most this many steps apart (older or newer
-ones are the time check's business)."""
-
-
 def claimed_state(msg: Message) -> tuple[FloatArray, FloatArray] | None:
     """The state and covariance a neighbour's message claims, in covariance form; None for
     a relay or lagsum message (it carries observations, not an estimate) or a singular
@@ -126,14 +121,16 @@ def claimed_state(msg: Message) -> tuple[FloatArray, FloatArray] | None:
 
 
 def inconsistent(msg: Message, own_t_s: float, own_x: FloatArray, own_P: FloatArray,
-                 model: MotionModel, dt_s: float, threshold: float) -> str | None:
+                 model: MotionModel, threshold: float) -> str | None:
     """Why `msg`'s estimate cannot be of the target the own estimate (at `own_t_s`) tracks:
     the position difference's chi-square statistic over `threshold`; else None. The older
-    of the two estimates is predicted to the other's time first."""
+    of the two estimates is predicted to the other's time first, however far apart they
+    are: every estimate the time check lets in is tested (one stamped steps ahead, left
+    untested, would become the neighbour's last final, which no real one replaces)."""
     claimed = claimed_state(msg)
-    tau = msg.t_s - own_t_s
-    if claimed is None or abs(tau) > GATE_SPAN_STEPS * dt_s:
+    if claimed is None:
         return None
+    tau = msg.t_s - own_t_s
     x_j, P_j = claimed
     if tau > 0.0:
         own_x, own_P = predict_state(model, own_x, own_P, tau)

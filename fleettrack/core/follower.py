@@ -366,8 +366,7 @@ class Follower:
         if self._gate is not None and self.counters.steps > 0 and not (
                 self.isolated or self.lost_track):
             f = self.filter
-            reason = inconsistent(estimate, f.t_s, f.x, f.P, self.config.model,
-                                  self.config.dt_s, self._gate)
+            reason = inconsistent(estimate, f.t_s, f.x, f.P, self.config.model, self._gate)
             if reason is not None and self.admission.doubt(estimate, reason, self._round):
                 return  # put to the round's vote when it is advanced
             if reason is not None and not self.admission.outvoted:
