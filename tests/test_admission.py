@@ -612,6 +612,15 @@ def test_a_follower_that_disagrees_with_most_of_its_neighbours_refuses_no_one():
     assert not any(f1.admission.rejected.values())
     f1.receive(dataclasses.replace(_far(m2), stage=FINAL_STAGE))
     assert f1.counters.messages_inconsistent == 0  # nor its neighbours' finals that step
+    before = f1.neighbour_finals[2]
+    # but a final stamped after that step is no part of the vote: refused, not kept (50 m
+    # the other way: its estimate took the two it let through)
+    x = m2.x.copy()
+    x[0] -= 50.0
+    f1.receive(dataclasses.replace(m2, x=x, P=m2.P / 10.0, stage=FINAL_STAGE,
+                                   t_s=m2.t_s + 0.2))
+    assert f1.counters.messages_inconsistent == 1 and f1.admission.rejected[2] == 1
+    assert f1.neighbour_finals[2] is before
 
 
 def test_a_tie_refuses_from_fusion_but_keeps_the_sensor_tests_evidence():

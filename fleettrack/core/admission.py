@@ -184,6 +184,7 @@ class NeighbourAdmission:
         self._doubted: dict[int, dict[int, tuple[Message, str]]] = {}
         self._doubt_t_s = -1.0
         self.outvoted = False
+        self._voted_t_s = -1.0  # the step of the last vote (`judge`)
         self.tied = False  # the last round's vote was a tie (`tied`), the follower not outvoted
 
     def admit(self, msg: Message, t_step_s: float, started: bool = True) -> bool:
@@ -226,6 +227,7 @@ class NeighbourAdmission:
         against = sum(1 for j in doubted if j in in_force and j not in got)
         agree = sum(1 for j in got if j in in_force)
         self.outvoted = outvoted(against, agree) or (self.outvoted and stage > 0)
+        self._voted_t_s = rnd.t_s
         self.tied = not self.outvoted and tied(against, agree)
         if self.outvoted:
             return [m for m, _ in doubted.values()], [], 0
@@ -233,6 +235,13 @@ class NeighbourAdmission:
             self.refuse(j, self._doubt_t_s, reason)
         kept = [m for m, _ in doubted.values()] if self.tied else []
         return [], kept, len(doubted)
+
+    def excused(self, msg: Message) -> bool:
+        """Whether a message the gate doubts, judged on its own (`doubt` False), is let
+        through: the follower was outvoted in a round of its step (`judge`) and `msg` is of
+        that step or before (its neighbours' finals of it come after the step ended). One
+        stamped after that step is no part of what the vote was about: it is refused."""
+        return self.outvoted and msg.t_s <= self._voted_t_s + TIME_EPS_S
 
     def refuse(self, j: int, t_step_s: float, reason: str) -> None:
         """Count a refused message against its sender `j`, who is flagged at the next step."""

@@ -369,7 +369,7 @@ class Follower:
             reason = inconsistent(estimate, f.t_s, f.x, f.P, self.config.model, self._gate)
             if reason is not None and self.admission.doubt(estimate, reason, self._round):
                 return  # put to the round's vote when it is advanced
-            if reason is not None and not self.admission.outvoted:
+            if reason is not None and not self.admission.excused(estimate):
                 self.admission.refuse(j, f.t_s, reason)
                 self.counters.messages_inconsistent += 1
                 return
