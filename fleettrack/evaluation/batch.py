@@ -21,10 +21,11 @@ import numpy as np
 from fleettrack.core.fdi import TIME_EPS_S, chain_pairs, quorum
 from fleettrack.core.radio import LATE, OK, QUEUE, RadioQueues
 from fleettrack.evaluation import algebra as al
+from fleettrack.evaluation.batch_encoding import through_covariance
 from fleettrack.evaluation.batch_gate import ROUND_CLAIMS, BatchGate, LaterRoundsGated
 from fleettrack.evaluation.batch_rules import BATCH_RULES, BatchContext, BatchRule, own_posterior
 from fleettrack.evaluation.batch_tests import BATCH_SENSOR_TESTS, BatchSensorTest, SensorContext
-from fleettrack.mavlink.wiresize import estimate_frame_bytes
+from fleettrack.mavlink.wiresize import estimate_bytes
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.world import World
 
@@ -154,11 +155,14 @@ def run_batch(world: World, record: bool = False,
             P = modes.inflate(P)
         if radio is not None:  # the finals: a byte more where a fault flag is up
             flagged = isolated | out_loc[k] | out_cn[k].any(axis=0)
-            radio.gate(rounds, np.where(flagged, radio.final_bytes, radio.final_bytes - 1))
+            radio.gate(rounds, np.where(flagged, radio.final_bytes,
+                                        radio.final_bytes - radio.flag_byte))
         if gate is not None:  # the finals through the gate
             gate.finals(x, P)
 
-        heard.receive(t, link, rounds, nbr, np.stack(x + P))
+        # the finals as the neighbours read them (`core.encoding`)
+        heard.receive(t, link, rounds, nbr, np.stack(sum(through_covariance(
+            ops, x, P, sc.fusion.encoding), ())))
 
         score_step(out, k, x, P, z, truths[k][:, :, None], delivered)
         out_sensor[k] = isolated
@@ -188,7 +192,8 @@ def twins(world: World, ops: al.AxisOps, prior: tuple[al.Vec, al.Sym], var: np.n
     eps = float(w_slot[0, 0])  # the one weight of a regular graph (1/3 on the ring)
     fuser = BATCH_RULES[sc.fusion.rule](
         BatchContext(ops, o, N, R, D, sc.fusion.rounds, sides, w_slot, uniform, eps, var,
-                     var / N, prior, sc.dt_s, sc.graph.hops(), nbr, sc.fusion.lags))
+                     var / N, prior, sc.dt_s, sc.graph.hops(), nbr, sc.fusion.lags,
+                     sc.fusion.encoding))
     assert out.lost is not None and out.reinit is not None
     cn_limit = sc.fdi.cn_timeout_s + TIME_EPS_S
     sensor = BATCH_SENSOR_TESTS[sc.fdi.sensor_test](
@@ -381,7 +386,9 @@ class _Radio:
         degrees = np.array([len(nb) for nb in nbl])
         self.queues = RadioQueues(sc.radio, degrees, sc.dt_s, sc.fusion.rounds, R)
         self.sides = sides
-        self.final_bytes = estimate_frame_bytes()
+        # a final: a byte more where a fault flag is up (FLEET_ESTIMATE trims a zero one)
+        self.final_bytes = estimate_bytes(sc.fusion.encoding, 2 * al.axis_ops(sc.model()).order)
+        self.flag_byte = int(sc.fusion.encoding == "float64")
         self.lost = np.zeros((R, len(nbl)))
         self._k = 0
         self._link = np.empty(0, dtype=bool)

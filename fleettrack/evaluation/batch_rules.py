@@ -17,8 +17,9 @@ from typing import Any
 
 import numpy as np
 
+from fleettrack.core.encoding import Encoding
 from fleettrack.evaluation import algebra as al
-from fleettrack.mavlink.wiresize import estimate_frame_bytes
+from fleettrack.mavlink.wiresize import estimate_bytes
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,7 @@ class BatchContext:
     hops: np.ndarray  # (N, N) the graph's hop counts
     nbr: al.Gather  # `take` along the follower axis by neighbour slot, fast on shifts
     lags: int = 0  # lagsum's window cap (`FusionConfig.lags`; 0: none)
+    encoding: Encoding = "float64"  # the estimates' numbers on the wire (`core.encoding`)
 
 
 def use_where(use: np.ndarray, ux: al.Vec, uP: al.Sym, x: al.Vec, P: al.Sym
@@ -82,9 +84,9 @@ class BatchRule:
         self.gate: Callable[[int, np.ndarray | int], None] | None = None
 
     def round_bytes(self, stage: int) -> np.ndarray | int:
-        """Bytes on the wire of each follower's round message: one FLEET_ESTIMATE (its
-        flags clear: a round message carries no fault flag)."""
-        return estimate_frame_bytes(flagged=False)
+        """Bytes on the wire of each follower's round message: one estimate message in
+        the encoding (its flags clear: a round message carries no fault flag)."""
+        return estimate_bytes(self.ctx.encoding, 2 * self.ctx.o, flagged=False)
 
     def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
              linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:

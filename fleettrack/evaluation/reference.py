@@ -17,10 +17,18 @@ from typing import Any
 
 import numpy as np
 
+from fleettrack.core.encoding import through
 from fleettrack.core.follower import Follower
 from fleettrack.core.radio import OK, RadioQueues
 from fleettrack.core.topology import formation_layout, in_force
-from fleettrack.core.types import Detection, Estimate, FloatArray, Observation, Verdict
+from fleettrack.core.types import (
+    Contribution,
+    Detection,
+    Estimate,
+    FloatArray,
+    Observation,
+    Verdict,
+)
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import ids
 from fleettrack.rules.lagsum import wire as lagsum_wire
@@ -61,11 +69,13 @@ class _Radio:
         self.queues = RadioQueues(sc.radio, degrees, sc.dt_s, sc.fusion.rounds)
         self.codecs = [mc.Codec(i, ids.COMPANION_COMPONENT) for i in range(1, sc.n_uavs + 1)]
         self.dt_s = sc.dt_s
+        self.encoding = sc.fusion.encoding
 
     def _bytes(self, c: mc.Codec, m: Any, f: Follower) -> int:
         if isinstance(m, LagSumMessage):  # its own wire module (the codec does not route it)
             return lagsum_wire.wire_bytes(m, self.dt_s)
-        return sum(map(len, c.encode_round(m, final_flags(f) if m.is_final else 0, self.dt_s)))
+        return sum(map(len, c.encode_round(m, final_flags(f) if m.is_final else 0, self.dt_s,
+                                           encoding=self.encoding)))
 
     def offer(self, k: int, stage: int, messages: list, followers: list[Follower]
               ) -> list[bool]:
@@ -114,16 +124,19 @@ def run_reference(world: World, run: int) -> RunResult:
     used = np.zeros((K, N), dtype=bool)
     verdicts: list[Verdict] = []
     rounds = sc.fusion.rounds
+    encoding = sc.fusion.encoding
     sides = [sc.graph.neighbours(i + 1) for i in range(N)]
 
     radio = _Radio(sc) if sc.radio is not None else None
 
     def deliver(k: int, stage: int, messages: list) -> None:
         aired = radio.offer(k, stage, messages, followers) if radio is not None else None
+        heard = [through(m, encoding) if isinstance(m, Estimate | Contribution) else m
+                 for m in messages]  # as the receivers read them off the wire
         for i, f in enumerate(followers):
             for side, j in enumerate(sides[i]):
                 if world.link_ok[run, k, stage, i, side] and (aired is None or aired[j - 1]):
-                    f.receive(messages[j - 1])
+                    f.receive(heard[j - 1])
 
     detector = _Detector(world, run, x0) if world.detector_noise is not None else None
     slots = sc.graph

@@ -9,6 +9,7 @@ the fields the project consumes are finite and in range; a message that fails is
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -203,10 +204,27 @@ def _check_lagsum(m: Any) -> bool:
             and m.first_lag == m.part * per)
 
 
+_PACKED_FLOATS = {1: "f", 2: "e"}  # FLEET_ESTIMATE_PACKED.encoding: float32, float16
+
+
+def _check_estimate_packed(m: Any) -> bool:
+    """A state size the wire carries, a known encoding, and finite floats (a quantized
+    message's integers always are; `mavlink.encoding.unpack` reads the numbers)."""
+    if m.dim not in (2, 4) or m.encoding not in (1, 2, 3):
+        return False
+    if m.encoding == 3:
+        return True
+    k = m.dim + m.dim * (m.dim + 1) // 2
+    head = "" if m.encoding == 1 else "bb"
+    return finite(*struct.unpack_from(f"<{head}{k}{_PACKED_FLOATS[m.encoding]}",
+                                      bytes(m.data))[len(head):])
+
+
 VALUE_CHECKS: dict[int, Callable[[Any], bool]] = {
     dialect.MAVLINK_MSG_ID_FOLLOW_TARGET: _check_follow_target,
     dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _check_global_position_int,
     dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE: _check_estimate,
+    dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE_PACKED: _check_estimate_packed,
     dialect.MAVLINK_MSG_ID_FLEET_VERDICT: _check_verdict,
     dialect.MAVLINK_MSG_ID_FLEET_TRUTH: _check_truth,
     dialect.MAVLINK_MSG_ID_FLEET_FAULT_COMMAND: _check_fault_command,

@@ -16,6 +16,8 @@ import functools
 
 import numpy as np
 
+from fleettrack.core.encoding import Encoding
+from fleettrack.mavlink import encoding as packed
 from fleettrack.mavlink import framing
 
 SIGNATURE_BYTES = framing.SIGNATURE_LEN
@@ -34,6 +36,16 @@ def estimate_frame_bytes(signed: bool = False, flagged: bool = True) -> int:
     byte shorter, as MAVLink 2 trims the zero."""
     layout = framing.LAYOUTS[framing.MSG_FLEET_ESTIMATE]
     return _FRAME + layout.size - (0 if flagged else 1) + (SIGNATURE_BYTES if signed else 0)
+
+
+def estimate_bytes(encoding: Encoding, dim: int, signed: bool = False,
+                   flagged: bool = True) -> int:
+    """One estimate message's frame in `fusion.encoding`: FLEET_ESTIMATE for "float64"
+    (`estimate_frame_bytes`), else FLEET_ESTIMATE_PACKED, whose length does not depend on
+    its flags (its data is last) but on the state's dimension."""
+    if encoding == "float64":
+        return estimate_frame_bytes(signed, flagged)
+    return packed.frame_bytes(encoding, dim, signed)
 
 
 def relay_frames_bytes(n_known: int, records: np.ndarray | int, signed: bool = False

@@ -13,6 +13,7 @@ from typing import Any, cast
 
 from fleettrack.core import limits, models
 from fleettrack.core.budget import BUDGETS, BudgetChoice
+from fleettrack.core.encoding import ENCODINGS, Encoding
 from fleettrack.core.fdi import SENSOR_TESTS, FdiConfig
 from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRuleName
 from fleettrack.core.radio import CHANNELS, SHARES, RadioSpec
@@ -376,11 +377,13 @@ def _radio(radio: Table, dt: float) -> RadioSpec:
     return spec
 
 
-def fusion_config(rule: str, iterations: int, lags: int) -> FusionConfig:
+def fusion_config(rule: str, iterations: int, lags: int, encoding: str = "float64"
+                  ) -> FusionConfig:
     """`[fusion]` as a FusionConfig; its ValueError (a key the rule does not take) as a
     ScenarioError."""
     try:
-        return FusionConfig(rule=rule, iterations=iterations, lags=lags)
+        return FusionConfig(rule=rule, iterations=iterations, lags=lags,
+                            encoding=cast(Encoding, encoding))
     except ValueError as exc:
         raise ScenarioError(str(exc)) from exc
 
@@ -427,7 +430,8 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
             jitter_ms=links.number("jitter_ms", 0.0, lo=0.0, limit="latency_ms"),
         ),
         fusion=fusion_config(rule, fus.integer("iterations", 3, lo=1, hi=20),
-                             fus.integer("lags", 0, lo=0, hi=254)),
+                             fus.integer("lags", 0, lo=0, hi=254),
+                             fus.choice("encoding", "float64", ENCODINGS)),
         fdi=_fdi(fdi, rule, sens),
         home=Home(
             lat_deg=home.number("lat_deg", 47.397742, lo=-90.0, hi=90.0),

@@ -6430,6 +6430,7 @@ MAVLINK_MSG_ID_FLEET_SYNC = 42107
 MAVLINK_MSG_ID_FLEET_RELAY = 42108
 MAVLINK_MSG_ID_FLEET_LAGSUM = 42111
 MAVLINK_MSG_ID_FLEET_LINKS = 42110
+MAVLINK_MSG_ID_FLEET_ESTIMATE_PACKED = 42116
 MAVLINK_MSG_ID_SYS_STATUS = 1
 MAVLINK_MSG_ID_SYSTEM_TIME = 2
 MAVLINK_MSG_ID_PING = 4
@@ -7207,6 +7208,64 @@ class MAVLink_fleet_links_message(MAVLink_message):
 # Define name on the class for backwards compatibility (it is now msgname).
 # Done with setattr to hide the class variable from mypy.
 setattr(MAVLink_fleet_links_message, "name", mavlink_msg_deprecated_name_property())
+
+
+class MAVLink_fleet_estimate_packed_message(MAVLink_message):
+    """
+    FLEET_ESTIMATE in fewer bytes (scenario key fusion.encoding): the
+    same estimate with its numbers packed in data, rounded; the
+    receiver inflates the covariance to cover the rounding
+    (fleettrack.core.encoding). An information-form message (flag
+    INFORMATION_FORM) carries the state x = Y^-1 y and the information
+    matrix Y; any other, x and the covariance P. Data layout (little-
+    endian, fleettrack.mavlink.encoding): encoding 1 (float32): dim
+    state entries then the dim (dim + 1) / 2 entries of the matrix's
+    upper triangle (row-major), float32. Encoding 2 (float16): the
+    state's block exponent int8, the matrix's int8, then the state
+    entries and the upper triangle as float16, each times 2^its
+    exponent. Encoding 3 (quantized): the matrix's block exponent
+    int8, the state entries as int32 in mm (mm/s) from the home point,
+    then the upper triangle as int16, each times 2^exponent. The rest
+    is zero (MAVLink 2 drops trailing zeros on the wire).
+    """
+
+    id = MAVLINK_MSG_ID_FLEET_ESTIMATE_PACKED
+    msgname = "FLEET_ESTIMATE_PACKED"
+    fieldnames = ["time_usec", "uav_id", "stage", "dim", "flags", "encoding", "data"]
+    ordered_fieldnames = ["time_usec", "uav_id", "stage", "dim", "flags", "encoding", "data"]
+    fieldtypes = ["uint64_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t", "uint8_t"]
+    fielddisplays_by_name: Dict[str, str] = {"flags": "bitmask"}
+    fieldenums_by_name: Dict[str, str] = {"flags": "FLEETTRACK_ESTIMATE_FLAGS"}
+    fieldunits_by_name: Dict[str, str] = {"time_usec": "us"}
+    native_format = bytearray(b"<QBBBBBB")
+    orders = [0, 1, 2, 3, 4, 5, 6]
+    lengths = [1, 1, 1, 1, 1, 1, 56]
+    array_lengths = [0, 0, 0, 0, 0, 0, 56]
+    crc_extra = 171
+    unpacker = struct.Struct("<QBBBBB56B")
+    instance_field = None
+    instance_offset = -1
+
+    def __init__(self, time_usec: int, uav_id: int, stage: int, dim: int, flags: int, encoding: int, data: Sequence[int]):
+        MAVLink_message.__init__(self, MAVLink_fleet_estimate_packed_message.id, MAVLink_fleet_estimate_packed_message.msgname)
+        self._fieldnames = MAVLink_fleet_estimate_packed_message.fieldnames
+        self._instance_field = MAVLink_fleet_estimate_packed_message.instance_field
+        self._instance_offset = MAVLink_fleet_estimate_packed_message.instance_offset
+        self.time_usec = time_usec
+        self.uav_id = uav_id
+        self.stage = stage
+        self.dim = dim
+        self.flags = flags
+        self.encoding = encoding
+        self.data = data
+
+    def pack(self, mav: "MAVLink", force_mavlink1: bool = False) -> bytes:
+        return self._pack(mav, self.crc_extra, self.unpacker.pack(self.time_usec, self.uav_id, self.stage, self.dim, self.flags, self.encoding, self.data[0], self.data[1], self.data[2], self.data[3], self.data[4], self.data[5], self.data[6], self.data[7], self.data[8], self.data[9], self.data[10], self.data[11], self.data[12], self.data[13], self.data[14], self.data[15], self.data[16], self.data[17], self.data[18], self.data[19], self.data[20], self.data[21], self.data[22], self.data[23], self.data[24], self.data[25], self.data[26], self.data[27], self.data[28], self.data[29], self.data[30], self.data[31], self.data[32], self.data[33], self.data[34], self.data[35], self.data[36], self.data[37], self.data[38], self.data[39], self.data[40], self.data[41], self.data[42], self.data[43], self.data[44], self.data[45], self.data[46], self.data[47], self.data[48], self.data[49], self.data[50], self.data[51], self.data[52], self.data[53], self.data[54], self.data[55]), force_mavlink1=force_mavlink1)
+
+
+# Define name on the class for backwards compatibility (it is now msgname).
+# Done with setattr to hide the class variable from mypy.
+setattr(MAVLink_fleet_estimate_packed_message, "name", mavlink_msg_deprecated_name_property())
 
 
 class MAVLink_sys_status_message(MAVLink_message):
@@ -17294,6 +17353,7 @@ mavlink_map: Dict[int, Type[MAVLink_message]] = {
     MAVLINK_MSG_ID_FLEET_RELAY: MAVLink_fleet_relay_message,
     MAVLINK_MSG_ID_FLEET_LAGSUM: MAVLink_fleet_lagsum_message,
     MAVLINK_MSG_ID_FLEET_LINKS: MAVLink_fleet_links_message,
+    MAVLINK_MSG_ID_FLEET_ESTIMATE_PACKED: MAVLink_fleet_estimate_packed_message,
     MAVLINK_MSG_ID_SYS_STATUS: MAVLink_sys_status_message,
     MAVLINK_MSG_ID_SYSTEM_TIME: MAVLink_system_time_message,
     MAVLINK_MSG_ID_PING: MAVLink_ping_message,
@@ -18341,6 +18401,66 @@ class MAVLink(object):
 
         """
         self.send(self.fleet_links_encode(time_usec, uav_id, flags, count, neighbours, degrees), force_mavlink1=force_mavlink1)
+
+    def fleet_estimate_packed_encode(self, time_usec: int, uav_id: int, stage: int, dim: int, flags: int, encoding: int, data: Sequence[int]) -> MAVLink_fleet_estimate_packed_message:
+        """
+        FLEET_ESTIMATE in fewer bytes (scenario key fusion.encoding): the same
+        estimate with its numbers packed in data, rounded; the
+        receiver inflates the covariance to cover the rounding
+        (fleettrack.core.encoding). An information-form message (flag
+        INFORMATION_FORM) carries the state x = Y^-1 y and the
+        information matrix Y; any other, x and the covariance P. Data
+        layout (little-endian, fleettrack.mavlink.encoding): encoding
+        1 (float32): dim state entries then the dim (dim + 1) / 2
+        entries of the matrix's upper triangle (row-major), float32.
+        Encoding 2 (float16): the state's block exponent int8, the
+        matrix's int8, then the state entries and the upper triangle
+        as float16, each times 2^its exponent. Encoding 3 (quantized):
+        the matrix's block exponent int8, the state entries as int32
+        in mm (mm/s) from the home point, then the upper triangle as
+        int16, each times 2^exponent. The rest is zero (MAVLink 2
+        drops trailing zeros on the wire).
+
+        time_usec                 : Simulation time of the filter step. [us] (type:uint64_t)
+        uav_id                    : Follower that computed the estimate (its MAVLink system id). (type:uint8_t)
+        stage                     : As FLEET_ESTIMATE.stage: 0..254 a consensus round, 255 the step's published final estimate. (type:uint8_t)
+        dim                       : State dimension: 2 or 4, as FLEET_ESTIMATE.dim. (type:uint8_t)
+        flags                     : State of the follower's filter. (type:uint8_t, values:FLEETTRACK_ESTIMATE_FLAGS)
+        encoding                  : Number encoding of data: 1 float32, 2 float16, 3 quantized. (type:uint8_t)
+        data                      : The packed state and matrix (layout above). (type:uint8_t)
+
+        """
+        return MAVLink_fleet_estimate_packed_message(time_usec, uav_id, stage, dim, flags, encoding, data)
+
+    def fleet_estimate_packed_send(self, time_usec: int, uav_id: int, stage: int, dim: int, flags: int, encoding: int, data: Sequence[int], force_mavlink1: bool = False) -> None:
+        """
+        FLEET_ESTIMATE in fewer bytes (scenario key fusion.encoding): the same
+        estimate with its numbers packed in data, rounded; the
+        receiver inflates the covariance to cover the rounding
+        (fleettrack.core.encoding). An information-form message (flag
+        INFORMATION_FORM) carries the state x = Y^-1 y and the
+        information matrix Y; any other, x and the covariance P. Data
+        layout (little-endian, fleettrack.mavlink.encoding): encoding
+        1 (float32): dim state entries then the dim (dim + 1) / 2
+        entries of the matrix's upper triangle (row-major), float32.
+        Encoding 2 (float16): the state's block exponent int8, the
+        matrix's int8, then the state entries and the upper triangle
+        as float16, each times 2^its exponent. Encoding 3 (quantized):
+        the matrix's block exponent int8, the state entries as int32
+        in mm (mm/s) from the home point, then the upper triangle as
+        int16, each times 2^exponent. The rest is zero (MAVLink 2
+        drops trailing zeros on the wire).
+
+        time_usec                 : Simulation time of the filter step. [us] (type:uint64_t)
+        uav_id                    : Follower that computed the estimate (its MAVLink system id). (type:uint8_t)
+        stage                     : As FLEET_ESTIMATE.stage: 0..254 a consensus round, 255 the step's published final estimate. (type:uint8_t)
+        dim                       : State dimension: 2 or 4, as FLEET_ESTIMATE.dim. (type:uint8_t)
+        flags                     : State of the follower's filter. (type:uint8_t, values:FLEETTRACK_ESTIMATE_FLAGS)
+        encoding                  : Number encoding of data: 1 float32, 2 float16, 3 quantized. (type:uint8_t)
+        data                      : The packed state and matrix (layout above). (type:uint8_t)
+
+        """
+        self.send(self.fleet_estimate_packed_encode(time_usec, uav_id, stage, dim, flags, encoding, data), force_mavlink1=force_mavlink1)
 
     def sys_status_encode(self, onboard_control_sensors_present: int, onboard_control_sensors_enabled: int, onboard_control_sensors_health: int, load: int, voltage_battery: int, current_battery: int, battery_remaining: int, drop_rate_comm: int, errors_comm: int, errors_count1: int, errors_count2: int, errors_count3: int, errors_count4: int, onboard_control_sensors_present_extended: int = 0, onboard_control_sensors_enabled_extended: int = 0, onboard_control_sensors_health_extended: int = 0) -> MAVLink_sys_status_message:
         """

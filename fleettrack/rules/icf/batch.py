@@ -5,16 +5,17 @@ from __future__ import annotations
 import numpy as np
 
 from fleettrack.evaluation import algebra as al
+from fleettrack.evaluation.batch_encoding import through_information
 from fleettrack.evaluation.batch_rules import BatchRule, own_posterior
-from fleettrack.mavlink.wiresize import estimate_frame_bytes
+from fleettrack.mavlink.wiresize import estimate_bytes
 
 
 class ICFBatch(BatchRule):
     alone_is_local = True
 
     def round_bytes(self, stage: int) -> np.ndarray | int:
-        """One FLEET_ESTIMATE in information form (its flag set)."""
-        return estimate_frame_bytes()
+        """One estimate message in information form (its flag set), in the encoding."""
+        return estimate_bytes(self.ctx.encoding, 2 * self.ctx.o)
 
     def fuse(self, k: int, x: al.Vec, P: al.Sym, z: np.ndarray, use: np.ndarray,
              linkf: np.ndarray) -> tuple[al.Vec, al.Sym]:
@@ -32,6 +33,7 @@ class ICFBatch(BatchRule):
         # links that all delivered need no mask (x * 1.0 is x, bit for bit)
         whole = np.asarray(linkf.all(axis=(2, 3))) if c.uniform else None
         for stage in range(c.rounds):
+            msg = through_information(ops, msg, c.encoding)  # as the neighbours read it
             # a += sum_j w_ij (a_j - a) over the links that delivered (Metropolis-Hastings
             # weights; one eps on a regular graph, 1/3 on the ring); in place, in the order
             # of `a + eps * (ok_0 (a_0 - a) + ok_1 (a_1 - a) + ...)`
