@@ -18,7 +18,7 @@ whether they fit.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -37,11 +37,13 @@ class BudgetChoice:
     slot_s: float  # one stage's slot at `rounds`
     air_s: float  # the longest message's air time plus the latency, at `rounds`
     rate_bps: float  # the slowest follower's share of the air rate, bit/s
+    encoding: str = "float64"  # the estimates' numbers chosen (`core.encoding`)
 
     def describe(self) -> str:
         """One line for `up` and `montecarlo`."""
         head = (f"fusion.budget \"radio\": {self.rounds} round{'s' * (self.rounds != 1)} per "
-                f"step (asked: up to {self.asked}); the longest message takes "
+                f"step (asked: up to {self.asked}), encoding {self.encoding}; the longest "
+                f"message takes "
                 f"{self.air_s * 1e3:.1f} ms of a {self.slot_s * 1e3:.1f} ms slot at "
                 f"{self.rate_bps / 1e3:.1f} kbit/s a follower")
         if self.fits:
@@ -80,3 +82,19 @@ def fit_rounds(spec: RadioSpec, degrees: np.ndarray, dt_s: float, most: int,
     # of a rule of fixed-size messages; a rule whose window shrinks with more rounds may
     # take more)
     return min(tried, key=lambda c: (c.air_s / c.slot_s, c.rounds))
+
+
+def fit_encoding(spec: RadioSpec, degrees: np.ndarray, dt_s: float, most: int,
+                 sizes: dict[str, tuple[Callable[[int], int], int]], least: int = 1
+                 ) -> BudgetChoice:
+    """Rounds and encoding together: `sizes` maps each encoding the rule may take, finest
+    first, to its (round_bytes, final_bytes) (`fit_rounds`). The most rounds that fit,
+    the finest encoding at equal rounds; none fits: the least overrun, the finest
+    encoding at equal overrun."""
+    choices = [replace(fit_rounds(spec, degrees, dt_s, most, round_bytes, final_bytes, least),
+                       encoding=encoding)
+               for encoding, (round_bytes, final_bytes) in sizes.items()]
+    fitting = [c for c in choices if c.fits]
+    if fitting:
+        return max(fitting, key=lambda c: c.rounds)  # max keeps the first (finest) of a tie
+    return min(choices, key=lambda c: c.air_s / c.slot_s)

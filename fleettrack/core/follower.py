@@ -87,7 +87,7 @@ class FusionConfig:
         wire_encoding.check(self.encoding)
         if self.encoding != "float64" and self.rule not in wire_encoding.ESTIMATE_RULES:
             raise ValueError(f"fusion.encoding: {self.encoding!r} is for the rules whose "
-                             f"messages are estimates ({', '.join(encoding.ESTIMATE_RULES)}); "
+                             f"messages are estimates ({', '.join(wire_encoding.ESTIMATE_RULES)}); "
                              f"{self.rule!r} sends its own messages: use \"float64\"")
 
     @property

@@ -10,19 +10,21 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+from functools import partial
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from fleettrack.core.budget import BudgetChoice, fit_rounds
+from fleettrack.core.budget import BudgetChoice, fit_encoding
+from fleettrack.core.encoding import ESTIMATE_RULES, Encoding, finer_or_equal
 from fleettrack.core.rules import FUSION_RULES
-from fleettrack.mavlink.wiresize import estimate_frame_bytes
+from fleettrack.mavlink.wiresize import estimate_bytes
 
 if TYPE_CHECKING:
     from fleettrack.scenario.spec import Scenario
 
 
-def round_bytes(sc: Scenario, rounds: int) -> int:
+def round_bytes(sc: Scenario, rounds: int, encoding: Encoding = "float64") -> int:
     """The largest round message of the scenario's rule at `rounds` rounds per step, none
     of them zero: its wire form's (`fleettrack/rules/NAME/wire.py::largest_round_bytes`:
     relay, lagsum), else one FLEET_ESTIMATE (the information-form flag set for a rule
@@ -32,12 +34,15 @@ def round_bytes(sc: Scenario, rounds: int) -> int:
         wire = importlib.import_module(f"fleettrack.rules.{rule}.wire")
         return int(wire.largest_round_bytes(sc.n_uavs, sc.graph.hops(), rounds,
                                             sc.fusion.lags))
-    return estimate_frame_bytes(flagged=getattr(FUSION_RULES[rule], "information_form", False))
+    return estimate_bytes(encoding, 2 * sc.model().order,
+                          flagged=getattr(FUSION_RULES[rule], "information_form", False))
 
 
 def fit(sc: Scenario) -> BudgetChoice:
     """The most rounds, up to the scenario's `fusion.iterations`, that fit its radio (a
-    rule of fixed rounds: those, and whether they fit)."""
+    rule of fixed rounds: those, and whether they fit), with the finest encoding, no
+    finer than `fusion.encoding`, at which they do (`core.budget.fit_encoding`; a rule
+    whose messages are not estimates: float64)."""
     if sc.radio is None:
         raise ValueError("fusion.budget: \"radio\" fits the rounds to the [radio] section, "
                          "and the scenario has none; add [radio] or set budget = \"none\"")
@@ -45,8 +50,12 @@ def fit(sc: Scenario) -> BudgetChoice:
     degrees = np.array([len(g.neighbours(i)) for i in range(1, sc.n_uavs + 1)])
     most = sc.fusion.rounds
     least = 1 if adapts(sc) else most
-    return fit_rounds(sc.radio, degrees, sc.dt_s, most, lambda r: round_bytes(sc, r),
-                      estimate_frame_bytes(), least=least)
+    encodings = (finer_or_equal(sc.fusion.encoding) if sc.fusion.rule in ESTIMATE_RULES
+                 else ("float64",))
+    dim = 2 * sc.model().order
+    sizes = {e: (partial(round_bytes, sc, encoding=e), estimate_bytes(e, dim))
+             for e in encodings}
+    return fit_encoding(sc.radio, degrees, sc.dt_s, most, sizes, least=least)
 
 
 def adapts(sc: Scenario) -> bool:

@@ -549,9 +549,11 @@ def _fit_budget(scenario: Scenario) -> Scenario:
         choice = fit_budget(scenario)
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None
-    if not adapts(scenario):
-        return replace(scenario, budget=choice)
-    fusion = replace(scenario.fusion, iterations=choice.rounds)
+    if not adapts(scenario):  # its rounds are fixed; its encoding is chosen
+        fixed = replace(scenario.fusion, encoding=cast(Encoding, choice.encoding))
+        return replace(scenario, fusion=fixed, budget=choice)
+    fusion = replace(scenario.fusion, iterations=choice.rounds,
+                     encoding=cast(Encoding, choice.encoding))
     return replace(scenario, fusion=fusion, budget=choice)
 
 
