@@ -164,8 +164,8 @@ def test_report_draws_a_budget_sweeps_table(tmp_path):
     out = budget_report(csv_path, tmp_path / "rep")
     assert out[FIGURE].stat().st_size > 10_000
     text = out[TABLE].read_text()
-    assert text.count("| 8 | ci | 1 |") == 1  # ci asked for 2 flew 1: one point
-    assert "| 16 | relay | 1 | 6,230 | 1.940 | 1.00 | 17.0% |" in text
+    assert text.count("| 8 | ci | float64 | 1 |") == 1  # ci asked for 2 flew 1: one point
+    assert "| 16 | relay | float64 | 1 | 6,230 | 1.940 | 1.00 | 17.0% |" in text
     bad = tmp_path / "bad.csv"
     bad.write_text("cell,bytes_per_s_per_follower\n0,1\n")
     with pytest.raises(BudgetStudyError, match="needs the columns fleet.uavs"):

@@ -252,6 +252,11 @@ def test_the_scenarios_budget_sets_rounds_and_encoding_and_says_so():
     # fusion.encoding is the finest it may take
     sc = scenario('budget = "radio"\nencoding = "quantized"', iterations=3, capacity=250_000.0)
     assert (sc.fusion.iterations, sc.fusion.encoding) == (3, "quantized")
+    # six rounds asked: quantized's 62 bytes fit five; float16 (six) only when asked for
+    sc = scenario('budget = "radio"', iterations=6, capacity=250_000.0)
+    assert (sc.fusion.iterations, sc.fusion.encoding) == (5, "quantized")
+    sc = scenario('budget = "radio"\nencoding = "float16"', iterations=6, capacity=250_000.0)
+    assert (sc.fusion.iterations, sc.fusion.encoding) == (6, "float16")
     # a rule of fixed rounds: its encoding is still chosen
     # (100 kbit/s by 8, one round's 50 ms slots: float32's 81 bytes take 51.8 ms)
     sc = scenario('budget = "radio"', rule="ci", iterations=1, capacity=100_000.0)
@@ -259,3 +264,20 @@ def test_the_scenarios_budget_sets_rounds_and_encoding_and_says_so():
     # a rule whose messages are not estimates keeps doubles
     sc = scenario('budget = "radio"', rule="relay", iterations=2, capacity=1e7)
     assert sc.fusion.encoding == "float64"
+
+
+def test_report_draws_a_line_per_rule_and_encoding(tmp_path):
+    from fleettrack.report.budget import TABLE, _unique, budget_report, load_rows
+    from fleettrack.sweep.table import write
+
+    rows = [{"cell": i, "fleet.uavs": 8, "fusion": "{}", "rule": rule, "encoding": e,
+             "runs": 2, "seed": 1, "bytes_per_s_per_follower": b, "ratio_to_centralized": q,
+             "nees": 1.0, "rounds": r, "dropped_or_late_fraction": 0.0}
+            for i, (rule, e, r, b, q) in enumerate([
+                ("icf", "float64", 1, 2710.0, 1.14), ("icf", "float32", 1, 1620.0, 1.14),
+                ("icf", "float32", 3, 3240.0, 1.03), ("relay", "float64", 1, 4792.0, 1.05)])]
+    _, csv_path = write(rows, tmp_path)
+    lines = {r["line"] for r in _unique(load_rows(csv_path))}
+    assert lines == {"icf float64", "icf float32", "relay float64"}
+    text = budget_report(csv_path, tmp_path / "rep")[TABLE].read_text()
+    assert "| 8 | icf | float32 | 3 | 3,240 | 1.030 | 1.00 | 0.0% |" in text

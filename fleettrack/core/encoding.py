@@ -67,9 +67,15 @@ def check(encoding: str) -> Encoding:
     raise ValueError(f"fusion.encoding: {encoding!r} is not one of {', '.join(ENCODINGS)}")
 
 
-def finer_or_equal(encoding: Encoding) -> tuple[Encoding, ...]:
-    """The encodings no finer than `encoding`, finest first."""
-    return ENCODINGS[ENCODINGS.index(encoding):]
+def candidates(encoding: Encoding) -> tuple[Encoding, ...]:
+    """The encodings `fusion.budget = "radio"` may choose for `fusion.encoding`: it and
+    the coarser ones, finest first, float16 only when asked for. A float16 state is off
+    by up to 2^-12 of its distance from the home point (0.25 m at 1 km), an error more
+    rounds do not average out: on one 250 kbit/s channel shared by eight followers, six
+    rounds of float16 track worse than three of float32 (1.23 against 1.03 x
+    centralized, docs/measurements/2026-12-24-encoding.md)."""
+    coarser = ENCODINGS[ENCODINGS.index(encoding):]
+    return tuple(e for e in coarser if e != "float16" or encoding == "float16")
 
 
 def block_scale(values: np.ndarray, axes: tuple[int, ...]) -> np.ndarray:

@@ -2,9 +2,11 @@
 against the bytes each follower sends, one panel per fleet size, one line per rule.
 
 Its input is the sweep's `results.csv` (`fleettrack.sweep.table`): one row per cell,
-with the axes `fleet.uavs`, `fusion.rule`, and the figures `bytes_per_s_per_follower`,
-`ratio_to_centralized`, `nees`, `rounds`, `dropped_or_late_fraction` (a scenario with a
-`[radio]` has them). A rule's points are its cells at that N, in order of bytes; each is
+with the axis `fleet.uavs`, the rule (the axis `fusion.rule`, or the column `rule` of
+what flew), and the figures `bytes_per_s_per_follower`, `ratio_to_centralized`, `nees`,
+`rounds`, `dropped_or_late_fraction` (a scenario with a `[radio]` has them), and
+`encoding` where the table has it. A line is a rule in one encoding (the rule alone when
+every cell flew doubles); its points are its cells at that N, in order of bytes; each is
 labelled with the rounds it flew, and a cell where messages were dropped or late has an
 open marker.
 """
@@ -17,7 +19,7 @@ from typing import Any
 
 FIGURE = "accuracy_vs_bytes.png"
 TABLE = "accuracy_vs_bytes.md"
-REQUIRED = ("cell", "fleet.uavs", "fusion.rule", "bytes_per_s_per_follower",
+REQUIRED = ("cell", "fleet.uavs", "bytes_per_s_per_follower",
             "ratio_to_centralized", "nees", "rounds", "dropped_or_late_fraction")
 
 
@@ -38,14 +40,19 @@ def is_budget_table(path: Path) -> bool:
 def load_rows(path: Path) -> list[dict[str, Any]]:
     with path.open(newline="") as fh:
         reader = csv.DictReader(fh)
-        missing = [c for c in REQUIRED if c not in (reader.fieldnames or [])]
+        names = reader.fieldnames or []
+        missing = [c for c in REQUIRED if c not in names]
+        if "fusion.rule" not in names and "rule" not in names:
+            missing.append("fusion.rule")
+        rule_column = "fusion.rule" if "fusion.rule" in names else "rule"
         if missing:
             raise BudgetStudyError(f"{path}: a radio-budget table needs the columns "
                                    f"{', '.join(missing)} (a sweep of a scenario with [radio])")
         rows = []
         for i, raw in enumerate(reader):
             try:
-                rows.append({"n": int(raw["fleet.uavs"]), "rule": raw["fusion.rule"],
+                rows.append({"n": int(raw["fleet.uavs"]), "rule": raw[rule_column],
+                             "encoding": raw.get("encoding") or "float64",
                              "bytes_per_s": float(raw["bytes_per_s_per_follower"]),
                              "ratio": float(raw["ratio_to_centralized"]),
                              "nees": float(raw["nees"]), "rounds": int(float(raw["rounds"])),
@@ -58,12 +65,14 @@ def load_rows(path: Path) -> list[dict[str, Any]]:
 
 
 def _unique(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per (N, rule, rounds): cells that flew the same (a rule of fixed rounds
-    asked for more) are the same point."""
-    seen: dict[tuple[int, str, int], dict[str, Any]] = {}
+    """One row per (N, rule, encoding, rounds): cells that flew the same (a rule of
+    fixed rounds asked for more) are the same point. Each gets its line's name."""
+    doubles = all(r["encoding"] == "float64" for r in rows)
+    seen: dict[tuple[int, str, str, int], dict[str, Any]] = {}
     for r in rows:
-        seen.setdefault((r["n"], r["rule"], r["rounds"]), r)
-    return sorted(seen.values(), key=lambda r: (r["n"], r["rule"], r["bytes_per_s"]))
+        line = r["rule"] if doubles else f"{r['rule']} {r['encoding']}"
+        seen.setdefault((r["n"], r["rule"], r["encoding"], r["rounds"]), {**r, "line": line})
+    return sorted(seen.values(), key=lambda r: (r["n"], r["line"], r["bytes_per_s"]))
 
 
 def figure(rows: list[dict[str, Any]]) -> Any:
@@ -72,19 +81,20 @@ def figure(rows: list[dict[str, Any]]) -> Any:
     plt = _plt()
     pts = _unique(rows)
     sizes = sorted({r["n"] for r in pts})
-    rules = sorted({r["rule"] for r in pts})
+    rules = sorted({r["line"] for r in pts})
     cols = min(2, len(sizes))
     nrows = -(-len(sizes) // cols)
     fig, axes = plt.subplots(nrows, cols, figsize=(5.2 * cols, 3.8 * nrows), squeeze=False)
-    colours = {rule: f"C{i}" for i, rule in enumerate(rules)}
+    colours = {rule: f"C{i % 10}" for i, rule in enumerate(rules)}
+    styles = {rule: ("-", "--", ":", "-.")[i // 10 % 4] for i, rule in enumerate(rules)}
     for ax, n in zip(axes.flat, sizes, strict=False):
         for rule in rules:
-            line = [r for r in pts if r["n"] == n and r["rule"] == rule]
+            line = [r for r in pts if r["n"] == n and r["line"] == rule]
             if not line:
                 continue
             xs = [r["bytes_per_s"] for r in line]
             ys = [r["ratio"] for r in line]
-            ax.plot(xs, ys, color=colours[rule], label=rule)
+            ax.plot(xs, ys, styles[rule], color=colours[rule], label=rule)
             for r in line:
                 ax.plot(r["bytes_per_s"], r["ratio"], "o", color=colours[rule],
                         fillstyle="full" if r["lost"] == 0 else "none")
@@ -108,11 +118,12 @@ def figure(rows: list[dict[str, Any]]) -> Any:
 
 def table(rows: list[dict[str, Any]]) -> str:
     """The points as a Markdown table."""
-    out = ["| N | rule | rounds | bytes/s per follower | x centralized | NEES "
-           "| dropped or late |", "|---|---|---|---|---|---|---|"]
+    out = ["| N | rule | encoding | rounds | bytes/s per follower | x centralized | NEES "
+           "| dropped or late |", "|---|---|---|---|---|---|---|---|"]
     for r in _unique(rows):
-        out.append(f"| {r['n']} | {r['rule']} | {r['rounds']} | {r['bytes_per_s']:,.0f} "
-                   f"| {r['ratio']:.3f} | {r['nees']:.2f} | {r['lost']:.1%} |")
+        out.append(f"| {r['n']} | {r['rule']} | {r['encoding']} | {r['rounds']} "
+                   f"| {r['bytes_per_s']:,.0f} | {r['ratio']:.3f} | {r['nees']:.2f} "
+                   f"| {r['lost']:.1%} |")
     return "\n".join(out) + "\n"
 
 

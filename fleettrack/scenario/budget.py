@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from fleettrack.core.budget import BudgetChoice, fit_encoding
-from fleettrack.core.encoding import ESTIMATE_RULES, Encoding, finer_or_equal
+from fleettrack.core.encoding import ESTIMATE_RULES, Encoding, candidates
 from fleettrack.core.rules import FUSION_RULES
 from fleettrack.mavlink.wiresize import estimate_bytes
 
@@ -41,8 +41,8 @@ def round_bytes(sc: Scenario, rounds: int, encoding: Encoding = "float64") -> in
 def fit(sc: Scenario) -> BudgetChoice:
     """The most rounds, up to the scenario's `fusion.iterations`, that fit its radio (a
     rule of fixed rounds: those, and whether they fit), with the finest encoding, no
-    finer than `fusion.encoding`, at which they do (`core.budget.fit_encoding`; a rule
-    whose messages are not estimates: float64)."""
+    finer than `fusion.encoding`, at which they do (`core.budget.fit_encoding`,
+    `core.encoding.candidates`; a rule whose messages are not estimates: float64)."""
     if sc.radio is None:
         raise ValueError("fusion.budget: \"radio\" fits the rounds to the [radio] section, "
                          "and the scenario has none; add [radio] or set budget = \"none\"")
@@ -50,7 +50,7 @@ def fit(sc: Scenario) -> BudgetChoice:
     degrees = np.array([len(g.neighbours(i)) for i in range(1, sc.n_uavs + 1)])
     most = sc.fusion.rounds
     least = 1 if adapts(sc) else most
-    encodings = (finer_or_equal(sc.fusion.encoding) if sc.fusion.rule in ESTIMATE_RULES
+    encodings = (candidates(sc.fusion.encoding) if sc.fusion.rule in ESTIMATE_RULES
                  else ("float64",))
     dim = 2 * sc.model().order
     sizes = {e: (partial(round_bytes, sc, encoding=e), estimate_bytes(e, dim))

@@ -65,6 +65,8 @@ def flatten(summary: dict[str, Any]) -> dict[str, Any]:
     fusion = summary.get("fusion")
     if fusion is not None:  # the rounds flown (fusion.budget may have chosen fewer)
         row["rounds"] = fusion.get("rounds", fusion["iterations"])
+        row["rule"] = fusion["rule"]  # flown: an axis may set the whole [fusion]
+        row["encoding"] = fusion.get("encoding", "float64")  # fusion.budget may choose it
     radio = summary.get("radio")
     if radio is not None:  # a scenario with a [radio]: what each follower sent, and drops
         row["bytes_per_s_per_follower"] = radio["bytes_per_s_per_follower"]["mean"]
