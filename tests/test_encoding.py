@@ -218,7 +218,8 @@ def test_the_monte_carlo_engine_is_the_wire(rule, encoding):
     ("icf", "quantized"), pytest.param("ci", "float16", marks=pytest.mark.slow)])
 def test_the_engine_equals_the_core_with_an_encoding(rule, encoding):
     """The oracle test (tests/test_batch.py) with an encoding, behind radio.toml's radio."""
-    from tests.test_batch import check_against_reference, scenario as shipped
+    from tests.test_batch import check_against_reference
+    from tests.test_batch import scenario as shipped
 
     sc = shipped("radio", 3.0)
     sc = dataclasses.replace(sc, fusion=dataclasses.replace(

@@ -17,11 +17,12 @@ whether they fit.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 
 import numpy as np
 
+from fleettrack.core.encoding import Encoding
 from fleettrack.core.radio import RadioSpec
 
 BUDGETS = ("none", "radio")
@@ -37,7 +38,7 @@ class BudgetChoice:
     slot_s: float  # one stage's slot at `rounds`
     air_s: float  # the longest message's air time plus the latency, at `rounds`
     rate_bps: float  # the slowest follower's share of the air rate, bit/s
-    encoding: str = "float64"  # the estimates' numbers chosen (`core.encoding`)
+    encoding: Encoding = "float64"  # the estimates' numbers chosen (`core.encoding`)
 
     def describe(self) -> str:
         """One line for `up` and `montecarlo`."""
@@ -85,7 +86,7 @@ def fit_rounds(spec: RadioSpec, degrees: np.ndarray, dt_s: float, most: int,
 
 
 def fit_encoding(spec: RadioSpec, degrees: np.ndarray, dt_s: float, most: int,
-                 sizes: dict[str, tuple[Callable[[int], int], int]], least: int = 1
+                 sizes: Mapping[Encoding, tuple[Callable[[int], int], int]], least: int = 1
                  ) -> BudgetChoice:
     """Rounds and encoding together: `sizes` maps each encoding the rule may take, finest
     first, to its (round_bytes, final_bytes) (`fit_rounds`). The most rounds that fit,

@@ -7,12 +7,13 @@ other than "float64" the message carries the *state* x (an information-form mess
 sends x = Y^-1 y, and its receiver rebuilds y = Y x from what it got) and the matrix's
 upper triangle:
 
-| encoding | x | matrix | rounding error |
-|---|---|---|---|
-| float64 | double | double | none |
-| float32 | float32 | float32 | relative, 2^-24 |
-| float16 | float16 x 2^e, one exponent e for x | float16 x 2^e, one for the matrix | relative, 2^-11 (x's: 0.25 m at 1 km) |
-| quantized | int32 in mm (mm/s) from the home point, the origin both ends know | int16 x 2^e, one exponent for the matrix | x: 0.5 mm; matrix: 2^-15 of its largest entry |
+- "float64": doubles, exact (FLEET_ESTIMATE, as without an encoding);
+- "float32": every number a float32 (a relative error of at most 2^-24);
+- "float16": x and the matrix as float16 times 2^e, one block exponent e for each (a
+  relative error of at most 2^-11: x's is 0.25 m at 1 km from the home point);
+- "quantized": x as int32 in mm (mm/s) from the home point, the origin of the local
+  frame both ends know (0.5 mm), the matrix as int16 times 2^e, one block exponent (an
+  error of at most 2^-14 of its largest entry).
 
 The block exponent (one signed byte) scales a group so that its largest magnitude is
 below 2^14, which keeps float16 away from overflow (an information vector Y x of a
@@ -167,8 +168,9 @@ def round_matrix(m: np.ndarray, encoding: Encoding, axes: tuple[int, ...]
 def gershgorin(half: np.ndarray, n: int) -> np.ndarray:
     """r_i = sum_j h_ij over the full symmetric matrix of the upper triangle's half
     steps `half` (first axis: entries row by row)."""
-    full = half[symmetric_index(n)]  # (n, n, ...)
-    return full.sum(axis=1)
+    full: np.ndarray = half[symmetric_index(n)]  # (n, n, ...)
+    out: np.ndarray = full.sum(axis=1)
+    return out
 
 
 def sent(message: Estimate | Contribution) -> tuple[int, bool, np.ndarray, np.ndarray]:

@@ -30,8 +30,8 @@ import numpy as np
 
 from fleettrack.core import encoding as wire_encoding
 from fleettrack.core import fusion, models, rules
-from fleettrack.core.encoding import Encoding
 from fleettrack.core.admission import NeighbourAdmission, inconsistent
+from fleettrack.core.encoding import Encoding
 from fleettrack.core.fdi import (
     SENSOR_TESTS,
     TIME_EPS_S,

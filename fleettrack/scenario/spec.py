@@ -550,10 +550,10 @@ def _fit_budget(scenario: Scenario) -> Scenario:
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None
     if not adapts(scenario):  # its rounds are fixed; its encoding is chosen
-        fixed = replace(scenario.fusion, encoding=cast(Encoding, choice.encoding))
+        fixed = replace(scenario.fusion, encoding=choice.encoding)
         return replace(scenario, fusion=fixed, budget=choice)
     fusion = replace(scenario.fusion, iterations=choice.rounds,
-                     encoding=cast(Encoding, choice.encoding))
+                     encoding=choice.encoding)
     return replace(scenario, fusion=fusion, budget=choice)
 
 
