@@ -339,7 +339,8 @@ class CompanionNode:
         estimates = False
         for msg in msgs:
             name, src, comp = msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent()
-            if name in ("FLEET_ESTIMATE", "FLEET_RELAY", "FLEET_LAGSUM"):
+            if name in ("FLEET_ESTIMATE", "FLEET_ESTIMATE_PACKED", "FLEET_RELAY",
+                        "FLEET_LAGSUM"):
                 if comp != ids.COMPANION_COMPONENT or msg.uav_id != src:
                     self.counters["foreign"] += 1
                     continue
@@ -479,7 +480,8 @@ class CompanionNode:
     def _emit(self, e: Emit) -> None:
         est = e.message
         raws = list(self.codec.encode_round(est, e.flags, self.sc.dt_s,
-                                            now_s=time.time() if self.key else None))
+                                            now_s=time.time() if self.key else None,
+                                            encoding=self.sc.fusion.encoding))
         self.links.send_round(raws, est.is_final)
         self.counters["sent"] += len(raws)
         if self.cpu_at_first_tick_s is None:

@@ -47,6 +47,7 @@ from fleettrack.core.types import (
     VerdictState,
 )
 from fleettrack.mavlink import codec as mc
+from fleettrack.mavlink import encoding as packed_estimate
 from fleettrack.mavlink import ids
 from fleettrack.mavlink.codec import EstimateFlags, LinksFlags, links_from_msg
 from fleettrack.rules.lagsum import wire as lagsum_wire
@@ -198,9 +199,10 @@ class Tracking:
         when it completed a message the follower took (bad values are counted `rejected`,
         bad parts `relay_malformed` or `lagsum_malformed`, and dropped)."""
         name = msg.get_type()
-        if name == "FLEET_ESTIMATE":
-            try:
-                self.estimate(mc.message_from_msg(msg, decoded=True), now)
+        if name in ("FLEET_ESTIMATE", "FLEET_ESTIMATE_PACKED"):
+            try:  # a packed one: rounded, its covariance inflated (`mavlink.encoding`)
+                self.estimate(mc.message_from_msg(msg, decoded=True) if name == "FLEET_ESTIMATE"
+                              else packed_estimate.unpack(msg), now)
             except ValueError:
                 self.counters["rejected"] += 1
                 return False

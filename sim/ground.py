@@ -356,9 +356,9 @@ class Ground:
             raw = bytes(msg.get_msgbuf())
             self._record(raw, now_us)
             src = msg.get_srcSystem()
-            if name == "FLEET_ESTIMATE":
+            if name in ("FLEET_ESTIMATE", "FLEET_ESTIMATE_PACKED"):
                 self._act(self.hub.route(src, msg.uav_id, msg.stage, msg.time_usec, raw,
-                                         self.t_s))
+                                         self.t_s, msg.get_msgId()))
             elif name in ("FLEET_RELAY", "FLEET_LAGSUM"):
                 self._act(self.hub.route_part(src, msg, raw, self.t_s))
             elif name == "HEARTBEAT" and 1 <= src <= self.n:

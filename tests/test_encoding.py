@@ -247,20 +247,22 @@ def test_the_budget_takes_the_most_rounds_then_the_finest_numbers():
 
 
 def test_the_scenarios_budget_sets_rounds_and_encoding_and_says_so():
+    # doubles unless coarser numbers are allowed: as without an encoding
     sc = scenario('budget = "radio"', iterations=3, capacity=250_000.0)
+    assert (sc.fusion.iterations, sc.fusion.encoding) == (1, "float64")
+    # fusion.encoding is the coarsest it may take: float32 fits all three rounds
+    sc = scenario('budget = "radio"\nencoding = "quantized"', iterations=3, capacity=250_000.0)
     assert (sc.fusion.iterations, sc.fusion.encoding) == (3, "float32")
     assert "3 rounds per step (asked: up to 3), encoding float32" in sc.budget.describe()
-    # fusion.encoding is the finest it may take
-    sc = scenario('budget = "radio"\nencoding = "quantized"', iterations=3, capacity=250_000.0)
-    assert (sc.fusion.iterations, sc.fusion.encoding) == (3, "quantized")
-    # six rounds asked: quantized's 62 bytes fit five; float16 (six) only when asked for
-    sc = scenario('budget = "radio"', iterations=6, capacity=250_000.0)
+    # six rounds asked: quantized's 62 bytes fit five, float16's 55 six
+    sc = scenario('budget = "radio"\nencoding = "quantized"', iterations=6, capacity=250_000.0)
     assert (sc.fusion.iterations, sc.fusion.encoding) == (5, "quantized")
     sc = scenario('budget = "radio"\nencoding = "float16"', iterations=6, capacity=250_000.0)
     assert (sc.fusion.iterations, sc.fusion.encoding) == (6, "float16")
     # a rule of fixed rounds: its encoding is still chosen
     # (100 kbit/s by 8, one round's 50 ms slots: float32's 81 bytes take 51.8 ms)
-    sc = scenario('budget = "radio"', rule="ci", iterations=1, capacity=100_000.0)
+    sc = scenario('budget = "radio"\nencoding = "float16"', rule="ci", iterations=1,
+                  capacity=100_000.0)
     assert sc.fusion.encoding == "quantized" and sc.budget.fits
     # a rule whose messages are not estimates keeps doubles
     sc = scenario('budget = "radio"', rule="relay", iterations=2, capacity=1e7)

@@ -49,7 +49,8 @@ from fleettrack.core.types import (
 
 Encoding = Literal["float64", "float32", "float16", "quantized"]
 ENCODINGS: tuple[Encoding, ...] = ("float64", "float32", "quantized", "float16")
-"""`fusion.encoding`, finest first: the order `fusion.budget = "radio"` tries them in."""
+"""`fusion.encoding`, finest first (and largest first): at equal rounds,
+`fusion.budget = "radio"` takes the first that fits."""
 
 ESTIMATE_RULES = ("icf", "ci", "local")
 """The rules whose messages are estimates (FLEET_ESTIMATE), which an encoding applies to."""
@@ -69,14 +70,14 @@ def check(encoding: str) -> Encoding:
 
 
 def candidates(encoding: Encoding) -> tuple[Encoding, ...]:
-    """The encodings `fusion.budget = "radio"` may choose for `fusion.encoding`: it and
-    the coarser ones, finest first, float16 only when asked for. A float16 state is off
-    by up to 2^-12 of its distance from the home point (0.25 m at 1 km), an error more
-    rounds do not average out: on one 250 kbit/s channel shared by eight followers, six
-    rounds of float16 track worse than three of float32 (1.23 against 1.03 x
-    centralized, docs/measurements/2026-12-24-encoding.md)."""
-    coarser = ENCODINGS[ENCODINGS.index(encoding):]
-    return tuple(e for e in coarser if e != "float16" or encoding == "float16")
+    """The encodings `fusion.budget = "radio"` may choose when `fusion.encoding` is
+    `encoding`: it and the finer ones, finest first (the default, float64: doubles only,
+    as without an encoding). A float16 state is off by up to 2^-12 of its distance from
+    the home point (0.25 m at 1 km), an error more rounds do not average out: on one
+    250 kbit/s channel shared by eight followers, six rounds of float16 track worse than
+    five of quantized (docs/measurements/2026-12-24-encoding.md); "quantized" is the
+    coarsest worth allowing there."""
+    return ENCODINGS[:ENCODINGS.index(encoding) + 1]
 
 
 def block_scale(values: np.ndarray, axes: tuple[int, ...]) -> np.ndarray:

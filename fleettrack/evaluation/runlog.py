@@ -21,10 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from fleettrack.core.types import FINAL_STAGE, FaultKind, VerdictState
+from fleettrack.core.fusion import unpack_information
+from fleettrack.core.types import FINAL_STAGE, Contribution, FaultKind, VerdictState
 from fleettrack.evaluation import metrics
 from fleettrack.evaluation.batch import centralized_err2
 from fleettrack.mavlink import codec as mc
+from fleettrack.mavlink import encoding as packed_estimate
 from fleettrack.mavlink import framing, ids, wiresize
 from fleettrack.mavlink.geo import Home
 from fleettrack.rules.lagsum import wire as lagsum_wire
@@ -116,6 +118,7 @@ WANTED = frozenset({
     framing.MSG_SET_POSITION_TARGET_LOCAL_NED, framing.MSG_FLEET_ESTIMATE,
     framing.MSG_FLEET_VERDICT, framing.MSG_FLEET_TRUTH, framing.MSG_FLEET_FAULT_LABEL,
     framing.MSG_FLEET_DROP, framing.MSG_FLEET_RELAY, lagsum_wire.MSG_FLEET_LAGSUM,
+    packed_estimate.MSG_FLEET_ESTIMATE_PACKED,
 })
 """The message ids scoring reads; the rest (heartbeats, GPS, counters) is not decoded."""
 
@@ -235,6 +238,23 @@ def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message]
                 first_est.setdefault(m.uav_id, m.time_usec / 1e6)
             messages[(k, m.uav_id, m.stage)] = NeighbourMessage(
                 k, m.uav_id, m.stage, x, P,
+                information=bool(m.flags & mc.EstimateFlags.INFORMATION_FORM))
+        elif mid == packed_estimate.MSG_FLEET_ESTIMATE_PACKED and comp == ids.COMPANION_COMPONENT:
+            # an estimate in fusion.encoding: as its neighbours read it (rounded, inflated)
+            try:
+                got = packed_estimate.unpack(m)
+            except ValueError:
+                continue  # not an estimate: nothing recorded for it (as NaN above)
+            k = round(m.time_usec / 1e6 / dt) - 1
+            packed_x, packed_P = (unpack_information(got.values, got.dim)
+                                  if isinstance(got, Contribution) else (got.x, got.P))
+            sent_bytes[src] = sent_bytes.get(src, 0) + packed_estimate.frame_bytes(
+                packed_estimate.encoding_of(m), int(m.dim))
+            if m.stage == FINAL_STAGE:
+                est[(k, m.uav_id)] = (packed_x, packed_P)
+                first_est.setdefault(m.uav_id, m.time_usec / 1e6)
+            messages[(k, m.uav_id, m.stage)] = NeighbourMessage(
+                k, m.uav_id, m.stage, packed_x, packed_P,
                 information=bool(m.flags & mc.EstimateFlags.INFORMATION_FORM))
         elif mid == framing.MSG_FLEET_RELAY and comp == ids.COMPANION_COMPONENT:
             sent_bytes[src] = sent_bytes.get(src, 0) + wiresize.relay_part_bytes(

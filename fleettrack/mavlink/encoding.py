@@ -25,6 +25,7 @@ from fleettrack.mavlink.enums import EstimateFlags
 from fleettrack.mavlink.generated import fleettrack as dialect
 from fleettrack.mavlink.values import s_to_usec, uint, usec_to_s
 
+MSG_FLEET_ESTIMATE_PACKED = dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE_PACKED
 WIRE_CODES: dict[Encoding, int] = {"float32": 1, "float16": 2, "quantized": 3}
 """FLEET_ESTIMATE_PACKED.encoding of each packed encoding (float64 is FLEET_ESTIMATE)."""
 _BY_CODE = {v: k for k, v in WIRE_CODES.items()}

@@ -41,7 +41,7 @@ def round_bytes(sc: Scenario, rounds: int, encoding: Encoding = "float64") -> in
 def fit(sc: Scenario) -> BudgetChoice:
     """The most rounds, up to the scenario's `fusion.iterations`, that fit its radio (a
     rule of fixed rounds: those, and whether they fit), with the finest encoding, no
-    finer than `fusion.encoding`, at which they do (`core.budget.fit_encoding`,
+    coarser than `fusion.encoding`, at which they do (`core.budget.fit_encoding`,
     `core.encoding.candidates`; a rule whose messages are not estimates: float64)."""
     if sc.radio is None:
         raise ValueError("fusion.budget: \"radio\" fits the rounds to the [radio] section, "
