@@ -284,3 +284,15 @@ def test_report_draws_a_line_per_rule_and_encoding(tmp_path):
     assert lines == {"icf float64", "icf float32", "relay float64"}
     text = budget_report(csv_path, tmp_path / "rep")[TABLE].read_text()
     assert "| 8 | icf | float32 | 3 | 3,240 | 1.030 | 1.00 | 0.0% |" in text
+
+
+def test_the_engine_refuses_an_encoding_with_the_neighbour_gate_in_one_line():
+    from fleettrack.evaluation.batch import unsupported
+
+    sc = scenario('encoding = "float32"')
+    gated = dataclasses.replace(sc, fdi=dataclasses.replace(sc.fdi, neighbour_gate_alpha=0.01))
+    assert unsupported(sc) is None
+    why = unsupported(gated)
+    assert why is not None and why.startswith("fusion.encoding 'float32' with fdi.neighbour_gate")
+    with pytest.raises(ValueError, match="neighbour_gate"):
+        run_batch(generate(gated, 1, 1))

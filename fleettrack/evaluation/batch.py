@@ -71,6 +71,10 @@ def unsupported(scenario: Scenario) -> str | None:
     if scenario.sensor.relative:
         return ("sensor.kind \"bearing\": the Monte Carlo engine models position sensors "
                 "only; run the per-follower reference (benchmarks/bench_bearing.py)")
+    if scenario.fusion.encoding != "float64" and scenario.fdi.neighbour_gate is not None:
+        return (f"fusion.encoding {scenario.fusion.encoding!r} with fdi.neighbour_gate: the "
+                "Monte Carlo engine does not round the messages its gate reads; fly it "
+                "(fleettrack up) or use encoding \"float64\"")
     return None
 
 
