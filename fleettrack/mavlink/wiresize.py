@@ -5,6 +5,8 @@ length. A FLEET_ESTIMATE (every round message of icf and ci, every final) is one
 of the full payload, but for its last field, the flags, which MAVLink 2 trims when it is
 zero: an icf round's carries the information-form bit (136 bytes), a ci round's none and
 a final's only the follower's fault flags (isolated, LOC, CN), mostly none (135 bytes).
+In a `fusion.encoding` other than float64 it is one FLEET_ESTIMATE_PACKED instead
+(`estimate_bytes`: 81, 62 or 55 bytes for float32, quantized, float16), whatever its flags.
 A relay round message is `relay_frames_bytes`: its parts (`framing.relay_payloads`),
 each a frame with its payload's zero tail trimmed. tests/test_radio.py holds both to the
 codec's frames, tests/test_radio_live.py to a live fleet's.
