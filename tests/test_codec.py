@@ -336,6 +336,7 @@ def test_every_dialect_message_has_a_roundtrip_test() -> None:
     tested |= {"FLEET_LINKS"}  # tests/test_range_live.py
     tested |= {"FLEET_RELAY"}  # tests/test_relay_wire.py
     tested |= {"FLEET_LAGSUM"}  # tests/test_lagsum_wire.py
+    tested |= {"FLEET_ESTIMATE_PACKED"}  # tests/test_encoding.py
     tested |= {"PROTOCOL_VERSION"}  # below
     assert set(_message_ids(DIALECT_XML).values()) == tested
 
