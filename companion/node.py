@@ -44,6 +44,7 @@ from fleettrack.core.formation import Formation
 from fleettrack.core.types import Estimate, Verdict
 from fleettrack.fleetfile import FleetFile
 from fleettrack.mavlink import codec as mc
+from fleettrack.mavlink import encoding as packed_estimate
 from fleettrack.mavlink import ids
 from fleettrack.mavlink.geo import Home
 from fleettrack.runtime import context_switches, run_until_stopped, udp_socket
@@ -479,9 +480,9 @@ class CompanionNode:
 
     def _emit(self, e: Emit) -> None:
         est = e.message
-        raws = list(self.codec.encode_round(est, e.flags, self.sc.dt_s,
-                                            now_s=time.time() if self.key else None,
-                                            encoding=self.sc.fusion.encoding))
+        raws = packed_estimate.encode_round(self.codec, est, e.flags, self.sc.dt_s,
+                                            self.sc.fusion.encoding,
+                                            now_s=time.time() if self.key else None)
         self.links.send_round(raws, est.is_final)
         self.counters["sent"] += len(raws)
         if self.cpu_at_first_tick_s is None:

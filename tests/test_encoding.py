@@ -53,7 +53,7 @@ def test_the_wire_decodes_what_the_engines_receivers_read(encoding, info, n):
     tx, rx = mc.Codec(3, ids.COMPANION_COMPONENT), mc.Codec(4, ids.COMPANION_COMPONENT)
     for _ in range(20):
         m = _estimate(info, n)
-        (raw,) = tx.encode_round(m, 0, 0.1, encoding=encoding)
+        (raw,) = packed.encode_round(tx, m, 0, 0.1, encoding)
         # MAVLink 2 trims a zero last byte: a byte shorter, one frame in 256
         assert len(raw) in (wiresize.estimate_bytes(encoding, n),
                             wiresize.estimate_bytes(encoding, n) - 1)
@@ -165,7 +165,7 @@ def _wire_run(sc, K: int) -> tuple[np.ndarray, np.ndarray]:
         heard = []
         for i, m in enumerate(messages):
             flags = final_flags(followers[i]) if m.is_final else 0
-            (raw,) = codecs[i].encode_round(m, flags, sc.dt_s, encoding=sc.fusion.encoding)
+            (raw,) = packed.encode_round(codecs[i], m, flags, sc.dt_s, sc.fusion.encoding)
             sent[i] += len(raw)
             (got,) = rx.decode(raw)
             heard.append(packed.unpack(got) if sc.fusion.encoding != "float64"

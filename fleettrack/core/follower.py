@@ -28,10 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from fleettrack.core import encoding as wire_encoding
 from fleettrack.core import fusion, models, rules
 from fleettrack.core.admission import NeighbourAdmission, inconsistent
-from fleettrack.core.encoding import Encoding
 from fleettrack.core.fdi import (
     SENSOR_TESTS,
     TIME_EPS_S,
@@ -70,8 +68,7 @@ class FusionConfig:
     lags: int = 0
     """lagsum only: the window's steps before the current one, at most (0: the graph's
     largest delay, the bound; fewer: a message of a size that does not grow with N)."""
-    encoding: Encoding = "float64"
-    """The numbers of the estimates on the wire (`core.encoding`): icf, ci and local."""
+    encoding: rules.Encoding = "float64"  # the estimates' numbers on the wire (core.encoding)
 
     def __post_init__(self) -> None:
         if self.rule not in FUSION_RULES:
@@ -84,11 +81,7 @@ class FusionConfig:
             raise ValueError(f"fusion.lags must be 0..254 (0: the graph's largest delay), "
                              f"got {self.lags}")
         FUSION_RULES[self.rule].check(self.iterations, False)
-        wire_encoding.check(self.encoding)
-        if self.encoding != "float64" and self.rule not in wire_encoding.ESTIMATE_RULES:
-            raise ValueError(f"fusion.encoding: {self.encoding!r} is for the rules whose "
-                             f"messages are estimates ({', '.join(wire_encoding.ESTIMATE_RULES)}); "
-                             f"{self.rule!r} sends its own messages: use \"float64\"")
+        rules.check_encoding(FUSION_RULES[self.rule], self.encoding)
 
     @property
     def kind(self) -> rules.FusionRule:

@@ -21,7 +21,7 @@ import numpy as np
 from fleettrack.core.fdi import TIME_EPS_S, chain_pairs, quorum
 from fleettrack.core.radio import LATE, OK, QUEUE, RadioQueues
 from fleettrack.evaluation import algebra as al
-from fleettrack.evaluation.batch_encoding import through_covariance
+from fleettrack.evaluation.batch_encoding import finals_heard
 from fleettrack.evaluation.batch_gate import ROUND_CLAIMS, BatchGate, LaterRoundsGated
 from fleettrack.evaluation.batch_rules import BATCH_RULES, BatchContext, BatchRule, own_posterior
 from fleettrack.evaluation.batch_tests import BATCH_SENSOR_TESTS, BatchSensorTest, SensorContext
@@ -159,14 +159,11 @@ def run_batch(world: World, record: bool = False,
             P = modes.inflate(P)
         if radio is not None:  # the finals: a byte more where a fault flag is up
             flagged = isolated | out_loc[k] | out_cn[k].any(axis=0)
-            radio.gate(rounds, np.where(flagged, radio.final_bytes,
-                                        radio.final_bytes - radio.flag_byte))
+            radio.gate(rounds, radio.finals_bytes(flagged))
         if gate is not None:  # the finals through the gate
             gate.finals(x, P)
 
-        # the finals as the neighbours read them (`core.encoding`)
-        heard.receive(t, link, rounds, nbr, np.stack(sum(through_covariance(
-            ops, x, P, sc.fusion.encoding), ())))
+        heard.receive(t, link, rounds, nbr, finals_heard(ops, x, P, sc.fusion.encoding))
 
         score_step(out, k, x, P, z, truths[k][:, :, None], delivered)
         out_sensor[k] = isolated
@@ -397,6 +394,10 @@ class _Radio:
         self._k = 0
         self._link = np.empty(0, dtype=bool)
         self._linkf = np.empty(0)
+
+    def finals_bytes(self, flagged: np.ndarray) -> np.ndarray:
+        """Each follower's final's bytes, its fault flags up where `flagged`."""
+        return np.where(flagged, self.final_bytes, self.final_bytes - self.flag_byte)
 
     def offer_rounds(self, fuser: BatchRule, rounds: int) -> None:
         """The step's round messages: offered by the rule inside its `fuse` (`gate`), or

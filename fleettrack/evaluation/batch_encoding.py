@@ -69,3 +69,9 @@ def through_covariance(ops: al.AxisOps, x: al.Vec, P: al.Sym, encoding: Encoding
     if o == 2:
         Pi[2] = Pi[2] + r[1] + var_x[1]
     return xr, tuple(Pi)
+
+
+def finals_heard(ops: al.AxisOps, x: al.Vec, P: al.Sym, encoding: Encoding) -> np.ndarray:
+    """The finals (x, P) stacked (o + len(P), A, R, N) as the neighbours read them."""
+    hx, hP = through_covariance(ops, x, P, encoding)
+    return np.stack(hx + hP)

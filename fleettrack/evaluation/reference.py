@@ -30,6 +30,7 @@ from fleettrack.core.types import (
     Verdict,
 )
 from fleettrack.mavlink import codec as mc
+from fleettrack.mavlink import encoding as packed_estimate
 from fleettrack.mavlink import ids
 from fleettrack.rules.lagsum import wire as lagsum_wire
 from fleettrack.rules.lagsum.core import LagSumMessage
@@ -74,8 +75,8 @@ class _Radio:
     def _bytes(self, c: mc.Codec, m: Any, f: Follower) -> int:
         if isinstance(m, LagSumMessage):  # its own wire module (the codec does not route it)
             return lagsum_wire.wire_bytes(m, self.dt_s)
-        return sum(map(len, c.encode_round(m, final_flags(f) if m.is_final else 0, self.dt_s,
-                                           encoding=self.encoding)))
+        return sum(map(len, packed_estimate.encode_round(
+            c, m, final_flags(f) if m.is_final else 0, self.dt_s, self.encoding)))
 
     def offer(self, k: int, stage: int, messages: list, followers: list[Follower]
               ) -> list[bool]:

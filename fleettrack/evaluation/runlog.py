@@ -123,6 +123,27 @@ WANTED = frozenset({
 """The message ids scoring reads; the rest (heartbeats, GPS, counters) is not decoded."""
 
 
+_ESTIMATE_IDS = (framing.MSG_FLEET_ESTIMATE, packed_estimate.MSG_FLEET_ESTIMATE_PACKED)
+
+
+def recorded_estimate(mid: int, m: Any) -> tuple[np.ndarray, np.ndarray, int]:
+    """A recorded FLEET_ESTIMATE's or FLEET_ESTIMATE_PACKED's (x, P) and its bytes on the
+    wire. As recorded: CRC checked, values not checked again (NaN reads as no estimate); a
+    packed one as its neighbours read it (`mavlink.encoding.unpack`: rounded, inflated)."""
+    if mid == framing.MSG_FLEET_ESTIMATE:
+        recorded = mc.estimate_from_msg(m, decoded=True)
+        # (MAVLink 2 trims a zero last byte: the flags of a final with none set)
+        return recorded.x, recorded.P, wiresize.estimate_frame_bytes() - (int(m.flags) == 0)
+    n = int(m.dim)
+    try:
+        got = packed_estimate.unpack(m)
+        nbytes = packed_estimate.frame_bytes(packed_estimate.encoding_of(m), n)
+    except ValueError:
+        return np.full(n, np.nan), np.full((n, n), np.nan), 0
+    x, P = unpack_information(got.values, n) if isinstance(got, Contribution) else (got.x, got.P)
+    return x, P, nbytes
+
+
 Message = tuple[int, int, int, Any]
 """(message id, system id, component id, the message's fields), one record of a run."""
 
@@ -207,7 +228,6 @@ def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message]
     first_est: dict[int, float] = {}
     sent_bytes: dict[int, int] = {}
     reasons: dict[str, int] = {}
-    estimate_bytes = wiresize.estimate_frame_bytes()
     dt = None
     for mid, src, comp, m in stream:
         if mid == framing.MSG_STATUSTEXT:
@@ -226,35 +246,15 @@ def _load(path: str | Path, scenario: Scenario | None, stream: Iterator[Message]
             truth[round(tt.t_s / dt) - 1] = list(tt.x)
         elif mid == framing.MSG_FOLLOW_TARGET and comp == ids.SENSOR_COMPONENT:
             obs.append((round(m.timestamp / 1e3 / dt) - 1, src, m.lat, m.lon))
-        elif mid == framing.MSG_FLEET_ESTIMATE and comp == ids.COMPANION_COMPONENT:
+        elif mid in _ESTIMATE_IDS and comp == ids.COMPANION_COMPONENT:
             k = round(m.time_usec / 1e6 / dt) - 1
-            # as recorded (CRC checked, values not checked again: NaN reads as no estimate)
-            recorded = mc.estimate_from_msg(m, decoded=True)
-            x, P = recorded.x, recorded.P
-            # (MAVLink 2 trims a zero last byte: the flags of a final with none set)
-            sent_bytes[src] = sent_bytes.get(src, 0) + estimate_bytes - (int(m.flags) == 0)
+            x, P, nbytes = recorded_estimate(mid, m)
+            sent_bytes[src] = sent_bytes.get(src, 0) + nbytes
             if m.stage == FINAL_STAGE:
                 est[(k, m.uav_id)] = (x, P)
                 first_est.setdefault(m.uav_id, m.time_usec / 1e6)
             messages[(k, m.uav_id, m.stage)] = NeighbourMessage(
                 k, m.uav_id, m.stage, x, P,
-                information=bool(m.flags & mc.EstimateFlags.INFORMATION_FORM))
-        elif mid == packed_estimate.MSG_FLEET_ESTIMATE_PACKED and comp == ids.COMPANION_COMPONENT:
-            # an estimate in fusion.encoding: as its neighbours read it (rounded, inflated)
-            try:
-                got = packed_estimate.unpack(m)
-            except ValueError:
-                continue  # not an estimate: nothing recorded for it (as NaN above)
-            k = round(m.time_usec / 1e6 / dt) - 1
-            packed_x, packed_P = (unpack_information(got.values, got.dim)
-                                  if isinstance(got, Contribution) else (got.x, got.P))
-            sent_bytes[src] = sent_bytes.get(src, 0) + packed_estimate.frame_bytes(
-                packed_estimate.encoding_of(m), int(m.dim))
-            if m.stage == FINAL_STAGE:
-                est[(k, m.uav_id)] = (packed_x, packed_P)
-                first_est.setdefault(m.uav_id, m.time_usec / 1e6)
-            messages[(k, m.uav_id, m.stage)] = NeighbourMessage(
-                k, m.uav_id, m.stage, packed_x, packed_P,
                 information=bool(m.flags & mc.EstimateFlags.INFORMATION_FORM))
         elif mid == framing.MSG_FLEET_RELAY and comp == ids.COMPANION_COMPONENT:
             sent_bytes[src] = sent_bytes.get(src, 0) + wiresize.relay_part_bytes(

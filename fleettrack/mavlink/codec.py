@@ -57,9 +57,7 @@ import struct
 from collections.abc import Callable
 from typing import Any
 
-from fleettrack.core.encoding import Encoding
 from fleettrack.core.types import Contribution, Estimate
-from fleettrack.mavlink import encoding as packed_estimate
 from fleettrack.mavlink import framing, signing
 from fleettrack.mavlink.counters import COUNTER_NAMES, CodecCounters
 from fleettrack.mavlink.enums import (
@@ -352,18 +350,13 @@ class Codec:
 
     def encode_round(self, msg: Estimate | Contribution | RelayMessage | lagsum_wire.LagSumMessage,
                      flags: int, dt_s: float, *, now_s: float | None = None,
-                     budget: int = framing.DATAGRAM_BUDGET, encoding: Encoding = "float64"
-                     ) -> list[bytes]:
-        """A follower's message as datagrams (a message's parts: up to `budget` bytes each);
-        an estimate in `encoding` (`fusion.encoding`: other than float64, one
-        FLEET_ESTIMATE_PACKED, `mavlink.encoding`)."""
+                     budget: int = framing.DATAGRAM_BUDGET) -> list[bytes]:
+        """A follower's message as datagrams (a message's parts: up to `budget` bytes each)."""
         if isinstance(msg, RelayMessage):
             return batch(self.encode_relay(msg, dt_s, now_s=now_s), budget)
         if isinstance(msg, lagsum_wire.LagSumMessage):
             return batch(self.frames(lagsum_wire.LAYOUT, lagsum_wire.payloads(msg, dt_s),
                                      now_s=now_s), budget)
-        if encoding != "float64":
-            return [self.encode(packed_estimate.pack(msg, encoding, flags), now_s=now_s)]
         return [self.encode_estimate(msg, flags, now_s=now_s)]
 
     def decode(self, datagram: bytes, *, now_s: float | None = None) -> list[Decoded]:

@@ -5,15 +5,16 @@ A new dialect message rather than FLEET_ESTIMATE's double arrays reused: MAVLink
 trims only a payload's zero tail, so a float32 or float16 value in a double field saves
 nothing; one message with an `encoding` byte and a packed `data` array (standard
 uint8_t[56]) holds every encoding, and its zero tail is trimmed as FLEET_ESTIMATE's is.
-The rounding is the core's (`core.encoding.round_vector`, `round_matrix`), so a live
-receiver decodes exactly what the Monte Carlo engine's receivers read, and inflates it
-the same way (`core.encoding.received`).
+`encode_round` sends a follower's message in its encoding. The rounding is the core's
+(`core.encoding.round_vector`, `round_matrix`), so a live receiver decodes exactly what
+the Monte Carlo engine's receivers read, and inflates it the same way
+(`core.encoding.received`).
 """
 
 from __future__ import annotations
 
 import struct
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -24,6 +25,9 @@ from fleettrack.mavlink import framing
 from fleettrack.mavlink.enums import EstimateFlags
 from fleettrack.mavlink.generated import fleettrack as dialect
 from fleettrack.mavlink.values import s_to_usec, uint, usec_to_s
+
+if TYPE_CHECKING:  # the codec's relay wire sizes its frames here (`wiresize`)
+    from fleettrack.mavlink.codec import Codec
 
 MSG_FLEET_ESTIMATE_PACKED = dialect.MAVLINK_MSG_ID_FLEET_ESTIMATE_PACKED
 WIRE_CODES: dict[Encoding, int] = {"float32": 1, "float16": 2, "quantized": 3}
@@ -74,6 +78,15 @@ def pack(message: Estimate | Contribution, encoding: Encoding, flags: int = 0) -
     return dialect.MAVLink_fleet_estimate_packed_message(
         s_to_usec(message.t_s), uint("uav", message.uav, 8), uint("stage", message.stage, 8),
         n, uint("flags", flags, 8), WIRE_CODES[encoding], list(data.ljust(DATA_LEN, b"\0")))
+
+
+def encode_round(codec: Codec, msg: Any, flags: int, dt_s: float, encoding: Encoding,
+                 *, now_s: float | None = None) -> list[bytes]:
+    """`codec.encode_round` with an estimate in `encoding` (`fusion.encoding`): other than
+    float64, one FLEET_ESTIMATE_PACKED; a relay or lagsum message as the codec sends it."""
+    if encoding == "float64" or not isinstance(msg, Estimate | Contribution):
+        return codec.encode_round(msg, flags, dt_s, now_s=now_s)
+    return [codec.encode(pack(msg, encoding, flags), now_s=now_s)]
 
 
 def encoding_of(msg: Any) -> Encoding:

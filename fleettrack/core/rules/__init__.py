@@ -22,6 +22,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any, Protocol
 
+from fleettrack.core.encoding import ESTIMATE_RULES, check
+from fleettrack.core.encoding import Encoding as Encoding  # FusionConfig's field's type
 from fleettrack.core.kalman import TrackFilter
 from fleettrack.core.types import (
     Contribution,
@@ -141,6 +143,16 @@ def check_observation(rule: FusionRule, kind: ObservationKind) -> None:
 def observation_kinds(rule: FusionRule) -> tuple[ObservationKind, ...]:
     kinds: tuple[ObservationKind, ...] = getattr(rule, "observation_kinds", ("position",))
     return kinds
+
+
+def check_encoding(rule: FusionRule, encoding: str) -> None:
+    """ValueError (one line) for an encoding that is not one (`core.encoding`), or one
+    other than float64 for a rule whose messages are not estimates (relay, lagsum)."""
+    check(encoding)
+    if encoding != "float64" and rule.name not in ESTIMATE_RULES:
+        raise ValueError(f"fusion.encoding: {encoding!r} is for the rules whose messages "
+                         f"are estimates ({', '.join(ESTIMATE_RULES)}); {rule.name!r} sends "
+                         "its own messages: use \"float64\"")
 
 
 def check_model(rule: FusionRule, model: Any) -> None:
