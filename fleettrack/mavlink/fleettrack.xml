@@ -238,7 +238,7 @@
       <field type="uint8_t[32]" name="neighbours">System ids of the neighbours in force.</field>
       <field type="uint8_t[32]" name="degrees">Each of those neighbours' own degree this step (same order).</field>
     </message>
-    <message id="42116" name="FLEET_ESTIMATE_PACKED">
+    <message id="42117" name="FLEET_ESTIMATE_PACKED">
       <description>FLEET_ESTIMATE in fewer bytes (scenario key fusion.encoding): the same estimate with its numbers packed in data, rounded; the receiver inflates the covariance to cover the rounding (fleettrack.core.encoding). An information-form message (flag INFORMATION_FORM) carries the state x = Y^-1 y and the information matrix Y; any other, x and the covariance P. Data layout (little-endian, fleettrack.mavlink.encoding): encoding 1 (float32): dim state entries then the dim (dim + 1) / 2 entries of the matrix's upper triangle (row-major), float32. Encoding 2 (float16): the state's block exponent int8, the matrix's int8, then the state entries and the upper triangle as float16, each times 2^its exponent. Encoding 3 (quantized): the matrix's block exponent int8, the state entries as int32 in mm (mm/s) from the home point, then the upper triangle as int16, each times 2^exponent. The rest is zero (MAVLink 2 drops trailing zeros on the wire).</description>
       <field type="uint64_t" name="time_usec" units="us">Simulation time of the filter step.</field>
       <field type="uint8_t" name="uav_id">Follower that computed the estimate (its MAVLink system id).</field>
