@@ -26,13 +26,14 @@ time (`messages_wrong_step`, which stays 0).
 from __future__ import annotations
 
 import collections
+import functools
 import logging
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 from companion import clock as clk
-from fleettrack.core.admission import OneObservationPerInstant
+from fleettrack.core.admission import OneObservationPerInstant, innovation2
 from fleettrack.core.follower import Follower
 from fleettrack.core.kalman import predict_state
 from fleettrack.core.limits import ahead_max_s
@@ -48,9 +49,8 @@ from fleettrack.core.types import (
 )
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import encoding as packed_estimate
-from fleettrack.mavlink import ids
+from fleettrack.mavlink import ids, round_wire
 from fleettrack.mavlink.codec import EstimateFlags, LinksFlags, links_from_msg
-from fleettrack.rules.lagsum import wire as lagsum_wire
 from fleettrack.rules.lagsum.core import LagSumMessage
 from fleettrack.rules.relay.core import RelayMessage
 from fleettrack.scenario import Scenario
@@ -78,11 +78,10 @@ TIME_EPS_S = 1e-6
 RoundMessage = Estimate | Contribution | RelayMessage | LagSumMessage
 """What a follower sends its neighbours (the codec has a wire form for each)."""
 
-WHOLE: dict[str, tuple[str, Callable[[Any, int, float], RelayMessage | LagSumMessage]]] = {
-    "FLEET_RELAY": ("relay", mc.relay_from_parts),
-    "FLEET_LAGSUM": ("lagsum", lagsum_wire.message_from_parts),
-}
-"""The messages that come in parts: their counters' prefix, and their whole message."""
+WHOLE: dict[str, tuple[str, Callable[[Any, int, float], Any]]] = {
+    w.name: (w.rule, w.from_parts) for w in round_wire.forms()}
+"""The messages that come in parts (`round_wire`: FLEET_RELAY, FLEET_LAGSUM): their
+counters' prefix, and their whole message."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,7 +169,8 @@ class Tracking:
     def observation(self, obs: Observation | Detection, now: float,
                     source: str = "sensor") -> None:
         """An observation from `source` (the sensor, or a target's own position stream);
-        two different ones of one instant refuse it whole (`observations_conflicting`)."""
+        two different ones of one instant contest it (`observations_conflicting`): it is
+        settled at its step (`_settle`)."""
         c = self.clock
         if isinstance(c, clk.FreeClock):
             if c.saw(obs.t_s, now):
@@ -207,6 +207,9 @@ class Tracking:
                 self.counters["rejected"] += 1
                 return False
             return True
+        if name not in WHOLE:  # another kind of fleet's message (a track set)
+            self.counters["foreign"] += 1
+            return False
         prefix, of_parts = WHOLE[name]
         whole = self.parts[name].add(msg.uav_id, msg.time_usec, msg.stage, msg.part,
                                      msg.parts, msg)
@@ -219,6 +222,10 @@ class Tracking:
             return False
         self.estimate(message, now)
         return True
+
+    def detections(self, msg: Any) -> None:
+        """A scan of many targets (FLEET_DETECTIONS): not this one-target follower's."""
+        self.counters["foreign"] += 1
 
     def estimate(self, est: RoundMessage, now: float) -> None:
         c = self.clock
@@ -351,9 +358,13 @@ class Tracking:
         to t_s along the filter's prediction and combined."""
         self._obs_wall = None
         self.instants.forget(t_s - MAX_OBSERVATION_AGE_S - 1.0)
+        settled = self._settle(t_s, f)
         if not self.free:
-            pending = self.pending[0] if self.pending else None
+            pending: tuple[Observation | Detection, float | None] | None = (
+                self.pending[0] if self.pending else None)
             self.pending.clear()
+            if pending is None:
+                pending = next(((o, w) for o, w in settled if abs(o.t_s - t_s) <= 1e-6), None)
             if pending is not None and abs(pending[0].t_s - t_s) > 1e-6:
                 self.counters["late"] += 1
                 return None
@@ -361,7 +372,7 @@ class Tracking:
                 return None
             self._obs_wall = pending[1]
             return pending[0]
-        due = [(o, w) for o, w in self.pending if o.t_s <= t_s + 1e-6]
+        due = [(o, w) for o, w in self.pending if o.t_s <= t_s + 1e-6] + settled
         if not due:
             return None
         self.pending = [(o, w) for o, w in self.pending if o.t_s > t_s + 1e-6]
@@ -370,11 +381,27 @@ class Tracking:
         self.counters["carried_late"] += sum(o.t_s < f.t_s for o, _ in fresh)
         if not fresh:
             return None
-        self._obs_wall = min(w for _, w in fresh)
+        walls = [w for _, w in fresh if w is not None]
+        self._obs_wall = min(walls) if walls else None
         x, t_x, model = f.filter.x, f.filter.t_s, f.config.model
         # positions only: the node refuses a free-running bearing sensor
         return combine([observation_at(model, x, t_x, o, t_s) for o, _ in fresh
                         if isinstance(o, Observation)])
+
+    def _settle(self, t_s: float, f: Follower) -> list[tuple[Observation, float | None]]:
+        """The contested instants due by `t_s`, settled against the follower's prediction
+        (`OneObservationPerInstant.settle`): the one copy it explains, when it rules out the
+        others (`observation_contests_kept`), else none (`observation_contests_none`, no
+        copy fits; `observation_contests_several`, it cannot tell them apart)."""
+        out: list[tuple[Observation, float | None]] = []
+        x, P, t_x, model = f.filter.x, f.filter.P, f.filter.t_s, f.config.model
+        for source, t in self.instants.unsettled(t_s):
+            copy, case = self.instants.settle(
+                t, functools.partial(innovation2, model, x, P, t_x, t), source)
+            self.counters[f"observation_contests_{case}"] += 1
+            if copy is not None:
+                out.append((Observation(t, copy[0], copy[1]), None))
+        return out
 
     def _take_links(self, t_s: float, f: Follower) -> None:
         """The step's graph in force, from the hub's last FLEET_LINKS (one of an earlier

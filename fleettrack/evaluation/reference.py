@@ -32,8 +32,6 @@ from fleettrack.core.types import (
 from fleettrack.mavlink import codec as mc
 from fleettrack.mavlink import encoding as packed_estimate
 from fleettrack.mavlink import ids
-from fleettrack.rules.lagsum import wire as lagsum_wire
-from fleettrack.rules.lagsum.core import LagSumMessage
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.detector import detect, heading_to
 from fleettrack.scenario.world import World
@@ -73,8 +71,6 @@ class _Radio:
         self.encoding = sc.fusion.encoding
 
     def _bytes(self, c: mc.Codec, m: Any, f: Follower) -> int:
-        if isinstance(m, LagSumMessage):  # its own wire module (the codec does not route it)
-            return lagsum_wire.wire_bytes(m, self.dt_s)
         return sum(map(len, packed_estimate.encode_round(
             c, m, final_flags(f) if m.is_final else 0, self.dt_s, self.encoding)))
 

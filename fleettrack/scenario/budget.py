@@ -8,8 +8,6 @@ same number of rounds.
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
 from functools import partial
 from typing import TYPE_CHECKING
 
@@ -18,6 +16,7 @@ import numpy as np
 from fleettrack.core.budget import BudgetChoice, fit_encoding
 from fleettrack.core.encoding import ESTIMATE_RULES, Encoding, candidates
 from fleettrack.core.rules import FUSION_RULES
+from fleettrack.mavlink import round_wire
 from fleettrack.mavlink.wiresize import estimate_bytes
 
 if TYPE_CHECKING:
@@ -26,12 +25,12 @@ if TYPE_CHECKING:
 
 def round_bytes(sc: Scenario, rounds: int, encoding: Encoding = "float64") -> int:
     """The largest round message of the scenario's rule at `rounds` rounds per step, none
-    of them zero: its wire form's (`fleettrack/rules/NAME/wire.py::largest_round_bytes`:
+    of them zero: its wire form's (`round_wire.of_rule`, its `largest_round_bytes`:
     relay, lagsum), else one FLEET_ESTIMATE (the information-form flag set for a rule
     whose rounds carry Contributions, `information_form`: icf)."""
     rule = sc.fusion.rule
-    if importlib.util.find_spec(f"fleettrack.rules.{rule}.wire") is not None:
-        wire = importlib.import_module(f"fleettrack.rules.{rule}.wire")
+    wire = round_wire.of_rule(rule)
+    if wire is not None:
         return int(wire.largest_round_bytes(sc.n_uavs, sc.graph.hops(), rounds,
                                             sc.fusion.lags))
     return estimate_bytes(encoding, 2 * sc.model().order,

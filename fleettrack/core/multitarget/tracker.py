@@ -17,7 +17,8 @@ weights (GNN) make it exactly the Kalman update with that detection.
 A step may hold several scans of one instant, as the centralized tracker's
 all-followers step does: initiation counts scans (each one more look), deletion counts
 steps (time without a detection), a step hitting a track when at least
-`step_hit_fraction` of its scans (since the track's birth) do (one scan: when it does):
+`step_hit_fraction` of its scans (since the track's birth) do, that share of them
+rounded to the nearest whole scan, half down (one scan: when it does; 8 scans: 6; 7: 5):
 
 - the confirmed tracks are associated first, the tentative ones with the detections
   left; every detection no track claims starts a tentative track there (single-point
@@ -65,9 +66,11 @@ class TrackerConfig:
     max_sigma_m: float = 50.0
     init_sigma_mps: float = 2.0
     step_hit_fraction: float = 0.75
-    """A step of several scans hits a track when at least this share of them do: a
-    track that holds on only by the detections of targets beside it (a target that ended
-    where others pass) is missed, a target seen at p_D 0.9 is not."""
+    """A step of several scans hits a track when at least this share of them do
+    (rounded to the nearest whole scan, half down): a track that holds on only by the
+    detections of targets beside it (a target that ended where others pass) is missed,
+    a target seen at p_D 0.9 is not, by 8 sensors as by 7 (rounded up, 7 would need 6
+    hits: a fleet that lost one sensor would drop its targets' tracks)."""
     first_id: int = 1
     """The first track id this tracker gives out (ids then count up: a fleet gives each
     follower its own range)."""
@@ -175,20 +178,27 @@ class Tracker:
     def _weighted_update(self, rows: IntArray, beta: FloatArray, r: FloatArray,
                          S_inv: FloatArray, R: FloatArray) -> None:
         x, P = self.x[rows], self.P[rows]
-        b0 = 1.0 - beta.sum(axis=1)
         # K = P H' S^-1 (H selects the position)
         K = P[:, :, :2] @ S_inv
-        # y = sum_j beta_ij r_ij
-        y = np.einsum("nm,nmk->nk", beta, r)
-        x = x + np.einsum("nij,nj->ni", K, y)
+        Kt = K.transpose(0, 2, 1)
         # P_c = (I - K H) P (I - K H)' + K R K' (Joseph form)
-        I_KH = np.broadcast_to(np.eye(4), P.shape).copy()
+        I_KH = np.tile(np.eye(4), (P.shape[0], 1, 1))
         I_KH[:, :, :2] -= K
-        Pc = I_KH @ P @ I_KH.transpose(0, 2, 1) + K @ R @ K.transpose(0, 2, 1)
-        # the spread of the weighted innovations: sum_j beta_ij r r' - y y'
-        spread = np.einsum("nm,nmk,nml->nkl", beta, r, r) - y[:, :, None] * y[:, None, :]
-        P = (b0[:, None, None] * P + (1.0 - b0)[:, None, None] * Pc
-             + K @ spread @ K.transpose(0, 2, 1))
+        Pc = I_KH @ P @ I_KH.transpose(0, 2, 1) + K @ R @ Kt
+        best = beta.argmax(axis=1)
+        if np.all(beta[np.arange(beta.shape[0]), best] == 1.0):
+            # one-hot weights (GNN): the Kalman update with that detection; the general
+            # form below gives the same numbers, its extra terms being exact zeros
+            x = x + np.einsum("nij,nj->ni", K, r[np.arange(beta.shape[0]), best])
+            P = Pc
+        else:
+            b0 = 1.0 - beta.sum(axis=1)
+            # y = sum_j beta_ij r_ij
+            y = np.einsum("nm,nmk->nk", beta, r)
+            x = x + np.einsum("nij,nj->ni", K, y)
+            # the spread of the weighted innovations: sum_j beta_ij r r' - y y'
+            spread = np.einsum("nm,nmk,nml->nkl", beta, r, r) - y[:, :, None] * y[:, None, :]
+            P = (b0[:, None, None] * P + (1.0 - b0)[:, None, None] * Pc + K @ spread @ Kt)
         self.x[rows] = x
         self.P[rows] = P
 
@@ -232,7 +242,7 @@ class Tracker:
     def _end_step(self) -> None:
         """The step's end: count the misses, drop the lost confirmed tracks."""
         c = self.config
-        seen = self._step_hits >= c.step_hit_fraction * self._step_looks
+        seen = self._step_hits >= np.ceil(c.step_hit_fraction * self._step_looks - 0.5)
         self.misses = np.where(seen, 0, self.misses + 1)
         var = self.P[:, 0, 0] + self.P[:, 1, 1]
         self._keep(~(self.confirmed & ((self.misses >= c.delete_misses)
@@ -284,6 +294,16 @@ class Tracker:
         i = int(np.flatnonzero(self.ids == track_id)[0])
         self.confirmed[i] = True
         self.misses[i] = 0
+
+    def copy(self) -> Tracker:
+        """An independent tracker in this one's state (a fleet keeps snapshots to step a
+        past instant again when a late scan of it arrives)."""
+        other = Tracker.__new__(Tracker)
+        other.__dict__.update(self.__dict__)
+        for name in ("x", "P", "ids", "confirmed", "age", "hits", "misses", "_hit",
+                     "_step_hits", "_step_looks"):
+            setattr(other, name, getattr(self, name).copy())
+        return other
 
     def drop(self, track_id: int) -> None:
         """Delete one track (a fusion of tracks found it a duplicate of another)."""
