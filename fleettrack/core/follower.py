@@ -68,6 +68,7 @@ class FusionConfig:
     lags: int = 0
     """lagsum only: the window's steps before the current one, at most (0: the graph's
     largest delay, the bound; fewer: a message of a size that does not grow with N)."""
+    encoding: rules.Encoding = "float64"  # the estimates' numbers on the wire (core.encoding)
 
     def __post_init__(self) -> None:
         if self.rule not in FUSION_RULES:
@@ -78,6 +79,7 @@ class FusionConfig:
             raise ValueError(f"fusion.lags must be 0..254 (0: the graph's largest delay), "
                              f"got {self.lags}")
         FUSION_RULES[self.rule].check(self.iterations, False)
+        rules.check_encoding(FUSION_RULES[self.rule], self.encoding)
 
     @property
     def kind(self) -> rules.FusionRule:

@@ -17,11 +17,20 @@ from typing import Any
 
 import numpy as np
 
+from fleettrack.core.encoding import through
 from fleettrack.core.follower import Follower
 from fleettrack.core.radio import OK, RadioQueues
 from fleettrack.core.topology import formation_layout, in_force
-from fleettrack.core.types import Detection, Estimate, FloatArray, Observation, Verdict
+from fleettrack.core.types import (
+    Contribution,
+    Detection,
+    Estimate,
+    FloatArray,
+    Observation,
+    Verdict,
+)
 from fleettrack.mavlink import codec as mc
+from fleettrack.mavlink import encoding as packed_estimate
 from fleettrack.mavlink import ids
 from fleettrack.scenario import Scenario
 from fleettrack.scenario.detector import detect, heading_to
@@ -59,9 +68,11 @@ class _Radio:
         self.queues = RadioQueues(sc.radio, degrees, sc.dt_s, sc.fusion.rounds)
         self.codecs = [mc.Codec(i, ids.COMPANION_COMPONENT) for i in range(1, sc.n_uavs + 1)]
         self.dt_s = sc.dt_s
+        self.encoding = sc.fusion.encoding
 
     def _bytes(self, c: mc.Codec, m: Any, f: Follower) -> int:
-        return sum(map(len, c.encode_round(m, final_flags(f) if m.is_final else 0, self.dt_s)))
+        return sum(map(len, packed_estimate.encode_round(
+            c, m, final_flags(f) if m.is_final else 0, self.dt_s, self.encoding)))
 
     def offer(self, k: int, stage: int, messages: list, followers: list[Follower]
               ) -> list[bool]:
@@ -110,16 +121,19 @@ def run_reference(world: World, run: int) -> RunResult:
     used = np.zeros((K, N), dtype=bool)
     verdicts: list[Verdict] = []
     rounds = sc.fusion.rounds
+    encoding = sc.fusion.encoding
     sides = [sc.graph.neighbours(i + 1) for i in range(N)]
 
     radio = _Radio(sc) if sc.radio is not None else None
 
     def deliver(k: int, stage: int, messages: list) -> None:
         aired = radio.offer(k, stage, messages, followers) if radio is not None else None
+        heard = [through(m, encoding) if isinstance(m, Estimate | Contribution) else m
+                 for m in messages]  # as the receivers read them off the wire
         for i, f in enumerate(followers):
             for side, j in enumerate(sides[i]):
                 if world.link_ok[run, k, stage, i, side] and (aired is None or aired[j - 1]):
-                    f.receive(messages[j - 1])
+                    f.receive(heard[j - 1])
 
     detector = _Detector(world, run, x0) if world.detector_noise is not None else None
     slots = sc.graph

@@ -13,6 +13,7 @@ from typing import Any, cast
 
 from fleettrack.core import limits, models
 from fleettrack.core.budget import BUDGETS, BudgetChoice
+from fleettrack.core.encoding import ENCODINGS, Encoding
 from fleettrack.core.fdi import SENSOR_TESTS, FdiConfig
 from fleettrack.core.follower import FollowerConfig, FusionConfig, FusionRuleName
 from fleettrack.core.radio import CHANNELS, SHARES, RadioSpec
@@ -378,11 +379,13 @@ def _radio(radio: Table, dt: float) -> RadioSpec:
     return spec
 
 
-def fusion_config(rule: str, iterations: int, lags: int) -> FusionConfig:
+def fusion_config(rule: str, iterations: int, lags: int, encoding: str = "float64"
+                  ) -> FusionConfig:
     """`[fusion]` as a FusionConfig; its ValueError (a key the rule does not take) as a
     ScenarioError."""
     try:
-        return FusionConfig(rule=rule, iterations=iterations, lags=lags)
+        return FusionConfig(rule=rule, iterations=iterations, lags=lags,
+                            encoding=cast(Encoding, encoding))
     except ValueError as exc:
         raise ScenarioError(str(exc)) from exc
 
@@ -429,7 +432,8 @@ def parse_scenario(data: dict[str, Any], name: str = "scenario", path: str | Non
             jitter_ms=links.number("jitter_ms", 0.0, lo=0.0, limit="latency_ms"),
         ),
         fusion=fusion_config(rule, fus.integer("iterations", 3, lo=1, hi=20),
-                             fus.integer("lags", 0, lo=0, hi=254)),
+                             fus.integer("lags", 0, lo=0, hi=254),
+                             fus.choice("encoding", "float64", ENCODINGS)),
         fdi=_fdi(fdi, FUSION_RULES[rule], fus.integer("iterations", 3, lo=1, hi=20), sens),
         home=Home(
             lat_deg=home.number("lat_deg", 47.397742, lo=-90.0, hi=90.0),
@@ -549,9 +553,11 @@ def _fit_budget(scenario: Scenario) -> Scenario:
         choice = fit_budget(scenario)
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None
-    if not adapts(scenario):
-        return replace(scenario, budget=choice)
-    fusion = replace(scenario.fusion, iterations=choice.rounds)
+    if not adapts(scenario):  # its rounds are fixed; its encoding is chosen
+        fixed = replace(scenario.fusion, encoding=choice.encoding)
+        return replace(scenario, fusion=fixed, budget=choice)
+    fusion = replace(scenario.fusion, iterations=choice.rounds,
+                     encoding=choice.encoding)
     return replace(scenario, fusion=fusion, budget=choice)
 
 

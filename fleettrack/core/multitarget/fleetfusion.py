@@ -31,10 +31,10 @@ The rules (`TRACK_RULES`), the single-target rules carried over track by track:
     the average of the holders' information, the equal-weight covariance intersection
     as the rounds converge (Battistelli & Chisci's consensus on information); consistent
     whatever the cross-correlation, more conservative.
-  What does not carry over: the relay (and lagsum, built on it) sends observations
-  with a sender's identity of the target; detections without identity would need the
-  receivers to associate every relayed scan to their tracks, a different design, left
-  out. Lost messages keep the single-target meaning: the weight of a link not heard
+  The relay does not carry over track by track: its observations carry the target's
+  identity. Relaying the scans themselves, each receiver associating them in its own
+  tracker, is `scanrelay`, the fleet's other design (docs/multitarget.md compares the
+  two). Lost messages keep the single-target meaning: the weight of a link not heard
   stays with the receiver.
 
 Fleet ids: a track's id is the oldest id among the entries it was associated with (the
@@ -53,6 +53,7 @@ A neighbour so flagged is heard no more: its entries are ignored until it clears
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -200,6 +201,7 @@ TRACK_RULES: dict[str, TrackRule] = {r.name: r for r in (TrackICF(), TrackCI())}
 # -- FDI ---------------------------------------------------------------------------
 
 
+@functools.lru_cache(maxsize=4096)
 def binomial_cdf(k: int, n: int, p: float) -> float:
     """P(Bin(n, p) <= k)."""
     return sum(math.comb(n, i) * p**i * (1.0 - p) ** (n - i) for i in range(k + 1))
@@ -320,6 +322,11 @@ class MultiTargetFdi:
             dets = [e.detection for e in m.entries if e.detection is not None]
             hits = sum(self._inside(dets, x, P) for x, P in confirmed) if dets else 0
             self._note(t_s, "SENSOR", m.uav, self.clutter[m.uav].push(hits, len(confirmed)))
+
+    def sensor_evidence(self, t_s: float, j: int, hits: int, chances: int) -> None:
+        """Neighbour j's scan of `t_s` hit `hits` of `chances` confirmed tracks (the
+        clutter test's step, for a fusion that tests the scans themselves)."""
+        self._note(t_s, "SENSOR", j, self.clutter[j].push(hits, chances))
 
     def _inside(self, dets: Sequence[tuple[float, float, float, float, float]],
                 x: FloatArray, P: FloatArray) -> bool:
