@@ -104,11 +104,6 @@ def implausible(msg: Message) -> str | None:
                              msg.information)
 
 
-GATE_SPAN_STEPS = 2.0
-"""The consistency test compares estimates at most this many steps apart (older or newer
-ones are the time check's business)."""
-
-
 def claimed_state(msg: Message) -> tuple[FloatArray, FloatArray] | None:
     """The state and covariance a neighbour's message claims, in covariance form; None for
     a relay or lagsum message (it carries observations, not an estimate) or a singular
@@ -126,14 +121,16 @@ def claimed_state(msg: Message) -> tuple[FloatArray, FloatArray] | None:
 
 
 def inconsistent(msg: Message, own_t_s: float, own_x: FloatArray, own_P: FloatArray,
-                 model: MotionModel, dt_s: float, threshold: float) -> str | None:
+                 model: MotionModel, threshold: float) -> str | None:
     """Why `msg`'s estimate cannot be of the target the own estimate (at `own_t_s`) tracks:
     the position difference's chi-square statistic over `threshold`; else None. The older
-    of the two estimates is predicted to the other's time first."""
+    of the two estimates is predicted to the other's time first, however far apart they
+    are: every estimate the time check lets in is tested (one stamped steps ahead, left
+    untested, would become the neighbour's last final, which no real one replaces)."""
     claimed = claimed_state(msg)
-    tau = msg.t_s - own_t_s
-    if claimed is None or abs(tau) > GATE_SPAN_STEPS * dt_s:
+    if claimed is None:
         return None
+    tau = msg.t_s - own_t_s
     x_j, P_j = claimed
     if tau > 0.0:
         own_x, own_P = predict_state(model, own_x, own_P, tau)
@@ -187,6 +184,7 @@ class NeighbourAdmission:
         self._doubted: dict[int, dict[int, tuple[Message, str]]] = {}
         self._doubt_t_s = -1.0
         self.outvoted = False
+        self._voted_t_s = -1.0  # the step of the last vote (`judge`)
         self.tied = False  # the last round's vote was a tie (`tied`), the follower not outvoted
 
     def admit(self, msg: Message, t_step_s: float, started: bool = True) -> bool:
@@ -229,6 +227,7 @@ class NeighbourAdmission:
         against = sum(1 for j in doubted if j in in_force and j not in got)
         agree = sum(1 for j in got if j in in_force)
         self.outvoted = outvoted(against, agree) or (self.outvoted and stage > 0)
+        self._voted_t_s = rnd.t_s
         self.tied = not self.outvoted and tied(against, agree)
         if self.outvoted:
             return [m for m, _ in doubted.values()], [], 0
@@ -236,6 +235,13 @@ class NeighbourAdmission:
             self.refuse(j, self._doubt_t_s, reason)
         kept = [m for m, _ in doubted.values()] if self.tied else []
         return [], kept, len(doubted)
+
+    def excused(self, msg: Message) -> bool:
+        """Whether a message the gate doubts, judged on its own (`doubt` False), is let
+        through: the follower was outvoted in a round of its step (`judge`) and `msg` is of
+        that step or before (its neighbours' finals of it come after the step ended). One
+        stamped after that step is no part of what the vote was about: it is refused."""
+        return self.outvoted and msg.t_s <= self._voted_t_s + TIME_EPS_S
 
     def refuse(self, j: int, t_step_s: float, reason: str) -> None:
         """Count a refused message against its sender `j`, who is flagged at the next step."""

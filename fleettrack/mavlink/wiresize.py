@@ -5,6 +5,8 @@ length. A FLEET_ESTIMATE (every round message of icf and ci, every final) is one
 of the full payload, but for its last field, the flags, which MAVLink 2 trims when it is
 zero: an icf round's carries the information-form bit (136 bytes), a ci round's none and
 a final's only the follower's fault flags (isolated, LOC, CN), mostly none (135 bytes).
+In a `fusion.encoding` other than float64 it is one FLEET_ESTIMATE_PACKED instead
+(`estimate_bytes`: 81, 62 or 55 bytes for float32, quantized, float16), whatever its flags.
 A relay round message is `relay_frames_bytes`: its parts (`framing.relay_payloads`),
 each a frame with its payload's zero tail trimmed. tests/test_radio.py holds both to the
 codec's frames, tests/test_radio_live.py to a live fleet's.
@@ -16,6 +18,8 @@ import functools
 
 import numpy as np
 
+from fleettrack.core.encoding import Encoding
+from fleettrack.mavlink import encoding as packed
 from fleettrack.mavlink import framing
 
 SIGNATURE_BYTES = framing.SIGNATURE_LEN
@@ -34,6 +38,16 @@ def estimate_frame_bytes(signed: bool = False, flagged: bool = True) -> int:
     byte shorter, as MAVLink 2 trims the zero."""
     layout = framing.LAYOUTS[framing.MSG_FLEET_ESTIMATE]
     return _FRAME + layout.size - (0 if flagged else 1) + (SIGNATURE_BYTES if signed else 0)
+
+
+def estimate_bytes(encoding: Encoding, dim: int, signed: bool = False,
+                   flagged: bool = True) -> int:
+    """One estimate message's frame in `fusion.encoding`: FLEET_ESTIMATE for "float64"
+    (`estimate_frame_bytes`), else FLEET_ESTIMATE_PACKED, whose length does not depend on
+    its flags (its data is last) but on the state's dimension."""
+    if encoding == "float64":
+        return estimate_frame_bytes(signed, flagged)
+    return packed.frame_bytes(encoding, dim, signed)
 
 
 def relay_frames_bytes(n_known: int, records: np.ndarray | int, signed: bool = False
