@@ -49,16 +49,32 @@ def gate(x: FloatArray, P: FloatArray, z: FloatArray, R: FloatArray, threshold: 
     a, b, c, d = S[:, 0, 0], S[:, 0, 1], S[:, 1, 0], S[:, 1, 1]
     det = a * d - b * c
     # S^-1 in closed form (2 x 2, one per track)
+    i00, i01, i10, i11 = d / det, -b / det, -c / det, a / det
     S_inv = np.empty_like(S)
-    S_inv[:, 0, 0] = d / det
-    S_inv[:, 0, 1] = -b / det
-    S_inv[:, 1, 0] = -c / det
-    S_inv[:, 1, 1] = a / det
+    S_inv[:, 0, 0], S_inv[:, 0, 1], S_inv[:, 1, 0], S_inv[:, 1, 1] = i00, i01, i10, i11
     r = z[None, :, :] - x[:, None, :2]
-    r0, r1 = r[..., 0], r[..., 1]
-    # d2 = r' S^-1 r, written out for (n, m) pairs at once
-    d2 = (S_inv[:, None, 0, 0] * r0 * r0 + (S_inv[:, None, 0, 1] + S_inv[:, None, 1, 0])
-          * r0 * r1 + S_inv[:, None, 1, 1] * r1 * r1)
+    d2 = _d2(i00, i01 + i10, i11, r)
     # log N(r; 0, S) = -d2 / 2 - ln(2 pi) - ln(det S) / 2
     log_likelihood = -0.5 * d2 - math.log(2.0 * math.pi) - 0.5 * np.log(det)[:, None]
     return Gating(r, S, S_inv, d2, d2 < threshold, log_likelihood)
+
+
+def gated_rows(x: FloatArray, P: FloatArray, z: FloatArray, R: FloatArray, threshold: float
+               ) -> int:
+    """How many of the n tracks have a detection inside their gate (`gate`'s
+    `gated.any(axis=1)`, counted, with the same arithmetic and nothing else)."""
+    S = P[:, :2, :2] + R
+    a, b, c, d = S[:, 0, 0], S[:, 0, 1], S[:, 1, 0], S[:, 1, 1]
+    det = a * d - b * c
+    r = z[None, :, :] - x[:, None, :2]
+    d2 = _d2(d / det, -b / det + -c / det, a / det, r)
+    return int(np.count_nonzero((d2 < threshold).any(axis=1)))
+
+
+def _d2(i00: FloatArray, i_cross: FloatArray, i11: FloatArray, r: FloatArray) -> FloatArray:
+    """d2 = r' S^-1 r for (n, m) pairs at once, S^-1 given by its entries per track
+    (`i_cross` the sum of the two off-diagonal ones)."""
+    r0, r1 = r[..., 0], r[..., 1]
+    d2: FloatArray = (i00[:, None] * r0 * r0 + i_cross[:, None] * r0 * r1
+                      + i11[:, None] * r1 * r1)
+    return d2

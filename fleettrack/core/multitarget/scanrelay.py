@@ -46,7 +46,7 @@ import numpy as np
 from fleettrack.core import kalman
 from fleettrack.core.multitarget import t2t
 from fleettrack.core.multitarget.fleetfusion import FdiEvent, MultiTargetFdi, MultiTargetFdiConfig
-from fleettrack.core.multitarget.gating import gate
+from fleettrack.core.multitarget.gating import gated_rows
 from fleettrack.core.multitarget.tracker import Tracker, TrackerConfig
 from fleettrack.core.multitarget.types import Scan, Track
 
@@ -141,8 +141,7 @@ class StepCache:
                 F, Q, Bu = kalman.step_matrices(self.config.model, scan.t_s - tr.t_s)
                 x = tr.x[rows] @ F.T + Bu
                 P = F @ tr.P[rows] @ F.T + Q
-                g = gate(x, P, scan.z, scan.R, self._gate)
-                out = (int(np.count_nonzero(g.gated.any(axis=1))), int(rows.size))
+                out = (gated_rows(x, P, scan.z, scan.R, self._gate), int(rows.size))
             self._hits[key] = out
         return out
 

@@ -49,6 +49,7 @@ from fleettrack.core.multitarget.types import Scan, Track, TrackStatus
 from fleettrack.core.types import FloatArray
 
 IntArray = NDArray[np.int64]
+_EYE4 = np.eye(4)
 HIT_WEIGHT = 0.5
 """A scan hits a track when its association weights sum to at least this."""
 
@@ -182,7 +183,8 @@ class Tracker:
         K = P[:, :, :2] @ S_inv
         Kt = K.transpose(0, 2, 1)
         # P_c = (I - K H) P (I - K H)' + K R K' (Joseph form)
-        I_KH = np.tile(np.eye(4), (P.shape[0], 1, 1))
+        I_KH = np.empty_like(P)
+        I_KH[:] = _EYE4
         I_KH[:, :, :2] -= K
         Pc = I_KH @ P @ I_KH.transpose(0, 2, 1) + K @ R @ Kt
         best = beta.argmax(axis=1)
