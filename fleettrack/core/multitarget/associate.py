@@ -70,8 +70,8 @@ class GNN:
         n, m = g.d2.shape
         beta = np.zeros((n, m))
         claimed = np.zeros(m, dtype=bool)
-        rows = np.flatnonzero(g.gated.any(axis=1))
-        cols = np.flatnonzero(g.gated.any(axis=0))
+        rows = g.gated.any(axis=1).nonzero()[0]
+        cols = g.gated.any(axis=0).nonzero()[0]
         if rows.size == 0:
             return Association(beta, claimed)
         sub = g.gated[rows][:, cols]

@@ -131,7 +131,7 @@ class StepCache:
         out = self._hits.get(key)
         if out is None:
             tr = self._trackers[state]
-            rows = np.flatnonzero(tr.confirmed)
+            rows = tr.confirmed.nonzero()[0]
             scan = relayed.scan
             if rows.size == 0:
                 out = (0, 0)
@@ -264,16 +264,17 @@ class ScanRelayNode:
 
     def _learn(self, r: RelayedScan) -> bool:
         """Keep a scan; False when known already, or too old to fuse (then counted)."""
-        known = self._known.get(r.t_s)
+        t_s = r.scan.t_s
+        known = self._known.get(t_s)
         if known is not None and r.origin in known:
             return False
-        if r.t_s != self._t_s and r.t_s not in self._past_t:
+        if t_s != self._t_s and t_s not in self._past_t:
             self.late_dropped += 1
             return False
         if known is None:
-            known = self._known[r.t_s] = {}
+            known = self._known[t_s] = {}
         known[r.origin] = r
-        if r.t_s != self._t_s:
+        if t_s != self._t_s:
             self._dirty = True
         return True
 

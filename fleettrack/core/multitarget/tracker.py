@@ -154,7 +154,7 @@ class Tracker:
         m = z.shape[0]
         self._hit = np.zeros(len(self), dtype=bool)
         free = np.ones(m, dtype=bool)
-        for group in (np.flatnonzero(self.confirmed), np.flatnonzero(~self.confirmed)):
+        for group in (self.confirmed.nonzero()[0], (~self.confirmed).nonzero()[0]):
             if group.size and free.any():
                 self._associate(group, scan, free)
         fresh = z[free]
@@ -165,14 +165,14 @@ class Tracker:
     def _associate(self, group: IntArray, scan: Scan, free: NDArray[np.bool_]) -> None:
         """Tracks `group` against the scan's detections still `free` (cleared where a
         track claims one)."""
-        cols = np.flatnonzero(free)
+        cols = free.nonzero()[0]
         g = gate(self.x[group], self.P[group], scan.z[cols], scan.R, self._threshold)
         a = self.config.associator.associate(g, scan.p_detect, self.config.p_gate,
                                              scan.clutter_density)
         free[cols[a.claimed]] = False
         weight = a.beta.sum(axis=1)
         self._hit[group] |= weight >= HIT_WEIGHT
-        sub = np.flatnonzero(weight > 0.0)
+        sub = (weight > 0.0).nonzero()[0]
         if sub.size:
             self._weighted_update(group[sub], a.beta[sub], g.r[sub], g.S_inv[sub], scan.R)
 
@@ -188,10 +188,11 @@ class Tracker:
         I_KH[:, :, :2] -= K
         Pc = I_KH @ P @ I_KH.transpose(0, 2, 1) + K @ R @ Kt
         best = beta.argmax(axis=1)
-        if np.all(beta[np.arange(beta.shape[0]), best] == 1.0):
+        each = np.arange(beta.shape[0])
+        if (beta[each, best] == 1.0).all():
             # one-hot weights (GNN): the Kalman update with that detection; the general
             # form below gives the same numbers, its extra terms being exact zeros
-            x = x + np.einsum("nij,nj->ni", K, r[np.arange(beta.shape[0]), best])
+            x = x + np.einsum("nij,nj->ni", K, r[each, best])
             P = Pc
         else:
             b0 = 1.0 - beta.sum(axis=1)
