@@ -15,6 +15,7 @@ import pytest
 from fleettrack.core import models
 from fleettrack.core.kalman import TrackFilter
 from fleettrack.core.multitarget.associate import GNN, JPDA, _cheap, _exact, clusters
+from fleettrack.core.multitarget.gating import Gating
 from fleettrack.core.multitarget.tracker import Tracker, TrackerConfig
 from fleettrack.core.multitarget.types import Scan, TrackStatus
 from fleettrack.evaluation import mtt, mtworld
@@ -142,6 +143,44 @@ def test_jpda_enumeration_is_exact_and_the_cheap_one_close() -> None:
     assert np.all(cheap.sum(axis=1) < 1.0) and np.abs(cheap - want).max() < 0.3
     assert clusters(np.array([[True, False, False], [False, False, True]])) == [
         ([0], [0]), ([1], [2])]
+
+
+def _least_cost_assignment(gated: np.ndarray, ll: np.ndarray) -> np.ndarray:
+    """By brute force: of the one-to-one assignments, one with the most gated pairs and
+    of those the least cost -ln N; its gated pairs, one-hot."""
+    from itertools import permutations
+
+    n, m = gated.shape
+    flip = n > m
+    if flip:
+        gated, ll = gated.T, ll.T
+    best, want = np.inf, np.zeros(gated.shape)
+    for cols in permutations(range(gated.shape[1]), gated.shape[0]):
+        pairs = [(i, j) for i, j in enumerate(cols) if gated[i, j]]
+        cost = -1e6 * len(pairs) - sum(ll[i, j] for i, j in pairs)
+        if cost < best:
+            best, want = cost, np.zeros(gated.shape)
+            for i, j in pairs:
+                want[i, j] = 1.0
+    return want.T if flip else want
+
+
+def test_gnn_is_the_least_cost_assignment_inside_the_gates() -> None:
+    """On seeded gatings, sparse (one-to-one: no assignment to solve) and dense, GNN's
+    weights are the least-cost assignment's, found by brute force over every one."""
+    rng = np.random.default_rng(5)
+    one_to_one = 0
+    for _ in range(300):
+        n, m = int(rng.integers(0, 5)), int(rng.integers(0, 5))
+        gated = rng.random((n, m)) < rng.choice([0.15, 0.6])
+        ll = rng.normal(-3.0, 2.0, (n, m))
+        g = Gating(np.zeros((n, m, 2)), np.zeros((n, 2, 2)), np.zeros((n, 2, 2)),
+                   np.zeros((n, m)), gated, ll)
+        a = GNN().associate(g, 0.9, 0.99, 1e-4)
+        assert np.array_equal(a.beta, _least_cost_assignment(gated, ll)), (gated, ll)
+        assert np.array_equal(a.claimed, a.beta.any(axis=0))
+        one_to_one += int(gated.sum() == gated.any(axis=1).sum() == gated.any(axis=0).sum())
+    assert 30 < one_to_one < 270  # both kinds were drawn
 
 
 def test_jpda_caps_its_hypotheses() -> None:

@@ -67,11 +67,18 @@ class GNN:
                   clutter_density: float) -> Association:
         from scipy.optimize import linear_sum_assignment
 
+        gated = g.gated
+        in_row, in_col = gated.any(axis=1), gated.any(axis=0)
+        pairs = np.count_nonzero(gated)
+        if pairs == np.count_nonzero(in_row) == np.count_nonzero(in_col):
+            # no two gated pairs share a track or a detection: every assignment but the
+            # one of all of them holds a pair outside the gate, so that one is the least
+            return Association(gated.astype(float), in_col)
         n, m = g.d2.shape
         beta = np.zeros((n, m))
         claimed = np.zeros(m, dtype=bool)
-        rows = g.gated.any(axis=1).nonzero()[0]
-        cols = g.gated.any(axis=0).nonzero()[0]
+        rows = in_row.nonzero()[0]
+        cols = in_col.nonzero()[0]
         if rows.size == 0:
             return Association(beta, claimed)
         sub = g.gated[rows][:, cols]
