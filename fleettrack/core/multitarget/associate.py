@@ -68,7 +68,7 @@ class GNN:
         from scipy.optimize import linear_sum_assignment
 
         gated = g.gated
-        in_row, in_col = gated.any(axis=1), gated.any(axis=0)
+        in_row, in_col = np.asarray(gated.any(axis=1)), np.asarray(gated.any(axis=0))
         pairs = np.count_nonzero(gated)
         if pairs == np.count_nonzero(in_row) == np.count_nonzero(in_col):
             # no two gated pairs share a track or a detection: every assignment but the

@@ -41,8 +41,6 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-import numpy as np
-
 from fleettrack.core import kalman
 from fleettrack.core.multitarget import t2t
 from fleettrack.core.multitarget.fleetfusion import FdiEvent, MultiTargetFdi, MultiTargetFdiConfig
