@@ -102,7 +102,7 @@ class RelayTracking(MultiTracking):
         if t_s <= self.t_s + 1e-9:
             return
         self.t_s, self.stage, self._relay_inbox, self._relay_ahead = t_s, 1, {}, []
-        self.anchor.begin_step(t_s, None)  # the formation's centre, predicted
+        self._begin_centre(t_s)
         own = next(((z, var) for ts, z, var in self.pending.values()
                     if abs(ts - t_s) < 1e-6), None)
         self.pending = {k: v for k, v in self.pending.items() if v[0] > t_s + 1e-6}
@@ -136,6 +136,7 @@ class RelayTracking(MultiTracking):
         self.in_step = False
         tracks = self.relay.final()
         self.published = tracks
+        self._end_centre(self.t_s, tracks)
         self._out.append(Parts(tracks_wire.published_msgs(self.uav, self.t_s, tracks), True,
                                self.t_s, tracks, self.relay.fdi))
         events = self.relay.events

@@ -15,7 +15,9 @@ A neighbour's message of a step not begun yet is held until it begins; one of a 
 already over is counted `late_neighbour`. The formation holds its slots around the
 region's centre (where the Monte Carlo's sensors sit): a follower of the region, not of
 one target; `anchor` is the single-target follower the guidance flies by, its estimate
-the centre.
+the centre. With `targets.follow`, the centre is instead the fused track(s) the pure
+`core.multitarget.follow.TrackFollow` associates with the named target(s): the anchor
+steps at the step's end, observing that centre (nothing followed yet: predicted).
 """
 
 from __future__ import annotations
@@ -32,11 +34,11 @@ from companion.tracking import Alarm, InForce, Notice, Output, Timer, Tracking
 from fleettrack.core.follower import Follower
 from fleettrack.core.multitarget.fleetfusion import MultiTargetFdi, TrackSetMessage
 from fleettrack.core.multitarget.types import Scan, Track
-from fleettrack.core.types import FaultKind, Verdict, VerdictState
+from fleettrack.core.types import FaultKind, Observation, Verdict, VerdictState
 from fleettrack.mavlink import tracks_wire
 from fleettrack.mavlink.codec import RelayAssembler
 from fleettrack.scenario import Scenario
-from fleettrack.scenario.mtlive import RELAY_RULE, fused_tracker
+from fleettrack.scenario.mtlive import RELAY_RULE, fused_tracker, track_follow
 from fleettrack.scenario.mtworld import region_area_m2
 
 log = logging.getLogger(__name__)
@@ -77,6 +79,7 @@ class MultiTracking:
         self.rounds = scenario.fusion.iterations
         self.density = spec.clutter_rate / region_area_m2(spec)
         self.anchor = self._new_anchor()
+        self.follow = track_follow(scenario)
         self.lockstep = True
         self.scans = RelayAssembler(self.counters, "detections")
         self.parts = RelayAssembler(self.counters, "tracks")
@@ -108,6 +111,19 @@ class MultiTracking:
     @property
     def follower(self) -> Follower:
         return self.anchor
+
+    def _begin_centre(self, t_s: float) -> None:
+        if self.follow is None:
+            self.anchor.begin_step(t_s, None)  # the region's centre, predicted
+
+    def _end_centre(self, t_s: float, tracks: tuple[Track, ...]) -> None:
+        """The step's published tracks: the followed ones' centre, for the formation."""
+        if self.follow is None:
+            return
+        centre = self.follow.update(t_s, tracks)
+        var = self.sc.sensor.sigma_m ** 2
+        self.anchor.begin_step(t_s, None if centre is None else
+                               Observation(t_s, centre, (var, var)))
 
     def drain(self) -> list[Output | Parts]:
         out, self._out = self._out, []
@@ -217,7 +233,7 @@ class MultiTracking:
         if t_s <= self.t_s + 1e-9:
             return
         self.t_s, self.stage, self._inbox = t_s, 1, {}
-        self.anchor.begin_step(t_s, None)  # the formation's centre, predicted
+        self._begin_centre(t_s)
         scan = next(((z, var) for ts, z, var in self.pending.values()
                      if abs(ts - t_s) < 1e-6), None)
         self.pending = {k: v for k, v in self.pending.items() if v[0] > t_s + 1e-6}
@@ -261,6 +277,7 @@ class MultiTracking:
         self.in_step = False
         tracks = self.node.final()
         self.published = tracks
+        self._end_centre(self.t_s, tracks)
         self._out.append(Parts(tracks_wire.published_msgs(self.uav, self.t_s, tracks), True,
                                self.t_s, tracks, self.node.fusion.fdi))
         events = self.node.fusion.events

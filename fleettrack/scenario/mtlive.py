@@ -11,12 +11,15 @@ tracker and fusion of tracks, built as the Monte Carlo's fleet builds them.
 
 from __future__ import annotations
 
+import numpy as np
+
 from fleettrack.core.multitarget.fleetfusion import (
     TRACK_RULES,
     MultiTargetFdiConfig,
     TrackFusion,
 )
 from fleettrack.core.multitarget.fleetnode import FusedTracker
+from fleettrack.core.multitarget.follow import NamedTarget, TrackFollow
 from fleettrack.core.multitarget.tracker import Tracker
 from fleettrack.scenario.spec import Scenario
 from fleettrack.scenario.table import ScenarioError
@@ -63,3 +66,21 @@ def fused_tracker(scenario: Scenario, uav: int) -> FusedTracker:
     fusion = TrackFusion(uav, scenario.n_uavs, graph.neighbours(uav),
                          graph.neighbour_weights(uav), TRACK_RULES[scenario.fusion.rule], fdi)
     return FusedTracker(tracker, fusion)
+
+
+def track_follow(scenario: Scenario) -> TrackFollow | None:
+    """The choice of the tracks the formation follows (`targets.follow`; None: the region's
+    centre): each named target known by its path's position at its birth."""
+    spec = scenario.targets
+    if spec is None or not spec.follow:
+        return None
+    from fleettrack.scenario.mtworld import truth
+
+    tr = truth(scenario)
+    named = []
+    for i in spec.follow:
+        steps = np.flatnonzero(tr.present[:, i])
+        k = int(steps[0]) if steps.size else 0
+        named.append(NamedTarget(float(tr.t_s[k]), (float(tr.x[k, i, 0]),
+                                                    float(tr.x[k, i, 1]))))
+    return TrackFollow(named)

@@ -27,6 +27,9 @@ followers' scans, and scores them with GOSPA (`evaluation.mtt`). Its keys:
 - The tracker: `tracker` ("gnn" or "jpda"), `p_gate`, `confirm_hits` of
   `confirm_window` steps, `delete_misses`, `init_sigma_mps`, `max_sigma_m`, and its CV
   model's PSD `q_a`; GOSPA's `gospa_c` and `gospa_p` (alpha = 2).
+- `follow`: what the live formation centres on: a target's index (0-based), or a list of
+  them (the centroid of their tracks); the companion follows the fused confirmed track it
+  associates with each (`core.multitarget.follow`). Default: the region's centre.
 """
 
 from __future__ import annotations
@@ -86,6 +89,7 @@ class TargetsSpec:
     gospa_c: float = 10.0
     gospa_p: float = 2.0
     p_detect_per_uav: tuple[float, ...] | None = None
+    follow: tuple[int, ...] = ()
 
     def p_detect_of(self, i: int) -> float:
         """Follower i's (0-based) detection probability."""
@@ -109,7 +113,7 @@ class TargetsSpec:
 _FIELDS = {"layout", "count", "area_m", "p_detect", "clutter_rate", "fov_radius_m", "q_a",
            "speed_mps", "dying", "birth_s", "death_s", "target", "tracker", "p_gate",
            "confirm_hits", "confirm_window", "delete_misses", "init_sigma_mps",
-           "max_sigma_m", "gospa_c", "gospa_p"}
+           "max_sigma_m", "gospa_c", "gospa_p", "follow"}
 _TARGET_FIELDS = {"path", "position_m", "velocity_mps", "legs", "accel_mps2", "course_deg",
                   "repeat"}
 _LEG_FIELDS = {"duration_s", "speed_mps", "turn_deg_s", "course_deg"}
@@ -169,6 +173,7 @@ def parse_targets(t: Table, duration_s: float, n_uavs: int) -> TargetsSpec:
         max_sigma_m=t.number("max_sigma_m", 50.0, lo=0.0, lo_open=True, hi=1e5),
         gospa_c=t.number("gospa_c", 10.0, lo=0.0, lo_open=True, hi=1e6),
         gospa_p=t.number("gospa_p", 2.0, lo=1.0, hi=10.0),
+        follow=_follow(t, count),
     )
     if spec.confirm_hits > spec.confirm_window:
         raise ScenarioError(f"targets.confirm_hits: must be <= confirm_window "
@@ -179,6 +184,23 @@ def parse_targets(t: Table, duration_s: float, n_uavs: int) -> TargetsSpec:
                 raise ScenarioError(f"targets.death_s[{i}]: must be after birth_s[{i}] "
                                     f"({b:g}), got {d:g}")
     return spec
+
+
+def _follow(t: Table, count: int) -> tuple[int, ...]:
+    """`follow`: a target's index, or a list of distinct ones, each in [0, count)."""
+    from fleettrack.scenario.spec import ScenarioError
+
+    raw = t.data.get("follow")
+    t.used.add("follow")
+    if raw is None:
+        return ()
+    items = raw if isinstance(raw, list) else [raw]
+    ok = bool(items) and all(isinstance(v, int) and not isinstance(v, bool)
+                             and 0 <= v < count for v in items)
+    if not ok or len(set(items)) != len(items):
+        raise ScenarioError(f"targets.follow: a target's index in 0..{count - 1}, or a list "
+                            f"of distinct ones, got {raw!r}")
+    return tuple(int(v) for v in items)
 
 
 def _per_uav(t: Table, n_uavs: int) -> tuple[float, ...] | None:
