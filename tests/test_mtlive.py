@@ -148,8 +148,43 @@ def test_the_scenario_picks_the_companions_protocol(tmp_path: Path) -> None:
 def test_a_lockstep_round_in_process_publishes_every_step(tmp_path: Path) -> None:
     """Three followers' protocols, wired to each other directly (the hub's job)."""
     sc = load_scenario(_scenario(tmp_path, uavs=3, duration_s=5.0))
-    scans = TargetScans(sc, sc.seed)
     fleet = {u: MultiTracking(sc, u, False) for u in (1, 2, 3)}
+    published = _fly_in_process(sc, fleet)
+    scans = TargetScans(sc, sc.seed)
+    assert published == {1: scans.steps, 2: scans.steps, 3: scans.steps}
+    assert all(f.counters["tracks_malformed"] == 0 for f in fleet.values())
+
+
+def test_the_formations_setpoints_centre_on_the_followed_target(tmp_path: Path) -> None:
+    """`follow = 3`: over the run's second half (after the targets' meeting) the centre
+    every follower's setpoint holds its slot round is near target 3's truth, much nearer
+    than the region's centre the formation holds without the key."""
+    path = _scenario(tmp_path)
+    path.write_text(path.read_text().replace("[targets]\n", "[targets]\nfollow = 3\n"))
+    sc = load_scenario(path)
+    fleet = {u: MultiTracking(sc, u, False) for u in (1, 2, 3, 4)}
+    truth = TargetScans(sc, sc.seed).world.truth.x[:, 3, :2]
+    slot_err: list[float] = []
+
+    def record(k: int) -> None:
+        if k >= sc.steps // 2:
+            for u, f in fleet.items():
+                sp = f.follower.setpoint()
+                dx, dy = f.follower.formation.slot_offset(u)
+                centre = np.array(sp.position_m) - (dx, dy)
+                slot_err.append(float(np.linalg.norm(centre - truth[k])))
+
+    _fly_in_process(sc, fleet, record)
+    centre_err = float(np.mean(np.linalg.norm(
+        truth[sc.steps // 2:] - np.array(sc.targets.centre_m), axis=1)))
+    assert all(f.follow is not None and f.follow.held[0] is not None for f in fleet.values())
+    assert np.mean(slot_err) < 0.7 * centre_err, (np.mean(slot_err), centre_err)
+
+
+def _fly_in_process(sc, fleet: dict[int, MultiTracking], after_step=None) -> dict[int, int]:
+    """The followers' protocols in lockstep, their messages through the codec; the steps
+    each published."""
+    scans = TargetScans(sc, sc.seed)
     published: dict[int, int] = {}
     for k in range(scans.steps):
         t_s = float(scans.world.truth.t_s[k])
@@ -172,8 +207,9 @@ def test_a_lockstep_round_in_process_publishes_every_step(tmp_path: Path) -> Non
                                 g.neighbour(m, 0.0)
             for f in fleet.values():
                 f.pump()
-    assert published == {1: scans.steps, 2: scans.steps, 3: scans.steps}
-    assert all(f.counters["tracks_malformed"] == 0 for f in fleet.values())
+        if after_step is not None:
+            after_step(k)
+    return published
 
 
 @pytest.mark.io
@@ -183,8 +219,11 @@ def test_a_targets_fleet_flies_as_its_in_process_fleet(tmp_path: Path) -> None:
     """Four companions and the simulator over loopback UDP, lockstep at x10, follower 3
     without scans (LOC) from 6 s: every follower publishes every step, the tlog holds each
     target's truth and follower 3's LOC verdict at its onset, and the live GOSPA equals the
-    in-process fleet's with the same fault on the same draws (float32 on the wire: 1e-6)."""
+    in-process fleet's with the same fault on the same draws (float32 on the wire: 1e-6);
+    the formation follows target 3 (`follow`): every follower's anchor takes its track
+    every step."""
     path = _scenario(tmp_path, extra='\n[[faults]]\ntype = "loc"\nuav = 3\nstart_s = 6.0\n')
+    path.write_text(path.read_text().replace("[targets]\n", "[targets]\nfollow = 3\n"))
     out = tmp_path / "run"
     sim = fly_to_the_end(fleet_spec(out, path, duration_s=12.0, speed=10.0), timeout_s=150.0)
     sc = load_scenario(path)
@@ -211,6 +250,9 @@ def test_a_targets_fleet_flies_as_its_in_process_fleet(tmp_path: Path) -> None:
     stats = json.loads((out / "uav1-stats.json").read_text())
     assert stats["counters"]["published"] == sc.steps
     assert stats["counters"].get("tracks_malformed", 0) == 0
+    for i in range(1, 5):  # the formation's anchor took the followed track every step
+        core = json.loads((out / f"uav{i}-stats.json").read_text())["core"]
+        assert core["observations_used"] == sc.steps
 
 
 def test_a_state_carries_the_tracks_to_the_web_view() -> None:
