@@ -58,6 +58,13 @@ def test_it_reacquires_the_track_nearest_the_prediction_after_a_loss() -> None:
     assert f.held == [5] and got == (10.5, 0.0) and f.reacquired == 1
 
 
+def test_a_target_past_its_end_is_followed_no_more() -> None:
+    f = TrackFollow([NamedTarget(0.0, (0.0, 0.0), death_s=5.0), NamedTarget(0.0, (9.0, 0.0))])
+    assert f.update(4.0, [_tr(1, 4.0, 0.0, 0.0), _tr(2, 4.0, 10.0, 0.0)]) == (5.0, 0.0)
+    assert f.update(5.0, [_tr(1, 5.0, 0.0, 0.0), _tr(2, 5.0, 10.0, 0.0)]) == (10.0, 0.0)
+    assert f.held == [None, 2]
+
+
 def test_a_group_takes_distinct_tracks_and_centres_on_their_mean() -> None:
     f = TrackFollow([NamedTarget(0.0, (0.0, 0.0)), NamedTarget(0.0, (0.5, 0.0))])
     got = f.update(0.0, [_tr(1, 0.0, 0.2, 0.0), _tr(2, 0.0, 20.0, 0.0),
@@ -78,6 +85,8 @@ def test_the_scenario_names_the_followed_targets_by_their_start(tmp_path: Path) 
     assert sc.targets is not None and sc.targets.follow == (2, 0)
     f = track_follow(sc)
     assert f is not None and len(f.targets) == 2
+    # converging: target 0 ends at the meeting (the middle step), target 2 lives on
+    assert f.targets[1].death_s < sc.duration_s and f.targets[0].death_s == float("inf")
     assert track_follow(load_scenario(ROOT / "scenarios" / "williams15.toml")) is None
 
 

@@ -11,6 +11,8 @@ tracker and fusion of tracks, built as the Monte Carlo's fleet builds them.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from fleettrack.core.multitarget.fleetfusion import (
@@ -81,6 +83,8 @@ def track_follow(scenario: Scenario) -> TrackFollow | None:
     for i in spec.follow:
         steps = np.flatnonzero(tr.present[:, i])
         k = int(steps[0]) if steps.size else 0
+        end = steps[-1] + 1 if steps.size else 0
+        death = float(tr.t_s[end]) if end < tr.t_s.size else math.inf
         named.append(NamedTarget(float(tr.t_s[k]), (float(tr.x[k, i, 0]),
-                                                    float(tr.x[k, i, 1]))))
+                                                    float(tr.x[k, i, 1])), death))
     return TrackFollow(named)

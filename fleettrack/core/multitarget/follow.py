@@ -1,15 +1,17 @@
 """Which fused tracks the formation follows: the target(s) a scenario names, by the tracks
 the fleet associates with them (the fleet knows no truth ids).
 
-A named target is known by where and when it starts. Once a confirmed track exists at or
-after its birth, the one nearest that start is picked and its fleet id kept while it stays
-confirmed; on its loss, the confirmed track nearest where the kept one was predicted to be
-is picked. Several named targets (a group) take distinct tracks, the earlier named first;
-the centre is the mean of their tracks' positions. Pure: time is an argument.
+A named target is known by where and when it starts, and when it ends. Once a confirmed
+track exists at or after its birth, the one nearest that start is picked and its fleet id
+kept while it stays confirmed; on its loss, the confirmed track nearest where the kept one
+was predicted to be is picked. A target past its end is followed no more. Several named
+targets (a group) take distinct tracks, the earlier named first; the centre is the mean of
+their tracks' positions. Pure: time is an argument.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -20,10 +22,12 @@ from fleettrack.core.multitarget.types import Track, TrackStatus
 
 @dataclass(frozen=True, slots=True)
 class NamedTarget:
-    """A target the scenario names: its birth time and its position then (ENU m)."""
+    """A target the scenario names: its birth time and its position then (ENU m), and
+    when it ends."""
 
     birth_s: float
     start_m: tuple[float, float]
+    death_s: float = math.inf
 
 
 class TrackFollow:
@@ -39,7 +43,7 @@ class TrackFollow:
         last = self._last[i]
         if last is None:
             return self.targets[i].start_m
-        dt = t_s - last.t_s
+        dt = t_s - last.t_s  # the CV layout: [east, north, v_east, v_north]
         return float(last.x[0] + last.x[2] * dt), float(last.x[1] + last.x[3] * dt)
 
     def update(self, t_s: float, tracks: Sequence[Track]) -> tuple[float, float] | None:
@@ -48,6 +52,9 @@ class TrackFollow:
         # the kept ones first: they hold their ids
         taken = {h for h in self.held if h is not None and h in confirmed}
         for i, target in enumerate(self.targets):
+            if t_s >= target.death_s:
+                self.held[i] = None
+                continue
             h = self.held[i]
             if h is not None and h in confirmed:
                 self._last[i] = confirmed[h]
