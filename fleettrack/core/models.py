@@ -223,8 +223,45 @@ def cv_unit(dt: float) -> FloatArray:
     return np.array([[dt**3 / 3.0, dt**2 / 2.0], [dt**2 / 2.0, dt]], dtype=np.float64)
 
 
+class _LevelBank:
+    """What a bank of process-noise levels shares (`AdaptiveCV`, `AdaptiveCA`): the checks
+    of its levels, the lowest level's noise as the model's Q, and the Markov chain's step."""
+
+    __slots__ = ()
+    q_modes: tuple[float, ...]
+    sojourn_s: float
+
+    @property
+    def order(self) -> int:
+        raise NotImplementedError
+
+    def unit1(self, dt: float) -> FloatArray:
+        raise NotImplementedError
+
+    def _check_levels(self) -> None:
+        if len(self.q_modes) < 2 or not all(q > 0 for q in self.q_modes):
+            raise ValueError(f"q_modes must be two or more PSDs > 0, got {self.q_modes}")
+        if list(self.q_modes) != sorted(self.q_modes):
+            raise ValueError(f"q_modes must be increasing, got {self.q_modes}")
+        if not self.sojourn_s > 0:
+            raise ValueError(f"sojourn_s must be > 0, got {self.sojourn_s}")
+
+    def Q1(self, dt: float) -> FloatArray:
+        return self.q_modes[0] * self.unit1(dt)
+
+    def u1(self, dt: float) -> FloatArray:
+        return np.zeros((AXES, self.order))
+
+    def adaptation(self, x0: FloatArray, P0: FloatArray) -> ModeProbabilities:
+        return ModeProbabilities(self, x0, P0)  # type: ignore[arg-type]
+
+    def leave_probability(self, dt: float) -> float:
+        """Probability of moving to a neighbouring level within a step of dt."""
+        return -math.expm1(-dt / self.sojourn_s)
+
+
 @dataclass(frozen=True, slots=True)
-class AdaptiveCV:
+class AdaptiveCV(_LevelBank):
     """Nearly-constant velocity whose white-acceleration PSD the filter estimates online.
 
     Each follower runs a bank of CV filters on its own observations, one per level of
@@ -245,12 +282,7 @@ class AdaptiveCV:
     q_a: float = 0.01
 
     def __post_init__(self) -> None:
-        if len(self.q_modes) < 2 or not all(q > 0 for q in self.q_modes):
-            raise ValueError(f"q_modes must be two or more PSDs > 0, got {self.q_modes}")
-        if list(self.q_modes) != sorted(self.q_modes):
-            raise ValueError(f"q_modes must be increasing, got {self.q_modes}")
-        if not self.sojourn_s > 0:
-            raise ValueError(f"sojourn_s must be > 0, got {self.sojourn_s}")
+        self._check_levels()
         if not self.q_a >= 0:
             raise ValueError(f"q_a must be >= 0, got {self.q_a}")
 
@@ -265,22 +297,10 @@ class AdaptiveCV:
         """The per-axis process noise of a unit level over dt."""
         return cv_unit(dt)
 
-    def Q1(self, dt: float) -> FloatArray:
-        return self.q_modes[0] * cv_unit(dt)
-
-    def u1(self, dt: float) -> FloatArray:
-        return np.zeros((AXES, 2))
-
-    def adaptation(self, x0: FloatArray, P0: FloatArray) -> ModeProbabilities:
-        return ModeProbabilities(self, x0, P0)
 
     def truth(self) -> ConstantVelocity:
         """The model a truth drawn from this one moves with."""
         return ConstantVelocity(self.q_a)
-
-    def leave_probability(self, dt: float) -> float:
-        """Probability of moving to a neighbouring level within a step of dt."""
-        return -math.expm1(-dt / self.sojourn_s)
 
 
 def ca_unit(dt: float) -> FloatArray:
@@ -298,7 +318,7 @@ for the reason `ADAPTIVE_Q_MODES` is (docs/follow-mode.md)."""
 
 
 @dataclass(frozen=True, slots=True)
-class AdaptiveCA:
+class AdaptiveCA(_LevelBank):
     """Nearly-constant acceleration whose white-jerk PSD the filter estimates online: the
     constant-acceleration counterpart of `AdaptiveCV`, a bank of CA filters, one per
     level of `q_modes`, weighed by the multiple-model likelihood, with the same Markov
@@ -315,12 +335,7 @@ class AdaptiveCA:
     q_j: float = 1e-3
 
     def __post_init__(self) -> None:
-        if len(self.q_modes) < 2 or not all(q > 0 for q in self.q_modes):
-            raise ValueError(f"q_modes must be two or more PSDs > 0, got {self.q_modes}")
-        if list(self.q_modes) != sorted(self.q_modes):
-            raise ValueError(f"q_modes must be increasing, got {self.q_modes}")
-        if not self.sojourn_s > 0:
-            raise ValueError(f"sojourn_s must be > 0, got {self.sojourn_s}")
+        self._check_levels()
         if not self.q_j >= 0:
             raise ValueError(f"q_j must be >= 0, got {self.q_j}")
 
@@ -335,22 +350,10 @@ class AdaptiveCA:
         """The per-axis process noise of a unit level over dt."""
         return ca_unit(dt)
 
-    def Q1(self, dt: float) -> FloatArray:
-        return self.q_modes[0] * ca_unit(dt)
-
-    def u1(self, dt: float) -> FloatArray:
-        return np.zeros((AXES, 3))
-
-    def adaptation(self, x0: FloatArray, P0: FloatArray) -> ModeProbabilities:
-        return ModeProbabilities(self, x0, P0)
 
     def truth(self) -> ConstantAcceleration:
         """The model a truth drawn from this one moves with."""
         return ConstantAcceleration(self.q_j)
-
-    def leave_probability(self, dt: float) -> float:
-        """Probability of moving to a neighbouring level within a step of dt."""
-        return -math.expm1(-dt / self.sojourn_s)
 
 
 AdaptiveModel = AdaptiveCV | AdaptiveCA
